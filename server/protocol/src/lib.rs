@@ -1,0 +1,9 @@
+//! Wire types shared by the portal server and its clients.
+//!
+//! Everything that crosses a process boundary as JSON is defined here once, so the server,
+//! the robot worker and the tests agree on field names by construction.
+
+pub mod api;
+pub mod role;
+
+pub use role::Role;

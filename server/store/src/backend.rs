@@ -1,0 +1,394 @@
+//! The queries both backends share.
+//!
+//! SQLite and PostgreSQL accept the same SQL for almost everything the portal does (`$N`
+//! placeholders, `RETURNING`, `TRUE`/`FALSE`), so [`impl_store!`] writes the `Store` impl once
+//! and each backend supplies only what genuinely differs through [`Dialect`] and its inherent
+//! `begin_write`: how to start a write transaction and how to lock rows.
+
+use portal_protocol::Role;
+
+use crate::{StoreError, User};
+
+/// SQL that differs between the backends.
+pub(crate) trait Dialect {
+    const NAME: &'static str;
+    /// Active admins, locked against concurrent role changes where the backend has row locks
+    /// (SQLite serialises writers with `BEGIN IMMEDIATE` instead).
+    const LOCK_ACTIVE_ADMINS: &'static str;
+}
+
+
+#[derive(sqlx::FromRow)]
+pub(crate) struct SessionRow {
+    #[sqlx(flatten)]
+    pub user: User,
+    pub csrf_token: String,
+    pub expires_at: i64,
+}
+
+#[derive(sqlx::FromRow)]
+pub(crate) struct CredentialsRow {
+    #[sqlx(flatten)]
+    pub user: User,
+    pub password_hash: String,
+}
+
+/// The rule both role changes and disabling enforce: an admin account can only stop being an
+/// active admin while another active admin remains.
+pub(crate) fn check_last_admin(
+    target: &User,
+    active_admin_ids: &[i64],
+    stays_active_admin: bool,
+) -> Result<(), StoreError> {
+    let is_active_admin = target.role == Role::Admin && !target.disabled;
+    if is_active_admin && !stays_active_admin && active_admin_ids.iter().all(|&id| id == target.id)
+    {
+        return Err(StoreError::Refused(
+            "this is the last active admin; make another user admin first".into(),
+        ));
+    }
+    Ok(())
+}
+
+macro_rules! impl_store {
+    ($store:ty, $db:ty) => {
+        #[async_trait::async_trait]
+        impl crate::Store for $store {
+            fn backend(&self) -> &'static str {
+                <$store as crate::backend::Dialect>::NAME
+            }
+
+            async fn ping(&self) -> crate::StoreResult<()> {
+                sqlx::query("SELECT 1").execute(&self.pool).await?;
+                Ok(())
+            }
+
+            async fn close(&self) {
+                self.pool.close().await;
+            }
+
+            async fn create_user(
+                &self,
+                new: crate::NewUser,
+                audit: Option<crate::AuditActor>,
+            ) -> crate::StoreResult<crate::User> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let user: crate::User = sqlx::query_as(
+                    "INSERT INTO users (email, display_name, password_hash, role, created_at) \
+                     VALUES ($1, $2, $3, $4, $5) \
+                     RETURNING id, email, display_name, role, disabled, created_at",
+                )
+                .bind(&new.email)
+                .bind(&new.display_name)
+                .bind(&new.password_hash)
+                .bind(new.role.as_str())
+                .bind(now)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(|e| {
+                    crate::error::conflict_on_unique(e, "an account with this email already exists")
+                })?;
+                if let Some(actor) = audit {
+                    audit_insert(&mut *tx, actor, "user.create", &user, &format!("role={}", user.role), now)
+                        .await?;
+                }
+                tx.commit().await?;
+                Ok(user)
+            }
+
+            async fn user(&self, id: i64) -> crate::StoreResult<Option<crate::User>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, email, display_name, role, disabled, created_at FROM users WHERE id = $1",
+                )
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?)
+            }
+
+            async fn credentials_by_email(
+                &self,
+                email: &str,
+            ) -> crate::StoreResult<Option<crate::Credentials>> {
+                let row: Option<crate::backend::CredentialsRow> = sqlx::query_as(
+                    "SELECT id, email, display_name, role, disabled, created_at, password_hash \
+                     FROM users WHERE email = $1",
+                )
+                .bind(email)
+                .fetch_optional(&self.pool)
+                .await?;
+                Ok(row.map(|r| crate::Credentials { user: r.user, password_hash: r.password_hash }))
+            }
+
+            async fn list_users(&self) -> crate::StoreResult<Vec<crate::User>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, email, display_name, role, disabled, created_at FROM users ORDER BY id",
+                )
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn set_user_role(
+                &self,
+                actor: crate::AuditActor,
+                user_id: i64,
+                role: portal_protocol::Role,
+            ) -> crate::StoreResult<crate::User> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let admins: Vec<i64> =
+                    sqlx::query_scalar(<$store as crate::backend::Dialect>::LOCK_ACTIVE_ADMINS)
+                        .fetch_all(&mut *tx)
+                        .await?;
+                let target = user_in_tx(&mut *tx, user_id).await?;
+                crate::backend::check_last_admin(
+                    &target,
+                    &admins,
+                    role == portal_protocol::Role::Admin,
+                )?;
+                let user: crate::User = sqlx::query_as(
+                    "UPDATE users SET role = $2 WHERE id = $1 \
+                     RETURNING id, email, display_name, role, disabled, created_at",
+                )
+                .bind(user_id)
+                .bind(role.as_str())
+                .fetch_one(&mut *tx)
+                .await?;
+                audit_insert(
+                    &mut *tx,
+                    actor,
+                    "user.role",
+                    &user,
+                    &format!("{} -> {}", target.role, role),
+                    now,
+                )
+                .await?;
+                tx.commit().await?;
+                Ok(user)
+            }
+
+            async fn set_user_disabled(
+                &self,
+                actor: crate::AuditActor,
+                user_id: i64,
+                disabled: bool,
+            ) -> crate::StoreResult<crate::User> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let admins: Vec<i64> =
+                    sqlx::query_scalar(<$store as crate::backend::Dialect>::LOCK_ACTIVE_ADMINS)
+                        .fetch_all(&mut *tx)
+                        .await?;
+                let target = user_in_tx(&mut *tx, user_id).await?;
+                crate::backend::check_last_admin(&target, &admins, !disabled)?;
+                let user: crate::User = sqlx::query_as(
+                    "UPDATE users SET disabled = $2 WHERE id = $1 \
+                     RETURNING id, email, display_name, role, disabled, created_at",
+                )
+                .bind(user_id)
+                .bind(disabled)
+                .fetch_one(&mut *tx)
+                .await?;
+                if disabled {
+                    sqlx::query("DELETE FROM sessions WHERE user_id = $1")
+                        .bind(user_id)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                let action = if disabled { "user.disable" } else { "user.enable" };
+                audit_insert(&mut *tx, actor, action, &user, "", now).await?;
+                tx.commit().await?;
+                Ok(user)
+            }
+
+            async fn create_session(&self, new: crate::NewSession) -> crate::StoreResult<()> {
+                sqlx::query(
+                    "INSERT INTO sessions (token_hash, user_id, csrf_token, created_at, expires_at) \
+                     VALUES ($1, $2, $3, $4, $5)",
+                )
+                .bind(&new.token_hash)
+                .bind(new.user_id)
+                .bind(&new.csrf_token)
+                .bind(new.created_at)
+                .bind(new.expires_at)
+                .execute(&self.pool)
+                .await?;
+                Ok(())
+            }
+
+            async fn session(
+                &self,
+                token_hash: &str,
+                now: i64,
+            ) -> crate::StoreResult<Option<crate::Session>> {
+                let row: Option<crate::backend::SessionRow> = sqlx::query_as(
+                    "SELECT u.id, u.email, u.display_name, u.role, u.disabled, u.created_at, \
+                            s.csrf_token, s.expires_at \
+                     FROM sessions s JOIN users u ON u.id = s.user_id \
+                     WHERE s.token_hash = $1 AND s.expires_at > $2 AND u.disabled = FALSE",
+                )
+                .bind(token_hash)
+                .bind(now)
+                .fetch_optional(&self.pool)
+                .await?;
+                Ok(row.map(|r| crate::Session {
+                    user: r.user,
+                    csrf_token: r.csrf_token,
+                    expires_at: r.expires_at,
+                }))
+            }
+
+            async fn delete_session(&self, token_hash: &str) -> crate::StoreResult<()> {
+                sqlx::query("DELETE FROM sessions WHERE token_hash = $1")
+                    .bind(token_hash)
+                    .execute(&self.pool)
+                    .await?;
+                Ok(())
+            }
+
+            async fn purge_expired_sessions(&self, now: i64) -> crate::StoreResult<u64> {
+                Ok(sqlx::query("DELETE FROM sessions WHERE expires_at <= $1")
+                    .bind(now)
+                    .execute(&self.pool)
+                    .await?
+                    .rows_affected())
+            }
+
+            async fn create_api_token(
+                &self,
+                new: crate::NewApiToken,
+            ) -> crate::StoreResult<crate::ApiToken> {
+                Ok(sqlx::query_as(
+                    "INSERT INTO api_tokens (user_id, name, token_hash, prefix, created_at, expires_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6) \
+                     RETURNING id, user_id, name, prefix, created_at, expires_at, last_used_at, revoked_at",
+                )
+                .bind(new.user_id)
+                .bind(&new.name)
+                .bind(&new.token_hash)
+                .bind(&new.prefix)
+                .bind(new.created_at)
+                .bind(new.expires_at)
+                .fetch_one(&self.pool)
+                .await
+                .map_err(|e| crate::error::conflict_on_unique(e, "token collision; try again"))?)
+            }
+
+            async fn list_api_tokens(&self, user_id: i64) -> crate::StoreResult<Vec<crate::ApiToken>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, user_id, name, prefix, created_at, expires_at, last_used_at, revoked_at \
+                     FROM api_tokens WHERE user_id = $1 ORDER BY id DESC",
+                )
+                .bind(user_id)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn revoke_api_token(
+                &self,
+                user_id: i64,
+                token_id: i64,
+                now: i64,
+            ) -> crate::StoreResult<()> {
+                let done = sqlx::query(
+                    "UPDATE api_tokens SET revoked_at = COALESCE(revoked_at, $3) \
+                     WHERE id = $1 AND user_id = $2",
+                )
+                .bind(token_id)
+                .bind(user_id)
+                .bind(now)
+                .execute(&self.pool)
+                .await?;
+                if done.rows_affected() == 0 {
+                    return Err(crate::StoreError::NotFound("API token"));
+                }
+                Ok(())
+            }
+
+            async fn user_by_api_token(
+                &self,
+                token_hash: &str,
+                now: i64,
+            ) -> crate::StoreResult<Option<crate::User>> {
+                #[derive(sqlx::FromRow)]
+                struct Row {
+                    #[sqlx(flatten)]
+                    user: crate::User,
+                    token_id: i64,
+                    last_used_at: Option<i64>,
+                }
+                let row: Option<Row> = sqlx::query_as(
+                    "SELECT u.id, u.email, u.display_name, u.role, u.disabled, u.created_at, \
+                            t.id AS token_id, t.last_used_at \
+                     FROM api_tokens t JOIN users u ON u.id = t.user_id \
+                     WHERE t.token_hash = $1 AND t.revoked_at IS NULL \
+                       AND (t.expires_at IS NULL OR t.expires_at > $2) AND u.disabled = FALSE",
+                )
+                .bind(token_hash)
+                .bind(now)
+                .fetch_optional(&self.pool)
+                .await?;
+                let Some(row) = row else { return Ok(None) };
+                // Last-used is informational: refresh it at most once a minute rather than
+                // turning every API read into a write.
+                if row.last_used_at.is_none_or(|t| now - t > 60_000) {
+                    sqlx::query("UPDATE api_tokens SET last_used_at = $2 WHERE id = $1")
+                        .bind(row.token_id)
+                        .bind(now)
+                        .execute(&self.pool)
+                        .await?;
+                }
+                Ok(Some(row.user))
+            }
+
+            async fn audit_log(&self, limit: i64) -> crate::StoreResult<Vec<crate::AuditEntry>> {
+                Ok(sqlx::query_as(
+                    "SELECT a.id, a.actor_id, u.email AS actor_email, a.action, a.target, a.detail, \
+                            a.created_at \
+                     FROM audit_log a LEFT JOIN users u ON u.id = a.actor_id \
+                     ORDER BY a.id DESC LIMIT $1",
+                )
+                .bind(limit)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+        }
+
+        async fn user_in_tx(
+            conn: &mut <$db as sqlx::Database>::Connection,
+            user_id: i64,
+        ) -> crate::StoreResult<crate::User> {
+            sqlx::query_as(
+                "SELECT id, email, display_name, role, disabled, created_at FROM users WHERE id = $1",
+            )
+            .bind(user_id)
+            .fetch_optional(&mut *conn)
+            .await?
+            .ok_or(crate::StoreError::NotFound("user"))
+        }
+
+        async fn audit_insert(
+            conn: &mut <$db as sqlx::Database>::Connection,
+            actor: crate::AuditActor,
+            action: &str,
+            target: &crate::User,
+            detail: &str,
+            now: i64,
+        ) -> crate::StoreResult<()> {
+            sqlx::query(
+                "INSERT INTO audit_log (actor_id, action, target, detail, created_at) \
+                 VALUES ($1, $2, $3, $4, $5)",
+            )
+            .bind(actor.0)
+            .bind(action)
+            .bind(format!("user #{} <{}>", target.id, target.email))
+            .bind(detail)
+            .bind(now)
+            .execute(&mut *conn)
+            .await?;
+            Ok(())
+        }
+    };
+}
+
+pub(crate) use impl_store;

@@ -1,0 +1,202 @@
+//! Large artifacts (policies, recordings, videos) live in an object store: a directory on local
+//! disk by default, any S3-compatible service at scale. Keys are opaque `/`-separated paths.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use bytes::Bytes;
+use futures::{Stream, StreamExt};
+use object_store::aws::AmazonS3Builder;
+use object_store::local::LocalFileSystem;
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
+use serde::Deserialize;
+
+use crate::{StoreError, StoreResult};
+
+/// `[blob]` in `portal.toml`.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum BlobConfig {
+    /// A directory on local disk (default: `<data-dir>/blobs`).
+    Local { root: PathBuf },
+    /// An S3-compatible bucket (AWS S3, MinIO, Ceph RGW, ...). Unset credentials fall back to
+    /// the usual `AWS_*` environment variables.
+    S3 {
+        bucket: String,
+        #[serde(default)]
+        region: Option<String>,
+        /// For non-AWS services, e.g. `http://127.0.0.1:9000`.
+        #[serde(default)]
+        endpoint: Option<String>,
+        #[serde(default)]
+        access_key_id: Option<String>,
+        #[serde(default)]
+        secret_access_key: Option<String>,
+        /// Permit plain-http endpoints (local MinIO).
+        #[serde(default)]
+        allow_http: bool,
+    },
+}
+
+#[derive(Clone)]
+pub struct BlobStore {
+    inner: Arc<dyn ObjectStore>,
+    description: String,
+}
+
+impl std::fmt::Debug for BlobStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.description)
+    }
+}
+
+impl BlobStore {
+    pub fn open(config: &BlobConfig) -> StoreResult<Self> {
+        match config {
+            BlobConfig::Local { root } => {
+                std::fs::create_dir_all(root)?;
+                let fs = LocalFileSystem::new_with_prefix(root)?.with_automatic_cleanup(true);
+                Ok(Self { inner: Arc::new(fs), description: format!("local:{}", root.display()) })
+            }
+            BlobConfig::S3 {
+                bucket,
+                region,
+                endpoint,
+                access_key_id,
+                secret_access_key,
+                allow_http,
+            } => {
+                let mut b = AmazonS3Builder::from_env()
+                    .with_bucket_name(bucket)
+                    .with_allow_http(*allow_http);
+                if let Some(r) = region {
+                    b = b.with_region(r);
+                }
+                if let Some(e) = endpoint {
+                    b = b.with_endpoint(e);
+                }
+                if let Some(k) = access_key_id {
+                    b = b.with_access_key_id(k);
+                }
+                if let Some(s) = secret_access_key {
+                    b = b.with_secret_access_key(s);
+                }
+                let s3 = b.build().map_err(|e| StoreError::BlobConfig(e.to_string()))?;
+                Ok(Self { inner: Arc::new(s3), description: format!("s3://{bucket}") })
+            }
+        }
+    }
+
+    pub fn describe(&self) -> &str {
+        &self.description
+    }
+
+    fn key(key: &str) -> StoreResult<ObjectPath> {
+        ObjectPath::parse(key).map_err(|e| StoreError::BlobConfig(format!("bad blob key: {e}")))
+    }
+
+    pub async fn put(&self, key: &str, bytes: Bytes) -> StoreResult<()> {
+        self.inner.put(&Self::key(key)?, PutPayload::from(bytes)).await?;
+        Ok(())
+    }
+
+    /// Streams chunks into the store without holding the whole object in memory. On error the
+    /// partial upload is aborted, so nothing half-written becomes visible under `key`.
+    pub async fn put_stream<S, E>(&self, key: &str, mut chunks: S) -> StoreResult<u64>
+    where
+        S: Stream<Item = Result<Bytes, E>> + Unpin,
+        StoreError: From<E>,
+    {
+        let upload = self.inner.put_multipart(&Self::key(key)?).await?;
+        let mut writer = WriteMultipart::new(upload);
+        let mut written = 0u64;
+        while let Some(chunk) = chunks.next().await {
+            match chunk {
+                Ok(bytes) => {
+                    written += bytes.len() as u64;
+                    // Backpressure: at most a few parts in flight.
+                    if let Err(e) = writer.wait_for_capacity(4).await {
+                        writer.abort().await.ok();
+                        return Err(e.into());
+                    }
+                    writer.put(bytes);
+                }
+                Err(e) => {
+                    writer.abort().await.ok();
+                    return Err(e.into());
+                }
+            }
+        }
+        writer.finish().await?;
+        Ok(written)
+    }
+
+    pub async fn get(&self, key: &str) -> StoreResult<Bytes> {
+        Ok(self.inner.get(&Self::key(key)?).await?.bytes().await?)
+    }
+
+    pub async fn exists(&self, key: &str) -> StoreResult<bool> {
+        match self.inner.head(&Self::key(key)?).await {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::NotFound { .. }) => Ok(false),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Deleting a missing object is not an error.
+    pub async fn delete(&self, key: &str) -> StoreResult<()> {
+        match self.inner.delete(&Self::key(key)?).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(e.into()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn local_round_trip_stream_and_delete() {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = BlobStore::open(&BlobConfig::Local { root: dir.path().join("b") }).unwrap();
+        blobs.put("a/one.bin", Bytes::from_static(b"hello")).await.unwrap();
+        assert_eq!(&blobs.get("a/one.bin").await.unwrap()[..], b"hello");
+
+        let chunks: Vec<Result<Bytes, std::io::Error>> =
+            (0..64).map(|i| Ok(Bytes::from(vec![i as u8; 100_000]))).collect();
+        let n = blobs.put_stream("a/big.bin", futures::stream::iter(chunks)).await.unwrap();
+        assert_eq!(n, 6_400_000);
+        let got = blobs.get("a/big.bin").await.unwrap();
+        assert_eq!(got.len(), 6_400_000);
+        assert_eq!(got[100_000], 1);
+
+        assert!(blobs.exists("a/one.bin").await.unwrap());
+        blobs.delete("a/one.bin").await.unwrap();
+        blobs.delete("a/one.bin").await.unwrap();
+        assert!(!blobs.exists("a/one.bin").await.unwrap());
+    }
+
+    #[tokio::test]
+    async fn failed_stream_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = BlobStore::open(&BlobConfig::Local { root: dir.path().to_path_buf() }).unwrap();
+        let chunks: Vec<Result<Bytes, std::io::Error>> = vec![
+            Ok(Bytes::from(vec![1u8; 10_000_000])),
+            Err(std::io::Error::other("client went away")),
+        ];
+        assert!(blobs.put_stream("x/partial.bin", futures::stream::iter(chunks)).await.is_err());
+        assert!(!blobs.exists("x/partial.bin").await.unwrap());
+    }
+
+    #[test]
+    fn s3_config_parses_and_builds() {
+        let cfg: BlobConfig = toml::from_str(
+            "kind = 's3'\nbucket = 'portal'\nendpoint = 'http://127.0.0.1:9000'\nallow_http = true\nregion = 'us-east-1'\naccess_key_id = 'k'\nsecret_access_key = 's'",
+        )
+        .unwrap();
+        let blobs = BlobStore::open(&cfg).unwrap();
+        assert_eq!(blobs.describe(), "s3://portal");
+    }
+}

@@ -1,0 +1,104 @@
+//! Persistence for the portal.
+//!
+//! [`Store`] is the one interface the web app and the admin commands use for relational data;
+//! [`SqliteStore`] (the embedded default) and [`PostgresStore`] (for several servers at scale)
+//! implement it and are exercised by the same tests. Large artifacts go to the [`BlobStore`].
+
+mod backend;
+pub mod blob;
+mod error;
+pub mod model;
+mod postgres;
+mod sqlite;
+
+use std::sync::Arc;
+
+use async_trait::async_trait;
+use portal_protocol::Role;
+
+pub use blob::{BlobConfig, BlobStore};
+pub use error::{StoreError, StoreResult};
+pub use model::*;
+pub use postgres::PostgresStore;
+pub use sqlite::SqliteStore;
+
+/// Where relational data lives.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DatabaseConfig {
+    /// A SQLite file, created on first use.
+    Sqlite { path: std::path::PathBuf },
+    /// A `postgres://` URL.
+    Postgres { url: String },
+}
+
+impl DatabaseConfig {
+    pub fn describe(&self) -> String {
+        match self {
+            DatabaseConfig::Sqlite { path } => format!("sqlite:{}", path.display()),
+            DatabaseConfig::Postgres { url } => match url::Url::parse(url) {
+                // Never log the password.
+                Ok(mut u) => {
+                    let _ = u.set_password(None);
+                    u.to_string()
+                }
+                Err(_) => "postgres:<unparsable url>".into(),
+            },
+        }
+    }
+}
+
+/// Opens the configured database and brings its schema up to date.
+pub async fn open(config: &DatabaseConfig) -> StoreResult<Arc<dyn Store>> {
+    Ok(match config {
+        DatabaseConfig::Sqlite { path } => Arc::new(SqliteStore::open(path).await?),
+        DatabaseConfig::Postgres { url } => Arc::new(PostgresStore::connect(url).await?),
+    })
+}
+
+/// Relational persistence. Every method is a complete unit of work: a method that writes
+/// several rows does so in one transaction, so a failure leaves nothing half-written.
+#[async_trait]
+pub trait Store: Send + Sync + 'static {
+    /// `sqlite` or `postgres`.
+    fn backend(&self) -> &'static str;
+    /// Cheap round trip used by `/readyz`.
+    async fn ping(&self) -> StoreResult<()>;
+    async fn close(&self);
+
+    // --- users ---
+    /// Fails with [`StoreError::Conflict`] when the email is taken. `actor` is recorded in the
+    /// audit log when an admin (or the command line, `None`) creates the account.
+    async fn create_user(&self, new: NewUser, audit: Option<AuditActor>) -> StoreResult<User>;
+    async fn user(&self, id: i64) -> StoreResult<Option<User>>;
+    async fn credentials_by_email(&self, email: &str) -> StoreResult<Option<Credentials>>;
+    async fn list_users(&self) -> StoreResult<Vec<User>>;
+    /// Changes a role and records it in the audit log. Refuses to demote the last active admin.
+    async fn set_user_role(&self, actor: AuditActor, user_id: i64, role: Role) -> StoreResult<User>;
+    /// Disables (ending all sessions) or re-enables an account, recorded in the audit log.
+    /// Refuses to disable the last active admin.
+    async fn set_user_disabled(
+        &self,
+        actor: AuditActor,
+        user_id: i64,
+        disabled: bool,
+    ) -> StoreResult<User>;
+
+    // --- browser sessions ---
+    async fn create_session(&self, new: NewSession) -> StoreResult<()>;
+    /// The live session with this token hash and its (enabled) user.
+    async fn session(&self, token_hash: &str, now: i64) -> StoreResult<Option<Session>>;
+    async fn delete_session(&self, token_hash: &str) -> StoreResult<()>;
+    /// Removes expired sessions; returns how many.
+    async fn purge_expired_sessions(&self, now: i64) -> StoreResult<u64>;
+
+    // --- API tokens ---
+    async fn create_api_token(&self, new: NewApiToken) -> StoreResult<ApiToken>;
+    async fn list_api_tokens(&self, user_id: i64) -> StoreResult<Vec<ApiToken>>;
+    /// Revokes one of the user's own tokens. Not found if it is not theirs.
+    async fn revoke_api_token(&self, user_id: i64, token_id: i64, now: i64) -> StoreResult<()>;
+    /// The enabled user owning a live (unrevoked, unexpired) token; marks it used.
+    async fn user_by_api_token(&self, token_hash: &str, now: i64) -> StoreResult<Option<User>>;
+
+    // --- audit log ---
+    async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;
+}
