@@ -128,6 +128,22 @@ macro_rules! impl_store {
                 .await?)
             }
 
+            async fn set_display_name(
+                &self,
+                user_id: i64,
+                display_name: &str,
+            ) -> crate::StoreResult<crate::User> {
+                sqlx::query_as(
+                    "UPDATE users SET display_name = $2 WHERE id = $1 \
+                     RETURNING id, email, display_name, role, disabled, created_at",
+                )
+                .bind(user_id)
+                .bind(display_name)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or(crate::StoreError::NotFound("user"))
+            }
+
             async fn set_user_role(
                 &self,
                 actor: crate::AuditActor,

@@ -72,6 +72,7 @@ pub trait Store: Send + Sync + 'static {
     async fn user(&self, id: i64) -> StoreResult<Option<User>>;
     async fn credentials_by_email(&self, email: &str) -> StoreResult<Option<Credentials>>;
     async fn list_users(&self) -> StoreResult<Vec<User>>;
+    async fn set_display_name(&self, user_id: i64, display_name: &str) -> StoreResult<User>;
     /// Changes a role and records it in the audit log. Refuses to demote the last active admin.
     async fn set_user_role(&self, actor: AuditActor, user_id: i64, role: Role) -> StoreResult<User>;
     /// Disables (ending all sessions) or re-enables an account, recorded in the audit log.

@@ -1,0 +1,53 @@
+//! The files under `static/`, compiled into the binary so `portal` runs from anywhere.
+
+use axum::extract::Path;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use include_dir::{Dir, include_dir};
+use sha2::{Digest, Sha256};
+
+use crate::error::AppError;
+
+static STATIC: Dir<'_> = include_dir!("$CARGO_MANIFEST_DIR/../../static");
+
+fn content_type(path: &str) -> &'static str {
+    match path.rsplit('.').next().unwrap_or("") {
+        "css" => "text/css; charset=utf-8",
+        "js" | "mjs" => "text/javascript; charset=utf-8",
+        "svg" => "image/svg+xml",
+        "png" => "image/png",
+        "jpg" | "jpeg" => "image/jpeg",
+        "ico" => "image/x-icon",
+        "json" => "application/json",
+        "txt" => "text/plain; charset=utf-8",
+        "woff2" => "font/woff2",
+        _ => "application/octet-stream",
+    }
+}
+
+pub async fn serve(Path(path): Path<String>, headers: HeaderMap) -> Result<Response, AppError> {
+    let file = STATIC.get_file(&path).ok_or_else(|| AppError::not_found("file"))?;
+    let body = file.contents();
+    let etag = format!("\"{}\"", &hex::encode(Sha256::digest(body))[..16]);
+    if headers.get(header::IF_NONE_MATCH).is_some_and(|v| v.as_bytes() == etag.as_bytes()) {
+        return Ok(StatusCode::NOT_MODIFIED.into_response());
+    }
+    let mut res = body.into_response();
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type(&path)));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=300"));
+    if let Ok(v) = HeaderValue::from_str(&etag) {
+        h.insert(header::ETAG, v);
+    }
+    Ok(res)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn stylesheet_and_script_are_embedded() {
+        assert!(super::STATIC.get_file("css/portal.css").is_some());
+        assert!(super::STATIC.get_file("js/portal.js").is_some());
+        assert!(super::STATIC.get_file("../Cargo.toml").is_none());
+    }
+}

@@ -1,0 +1,145 @@
+//! The `portal` command line: `serve`, and `admin` commands that work on the same data
+//! directory or database without a running server.
+
+use std::io::Read;
+use std::process::ExitCode;
+
+use anyhow::{Context, bail};
+use clap::{Parser, Subcommand};
+use portal_protocol::Role;
+use portal_store::AuditActor;
+
+use crate::accounts::{self, SignUp};
+use crate::config::{Config, ServeArgs, StorageArgs, StorageConfig};
+
+#[derive(Debug, Parser)]
+#[command(name = "portal", version, about = "Robot Benchmark Portal")]
+pub struct Cli {
+    #[command(flatten)]
+    storage: StorageArgs,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the web portal.
+    Serve(ServeArgs),
+    /// Administrative tasks on the portal's data (no running server needed).
+    #[command(subcommand)]
+    Admin(AdminCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum AdminCommand {
+    /// Create an account; the password is read from the first line of standard input.
+    CreateUser {
+        #[arg(long)]
+        email: String,
+        #[arg(long, default_value = "researcher")]
+        role: Role,
+        /// Display name [default: the part of the email before @].
+        #[arg(long)]
+        name: Option<String>,
+    },
+    /// Create an API token for an account and print it (and nothing else) on standard output.
+    CreateToken {
+        #[arg(long)]
+        email: String,
+        #[arg(long, default_value = "command line")]
+        name: String,
+        /// Days until the token expires [default: never].
+        #[arg(long)]
+        expires_days: Option<u32>,
+    },
+    /// Change an account's role.
+    SetRole {
+        #[arg(long)]
+        email: String,
+        #[arg(long)]
+        role: Role,
+    },
+}
+
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: starting the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(dispatch(cli)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Serve(args) => {
+            let config = Config::from_args(&cli.storage, &args)?;
+            crate::telemetry::init(config.log_format, "info,sqlx=warn,tower_http=warn");
+            crate::server::serve(config).await
+        }
+        Command::Admin(cmd) => {
+            crate::telemetry::init(Default::default(), "warn");
+            let storage = StorageConfig::from_args(&cli.storage)?;
+            let store = portal_store::open(&storage.database)
+                .await
+                .with_context(|| format!("opening database {}", storage.database.describe()))?;
+            let result = admin(store.as_ref(), cmd).await;
+            store.close().await;
+            result
+        }
+    }
+}
+
+fn read_password() -> anyhow::Result<String> {
+    let mut input = String::new();
+    std::io::stdin()
+        .take(4096)
+        .read_to_string(&mut input)
+        .context("reading the password from standard input")?;
+    let line = input.lines().next().unwrap_or("").to_owned();
+    if line.is_empty() {
+        bail!("no password given: pipe it on standard input, e.g. `echo 'pass phrase' | portal admin create-user ...`");
+    }
+    Ok(line)
+}
+
+async fn admin(store: &dyn portal_store::Store, cmd: AdminCommand) -> anyhow::Result<()> {
+    match cmd {
+        AdminCommand::CreateUser { email, role, name } => {
+            let password = read_password()?;
+            let display_name =
+                name.unwrap_or_else(|| email.trim().split('@').next().unwrap_or("").to_owned());
+            let input = SignUp { email, display_name, password };
+            let user = accounts::sign_up(store, input, role, Some(AuditActor::CLI))
+                .await
+                .map_err(crate::error::AppError::from)?;
+            println!("created user #{} <{}> with role {}", user.id, user.email, user.role);
+        }
+        AdminCommand::CreateToken { email, name, expires_days } => {
+            let user = user_by_email(store, &email).await?;
+            let (_, secret) = accounts::issue_api_token(store, user.id, &name, expires_days).await?;
+            println!("{secret}");
+        }
+        AdminCommand::SetRole { email, role } => {
+            let user = user_by_email(store, &email).await?;
+            let user = store.set_user_role(AuditActor::CLI, user.id, role).await?;
+            println!("user #{} <{}> now has role {}", user.id, user.email, user.role);
+        }
+    }
+    Ok(())
+}
+
+async fn user_by_email(store: &dyn portal_store::Store, email: &str) -> anyhow::Result<portal_store::User> {
+    let email = email.trim().to_lowercase();
+    let creds = store.credentials_by_email(&email).await?;
+    creds.map(|c| c.user).with_context(|| format!("no account with email {email}"))
+}

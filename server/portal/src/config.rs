@@ -1,0 +1,309 @@
+//! Settings, resolved in this order (later wins): built-in defaults, `--config portal.toml`,
+//! `PORTAL_*` environment variables, command-line flags. Clap reads the environment and the
+//! flags together; the file fills in what neither set.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use portal_store::{BlobConfig, DatabaseConfig};
+use serde::Deserialize;
+
+/// Flags (and their `PORTAL_*` variables) for where data lives; shared by `serve` and `admin`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct StorageArgs {
+    /// A TOML file with any of the settings below (flags and PORTAL_* variables override it).
+    #[arg(long, env = "PORTAL_CONFIG", global = true)]
+    pub config: Option<PathBuf>,
+    /// Directory for the SQLite database and the local blob store [default: ./data].
+    #[arg(long, env = "PORTAL_DATA_DIR", global = true)]
+    pub data_dir: Option<PathBuf>,
+    /// A postgres:// URL switches from the embedded SQLite file to PostgreSQL.
+    #[arg(long, env = "PORTAL_DATABASE_URL", global = true, hide_env_values = true)]
+    pub database_url: Option<String>,
+    /// Store blobs in this S3-compatible bucket instead of <data-dir>/blobs.
+    #[arg(long, env = "PORTAL_S3_BUCKET", global = true)]
+    pub s3_bucket: Option<String>,
+    /// S3 endpoint for non-AWS services, e.g. http://127.0.0.1:9000.
+    #[arg(long, env = "PORTAL_S3_ENDPOINT", global = true)]
+    pub s3_endpoint: Option<String>,
+    #[arg(long, env = "PORTAL_S3_REGION", global = true)]
+    pub s3_region: Option<String>,
+    /// Allow a plain-http S3 endpoint.
+    #[arg(long, env = "PORTAL_S3_ALLOW_HTTP", global = true)]
+    pub s3_allow_http: Option<bool>,
+    #[arg(long, env = "PORTAL_S3_ACCESS_KEY_ID", global = true, hide_env_values = true)]
+    pub s3_access_key_id: Option<String>,
+    #[arg(long, env = "PORTAL_S3_SECRET_ACCESS_KEY", global = true, hide_env_values = true)]
+    pub s3_secret_access_key: Option<String>,
+}
+
+/// Flags (and `PORTAL_*` variables) of `portal serve`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on [default: 127.0.0.1:8080].
+    #[arg(long, env = "PORTAL_BIND")]
+    pub bind: Option<SocketAddr>,
+    /// Simulated robot cells started in-process [default: 2].
+    #[arg(long, env = "PORTAL_SIM_CELLS")]
+    pub sim_cells: Option<u32>,
+    /// The URL users reach the portal at; https:// makes cookies Secure.
+    #[arg(long, env = "PORTAL_PUBLIC_URL")]
+    pub public_url: Option<String>,
+    /// Lifetime of a browser session in seconds [default: 604800 = 7 days].
+    #[arg(long, env = "PORTAL_SESSION_TTL_SECS")]
+    pub session_ttl_secs: Option<u64>,
+    /// Failed-or-not login attempts allowed per client address and per account each minute
+    /// [default: 10].
+    #[arg(long, env = "PORTAL_LOGIN_ATTEMPTS_PER_MINUTE")]
+    pub login_attempts_per_minute: Option<u32>,
+    /// Allow new accounts to sign up from the web [default: true].
+    #[arg(long, env = "PORTAL_OPEN_SIGNUP")]
+    pub open_signup: Option<bool>,
+    /// `text` or `json` log lines [default: text].
+    #[arg(long, env = "PORTAL_LOG_FORMAT")]
+    pub log_format: Option<LogFormat>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    #[default]
+    Text,
+    Json,
+}
+
+/// `portal.toml`: every field optional.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    bind: Option<SocketAddr>,
+    data_dir: Option<PathBuf>,
+    database_url: Option<String>,
+    sim_cells: Option<u32>,
+    public_url: Option<String>,
+    session_ttl_secs: Option<u64>,
+    login_attempts_per_minute: Option<u32>,
+    open_signup: Option<bool>,
+    log_format: Option<LogFormat>,
+    blob: Option<BlobConfig>,
+}
+
+impl FileConfig {
+    fn load(path: Option<&Path>) -> anyhow::Result<Self> {
+        let Some(path) = path else { return Ok(Self::default()) };
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config file {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("parsing config file {}", path.display()))
+    }
+}
+
+/// Where the data lives, resolved.
+#[derive(Debug, Clone)]
+pub struct StorageConfig {
+    pub data_dir: PathBuf,
+    pub database: DatabaseConfig,
+    pub blob: BlobConfig,
+}
+
+/// Every setting of a running server, resolved.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub bind: SocketAddr,
+    pub storage: StorageConfig,
+    pub sim_cells: u32,
+    pub public_url: String,
+    pub session_ttl_secs: u64,
+    pub login_attempts_per_minute: u32,
+    pub open_signup: bool,
+    pub log_format: LogFormat,
+}
+
+impl StorageConfig {
+    /// The embedded default: SQLite and blobs under `data_dir`.
+    pub fn embedded(data_dir: impl Into<PathBuf>) -> Self {
+        let data_dir = data_dir.into();
+        Self {
+            database: DatabaseConfig::Sqlite { path: data_dir.join("portal.db") },
+            blob: BlobConfig::Local { root: data_dir.join("blobs") },
+            data_dir,
+        }
+    }
+
+    fn resolve(args: &StorageArgs, file: &FileConfig) -> anyhow::Result<Self> {
+        let data_dir = args
+            .data_dir
+            .clone()
+            .or_else(|| file.data_dir.clone())
+            .unwrap_or_else(|| PathBuf::from("data"));
+        let mut cfg = Self::embedded(data_dir);
+        if let Some(url) = args.database_url.clone().or_else(|| file.database_url.clone()) {
+            cfg.database = database_from_url(&url)?;
+        }
+        if let Some(blob) = file.blob.clone() {
+            cfg.blob = blob;
+        }
+        if let Some(bucket) = args.s3_bucket.clone() {
+            cfg.blob = BlobConfig::S3 {
+                bucket,
+                region: None,
+                endpoint: None,
+                access_key_id: None,
+                secret_access_key: None,
+                allow_http: false,
+            };
+        }
+        if let BlobConfig::S3 {
+            region, endpoint, access_key_id, secret_access_key, allow_http, ..
+        } = &mut cfg.blob
+        {
+            let or = |flag: &Option<String>, cur: &mut Option<String>| {
+                if flag.is_some() {
+                    *cur = flag.clone();
+                }
+            };
+            or(&args.s3_region, region);
+            or(&args.s3_endpoint, endpoint);
+            or(&args.s3_access_key_id, access_key_id);
+            or(&args.s3_secret_access_key, secret_access_key);
+            if let Some(h) = args.s3_allow_http {
+                *allow_http = h;
+            }
+        }
+        Ok(cfg)
+    }
+
+    pub fn from_args(args: &StorageArgs) -> anyhow::Result<Self> {
+        Self::resolve(args, &FileConfig::load(args.config.as_deref())?)
+    }
+}
+
+fn database_from_url(url: &str) -> anyhow::Result<DatabaseConfig> {
+    if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+        Ok(DatabaseConfig::Postgres { url: url.to_owned() })
+    } else if let Some(path) = url.strip_prefix("sqlite://").or_else(|| url.strip_prefix("sqlite:")) {
+        Ok(DatabaseConfig::Sqlite { path: PathBuf::from(path) })
+    } else {
+        bail!("unsupported database URL (expected postgres://… or sqlite:…)")
+    }
+}
+
+impl Config {
+    /// Defaults around the embedded storage in `data_dir`; what tests and `serve` start from.
+    pub fn embedded(data_dir: impl Into<PathBuf>) -> Self {
+        let bind: SocketAddr = ([127, 0, 0, 1], 8080).into();
+        Self {
+            bind,
+            storage: StorageConfig::embedded(data_dir),
+            sim_cells: 2,
+            public_url: format!("http://{bind}"),
+            session_ttl_secs: 7 * 24 * 3600,
+            login_attempts_per_minute: 10,
+            open_signup: true,
+            log_format: LogFormat::Text,
+        }
+    }
+
+    pub fn from_args(storage: &StorageArgs, serve: &ServeArgs) -> anyhow::Result<Self> {
+        let file = FileConfig::load(storage.config.as_deref())?;
+        let mut cfg = Self::embedded(PathBuf::new());
+        cfg.storage = StorageConfig::resolve(storage, &file)?;
+        macro_rules! pick {
+            ($field:ident) => {
+                if let Some(v) = serve.$field.clone().or(file.$field.clone()) {
+                    cfg.$field = v;
+                }
+            };
+        }
+        pick!(bind);
+        pick!(sim_cells);
+        pick!(session_ttl_secs);
+        pick!(login_attempts_per_minute);
+        pick!(open_signup);
+        pick!(log_format);
+        cfg.public_url = serve
+            .public_url
+            .clone()
+            .or(file.public_url)
+            .unwrap_or_else(|| format!("http://{}", cfg.bind));
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        let url = url::Url::parse(&self.public_url).context("public_url is not a URL")?;
+        if !matches!(url.scheme(), "http" | "https") {
+            bail!("public_url must be http:// or https://");
+        }
+        if self.session_ttl_secs < 60 {
+            bail!("session_ttl_secs must be at least 60");
+        }
+        if self.login_attempts_per_minute == 0 {
+            bail!("login_attempts_per_minute must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// Cookies get `Secure` when users reach the portal over https.
+    pub fn secure_cookies(&self) -> bool {
+        self.public_url.starts_with("https://")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn precedence_file_then_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("portal.toml");
+        std::fs::write(
+            &file,
+            "bind = '127.0.0.1:9000'\nsim_cells = 0\ndata_dir = '/tmp/x'\n[blob]\nkind = 's3'\nbucket = 'b'\n",
+        )
+        .unwrap();
+        let storage = StorageArgs {
+            config: Some(file),
+            s3_endpoint: Some("http://127.0.0.1:9001".into()),
+            ..Default::default()
+        };
+        let serve = ServeArgs { sim_cells: Some(3), ..Default::default() };
+        let cfg = Config::from_args(&storage, &serve).unwrap();
+        assert_eq!(cfg.bind.port(), 9000);
+        assert_eq!(cfg.sim_cells, 3);
+        assert_eq!(cfg.public_url, "http://127.0.0.1:9000");
+        assert_eq!(cfg.storage.data_dir, PathBuf::from("/tmp/x"));
+        match cfg.storage.blob {
+            BlobConfig::S3 { bucket, endpoint, .. } => {
+                assert_eq!(bucket, "b");
+                assert_eq!(endpoint.as_deref(), Some("http://127.0.0.1:9001"));
+            }
+            other => panic!("expected s3, got {other:?}"),
+        }
+        assert!(!cfg.secure_cookies());
+    }
+
+    #[test]
+    fn database_urls() {
+        assert!(matches!(
+            database_from_url("postgres://u@localhost/db").unwrap(),
+            DatabaseConfig::Postgres { .. }
+        ));
+        assert_eq!(
+            database_from_url("sqlite:/tmp/a.db").unwrap(),
+            DatabaseConfig::Sqlite { path: "/tmp/a.db".into() }
+        );
+        assert!(database_from_url("mysql://x").is_err());
+    }
+
+    #[test]
+    fn unknown_file_keys_are_rejected() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("portal.toml");
+        std::fs::write(&file, "bnid = '127.0.0.1:1'\n").unwrap();
+        let storage = StorageArgs { config: Some(file), ..Default::default() };
+        let err = Config::from_args(&storage, &ServeArgs::default()).unwrap_err();
+        assert!(format!("{err:#}").contains("bnid"), "{err:#}");
+    }
+}

@@ -1,0 +1,24 @@
+//! The Robot Benchmark Portal web application.
+//!
+//! Layout: [`config`] resolves settings; [`server`] opens the store and serves [`app::router`];
+//! [`routes`] is the route table (every route with its required role) and thin handlers;
+//! [`context`] identifies the caller and enforces CSRF; [`accounts`] holds the account rules;
+//! [`auth`] the primitives (passwords, secrets, rate limits, access checks).
+
+pub mod accounts;
+pub mod app;
+pub mod assets;
+pub mod auth;
+pub mod cli;
+pub mod config;
+pub mod context;
+pub mod error;
+pub mod extract;
+pub mod metrics;
+pub mod routes;
+pub mod server;
+pub mod telemetry;
+pub mod views;
+
+pub use config::Config;
+pub use server::{RunningServer, start};

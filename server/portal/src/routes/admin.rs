@@ -1,0 +1,95 @@
+use axum::extract::State;
+use axum::response::Response;
+use portal_protocol::Role;
+use portal_store::{AuditActor, StoreError};
+use portal_web::FlashKind;
+use portal_web::pages::{AdminAuditPage, AdminHomePage, AdminUsersPage};
+use serde::Deserialize;
+
+use crate::app::AppState;
+use crate::auth::CurrentUser;
+use crate::context::{RequestContext, redirect_with_flash};
+use crate::error::{AppError, AppResult};
+use crate::extract::{PageForm, PathParams};
+use crate::views;
+
+pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminHomePage> {
+    let users = app.store.list_users().await?;
+    let recent = app.store.audit_log(10).await?;
+    Ok(AdminHomePage {
+        layout: ctx.layout("Admin"),
+        users_total: users.len(),
+        admins: users.iter().filter(|u| u.role == Role::Admin).count(),
+        operators: users.iter().filter(|u| u.role == Role::Operator).count(),
+        disabled: users.iter().filter(|u| u.disabled).count(),
+        recent: recent.iter().map(views::audit_row).collect(),
+    })
+}
+
+pub async fn users(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+) -> AppResult<AdminUsersPage> {
+    let users = app.store.list_users().await?;
+    Ok(AdminUsersPage {
+        layout: ctx.layout("Users"),
+        users: users.iter().map(|u| views::user_row(u, me.id)).collect(),
+        roles: Role::ALL.iter().map(|r| r.as_str()).collect(),
+    })
+}
+
+pub async fn audit(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminAuditPage> {
+    let entries = app.store.audit_log(500).await?;
+    Ok(AdminAuditPage {
+        layout: ctx.layout("Audit log"),
+        entries: entries.iter().map(views::audit_row).collect(),
+    })
+}
+
+#[derive(Deserialize)]
+pub struct RoleForm {
+    #[serde(default)]
+    role: String,
+}
+
+/// Domain refusals (last admin, unknown user) come back to the users page as a message.
+fn outcome(result: Result<portal_store::User, StoreError>, ok: impl FnOnce(&portal_store::User) -> String) -> AppResult<Response> {
+    match result {
+        Ok(user) => Ok(redirect_with_flash("/admin/users", FlashKind::Success, &ok(&user))),
+        Err(StoreError::Refused(msg)) => {
+            Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: {msg}.")))
+        }
+        Err(StoreError::NotFound(_)) => Err(AppError::not_found("user")),
+        Err(e) => Err(e.into()),
+    }
+}
+
+pub async fn set_role(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    PageForm(form): PageForm<RoleForm>,
+) -> AppResult<Response> {
+    let role: Role = form.role.parse().map_err(|e: portal_protocol::role::UnknownRole| AppError::Invalid(e.to_string()))?;
+    let result = app.store.set_user_role(AuditActor::user(me.id), id, role).await;
+    outcome(result, |u| format!("{} is now {}.", u.email, u.role))
+}
+
+pub async fn disable(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let result = app.store.set_user_disabled(AuditActor::user(me.id), id, true).await;
+    outcome(result, |u| format!("{} is disabled and signed out everywhere.", u.email))
+}
+
+pub async fn enable(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let result = app.store.set_user_disabled(AuditActor::user(me.id), id, false).await;
+    outcome(result, |u| format!("{} is enabled again.", u.email))
+}

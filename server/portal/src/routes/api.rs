@@ -1,0 +1,143 @@
+//! The JSON API under `/api/v1`, documented by the OpenAPI document at `/api/openapi.json`.
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::IntoResponse;
+use portal_protocol::api::{
+    AdminUser, CreatedToken, ErrorBody, Health, Me, NewToken, TokenInfo, UpdateMe, UpdateUser,
+};
+use portal_store::AuditActor;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+
+use crate::accounts;
+use crate::app::AppState;
+use crate::auth::CurrentUser;
+use crate::error::{AppError, AppResult};
+use crate::extract::{ApiJson, PathParams};
+use crate::views;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "Robot Benchmark Portal API",
+        description = "Authenticate with `Authorization: Bearer <token>`; create tokens on your account page or with `portal admin create-token`. Errors are `{\"error\", \"code\"}` objects."
+    ),
+    paths(
+        me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user,
+        super::ops::healthz, super::ops::readyz
+    ),
+    components(schemas(Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    modifiers(&BearerAuth),
+    security(("bearer" = []))
+)]
+pub struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+pub async fn openapi() -> impl IntoResponse {
+    Json(ApiDoc::openapi())
+}
+
+/// The caller's account.
+#[utoipa::path(get, path = "/api/v1/me", tag = "account",
+    responses((status = 200, body = Me), (status = 401, body = ErrorBody)))]
+pub async fn me(CurrentUser(user): CurrentUser) -> Json<Me> {
+    Json(views::me(&user))
+}
+
+/// Change the caller's display name.
+#[utoipa::path(patch, path = "/api/v1/me", tag = "account", request_body = UpdateMe,
+    responses((status = 200, body = Me), (status = 400, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)))]
+pub async fn update_me(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    ApiJson(body): ApiJson<UpdateMe>,
+) -> AppResult<Json<Me>> {
+    let mut user = user;
+    if let Some(name) = body.display_name {
+        let name = accounts::clean_display_name(&name).map_err(AppError::Invalid)?;
+        user = app.store.set_display_name(user.id, &name).await?;
+    }
+    Ok(Json(views::me(&user)))
+}
+
+/// The caller's API tokens, newest first (secrets are never returned).
+#[utoipa::path(get, path = "/api/v1/tokens", tag = "account",
+    responses((status = 200, body = [TokenInfo]), (status = 401, body = ErrorBody)))]
+pub async fn list_tokens(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+) -> AppResult<Json<Vec<TokenInfo>>> {
+    let tokens = app.store.list_api_tokens(user.id).await?;
+    Ok(Json(tokens.iter().map(views::token_info).collect()))
+}
+
+/// Create an API token; the response holds its secret, which is never shown again.
+#[utoipa::path(post, path = "/api/v1/tokens", tag = "account", request_body = NewToken,
+    responses((status = 201, body = CreatedToken), (status = 422, body = ErrorBody)))]
+pub async fn create_token(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    ApiJson(body): ApiJson<NewToken>,
+) -> AppResult<(StatusCode, Json<CreatedToken>)> {
+    let (token, secret) =
+        accounts::issue_api_token(app.store.as_ref(), user.id, &body.name, body.expires_days).await?;
+    Ok((StatusCode::CREATED, Json(CreatedToken { token: views::token_info(&token), secret })))
+}
+
+/// Revoke one of the caller's tokens.
+#[utoipa::path(delete, path = "/api/v1/tokens/{id}", tag = "account",
+    params(("id" = i64, Path, description = "token id")),
+    responses((status = 204), (status = 404, body = ErrorBody)))]
+pub async fn revoke_token(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<StatusCode> {
+    app.store.revoke_api_token(user.id, id, portal_store::now_millis()).await.map_err(|e| match e {
+        portal_store::StoreError::NotFound(_) => AppError::not_found("API token"),
+        e => e.into(),
+    })?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Every account (admins only).
+#[utoipa::path(get, path = "/api/v1/admin/users", tag = "admin",
+    responses((status = 200, body = [AdminUser]), (status = 403, body = ErrorBody)))]
+pub async fn admin_users(State(app): State<AppState>) -> AppResult<Json<Vec<AdminUser>>> {
+    let users = app.store.list_users().await?;
+    Ok(Json(users.iter().map(views::admin_user).collect()))
+}
+
+/// Change a user's role or disable/enable them (admins only; audited).
+#[utoipa::path(patch, path = "/api/v1/admin/users/{id}", tag = "admin", request_body = UpdateUser,
+    params(("id" = i64, Path, description = "user id")),
+    responses((status = 200, body = AdminUser), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+pub async fn admin_update_user(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    ApiJson(body): ApiJson<UpdateUser>,
+) -> AppResult<Json<AdminUser>> {
+    let actor = AuditActor::user(me.id);
+    let mut user = app.store.user(id).await?.ok_or_else(|| AppError::not_found("user"))?;
+    if let Some(role) = body.role.filter(|r| *r != user.role) {
+        user = app.store.set_user_role(actor, id, role).await?;
+    }
+    if let Some(disabled) = body.disabled.filter(|d| *d != user.disabled) {
+        user = app.store.set_user_disabled(actor, id, disabled).await?;
+    }
+    Ok(Json(views::admin_user(&user)))
+}

@@ -1,0 +1,129 @@
+//! The route table: every route with the access it requires. The router is built from this
+//! table, and the route × role matrix test reads it, so a route cannot exist without a
+//! declared access level, nor be added without the test noticing.
+
+mod account;
+mod admin;
+mod api;
+mod auth;
+mod ops;
+mod pages;
+
+use std::any::Any;
+
+use axum::Router;
+use axum::http::Method;
+use axum::middleware::from_fn_with_state;
+use axum::response::{IntoResponse, Response};
+use axum::routing::{MethodRouter, delete, get, patch, post};
+
+pub use api::ApiDoc;
+
+use crate::app::AppState;
+use crate::auth::Access;
+use crate::error::AppError;
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RouteSpec {
+    pub method: Method,
+    pub path: &'static str,
+    pub access: Access,
+}
+
+pub struct RouteTable {
+    specs: Vec<RouteSpec>,
+    router: Router<AppState>,
+}
+
+impl RouteTable {
+    fn new() -> Self {
+        Self { specs: Vec::new(), router: Router::new() }
+    }
+
+    fn add(
+        mut self,
+        method: Method,
+        path: &'static str,
+        access: Access,
+        handler: MethodRouter<AppState>,
+    ) -> Self {
+        self.specs.push(RouteSpec { method, path, access });
+        let guarded = handler.route_layer(from_fn_with_state(access, crate::auth::access::require));
+        self.router = self.router.route(path, guarded);
+        self
+    }
+
+    pub fn specs(&self) -> &[RouteSpec] {
+        &self.specs
+    }
+
+    pub fn into_router(self) -> Router<AppState> {
+        self.router
+    }
+}
+
+/// Every route of the portal.
+pub fn table() -> RouteTable {
+    use Access::*;
+    use Method as M;
+    let (signed_in, admin) = (Access::SIGNED_IN, Access::ADMIN);
+    RouteTable::new()
+        // Pages
+        .add(M::GET, "/", Public, get(pages::home))
+        .add(M::GET, "/leaderboard", Public, get(pages::leaderboard))
+        .add(M::GET, "/submit", signed_in, get(pages::submit))
+        .add(M::GET, "/robots", Public, get(pages::robots))
+        .add(M::GET, "/datasets", Public, get(pages::datasets))
+        .add(M::GET, "/login", Public, get(auth::login_page))
+        .add(M::POST, "/login", Public, post(auth::login))
+        .add(M::GET, "/signup", Public, get(auth::signup_page))
+        .add(M::POST, "/signup", Public, post(auth::signup))
+        .add(M::POST, "/logout", Public, post(auth::logout))
+        .add(M::GET, "/account", signed_in, get(account::page))
+        .add(M::POST, "/account/tokens", signed_in, post(account::create_token))
+        .add(M::POST, "/account/tokens/{id}/revoke", signed_in, post(account::revoke_token))
+        .add(M::GET, "/admin", admin, get(admin::index))
+        .add(M::GET, "/admin/users", admin, get(admin::users))
+        .add(M::POST, "/admin/users/{id}/role", admin, post(admin::set_role))
+        .add(M::POST, "/admin/users/{id}/disable", admin, post(admin::disable))
+        .add(M::POST, "/admin/users/{id}/enable", admin, post(admin::enable))
+        .add(M::GET, "/admin/audit", admin, get(admin::audit))
+        // JSON API
+        .add(M::GET, "/api/v1/me", signed_in, get(api::me))
+        .add(M::PATCH, "/api/v1/me", signed_in, patch(api::update_me))
+        .add(M::GET, "/api/v1/tokens", signed_in, get(api::list_tokens))
+        .add(M::POST, "/api/v1/tokens", signed_in, post(api::create_token))
+        .add(M::DELETE, "/api/v1/tokens/{id}", signed_in, delete(api::revoke_token))
+        .add(M::GET, "/api/v1/admin/users", admin, get(api::admin_users))
+        .add(M::PATCH, "/api/v1/admin/users/{id}", admin, patch(api::admin_update_user))
+        .add(M::GET, "/api/openapi.json", Public, get(api::openapi))
+        // Operations and assets
+        .add(M::GET, "/healthz", Public, get(ops::healthz))
+        .add(M::GET, "/readyz", Public, get(ops::readyz))
+        .add(M::GET, "/metrics", Public, get(ops::metrics))
+        .add(M::GET, "/static/{*path}", Public, get(crate::assets::serve))
+}
+
+/// The (method, path, access) of every route, for tests and documentation.
+pub fn route_specs() -> Vec<RouteSpec> {
+    table().specs().to_vec()
+}
+
+pub async fn not_found() -> AppError {
+    AppError::NotFound("there is nothing at this address".into())
+}
+
+pub async fn method_not_allowed() -> Response {
+    let mut res = AppError::BadRequest("this method is not allowed here".into()).into_response();
+    *res.status_mut() = axum::http::StatusCode::METHOD_NOT_ALLOWED;
+    res
+}
+
+pub fn panic_response(panic: Box<dyn Any + Send + 'static>) -> Response {
+    let detail = panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_default();
+    AppError::Internal(anyhow::anyhow!("handler panicked: {detail}")).into_response()
+}

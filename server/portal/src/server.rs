@@ -1,0 +1,114 @@
+//! Starting and stopping the web server.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use anyhow::Context;
+use portal_store::BlobStore;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+use crate::app::{AppState, router};
+use crate::config::Config;
+
+/// A server listening on [`RunningServer::addr`] until [`RunningServer::shutdown`].
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    pub state: AppState,
+    shutdown: oneshot::Sender<()>,
+    serve: JoinHandle<std::io::Result<()>>,
+    maintenance: JoinHandle<()>,
+}
+
+/// Opens the store (running migrations), binds, and serves in the background.
+pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
+    let store = portal_store::open(&config.storage.database)
+        .await
+        .with_context(|| format!("opening database {}", config.storage.database.describe()))?;
+    let blobs = BlobStore::open(&config.storage.blob).context("opening blob store")?;
+    let listener = TcpListener::bind(config.bind)
+        .await
+        .with_context(|| format!("binding {}", config.bind))?;
+    let addr = listener.local_addr()?;
+    tracing::info!(
+        %addr,
+        database = %config.storage.database.describe(),
+        blobs = blobs.describe(),
+        "portal listening"
+    );
+    if config.sim_cells > 0 {
+        tracing::info!(
+            requested = config.sim_cells,
+            "simulated robot cells are not part of this build yet; none started"
+        );
+    }
+    let state = AppState::new(config, store, blobs);
+    let maintenance = tokio::spawn(maintenance(state.clone()));
+    let (tx, rx) = oneshot::channel::<()>();
+    let app = router(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    let serve = tokio::spawn(async move {
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async {
+                let _ = rx.await;
+            })
+            .await
+    });
+    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance })
+}
+
+/// Periodic housekeeping: expired sessions, idle rate-limit keys.
+async fn maintenance(state: AppState) {
+    let mut tick = tokio::time::interval(Duration::from_secs(60));
+    loop {
+        tick.tick().await;
+        match state.store.purge_expired_sessions(portal_store::now_millis()).await {
+            Ok(0) => {}
+            Ok(n) => tracing::debug!(sessions = n, "purged expired sessions"),
+            Err(e) => tracing::warn!(error = %e, "purging sessions failed"),
+        }
+        state.limiter.prune();
+    }
+}
+
+impl RunningServer {
+    /// Stops accepting connections, lets in-flight requests finish, closes the database.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        let _ = self.shutdown.send(());
+        self.serve.await.context("server task")?.context("serving")?;
+        self.maintenance.abort();
+        self.state.store.close().await;
+        tracing::info!("portal stopped");
+        Ok(())
+    }
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+    tracing::info!("shutdown signal received; finishing in-flight requests");
+}
+
+/// `portal serve`: run until a signal arrives.
+pub async fn serve(config: Config) -> anyhow::Result<()> {
+    let server = start(config).await?;
+    shutdown_signal().await;
+    server.shutdown().await
+}

@@ -1,0 +1,78 @@
+//! Conversions from store rows to page view models and API wire types.
+
+use portal_protocol::api::{AdminUser, Me, TokenInfo};
+use portal_store::{ApiToken, AuditEntry, User, now_millis};
+use portal_web::fmt_time;
+use portal_web::pages::{AuditRow, TokenRow, UserRow};
+
+pub fn token_status(t: &ApiToken, now: i64) -> &'static str {
+    if t.revoked_at.is_some() {
+        "revoked"
+    } else if !t.is_live(now) {
+        "expired"
+    } else {
+        "active"
+    }
+}
+
+pub fn token_row(t: &ApiToken) -> TokenRow {
+    TokenRow {
+        id: t.id,
+        name: t.name.clone(),
+        prefix: t.prefix.clone(),
+        created: fmt_time(t.created_at),
+        last_used: t.last_used_at.map(fmt_time).unwrap_or_else(|| "never".into()),
+        expires: t.expires_at.map(fmt_time).unwrap_or_else(|| "never".into()),
+        status: token_status(t, now_millis()),
+    }
+}
+
+pub fn token_info(t: &ApiToken) -> TokenInfo {
+    TokenInfo {
+        id: t.id,
+        name: t.name.clone(),
+        prefix: t.prefix.clone(),
+        created_at: t.created_at,
+        expires_at: t.expires_at,
+        last_used_at: t.last_used_at,
+        revoked_at: t.revoked_at,
+        status: token_status(t, now_millis()).into(),
+    }
+}
+
+pub fn me(u: &User) -> Me {
+    Me { id: u.id, email: u.email.clone(), display_name: u.display_name.clone(), role: u.role }
+}
+
+pub fn admin_user(u: &User) -> AdminUser {
+    AdminUser {
+        id: u.id,
+        email: u.email.clone(),
+        display_name: u.display_name.clone(),
+        role: u.role,
+        disabled: u.disabled,
+        created_at: u.created_at,
+    }
+}
+
+pub fn user_row(u: &User, viewer_id: i64) -> UserRow {
+    UserRow {
+        id: u.id,
+        email: u.email.clone(),
+        display_name: u.display_name.clone(),
+        role: u.role.to_string(),
+        disabled: u.disabled,
+        created: fmt_time(u.created_at),
+        is_self: u.id == viewer_id,
+    }
+}
+
+pub fn audit_row(e: &AuditEntry) -> AuditRow {
+    AuditRow {
+        when: fmt_time(e.created_at),
+        actor: e.actor_email.clone().unwrap_or_else(|| "command line".into()),
+        action: e.action.clone(),
+        target: e.target.clone(),
+        detail: e.detail.clone(),
+    }
+}

@@ -1,0 +1,145 @@
+//! One view model per page. Each derives its template; the portal's handlers fill them.
+
+use askama::Template;
+use askama_web::WebTemplate;
+
+use crate::Layout;
+
+/// Validation messages keyed by form field, shown next to the field.
+#[derive(Debug, Clone, Default)]
+pub struct FormErrors(pub Vec<(&'static str, String)>);
+
+impl FormErrors {
+    pub fn add(&mut self, field: &'static str, message: impl Into<String>) {
+        self.0.push((field, message.into()));
+    }
+    pub fn get(&self, field: &str) -> Option<&str> {
+        self.0.iter().find(|(f, _)| *f == field).map(|(_, m)| m.as_str())
+    }
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "home.html")]
+pub struct HomePage {
+    pub layout: Layout,
+}
+
+/// A section of the portal that has nothing to show yet, with an honest explanation.
+#[derive(Template, WebTemplate)]
+#[template(path = "section.html")]
+pub struct SectionPage {
+    pub layout: Layout,
+    pub heading: String,
+    pub paragraphs: Vec<String>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "login.html")]
+pub struct LoginPage {
+    pub layout: Layout,
+    pub email: String,
+    /// Where to go after signing in (a local path).
+    pub next: String,
+    pub error: Option<String>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "signup.html")]
+pub struct SignupPage {
+    pub layout: Layout,
+    pub email: String,
+    pub display_name: String,
+    pub errors: FormErrors,
+}
+
+#[derive(Debug, Clone)]
+pub struct TokenRow {
+    pub id: i64,
+    pub name: String,
+    pub prefix: String,
+    pub created: String,
+    pub last_used: String,
+    pub expires: String,
+    /// `active`, `revoked` or `expired`.
+    pub status: &'static str,
+}
+
+/// A token just created: the only time its secret is ever shown.
+#[derive(Debug, Clone)]
+pub struct CreatedToken {
+    pub name: String,
+    pub secret: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "account.html")]
+pub struct AccountPage {
+    pub layout: Layout,
+    pub email: String,
+    pub display_name: String,
+    pub role: String,
+    pub member_since: String,
+    pub tokens: Vec<TokenRow>,
+    pub created: Option<CreatedToken>,
+    pub token_name: String,
+    pub token_expires_days: String,
+    pub errors: FormErrors,
+}
+
+#[derive(Debug, Clone)]
+pub struct UserRow {
+    pub id: i64,
+    pub email: String,
+    pub display_name: String,
+    pub role: String,
+    pub disabled: bool,
+    pub created: String,
+    pub is_self: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct AuditRow {
+    pub when: String,
+    pub actor: String,
+    pub action: String,
+    pub target: String,
+    pub detail: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/index.html")]
+pub struct AdminHomePage {
+    pub layout: Layout,
+    pub users_total: usize,
+    pub admins: usize,
+    pub operators: usize,
+    pub disabled: usize,
+    pub recent: Vec<AuditRow>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/users.html")]
+pub struct AdminUsersPage {
+    pub layout: Layout,
+    pub users: Vec<UserRow>,
+    pub roles: Vec<&'static str>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/audit.html")]
+pub struct AdminAuditPage {
+    pub layout: Layout,
+    pub entries: Vec<AuditRow>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "error.html")]
+pub struct ErrorPage {
+    pub layout: Layout,
+    pub status: u16,
+    pub heading: String,
+    pub message: String,
+}
