@@ -26,7 +26,8 @@ pub fn normalize_email(raw: &str) -> Result<String, String> {
     if email.chars().count() > MAX_EMAIL {
         return Err(format!("an email address has at most {MAX_EMAIL} characters"));
     }
-    let (local, domain) = email.split_once('@').ok_or("an email address contains @")?;
+    let (local, domain) =
+        email.split_once('@').ok_or("this is not a valid email address (it has no @)")?;
     let bad_char = |c: char| c.is_whitespace() || c.is_control() || "<>()[],;:\\\"@".contains(c);
     if local.is_empty()
         || local.len() > 64

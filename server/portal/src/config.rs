@@ -274,7 +274,7 @@ mod tests {
         assert_eq!(cfg.sim_cells, 3);
         assert_eq!(cfg.public_url, "http://127.0.0.1:9000");
         assert_eq!(cfg.storage.data_dir, PathBuf::from("/tmp/x"));
-        match cfg.storage.blob {
+        match &cfg.storage.blob {
             BlobConfig::S3 { bucket, endpoint, .. } => {
                 assert_eq!(bucket, "b");
                 assert_eq!(endpoint.as_deref(), Some("http://127.0.0.1:9001"));

@@ -281,12 +281,17 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
     if !is_api {
         res = render_html_errors(&ctx, res);
     }
+    // A flash is consumed by the first HTML page that could show it.
+    let shows_pages = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"text/html"));
     let sets_flash = res
         .headers()
         .get_all(header::SET_COOKIE)
         .iter()
         .any(|v| v.as_bytes().starts_with(FLASH_COOKIE.as_bytes()));
-    if flash_in.is_some() && !sets_flash && !res.status().is_redirection() {
+    if flash_in.is_some() && !sets_flash && shows_pages {
         cookies_out.push(removal_cookie(FLASH_COOKIE));
     }
     for c in &cookies_out {

@@ -1,0 +1,161 @@
+//! Real headless Chromium through chromedriver. Skipped (with a message) when Chromium is not
+//! installed, unless `PORTAL_TEST_BROWSER=required`, as in CI, where a missing browser fails.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fantoccini::{Client, ClientBuilder, Locator};
+use reqwest::StatusCode;
+
+use crate::harness::*;
+
+fn find(env: &str, candidates: &[&str]) -> Option<PathBuf> {
+    if let Ok(p) = std::env::var(env) {
+        return Some(PathBuf::from(p));
+    }
+    candidates.iter().map(PathBuf::from).find(|p| p.exists())
+}
+
+/// chromedriver on a free loopback port, with a Chromium session; killed on drop.
+pub struct Chrome {
+    pub client: Client,
+    driver: Child,
+    _profile: tempfile::TempDir,
+}
+
+impl Drop for Chrome {
+    fn drop(&mut self) {
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+impl Chrome {
+    /// `None` when no browser is installed and the browser tests are not required.
+    pub async fn launch() -> Option<Chrome> {
+        let required = std::env::var("PORTAL_TEST_BROWSER").is_ok_and(|v| v == "required");
+        let driver = find("PORTAL_TEST_CHROMEDRIVER", &["/usr/bin/chromedriver", "/usr/lib/chromium/chromedriver"]);
+        let chromium = find("PORTAL_TEST_CHROMIUM", &["/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome"]);
+        let (Some(driver), Some(chromium)) = (driver, chromium) else {
+            assert!(!required, "PORTAL_TEST_BROWSER=required but chromium/chromedriver are not installed");
+            eprintln!("skipping browser test: chromium and chromedriver not found (apt-get install chromium chromium-driver)");
+            return None;
+        };
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let driver = Command::new(driver)
+            .arg(format!("--port={port}"))
+            .arg("--allowed-ips=127.0.0.1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("chromedriver starts");
+        let profile = tempfile::tempdir().unwrap();
+        let caps = serde_json::json!({
+            "goog:chromeOptions": {
+                "binary": chromium,
+                "args": [
+                    "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                    "--disable-quic", "--no-first-run", "--disable-background-networking",
+                    "--disable-component-update", "--disable-sync", "--window-size=1280,900",
+                    format!("--user-data-dir={}", profile.path().display()),
+                ]
+            }
+        });
+        let caps = caps.as_object().unwrap().clone().into_iter().collect();
+        let url = format!("http://127.0.0.1:{port}");
+        let deadline = Instant::now() + Duration::from_secs(30);
+        Some(Chrome { client: loop_connect(&url, caps, deadline).await, driver, _profile: profile })
+    }
+}
+
+async fn loop_connect(url: &str, caps: fantoccini::wd::Capabilities, deadline: Instant) -> Client {
+    loop {
+        let mut builder = ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new());
+        builder.capabilities(caps.clone());
+        match builder.connect(url).await {
+            Ok(c) => return c,
+            Err(e) if Instant::now() < deadline => {
+                let _ = e;
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            Err(e) => panic!("cannot start a Chromium session: {e}"),
+        }
+    }
+}
+
+async fn fill(c: &Client, css: &str, text: &str) {
+    let el = c.wait().for_element(Locator::Css(css)).await.unwrap_or_else(|e| panic!("{css}: {e}"));
+    el.clear().await.unwrap();
+    el.send_keys(text).await.unwrap();
+}
+
+async fn click(c: &Client, css: &str) {
+    c.find(Locator::Css(css)).await.unwrap_or_else(|e| panic!("{css}: {e}")).click().await.unwrap();
+}
+
+async fn wait_for_path(c: &Client, path: &str) {
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let url = c.current_url().await.unwrap();
+        if url.path() == path {
+            return;
+        }
+        assert!(Instant::now() < deadline, "expected to reach {path}, still at {url}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Saves a screenshot when `PORTAL_TEST_SCREENSHOTS` names a directory (for looking at pages).
+async fn screenshot(c: &Client, name: &str) {
+    if let Ok(dir) = std::env::var("PORTAL_TEST_SCREENSHOTS") {
+        let png = c.screenshot().await.unwrap();
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(PathBuf::from(dir).join(format!("{name}.png")), png).unwrap();
+    }
+}
+
+#[tokio::test]
+async fn sign_up_log_in_create_a_token_and_see_it_listed() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let t = TestServer::start().await;
+    let c = &chrome.client;
+
+    c.goto(&t.url("/")).await.unwrap();
+    screenshot(c, "home").await;
+    click(c, "a[href='/signup']").await;
+    wait_for_path(c, "/signup").await;
+    fill(c, "#email", "grace@example.org").await;
+    fill(c, "#display_name", "Grace Hopper").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+    let flash = c.find(Locator::Css(".flash-success")).await.unwrap().text().await.unwrap();
+    assert!(flash.contains("Welcome, Grace Hopper"), "{flash}");
+
+    click(c, "header form[action='/logout'] button").await;
+    wait_for_path(c, "/").await;
+    c.goto(&t.url("/account")).await.unwrap();
+    wait_for_path(c, "/login").await;
+    fill(c, "#email", "grace@example.org").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+
+    fill(c, "#token-name", "notebook").await;
+    click(c, "form[action='/account/tokens'] button[type=submit]").await;
+    let secret_el = c.wait().for_element(Locator::Id("new-token-secret")).await.unwrap();
+    let secret = secret_el.prop("value").await.unwrap().unwrap();
+    assert!(secret.starts_with("pat_"), "{secret}");
+    let row = c.find(Locator::Css("#token-table tbody tr")).await.unwrap().text().await.unwrap();
+    assert!(row.contains("notebook") && row.contains("active"), "{row}");
+    screenshot(c, "account").await;
+
+    // The token the browser showed works for scripts.
+    let res = t.api(&secret).get(t.url("/api/v1/me")).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    // Reloading never shows the secret again.
+    c.goto(&t.url("/account")).await.unwrap();
+    assert!(!c.source().await.unwrap().contains(&secret));
+    chrome.client.clone().close().await.unwrap();
+}

@@ -1,0 +1,247 @@
+//! Starting real servers and talking to them like a browser or a script would.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use portal::Config;
+use portal::server::RunningServer;
+use portal_protocol::Role;
+use portal_store::{DatabaseConfig, Store, User};
+use reqwest::header::{CONTENT_TYPE, HeaderMap, HeaderValue, LOCATION};
+use reqwest::{Response, StatusCode, redirect};
+use sqlx::Connection;
+
+pub const PASSWORD: &str = "correct horse battery staple";
+
+/// The database the suite runs against: a fresh PostgreSQL database per call when
+/// `PORTAL_TEST_DATABASE_URL` is set, otherwise a SQLite file in `dir`.
+pub async fn test_database(dir: &std::path::Path) -> DatabaseConfig {
+    match std::env::var("PORTAL_TEST_DATABASE_URL") {
+        Ok(base) if !base.is_empty() => {
+            static N: AtomicU64 = AtomicU64::new(0);
+            let name = format!(
+                "portal_test_{}_{}_{}",
+                std::process::id(),
+                N.fetch_add(1, Ordering::Relaxed),
+                uuid::Uuid::new_v4().simple().to_string().get(..8).unwrap_or("x")
+            );
+            let mut conn = sqlx::PgConnection::connect(&base)
+                .await
+                .expect("connecting to PORTAL_TEST_DATABASE_URL");
+            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\"")))
+                .execute(&mut conn)
+                .await
+                .expect("creating a test database");
+            let mut url = url::Url::parse(&base).expect("PORTAL_TEST_DATABASE_URL is a URL");
+            url.set_path(&format!("/{name}"));
+            DatabaseConfig::Postgres { url: url.to_string() }
+        }
+        _ => DatabaseConfig::Sqlite { path: dir.join("portal.db") },
+    }
+}
+
+pub fn on_postgres() -> bool {
+    std::env::var("PORTAL_TEST_DATABASE_URL").is_ok_and(|v| !v.is_empty())
+}
+
+pub struct TestServer {
+    pub server: Option<RunningServer>,
+    pub base: String,
+    /// Holds the data directory until the test ends.
+    pub _dir: tempfile::TempDir,
+    pub config: Config,
+}
+
+impl TestServer {
+    pub async fn start() -> Self {
+        Self::start_with(|_| {}).await
+    }
+
+    /// Starts a server after `tweak` adjusts its configuration.
+    pub async fn start_with(tweak: impl FnOnce(&mut Config)) -> Self {
+        portal::telemetry::init(Default::default(), "warn");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut config = Config::embedded(dir.path());
+        config.bind = "127.0.0.1:0".parse().unwrap();
+        config.sim_cells = 0;
+        config.storage.database = test_database(dir.path()).await;
+        tweak(&mut config);
+        let server = portal::start(config.clone()).await.expect("server starts");
+        let base = format!("http://{}", server.addr);
+        Self { server: Some(server), base, _dir: dir, config }
+    }
+
+    pub fn store(&self) -> &dyn Store {
+        self.server.as_ref().expect("running").state.store.as_ref()
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    pub async fn stop(mut self) {
+        if let Some(s) = self.server.take() {
+            s.shutdown().await.expect("clean shutdown");
+        }
+    }
+
+    /// Creates an account directly through the account rules (as `portal admin` does).
+    pub async fn create_user(&self, email: &str, role: Role) -> User {
+        let input = portal::accounts::SignUp {
+            email: email.into(),
+            display_name: email.split('@').next().unwrap().into(),
+            password: PASSWORD.into(),
+        };
+        match portal::accounts::sign_up(self.store(), input, role, None).await {
+            Ok(u) => u,
+            Err(_) => panic!("creating {email}"),
+        }
+    }
+
+    /// A browser-like client (cookie jar, no automatic redirects).
+    pub fn browser(&self) -> Browser {
+        Browser {
+            http: reqwest::Client::builder()
+                .cookie_store(true)
+                .redirect(redirect::Policy::none())
+                .build()
+                .unwrap(),
+            base: self.base.clone(),
+        }
+    }
+
+    /// A client already signed in as `user`, through a session created in the store (fast:
+    /// no password hashing).
+    pub async fn session_for(&self, user: &User) -> Browser {
+        let secret = self.session_secret(user).await;
+        self.browser_with_session(&secret)
+    }
+
+    /// The cookie value of a new session for `user`.
+    pub async fn session_secret(&self, user: &User) -> String {
+        portal::accounts::start_session(self.store(), user, self.config.session_ttl_secs)
+            .await
+            .expect("session")
+    }
+
+    pub fn browser_with_session(&self, secret: &str) -> Browser {
+        let jar = std::sync::Arc::new(reqwest::cookie::Jar::default());
+        jar.add_cookie_str(
+            &format!("{}={secret}; Path=/", portal::context::SESSION_COOKIE),
+            &self.base.parse().unwrap(),
+        );
+        Browser {
+            http: reqwest::Client::builder()
+                .cookie_provider(jar)
+                .redirect(redirect::Policy::none())
+                .build()
+                .unwrap(),
+            base: self.base.clone(),
+        }
+    }
+
+    /// A script's client: `Authorization: Bearer <token>`.
+    pub fn api(&self, token: &str) -> reqwest::Client {
+        let mut headers = HeaderMap::new();
+        headers.insert(
+            reqwest::header::AUTHORIZATION,
+            HeaderValue::from_str(&format!("Bearer {token}")).unwrap(),
+        );
+        reqwest::Client::builder()
+            .default_headers(headers)
+            .redirect(redirect::Policy::none())
+            .build()
+            .unwrap()
+    }
+
+    pub async fn token_for(&self, user: &User) -> String {
+        portal::accounts::issue_api_token(self.store(), user.id, "test", None)
+            .await
+            .expect("token")
+            .1
+    }
+}
+
+#[derive(Clone)]
+pub struct Browser {
+    pub http: reqwest::Client,
+    pub base: String,
+}
+
+impl Browser {
+    pub async fn get(&self, path: &str) -> Response {
+        self.http.get(format!("{}{path}", self.base)).send().await.expect("GET")
+    }
+
+    pub async fn get_text(&self, path: &str) -> (StatusCode, String) {
+        let res = self.get(path).await;
+        let status = res.status();
+        (status, res.text().await.unwrap())
+    }
+
+    /// The CSRF token the page at `path` embeds for its forms.
+    pub async fn csrf(&self, path: &str) -> String {
+        let (_, html) = self.get_text(path).await;
+        extract_meta_csrf(&html).expect("page has a csrf meta tag")
+    }
+
+    /// Submits a form as a browser would, with the CSRF token of the page at `from`.
+    pub async fn submit(&self, from: &str, action: &str, fields: &[(&str, &str)]) -> Response {
+        let csrf = self.csrf(from).await;
+        let mut all: Vec<(&str, &str)> = vec![("_csrf", csrf.as_str())];
+        all.extend_from_slice(fields);
+        self.post_form(action, &all).await
+    }
+
+    pub async fn post_form(&self, action: &str, fields: &[(&str, &str)]) -> Response {
+        self.http
+            .post(format!("{}{action}", self.base))
+            .form(fields)
+            .send()
+            .await
+            .expect("POST")
+    }
+
+    pub async fn signup(&self, email: &str, name: &str, password: &str) -> Response {
+        self.submit("/signup", "/signup", &[("email", email), ("display_name", name), ("password", password)])
+            .await
+    }
+
+    pub async fn login(&self, email: &str, password: &str) -> Response {
+        self.submit("/login", "/login", &[("email", email), ("password", password)]).await
+    }
+
+    pub async fn me(&self) -> Option<serde_json::Value> {
+        let res = self.get("/api/v1/me").await;
+        if res.status() != StatusCode::OK {
+            return None;
+        }
+        Some(res.json().await.unwrap())
+    }
+}
+
+pub fn extract_meta_csrf(html: &str) -> Option<String> {
+    let start = html.find(r#"<meta name="csrf-token" content=""#)? + r#"<meta name="csrf-token" content=""#.len();
+    let end = html[start..].find('"')? + start;
+    Some(html[start..end].to_owned())
+}
+
+pub fn location(res: &Response) -> String {
+    res.headers().get(LOCATION).and_then(|v| v.to_str().ok()).unwrap_or("").to_owned()
+}
+
+pub fn is_html(res: &Response) -> bool {
+    res.headers()
+        .get(CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("text/html"))
+}
+
+pub async fn json_error(res: Response) -> (StatusCode, String, String) {
+    let status = res.status();
+    let v: serde_json::Value = res.json().await.expect("JSON error body");
+    (
+        status,
+        v["code"].as_str().unwrap_or_default().to_owned(),
+        v["error"].as_str().unwrap_or_default().to_owned(),
+    )
+}

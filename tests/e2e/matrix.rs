@@ -1,0 +1,137 @@
+//! Route × role matrix. `EXPECTED` is written down here independently of the app's route
+//! table: a route added to the app without an entry here fails `every_route_has_an_entry`,
+//! and `each_role_gets_exactly_what_the_matrix_says` calls every route as every role.
+
+use portal::auth::Access;
+use portal_protocol::Role;
+use reqwest::{Method, StatusCode};
+
+use crate::harness::*;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Min {
+    Anyone,
+    Researcher,
+    #[allow(dead_code)] // no operator-only routes yet; teleoperation adds them
+    Operator,
+    Admin,
+}
+
+const EXPECTED: &[(&str, &str, Min)] = &[
+    ("GET", "/", Min::Anyone),
+    ("GET", "/leaderboard", Min::Anyone),
+    ("GET", "/submit", Min::Researcher),
+    ("GET", "/robots", Min::Anyone),
+    ("GET", "/datasets", Min::Anyone),
+    ("GET", "/login", Min::Anyone),
+    ("POST", "/login", Min::Anyone),
+    ("GET", "/signup", Min::Anyone),
+    ("POST", "/signup", Min::Anyone),
+    ("POST", "/logout", Min::Anyone),
+    ("GET", "/account", Min::Researcher),
+    ("POST", "/account/tokens", Min::Researcher),
+    ("POST", "/account/tokens/{id}/revoke", Min::Researcher),
+    ("GET", "/admin", Min::Admin),
+    ("GET", "/admin/users", Min::Admin),
+    ("POST", "/admin/users/{id}/role", Min::Admin),
+    ("POST", "/admin/users/{id}/disable", Min::Admin),
+    ("POST", "/admin/users/{id}/enable", Min::Admin),
+    ("GET", "/admin/audit", Min::Admin),
+    ("GET", "/api/v1/me", Min::Researcher),
+    ("PATCH", "/api/v1/me", Min::Researcher),
+    ("GET", "/api/v1/tokens", Min::Researcher),
+    ("POST", "/api/v1/tokens", Min::Researcher),
+    ("DELETE", "/api/v1/tokens/{id}", Min::Researcher),
+    ("GET", "/api/v1/admin/users", Min::Admin),
+    ("PATCH", "/api/v1/admin/users/{id}", Min::Admin),
+    ("GET", "/api/openapi.json", Min::Anyone),
+    ("GET", "/healthz", Min::Anyone),
+    ("GET", "/readyz", Min::Anyone),
+    ("GET", "/metrics", Min::Anyone),
+    ("GET", "/static/{*path}", Min::Anyone),
+];
+
+fn as_access(m: Min) -> Access {
+    match m {
+        Min::Anyone => Access::Public,
+        Min::Researcher => Access::Role(Role::Researcher),
+        Min::Operator => Access::Role(Role::Operator),
+        Min::Admin => Access::Role(Role::Admin),
+    }
+}
+
+#[test]
+fn every_route_has_an_entry() {
+    let specs = portal::routes::route_specs();
+    for spec in &specs {
+        let entry = EXPECTED
+            .iter()
+            .find(|(m, p, _)| *m == spec.method.as_str() && *p == spec.path)
+            .unwrap_or_else(|| panic!("{} {} has no entry in the role matrix", spec.method, spec.path));
+        assert_eq!(as_access(entry.2), spec.access, "{} {} access differs", spec.method, spec.path);
+    }
+    for (m, p, _) in EXPECTED {
+        assert!(
+            specs.iter().any(|s| s.method.as_str() == *m && s.path == *p),
+            "the matrix lists {m} {p}, which the app does not serve"
+        );
+    }
+}
+
+/// True when the response is the access layer turning the caller away.
+async fn denied(res: reqwest::Response, path: &str) -> bool {
+    let status = res.status();
+    if status == StatusCode::SEE_OTHER {
+        return location(&res).starts_with("/login?next=");
+    }
+    if status == StatusCode::FORBIDDEN {
+        return true;
+    }
+    if status == StatusCode::UNAUTHORIZED && path.starts_with("/api/") {
+        let body: serde_json::Value = res.json().await.unwrap_or_default();
+        return body["code"] == "unauthorized";
+    }
+    false
+}
+
+#[tokio::test]
+async fn each_role_gets_exactly_what_the_matrix_says() {
+    let t = TestServer::start().await;
+    let mut users = vec![(None, None)];
+    for (i, role) in Role::ALL.into_iter().enumerate() {
+        let u = t.create_user(&format!("matrix{i}@example.org"), role).await;
+        users.push((Some(role), Some(u)));
+    }
+    for (method, path, min) in EXPECTED {
+        // Ids that exist nowhere: handlers answer 404, which is past the access check.
+        let concrete = path.replace("{id}", "999999").replace("{*path}", "css/portal.css");
+        for (role, user) in &users {
+            // A fresh session each time: some routes (log out) end the one they are called with.
+            let client = match user {
+                Some(u) => t.session_for(u).await,
+                None => t.browser(),
+            };
+            let csrf = client.csrf("/").await;
+            let req = client
+                .http
+                .request(Method::from_bytes(method.as_bytes()).unwrap(), t.url(&concrete))
+                .header("x-csrf-token", &csrf);
+            let req = if concrete.starts_with("/api/") && *method != "GET" && *method != "DELETE" {
+                req.json(&serde_json::json!({}))
+            } else if *method == "POST" {
+                req.form(&[("_csrf", csrf.as_str())])
+            } else {
+                req
+            };
+            let res = req.send().await.unwrap();
+            let status = res.status();
+            let allowed = as_access(*min).allows(*role);
+            assert_eq!(
+                !denied(res, &concrete).await,
+                allowed,
+                "{method} {concrete} as {role:?}: status {status}, expected {}",
+                if allowed { "allowed" } else { "denied" }
+            );
+        }
+    }
+}

@@ -1,0 +1,91 @@
+use reqwest::StatusCode;
+
+use crate::harness::*;
+
+#[tokio::test]
+async fn health_readiness_metrics_and_request_ids() {
+    let t = TestServer::start().await;
+    let res = reqwest::get(t.url("/healthz")).await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let id = res.headers().get("x-request-id").expect("request id").to_str().unwrap().to_owned();
+    assert_eq!(id.len(), 36, "a UUID");
+    assert_eq!(reqwest::get(t.url("/readyz")).await.unwrap().status(), StatusCode::OK);
+    // A caller's own request id is kept (for tracing across proxies).
+    let res = reqwest::Client::new().get(t.url("/healthz")).header("x-request-id", "abc-123").send().await.unwrap();
+    assert_eq!(res.headers()["x-request-id"], "abc-123");
+
+    reqwest::get(t.url("/no-such-page")).await.unwrap();
+    let metrics = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("portal_http_requests_total"), "{metrics}");
+    assert!(metrics.contains("route=\"/healthz\""));
+    assert!(metrics.contains("route=\"unmatched\""), "unknown paths do not explode label cardinality");
+    assert!(metrics.contains("portal_http_request_duration_seconds_bucket"));
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn errors_are_html_for_pages_and_json_for_the_api() {
+    let t = TestServer::start().await;
+    let res = reqwest::get(t.url("/definitely/not/here")).await.unwrap();
+    assert_eq!(res.status(), StatusCode::NOT_FOUND);
+    assert!(is_html(&res));
+    let html = res.text().await.unwrap();
+    assert!(html.contains("Page not found") && html.contains("<nav"), "a full page with navigation");
+
+    let res = reqwest::get(t.url("/api/v1/nothing")).await.unwrap();
+    let (status, code, _) = json_error(res).await;
+    assert_eq!((status, code.as_str()), (StatusCode::NOT_FOUND, "not_found"));
+
+    let u = t.create_user("m@example.org", portal_protocol::Role::Researcher).await;
+    let res = t.api(&t.token_for(&u).await).delete(t.url("/api/v1/me")).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::METHOD_NOT_ALLOWED);
+}
+
+#[tokio::test]
+async fn pages_carry_security_headers_and_assets_are_served() {
+    let t = TestServer::start().await;
+    let res = reqwest::get(t.url("/")).await.unwrap();
+    let h = res.headers();
+    assert!(h["content-security-policy"].to_str().unwrap().contains("default-src 'self'"));
+    assert_eq!(h["x-content-type-options"], "nosniff");
+    assert_eq!(h["x-frame-options"], "DENY");
+    let cookie = h.get_all("set-cookie").iter().map(|v| v.to_str().unwrap().to_owned()).collect::<Vec<_>>().join("\n");
+    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+
+    let res = reqwest::get(t.url("/static/css/portal.css")).await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    assert_eq!(res.headers()["content-type"], "text/css; charset=utf-8");
+    let etag = res.headers()["etag"].to_str().unwrap().to_owned();
+    let res = reqwest::Client::new().get(t.url("/static/css/portal.css")).header("if-none-match", &etag).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::NOT_MODIFIED);
+    let res = reqwest::get(t.url("/static/js/portal.js")).await.unwrap();
+    assert!(res.headers()["content-type"].to_str().unwrap().starts_with("text/javascript"));
+    assert_eq!(reqwest::get(t.url("/static/../Cargo.toml")).await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(reqwest::get(t.url("/static/nope.css")).await.unwrap().status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn secure_cookies_when_served_over_https() {
+    let t = TestServer::start_with(|c| c.public_url = "https://portal.example.org".into()).await;
+    t.create_user("sec@example.org", portal_protocol::Role::Researcher).await;
+    let res = t.browser().login("sec@example.org", PASSWORD).await;
+    let session = res
+        .headers()
+        .get_all("set-cookie")
+        .iter()
+        .map(|v| v.to_str().unwrap().to_owned())
+        .find(|v| v.starts_with("portal_session="))
+        .expect("session cookie");
+    assert!(session.contains("Secure") && session.contains("HttpOnly") && session.contains("SameSite=Lax"), "{session}");
+}
+
+#[tokio::test]
+async fn navigation_follows_the_role() {
+    let t = TestServer::start().await;
+    let (_, anon) = t.browser().get_text("/").await;
+    assert!(anon.contains("href=\"/leaderboard\"") && !anon.contains("href=\"/admin\"") && !anon.contains("href=\"/submit\""));
+    let admin = t.create_user("nav@example.org", portal_protocol::Role::Admin).await;
+    let (_, html) = t.session_for(&admin).await.get_text("/robots").await;
+    assert!(html.contains("href=\"/admin\"") && html.contains("href=\"/submit\""));
+    assert!(html.contains("<a href=\"/robots\" aria-current=\"page\">"));
+}
