@@ -44,18 +44,23 @@ pub fn normalize_email(raw: &str) -> Result<String, String> {
     Ok(email)
 }
 
+/// A trimmed one-line label of at most [`MAX_NAME`] characters; `what` names it in messages.
+fn clean_label(raw: &str, what: &str, when_empty: &str) -> Result<String, String> {
+    let label = raw.trim();
+    if label.is_empty() {
+        return Err(when_empty.into());
+    }
+    if label.chars().count() > MAX_NAME {
+        return Err(format!("{what} has at most {MAX_NAME} characters"));
+    }
+    if label.chars().any(char::is_control) {
+        return Err(format!("{what} cannot contain control characters"));
+    }
+    Ok(label.to_owned())
+}
+
 pub fn clean_display_name(raw: &str) -> Result<String, String> {
-    let name = raw.trim();
-    if name.is_empty() {
-        return Err("enter a display name".into());
-    }
-    if name.chars().count() > MAX_NAME {
-        return Err(format!("a display name has at most {MAX_NAME} characters"));
-    }
-    if name.chars().any(char::is_control) {
-        return Err("a display name cannot contain control characters".into());
-    }
-    Ok(name.to_owned())
+    clean_label(raw, "a display name", "enter a display name")
 }
 
 pub fn check_password(pw: &str) -> Result<(), String> {
@@ -70,17 +75,7 @@ pub fn check_password(pw: &str) -> Result<(), String> {
 }
 
 pub fn clean_token_name(raw: &str) -> Result<String, String> {
-    let name = raw.trim();
-    if name.is_empty() {
-        return Err("give the token a name, e.g. where it will be used".into());
-    }
-    if name.chars().count() > MAX_NAME {
-        return Err(format!("a token name has at most {MAX_NAME} characters"));
-    }
-    if name.chars().any(char::is_control) {
-        return Err("a token name cannot contain control characters".into());
-    }
-    Ok(name.to_owned())
+    clean_label(raw, "a token name", "give the token a name, e.g. where it will be used")
 }
 
 pub fn check_token_days(days: Option<u32>) -> Result<Option<u32>, String> {

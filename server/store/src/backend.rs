@@ -152,16 +152,9 @@ macro_rules! impl_store {
             ) -> crate::StoreResult<crate::User> {
                 let now = crate::now_millis();
                 let mut tx = self.begin_write().await?;
-                let admins: Vec<i64> =
-                    sqlx::query_scalar(<$store as crate::backend::Dialect>::LOCK_ACTIVE_ADMINS)
-                        .fetch_all(&mut *tx)
+                let target =
+                    admin_change_target(&mut *tx, user_id, role == portal_protocol::Role::Admin)
                         .await?;
-                let target = user_in_tx(&mut *tx, user_id).await?;
-                crate::backend::check_last_admin(
-                    &target,
-                    &admins,
-                    role == portal_protocol::Role::Admin,
-                )?;
                 let user: crate::User = sqlx::query_as(
                     "UPDATE users SET role = $2 WHERE id = $1 \
                      RETURNING id, email, display_name, role, disabled, created_at",
@@ -191,12 +184,7 @@ macro_rules! impl_store {
             ) -> crate::StoreResult<crate::User> {
                 let now = crate::now_millis();
                 let mut tx = self.begin_write().await?;
-                let admins: Vec<i64> =
-                    sqlx::query_scalar(<$store as crate::backend::Dialect>::LOCK_ACTIVE_ADMINS)
-                        .fetch_all(&mut *tx)
-                        .await?;
-                let target = user_in_tx(&mut *tx, user_id).await?;
-                crate::backend::check_last_admin(&target, &admins, !disabled)?;
+                admin_change_target(&mut *tx, user_id, !disabled).await?;
                 let user: crate::User = sqlx::query_as(
                     "UPDATE users SET disabled = $2 WHERE id = $1 \
                      RETURNING id, email, display_name, role, disabled, created_at",
@@ -370,17 +358,26 @@ macro_rules! impl_store {
             }
         }
 
-        async fn user_in_tx(
+        /// Inside a write transaction: locks the active admins, loads the user about to change
+        /// and refuses when the change would leave no active admin.
+        async fn admin_change_target(
             conn: &mut <$db as sqlx::Database>::Connection,
             user_id: i64,
+            stays_active_admin: bool,
         ) -> crate::StoreResult<crate::User> {
-            sqlx::query_as(
+            let admins: Vec<i64> =
+                sqlx::query_scalar(<$store as crate::backend::Dialect>::LOCK_ACTIVE_ADMINS)
+                    .fetch_all(&mut *conn)
+                    .await?;
+            let target: crate::User = sqlx::query_as(
                 "SELECT id, email, display_name, role, disabled, created_at FROM users WHERE id = $1",
             )
             .bind(user_id)
             .fetch_optional(&mut *conn)
             .await?
-            .ok_or(crate::StoreError::NotFound("user"))
+            .ok_or(crate::StoreError::NotFound("user"))?;
+            crate::backend::check_last_admin(&target, &admins, stays_active_admin)?;
+            Ok(target)
         }
 
         async fn audit_insert(
