@@ -5,5 +5,6 @@
 
 pub mod api;
 pub mod role;
+pub mod worker;
 
 pub use role::Role;

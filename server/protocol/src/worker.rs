@@ -1,0 +1,187 @@
+//! The robot worker protocol, `portal.worker.v1`.
+//!
+//! A worker (a robot cell: the simulator or a real robot's host) connects out to
+//! `GET /api/v1/worker` as a WebSocket with subprotocol [`SUBPROTOCOL`] and
+//! `Authorization: Bearer <robot token>`. Control messages are JSON text frames tagged by
+//! `type`; camera frames (later) are binary frames. `docs/protocol.md` documents every message.
+
+use serde::{Deserialize, Serialize};
+
+pub const SUBPROTOCOL: &str = "portal.worker.v1";
+/// Bumped on any incompatible change; a worker announcing another version is refused.
+pub const VERSION: u32 = 1;
+/// Largest control message either side accepts.
+pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
+/// Robot tokens carry this prefix so they are never mistaken for personal API tokens.
+pub const ROBOT_TOKEN_PREFIX: &str = "rbt_";
+
+/// WebSocket close codes the server uses (4000–4999 are free for applications).
+pub mod close {
+    /// The worker speaks another protocol version.
+    pub const UNSUPPORTED_VERSION: u16 = 4000;
+    /// A message could not be decoded or broke the protocol (e.g. no `hello` first).
+    pub const BAD_MESSAGE: u16 = 4001;
+    /// A newer connection for the same robot took over.
+    pub const REPLACED: u16 = 4002;
+    /// The robot's token was revoked or the robot removed.
+    pub const REVOKED: u16 = 4003;
+    /// No heartbeat arrived in time.
+    pub const HEARTBEAT_TIMEOUT: u16 = 4004;
+    /// The server is shutting down; reconnect later.
+    pub const GOING_AWAY: u16 = 1001;
+}
+
+/// Worker → server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum WorkerMessage {
+    /// First message on every connection.
+    Hello {
+        protocol: u32,
+        /// e.g. `panda-sim` or `panda`.
+        robot_type: String,
+        /// Tasks this cell can run right now (a subset of what the robot is registered for).
+        tasks: Vec<String>,
+        /// Camera names, e.g. `["front"]`.
+        cameras: Vec<String>,
+        /// True for a simulated cell.
+        sim: bool,
+        /// Free text naming the worker software, e.g. `portal-worker 0.1.0`.
+        agent: String,
+    },
+    /// Sent every `heartbeat_interval_ms` (from `welcome`).
+    Heartbeat { seq: u64, busy: bool },
+    /// Outcome of a self-check (asked for by `run_self_check`, or run on the worker's own
+    /// schedule between jobs with `request_id` absent).
+    SelfCheck {
+        #[serde(default)]
+        request_id: Option<u64>,
+        passed: bool,
+        checks: Vec<CheckOutcome>,
+    },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckOutcome {
+    pub name: String,
+    pub passed: bool,
+    #[serde(default)]
+    pub detail: String,
+}
+
+/// Server → worker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ServerMessage {
+    /// Answer to `hello`: the connection is accepted.
+    Welcome { robot_id: i64, name: String, heartbeat_interval_ms: u64 },
+    /// Run the self-check now and answer with `self_check`.
+    RunSelfCheck { request_id: u64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DecodeError {
+    TooLarge(usize),
+    Malformed(String),
+}
+
+impl std::fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DecodeError::TooLarge(n) => {
+                write!(f, "message of {n} bytes exceeds the {MAX_CONTROL_BYTES}-byte limit")
+            }
+            DecodeError::Malformed(m) => write!(f, "malformed message: {m}"),
+        }
+    }
+}
+
+impl std::error::Error for DecodeError {}
+
+fn decode<T: for<'de> Deserialize<'de>>(text: &str) -> Result<T, DecodeError> {
+    if text.len() > MAX_CONTROL_BYTES {
+        return Err(DecodeError::TooLarge(text.len()));
+    }
+    serde_json::from_str(text).map_err(|e| DecodeError::Malformed(e.to_string()))
+}
+
+impl WorkerMessage {
+    pub fn decode(text: &str) -> Result<Self, DecodeError> {
+        decode(text)
+    }
+    pub fn encode(&self) -> String {
+        serde_json::to_string(self).expect("worker messages always serialise")
+    }
+}
+
+impl ServerMessage {
+    pub fn decode(text: &str) -> Result<Self, DecodeError> {
+        decode(text)
+    }
+    pub fn encode(&self) -> String {
+        serde_json::to_string(self).expect("server messages always serialise")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn round_trips_and_wire_shape() {
+        let hello = WorkerMessage::Hello {
+            protocol: VERSION,
+            robot_type: "panda-sim".into(),
+            tasks: vec!["pouring".into()],
+            cameras: vec!["front".into()],
+            sim: true,
+            agent: "test".into(),
+        };
+        let text = hello.encode();
+        assert!(text.starts_with(r#"{"type":"hello","protocol":1"#), "{text}");
+        assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
+        let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
+        assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
+        let w = ServerMessage::Welcome { robot_id: 1, name: "a".into(), heartbeat_interval_ms: 5 };
+        assert_eq!(ServerMessage::decode(&w.encode()).unwrap(), w);
+    }
+
+    #[test]
+    fn refuses_unknown_malformed_and_oversized() {
+        for bad in [
+            "",
+            "null",
+            "{}",
+            r#"{"type":"launch_missiles"}"#,
+            r#"{"type":"heartbeat","seq":-1,"busy":false}"#,
+            r#"{"type":"heartbeat","seq":1,"busy":false,"extra":1}"#,
+            r#"{"type":"hello"}"#,
+            "[1,2,3]",
+        ] {
+            assert!(matches!(WorkerMessage::decode(bad), Err(DecodeError::Malformed(_))), "{bad}");
+        }
+        let huge = format!(r#"{{"type":"heartbeat","seq":1,"busy":false,"pad":"{}"}}"#, "x".repeat(MAX_CONTROL_BYTES));
+        assert!(matches!(WorkerMessage::decode(&huge), Err(DecodeError::TooLarge(_))));
+    }
+
+    proptest! {
+        #[test]
+        fn decoding_arbitrary_text_never_panics(s in ".{0,2000}") {
+            let _ = WorkerMessage::decode(&s);
+            let _ = ServerMessage::decode(&s);
+        }
+
+        #[test]
+        fn decoding_mutated_messages_never_panics(seq in any::<u64>(), busy in any::<bool>(), cut in 0usize..60, byte in any::<u8>()) {
+            let mut text = WorkerMessage::Heartbeat { seq, busy }.encode().into_bytes();
+            if cut < text.len() {
+                text[cut] = byte;
+            }
+            if let Ok(s) = String::from_utf8(text) {
+                let _ = WorkerMessage::decode(&s);
+            }
+        }
+    }
+}
