@@ -13,4 +13,5 @@ mod browser;
 mod cli;
 mod matrix;
 mod ops;
+mod robots;
 mod store;

@@ -15,6 +15,8 @@ enum Min {
     #[allow(dead_code)] // no operator-only routes yet; teleoperation adds them
     Operator,
     Admin,
+    /// Robot workers only: every user is turned away.
+    Robot,
 }
 
 const EXPECTED: &[(&str, &str, Min)] = &[
@@ -37,6 +39,12 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("POST", "/admin/users/{id}/disable", Min::Admin),
     ("POST", "/admin/users/{id}/enable", Min::Admin),
     ("GET", "/admin/audit", Min::Admin),
+    ("GET", "/admin/robots", Min::Admin),
+    ("POST", "/admin/robots", Min::Admin),
+    ("GET", "/admin/robots/{id}", Min::Admin),
+    ("POST", "/admin/robots/{id}/token", Min::Admin),
+    ("POST", "/admin/robots/{id}/hold", Min::Admin),
+    ("POST", "/admin/robots/{id}/self-check", Min::Admin),
     ("GET", "/api/v1/me", Min::Researcher),
     ("PATCH", "/api/v1/me", Min::Researcher),
     ("GET", "/api/v1/tokens", Min::Researcher),
@@ -44,6 +52,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("DELETE", "/api/v1/tokens/{id}", Min::Researcher),
     ("GET", "/api/v1/admin/users", Min::Admin),
     ("PATCH", "/api/v1/admin/users/{id}", Min::Admin),
+    ("GET", "/api/v1/robots", Min::Anyone),
+    ("GET", "/api/v1/worker", Min::Robot),
     ("GET", "/api/openapi.json", Min::Anyone),
     ("GET", "/healthz", Min::Anyone),
     ("GET", "/readyz", Min::Anyone),
@@ -57,6 +67,7 @@ fn as_access(m: Min) -> Access {
         Min::Researcher => Access::Role(Role::Researcher),
         Min::Operator => Access::Role(Role::Operator),
         Min::Admin => Access::Role(Role::Admin),
+        Min::Robot => Access::Robot,
     }
 }
 

@@ -118,6 +118,8 @@ pub struct AdminHomePage {
     pub operators: usize,
     pub disabled: usize,
     pub recent: Vec<AuditRow>,
+    /// Robots taken out of service by a failed self-check (or an admin), needing attention.
+    pub alerts: Vec<RobotRow>,
 }
 
 #[derive(Template, WebTemplate)]
@@ -142,4 +144,70 @@ pub struct ErrorPage {
     pub status: u16,
     pub heading: String,
     pub message: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct RobotRow {
+    pub id: i64,
+    pub name: String,
+    pub robot_type: String,
+    /// `sim` or `real`.
+    pub kind: &'static str,
+    pub tasks: String,
+    /// offline, idle, busy, quarantined, maintenance.
+    pub status: String,
+    pub last_seen: String,
+    pub cameras: String,
+    pub token_prefix: String,
+    pub agent: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "robots.html")]
+pub struct RobotsPage {
+    pub layout: Layout,
+    pub robots: Vec<RobotRow>,
+}
+
+#[derive(Debug, Clone)]
+pub struct TaskChoice {
+    pub name: &'static str,
+    pub checked: bool,
+}
+
+/// A robot token just issued: shown once.
+#[derive(Debug, Clone)]
+pub struct IssuedRobotToken {
+    pub robot: String,
+    pub secret: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/robots.html")]
+pub struct AdminRobotsPage {
+    pub layout: Layout,
+    pub robots: Vec<RobotRow>,
+    pub issued: Option<IssuedRobotToken>,
+    pub name: String,
+    pub robot_type: String,
+    pub sim: bool,
+    pub tasks: Vec<TaskChoice>,
+    pub errors: FormErrors,
+}
+
+#[derive(Debug, Clone)]
+pub struct EventRow {
+    pub when: String,
+    pub kind: String,
+    pub detail: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/robot.html")]
+pub struct AdminRobotPage {
+    pub layout: Layout,
+    pub robot: RobotRow,
+    pub last_self_check: String,
+    pub events: Vec<EventRow>,
+    pub issued: Option<IssuedRobotToken>,
 }

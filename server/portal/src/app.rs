@@ -16,6 +16,7 @@ use tower_http::trace::TraceLayer;
 use crate::auth::ratelimit::LoginLimiter;
 use crate::config::Config;
 use crate::metrics::Metrics;
+use crate::workers::WorkerHub;
 use crate::{context, metrics, routes};
 
 /// Shared by every handler; cheap to clone.
@@ -26,13 +27,20 @@ pub struct AppState {
     pub config: Arc<Config>,
     pub limiter: Arc<LoginLimiter>,
     pub metrics: Arc<Metrics>,
+    pub workers: Arc<WorkerHub>,
 }
 
 impl AppState {
+    /// A robot counts as offline once three heartbeats are missed.
+    pub fn robot_stale_after_ms(&self) -> i64 {
+        (self.config.worker_heartbeat_ms * 3) as i64
+    }
+
     pub fn new(config: Config, store: Arc<dyn Store>, blobs: BlobStore) -> Self {
         Self {
             limiter: Arc::new(LoginLimiter::new(config.login_attempts_per_minute)),
             metrics: Arc::new(Metrics::new()),
+            workers: Arc::new(WorkerHub::default()),
             config: Arc::new(config),
             store,
             blobs,

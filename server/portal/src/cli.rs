@@ -52,6 +52,20 @@ enum AdminCommand {
         #[arg(long)]
         expires_days: Option<u32>,
     },
+    /// Register a robot cell and print its token (and nothing else) on standard output.
+    CreateRobot {
+        #[arg(long)]
+        name: String,
+        /// A task the cell can run (scooping, pouring); repeat for several.
+        #[arg(long = "task", required = true)]
+        tasks: Vec<String>,
+        /// The cell is simulated.
+        #[arg(long)]
+        sim: bool,
+        /// Robot model [default: panda-sim with --sim, panda otherwise].
+        #[arg(long)]
+        robot_type: Option<String>,
+    },
     /// Change an account's role.
     SetRole {
         #[arg(long)]
@@ -127,6 +141,12 @@ async fn admin(store: &dyn portal_store::Store, cmd: AdminCommand) -> anyhow::Re
         AdminCommand::CreateToken { email, name, expires_days } => {
             let user = user_by_email(store, &email).await?;
             let (_, secret) = accounts::issue_api_token(store, user.id, &name, expires_days).await?;
+            println!("{secret}");
+        }
+        AdminCommand::CreateRobot { name, tasks, sim, robot_type } => {
+            let robot_type = robot_type.unwrap_or_else(|| if sim { "panda-sim" } else { "panda" }.into());
+            let (_, secret) =
+                crate::robots::register(store, AuditActor::CLI, &name, &robot_type, sim, &tasks).await?;
             println!("{secret}");
         }
         AdminCommand::SetRole { email, role } => {

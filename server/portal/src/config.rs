@@ -63,6 +63,10 @@ pub struct ServeArgs {
     /// `text` or `json` log lines [default: text].
     #[arg(long, env = "PORTAL_LOG_FORMAT")]
     pub log_format: Option<LogFormat>,
+    /// How often robot workers send heartbeats, in milliseconds; three missed ones mark a
+    /// robot offline [default: 5000].
+    #[arg(long, env = "PORTAL_WORKER_HEARTBEAT_MS")]
+    pub worker_heartbeat_ms: Option<u64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
@@ -86,6 +90,7 @@ struct FileConfig {
     login_attempts_per_minute: Option<u32>,
     open_signup: Option<bool>,
     log_format: Option<LogFormat>,
+    worker_heartbeat_ms: Option<u64>,
     blob: Option<BlobConfig>,
 }
 
@@ -117,6 +122,7 @@ pub struct Config {
     pub login_attempts_per_minute: u32,
     pub open_signup: bool,
     pub log_format: LogFormat,
+    pub worker_heartbeat_ms: u64,
 }
 
 impl StorageConfig {
@@ -201,6 +207,7 @@ impl Config {
             login_attempts_per_minute: 10,
             open_signup: true,
             log_format: LogFormat::Text,
+            worker_heartbeat_ms: 5000,
         }
     }
 
@@ -221,6 +228,7 @@ impl Config {
         pick!(login_attempts_per_minute);
         pick!(open_signup);
         pick!(log_format);
+        pick!(worker_heartbeat_ms);
         cfg.public_url = serve
             .public_url
             .clone()
@@ -237,6 +245,9 @@ impl Config {
         }
         if self.session_ttl_secs < 60 {
             bail!("session_ttl_secs must be at least 60");
+        }
+        if !(100..=60_000).contains(&self.worker_heartbeat_ms) {
+            bail!("worker_heartbeat_ms must be between 100 and 60000");
         }
         if self.login_attempts_per_minute == 0 {
             bail!("login_attempts_per_minute must be at least 1");

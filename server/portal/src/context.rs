@@ -13,6 +13,7 @@ use axum::response::{IntoResponse, Redirect, Response};
 use cookie::{Cookie, SameSite};
 use base64::Engine;
 use base64::engine::general_purpose::URL_SAFE_NO_PAD;
+use portal_protocol::worker::ROBOT_TOKEN_PREFIX;
 use portal_store::{User, now_millis};
 use portal_web::pages::ErrorPage;
 use portal_web::{Flash, FlashKind, Layout, Viewer};
@@ -35,6 +36,8 @@ pub enum Principal {
     /// `csrf` is bound to the session row, so it changes at every login.
     Session { user: User, token_hash: String, csrf: String },
     ApiToken { user: User },
+    /// A robot cell's worker, authenticated by its robot token.
+    Robot { robot: portal_store::Robot },
 }
 
 #[derive(Debug, Clone)]
@@ -48,8 +51,15 @@ pub struct RequestContext {
 impl RequestContext {
     pub fn user(&self) -> Option<&User> {
         match &self.principal {
-            Principal::Anonymous => None,
+            Principal::Anonymous | Principal::Robot { .. } => None,
             Principal::Session { user, .. } | Principal::ApiToken { user } => Some(user),
+        }
+    }
+
+    pub fn robot(&self) -> Option<&portal_store::Robot> {
+        match &self.principal {
+            Principal::Robot { robot } => Some(robot),
+            _ => None,
         }
     }
 
@@ -207,6 +217,16 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
     let session_secret = cookie(req.headers(), SESSION_COOKIE).map(str::to_owned);
     let principal = match bearer(req.headers()) {
         Some(Err(e)) => return e.into_response(),
+        Some(Ok(token)) if token.starts_with(ROBOT_TOKEN_PREFIX) => {
+            match app.store.robot_by_token(&secrets::fingerprint(token)).await {
+                Ok(Some(robot)) => Principal::Robot { robot },
+                Ok(None) => {
+                    return AppError::Unauthorized("unknown or revoked robot token".into())
+                        .into_response();
+                }
+                Err(e) => return AppError::from(e).into_response(),
+            }
+        }
         Some(Ok(token)) => match app.store.user_by_api_token(&secrets::fingerprint(token), now).await {
             Ok(Some(user)) => Principal::ApiToken { user },
             Ok(None) => {
@@ -261,8 +281,9 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
         path: path.clone(),
     };
 
-    // API tokens are never sent by browsers on their own, so token calls need no CSRF token.
-    let needs_csrf = is_state_changing(req.method()) && !matches!(ctx.principal, Principal::ApiToken { .. });
+    // Tokens are never sent by browsers on their own, so token calls need no CSRF token.
+    let needs_csrf = is_state_changing(req.method())
+        && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
     let mut req = req;
     let mut res = if needs_csrf {
         match check_csrf(req, &ctx.csrf).await {

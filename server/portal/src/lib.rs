@@ -15,10 +15,12 @@ pub mod context;
 pub mod error;
 pub mod extract;
 pub mod metrics;
+pub mod robots;
 pub mod routes;
 pub mod server;
 pub mod telemetry;
 pub mod views;
+pub mod workers;
 
 pub use config::Config;
 pub use server::{RunningServer, start};

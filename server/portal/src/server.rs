@@ -74,6 +74,13 @@ async fn maintenance(state: AppState) {
 impl RunningServer {
     /// Stops accepting connections, lets in-flight requests finish, closes the database.
     pub async fn shutdown(self) -> anyhow::Result<()> {
+        // Upgraded WebSockets are not tracked by the HTTP server's graceful shutdown: ask the
+        // workers to go away and give them a moment to record their disconnects.
+        self.state.workers.close_all("server shutting down");
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
+        while self.state.workers.connected_here() > 0 && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
         let _ = self.shutdown.send(());
         self.serve.await.context("server task")?.context("serving")?;
         self.maintenance.abort();

@@ -91,3 +91,34 @@ pub struct UpdateUser {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub disabled: Option<bool>,
 }
+
+/// What a robot cell is doing, as derived from its connection, heartbeats and holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum RobotStatus {
+    /// No live connection (never connected, disconnected, or heartbeats stopped).
+    Offline,
+    /// Connected and ready for work.
+    Idle,
+    /// Connected and running a job.
+    Busy,
+    /// Taken out of service by a failed self-check or an admin; needs an admin to clear.
+    Quarantined,
+    /// Taken out of service by an admin for maintenance.
+    Maintenance,
+}
+
+/// A robot cell as the public sees it (`GET /api/v1/robots`).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct RobotInfo {
+    pub id: i64,
+    pub name: String,
+    pub robot_type: String,
+    /// Tasks the cell is registered for.
+    pub tasks: Vec<String>,
+    /// `sim` or `real`.
+    pub kind: String,
+    pub status: RobotStatus,
+    /// Unix milliseconds of the last message from the cell.
+    pub last_seen_at: Option<i64>,
+}

@@ -5,6 +5,8 @@
 
 pub mod api;
 pub mod role;
+pub mod task;
 pub mod worker;
 
 pub use role::Role;
+pub use task::Task;

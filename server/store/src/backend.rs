@@ -35,6 +35,14 @@ pub(crate) struct CredentialsRow {
 
 /// The rule both role changes and disabling enforce: an admin account can only stop being an
 /// active admin while another active admin remains.
+pub(crate) fn user_target(u: &User) -> String {
+    format!("user #{} <{}>", u.id, u.email)
+}
+
+pub(crate) fn robot_target(r: &crate::Robot) -> String {
+    format!("robot #{} {}", r.id, r.name)
+}
+
 pub(crate) fn check_last_admin(
     target: &User,
     active_admin_ids: &[i64],
@@ -90,7 +98,7 @@ macro_rules! impl_store {
                     crate::error::conflict_on_unique(e, "an account with this email already exists")
                 })?;
                 if let Some(actor) = audit {
-                    audit_insert(&mut *tx, actor, "user.create", &user, &format!("role={}", user.role), now)
+                    audit_insert(&mut *tx, actor, "user.create", &crate::backend::user_target(&user), &format!("role={}", user.role), now)
                         .await?;
                 }
                 tx.commit().await?;
@@ -167,7 +175,7 @@ macro_rules! impl_store {
                     &mut *tx,
                     actor,
                     "user.role",
-                    &user,
+                    &crate::backend::user_target(&user),
                     &format!("{} -> {}", target.role, role),
                     now,
                 )
@@ -200,7 +208,7 @@ macro_rules! impl_store {
                         .await?;
                 }
                 let action = if disabled { "user.disable" } else { "user.enable" };
-                audit_insert(&mut *tx, actor, action, &user, "", now).await?;
+                audit_insert(&mut *tx, actor, action, &crate::backend::user_target(&user), "", now).await?;
                 tx.commit().await?;
                 Ok(user)
             }
@@ -345,6 +353,237 @@ macro_rules! impl_store {
                 Ok(Some(row.user))
             }
 
+
+            async fn create_robot(
+                &self,
+                new: crate::NewRobot,
+                actor: crate::AuditActor,
+            ) -> crate::StoreResult<crate::Robot> {
+                let now = crate::now_millis();
+                let tasks: Vec<&str> = new.tasks.iter().map(|t| t.as_str()).collect();
+                let mut tx = self.begin_write().await?;
+                let robot: crate::Robot = sqlx::query_as(
+                    "INSERT INTO robots (name, robot_type, sim, tasks, token_hash, token_prefix, created_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7) \
+                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                               connection_id, busy, last_seen_at, agent, created_at",
+                )
+                .bind(&new.name)
+                .bind(&new.robot_type)
+                .bind(new.sim)
+                .bind(tasks.join(","))
+                .bind(&new.token_hash)
+                .bind(&new.token_prefix)
+                .bind(now)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(|e| crate::error::conflict_on_unique(e, "a robot with this name already exists"))?;
+                let detail = format!("type={} tasks={} sim={}", robot.robot_type, robot.tasks, robot.sim);
+                event_insert(&mut *tx, robot.id, "registered", &detail, now).await?;
+                audit_insert(&mut *tx, actor, "robot.create", &crate::backend::robot_target(&robot), &detail, now).await?;
+                tx.commit().await?;
+                Ok(robot)
+            }
+
+            async fn robots(&self) -> crate::StoreResult<Vec<crate::Robot>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                            connection_id, busy, last_seen_at, agent, created_at \
+                     FROM robots ORDER BY name",
+                )
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn robot(&self, id: i64) -> crate::StoreResult<Option<crate::Robot>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                            connection_id, busy, last_seen_at, agent, created_at \
+                     FROM robots WHERE id = $1",
+                )
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?)
+            }
+
+            async fn robot_by_token(&self, token_hash: &str) -> crate::StoreResult<Option<crate::Robot>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                            connection_id, busy, last_seen_at, agent, created_at \
+                     FROM robots WHERE token_hash = $1",
+                )
+                .bind(token_hash)
+                .fetch_optional(&self.pool)
+                .await?)
+            }
+
+            async fn rotate_robot_token(
+                &self,
+                actor: crate::AuditActor,
+                id: i64,
+                token_hash: &str,
+                token_prefix: &str,
+            ) -> crate::StoreResult<crate::Robot> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                // Dropping the connection id makes the old worker's next heartbeat fail.
+                let robot: crate::Robot = sqlx::query_as(
+                    "UPDATE robots SET token_hash = $2, token_prefix = $3, connection_id = NULL, busy = FALSE \
+                     WHERE id = $1 \
+                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                               connection_id, busy, last_seen_at, agent, created_at",
+                )
+                .bind(id)
+                .bind(token_hash)
+                .bind(token_prefix)
+                .fetch_optional(&mut *tx)
+                .await?
+                .ok_or(crate::StoreError::NotFound("robot"))?;
+                event_insert(&mut *tx, id, "token_rotated", "a new token was issued; the old one no longer works", now).await?;
+                audit_insert(&mut *tx, actor, "robot.token", &crate::backend::robot_target(&robot), "", now).await?;
+                tx.commit().await?;
+                Ok(robot)
+            }
+
+            async fn robot_connected(
+                &self,
+                id: i64,
+                connection_id: &str,
+                cameras: &[String],
+                agent: &str,
+                now: i64,
+            ) -> crate::StoreResult<()> {
+                let mut tx = self.begin_write().await?;
+                let done = sqlx::query(
+                    "UPDATE robots SET connection_id = $2, cameras = $3, agent = $4, last_seen_at = $5, busy = FALSE \
+                     WHERE id = $1",
+                )
+                .bind(id)
+                .bind(connection_id)
+                .bind(cameras.join(","))
+                .bind(agent)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?;
+                if done.rows_affected() == 0 {
+                    return Err(crate::StoreError::NotFound("robot"));
+                }
+                event_insert(&mut *tx, id, "connected", agent, now).await?;
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn robot_heartbeat(
+                &self,
+                id: i64,
+                connection_id: &str,
+                busy: bool,
+                now: i64,
+            ) -> crate::StoreResult<bool> {
+                let done = sqlx::query(
+                    "UPDATE robots SET last_seen_at = $3, busy = $4 WHERE id = $1 AND connection_id = $2",
+                )
+                .bind(id)
+                .bind(connection_id)
+                .bind(now)
+                .bind(busy)
+                .execute(&self.pool)
+                .await?;
+                Ok(done.rows_affected() == 1)
+            }
+
+            async fn robot_disconnected(
+                &self,
+                id: i64,
+                connection_id: &str,
+                reason: &str,
+                now: i64,
+            ) -> crate::StoreResult<()> {
+                let mut tx = self.begin_write().await?;
+                let done = sqlx::query(
+                    "UPDATE robots SET connection_id = NULL, busy = FALSE WHERE id = $1 AND connection_id = $2",
+                )
+                .bind(id)
+                .bind(connection_id)
+                .execute(&mut *tx)
+                .await?;
+                // A replaced connection ends quietly: the new one already logged "connected".
+                if done.rows_affected() == 1 {
+                    event_insert(&mut *tx, id, "disconnected", reason, now).await?;
+                }
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn set_robot_hold(
+                &self,
+                actor: Option<crate::AuditActor>,
+                id: i64,
+                hold: Option<crate::Hold>,
+                reason: &str,
+            ) -> crate::StoreResult<crate::Robot> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let robot: crate::Robot = sqlx::query_as(
+                    "UPDATE robots SET hold = $2 WHERE id = $1 \
+                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                               connection_id, busy, last_seen_at, agent, created_at",
+                )
+                .bind(id)
+                .bind(hold.map(|h| h.as_str()))
+                .fetch_optional(&mut *tx)
+                .await?
+                .ok_or(crate::StoreError::NotFound("robot"))?;
+                let kind = hold.map(|h| h.as_str()).unwrap_or("cleared");
+                event_insert(&mut *tx, id, kind, reason, now).await?;
+                if let Some(actor) = actor {
+                    audit_insert(&mut *tx, actor, &format!("robot.{kind}"), &crate::backend::robot_target(&robot), reason, now).await?;
+                }
+                tx.commit().await?;
+                Ok(robot)
+            }
+
+            async fn record_self_check(
+                &self,
+                id: i64,
+                passed: bool,
+                detail: &str,
+            ) -> crate::StoreResult<crate::Robot> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let kind = if passed { "self_check_passed" } else { "self_check_failed" };
+                event_insert(&mut *tx, id, kind, detail, now).await?;
+                let sql = if passed {
+                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                            connection_id, busy, last_seen_at, agent, created_at FROM robots WHERE id = $1"
+                } else {
+                    "UPDATE robots SET hold = 'quarantined' WHERE id = $1 \
+                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
+                               connection_id, busy, last_seen_at, agent, created_at"
+                };
+                let robot: crate::Robot = sqlx::query_as(sql)
+                    .bind(id)
+                    .fetch_optional(&mut *tx)
+                    .await?
+                    .ok_or(crate::StoreError::NotFound("robot"))?;
+                if !passed {
+                    event_insert(&mut *tx, id, "quarantined", "self-check failed", now).await?;
+                }
+                tx.commit().await?;
+                Ok(robot)
+            }
+
+            async fn robot_events(&self, id: i64, limit: i64) -> crate::StoreResult<Vec<crate::RobotEvent>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, robot_id, kind, detail, created_at FROM robot_events \
+                     WHERE robot_id = $1 ORDER BY id DESC LIMIT $2",
+                )
+                .bind(id)
+                .bind(limit)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
             async fn audit_log(&self, limit: i64) -> crate::StoreResult<Vec<crate::AuditEntry>> {
                 Ok(sqlx::query_as(
                     "SELECT a.id, a.actor_id, u.email AS actor_email, a.action, a.target, a.detail, \
@@ -380,11 +619,30 @@ macro_rules! impl_store {
             Ok(target)
         }
 
+        async fn event_insert(
+            conn: &mut <$db as sqlx::Database>::Connection,
+            robot_id: i64,
+            kind: &str,
+            detail: &str,
+            now: i64,
+        ) -> crate::StoreResult<()> {
+            sqlx::query(
+                "INSERT INTO robot_events (robot_id, kind, detail, created_at) VALUES ($1, $2, $3, $4)",
+            )
+            .bind(robot_id)
+            .bind(kind)
+            .bind(detail)
+            .bind(now)
+            .execute(&mut *conn)
+            .await?;
+            Ok(())
+        }
+
         async fn audit_insert(
             conn: &mut <$db as sqlx::Database>::Connection,
             actor: crate::AuditActor,
             action: &str,
-            target: &crate::User,
+            target: &str,
             detail: &str,
             now: i64,
         ) -> crate::StoreResult<()> {
@@ -394,7 +652,7 @@ macro_rules! impl_store {
             )
             .bind(actor.0)
             .bind(action)
-            .bind(format!("user #{} <{}>", target.id, target.email))
+            .bind(target)
             .bind(detail)
             .bind(now)
             .execute(&mut *conn)

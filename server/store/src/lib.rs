@@ -100,6 +100,60 @@ pub trait Store: Send + Sync + 'static {
     /// The enabled user owning a live (unrevoked, unexpired) token; marks it used.
     async fn user_by_api_token(&self, token_hash: &str, now: i64) -> StoreResult<Option<User>>;
 
+    // --- robot cells ---
+    /// Registers a robot (audited). Conflict when the name is taken.
+    async fn create_robot(&self, new: NewRobot, actor: AuditActor) -> StoreResult<Robot>;
+    async fn robots(&self) -> StoreResult<Vec<Robot>>;
+    async fn robot(&self, id: i64) -> StoreResult<Option<Robot>>;
+    async fn robot_by_token(&self, token_hash: &str) -> StoreResult<Option<Robot>>;
+    /// Replaces the robot's token (audited); the old token stops working at once.
+    async fn rotate_robot_token(
+        &self,
+        actor: AuditActor,
+        id: i64,
+        token_hash: &str,
+        token_prefix: &str,
+    ) -> StoreResult<Robot>;
+    /// Records a new live connection, replacing any previous one.
+    async fn robot_connected(
+        &self,
+        id: i64,
+        connection_id: &str,
+        cameras: &[String],
+        agent: &str,
+        now: i64,
+    ) -> StoreResult<()>;
+    /// Refreshes a live connection. `false` when `connection_id` is no longer the robot's
+    /// current connection (it was replaced, or the token rotated).
+    async fn robot_heartbeat(
+        &self,
+        id: i64,
+        connection_id: &str,
+        busy: bool,
+        now: i64,
+    ) -> StoreResult<bool>;
+    /// Ends a connection if it is still the current one.
+    async fn robot_disconnected(
+        &self,
+        id: i64,
+        connection_id: &str,
+        reason: &str,
+        now: i64,
+    ) -> StoreResult<()>;
+    /// Puts a robot on hold or clears it, with a history entry (and an audit entry when an
+    /// admin did it).
+    async fn set_robot_hold(
+        &self,
+        actor: Option<AuditActor>,
+        id: i64,
+        hold: Option<Hold>,
+        reason: &str,
+    ) -> StoreResult<Robot>;
+    /// Records a self-check; a failed one quarantines the robot.
+    async fn record_self_check(&self, id: i64, passed: bool, detail: &str) -> StoreResult<Robot>;
+    /// Newest first.
+    async fn robot_events(&self, id: i64, limit: i64) -> StoreResult<Vec<RobotEvent>>;
+
     // --- audit log ---
     async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;
 }

@@ -107,3 +107,92 @@ pub struct AuditEntry {
     pub detail: String,
     pub created_at: i64,
 }
+
+/// Why a robot is out of service, independent of its connection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Hold {
+    Quarantined,
+    Maintenance,
+}
+
+impl Hold {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Hold::Quarantined => "quarantined",
+            Hold::Maintenance => "maintenance",
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct NewRobot {
+    pub name: String,
+    pub robot_type: String,
+    pub sim: bool,
+    pub tasks: Vec<portal_protocol::Task>,
+    /// SHA-256 (hex) of the robot token.
+    pub token_hash: String,
+    pub token_prefix: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, sqlx::FromRow)]
+pub struct Robot {
+    pub id: i64,
+    pub name: String,
+    pub robot_type: String,
+    pub sim: bool,
+    /// Comma-separated, as stored; see [`Robot::task_list`].
+    pub tasks: String,
+    pub cameras: String,
+    pub token_prefix: String,
+    pub hold: Option<String>,
+    pub connection_id: Option<String>,
+    pub busy: bool,
+    pub last_seen_at: Option<i64>,
+    pub agent: String,
+    pub created_at: i64,
+}
+
+impl Robot {
+    pub fn task_list(&self) -> Vec<String> {
+        self.tasks.split(',').filter(|t| !t.is_empty()).map(str::to_owned).collect()
+    }
+
+    pub fn camera_list(&self) -> Vec<String> {
+        self.cameras.split(',').filter(|t| !t.is_empty()).map(str::to_owned).collect()
+    }
+
+    pub fn hold(&self) -> Option<Hold> {
+        match self.hold.as_deref() {
+            Some("quarantined") => Some(Hold::Quarantined),
+            Some("maintenance") => Some(Hold::Maintenance),
+            _ => None,
+        }
+    }
+
+    /// A connection counts as live only while heartbeats keep arriving within `stale_after_ms`,
+    /// so a server that died without closing its sockets does not leave robots "online".
+    pub fn is_connected(&self, now: i64, stale_after_ms: i64) -> bool {
+        self.connection_id.is_some() && self.last_seen_at.is_some_and(|t| now - t <= stale_after_ms)
+    }
+
+    pub fn status(&self, now: i64, stale_after_ms: i64) -> portal_protocol::api::RobotStatus {
+        use portal_protocol::api::RobotStatus as S;
+        match (self.hold(), self.is_connected(now, stale_after_ms), self.busy) {
+            (Some(Hold::Quarantined), _, _) => S::Quarantined,
+            (Some(Hold::Maintenance), _, _) => S::Maintenance,
+            (None, false, _) => S::Offline,
+            (None, true, true) => S::Busy,
+            (None, true, false) => S::Idle,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, sqlx::FromRow)]
+pub struct RobotEvent {
+    pub id: i64,
+    pub robot_id: i64,
+    pub kind: String,
+    pub detail: String,
+    pub created_at: i64,
+}

@@ -16,6 +16,8 @@ pub enum Access {
     Public,
     /// Signed-in users whose role is at least this one.
     Role(Role),
+    /// Robot workers presenting a robot token (never users).
+    Robot,
 }
 
 impl Access {
@@ -23,22 +25,26 @@ impl Access {
     pub const OPERATOR: Access = Access::Role(Role::Operator);
     pub const ADMIN: Access = Access::Role(Role::Admin);
 
+    /// Whether a user with `role` (`None`: anonymous) may call the route.
     pub fn allows(self, role: Option<Role>) -> bool {
         match (self, role) {
             (Access::Public, _) => true,
             (Access::Role(min), Some(r)) => r >= min,
-            (Access::Role(_), None) => false,
+            (Access::Role(_), None) | (Access::Robot, _) => false,
         }
     }
 }
 
 /// Route middleware built from the route table's `Access`.
 pub async fn require(State(access): State<Access>, req: Request, next: Next) -> Response {
-    let role = req.extensions().get::<RequestContext>().and_then(|c| c.user()).map(|u| u.role);
-    if access.allows(role) {
+    let ctx = req.extensions().get::<RequestContext>();
+    let role = ctx.and_then(|c| c.user()).map(|u| u.role);
+    let is_robot = ctx.is_some_and(|c| c.robot().is_some());
+    if access.allows(role) || (access == Access::Robot && is_robot) {
         return next.run(req).await;
     }
     match (access, role) {
+        (Access::Robot, _) => AppError::Unauthorized("this needs a robot token".into()),
         (Access::Role(_), None) => {
             AppError::Unauthorized("sign in (or send an API token) to use this".into())
         }

@@ -16,6 +16,15 @@ use crate::views;
 pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminHomePage> {
     let users = app.store.list_users().await?;
     let recent = app.store.audit_log(10).await?;
+    let now = portal_store::now_millis();
+    let alerts = app
+        .store
+        .robots()
+        .await?
+        .iter()
+        .filter(|r| r.hold() == Some(portal_store::Hold::Quarantined))
+        .map(|r| views::robot_row(r, now, app.robot_stale_after_ms()))
+        .collect();
     Ok(AdminHomePage {
         layout: ctx.layout("Admin"),
         users_total: users.len(),
@@ -23,6 +32,7 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
         operators: users.iter().filter(|u| u.role == Role::Operator).count(),
         disabled: users.iter().filter(|u| u.disabled).count(),
         recent: recent.iter().map(views::audit_row).collect(),
+        alerts,
     })
 }
 

@@ -5,7 +5,8 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::IntoResponse;
 use portal_protocol::api::{
-    AdminUser, CreatedToken, ErrorBody, Health, Me, NewToken, TokenInfo, UpdateMe, UpdateUser,
+    AdminUser, CreatedToken, ErrorBody, Health, Me, NewToken, RobotInfo, RobotStatus, TokenInfo,
+    UpdateMe, UpdateUser,
 };
 use portal_store::AuditActor;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
@@ -25,10 +26,11 @@ use crate::views;
         description = "Authenticate with `Authorization: Bearer <token>`; create tokens on your account page or with `portal admin create-token`. Errors are `{\"error\", \"code\"}` objects."
     ),
     paths(
-        me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user,
+        me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
+        super::robots::worker_socket,
         super::ops::healthz, super::ops::readyz
     ),
-    components(schemas(Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    components(schemas(RobotInfo, RobotStatus, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]
@@ -140,4 +142,13 @@ pub async fn admin_update_user(
         user = app.store.set_user_disabled(actor, id, disabled).await?;
     }
     Ok(Json(views::admin_user(&user)))
+}
+
+/// Every registered robot cell and its status (public).
+#[utoipa::path(get, path = "/api/v1/robots", tag = "robots", security(()),
+    responses((status = 200, body = [RobotInfo])))]
+pub async fn robots(State(app): State<AppState>) -> AppResult<Json<Vec<RobotInfo>>> {
+    let now = portal_store::now_millis();
+    let rows = app.store.robots().await?;
+    Ok(Json(rows.iter().map(|r| views::robot_info(r, now, app.robot_stale_after_ms())).collect()))
 }

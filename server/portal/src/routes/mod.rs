@@ -8,6 +8,7 @@ mod api;
 mod auth;
 mod ops;
 mod pages;
+mod robots;
 
 use std::any::Any;
 
@@ -72,7 +73,7 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/", Public, get(pages::home))
         .add(M::GET, "/leaderboard", Public, get(pages::leaderboard))
         .add(M::GET, "/submit", signed_in, get(pages::submit))
-        .add(M::GET, "/robots", Public, get(pages::robots))
+        .add(M::GET, "/robots", Public, get(robots::page))
         .add(M::GET, "/datasets", Public, get(pages::datasets))
         .add(M::GET, "/login", Public, get(auth::login_page))
         .add(M::POST, "/login", Public, post(auth::login))
@@ -88,6 +89,12 @@ pub fn table() -> RouteTable {
         .add(M::POST, "/admin/users/{id}/disable", admin, post(admin::disable))
         .add(M::POST, "/admin/users/{id}/enable", admin, post(admin::enable))
         .add(M::GET, "/admin/audit", admin, get(admin::audit))
+        .add(M::GET, "/admin/robots", admin, get(robots::admin_page))
+        .add(M::POST, "/admin/robots", admin, post(robots::register))
+        .add(M::GET, "/admin/robots/{id}", admin, get(robots::admin_detail))
+        .add(M::POST, "/admin/robots/{id}/token", admin, post(robots::rotate_token))
+        .add(M::POST, "/admin/robots/{id}/hold", admin, post(robots::set_hold))
+        .add(M::POST, "/admin/robots/{id}/self-check", admin, post(robots::request_self_check))
         // JSON API
         .add(M::GET, "/api/v1/me", signed_in, get(api::me))
         .add(M::PATCH, "/api/v1/me", signed_in, patch(api::update_me))
@@ -96,6 +103,8 @@ pub fn table() -> RouteTable {
         .add(M::DELETE, "/api/v1/tokens/{id}", signed_in, delete(api::revoke_token))
         .add(M::GET, "/api/v1/admin/users", admin, get(api::admin_users))
         .add(M::PATCH, "/api/v1/admin/users/{id}", admin, patch(api::admin_update_user))
+        .add(M::GET, "/api/v1/robots", Public, get(api::robots))
+        .add(M::GET, "/api/v1/worker", Robot, get(robots::worker_socket))
         .add(M::GET, "/api/openapi.json", Public, get(api::openapi))
         // Operations and assets
         .add(M::GET, "/healthz", Public, get(ops::healthz))

@@ -32,10 +32,6 @@ pub async fn submit(ctx: RequestContext) -> SectionPage {
     )
 }
 
-pub async fn robots(ctx: RequestContext) -> SectionPage {
-    section(&ctx, "Robots", &["No robot cells are registered on this portal yet."])
-}
-
 pub async fn datasets(ctx: RequestContext) -> SectionPage {
     section(&ctx, "Datasets", &["No dataset releases have been published yet."])
 }

@@ -1,0 +1,227 @@
+use axum::body::Bytes;
+use axum::extract::State;
+use axum::extract::ws::WebSocketUpgrade;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use portal_protocol::Task;
+use portal_protocol::worker::{self, ServerMessage};
+use portal_store::{AuditActor, Hold, now_millis};
+use portal_web::FlashKind;
+use portal_web::pages::{
+    AdminRobotPage, AdminRobotsPage, FormErrors, IssuedRobotToken, RobotsPage, TaskChoice,
+};
+
+use crate::app::AppState;
+use crate::auth::CurrentUser;
+use crate::context::{RequestContext, redirect_with_flash};
+use crate::error::{AppError, AppResult};
+use crate::extract::PathParams;
+use crate::workers::Command;
+use crate::{robots, views};
+
+pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult<RobotsPage> {
+    let now = now_millis();
+    let rows = app.store.robots().await?;
+    Ok(RobotsPage {
+        layout: ctx.layout("Robots"),
+        robots: rows.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect(),
+    })
+}
+
+struct RegisterForm {
+    name: String,
+    robot_type: String,
+    sim: bool,
+    tasks: Vec<String>,
+}
+
+impl RegisterForm {
+    /// Repeated `task` checkboxes do not fit serde's form decoding, so parse by hand.
+    fn parse(body: &[u8]) -> Self {
+        let mut f = RegisterForm { name: String::new(), robot_type: String::new(), sim: false, tasks: Vec::new() };
+        for (k, v) in url::form_urlencoded::parse(body) {
+            match &*k {
+                "name" => f.name = v.chars().take(200).collect(),
+                "robot_type" => f.robot_type = v.chars().take(200).collect(),
+                "sim" => f.sim = v == "true",
+                "task" if f.tasks.len() < 16 => f.tasks.push(v.chars().take(40).collect()),
+                _ => {}
+            }
+        }
+        f
+    }
+}
+
+async fn admin_list(
+    app: &AppState,
+    ctx: &RequestContext,
+    form: RegisterForm,
+    issued: Option<IssuedRobotToken>,
+    errors: FormErrors,
+) -> AppResult<AdminRobotsPage> {
+    let now = now_millis();
+    let rows = app.store.robots().await?;
+    Ok(AdminRobotsPage {
+        layout: ctx.layout("Robot cells"),
+        robots: rows.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect(),
+        issued,
+        tasks: Task::ALL
+            .iter()
+            .map(|t| TaskChoice { name: t.as_str(), checked: form.tasks.iter().any(|x| x == t.as_str()) })
+            .collect(),
+        name: form.name,
+        robot_type: form.robot_type,
+        sim: form.sim,
+        errors,
+    })
+}
+
+pub async fn admin_page(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminRobotsPage> {
+    let blank = RegisterForm { name: String::new(), robot_type: "panda".into(), sim: false, tasks: Vec::new() };
+    admin_list(&app, &ctx, blank, None, FormErrors::default()).await
+}
+
+fn no_store(page: impl IntoResponse) -> Response {
+    let mut res = page.into_response();
+    res.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    res
+}
+
+pub async fn register(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+    body: Bytes,
+) -> AppResult<Response> {
+    let form = RegisterForm::parse(&body);
+    let mut errors = FormErrors::default();
+    if let Err(e) = robots::clean_robot_name(&form.name) {
+        errors.add("name", e);
+    }
+    if let Err(e) = robots::parse_tasks(&form.tasks) {
+        errors.add("tasks", e);
+    }
+    if !errors.is_empty() {
+        let page = admin_list(&app, &ctx, form, None, errors).await?;
+        return Ok((StatusCode::UNPROCESSABLE_ENTITY, page).into_response());
+    }
+    match robots::register(app.store.as_ref(), AuditActor::user(me.id), &form.name, &form.robot_type, form.sim, &form.tasks).await {
+        Ok((robot, secret)) => {
+            tracing::info!(robot_id = robot.id, robot = %robot.name, "robot registered");
+            let issued = IssuedRobotToken { robot: robot.name, secret };
+            let blank = RegisterForm { name: String::new(), robot_type: "panda".into(), sim: false, tasks: Vec::new() };
+            Ok(no_store(admin_list(&app, &ctx, blank, Some(issued), FormErrors::default()).await?))
+        }
+        Err(AppError::Conflict(m)) | Err(AppError::Invalid(m)) => {
+            let mut errors = FormErrors::default();
+            errors.add(if m.contains("type") { "robot_type" } else { "name" }, m);
+            let page = admin_list(&app, &ctx, form, None, errors).await?;
+            Ok((StatusCode::UNPROCESSABLE_ENTITY, page).into_response())
+        }
+        Err(e) => Err(e),
+    }
+}
+
+async fn detail(app: &AppState, ctx: &RequestContext, id: i64, issued: Option<IssuedRobotToken>) -> AppResult<AdminRobotPage> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let events = app.store.robot_events(id, 200).await?;
+    let last_self_check = events
+        .iter()
+        .find(|e| e.kind.starts_with("self_check"))
+        .map(|e| format!("{} — {}{}", portal_web::fmt_time(e.created_at), if e.kind == "self_check_passed" { "passed" } else { "FAILED" }, if e.detail.is_empty() { String::new() } else { format!(": {}", e.detail) }))
+        .unwrap_or_else(|| "never".into());
+    Ok(AdminRobotPage {
+        layout: ctx.layout(format!("Robot {}", robot.name)),
+        robot: views::robot_row(&robot, now_millis(), app.robot_stale_after_ms()),
+        last_self_check,
+        events: events.iter().map(views::event_row).collect(),
+        issued,
+    })
+}
+
+pub async fn admin_detail(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<AdminRobotPage> {
+    detail(&app, &ctx, id, None).await
+}
+
+pub async fn rotate_token(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let (robot, secret) = robots::rotate_token(app.store.as_ref(), AuditActor::user(me.id), id).await?;
+    app.workers.send(id, Command::Close(worker::close::REVOKED, "the robot token was revoked".into()));
+    let issued = IssuedRobotToken { robot: robot.name, secret };
+    Ok(no_store(detail(&app, &ctx, id, Some(issued)).await?))
+}
+
+#[derive(serde::Deserialize)]
+pub struct HoldForm {
+    #[serde(default)]
+    hold: String,
+}
+
+pub async fn set_hold(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    crate::extract::PageForm(form): crate::extract::PageForm<HoldForm>,
+) -> AppResult<Response> {
+    let (hold, said) = match form.hold.as_str() {
+        "quarantined" => (Some(Hold::Quarantined), "quarantined"),
+        "maintenance" => (Some(Hold::Maintenance), "in maintenance"),
+        "clear" => (None, "back in service"),
+        other => return Err(AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined, maintenance or clear"))),
+    };
+    let reason = format!("by {}", me.email);
+    let robot = app.store.set_robot_hold(Some(AuditActor::user(me.id)), id, hold, &reason).await?;
+    Ok(redirect_with_flash(&format!("/admin/robots/{id}"), FlashKind::Success, &format!("{} is {said}.", robot.name)))
+}
+
+pub async fn request_self_check(
+    State(app): State<AppState>,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let request_id = now_millis() as u64;
+    let to = format!("/admin/robots/{id}");
+    if app.workers.send(id, Command::Send(ServerMessage::RunSelfCheck { request_id })) {
+        Ok(redirect_with_flash(&to, FlashKind::Info, &format!("Self-check requested from {}; its result appears in the history.", robot.name)))
+    } else {
+        Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{} is not connected to this server; start its worker and try again.", robot.name)))
+    }
+}
+
+/// The WebSocket robot workers connect to: `Authorization: Bearer <robot token>`, subprotocol
+/// `portal.worker.v1` (messages in docs/protocol.md).
+#[utoipa::path(get, path = "/api/v1/worker", tag = "robots",
+    responses(
+        (status = 101, description = "switching to the portal.worker.v1 WebSocket protocol"),
+        (status = 400, body = portal_protocol::api::ErrorBody, description = "not a WebSocket upgrade, or the subprotocol is missing"),
+        (status = 401, body = portal_protocol::api::ErrorBody, description = "missing, unknown or revoked robot token")))]
+pub async fn worker_socket(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    headers: HeaderMap,
+    upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> AppResult<Response> {
+    let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
+    let offered = headers
+        .get_all(header::SEC_WEBSOCKET_PROTOCOL)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|p| p.trim() == worker::SUBPROTOCOL);
+    let upgrade = upgrade.map_err(|e| AppError::BadRequest(format!("expected a WebSocket upgrade: {e}")))?;
+    if !offered {
+        return Err(AppError::BadRequest(format!("request the WebSocket subprotocol {}", worker::SUBPROTOCOL)));
+    }
+    Ok(upgrade
+        .protocols([worker::SUBPROTOCOL])
+        .max_message_size(4 * 1024 * 1024)
+        .on_upgrade(move |socket| crate::workers::serve_socket(app, robot, socket)))
+}
