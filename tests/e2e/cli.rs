@@ -65,6 +65,15 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     let (ok, _, err) = run(&with(&["admin", "create-token", "--email", "ghost@example.org"]), "");
     assert!(!ok && err.contains("no account"), "{err}");
 
+    let (ok, out, err) = run(&with(&["admin", "create-robot", "--name", "sim-pour-1", "--task", "pouring", "--sim"]), "");
+    assert!(ok, "{err}");
+    let robot_token = out.strip_suffix('\n').expect("one line");
+    assert!(robot_token.starts_with("rbt_") && !robot_token.contains('\n'), "only the token: {out:?}");
+    let (ok, _, err) = run(&with(&["admin", "create-robot", "--name", "sim-pour-1", "--task", "pouring"]), "");
+    assert!(!ok && err.contains("already exists"), "{err}");
+    let (ok, _, err) = run(&with(&["admin", "create-robot", "--name", "x", "--task", "juggling"]), "");
+    assert!(!ok && err.contains("unknown task"), "{err}");
+
     // A server on the same data authenticates the token.
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();
@@ -80,10 +89,14 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     assert_eq!(res.status(), StatusCode::OK);
     let me: serde_json::Value = res.json().await.unwrap();
     assert_eq!((me["email"].as_str(), me["role"].as_str()), (Some("chief@example.org"), Some("admin")));
+    let robots: Vec<serde_json::Value> = reqwest::get(format!("http://{}/api/v1/robots", server.addr)).await.unwrap().json().await.unwrap();
+    assert_eq!(robots.len(), 1);
+    assert_eq!((robots[0]["name"].as_str(), robots[0]["kind"].as_str()), (Some("sim-pour-1"), Some("sim")));
     let users = server.state.store.list_users().await.unwrap();
     assert_eq!(users.len(), 1, "failed commands wrote nothing");
     let audit = server.state.store.audit_log(10).await.unwrap();
-    assert_eq!(audit[0].action, "user.create");
+    assert_eq!(audit[0].action, "robot.create");
+    assert_eq!(audit[1].action, "user.create");
     assert_eq!(audit[0].actor_id, None, "command-line actions are audited as such");
     server.shutdown().await.unwrap();
 }
