@@ -1,0 +1,417 @@
+//! The simulated cell: a position-controlled Panda-like arm carrying a scoop or a cup, bowls
+//! on a table, and granular material made of many small rigid spheres.
+//!
+//! The arm is kinematic — an industrial arm under joint position control follows its targets
+//! regardless of the few grams it pushes — so its links and tool move exactly as commanded
+//! (within joint and velocity limits) and push the dynamic particles. The world is z-up, in
+//! metres, with the robot base at the origin on the table top (z = 0).
+
+use portal_protocol::Task;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::glamx::glam::{Mat4, Quat, Vec3};
+use rapier3d::prelude::*;
+
+use crate::conditions::{Conditions, Shape, TargetObject};
+use crate::kinematics::{self, DOF, Joints};
+
+pub const CONTROL_HZ: f32 = 30.0;
+const SUBSTEPS: usize = 4;
+/// Time the material gets to settle before the episode starts (not part of the episode).
+const SETTLE_S: f32 = 0.8;
+const WALL: f32 = 0.006;
+
+/// Colour of each collider for the camera, kept in `user_data`.
+pub(crate) fn rgb_data(c: [u8; 3]) -> u128 {
+    (u128::from(c[0]) << 16) | (u128::from(c[1]) << 8) | u128::from(c[2])
+}
+
+/// One control step's command: 7 joint position targets (rad) and the gripper (0 open, 1
+/// closed; the tool is fixed to the flange, so the gripper is recorded but moves nothing).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Action {
+    pub joints: Joints,
+    pub gripper: f32,
+}
+
+/// A container open at the top (+z of its frame), bottom at z = 0: bowls, the scoop, the cup.
+fn container_parts(shape: Shape, inner_width: f32, height: f32) -> Vec<(Pose, SharedShape)> {
+    let a = inner_width / 2.0;
+    let mut parts = vec![(
+        Pose::from_translation(Vec3::new(0.0, 0.0, -WALL / 2.0)),
+        SharedShape::cuboid(a + WALL, a + WALL, WALL / 2.0),
+    )];
+    let sides = match shape {
+        Shape::Square => 4,
+        Shape::Octagon => 8,
+    };
+    // Side length of the polygon with apothem `a`, plus overlap at the corners.
+    let half_len = a * (std::f32::consts::PI / sides as f32).tan() + WALL;
+    for i in 0..sides {
+        let angle = i as f32 * std::f32::consts::TAU / sides as f32;
+        let rot = Quat::from_rotation_z(angle);
+        let centre = rot * Vec3::new(a + WALL / 2.0, 0.0, height / 2.0);
+        parts.push((Pose::from_parts(centre, rot), SharedShape::cuboid(WALL / 2.0, half_len, height / 2.0)));
+    }
+    parts
+}
+
+/// Whether a point (in the container's frame) is inside the container's walls.
+fn inside_container(shape: Shape, inner_width: f32, height: f32, p: Vec3) -> bool {
+    let a = inner_width / 2.0;
+    if p.z < -0.001 || p.z > height + 0.01 || p.x.abs() > a || p.y.abs() > a {
+        return false;
+    }
+    match shape {
+        Shape::Square => true,
+        Shape::Octagon => (p.x + p.y).abs() <= a * std::f32::consts::SQRT_2 && (p.x - p.y).abs() <= a * std::f32::consts::SQRT_2,
+    }
+}
+
+/// What the arm carries.
+#[derive(Debug, Clone, Copy)]
+struct Tool {
+    shape: Shape,
+    inner_width: f32,
+    height: f32,
+    /// Container frame (bottom centre, opening +z) in the flange frame.
+    in_flange: Mat4,
+}
+
+fn tool_for(task: Task) -> Tool {
+    // Both containers open towards the flange: bottom farther out along the flange's z axis.
+    let flip = Mat4::from_rotation_x(std::f32::consts::PI);
+    match task {
+        Task::Scooping => Tool {
+            shape: Shape::Square,
+            inner_width: 0.07,
+            height: 0.025,
+            in_flange: Mat4::from_translation(Vec3::new(0.0, 0.0, 0.13)) * flip,
+        },
+        Task::Pouring => Tool {
+            shape: Shape::Octagon,
+            inner_width: 0.07,
+            height: 0.09,
+            in_flange: Mat4::from_translation(Vec3::new(0.0, 0.0, 0.20)) * flip,
+        },
+    }
+}
+
+/// Where the scooping task's source bowl stands.
+pub const SOURCE_BOWL: (f32, f32) = (0.45, -0.24);
+const SOURCE_WIDTH: f32 = 0.14;
+const SOURCE_HEIGHT: f32 = 0.06;
+
+fn pose_of(m: Mat4) -> Pose {
+    let (_, r, t) = m.to_scale_rotation_translation();
+    Pose::from_parts(t, r.normalize())
+}
+
+pub struct Sim {
+    world: PhysicsWorld,
+    pub conditions: Conditions,
+    target: &'static TargetObject,
+    tool: Tool,
+    q: Joints,
+    gripper: f32,
+    links: Vec<RigidBodyHandle>,
+    tool_body: RigidBodyHandle,
+    particles: Vec<RigidBodyHandle>,
+    particle_mass_g: f32,
+    target_frame: Mat4,
+    steps: u64,
+}
+
+impl Sim {
+    /// Builds the scene for `conditions` and lets the material settle.
+    pub fn new(conditions: &Conditions) -> Result<Sim, String> {
+        let target = conditions.target_object()?;
+        let material = conditions.material_spec()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(conditions.seed);
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vec3::new(0.0, 0.0, -9.81);
+        world.integration_parameters.dt = 1.0 / (CONTROL_HZ * SUBSTEPS as f32);
+        // Objects are centimetres, not metres: scale rapier's tolerances and sleep thresholds.
+        world.integration_parameters.length_unit = 0.02;
+        world.integration_parameters.num_solver_iterations = 2;
+
+        // Table.
+        let table = world.insert_body(RigidBodyBuilder::fixed());
+        world.insert_collider(
+            ColliderBuilder::cuboid(0.8, 0.8, 0.02)
+                .translation(Vec3::new(0.4, 0.0, -0.02))
+                .friction(0.8)
+                .user_data(rgb_data([150, 120, 90])),
+            Some(table),
+        );
+
+        // The target container at its location.
+        let (tx, ty) = conditions.location.position();
+        let target_frame = Mat4::from_translation(Vec3::new(tx, ty, 0.0));
+        let bowl = world.insert_body(RigidBodyBuilder::fixed().pose(pose_of(target_frame)));
+        for (pose, shape) in container_parts(target.shape, target.inner_width, target.wall_height) {
+            world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data(target.colour)), Some(bowl));
+        }
+
+        // The arm: one kinematic capsule per link, posed from forward kinematics.
+        let mut q = kinematics::HOME;
+        for (i, qi) in q.iter_mut().enumerate() {
+            *qi = (*qi + rng.random_range(-0.06..0.06)).clamp(kinematics::LOWER[i], kinematics::UPPER[i]);
+        }
+        let frames = kinematics::frames(&q);
+        let mut links = Vec::new();
+        let mut prev = Mat4::IDENTITY;
+        for frame in frames.iter() {
+            let body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(prev)));
+            let local_end = prev.inverse().transform_point3(frame.w_axis.truncate());
+            if local_end.length() > 1e-4 {
+                world.insert_collider(
+                    ColliderBuilder::capsule_from_endpoints(Vec3::ZERO, local_end, 0.045).user_data(rgb_data([230, 230, 235])),
+                    Some(body),
+                );
+            }
+            links.push(body);
+            prev = *frame;
+        }
+
+        // The tool on the flange.
+        let tool = tool_for(conditions.task);
+        let tool_pose = frames[DOF] * tool.in_flange;
+        let tool_body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(tool_pose)));
+        for (pose, shape) in container_parts(tool.shape, tool.inner_width, tool.height) {
+            world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data([90, 90, 100])), Some(tool_body));
+        }
+
+        // Granular material: jittered layers inside its starting container.
+        let r = material.radius;
+        let (spawn_frame, width, count) = match conditions.task {
+            Task::Scooping => {
+                let f = Mat4::from_translation(Vec3::new(SOURCE_BOWL.0, SOURCE_BOWL.1, 0.0));
+                let source = world.insert_body(RigidBodyBuilder::fixed().pose(pose_of(f)));
+                for (pose, shape) in container_parts(Shape::Square, SOURCE_WIDTH, SOURCE_HEIGHT) {
+                    world.insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
+                }
+                (f, SOURCE_WIDTH, 360)
+            }
+            Task::Pouring => (tool_pose, tool.inner_width, 150),
+        };
+        let spacing = 2.0 * r * 1.08;
+        let per_row = ((width - 2.0 * r) / spacing).floor().max(1.0) as usize;
+        let mut particles = Vec::with_capacity(count);
+        for i in 0..count {
+            let layer = i / (per_row * per_row);
+            let k = i % (per_row * per_row);
+            let (gx, gy) = ((k % per_row) as f32, (k / per_row) as f32);
+            let half = (per_row as f32 - 1.0) / 2.0;
+            let local = Vec3::new(
+                (gx - half) * spacing + rng.random_range(-0.1..0.1) * r,
+                (gy - half) * spacing + rng.random_range(-0.1..0.1) * r,
+                r * 1.2 + layer as f32 * spacing,
+            );
+            let p = spawn_frame.transform_point3(local);
+            let body = world.insert_body(RigidBodyBuilder::dynamic().translation(p).linear_damping(0.2).angular_damping(0.5));
+            world.insert_collider(
+                ColliderBuilder::ball(r).density(material.density).friction(material.friction).restitution(0.1).user_data(rgb_data(material.colour)),
+                Some(body),
+            );
+            particles.push(body);
+        }
+        let particle_mass_g = material.density * 4.0 / 3.0 * std::f32::consts::PI * r * r * r * 1000.0;
+
+        let mut sim = Sim {
+            world,
+            conditions: conditions.clone(),
+            target,
+            tool,
+            q,
+            gripper: 1.0,
+            links,
+            tool_body,
+            particles,
+            particle_mass_g,
+            target_frame,
+            steps: 0,
+        };
+        for _ in 0..(SETTLE_S * CONTROL_HZ * SUBSTEPS as f32) as usize {
+            sim.world.step();
+        }
+        Ok(sim)
+    }
+
+    pub fn joints(&self) -> Joints {
+        self.q
+    }
+
+    pub fn gripper(&self) -> f32 {
+        self.gripper
+    }
+
+    /// Seconds since the episode started.
+    pub fn time(&self) -> f32 {
+        self.steps as f32 / CONTROL_HZ
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// The tool container's frame (bottom centre, opening along +z), world coordinates.
+    pub fn tool_pose(&self) -> Mat4 {
+        kinematics::flange(&self.q) * self.tool.in_flange
+    }
+
+    pub fn tool_in_flange(&self) -> Mat4 {
+        self.tool.in_flange
+    }
+
+    pub fn target_frame(&self) -> Mat4 {
+        self.target_frame
+    }
+
+    pub fn target(&self) -> &'static TargetObject {
+        self.target
+    }
+
+    /// Advances one control period towards `action`'s joint targets, within the joint limits
+    /// and velocity limits. Non-finite targets hold the current position.
+    pub fn step(&mut self, action: &Action) {
+        let dt = 1.0 / CONTROL_HZ;
+        let mut goal = self.q;
+        for i in 0..DOF {
+            let t = action.joints[i];
+            if t.is_finite() {
+                let t = t.clamp(kinematics::LOWER[i], kinematics::UPPER[i]);
+                let max = kinematics::MAX_VELOCITY[i] * dt;
+                goal[i] = self.q[i] + (t - self.q[i]).clamp(-max, max);
+            }
+        }
+        if action.gripper.is_finite() {
+            self.gripper = action.gripper.clamp(0.0, 1.0);
+        }
+        let start = self.q;
+        for s in 1..=SUBSTEPS {
+            let f = s as f32 / SUBSTEPS as f32;
+            let mut q = start;
+            for i in 0..DOF {
+                q[i] = start[i] + (goal[i] - start[i]) * f;
+            }
+            self.pose_arm(&q);
+            self.world.step();
+        }
+        self.q = goal;
+        self.steps += 1;
+    }
+
+    fn pose_arm(&mut self, q: &Joints) {
+        let frames = kinematics::frames(q);
+        let mut prev = Mat4::IDENTITY;
+        for (i, frame) in frames.iter().enumerate() {
+            self.world.bodies[self.links[i]].set_next_kinematic_position(pose_of(prev));
+            prev = *frame;
+        }
+        let tool = frames[DOF] * self.tool.in_flange;
+        self.world.bodies[self.tool_body].set_next_kinematic_position(pose_of(tool));
+    }
+
+    /// Grams of material inside the target container.
+    pub fn reward_g(&self) -> f32 {
+        let inv = self.target_frame.inverse();
+        let inside = self
+            .particles
+            .iter()
+            .filter(|h| {
+                let p = inv.transform_point3(self.world.bodies[**h].translation());
+                inside_container(self.target.shape, self.target.inner_width, self.target.wall_height, p)
+            })
+            .count();
+        inside as f32 * self.particle_mass_g
+    }
+
+    /// Grams of material in the scene.
+    pub fn total_material_g(&self) -> f32 {
+        self.particles.len() as f32 * self.particle_mass_g
+    }
+
+    pub fn particle_count(&self) -> usize {
+        self.particles.len()
+    }
+
+    /// Grams the task counts as a success.
+    pub fn success_threshold_g(&self) -> f32 {
+        success_threshold_g(self.conditions.task)
+    }
+
+    /// Lowest particle height, and whether every body is finite: the physics sanity check.
+    pub fn physics_sane(&self) -> bool {
+        self.particles.iter().all(|h| {
+            let p = self.world.bodies[*h].translation();
+            p.is_finite() && p.z > -0.05 && p.z < 2.0
+        })
+    }
+
+    /// A fingerprint of the whole dynamic state (positions and velocities, bit for bit).
+    pub fn state_digest(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |x: f32| {
+            h ^= u64::from(x.to_bits());
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        };
+        for q in self.q {
+            eat(q);
+        }
+        for handle in &self.particles {
+            let b = &self.world.bodies[*handle];
+            let (p, v) = (b.translation(), b.linvel());
+            for x in [p.x, p.y, p.z, v.x, v.y, v.z] {
+                eat(x);
+            }
+        }
+        h
+    }
+}
+
+/// Reward (grams in the target) above which a trial counts as a success.
+pub fn success_threshold_g(task: Task) -> f32 {
+    match task {
+        Task::Scooping => 20.0,
+        Task::Pouring => 40.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conditions::Location;
+
+    #[test]
+    fn material_settles_in_its_container_and_nothing_scores_without_motion() {
+        for task in Task::ALL {
+            let c = Conditions::new(task, "white-square-bowl", "beans", Location::FrontCentre, 1);
+            let mut sim = Sim::new(&c).unwrap();
+            assert!(sim.particle_count() >= 100);
+            let hold = Action { joints: sim.joints(), gripper: 1.0 };
+            for _ in 0..30 {
+                sim.step(&hold);
+            }
+            assert!(sim.physics_sane());
+            assert_eq!(sim.reward_g(), 0.0, "{task}: nothing in the target without motion");
+        }
+    }
+
+    #[test]
+    fn motion_respects_velocity_and_joint_limits() {
+        let c = Conditions::new(Task::Pouring, "white-square-bowl", "rice", Location::BackLeft, 2);
+        let mut sim = Sim::new(&c).unwrap();
+        let before = sim.joints();
+        let wild = Action { joints: [10.0, -10.0, f32::NAN, 10.0, -10.0, 10.0, f32::INFINITY], gripper: f32::NAN };
+        sim.step(&wild);
+        let after = sim.joints();
+        for i in 0..DOF {
+            let moved = (after[i] - before[i]).abs();
+            assert!(moved <= kinematics::MAX_VELOCITY[i] / CONTROL_HZ + 1e-5, "joint {i} moved {moved}");
+            assert!(after[i] >= kinematics::LOWER[i] && after[i] <= kinematics::UPPER[i]);
+        }
+        assert_eq!(after[2], before[2], "NaN targets hold position");
+        assert_eq!(sim.gripper(), 1.0);
+    }
+}
