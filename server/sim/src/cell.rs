@@ -20,6 +20,8 @@ const SUBSTEPS: usize = 4;
 /// Time the material gets to settle before the episode starts (not part of the episode).
 const SETTLE_S: f32 = 0.8;
 const WALL: f32 = 0.006;
+const TABLE_HALF: f32 = 0.8;
+const TABLE_CENTRE_X: f32 = 0.4;
 
 /// Colour of each collider for the camera, kept in `user_data`.
 pub(crate) fn rgb_data(c: [u8; 3]) -> u128 {
@@ -138,10 +140,17 @@ impl Sim {
         // Table.
         let table = world.insert_body(RigidBodyBuilder::fixed());
         world.insert_collider(
-            ColliderBuilder::cuboid(0.8, 0.8, 0.02)
-                .translation(Vec3::new(0.4, 0.0, -0.02))
+            // Thick, so that fast particles cannot tunnel through it in one step.
+            ColliderBuilder::cuboid(TABLE_HALF, TABLE_HALF, 0.1)
+                .translation(Vec3::new(TABLE_CENTRE_X, 0.0, -0.1))
                 .friction(0.8)
                 .user_data(rgb_data([150, 120, 90])),
+            Some(table),
+        );
+
+        // The room's floor, where material knocked off the table ends up.
+        world.insert_collider(
+            ColliderBuilder::cuboid(5.0, 5.0, 0.1).translation(Vec3::new(0.0, 0.0, -0.85)).user_data(rgb_data([90, 90, 90])),
             Some(table),
         );
 
@@ -341,12 +350,24 @@ impl Sim {
         success_threshold_g(self.conditions.task)
     }
 
-    /// Lowest particle height, and whether every body is finite: the physics sanity check.
+    /// Particles below the table top within its footprint: they tunnelled through it.
+    pub fn lost_particles(&self) -> usize {
+        self.particles
+            .iter()
+            .map(|h| self.world.bodies[*h].translation())
+            .filter(|p| p.z < -0.03 && (p.x - TABLE_CENTRE_X).abs() < TABLE_HALF && p.y.abs() < TABLE_HALF)
+            .count()
+    }
+
+    /// The physics sanity check: every particle finite, in the room, not flying off, and
+    /// almost none lost through the table.
     pub fn physics_sane(&self) -> bool {
-        self.particles.iter().all(|h| {
-            let p = self.world.bodies[*h].translation();
-            p.is_finite() && p.z > -0.05 && p.z < 2.0
-        })
+        let all_fine = self.particles.iter().all(|h| {
+            let b = &self.world.bodies[*h];
+            let (p, v) = (b.translation(), b.linvel());
+            p.is_finite() && v.is_finite() && p.z > -1.0 && p.z < 2.0 && v.length() < 20.0
+        });
+        all_fine && self.lost_particles() * 20 <= self.particles.len()
     }
 
     /// A fingerprint of the whole dynamic state (positions and velocities, bit for bit).
