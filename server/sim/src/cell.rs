@@ -16,7 +16,7 @@ use crate::conditions::{Conditions, Shape, TargetObject};
 use crate::kinematics::{self, DOF, Joints};
 
 pub const CONTROL_HZ: f32 = 30.0;
-const SUBSTEPS: usize = 4;
+const SUBSTEPS: usize = 3;
 /// Time the material gets to settle before the episode starts (not part of the episode).
 const SETTLE_S: f32 = 0.8;
 const WALL: f32 = 0.006;
@@ -279,6 +279,10 @@ impl Sim {
 
     pub fn target(&self) -> &'static TargetObject {
         self.target
+    }
+
+    pub(crate) fn world(&self) -> &PhysicsWorld {
+        &self.world
     }
 
     /// Advances one control period towards `action`'s joint targets, within the joint limits
