@@ -9,6 +9,7 @@ mod admin;
 mod api;
 mod auth;
 mod bad_input;
+mod cells;
 mod browser;
 mod cli;
 mod matrix;

@@ -25,9 +25,27 @@ pub struct Cli {
 enum Command {
     /// Run the web portal.
     Serve(ServeArgs),
+    /// Run a robot cell's worker, connected to a portal.
+    Worker(WorkerArgs),
     /// Administrative tasks on the portal's data (no running server needed).
     #[command(subcommand)]
     Admin(AdminCommand),
+}
+
+#[derive(Debug, clap::Args)]
+struct WorkerArgs {
+    /// The portal's URL, e.g. http://127.0.0.1:8080.
+    #[arg(long, env = "PORTAL_WORKER_SERVER")]
+    server: String,
+    /// The robot token from `portal admin create-robot` or the admin robot page.
+    #[arg(long, env = "PORTAL_WORKER_TOKEN", hide_env_values = true)]
+    token: String,
+    /// Run the simulated cell for this task (scooping or pouring).
+    #[arg(long)]
+    sim: Option<portal_protocol::Task>,
+    /// Longest pause between reconnection attempts, in seconds.
+    #[arg(long, default_value_t = 30)]
+    max_backoff_secs: u64,
 }
 
 #[derive(Debug, Subcommand)]
@@ -99,6 +117,25 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
             let config = Config::from_args(&cli.storage, &args)?;
             crate::telemetry::init(config.log_format, "info,sqlx=warn,tower_http=warn");
             crate::server::serve(config).await
+        }
+        Command::Worker(args) => {
+            crate::telemetry::init(Default::default(), "info");
+            let Some(task) = args.sim else {
+                bail!("only simulated cells can run so far: pass --sim scooping or --sim pouring");
+            };
+            let config = portal_worker::WorkerConfig {
+                server: args.server,
+                token: args.token,
+                max_backoff: std::time::Duration::from_secs(args.max_backoff_secs.max(1)),
+            };
+            let (stop, stopped) = tokio::sync::watch::channel(false);
+            let signals = crate::server::ShutdownSignals::install()?;
+            tokio::spawn(async move {
+                signals.wait().await;
+                let _ = stop.send(true);
+            });
+            portal_worker::run(config, portal_worker::SimRobot::new(task), stopped).await?;
+            Ok(())
         }
         Command::Admin(cmd) => {
             crate::telemetry::init(Default::default(), "warn");

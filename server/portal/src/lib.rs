@@ -9,6 +9,7 @@ pub mod accounts;
 pub mod app;
 pub mod assets;
 pub mod auth;
+pub mod cells;
 pub mod cli;
 pub mod config;
 pub mod context;

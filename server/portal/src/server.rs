@@ -19,6 +19,7 @@ pub struct RunningServer {
     shutdown: oneshot::Sender<()>,
     serve: JoinHandle<std::io::Result<()>>,
     maintenance: JoinHandle<()>,
+    cells: Option<crate::cells::Cells>,
 }
 
 /// Opens the store (running migrations), binds, and serves in the background.
@@ -37,12 +38,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         blobs = blobs.describe(),
         "portal listening"
     );
-    if config.sim_cells > 0 {
-        tracing::info!(
-            requested = config.sim_cells,
-            "simulated robot cells are not part of this build yet; none started"
-        );
-    }
+    let sim_cells = config.sim_cells;
     let state = AppState::new(config, store, blobs);
     let maintenance = tokio::spawn(maintenance(state.clone()));
     let (tx, rx) = oneshot::channel::<()>();
@@ -54,7 +50,14 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             })
             .await
     });
-    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance })
+    let cells = if sim_cells > 0 {
+        let cells = crate::cells::start(&state, addr, sim_cells).await.context("starting simulated cells")?;
+        tracing::info!(count = sim_cells, "simulated robot cells started");
+        Some(cells)
+    } else {
+        None
+    };
+    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, cells })
 }
 
 /// Periodic housekeeping: expired sessions, idle rate-limit keys.
@@ -73,7 +76,10 @@ async fn maintenance(state: AppState) {
 
 impl RunningServer {
     /// Stops accepting connections, lets in-flight requests finish, closes the database.
-    pub async fn shutdown(self) -> anyhow::Result<()> {
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(cells) = self.cells.take() {
+            cells.stop().await;
+        }
         // Upgraded WebSockets are not tracked by the HTTP server's graceful shutdown: ask the
         // workers to go away and give them a moment to record their disconnects.
         self.state.workers.close_all("server shutting down");

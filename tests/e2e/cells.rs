@@ -1,0 +1,123 @@
+//! Simulated cells: in-process with `portal serve`, and the `portal worker` executable.
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use portal_protocol::api::{RobotInfo, RobotStatus};
+use portal_store::AuditActor;
+
+use crate::harness::*;
+
+async fn robots(base: &str) -> Vec<RobotInfo> {
+    match reqwest::get(format!("{base}/api/v1/robots")).await {
+        Ok(res) => res.json().await.unwrap_or_default(),
+        Err(_) => Vec::new(),
+    }
+}
+
+async fn wait_for(base: &str, name: &str, want: RobotStatus, within: Duration) {
+    let deadline = Instant::now() + within;
+    loop {
+        let now = robots(base).await.into_iter().find(|r| r.name == name).map(|r| r.status);
+        if now == Some(want) {
+            return;
+        }
+        assert!(Instant::now() < deadline, "{name} is {now:?}, expected {want:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test]
+async fn serve_starts_one_simulated_cell_per_task() {
+    let t = TestServer::start_with(|c| c.sim_cells = 2).await;
+    for name in ["sim-scooping", "sim-pouring"] {
+        wait_for(&t.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
+    }
+    let list = robots(&t.base).await;
+    assert_eq!(list.len(), 2);
+    assert!(list.iter().all(|r| r.kind == "sim"));
+    let (_, page) = t.browser().get_text("/robots").await;
+    assert!(page.contains("sim-scooping") && page.contains("sim-pouring") && page.contains("idle"));
+    // Each cell checked itself on connecting.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    for r in &list {
+        loop {
+            let events = t.store().robot_events(r.id, 20).await.unwrap();
+            if events.iter().any(|e| e.kind == "self_check_passed") {
+                break;
+            }
+            assert!(!events.iter().any(|e| e.kind == "self_check_failed"), "{events:?}");
+            assert!(Instant::now() < deadline, "no self-check from {}", r.name);
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+    t.stop().await;
+}
+
+struct Worker(Child);
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn_worker(base: &str, token: &str) -> Worker {
+    Worker(
+        Command::new(env!("CARGO_BIN_EXE_portal"))
+            .args(["worker", "--server", base, "--sim", "pouring", "--max-backoff-secs", "1"])
+            .env("PORTAL_WORKER_TOKEN", token)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("portal worker starts"),
+    )
+}
+
+#[tokio::test]
+async fn a_worker_process_connects_survives_a_server_restart_and_goes_offline_when_killed() {
+    let mut t = TestServer::start().await;
+    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "remote-pour", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    let worker = spawn_worker(&t.base, &token);
+    wait_for(&t.base, "remote-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
+
+    // Restart the server on the same address and data: the worker reconnects by itself.
+    let server = t.server.take().unwrap();
+    let addr = server.addr;
+    server.shutdown().await.unwrap();
+    let mut config = t.config.clone();
+    config.bind = addr;
+    t.server = Some(portal::start(config).await.expect("restarted"));
+    wait_for(&t.base, "remote-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
+
+    // Killing the worker marks the robot offline; a new one brings it back.
+    drop(worker);
+    wait_for(&t.base, "remote-pour", RobotStatus::Offline, Duration::from_secs(30)).await;
+    let _again = spawn_worker(&t.base, &token);
+    wait_for(&t.base, "remote-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
+    let kinds: Vec<String> = t.store().robot_events(robot.id, 50).await.unwrap().into_iter().map(|e| e.kind).collect();
+    assert!(kinds.iter().filter(|k| *k == "connected").count() >= 3, "{kinds:?}");
+}
+
+#[tokio::test]
+async fn a_worker_with_a_revoked_token_stops() {
+    let t = TestServer::start().await;
+    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "revoked-pour", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    let mut worker = spawn_worker(&t.base, &token);
+    wait_for(&t.base, "revoked-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
+    portal::robots::rotate_token(t.store(), AuditActor::CLI, robot.id).await.unwrap_or_else(|_| panic!("rotate"));
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = worker.0.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the worker keeps running with a revoked token");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert!(!status.success(), "a refused worker exits with an error");
+}
