@@ -4,7 +4,8 @@
 //! `portal.worker.v1` (`docs/protocol.md`), reconnecting with backoff.
 
 mod link;
+pub mod recording;
 mod robot;
 
 pub use link::{RunError, WorkerConfig, run};
-pub use robot::{Robot, RobotDescription, SimRobot};
+pub use robot::{EpisodeOutcome, Robot, RobotDescription, SimRobot, VIDEO_HZ};

@@ -1,0 +1,78 @@
+//! A scripted-expert episode recorded to MCAP and read back.
+
+use std::collections::BTreeMap;
+
+use portal_protocol::Task;
+use portal_sim::{Conditions, Location};
+use portal_worker::SimRobot;
+
+#[test]
+fn an_expert_episode_is_recorded_to_a_valid_mcap() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("episode.mcap");
+    let conditions = Conditions::new(Task::Pouring, "blue-round-bowl", "rice", Location::FrontRight, 5);
+    let outcome = SimRobot::new(Task::Pouring).record_expert_episode(&conditions, &path).unwrap();
+    assert!(outcome.steps > 200 && outcome.frames > 60, "{outcome:?}");
+
+    let bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary section");
+    let topics: BTreeMap<String, String> = summary
+        .channels
+        .values()
+        .map(|c| (c.topic.clone(), c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default()))
+        .collect();
+    assert_eq!(topics["/camera/front/rgb"], "foxglove.CompressedImage");
+    assert_eq!(topics["/camera/front/depth"], "foxglove.CompressedImage");
+    assert_eq!(topics["/robot/joint_states"], "portal.JointState");
+    assert_eq!(topics["/robot/command"], "portal.JointCommand");
+    assert_eq!(topics["/task/reward"], "portal.Reward");
+    assert!(!summary.chunk_indexes.is_empty(), "chunked and indexed");
+    assert!(summary.chunk_indexes.iter().all(|c| c.compression == "zstd"));
+
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let mut last = 0u64;
+    let mut reward = None;
+    for msg in mcap::MessageStream::new(&bytes).unwrap() {
+        let msg = msg.unwrap();
+        assert!(msg.log_time >= last, "timestamps are monotonic");
+        last = msg.log_time;
+        *counts.entry(msg.channel.topic.clone()).or_default() += 1;
+        let v: serde_json::Value = serde_json::from_slice(&msg.data).unwrap();
+        match msg.channel.topic.as_str() {
+            "/camera/front/rgb" => {
+                let jpeg = base64_decode(v["data"].as_str().unwrap());
+                assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a JPEG");
+                assert_eq!(&jpeg[jpeg.len() - 2..], &[0xFF, 0xD9]);
+                assert_eq!(v["format"], "jpeg");
+            }
+            "/camera/front/depth" => {
+                let png = base64_decode(v["data"].as_str().unwrap());
+                assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "a PNG");
+            }
+            "/robot/joint_states" => assert_eq!(v["position"].as_array().unwrap().len(), 7),
+            "/task/reward" => reward = v["grams"].as_f64(),
+            _ => {}
+        }
+    }
+    assert_eq!(counts["/robot/joint_states"], outcome.steps);
+    assert_eq!(counts["/robot/command"], outcome.steps);
+    assert_eq!(counts["/camera/front/rgb"], outcome.frames);
+    assert_eq!(counts["/camera/front/depth"], outcome.frames);
+    assert_eq!(counts["/task/reward"], 1);
+    assert!((reward.unwrap() - outcome.reward_g as f64).abs() < 1e-3);
+    let stats = summary.stats.unwrap();
+    assert_eq!(stats.message_count, counts.values().sum::<u64>());
+
+    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").expect("episode metadata");
+    let meta = mcap::read::metadata(&bytes, index).unwrap().metadata;
+    assert_eq!(meta["task"], "pouring");
+    assert_eq!(meta["seed"], "5");
+    assert_eq!(meta["location"], "front-right");
+    assert_eq!(meta["policy"], "scripted-expert");
+    assert_eq!(meta["success"], outcome.success.to_string());
+}
+
+fn base64_decode(s: &str) -> Vec<u8> {
+    use base64::Engine;
+    base64::engine::general_purpose::STANDARD.decode(s).unwrap()
+}
