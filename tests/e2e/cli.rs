@@ -123,7 +123,7 @@ async fn serve_starts_from_environment_settings_and_stops_on_sigterm() {
     let mut child = cmd.spawn().unwrap();
     let stderr = child.stderr.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel::<String>();
-    std::thread::spawn(move || {
+    let reader = std::thread::spawn(move || {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             if tx.send(line).is_err() {
                 break;
@@ -149,6 +149,8 @@ async fn serve_starts_from_environment_settings_and_stops_on_sigterm() {
     assert!(status.success());
     let exit = child.wait().unwrap();
     assert!(exit.success(), "clean exit on SIGTERM: {exit:?}");
+    // The reader ends at EOF, after the last line the server wrote.
+    reader.join().unwrap();
     let rest: Vec<String> = rx.try_iter().collect();
     assert!(rest.iter().any(|l| l.contains("portal stopped")), "{rest:?}");
 }
