@@ -35,6 +35,14 @@ pub(crate) struct CredentialsRow {
 
 /// The rule both role changes and disabling enforce: an admin account can only stop being an
 /// active admin while another active admin remains.
+/// The columns of [`crate::Robot`], written once for every query that returns robots.
+macro_rules! robot_columns {
+    () => {
+        "id, name, robot_type, sim, tasks, cameras, token_prefix, hold, connection_id, busy, last_seen_at, agent, created_at"
+    };
+}
+pub(crate) use robot_columns;
+
 pub(crate) fn user_target(u: &User) -> String {
     format!("user #{} <{}>", u.id, u.email)
 }
@@ -363,10 +371,9 @@ macro_rules! impl_store {
                 let tasks: Vec<&str> = new.tasks.iter().map(|t| t.as_str()).collect();
                 let mut tx = self.begin_write().await?;
                 let robot: crate::Robot = sqlx::query_as(
-                    "INSERT INTO robots (name, robot_type, sim, tasks, token_hash, token_prefix, created_at) \
+                    concat!("INSERT INTO robots (name, robot_type, sim, tasks, token_hash, token_prefix, created_at) \
                      VALUES ($1, $2, $3, $4, $5, $6, $7) \
-                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                               connection_id, busy, last_seen_at, agent, created_at",
+                     RETURNING ", crate::backend::robot_columns!()),
                 )
                 .bind(&new.name)
                 .bind(&new.robot_type)
@@ -387,9 +394,8 @@ macro_rules! impl_store {
 
             async fn robots(&self) -> crate::StoreResult<Vec<crate::Robot>> {
                 Ok(sqlx::query_as(
-                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                            connection_id, busy, last_seen_at, agent, created_at \
-                     FROM robots ORDER BY name",
+                    concat!("SELECT ", crate::backend::robot_columns!(), " \
+                     FROM robots ORDER BY name"),
                 )
                 .fetch_all(&self.pool)
                 .await?)
@@ -397,9 +403,8 @@ macro_rules! impl_store {
 
             async fn robot(&self, id: i64) -> crate::StoreResult<Option<crate::Robot>> {
                 Ok(sqlx::query_as(
-                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                            connection_id, busy, last_seen_at, agent, created_at \
-                     FROM robots WHERE id = $1",
+                    concat!("SELECT ", crate::backend::robot_columns!(), " \
+                     FROM robots WHERE id = $1"),
                 )
                 .bind(id)
                 .fetch_optional(&self.pool)
@@ -408,9 +413,8 @@ macro_rules! impl_store {
 
             async fn robot_by_token(&self, token_hash: &str) -> crate::StoreResult<Option<crate::Robot>> {
                 Ok(sqlx::query_as(
-                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                            connection_id, busy, last_seen_at, agent, created_at \
-                     FROM robots WHERE token_hash = $1",
+                    concat!("SELECT ", crate::backend::robot_columns!(), " \
+                     FROM robots WHERE token_hash = $1"),
                 )
                 .bind(token_hash)
                 .fetch_optional(&self.pool)
@@ -428,10 +432,9 @@ macro_rules! impl_store {
                 let mut tx = self.begin_write().await?;
                 // Dropping the connection id makes the old worker's next heartbeat fail.
                 let robot: crate::Robot = sqlx::query_as(
-                    "UPDATE robots SET token_hash = $2, token_prefix = $3, connection_id = NULL, busy = FALSE \
+                    concat!("UPDATE robots SET token_hash = $2, token_prefix = $3, connection_id = NULL, busy = FALSE \
                      WHERE id = $1 \
-                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                               connection_id, busy, last_seen_at, agent, created_at",
+                     RETURNING ", crate::backend::robot_columns!()),
                 )
                 .bind(id)
                 .bind(token_hash)
@@ -525,9 +528,8 @@ macro_rules! impl_store {
                 let now = crate::now_millis();
                 let mut tx = self.begin_write().await?;
                 let robot: crate::Robot = sqlx::query_as(
-                    "UPDATE robots SET hold = $2 WHERE id = $1 \
-                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                               connection_id, busy, last_seen_at, agent, created_at",
+                    concat!("UPDATE robots SET hold = $2 WHERE id = $1 \
+                     RETURNING ", crate::backend::robot_columns!()),
                 )
                 .bind(id)
                 .bind(hold.map(|h| h.as_str()))
@@ -554,12 +556,10 @@ macro_rules! impl_store {
                 let kind = if passed { "self_check_passed" } else { "self_check_failed" };
                 event_insert(&mut *tx, id, kind, detail, now).await?;
                 let sql = if passed {
-                    "SELECT id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                            connection_id, busy, last_seen_at, agent, created_at FROM robots WHERE id = $1"
+                    concat!("SELECT ", crate::backend::robot_columns!(), " FROM robots WHERE id = $1")
                 } else {
-                    "UPDATE robots SET hold = 'quarantined' WHERE id = $1 \
-                     RETURNING id, name, robot_type, sim, tasks, cameras, token_prefix, hold, \
-                               connection_id, busy, last_seen_at, agent, created_at"
+                    concat!("UPDATE robots SET hold = 'quarantined' WHERE id = $1 \
+                     RETURNING ", crate::backend::robot_columns!())
                 };
                 let robot: crate::Robot = sqlx::query_as(sql)
                     .bind(id)
