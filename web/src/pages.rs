@@ -67,11 +67,38 @@ pub struct TokenRow {
     pub status: &'static str,
 }
 
-/// A token just created: the only time its secret is ever shown.
+/// A secret just issued (an API or robot token): the only time it is ever shown.
 #[derive(Debug, Clone)]
-pub struct CreatedToken {
-    pub name: String,
+pub struct OneTimeSecret {
+    pub heading: String,
+    /// What to do with it, shown after the warning; may be empty.
+    pub hint: String,
     pub secret: String,
+    /// The `id` of the input holding it (for the copy button and for tests).
+    pub element_id: &'static str,
+    pub label: &'static str,
+}
+
+impl OneTimeSecret {
+    pub fn api_token(name: &str, secret: String) -> Self {
+        OneTimeSecret {
+            heading: format!("New token “{name}”."),
+            hint: String::new(),
+            secret,
+            element_id: "new-token-secret",
+            label: "New API token",
+        }
+    }
+
+    pub fn robot_token(robot: &str, secret: String) -> Self {
+        OneTimeSecret {
+            heading: format!("Token for robot “{robot}”."),
+            hint: "Start the worker with portal worker --server URL --token TOKEN.".into(),
+            secret,
+            element_id: "robot-token-secret",
+            label: "Robot token",
+        }
+    }
 }
 
 #[derive(Template, WebTemplate)]
@@ -83,7 +110,7 @@ pub struct AccountPage {
     pub role: String,
     pub member_since: String,
     pub tokens: Vec<TokenRow>,
-    pub created: Option<CreatedToken>,
+    pub secret_once: Option<OneTimeSecret>,
     pub token_name: String,
     pub token_expires_days: String,
     pub errors: FormErrors,
@@ -175,19 +202,12 @@ pub struct TaskChoice {
     pub checked: bool,
 }
 
-/// A robot token just issued: shown once.
-#[derive(Debug, Clone)]
-pub struct IssuedRobotToken {
-    pub robot: String,
-    pub secret: String,
-}
-
 #[derive(Template, WebTemplate)]
 #[template(path = "admin/robots.html")]
 pub struct AdminRobotsPage {
     pub layout: Layout,
     pub robots: Vec<RobotRow>,
-    pub issued: Option<IssuedRobotToken>,
+    pub secret_once: Option<OneTimeSecret>,
     pub name: String,
     pub robot_type: String,
     pub sim: bool,
@@ -209,5 +229,5 @@ pub struct AdminRobotPage {
     pub robot: RobotRow,
     pub last_self_check: String,
     pub events: Vec<EventRow>,
-    pub issued: Option<IssuedRobotToken>,
+    pub secret_once: Option<OneTimeSecret>,
 }

@@ -25,10 +25,28 @@ fn content_type(path: &str) -> &'static str {
     }
 }
 
+/// Content hashes of the embedded files, computed once rather than on every request.
+fn etag(path: &str, body: &[u8]) -> String {
+    static ETAGS: std::sync::OnceLock<std::collections::HashMap<String, String>> = std::sync::OnceLock::new();
+    let etags = ETAGS.get_or_init(|| {
+        let mut map = std::collections::HashMap::new();
+        let mut stack = vec![&STATIC];
+        while let Some(dir) = stack.pop() {
+            for f in dir.files() {
+                let hash = format!("\"{}\"", &hex::encode(Sha256::digest(f.contents()))[..16]);
+                map.insert(f.path().to_string_lossy().into_owned(), hash);
+            }
+            stack.extend(dir.dirs());
+        }
+        map
+    });
+    etags.get(path).cloned().unwrap_or_else(|| format!("\"{}\"", &hex::encode(Sha256::digest(body))[..16]))
+}
+
 pub async fn serve(Path(path): Path<String>, headers: HeaderMap) -> Result<Response, AppError> {
     let file = STATIC.get_file(&path).ok_or_else(|| AppError::not_found("file"))?;
     let body = file.contents();
-    let etag = format!("\"{}\"", &hex::encode(Sha256::digest(body))[..16]);
+    let etag = etag(&path, body);
     if headers.get(header::IF_NONE_MATCH).is_some_and(|v| v.as_bytes() == etag.as_bytes()) {
         return Ok(StatusCode::NOT_MODIFIED.into_response());
     }

@@ -340,7 +340,7 @@ fn render_html_errors(ctx: &RequestContext, res: Response) -> Response {
         layout: ctx.layout(heading),
         status: info.status.as_u16(),
         heading: heading.into(),
-        message: capitalize(&info.message),
+        message: sentence(&info.message),
     };
     let mut html = (info.status, page).into_response();
     for (name, value) in res.headers() {
@@ -351,12 +351,19 @@ fn render_html_errors(ctx: &RequestContext, res: Response) -> Response {
     html
 }
 
-fn capitalize(s: &str) -> String {
+/// `s` with its first letter upper-cased (messages are written lower-case for JSON errors).
+pub fn capitalize(s: &str) -> String {
     let mut c = s.chars();
-    match c.next() {
-        Some(f) => f.to_uppercase().chain(c).collect::<String>() + if s.ends_with('.') { "" } else { "." },
-        None => String::new(),
+    c.next().map(|f| f.to_uppercase().chain(c).collect()).unwrap_or_default()
+}
+
+/// `s` as a sentence: capitalised, ending with a full stop.
+fn sentence(s: &str) -> String {
+    let mut out = capitalize(s);
+    if !out.is_empty() && !out.ends_with('.') {
+        out.push('.');
     }
+    out
 }
 
 #[cfg(test)]

@@ -24,6 +24,14 @@ pub fn clean_robot_name(raw: &str) -> Result<String, String> {
     Ok(name)
 }
 
+pub fn clean_robot_type(raw: &str) -> Result<String, String> {
+    let t = raw.trim();
+    if t.is_empty() || t.len() > 64 || t.chars().any(char::is_control) {
+        return Err("a robot type is 1 to 64 printable characters, e.g. panda".into());
+    }
+    Ok(t.to_owned())
+}
+
 /// At least one known task, each once.
 pub fn parse_tasks<S: AsRef<str>>(raw: &[S]) -> Result<Vec<Task>, String> {
     let mut tasks: Vec<Task> = Vec::new();
@@ -57,14 +65,11 @@ pub async fn register(
 ) -> Result<(Robot, String), AppError> {
     let name = clean_robot_name(name).map_err(AppError::Invalid)?;
     let tasks = parse_tasks(tasks).map_err(AppError::Invalid)?;
-    let robot_type = robot_type.trim();
-    if robot_type.is_empty() || robot_type.len() > 64 || robot_type.chars().any(char::is_control) {
-        return Err(AppError::Invalid("a robot type is 1 to 64 printable characters, e.g. panda".into()));
-    }
+    let robot_type = clean_robot_type(robot_type).map_err(AppError::Invalid)?;
     let (token_hash, token_prefix, secret) = new_token();
     let robot = store
         .create_robot(
-            NewRobot { name, robot_type: robot_type.into(), sim, tasks, token_hash, token_prefix },
+            NewRobot { name, robot_type, sim, tasks, token_hash, token_prefix },
             actor,
         )
         .await?;

@@ -78,17 +78,13 @@ pub fn audit_row(e: &AuditEntry) -> AuditRow {
 }
 
 pub fn robot_row(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> portal_web::pages::RobotRow {
-    let status = serde_json::to_value(r.status(now, stale_after_ms))
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_default();
     portal_web::pages::RobotRow {
         id: r.id,
         name: r.name.clone(),
         robot_type: r.robot_type.clone(),
         kind: if r.sim { "sim" } else { "real" },
         tasks: r.task_list().join(", "),
-        status,
+        status: r.status(now, stale_after_ms).as_str().to_owned(),
         last_seen: r.last_seen_at.map(fmt_time).unwrap_or_else(|| "never".into()),
         cameras: if r.cameras.is_empty() { "—".into() } else { r.camera_list().join(", ") },
         token_prefix: r.token_prefix.clone(),

@@ -108,6 +108,18 @@ pub enum RobotStatus {
     Maintenance,
 }
 
+impl RobotStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RobotStatus::Offline => "offline",
+            RobotStatus::Idle => "idle",
+            RobotStatus::Busy => "busy",
+            RobotStatus::Quarantined => "quarantined",
+            RobotStatus::Maintenance => "maintenance",
+        }
+    }
+}
+
 /// A robot cell as the public sees it (`GET /api/v1/robots`).
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct RobotInfo {

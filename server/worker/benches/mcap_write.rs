@@ -21,6 +21,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// An episode as the worker records it: states and commands every step, a frame every third.
+fn record(path: &std::path::Path, sim: &Sim, frame: &portal_sim::camera::RgbdFrame, steps: u64) {
+    let mut rec = EpisodeRecorder::create(path).unwrap();
+    for s in 0..steps {
+        let t = s * 33_333_333;
+        rec.joint_state(t, &sim.joints(), 1.0).unwrap();
+        rec.action(t, &sim.joints(), 1.0).unwrap();
+        if s % 3 == 0 {
+            rec.camera(t, "front", frame).unwrap();
+        }
+    }
+    rec.finish(BTreeMap::new()).unwrap();
+}
+
 fn main() {
     let rounds: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(5);
     let dir = tempfile::tempdir().unwrap();
@@ -32,16 +46,7 @@ fn main() {
 
     // The payloads, as the recorder writes them.
     let path = dir.path().join("template.mcap");
-    let mut rec = EpisodeRecorder::create(&path).unwrap();
-    for s in 0..steps {
-        let t = s * 33_333_333;
-        rec.joint_state(t, &sim.joints(), 1.0).unwrap();
-        rec.action(t, &sim.joints(), 1.0).unwrap();
-        if s % 3 == 0 {
-            rec.camera(t, "front", &frame).unwrap();
-        }
-    }
-    rec.finish(BTreeMap::new()).unwrap();
+    record(&path, &sim, &frame, steps);
     let bytes = std::fs::read(&path).unwrap();
     let messages: Vec<(u16, u64, Vec<u8>)> = mcap::MessageStream::new(&bytes)
         .unwrap()
@@ -75,16 +80,7 @@ fn main() {
         mcap_t.push(t0.elapsed().as_secs_f64());
 
         let t0 = Instant::now();
-        let mut rec = EpisodeRecorder::create(&dir.path().join(format!("full{r}.mcap"))).unwrap();
-        for s in 0..steps {
-            let t = s * 33_333_333;
-            rec.joint_state(t, &sim.joints(), 1.0).unwrap();
-            rec.action(t, &sim.joints(), 1.0).unwrap();
-            if s % 3 == 0 {
-                rec.camera(t, "front", &frame).unwrap();
-            }
-        }
-        rec.finish(BTreeMap::new()).unwrap();
+        record(&dir.path().join(format!("full{r}.mcap")), &sim, &frame, steps);
         full.push(t0.elapsed().as_secs_f64());
     }
     let (raw, mcap_t, full) = (median(raw), median(mcap_t), median(full));

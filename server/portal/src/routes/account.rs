@@ -1,7 +1,7 @@
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use portal_web::pages::{AccountPage, CreatedToken, FormErrors};
+use portal_web::pages::{AccountPage, FormErrors, OneTimeSecret};
 use portal_web::{FlashKind, fmt_time};
 use serde::Deserialize;
 
@@ -17,7 +17,7 @@ async fn render(
     app: &AppState,
     ctx: &RequestContext,
     user: &portal_store::User,
-    created: Option<CreatedToken>,
+    secret_once: Option<OneTimeSecret>,
     form: (String, String),
     errors: FormErrors,
 ) -> AppResult<AccountPage> {
@@ -29,7 +29,7 @@ async fn render(
         role: user.role.to_string(),
         member_since: fmt_time(user.created_at),
         tokens: tokens.iter().map(views::token_row).collect(),
-        created,
+        secret_once,
         token_name: form.0,
         token_expires_days: form.1,
         errors,
@@ -80,8 +80,8 @@ pub async fn create_token(
     };
     let (token, secret) = accounts::issue_api_token(app.store.as_ref(), user.id, &name, days).await?;
     tracing::info!(user_id = user.id, token_id = token.id, "API token created");
-    let created = CreatedToken { name: token.name, secret };
-    let page = render(&app, &ctx, &user, Some(created), Default::default(), FormErrors::default()).await?;
+    let shown = OneTimeSecret::api_token(&token.name, secret);
+    let page = render(&app, &ctx, &user, Some(shown), Default::default(), FormErrors::default()).await?;
     let mut res = page.into_response();
     // The secret is in this page only: keep it out of every cache.
     res.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));

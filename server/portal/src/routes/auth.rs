@@ -11,8 +11,8 @@ use serde::Deserialize;
 use crate::accounts::{self, SignUp, SignUpError};
 use crate::app::AppState;
 use crate::context::{
-    Principal, RequestContext, SESSION_COOKIE, append_cookie, redirect_with_flash, removal_cookie,
-    session_cookie,
+    Principal, RequestContext, SESSION_COOKIE, append_cookie, capitalize, redirect_with_flash,
+    removal_cookie, session_cookie,
 };
 use crate::error::{AppError, AppResult};
 use crate::extract::{PageForm, QueryParams};
@@ -88,11 +88,6 @@ pub async fn login(
         redirect_with_flash(&next, FlashKind::Success, &format!("Welcome back, {}.", user.display_name));
     append_cookie(&mut res, &session_cookie(&app, secret));
     Ok(res)
-}
-
-fn capitalize(s: &str) -> String {
-    let mut c = s.chars();
-    c.next().map(|f| f.to_uppercase().chain(c).collect()).unwrap_or_default()
 }
 
 pub async fn signup_page(State(app): State<AppState>, ctx: RequestContext) -> AppResult<Response> {

@@ -8,7 +8,7 @@ use portal_protocol::worker::{self, ServerMessage};
 use portal_store::{AuditActor, Hold, now_millis};
 use portal_web::FlashKind;
 use portal_web::pages::{
-    AdminRobotPage, AdminRobotsPage, FormErrors, IssuedRobotToken, RobotsPage, TaskChoice,
+    AdminRobotPage, AdminRobotsPage, FormErrors, OneTimeSecret, RobotsPage, TaskChoice,
 };
 
 use crate::app::AppState;
@@ -36,6 +36,10 @@ struct RegisterForm {
 }
 
 impl RegisterForm {
+    fn blank() -> Self {
+        RegisterForm { name: String::new(), robot_type: "panda".into(), sim: false, tasks: Vec::new() }
+    }
+
     /// Repeated `task` checkboxes do not fit serde's form decoding, so parse by hand.
     fn parse(body: &[u8]) -> Self {
         let mut f = RegisterForm { name: String::new(), robot_type: String::new(), sim: false, tasks: Vec::new() };
@@ -56,7 +60,7 @@ async fn admin_list(
     app: &AppState,
     ctx: &RequestContext,
     form: RegisterForm,
-    issued: Option<IssuedRobotToken>,
+    secret_once: Option<OneTimeSecret>,
     errors: FormErrors,
 ) -> AppResult<AdminRobotsPage> {
     let now = now_millis();
@@ -64,7 +68,7 @@ async fn admin_list(
     Ok(AdminRobotsPage {
         layout: ctx.layout("Robot cells"),
         robots: rows.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect(),
-        issued,
+        secret_once,
         tasks: Task::ALL
             .iter()
             .map(|t| TaskChoice { name: t.as_str(), checked: form.tasks.iter().any(|x| x == t.as_str()) })
@@ -77,8 +81,7 @@ async fn admin_list(
 }
 
 pub async fn admin_page(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminRobotsPage> {
-    let blank = RegisterForm { name: String::new(), robot_type: "panda".into(), sim: false, tasks: Vec::new() };
-    admin_list(&app, &ctx, blank, None, FormErrors::default()).await
+    admin_list(&app, &ctx, RegisterForm::blank(), None, FormErrors::default()).await
 }
 
 fn no_store(page: impl IntoResponse) -> Response {
@@ -98,6 +101,9 @@ pub async fn register(
     if let Err(e) = robots::clean_robot_name(&form.name) {
         errors.add("name", e);
     }
+    if let Err(e) = robots::clean_robot_type(&form.robot_type) {
+        errors.add("robot_type", e);
+    }
     if let Err(e) = robots::parse_tasks(&form.tasks) {
         errors.add("tasks", e);
     }
@@ -108,13 +114,13 @@ pub async fn register(
     match robots::register(app.store.as_ref(), AuditActor::user(me.id), &form.name, &form.robot_type, form.sim, &form.tasks).await {
         Ok((robot, secret)) => {
             tracing::info!(robot_id = robot.id, robot = %robot.name, "robot registered");
-            let issued = IssuedRobotToken { robot: robot.name, secret };
-            let blank = RegisterForm { name: String::new(), robot_type: "panda".into(), sim: false, tasks: Vec::new() };
-            Ok(no_store(admin_list(&app, &ctx, blank, Some(issued), FormErrors::default()).await?))
+            let issued = OneTimeSecret::robot_token(&robot.name, secret);
+            Ok(no_store(admin_list(&app, &ctx, RegisterForm::blank(), Some(issued), FormErrors::default()).await?))
         }
-        Err(AppError::Conflict(m)) | Err(AppError::Invalid(m)) => {
+        // Every field was checked above; what remains is a taken name.
+        Err(AppError::Conflict(m)) => {
             let mut errors = FormErrors::default();
-            errors.add(if m.contains("type") { "robot_type" } else { "name" }, m);
+            errors.add("name", m);
             let page = admin_list(&app, &ctx, form, None, errors).await?;
             Ok((StatusCode::UNPROCESSABLE_ENTITY, page).into_response())
         }
@@ -122,7 +128,7 @@ pub async fn register(
     }
 }
 
-async fn detail(app: &AppState, ctx: &RequestContext, id: i64, issued: Option<IssuedRobotToken>) -> AppResult<AdminRobotPage> {
+async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Option<OneTimeSecret>) -> AppResult<AdminRobotPage> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let events = app.store.robot_events(id, 200).await?;
     let last_self_check = events
@@ -135,7 +141,7 @@ async fn detail(app: &AppState, ctx: &RequestContext, id: i64, issued: Option<Is
         robot: views::robot_row(&robot, now_millis(), app.robot_stale_after_ms()),
         last_self_check,
         events: events.iter().map(views::event_row).collect(),
-        issued,
+        secret_once,
     })
 }
 
@@ -155,7 +161,7 @@ pub async fn rotate_token(
 ) -> AppResult<Response> {
     let (robot, secret) = robots::rotate_token(app.store.as_ref(), AuditActor::user(me.id), id).await?;
     app.workers.send(id, Command::Close(worker::close::REVOKED, "the robot token was revoked".into()));
-    let issued = IssuedRobotToken { robot: robot.name, secret };
+    let issued = OneTimeSecret::robot_token(&robot.name, secret);
     Ok(no_store(detail(&app, &ctx, id, Some(issued)).await?))
 }
 
