@@ -70,6 +70,31 @@ impl TestServer {
         Self { server: Some(server), base, _dir: dir, config }
     }
 
+    /// Stops the server but keeps its data, so [`Self::start_again`] can bring it back.
+    pub async fn stop_server(&mut self) {
+        if let Some(s) = self.server.take() {
+            s.shutdown().await.expect("clean shutdown");
+        }
+    }
+
+    /// Starts the server again on the same address with the same data.
+    pub async fn start_again(&mut self) {
+        let mut config = self.config.clone();
+        config.bind = self.base.trim_start_matches("http://").parse().expect("base is an address");
+        let server = portal::start(config).await.expect("server restarts");
+        self.server = Some(server);
+    }
+
+    /// Registers a simulated robot cell for `tasks`; its id and token.
+    pub async fn register_robot(&self, name: &str, tasks: &[&str]) -> (i64, String) {
+        let tasks: Vec<String> = tasks.iter().map(|s| s.to_string()).collect();
+        let (robot, token) =
+            portal::robots::register(self.store(), portal_store::AuditActor::CLI, name, "panda-sim", true, &tasks)
+                .await
+                .unwrap_or_else(|_| panic!("registering {name}"));
+        (robot.id, token)
+    }
+
     pub fn store(&self) -> &dyn Store {
         self.server.as_ref().expect("running").state.store.as_ref()
     }

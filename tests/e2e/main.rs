@@ -12,6 +12,7 @@ mod bad_input;
 mod cells;
 mod browser;
 mod cli;
+mod episodes;
 mod matrix;
 mod ops;
 mod robots;

@@ -6,7 +6,6 @@ use futures::{SinkExt, StreamExt};
 use portal_protocol::api::RobotStatus;
 use portal_protocol::worker::{self, ServerMessage, WorkerMessage, close};
 use portal_protocol::Role;
-use portal_store::AuditActor;
 use reqwest::StatusCode;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
@@ -16,11 +15,7 @@ use crate::harness::*;
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 async fn register(t: &TestServer, name: &str, tasks: &[&str]) -> (i64, String) {
-    let tasks: Vec<String> = tasks.iter().map(|s| s.to_string()).collect();
-    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, name, "panda-sim", true, &tasks)
-        .await
-        .unwrap_or_else(|_| panic!("registering {name}"));
-    (robot.id, token)
+    t.register_robot(name, tasks).await
 }
 
 async fn connect_raw(t: &TestServer, token: &str, subprotocol: Option<&str>) -> Result<Ws, tungstenite::Error> {

@@ -222,6 +222,20 @@ pub struct EventRow {
     pub detail: String,
 }
 
+#[derive(Debug, Clone)]
+pub struct EpisodeRow {
+    pub id: String,
+    pub when: String,
+    pub source: String,
+    pub actor: String,
+    pub conditions: String,
+    pub reward: String,
+    pub success: &'static str,
+    pub duration: String,
+    pub size: String,
+    pub qa: String,
+}
+
 #[derive(Template, WebTemplate)]
 #[template(path = "admin/robot.html")]
 pub struct AdminRobotPage {
@@ -229,5 +243,6 @@ pub struct AdminRobotPage {
     pub robot: RobotRow,
     pub last_self_check: String,
     pub events: Vec<EventRow>,
+    pub episodes: Vec<EpisodeRow>,
     pub secret_once: Option<OneTimeSecret>,
 }

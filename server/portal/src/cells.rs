@@ -37,7 +37,12 @@ pub async fn start(app: &AppState, addr: SocketAddr, count: u32) -> anyhow::Resu
             Some(r) => robots::rotate_token(app.store.as_ref(), AuditActor::CLI, r.id).await?.1,
             None => robots::register(app.store.as_ref(), AuditActor::CLI, &name, "panda-sim", true, &[task.to_string()]).await?.1,
         };
-        let config = WorkerConfig { server: format!("http://{host}"), token, max_backoff: Duration::from_secs(5) };
+        let config = WorkerConfig {
+            server: format!("http://{host}"),
+            token,
+            max_backoff: Duration::from_secs(5),
+            spool_dir: app.config.storage.data_dir.join("cells").join(&name).join("spool"),
+        };
         let stopped = stopped.clone();
         tasks.push(tokio::spawn(async move {
             if let Err(e) = portal_worker::run(config, SimRobot::new(task), stopped).await {

@@ -46,6 +46,10 @@ struct WorkerArgs {
     /// Longest pause between reconnection attempts, in seconds.
     #[arg(long, default_value_t = 30)]
     max_backoff_secs: u64,
+    /// Where recordings wait until the portal confirms their upload; whatever is left there
+    /// is uploaded at the next start.
+    #[arg(long, env = "PORTAL_WORKER_SPOOL_DIR", default_value = "worker-spool")]
+    spool_dir: std::path::PathBuf,
 }
 
 #[derive(Debug, Subcommand)]
@@ -127,6 +131,7 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 server: args.server,
                 token: args.token,
                 max_backoff: std::time::Duration::from_secs(args.max_backoff_secs.max(1)),
+                spool_dir: args.spool_dir,
             };
             let (stop, stopped) = tokio::sync::watch::channel(false);
             let signals = crate::server::ShutdownSignals::install()?;

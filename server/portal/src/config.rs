@@ -67,6 +67,12 @@ pub struct ServeArgs {
     /// robot offline [default: 5000].
     #[arg(long, env = "PORTAL_WORKER_HEARTBEAT_MS")]
     pub worker_heartbeat_ms: Option<u64>,
+    /// Largest episode recording a worker may upload, in bytes [default: 1073741824 = 1 GiB].
+    #[arg(long, env = "PORTAL_MAX_EPISODE_BYTES")]
+    pub max_episode_bytes: Option<u64>,
+    /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
+    #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
+    pub alert_webhook_url: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
@@ -91,6 +97,8 @@ struct FileConfig {
     open_signup: Option<bool>,
     log_format: Option<LogFormat>,
     worker_heartbeat_ms: Option<u64>,
+    max_episode_bytes: Option<u64>,
+    alert_webhook_url: Option<String>,
     blob: Option<BlobConfig>,
 }
 
@@ -123,6 +131,8 @@ pub struct Config {
     pub open_signup: bool,
     pub log_format: LogFormat,
     pub worker_heartbeat_ms: u64,
+    pub max_episode_bytes: u64,
+    pub alert_webhook_url: Option<String>,
 }
 
 impl StorageConfig {
@@ -208,6 +218,8 @@ impl Config {
             open_signup: true,
             log_format: LogFormat::Text,
             worker_heartbeat_ms: 5000,
+            max_episode_bytes: 1 << 30,
+            alert_webhook_url: None,
         }
     }
 
@@ -229,6 +241,10 @@ impl Config {
         pick!(open_signup);
         pick!(log_format);
         pick!(worker_heartbeat_ms);
+        pick!(max_episode_bytes);
+        if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
+            cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
+        }
         cfg.public_url = serve
             .public_url
             .clone()
@@ -248,6 +264,15 @@ impl Config {
         }
         if !(100..=60_000).contains(&self.worker_heartbeat_ms) {
             bail!("worker_heartbeat_ms must be between 100 and 60000");
+        }
+        if self.max_episode_bytes < 1024 {
+            bail!("max_episode_bytes must be at least 1024");
+        }
+        if let Some(hook) = &self.alert_webhook_url {
+            let url = url::Url::parse(hook).context("alert_webhook_url is not a URL")?;
+            if !matches!(url.scheme(), "http" | "https") {
+                bail!("alert_webhook_url must be http:// or https://");
+            }
         }
         if self.login_attempts_per_minute == 0 {
             bail!("login_attempts_per_minute must be at least 1");

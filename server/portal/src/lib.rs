@@ -13,6 +13,7 @@ pub mod cells;
 pub mod cli;
 pub mod config;
 pub mod context;
+pub mod episodes;
 pub mod error;
 pub mod extract;
 pub mod metrics;

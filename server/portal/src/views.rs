@@ -107,3 +107,47 @@ pub fn robot_info(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> por
 pub fn event_row(e: &portal_store::RobotEvent) -> portal_web::pages::EventRow {
     portal_web::pages::EventRow { when: fmt_time(e.created_at), kind: e.kind.clone(), detail: e.detail.clone() }
 }
+
+pub fn episode_info(e: &portal_store::Episode) -> portal_protocol::api::EpisodeInfo {
+    portal_protocol::api::EpisodeInfo {
+        id: e.id.clone(),
+        robot_id: e.robot_id,
+        task: e.task.clone(),
+        source: e.source.clone(),
+        actor: e.actor.clone(),
+        target: e.target.clone(),
+        material: e.material.clone(),
+        location: e.location.clone(),
+        seed: e.seed,
+        reward_g: e.reward_g,
+        success: e.success,
+        duration_ms: e.duration_ms,
+        steps: e.steps,
+        frames: e.frames,
+        bytes: e.bytes,
+        sha256: e.sha256.clone(),
+        qa_status: e.qa_status.clone(),
+        qa_detail: e.qa_detail.clone(),
+        recording_url: format!("/api/v1/episodes/{}/recording", e.id),
+        created_at: e.created_at,
+    }
+}
+
+pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
+    portal_web::pages::EpisodeRow {
+        id: e.id.clone(),
+        when: fmt_time(e.created_at),
+        source: e.source.clone(),
+        actor: e.actor.clone(),
+        conditions: format!("{} · {} · {} · seed {}", e.target, e.material, e.location, e.seed.map(|s| s.to_string()).unwrap_or_else(|| "—".into())),
+        reward: e.reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
+        success: match e.success {
+            Some(true) => "yes",
+            Some(false) => "no",
+            None => "—",
+        },
+        duration: format!("{:.1} s", e.duration_ms as f64 / 1000.0),
+        size: format!("{:.1} KiB", e.bytes as f64 / 1024.0),
+        qa: if e.qa_status == "passed" { "passed".into() } else { format!("failed: {}", e.qa_detail) },
+    }
+}

@@ -223,6 +223,16 @@ async fn run(
                             Err(e) => tracing::error!(robot_id = robot.id, error = %e, "recording a self-check failed"),
                         }
                     }
+                    Ok(WorkerMessage::EpisodeRecorded { episode_id, reward_g, success, .. }) => {
+                        tracing::info!(robot_id = robot.id, episode = %episode_id, reward_g, success, "episode recorded");
+                    }
+                    Ok(WorkerMessage::EpisodeFailed { error, .. }) => {
+                        let error: String = error.chars().filter(|c| !c.is_control()).take(500).collect();
+                        tracing::warn!(robot_id = robot.id, %error, "episode failed");
+                        if let Err(e) = app.store.record_robot_event(robot.id, "episode_failed", &error).await {
+                            tracing::error!(robot_id = robot.id, error = %e, "recording an episode failure failed");
+                        }
+                    }
                     Ok(WorkerMessage::Hello { .. }) => {
                         close_with(socket, close::BAD_MESSAGE, "hello was already sent").await;
                         return "protocol violation (second hello)".into();

@@ -134,3 +134,43 @@ pub struct RobotInfo {
     /// Unix milliseconds of the last message from the cell.
     pub last_seen_at: Option<i64>,
 }
+
+/// The server's answer to an episode upload: the recording is stored and catalogued.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EpisodeReceipt {
+    pub id: String,
+    pub sha256: String,
+    pub bytes: u64,
+    /// True when this upload repeated one the server already had (a retry).
+    pub duplicate: bool,
+}
+
+/// One catalogued episode recording (`GET /api/v1/episodes`, admins only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EpisodeInfo {
+    pub id: String,
+    pub robot_id: i64,
+    pub task: String,
+    /// Collection method: `expert`, `policy`, `teleop` or `replay`.
+    pub source: String,
+    /// The policy or operator that acted.
+    pub actor: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: Option<i64>,
+    pub reward_g: Option<f64>,
+    pub success: Option<bool>,
+    pub duration_ms: i64,
+    pub steps: i64,
+    pub frames: i64,
+    pub bytes: i64,
+    pub sha256: String,
+    /// `passed` or `failed`, from the checks run on ingest; `qa_detail` says what failed.
+    pub qa_status: String,
+    pub qa_detail: String,
+    /// Where admins download the MCAP file.
+    pub recording_url: String,
+    /// Unix milliseconds.
+    pub created_at: i64,
+}

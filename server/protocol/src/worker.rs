@@ -12,6 +12,9 @@ pub const SUBPROTOCOL: &str = "portal.worker.v1";
 pub const VERSION: u32 = 1;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
+/// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
+/// SHA-256 in this header as 64 hex digits; the server stores the file only if it matches.
+pub const SHA256_HEADER: &str = "x-content-sha256";
 /// Robot tokens carry this prefix so they are never mistaken for personal API tokens.
 pub const ROBOT_TOKEN_PREFIX: &str = "rbt_";
 
@@ -59,6 +62,18 @@ pub enum WorkerMessage {
         passed: bool,
         checks: Vec<CheckOutcome>,
     },
+    /// An episode asked for by `record_episode` ended and its recording was uploaded (the
+    /// server confirmed the upload before this is sent).
+    EpisodeRecorded {
+        request_id: u64,
+        /// The recording's id, as used in its upload.
+        episode_id: String,
+        /// `null` when the cell cannot measure it (a real cell without a scale).
+        reward_g: Option<f32>,
+        success: Option<bool>,
+    },
+    /// An episode asked for by `record_episode` could not be run or recorded.
+    EpisodeFailed { request_id: u64, error: String },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,6 +93,48 @@ pub enum ServerMessage {
     Welcome { robot_id: i64, name: String, heartbeat_interval_ms: u64 },
     /// Run the self-check now and answer with `self_check`.
     RunSelfCheck { request_id: u64 },
+    /// Run one episode under `conditions` with `controller`, record it, upload the recording
+    /// and answer with `episode_recorded` (or `episode_failed`).
+    RecordEpisode { request_id: u64, controller: Controller, conditions: EpisodeConditions },
+}
+
+/// Who acts during an episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Controller {
+    /// The cell's scripted expert (simulated cells only).
+    Expert,
+}
+
+impl Controller {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Controller::Expert => "expert",
+        }
+    }
+}
+
+/// The variation factors of one episode (TOTO §3.2): names from the task's catalogue
+/// (`docs/simulator.md`), a location such as `front-left`, and the seed of everything random.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeConditions {
+    pub task: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: u64,
+    #[serde(default = "one")]
+    pub lighting_intensity: f32,
+    #[serde(default = "thirty")]
+    pub lighting_azimuth_deg: f32,
+}
+
+fn one() -> f32 {
+    1.0
+}
+fn thirty() -> f32 {
+    30.0
 }
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -146,6 +203,18 @@ mod tests {
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
         let w = ServerMessage::Welcome { robot_id: 1, name: "a".into(), heartbeat_interval_ms: 5 };
         assert_eq!(ServerMessage::decode(&w.encode()).unwrap(), w);
+    }
+
+    #[test]
+    fn episode_messages() {
+        let text = r#"{"type":"record_episode","request_id":7,"controller":"expert","conditions":{"task":"pouring","target":"blue-round-bowl","material":"rice","location":"front-left","seed":3}}"#;
+        let ServerMessage::RecordEpisode { request_id: 7, controller: Controller::Expert, conditions } = ServerMessage::decode(text).unwrap() else {
+            panic!("not decoded as record_episode")
+        };
+        assert_eq!((conditions.seed, conditions.lighting_intensity, conditions.lighting_azimuth_deg), (3, 1.0, 30.0));
+        let done = WorkerMessage::EpisodeRecorded { request_id: 7, episode_id: "e".into(), reward_g: Some(41.5), success: Some(true) };
+        assert_eq!(WorkerMessage::decode(&done.encode()).unwrap(), done);
+        assert!(ServerMessage::decode(&text.replace("expert", "telepathy")).is_err());
     }
 
     #[test]

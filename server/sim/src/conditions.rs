@@ -84,6 +84,10 @@ impl Location {
         }
     }
 
+    pub fn parse(s: &str) -> Option<Location> {
+        Location::ALL.into_iter().find(|l| l.as_str() == s)
+    }
+
     /// Table position (x forward, y left, metres from the robot base).
     pub fn position(self) -> (f32, f32) {
         let x = match self {

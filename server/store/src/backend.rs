@@ -43,6 +43,14 @@ macro_rules! robot_columns {
 }
 pub(crate) use robot_columns;
 
+macro_rules! episode_columns {
+    () => {
+        "id, robot_id, task, source, actor, target, material, location, seed, reward_g, success, \
+         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at"
+    };
+}
+pub(crate) use episode_columns;
+
 pub(crate) fn user_target(u: &User) -> String {
     format!("user #{} <{}>", u.id, u.email)
 }
@@ -573,6 +581,11 @@ macro_rules! impl_store {
                 Ok(robot)
             }
 
+            async fn record_robot_event(&self, id: i64, kind: &str, detail: &str) -> crate::StoreResult<()> {
+                let mut conn = self.pool.acquire().await?;
+                event_insert(&mut conn, id, kind, detail, crate::now_millis()).await
+            }
+
             async fn robot_events(&self, id: i64, limit: i64) -> crate::StoreResult<Vec<crate::RobotEvent>> {
                 Ok(sqlx::query_as(
                     "SELECT id, robot_id, kind, detail, created_at FROM robot_events \
@@ -580,6 +593,84 @@ macro_rules! impl_store {
                 )
                 .bind(id)
                 .bind(limit)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn insert_episode(
+                &self,
+                new: crate::NewEpisode,
+            ) -> crate::StoreResult<(crate::Episode, bool)> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let existing: Option<crate::Episode> = sqlx::query_as(
+                    concat!("SELECT ", crate::backend::episode_columns!(), " FROM episodes WHERE id = $1"),
+                )
+                .bind(&new.id)
+                .fetch_optional(&mut *tx)
+                .await?;
+                if let Some(e) = existing {
+                    return if e.sha256 == new.sha256 && e.robot_id == new.robot_id {
+                        Ok((e, true))
+                    } else {
+                        Err(crate::StoreError::Conflict("an episode with this id and different contents exists".into()))
+                    };
+                }
+                let episode: crate::Episode = sqlx::query_as(concat!(
+                    "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, \
+                     seed, reward_g, success, duration_ms, steps, frames, bytes, sha256, blob_key, \
+                     qa_status, qa_detail, metadata, created_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21) \
+                     RETURNING ", crate::backend::episode_columns!()))
+                .bind(&new.id)
+                .bind(new.robot_id)
+                .bind(&new.task)
+                .bind(&new.source)
+                .bind(&new.actor)
+                .bind(&new.target)
+                .bind(&new.material)
+                .bind(&new.location)
+                .bind(new.seed)
+                .bind(new.reward_g)
+                .bind(new.success)
+                .bind(new.duration_ms)
+                .bind(new.steps)
+                .bind(new.frames)
+                .bind(new.bytes)
+                .bind(&new.sha256)
+                .bind(&new.blob_key)
+                .bind(&new.qa_status)
+                .bind(&new.qa_detail)
+                .bind(&new.metadata)
+                .bind(now)
+                .fetch_one(&mut *tx)
+                .await?;
+                let detail = format!(
+                    "episode {} ({} by {}, {} bytes, QA {})",
+                    episode.id, episode.source, episode.actor, episode.bytes, episode.qa_status
+                );
+                event_insert(&mut *tx, new.robot_id, "episode_recorded", &detail, now).await?;
+                tx.commit().await?;
+                Ok((episode, false))
+            }
+
+            async fn episode(&self, id: &str) -> crate::StoreResult<Option<crate::Episode>> {
+                Ok(sqlx::query_as(
+                    concat!("SELECT ", crate::backend::episode_columns!(), " FROM episodes WHERE id = $1"),
+                )
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?)
+            }
+
+            async fn episodes(&self, filter: crate::EpisodeFilter) -> crate::StoreResult<Vec<crate::Episode>> {
+                Ok(sqlx::query_as(concat!(
+                    "SELECT ", crate::backend::episode_columns!(), " FROM episodes \
+                     WHERE ($1 IS NULL OR robot_id = $1) AND ($2 IS NULL OR task = $2) \
+                     ORDER BY created_at DESC, id LIMIT $3"))
+                .bind(filter.robot_id)
+                .bind(filter.task)
+                .bind(filter.limit.clamp(1, 1000))
                 .fetch_all(&self.pool)
                 .await?)
             }

@@ -136,6 +136,16 @@ impl BlobStore {
         Ok(self.inner.get(&Self::key(key)?).await?.bytes().await?)
     }
 
+    /// The object's size and its bytes as a stream, for responses that must not buffer it.
+    pub async fn get_stream(
+        &self,
+        key: &str,
+    ) -> StoreResult<(u64, futures::stream::BoxStream<'static, StoreResult<Bytes>>)> {
+        let result = self.inner.get(&Self::key(key)?).await?;
+        let size = result.meta.size;
+        Ok((size, result.into_stream().map(|c| c.map_err(StoreError::from)).boxed()))
+    }
+
     pub async fn exists(&self, key: &str) -> StoreResult<bool> {
         match self.inner.head(&Self::key(key)?).await {
             Ok(_) => Ok(true),

@@ -151,8 +151,19 @@ pub trait Store: Send + Sync + 'static {
     ) -> StoreResult<Robot>;
     /// Records a self-check; a failed one quarantines the robot.
     async fn record_self_check(&self, id: i64, passed: bool, detail: &str) -> StoreResult<Robot>;
+    /// Adds an entry to the robot's history.
+    async fn record_robot_event(&self, id: i64, kind: &str, detail: &str) -> StoreResult<()>;
     /// Newest first.
     async fn robot_events(&self, id: i64, limit: i64) -> StoreResult<Vec<RobotEvent>>;
+
+    // --- episodes ---
+    /// Catalogues a recording with a `recorded` history entry for its robot. Returns the row
+    /// and whether it was already there: the same id with the same SHA-256 is a repeated
+    /// upload and changes nothing; the same id with another SHA-256 is a conflict.
+    async fn insert_episode(&self, new: NewEpisode) -> StoreResult<(Episode, bool)>;
+    async fn episode(&self, id: &str) -> StoreResult<Option<Episode>>;
+    /// Newest first.
+    async fn episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<Episode>>;
 
     // --- audit log ---
     async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;

@@ -196,3 +196,62 @@ pub struct RobotEvent {
     pub detail: String,
     pub created_at: i64,
 }
+
+/// A recording to catalogue; its file is already in the blob store under `blob_key`.
+#[derive(Debug, Clone)]
+pub struct NewEpisode {
+    pub id: String,
+    pub robot_id: i64,
+    pub task: String,
+    pub source: String,
+    pub actor: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: Option<i64>,
+    pub reward_g: Option<f64>,
+    pub success: Option<bool>,
+    pub duration_ms: i64,
+    pub steps: i64,
+    pub frames: i64,
+    pub bytes: i64,
+    pub sha256: String,
+    pub blob_key: String,
+    pub qa_status: String,
+    pub qa_detail: String,
+    pub metadata: String,
+}
+
+/// One catalogued episode recording.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct Episode {
+    pub id: String,
+    pub robot_id: i64,
+    pub task: String,
+    pub source: String,
+    pub actor: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: Option<i64>,
+    pub reward_g: Option<f64>,
+    pub success: Option<bool>,
+    pub duration_ms: i64,
+    pub steps: i64,
+    pub frames: i64,
+    pub bytes: i64,
+    pub sha256: String,
+    pub blob_key: String,
+    pub qa_status: String,
+    pub qa_detail: String,
+    pub metadata: String,
+    pub created_at: i64,
+}
+
+/// Which episodes to list, newest first.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeFilter {
+    pub robot_id: Option<i64>,
+    pub task: Option<String>,
+    pub limit: i64,
+}

@@ -3,9 +3,12 @@
 //! path either way (TriFinger's principle), and keeps it connected to the portal over
 //! `portal.worker.v1` (`docs/protocol.md`), reconnecting with backoff.
 
+pub mod episode;
 mod link;
 pub mod recording;
 mod robot;
+pub mod upload;
 
+pub use episode::{EpisodeOutcome, Provenance, VIDEO_HZ};
 pub use link::{RunError, WorkerConfig, run};
-pub use robot::{EpisodeOutcome, Robot, RobotDescription, SimRobot, VIDEO_HZ};
+pub use robot::{Action, Measured, Observation, Robot, RobotDescription, RobotError, SimRobot, sim_conditions};

@@ -1,30 +1,60 @@
 //! The connection to the portal: hello, heartbeats, commands, and reconnecting with backoff.
 
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures::{SinkExt, StreamExt};
-use portal_protocol::worker::{self, ServerMessage, WorkerMessage, close};
+use portal_protocol::worker::{self, Controller, EpisodeConditions, ServerMessage, WorkerMessage, close};
 use rand::Rng;
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
 
 use crate::Robot;
+use crate::episode::{self, Provenance};
+use crate::upload::Uploader;
+
+/// What every connection of one worker shares: the robot, its running jobs and the messages
+/// they produce, which wait for a live connection.
+struct Shared<R> {
+    robot: Arc<Mutex<R>>,
+    uploader: Uploader,
+    jobs: Arc<AtomicUsize>,
+    outbox: mpsc::UnboundedSender<WorkerMessage>,
+    shutdown: watch::Receiver<bool>,
+}
+
+impl<R> Clone for Shared<R> {
+    fn clone(&self) -> Self {
+        Shared {
+            robot: self.robot.clone(),
+            uploader: self.uploader.clone(),
+            jobs: self.jobs.clone(),
+            outbox: self.outbox.clone(),
+            shutdown: self.shutdown.clone(),
+        }
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
     /// The portal's base URL, e.g. `http://127.0.0.1:8080`.
     pub server: String,
     pub token: String,
-    /// Longest wait between reconnection attempts.
+    /// Longest wait between reconnection (and upload) attempts.
     pub max_backoff: Duration,
+    /// Where recordings wait until the portal has confirmed their upload.
+    pub spool_dir: PathBuf,
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
     #[error("bad server URL: {0}")]
     BadUrl(String),
+    #[error("the spool directory: {0}")]
+    Spool(std::io::Error),
     /// The server refused this worker for good (revoked token, replaced, wrong protocol).
     #[error("the server refused this worker: {0}")]
     Refused(String),
@@ -53,15 +83,20 @@ fn worker_url(server: &str) -> Result<String, RunError> {
 /// Keeps `robot` connected until `shutdown` turns true or the server refuses the worker.
 pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::Receiver<bool>) -> Result<(), RunError> {
     let url = worker_url(&config.server)?;
-    let robot = Arc::new(Mutex::new(robot));
+    let uploader = Uploader::new(&config.server, &config.token, config.spool_dir.clone(), config.max_backoff).map_err(RunError::Spool)?;
+    let (outbox, mut outgoing) = mpsc::unbounded_channel();
+    let shared = Shared { robot: Arc::new(Mutex::new(robot)), uploader, jobs: Arc::default(), outbox, shutdown: shutdown.clone() };
+    tokio::spawn(upload_leftovers(shared.clone()));
     let mut backoff = Duration::from_millis(250);
     let mut checked_once = false;
+    let mut unsent = None;
     loop {
         if *shutdown.borrow() {
             return Ok(());
         }
         let mut welcomed = false;
-        let ended = session(&url, &config.token, &robot, &mut shutdown, &mut checked_once, &mut welcomed).await;
+        let mut link = Link { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
+        let ended = session(&url, &config.token, &shared, &mut shutdown, &mut link).await;
         if welcomed {
             // The last connection worked: start over with short waits.
             backoff = Duration::from_millis(250);
@@ -86,9 +121,60 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
     }
 }
 
+/// Recordings still in the spool from an earlier run (no one is waiting for their answer).
+async fn upload_leftovers<R: Robot>(shared: Shared<R>) {
+    let mut shutdown = shared.shutdown.clone();
+    for id in shared.uploader.pending() {
+        if let Err(e) = shared.uploader.upload(&id, &mut shutdown).await {
+            tracing::warn!(episode = %id, error = %e, "a spooled recording was not uploaded");
+            if matches!(e, crate::upload::UploadError::Shutdown | crate::upload::UploadError::Unauthorized(_)) {
+                return;
+            }
+        }
+    }
+}
+
+/// Runs an episode, uploads it and checks the cell afterwards (TriFinger: a self-check between
+/// jobs); the answers go out through the outbox.
+async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: Controller, conditions: EpisodeConditions, robot_name: String) {
+    let id = uuid::Uuid::new_v4().to_string();
+    let draft = shared.uploader.draft_path(&id);
+    let robot = shared.robot.clone();
+    let provenance = Provenance { robot: robot_name, actor: match controller { Controller::Expert => "scripted-expert".into() } };
+    let ran = tokio::task::spawn_blocking(move || {
+        let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
+        episode::run(&mut *robot, controller, &conditions, &provenance, &draft)
+    })
+    .await;
+    let answer = match ran {
+        Ok(Ok(outcome)) => match shared.uploader.seal(&id) {
+            Ok(_) => {
+                let mut shutdown = shared.shutdown.clone();
+                match shared.uploader.upload(&id, &mut shutdown).await {
+                    Ok(_) => WorkerMessage::EpisodeRecorded { request_id, episode_id: id, reward_g: outcome.reward_g, success: outcome.success },
+                    Err(e) => WorkerMessage::EpisodeFailed { request_id, error: e.to_string() },
+                }
+            }
+            Err(e) => WorkerMessage::EpisodeFailed { request_id, error: format!("sealing the recording: {e}") },
+        },
+        Ok(Err(e)) => {
+            shared.uploader.discard(&id);
+            WorkerMessage::EpisodeFailed { request_id, error: e.to_string() }
+        }
+        Err(e) => {
+            shared.uploader.discard(&id);
+            WorkerMessage::EpisodeFailed { request_id, error: format!("the episode crashed: {e}") }
+        }
+    };
+    let _ = shared.outbox.send(answer);
+    let report = self_check(&shared.robot, None).await;
+    let _ = shared.outbox.send(report);
+    shared.jobs.fetch_sub(1, Ordering::SeqCst);
+}
+
 async fn self_check<R: Robot>(robot: &Arc<Mutex<R>>, request_id: Option<u64>) -> WorkerMessage {
     let robot = robot.clone();
-    let checks = tokio::task::spawn_blocking(move || robot.lock().expect("robot lock").self_check())
+    let checks = tokio::task::spawn_blocking(move || robot.lock().unwrap_or_else(|p| p.into_inner()).self_check())
         .await
         .unwrap_or_else(|e| {
             vec![worker::CheckOutcome { name: "self-check".into(), passed: false, detail: format!("crashed: {e}") }]
@@ -97,14 +183,23 @@ async fn self_check<R: Robot>(robot: &Arc<Mutex<R>>, request_id: Option<u64>) ->
     WorkerMessage::SelfCheck { request_id, passed, checks }
 }
 
+/// Per-run state a connection reads and updates.
+struct Link<'a> {
+    checked_once: &'a mut bool,
+    welcomed: &'a mut bool,
+    outgoing: &'a mut mpsc::UnboundedReceiver<WorkerMessage>,
+    /// A job's answer whose send failed; it goes first on the next connection.
+    unsent: &'a mut Option<WorkerMessage>,
+}
+
 async fn session<R: Robot>(
     url: &str,
     token: &str,
-    robot: &Arc<Mutex<R>>,
+    shared: &Shared<R>,
     shutdown: &mut watch::Receiver<bool>,
-    checked_once: &mut bool,
-    welcomed: &mut bool,
+    link: &mut Link<'_>,
 ) -> Ended {
+    let robot = &shared.robot;
     let mut req = match url.into_client_request() {
         Ok(r) => r,
         Err(e) => return Ended::Fatal(format!("bad URL: {e}")),
@@ -122,7 +217,7 @@ async fn session<R: Robot>(
         }
         Err(e) => return Ended::Retry(format!("connecting: {e}")),
     };
-    let d = robot.lock().expect("robot lock").describe();
+    let d = robot.lock().unwrap_or_else(|p| p.into_inner()).describe();
     let hello = WorkerMessage::Hello {
         protocol: worker::VERSION,
         robot_type: d.robot_type,
@@ -134,12 +229,12 @@ async fn session<R: Robot>(
     if ws.send(Message::text(hello.encode())).await.is_err() {
         return Ended::Retry("connection lost during hello".into());
     }
-    let interval = match ws.next().await {
+    let (interval, robot_name) = match ws.next().await {
         Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
             Ok(ServerMessage::Welcome { heartbeat_interval_ms, robot_id, name }) => {
                 tracing::info!(robot_id, %name, "connected to the portal");
-                *welcomed = true;
-                Duration::from_millis(heartbeat_interval_ms.max(50))
+                *link.welcomed = true;
+                (Duration::from_millis(heartbeat_interval_ms.max(50)), name)
             }
             other => return Ended::Retry(format!("expected welcome, got {other:?}")),
         },
@@ -147,12 +242,15 @@ async fn session<R: Robot>(
         other => return Ended::Retry(format!("expected welcome, got {other:?}")),
     };
     // A fresh cell checks itself once before taking work.
-    if !*checked_once {
-        *checked_once = true;
-        let report = self_check(robot, None).await;
-        if ws.send(Message::text(report.encode())).await.is_err() {
-            return Ended::Retry("connection lost".into());
-        }
+    if !*link.checked_once {
+        *link.checked_once = true;
+        spawn_self_check(shared, None);
+    }
+    if let Some(m) = link.unsent.take()
+        && ws.send(Message::text(m.encode())).await.is_err()
+    {
+        *link.unsent = Some(m);
+        return Ended::Retry("connection lost".into());
     }
     let mut seq = 0u64;
     let mut tick = tokio::time::interval(interval);
@@ -160,17 +258,22 @@ async fn session<R: Robot>(
         tokio::select! {
             _ = tick.tick() => {
                 seq += 1;
-                let hb = WorkerMessage::Heartbeat { seq, busy: false };
+                let busy = shared.jobs.load(Ordering::SeqCst) > 0;
+                let hb = WorkerMessage::Heartbeat { seq, busy };
                 if ws.send(Message::text(hb.encode())).await.is_err() {
                     return Ended::Retry("connection lost".into());
                 }
             }
             msg = ws.next() => match msg {
                 Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
-                    Ok(ServerMessage::RunSelfCheck { request_id }) => {
-                        let report = self_check(robot, Some(request_id)).await;
-                        if ws.send(Message::text(report.encode())).await.is_err() {
-                            return Ended::Retry("connection lost".into());
+                    Ok(ServerMessage::RunSelfCheck { request_id }) => spawn_self_check(shared, Some(request_id)),
+                    Ok(ServerMessage::RecordEpisode { request_id, controller, conditions }) => {
+                        // One job at a time: the cell is one robot.
+                        if shared.jobs.compare_exchange(0, 1, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
+                            tokio::spawn(episode_job(shared.clone(), request_id, controller, conditions, robot_name.clone()));
+                        } else {
+                            let busy = WorkerMessage::EpisodeFailed { request_id, error: "the cell is busy with another episode".into() };
+                            let _ = shared.outbox.send(busy);
                         }
                     }
                     Ok(other) => tracing::warn!(?other, "unexpected message from the portal"),
@@ -181,12 +284,28 @@ async fn session<R: Robot>(
                 Some(Err(e)) => return Ended::Retry(format!("connection error: {e}")),
                 None => return Ended::Retry("connection closed".into()),
             },
+            Some(m) = link.outgoing.recv() => {
+                if ws.send(Message::text(m.encode())).await.is_err() {
+                    *link.unsent = Some(m);
+                    return Ended::Retry("connection lost".into());
+                }
+            }
             _ = shutdown.changed() => {
                 let _ = ws.close(None).await;
                 return Ended::Shutdown;
             }
         }
     }
+}
+
+/// Self-checks run beside the connection so heartbeats continue meanwhile (and wait for a
+/// running episode to end: they share the robot).
+fn spawn_self_check<R: Robot>(shared: &Shared<R>, request_id: Option<u64>) {
+    let (robot, outbox) = (shared.robot.clone(), shared.outbox.clone());
+    tokio::spawn(async move {
+        let report = self_check(&robot, request_id).await;
+        let _ = outbox.send(report);
+    });
 }
 
 fn closed(frame: Option<tungstenite::protocol::CloseFrame>) -> Ended {

@@ -1,6 +1,12 @@
+//! The [`Robot`] trait every cell implements, and the simulated cell.
+
 use portal_protocol::Task;
-use portal_protocol::worker::CheckOutcome;
-use portal_sim::camera::CameraConfig;
+use portal_protocol::worker::{CheckOutcome, EpisodeConditions};
+use portal_sim::camera::{CameraConfig, RgbdFrame};
+use portal_sim::expert::Expert;
+use portal_sim::{Conditions, Lighting, Location, Sim};
+
+pub use portal_sim::Action;
 
 /// What a cell announces in its hello.
 #[derive(Debug, Clone)]
@@ -11,24 +17,92 @@ pub struct RobotDescription {
     pub sim: bool,
 }
 
-/// A robot cell as the worker drives it. Implementations may block (physics, hardware I/O):
-/// the worker calls them from a blocking thread.
+#[derive(Debug, thiserror::Error)]
+pub enum RobotError {
+    /// The request cannot be served by this cell (unknown condition, no expert, ...).
+    #[error("{0}")]
+    Unsupported(String),
+    /// The robot or its driver misbehaved; the cell should be checked before more work.
+    #[error("robot fault: {0}")]
+    Fault(String),
+}
+
+/// What the cell senses at one control step.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// Episode time (from `reset`), nanoseconds.
+    pub time_ns: u64,
+    pub joints: [f32; 7],
+    pub gripper: f32,
+    /// Only when asked for: (camera name, frame).
+    pub frames: Vec<(String, RgbdFrame)>,
+}
+
+/// How an episode ended, as the cell measured it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measured {
+    /// Grams in the target (`None` when the cell cannot weigh it, e.g. a real cell without a
+    /// scale; someone enters it later).
+    pub reward_g: Option<f32>,
+    pub success_threshold_g: f32,
+}
+
+/// A robot cell as the worker drives it: the simulator or a real arm behind the driver bridge,
+/// through the same calls (TriFinger's identical code paths). Implementations may block
+/// (physics, hardware I/O): the worker calls them from a blocking thread.
 pub trait Robot: Send + 'static {
     fn describe(&self) -> RobotDescription;
     /// Physics/hardware sanity, camera, and reaching the home pose.
     fn self_check(&mut self) -> Vec<CheckOutcome>;
+    /// Control rate of [`Robot::step`], Hz.
+    fn control_hz(&self) -> f32;
+    /// Sets the scene up for an episode and puts the arm at its start pose.
+    fn reset(&mut self, conditions: &EpisodeConditions) -> Result<(), RobotError>;
+    /// The current state, with camera frames when `cameras` is set.
+    fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError>;
+    /// Applies one joint-position command and returns after one control period.
+    fn step(&mut self, action: &Action) -> Result<(), RobotError>;
+    /// The scripted expert's next command, or `None` when it is done.
+    fn expert_action(&mut self) -> Result<Option<Action>, RobotError> {
+        Err(RobotError::Unsupported("this cell has no scripted expert".into()))
+    }
+    /// Ends the episode and measures its outcome.
+    fn finish(&mut self) -> Result<Measured, RobotError>;
 }
 
 /// The simulated TOTO cell for one task.
 pub struct SimRobot {
     task: Task,
     camera: CameraConfig,
+    episode: Option<(Sim, Expert)>,
 }
 
 impl SimRobot {
     pub fn new(task: Task) -> Self {
-        SimRobot { task, camera: CameraConfig::default() }
+        SimRobot { task, camera: CameraConfig::default(), episode: None }
     }
+
+    fn sim(&mut self) -> Result<&mut (Sim, Expert), RobotError> {
+        self.episode.as_mut().ok_or_else(|| RobotError::Unsupported("no episode is running (reset first)".into()))
+    }
+}
+
+/// The simulator's conditions for a wire request, refusing names it does not know.
+pub fn sim_conditions(task: Task, c: &EpisodeConditions) -> Result<Conditions, RobotError> {
+    let unsupported = RobotError::Unsupported;
+    if c.task != task.as_str() {
+        return Err(unsupported(format!("this cell runs {task}, not {:.40}", c.task)));
+    }
+    let location = Location::parse(&c.location).ok_or_else(|| unsupported(format!("unknown location {:.40}", c.location)))?;
+    let light_ok = c.lighting_intensity.is_finite() && (0.2..=2.0).contains(&c.lighting_intensity) && c.lighting_azimuth_deg.is_finite();
+    if !light_ok {
+        return Err(unsupported("lighting intensity must be between 0.2 and 2".into()));
+    }
+    let mut conditions = Conditions::new(task, &c.target, &c.material, location, c.seed);
+    conditions.lighting = Lighting { intensity: c.lighting_intensity, azimuth_deg: c.lighting_azimuth_deg };
+    conditions.target_object().map_err(unsupported)?;
+    conditions.material_spec().map_err(unsupported)?;
+    Ok(conditions)
 }
 
 impl Robot for SimRobot {
@@ -42,70 +116,40 @@ impl Robot for SimRobot {
             .map(|c| CheckOutcome { name: c.name.into(), passed: c.passed, detail: c.detail })
             .collect()
     }
-}
 
-/// What came of one episode.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EpisodeOutcome {
-    pub reward_g: f32,
-    pub success: bool,
-    pub duration_s: f32,
-    pub steps: u64,
-    pub frames: u64,
-}
+    fn control_hz(&self) -> f32 {
+        portal_sim::CONTROL_HZ
+    }
 
-/// Video and observation frames are rendered at this rate (every third control step).
-pub const VIDEO_HZ: f32 = 10.0;
-
-impl SimRobot {
-    /// Runs the scripted expert for one episode of `conditions`, recording it to `path`.
-    pub fn record_expert_episode(
-        &self,
-        conditions: &portal_sim::Conditions,
-        path: &std::path::Path,
-    ) -> Result<EpisodeOutcome, crate::recording::RecordingError> {
-        use portal_sim::{CONTROL_HZ, Sim, camera, expert::Expert};
-        let started = std::time::Instant::now();
-        let mut sim = Sim::new(conditions).map_err(crate::recording::RecordingError::Image)?;
+    fn reset(&mut self, conditions: &EpisodeConditions) -> Result<(), RobotError> {
+        let conditions = sim_conditions(self.task, conditions)?;
+        let sim = Sim::new(&conditions).map_err(RobotError::Unsupported)?;
         let expert = Expert::new(&sim);
-        let mut rec = crate::recording::EpisodeRecorder::create(path)?;
-        let every = (CONTROL_HZ / VIDEO_HZ).round().max(1.0) as u64;
-        let ns = |steps: u64| (steps as f64 / CONTROL_HZ as f64 * 1e9) as u64;
-        let mut frames = 0;
-        while !expert.done(&sim) {
-            let t = ns(sim.steps());
-            rec.joint_state(t, &sim.joints(), sim.gripper())?;
-            if sim.steps() % every == 0 {
-                rec.camera(t, "front", &camera::render(&sim, &self.camera))?;
-                frames += 1;
-            }
-            let action = expert.act(&sim);
-            rec.action(t, &action.joints, action.gripper)?;
-            sim.step(&action);
-        }
-        let reward_g = sim.reward_g();
-        let success = reward_g > sim.success_threshold_g();
-        rec.reward(ns(sim.steps()), reward_g)?;
-        let c = conditions;
-        let meta = [
-            ("task", c.task.to_string()),
-            ("target", c.target.clone()),
-            ("material", c.material.clone()),
-            ("location", c.location.as_str().to_owned()),
-            ("lighting_intensity", c.lighting.intensity.to_string()),
-            ("lighting_azimuth_deg", c.lighting.azimuth_deg.to_string()),
-            ("seed", c.seed.to_string()),
-            ("policy", "scripted-expert".to_owned()),
-            ("control_hz", CONTROL_HZ.to_string()),
-            ("video_hz", VIDEO_HZ.to_string()),
-            ("steps", sim.steps().to_string()),
-            ("frames", frames.to_string()),
-            ("duration_s", format!("{:.3}", sim.time())),
-            ("reward_g", format!("{reward_g:.3}")),
-            ("success", success.to_string()),
-            ("wall_time_ms", started.elapsed().as_millis().to_string()),
-        ];
-        rec.finish(meta.into_iter().map(|(k, v)| (k.to_owned(), v)).collect())?;
-        Ok(EpisodeOutcome { reward_g, success, duration_s: sim.time(), steps: sim.steps(), frames })
+        self.episode = Some((sim, expert));
+        Ok(())
+    }
+
+    fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError> {
+        let camera = self.camera.clone();
+        let (sim, _) = self.sim()?;
+        let time_ns = (sim.steps() as f64 / portal_sim::CONTROL_HZ as f64 * 1e9) as u64;
+        let frames = if cameras { vec![("front".to_owned(), portal_sim::camera::render(sim, &camera))] } else { Vec::new() };
+        Ok(Observation { time_ns, joints: sim.joints(), gripper: sim.gripper(), frames })
+    }
+
+    fn step(&mut self, action: &Action) -> Result<(), RobotError> {
+        let (sim, _) = self.sim()?;
+        sim.step(action);
+        if sim.physics_sane() { Ok(()) } else { Err(RobotError::Fault("the physics state became invalid".into())) }
+    }
+
+    fn expert_action(&mut self) -> Result<Option<Action>, RobotError> {
+        let (sim, expert) = self.sim()?;
+        Ok(if expert.done(sim) { None } else { Some(expert.act(sim)) })
+    }
+
+    fn finish(&mut self) -> Result<Measured, RobotError> {
+        let (sim, _) = self.episode.take().ok_or_else(|| RobotError::Unsupported("no episode is running".into()))?;
+        Ok(Measured { reward_g: Some(sim.reward_g()), success_threshold_g: sim.success_threshold_g() })
     }
 }

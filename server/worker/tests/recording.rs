@@ -3,15 +3,25 @@
 use std::collections::BTreeMap;
 
 use portal_protocol::Task;
-use portal_sim::{Conditions, Location};
-use portal_worker::SimRobot;
+use portal_protocol::worker::{Controller, EpisodeConditions};
+use portal_worker::{Provenance, SimRobot, episode};
 
 #[test]
 fn an_expert_episode_is_recorded_to_a_valid_mcap() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("episode.mcap");
-    let conditions = Conditions::new(Task::Pouring, "blue-round-bowl", "rice", Location::FrontRight, 5);
-    let outcome = SimRobot::new(Task::Pouring).record_expert_episode(&conditions, &path).unwrap();
+    let conditions = EpisodeConditions {
+        task: "pouring".into(),
+        target: "blue-round-bowl".into(),
+        material: "rice".into(),
+        location: "front-right".into(),
+        seed: 5,
+        lighting_intensity: 1.0,
+        lighting_azimuth_deg: 30.0,
+    };
+    let provenance = Provenance { robot: "sim-pouring".into(), actor: "scripted-expert".into() };
+    let mut robot = SimRobot::new(Task::Pouring);
+    let outcome = episode::run(&mut robot, Controller::Expert, &conditions, &provenance, &path).unwrap();
     assert!(outcome.steps > 200 && outcome.frames > 60, "{outcome:?}");
 
     let bytes = std::fs::read(&path).unwrap();
@@ -54,12 +64,13 @@ fn an_expert_episode_is_recorded_to_a_valid_mcap() {
             _ => {}
         }
     }
-    assert_eq!(counts["/robot/joint_states"], outcome.steps);
+    // The state after the last command is recorded too.
+    assert_eq!(counts["/robot/joint_states"], outcome.steps + 1);
     assert_eq!(counts["/robot/command"], outcome.steps);
     assert_eq!(counts["/camera/front/rgb"], outcome.frames);
     assert_eq!(counts["/camera/front/depth"], outcome.frames);
     assert_eq!(counts["/task/reward"], 1);
-    assert!((reward.unwrap() - outcome.reward_g as f64).abs() < 1e-3);
+    assert!((reward.unwrap() - outcome.reward_g.unwrap() as f64).abs() < 1e-3);
     let stats = summary.stats.unwrap();
     assert_eq!(stats.message_count, counts.values().sum::<u64>());
 
@@ -68,8 +79,10 @@ fn an_expert_episode_is_recorded_to_a_valid_mcap() {
     assert_eq!(meta["task"], "pouring");
     assert_eq!(meta["seed"], "5");
     assert_eq!(meta["location"], "front-right");
-    assert_eq!(meta["policy"], "scripted-expert");
-    assert_eq!(meta["success"], outcome.success.to_string());
+    assert_eq!(meta["source"], "expert");
+    assert_eq!(meta["actor"], "scripted-expert");
+    assert_eq!(meta["robot"], "sim-pouring");
+    assert_eq!(meta["success"], outcome.success.unwrap().to_string());
 }
 
 fn base64_decode(s: &str) -> Vec<u8> {

@@ -6,6 +6,7 @@ mod account;
 mod admin;
 mod api;
 mod auth;
+mod episodes;
 mod ops;
 mod pages;
 mod robots;
@@ -16,7 +17,7 @@ use axum::Router;
 use axum::http::Method;
 use axum::middleware::from_fn_with_state;
 use axum::response::{IntoResponse, Response};
-use axum::routing::{MethodRouter, delete, get, patch, post};
+use axum::routing::{MethodRouter, delete, get, patch, post, put};
 
 pub use api::ApiDoc;
 
@@ -95,6 +96,7 @@ pub fn table() -> RouteTable {
         .add(M::POST, "/admin/robots/{id}/token", admin, post(robots::rotate_token))
         .add(M::POST, "/admin/robots/{id}/hold", admin, post(robots::set_hold))
         .add(M::POST, "/admin/robots/{id}/self-check", admin, post(robots::request_self_check))
+        .add(M::POST, "/admin/robots/{id}/demonstration", admin, post(episodes::request_demo))
         // JSON API
         .add(M::GET, "/api/v1/me", signed_in, get(api::me))
         .add(M::PATCH, "/api/v1/me", signed_in, patch(api::update_me))
@@ -105,6 +107,10 @@ pub fn table() -> RouteTable {
         .add(M::PATCH, "/api/v1/admin/users/{id}", admin, patch(api::admin_update_user))
         .add(M::GET, "/api/v1/robots", Public, get(api::robots))
         .add(M::GET, "/api/v1/worker", Robot, get(robots::worker_socket))
+        .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
+        .add(M::GET, "/api/v1/episodes", admin, get(episodes::list))
+        .add(M::GET, "/api/v1/episodes/{id}", admin, get(episodes::show))
+        .add(M::GET, "/api/v1/episodes/{id}/recording", admin, get(episodes::recording))
         .add(M::GET, "/api/openapi.json", Public, get(api::openapi))
         // Operations and assets
         .add(M::GET, "/healthz", Public, get(ops::healthz))

@@ -141,6 +141,13 @@ async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Opti
         robot: views::robot_row(&robot, now_millis(), app.robot_stale_after_ms()),
         last_self_check,
         events: events.iter().map(views::event_row).collect(),
+        episodes: app
+            .store
+            .episodes(portal_store::EpisodeFilter { robot_id: Some(id), task: None, limit: 50 })
+            .await?
+            .iter()
+            .map(views::episode_row)
+            .collect(),
         secret_once,
     })
 }

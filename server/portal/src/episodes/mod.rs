@@ -1,0 +1,205 @@
+//! Episode recordings uploaded by workers: checked, stored in the blob store and catalogued.
+//!
+//! An upload streams to a temporary file while its SHA-256 is computed (never held whole in
+//! memory), must match the SHA-256 the worker announced, and must be a readable MCAP recording
+//! with an `episode` metadata record for a task the robot runs. Only then is it copied to the
+//! blob store and given its catalogue row; anything rejected leaves nothing behind. Uploads are
+//! idempotent: the worker picks the episode id, and repeating an upload that was already
+//! stored confirms it again.
+
+pub mod demo;
+pub mod inspect;
+
+use std::path::{Path, PathBuf};
+
+use axum::body::Body;
+use futures::StreamExt;
+use portal_protocol::api::EpisodeReceipt;
+use portal_store::{Episode, NewEpisode, Robot};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use crate::app::AppState;
+use crate::error::{AppError, AppResult};
+
+/// Deletes the temporary file however the upload ends.
+struct TempFile(PathBuf);
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+fn blob_key(robot_id: i64, id: &str, sha256: &str) -> String {
+    // The digest in the key means two different files can never overwrite each other.
+    format!("episodes/{robot_id}/{id}-{}.mcap", &sha256[..16])
+}
+
+/// Validates the episode id and announced digest of an upload.
+pub fn parse_upload_names(id: &str, sha256: Option<&str>) -> AppResult<(String, String)> {
+    let id = uuid::Uuid::parse_str(id)
+        .map_err(|_| AppError::BadRequest("the episode id must be a UUID".into()))?
+        .hyphenated()
+        .to_string();
+    let sha = sha256.ok_or_else(|| {
+        AppError::BadRequest(format!("send the file's SHA-256 in the {} header", portal_protocol::worker::SHA256_HEADER))
+    })?;
+    let sha = sha.trim().to_ascii_lowercase();
+    if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(AppError::BadRequest("the SHA-256 must be 64 hexadecimal digits".into()));
+    }
+    Ok((id, sha))
+}
+
+/// Receives one upload; `Ok((receipt, created))`.
+pub async fn ingest(
+    app: &AppState,
+    robot: &Robot,
+    id: &str,
+    sha256: &str,
+    content_length: Option<u64>,
+    body: Body,
+) -> AppResult<(EpisodeReceipt, bool)> {
+    let limit = app.config.max_episode_bytes;
+    if content_length.is_some_and(|n| n > limit) {
+        return Err(too_large(limit));
+    }
+    if let Some(existing) = app.store.episode(id).await? {
+        return if existing.sha256 == sha256 && existing.robot_id == robot.id {
+            Ok((receipt(&existing, true), false))
+        } else {
+            Err(AppError::Conflict("an episode with this id and different contents exists".into()))
+        };
+    }
+
+    let dir = app.config.storage.data_dir.join("tmp");
+    tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
+    let temp = TempFile(dir.join(format!("upload-{}.mcap", uuid::Uuid::new_v4())));
+    let (bytes, actual) = receive(&temp.0, body, limit).await?;
+    if actual != sha256 {
+        return Err(AppError::Invalid(format!(
+            "checksum mismatch: the body's SHA-256 is {actual}, the {} header said {sha256}; the upload was corrupted, send it again",
+            portal_protocol::worker::SHA256_HEADER
+        )));
+    }
+    let path = temp.0.clone();
+    let inspection = tokio::task::spawn_blocking(move || inspect::inspect(&path))
+        .await
+        .map_err(|e| AppError::Internal(e.into()))?
+        .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
+    let new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
+
+    let file = tokio::fs::File::open(&temp.0).await.map_err(|e| AppError::Internal(e.into()))?;
+    app.blobs
+        .put_stream(&new.blob_key, tokio_util::io::ReaderStream::new(file))
+        .await
+        .map_err(|e| AppError::Internal(e.into()))?;
+    let key = new.blob_key.clone();
+    match app.store.insert_episode(new).await {
+        Ok((episode, duplicate)) => Ok((receipt(&episode, duplicate), !duplicate)),
+        Err(e) => {
+            // A concurrent upload of a different file under the same id won; ours must go.
+            let _ = app.blobs.delete(&key).await;
+            Err(e.into())
+        }
+    }
+}
+
+fn too_large(limit: u64) -> AppError {
+    AppError::PayloadTooLarge(format!("recordings may be at most {limit} bytes (max_episode_bytes)"))
+}
+
+/// Streams the body to `path`, hashing it; refuses more than `limit` bytes.
+async fn receive(path: &Path, body: Body, limit: u64) -> AppResult<(u64, String)> {
+    let mut file = tokio::fs::File::create(path).await.map_err(|e| AppError::Internal(e.into()))?;
+    let mut hasher = Sha256::new();
+    let mut bytes = 0u64;
+    let mut stream = body.into_data_stream();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
+        bytes += chunk.len() as u64;
+        if bytes > limit {
+            return Err(too_large(limit));
+        }
+        hasher.update(&chunk);
+        file.write_all(&chunk).await.map_err(|e| AppError::Internal(e.into()))?;
+    }
+    file.flush().await.map_err(|e| AppError::Internal(e.into()))?;
+    Ok((bytes, hex::encode(hasher.finalize())))
+}
+
+fn receipt(e: &Episode, duplicate: bool) -> EpisodeReceipt {
+    EpisodeReceipt { id: e.id.clone(), sha256: e.sha256.clone(), bytes: e.bytes as u64, duplicate }
+}
+
+/// The catalogue row for a recording, from its `episode` metadata; refuses recordings whose
+/// metadata is missing what the catalogue needs or names a task the robot does not run.
+fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &inspect::Inspection) -> AppResult<NewEpisode> {
+    let meta = &ins.metadata;
+    let text = |key: &str| -> AppResult<String> {
+        let v = meta.get(key).map(|v| v.trim()).unwrap_or_default();
+        if v.is_empty() || v.len() > 200 || v.chars().any(char::is_control) {
+            return Err(AppError::Invalid(format!("the episode metadata needs a `{key}` of 1 to 200 printable characters")));
+        }
+        Ok(v.to_owned())
+    };
+    let number = |key: &str| -> AppResult<Option<f64>> {
+        match meta.get(key).map(|v| v.trim()).filter(|v| !v.is_empty()) {
+            None => Ok(None),
+            Some(v) => v
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .map(Some)
+                .ok_or_else(|| AppError::Invalid(format!("the episode metadata `{key}` must be a number"))),
+        }
+    };
+    let task = text("task")?;
+    if !robot.task_list().contains(&task) {
+        return Err(AppError::Invalid(format!("this robot is not registered for task {task}")));
+    }
+    let source = text("source")?;
+    if !["expert", "policy", "teleop", "replay"].contains(&source.as_str()) {
+        return Err(AppError::Invalid("the episode metadata `source` must be expert, policy, teleop or replay".into()));
+    }
+    let success = match meta.get("success").map(|s| s.trim()) {
+        Some("true") => Some(true),
+        Some("false") => Some(false),
+        None | Some("") => None,
+        Some(_) => return Err(AppError::Invalid("the episode metadata `success` must be true or false".into())),
+    };
+    let seed = match meta.get("seed") {
+        None => None,
+        Some(s) => Some(s.trim().parse::<u64>().map_err(|_| AppError::Invalid("the episode metadata `seed` must be a whole number".into()))? as i64),
+    };
+    let count = |key: &str| -> AppResult<i64> { Ok(number(key)?.unwrap_or(0.0).clamp(0.0, 1e12) as i64) };
+    let steps = count("steps")?;
+    let mut problems = ins.problems.clone();
+    let states = ins.messages_on("/robot/joint_states") as i64;
+    if steps > 0 && (states - steps).abs() > 1 {
+        problems.push(format!("{states} joint states for {steps} control steps"));
+    }
+    Ok(NewEpisode {
+        id: id.to_owned(),
+        robot_id: robot.id,
+        task,
+        source,
+        actor: text("actor")?,
+        target: text("target")?,
+        material: text("material")?,
+        location: text("location")?,
+        seed,
+        reward_g: number("reward_g")?,
+        success,
+        duration_ms: (number("duration_s")?.unwrap_or(0.0).clamp(0.0, 1e9) * 1000.0) as i64,
+        steps,
+        frames: count("frames")?,
+        bytes: bytes as i64,
+        sha256: sha256.to_owned(),
+        blob_key: blob_key(robot.id, id, sha256),
+        qa_status: if problems.is_empty() { "passed" } else { "failed" }.into(),
+        qa_detail: problems.join("; "),
+        metadata: serde_json::to_string(meta).expect("string maps serialise"),
+    })
+}

@@ -1,0 +1,116 @@
+//! Episode recordings: uploads from workers, the admin catalogue and downloads.
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use portal_protocol::api::{EpisodeInfo, EpisodeReceipt};
+use portal_protocol::worker::{Controller, SHA256_HEADER, ServerMessage};
+use portal_store::EpisodeFilter;
+use portal_web::FlashKind;
+use serde::Deserialize;
+
+use crate::app::AppState;
+use crate::context::{RequestContext, redirect_with_flash};
+use crate::error::{AppError, AppResult};
+use crate::extract::{PathParams, QueryParams};
+use crate::workers::Command;
+use crate::{episodes, views};
+
+/// Upload of one episode recording by the robot that made it.
+#[utoipa::path(put, path = "/api/v1/worker/episodes/{id}", tag = "robots",
+    params(("id" = String, Path, description = "episode UUID chosen by the worker"),
+           ("x-content-sha256" = String, Header, description = "SHA-256 of the body, hex")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the MCAP file"),
+    responses(
+        (status = 201, body = EpisodeReceipt, description = "stored and catalogued"),
+        (status = 200, body = EpisodeReceipt, description = "already stored (a repeated upload)"),
+        (status = 400, body = portal_protocol::api::ErrorBody, description = "bad id or digest header"),
+        (status = 409, body = portal_protocol::api::ErrorBody, description = "the id is taken by a different file"),
+        (status = 413, body = portal_protocol::api::ErrorBody, description = "larger than max_episode_bytes"),
+        (status = 422, body = portal_protocol::api::ErrorBody, description = "checksum mismatch or not an acceptable recording")))]
+pub async fn upload(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(id): PathParams<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> AppResult<Response> {
+    let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
+    let announced = headers.get(SHA256_HEADER).and_then(|v| v.to_str().ok());
+    let (id, sha) = episodes::parse_upload_names(&id, announced)?;
+    let length = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse().ok());
+    match episodes::ingest(&app, &robot, &id, &sha, length, body).await {
+        Ok((receipt, created)) => {
+            tracing::info!(robot_id = robot.id, episode = %receipt.id, bytes = receipt.bytes, created, "episode uploaded");
+            let status = if created { StatusCode::CREATED } else { StatusCode::OK };
+            Ok((status, Json(receipt)).into_response())
+        }
+        Err(e) => {
+            tracing::warn!(robot_id = robot.id, episode = %id, error = %e, "episode upload refused");
+            Err(e)
+        }
+    }
+}
+
+#[derive(Deserialize)]
+pub struct ListQuery {
+    robot_id: Option<i64>,
+    task: Option<String>,
+    limit: Option<i64>,
+}
+
+/// The episode catalogue, newest first (admins only: trial data stays with admins).
+#[utoipa::path(get, path = "/api/v1/episodes", tag = "episodes",
+    params(("robot_id" = Option<i64>, Query), ("task" = Option<String>, Query), ("limit" = Option<i64>, Query, description = "at most 1000; default 100")),
+    responses((status = 200, body = [EpisodeInfo]), (status = 403, body = portal_protocol::api::ErrorBody)))]
+pub async fn list(State(app): State<AppState>, QueryParams(q): QueryParams<ListQuery>) -> AppResult<Json<Vec<EpisodeInfo>>> {
+    let filter = EpisodeFilter { robot_id: q.robot_id, task: q.task, limit: q.limit.unwrap_or(100) };
+    Ok(Json(app.store.episodes(filter).await?.iter().map(views::episode_info).collect()))
+}
+
+#[utoipa::path(get, path = "/api/v1/episodes/{id}", tag = "episodes",
+    responses((status = 200, body = EpisodeInfo), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn show(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Json<EpisodeInfo>> {
+    let e = app.store.episode(&id).await?.ok_or_else(|| AppError::not_found("episode"))?;
+    Ok(Json(views::episode_info(&e)))
+}
+
+/// The MCAP master copy, streamed from the blob store.
+#[utoipa::path(get, path = "/api/v1/episodes/{id}/recording", tag = "episodes",
+    responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn recording(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Response> {
+    let e = app.store.episode(&id).await?.ok_or_else(|| AppError::not_found("episode"))?;
+    let (size, stream) = app.blobs.get_stream(&e.blob_key).await.map_err(|err| AppError::Internal(err.into()))?;
+    let mut res = Body::from_stream(stream).into_response();
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(size));
+    let disposition = format!("attachment; filename=\"episode-{}.mcap\"", e.id);
+    h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&disposition).expect("uuids are header-safe"));
+    h.insert("x-content-sha256", HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("private, no-store"));
+    Ok(res)
+}
+
+/// Admin: ask a simulated cell to record a scripted-expert demonstration.
+pub async fn request_demo(State(app): State<AppState>, _ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let to = format!("/admin/robots/{id}");
+    let Some(task) = robot.task_list().first().and_then(|t| t.parse().ok()) else {
+        return Ok(redirect_with_flash(&to, FlashKind::Error, "This robot is registered for no task."));
+    };
+    if !robot.sim {
+        return Ok(redirect_with_flash(&to, FlashKind::Error, "Scripted demonstrations run on simulated cells only."));
+    }
+    let seed = rand::random::<u32>() as u64;
+    let conditions = episodes::demo::training_conditions(task, seed);
+    let said = format!("{} · {} · {} · seed {seed}", conditions.target, conditions.material, conditions.location);
+    let msg = ServerMessage::RecordEpisode { request_id: portal_store::now_millis() as u64, controller: Controller::Expert, conditions };
+    if app.workers.send(id, Command::Send(msg)) {
+        Ok(redirect_with_flash(&to, FlashKind::Info, &format!("{} is recording an expert demonstration ({said}); it appears under Episodes when uploaded.", robot.name)))
+    } else {
+        Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{} is not connected to this server; start its worker and try again.", robot.name)))
+    }
+}

@@ -1,0 +1,276 @@
+//! Episode recordings: a simulated cell records an expert demonstration and uploads it; the
+//! upload endpoint's checks; the worker's retries across a server restart.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use portal_protocol::api::{EpisodeInfo, EpisodeReceipt, RobotInfo, RobotStatus};
+use portal_protocol::worker::SHA256_HEADER;
+use portal_protocol::Role;
+use portal_sim::camera::RgbdFrame;
+use portal_worker::recording::EpisodeRecorder;
+use portal_worker::upload::Uploader;
+use reqwest::StatusCode;
+use sha2::{Digest, Sha256};
+
+use crate::harness::*;
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// A small but complete recording written with the worker's recorder (no physics needed).
+fn synthetic_recording(path: &Path, task: &str, steps: u64) {
+    let mut rec = EpisodeRecorder::create(path).unwrap();
+    let frame = RgbdFrame {
+        width: 16,
+        height: 12,
+        rgb: (0..16 * 12 * 3).map(|i| (i * 7 % 251) as u8).collect(),
+        depth_mm: (0..16 * 12).map(|i| 500 + i as u16).collect(),
+    };
+    for i in 0..steps {
+        let t = i * 33_333_333;
+        let q = [0.1 * i as f32, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8];
+        rec.joint_state(t, &q, 0.0).unwrap();
+        if i % 3 == 0 {
+            rec.camera(t, "front", &frame).unwrap();
+        }
+        rec.action(t, &q, 0.0).unwrap();
+    }
+    rec.reward(steps * 33_333_333, 12.5).unwrap();
+    let meta: BTreeMap<String, String> = [
+        ("task", task),
+        ("target", "white-square-bowl"),
+        ("material", "beans"),
+        ("location", "front-left"),
+        ("seed", "7"),
+        ("source", "expert"),
+        ("actor", "scripted-expert"),
+        ("steps", &steps.to_string()),
+        ("frames", &steps.div_ceil(3).to_string()),
+        ("duration_s", "1.0"),
+        ("reward_g", "12.5"),
+        ("success", "false"),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_owned(), v.to_owned()))
+    .collect();
+    rec.finish(meta).unwrap();
+}
+
+async fn put(t: &TestServer, token: &str, id: &str, sha: Option<&str>, body: Vec<u8>) -> reqwest::Response {
+    let mut req = t.api(token).put(t.url(&format!("/api/v1/worker/episodes/{id}"))).body(body);
+    if let Some(sha) = sha {
+        req = req.header(SHA256_HEADER, sha);
+    }
+    req.send().await.unwrap()
+}
+
+fn blob_files(t: &TestServer) -> usize {
+    fn count(dir: &Path) -> usize {
+        std::fs::read_dir(dir).map(|d| d.flatten().map(|e| if e.path().is_dir() { count(&e.path()) } else { 1 }).sum()).unwrap_or(0)
+    }
+    count(&t.config.storage.data_dir.join("blobs").join("episodes"))
+}
+
+#[tokio::test]
+async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
+    let t = TestServer::start_with(|c| c.sim_cells = 2).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let browser = t.session_for(&admin).await;
+    let token = t.token_for(&admin).await;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let robot = loop {
+        let list: Vec<RobotInfo> = reqwest::get(t.url("/api/v1/robots")).await.unwrap().json().await.unwrap();
+        if let Some(r) = list.into_iter().find(|r| r.name == "sim-pouring" && r.status == RobotStatus::Idle) {
+            break r;
+        }
+        assert!(Instant::now() < deadline, "sim-pouring never became idle");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let page = format!("/admin/robots/{}", robot.id);
+    let res = browser.submit(&page, &format!("/admin/robots/{}/demonstration", robot.id), &[]).await;
+    assert_eq!(res.status(), StatusCode::SEE_OTHER);
+
+    let api = t.api(&token);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let episode = loop {
+        let list: Vec<EpisodeInfo> = api.get(t.url(&format!("/api/v1/episodes?robot_id={}", robot.id))).send().await.unwrap().json().await.unwrap();
+        if let Some(e) = list.into_iter().next() {
+            break e;
+        }
+        assert!(Instant::now() < deadline, "no episode was uploaded");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!((episode.task.as_str(), episode.source.as_str(), episode.actor.as_str()), ("pouring", "expert", "scripted-expert"));
+    assert_eq!(episode.qa_status, "passed", "{}", episode.qa_detail);
+    assert!(episode.steps > 100 && episode.frames > 30, "{episode:?}");
+    assert!(episode.reward_g.is_some() && episode.success.is_some());
+
+    // The master copy comes back byte for byte, and reads as a complete recording.
+    let res = api.get(t.url(&episode.recording_url)).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let bytes = res.bytes().await.unwrap();
+    assert_eq!(bytes.len() as i64, episode.bytes);
+    assert_eq!(sha256_hex(&bytes), episode.sha256);
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("summary");
+    let schemas: BTreeMap<String, String> =
+        summary.channels.values().map(|c| (c.topic.clone(), c.schema.as_ref().unwrap().name.clone())).collect();
+    assert_eq!(schemas["/camera/front/rgb"], "foxglove.CompressedImage");
+    assert_eq!(schemas["/camera/front/depth"], "foxglove.CompressedImage");
+    assert_eq!(schemas["/robot/joint_states"], "portal.JointState");
+    let mut counts: BTreeMap<String, i64> = BTreeMap::new();
+    let mut last: BTreeMap<String, u64> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let prev = last.insert(m.channel.topic.clone(), m.log_time).unwrap_or(0);
+        assert!(m.log_time >= prev, "monotonic on {}", m.channel.topic);
+        *counts.entry(m.channel.topic.clone()).or_default() += 1;
+    }
+    assert_eq!(counts["/robot/command"], episode.steps);
+    assert_eq!(counts["/camera/front/rgb"], episode.frames);
+    let meta_index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
+    let meta = mcap::read::metadata(&bytes, meta_index).unwrap().metadata;
+    assert_eq!(meta["robot"], "sim-pouring");
+    assert_eq!(meta["seed"], episode.seed.unwrap().to_string());
+
+    // The robot's page lists it, its history has it, and it checked itself afterwards.
+    let (_, html) = browser.get_text(&page).await;
+    assert!(html.contains(&episode.recording_url), "episode listed on the robot page");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let events = t.store().robot_events(robot.id, 50).await.unwrap();
+        let recorded = events.iter().position(|e| e.kind == "episode_recorded").expect("episode_recorded event");
+        // Newest first: a self-check newer than the recording.
+        if events[..recorded].iter().any(|e| e.kind == "self_check_passed") {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no self-check after the episode: {events:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // Researchers cannot see recordings.
+    let researcher = t.create_user("r@example.org", Role::Researcher).await;
+    let rt = t.token_for(&researcher).await;
+    assert_eq!(t.api(&rt).get(t.url(&episode.recording_url)).send().await.unwrap().status(), StatusCode::FORBIDDEN);
+    assert_eq!(t.api(&rt).get(t.url("/api/v1/episodes")).send().await.unwrap().status(), StatusCode::FORBIDDEN);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn uploads_are_checked_and_bad_ones_leave_nothing_behind() {
+    let t = TestServer::start_with(|c| c.max_episode_bytes = 256 * 1024).await;
+    let (_, token) = t.register_robot("cell-a", &["scooping"]).await;
+    let (_, other_token) = t.register_robot("cell-b", &["scooping"]).await;
+    let dir = tempfile::tempdir().unwrap();
+    let good_path = dir.path().join("good.mcap");
+    synthetic_recording(&good_path, "scooping", 30);
+    let good = std::fs::read(&good_path).unwrap();
+    let good_sha = sha256_hex(&good);
+    let id = uuid::Uuid::new_v4().to_string();
+
+    let cases: Vec<(&str, String, Option<String>, Vec<u8>, StatusCode, &str)> = vec![
+        ("no digest", id.clone(), None, good.clone(), StatusCode::BAD_REQUEST, "SHA-256"),
+        ("bad digest", id.clone(), Some("xyz".into()), good.clone(), StatusCode::BAD_REQUEST, "64 hexadecimal"),
+        ("bad id", "not-a-uuid".into(), Some(good_sha.clone()), good.clone(), StatusCode::BAD_REQUEST, "UUID"),
+        ("path in id", "..%2F..%2Fetc%2Fpasswd".into(), Some(good_sha.clone()), good.clone(), StatusCode::BAD_REQUEST, "UUID"),
+        ("corrupted", id.clone(), Some(good_sha.clone()), { let mut b = good.clone(); b[100] ^= 1; b }, StatusCode::UNPROCESSABLE_ENTITY, "checksum mismatch"),
+        ("not mcap", id.clone(), Some(sha256_hex(b"hello world")), b"hello world".to_vec(), StatusCode::UNPROCESSABLE_ENTITY, "not a valid MCAP"),
+        ("truncated", id.clone(), Some(sha256_hex(&good[..good.len() / 2])), good[..good.len() / 2].to_vec(), StatusCode::UNPROCESSABLE_ENTITY, "not an acceptable recording"),
+        ("too large", id.clone(), Some(sha256_hex(&vec![0u8; 300 * 1024])), vec![0u8; 300 * 1024], StatusCode::PAYLOAD_TOO_LARGE, "at most"),
+    ];
+    for (what, id, sha, body, status, says) in cases {
+        let (got, _, error) = json_error(put(&t, &token, &id, sha.as_deref(), body).await).await;
+        assert_eq!(got, status, "{what}: {error}");
+        assert!(error.contains(says), "{what}: {error}");
+    }
+    // A recording for a task the robot does not run.
+    let pouring = dir.path().join("pouring.mcap");
+    synthetic_recording(&pouring, "pouring", 10);
+    let bytes = std::fs::read(&pouring).unwrap();
+    let (got, _, error) = json_error(put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await).await;
+    assert_eq!(got, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(error.contains("not registered for task pouring"), "{error}");
+    // Nothing of the refused uploads remains.
+    assert_eq!(blob_files(&t), 0);
+    assert!(t.store().episode(&id).await.unwrap().is_none());
+    let tmp = t.config.storage.data_dir.join("tmp");
+    assert_eq!(std::fs::read_dir(&tmp).map(|d| d.count()).unwrap_or(0), 0, "temporary files are removed");
+
+    // Without a robot token: refused.
+    let user = t.create_user("u@example.org", Role::Admin).await;
+    let user_token = t.token_for(&user).await;
+    assert_eq!(put(&t, &user_token, &id, Some(&good_sha), good.clone()).await.status(), StatusCode::UNAUTHORIZED);
+
+    // The good one is stored; repeating it confirms it again; other contents under its id
+    // (or another robot claiming it) conflict.
+    let res = put(&t, &token, &id, Some(&good_sha), good.clone()).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    let receipt: EpisodeReceipt = res.json().await.unwrap();
+    assert_eq!((receipt.sha256.as_str(), receipt.bytes, receipt.duplicate), (good_sha.as_str(), good.len() as u64, false));
+    let res = put(&t, &token, &id, Some(&good_sha), good.clone()).await;
+    assert_eq!(res.status(), StatusCode::OK);
+    assert!(res.json::<EpisodeReceipt>().await.unwrap().duplicate);
+    let other = std::fs::read(&pouring).unwrap();
+    assert_eq!(put(&t, &token, &id, Some(&sha256_hex(&other)), other).await.status(), StatusCode::CONFLICT);
+    assert_eq!(put(&t, &other_token, &id, Some(&good_sha), good.clone()).await.status(), StatusCode::CONFLICT);
+    assert_eq!(blob_files(&t), 1);
+    let e = t.store().episode(&id).await.unwrap().unwrap();
+    assert_eq!((e.task.as_str(), e.seed, e.reward_g, e.success, e.steps, e.frames), ("scooping", Some(7), Some(12.5), Some(false), 30, 10));
+    assert_eq!(e.qa_status, "passed", "{}", e.qa_detail);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_recording_with_quality_problems_is_kept_and_flagged() {
+    let t = TestServer::start().await;
+    let (_, token) = t.register_robot("cell-q", &["scooping"]).await;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("q.mcap");
+    // Joint states with a NaN and no camera at all.
+    let mut rec = EpisodeRecorder::create(&path).unwrap();
+    for i in 0..5u64 {
+        let q = [if i == 3 { f32::NAN } else { 0.0 }, 0.0, 0.0, -2.0, 0.0, 1.6, 0.8];
+        rec.joint_state(i * 1000, &q, 0.0).unwrap();
+        rec.action(i * 1000, &q, 0.0).unwrap();
+    }
+    let meta = [("task", "scooping"), ("target", "t"), ("material", "m"), ("location", "front-left"), ("source", "teleop"), ("actor", "op@example.org")]
+        .into_iter()
+        .map(|(k, v)| (k.to_owned(), v.to_owned()))
+        .collect();
+    rec.finish(meta).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let id = uuid::Uuid::new_v4().to_string();
+    assert_eq!(put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await.status(), StatusCode::CREATED);
+    let e = t.store().episode(&id).await.unwrap().unwrap();
+    assert_eq!(e.qa_status, "failed");
+    assert!(e.qa_detail.contains("finite joint positions") && e.qa_detail.contains("no camera images"), "{}", e.qa_detail);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn the_worker_retries_an_upload_until_the_server_is_back() {
+    let mut t = TestServer::start().await;
+    let (_, token) = t.register_robot("cell-r", &["scooping"]).await;
+    let spool = tempfile::tempdir().unwrap();
+    let uploader = Uploader::new(&t.base, &token, spool.path().to_owned(), Duration::from_millis(400)).unwrap();
+    let id = uuid::Uuid::new_v4().to_string();
+    synthetic_recording(&uploader.draft_path(&id), "scooping", 20);
+    let sealed = uploader.seal(&id).unwrap();
+    let (sha, _) = portal_worker::upload::digest(&sealed).await.unwrap();
+    assert_eq!(uploader.pending(), vec![id.clone()]);
+
+    t.stop_server().await;
+    let (_stop, mut stopped) = tokio::sync::watch::channel(false);
+    let up = uploader.clone();
+    let job_id = id.clone();
+    let job = tokio::spawn(async move { up.upload(&job_id, &mut stopped).await });
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert!(!job.is_finished(), "the upload waits for the server");
+    t.start_again().await;
+    let receipt = tokio::time::timeout(Duration::from_secs(30), job).await.expect("confirmed in time").unwrap().unwrap();
+    assert_eq!(receipt.sha256, sha);
+    assert!(!sealed.exists() && uploader.pending().is_empty(), "confirmed uploads leave the spool");
+    assert_eq!(t.store().episode(&id).await.unwrap().unwrap().sha256, sha);
+    t.stop().await;
+}
