@@ -238,7 +238,19 @@ async fn a_new_token_disconnects_the_old_worker() {
 
 #[tokio::test]
 async fn a_failed_self_check_quarantines_until_an_admin_clears_it() {
-    let t = TestServer::start().await;
+    // A webhook receiver standing in for the lab's chat or pager.
+    let (tx, mut alerts) = tokio::sync::mpsc::unbounded_channel::<String>();
+    let hook = axum::Router::new().route(
+        "/hook",
+        axum::routing::post(move |body: String| {
+            let _ = tx.send(body);
+            async { "ok" }
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let hook_url = format!("http://{}/hook", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, hook).await });
+    let t = TestServer::start_with(|c| c.alert_webhook_url = Some(hook_url)).await;
     let admin = t.create_user("check@example.org", Role::Admin).await;
     let (id, token) = register(&t, "checked", &["pouring"]).await;
     let (mut ws, _) = connect(&t, &token, &["pouring"]).await;
@@ -260,6 +272,11 @@ async fn a_failed_self_check_quarantines_until_an_admin_clears_it() {
     assert!(admin_home.contains("checked") && admin_home.contains("quarantined"), "admins are alerted");
     let (_, page) = a.get_text(&format!("/admin/robots/{id}")).await;
     assert!(page.contains("camera: FAILED (frame is all black)"), "the failure is explained");
+    let alert = tokio::time::timeout(Duration::from_secs(10), alerts.recv()).await.expect("a webhook alert").unwrap();
+    let alert: serde_json::Value = serde_json::from_str(&alert).unwrap();
+    assert_eq!(alert["event"], "robot.quarantined");
+    assert_eq!(alert["robot"]["name"], "checked");
+    assert!(alert["reason"].as_str().unwrap().contains("frame is all black"), "{alert}");
 
     // Reconnecting does not clear a quarantine; an admin does.
     drop(ws);

@@ -28,6 +28,7 @@ pub struct AppState {
     pub limiter: Arc<LoginLimiter>,
     pub metrics: Arc<Metrics>,
     pub workers: Arc<WorkerHub>,
+    pub alerts: crate::alerts::Alerts,
 }
 
 impl AppState {
@@ -41,6 +42,7 @@ impl AppState {
             limiter: Arc::new(LoginLimiter::new(config.login_attempts_per_minute)),
             metrics: Arc::new(Metrics::new()),
             workers: Arc::new(WorkerHub::default()),
+            alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config: Arc::new(config),
             store,
             blobs,

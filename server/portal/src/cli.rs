@@ -41,8 +41,12 @@ struct WorkerArgs {
     #[arg(long, env = "PORTAL_WORKER_TOKEN", hide_env_values = true)]
     token: String,
     /// Run the simulated cell for this task (scooping or pouring).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "driver", required_unless_present = "driver")]
     sim: Option<portal_protocol::Task>,
+    /// Drive a real robot through its driver process (docs/driver-protocol.md), listening at
+    /// unix:PATH or tcp://HOST:PORT.
+    #[arg(long)]
+    driver: Option<portal_worker::bridge::DriverAddr>,
     /// Longest pause between reconnection attempts, in seconds.
     #[arg(long, default_value_t = 30)]
     max_backoff_secs: u64,
@@ -124,9 +128,6 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Worker(args) => {
             crate::telemetry::init(Default::default(), "info");
-            let Some(task) = args.sim else {
-                bail!("only simulated cells can run so far: pass --sim scooping or --sim pouring");
-            };
             let config = portal_worker::WorkerConfig {
                 server: args.server,
                 token: args.token,
@@ -139,7 +140,16 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 signals.wait().await;
                 let _ = stop.send(true);
             });
-            portal_worker::run(config, portal_worker::SimRobot::new(task), stopped).await?;
+            match (args.sim, args.driver) {
+                (Some(task), _) => portal_worker::run(config, portal_worker::SimRobot::new(task), stopped).await?,
+                (None, Some(addr)) => {
+                    let robot = tokio::task::spawn_blocking(move || portal_worker::bridge::DriverRobot::connect(addr))
+                        .await?
+                        .context("connecting to the robot's driver")?;
+                    portal_worker::run(config, robot, stopped).await?
+                }
+                (None, None) => bail!("pass --sim TASK or --driver ADDRESS"),
+            }
             Ok(())
         }
         Command::Admin(cmd) => {

@@ -6,6 +6,7 @@
 //! [`auth`] the primitives (passwords, secrets, rate limits, access checks).
 
 pub mod accounts;
+pub mod alerts;
 pub mod app;
 pub mod assets;
 pub mod auth;

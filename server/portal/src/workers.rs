@@ -218,7 +218,10 @@ async fn run(
                             .join("; ");
                         let detail: String = detail.chars().take(2000).collect();
                         match app.store.record_self_check(robot.id, passed, &detail).await {
-                            Ok(_) if !passed => tracing::warn!(robot_id = robot.id, %detail, "self-check failed; robot quarantined"),
+                            Ok(r) if !passed => {
+                                tracing::warn!(robot_id = robot.id, %detail, "self-check failed; robot quarantined");
+                                app.alerts.robot_quarantined(&r, &format!("self-check failed: {detail}"));
+                            }
                             Ok(_) => tracing::info!(robot_id = robot.id, "self-check passed"),
                             Err(e) => tracing::error!(robot_id = robot.id, error = %e, "recording a self-check failed"),
                         }

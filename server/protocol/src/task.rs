@@ -21,6 +21,23 @@ impl Task {
             Task::Pouring => "pouring",
         }
     }
+
+    /// How long an episode of the task lasts for a controller without its own end (policies,
+    /// the zero-action baseline), seconds; the scripted experts finish within it.
+    pub fn horizon_s(self) -> f32 {
+        match self {
+            Task::Scooping => 15.0,
+            Task::Pouring => 12.0,
+        }
+    }
+
+    /// Grams in the target above which an episode counts as a success.
+    pub fn success_threshold_g(self) -> f32 {
+        match self {
+            Task::Scooping => 20.0,
+            Task::Pouring => 40.0,
+        }
+    }
 }
 
 impl std::fmt::Display for Task {

@@ -104,12 +104,16 @@ pub enum ServerMessage {
 pub enum Controller {
     /// The cell's scripted expert (simulated cells only).
     Expert,
+    /// Holds the start pose for the task's horizon: the zero-action baseline, and a safe way
+    /// to exercise a real cell end to end.
+    Zero,
 }
 
 impl Controller {
     pub fn as_str(self) -> &'static str {
         match self {
             Controller::Expert => "expert",
+            Controller::Zero => "zero",
         }
     }
 }

@@ -397,10 +397,7 @@ impl Sim {
 
 /// Reward (grams in the target) above which a trial counts as a success.
 pub fn success_threshold_g(task: Task) -> f32 {
-    match task {
-        Task::Scooping => 20.0,
-        Task::Pouring => 40.0,
-    }
+    task.success_threshold_g()
 }
 
 #[cfg(test)]

@@ -8,7 +8,7 @@ use std::time::Instant;
 use portal_protocol::worker::{Controller, EpisodeConditions};
 
 use crate::recording::{EpisodeRecorder, RecordingError};
-use crate::robot::{Robot, RobotError};
+use crate::robot::{Action, Robot, RobotError};
 
 /// Video and observation frames are rendered at this rate.
 pub const VIDEO_HZ: f32 = 10.0;
@@ -53,12 +53,17 @@ pub fn run<R: Robot + ?Sized>(
     let started = Instant::now();
     let hz = robot.control_hz();
     let every = (hz / VIDEO_HZ).round().max(1.0) as u64;
-    let max_steps = (MAX_EPISODE_S * hz) as u64;
+    let task: portal_protocol::Task = conditions.task.parse().map_err(RobotError::Unsupported)?;
+    let max_steps = match controller {
+        Controller::Expert => (MAX_EPISODE_S * hz) as u64,
+        Controller::Zero => (task.horizon_s() * hz).round() as u64,
+    };
     let cameras = robot.describe().cameras;
     robot.reset(conditions)?;
     let mut rec = EpisodeRecorder::create(path)?;
     let (mut steps, mut frames, mut t) = (0u64, 0u64, 0u64);
     let mut cmd_latency_max_ms = 0f64;
+    let mut hold = None;
     while steps < max_steps {
         let obs = robot.observe(steps % every == 0)?;
         t = obs.time_ns;
@@ -69,6 +74,7 @@ pub fn run<R: Robot + ?Sized>(
         frames += u64::from(!obs.frames.is_empty());
         let action = match controller {
             Controller::Expert => robot.expert_action()?,
+            Controller::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
         };
         let Some(action) = action else { break };
         rec.action(t, &action.joints, action.gripper)?;
@@ -94,7 +100,8 @@ pub fn run<R: Robot + ?Sized>(
         ("lighting_intensity", c.lighting_intensity.to_string()),
         ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
         ("seed", c.seed.to_string()),
-        ("source", controller.as_str().to_owned()),
+        // Collection method in the catalogue's terms: built-in baselines are policies.
+        ("source", match controller { Controller::Expert => "expert", Controller::Zero => "policy" }.to_owned()),
         ("actor", provenance.actor.clone()),
         ("robot", provenance.robot.clone()),
         ("cameras", cameras.join(",")),

@@ -3,6 +3,7 @@
 //! path either way (TriFinger's principle), and keeps it connected to the portal over
 //! `portal.worker.v1` (`docs/protocol.md`), reconnecting with backoff.
 
+pub mod bridge;
 pub mod episode;
 mod link;
 pub mod recording;

@@ -140,7 +140,7 @@ async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: C
     let id = uuid::Uuid::new_v4().to_string();
     let draft = shared.uploader.draft_path(&id);
     let robot = shared.robot.clone();
-    let provenance = Provenance { robot: robot_name, actor: match controller { Controller::Expert => "scripted-expert".into() } };
+    let provenance = Provenance { robot: robot_name, actor: actor_name(controller).into() };
     let ran = tokio::task::spawn_blocking(move || {
         let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
         episode::run(&mut *robot, controller, &conditions, &provenance, &draft)
@@ -170,6 +170,13 @@ async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: C
     let report = self_check(&shared.robot, None).await;
     let _ = shared.outbox.send(report);
     shared.jobs.fetch_sub(1, Ordering::SeqCst);
+}
+
+fn actor_name(controller: Controller) -> &'static str {
+    match controller {
+        Controller::Expert => "scripted-expert",
+        Controller::Zero => "zero-action",
+    }
 }
 
 async fn self_check<R: Robot>(robot: &Arc<Mutex<R>>, request_id: Option<u64>) -> WorkerMessage {

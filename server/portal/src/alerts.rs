@@ -1,0 +1,50 @@
+//! Admin alerts beyond the admin pages: when a robot is quarantined by a failed self-check, a
+//! JSON notice is POSTed to the configured `alert_webhook_url` (Slack-style incoming webhooks,
+//! a pager bridge, ...). Delivery is best effort with a few retries and never blocks the
+//! worker connection that caused it.
+
+use std::time::Duration;
+
+use portal_store::Robot;
+use serde_json::json;
+
+#[derive(Clone)]
+pub struct Alerts {
+    hook: Option<(reqwest::Client, String)>,
+    portal: String,
+}
+
+impl Alerts {
+    pub fn new(url: Option<&str>, public_url: &str) -> Self {
+        let hook = url.map(|u| {
+            let client = reqwest::Client::builder().timeout(Duration::from_secs(10)).build().expect("an HTTP client builds");
+            (client, u.to_owned())
+        });
+        Alerts { hook, portal: public_url.trim_end_matches('/').to_owned() }
+    }
+
+    pub fn robot_quarantined(&self, robot: &Robot, reason: &str) {
+        let Some((client, url)) = self.hook.clone() else { return };
+        let body = json!({
+            "event": "robot.quarantined",
+            "text": format!("Robot {} was quarantined: {reason}", robot.name),
+            "robot": {"id": robot.id, "name": robot.name, "url": format!("{}/admin/robots/{}", self.portal, robot.id)},
+            "reason": reason,
+            "at": portal_store::now_millis(),
+        })
+        .to_string();
+        let robot_id = robot.id;
+        tokio::spawn(async move {
+            for attempt in 1..=4u32 {
+                let sent = client.post(&url).header("content-type", "application/json").body(body.clone()).send().await;
+                match sent {
+                    Ok(res) if res.status().is_success() => return,
+                    Ok(res) => tracing::warn!(robot_id, status = res.status().as_u16(), attempt, "alert webhook refused the alert"),
+                    Err(e) => tracing::warn!(robot_id, error = %e, attempt, "alert webhook unreachable"),
+                }
+                tokio::time::sleep(Duration::from_millis(500 * 2u64.pow(attempt))).await;
+            }
+            tracing::error!(robot_id, "gave up delivering an alert to the webhook");
+        });
+    }
+}
