@@ -63,10 +63,12 @@ impl Drop for Worker {
     }
 }
 
-fn spawn_worker(base: &str, token: &str) -> Worker {
+fn spawn_worker(base: &str, token: &str, spool: &std::path::Path) -> Worker {
     Worker(
         Command::new(env!("CARGO_BIN_EXE_portal"))
             .args(["worker", "--server", base, "--sim", "pouring", "--max-backoff-secs", "1"])
+            .arg("--spool-dir")
+            .arg(spool)
             .env("PORTAL_WORKER_TOKEN", token)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
@@ -76,12 +78,46 @@ fn spawn_worker(base: &str, token: &str) -> Worker {
 }
 
 #[tokio::test]
+async fn cells_keep_their_tokens_across_restarts_and_servers_sharing_a_database_run_their_own() {
+    let mut a = TestServer::start_with(|c| c.sim_cells = 2).await;
+    for name in ["sim-scooping", "sim-pouring"] {
+        wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
+    }
+    a.stop_server().await;
+    a.start_again().await;
+    for name in ["sim-scooping", "sim-pouring"] {
+        wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
+    }
+    let rotations = a.store().audit_log(100).await.unwrap().into_iter().filter(|e| e.action == "robot.token").count();
+    assert_eq!(rotations, 0, "a restart reuses the cells' tokens");
+
+    // A second server on the same database provisions cells of its own.
+    let db = a.config.storage.database.clone();
+    let b = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.storage.database = db;
+    })
+    .await;
+    for name in ["sim-scooping-2", "sim-pouring-2"] {
+        wait_for(&b.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for name in ["sim-scooping", "sim-pouring"] {
+        wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(5)).await;
+    }
+    assert_eq!(robots(&a.base).await.len(), 4);
+    b.stop().await;
+    a.stop().await;
+}
+
+#[tokio::test]
 async fn a_worker_process_connects_survives_a_server_restart_and_goes_offline_when_killed() {
     let mut t = TestServer::start().await;
     let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "remote-pour", "panda-sim", true, &["pouring".into()])
         .await
         .unwrap_or_else(|_| panic!("register"));
-    let worker = spawn_worker(&t.base, &token);
+    let spool = t.config.storage.data_dir.join("worker-spool");
+    let worker = spawn_worker(&t.base, &token, &spool);
     wait_for(&t.base, "remote-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
 
     // Restart the server on the same address and data: the worker reconnects by itself.
@@ -96,7 +132,7 @@ async fn a_worker_process_connects_survives_a_server_restart_and_goes_offline_wh
     // Killing the worker marks the robot offline; a new one brings it back.
     drop(worker);
     wait_for(&t.base, "remote-pour", RobotStatus::Offline, Duration::from_secs(30)).await;
-    let _again = spawn_worker(&t.base, &token);
+    let _again = spawn_worker(&t.base, &token, &spool);
     wait_for(&t.base, "remote-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
     let kinds: Vec<String> = t.store().robot_events(robot.id, 50).await.unwrap().into_iter().map(|e| e.kind).collect();
     assert!(kinds.iter().filter(|k| *k == "connected").count() >= 3, "{kinds:?}");
@@ -108,7 +144,7 @@ async fn a_worker_with_a_revoked_token_stops() {
     let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "revoked-pour", "panda-sim", true, &["pouring".into()])
         .await
         .unwrap_or_else(|_| panic!("register"));
-    let mut worker = spawn_worker(&t.base, &token);
+    let mut worker = spawn_worker(&t.base, &token, &t.config.storage.data_dir.join("worker-spool"));
     wait_for(&t.base, "revoked-pour", RobotStatus::Idle, Duration::from_secs(60)).await;
     portal::robots::rotate_token(t.store(), AuditActor::CLI, robot.id).await.unwrap_or_else(|_| panic!("rotate"));
     let deadline = Instant::now() + Duration::from_secs(30);
