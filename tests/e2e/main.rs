@@ -17,3 +17,4 @@ mod matrix;
 mod ops;
 mod robots;
 mod store;
+mod submissions;

@@ -29,6 +29,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     pub workers: Arc<WorkerHub>,
     pub alerts: crate::alerts::Alerts,
+    /// Wakes this server's scheduler (a new submission, a finished trial, an idle robot).
+    pub scheduler_wake: Arc<tokio::sync::Notify>,
 }
 
 impl AppState {
@@ -42,6 +44,7 @@ impl AppState {
             limiter: Arc::new(LoginLimiter::new(config.login_attempts_per_minute)),
             metrics: Arc::new(Metrics::new()),
             workers: Arc::new(WorkerHub::default()),
+            scheduler_wake: Arc::new(tokio::sync::Notify::new()),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config: Arc::new(config),
             store,

@@ -70,6 +70,25 @@ pub struct ServeArgs {
     /// Largest episode recording a worker may upload, in bytes [default: 1073741824 = 1 GiB].
     #[arg(long, env = "PORTAL_MAX_EPISODE_BYTES")]
     pub max_episode_bytes: Option<u64>,
+    /// Largest policy package accepted, in bytes [default: 536870912 = 512 MiB].
+    #[arg(long, env = "PORTAL_MAX_PACKAGE_BYTES")]
+    pub max_package_bytes: Option<u64>,
+    /// Submissions a researcher may make in 24 hours [default: 10]; admins are exempt.
+    #[arg(long, env = "PORTAL_SUBMISSIONS_PER_DAY")]
+    pub submissions_per_day: Option<u32>,
+    /// Submissions a researcher may have queued or running at once [default: 3].
+    #[arg(long, env = "PORTAL_CONCURRENT_SUBMISSIONS")]
+    pub concurrent_submissions: Option<u32>,
+    /// Slowest median inference at validation, in milliseconds [default: 500].
+    #[arg(long, env = "PORTAL_MAX_INFERENCE_MS")]
+    pub max_inference_ms: Option<u64>,
+    /// How long a trial lease lasts without a heartbeat from its robot, in milliseconds
+    /// [default: 30000].
+    #[arg(long, env = "PORTAL_TRIAL_LEASE_MS")]
+    pub trial_lease_ms: Option<u64>,
+    /// Attempts a trial gets on robots before it is recorded as a robot fault [default: 3].
+    #[arg(long, env = "PORTAL_TRIAL_MAX_ATTEMPTS")]
+    pub trial_max_attempts: Option<u32>,
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
@@ -99,6 +118,12 @@ struct FileConfig {
     worker_heartbeat_ms: Option<u64>,
     max_episode_bytes: Option<u64>,
     alert_webhook_url: Option<String>,
+    max_package_bytes: Option<u64>,
+    submissions_per_day: Option<u32>,
+    concurrent_submissions: Option<u32>,
+    max_inference_ms: Option<u64>,
+    trial_lease_ms: Option<u64>,
+    trial_max_attempts: Option<u32>,
     blob: Option<BlobConfig>,
 }
 
@@ -133,6 +158,12 @@ pub struct Config {
     pub worker_heartbeat_ms: u64,
     pub max_episode_bytes: u64,
     pub alert_webhook_url: Option<String>,
+    pub max_package_bytes: u64,
+    pub submissions_per_day: u32,
+    pub concurrent_submissions: u32,
+    pub max_inference_ms: u64,
+    pub trial_lease_ms: u64,
+    pub trial_max_attempts: u32,
 }
 
 impl StorageConfig {
@@ -220,6 +251,12 @@ impl Config {
             worker_heartbeat_ms: 5000,
             max_episode_bytes: 1 << 30,
             alert_webhook_url: None,
+            max_package_bytes: 512 << 20,
+            submissions_per_day: 10,
+            concurrent_submissions: 3,
+            max_inference_ms: 500,
+            trial_lease_ms: 30_000,
+            trial_max_attempts: 3,
         }
     }
 
@@ -242,6 +279,12 @@ impl Config {
         pick!(log_format);
         pick!(worker_heartbeat_ms);
         pick!(max_episode_bytes);
+        pick!(max_package_bytes);
+        pick!(submissions_per_day);
+        pick!(concurrent_submissions);
+        pick!(max_inference_ms);
+        pick!(trial_lease_ms);
+        pick!(trial_max_attempts);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }
@@ -264,6 +307,12 @@ impl Config {
         }
         if !(100..=60_000).contains(&self.worker_heartbeat_ms) {
             bail!("worker_heartbeat_ms must be between 100 and 60000");
+        }
+        if self.trial_lease_ms < 1000 || self.trial_lease_ms < self.worker_heartbeat_ms * 2 {
+            bail!("trial_lease_ms must be at least 1000 and at least two heartbeat intervals");
+        }
+        if self.trial_max_attempts == 0 || self.max_package_bytes < 1024 {
+            bail!("trial_max_attempts must be at least 1 and max_package_bytes at least 1024");
         }
         if self.max_episode_bytes < 1024 {
             bail!("max_episode_bytes must be at least 1024");

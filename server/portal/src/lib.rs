@@ -16,6 +16,7 @@ pub mod config;
 pub mod context;
 pub mod episodes;
 pub mod error;
+pub mod evaluation;
 pub mod extract;
 pub mod metrics;
 pub mod robots;

@@ -19,6 +19,7 @@ pub struct RunningServer {
     shutdown: oneshot::Sender<()>,
     serve: JoinHandle<std::io::Result<()>>,
     maintenance: JoinHandle<()>,
+    scheduler: JoinHandle<()>,
     cells: Option<crate::cells::Cells>,
 }
 
@@ -39,8 +40,12 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         "portal listening"
     );
     let sim_cells = config.sim_cells;
+    for task in portal_protocol::Task::ALL {
+        store.ensure_trial_grid(task.as_str(), &crate::evaluation::grid::conditions(task)).await.context("storing the trial grid")?;
+    }
     let state = AppState::new(config, store, blobs);
     let maintenance = tokio::spawn(maintenance(state.clone()));
+    let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone()));
     let (tx, rx) = oneshot::channel::<()>();
     let app = router(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
     let serve = tokio::spawn(async move {
@@ -57,7 +62,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     } else {
         None
     };
-    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, cells })
+    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, cells })
 }
 
 /// Periodic housekeeping: expired sessions, idle rate-limit keys.
@@ -77,6 +82,8 @@ async fn maintenance(state: AppState) {
 impl RunningServer {
     /// Stops accepting connections, lets in-flight requests finish, closes the database.
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        // No new trials go out while the cells stop.
+        self.scheduler.abort();
         if let Some(cells) = self.cells.take() {
             cells.stop().await;
         }

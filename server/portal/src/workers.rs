@@ -67,6 +67,10 @@ impl WorkerHub {
         links.get(&robot_id).is_some_and(|l| l.tx.try_send(command).is_ok())
     }
 
+    pub fn is_connected_here(&self, robot_id: i64) -> bool {
+        self.links.lock().expect("hub lock").contains_key(&robot_id)
+    }
+
     pub fn connected_here(&self) -> usize {
         self.links.lock().expect("hub lock").len()
     }
@@ -194,7 +198,12 @@ async fn run(
                 match WorkerMessage::decode(&text) {
                     Ok(WorkerMessage::Heartbeat { busy, .. }) => {
                         match app.store.robot_heartbeat(robot.id, connection_id, busy, now_millis()).await {
-                            Ok(true) => {}
+                            Ok(true) if busy => {
+                                if let Err(e) = app.store.renew_leases(robot.id, now_millis(), app.config.trial_lease_ms as i64).await {
+                                    tracing::warn!(robot_id = robot.id, error = %e, "renewing trial leases failed");
+                                }
+                            }
+                            Ok(true) => app.scheduler_wake.notify_one(),
                             Ok(false) => {
                                 // The row no longer names this connection: replaced elsewhere or token rotated.
                                 let revoked = app.store.robot(robot.id).await.ok().flatten().is_none_or(|r| r.connection_id.is_none());
@@ -235,6 +244,15 @@ async fn run(
                         if let Err(e) = app.store.record_robot_event(robot.id, "episode_failed", &error).await {
                             tracing::error!(robot_id = robot.id, error = %e, "recording an episode failure failed");
                         }
+                    }
+                    Ok(WorkerMessage::TrialResult { trial_id, lease_id, report }) => {
+                        let outcome = crate::evaluation::trial_outcome(report);
+                        match app.store.finish_trial(trial_id, &lease_id, outcome, app.config.trial_max_attempts as i64, now_millis()).await {
+                            Ok(true) => tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded"),
+                            Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
+                            Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed"),
+                        }
+                        app.scheduler_wake.notify_one();
                     }
                     Ok(WorkerMessage::Hello { .. }) => {
                         close_with(socket, close::BAD_MESSAGE, "hello was already sent").await;

@@ -174,3 +174,55 @@ pub struct EpisodeInfo {
     /// Unix milliseconds.
     pub created_at: i64,
 }
+
+/// A submission and its trials (`GET /api/v1/submissions/{id}`, owner and admins).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SubmissionStatus {
+    pub id: i64,
+    pub task: String,
+    pub name: String,
+    pub method: String,
+    pub representation: String,
+    pub anonymous: bool,
+    /// `validating`, `rejected`, `queued`, `running`, `finished`, `cancelled` or `failed`.
+    pub state: String,
+    /// Trials of other submissions queued ahead of this one's next trial (an estimate).
+    pub queue_position: Option<i64>,
+    /// When this submission's next trial is expected to start, Unix milliseconds (estimate).
+    pub estimated_start: Option<i64>,
+    /// Median inference latency measured at validation.
+    pub inference_ms: Option<f64>,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    pub trials: Vec<TrialStatus>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrialStatus {
+    pub id: i64,
+    pub position: i64,
+    /// `queued`, `running`, `finished`, `failed` (the policy broke), `robot_fault` (never
+    /// counted against the policy) or `cancelled`.
+    pub state: String,
+    /// `train` (a location seen in training data) or `test` (an unseen one).
+    pub split: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: i64,
+    pub reward_g: Option<f64>,
+    pub success: Option<bool>,
+    pub duration_ms: Option<i64>,
+    pub inference_ms: Option<f64>,
+    pub attempts: i64,
+}
+
+/// The answer to a submission upload.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SubmissionCreated {
+    pub id: i64,
+    pub state: String,
+    pub url: String,
+    pub inference_ms: Option<f64>,
+}

@@ -74,6 +74,31 @@ pub enum WorkerMessage {
     },
     /// An episode asked for by `record_episode` could not be run or recorded.
     EpisodeFailed { request_id: u64, error: String },
+    /// How a leased trial ended (sent once the recording, if any, is uploaded).
+    TrialResult { trial_id: i64, lease_id: String, report: TrialReport },
+}
+
+/// The end of a trial, from the worker's side.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "outcome", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TrialReport {
+    /// The episode ran to its end.
+    Finished {
+        episode_id: String,
+        reward_g: Option<f32>,
+        success: Option<bool>,
+        duration_ms: u64,
+        /// Mean policy inference time per query.
+        inference_ms: f32,
+    },
+    /// The policy broke (non-finite actions, inference error): a failure of the policy.
+    PolicyFailed {
+        error: String,
+        #[serde(default)]
+        episode_id: Option<String>,
+    },
+    /// The cell broke; the trial is retried elsewhere and never counts against the policy.
+    RobotFault { error: String },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -96,6 +121,19 @@ pub enum ServerMessage {
     /// Run one episode under `conditions` with `controller`, record it, upload the recording
     /// and answer with `episode_recorded` (or `episode_failed`).
     RecordEpisode { request_id: u64, controller: Controller, conditions: EpisodeConditions },
+    /// Run a trial of a submitted policy: download the package from `package_url` (same
+    /// server, robot token), check its SHA-256, run it under `conditions`, record and upload
+    /// the episode, and answer with `trial_result`. Heartbeats renew the lease meanwhile.
+    RunTrial {
+        trial_id: i64,
+        lease_id: String,
+        submission_id: i64,
+        package_url: String,
+        package_sha256: String,
+        conditions: EpisodeConditions,
+    },
+    /// Stop the trial now (its submission was cancelled); no result is expected.
+    CancelTrial { trial_id: i64 },
 }
 
 /// Who acts during an episode.

@@ -15,6 +15,9 @@ pub(crate) trait Dialect {
     /// Active admins, locked against concurrent role changes where the backend has row locks
     /// (SQLite serialises writers with `BEGIN IMMEDIATE` instead).
     const LOCK_ACTIVE_ADMINS: &'static str;
+    /// Appended to the query that picks the next trial: PostgreSQL skips rows another
+    /// server is leasing; SQLite's write lock already serialises leasing.
+    const LEASE_LOCK: &'static str;
 }
 
 
@@ -50,6 +53,26 @@ macro_rules! episode_columns {
     };
 }
 pub(crate) use episode_columns;
+
+macro_rules! submission_columns {
+    () => {
+        "id, user_id, task, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
+         state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
+         started_at, finished_at"
+    };
+}
+pub(crate) use submission_columns;
+
+/// A trial joined with its conditions; `FROM trials t JOIN trial_conditions c`.
+macro_rules! trial_select {
+    () => {
+        "SELECT t.id, t.submission_id, t.position, t.state, t.robot_id, t.lease_id, t.lease_expires_at, t.attempts, \
+         t.reward_g, t.success, t.duration_ms, t.inference_ms, t.episode_id, t.error, t.started_at, t.finished_at, \
+         c.split, c.task, c.target, c.material, c.location, c.seed \
+         FROM trials t JOIN trial_conditions c ON c.id = t.condition_id "
+    };
+}
+pub(crate) use trial_select;
 
 pub(crate) fn user_target(u: &User) -> String {
     format!("user #{} <{}>", u.id, u.email)
@@ -675,6 +698,416 @@ macro_rules! impl_store {
                 .await?)
             }
 
+            async fn ensure_trial_grid(&self, task: &str, conditions: &[crate::NewCondition]) -> crate::StoreResult<()> {
+                let mut tx = self.begin_write().await?;
+                for c in conditions {
+                    sqlx::query(
+                        "INSERT INTO trial_conditions (task, position, split, target, material, location, seed) \
+                         VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (task, position) DO NOTHING",
+                    )
+                    .bind(task)
+                    .bind(c.position)
+                    .bind(&c.split)
+                    .bind(&c.target)
+                    .bind(&c.material)
+                    .bind(&c.location)
+                    .bind(c.seed)
+                    .execute(&mut *tx)
+                    .await?;
+                }
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn trial_grid(&self, task: &str) -> crate::StoreResult<Vec<crate::TrialCondition>> {
+                Ok(sqlx::query_as(
+                    "SELECT id, task, position, split, target, material, location, seed FROM trial_conditions \
+                     WHERE task = $1 ORDER BY position",
+                )
+                .bind(task)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn create_submission(
+                &self,
+                new: crate::NewSubmission,
+                quota: Option<crate::Quota>,
+                now: i64,
+            ) -> crate::StoreResult<crate::Submission> {
+                let mut tx = self.begin_write().await?;
+                if let Some(q) = quota {
+                    let (today, active): (i64, i64) = sqlx::query_as(
+                        "SELECT \
+                           (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND created_at > $2), \
+                           (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND state IN ('queued', 'running'))",
+                    )
+                    .bind(new.user_id)
+                    .bind(now - 24 * 3600 * 1000)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                    if today >= q.per_day {
+                        return Err(crate::StoreError::Refused(format!(
+                            "daily quota reached: {today} of {} submissions in the last 24 hours", q.per_day
+                        )));
+                    }
+                    if active >= q.concurrent {
+                        return Err(crate::StoreError::Refused(format!(
+                            "{active} of your submissions are still queued or running (at most {} at a time); wait for one to finish or cancel one", q.concurrent
+                        )));
+                    }
+                }
+                let grid: Vec<(i64, i64)> = sqlx::query_as("SELECT id, position FROM trial_conditions WHERE task = $1 ORDER BY position")
+                    .bind(&new.task)
+                    .fetch_all(&mut *tx)
+                    .await?;
+                if grid.is_empty() {
+                    return Err(crate::StoreError::Refused(format!("task {} has no trial grid", new.task)));
+                }
+                let sub: crate::Submission = sqlx::query_as(concat!(
+                    "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
+                     anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16) RETURNING ",
+                    crate::backend::submission_columns!()
+                ))
+                .bind(new.user_id)
+                .bind(&new.task)
+                .bind(&new.name)
+                .bind(&new.method)
+                .bind(&new.representation)
+                .bind(&new.description)
+                .bind(&new.paper_url)
+                .bind(&new.code_url)
+                .bind(new.anonymous)
+                .bind(&new.baseline)
+                .bind(&new.package_key)
+                .bind(&new.package_sha256)
+                .bind(new.package_bytes)
+                .bind(&new.manifest)
+                .bind(new.inference_ms)
+                .bind(now)
+                .fetch_one(&mut *tx)
+                .await?;
+                for (condition_id, position) in grid {
+                    sqlx::query("INSERT INTO trials (submission_id, condition_id, position, state) VALUES ($1, $2, $3, 'queued')")
+                        .bind(sub.id)
+                        .bind(condition_id)
+                        .bind(position)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                tx.commit().await?;
+                Ok(sub)
+            }
+
+            async fn submission(&self, id: i64) -> crate::StoreResult<Option<crate::Submission>> {
+                Ok(sqlx::query_as(concat!("SELECT ", crate::backend::submission_columns!(), " FROM submissions WHERE id = $1"))
+                    .bind(id)
+                    .fetch_optional(&self.pool)
+                    .await?)
+            }
+
+            async fn submissions(&self, user_id: Option<i64>, limit: i64) -> crate::StoreResult<Vec<crate::Submission>> {
+                Ok(sqlx::query_as(concat!(
+                    "SELECT ", crate::backend::submission_columns!(), " FROM submissions \
+                     WHERE ($1 IS NULL OR user_id = $1) ORDER BY created_at DESC, id DESC LIMIT $2"
+                ))
+                .bind(user_id)
+                .bind(limit.clamp(1, 10_000))
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn trials(&self, submission_id: i64) -> crate::StoreResult<Vec<crate::Trial>> {
+                Ok(sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.submission_id = $1 ORDER BY t.position"))
+                    .bind(submission_id)
+                    .fetch_all(&self.pool)
+                    .await?)
+            }
+
+            async fn trial(&self, id: i64) -> crate::StoreResult<Option<crate::Trial>> {
+                Ok(sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.id = $1"))
+                    .bind(id)
+                    .fetch_optional(&self.pool)
+                    .await?)
+            }
+
+            async fn queue_ahead(&self, submission_id: i64) -> crate::StoreResult<(i64, i64)> {
+                let row: (i64, i64) = sqlx::query_as(
+                    "SELECT \
+                       (SELECT COUNT(*) FROM trials t JOIN submissions o ON o.id = t.submission_id \
+                        WHERE t.state = 'queued' AND o.task = s.task AND o.state IN ('queued', 'running') \
+                          AND (o.priority > s.priority OR (o.priority = s.priority AND o.id < s.id))), \
+                       (SELECT COUNT(*) FROM trials t JOIN submissions o ON o.id = t.submission_id \
+                        WHERE t.state = 'running' AND o.task = s.task) \
+                     FROM submissions s WHERE s.id = $1",
+                )
+                .bind(submission_id)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or(crate::StoreError::NotFound("submission"))?;
+                Ok(row)
+            }
+
+            async fn lease_trial(
+                &self,
+                robot_id: i64,
+                tasks: &[String],
+                lease_id: &str,
+                now: i64,
+                lease_ms: i64,
+                usage_window_ms: i64,
+            ) -> crate::StoreResult<Option<crate::Trial>> {
+                let (Some(first), second) = (tasks.first(), tasks.get(1).or(tasks.first())) else { return Ok(None) };
+                let mut tx = self.begin_write().await?;
+                let holding: Option<i64> = sqlx::query_scalar("SELECT id FROM trials WHERE robot_id = $1 AND state = 'running' LIMIT 1")
+                    .bind(robot_id)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                if holding.is_some() {
+                    return Ok(None);
+                }
+                let pick = format!(
+                    "SELECT t.id FROM trials t JOIN submissions s ON s.id = t.submission_id \
+                     WHERE t.state = 'queued' AND s.state IN ('queued', 'running') AND s.task IN ($1, $2) \
+                     ORDER BY s.priority DESC, \
+                       (SELECT COUNT(*) FROM trials u JOIN submissions us ON us.id = u.submission_id \
+                        WHERE us.user_id = s.user_id AND u.started_at > $3) ASC, \
+                       s.created_at ASC, s.id ASC, t.position ASC \
+                     LIMIT 1{}",
+                    <$store as crate::backend::Dialect>::LEASE_LOCK
+                );
+                let picked: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(pick))
+                    .bind(first)
+                    .bind(second)
+                    .bind(now - usage_window_ms)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                let Some(trial_id) = picked else { return Ok(None) };
+                let updated = sqlx::query(
+                    "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
+                     attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'",
+                )
+                .bind(robot_id)
+                .bind(lease_id)
+                .bind(now + lease_ms)
+                .bind(now)
+                .bind(trial_id)
+                .execute(&mut *tx)
+                .await?;
+                if updated.rows_affected() != 1 {
+                    return Ok(None);
+                }
+                sqlx::query(
+                    "UPDATE submissions SET state = 'running', started_at = COALESCE(started_at, $1) \
+                     WHERE id = (SELECT submission_id FROM trials WHERE id = $2) AND state = 'queued'",
+                )
+                .bind(now)
+                .bind(trial_id)
+                .execute(&mut *tx)
+                .await?;
+                let trial: crate::Trial = sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.id = $1"))
+                    .bind(trial_id)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(Some(trial))
+            }
+
+            async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> crate::StoreResult<u64> {
+                Ok(sqlx::query("UPDATE trials SET lease_expires_at = $1 WHERE robot_id = $2 AND state = 'running'")
+                    .bind(now + lease_ms)
+                    .bind(robot_id)
+                    .execute(&self.pool)
+                    .await?
+                    .rows_affected())
+            }
+
+            async fn finish_trial(
+                &self,
+                trial_id: i64,
+                lease_id: &str,
+                outcome: crate::TrialOutcome,
+                max_attempts: i64,
+                now: i64,
+            ) -> crate::StoreResult<bool> {
+                let mut tx = self.begin_write().await?;
+                let held: Option<(i64, i64)> = sqlx::query_as(
+                    "SELECT submission_id, attempts FROM trials WHERE id = $1 AND lease_id = $2 AND state = 'running'",
+                )
+                .bind(trial_id)
+                .bind(lease_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+                let Some((submission_id, attempts)) = held else { return Ok(false) };
+                match outcome {
+                    crate::TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id } => {
+                        sqlx::query(
+                            "UPDATE trials SET state = 'finished', reward_g = $1, success = $2, duration_ms = $3, \
+                             inference_ms = $4, episode_id = $5, finished_at = $6, lease_id = NULL, lease_expires_at = NULL \
+                             WHERE id = $7",
+                        )
+                        .bind(reward_g)
+                        .bind(success)
+                        .bind(duration_ms)
+                        .bind(inference_ms)
+                        .bind(episode_id)
+                        .bind(now)
+                        .bind(trial_id)
+                        .execute(&mut *tx)
+                        .await?;
+                    }
+                    crate::TrialOutcome::PolicyFailed { error, episode_id } => {
+                        sqlx::query(
+                            "UPDATE trials SET state = 'failed', reward_g = 0, success = FALSE, error = $1, episode_id = $2, \
+                             finished_at = $3, lease_id = NULL, lease_expires_at = NULL WHERE id = $4",
+                        )
+                        .bind(error)
+                        .bind(episode_id)
+                        .bind(now)
+                        .bind(trial_id)
+                        .execute(&mut *tx)
+                        .await?;
+                    }
+                    crate::TrialOutcome::RobotFault { error } => {
+                        let state = if attempts >= max_attempts { "robot_fault" } else { "queued" };
+                        sqlx::query(
+                            "UPDATE trials SET state = $1, error = $2, robot_id = NULL, lease_id = NULL, lease_expires_at = NULL, \
+                             finished_at = CASE WHEN $1 = 'robot_fault' THEN $3 ELSE NULL END WHERE id = $4",
+                        )
+                        .bind(state)
+                        .bind(error)
+                        .bind(now)
+                        .bind(trial_id)
+                        .execute(&mut *tx)
+                        .await?;
+                    }
+                }
+                settle_submission(&mut *tx, submission_id, now).await?;
+                tx.commit().await?;
+                Ok(true)
+            }
+
+            async fn expire_leases(&self, now: i64, max_attempts: i64) -> crate::StoreResult<Vec<i64>> {
+                let mut tx = self.begin_write().await?;
+                let expired: Vec<(i64, i64, i64)> = sqlx::query_as(
+                    "SELECT id, submission_id, attempts FROM trials WHERE state = 'running' AND lease_expires_at < $1",
+                )
+                .bind(now)
+                .fetch_all(&mut *tx)
+                .await?;
+                for (id, submission_id, attempts) in &expired {
+                    let state = if *attempts >= max_attempts { "robot_fault" } else { "queued" };
+                    sqlx::query(
+                        "UPDATE trials SET state = $1, error = 'the robot stopped reporting (lease expired)', robot_id = NULL, \
+                         lease_id = NULL, lease_expires_at = NULL, finished_at = CASE WHEN $1 = 'robot_fault' THEN $2 ELSE NULL END \
+                         WHERE id = $3",
+                    )
+                    .bind(state)
+                    .bind(now)
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                    settle_submission(&mut *tx, *submission_id, now).await?;
+                }
+                tx.commit().await?;
+                Ok(expired.into_iter().map(|(id, _, _)| id).collect())
+            }
+
+            async fn cancel_submission(
+                &self,
+                id: i64,
+                actor: crate::AuditActor,
+            ) -> crate::StoreResult<(crate::Submission, Vec<i64>)> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let sub: crate::Submission = sqlx::query_as(concat!("SELECT ", crate::backend::submission_columns!(), " FROM submissions WHERE id = $1"))
+                    .bind(id)
+                    .fetch_optional(&mut *tx)
+                    .await?
+                    .ok_or(crate::StoreError::NotFound("submission"))?;
+                if !sub.is_active() {
+                    return Err(crate::StoreError::Refused(format!("the submission is {}; only queued or running ones can be cancelled", sub.state)));
+                }
+                let robots: Vec<i64> = sqlx::query_scalar("SELECT robot_id FROM trials WHERE submission_id = $1 AND state = 'running' AND robot_id IS NOT NULL")
+                    .bind(id)
+                    .fetch_all(&mut *tx)
+                    .await?;
+                sqlx::query(
+                    "UPDATE trials SET state = 'cancelled', lease_id = NULL, lease_expires_at = NULL, finished_at = $1 \
+                     WHERE submission_id = $2 AND state IN ('queued', 'running')",
+                )
+                .bind(now)
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+                let sub: crate::Submission = sqlx::query_as(concat!(
+                    "UPDATE submissions SET state = 'cancelled', finished_at = $1 WHERE id = $2 RETURNING ",
+                    crate::backend::submission_columns!()
+                ))
+                .bind(now)
+                .bind(id)
+                .fetch_one(&mut *tx)
+                .await?;
+                audit_insert(&mut *tx, actor, "submission.cancel", &format!("submission #{id}"), "", now).await?;
+                tx.commit().await?;
+                Ok((sub, robots))
+            }
+
+            async fn set_submission_priority(
+                &self,
+                id: i64,
+                priority: i64,
+                actor: crate::AuditActor,
+            ) -> crate::StoreResult<crate::Submission> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let sub: crate::Submission = sqlx::query_as(concat!(
+                    "UPDATE submissions SET priority = $1 WHERE id = $2 RETURNING ",
+                    crate::backend::submission_columns!()
+                ))
+                .bind(priority)
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await?
+                .ok_or(crate::StoreError::NotFound("submission"))?;
+                audit_insert(&mut *tx, actor, "submission.priority", &format!("submission #{id}"), &priority.to_string(), now).await?;
+                tx.commit().await?;
+                Ok(sub)
+            }
+
+            async fn requeue_trial(&self, id: i64, actor: crate::AuditActor) -> crate::StoreResult<crate::Trial> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let found: Option<(i64, String)> = sqlx::query_as("SELECT submission_id, state FROM trials WHERE id = $1")
+                    .bind(id)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                let (submission_id, state) = found.ok_or(crate::StoreError::NotFound("trial"))?;
+                if !matches!(state.as_str(), "finished" | "failed" | "robot_fault") {
+                    return Err(crate::StoreError::Refused(format!("the trial is {state}; only finished, failed or faulted trials can be re-queued")));
+                }
+                sqlx::query(
+                    "UPDATE trials SET state = 'queued', attempts = 0, robot_id = NULL, reward_g = NULL, success = NULL, \
+                     duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', started_at = NULL, finished_at = NULL \
+                     WHERE id = $1",
+                )
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+                sqlx::query("UPDATE submissions SET state = 'running', finished_at = NULL WHERE id = $1 AND state IN ('finished', 'failed')")
+                    .bind(submission_id)
+                    .execute(&mut *tx)
+                    .await?;
+                audit_insert(&mut *tx, actor, "trial.requeue", &format!("trial #{id} of submission #{submission_id}"), "", now).await?;
+                let trial: crate::Trial = sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.id = $1"))
+                    .bind(id)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(trial)
+            }
+
             async fn audit_log(&self, limit: i64) -> crate::StoreResult<Vec<crate::AuditEntry>> {
                 Ok(sqlx::query_as(
                     "SELECT a.id, a.actor_id, u.email AS actor_email, a.action, a.target, a.detail, \
@@ -708,6 +1141,35 @@ macro_rules! impl_store {
             .ok_or(crate::StoreError::NotFound("user"))?;
             crate::backend::check_last_admin(&target, &admins, stays_active_admin)?;
             Ok(target)
+        }
+
+        /// A submission whose trials have all ended is finished (or failed, when every trial
+        /// was a robot fault); one with trials left keeps running.
+        async fn settle_submission(
+            conn: &mut <$db as sqlx::Database>::Connection,
+            submission_id: i64,
+            now: i64,
+        ) -> crate::StoreResult<()> {
+            let (open, faulted, total): (i64, i64, i64) = sqlx::query_as(
+                "SELECT \
+                   COALESCE(SUM(CASE WHEN state IN ('queued', 'running') THEN 1 ELSE 0 END), 0), \
+                   COALESCE(SUM(CASE WHEN state = 'robot_fault' THEN 1 ELSE 0 END), 0), \
+                   COUNT(*) \
+                 FROM trials WHERE submission_id = $1",
+            )
+            .bind(submission_id)
+            .fetch_one(&mut *conn)
+            .await?;
+            if open == 0 {
+                let state = if faulted == total { "failed" } else { "finished" };
+                sqlx::query("UPDATE submissions SET state = $1, finished_at = $2 WHERE id = $3 AND state IN ('queued', 'running')")
+                    .bind(state)
+                    .bind(now)
+                    .bind(submission_id)
+                    .execute(&mut *conn)
+                    .await?;
+            }
+            Ok(())
         }
 
         async fn event_insert(

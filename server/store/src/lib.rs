@@ -165,6 +165,44 @@ pub trait Store: Send + Sync + 'static {
     /// Newest first.
     async fn episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<Episode>>;
 
+    // --- evaluation ---
+    /// Stores the task's grid positions that are missing (existing ones never change).
+    async fn ensure_trial_grid(&self, task: &str, conditions: &[NewCondition]) -> StoreResult<()>;
+    async fn trial_grid(&self, task: &str) -> StoreResult<Vec<TrialCondition>>;
+    /// Creates a queued submission with one trial per grid position, in one transaction.
+    /// With a quota, refuses ([`StoreError::Refused`]) a user over their daily or concurrent
+    /// limit; nothing is written then.
+    async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission>;
+    async fn submission(&self, id: i64) -> StoreResult<Option<Submission>>;
+    /// Newest first; all users' when `user_id` is `None`.
+    async fn submissions(&self, user_id: Option<i64>, limit: i64) -> StoreResult<Vec<Submission>>;
+    /// In grid order.
+    async fn trials(&self, submission_id: i64) -> StoreResult<Vec<Trial>>;
+    async fn trial(&self, id: i64) -> StoreResult<Option<Trial>>;
+    /// Queued trials that run before this submission's next one (an estimate: fair share
+    /// may reorder users), and how many trials of the task are running.
+    async fn queue_ahead(&self, submission_id: i64) -> StoreResult<(i64, i64)>;
+    /// Leases the next trial for an idle robot that runs `tasks`: admin priority first, then
+    /// the user who used the cells least in the last `usage_window_ms`, then the oldest
+    /// submission. `None` when nothing is queued or the robot already holds a lease. No trial
+    /// is ever leased twice, even by servers racing on one database.
+    async fn lease_trial(&self, robot_id: i64, tasks: &[String], lease_id: &str, now: i64, lease_ms: i64, usage_window_ms: i64) -> StoreResult<Option<Trial>>;
+    /// Extends the leases a robot holds (its heartbeats); returns how many.
+    async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
+    /// Records how a leased trial ended; `false` when the lease is no longer valid (expired
+    /// and re-queued, or cancelled), in which case nothing changes.
+    async fn finish_trial(&self, trial_id: i64, lease_id: &str, outcome: TrialOutcome, max_attempts: i64, now: i64) -> StoreResult<bool>;
+    /// Re-queues trials whose lease expired (or marks them robot faults after
+    /// `max_attempts`); returns their ids.
+    async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>>;
+    /// Cancels a queued or running submission and its unfinished trials; returns the robots
+    /// that were running one of them.
+    async fn cancel_submission(&self, id: i64, actor: AuditActor) -> StoreResult<(Submission, Vec<i64>)>;
+    /// Admin priority override (audited).
+    async fn set_submission_priority(&self, id: i64, priority: i64, actor: AuditActor) -> StoreResult<Submission>;
+    /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
+    async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
+
     // --- audit log ---
     async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;
 }

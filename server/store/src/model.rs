@@ -255,3 +255,122 @@ pub struct EpisodeFilter {
     pub task: Option<String>,
     pub limit: i64,
 }
+
+/// One cell of a task's fixed evaluation grid.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct TrialCondition {
+    pub id: i64,
+    pub task: String,
+    pub position: i64,
+    pub split: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: i64,
+}
+
+#[derive(Debug, Clone)]
+pub struct NewCondition {
+    pub position: i64,
+    pub split: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: i64,
+}
+
+#[derive(Debug, Clone)]
+pub struct NewSubmission {
+    pub user_id: i64,
+    pub task: String,
+    pub name: String,
+    pub method: String,
+    pub representation: String,
+    pub description: String,
+    pub paper_url: String,
+    pub code_url: String,
+    pub anonymous: bool,
+    pub baseline: Option<String>,
+    pub package_key: Option<String>,
+    pub package_sha256: String,
+    pub package_bytes: i64,
+    pub manifest: String,
+    pub inference_ms: Option<f64>,
+}
+
+/// Limits on a user's submissions; `None` for admins.
+#[derive(Debug, Clone, Copy)]
+pub struct Quota {
+    pub per_day: i64,
+    pub concurrent: i64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct Submission {
+    pub id: i64,
+    pub user_id: i64,
+    pub task: String,
+    pub name: String,
+    pub method: String,
+    pub representation: String,
+    pub description: String,
+    pub paper_url: String,
+    pub code_url: String,
+    pub anonymous: bool,
+    pub baseline: Option<String>,
+    pub state: String,
+    pub priority: i64,
+    pub package_key: Option<String>,
+    pub package_sha256: String,
+    pub package_bytes: i64,
+    pub manifest: String,
+    pub inference_ms: Option<f64>,
+    pub error: String,
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+}
+
+impl Submission {
+    pub fn is_active(&self) -> bool {
+        matches!(self.state.as_str(), "queued" | "running")
+    }
+}
+
+/// A trial with its conditions.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct Trial {
+    pub id: i64,
+    pub submission_id: i64,
+    pub position: i64,
+    pub state: String,
+    pub robot_id: Option<i64>,
+    pub lease_id: Option<String>,
+    pub lease_expires_at: Option<i64>,
+    pub attempts: i64,
+    pub reward_g: Option<f64>,
+    pub success: Option<bool>,
+    pub duration_ms: Option<i64>,
+    pub inference_ms: Option<f64>,
+    pub episode_id: Option<String>,
+    pub error: String,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    pub split: String,
+    pub task: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: i64,
+}
+
+/// How a leased trial ended, as its worker reported it.
+#[derive(Debug, Clone)]
+pub enum TrialOutcome {
+    /// The episode ran: reward and success count for the policy.
+    Finished { reward_g: Option<f64>, success: Option<bool>, duration_ms: i64, inference_ms: Option<f64>, episode_id: Option<String> },
+    /// The policy broke (NaN actions, inference error): a failure of the policy.
+    PolicyFailed { error: String, episode_id: Option<String> },
+    /// The cell broke: the trial is queued again, up to the attempt limit.
+    RobotFault { error: String },
+}

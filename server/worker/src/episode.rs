@@ -21,6 +21,84 @@ pub enum EpisodeError {
     Robot(#[from] RobotError),
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    /// The policy broke: its fault, not the cell's.
+    #[error("the policy failed: {0}")]
+    Policy(String),
+    #[error("the episode was cancelled")]
+    Cancelled,
+}
+
+/// Who acts, at run time.
+pub enum Driver {
+    Expert,
+    Zero,
+    Policy(PolicyDriver),
+}
+
+impl From<Controller> for Driver {
+    fn from(c: Controller) -> Self {
+        match c {
+            Controller::Expert => Driver::Expert,
+            Controller::Zero => Driver::Zero,
+        }
+    }
+}
+
+/// Runs an ONNX policy quasi open-loop (TOTO): predict a chunk of actions from the current
+/// image and joints, execute them at the manifest's rate, then predict again.
+pub struct PolicyDriver {
+    policy: portal_policy::Policy,
+    pending: std::collections::VecDeque<[f32; 8]>,
+    /// Control steps the current action is still held for.
+    hold: u32,
+    current: Option<Action>,
+    base: [f32; 7],
+    pub latencies_ms: Vec<f64>,
+}
+
+impl PolicyDriver {
+    pub fn new(policy: portal_policy::Policy) -> Self {
+        PolicyDriver { policy, pending: Default::default(), hold: 0, current: None, base: [0.0; 7], latencies_ms: Vec::new() }
+    }
+
+    fn needs_query(&self) -> bool {
+        self.hold == 0 && self.pending.is_empty()
+    }
+
+    fn act(&mut self, obs: &crate::Observation) -> Result<Action, EpisodeError> {
+        if self.hold == 0 {
+            if self.pending.is_empty() {
+                let camera = &self.policy.manifest().observation.image.camera;
+                let (_, frame) = obs
+                    .frames
+                    .iter()
+                    .find(|(name, _)| name == camera)
+                    .ok_or_else(|| RobotError::Fault(format!("no frame from camera {camera} at a policy query")))?;
+                let image = self.policy.image_input(&frame.rgb, frame.width, frame.height);
+                let started = Instant::now();
+                let chunk = self.policy.infer(image, obs.joints).map_err(EpisodeError::Policy)?;
+                self.latencies_ms.push(started.elapsed().as_secs_f64() * 1e3);
+                self.base = obs.joints;
+                self.pending.extend(chunk);
+            }
+            let a = self.pending.pop_front().expect("a chunk has at least one action");
+            let mut joints = [0f32; 7];
+            for (i, j) in joints.iter_mut().enumerate() {
+                *j = match self.policy.manifest().action.mode {
+                    portal_policy::ActionMode::Absolute => a[i],
+                    portal_policy::ActionMode::Delta => self.base[i] + a[i],
+                };
+            }
+            self.current = Some(Action { joints, gripper: a[7].clamp(0.0, 1.0) });
+            self.hold = self.policy.manifest().steps_per_action();
+        }
+        self.hold -= 1;
+        Ok(self.current.expect("set above"))
+    }
+
+    pub fn mean_latency_ms(&self) -> f64 {
+        if self.latencies_ms.is_empty() { 0.0 } else { self.latencies_ms.iter().sum::<f64>() / self.latencies_ms.len() as f64 }
+    }
 }
 
 /// What came of one episode.
@@ -40,6 +118,8 @@ pub struct Provenance {
     pub robot: String,
     /// The policy or operator that acted, e.g. `scripted-expert`.
     pub actor: String,
+    /// More metadata, e.g. the trial and submission ids.
+    pub extra: Vec<(String, String)>,
 }
 
 /// Runs an episode of `controller` on `robot` under `conditions`, recording it to `path`.
@@ -50,13 +130,25 @@ pub fn run<R: Robot + ?Sized>(
     provenance: &Provenance,
     path: &Path,
 ) -> Result<EpisodeOutcome, EpisodeError> {
+    run_with(robot, &mut Driver::from(controller), conditions, provenance, path, None)
+}
+
+/// [`run`] with any driver, stopping early when `cancel` turns true.
+pub fn run_with<R: Robot + ?Sized>(
+    robot: &mut R,
+    driver: &mut Driver,
+    conditions: &EpisodeConditions,
+    provenance: &Provenance,
+    path: &Path,
+    cancel: Option<&std::sync::atomic::AtomicBool>,
+) -> Result<EpisodeOutcome, EpisodeError> {
     let started = Instant::now();
     let hz = robot.control_hz();
     let every = (hz / VIDEO_HZ).round().max(1.0) as u64;
     let task: portal_protocol::Task = conditions.task.parse().map_err(RobotError::Unsupported)?;
-    let max_steps = match controller {
-        Controller::Expert => (MAX_EPISODE_S * hz) as u64,
-        Controller::Zero => (task.horizon_s() * hz).round() as u64,
+    let max_steps = match driver {
+        Driver::Expert => (MAX_EPISODE_S * hz) as u64,
+        Driver::Zero | Driver::Policy(_) => (task.horizon_s() * hz).round() as u64,
     };
     let cameras = robot.describe().cameras;
     robot.reset(conditions)?;
@@ -65,16 +157,21 @@ pub fn run<R: Robot + ?Sized>(
     let mut cmd_latency_max_ms = 0f64;
     let mut hold = None;
     while steps < max_steps {
-        let obs = robot.observe(steps % every == 0)?;
+        if cancel.is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
+            return Err(EpisodeError::Cancelled);
+        }
+        let query = matches!(driver, Driver::Policy(p) if p.needs_query());
+        let obs = robot.observe(steps % every == 0 || query)?;
         t = obs.time_ns;
         rec.joint_state(t, &obs.joints, obs.gripper)?;
         for (name, frame) in &obs.frames {
             rec.camera(t, name, frame)?;
         }
         frames += u64::from(!obs.frames.is_empty());
-        let action = match controller {
-            Controller::Expert => robot.expert_action()?,
-            Controller::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
+        let action = match driver {
+            Driver::Expert => robot.expert_action()?,
+            Driver::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
+            Driver::Policy(p) => Some(p.act(&obs)?),
         };
         let Some(action) = action else { break };
         rec.action(t, &action.joints, action.gripper)?;
@@ -101,7 +198,7 @@ pub fn run<R: Robot + ?Sized>(
         ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
         ("seed", c.seed.to_string()),
         // Collection method in the catalogue's terms: built-in baselines are policies.
-        ("source", match controller { Controller::Expert => "expert", Controller::Zero => "policy" }.to_owned()),
+        ("source", if matches!(driver, Driver::Expert) { "expert" } else { "policy" }.to_owned()),
         ("actor", provenance.actor.clone()),
         ("robot", provenance.robot.clone()),
         ("cameras", cameras.join(",")),
@@ -115,7 +212,11 @@ pub fn run<R: Robot + ?Sized>(
         ("success", opt(success.map(|s| s.to_string()))),
         ("step_latency_max_ms", format!("{cmd_latency_max_ms:.3}")),
         ("wall_time_ms", started.elapsed().as_millis().to_string()),
+        ("inference_ms_mean", match driver { Driver::Policy(p) => format!("{:.3}", p.mean_latency_ms()), _ => String::new() }),
+        ("policy_queries", match driver { Driver::Policy(p) => p.latencies_ms.len().to_string(), _ => String::new() }),
     ];
-    rec.finish(meta.into_iter().map(|(k, v)| (k.to_owned(), v)).collect::<BTreeMap<_, _>>())?;
+    let mut meta: BTreeMap<String, String> = meta.into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
+    meta.extend(provenance.extra.iter().map(|(k, v)| (k.clone(), v.clone())));
+    rec.finish(meta)?;
     Ok(EpisodeOutcome { reward_g: measured.reward_g, success, duration_s, steps, frames })
 }

@@ -22,6 +22,8 @@ struct Shared<R> {
     robot: Arc<Mutex<R>>,
     uploader: Uploader,
     jobs: Arc<AtomicUsize>,
+    /// Cancel flags of running trials.
+    cancels: Arc<Mutex<std::collections::HashMap<i64, Arc<std::sync::atomic::AtomicBool>>>>,
     outbox: mpsc::UnboundedSender<WorkerMessage>,
     shutdown: watch::Receiver<bool>,
 }
@@ -32,6 +34,7 @@ impl<R> Clone for Shared<R> {
             robot: self.robot.clone(),
             uploader: self.uploader.clone(),
             jobs: self.jobs.clone(),
+            cancels: self.cancels.clone(),
             outbox: self.outbox.clone(),
             shutdown: self.shutdown.clone(),
         }
@@ -85,7 +88,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
     let url = worker_url(&config.server)?;
     let uploader = Uploader::new(&config.server, &config.token, config.spool_dir.clone(), config.max_backoff).map_err(RunError::Spool)?;
     let (outbox, mut outgoing) = mpsc::unbounded_channel();
-    let shared = Shared { robot: Arc::new(Mutex::new(robot)), uploader, jobs: Arc::default(), outbox, shutdown: shutdown.clone() };
+    let shared = Shared { robot: Arc::new(Mutex::new(robot)), uploader, jobs: Arc::default(), cancels: Arc::default(), outbox, shutdown: shutdown.clone() };
     tokio::spawn(upload_leftovers(shared.clone()));
     let mut backoff = Duration::from_millis(250);
     let mut checked_once = false;
@@ -140,7 +143,7 @@ async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: C
     let id = uuid::Uuid::new_v4().to_string();
     let draft = shared.uploader.draft_path(&id);
     let robot = shared.robot.clone();
-    let provenance = Provenance { robot: robot_name, actor: actor_name(controller).into() };
+    let provenance = Provenance { robot: robot_name, actor: actor_name(controller).into(), extra: Vec::new() };
     let ran = tokio::task::spawn_blocking(move || {
         let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
         episode::run(&mut *robot, controller, &conditions, &provenance, &draft)
@@ -169,7 +172,92 @@ async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: C
     let _ = shared.outbox.send(answer);
     let report = self_check(&shared.robot, None).await;
     let _ = shared.outbox.send(report);
-    shared.jobs.fetch_sub(1, Ordering::SeqCst);
+    job_done(&shared);
+}
+
+/// Ends a job and tells the portal at once that the cell is free again, so the next job need
+/// not wait for the next heartbeat.
+fn job_done<R>(shared: &Shared<R>) {
+    if shared.jobs.fetch_sub(1, Ordering::SeqCst) == 1 {
+        let _ = shared.outbox.send(WorkerMessage::Heartbeat { seq: 0, busy: false });
+    }
+}
+
+/// Runs one leased trial: fetch the package, run the policy, upload the recording, report.
+async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String, submission_id: i64, package_url: String, package_sha256: String, conditions: EpisodeConditions, robot_name: String) {
+    use portal_protocol::worker::TrialReport;
+    let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).insert(trial_id, cancel.clone());
+    let id = uuid::Uuid::new_v4().to_string();
+    let package = shared.uploader.draft_path(&format!("trial-{trial_id}-package"));
+    let report = match shared.uploader.download(&package_url, &package, &package_sha256).await {
+        Err(e) => TrialReport::RobotFault { error: e },
+        Ok(_) => {
+            let (robot, draft, pkg) = (shared.robot.clone(), shared.uploader.draft_path(&id), package.clone());
+            let provenance = Provenance {
+                robot: robot_name,
+                actor: format!("submission #{submission_id}"),
+                extra: vec![("trial_id".into(), trial_id.to_string()), ("submission_id".into(), submission_id.to_string())],
+            };
+            let cancel = cancel.clone();
+            let ran = tokio::task::spawn_blocking(move || {
+                let loaded = std::fs::File::open(&pkg)
+                    .map_err(|e| e.to_string())
+                    .and_then(|f| portal_policy::package::read(f, u64::MAX))
+                    .and_then(|p| portal_policy::Policy::load(&p.manifest, &p.model));
+                let policy = match loaded {
+                    Ok(p) => p,
+                    Err(e) => return Err(episode::EpisodeError::Policy(e)),
+                };
+                let mut driver = episode::Driver::Policy(episode::PolicyDriver::new(policy));
+                let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
+                let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel))?;
+                let latency = match &driver {
+                    episode::Driver::Policy(p) => p.mean_latency_ms(),
+                    _ => 0.0,
+                };
+                Ok((outcome, latency))
+            })
+            .await;
+            let _ = std::fs::remove_file(&package);
+            match ran {
+                Ok(Ok((outcome, latency))) => match shared.uploader.seal(&id) {
+                    Ok(_) => {
+                        let mut shutdown = shared.shutdown.clone();
+                        match shared.uploader.upload(&id, &mut shutdown).await {
+                            Ok(_) => TrialReport::Finished {
+                                episode_id: id,
+                                reward_g: outcome.reward_g,
+                                success: outcome.success,
+                                duration_ms: (outcome.duration_s * 1000.0) as u64,
+                                inference_ms: latency as f32,
+                            },
+                            Err(e) => TrialReport::RobotFault { error: format!("uploading the recording: {e}") },
+                        }
+                    }
+                    Err(e) => TrialReport::RobotFault { error: format!("sealing the recording: {e}") },
+                },
+                Ok(Err(e)) => {
+                    shared.uploader.discard(&id);
+                    match e {
+                        episode::EpisodeError::Policy(error) => TrialReport::PolicyFailed { error, episode_id: None },
+                        other => TrialReport::RobotFault { error: other.to_string() },
+                    }
+                }
+                Err(e) => {
+                    shared.uploader.discard(&id);
+                    TrialReport::RobotFault { error: format!("the trial crashed: {e}") }
+                }
+            }
+        }
+    };
+    shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).remove(&trial_id);
+    if !cancel.load(Ordering::Relaxed) {
+        let _ = shared.outbox.send(WorkerMessage::TrialResult { trial_id, lease_id, report });
+    }
+    let check = self_check(&shared.robot, None).await;
+    let _ = shared.outbox.send(check);
+    job_done(&shared);
 }
 
 fn actor_name(controller: Controller) -> &'static str {
@@ -274,6 +362,19 @@ async fn session<R: Robot>(
             msg = ws.next() => match msg {
                 Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
                     Ok(ServerMessage::RunSelfCheck { request_id }) => spawn_self_check(shared, Some(request_id)),
+                    Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, package_url, package_sha256, conditions }) => {
+                        if shared.jobs.compare_exchange(0, 1, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
+                            tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, package_url, package_sha256, conditions, robot_name.clone()));
+                        } else {
+                            let report = portal_protocol::worker::TrialReport::RobotFault { error: "the cell is busy with another job".into() };
+                            let _ = shared.outbox.send(WorkerMessage::TrialResult { trial_id, lease_id, report });
+                        }
+                    }
+                    Ok(ServerMessage::CancelTrial { trial_id }) => {
+                        if let Some(flag) = shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).get(&trial_id) {
+                            flag.store(true, Ordering::Relaxed);
+                        }
+                    }
                     Ok(ServerMessage::RecordEpisode { request_id, controller, conditions }) => {
                         // One job at a time: the cell is one robot.
                         if shared.jobs.compare_exchange(0, 1, Ordering::SeqCst, Ordering::SeqCst).is_ok() {

@@ -147,6 +147,62 @@ impl Uploader {
         }
     }
 
+    /// Downloads `path` (on the portal, with the robot token) to `dest`, checking its SHA-256;
+    /// a few retries on network trouble.
+    pub async fn download(&self, path: &str, dest: &Path, sha256: &str) -> Result<u64, String> {
+        use futures::StreamExt;
+        use tokio::io::AsyncWriteExt;
+        let url = format!("{}{path}", self.base);
+        let mut last = String::new();
+        for attempt in 0..4u32 {
+            if attempt > 0 {
+                tokio::time::sleep(Duration::from_millis(300 * 2u64.pow(attempt))).await;
+            }
+            let res = match self.client.get(&url).bearer_auth(&self.token).send().await {
+                Ok(r) if r.status().is_success() => r,
+                Ok(r) if r.status().is_server_error() => {
+                    last = format!("status {}", r.status());
+                    continue;
+                }
+                Ok(r) => return Err(format!("the portal refused the download ({}): {}", r.status(), error_message(&r.text().await.unwrap_or_default()))),
+                Err(e) => {
+                    last = e.to_string();
+                    continue;
+                }
+            };
+            let mut file = tokio::fs::File::create(dest).await.map_err(|e| e.to_string())?;
+            let mut hasher = Sha256::new();
+            let mut size = 0u64;
+            let mut body = res.bytes_stream();
+            let mut broke = None;
+            while let Some(chunk) = body.next().await {
+                match chunk {
+                    Ok(c) => {
+                        size += c.len() as u64;
+                        hasher.update(&c);
+                        file.write_all(&c).await.map_err(|e| e.to_string())?;
+                    }
+                    Err(e) => {
+                        broke = Some(e.to_string());
+                        break;
+                    }
+                }
+            }
+            if let Some(e) = broke {
+                last = e;
+                continue;
+            }
+            file.flush().await.map_err(|e| e.to_string())?;
+            let got = hex::encode(hasher.finalize());
+            if got != sha256 {
+                last = format!("checksum mismatch: got {got}, expected {sha256}");
+                continue;
+            }
+            return Ok(size);
+        }
+        Err(format!("downloading {path} failed: {last}"))
+    }
+
     async fn reject(&self, id: &str, reason: &str) {
         let dir = self.spool.join("rejected");
         let _ = tokio::fs::create_dir_all(&dir).await;

@@ -135,7 +135,7 @@ fn conditions() -> EpisodeConditions {
 }
 
 fn provenance() -> Provenance {
-    Provenance { robot: "lab-arm".into(), actor: "zero-action".into() }
+    Provenance { robot: "lab-arm".into(), actor: "zero-action".into(), extra: Vec::new() }
 }
 
 #[test]

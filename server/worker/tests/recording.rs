@@ -19,7 +19,7 @@ fn an_expert_episode_is_recorded_to_a_valid_mcap() {
         lighting_intensity: 1.0,
         lighting_azimuth_deg: 30.0,
     };
-    let provenance = Provenance { robot: "sim-pouring".into(), actor: "scripted-expert".into() };
+    let provenance = Provenance { robot: "sim-pouring".into(), actor: "scripted-expert".into(), extra: Vec::new() };
     let mut robot = SimRobot::new(Task::Pouring);
     let outcome = episode::run(&mut robot, Controller::Expert, &conditions, &provenance, &path).unwrap();
     assert!(outcome.steps > 200 && outcome.frames > 60, "{outcome:?}");

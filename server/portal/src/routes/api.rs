@@ -28,10 +28,12 @@ use crate::views;
     paths(
         me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
         super::robots::worker_socket,
+        super::submissions::create, super::submissions::list, super::submissions::show, super::submissions::cancel,
+        super::submissions::package, super::submissions::example,
         super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording,
         super::ops::healthz, super::ops::readyz
     ),
-    components(schemas(portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, RobotInfo, RobotStatus, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, RobotInfo, RobotStatus, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]

@@ -10,10 +10,12 @@ mod episodes;
 mod ops;
 mod pages;
 mod robots;
+mod submissions;
 
 use std::any::Any;
 
 use axum::Router;
+use axum::extract::DefaultBodyLimit;
 use axum::http::Method;
 use axum::middleware::from_fn_with_state;
 use axum::response::{IntoResponse, Response};
@@ -108,6 +110,13 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/robots", Public, get(api::robots))
         .add(M::GET, "/api/v1/worker", Robot, get(robots::worker_socket))
         .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
+        .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
+        .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))
+        .add(M::GET, "/api/v1/submissions", signed_in, get(submissions::list))
+        .add(M::GET, "/api/v1/submissions/{id}", signed_in, get(submissions::show))
+        .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
+        .add(M::GET, "/api/v1/submissions/{id}/package", signed_in, get(submissions::package))
+        .add(M::GET, "/api/v1/tasks/{task}/example-policy", Public, get(submissions::example))
         .add(M::GET, "/api/v1/episodes", admin, get(episodes::list))
         .add(M::GET, "/api/v1/episodes/{id}", admin, get(episodes::show))
         .add(M::GET, "/api/v1/episodes/{id}/recording", admin, get(episodes::recording))

@@ -1,0 +1,29 @@
+//! Evaluation: the trial grid, policy submissions and the scheduler that runs their trials on
+//! robot cells (`docs/scheduling.md`).
+
+pub mod grid;
+pub mod scheduler;
+pub mod submit;
+
+use portal_protocol::worker::TrialReport;
+use portal_store::TrialOutcome;
+
+/// Text from a worker is bounded and stripped of control characters before it is stored.
+fn clean_text(s: &str) -> String {
+    s.chars().filter(|c| !c.is_control()).take(1000).collect()
+}
+
+pub fn trial_outcome(report: TrialReport) -> TrialOutcome {
+    let finite = |v: Option<f32>| v.filter(|x| x.is_finite()).map(f64::from);
+    match report {
+        TrialReport::Finished { episode_id, reward_g, success, duration_ms, inference_ms } => TrialOutcome::Finished {
+            reward_g: finite(reward_g),
+            success,
+            duration_ms: duration_ms.min(i64::MAX as u64) as i64,
+            inference_ms: finite(Some(inference_ms)),
+            episode_id: Some(clean_text(&episode_id)),
+        },
+        TrialReport::PolicyFailed { error, episode_id } => TrialOutcome::PolicyFailed { error: clean_text(&error), episode_id: episode_id.map(|e| clean_text(&e)) },
+        TrialReport::RobotFault { error } => TrialOutcome::RobotFault { error: clean_text(&error) },
+    }
+}

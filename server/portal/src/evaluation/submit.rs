@@ -1,0 +1,205 @@
+//! Receiving a policy submission: the multipart upload streams to a temporary file (hashed,
+//! size-limited, never held whole in memory), the package is checked in the stub environment
+//! (manifest, model shapes, a run on stub observations, latency), and only a valid package is
+//! stored and queued. A rejected upload leaves no blob and no row and costs no quota.
+
+use std::path::{Path, PathBuf};
+
+use axum::extract::Multipart;
+use portal_policy::{Manifest, Policy, package};
+use portal_protocol::{Role, Task};
+use portal_store::{NewSubmission, Quota, Submission, User};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use crate::app::AppState;
+use crate::error::{AppError, AppResult};
+
+const MAX_FIELD_BYTES: usize = 16 * 1024;
+
+/// The form fields of a submission.
+#[derive(Debug, Default, Clone)]
+pub struct Fields {
+    pub task: String,
+    pub name: String,
+    pub method: String,
+    pub representation: String,
+    pub description: String,
+    pub paper_url: String,
+    pub code_url: String,
+    pub anonymous: bool,
+}
+
+struct TempFile(PathBuf);
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+fn clean(field: &str, value: &str, max: usize, required: bool) -> AppResult<String> {
+    let v = value.trim();
+    if required && v.is_empty() {
+        return Err(AppError::Invalid(format!("{field} is required")));
+    }
+    if v.chars().count() > max {
+        return Err(AppError::Invalid(format!("{field} may be at most {max} characters")));
+    }
+    if v.chars().any(|c| c.is_control() && c != '\n' && c != '\r' && c != '\t') {
+        return Err(AppError::Invalid(format!("{field} contains control characters")));
+    }
+    Ok(v.to_owned())
+}
+
+fn clean_link(field: &str, value: &str) -> AppResult<String> {
+    let v = clean(field, value, 500, false)?;
+    if v.is_empty() {
+        return Ok(v);
+    }
+    match url::Url::parse(&v) {
+        Ok(u) if matches!(u.scheme(), "http" | "https") => Ok(u.to_string()),
+        _ => Err(AppError::Invalid(format!("{field} must be an http:// or https:// link"))),
+    }
+}
+
+impl Fields {
+    fn checked(self) -> AppResult<(Task, Fields)> {
+        let task: Task = self.task.trim().parse().map_err(|e: String| AppError::Invalid(format!("task: {e}")))?;
+        Ok((
+            task,
+            Fields {
+                task: task.to_string(),
+                name: clean("name", &self.name, 100, true)?,
+                method: clean("method", &self.method, 100, false)?,
+                representation: clean("representation", &self.representation, 100, false)?,
+                description: clean("description", &self.description, 4000, false)?,
+                paper_url: clean_link("paper_url", &self.paper_url)?,
+                code_url: clean_link("code_url", &self.code_url)?,
+                anonymous: self.anonymous,
+            },
+        ))
+    }
+}
+
+pub fn quota_for(app: &AppState, user: &User) -> Option<Quota> {
+    (user.role != Role::Admin).then(|| Quota {
+        per_day: app.config.submissions_per_day as i64,
+        concurrent: app.config.concurrent_submissions as i64,
+    })
+}
+
+/// Reads the multipart body: text fields, and the `package` file streamed to `dest`.
+async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fields, Option<(String, u64)>)> {
+    let mut fields = Fields::default();
+    let mut package = None;
+    let broken = |e: axum::extract::multipart::MultipartError| AppError::BadRequest(format!("the upload is not valid multipart/form-data: {}", e.body_text()));
+    while let Some(mut field) = form.next_field().await.map_err(broken)? {
+        let name = field.name().unwrap_or_default().to_owned();
+        if name == "package" {
+            if package.is_some() {
+                return Err(AppError::BadRequest("send one package".into()));
+            }
+            let mut file = tokio::fs::File::create(dest).await.map_err(|e| AppError::Internal(e.into()))?;
+            let mut hasher = Sha256::new();
+            let mut size = 0u64;
+            while let Some(chunk) = field.chunk().await.map_err(broken)? {
+                size += chunk.len() as u64;
+                if size > limit {
+                    return Err(AppError::PayloadTooLarge(format!("policy packages may be at most {limit} bytes")));
+                }
+                hasher.update(&chunk);
+                file.write_all(&chunk).await.map_err(|e| AppError::Internal(e.into()))?;
+            }
+            file.flush().await.map_err(|e| AppError::Internal(e.into()))?;
+            package = Some((hex::encode(hasher.finalize()), size));
+            continue;
+        }
+        let mut value = Vec::new();
+        while let Some(chunk) = field.chunk().await.map_err(broken)? {
+            value.extend_from_slice(&chunk);
+            if value.len() > MAX_FIELD_BYTES {
+                return Err(AppError::PayloadTooLarge(format!("the field {name:.40} is longer than {MAX_FIELD_BYTES} bytes")));
+            }
+        }
+        let value = String::from_utf8(value).map_err(|_| AppError::BadRequest(format!("the field {name:.40} is not UTF-8 text")))?;
+        match name.as_str() {
+            "task" => fields.task = value,
+            "name" => fields.name = value,
+            "method" => fields.method = value,
+            "representation" => fields.representation = value,
+            "description" => fields.description = value,
+            "paper_url" => fields.paper_url = value,
+            "code_url" => fields.code_url = value,
+            "anonymous" => fields.anonymous = matches!(value.trim(), "true" | "on" | "1" | "yes"),
+            _ => {} // `_csrf` and fields of newer clients
+        }
+    }
+    Ok((fields, package))
+}
+
+/// Validates a package file in a blocking thread; the manifest and the median latency.
+pub async fn validate_package(path: PathBuf, task: Task, max_model_bytes: u64, max_inference_ms: u64) -> AppResult<(Manifest, f64)> {
+    let checked = tokio::task::spawn_blocking(move || -> Result<(Manifest, f64), String> {
+        let file = std::fs::File::open(&path).map_err(|e| format!("reading the package: {e}"))?;
+        let pkg = package::read(file, max_model_bytes)?;
+        if pkg.manifest.task != task {
+            return Err(format!("policy.toml is for {}, but the submission is for {task}", pkg.manifest.task));
+        }
+        let policy = Policy::load(&pkg.manifest, &pkg.model)?;
+        let v = policy.validate()?;
+        if v.latency_ms_median > max_inference_ms as f64 {
+            return Err(format!(
+                "inference takes {:.0} ms (median of 7 runs on stub observations); the limit is {max_inference_ms} ms",
+                v.latency_ms_median
+            ));
+        }
+        Ok((pkg.manifest, v.latency_ms_median))
+    })
+    .await
+    .map_err(|e| AppError::Internal(e.into()))?;
+    checked.map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))
+}
+
+/// The whole upload: receive, check, store, queue.
+pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
+    let quota = quota_for(app, user);
+    let dir = app.config.storage.data_dir.join("tmp");
+    tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
+    let temp = TempFile(dir.join(format!("package-{}.tar", uuid::Uuid::new_v4())));
+    let (fields, package) = receive(form, &temp.0, app.config.max_package_bytes).await?;
+    let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
+    let (task, fields) = fields.checked()?;
+    let (manifest, latency) = validate_package(temp.0.clone(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
+
+    let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
+    let file = tokio::fs::File::open(&temp.0).await.map_err(|e| AppError::Internal(e.into()))?;
+    app.blobs.put_stream(&key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
+    let new = NewSubmission {
+        user_id: user.id,
+        task: task.to_string(),
+        name: fields.name,
+        method: fields.method,
+        representation: fields.representation,
+        description: fields.description,
+        paper_url: fields.paper_url,
+        code_url: fields.code_url,
+        anonymous: fields.anonymous,
+        baseline: None,
+        package_key: Some(key.clone()),
+        package_sha256: sha256,
+        package_bytes: bytes as i64,
+        manifest: serde_json::to_string(&manifest).expect("manifests serialise"),
+        inference_ms: Some(latency),
+    };
+    match app.store.create_submission(new, quota, portal_store::now_millis()).await {
+        Ok(s) => Ok(s),
+        Err(e) => {
+            let _ = app.blobs.delete(&key).await;
+            Err(match e {
+                portal_store::StoreError::Refused(m) => AppError::QuotaExceeded(m),
+                other => other.into(),
+            })
+        }
+    }
+}

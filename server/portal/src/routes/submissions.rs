@@ -1,0 +1,183 @@
+//! Policy submissions: upload, status, cancellation, packages; example packages; the
+//! robots' package download.
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::{Multipart, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use portal_protocol::api::{SubmissionCreated, SubmissionStatus, TrialStatus};
+use portal_protocol::{Role, Task};
+use portal_store::{AuditActor, Submission, User};
+
+use crate::app::AppState;
+use crate::auth::CurrentUser;
+use crate::context::RequestContext;
+use crate::error::{AppError, AppResult};
+use crate::evaluation::submit;
+use crate::extract::PathParams;
+use crate::workers::Command;
+
+/// The example policy every task offers, as a ready package archive.
+static EXAMPLE_MODEL: &[u8] = include_bytes!("../../../../tests/fixtures/policies/valid.onnx");
+
+/// Loads a submission its caller may see: the owner's or, for admins, any. Others get 404,
+/// so ids do not reveal what exists.
+async fn visible(app: &AppState, user: &User, id: i64) -> AppResult<Submission> {
+    match app.store.submission(id).await? {
+        Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
+        _ => Err(AppError::not_found("submission")),
+    }
+}
+
+/// Upload a policy package (multipart: `package`, `task`, `name`, `method`, `representation`,
+/// `description`, `paper_url`, `code_url`, `anonymous`).
+#[utoipa::path(post, path = "/api/v1/submissions", tag = "submissions",
+    request_body(content_type = "multipart/form-data", description = "the package file and the submission's fields"),
+    responses(
+        (status = 201, body = SubmissionCreated),
+        (status = 413, body = portal_protocol::api::ErrorBody, description = "larger than max_package_bytes"),
+        (status = 422, body = portal_protocol::api::ErrorBody, description = "the package or a field is invalid; the error says what"),
+        (status = 429, body = portal_protocol::api::ErrorBody, description = "daily or concurrent submission limit reached")))]
+pub async fn create(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+) -> AppResult<Response> {
+    let form = form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))?;
+    let sub = submit::submit(&app, &user, form).await?;
+    tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
+    app.scheduler_wake.notify_one();
+    let created = SubmissionCreated { id: sub.id, state: sub.state.clone(), url: format!("/submissions/{}", sub.id), inference_ms: sub.inference_ms };
+    Ok((StatusCode::CREATED, Json(created)).into_response())
+}
+
+pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<SubmissionStatus> {
+    let trials = app.store.trials(sub.id).await?;
+    let (mut queue_position, mut estimated_start) = (None, None);
+    if sub.is_active() && trials.iter().any(|t| t.state == "queued") {
+        let (ahead, running) = app.store.queue_ahead(sub.id).await?;
+        let now = portal_store::now_millis();
+        let cells = app
+            .store
+            .robots()
+            .await?
+            .iter()
+            .filter(|r| r.task_list().contains(&sub.task) && r.hold().is_none() && r.is_connected(now, app.robot_stale_after_ms()))
+            .count()
+            .max(1) as i64;
+        // A trial takes about the task's horizon plus setup on a cell.
+        let per_trial_ms = sub.task.parse::<Task>().map(|t| (t.horizon_s() * 1000.0) as i64 + 3000).unwrap_or(20_000);
+        queue_position = Some(ahead);
+        estimated_start = Some(now + (ahead + running.min(cells)) * per_trial_ms / cells / if running > 0 { 2 } else { 1 });
+    }
+    Ok(SubmissionStatus {
+        id: sub.id,
+        task: sub.task.clone(),
+        name: sub.name.clone(),
+        method: sub.method.clone(),
+        representation: sub.representation.clone(),
+        anonymous: sub.anonymous,
+        state: sub.state.clone(),
+        queue_position,
+        estimated_start,
+        inference_ms: sub.inference_ms,
+        created_at: sub.created_at,
+        started_at: sub.started_at,
+        finished_at: sub.finished_at,
+        trials: trials
+            .into_iter()
+            .map(|t| TrialStatus {
+                id: t.id,
+                position: t.position,
+                state: t.state,
+                split: t.split,
+                target: t.target,
+                material: t.material,
+                location: t.location,
+                seed: t.seed,
+                reward_g: t.reward_g,
+                success: t.success,
+                duration_ms: t.duration_ms,
+                inference_ms: t.inference_ms,
+                attempts: t.attempts,
+            })
+            .collect(),
+    })
+}
+
+#[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
+    responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn show(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
+    let sub = visible(&app, &user, id).await?;
+    Ok(Json(status_of(&app, &sub).await?))
+}
+
+/// The caller's submissions (admins: everyone's), newest first, without trials.
+#[utoipa::path(get, path = "/api/v1/submissions", tag = "submissions", responses((status = 200, body = [SubmissionCreated])))]
+pub async fn list(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<Vec<SubmissionCreated>>> {
+    let owner = (user.role != Role::Admin).then_some(user.id);
+    let subs = app.store.submissions(owner, 500).await?;
+    Ok(Json(
+        subs.into_iter()
+            .map(|s| SubmissionCreated { id: s.id, url: format!("/submissions/{}", s.id), state: s.state, inference_ms: s.inference_ms })
+            .collect(),
+    ))
+}
+
+#[utoipa::path(post, path = "/api/v1/submissions/{id}/cancel", tag = "submissions",
+    responses((status = 200, body = SubmissionCreated), (status = 404, body = portal_protocol::api::ErrorBody), (status = 409, body = portal_protocol::api::ErrorBody)))]
+pub async fn cancel(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionCreated>> {
+    let sub = visible(&app, &user, id).await?;
+    let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == "running").collect::<Vec<_>>();
+    let (sub, robots) = app.store.cancel_submission(sub.id, AuditActor::user(user.id)).await?;
+    for t in running {
+        if let Some(robot) = t.robot_id.filter(|r| robots.contains(r)) {
+            app.workers.send(robot, Command::Send(portal_protocol::worker::ServerMessage::CancelTrial { trial_id: t.id }));
+        }
+    }
+    Ok(Json(SubmissionCreated { id: sub.id, url: format!("/submissions/{}", sub.id), state: sub.state, inference_ms: sub.inference_ms }))
+}
+
+async fn stream_blob(app: &AppState, key: &str, filename: &str) -> AppResult<Response> {
+    let (size, stream) = app.blobs.get_stream(key).await.map_err(|e| AppError::Internal(e.into()))?;
+    let mut res = Body::from_stream(stream).into_response();
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/x-tar"));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(size));
+    h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&format!("attachment; filename=\"{filename}\"")).expect("ascii"));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("private, no-store"));
+    Ok(res)
+}
+
+/// The uploaded package (owner and admins only).
+#[utoipa::path(get, path = "/api/v1/submissions/{id}/package", tag = "submissions",
+    responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+    let sub = visible(&app, &user, id).await?;
+    let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
+    stream_blob(&app, &key, &format!("submission-{id}.tar")).await
+}
+
+/// The package a robot needs for the trial it holds the lease of.
+pub async fn worker_package(State(app): State<AppState>, ctx: RequestContext, PathParams(trial_id): PathParams<i64>) -> AppResult<Response> {
+    let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
+    let trial = app.store.trial(trial_id).await?.filter(|t| t.state == "running" && t.robot_id == Some(robot.id));
+    let trial = trial.ok_or_else(|| AppError::Forbidden("this robot holds no lease on that trial".into()))?;
+    let sub = app.store.submission(trial.submission_id).await?.ok_or_else(|| AppError::not_found("submission"))?;
+    let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
+    stream_blob(&app, &key, "package.tar").await
+}
+
+/// A small valid policy package for the task, in the format uploads take.
+#[utoipa::path(get, path = "/api/v1/tasks/{task}/example-policy", tag = "submissions",
+    responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn example(PathParams(task): PathParams<String>) -> AppResult<Response> {
+    let task: Task = task.parse().map_err(AppError::NotFound)?;
+    let archive = portal_policy::package::write(&portal_policy::Manifest::example(task), EXAMPLE_MODEL);
+    let mut res = archive.into_response();
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/x-tar"));
+    h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&format!("attachment; filename=\"example-{task}.tar\"")).expect("ascii"));
+    Ok(res)
+}

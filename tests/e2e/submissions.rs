@@ -1,0 +1,167 @@
+//! Policy submissions: the example package evaluated end to end on the simulated cells, the
+//! invalid fixtures refused with their own errors, quotas, and who may see what.
+
+use std::time::{Duration, Instant};
+
+use portal_protocol::Role;
+use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
+use reqwest::StatusCode;
+use reqwest::multipart::{Form, Part};
+
+use crate::harness::*;
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(format!("{}/../../tests/fixtures/policies/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+}
+
+fn package_with(task: portal_protocol::Task, model: &[u8]) -> Vec<u8> {
+    portal_policy::package::write(&portal_policy::Manifest::example(task), model)
+}
+
+fn form(task: &str, name: &str, package: Vec<u8>) -> Form {
+    Form::new()
+        .text("task", task.to_owned())
+        .text("name", name.to_owned())
+        .text("method", "BC")
+        .text("representation", "pixels")
+        .text("anonymous", "false")
+        .part("package", Part::bytes(package).file_name("policy.tar"))
+}
+
+async fn submit(t: &TestServer, token: &str, form: Form) -> reqwest::Response {
+    t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap()
+}
+
+async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
+    t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
+}
+
+fn package_blobs(t: &TestServer) -> usize {
+    walk(&t.config.storage.data_dir.join("blobs").join("policies"))
+}
+
+fn walk(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir).map(|d| d.flatten().map(|e| if e.path().is_dir() { walk(&e.path()) } else { 1 }).sum()).unwrap_or(0)
+}
+
+#[tokio::test]
+async fn the_example_package_is_evaluated_on_all_36_trials() {
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+        c.trial_lease_ms = 10_000;
+    })
+    .await;
+    let user = t.create_user("researcher@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap();
+    assert_eq!(example.status(), StatusCode::OK);
+    let package = example.bytes().await.unwrap().to_vec();
+    let res = submit(&t, &token, form("pouring", "hold still", package.clone())).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    let created: SubmissionCreated = res.json().await.unwrap();
+    assert!(created.inference_ms.is_some_and(|ms| ms > 0.0));
+
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let done = loop {
+        let s = status(&t, &token, created.id).await;
+        if s.state == "finished" {
+            break s;
+        }
+        assert!(matches!(s.state.as_str(), "queued" | "running"), "{}", s.state);
+        assert!(Instant::now() < deadline, "not finished in time: {:?}", s.trials.iter().map(|t| &t.state).collect::<Vec<_>>());
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    assert_eq!(done.trials.len(), 36);
+    assert_eq!(done.trials.iter().filter(|t| t.split == "train").count(), 18);
+    for trial in &done.trials {
+        assert_eq!(trial.state, "finished", "{trial:?}");
+        assert!(trial.reward_g.is_some() && trial.success.is_some() && trial.inference_ms.is_some(), "{trial:?}");
+        assert_eq!(trial.attempts, 1);
+    }
+    // Every trial was recorded and catalogued as a policy episode (admins only).
+    let episodes = t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("pouring".into()), limit: 100 }).await.unwrap();
+    assert_eq!(episodes.iter().filter(|e| e.source == "policy").count(), 36);
+    // The owner downloads the package again, byte for byte.
+    let back = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}/package", created.id))).send().await.unwrap();
+    assert_eq!(back.bytes().await.unwrap().to_vec(), package);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
+    let t = TestServer::start_with(|c| c.submissions_per_day = 2).await;
+    let user = t.create_user("r@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    use portal_protocol::Task::Pouring;
+    let cases: Vec<(&str, Form, StatusCode, &str)> = vec![
+        ("wrong input", form("pouring", "a", package_with(Pouring, &fixture("wrong_input_shape.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "input \"image\" has shape [1, 3, 32, 32]"),
+        ("wrong output", form("pouring", "a", package_with(Pouring, &fixture("wrong_output_shape.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "output \"actions\" has shape [1, 32, 2]"),
+        ("nan", form("pouring", "a", package_with(Pouring, &fixture("nan_output.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "produced NaN"),
+        ("not onnx", form("pouring", "a", package_with(Pouring, &fixture("not_onnx.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "not a readable ONNX file"),
+        ("not a package", form("pouring", "a", fixture("valid.onnx")), StatusCode::UNPROCESSABLE_ENTITY, "not a tar archive"),
+        ("other task", form("scooping", "a", package_with(Pouring, &fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "is for pouring"),
+        ("unknown task", form("juggling", "a", package_with(Pouring, &fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "unknown task"),
+        ("no name", form("pouring", " ", package_with(Pouring, &fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "name is required"),
+        ("bad link", form("pouring", "a", package_with(Pouring, &fixture("valid.onnx"))).text("paper_url", "javascript:alert(1)"), StatusCode::UNPROCESSABLE_ENTITY, "paper_url must be an http"),
+        ("no file", Form::new().text("task", "pouring").text("name", "a"), StatusCode::UNPROCESSABLE_ENTITY, "attach the policy package"),
+    ];
+    for (what, form, want, says) in cases {
+        let (got, _, error) = json_error(submit(&t, &token, form).await).await;
+        assert_eq!(got, want, "{what}: {error}");
+        assert!(error.contains(says), "{what}: {error}");
+    }
+    let res = t.api(&token).post(t.url("/api/v1/submissions")).body("plain").send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    assert_eq!(package_blobs(&t), 0, "nothing of a rejected upload is stored");
+    assert!(t.store().submissions(Some(user.id), 100).await.unwrap().is_empty());
+
+    // The rejections cost no quota: two valid uploads go through, the third is over the limit.
+    for n in 0..2 {
+        let res = submit(&t, &token, form("pouring", &format!("ok {n}"), package_with(Pouring, &fixture("valid.onnx")))).await;
+        assert_eq!(res.status(), StatusCode::CREATED, "{n}");
+    }
+    let (got, code, error) = json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
+    assert_eq!((got, code.as_str()), (StatusCode::TOO_MANY_REQUESTS, "quota_exceeded"), "{error}");
+    assert_eq!(package_blobs(&t), 2);
+    // Admins are exempt.
+    let admin = t.create_user("a@example.org", Role::Admin).await;
+    let admin_token = t.token_for(&admin).await;
+    for n in 0..3 {
+        let res = submit(&t, &admin_token, form("pouring", &format!("admin {n}"), package_with(Pouring, &fixture("valid.onnx")))).await;
+        assert_eq!(res.status(), StatusCode::CREATED);
+    }
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn only_owners_and_admins_see_a_submission_and_its_package() {
+    let t = TestServer::start().await;
+    let owner = t.create_user("owner@example.org", Role::Researcher).await;
+    let other = t.create_user("other@example.org", Role::Researcher).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let (owner_t, other_t, admin_t) = (t.token_for(&owner).await, t.token_for(&other).await, t.token_for(&admin).await);
+    let res = submit(&t, &owner_t, form("scooping", "mine", package_with(portal_protocol::Task::Scooping, &fixture("valid.onnx")))).await;
+    let id = res.json::<SubmissionCreated>().await.unwrap().id;
+    for path in [format!("/api/v1/submissions/{id}"), format!("/api/v1/submissions/{id}/package")] {
+        assert_eq!(t.api(&owner_t).get(t.url(&path)).send().await.unwrap().status(), StatusCode::OK, "{path}");
+        assert_eq!(t.api(&admin_t).get(t.url(&path)).send().await.unwrap().status(), StatusCode::OK, "{path}");
+        assert_eq!(t.api(&other_t).get(t.url(&path)).send().await.unwrap().status(), StatusCode::NOT_FOUND, "{path}");
+        assert_eq!(reqwest::get(t.url(&path)).await.unwrap().status(), StatusCode::UNAUTHORIZED, "{path}");
+    }
+    let trial = t.store().trials(id).await.unwrap()[0].id;
+    let worker_path = format!("/api/v1/worker/trials/{trial}/package");
+    assert_eq!(t.api(&admin_t).get(t.url(&worker_path)).send().await.unwrap().status(), StatusCode::UNAUTHORIZED, "users are not robots");
+    let (_, robot_token) = t.register_robot("cell", &["scooping"]).await;
+    assert_eq!(t.api(&robot_token).get(t.url(&worker_path)).send().await.unwrap().status(), StatusCode::FORBIDDEN, "no lease, no package");
+    // Nobody but the owner and admins cancels it.
+    let cancel = format!("/api/v1/submissions/{id}/cancel");
+    assert_eq!(t.api(&other_t).post(t.url(&cancel)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let res = t.api(&owner_t).post(t.url(&cancel)).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let s = status(&t, &owner_t, id).await;
+    assert_eq!(s.state, "cancelled");
+    assert!(s.trials.iter().all(|t| t.state == "cancelled"));
+    assert_eq!(t.api(&owner_t).post(t.url(&cancel)).send().await.unwrap().status(), StatusCode::CONFLICT);
+    t.stop().await;
+}
