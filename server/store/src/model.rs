@@ -269,7 +269,7 @@ pub struct TrialCondition {
     pub seed: i64,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct NewCondition {
     pub position: i64,
     pub split: String,

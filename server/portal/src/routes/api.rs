@@ -29,7 +29,7 @@ use crate::views;
         me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
         super::robots::worker_socket,
         super::submissions::create, super::submissions::list, super::submissions::show, super::submissions::cancel,
-        super::submissions::package, super::submissions::example,
+        super::submissions::package, super::submissions::example, super::submissions::worker_package,
         super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording,
         super::ops::healthz, super::ops::readyz
     ),

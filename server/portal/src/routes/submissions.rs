@@ -159,7 +159,9 @@ pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser
     stream_blob(&app, &key, &format!("submission-{id}.tar")).await
 }
 
-/// The package a robot needs for the trial it holds the lease of.
+/// The package a robot needs for the trial it holds the lease of (robot token).
+#[utoipa::path(get, path = "/api/v1/worker/trials/{id}/package", tag = "robots",
+    responses((status = 200, content_type = "application/x-tar"), (status = 403, body = portal_protocol::api::ErrorBody, description = "the robot holds no lease on this trial")))]
 pub async fn worker_package(State(app): State<AppState>, ctx: RequestContext, PathParams(trial_id): PathParams<i64>) -> AppResult<Response> {
     let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
     let trial = app.store.trial(trial_id).await?.filter(|t| t.state == "running" && t.robot_id == Some(robot.id));
