@@ -16,5 +16,6 @@ mod episodes;
 mod matrix;
 mod ops;
 mod robots;
+mod scheduling;
 mod store;
 mod submissions;

@@ -1,0 +1,259 @@
+//! The scheduler with cells that speak the real worker protocol over real WebSockets but
+//! finish trials at once (so ordering, leases and races are tested quickly): fair share, a
+//! worker lost mid-trial, cancellation, and two servers sharing one database.
+
+use std::collections::{BTreeMap, HashSet};
+use std::time::{Duration, Instant};
+
+use futures::{SinkExt, StreamExt};
+use portal_protocol::Role;
+use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
+use portal_protocol::worker::{self, ServerMessage, TrialReport, WorkerMessage};
+use reqwest::multipart::{Form, Part};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+
+use crate::harness::*;
+
+type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A robot cell that answers every trial immediately with a reward of its choosing.
+struct FakeCell {
+    ws: Ws,
+    seq: u64,
+    token: String,
+}
+
+struct Leased {
+    trial_id: i64,
+    lease_id: String,
+    submission_id: i64,
+}
+
+impl FakeCell {
+    async fn connect(base: &str, token: &str, task: &str) -> FakeCell {
+        let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
+        req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+        req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
+        let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+        let hello = WorkerMessage::Hello {
+            protocol: worker::VERSION,
+            robot_type: "panda-sim".into(),
+            tasks: vec![task.into()],
+            cameras: vec!["front".into()],
+            sim: true,
+            agent: "fake-cell".into(),
+        };
+        ws.send(Message::text(hello.encode())).await.unwrap();
+        let mut cell = FakeCell { ws, seq: 0, token: token.into() };
+        assert!(matches!(cell.next().await, Some(ServerMessage::Welcome { .. })));
+        cell.heartbeat(false).await;
+        cell
+    }
+
+    async fn heartbeat(&mut self, busy: bool) {
+        self.seq += 1;
+        let _ = self.ws.send(Message::text(WorkerMessage::Heartbeat { seq: self.seq, busy }.encode())).await;
+    }
+
+    /// The next server message within a second, heartbeating meanwhile.
+    async fn next(&mut self) -> Option<ServerMessage> {
+        match tokio::time::timeout(Duration::from_millis(1000), self.ws.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => Some(ServerMessage::decode(&t).unwrap()),
+            Ok(_) => None,
+            Err(_) => {
+                self.heartbeat(false).await;
+                None
+            }
+        }
+    }
+
+    async fn next_trial(&mut self, within: Duration) -> Option<Leased> {
+        let deadline = Instant::now() + within;
+        while Instant::now() < deadline {
+            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, .. }) = self.next().await {
+                self.heartbeat(true).await;
+                return Some(Leased { trial_id, lease_id, submission_id });
+            }
+        }
+        None
+    }
+
+    async fn finish(&mut self, leased: &Leased, reward: f32) {
+        let report = TrialReport::Finished {
+            episode_id: uuid::Uuid::new_v4().to_string(),
+            reward_g: Some(reward),
+            success: Some(reward > 20.0),
+            duration_ms: 15_000,
+            inference_ms: 1.5,
+        };
+        let msg = WorkerMessage::TrialResult { trial_id: leased.trial_id, lease_id: leased.lease_id.clone(), report };
+        self.ws.send(Message::text(msg.encode())).await.unwrap();
+        self.heartbeat(false).await;
+    }
+}
+
+fn valid_package(task: portal_protocol::Task) -> Vec<u8> {
+    let model = std::fs::read(format!("{}/../../tests/fixtures/policies/valid.onnx", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    portal_policy::package::write(&portal_policy::Manifest::example(task), &model)
+}
+
+async fn submit(t: &TestServer, token: &str, name: &str) -> i64 {
+    let form = Form::new()
+        .text("task", "scooping")
+        .text("name", name.to_owned())
+        .part("package", Part::bytes(valid_package(portal_protocol::Task::Scooping)).file_name("p.tar"));
+    let res = t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::CREATED);
+    res.json::<SubmissionCreated>().await.unwrap().id
+}
+
+async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
+    t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
+}
+
+fn quick(c: &mut portal::Config) {
+    c.worker_heartbeat_ms = 500;
+    c.trial_lease_ms = 1500;
+    c.concurrent_submissions = 10;
+}
+
+#[tokio::test]
+async fn one_users_burst_does_not_starve_anothers_first_submission() {
+    let t = TestServer::start_with(quick).await;
+    let (a, b) = (t.create_user("a@example.org", Role::Researcher).await, t.create_user("b@example.org", Role::Researcher).await);
+    let (at, bt) = (t.token_for(&a).await, t.token_for(&b).await);
+    let mut a_subs = Vec::new();
+    for n in 0..5 {
+        a_subs.push(submit(&t, &at, &format!("a{n}")).await);
+    }
+    let b_sub = submit(&t, &bt, "b0").await;
+    // B sees itself behind A's queue before anything runs.
+    let s = status(&t, &bt, b_sub).await;
+    assert_eq!(s.queue_position, Some(5 * 36));
+    assert!(s.estimated_start.is_some());
+
+    let (_, token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
+    let mut order = Vec::new();
+    while order.len() < 6 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        order.push(leased.submission_id);
+        cell.finish(&leased, 30.0).await;
+    }
+    let b_first = order.iter().position(|s| *s == b_sub).expect("B ran within the first six trials");
+    let a_second = order.iter().position(|s| *s == a_subs[1]);
+    assert!(a_second.is_none_or(|a2| b_first < a2), "order: {order:?}");
+    assert_eq!(order[0], a_subs[0], "the oldest submission goes first: {order:?}");
+    assert_eq!(b_first, 1, "then the user who has had nothing: {order:?}");
+
+    // An admin's priority override jumps the queue (from the next lease on: one is already
+    // on its way to the cell).
+    let in_flight = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    t.store().set_submission_priority(a_subs[4], 10, portal_store::AuditActor::user(admin.id)).await.unwrap();
+    cell.finish(&in_flight, 30.0).await;
+    let leased = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+    assert_eq!(leased.submission_id, a_subs[4]);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_lost_workers_trial_is_requeued_and_completed_once() {
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("r@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let id = submit(&t, &token, "s").await;
+    let (_, t1) = t.register_robot("cell-1", &["scooping"]).await;
+    let (_, t2) = t.register_robot("cell-2", &["scooping"]).await;
+    let mut lost = FakeCell::connect(&t.base, &t1, "scooping").await;
+    let taken = lost.next_trial(Duration::from_secs(10)).await.expect("a trial for the first cell");
+    drop(lost); // the worker dies mid-trial
+
+    let mut cell = FakeCell::connect(&t.base, &t2, "scooping").await;
+    let mut done: BTreeMap<i64, usize> = BTreeMap::new();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while done.len() < 36 {
+        assert!(Instant::now() < deadline, "only {} trials done", done.len());
+        if let Some(leased) = cell.next_trial(Duration::from_secs(1)).await {
+            *done.entry(leased.trial_id).or_default() += 1;
+            cell.finish(&leased, 25.0).await;
+        }
+    }
+    assert!(done.values().all(|n| *n == 1), "each trial ran once on the healthy cell: {done:?}");
+    let s = status(&t, &token, id).await;
+    let retried = s.trials.iter().find(|tr| tr.id == taken.trial_id).unwrap();
+    assert_eq!((retried.state.as_str(), retried.attempts, retried.reward_g), ("finished", 2, Some(25.0)));
+
+    // A late answer under the lost lease changes nothing.
+    let mut back = FakeCell::connect(&t.base, &t1, "scooping").await;
+    back.finish(&taken, 99.0).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let s = status(&t, &token, id).await;
+    assert_eq!(s.state, "finished");
+    assert_eq!(s.trials.iter().find(|tr| tr.id == taken.trial_id).unwrap().reward_g, Some(25.0));
+    drop(back.token);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn cancelling_a_running_submission_stops_its_trial_on_the_cell() {
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("r@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let id = submit(&t, &token, "s").await;
+    let (_, robot) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &robot, "scooping").await;
+    let leased = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+    assert_eq!(status(&t, &token, id).await.state, "running");
+    let res = t.api(&token).post(t.url(&format!("/api/v1/submissions/{id}/cancel"))).send().await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::OK);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Some(ServerMessage::CancelTrial { trial_id }) = cell.next().await {
+            assert_eq!(trial_id, leased.trial_id);
+            break;
+        }
+        assert!(Instant::now() < deadline, "no cancel_trial reached the cell");
+    }
+    assert!(cell.next_trial(Duration::from_secs(2)).await.is_none(), "nothing more is dispatched");
+    assert!(status(&t, &token, id).await.trials.iter().all(|t| t.state == "cancelled"));
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn two_servers_on_one_database_never_run_a_trial_twice() {
+    let a = TestServer::start_with(quick).await;
+    let db = a.config.storage.database.clone();
+    let b = TestServer::start_with(|c| {
+        quick(c);
+        c.storage.database = db;
+    })
+    .await;
+    let user = a.create_user("r@example.org", Role::Researcher).await;
+    let token = a.token_for(&user).await;
+    let id = submit(&a, &token, "s").await;
+    let mut cells = Vec::new();
+    for (i, server) in [&a, &b, &a, &b, &a, &b].iter().enumerate() {
+        let (_, robot) = a.register_robot(&format!("cell-{i}"), &["scooping"]).await;
+        cells.push(FakeCell::connect(&server.base, &robot, "scooping").await);
+    }
+    // All cells work at once; each keeps what it was given.
+    let runs = futures::future::join_all(cells.into_iter().map(|mut cell| async move {
+        let mut got = Vec::new();
+        while let Some(leased) = cell.next_trial(Duration::from_secs(4)).await {
+            got.push(leased.trial_id);
+            cell.finish(&leased, 21.0).await;
+        }
+        got
+    }))
+    .await;
+    let all: Vec<i64> = runs.iter().flatten().copied().collect();
+    let unique: HashSet<i64> = all.iter().copied().collect();
+    assert_eq!(all.len(), 36, "{runs:?}");
+    assert_eq!(unique.len(), 36, "no trial ran twice: {runs:?}");
+    assert!(runs.iter().filter(|r| !r.is_empty()).count() >= 2, "both servers dispatched: {runs:?}");
+    assert_eq!(status(&a, &token, id).await.state, "finished");
+    b.stop().await;
+    a.stop().await;
+}
