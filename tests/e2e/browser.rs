@@ -159,3 +159,66 @@ async fn sign_up_log_in_create_a_token_and_see_it_listed() {
     assert!(!c.source().await.unwrap().contains(&secret));
     chrome.client.clone().close().await.unwrap();
 }
+
+#[tokio::test]
+async fn a_researcher_submits_through_the_form_and_watches_it_run() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+    })
+    .await;
+    let c = &chrome.client;
+    let dir = tempfile::tempdir().unwrap();
+    let package = dir.path().join("example-scooping.tar");
+    let bytes = reqwest::get(t.url("/api/v1/tasks/scooping/example-policy")).await.unwrap().bytes().await.unwrap();
+    std::fs::write(&package, &bytes).unwrap();
+
+    c.goto(&t.url("/signup")).await.unwrap();
+    fill(c, "#email", "ada@example.org").await;
+    fill(c, "#display_name", "Ada").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+
+    c.goto(&t.url("/submit")).await.unwrap();
+    c.find(Locator::Css("#package")).await.unwrap().send_keys(&package.display().to_string()).await.unwrap();
+    fill(c, "#name", "<b>hold</b> & see").await;
+    fill(c, "#method", "BC").await;
+    click(c, "#submit-button").await;
+    // The progress bar shows the upload reaching 100%.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let v = c
+            .execute("const p = document.getElementById('upload-progress'); return [!p.hidden, p.value];", vec![])
+            .await
+            .unwrap();
+        let (shown, value) = (v[0].as_bool().unwrap(), v[1].as_f64().unwrap());
+        if shown && value == 100.0 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "progress bar: shown {shown}, value {value}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    screenshot(c, "submit-uploaded").await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !c.current_url().await.unwrap().path().starts_with("/submissions/") {
+        assert!(Instant::now() < deadline, "the page did not open the submission");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // The name is shown as text, not markup; the state moves on to running.
+    let h1 = c.find(Locator::Css("h1")).await.unwrap().text().await.unwrap();
+    assert_eq!(h1, "<b>hold</b> & see");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let state = c.find(Locator::Id("submission-state")).await.unwrap().text().await.unwrap();
+        if state == "running" || state == "finished" {
+            break;
+        }
+        assert!(Instant::now() < deadline, "state stayed {state}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    screenshot(c, "submission-running").await;
+    chrome.client.clone().close().await.unwrap();
+    t.stop().await;
+}

@@ -23,6 +23,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/", Min::Anyone),
     ("GET", "/leaderboard", Min::Anyone),
     ("GET", "/submit", Min::Researcher),
+    ("GET", "/submissions/{id}", Min::Researcher),
+    ("POST", "/submissions/{id}/cancel", Min::Researcher),
     ("GET", "/robots", Min::Anyone),
     ("GET", "/datasets", Min::Anyone),
     ("GET", "/login", Min::Anyone),

@@ -246,3 +246,55 @@ pub struct AdminRobotPage {
     pub episodes: Vec<EpisodeRow>,
     pub secret_once: Option<OneTimeSecret>,
 }
+
+#[derive(Debug, Clone)]
+pub struct SubmissionRow {
+    pub id: i64,
+    pub name: String,
+    pub task: String,
+    pub state: String,
+    pub created: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "submit.html")]
+pub struct SubmitPage {
+    pub layout: Layout,
+    pub tasks: Vec<&'static str>,
+    pub max_package_mib: u64,
+    pub submissions: Vec<SubmissionRow>,
+}
+
+#[derive(Debug, Clone)]
+pub struct TrialRow {
+    pub id: i64,
+    pub position: i64,
+    pub split: String,
+    pub conditions: String,
+    pub state: String,
+    pub reward: String,
+    pub success: &'static str,
+    pub inference: String,
+    pub attempts: i64,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "submission.html")]
+pub struct SubmissionPage {
+    pub layout: Layout,
+    pub id: i64,
+    pub name: String,
+    pub task: String,
+    pub method: String,
+    pub representation: String,
+    pub description: String,
+    pub paper_url: String,
+    pub code_url: String,
+    pub anonymous: bool,
+    pub state: String,
+    pub active: bool,
+    pub queue: String,
+    pub inference: String,
+    pub created: String,
+    pub trials: Vec<TrialRow>,
+}

@@ -75,7 +75,9 @@ pub fn table() -> RouteTable {
         // Pages
         .add(M::GET, "/", Public, get(pages::home))
         .add(M::GET, "/leaderboard", Public, get(pages::leaderboard))
-        .add(M::GET, "/submit", signed_in, get(pages::submit))
+        .add(M::GET, "/submit", signed_in, get(submissions::submit_page))
+        .add(M::GET, "/submissions/{id}", signed_in, get(submissions::page))
+        .add(M::POST, "/submissions/{id}/cancel", signed_in, post(submissions::cancel_form))
         .add(M::GET, "/robots", Public, get(robots::page))
         .add(M::GET, "/datasets", Public, get(pages::datasets))
         .add(M::GET, "/login", Public, get(auth::login_page))

@@ -23,15 +23,6 @@ pub async fn leaderboard(ctx: RequestContext) -> SectionPage {
     )
 }
 
-pub async fn submit(ctx: RequestContext) -> SectionPage {
-    section(
-        &ctx,
-        "Submit a policy",
-        &["Policy submission is not open on this portal yet: no evaluation tasks are configured.",
-          "Meanwhile you can create an API token on your account page for the scripts you will submit with."],
-    )
-}
-
 pub async fn datasets(ctx: RequestContext) -> SectionPage {
     section(&ctx, "Datasets", &["No dataset releases have been published yet."])
 }

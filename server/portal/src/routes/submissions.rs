@@ -183,3 +183,74 @@ pub async fn example(PathParams(task): PathParams<String>) -> AppResult<Response
     h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&format!("attachment; filename=\"example-{task}.tar\"")).expect("ascii"));
     Ok(res)
 }
+
+// --- pages ---
+
+pub async fn submit_page(State(app): State<AppState>, ctx: RequestContext, CurrentUser(user): CurrentUser) -> AppResult<portal_web::pages::SubmitPage> {
+    let subs = app.store.submissions(Some(user.id), 100).await?;
+    Ok(portal_web::pages::SubmitPage {
+        layout: ctx.layout("Submit a policy"),
+        tasks: Task::ALL.iter().map(|t| t.as_str()).collect(),
+        max_package_mib: app.config.max_package_bytes >> 20,
+        submissions: subs
+            .into_iter()
+            .map(|s| portal_web::pages::SubmissionRow { id: s.id, name: s.name, task: s.task, state: s.state, created: portal_web::fmt_time(s.created_at) })
+            .collect(),
+    })
+}
+
+pub async fn page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<portal_web::pages::SubmissionPage> {
+    let sub = visible(&app, &user, id).await?;
+    let status = status_of(&app, &sub).await?;
+    let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(|| "—".into());
+    Ok(portal_web::pages::SubmissionPage {
+        layout: ctx.layout(format!("Submission {}", sub.name)),
+        id: sub.id,
+        queue: status.queue_position.map(|q| format!("{q} trials ahead")).unwrap_or_else(|| "—".into()),
+        inference: opt(sub.inference_ms, "ms"),
+        created: portal_web::fmt_time(sub.created_at),
+        active: sub.is_active(),
+        trials: status
+            .trials
+            .iter()
+            .map(|t| portal_web::pages::TrialRow {
+                id: t.id,
+                position: t.position,
+                split: t.split.clone(),
+                conditions: format!("{} · {} · {} · seed {}", t.target, t.material, t.location, t.seed),
+                state: t.state.clone(),
+                reward: opt(t.reward_g, "g"),
+                success: match t.success {
+                    Some(true) => "yes",
+                    Some(false) => "no",
+                    None => "—",
+                },
+                inference: opt(t.inference_ms, "ms"),
+                attempts: t.attempts,
+            })
+            .collect(),
+        name: sub.name,
+        task: sub.task,
+        method: sub.method,
+        representation: sub.representation,
+        description: sub.description,
+        paper_url: sub.paper_url,
+        code_url: sub.code_url,
+        anonymous: sub.anonymous,
+        state: sub.state,
+    })
+}
+
+pub async fn cancel_form(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let Json(done) = cancel(State(app), CurrentUser(user), PathParams(id)).await?;
+    Ok(crate::context::redirect_with_flash(&done.url, portal_web::FlashKind::Success, "The submission was cancelled."))
+}
