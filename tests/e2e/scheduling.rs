@@ -257,3 +257,70 @@ async fn two_servers_on_one_database_never_run_a_trial_twice() {
     b.stop().await;
     a.stop().await;
 }
+
+#[tokio::test]
+async fn admins_see_the_queue_and_grid_and_requeue_a_trial() {
+    let t = TestServer::start_with(quick).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let user = t.create_user("r@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let id = submit(&t, &token, "queued <one>").await;
+    let browser = t.session_for(&admin).await;
+    let (status_code, grid) = browser.get_text("/admin/grid").await;
+    assert_eq!(status_code, reqwest::StatusCode::OK);
+    assert!(grid.contains("pasta") && grid.contains("back-centre") && grid.contains("test"));
+    let (_, queue) = browser.get_text("/admin/queue").await;
+    assert!(queue.contains("queued &#60;one&#62;") && queue.contains("r@example.org") && queue.contains("0 of 36 trials done"), "escaped and listed: {queue}");
+
+    let res = browser.submit("/admin/queue", &format!("/admin/queue/{id}/priority"), &[("priority", "5")]).await;
+    assert_eq!(res.status(), reqwest::StatusCode::SEE_OTHER);
+    assert_eq!(t.store().submission(id).await.unwrap().unwrap().priority, 5);
+    let res = browser.submit("/admin/queue", &format!("/admin/queue/{id}/priority"), &[("priority", "1000")]).await;
+    assert_eq!(res.status(), reqwest::StatusCode::UNPROCESSABLE_ENTITY);
+
+    let (_, robot) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &robot, "scooping").await;
+    let first = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+    cell.finish(&first, 10.0).await;
+    let second = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+    // Re-queue the finished first trial: it is leased again after the one in flight.
+    let res = browser.submit("/admin/queue", &format!("/admin/trials/{}/requeue", first.trial_id), &[]).await;
+    assert_eq!(res.status(), reqwest::StatusCode::SEE_OTHER);
+    cell.finish(&second, 10.0).await;
+    let again = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+    assert_eq!(again.trial_id, first.trial_id);
+    let audit: Vec<String> = t.store().audit_log(10).await.unwrap().into_iter().map(|e| e.action).collect();
+    assert!(audit.contains(&"trial.requeue".to_owned()) && audit.contains(&"submission.priority".to_owned()), "{audit:?}");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn an_evaluation_resumes_after_a_server_restart() {
+    let mut t = TestServer::start_with(quick).await;
+    let user = t.create_user("r@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let id = submit(&t, &token, "s").await;
+    let (_, robot) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &robot, "scooping").await;
+    for _ in 0..5 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.unwrap();
+        cell.finish(&leased, 30.0).await;
+    }
+    t.stop_server().await;
+    t.start_again().await;
+    let mut cell = FakeCell::connect(&t.base, &robot, "scooping").await;
+    let mut ran = 5;
+    let mut ids = Vec::new();
+    while let Some(leased) = cell.next_trial(Duration::from_secs(5)).await {
+        ids.push(leased.trial_id);
+        cell.finish(&leased, 30.0).await;
+        ran += 1;
+    }
+    let s = status(&t, &token, id).await;
+    assert_eq!(s.state, "finished");
+    assert!(s.trials.iter().all(|t| t.state == "finished" && t.attempts <= 2), "{:?}", s.trials);
+    // A result the old server had not recorded when it stopped is run again; nothing else is.
+    assert!((36..=37).contains(&ran), "{ran} runs: {ids:?}");
+    assert_eq!(ids.iter().collect::<HashSet<_>>().len(), ids.len(), "{ids:?}");
+    t.stop().await;
+}

@@ -298,3 +298,51 @@ pub struct SubmissionPage {
     pub created: String,
     pub trials: Vec<TrialRow>,
 }
+
+#[derive(Debug, Clone)]
+pub struct QueueTrialRow {
+    pub id: i64,
+    pub position: i64,
+    pub state: String,
+    pub robot: String,
+    pub attempts: i64,
+    pub error: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct QueueRow {
+    pub id: i64,
+    pub name: String,
+    pub owner: String,
+    pub task: String,
+    pub state: String,
+    pub priority: i64,
+    pub active: bool,
+    pub progress: String,
+    pub created: String,
+    pub trials: Vec<QueueTrialRow>,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/queue.html")]
+pub struct AdminQueuePage {
+    pub layout: Layout,
+    pub submissions: Vec<QueueRow>,
+}
+
+#[derive(Debug, Clone)]
+pub struct GridRow {
+    pub position: i64,
+    pub split: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: i64,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/grid.html")]
+pub struct AdminGridPage {
+    pub layout: Layout,
+    pub grids: Vec<(String, Vec<GridRow>)>,
+}

@@ -254,3 +254,77 @@ pub async fn cancel_form(
     let Json(done) = cancel(State(app), CurrentUser(user), PathParams(id)).await?;
     Ok(crate::context::redirect_with_flash(&done.url, portal_web::FlashKind::Success, "The submission was cancelled."))
 }
+
+// --- admin ---
+
+pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> AppResult<portal_web::pages::AdminQueuePage> {
+    let users: std::collections::HashMap<i64, String> = app.store.list_users().await?.into_iter().map(|u| (u.id, u.email)).collect();
+    let robots: std::collections::HashMap<i64, String> = app.store.robots().await?.into_iter().map(|r| (r.id, r.name)).collect();
+    let mut rows = Vec::new();
+    for s in app.store.submissions(None, 200).await? {
+        let trials = app.store.trials(s.id).await?;
+        let done = trials.iter().filter(|t| !matches!(t.state.as_str(), "queued" | "running")).count();
+        rows.push(portal_web::pages::QueueRow {
+            id: s.id,
+            owner: users.get(&s.user_id).cloned().unwrap_or_else(|| format!("user #{}", s.user_id)),
+            progress: format!("{done} of {} trials done", trials.len()),
+            created: portal_web::fmt_time(s.created_at),
+            active: s.is_active(),
+            trials: trials
+                .into_iter()
+                .map(|t| portal_web::pages::QueueTrialRow {
+                    id: t.id,
+                    position: t.position,
+                    robot: t.robot_id.map(|r| robots.get(&r).cloned().unwrap_or_else(|| format!("robot #{r}"))).unwrap_or_else(|| "—".into()),
+                    attempts: t.attempts,
+                    error: t.error,
+                    state: t.state,
+                })
+                .collect(),
+            name: s.name,
+            task: s.task,
+            state: s.state,
+            priority: s.priority,
+        });
+    }
+    Ok(portal_web::pages::AdminQueuePage { layout: ctx.layout("Evaluation queue"), submissions: rows })
+}
+
+pub async fn admin_grid(State(app): State<AppState>, ctx: RequestContext) -> AppResult<portal_web::pages::AdminGridPage> {
+    let mut grids = Vec::new();
+    for task in Task::ALL {
+        let rows = app.store.trial_grid(task.as_str()).await?;
+        grids.push((
+            task.to_string(),
+            rows.into_iter()
+                .map(|c| portal_web::pages::GridRow { position: c.position, split: c.split, target: c.target, material: c.material, location: c.location, seed: c.seed })
+                .collect(),
+        ));
+    }
+    Ok(portal_web::pages::AdminGridPage { layout: ctx.layout("Trial grid"), grids })
+}
+
+#[derive(serde::Deserialize)]
+pub struct PriorityForm {
+    priority: i64,
+}
+
+pub async fn admin_priority(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    crate::extract::PageForm(form): crate::extract::PageForm<PriorityForm>,
+) -> AppResult<Response> {
+    if !(-100..=100).contains(&form.priority) {
+        return Err(AppError::Invalid("priority must be between -100 and 100".into()));
+    }
+    app.store.set_submission_priority(id, form.priority, AuditActor::user(me.id)).await?;
+    app.scheduler_wake.notify_one();
+    Ok(crate::context::redirect_with_flash("/admin/queue", portal_web::FlashKind::Success, &format!("Submission #{id} now has priority {}.", form.priority)))
+}
+
+pub async fn admin_requeue(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+    let trial = app.store.requeue_trial(id, AuditActor::user(me.id)).await?;
+    app.scheduler_wake.notify_one();
+    Ok(crate::context::redirect_with_flash("/admin/queue", portal_web::FlashKind::Success, &format!("Trial {} of submission #{} is queued again.", trial.position + 1, trial.submission_id)))
+}
