@@ -869,11 +869,10 @@ macro_rules! impl_store {
                 }
                 let pick = format!(
                     "SELECT t.id FROM trials t JOIN submissions s ON s.id = t.submission_id \
+                     LEFT JOIN (SELECT us.user_id, COUNT(*) AS n FROM trials u JOIN submissions us ON us.id = u.submission_id \
+                                WHERE u.started_at > $3 GROUP BY us.user_id) usage ON usage.user_id = s.user_id \
                      WHERE t.state = 'queued' AND s.state IN ('queued', 'running') AND s.task IN ($1, $2) \
-                     ORDER BY s.priority DESC, \
-                       (SELECT COUNT(*) FROM trials u JOIN submissions us ON us.id = u.submission_id \
-                        WHERE us.user_id = s.user_id AND u.started_at > $3) ASC, \
-                       s.created_at ASC, s.id ASC, t.position ASC \
+                     ORDER BY s.priority DESC, COALESCE(usage.n, 0) ASC, s.created_at ASC, s.id ASC, t.position ASC \
                      LIMIT 1{}",
                     <$store as crate::backend::Dialect>::LEASE_LOCK
                 );

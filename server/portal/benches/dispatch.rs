@@ -1,0 +1,166 @@
+//! Scheduler dispatch rate with 100 connected workers, against the database's own rate for the
+//! same lease-and-finish transactions without any worker, in the same run.
+//!
+//! `cargo bench -p portal --bench dispatch` (workers and submissions as arguments, default 100
+//! and 10). Each worker speaks portal.worker.v1 over a real WebSocket and answers every trial
+//! at once, so the measurement is the portal's scheduling path: lease, dispatch message,
+//! result, settle. SQLite by default; `PORTAL_TEST_DATABASE_URL` for PostgreSQL.
+
+use std::time::{Duration, Instant};
+
+use futures::{SinkExt, StreamExt};
+use portal_protocol::Role;
+use portal_protocol::worker::{self, ServerMessage, TrialReport, WorkerMessage};
+use portal_store::{NewSubmission, TrialOutcome};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+
+fn new_submission(user_id: i64, n: usize) -> NewSubmission {
+    NewSubmission {
+        user_id,
+        task: "scooping".into(),
+        name: format!("bench {n}"),
+        method: String::new(),
+        representation: String::new(),
+        description: String::new(),
+        paper_url: String::new(),
+        code_url: String::new(),
+        anonymous: false,
+        baseline: None,
+        package_key: None,
+        package_sha256: "0".repeat(64),
+        package_bytes: 0,
+        manifest: "{}".into(),
+        inference_ms: None,
+    }
+}
+
+async fn database(dir: &std::path::Path) -> portal_store::DatabaseConfig {
+    match std::env::var("PORTAL_TEST_DATABASE_URL") {
+        Ok(url) if !url.is_empty() => {
+            use sqlx::Connection;
+            let name = format!("portal_bench_{}", std::process::id());
+            let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
+            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\""))).execute(&mut conn).await.unwrap();
+            let mut u = url::Url::parse(&url).unwrap();
+            u.set_path(&format!("/{name}"));
+            portal_store::DatabaseConfig::Postgres { url: u.to_string() }
+        }
+        _ => portal_store::DatabaseConfig::Sqlite { path: dir.join("portal.db") },
+    }
+}
+
+async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<bool>) -> usize {
+    let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let hello = WorkerMessage::Hello { protocol: worker::VERSION, robot_type: "bench".into(), tasks: vec!["scooping".into()], cameras: vec!["front".into()], sim: true, agent: "bench".into() };
+    ws.send(Message::text(hello.encode())).await.unwrap();
+    let mut seq = 0;
+    let mut done = 0;
+    let mut tick = tokio::time::interval(Duration::from_millis(400));
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                seq += 1;
+                if ws.send(Message::text(WorkerMessage::Heartbeat { seq, busy: false }.encode())).await.is_err() { return done }
+                if *stop.borrow() { return done }
+            }
+            msg = ws.next() => match msg {
+                Some(Ok(Message::Text(t))) => {
+                    if let Ok(ServerMessage::RunTrial { trial_id, lease_id, .. }) = ServerMessage::decode(&t) {
+                        let report = TrialReport::Finished { episode_id: "bench".into(), reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: 0.1 };
+                        let _ = ws.send(Message::text(WorkerMessage::TrialResult { trial_id, lease_id, report }.encode())).await;
+                        seq += 1;
+                        let _ = ws.send(Message::text(WorkerMessage::Heartbeat { seq, busy: false }.encode())).await;
+                        done += 1;
+                    }
+                }
+                Some(Ok(_)) => {}
+                _ => return done,
+            }
+        }
+    }
+}
+
+#[tokio::main]
+async fn main() {
+    let workers: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(100);
+    let submissions: usize = std::env::args().nth(2).and_then(|a| a.parse().ok()).unwrap_or(10);
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = portal::Config::embedded(dir.path());
+    config.bind = "127.0.0.1:0".parse().unwrap();
+    config.sim_cells = 0;
+    config.worker_heartbeat_ms = 2000;
+    config.storage.database = database(dir.path()).await;
+    let server = portal::start(config).await.unwrap();
+    let store = server.state.store.clone();
+    let base = format!("http://{}", server.addr);
+    let input = portal::accounts::SignUp { email: "bench@example.org".into(), display_name: "bench".into(), password: "a long bench password".into() };
+    let user = portal::accounts::sign_up(store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
+
+    // Baseline: the same lease + finish transactions straight on the store, one robot.
+    let (probe, _) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, "probe", "bench", true, &["scooping".into()]).await.ok().unwrap();
+    let trials = submissions * 36;
+    for n in 0..submissions {
+        store.create_submission(new_submission(user.id, n), None, portal_store::now_millis()).await.unwrap();
+    }
+    let started = Instant::now();
+    let mut direct = 0;
+    while let Some(t) = store.lease_trial(probe.id, &["scooping".into()], "lease", portal_store::now_millis(), 60_000, 86_400_000).await.unwrap() {
+        let outcome = TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None };
+        store.finish_trial(t.id, "lease", outcome, 3, portal_store::now_millis()).await.unwrap();
+        direct += 1;
+    }
+    let direct_rate = direct as f64 / started.elapsed().as_secs_f64();
+    assert_eq!(direct, trials);
+
+    // Through the scheduler, with `workers` connected cells.
+    let mut tokens = Vec::new();
+    for i in 0..workers {
+        let (_, token) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, &format!("cell-{i}"), "bench", true, &["scooping".into()]).await.ok().unwrap();
+        tokens.push(token);
+    }
+    let (stop_tx, stop) = tokio::sync::watch::channel(false);
+    let handles: Vec<_> = tokens.into_iter().map(|t| tokio::spawn(worker(base.clone(), t, stop.clone()))).collect();
+    // Wait for every cell to be idle before the clock starts.
+    let stale = server.state.robot_stale_after_ms();
+    loop {
+        let now = portal_store::now_millis();
+        let idle = store.robots().await.unwrap().iter().filter(|r| r.name.starts_with("cell-") && r.status(now, stale) == portal_protocol::api::RobotStatus::Idle).count();
+        if idle == workers {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let mut ids = Vec::new();
+    for n in 0..submissions {
+        ids.push(store.create_submission(new_submission(user.id, n), None, portal_store::now_millis()).await.unwrap().id);
+    }
+    server.state.scheduler_wake.notify_one();
+    let started = Instant::now();
+    loop {
+        let mut all = true;
+        for id in &ids {
+            all &= store.submission(*id).await.unwrap().unwrap().state == "finished";
+        }
+        if all {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    let _ = stop_tx.send(true);
+    let mut per_worker = Vec::new();
+    for h in handles {
+        per_worker.push(h.await.unwrap());
+    }
+    let busy = per_worker.iter().filter(|n| **n > 0).count();
+    let rate = trials as f64 / elapsed;
+    println!("backend: {}", store.backend());
+    println!("direct store lease+finish (1 robot, no network): {direct_rate:.0} trials/s");
+    println!("scheduler with {workers} WebSocket workers: {trials} trials in {elapsed:.2} s = {rate:.0} trials/s ({busy} workers got work)");
+    println!("ratio scheduler/direct: {:.2}", rate / direct_rate);
+    server.shutdown().await.unwrap();
+}

@@ -1,0 +1,104 @@
+//! Policy upload throughput and peak memory for a 1 GiB package, against copying the same
+//! file on the same disk in the same run.
+//!
+//! `cargo bench -p portal --bench upload` (size in MiB as an argument, default 1024). The
+//! package holds the valid fixture model plus a large `weights.bin` the validation reads past,
+//! so the run measures the upload path (streaming, hashing, the tar scan, the blob copy), not
+//! inference. Peak memory is the process's VmHWM before and after (server and client are in
+//! this process).
+
+use std::io::Write;
+use std::time::Instant;
+
+use portal_protocol::{Role, Task};
+use reqwest::multipart::{Form, Part};
+
+fn vm_hwm_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn make_package(path: &std::path::Path, mib: u64) {
+    let model = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/policies/valid.onnx")).unwrap();
+    let manifest = portal_policy::Manifest::example(Task::Pouring).to_toml();
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut tar = tar::Builder::new(file);
+    for (name, bytes) in [("policy.toml", manifest.as_bytes()), ("model.onnx", &model[..])] {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(bytes.len() as u64);
+        h.set_mode(0o644);
+        h.set_cksum();
+        tar.append_data(&mut h, name, bytes).unwrap();
+    }
+    // Incompressible-looking filler, written in blocks.
+    let size = mib << 20;
+    let mut h = tar::Header::new_gnu();
+    h.set_size(size);
+    h.set_mode(0o644);
+    h.set_cksum();
+    struct Filler(u64, u64);
+    impl std::io::Read for Filler {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = buf.len().min((self.1 - self.0) as usize);
+            for (i, b) in buf[..n].iter_mut().enumerate() {
+                *b = ((self.0 + i as u64).wrapping_mul(2654435761) >> 11) as u8;
+            }
+            self.0 += n as u64;
+            Ok(n)
+        }
+    }
+    tar.append_data(&mut h, "weights.bin", Filler(0, size)).unwrap();
+    tar.into_inner().unwrap().flush().unwrap();
+}
+
+#[tokio::main]
+async fn main() {
+    let mib: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(1024);
+    let dir = tempfile::tempdir().unwrap();
+    let package = dir.path().join("package.tar");
+    make_package(&package, mib);
+    let bytes = std::fs::metadata(&package).unwrap().len();
+
+    // Baseline: the same bytes copied file to file on the same disk.
+    let started = Instant::now();
+    std::fs::copy(&package, dir.path().join("copy.tar")).unwrap();
+    let copy_s = started.elapsed().as_secs_f64();
+    std::fs::remove_file(dir.path().join("copy.tar")).unwrap();
+
+    let mut config = portal::Config::embedded(dir.path().join("data"));
+    config.bind = "127.0.0.1:0".parse().unwrap();
+    config.sim_cells = 0;
+    config.max_package_bytes = bytes + (1 << 20);
+    let server = portal::start(config).await.unwrap();
+    let base = format!("http://{}", server.addr);
+    let input = portal::accounts::SignUp { email: "bench@example.org".into(), display_name: "bench".into(), password: "a long bench password".into() };
+    let user = portal::accounts::sign_up(server.state.store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
+    let token = portal::accounts::issue_api_token(server.state.store.as_ref(), user.id, "bench", None).await.ok().unwrap().1;
+    let client = reqwest::Client::new();
+
+    let before = vm_hwm_mib();
+    let started = Instant::now();
+    let file = tokio::fs::File::open(&package).await.unwrap();
+    let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file));
+    let form = Form::new().text("task", "pouring").text("name", "big").part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
+    let res = client.post(format!("{base}/api/v1/submissions")).bearer_auth(&token).multipart(form).send().await.unwrap();
+    let status = res.status();
+    let text = res.text().await.unwrap();
+    let upload_s = started.elapsed().as_secs_f64();
+    let after = vm_hwm_mib();
+    assert_eq!(status, 201, "{text}");
+    server.shutdown().await.unwrap();
+
+    let mib_s = |s: f64| bytes as f64 / s / (1 << 20) as f64;
+    println!("package: {:.0} MiB", bytes as f64 / (1 << 20) as f64);
+    println!("raw copy: {copy_s:.2} s ({:.0} MiB/s)", mib_s(copy_s));
+    println!("upload (stream, hash, validate, store): {upload_s:.2} s ({:.0} MiB/s)", mib_s(upload_s));
+    println!("ratio upload/copy time: {:.2}x", upload_s / copy_s);
+    println!("peak RSS: {before:.0} MiB before, {after:.0} MiB after (+{:.0} MiB)", after - before);
+}
