@@ -82,6 +82,21 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // Every trial was recorded and catalogued as a policy episode (admins only).
     let episodes = t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("pouring".into()), limit: 100 }).await.unwrap();
     assert_eq!(episodes.iter().filter(|e| e.source == "policy").count(), 36);
+    // A trial's recording holds every policy query with its latency.
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let admin_token = t.token_for(&admin).await;
+    let e = episodes.iter().find(|e| e.source == "policy").unwrap();
+    let mcap_bytes = t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
+    let queries: Vec<serde_json::Value> = mcap::MessageStream::new(&mcap_bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == "/policy/query")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .collect();
+    // 12 s at 10 actions/s in chunks of 8: a query every 0.8 s.
+    assert_eq!(queries.len(), 15, "{queries:?}");
+    assert!(queries.iter().all(|q| q["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0) && q["actions"] == 8));
+    assert_eq!(t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().status(), StatusCode::FORBIDDEN, "researchers never get trial data");
     // The owner downloads the package again, byte for byte.
     let back = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}/package", created.id))).send().await.unwrap();
     assert_eq!(back.bytes().await.unwrap().to_vec(), package);

@@ -171,7 +171,15 @@ pub fn run_with<R: Robot + ?Sized>(
         let action = match driver {
             Driver::Expert => robot.expert_action()?,
             Driver::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
-            Driver::Policy(p) => Some(p.act(&obs)?),
+            Driver::Policy(p) => {
+                let queries = p.latencies_ms.len();
+                let action = p.act(&obs)?;
+                if p.latencies_ms.len() > queries {
+                    let chunk = p.policy.manifest().action.chunk;
+                    rec.policy_query(t, *p.latencies_ms.last().expect("just measured"), chunk)?;
+                }
+                Some(action)
+            }
         };
         let Some(action) = action else { break };
         rec.action(t, &action.joints, action.gripper)?;

@@ -32,6 +32,7 @@ pub enum RecordingError {
 const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","description":"A compressed image","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
 const JOINT_STATE_SCHEMA: &str = r#"{"title":"portal.JointState","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"name":{"type":"array","items":{"type":"string"}},"position":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"}}}"#;
 const ACTION_SCHEMA: &str = r#"{"title":"portal.JointCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"position":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"}}}"#;
+const INFERENCE_SCHEMA: &str = r#"{"title":"portal.PolicyQuery","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"latency_ms":{"type":"number"},"actions":{"type":"integer"}}}"#;
 const REWARD_SCHEMA: &str = r#"{"title":"portal.Reward","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"grams":{"type":"number"}}}"#;
 
 pub const JOINT_NAMES: [&str; 7] = ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"];
@@ -44,6 +45,8 @@ struct Channels {
     joints: u16,
     action: u16,
     reward: u16,
+    /// Created on first use: only policy episodes have queries.
+    inference: Option<u16>,
 }
 
 pub struct EpisodeRecorder {
@@ -68,6 +71,7 @@ impl EpisodeRecorder {
             joints: writer.add_channel(js, "/robot/joint_states", "json", &none)?,
             action: writer.add_channel(ac, "/robot/command", "json", &none)?,
             reward: writer.add_channel(rw, "/task/reward", "json", &none)?,
+            inference: None,
         };
         Ok(Self { writer, channels, image_schema, cameras: BTreeMap::new(), sequence: 0, last_time: 0 })
     }
@@ -93,6 +97,21 @@ impl EpisodeRecorder {
     pub fn action(&mut self, t_ns: u64, q: &[f32; 7], gripper: f32) -> Result<(), RecordingError> {
         let v = json!({"timestamp": stamp(t_ns), "position": q, "gripper": gripper});
         self.write(self.channels.action, t_ns, &v)
+    }
+
+    /// One policy query: how long inference took and how many actions it returned.
+    pub fn policy_query(&mut self, t_ns: u64, latency_ms: f64, actions: usize) -> Result<(), RecordingError> {
+        let channel = match self.channels.inference {
+            Some(c) => c,
+            None => {
+                let schema = self.writer.add_schema("portal.PolicyQuery", "jsonschema", INFERENCE_SCHEMA.as_bytes())?;
+                let c = self.writer.add_channel(schema, "/policy/query", "json", &BTreeMap::new())?;
+                self.channels.inference = Some(c);
+                c
+            }
+        };
+        let v = json!({"timestamp": stamp(t_ns), "latency_ms": latency_ms, "actions": actions});
+        self.write(channel, t_ns, &v)
     }
 
     pub fn reward(&mut self, t_ns: u64, grams: f32) -> Result<(), RecordingError> {
