@@ -22,6 +22,7 @@ pub mod metrics;
 pub mod robots;
 pub mod routes;
 pub mod server;
+pub mod spool;
 pub mod telemetry;
 pub mod views;
 pub mod workers;

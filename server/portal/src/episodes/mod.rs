@@ -10,26 +10,13 @@
 pub mod demo;
 pub mod inspect;
 
-use std::path::{Path, PathBuf};
-
 use axum::body::Body;
-use futures::StreamExt;
 use portal_protocol::api::EpisodeReceipt;
 use portal_store::{Episode, NewEpisode, Robot};
-use sha2::{Digest, Sha256};
-use tokio::io::AsyncWriteExt;
 
 use crate::app::AppState;
 use crate::error::{AppError, AppResult};
-
-/// Deletes the temporary file however the upload ends.
-struct TempFile(PathBuf);
-
-impl Drop for TempFile {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
-    }
-}
+use crate::spool::{self, TempFile};
 
 fn blob_key(robot_id: i64, id: &str, sha256: &str) -> String {
     // The digest in the key means two different files can never overwrite each other.
@@ -73,10 +60,8 @@ pub async fn ingest(
         };
     }
 
-    let dir = app.config.storage.data_dir.join("tmp");
-    tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
-    let temp = TempFile(dir.join(format!("upload-{}.mcap", uuid::Uuid::new_v4())));
-    let (bytes, actual) = receive(&temp.0, body, limit).await?;
+    let temp = TempFile::new(app, "episode").await?;
+    let (actual, bytes) = spool::write_hashed(temp.path(), body.into_data_stream(), limit, || too_large(limit)).await?;
     if actual != sha256 {
         return Err(AppError::Invalid(format!(
             "checksum mismatch: the body's SHA-256 is {actual}, the {} header said {sha256}; the upload was corrupted, send it again",
@@ -90,11 +75,7 @@ pub async fn ingest(
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
     let new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
 
-    let file = tokio::fs::File::open(&temp.0).await.map_err(|e| AppError::Internal(e.into()))?;
-    app.blobs
-        .put_stream(&new.blob_key, tokio_util::io::ReaderStream::new(file))
-        .await
-        .map_err(|e| AppError::Internal(e.into()))?;
+    spool::store(app, &temp, &new.blob_key).await?;
     let key = new.blob_key.clone();
     match app.store.insert_episode(new).await {
         Ok((episode, duplicate)) => Ok((receipt(&episode, duplicate), !duplicate)),
@@ -108,25 +89,6 @@ pub async fn ingest(
 
 fn too_large(limit: u64) -> AppError {
     AppError::PayloadTooLarge(format!("recordings may be at most {limit} bytes (max_episode_bytes)"))
-}
-
-/// Streams the body to `path`, hashing it; refuses more than `limit` bytes.
-async fn receive(path: &Path, body: Body, limit: u64) -> AppResult<(u64, String)> {
-    let mut file = tokio::fs::File::create(path).await.map_err(|e| AppError::Internal(e.into()))?;
-    let mut hasher = Sha256::new();
-    let mut bytes = 0u64;
-    let mut stream = body.into_data_stream();
-    while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
-        bytes += chunk.len() as u64;
-        if bytes > limit {
-            return Err(too_large(limit));
-        }
-        hasher.update(&chunk);
-        file.write_all(&chunk).await.map_err(|e| AppError::Internal(e.into()))?;
-    }
-    file.flush().await.map_err(|e| AppError::Internal(e.into()))?;
-    Ok((bytes, hex::encode(hasher.finalize())))
 }
 
 fn receipt(e: &Episode, duplicate: bool) -> EpisodeReceipt {

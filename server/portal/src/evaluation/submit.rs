@@ -9,11 +9,10 @@ use axum::extract::Multipart;
 use portal_policy::{Manifest, Policy, package};
 use portal_protocol::{Role, Task};
 use portal_store::{NewSubmission, Quota, Submission, User};
-use sha2::{Digest, Sha256};
-use tokio::io::AsyncWriteExt;
 
 use crate::app::AppState;
 use crate::error::{AppError, AppResult};
+use crate::spool::{self, TempFile};
 
 const MAX_FIELD_BYTES: usize = 16 * 1024;
 
@@ -28,14 +27,6 @@ pub struct Fields {
     pub paper_url: String,
     pub code_url: String,
     pub anonymous: bool,
-}
-
-struct TempFile(PathBuf);
-
-impl Drop for TempFile {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
-    }
 }
 
 fn clean(field: &str, value: &str, max: usize, required: bool) -> AppResult<String> {
@@ -100,19 +91,8 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
             if package.is_some() {
                 return Err(AppError::BadRequest("send one package".into()));
             }
-            let mut file = tokio::fs::File::create(dest).await.map_err(|e| AppError::Internal(e.into()))?;
-            let mut hasher = Sha256::new();
-            let mut size = 0u64;
-            while let Some(chunk) = field.chunk().await.map_err(broken)? {
-                size += chunk.len() as u64;
-                if size > limit {
-                    return Err(AppError::PayloadTooLarge(format!("policy packages may be at most {limit} bytes")));
-                }
-                hasher.update(&chunk);
-                file.write_all(&chunk).await.map_err(|e| AppError::Internal(e.into()))?;
-            }
-            file.flush().await.map_err(|e| AppError::Internal(e.into()))?;
-            package = Some((hex::encode(hasher.finalize()), size));
+            let too_large = || AppError::PayloadTooLarge(format!("policy packages may be at most {limit} bytes"));
+            package = Some(spool::write_hashed(dest, &mut field, limit, too_large).await?);
             continue;
         }
         let mut value = Vec::new();
@@ -164,17 +144,14 @@ pub async fn validate_package(path: PathBuf, task: Task, max_model_bytes: u64, m
 /// The whole upload: receive, check, store, queue.
 pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
     let quota = quota_for(app, user);
-    let dir = app.config.storage.data_dir.join("tmp");
-    tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
-    let temp = TempFile(dir.join(format!("package-{}.tar", uuid::Uuid::new_v4())));
-    let (fields, package) = receive(form, &temp.0, app.config.max_package_bytes).await?;
+    let temp = TempFile::new(app, "package").await?;
+    let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
     let (task, fields) = fields.checked()?;
-    let (manifest, latency) = validate_package(temp.0.clone(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
+    let (manifest, latency) = validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
 
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
-    let file = tokio::fs::File::open(&temp.0).await.map_err(|e| AppError::Internal(e.into()))?;
-    app.blobs.put_stream(&key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
+    spool::store(app, &temp, &key).await?;
     let new = NewSubmission {
         user_id: user.id,
         task: task.to_string(),

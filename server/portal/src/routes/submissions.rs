@@ -69,7 +69,8 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
         // A trial takes about the task's horizon plus setup on a cell.
         let per_trial_ms = sub.task.parse::<Task>().map(|t| (t.horizon_s() * 1000.0) as i64 + 3000).unwrap_or(20_000);
         queue_position = Some(ahead);
-        estimated_start = Some(now + (ahead + running.min(cells)) * per_trial_ms / cells / if running > 0 { 2 } else { 1 });
+        // The trials ahead (and any running, about half done) shared out over the task's cells.
+        estimated_start = Some(now + (ahead * per_trial_ms + running * per_trial_ms / 2) / cells);
     }
     Ok(SubmissionStatus {
         id: sub.id,

@@ -1,0 +1,63 @@
+//! Uploads land in `DATA_DIR/tmp` first: streamed to a temporary file while hashed and
+//! size-limited, checked there, and only then copied to the blob store.
+
+use std::path::{Path, PathBuf};
+
+use bytes::Bytes;
+use futures::{Stream, StreamExt};
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use crate::app::AppState;
+use crate::error::{AppError, AppResult};
+
+/// A temporary file, deleted however the request ends.
+pub struct TempFile(pub PathBuf);
+
+impl TempFile {
+    pub async fn new(app: &AppState, prefix: &str) -> AppResult<TempFile> {
+        let dir = app.config.storage.data_dir.join("tmp");
+        tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
+        Ok(TempFile(dir.join(format!("{prefix}-{}", uuid::Uuid::new_v4()))))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Writes `chunks` to `path`; its SHA-256 (hex) and size. More than `limit` bytes is
+/// `too_large`; a broken stream is a bad request.
+pub async fn write_hashed<S, E>(path: &Path, mut chunks: S, limit: u64, too_large: impl Fn() -> AppError) -> AppResult<(String, u64)>
+where
+    S: Stream<Item = Result<Bytes, E>> + Unpin,
+    E: std::fmt::Display,
+{
+    let mut file = tokio::fs::File::create(path).await.map_err(|e| AppError::Internal(e.into()))?;
+    let mut hasher = Sha256::new();
+    let mut size = 0u64;
+    while let Some(chunk) = chunks.next().await {
+        let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
+        size += chunk.len() as u64;
+        if size > limit {
+            return Err(too_large());
+        }
+        hasher.update(&chunk);
+        file.write_all(&chunk).await.map_err(|e| AppError::Internal(e.into()))?;
+    }
+    file.flush().await.map_err(|e| AppError::Internal(e.into()))?;
+    Ok((hex::encode(hasher.finalize()), size))
+}
+
+/// Copies a checked temporary file into the blob store under `key`.
+pub async fn store(app: &AppState, temp: &TempFile, key: &str) -> AppResult<()> {
+    let file = tokio::fs::File::open(temp.path()).await.map_err(|e| AppError::Internal(e.into()))?;
+    app.blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
+    Ok(())
+}
