@@ -18,8 +18,9 @@ pub async fn leaderboard(ctx: RequestContext) -> SectionPage {
     section(
         &ctx,
         "Leaderboard",
-        &["No evaluations have finished yet. Each task's leaderboard appears here once its first \
-           submissions have been evaluated on the robot cells."],
+        &["Leaderboards are not published on this portal yet. Submitted policies are evaluated \
+           on the robot cells now: each submission's page shows its 36 trials with rewards as \
+           they finish. Ranked results per task, with statistics and videos, come next."],
     )
 }
 
