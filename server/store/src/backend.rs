@@ -897,6 +897,8 @@ macro_rules! impl_store {
                 if updated.rows_affected() != 1 {
                     return Ok(None);
                 }
+                // Busy until the worker says otherwise: nothing else is offered to it meanwhile.
+                sqlx::query("UPDATE robots SET busy = TRUE WHERE id = $1").bind(robot_id).execute(&mut *tx).await?;
                 sqlx::query(
                     "UPDATE submissions SET state = 'running', started_at = COALESCE(started_at, $1) \
                      WHERE id = (SELECT submission_id FROM trials WHERE id = $2) AND state = 'queued'",

@@ -22,6 +22,9 @@ struct Shared<R> {
     robot: Arc<Mutex<R>>,
     uploader: Uploader,
     jobs: Arc<AtomicUsize>,
+    /// Jobs (episodes, trials) run one at a time, in the order they arrived: the cell is one
+    /// robot. A job that arrives while another runs waits instead of being refused.
+    job_lock: Arc<tokio::sync::Mutex<()>>,
     /// Cancel flags of running trials.
     cancels: Arc<Mutex<std::collections::HashMap<i64, Arc<std::sync::atomic::AtomicBool>>>>,
     outbox: mpsc::UnboundedSender<WorkerMessage>,
@@ -34,6 +37,7 @@ impl<R> Clone for Shared<R> {
             robot: self.robot.clone(),
             uploader: self.uploader.clone(),
             jobs: self.jobs.clone(),
+            job_lock: self.job_lock.clone(),
             cancels: self.cancels.clone(),
             outbox: self.outbox.clone(),
             shutdown: self.shutdown.clone(),
@@ -88,7 +92,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
     let url = worker_url(&config.server)?;
     let uploader = Uploader::new(&config.server, &config.token, config.spool_dir.clone(), config.max_backoff).map_err(RunError::Spool)?;
     let (outbox, mut outgoing) = mpsc::unbounded_channel();
-    let shared = Shared { robot: Arc::new(Mutex::new(robot)), uploader, jobs: Arc::default(), cancels: Arc::default(), outbox, shutdown: shutdown.clone() };
+    let shared = Shared { robot: Arc::new(Mutex::new(robot)), uploader, jobs: Arc::default(), job_lock: Arc::default(), cancels: Arc::default(), outbox, shutdown: shutdown.clone() };
     tokio::spawn(upload_leftovers(shared.clone()));
     let mut backoff = Duration::from_millis(250);
     let mut checked_once = false;
@@ -140,6 +144,7 @@ async fn upload_leftovers<R: Robot>(shared: Shared<R>) {
 /// Runs an episode, uploads it and checks the cell afterwards (TriFinger: a self-check between
 /// jobs); the answers go out through the outbox.
 async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: Controller, conditions: EpisodeConditions, robot_name: String) {
+    let _turn = shared.job_lock.clone().lock_owned().await;
     let id = uuid::Uuid::new_v4().to_string();
     let draft = shared.uploader.draft_path(&id);
     let robot = shared.robot.clone();
@@ -188,6 +193,12 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
     use portal_protocol::worker::TrialReport;
     let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
     shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).insert(trial_id, cancel.clone());
+    let _turn = shared.job_lock.clone().lock_owned().await;
+    if cancel.load(Ordering::Relaxed) {
+        shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).remove(&trial_id);
+        job_done(&shared);
+        return;
+    }
     let id = uuid::Uuid::new_v4().to_string();
     let package = shared.uploader.draft_path(&format!("trial-{trial_id}-package"));
     let report = match shared.uploader.download(&package_url, &package, &package_sha256).await {
@@ -363,12 +374,8 @@ async fn session<R: Robot>(
                 Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
                     Ok(ServerMessage::RunSelfCheck { request_id }) => spawn_self_check(shared, Some(request_id)),
                     Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, package_url, package_sha256, conditions }) => {
-                        if shared.jobs.compare_exchange(0, 1, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
-                            tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, package_url, package_sha256, conditions, robot_name.clone()));
-                        } else {
-                            let report = portal_protocol::worker::TrialReport::RobotFault { error: "the cell is busy with another job".into() };
-                            let _ = shared.outbox.send(WorkerMessage::TrialResult { trial_id, lease_id, report });
-                        }
+                        shared.jobs.fetch_add(1, Ordering::SeqCst);
+                        tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, package_url, package_sha256, conditions, robot_name.clone()));
                     }
                     Ok(ServerMessage::CancelTrial { trial_id }) => {
                         if let Some(flag) = shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).get(&trial_id) {
@@ -376,13 +383,8 @@ async fn session<R: Robot>(
                         }
                     }
                     Ok(ServerMessage::RecordEpisode { request_id, controller, conditions }) => {
-                        // One job at a time: the cell is one robot.
-                        if shared.jobs.compare_exchange(0, 1, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
-                            tokio::spawn(episode_job(shared.clone(), request_id, controller, conditions, robot_name.clone()));
-                        } else {
-                            let busy = WorkerMessage::EpisodeFailed { request_id, error: "the cell is busy with another episode".into() };
-                            let _ = shared.outbox.send(busy);
-                        }
+                        shared.jobs.fetch_add(1, Ordering::SeqCst);
+                        tokio::spawn(episode_job(shared.clone(), request_id, controller, conditions, robot_name.clone()));
                     }
                     Ok(other) => tracing::warn!(?other, "unexpected message from the portal"),
                     Err(e) => tracing::warn!(error = %e, "undecodable message from the portal"),
