@@ -223,10 +223,16 @@ async fn cancelling_a_running_submission_stops_its_trial_on_the_cell() {
 
 #[tokio::test]
 async fn two_servers_on_one_database_never_run_a_trial_twice() {
-    let a = TestServer::start_with(quick).await;
+    // Leases long enough that a loaded machine never lets one expire: this test is about races
+    // between servers, not about expiry.
+    let steady = |c: &mut portal::Config| {
+        quick(c);
+        c.trial_lease_ms = 20_000;
+    };
+    let a = TestServer::start_with(steady).await;
     let db = a.config.storage.database.clone();
     let b = TestServer::start_with(|c| {
-        quick(c);
+        steady(c);
         c.storage.database = db;
     })
     .await;

@@ -1,7 +1,12 @@
-//! Uploads land in `DATA_DIR/tmp` first: streamed to a temporary file while hashed and
-//! size-limited, checked there, and only then copied to the blob store.
+//! Large files in and out. Uploads land in `DATA_DIR/tmp` first: streamed to a temporary file
+//! while hashed and size-limited, checked there, and only then copied to the blob store.
+//! Downloads stream from the blob store without buffering.
 
 use std::path::{Path, PathBuf};
+
+use axum::body::Body;
+use axum::http::{HeaderValue, header};
+use axum::response::{IntoResponse, Response};
 
 use bytes::Bytes;
 use futures::{Stream, StreamExt};
@@ -60,4 +65,17 @@ pub async fn store(app: &AppState, temp: &TempFile, key: &str) -> AppResult<()> 
     let file = tokio::fs::File::open(temp.path()).await.map_err(|e| AppError::Internal(e.into()))?;
     app.blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
     Ok(())
+}
+
+/// A private attachment streamed from the blob store; `filename` must be plain ASCII.
+pub async fn attachment(app: &AppState, key: &str, content_type: &'static str, filename: &str) -> AppResult<Response> {
+    let (size, stream) = app.blobs.get_stream(key).await.map_err(|e| AppError::Internal(e.into()))?;
+    let mut res = Body::from_stream(stream).into_response();
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(size));
+    let disposition = HeaderValue::from_str(&format!("attachment; filename=\"{filename}\"")).map_err(|e| AppError::Internal(e.into()))?;
+    h.insert(header::CONTENT_DISPOSITION, disposition);
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("private, no-store"));
+    Ok(res)
 }

@@ -147,15 +147,6 @@ pub enum Controller {
     Zero,
 }
 
-impl Controller {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Controller::Expert => "expert",
-            Controller::Zero => "zero",
-        }
-    }
-}
-
 /// The variation factors of one episode (TOTO §3.2): names from the task's catalogue
 /// (`docs/simulator.md`), a location such as `front-left`, and the seed of everything random.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -907,10 +907,7 @@ macro_rules! impl_store {
                 .bind(trial_id)
                 .execute(&mut *tx)
                 .await?;
-                let trial: crate::Trial = sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.id = $1"))
-                    .bind(trial_id)
-                    .fetch_one(&mut *tx)
-                    .await?;
+                let trial = trial_by_id(&mut *tx, trial_id).await?;
                 tx.commit().await?;
                 Ok(Some(trial))
             }
@@ -1101,10 +1098,7 @@ macro_rules! impl_store {
                     .execute(&mut *tx)
                     .await?;
                 audit_insert(&mut *tx, actor, "trial.requeue", &format!("trial #{id} of submission #{submission_id}"), "", now).await?;
-                let trial: crate::Trial = sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.id = $1"))
-                    .bind(id)
-                    .fetch_one(&mut *tx)
-                    .await?;
+                let trial = trial_by_id(&mut *tx, id).await?;
                 tx.commit().await?;
                 Ok(trial)
             }
@@ -1171,6 +1165,10 @@ macro_rules! impl_store {
                     .await?;
             }
             Ok(())
+        }
+
+        async fn trial_by_id(conn: &mut <$db as sqlx::Database>::Connection, id: i64) -> crate::StoreResult<crate::Trial> {
+            Ok(sqlx::query_as(concat!(crate::backend::trial_select!(), "WHERE t.id = $1")).bind(id).fetch_one(&mut *conn).await?)
         }
 
         async fn event_insert(

@@ -155,15 +155,9 @@ async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: C
     })
     .await;
     let answer = match ran {
-        Ok(Ok(outcome)) => match shared.uploader.seal(&id) {
-            Ok(_) => {
-                let mut shutdown = shared.shutdown.clone();
-                match shared.uploader.upload(&id, &mut shutdown).await {
-                    Ok(_) => WorkerMessage::EpisodeRecorded { request_id, episode_id: id, reward_g: outcome.reward_g, success: outcome.success },
-                    Err(e) => WorkerMessage::EpisodeFailed { request_id, error: e.to_string() },
-                }
-            }
-            Err(e) => WorkerMessage::EpisodeFailed { request_id, error: format!("sealing the recording: {e}") },
+        Ok(Ok(outcome)) => match shared.uploader.publish(&id, &mut shared.shutdown.clone()).await {
+            Ok(_) => WorkerMessage::EpisodeRecorded { request_id, episode_id: id, reward_g: outcome.reward_g, success: outcome.success },
+            Err(error) => WorkerMessage::EpisodeFailed { request_id, error },
         },
         Ok(Err(e)) => {
             shared.uploader.discard(&id);
@@ -175,9 +169,14 @@ async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: C
         }
     };
     let _ = shared.outbox.send(answer);
+    end_job(&shared).await;
+}
+
+/// Every job ends with a self-check (TriFinger: between jobs) and frees the cell.
+async fn end_job<R: Robot>(shared: &Shared<R>) {
     let report = self_check(&shared.robot, None).await;
     let _ = shared.outbox.send(report);
-    job_done(&shared);
+    job_done(shared);
 }
 
 /// Ends a job and tells the portal at once that the cell is free again, so the next job need
@@ -232,21 +231,15 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
             .await;
             let _ = std::fs::remove_file(&package);
             match ran {
-                Ok(Ok((outcome, latency))) => match shared.uploader.seal(&id) {
-                    Ok(_) => {
-                        let mut shutdown = shared.shutdown.clone();
-                        match shared.uploader.upload(&id, &mut shutdown).await {
-                            Ok(_) => TrialReport::Finished {
-                                episode_id: id,
-                                reward_g: outcome.reward_g,
-                                success: outcome.success,
-                                duration_ms: (outcome.duration_s * 1000.0) as u64,
-                                inference_ms: latency as f32,
-                            },
-                            Err(e) => TrialReport::RobotFault { error: format!("uploading the recording: {e}") },
-                        }
-                    }
-                    Err(e) => TrialReport::RobotFault { error: format!("sealing the recording: {e}") },
+                Ok(Ok((outcome, latency))) => match shared.uploader.publish(&id, &mut shared.shutdown.clone()).await {
+                    Ok(_) => TrialReport::Finished {
+                        episode_id: id,
+                        reward_g: outcome.reward_g,
+                        success: outcome.success,
+                        duration_ms: (outcome.duration_s * 1000.0) as u64,
+                        inference_ms: latency as f32,
+                    },
+                    Err(error) => TrialReport::RobotFault { error },
                 },
                 Ok(Err(e)) => {
                     shared.uploader.discard(&id);
@@ -266,9 +259,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
     if !cancel.load(Ordering::Relaxed) {
         let _ = shared.outbox.send(WorkerMessage::TrialResult { trial_id, lease_id, report });
     }
-    let check = self_check(&shared.robot, None).await;
-    let _ = shared.outbox.send(check);
-    job_done(&shared);
+    end_job(&shared).await;
 }
 
 fn actor_name(controller: Controller) -> &'static str {

@@ -64,6 +64,13 @@ impl Uploader {
         Ok(done)
     }
 
+    /// Seals the finished recording `id` and uploads it until confirmed; the error says which
+    /// step failed.
+    pub async fn publish(&self, id: &str, shutdown: &mut watch::Receiver<bool>) -> Result<EpisodeReceipt, String> {
+        self.seal(id).map_err(|e| format!("sealing the recording: {e}"))?;
+        self.upload(id, shutdown).await.map_err(|e| format!("uploading the recording: {e}"))
+    }
+
     /// Drops an unfinished recording.
     pub fn discard(&self, id: &str) {
         let _ = std::fs::remove_file(self.draft_path(id));

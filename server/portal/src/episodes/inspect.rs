@@ -115,18 +115,17 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
         Some(n) if n != messages => note(&mut problems, format!("the summary counts {n} messages; the file holds {messages}")),
         _ => {}
     }
-    let inspection = Inspection { channels, metadata, messages, problems };
-    let mut problems = inspection.problems.clone();
+    let mut inspection = Inspection { channels, metadata, messages, problems };
     for topic in ["/robot/joint_states", "/robot/command"] {
         if inspection.messages_on(topic) == 0 {
-            problems.push(format!("no messages on {topic}"));
+            inspection.problems.push(format!("no messages on {topic}"));
         }
     }
     let has_camera = inspection.channels.values().any(|c| c.topic.ends_with("/rgb") && c.messages > 0 && c.schema == "foxglove.CompressedImage");
     if !has_camera {
-        problems.push("no camera images".into());
+        inspection.problems.push("no camera images".into());
     }
-    Ok(Inspection { problems, ..inspection })
+    Ok(inspection)
 }
 
 /// Per-message checks: decodable JSON, finite joint values, image formats.

@@ -82,20 +82,13 @@ pub async fn show(State(app): State<AppState>, PathParams(id): PathParams<String
     responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn recording(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Response> {
     let e = app.store.episode(&id).await?.ok_or_else(|| AppError::not_found("episode"))?;
-    let (size, stream) = app.blobs.get_stream(&e.blob_key).await.map_err(|err| AppError::Internal(err.into()))?;
-    let mut res = Body::from_stream(stream).into_response();
-    let h = res.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
-    h.insert(header::CONTENT_LENGTH, HeaderValue::from(size));
-    let disposition = format!("attachment; filename=\"episode-{}.mcap\"", e.id);
-    h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&disposition).expect("uuids are header-safe"));
-    h.insert("x-content-sha256", HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("private, no-store"));
+    let mut res = crate::spool::attachment(&app, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
+    res.headers_mut().insert(SHA256_HEADER, HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
     Ok(res)
 }
 
 /// Admin: ask a simulated cell to record a scripted-expert demonstration.
-pub async fn request_demo(State(app): State<AppState>, _ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+pub async fn request_demo(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let to = format!("/admin/robots/{id}");
     let Some(task) = robot.task_list().first().and_then(|t| t.parse().ok()) else {

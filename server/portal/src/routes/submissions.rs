@@ -2,7 +2,6 @@
 //! robots' package download.
 
 use axum::Json;
-use axum::body::Body;
 use axum::extract::{Multipart, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -140,24 +139,13 @@ pub async fn cancel(State(app): State<AppState>, CurrentUser(user): CurrentUser,
     Ok(Json(SubmissionCreated { id: sub.id, url: format!("/submissions/{}", sub.id), state: sub.state, inference_ms: sub.inference_ms }))
 }
 
-async fn stream_blob(app: &AppState, key: &str, filename: &str) -> AppResult<Response> {
-    let (size, stream) = app.blobs.get_stream(key).await.map_err(|e| AppError::Internal(e.into()))?;
-    let mut res = Body::from_stream(stream).into_response();
-    let h = res.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/x-tar"));
-    h.insert(header::CONTENT_LENGTH, HeaderValue::from(size));
-    h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&format!("attachment; filename=\"{filename}\"")).expect("ascii"));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("private, no-store"));
-    Ok(res)
-}
-
 /// The uploaded package (owner and admins only).
 #[utoipa::path(get, path = "/api/v1/submissions/{id}/package", tag = "submissions",
     responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let sub = visible(&app, &user, id).await?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
-    stream_blob(&app, &key, &format!("submission-{id}.tar")).await
+    crate::spool::attachment(&app, &key, "application/x-tar", &format!("submission-{id}.tar")).await
 }
 
 /// The package a robot needs for the trial it holds the lease of (robot token).
@@ -169,7 +157,7 @@ pub async fn worker_package(State(app): State<AppState>, ctx: RequestContext, Pa
     let trial = trial.ok_or_else(|| AppError::Forbidden("this robot holds no lease on that trial".into()))?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(|| AppError::not_found("submission"))?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
-    stream_blob(&app, &key, "package.tar").await
+    crate::spool::attachment(&app, &key, "application/x-tar", "package.tar").await
 }
 
 /// A small valid policy package for the task, in the format uploads take.
