@@ -1,0 +1,168 @@
+//! RGB frames → H.264 (OpenH264) → MP4 (the `mp4` crate). Frame durations come from the frame
+//! timestamps, so a recording with uneven frame spacing still plays in real time.
+
+use std::io::Cursor;
+
+use bytes::Bytes;
+use mp4::{AvcConfig, MediaConfig, Mp4Config, Mp4Sample, Mp4Writer, TrackConfig, TrackType};
+use openh264::encoder::{Encoder, EncoderConfig, FrameRate, FrameType, IntraFramePeriod, QpRange, RateControlMode};
+use openh264::formats::{RgbSliceU8, YUVBuffer};
+use openh264::OpenH264API;
+
+use crate::{MediaError, RgbFrame, VideoInfo};
+
+/// Media time units per second.
+const TIMESCALE: u32 = 1000;
+const TRACK: u32 = 1;
+
+pub struct Mp4Encoder {
+    encoder: Encoder,
+    writer: Option<Mp4Writer<Cursor<Vec<u8>>>>,
+    width: u32,
+    height: u32,
+    fps: f32,
+    /// Held back until the next frame's time gives its duration.
+    pending: Option<Mp4Sample>,
+    frames: u32,
+    last_ms: u64,
+}
+
+fn encode_err(e: impl std::fmt::Display) -> MediaError {
+    MediaError::Encode(e.to_string())
+}
+
+impl Mp4Encoder {
+    /// Frames must all be `width`×`height` (odd sizes lose their last row/column).
+    pub fn new(width: u32, height: u32, fps: f32) -> Result<Self, MediaError> {
+        let (width, height) = (width & !1, height & !1);
+        if width < 16 || height < 16 || width > 4096 || height > 4096 {
+            return Err(MediaError::Encode(format!("{width}×{height} is not a size this encoder takes (16 to 4096 pixels a side)")));
+        }
+        let fps = if fps.is_finite() && fps > 0.0 { fps } else { 10.0 };
+        // Constant quality, no rate control: every frame is kept (rate control would drop
+        // frames to meet a bitrate) and small camera images stay small files anyway.
+        let config = EncoderConfig::new()
+            .max_frame_rate(FrameRate::from_hz(fps))
+            .rate_control_mode(RateControlMode::Off)
+            .qp(QpRange::new(20, 30))
+            .skip_frames(false)
+            // A key frame every 2 s keeps seeking fast.
+            .intra_frame_period(IntraFramePeriod::from_num_frames((fps * 2.0).round().max(1.0) as u32));
+        let encoder = Encoder::with_api_config(OpenH264API::from_source(), config).map_err(encode_err)?;
+        Ok(Self { encoder, writer: None, width, height, fps, pending: None, frames: 0, last_ms: 0 })
+    }
+
+    pub fn frames(&self) -> u32 {
+        self.frames
+    }
+
+    pub fn push(&mut self, frame: &RgbFrame) -> Result<(), MediaError> {
+        let (w, h) = (self.width as usize, self.height as usize);
+        if frame.width & !1 != self.width || frame.height & !1 != self.height {
+            return Err(MediaError::Encode(format!(
+                "the camera changed size from {}×{} to {}×{}",
+                self.width, self.height, frame.width, frame.height
+            )));
+        }
+        let cropped;
+        let rgb: &[u8] = if frame.width as usize == w && frame.height as usize == h {
+            &frame.rgb
+        } else {
+            let stride = frame.width as usize * 3;
+            cropped = (0..h).flat_map(|y| frame.rgb[y * stride..y * stride + w * 3].iter().copied()).collect::<Vec<u8>>();
+            &cropped
+        };
+        let yuv = YUVBuffer::from_rgb_source(RgbSliceU8::new(rgb, (w, h)));
+        let stream = self.encoder.encode(&yuv).map_err(encode_err)?;
+        let is_sync = stream.frame_type() == FrameType::IDR;
+        let (mut sps, mut pps, mut avcc) = (None, None, Vec::new());
+        for l in 0..stream.num_layers() {
+            let layer = stream.layer(l).expect("layer index in range");
+            for n in 0..layer.nal_count() {
+                let nal = strip_start_code(layer.nal_unit(n).expect("nal index in range"));
+                match nal.first().map(|b| b & 0x1f) {
+                    None => {}
+                    Some(7) => sps = Some(nal.to_vec()),
+                    Some(8) => pps = Some(nal.to_vec()),
+                    Some(_) => {
+                        avcc.extend_from_slice(&(nal.len() as u32).to_be_bytes());
+                        avcc.extend_from_slice(nal);
+                    }
+                }
+            }
+        }
+        if self.writer.is_none() {
+            let (Some(sps), Some(pps)) = (sps, pps) else {
+                return Err(MediaError::Encode("the first frame carried no parameter sets".into()));
+            };
+            self.writer = Some(self.start(sps, pps)?);
+        }
+        if avcc.is_empty() {
+            return Ok(()); // a skipped frame: the previous one is shown for longer
+        }
+        let ms = frame.t_ns / 1_000_000;
+        let ms = if self.frames == 0 { 0 } else { ms.max(self.last_ms + 1) };
+        self.flush_pending(ms)?;
+        self.pending = Some(Mp4Sample { start_time: ms, duration: 0, rendering_offset: 0, is_sync, bytes: Bytes::from(avcc) });
+        self.last_ms = ms;
+        self.frames += 1;
+        Ok(())
+    }
+
+    fn start(&self, sps: Vec<u8>, pps: Vec<u8>) -> Result<Mp4Writer<Cursor<Vec<u8>>>, MediaError> {
+        let brand = |s: &str| s.parse().expect("four-character brand");
+        let config = Mp4Config {
+            major_brand: brand("isom"),
+            minor_version: 512,
+            compatible_brands: vec![brand("isom"), brand("iso2"), brand("avc1"), brand("mp41")],
+            timescale: TIMESCALE,
+        };
+        let mut writer = Mp4Writer::write_start(Cursor::new(Vec::new()), &config).map_err(encode_err)?;
+        writer
+            .add_track(&TrackConfig {
+                track_type: TrackType::Video,
+                timescale: TIMESCALE,
+                language: "und".into(),
+                media_conf: MediaConfig::AvcConfig(AvcConfig {
+                    width: self.width as u16,
+                    height: self.height as u16,
+                    seq_param_set: sps,
+                    pic_param_set: pps,
+                }),
+            })
+            .map_err(encode_err)?;
+        Ok(writer)
+    }
+
+    fn flush_pending(&mut self, next_ms: u64) -> Result<(), MediaError> {
+        if let Some(mut sample) = self.pending.take() {
+            sample.duration = (next_ms - sample.start_time).clamp(1, u64::from(u32::MAX)) as u32;
+            self.writer.as_mut().expect("started before the first sample").write_sample(TRACK, &sample).map_err(encode_err)?;
+        }
+        Ok(())
+    }
+
+    /// Finishes the file; the caller fills in [`VideoInfo::camera`].
+    pub fn finish(mut self) -> Result<(Vec<u8>, VideoInfo), MediaError> {
+        if self.frames == 0 {
+            return Err(MediaError::NoFrames);
+        }
+        let period_ms = (1000.0 / self.fps).round() as u64;
+        let end = self.last_ms + period_ms.max(1);
+        self.flush_pending(end)?;
+        let mut writer = self.writer.take().expect("frames were written");
+        writer.write_end().map_err(encode_err)?;
+        let bytes = writer.into_writer().into_inner();
+        let duration_s = end as f32 / 1000.0;
+        // The rate actually achieved, which is what the player shows.
+        let fps = (self.frames as f32 / duration_s * 10.0).round() / 10.0;
+        Ok((
+            bytes,
+            VideoInfo { codec: "h264".into(), camera: String::new(), width: self.width, height: self.height, fps, frames: self.frames, duration_s },
+        ))
+    }
+}
+
+fn strip_start_code(nal: &[u8]) -> &[u8] {
+    nal.strip_prefix(&[0, 0, 0, 1]).or_else(|| nal.strip_prefix(&[0, 0, 1])).unwrap_or(nal)
+}
