@@ -1,20 +1,49 @@
-// Live status of a submission page: polls its JSON while it is queued or running.
+// Live submission page: server-sent events push the submission's JSON after every change;
+// the page fills in trial rows, aggregates and video buttons (all as text, never as HTML).
 const facts = document.getElementById("submission");
 const id = facts?.dataset.id;
 
-function fmt(v, unit) {
-  return v === null || v === undefined ? "—" : `${Number(v).toFixed(1)} ${unit}`;
+function fmt(v, unit, digits = 1) {
+  return v === null || v === undefined ? "—" : `${Number(v).toFixed(digits)} ${unit}`;
 }
 
-async function refresh() {
-  const res = await fetch(`/api/v1/submissions/${id}`, { headers: { Accept: "application/json" } });
-  if (!res.ok) return false;
-  const s = await res.json();
+function pct(v) {
+  return (100 * v).toFixed(1);
+}
+
+function statsCells(row, s) {
+  row.querySelector(".res-trials").textContent = s.trials;
+  row.querySelector(".res-reward").textContent =
+    s.reward_mean === null ? "—" : `${s.reward_mean.toFixed(1)} ± ${s.reward_std.toFixed(1)} g`;
+  row.querySelector(".res-success").textContent =
+    s.success_rate === null ? "—" : `${pct(s.success_rate)} % (${s.successes}/${s.trials})`;
+  row.querySelector(".res-ci").textContent =
+    s.success_ci_low === null ? "—" : `${pct(s.success_ci_low)}–${pct(s.success_ci_high)} %`;
+}
+
+function caption(v) {
+  return v ? `H.264 · ${v.width}×${v.height} · ${v.fps} fps · ${v.duration_s.toFixed(1)} s · camera ${v.camera}` : "";
+}
+
+function videoCell(cell, t) {
+  if (!t.video_url || cell.querySelector("button")) return;
+  const b = document.createElement("button");
+  b.type = "button";
+  b.className = "link play";
+  b.dataset.src = t.video_url;
+  b.dataset.caption = caption(t.video);
+  b.textContent = "play";
+  cell.replaceChildren(b);
+}
+
+function apply(s) {
   const state = document.getElementById("submission-state");
   state.textContent = s.state;
   state.className = `status state-${s.state}`;
   document.getElementById("submission-queue").textContent =
     s.queue_position === null ? "—" : `${s.queue_position} trials ahead; next start about ${new Date(s.estimated_start).toLocaleTimeString()}`;
+  const rows = document.querySelectorAll("#results tbody tr");
+  [s.results.all, s.results.train, s.results.test].forEach((st, i) => rows[i] && statsCells(rows[i], st));
   for (const t of s.trials) {
     const row = document.querySelector(`tr[data-trial="${t.id}"]`);
     if (!row) continue;
@@ -23,20 +52,38 @@ async function refresh() {
     cell.className = `status state-${t.state}`;
     row.querySelector(".trial-reward").textContent = fmt(t.reward_g, "g");
     row.querySelector(".trial-success").textContent = t.success === null ? "—" : t.success ? "yes" : "no";
+    row.querySelector(".trial-duration").textContent = t.duration_ms === null ? "—" : fmt(t.duration_ms / 1000, "s");
     row.querySelector(".trial-inference").textContent = fmt(t.inference_ms, "ms");
     row.querySelector(".trial-attempts").textContent = t.attempts;
+    videoCell(row.querySelector(".trial-video"), t);
   }
-  return s.state === "queued" || s.state === "running";
 }
 
-async function loop() {
-  let again = true;
-  try {
-    again = await refresh();
-  } catch {
-    // Offline for a moment: keep trying.
-  }
-  if (again) setTimeout(loop, 2000);
-}
+// One player below the table; a "play" button loads its trial's video into it.
+document.addEventListener("click", (e) => {
+  const b = e.target.closest("button.play");
+  if (!b) return;
+  const fig = document.getElementById("player");
+  const video = document.getElementById("player-video");
+  fig.hidden = false;
+  video.src = b.dataset.src;
+  document.getElementById("player-caption").textContent = b.dataset.caption;
+  video.play().catch(() => {});
+  fig.scrollIntoView({ block: "nearest" });
+});
 
-if (id && facts.dataset.active === "true") setTimeout(loop, 1000);
+if (id && facts.dataset.active === "true" && "EventSource" in window) {
+  const live = document.getElementById("live");
+  const es = new EventSource(`/api/v1/submissions/${id}/events`);
+  es.addEventListener("open", () => (live.hidden = false));
+  es.addEventListener("status", (e) => {
+    const s = JSON.parse(e.data);
+    apply(s);
+    if (!["queued", "running", "validating"].includes(s.state)) {
+      es.close();
+      live.hidden = true;
+    }
+  });
+  // EventSource reconnects by itself after a dropped connection.
+  es.addEventListener("error", () => (live.hidden = true));
+}

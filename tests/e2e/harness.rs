@@ -63,6 +63,8 @@ impl TestServer {
         let mut config = Config::embedded(dir.path());
         config.bind = "127.0.0.1:0".parse().unwrap();
         config.sim_cells = 0;
+        // Baselines would keep the cells busy for minutes; the tests that want them say so.
+        config.baselines = false;
         config.storage.database = test_database(dir.path()).await;
         tweak(&mut config);
         let server = portal::start(config.clone()).await.expect("server starts");

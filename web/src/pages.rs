@@ -25,6 +25,8 @@ impl FormErrors {
 #[template(path = "home.html")]
 pub struct HomePage {
     pub layout: Layout,
+    pub tasks: Vec<TaskSummary>,
+    pub robots: Vec<RobotSummary>,
 }
 
 /// A section of the portal that has nothing to show yet, with an honest explanation.
@@ -274,8 +276,45 @@ pub struct TrialRow {
     pub state: String,
     pub reward: String,
     pub success: &'static str,
+    pub duration: String,
     pub inference: String,
     pub attempts: i64,
+    pub video_url: Option<String>,
+    pub video_caption: String,
+}
+
+/// "H.264 · 128×96 · 10 fps · 12.0 s · camera front".
+pub fn video_caption(v: &portal_protocol::api::VideoInfo) -> String {
+    format!("{} · {}×{} · {} fps · {:.1} s · camera {}", v.codec.to_uppercase().replace("H264", "H.264"), v.width, v.height, v.fps, v.duration_s, v.camera)
+}
+
+/// One line of a submission's aggregates.
+#[derive(Debug, Clone)]
+pub struct StatsRow {
+    pub label: &'static str,
+    pub trials: u32,
+    pub reward: String,
+    pub success: String,
+    pub ci: String,
+}
+
+impl StatsRow {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(label: &'static str, trials: u32, mean: Option<f64>, std: Option<f64>, successes: u32, rate: Option<f64>, lo: Option<f64>, hi: Option<f64>) -> Self {
+        StatsRow {
+            label,
+            trials,
+            reward: match (mean, std) {
+                (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
+                _ => "—".into(),
+            },
+            success: rate.map(|r| format!("{:.1} % ({successes}/{trials})", r * 100.0)).unwrap_or_else(|| "—".into()),
+            ci: match (lo, hi) {
+                (Some(l), Some(h)) => format!("{:.1}–{:.1} %", l * 100.0, h * 100.0),
+                _ => "—".into(),
+            },
+        }
+    }
 }
 
 #[derive(Template, WebTemplate)]
@@ -290,7 +329,9 @@ pub struct SubmissionPage {
     pub description: String,
     pub paper_url: String,
     pub code_url: String,
-    pub anonymous: bool,
+    pub shown_as: String,
+    pub may_cancel: bool,
+    pub results: Vec<StatsRow>,
     pub state: String,
     pub active: bool,
     pub queue: String,
@@ -345,4 +386,122 @@ pub struct GridRow {
 pub struct AdminGridPage {
     pub layout: Layout,
     pub grids: Vec<(String, Vec<GridRow>)>,
+}
+
+/// One marker of the leaderboard chart: success rate at `x`, its CI from `lo` to `hi`.
+#[derive(Debug, Clone)]
+pub struct ChartMark {
+    pub x: String,
+    pub lo: String,
+    pub hi: String,
+    pub y: String,
+    pub title: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct ChartRow {
+    pub label: String,
+    pub label_y: String,
+    pub band_y: String,
+    pub shaded: bool,
+    pub train: Option<ChartMark>,
+    pub test: Option<ChartMark>,
+}
+
+/// Geometry of the server-rendered SVG chart (numbers preformatted).
+#[derive(Debug, Clone)]
+pub struct LeaderboardChart {
+    pub task: String,
+    pub width: String,
+    pub height: String,
+    pub plot_x0: String,
+    pub plot_x1: String,
+    pub plot_top: String,
+    pub plot_bottom: String,
+    pub axis_label_y: String,
+    pub label_x: String,
+    pub ticks: Vec<(String, String)>,
+    pub rows: Vec<ChartRow>,
+}
+
+/// The chart on its own, as `image/svg+xml`.
+#[derive(Template)]
+#[template(path = "chart.svg")]
+pub struct ChartSvg {
+    pub chart: LeaderboardChart,
+    pub standalone: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct LeaderboardEntry {
+    pub rank: u32,
+    /// Shares its rank with the entry above (statistically indistinguishable).
+    pub tied: bool,
+    pub paired_p: String,
+    pub name: String,
+    /// The submission page, when the viewer may open it.
+    pub link: Option<String>,
+    pub method: String,
+    pub representation: String,
+    pub submitter: String,
+    pub anonymous: bool,
+    pub baseline: bool,
+    pub reward: String,
+    pub success: String,
+    pub success_ci: String,
+    pub train: String,
+    pub test: String,
+    pub trials: u32,
+    pub date: String,
+    pub paper_url: Option<String>,
+    pub code_url: Option<String>,
+}
+
+#[derive(Debug, Clone)]
+pub struct SortLink {
+    pub label: &'static str,
+    pub href: String,
+    /// `ascending`, `descending` or `none`, for `aria-sort`.
+    pub aria: &'static str,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "leaderboard.html")]
+pub struct LeaderboardPage {
+    pub layout: Layout,
+    pub task: String,
+    pub tasks: Vec<(&'static str, bool)>,
+    pub best: bool,
+    pub all_href: String,
+    pub best_href: String,
+    pub columns: Vec<SortLink>,
+    pub rows: Vec<LeaderboardEntry>,
+    pub chart: LeaderboardChart,
+    /// Always false: the chart is inline (the include shares the standalone SVG's template).
+    pub standalone: bool,
+    pub total: usize,
+    pub page: usize,
+    pub pages: usize,
+    pub prev_href: Option<String>,
+    pub next_href: Option<String>,
+    pub json_href: String,
+    pub csv_href: String,
+}
+
+/// The top of one task's leaderboard on the home page.
+#[derive(Debug, Clone)]
+pub struct TaskSummary {
+    pub task: &'static str,
+    pub title: &'static str,
+    pub blurb: &'static str,
+    pub top: Vec<LeaderboardEntry>,
+    pub entries: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct RobotSummary {
+    pub name: String,
+    pub kind: String,
+    pub tasks: String,
+    pub status: String,
 }

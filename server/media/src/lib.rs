@@ -9,21 +9,7 @@ mod mp4_writer;
 pub use mcap_frames::{camera_frames, CameraFrames};
 pub use mp4_writer::Mp4Encoder;
 
-use serde::{Deserialize, Serialize};
-
-/// What the portal states about a video next to the player.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct VideoInfo {
-    /// Always `h264` in an `mp4` container for now.
-    pub codec: String,
-    pub camera: String,
-    pub width: u32,
-    pub height: u32,
-    /// The nominal frame rate; frame times come from the recording's timestamps.
-    pub fps: f32,
-    pub frames: u32,
-    pub duration_s: f32,
-}
+pub use portal_protocol::api::VideoInfo;
 
 #[derive(Debug, thiserror::Error)]
 pub enum MediaError {

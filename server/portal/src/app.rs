@@ -31,9 +31,16 @@ pub struct AppState {
     pub alerts: crate::alerts::Alerts,
     /// Wakes this server's scheduler (a new submission, a finished trial, an idle robot).
     pub scheduler_wake: Arc<tokio::sync::Notify>,
+    /// Bumped whenever a trial starts or ends here; live submission pages wait on it.
+    pub results_changed: Arc<tokio::sync::watch::Sender<u64>>,
+    pub leaderboards: Arc<crate::results::Leaderboards>,
 }
 
 impl AppState {
+    pub fn notify_results(&self) {
+        self.results_changed.send_modify(|n| *n = n.wrapping_add(1));
+    }
+
     /// A robot counts as offline once three heartbeats are missed.
     pub fn robot_stale_after_ms(&self) -> i64 {
         (self.config.worker_heartbeat_ms * 3) as i64
@@ -45,6 +52,8 @@ impl AppState {
             metrics: Arc::new(Metrics::new()),
             workers: Arc::new(WorkerHub::default()),
             scheduler_wake: Arc::new(tokio::sync::Notify::new()),
+            results_changed: Arc::new(tokio::sync::watch::Sender::new(0)),
+            leaderboards: Arc::new(crate::results::Leaderboards::default()),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config: Arc::new(config),
             store,

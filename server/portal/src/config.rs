@@ -89,6 +89,10 @@ pub struct ServeArgs {
     /// Attempts a trial gets on robots before it is recorded as a robot fault [default: 3].
     #[arg(long, env = "PORTAL_TRIAL_MAX_ATTEMPTS")]
     pub trial_max_attempts: Option<u32>,
+    /// On the first start with simulated cells, submit the built-in baselines (scripted
+    /// expert, zero-action, random) for every task [default: true].
+    #[arg(long, env = "PORTAL_BASELINES")]
+    pub baselines: Option<bool>,
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
@@ -124,6 +128,7 @@ struct FileConfig {
     max_inference_ms: Option<u64>,
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
+    baselines: Option<bool>,
     blob: Option<BlobConfig>,
 }
 
@@ -164,6 +169,7 @@ pub struct Config {
     pub max_inference_ms: u64,
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
+    pub baselines: bool,
 }
 
 impl StorageConfig {
@@ -257,6 +263,7 @@ impl Config {
             max_inference_ms: 500,
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
+            baselines: true,
         }
     }
 
@@ -285,6 +292,7 @@ impl Config {
         pick!(max_inference_ms);
         pick!(trial_lease_ms);
         pick!(trial_max_attempts);
+        pick!(baselines);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }

@@ -19,6 +19,7 @@ pub mod error;
 pub mod evaluation;
 pub mod extract;
 pub mod metrics;
+pub mod results;
 pub mod robots;
 pub mod routes;
 pub mod server;

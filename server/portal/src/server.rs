@@ -58,6 +58,9 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let cells = if sim_cells > 0 {
         let cells = crate::cells::start(&state, addr, sim_cells).await.context("starting simulated cells")?;
         tracing::info!(count = sim_cells, "simulated robot cells started");
+        if state.config.baselines {
+            crate::evaluation::baselines::ensure(&state).await.context("submitting the baselines")?;
+        }
         Some(cells)
     } else {
         None

@@ -252,6 +252,7 @@ async fn run(
                             Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
                             Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed"),
                         }
+                        app.notify_results();
                         app.scheduler_wake.notify_one();
                     }
                     Ok(WorkerMessage::Hello { .. }) => {

@@ -195,7 +195,75 @@ pub struct SubmissionStatus {
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// Aggregates over the trials that count so far (finished, or failed by the policy).
+    pub results: Results,
     pub trials: Vec<TrialStatus>,
+}
+
+/// Aggregate statistics of a set of trials. Trials that count: finished ones and those the
+/// policy failed (reward 0); robot faults and cancelled trials never count.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Stats {
+    pub trials: u32,
+    /// Mean reward in grams.
+    pub reward_mean: Option<f64>,
+    /// Sample standard deviation (n − 1) of the reward in grams; 0 for a single trial.
+    pub reward_std: Option<f64>,
+    pub successes: u32,
+    pub success_rate: Option<f64>,
+    /// Wilson score interval, 95 %.
+    pub success_ci_low: Option<f64>,
+    pub success_ci_high: Option<f64>,
+}
+
+/// All trials, and the train (seen) and test (unseen) locations separately (TOTO Fig. 4).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Results {
+    pub all: Stats,
+    pub train: Stats,
+    pub test: Stats,
+}
+
+/// One leaderboard entry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LeaderboardRow {
+    /// 1 + the number of entries ranked above this one's group; entries in one group are
+    /// statistically indistinguishable from the group's first entry (`docs/leaderboard.md`).
+    pub rank: u32,
+    /// Two-sided sign-test p-value of the paired comparison with the first entry of this
+    /// rank group; `null` for that entry itself.
+    pub paired_p: Option<f64>,
+    pub submission_id: i64,
+    pub name: String,
+    pub method: String,
+    pub representation: String,
+    /// The submitter's display name; `null` for anonymous entries.
+    pub submitter: Option<String>,
+    pub baseline: bool,
+    /// `expert`, `zero` or `random` for baselines.
+    pub baseline_policy: Option<String>,
+    pub paper_url: String,
+    pub code_url: String,
+    pub trials: u32,
+    pub reward_mean: Option<f64>,
+    pub reward_std: Option<f64>,
+    pub success_rate: Option<f64>,
+    pub success_ci_low: Option<f64>,
+    pub success_ci_high: Option<f64>,
+    pub train: Stats,
+    pub test: Stats,
+    /// When the evaluation finished, Unix milliseconds.
+    pub finished_at: i64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Leaderboard {
+    pub task: String,
+    /// `all` (every finished submission) or `best` (each submitter's best entry).
+    pub view: String,
+    /// How rows are ordered (ranks never change with it).
+    pub sort: String,
+    pub rows: Vec<LeaderboardRow>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -216,6 +284,24 @@ pub struct TrialStatus {
     pub duration_ms: Option<i64>,
     pub inference_ms: Option<f64>,
     pub attempts: i64,
+    /// The evaluation video (MP4, H.264), once the trial's recording is in; plays in a
+    /// `<video>` element and supports range requests for seeking.
+    pub video_url: Option<String>,
+    pub video: Option<VideoInfo>,
+}
+
+/// What a video is, as stated next to the player.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct VideoInfo {
+    /// `h264` (in an MP4 container).
+    pub codec: String,
+    pub camera: String,
+    pub width: u32,
+    pub height: u32,
+    /// Frames per second actually achieved; frame times follow the recording's timestamps.
+    pub fps: f32,
+    pub frames: u32,
+    pub duration_s: f32,
 }
 
 /// The answer to a submission upload.

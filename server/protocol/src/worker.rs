@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -121,19 +121,22 @@ pub enum ServerMessage {
     /// Run one episode under `conditions` with `controller`, record it, upload the recording
     /// and answer with `episode_recorded` (or `episode_failed`).
     RecordEpisode { request_id: u64, controller: Controller, conditions: EpisodeConditions },
-    /// Run a trial of a submitted policy: download the package from `package_url` (same
-    /// server, robot token), check its SHA-256, run it under `conditions`, record and upload
-    /// the episode, and answer with `trial_result`. Heartbeats renew the lease meanwhile.
-    RunTrial {
-        trial_id: i64,
-        lease_id: String,
-        submission_id: i64,
-        package_url: String,
-        package_sha256: String,
-        conditions: EpisodeConditions,
-    },
+    /// Run a trial of a submission's policy under `conditions`, record and upload the
+    /// episode, and answer with `trial_result`. Heartbeats renew the lease meanwhile.
+    RunTrial { trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions },
     /// Stop the trial now (its submission was cancelled); no result is expected.
     CancelTrial { trial_id: i64 },
+}
+
+/// What acts in a trial.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TrialPolicy {
+    /// An uploaded package: download it from `url` (same server, robot token) and check its
+    /// SHA-256 before loading it.
+    Package { url: String, sha256: String },
+    /// A built-in baseline run by the cell itself.
+    Builtin { controller: Controller },
 }
 
 /// Who acts during an episode.
@@ -145,6 +148,26 @@ pub enum Controller {
     /// Holds the start pose for the task's horizon: the zero-action baseline, and a safe way
     /// to exercise a real cell end to end.
     Zero,
+    /// A seeded random walk of the joints and gripper within the arm's limits: the random
+    /// baseline.
+    Random,
+}
+
+impl Controller {
+    pub const ALL: [Controller; 3] = [Controller::Expert, Controller::Zero, Controller::Random];
+
+    /// The name used for baselines, in the catalogue and on the leaderboard.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Controller::Expert => "expert",
+            Controller::Zero => "zero",
+            Controller::Random => "random",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Controller> {
+        Controller::ALL.into_iter().find(|c| c.as_str() == s)
+    }
 }
 
 /// The variation factors of one episode (TOTO §3.2): names from the task's catalogue

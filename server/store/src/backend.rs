@@ -49,7 +49,7 @@ pub(crate) use robot_columns;
 macro_rules! episode_columns {
     () => {
         "id, robot_id, task, source, actor, target, material, location, seed, reward_g, success, \
-         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at"
+         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video"
     };
 }
 pub(crate) use episode_columns;
@@ -68,8 +68,8 @@ macro_rules! trial_select {
     () => {
         "SELECT t.id, t.submission_id, t.position, t.state, t.robot_id, t.lease_id, t.lease_expires_at, t.attempts, \
          t.reward_g, t.success, t.duration_ms, t.inference_ms, t.episode_id, t.error, t.started_at, t.finished_at, \
-         c.split, c.task, c.target, c.material, c.location, c.seed \
-         FROM trials t JOIN trial_conditions c ON c.id = t.condition_id "
+         c.split, c.task, c.target, c.material, c.location, c.seed, e.video \
+         FROM trials t JOIN trial_conditions c ON c.id = t.condition_id LEFT JOIN episodes e ON e.id = t.episode_id "
     };
 }
 pub(crate) use trial_select;
@@ -642,8 +642,8 @@ macro_rules! impl_store {
                 let episode: crate::Episode = sqlx::query_as(concat!(
                     "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, \
                      seed, reward_g, success, duration_ms, steps, frames, bytes, sha256, blob_key, \
-                     qa_status, qa_detail, metadata, created_at) \
-                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21) \
+                     qa_status, qa_detail, metadata, created_at, video_key, video) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23) \
                      RETURNING ", crate::backend::episode_columns!()))
                 .bind(&new.id)
                 .bind(new.robot_id)
@@ -666,6 +666,8 @@ macro_rules! impl_store {
                 .bind(&new.qa_detail)
                 .bind(&new.metadata)
                 .bind(now)
+                .bind(&new.video_key)
+                .bind(&new.video)
                 .fetch_one(&mut *tx)
                 .await?;
                 let detail = format!(
@@ -814,6 +816,46 @@ macro_rules! impl_store {
                 ))
                 .bind(user_id)
                 .bind(limit.clamp(1, 10_000))
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn finished_submissions(&self, task: &str) -> crate::StoreResult<Vec<crate::Submission>> {
+                Ok(sqlx::query_as(concat!(
+                    "SELECT ", crate::backend::submission_columns!(), " FROM submissions \
+                     WHERE task = $1 AND state = 'finished' ORDER BY finished_at, id"
+                ))
+                .bind(task)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn trial_results(&self, task: &str) -> crate::StoreResult<Vec<crate::TrialResult>> {
+                Ok(sqlx::query_as(
+                    "SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
+                     FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
+                     WHERE s.task = $1 AND s.state = 'finished' ORDER BY t.submission_id, t.position",
+                )
+                .bind(task)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn leaderboard_version(&self, task: &str) -> crate::StoreResult<(i64, i64)> {
+                Ok(sqlx::query_as(
+                    "SELECT COUNT(*), COALESCE(MAX(finished_at), 0) FROM submissions WHERE task = $1 AND state = 'finished'",
+                )
+                .bind(task)
+                .fetch_one(&self.pool)
+                .await?)
+            }
+
+            async fn baselines(&self, task: &str) -> crate::StoreResult<Vec<crate::Submission>> {
+                Ok(sqlx::query_as(concat!(
+                    "SELECT ", crate::backend::submission_columns!(), " FROM submissions \
+                     WHERE task = $1 AND baseline IS NOT NULL ORDER BY id"
+                ))
+                .bind(task)
                 .fetch_all(&self.pool)
                 .await?)
             }

@@ -146,6 +146,16 @@ impl BlobStore {
         Ok((size, result.into_stream().map(|c| c.map_err(StoreError::from)).boxed()))
     }
 
+    /// The object's size in bytes.
+    pub async fn size(&self, key: &str) -> StoreResult<u64> {
+        Ok(self.inner.head(&Self::key(key)?).await?.size)
+    }
+
+    /// Bytes `range` of the object (for HTTP range requests: video players seek with them).
+    pub async fn get_range(&self, key: &str, range: std::ops::Range<u64>) -> StoreResult<Bytes> {
+        Ok(self.inner.get_range(&Self::key(key)?, range).await?)
+    }
+
     pub async fn exists(&self, key: &str) -> StoreResult<bool> {
         match self.inner.head(&Self::key(key)?).await {
             Ok(_) => Ok(true),

@@ -203,6 +203,16 @@ pub trait Store: Send + Sync + 'static {
     /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
 
+    // --- results ---
+    /// The task's finished submissions, oldest first: the leaderboard's entries.
+    async fn finished_submissions(&self, task: &str) -> StoreResult<Vec<Submission>>;
+    /// Every trial of the task's finished submissions, by submission and grid position.
+    async fn trial_results(&self, task: &str) -> StoreResult<Vec<TrialResult>>;
+    /// Changes whenever the task's leaderboard does: (finished submissions, latest finish).
+    async fn leaderboard_version(&self, task: &str) -> StoreResult<(i64, i64)>;
+    /// The task's built-in baseline submissions, in any state.
+    async fn baselines(&self, task: &str) -> StoreResult<Vec<Submission>>;
+
     // --- audit log ---
     async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;
 }

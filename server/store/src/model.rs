@@ -220,6 +220,9 @@ pub struct NewEpisode {
     pub qa_status: String,
     pub qa_detail: String,
     pub metadata: String,
+    /// The MP4 derived from the recording, already in the blob store, and its description.
+    pub video_key: Option<String>,
+    pub video: Option<String>,
 }
 
 /// One catalogued episode recording.
@@ -246,6 +249,9 @@ pub struct Episode {
     pub qa_detail: String,
     pub metadata: String,
     pub created_at: i64,
+    pub video_key: Option<String>,
+    /// `portal_media::VideoInfo` as JSON.
+    pub video: Option<String>,
 }
 
 /// Which episodes to list, newest first.
@@ -362,6 +368,19 @@ pub struct Trial {
     pub material: String,
     pub location: String,
     pub seed: i64,
+    /// The video of the trial's recording (`portal_media::VideoInfo` as JSON), once there is one.
+    pub video: Option<String>,
+}
+
+/// One trial's result, for aggregates and paired comparisons.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct TrialResult {
+    pub submission_id: i64,
+    pub position: i64,
+    pub split: String,
+    pub state: String,
+    pub reward_g: Option<f64>,
+    pub success: Option<bool>,
 }
 
 /// How a leased trial ended, as its worker reported it.

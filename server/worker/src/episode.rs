@@ -32,15 +32,52 @@ pub enum EpisodeError {
 pub enum Driver {
     Expert,
     Zero,
+    Random(RandomDriver),
     Policy(PolicyDriver),
 }
 
-impl From<Controller> for Driver {
-    fn from(c: Controller) -> Self {
+impl Driver {
+    /// A built-in controller; `seed` makes the random baseline repeatable per trial.
+    pub fn builtin(c: Controller, seed: u64) -> Self {
         match c {
             Controller::Expert => Driver::Expert,
             Controller::Zero => Driver::Zero,
+            Controller::Random => Driver::Random(RandomDriver::new(seed)),
         }
+    }
+}
+
+/// The random baseline: every few steps a new target a small random step away from the
+/// current joints, inside the arm's limits, and a random gripper command.
+pub struct RandomDriver {
+    rng: rand_chacha::ChaCha8Rng,
+    current: Option<Action>,
+    hold: u32,
+}
+
+impl RandomDriver {
+    /// Steps a target is held for, and the largest change per joint per target (rad).
+    const HOLD_STEPS: u32 = 6;
+    const MAX_STEP_RAD: f32 = 0.08;
+
+    pub fn new(seed: u64) -> Self {
+        use rand::SeedableRng;
+        RandomDriver { rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7261_6e64_6f6d), current: None, hold: 0 }
+    }
+
+    fn act(&mut self, obs: &crate::Observation) -> Action {
+        use rand::Rng;
+        if self.hold == 0 {
+            let mut joints = obs.joints;
+            for (i, q) in joints.iter_mut().enumerate() {
+                let step = self.rng.random_range(-Self::MAX_STEP_RAD..=Self::MAX_STEP_RAD);
+                *q = (*q + step).clamp(portal_sim::kinematics::LOWER[i], portal_sim::kinematics::UPPER[i]);
+            }
+            self.current = Some(Action { joints, gripper: self.rng.random_range(0.0..=1.0) });
+            self.hold = Self::HOLD_STEPS;
+        }
+        self.hold -= 1;
+        self.current.expect("set above")
     }
 }
 
@@ -130,7 +167,7 @@ pub fn run<R: Robot + ?Sized>(
     provenance: &Provenance,
     path: &Path,
 ) -> Result<EpisodeOutcome, EpisodeError> {
-    run_with(robot, &mut Driver::from(controller), conditions, provenance, path, None)
+    run_with(robot, &mut Driver::builtin(controller, conditions.seed), conditions, provenance, path, None)
 }
 
 /// [`run`] with any driver, stopping early when `cancel` turns true.
@@ -148,7 +185,7 @@ pub fn run_with<R: Robot + ?Sized>(
     let task: portal_protocol::Task = conditions.task.parse().map_err(RobotError::Unsupported)?;
     let max_steps = match driver {
         Driver::Expert => (MAX_EPISODE_S * hz) as u64,
-        Driver::Zero | Driver::Policy(_) => (task.horizon_s() * hz).round() as u64,
+        Driver::Zero | Driver::Random(_) | Driver::Policy(_) => (task.horizon_s() * hz).round() as u64,
     };
     let cameras = robot.describe().cameras;
     robot.reset(conditions)?;
@@ -171,6 +208,7 @@ pub fn run_with<R: Robot + ?Sized>(
         let action = match driver {
             Driver::Expert => robot.expert_action()?,
             Driver::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
+            Driver::Random(r) => Some(r.act(&obs)),
             Driver::Policy(p) => {
                 let queries = p.latencies_ms.len();
                 let action = p.act(&obs)?;

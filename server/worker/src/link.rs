@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures::{SinkExt, StreamExt};
-use portal_protocol::worker::{self, Controller, EpisodeConditions, ServerMessage, WorkerMessage, close};
+use portal_protocol::worker::{self, Controller, EpisodeConditions, ServerMessage, TrialPolicy, WorkerMessage, close};
 use rand::Rng;
 use tokio::sync::{mpsc, watch};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -188,7 +188,7 @@ fn job_done<R>(shared: &Shared<R>) {
 }
 
 /// Runs one leased trial: fetch the package, run the policy, upload the recording, report.
-async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String, submission_id: i64, package_url: String, package_sha256: String, conditions: EpisodeConditions, robot_name: String) {
+async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions, robot_name: String) {
     use portal_protocol::worker::TrialReport;
     let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
     shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).insert(trial_id, cancel.clone());
@@ -200,9 +200,13 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
     }
     let id = uuid::Uuid::new_v4().to_string();
     let package = shared.uploader.draft_path(&format!("trial-{trial_id}-package"));
-    let report = match shared.uploader.download(&package_url, &package, &package_sha256).await {
+    let fetched = match &policy {
+        TrialPolicy::Package { url, sha256 } => shared.uploader.download(url, &package, sha256).await.map(|_| ()),
+        TrialPolicy::Builtin { .. } => Ok(()),
+    };
+    let report = match fetched {
         Err(e) => TrialReport::RobotFault { error: e },
-        Ok(_) => {
+        Ok(()) => {
             let (robot, draft, pkg) = (shared.robot.clone(), shared.uploader.draft_path(&id), package.clone());
             let provenance = Provenance {
                 robot: robot_name,
@@ -211,15 +215,19 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
             };
             let cancel = cancel.clone();
             let ran = tokio::task::spawn_blocking(move || {
-                let loaded = std::fs::File::open(&pkg)
-                    .map_err(|e| e.to_string())
-                    .and_then(|f| portal_policy::package::read(f, u64::MAX))
-                    .and_then(|p| portal_policy::Policy::load(&p.manifest, &p.model));
-                let policy = match loaded {
-                    Ok(p) => p,
-                    Err(e) => return Err(episode::EpisodeError::Policy(e)),
+                let mut driver = match policy {
+                    TrialPolicy::Builtin { controller } => episode::Driver::builtin(controller, conditions.seed),
+                    TrialPolicy::Package { .. } => {
+                        let loaded = std::fs::File::open(&pkg)
+                            .map_err(|e| e.to_string())
+                            .and_then(|f| portal_policy::package::read(f, u64::MAX))
+                            .and_then(|p| portal_policy::Policy::load(&p.manifest, &p.model));
+                        match loaded {
+                            Ok(p) => episode::Driver::Policy(episode::PolicyDriver::new(p)),
+                            Err(e) => return Err(episode::EpisodeError::Policy(e)),
+                        }
+                    }
                 };
-                let mut driver = episode::Driver::Policy(episode::PolicyDriver::new(policy));
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
                 let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel))?;
                 let latency = match &driver {
@@ -266,6 +274,7 @@ fn actor_name(controller: Controller) -> &'static str {
     match controller {
         Controller::Expert => "scripted-expert",
         Controller::Zero => "zero-action",
+        Controller::Random => "random-action",
     }
 }
 
@@ -364,9 +373,9 @@ async fn session<R: Robot>(
             msg = ws.next() => match msg {
                 Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
                     Ok(ServerMessage::RunSelfCheck { request_id }) => spawn_self_check(shared, Some(request_id)),
-                    Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, package_url, package_sha256, conditions }) => {
+                    Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, policy, conditions }) => {
                         shared.jobs.fetch_add(1, Ordering::SeqCst);
-                        tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, package_url, package_sha256, conditions, robot_name.clone()));
+                        tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, policy, conditions, robot_name.clone()));
                     }
                     Ok(ServerMessage::CancelTrial { trial_id }) => {
                         if let Some(flag) = shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).get(&trial_id) {

@@ -73,18 +73,39 @@ pub async fn ingest(
         .await
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
-    let new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
+    let mut new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
+
+    // The video is derived before the episode is catalogued, so a trial's result never points
+    // at a recording whose video is still missing. A recording without usable camera images is
+    // still accepted (its QA says so); it just has no video.
+    let path = temp.0.clone();
+    let video = tokio::task::spawn_blocking(move || portal_media::mp4_from_mcap(&path)).await.map_err(|e| AppError::Internal(e.into()))?;
+    match video {
+        Ok((mp4, info)) => {
+            let key = video_key(robot.id, id, sha256);
+            app.blobs.put(&key, mp4.into()).await.map_err(|e| AppError::Internal(e.into()))?;
+            new.video_key = Some(key);
+            new.video = Some(serde_json::to_string(&info).expect("video info serialises"));
+        }
+        Err(why) => tracing::warn!(episode = id, error = %why, "no video for this recording"),
+    }
 
     spool::store(app, &temp, &new.blob_key).await?;
-    let key = new.blob_key.clone();
+    let keys: Vec<String> = [Some(new.blob_key.clone()), new.video_key.clone()].into_iter().flatten().collect();
     match app.store.insert_episode(new).await {
         Ok((episode, duplicate)) => Ok((receipt(&episode, duplicate), !duplicate)),
         Err(e) => {
             // A concurrent upload of a different file under the same id won; ours must go.
-            let _ = app.blobs.delete(&key).await;
+            for key in keys {
+                let _ = app.blobs.delete(&key).await;
+            }
             Err(e.into())
         }
     }
+}
+
+fn video_key(robot_id: i64, id: &str, sha256: &str) -> String {
+    format!("videos/{robot_id}/{id}-{}.mp4", &sha256[..16])
 }
 
 fn too_large(limit: u64) -> AppError {
@@ -163,5 +184,7 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         qa_status: if problems.is_empty() { "passed" } else { "failed" }.into(),
         qa_detail: problems.join("; "),
         metadata: serde_json::to_string(meta).expect("string maps serialise"),
+        video_key: None,
+        video: None,
     })
 }

@@ -1,6 +1,7 @@
 //! Evaluation: the trial grid, policy submissions and the scheduler that runs their trials on
 //! robot cells (`docs/scheduling.md`).
 
+pub mod baselines;
 pub mod grid;
 pub mod scheduler;
 pub mod submit;

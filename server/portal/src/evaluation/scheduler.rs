@@ -10,7 +10,7 @@
 use std::time::Duration;
 
 use portal_protocol::api::RobotStatus;
-use portal_protocol::worker::{EpisodeConditions, ServerMessage};
+use portal_protocol::worker::{Controller, EpisodeConditions, ServerMessage, TrialPolicy};
 use portal_store::{Trial, TrialOutcome, now_millis};
 
 use crate::app::AppState;
@@ -55,12 +55,15 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
             trial_id: trial.id,
             lease_id: lease_id.clone(),
             submission_id: sub.id,
-            package_url: format!("/api/v1/worker/trials/{}/package", trial.id),
-            package_sha256: sub.package_sha256.clone(),
+            policy: match sub.baseline.as_deref().and_then(Controller::parse) {
+                Some(controller) => TrialPolicy::Builtin { controller },
+                None => TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() },
+            },
             conditions: conditions_of(&trial),
         };
         if app.workers.send(robot.id, Command::Send(msg)) {
             tracing::info!(trial = trial.id, submission = sub.id, robot = %robot.name, "trial dispatched");
+            app.notify_results();
             dispatched += 1;
         } else {
             let outcome = TrialOutcome::RobotFault { error: "the robot's connection went away before dispatch".into() };

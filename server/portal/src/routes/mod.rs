@@ -9,8 +9,9 @@ mod auth;
 mod episodes;
 mod ops;
 mod pages;
+mod results;
 mod robots;
-mod submissions;
+pub(crate) mod submissions;
 
 use std::any::Any;
 
@@ -75,8 +76,11 @@ pub fn table() -> RouteTable {
         // Pages
         .add(M::GET, "/", Public, get(pages::home))
         .add(M::GET, "/leaderboard", Public, get(pages::leaderboard))
+        .add(M::GET, "/leaderboard/{task}", Public, get(results::page))
+        .add(M::GET, "/leaderboard/{task}/chart.svg", Public, get(results::chart_svg))
         .add(M::GET, "/submit", signed_in, get(submissions::submit_page))
-        .add(M::GET, "/submissions/{id}", signed_in, get(submissions::page))
+        // Public routes that check per submission: baselines are public, others their owner's.
+        .add(M::GET, "/submissions/{id}", Public, get(submissions::page))
         .add(M::POST, "/submissions/{id}/cancel", signed_in, post(submissions::cancel_form))
         .add(M::GET, "/robots", Public, get(robots::page))
         .add(M::GET, "/datasets", Public, get(pages::datasets))
@@ -119,7 +123,10 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
         .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))
         .add(M::GET, "/api/v1/submissions", signed_in, get(submissions::list))
-        .add(M::GET, "/api/v1/submissions/{id}", signed_in, get(submissions::show))
+        .add(M::GET, "/api/v1/submissions/{id}", Public, get(submissions::show))
+        .add(M::GET, "/api/v1/submissions/{id}/events", Public, get(results::events))
+        .add(M::GET, "/api/v1/trials/{id}/video", Public, get(results::video))
+        .add(M::GET, "/api/v1/leaderboard/{task}", Public, get(results::api))
         .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
         .add(M::GET, "/api/v1/submissions/{id}/package", signed_in, get(submissions::package))
         .add(M::GET, "/api/v1/tasks/{task}/example-policy", Public, get(submissions::example))

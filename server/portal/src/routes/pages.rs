@@ -1,9 +1,52 @@
-use portal_web::pages::{HomePage, SectionPage};
+use axum::extract::State;
+use axum::response::Redirect;
+use portal_protocol::Task;
+use portal_web::pages::{HomePage, RobotSummary, SectionPage, TaskSummary};
 
+use crate::app::AppState;
 use crate::context::RequestContext;
+use crate::error::AppResult;
 
-pub async fn home(ctx: RequestContext) -> HomePage {
-    HomePage { layout: ctx.layout("Home") }
+/// How many leaderboard entries the home page shows per task.
+const HOME_TOP: usize = 3;
+
+fn blurb(task: Task) -> (&'static str, &'static str) {
+    match task {
+        Task::Scooping => ("Scooping", "Scoop granular material from a source bowl into a target bowl. Reward is the mass in grams that ends up in the target."),
+        Task::Pouring => ("Pouring", "Pour material from a cup held in the gripper into a target cup. Reward is the mass in grams that lands in the target."),
+    }
+}
+
+pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult<HomePage> {
+    let mut tasks = Vec::new();
+    for task in Task::ALL {
+        let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+        let (title, blurb) = blurb(task);
+        tasks.push(TaskSummary {
+            task: task.as_str(),
+            title,
+            blurb,
+            top: board.all.iter().take(HOME_TOP).map(|e| super::results::entry_view(e, ctx.user())).collect(),
+            entries: board.all.len(),
+        });
+    }
+    let now = portal_store::now_millis();
+    let robots = app
+        .store
+        .robots()
+        .await?
+        .iter()
+        .map(|r| {
+            let row = crate::views::robot_row(r, now, app.robot_stale_after_ms());
+            RobotSummary { name: row.name, kind: row.kind.into(), tasks: row.tasks, status: row.status }
+        })
+        .collect();
+    Ok(HomePage { layout: ctx.layout("Home"), tasks, robots })
+}
+
+/// The first task's board; each board links to the others.
+pub async fn leaderboard() -> Redirect {
+    Redirect::to(&format!("/leaderboard/{}", Task::ALL[0].as_str()))
 }
 
 fn section(ctx: &RequestContext, title: &str, paragraphs: &[&str]) -> SectionPage {
@@ -12,16 +55,6 @@ fn section(ctx: &RequestContext, title: &str, paragraphs: &[&str]) -> SectionPag
         heading: title.into(),
         paragraphs: paragraphs.iter().map(|p| p.to_string()).collect(),
     }
-}
-
-pub async fn leaderboard(ctx: RequestContext) -> SectionPage {
-    section(
-        &ctx,
-        "Leaderboard",
-        &["Leaderboards are not published on this portal yet. Submitted policies are evaluated \
-           on the robot cells now: each submission's page shows its 36 trials with rewards as \
-           they finish. Ranked results per task, with statistics and videos, come next."],
-    )
 }
 
 pub async fn datasets(ctx: RequestContext) -> SectionPage {

@@ -20,9 +20,21 @@ use crate::workers::Command;
 /// The example policy every task offers, as a ready package archive.
 static EXAMPLE_MODEL: &[u8] = include_bytes!("../../../../tests/fixtures/policies/valid.onnx");
 
-/// Loads a submission its caller may see: the owner's or, for admins, any. Others get 404,
-/// so ids do not reveal what exists.
-async fn visible(app: &AppState, user: &User, id: i64) -> AppResult<Submission> {
+/// Trial results and videos are the submitter's (and admins'); baselines' are public.
+pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
+    sub.baseline.is_some() || user.is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin)
+}
+
+/// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
+pub async fn visible(app: &AppState, user: Option<&User>, id: i64) -> AppResult<Submission> {
+    match app.store.submission(id).await? {
+        Some(s) if may_view(user, &s) => Ok(s),
+        _ => Err(AppError::not_found("submission")),
+    }
+}
+
+/// Loads a submission its caller may act on (cancel, download): the owner's, or any for admins.
+async fn owned(app: &AppState, user: &User, id: i64) -> AppResult<Submission> {
     match app.store.submission(id).await? {
         Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
         _ => Err(AppError::not_found("submission")),
@@ -71,7 +83,21 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
         // The trials ahead (and any running, about half done) shared out over the task's cells.
         estimated_start = Some(now + (ahead * per_trial_ms + running * per_trial_ms / 2) / cells);
     }
+    let results = crate::results::stats::results(
+        &trials
+            .iter()
+            .map(|t| portal_store::TrialResult {
+                submission_id: sub.id,
+                position: t.position,
+                split: t.split.clone(),
+                state: t.state.clone(),
+                reward_g: t.reward_g,
+                success: t.success,
+            })
+            .collect::<Vec<_>>(),
+    );
     Ok(SubmissionStatus {
+        results,
         id: sub.id,
         task: sub.task.clone(),
         name: sub.name.clone(),
@@ -101,6 +127,8 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
                 duration_ms: t.duration_ms,
                 inference_ms: t.inference_ms,
                 attempts: t.attempts,
+                video_url: t.video.is_some().then(|| format!("/api/v1/trials/{}/video", t.id)),
+                video: t.video.as_deref().and_then(|v| serde_json::from_str(v).ok()),
             })
             .collect(),
     })
@@ -108,8 +136,8 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
 
 #[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn show(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
-    let sub = visible(&app, &user, id).await?;
+pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
+    let sub = visible(&app, ctx.user(), id).await?;
     Ok(Json(status_of(&app, &sub).await?))
 }
 
@@ -128,7 +156,7 @@ pub async fn list(State(app): State<AppState>, CurrentUser(user): CurrentUser) -
 #[utoipa::path(post, path = "/api/v1/submissions/{id}/cancel", tag = "submissions",
     responses((status = 200, body = SubmissionCreated), (status = 404, body = portal_protocol::api::ErrorBody), (status = 409, body = portal_protocol::api::ErrorBody)))]
 pub async fn cancel(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionCreated>> {
-    let sub = visible(&app, &user, id).await?;
+    let sub = owned(&app, &user, id).await?;
     let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == "running").collect::<Vec<_>>();
     let (sub, robots) = app.store.cancel_submission(sub.id, AuditActor::user(user.id)).await?;
     for t in running {
@@ -143,7 +171,7 @@ pub async fn cancel(State(app): State<AppState>, CurrentUser(user): CurrentUser,
 #[utoipa::path(get, path = "/api/v1/submissions/{id}/package", tag = "submissions",
     responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
-    let sub = visible(&app, &user, id).await?;
+    let sub = owned(&app, &user, id).await?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
     crate::spool::attachment(&app, &key, "application/x-tar", &format!("submission-{id}.tar")).await
 }
@@ -191,12 +219,22 @@ pub async fn submit_page(State(app): State<AppState>, ctx: RequestContext, Curre
 pub async fn page(
     State(app): State<AppState>,
     ctx: RequestContext,
-    CurrentUser(user): CurrentUser,
     PathParams(id): PathParams<i64>,
 ) -> AppResult<portal_web::pages::SubmissionPage> {
-    let sub = visible(&app, &user, id).await?;
+    let sub = visible(&app, ctx.user(), id).await?;
     let status = status_of(&app, &sub).await?;
     let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(|| "—".into());
+    let may_cancel = ctx.user().is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin);
+    let shown_as = if let Some(b) = &sub.baseline {
+        format!("{} (built-in {b} baseline)", crate::results::leaderboard::BASELINE_SUBMITTER)
+    } else if sub.anonymous {
+        "Anonymous".into()
+    } else if ctx.user().is_some_and(|u| u.id == sub.user_id) {
+        "you (by your display name)".into()
+    } else {
+        app.store.user(sub.user_id).await?.map(|u| u.display_name).unwrap_or_default()
+    };
+    let r = &status.results;
     Ok(portal_web::pages::SubmissionPage {
         layout: ctx.layout(format!("Submission {}", sub.name)),
         id: sub.id,
@@ -204,6 +242,12 @@ pub async fn page(
         inference: opt(sub.inference_ms, "ms"),
         created: portal_web::fmt_time(sub.created_at),
         active: sub.is_active(),
+        may_cancel,
+        shown_as,
+        results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
+            .into_iter()
+            .map(|(label, s)| portal_web::pages::StatsRow::new(label, s.trials, s.reward_mean, s.reward_std, s.successes, s.success_rate, s.success_ci_low, s.success_ci_high))
+            .collect(),
         trials: status
             .trials
             .iter()
@@ -219,8 +263,11 @@ pub async fn page(
                     Some(false) => "no",
                     None => "—",
                 },
+                duration: t.duration_ms.map(|d| format!("{:.1} s", d as f64 / 1000.0)).unwrap_or_else(|| "—".into()),
                 inference: opt(t.inference_ms, "ms"),
                 attempts: t.attempts,
+                video_url: t.video_url.clone(),
+                video_caption: t.video.as_ref().map(portal_web::pages::video_caption).unwrap_or_default(),
             })
             .collect(),
         name: sub.name,
@@ -230,7 +277,6 @@ pub async fn page(
         description: sub.description,
         paper_url: sub.paper_url,
         code_url: sub.code_url,
-        anonymous: sub.anonymous,
         state: sub.state,
     })
 }

@@ -1,0 +1,84 @@
+//! Built-in baselines: on the first start of a portal with simulated cells, the scripted
+//! expert, a zero-action policy and a random policy are submitted for every task and go
+//! through the normal scheduler, so each leaderboard has reference numbers within minutes.
+//!
+//! They belong to a system account that cannot sign in (disabled, unknown password) and are
+//! shown as "Portal baseline". A task that already has baselines, in any state, gets none
+//! again: an admin who cancelled them meant it.
+
+use portal_protocol::Role;
+use portal_protocol::worker::Controller;
+use portal_store::{AuditActor, NewSubmission, NewUser, User};
+
+use crate::app::AppState;
+
+pub const SYSTEM_EMAIL: &str = "baselines@portal.invalid";
+
+fn describe(c: Controller) -> (&'static str, &'static str, &'static str) {
+    match c {
+        Controller::Expert => ("Scripted expert", "scripted controller with privileged state", "The simulator's scripted expert, which also records the demonstrations: an upper reference."),
+        Controller::Zero => ("Zero action", "none", "Holds the start pose for the whole trial: whatever lands in the target without moving."),
+        Controller::Random => ("Random actions", "none", "A seeded random walk of the joints and gripper within the arm's limits."),
+    }
+}
+
+async fn system_user(app: &AppState) -> anyhow::Result<User> {
+    if let Some(c) = app.store.credentials_by_email(SYSTEM_EMAIL).await? {
+        return Ok(c.user);
+    }
+    // A password nobody knows, and the account disabled on top: it only owns submissions.
+    let secret = crate::auth::secrets::random_token("x");
+    let hash = crate::auth::password::hash(secret).await?;
+    let new = NewUser { email: SYSTEM_EMAIL.into(), display_name: crate::results::leaderboard::BASELINE_SUBMITTER.into(), password_hash: hash, role: Role::Researcher };
+    let user = match app.store.create_user(new, None).await {
+        Ok(u) => u,
+        // Another server created it first.
+        Err(portal_store::StoreError::Conflict(_)) => {
+            app.store.credentials_by_email(SYSTEM_EMAIL).await?.ok_or_else(|| anyhow::anyhow!("the baseline account vanished"))?.user
+        }
+        Err(e) => return Err(e.into()),
+    };
+    Ok(app.store.set_user_disabled(AuditActor::CLI, user.id, true).await?)
+}
+
+/// Submits the baselines for each task that has none yet; returns how many were submitted.
+pub async fn ensure(app: &AppState) -> anyhow::Result<usize> {
+    let mut submitted = 0;
+    let mut owner = None;
+    for task in portal_protocol::Task::ALL {
+        if !app.store.baselines(task.as_str()).await?.is_empty() {
+            continue;
+        }
+        let user = match &owner {
+            Some(u) => u,
+            None => owner.insert(system_user(app).await?),
+        };
+        for c in Controller::ALL {
+            let (name, representation, description) = describe(c);
+            let new = NewSubmission {
+                user_id: user.id,
+                task: task.as_str().into(),
+                name: name.into(),
+                method: format!("built-in {} baseline", c.as_str()),
+                representation: representation.into(),
+                description: description.into(),
+                paper_url: String::new(),
+                code_url: String::new(),
+                anonymous: false,
+                baseline: Some(c.as_str().into()),
+                package_key: None,
+                package_sha256: String::new(),
+                package_bytes: 0,
+                manifest: "{}".into(),
+                inference_ms: None,
+            };
+            let sub = app.store.create_submission(new, None, portal_store::now_millis()).await?;
+            tracing::info!(submission = sub.id, task = %task, baseline = c.as_str(), "baseline submitted");
+            submitted += 1;
+        }
+    }
+    if submitted > 0 {
+        app.scheduler_wake.notify_one();
+    }
+    Ok(submitted)
+}

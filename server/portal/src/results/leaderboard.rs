@@ -1,0 +1,266 @@
+//! The leaderboard of a task: one entry per finished submission, ranked by mean reward with
+//! ranks that only separate entries a paired test can tell apart.
+//!
+//! Building it reads every trial of the task's finished submissions, so boards are cached per
+//! task and rebuilt only when the store's version of the task changes (a submission finished)
+//! or after [`MAX_AGE`] (display names may change). Several servers on one database each keep
+//! their own cache and see each other's results through the version check.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use portal_protocol::api::LeaderboardRow;
+use portal_store::{Store, Submission, TrialResult};
+
+use super::stats;
+
+const MAX_AGE: Duration = Duration::from_secs(30);
+
+/// Shown instead of the built-in baselines' owner account.
+pub const BASELINE_SUBMITTER: &str = "Portal baseline";
+
+/// One row with what authorization needs and what the JSON must not show.
+#[derive(Debug, Clone)]
+pub struct Entry {
+    pub row: LeaderboardRow,
+    pub user_id: i64,
+}
+
+impl Entry {
+    /// Whether `viewer` may open the entry's submission page (trial rewards and videos).
+    pub fn visible_to(&self, viewer: Option<&portal_store::User>) -> bool {
+        self.row.baseline || viewer.is_some_and(|u| u.id == self.user_id || u.role == portal_protocol::Role::Admin)
+    }
+}
+
+#[derive(Debug)]
+pub struct Board {
+    pub task: String,
+    version: (i64, i64),
+    built: Instant,
+    /// Ranked, in rank order.
+    pub all: Vec<Entry>,
+    /// Each submitter's best entry, ranked among themselves.
+    pub best: Vec<Entry>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum View {
+    #[default]
+    All,
+    Best,
+}
+
+impl View {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            View::All => "all",
+            View::Best => "best",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Sort {
+    #[default]
+    Rank,
+    Name,
+    Submitter,
+    Reward,
+    Success,
+    Train,
+    Test,
+    Trials,
+    Date,
+}
+
+impl Sort {
+    pub const ALL: [Sort; 9] = [Sort::Rank, Sort::Name, Sort::Submitter, Sort::Reward, Sort::Success, Sort::Train, Sort::Test, Sort::Trials, Sort::Date];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Sort::Rank => "rank",
+            Sort::Name => "name",
+            Sort::Submitter => "submitter",
+            Sort::Reward => "reward",
+            Sort::Success => "success",
+            Sort::Train => "train",
+            Sort::Test => "test",
+            Sort::Trials => "trials",
+            Sort::Date => "date",
+        }
+    }
+
+    /// The natural direction: best first for scores, A→Z for text, newest first for dates.
+    pub fn default_descending(self) -> bool {
+        !matches!(self, Sort::Rank | Sort::Name | Sort::Submitter)
+    }
+}
+
+impl Board {
+    pub fn entries(&self, view: View) -> &[Entry] {
+        match view {
+            View::All => &self.all,
+            View::Best => &self.best,
+        }
+    }
+
+    /// The entries of `view` in the requested order (ranks stay as computed).
+    pub fn sorted(&self, view: View, sort: Sort, descending: bool) -> Vec<&Entry> {
+        let mut rows: Vec<&Entry> = self.entries(view).iter().collect();
+        if sort == Sort::Rank && !descending {
+            return rows;
+        }
+        let num = |v: Option<f64>| v.unwrap_or(f64::NEG_INFINITY);
+        let submitter = |e: &Entry| e.row.submitter.clone().unwrap_or_default().to_lowercase();
+        rows.sort_by(|a, b| {
+            let (x, y) = (&a.row, &b.row);
+            let ord = match sort {
+                Sort::Rank => x.rank.cmp(&y.rank),
+                Sort::Name => x.name.to_lowercase().cmp(&y.name.to_lowercase()),
+                Sort::Submitter => submitter(a).cmp(&submitter(b)),
+                Sort::Reward => num(x.reward_mean).total_cmp(&num(y.reward_mean)),
+                Sort::Success => num(x.success_rate).total_cmp(&num(y.success_rate)),
+                Sort::Train => num(x.train.success_rate).total_cmp(&num(y.train.success_rate)),
+                Sort::Test => num(x.test.success_rate).total_cmp(&num(y.test.success_rate)),
+                Sort::Trials => x.trials.cmp(&y.trials),
+                Sort::Date => x.finished_at.cmp(&y.finished_at),
+            };
+            // Equal keys keep rank order whichever way the column is sorted.
+            let ord = if descending { ord.reverse() } else { ord };
+            ord.then(x.rank.cmp(&y.rank)).then(x.submission_id.cmp(&y.submission_id))
+        });
+        rows
+    }
+}
+
+/// The per-task cache.
+#[derive(Default)]
+pub struct Leaderboards {
+    boards: Mutex<HashMap<String, Arc<Board>>>,
+    /// One rebuild at a time; concurrent readers of a stale board wait for it.
+    rebuild: tokio::sync::Mutex<()>,
+}
+
+impl Leaderboards {
+    pub async fn get(&self, store: &dyn Store, task: &str) -> portal_store::StoreResult<Arc<Board>> {
+        let version = store.leaderboard_version(task).await?;
+        let fresh = |b: &Arc<Board>| b.version == version && b.built.elapsed() < MAX_AGE;
+        if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).filter(|b| fresh(b)) {
+            return Ok(b.clone());
+        }
+        let _turn = self.rebuild.lock().await;
+        if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).filter(|b| fresh(b)) {
+            return Ok(b.clone());
+        }
+        let board = Arc::new(load(store, task, version).await?);
+        self.boards.lock().unwrap_or_else(|p| p.into_inner()).insert(task.to_owned(), board.clone());
+        Ok(board)
+    }
+}
+
+async fn load(store: &dyn Store, task: &str, version: (i64, i64)) -> portal_store::StoreResult<Board> {
+    let subs = store.finished_submissions(task).await?;
+    let results = store.trial_results(task).await?;
+    let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
+    let (all, best) = build(subs, results, &names);
+    Ok(Board { task: task.to_owned(), version, built: Instant::now(), all, best })
+}
+
+/// Builds both views from the task's finished submissions and their trials.
+pub fn build(subs: Vec<Submission>, results: Vec<TrialResult>, names: &HashMap<i64, String>) -> (Vec<Entry>, Vec<Entry>) {
+    let mut trials: HashMap<i64, Vec<TrialResult>> = HashMap::new();
+    for t in results {
+        trials.entry(t.submission_id).or_default().push(t);
+    }
+    let mut entries: Vec<Entry> = subs
+        .into_iter()
+        .filter_map(|s| {
+            let r = stats::results(trials.get(&s.id).map(Vec::as_slice).unwrap_or_default());
+            (r.all.trials > 0).then(|| entry(s, r, names))
+        })
+        .collect();
+    // Best mean reward first; then success rate, then whoever finished first.
+    entries.sort_by(|a, b| {
+        let key = |v: Option<f64>| v.unwrap_or(f64::NEG_INFINITY);
+        key(b.row.reward_mean)
+            .total_cmp(&key(a.row.reward_mean))
+            .then(key(b.row.success_rate).total_cmp(&key(a.row.success_rate)))
+            .then(a.row.finished_at.cmp(&b.row.finished_at))
+            .then(a.row.submission_id.cmp(&b.row.submission_id))
+    });
+    // Best per submitter: baselines and anonymous entries stand alone (grouping an anonymous
+    // entry with its owner's named ones would hint at who submitted it).
+    let mut seen = HashSet::new();
+    let mut best: Vec<Entry> = entries
+        .iter()
+        .filter(|e| e.row.baseline || e.row.submitter.is_none() || seen.insert(e.user_id))
+        .cloned()
+        .collect();
+    rank(&mut entries, &trials);
+    rank(&mut best, &trials);
+    (entries, best)
+}
+
+fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, String>) -> Entry {
+    let submitter = if s.baseline.is_some() {
+        Some(BASELINE_SUBMITTER.to_owned())
+    } else if s.anonymous {
+        None
+    } else {
+        Some(names.get(&s.user_id).cloned().unwrap_or_else(|| format!("user {}", s.user_id)))
+    };
+    Entry {
+        user_id: s.user_id,
+        row: LeaderboardRow {
+            rank: 0,
+            paired_p: None,
+            submission_id: s.id,
+            name: s.name,
+            method: s.method,
+            representation: s.representation,
+            submitter,
+            baseline: s.baseline.is_some(),
+            baseline_policy: s.baseline,
+            paper_url: s.paper_url,
+            code_url: s.code_url,
+            trials: r.all.trials,
+            reward_mean: r.all.reward_mean,
+            reward_std: r.all.reward_std,
+            success_rate: r.all.success_rate,
+            success_ci_low: r.all.success_ci_low,
+            success_ci_high: r.all.success_ci_high,
+            train: r.train,
+            test: r.test,
+            finished_at: s.finished_at.unwrap_or(s.created_at),
+        },
+    }
+}
+
+/// Walks the entries in order: an entry starts a new rank group (rank = its position) when
+/// the paired sign test against the current group's first entry rejects "no difference" at
+/// [`stats::ALPHA`]; otherwise it shares that entry's rank.
+fn rank(entries: &mut [Entry], trials: &HashMap<i64, Vec<TrialResult>>) {
+    let none: Vec<TrialResult> = Vec::new();
+    let mut leader: Option<usize> = None;
+    for i in 0..entries.len() {
+        let of = |e: &Entry| trials.get(&e.row.submission_id).unwrap_or(&none);
+        let Some(l) = leader else {
+            entries[i].row.rank = 1;
+            leader = Some(i);
+            continue;
+        };
+        let test = stats::paired(of(&entries[l]), of(&entries[i]));
+        if test.p_value < stats::ALPHA && test.wins > test.losses {
+            entries[i].row.rank = i as u32 + 1;
+            entries[i].row.paired_p = None;
+            leader = Some(i);
+        } else {
+            entries[i].row.rank = entries[l].row.rank;
+            entries[i].row.paired_p = Some(test.p_value);
+        }
+    }
+}

@@ -1,0 +1,9 @@
+//! Results: per-submission aggregates, the per-task leaderboard with paired-comparison ranks,
+//! its CSV export and SVG chart (`docs/leaderboard.md`).
+
+pub mod chart;
+pub mod csv;
+pub mod leaderboard;
+pub mod stats;
+
+pub use leaderboard::{Board, Entry, Leaderboards, Sort, View};

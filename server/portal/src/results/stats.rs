@@ -1,0 +1,155 @@
+//! The statistics the results pages show, as plain functions of per-trial numbers.
+
+use portal_protocol::api::{Results, Stats};
+use portal_store::TrialResult;
+
+/// The 97.5 % quantile of the standard normal distribution.
+pub const Z95: f64 = 1.959_963_984_540_054;
+
+/// Two entries differ significantly when the paired test's p-value is below this.
+pub const ALPHA: f64 = 0.05;
+
+pub fn mean(x: &[f64]) -> Option<f64> {
+    (!x.is_empty()).then(|| x.iter().sum::<f64>() / x.len() as f64)
+}
+
+/// Sample standard deviation (n − 1); 0 for one value.
+pub fn sample_std(x: &[f64]) -> Option<f64> {
+    let m = mean(x)?;
+    if x.len() < 2 {
+        return Some(0.0);
+    }
+    Some((x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64).sqrt())
+}
+
+/// The Wilson score interval for `k` successes in `n` trials at 95 %.
+pub fn wilson(k: u32, n: u32) -> Option<(f64, f64)> {
+    if n == 0 || k > n {
+        return None;
+    }
+    let (n, p, z2) = (f64::from(n), f64::from(k) / f64::from(n), Z95 * Z95);
+    let centre = p + z2 / (2.0 * n);
+    let half = Z95 * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    let denom = 1.0 + z2 / n;
+    Some((((centre - half) / denom).max(0.0), ((centre + half) / denom).min(1.0)))
+}
+
+/// The trials that count: the episode ran (finished) or the policy broke (failed, reward 0).
+pub fn counts(t: &TrialResult) -> bool {
+    matches!(t.state.as_str(), "finished" | "failed") && t.reward_g.is_some_and(f64::is_finite)
+}
+
+pub fn stats<'a>(trials: impl IntoIterator<Item = &'a TrialResult>) -> Stats {
+    let counted: Vec<&TrialResult> = trials.into_iter().filter(|t| counts(t)).collect();
+    let rewards: Vec<f64> = counted.iter().filter_map(|t| t.reward_g).collect();
+    let n = counted.len() as u32;
+    let successes = counted.iter().filter(|t| t.success == Some(true)).count() as u32;
+    let ci = wilson(successes, n);
+    Stats {
+        trials: n,
+        reward_mean: mean(&rewards),
+        reward_std: sample_std(&rewards),
+        successes,
+        success_rate: (n > 0).then(|| f64::from(successes) / f64::from(n)),
+        success_ci_low: ci.map(|c| c.0),
+        success_ci_high: ci.map(|c| c.1),
+    }
+}
+
+/// All, train and test aggregates of one submission's trials.
+pub fn results(trials: &[TrialResult]) -> Results {
+    Results {
+        all: stats(trials),
+        train: stats(trials.iter().filter(|t| t.split == "train")),
+        test: stats(trials.iter().filter(|t| t.split == "test")),
+    }
+}
+
+/// The outcome of a two-sided sign test on paired differences.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SignTest {
+    /// Pairs where the first entry did better, worse, and equally well.
+    pub wins: u32,
+    pub losses: u32,
+    pub ties: u32,
+    pub p_value: f64,
+}
+
+/// The exact two-sided sign test: ties are dropped, and under the null hypothesis each
+/// remaining pair is a fair coin. `p = min(1, 2 · P[X ≤ min(wins, losses)])`, X ~ Bin(n, ½).
+pub fn sign_test(diffs: impl IntoIterator<Item = f64>) -> SignTest {
+    let (mut wins, mut losses, mut ties) = (0u32, 0u32, 0u32);
+    for d in diffs {
+        // Rewards are grams from a scale: differences below a milligram are ties.
+        if d > 1e-3 {
+            wins += 1;
+        } else if d < -1e-3 {
+            losses += 1;
+        } else {
+            ties += 1;
+        }
+    }
+    let n = wins + losses;
+    let k = wins.min(losses);
+    // Σ_{i≤k} C(n, i) / 2^n, accumulated term by term in log space (no overflow for big n).
+    let mut log_term = -(f64::from(n)) * std::f64::consts::LN_2; // ln(C(n,0) / 2^n)
+    let mut tail = 0.0;
+    for i in 0..=k {
+        if i > 0 {
+            log_term += (f64::from(n - i + 1) / f64::from(i)).ln();
+        }
+        tail += log_term.exp();
+    }
+    SignTest { wins, losses, ties, p_value: (2.0 * tail).min(1.0) }
+}
+
+/// Pairs two entries' rewards by grid position (the trial conditions are identical) and
+/// tests whether `a` and `b` differ; only positions where both have a counted trial pair.
+pub fn paired(a: &[TrialResult], b: &[TrialResult]) -> SignTest {
+    let reward_at = |trials: &[TrialResult]| -> std::collections::BTreeMap<i64, f64> {
+        trials.iter().filter(|t| counts(t)).filter_map(|t| Some((t.position, t.reward_g?))).collect()
+    };
+    let (ra, rb) = (reward_at(a), reward_at(b));
+    sign_test(ra.iter().filter_map(|(pos, x)| rb.get(pos).map(|y| x - y)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_and_sample_std() {
+        assert_eq!(mean(&[]), None);
+        assert_eq!(sample_std(&[5.0]), Some(0.0));
+        let s = sample_std(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).unwrap();
+        assert!((s - 2.138_089_935).abs() < 1e-6, "{s}");
+    }
+
+    #[test]
+    fn wilson_matches_published_values() {
+        // Newcombe (1998), Table I: 81/263 → 0.2553 to 0.3662; 15/148 → 0.0624 to 0.1605.
+        let (lo, hi) = wilson(81, 263).unwrap();
+        assert!((lo - 0.2553).abs() < 5e-4 && (hi - 0.3662).abs() < 5e-4, "{lo} {hi}");
+        let (lo, hi) = wilson(15, 148).unwrap();
+        assert!((lo - 0.0624).abs() < 5e-4 && (hi - 0.1605).abs() < 5e-4, "{lo} {hi}");
+        let (lo, hi) = wilson(0, 36).unwrap();
+        assert_eq!(lo, 0.0);
+        assert!((hi - 0.0964).abs() < 5e-4, "{hi}");
+        assert_eq!(wilson(0, 0), None);
+    }
+
+    #[test]
+    fn sign_test_exact_values() {
+        // 9 wins of 10: P[X ≤ 1] = 11/1024, two-sided 22/1024.
+        let t = sign_test([1.0; 9].into_iter().chain([-1.0]));
+        assert!((t.p_value - 22.0 / 1024.0).abs() < 1e-12, "{t:?}");
+        // Ties are dropped; equal wins and losses give p = 1.
+        let t = sign_test([1.0, -1.0, 0.0, 0.0]);
+        assert_eq!((t.wins, t.losses, t.ties, t.p_value), (1, 1, 2, 1.0));
+        // No informative pairs at all.
+        assert_eq!(sign_test([0.0; 5]).p_value, 1.0);
+        // Large n stays finite: 600 of 1000.
+        let t = sign_test((0..1000).map(|i| if i < 600 { 1.0 } else { -1.0 }));
+        assert!(t.p_value > 0.0 && t.p_value < 1e-9, "{t:?}");
+    }
+}

@@ -1,0 +1,404 @@
+//! Results for everyone: leaderboards (page, JSON, CSV, SVG chart), the home page's summary,
+//! evaluation videos and the live event stream of a submission page.
+
+use std::convert::Infallible;
+use std::time::Duration;
+
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use portal_protocol::Task;
+use portal_protocol::api::{Leaderboard, LeaderboardRow, Stats};
+use portal_web::pages::{LeaderboardEntry, LeaderboardPage, SortLink};
+use serde::Deserialize;
+
+use crate::app::AppState;
+use crate::context::RequestContext;
+use crate::error::{AppError, AppResult};
+use crate::extract::{PathParams, QueryParams};
+use crate::results::{Entry, Sort, View, chart, csv};
+
+const PAGE_SIZE: usize = 50;
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoardQuery {
+    view: Option<View>,
+    sort: Option<Sort>,
+    order: Option<Order>,
+    format: Option<Format>,
+    page: Option<usize>,
+    limit: Option<usize>,
+    offset: Option<usize>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum Order {
+    Asc,
+    Desc,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum Format {
+    Json,
+    Csv,
+}
+
+impl BoardQuery {
+    fn sort(&self) -> (Sort, bool) {
+        let sort = self.sort.unwrap_or_default();
+        let descending = match self.order {
+            Some(o) => o == Order::Desc,
+            None => sort.default_descending(),
+        };
+        (sort, descending)
+    }
+}
+
+fn task_of(task: &str) -> AppResult<Task> {
+    task.parse::<Task>().map_err(|_| AppError::not_found("task"))
+}
+
+fn public_link(url: &str) -> Option<String> {
+    let u = url::Url::parse(url).ok()?;
+    matches!(u.scheme(), "http" | "https").then(|| u.to_string())
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
+}
+
+fn split_cell(s: &Stats) -> String {
+    if s.trials == 0 {
+        return "—".into();
+    }
+    let reward = s.reward_mean.map(|m| format!(" · {m:.0} g")).unwrap_or_default();
+    format!("{}/{} ({}){reward}", s.successes, s.trials, pct(s.success_rate))
+}
+
+pub fn entry_view(e: &Entry, viewer: Option<&portal_store::User>) -> LeaderboardEntry {
+    let r = &e.row;
+    LeaderboardEntry {
+        rank: r.rank,
+        tied: r.paired_p.is_some(),
+        paired_p: r.paired_p.map(|p| format!("{p:.3}")).unwrap_or_default(),
+        name: r.name.clone(),
+        link: e.visible_to(viewer).then(|| format!("/submissions/{}", r.submission_id)),
+        method: r.method.clone(),
+        representation: r.representation.clone(),
+        submitter: r.submitter.clone().unwrap_or_else(|| "Anonymous".into()),
+        anonymous: r.submitter.is_none(),
+        baseline: r.baseline,
+        reward: match (r.reward_mean, r.reward_std) {
+            (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
+            _ => "—".into(),
+        },
+        success: pct(r.success_rate),
+        success_ci: match (r.success_ci_low, r.success_ci_high) {
+            (Some(lo), Some(hi)) => format!("95 % CI {:.0}–{:.0} %", lo * 100.0, hi * 100.0),
+            _ => String::new(),
+        },
+        train: split_cell(&r.train),
+        test: split_cell(&r.test),
+        trials: r.trials,
+        date: portal_web::fmt_time(r.finished_at),
+        paper_url: public_link(&r.paper_url),
+        code_url: public_link(&r.code_url),
+    }
+}
+
+fn query_string(view: View, sort: Sort, descending: bool, page: usize) -> String {
+    let mut q = vec![];
+    if view != View::All {
+        q.push(format!("view={}", view.as_str()));
+    }
+    if sort != Sort::Rank || descending {
+        q.push(format!("sort={}&order={}", sort.as_str(), if descending { "desc" } else { "asc" }));
+    }
+    if page > 1 {
+        q.push(format!("page={page}"));
+    }
+    if q.is_empty() { String::new() } else { format!("?{}", q.join("&")) }
+}
+
+/// `GET /leaderboard/{task}`.
+pub async fn page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(task): PathParams<String>,
+    QueryParams(q): QueryParams<BoardQuery>,
+) -> AppResult<LeaderboardPage> {
+    let task = task_of(&task)?;
+    let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+    let view = q.view.unwrap_or_default();
+    let (sort, descending) = q.sort();
+    let sorted = board.sorted(view, sort, descending);
+    let total = sorted.len();
+    let pages = total.div_ceil(PAGE_SIZE).max(1);
+    let page = q.page.unwrap_or(1).clamp(1, pages);
+    let shown: Vec<&Entry> = sorted.iter().skip((page - 1) * PAGE_SIZE).take(PAGE_SIZE).copied().collect();
+    let base = format!("/leaderboard/{}", task.as_str());
+    let columns = Sort::ALL
+        .iter()
+        .map(|&s| {
+            let label = match s {
+                Sort::Rank => "Rank",
+                Sort::Name => "Entry",
+                Sort::Submitter => "Submitter",
+                Sort::Reward => "Reward (mean ± std)",
+                Sort::Success => "Success",
+                Sort::Train => "Train locations",
+                Sort::Test => "Test locations",
+                Sort::Trials => "Trials",
+                Sort::Date => "Finished",
+            };
+            // Clicking the current column flips its direction.
+            let next_desc = if s == sort { !descending } else { s.default_descending() };
+            let aria = if s != sort { "none" } else if descending { "descending" } else { "ascending" };
+            SortLink { label, href: format!("{base}{}", query_string(view, s, next_desc, 1)), aria }
+        })
+        .collect();
+    let viewer = ctx.user();
+    let api = format!("/api/v1/leaderboard/{}", task.as_str());
+    let export_q = |fmt: &str| {
+        let q = query_string(view, sort, descending, 1);
+        if q.is_empty() { format!("{api}?format={fmt}") } else { format!("{api}{q}&format={fmt}") }
+    };
+    Ok(LeaderboardPage {
+        layout: ctx.layout(format!("Leaderboard: {}", task.as_str())),
+        task: task.as_str().to_owned(),
+        tasks: Task::ALL.iter().map(|t| (t.as_str(), *t == task)).collect(),
+        best: view == View::Best,
+        all_href: format!("{base}{}", query_string(View::All, sort, descending, 1)),
+        best_href: format!("{base}{}", query_string(View::Best, sort, descending, 1)),
+        columns,
+        chart: chart::chart(task.as_str(), &shown),
+        standalone: false,
+        rows: shown.iter().map(|e| entry_view(e, viewer)).collect(),
+        total,
+        page,
+        pages,
+        prev_href: (page > 1).then(|| format!("{base}{}", query_string(view, sort, descending, page - 1))),
+        next_href: (page < pages).then(|| format!("{base}{}", query_string(view, sort, descending, page + 1))),
+        json_href: export_q("json"),
+        csv_href: export_q("csv"),
+    })
+}
+
+/// `GET /leaderboard/{task}/chart.svg`: the chart of the first entries, for embedding.
+pub async fn chart_svg(
+    State(app): State<AppState>,
+    PathParams(task): PathParams<String>,
+    QueryParams(q): QueryParams<BoardQuery>,
+) -> AppResult<Response> {
+    use askama::Template;
+    let task = task_of(&task)?;
+    let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+    let (sort, descending) = q.sort();
+    let sorted = board.sorted(q.view.unwrap_or_default(), sort, descending);
+    let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted), standalone: true }
+        .render()
+        .map_err(|e| AppError::Internal(e.into()))?;
+    Ok(([(header::CONTENT_TYPE, "image/svg+xml; charset=utf-8"), (header::CACHE_CONTROL, "public, max-age=30")], svg).into_response())
+}
+
+/// The leaderboard (all rows unless `limit`/`offset` page it); `?format=csv` for CSV.
+#[utoipa::path(get, path = "/api/v1/leaderboard/{task}", tag = "results",
+    params(("task" = String, Path, description = "scooping or pouring"),
+           ("view" = Option<String>, Query, description = "all (default) or best (each submitter's best entry)"),
+           ("sort" = Option<String>, Query, description = "rank, name, submitter, reward, success, train, test, trials or date"),
+           ("order" = Option<String>, Query, description = "asc or desc"),
+           ("format" = Option<String>, Query, description = "json (default) or csv"),
+           ("limit" = Option<usize>, Query), ("offset" = Option<usize>, Query)),
+    responses((status = 200, body = Leaderboard), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn api(
+    State(app): State<AppState>,
+    PathParams(task): PathParams<String>,
+    QueryParams(q): QueryParams<BoardQuery>,
+) -> AppResult<Response> {
+    let task = task_of(&task)?;
+    let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+    let view = q.view.unwrap_or_default();
+    let (sort, descending) = q.sort();
+    let rows: Vec<&LeaderboardRow> = board
+        .sorted(view, sort, descending)
+        .into_iter()
+        .skip(q.offset.unwrap_or(0))
+        .take(q.limit.unwrap_or(usize::MAX))
+        .map(|e| &e.row)
+        .collect();
+    let cache = (header::CACHE_CONTROL, "public, max-age=10");
+    if q.format == Some(Format::Csv) {
+        let mut body = csv::header();
+        for r in &rows {
+            body.push_str(&csv::row(r));
+        }
+        let filename = format!("attachment; filename=\"leaderboard-{}-{}.csv\"", task.as_str(), view.as_str());
+        let disposition = HeaderValue::from_str(&filename).map_err(|e| AppError::Internal(e.into()))?;
+        return Ok((
+            [(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8")), (header::CONTENT_DISPOSITION, disposition), (cache.0, HeaderValue::from_static(cache.1))],
+            body,
+        )
+            .into_response());
+    }
+    let board = Leaderboard {
+        task: task.as_str().to_owned(),
+        view: view.as_str().to_owned(),
+        sort: format!("{} {}", sort.as_str(), if descending { "desc" } else { "asc" }),
+        rows: rows.into_iter().cloned().collect(),
+    };
+    Ok(([cache], axum::Json(board)).into_response())
+}
+
+/// `GET /api/v1/trials/{id}/video`: the trial's evaluation video (MP4, H.264), for the
+/// submission's owner and admins, and for anyone when the submission is a baseline. The URL
+/// carries only the trial id, so an anonymous entry's video names nobody. Range requests are
+/// served so players can seek.
+pub async fn video(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>, headers: HeaderMap) -> AppResult<Response> {
+    let not_found = || AppError::not_found("video");
+    let trial = app.store.trial(id).await?.ok_or_else(not_found)?;
+    let sub = app.store.submission(trial.submission_id).await?.ok_or_else(not_found)?;
+    if !crate::routes::submissions::may_view(ctx.user(), &sub) {
+        return Err(not_found());
+    }
+    let episode = match &trial.episode_id {
+        Some(e) => app.store.episode(e).await?.ok_or_else(not_found)?,
+        None => return Err(not_found()),
+    };
+    let key = episode.video_key.ok_or_else(not_found)?;
+    let size = app.blobs.size(&key).await.map_err(|e| AppError::Internal(e.into()))?;
+    let cache = if sub.baseline.is_some() { "public, max-age=3600" } else { "private, max-age=3600" };
+    let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
+    let common = |res: &mut Response| {
+        let h = res.headers_mut();
+        h.insert(header::CONTENT_TYPE, HeaderValue::from_static("video/mp4"));
+        h.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
+        h.insert(header::CACHE_CONTROL, HeaderValue::from_static(cache));
+        h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&format!("inline; filename=\"trial-{id}.mp4\"")).expect("ascii"));
+    };
+    match range.map(|r| parse_range(r, size)) {
+        None | Some(RangeAnswer::Ignore) => {
+            let (_, stream) = app.blobs.get_stream(&key).await.map_err(|e| AppError::Internal(e.into()))?;
+            let mut res = Body::from_stream(stream).into_response();
+            common(&mut res);
+            res.headers_mut().insert(header::CONTENT_LENGTH, HeaderValue::from(size));
+            Ok(res)
+        }
+        Some(RangeAnswer::Unsatisfiable) => {
+            let mut res = (StatusCode::RANGE_NOT_SATISFIABLE, "").into_response();
+            common(&mut res);
+            res.headers_mut().insert(header::CONTENT_RANGE, HeaderValue::from_str(&format!("bytes */{size}")).expect("ascii"));
+            Ok(res)
+        }
+        Some(RangeAnswer::Range(start, end)) => {
+            let bytes = app.blobs.get_range(&key, start..end + 1).await.map_err(|e| AppError::Internal(e.into()))?;
+            let mut res = (StatusCode::PARTIAL_CONTENT, bytes).into_response();
+            common(&mut res);
+            res.headers_mut().insert(header::CONTENT_RANGE, HeaderValue::from_str(&format!("bytes {start}-{end}/{size}")).expect("ascii"));
+            Ok(res)
+        }
+    }
+}
+
+#[derive(Debug, PartialEq)]
+enum RangeAnswer {
+    /// Inclusive byte range.
+    Range(u64, u64),
+    Unsatisfiable,
+    /// Not a single byte range we serve (multiple ranges, other units, garbage): send it all.
+    Ignore,
+}
+
+fn parse_range(value: &str, size: u64) -> RangeAnswer {
+    let Some(spec) = value.trim().strip_prefix("bytes=") else { return RangeAnswer::Ignore };
+    if spec.contains(',') {
+        return RangeAnswer::Ignore;
+    }
+    let Some((a, b)) = spec.trim().split_once('-') else { return RangeAnswer::Ignore };
+    let (a, b) = (a.trim(), b.trim());
+    let parse = |s: &str| s.parse::<u64>().ok();
+    let (start, end) = match (a.is_empty(), b.is_empty()) {
+        (false, true) => match parse(a) {
+            Some(s) => (s, size.saturating_sub(1)),
+            None => return RangeAnswer::Ignore,
+        },
+        (false, false) => match (parse(a), parse(b)) {
+            (Some(s), Some(e)) if s <= e => (s, e.min(size.saturating_sub(1))),
+            _ => return RangeAnswer::Ignore,
+        },
+        (true, false) => match parse(b) {
+            Some(0) => return RangeAnswer::Unsatisfiable,
+            Some(n) => (size.saturating_sub(n), size.saturating_sub(1)),
+            None => return RangeAnswer::Ignore,
+        },
+        (true, true) => return RangeAnswer::Ignore,
+    };
+    if size == 0 || start >= size { RangeAnswer::Unsatisfiable } else { RangeAnswer::Range(start, end) }
+}
+
+/// `GET /api/v1/submissions/{id}/events`: server-sent events, one `status` event with the
+/// submission's JSON (as `GET /api/v1/submissions/{id}`) at the start and after every change,
+/// until the submission is done.
+pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+    let sub = crate::routes::submissions::visible(&app, ctx.user(), id).await?;
+    let first = crate::routes::submissions::status_of(&app, &sub).await?;
+    let changes = app.results_changed.subscribe();
+    struct S {
+        app: AppState,
+        id: i64,
+        last: String,
+        pending: Option<String>,
+        changes: tokio::sync::watch::Receiver<u64>,
+        done: bool,
+    }
+    let json = serde_json::to_string(&first).expect("status serialises");
+    let done = !matches!(first.state.as_str(), "queued" | "running" | "validating");
+    let state = S { app, id, last: json.clone(), pending: Some(json), changes, done };
+    let stream = futures::stream::unfold(state, |mut s| async move {
+        loop {
+            if let Some(p) = s.pending.take() {
+                return Some((Ok::<Event, Infallible>(Event::default().event("status").data(p)), s));
+            }
+            if s.done {
+                return None;
+            }
+            // Woken by this server's results; the timeout catches other servers' (and queue
+            // positions moving).
+            let _ = tokio::time::timeout(Duration::from_secs(3), s.changes.changed()).await;
+            let Ok(Some(sub)) = s.app.store.submission(s.id).await else { return None };
+            let Ok(status) = crate::routes::submissions::status_of(&s.app, &sub).await else { continue };
+            let json = serde_json::to_string(&status).expect("status serialises");
+            s.done = !sub.is_active();
+            if json != s.last {
+                s.last = json.clone();
+                s.pending = Some(json);
+            }
+        }
+    });
+    let mut res = Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response();
+    res.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    Ok(res)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{RangeAnswer::*, parse_range};
+
+    #[test]
+    fn ranges() {
+        assert_eq!(parse_range("bytes=0-99", 1000), Range(0, 99));
+        assert_eq!(parse_range("bytes=900-", 1000), Range(900, 999));
+        assert_eq!(parse_range("bytes=-100", 1000), Range(900, 999));
+        assert_eq!(parse_range("bytes=0-5000", 1000), Range(0, 999));
+        assert_eq!(parse_range("bytes=1000-", 1000), Unsatisfiable);
+        assert_eq!(parse_range("bytes=-0", 1000), Unsatisfiable);
+        assert_eq!(parse_range("bytes=5-2", 1000), Ignore);
+        assert_eq!(parse_range("bytes=0-1,5-6", 1000), Ignore);
+        assert_eq!(parse_range("items=0-1", 1000), Ignore);
+        assert_eq!(parse_range("bytes=x-", 1000), Ignore);
+    }
+}
