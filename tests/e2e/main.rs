@@ -18,4 +18,5 @@ mod ops;
 mod robots;
 mod scheduling;
 mod store;
+mod results;
 mod submissions;

@@ -18,20 +18,20 @@ use crate::harness::*;
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 /// A robot cell that answers every trial immediately with a reward of its choosing.
-struct FakeCell {
+pub(crate) struct FakeCell {
     ws: Ws,
     seq: u64,
     token: String,
 }
 
-struct Leased {
-    trial_id: i64,
-    lease_id: String,
-    submission_id: i64,
+pub(crate) struct Leased {
+    pub trial_id: i64,
+    pub lease_id: String,
+    pub submission_id: i64,
 }
 
 impl FakeCell {
-    async fn connect(base: &str, token: &str, task: &str) -> FakeCell {
+    pub(crate) async fn connect(base: &str, token: &str, task: &str) -> FakeCell {
         let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
         req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
         req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
@@ -68,7 +68,7 @@ impl FakeCell {
         }
     }
 
-    async fn next_trial(&mut self, within: Duration) -> Option<Leased> {
+    pub(crate) async fn next_trial(&mut self, within: Duration) -> Option<Leased> {
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
             if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, .. }) = self.next().await {
@@ -79,7 +79,7 @@ impl FakeCell {
         None
     }
 
-    async fn finish(&mut self, leased: &Leased, reward: f32) {
+    pub(crate) async fn finish(&mut self, leased: &Leased, reward: f32) {
         let report = TrialReport::Finished {
             episode_id: uuid::Uuid::new_v4().to_string(),
             reward_g: Some(reward),
@@ -87,13 +87,17 @@ impl FakeCell {
             duration_ms: 15_000,
             inference_ms: 1.5,
         };
+        self.report(leased, report).await;
+    }
+
+    pub(crate) async fn report(&mut self, leased: &Leased, report: TrialReport) {
         let msg = WorkerMessage::TrialResult { trial_id: leased.trial_id, lease_id: leased.lease_id.clone(), report };
         self.ws.send(Message::text(msg.encode())).await.unwrap();
         self.heartbeat(false).await;
     }
 }
 
-fn valid_package(task: portal_protocol::Task) -> Vec<u8> {
+pub(crate) fn valid_package(task: portal_protocol::Task) -> Vec<u8> {
     let model = std::fs::read(format!("{}/../../tests/fixtures/policies/valid.onnx", env!("CARGO_MANIFEST_DIR"))).unwrap();
     portal_policy::package::write(&portal_policy::Manifest::example(task), &model)
 }
@@ -112,7 +116,7 @@ async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
     t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
 }
 
-fn quick(c: &mut portal::Config) {
+pub(crate) fn quick(c: &mut portal::Config) {
     c.worker_heartbeat_ms = 500;
     c.trial_lease_ms = 1500;
     c.concurrent_submissions = 10;

@@ -1,0 +1,445 @@
+//! Results and leaderboards: statistics recomputed here from per-trial results, ranks from an
+//! independent exact sign test, JSON = CSV = page, anonymity, authorization, hostile text, and
+//! the live event stream. Trials are answered by protocol-speaking fake cells with chosen
+//! rewards (the real-cell path, with videos, is in `submissions` and `browser`).
+
+use std::collections::{BTreeMap, HashMap};
+use std::time::{Duration, Instant};
+
+use futures::StreamExt;
+use portal_protocol::Role;
+use portal_protocol::api::{Leaderboard, Stats, SubmissionCreated, SubmissionStatus};
+use portal_protocol::worker::TrialReport;
+use reqwest::StatusCode;
+use reqwest::multipart::{Form, Part};
+
+use crate::harness::*;
+use crate::scheduling::{FakeCell, quick, valid_package};
+
+async fn submit(t: &TestServer, token: &str, fields: &[(&str, &str)]) -> i64 {
+    let mut form = Form::new().text("task", "scooping");
+    for (k, v) in fields {
+        form = form.text(k.to_string(), v.to_string());
+    }
+    let form = form.part("package", Part::bytes(valid_package(portal_protocol::Task::Scooping)).file_name("p.tar"));
+    let res = t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::CREATED, "{}", res.text().await.unwrap());
+    res.json::<SubmissionCreated>().await.unwrap().id
+}
+
+/// What a trial at `position` of submission number `k` reports.
+fn outcome(k: usize, position: i64) -> TrialReport {
+    let p = position as f32;
+    let finished = |reward: f32| TrialReport::Finished {
+        episode_id: uuid::Uuid::new_v4().to_string(),
+        reward_g: Some(reward),
+        success: Some(reward > 20.0),
+        duration_ms: 12_000,
+        inference_ms: 2.0,
+    };
+    match (k, position) {
+        (0, _) => finished(60.0 + (p * 7.0) % 13.0),
+        (1, _) => finished(30.0 + (p * 5.0) % 11.0),
+        (2, _) => finished(30.0 + (p * 3.0) % 11.0),
+        (3, 3) => TrialReport::PolicyFailed { error: "NaN actions".into(), episode_id: None },
+        (3, 5) => TrialReport::RobotFault { error: "gripper jammed".into() },
+        (3, 0 | 1) => finished(25.0),
+        (3, _) => finished(10.0 + p % 5.0),
+        _ => unreachable!(),
+    }
+}
+
+/// Per trial: (position, split, counted reward, success) as this test expects them stored.
+fn expected_trials(k: usize, grid: &[(i64, String)]) -> Vec<(i64, String, f64, bool)> {
+    grid.iter()
+        .filter_map(|(pos, split)| match outcome(k, *pos) {
+            TrialReport::Finished { reward_g, success, .. } => Some((*pos, split.clone(), f64::from(reward_g.unwrap()), success.unwrap())),
+            TrialReport::PolicyFailed { .. } => Some((*pos, split.clone(), 0.0, false)),
+            TrialReport::RobotFault { .. } => None,
+        })
+        .collect()
+}
+
+fn independent_stats(trials: &[&(i64, String, f64, bool)]) -> Stats {
+    let n = trials.len() as f64;
+    let mean = trials.iter().map(|t| t.2).sum::<f64>() / n;
+    let var = trials.iter().map(|t| (t.2 - mean) * (t.2 - mean)).sum::<f64>() / (n - 1.0);
+    let k = trials.iter().filter(|t| t.3).count() as f64;
+    let p = k / n;
+    // Wilson score interval, written out from its textbook form.
+    let z = 1.959_963_984_540_054_f64;
+    let lo = (p + z * z / (2.0 * n) - z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt()) / (1.0 + z * z / n);
+    let hi = (p + z * z / (2.0 * n) + z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt()) / (1.0 + z * z / n);
+    Stats {
+        trials: trials.len() as u32,
+        reward_mean: Some(mean),
+        reward_std: Some(var.sqrt()),
+        successes: k as u32,
+        success_rate: Some(p),
+        success_ci_low: Some(lo.max(0.0)),
+        success_ci_high: Some(hi.min(1.0)),
+    }
+}
+
+fn close(a: Option<f64>, b: Option<f64>, what: &str) {
+    let (a, b) = (a.unwrap_or_else(|| panic!("{what}: missing")), b.unwrap());
+    assert!((a - b).abs() < 1e-6, "{what}: page/API says {a}, recomputed {b}");
+}
+
+fn same_stats(api: &Stats, mine: &Stats, what: &str) {
+    assert_eq!((api.trials, api.successes), (mine.trials, mine.successes), "{what}");
+    close(api.reward_mean, mine.reward_mean, &format!("{what} mean"));
+    close(api.reward_std, mine.reward_std, &format!("{what} std"));
+    close(api.success_rate, mine.success_rate, &format!("{what} rate"));
+    close(api.success_ci_low, mine.success_ci_low, &format!("{what} ci low"));
+    close(api.success_ci_high, mine.success_ci_high, &format!("{what} ci high"));
+}
+
+/// Exact two-sided sign test with integer binomial coefficients.
+fn sign_p(a: &[(i64, String, f64, bool)], b: &[(i64, String, f64, bool)]) -> (f64, u32, u32) {
+    let rb: HashMap<i64, f64> = b.iter().map(|t| (t.0, t.2)).collect();
+    let (mut wins, mut losses) = (0u32, 0u32);
+    for t in a {
+        if let Some(y) = rb.get(&t.0) {
+            let d = t.2 - y;
+            if d > 1e-3 {
+                wins += 1
+            } else if d < -1e-3 {
+                losses += 1
+            }
+        }
+    }
+    let n = wins + losses;
+    let choose = |n: u32, k: u32| -> u128 { (0..k).fold(1u128, |acc, i| acc * u128::from(n - i) / u128::from(i + 1)) };
+    let tail: u128 = (0..=wins.min(losses)).map(|i| choose(n, i)).sum();
+    ((2.0 * tail as f64 / 2f64.powi(n as i32)).min(1.0), wins, losses)
+}
+
+fn parse_csv(text: &str) -> Vec<Vec<String>> {
+    let (mut rows, mut row, mut cell, mut quoted) = (Vec::new(), Vec::new(), String::new(), false);
+    let mut chars = text.chars().peekable();
+    while let Some(c) = chars.next() {
+        match (c, quoted) {
+            ('"', true) if chars.peek() == Some(&'"') => {
+                cell.push('"');
+                chars.next();
+            }
+            ('"', _) => quoted = !quoted,
+            (',', false) => row.push(std::mem::take(&mut cell)),
+            ('\r', false) => {}
+            ('\n', false) => {
+                row.push(std::mem::take(&mut cell));
+                rows.push(std::mem::take(&mut row));
+            }
+            (c, _) => cell.push(c),
+        }
+    }
+    rows
+}
+
+async fn leaderboard(c: &reqwest::Client, t: &TestServer, query: &str) -> Leaderboard {
+    let res = c.get(t.url(&format!("/api/v1/leaderboard/scooping{query}"))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    res.json().await.unwrap()
+}
+
+#[tokio::test]
+async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computation() {
+    let t = TestServer::start_with(|c| {
+        quick(c);
+        c.trial_max_attempts = 1;
+        c.trial_lease_ms = 20_000;
+    })
+    .await;
+    let alice = t.create_user("alice@example.org", Role::Researcher).await;
+    let bob = t.create_user("bob.hidden@example.org", Role::Researcher).await;
+    let carol = t.create_user("carol@example.org", Role::Researcher).await;
+    t.store().set_display_name(bob.id, "Bob Secretname").await.unwrap();
+    t.store().set_display_name(alice.id, "Alice Visible").await.unwrap();
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let (at, bt, ct, adt) = (t.token_for(&alice).await, t.token_for(&bob).await, t.token_for(&carol).await, t.token_for(&admin).await);
+    let hostile = "<script>alert(\"lb\")</script>";
+    let subs = [
+        submit(&t, &at, &[("name", "Strong policy"), ("method", "BC"), ("representation", "R3M")]).await,
+        submit(&t, &at, &[("name", hostile), ("method", "=HYPERLINK(\"http://evil.example\")"), ("representation", "<b>MoCo</b>"), ("description", "<img src=x onerror=alert(1)>"), ("paper_url", "https://example.org/paper?a=1&b=<2>")]).await,
+        submit(&t, &ct, &[("name", "Close call"), ("method", "IBC"), ("representation", "VIP")]).await,
+        submit(&t, &bt, &[("name", "Mystery entry"), ("method", "DP"), ("representation", "CLIP"), ("anonymous", "true")]).await,
+    ];
+    // Not on the board: a cancelled submission and one still waiting.
+    let cancelled = submit(&t, &ct, &[("name", "Cancelled one")]).await;
+    assert_eq!(t.api(&ct).post(t.url(&format!("/api/v1/submissions/{cancelled}/cancel"))).send().await.unwrap().status(), StatusCode::OK);
+
+    let mut index: HashMap<i64, (usize, i64)> = HashMap::new();
+    let mut grid = Vec::new();
+    for (k, id) in subs.iter().enumerate() {
+        let owner = [&at, &at, &ct, &bt][k];
+        let s: SubmissionStatus = t.api(owner).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap();
+        for tr in &s.trials {
+            index.insert(tr.id, (k, tr.position));
+        }
+        grid = s.trials.iter().map(|tr| (tr.position, tr.split.clone())).collect();
+    }
+
+    // The live stream of Alice's first submission: the first event comes at once.
+    let stream_res = t.api(&at).get(t.url(&format!("/api/v1/submissions/{}/events", subs[0]))).send().await.unwrap();
+    assert_eq!(stream_res.status(), StatusCode::OK);
+    assert!(stream_res.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
+    let mut events = stream_res.bytes_stream();
+    let first = read_event(&mut events).await;
+    assert_eq!(first.state, "queued");
+
+    let (_, token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
+    let deadline = Instant::now() + Duration::from_secs(180);
+    let mut done = 0;
+    while done < 4 * 36 {
+        assert!(Instant::now() < deadline, "{done} trials done");
+        if let Some(leased) = cell.next_trial(Duration::from_secs(1)).await {
+            let (k, pos) = index[&leased.trial_id];
+            cell.report(&leased, outcome(k, pos)).await;
+            done += 1;
+        }
+    }
+    // The stream reports Alice's trials as they finish, and ends when her submission does.
+    let mut last = first;
+    while last.state != "finished" {
+        last = read_event(&mut events).await;
+    }
+    assert_eq!(last.results.all.trials, 36);
+
+    let anon = reqwest::Client::new();
+    let b = t.browser();
+    let wait = Instant::now() + Duration::from_secs(30);
+    let board = loop {
+        let b = leaderboard(&anon, &t, "").await;
+        if b.rows.len() == 4 || Instant::now() > wait {
+            break b;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!(board.rows.len(), 4, "four finished submissions: {:?}", board.rows.iter().map(|r| &r.name).collect::<Vec<_>>());
+
+    // Statistics, recomputed from what the cell reported.
+    let expected: Vec<Vec<(i64, String, f64, bool)>> = (0..4).map(|k| expected_trials(k, &grid)).collect();
+    for (k, id) in subs.iter().enumerate() {
+        let row = board.rows.iter().find(|r| r.submission_id == *id).unwrap();
+        let all: Vec<_> = expected[k].iter().collect();
+        let mine = independent_stats(&all);
+        same_stats(
+            &Stats { trials: row.trials, reward_mean: row.reward_mean, reward_std: row.reward_std, successes: row.train.successes + row.test.successes, success_rate: row.success_rate, success_ci_low: row.success_ci_low, success_ci_high: row.success_ci_high },
+            &mine,
+            &format!("submission {k} all"),
+        );
+        for (split, api) in [("train", &row.train), ("test", &row.test)] {
+            let part: Vec<_> = expected[k].iter().filter(|t| t.1 == split).collect();
+            same_stats(api, &independent_stats(&part), &format!("submission {k} {split}"));
+        }
+        // The submission's own page agrees with the leaderboard.
+        let owner = [&at, &at, &ct, &bt][k];
+        let s: SubmissionStatus = t.api(owner).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap();
+        same_stats(&s.results.all, &mine, &format!("submission {k} page"));
+    }
+    let anon_row = board.rows.iter().find(|r| r.submission_id == subs[3]).unwrap();
+    assert_eq!(anon_row.trials, 35, "the robot fault does not count; the policy failure does");
+
+    // Ranks: by mean reward; a new rank group only where the exact sign test against the
+    // group's first entry gives p < 0.05.
+    let mut order: Vec<usize> = (0..4).collect();
+    let mean = |k: usize| expected[k].iter().map(|t| t.2).sum::<f64>() / expected[k].len() as f64;
+    order.sort_by(|a, b| mean(*b).total_cmp(&mean(*a)));
+    assert_eq!(board.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(), order.iter().map(|k| subs[*k]).collect::<Vec<_>>());
+    let (mut leader, mut leader_rank) = (order[0], 1);
+    for (i, &k) in order.iter().enumerate() {
+        let row = &board.rows[i];
+        if i == 0 {
+            assert_eq!((row.rank, row.paired_p), (1, None));
+            continue;
+        }
+        let (p, wins, losses) = sign_p(&expected[leader], &expected[k]);
+        if p < 0.05 && wins > losses {
+            leader = k;
+            leader_rank = i as u32 + 1;
+            assert_eq!((row.rank, row.paired_p), (leader_rank, None), "row {i}");
+        } else {
+            assert_eq!(row.rank, leader_rank, "row {i} ties with its group");
+            close(row.paired_p, Some(p), "paired p");
+        }
+    }
+    // The data were made so that both kinds of outcome occur: the two 30 g entries tie.
+    let (r1, r2) = (board.rows.iter().find(|r| r.submission_id == subs[1]).unwrap(), board.rows.iter().find(|r| r.submission_id == subs[2]).unwrap());
+    assert_eq!(r1.rank, r2.rank, "indistinguishable entries share a rank");
+    assert_eq!(board.rows[0].submission_id, subs[0]);
+    assert!(board.rows[1].rank == 2 && board.rows[3].rank == 4, "{:?}", board.rows.iter().map(|r| r.rank).collect::<Vec<_>>());
+
+    // CSV = JSON.
+    let res = anon.get(t.url("/api/v1/leaderboard/scooping?format=csv")).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    assert!(res.headers()["content-type"].to_str().unwrap().starts_with("text/csv"));
+    let csv_text = res.text().await.unwrap();
+    let csv = parse_csv(&csv_text);
+    let header = &csv[0];
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    assert_eq!(csv.len(), 5);
+    for (line, row) in csv[1..].iter().zip(&board.rows) {
+        assert_eq!(line[col("submission_id")], row.submission_id.to_string());
+        assert_eq!(line[col("rank")], row.rank.to_string());
+        let num = |c: &str| line[col(c)].parse::<f64>().ok();
+        close(num("reward_mean"), row.reward_mean, "csv mean");
+        close(num("reward_std"), row.reward_std, "csv std");
+        close(num("success_ci_low"), row.success_ci_low, "csv ci");
+        close(num("test_success_rate"), row.test.success_rate, "csv test rate");
+        assert_eq!(line[col("trials")], row.trials.to_string());
+        assert_eq!(line[col("submitter")], row.submitter.clone().unwrap_or_default());
+    }
+    assert!(csv_text.contains("'=HYPERLINK"), "formula cells are defused: {csv_text}");
+    assert!(!csv_text.contains(",=HYPERLINK") && !csv_text.contains("\"=HYPERLINK"));
+
+    // The page shows the same numbers, ranks in the same order, and escapes what users wrote.
+    let (status, html) = b.get_text("/leaderboard/scooping").await;
+    assert_eq!(status, StatusCode::OK);
+    let ranks: Vec<String> = html.split("class=\"lb-rank\">").skip(1).map(|s| s.chars().take_while(|c| c.is_ascii_digit()).collect()).collect();
+    assert_eq!(ranks, board.rows.iter().map(|r| r.rank.to_string()).collect::<Vec<_>>());
+    for row in &board.rows {
+        let reward = format!("{:.1} ± {:.1} g", row.reward_mean.unwrap(), row.reward_std.unwrap());
+        assert!(html.contains(&reward), "page shows {reward}");
+    }
+    assert!(!html.contains(hostile), "raw script");
+    assert!(!html.contains("<b>MoCo"), "raw b");
+    assert!(escaped_script(&html), "hostile text escaped");
+    assert!(html.contains("<svg") && html.contains("class=\"mark-test\""), "the chart is on the page");
+    let (_, svg) = b.get_text("/leaderboard/scooping/chart.svg").await;
+    assert!(svg.starts_with("<svg") && !svg.contains(hostile) && escaped_script(&svg));
+
+    // Anonymity: Bob's name and address appear nowhere public.
+    for view in ["", "?view=best", "?sort=submitter&order=desc"] {
+        let json = anon.get(t.url(&format!("/api/v1/leaderboard/scooping{view}"))).send().await.unwrap().text().await.unwrap();
+        let csv = anon.get(t.url(&format!("/api/v1/leaderboard/scooping{}format=csv", if view.is_empty() { "?".to_owned() } else { format!("{view}&") }))).send().await.unwrap().text().await.unwrap();
+        let (_, page) = b.get_text(&format!("/leaderboard/scooping{view}")).await;
+        for text in [&json, &csv, &page] {
+            assert!(!text.contains("Bob") && !text.contains("bob.hidden") && !text.contains(&format!("\"user_id\":{}", bob.id)), "identity leak in {view}");
+        }
+        assert!(json.contains("\"submitter\":null"));
+    }
+    let (_, home) = b.get_text("/").await;
+    assert!(!home.contains("Bob") && home.contains("Strong policy"), "home shows the top entries");
+    assert!(anon_row.submitter.is_none() && !anon_row.baseline);
+
+    // Best per submitter: Alice keeps her best entry only; the anonymous one stands alone.
+    let best = leaderboard(&anon, &t, "?view=best").await;
+    let ids: Vec<i64> = best.rows.iter().map(|r| r.submission_id).collect();
+    assert_eq!(ids, vec![subs[0], subs[2], subs[3]]);
+    assert_eq!(best.rows.iter().map(|r| r.rank).collect::<Vec<_>>()[0], 1);
+
+    // Sorting by each column keeps ranks and orders rows.
+    let by_name = leaderboard(&anon, &t, "?sort=name&order=asc").await;
+    let names: Vec<String> = by_name.rows.iter().map(|r| r.name.to_lowercase()).collect();
+    let mut sorted = names.clone();
+    sorted.sort();
+    assert_eq!(names, sorted);
+    let by_test = leaderboard(&anon, &t, "?sort=test&order=asc").await;
+    let rates: Vec<f64> = by_test.rows.iter().map(|r| r.test.success_rate.unwrap()).collect();
+    assert!(rates.windows(2).all(|w| w[0] <= w[1]), "{rates:?}");
+    for q in ["?sort=reward", "?sort=success", "?sort=train", "?sort=trials", "?sort=date", "?sort=submitter", "?sort=rank&order=desc"] {
+        let sorted = leaderboard(&anon, &t, q).await;
+        assert_eq!(sorted.rows.len(), 4, "{q}");
+        assert_eq!(b.get(&format!("/leaderboard/scooping{q}")).await.status(), StatusCode::OK);
+    }
+    for bad in ["?sort=password", "?view=secret", "?order=sideways", "?format=xml", "?page=-1", "?limit=x"] {
+        let res = anon.get(t.url(&format!("/api/v1/leaderboard/scooping{bad}"))).send().await.unwrap();
+        assert_eq!(res.status(), StatusCode::BAD_REQUEST, "{bad}");
+    }
+    assert_eq!(anon.get(t.url("/api/v1/leaderboard/juggling")).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(b.get("/leaderboard/juggling").await.status(), StatusCode::NOT_FOUND);
+    let page = leaderboard(&anon, &t, "?limit=2&offset=1").await;
+    assert_eq!(page.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(), board.rows[1..3].iter().map(|r| r.submission_id).collect::<Vec<_>>());
+
+    // Trial data stays with the submitter and admins.
+    let alice_sub = format!("/api/v1/submissions/{}", subs[0]);
+    assert_eq!(t.api(&ct).get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(anon.get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(anon.get(t.url(&format!("{alice_sub}/events"))).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(b.get(&format!("/submissions/{}", subs[0])).await.status(), StatusCode::NOT_FOUND);
+    assert_eq!(t.api(&adt).get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::OK);
+    // Only the owner's browser gets a link from the leaderboard to the submission page.
+    assert!(!html.contains(&format!("href=\"/submissions/{}\"", subs[0])));
+    let alice_browser = t.session_for(&alice).await;
+    let (_, mine) = alice_browser.get_text("/leaderboard/scooping").await;
+    assert!(mine.contains(&format!("href=\"/submissions/{}\"", subs[0])) && !mine.contains(&format!("href=\"/submissions/{}\"", subs[2])));
+    // The owner's page escapes the description and shows the aggregates.
+    let (_, page) = alice_browser.get_text(&format!("/submissions/{}", subs[1])).await;
+    assert!(!page.contains("<img src=x") && (page.contains("&lt;img src=x") || page.contains("&#60;img src=x")), "description escaped");
+    assert!(!page.contains(hostile));
+    t.stop().await;
+}
+
+/// askama escapes `<` as `&#60;`; other escapers write `&lt;`.
+fn escaped_script(text: &str) -> bool {
+    text.contains("&lt;script&gt;") || text.contains("&#60;script&#62;")
+}
+
+async fn read_event(events: &mut (impl futures::Stream<Item = reqwest::Result<bytes::Bytes>> + Unpin)) -> SubmissionStatus {
+    let mut buf = String::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Some(end) = buf.find("\n\n") {
+            let block: String = buf.drain(..end + 2).collect();
+            if let Some(data) = block.lines().find_map(|l| l.strip_prefix("data:")) {
+                assert!(block.contains("event: status"), "{block}");
+                return serde_json::from_str(data.trim()).unwrap();
+            }
+            continue;
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        let chunk = tokio::time::timeout(left, events.next()).await.expect("an event within a minute").expect("the stream stays open").unwrap();
+        buf.push_str(std::str::from_utf8(&chunk).unwrap());
+    }
+}
+
+#[tokio::test]
+async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
+    let mut t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.baselines = true;
+    })
+    .await;
+    let mut baselines = BTreeMap::new();
+    for task in ["scooping", "pouring"] {
+        let subs = t.store().baselines(task).await.unwrap();
+        assert_eq!(subs.iter().map(|s| s.baseline.clone().unwrap()).collect::<Vec<_>>(), ["expert", "zero", "random"], "{task}");
+        baselines.insert(task, subs);
+    }
+    // Anyone may watch a baseline: its page, JSON and videos are public.
+    let anon = reqwest::Client::new();
+    let b = t.browser();
+    let expert = &baselines["scooping"][0];
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let video_url = loop {
+        assert!(Instant::now() < deadline, "no baseline trial with a video within two minutes");
+        let res = anon.get(t.url(&format!("/api/v1/submissions/{}", expert.id))).send().await.unwrap();
+        assert_eq!(res.status(), StatusCode::OK);
+        let s: SubmissionStatus = res.json().await.unwrap();
+        if let Some(tr) = s.trials.iter().find(|tr| tr.video_url.is_some()) {
+            assert_eq!(tr.state, "finished");
+            assert!(tr.reward_g.is_some() && tr.inference_ms.is_none(), "built-in policies run no inference: {tr:?}");
+            break tr.video_url.clone().unwrap();
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    let res = anon.get(t.url(&video_url)).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    assert_eq!(res.headers()["content-type"], "video/mp4");
+    let (status, page) = b.get_text(&format!("/submissions/{}", expert.id)).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(page.contains("Portal baseline") && !page.contains("Cancel submission"));
+    // The system account cannot sign in.
+    let user = t.store().user(expert.user_id).await.unwrap().unwrap();
+    assert!(user.disabled);
+
+    // A restart does not submit them again.
+    t.stop_server().await;
+    t.start_again().await;
+    for task in ["scooping", "pouring"] {
+        assert_eq!(t.store().baselines(task).await.unwrap().len(), 3);
+    }
+    t.stop().await;
+}
