@@ -20,3 +20,4 @@ mod scheduling;
 mod store;
 mod results;
 mod submissions;
+mod video;

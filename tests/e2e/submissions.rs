@@ -100,6 +100,45 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // The owner downloads the package again, byte for byte.
     let back = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}/package", created.id))).send().await.unwrap();
     assert_eq!(back.bytes().await.unwrap().to_vec(), package);
+
+    // Every trial has an evaluation video: an MP4 with one H.264 track that decodes, as long
+    // as the trial, at the stated size and rate.
+    for trial in &done.trials {
+        let v = trial.video.as_ref().unwrap_or_else(|| panic!("trial {} has no video", trial.id));
+        assert_eq!(trial.video_url.as_deref(), Some(format!("/api/v1/trials/{}/video", trial.id).as_str()));
+        assert_eq!((v.codec.as_str(), v.width, v.height, v.camera.as_str()), ("h264", 128, 96, "front"));
+        assert!((v.duration_s - 12.0).abs() < 0.5 && (v.fps - 10.0).abs() < 0.5, "{v:?}");
+    }
+    let trial = &done.trials[0];
+    let url = t.url(trial.video_url.as_ref().unwrap());
+    let res = t.api(&token).get(&url).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    assert_eq!(res.headers()["content-type"], "video/mp4");
+    assert_eq!(res.headers()["accept-ranges"], "bytes");
+    let mp4 = res.bytes().await.unwrap().to_vec();
+    let decoded = crate::video::decode_mp4(&mp4);
+    assert_eq!((decoded.width, decoded.height), (128, 96));
+    assert_eq!(decoded.frames as u32, trial.video.as_ref().unwrap().frames);
+    assert!(decoded.duration_ms > 11_000, "{}", decoded.duration_ms);
+    assert!(decoded.mean_luma > 10.0 && decoded.mean_luma < 245.0, "a real picture, not a blank: {}", decoded.mean_luma);
+    // Seeking players fetch byte ranges.
+    let res = t.api(&token).get(&url).header("range", "bytes=100-199").send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::PARTIAL_CONTENT);
+    assert_eq!(res.headers()["content-range"], format!("bytes 100-199/{}", mp4.len()).as_str());
+    assert_eq!(res.bytes().await.unwrap().to_vec(), mp4[100..200].to_vec());
+    let res = t.api(&token).get(&url).header("range", format!("bytes={}-", mp4.len() + 10)).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::RANGE_NOT_SATISFIABLE);
+    // The video is the submitter's and the admins': others get 404, as if it did not exist.
+    let other = t.create_user("other@example.org", Role::Researcher).await;
+    let other_token = t.token_for(&other).await;
+    assert_eq!(t.api(&other_token).get(&url).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(reqwest::get(&url).await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(t.api(&admin_token).get(&url).send().await.unwrap().status(), StatusCode::OK);
+    // The finished submission is on the leaderboard with the same statistics as its page.
+    let board: portal_protocol::api::Leaderboard = reqwest::get(t.url("/api/v1/leaderboard/pouring")).await.unwrap().json().await.unwrap();
+    let row = board.rows.iter().find(|r| r.submission_id == created.id).expect("on the leaderboard");
+    assert_eq!((row.trials, row.reward_mean, row.success_rate), (36, done.results.all.reward_mean, done.results.all.success_rate));
+    assert_eq!(row.submitter.as_deref(), Some(user.display_name.as_str()));
     t.stop().await;
 }
 

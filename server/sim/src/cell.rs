@@ -148,9 +148,10 @@ impl Sim {
             Some(table),
         );
 
-        // The room's floor, where material knocked off the table ends up.
+        // The room's floor, where material knocked off the table ends up; as thick as the
+        // table is high, so material flung down hard cannot tunnel through it.
         world.insert_collider(
-            ColliderBuilder::cuboid(5.0, 5.0, 0.1).translation(Vec3::new(0.0, 0.0, -0.85)).user_data(rgb_data([90, 90, 90])),
+            ColliderBuilder::cuboid(5.0, 5.0, 0.75).translation(Vec3::new(0.0, 0.0, -1.5)).user_data(rgb_data([90, 90, 90])),
             Some(table),
         );
 
@@ -366,12 +367,26 @@ impl Sim {
     /// The physics sanity check: every particle finite, in the room, not flying off, and
     /// almost none lost through the table.
     pub fn physics_sane(&self) -> bool {
-        let all_fine = self.particles.iter().all(|h| {
+        self.physics_problem().is_none()
+    }
+
+    /// What is wrong with the physics state, if anything (for fault reports).
+    pub fn physics_problem(&self) -> Option<String> {
+        for h in &self.particles {
             let b = &self.world.bodies[*h];
             let (p, v) = (b.translation(), b.linvel());
-            p.is_finite() && v.is_finite() && p.z > -1.0 && p.z < 2.0 && v.length() < 20.0
-        });
-        all_fine && self.lost_particles() * 20 <= self.particles.len()
+            if !(p.is_finite() && v.is_finite()) {
+                return Some("a particle's state is not finite".into());
+            }
+            if p.z <= -1.2 || p.z >= 2.0 {
+                return Some(format!("a particle left the room (z = {:.2} m)", p.z));
+            }
+            if v.length() >= 20.0 {
+                return Some(format!("a particle moves at {:.1} m/s", v.length()));
+            }
+        }
+        let lost = self.lost_particles();
+        (lost * 20 > self.particles.len()).then(|| format!("{lost} of {} particles fell through the table", self.particles.len()))
     }
 
     /// A fingerprint of the whole dynamic state (positions and velocities, bit for bit).

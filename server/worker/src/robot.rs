@@ -140,7 +140,10 @@ impl Robot for SimRobot {
     fn step(&mut self, action: &Action) -> Result<(), RobotError> {
         let (sim, _) = self.sim()?;
         sim.step(action);
-        if sim.physics_sane() { Ok(()) } else { Err(RobotError::Fault("the physics state became invalid".into())) }
+        match sim.physics_problem() {
+            None => Ok(()),
+            Some(why) => Err(RobotError::Fault(format!("the physics state became invalid: {why}"))),
+        }
     }
 
     fn expert_action(&mut self) -> Result<Option<Action>, RobotError> {

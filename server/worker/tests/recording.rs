@@ -89,3 +89,47 @@ fn base64_decode(s: &str) -> Vec<u8> {
     use base64::Engine;
     base64::engine::general_purpose::STANDARD.decode(s).unwrap()
 }
+
+/// The random baseline moves (unlike zero-action), stays inside the joint limits, is the same
+/// for the same seed, and runs for the task's horizon.
+#[test]
+fn the_random_baseline_is_a_repeatable_random_walk_within_the_limits() {
+    use portal_sim::kinematics::{LOWER, UPPER};
+    let dir = tempfile::tempdir().unwrap();
+    let conditions = EpisodeConditions {
+        task: "pouring".into(),
+        target: "yellow-small-bowl".into(),
+        material: "pasta".into(),
+        location: "back-left".into(),
+        seed: 1202,
+        lighting_intensity: 1.0,
+        lighting_azimuth_deg: 30.0,
+    };
+    let provenance = Provenance { robot: "sim-pouring".into(), actor: "random-action".into(), extra: Vec::new() };
+    let run = |name: &str| {
+        let path = dir.path().join(name);
+        let mut robot = SimRobot::new(Task::Pouring);
+        let outcome = episode::run(&mut robot, Controller::Random, &conditions, &provenance, &path).unwrap_or_else(|e| panic!("{e}"));
+        let mut commands = Vec::new();
+        let bytes = std::fs::read(&path).unwrap();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            if m.channel.topic == "/robot/command" {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                commands.push(v["position"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<f32>>());
+            }
+        }
+        (outcome, commands)
+    };
+    let (a, ca) = run("a.mcap");
+    let (_, cb) = run("b.mcap");
+    assert_eq!(ca, cb, "same seed, same actions");
+    assert!((a.duration_s - Task::Pouring.horizon_s()).abs() < 0.1, "{a:?}");
+    let moved = ca.windows(2).filter(|w| w[0] != w[1]).count();
+    assert!(moved > 20, "the targets change: {moved}");
+    for c in &ca {
+        for (i, q) in c.iter().enumerate() {
+            assert!((LOWER[i]..=UPPER[i]).contains(q), "joint {i} at {q}");
+        }
+    }
+}
