@@ -219,6 +219,45 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     screenshot(c, "submission-running").await;
+
+    // Without a reload, the live page fills in the first trial's result and video; the video
+    // plays in the page's <video> element and seeks.
+    let deadline = Instant::now() + Duration::from_secs(90);
+    loop {
+        if c.find(Locator::Css("#trials button.play")).await.is_ok() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no trial video appeared on the live page");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    let reward = c.find(Locator::Css("#trials tbody tr .trial-reward")).await.unwrap().text().await.unwrap();
+    assert!(reward.ends_with(" g"), "the first trial's reward is shown: {reward}");
+    let counted = c.find(Locator::Css("#results .res-trials")).await.unwrap().text().await.unwrap();
+    assert_ne!(counted, "0", "aggregates update live");
+    click(c, "#trials button.play").await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let (ready, duration) = loop {
+        let v = c.execute("const v = document.getElementById('player-video'); return [v.readyState, v.duration || 0, v.error ? v.error.code : 0];", vec![]).await.unwrap();
+        let (ready, duration, error) = (v[0].as_f64().unwrap(), v[1].as_f64().unwrap(), v[2].as_f64().unwrap());
+        assert_eq!(error, 0.0, "the video element reports a media error");
+        if ready >= 2.0 && duration > 0.0 {
+            break (ready, duration);
+        }
+        assert!(Instant::now() < deadline, "video readyState {ready}, duration {duration}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert!(ready >= 2.0 && (14.0..16.0).contains(&duration), "a scooping trial lasts its 15 s horizon: {duration}");
+    let seeked = c
+        .execute_async(
+            "const [done] = arguments; const v = document.getElementById('player-video'); v.pause(); \
+             v.addEventListener('seeked', () => done([v.currentTime, v.readyState]), { once: true }); v.currentTime = 6.0;",
+            vec![],
+        )
+        .await
+        .unwrap();
+    let (at, ready) = (seeked[0].as_f64().unwrap(), seeked[1].as_f64().unwrap());
+    assert!((at - 6.0).abs() < 0.6 && ready >= 1.0, "seeked to {at} (readyState {ready})");
+    screenshot(c, "submission-video").await;
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }
