@@ -22,8 +22,11 @@ enum Min {
 const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/", Min::Anyone),
     ("GET", "/leaderboard", Min::Anyone),
+    ("GET", "/leaderboard/{task}", Min::Anyone),
+    ("GET", "/leaderboard/{task}/chart.svg", Min::Anyone),
     ("GET", "/submit", Min::Researcher),
-    ("GET", "/submissions/{id}", Min::Researcher),
+    // Public routes that decide per submission (baselines are public, others 404).
+    ("GET", "/submissions/{id}", Min::Anyone),
     ("POST", "/submissions/{id}/cancel", Min::Researcher),
     ("GET", "/robots", Min::Anyone),
     ("GET", "/datasets", Min::Anyone),
@@ -65,7 +68,10 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/worker/trials/{id}/package", Min::Robot),
     ("POST", "/api/v1/submissions", Min::Researcher),
     ("GET", "/api/v1/submissions", Min::Researcher),
-    ("GET", "/api/v1/submissions/{id}", Min::Researcher),
+    ("GET", "/api/v1/submissions/{id}", Min::Anyone),
+    ("GET", "/api/v1/submissions/{id}/events", Min::Anyone),
+    ("GET", "/api/v1/trials/{id}/video", Min::Anyone),
+    ("GET", "/api/v1/leaderboard/{task}", Min::Anyone),
     ("POST", "/api/v1/submissions/{id}/cancel", Min::Researcher),
     ("GET", "/api/v1/submissions/{id}/package", Min::Researcher),
     ("GET", "/api/v1/tasks/{task}/example-policy", Min::Anyone),
@@ -133,7 +139,7 @@ async fn each_role_gets_exactly_what_the_matrix_says() {
     }
     for (method, path, min) in EXPECTED {
         // Ids that exist nowhere: handlers answer 404, which is past the access check.
-        let concrete = path.replace("{id}", "999999").replace("{*path}", "css/portal.css");
+        let concrete = path.replace("{id}", "999999").replace("{task}", "scooping").replace("{*path}", "css/portal.css");
         for (role, user) in &users {
             // A fresh session each time: some routes (log out) end the one they are called with.
             let client = match user {

@@ -201,7 +201,10 @@ async fn only_owners_and_admins_see_a_submission_and_its_package() {
         assert_eq!(t.api(&owner_t).get(t.url(&path)).send().await.unwrap().status(), StatusCode::OK, "{path}");
         assert_eq!(t.api(&admin_t).get(t.url(&path)).send().await.unwrap().status(), StatusCode::OK, "{path}");
         assert_eq!(t.api(&other_t).get(t.url(&path)).send().await.unwrap().status(), StatusCode::NOT_FOUND, "{path}");
-        assert_eq!(reqwest::get(t.url(&path)).await.unwrap().status(), StatusCode::UNAUTHORIZED, "{path}");
+        // Signed out: the status is a public route that checks per submission (404), the
+        // package download needs an account (401).
+        let anonymous = if path.ends_with("/package") { StatusCode::UNAUTHORIZED } else { StatusCode::NOT_FOUND };
+        assert_eq!(reqwest::get(t.url(&path)).await.unwrap().status(), anonymous, "{path}");
     }
     let trial = t.store().trials(id).await.unwrap()[0].id;
     let worker_path = format!("/api/v1/worker/trials/{trial}/package");

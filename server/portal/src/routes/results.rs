@@ -254,10 +254,14 @@ pub async fn api(
     Ok(([cache], axum::Json(board)).into_response())
 }
 
-/// `GET /api/v1/trials/{id}/video`: the trial's evaluation video (MP4, H.264), for the
+/// The trial's evaluation video (MP4, H.264), for the
 /// submission's owner and admins, and for anyone when the submission is a baseline. The URL
 /// carries only the trial id, so an anonymous entry's video names nobody. Range requests are
 /// served so players can seek.
+#[utoipa::path(get, path = "/api/v1/trials/{id}/video", tag = "results",
+    params(("id" = i64, Path, description = "trial id"), ("Range" = Option<String>, Header, description = "one byte range, e.g. bytes=0-1023")),
+    responses((status = 200, content_type = "video/mp4"), (status = 206, content_type = "video/mp4", description = "the requested range"),
+               (status = 404, body = portal_protocol::api::ErrorBody, description = "no such trial or video, or not yours"), (status = 416, description = "the range is past the end")))]
 pub async fn video(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>, headers: HeaderMap) -> AppResult<Response> {
     let not_found = || AppError::not_found("video");
     let trial = app.store.trial(id).await?.ok_or_else(not_found)?;
@@ -340,9 +344,12 @@ fn parse_range(value: &str, size: u64) -> RangeAnswer {
     if size == 0 || start >= size { RangeAnswer::Unsatisfiable } else { RangeAnswer::Range(start, end) }
 }
 
-/// `GET /api/v1/submissions/{id}/events`: server-sent events, one `status` event with the
+/// Server-sent events: one `status` event with the
 /// submission's JSON (as `GET /api/v1/submissions/{id}`) at the start and after every change,
 /// until the submission is done.
+#[utoipa::path(get, path = "/api/v1/submissions/{id}/events", tag = "results",
+    params(("id" = i64, Path, description = "submission id")),
+    responses((status = 200, content_type = "text/event-stream", description = "`status` events carrying SubmissionStatus JSON"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let sub = crate::routes::submissions::visible(&app, ctx.user(), id).await?;
     let first = crate::routes::submissions::status_of(&app, &sub).await?;
