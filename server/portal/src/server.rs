@@ -48,6 +48,11 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone()));
     let (tx, rx) = oneshot::channel::<()>();
     let app = router(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    // Responses leave in several writes (streamed bodies); without TCP_NODELAY, Nagle's
+    // algorithm and delayed ACKs hold the tail back by 40 ms.
+    let listener = axum::serve::ListenerExt::tap_io(listener, |tcp: &mut tokio::net::TcpStream| {
+        let _ = tcp.set_nodelay(true);
+    });
     let serve = tokio::spawn(async move {
         axum::serve(listener, app)
             .with_graceful_shutdown(async {

@@ -16,6 +16,9 @@ use portal_store::{Store, Submission, TrialResult};
 use super::stats;
 
 const MAX_AGE: Duration = Duration::from_secs(30);
+/// The version is checked at most this often per task: a finished submission shows up within
+/// a second, and a busy page costs no query per request.
+const RECHECK: Duration = Duration::from_secs(1);
 
 /// Shown instead of the built-in baselines' owner account.
 pub const BASELINE_SUBMITTER: &str = "Portal baseline";
@@ -39,6 +42,8 @@ pub struct Board {
     pub task: String,
     version: (i64, i64),
     built: Instant,
+    /// When the version was last confirmed unchanged (milliseconds since `built`).
+    checked_ms: std::sync::atomic::AtomicU64,
     /// Ranked, in rank order.
     pub all: Vec<Entry>,
     /// Each submitter's best entry, ranked among themselves.
@@ -141,18 +146,34 @@ impl Board {
 #[derive(Default)]
 pub struct Leaderboards {
     boards: Mutex<HashMap<String, Arc<Board>>>,
-    /// One rebuild at a time; concurrent readers of a stale board wait for it.
+    /// One rebuild at a time.
     rebuild: tokio::sync::Mutex<()>,
 }
 
 impl Leaderboards {
     pub async fn get(&self, store: &dyn Store, task: &str) -> portal_store::StoreResult<Arc<Board>> {
-        let version = store.leaderboard_version(task).await?;
-        let fresh = |b: &Arc<Board>| b.version == version && b.built.elapsed() < MAX_AGE;
-        if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).filter(|b| fresh(b)) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let cached = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).cloned();
+        let age_ms = |b: &Board| b.built.elapsed().as_millis() as u64;
+        if let Some(b) = &cached
+            && b.built.elapsed() < MAX_AGE
+            && age_ms(b).saturating_sub(b.checked_ms.load(Relaxed)) < RECHECK.as_millis() as u64
+        {
             return Ok(b.clone());
         }
-        let _turn = self.rebuild.lock().await;
+        let version = store.leaderboard_version(task).await?;
+        let fresh = |b: &Arc<Board>| b.version == version && b.built.elapsed() < MAX_AGE;
+        if let Some(b) = cached.as_ref().filter(|b| fresh(b)) {
+            b.checked_ms.store(age_ms(b), Relaxed);
+            return Ok(b.clone());
+        }
+        // Rebuilding a big board takes a while: while one request rebuilds, the others get
+        // the previous board rather than waiting (only the very first build makes them wait).
+        let _turn = match (self.rebuild.try_lock(), cached) {
+            (Ok(turn), _) => turn,
+            (Err(_), Some(stale)) => return Ok(stale),
+            (Err(_), None) => self.rebuild.lock().await,
+        };
         if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).filter(|b| fresh(b)) {
             return Ok(b.clone());
         }
@@ -167,7 +188,7 @@ async fn load(store: &dyn Store, task: &str, version: (i64, i64)) -> portal_stor
     let results = store.trial_results(task).await?;
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let (all, best) = build(subs, results, &names);
-    Ok(Board { task: task.to_owned(), version, built: Instant::now(), all, best })
+    Ok(Board { task: task.to_owned(), version, built: Instant::now(), checked_ms: Default::default(), all, best })
 }
 
 /// Builds both views from the task's finished submissions and their trials.
