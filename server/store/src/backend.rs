@@ -18,6 +18,10 @@ pub(crate) trait Dialect {
     /// Appended to the query that picks the next trial: PostgreSQL skips rows another
     /// server is leasing; SQLite's write lock already serialises leasing.
     const LEASE_LOCK: &'static str;
+    /// Appended to reading a submission row that is about to be settled: PostgreSQL locks it,
+    /// so two trials of one submission ending at once on different connections cannot both
+    /// see the other still running and leave the submission unsettled.
+    const ROW_LOCK: &'static str;
 }
 
 
@@ -1187,6 +1191,8 @@ macro_rules! impl_store {
             submission_id: i64,
             now: i64,
         ) -> crate::StoreResult<()> {
+            let lock = format!("SELECT id FROM submissions WHERE id = $1{}", <$store as crate::backend::Dialect>::ROW_LOCK);
+            sqlx::query(sqlx::AssertSqlSafe(lock)).bind(submission_id).execute(&mut *conn).await?;
             let (open, faulted, total): (i64, i64, i64) = sqlx::query_as(
                 "SELECT \
                    COALESCE(SUM(CASE WHEN state IN ('queued', 'running') THEN 1 ELSE 0 END), 0), \

@@ -47,6 +47,7 @@ impl Dialect for SqliteStore {
     const LOCK_ACTIVE_ADMINS: &'static str =
         "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE";
     const LEASE_LOCK: &'static str = "";
+    const ROW_LOCK: &'static str = "";
 }
 
 impl_store!(SqliteStore, Sqlite);
