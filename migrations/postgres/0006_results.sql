@@ -5,3 +5,9 @@ ALTER TABLE episodes ADD COLUMN video TEXT;
 
 -- The leaderboard reads a task's finished submissions.
 CREATE INDEX submissions_task_state ON submissions (task, state, finished_at);
+
+-- The offline sanity metric (TOTO §6.4): the policy's mean squared joint-action error against
+-- held-out expert demonstrations, and how many demonstrations and queries it was measured on.
+ALTER TABLE submissions ADD COLUMN offline_mse DOUBLE PRECISION;
+ALTER TABLE submissions ADD COLUMN offline_episodes BIGINT;
+ALTER TABLE submissions ADD COLUMN offline_queries BIGINT;

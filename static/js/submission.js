@@ -42,6 +42,10 @@ function apply(s) {
   state.className = `status state-${s.state}`;
   document.getElementById("submission-queue").textContent =
     s.queue_position === null ? "—" : `${s.queue_position} trials ahead; next start about ${new Date(s.estimated_start).toLocaleTimeString()}`;
+  if (s.offline) {
+    document.getElementById("offline").textContent =
+      `Offline metric (TOTO §6.4): ${s.offline.mse.toFixed(4)} rad² mean squared joint-action error on ${s.offline.episodes} held-out expert demonstrations (${s.offline.queries} policy queries).`;
+  }
   const rows = document.querySelectorAll("#results tbody tr");
   [s.results.all, s.results.train, s.results.test].forEach((st, i) => rows[i] && statsCells(rows[i], st));
   for (const t of s.trials) {

@@ -154,6 +154,74 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let rt = t.token_for(&researcher).await;
     assert_eq!(t.api(&rt).get(t.url(&episode.recording_url)).send().await.unwrap().status(), StatusCode::FORBIDDEN);
     assert_eq!(t.api(&rt).get(t.url("/api/v1/episodes")).send().await.unwrap().status(), StatusCode::FORBIDDEN);
+
+    // The demonstration is now the task's validation set: a submitted policy gets the offline
+    // metric (TOTO §6.4). The example policy holds its joints (joint 7 nudged by 0.01 × the
+    // image's mean), so its error is recomputed here from the recording: at a query every 0.8 s
+    // (chunk 8 at 10 Hz), the held joints against the expert's commands at the 8 action times.
+    let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
+    let form = reqwest::multipart::Form::new()
+        .text("task", "pouring")
+        .text("name", "offline check")
+        .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
+    let created: portal_protocol::api::SubmissionCreated = t.api(&rt).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let offline = loop {
+        let s: portal_protocol::api::SubmissionStatus = t.api(&rt).get(t.url(&format!("/api/v1/submissions/{}", created.id))).send().await.unwrap().json().await.unwrap();
+        if let Some(o) = s.offline {
+            break o;
+        }
+        assert!(Instant::now() < deadline, "no offline metric within a minute");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let (mut joints, mut commands, mut frames) = (Vec::new(), Vec::new(), Vec::new());
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let q = || -> Vec<f64> {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            v["position"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32 as f64).collect()
+        };
+        match m.channel.topic.as_str() {
+            "/robot/joint_states" => joints.push((m.log_time, q())),
+            "/robot/command" => commands.push((m.log_time, q())),
+            "/camera/front/rgb" => frames.push((m.log_time, m.data.to_vec())),
+            _ => {}
+        }
+    }
+    let latest = |s: &[(u64, Vec<f64>)], t: u64| s.iter().rev().find(|(ts, _)| *ts <= t).map(|(_, q)| q.clone());
+    let end = commands.last().unwrap().0;
+    let manifest = portal_policy::Manifest::example(portal_protocol::Task::Pouring);
+    let model = std::fs::read(format!("{}/../../tests/fixtures/policies/valid.onnx", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let policy = portal_policy::Policy::load(&manifest, &model).unwrap();
+    let (mut sse, mut n, mut queries, mut next) = (0.0, 0u64, 0, frames[0].0);
+    for (t, image) in &frames {
+        let t = *t;
+        if t < next || queries == 20 {
+            continue;
+        }
+        let Some(mut held) = latest(&joints, t) else { continue };
+        let frame = portal_media::decode_image_message(image).unwrap();
+        let input = policy.image_input(&frame.rgb, frame.width, frame.height);
+        held[6] += 0.01 * (input.iter().map(|v| f64::from(*v)).sum::<f64>() / input.len() as f64);
+        queries += 1;
+        for i in 0..8u64 {
+            let ti = t + i * 100_000_000;
+            if ti > end {
+                break;
+            }
+            let expert = latest(&commands, ti).unwrap();
+            sse += held.iter().zip(&expert).map(|(a, b)| (*a as f32 - *b as f32) as f64 * (*a as f32 - *b as f32) as f64).sum::<f64>();
+            n += 7;
+        }
+        next = t + 800_000_000;
+    }
+    assert_eq!((offline.episodes, offline.queries), (1, queries));
+    let want = sse / n as f64;
+    // The model computes in f32, so agree to 1e-5 relative.
+    assert!((offline.mse - want).abs() <= 1e-9 + want * 1e-5, "offline MSE {} vs recomputed {want}", offline.mse);
+    assert!(offline.mse > 0.0, "the expert moves, the example holds still");
+    let (_, page) = t.session_for(&researcher).await.get_text(&format!("/submissions/{}", created.id)).await;
+    assert!(page.contains("held-out expert demonstrations"), "the page shows the metric");
     t.stop().await;
 }
 

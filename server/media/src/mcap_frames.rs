@@ -93,7 +93,7 @@ impl CameraFrames {
                     }
                     let first = *self.first_ns.get_or_insert(t);
                     self.last_ns = Some(t);
-                    let frame = decode(&data)?;
+                    let frame = decode_image_message(&data)?;
                     return Ok(Some(RgbFrame { t_ns: t - first, ..frame }));
                 }
                 _ => {}
@@ -103,7 +103,8 @@ impl CameraFrames {
     }
 }
 
-fn decode(message: &[u8]) -> Result<RgbFrame, MediaError> {
+/// Decodes one `foxglove.CompressedImage` JSON message holding a JPEG (`t_ns` left 0).
+pub fn decode_image_message(message: &[u8]) -> Result<RgbFrame, MediaError> {
     let image: CompressedImage = serde_json::from_slice(message).map_err(|e| MediaError::Image(format!("not a CompressedImage message: {e}")))?;
     if image.format != "jpeg" {
         return Err(MediaError::Image(format!("RGB images must be JPEG, not {:?}", image.format)));

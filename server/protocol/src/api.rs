@@ -197,6 +197,9 @@ pub struct SubmissionStatus {
     pub finished_at: Option<i64>,
     /// Aggregates over the trials that count so far (finished, or failed by the policy).
     pub results: Results,
+    /// The offline sanity metric (TOTO §6.4), once measured; `null` while there is no
+    /// validation set for the task or for built-in policies.
+    pub offline: Option<OfflineMetric>,
     pub trials: Vec<TrialStatus>,
 }
 
@@ -222,6 +225,15 @@ pub struct Results {
     pub all: Stats,
     pub train: Stats,
     pub test: Stats,
+}
+
+/// The policy's joint-action error against held-out expert demonstrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct OfflineMetric {
+    /// Mean squared error of the predicted joint targets, rad².
+    pub mse: f64,
+    pub episodes: i64,
+    pub queries: i64,
 }
 
 /// One leaderboard entry.
@@ -252,6 +264,8 @@ pub struct LeaderboardRow {
     pub success_ci_high: Option<f64>,
     pub train: Stats,
     pub test: Stats,
+    /// The offline action error (rad², TOTO §6.4), when measured.
+    pub offline_mse: Option<f64>,
     /// When the evaluation finished, Unix milliseconds.
     pub finished_at: i64,
 }

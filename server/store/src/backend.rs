@@ -62,7 +62,7 @@ macro_rules! submission_columns {
     () => {
         "id, user_id, task, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
          state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
-         started_at, finished_at"
+         started_at, finished_at, offline_mse, offline_episodes, offline_queries"
     };
 }
 pub(crate) use submission_columns;
@@ -852,6 +852,17 @@ macro_rules! impl_store {
                 .bind(task)
                 .fetch_one(&self.pool)
                 .await?)
+            }
+
+            async fn set_offline_metric(&self, id: i64, mse: f64, episodes: i64, queries: i64) -> crate::StoreResult<()> {
+                sqlx::query("UPDATE submissions SET offline_mse = $1, offline_episodes = $2, offline_queries = $3 WHERE id = $4")
+                    .bind(mse)
+                    .bind(episodes)
+                    .bind(queries)
+                    .bind(id)
+                    .execute(&self.pool)
+                    .await?;
+                Ok(())
             }
 
             async fn baselines(&self, task: &str) -> crate::StoreResult<Vec<crate::Submission>> {

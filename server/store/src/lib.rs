@@ -210,6 +210,8 @@ pub trait Store: Send + Sync + 'static {
     async fn trial_results(&self, task: &str) -> StoreResult<Vec<TrialResult>>;
     /// Changes whenever the task's leaderboard does: (finished submissions, latest finish).
     async fn leaderboard_version(&self, task: &str) -> StoreResult<(i64, i64)>;
+    /// Records the offline action error of a submission's policy (TOTO §6.4).
+    async fn set_offline_metric(&self, id: i64, mse: f64, episodes: i64, queries: i64) -> StoreResult<()>;
     /// The task's built-in baseline submissions, in any state.
     async fn baselines(&self, task: &str) -> StoreResult<Vec<Submission>>;
 

@@ -335,6 +335,11 @@ pub struct Submission {
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// Mean squared joint-action error against held-out demonstrations (rad²), and on how
+    /// many demonstrations and policy queries it was measured.
+    pub offline_mse: Option<f64>,
+    pub offline_episodes: Option<i64>,
+    pub offline_queries: Option<i64>,
 }
 
 impl Submission {

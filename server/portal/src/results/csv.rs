@@ -6,7 +6,7 @@ use portal_protocol::api::{LeaderboardRow, Stats};
 const STAT_COLUMNS: [&str; 7] = ["trials", "reward_mean", "reward_std", "success_rate", "success_ci_low", "success_ci_high", "successes"];
 
 pub fn header() -> String {
-    let mut cols: Vec<String> = ["rank", "paired_p", "submission_id", "name", "method", "representation", "submitter", "baseline", "baseline_policy", "finished_at"]
+    let mut cols: Vec<String> = ["rank", "paired_p", "submission_id", "name", "method", "representation", "submitter", "baseline", "baseline_policy", "finished_at", "offline_mse"]
         .iter()
         .map(|s| s.to_string())
         .collect();
@@ -58,6 +58,7 @@ pub fn row(r: &LeaderboardRow) -> String {
         r.baseline.to_string(),
         text(r.baseline_policy.as_deref().unwrap_or("")),
         r.finished_at.to_string(),
+        num(r.offline_mse),
     ];
     for s in [&all, &r.train, &r.test] {
         cells.extend(stats(s));

@@ -256,6 +256,7 @@ fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, S
             success_ci_high: r.all.success_ci_high,
             train: r.train,
             test: r.test,
+            offline_mse: s.offline_mse,
             finished_at: s.finished_at.unwrap_or(s.created_at),
         },
     }

@@ -4,6 +4,7 @@
 pub mod chart;
 pub mod csv;
 pub mod leaderboard;
+pub mod offline;
 pub mod stats;
 
 pub use leaderboard::{Board, Entry, Leaderboards, Sort, View};

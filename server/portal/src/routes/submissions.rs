@@ -59,6 +59,7 @@ pub async fn create(
     let sub = submit::submit(&app, &user, form).await?;
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
     app.scheduler_wake.notify_one();
+    crate::results::offline::spawn(&app, &sub);
     let created = SubmissionCreated { id: sub.id, state: sub.state.clone(), url: format!("/submissions/{}", sub.id), inference_ms: sub.inference_ms };
     Ok((StatusCode::CREATED, Json(created)).into_response())
 }
@@ -98,6 +99,10 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
     );
     Ok(SubmissionStatus {
         results,
+        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries) {
+            (Some(mse), Some(episodes), Some(queries)) => Some(portal_protocol::api::OfflineMetric { mse, episodes, queries }),
+            _ => None,
+        },
         id: sub.id,
         task: sub.task.clone(),
         name: sub.name.clone(),
@@ -235,6 +240,11 @@ pub async fn page(
         app.store.user(sub.user_id).await?.map(|u| u.display_name).unwrap_or_default()
     };
     let r = &status.results;
+    let offline = match (&status.offline, sub.baseline.is_some()) {
+        (Some(o), _) => format!("{:.4} rad² mean squared joint-action error on {} held-out expert demonstrations ({} policy queries)", o.mse, o.episodes, o.queries),
+        (None, true) => "not applicable to built-in policies".into(),
+        (None, false) => "not measured: the task has no validation set (expert demonstrations) yet".into(),
+    };
     Ok(portal_web::pages::SubmissionPage {
         layout: ctx.layout(format!("Submission {}", sub.name)),
         id: sub.id,
@@ -244,6 +254,7 @@ pub async fn page(
         active: sub.is_active(),
         may_cancel,
         shown_as,
+        offline,
         results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
             .into_iter()
             .map(|(label, s)| portal_web::pages::StatsRow::new(label, s.trials, s.reward_mean, s.reward_std, s.successes, s.success_rate, s.success_ci_low, s.success_ci_high))

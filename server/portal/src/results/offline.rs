@@ -1,0 +1,163 @@
+//! The offline sanity metric of TOTO §6.4: how far a policy's actions are from an expert's on
+//! held-out demonstrations, measured without a robot.
+//!
+//! The validation set of a task is its catalogued expert demonstrations that passed QA — the
+//! scripted expert's recordings, including the expert baseline's evaluation rollouts. They
+//! are never given to submitters (trial data stays with admins), so they are held out from
+//! anything a policy was trained on. At each query point (every `chunk` policy steps along a
+//! demonstration) the policy sees the recorded camera frame and joints; its chunk of joint
+//! targets is compared with the expert's recorded commands at the same times. The metric is
+//! the mean squared error over the 7 joints, in rad².
+
+use std::sync::Arc;
+
+use portal_policy::{ActionMode, Policy};
+use portal_store::{EpisodeFilter, Submission};
+
+use crate::app::AppState;
+
+/// At most this many demonstrations and queries per submission keep the cost bounded.
+pub const MAX_EPISODES: usize = 12;
+pub const MAX_QUERIES_PER_EPISODE: usize = 20;
+
+/// What one demonstration holds, in recording time (ns).
+#[derive(Default)]
+pub struct Demo {
+    pub frames: Vec<(u64, portal_media::RgbFrame)>,
+    pub joints: Vec<(u64, [f32; 7])>,
+    pub commands: Vec<(u64, [f32; 7])>,
+}
+
+fn seven(v: &serde_json::Value) -> Option<[f32; 7]> {
+    let a = v["position"].as_array()?;
+    let mut q = [0f32; 7];
+    if a.len() != 7 {
+        return None;
+    }
+    for (i, x) in a.iter().enumerate() {
+        q[i] = x.as_f64().filter(|x| x.is_finite())? as f32;
+    }
+    Some(q)
+}
+
+/// Reads the camera (the policy's), joint states and commands of a recording.
+pub fn read_demo(mcap: &[u8], camera: &str) -> Result<Demo, String> {
+    let rgb_topic = format!("/camera/{camera}/rgb");
+    let mut demo = Demo::default();
+    for m in mcap::MessageStream::new(mcap).map_err(|e| e.to_string())? {
+        let m = m.map_err(|e| e.to_string())?;
+        let t = m.log_time;
+        match m.channel.topic.as_str() {
+            topic if topic == rgb_topic => demo.frames.push((t, portal_media::decode_image_message(&m.data).map_err(|e| e.to_string())?)),
+            "/robot/joint_states" | "/robot/command" => {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
+                let q = seven(&v).ok_or("a joint message without 7 finite positions")?;
+                if m.channel.topic == "/robot/command" { demo.commands.push((t, q)) } else { demo.joints.push((t, q)) }
+            }
+            _ => {}
+        }
+    }
+    Ok(demo)
+}
+
+/// The latest sample at or before `t`.
+fn at<T>(series: &[(u64, T)], t: u64) -> Option<&T> {
+    let i = series.partition_point(|(ts, _)| *ts <= t);
+    (i > 0).then(|| &series[i - 1].1)
+}
+
+/// Sum of squared errors and number of joint values compared on one demonstration, over at
+/// most `max_queries` queries.
+pub fn demo_error(policy: &Policy, demo: &Demo, max_queries: usize) -> Result<(f64, u64, u64), String> {
+    let m = policy.manifest();
+    let step_ns = 1_000_000_000 / u64::from(m.action.rate_hz);
+    let chunk = m.action.chunk as u64;
+    let (end, mut next) = (demo.commands.last().map(|c| c.0).unwrap_or(0), demo.frames.first().map(|f| f.0).unwrap_or(u64::MAX));
+    let (mut sse, mut values, mut queries) = (0.0, 0u64, 0u64);
+    for (t, frame) in &demo.frames {
+        if *t < next || queries as usize >= max_queries {
+            continue;
+        }
+        let Some(joints) = at(&demo.joints, *t) else { continue };
+        let image = policy.image_input(&frame.rgb, frame.width, frame.height);
+        let actions = policy.infer(image, *joints)?;
+        queries += 1;
+        for (i, a) in actions.iter().enumerate() {
+            let ti = t + i as u64 * step_ns;
+            if ti > end {
+                break;
+            }
+            let Some(expert) = at(&demo.commands, ti) else { continue };
+            for j in 0..7 {
+                let predicted = match m.action.mode {
+                    ActionMode::Absolute => a[j],
+                    ActionMode::Delta => joints[j] + a[j],
+                };
+                sse += f64::from(predicted - expert[j]).powi(2);
+                values += 1;
+            }
+        }
+        next = t + chunk * step_ns;
+    }
+    Ok((sse, values, queries))
+}
+
+/// Measures a submission's policy on its task's validation set and stores the result.
+/// Nothing is stored when the task has no validation set yet or the policy has no package.
+pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<f64>> {
+    let Some(key) = sub.package_key.clone() else { return Ok(None) };
+    let filter = EpisodeFilter { robot_id: None, task: Some(sub.task.clone()), limit: 1000 };
+    let demos: Vec<_> =
+        app.store.episodes(filter).await?.into_iter().filter(|e| e.source == "expert" && e.qa_status == "passed").take(MAX_EPISODES).collect();
+    if demos.is_empty() {
+        return Ok(None);
+    }
+    let package = app.blobs.get(&key).await?;
+    let mut recordings = Vec::new();
+    for e in &demos {
+        recordings.push(app.blobs.get(&e.blob_key).await?);
+    }
+    let recordings = Arc::new(recordings);
+    let result = tokio::task::spawn_blocking(move || -> Result<(f64, u64, u64), String> {
+        let p = portal_policy::package::read(&package[..], u64::MAX)?;
+        let policy = Policy::load(&p.manifest, &p.model)?;
+        let camera = policy.manifest().observation.image.camera.clone();
+        let (mut sse, mut values, mut queries) = (0.0, 0, 0);
+        let mut episodes = 0;
+        for bytes in recordings.iter() {
+            let demo = read_demo(bytes, &camera)?;
+            let (s, v, q) = demo_error(&policy, &demo, MAX_QUERIES_PER_EPISODE)?;
+            if q > 0 {
+                episodes += 1;
+            }
+            (sse, values, queries) = (sse + s, values + v, queries + q);
+        }
+        if values == 0 {
+            return Err("the demonstrations gave nothing to compare".into());
+        }
+        Ok((sse / values as f64, episodes, queries))
+    })
+    .await?;
+    match result {
+        Ok((mse, episodes, queries)) => {
+            app.store.set_offline_metric(sub.id, mse, episodes as i64, queries as i64).await?;
+            Ok(Some(mse))
+        }
+        Err(why) => {
+            tracing::warn!(submission = sub.id, %why, "the offline metric could not be measured");
+            Ok(None)
+        }
+    }
+}
+
+/// Runs [`measure`] in the background (it reads recordings and runs the policy).
+pub fn spawn(app: &AppState, sub: &Submission) {
+    let (app, sub) = (app.clone(), sub.clone());
+    tokio::spawn(async move {
+        match measure(&app, &sub).await {
+            Ok(Some(mse)) => tracing::info!(submission = sub.id, mse, "offline action error measured"),
+            Ok(None) => {}
+            Err(e) => tracing::warn!(submission = sub.id, error = %e, "measuring the offline metric failed"),
+        }
+    });
+}
