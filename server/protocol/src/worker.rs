@@ -253,7 +253,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":1"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":2"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
@@ -271,6 +271,23 @@ mod tests {
         let done = WorkerMessage::EpisodeRecorded { request_id: 7, episode_id: "e".into(), reward_g: Some(41.5), success: Some(true) };
         assert_eq!(WorkerMessage::decode(&done.encode()).unwrap(), done);
         assert!(ServerMessage::decode(&text.replace("expert", "telepathy")).is_err());
+    }
+
+    #[test]
+    fn trial_policies_on_the_wire() {
+        let c = r#""conditions":{"task":"pouring","target":"blue-round-bowl","material":"rice","location":"front-left","seed":3}"#;
+        let builtin = format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"builtin","controller":"random"}},{c}}}"#);
+        let ServerMessage::RunTrial { policy: TrialPolicy::Builtin { controller: Controller::Random }, .. } = ServerMessage::decode(&builtin).unwrap() else {
+            panic!("not a built-in trial")
+        };
+        let package = format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"package","url":"/p","sha256":"ab"}},{c}}}"#);
+        assert!(matches!(ServerMessage::decode(&package).unwrap(), ServerMessage::RunTrial { policy: TrialPolicy::Package { .. }, .. }));
+        // Version 1's shape, unknown kinds and controllers are refused.
+        let v1 = format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"package_url":"/p","package_sha256":"ab",{c}}}"#);
+        assert!(ServerMessage::decode(&v1).is_err());
+        assert!(ServerMessage::decode(&builtin.replace("builtin", "remote")).is_err());
+        assert!(ServerMessage::decode(&builtin.replace("random", "oracle")).is_err());
+        assert_eq!(Controller::ALL.map(Controller::as_str).map(|s| Controller::parse(s).unwrap()), Controller::ALL);
     }
 
     #[test]

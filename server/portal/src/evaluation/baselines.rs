@@ -16,7 +16,7 @@ pub const SYSTEM_EMAIL: &str = "baselines@portal.invalid";
 
 fn describe(c: Controller) -> (&'static str, &'static str, &'static str) {
     match c {
-        Controller::Expert => ("Scripted expert", "scripted controller with privileged state", "The simulator's scripted expert, which also records the demonstrations: an upper reference."),
+        Controller::Expert => ("Scripted expert", "privileged sim state", "The simulator's scripted expert, which also records the demonstrations: an upper reference."),
         Controller::Zero => ("Zero action", "none", "Holds the start pose for the whole trial: whatever lands in the target without moving."),
         Controller::Random => ("Random actions", "none", "A seeded random walk of the joints and gripper within the arm's limits."),
     }
@@ -59,7 +59,7 @@ pub async fn ensure(app: &AppState) -> anyhow::Result<usize> {
                 user_id: user.id,
                 task: task.as_str().into(),
                 name: name.into(),
-                method: format!("built-in {} baseline", c.as_str()),
+                method: "built-in baseline".into(),
                 representation: representation.into(),
                 description: description.into(),
                 paper_url: String::new(),
