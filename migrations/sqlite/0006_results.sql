@@ -11,3 +11,6 @@ CREATE INDEX submissions_task_state ON submissions (task, state, finished_at);
 ALTER TABLE submissions ADD COLUMN offline_mse REAL;
 ALTER TABLE submissions ADD COLUMN offline_episodes INTEGER;
 ALTER TABLE submissions ADD COLUMN offline_queries INTEGER;
+
+-- One of each built-in baseline per task, even when two servers start at the same moment.
+CREATE UNIQUE INDEX submissions_one_baseline ON submissions (task, baseline) WHERE baseline IS NOT NULL;

@@ -435,11 +435,40 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     let user = t.store().user(expert.user_id).await.unwrap().unwrap();
     assert!(user.disabled);
 
-    // A restart does not submit them again.
+    // A restart does not submit them again, nor does a second server on the same database,
+    // and the database itself refuses a second copy of a baseline.
     t.stop_server().await;
     t.start_again().await;
+    let db = t.config.storage.database.clone();
+    let second = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.baselines = true;
+        c.storage.database = db;
+    })
+    .await;
     for task in ["scooping", "pouring"] {
         assert_eq!(t.store().baselines(task).await.unwrap().len(), 3);
     }
+    let mut again = baselines["scooping"][0].clone();
+    again.id = 0;
+    let copy = portal_store::NewSubmission {
+        user_id: again.user_id,
+        task: again.task,
+        name: again.name,
+        method: again.method,
+        representation: again.representation,
+        description: again.description,
+        paper_url: again.paper_url,
+        code_url: again.code_url,
+        anonymous: false,
+        baseline: again.baseline,
+        package_key: None,
+        package_sha256: String::new(),
+        package_bytes: 0,
+        manifest: "{}".into(),
+        inference_ms: None,
+    };
+    assert!(t.store().create_submission(copy, None, 0).await.is_err(), "a second expert baseline for scooping");
+    second.stop().await;
     t.stop().await;
 }

@@ -4,7 +4,8 @@
 //!
 //! They belong to a system account that cannot sign in (disabled, unknown password) and are
 //! shown as "Portal baseline". A task that already has baselines, in any state, gets none
-//! again: an admin who cancelled them meant it.
+//! again: an admin who cancelled them meant it. A unique index keeps it to one of each per
+//! task when several servers start at once.
 
 use portal_protocol::Role;
 use portal_protocol::worker::Controller;
@@ -72,9 +73,16 @@ pub async fn ensure(app: &AppState) -> anyhow::Result<usize> {
                 manifest: "{}".into(),
                 inference_ms: None,
             };
-            let sub = app.store.create_submission(new, None, portal_store::now_millis()).await?;
-            tracing::info!(submission = sub.id, task = %task, baseline = c.as_str(), "baseline submitted");
-            submitted += 1;
+            match app.store.create_submission(new, None, portal_store::now_millis()).await {
+                Ok(sub) => {
+                    tracing::info!(submission = sub.id, task = %task, baseline = c.as_str(), "baseline submitted");
+                    submitted += 1;
+                }
+                // A unique index allows one of each per task: another server starting at the
+                // same moment submitted it first.
+                Err(_) if app.store.baselines(task.as_str()).await?.iter().any(|b| b.baseline.as_deref() == Some(c.as_str())) => {}
+                Err(e) => return Err(e.into()),
+            }
         }
     }
     if submitted > 0 {
