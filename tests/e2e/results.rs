@@ -35,7 +35,7 @@ fn outcome(k: usize, position: i64) -> TrialReport {
         reward_g: Some(reward),
         success: Some(reward > 20.0),
         duration_ms: 12_000,
-        inference_ms: 2.0,
+        inference_ms: Some(2.0),
     };
     match (k, position) {
         (0, _) => finished(60.0 + (p * 7.0) % 13.0),

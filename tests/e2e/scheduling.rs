@@ -85,7 +85,7 @@ impl FakeCell {
             reward_g: Some(reward),
             success: Some(reward > 20.0),
             duration_ms: 15_000,
-            inference_ms: 1.5,
+            inference_ms: Some(1.5),
         };
         self.report(leased, report).await;
     }

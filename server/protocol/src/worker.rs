@@ -88,8 +88,10 @@ pub enum TrialReport {
         reward_g: Option<f32>,
         success: Option<bool>,
         duration_ms: u64,
-        /// Mean policy inference time per query.
-        inference_ms: f32,
+        /// Mean policy inference time per query; absent for built-in policies, which run
+        /// no inference.
+        #[serde(default)]
+        inference_ms: Option<f32>,
     },
     /// The policy broke (non-finite actions, inference error): a failure of the policy.
     PolicyFailed {

@@ -377,6 +377,20 @@ pub struct Trial {
     pub video: Option<String>,
 }
 
+impl Trial {
+    /// What aggregates and paired comparisons need of it.
+    pub fn result(&self) -> TrialResult {
+        TrialResult {
+            submission_id: self.submission_id,
+            position: self.position,
+            split: self.split.clone(),
+            state: self.state.clone(),
+            reward_g: self.reward_g,
+            success: self.success,
+        }
+    }
+}
+
 /// One trial's result, for aggregates and paired comparisons.
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct TrialResult {

@@ -231,8 +231,8 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
                 let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel))?;
                 let latency = match &driver {
-                    episode::Driver::Policy(p) => p.mean_latency_ms(),
-                    _ => 0.0,
+                    episode::Driver::Policy(p) => Some(p.mean_latency_ms()),
+                    _ => None,
                 };
                 Ok((outcome, latency))
             })
@@ -245,7 +245,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
                         reward_g: outcome.reward_g,
                         success: outcome.success,
                         duration_ms: (outcome.duration_s * 1000.0) as u64,
-                        inference_ms: latency as f32,
+                        inference_ms: latency.map(|ms| ms as f32),
                     },
                     Err(error) => TrialReport::RobotFault { error },
                 },

@@ -21,8 +21,7 @@ pub fn trial_outcome(report: TrialReport) -> TrialOutcome {
             reward_g: finite(reward_g),
             success,
             duration_ms: duration_ms.min(i64::MAX as u64) as i64,
-            // Built-in policies run no inference and report 0.
-            inference_ms: finite(Some(inference_ms)).filter(|ms| *ms > 0.0),
+            inference_ms: finite(inference_ms),
             episode_id: Some(clean_text(&episode_id)),
         },
         TrialReport::PolicyFailed { error, episode_id } => TrialOutcome::PolicyFailed { error: clean_text(&error), episode_id: episode_id.map(|e| clean_text(&e)) },

@@ -33,7 +33,7 @@ pub struct Entry {
 impl Entry {
     /// Whether `viewer` may open the entry's submission page (trial rewards and videos).
     pub fn visible_to(&self, viewer: Option<&portal_store::User>) -> bool {
-        self.row.baseline || viewer.is_some_and(|u| u.id == self.user_id || u.role == portal_protocol::Role::Admin)
+        super::may_view(viewer, self.user_id, self.row.baseline)
     }
 }
 

@@ -20,9 +20,8 @@ use crate::workers::Command;
 /// The example policy every task offers, as a ready package archive.
 static EXAMPLE_MODEL: &[u8] = include_bytes!("../../../../tests/fixtures/policies/valid.onnx");
 
-/// Trial results and videos are the submitter's (and admins'); baselines' are public.
 pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
-    sub.baseline.is_some() || user.is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin)
+    crate::results::may_view(user, sub.user_id, sub.baseline.is_some())
 }
 
 /// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
@@ -84,19 +83,7 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
         // The trials ahead (and any running, about half done) shared out over the task's cells.
         estimated_start = Some(now + (ahead * per_trial_ms + running * per_trial_ms / 2) / cells);
     }
-    let results = crate::results::stats::results(
-        &trials
-            .iter()
-            .map(|t| portal_store::TrialResult {
-                submission_id: sub.id,
-                position: t.position,
-                split: t.split.clone(),
-                state: t.state.clone(),
-                reward_g: t.reward_g,
-                success: t.success,
-            })
-            .collect::<Vec<_>>(),
-    );
+    let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
     Ok(SubmissionStatus {
         results,
         offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries) {
