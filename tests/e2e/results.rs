@@ -404,7 +404,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     .await;
     let mut baselines = BTreeMap::new();
     for task in ["scooping", "pouring"] {
-        let subs = t.store().baselines(task).await.unwrap();
+        let subs = t.store().baselines(task, &portal_protocol::CellClass::sim_default()).await.unwrap();
         assert_eq!(subs.iter().map(|s| s.baseline.clone().unwrap()).collect::<Vec<_>>(), ["expert", "zero", "random"], "{task}");
         baselines.insert(task, subs);
     }
@@ -447,11 +447,12 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     })
     .await;
     for task in ["scooping", "pouring"] {
-        assert_eq!(t.store().baselines(task).await.unwrap().len(), 3);
+        assert_eq!(t.store().baselines(task, &portal_protocol::CellClass::sim_default()).await.unwrap().len(), 3);
     }
     let mut again = baselines["scooping"][0].clone();
     again.id = 0;
     let copy = portal_store::NewSubmission {
+        cell_class: portal_protocol::CellClass::sim_default(),
         user_id: again.user_id,
         task: again.task,
         name: again.name,

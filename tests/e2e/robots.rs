@@ -119,6 +119,7 @@ async fn admins_register_robots_and_everyone_sees_them() {
     let r = &robots[0];
     assert_eq!(r["name"], "panda-1");
     assert_eq!(r["kind"], "real");
+    assert_eq!(r["cell_class"], "panda-real");
     assert_eq!(r["status"], "offline");
     assert_eq!(r["tasks"], serde_json::json!(["scooping", "pouring"]));
     let (_, public) = t.browser().get_text("/robots").await;
@@ -126,8 +127,17 @@ async fn admins_register_robots_and_everyone_sees_them() {
     assert!(!public.contains("rbt_"), "token prefixes are for admins only");
     assert_eq!(t.store().audit_log(5).await.unwrap()[0].action, "robot.create");
 
-    // The token from the page is the worker's credential.
-    let (_ws, welcome) = connect(&t, token, &["pouring"]).await;
+    // The token from the page is the worker's credential, for a real panda cell only: a
+    // simulated worker with it would put simulated results on the real board.
+    let mut ws = connect_raw(&t, token, Some(worker::SUBPROTOCOL)).await.expect("upgrade");
+    ws.send(Message::text(hello(&["pouring"]))).await.unwrap();
+    let (code, reason) = close_code(&mut ws).await;
+    assert_eq!(code, worker::close::BAD_MESSAGE);
+    assert!(reason.contains("registered as a panda-real cell"), "{reason}");
+    let real = hello(&["pouring"]).replace("\"robot_type\":\"panda-sim\"", "\"robot_type\":\"panda\"").replace("\"sim\":true", "\"sim\":false");
+    let mut ws = connect_raw(&t, token, Some(worker::SUBPROTOCOL)).await.expect("upgrade");
+    ws.send(Message::text(real)).await.unwrap();
+    let welcome = next_server_message(&mut ws).await;
     assert!(matches!(welcome, ServerMessage::Welcome { ref name, .. } if name == "panda-1"));
 }
 

@@ -132,9 +132,12 @@ async fn one_users_burst_does_not_starve_anothers_first_submission() {
         a_subs.push(submit(&t, &at, &format!("a{n}")).await);
     }
     let b_sub = submit(&t, &bt, "b0").await;
-    // B sees itself behind A's queue before anything runs.
+    // Fair share: B's first trial goes right after A's first, whatever A queued behind it.
     let s = status(&t, &bt, b_sub).await;
-    assert_eq!(s.queue_position, Some(5 * 36));
+    assert_eq!(s.queue_position, Some(1));
+    assert_eq!(status(&t, &at, a_subs[0]).await.queue_position, Some(0));
+    // A's and B's trials alternate; A's second submission starts after both first ones.
+    assert_eq!(status(&t, &at, a_subs[1]).await.queue_position, Some(72));
     assert!(s.estimated_start.is_some());
 
     let (_, token) = t.register_robot("cell", &["scooping"]).await;
@@ -159,6 +162,66 @@ async fn one_users_burst_does_not_starve_anothers_first_submission() {
     cell.finish(&in_flight, 30.0).await;
     let leased = cell.next_trial(Duration::from_secs(10)).await.unwrap();
     assert_eq!(leased.submission_id, a_subs[4]);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn predicted_queue_order_is_the_order_trials_start() {
+    use portal::evaluation::scheduler::USAGE_WINDOW_MS;
+    let cell_class = portal_protocol::CellClass::sim_default();
+    let t = TestServer::start_with(quick).await;
+    let [a, b, c] = [
+        t.create_user("a@example.org", Role::Researcher).await,
+        t.create_user("b@example.org", Role::Researcher).await,
+        t.create_user("c@example.org", Role::Researcher).await,
+    ];
+    let (at, bt, ct) = (t.token_for(&a).await, t.token_for(&b).await, t.token_for(&c).await);
+    let (robot_id, token) = t.register_robot("cell", &["scooping"]).await;
+    // Usage in the window before the queue forms: C ran 3 trials, B 1, A none (leased and
+    // finished straight on the store while no cell is connected).
+    let run_direct = |n: usize| {
+        let cell_class = cell_class.clone();
+        let store = t.store();
+        async move {
+            let mut ran = Vec::new();
+            for _ in 0..n {
+                let now = portal_store::now_millis();
+                let leased = store.lease_trial(robot_id, &cell_class, &["scooping".into()], "direct", now, 60_000, USAGE_WINDOW_MS).await.unwrap().expect("a queued trial");
+                let done = portal_store::TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None };
+                assert!(store.finish_trial(leased.id, "direct", done, 3, now).await.unwrap());
+                ran.push(leased.submission_id);
+            }
+            ran
+        }
+    };
+    let c1 = submit(&t, &ct, "c1").await;
+    assert_eq!(run_direct(3).await, [c1; 3]);
+    let b1 = submit(&t, &bt, "b1").await;
+    assert_eq!(run_direct(1).await, [b1], "B has used less than C");
+    let a1 = submit(&t, &at, "a1").await;
+    let c2 = submit(&t, &ct, "c2").await;
+
+    let snapshot = t.store().queue("scooping", &cell_class, portal_store::now_millis(), USAGE_WINDOW_MS).await.unwrap();
+    assert_eq!(snapshot.usage.get(&c.id), Some(&3));
+    let predicted = portal_store::queue::lease_order(&snapshot.queued, &snapshot.usage);
+    assert_eq!(predicted.len(), 36 * 4 - 4);
+    let sub_of: std::collections::HashMap<i64, i64> = snapshot.queued.iter().map(|q| (q.trial_id, q.submission_id)).collect();
+    // What each submitter is told is where its next trial stands in that order.
+    for (sub, tok) in [(a1, &at), (b1, &bt), (c1, &ct), (c2, &ct)] {
+        let first = predicted.iter().position(|id| sub_of[id] == sub).unwrap() as i64;
+        assert_eq!(status(&t, tok, sub).await.queue_position, Some(first), "submission {sub}");
+    }
+    assert_eq!(sub_of[&predicted[0]], a1, "A has used the cells least");
+
+    // The scheduler starts trials in exactly the predicted order.
+    let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
+    let mut started = Vec::new();
+    while started.len() < 24 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        started.push(leased.trial_id);
+        cell.finish(&leased, 30.0).await;
+    }
+    assert_eq!(started, predicted[..24], "submissions: {:?}", started.iter().map(|id| sub_of[id]).collect::<Vec<_>>());
     t.stop().await;
 }
 

@@ -472,6 +472,11 @@ pub struct SortLink {
 pub struct LeaderboardPage {
     pub layout: Layout,
     pub task: String,
+    pub cell_class: String,
+    /// e.g. "simulated panda".
+    pub cell_class_label: String,
+    /// Every open board of the task: (class, label, link, current).
+    pub cell_classes: Vec<(String, String, String, bool)>,
     pub tasks: Vec<(&'static str, bool)>,
     pub best: bool,
     pub all_href: String,

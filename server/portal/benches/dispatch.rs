@@ -19,6 +19,7 @@ fn new_submission(user_id: i64, n: usize) -> NewSubmission {
     NewSubmission {
         user_id,
         task: "scooping".into(),
+        cell_class: portal_protocol::CellClass::sim_default(),
         name: format!("bench {n}"),
         method: String::new(),
         representation: String::new(),
@@ -55,7 +56,7 @@ async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<
     req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
     req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
     let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
-    let hello = WorkerMessage::Hello { protocol: worker::VERSION, robot_type: "bench".into(), tasks: vec!["scooping".into()], cameras: vec!["front".into()], sim: true, agent: "bench".into() };
+    let hello = WorkerMessage::Hello { protocol: worker::VERSION, robot_type: "panda".into(), tasks: vec!["scooping".into()], cameras: vec!["front".into()], sim: true, agent: "bench".into() };
     ws.send(Message::text(hello.encode())).await.unwrap();
     let mut seq = 0;
     let mut done = 0;
@@ -101,14 +102,15 @@ async fn main() {
     let user = portal::accounts::sign_up(store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
 
     // Baseline: the same lease + finish transactions straight on the store, one robot.
-    let (probe, _) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, "probe", "bench", true, &["scooping".into()]).await.ok().unwrap();
+    let (probe, _) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, "probe", "panda", true, &["scooping".into()]).await.ok().unwrap();
     let trials = submissions * 36;
+    store.ensure_board("scooping", &portal_protocol::CellClass::sim_default()).await.unwrap();
     for n in 0..submissions {
         store.create_submission(new_submission(user.id, n), None, portal_store::now_millis()).await.unwrap();
     }
     let started = Instant::now();
     let mut direct = 0;
-    while let Some(t) = store.lease_trial(probe.id, &["scooping".into()], "lease", portal_store::now_millis(), 60_000, 86_400_000).await.unwrap() {
+    while let Some(t) = store.lease_trial(probe.id, &probe.cell_class, &["scooping".into()], "lease", portal_store::now_millis(), 60_000, 86_400_000).await.unwrap() {
         let outcome = TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None };
         store.finish_trial(t.id, "lease", outcome, 3, portal_store::now_millis()).await.unwrap();
         direct += 1;
@@ -119,7 +121,7 @@ async fn main() {
     // Through the scheduler, with `workers` connected cells.
     let mut tokens = Vec::new();
     for i in 0..workers {
-        let (_, token) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, &format!("cell-{i}"), "bench", true, &["scooping".into()]).await.ok().unwrap();
+        let (_, token) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, &format!("cell-{i}"), "panda", true, &["scooping".into()]).await.ok().unwrap();
         tokens.push(token);
     }
     let (stop_tx, stop) = tokio::sync::watch::channel(false);

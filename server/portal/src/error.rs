@@ -122,6 +122,7 @@ impl From<StoreError> for AppError {
             StoreError::NotFound(what) => AppError::NotFound(format!("{what} not found")),
             StoreError::Conflict(m) => AppError::Conflict(m),
             StoreError::Refused(m) => AppError::Conflict(m),
+            e @ StoreError::BoardClosed { .. } => AppError::Invalid(e.to_string()),
             other => AppError::Internal(other.into()),
         }
     }

@@ -1,6 +1,6 @@
 //! Robot registry rules: names, tasks, robot tokens.
 
-use portal_protocol::Task;
+use portal_protocol::{CellClass, Task};
 use portal_protocol::worker::ROBOT_TOKEN_PREFIX;
 use portal_store::{AuditActor, NewRobot, Robot, Store};
 
@@ -24,12 +24,13 @@ pub fn clean_robot_name(raw: &str) -> Result<String, String> {
     Ok(name)
 }
 
+/// Lower-case letters, digits and `-`: the type names the robot's cell class.
 pub fn clean_robot_type(raw: &str) -> Result<String, String> {
-    let t = raw.trim();
-    if t.is_empty() || t.len() > 64 || t.chars().any(char::is_control) {
-        return Err("a robot type is 1 to 64 printable characters, e.g. panda".into());
+    let t = raw.trim().to_ascii_lowercase();
+    if t.is_empty() || t.len() > 59 || !t.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-') {
+        return Err("a robot type is 1 to 59 lower-case letters, digits and -, e.g. panda".into());
     }
-    Ok(t.to_owned())
+    Ok(t)
 }
 
 /// At least one known task, each once.
@@ -66,10 +67,11 @@ pub async fn register(
     let name = clean_robot_name(name).map_err(AppError::Invalid)?;
     let tasks = parse_tasks(tasks).map_err(AppError::Invalid)?;
     let robot_type = clean_robot_type(robot_type).map_err(AppError::Invalid)?;
+    let cell_class = CellClass::of(&robot_type, sim).map_err(|e| AppError::Invalid(format!("robot type: {e}")))?;
     let (token_hash, token_prefix, secret) = new_token();
     let robot = store
         .create_robot(
-            NewRobot { name, robot_type, sim, tasks, token_hash, token_prefix },
+            NewRobot { name, robot_type, sim, cell_class, tasks, token_hash, token_prefix },
             actor,
         )
         .await?;

@@ -42,6 +42,8 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let sim_cells = config.sim_cells;
     for task in portal_protocol::Task::ALL {
         store.ensure_trial_grid(task.as_str(), &crate::evaluation::grid::conditions(task)).await.context("storing the trial grid")?;
+        // Every task's simulated board is always open; real ones wait for an admin.
+        store.ensure_board(task.as_str(), &portal_protocol::CellClass::sim_default()).await.context("opening the simulated boards")?;
     }
     let state = AppState::new(config, store, blobs);
     let maintenance = tokio::spawn(maintenance(state.clone()));

@@ -99,6 +99,7 @@ pub fn robot_info(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> por
         robot_type: r.robot_type.clone(),
         tasks: r.task_list(),
         kind: if r.sim { "sim" } else { "real" }.into(),
+        cell_class: r.cell_class.clone(),
         status: r.status(now, stale_after_ms),
         last_seen_at: r.last_seen_at,
     }

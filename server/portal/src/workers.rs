@@ -100,7 +100,7 @@ async fn close_with(socket: &mut WebSocket, code: u16, reason: &str) {
 
 /// Checks a hello against the registry: protocol version, tasks, cameras.
 fn check_hello(robot: &Robot, msg: WorkerMessage) -> Result<(Vec<String>, String), (u16, String)> {
-    let WorkerMessage::Hello { protocol, tasks, cameras, agent, .. } = msg else {
+    let WorkerMessage::Hello { protocol, robot_type, sim, tasks, cameras, agent } = msg else {
         return Err((close::BAD_MESSAGE, "the first message must be hello".into()));
     };
     if protocol != worker::VERSION {
@@ -108,6 +108,18 @@ fn check_hello(robot: &Robot, msg: WorkerMessage) -> Result<(Vec<String>, String
             close::UNSUPPORTED_VERSION,
             format!("this server speaks protocol {}; the worker announced {protocol}", worker::VERSION),
         ));
+    }
+    // A simulated worker holding a real robot's token (or the other way round) would put its
+    // results on the wrong board.
+    match portal_protocol::CellClass::of(&robot_type, sim) {
+        Ok(c) if c == robot.cell_class => {}
+        _ => {
+            let what = if sim { "simulated" } else { "real" };
+            return Err((
+                close::BAD_MESSAGE,
+                format!("robot is registered as a {} cell; the worker is a {what} {robot_type:.40} cell", robot.cell_class),
+            ));
+        }
     }
     let registered = robot.task_list();
     if let Some(t) = tasks.iter().find(|t| !registered.contains(t)) {

@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::Role;
+use crate::{CellClass, Role};
 
 /// Every error under `/api` has this shape.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
@@ -130,6 +130,8 @@ pub struct RobotInfo {
     pub tasks: Vec<String>,
     /// `sim` or `real`.
     pub kind: String,
+    /// Robot type and sim/real, e.g. `panda-sim`: the board its trials are ranked on.
+    pub cell_class: CellClass,
     pub status: RobotStatus,
     /// Unix milliseconds of the last message from the cell.
     pub last_seen_at: Option<i64>,
@@ -184,6 +186,8 @@ pub struct SubmissionStatus {
     pub method: String,
     pub representation: String,
     pub anonymous: bool,
+    /// The cell class every trial runs on and whose board the submission is ranked on.
+    pub cell_class: CellClass,
     /// `validating`, `rejected`, `queued`, `running`, `finished`, `cancelled` or `failed`.
     pub state: String,
     /// Trials of other submissions queued ahead of this one's next trial (an estimate).
@@ -246,6 +250,8 @@ pub struct LeaderboardRow {
     /// rank group; `null` for that entry itself.
     pub paired_p: Option<f64>,
     pub submission_id: i64,
+    /// The cell class the entry was evaluated on (the board's).
+    pub cell_class: CellClass,
     pub name: String,
     pub method: String,
     pub representation: String,
@@ -273,6 +279,10 @@ pub struct LeaderboardRow {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Leaderboard {
     pub task: String,
+    /// Boards are per task and cell class; entries of different classes are never mixed.
+    pub cell_class: CellClass,
+    /// Every cell class with a board for this task (for `?cell_class=`).
+    pub cell_classes: Vec<CellClass>,
     /// `all` (every finished submission) or `best` (each submitter's best entry).
     pub view: String,
     /// How rows are ordered (ranks never change with it).

@@ -4,9 +4,11 @@
 //! the robot worker and the tests agree on field names by construction.
 
 pub mod api;
+pub mod cell;
 pub mod role;
 pub mod task;
 pub mod worker;
 
+pub use cell::CellClass;
 pub use role::Role;
 pub use task::Task;

@@ -15,9 +15,6 @@ pub(crate) trait Dialect {
     /// Active admins, locked against concurrent role changes where the backend has row locks
     /// (SQLite serialises writers with `BEGIN IMMEDIATE` instead).
     const LOCK_ACTIVE_ADMINS: &'static str;
-    /// Appended to the query that picks the next trial: PostgreSQL skips rows another
-    /// server is leasing; SQLite's write lock already serialises leasing.
-    const LEASE_LOCK: &'static str;
     /// Appended to reading a submission row that is about to be settled: PostgreSQL locks it,
     /// so two trials of one submission ending at once on different connections cannot both
     /// see the other still running and leave the submission unsettled.
@@ -45,7 +42,7 @@ pub(crate) struct CredentialsRow {
 /// The columns of [`crate::Robot`], written once for every query that returns robots.
 macro_rules! robot_columns {
     () => {
-        "id, name, robot_type, sim, tasks, cameras, token_prefix, hold, connection_id, busy, last_seen_at, agent, created_at"
+        "id, name, robot_type, sim, cell_class, tasks, cameras, token_prefix, hold, connection_id, busy, last_seen_at, agent, created_at"
     };
 }
 pub(crate) use robot_columns;
@@ -60,12 +57,31 @@ pub(crate) use episode_columns;
 
 macro_rules! submission_columns {
     () => {
-        "id, user_id, task, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
+        "id, user_id, task, cell_class, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
          state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
          started_at, finished_at, offline_mse, offline_episodes, offline_queries"
     };
 }
 pub(crate) use submission_columns;
+
+macro_rules! board_columns {
+    () => {
+        "task, cell_class, opened_by, opened_at"
+    };
+}
+pub(crate) use board_columns;
+
+/// Queued trials of active submissions on one board: `$1` the cell class, `$2` the robot's
+/// tasks as `,a,b,`; append `AND …` or `ORDER BY …`.
+macro_rules! queued_select {
+    () => {
+        "SELECT t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at \
+         FROM trials t JOIN submissions s ON s.id = t.submission_id \
+         WHERE t.state = 'queued' AND s.state IN ('queued', 'running') AND s.cell_class = $1 \
+           AND $2 LIKE ('%,' || s.task || ',%') "
+    };
+}
+pub(crate) use queued_select;
 
 /// A trial joined with its conditions; `FROM trials t JOIN trial_conditions c`.
 macro_rules! trial_select {
@@ -406,8 +422,8 @@ macro_rules! impl_store {
                 let tasks: Vec<&str> = new.tasks.iter().map(|t| t.as_str()).collect();
                 let mut tx = self.begin_write().await?;
                 let robot: crate::Robot = sqlx::query_as(
-                    concat!("INSERT INTO robots (name, robot_type, sim, tasks, token_hash, token_prefix, created_at) \
-                     VALUES ($1, $2, $3, $4, $5, $6, $7) \
+                    concat!("INSERT INTO robots (name, robot_type, sim, tasks, token_hash, token_prefix, created_at, cell_class) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8) \
                      RETURNING ", crate::backend::robot_columns!()),
                 )
                 .bind(&new.name)
@@ -417,6 +433,7 @@ macro_rules! impl_store {
                 .bind(&new.token_hash)
                 .bind(&new.token_prefix)
                 .bind(now)
+                .bind(new.cell_class.as_str())
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(|e| crate::error::conflict_on_unique(e, "a robot with this name already exists"))?;
@@ -763,6 +780,14 @@ macro_rules! impl_store {
                         )));
                     }
                 }
+                let open: Option<i64> = sqlx::query_scalar("SELECT opened_at FROM boards WHERE task = $1 AND cell_class = $2")
+                    .bind(&new.task)
+                    .bind(new.cell_class.as_str())
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                if open.is_none() {
+                    return Err(crate::StoreError::BoardClosed { task: new.task.clone(), cell_class: new.cell_class.to_string() });
+                }
                 let grid: Vec<(i64, i64)> = sqlx::query_as("SELECT id, position FROM trial_conditions WHERE task = $1 ORDER BY position")
                     .bind(&new.task)
                     .fetch_all(&mut *tx)
@@ -772,8 +797,8 @@ macro_rules! impl_store {
                 }
                 let sub: crate::Submission = sqlx::query_as(concat!(
                     "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
-                     anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at) \
-                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16) RETURNING ",
+                     anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17) RETURNING ",
                     crate::backend::submission_columns!()
                 ))
                 .bind(new.user_id)
@@ -792,6 +817,7 @@ macro_rules! impl_store {
                 .bind(&new.manifest)
                 .bind(new.inference_ms)
                 .bind(now)
+                .bind(new.cell_class.as_str())
                 .fetch_one(&mut *tx)
                 .await?;
                 for (condition_id, position) in grid {
@@ -824,32 +850,35 @@ macro_rules! impl_store {
                 .await?)
             }
 
-            async fn finished_submissions(&self, task: &str) -> crate::StoreResult<Vec<crate::Submission>> {
+            async fn finished_submissions(&self, task: &str, cell_class: &portal_protocol::CellClass) -> crate::StoreResult<Vec<crate::Submission>> {
                 Ok(sqlx::query_as(concat!(
                     "SELECT ", crate::backend::submission_columns!(), " FROM submissions \
-                     WHERE task = $1 AND state = 'finished' ORDER BY finished_at, id"
+                     WHERE task = $1 AND cell_class = $2 AND state = 'finished' ORDER BY finished_at, id"
                 ))
                 .bind(task)
+                .bind(cell_class.as_str())
                 .fetch_all(&self.pool)
                 .await?)
             }
 
-            async fn trial_results(&self, task: &str) -> crate::StoreResult<Vec<crate::TrialResult>> {
+            async fn trial_results(&self, task: &str, cell_class: &portal_protocol::CellClass) -> crate::StoreResult<Vec<crate::TrialResult>> {
                 Ok(sqlx::query_as(
                     "SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
                      FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
-                     WHERE s.task = $1 AND s.state = 'finished' ORDER BY t.submission_id, t.position",
+                     WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' ORDER BY t.submission_id, t.position",
                 )
                 .bind(task)
+                .bind(cell_class.as_str())
                 .fetch_all(&self.pool)
                 .await?)
             }
 
-            async fn leaderboard_version(&self, task: &str) -> crate::StoreResult<(i64, i64)> {
+            async fn leaderboard_version(&self, task: &str, cell_class: &portal_protocol::CellClass) -> crate::StoreResult<(i64, i64)> {
                 Ok(sqlx::query_as(
-                    "SELECT COUNT(*), COALESCE(MAX(finished_at), 0) FROM submissions WHERE task = $1 AND state = 'finished'",
+                    "SELECT COUNT(*), COALESCE(MAX(finished_at), 0) FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished'",
                 )
                 .bind(task)
+                .bind(cell_class.as_str())
                 .fetch_one(&self.pool)
                 .await?)
             }
@@ -865,14 +894,60 @@ macro_rules! impl_store {
                 Ok(())
             }
 
-            async fn baselines(&self, task: &str) -> crate::StoreResult<Vec<crate::Submission>> {
+            async fn baselines(&self, task: &str, cell_class: &portal_protocol::CellClass) -> crate::StoreResult<Vec<crate::Submission>> {
                 Ok(sqlx::query_as(concat!(
                     "SELECT ", crate::backend::submission_columns!(), " FROM submissions \
-                     WHERE task = $1 AND baseline IS NOT NULL ORDER BY id"
+                     WHERE task = $1 AND cell_class = $2 AND baseline IS NOT NULL ORDER BY id"
                 ))
                 .bind(task)
+                .bind(cell_class.as_str())
                 .fetch_all(&self.pool)
                 .await?)
+            }
+
+            async fn ensure_board(&self, task: &str, cell_class: &portal_protocol::CellClass) -> crate::StoreResult<()> {
+                sqlx::query(
+                    "INSERT INTO boards (task, cell_class, opened_by, opened_at) VALUES ($1, $2, NULL, $3) \
+                     ON CONFLICT (task, cell_class) DO NOTHING",
+                )
+                .bind(task)
+                .bind(cell_class.as_str())
+                .bind(crate::now_millis())
+                .execute(&self.pool)
+                .await?;
+                Ok(())
+            }
+
+            async fn open_board(&self, task: &str, cell_class: &portal_protocol::CellClass, actor: crate::AuditActor) -> crate::StoreResult<crate::Board> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let inserted = sqlx::query(
+                    "INSERT INTO boards (task, cell_class, opened_by, opened_at) VALUES ($1, $2, $3, $4) \
+                     ON CONFLICT (task, cell_class) DO NOTHING",
+                )
+                .bind(task)
+                .bind(cell_class.as_str())
+                .bind(actor.0)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
+                if inserted == 1 {
+                    audit_insert(&mut *tx, actor, "board.open", &format!("board {task}/{cell_class}"), "", now).await?;
+                }
+                let board: crate::Board = sqlx::query_as(concat!("SELECT ", crate::backend::board_columns!(), " FROM boards WHERE task = $1 AND cell_class = $2"))
+                    .bind(task)
+                    .bind(cell_class.as_str())
+                    .fetch_one(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(board)
+            }
+
+            async fn boards(&self) -> crate::StoreResult<Vec<crate::Board>> {
+                Ok(sqlx::query_as(concat!("SELECT ", crate::backend::board_columns!(), " FROM boards ORDER BY task, cell_class"))
+                    .fetch_all(&self.pool)
+                    .await?)
             }
 
             async fn trials(&self, submission_id: i64) -> crate::StoreResult<Vec<crate::Trial>> {
@@ -889,33 +964,21 @@ macro_rules! impl_store {
                     .await?)
             }
 
-            async fn queue_ahead(&self, submission_id: i64) -> crate::StoreResult<(i64, i64)> {
-                let row: (i64, i64) = sqlx::query_as(
-                    "SELECT \
-                       (SELECT COUNT(*) FROM trials t JOIN submissions o ON o.id = t.submission_id \
-                        WHERE t.state = 'queued' AND o.task = s.task AND o.state IN ('queued', 'running') \
-                          AND (o.priority > s.priority OR (o.priority = s.priority AND o.id < s.id))), \
-                       (SELECT COUNT(*) FROM trials t JOIN submissions o ON o.id = t.submission_id \
-                        WHERE t.state = 'running' AND o.task = s.task) \
-                     FROM submissions s WHERE s.id = $1",
-                )
-                .bind(submission_id)
-                .fetch_optional(&self.pool)
-                .await?
-                .ok_or(crate::StoreError::NotFound("submission"))?;
-                Ok(row)
-            }
-
             async fn lease_trial(
                 &self,
                 robot_id: i64,
+                cell_class: &portal_protocol::CellClass,
                 tasks: &[String],
                 lease_id: &str,
                 now: i64,
                 lease_ms: i64,
                 usage_window_ms: i64,
             ) -> crate::StoreResult<Option<crate::Trial>> {
-                let (Some(first), second) = (tasks.first(), tasks.get(1).or(tasks.first())) else { return Ok(None) };
+                if tasks.is_empty() {
+                    return Ok(None);
+                }
+                // Any number of tasks in one parameter: task names are plain words (no commas).
+                let task_list = format!(",{},", tasks.join(","));
                 let mut tx = self.begin_write().await?;
                 let holding: Option<i64> = sqlx::query_scalar("SELECT id FROM trials WHERE robot_id = $1 AND state = 'running' LIMIT 1")
                     .bind(robot_id)
@@ -924,36 +987,34 @@ macro_rules! impl_store {
                 if holding.is_some() {
                     return Ok(None);
                 }
-                let pick = format!(
-                    "SELECT t.id FROM trials t JOIN submissions s ON s.id = t.submission_id \
-                     LEFT JOIN (SELECT us.user_id, COUNT(*) AS n FROM trials u JOIN submissions us ON us.id = u.submission_id \
-                                WHERE u.started_at > $3 GROUP BY us.user_id) usage ON usage.user_id = s.user_id \
-                     WHERE t.state = 'queued' AND s.state IN ('queued', 'running') AND s.task IN ($1, $2) \
-                     ORDER BY s.priority DESC, COALESCE(usage.n, 0) ASC, s.created_at ASC, s.id ASC, t.position ASC \
-                     LIMIT 1{}",
-                    <$store as crate::backend::Dialect>::LEASE_LOCK
-                );
-                let picked: Option<i64> = sqlx::query_scalar(sqlx::AssertSqlSafe(pick))
-                    .bind(first)
-                    .bind(second)
-                    .bind(now - usage_window_ms)
-                    .fetch_optional(&mut *tx)
+                let mut heads: Vec<crate::QueuedTrial> = sqlx::query_as(concat!(crate::backend::queued_select!(), "AND t.position = \
+                     (SELECT MIN(h.position) FROM trials h WHERE h.submission_id = t.submission_id AND h.state = 'queued')"))
+                    .bind(cell_class.as_str())
+                    .bind(&task_list)
+                    .fetch_all(&mut *tx)
                     .await?;
-                let Some(trial_id) = picked else { return Ok(None) };
-                let updated = sqlx::query(
-                    "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
-                     attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'",
-                )
-                .bind(robot_id)
-                .bind(lease_id)
-                .bind(now + lease_ms)
-                .bind(now)
-                .bind(trial_id)
-                .execute(&mut *tx)
-                .await?;
-                if updated.rows_affected() != 1 {
-                    return Ok(None);
-                }
+                let usage = usage_since(&mut *tx, now - usage_window_ms).await?;
+                // The order is decided in Rust (`queue::next`), the same function that predicts
+                // queue positions. Claiming is optimistic: a trial another server claimed
+                // meanwhile updates no row, and the next head is tried.
+                let trial_id = loop {
+                    let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { return Ok(None) };
+                    let updated = sqlx::query(
+                        "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
+                         attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'",
+                    )
+                    .bind(robot_id)
+                    .bind(lease_id)
+                    .bind(now + lease_ms)
+                    .bind(now)
+                    .bind(pick.trial_id)
+                    .execute(&mut *tx)
+                    .await?;
+                    if updated.rows_affected() == 1 {
+                        break pick.trial_id;
+                    }
+                    heads.retain(|h| h.trial_id != pick.trial_id);
+                };
                 // Busy until the worker says otherwise: nothing else is offered to it meanwhile.
                 sqlx::query("UPDATE robots SET busy = TRUE WHERE id = $1").bind(robot_id).execute(&mut *tx).await?;
                 sqlx::query(
@@ -967,6 +1028,25 @@ macro_rules! impl_store {
                 let trial = trial_by_id(&mut *tx, trial_id).await?;
                 tx.commit().await?;
                 Ok(Some(trial))
+            }
+
+            async fn queue(&self, task: &str, cell_class: &portal_protocol::CellClass, now: i64, usage_window_ms: i64) -> crate::StoreResult<crate::QueueSnapshot> {
+                let mut conn = self.pool.acquire().await?;
+                let queued: Vec<crate::QueuedTrial> = sqlx::query_as(concat!(crate::backend::queued_select!(), "ORDER BY t.submission_id, t.position"))
+                    .bind(cell_class.as_str())
+                    .bind(format!(",{task},"))
+                    .fetch_all(&mut *conn)
+                    .await?;
+                let usage = usage_since(&mut *conn, now - usage_window_ms).await?;
+                let running: i64 = sqlx::query_scalar(
+                    "SELECT COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
+                     WHERE t.state = 'running' AND s.task = $1 AND s.cell_class = $2",
+                )
+                .bind(task)
+                .bind(cell_class.as_str())
+                .fetch_one(&mut *conn)
+                .await?;
+                Ok(crate::QueueSnapshot { queued, usage, running })
             }
 
             async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> crate::StoreResult<u64> {
@@ -1224,6 +1304,18 @@ macro_rules! impl_store {
                     .await?;
             }
             Ok(())
+        }
+
+        /// Trials each user started since `since` (fair share's usage).
+        async fn usage_since(conn: &mut <$db as sqlx::Database>::Connection, since: i64) -> crate::StoreResult<crate::Usage> {
+            let rows: Vec<(i64, i64)> = sqlx::query_as(
+                "SELECT s.user_id, COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
+                 WHERE t.started_at > $1 GROUP BY s.user_id",
+            )
+            .bind(since)
+            .fetch_all(&mut *conn)
+            .await?;
+            Ok(rows.into_iter().collect())
         }
 
         async fn trial_by_id(conn: &mut <$db as sqlx::Database>::Connection, id: i64) -> crate::StoreResult<crate::Trial> {

@@ -13,6 +13,9 @@ pub enum StoreError {
     /// A rule of the domain refused the change, e.g. demoting the last admin.
     #[error("{0}")]
     Refused(String),
+    /// A submission for a board (task × cell class) that is not open for submissions.
+    #[error("the {cell_class} board of {task} is not open for submissions; only boards an admin opened (and each task's simulated board) take them")]
+    BoardClosed { task: String, cell_class: String },
     #[error("database error: {0}")]
     Database(sqlx::Error),
     #[error("database migration failed: {0}")]

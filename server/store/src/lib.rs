@@ -9,17 +9,19 @@ pub mod blob;
 mod error;
 pub mod model;
 mod postgres;
+pub mod queue;
 mod sqlite;
 
 use std::sync::Arc;
 
 use async_trait::async_trait;
-use portal_protocol::Role;
+use portal_protocol::{CellClass, Role};
 
 pub use blob::{BlobConfig, BlobStore};
 pub use error::{StoreError, StoreResult};
 pub use model::*;
 pub use postgres::PostgresStore;
+pub use queue::{QueueSnapshot, QueuedTrial, Usage};
 pub use sqlite::SqliteStore;
 
 /// Where relational data lives.
@@ -170,7 +172,7 @@ pub trait Store: Send + Sync + 'static {
     async fn ensure_trial_grid(&self, task: &str, conditions: &[NewCondition]) -> StoreResult<()>;
     async fn trial_grid(&self, task: &str) -> StoreResult<Vec<TrialCondition>>;
     /// Creates a queued submission with one trial per grid position, in one transaction.
-    /// With a quota, refuses ([`StoreError::Refused`]) a user over their daily or concurrent
+    /// Refuses ([`StoreError::BoardClosed`]) a board that is not open. With a quota, refuses ([`StoreError::Refused`]) a user over their daily or concurrent
     /// limit; nothing is written then.
     async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission>;
     async fn submission(&self, id: i64) -> StoreResult<Option<Submission>>;
@@ -179,14 +181,15 @@ pub trait Store: Send + Sync + 'static {
     /// In grid order.
     async fn trials(&self, submission_id: i64) -> StoreResult<Vec<Trial>>;
     async fn trial(&self, id: i64) -> StoreResult<Option<Trial>>;
-    /// Queued trials that run before this submission's next one (an estimate: fair share
-    /// may reorder users), and how many trials of the task are running.
-    async fn queue_ahead(&self, submission_id: i64) -> StoreResult<(i64, i64)>;
-    /// Leases the next trial for an idle robot that runs `tasks`: admin priority first, then
+    /// Leases the next trial for an idle robot of `cell_class` that runs `tasks` (only
+    /// submissions evaluated on that class): admin priority first, then
     /// the user who used the cells least in the last `usage_window_ms`, then the oldest
     /// submission. `None` when nothing is queued or the robot already holds a lease. No trial
     /// is ever leased twice, even by servers racing on one database.
-    async fn lease_trial(&self, robot_id: i64, tasks: &[String], lease_id: &str, now: i64, lease_ms: i64, usage_window_ms: i64) -> StoreResult<Option<Trial>>;
+    async fn lease_trial(&self, robot_id: i64, cell_class: &CellClass, tasks: &[String], lease_id: &str, now: i64, lease_ms: i64, usage_window_ms: i64) -> StoreResult<Option<Trial>>;
+    /// Every queued trial of the board's active submissions for robots running `task`, and
+    /// each user's usage in the window: what [`queue::lease_order`] predicts the order from.
+    async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
     /// Extends the leases a robot holds (its heartbeats); returns how many.
     async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
     /// Records how a leased trial ended; `false` when the lease is no longer valid (expired
@@ -203,17 +206,24 @@ pub trait Store: Send + Sync + 'static {
     /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
 
-    // --- results ---
-    /// The task's finished submissions, oldest first: the leaderboard's entries.
-    async fn finished_submissions(&self, task: &str) -> StoreResult<Vec<Submission>>;
-    /// Every trial of the task's finished submissions, by submission and grid position.
-    async fn trial_results(&self, task: &str) -> StoreResult<Vec<TrialResult>>;
-    /// Changes whenever the task's leaderboard does: (finished submissions, latest finish).
-    async fn leaderboard_version(&self, task: &str) -> StoreResult<(i64, i64)>;
+    // --- boards and results ---
+    /// Opens the board for the portal itself (each task's simulated board, at start); an
+    /// open board stays as it is.
+    async fn ensure_board(&self, task: &str, cell_class: &CellClass) -> StoreResult<()>;
+    /// An admin opens a board for submissions (audited the first time).
+    async fn open_board(&self, task: &str, cell_class: &CellClass, actor: AuditActor) -> StoreResult<Board>;
+    /// Every open board, by task and class.
+    async fn boards(&self) -> StoreResult<Vec<Board>>;
+    /// The board's finished submissions, oldest first: the leaderboard's entries.
+    async fn finished_submissions(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
+    /// Every trial of the board's finished submissions, by submission and grid position.
+    async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>>;
+    /// Changes whenever the board does: (finished submissions, latest finish).
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64)>;
     /// Records the offline action error of a submission's policy (TOTO §6.4).
     async fn set_offline_metric(&self, id: i64, mse: f64, episodes: i64, queries: i64) -> StoreResult<()>;
-    /// The task's built-in baseline submissions, in any state.
-    async fn baselines(&self, task: &str) -> StoreResult<Vec<Submission>>;
+    /// The board's built-in baseline submissions, in any state.
+    async fn baselines(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
 
     // --- audit log ---
     async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;

@@ -1,6 +1,6 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::Role;
+use portal_protocol::{CellClass, Role};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
@@ -129,6 +129,8 @@ pub struct NewRobot {
     pub name: String,
     pub robot_type: String,
     pub sim: bool,
+    /// Derived from the type and `sim` ([`CellClass::of`]); a worker must announce the same.
+    pub cell_class: CellClass,
     pub tasks: Vec<portal_protocol::Task>,
     /// SHA-256 (hex) of the robot token.
     pub token_hash: String,
@@ -141,6 +143,8 @@ pub struct Robot {
     pub name: String,
     pub robot_type: String,
     pub sim: bool,
+    #[sqlx(try_from = "String")]
+    pub cell_class: CellClass,
     /// Comma-separated, as stored; see [`Robot::task_list`].
     pub tasks: String,
     pub cameras: String,
@@ -289,6 +293,8 @@ pub struct NewCondition {
 pub struct NewSubmission {
     pub user_id: i64,
     pub task: String,
+    /// Its board must be open ([`crate::StoreError::Refused`] otherwise).
+    pub cell_class: CellClass,
     pub name: String,
     pub method: String,
     pub representation: String,
@@ -316,6 +322,8 @@ pub struct Submission {
     pub id: i64,
     pub user_id: i64,
     pub task: String,
+    #[sqlx(try_from = "String")]
+    pub cell_class: CellClass,
     pub name: String,
     pub method: String,
     pub representation: String,
@@ -346,6 +354,17 @@ impl Submission {
     pub fn is_active(&self) -> bool {
         matches!(self.state.as_str(), "queued" | "running")
     }
+}
+
+/// A leaderboard a task can be evaluated on: one per task and cell class.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, sqlx::FromRow)]
+pub struct Board {
+    pub task: String,
+    #[sqlx(try_from = "String")]
+    pub cell_class: CellClass,
+    /// `None` when the portal opened it (the simulated boards).
+    pub opened_by: Option<i64>,
+    pub opened_at: i64,
 }
 
 /// A trial with its conditions.

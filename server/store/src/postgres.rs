@@ -33,7 +33,6 @@ impl Dialect for PostgresStore {
     const NAME: &'static str = "postgres";
     const LOCK_ACTIVE_ADMINS: &'static str =
         "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE FOR UPDATE";
-    const LEASE_LOCK: &'static str = " FOR UPDATE OF t SKIP LOCKED";
     const ROW_LOCK: &'static str = " FOR UPDATE";
 }
 

@@ -46,7 +46,6 @@ impl Dialect for SqliteStore {
     const NAME: &'static str = "sqlite";
     const LOCK_ACTIVE_ADMINS: &'static str =
         "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE";
-    const LEASE_LOCK: &'static str = "";
     const ROW_LOCK: &'static str = "";
 }
 

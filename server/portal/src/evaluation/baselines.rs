@@ -3,11 +3,15 @@
 //! through the normal scheduler, so each leaderboard has reference numbers within minutes.
 //!
 //! They belong to a system account that cannot sign in (disabled, unknown password) and are
-//! shown as "Portal baseline". A task that already has baselines, in any state, gets none
+//! shown as "Portal baseline". A board that already has baselines, in any state, gets none
 //! again: an admin who cancelled them meant it. A unique index keeps it to one of each per
-//! task when several servers start at once.
+//! board when several servers start at once.
+//!
+//! Only the simulated boards get them by themselves: a real cell runs the zero and random
+//! baselines only when an admin asks for them (opening a real board), and never the scripted
+//! expert, which needs the simulator's state.
 
-use portal_protocol::Role;
+use portal_protocol::{CellClass, Role, Task};
 use portal_protocol::worker::Controller;
 use portal_store::{AuditActor, NewSubmission, NewUser, User};
 
@@ -42,47 +46,57 @@ async fn system_user(app: &AppState) -> anyhow::Result<User> {
     Ok(app.store.set_user_disabled(AuditActor::CLI, user.id, true).await?)
 }
 
-/// Submits the baselines for each task that has none yet; returns how many were submitted.
+/// The baselines a board of `cell_class` can run.
+pub fn controllers_for(cell_class: &CellClass) -> &'static [Controller] {
+    if cell_class.is_sim() { &Controller::ALL } else { &[Controller::Zero, Controller::Random] }
+}
+
+/// Submits the baselines of each task's simulated board that has none yet; returns how many
+/// were submitted.
 pub async fn ensure(app: &AppState) -> anyhow::Result<usize> {
     let mut submitted = 0;
-    let mut owner = None;
-    for task in portal_protocol::Task::ALL {
-        if !app.store.baselines(task.as_str()).await?.is_empty() {
-            continue;
-        }
-        let user = match &owner {
-            Some(u) => u,
-            None => owner.insert(system_user(app).await?),
+    for task in Task::ALL {
+        submitted += ensure_on(app, task, &CellClass::sim_default()).await?;
+    }
+    Ok(submitted)
+}
+
+/// Submits the baselines `cell_class` can run on the board of `task`, unless it has some.
+pub async fn ensure_on(app: &AppState, task: Task, cell_class: &CellClass) -> anyhow::Result<usize> {
+    if !app.store.baselines(task.as_str(), cell_class).await?.is_empty() {
+        return Ok(0);
+    }
+    let user = system_user(app).await?;
+    let mut submitted = 0;
+    for &c in controllers_for(cell_class) {
+        let (name, representation, description) = describe(c);
+        let new = NewSubmission {
+            user_id: user.id,
+            task: task.as_str().into(),
+            cell_class: cell_class.clone(),
+            name: name.into(),
+            method: "built-in baseline".into(),
+            representation: representation.into(),
+            description: description.into(),
+            paper_url: String::new(),
+            code_url: String::new(),
+            anonymous: false,
+            baseline: Some(c.as_str().into()),
+            package_key: None,
+            package_sha256: String::new(),
+            package_bytes: 0,
+            manifest: "{}".into(),
+            inference_ms: None,
         };
-        for c in Controller::ALL {
-            let (name, representation, description) = describe(c);
-            let new = NewSubmission {
-                user_id: user.id,
-                task: task.as_str().into(),
-                name: name.into(),
-                method: "built-in baseline".into(),
-                representation: representation.into(),
-                description: description.into(),
-                paper_url: String::new(),
-                code_url: String::new(),
-                anonymous: false,
-                baseline: Some(c.as_str().into()),
-                package_key: None,
-                package_sha256: String::new(),
-                package_bytes: 0,
-                manifest: "{}".into(),
-                inference_ms: None,
-            };
-            match app.store.create_submission(new, None, portal_store::now_millis()).await {
-                Ok(sub) => {
-                    tracing::info!(submission = sub.id, task = %task, baseline = c.as_str(), "baseline submitted");
-                    submitted += 1;
-                }
-                // A unique index allows one of each per task: another server starting at the
-                // same moment submitted it first.
-                Err(_) if app.store.baselines(task.as_str()).await?.iter().any(|b| b.baseline.as_deref() == Some(c.as_str())) => {}
-                Err(e) => return Err(e.into()),
+        match app.store.create_submission(new, None, portal_store::now_millis()).await {
+            Ok(sub) => {
+                tracing::info!(submission = sub.id, task = %task, %cell_class, baseline = c.as_str(), "baseline submitted");
+                submitted += 1;
             }
+            // A unique index allows one of each per board: another server starting at the
+            // same moment submitted it first.
+            Err(_) if app.store.baselines(task.as_str(), cell_class).await?.iter().any(|b| b.baseline.as_deref() == Some(c.as_str())) => {}
+            Err(e) => return Err(e.into()),
         }
     }
     if submitted > 0 {

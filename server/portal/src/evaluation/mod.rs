@@ -3,6 +3,7 @@
 
 pub mod baselines;
 pub mod grid;
+pub mod queue;
 pub mod scheduler;
 pub mod submit;
 

@@ -47,7 +47,7 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
         }
         let lease_id = uuid::Uuid::new_v4().to_string();
         let lease_ms = app.config.trial_lease_ms as i64;
-        let Some(trial) = app.store.lease_trial(robot.id, &robot.task_list(), &lease_id, now, lease_ms, USAGE_WINDOW_MS).await? else {
+        let Some(trial) = app.store.lease_trial(robot.id, &robot.cell_class, &robot.task_list(), &lease_id, now, lease_ms, USAGE_WINDOW_MS).await? else {
             continue;
         };
         let Some(sub) = app.store.submission(trial.submission_id).await? else { continue };

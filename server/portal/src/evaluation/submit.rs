@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use axum::extract::Multipart;
 use portal_policy::{Manifest, Policy, package};
-use portal_protocol::{Role, Task};
+use portal_protocol::{CellClass, Role, Task};
 use portal_store::{NewSubmission, Quota, Submission, User};
 
 use crate::app::AppState;
@@ -20,6 +20,8 @@ const MAX_FIELD_BYTES: usize = 16 * 1024;
 #[derive(Debug, Default, Clone)]
 pub struct Fields {
     pub task: String,
+    /// Empty for the simulated class (every task's default board).
+    pub cell_class: String,
     pub name: String,
     pub method: String,
     pub representation: String,
@@ -55,12 +57,18 @@ fn clean_link(field: &str, value: &str) -> AppResult<String> {
 }
 
 impl Fields {
-    fn checked(self) -> AppResult<(Task, Fields)> {
+    fn checked(self) -> AppResult<(Task, CellClass, Fields)> {
         let task: Task = self.task.trim().parse().map_err(|e: String| AppError::Invalid(format!("task: {e}")))?;
+        let cell_class = match self.cell_class.trim() {
+            "" => CellClass::sim_default(),
+            c => c.parse().map_err(|e| AppError::Invalid(format!("cell_class: {e}")))?,
+        };
         Ok((
             task,
+            cell_class,
             Fields {
                 task: task.to_string(),
+                cell_class: String::new(),
                 name: clean("name", &self.name, 100, true)?,
                 method: clean("method", &self.method, 100, false)?,
                 representation: clean("representation", &self.representation, 100, false)?,
@@ -105,6 +113,7 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
         let value = String::from_utf8(value).map_err(|_| AppError::BadRequest(format!("the field {name:.40} is not UTF-8 text")))?;
         match name.as_str() {
             "task" => fields.task = value,
+            "cell_class" => fields.cell_class = value,
             "name" => fields.name = value,
             "method" => fields.method = value,
             "representation" => fields.representation = value,
@@ -147,7 +156,11 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
     let temp = TempFile::new(app, "package").await?;
     let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
-    let (task, fields) = fields.checked()?;
+    let (task, cell_class, fields) = fields.checked()?;
+    // A closed board is refused before the package is checked: the answer is the same.
+    if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
+        return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
+    }
     let (manifest, latency) = validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
 
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
@@ -155,6 +168,7 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
     let new = NewSubmission {
         user_id: user.id,
         task: task.to_string(),
+        cell_class,
         name: fields.name,
         method: fields.method,
         representation: fields.representation,

@@ -10,6 +10,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use portal_protocol::CellClass;
 use portal_protocol::api::LeaderboardRow;
 use portal_store::{Store, Submission, TrialResult};
 
@@ -40,6 +41,7 @@ impl Entry {
 #[derive(Debug)]
 pub struct Board {
     pub task: String,
+    pub cell_class: CellClass,
     version: (i64, i64),
     built: Instant,
     /// When the version was last confirmed unchanged (milliseconds since `built`).
@@ -142,18 +144,19 @@ impl Board {
     }
 }
 
-/// The per-task cache.
+/// The cache, per task and cell class.
 #[derive(Default)]
 pub struct Leaderboards {
-    boards: Mutex<HashMap<String, Arc<Board>>>,
+    boards: Mutex<HashMap<(String, CellClass), Arc<Board>>>,
     /// One rebuild at a time.
     rebuild: tokio::sync::Mutex<()>,
 }
 
 impl Leaderboards {
-    pub async fn get(&self, store: &dyn Store, task: &str) -> portal_store::StoreResult<Arc<Board>> {
+    pub async fn get(&self, store: &dyn Store, task: &str, cell_class: &CellClass) -> portal_store::StoreResult<Arc<Board>> {
         use std::sync::atomic::Ordering::Relaxed;
-        let cached = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).cloned();
+        let id = (task.to_owned(), cell_class.clone());
+        let cached = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).cloned();
         let age_ms = |b: &Board| b.built.elapsed().as_millis() as u64;
         if let Some(b) = &cached
             && b.built.elapsed() < MAX_AGE
@@ -161,7 +164,7 @@ impl Leaderboards {
         {
             return Ok(b.clone());
         }
-        let version = store.leaderboard_version(task).await?;
+        let version = store.leaderboard_version(task, cell_class).await?;
         let fresh = |b: &Arc<Board>| b.version == version && b.built.elapsed() < MAX_AGE;
         if let Some(b) = cached.as_ref().filter(|b| fresh(b)) {
             b.checked_ms.store(age_ms(b), Relaxed);
@@ -174,21 +177,21 @@ impl Leaderboards {
             (Err(_), Some(stale)) => return Ok(stale),
             (Err(_), None) => self.rebuild.lock().await,
         };
-        if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(task).filter(|b| fresh(b)) {
+        if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).filter(|b| fresh(b)) {
             return Ok(b.clone());
         }
-        let board = Arc::new(load(store, task, version).await?);
-        self.boards.lock().unwrap_or_else(|p| p.into_inner()).insert(task.to_owned(), board.clone());
+        let board = Arc::new(load(store, task, cell_class, version).await?);
+        self.boards.lock().unwrap_or_else(|p| p.into_inner()).insert(id, board.clone());
         Ok(board)
     }
 }
 
-async fn load(store: &dyn Store, task: &str, version: (i64, i64)) -> portal_store::StoreResult<Board> {
-    let subs = store.finished_submissions(task).await?;
-    let results = store.trial_results(task).await?;
+async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64)) -> portal_store::StoreResult<Board> {
+    let subs = store.finished_submissions(task, cell_class).await?;
+    let results = store.trial_results(task, cell_class).await?;
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let (all, best) = build(subs, results, &names);
-    Ok(Board { task: task.to_owned(), version, built: Instant::now(), checked_ms: Default::default(), all, best })
+    Ok(Board { task: task.to_owned(), cell_class: cell_class.clone(), version, built: Instant::now(), checked_ms: Default::default(), all, best })
 }
 
 /// Builds both views from the task's finished submissions and their trials.
@@ -240,6 +243,7 @@ fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, S
             rank: 0,
             paired_p: None,
             submission_id: s.id,
+            cell_class: s.cell_class,
             name: s.name,
             method: s.method,
             representation: s.representation,

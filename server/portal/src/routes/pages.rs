@@ -20,7 +20,7 @@ fn blurb(task: Task) -> (&'static str, &'static str) {
 pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult<HomePage> {
     let mut tasks = Vec::new();
     for task in Task::ALL {
-        let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+        let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &portal_protocol::CellClass::sim_default()).await?;
         let (title, blurb) = blurb(task);
         tasks.push(TaskSummary {
             task: task.as_str(),

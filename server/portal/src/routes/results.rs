@@ -9,7 +9,7 @@ use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use portal_protocol::Task;
+use portal_protocol::{CellClass, Task};
 use portal_protocol::api::{Leaderboard, LeaderboardRow, Stats};
 use portal_web::pages::{LeaderboardEntry, LeaderboardPage, SortLink};
 use serde::Deserialize;
@@ -25,6 +25,7 @@ const PAGE_SIZE: usize = 50;
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoardQuery {
+    cell_class: Option<String>,
     view: Option<View>,
     sort: Option<Sort>,
     order: Option<Order>,
@@ -61,6 +62,21 @@ impl BoardQuery {
 
 fn task_of(task: &str) -> AppResult<Task> {
     task.parse::<Task>().map_err(|_| AppError::not_found("task"))
+}
+
+/// The board a request names: its task and `?cell_class=` (the simulated class when absent),
+/// which must be open for the task, and every class open for the task (for tabs and links).
+async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task, CellClass, Vec<CellClass>)> {
+    let task = task_of(task)?;
+    let cell_class = match q.cell_class.as_deref().map(str::trim) {
+        None | Some("") => CellClass::sim_default(),
+        Some(c) => c.parse::<CellClass>().map_err(|_| AppError::not_found("board"))?,
+    };
+    let classes: Vec<CellClass> = app.store.boards().await?.into_iter().filter(|b| b.task == task.as_str()).map(|b| b.cell_class).collect();
+    if !classes.contains(&cell_class) {
+        return Err(AppError::not_found("board"));
+    }
+    Ok((task, cell_class, classes))
 }
 
 fn public_link(url: &str) -> Option<String> {
@@ -112,8 +128,11 @@ pub fn entry_view(e: &Entry, viewer: Option<&portal_store::User>) -> Leaderboard
     }
 }
 
-fn query_string(view: View, sort: Sort, descending: bool, page: usize) -> String {
+fn query_string(cell_class: &CellClass, view: View, sort: Sort, descending: bool, page: usize) -> String {
     let mut q = vec![];
+    if cell_class.as_str() != CellClass::SIM_DEFAULT {
+        q.push(format!("cell_class={cell_class}"));
+    }
     if view != View::All {
         q.push(format!("view={}", view.as_str()));
     }
@@ -133,8 +152,8 @@ pub async fn page(
     PathParams(task): PathParams<String>,
     QueryParams(q): QueryParams<BoardQuery>,
 ) -> AppResult<LeaderboardPage> {
-    let task = task_of(&task)?;
-    let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+    let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
+    let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
     let sorted = board.sorted(view, sort, descending);
@@ -160,22 +179,31 @@ pub async fn page(
             // Clicking the current column flips its direction.
             let next_desc = if s == sort { !descending } else { s.default_descending() };
             let aria = if s != sort { "none" } else if descending { "descending" } else { "ascending" };
-            SortLink { label, href: format!("{base}{}", query_string(view, s, next_desc, 1)), aria }
+            SortLink { label, href: format!("{base}{}", query_string(&cell_class, view, s, next_desc, 1)), aria }
         })
         .collect();
     let viewer = ctx.user();
     let api = format!("/api/v1/leaderboard/{}", task.as_str());
     let export_q = |fmt: &str| {
-        let q = query_string(view, sort, descending, 1);
+        let q = query_string(&cell_class, view, sort, descending, 1);
         if q.is_empty() { format!("{api}?format={fmt}") } else { format!("{api}{q}&format={fmt}") }
     };
     Ok(LeaderboardPage {
-        layout: ctx.layout(format!("Leaderboard: {}", task.as_str())),
+        layout: ctx.layout(format!("Leaderboard: {} ({})", task.as_str(), cell_class.describe())),
         task: task.as_str().to_owned(),
+        cell_class: cell_class.to_string(),
+        cell_class_label: cell_class.describe(),
+        cell_classes: classes
+            .iter()
+            .map(|c| {
+                let href = format!("{base}{}", query_string(c, View::All, Sort::Rank, false, 1));
+                (c.to_string(), c.describe(), href, *c == cell_class)
+            })
+            .collect(),
         tasks: Task::ALL.iter().map(|t| (t.as_str(), *t == task)).collect(),
         best: view == View::Best,
-        all_href: format!("{base}{}", query_string(View::All, sort, descending, 1)),
-        best_href: format!("{base}{}", query_string(View::Best, sort, descending, 1)),
+        all_href: format!("{base}{}", query_string(&cell_class, View::All, sort, descending, 1)),
+        best_href: format!("{base}{}", query_string(&cell_class, View::Best, sort, descending, 1)),
         columns,
         chart: chart::chart(task.as_str(), &shown),
         standalone: false,
@@ -183,8 +211,8 @@ pub async fn page(
         total,
         page,
         pages,
-        prev_href: (page > 1).then(|| format!("{base}{}", query_string(view, sort, descending, page - 1))),
-        next_href: (page < pages).then(|| format!("{base}{}", query_string(view, sort, descending, page + 1))),
+        prev_href: (page > 1).then(|| format!("{base}{}", query_string(&cell_class, view, sort, descending, page - 1))),
+        next_href: (page < pages).then(|| format!("{base}{}", query_string(&cell_class, view, sort, descending, page + 1))),
         json_href: export_q("json"),
         csv_href: export_q("csv"),
     })
@@ -197,8 +225,8 @@ pub async fn chart_svg(
     QueryParams(q): QueryParams<BoardQuery>,
 ) -> AppResult<Response> {
     use askama::Template;
-    let task = task_of(&task)?;
-    let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+    let (task, cell_class, _) = board_of(&app, &task, &q).await?;
+    let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
     let (sort, descending) = q.sort();
     let sorted = board.sorted(q.view.unwrap_or_default(), sort, descending);
     let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted), standalone: true }
@@ -210,6 +238,7 @@ pub async fn chart_svg(
 /// The leaderboard (all rows unless `limit`/`offset` page it); `?format=csv` for CSV.
 #[utoipa::path(get, path = "/api/v1/leaderboard/{task}", tag = "results",
     params(("task" = String, Path, description = "scooping or pouring"),
+           ("cell_class" = Option<String>, Query, description = "the board's cell class, e.g. panda-real (default: panda-sim); 404 unless open"),
            ("view" = Option<String>, Query, description = "all (default) or best (each submitter's best entry)"),
            ("sort" = Option<String>, Query, description = "rank, name, submitter, reward, success, train, test, trials or date"),
            ("order" = Option<String>, Query, description = "asc or desc"),
@@ -221,8 +250,8 @@ pub async fn api(
     PathParams(task): PathParams<String>,
     QueryParams(q): QueryParams<BoardQuery>,
 ) -> AppResult<Response> {
-    let task = task_of(&task)?;
-    let board = app.leaderboards.get(app.store.as_ref(), task.as_str()).await?;
+    let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
+    let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
     let rows: Vec<&LeaderboardRow> = board
@@ -238,7 +267,7 @@ pub async fn api(
         for r in &rows {
             body.push_str(&csv::row(r));
         }
-        let filename = format!("attachment; filename=\"leaderboard-{}-{}.csv\"", task.as_str(), view.as_str());
+        let filename = format!("attachment; filename=\"leaderboard-{}-{}-{}.csv\"", task.as_str(), cell_class, view.as_str());
         let disposition = HeaderValue::from_str(&filename).map_err(|e| AppError::Internal(e.into()))?;
         return Ok((
             [(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8")), (header::CONTENT_DISPOSITION, disposition), (cache.0, HeaderValue::from_static(cache.1))],
@@ -248,6 +277,8 @@ pub async fn api(
     }
     let board = Leaderboard {
         task: task.as_str().to_owned(),
+        cell_class,
+        cell_classes: classes,
         view: view.as_str().to_owned(),
         sort: format!("{} {}", sort.as_str(), if descending { "desc" } else { "asc" }),
         rows: rows.into_iter().cloned().collect(),

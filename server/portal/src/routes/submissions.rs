@@ -65,24 +65,10 @@ pub async fn create(
 
 pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<SubmissionStatus> {
     let trials = app.store.trials(sub.id).await?;
-    let (mut queue_position, mut estimated_start) = (None, None);
-    if sub.is_active() && trials.iter().any(|t| t.state == "queued") {
-        let (ahead, running) = app.store.queue_ahead(sub.id).await?;
-        let now = portal_store::now_millis();
-        let cells = app
-            .store
-            .robots()
-            .await?
-            .iter()
-            .filter(|r| r.task_list().contains(&sub.task) && r.hold().is_none() && r.is_connected(now, app.robot_stale_after_ms()))
-            .count()
-            .max(1) as i64;
-        // A trial takes about the task's horizon plus setup on a cell.
-        let per_trial_ms = sub.task.parse::<Task>().map(|t| (t.horizon_s() * 1000.0) as i64 + 3000).unwrap_or(20_000);
-        queue_position = Some(ahead);
-        // The trials ahead (and any running, about half done) shared out over the task's cells.
-        estimated_start = Some(now + (ahead * per_trial_ms + running * per_trial_ms / 2) / cells);
-    }
+    let now = portal_store::now_millis();
+    let robots = app.store.robots().await?;
+    let wait = crate::evaluation::queue::wait(app.store.as_ref(), sub, &robots, now, app.robot_stale_after_ms()).await?;
+    let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
     let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
     Ok(SubmissionStatus {
         results,
@@ -92,6 +78,7 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
         },
         id: sub.id,
         task: sub.task.clone(),
+        cell_class: sub.cell_class.clone(),
         name: sub.name.clone(),
         method: sub.method.clone(),
         representation: sub.representation.clone(),

@@ -1,0 +1,103 @@
+//! The order trials are leased in (`docs/scheduling.md`), as one pure function that both the
+//! lease and the queue prediction shown to submitters use, so a predicted position is the
+//! position the scheduler will actually give the trial (as long as nothing new arrives).
+//!
+//! Within a submission trials run in grid order, so only each active submission's first
+//! queued trial (its *head*) competes: admin priority first, then the user who used the cells
+//! least (trials started in the usage window), then the older submission.
+
+use std::collections::HashMap;
+
+/// A queued trial of an active submission, with what the order needs.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct QueuedTrial {
+    pub trial_id: i64,
+    pub submission_id: i64,
+    pub position: i64,
+    pub user_id: i64,
+    pub priority: i64,
+    pub created_at: i64,
+}
+
+/// What a board's queue looks like now.
+#[derive(Debug, Clone, Default)]
+pub struct QueueSnapshot {
+    /// Every queued trial of the board's active submissions.
+    pub queued: Vec<QueuedTrial>,
+    pub usage: Usage,
+    /// Trials of the board running now.
+    pub running: i64,
+}
+
+impl QueueSnapshot {
+    /// How many trials of other submissions will be leased before `submission_id`'s next
+    /// one; `None` when it has none queued.
+    pub fn position(&self, submission_id: i64) -> Option<i64> {
+        let of_sub: std::collections::HashSet<i64> =
+            self.queued.iter().filter(|t| t.submission_id == submission_id).map(|t| t.trial_id).collect();
+        lease_order(&self.queued, &self.usage).iter().position(|id| of_sub.contains(id)).map(|p| p as i64)
+    }
+}
+
+/// Trials each user started in the usage window.
+pub type Usage = HashMap<i64, i64>;
+
+fn key(t: &QueuedTrial, usage: &Usage) -> (i64, i64, i64, i64, i64) {
+    (-t.priority, usage.get(&t.user_id).copied().unwrap_or(0), t.created_at, t.submission_id, t.position)
+}
+
+/// The head that is leased next among `heads` (one queued trial per submission, or more:
+/// only the lowest position of each submission can win).
+pub fn next<'a>(heads: &'a [QueuedTrial], usage: &Usage) -> Option<&'a QueuedTrial> {
+    heads.iter().min_by_key(|t| key(t, usage))
+}
+
+/// The order in which `queued` (every queued trial of one board's active submissions) would
+/// be leased from now on if nothing else arrived: repeated [`next`], each lease counting as
+/// one more trial of its user's usage.
+pub fn lease_order(queued: &[QueuedTrial], usage: &Usage) -> Vec<i64> {
+    let mut usage = usage.clone();
+    let mut by_sub: HashMap<i64, Vec<&QueuedTrial>> = HashMap::new();
+    for t in queued {
+        by_sub.entry(t.submission_id).or_default().push(t);
+    }
+    for trials in by_sub.values_mut() {
+        // Popped from the back: the lowest position last.
+        trials.sort_by_key(|t| std::cmp::Reverse(t.position));
+    }
+    let mut order = Vec::with_capacity(queued.len());
+    loop {
+        let heads: Vec<QueuedTrial> = by_sub.values().filter_map(|v| v.last().map(|t| (*t).clone())).collect();
+        let Some(pick) = next(&heads, &usage) else { break };
+        order.push(pick.trial_id);
+        *usage.entry(pick.user_id).or_default() += 1;
+        by_sub.get_mut(&pick.submission_id).expect("a head's submission").pop();
+    }
+    order
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(trial_id: i64, submission_id: i64, position: i64, user_id: i64, created_at: i64) -> QueuedTrial {
+        QueuedTrial { trial_id, submission_id, position, user_id, priority: 0, created_at }
+    }
+
+    #[test]
+    fn fair_share_alternates_and_priority_wins() {
+        // User 1 submitted first with three trials; user 2 later with two; user 1 has used
+        // the cells for one trial already today.
+        let q = [t(10, 1, 0, 1, 100), t(11, 1, 1, 1, 100), t(12, 1, 2, 1, 100), t(20, 2, 0, 2, 200), t(21, 2, 1, 2, 200)];
+        let usage = Usage::from([(1, 1)]);
+        assert_eq!(lease_order(&q, &usage), [20, 10, 21, 11, 12]);
+        assert_eq!(lease_order(&q, &Usage::new()), [10, 20, 11, 21, 12]);
+        let mut urgent = q.to_vec();
+        for x in urgent.iter_mut().filter(|x| x.submission_id == 1) {
+            x.priority = 5;
+        }
+        assert_eq!(lease_order(&urgent, &usage), [10, 11, 12, 20, 21]);
+        assert_eq!(next(&q, &usage).map(|t| t.trial_id), Some(20));
+        assert!(lease_order(&[], &usage).is_empty());
+    }
+}
