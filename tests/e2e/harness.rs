@@ -89,9 +89,14 @@ impl TestServer {
 
     /// Registers a simulated robot cell for `tasks`; its id and token.
     pub async fn register_robot(&self, name: &str, tasks: &[&str]) -> (i64, String) {
+        self.register_robot_as(name, tasks, "panda-sim", true).await
+    }
+
+    /// Registers a robot cell of any type, simulated or real; its id and token.
+    pub async fn register_robot_as(&self, name: &str, tasks: &[&str], robot_type: &str, sim: bool) -> (i64, String) {
         let tasks: Vec<String> = tasks.iter().map(|s| s.to_string()).collect();
         let (robot, token) =
-            portal::robots::register(self.store(), portal_store::AuditActor::CLI, name, "panda-sim", true, &tasks)
+            portal::robots::register(self.store(), portal_store::AuditActor::CLI, name, robot_type, sim, &tasks)
                 .await
                 .unwrap_or_else(|_| panic!("registering {name}"));
         (robot.id, token)

@@ -10,6 +10,7 @@ mod api;
 mod auth;
 mod bad_input;
 mod cells;
+mod cell_classes;
 mod browser;
 mod cli;
 mod episodes;

@@ -32,16 +32,21 @@ pub(crate) struct Leased {
 
 impl FakeCell {
     pub(crate) async fn connect(base: &str, token: &str, task: &str) -> FakeCell {
+        Self::connect_as(base, token, task, "panda-sim", true).await
+    }
+
+    /// A cell announcing its own robot type and sim flag (its cell class).
+    pub(crate) async fn connect_as(base: &str, token: &str, task: &str, robot_type: &str, sim: bool) -> FakeCell {
         let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
         req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
         req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
         let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
         let hello = WorkerMessage::Hello {
             protocol: worker::VERSION,
-            robot_type: "panda-sim".into(),
+            robot_type: robot_type.into(),
             tasks: vec![task.into()],
             cameras: vec!["front".into()],
-            sim: true,
+            sim,
             agent: "fake-cell".into(),
         };
         ws.send(Message::text(hello.encode())).await.unwrap();
@@ -102,7 +107,7 @@ pub(crate) fn valid_package(task: portal_protocol::Task) -> Vec<u8> {
     portal_policy::package::write(&portal_policy::Manifest::example(task), &model)
 }
 
-async fn submit(t: &TestServer, token: &str, name: &str) -> i64 {
+pub(crate) async fn submit(t: &TestServer, token: &str, name: &str) -> i64 {
     let form = Form::new()
         .text("task", "scooping")
         .text("name", name.to_owned())
@@ -112,7 +117,7 @@ async fn submit(t: &TestServer, token: &str, name: &str) -> i64 {
     res.json::<SubmissionCreated>().await.unwrap().id
 }
 
-async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
+pub(crate) async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
     t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
 }
 

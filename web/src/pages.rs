@@ -263,6 +263,8 @@ pub struct SubmissionRow {
 pub struct SubmitPage {
     pub layout: Layout,
     pub tasks: Vec<&'static str>,
+    /// Open cell classes, the simulated default first, with the tasks they take.
+    pub cell_classes: Vec<(String, String)>,
     pub max_package_mib: u64,
     pub submissions: Vec<SubmissionRow>,
 }
@@ -324,6 +326,9 @@ pub struct SubmissionPage {
     pub id: i64,
     pub name: String,
     pub task: String,
+    pub cell_class: String,
+    /// The leaderboard of the submission's task and cell class.
+    pub board_href: String,
     pub method: String,
     pub representation: String,
     pub description: String,
@@ -387,6 +392,26 @@ pub struct GridRow {
 pub struct AdminGridPage {
     pub layout: Layout,
     pub grids: Vec<(String, Vec<GridRow>)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct BoardRow {
+    pub task: String,
+    pub cell_class: String,
+    /// Registered robots of the class that run the task.
+    pub cells: usize,
+    pub opened: String,
+    pub href: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/boards.html")]
+pub struct AdminBoardsPage {
+    pub layout: Layout,
+    pub boards: Vec<BoardRow>,
+    pub tasks: Vec<&'static str>,
+    /// Cell classes of registered robots.
+    pub classes: Vec<String>,
 }
 
 /// One marker of the leaderboard chart: success rate at `x`, its CI from `lo` to `hi`.

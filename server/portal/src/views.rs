@@ -152,3 +152,12 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
         qa: if e.qa_status == "passed" { "passed".into() } else { format!("failed: {}", e.qa_detail) },
     }
 }
+
+/// The leaderboard page of a board; the simulated default class needs no query.
+pub fn leaderboard_href(task: &str, cell_class: &portal_protocol::CellClass) -> String {
+    if cell_class.as_str() == portal_protocol::CellClass::SIM_DEFAULT {
+        format!("/leaderboard/{task}")
+    } else {
+        format!("/leaderboard/{task}?cell_class={cell_class}")
+    }
+}

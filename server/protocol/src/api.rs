@@ -276,6 +276,15 @@ pub struct LeaderboardRow {
     pub finished_at: i64,
 }
 
+/// A board submissions can be evaluated on (`GET /api/v1/boards`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct BoardInfo {
+    pub task: String,
+    pub cell_class: CellClass,
+    /// Where its leaderboard is (JSON).
+    pub leaderboard_url: String,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Leaderboard {
     pub task: String,

@@ -2,6 +2,7 @@
 //! robot cells (`docs/scheduling.md`).
 
 pub mod baselines;
+pub mod boards;
 pub mod grid;
 pub mod queue;
 pub mod scheduler;

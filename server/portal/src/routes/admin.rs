@@ -103,3 +103,50 @@ pub async fn enable(
     let result = app.store.set_user_disabled(AuditActor::user(me.id), id, false).await;
     outcome(result, |u| format!("{} is enabled again.", u.email))
 }
+
+pub async fn boards(State(app): State<AppState>, ctx: RequestContext) -> AppResult<portal_web::pages::AdminBoardsPage> {
+    let robots = app.store.robots().await?;
+    let boards = app
+        .store
+        .boards()
+        .await?
+        .into_iter()
+        .map(|b| {
+            let cells = robots.iter().filter(|r| r.cell_class == b.cell_class && r.task_list().contains(&b.task)).count();
+            portal_web::pages::BoardRow {
+                href: views::leaderboard_href(&b.task, &b.cell_class),
+                task: b.task,
+                cell_class: b.cell_class.to_string(),
+                cells,
+                opened: match b.opened_by {
+                    Some(_) => portal_web::fmt_time(b.opened_at),
+                    None => "by the portal".into(),
+                },
+            }
+        })
+        .collect();
+    let mut classes: Vec<String> = robots.iter().map(|r| r.cell_class.to_string()).collect();
+    classes.sort();
+    classes.dedup();
+    Ok(portal_web::pages::AdminBoardsPage {
+        layout: ctx.layout("Boards"),
+        boards,
+        tasks: portal_protocol::Task::ALL.iter().map(|t| t.as_str()).collect(),
+        classes,
+    })
+}
+
+#[derive(Deserialize)]
+pub struct OpenBoardForm {
+    task: String,
+    cell_class: String,
+    #[serde(default)]
+    baselines: Option<String>,
+}
+
+pub async fn open_board(State(app): State<AppState>, CurrentUser(me): CurrentUser, PageForm(form): PageForm<OpenBoardForm>) -> AppResult<Response> {
+    let (board, baselines) =
+        crate::evaluation::boards::open(&app, AuditActor::user(me.id), &form.task, &form.cell_class, form.baselines.is_some()).await?;
+    let extra = if baselines > 0 { format!(" {baselines} baselines submitted.") } else { String::new() };
+    Ok(redirect_with_flash("/admin/boards", FlashKind::Success, &format!("The {} board of {} is open.{extra}", board.cell_class, board.task)))
+}

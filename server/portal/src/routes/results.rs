@@ -286,6 +286,22 @@ pub async fn api(
     Ok(([cache], axum::Json(board)).into_response())
 }
 
+/// Every open board: the task and cell class a submission may choose.
+#[utoipa::path(get, path = "/api/v1/boards", tag = "results", responses((status = 200, body = [portal_protocol::api::BoardInfo])))]
+pub async fn boards(State(app): State<AppState>) -> AppResult<axum::Json<Vec<portal_protocol::api::BoardInfo>>> {
+    let boards = app.store.boards().await?;
+    Ok(axum::Json(
+        boards
+            .into_iter()
+            .map(|b| portal_protocol::api::BoardInfo {
+                leaderboard_url: format!("/api/v1/leaderboard/{}?cell_class={}", b.task, b.cell_class),
+                task: b.task,
+                cell_class: b.cell_class,
+            })
+            .collect(),
+    ))
+}
+
 /// The trial's evaluation video (MP4, H.264), for the
 /// submission's owner and admins, and for anyone when the submission is a baseline. The URL
 /// carries only the trial id, so an anonymous entry's video names nobody. Range requests are

@@ -184,9 +184,18 @@ pub async fn example(PathParams(task): PathParams<String>) -> AppResult<Response
 
 pub async fn submit_page(State(app): State<AppState>, ctx: RequestContext, CurrentUser(user): CurrentUser) -> AppResult<portal_web::pages::SubmitPage> {
     let subs = app.store.submissions(Some(user.id), 100).await?;
+    let mut cell_classes: Vec<(String, String)> = Vec::new();
+    for b in app.store.boards().await? {
+        match cell_classes.iter_mut().find(|(c, _)| *c == b.cell_class.as_str()) {
+            Some((_, tasks)) => *tasks = format!("{tasks}, {}", b.task),
+            None => cell_classes.push((b.cell_class.to_string(), b.task)),
+        }
+    }
+    cell_classes.sort_by_key(|(c, _)| c.as_str() != portal_protocol::CellClass::SIM_DEFAULT);
     Ok(portal_web::pages::SubmitPage {
         layout: ctx.layout("Submit a policy"),
         tasks: Task::ALL.iter().map(|t| t.as_str()).collect(),
+        cell_classes,
         max_package_mib: app.config.max_package_bytes >> 20,
         submissions: subs
             .into_iter()
@@ -222,6 +231,8 @@ pub async fn page(
     Ok(portal_web::pages::SubmissionPage {
         layout: ctx.layout(format!("Submission {}", sub.name)),
         id: sub.id,
+        cell_class: sub.cell_class.to_string(),
+        board_href: crate::views::leaderboard_href(&sub.task, &sub.cell_class),
         queue: status.queue_position.map(|q| format!("{q} trials ahead")).unwrap_or_else(|| "—".into()),
         inference: opt(sub.inference_ms, "ms"),
         created: portal_web::fmt_time(sub.created_at),
