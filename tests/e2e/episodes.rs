@@ -22,6 +22,11 @@ fn sha256_hex(bytes: &[u8]) -> String {
 
 /// A small but complete recording written with the worker's recorder (no physics needed).
 fn synthetic_recording(path: &Path, task: &str, steps: u64) {
+    synthetic_recording_with(path, task, steps, &[]);
+}
+
+/// [`synthetic_recording`] with some metadata replaced.
+fn synthetic_recording_with(path: &Path, task: &str, steps: u64, overrides: &[(&str, &str)]) {
     let mut rec = EpisodeRecorder::create(path).unwrap();
     let frame = RgbdFrame {
         width: 16,
@@ -54,6 +59,7 @@ fn synthetic_recording(path: &Path, task: &str, steps: u64) {
         ("success", "false"),
     ]
     .into_iter()
+    .chain(overrides.iter().copied())
     .map(|(k, v)| (k.to_owned(), v.to_owned()))
     .collect();
     rec.finish(meta).unwrap();
@@ -302,7 +308,7 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
         rec.joint_state(i * 1000, &q, 0.0).unwrap();
         rec.action(i * 1000, &q, 0.0).unwrap();
     }
-    let meta = [("task", "scooping"), ("target", "t"), ("material", "m"), ("location", "front-left"), ("source", "teleop"), ("actor", "op@example.org")]
+    let meta = [("task", "scooping"), ("target", "white-square-bowl"), ("material", "beans"), ("location", "front-left"), ("source", "teleop"), ("actor", "op@example.org")]
         .into_iter()
         .map(|(k, v)| (k.to_owned(), v.to_owned()))
         .collect();
@@ -313,6 +319,69 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
     let e = t.store().episode(&id).await.unwrap().unwrap();
     assert_eq!(e.qa_status, "failed");
     assert!(e.qa_detail.contains("finite joint positions") && e.qa_detail.contains("no camera images"), "{}", e.qa_detail);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
+    let t = TestServer::start().await;
+    let (robot_id, token) = t.register_robot("cell-split", &["scooping"]).await;
+    let dir = tempfile::tempdir().unwrap();
+    let upload = |name: &str, overrides: Vec<(&'static str, String)>| {
+        let path = dir.path().join(format!("{name}.mcap"));
+        let o: Vec<(&str, &str)> = overrides.iter().map(|(k, v)| (*k, v.as_str())).collect();
+        synthetic_recording_with(&path, "scooping", 6, &o);
+        std::fs::read(&path).unwrap()
+    };
+    let split = portal_sim::split::of(portal_protocol::Task::Scooping);
+    let test_location = split.test_locations[0].as_str().to_owned();
+    let held_target = split.held_out_targets()[0].id.to_owned();
+    let held_material = split.held_out_materials()[0].id.to_owned();
+    for (what, overrides) in [
+        ("an expert demonstration at a test location", vec![("location", test_location.clone())]),
+        ("a teleoperated episode with a held-out object", vec![("source", "teleop".into()), ("target", held_target.clone())]),
+        ("a replay with a held-out material", vec![("source", "replay".into()), ("material", held_material.clone())]),
+        ("a policy episode that claims a trial nobody runs", vec![("source", "policy".into()), ("location", test_location.clone()), ("trial_id", "424242".into())]),
+        ("a made-up location", vec![("location", "on-the-moon".into())]),
+    ] {
+        let bytes = upload(what, overrides);
+        let id = uuid::Uuid::new_v4().to_string();
+        let res = put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await;
+        assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY, "{what}");
+        let body = res.text().await.unwrap();
+        assert!(body.contains("held out for evaluation"), "{what}: {body}");
+        assert!(t.store().episode(&id).await.unwrap().is_none(), "{what} left a row");
+    }
+    // The catalogue holds no non-evaluation episode at a held-out condition.
+    let all = t.store().episodes(portal_store::EpisodeFilter { robot_id: Some(robot_id), task: None, limit: 1000 }).await.unwrap();
+    assert!(all.iter().all(|e| split.held_out_reason(&e.target, &e.material, &e.location).is_none() || e.source == "policy"));
+
+    // The recording of a trial this robot runs under a held-out condition is accepted.
+    let researcher = t.create_user("split@example.org", portal_protocol::Role::Researcher).await;
+    let pat = t.token_for(&researcher).await;
+    crate::scheduling::submit(&t, &pat, "held-out trial").await;
+    let robot = t.store().robot(robot_id).await.unwrap().unwrap();
+    let trial = loop {
+        let now = portal_store::now_millis();
+        let leased = t.store().lease_trial(robot_id, &robot.cell_class, &["scooping".into()], "l", now, 60_000, 1).await.unwrap().expect("a trial");
+        if split.held_out_reason(&leased.target, &leased.material, &leased.location).is_some() {
+            break leased;
+        }
+        let done = portal_store::TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None };
+        t.store().finish_trial(leased.id, "l", done, 3, now).await.unwrap();
+    };
+    let bytes = upload(
+        "trial",
+        vec![
+            ("source", "policy".into()),
+            ("trial_id", trial.id.to_string()),
+            ("target", trial.target.clone()),
+            ("material", trial.material.clone()),
+            ("location", trial.location.clone()),
+        ],
+    );
+    let id = uuid::Uuid::new_v4().to_string();
+    assert_eq!(put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await.status(), StatusCode::CREATED);
     t.stop().await;
 }
 

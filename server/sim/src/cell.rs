@@ -22,6 +22,8 @@ const SETTLE_S: f32 = 0.8;
 const WALL: f32 = 0.006;
 const TABLE_HALF: f32 = 0.8;
 const TABLE_CENTRE_X: f32 = 0.4;
+/// The arm's links are capsules of this radius around the segments between joint frames.
+const LINK_RADIUS: f32 = 0.045;
 
 /// Colour of each collider for the camera, kept in `user_data`.
 pub(crate) fn rgb_data(c: [u8; 3]) -> u128 {
@@ -34,6 +36,26 @@ pub(crate) fn rgb_data(c: [u8; 3]) -> u128 {
 pub struct Action {
     pub joints: Joints,
     pub gripper: f32,
+}
+
+/// The deepest contact of the arm or tool with the table or a container in an episode. The
+/// arm is kinematic, so it does not stop there: the cell measures how far it went in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Contact {
+    /// `link 3` … `link 7`, or `tool`.
+    pub part: String,
+    /// `table`, `target` or `source bowl`.
+    pub obstacle: &'static str,
+    /// Penetration depth, metres.
+    pub depth_m: f32,
+    /// Episode time of the contact, seconds.
+    pub at_s: f32,
+}
+
+impl std::fmt::Display for Contact {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "the {} went {:.0} mm into the {} at {:.1} s", self.part, self.depth_m * 1000.0, self.obstacle, self.at_s)
+    }
 }
 
 /// A container open at the top (+z of its frame), bottom at z = 0: bowls, the scoop, the cup.
@@ -122,6 +144,12 @@ pub struct Sim {
     particle_mass_g: f32,
     target_frame: Mat4,
     steps: u64,
+    /// The arm's and tool's colliders, and what each is called in a collision report.
+    arm_parts: Vec<(ColliderHandle, String)>,
+    /// What the arm must not drive into.
+    obstacles: Vec<(ColliderHandle, &'static str)>,
+    /// The deepest penetration so far.
+    deepest: Option<Contact>,
 }
 
 impl Sim {
@@ -139,7 +167,8 @@ impl Sim {
 
         // Table.
         let table = world.insert_body(RigidBodyBuilder::fixed());
-        world.insert_collider(
+        let mut obstacles = Vec::new();
+        let table_top = world.insert_collider(
             // Thick, so that fast particles cannot tunnel through it in one step.
             ColliderBuilder::cuboid(TABLE_HALF, TABLE_HALF, 0.1)
                 .translation(Vec3::new(TABLE_CENTRE_X, 0.0, -0.1))
@@ -147,6 +176,7 @@ impl Sim {
                 .user_data(rgb_data([150, 120, 90])),
             Some(table),
         );
+        obstacles.push((table_top, "table"));
 
         // The room's floor, where material knocked off the table ends up; as thick as the
         // table is high, so material flung down hard cannot tunnel through it.
@@ -160,7 +190,8 @@ impl Sim {
         let target_frame = Mat4::from_translation(Vec3::new(tx, ty, 0.0));
         let bowl = world.insert_body(RigidBodyBuilder::fixed().pose(pose_of(target_frame)));
         for (pose, shape) in container_parts(target.shape, target.inner_width, target.wall_height) {
-            world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data(target.colour)), Some(bowl));
+            let h = world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data(target.colour)), Some(bowl));
+            obstacles.push((h, "target"));
         }
 
         // The arm: one kinematic capsule per link, posed from forward kinematics.
@@ -170,15 +201,20 @@ impl Sim {
         }
         let frames = kinematics::frames(&q);
         let mut links = Vec::new();
+        let mut arm_parts = Vec::new();
         let mut prev = Mat4::IDENTITY;
-        for frame in frames.iter() {
+        for (i, frame) in frames.iter().enumerate() {
             let body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(prev)));
             let local_end = prev.inverse().transform_point3(frame.w_axis.truncate());
             if local_end.length() > 1e-4 {
-                world.insert_collider(
-                    ColliderBuilder::capsule_from_endpoints(Vec3::ZERO, local_end, 0.045).user_data(rgb_data([230, 230, 235])),
+                let h = world.insert_collider(
+                    ColliderBuilder::capsule_from_endpoints(Vec3::ZERO, local_end, LINK_RADIUS).user_data(rgb_data([230, 230, 235])),
                     Some(body),
                 );
+                // The base link stands on the table: it is bolted there, not colliding.
+                if i > 0 {
+                    arm_parts.push((h, format!("link {}", i + 1)));
+                }
             }
             links.push(body);
             prev = *frame;
@@ -189,7 +225,8 @@ impl Sim {
         let tool_pose = frames[DOF] * tool.in_flange;
         let tool_body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(tool_pose)));
         for (pose, shape) in container_parts(tool.shape, tool.inner_width, tool.height) {
-            world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data([90, 90, 100])), Some(tool_body));
+            let h = world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data([90, 90, 100])), Some(tool_body));
+            arm_parts.push((h, "tool".to_owned()));
         }
 
         // Granular material: jittered layers inside its starting container.
@@ -199,7 +236,8 @@ impl Sim {
                 let f = Mat4::from_translation(Vec3::new(SOURCE_BOWL.0, SOURCE_BOWL.1, 0.0));
                 let source = world.insert_body(RigidBodyBuilder::fixed().pose(pose_of(f)));
                 for (pose, shape) in container_parts(Shape::Square, SOURCE_WIDTH, SOURCE_HEIGHT) {
-                    world.insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
+                    let h = world.insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
+                    obstacles.push((h, "source bowl"));
                 }
                 (f, SOURCE_WIDTH, 360)
             }
@@ -241,6 +279,9 @@ impl Sim {
             particle_mass_g,
             target_frame,
             steps: 0,
+            arm_parts,
+            obstacles,
+            deepest: None,
         };
         for _ in 0..(SETTLE_S * CONTROL_HZ * SUBSTEPS as f32) as usize {
             sim.world.step();
@@ -311,9 +352,64 @@ impl Sim {
             }
             self.pose_arm(&q);
             self.world.step();
+            self.measure_contacts();
         }
         self.q = goal;
         self.steps += 1;
+    }
+
+    /// Keeps the deepest penetration of an arm part into an obstacle.
+    fn measure_contacts(&mut self) {
+        let mut worst: Option<(f32, usize, usize)> = None;
+        for (ai, (a, _)) in self.arm_parts.iter().enumerate() {
+            let ca = &self.world.colliders[*a];
+            let aabb = ca.compute_aabb();
+            for (oi, (o, _)) in self.obstacles.iter().enumerate() {
+                let co = &self.world.colliders[*o];
+                if !aabb.intersects(&co.compute_aabb()) {
+                    continue;
+                }
+                let contact = rapier3d::parry::query::contact(ca.position(), ca.shape(), co.position(), co.shape(), 0.0);
+                if let Ok(Some(c)) = contact
+                    && c.dist < 0.0
+                    && worst.is_none_or(|(d, _, _)| -c.dist > d)
+                {
+                    worst = Some((-c.dist, ai, oi));
+                }
+            }
+        }
+        let Some((depth, ai, oi)) = worst else { return };
+        if self.deepest.as_ref().is_none_or(|d| depth > d.depth_m) {
+            self.deepest = Some(Contact { part: self.arm_parts[ai].1.clone(), obstacle: self.obstacles[oi].1, depth_m: depth, at_s: self.time() });
+        }
+    }
+
+    /// How far above the table top the arm's links (beside the base) and the tool's outer
+    /// box (outside the source bowl) would be at joints `q`, metres (negative: into the
+    /// table). For planners.
+    pub fn table_clearance(&self, q: &Joints) -> f32 {
+        let frames = kinematics::frames(q);
+        let links = frames.iter().skip(1).map(|f| f.w_axis.z - LINK_RADIUS).fold(f32::INFINITY, f32::min);
+        let tool = frames[DOF] * self.tool.in_flange;
+        let half = self.tool.inner_width / 2.0 + WALL;
+        let mut lowest = f32::INFINITY;
+        for (x, y, z) in [(-1.0, -1.0, 0), (-1.0, 1.0, 0), (1.0, -1.0, 0), (1.0, 1.0, 0), (-1.0, -1.0, 1), (-1.0, 1.0, 1), (1.0, -1.0, 1), (1.0, 1.0, 1)] {
+            let local = Vec3::new(x * half, y * half, if z == 0 { -WALL } else { self.tool.height });
+            let p = tool.transform_point3(local);
+            // Scraping the source bowl's floor is how scooping works, not a table contact.
+            let in_source = self.conditions.task == Task::Scooping
+                && (p.x - SOURCE_BOWL.0).abs() < SOURCE_WIDTH / 2.0
+                && (p.y - SOURCE_BOWL.1).abs() < SOURCE_WIDTH / 2.0;
+            if !in_source {
+                lowest = lowest.min(p.z);
+            }
+        }
+        links.min(lowest)
+    }
+
+    /// The deepest contact of the arm or tool with the table or a container so far.
+    pub fn deepest_contact(&self) -> Option<&Contact> {
+        self.deepest.as_ref()
     }
 
     fn pose_arm(&mut self, q: &Joints) {
@@ -337,6 +433,17 @@ impl Sim {
                 let p = inv.transform_point3(self.world.bodies[**h].translation());
                 inside_container(self.target.shape, self.target.inner_width, self.target.wall_height, p)
             })
+            .count();
+        inside as f32 * self.particle_mass_g
+    }
+
+    /// Grams of material inside the tool container.
+    pub fn material_in_tool_g(&self) -> f32 {
+        let inv = self.tool_pose().inverse();
+        let inside = self
+            .particles
+            .iter()
+            .filter(|h| inside_container(self.tool.shape, self.tool.inner_width, self.tool.height, inv.transform_point3(self.world.bodies[**h].translation())))
             .count();
         inside as f32 * self.particle_mass_g
     }

@@ -17,6 +17,10 @@ struct Waypoint {
     duration: f32,
 }
 
+const POUR_Z: f32 = 0.21;
+/// The least clearance above the table the expert keeps its arm and tool at.
+const TABLE_MARGIN_M: f32 = 0.004;
+
 pub struct Expert {
     plan: Vec<Waypoint>,
     start: Waypoint,
@@ -61,15 +65,19 @@ impl Expert {
                     (t.x - 0.07, t.y)
                 } else {
                     tilt_axis = -Vec3::X;
-                    (t.x, t.y - 0.07)
+                    (t.x, t.y - 0.085)
                 };
+                // High enough that the wrist, which leads the cup's mouth when it tips, clears
+                // the table; upright again before rising.
+                let h = POUR_Z;
                 vec![
-                    wp(bx, by, 0.21, 0.0, 2.0),
-                    wp(bx, by, 0.165, 0.0, 0.8),
-                    wp(bx, by, 0.165, 60.0, 1.5),
-                    wp(bx, by, 0.165, 118.0, 2.5),
-                    wp(bx, by, 0.165, 118.0, 1.5),
-                    wp(bx, by, 0.20, 0.0, 1.2),
+                    wp(bx, by, h + 0.04, 0.0, 2.0),
+                    wp(bx, by, h, 0.0, 0.8),
+                    wp(bx, by, h, 60.0, 1.5),
+                    wp(bx, by, h, 118.0, 2.5),
+                    wp(bx, by, h, 118.0, 1.5),
+                    wp(bx, by, h, 0.0, 1.2),
+                    wp(bx, by, h + 0.04, 0.0, 0.6),
                 ]
             }
         };
@@ -102,6 +110,13 @@ impl Expert {
         let rot = Quat::from_axis_angle(self.tilt_axis, tilt) * self.yaw;
         let target = Mat4::from_rotation_translation(rot, at);
         let (joints, _) = kinematics::solve_ik(&sim.joints(), target, sim.tool_in_flange(), 30);
+        // Where the inverse kinematics cannot follow the plan it may swing the wrist or the
+        // tool down into the table: hold instead (a careful operator would stop too).
+        let now = sim.table_clearance(&sim.joints());
+        let next = sim.table_clearance(&joints);
+        if next < TABLE_MARGIN_M && next < now {
+            return Action { joints: sim.joints(), gripper: 1.0 };
+        }
         Action { joints, gripper: 1.0 }
     }
 

@@ -7,6 +7,7 @@ pub mod cell;
 pub mod conditions;
 pub mod expert;
 pub mod kinematics;
+pub mod split;
 
 pub use cell::{Action, CONTROL_HZ, Sim};
 pub use conditions::{Conditions, Lighting, Location, MATERIALS, TARGETS};

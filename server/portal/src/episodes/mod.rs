@@ -74,6 +74,7 @@ pub async fn ingest(
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
     let mut new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
+    check_split(app.store.as_ref(), robot, &new, &inspection.metadata).await?;
 
     // The video is derived before the episode is catalogued, so a trial's result never points
     // at a recording whose video is still missing. A recording without usable camera images is
@@ -114,6 +115,27 @@ fn too_large(limit: u64) -> AppError {
 
 fn receipt(e: &Episode, duplicate: bool) -> EpisodeReceipt {
     EpisodeReceipt { id: e.id.clone(), sha256: e.sha256.clone(), bytes: e.bytes as u64, duplicate }
+}
+
+/// Held-out conditions stay held out (TOTO §3.4): a recording at a test location, object or
+/// material is accepted only as the recording of an evaluation trial this robot is running
+/// under those very conditions. Nothing else (demonstrations, teleoperation, replays) can
+/// carry one into the catalogue and from there into a dataset release.
+async fn check_split(store: &dyn portal_store::Store, robot: &Robot, new: &NewEpisode, meta: &std::collections::BTreeMap<String, String>) -> AppResult<()> {
+    let task: portal_protocol::Task = new.task.parse().map_err(AppError::Invalid)?;
+    let Some(why) = portal_sim::split::of(task).held_out_reason(&new.target, &new.material, &new.location) else { return Ok(()) };
+    let trial = match meta.get("trial_id").and_then(|t| t.trim().parse::<i64>().ok()) {
+        Some(id) if new.source == "policy" => store.trial(id).await?,
+        _ => None,
+    };
+    let its_trial = trial.is_some_and(|t| {
+        t.state == "running" && t.robot_id == Some(robot.id) && t.target == new.target && t.material == new.material && t.location == new.location
+    });
+    if its_trial {
+        Ok(())
+    } else {
+        Err(AppError::Invalid(format!("{why}: only the recording of an evaluation trial this robot is running may use it")))
+    }
 }
 
 /// The catalogue row for a recording, from its `episode` metadata; refuses recordings whose

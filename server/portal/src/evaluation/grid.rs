@@ -4,24 +4,24 @@
 //! and one with the held-out object and material. 18 trials on train locations, 18 on test.
 
 use portal_protocol::Task;
-use portal_sim::{Location, MATERIALS, TARGETS};
 use portal_store::NewCondition;
 
-pub const TRAIN_LOCATIONS: [Location; 3] = [Location::FrontLeft, Location::FrontCentre, Location::BackRight];
-pub const TEST_LOCATIONS: [Location; 3] = [Location::FrontRight, Location::BackLeft, Location::BackCentre];
 pub const SEEDS: [i64; 3] = [101, 202, 303];
 
+/// The grid, from the task's one split definition (`portal_sim::split`). Lighting is nominal
+/// in every trial.
 pub fn conditions(task: Task) -> Vec<NewCondition> {
-    let seen_targets: Vec<_> = TARGETS.iter().filter(|t| !t.held_out).collect();
-    let held_targets: Vec<_> = TARGETS.iter().filter(|t| t.held_out).collect();
-    let seen_materials: Vec<_> = MATERIALS.iter().filter(|m| !m.held_out).collect();
-    let held_material = MATERIALS.iter().find(|m| m.held_out).expect("a held-out material");
+    let split = portal_sim::split::of(task);
+    let seen_targets = split.seen_targets();
+    let held_targets = split.held_out_targets();
+    let seen_materials = split.seen_materials();
+    let held_material = split.held_out_materials()[0];
     let task_offset = match task {
         Task::Scooping => 0,
         Task::Pouring => 1,
     };
     let mut out = Vec::new();
-    for (split, locations) in [("train", TRAIN_LOCATIONS), ("test", TEST_LOCATIONS)] {
+    for (side, locations) in [("train", split.train_locations), ("test", split.test_locations)] {
         for (li, location) in locations.iter().enumerate() {
             for (si, seed) in SEEDS.iter().enumerate() {
                 let k = li * SEEDS.len() + si + task_offset;
@@ -32,7 +32,7 @@ pub fn conditions(task: Task) -> Vec<NewCondition> {
                 for (target, material) in variants {
                     out.push(NewCondition {
                         position: out.len() as i64,
-                        split: split.into(),
+                        split: side.into(),
                         target: target.into(),
                         material: material.into(),
                         location: location.as_str().into(),
@@ -60,6 +60,13 @@ mod tests {
             assert!(grid.iter().filter(|c| c.split == "train").all(|c| !test_locations.contains(&c.location)));
             assert!(grid.iter().any(|c| c.material == "pasta"), "held-out material is evaluated");
             assert_eq!(grid, conditions(task), "deterministic");
+            // The grid's sides are the split's: train rows are training conditions except for
+            // the held-out object and material trials, and no test row is.
+            let split = portal_sim::split::of(task);
+            for c in &grid {
+                let on_train_location = split.train_locations.iter().any(|l| l.as_str() == c.location);
+                assert_eq!(on_train_location, c.split == "train");
+            }
         }
     }
 }
