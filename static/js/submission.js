@@ -54,6 +54,9 @@ function apply(s) {
     const cell = row.querySelector(".trial-state span");
     cell.textContent = t.state;
     cell.className = `status state-${t.state}`;
+    const cause = row.querySelector(".trial-cause");
+    cause.textContent = t.cause === null ? "—" : t.cause.replace("_", " ");
+    cause.title = t.cause_detail || "";
     row.querySelector(".trial-reward").textContent = fmt(t.reward_g, "g");
     row.querySelector(".trial-success").textContent = t.success === null ? "—" : t.success ? "yes" : "no";
     row.querySelector(".trial-duration").textContent = t.duration_ms === null ? "—" : fmt(t.duration_ms / 1000, "s");

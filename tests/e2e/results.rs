@@ -36,12 +36,13 @@ fn outcome(k: usize, position: i64) -> TrialReport {
         success: Some(reward > 20.0),
         duration_ms: 12_000,
         inference_ms: Some(2.0),
+        stop: None,
     };
     match (k, position) {
         (0, _) => finished(60.0 + (p * 7.0) % 13.0),
         (1, _) => finished(30.0 + (p * 5.0) % 11.0),
         (2, _) => finished(30.0 + (p * 3.0) % 11.0),
-        (3, 3) => TrialReport::PolicyFailed { error: "NaN actions".into(), episode_id: None },
+        (3, 3) => TrialReport::PolicyFailed { error: "NaN actions".into(), episode_id: None, cause: None },
         (3, 5) => TrialReport::RobotFault { error: "gripper jammed".into() },
         (3, 0 | 1) => finished(25.0),
         (3, _) => finished(10.0 + p % 5.0),

@@ -91,6 +91,7 @@ impl FakeCell {
             success: Some(reward > 20.0),
             duration_ms: 15_000,
             inference_ms: Some(1.5),
+            stop: None,
         };
         self.report(leased, report).await;
     }
@@ -192,7 +193,7 @@ async fn predicted_queue_order_is_the_order_trials_start() {
             for _ in 0..n {
                 let now = portal_store::now_millis();
                 let leased = store.lease_trial(robot_id, &cell_class, &["scooping".into()], "direct", now, 60_000, USAGE_WINDOW_MS).await.unwrap().expect("a queued trial");
-                let done = portal_store::TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None };
+                let done = portal_store::TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None, stop: None };
                 assert!(store.finish_trial(leased.id, "direct", done, 3, now).await.unwrap());
                 ran.push(leased.submission_id);
             }
@@ -400,5 +401,67 @@ async fn an_evaluation_resumes_after_a_server_restart() {
     // A result the old server had not recorded when it stopped is run again; nothing else is.
     assert!((36..=37).contains(&ran), "{ran} runs: {ids:?}");
     assert_eq!(ids.iter().collect::<HashSet<_>>().len(), ids.len(), "{ids:?}");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn failing_on_purpose_never_raises_a_score() {
+    use portal_protocol::worker::{Stop, TrialCause};
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("crash@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let honest = submit(&t, &token, "honest").await;
+    let crasher = submit(&t, &token, "crashes on its worst trials").await;
+    let (_, cell_token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &cell_token, "scooping").await;
+    let reward = |p: i64| 10.0 + p as f32;
+    let mut done = 0;
+    while done < 72 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        done += 1;
+        let p = t.store().trial(leased.trial_id).await.unwrap().unwrap().position;
+        if leased.submission_id == crasher && p < 6 {
+            // Its six worst conditions: three inference failures and three collisions that
+            // still claim a success.
+            let report = if p < 3 {
+                TrialReport::PolicyFailed { error: "inference returned NaN".into(), episode_id: None, cause: None }
+            } else {
+                TrialReport::Finished {
+                    episode_id: uuid::Uuid::new_v4().to_string(),
+                    reward_g: Some(reward(p)),
+                    success: Some(true),
+                    duration_ms: 4_000,
+                    inference_ms: Some(1.0),
+                    stop: Some(Stop { cause: TrialCause::Collision, detail: "the tool went 40 mm into the table at 4.0 s".into() }),
+                }
+            };
+            cell.report(&leased, report).await;
+        } else {
+            cell.finish(&leased, reward(p)).await;
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let (h, c) = loop {
+        let (h, c) = (status(&t, &token, honest).await, status(&t, &token, crasher).await);
+        if (h.state.as_str(), c.state.as_str()) == ("finished", "finished") {
+            break (h, c);
+        }
+        assert!(Instant::now() < deadline, "still {} and {}", h.state, c.state);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(c.results.all.trials, 36, "every trial counts, the failed ones included");
+    assert!(c.results.all.reward_mean.unwrap() <= h.results.all.reward_mean.unwrap());
+    assert!(c.results.all.success_rate.unwrap() <= h.results.all.success_rate.unwrap());
+    let by_position = |s: &SubmissionStatus, p: i64| s.trials.iter().find(|tr| tr.position == p).unwrap().clone();
+    let failed = by_position(&c, 1);
+    assert_eq!((failed.state.as_str(), failed.cause, failed.reward_g), ("failed", Some(TrialCause::PolicyError), Some(0.0)));
+    let hit = by_position(&c, 4);
+    assert_eq!((hit.state.as_str(), hit.cause, hit.success, hit.reward_g), ("finished", Some(TrialCause::Collision), Some(false), Some(reward(4) as f64)));
+    assert!(hit.cause_detail.unwrap().contains("into the table"));
+    assert_eq!((by_position(&c, 10).cause, by_position(&h, 4).cause), (None, None), "trials that ran to their end have no cause");
+    // The JSON spells it for clients.
+    let raw: serde_json::Value = t.api(&token).get(t.url(&format!("/api/v1/submissions/{crasher}"))).send().await.unwrap().json().await.unwrap();
+    let raw_trials = raw["trials"].as_array().unwrap();
+    assert!(raw_trials.iter().any(|tr| tr["cause"] == "collision") && raw_trials.iter().any(|tr| tr["cause"] == "policy_error"));
     t.stop().await;
 }

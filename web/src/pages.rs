@@ -276,6 +276,9 @@ pub struct TrialRow {
     pub split: String,
     pub conditions: String,
     pub state: String,
+    /// What ended the trial early or failed it (`collision`, `policy_error`, …), or "—".
+    pub cause: String,
+    pub cause_detail: String,
     pub reward: String,
     pub success: &'static str,
     pub duration: String,

@@ -71,7 +71,7 @@ async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<
             msg = ws.next() => match msg {
                 Some(Ok(Message::Text(t))) => {
                     if let Ok(ServerMessage::RunTrial { trial_id, lease_id, .. }) = ServerMessage::decode(&t) {
-                        let report = TrialReport::Finished { episode_id: "bench".into(), reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: Some(0.1) };
+                        let report = TrialReport::Finished { episode_id: "bench".into(), reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: Some(0.1), stop: None };
                         let _ = ws.send(Message::text(WorkerMessage::TrialResult { trial_id, lease_id, report }.encode())).await;
                         seq += 1;
                         let _ = ws.send(Message::text(WorkerMessage::Heartbeat { seq, busy: false }.encode())).await;
@@ -111,7 +111,7 @@ async fn main() {
     let started = Instant::now();
     let mut direct = 0;
     while let Some(t) = store.lease_trial(probe.id, &probe.cell_class, &["scooping".into()], "lease", portal_store::now_millis(), 60_000, 86_400_000).await.unwrap() {
-        let outcome = TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None };
+        let outcome = TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None, stop: None };
         store.finish_trial(t.id, "lease", outcome, 3, portal_store::now_millis()).await.unwrap();
         direct += 1;
     }

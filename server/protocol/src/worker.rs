@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -82,7 +82,9 @@ pub enum WorkerMessage {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "outcome", rename_all = "snake_case", deny_unknown_fields)]
 pub enum TrialReport {
-    /// The episode ran to its end.
+    /// The episode ran: to its end, or until the cell stopped the arm because of what the
+    /// policy did (`stop`: a collision or protective stop; the reward is what the cell
+    /// measured at that moment and the trial is not a success).
     Finished {
         episode_id: String,
         reward_g: Option<f32>,
@@ -92,15 +94,73 @@ pub enum TrialReport {
         /// no inference.
         #[serde(default)]
         inference_ms: Option<f32>,
+        #[serde(default)]
+        stop: Option<Stop>,
     },
-    /// The policy broke (non-finite actions, inference error): a failure of the policy.
+    /// The policy broke (non-finite actions, inference error, or physics it drove into a
+    /// blow-up): a failure of the policy, reward 0.
     PolicyFailed {
         error: String,
         #[serde(default)]
         episode_id: Option<String>,
+        /// `policy_error` when absent.
+        #[serde(default)]
+        cause: Option<TrialCause>,
     },
     /// The cell broke; the trial is retried elsewhere and never counts against the policy.
     RobotFault { error: String },
+}
+
+/// Why a trial ended before its time (or failed), when the policy's actions caused it. Faults
+/// the policy cannot cause are robot faults instead and never count against it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum TrialCause {
+    /// The arm or tool hit the table, a container or the source bowl (simulated cells).
+    Collision,
+    /// A real arm's controller stopped it (force, speed or workspace limits).
+    ProtectiveStop,
+    /// Inference failed or produced unusable actions.
+    PolicyError,
+    /// The simulation blew up under the policy's actions while the cell itself stayed sound.
+    UnstablePhysics,
+}
+
+impl TrialCause {
+    pub const ALL: [TrialCause; 4] = [TrialCause::Collision, TrialCause::ProtectiveStop, TrialCause::PolicyError, TrialCause::UnstablePhysics];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrialCause::Collision => "collision",
+            TrialCause::ProtectiveStop => "protective_stop",
+            TrialCause::PolicyError => "policy_error",
+            TrialCause::UnstablePhysics => "unstable_physics",
+        }
+    }
+}
+
+impl std::fmt::Display for TrialCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for TrialCause {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        TrialCause::ALL.into_iter().find(|c| c.as_str() == s).ok_or_else(|| format!("unknown trial cause {s:.40}"))
+    }
+}
+
+/// The cell stopped the arm mid-episode because of the policy's actions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stop {
+    /// `collision` or `protective_stop`.
+    pub cause: TrialCause,
+    /// What happened, e.g. "the tool went 12 mm into the table at 4.2 s".
+    pub detail: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -255,7 +315,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":2"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":3"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
@@ -290,6 +350,34 @@ mod tests {
         assert!(ServerMessage::decode(&builtin.replace("builtin", "remote")).is_err());
         assert!(ServerMessage::decode(&builtin.replace("random", "oracle")).is_err());
         assert_eq!(Controller::ALL.map(Controller::as_str).map(|s| Controller::parse(s).unwrap()), Controller::ALL);
+    }
+
+    #[test]
+    fn trial_reports_carry_their_cause() {
+        let stopped = WorkerMessage::TrialResult {
+            trial_id: 1,
+            lease_id: "l".into(),
+            report: TrialReport::Finished {
+                episode_id: "e".into(),
+                reward_g: Some(3.0),
+                success: Some(false),
+                duration_ms: 4200,
+                inference_ms: None,
+                stop: Some(Stop { cause: TrialCause::Collision, detail: "the tool hit the table".into() }),
+            },
+        };
+        let text = stopped.encode();
+        assert!(text.contains(r#""stop":{"cause":"collision""#), "{text}");
+        assert_eq!(WorkerMessage::decode(&text).unwrap(), stopped);
+        // Version 2's reports still decode: no stop, and a policy failure's cause defaults.
+        let v2 = r#"{"type":"trial_result","trial_id":1,"lease_id":"l","report":{"outcome":"policy_failed","error":"NaN"}}"#;
+        assert!(matches!(WorkerMessage::decode(v2).unwrap(), WorkerMessage::TrialResult { report: TrialReport::PolicyFailed { cause: None, .. }, .. }));
+        for bad in [text.replace("collision", "meteor"), text.replace(r#""detail""#, r#""details""#)] {
+            assert!(WorkerMessage::decode(&bad).is_err(), "{bad}");
+        }
+        for c in TrialCause::ALL {
+            assert_eq!(c.as_str().parse::<TrialCause>().unwrap(), c);
+        }
     }
 
     #[test]

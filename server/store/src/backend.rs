@@ -87,7 +87,7 @@ pub(crate) use queued_select;
 macro_rules! trial_select {
     () => {
         "SELECT t.id, t.submission_id, t.position, t.state, t.robot_id, t.lease_id, t.lease_expires_at, t.attempts, \
-         t.reward_g, t.success, t.duration_ms, t.inference_ms, t.episode_id, t.error, t.started_at, t.finished_at, \
+         t.reward_g, t.success, t.duration_ms, t.inference_ms, t.episode_id, t.error, t.cause, t.started_at, t.finished_at, \
          c.split, c.task, c.target, c.material, c.location, c.seed, e.video \
          FROM trials t JOIN trial_conditions c ON c.id = t.condition_id LEFT JOIN episodes e ON e.id = t.episode_id "
     };
@@ -1076,11 +1076,17 @@ macro_rules! impl_store {
                 .await?;
                 let Some((submission_id, attempts)) = held else { return Ok(false) };
                 match outcome {
-                    crate::TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id } => {
+                    crate::TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id, stop } => {
+                        // A stopped trial is never a success, whatever the cell said.
+                        let success = if stop.is_some() { Some(false) } else { success };
+                        let (cause, detail) = match &stop {
+                            Some((c, d)) => (Some(c.as_str()), d.as_str()),
+                            None => (None, ""),
+                        };
                         sqlx::query(
                             "UPDATE trials SET state = 'finished', reward_g = $1, success = $2, duration_ms = $3, \
-                             inference_ms = $4, episode_id = $5, finished_at = $6, lease_id = NULL, lease_expires_at = NULL \
-                             WHERE id = $7",
+                             inference_ms = $4, episode_id = $5, finished_at = $6, lease_id = NULL, lease_expires_at = NULL, \
+                             cause = $8, error = $9 WHERE id = $7",
                         )
                         .bind(reward_g)
                         .bind(success)
@@ -1089,18 +1095,21 @@ macro_rules! impl_store {
                         .bind(episode_id)
                         .bind(now)
                         .bind(trial_id)
+                        .bind(cause)
+                        .bind(detail)
                         .execute(&mut *tx)
                         .await?;
                     }
-                    crate::TrialOutcome::PolicyFailed { error, episode_id } => {
+                    crate::TrialOutcome::PolicyFailed { error, episode_id, cause } => {
                         sqlx::query(
                             "UPDATE trials SET state = 'failed', reward_g = 0, success = FALSE, error = $1, episode_id = $2, \
-                             finished_at = $3, lease_id = NULL, lease_expires_at = NULL WHERE id = $4",
+                             finished_at = $3, lease_id = NULL, lease_expires_at = NULL, cause = $5 WHERE id = $4",
                         )
                         .bind(error)
                         .bind(episode_id)
                         .bind(now)
                         .bind(trial_id)
+                        .bind(cause.as_str())
                         .execute(&mut *tx)
                         .await?;
                     }
@@ -1224,7 +1233,7 @@ macro_rules! impl_store {
                 }
                 sqlx::query(
                     "UPDATE trials SET state = 'queued', attempts = 0, robot_id = NULL, reward_g = NULL, success = NULL, \
-                     duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', started_at = NULL, finished_at = NULL \
+                     duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', cause = NULL, started_at = NULL, finished_at = NULL \
                      WHERE id = $1",
                 )
                 .bind(id)

@@ -384,6 +384,8 @@ pub struct Trial {
     pub inference_ms: Option<f64>,
     pub episode_id: Option<String>,
     pub error: String,
+    /// A `portal_protocol::worker::TrialCause`; see [`Trial::cause`].
+    pub cause: Option<String>,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
     pub split: String,
@@ -397,6 +399,12 @@ pub struct Trial {
 }
 
 impl Trial {
+    /// Why the policy's trial ended early or failed, if it did (the CHECK constraint keeps
+    /// the column to known causes).
+    pub fn cause(&self) -> Option<portal_protocol::worker::TrialCause> {
+        self.cause.as_deref().and_then(|c| c.parse().ok())
+    }
+
     /// What aggregates and paired comparisons need of it.
     pub fn result(&self) -> TrialResult {
         TrialResult {
@@ -424,10 +432,19 @@ pub struct TrialResult {
 /// How a leased trial ended, as its worker reported it.
 #[derive(Debug, Clone)]
 pub enum TrialOutcome {
-    /// The episode ran: reward and success count for the policy.
-    Finished { reward_g: Option<f64>, success: Option<bool>, duration_ms: i64, inference_ms: Option<f64>, episode_id: Option<String> },
-    /// The policy broke (NaN actions, inference error): a failure of the policy.
-    PolicyFailed { error: String, episode_id: Option<String> },
+    /// The episode ran: reward and success count for the policy. `stop` says why the cell
+    /// stopped it early (success is then false).
+    Finished {
+        reward_g: Option<f64>,
+        success: Option<bool>,
+        duration_ms: i64,
+        inference_ms: Option<f64>,
+        episode_id: Option<String>,
+        stop: Option<(portal_protocol::worker::TrialCause, String)>,
+    },
+    /// The policy broke (NaN actions, inference error, a physics blow-up): a failure of the
+    /// policy, reward 0.
+    PolicyFailed { error: String, episode_id: Option<String>, cause: portal_protocol::worker::TrialCause },
     /// The cell broke: the trial is queued again, up to the attempt limit.
     RobotFault { error: String },
 }

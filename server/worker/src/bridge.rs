@@ -353,8 +353,16 @@ impl Robot for DriverRobot {
             *q = q.clamp(LOWER[i], UPPER[i]);
         }
         let gripper = action.gripper.clamp(0.0, 1.0);
-        self.request(&json!({"op": "command", "joints": joints, "gripper": gripper}), "done", self.timeout)?;
-        Ok(())
+        let done = self.request(&json!({"op": "command", "joints": joints, "gripper": gripper}), "done", self.timeout)?;
+        // The arm's own controller stopped it (force, speed or workspace limits).
+        match &done["protective_stop"] {
+            serde_json::Value::Null => Ok(()),
+            serde_json::Value::String(why) => {
+                let detail = why.chars().filter(|c| !c.is_control()).take(300).collect::<String>();
+                Err(RobotError::Stopped(portal_protocol::worker::Stop { cause: portal_protocol::worker::TrialCause::ProtectiveStop, detail }))
+            }
+            _ => Err(fault("the driver's protective_stop must be a string or absent")),
+        }
     }
 
     fn finish(&mut self) -> Result<Measured, RobotError> {

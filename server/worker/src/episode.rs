@@ -141,6 +141,8 @@ impl PolicyDriver {
 /// What came of one episode.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeOutcome {
+    /// Why the cell stopped the episode early, if it did.
+    pub stop: Option<portal_protocol::worker::Stop>,
     pub reward_g: Option<f32>,
     pub success: Option<bool>,
     pub duration_s: f32,
@@ -193,6 +195,7 @@ pub fn run_with<R: Robot + ?Sized>(
     let (mut steps, mut frames, mut t) = (0u64, 0u64, 0u64);
     let mut cmd_latency_max_ms = 0f64;
     let mut hold = None;
+    let mut stop = None;
     while steps < max_steps {
         if cancel.is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
             return Err(EpisodeError::Cancelled);
@@ -222,16 +225,26 @@ pub fn run_with<R: Robot + ?Sized>(
         let Some(action) = action else { break };
         rec.action(t, &action.joints, action.gripper)?;
         let sent = Instant::now();
-        robot.step(&action)?;
+        let stepped = robot.step(&action);
         cmd_latency_max_ms = cmd_latency_max_ms.max(sent.elapsed().as_secs_f64() * 1e3);
         steps += 1;
+        match stepped {
+            Ok(()) => {}
+            // The episode ends where the cell stopped it; what happened so far is recorded
+            // and measured like any other ending.
+            Err(RobotError::Stopped(s)) => {
+                stop = Some(s);
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        }
     }
     let measured = robot.finish()?;
     let end = t + (1e9 / hz as f64) as u64;
     if let Some(g) = measured.reward_g {
         rec.reward(end, g)?;
     }
-    let success = measured.reward_g.map(|g| g > measured.success_threshold_g);
+    let success = measured.reward_g.map(|g| stop.is_none() && g > measured.success_threshold_g);
     let duration_s = steps as f32 / hz;
     let c = conditions;
     let opt = |v: Option<String>| v.unwrap_or_default();
@@ -260,9 +273,11 @@ pub fn run_with<R: Robot + ?Sized>(
         ("wall_time_ms", started.elapsed().as_millis().to_string()),
         ("inference_ms_mean", match driver { Driver::Policy(p) => format!("{:.3}", p.mean_latency_ms()), _ => String::new() }),
         ("policy_queries", match driver { Driver::Policy(p) => p.latencies_ms.len().to_string(), _ => String::new() }),
+        ("stop_cause", stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default()),
+        ("stop_detail", stop.as_ref().map(|s| s.detail.clone()).unwrap_or_default()),
     ];
     let mut meta: BTreeMap<String, String> = meta.into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
     meta.extend(provenance.extra.iter().map(|(k, v)| (k.clone(), v.clone())));
     rec.finish(meta)?;
-    Ok(EpisodeOutcome { reward_g: measured.reward_g, success, duration_s, steps, frames })
+    Ok(EpisodeOutcome { stop, reward_g: measured.reward_g, success, duration_s, steps, frames })
 }

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures::{SinkExt, StreamExt};
-use portal_protocol::worker::{self, Controller, EpisodeConditions, ServerMessage, TrialPolicy, WorkerMessage, close};
+use portal_protocol::worker::{self, Controller, EpisodeConditions, ServerMessage, TrialCause, TrialPolicy, WorkerMessage, close};
 use rand::Rng;
 use tokio::sync::{mpsc, watch};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -239,20 +239,37 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
             .await;
             let _ = std::fs::remove_file(&package);
             match ran {
-                Ok(Ok((outcome, latency))) => match shared.uploader.publish(&id, &mut shared.shutdown.clone()).await {
-                    Ok(_) => TrialReport::Finished {
-                        episode_id: id,
-                        reward_g: outcome.reward_g,
-                        success: outcome.success,
-                        duration_ms: (outcome.duration_s * 1000.0) as u64,
-                        inference_ms: latency.map(|ms| ms as f32),
-                    },
-                    Err(error) => TrialReport::RobotFault { error },
-                },
+                Ok(Ok((outcome, latency))) => {
+                    // A blow-up under the policy's commands is the policy's failure, unless the
+                    // cell's own self-check then fails: then the cell was broken.
+                    let physics = outcome.stop.as_ref().filter(|s| s.cause == TrialCause::UnstablePhysics).map(|s| s.detail.clone());
+                    let cell_broken = match &physics {
+                        Some(_) => {
+                            let report = self_check(&shared.robot, None).await;
+                            let broken = matches!(report, WorkerMessage::SelfCheck { passed: false, .. });
+                            let _ = shared.outbox.send(report);
+                            broken
+                        }
+                        None => false,
+                    };
+                    match (shared.uploader.publish(&id, &mut shared.shutdown.clone()).await, physics) {
+                        (Err(error), _) => TrialReport::RobotFault { error },
+                        (Ok(_), Some(detail)) if cell_broken => TrialReport::RobotFault { error: format!("{detail}; the self-check after it failed") },
+                        (Ok(_), Some(detail)) => TrialReport::PolicyFailed { error: detail, episode_id: Some(id), cause: Some(TrialCause::UnstablePhysics) },
+                        (Ok(_), None) => TrialReport::Finished {
+                            episode_id: id,
+                            reward_g: outcome.reward_g,
+                            success: outcome.success,
+                            duration_ms: (outcome.duration_s * 1000.0) as u64,
+                            inference_ms: latency.map(|ms| ms as f32),
+                            stop: outcome.stop,
+                        },
+                    }
+                }
                 Ok(Err(e)) => {
                     shared.uploader.discard(&id);
                     match e {
-                        episode::EpisodeError::Policy(error) => TrialReport::PolicyFailed { error, episode_id: None },
+                        episode::EpisodeError::Policy(error) => TrialReport::PolicyFailed { error, episode_id: None, cause: Some(TrialCause::PolicyError) },
                         other => TrialReport::RobotFault { error: other.to_string() },
                     }
                 }

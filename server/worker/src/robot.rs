@@ -1,7 +1,7 @@
 //! The [`Robot`] trait every cell implements, and the simulated cell.
 
 use portal_protocol::Task;
-use portal_protocol::worker::{CheckOutcome, EpisodeConditions};
+use portal_protocol::worker::{CheckOutcome, EpisodeConditions, Stop, TrialCause};
 use portal_sim::camera::{CameraConfig, RgbdFrame};
 use portal_sim::expert::Expert;
 use portal_sim::{Conditions, Lighting, Location, Sim};
@@ -25,6 +25,11 @@ pub enum RobotError {
     /// The robot or its driver misbehaved; the cell should be checked before more work.
     #[error("robot fault: {0}")]
     Fault(String),
+    /// The cell stopped the arm because of the commands it was given (a collision, a
+    /// protective stop, physics driven into a blow-up): the episode ends there and the
+    /// controller is to blame, unless the self-check that follows fails.
+    #[error("{}: {}", .0.cause, .0.detail)]
+    Stopped(Stop),
 }
 
 /// What the cell senses at one control step.
@@ -60,7 +65,8 @@ pub trait Robot: Send + 'static {
     fn reset(&mut self, conditions: &EpisodeConditions) -> Result<(), RobotError>;
     /// The current state, with camera frames when `cameras` is set.
     fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError>;
-    /// Applies one joint-position command and returns after one control period.
+    /// Applies one joint-position command and returns after one control period;
+    /// [`RobotError::Stopped`] when the cell stopped the arm instead.
     fn step(&mut self, action: &Action) -> Result<(), RobotError>;
     /// The scripted expert's next command, or `None` when it is done.
     fn expert_action(&mut self) -> Result<Option<Action>, RobotError> {
@@ -142,7 +148,9 @@ impl Robot for SimRobot {
         sim.step(action);
         match sim.physics_problem() {
             None => Ok(()),
-            Some(why) => Err(RobotError::Fault(format!("the physics state became invalid: {why}"))),
+            // The commands did this; the self-check after the episode tells whether the cell
+            // itself is broken (then it is a robot fault after all).
+            Some(why) => Err(RobotError::Stopped(Stop { cause: TrialCause::UnstablePhysics, detail: format!("the physics state became invalid: {why}") })),
         }
     }
 

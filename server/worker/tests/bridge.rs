@@ -83,6 +83,10 @@ fn serve(mode: &str, conn: std::os::unix::net::UnixStream) {
                 t += 33_333_333;
                 if joints[0] > 100.0 {
                     json!({"op": "error", "message": "unsafe"}).to_string()
+                } else if mode == "protective_stop" && t >= 90 * 33_333_333 {
+                    json!({"op": "done", "protective_stop": "external force on joint 4 above 30 N·m"}).to_string()
+                } else if mode == "bad_stop" && t >= 3 * 33_333_333 {
+                    json!({"op": "done", "protective_stop": 7}).to_string()
                 } else {
                     json!({"op": "done"}).to_string()
                 }
@@ -171,6 +175,33 @@ fn an_episode_runs_on_a_real_cell_through_the_driver() {
     let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
     let meta = mcap::read::metadata(&bytes, index).unwrap().metadata;
     assert_eq!((meta["source"].as_str(), meta["robot"].as_str(), meta["reward_g"].as_str()), ("policy", "lab-arm", "12.500"));
+}
+
+#[test]
+fn a_protective_stop_ends_the_episode_as_the_policys_doing() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("driver.sock");
+    let _driver = start_driver("protective_stop", &socket);
+    let mut robot = DriverRobot::connect(DriverAddr::Unix(socket)).unwrap();
+    let path = dir.path().join("stopped.mcap");
+    let outcome = episode::run(&mut robot, Controller::Zero, &conditions(), &provenance(), &path).unwrap();
+    let stop = outcome.stop.expect("stopped");
+    assert_eq!(stop.cause, portal_protocol::worker::TrialCause::ProtectiveStop);
+    assert!(stop.detail.contains("external force"), "{}", stop.detail);
+    assert_eq!(outcome.steps, 90, "ends at the stop, not the horizon");
+    assert_eq!((outcome.reward_g, outcome.success), (Some(12.5), Some(false)), "measured then; never a success");
+    let bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
+    let meta = mcap::read::metadata(&bytes, index).unwrap().metadata;
+    assert_eq!(meta["stop_cause"], "protective_stop");
+
+    // A driver that says something else than a reason is a fault, not a stop.
+    let socket = dir.path().join("bad.sock");
+    let _bad = start_driver("bad_stop", &socket);
+    let mut robot = DriverRobot::connect(DriverAddr::Unix(socket)).unwrap();
+    let err = episode::run(&mut robot, Controller::Zero, &conditions(), &provenance(), &dir.path().join("bad.mcap")).unwrap_err();
+    assert!(matches!(err, episode::EpisodeError::Robot(RobotError::Fault(_))), "{err}");
 }
 
 #[test]

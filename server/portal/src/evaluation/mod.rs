@@ -8,7 +8,7 @@ pub mod queue;
 pub mod scheduler;
 pub mod submit;
 
-use portal_protocol::worker::TrialReport;
+use portal_protocol::worker::{TrialCause, TrialReport};
 use portal_store::TrialOutcome;
 
 /// Text from a worker is bounded and stripped of control characters before it is stored.
@@ -19,14 +19,19 @@ fn clean_text(s: &str) -> String {
 pub fn trial_outcome(report: TrialReport) -> TrialOutcome {
     let finite = |v: Option<f32>| v.filter(|x| x.is_finite()).map(f64::from);
     match report {
-        TrialReport::Finished { episode_id, reward_g, success, duration_ms, inference_ms } => TrialOutcome::Finished {
+        TrialReport::Finished { episode_id, reward_g, success, duration_ms, inference_ms, stop } => TrialOutcome::Finished {
             reward_g: finite(reward_g),
             success,
             duration_ms: duration_ms.min(i64::MAX as u64) as i64,
             inference_ms: finite(inference_ms),
             episode_id: Some(clean_text(&episode_id)),
+            stop: stop.map(|s| (s.cause, clean_text(&s.detail))),
         },
-        TrialReport::PolicyFailed { error, episode_id } => TrialOutcome::PolicyFailed { error: clean_text(&error), episode_id: episode_id.map(|e| clean_text(&e)) },
+        TrialReport::PolicyFailed { error, episode_id, cause } => TrialOutcome::PolicyFailed {
+            error: clean_text(&error),
+            episode_id: episode_id.map(|e| clean_text(&e)),
+            cause: cause.unwrap_or(TrialCause::PolicyError),
+        },
         TrialReport::RobotFault { error } => TrialOutcome::RobotFault { error: clean_text(&error) },
     }
 }

@@ -93,6 +93,8 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
         trials: trials
             .into_iter()
             .map(|t| TrialStatus {
+                cause: t.cause(),
+                cause_detail: t.cause().map(|_| t.error.clone()),
                 id: t.id,
                 position: t.position,
                 state: t.state,
@@ -253,6 +255,8 @@ pub async fn page(
                 split: t.split.clone(),
                 conditions: format!("{} · {} · {} · seed {}", t.target, t.material, t.location, t.seed),
                 state: t.state.clone(),
+                cause: t.cause.as_ref().map(|c| c.as_str().replace('_', " ")).unwrap_or_else(|| "—".into()),
+                cause_detail: t.cause_detail.clone().unwrap_or_default(),
                 reward: opt(t.reward_g, "g"),
                 success: match t.success {
                     Some(true) => "yes",
