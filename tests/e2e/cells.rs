@@ -157,3 +157,68 @@ async fn a_worker_with_a_revoked_token_stops() {
     };
     assert!(!status.success(), "a refused worker exits with an error");
 }
+
+#[tokio::test]
+async fn a_worker_process_killed_mid_trial_has_its_trial_run_again_and_counted_once() {
+    let t = TestServer::start_with(crate::scheduling::quick).await;
+    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "remote-pour", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    let researcher = t.create_user("kill@example.org", portal_protocol::Role::Researcher).await;
+    let pat = t.token_for(&researcher).await;
+    let form = reqwest::multipart::Form::new().text("task", "pouring").text("name", "survives a crash").part(
+        "package",
+        reqwest::multipart::Part::bytes(crate::scheduling::valid_package(portal_protocol::Task::Pouring)).file_name("p.tar"),
+    );
+    let res = t.api(&pat).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::CREATED);
+    let sub: portal_protocol::api::SubmissionCreated = res.json().await.unwrap();
+
+    let spool = t.config.storage.data_dir.join("worker-spool");
+    let mut worker = spawn_worker(&t.base, &token, &spool);
+    // Wait until the cell is in the middle of a trial, then SIGKILL the process.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let victim = loop {
+        let trials = t.store().trials(sub.id).await.unwrap();
+        if let Some(tr) = trials.iter().find(|tr| tr.state == "running" && tr.robot_id == Some(robot.id)) {
+            break tr.clone();
+        }
+        assert!(Instant::now() < deadline, "no trial started");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    worker.0.kill().unwrap(); // SIGKILL: no goodbye, no result, no upload
+    worker.0.wait().unwrap();
+
+    // The lease runs out and the trial goes back to the queue, its attempt counted.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let tr = t.store().trial(victim.id).await.unwrap().unwrap();
+        if tr.state == "queued" {
+            assert_eq!(tr.attempts, 1);
+            break;
+        }
+        assert!(tr.state == "running" && Instant::now() < deadline, "the killed cell's trial: {tr:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // A new worker process runs it (first in grid order) to its end, once.
+    let _again = spawn_worker(&t.base, &token, &spool);
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let done = loop {
+        let tr = t.store().trial(victim.id).await.unwrap().unwrap();
+        if tr.state == "finished" {
+            break tr;
+        }
+        assert!(Instant::now() < deadline, "the re-queued trial did not finish: {tr:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(done.attempts, 2);
+    assert!(done.reward_g.is_some() && done.episode_id.is_some());
+    let cancelled = t.api(&pat).post(t.url(&format!("/api/v1/submissions/{}/cancel", sub.id))).send().await.unwrap();
+    assert_eq!(cancelled.status(), reqwest::StatusCode::OK);
+    let status: portal_protocol::api::SubmissionStatus = t.api(&pat).get(t.url(&format!("/api/v1/submissions/{}", sub.id))).send().await.unwrap().json().await.unwrap();
+    let counted: Vec<_> = status.trials.iter().filter(|tr| tr.id == victim.id).collect();
+    assert_eq!(counted.len(), 1);
+    assert_eq!(counted[0].state, "finished");
+    assert_eq!(status.results.all.trials as usize, status.trials.iter().filter(|tr| tr.state == "finished" || tr.state == "failed").count());
+}

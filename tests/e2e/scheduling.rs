@@ -56,7 +56,7 @@ impl FakeCell {
         cell
     }
 
-    async fn heartbeat(&mut self, busy: bool) {
+    pub(crate) async fn heartbeat(&mut self, busy: bool) {
         self.seq += 1;
         let _ = self.ws.send(Message::text(WorkerMessage::Heartbeat { seq: self.seq, busy }.encode())).await;
     }
@@ -463,5 +463,48 @@ async fn failing_on_purpose_never_raises_a_score() {
     let raw: serde_json::Value = t.api(&token).get(t.url(&format!("/api/v1/submissions/{crasher}"))).send().await.unwrap().json().await.unwrap();
     let raw_trials = raw["trials"].as_array().unwrap();
     assert!(raw_trials.iter().any(|tr| tr["cause"] == "collision") && raw_trials.iter().any(|tr| tr["cause"] == "policy_error"));
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn busy_heartbeats_renew_a_lease_and_silence_loses_it() {
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("long@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let id = submit(&t, &token, "slow trials").await;
+    let (robot_id, cell_token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &cell_token, "scooping").await;
+    let lease_ms = t.config.trial_lease_ms;
+
+    // A trial that takes three lease periods, with busy heartbeats, keeps its lease.
+    let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+    let first_expiry = t.store().trial(leased.trial_id).await.unwrap().unwrap().lease_expires_at.unwrap();
+    let until = Instant::now() + Duration::from_millis(3 * lease_ms);
+    while Instant::now() < until {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        cell.heartbeat(true).await;
+    }
+    let held = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+    assert_eq!((held.state.as_str(), held.robot_id, held.attempts), ("running", Some(robot_id), 1), "still leased to the cell");
+    assert!(held.lease_expires_at.unwrap() > first_expiry + 2 * lease_ms as i64 - 500, "the heartbeats moved the expiry on");
+    cell.finish(&leased, 30.0).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let done = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+    assert_eq!((done.state.as_str(), done.attempts, done.reward_g), ("finished", 1, Some(30.0)));
+
+    // A cell that stops heartbeating (a hung worker) loses the lease: the trial is queued
+    // again for the next healthy cell.
+    let leased = cell.next_trial(Duration::from_secs(10)).await.expect("another trial");
+    let deadline = Instant::now() + Duration::from_millis(lease_ms + 5000);
+    loop {
+        let lost = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+        if lost.state == "queued" {
+            assert_eq!((lost.attempts, lost.robot_id, lost.lease_id), (1, None, None));
+            break;
+        }
+        assert!(Instant::now() < deadline, "the silent cell kept its lease: {lost:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(status(&t, &token, id).await.state, "running");
     t.stop().await;
 }

@@ -121,6 +121,16 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     assert_eq!(decoded.frames as u32, trial.video.as_ref().unwrap().frames);
     assert!(decoded.duration_ms > 11_000, "{}", decoded.duration_ms);
     assert!(decoded.mean_luma > 10.0 && decoded.mean_luma < 245.0, "a real picture, not a blank: {}", decoded.mean_luma);
+    // FFmpeg reads every trial's video: H.264, the stated size, frames ≈ duration × rate, and
+    // a decode without errors.
+    for trial in &done.trials {
+        let bytes = t.api(&token).get(t.url(trial.video_url.as_ref().unwrap())).send().await.unwrap().bytes().await.unwrap();
+        let Some(p) = crate::video::ffprobe(&bytes) else { break };
+        let info = trial.video.as_ref().unwrap();
+        assert_eq!((p.codec.as_str(), p.width, p.height, p.frames), ("h264", info.width, info.height, info.frames), "trial {}: {p:?}", trial.id);
+        let expected = p.duration_s * p.fps;
+        assert!((f64::from(p.frames) - expected).abs() <= 2.0, "trial {}: {} frames in {:.2} s at {:.2} fps", trial.id, p.frames, p.duration_s, p.fps);
+    }
     // Seeking players fetch byte ranges.
     let res = t.api(&token).get(&url).header("range", "bytes=100-199").send().await.unwrap();
     assert_eq!(res.status(), StatusCode::PARTIAL_CONTENT);
