@@ -222,3 +222,42 @@ async fn a_worker_process_killed_mid_trial_has_its_trial_run_again_and_counted_o
     assert_eq!(counted[0].state, "finished");
     assert_eq!(status.results.all.trials as usize, status.trials.iter().filter(|tr| tr.state == "finished" || tr.state == "failed").count());
 }
+
+/// Runs a simulated cell with a standing fault in this process, over the real worker protocol.
+async fn faulty_cell(t: &TestServer, name: &str, fault: portal_worker::SimFault) -> (i64, tokio::sync::watch::Sender<bool>) {
+    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, name, "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let config = portal_worker::WorkerConfig {
+        server: t.base.clone(),
+        token,
+        max_backoff: Duration::from_secs(1),
+        spool_dir: t.config.storage.data_dir.join(format!("{name}-spool")),
+    };
+    tokio::spawn(portal_worker::run(config, portal_worker::SimRobot::with_fault(portal_protocol::Task::Pouring, fault), stopped));
+    (robot.id, stop)
+}
+
+#[tokio::test]
+async fn a_degraded_simulated_cell_fails_its_self_check_and_is_quarantined() {
+    let t = TestServer::start().await;
+    for (name, fault, failing) in [("blind", portal_worker::SimFault::BlindCamera, "camera"), ("corrupt", portal_worker::SimFault::CorruptPhysics, "physics")] {
+        let (id, stop) = faulty_cell(&t, name, fault).await;
+        wait_for(&t.base, name, RobotStatus::Quarantined, Duration::from_secs(60)).await;
+        let events = t.store().robot_events(id, 20).await.unwrap();
+        let failed = events.iter().find(|e| e.kind == "self_check_failed").unwrap_or_else(|| panic!("{name}: {events:?}"));
+        assert!(failed.detail.contains(&format!("{failing}: FAILED")), "{name}: {}", failed.detail);
+        let _ = stop.send(true);
+    }
+    // A healthy cell next to them passes.
+    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "healthy", "panda-sim", true, &["pouring".into()]).await.unwrap_or_else(|_| panic!("register"));
+    let spool = t.config.storage.data_dir.join("healthy-spool");
+    let _worker = spawn_worker(&t.base, &token, &spool);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !t.store().robot_events(robot.id, 20).await.unwrap().iter().any(|e| e.kind == "self_check_passed") {
+        assert!(Instant::now() < deadline, "the healthy cell never passed its self-check");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    wait_for(&t.base, "healthy", RobotStatus::Idle, Duration::from_secs(10)).await;
+}

@@ -453,6 +453,22 @@ impl Sim {
         self.particles.len() as f32 * self.particle_mass_g
     }
 
+    /// Particles still whole: finite position and velocity, inside the room.
+    pub fn sound_particles(&self) -> usize {
+        self.particles
+            .iter()
+            .map(|h| &self.world.bodies[*h])
+            .filter(|b| b.translation().is_finite() && b.linvel().is_finite() && b.translation().z > -1.2 && b.translation().z < 2.0)
+            .count()
+    }
+
+    /// A fault drill: makes one particle's state NaN, as a corrupted physics state would.
+    pub fn inject_nan(&mut self) {
+        if let Some(h) = self.particles.first() {
+            self.world.bodies[*h].set_translation(Vec3::splat(f32::NAN), true);
+        }
+    }
+
     pub fn particle_count(&self) -> usize {
         self.particles.len()
     }

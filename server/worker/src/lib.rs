@@ -12,4 +12,4 @@ pub mod upload;
 
 pub use episode::{EpisodeOutcome, Provenance, VIDEO_HZ};
 pub use link::{RunError, WorkerConfig, run};
-pub use robot::{Action, Measured, Observation, Robot, RobotDescription, RobotError, SimRobot, sim_conditions};
+pub use robot::{Action, Measured, Observation, Robot, RobotDescription, RobotError, SimFault, SimRobot, sim_conditions};

@@ -76,16 +76,47 @@ pub trait Robot: Send + 'static {
     fn finish(&mut self) -> Result<Measured, RobotError>;
 }
 
+/// A fault a simulated cell can be given on purpose (fault drills, tests of quarantine): it
+/// stays with the cell, as a real defect would.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimFault {
+    /// The camera looks at nothing.
+    BlindCamera,
+    /// Every scene the cell builds has a corrupted (NaN) physics state.
+    CorruptPhysics,
+}
+
 /// The simulated TOTO cell for one task.
 pub struct SimRobot {
     task: Task,
     camera: CameraConfig,
     episode: Option<(Sim, Expert)>,
+    /// The scene the last episode left, which the self-check examines.
+    last: Option<Sim>,
+    fault: Option<SimFault>,
 }
 
 impl SimRobot {
     pub fn new(task: Task) -> Self {
-        SimRobot { task, camera: CameraConfig::default(), episode: None }
+        SimRobot { task, camera: CameraConfig::default(), episode: None, last: None, fault: None }
+    }
+
+    /// A cell with a standing fault.
+    pub fn with_fault(task: Task, fault: SimFault) -> Self {
+        let mut robot = SimRobot::new(task);
+        if fault == SimFault::BlindCamera {
+            robot.camera = CameraConfig { eye: [0.0, 0.0, 3.0], look_at: [0.0, 0.0, 10.0], ..robot.camera };
+        }
+        robot.fault = Some(fault);
+        robot
+    }
+
+    fn build(&self, conditions: &Conditions) -> Result<Sim, String> {
+        let mut sim = Sim::new(conditions)?;
+        if self.fault == Some(SimFault::CorruptPhysics) {
+            sim.inject_nan();
+        }
+        Ok(sim)
     }
 
     fn sim(&mut self) -> Result<&mut (Sim, Expert), RobotError> {
@@ -117,7 +148,14 @@ impl Robot for SimRobot {
     }
 
     fn self_check(&mut self) -> Vec<CheckOutcome> {
-        portal_sim::self_check::run(self.task, &self.camera)
+        let fresh = portal_sim::self_check::fresh_scene(self.task).map(|s| s.conditions.clone());
+        let mut current = self.episode.take().map(|(sim, _)| sim).or_else(|| self.last.take());
+        let checks = {
+            let robot = &*self;
+            portal_sim::self_check::check_cell(current.as_mut(), &robot.camera, || robot.build(fresh.as_ref().map_err(Clone::clone)?))
+        };
+        self.last = current;
+        checks
             .into_iter()
             .map(|c| CheckOutcome { name: c.name.into(), passed: c.passed, detail: c.detail })
             .collect()
@@ -129,7 +167,7 @@ impl Robot for SimRobot {
 
     fn reset(&mut self, conditions: &EpisodeConditions) -> Result<(), RobotError> {
         let conditions = sim_conditions(self.task, conditions)?;
-        let sim = Sim::new(&conditions).map_err(RobotError::Unsupported)?;
+        let sim = self.build(&conditions).map_err(RobotError::Unsupported)?;
         let expert = Expert::new(&sim);
         self.episode = Some((sim, expert));
         Ok(())
@@ -161,6 +199,8 @@ impl Robot for SimRobot {
 
     fn finish(&mut self) -> Result<Measured, RobotError> {
         let (sim, _) = self.episode.take().ok_or_else(|| RobotError::Unsupported("no episode is running".into()))?;
-        Ok(Measured { reward_g: Some(sim.reward_g()), success_threshold_g: sim.success_threshold_g() })
+        let measured = Measured { reward_g: Some(sim.reward_g()), success_threshold_g: sim.success_threshold_g() };
+        self.last = Some(sim);
+        Ok(measured)
     }
 }
