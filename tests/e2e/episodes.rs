@@ -161,8 +161,22 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     assert_eq!(t.api(&rt).get(t.url(&episode.recording_url)).send().await.unwrap().status(), StatusCode::FORBIDDEN);
     assert_eq!(t.api(&rt).get(t.url("/api/v1/episodes")).send().await.unwrap().status(), StatusCode::FORBIDDEN);
 
-    // The demonstration is now the task's validation set: a submitted policy gets the offline
-    // metric (TOTO §6.4). The example policy holds its joints (joint 7 nudged by 0.01 × the
+    // A catalogue of 10,000 more expert recordings, all newer, changes nothing: the metric is
+    // measured on the frozen validation set only.
+    t.execute_sql(&format!(
+        "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < 10000) \
+         INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, seed, duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at) \
+         SELECT 'bulk-' || CAST(i AS TEXT), {}, 'pouring', 'expert', 'scripted-expert', 'white-square-bowl', 'beans', 'front-left', i, 1000, 30, 10, 100, 'x', 'nowhere/' || CAST(i AS TEXT), 'passed', '', '{{}}', {} + i FROM n",
+        robot.id,
+        portal_store::now_millis()
+    ))
+    .await;
+    // Freeze a validation set of the one real demonstration (the portal records its own
+    // 12-demonstration set with simulated cells; `validation_sets_are_recorded_and_frozen`).
+    let set = t.store().freeze_validation_set("pouring", &[(episode.id.clone(), episode.sha256.clone())]).await.unwrap();
+    assert_eq!(set.label(), "pouring-v1");
+
+    // A submitted policy gets the offline metric (TOTO §6.4), named by its set. The example policy holds its joints (joint 7 nudged by 0.01 × the
     // image's mean), so its error is recomputed here from the recording: at a query every 0.8 s
     // (chunk 8 at 10 Hz), the held joints against the expert's commands at the 8 action times.
     let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
@@ -222,6 +236,7 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
         next = t + 800_000_000;
     }
     assert_eq!((offline.episodes, offline.queries), (1, queries));
+    assert_eq!(offline.offline_metric_set, "pouring-v1");
     let want = sse / n as f64;
     // The model computes in f32, so agree to 1e-5 relative.
     assert!((offline.mse - want).abs() <= 1e-9 + want * 1e-5, "offline MSE {} vs recomputed {want}", offline.mse);
@@ -409,5 +424,63 @@ async fn the_worker_retries_an_upload_until_the_server_is_back() {
     assert_eq!(receipt.sha256, sha);
     assert!(!sealed.exists() && uploader.pending().is_empty(), "confirmed uploads leave the spool");
     assert_eq!(t.store().episode(&id).await.unwrap().unwrap().sha256, sha);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn validation_sets_are_recorded_frozen_and_used_for_every_submission() {
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.validation_sets = true;
+    })
+    .await;
+    // Submitted before any set exists: measured once the set is frozen.
+    let researcher = t.create_user("early@example.org", Role::Researcher).await;
+    let rt = t.token_for(&researcher).await;
+    let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
+    let form = reqwest::multipart::Form::new()
+        .text("task", "pouring")
+        .text("name", "early bird")
+        .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
+    let created: portal_protocol::api::SubmissionCreated = t.api(&rt).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut sets = Vec::new();
+    for task in portal_protocol::Task::ALL {
+        let set = loop {
+            if let Some(set) = t.store().validation_set(task.as_str()).await.unwrap() {
+                break set;
+            }
+            assert!(Instant::now() < deadline, "no validation set for {task}");
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        };
+        assert_eq!((set.version, set.episodes.len()), (1, portal::results::validation::SET_SIZE), "{task}");
+        let split = portal_sim::split::of(task);
+        let seeds = portal::results::validation::seeds(task);
+        for (id, sha) in &set.episodes {
+            let e = t.store().episode(id).await.unwrap().expect("a catalogued episode");
+            assert_eq!((&e.sha256, e.source.as_str(), e.qa_status.as_str()), (sha, "expert", "passed"));
+            assert!(seeds.contains(&e.seed.unwrap()), "recorded at a validation seed");
+            assert_eq!(split.held_out_reason(&e.target, &e.material, &e.location), None, "at training conditions");
+        }
+        sets.push(set);
+    }
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let offline = loop {
+        let s: portal_protocol::api::SubmissionStatus = t.api(&rt).get(t.url(&format!("/api/v1/submissions/{}", created.id))).send().await.unwrap().json().await.unwrap();
+        if let Some(o) = s.offline {
+            break o;
+        }
+        assert!(Instant::now() < deadline, "the early submission was never measured");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    assert_eq!((offline.offline_metric_set.as_str(), offline.episodes), ("pouring-v1", 12));
+    // Frozen: a restart keeps the same sets.
+    let mut t = t;
+    t.stop_server().await;
+    t.start_again().await;
+    for set in &sets {
+        assert_eq!(t.store().validation_set(&set.task).await.unwrap().as_ref(), Some(set));
+    }
     t.stop().await;
 }

@@ -65,6 +65,7 @@ impl TestServer {
         config.sim_cells = 0;
         // Baselines would keep the cells busy for minutes; the tests that want them say so.
         config.baselines = false;
+        config.validation_sets = false;
         config.storage.database = test_database(dir.path()).await;
         tweak(&mut config);
         let server = portal::start(config.clone()).await.expect("server starts");
@@ -100,6 +101,21 @@ impl TestServer {
                 .await
                 .unwrap_or_else(|_| panic!("registering {name}"));
         (robot.id, token)
+    }
+
+    /// Runs one SQL statement straight on the test database (bulk fixtures the API would take
+    /// minutes to build).
+    pub async fn execute_sql(&self, sql: &str) {
+        match &self.config.storage.database {
+            DatabaseConfig::Sqlite { path } => {
+                let mut conn = sqlx::SqliteConnection::connect(&format!("sqlite://{}", path.display())).await.expect("the test database");
+                sqlx::query(sqlx::AssertSqlSafe(sql.to_owned())).execute(&mut conn).await.expect("the statement runs");
+            }
+            DatabaseConfig::Postgres { url } => {
+                let mut conn = sqlx::PgConnection::connect(url).await.expect("the test database");
+                sqlx::query(sqlx::AssertSqlSafe(sql.to_owned())).execute(&mut conn).await.expect("the statement runs");
+            }
+        }
     }
 
     pub fn store(&self) -> &dyn Store {

@@ -93,6 +93,11 @@ pub struct ServeArgs {
     /// expert, zero-action, random) for every task [default: true].
     #[arg(long, env = "PORTAL_BASELINES")]
     pub baselines: Option<bool>,
+    /// With simulated cells, record each task's offline-metric validation set (12 expert
+    /// demonstrations at fixed seeds) when it has none, and measure submissions on it
+    /// [default: true].
+    #[arg(long, env = "PORTAL_VALIDATION_SETS")]
+    pub validation_sets: Option<bool>,
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
@@ -129,6 +134,7 @@ struct FileConfig {
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
     baselines: Option<bool>,
+    validation_sets: Option<bool>,
     blob: Option<BlobConfig>,
 }
 
@@ -170,6 +176,7 @@ pub struct Config {
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
     pub baselines: bool,
+    pub validation_sets: bool,
 }
 
 impl StorageConfig {
@@ -264,6 +271,7 @@ impl Config {
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
             baselines: true,
+            validation_sets: true,
         }
     }
 
@@ -293,6 +301,7 @@ impl Config {
         pick!(trial_lease_ms);
         pick!(trial_max_attempts);
         pick!(baselines);
+        pick!(validation_sets);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }

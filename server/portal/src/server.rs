@@ -20,6 +20,8 @@ pub struct RunningServer {
     serve: JoinHandle<std::io::Result<()>>,
     maintenance: JoinHandle<()>,
     scheduler: JoinHandle<()>,
+    /// Keeps the offline metric's validation sets (with simulated cells only).
+    validation: Option<JoinHandle<()>>,
     cells: Option<crate::cells::Cells>,
 }
 
@@ -62,17 +64,21 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             })
             .await
     });
+    let mut validation = None;
     let cells = if sim_cells > 0 {
         let cells = crate::cells::start(&state, addr, sim_cells).await.context("starting simulated cells")?;
         tracing::info!(count = sim_cells, "simulated robot cells started");
         if state.config.baselines {
             crate::evaluation::baselines::ensure(&state).await.context("submitting the baselines")?;
         }
+        if state.config.validation_sets {
+            validation = Some(tokio::spawn(crate::results::validation::run(state.clone())));
+        }
         Some(cells)
     } else {
         None
     };
-    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, cells })
+    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, validation, cells })
 }
 
 /// Periodic housekeeping: expired sessions, idle rate-limit keys.
@@ -94,6 +100,9 @@ impl RunningServer {
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
         // No new trials go out while the cells stop.
         self.scheduler.abort();
+        if let Some(v) = &self.validation {
+            v.abort();
+        }
         if let Some(cells) = self.cells.take() {
             cells.stop().await;
         }

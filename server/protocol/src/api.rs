@@ -236,6 +236,8 @@ pub struct Results {
 pub struct OfflineMetric {
     /// Mean squared error of the predicted joint targets, rad².
     pub mse: f64,
+    /// The frozen validation set it was measured on, e.g. `scooping-v1`.
+    pub offline_metric_set: String,
     pub episodes: i64,
     pub queries: i64,
 }
@@ -270,8 +272,11 @@ pub struct LeaderboardRow {
     pub success_ci_high: Option<f64>,
     pub train: Stats,
     pub test: Stats,
-    /// The offline action error (rad², TOTO §6.4), when measured.
+    /// The offline action error (rad², TOTO §6.4), when measured on the task's current
+    /// validation set.
     pub offline_mse: Option<f64>,
+    /// That validation set, e.g. `scooping-v1`; `null` with `offline_mse`.
+    pub offline_metric_set: Option<String>,
     /// When the evaluation finished, Unix milliseconds.
     pub finished_at: i64,
 }

@@ -59,7 +59,7 @@ macro_rules! submission_columns {
     () => {
         "id, user_id, task, cell_class, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
          state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
-         started_at, finished_at, offline_mse, offline_episodes, offline_queries"
+         started_at, finished_at, offline_mse, offline_episodes, offline_queries, offline_set"
     };
 }
 pub(crate) use submission_columns;
@@ -883,15 +883,90 @@ macro_rules! impl_store {
                 .await?)
             }
 
-            async fn set_offline_metric(&self, id: i64, mse: f64, episodes: i64, queries: i64) -> crate::StoreResult<()> {
-                sqlx::query("UPDATE submissions SET offline_mse = $1, offline_episodes = $2, offline_queries = $3 WHERE id = $4")
+            async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> crate::StoreResult<()> {
+                sqlx::query("UPDATE submissions SET offline_mse = $1, offline_episodes = $2, offline_queries = $3, offline_set = $5 WHERE id = $4")
                     .bind(mse)
                     .bind(episodes)
                     .bind(queries)
                     .bind(id)
+                    .bind(set)
                     .execute(&self.pool)
                     .await?;
                 Ok(())
+            }
+
+            async fn validation_set(&self, task: &str) -> crate::StoreResult<Option<crate::ValidationSet>> {
+                let head: Option<(i64, i64)> = sqlx::query_as(
+                    "SELECT version, created_at FROM validation_sets WHERE task = $1 ORDER BY version DESC LIMIT 1",
+                )
+                .bind(task)
+                .fetch_optional(&self.pool)
+                .await?;
+                let Some((version, created_at)) = head else { return Ok(None) };
+                let episodes: Vec<(String, String)> = sqlx::query_as(
+                    "SELECT episode_id, sha256 FROM validation_episodes WHERE task = $1 AND version = $2 ORDER BY position",
+                )
+                .bind(task)
+                .bind(version)
+                .fetch_all(&self.pool)
+                .await?;
+                Ok(Some(crate::ValidationSet { task: task.to_owned(), version, created_at, episodes }))
+            }
+
+            async fn freeze_validation_set(&self, task: &str, episodes: &[(String, String)]) -> crate::StoreResult<crate::ValidationSet> {
+                let now = crate::now_millis();
+                let mut tx = self.begin_write().await?;
+                let latest: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM validation_sets WHERE task = $1")
+                    .bind(task)
+                    .fetch_one(&mut *tx)
+                    .await?;
+                let version = latest.unwrap_or(0) + 1;
+                sqlx::query("INSERT INTO validation_sets (task, version, created_at) VALUES ($1, $2, $3)")
+                    .bind(task)
+                    .bind(version)
+                    .bind(now)
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(|e| crate::error::conflict_on_unique(e, "another server froze this validation set version first"))?;
+                for (position, (episode_id, sha256)) in episodes.iter().enumerate() {
+                    sqlx::query("INSERT INTO validation_episodes (task, version, position, episode_id, sha256) VALUES ($1, $2, $3, $4, $5)")
+                        .bind(task)
+                        .bind(version)
+                        .bind(position as i64)
+                        .bind(episode_id)
+                        .bind(sha256)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+                tx.commit().await?;
+                Ok(crate::ValidationSet { task: task.to_owned(), version, created_at: now, episodes: episodes.to_vec() })
+            }
+
+            async fn expert_episodes_with_seeds(&self, task: &str, seeds: &[i64]) -> crate::StoreResult<Vec<crate::Episode>> {
+                // Seeds are numbers; one text parameter keeps any number of them in one query text.
+                let list = format!(",{},", seeds.iter().map(i64::to_string).collect::<Vec<_>>().join(","));
+                Ok(sqlx::query_as(concat!(
+                    "SELECT ", crate::backend::episode_columns!(), " FROM episodes \
+                     WHERE task = $1 AND source = 'expert' AND seed IS NOT NULL AND $2 LIKE ('%,' || CAST(seed AS TEXT) || ',%') \
+                     ORDER BY created_at, id"
+                ))
+                .bind(task)
+                .bind(list)
+                .fetch_all(&self.pool)
+                .await?)
+            }
+
+            async fn submissions_to_measure(&self, task: &str, set: &str, limit: i64) -> crate::StoreResult<Vec<crate::Submission>> {
+                Ok(sqlx::query_as(concat!(
+                    "SELECT ", crate::backend::submission_columns!(), " FROM submissions \
+                     WHERE task = $1 AND package_key IS NOT NULL AND (offline_set IS NULL OR offline_set <> $2) \
+                     ORDER BY id LIMIT $3"
+                ))
+                .bind(task)
+                .bind(set)
+                .bind(limit)
+                .fetch_all(&self.pool)
+                .await?)
             }
 
             async fn baselines(&self, task: &str, cell_class: &portal_protocol::CellClass) -> crate::StoreResult<Vec<crate::Submission>> {

@@ -220,8 +220,18 @@ pub trait Store: Send + Sync + 'static {
     async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>>;
     /// Changes whenever the board does: (finished submissions, latest finish).
     async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64)>;
-    /// Records the offline action error of a submission's policy (TOTO §6.4).
-    async fn set_offline_metric(&self, id: i64, mse: f64, episodes: i64, queries: i64) -> StoreResult<()>;
+    /// Records the offline action error of a submission's policy (TOTO §6.4) and the label of
+    /// the validation set it was measured on (`None`: it could not be measured on that set).
+    async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> StoreResult<()>;
+    /// The task's current (newest) validation set.
+    async fn validation_set(&self, task: &str) -> StoreResult<Option<ValidationSet>>;
+    /// Freezes a new version of the task's validation set, in one transaction. Conflict when
+    /// another server froze the same version first.
+    async fn freeze_validation_set(&self, task: &str, episodes: &[(String, String)]) -> StoreResult<ValidationSet>;
+    /// The task's expert demonstrations recorded with any of `seeds`, oldest first.
+    async fn expert_episodes_with_seeds(&self, task: &str, seeds: &[i64]) -> StoreResult<Vec<Episode>>;
+    /// Uploaded submissions of the task whose offline metric was not measured on `set`.
+    async fn submissions_to_measure(&self, task: &str, set: &str, limit: i64) -> StoreResult<Vec<Submission>>;
     /// The board's built-in baseline submissions, in any state.
     async fn baselines(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
 

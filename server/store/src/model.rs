@@ -348,11 +348,30 @@ pub struct Submission {
     pub offline_mse: Option<f64>,
     pub offline_episodes: Option<i64>,
     pub offline_queries: Option<i64>,
+    /// The validation set it was measured on, e.g. `scooping-v1`.
+    pub offline_set: Option<String>,
 }
 
 impl Submission {
     pub fn is_active(&self) -> bool {
         matches!(self.state.as_str(), "queued" | "running")
+    }
+}
+
+/// A frozen validation set of the offline metric: the task's demonstrations in order.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct ValidationSet {
+    pub task: String,
+    pub version: i64,
+    pub created_at: i64,
+    /// (episode id, SHA-256 of its recording).
+    pub episodes: Vec<(String, String)>,
+}
+
+impl ValidationSet {
+    /// How numbers measured on it are labelled, e.g. `scooping-v1`.
+    pub fn label(&self) -> String {
+        format!("{}-v{}", self.task, self.version)
     }
 }
 

@@ -6,7 +6,7 @@ use portal_protocol::api::{LeaderboardRow, Stats};
 const STAT_COLUMNS: [&str; 7] = ["trials", "reward_mean", "reward_std", "success_rate", "success_ci_low", "success_ci_high", "successes"];
 
 pub fn header() -> String {
-    let mut cols: Vec<String> = ["rank", "paired_p", "submission_id", "name", "method", "representation", "submitter", "baseline", "baseline_policy", "finished_at", "offline_mse"]
+    let mut cols: Vec<String> = ["rank", "paired_p", "submission_id", "name", "method", "representation", "submitter", "baseline", "baseline_policy", "finished_at", "offline_mse", "offline_metric_set"]
         .iter()
         .map(|s| s.to_string())
         .collect();
@@ -59,6 +59,7 @@ pub fn row(r: &LeaderboardRow) -> String {
         text(r.baseline_policy.as_deref().unwrap_or("")),
         r.finished_at.to_string(),
         num(r.offline_mse),
+        text(r.offline_metric_set.as_deref().unwrap_or("")),
     ];
     for s in [&all, &r.train, &r.test] {
         cells.extend(stats(s));

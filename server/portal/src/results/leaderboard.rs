@@ -187,7 +187,14 @@ impl Leaderboards {
 }
 
 async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64)) -> portal_store::StoreResult<Board> {
-    let subs = store.finished_submissions(task, cell_class).await?;
+    let mut subs = store.finished_submissions(task, cell_class).await?;
+    // One column, one validation set: values measured on an older set are left out until
+    // they are measured again on the current one.
+    let current = store.validation_set(task).await?.map(|v| v.label());
+    for s in subs.iter_mut().filter(|s| s.offline_set.is_none() || s.offline_set != current) {
+        s.offline_mse = None;
+        s.offline_set = None;
+    }
     let results = store.trial_results(task, cell_class).await?;
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let (all, best) = build(subs, results, &names);
@@ -261,6 +268,7 @@ fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, S
             train: r.train,
             test: r.test,
             offline_mse: s.offline_mse,
+            offline_metric_set: s.offline_set,
             finished_at: s.finished_at.unwrap_or(s.created_at),
         },
     }

@@ -6,6 +6,7 @@ pub mod csv;
 pub mod leaderboard;
 pub mod offline;
 pub mod stats;
+pub mod validation;
 
 pub use leaderboard::{Board, Entry, Leaderboards, Sort, View};
 

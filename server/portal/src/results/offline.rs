@@ -1,10 +1,10 @@
 //! The offline sanity metric of TOTO §6.4: how far a policy's actions are from an expert's on
 //! held-out demonstrations, measured without a robot.
 //!
-//! The validation set of a task is its catalogued expert demonstrations that passed QA — the
-//! scripted expert's recordings, including the expert baseline's evaluation rollouts. They
-//! are never given to submitters (trial data stays with admins), so they are held out from
-//! anything a policy was trained on. At each query point (every `chunk` policy steps along a
+//! The validation set of a task is a frozen, versioned list of expert demonstrations with
+//! their SHA-256 (`validation.rs`), recorded for the purpose and never given to submitters,
+//! so they are held out from anything a policy was trained on; every value names the set it
+//! was measured on. At each query point (every `chunk` policy steps along a
 //! demonstration) the policy sees the recorded camera frame and joints; its chunk of joint
 //! targets is compared with the expert's recorded commands at the same times. The metric is
 //! the mean squared error over the 7 joints, in rad².
@@ -12,12 +12,12 @@
 use std::sync::Arc;
 
 use portal_policy::{ActionMode, Policy};
-use portal_store::{EpisodeFilter, Submission};
+use portal_store::Submission;
 
 use crate::app::AppState;
+use crate::spool::{self, TempFile};
 
-/// At most this many demonstrations and queries per submission keep the cost bounded.
-pub const MAX_EPISODES: usize = 12;
+/// At most this many queries per demonstration keep the cost bounded.
 pub const MAX_QUERIES_PER_EPISODE: usize = 20;
 
 /// What one demonstration holds, in recording time (ns).
@@ -102,52 +102,66 @@ pub fn demo_error(policy: &Policy, demo: &Demo, max_queries: usize) -> Result<(f
     Ok((sse, values, queries))
 }
 
-/// Measures a submission's policy on its task's validation set and stores the result.
-/// Nothing is stored when the task has no validation set yet or the policy has no package.
+/// Measures a submission's policy on its task's current validation set and stores the
+/// result with the set's label. Nothing is stored when the task has no frozen set yet or the
+/// policy has no package. The package and each recording stream to temporary files (the
+/// recordings one at a time, each checked against the SHA-256 frozen with the set), so memory
+/// holds at most one recording, whatever the size of the catalogue.
 pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<f64>> {
     let Some(key) = sub.package_key.clone() else { return Ok(None) };
-    let filter = EpisodeFilter { robot_id: None, task: Some(sub.task.clone()), limit: 1000 };
-    let demos: Vec<_> =
-        app.store.episodes(filter).await?.into_iter().filter(|e| e.source == "expert" && e.qa_status == "passed").take(MAX_EPISODES).collect();
-    if demos.is_empty() {
-        return Ok(None);
-    }
-    let package = app.blobs.get(&key).await?;
-    let mut recordings = Vec::new();
-    for e in &demos {
-        recordings.push(app.blobs.get(&e.blob_key).await?);
-    }
-    let recordings = Arc::new(recordings);
-    let result = tokio::task::spawn_blocking(move || -> Result<(f64, u64, u64), String> {
-        let p = portal_policy::package::read(&package[..], u64::MAX)?;
-        let policy = Policy::load(&p.manifest, &p.model)?;
-        let camera = policy.manifest().observation.image.camera.clone();
-        let (mut sse, mut values, mut queries) = (0.0, 0, 0);
-        let mut episodes = 0;
-        for bytes in recordings.iter() {
-            let demo = read_demo(bytes, &camera)?;
-            let (s, v, q) = demo_error(&policy, &demo, MAX_QUERIES_PER_EPISODE)?;
-            if q > 0 {
-                episodes += 1;
-            }
-            (sse, values, queries) = (sse + s, values + v, queries + q);
-        }
-        if values == 0 {
-            return Err("the demonstrations gave nothing to compare".into());
-        }
-        Ok((sse / values as f64, episodes, queries))
+    let Some(set) = app.store.validation_set(&sub.task).await? else { return Ok(None) };
+    let too_large = || crate::error::AppError::PayloadTooLarge("too large".into());
+    let package = TempFile::new(app, "offline-package").await?;
+    let (_, stream) = app.blobs.get_stream(&key).await?;
+    spool::write_hashed(package.path(), stream, app.config.max_package_bytes, too_large).await?;
+    let path = package.path().to_owned();
+    let policy = tokio::task::spawn_blocking(move || -> Result<Policy, String> {
+        let file = std::fs::File::open(&path).map_err(|e| e.to_string())?;
+        let p = portal_policy::package::read(file, u64::MAX)?;
+        Policy::load(&p.manifest, &p.model)
     })
     .await?;
-    match result {
-        Ok((mse, episodes, queries)) => {
-            app.store.set_offline_metric(sub.id, mse, episodes as i64, queries as i64).await?;
-            Ok(Some(mse))
-        }
+    let policy = match policy {
+        Ok(p) => Arc::new(p),
         Err(why) => {
-            tracing::warn!(submission = sub.id, %why, "the offline metric could not be measured");
-            Ok(None)
+            tracing::warn!(submission = sub.id, %why, "the offline metric could not load the policy");
+            return Ok(None);
+        }
+    };
+    let (mut sse, mut values, mut queries, mut episodes) = (0.0, 0u64, 0u64, 0i64);
+    for (episode_id, sha256) in &set.episodes {
+        let Some(e) = app.store.episode(episode_id).await? else { anyhow::bail!("validation episode {episode_id} is gone") };
+        let file = TempFile::new(app, "offline-demo").await?;
+        let (_, stream) = app.blobs.get_stream(&e.blob_key).await?;
+        let (actual, _) = spool::write_hashed(file.path(), stream, app.config.max_episode_bytes, too_large).await?;
+        if &actual != sha256 {
+            anyhow::bail!("validation episode {episode_id} no longer matches the SHA-256 frozen with {}", set.label());
+        }
+        let (path, policy) = (file.path().to_owned(), policy.clone());
+        let one = tokio::task::spawn_blocking(move || -> Result<(f64, u64, u64), String> {
+            let bytes = std::fs::read(&path).map_err(|e| e.to_string())?;
+            let demo = read_demo(&bytes, &policy.manifest().observation.image.camera)?;
+            demo_error(&policy, &demo, MAX_QUERIES_PER_EPISODE)
+        })
+        .await?;
+        match one {
+            Ok((s, v, q)) => {
+                episodes += i64::from(q > 0);
+                (sse, values, queries) = (sse + s, values + v, queries + q);
+            }
+            Err(why) => {
+                tracing::warn!(submission = sub.id, %why, "the offline metric could not be measured");
+                return Ok(None);
+            }
         }
     }
+    if values == 0 {
+        tracing::warn!(submission = sub.id, "the validation set gave nothing to compare");
+        return Ok(None);
+    }
+    let mse = sse / values as f64;
+    app.store.set_offline_metric(sub.id, &set.label(), Some(mse), episodes, queries as i64).await?;
+    Ok(Some(mse))
 }
 
 /// Runs [`measure`] in the background (it reads recordings and runs the policy).

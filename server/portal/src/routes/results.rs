@@ -121,7 +121,10 @@ pub fn entry_view(e: &Entry, viewer: Option<&portal_store::User>) -> Leaderboard
         train: split_cell(&r.train),
         test: split_cell(&r.test),
         trials: r.trials,
-        offline: r.offline_mse.map(|m| format!("{m:.4} rad²")).unwrap_or_else(|| "—".into()),
+        offline: match (r.offline_mse, &r.offline_metric_set) {
+            (Some(m), Some(set)) => format!("{m:.4} rad² ({set})"),
+            _ => "—".into(),
+        },
         date: portal_web::fmt_time(r.finished_at),
         paper_url: public_link(&r.paper_url),
         code_url: public_link(&r.code_url),

@@ -72,8 +72,10 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
     let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
     Ok(SubmissionStatus {
         results,
-        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries) {
-            (Some(mse), Some(episodes), Some(queries)) => Some(portal_protocol::api::OfflineMetric { mse, episodes, queries }),
+        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {
+            (Some(mse), Some(episodes), Some(queries), Some(offline_metric_set)) => {
+                Some(portal_protocol::api::OfflineMetric { mse, offline_metric_set, episodes, queries })
+            }
             _ => None,
         },
         id: sub.id,
@@ -226,9 +228,12 @@ pub async fn page(
     };
     let r = &status.results;
     let offline = match (&status.offline, sub.baseline.is_some()) {
-        (Some(o), _) => format!("{:.4} rad² mean squared joint-action error on {} held-out expert demonstrations ({} policy queries)", o.mse, o.episodes, o.queries),
+        (Some(o), _) => format!(
+            "{:.4} rad² mean squared joint-action error on validation set {} ({} held-out expert demonstrations, {} policy queries)",
+            o.mse, o.offline_metric_set, o.episodes, o.queries
+        ),
         (None, true) => "not applicable to built-in policies".into(),
-        (None, false) => "not measured: the task has no validation set (expert demonstrations) yet".into(),
+        (None, false) => "not measured yet: the task's validation set is still being recorded, or the measurement is under way".into(),
     };
     Ok(portal_web::pages::SubmissionPage {
         layout: ctx.layout(format!("Submission {}", sub.name)),
