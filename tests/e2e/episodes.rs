@@ -65,6 +65,30 @@ fn synthetic_recording_with(path: &Path, task: &str, steps: u64, overrides: &[(&
     rec.finish(meta).unwrap();
 }
 
+/// Submits the pouring example package; the submission's id.
+async fn submit_example(t: &TestServer, token: &str, name: &str) -> i64 {
+    let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
+    let form = reqwest::multipart::Form::new()
+        .text("task", "pouring")
+        .text("name", name.to_owned())
+        .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
+    let created: portal_protocol::api::SubmissionCreated = t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
+    created.id
+}
+
+/// Waits for a submission's offline metric.
+async fn offline_metric(t: &TestServer, token: &str, id: i64, within: Duration) -> portal_protocol::api::OfflineMetric {
+    let deadline = Instant::now() + within;
+    loop {
+        let s: portal_protocol::api::SubmissionStatus = t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap();
+        if let Some(o) = s.offline {
+            return o;
+        }
+        assert!(Instant::now() < deadline, "submission {id} got no offline metric in time");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
 async fn put(t: &TestServer, token: &str, id: &str, sha: Option<&str>, body: Vec<u8>) -> reqwest::Response {
     let mut req = t.api(token).put(t.url(&format!("/api/v1/worker/episodes/{id}"))).body(body);
     if let Some(sha) = sha {
@@ -139,6 +163,7 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let meta_index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
     let meta = mcap::read::metadata(&bytes, meta_index).unwrap().metadata;
     assert_eq!(meta["robot"], "sim-pouring");
+    assert!(meta.contains_key("deepest_contact"), "the cell reports how deep the arm went into anything");
     assert_eq!(meta["seed"], episode.seed.unwrap().to_string());
 
     // The robot's page lists it, its history has it, and it checked itself afterwards.
@@ -179,21 +204,8 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     // A submitted policy gets the offline metric (TOTO §6.4), named by its set. The example policy holds its joints (joint 7 nudged by 0.01 × the
     // image's mean), so its error is recomputed here from the recording: at a query every 0.8 s
     // (chunk 8 at 10 Hz), the held joints against the expert's commands at the 8 action times.
-    let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
-    let form = reqwest::multipart::Form::new()
-        .text("task", "pouring")
-        .text("name", "offline check")
-        .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
-    let created: portal_protocol::api::SubmissionCreated = t.api(&rt).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let offline = loop {
-        let s: portal_protocol::api::SubmissionStatus = t.api(&rt).get(t.url(&format!("/api/v1/submissions/{}", created.id))).send().await.unwrap().json().await.unwrap();
-        if let Some(o) = s.offline {
-            break o;
-        }
-        assert!(Instant::now() < deadline, "no offline metric within a minute");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    };
+    let created = submit_example(&t, &rt, "offline check").await;
+    let offline = offline_metric(&t, &rt, created, Duration::from_secs(60)).await;
     let (mut joints, mut commands, mut frames) = (Vec::new(), Vec::new(), Vec::new());
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
@@ -241,7 +253,7 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     // The model computes in f32, so agree to 1e-5 relative.
     assert!((offline.mse - want).abs() <= 1e-9 + want * 1e-5, "offline MSE {} vs recomputed {want}", offline.mse);
     assert!(offline.mse > 0.0, "the expert moves, the example holds still");
-    let (_, page) = t.session_for(&researcher).await.get_text(&format!("/submissions/{}", created.id)).await;
+    let (_, page) = t.session_for(&researcher).await.get_text(&format!("/submissions/{created}")).await;
     assert!(page.contains("held-out expert demonstrations"), "the page shows the metric");
     t.stop().await;
 }
@@ -437,12 +449,7 @@ async fn validation_sets_are_recorded_frozen_and_used_for_every_submission() {
     // Submitted before any set exists: measured once the set is frozen.
     let researcher = t.create_user("early@example.org", Role::Researcher).await;
     let rt = t.token_for(&researcher).await;
-    let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
-    let form = reqwest::multipart::Form::new()
-        .text("task", "pouring")
-        .text("name", "early bird")
-        .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
-    let created: portal_protocol::api::SubmissionCreated = t.api(&rt).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
+    let created = submit_example(&t, &rt, "early bird").await;
 
     let deadline = Instant::now() + Duration::from_secs(300);
     let mut sets = Vec::new();
@@ -465,15 +472,7 @@ async fn validation_sets_are_recorded_frozen_and_used_for_every_submission() {
         }
         sets.push(set);
     }
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let offline = loop {
-        let s: portal_protocol::api::SubmissionStatus = t.api(&rt).get(t.url(&format!("/api/v1/submissions/{}", created.id))).send().await.unwrap().json().await.unwrap();
-        if let Some(o) = s.offline {
-            break o;
-        }
-        assert!(Instant::now() < deadline, "the early submission was never measured");
-        tokio::time::sleep(Duration::from_millis(500)).await;
-    };
+    let offline = offline_metric(&t, &rt, created, Duration::from_secs(120)).await;
     assert_eq!((offline.offline_metric_set.as_str(), offline.episodes), ("pouring-v1", 12));
     // Frozen: a restart keeps the same sets.
     let mut t = t;

@@ -1,10 +1,11 @@
 //! Simulator real-time factor and scripted-expert success, per task.
 //!
-//! `cargo bench -p portal-sim --bench realtime [-- TRIALS]` runs the expert on TRIALS (default
-//! 36) training conditions per task — every location × training target × two training
-//! materials — rendering the default camera at the 10 Hz video rate, on one thread. The
-//! baseline is real time: RTF = simulated seconds / wall seconds (median over trials), also
-//! reported for the physics alone in the same run.
+//! `cargo bench -p portal-sim --bench realtime [-- TRIALS]` runs the expert on every training
+//! condition of the task's split (3 seen locations × 3 seen targets × 3 seen materials = 27,
+//! or the first TRIALS of them), rendering the default camera at the 10 Hz video rate, on one
+//! thread. The baseline is real time: RTF = simulated seconds / wall seconds (median over
+//! trials), also reported for the physics alone in the same run. It also reports how deep the
+//! arm and tool went into the table or a container (the deepest contact over all trials).
 
 use std::time::Instant;
 
@@ -12,7 +13,7 @@ use portal_protocol::Task;
 use portal_sim::camera::{CameraConfig, render};
 use portal_sim::cell::success_threshold_g;
 use portal_sim::expert::Expert;
-use portal_sim::{Conditions, Location, MATERIALS, Sim, TARGETS};
+use portal_sim::{Conditions, Sim};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -20,20 +21,25 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let trials: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(36);
+    let limit: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(usize::MAX);
     let cam = CameraConfig::default();
-    let targets: Vec<_> = TARGETS.iter().filter(|t| !t.held_out).collect();
-    let materials: Vec<_> = MATERIALS.iter().filter(|m| !m.held_out).take(2).collect();
-    println!("camera {}x{}, video frames at 10 Hz, {trials} trials per task", cam.width, cam.height);
+    println!("camera {}x{}, video frames at 10 Hz", cam.width, cam.height);
     for task in Task::ALL {
-        let (mut rtf_render, mut rtf_physics, mut successes, mut rewards) = (Vec::new(), Vec::new(), 0, Vec::new());
-        for i in 0..trials {
-            let loc = Location::ALL[i % 6];
-            let target = targets[(i / 6) % targets.len()];
-            let material = materials[(i / 18) % materials.len()];
-            let c = Conditions::new(task, target.id, material.id, loc, i as u64);
+        let split = portal_sim::split::of(task);
+        let mut conditions = Vec::new();
+        for loc in split.train_locations {
+            for target in split.seen_targets() {
+                for material in split.seen_materials() {
+                    conditions.push(Conditions::new(task, target.id, material.id, loc, conditions.len() as u64));
+                }
+            }
+        }
+        conditions.truncate(limit);
+        let trials = conditions.len();
+        let (mut rtf_render, mut rtf_physics, mut successes, mut rewards, mut deepest) = (Vec::new(), Vec::new(), 0, Vec::new(), 0f32);
+        for c in &conditions {
             for with_camera in [false, true] {
-                let mut sim = Sim::new(&c).unwrap();
+                let mut sim = Sim::new(c).unwrap();
                 let expert = Expert::new(&sim);
                 let t0 = Instant::now();
                 while !expert.done(&sim) {
@@ -51,18 +57,20 @@ fn main() {
                     if r > success_threshold_g(task) {
                         successes += 1;
                     }
+                    deepest = deepest.max(sim.deepest_contact().map_or(0.0, |c| c.depth_m));
                 } else {
                     rtf_physics.push(rtf);
                 }
             }
         }
         println!(
-            "{task:>9}: RTF median {:.1}x with camera ({:.1}x physics only); expert success {successes}/{trials} = {:.0}% (threshold {} g), median reward {:.1} g",
+            "{task:>9}: RTF median {:.1}x with camera ({:.1}x physics only); expert success {successes}/{trials} = {:.0}% (threshold {} g), median reward {:.1} g, deepest contact {:.0} mm",
             median(rtf_render),
             median(rtf_physics),
             100.0 * successes as f64 / trials as f64,
             success_threshold_g(task),
             median(rewards),
+            deepest * 1000.0,
         );
     }
 }

@@ -372,7 +372,7 @@ impl Robot for DriverRobot {
             serde_json::Value::Null => None,
             r => Some(r.as_f64().filter(|g| g.is_finite() && *g >= 0.0).ok_or_else(|| fault("reward_g must be a non-negative number or null"))? as f32),
         };
-        Ok(Measured { reward_g, success_threshold_g: task.success_threshold_g() })
+        Ok(Measured { reward_g, success_threshold_g: task.success_threshold_g(), deepest_contact: None })
     }
 }
 

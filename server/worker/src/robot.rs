@@ -44,12 +44,15 @@ pub struct Observation {
 }
 
 /// How an episode ended, as the cell measured it.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Measured {
     /// Grams in the target (`None` when the cell cannot weigh it, e.g. a real cell without a
     /// scale; someone enters it later).
     pub reward_g: Option<f32>,
     pub success_threshold_g: f32,
+    /// The deepest the arm or tool went into the table or a container, where the cell
+    /// measures it (the simulator), e.g. "the tool went 12 mm into the table at 4.1 s".
+    pub deepest_contact: Option<String>,
 }
 
 /// A robot cell as the worker drives it: the simulator or a real arm behind the driver bridge,
@@ -199,7 +202,11 @@ impl Robot for SimRobot {
 
     fn finish(&mut self) -> Result<Measured, RobotError> {
         let (sim, _) = self.episode.take().ok_or_else(|| RobotError::Unsupported("no episode is running".into()))?;
-        let measured = Measured { reward_g: Some(sim.reward_g()), success_threshold_g: sim.success_threshold_g() };
+        let measured = Measured {
+            reward_g: Some(sim.reward_g()),
+            success_threshold_g: sim.success_threshold_g(),
+            deepest_contact: sim.deepest_contact().map(|c| c.to_string()),
+        };
         self.last = Some(sim);
         Ok(measured)
     }

@@ -138,6 +138,13 @@ fn conditions() -> EpisodeConditions {
     }
 }
 
+/// The `episode` metadata record of a recording.
+fn episode_metadata(bytes: &[u8]) -> std::collections::BTreeMap<String, String> {
+    let summary = mcap::Summary::read(bytes).unwrap().unwrap();
+    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
+    mcap::read::metadata(bytes, index).unwrap().metadata
+}
+
 fn provenance() -> Provenance {
     Provenance { robot: "lab-arm".into(), actor: "zero-action".into(), extra: Vec::new() }
 }
@@ -171,9 +178,7 @@ fn an_episode_runs_on_a_real_cell_through_the_driver() {
     assert_eq!(counts["/robot/command"], 360);
     assert_eq!(counts["/camera/front/rgb"], 120);
     assert_eq!(counts["/camera/front/depth"], 120);
-    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
-    let meta = mcap::read::metadata(&bytes, index).unwrap().metadata;
+    let meta = episode_metadata(&bytes);
     assert_eq!((meta["source"].as_str(), meta["robot"].as_str(), meta["reward_g"].as_str()), ("policy", "lab-arm", "12.500"));
 }
 
@@ -190,11 +195,7 @@ fn a_protective_stop_ends_the_episode_as_the_policys_doing() {
     assert!(stop.detail.contains("external force"), "{}", stop.detail);
     assert_eq!(outcome.steps, 90, "ends at the stop, not the horizon");
     assert_eq!((outcome.reward_g, outcome.success), (Some(12.5), Some(false)), "measured then; never a success");
-    let bytes = std::fs::read(&path).unwrap();
-    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
-    let meta = mcap::read::metadata(&bytes, index).unwrap().metadata;
-    assert_eq!(meta["stop_cause"], "protective_stop");
+    assert_eq!(episode_metadata(&std::fs::read(&path).unwrap())["stop_cause"], "protective_stop");
 
     // A driver that says something else than a reason is a fault, not a stop.
     let socket = dir.path().join("bad.sock");
