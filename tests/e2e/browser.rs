@@ -261,3 +261,80 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }
+
+/// Widths at which no page may need sideways scrolling (a table scrolls inside its wrapper).
+async fn fits_width(c: &Client, what: &str) {
+    let v = c.execute("return [document.documentElement.scrollWidth, window.innerWidth];", vec![]).await.unwrap();
+    let (content, viewport) = (v[0].as_f64().unwrap(), v[1].as_f64().unwrap());
+    let wide = c
+        .execute(
+            "return [...document.querySelectorAll('body *')].filter(e => e.getBoundingClientRect().right > window.innerWidth + 1 && !e.closest('.table-wrap')).slice(0, 5).map(e => e.tagName + '.' + e.className + '#' + e.id + ' ' + Math.round(e.getBoundingClientRect().right));",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert!(content <= viewport + 1.0, "{what}: the page is {content} px wide in a {viewport} px window: {wide}");
+}
+
+#[tokio::test]
+async fn an_admin_opens_a_real_board_and_the_leaderboard_gets_a_tab_for_it() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let t = TestServer::start().await;
+    let c = &chrome.client;
+    t.register_robot_as("real-1", &["pouring"], "panda", false).await;
+
+    c.goto(&t.url("/signup")).await.unwrap();
+    fill(c, "#email", "boss@example.org").await;
+    fill(c, "#display_name", "Boss").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+    let me = t.store().credentials_by_email("boss@example.org").await.unwrap().unwrap().user;
+    let cli = portal_store::AuditActor::CLI;
+    t.store().set_user_role(cli, me.id, portal_protocol::Role::Admin).await.unwrap();
+
+    for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
+        c.set_window_size(width, height).await.unwrap();
+        c.goto(&t.url("/admin/boards")).await.unwrap();
+        fits_width(c, &format!("/admin/boards ({name})")).await;
+        screenshot(c, &format!("admin-boards-{name}")).await;
+    }
+    c.set_window_size(1280, 900).await.unwrap();
+    let rows = c.find(Locator::Css("#boards tbody")).await.unwrap().text().await.unwrap();
+    assert!(rows.contains("panda-sim") && !rows.contains("panda-real"), "{rows}");
+    c.find(Locator::Css("#board-task option[value='pouring']")).await.unwrap().click().await.unwrap();
+    c.find(Locator::Css("#board-class option[value='panda-real']")).await.unwrap().click().await.unwrap();
+    click(c, "form[action='/admin/boards'] input[name='baselines']").await;
+    click(c, "form[action='/admin/boards'] button[type=submit]").await;
+    wait_for_path(c, "/admin/boards").await;
+    let flash = c.wait().for_element(Locator::Css(".flash-success")).await.unwrap().text().await.unwrap();
+    assert!(flash.contains("panda-real board of pouring is open") && flash.contains("2 baselines"), "{flash}");
+    let rows = c.find(Locator::Css("#boards tbody")).await.unwrap().text().await.unwrap();
+    assert!(rows.contains("panda-real"), "{rows}");
+
+    // The task's leaderboard offers the new board as a tab; the tab says which cells it ranks.
+    c.goto(&t.url("/leaderboard/pouring")).await.unwrap();
+    click(c, "nav.cell-classes a[data-cell-class='panda-real']").await;
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while c.current_url().await.unwrap().query() != Some("cell_class=panda-real") {
+        assert!(Instant::now() < deadline, "the tab did not open the real board");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let h1 = c.find(Locator::Css("h1")).await.unwrap().text().await.unwrap();
+    assert!(h1.contains("on real panda cells"), "{h1}");
+    let current = c.find(Locator::Css("nav.cell-classes a[aria-current='page']")).await.unwrap().text().await.unwrap();
+    assert_eq!(current, "panda-real");
+    for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
+        c.set_window_size(width, height).await.unwrap();
+        fits_width(c, &format!("real leaderboard ({name})")).await;
+        screenshot(c, &format!("leaderboard-real-{name}")).await;
+    }
+
+    // The submit form offers the open cell classes, the simulated one first.
+    c.goto(&t.url("/submit")).await.unwrap();
+    let options = c.execute("return [...document.querySelectorAll('#cell_class option')].map(o => o.value);", vec![]).await.unwrap();
+    assert_eq!(options, serde_json::json!(["panda-sim", "panda-real"]));
+    fits_width(c, "/submit (phone)").await;
+    chrome.client.clone().close().await.unwrap();
+    t.stop().await;
+}
