@@ -79,8 +79,7 @@ async fn admin_api_lists_and_updates_users() {
     let admin = t.create_user("boss@example.org", Role::Admin).await;
     let user = t.create_user("worker@example.org", Role::Researcher).await;
     let api = t.api(&t.token_for(&admin).await);
-    let users: Vec<serde_json::Value> =
-        api.get(t.url("/api/v1/admin/users")).send().await.unwrap().json().await.unwrap();
+    let users: Vec<serde_json::Value> = api.get(t.url("/api/v1/admin/users")).send().await.unwrap().json().await.unwrap();
     assert_eq!(users.len(), 2);
     let res = api
         .patch(t.url(&format!("/api/v1/admin/users/{}", user.id)))
@@ -93,12 +92,7 @@ async fn admin_api_lists_and_updates_users() {
     assert_eq!((v["role"].as_str(), v["disabled"].as_bool()), (Some("operator"), Some(true)));
     let res = api.patch(t.url("/api/v1/admin/users/424242")).json(&serde_json::json!({"role": "admin"})).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::NOT_FOUND);
-    let res = api
-        .patch(t.url(&format!("/api/v1/admin/users/{}", user.id)))
-        .json(&serde_json::json!({"role": "god"}))
-        .send()
-        .await
-        .unwrap();
+    let res = api.patch(t.url(&format!("/api/v1/admin/users/{}", user.id))).json(&serde_json::json!({"role": "god"})).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY);
 }
 

@@ -31,8 +31,7 @@ async fn tokens_over_the_api() {
 #[tokio::test]
 async fn openapi_documents_every_api_route() {
     let t = TestServer::start().await;
-    let doc: serde_json::Value =
-        reqwest::get(t.url("/api/openapi.json")).await.unwrap().json().await.unwrap();
+    let doc: serde_json::Value = reqwest::get(t.url("/api/openapi.json")).await.unwrap().json().await.unwrap();
     assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
     for spec in portal::routes::route_specs() {
@@ -40,12 +39,7 @@ async fn openapi_documents_every_api_route() {
             continue;
         }
         let method = spec.method.as_str().to_lowercase();
-        assert!(
-            doc["paths"][spec.path][&method].is_object(),
-            "{} {} is not in the OpenAPI document",
-            spec.method,
-            spec.path
-        );
+        assert!(doc["paths"][spec.path][&method].is_object(), "{} {} is not in the OpenAPI document", spec.method, spec.path);
     }
     let me = &doc["paths"]["/api/v1/me"]["get"]["responses"]["200"]["content"]["application/json"]["schema"];
     assert_eq!(me["$ref"], "#/components/schemas/Me");

@@ -39,15 +39,12 @@ async fn login_goes_back_to_next_but_never_off_site() {
     t.create_user("bo@example.org", Role::Researcher).await;
     let b = t.browser();
     let csrf = b.csrf("/login").await;
-    let res = b
-        .post_form("/login", &[("_csrf", &csrf), ("email", "bo@example.org"), ("password", PASSWORD), ("next", "/account")])
-        .await;
+    let res = b.post_form("/login", &[("_csrf", &csrf), ("email", "bo@example.org"), ("password", PASSWORD), ("next", "/account")]).await;
     assert_eq!(location(&res), "/account");
     let b = t.browser();
     let csrf = b.csrf("/login").await;
-    let res = b
-        .post_form("/login", &[("_csrf", &csrf), ("email", "bo@example.org"), ("password", PASSWORD), ("next", "//evil.example/")])
-        .await;
+    let res =
+        b.post_form("/login", &[("_csrf", &csrf), ("email", "bo@example.org"), ("password", PASSWORD), ("next", "//evil.example/")]).await;
     assert_eq!(location(&res), "/");
 }
 
@@ -132,14 +129,8 @@ async fn forms_without_a_valid_csrf_token_are_rejected() {
     let res = s.http.post(t.url("/api/v1/tokens")).json(&serde_json::json!({"name": "x"})).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::FORBIDDEN);
     let csrf = s.csrf("/account").await;
-    let res = s
-        .http
-        .post(t.url("/api/v1/tokens"))
-        .header("x-csrf-token", csrf)
-        .json(&serde_json::json!({"name": "x"}))
-        .send()
-        .await
-        .unwrap();
+    let res =
+        s.http.post(t.url("/api/v1/tokens")).header("x-csrf-token", csrf).json(&serde_json::json!({"name": "x"})).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::CREATED);
 }
 
@@ -245,9 +236,7 @@ async fn closed_sign_up_refuses_new_accounts() {
     let b = t.browser();
     assert_eq!(b.get("/signup").await.status(), StatusCode::FORBIDDEN);
     let csrf = b.csrf("/login").await;
-    let res = b
-        .post_form("/signup", &[("_csrf", &csrf), ("email", "x@example.org"), ("display_name", "X"), ("password", PASSWORD)])
-        .await;
+    let res = b.post_form("/signup", &[("_csrf", &csrf), ("email", "x@example.org"), ("display_name", "X"), ("password", PASSWORD)]).await;
     assert_eq!(res.status(), StatusCode::FORBIDDEN);
     assert!(t.store().list_users().await.unwrap().is_empty());
 }

@@ -189,10 +189,7 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
     // The progress bar shows the upload reaching 100%.
     let deadline = Instant::now() + Duration::from_secs(15);
     loop {
-        let v = c
-            .execute("const p = document.getElementById('upload-progress'); return [!p.hidden, p.value];", vec![])
-            .await
-            .unwrap();
+        let v = c.execute("const p = document.getElementById('upload-progress'); return [!p.hidden, p.value];", vec![]).await.unwrap();
         let (shown, value) = (v[0].as_bool().unwrap(), v[1].as_f64().unwrap());
         if shown && value == 100.0 {
             break;
@@ -237,7 +234,13 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
     click(c, "#trials button.play").await;
     let deadline = Instant::now() + Duration::from_secs(20);
     let (ready, duration) = loop {
-        let v = c.execute("const v = document.getElementById('player-video'); return [v.readyState, v.duration || 0, v.error ? v.error.code : 0];", vec![]).await.unwrap();
+        let v = c
+            .execute(
+                "const v = document.getElementById('player-video'); return [v.readyState, v.duration || 0, v.error ? v.error.code : 0];",
+                vec![],
+            )
+            .await
+            .unwrap();
         let (ready, duration, error) = (v[0].as_f64().unwrap(), v[1].as_f64().unwrap(), v[2].as_f64().unwrap());
         assert_eq!(error, 0.0, "the video element reports a media error");
         if ready >= 2.0 && duration > 0.0 {

@@ -216,11 +216,15 @@ async fn a_worker_process_killed_mid_trial_has_its_trial_run_again_and_counted_o
     assert!(done.reward_g.is_some() && done.episode_id.is_some());
     let cancelled = t.api(&pat).post(t.url(&format!("/api/v1/submissions/{}/cancel", sub.id))).send().await.unwrap();
     assert_eq!(cancelled.status(), reqwest::StatusCode::OK);
-    let status: portal_protocol::api::SubmissionStatus = t.api(&pat).get(t.url(&format!("/api/v1/submissions/{}", sub.id))).send().await.unwrap().json().await.unwrap();
+    let status: portal_protocol::api::SubmissionStatus =
+        t.api(&pat).get(t.url(&format!("/api/v1/submissions/{}", sub.id))).send().await.unwrap().json().await.unwrap();
     let counted: Vec<_> = status.trials.iter().filter(|tr| tr.id == victim.id).collect();
     assert_eq!(counted.len(), 1);
     assert_eq!(counted[0].state, "finished");
-    assert_eq!(status.results.all.trials as usize, status.trials.iter().filter(|tr| tr.state == "finished" || tr.state == "failed").count());
+    assert_eq!(
+        status.results.all.trials as usize,
+        status.trials.iter().filter(|tr| tr.state == "finished" || tr.state == "failed").count()
+    );
 }
 
 /// Runs a simulated cell with a standing fault in this process, over the real worker protocol.
@@ -242,7 +246,9 @@ async fn faulty_cell(t: &TestServer, name: &str, fault: portal_worker::SimFault)
 #[tokio::test]
 async fn a_degraded_simulated_cell_fails_its_self_check_and_is_quarantined() {
     let t = TestServer::start().await;
-    for (name, fault, failing) in [("blind", portal_worker::SimFault::BlindCamera, "camera"), ("corrupt", portal_worker::SimFault::CorruptPhysics, "physics")] {
+    for (name, fault, failing) in
+        [("blind", portal_worker::SimFault::BlindCamera, "camera"), ("corrupt", portal_worker::SimFault::CorruptPhysics, "physics")]
+    {
         let (id, stop) = faulty_cell(&t, name, fault).await;
         wait_for(&t.base, name, RobotStatus::Quarantined, Duration::from_secs(60)).await;
         let events = t.store().robot_events(id, 20).await.unwrap();
@@ -251,7 +257,9 @@ async fn a_degraded_simulated_cell_fails_its_self_check_and_is_quarantined() {
         let _ = stop.send(true);
     }
     // A healthy cell next to them passes.
-    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "healthy", "panda-sim", true, &["pouring".into()]).await.unwrap_or_else(|_| panic!("register"));
+    let (robot, token) = portal::robots::register(t.store(), AuditActor::CLI, "healthy", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
     let spool = t.config.storage.data_dir.join("healthy-spool");
     let _worker = spawn_worker(&t.base, &token, &spool);
     let deadline = Instant::now() + Duration::from_secs(60);

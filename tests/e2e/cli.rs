@@ -21,23 +21,14 @@ fn storage_args(db: &DatabaseConfig, dir: &std::path::Path) -> Vec<String> {
 }
 
 fn run(args: &[String], stdin: &str) -> (bool, String, String) {
-    let mut child = Command::new(PORTAL)
-        .args(args)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("portal runs");
+    let mut child =
+        Command::new(PORTAL).args(args).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("portal runs");
     // The command may exit without reading its input (bad arguments, or it needs none).
     if let Err(e) = child.stdin.take().unwrap().write_all(stdin.as_bytes()) {
         assert_eq!(e.kind(), std::io::ErrorKind::BrokenPipe, "writing stdin: {e}");
     }
     let out = child.wait_with_output().unwrap();
-    (
-        out.status.success(),
-        String::from_utf8(out.stdout).unwrap(),
-        String::from_utf8(out.stderr).unwrap(),
-    )
+    (out.status.success(), String::from_utf8(out.stdout).unwrap(), String::from_utf8(out.stderr).unwrap())
 }
 
 #[tokio::test]
@@ -45,11 +36,10 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
     let base = storage_args(&db, dir.path());
-    let with = |extra: &[&str]| -> Vec<String> {
-        base.iter().cloned().chain(extra.iter().map(|s| s.to_string())).collect()
-    };
+    let with = |extra: &[&str]| -> Vec<String> { base.iter().cloned().chain(extra.iter().map(|s| s.to_string())).collect() };
 
-    let (ok, out, err) = run(&with(&["admin", "create-user", "--email", "Chief@Example.org", "--role", "admin"]), "a long admin password\n");
+    let (ok, out, err) =
+        run(&with(&["admin", "create-user", "--email", "Chief@Example.org", "--role", "admin"]), "a long admin password\n");
     assert!(ok, "{err}");
     assert!(out.contains("chief@example.org") && out.contains("admin"), "{out}");
 
@@ -83,12 +73,7 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     config.sim_cells = 0;
     config.storage.database = db;
     let server = portal::start(config).await.unwrap();
-    let res = reqwest::Client::new()
-        .get(format!("http://{}/api/v1/me", server.addr))
-        .bearer_auth(token)
-        .send()
-        .await
-        .unwrap();
+    let res = reqwest::Client::new().get(format!("http://{}/api/v1/me", server.addr)).bearer_auth(token).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
     let me: serde_json::Value = res.json().await.unwrap();
     assert_eq!((me["email"].as_str(), me["role"].as_str()), (Some("chief@example.org"), Some("admin")));

@@ -5,9 +5,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use portal_protocol::Role;
 use portal_protocol::api::{EpisodeInfo, EpisodeReceipt, RobotInfo, RobotStatus};
 use portal_protocol::worker::SHA256_HEADER;
-use portal_protocol::Role;
 use portal_sim::camera::RgbdFrame;
 use portal_worker::recording::EpisodeRecorder;
 use portal_worker::upload::Uploader;
@@ -72,7 +72,8 @@ async fn submit_example(t: &TestServer, token: &str, name: &str) -> i64 {
         .text("task", "pouring")
         .text("name", name.to_owned())
         .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
-    let created: portal_protocol::api::SubmissionCreated = t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
+    let created: portal_protocol::api::SubmissionCreated =
+        t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();
     created.id
 }
 
@@ -80,7 +81,8 @@ async fn submit_example(t: &TestServer, token: &str, name: &str) -> i64 {
 async fn offline_metric(t: &TestServer, token: &str, id: i64, within: Duration) -> portal_protocol::api::OfflineMetric {
     let deadline = Instant::now() + within;
     loop {
-        let s: portal_protocol::api::SubmissionStatus = t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap();
+        let s: portal_protocol::api::SubmissionStatus =
+            t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap();
         if let Some(o) = s.offline {
             return o;
         }
@@ -126,7 +128,8 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let api = t.api(&token);
     let deadline = Instant::now() + Duration::from_secs(120);
     let episode = loop {
-        let list: Vec<EpisodeInfo> = api.get(t.url(&format!("/api/v1/episodes?robot_id={}", robot.id))).send().await.unwrap().json().await.unwrap();
+        let list: Vec<EpisodeInfo> =
+            api.get(t.url(&format!("/api/v1/episodes?robot_id={}", robot.id))).send().await.unwrap().json().await.unwrap();
         if let Some(e) = list.into_iter().next() {
             break e;
         }
@@ -270,15 +273,49 @@ async fn uploads_are_checked_and_bad_ones_leave_nothing_behind() {
     let good_sha = sha256_hex(&good);
     let id = uuid::Uuid::new_v4().to_string();
 
-    let cases: Vec<(&str, String, Option<String>, Vec<u8>, StatusCode, &str)> = vec![
+    // (what, id, digest header, body, status, the error says)
+    type Case = (&'static str, String, Option<String>, Vec<u8>, StatusCode, &'static str);
+    let cases: Vec<Case> = vec![
         ("no digest", id.clone(), None, good.clone(), StatusCode::BAD_REQUEST, "SHA-256"),
         ("bad digest", id.clone(), Some("xyz".into()), good.clone(), StatusCode::BAD_REQUEST, "64 hexadecimal"),
         ("bad id", "not-a-uuid".into(), Some(good_sha.clone()), good.clone(), StatusCode::BAD_REQUEST, "UUID"),
         ("path in id", "..%2F..%2Fetc%2Fpasswd".into(), Some(good_sha.clone()), good.clone(), StatusCode::BAD_REQUEST, "UUID"),
-        ("corrupted", id.clone(), Some(good_sha.clone()), { let mut b = good.clone(); b[100] ^= 1; b }, StatusCode::UNPROCESSABLE_ENTITY, "checksum mismatch"),
-        ("not mcap", id.clone(), Some(sha256_hex(b"hello world")), b"hello world".to_vec(), StatusCode::UNPROCESSABLE_ENTITY, "not a valid MCAP"),
-        ("truncated", id.clone(), Some(sha256_hex(&good[..good.len() / 2])), good[..good.len() / 2].to_vec(), StatusCode::UNPROCESSABLE_ENTITY, "not an acceptable recording"),
-        ("too large", id.clone(), Some(sha256_hex(&vec![0u8; 300 * 1024])), vec![0u8; 300 * 1024], StatusCode::PAYLOAD_TOO_LARGE, "at most"),
+        (
+            "corrupted",
+            id.clone(),
+            Some(good_sha.clone()),
+            {
+                let mut b = good.clone();
+                b[100] ^= 1;
+                b
+            },
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "checksum mismatch",
+        ),
+        (
+            "not mcap",
+            id.clone(),
+            Some(sha256_hex(b"hello world")),
+            b"hello world".to_vec(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "not a valid MCAP",
+        ),
+        (
+            "truncated",
+            id.clone(),
+            Some(sha256_hex(&good[..good.len() / 2])),
+            good[..good.len() / 2].to_vec(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "not an acceptable recording",
+        ),
+        (
+            "too large",
+            id.clone(),
+            Some(sha256_hex(&vec![0u8; 300 * 1024])),
+            vec![0u8; 300 * 1024],
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "at most",
+        ),
     ];
     for (what, id, sha, body, status, says) in cases {
         let (got, _, error) = json_error(put(&t, &token, &id, sha.as_deref(), body).await).await;
@@ -335,10 +372,17 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
         rec.joint_state(i * 1000, &q, 0.0).unwrap();
         rec.action(i * 1000, &q, 0.0).unwrap();
     }
-    let meta = [("task", "scooping"), ("target", "white-square-bowl"), ("material", "beans"), ("location", "front-left"), ("source", "teleop"), ("actor", "op@example.org")]
-        .into_iter()
-        .map(|(k, v)| (k.to_owned(), v.to_owned()))
-        .collect();
+    let meta = [
+        ("task", "scooping"),
+        ("target", "white-square-bowl"),
+        ("material", "beans"),
+        ("location", "front-left"),
+        ("source", "teleop"),
+        ("actor", "op@example.org"),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_owned(), v.to_owned()))
+    .collect();
     rec.finish(meta).unwrap();
     let bytes = std::fs::read(&path).unwrap();
     let id = uuid::Uuid::new_v4().to_string();
@@ -368,7 +412,10 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
         ("an expert demonstration at a test location", vec![("location", test_location.clone())]),
         ("a teleoperated episode with a held-out object", vec![("source", "teleop".into()), ("target", held_target.clone())]),
         ("a replay with a held-out material", vec![("source", "replay".into()), ("material", held_material.clone())]),
-        ("a policy episode that claims a trial nobody runs", vec![("source", "policy".into()), ("location", test_location.clone()), ("trial_id", "424242".into())]),
+        (
+            "a policy episode that claims a trial nobody runs",
+            vec![("source", "policy".into()), ("location", test_location.clone()), ("trial_id", "424242".into())],
+        ),
         ("a made-up location", vec![("location", "on-the-moon".into())]),
     ] {
         let bytes = upload(what, overrides);
@@ -390,11 +437,29 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
     let robot = t.store().robot(robot_id).await.unwrap().unwrap();
     let trial = loop {
         let now = portal_store::now_millis();
-        let leased = t.store().lease_trial(robot_id, &robot.cell_class, &["scooping".into()], "l", now, 60_000, 1).await.unwrap().expect("a trial");
+        let leased = t
+            .store()
+            .lease_trial(
+                robot_id,
+                &robot.cell_class,
+                &["scooping".into()],
+                "l",
+                portal_store::LeaseTerms { now, lease_ms: 60_000, usage_window_ms: 1 },
+            )
+            .await
+            .unwrap()
+            .expect("a trial");
         if split.held_out_reason(&leased.target, &leased.material, &leased.location).is_some() {
             break leased;
         }
-        let done = portal_store::TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None, stop: None };
+        let done = portal_store::TrialOutcome::Finished {
+            reward_g: Some(1.0),
+            success: Some(false),
+            duration_ms: 1,
+            inference_ms: None,
+            episode_id: None,
+            stop: None,
+        };
         t.store().finish_trial(leased.id, "l", done, 3, now).await.unwrap();
     };
     let bytes = upload(

@@ -24,9 +24,7 @@ pub async fn test_database(dir: &std::path::Path) -> DatabaseConfig {
                 N.fetch_add(1, Ordering::Relaxed),
                 uuid::Uuid::new_v4().simple().to_string().get(..8).unwrap_or("x")
             );
-            let mut conn = sqlx::PgConnection::connect(&base)
-                .await
-                .expect("connecting to PORTAL_TEST_DATABASE_URL");
+            let mut conn = sqlx::PgConnection::connect(&base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
             sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\"")))
                 .execute(&mut conn)
                 .await
@@ -96,10 +94,9 @@ impl TestServer {
     /// Registers a robot cell of any type, simulated or real; its id and token.
     pub async fn register_robot_as(&self, name: &str, tasks: &[&str], robot_type: &str, sim: bool) -> (i64, String) {
         let tasks: Vec<String> = tasks.iter().map(|s| s.to_string()).collect();
-        let (robot, token) =
-            portal::robots::register(self.store(), portal_store::AuditActor::CLI, name, robot_type, sim, &tasks)
-                .await
-                .unwrap_or_else(|_| panic!("registering {name}"));
+        let (robot, token) = portal::robots::register(self.store(), portal_store::AuditActor::CLI, name, robot_type, sim, &tasks)
+            .await
+            .unwrap_or_else(|_| panic!("registering {name}"));
         (robot.id, token)
     }
 
@@ -148,11 +145,7 @@ impl TestServer {
     /// A browser-like client (cookie jar, no automatic redirects).
     pub fn browser(&self) -> Browser {
         Browser {
-            http: reqwest::Client::builder()
-                .cookie_store(true)
-                .redirect(redirect::Policy::none())
-                .build()
-                .unwrap(),
+            http: reqwest::Client::builder().cookie_store(true).redirect(redirect::Policy::none()).build().unwrap(),
             base: self.base.clone(),
         }
     }
@@ -166,23 +159,14 @@ impl TestServer {
 
     /// The cookie value of a new session for `user`.
     pub async fn session_secret(&self, user: &User) -> String {
-        portal::accounts::start_session(self.store(), user, self.config.session_ttl_secs)
-            .await
-            .expect("session")
+        portal::accounts::start_session(self.store(), user, self.config.session_ttl_secs).await.expect("session")
     }
 
     pub fn browser_with_session(&self, secret: &str) -> Browser {
         let jar = std::sync::Arc::new(reqwest::cookie::Jar::default());
-        jar.add_cookie_str(
-            &format!("{}={secret}; Path=/", portal::context::SESSION_COOKIE),
-            &self.base.parse().unwrap(),
-        );
+        jar.add_cookie_str(&format!("{}={secret}; Path=/", portal::context::SESSION_COOKIE), &self.base.parse().unwrap());
         Browser {
-            http: reqwest::Client::builder()
-                .cookie_provider(jar)
-                .redirect(redirect::Policy::none())
-                .build()
-                .unwrap(),
+            http: reqwest::Client::builder().cookie_provider(jar).redirect(redirect::Policy::none()).build().unwrap(),
             base: self.base.clone(),
         }
     }
@@ -190,22 +174,12 @@ impl TestServer {
     /// A script's client: `Authorization: Bearer <token>`.
     pub fn api(&self, token: &str) -> reqwest::Client {
         let mut headers = HeaderMap::new();
-        headers.insert(
-            reqwest::header::AUTHORIZATION,
-            HeaderValue::from_str(&format!("Bearer {token}")).unwrap(),
-        );
-        reqwest::Client::builder()
-            .default_headers(headers)
-            .redirect(redirect::Policy::none())
-            .build()
-            .unwrap()
+        headers.insert(reqwest::header::AUTHORIZATION, HeaderValue::from_str(&format!("Bearer {token}")).unwrap());
+        reqwest::Client::builder().default_headers(headers).redirect(redirect::Policy::none()).build().unwrap()
     }
 
     pub async fn token_for(&self, user: &User) -> String {
-        portal::accounts::issue_api_token(self.store(), user.id, "test", None)
-            .await
-            .expect("token")
-            .1
+        portal::accounts::issue_api_token(self.store(), user.id, "test", None).await.expect("token").1
     }
 }
 
@@ -241,17 +215,11 @@ impl Browser {
     }
 
     pub async fn post_form(&self, action: &str, fields: &[(&str, &str)]) -> Response {
-        self.http
-            .post(format!("{}{action}", self.base))
-            .form(fields)
-            .send()
-            .await
-            .expect("POST")
+        self.http.post(format!("{}{action}", self.base)).form(fields).send().await.expect("POST")
     }
 
     pub async fn signup(&self, email: &str, name: &str, password: &str) -> Response {
-        self.submit("/signup", "/signup", &[("email", email), ("display_name", name), ("password", password)])
-            .await
+        self.submit("/signup", "/signup", &[("email", email), ("display_name", name), ("password", password)]).await
     }
 
     pub async fn login(&self, email: &str, password: &str) -> Response {
@@ -278,18 +246,11 @@ pub fn location(res: &Response) -> String {
 }
 
 pub fn is_html(res: &Response) -> bool {
-    res.headers()
-        .get(CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("text/html"))
+    res.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).is_some_and(|v| v.starts_with("text/html"))
 }
 
 pub async fn json_error(res: Response) -> (StatusCode, String, String) {
     let status = res.status();
     let v: serde_json::Value = res.json().await.expect("JSON error body");
-    (
-        status,
-        v["code"].as_str().unwrap_or_default().to_owned(),
-        v["error"].as_str().unwrap_or_default().to_owned(),
-    )
+    (status, v["code"].as_str().unwrap_or_default().to_owned(), v["error"].as_str().unwrap_or_default().to_owned())
 }

@@ -109,10 +109,7 @@ fn every_route_has_an_entry() {
         assert_eq!(as_access(entry.2), spec.access, "{} {} access differs", spec.method, spec.path);
     }
     for (m, p, _) in EXPECTED {
-        assert!(
-            specs.iter().any(|s| s.method.as_str() == *m && s.path == *p),
-            "the matrix lists {m} {p}, which the app does not serve"
-        );
+        assert!(specs.iter().any(|s| s.method.as_str() == *m && s.path == *p), "the matrix lists {m} {p}, which the app does not serve");
     }
 }
 
@@ -150,10 +147,7 @@ async fn each_role_gets_exactly_what_the_matrix_says() {
                 None => t.browser(),
             };
             let csrf = client.csrf("/").await;
-            let req = client
-                .http
-                .request(Method::from_bytes(method.as_bytes()).unwrap(), t.url(&concrete))
-                .header("x-csrf-token", &csrf);
+            let req = client.http.request(Method::from_bytes(method.as_bytes()).unwrap(), t.url(&concrete)).header("x-csrf-token", &csrf);
             let req = if concrete.starts_with("/api/") && *method != "GET" && *method != "DELETE" {
                 req.json(&serde_json::json!({}))
             } else if *method == "POST" {

@@ -162,7 +162,18 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     let hostile = "<script>alert(\"lb\")</script>";
     let subs = [
         submit(&t, &at, &[("name", "Strong policy"), ("method", "BC"), ("representation", "R3M")]).await,
-        submit(&t, &at, &[("name", hostile), ("method", "=HYPERLINK(\"http://evil.example\")"), ("representation", "<b>MoCo</b>"), ("description", "<img src=x onerror=alert(1)>"), ("paper_url", "https://example.org/paper?a=1&b=<2>")]).await,
+        submit(
+            &t,
+            &at,
+            &[
+                ("name", hostile),
+                ("method", "=HYPERLINK(\"http://evil.example\")"),
+                ("representation", "<b>MoCo</b>"),
+                ("description", "<img src=x onerror=alert(1)>"),
+                ("paper_url", "https://example.org/paper?a=1&b=<2>"),
+            ],
+        )
+        .await,
         submit(&t, &ct, &[("name", "Close call"), ("method", "IBC"), ("representation", "VIP")]).await,
         submit(&t, &bt, &[("name", "Mystery entry"), ("method", "DP"), ("representation", "CLIP"), ("anonymous", "true")]).await,
     ];
@@ -227,7 +238,15 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
         let all: Vec<_> = expected[k].iter().collect();
         let mine = independent_stats(&all);
         same_stats(
-            &Stats { trials: row.trials, reward_mean: row.reward_mean, reward_std: row.reward_std, successes: row.train.successes + row.test.successes, success_rate: row.success_rate, success_ci_low: row.success_ci_low, success_ci_high: row.success_ci_high },
+            &Stats {
+                trials: row.trials,
+                reward_mean: row.reward_mean,
+                reward_std: row.reward_std,
+                successes: row.train.successes + row.test.successes,
+                success_rate: row.success_rate,
+                success_ci_low: row.success_ci_low,
+                success_ci_high: row.success_ci_high,
+            },
             &mine,
             &format!("submission {k} all"),
         );
@@ -267,7 +286,8 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
         }
     }
     // The data were made so that both kinds of outcome occur: the two 30 g entries tie.
-    let (r1, r2) = (board.rows.iter().find(|r| r.submission_id == subs[1]).unwrap(), board.rows.iter().find(|r| r.submission_id == subs[2]).unwrap());
+    let (r1, r2) =
+        (board.rows.iter().find(|r| r.submission_id == subs[1]).unwrap(), board.rows.iter().find(|r| r.submission_id == subs[2]).unwrap());
     assert_eq!(r1.rank, r2.rank, "indistinguishable entries share a rank");
     assert_eq!(board.rows[0].submission_id, subs[0]);
     assert!(board.rows[1].rank == 2 && board.rows[3].rank == 4, "{:?}", board.rows.iter().map(|r| r.rank).collect::<Vec<_>>());
@@ -298,7 +318,8 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     // The page shows the same numbers, ranks in the same order, and escapes what users wrote.
     let (status, html) = b.get_text("/leaderboard/scooping").await;
     assert_eq!(status, StatusCode::OK);
-    let ranks: Vec<String> = html.split("class=\"lb-rank\">").skip(1).map(|s| s.chars().take_while(|c| c.is_ascii_digit()).collect()).collect();
+    let ranks: Vec<String> =
+        html.split("class=\"lb-rank\">").skip(1).map(|s| s.chars().take_while(|c| c.is_ascii_digit()).collect()).collect();
     assert_eq!(ranks, board.rows.iter().map(|r| r.rank.to_string()).collect::<Vec<_>>());
     for row in &board.rows {
         let reward = format!("{:.1} ± {:.1} g", row.reward_mean.unwrap(), row.reward_std.unwrap());
@@ -314,10 +335,23 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     // Anonymity: Bob's name and address appear nowhere public.
     for view in ["", "?view=best", "?sort=submitter&order=desc"] {
         let json = anon.get(t.url(&format!("/api/v1/leaderboard/scooping{view}"))).send().await.unwrap().text().await.unwrap();
-        let csv = anon.get(t.url(&format!("/api/v1/leaderboard/scooping{}format=csv", if view.is_empty() { "?".to_owned() } else { format!("{view}&") }))).send().await.unwrap().text().await.unwrap();
+        let csv = anon
+            .get(t.url(&format!(
+                "/api/v1/leaderboard/scooping{}format=csv",
+                if view.is_empty() { "?".to_owned() } else { format!("{view}&") }
+            )))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
         let (_, page) = b.get_text(&format!("/leaderboard/scooping{view}")).await;
         for text in [&json, &csv, &page] {
-            assert!(!text.contains("Bob") && !text.contains("bob.hidden") && !text.contains(&format!("\"user_id\":{}", bob.id)), "identity leak in {view}");
+            assert!(
+                !text.contains("Bob") && !text.contains("bob.hidden") && !text.contains(&format!("\"user_id\":{}", bob.id)),
+                "identity leak in {view}"
+            );
         }
         assert!(json.contains("\"submitter\":null"));
     }
@@ -352,7 +386,10 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     assert_eq!(anon.get(t.url("/api/v1/leaderboard/juggling")).send().await.unwrap().status(), StatusCode::NOT_FOUND);
     assert_eq!(b.get("/leaderboard/juggling").await.status(), StatusCode::NOT_FOUND);
     let page = leaderboard(&anon, &t, "?limit=2&offset=1").await;
-    assert_eq!(page.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(), board.rows[1..3].iter().map(|r| r.submission_id).collect::<Vec<_>>());
+    assert_eq!(
+        page.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(),
+        board.rows[1..3].iter().map(|r| r.submission_id).collect::<Vec<_>>()
+    );
 
     // Trial data stays with the submitter and admins.
     let alice_sub = format!("/api/v1/submissions/{}", subs[0]);
@@ -391,7 +428,8 @@ async fn read_event(events: &mut (impl futures::Stream<Item = reqwest::Result<by
             continue;
         }
         let left = deadline.saturating_duration_since(Instant::now());
-        let chunk = tokio::time::timeout(left, events.next()).await.expect("an event within a minute").expect("the stream stays open").unwrap();
+        let chunk =
+            tokio::time::timeout(left, events.next()).await.expect("an event within a minute").expect("the stream stays open").unwrap();
         buf.push_str(std::str::from_utf8(&chunk).unwrap());
     }
 }

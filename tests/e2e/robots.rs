@@ -3,9 +3,9 @@
 use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
+use portal_protocol::Role;
 use portal_protocol::api::RobotStatus;
 use portal_protocol::worker::{self, ServerMessage, WorkerMessage, close};
-use portal_protocol::Role;
 use reqwest::StatusCode;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
@@ -70,8 +70,7 @@ async fn close_code(ws: &mut Ws) -> (u16, String) {
 }
 
 async fn status_of(t: &TestServer, id: i64) -> RobotStatus {
-    let robots: Vec<portal_protocol::api::RobotInfo> =
-        reqwest::get(t.url("/api/v1/robots")).await.unwrap().json().await.unwrap();
+    let robots: Vec<portal_protocol::api::RobotInfo> = reqwest::get(t.url("/api/v1/robots")).await.unwrap().json().await.unwrap();
     robots.into_iter().find(|r| r.id == id).expect("listed").status
 }
 
@@ -93,7 +92,11 @@ async fn admins_register_robots_and_everyone_sees_them() {
     let admin = t.create_user("robo-admin@example.org", Role::Admin).await;
     let a = t.session_for(&admin).await;
     let res = a
-        .submit("/admin/robots", "/admin/robots", &[("name", "Panda-1"), ("robot_type", "panda"), ("task", "pouring"), ("task", "scooping")])
+        .submit(
+            "/admin/robots",
+            "/admin/robots",
+            &[("name", "Panda-1"), ("robot_type", "panda"), ("task", "pouring"), ("task", "scooping")],
+        )
         .await;
     assert_eq!(res.status(), StatusCode::OK);
     assert_eq!(res.headers()["cache-control"], "no-store");
@@ -134,7 +137,8 @@ async fn admins_register_robots_and_everyone_sees_them() {
     let (code, reason) = close_code(&mut ws).await;
     assert_eq!(code, worker::close::BAD_MESSAGE);
     assert!(reason.contains("registered as a panda-real cell"), "{reason}");
-    let real = hello(&["pouring"]).replace("\"robot_type\":\"panda-sim\"", "\"robot_type\":\"panda\"").replace("\"sim\":true", "\"sim\":false");
+    let real =
+        hello(&["pouring"]).replace("\"robot_type\":\"panda-sim\"", "\"robot_type\":\"panda\"").replace("\"sim\":true", "\"sim\":false");
     let mut ws = connect_raw(&t, token, Some(worker::SUBPROTOCOL)).await.expect("upgrade");
     ws.send(Message::text(real)).await.unwrap();
     let welcome = next_server_message(&mut ws).await;

@@ -192,8 +192,25 @@ async fn predicted_queue_order_is_the_order_trials_start() {
             let mut ran = Vec::new();
             for _ in 0..n {
                 let now = portal_store::now_millis();
-                let leased = store.lease_trial(robot_id, &cell_class, &["scooping".into()], "direct", now, 60_000, USAGE_WINDOW_MS).await.unwrap().expect("a queued trial");
-                let done = portal_store::TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None, stop: None };
+                let leased = store
+                    .lease_trial(
+                        robot_id,
+                        &cell_class,
+                        &["scooping".into()],
+                        "direct",
+                        portal_store::LeaseTerms { now, lease_ms: 60_000, usage_window_ms: USAGE_WINDOW_MS },
+                    )
+                    .await
+                    .unwrap()
+                    .expect("a queued trial");
+                let done = portal_store::TrialOutcome::Finished {
+                    reward_g: Some(1.0),
+                    success: Some(false),
+                    duration_ms: 1,
+                    inference_ms: None,
+                    episode_id: None,
+                    stop: None,
+                };
                 assert!(store.finish_trial(leased.id, "direct", done, 3, now).await.unwrap());
                 ran.push(leased.submission_id);
             }
@@ -349,7 +366,10 @@ async fn admins_see_the_queue_and_grid_and_requeue_a_trial() {
     assert_eq!(status_code, reqwest::StatusCode::OK);
     assert!(grid.contains("pasta") && grid.contains("back-centre") && grid.contains("test"));
     let (_, queue) = browser.get_text("/admin/queue").await;
-    assert!(queue.contains("queued &#60;one&#62;") && queue.contains("r@example.org") && queue.contains("0 of 36 trials done"), "escaped and listed: {queue}");
+    assert!(
+        queue.contains("queued &#60;one&#62;") && queue.contains("r@example.org") && queue.contains("0 of 36 trials done"),
+        "escaped and listed: {queue}"
+    );
 
     let res = browser.submit("/admin/queue", &format!("/admin/queue/{id}/priority"), &[("priority", "5")]).await;
     assert_eq!(res.status(), reqwest::StatusCode::SEE_OTHER);
@@ -456,11 +476,15 @@ async fn failing_on_purpose_never_raises_a_score() {
     let failed = by_position(&c, 1);
     assert_eq!((failed.state.as_str(), failed.cause, failed.reward_g), ("failed", Some(TrialCause::PolicyError), Some(0.0)));
     let hit = by_position(&c, 4);
-    assert_eq!((hit.state.as_str(), hit.cause, hit.success, hit.reward_g), ("finished", Some(TrialCause::Collision), Some(false), Some(reward(4) as f64)));
+    assert_eq!(
+        (hit.state.as_str(), hit.cause, hit.success, hit.reward_g),
+        ("finished", Some(TrialCause::Collision), Some(false), Some(reward(4) as f64))
+    );
     assert!(hit.cause_detail.unwrap().contains("into the table"));
     assert_eq!((by_position(&c, 10).cause, by_position(&h, 4).cause), (None, None), "trials that ran to their end have no cause");
     // The JSON spells it for clients.
-    let raw: serde_json::Value = t.api(&token).get(t.url(&format!("/api/v1/submissions/{crasher}"))).send().await.unwrap().json().await.unwrap();
+    let raw: serde_json::Value =
+        t.api(&token).get(t.url(&format!("/api/v1/submissions/{crasher}"))).send().await.unwrap().json().await.unwrap();
     let raw_trials = raw["trials"].as_array().unwrap();
     assert!(raw_trials.iter().any(|tr| tr["cause"] == "collision") && raw_trials.iter().any(|tr| tr["cause"] == "policy_error"));
     t.stop().await;

@@ -80,13 +80,15 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
         assert_eq!(trial.attempts, 1);
     }
     // Every trial was recorded and catalogued as a policy episode (admins only).
-    let episodes = t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("pouring".into()), limit: 100 }).await.unwrap();
+    let episodes =
+        t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("pouring".into()), limit: 100 }).await.unwrap();
     assert_eq!(episodes.iter().filter(|e| e.source == "policy").count(), 36);
     // A trial's recording holds every policy query with its latency.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
     let e = episodes.iter().find(|e| e.source == "policy").unwrap();
-    let mcap_bytes = t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
+    let mcap_bytes =
+        t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
     let queries: Vec<serde_json::Value> = mcap::MessageStream::new(&mcap_bytes)
         .unwrap()
         .map(|m| m.unwrap())
@@ -96,7 +98,11 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // 12 s at 10 actions/s in chunks of 8: a query every 0.8 s.
     assert_eq!(queries.len(), 15, "{queries:?}");
     assert!(queries.iter().all(|q| q["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0) && q["actions"] == 8));
-    assert_eq!(t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().status(), StatusCode::FORBIDDEN, "researchers never get trial data");
+    assert_eq!(
+        t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().status(),
+        StatusCode::FORBIDDEN,
+        "researchers never get trial data"
+    );
     // The owner downloads the package again, byte for byte.
     let back = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}/package", created.id))).send().await.unwrap();
     assert_eq!(back.bytes().await.unwrap().to_vec(), package);
@@ -127,9 +133,21 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
         let bytes = t.api(&token).get(t.url(trial.video_url.as_ref().unwrap())).send().await.unwrap().bytes().await.unwrap();
         let Some(p) = crate::video::ffprobe(&bytes) else { break };
         let info = trial.video.as_ref().unwrap();
-        assert_eq!((p.codec.as_str(), p.width, p.height, p.frames), ("h264", info.width, info.height, info.frames), "trial {}: {p:?}", trial.id);
+        assert_eq!(
+            (p.codec.as_str(), p.width, p.height, p.frames),
+            ("h264", info.width, info.height, info.frames),
+            "trial {}: {p:?}",
+            trial.id
+        );
         let expected = p.duration_s * p.fps;
-        assert!((f64::from(p.frames) - expected).abs() <= 2.0, "trial {}: {} frames in {:.2} s at {:.2} fps", trial.id, p.frames, p.duration_s, p.fps);
+        assert!(
+            (f64::from(p.frames) - expected).abs() <= 2.0,
+            "trial {}: {} frames in {:.2} s at {:.2} fps",
+            trial.id,
+            p.frames,
+            p.duration_s,
+            p.fps
+        );
     }
     // Seeking players fetch byte ranges.
     let res = t.api(&token).get(&url).header("range", "bytes=100-199").send().await.unwrap();
@@ -159,15 +177,50 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     let token = t.token_for(&user).await;
     use portal_protocol::Task::Pouring;
     let cases: Vec<(&str, Form, StatusCode, &str)> = vec![
-        ("wrong input", form("pouring", "a", package_with(Pouring, &fixture("wrong_input_shape.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "input \"image\" has shape [1, 3, 32, 32]"),
-        ("wrong output", form("pouring", "a", package_with(Pouring, &fixture("wrong_output_shape.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "output \"actions\" has shape [1, 32, 2]"),
+        (
+            "wrong input",
+            form("pouring", "a", package_with(Pouring, &fixture("wrong_input_shape.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "input \"image\" has shape [1, 3, 32, 32]",
+        ),
+        (
+            "wrong output",
+            form("pouring", "a", package_with(Pouring, &fixture("wrong_output_shape.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "output \"actions\" has shape [1, 32, 2]",
+        ),
         ("nan", form("pouring", "a", package_with(Pouring, &fixture("nan_output.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "produced NaN"),
-        ("not onnx", form("pouring", "a", package_with(Pouring, &fixture("not_onnx.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "not a readable ONNX file"),
+        (
+            "not onnx",
+            form("pouring", "a", package_with(Pouring, &fixture("not_onnx.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "not a readable ONNX file",
+        ),
         ("not a package", form("pouring", "a", fixture("valid.onnx")), StatusCode::UNPROCESSABLE_ENTITY, "not a tar archive"),
-        ("other task", form("scooping", "a", package_with(Pouring, &fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "is for pouring"),
-        ("unknown task", form("juggling", "a", package_with(Pouring, &fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "unknown task"),
-        ("no name", form("pouring", " ", package_with(Pouring, &fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "name is required"),
-        ("bad link", form("pouring", "a", package_with(Pouring, &fixture("valid.onnx"))).text("paper_url", "javascript:alert(1)"), StatusCode::UNPROCESSABLE_ENTITY, "paper_url must be an http"),
+        (
+            "other task",
+            form("scooping", "a", package_with(Pouring, &fixture("valid.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "is for pouring",
+        ),
+        (
+            "unknown task",
+            form("juggling", "a", package_with(Pouring, &fixture("valid.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "unknown task",
+        ),
+        (
+            "no name",
+            form("pouring", " ", package_with(Pouring, &fixture("valid.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "name is required",
+        ),
+        (
+            "bad link",
+            form("pouring", "a", package_with(Pouring, &fixture("valid.onnx"))).text("paper_url", "javascript:alert(1)"),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "paper_url must be an http",
+        ),
         ("no file", Form::new().text("task", "pouring").text("name", "a"), StatusCode::UNPROCESSABLE_ENTITY, "attach the policy package"),
     ];
     for (what, form, want, says) in cases {
@@ -185,7 +238,8 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
         let res = submit(&t, &token, form("pouring", &format!("ok {n}"), package_with(Pouring, &fixture("valid.onnx")))).await;
         assert_eq!(res.status(), StatusCode::CREATED, "{n}");
     }
-    let (got, code, error) = json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
+    let (got, code, error) =
+        json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
     assert_eq!((got, code.as_str()), (StatusCode::TOO_MANY_REQUESTS, "quota_exceeded"), "{error}");
     assert_eq!(package_blobs(&t), 2);
     // Admins are exempt.

@@ -20,7 +20,8 @@ pub fn decode_mp4(bytes: &[u8]) -> Decoded {
     let avcc = &track.trak.mdia.minf.stbl.stsd.avc1.as_ref().expect("avc1 sample entry").avcc;
     let annexb = |nal: &[u8]| [&[0u8, 0, 0, 1][..], nal].concat();
     let params = [annexb(&avcc.sequence_parameter_sets[0].bytes), annexb(&avcc.picture_parameter_sets[0].bytes)].concat();
-    let (id, width, height, timescale, count) = (*id, u32::from(track.width()), u32::from(track.height()), u64::from(track.timescale()), track.sample_count());
+    let (id, width, height, timescale, count) =
+        (*id, u32::from(track.width()), u32::from(track.height()), u64::from(track.timescale()), track.sample_count());
     let mut decoder = openh264::decoder::Decoder::new().unwrap();
     decoder.decode(&params).unwrap();
     let (mut frames, mut last_end, mut luma) = (0, 0, 0.0);
@@ -79,7 +80,11 @@ pub fn ffprobe(bytes: &[u8]) -> Option<Probe> {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let s = &v["streams"][0];
     let num = |x: &serde_json::Value| x.as_str().and_then(|t| t.parse::<f64>().ok()).or_else(|| x.as_f64()).unwrap_or(f64::NAN);
-    let fps = s["avg_frame_rate"].as_str().and_then(|r| r.split_once('/')).map(|(a, b)| a.parse::<f64>().unwrap() / b.parse::<f64>().unwrap()).unwrap_or(f64::NAN);
+    let fps = s["avg_frame_rate"]
+        .as_str()
+        .and_then(|r| r.split_once('/'))
+        .map(|(a, b)| a.parse::<f64>().unwrap() / b.parse::<f64>().unwrap())
+        .unwrap_or(f64::NAN);
     let decode = Command::new("ffmpeg").args(["-v", "error", "-i"]).arg(&path).args(["-f", "null", "-"]).output().unwrap();
     assert!(decode.status.success() && decode.stderr.is_empty(), "ffmpeg decode: {}", String::from_utf8_lossy(&decode.stderr));
     Some(Probe {

@@ -70,11 +70,7 @@ impl Layout {
                 (Some(min), Some(r)) => r >= *min,
                 (Some(_), None) => false,
             })
-            .map(|&(label, href, _)| NavItem {
-                label,
-                href,
-                active: path == href || path.starts_with(&format!("{href}/")),
-            })
+            .map(|&(label, href, _)| NavItem { label, href, active: path == href || path.starts_with(&format!("{href}/")) })
             .collect();
         Self { title: title.into(), viewer, nav, flash: None, csrf }
     }

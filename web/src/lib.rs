@@ -10,9 +10,7 @@ pub use layout::{Flash, FlashKind, Layout, NavItem, Viewer};
 
 /// `2026-12-14 16:13 UTC` for a Unix-millisecond timestamp.
 pub fn fmt_time(ms: i64) -> String {
-    chrono::DateTime::from_timestamp_millis(ms)
-        .map(|t| t.format("%Y-%m-%d %H:%M UTC").to_string())
-        .unwrap_or_else(|| "—".into())
+    chrono::DateTime::from_timestamp_millis(ms).map(|t| t.format("%Y-%m-%d %H:%M UTC").to_string()).unwrap_or_else(|| "—".into())
 }
 
 #[cfg(test)]

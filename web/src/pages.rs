@@ -290,7 +290,15 @@ pub struct TrialRow {
 
 /// "H.264 · 128×96 · 10 fps · 12.0 s · camera front".
 pub fn video_caption(v: &portal_protocol::api::VideoInfo) -> String {
-    format!("{} · {}×{} · {} fps · {:.1} s · camera {}", v.codec.to_uppercase().replace("H264", "H.264"), v.width, v.height, v.fps, v.duration_s, v.camera)
+    format!(
+        "{} · {}×{} · {} fps · {:.1} s · camera {}",
+        v.codec.to_uppercase().replace("H264", "H.264"),
+        v.width,
+        v.height,
+        v.fps,
+        v.duration_s,
+        v.camera
+    )
 }
 
 /// One line of a submission's aggregates.
@@ -305,7 +313,16 @@ pub struct StatsRow {
 
 impl StatsRow {
     #[allow(clippy::too_many_arguments)]
-    pub fn new(label: &'static str, trials: u32, mean: Option<f64>, std: Option<f64>, successes: u32, rate: Option<f64>, lo: Option<f64>, hi: Option<f64>) -> Self {
+    pub fn new(
+        label: &'static str,
+        trials: u32,
+        mean: Option<f64>,
+        std: Option<f64>,
+        successes: u32,
+        rate: Option<f64>,
+        lo: Option<f64>,
+        hi: Option<f64>,
+    ) -> Self {
         StatsRow {
             label,
             trials,

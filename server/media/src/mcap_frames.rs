@@ -105,7 +105,8 @@ impl CameraFrames {
 
 /// Decodes one `foxglove.CompressedImage` JSON message holding a JPEG (`t_ns` left 0).
 pub fn decode_image_message(message: &[u8]) -> Result<RgbFrame, MediaError> {
-    let image: CompressedImage = serde_json::from_slice(message).map_err(|e| MediaError::Image(format!("not a CompressedImage message: {e}")))?;
+    let image: CompressedImage =
+        serde_json::from_slice(message).map_err(|e| MediaError::Image(format!("not a CompressedImage message: {e}")))?;
     if image.format != "jpeg" {
         return Err(MediaError::Image(format!("RGB images must be JPEG, not {:?}", image.format)));
     }

@@ -5,9 +5,9 @@ use std::io::Cursor;
 
 use bytes::Bytes;
 use mp4::{AvcConfig, MediaConfig, Mp4Config, Mp4Sample, Mp4Writer, TrackConfig, TrackType};
+use openh264::OpenH264API;
 use openh264::encoder::{Encoder, EncoderConfig, FrameRate, FrameType, IntraFramePeriod, QpRange, RateControlMode};
 use openh264::formats::{RgbSliceU8, YUVBuffer};
-use openh264::OpenH264API;
 
 use crate::{MediaError, RgbFrame, VideoInfo};
 
@@ -158,7 +158,15 @@ impl Mp4Encoder {
         let fps = (self.frames as f32 / duration_s * 10.0).round() / 10.0;
         Ok((
             bytes,
-            VideoInfo { codec: "h264".into(), camera: String::new(), width: self.width, height: self.height, fps, frames: self.frames, duration_s },
+            VideoInfo {
+                codec: "h264".into(),
+                camera: String::new(),
+                width: self.width,
+                height: self.height,
+                fps,
+                frames: self.frames,
+                duration_s,
+            },
         ))
     }
 }

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::io::Cursor;
 
 use base64::Engine;
-use portal_media::{mp4_from_mcap, Mp4Encoder, RgbFrame};
+use portal_media::{Mp4Encoder, RgbFrame, mp4_from_mcap};
 
 /// A moving gradient, so consecutive frames differ and P-frames carry real motion.
 fn frame(i: u32, w: u32, h: u32) -> RgbFrame {
@@ -67,7 +67,7 @@ fn frames_round_trip_through_h264_in_mp4() {
     assert_eq!((w, h), (128, 96));
     assert_eq!(times, (0..30).map(|i| i * 100).collect::<Vec<_>>(), "sample times in ms from frame times");
     let want = frame(29, 128, 96).rgb;
-    let err = rgb.iter().zip(&want).map(|(a, b)| f64::from((*a as i32 - *b as i32).abs() as u32)).sum::<f64>() / want.len() as f64;
+    let err = rgb.iter().zip(&want).map(|(a, b)| f64::from((*a as i32 - *b as i32).unsigned_abs())).sum::<f64>() / want.len() as f64;
     assert!(err < 12.0, "mean absolute error {err} per channel");
 }
 

@@ -109,7 +109,11 @@ impl Manifest {
         if !name_ok(&self.model.file) || self.model.file.contains('/') || self.model.file.contains('\\') {
             return Err("policy.toml: model.file must name a file at the top of the package".into());
         }
-        for (what, n) in [("observation.image.input", &self.observation.image.input), ("observation.joints.input", &self.observation.joints.input), ("action.output", &self.action.output)] {
+        for (what, n) in [
+            ("observation.image.input", &self.observation.image.input),
+            ("observation.joints.input", &self.observation.joints.input),
+            ("action.output", &self.action.output),
+        ] {
             if !name_ok(n) {
                 return Err(format!("policy.toml: {what} must be 1 to 128 printable characters"));
             }
@@ -130,7 +134,7 @@ impl Manifest {
             return Err(format!("policy.toml: action.chunk must be between 1 and {MAX_CHUNK}, not {}", self.action.chunk));
         }
         let r = self.action.rate_hz;
-        if r == 0 || r > CELL_HZ || CELL_HZ % r != 0 {
+        if r == 0 || r > CELL_HZ || !CELL_HZ.is_multiple_of(r) {
             return Err(format!("policy.toml: action.rate_hz must divide {CELL_HZ} (1, 2, 3, 5, 6, 10, 15 or 30), not {r}"));
         }
         Ok(())

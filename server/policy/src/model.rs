@@ -87,12 +87,7 @@ impl Policy {
             if let Some(declared) = dims(fact)
                 && !fits(&declared, &want)
             {
-                return Err(format!(
-                    "input {:?} has shape {}; for a {what} it must be {:?}",
-                    inputs[at],
-                    show(&declared),
-                    want
-                ));
+                return Err(format!("input {:?} has shape {}; for a {what} it must be {:?}", inputs[at], show(&declared), want));
             }
             model.set_input_fact(at, f32::fact(&want).into()).map_err(|e| e.to_string())?;
         }
@@ -187,7 +182,11 @@ impl Policy {
             first.get_or_insert(actions[0]);
         }
         times.sort_by(f64::total_cmp);
-        Ok(Validation { latency_ms_median: times[times.len() / 2], latency_ms_max: times[times.len() - 1], first_action: first.expect("ran") })
+        Ok(Validation {
+            latency_ms_median: times[times.len() / 2],
+            latency_ms_max: times[times.len() - 1],
+            first_action: first.expect("ran"),
+        })
     }
 }
 

@@ -56,7 +56,14 @@ async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<
     req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
     req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
     let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
-    let hello = WorkerMessage::Hello { protocol: worker::VERSION, robot_type: "panda".into(), tasks: vec!["scooping".into()], cameras: vec!["front".into()], sim: true, agent: "bench".into() };
+    let hello = WorkerMessage::Hello {
+        protocol: worker::VERSION,
+        robot_type: "panda".into(),
+        tasks: vec!["scooping".into()],
+        cameras: vec!["front".into()],
+        sim: true,
+        agent: "bench".into(),
+    };
     ws.send(Message::text(hello.encode())).await.unwrap();
     let mut seq = 0;
     let mut done = 0;
@@ -98,11 +105,18 @@ async fn main() {
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
-    let input = portal::accounts::SignUp { email: "bench@example.org".into(), display_name: "bench".into(), password: "a long bench password".into() };
+    let input = portal::accounts::SignUp {
+        email: "bench@example.org".into(),
+        display_name: "bench".into(),
+        password: "a long bench password".into(),
+    };
     let user = portal::accounts::sign_up(store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
 
     // Baseline: the same lease + finish transactions straight on the store, one robot.
-    let (probe, _) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, "probe", "panda", true, &["scooping".into()]).await.ok().unwrap();
+    let (probe, _) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, "probe", "panda", true, &["scooping".into()])
+        .await
+        .ok()
+        .unwrap();
     let trials = submissions * 36;
     store.ensure_board("scooping", &portal_protocol::CellClass::sim_default()).await.unwrap();
     for n in 0..submissions {
@@ -110,8 +124,25 @@ async fn main() {
     }
     let started = Instant::now();
     let mut direct = 0;
-    while let Some(t) = store.lease_trial(probe.id, &probe.cell_class, &["scooping".into()], "lease", portal_store::now_millis(), 60_000, 86_400_000).await.unwrap() {
-        let outcome = TrialOutcome::Finished { reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: None, episode_id: None, stop: None };
+    while let Some(t) = store
+        .lease_trial(
+            probe.id,
+            &probe.cell_class,
+            &["scooping".into()],
+            "lease",
+            portal_store::LeaseTerms { now: portal_store::now_millis(), lease_ms: 60_000, usage_window_ms: 86_400_000 },
+        )
+        .await
+        .unwrap()
+    {
+        let outcome = TrialOutcome::Finished {
+            reward_g: Some(1.0),
+            success: Some(false),
+            duration_ms: 1,
+            inference_ms: None,
+            episode_id: None,
+            stop: None,
+        };
         store.finish_trial(t.id, "lease", outcome, 3, portal_store::now_millis()).await.unwrap();
         direct += 1;
     }
@@ -121,7 +152,17 @@ async fn main() {
     // Through the scheduler, with `workers` connected cells.
     let mut tokens = Vec::new();
     for i in 0..workers {
-        let (_, token) = portal::robots::register(store.as_ref(), portal_store::AuditActor::CLI, &format!("cell-{i}"), "panda", true, &["scooping".into()]).await.ok().unwrap();
+        let (_, token) = portal::robots::register(
+            store.as_ref(),
+            portal_store::AuditActor::CLI,
+            &format!("cell-{i}"),
+            "panda",
+            true,
+            &["scooping".into()],
+        )
+        .await
+        .ok()
+        .unwrap();
         tokens.push(token);
     }
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
@@ -130,7 +171,13 @@ async fn main() {
     let stale = server.state.robot_stale_after_ms();
     loop {
         let now = portal_store::now_millis();
-        let idle = store.robots().await.unwrap().iter().filter(|r| r.name.starts_with("cell-") && r.status(now, stale) == portal_protocol::api::RobotStatus::Idle).count();
+        let idle = store
+            .robots()
+            .await
+            .unwrap()
+            .iter()
+            .filter(|r| r.name.starts_with("cell-") && r.status(now, stale) == portal_protocol::api::RobotStatus::Idle)
+            .count();
         if idle == workers {
             break;
         }
@@ -162,7 +209,9 @@ async fn main() {
     let rate = trials as f64 / elapsed;
     println!("backend: {}", store.backend());
     println!("direct store lease+finish (1 robot, no network): {direct_rate:.0} trials/s");
-    println!("scheduler with {workers} WebSocket workers: {trials} trials in {elapsed:.2} s = {rate:.0} trials/s ({busy} workers got work)");
+    println!(
+        "scheduler with {workers} WebSocket workers: {trials} trials in {elapsed:.2} s = {rate:.0} trials/s ({busy} workers got work)"
+    );
     println!("ratio scheduler/direct: {:.2}", rate / direct_rate);
     server.shutdown().await.unwrap();
 }

@@ -17,7 +17,8 @@ async fn seed(db: &std::path::Path, submissions: usize) {
     let run = |sql: String| sqlx::query(sqlx::AssertSqlSafe(sql));
     run("INSERT INTO users (email, display_name, password_hash, role, created_at) \
          WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < 100) \
-         SELECT 'bench' || i || '@example.org', 'Bench user ' || i, 'x', 'researcher', 0 FROM n".into())
+         SELECT 'bench' || i || '@example.org', 'Bench user ' || i, 'x', 'researcher', 0 FROM n"
+        .into())
     .execute(&mut c)
     .await
     .unwrap();
@@ -81,7 +82,8 @@ async fn load(url: &str, requests: usize, concurrency: usize, expect_len: usize)
 #[tokio::main]
 async fn main() {
     let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
-    let (submissions, requests, concurrency) = (args.first().copied().unwrap_or(10_000), args.get(1).copied().unwrap_or(3000), args.get(2).copied().unwrap_or(16));
+    let (submissions, requests, concurrency) =
+        (args.first().copied().unwrap_or(10_000), args.get(1).copied().unwrap_or(3000), args.get(2).copied().unwrap_or(16));
     let dir = tempfile::tempdir().unwrap();
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();
@@ -99,9 +101,10 @@ async fn main() {
     let file = dir.path().join("leaderboard.html");
     std::fs::write(&file, &page).unwrap();
     let bytes = bytes::Bytes::from(page.to_vec());
-    let app = axum::Router::new()
-        .route_service("/leaderboard.html", tower_http::services::ServeFile::new(&file))
-        .route("/memory.html", axum::routing::get(move || std::future::ready(([("content-type", "text/html; charset=utf-8")], bytes.clone()))));
+    let app = axum::Router::new().route_service("/leaderboard.html", tower_http::services::ServeFile::new(&file)).route(
+        "/memory.html",
+        axum::routing::get(move || std::future::ready(([("content-type", "text/html; charset=utf-8")], bytes.clone()))),
+    );
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let listener = axum::serve::ListenerExt::tap_io(listener, |tcp: &mut tokio::net::TcpStream| {

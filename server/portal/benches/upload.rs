@@ -77,7 +77,11 @@ async fn main() {
     config.max_package_bytes = bytes + (1 << 20);
     let server = portal::start(config).await.unwrap();
     let base = format!("http://{}", server.addr);
-    let input = portal::accounts::SignUp { email: "bench@example.org".into(), display_name: "bench".into(), password: "a long bench password".into() };
+    let input = portal::accounts::SignUp {
+        email: "bench@example.org".into(),
+        display_name: "bench".into(),
+        password: "a long bench password".into(),
+    };
     let user = portal::accounts::sign_up(server.state.store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
     let token = portal::accounts::issue_api_token(server.state.store.as_ref(), user.id, "bench", None).await.ok().unwrap().1;
     let client = reqwest::Client::new();
@@ -86,7 +90,10 @@ async fn main() {
     let started = Instant::now();
     let file = tokio::fs::File::open(&package).await.unwrap();
     let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file));
-    let form = Form::new().text("task", "pouring").text("name", "big").part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
+    let form = Form::new()
+        .text("task", "pouring")
+        .text("name", "big")
+        .part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
     let res = client.post(format!("{base}/api/v1/submissions")).bearer_auth(&token).multipart(form).send().await.unwrap();
     let status = res.status();
     let text = res.text().await.unwrap();

@@ -2,9 +2,7 @@
 //! issuing API tokens. Handlers (web pages, JSON API, command line) all come through here.
 
 use portal_protocol::Role;
-use portal_store::{
-    ApiToken, AuditActor, NewApiToken, NewSession, NewUser, Store, StoreError, User, now_millis,
-};
+use portal_store::{ApiToken, AuditActor, NewApiToken, NewSession, NewUser, Store, StoreError, User, now_millis};
 use portal_web::pages::FormErrors;
 
 use crate::auth::{password, secrets};
@@ -26,8 +24,7 @@ pub fn normalize_email(raw: &str) -> Result<String, String> {
     if email.chars().count() > MAX_EMAIL {
         return Err(format!("an email address has at most {MAX_EMAIL} characters"));
     }
-    let (local, domain) =
-        email.split_once('@').ok_or("this is not a valid email address (it has no @)")?;
+    let (local, domain) = email.split_once('@').ok_or("this is not a valid email address (it has no @)")?;
     let bad_char = |c: char| c.is_whitespace() || c.is_control() || "<>()[],;:\\\"@".contains(c);
     if local.is_empty()
         || local.len() > 64
@@ -94,12 +91,7 @@ pub struct SignUp {
 
 /// Validates every field (reporting all problems at once), hashes the password and creates the
 /// account. Nothing is written unless everything is valid.
-pub async fn sign_up(
-    store: &dyn Store,
-    input: SignUp,
-    role: Role,
-    audit: Option<AuditActor>,
-) -> Result<User, SignUpError> {
+pub async fn sign_up(store: &dyn Store, input: SignUp, role: Role, audit: Option<AuditActor>) -> Result<User, SignUpError> {
     let mut errors = FormErrors::default();
     let email = normalize_email(&input.email).map_err(|e| errors.add("email", e)).ok();
     let name = clean_display_name(&input.display_name).map_err(|e| errors.add("display_name", e)).ok();
@@ -137,8 +129,7 @@ impl From<SignUpError> for AppError {
     fn from(e: SignUpError) -> Self {
         match e {
             SignUpError::Invalid(errors) => {
-                let text: Vec<String> =
-                    errors.0.iter().map(|(f, m)| format!("{f}: {m}")).collect();
+                let text: Vec<String> = errors.0.iter().map(|(f, m)| format!("{f}: {m}")).collect();
                 AppError::Invalid(text.join("; "))
             }
             SignUpError::Other(e) => e,
@@ -162,11 +153,7 @@ impl LoginFailure {
 }
 
 /// Checks a password. The disabled state is only revealed to someone who knows the password.
-pub async fn authenticate(
-    store: &dyn Store,
-    email: &str,
-    password_input: &str,
-) -> Result<Result<User, LoginFailure>, AppError> {
+pub async fn authenticate(store: &dyn Store, email: &str, password_input: &str) -> Result<Result<User, LoginFailure>, AppError> {
     if password_input.len() > MAX_PASSWORD {
         return Ok(Err(LoginFailure::BadCredentials));
     }
@@ -186,11 +173,7 @@ pub async fn authenticate(
 
 /// A new browser session: the cookie secret to hand to the browser (only its fingerprint is
 /// stored) and its fresh CSRF token.
-pub async fn start_session(
-    store: &dyn Store,
-    user: &User,
-    ttl_secs: u64,
-) -> Result<String, AppError> {
+pub async fn start_session(store: &dyn Store, user: &User, ttl_secs: u64) -> Result<String, AppError> {
     let secret = secrets::random_token("");
     let now = now_millis();
     store
@@ -236,9 +219,20 @@ mod tests {
     #[test]
     fn emails() {
         assert_eq!(normalize_email("  Ada@Example.ORG ").unwrap(), "ada@example.org");
-        for bad in ["", "ada", "ada@", "@example.org", "a b@example.org", "ada@example", "a@@b.org",
-            "ada@exa mple.org", "<script>@x.org", "ada@.org", "ada@x..org", "ada@x.org\n"]
-        {
+        for bad in [
+            "",
+            "ada",
+            "ada@",
+            "@example.org",
+            "a b@example.org",
+            "ada@example",
+            "a@@b.org",
+            "ada@exa mple.org",
+            "<script>@x.org",
+            "ada@.org",
+            "ada@x..org",
+            "ada@x.org\n",
+        ] {
             assert!(normalize_email(bad).is_err() || bad.trim() != bad, "{bad:?} accepted");
         }
         assert!(normalize_email(&format!("{}@example.org", "a".repeat(250))).is_err());

@@ -155,9 +155,8 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Admin(cmd) => {
             crate::telemetry::init(Default::default(), "warn");
             let storage = StorageConfig::from_args(&cli.storage)?;
-            let store = portal_store::open(&storage.database)
-                .await
-                .with_context(|| format!("opening database {}", storage.database.describe()))?;
+            let store =
+                portal_store::open(&storage.database).await.with_context(|| format!("opening database {}", storage.database.describe()))?;
             let result = admin(store.as_ref(), cmd).await;
             store.close().await;
             result
@@ -167,10 +166,7 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
 
 fn read_password() -> anyhow::Result<String> {
     let mut input = String::new();
-    std::io::stdin()
-        .take(4096)
-        .read_to_string(&mut input)
-        .context("reading the password from standard input")?;
+    std::io::stdin().take(4096).read_to_string(&mut input).context("reading the password from standard input")?;
     let line = input.lines().next().unwrap_or("").to_owned();
     if line.is_empty() {
         bail!("no password given: pipe it on standard input, e.g. `echo 'pass phrase' | portal admin create-user ...`");
@@ -182,12 +178,9 @@ async fn admin(store: &dyn portal_store::Store, cmd: AdminCommand) -> anyhow::Re
     match cmd {
         AdminCommand::CreateUser { email, role, name } => {
             let password = read_password()?;
-            let display_name =
-                name.unwrap_or_else(|| email.trim().split('@').next().unwrap_or("").to_owned());
+            let display_name = name.unwrap_or_else(|| email.trim().split('@').next().unwrap_or("").to_owned());
             let input = SignUp { email, display_name, password };
-            let user = accounts::sign_up(store, input, role, Some(AuditActor::CLI))
-                .await
-                .map_err(crate::error::AppError::from)?;
+            let user = accounts::sign_up(store, input, role, Some(AuditActor::CLI)).await.map_err(crate::error::AppError::from)?;
             println!("created user #{} <{}> with role {}", user.id, user.email, user.role);
         }
         AdminCommand::CreateToken { email, name, expires_days } => {
@@ -197,8 +190,7 @@ async fn admin(store: &dyn portal_store::Store, cmd: AdminCommand) -> anyhow::Re
         }
         AdminCommand::CreateRobot { name, tasks, sim, robot_type } => {
             let robot_type = robot_type.unwrap_or_else(|| if sim { "panda-sim" } else { "panda" }.into());
-            let (_, secret) =
-                crate::robots::register(store, AuditActor::CLI, &name, &robot_type, sim, &tasks).await?;
+            let (_, secret) = crate::robots::register(store, AuditActor::CLI, &name, &robot_type, sim, &tasks).await?;
             println!("{secret}");
         }
         AdminCommand::SetRole { email, role } => {

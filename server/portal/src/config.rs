@@ -141,8 +141,7 @@ struct FileConfig {
 impl FileConfig {
     fn load(path: Option<&Path>) -> anyhow::Result<Self> {
         let Some(path) = path else { return Ok(Self::default()) };
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config file {}", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config file {}", path.display()))?;
         toml::from_str(&text).with_context(|| format!("parsing config file {}", path.display()))
     }
 }
@@ -191,11 +190,7 @@ impl StorageConfig {
     }
 
     fn resolve(args: &StorageArgs, file: &FileConfig) -> anyhow::Result<Self> {
-        let data_dir = args
-            .data_dir
-            .clone()
-            .or_else(|| file.data_dir.clone())
-            .unwrap_or_else(|| PathBuf::from("data"));
+        let data_dir = args.data_dir.clone().or_else(|| file.data_dir.clone()).unwrap_or_else(|| PathBuf::from("data"));
         let mut cfg = Self::embedded(data_dir);
         if let Some(url) = args.database_url.clone().or_else(|| file.database_url.clone()) {
             cfg.database = database_from_url(&url)?;
@@ -204,19 +199,10 @@ impl StorageConfig {
             cfg.blob = blob;
         }
         if let Some(bucket) = args.s3_bucket.clone() {
-            cfg.blob = BlobConfig::S3 {
-                bucket,
-                region: None,
-                endpoint: None,
-                access_key_id: None,
-                secret_access_key: None,
-                allow_http: false,
-            };
+            cfg.blob =
+                BlobConfig::S3 { bucket, region: None, endpoint: None, access_key_id: None, secret_access_key: None, allow_http: false };
         }
-        if let BlobConfig::S3 {
-            region, endpoint, access_key_id, secret_access_key, allow_http, ..
-        } = &mut cfg.blob
-        {
+        if let BlobConfig::S3 { region, endpoint, access_key_id, secret_access_key, allow_http, .. } = &mut cfg.blob {
             let or = |flag: &Option<String>, cur: &mut Option<String>| {
                 if flag.is_some() {
                     *cur = flag.clone();
@@ -305,11 +291,7 @@ impl Config {
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }
-        cfg.public_url = serve
-            .public_url
-            .clone()
-            .or(file.public_url)
-            .unwrap_or_else(|| format!("http://{}", cfg.bind));
+        cfg.public_url = serve.public_url.clone().or(file.public_url).unwrap_or_else(|| format!("http://{}", cfg.bind));
         cfg.validate()?;
         Ok(cfg)
     }
@@ -360,16 +342,8 @@ mod tests {
     fn precedence_file_then_flags() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("portal.toml");
-        std::fs::write(
-            &file,
-            "bind = '127.0.0.1:9000'\nsim_cells = 0\ndata_dir = '/tmp/x'\n[blob]\nkind = 's3'\nbucket = 'b'\n",
-        )
-        .unwrap();
-        let storage = StorageArgs {
-            config: Some(file),
-            s3_endpoint: Some("http://127.0.0.1:9001".into()),
-            ..Default::default()
-        };
+        std::fs::write(&file, "bind = '127.0.0.1:9000'\nsim_cells = 0\ndata_dir = '/tmp/x'\n[blob]\nkind = 's3'\nbucket = 'b'\n").unwrap();
+        let storage = StorageArgs { config: Some(file), s3_endpoint: Some("http://127.0.0.1:9001".into()), ..Default::default() };
         let serve = ServeArgs { sim_cells: Some(3), ..Default::default() };
         let cfg = Config::from_args(&storage, &serve).unwrap();
         assert_eq!(cfg.bind.port(), 9000);
@@ -388,14 +362,8 @@ mod tests {
 
     #[test]
     fn database_urls() {
-        assert!(matches!(
-            database_from_url("postgres://u@localhost/db").unwrap(),
-            DatabaseConfig::Postgres { .. }
-        ));
-        assert_eq!(
-            database_from_url("sqlite:/tmp/a.db").unwrap(),
-            DatabaseConfig::Sqlite { path: "/tmp/a.db".into() }
-        );
+        assert!(matches!(database_from_url("postgres://u@localhost/db").unwrap(), DatabaseConfig::Postgres { .. }));
+        assert_eq!(database_from_url("sqlite:/tmp/a.db").unwrap(), DatabaseConfig::Sqlite { path: "/tmp/a.db".into() });
         assert!(database_from_url("mysql://x").is_err());
     }
 

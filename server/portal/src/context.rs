@@ -10,9 +10,9 @@ use axum::http::request::Parts;
 use axum::http::{HeaderMap, Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Redirect, Response};
-use cookie::{Cookie, SameSite};
 use base64::Engine;
 use base64::engine::general_purpose::URL_SAFE_NO_PAD;
+use cookie::{Cookie, SameSite};
 use portal_protocol::worker::ROBOT_TOKEN_PREFIX;
 use portal_store::{User, now_millis};
 use portal_web::pages::ErrorPage;
@@ -34,10 +34,18 @@ const MAX_FORM_BYTES: usize = 64 * 1024;
 pub enum Principal {
     Anonymous,
     /// `csrf` is bound to the session row, so it changes at every login.
-    Session { user: User, token_hash: String, csrf: String },
-    ApiToken { user: User },
+    Session {
+        user: User,
+        token_hash: String,
+        csrf: String,
+    },
+    ApiToken {
+        user: User,
+    },
     /// A robot cell's worker, authenticated by its robot token.
-    Robot { robot: portal_store::Robot },
+    Robot {
+        robot: portal_store::Robot,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -64,12 +72,7 @@ impl RequestContext {
     }
 
     pub fn viewer(&self) -> Option<Viewer> {
-        self.user().map(|u| Viewer {
-            id: u.id,
-            display_name: u.display_name.clone(),
-            email: u.email.clone(),
-            role: u.role,
-        })
+        self.user().map(|u| Viewer { id: u.id, display_name: u.display_name.clone(), email: u.email.clone(), role: u.role })
     }
 
     /// The page chrome for a page titled `title`, with the pending flash message.
@@ -82,9 +85,11 @@ impl<S: Send + Sync> FromRequestParts<S> for RequestContext {
     type Rejection = AppError;
 
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
-        parts.extensions.get::<RequestContext>().cloned().ok_or_else(|| {
-            AppError::Internal(anyhow::anyhow!("request context middleware not installed"))
-        })
+        parts
+            .extensions
+            .get::<RequestContext>()
+            .cloned()
+            .ok_or_else(|| AppError::Internal(anyhow::anyhow!("request context middleware not installed")))
     }
 }
 
@@ -108,9 +113,7 @@ fn bearer(headers: &HeaderMap) -> Option<Result<&str, AppError>> {
         .and_then(|v| v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")))
         .map(str::trim)
         .filter(|t| !t.is_empty() && t.len() <= 256);
-    Some(parsed.ok_or_else(|| {
-        AppError::Unauthorized("the Authorization header must be `Bearer <API token>`".into())
-    }))
+    Some(parsed.ok_or_else(|| AppError::Unauthorized("the Authorization header must be `Bearer <API token>`".into())))
 }
 
 pub fn encode_flash(kind: FlashKind, text: &str) -> String {
@@ -175,17 +178,9 @@ fn is_state_changing(method: &Method) -> bool {
 /// Checks the CSRF token of a state-changing request: the `X-CSRF-Token` header, or the
 /// `_csrf` field of a urlencoded form (the body is read and handed on unchanged).
 async fn check_csrf(req: Request, expected: &str) -> Result<Request, AppError> {
-    let missing = || {
-        AppError::Forbidden(
-            "the form's security token is missing or stale; reload the page and try again".into(),
-        )
-    };
+    let missing = || AppError::Forbidden("the form's security token is missing or stale; reload the page and try again".into());
     if let Some(h) = req.headers().get(CSRF_HEADER) {
-        return if secrets::constant_time_eq(h.as_bytes(), expected.as_bytes()) {
-            Ok(req)
-        } else {
-            Err(missing())
-        };
+        return if secrets::constant_time_eq(h.as_bytes(), expected.as_bytes()) { Ok(req) } else { Err(missing()) };
     }
     let is_form = req
         .headers()
@@ -217,21 +212,17 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
     let session_secret = cookie(req.headers(), SESSION_COOKIE).map(str::to_owned);
     let principal = match bearer(req.headers()) {
         Some(Err(e)) => return e.into_response(),
-        Some(Ok(token)) if token.starts_with(ROBOT_TOKEN_PREFIX) => {
-            match app.store.robot_by_token(&secrets::fingerprint(token)).await {
-                Ok(Some(robot)) => Principal::Robot { robot },
-                Ok(None) => {
-                    return AppError::Unauthorized("unknown or revoked robot token".into())
-                        .into_response();
-                }
-                Err(e) => return AppError::from(e).into_response(),
+        Some(Ok(token)) if token.starts_with(ROBOT_TOKEN_PREFIX) => match app.store.robot_by_token(&secrets::fingerprint(token)).await {
+            Ok(Some(robot)) => Principal::Robot { robot },
+            Ok(None) => {
+                return AppError::Unauthorized("unknown or revoked robot token".into()).into_response();
             }
-        }
+            Err(e) => return AppError::from(e).into_response(),
+        },
         Some(Ok(token)) => match app.store.user_by_api_token(&secrets::fingerprint(token), now).await {
             Ok(Some(user)) => Principal::ApiToken { user },
             Ok(None) => {
-                return AppError::Unauthorized("invalid, expired or revoked API token".into())
-                    .into_response();
+                return AppError::Unauthorized("invalid, expired or revoked API token".into()).into_response();
             }
             Err(e) => return AppError::from(e).into_response(),
         },
@@ -261,12 +252,12 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
                 // API clients never need it; a fresh value that was never sent cannot match.
                 if !is_api {
                     cookies_out.push(
-                    Cookie::build((CSRF_COOKIE, fresh.clone()))
-                        .path("/")
-                        .http_only(true)
-                        .secure(app.config.secure_cookies())
-                        .same_site(SameSite::Strict)
-                        .build(),
+                        Cookie::build((CSRF_COOKIE, fresh.clone()))
+                            .path("/")
+                            .http_only(true)
+                            .secure(app.config.secure_cookies())
+                            .same_site(SameSite::Strict)
+                            .build(),
                     );
                 }
                 fresh
@@ -274,16 +265,10 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
         },
     };
     let flash_in = cookie(req.headers(), FLASH_COOKIE).map(str::to_owned);
-    let ctx = RequestContext {
-        flash: flash_in.as_deref().and_then(decode_flash),
-        principal,
-        csrf,
-        path: path.clone(),
-    };
+    let ctx = RequestContext { flash: flash_in.as_deref().and_then(decode_flash), principal, csrf, path: path.clone() };
 
     // Tokens are never sent by browsers on their own, so token calls need no CSRF token.
-    let needs_csrf = is_state_changing(req.method())
-        && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
+    let needs_csrf = is_state_changing(req.method()) && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
     let mut req = req;
     let mut res = if needs_csrf {
         match check_csrf(req, &ctx.csrf).await {
@@ -303,15 +288,8 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
         res = render_html_errors(&ctx, res);
     }
     // A flash is consumed by the first HTML page that could show it.
-    let shows_pages = res
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .is_some_and(|v| v.as_bytes().starts_with(b"text/html"));
-    let sets_flash = res
-        .headers()
-        .get_all(header::SET_COOKIE)
-        .iter()
-        .any(|v| v.as_bytes().starts_with(FLASH_COOKIE.as_bytes()));
+    let shows_pages = res.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"text/html"));
+    let sets_flash = res.headers().get_all(header::SET_COOKIE).iter().any(|v| v.as_bytes().starts_with(FLASH_COOKIE.as_bytes()));
     if flash_in.is_some() && !sets_flash && shows_pages {
         cookies_out.push(removal_cookie(FLASH_COOKIE));
     }
@@ -336,12 +314,8 @@ fn render_html_errors(ctx: &RequestContext, res: Response) -> Response {
         s if s.is_server_error() => "Something went wrong",
         _ => "That did not work",
     };
-    let page = ErrorPage {
-        layout: ctx.layout(heading),
-        status: info.status.as_u16(),
-        heading: heading.into(),
-        message: sentence(&info.message),
-    };
+    let page =
+        ErrorPage { layout: ctx.layout(heading), status: info.status.as_u16(), heading: heading.into(), message: sentence(&info.message) };
     let mut html = (info.status, page).into_response();
     for (name, value) in res.headers() {
         if name == header::RETRY_AFTER || name == header::SET_COOKIE {

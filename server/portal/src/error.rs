@@ -95,14 +95,10 @@ impl IntoResponse for AppError {
             tracing::error!(error = ?e, "request failed");
         }
         let message = self.to_string();
-        let mut response =
-            (status, Json(ErrorBody { error: message.clone(), code: self.code().into() }))
-                .into_response();
+        let mut response = (status, Json(ErrorBody { error: message.clone(), code: self.code().into() })).into_response();
         match &self {
             AppError::Unauthorized(_) => {
-                response
-                    .headers_mut()
-                    .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+                response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
             AppError::RateLimited { retry_after_secs } => {
                 if let Ok(v) = HeaderValue::from_str(&retry_after_secs.to_string()) {
@@ -131,12 +127,10 @@ impl From<StoreError> for AppError {
 impl From<JsonRejection> for AppError {
     fn from(r: JsonRejection) -> Self {
         match r {
-            JsonRejection::MissingJsonContentType(_) => AppError::UnsupportedMediaType(
-                "expected a JSON body with `Content-Type: application/json`".into(),
-            ),
-            JsonRejection::JsonSyntaxError(e) => {
-                AppError::BadRequest(format!("malformed JSON: {}", e.body_text()))
+            JsonRejection::MissingJsonContentType(_) => {
+                AppError::UnsupportedMediaType("expected a JSON body with `Content-Type: application/json`".into())
             }
+            JsonRejection::JsonSyntaxError(e) => AppError::BadRequest(format!("malformed JSON: {}", e.body_text())),
             JsonRejection::JsonDataError(e) => AppError::Invalid(e.body_text()),
             other => body_rejection(other.status(), other.body_text()),
         }
@@ -146,9 +140,9 @@ impl From<JsonRejection> for AppError {
 impl From<FormRejection> for AppError {
     fn from(r: FormRejection) -> Self {
         match r {
-            FormRejection::InvalidFormContentType(_) => AppError::UnsupportedMediaType(
-                "expected a form body (`application/x-www-form-urlencoded`)".into(),
-            ),
+            FormRejection::InvalidFormContentType(_) => {
+                AppError::UnsupportedMediaType("expected a form body (`application/x-www-form-urlencoded`)".into())
+            }
             FormRejection::FailedToDeserializeForm(e) => AppError::Invalid(e.body_text()),
             FormRejection::FailedToDeserializeFormBody(e) => AppError::Invalid(e.body_text()),
             other => body_rejection(other.status(), other.body_text()),

@@ -43,15 +43,9 @@ impl Metrics {
     pub fn new() -> Self {
         let mut registry = Registry::with_prefix("portal");
         let requests = Family::<RequestLabels, Counter>::default();
-        let latency = Family::<RouteLabels, Histogram>::new_with_constructor(|| {
-            Histogram::new(exponential_buckets(0.0005, 2.0, 16))
-        });
+        let latency = Family::<RouteLabels, Histogram>::new_with_constructor(|| Histogram::new(exponential_buckets(0.0005, 2.0, 16)));
         registry.register("http_requests", "HTTP requests served", requests.clone());
-        registry.register(
-            "http_request_duration_seconds",
-            "Time to produce a response",
-            latency.clone(),
-        );
+        registry.register("http_request_duration_seconds", "Time to produce a response", latency.clone());
         Self { registry, requests, latency }
     }
 
@@ -64,18 +58,11 @@ impl Metrics {
 }
 
 pub async fn track(State(app): State<AppState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|p| p.as_str().to_owned())
-        .unwrap_or_else(|| "unmatched".into());
+    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_owned()).unwrap_or_else(|| "unmatched".into());
     let method = req.method().to_string();
     let start = Instant::now();
     let res = next.run(req).await;
     app.metrics.latency.get_or_create(&RouteLabels { route: route.clone() }).observe(start.elapsed().as_secs_f64());
-    app.metrics
-        .requests
-        .get_or_create(&RequestLabels { method, route, status: res.status().as_u16() })
-        .inc();
+    app.metrics.requests.get_or_create(&RequestLabels { method, route, status: res.status().as_u16() }).inc();
     res
 }

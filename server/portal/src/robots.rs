@@ -1,7 +1,7 @@
 //! Robot registry rules: names, tasks, robot tokens.
 
-use portal_protocol::{CellClass, Task};
 use portal_protocol::worker::ROBOT_TOKEN_PREFIX;
+use portal_protocol::{CellClass, Task};
 use portal_store::{AuditActor, NewRobot, Robot, Store};
 
 use crate::auth::secrets;
@@ -69,12 +69,7 @@ pub async fn register(
     let robot_type = clean_robot_type(robot_type).map_err(AppError::Invalid)?;
     let cell_class = CellClass::of(&robot_type, sim).map_err(|e| AppError::Invalid(format!("robot type: {e}")))?;
     let (token_hash, token_prefix, secret) = new_token();
-    let robot = store
-        .create_robot(
-            NewRobot { name, robot_type, sim, cell_class, tasks, token_hash, token_prefix },
-            actor,
-        )
-        .await?;
+    let robot = store.create_robot(NewRobot { name, robot_type, sim, cell_class, tasks, token_hash, token_prefix }, actor).await?;
     Ok((robot, secret))
 }
 

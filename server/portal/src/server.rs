@@ -31,9 +31,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         .await
         .with_context(|| format!("opening database {}", config.storage.database.describe()))?;
     let blobs = BlobStore::open(&config.storage.blob).context("opening blob store")?;
-    let listener = TcpListener::bind(config.bind)
-        .await
-        .with_context(|| format!("binding {}", config.bind))?;
+    let listener = TcpListener::bind(config.bind).await.with_context(|| format!("binding {}", config.bind))?;
     let addr = listener.local_addr()?;
     tracing::info!(
         %addr,

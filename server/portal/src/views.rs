@@ -140,7 +140,13 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
         when: fmt_time(e.created_at),
         source: e.source.clone(),
         actor: e.actor.clone(),
-        conditions: format!("{} · {} · {} · seed {}", e.target, e.material, e.location, e.seed.map(|s| s.to_string()).unwrap_or_else(|| "—".into())),
+        conditions: format!(
+            "{} · {} · {} · seed {}",
+            e.target,
+            e.material,
+            e.location,
+            e.seed.map(|s| s.to_string()).unwrap_or_else(|| "—".into())
+        ),
         reward: e.reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
         success: match e.success {
             Some(true) => "yes",

@@ -40,16 +40,9 @@ impl WorkerHub {
     /// Makes `connection_id` the robot's live link on this server, closing an older one.
     fn register(&self, robot_id: i64, connection_id: &str) -> mpsc::Receiver<Command> {
         let (tx, rx) = mpsc::channel(16);
-        let old = self
-            .links
-            .lock()
-            .expect("hub lock")
-            .insert(robot_id, Link { connection_id: connection_id.into(), tx });
+        let old = self.links.lock().expect("hub lock").insert(robot_id, Link { connection_id: connection_id.into(), tx });
         if let Some(old) = old {
-            let _ = old.tx.try_send(Command::Close(
-                close::REPLACED,
-                "a newer connection for this robot took over".into(),
-            ));
+            let _ = old.tx.try_send(Command::Close(close::REPLACED, "a newer connection for this robot took over".into()));
         }
         rx
     }
@@ -93,9 +86,7 @@ async fn close_with(socket: &mut WebSocket, code: u16, reason: &str) {
     while reason.len() > 123 {
         reason.pop();
     }
-    let _ = socket
-        .send(Message::Close(Some(CloseFrame { code, reason: reason.into() })))
-        .await;
+    let _ = socket.send(Message::Close(Some(CloseFrame { code, reason: reason.into() }))).await;
 }
 
 /// Checks a hello against the registry: protocol version, tasks, cameras.
@@ -136,9 +127,9 @@ fn check_hello(robot: &Robot, msg: WorkerMessage) -> Result<(Vec<String>, String
 pub async fn serve_socket(app: AppState, robot: Robot, mut socket: WebSocket) {
     let first = tokio::time::timeout(HELLO_TIMEOUT, socket.recv()).await;
     let hello = match first {
-        Ok(Some(Ok(Message::Text(text)))) => WorkerMessage::decode(&text)
-            .map_err(|e| (close::BAD_MESSAGE, e.to_string()))
-            .and_then(|m| check_hello(&robot, m)),
+        Ok(Some(Ok(Message::Text(text)))) => {
+            WorkerMessage::decode(&text).map_err(|e| (close::BAD_MESSAGE, e.to_string())).and_then(|m| check_hello(&robot, m))
+        }
         Ok(Some(Ok(_))) => Err((close::BAD_MESSAGE, "the first message must be a hello text frame".into())),
         Ok(_) => return,
         Err(_) => Err((close::BAD_MESSAGE, "no hello within 10 s".into())),

@@ -58,7 +58,11 @@ pub struct UnknownCellClass(pub String);
 
 impl fmt::Display for UnknownCellClass {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{:?} is not a cell class (expected a robot type and -sim or -real, e.g. panda-sim)", self.0.chars().take(70).collect::<String>())
+        write!(
+            f,
+            "{:?} is not a cell class (expected a robot type and -sim or -real, e.g. panda-sim)",
+            self.0.chars().take(70).collect::<String>()
+        )
     }
 }
 

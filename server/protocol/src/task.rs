@@ -50,9 +50,6 @@ impl std::str::FromStr for Task {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Task::ALL
-            .into_iter()
-            .find(|t| t.as_str() == s)
-            .ok_or_else(|| format!("unknown task {s:?} (expected scooping or pouring)"))
+        Task::ALL.into_iter().find(|t| t.as_str() == s).ok_or_else(|| format!("unknown task {s:?} (expected scooping or pouring)"))
     }
 }

@@ -127,7 +127,8 @@ pub enum TrialCause {
 }
 
 impl TrialCause {
-    pub const ALL: [TrialCause; 4] = [TrialCause::Collision, TrialCause::ProtectiveStop, TrialCause::PolicyError, TrialCause::UnstablePhysics];
+    pub const ALL: [TrialCause; 4] =
+        [TrialCause::Collision, TrialCause::ProtectiveStop, TrialCause::PolicyError, TrialCause::UnstablePhysics];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -326,7 +327,9 @@ mod tests {
     #[test]
     fn episode_messages() {
         let text = r#"{"type":"record_episode","request_id":7,"controller":"expert","conditions":{"task":"pouring","target":"blue-round-bowl","material":"rice","location":"front-left","seed":3}}"#;
-        let ServerMessage::RecordEpisode { request_id: 7, controller: Controller::Expert, conditions } = ServerMessage::decode(text).unwrap() else {
+        let ServerMessage::RecordEpisode { request_id: 7, controller: Controller::Expert, conditions } =
+            ServerMessage::decode(text).unwrap()
+        else {
             panic!("not decoded as record_episode")
         };
         assert_eq!((conditions.seed, conditions.lighting_intensity, conditions.lighting_azimuth_deg), (3, 1.0, 30.0));
@@ -338,14 +341,21 @@ mod tests {
     #[test]
     fn trial_policies_on_the_wire() {
         let c = r#""conditions":{"task":"pouring","target":"blue-round-bowl","material":"rice","location":"front-left","seed":3}"#;
-        let builtin = format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"builtin","controller":"random"}},{c}}}"#);
-        let ServerMessage::RunTrial { policy: TrialPolicy::Builtin { controller: Controller::Random }, .. } = ServerMessage::decode(&builtin).unwrap() else {
+        let builtin = format!(
+            r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"builtin","controller":"random"}},{c}}}"#
+        );
+        let ServerMessage::RunTrial { policy: TrialPolicy::Builtin { controller: Controller::Random }, .. } =
+            ServerMessage::decode(&builtin).unwrap()
+        else {
             panic!("not a built-in trial")
         };
-        let package = format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"package","url":"/p","sha256":"ab"}},{c}}}"#);
+        let package = format!(
+            r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"package","url":"/p","sha256":"ab"}},{c}}}"#
+        );
         assert!(matches!(ServerMessage::decode(&package).unwrap(), ServerMessage::RunTrial { policy: TrialPolicy::Package { .. }, .. }));
         // Version 1's shape, unknown kinds and controllers are refused.
-        let v1 = format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"package_url":"/p","package_sha256":"ab",{c}}}"#);
+        let v1 =
+            format!(r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"package_url":"/p","package_sha256":"ab",{c}}}"#);
         assert!(ServerMessage::decode(&v1).is_err());
         assert!(ServerMessage::decode(&builtin.replace("builtin", "remote")).is_err());
         assert!(ServerMessage::decode(&builtin.replace("random", "oracle")).is_err());
@@ -371,7 +381,10 @@ mod tests {
         assert_eq!(WorkerMessage::decode(&text).unwrap(), stopped);
         // Version 2's reports still decode: no stop, and a policy failure's cause defaults.
         let v2 = r#"{"type":"trial_result","trial_id":1,"lease_id":"l","report":{"outcome":"policy_failed","error":"NaN"}}"#;
-        assert!(matches!(WorkerMessage::decode(v2).unwrap(), WorkerMessage::TrialResult { report: TrialReport::PolicyFailed { cause: None, .. }, .. }));
+        assert!(matches!(
+            WorkerMessage::decode(v2).unwrap(),
+            WorkerMessage::TrialResult { report: TrialReport::PolicyFailed { cause: None, .. }, .. }
+        ));
         for bad in [text.replace("collision", "meteor"), text.replace(r#""detail""#, r#""details""#)] {
             assert!(WorkerMessage::decode(&bad).is_err(), "{bad}");
         }

@@ -45,7 +45,7 @@ fn main() {
                 while !expert.done(&sim) {
                     let a = expert.act(&sim);
                     sim.step(&a);
-                    if with_camera && sim.steps() % 3 == 0 {
+                    if with_camera && sim.steps().is_multiple_of(3) {
                         std::hint::black_box(render(&sim, &cam));
                     }
                 }

@@ -16,6 +16,16 @@ fn main() {
         let t1 = Instant::now();
         let r = portal_sim::expert::run_episode(&mut sim);
         let wall = t1.elapsed().as_secs_f32();
-        println!("{task} {:>13} lost {:3} reward {:6.1} g of {:5.1} g  sim {:.1}s wall {:.2}s (setup {:.2}s) RTF {:.1}", loc.as_str(), sim.lost_particles(), r, sim.total_material_g(), sim.time(), wall, setup.as_secs_f32(), sim.time() / wall);
+        println!(
+            "{task} {:>13} lost {:3} reward {:6.1} g of {:5.1} g  sim {:.1}s wall {:.2}s (setup {:.2}s) RTF {:.1}",
+            loc.as_str(),
+            sim.lost_particles(),
+            r,
+            sim.total_material_g(),
+            sim.time(),
+            wall,
+            setup.as_secs_f32(),
+            sim.time() / wall
+        );
     }
 }

@@ -61,10 +61,7 @@ impl std::fmt::Display for Contact {
 /// A container open at the top (+z of its frame), bottom at z = 0: bowls, the scoop, the cup.
 fn container_parts(shape: Shape, inner_width: f32, height: f32) -> Vec<(Pose, SharedShape)> {
     let a = inner_width / 2.0;
-    let mut parts = vec![(
-        Pose::from_translation(Vec3::new(0.0, 0.0, -WALL / 2.0)),
-        SharedShape::cuboid(a + WALL, a + WALL, WALL / 2.0),
-    )];
+    let mut parts = vec![(Pose::from_translation(Vec3::new(0.0, 0.0, -WALL / 2.0)), SharedShape::cuboid(a + WALL, a + WALL, WALL / 2.0))];
     let sides = match shape {
         Shape::Square => 4,
         Shape::Octagon => 8,
@@ -190,7 +187,8 @@ impl Sim {
         let target_frame = Mat4::from_translation(Vec3::new(tx, ty, 0.0));
         let bowl = world.insert_body(RigidBodyBuilder::fixed().pose(pose_of(target_frame)));
         for (pose, shape) in container_parts(target.shape, target.inner_width, target.wall_height) {
-            let h = world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data(target.colour)), Some(bowl));
+            let h = world
+                .insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data(target.colour)), Some(bowl));
             obstacles.push((h, "target"));
         }
 
@@ -225,7 +223,10 @@ impl Sim {
         let tool_pose = frames[DOF] * tool.in_flange;
         let tool_body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(tool_pose)));
         for (pose, shape) in container_parts(tool.shape, tool.inner_width, tool.height) {
-            let h = world.insert_collider(ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data([90, 90, 100])), Some(tool_body));
+            let h = world.insert_collider(
+                ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data([90, 90, 100])),
+                Some(tool_body),
+            );
             arm_parts.push((h, "tool".to_owned()));
         }
 
@@ -236,7 +237,8 @@ impl Sim {
                 let f = Mat4::from_translation(Vec3::new(SOURCE_BOWL.0, SOURCE_BOWL.1, 0.0));
                 let source = world.insert_body(RigidBodyBuilder::fixed().pose(pose_of(f)));
                 for (pose, shape) in container_parts(Shape::Square, SOURCE_WIDTH, SOURCE_HEIGHT) {
-                    let h = world.insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
+                    let h = world
+                        .insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
                     obstacles.push((h, "source bowl"));
                 }
                 (f, SOURCE_WIDTH, 360)
@@ -259,7 +261,11 @@ impl Sim {
             let p = spawn_frame.transform_point3(local);
             let body = world.insert_body(RigidBodyBuilder::dynamic().translation(p).linear_damping(0.2).angular_damping(0.5));
             world.insert_collider(
-                ColliderBuilder::ball(r).density(material.density).friction(material.friction).restitution(0.1).user_data(rgb_data(material.colour)),
+                ColliderBuilder::ball(r)
+                    .density(material.density)
+                    .friction(material.friction)
+                    .restitution(0.1)
+                    .user_data(rgb_data(material.colour)),
                 Some(body),
             );
             particles.push(body);
@@ -332,12 +338,12 @@ impl Sim {
     pub fn step(&mut self, action: &Action) {
         let dt = 1.0 / CONTROL_HZ;
         let mut goal = self.q;
-        for i in 0..DOF {
+        for (i, g) in goal.iter_mut().enumerate() {
             let t = action.joints[i];
             if t.is_finite() {
                 let t = t.clamp(kinematics::LOWER[i], kinematics::UPPER[i]);
                 let max = kinematics::MAX_VELOCITY[i] * dt;
-                goal[i] = self.q[i] + (t - self.q[i]).clamp(-max, max);
+                *g = self.q[i] + (t - self.q[i]).clamp(-max, max);
             }
         }
         if action.gripper.is_finite() {
@@ -380,7 +386,8 @@ impl Sim {
         }
         let Some((depth, ai, oi)) = worst else { return };
         if self.deepest.as_ref().is_none_or(|d| depth > d.depth_m) {
-            self.deepest = Some(Contact { part: self.arm_parts[ai].1.clone(), obstacle: self.obstacles[oi].1, depth_m: depth, at_s: self.time() });
+            self.deepest =
+                Some(Contact { part: self.arm_parts[ai].1.clone(), obstacle: self.obstacles[oi].1, depth_m: depth, at_s: self.time() });
         }
     }
 
@@ -393,7 +400,9 @@ impl Sim {
         let tool = frames[DOF] * self.tool.in_flange;
         let half = self.tool.inner_width / 2.0 + WALL;
         let mut lowest = f32::INFINITY;
-        for (x, y, z) in [(-1.0, -1.0, 0), (-1.0, 1.0, 0), (1.0, -1.0, 0), (1.0, 1.0, 0), (-1.0, -1.0, 1), (-1.0, 1.0, 1), (1.0, -1.0, 1), (1.0, 1.0, 1)] {
+        for (x, y, z) in
+            [(-1.0, -1.0, 0), (-1.0, 1.0, 0), (1.0, -1.0, 0), (1.0, 1.0, 0), (-1.0, -1.0, 1), (-1.0, 1.0, 1), (1.0, -1.0, 1), (1.0, 1.0, 1)]
+        {
             let local = Vec3::new(x * half, y * half, if z == 0 { -WALL } else { self.tool.height });
             let p = tool.transform_point3(local);
             // Scraping the source bowl's floor is how scooping works, not a table contact.
@@ -443,7 +452,14 @@ impl Sim {
         let inside = self
             .particles
             .iter()
-            .filter(|h| inside_container(self.tool.shape, self.tool.inner_width, self.tool.height, inv.transform_point3(self.world.bodies[**h].translation())))
+            .filter(|h| {
+                inside_container(
+                    self.tool.shape,
+                    self.tool.inner_width,
+                    self.tool.height,
+                    inv.transform_point3(self.world.bodies[**h].translation()),
+                )
+            })
             .count();
         inside as f32 * self.particle_mass_g
     }

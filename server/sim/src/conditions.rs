@@ -37,11 +37,46 @@ pub struct Material {
 }
 
 pub const TARGETS: [TargetObject; 5] = [
-    TargetObject { id: "white-square-bowl", shape: Shape::Square, inner_width: 0.13, wall_height: 0.05, colour: [235, 235, 230], held_out: false },
-    TargetObject { id: "blue-round-bowl", shape: Shape::Octagon, inner_width: 0.14, wall_height: 0.05, colour: [60, 110, 200], held_out: false },
-    TargetObject { id: "green-deep-bowl", shape: Shape::Square, inner_width: 0.11, wall_height: 0.08, colour: [70, 160, 90], held_out: false },
-    TargetObject { id: "red-wide-bowl", shape: Shape::Octagon, inner_width: 0.16, wall_height: 0.04, colour: [200, 60, 50], held_out: true },
-    TargetObject { id: "yellow-small-bowl", shape: Shape::Square, inner_width: 0.10, wall_height: 0.05, colour: [230, 200, 60], held_out: true },
+    TargetObject {
+        id: "white-square-bowl",
+        shape: Shape::Square,
+        inner_width: 0.13,
+        wall_height: 0.05,
+        colour: [235, 235, 230],
+        held_out: false,
+    },
+    TargetObject {
+        id: "blue-round-bowl",
+        shape: Shape::Octagon,
+        inner_width: 0.14,
+        wall_height: 0.05,
+        colour: [60, 110, 200],
+        held_out: false,
+    },
+    TargetObject {
+        id: "green-deep-bowl",
+        shape: Shape::Square,
+        inner_width: 0.11,
+        wall_height: 0.08,
+        colour: [70, 160, 90],
+        held_out: false,
+    },
+    TargetObject {
+        id: "red-wide-bowl",
+        shape: Shape::Octagon,
+        inner_width: 0.16,
+        wall_height: 0.04,
+        colour: [200, 60, 50],
+        held_out: true,
+    },
+    TargetObject {
+        id: "yellow-small-bowl",
+        shape: Shape::Square,
+        inner_width: 0.10,
+        wall_height: 0.05,
+        colour: [230, 200, 60],
+        held_out: true,
+    },
 ];
 
 pub const MATERIALS: [Material; 4] = [
@@ -64,14 +99,8 @@ pub enum Location {
 }
 
 impl Location {
-    pub const ALL: [Location; 6] = [
-        Location::FrontLeft,
-        Location::FrontCentre,
-        Location::FrontRight,
-        Location::BackLeft,
-        Location::BackCentre,
-        Location::BackRight,
-    ];
+    pub const ALL: [Location; 6] =
+        [Location::FrontLeft, Location::FrontCentre, Location::FrontRight, Location::BackLeft, Location::BackCentre, Location::BackRight];
 
     pub fn as_str(self) -> &'static str {
         match self {

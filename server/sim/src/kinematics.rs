@@ -107,8 +107,7 @@ pub fn solve_ik(start: &Joints, target: Mat4, tool: Mat4, iterations: usize) -> 
         let mut jjt = [[0.0f32; 6]; 6];
         for a in 0..6 {
             for b in 0..6 {
-                jjt[a][b] = (0..DOF).map(|k| jac[a][k] * jac[b][k]).sum::<f32>()
-                    + if a == b { damping * damping } else { 0.0 };
+                jjt[a][b] = (0..DOF).map(|k| jac[a][k] * jac[b][k]).sum::<f32>() + if a == b { damping * damping } else { 0.0 };
             }
         }
         let Some(y) = solve6(jjt, e) else { break };
@@ -132,8 +131,9 @@ fn solve6(mut m: [[f32; 6]; 6], mut b: [f32; 6]) -> Option<[f32; 6]> {
         b.swap(col, pivot);
         for row in col + 1..6 {
             let f = m[row][col] / m[col][col];
-            for k in col..6 {
-                m[row][k] -= f * m[col][k];
+            let pivot_row = m[col];
+            for (x, p) in m[row][col..].iter_mut().zip(&pivot_row[col..]) {
+                *x -= f * p;
             }
             b[row] -= f * b[col];
         }

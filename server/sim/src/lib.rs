@@ -88,7 +88,11 @@ pub mod self_check {
                 passed: err < 1e-3,
                 detail: format!("max joint error {err:.4} rad, flange at ({:.3}, {:.3}, {:.3}) m", flange.x, flange.y, flange.z),
             },
-            Check { name: "step time", passed: step_s <= budget, detail: format!("{:.1} ms per control step (budget {:.1} ms)", step_s * 1e3, budget * 1e3) },
+            Check {
+                name: "step time",
+                passed: step_s <= budget,
+                detail: format!("{:.1} ms per control step (budget {:.1} ms)", step_s * 1e3, budget * 1e3),
+            },
         ]
     }
 
@@ -160,10 +164,12 @@ pub mod self_check {
             assert!(checks.iter().any(|c| c.name == "last scene" && c.detail.contains("not finite")), "{checks:?}");
             assert!(sim.physics_sane(), "the broken scene was replaced");
             // A cell whose every scene comes out corrupted fails.
-            let corrupt = || fresh_scene(Task::Pouring).map(|mut s| {
-                s.inject_nan();
-                s
-            });
+            let corrupt = || {
+                fresh_scene(Task::Pouring).map(|mut s| {
+                    s.inject_nan();
+                    s
+                })
+            };
             let mut sim = corrupt().unwrap();
             let checks = check_cell(Some(&mut sim), &cam, corrupt);
             assert!(!checks.iter().all(|c| c.passed), "{checks:?}");

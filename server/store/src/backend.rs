@@ -21,7 +21,6 @@ pub(crate) trait Dialect {
     const ROW_LOCK: &'static str;
 }
 
-
 #[derive(sqlx::FromRow)]
 pub(crate) struct SessionRow {
     #[sqlx(flatten)]
@@ -102,17 +101,10 @@ pub(crate) fn robot_target(r: &crate::Robot) -> String {
     format!("robot #{} {}", r.id, r.name)
 }
 
-pub(crate) fn check_last_admin(
-    target: &User,
-    active_admin_ids: &[i64],
-    stays_active_admin: bool,
-) -> Result<(), StoreError> {
+pub(crate) fn check_last_admin(target: &User, active_admin_ids: &[i64], stays_active_admin: bool) -> Result<(), StoreError> {
     let is_active_admin = target.role == Role::Admin && !target.disabled;
-    if is_active_admin && !stays_active_admin && active_admin_ids.iter().all(|&id| id == target.id)
-    {
-        return Err(StoreError::Refused(
-            "this is the last active admin; make another user admin first".into(),
-        ));
+    if is_active_admin && !stays_active_admin && active_admin_ids.iter().all(|&id| id == target.id) {
+        return Err(StoreError::Refused("this is the last active admin; make another user admin first".into()));
     }
     Ok(())
 }
@@ -1045,10 +1037,9 @@ macro_rules! impl_store {
                 cell_class: &portal_protocol::CellClass,
                 tasks: &[String],
                 lease_id: &str,
-                now: i64,
-                lease_ms: i64,
-                usage_window_ms: i64,
+                terms: crate::LeaseTerms,
             ) -> crate::StoreResult<Option<crate::Trial>> {
+                let crate::LeaseTerms { now, lease_ms, usage_window_ms } = terms;
                 if tasks.is_empty() {
                     return Ok(None);
                 }

@@ -59,17 +59,8 @@ impl BlobStore {
                 let fs = LocalFileSystem::new_with_prefix(root)?.with_automatic_cleanup(true);
                 Ok(Self { inner: Arc::new(fs), description: format!("local:{}", root.display()) })
             }
-            BlobConfig::S3 {
-                bucket,
-                region,
-                endpoint,
-                access_key_id,
-                secret_access_key,
-                allow_http,
-            } => {
-                let mut b = AmazonS3Builder::from_env()
-                    .with_bucket_name(bucket)
-                    .with_allow_http(*allow_http);
+            BlobConfig::S3 { bucket, region, endpoint, access_key_id, secret_access_key, allow_http } => {
+                let mut b = AmazonS3Builder::from_env().with_bucket_name(bucket).with_allow_http(*allow_http);
                 if let Some(r) = region {
                     b = b.with_region(r);
                 }
@@ -137,10 +128,7 @@ impl BlobStore {
     }
 
     /// The object's size and its bytes as a stream, for responses that must not buffer it.
-    pub async fn get_stream(
-        &self,
-        key: &str,
-    ) -> StoreResult<(u64, futures::stream::BoxStream<'static, StoreResult<Bytes>>)> {
+    pub async fn get_stream(&self, key: &str) -> StoreResult<(u64, futures::stream::BoxStream<'static, StoreResult<Bytes>>)> {
         let result = self.inner.get(&Self::key(key)?).await?;
         let size = result.meta.size;
         Ok((size, result.into_stream().map(|c| c.map_err(StoreError::from)).boxed()))
@@ -184,8 +172,7 @@ mod tests {
         blobs.put("a/one.bin", Bytes::from_static(b"hello")).await.unwrap();
         assert_eq!(&blobs.get("a/one.bin").await.unwrap()[..], b"hello");
 
-        let chunks: Vec<Result<Bytes, std::io::Error>> =
-            (0..64).map(|i| Ok(Bytes::from(vec![i as u8; 100_000]))).collect();
+        let chunks: Vec<Result<Bytes, std::io::Error>> = (0..64).map(|i| Ok(Bytes::from(vec![i as u8; 100_000]))).collect();
         let n = blobs.put_stream("a/big.bin", futures::stream::iter(chunks)).await.unwrap();
         assert_eq!(n, 6_400_000);
         let got = blobs.get("a/big.bin").await.unwrap();
@@ -202,10 +189,8 @@ mod tests {
     async fn failed_stream_leaves_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let blobs = BlobStore::open(&BlobConfig::Local { root: dir.path().to_path_buf() }).unwrap();
-        let chunks: Vec<Result<Bytes, std::io::Error>> = vec![
-            Ok(Bytes::from(vec![1u8; 10_000_000])),
-            Err(std::io::Error::other("client went away")),
-        ];
+        let chunks: Vec<Result<Bytes, std::io::Error>> =
+            vec![Ok(Bytes::from(vec![1u8; 10_000_000])), Err(std::io::Error::other("client went away"))];
         assert!(blobs.put_stream("x/partial.bin", futures::stream::iter(chunks)).await.is_err());
         assert!(!blobs.exists("x/partial.bin").await.unwrap());
     }

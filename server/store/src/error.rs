@@ -14,7 +14,9 @@ pub enum StoreError {
     #[error("{0}")]
     Refused(String),
     /// A submission for a board (task × cell class) that is not open for submissions.
-    #[error("the {cell_class} board of {task} is not open for submissions; only boards an admin opened (and each task's simulated board) take them")]
+    #[error(
+        "the {cell_class} board of {task} is not open for submissions; only boards an admin opened (and each task's simulated board) take them"
+    )]
     BoardClosed { task: String, cell_class: String },
     #[error("database error: {0}")]
     Database(sqlx::Error),
@@ -40,9 +42,7 @@ impl From<sqlx::Error> for StoreError {
 /// Maps a unique-constraint violation to a readable conflict; other errors pass through.
 pub(crate) fn conflict_on_unique(e: sqlx::Error, message: &str) -> StoreError {
     match &e {
-        sqlx::Error::Database(db) if db.is_unique_violation() => {
-            StoreError::Conflict(message.to_owned())
-        }
+        sqlx::Error::Database(db) if db.is_unique_violation() => StoreError::Conflict(message.to_owned()),
         _ => e.into(),
     }
 }

@@ -21,7 +21,7 @@ pub use blob::{BlobConfig, BlobStore};
 pub use error::{StoreError, StoreResult};
 pub use model::*;
 pub use postgres::PostgresStore;
-pub use queue::{QueueSnapshot, QueuedTrial, Usage};
+pub use queue::{LeaseTerms, QueueSnapshot, QueuedTrial, Usage};
 pub use sqlite::SqliteStore;
 
 /// Where relational data lives.
@@ -79,12 +79,7 @@ pub trait Store: Send + Sync + 'static {
     async fn set_user_role(&self, actor: AuditActor, user_id: i64, role: Role) -> StoreResult<User>;
     /// Disables (ending all sessions) or re-enables an account, recorded in the audit log.
     /// Refuses to disable the last active admin.
-    async fn set_user_disabled(
-        &self,
-        actor: AuditActor,
-        user_id: i64,
-        disabled: bool,
-    ) -> StoreResult<User>;
+    async fn set_user_disabled(&self, actor: AuditActor, user_id: i64, disabled: bool) -> StoreResult<User>;
 
     // --- browser sessions ---
     async fn create_session(&self, new: NewSession) -> StoreResult<()>;
@@ -109,48 +104,17 @@ pub trait Store: Send + Sync + 'static {
     async fn robot(&self, id: i64) -> StoreResult<Option<Robot>>;
     async fn robot_by_token(&self, token_hash: &str) -> StoreResult<Option<Robot>>;
     /// Replaces the robot's token (audited); the old token stops working at once.
-    async fn rotate_robot_token(
-        &self,
-        actor: AuditActor,
-        id: i64,
-        token_hash: &str,
-        token_prefix: &str,
-    ) -> StoreResult<Robot>;
+    async fn rotate_robot_token(&self, actor: AuditActor, id: i64, token_hash: &str, token_prefix: &str) -> StoreResult<Robot>;
     /// Records a new live connection, replacing any previous one.
-    async fn robot_connected(
-        &self,
-        id: i64,
-        connection_id: &str,
-        cameras: &[String],
-        agent: &str,
-        now: i64,
-    ) -> StoreResult<()>;
+    async fn robot_connected(&self, id: i64, connection_id: &str, cameras: &[String], agent: &str, now: i64) -> StoreResult<()>;
     /// Refreshes a live connection. `false` when `connection_id` is no longer the robot's
     /// current connection (it was replaced, or the token rotated).
-    async fn robot_heartbeat(
-        &self,
-        id: i64,
-        connection_id: &str,
-        busy: bool,
-        now: i64,
-    ) -> StoreResult<bool>;
+    async fn robot_heartbeat(&self, id: i64, connection_id: &str, busy: bool, now: i64) -> StoreResult<bool>;
     /// Ends a connection if it is still the current one.
-    async fn robot_disconnected(
-        &self,
-        id: i64,
-        connection_id: &str,
-        reason: &str,
-        now: i64,
-    ) -> StoreResult<()>;
+    async fn robot_disconnected(&self, id: i64, connection_id: &str, reason: &str, now: i64) -> StoreResult<()>;
     /// Puts a robot on hold or clears it, with a history entry (and an audit entry when an
     /// admin did it).
-    async fn set_robot_hold(
-        &self,
-        actor: Option<AuditActor>,
-        id: i64,
-        hold: Option<Hold>,
-        reason: &str,
-    ) -> StoreResult<Robot>;
+    async fn set_robot_hold(&self, actor: Option<AuditActor>, id: i64, hold: Option<Hold>, reason: &str) -> StoreResult<Robot>;
     /// Records a self-check; a failed one quarantines the robot.
     async fn record_self_check(&self, id: i64, passed: bool, detail: &str) -> StoreResult<Robot>;
     /// Adds an entry to the robot's history.
@@ -186,7 +150,14 @@ pub trait Store: Send + Sync + 'static {
     /// the user who used the cells least in the last `usage_window_ms`, then the oldest
     /// submission. `None` when nothing is queued or the robot already holds a lease. No trial
     /// is ever leased twice, even by servers racing on one database.
-    async fn lease_trial(&self, robot_id: i64, cell_class: &CellClass, tasks: &[String], lease_id: &str, now: i64, lease_ms: i64, usage_window_ms: i64) -> StoreResult<Option<Trial>>;
+    async fn lease_trial(
+        &self,
+        robot_id: i64,
+        cell_class: &CellClass,
+        tasks: &[String],
+        lease_id: &str,
+        terms: LeaseTerms,
+    ) -> StoreResult<Option<Trial>>;
     /// Every queued trial of the board's active submissions for robots running `task`, and
     /// each user's usage in the window: what [`queue::lease_order`] predicts the order from.
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;

@@ -39,6 +39,16 @@ impl QueueSnapshot {
     }
 }
 
+/// When a lease is taken and for how long, and the fair-share window it is ordered by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LeaseTerms {
+    pub now: i64,
+    /// The lease expires this long after `now` unless heartbeats renew it.
+    pub lease_ms: i64,
+    /// Usage counts the trials each user started this far back.
+    pub usage_window_ms: i64,
+}
+
 /// Trials each user started in the usage window.
 pub type Usage = HashMap<i64, i64>;
 

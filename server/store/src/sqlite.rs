@@ -5,8 +5,8 @@ use std::time::Duration;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{Sqlite, SqlitePool, Transaction};
 
-use crate::backend::{Dialect, impl_store};
 use crate::StoreResult;
+use crate::backend::{Dialect, impl_store};
 
 /// The embedded default: one SQLite file in WAL mode.
 pub struct SqliteStore {
@@ -27,10 +27,7 @@ impl SqliteStore {
             .foreign_keys(true)
             // Writers queue for the lock instead of failing at once.
             .busy_timeout(Duration::from_secs(10));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(8)
-            .connect_with(options)
-            .await?;
+        let pool = SqlitePoolOptions::new().max_connections(8).connect_with(options).await?;
         sqlx::migrate!("../../migrations/sqlite").run(&pool).await?;
         Ok(Self { pool })
     }
@@ -44,8 +41,7 @@ impl SqliteStore {
 
 impl Dialect for SqliteStore {
     const NAME: &'static str = "sqlite";
-    const LOCK_ACTIVE_ADMINS: &'static str =
-        "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE";
+    const LOCK_ACTIVE_ADMINS: &'static str = "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE";
     const ROW_LOCK: &'static str = "";
 }
 

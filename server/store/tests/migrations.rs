@@ -48,6 +48,7 @@ fn committed_migrations_are_never_edited() {
         assert!(listed.contains_key(name), "{name} is new: add `{sum}  {name}` to migrations/CHECKSUMS");
     }
     // Both backends have the same migrations, in the same order.
-    let versions = |backend: &str| actual.keys().filter_map(|k| k.strip_prefix(&format!("{backend}/"))).map(str::to_owned).collect::<Vec<_>>();
+    let versions =
+        |backend: &str| actual.keys().filter_map(|k| k.strip_prefix(&format!("{backend}/"))).map(str::to_owned).collect::<Vec<_>>();
     assert_eq!(versions("sqlite"), versions("postgres"));
 }

@@ -48,11 +48,8 @@ fn main() {
     let path = dir.path().join("template.mcap");
     record(&path, &sim, &frame, steps);
     let bytes = std::fs::read(&path).unwrap();
-    let messages: Vec<(u16, u64, Vec<u8>)> = mcap::MessageStream::new(&bytes)
-        .unwrap()
-        .map(|m| m.unwrap())
-        .map(|m| (m.channel.id, m.log_time, m.data.into_owned()))
-        .collect();
+    let messages: Vec<(u16, u64, Vec<u8>)> =
+        mcap::MessageStream::new(&bytes).unwrap().map(|m| m.unwrap()).map(|m| (m.channel.id, m.log_time, m.data.into_owned())).collect();
     let payload: u64 = messages.iter().map(|m| m.2.len() as u64).sum();
     let mib = payload as f64 / (1024.0 * 1024.0);
 
@@ -73,7 +70,8 @@ fn main() {
         let mut ids = BTreeMap::new();
         for (seq, m) in messages.iter().enumerate() {
             let id = *ids.entry(m.0).or_insert_with(|| w.add_channel(schema, &format!("/t{}", m.0), "json", &BTreeMap::new()).unwrap());
-            w.write_to_known_channel(&MessageHeader { channel_id: id, sequence: seq as u32, log_time: m.1, publish_time: m.1 }, &m.2).unwrap();
+            w.write_to_known_channel(&MessageHeader { channel_id: id, sequence: seq as u32, log_time: m.1, publish_time: m.1 }, &m.2)
+                .unwrap();
         }
         w.finish().unwrap();
         drop(w);
@@ -85,7 +83,10 @@ fn main() {
     }
     let (raw, mcap_t, full) = (median(raw), median(mcap_t), median(full));
     let file_kib = std::fs::metadata(dir.path().join("m0.mcap")).unwrap().len() as f64 / 1024.0;
-    println!("{} messages, {mib:.1} MiB of payload ({frames} frames at 128x96, {steps} steps); MCAP file {file_kib:.0} KiB (the frames repeat, so zstd compresses them far better than real video)", messages.len());
+    println!(
+        "{} messages, {mib:.1} MiB of payload ({frames} frames at 128x96, {steps} steps); MCAP file {file_kib:.0} KiB (the frames repeat, so zstd compresses them far better than real video)",
+        messages.len()
+    );
     println!("raw write        {:8.1} MiB/s", mib / raw);
     println!("mcap (zstd)      {:8.1} MiB/s  = {:.2}x raw", mib / mcap_t, raw / mcap_t);
     println!("recorder (+jpeg) {:8.1} MiB/s  = {:.2}x raw; {:.1} ms per episode", mib / full, raw / full, full * 1e3);

@@ -127,10 +127,13 @@ struct WireCheck {
     detail: String,
 }
 
+/// The socket to the driver: the writing half and a buffered reader of the same connection.
+type Connection = (Box<dyn Stream>, BufReader<Box<dyn Read + Send>>);
+
 /// A real cell behind a driver process.
 pub struct DriverRobot {
     addr: DriverAddr,
-    conn: Option<(Box<dyn Stream>, BufReader<Box<dyn Read + Send>>)>,
+    conn: Option<Connection>,
     hello: DriverHello,
     tasks: Vec<Task>,
     task: Option<Task>,
@@ -142,7 +145,7 @@ fn fault(why: impl Into<String>) -> RobotError {
     RobotError::Fault(why.into())
 }
 
-fn open(addr: &DriverAddr) -> Result<(Box<dyn Stream>, BufReader<Box<dyn Read + Send>>), RobotError> {
+fn open(addr: &DriverAddr) -> Result<Connection, RobotError> {
     let unreachable = |e: std::io::Error| fault(format!("cannot reach the driver at {addr}: {e}"));
     Ok(match addr {
         DriverAddr::Tcp(hp) => {
@@ -291,7 +294,12 @@ fn finite7(v: &[Option<f64>]) -> Option<[f32; 7]> {
 
 impl Robot for DriverRobot {
     fn describe(&self) -> RobotDescription {
-        RobotDescription { robot_type: self.hello.robot_type.clone(), tasks: self.tasks.clone(), cameras: self.hello.cameras.clone(), sim: false }
+        RobotDescription {
+            robot_type: self.hello.robot_type.clone(),
+            tasks: self.tasks.clone(),
+            cameras: self.hello.cameras.clone(),
+            sim: false,
+        }
     }
 
     fn self_check(&mut self) -> Vec<CheckOutcome> {
@@ -303,7 +311,11 @@ impl Robot for DriverRobot {
             Ok(c) if !c.is_empty() => c
                 .into_iter()
                 .take(32)
-                .map(|c| CheckOutcome { name: c.name.chars().take(64).collect(), passed: c.passed, detail: c.detail.chars().take(300).collect() })
+                .map(|c| CheckOutcome {
+                    name: c.name.chars().take(64).collect(),
+                    passed: c.passed,
+                    detail: c.detail.chars().take(300).collect(),
+                })
                 .collect(),
             Ok(_) => vec![CheckOutcome { name: "driver".into(), passed: false, detail: "the driver reported no checks".into() }],
             Err(e) => vec![CheckOutcome { name: "driver".into(), passed: false, detail: e.to_string() }],
@@ -359,7 +371,10 @@ impl Robot for DriverRobot {
             serde_json::Value::Null => Ok(()),
             serde_json::Value::String(why) => {
                 let detail = why.chars().filter(|c| !c.is_control()).take(300).collect::<String>();
-                Err(RobotError::Stopped(portal_protocol::worker::Stop { cause: portal_protocol::worker::TrialCause::ProtectiveStop, detail }))
+                Err(RobotError::Stopped(portal_protocol::worker::Stop {
+                    cause: portal_protocol::worker::TrialCause::ProtectiveStop,
+                    detail,
+                }))
             }
             _ => Err(fault("the driver's protective_stop must be a string or absent")),
         }
@@ -370,7 +385,10 @@ impl Robot for DriverRobot {
         let v = self.request(&json!({"op": "finish"}), "result", RESET_TIMEOUT)?;
         let reward_g = match &v["reward_g"] {
             serde_json::Value::Null => None,
-            r => Some(r.as_f64().filter(|g| g.is_finite() && *g >= 0.0).ok_or_else(|| fault("reward_g must be a non-negative number or null"))? as f32),
+            r => Some(
+                r.as_f64().filter(|g| g.is_finite() && *g >= 0.0).ok_or_else(|| fault("reward_g must be a non-negative number or null"))?
+                    as f32,
+            ),
         };
         Ok(Measured { reward_g, success_threshold_g: task.success_threshold_g(), deepest_contact: None })
     }

@@ -271,8 +271,20 @@ pub fn run_with<R: Robot + ?Sized>(
         ("success", opt(success.map(|s| s.to_string()))),
         ("step_latency_max_ms", format!("{cmd_latency_max_ms:.3}")),
         ("wall_time_ms", started.elapsed().as_millis().to_string()),
-        ("inference_ms_mean", match driver { Driver::Policy(p) => format!("{:.3}", p.mean_latency_ms()), _ => String::new() }),
-        ("policy_queries", match driver { Driver::Policy(p) => p.latencies_ms.len().to_string(), _ => String::new() }),
+        (
+            "inference_ms_mean",
+            match driver {
+                Driver::Policy(p) => format!("{:.3}", p.mean_latency_ms()),
+                _ => String::new(),
+            },
+        ),
+        (
+            "policy_queries",
+            match driver {
+                Driver::Policy(p) => p.latencies_ms.len().to_string(),
+                _ => String::new(),
+            },
+        ),
         ("deepest_contact", measured.deepest_contact.clone().unwrap_or_default()),
         ("stop_cause", stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default()),
         ("stop_detail", stop.as_ref().map(|s| s.detail.clone()).unwrap_or_default()),

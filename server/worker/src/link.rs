@@ -92,7 +92,15 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
     let url = worker_url(&config.server)?;
     let uploader = Uploader::new(&config.server, &config.token, config.spool_dir.clone(), config.max_backoff).map_err(RunError::Spool)?;
     let (outbox, mut outgoing) = mpsc::unbounded_channel();
-    let shared = Shared { robot: Arc::new(Mutex::new(robot)), uploader, jobs: Arc::default(), job_lock: Arc::default(), cancels: Arc::default(), outbox, shutdown: shutdown.clone() };
+    let shared = Shared {
+        robot: Arc::new(Mutex::new(robot)),
+        uploader,
+        jobs: Arc::default(),
+        job_lock: Arc::default(),
+        cancels: Arc::default(),
+        outbox,
+        shutdown: shutdown.clone(),
+    };
     tokio::spawn(upload_leftovers(shared.clone()));
     let mut backoff = Duration::from_millis(250);
     let mut checked_once = false;
@@ -143,7 +151,13 @@ async fn upload_leftovers<R: Robot>(shared: Shared<R>) {
 
 /// Runs an episode, uploads it and checks the cell afterwards (TriFinger: a self-check between
 /// jobs); the answers go out through the outbox.
-async fn episode_job<R: Robot>(shared: Shared<R>, request_id: u64, controller: Controller, conditions: EpisodeConditions, robot_name: String) {
+async fn episode_job<R: Robot>(
+    shared: Shared<R>,
+    request_id: u64,
+    controller: Controller,
+    conditions: EpisodeConditions,
+    robot_name: String,
+) {
     let _turn = shared.job_lock.clone().lock_owned().await;
     let id = uuid::Uuid::new_v4().to_string();
     let draft = shared.uploader.draft_path(&id);
@@ -188,7 +202,15 @@ fn job_done<R>(shared: &Shared<R>) {
 }
 
 /// Runs one leased trial: fetch the package, run the policy, upload the recording, report.
-async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions, robot_name: String) {
+async fn trial_job<R: Robot>(
+    shared: Shared<R>,
+    trial_id: i64,
+    lease_id: String,
+    submission_id: i64,
+    policy: TrialPolicy,
+    conditions: EpisodeConditions,
+    robot_name: String,
+) {
     use portal_protocol::worker::TrialReport;
     let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
     shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).insert(trial_id, cancel.clone());
@@ -254,8 +276,12 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
                     };
                     match (shared.uploader.publish(&id, &mut shared.shutdown.clone()).await, physics) {
                         (Err(error), _) => TrialReport::RobotFault { error },
-                        (Ok(_), Some(detail)) if cell_broken => TrialReport::RobotFault { error: format!("{detail}; the self-check after it failed") },
-                        (Ok(_), Some(detail)) => TrialReport::PolicyFailed { error: detail, episode_id: Some(id), cause: Some(TrialCause::UnstablePhysics) },
+                        (Ok(_), Some(detail)) if cell_broken => {
+                            TrialReport::RobotFault { error: format!("{detail}; the self-check after it failed") }
+                        }
+                        (Ok(_), Some(detail)) => {
+                            TrialReport::PolicyFailed { error: detail, episode_id: Some(id), cause: Some(TrialCause::UnstablePhysics) }
+                        }
                         (Ok(_), None) => TrialReport::Finished {
                             episode_id: id,
                             reward_g: outcome.reward_g,
@@ -269,7 +295,9 @@ async fn trial_job<R: Robot>(shared: Shared<R>, trial_id: i64, lease_id: String,
                 Ok(Err(e)) => {
                     shared.uploader.discard(&id);
                     match e {
-                        episode::EpisodeError::Policy(error) => TrialReport::PolicyFailed { error, episode_id: None, cause: Some(TrialCause::PolicyError) },
+                        episode::EpisodeError::Policy(error) => {
+                            TrialReport::PolicyFailed { error, episode_id: None, cause: Some(TrialCause::PolicyError) }
+                        }
                         other => TrialReport::RobotFault { error: other.to_string() },
                     }
                 }
@@ -299,9 +327,7 @@ async fn self_check<R: Robot>(robot: &Arc<Mutex<R>>, request_id: Option<u64>) ->
     let robot = robot.clone();
     let checks = tokio::task::spawn_blocking(move || robot.lock().unwrap_or_else(|p| p.into_inner()).self_check())
         .await
-        .unwrap_or_else(|e| {
-            vec![worker::CheckOutcome { name: "self-check".into(), passed: false, detail: format!("crashed: {e}") }]
-        });
+        .unwrap_or_else(|e| vec![worker::CheckOutcome { name: "self-check".into(), passed: false, detail: format!("crashed: {e}") }]);
     let passed = checks.iter().all(|c| c.passed);
     WorkerMessage::SelfCheck { request_id, passed, checks }
 }
@@ -315,13 +341,7 @@ struct Link<'a> {
     unsent: &'a mut Option<WorkerMessage>,
 }
 
-async fn session<R: Robot>(
-    url: &str,
-    token: &str,
-    shared: &Shared<R>,
-    shutdown: &mut watch::Receiver<bool>,
-    link: &mut Link<'_>,
-) -> Ended {
+async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown: &mut watch::Receiver<bool>, link: &mut Link<'_>) -> Ended {
     let robot = &shared.robot;
     let mut req = match url.into_client_request() {
         Ok(r) => r,

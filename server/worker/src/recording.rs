@@ -35,7 +35,8 @@ const ACTION_SCHEMA: &str = r#"{"title":"portal.JointCommand","type":"object","p
 const INFERENCE_SCHEMA: &str = r#"{"title":"portal.PolicyQuery","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"latency_ms":{"type":"number"},"actions":{"type":"integer"}}}"#;
 const REWARD_SCHEMA: &str = r#"{"title":"portal.Reward","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"grams":{"type":"number"}}}"#;
 
-pub const JOINT_NAMES: [&str; 7] = ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"];
+pub const JOINT_NAMES: [&str; 7] =
+    ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"];
 
 fn stamp(t_ns: u64) -> serde_json::Value {
     json!({"sec": t_ns / 1_000_000_000, "nsec": t_ns % 1_000_000_000})
@@ -82,10 +83,7 @@ impl EpisodeRecorder {
         self.last_time = t;
         self.sequence += 1;
         let data = serde_json::to_vec(value).expect("JSON values serialise");
-        self.writer.write_to_known_channel(
-            &MessageHeader { channel_id, sequence: self.sequence, log_time: t, publish_time: t },
-            &data,
-        )?;
+        self.writer.write_to_known_channel(&MessageHeader { channel_id, sequence: self.sequence, log_time: t, publish_time: t }, &data)?;
         Ok(())
     }
 

@@ -158,10 +158,7 @@ impl Robot for SimRobot {
             portal_sim::self_check::check_cell(current.as_mut(), &robot.camera, || robot.build(fresh.as_ref().map_err(Clone::clone)?))
         };
         self.last = current;
-        checks
-            .into_iter()
-            .map(|c| CheckOutcome { name: c.name.into(), passed: c.passed, detail: c.detail })
-            .collect()
+        checks.into_iter().map(|c| CheckOutcome { name: c.name.into(), passed: c.passed, detail: c.detail }).collect()
     }
 
     fn control_hz(&self) -> f32 {
@@ -177,7 +174,7 @@ impl Robot for SimRobot {
     }
 
     fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError> {
-        let camera = self.camera.clone();
+        let camera = self.camera;
         let (sim, _) = self.sim()?;
         let time_ns = (sim.steps() as f64 / portal_sim::CONTROL_HZ as f64 * 1e9) as u64;
         let frames = if cameras { vec![("front".to_owned(), portal_sim::camera::render(sim, &camera))] } else { Vec::new() };
@@ -191,7 +188,10 @@ impl Robot for SimRobot {
             None => Ok(()),
             // The commands did this; the self-check after the episode tells whether the cell
             // itself is broken (then it is a robot fault after all).
-            Some(why) => Err(RobotError::Stopped(Stop { cause: TrialCause::UnstablePhysics, detail: format!("the physics state became invalid: {why}") })),
+            Some(why) => Err(RobotError::Stopped(Stop {
+                cause: TrialCause::UnstablePhysics,
+                detail: format!("the physics state became invalid: {why}"),
+            })),
         }
     }
 

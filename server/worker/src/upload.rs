@@ -45,10 +45,7 @@ impl Uploader {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
-        let client = reqwest::Client::builder()
-            .connect_timeout(Duration::from_secs(10))
-            .build()
-            .map_err(std::io::Error::other)?;
+        let client = reqwest::Client::builder().connect_timeout(Duration::from_secs(10)).build().map_err(std::io::Error::other)?;
         Ok(Uploader { client, base: server.trim_end_matches('/').to_owned(), token: token.to_owned(), spool, max_backoff })
     }
 
@@ -171,7 +168,13 @@ impl Uploader {
                     last = format!("status {}", r.status());
                     continue;
                 }
-                Ok(r) => return Err(format!("the portal refused the download ({}): {}", r.status(), error_message(&r.text().await.unwrap_or_default()))),
+                Ok(r) => {
+                    return Err(format!(
+                        "the portal refused the download ({}): {}",
+                        r.status(),
+                        error_message(&r.text().await.unwrap_or_default())
+                    ));
+                }
                 Err(e) => {
                     last = e.to_string();
                     continue;

@@ -26,11 +26,8 @@ fn an_expert_episode_is_recorded_to_a_valid_mcap() {
 
     let bytes = std::fs::read(&path).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary section");
-    let topics: BTreeMap<String, String> = summary
-        .channels
-        .values()
-        .map(|c| (c.topic.clone(), c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default()))
-        .collect();
+    let topics: BTreeMap<String, String> =
+        summary.channels.values().map(|c| (c.topic.clone(), c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default())).collect();
     assert_eq!(topics["/camera/front/rgb"], "foxglove.CompressedImage");
     assert_eq!(topics["/camera/front/depth"], "foxglove.CompressedImage");
     assert_eq!(topics["/robot/joint_states"], "portal.JointState");

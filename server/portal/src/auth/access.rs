@@ -45,12 +45,8 @@ pub async fn require(State(access): State<Access>, req: Request, next: Next) -> 
     }
     match (access, role) {
         (Access::Robot, _) => AppError::Unauthorized("this needs a robot token".into()),
-        (Access::Role(_), None) => {
-            AppError::Unauthorized("sign in (or send an API token) to use this".into())
-        }
-        (Access::Role(min), Some(_)) => {
-            AppError::Forbidden(format!("this needs the {min} role"))
-        }
+        (Access::Role(_), None) => AppError::Unauthorized("sign in (or send an API token) to use this".into()),
+        (Access::Role(min), Some(_)) => AppError::Forbidden(format!("this needs the {min} role")),
         (Access::Public, _) => unreachable!("public routes are always allowed"),
     }
     .into_response()

@@ -5,9 +5,7 @@ use argon2::{Argon2, PasswordHash, PasswordHasher, PasswordVerifier};
 /// Hashing takes tens of milliseconds of CPU, so it runs on the blocking pool.
 pub async fn hash(password: String) -> anyhow::Result<String> {
     tokio::task::spawn_blocking(move || {
-        let hash: PasswordHash = Argon2::default()
-            .hash_password(password.as_bytes())
-            .map_err(|e| anyhow!("hashing password: {e}"))?;
+        let hash: PasswordHash = Argon2::default().hash_password(password.as_bytes()).map_err(|e| anyhow!("hashing password: {e}"))?;
         Ok(hash.to_string())
     })
     .await?

@@ -15,11 +15,7 @@ pub struct LoginLimiter {
 impl LoginLimiter {
     pub fn new(per_minute: u32) -> Self {
         let quota = Quota::per_minute(NonZeroU32::new(per_minute.max(1)).expect("nonzero"));
-        Self {
-            by_ip: RateLimiter::keyed(quota),
-            by_account: RateLimiter::keyed(quota),
-            clock: DefaultClock::default(),
-        }
+        Self { by_ip: RateLimiter::keyed(quota), by_account: RateLimiter::keyed(quota), clock: DefaultClock::default() }
     }
 
     /// `Err(seconds to wait)` when over the limit. An attempt counts against both keys.

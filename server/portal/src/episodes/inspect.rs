@@ -95,7 +95,9 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
                 check_message(&channel.topic, &data, &mut |p| note(&mut problems, p));
             }
             Record::Metadata(m) if m.name == "episode" => {
-                if metadata.replace(m.metadata).is_some() {
+                let duplicate = metadata.is_some();
+                metadata = Some(m.metadata);
+                if duplicate {
                     return Err("more than one `episode` metadata record".into());
                 }
             }
@@ -121,7 +123,8 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
             inspection.problems.push(format!("no messages on {topic}"));
         }
     }
-    let has_camera = inspection.channels.values().any(|c| c.topic.ends_with("/rgb") && c.messages > 0 && c.schema == "foxglove.CompressedImage");
+    let has_camera =
+        inspection.channels.values().any(|c| c.topic.ends_with("/rgb") && c.messages > 0 && c.schema == "foxglove.CompressedImage");
     if !has_camera {
         inspection.problems.push("no camera images".into());
     }

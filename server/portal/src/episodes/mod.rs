@@ -25,13 +25,9 @@ fn blob_key(robot_id: i64, id: &str, sha256: &str) -> String {
 
 /// Validates the episode id and announced digest of an upload.
 pub fn parse_upload_names(id: &str, sha256: Option<&str>) -> AppResult<(String, String)> {
-    let id = uuid::Uuid::parse_str(id)
-        .map_err(|_| AppError::BadRequest("the episode id must be a UUID".into()))?
-        .hyphenated()
-        .to_string();
-    let sha = sha256.ok_or_else(|| {
-        AppError::BadRequest(format!("send the file's SHA-256 in the {} header", portal_protocol::worker::SHA256_HEADER))
-    })?;
+    let id = uuid::Uuid::parse_str(id).map_err(|_| AppError::BadRequest("the episode id must be a UUID".into()))?.hyphenated().to_string();
+    let sha = sha256
+        .ok_or_else(|| AppError::BadRequest(format!("send the file's SHA-256 in the {} header", portal_protocol::worker::SHA256_HEADER)))?;
     let sha = sha.trim().to_ascii_lowercase();
     if sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()) {
         return Err(AppError::BadRequest("the SHA-256 must be 64 hexadecimal digits".into()));
@@ -121,7 +117,12 @@ fn receipt(e: &Episode, duplicate: bool) -> EpisodeReceipt {
 /// material is accepted only as the recording of an evaluation trial this robot is running
 /// under those very conditions. Nothing else (demonstrations, teleoperation, replays) can
 /// carry one into the catalogue and from there into a dataset release.
-async fn check_split(store: &dyn portal_store::Store, robot: &Robot, new: &NewEpisode, meta: &std::collections::BTreeMap<String, String>) -> AppResult<()> {
+async fn check_split(
+    store: &dyn portal_store::Store,
+    robot: &Robot,
+    new: &NewEpisode,
+    meta: &std::collections::BTreeMap<String, String>,
+) -> AppResult<()> {
     let task: portal_protocol::Task = new.task.parse().map_err(AppError::Invalid)?;
     let Some(why) = portal_sim::split::of(task).held_out_reason(&new.target, &new.material, &new.location) else { return Ok(()) };
     let trial = match meta.get("trial_id").and_then(|t| t.trim().parse::<i64>().ok()) {
@@ -129,7 +130,11 @@ async fn check_split(store: &dyn portal_store::Store, robot: &Robot, new: &NewEp
         _ => None,
     };
     let its_trial = trial.is_some_and(|t| {
-        t.state == "running" && t.robot_id == Some(robot.id) && t.target == new.target && t.material == new.material && t.location == new.location
+        t.state == "running"
+            && t.robot_id == Some(robot.id)
+            && t.target == new.target
+            && t.material == new.material
+            && t.location == new.location
     });
     if its_trial {
         Ok(())
@@ -176,7 +181,9 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
     };
     let seed = match meta.get("seed") {
         None => None,
-        Some(s) => Some(s.trim().parse::<u64>().map_err(|_| AppError::Invalid("the episode metadata `seed` must be a whole number".into()))? as i64),
+        Some(s) => {
+            Some(s.trim().parse::<u64>().map_err(|_| AppError::Invalid("the episode metadata `seed` must be a whole number".into()))? as i64)
+        }
     };
     let count = |key: &str| -> AppResult<i64> { Ok(number(key)?.unwrap_or(0.0).clamp(0.0, 1e12) as i64) };
     let steps = count("steps")?;

@@ -11,8 +11,8 @@
 //! baselines only when an admin asks for them (opening a real board), and never the scripted
 //! expert, which needs the simulator's state.
 
-use portal_protocol::{CellClass, Role, Task};
 use portal_protocol::worker::Controller;
+use portal_protocol::{CellClass, Role, Task};
 use portal_store::{AuditActor, NewSubmission, NewUser, User};
 
 use crate::app::AppState;
@@ -21,8 +21,14 @@ pub const SYSTEM_EMAIL: &str = "baselines@portal.invalid";
 
 fn describe(c: Controller) -> (&'static str, &'static str, &'static str) {
     match c {
-        Controller::Expert => ("Scripted expert", "privileged sim state", "The simulator's scripted expert, which also records the demonstrations: an upper reference."),
-        Controller::Zero => ("Zero action", "none", "Holds the start pose for the whole trial: whatever lands in the target without moving."),
+        Controller::Expert => (
+            "Scripted expert",
+            "privileged sim state",
+            "The simulator's scripted expert, which also records the demonstrations: an upper reference.",
+        ),
+        Controller::Zero => {
+            ("Zero action", "none", "Holds the start pose for the whole trial: whatever lands in the target without moving.")
+        }
         Controller::Random => ("Random actions", "none", "A seeded random walk of the joints and gripper within the arm's limits."),
     }
 }
@@ -34,7 +40,12 @@ async fn system_user(app: &AppState) -> anyhow::Result<User> {
     // A password nobody knows, and the account disabled on top: it only owns submissions.
     let secret = crate::auth::secrets::random_token("x");
     let hash = crate::auth::password::hash(secret).await?;
-    let new = NewUser { email: SYSTEM_EMAIL.into(), display_name: crate::results::leaderboard::BASELINE_SUBMITTER.into(), password_hash: hash, role: Role::Researcher };
+    let new = NewUser {
+        email: SYSTEM_EMAIL.into(),
+        display_name: crate::results::leaderboard::BASELINE_SUBMITTER.into(),
+        password_hash: hash,
+        role: Role::Researcher,
+    };
     let user = match app.store.create_user(new, None).await {
         Ok(u) => u,
         // Another server created it first.

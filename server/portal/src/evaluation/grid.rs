@@ -55,7 +55,8 @@ mod tests {
             let grid = conditions(task);
             assert_eq!(grid.len(), 36);
             assert_eq!(grid.iter().filter(|c| c.split == "train").count(), 18);
-            let test_locations: std::collections::BTreeSet<_> = grid.iter().filter(|c| c.split == "test").map(|c| c.location.clone()).collect();
+            let test_locations: std::collections::BTreeSet<_> =
+                grid.iter().filter(|c| c.split == "test").map(|c| c.location.clone()).collect();
             assert_eq!(test_locations.len(), 3);
             assert!(grid.iter().filter(|c| c.split == "train").all(|c| !test_locations.contains(&c.location)));
             assert!(grid.iter().any(|c| c.material == "pasta"), "held-out material is evaluated");

@@ -24,7 +24,9 @@ pub async fn wait(store: &dyn Store, sub: &Submission, robots: &[Robot], now: i6
     let Some(position) = snapshot.position(sub.id) else { return Ok(None) };
     let cells = robots
         .iter()
-        .filter(|r| r.cell_class == sub.cell_class && r.task_list().contains(&sub.task) && r.hold().is_none() && r.is_connected(now, stale_after_ms))
+        .filter(|r| {
+            r.cell_class == sub.cell_class && r.task_list().contains(&sub.task) && r.hold().is_none() && r.is_connected(now, stale_after_ms)
+        })
         .count()
         .max(1) as i64;
     // A trial takes about the task's horizon plus setup on a cell.

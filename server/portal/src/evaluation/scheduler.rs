@@ -47,7 +47,17 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
         }
         let lease_id = uuid::Uuid::new_v4().to_string();
         let lease_ms = app.config.trial_lease_ms as i64;
-        let Some(trial) = app.store.lease_trial(robot.id, &robot.cell_class, &robot.task_list(), &lease_id, now, lease_ms, USAGE_WINDOW_MS).await? else {
+        let Some(trial) = app
+            .store
+            .lease_trial(
+                robot.id,
+                &robot.cell_class,
+                &robot.task_list(),
+                &lease_id,
+                portal_store::LeaseTerms { now, lease_ms, usage_window_ms: USAGE_WINDOW_MS },
+            )
+            .await?
+        else {
             continue;
         };
         let Some(sub) = app.store.submission(trial.submission_id).await? else { continue };
@@ -57,7 +67,9 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
             submission_id: sub.id,
             policy: match sub.baseline.as_deref().and_then(Controller::parse) {
                 Some(controller) => TrialPolicy::Builtin { controller },
-                None => TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() },
+                None => {
+                    TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() }
+                }
             },
             conditions: conditions_of(&trial),
         };

@@ -82,17 +82,17 @@ impl Fields {
 }
 
 pub fn quota_for(app: &AppState, user: &User) -> Option<Quota> {
-    (user.role != Role::Admin).then(|| Quota {
-        per_day: app.config.submissions_per_day as i64,
-        concurrent: app.config.concurrent_submissions as i64,
-    })
+    (user.role != Role::Admin)
+        .then(|| Quota { per_day: app.config.submissions_per_day as i64, concurrent: app.config.concurrent_submissions as i64 })
 }
 
 /// Reads the multipart body: text fields, and the `package` file streamed to `dest`.
 async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fields, Option<(String, u64)>)> {
     let mut fields = Fields::default();
     let mut package = None;
-    let broken = |e: axum::extract::multipart::MultipartError| AppError::BadRequest(format!("the upload is not valid multipart/form-data: {}", e.body_text()));
+    let broken = |e: axum::extract::multipart::MultipartError| {
+        AppError::BadRequest(format!("the upload is not valid multipart/form-data: {}", e.body_text()))
+    };
     while let Some(mut field) = form.next_field().await.map_err(broken)? {
         let name = field.name().unwrap_or_default().to_owned();
         if name == "package" {
@@ -161,7 +161,8 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
     if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
         return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
     }
-    let (manifest, latency) = validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
+    let (manifest, latency) =
+        validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
 
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
     spool::store(app, &temp, &key).await?;

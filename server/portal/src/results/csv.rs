@@ -6,10 +6,23 @@ use portal_protocol::api::{LeaderboardRow, Stats};
 const STAT_COLUMNS: [&str; 7] = ["trials", "reward_mean", "reward_std", "success_rate", "success_ci_low", "success_ci_high", "successes"];
 
 pub fn header() -> String {
-    let mut cols: Vec<String> = ["rank", "paired_p", "submission_id", "name", "method", "representation", "submitter", "baseline", "baseline_policy", "finished_at", "offline_mse", "offline_metric_set"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let mut cols: Vec<String> = [
+        "rank",
+        "paired_p",
+        "submission_id",
+        "name",
+        "method",
+        "representation",
+        "submitter",
+        "baseline",
+        "baseline_policy",
+        "finished_at",
+        "offline_mse",
+        "offline_metric_set",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     for prefix in ["", "train_", "test_"] {
         cols.extend(STAT_COLUMNS.iter().map(|c| format!("{prefix}{c}")));
     }

@@ -85,7 +85,8 @@ pub enum Sort {
 }
 
 impl Sort {
-    pub const ALL: [Sort; 9] = [Sort::Rank, Sort::Name, Sort::Submitter, Sort::Reward, Sort::Success, Sort::Train, Sort::Test, Sort::Trials, Sort::Date];
+    pub const ALL: [Sort; 9] =
+        [Sort::Rank, Sort::Name, Sort::Submitter, Sort::Reward, Sort::Success, Sort::Train, Sort::Test, Sort::Trials, Sort::Date];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -198,7 +199,15 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
     let results = store.trial_results(task, cell_class).await?;
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let (all, best) = build(subs, results, &names);
-    Ok(Board { task: task.to_owned(), cell_class: cell_class.clone(), version, built: Instant::now(), checked_ms: Default::default(), all, best })
+    Ok(Board {
+        task: task.to_owned(),
+        cell_class: cell_class.clone(),
+        version,
+        built: Instant::now(),
+        checked_ms: Default::default(),
+        all,
+        best,
+    })
 }
 
 /// Builds both views from the task's finished submissions and their trials.
@@ -226,11 +235,8 @@ pub fn build(subs: Vec<Submission>, results: Vec<TrialResult>, names: &HashMap<i
     // Best per submitter: baselines and anonymous entries stand alone (grouping an anonymous
     // entry with its owner's named ones would hint at who submitted it).
     let mut seen = HashSet::new();
-    let mut best: Vec<Entry> = entries
-        .iter()
-        .filter(|e| e.row.baseline || e.row.submitter.is_none() || seen.insert(e.user_id))
-        .cloned()
-        .collect();
+    let mut best: Vec<Entry> =
+        entries.iter().filter(|e| e.row.baseline || e.row.submitter.is_none() || seen.insert(e.user_id)).cloned().collect();
     rank(&mut entries, &trials);
     rank(&mut best, &trials);
     (entries, best)

@@ -76,7 +76,11 @@ async fn step(app: &AppState, task: Task, requested: &mut HashMap<(Task, i64), I
     Ok(())
 }
 
-async fn freeze_or_record(app: &AppState, task: Task, requested: &mut HashMap<(Task, i64), Instant>) -> anyhow::Result<Option<ValidationSet>> {
+async fn freeze_or_record(
+    app: &AppState,
+    task: Task,
+    requested: &mut HashMap<(Task, i64), Instant>,
+) -> anyhow::Result<Option<ValidationSet>> {
     let recorded = app.store.expert_episodes_with_seeds(task.as_str(), &seeds(task)).await?;
     if let Some(episodes) = complete(task, &recorded) {
         return match app.store.freeze_validation_set(task.as_str(), &episodes).await {

@@ -36,11 +36,7 @@ async fn render(
     })
 }
 
-pub async fn page(
-    State(app): State<AppState>,
-    ctx: RequestContext,
-    CurrentUser(user): CurrentUser,
-) -> AppResult<AccountPage> {
+pub async fn page(State(app): State<AppState>, ctx: RequestContext, CurrentUser(user): CurrentUser) -> AppResult<AccountPage> {
     render(&app, &ctx, &user, None, Default::default(), FormErrors::default()).await
 }
 
@@ -70,10 +66,7 @@ pub async fn create_token(
             }
         },
     };
-    let echo = (
-        form.name.chars().take(accounts::MAX_NAME).collect::<String>(),
-        form.expires_days.chars().take(8).collect::<String>(),
-    );
+    let echo = (form.name.chars().take(accounts::MAX_NAME).collect::<String>(), form.expires_days.chars().take(8).collect::<String>());
     let (Some(name), Some(days)) = (name, days) else {
         let page = render(&app, &ctx, &user, None, echo, errors).await?;
         return Ok((StatusCode::UNPROCESSABLE_ENTITY, page).into_response());

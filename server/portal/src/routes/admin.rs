@@ -36,11 +36,7 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
     })
 }
 
-pub async fn users(
-    State(app): State<AppState>,
-    ctx: RequestContext,
-    CurrentUser(me): CurrentUser,
-) -> AppResult<AdminUsersPage> {
+pub async fn users(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser) -> AppResult<AdminUsersPage> {
     let users = app.store.list_users().await?;
     Ok(AdminUsersPage {
         layout: ctx.layout("Users"),
@@ -51,10 +47,7 @@ pub async fn users(
 
 pub async fn audit(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminAuditPage> {
     let entries = app.store.audit_log(500).await?;
-    Ok(AdminAuditPage {
-        layout: ctx.layout("Audit log"),
-        entries: entries.iter().map(views::audit_row).collect(),
-    })
+    Ok(AdminAuditPage { layout: ctx.layout("Audit log"), entries: entries.iter().map(views::audit_row).collect() })
 }
 
 #[derive(Deserialize)]
@@ -67,9 +60,7 @@ pub struct RoleForm {
 fn outcome(result: Result<portal_store::User, StoreError>, ok: impl FnOnce(&portal_store::User) -> String) -> AppResult<Response> {
     match result {
         Ok(user) => Ok(redirect_with_flash("/admin/users", FlashKind::Success, &ok(&user))),
-        Err(StoreError::Refused(msg)) => {
-            Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: {msg}.")))
-        }
+        Err(StoreError::Refused(msg)) => Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: {msg}."))),
         Err(StoreError::NotFound(_)) => Err(AppError::not_found("user")),
         Err(e) => Err(e.into()),
     }
@@ -86,20 +77,12 @@ pub async fn set_role(
     outcome(result, |u| format!("{} is now {}.", u.email, u.role))
 }
 
-pub async fn disable(
-    State(app): State<AppState>,
-    CurrentUser(me): CurrentUser,
-    PathParams(id): PathParams<i64>,
-) -> AppResult<Response> {
+pub async fn disable(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let result = app.store.set_user_disabled(AuditActor::user(me.id), id, true).await;
     outcome(result, |u| format!("{} is disabled and signed out everywhere.", u.email))
 }
 
-pub async fn enable(
-    State(app): State<AppState>,
-    CurrentUser(me): CurrentUser,
-    PathParams(id): PathParams<i64>,
-) -> AppResult<Response> {
+pub async fn enable(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let result = app.store.set_user_disabled(AuditActor::user(me.id), id, false).await;
     outcome(result, |u| format!("{} is enabled again.", u.email))
 }
@@ -144,9 +127,17 @@ pub struct OpenBoardForm {
     baselines: Option<String>,
 }
 
-pub async fn open_board(State(app): State<AppState>, CurrentUser(me): CurrentUser, PageForm(form): PageForm<OpenBoardForm>) -> AppResult<Response> {
+pub async fn open_board(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PageForm(form): PageForm<OpenBoardForm>,
+) -> AppResult<Response> {
     let (board, baselines) =
         crate::evaluation::boards::open(&app, AuditActor::user(me.id), &form.task, &form.cell_class, form.baselines.is_some()).await?;
     let extra = if baselines > 0 { format!(" {baselines} baselines submitted.") } else { String::new() };
-    Ok(redirect_with_flash("/admin/boards", FlashKind::Success, &format!("The {} board of {} is open.{extra}", board.cell_class, board.task)))
+    Ok(redirect_with_flash(
+        "/admin/boards",
+        FlashKind::Success,
+        &format!("The {} board of {} is open.{extra}", board.cell_class, board.task),
+    ))
 }

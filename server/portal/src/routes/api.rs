@@ -5,8 +5,7 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::IntoResponse;
 use portal_protocol::api::{
-    AdminUser, CreatedToken, ErrorBody, Health, Me, NewToken, RobotInfo, RobotStatus, TokenInfo,
-    UpdateMe, UpdateUser,
+    AdminUser, CreatedToken, ErrorBody, Health, Me, NewToken, RobotInfo, RobotStatus, TokenInfo, UpdateMe, UpdateUser,
 };
 use portal_store::AuditActor;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
@@ -45,10 +44,7 @@ struct BearerAuth;
 impl Modify for BearerAuth {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme(
-            "bearer",
-            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
-        );
+        components.add_security_scheme("bearer", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
     }
 }
 
@@ -82,10 +78,7 @@ pub async fn update_me(
 /// The caller's API tokens, newest first (secrets are never returned).
 #[utoipa::path(get, path = "/api/v1/tokens", tag = "account",
     responses((status = 200, body = [TokenInfo]), (status = 401, body = ErrorBody)))]
-pub async fn list_tokens(
-    State(app): State<AppState>,
-    CurrentUser(user): CurrentUser,
-) -> AppResult<Json<Vec<TokenInfo>>> {
+pub async fn list_tokens(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<Vec<TokenInfo>>> {
     let tokens = app.store.list_api_tokens(user.id).await?;
     Ok(Json(tokens.iter().map(views::token_info).collect()))
 }
@@ -98,8 +91,7 @@ pub async fn create_token(
     CurrentUser(user): CurrentUser,
     ApiJson(body): ApiJson<NewToken>,
 ) -> AppResult<(StatusCode, Json<CreatedToken>)> {
-    let (token, secret) =
-        accounts::issue_api_token(app.store.as_ref(), user.id, &body.name, body.expires_days).await?;
+    let (token, secret) = accounts::issue_api_token(app.store.as_ref(), user.id, &body.name, body.expires_days).await?;
     Ok((StatusCode::CREATED, Json(CreatedToken { token: views::token_info(&token), secret })))
 }
 

@@ -11,8 +11,7 @@ use serde::Deserialize;
 use crate::accounts::{self, SignUp, SignUpError};
 use crate::app::AppState;
 use crate::context::{
-    Principal, RequestContext, SESSION_COOKIE, append_cookie, capitalize, redirect_with_flash,
-    removal_cookie, session_cookie,
+    Principal, RequestContext, SESSION_COOKIE, append_cookie, capitalize, redirect_with_flash, removal_cookie, session_cookie,
 };
 use crate::error::{AppError, AppResult};
 use crate::extract::{PageForm, QueryParams};
@@ -20,9 +19,7 @@ use crate::extract::{PageForm, QueryParams};
 /// Only local paths, so a crafted link cannot bounce a fresh login to another site.
 fn safe_next(next: Option<&str>) -> String {
     match next {
-        Some(n) if n.starts_with('/') && !n.starts_with("//") && !n.contains('\\') && n.len() < 2000 => {
-            n.to_owned()
-        }
+        Some(n) if n.starts_with('/') && !n.starts_with("//") && !n.contains('\\') && n.len() < 2000 => n.to_owned(),
         _ => "/".to_owned(),
     }
 }
@@ -36,13 +33,7 @@ pub async fn login_page(ctx: RequestContext, QueryParams(q): QueryParams<NextQue
     if ctx.user().is_some() {
         return Redirect::to(&safe_next(q.next.as_deref())).into_response();
     }
-    LoginPage {
-        layout: ctx.layout("Log in"),
-        email: String::new(),
-        next: safe_next(q.next.as_deref()),
-        error: None,
-    }
-    .into_response()
+    LoginPage { layout: ctx.layout("Log in"), email: String::new(), next: safe_next(q.next.as_deref()), error: None }.into_response()
 }
 
 #[derive(Deserialize)]
@@ -61,9 +52,7 @@ pub async fn login(
     PageForm(form): PageForm<LoginForm>,
 ) -> AppResult<Response> {
     let account = form.email.trim().to_lowercase();
-    app.limiter
-        .check(peer.ip(), Some(&account))
-        .map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
+    app.limiter.check(peer.ip(), Some(&account)).map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
     let next = safe_next(form.next.as_deref());
     let user = match accounts::authenticate(app.store.as_ref(), &form.email, &form.password).await? {
         Ok(user) => user,
@@ -84,8 +73,7 @@ pub async fn login(
     }
     let secret = accounts::start_session(app.store.as_ref(), &user, app.config.session_ttl_secs).await?;
     tracing::info!(user_id = user.id, "logged in");
-    let mut res =
-        redirect_with_flash(&next, FlashKind::Success, &format!("Welcome back, {}.", user.display_name));
+    let mut res = redirect_with_flash(&next, FlashKind::Success, &format!("Welcome back, {}.", user.display_name));
     append_cookie(&mut res, &session_cookie(&app, secret));
     Ok(res)
 }
@@ -97,13 +85,8 @@ pub async fn signup_page(State(app): State<AppState>, ctx: RequestContext) -> Ap
     if ctx.user().is_some() {
         return Ok(Redirect::to("/account").into_response());
     }
-    Ok(SignupPage {
-        layout: ctx.layout("Sign up"),
-        email: String::new(),
-        display_name: String::new(),
-        errors: FormErrors::default(),
-    }
-    .into_response())
+    Ok(SignupPage { layout: ctx.layout("Sign up"), email: String::new(), display_name: String::new(), errors: FormErrors::default() }
+        .into_response())
 }
 
 #[derive(Deserialize)]
@@ -125,9 +108,7 @@ pub async fn signup(
     if !app.config.open_signup {
         return Err(AppError::Forbidden("sign-up is closed on this portal; ask an admin for an account".into()));
     }
-    app.limiter
-        .check(peer.ip(), None)
-        .map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
+    app.limiter.check(peer.ip(), None).map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
     // Echo back what was typed (bounded), never the password.
     let email_echo: String = form.email.chars().take(accounts::MAX_EMAIL).collect();
     let name_echo: String = form.display_name.chars().take(accounts::MAX_NAME).collect();
@@ -135,13 +116,9 @@ pub async fn signup(
     match accounts::sign_up(app.store.as_ref(), input, Role::Researcher, None).await {
         Ok(user) => {
             tracing::info!(user_id = user.id, "signed up");
-            let secret =
-                accounts::start_session(app.store.as_ref(), &user, app.config.session_ttl_secs).await?;
-            let mut res = redirect_with_flash(
-                "/account",
-                FlashKind::Success,
-                &format!("Welcome, {}! Your account is ready.", user.display_name),
-            );
+            let secret = accounts::start_session(app.store.as_ref(), &user, app.config.session_ttl_secs).await?;
+            let mut res =
+                redirect_with_flash("/account", FlashKind::Success, &format!("Welcome, {}! Your account is ready.", user.display_name));
             append_cookie(&mut res, &session_cookie(&app, secret));
             Ok(res)
         }

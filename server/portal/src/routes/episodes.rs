@@ -102,8 +102,16 @@ pub async fn request_demo(State(app): State<AppState>, PathParams(id): PathParam
     let said = format!("{} · {} · {} · seed {seed}", conditions.target, conditions.material, conditions.location);
     let msg = ServerMessage::RecordEpisode { request_id: portal_store::now_millis() as u64, controller: Controller::Expert, conditions };
     if app.workers.send(id, Command::Send(msg)) {
-        Ok(redirect_with_flash(&to, FlashKind::Info, &format!("{} is recording an expert demonstration ({said}); it appears under Episodes when uploaded.", robot.name)))
+        Ok(redirect_with_flash(
+            &to,
+            FlashKind::Info,
+            &format!("{} is recording an expert demonstration ({said}); it appears under Episodes when uploaded.", robot.name),
+        ))
     } else {
-        Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{} is not connected to this server; start its worker and try again.", robot.name)))
+        Ok(redirect_with_flash(
+            &to,
+            FlashKind::Error,
+            &format!("{} is not connected to this server; start its worker and try again.", robot.name),
+        ))
     }
 }

@@ -45,13 +45,7 @@ impl RouteTable {
         Self { specs: Vec::new(), router: Router::new() }
     }
 
-    fn add(
-        mut self,
-        method: Method,
-        path: &'static str,
-        access: Access,
-        handler: MethodRouter<AppState>,
-    ) -> Self {
+    fn add(mut self, method: Method, path: &'static str, access: Access, handler: MethodRouter<AppState>) -> Self {
         self.specs.push(RouteSpec { method, path, access });
         let guarded = handler.route_layer(from_fn_with_state(access, crate::auth::access::require));
         self.router = self.router.route(path, guarded);
@@ -160,10 +154,7 @@ pub async fn method_not_allowed() -> Response {
 }
 
 pub fn panic_response(panic: Box<dyn Any + Send + 'static>) -> Response {
-    let detail = panic
-        .downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| panic.downcast_ref::<String>().cloned())
-        .unwrap_or_default();
+    let detail =
+        panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
     AppError::Internal(anyhow::anyhow!("handler panicked: {detail}")).into_response()
 }

@@ -18,19 +18,13 @@ pub async fn healthz() -> Json<Health> {
 #[utoipa::path(get, path = "/readyz", tag = "operations", security(()),
     responses((status = 200, body = Health), (status = 503, body = ErrorBody)))]
 pub async fn readyz(State(app): State<AppState>) -> AppResult<Json<Health>> {
-    app.store
-        .ping()
-        .await
-        .map_err(|e| AppError::Unavailable(format!("database unreachable: {e}")))?;
+    app.store.ping().await.map_err(|e| AppError::Unavailable(format!("database unreachable: {e}")))?;
     Ok(Json(Health { status: "ready".into() }))
 }
 
 /// Prometheus text exposition.
 pub async fn metrics(State(app): State<AppState>) -> Response {
     let mut res = app.metrics.render().into_response();
-    res.headers_mut().insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("application/openmetrics-text; version=1.0.0; charset=utf-8"),
-    );
+    res.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/openmetrics-text; version=1.0.0; charset=utf-8"));
     res
 }

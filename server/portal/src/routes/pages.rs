@@ -12,8 +12,14 @@ const HOME_TOP: usize = 3;
 
 fn blurb(task: Task) -> (&'static str, &'static str) {
     match task {
-        Task::Scooping => ("Scooping", "Scoop granular material from a source bowl into a target bowl. Reward is the mass in grams that ends up in the target."),
-        Task::Pouring => ("Pouring", "Pour material from a cup held in the gripper into a target cup. Reward is the mass in grams that lands in the target."),
+        Task::Scooping => (
+            "Scooping",
+            "Scoop granular material from a source bowl into a target bowl. Reward is the mass in grams that ends up in the target.",
+        ),
+        Task::Pouring => (
+            "Pouring",
+            "Pour material from a cup held in the gripper into a target cup. Reward is the mass in grams that lands in the target.",
+        ),
     }
 }
 
@@ -50,11 +56,7 @@ pub async fn leaderboard() -> Redirect {
 }
 
 fn section(ctx: &RequestContext, title: &str, paragraphs: &[&str]) -> SectionPage {
-    SectionPage {
-        layout: ctx.layout(title),
-        heading: title.into(),
-        paragraphs: paragraphs.iter().map(|p| p.to_string()).collect(),
-    }
+    SectionPage { layout: ctx.layout(title), heading: title.into(), paragraphs: paragraphs.iter().map(|p| p.to_string()).collect() }
 }
 
 pub async fn datasets(ctx: RequestContext) -> SectionPage {

@@ -9,8 +9,8 @@ use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use portal_protocol::{CellClass, Task};
 use portal_protocol::api::{Leaderboard, LeaderboardRow, Stats};
+use portal_protocol::{CellClass, Task};
 use portal_web::pages::{LeaderboardEntry, LeaderboardPage, SortLink};
 use serde::Deserialize;
 
@@ -72,7 +72,8 @@ async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task
         None | Some("") => CellClass::sim_default(),
         Some(c) => c.parse::<CellClass>().map_err(|_| AppError::not_found("board"))?,
     };
-    let mut classes: Vec<CellClass> = app.store.boards().await?.into_iter().filter(|b| b.task == task.as_str()).map(|b| b.cell_class).collect();
+    let mut classes: Vec<CellClass> =
+        app.store.boards().await?.into_iter().filter(|b| b.task == task.as_str()).map(|b| b.cell_class).collect();
     // The simulated default first, then by name.
     classes.sort_by_key(|c| (c.as_str() != CellClass::SIM_DEFAULT, c.clone()));
     if !classes.contains(&cell_class) {
@@ -183,7 +184,13 @@ pub async fn page(
             };
             // Clicking the current column flips its direction.
             let next_desc = if s == sort { !descending } else { s.default_descending() };
-            let aria = if s != sort { "none" } else if descending { "descending" } else { "ascending" };
+            let aria = if s != sort {
+                "none"
+            } else if descending {
+                "descending"
+            } else {
+                "ascending"
+            };
             SortLink { label, href: format!("{base}{}", query_string(&cell_class, view, s, next_desc, 1)), aria }
         })
         .collect();
@@ -275,7 +282,11 @@ pub async fn api(
         let filename = format!("attachment; filename=\"leaderboard-{}-{}-{}.csv\"", task.as_str(), cell_class, view.as_str());
         let disposition = HeaderValue::from_str(&filename).map_err(|e| AppError::Internal(e.into()))?;
         return Ok((
-            [(header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8")), (header::CONTENT_DISPOSITION, disposition), (cache.0, HeaderValue::from_static(cache.1))],
+            [
+                (header::CONTENT_TYPE, HeaderValue::from_static("text/csv; charset=utf-8")),
+                (header::CONTENT_DISPOSITION, disposition),
+                (cache.0, HeaderValue::from_static(cache.1)),
+            ],
             body,
         )
             .into_response());
@@ -315,7 +326,12 @@ pub async fn boards(State(app): State<AppState>) -> AppResult<axum::Json<Vec<por
     params(("id" = i64, Path, description = "trial id"), ("Range" = Option<String>, Header, description = "one byte range, e.g. bytes=0-1023")),
     responses((status = 200, content_type = "video/mp4"), (status = 206, content_type = "video/mp4", description = "the requested range"),
                (status = 404, body = portal_protocol::api::ErrorBody, description = "no such trial or video, or not yours"), (status = 416, description = "the range is past the end")))]
-pub async fn video(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>, headers: HeaderMap) -> AppResult<Response> {
+pub async fn video(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(id): PathParams<i64>,
+    headers: HeaderMap,
+) -> AppResult<Response> {
     let not_found = || AppError::not_found("video");
     let trial = app.store.trial(id).await?.ok_or_else(not_found)?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(not_found)?;

@@ -7,9 +7,7 @@ use portal_protocol::Task;
 use portal_protocol::worker::{self, ServerMessage};
 use portal_store::{AuditActor, Hold, now_millis};
 use portal_web::FlashKind;
-use portal_web::pages::{
-    AdminRobotPage, AdminRobotsPage, FormErrors, OneTimeSecret, RobotsPage, TaskChoice,
-};
+use portal_web::pages::{AdminRobotPage, AdminRobotsPage, FormErrors, OneTimeSecret, RobotsPage, TaskChoice};
 
 use crate::app::AppState;
 use crate::auth::CurrentUser;
@@ -69,10 +67,7 @@ async fn admin_list(
         layout: ctx.layout("Robot cells"),
         robots: rows.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect(),
         secret_once,
-        tasks: Task::ALL
-            .iter()
-            .map(|t| TaskChoice { name: t.as_str(), checked: form.tasks.iter().any(|x| x == t.as_str()) })
-            .collect(),
+        tasks: Task::ALL.iter().map(|t| TaskChoice { name: t.as_str(), checked: form.tasks.iter().any(|x| x == t.as_str()) }).collect(),
         name: form.name,
         robot_type: form.robot_type,
         sim: form.sim,
@@ -90,12 +85,7 @@ fn no_store(page: impl IntoResponse) -> Response {
     res
 }
 
-pub async fn register(
-    State(app): State<AppState>,
-    ctx: RequestContext,
-    CurrentUser(me): CurrentUser,
-    body: Bytes,
-) -> AppResult<Response> {
+pub async fn register(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser, body: Bytes) -> AppResult<Response> {
     let form = RegisterForm::parse(&body);
     let mut errors = FormErrors::default();
     if let Err(e) = robots::clean_robot_name(&form.name) {
@@ -134,7 +124,14 @@ async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Opti
     let last_self_check = events
         .iter()
         .find(|e| e.kind.starts_with("self_check"))
-        .map(|e| format!("{} — {}{}", portal_web::fmt_time(e.created_at), if e.kind == "self_check_passed" { "passed" } else { "FAILED" }, if e.detail.is_empty() { String::new() } else { format!(": {}", e.detail) }))
+        .map(|e| {
+            format!(
+                "{} — {}{}",
+                portal_web::fmt_time(e.created_at),
+                if e.kind == "self_check_passed" { "passed" } else { "FAILED" },
+                if e.detail.is_empty() { String::new() } else { format!(": {}", e.detail) }
+            )
+        })
         .unwrap_or_else(|| "never".into());
     Ok(AdminRobotPage {
         layout: ctx.layout(format!("Robot {}", robot.name)),
@@ -152,11 +149,7 @@ async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Opti
     })
 }
 
-pub async fn admin_detail(
-    State(app): State<AppState>,
-    ctx: RequestContext,
-    PathParams(id): PathParams<i64>,
-) -> AppResult<AdminRobotPage> {
+pub async fn admin_detail(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<AdminRobotPage> {
     detail(&app, &ctx, id, None).await
 }
 
@@ -195,17 +188,22 @@ pub async fn set_hold(
     Ok(redirect_with_flash(&format!("/admin/robots/{id}"), FlashKind::Success, &format!("{} is {said}.", robot.name)))
 }
 
-pub async fn request_self_check(
-    State(app): State<AppState>,
-    PathParams(id): PathParams<i64>,
-) -> AppResult<Response> {
+pub async fn request_self_check(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let request_id = now_millis() as u64;
     let to = format!("/admin/robots/{id}");
     if app.workers.send(id, Command::Send(ServerMessage::RunSelfCheck { request_id })) {
-        Ok(redirect_with_flash(&to, FlashKind::Info, &format!("Self-check requested from {}; its result appears in the history.", robot.name)))
+        Ok(redirect_with_flash(
+            &to,
+            FlashKind::Info,
+            &format!("Self-check requested from {}; its result appears in the history.", robot.name),
+        ))
     } else {
-        Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{} is not connected to this server; start its worker and try again.", robot.name)))
+        Ok(redirect_with_flash(
+            &to,
+            FlashKind::Error,
+            &format!("{} is not connected to this server; start its worker and try again.", robot.name),
+        ))
     }
 }
 

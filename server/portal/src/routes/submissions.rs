@@ -59,7 +59,8 @@ pub async fn create(
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
     app.scheduler_wake.notify_one();
     crate::results::offline::spawn(&app, &sub);
-    let created = SubmissionCreated { id: sub.id, state: sub.state.clone(), url: format!("/submissions/{}", sub.id), inference_ms: sub.inference_ms };
+    let created =
+        SubmissionCreated { id: sub.id, state: sub.state.clone(), url: format!("/submissions/{}", sub.id), inference_ms: sub.inference_ms };
     Ok((StatusCode::CREATED, Json(created)).into_response())
 }
 
@@ -138,7 +139,11 @@ pub async fn list(State(app): State<AppState>, CurrentUser(user): CurrentUser) -
 
 #[utoipa::path(post, path = "/api/v1/submissions/{id}/cancel", tag = "submissions",
     responses((status = 200, body = SubmissionCreated), (status = 404, body = portal_protocol::api::ErrorBody), (status = 409, body = portal_protocol::api::ErrorBody)))]
-pub async fn cancel(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionCreated>> {
+pub async fn cancel(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Json<SubmissionCreated>> {
     let sub = owned(&app, &user, id).await?;
     let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == "running").collect::<Vec<_>>();
     let (sub, robots) = app.store.cancel_submission(sub.id, AuditActor::user(user.id)).await?;
@@ -162,7 +167,11 @@ pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser
 /// The package a robot needs for the trial it holds the lease of (robot token).
 #[utoipa::path(get, path = "/api/v1/worker/trials/{id}/package", tag = "robots",
     responses((status = 200, content_type = "application/x-tar"), (status = 403, body = portal_protocol::api::ErrorBody, description = "the robot holds no lease on this trial")))]
-pub async fn worker_package(State(app): State<AppState>, ctx: RequestContext, PathParams(trial_id): PathParams<i64>) -> AppResult<Response> {
+pub async fn worker_package(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(trial_id): PathParams<i64>,
+) -> AppResult<Response> {
     let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
     let trial = app.store.trial(trial_id).await?.filter(|t| t.state == "running" && t.robot_id == Some(robot.id));
     let trial = trial.ok_or_else(|| AppError::Forbidden("this robot holds no lease on that trial".into()))?;
@@ -186,7 +195,11 @@ pub async fn example(PathParams(task): PathParams<String>) -> AppResult<Response
 
 // --- pages ---
 
-pub async fn submit_page(State(app): State<AppState>, ctx: RequestContext, CurrentUser(user): CurrentUser) -> AppResult<portal_web::pages::SubmitPage> {
+pub async fn submit_page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(user): CurrentUser,
+) -> AppResult<portal_web::pages::SubmitPage> {
     let subs = app.store.submissions(Some(user.id), 100).await?;
     let mut cell_classes: Vec<(String, String)> = Vec::new();
     for b in app.store.boards().await? {
@@ -203,7 +216,13 @@ pub async fn submit_page(State(app): State<AppState>, ctx: RequestContext, Curre
         max_package_mib: app.config.max_package_bytes >> 20,
         submissions: subs
             .into_iter()
-            .map(|s| portal_web::pages::SubmissionRow { id: s.id, name: s.name, task: s.task, state: s.state, created: portal_web::fmt_time(s.created_at) })
+            .map(|s| portal_web::pages::SubmissionRow {
+                id: s.id,
+                name: s.name,
+                task: s.task,
+                state: s.state,
+                created: portal_web::fmt_time(s.created_at),
+            })
             .collect(),
     })
 }
@@ -249,7 +268,18 @@ pub async fn page(
         offline,
         results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
             .into_iter()
-            .map(|(label, s)| portal_web::pages::StatsRow::new(label, s.trials, s.reward_mean, s.reward_std, s.successes, s.success_rate, s.success_ci_low, s.success_ci_high))
+            .map(|(label, s)| {
+                portal_web::pages::StatsRow::new(
+                    label,
+                    s.trials,
+                    s.reward_mean,
+                    s.reward_std,
+                    s.successes,
+                    s.success_rate,
+                    s.success_ci_low,
+                    s.success_ci_high,
+                )
+            })
             .collect(),
         trials: status
             .trials
@@ -315,7 +345,10 @@ pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> Ap
                 .map(|t| portal_web::pages::QueueTrialRow {
                     id: t.id,
                     position: t.position,
-                    robot: t.robot_id.map(|r| robots.get(&r).cloned().unwrap_or_else(|| format!("robot #{r}"))).unwrap_or_else(|| "—".into()),
+                    robot: t
+                        .robot_id
+                        .map(|r| robots.get(&r).cloned().unwrap_or_else(|| format!("robot #{r}")))
+                        .unwrap_or_else(|| "—".into()),
                     attempts: t.attempts,
                     error: t.error,
                     state: t.state,
@@ -337,7 +370,14 @@ pub async fn admin_grid(State(app): State<AppState>, ctx: RequestContext) -> App
         grids.push((
             task.to_string(),
             rows.into_iter()
-                .map(|c| portal_web::pages::GridRow { position: c.position, split: c.split, target: c.target, material: c.material, location: c.location, seed: c.seed })
+                .map(|c| portal_web::pages::GridRow {
+                    position: c.position,
+                    split: c.split,
+                    target: c.target,
+                    material: c.material,
+                    location: c.location,
+                    seed: c.seed,
+                })
                 .collect(),
         ));
     }
@@ -360,11 +400,23 @@ pub async fn admin_priority(
     }
     app.store.set_submission_priority(id, form.priority, AuditActor::user(me.id)).await?;
     app.scheduler_wake.notify_one();
-    Ok(crate::context::redirect_with_flash("/admin/queue", portal_web::FlashKind::Success, &format!("Submission #{id} now has priority {}.", form.priority)))
+    Ok(crate::context::redirect_with_flash(
+        "/admin/queue",
+        portal_web::FlashKind::Success,
+        &format!("Submission #{id} now has priority {}.", form.priority),
+    ))
 }
 
-pub async fn admin_requeue(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+pub async fn admin_requeue(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
     let trial = app.store.requeue_trial(id, AuditActor::user(me.id)).await?;
     app.scheduler_wake.notify_one();
-    Ok(crate::context::redirect_with_flash("/admin/queue", portal_web::FlashKind::Success, &format!("Trial {} of submission #{} is queued again.", trial.position + 1, trial.submission_id)))
+    Ok(crate::context::redirect_with_flash(
+        "/admin/queue",
+        portal_web::FlashKind::Success,
+        &format!("Trial {} of submission #{} is queued again.", trial.position + 1, trial.submission_id),
+    ))
 }
