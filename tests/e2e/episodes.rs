@@ -452,14 +452,7 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
         if split.held_out_reason(&leased.target, &leased.material, &leased.location).is_some() {
             break leased;
         }
-        let done = portal_store::TrialOutcome::Finished {
-            reward_g: Some(1.0),
-            success: Some(false),
-            duration_ms: 1,
-            inference_ms: None,
-            episode_id: None,
-            stop: None,
-        };
+        let done = crate::scheduling::direct_finish();
         t.store().finish_trial(leased.id, "l", done, 3, now).await.unwrap();
     };
     let bytes = upload(

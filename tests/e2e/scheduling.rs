@@ -122,6 +122,18 @@ pub(crate) async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionSt
     t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
 }
 
+/// A result recorded straight on the store, for trials leased without a cell.
+pub(crate) fn direct_finish() -> portal_store::TrialOutcome {
+    portal_store::TrialOutcome::Finished {
+        reward_g: Some(1.0),
+        success: Some(false),
+        duration_ms: 1,
+        inference_ms: None,
+        episode_id: None,
+        stop: None,
+    }
+}
+
 pub(crate) fn quick(c: &mut portal::Config) {
     c.worker_heartbeat_ms = 500;
     c.trial_lease_ms = 1500;
@@ -203,14 +215,7 @@ async fn predicted_queue_order_is_the_order_trials_start() {
                     .await
                     .unwrap()
                     .expect("a queued trial");
-                let done = portal_store::TrialOutcome::Finished {
-                    reward_g: Some(1.0),
-                    success: Some(false),
-                    duration_ms: 1,
-                    inference_ms: None,
-                    episode_id: None,
-                    stop: None,
-                };
+                let done = direct_finish();
                 assert!(store.finish_trial(leased.id, "direct", done, 3, now).await.unwrap());
                 ran.push(leased.submission_id);
             }
