@@ -467,6 +467,23 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     let res = anon.get(t.url(&video_url)).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
     assert_eq!(res.headers()["content-type"], "video/mp4");
+    // The expert's trial with the held-out object (grid position 1) is recorded and counted
+    // like any other: held-out conditions are refused only outside evaluation trials.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let s: SubmissionStatus = anon.get(t.url(&format!("/api/v1/submissions/{}", expert.id))).send().await.unwrap().json().await.unwrap();
+        let held_out = &s.trials[1];
+        assert_ne!(held_out.state, "robot_fault", "{held_out:?}");
+        if held_out.state == "finished" {
+            assert_eq!(held_out.attempts, 1, "its recording was accepted the first time: {held_out:?}");
+            assert!(held_out.video_url.is_some());
+            break;
+        }
+        assert!(Instant::now() < deadline, "the held-out-object trial never finished: {held_out:?}");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    let rollouts = t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("scooping".into()), limit: 100 }).await.unwrap();
+    assert!(rollouts.iter().all(|e| e.source == "policy"), "evaluation rollouts, the expert's too, are catalogued as policy episodes");
     let (status, page) = b.get_text(&format!("/submissions/{}", expert.id)).await;
     assert_eq!(status, StatusCode::OK);
     assert!(page.contains("Portal baseline") && !page.contains("Cancel submission"));

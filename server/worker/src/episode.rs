@@ -247,6 +247,7 @@ pub fn run_with<R: Robot + ?Sized>(
     let success = measured.reward_g.map(|g| stop.is_none() && g > measured.success_threshold_g);
     let duration_s = steps as f32 / hz;
     let c = conditions;
+    let is_trial = provenance.extra.iter().any(|(k, _)| k == "trial_id");
     let opt = |v: Option<String>| v.unwrap_or_default();
     let meta = [
         ("task", c.task.clone()),
@@ -256,8 +257,10 @@ pub fn run_with<R: Robot + ?Sized>(
         ("lighting_intensity", c.lighting_intensity.to_string()),
         ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
         ("seed", c.seed.to_string()),
-        // Collection method in the catalogue's terms: built-in baselines are policies.
-        ("source", if matches!(driver, Driver::Expert) { "expert" } else { "policy" }.to_owned()),
+        // Collection method in the catalogue's terms: an evaluation trial is a policy rollout
+        // whoever acts (the expert baseline too); otherwise the scripted expert's episodes are
+        // demonstrations and the built-in baselines are policies.
+        ("source", if matches!(driver, Driver::Expert) && !is_trial { "expert" } else { "policy" }.to_owned()),
         ("actor", provenance.actor.clone()),
         ("robot", provenance.robot.clone()),
         ("cameras", cameras.join(",")),

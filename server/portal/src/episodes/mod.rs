@@ -125,9 +125,11 @@ async fn check_split(
 ) -> AppResult<()> {
     let task: portal_protocol::Task = new.task.parse().map_err(AppError::Invalid)?;
     let Some(why) = portal_sim::split::of(task).held_out_reason(&new.target, &new.material, &new.location) else { return Ok(()) };
+    // Whatever the recording calls itself, only a trial this robot is running under these
+    // very conditions vouches for it.
     let trial = match meta.get("trial_id").and_then(|t| t.trim().parse::<i64>().ok()) {
-        Some(id) if new.source == "policy" => store.trial(id).await?,
-        _ => None,
+        Some(id) => store.trial(id).await?,
+        None => None,
     };
     let its_trial = trial.is_some_and(|t| {
         t.state == "running"
