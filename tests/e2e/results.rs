@@ -471,7 +471,8 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     // like any other: held-out conditions are refused only outside evaluation trials.
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
-        let s: SubmissionStatus = anon.get(t.url(&format!("/api/v1/submissions/{}", expert.id))).send().await.unwrap().json().await.unwrap();
+        let s: SubmissionStatus =
+            anon.get(t.url(&format!("/api/v1/submissions/{}", expert.id))).send().await.unwrap().json().await.unwrap();
         let held_out = &s.trials[1];
         assert_ne!(held_out.state, "robot_fault", "{held_out:?}");
         if held_out.state == "finished" {
@@ -482,7 +483,8 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         assert!(Instant::now() < deadline, "the held-out-object trial never finished: {held_out:?}");
         tokio::time::sleep(Duration::from_millis(500)).await;
     }
-    let rollouts = t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("scooping".into()), limit: 100 }).await.unwrap();
+    let rollouts =
+        t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("scooping".into()), limit: 100 }).await.unwrap();
     assert!(rollouts.iter().all(|e| e.source == "policy"), "evaluation rollouts, the expert's too, are catalogued as policy episodes");
     let (status, page) = b.get_text(&format!("/submissions/{}", expert.id)).await;
     assert_eq!(status, StatusCode::OK);
