@@ -180,7 +180,7 @@ async fn a_worker_process_killed_mid_trial_has_its_trial_run_again_and_counted_o
     let deadline = Instant::now() + Duration::from_secs(60);
     let victim = loop {
         let trials = t.store().trials(sub.id).await.unwrap();
-        if let Some(tr) = trials.iter().find(|tr| tr.state == "running" && tr.robot_id == Some(robot.id)) {
+        if let Some(tr) = trials.iter().find(|tr| tr.state == portal_protocol::TrialState::Running && tr.robot_id == Some(robot.id)) {
             break tr.clone();
         }
         assert!(Instant::now() < deadline, "no trial started");
@@ -194,11 +194,11 @@ async fn a_worker_process_killed_mid_trial_has_its_trial_run_again_and_counted_o
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
         let tr = t.store().trial(victim.id).await.unwrap().unwrap();
-        if tr.state == "queued" {
+        if tr.state == portal_protocol::TrialState::Queued {
             assert_eq!(tr.attempts, 1);
             break;
         }
-        assert!(tr.state == "running" && Instant::now() < deadline, "the killed cell's trial: {tr:?}");
+        assert!(tr.state == portal_protocol::TrialState::Running && Instant::now() < deadline, "the killed cell's trial: {tr:?}");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     // A new worker process runs it (first in grid order) to its end, once.
@@ -206,7 +206,7 @@ async fn a_worker_process_killed_mid_trial_has_its_trial_run_again_and_counted_o
     let deadline = Instant::now() + Duration::from_secs(90);
     let done = loop {
         let tr = t.store().trial(victim.id).await.unwrap().unwrap();
-        if tr.state == "finished" {
+        if tr.state == portal_protocol::TrialState::Finished {
             break tr;
         }
         assert!(Instant::now() < deadline, "the re-queued trial did not finish: {tr:?}");

@@ -527,7 +527,7 @@ async fn busy_heartbeats_renew_a_lease_and_silence_loses_it() {
     let deadline = Instant::now() + Duration::from_millis(lease_ms + 5000);
     loop {
         let lost = t.store().trial(leased.trial_id).await.unwrap().unwrap();
-        if lost.state == "queued" {
+        if lost.state == portal_protocol::TrialState::Queued {
             assert_eq!((lost.attempts, lost.robot_id, lost.lease_id), (1, None, None));
             break;
         }

@@ -6,9 +6,11 @@
 pub mod api;
 pub mod cell;
 pub mod role;
+pub mod state;
 pub mod task;
 pub mod worker;
 
 pub use cell::CellClass;
 pub use role::Role;
+pub use state::TrialState;
 pub use task::Task;

@@ -1294,7 +1294,8 @@ macro_rules! impl_store {
                     .fetch_optional(&mut *tx)
                     .await?;
                 let (submission_id, state) = found.ok_or(crate::StoreError::NotFound("trial"))?;
-                if !matches!(state.as_str(), "finished" | "failed" | "robot_fault") {
+                let ended = state.parse::<portal_protocol::TrialState>().is_ok_and(|s| !s.is_open() && s != portal_protocol::TrialState::Cancelled);
+                if !ended {
                     return Err(crate::StoreError::Refused(format!("the trial is {state}; only finished, failed or faulted trials can be re-queued")));
                 }
                 sqlx::query(

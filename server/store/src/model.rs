@@ -1,6 +1,6 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::{CellClass, Role};
+use portal_protocol::{CellClass, Role, TrialState};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
@@ -389,7 +389,8 @@ pub struct Trial {
     pub id: i64,
     pub submission_id: i64,
     pub position: i64,
-    pub state: String,
+    #[sqlx(try_from = "String")]
+    pub state: TrialState,
     pub robot_id: Option<i64>,
     pub lease_id: Option<String>,
     pub lease_expires_at: Option<i64>,
@@ -427,7 +428,7 @@ impl Trial {
             submission_id: self.submission_id,
             position: self.position,
             split: self.split.clone(),
-            state: self.state.clone(),
+            state: self.state,
             reward_g: self.reward_g,
             success: self.success,
         }
@@ -440,7 +441,8 @@ pub struct TrialResult {
     pub submission_id: i64,
     pub position: i64,
     pub split: String,
-    pub state: String,
+    #[sqlx(try_from = "String")]
+    pub state: TrialState,
     pub reward_g: Option<f64>,
     pub success: Option<bool>,
 }

@@ -132,7 +132,7 @@ async fn check_split(
         None => None,
     };
     let its_trial = trial.is_some_and(|t| {
-        t.state == "running"
+        t.state == portal_protocol::TrialState::Running
             && t.robot_id == Some(robot.id)
             && t.target == new.target
             && t.material == new.material

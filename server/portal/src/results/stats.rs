@@ -36,7 +36,7 @@ pub fn wilson(k: u32, n: u32) -> Option<(f64, f64)> {
 
 /// The trials that count: the episode ran (finished) or the policy broke (failed, reward 0).
 pub fn counts(t: &TrialResult) -> bool {
-    matches!(t.state.as_str(), "finished" | "failed") && t.reward_g.is_some_and(f64::is_finite)
+    t.state.counts() && t.reward_g.is_some_and(f64::is_finite)
 }
 
 pub fn stats<'a>(trials: impl IntoIterator<Item = &'a TrialResult>) -> Stats {

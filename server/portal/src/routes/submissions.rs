@@ -6,7 +6,7 @@ use axum::extract::{Multipart, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use portal_protocol::api::{SubmissionCreated, SubmissionStatus, TrialStatus};
-use portal_protocol::{Role, Task};
+use portal_protocol::{Role, Task, TrialState};
 use portal_store::{AuditActor, Submission, User};
 
 use crate::app::AppState;
@@ -100,7 +100,7 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
                 cause_detail: t.cause().map(|_| t.error.clone()),
                 id: t.id,
                 position: t.position,
-                state: t.state,
+                state: t.state.to_string(),
                 split: t.split,
                 target: t.target,
                 material: t.material,
@@ -145,7 +145,7 @@ pub async fn cancel(
     PathParams(id): PathParams<i64>,
 ) -> AppResult<Json<SubmissionCreated>> {
     let sub = owned(&app, &user, id).await?;
-    let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == "running").collect::<Vec<_>>();
+    let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == TrialState::Running).collect::<Vec<_>>();
     let (sub, robots) = app.store.cancel_submission(sub.id, AuditActor::user(user.id)).await?;
     for t in running {
         if let Some(robot) = t.robot_id.filter(|r| robots.contains(r)) {
@@ -173,7 +173,7 @@ pub async fn worker_package(
     PathParams(trial_id): PathParams<i64>,
 ) -> AppResult<Response> {
     let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
-    let trial = app.store.trial(trial_id).await?.filter(|t| t.state == "running" && t.robot_id == Some(robot.id));
+    let trial = app.store.trial(trial_id).await?.filter(|t| t.state == TrialState::Running && t.robot_id == Some(robot.id));
     let trial = trial.ok_or_else(|| AppError::Forbidden("this robot holds no lease on that trial".into()))?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(|| AppError::not_found("submission"))?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
@@ -333,7 +333,7 @@ pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> Ap
     let mut rows = Vec::new();
     for s in app.store.submissions(None, 200).await? {
         let trials = app.store.trials(s.id).await?;
-        let done = trials.iter().filter(|t| !matches!(t.state.as_str(), "queued" | "running")).count();
+        let done = trials.iter().filter(|t| !t.state.is_open()).count();
         rows.push(portal_web::pages::QueueRow {
             id: s.id,
             owner: users.get(&s.user_id).cloned().unwrap_or_else(|| format!("user #{}", s.user_id)),
@@ -351,7 +351,7 @@ pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> Ap
                         .unwrap_or_else(|| "—".into()),
                     attempts: t.attempts,
                     error: t.error,
-                    state: t.state,
+                    state: t.state.to_string(),
                 })
                 .collect(),
             name: s.name,
