@@ -192,7 +192,7 @@ async fn main() {
     loop {
         let mut all = true;
         for id in &ids {
-            all &= store.submission(*id).await.unwrap().unwrap().state == "finished";
+            all &= store.submission(*id).await.unwrap().unwrap().state == portal_protocol::SubmissionState::Finished;
         }
         if all {
             break;

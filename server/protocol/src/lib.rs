@@ -12,5 +12,5 @@ pub mod worker;
 
 pub use cell::CellClass;
 pub use role::Role;
-pub use state::TrialState;
+pub use state::{SubmissionState, TrialState};
 pub use task::Task;

@@ -1,6 +1,6 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::{CellClass, Role, TrialState};
+use portal_protocol::{CellClass, Role, SubmissionState, TrialState};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
@@ -329,7 +329,8 @@ pub struct Submission {
     pub code_url: String,
     pub anonymous: bool,
     pub baseline: Option<String>,
-    pub state: String,
+    #[sqlx(try_from = "String")]
+    pub state: SubmissionState,
     pub priority: i64,
     pub package_key: Option<String>,
     pub package_sha256: String,
@@ -351,7 +352,7 @@ pub struct Submission {
 
 impl Submission {
     pub fn is_active(&self) -> bool {
-        matches!(self.state.as_str(), "queued" | "running")
+        self.state.is_active()
     }
 }
 

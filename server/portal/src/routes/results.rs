@@ -432,7 +432,10 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
         done: bool,
     }
     let json = serde_json::to_string(&first).expect("status serialises");
-    let done = !matches!(first.state.as_str(), "queued" | "running" | "validating");
+    let ended = |state: &str| {
+        state.parse::<portal_protocol::SubmissionState>().is_ok_and(|s| !s.is_active() && s != portal_protocol::SubmissionState::Validating)
+    };
+    let done = ended(&first.state);
     let state = S { app, id, last: json.clone(), pending: Some(json), changes, done };
     let stream = futures::stream::unfold(state, |mut s| async move {
         loop {

@@ -59,8 +59,12 @@ pub async fn create(
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
     app.scheduler_wake.notify_one();
     crate::results::offline::spawn(&app, &sub);
-    let created =
-        SubmissionCreated { id: sub.id, state: sub.state.clone(), url: format!("/submissions/{}", sub.id), inference_ms: sub.inference_ms };
+    let created = SubmissionCreated {
+        id: sub.id,
+        state: sub.state.to_string(),
+        url: format!("/submissions/{}", sub.id),
+        inference_ms: sub.inference_ms,
+    };
     Ok((StatusCode::CREATED, Json(created)).into_response())
 }
 
@@ -86,7 +90,7 @@ pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<Submission
         method: sub.method.clone(),
         representation: sub.representation.clone(),
         anonymous: sub.anonymous,
-        state: sub.state.clone(),
+        state: sub.state.to_string(),
         queue_position,
         estimated_start,
         inference_ms: sub.inference_ms,
@@ -132,7 +136,12 @@ pub async fn list(State(app): State<AppState>, CurrentUser(user): CurrentUser) -
     let subs = app.store.submissions(owner, 500).await?;
     Ok(Json(
         subs.into_iter()
-            .map(|s| SubmissionCreated { id: s.id, url: format!("/submissions/{}", s.id), state: s.state, inference_ms: s.inference_ms })
+            .map(|s| SubmissionCreated {
+                id: s.id,
+                url: format!("/submissions/{}", s.id),
+                state: s.state.to_string(),
+                inference_ms: s.inference_ms,
+            })
             .collect(),
     ))
 }
@@ -152,7 +161,12 @@ pub async fn cancel(
             app.workers.send(robot, Command::Send(portal_protocol::worker::ServerMessage::CancelTrial { trial_id: t.id }));
         }
     }
-    Ok(Json(SubmissionCreated { id: sub.id, url: format!("/submissions/{}", sub.id), state: sub.state, inference_ms: sub.inference_ms }))
+    Ok(Json(SubmissionCreated {
+        id: sub.id,
+        url: format!("/submissions/{}", sub.id),
+        state: sub.state.to_string(),
+        inference_ms: sub.inference_ms,
+    }))
 }
 
 /// The uploaded package (owner and admins only).
@@ -220,7 +234,7 @@ pub async fn submit_page(
                 id: s.id,
                 name: s.name,
                 task: s.task,
-                state: s.state,
+                state: s.state.to_string(),
                 created: portal_web::fmt_time(s.created_at),
             })
             .collect(),
@@ -312,7 +326,7 @@ pub async fn page(
         description: sub.description,
         paper_url: sub.paper_url,
         code_url: sub.code_url,
-        state: sub.state,
+        state: sub.state.to_string(),
     })
 }
 
@@ -356,7 +370,7 @@ pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> Ap
                 .collect(),
             name: s.name,
             task: s.task,
-            state: s.state,
+            state: s.state.to_string(),
             priority: s.priority,
         });
     }
