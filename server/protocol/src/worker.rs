@@ -111,46 +111,18 @@ pub enum TrialReport {
     RobotFault { error: String },
 }
 
-/// Why a trial ended before its time (or failed), when the policy's actions caused it. Faults
-/// the policy cannot cause are robot faults instead and never count against it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum TrialCause {
-    /// The arm or tool hit the table, a container or the source bowl (simulated cells).
-    Collision,
-    /// A real arm's controller stopped it (force, speed or workspace limits).
-    ProtectiveStop,
-    /// Inference failed or produced unusable actions.
-    PolicyError,
-    /// The simulation blew up under the policy's actions while the cell itself stayed sound.
-    UnstablePhysics,
-}
-
-impl TrialCause {
-    pub const ALL: [TrialCause; 4] =
-        [TrialCause::Collision, TrialCause::ProtectiveStop, TrialCause::PolicyError, TrialCause::UnstablePhysics];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            TrialCause::Collision => "collision",
-            TrialCause::ProtectiveStop => "protective_stop",
-            TrialCause::PolicyError => "policy_error",
-            TrialCause::UnstablePhysics => "unstable_physics",
-        }
-    }
-}
-
-impl std::fmt::Display for TrialCause {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::str::FromStr for TrialCause {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        TrialCause::ALL.into_iter().find(|c| c.as_str() == s).ok_or_else(|| format!("unknown trial cause {s:.40}"))
+text_enum! {
+    /// Why a trial ended before its time (or failed), when the policy's actions caused it.
+    /// Faults the policy cannot cause are robot faults instead and never count against it.
+    pub enum TrialCause ("trial cause") {
+        /// The arm or tool hit the table, a container or the source bowl (simulated cells).
+        Collision => "collision",
+        /// A real arm's controller stopped it (force, speed or workspace limits).
+        ProtectiveStop => "protective_stop",
+        /// Inference failed or produced unusable actions.
+        PolicyError => "policy_error",
+        /// The simulation blew up under the policy's actions while the cell itself stayed sound.
+        UnstablePhysics => "unstable_physics",
     }
 }
 
@@ -388,7 +360,7 @@ mod tests {
         for bad in [text.replace("collision", "meteor"), text.replace(r#""detail""#, r#""details""#)] {
             assert!(WorkerMessage::decode(&bad).is_err(), "{bad}");
         }
-        for c in TrialCause::ALL {
+        for &c in TrialCause::ALL {
             assert_eq!(c.as_str().parse::<TrialCause>().unwrap(), c);
         }
     }

@@ -19,6 +19,7 @@ pub async fn open(app: &AppState, actor: AuditActor, task: &str, cell_class: &st
         return Err(AppError::Invalid(format!("no registered robot of cell class {cell_class} runs {task}; register one first")));
     }
     let board = app.store.open_board(task.as_str(), &cell_class, actor).await?;
+    app.leaderboards.forget_open_boards();
     let submitted = if baselines { super::baselines::ensure_on(app, task, &cell_class).await? } else { 0 };
     Ok((board, submitted))
 }

@@ -151,9 +151,35 @@ pub struct Leaderboards {
     boards: Mutex<HashMap<(String, CellClass), Arc<Board>>>,
     /// One rebuild at a time.
     rebuild: tokio::sync::Mutex<()>,
+    /// The open boards (task, cell class) and when they were read: they change only when an
+    /// admin opens one, so a page costs no query for them either.
+    open: Mutex<Option<(Instant, Arc<Vec<portal_store::Board>>)>>,
 }
 
 impl Leaderboards {
+    /// Forgets the open boards (this server just opened one); other servers see it within a
+    /// second.
+    pub fn forget_open_boards(&self) {
+        *self.open.lock().unwrap_or_else(|p| p.into_inner()) = None;
+    }
+
+    /// The cell classes whose board of `task` is open, the simulated default first, re-read
+    /// at most once a second.
+    pub async fn cell_classes(&self, store: &dyn Store, task: &str) -> portal_store::StoreResult<Vec<CellClass>> {
+        let cached = self.open.lock().unwrap_or_else(|p| p.into_inner()).clone().filter(|(at, _)| at.elapsed() < RECHECK);
+        let open = match cached {
+            Some((_, open)) => open,
+            None => {
+                let open = Arc::new(store.boards().await?);
+                *self.open.lock().unwrap_or_else(|p| p.into_inner()) = Some((Instant::now(), open.clone()));
+                open
+            }
+        };
+        let mut classes: Vec<CellClass> = open.iter().filter(|b| b.task == task).map(|b| b.cell_class.clone()).collect();
+        classes.sort_by_key(|c| (c.as_str() != CellClass::SIM_DEFAULT, c.clone()));
+        Ok(classes)
+    }
+
     pub async fn get(&self, store: &dyn Store, task: &str, cell_class: &CellClass) -> portal_store::StoreResult<Arc<Board>> {
         use std::sync::atomic::Ordering::Relaxed;
         let id = (task.to_owned(), cell_class.clone());

@@ -72,10 +72,7 @@ async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task
         None | Some("") => CellClass::sim_default(),
         Some(c) => c.parse::<CellClass>().map_err(|_| AppError::not_found("board"))?,
     };
-    let mut classes: Vec<CellClass> =
-        app.store.boards().await?.into_iter().filter(|b| b.task == task.as_str()).map(|b| b.cell_class).collect();
-    // The simulated default first, then by name.
-    classes.sort_by_key(|c| (c.as_str() != CellClass::SIM_DEFAULT, c.clone()));
+    let classes = app.leaderboards.cell_classes(app.store.as_ref(), task.as_str()).await?;
     if !classes.contains(&cell_class) {
         return Err(AppError::not_found("board"));
     }
