@@ -45,6 +45,54 @@ fn walk(dir: &std::path::Path) -> usize {
 }
 
 #[tokio::test]
+async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counted_everywhere() {
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+        c.trial_lease_ms = 10_000;
+    })
+    .await;
+    let user = t.create_user("diver@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    // dive.onnx commands joint targets that put the scoop through the table.
+    let package = package_with(portal_protocol::Task::Scooping, &fixture("dive.onnx"));
+    let res = submit(&t, &token, form("scooping", "dives into the table", package)).await;
+    assert_eq!(res.status(), StatusCode::CREATED, "the package itself is valid");
+    let created: SubmissionCreated = res.json().await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(240);
+    let done = loop {
+        let s = status(&t, &token, created.id).await;
+        if s.state == "finished" {
+            break s;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "not finished in time: {:?}",
+            s.trials.iter().map(|t| (&t.state, t.attempts, &t.cause_detail)).collect::<Vec<_>>()
+        );
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    // Every trial ran on the simulated cell, was stopped by the collision, and is the policy's:
+    // finished (not a robot fault, not re-queued), unsuccessful, with the cause shown.
+    assert_eq!(done.trials.len(), 36);
+    for trial in &done.trials {
+        assert_eq!((trial.state.as_str(), trial.attempts, trial.success), ("finished", 1, Some(false)), "{trial:?}");
+        assert_eq!(trial.cause, Some(portal_protocol::worker::TrialCause::Collision), "{trial:?}");
+        let detail = trial.cause_detail.as_deref().unwrap_or_default();
+        assert!(detail.contains("collision: the ") && detail.contains(" mm into the "), "{detail}");
+        assert!(trial.reward_g.is_some() && trial.video.is_some(), "the scale was read and the trial recorded: {trial:?}");
+    }
+    // Counted in every statistic: the results, both splits and the leaderboard row.
+    assert_eq!((done.results.all.trials, done.results.all.successes, done.results.all.success_rate), (36, 0, Some(0.0)));
+    assert_eq!((done.results.train.trials, done.results.test.trials), (18, 18));
+    let board: portal_protocol::api::Leaderboard =
+        t.api(&token).get(t.url("/api/v1/leaderboard/scooping")).send().await.unwrap().json().await.unwrap();
+    let row = board.rows.iter().find(|r| r.submission_id == created.id).expect("on the board");
+    assert_eq!((row.trials, row.success_rate, row.train.trials, row.test.trials), (36, Some(0.0), 18, 18));
+    t.stop().await;
+}
+
+#[tokio::test]
 async fn the_example_package_is_evaluated_on_all_36_trials() {
     let t = TestServer::start_with(|c| {
         c.sim_cells = 2;

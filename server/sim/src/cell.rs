@@ -38,8 +38,13 @@ pub struct Action {
     pub gripper: f32,
 }
 
-/// The deepest contact of the arm or tool with the table or a container in an episode. The
-/// arm is kinematic, so it does not stop there: the cell measures how far it went in.
+/// Penetration of the arm or tool into the table, the target or the source bowl beyond which
+/// the cell stops the arm: a collision. Scraping the source bowl's floor with the scoop, as
+/// scooping does, stays well below it (the scripted expert's deepest is about 6 mm).
+pub const COLLISION_DEPTH_M: f32 = 0.010;
+
+/// A contact of the arm or tool with the table or a container: the deepest of an episode, or
+/// the collision that stopped it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Contact {
     /// `link 3` … `link 7`, or `tool`.
@@ -103,12 +108,7 @@ fn tool_for(task: Task) -> Tool {
     // Both containers open towards the flange: bottom farther out along the flange's z axis.
     let flip = Mat4::from_rotation_x(std::f32::consts::PI);
     match task {
-        Task::Scooping => Tool {
-            shape: Shape::Square,
-            inner_width: 0.07,
-            height: 0.025,
-            in_flange: Mat4::from_translation(Vec3::new(0.0, 0.0, 0.13)) * flip,
-        },
+        Task::Scooping => Tool { shape: Shape::Square, inner_width: 0.07, height: 0.025, in_flange: scoop_in_flange(0.025) },
         Task::Pouring => Tool {
             shape: Shape::Octagon,
             inner_width: 0.07,
@@ -118,10 +118,28 @@ fn tool_for(task: Task) -> Tool {
     }
 }
 
+/// The scoop is held like a spoon: at the end of a horizontal handle `SCOOP_HANDLE_M` long
+/// along the flange axis, its mouth across that axis. The arm empties it by rolling the wrist
+/// about the handle, so the material falls beside the scoop and never onto the arm, which
+/// stays level with it instead of passing under it.
+pub const SCOOP_HANDLE_M: f32 = 0.17;
+
+/// The scoop's frame (bottom centre, mouth +z) in the flange frame: the handle's axis runs
+/// along the scoop's +x through its centre.
+fn scoop_in_flange(height: f32) -> Mat4 {
+    // The flange frame in the scoop's frame: z along the handle towards the scoop, x up.
+    let (x, z) = (Vec3::Z, Vec3::X);
+    let at = Vec3::new(-SCOOP_HANDLE_M, 0.0, height / 2.0);
+    Mat4::from_cols(x.extend(0.0), z.cross(x).extend(0.0), z.extend(0.0), at.extend(1.0)).inverse()
+}
+
 /// Where the scooping task's source bowl stands.
 pub const SOURCE_BOWL: (f32, f32) = (0.45, -0.24);
 const SOURCE_WIDTH: f32 = 0.14;
 const SOURCE_HEIGHT: f32 = 0.06;
+/// The source bowl holds the same bulk volume of every material: as much as this many beans
+/// (5.5 mm radius) take, so finer material comes in more, smaller grains.
+const SOURCE_FILL_BEANS: f32 = 360.0;
 
 fn pose_of(m: Mat4) -> Pose {
     let (_, r, t) = m.to_scale_rotation_translation();
@@ -147,6 +165,10 @@ pub struct Sim {
     obstacles: Vec<(ColliderHandle, &'static str)>,
     /// The deepest penetration so far.
     deepest: Option<Contact>,
+    /// The contact past [`COLLISION_DEPTH_M`] that stopped the arm, if any.
+    collision: Option<Contact>,
+    /// Off once a stop was acknowledged for a recovery move (the self-check's homing).
+    collision_stops: bool,
 }
 
 impl Sim {
@@ -211,7 +233,8 @@ impl Sim {
                 );
                 // The base link stands on the table: it is bolted there, not colliding.
                 if i > 0 {
-                    arm_parts.push((h, format!("link {}", i + 1)));
+                    // Franka's numbering: the segment ending at the flange is link 7.
+                    arm_parts.push((h, format!("link {i}")));
                 }
             }
             links.push(body);
@@ -241,7 +264,7 @@ impl Sim {
                         .insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
                     obstacles.push((h, "source bowl"));
                 }
-                (f, SOURCE_WIDTH, 360)
+                (f, SOURCE_WIDTH, (SOURCE_FILL_BEANS * (0.0055 / r).powi(3)).round() as usize)
             }
             Task::Pouring => (tool_pose, tool.inner_width, 150),
         };
@@ -288,6 +311,8 @@ impl Sim {
             arm_parts,
             obstacles,
             deepest: None,
+            collision: None,
+            collision_stops: true,
         };
         for _ in 0..(SETTLE_S * CONTROL_HZ * SUBSTEPS as f32) as usize {
             sim.world.step();
@@ -351,6 +376,13 @@ impl Sim {
         }
         let start = self.q;
         for s in 1..=SUBSTEPS {
+            if self.collision.is_some() {
+                // Stopped: the arm holds where the collision happened; the material settles.
+                let q = self.q;
+                self.pose_arm(&q);
+                self.world.step();
+                continue;
+            }
             let f = s as f32 / SUBSTEPS as f32;
             let mut q = start;
             for i in 0..DOF {
@@ -358,10 +390,24 @@ impl Sim {
             }
             self.pose_arm(&q);
             self.world.step();
+            self.q = if s == SUBSTEPS { goal } else { q };
             self.measure_contacts();
         }
-        self.q = goal;
         self.steps += 1;
+    }
+
+    /// The collision that stopped the arm in this episode, if any. Once stopped, the arm no
+    /// longer follows commands: the episode is over.
+    pub fn collision(&self) -> Option<&Contact> {
+        self.collision.as_ref()
+    }
+
+    /// Acknowledges a collision stop so the arm can be moved out again, as an operator jogs an
+    /// arm out of a collision: the arm follows commands again and contacts no longer stop it in
+    /// this scene (episodes always start on a new one). Returns the stop it cleared.
+    pub fn acknowledge_stop(&mut self) -> Option<Contact> {
+        self.collision_stops = false;
+        self.collision.take()
     }
 
     /// Keeps the deepest penetration of an arm part into an obstacle.
@@ -385,9 +431,12 @@ impl Sim {
             }
         }
         let Some((depth, ai, oi)) = worst else { return };
+        let contact = Contact { part: self.arm_parts[ai].1.clone(), obstacle: self.obstacles[oi].1, depth_m: depth, at_s: self.time() };
+        if depth > COLLISION_DEPTH_M && self.collision.is_none() && self.collision_stops {
+            self.collision = Some(contact.clone());
+        }
         if self.deepest.as_ref().is_none_or(|d| depth > d.depth_m) {
-            self.deepest =
-                Some(Contact { part: self.arm_parts[ai].1.clone(), obstacle: self.obstacles[oi].1, depth_m: depth, at_s: self.time() });
+            self.deepest = Some(contact);
         }
     }
 
@@ -589,5 +638,36 @@ mod tests {
         }
         assert_eq!(after[2], before[2], "NaN targets hold position");
         assert_eq!(sim.gripper(), 1.0);
+    }
+
+    /// Joint targets that drive the tool down through the table in front of the robot (the
+    /// `dive` test policy commands them).
+    pub(crate) const DIVE: Joints = [0.0, 1.0, 0.0, -2.5, 0.0, 3.5, 0.785];
+
+    #[test]
+    fn driving_into_the_table_is_a_collision_that_stops_the_arm_there() {
+        for task in Task::ALL {
+            let c = Conditions::new(task, "white-square-bowl", "beans", Location::BackRight, 3);
+            let mut sim = Sim::new(&c).unwrap();
+            let dive = Action { joints: DIVE, gripper: 1.0 };
+            let mut steps = 0;
+            while sim.collision().is_none() {
+                sim.step(&dive);
+                steps += 1;
+                assert!(steps < 90, "{task}: no collision after 3 s");
+            }
+            let hit = sim.collision().unwrap().clone();
+            // Caught within one substep of motion: past the threshold, not far through.
+            assert!(hit.depth_m > COLLISION_DEPTH_M && hit.depth_m < 0.04, "{task}: {hit}");
+            assert_eq!(hit.obstacle, "table", "{task}: {hit}");
+            assert!(hit.to_string().contains("into the table"), "{hit}");
+            // Stopped: later commands move nothing.
+            let stopped = sim.joints();
+            for _ in 0..5 {
+                sim.step(&dive);
+            }
+            assert_eq!(sim.joints(), stopped, "{task}");
+            assert!(sim.physics_sane());
+        }
     }
 }

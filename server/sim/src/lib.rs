@@ -70,6 +70,8 @@ pub mod self_check {
             passed: frame.coverage() > 0.3 && frame.contrast() > 5.0,
             detail: format!("coverage {:.2}, contrast {:.1}", frame.coverage(), frame.contrast()),
         };
+        // An episode a collision stopped leaves the arm where it hit: homing is its recovery.
+        let stop = sim.acknowledge_stop();
         let home = Action { joints: HOME, gripper: 1.0 };
         let started = Instant::now();
         for _ in 0..HOMING_STEPS {
@@ -86,7 +88,13 @@ pub mod self_check {
             Check {
                 name: "home",
                 passed: err < 1e-3,
-                detail: format!("max joint error {err:.4} rad, flange at ({:.3}, {:.3}, {:.3}) m", flange.x, flange.y, flange.z),
+                detail: format!(
+                    "max joint error {err:.4} rad, flange at ({:.3}, {:.3}, {:.3}) m{}",
+                    flange.x,
+                    flange.y,
+                    flange.z,
+                    stop.map(|c| format!(", recovered from a collision stop ({c})")).unwrap_or_default()
+                ),
             },
             Check {
                 name: "step time",
@@ -152,6 +160,16 @@ pub mod self_check {
             }
             let checks = check_cell(Some(&mut sim), &cam, || fresh_scene(Task::Scooping));
             assert!(checks.iter().all(|c| c.passed), "{checks:?}");
+            // An arm a collision stopped is recovered and homed, and the cell passes.
+            let mut sim = fresh_scene(Task::Scooping).unwrap();
+            let dive = Action { joints: [0.0, 1.0, 0.0, -2.5, 0.0, 3.5, 0.785], gripper: 1.0 };
+            for _ in 0..60 {
+                sim.step(&dive);
+            }
+            assert!(sim.collision().is_some());
+            let checks = check_cell(Some(&mut sim), &cam, || fresh_scene(Task::Scooping));
+            assert!(checks.iter().all(|c| c.passed), "{checks:?}");
+            assert!(checks.iter().any(|c| c.name == "home" && c.detail.contains("recovered from a collision stop")), "{checks:?}");
             // A corrupted state fails the check on the scene itself...
             let mut sim = fresh_scene(Task::Pouring).unwrap();
             sim.inject_nan();

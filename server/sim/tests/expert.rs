@@ -1,7 +1,7 @@
 //! Whole episodes: determinism and the scripted experts' success.
 
 use portal_protocol::Task;
-use portal_sim::cell::success_threshold_g;
+use portal_sim::cell::{COLLISION_DEPTH_M, success_threshold_g};
 use portal_sim::expert::{Expert, run_episode};
 use portal_sim::{Conditions, Location, Sim};
 
@@ -40,6 +40,7 @@ fn expert_on_training_conditions(task: Task) -> (usize, usize, f32) {
                 let mut sim = Sim::new(&c).unwrap();
                 let reward = run_episode(&mut sim);
                 assert!(sim.physics_sane(), "{task} {c:?}");
+                assert_eq!(sim.collision(), None, "{task} {c:?}");
                 n += 1;
                 ok += usize::from(reward > success_threshold_g(task));
                 deepest = deepest.max(sim.deepest_contact().map_or(0.0, |c| c.depth_m));
@@ -57,9 +58,9 @@ fn the_pouring_expert_succeeds_on_training_conditions_without_touching_anything(
 }
 
 #[test]
-fn the_scooping_expert_succeeds_on_half_the_training_conditions() {
-    // Known short of the 80 % goal, and its dump still drives the wrist into the table
-    // (docs/simulator.md); this keeps it from getting worse.
-    let (ok, n, _) = expert_on_training_conditions(Task::Scooping);
-    assert!(ok * 2 >= n, "scooping expert succeeded {ok}/{n}");
+fn the_scooping_expert_succeeds_on_training_conditions_and_only_scrapes_the_source_bowl() {
+    let (ok, n, deepest) = expert_on_training_conditions(Task::Scooping);
+    assert!(ok * 10 >= n * 8, "scooping expert succeeded {ok}/{n}");
+    // Scooping scrapes the source bowl's floor; it never comes near a collision.
+    assert!(deepest < COLLISION_DEPTH_M * 0.7, "the scooping expert went {:.1} mm deep", deepest * 1000.0);
 }

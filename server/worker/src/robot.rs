@@ -184,6 +184,9 @@ impl Robot for SimRobot {
     fn step(&mut self, action: &Action) -> Result<(), RobotError> {
         let (sim, _) = self.sim()?;
         sim.step(action);
+        if let Some(contact) = sim.collision() {
+            return Err(RobotError::Stopped(Stop { cause: TrialCause::Collision, detail: format!("collision: {contact}") }));
+        }
         match sim.physics_problem() {
             None => Ok(()),
             // The commands did this; the self-check after the episode tells whether the cell
