@@ -1,11 +1,13 @@
 //! Persistence for the portal.
 //!
-//! [`Store`] is the one interface the web app and the admin commands use for relational data;
-//! [`SqliteStore`] (the embedded default) and [`PostgresStore`] (for several servers at scale)
-//! implement it and are exercised by the same tests. Large artifacts go to the [`BlobStore`].
+//! [`Store`] is the one interface the web app and the admin commands use for relational data.
+//! [`SqlStore`] implements it once, on SQLite (the embedded default, [`SqliteStore::open`]) or
+//! PostgreSQL (for several servers at scale, [`PostgresStore::connect`]); the same tests run
+//! on both. Large artifacts go to the [`BlobStore`].
 
 mod backend;
 pub mod blob;
+mod db;
 mod error;
 pub mod model;
 mod postgres;
@@ -47,6 +49,12 @@ impl DatabaseConfig {
             },
         }
     }
+}
+
+/// The relational store on either backend; every query is written once for both
+/// (`db.rs` holds what differs).
+pub struct SqlStore {
+    db: db::Db,
 }
 
 /// Opens the configured database and brings its schema up to date.

@@ -3,19 +3,16 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Sqlite, SqlitePool, Transaction};
 
-use crate::StoreResult;
-use crate::backend::{Dialect, impl_store};
+use crate::db::Db;
+use crate::{SqlStore, StoreResult};
 
 /// The embedded default: one SQLite file in WAL mode.
-pub struct SqliteStore {
-    pool: SqlitePool,
-}
+pub struct SqliteStore;
 
 impl SqliteStore {
     /// Opens (creating if needed) the database file and runs the migrations.
-    pub async fn open(path: &Path) -> StoreResult<Self> {
+    pub async fn open(path: &Path) -> StoreResult<SqlStore> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             tokio::fs::create_dir_all(dir).await?;
         }
@@ -29,20 +26,6 @@ impl SqliteStore {
             .busy_timeout(Duration::from_secs(10));
         let pool = SqlitePoolOptions::new().max_connections(8).connect_with(options).await?;
         sqlx::migrate!("../../migrations/sqlite").run(&pool).await?;
-        Ok(Self { pool })
-    }
-
-    /// Write transactions take the database lock up front: a deferred transaction that reads
-    /// and then writes can fail with SQLITE_BUSY when another writer got there first.
-    async fn begin_write(&self) -> StoreResult<Transaction<'static, Sqlite>> {
-        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+        Ok(SqlStore { db: Db::Sqlite(pool) })
     }
 }
-
-impl Dialect for SqliteStore {
-    const NAME: &'static str = "sqlite";
-    const LOCK_ACTIVE_ADMINS: &'static str = "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE";
-    const ROW_LOCK: &'static str = "";
-}
-
-impl_store!(SqliteStore, Sqlite);
