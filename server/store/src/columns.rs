@@ -1,0 +1,68 @@
+//! Column lists and shared SELECTs, written once per row type: every query returning a row
+//! type names its columns through these, so adding a column is one edit.
+
+/// The columns of [`crate::User`].
+macro_rules! user_columns {
+    () => {
+        "id, email, display_name, role, disabled, created_at"
+    };
+}
+pub(crate) use user_columns;
+
+/// The columns of [`crate::Robot`].
+macro_rules! robot_columns {
+    () => {
+        "id, name, robot_type, sim, cell_class, tasks, cameras, token_prefix, hold, connection_id, busy, last_seen_at, agent, created_at"
+    };
+}
+pub(crate) use robot_columns;
+
+/// The columns of [`crate::Episode`].
+macro_rules! episode_columns {
+    () => {
+        "id, robot_id, task, source, actor, target, material, location, seed, reward_g, success, \
+         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video"
+    };
+}
+pub(crate) use episode_columns;
+
+/// The columns of [`crate::Submission`].
+macro_rules! submission_columns {
+    () => {
+        "id, user_id, task, cell_class, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
+         state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
+         started_at, finished_at, offline_mse, offline_episodes, offline_queries, offline_set"
+    };
+}
+pub(crate) use submission_columns;
+
+/// The columns of [`crate::Board`].
+macro_rules! board_columns {
+    () => {
+        "task, cell_class, opened_by, opened_at"
+    };
+}
+pub(crate) use board_columns;
+
+/// Queued trials of active submissions on one board: `$1` the cell class, `$2` the robot's
+/// tasks as `,a,b,`; append `AND …` or `ORDER BY …`.
+macro_rules! queued_select {
+    () => {
+        "SELECT t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at \
+         FROM trials t JOIN submissions s ON s.id = t.submission_id \
+         WHERE t.state = 'queued' AND s.state IN ('queued', 'running') AND s.cell_class = $1 \
+           AND $2 LIKE ('%,' || s.task || ',%') "
+    };
+}
+pub(crate) use queued_select;
+
+/// A trial joined with its conditions; `FROM trials t JOIN trial_conditions c`.
+macro_rules! trial_select {
+    () => {
+        "SELECT t.id, t.submission_id, t.position, t.state, t.robot_id, t.lease_id, t.lease_expires_at, t.attempts, \
+         t.reward_g, t.success, t.duration_ms, t.inference_ms, t.episode_id, t.error, t.cause, t.started_at, t.finished_at, \
+         c.split, c.task, c.target, c.material, c.location, c.seed, e.video \
+         FROM trials t JOIN trial_conditions c ON c.id = t.condition_id LEFT JOIN episodes e ON e.id = t.episode_id "
+    };
+}
+pub(crate) use trial_select;

@@ -1,0 +1,530 @@
+//! Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
+
+use async_trait::async_trait;
+
+use crate::accounts::audit_insert;
+use crate::db::{Exec, Tx, sql};
+use crate::*;
+
+/// Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
+#[async_trait]
+pub trait EvaluationStore: Send + Sync {
+    /// Stores the task's grid positions that are missing (existing ones never change).
+    async fn ensure_trial_grid(&self, task: &str, conditions: &[NewCondition]) -> StoreResult<()>;
+    async fn trial_grid(&self, task: &str) -> StoreResult<Vec<TrialCondition>>;
+    /// Creates a queued submission with one trial per grid position, in one transaction.
+    /// Refuses ([`StoreError::BoardClosed`]) a board that is not open. With a quota, refuses ([`StoreError::Refused`]) a user over their daily or concurrent
+    /// limit; nothing is written then.
+    async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission>;
+    async fn submission(&self, id: i64) -> StoreResult<Option<Submission>>;
+    /// Newest first; all users' when `user_id` is `None`.
+    async fn submissions(&self, user_id: Option<i64>, limit: i64) -> StoreResult<Vec<Submission>>;
+    /// In grid order.
+    async fn trials(&self, submission_id: i64) -> StoreResult<Vec<Trial>>;
+    async fn trial(&self, id: i64) -> StoreResult<Option<Trial>>;
+    /// Leases the next trial for an idle robot of `cell_class` that runs `tasks` (only
+    /// submissions evaluated on that class): admin priority first, then
+    /// the user who used the cells least in the last `usage_window_ms`, then the oldest
+    /// submission. `None` when nothing is queued or the robot already holds a lease. No trial
+    /// is ever leased twice, even by servers racing on one database.
+    async fn lease_trial(
+        &self,
+        robot_id: i64,
+        cell_class: &CellClass,
+        tasks: &[String],
+        lease_id: &str,
+        terms: LeaseTerms,
+    ) -> StoreResult<Option<Trial>>;
+    /// Every queued trial of the board's active submissions for robots running `task`, and
+    /// each user's usage in the window: what [`queue::lease_order`] predicts the order from.
+    async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
+    /// Extends the leases a robot holds (its heartbeats); returns how many.
+    async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
+    /// Records how a leased trial ended; `false` when the lease is no longer valid (expired
+    /// and re-queued, or cancelled), in which case nothing changes.
+    async fn finish_trial(&self, trial_id: i64, lease_id: &str, outcome: TrialOutcome, max_attempts: i64, now: i64) -> StoreResult<bool>;
+    /// Re-queues trials whose lease expired (or marks them robot faults after
+    /// `max_attempts`); returns their ids.
+    async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>>;
+    /// Cancels a queued or running submission and its unfinished trials; returns the robots
+    /// that were running one of them.
+    async fn cancel_submission(&self, id: i64, actor: AuditActor) -> StoreResult<(Submission, Vec<i64>)>;
+    /// Admin priority override (audited).
+    async fn set_submission_priority(&self, id: i64, priority: i64, actor: AuditActor) -> StoreResult<Submission>;
+    /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
+    async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
+    /// Opens the board for the portal itself (each task's simulated board, at start); an
+    /// open board stays as it is.
+    async fn ensure_board(&self, task: &str, cell_class: &CellClass) -> StoreResult<()>;
+    /// An admin opens a board for submissions (audited the first time).
+    async fn open_board(&self, task: &str, cell_class: &CellClass, actor: AuditActor) -> StoreResult<Board>;
+    /// Every open board, by task and class.
+    async fn boards(&self) -> StoreResult<Vec<Board>>;
+    /// The board's built-in baseline submissions, in any state.
+    async fn baselines(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
+}
+
+#[async_trait]
+impl EvaluationStore for SqlStore {
+    async fn ensure_trial_grid(&self, task: &str, conditions: &[NewCondition]) -> StoreResult<()> {
+        let mut tx = self.db.begin_write().await?;
+        for c in conditions {
+            sql("INSERT INTO trial_conditions (task, position, split, target, material, location, seed) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (task, position) DO NOTHING")
+            .bind(task)
+            .bind(c.position)
+            .bind(&c.split)
+            .bind(&c.target)
+            .bind(&c.material)
+            .bind(&c.location)
+            .bind(c.seed)
+            .execute(&mut tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn trial_grid(&self, task: &str) -> StoreResult<Vec<TrialCondition>> {
+        Ok(sql("SELECT id, task, position, split, target, material, location, seed FROM trial_conditions \
+             WHERE task = $1 ORDER BY position")
+        .bind(task)
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission> {
+        let mut tx = self.db.begin_write().await?;
+        if let Some(q) = quota {
+            let (today, active): (i64, i64) = sql("SELECT \
+                   (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND created_at > $2), \
+                   (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND state IN ('queued', 'running'))")
+            .bind(new.user_id)
+            .bind(now - 24 * 3600 * 1000)
+            .fetch_one(&mut tx)
+            .await?;
+            if today >= q.per_day {
+                return Err(StoreError::Refused(format!("daily quota reached: {today} of {} submissions in the last 24 hours", q.per_day)));
+            }
+            if active >= q.concurrent {
+                return Err(StoreError::Refused(format!(
+                    "{active} of your submissions are still queued or running (at most {} at a time); wait for one to finish or cancel one",
+                    q.concurrent
+                )));
+            }
+        }
+        let open: Option<i64> = sql("SELECT opened_at FROM boards WHERE task = $1 AND cell_class = $2")
+            .bind(&new.task)
+            .bind(new.cell_class.as_str())
+            .scalar_optional(&mut tx)
+            .await?;
+        if open.is_none() {
+            return Err(StoreError::BoardClosed { task: new.task.clone(), cell_class: new.cell_class.to_string() });
+        }
+        let grid: Vec<(i64, i64)> =
+            sql("SELECT id, position FROM trial_conditions WHERE task = $1 ORDER BY position").bind(&new.task).fetch_all(&mut tx).await?;
+        if grid.is_empty() {
+            return Err(StoreError::Refused(format!("task {} has no trial grid", new.task)));
+        }
+        let sub: Submission = sql(concat!(
+            "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
+             anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17) RETURNING ",
+            crate::columns::submission_columns!()
+        ))
+        .bind(new.user_id)
+        .bind(&new.task)
+        .bind(&new.name)
+        .bind(&new.method)
+        .bind(&new.representation)
+        .bind(&new.description)
+        .bind(&new.paper_url)
+        .bind(&new.code_url)
+        .bind(new.anonymous)
+        .bind(&new.baseline)
+        .bind(&new.package_key)
+        .bind(&new.package_sha256)
+        .bind(new.package_bytes)
+        .bind(&new.manifest)
+        .bind(new.inference_ms)
+        .bind(now)
+        .bind(new.cell_class.as_str())
+        .fetch_one(&mut tx)
+        .await?;
+        for (condition_id, position) in grid {
+            sql("INSERT INTO trials (submission_id, condition_id, position, state) VALUES ($1, $2, $3, 'queued')")
+                .bind(sub.id)
+                .bind(condition_id)
+                .bind(position)
+                .execute(&mut tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(sub)
+    }
+
+    async fn submission(&self, id: i64) -> StoreResult<Option<Submission>> {
+        Ok(sql(concat!("SELECT ", crate::columns::submission_columns!(), " FROM submissions WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&self.db)
+            .await?)
+    }
+
+    async fn submissions(&self, user_id: Option<i64>, limit: i64) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions \
+             WHERE ($1 IS NULL OR user_id = $1) ORDER BY created_at DESC, id DESC LIMIT $2"
+        ))
+        .bind(user_id)
+        .bind(limit.clamp(1, 10_000))
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn trials(&self, submission_id: i64) -> StoreResult<Vec<Trial>> {
+        Ok(sql(concat!(crate::columns::trial_select!(), "WHERE t.submission_id = $1 ORDER BY t.position"))
+            .bind(submission_id)
+            .fetch_all(&self.db)
+            .await?)
+    }
+
+    async fn trial(&self, id: i64) -> StoreResult<Option<Trial>> {
+        Ok(sql(concat!(crate::columns::trial_select!(), "WHERE t.id = $1")).bind(id).fetch_optional(&self.db).await?)
+    }
+
+    async fn lease_trial(
+        &self,
+        robot_id: i64,
+        cell_class: &CellClass,
+        tasks: &[String],
+        lease_id: &str,
+        terms: LeaseTerms,
+    ) -> StoreResult<Option<Trial>> {
+        let LeaseTerms { now, lease_ms, usage_window_ms } = terms;
+        if tasks.is_empty() {
+            return Ok(None);
+        }
+        // Any number of tasks in one parameter: task names are plain words (no commas).
+        let task_list = format!(",{},", tasks.join(","));
+        let mut tx = self.db.begin_write().await?;
+        let holding: Option<i64> =
+            sql("SELECT id FROM trials WHERE robot_id = $1 AND state = 'running' LIMIT 1").bind(robot_id).scalar_optional(&mut tx).await?;
+        if holding.is_some() {
+            return Ok(None);
+        }
+        let mut heads: Vec<QueuedTrial> = sql(concat!(
+            crate::columns::queued_select!(),
+            "AND t.position = \
+             (SELECT MIN(h.position) FROM trials h WHERE h.submission_id = t.submission_id AND h.state = 'queued')"
+        ))
+        .bind(cell_class.as_str())
+        .bind(&task_list)
+        .fetch_all(&mut tx)
+        .await?;
+        let usage = usage_since(&mut tx, now - usage_window_ms).await?;
+        // The order is decided in Rust (`queue::next`), the same function that predicts
+        // queue positions. Claiming is optimistic: a trial another server claimed
+        // meanwhile updates no row, and the next head is tried.
+        let trial_id = loop {
+            let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { return Ok(None) };
+            let updated = sql("UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
+                 attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'")
+            .bind(robot_id)
+            .bind(lease_id)
+            .bind(now + lease_ms)
+            .bind(now)
+            .bind(pick.trial_id)
+            .execute(&mut tx)
+            .await?;
+            if updated == 1 {
+                break pick.trial_id;
+            }
+            heads.retain(|h| h.trial_id != pick.trial_id);
+        };
+        // Busy until the worker says otherwise: nothing else is offered to it meanwhile.
+        sql("UPDATE robots SET busy = TRUE WHERE id = $1").bind(robot_id).execute(&mut tx).await?;
+        sql("UPDATE submissions SET state = 'running', started_at = COALESCE(started_at, $1) \
+             WHERE id = (SELECT submission_id FROM trials WHERE id = $2) AND state = 'queued'")
+        .bind(now)
+        .bind(trial_id)
+        .execute(&mut tx)
+        .await?;
+        let trial = trial_by_id(&mut tx, trial_id).await?;
+        tx.commit().await?;
+        Ok(Some(trial))
+    }
+
+    async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot> {
+        let queued: Vec<QueuedTrial> = sql(concat!(crate::columns::queued_select!(), "ORDER BY t.submission_id, t.position"))
+            .bind(cell_class.as_str())
+            .bind(format!(",{task},"))
+            .fetch_all(&self.db)
+            .await?;
+        let usage = usage_since(&mut &self.db, now - usage_window_ms).await?;
+        let running: i64 = sql("SELECT COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
+             WHERE t.state = 'running' AND s.task = $1 AND s.cell_class = $2")
+        .bind(task)
+        .bind(cell_class.as_str())
+        .scalar(&self.db)
+        .await?;
+        Ok(QueueSnapshot { queued, usage, running })
+    }
+
+    async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64> {
+        Ok(sql("UPDATE trials SET lease_expires_at = $1 WHERE robot_id = $2 AND state = 'running'")
+            .bind(now + lease_ms)
+            .bind(robot_id)
+            .execute(&self.db)
+            .await?)
+    }
+
+    async fn finish_trial(&self, trial_id: i64, lease_id: &str, outcome: TrialOutcome, max_attempts: i64, now: i64) -> StoreResult<bool> {
+        let mut tx = self.db.begin_write().await?;
+        let held: Option<(i64, i64)> =
+            sql("SELECT submission_id, attempts FROM trials WHERE id = $1 AND lease_id = $2 AND state = 'running'")
+                .bind(trial_id)
+                .bind(lease_id)
+                .fetch_optional(&mut tx)
+                .await?;
+        let Some((submission_id, attempts)) = held else { return Ok(false) };
+        match outcome {
+            TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id, stop } => {
+                // A stopped trial is never a success, whatever the cell said.
+                let success = if stop.is_some() { Some(false) } else { success };
+                let (cause, detail) = match &stop {
+                    Some((c, d)) => (Some(c.as_str()), d.as_str()),
+                    None => (None, ""),
+                };
+                sql("UPDATE trials SET state = 'finished', reward_g = $1, success = $2, duration_ms = $3, \
+                     inference_ms = $4, episode_id = $5, finished_at = $6, lease_id = NULL, lease_expires_at = NULL, \
+                     cause = $8, error = $9 WHERE id = $7")
+                .bind(reward_g)
+                .bind(success)
+                .bind(duration_ms)
+                .bind(inference_ms)
+                .bind(episode_id)
+                .bind(now)
+                .bind(trial_id)
+                .bind(cause)
+                .bind(detail)
+                .execute(&mut tx)
+                .await?;
+            }
+            TrialOutcome::PolicyFailed { error, episode_id, cause } => {
+                sql("UPDATE trials SET state = 'failed', reward_g = 0, success = FALSE, error = $1, episode_id = $2, \
+                     finished_at = $3, lease_id = NULL, lease_expires_at = NULL, cause = $5 WHERE id = $4")
+                .bind(error)
+                .bind(episode_id)
+                .bind(now)
+                .bind(trial_id)
+                .bind(cause.as_str())
+                .execute(&mut tx)
+                .await?;
+            }
+            TrialOutcome::RobotFault { error } => {
+                let state = if attempts >= max_attempts { "robot_fault" } else { "queued" };
+                sql("UPDATE trials SET state = $1, error = $2, robot_id = NULL, lease_id = NULL, lease_expires_at = NULL, \
+                     finished_at = CASE WHEN $1 = 'robot_fault' THEN $3 ELSE NULL END WHERE id = $4")
+                .bind(state)
+                .bind(error)
+                .bind(now)
+                .bind(trial_id)
+                .execute(&mut tx)
+                .await?;
+            }
+        }
+        settle_submission(&mut tx, submission_id, now).await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>> {
+        let mut tx = self.db.begin_write().await?;
+        let expired: Vec<(i64, i64, i64)> =
+            sql("SELECT id, submission_id, attempts FROM trials WHERE state = 'running' AND lease_expires_at < $1")
+                .bind(now)
+                .fetch_all(&mut tx)
+                .await?;
+        for (id, submission_id, attempts) in &expired {
+            let state = if *attempts >= max_attempts { "robot_fault" } else { "queued" };
+            sql("UPDATE trials SET state = $1, error = 'the robot stopped reporting (lease expired)', robot_id = NULL, \
+                 lease_id = NULL, lease_expires_at = NULL, finished_at = CASE WHEN $1 = 'robot_fault' THEN $2 ELSE NULL END \
+                 WHERE id = $3")
+            .bind(state)
+            .bind(now)
+            .bind(id)
+            .execute(&mut tx)
+            .await?;
+            settle_submission(&mut tx, *submission_id, now).await?;
+        }
+        tx.commit().await?;
+        Ok(expired.into_iter().map(|(id, _, _)| id).collect())
+    }
+
+    async fn cancel_submission(&self, id: i64, actor: AuditActor) -> StoreResult<(Submission, Vec<i64>)> {
+        let now = crate::now_millis();
+        let mut tx = self.db.begin_write().await?;
+        let sub: Submission = sql(concat!("SELECT ", crate::columns::submission_columns!(), " FROM submissions WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&mut tx)
+            .await?
+            .ok_or(StoreError::NotFound("submission"))?;
+        if !sub.is_active() {
+            return Err(StoreError::Refused(format!("the submission is {}; only queued or running ones can be cancelled", sub.state)));
+        }
+        let robots: Vec<i64> = sql("SELECT robot_id FROM trials WHERE submission_id = $1 AND state = 'running' AND robot_id IS NOT NULL")
+            .bind(id)
+            .scalars(&mut tx)
+            .await?;
+        sql("UPDATE trials SET state = 'cancelled', lease_id = NULL, lease_expires_at = NULL, finished_at = $1 \
+             WHERE submission_id = $2 AND state IN ('queued', 'running')")
+        .bind(now)
+        .bind(id)
+        .execute(&mut tx)
+        .await?;
+        let sub: Submission = sql(concat!(
+            "UPDATE submissions SET state = 'cancelled', finished_at = $1 WHERE id = $2 RETURNING ",
+            crate::columns::submission_columns!()
+        ))
+        .bind(now)
+        .bind(id)
+        .fetch_one(&mut tx)
+        .await?;
+        audit_insert(&mut tx, actor, "submission.cancel", &format!("submission #{id}"), "", now).await?;
+        tx.commit().await?;
+        Ok((sub, robots))
+    }
+
+    async fn set_submission_priority(&self, id: i64, priority: i64, actor: AuditActor) -> StoreResult<Submission> {
+        let now = crate::now_millis();
+        let mut tx = self.db.begin_write().await?;
+        let sub: Submission =
+            sql(concat!("UPDATE submissions SET priority = $1 WHERE id = $2 RETURNING ", crate::columns::submission_columns!()))
+                .bind(priority)
+                .bind(id)
+                .fetch_optional(&mut tx)
+                .await?
+                .ok_or(StoreError::NotFound("submission"))?;
+        audit_insert(&mut tx, actor, "submission.priority", &format!("submission #{id}"), &priority.to_string(), now).await?;
+        tx.commit().await?;
+        Ok(sub)
+    }
+
+    async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial> {
+        let now = crate::now_millis();
+        let mut tx = self.db.begin_write().await?;
+        let found: Option<(i64, String)> =
+            sql("SELECT submission_id, state FROM trials WHERE id = $1").bind(id).fetch_optional(&mut tx).await?;
+        let (submission_id, state) = found.ok_or(StoreError::NotFound("trial"))?;
+        let ended = state.parse::<portal_protocol::TrialState>().is_ok_and(|s| !s.is_open() && s != portal_protocol::TrialState::Cancelled);
+        if !ended {
+            return Err(StoreError::Refused(format!("the trial is {state}; only finished, failed or faulted trials can be re-queued")));
+        }
+        sql("UPDATE trials SET state = 'queued', attempts = 0, robot_id = NULL, reward_g = NULL, success = NULL, \
+             duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', cause = NULL, started_at = NULL, finished_at = NULL \
+             WHERE id = $1")
+        .bind(id)
+        .execute(&mut tx)
+        .await?;
+        sql("UPDATE submissions SET state = 'running', finished_at = NULL WHERE id = $1 AND state IN ('finished', 'failed')")
+            .bind(submission_id)
+            .execute(&mut tx)
+            .await?;
+        audit_insert(&mut tx, actor, "trial.requeue", &format!("trial #{id} of submission #{submission_id}"), "", now).await?;
+        let trial = trial_by_id(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(trial)
+    }
+
+    async fn ensure_board(&self, task: &str, cell_class: &CellClass) -> StoreResult<()> {
+        sql("INSERT INTO boards (task, cell_class, opened_by, opened_at) VALUES ($1, $2, NULL, $3) \
+             ON CONFLICT (task, cell_class) DO NOTHING")
+        .bind(task)
+        .bind(cell_class.as_str())
+        .bind(crate::now_millis())
+        .execute(&self.db)
+        .await?;
+        Ok(())
+    }
+
+    async fn open_board(&self, task: &str, cell_class: &CellClass, actor: AuditActor) -> StoreResult<Board> {
+        let now = crate::now_millis();
+        let mut tx = self.db.begin_write().await?;
+        let inserted = sql("INSERT INTO boards (task, cell_class, opened_by, opened_at) VALUES ($1, $2, $3, $4) \
+             ON CONFLICT (task, cell_class) DO NOTHING")
+        .bind(task)
+        .bind(cell_class.as_str())
+        .bind(actor.0)
+        .bind(now)
+        .execute(&mut tx)
+        .await?;
+        if inserted == 1 {
+            audit_insert(&mut tx, actor, "board.open", &format!("board {task}/{cell_class}"), "", now).await?;
+        }
+        let board: Board = sql(concat!("SELECT ", crate::columns::board_columns!(), " FROM boards WHERE task = $1 AND cell_class = $2"))
+            .bind(task)
+            .bind(cell_class.as_str())
+            .fetch_one(&mut tx)
+            .await?;
+        tx.commit().await?;
+        Ok(board)
+    }
+
+    async fn boards(&self) -> StoreResult<Vec<Board>> {
+        Ok(sql(concat!("SELECT ", crate::columns::board_columns!(), " FROM boards ORDER BY task, cell_class")).fetch_all(&self.db).await?)
+    }
+
+    async fn baselines(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions \
+             WHERE task = $1 AND cell_class = $2 AND baseline IS NOT NULL ORDER BY id"
+        ))
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_all(&self.db)
+        .await?)
+    }
+}
+
+/// A submission whose trials have all ended is finished (or failed, when every trial
+/// was a robot fault); one with trials left keeps running.
+pub(crate) async fn settle_submission(conn: &mut Tx, submission_id: i64, now: i64) -> StoreResult<()> {
+    let lock = format!("SELECT id FROM submissions WHERE id = $1{}", conn.dialect().row_lock);
+    sql(sqlx::AssertSqlSafe(lock)).bind(submission_id).execute(&mut *conn).await?;
+    let (open, faulted, total): (i64, i64, i64) = sql("SELECT \
+           COALESCE(SUM(CASE WHEN state IN ('queued', 'running') THEN 1 ELSE 0 END), 0), \
+           COALESCE(SUM(CASE WHEN state = 'robot_fault' THEN 1 ELSE 0 END), 0), \
+           COUNT(*) \
+         FROM trials WHERE submission_id = $1")
+    .bind(submission_id)
+    .fetch_one(&mut *conn)
+    .await?;
+    if open == 0 {
+        let state = if faulted == total { "failed" } else { "finished" };
+        sql("UPDATE submissions SET state = $1, finished_at = $2 WHERE id = $3 AND state IN ('queued', 'running')")
+            .bind(state)
+            .bind(now)
+            .bind(submission_id)
+            .execute(&mut *conn)
+            .await?;
+    }
+    Ok(())
+}
+
+/// Trials each user started since `since` (fair share's usage).
+pub(crate) async fn usage_since(conn: &mut impl Exec, since: i64) -> StoreResult<Usage> {
+    let rows: Vec<(i64, i64)> = sql("SELECT s.user_id, COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
+         WHERE t.started_at > $1 GROUP BY s.user_id")
+    .bind(since)
+    .fetch_all(&mut *conn)
+    .await?;
+    Ok(rows.into_iter().collect())
+}
+
+pub(crate) async fn trial_by_id(conn: &mut impl Exec, id: i64) -> StoreResult<Trial> {
+    Ok(sql(concat!(crate::columns::trial_select!(), "WHERE t.id = $1")).bind(id).fetch_one(&mut *conn).await?)
+}

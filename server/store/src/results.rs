@@ -1,0 +1,149 @@
+//! Results: what leaderboards are built from, and the offline metric with its validation sets.
+
+use async_trait::async_trait;
+
+use crate::db::sql;
+use crate::*;
+
+/// Results: what leaderboards are built from, and the offline metric with its validation sets.
+#[async_trait]
+pub trait ResultStore: Send + Sync {
+    /// The board's finished submissions, oldest first: the leaderboard's entries.
+    async fn finished_submissions(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
+    /// Every trial of the board's finished submissions, by submission and grid position.
+    async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>>;
+    /// Changes whenever the board does: (finished submissions, latest finish).
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64)>;
+    /// Records the offline action error of a submission's policy (TOTO §6.4) and the label of
+    /// the validation set it was measured on (`None`: it could not be measured on that set).
+    async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> StoreResult<()>;
+    /// The task's current (newest) validation set.
+    async fn validation_set(&self, task: &str) -> StoreResult<Option<ValidationSet>>;
+    /// Freezes a new version of the task's validation set, in one transaction. Conflict when
+    /// another server froze the same version first.
+    async fn freeze_validation_set(&self, task: &str, episodes: &[(String, String)]) -> StoreResult<ValidationSet>;
+    /// The task's expert demonstrations recorded with any of `seeds`, oldest first.
+    async fn expert_episodes_with_seeds(&self, task: &str, seeds: &[i64]) -> StoreResult<Vec<Episode>>;
+    /// Uploaded submissions of the task whose offline metric was not measured on `set`.
+    async fn submissions_to_measure(&self, task: &str, set: &str, limit: i64) -> StoreResult<Vec<Submission>>;
+}
+
+#[async_trait]
+impl ResultStore for SqlStore {
+    async fn finished_submissions(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions \
+             WHERE task = $1 AND cell_class = $2 AND state = 'finished' ORDER BY finished_at, id"
+        ))
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>> {
+        Ok(sql("SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
+             FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
+             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' ORDER BY t.submission_id, t.position")
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64)> {
+        Ok(sql(
+            "SELECT COUNT(*), COALESCE(MAX(finished_at), 0) FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished'",
+        )
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_one(&self.db)
+        .await?)
+    }
+
+    async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> StoreResult<()> {
+        sql("UPDATE submissions SET offline_mse = $1, offline_episodes = $2, offline_queries = $3, offline_set = $5 WHERE id = $4")
+            .bind(mse)
+            .bind(episodes)
+            .bind(queries)
+            .bind(id)
+            .bind(set)
+            .execute(&self.db)
+            .await?;
+        Ok(())
+    }
+
+    async fn validation_set(&self, task: &str) -> StoreResult<Option<ValidationSet>> {
+        let head: Option<(i64, i64)> = sql("SELECT version, created_at FROM validation_sets WHERE task = $1 ORDER BY version DESC LIMIT 1")
+            .bind(task)
+            .fetch_optional(&self.db)
+            .await?;
+        let Some((version, created_at)) = head else { return Ok(None) };
+        let episodes: Vec<(String, String)> =
+            sql("SELECT episode_id, sha256 FROM validation_episodes WHERE task = $1 AND version = $2 ORDER BY position")
+                .bind(task)
+                .bind(version)
+                .fetch_all(&self.db)
+                .await?;
+        Ok(Some(ValidationSet { task: task.to_owned(), version, created_at, episodes }))
+    }
+
+    async fn freeze_validation_set(&self, task: &str, episodes: &[(String, String)]) -> StoreResult<ValidationSet> {
+        let now = crate::now_millis();
+        let mut tx = self.db.begin_write().await?;
+        let latest: Option<i64> = sql("SELECT MAX(version) FROM validation_sets WHERE task = $1").bind(task).scalar(&mut tx).await?;
+        let version = latest.unwrap_or(0) + 1;
+        sql("INSERT INTO validation_sets (task, version, created_at) VALUES ($1, $2, $3)")
+            .bind(task)
+            .bind(version)
+            .bind(now)
+            .execute(&mut tx)
+            .await
+            .map_err(|e| crate::error::conflict_on_unique(e, "another server froze this validation set version first"))?;
+        for (position, (episode_id, sha256)) in episodes.iter().enumerate() {
+            sql("INSERT INTO validation_episodes (task, version, position, episode_id, sha256) VALUES ($1, $2, $3, $4, $5)")
+                .bind(task)
+                .bind(version)
+                .bind(position as i64)
+                .bind(episode_id)
+                .bind(sha256)
+                .execute(&mut tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(ValidationSet { task: task.to_owned(), version, created_at: now, episodes: episodes.to_vec() })
+    }
+
+    async fn expert_episodes_with_seeds(&self, task: &str, seeds: &[i64]) -> StoreResult<Vec<Episode>> {
+        // Seeds are numbers; one text parameter keeps any number of them in one query text.
+        let list = format!(",{},", seeds.iter().map(i64::to_string).collect::<Vec<_>>().join(","));
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::episode_columns!(),
+            " FROM episodes \
+             WHERE task = $1 AND source = 'expert' AND seed IS NOT NULL AND $2 LIKE ('%,' || CAST(seed AS TEXT) || ',%') \
+             ORDER BY created_at, id"
+        ))
+        .bind(task)
+        .bind(list)
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn submissions_to_measure(&self, task: &str, set: &str, limit: i64) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions \
+             WHERE task = $1 AND package_key IS NOT NULL AND (offline_set IS NULL OR offline_set <> $2) \
+             ORDER BY id LIMIT $3"
+        ))
+        .bind(task)
+        .bind(set)
+        .bind(limit)
+        .fetch_all(&self.db)
+        .await?)
+    }
+}
