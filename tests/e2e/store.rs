@@ -77,7 +77,7 @@ async fn concurrent_demotions_keep_one_admin() {
 async fn refused_changes_write_nothing() {
     let (_d, s) = open().await;
     let a = s.create_user(new_user("solo@x.org", Role::Admin), None).await.unwrap();
-    assert!(matches!(s.set_user_role(AuditActor::user(a.id), a.id, Role::Operator).await, Err(StoreError::Refused(_))));
+    assert!(matches!(s.set_user_role(AuditActor::user(a.id), a.id, Role::Operator).await, Err(StoreError::LastAdmin)));
     assert!(matches!(s.set_user_disabled(AuditActor::user(a.id), 12345, true).await, Err(StoreError::NotFound(_))));
     assert!(s.audit_log(10).await.unwrap().is_empty());
     assert_eq!(s.user(a.id).await.unwrap().unwrap().role, Role::Admin);

@@ -117,7 +117,8 @@ impl From<StoreError> for AppError {
         match e {
             StoreError::NotFound(what) => AppError::NotFound(format!("{what} not found")),
             StoreError::Conflict(m) => AppError::Conflict(m),
-            StoreError::Refused(m) => AppError::Conflict(m),
+            e @ (StoreError::LastAdmin | StoreError::WrongState { .. }) => AppError::Conflict(e.to_string()),
+            e @ (StoreError::DailyQuota { .. } | StoreError::ConcurrentQuota { .. }) => AppError::QuotaExceeded(e.to_string()),
             e @ StoreError::BoardClosed { .. } => AppError::Invalid(e.to_string()),
             other => AppError::Internal(other.into()),
         }
@@ -167,5 +168,39 @@ fn body_rejection(status: StatusCode, text: String) -> AppError {
         AppError::PayloadTooLarge("request body too large".into())
     } else {
         AppError::BadRequest(text)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every refusal of the store has its own variant and one status, set here.
+    #[test]
+    fn each_store_refusal_maps_to_its_status() {
+        let cases: Vec<(StoreError, StatusCode, &str)> = vec![
+            (StoreError::LastAdmin, StatusCode::CONFLICT, "last active admin"),
+            (StoreError::DailyQuota { used: 5, limit: 5 }, StatusCode::TOO_MANY_REQUESTS, "5 of 5 submissions"),
+            (StoreError::ConcurrentQuota { active: 2, limit: 2 }, StatusCode::TOO_MANY_REQUESTS, "at most 2 at a time"),
+            (
+                StoreError::WrongState { what: "submission", state: "finished".into(), allowed: "queued or running", action: "cancelled" },
+                StatusCode::CONFLICT,
+                "the submission is finished; only queued or running ones can be cancelled",
+            ),
+            (
+                StoreError::BoardClosed { task: "pouring".into(), cell_class: "panda-real".into() },
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "not open for submissions",
+            ),
+            (StoreError::NotFound("robot"), StatusCode::NOT_FOUND, "robot not found"),
+            (StoreError::Conflict("an account with this email already exists".into()), StatusCode::CONFLICT, "already exists"),
+            (StoreError::NoTrialGrid { task: "pouring".into() }, StatusCode::INTERNAL_SERVER_ERROR, "internal error"),
+        ];
+        for (e, status, says) in cases {
+            let what = format!("{e:?}");
+            let app = AppError::from(e);
+            assert_eq!(app.status(), status, "{what}");
+            assert!(app.to_string().contains(says), "{what}: {app}");
+        }
     }
 }

@@ -167,3 +167,112 @@ pub fn leaderboard_href(task: &str, cell_class: &portal_protocol::CellClass) -> 
         format!("/leaderboard/{task}?cell_class={cell_class}")
     }
 }
+
+pub fn public_link(url: &str) -> Option<String> {
+    let u = url::Url::parse(url).ok()?;
+    matches!(u.scheme(), "http" | "https").then(|| u.to_string())
+}
+
+pub fn pct(v: Option<f64>) -> String {
+    v.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
+}
+
+pub fn split_cell(s: &portal_protocol::api::Stats) -> String {
+    if s.trials == 0 {
+        return "—".into();
+    }
+    let reward = s.reward_mean.map(|m| format!(" · {m:.0} g")).unwrap_or_default();
+    format!("{}/{} ({}){reward}", s.successes, s.trials, pct(s.success_rate))
+}
+
+/// A leaderboard entry as a page row; the link only for those who may see the submission.
+pub fn entry_view(e: &crate::results::Entry, viewer: Option<&portal_store::User>) -> portal_web::pages::LeaderboardEntry {
+    let r = &e.row;
+    portal_web::pages::LeaderboardEntry {
+        rank: r.rank,
+        tied: r.paired_p.is_some(),
+        paired_p: r.paired_p.map(|p| format!("{p:.3}")).unwrap_or_default(),
+        name: r.name.clone(),
+        link: e.visible_to(viewer).then(|| format!("/submissions/{}", r.submission_id)),
+        method: r.method.clone(),
+        representation: r.representation.clone(),
+        submitter: r.submitter.clone().unwrap_or_else(|| "Anonymous".into()),
+        anonymous: r.submitter.is_none(),
+        baseline: r.baseline,
+        reward: match (r.reward_mean, r.reward_std) {
+            (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
+            _ => "—".into(),
+        },
+        success: pct(r.success_rate),
+        success_ci: match (r.success_ci_low, r.success_ci_high) {
+            (Some(lo), Some(hi)) => format!("95 % CI {:.0}–{:.0} %", lo * 100.0, hi * 100.0),
+            _ => String::new(),
+        },
+        train: split_cell(&r.train),
+        test: split_cell(&r.test),
+        trials: r.trials,
+        offline: match (r.offline_mse, &r.offline_metric_set) {
+            (Some(m), Some(set)) => format!("{m:.4} rad² ({set})"),
+            _ => "—".into(),
+        },
+        date: portal_web::fmt_time(r.finished_at),
+        paper_url: public_link(&r.paper_url),
+        code_url: public_link(&r.code_url),
+    }
+}
+
+/// A submission and its trials as the API's `SubmissionStatus`.
+pub fn submission_status(
+    sub: &portal_store::Submission,
+    trials: Vec<portal_store::Trial>,
+    queue_position: Option<i64>,
+    estimated_start: Option<i64>,
+    results: portal_protocol::api::Results,
+) -> portal_protocol::api::SubmissionStatus {
+    use portal_protocol::api::{SubmissionStatus, TrialStatus};
+    SubmissionStatus {
+        results,
+        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {
+            (Some(mse), Some(episodes), Some(queries), Some(offline_metric_set)) => {
+                Some(portal_protocol::api::OfflineMetric { mse, offline_metric_set, episodes, queries })
+            }
+            _ => None,
+        },
+        id: sub.id,
+        task: sub.task.clone(),
+        cell_class: sub.cell_class.clone(),
+        name: sub.name.clone(),
+        method: sub.method.clone(),
+        representation: sub.representation.clone(),
+        anonymous: sub.anonymous,
+        state: sub.state.to_string(),
+        queue_position,
+        estimated_start,
+        inference_ms: sub.inference_ms,
+        created_at: sub.created_at,
+        started_at: sub.started_at,
+        finished_at: sub.finished_at,
+        trials: trials
+            .into_iter()
+            .map(|t| TrialStatus {
+                cause: t.cause(),
+                cause_detail: t.cause().map(|_| t.error.clone()),
+                id: t.id,
+                position: t.position,
+                state: t.state.to_string(),
+                split: t.split,
+                target: t.target,
+                material: t.material,
+                location: t.location,
+                seed: t.seed,
+                reward_g: t.reward_g,
+                success: t.success,
+                duration_ms: t.duration_ms,
+                inference_ms: t.inference_ms,
+                attempts: t.attempts,
+                video_url: t.video.is_some().then(|| format!("/api/v1/trials/{}/video", t.id)),
+                video: t.video.as_deref().and_then(|v| serde_json::from_str(v).ok()),
+            })
+            .collect(),
+    }
+}

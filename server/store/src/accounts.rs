@@ -302,7 +302,7 @@ pub(crate) fn user_target(u: &User) -> String {
 pub(crate) fn check_last_admin(target: &User, active_admin_ids: &[i64], stays_active_admin: bool) -> Result<(), StoreError> {
     let is_active_admin = target.role == Role::Admin && !target.disabled;
     if is_active_admin && !stays_active_admin && active_admin_ids.iter().all(|&id| id == target.id) {
-        return Err(StoreError::Refused("this is the last active admin; make another user admin first".into()));
+        return Err(StoreError::LastAdmin);
     }
     Ok(())
 }

@@ -10,9 +10,22 @@ pub enum StoreError {
     /// A uniqueness rule was hit, e.g. an email already registered.
     #[error("{0}")]
     Conflict(String),
-    /// A rule of the domain refused the change, e.g. demoting the last admin.
-    #[error("{0}")]
-    Refused(String),
+    /// Demoting or disabling the last active admin.
+    #[error("this is the last active admin; make another user admin first")]
+    LastAdmin,
+    /// The user has made as many submissions as a day allows.
+    #[error("daily quota reached: {used} of {limit} submissions in the last 24 hours")]
+    DailyQuota { used: i64, limit: i64 },
+    /// The user has as many submissions queued or running as are allowed at once.
+    #[error("{active} of your submissions are still queued or running (at most {limit} at a time); wait for one to finish or cancel one")]
+    ConcurrentQuota { active: i64, limit: i64 },
+    /// The task has no trial grid (the server stores it at start; a setup fault).
+    #[error("task {task} has no trial grid")]
+    NoTrialGrid { task: String },
+    /// The thing is in a state the change does not apply to, e.g. cancelling a finished
+    /// submission.
+    #[error("the {what} is {state}; only {allowed} ones can be {action}")]
+    WrongState { what: &'static str, state: String, allowed: &'static str, action: &'static str },
     /// A submission for a board (task × cell class) that is not open for submissions.
     #[error(
         "the {cell_class} board of {task} is not open for submissions; only boards an admin opened (and each task's simulated board) take them"

@@ -13,7 +13,7 @@ pub trait EvaluationStore: Send + Sync {
     async fn ensure_trial_grid(&self, task: &str, conditions: &[NewCondition]) -> StoreResult<()>;
     async fn trial_grid(&self, task: &str) -> StoreResult<Vec<TrialCondition>>;
     /// Creates a queued submission with one trial per grid position, in one transaction.
-    /// Refuses ([`StoreError::BoardClosed`]) a board that is not open. With a quota, refuses ([`StoreError::Refused`]) a user over their daily or concurrent
+    /// Refuses ([`StoreError::BoardClosed`]) a board that is not open. With a quota, refuses ([`StoreError::DailyQuota`], [`StoreError::ConcurrentQuota`]) a user over their daily or concurrent
     /// limit; nothing is written then.
     async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission>;
     async fn submission(&self, id: i64) -> StoreResult<Option<Submission>>;
@@ -104,13 +104,10 @@ impl EvaluationStore for SqlStore {
             .fetch_one(&mut tx)
             .await?;
             if today >= q.per_day {
-                return Err(StoreError::Refused(format!("daily quota reached: {today} of {} submissions in the last 24 hours", q.per_day)));
+                return Err(StoreError::DailyQuota { used: today, limit: q.per_day });
             }
             if active >= q.concurrent {
-                return Err(StoreError::Refused(format!(
-                    "{active} of your submissions are still queued or running (at most {} at a time); wait for one to finish or cancel one",
-                    q.concurrent
-                )));
+                return Err(StoreError::ConcurrentQuota { active, limit: q.concurrent });
             }
         }
         let open: Option<i64> = sql("SELECT opened_at FROM boards WHERE task = $1 AND cell_class = $2")
@@ -124,7 +121,7 @@ impl EvaluationStore for SqlStore {
         let grid: Vec<(i64, i64)> =
             sql("SELECT id, position FROM trial_conditions WHERE task = $1 ORDER BY position").bind(&new.task).fetch_all(&mut tx).await?;
         if grid.is_empty() {
-            return Err(StoreError::Refused(format!("task {} has no trial grid", new.task)));
+            return Err(StoreError::NoTrialGrid { task: new.task.clone() });
         }
         let sub: Submission = sql(concat!(
             "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
@@ -372,7 +369,12 @@ impl EvaluationStore for SqlStore {
             .await?
             .ok_or(StoreError::NotFound("submission"))?;
         if !sub.is_active() {
-            return Err(StoreError::Refused(format!("the submission is {}; only queued or running ones can be cancelled", sub.state)));
+            return Err(StoreError::WrongState {
+                what: "submission",
+                state: sub.state.to_string(),
+                allowed: "queued or running",
+                action: "cancelled",
+            });
         }
         let robots: Vec<i64> = sql("SELECT robot_id FROM trials WHERE submission_id = $1 AND state = 'running' AND robot_id IS NOT NULL")
             .bind(id)
@@ -420,7 +422,12 @@ impl EvaluationStore for SqlStore {
         let (submission_id, state) = found.ok_or(StoreError::NotFound("trial"))?;
         let ended = state.parse::<portal_protocol::TrialState>().is_ok_and(|s| !s.is_open() && s != portal_protocol::TrialState::Cancelled);
         if !ended {
-            return Err(StoreError::Refused(format!("the trial is {state}; only finished, failed or faulted trials can be re-queued")));
+            return Err(StoreError::WrongState {
+                what: "trial",
+                state: state.to_string(),
+                allowed: "finished, failed or faulted",
+                action: "re-queued",
+            });
         }
         sql("UPDATE trials SET state = 'queued', attempts = 0, robot_id = NULL, reward_g = NULL, success = NULL, \
              duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', cause = NULL, started_at = NULL, finished_at = NULL \

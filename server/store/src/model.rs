@@ -290,7 +290,7 @@ pub struct NewCondition {
 pub struct NewSubmission {
     pub user_id: i64,
     pub task: String,
-    /// Its board must be open ([`crate::StoreError::Refused`] otherwise).
+    /// Its board must be open ([`crate::StoreError::BoardClosed`] otherwise).
     pub cell_class: CellClass,
     pub name: String,
     pub method: String,

@@ -6,6 +6,7 @@ pub mod boards;
 pub mod grid;
 pub mod queue;
 pub mod scheduler;
+pub mod status;
 pub mod submit;
 
 use portal_protocol::worker::{TrialCause, TrialReport};

@@ -188,10 +188,7 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
         Ok(s) => Ok(s),
         Err(e) => {
             let _ = app.blobs.delete(&key).await;
-            Err(match e {
-                portal_store::StoreError::Refused(m) => AppError::QuotaExceeded(m),
-                other => other.into(),
-            })
+            Err(e.into())
         }
     }
 }

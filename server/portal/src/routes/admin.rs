@@ -60,7 +60,7 @@ pub struct RoleForm {
 fn outcome(result: Result<portal_store::User, StoreError>, ok: impl FnOnce(&portal_store::User) -> String) -> AppResult<Response> {
     match result {
         Ok(user) => Ok(redirect_with_flash("/admin/users", FlashKind::Success, &ok(&user))),
-        Err(StoreError::Refused(msg)) => Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: {msg}."))),
+        Err(e @ StoreError::LastAdmin) => Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: {e}."))),
         Err(StoreError::NotFound(_)) => Err(AppError::not_found("user")),
         Err(e) => Err(e.into()),
     }

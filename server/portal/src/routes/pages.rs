@@ -32,7 +32,7 @@ pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult
             task: task.as_str(),
             title,
             blurb,
-            top: board.all.iter().take(HOME_TOP).map(|e| super::results::entry_view(e, ctx.user())).collect(),
+            top: board.all.iter().take(HOME_TOP).map(|e| crate::views::entry_view(e, ctx.user())).collect(),
             entries: board.all.len(),
         });
     }

@@ -9,9 +9,9 @@ use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use portal_protocol::api::{Leaderboard, LeaderboardRow, Stats};
+use portal_protocol::api::{Leaderboard, LeaderboardRow};
 use portal_protocol::{CellClass, Task};
-use portal_web::pages::{LeaderboardEntry, LeaderboardPage, SortLink};
+use portal_web::pages::{LeaderboardPage, SortLink};
 use serde::Deserialize;
 
 use crate::app::AppState;
@@ -19,6 +19,7 @@ use crate::context::RequestContext;
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
 use crate::results::{Entry, Sort, View, chart, csv};
+use crate::views::entry_view;
 
 const PAGE_SIZE: usize = 50;
 
@@ -77,58 +78,6 @@ async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task
         return Err(AppError::not_found("board"));
     }
     Ok((task, cell_class, classes))
-}
-
-fn public_link(url: &str) -> Option<String> {
-    let u = url::Url::parse(url).ok()?;
-    matches!(u.scheme(), "http" | "https").then(|| u.to_string())
-}
-
-fn pct(v: Option<f64>) -> String {
-    v.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
-}
-
-fn split_cell(s: &Stats) -> String {
-    if s.trials == 0 {
-        return "—".into();
-    }
-    let reward = s.reward_mean.map(|m| format!(" · {m:.0} g")).unwrap_or_default();
-    format!("{}/{} ({}){reward}", s.successes, s.trials, pct(s.success_rate))
-}
-
-pub fn entry_view(e: &Entry, viewer: Option<&portal_store::User>) -> LeaderboardEntry {
-    let r = &e.row;
-    LeaderboardEntry {
-        rank: r.rank,
-        tied: r.paired_p.is_some(),
-        paired_p: r.paired_p.map(|p| format!("{p:.3}")).unwrap_or_default(),
-        name: r.name.clone(),
-        link: e.visible_to(viewer).then(|| format!("/submissions/{}", r.submission_id)),
-        method: r.method.clone(),
-        representation: r.representation.clone(),
-        submitter: r.submitter.clone().unwrap_or_else(|| "Anonymous".into()),
-        anonymous: r.submitter.is_none(),
-        baseline: r.baseline,
-        reward: match (r.reward_mean, r.reward_std) {
-            (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
-            _ => "—".into(),
-        },
-        success: pct(r.success_rate),
-        success_ci: match (r.success_ci_low, r.success_ci_high) {
-            (Some(lo), Some(hi)) => format!("95 % CI {:.0}–{:.0} %", lo * 100.0, hi * 100.0),
-            _ => String::new(),
-        },
-        train: split_cell(&r.train),
-        test: split_cell(&r.test),
-        trials: r.trials,
-        offline: match (r.offline_mse, &r.offline_metric_set) {
-            (Some(m), Some(set)) => format!("{m:.4} rad² ({set})"),
-            _ => "—".into(),
-        },
-        date: portal_web::fmt_time(r.finished_at),
-        paper_url: public_link(&r.paper_url),
-        code_url: public_link(&r.code_url),
-    }
 }
 
 fn query_string(cell_class: &CellClass, view: View, sort: Sort, descending: bool, page: usize) -> String {
@@ -332,7 +281,7 @@ pub async fn video(
     let not_found = || AppError::not_found("video");
     let trial = app.store.trial(id).await?.ok_or_else(not_found)?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(not_found)?;
-    if !crate::routes::submissions::may_view(ctx.user(), &sub) {
+    if !crate::evaluation::status::may_view(ctx.user(), &sub) {
         return Err(not_found());
     }
     let episode = match &trial.episode_id {
@@ -417,8 +366,8 @@ fn parse_range(value: &str, size: u64) -> RangeAnswer {
     params(("id" = i64, Path, description = "submission id")),
     responses((status = 200, content_type = "text/event-stream", description = "`status` events carrying SubmissionStatus JSON"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
-    let sub = crate::routes::submissions::visible(&app, ctx.user(), id).await?;
-    let first = crate::routes::submissions::status_of(&app, &sub).await?;
+    let sub = crate::evaluation::status::visible(app.store.as_ref(), ctx.user(), id).await?;
+    let first = crate::evaluation::status::status(app.store.as_ref(), &sub, app.robot_stale_after_ms()).await?;
     let changes = app.results_changed.subscribe();
     struct S {
         app: AppState,
@@ -446,7 +395,9 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
             // positions moving).
             let _ = tokio::time::timeout(Duration::from_secs(3), s.changes.changed()).await;
             let Ok(Some(sub)) = s.app.store.submission(s.id).await else { return None };
-            let Ok(status) = crate::routes::submissions::status_of(&s.app, &sub).await else { continue };
+            let Ok(status) = crate::evaluation::status::status(s.app.store.as_ref(), &sub, s.app.robot_stale_after_ms()).await else {
+                continue;
+            };
             let json = serde_json::to_string(&status).expect("status serialises");
             s.done = !sub.is_active();
             if json != s.last {

@@ -5,40 +5,20 @@ use axum::Json;
 use axum::extract::{Multipart, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use portal_protocol::api::{SubmissionCreated, SubmissionStatus, TrialStatus};
+use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
 use portal_protocol::{Role, Task, TrialState};
-use portal_store::{AuditActor, Submission, User};
+use portal_store::AuditActor;
 
 use crate::app::AppState;
 use crate::auth::CurrentUser;
 use crate::context::RequestContext;
 use crate::error::{AppError, AppResult};
-use crate::evaluation::submit;
+use crate::evaluation::{status, submit};
 use crate::extract::PathParams;
 use crate::workers::Command;
 
 /// The example policy every task offers, as a ready package archive.
 static EXAMPLE_MODEL: &[u8] = include_bytes!("../../../../tests/fixtures/policies/valid.onnx");
-
-pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
-    crate::results::may_view(user, sub.user_id, sub.baseline.is_some())
-}
-
-/// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
-pub async fn visible(app: &AppState, user: Option<&User>, id: i64) -> AppResult<Submission> {
-    match app.store.submission(id).await? {
-        Some(s) if may_view(user, &s) => Ok(s),
-        _ => Err(AppError::not_found("submission")),
-    }
-}
-
-/// Loads a submission its caller may act on (cancel, download): the owner's, or any for admins.
-async fn owned(app: &AppState, user: &User, id: i64) -> AppResult<Submission> {
-    match app.store.submission(id).await? {
-        Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
-        _ => Err(AppError::not_found("submission")),
-    }
-}
 
 /// Upload a policy package (multipart: `package`, `task`, `name`, `method`, `representation`,
 /// `description`, `paper_url`, `code_url`, `anonymous`).
@@ -68,65 +48,11 @@ pub async fn create(
     Ok((StatusCode::CREATED, Json(created)).into_response())
 }
 
-pub async fn status_of(app: &AppState, sub: &Submission) -> AppResult<SubmissionStatus> {
-    let trials = app.store.trials(sub.id).await?;
-    let now = portal_store::now_millis();
-    let robots = app.store.robots().await?;
-    let wait = crate::evaluation::queue::wait(app.store.as_ref(), sub, &robots, now, app.robot_stale_after_ms()).await?;
-    let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
-    let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
-    Ok(SubmissionStatus {
-        results,
-        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {
-            (Some(mse), Some(episodes), Some(queries), Some(offline_metric_set)) => {
-                Some(portal_protocol::api::OfflineMetric { mse, offline_metric_set, episodes, queries })
-            }
-            _ => None,
-        },
-        id: sub.id,
-        task: sub.task.clone(),
-        cell_class: sub.cell_class.clone(),
-        name: sub.name.clone(),
-        method: sub.method.clone(),
-        representation: sub.representation.clone(),
-        anonymous: sub.anonymous,
-        state: sub.state.to_string(),
-        queue_position,
-        estimated_start,
-        inference_ms: sub.inference_ms,
-        created_at: sub.created_at,
-        started_at: sub.started_at,
-        finished_at: sub.finished_at,
-        trials: trials
-            .into_iter()
-            .map(|t| TrialStatus {
-                cause: t.cause(),
-                cause_detail: t.cause().map(|_| t.error.clone()),
-                id: t.id,
-                position: t.position,
-                state: t.state.to_string(),
-                split: t.split,
-                target: t.target,
-                material: t.material,
-                location: t.location,
-                seed: t.seed,
-                reward_g: t.reward_g,
-                success: t.success,
-                duration_ms: t.duration_ms,
-                inference_ms: t.inference_ms,
-                attempts: t.attempts,
-                video_url: t.video.is_some().then(|| format!("/api/v1/trials/{}/video", t.id)),
-                video: t.video.as_deref().and_then(|v| serde_json::from_str(v).ok()),
-            })
-            .collect(),
-    })
-}
-
 #[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
-    let sub = visible(&app, ctx.user(), id).await?;
-    Ok(Json(status_of(&app, &sub).await?))
+    let sub = status::visible(app.store.as_ref(), ctx.user(), id).await?;
+    Ok(Json(status::status(app.store.as_ref(), &sub, app.robot_stale_after_ms()).await?))
 }
 
 /// The caller's submissions (admins: everyone's), newest first, without trials.
@@ -153,7 +79,7 @@ pub async fn cancel(
     CurrentUser(user): CurrentUser,
     PathParams(id): PathParams<i64>,
 ) -> AppResult<Json<SubmissionCreated>> {
-    let sub = owned(&app, &user, id).await?;
+    let sub = status::owned(app.store.as_ref(), &user, id).await?;
     let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == TrialState::Running).collect::<Vec<_>>();
     let (sub, robots) = app.store.cancel_submission(sub.id, AuditActor::user(user.id)).await?;
     for t in running {
@@ -173,7 +99,7 @@ pub async fn cancel(
 #[utoipa::path(get, path = "/api/v1/submissions/{id}/package", tag = "submissions",
     responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
-    let sub = owned(&app, &user, id).await?;
+    let sub = status::owned(app.store.as_ref(), &user, id).await?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
     crate::spool::attachment(&app, &key, "application/x-tar", &format!("submission-{id}.tar")).await
 }
@@ -246,8 +172,8 @@ pub async fn page(
     ctx: RequestContext,
     PathParams(id): PathParams<i64>,
 ) -> AppResult<portal_web::pages::SubmissionPage> {
-    let sub = visible(&app, ctx.user(), id).await?;
-    let status = status_of(&app, &sub).await?;
+    let sub = status::visible(app.store.as_ref(), ctx.user(), id).await?;
+    let status = status::status(app.store.as_ref(), &sub, app.robot_stale_after_ms()).await?;
     let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(|| "—".into());
     let may_cancel = ctx.user().is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin);
     let shown_as = if let Some(b) = &sub.baseline {

@@ -1,0 +1,40 @@
+//! Who may see or act on a submission, and its status as clients see it.
+
+use portal_protocol::Role;
+use portal_protocol::api::SubmissionStatus;
+use portal_store::{Store, Submission, User};
+
+use crate::error::{AppError, AppResult};
+
+/// Who may see a submission: its submitter and admins; everyone for baselines.
+pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
+    crate::results::may_view(user, sub.user_id, sub.baseline.is_some())
+}
+
+/// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
+pub async fn visible(store: &dyn Store, user: Option<&User>, id: i64) -> AppResult<Submission> {
+    match store.submission(id).await? {
+        Some(s) if may_view(user, &s) => Ok(s),
+        _ => Err(AppError::not_found("submission")),
+    }
+}
+
+/// Loads a submission its caller may act on (cancel, download): the owner's, or any for admins.
+pub async fn owned(store: &dyn Store, user: &User, id: i64) -> AppResult<Submission> {
+    match store.submission(id).await? {
+        Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
+        _ => Err(AppError::not_found("submission")),
+    }
+}
+
+/// A submission's status as the API and its page show it: trials, results, queue position and
+/// start estimate (from the scheduler's own order), offline metric.
+pub async fn status(store: &dyn Store, sub: &Submission, stale_after_ms: i64) -> AppResult<SubmissionStatus> {
+    let trials = store.trials(sub.id).await?;
+    let now = portal_store::now_millis();
+    let robots = store.robots().await?;
+    let wait = super::queue::wait(store, sub, &robots, now, stale_after_ms).await?;
+    let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
+    let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
+    Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results))
+}
