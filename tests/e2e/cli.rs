@@ -35,7 +35,7 @@ fn run(args: &[String], stdin: &str) -> (bool, String, String) {
 async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
-    let base = storage_args(&db, dir.path());
+    let base = storage_args(&db.config, dir.path());
     let with = |extra: &[&str]| -> Vec<String> { base.iter().cloned().chain(extra.iter().map(|s| s.to_string())).collect() };
 
     let (ok, out, err) =
@@ -71,7 +71,7 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
-    config.storage.database = db;
+    config.storage.database = db.config.clone();
     let server = portal::start(config).await.unwrap();
     let res = reqwest::Client::new().get(format!("http://{}/api/v1/me", server.addr)).bearer_auth(token).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
@@ -102,7 +102,7 @@ async fn serve_starts_from_environment_settings_and_stops_on_sigterm() {
         .env_remove("RUST_LOG")
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
-    if let DatabaseConfig::Postgres { url } = &db {
+    if let DatabaseConfig::Postgres { url } = &db.config {
         cmd.env("PORTAL_DATABASE_URL", url);
     }
     let mut child = cmd.spawn().unwrap();
@@ -125,7 +125,7 @@ async fn serve_starts_from_environment_settings_and_stops_on_sigterm() {
     };
     let res = reqwest::get(format!("http://{addr}/healthz")).await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
-    if matches!(db, DatabaseConfig::Sqlite { .. }) {
+    if matches!(db.config, DatabaseConfig::Sqlite { .. }) {
         assert!(dir.path().join("portal.db").exists(), "SQLite file under the data dir");
         assert!(dir.path().join("blobs").is_dir(), "blob store under the data dir");
     }

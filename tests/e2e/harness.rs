@@ -12,9 +12,16 @@ use sqlx::Connection;
 
 pub const PASSWORD: &str = "correct horse battery staple";
 
-/// The database the suite runs against: a fresh PostgreSQL database per call when
-/// `PORTAL_TEST_DATABASE_URL` is set, otherwise a SQLite file in `dir`.
-pub async fn test_database(dir: &std::path::Path) -> DatabaseConfig {
+/// The database a test runs against: a fresh PostgreSQL database when
+/// `PORTAL_TEST_DATABASE_URL` is set (dropped when this is dropped, pass or fail), otherwise a
+/// SQLite file in `dir`.
+pub struct TestDatabase {
+    pub config: DatabaseConfig,
+    /// (server URL, database name) to drop.
+    created: Option<(String, String)>,
+}
+
+pub async fn test_database(dir: &std::path::Path) -> TestDatabase {
     match std::env::var("PORTAL_TEST_DATABASE_URL") {
         Ok(base) if !base.is_empty() => {
             static N: AtomicU64 = AtomicU64::new(0);
@@ -24,21 +31,32 @@ pub async fn test_database(dir: &std::path::Path) -> DatabaseConfig {
                 N.fetch_add(1, Ordering::Relaxed),
                 uuid::Uuid::new_v4().simple().to_string().get(..8).unwrap_or("x")
             );
-            let mut conn = sqlx::PgConnection::connect(&base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
-            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\"")))
-                .execute(&mut conn)
-                .await
-                .expect("creating a test database");
+            admin_sql(&base, &format!("CREATE DATABASE \"{name}\"")).await;
             let mut url = url::Url::parse(&base).expect("PORTAL_TEST_DATABASE_URL is a URL");
             url.set_path(&format!("/{name}"));
-            DatabaseConfig::Postgres { url: url.to_string() }
+            TestDatabase { config: DatabaseConfig::Postgres { url: url.to_string() }, created: Some((base, name)) }
         }
-        _ => DatabaseConfig::Sqlite { path: dir.join("portal.db") },
+        _ => TestDatabase { config: DatabaseConfig::Sqlite { path: dir.join("portal.db") }, created: None },
     }
 }
 
-pub fn on_postgres() -> bool {
-    std::env::var("PORTAL_TEST_DATABASE_URL").is_ok_and(|v| !v.is_empty())
+async fn admin_sql(base: &str, sql: &str) {
+    let mut conn = sqlx::PgConnection::connect(base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
+    sqlx::query(sqlx::AssertSqlSafe(sql.to_owned())).execute(&mut conn).await.unwrap_or_else(|e| panic!("{sql}: {e}"));
+}
+
+impl Drop for TestDatabase {
+    fn drop(&mut self) {
+        if let Some((base, name)) = self.created.take() {
+            // Drop cannot await: a thread with a runtime of its own. FORCE ends connections a
+            // server that was not stopped still holds.
+            let _ = std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime");
+                rt.block_on(admin_sql(&base, &format!("DROP DATABASE IF EXISTS \"{name}\" WITH (FORCE)")));
+            })
+            .join();
+        }
+    }
 }
 
 pub struct TestServer {
@@ -47,6 +65,8 @@ pub struct TestServer {
     /// Holds the data directory until the test ends.
     pub _dir: tempfile::TempDir,
     pub config: Config,
+    /// Dropped after the server (fields drop in order).
+    pub _db: TestDatabase,
 }
 
 impl TestServer {
@@ -64,11 +84,12 @@ impl TestServer {
         // Baselines would keep the cells busy for minutes; the tests that want them say so.
         config.baselines = false;
         config.validation_sets = false;
-        config.storage.database = test_database(dir.path()).await;
+        let db = test_database(dir.path()).await;
+        config.storage.database = db.config.clone();
         tweak(&mut config);
         let server = portal::start(config.clone()).await.expect("server starts");
         let base = format!("http://{}", server.addr);
-        Self { server: Some(server), base, _dir: dir, config }
+        Self { server: Some(server), base, _dir: dir, config, _db: db }
     }
 
     /// Stops the server but keeps its data, so [`Self::start_again`] can bring it back.

@@ -19,6 +19,5 @@ mod ops;
 mod results;
 mod robots;
 mod scheduling;
-mod store;
 mod submissions;
 mod video;

@@ -19,24 +19,41 @@ use crate::metrics::Metrics;
 use crate::workers::WorkerHub;
 use crate::{context, metrics, routes};
 
-/// Shared by every handler; cheap to clone.
-#[derive(Clone)]
-pub struct AppState {
+/// What every handler and background task shares; handlers get it as [`AppState`].
+pub struct App {
+    /// Relational data: accounts, robots, episodes, submissions, trials, boards.
     pub store: Arc<dyn Store>,
+    /// Large artifacts: policy packages, recordings, videos.
     pub blobs: BlobStore,
-    pub config: Arc<Config>,
-    pub limiter: Arc<LoginLimiter>,
-    pub metrics: Arc<Metrics>,
-    pub workers: Arc<WorkerHub>,
+    pub config: Config,
+    /// Failed sign-ins per account and per client address.
+    pub limiter: LoginLimiter,
+    /// Counters and histograms for `/metrics`.
+    pub metrics: Metrics,
+    /// The robot workers connected to this server, by robot id.
+    pub workers: WorkerHub,
+    /// Outgoing alert webhooks (quarantined cells).
     pub alerts: crate::alerts::Alerts,
     /// Wakes this server's scheduler (a new submission, a finished trial, an idle robot).
-    pub scheduler_wake: Arc<tokio::sync::Notify>,
+    pub scheduler_wake: tokio::sync::Notify,
     /// Bumped whenever a trial starts or ends here; live submission pages wait on it.
-    pub results_changed: Arc<tokio::sync::watch::Sender<u64>>,
-    pub leaderboards: Arc<crate::results::Leaderboards>,
+    pub results_changed: tokio::sync::watch::Sender<u64>,
+    /// Built leaderboards, rebuilt when their board changes.
+    pub leaderboards: crate::results::Leaderboards,
 }
 
-impl AppState {
+/// The shared [`App`], cheap to clone (one reference count).
+#[derive(Clone)]
+pub struct AppState(Arc<App>);
+
+impl std::ops::Deref for AppState {
+    type Target = App;
+    fn deref(&self) -> &App {
+        &self.0
+    }
+}
+
+impl App {
     pub fn notify_results(&self) {
         self.results_changed.send_modify(|n| *n = n.wrapping_add(1));
     }
@@ -45,20 +62,22 @@ impl AppState {
     pub fn robot_stale_after_ms(&self) -> i64 {
         (self.config.worker_heartbeat_ms * 3) as i64
     }
+}
 
+impl AppState {
     pub fn new(config: Config, store: Arc<dyn Store>, blobs: BlobStore) -> Self {
-        Self {
-            limiter: Arc::new(LoginLimiter::new(config.login_attempts_per_minute)),
-            metrics: Arc::new(Metrics::new()),
-            workers: Arc::new(WorkerHub::default()),
-            scheduler_wake: Arc::new(tokio::sync::Notify::new()),
-            results_changed: Arc::new(tokio::sync::watch::Sender::new(0)),
-            leaderboards: Arc::new(crate::results::Leaderboards::default()),
+        AppState(Arc::new(App {
+            limiter: LoginLimiter::new(config.login_attempts_per_minute),
+            metrics: Metrics::new(),
+            workers: WorkerHub::default(),
+            scheduler_wake: tokio::sync::Notify::new(),
+            results_changed: tokio::sync::watch::Sender::new(0),
+            leaderboards: crate::results::Leaderboards::default(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
-            config: Arc::new(config),
+            config,
             store,
             blobs,
-        }
+        }))
     }
 }
 

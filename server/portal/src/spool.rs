@@ -13,15 +13,17 @@ use futures::{Stream, StreamExt};
 use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 
-use crate::app::AppState;
+use portal_store::BlobStore;
+
 use crate::error::{AppError, AppResult};
 
 /// A temporary file, deleted however the request ends.
 pub struct TempFile(pub PathBuf);
 
 impl TempFile {
-    pub async fn new(app: &AppState, prefix: &str) -> AppResult<TempFile> {
-        let dir = app.config.storage.data_dir.join("tmp");
+    /// A new name under `data_dir/tmp`.
+    pub async fn new(data_dir: &Path, prefix: &str) -> AppResult<TempFile> {
+        let dir = data_dir.join("tmp");
         tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
         Ok(TempFile(dir.join(format!("{prefix}-{}", uuid::Uuid::new_v4()))))
     }
@@ -61,15 +63,15 @@ where
 }
 
 /// Copies a checked temporary file into the blob store under `key`.
-pub async fn store(app: &AppState, temp: &TempFile, key: &str) -> AppResult<()> {
+pub async fn store(blobs: &BlobStore, temp: &TempFile, key: &str) -> AppResult<()> {
     let file = tokio::fs::File::open(temp.path()).await.map_err(|e| AppError::Internal(e.into()))?;
-    app.blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
+    blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
     Ok(())
 }
 
 /// A private attachment streamed from the blob store; `filename` must be plain ASCII.
-pub async fn attachment(app: &AppState, key: &str, content_type: &'static str, filename: &str) -> AppResult<Response> {
-    let (size, stream) = app.blobs.get_stream(key).await.map_err(|e| AppError::Internal(e.into()))?;
+pub async fn attachment(blobs: &BlobStore, key: &str, content_type: &'static str, filename: &str) -> AppResult<Response> {
+    let (size, stream) = blobs.get_stream(key).await.map_err(|e| AppError::Internal(e.into()))?;
     let mut res = Body::from_stream(stream).into_response();
     let h = res.headers_mut();
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));

@@ -56,7 +56,7 @@ pub async fn ingest(
         };
     }
 
-    let temp = TempFile::new(app, "episode").await?;
+    let temp = TempFile::new(&app.config.storage.data_dir, "episode").await?;
     let (actual, bytes) = spool::write_hashed(temp.path(), body.into_data_stream(), limit, || too_large(limit)).await?;
     if actual != sha256 {
         return Err(AppError::Invalid(format!(
@@ -87,7 +87,7 @@ pub async fn ingest(
         Err(why) => tracing::warn!(episode = id, error = %why, "no video for this recording"),
     }
 
-    spool::store(app, &temp, &new.blob_key).await?;
+    spool::store(&app.blobs, &temp, &new.blob_key).await?;
     let keys: Vec<String> = [Some(new.blob_key.clone()), new.video_key.clone()].into_iter().flatten().collect();
     match app.store.insert_episode(new).await {
         Ok((episode, duplicate)) => Ok((receipt(&episode, duplicate), !duplicate)),

@@ -153,7 +153,7 @@ pub async fn validate_package(path: PathBuf, task: Task, max_model_bytes: u64, m
 /// The whole upload: receive, check, store, queue.
 pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
     let quota = quota_for(app, user);
-    let temp = TempFile::new(app, "package").await?;
+    let temp = TempFile::new(&app.config.storage.data_dir, "package").await?;
     let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
     let (task, cell_class, fields) = fields.checked()?;
@@ -165,7 +165,7 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
         validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
 
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
-    spool::store(app, &temp, &key).await?;
+    spool::store(&app.blobs, &temp, &key).await?;
     let new = NewSubmission {
         user_id: user.id,
         task: task.to_string(),

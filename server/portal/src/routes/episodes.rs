@@ -82,7 +82,7 @@ pub async fn show(State(app): State<AppState>, PathParams(id): PathParams<String
     responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn recording(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Response> {
     let e = app.store.episode(&id).await?.ok_or_else(|| AppError::not_found("episode"))?;
-    let mut res = crate::spool::attachment(&app, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
+    let mut res = crate::spool::attachment(&app.blobs, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
     res.headers_mut().insert(SHA256_HEADER, HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
     Ok(res)
 }

@@ -101,7 +101,7 @@ pub async fn cancel(
 pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let sub = status::owned(app.store.as_ref(), &user, id).await?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
-    crate::spool::attachment(&app, &key, "application/x-tar", &format!("submission-{id}.tar")).await
+    crate::spool::attachment(&app.blobs, &key, "application/x-tar", &format!("submission-{id}.tar")).await
 }
 
 /// The package a robot needs for the trial it holds the lease of (robot token).
@@ -117,7 +117,7 @@ pub async fn worker_package(
     let trial = trial.ok_or_else(|| AppError::Forbidden("this robot holds no lease on that trial".into()))?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(|| AppError::not_found("submission"))?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
-    crate::spool::attachment(&app, &key, "application/x-tar", "package.tar").await
+    crate::spool::attachment(&app.blobs, &key, "application/x-tar", "package.tar").await
 }
 
 /// A small valid policy package for the task, in the format uploads take.

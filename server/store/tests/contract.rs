@@ -1,0 +1,478 @@
+//! The Store contract: every domain's rules, run against SQLite and, when
+//! `PORTAL_TEST_DATABASE_URL` is set, against a fresh PostgreSQL database that is dropped
+//! afterwards (also when the test fails).
+
+use std::sync::Arc;
+
+use portal_protocol::worker::TrialCause;
+use portal_protocol::{CellClass, Role, Task};
+use portal_store::*;
+
+/// A store on a database of its own.
+struct TestDb {
+    store: Arc<dyn Store>,
+    _dir: tempfile::TempDir,
+    /// (server URL, database name) of a PostgreSQL database to drop.
+    postgres: Option<(String, String)>,
+}
+
+impl TestDb {
+    async fn open() -> TestDb {
+        let dir = tempfile::tempdir().unwrap();
+        match std::env::var("PORTAL_TEST_DATABASE_URL") {
+            Ok(base) if !base.is_empty() => {
+                let name = format!("portal_contract_{}_{}", std::process::id(), unique());
+                admin_sql(&base, &format!("CREATE DATABASE \"{name}\"")).await;
+                let mut url = url::Url::parse(&base).expect("PORTAL_TEST_DATABASE_URL is a URL");
+                url.set_path(&format!("/{name}"));
+                let store = open(&DatabaseConfig::Postgres { url: url.to_string() }).await.unwrap();
+                TestDb { store, _dir: dir, postgres: Some((base, name)) }
+            }
+            _ => {
+                let store = open(&DatabaseConfig::Sqlite { path: dir.path().join("contract.db") }).await.unwrap();
+                TestDb { store, _dir: dir, postgres: None }
+            }
+        }
+    }
+}
+
+fn unique() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    N.fetch_add(1, Ordering::Relaxed)
+}
+
+async fn admin_sql(base: &str, text: &str) {
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
+    sqlx::query(sqlx::AssertSqlSafe(text.to_owned())).execute(&mut conn).await.unwrap_or_else(|e| panic!("{text}: {e}"));
+}
+
+impl Drop for TestDb {
+    fn drop(&mut self) {
+        if let Some((base, name)) = self.postgres.take() {
+            // Drop runs outside any async context we could await in: a thread of its own.
+            std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                rt.block_on(admin_sql(&base, &format!("DROP DATABASE IF EXISTS \"{name}\" WITH (FORCE)")));
+            })
+            .join()
+            .unwrap();
+        }
+    }
+}
+
+impl std::ops::Deref for TestDb {
+    type Target = dyn Store;
+    fn deref(&self) -> &dyn Store {
+        self.store.as_ref()
+    }
+}
+
+fn new_user(email: &str, role: Role) -> NewUser {
+    NewUser { email: email.into(), display_name: email.into(), password_hash: "$argon2id$x".into(), role }
+}
+
+async fn user(s: &TestDb, email: &str, role: Role) -> User {
+    s.create_user(new_user(email, role), None).await.unwrap()
+}
+
+fn new_robot(name: &str, token_hash: &str) -> NewRobot {
+    NewRobot {
+        name: name.into(),
+        robot_type: "panda-sim".into(),
+        sim: true,
+        cell_class: CellClass::sim_default(),
+        tasks: vec![Task::Scooping],
+        token_hash: token_hash.into(),
+        token_prefix: "rbt_x".into(),
+    }
+}
+
+fn new_episode(id: &str, robot_id: i64, sha256: &str) -> NewEpisode {
+    NewEpisode {
+        id: id.into(),
+        robot_id,
+        task: "scooping".into(),
+        source: "expert".into(),
+        actor: "scripted-expert".into(),
+        target: "white-square-bowl".into(),
+        material: "beans".into(),
+        location: "front-left".into(),
+        seed: Some(1),
+        reward_g: Some(30.0),
+        success: Some(true),
+        duration_ms: 11_000,
+        steps: 330,
+        frames: 110,
+        bytes: 1000,
+        sha256: sha256.into(),
+        blob_key: format!("episodes/{id}.mcap"),
+        qa_status: "passed".into(),
+        qa_detail: String::new(),
+        metadata: "{}".into(),
+        video_key: None,
+        video: None,
+    }
+}
+
+/// A scooping grid of `n` positions and an open simulated board.
+async fn board(s: &TestDb, n: i64) {
+    let grid: Vec<NewCondition> = (0..n)
+        .map(|p| NewCondition {
+            position: p,
+            split: if p % 2 == 0 { "train" } else { "test" }.into(),
+            target: "white-square-bowl".into(),
+            material: "beans".into(),
+            location: "front-left".into(),
+            seed: p,
+        })
+        .collect();
+    s.ensure_trial_grid("scooping", &grid).await.unwrap();
+    s.ensure_board("scooping", &CellClass::sim_default()).await.unwrap();
+}
+
+fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
+    NewSubmission {
+        user_id,
+        task: "scooping".into(),
+        cell_class,
+        name: "policy".into(),
+        method: "BC".into(),
+        representation: "pixels".into(),
+        description: String::new(),
+        paper_url: String::new(),
+        code_url: String::new(),
+        anonymous: false,
+        baseline: None,
+        package_key: Some("policies/x.tar".into()),
+        package_sha256: "0".repeat(64),
+        package_bytes: 10,
+        manifest: "{}".into(),
+        inference_ms: Some(1.0),
+    }
+}
+
+fn terms(now: i64) -> LeaseTerms {
+    LeaseTerms { now, lease_ms: 10_000, usage_window_ms: 24 * 3600 * 1000 }
+}
+
+fn finished(reward: f64) -> TrialOutcome {
+    TrialOutcome::Finished {
+        reward_g: Some(reward),
+        success: Some(reward > 20.0),
+        duration_ms: 1000,
+        inference_ms: None,
+        episode_id: None,
+        stop: None,
+    }
+}
+
+// --- accounts ---
+
+#[tokio::test]
+async fn accounts_users_are_unique_by_email() {
+    let s = TestDb::open().await;
+    let postgres = std::env::var("PORTAL_TEST_DATABASE_URL").is_ok_and(|v| !v.is_empty());
+    assert_eq!(s.backend(), if postgres { "postgres" } else { "sqlite" });
+    let a = user(&s, "a@x.org", Role::Researcher).await;
+    assert_eq!(s.user(a.id).await.unwrap().unwrap(), a);
+    match s.create_user(new_user("a@x.org", Role::Admin), None).await {
+        Err(StoreError::Conflict(m)) => assert!(m.contains("already exists")),
+        other => panic!("expected a conflict, got {other:?}"),
+    }
+    assert_eq!(s.list_users().await.unwrap().len(), 1);
+    assert!(s.user(9999).await.unwrap().is_none());
+    assert!(s.credentials_by_email("nobody@x.org").await.unwrap().is_none());
+    assert_eq!(s.credentials_by_email("a@x.org").await.unwrap().unwrap().password_hash, "$argon2id$x");
+}
+
+#[tokio::test]
+async fn accounts_sessions_expire_and_die_with_their_user() {
+    let s = TestDb::open().await;
+    let u = user(&s, "s@x.org", Role::Researcher).await;
+    let now = now_millis();
+    for (hash, expires) in [("live", now + 60_000), ("dead", now - 1)] {
+        let session = NewSession { token_hash: hash.into(), user_id: u.id, csrf_token: "c".into(), created_at: now, expires_at: expires };
+        s.create_session(session).await.unwrap();
+    }
+    assert!(s.session("live", now).await.unwrap().is_some());
+    assert!(s.session("dead", now).await.unwrap().is_none());
+    assert_eq!(s.purge_expired_sessions(now).await.unwrap(), 1);
+    let admin = user(&s, "adm@x.org", Role::Admin).await;
+    s.set_user_disabled(AuditActor::user(admin.id), u.id, true).await.unwrap();
+    assert!(s.session("live", now).await.unwrap().is_none(), "disabling ends every session");
+}
+
+#[tokio::test]
+async fn accounts_api_tokens_are_revoked_by_their_owner_only() {
+    let s = TestDb::open().await;
+    let (a, b) = (user(&s, "a@x.org", Role::Researcher).await, user(&s, "b@x.org", Role::Researcher).await);
+    let now = now_millis();
+    let t = s
+        .create_api_token(NewApiToken {
+            user_id: a.id,
+            name: "laptop".into(),
+            token_hash: "h1".into(),
+            prefix: "pat_1".into(),
+            created_at: now,
+            expires_at: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(s.user_by_api_token("h1", now).await.unwrap().map(|u| u.id), Some(a.id));
+    assert!(matches!(s.revoke_api_token(b.id, t.id, now).await, Err(StoreError::NotFound(_))), "not b's token");
+    assert!(s.user_by_api_token("h1", now).await.unwrap().is_some());
+    s.revoke_api_token(a.id, t.id, now).await.unwrap();
+    assert!(s.user_by_api_token("h1", now).await.unwrap().is_none());
+}
+
+#[tokio::test]
+async fn accounts_concurrent_demotions_keep_one_admin() {
+    let s = TestDb::open().await;
+    let a = user(&s, "a1@x.org", Role::Admin).await;
+    let b = user(&s, "a2@x.org", Role::Admin).await;
+    // Each admin demotes the other at the same moment: exactly one may succeed.
+    let (r1, r2) = tokio::join!(
+        s.set_user_role(AuditActor::user(a.id), b.id, Role::Researcher),
+        s.set_user_role(AuditActor::user(b.id), a.id, Role::Researcher),
+    );
+    assert_eq!([r1.is_ok(), r2.is_ok()].iter().filter(|x| **x).count(), 1, "{r1:?} {r2:?}");
+    assert!(matches!(r1.err().or(r2.err()), Some(StoreError::LastAdmin)));
+    assert_eq!(s.list_users().await.unwrap().into_iter().filter(|u| u.role == Role::Admin).count(), 1);
+    assert_eq!(s.audit_log(10).await.unwrap().len(), 1, "only the change that happened is audited");
+}
+
+#[tokio::test]
+async fn accounts_refused_changes_write_nothing() {
+    let s = TestDb::open().await;
+    let a = user(&s, "solo@x.org", Role::Admin).await;
+    assert!(matches!(s.set_user_role(AuditActor::user(a.id), a.id, Role::Operator).await, Err(StoreError::LastAdmin)));
+    assert!(matches!(s.set_user_disabled(AuditActor::user(a.id), a.id, true).await, Err(StoreError::LastAdmin)));
+    assert!(matches!(s.set_user_disabled(AuditActor::user(a.id), 12345, true).await, Err(StoreError::NotFound(_))));
+    assert!(s.audit_log(10).await.unwrap().is_empty());
+    assert_eq!(s.user(a.id).await.unwrap().unwrap().role, Role::Admin);
+}
+
+// --- robots ---
+
+#[tokio::test]
+async fn robots_names_are_unique_and_a_rotated_token_stops_working() {
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell-a", "t1"), AuditActor::CLI).await.unwrap();
+    assert_eq!(r.cell_class, CellClass::sim_default());
+    assert!(matches!(s.create_robot(new_robot("cell-a", "t2"), AuditActor::CLI).await, Err(StoreError::Conflict(_))));
+    assert_eq!(s.robot_by_token("t1").await.unwrap().map(|r| r.id), Some(r.id));
+    s.rotate_robot_token(AuditActor::CLI, r.id, "t3", "rbt_3").await.unwrap();
+    assert!(s.robot_by_token("t1").await.unwrap().is_none());
+    assert_eq!(s.robot_by_token("t3").await.unwrap().map(|r| r.id), Some(r.id));
+    assert_eq!(s.audit_log(10).await.unwrap().len(), 2, "registration and rotation are audited");
+}
+
+#[tokio::test]
+async fn robots_only_the_current_connection_heartbeats_and_a_failed_check_quarantines() {
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell-b", "t1"), AuditActor::CLI).await.unwrap();
+    let now = now_millis();
+    s.robot_connected(r.id, "c1", &["front".into()], "test", now).await.unwrap();
+    s.robot_connected(r.id, "c2", &["front".into()], "test", now).await.unwrap();
+    assert!(!s.robot_heartbeat(r.id, "c1", false, now).await.unwrap(), "a replaced connection is told so");
+    assert!(s.robot_heartbeat(r.id, "c2", true, now).await.unwrap());
+    s.robot_disconnected(r.id, "c1", "stale", now).await.unwrap();
+    assert_eq!(s.robot(r.id).await.unwrap().unwrap().connection_id.as_deref(), Some("c2"), "a stale goodbye changes nothing");
+    let checked = s.record_self_check(r.id, false, "camera: FAILED").await.unwrap();
+    assert_eq!(checked.hold(), Some(Hold::Quarantined));
+    let events = s.robot_events(r.id, 10).await.unwrap();
+    assert!(events.iter().any(|e| e.kind == "self_check_failed"), "{events:?}");
+}
+
+// --- episodes ---
+
+#[tokio::test]
+async fn episodes_a_repeated_upload_changes_nothing_and_another_digest_conflicts() {
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell-c", "t1"), AuditActor::CLI).await.unwrap();
+    let (e, again) = s.insert_episode(new_episode("ep-1", r.id, "aa")).await.unwrap();
+    assert!(!again);
+    let (same, again) = s.insert_episode(new_episode("ep-1", r.id, "aa")).await.unwrap();
+    assert!(again);
+    assert_eq!(same, e);
+    assert!(matches!(s.insert_episode(new_episode("ep-1", r.id, "bb")).await, Err(StoreError::Conflict(_))));
+    let listed = s.episodes(EpisodeFilter { robot_id: Some(r.id), task: None, limit: 10 }).await.unwrap();
+    assert_eq!(listed.len(), 1);
+    assert_eq!(s.robot_events(r.id, 10).await.unwrap().iter().filter(|e| e.kind == "episode_recorded").count(), 1);
+}
+
+// --- evaluation ---
+
+#[tokio::test]
+async fn evaluation_quotas_closed_boards_and_missing_grids_are_refused_and_write_nothing() {
+    let s = TestDb::open().await;
+    let u = user(&s, "q@x.org", Role::Researcher).await;
+    let now = now_millis();
+    let sim = CellClass::sim_default;
+    assert!(matches!(s.create_submission(new_submission(u.id, sim()), None, now).await, Err(StoreError::BoardClosed { .. })));
+    s.ensure_board("scooping", &sim()).await.unwrap();
+    assert!(matches!(s.create_submission(new_submission(u.id, sim()), None, now).await, Err(StoreError::NoTrialGrid { .. })));
+    board(&s, 4).await;
+    let quota = Some(Quota { per_day: 2, concurrent: 1 });
+    let first = s.create_submission(new_submission(u.id, sim()), quota, now).await.unwrap();
+    assert_eq!(s.trials(first.id).await.unwrap().len(), 4, "one trial per grid position");
+    assert!(matches!(
+        s.create_submission(new_submission(u.id, sim()), quota, now).await,
+        Err(StoreError::ConcurrentQuota { active: 1, limit: 1 })
+    ));
+    s.cancel_submission(first.id, AuditActor::user(u.id)).await.unwrap();
+    s.create_submission(new_submission(u.id, sim()), quota, now).await.unwrap();
+    let after = s.submissions(Some(u.id), 10).await.unwrap();
+    assert!(matches!(
+        s.create_submission(new_submission(u.id, sim()), Some(Quota { per_day: 2, concurrent: 5 }), now).await,
+        Err(StoreError::DailyQuota { used: 2, limit: 2 })
+    ));
+    assert_eq!(s.submissions(Some(u.id), 10).await.unwrap(), after, "refusals write nothing");
+    let real = "panda-real".parse::<CellClass>().unwrap();
+    assert!(matches!(s.create_submission(new_submission(u.id, real), None, now).await, Err(StoreError::BoardClosed { .. })));
+}
+
+#[tokio::test]
+async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
+    let s = TestDb::open().await;
+    board(&s, 3).await;
+    let u = user(&s, "l@x.org", Role::Researcher).await;
+    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    let mut robots = Vec::new();
+    for i in 0..4 {
+        robots.push(s.create_robot(new_robot(&format!("cell-{i}"), &format!("t{i}")), AuditActor::CLI).await.unwrap());
+    }
+    let tasks = vec!["scooping".to_owned()];
+    let now = now_millis();
+    // Four robots race for three trials: no trial goes to two of them. (A robot that loses a
+    // race gets nothing this round; the scheduler asks again.)
+    let sim = CellClass::sim_default();
+    let ids: Vec<String> = robots.iter().map(|r| format!("lease-{}", r.id)).collect();
+    let race = futures::future::join_all(robots.iter().zip(&ids).map(|(r, id)| s.lease_trial(r.id, &sim, &tasks, id, terms(now)))).await;
+    let mut holder: Vec<Option<i64>> = race.into_iter().map(|l| l.unwrap().map(|t| t.id)).collect();
+    for _ in 0..4 {
+        for (i, r) in robots.iter().enumerate() {
+            if holder[i].is_none() {
+                holder[i] = s.lease_trial(r.id, &sim, &tasks, &ids[i], terms(now)).await.unwrap().map(|t| t.id);
+            }
+        }
+    }
+    let mut leased: Vec<i64> = holder.iter().flatten().copied().collect();
+    leased.sort();
+    let before = leased.len();
+    leased.dedup();
+    assert_eq!((before, leased.len()), (3, 3), "every trial leased, none twice: {holder:?}");
+    let holding = robots[holder.iter().position(Option::is_some).unwrap()].id;
+    assert!(s.lease_trial(holding, &sim, &tasks, "again", terms(now)).await.unwrap().is_none(), "one lease per robot");
+    // A robot of another class gets nothing.
+    let real = s
+        .create_robot(
+            NewRobot { sim: false, cell_class: "panda-real".parse::<CellClass>().unwrap(), ..new_robot("arm", "tr") },
+            AuditActor::CLI,
+        )
+        .await
+        .unwrap();
+    assert!(s.lease_trial(real.id, &real.cell_class, &tasks, "x", terms(now)).await.unwrap().is_none());
+    let trial = s.trial(leased[0]).await.unwrap().unwrap();
+    let lease = trial.lease_id.clone().unwrap();
+    assert!(!s.finish_trial(trial.id, "not-the-lease", finished(30.0), 3, now).await.unwrap(), "a stale lease is ignored");
+    assert!(s.finish_trial(trial.id, &lease, finished(30.0), 3, now).await.unwrap());
+    assert!(!s.finish_trial(trial.id, &lease, finished(99.0), 3, now).await.unwrap(), "finished once");
+    assert_eq!(s.trial(trial.id).await.unwrap().unwrap().reward_g, Some(30.0));
+    let _ = sub;
+}
+
+#[tokio::test]
+async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
+    let s = TestDb::open().await;
+    board(&s, 1).await;
+    let u = user(&s, "e@x.org", Role::Researcher).await;
+    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let tasks = vec!["scooping".to_owned()];
+    let mut now = now_millis();
+    for attempt in 1..=2 {
+        let t = s.lease_trial(r.id, &r.cell_class, &tasks, &format!("l{attempt}"), terms(now)).await.unwrap().expect("leased");
+        assert_eq!(t.attempts, attempt);
+        now += 20_000;
+        assert_eq!(s.expire_leases(now, 2).await.unwrap(), vec![t.id]);
+    }
+    let t = &s.trials(sub.id).await.unwrap()[0];
+    assert_eq!(t.state, portal_protocol::TrialState::RobotFault);
+    assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Failed, "every trial faulted");
+}
+
+#[tokio::test]
+async fn evaluation_wrong_states_are_refused() {
+    let s = TestDb::open().await;
+    board(&s, 1).await;
+    let u = user(&s, "w@x.org", Role::Researcher).await;
+    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    let trial = &s.trials(sub.id).await.unwrap()[0];
+    assert!(matches!(s.requeue_trial(trial.id, AuditActor::CLI).await, Err(StoreError::WrongState { what: "trial", .. })));
+    s.cancel_submission(sub.id, AuditActor::user(u.id)).await.unwrap();
+    match s.cancel_submission(sub.id, AuditActor::user(u.id)).await {
+        Err(e @ StoreError::WrongState { what: "submission", .. }) => assert!(e.to_string().contains("is cancelled")),
+        other => panic!("expected a wrong-state refusal, got {other:?}"),
+    }
+}
+
+#[tokio::test]
+async fn evaluation_a_stopped_trial_is_never_a_success() {
+    let s = TestDb::open().await;
+    board(&s, 1).await;
+    let u = user(&s, "c@x.org", Role::Researcher).await;
+    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let now = now_millis();
+    let t = s.lease_trial(r.id, &r.cell_class, &["scooping".into()], "l", terms(now)).await.unwrap().unwrap();
+    let stopped = TrialOutcome::Finished {
+        reward_g: Some(35.0),
+        success: Some(true),
+        duration_ms: 500,
+        inference_ms: Some(1.0),
+        episode_id: None,
+        stop: Some((TrialCause::Collision, "the tool went 12 mm into the table".into())),
+    };
+    assert!(s.finish_trial(t.id, "l", stopped, 3, now).await.unwrap());
+    let t = s.trial(t.id).await.unwrap().unwrap();
+    assert_eq!((t.success, t.reward_g, t.cause()), (Some(false), Some(35.0), Some(TrialCause::Collision)));
+    assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished);
+}
+
+// --- results ---
+
+#[tokio::test]
+async fn results_the_board_changes_version_when_a_submission_finishes() {
+    let s = TestDb::open().await;
+    board(&s, 1).await;
+    let sim = CellClass::sim_default();
+    let before = s.leaderboard_version("scooping", &sim).await.unwrap();
+    let u = user(&s, "v@x.org", Role::Researcher).await;
+    let sub = s.create_submission(new_submission(u.id, sim.clone()), None, now_millis()).await.unwrap();
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let now = now_millis();
+    let t = s.lease_trial(r.id, &r.cell_class, &["scooping".into()], "l", terms(now)).await.unwrap().unwrap();
+    s.finish_trial(t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
+    assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before);
+    assert_eq!(s.finished_submissions("scooping", &sim).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
+    assert_eq!(s.trial_results("scooping", &sim).await.unwrap().len(), 1);
+    assert!(s.finished_submissions("scooping", &"panda-real".parse::<CellClass>().unwrap()).await.unwrap().is_empty(), "classes never mix");
+}
+
+#[tokio::test]
+async fn results_a_validation_set_version_is_frozen_once() {
+    let s = TestDb::open().await;
+    assert!(s.validation_set("scooping").await.unwrap().is_none());
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    for (id, sha) in [("ep-1", "aa"), ("ep-2", "bb")] {
+        s.insert_episode(new_episode(id, r.id, sha)).await.unwrap();
+    }
+    let set = s.freeze_validation_set("scooping", &[("ep-1".into(), "aa".into())]).await.unwrap();
+    assert_eq!(set.label(), "scooping-v1");
+    let next = s.freeze_validation_set("scooping", &[("ep-2".into(), "bb".into())]).await.unwrap();
+    assert_eq!(next.label(), "scooping-v2");
+    assert_eq!(s.validation_set("scooping").await.unwrap().unwrap().label(), "scooping-v2", "the newest is current");
+}
