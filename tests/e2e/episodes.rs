@@ -442,7 +442,7 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
             .lease_trial(
                 robot_id,
                 &robot.cell_class,
-                &["scooping".into()],
+                &[portal_protocol::Task::Scooping],
                 "l",
                 portal_store::LeaseTerms { now, lease_ms: 60_000, usage_window_ms: 1 },
             )

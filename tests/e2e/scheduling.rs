@@ -208,7 +208,7 @@ async fn predicted_queue_order_is_the_order_trials_start() {
                     .lease_trial(
                         robot_id,
                         &cell_class,
-                        &["scooping".into()],
+                        &[portal_protocol::Task::Scooping],
                         "direct",
                         portal_store::LeaseTerms { now, lease_ms: 60_000, usage_window_ms: USAGE_WINDOW_MS },
                     )

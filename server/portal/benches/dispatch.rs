@@ -128,7 +128,7 @@ async fn main() {
         .lease_trial(
             probe.id,
             &probe.cell_class,
-            &["scooping".into()],
+            &[portal_protocol::Task::Scooping],
             "lease",
             portal_store::LeaseTerms { now: portal_store::now_millis(), lease_ms: 60_000, usage_window_ms: 86_400_000 },
         )

@@ -113,7 +113,7 @@ fn check_hello(robot: &Robot, msg: WorkerMessage) -> Result<(Vec<String>, String
         }
     }
     let registered = robot.task_list();
-    if let Some(t) = tasks.iter().find(|t| !registered.contains(t)) {
+    if let Some(t) = tasks.iter().find(|t| !t.parse().is_ok_and(|t| registered.contains(&t))) {
         return Err((close::BAD_MESSAGE, format!("robot is not registered for task {t:.40}")));
     }
     let bad_name = |c: &String| c.is_empty() || c.len() > 32 || !c.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_".contains(ch));

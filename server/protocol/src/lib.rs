@@ -73,5 +73,5 @@ pub mod worker;
 
 pub use cell::CellClass;
 pub use role::Role;
-pub use state::{SubmissionState, TrialState};
+pub use state::{Hold, SubmissionState, TrialState};
 pub use task::Task;

@@ -29,6 +29,17 @@ impl TrialState {
 }
 
 text_enum! {
+    /// Why a robot is out of service, independent of its connection (`robots.hold`, under a
+    /// `CHECK` constraint; no hold is NULL).
+    pub enum Hold ("robot hold") {
+        /// A self-check failed; an admin clears it.
+        Quarantined => "quarantined",
+        /// An admin took it out of service.
+        Maintenance => "maintenance",
+    }
+}
+
+text_enum! {
     pub enum SubmissionState ("submission state") {
         Validating => "validating",
         Rejected => "rejected",

@@ -31,7 +31,7 @@ pub trait EvaluationStore: Send + Sync {
         &self,
         robot_id: i64,
         cell_class: &CellClass,
-        tasks: &[String],
+        tasks: &[Task],
         lease_id: &str,
         terms: LeaseTerms,
     ) -> StoreResult<Option<Trial>>;
@@ -195,7 +195,7 @@ impl EvaluationStore for SqlStore {
         &self,
         robot_id: i64,
         cell_class: &CellClass,
-        tasks: &[String],
+        tasks: &[Task],
         lease_id: &str,
         terms: LeaseTerms,
     ) -> StoreResult<Option<Trial>> {
@@ -204,7 +204,7 @@ impl EvaluationStore for SqlStore {
             return Ok(None);
         }
         // Any number of tasks in one parameter: task names are plain words (no commas).
-        let task_list = format!(",{},", tasks.join(","));
+        let task_list = format!(",{},", tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join(","));
         let mut tx = self.db.begin_write().await?;
         let holding: Option<i64> =
             sql("SELECT id FROM trials WHERE robot_id = $1 AND state = 'running' LIMIT 1").bind(robot_id).scalar_optional(&mut tx).await?;

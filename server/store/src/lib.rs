@@ -24,7 +24,7 @@ mod sqlite;
 use std::sync::Arc;
 
 use async_trait::async_trait;
-use portal_protocol::{CellClass, Role};
+use portal_protocol::{CellClass, Role, Task};
 
 pub use accounts::AccountStore;
 pub use blob::{BlobConfig, BlobStore};

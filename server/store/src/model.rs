@@ -105,21 +105,7 @@ pub struct AuditEntry {
     pub created_at: i64,
 }
 
-/// Why a robot is out of service, independent of its connection.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Hold {
-    Quarantined,
-    Maintenance,
-}
-
-impl Hold {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Hold::Quarantined => "quarantined",
-            Hold::Maintenance => "maintenance",
-        }
-    }
-}
+pub use portal_protocol::Hold;
 
 #[derive(Debug, Clone)]
 pub struct NewRobot {
@@ -155,8 +141,14 @@ pub struct Robot {
 }
 
 impl Robot {
-    pub fn task_list(&self) -> Vec<String> {
-        self.tasks.split(',').filter(|t| !t.is_empty()).map(str::to_owned).collect()
+    /// The tasks it is registered for (stored comma-separated; names no longer known are
+    /// skipped).
+    pub fn task_list(&self) -> Vec<portal_protocol::Task> {
+        self.tasks.split(',').filter_map(|t| t.parse().ok()).collect()
+    }
+
+    pub fn runs(&self, task: portal_protocol::Task) -> bool {
+        self.task_list().contains(&task)
     }
 
     pub fn camera_list(&self) -> Vec<String> {
@@ -164,11 +156,7 @@ impl Robot {
     }
 
     pub fn hold(&self) -> Option<Hold> {
-        match self.hold.as_deref() {
-            Some("quarantined") => Some(Hold::Quarantined),
-            Some("maintenance") => Some(Hold::Maintenance),
-            _ => None,
-        }
+        self.hold.as_deref().and_then(|h| h.parse().ok())
     }
 
     /// A connection counts as live only while heartbeats keep arriving within `stale_after_ms`,

@@ -344,7 +344,7 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     for i in 0..4 {
         robots.push(s.create_robot(new_robot(&format!("cell-{i}"), &format!("t{i}")), AuditActor::CLI).await.unwrap());
     }
-    let tasks = vec!["scooping".to_owned()];
+    let tasks = vec![Task::Scooping];
     let now = now_millis();
     // Four robots race for three trials: no trial goes to two of them. (A robot that loses a
     // race gets nothing this round; the scheduler asks again.)
@@ -391,7 +391,7 @@ async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
     let u = user(&s, "e@x.org", Role::Researcher).await;
     let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
     let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
-    let tasks = vec!["scooping".to_owned()];
+    let tasks = vec![Task::Scooping];
     let mut now = now_millis();
     for attempt in 1..=2 {
         let t = s.lease_trial(r.id, &r.cell_class, &tasks, &format!("l{attempt}"), terms(now)).await.unwrap().expect("leased");
@@ -427,7 +427,7 @@ async fn evaluation_a_stopped_trial_is_never_a_success() {
     let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
     let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
     let now = now_millis();
-    let t = s.lease_trial(r.id, &r.cell_class, &["scooping".into()], "l", terms(now)).await.unwrap().unwrap();
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     let stopped = TrialOutcome::Finished {
         reward_g: Some(35.0),
         success: Some(true),
@@ -454,7 +454,7 @@ async fn results_the_board_changes_version_when_a_submission_finishes() {
     let sub = s.create_submission(new_submission(u.id, sim.clone()), None, now_millis()).await.unwrap();
     let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
     let now = now_millis();
-    let t = s.lease_trial(r.id, &r.cell_class, &["scooping".into()], "l", terms(now)).await.unwrap().unwrap();
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     s.finish_trial(t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
     assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before);
     assert_eq!(s.finished_submissions("scooping", &sim).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);

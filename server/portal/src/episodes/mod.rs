@@ -168,7 +168,7 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         }
     };
     let task = text("task")?;
-    if !robot.task_list().contains(&task) {
+    if !task.parse().is_ok_and(|t| robot.runs(t)) {
         return Err(AppError::Invalid(format!("this robot is not registered for task {task}")));
     }
     let source = text("source")?;

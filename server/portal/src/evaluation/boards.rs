@@ -15,7 +15,7 @@ pub async fn open(app: &AppState, actor: AuditActor, task: &str, cell_class: &st
     let task: Task = task.trim().parse().map_err(|e: String| AppError::Invalid(format!("task: {e}")))?;
     let cell_class: CellClass = cell_class.trim().parse().map_err(|e| AppError::Invalid(format!("cell class: {e}")))?;
     let robots = app.store.robots().await?;
-    if !robots.iter().any(|r| r.cell_class == cell_class && r.task_list().iter().any(|t| t == task.as_str())) {
+    if !robots.iter().any(|r| r.cell_class == cell_class && r.runs(task)) {
         return Err(AppError::Invalid(format!("no registered robot of cell class {cell_class} runs {task}; register one first")));
     }
     let board = app.store.open_board(task.as_str(), &cell_class, actor).await?;

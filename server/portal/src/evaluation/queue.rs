@@ -25,7 +25,10 @@ pub async fn wait(store: &dyn Store, sub: &Submission, robots: &[Robot], now: i6
     let cells = robots
         .iter()
         .filter(|r| {
-            r.cell_class == sub.cell_class && r.task_list().contains(&sub.task) && r.hold().is_none() && r.is_connected(now, stale_after_ms)
+            r.cell_class == sub.cell_class
+                && sub.task.parse().is_ok_and(|t| r.runs(t))
+                && r.hold().is_none()
+                && r.is_connected(now, stale_after_ms)
         })
         .count()
         .max(1) as i64;

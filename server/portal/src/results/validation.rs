@@ -100,7 +100,7 @@ async fn freeze_or_record(
         .robots()
         .await?
         .into_iter()
-        .filter(|r| r.sim && r.task_list().iter().any(|t| t == task.as_str()) && app.workers.is_connected_here(r.id))
+        .filter(|r| r.sim && r.runs(task) && app.workers.is_connected_here(r.id))
         .filter(|r| matches!(r.status(now, app.robot_stale_after_ms()), RobotStatus::Idle | RobotStatus::Busy))
         .map(|r| r.id)
         .collect();

@@ -95,7 +95,7 @@ pub async fn boards(State(app): State<AppState>, ctx: RequestContext) -> AppResu
         .await?
         .into_iter()
         .map(|b| {
-            let cells = robots.iter().filter(|r| r.cell_class == b.cell_class && r.task_list().contains(&b.task)).count();
+            let cells = robots.iter().filter(|r| r.cell_class == b.cell_class && b.task.parse().is_ok_and(|t| r.runs(t))).count();
             portal_web::pages::BoardRow {
                 href: views::leaderboard_href(&b.task, &b.cell_class),
                 task: b.task,

@@ -91,7 +91,7 @@ pub async fn recording(State(app): State<AppState>, PathParams(id): PathParams<S
 pub async fn request_demo(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let to = format!("/admin/robots/{id}");
-    let Some(task) = robot.task_list().first().and_then(|t| t.parse().ok()) else {
+    let Some(task) = robot.task_list().first().copied() else {
         return Ok(redirect_with_flash(&to, FlashKind::Error, "This robot is registered for no task."));
     };
     if !robot.sim {

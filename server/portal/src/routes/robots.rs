@@ -177,11 +177,18 @@ pub async fn set_hold(
     PathParams(id): PathParams<i64>,
     crate::extract::PageForm(form): crate::extract::PageForm<HoldForm>,
 ) -> AppResult<Response> {
-    let (hold, said) = match form.hold.as_str() {
-        "quarantined" => (Some(Hold::Quarantined), "quarantined"),
-        "maintenance" => (Some(Hold::Maintenance), "in maintenance"),
-        "clear" => (None, "back in service"),
-        other => return Err(AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined, maintenance or clear"))),
+    let hold = match form.hold.as_str() {
+        "clear" => None,
+        other => Some(
+            other
+                .parse::<Hold>()
+                .map_err(|_| AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined, maintenance or clear")))?,
+        ),
+    };
+    let said = match hold {
+        Some(Hold::Quarantined) => "quarantined",
+        Some(Hold::Maintenance) => "in maintenance",
+        None => "back in service",
     };
     let reason = format!("by {}", me.email);
     let robot = app.store.set_robot_hold(Some(AuditActor::user(me.id)), id, hold, &reason).await?;
