@@ -1,7 +1,5 @@
 //! Starting real servers and talking to them like a browser or a script would.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use portal::Config;
 use portal::server::RunningServer;
 use portal_protocol::Role;
@@ -12,51 +10,10 @@ use sqlx::Connection;
 
 pub const PASSWORD: &str = "correct horse battery staple";
 
-/// The database a test runs against: a fresh PostgreSQL database when
-/// `PORTAL_TEST_DATABASE_URL` is set (dropped when this is dropped, pass or fail), otherwise a
-/// SQLite file in `dir`.
-pub struct TestDatabase {
-    pub config: DatabaseConfig,
-    /// (server URL, database name) to drop.
-    created: Option<(String, String)>,
-}
+pub use portal_store::testing::TestDatabase;
 
 pub async fn test_database(dir: &std::path::Path) -> TestDatabase {
-    match std::env::var("PORTAL_TEST_DATABASE_URL") {
-        Ok(base) if !base.is_empty() => {
-            static N: AtomicU64 = AtomicU64::new(0);
-            let name = format!(
-                "portal_test_{}_{}_{}",
-                std::process::id(),
-                N.fetch_add(1, Ordering::Relaxed),
-                uuid::Uuid::new_v4().simple().to_string().get(..8).unwrap_or("x")
-            );
-            admin_sql(&base, &format!("CREATE DATABASE \"{name}\"")).await;
-            let mut url = url::Url::parse(&base).expect("PORTAL_TEST_DATABASE_URL is a URL");
-            url.set_path(&format!("/{name}"));
-            TestDatabase { config: DatabaseConfig::Postgres { url: url.to_string() }, created: Some((base, name)) }
-        }
-        _ => TestDatabase { config: DatabaseConfig::Sqlite { path: dir.join("portal.db") }, created: None },
-    }
-}
-
-async fn admin_sql(base: &str, sql: &str) {
-    let mut conn = sqlx::PgConnection::connect(base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
-    sqlx::query(sqlx::AssertSqlSafe(sql.to_owned())).execute(&mut conn).await.unwrap_or_else(|e| panic!("{sql}: {e}"));
-}
-
-impl Drop for TestDatabase {
-    fn drop(&mut self) {
-        if let Some((base, name)) = self.created.take() {
-            // Drop cannot await: a thread with a runtime of its own. FORCE ends connections a
-            // server that was not stopped still holds.
-            let _ = std::thread::spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime");
-                rt.block_on(admin_sql(&base, &format!("DROP DATABASE IF EXISTS \"{name}\" WITH (FORCE)")));
-            })
-            .join();
-        }
-    }
+    TestDatabase::new(dir).await
 }
 
 pub struct TestServer {

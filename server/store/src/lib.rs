@@ -20,6 +20,8 @@ pub mod queue;
 mod results;
 mod robots;
 mod sqlite;
+#[cfg(feature = "testing")]
+pub mod testing;
 
 use std::sync::Arc;
 

@@ -65,38 +65,21 @@ impl RobotStore for SqlStore {
     }
 
     async fn robots(&self) -> StoreResult<Vec<Robot>> {
-        Ok(sql(concat!(
-            "SELECT ",
-            crate::columns::robot_columns!(),
-            " \
-             FROM robots ORDER BY name"
-        ))
-        .fetch_all(&self.db)
-        .await?)
+        Ok(sql(concat!("SELECT ", crate::columns::robot_columns!(), " FROM robots ORDER BY name")).fetch_all(&self.db).await?)
     }
 
     async fn robot(&self, id: i64) -> StoreResult<Option<Robot>> {
-        Ok(sql(concat!(
-            "SELECT ",
-            crate::columns::robot_columns!(),
-            " \
-             FROM robots WHERE id = $1"
-        ))
-        .bind(id)
-        .fetch_optional(&self.db)
-        .await?)
+        Ok(sql(concat!("SELECT ", crate::columns::robot_columns!(), " FROM robots WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&self.db)
+            .await?)
     }
 
     async fn robot_by_token(&self, token_hash: &str) -> StoreResult<Option<Robot>> {
-        Ok(sql(concat!(
-            "SELECT ",
-            crate::columns::robot_columns!(),
-            " \
-             FROM robots WHERE token_hash = $1"
-        ))
-        .bind(token_hash)
-        .fetch_optional(&self.db)
-        .await?)
+        Ok(sql(concat!("SELECT ", crate::columns::robot_columns!(), " FROM robots WHERE token_hash = $1"))
+            .bind(token_hash)
+            .fetch_optional(&self.db)
+            .await?)
     }
 
     async fn rotate_robot_token(&self, actor: AuditActor, id: i64, token_hash: &str, token_prefix: &str) -> StoreResult<Robot> {

@@ -8,57 +8,19 @@ use portal_protocol::worker::TrialCause;
 use portal_protocol::{CellClass, Role, Task};
 use portal_store::*;
 
-/// A store on a database of its own.
+/// A store on a database of its own (dropped with it).
 struct TestDb {
     store: Arc<dyn Store>,
+    db: portal_store::testing::TestDatabase,
     _dir: tempfile::TempDir,
-    /// (server URL, database name) of a PostgreSQL database to drop.
-    postgres: Option<(String, String)>,
 }
 
 impl TestDb {
     async fn open() -> TestDb {
         let dir = tempfile::tempdir().unwrap();
-        match std::env::var("PORTAL_TEST_DATABASE_URL") {
-            Ok(base) if !base.is_empty() => {
-                let name = format!("portal_contract_{}_{}", std::process::id(), unique());
-                admin_sql(&base, &format!("CREATE DATABASE \"{name}\"")).await;
-                let mut url = url::Url::parse(&base).expect("PORTAL_TEST_DATABASE_URL is a URL");
-                url.set_path(&format!("/{name}"));
-                let store = open(&DatabaseConfig::Postgres { url: url.to_string() }).await.unwrap();
-                TestDb { store, _dir: dir, postgres: Some((base, name)) }
-            }
-            _ => {
-                let store = open(&DatabaseConfig::Sqlite { path: dir.path().join("contract.db") }).await.unwrap();
-                TestDb { store, _dir: dir, postgres: None }
-            }
-        }
-    }
-}
-
-fn unique() -> u64 {
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static N: AtomicU64 = AtomicU64::new(0);
-    N.fetch_add(1, Ordering::Relaxed)
-}
-
-async fn admin_sql(base: &str, text: &str) {
-    use sqlx::Connection;
-    let mut conn = sqlx::PgConnection::connect(base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
-    sqlx::query(sqlx::AssertSqlSafe(text.to_owned())).execute(&mut conn).await.unwrap_or_else(|e| panic!("{text}: {e}"));
-}
-
-impl Drop for TestDb {
-    fn drop(&mut self) {
-        if let Some((base, name)) = self.postgres.take() {
-            // Drop runs outside any async context we could await in: a thread of its own.
-            std::thread::spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-                rt.block_on(admin_sql(&base, &format!("DROP DATABASE IF EXISTS \"{name}\" WITH (FORCE)")));
-            })
-            .join()
-            .unwrap();
-        }
+        let db = portal_store::testing::TestDatabase::new(dir.path()).await;
+        let store = open(&db.config).await.unwrap();
+        TestDb { store, db, _dir: dir }
     }
 }
 
@@ -153,6 +115,15 @@ fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
     }
 }
 
+/// A scooping board of `positions`, one researcher's submission on it and one simulated cell.
+async fn one_submission(s: &TestDb, positions: i64, email: &str) -> (User, Submission, Robot) {
+    board(s, positions).await;
+    let u = user(s, email, Role::Researcher).await;
+    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    (u, sub, r)
+}
+
 fn terms(now: i64) -> LeaseTerms {
     LeaseTerms { now, lease_ms: 10_000, usage_window_ms: 24 * 3600 * 1000 }
 }
@@ -173,8 +144,7 @@ fn finished(reward: f64) -> TrialOutcome {
 #[tokio::test]
 async fn accounts_users_are_unique_by_email() {
     let s = TestDb::open().await;
-    let postgres = std::env::var("PORTAL_TEST_DATABASE_URL").is_ok_and(|v| !v.is_empty());
-    assert_eq!(s.backend(), if postgres { "postgres" } else { "sqlite" });
+    assert_eq!(s.backend(), if s.db.is_postgres() { "postgres" } else { "sqlite" });
     let a = user(&s, "a@x.org", Role::Researcher).await;
     assert_eq!(s.user(a.id).await.unwrap().unwrap(), a);
     match s.create_user(new_user("a@x.org", Role::Admin), None).await {
@@ -387,10 +357,7 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
 #[tokio::test]
 async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
     let s = TestDb::open().await;
-    board(&s, 1).await;
-    let u = user(&s, "e@x.org", Role::Researcher).await;
-    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
-    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let (_, sub, r) = one_submission(&s, 1, "e@x.org").await;
     let tasks = vec![Task::Scooping];
     let mut now = now_millis();
     for attempt in 1..=2 {
@@ -407,9 +374,7 @@ async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
 #[tokio::test]
 async fn evaluation_wrong_states_are_refused() {
     let s = TestDb::open().await;
-    board(&s, 1).await;
-    let u = user(&s, "w@x.org", Role::Researcher).await;
-    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    let (u, sub, _) = one_submission(&s, 1, "w@x.org").await;
     let trial = &s.trials(sub.id).await.unwrap()[0];
     assert!(matches!(s.requeue_trial(trial.id, AuditActor::CLI).await, Err(StoreError::WrongState { what: "trial", .. })));
     s.cancel_submission(sub.id, AuditActor::user(u.id)).await.unwrap();
@@ -422,10 +387,7 @@ async fn evaluation_wrong_states_are_refused() {
 #[tokio::test]
 async fn evaluation_a_stopped_trial_is_never_a_success() {
     let s = TestDb::open().await;
-    board(&s, 1).await;
-    let u = user(&s, "c@x.org", Role::Researcher).await;
-    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
-    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let (_, sub, r) = one_submission(&s, 1, "c@x.org").await;
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     let stopped = TrialOutcome::Finished {
@@ -447,12 +409,9 @@ async fn evaluation_a_stopped_trial_is_never_a_success() {
 #[tokio::test]
 async fn results_the_board_changes_version_when_a_submission_finishes() {
     let s = TestDb::open().await;
-    board(&s, 1).await;
     let sim = CellClass::sim_default();
     let before = s.leaderboard_version("scooping", &sim).await.unwrap();
-    let u = user(&s, "v@x.org", Role::Researcher).await;
-    let sub = s.create_submission(new_submission(u.id, sim.clone()), None, now_millis()).await.unwrap();
-    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let (_, sub, r) = one_submission(&s, 1, "v@x.org").await;
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     s.finish_trial(t.id, "l", finished(25.0), 3, now + 1).await.unwrap();

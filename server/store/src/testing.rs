@@ -1,0 +1,58 @@
+//! Test databases, for this crate's contract suite and the portal's end-to-end tests alike
+//! (feature `testing`).
+
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use sqlx::Connection;
+
+use crate::DatabaseConfig;
+
+/// The database a test runs against: a fresh PostgreSQL database when
+/// `PORTAL_TEST_DATABASE_URL` is set (dropped when this is dropped, pass or fail), otherwise a
+/// SQLite file in the test's directory.
+pub struct TestDatabase {
+    pub config: DatabaseConfig,
+    /// (server URL, database name) to drop.
+    created: Option<(String, String)>,
+}
+
+impl TestDatabase {
+    pub async fn new(dir: &Path) -> TestDatabase {
+        match std::env::var("PORTAL_TEST_DATABASE_URL") {
+            Ok(base) if !base.is_empty() => {
+                static N: AtomicU64 = AtomicU64::new(0);
+                let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+                let name = format!("portal_test_{}_{}_{nanos}", std::process::id(), N.fetch_add(1, Ordering::Relaxed));
+                admin_sql(&base, &format!("CREATE DATABASE \"{name}\"")).await;
+                let mut url = url::Url::parse(&base).expect("PORTAL_TEST_DATABASE_URL is a URL");
+                url.set_path(&format!("/{name}"));
+                TestDatabase { config: DatabaseConfig::Postgres { url: url.to_string() }, created: Some((base, name)) }
+            }
+            _ => TestDatabase { config: DatabaseConfig::Sqlite { path: dir.join("portal.db") }, created: None },
+        }
+    }
+
+    pub fn is_postgres(&self) -> bool {
+        self.created.is_some()
+    }
+}
+
+async fn admin_sql(base: &str, text: &str) {
+    let mut conn = sqlx::PgConnection::connect(base).await.expect("connecting to PORTAL_TEST_DATABASE_URL");
+    sqlx::query(sqlx::AssertSqlSafe(text.to_owned())).execute(&mut conn).await.unwrap_or_else(|e| panic!("{text}: {e}"));
+}
+
+impl Drop for TestDatabase {
+    fn drop(&mut self) {
+        if let Some((base, name)) = self.created.take() {
+            // Drop cannot await: a thread with a runtime of its own. FORCE ends the connections
+            // a server that was not stopped still holds.
+            let _ = std::thread::spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime");
+                rt.block_on(admin_sql(&base, &format!("DROP DATABASE IF EXISTS \"{name}\" WITH (FORCE)")));
+            })
+            .join();
+        }
+    }
+}
