@@ -6,7 +6,7 @@ use std::time::Duration;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderName, HeaderValue, Request, header};
-use axum::middleware::from_fn_with_state;
+use axum::middleware::{from_fn, from_fn_with_state};
 use portal_store::{BlobStore, Store};
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
@@ -100,7 +100,11 @@ pub fn router(state: AppState) -> Router {
         .into_router()
         .fallback(routes::not_found)
         .method_not_allowed_fallback(routes::method_not_allowed)
-        .layer(from_fn_with_state(state.clone(), context::middleware))
+        // Request order: identify → flash → error pages → CSRF → handler (outer layers last).
+        .layer(from_fn(context::csrf))
+        .layer(from_fn(context::error_pages))
+        .layer(from_fn(context::flash))
+        .layer(from_fn_with_state(state.clone(), context::identify))
         .layer(from_fn_with_state(state.clone(), metrics::track))
         .layer(DefaultBodyLimit::max(DEFAULT_BODY_LIMIT))
         .layer(CatchPanicLayer::custom(routes::panic_response));

@@ -1,8 +1,10 @@
 //! The per-request context every page and API handler sees: who is calling (browser session,
 //! API token or nobody), the CSRF token their forms must echo, and a pending flash message.
 //!
-//! One middleware builds it, enforces CSRF on state-changing requests, and on the way out turns
-//! error responses of page routes into HTML error pages (API routes keep their JSON).
+//! Four layers, in request order: [`identify`] builds it, [`flash`] adds the pending flash,
+//! [`error_pages`] turns error responses of page routes into HTML error pages on the way out
+//! (API routes keep their JSON), and [`csrf`] enforces the CSRF token on state-changing
+//! requests.
 
 use axum::body::Body;
 use axum::extract::{FromRequestParts, Request, State};
@@ -203,7 +205,13 @@ async fn check_csrf(req: Request, expected: &str) -> Result<Request, AppError> {
     Ok(Request::from_parts(parts, Body::from(bytes)))
 }
 
-pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -> Response {
+// The request flow, outermost first (`app::router` adds them in this order):
+// `identify` → `flash` → `error_pages` → `csrf` → the handler.
+
+/// Identifies the caller (robot token, API token, browser session or nobody) and the CSRF
+/// token their forms must echo, and puts the [`RequestContext`] in the request. A bad bearer
+/// token is refused here; a dead session cookie is removed.
+pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
     let path = req.uri().path().to_owned();
     let is_api = path.starts_with("/api/");
     let now = now_millis();
@@ -264,39 +272,53 @@ pub async fn middleware(State(app): State<AppState>, req: Request, next: Next) -
             }
         },
     };
-    let flash_in = cookie(req.headers(), FLASH_COOKIE).map(str::to_owned);
-    let ctx = RequestContext { flash: flash_in.as_deref().and_then(decode_flash), principal, csrf, path: path.clone() };
-
-    // Tokens are never sent by browsers on their own, so token calls need no CSRF token.
-    let needs_csrf = is_state_changing(req.method()) && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
-    let mut req = req;
-    let mut res = if needs_csrf {
-        match check_csrf(req, &ctx.csrf).await {
-            Ok(checked) => {
-                req = checked;
-                req.extensions_mut().insert(ctx.clone());
-                next.run(req).await
-            }
-            Err(e) => e.into_response(),
-        }
-    } else {
-        req.extensions_mut().insert(ctx.clone());
-        next.run(req).await
-    };
-
-    if !is_api {
-        res = render_html_errors(&ctx, res);
-    }
-    // A flash is consumed by the first HTML page that could show it.
-    let shows_pages = res.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"text/html"));
-    let sets_flash = res.headers().get_all(header::SET_COOKIE).iter().any(|v| v.as_bytes().starts_with(FLASH_COOKIE.as_bytes()));
-    if flash_in.is_some() && !sets_flash && shows_pages {
-        cookies_out.push(removal_cookie(FLASH_COOKIE));
-    }
+    req.extensions_mut().insert(RequestContext { flash: None, principal, csrf, path });
+    let mut res = next.run(req).await;
     for c in &cookies_out {
         append_cookie(&mut res, c);
     }
     res
+}
+
+/// Hands a pending flash message to the request, and consumes it with the first HTML page
+/// that could show it (unless that response sets a new one).
+pub async fn flash(mut req: Request, next: Next) -> Response {
+    let flash_in = cookie(req.headers(), FLASH_COOKIE).map(str::to_owned);
+    if let Some(ctx) = req.extensions_mut().get_mut::<RequestContext>() {
+        ctx.flash = flash_in.as_deref().and_then(decode_flash);
+    }
+    let mut res = next.run(req).await;
+    let shows_pages = res.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"text/html"));
+    let sets_flash = res.headers().get_all(header::SET_COOKIE).iter().any(|v| v.as_bytes().starts_with(FLASH_COOKIE.as_bytes()));
+    if flash_in.is_some() && !sets_flash && shows_pages {
+        append_cookie(&mut res, &removal_cookie(FLASH_COOKIE));
+    }
+    res
+}
+
+/// Error responses of page routes become HTML error pages (or a sign-in redirect); API routes
+/// keep their JSON.
+pub async fn error_pages(req: Request, next: Next) -> Response {
+    let ctx = req.extensions().get::<RequestContext>().cloned();
+    let res = next.run(req).await;
+    match ctx {
+        Some(ctx) if !ctx.path.starts_with("/api/") => render_html_errors(&ctx, res),
+        _ => res,
+    }
+}
+
+/// State-changing requests from browsers must echo the CSRF token (header or form field);
+/// token-authenticated calls cannot be forged by a page and need none.
+pub async fn csrf(req: Request, next: Next) -> Response {
+    let Some(ctx) = req.extensions().get::<RequestContext>().cloned() else { return next.run(req).await };
+    let needs_csrf = is_state_changing(req.method()) && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
+    if !needs_csrf {
+        return next.run(req).await;
+    }
+    match check_csrf(req, &ctx.csrf).await {
+        Ok(checked) => next.run(checked).await,
+        Err(e) => e.into_response(),
+    }
 }
 
 /// Browsers get a page, not JSON: sign-in redirects for 401 and a styled error page otherwise.
