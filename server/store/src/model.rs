@@ -186,8 +186,9 @@ pub struct RobotEvent {
     pub created_at: i64,
 }
 
-/// A recording to catalogue; its file is already in the blob store under `blob_key`.
-#[derive(Debug, Clone)]
+/// A recording to catalogue; its file is already in the blob store under `blob_key`. A
+/// catalogued [`Episode`] is this plus when it was catalogued.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
 pub struct NewEpisode {
     pub id: String,
     pub robot_id: i64,
@@ -209,38 +210,27 @@ pub struct NewEpisode {
     pub qa_status: String,
     pub qa_detail: String,
     pub metadata: String,
-    /// The MP4 derived from the recording, already in the blob store, and its description.
+    /// The MP4 derived from the recording, already in the blob store, and its description
+    /// (`portal_media::VideoInfo` as JSON).
     pub video_key: Option<String>,
     pub video: Option<String>,
 }
 
-/// One catalogued episode recording.
+/// One catalogued episode recording: its fields read through to the [`NewEpisode`] it was
+/// catalogued from.
 #[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
 pub struct Episode {
-    pub id: String,
-    pub robot_id: i64,
-    pub task: String,
-    pub source: String,
-    pub actor: String,
-    pub target: String,
-    pub material: String,
-    pub location: String,
-    pub seed: Option<i64>,
-    pub reward_g: Option<f64>,
-    pub success: Option<bool>,
-    pub duration_ms: i64,
-    pub steps: i64,
-    pub frames: i64,
-    pub bytes: i64,
-    pub sha256: String,
-    pub blob_key: String,
-    pub qa_status: String,
-    pub qa_detail: String,
-    pub metadata: String,
+    #[sqlx(flatten)]
+    #[serde(flatten)]
+    pub recording: NewEpisode,
     pub created_at: i64,
-    pub video_key: Option<String>,
-    /// `portal_media::VideoInfo` as JSON.
-    pub video: Option<String>,
+}
+
+impl std::ops::Deref for Episode {
+    type Target = NewEpisode;
+    fn deref(&self) -> &NewEpisode {
+        &self.recording
+    }
 }
 
 /// Which episodes to list, newest first.

@@ -288,7 +288,7 @@ pub async fn video(
         Some(e) => app.store.episode(e).await?.ok_or_else(not_found)?,
         None => return Err(not_found()),
     };
-    let key = episode.video_key.ok_or_else(not_found)?;
+    let key = episode.recording.video_key.ok_or_else(not_found)?;
     let size = app.blobs.size(&key).await.map_err(|e| AppError::Internal(e.into()))?;
     let cache = if sub.baseline.is_some() { "public, max-age=3600" } else { "private, max-age=3600" };
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
