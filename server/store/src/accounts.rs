@@ -165,10 +165,13 @@ impl AccountStore for SqlStore {
     }
 
     async fn session(&self, token_hash: &str, now: i64) -> StoreResult<Option<Session>> {
-        let row: Option<SessionRow> = sql("SELECT u.id, u.email, u.display_name, u.role, u.disabled, u.created_at, \
-                    s.csrf_token, s.expires_at \
+        let row: Option<SessionRow> = sql(concat!(
+            "SELECT ",
+            crate::columns::user_columns_of_u!(),
+            ", s.csrf_token, s.expires_at \
              FROM sessions s JOIN users u ON u.id = s.user_id \
-             WHERE s.token_hash = $1 AND s.expires_at > $2 AND u.disabled = FALSE")
+             WHERE s.token_hash = $1 AND s.expires_at > $2 AND u.disabled = FALSE"
+        ))
         .bind(token_hash)
         .bind(now)
         .fetch_optional(&self.db)
@@ -186,9 +189,12 @@ impl AccountStore for SqlStore {
     }
 
     async fn create_api_token(&self, new: NewApiToken) -> StoreResult<ApiToken> {
-        Ok(sql("INSERT INTO api_tokens (user_id, name, token_hash, prefix, created_at, expires_at) \
+        Ok(sql(concat!(
+            "INSERT INTO api_tokens (user_id, name, token_hash, prefix, created_at, expires_at) \
              VALUES ($1, $2, $3, $4, $5, $6) \
-             RETURNING id, user_id, name, prefix, created_at, expires_at, last_used_at, revoked_at")
+             RETURNING ",
+            crate::columns::api_token_columns!()
+        ))
         .bind(new.user_id)
         .bind(&new.name)
         .bind(&new.token_hash)
@@ -201,11 +207,10 @@ impl AccountStore for SqlStore {
     }
 
     async fn list_api_tokens(&self, user_id: i64) -> StoreResult<Vec<ApiToken>> {
-        Ok(sql("SELECT id, user_id, name, prefix, created_at, expires_at, last_used_at, revoked_at \
-             FROM api_tokens WHERE user_id = $1 ORDER BY id DESC")
-        .bind(user_id)
-        .fetch_all(&self.db)
-        .await?)
+        Ok(sql(concat!("SELECT ", crate::columns::api_token_columns!(), " FROM api_tokens WHERE user_id = $1 ORDER BY id DESC"))
+            .bind(user_id)
+            .fetch_all(&self.db)
+            .await?)
     }
 
     async fn revoke_api_token(&self, user_id: i64, token_id: i64, now: i64) -> StoreResult<()> {
@@ -230,11 +235,14 @@ impl AccountStore for SqlStore {
             token_id: i64,
             last_used_at: Option<i64>,
         }
-        let row: Option<Row> = sql("SELECT u.id, u.email, u.display_name, u.role, u.disabled, u.created_at, \
-                    t.id AS token_id, t.last_used_at \
+        let row: Option<Row> = sql(concat!(
+            "SELECT ",
+            crate::columns::user_columns_of_u!(),
+            ", t.id AS token_id, t.last_used_at \
              FROM api_tokens t JOIN users u ON u.id = t.user_id \
              WHERE t.token_hash = $1 AND t.revoked_at IS NULL \
-               AND (t.expires_at IS NULL OR t.expires_at > $2) AND u.disabled = FALSE")
+               AND (t.expires_at IS NULL OR t.expires_at > $2) AND u.disabled = FALSE"
+        ))
         .bind(token_hash)
         .bind(now)
         .fetch_optional(&self.db)

@@ -9,6 +9,22 @@ macro_rules! user_columns {
 }
 pub(crate) use user_columns;
 
+/// The columns of [`crate::User`] from a join where `users` is aliased `u`.
+macro_rules! user_columns_of_u {
+    () => {
+        "u.id, u.email, u.display_name, u.role, u.disabled, u.created_at"
+    };
+}
+pub(crate) use user_columns_of_u;
+
+/// The columns of [`crate::ApiToken`].
+macro_rules! api_token_columns {
+    () => {
+        "id, user_id, name, prefix, created_at, expires_at, last_used_at, revoked_at"
+    };
+}
+pub(crate) use api_token_columns;
+
 /// The columns of [`crate::Robot`].
 macro_rules! robot_columns {
     () => {
