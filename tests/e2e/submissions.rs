@@ -44,14 +44,20 @@ fn walk(dir: &std::path::Path) -> usize {
     std::fs::read_dir(dir).map(|d| d.flatten().map(|e| if e.path().is_dir() { walk(&e.path()) } else { 1 }).sum()).unwrap_or(0)
 }
 
-#[tokio::test]
-async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counted_everywhere() {
-    let t = TestServer::start_with(|c| {
+/// A server with its two in-process simulated cells (one per task), leases long enough for
+/// whole sim episodes.
+async fn with_sim_cells() -> TestServer {
+    TestServer::start_with(|c| {
         c.sim_cells = 2;
         c.worker_heartbeat_ms = 1000;
         c.trial_lease_ms = 10_000;
     })
-    .await;
+    .await
+}
+
+#[tokio::test]
+async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counted_everywhere() {
+    let t = with_sim_cells().await;
     let user = t.create_user("diver@example.org", Role::Researcher).await;
     let token = t.token_for(&user).await;
     // dive.onnx commands joint targets that put the scoop through the table.
@@ -94,12 +100,7 @@ async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counte
 
 #[tokio::test]
 async fn the_example_package_is_evaluated_on_all_36_trials() {
-    let t = TestServer::start_with(|c| {
-        c.sim_cells = 2;
-        c.worker_heartbeat_ms = 1000;
-        c.trial_lease_ms = 10_000;
-    })
-    .await;
+    let t = with_sim_cells().await;
     let user = t.create_user("researcher@example.org", Role::Researcher).await;
     let token = t.token_for(&user).await;
     let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap();
