@@ -46,6 +46,16 @@ async fn login_goes_back_to_next_but_never_off_site() {
     let res =
         b.post_form("/login", &[("_csrf", &csrf), ("email", "bo@example.org"), ("password", PASSWORD), ("next", "//evil.example/")]).await;
     assert_eq!(location(&res), "/");
+    // A tab or newline that browsers drop would make it `//evil.example/`; CR/LF used to answer 500.
+    for next in ["/\t/evil.example/", "/\r\n/evil.example/"] {
+        let b = t.browser();
+        let csrf = b.csrf("/login").await;
+        let res = b.post_form("/login", &[("_csrf", &csrf), ("email", "bo@example.org"), ("password", PASSWORD), ("next", next)]).await;
+        assert_eq!((res.status(), location(&res)), (StatusCode::SEE_OTHER, "/".to_owned()), "{next:?}");
+        // Signed in, GET /login with it goes home too.
+        let res = b.get(&format!("/login?next={}", url::form_urlencoded::byte_serialize(next.as_bytes()).collect::<String>())).await;
+        assert_eq!(location(&res), "/", "{next:?}");
+    }
 }
 
 #[tokio::test]

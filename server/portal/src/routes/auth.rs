@@ -16,10 +16,18 @@ use crate::context::{
 use crate::error::{AppError, AppResult};
 use crate::extract::{PageForm, QueryParams};
 
-/// Only local paths, so a crafted link cannot bounce a fresh login to another site.
+/// Only a path on this site, so a crafted link cannot bounce a fresh login to another one.
+/// The candidate is parsed the way browsers parse it (WHATWG: tabs and newlines dropped, `\`
+/// read as `/`), must stay on the same origin, and what is returned is the parsed path and
+/// query, percent-encoded, never the raw text.
 fn safe_next(next: Option<&str>) -> String {
-    match next {
-        Some(n) if n.starts_with('/') && !n.starts_with("//") && !n.contains('\\') && n.len() < 2000 => n.to_owned(),
+    let Some(n) = next.filter(|n| n.starts_with('/') && n.len() < 2000) else { return "/".to_owned() };
+    let base = url::Url::parse("http://portal.invalid/").expect("a valid base URL");
+    match base.join(n) {
+        Ok(u) if u.origin() == base.origin() => match u.query() {
+            Some(q) => format!("{}?{q}", u.path()),
+            None => u.path().to_owned(),
+        },
         _ => "/".to_owned(),
     }
 }
@@ -150,5 +158,13 @@ mod tests {
         assert_eq!(safe_next(Some("https://evil.example")), "/");
         assert_eq!(safe_next(Some("/\\evil.example")), "/");
         assert_eq!(safe_next(None), "/");
+        // Browsers drop tabs and newlines, so these are `//evil.example/`.
+        assert_eq!(safe_next(Some("/\t/evil.example/")), "/");
+        assert_eq!(safe_next(Some("/\r\n/evil.example/")), "/");
+        assert_eq!(safe_next(Some("/\n\\evil.example")), "/");
+        // What stays on the site comes back parsed: no raw control characters in a header.
+        assert_eq!(safe_next(Some("/account?tab=tokens")), "/account?tab=tokens");
+        assert_eq!(safe_next(Some("/a\r\nSet-Cookie: x")), "/aSet-Cookie:%20x");
+        assert_eq!(safe_next(Some("/leaderboard/scooping?cell_class=panda-real")), "/leaderboard/scooping?cell_class=panda-real");
     }
 }
