@@ -77,6 +77,23 @@ async fn secure_cookies_when_served_over_https() {
         .find(|v| v.starts_with("portal_session="))
         .expect("session cookie");
     assert!(session.contains("Secure") && session.contains("HttpOnly") && session.contains("SameSite=Lax"), "{session}");
+    assert_eq!(res.headers()["strict-transport-security"], "max-age=31536000; includeSubDomains");
+    // Every cookie carries Secure: the flash of a redirect, the CSRF cookie, removals.
+    let b = t.browser();
+    let csrf = b.csrf("/signup").await;
+    let res = b.post_form("/logout", &[("_csrf", &csrf)]).await;
+    let login = t.browser().login("sec@example.org", PASSWORD).await;
+    let mut cookies: Vec<String> = Vec::new();
+    for r in [&res, &login] {
+        cookies.extend(r.headers().get_all("set-cookie").iter().map(|v| v.to_str().unwrap().to_owned()));
+    }
+    assert!(cookies.iter().any(|c| c.starts_with("portal_flash=")), "{cookies:?}");
+    for c in &cookies {
+        assert!(c.split(';').any(|p| p.trim() == "Secure"), "{c}");
+    }
+    // Plain http deployments send no HSTS.
+    let plain = TestServer::start().await;
+    assert!(plain.browser().get("/").await.headers().get("strict-transport-security").is_none());
 }
 
 #[tokio::test]

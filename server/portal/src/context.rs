@@ -277,7 +277,28 @@ pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next)
     for c in &cookies_out {
         append_cookie(&mut res, c);
     }
+    if app.config.secure_cookies() {
+        secure_every_cookie(&mut res);
+    }
     res
+}
+
+/// Behind an `https://` public URL every cookie the response sets carries `Secure`, whichever
+/// handler or layer built it (flash and removal cookies included).
+fn secure_every_cookie(res: &mut Response) {
+    let all: Vec<header::HeaderValue> = res.headers().get_all(header::SET_COOKIE).iter().cloned().collect();
+    res.headers_mut().remove(header::SET_COOKIE);
+    for v in all {
+        let secure = v.to_str().is_ok_and(|s| s.split(';').any(|part| part.trim().eq_ignore_ascii_case("secure")));
+        let v = if secure {
+            v
+        } else {
+            let mut bytes = v.as_bytes().to_vec();
+            bytes.extend_from_slice(b"; Secure");
+            header::HeaderValue::from_bytes(&bytes).unwrap_or(v)
+        };
+        res.headers_mut().append(header::SET_COOKIE, v);
+    }
 }
 
 /// Hands a pending flash message to the request, and consumes it with the first HTML page
