@@ -216,7 +216,7 @@ async fn predicted_queue_order_is_the_order_trials_start() {
                     .unwrap()
                     .expect("a queued trial");
                 let done = direct_finish();
-                assert!(store.finish_trial(leased.id, "direct", done, 3, now).await.unwrap());
+                assert!(store.finish_trial(leased.robot_id.unwrap(), leased.id, "direct", done, 3, now).await.unwrap());
                 ran.push(leased.submission_id);
             }
             ran
@@ -535,5 +535,40 @@ async fn busy_heartbeats_renew_a_lease_and_silence_loses_it() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     assert_eq!(status(&t, &token, id).await.state, "running");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_result_for_another_robots_lease_is_refused_and_recorded() {
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("forged@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    submit(&t, &token, "one").await;
+    let (_, a_token) = t.register_robot("cell-a", &["scooping"]).await;
+    let mut a = FakeCell::connect(&t.base, &a_token, "scooping").await;
+    let leased = a.next_trial(Duration::from_secs(10)).await.expect("a trial");
+    // Another cell presents a's lease (a forged or crossed report).
+    let (b_id, b_token) = t.register_robot("cell-b", &["scooping"]).await;
+    let mut b = FakeCell::connect(&t.base, &b_token, "scooping").await;
+    b.finish(&leased, 99.0).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !t.store().robot_events(b_id, 20).await.unwrap().iter().any(|e| e.kind == "report_refused") {
+        assert!(Instant::now() < deadline, "the refusal was never recorded");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+    assert_eq!((trial.state, trial.reward_g), (portal_protocol::TrialState::Running, None), "nothing changed");
+    // The holder's own report is taken.
+    a.finish(&leased, 30.0).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+        if trial.state == portal_protocol::TrialState::Finished {
+            assert_eq!(trial.reward_g, Some(30.0));
+            break;
+        }
+        assert!(Instant::now() < deadline, "the holder's result was not recorded");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     t.stop().await;
 }

@@ -1,5 +1,5 @@
-//! Admin alerts beyond the admin pages: when a robot is quarantined by a failed self-check, a
-//! JSON notice is POSTed to the configured `alert_webhook_url` (Slack-style incoming webhooks,
+//! Admin alerts beyond the admin pages: when a robot is quarantined by a failed self-check or
+//! reports a result for a trial it does not hold, a JSON notice is POSTed to the configured `alert_webhook_url` (Slack-style incoming webhooks,
 //! a pager bridge, ...). Delivery is best effort with a few retries and never blocks the
 //! worker connection that caused it.
 
@@ -24,10 +24,19 @@ impl Alerts {
     }
 
     pub fn robot_quarantined(&self, robot: &Robot, reason: &str) {
+        self.send("robot.quarantined", robot, &format!("Robot {} was quarantined: {reason}", robot.name), reason);
+    }
+
+    /// A robot reported a result for a trial it does not hold.
+    pub fn robot_report_refused(&self, robot: &Robot, reason: &str) {
+        self.send("robot.report_refused", robot, &format!("Robot {} {reason}", robot.name), reason);
+    }
+
+    fn send(&self, event: &str, robot: &Robot, text: &str, reason: &str) {
         let Some((client, url)) = self.hook.clone() else { return };
         let body = json!({
-            "event": "robot.quarantined",
-            "text": format!("Robot {} was quarantined: {reason}", robot.name),
+            "event": event,
+            "text": text,
             "robot": {"id": robot.id, "name": robot.name, "url": format!("{}/admin/robots/{}", self.portal, robot.id)},
             "reason": reason,
             "at": portal_store::now_millis(),

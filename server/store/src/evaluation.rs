@@ -40,9 +40,18 @@ pub trait EvaluationStore: Send + Sync {
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
     /// Extends the leases a robot holds (its heartbeats); returns how many.
     async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
-    /// Records how a leased trial ended; `false` when the lease is no longer valid (expired
-    /// and re-queued, or cancelled), in which case nothing changes.
-    async fn finish_trial(&self, trial_id: i64, lease_id: &str, outcome: TrialOutcome, max_attempts: i64, now: i64) -> StoreResult<bool>;
+    /// Records how a leased trial ended, reported by `robot_id`; `false` when that robot does
+    /// not hold the lease (it expired and was re-queued, was cancelled, or is another robot's),
+    /// in which case nothing changes.
+    async fn finish_trial(
+        &self,
+        robot_id: i64,
+        trial_id: i64,
+        lease_id: &str,
+        outcome: TrialOutcome,
+        max_attempts: i64,
+        now: i64,
+    ) -> StoreResult<bool>;
     /// Re-queues trials whose lease expired (or marks them robot faults after
     /// `max_attempts`); returns their ids.
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>>;
@@ -277,12 +286,21 @@ impl EvaluationStore for SqlStore {
             .await?)
     }
 
-    async fn finish_trial(&self, trial_id: i64, lease_id: &str, outcome: TrialOutcome, max_attempts: i64, now: i64) -> StoreResult<bool> {
+    async fn finish_trial(
+        &self,
+        robot_id: i64,
+        trial_id: i64,
+        lease_id: &str,
+        outcome: TrialOutcome,
+        max_attempts: i64,
+        now: i64,
+    ) -> StoreResult<bool> {
         let mut tx = self.db.begin_write().await?;
         let held: Option<(i64, i64)> =
-            sql("SELECT submission_id, attempts FROM trials WHERE id = $1 AND lease_id = $2 AND state = 'running'")
+            sql("SELECT submission_id, attempts FROM trials WHERE id = $1 AND lease_id = $2 AND robot_id = $3 AND state = 'running'")
                 .bind(trial_id)
                 .bind(lease_id)
+                .bind(robot_id)
                 .fetch_optional(&mut tx)
                 .await?;
         let Some((submission_id, attempts)) = held else { return Ok(false) };

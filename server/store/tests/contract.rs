@@ -347,9 +347,17 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     assert!(s.lease_trial(real.id, &real.cell_class, &tasks, "x", terms(now)).await.unwrap().is_none());
     let trial = s.trial(leased[0]).await.unwrap().unwrap();
     let lease = trial.lease_id.clone().unwrap();
-    assert!(!s.finish_trial(trial.id, "not-the-lease", finished(30.0), 3, now).await.unwrap(), "a stale lease is ignored");
-    assert!(s.finish_trial(trial.id, &lease, finished(30.0), 3, now).await.unwrap());
-    assert!(!s.finish_trial(trial.id, &lease, finished(99.0), 3, now).await.unwrap(), "finished once");
+    assert!(
+        !s.finish_trial(trial.robot_id.unwrap(), trial.id, "not-the-lease", finished(30.0), 3, now).await.unwrap(),
+        "a stale lease is ignored"
+    );
+    assert!(s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(30.0), 3, now).await.unwrap());
+    assert!(!s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(99.0), 3, now).await.unwrap(), "finished once");
+    // Another robot presenting a running trial's lease is refused.
+    let other = s.trial(leased[1]).await.unwrap().unwrap();
+    let intruder = robots.iter().find(|r| Some(r.id) != other.robot_id).unwrap();
+    assert!(!s.finish_trial(intruder.id, other.id, other.lease_id.as_deref().unwrap(), finished(99.0), 3, now).await.unwrap());
+    assert_eq!(s.trial(other.id).await.unwrap().unwrap().state, portal_protocol::TrialState::Running, "nothing changed");
     assert_eq!(s.trial(trial.id).await.unwrap().unwrap().reward_g, Some(30.0));
     let _ = sub;
 }
@@ -398,7 +406,7 @@ async fn evaluation_a_stopped_trial_is_never_a_success() {
         episode_id: None,
         stop: Some((TrialCause::Collision, "the tool went 12 mm into the table".into())),
     };
-    assert!(s.finish_trial(t.id, "l", stopped, 3, now).await.unwrap());
+    assert!(s.finish_trial(r.id, t.id, "l", stopped, 3, now).await.unwrap());
     let t = s.trial(t.id).await.unwrap().unwrap();
     assert_eq!((t.success, t.reward_g, t.cause()), (Some(false), Some(35.0), Some(TrialCause::Collision)));
     assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished);
@@ -414,7 +422,7 @@ async fn results_the_board_changes_version_when_a_submission_finishes() {
     let (_, sub, r) = one_submission(&s, 1, "v@x.org").await;
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
-    s.finish_trial(t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
+    s.finish_trial(r.id, t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
     assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before);
     assert_eq!(s.finished_submissions("scooping", &sim).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
     assert_eq!(s.trial_results("scooping", &sim).await.unwrap().len(), 1);

@@ -79,7 +79,7 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
             dispatched += 1;
         } else {
             let outcome = TrialOutcome::RobotFault { error: "the robot's connection went away before dispatch".into() };
-            app.store.finish_trial(trial.id, &lease_id, outcome, max_attempts, now).await?;
+            app.store.finish_trial(robot.id, trial.id, &lease_id, outcome, max_attempts, now).await?;
         }
     }
     Ok(dispatched)
