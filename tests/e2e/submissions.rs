@@ -271,6 +271,7 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
             "paper_url must be an http",
         ),
         ("no file", Form::new().text("task", "pouring").text("name", "a"), StatusCode::UNPROCESSABLE_ENTITY, "attach the policy package"),
+        ("no file chosen in the browser", form("pouring", "a", Vec::new()), StatusCode::UNPROCESSABLE_ENTITY, "choose a package file"),
     ];
     for (what, form, want, says) in cases {
         let (got, _, error) = json_error(submit(&t, &token, form).await).await;

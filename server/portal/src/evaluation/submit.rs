@@ -156,6 +156,10 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
     let temp = TempFile::new(&app.config.storage.data_dir, "package").await?;
     let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
+    // A browser form sent without a chosen file carries an empty `package` part.
+    if bytes == 0 {
+        return Err(AppError::Invalid("choose a package file (.tar or .tar.gz) to upload".into()));
+    }
     let (task, cell_class, fields) = fields.checked()?;
     // A closed board is refused before the package is checked: the answer is the same.
     if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
