@@ -1,6 +1,6 @@
 //! Admin alerts beyond the admin pages: when a robot is quarantined by a failed self-check or
-//! reports a result for a trial it does not hold, a JSON notice is POSTed to the configured `alert_webhook_url` (Slack-style incoming webhooks,
-//! a pager bridge, ...). Delivery is best effort with a few retries and never blocks the
+//! reports a result for a trial it does not hold, a JSON notice is POSTed to the configured
+//! `alert_webhook_url` (Slack-style incoming webhooks, a pager bridge, ...). Delivery is best effort with a few retries and never blocks the
 //! worker connection that caused it.
 
 use std::time::Duration;

@@ -32,7 +32,7 @@ pub struct App {
     pub metrics: Metrics,
     /// The robot workers connected to this server, by robot id.
     pub workers: WorkerHub,
-    /// Outgoing alert webhooks (quarantined cells).
+    /// Outgoing alert webhooks (quarantined cells, refused robot reports).
     pub alerts: crate::alerts::Alerts,
     /// Wakes this server's scheduler (a new submission, a finished trial, an idle robot).
     pub scheduler_wake: tokio::sync::Notify,

@@ -163,7 +163,6 @@ pub fn session_cookie(app: &AppState, secret: String) -> Cookie<'static> {
     Cookie::build((SESSION_COOKIE, secret))
         .path("/")
         .http_only(true)
-        .secure(app.config.secure_cookies())
         .same_site(SameSite::Lax)
         .max_age(cookie::time::Duration::seconds(app.config.session_ttl_secs as i64))
         .build()
@@ -259,14 +258,8 @@ pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next)
                 let fresh = secrets::random_token("");
                 // API clients never need it; a fresh value that was never sent cannot match.
                 if !is_api {
-                    cookies_out.push(
-                        Cookie::build((CSRF_COOKIE, fresh.clone()))
-                            .path("/")
-                            .http_only(true)
-                            .secure(app.config.secure_cookies())
-                            .same_site(SameSite::Strict)
-                            .build(),
-                    );
+                    cookies_out
+                        .push(Cookie::build((CSRF_COOKIE, fresh.clone())).path("/").http_only(true).same_site(SameSite::Strict).build());
                 }
                 fresh
             }
@@ -284,7 +277,8 @@ pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next)
 }
 
 /// Behind an `https://` public URL every cookie the response sets carries `Secure`, whichever
-/// handler or layer built it (flash and removal cookies included).
+/// handler or layer built it (session, CSRF, flash and removal cookies): the one place that
+/// decides it, so cookie builders leave it out.
 fn secure_every_cookie(res: &mut Response) {
     let all: Vec<header::HeaderValue> = res.headers().get_all(header::SET_COOKIE).iter().cloned().collect();
     res.headers_mut().remove(header::SET_COOKIE);

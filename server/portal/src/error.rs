@@ -117,7 +117,9 @@ impl From<StoreError> for AppError {
         match e {
             StoreError::NotFound(what) => AppError::NotFound(format!("{what} not found")),
             StoreError::Conflict(m) => AppError::Conflict(m),
-            e @ (StoreError::LastAdmin | StoreError::WrongState { .. }) => AppError::Conflict(e.to_string()),
+            e @ (StoreError::LastAdmin | StoreError::WrongState { .. } | StoreError::LeaseHeldByAnother { .. }) => {
+                AppError::Conflict(e.to_string())
+            }
             e @ (StoreError::DailyQuota { .. } | StoreError::ConcurrentQuota { .. }) => AppError::QuotaExceeded(e.to_string()),
             e @ StoreError::BoardClosed { .. } => AppError::Invalid(e.to_string()),
             other => AppError::Internal(other.into()),
@@ -192,6 +194,7 @@ mod tests {
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "not open for submissions",
             ),
+            (StoreError::LeaseHeldByAnother { trial_id: 7 }, StatusCode::CONFLICT, "trial 7 is held by another robot"),
             (StoreError::NotFound("robot"), StatusCode::NOT_FOUND, "robot not found"),
             (StoreError::Conflict("an account with this email already exists".into()), StatusCode::CONFLICT, "already exists"),
             (StoreError::NoTrialGrid { task: "pouring".into() }, StatusCode::INTERNAL_SERVER_ERROR, "internal error"),

@@ -168,16 +168,26 @@ pub fn leaderboard_href(task: &str, cell_class: &portal_protocol::CellClass) -> 
     }
 }
 
-pub fn public_link(url: &str) -> Option<String> {
+/// A submission as the API lists it (creation, lists, cancellation).
+pub fn submission_created(s: &portal_store::Submission) -> portal_protocol::api::SubmissionCreated {
+    portal_protocol::api::SubmissionCreated {
+        id: s.id,
+        url: format!("/submissions/{}", s.id),
+        state: s.state.to_string(),
+        inference_ms: s.inference_ms,
+    }
+}
+
+fn public_link(url: &str) -> Option<String> {
     let u = url::Url::parse(url).ok()?;
     matches!(u.scheme(), "http" | "https").then(|| u.to_string())
 }
 
-pub fn pct(v: Option<f64>) -> String {
+fn pct(v: Option<f64>) -> String {
     v.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
 }
 
-pub fn split_cell(s: &portal_protocol::api::Stats) -> String {
+fn split_cell(s: &portal_protocol::api::Stats) -> String {
     if s.trials == 0 {
         return "—".into();
     }

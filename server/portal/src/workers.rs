@@ -253,7 +253,8 @@ async fn run(
                         let max_attempts = app.config.trial_max_attempts as i64;
                         match app.store.finish_trial(robot.id, trial_id, &lease_id, outcome, max_attempts, now_millis()).await {
                             Ok(true) => tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded"),
-                            Ok(false) => refused_result(app, robot, trial_id, &lease_id).await,
+                            Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
+                            Err(e @ portal_store::StoreError::LeaseHeldByAnother { .. }) => refused_report(app, robot, &e.to_string()).await,
                             Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed"),
                         }
                         app.notify_results();
@@ -287,20 +288,10 @@ async fn run(
     }
 }
 
-/// A result the store did not take: usually a lease that expired or was cancelled meanwhile
-/// (logged); but a running trial's lease presented by a robot that does not hold it is a
-/// forged or crossed report, refused with a history entry and an alert.
-async fn refused_result(app: &AppState, robot: &portal_store::Robot, trial_id: i64, lease_id: &str) {
-    let trial = match app.store.trial(trial_id).await {
-        Ok(t) => t,
-        Err(e) => return tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "checking a refused result failed"),
-    };
-    let anothers = trial.is_some_and(|t| t.lease_id.as_deref() == Some(lease_id) && t.robot_id != Some(robot.id));
-    if !anothers {
-        return tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored");
-    }
-    let why = format!("reported a result for trial {trial_id}, whose lease another robot holds; refused");
-    tracing::warn!(robot_id = robot.id, trial = trial_id, "{why}");
+/// A report for a trial another robot holds: refused, with a history entry and an alert.
+async fn refused_report(app: &AppState, robot: &portal_store::Robot, why: &str) {
+    let why = format!("reported a result it has no lease for ({why}); refused");
+    tracing::warn!(robot_id = robot.id, "{why}");
     if let Err(e) = app.store.record_robot_event(robot.id, "report_refused", &why).await {
         tracing::error!(robot_id = robot.id, error = %e, "recording a refused report failed");
     }

@@ -105,15 +105,17 @@ struct Tool {
 }
 
 fn tool_for(task: Task) -> Tool {
-    // Both containers open towards the flange: bottom farther out along the flange's z axis.
-    let flip = Mat4::from_rotation_x(std::f32::consts::PI);
     match task {
-        Task::Scooping => Tool { shape: Shape::Square, inner_width: 0.07, height: 0.025, in_flange: scoop_in_flange(0.025) },
+        Task::Scooping => {
+            let height = 0.025;
+            Tool { shape: Shape::Square, inner_width: 0.07, height, in_flange: scoop_in_flange(height) }
+        }
         Task::Pouring => Tool {
             shape: Shape::Octagon,
             inner_width: 0.07,
             height: 0.09,
-            in_flange: Mat4::from_translation(Vec3::new(0.0, 0.0, 0.20)) * flip,
+            // Opening towards the flange (as in TOTO): the bottom farther out along its z axis.
+            in_flange: Mat4::from_translation(Vec3::new(0.0, 0.0, 0.20)) * Mat4::from_rotation_x(std::f32::consts::PI),
         },
     }
 }
@@ -137,9 +139,13 @@ fn scoop_in_flange(height: f32) -> Mat4 {
 pub const SOURCE_BOWL: (f32, f32) = (0.45, -0.24);
 const SOURCE_WIDTH: f32 = 0.14;
 const SOURCE_HEIGHT: f32 = 0.06;
-/// The source bowl holds the same bulk volume of every material: as much as this many beans
-/// (5.5 mm radius) take, so finer material comes in more, smaller grains.
-const SOURCE_FILL_BEANS: f32 = 360.0;
+/// The source bowl holds the same volume of grains of every material (that of 360 beans of
+/// 5.5 mm radius), so finer material comes in more, smaller grains.
+const SOURCE_FILL_M3: f32 = 360.0 * sphere_volume(0.0055);
+
+const fn sphere_volume(r: f32) -> f32 {
+    4.0 / 3.0 * std::f32::consts::PI * r * r * r
+}
 
 fn pose_of(m: Mat4) -> Pose {
     let (_, r, t) = m.to_scale_rotation_translation();
@@ -264,7 +270,7 @@ impl Sim {
                         .insert_collider(ColliderBuilder::new(shape).position(pose).user_data(rgb_data([200, 200, 200])), Some(source));
                     obstacles.push((h, "source bowl"));
                 }
-                (f, SOURCE_WIDTH, (SOURCE_FILL_BEANS * (0.0055 / r).powi(3)).round() as usize)
+                (f, SOURCE_WIDTH, (SOURCE_FILL_M3 / sphere_volume(r)).round() as usize)
             }
             Task::Pouring => (tool_pose, tool.inner_width, 150),
         };
@@ -603,6 +609,11 @@ pub fn success_threshold_g(task: Task) -> f32 {
     task.success_threshold_g()
 }
 
+/// Joint targets that drive the tool down through the table in front of the robot, as the
+/// `dive.onnx` test policy (`tests/fixtures/policies/make_fixtures.py`) commands them.
+#[cfg(test)]
+pub(crate) const DIVE: Joints = [0.0, 1.0, 0.0, -2.5, 0.0, 3.5, 0.785];
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -640,9 +651,13 @@ mod tests {
         assert_eq!(sim.gripper(), 1.0);
     }
 
-    /// Joint targets that drive the tool down through the table in front of the robot (the
-    /// `dive` test policy commands them).
-    pub(crate) const DIVE: Joints = [0.0, 1.0, 0.0, -2.5, 0.0, 3.5, 0.785];
+    #[test]
+    fn the_source_bowl_holds_the_same_volume_of_every_material() {
+        for (material, grains) in [("beans", 360), ("lentils", 479), ("rice", 657), ("pasta", 218)] {
+            let sim = Sim::new(&Conditions::new(Task::Scooping, "white-square-bowl", material, Location::FrontLeft, 1)).unwrap();
+            assert_eq!(sim.particle_count(), grains, "{material}");
+        }
+    }
 
     #[test]
     fn driving_into_the_table_is_a_collision_that_stops_the_arm_there() {

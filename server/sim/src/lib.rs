@@ -162,7 +162,7 @@ pub mod self_check {
             assert!(checks.iter().all(|c| c.passed), "{checks:?}");
             // An arm a collision stopped is recovered and homed, and the cell passes.
             let mut sim = fresh_scene(Task::Scooping).unwrap();
-            let dive = Action { joints: [0.0, 1.0, 0.0, -2.5, 0.0, 3.5, 0.785], gripper: 1.0 };
+            let dive = Action { joints: crate::cell::DIVE, gripper: 1.0 };
             for _ in 0..60 {
                 sim.step(&dive);
             }

@@ -109,7 +109,7 @@ macro_rules! arg_from {
         )*
     };
 }
-arg_from!(Int: i64 => |v| v, &i64 => |v: &i64| *v, i32 => i64::from, u32 => i64::from);
+arg_from!(Int: i64 => |v| v, &i64 => |v: &i64| *v);
 arg_from!(Real: f64 => |v| v);
 arg_from!(Bool: bool => |v| v);
 arg_from!(Text: String => |v| v, &str => str::to_owned, &String => String::clone);

@@ -22,6 +22,10 @@ pub enum StoreError {
     /// The task has no trial grid (the server stores it at start; a setup fault).
     #[error("task {task} has no trial grid")]
     NoTrialGrid { task: String },
+    /// A robot presented the lease of a running trial that another robot holds (a forged or
+    /// crossed report).
+    #[error("the lease of trial {trial_id} is held by another robot")]
+    LeaseHeldByAnother { trial_id: i64 },
     /// The thing is in a state the change does not apply to, e.g. cancelling a finished
     /// submission.
     #[error("the {what} is {state}; only {allowed} ones can be {action}")]

@@ -40,9 +40,10 @@ pub trait EvaluationStore: Send + Sync {
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
     /// Extends the leases a robot holds (its heartbeats); returns how many.
     async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
-    /// Records how a leased trial ended, reported by `robot_id`; `false` when that robot does
-    /// not hold the lease (it expired and was re-queued, was cancelled, or is another robot's),
-    /// in which case nothing changes.
+    /// Records how a leased trial ended, reported by `robot_id`; `false` when the lease is no
+    /// longer valid (expired and re-queued, or cancelled), in which case nothing changes.
+    /// Refuses ([`StoreError::LeaseHeldByAnother`]) a running trial's lease presented by a
+    /// robot that does not hold it.
     async fn finish_trial(
         &self,
         robot_id: i64,
@@ -303,7 +304,17 @@ impl EvaluationStore for SqlStore {
                 .bind(robot_id)
                 .fetch_optional(&mut tx)
                 .await?;
-        let Some((submission_id, attempts)) = held else { return Ok(false) };
+        let Some((submission_id, attempts)) = held else {
+            let holder: Option<Option<i64>> = sql("SELECT robot_id FROM trials WHERE id = $1 AND lease_id = $2 AND state = 'running'")
+                .bind(trial_id)
+                .bind(lease_id)
+                .scalar_optional(&mut tx)
+                .await?;
+            return match holder {
+                Some(_) => Err(StoreError::LeaseHeldByAnother { trial_id }),
+                None => Ok(false),
+            };
+        };
         match outcome {
             TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id, stop } => {
                 // A stopped trial is never a success, whatever the cell said.

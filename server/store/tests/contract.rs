@@ -309,7 +309,7 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     let s = TestDb::open().await;
     board(&s, 3).await;
     let u = user(&s, "l@x.org", Role::Researcher).await;
-    let sub = s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
+    s.create_submission(new_submission(u.id, CellClass::sim_default()), None, now_millis()).await.unwrap();
     let mut robots = Vec::new();
     for i in 0..4 {
         robots.push(s.create_robot(new_robot(&format!("cell-{i}"), &format!("t{i}")), AuditActor::CLI).await.unwrap());
@@ -356,10 +356,12 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     // Another robot presenting a running trial's lease is refused.
     let other = s.trial(leased[1]).await.unwrap().unwrap();
     let intruder = robots.iter().find(|r| Some(r.id) != other.robot_id).unwrap();
-    assert!(!s.finish_trial(intruder.id, other.id, other.lease_id.as_deref().unwrap(), finished(99.0), 3, now).await.unwrap());
+    assert!(matches!(
+        s.finish_trial(intruder.id, other.id, other.lease_id.as_deref().unwrap(), finished(99.0), 3, now).await,
+        Err(StoreError::LeaseHeldByAnother { .. })
+    ));
     assert_eq!(s.trial(other.id).await.unwrap().unwrap().state, portal_protocol::TrialState::Running, "nothing changed");
     assert_eq!(s.trial(trial.id).await.unwrap().unwrap().reward_g, Some(30.0));
-    let _ = sub;
 }
 
 #[tokio::test]

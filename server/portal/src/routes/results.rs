@@ -378,10 +378,7 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
         done: bool,
     }
     let json = serde_json::to_string(&first).expect("status serialises");
-    let ended = |state: &str| {
-        state.parse::<portal_protocol::SubmissionState>().is_ok_and(|s| !s.is_active() && s != portal_protocol::SubmissionState::Validating)
-    };
-    let done = ended(&first.state);
+    let done = !sub.is_active() && sub.state != portal_protocol::SubmissionState::Validating;
     let state = S { app, id, last: json.clone(), pending: Some(json), changes, done };
     let stream = futures::stream::unfold(state, |mut s| async move {
         loop {

@@ -39,13 +39,7 @@ pub async fn create(
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
     app.scheduler_wake.notify_one();
     crate::results::offline::spawn(&app, &sub);
-    let created = SubmissionCreated {
-        id: sub.id,
-        state: sub.state.to_string(),
-        url: format!("/submissions/{}", sub.id),
-        inference_ms: sub.inference_ms,
-    };
-    Ok((StatusCode::CREATED, Json(created)).into_response())
+    Ok((StatusCode::CREATED, Json(crate::views::submission_created(&sub))).into_response())
 }
 
 #[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
@@ -60,16 +54,7 @@ pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(i
 pub async fn list(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<Vec<SubmissionCreated>>> {
     let owner = (user.role != Role::Admin).then_some(user.id);
     let subs = app.store.submissions(owner, 500).await?;
-    Ok(Json(
-        subs.into_iter()
-            .map(|s| SubmissionCreated {
-                id: s.id,
-                url: format!("/submissions/{}", s.id),
-                state: s.state.to_string(),
-                inference_ms: s.inference_ms,
-            })
-            .collect(),
-    ))
+    Ok(Json(subs.iter().map(crate::views::submission_created).collect()))
 }
 
 #[utoipa::path(post, path = "/api/v1/submissions/{id}/cancel", tag = "submissions",
@@ -87,12 +72,7 @@ pub async fn cancel(
             app.workers.send(robot, Command::Send(portal_protocol::worker::ServerMessage::CancelTrial { trial_id: t.id }));
         }
     }
-    Ok(Json(SubmissionCreated {
-        id: sub.id,
-        url: format!("/submissions/{}", sub.id),
-        state: sub.state.to_string(),
-        inference_ms: sub.inference_ms,
-    }))
+    Ok(Json(crate::views::submission_created(&sub)))
 }
 
 /// The uploaded package (owner and admins only).
