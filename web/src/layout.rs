@@ -52,10 +52,11 @@ pub struct Layout {
 }
 
 /// The main navigation: (label, href, least role that sees it; `None` = everyone).
-const NAV: [(&str, &str, Option<Role>); 5] = [
+const NAV: [(&str, &str, Option<Role>); 6] = [
     ("Leaderboard", "/leaderboard", None),
     ("Submit", "/submit", Some(Role::Researcher)),
     ("Robots", "/robots", None),
+    ("Demonstrations", "/teleop/episodes", Some(Role::Operator)),
     ("Datasets", "/datasets", None),
     ("Admin", "/admin", Some(Role::Admin)),
 ];
@@ -82,6 +83,11 @@ impl Layout {
 
     pub fn is_admin(&self) -> bool {
         self.viewer.as_ref().is_some_and(|v| v.role == Role::Admin)
+    }
+
+    /// Operators and admins drive robots and record demonstrations.
+    pub fn is_operator(&self) -> bool {
+        self.viewer.as_ref().is_some_and(|v| v.role >= Role::Operator)
     }
 }
 

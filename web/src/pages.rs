@@ -183,8 +183,10 @@ pub struct RobotRow {
     /// `sim` or `real`.
     pub kind: &'static str,
     pub tasks: String,
-    /// offline, idle, busy, quarantined, maintenance.
+    /// offline, idle, busy, quarantined, maintenance, teleop.
     pub status: String,
+    /// evaluation, teleop or maintenance.
+    pub mode: &'static str,
     pub last_seen: String,
     pub cameras: String,
     pub token_prefix: String,
@@ -556,4 +558,50 @@ pub struct RobotSummary {
     pub kind: String,
     pub tasks: String,
     pub status: String,
+}
+
+/// The operator console (`/robots/{id}/teleop`); `static/js/teleop.js` drives it.
+#[derive(Template, WebTemplate)]
+#[template(path = "teleop.html")]
+pub struct TeleopPage {
+    pub layout: Layout,
+    pub robot: RobotRow,
+    /// Ask for the lock taking it from its holder (admins).
+    pub take_over: bool,
+    /// Training conditions a take may be labelled with.
+    pub tasks: Vec<String>,
+    pub targets: Vec<String>,
+    pub materials: Vec<String>,
+    pub locations: Vec<String>,
+    /// Why the console cannot drive right now (not in teleop mode, offline), if so.
+    pub blocked: Option<String>,
+}
+
+/// One teleoperated take in `/teleop/episodes`.
+#[derive(Debug, Clone)]
+pub struct TeleopEpisodeRow {
+    pub id: String,
+    pub when: String,
+    pub robot: String,
+    pub operator: String,
+    pub conditions: String,
+    pub outcome: String,
+    pub success: String,
+    pub reward: String,
+    pub duration: String,
+    pub latency: String,
+    pub dropped_frames: String,
+    pub qa_status: String,
+    pub qa_detail: String,
+    pub notes: String,
+    pub has_video: bool,
+    pub size: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "teleop_episodes.html")]
+pub struct TeleopEpisodesPage {
+    pub layout: Layout,
+    pub all: bool,
+    pub episodes: Vec<TeleopEpisodeRow>,
 }

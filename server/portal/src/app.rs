@@ -40,6 +40,8 @@ pub struct App {
     pub results_changed: tokio::sync::watch::Sender<u64>,
     /// Built leaderboards, rebuilt when their board changes.
     pub leaderboards: crate::results::Leaderboards,
+    /// Teleop relays of the robots connected here.
+    pub teleop: crate::teleop::hub::TeleopHub,
 }
 
 /// The shared [`App`], cheap to clone (one reference count).
@@ -73,6 +75,7 @@ impl AppState {
             scheduler_wake: tokio::sync::Notify::new(),
             results_changed: tokio::sync::watch::Sender::new(0),
             leaderboards: crate::results::Leaderboards::default(),
+            teleop: Default::default(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config,
             store,

@@ -122,6 +122,10 @@ impl From<StoreError> for AppError {
             }
             e @ (StoreError::DailyQuota { .. } | StoreError::ConcurrentQuota { .. }) => AppError::QuotaExceeded(e.to_string()),
             e @ StoreError::BoardClosed { .. } => AppError::Invalid(e.to_string()),
+            StoreError::TeleopInUse { by, since_ms } => {
+                AppError::Conflict(format!("in use by {by} since {}", portal_web::fmt_time(since_ms)))
+            }
+            e @ StoreError::RobotBusy { .. } => AppError::Conflict(e.to_string()),
             other => AppError::Internal(other.into()),
         }
     }
@@ -195,6 +199,8 @@ mod tests {
                 "not open for submissions",
             ),
             (StoreError::LeaseHeldByAnother { trial_id: 7 }, StatusCode::CONFLICT, "trial 7 is held by another robot"),
+            (StoreError::TeleopInUse { by: "ada@example.org".into(), since_ms: 0 }, StatusCode::CONFLICT, "in use by ada@example.org since 1970-01-01 00:00 UTC"),
+            (StoreError::RobotBusy { trial_id: 3 }, StatusCode::CONFLICT, "running trial 3"),
             (StoreError::NotFound("robot"), StatusCode::NOT_FOUND, "robot not found"),
             (StoreError::Conflict("an account with this email already exists".into()), StatusCode::CONFLICT, "already exists"),
             (StoreError::NoTrialGrid { task: "pouring".into() }, StatusCode::INTERNAL_SERVER_ERROR, "internal error"),

@@ -25,6 +25,7 @@ pub mod routes;
 pub mod server;
 pub mod spool;
 pub mod telemetry;
+pub mod teleop;
 pub mod views;
 pub mod workers;
 

@@ -85,6 +85,7 @@ pub fn robot_row(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> port
         kind: if r.sim { "sim" } else { "real" },
         tasks: r.task_list().iter().map(|t| t.as_str()).collect::<Vec<_>>().join(", "),
         status: r.status(now, stale_after_ms).as_str().to_owned(),
+        mode: r.mode.as_str(),
         last_seen: r.last_seen_at.map(fmt_time).unwrap_or_else(|| "never".into()),
         cameras: if r.cameras.is_empty() { "—".into() } else { r.camera_list().join(", ") },
         token_prefix: r.token_prefix.clone(),
@@ -101,6 +102,7 @@ pub fn robot_info(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> por
         kind: if r.sim { "sim" } else { "real" }.into(),
         cell_class: r.cell_class.clone(),
         status: r.status(now, stale_after_ms),
+        mode: r.mode,
         last_seen_at: r.last_seen_at,
     }
 }
@@ -156,6 +158,40 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
         duration: format!("{:.1} s", e.duration_ms as f64 / 1000.0),
         size: format!("{:.1} KiB", e.bytes as f64 / 1024.0),
         qa: if e.qa_status == "passed" { "passed".into() } else { format!("failed: {}", e.qa_detail) },
+    }
+}
+
+/// A teleoperated take as `/teleop/episodes` lists it; latency and dropped frames come from
+/// the recording's metadata, as written on the worker.
+pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: String) -> portal_web::pages::TeleopEpisodeRow {
+    let meta: std::collections::BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
+    let m = |k: &str| meta.get(k).filter(|v| !v.is_empty()).cloned();
+    let ms = |k: &str| m(k).and_then(|v| v.parse::<f64>().ok()).map(|v| format!("{v:.1}"));
+    let latency = match (ms("rtt_p50_ms"), ms("rtt_p95_ms"), ms("rtt_p99_ms")) {
+        (Some(a), Some(b), Some(c)) => format!("{a} / {b} / {c} ms"),
+        _ => "—".into(),
+    };
+    let row = episode_row(e);
+    portal_web::pages::TeleopEpisodeRow {
+        id: e.id.clone(),
+        when: row.when,
+        robot,
+        operator,
+        conditions: format!("{} · {} · {} · {}", e.task, e.target, e.material, e.location),
+        outcome: m("outcome").unwrap_or_else(|| "saved".into()),
+        success: row.success.into(),
+        reward: row.reward,
+        duration: row.duration,
+        latency,
+        dropped_frames: match (m("frames_dropped"), m("frames_delivered")) {
+            (Some(d), Some(t)) => format!("{d} of {}", t.parse::<u64>().unwrap_or(0) + d.parse::<u64>().unwrap_or(0)),
+            _ => "—".into(),
+        },
+        qa_status: e.qa_status.clone(),
+        qa_detail: e.qa_detail.clone(),
+        notes: e.notes.clone(),
+        has_video: e.video_key.is_some(),
+        size: row.size,
     }
 }
 

@@ -12,7 +12,7 @@ use std::time::Duration;
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use portal_protocol::worker::{self, ServerMessage, WorkerMessage, close};
 use portal_store::{Robot, now_millis};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 
 use crate::app::AppState;
 
@@ -29,6 +29,8 @@ pub enum Command {
 struct Link {
     connection_id: String,
     tx: mpsc::Sender<Command>,
+    /// The newest teleop command (a slot, not a queue: the worker wants only the latest).
+    teleop: watch::Sender<Option<ServerMessage>>,
 }
 
 #[derive(Default)]
@@ -38,13 +40,14 @@ pub struct WorkerHub {
 
 impl WorkerHub {
     /// Makes `connection_id` the robot's live link on this server, closing an older one.
-    fn register(&self, robot_id: i64, connection_id: &str) -> mpsc::Receiver<Command> {
+    fn register(&self, robot_id: i64, connection_id: &str) -> (mpsc::Receiver<Command>, watch::Receiver<Option<ServerMessage>>) {
         let (tx, rx) = mpsc::channel(16);
-        let old = self.links.lock().expect("hub lock").insert(robot_id, Link { connection_id: connection_id.into(), tx });
+        let (teleop, teleop_rx) = watch::channel(None);
+        let old = self.links.lock().expect("hub lock").insert(robot_id, Link { connection_id: connection_id.into(), tx, teleop });
         if let Some(old) = old {
             let _ = old.tx.try_send(Command::Close(close::REPLACED, "a newer connection for this robot took over".into()));
         }
-        rx
+        (rx, teleop_rx)
     }
 
     fn unregister(&self, robot_id: i64, connection_id: &str) {
@@ -58,6 +61,16 @@ impl WorkerHub {
     pub fn send(&self, robot_id: i64, command: Command) -> bool {
         let links = self.links.lock().expect("hub lock");
         links.get(&robot_id).is_some_and(|l| l.tx.try_send(command).is_ok())
+    }
+
+    /// Replaces the robot's pending teleop command with `command`; `false` when the robot's
+    /// worker is not connected here.
+    pub fn send_teleop_command(&self, robot_id: i64, command: ServerMessage) -> bool {
+        let links = self.links.lock().expect("hub lock");
+        links.get(&robot_id).is_some_and(|l| {
+            l.teleop.send_replace(Some(command));
+            true
+        })
     }
 
     pub fn is_connected_here(&self, robot_id: i64) -> bool {
@@ -149,16 +162,19 @@ pub async fn serve_socket(app: AppState, robot: Robot, mut socket: WebSocket) {
         close_with(&mut socket, 1011, "server error; retry later").await;
         return;
     }
-    let mut commands = app.workers.register(robot.id, &connection_id);
+    let (mut commands, mut teleop_commands) = app.workers.register(robot.id, &connection_id);
     tracing::info!(robot_id = robot.id, robot = %robot.name, %agent, "worker connected");
     let interval = app.config.worker_heartbeat_ms;
     let welcome = ServerMessage::Welcome { robot_id: robot.id, name: robot.name.clone(), heartbeat_interval_ms: interval };
     let reason = if send(&mut socket, &welcome).await {
-        run(&app, &robot, &connection_id, &mut socket, &mut commands, interval).await
+        run(&app, &robot, &connection_id, &mut socket, &mut commands, &mut teleop_commands, interval).await
     } else {
         "connection lost before welcome".to_owned()
     };
     app.workers.unregister(robot.id, &connection_id);
+    if let Some(feed) = app.teleop.existing(robot.id) {
+        feed.kick(None, "the robot's worker disconnected");
+    }
     if let Err(e) = app.store.robot_disconnected(robot.id, &connection_id, &reason, now_millis()).await {
         tracing::error!(robot_id = robot.id, error = %e, "recording a worker disconnect failed");
     }
@@ -172,6 +188,7 @@ async fn run(
     connection_id: &str,
     socket: &mut WebSocket,
     commands: &mut mpsc::Receiver<Command>,
+    teleop_commands: &mut watch::Receiver<Option<ServerMessage>>,
     interval_ms: u64,
 ) -> String {
     let deadline = Duration::from_millis(interval_ms * 3);
@@ -191,11 +208,15 @@ async fn run(
                     Message::Text(t) => t,
                     Message::Ping(_) | Message::Pong(_) => continue,
                     Message::Close(_) => return "worker closed the connection".into(),
-                    Message::Binary(_) => {
-                        let why = "binary frames carry camera frames, which are only accepted during a teleop session";
-                        tracing::warn!(robot_id = robot.id, why, "protocol violation");
-                        close_with(socket, close::BAD_MESSAGE, why).await;
-                        return "protocol violation (binary frame)".into();
+                    Message::Binary(frame) => {
+                        match crate::teleop::relay_frame(app, robot.id, frame) {
+                            Ok(()) => continue,
+                            Err(why) => {
+                                tracing::warn!(robot_id = robot.id, why, "protocol violation");
+                                close_with(socket, close::BAD_MESSAGE, &why).await;
+                                return "protocol violation (binary frame)".into();
+                            }
+                        }
                     }
                 };
                 match WorkerMessage::decode(&text) {
@@ -260,6 +281,7 @@ async fn run(
                         app.notify_results();
                         app.scheduler_wake.notify_one();
                     }
+                    Ok(WorkerMessage::Teleop { session_id, report }) => crate::teleop::relay_report(app, robot.id, &session_id, report).await,
                     Ok(WorkerMessage::Hello { .. }) => {
                         close_with(socket, close::BAD_MESSAGE, "hello was already sent").await;
                         return "protocol violation (second hello)".into();
@@ -270,6 +292,12 @@ async fn run(
                         close_with(socket, close::BAD_MESSAGE, &why).await;
                         return "protocol violation (undecodable message)".into();
                     }
+                }
+            }
+            Ok(()) = teleop_commands.changed() => {
+                let command = teleop_commands.borrow_and_update().clone();
+                if let Some(m) = command && !send(socket, &m).await {
+                    return "connection lost".into();
                 }
             }
             command = commands.recv() => match command {

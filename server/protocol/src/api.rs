@@ -106,6 +106,8 @@ pub enum RobotStatus {
     Quarantined,
     /// Taken out of service by an admin for maintenance.
     Maintenance,
+    /// In teleop mode: operators drive it; the scheduler leaves it alone.
+    Teleop,
 }
 
 impl RobotStatus {
@@ -116,6 +118,7 @@ impl RobotStatus {
             RobotStatus::Busy => "busy",
             RobotStatus::Quarantined => "quarantined",
             RobotStatus::Maintenance => "maintenance",
+            RobotStatus::Teleop => "teleop",
         }
     }
 }
@@ -133,6 +136,7 @@ pub struct RobotInfo {
     /// Robot type and sim/real, e.g. `panda-sim`: the board its trials are ranked on.
     pub cell_class: CellClass,
     pub status: RobotStatus,
+    pub mode: crate::RobotMode,
     /// Unix milliseconds of the last message from the cell.
     pub last_seen_at: Option<i64>,
 }

@@ -69,9 +69,10 @@ pub mod cell;
 pub mod role;
 pub mod state;
 pub mod task;
+pub mod teleop;
 pub mod worker;
 
 pub use cell::CellClass;
 pub use role::Role;
-pub use state::{Hold, SubmissionState, TrialState};
+pub use state::{Hold, RobotMode, SubmissionState, TeleopSessionState, TrialState};
 pub use task::Task;

@@ -29,13 +29,32 @@ impl TrialState {
 }
 
 text_enum! {
-    /// Why a robot is out of service, independent of its connection (`robots.hold`, under a
-    /// `CHECK` constraint; no hold is NULL).
+    /// Why a robot is out of service whatever its mode (`robots.hold`, under a `CHECK`
+    /// constraint; no hold is NULL). Maintenance is a [`RobotMode`] since migration 0010.
     pub enum Hold ("robot hold") {
         /// A self-check failed; an admin clears it.
         Quarantined => "quarantined",
-        /// An admin took it out of service.
+    }
+}
+
+text_enum! {
+    /// What a robot is used for (`robots.mode`), set by admins (SPEC §4).
+    pub enum RobotMode ("robot mode") {
+        /// The scheduler may lease it trials.
+        Evaluation => "evaluation",
+        /// Operators drive it from the console; it is never leased a trial.
+        Teleop => "teleop",
+        /// Out of service.
         Maintenance => "maintenance",
+    }
+}
+
+text_enum! {
+    /// A console session and the control lock it holds (`teleop_sessions.state`).
+    pub enum TeleopSessionState ("teleop session state") {
+        /// Holds the robot's control lock until it expires or ends.
+        Open => "open",
+        Closed => "closed",
     }
 }
 
@@ -78,6 +97,10 @@ mod tests {
         }
         assert_eq!("done".parse::<TrialState>().unwrap_err().to_string(), "unknown trial state \"done\"");
         assert!("paused".parse::<SubmissionState>().is_err());
+        for &m in RobotMode::ALL {
+            assert_eq!(m.as_str().parse::<RobotMode>().unwrap(), m);
+        }
+        assert!("maintenance".parse::<Hold>().is_err(), "maintenance is a mode now");
         assert_eq!(TrialState::ALL.iter().filter(|s| s.counts()).count(), 2);
     }
 }

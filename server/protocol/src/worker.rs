@@ -3,13 +3,13 @@
 //! A worker (a robot cell: the simulator or a real robot's host) connects out to
 //! `GET /api/v1/worker` as a WebSocket with subprotocol [`SUBPROTOCOL`] and
 //! `Authorization: Bearer <robot token>`. Control messages are JSON text frames tagged by
-//! `type`; camera frames (later) are binary frames. `docs/protocol.md` documents every message.
+//! `type`; camera frames of a teleop session are binary frames ([`crate::teleop::FrameHeader`]). `docs/protocol.md` documents every message.
 
 use serde::{Deserialize, Serialize};
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 3;
+pub const VERSION: u32 = 4;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -76,6 +76,8 @@ pub enum WorkerMessage {
     EpisodeFailed { request_id: u64, error: String },
     /// How a leased trial ended (sent once the recording, if any, is uploaded).
     TrialResult { trial_id: i64, lease_id: String, report: TrialReport },
+    /// A report of the teleop session `session_id` (version 4).
+    Teleop { session_id: String, report: crate::teleop::WorkerReport },
 }
 
 /// The end of a trial, from the worker's side.
@@ -161,6 +163,9 @@ pub enum ServerMessage {
     RunTrial { trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions },
     /// Stop the trial now (its submission was cancelled); no result is expected.
     CancelTrial { trial_id: i64 },
+    /// A request of the teleop session `session_id` (version 4): open it, a command, a take,
+    /// a stop, close it.
+    Teleop { session_id: String, request: crate::teleop::WorkerRequest },
 }
 
 /// What acts in a trial.
@@ -288,7 +293,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":3"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":4"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
@@ -381,6 +386,29 @@ mod tests {
         }
         let huge = format!(r#"{{"type":"heartbeat","seq":1,"busy":false,"pad":"{}"}}"#, "x".repeat(MAX_CONTROL_BYTES));
         assert!(matches!(WorkerMessage::decode(&huge), Err(DecodeError::TooLarge(_))));
+    }
+
+    #[test]
+    fn teleop_messages_nest_their_requests() {
+        use crate::teleop::{Command, WorkerReport, WorkerRequest};
+        let cmd = ServerMessage::Teleop {
+            session_id: "s".into(),
+            request: WorkerRequest::Command(Command {
+                seq: 1,
+                sent_ms: 2.0,
+                linear: [0.0; 3],
+                angular: [0.0; 3],
+                gripper: 1.0,
+                deadman: false,
+                rtt_ms: Some(3.0),
+            }),
+        };
+        let text = cmd.encode();
+        assert!(text.starts_with(r#"{"type":"teleop","session_id":"s","request":{"op":"command","seq":1"#), "{text}");
+        assert_eq!(ServerMessage::decode(&text).unwrap(), cmd);
+        let closed = WorkerMessage::Teleop { session_id: "s".into(), report: WorkerReport::Closed { reason: "bye".into() } };
+        assert_eq!(WorkerMessage::decode(&closed.encode()).unwrap(), closed);
+        assert!(ServerMessage::decode(&text.replace(r#""op":"command""#, r#""op":"self_destruct""#)).is_err());
     }
 
     proptest! {

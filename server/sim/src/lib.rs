@@ -10,6 +10,8 @@ pub mod kinematics;
 pub mod split;
 
 pub use cell::{Action, CONTROL_HZ, Sim};
+/// The linear algebra types the kinematics use, for callers that compute poses.
+pub use rapier3d::glamx::glam;
 pub use conditions::{Conditions, Lighting, Location, MATERIALS, TARGETS};
 
 pub mod self_check {

@@ -28,7 +28,7 @@ pub(crate) use api_token_columns;
 /// The columns of [`crate::Robot`].
 macro_rules! robot_columns {
     () => {
-        "id, name, robot_type, sim, cell_class, tasks, cameras, token_prefix, hold, connection_id, busy, last_seen_at, agent, created_at"
+        "id, name, robot_type, sim, cell_class, tasks, cameras, token_prefix, hold, mode, connection_id, busy, last_seen_at, agent, created_at"
     };
 }
 pub(crate) use robot_columns;
@@ -37,7 +37,7 @@ pub(crate) use robot_columns;
 macro_rules! episode_columns {
     () => {
         "id, robot_id, task, source, actor, target, material, location, seed, reward_g, success, \
-         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video"
+         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes"
     };
 }
 pub(crate) use episode_columns;
@@ -82,3 +82,12 @@ macro_rules! trial_select {
     };
 }
 pub(crate) use trial_select;
+
+/// A [`crate::TeleopSession`] joined with its operator (`s`, `u`).
+macro_rules! teleop_session_select {
+    () => {
+        "SELECT s.id, s.robot_id, s.user_id, u.email AS operator_email, s.state, s.started_at, s.expires_at, s.ended_at, s.end_reason \
+         FROM teleop_sessions s JOIN users u ON u.id = s.user_id "
+    };
+}
+pub(crate) use teleop_session_select;

@@ -37,8 +37,8 @@ impl EpisodeStore for SqlStore {
         let episode: Episode = sql(concat!(
             "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, \
              seed, reward_g, success, duration_ms, steps, frames, bytes, sha256, blob_key, \
-             qa_status, qa_detail, metadata, created_at, video_key, video) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23) \
+             qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25) \
              RETURNING ",
             crate::columns::episode_columns!()
         ))
@@ -65,6 +65,8 @@ impl EpisodeStore for SqlStore {
         .bind(now)
         .bind(&new.video_key)
         .bind(&new.video)
+        .bind(new.operator_id)
+        .bind(&new.notes)
         .fetch_one(&mut tx)
         .await?;
         let detail =
@@ -87,11 +89,14 @@ impl EpisodeStore for SqlStore {
             crate::columns::episode_columns!(),
             " FROM episodes \
              WHERE ($1 IS NULL OR robot_id = $1) AND ($2 IS NULL OR task = $2) \
+             AND ($4 IS NULL OR operator_id = $4) AND ($5 IS NULL OR source = $5) \
              ORDER BY created_at DESC, id LIMIT $3"
         ))
         .bind(filter.robot_id)
         .bind(filter.task)
         .bind(filter.limit.clamp(1, 1000))
+        .bind(filter.operator_id)
+        .bind(filter.source)
         .fetch_all(&self.db)
         .await?)
     }

@@ -35,6 +35,12 @@ pub enum StoreError {
         "the {cell_class} board of {task} is not open for submissions; only boards an admin opened (and each task's simulated board) take them"
     )]
     BoardClosed { task: String, cell_class: String },
+    /// Another operator holds the robot's control lock.
+    #[error("in use by {by}")]
+    TeleopInUse { by: String, since_ms: i64 },
+    /// The robot is running an evaluation trial; it cannot be taken for teleoperation.
+    #[error("the robot is running trial {trial_id}; wait for it to finish")]
+    RobotBusy { trial_id: i64 },
     #[error("database error: {0}")]
     Database(sqlx::Error),
     #[error("database migration failed: {0}")]

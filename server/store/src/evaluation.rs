@@ -216,6 +216,16 @@ impl EvaluationStore for SqlStore {
         // Any number of tasks in one parameter: task names are plain words (no commas).
         let task_list = format!(",{},", tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join(","));
         let mut tx = self.db.begin_write().await?;
+        // Only a robot in evaluation mode and on no hold is leased a trial, decided under the
+        // robot's row lock that mode changes take too (`TeleopStore::set_robot_mode`).
+        let lock = tx.dialect().row_lock;
+        let eligible: Option<String> = sql(sqlx::AssertSqlSafe(format!("SELECT mode FROM robots WHERE id = $1 AND hold IS NULL{lock}")))
+            .bind(robot_id)
+            .scalar_optional(&mut tx)
+            .await?;
+        if eligible.as_deref() != Some(RobotMode::Evaluation.as_str()) {
+            return Ok(None);
+        }
         let holding: Option<i64> =
             sql("SELECT id FROM trials WHERE robot_id = $1 AND state = 'running' LIMIT 1").bind(robot_id).scalar_optional(&mut tx).await?;
         if holding.is_some() {

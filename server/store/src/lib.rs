@@ -20,6 +20,7 @@ pub mod queue;
 mod results;
 mod robots;
 mod sqlite;
+mod teleop;
 #[cfg(feature = "testing")]
 pub mod testing;
 
@@ -39,6 +40,7 @@ pub use queue::{LeaseTerms, QueueSnapshot, QueuedTrial, Usage};
 pub use results::ResultStore;
 pub use robots::RobotStore;
 pub use sqlite::SqliteStore;
+pub use teleop::TeleopStore;
 
 /// Where relational data lives.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -82,7 +84,7 @@ pub async fn open(config: &DatabaseConfig) -> StoreResult<Arc<dyn Store>> {
 /// Relational persistence. Every method is a complete unit of work: a method that writes
 /// several rows does so in one transaction, so a failure leaves nothing half-written.
 #[async_trait]
-pub trait Store: AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + Send + Sync + 'static {
+pub trait Store: AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + TeleopStore + Send + Sync + 'static {
     /// `sqlite` or `postgres`.
     fn backend(&self) -> &'static str;
     /// Cheap round trip used by `/readyz`.

@@ -105,7 +105,7 @@ pub struct AuditEntry {
     pub created_at: i64,
 }
 
-pub use portal_protocol::Hold;
+pub use portal_protocol::{Hold, RobotMode, TeleopSessionState};
 
 #[derive(Debug, Clone)]
 pub struct NewRobot {
@@ -133,6 +133,8 @@ pub struct Robot {
     pub cameras: String,
     pub token_prefix: String,
     pub hold: Option<String>,
+    #[sqlx(try_from = "String")]
+    pub mode: RobotMode,
     pub connection_id: Option<String>,
     pub busy: bool,
     pub last_seen_at: Option<i64>,
@@ -167,12 +169,15 @@ impl Robot {
 
     pub fn status(&self, now: i64, stale_after_ms: i64) -> portal_protocol::api::RobotStatus {
         use portal_protocol::api::RobotStatus as S;
-        match (self.hold(), self.is_connected(now, stale_after_ms), self.busy) {
-            (Some(Hold::Quarantined), _, _) => S::Quarantined,
-            (Some(Hold::Maintenance), _, _) => S::Maintenance,
-            (None, false, _) => S::Offline,
-            (None, true, true) => S::Busy,
-            (None, true, false) => S::Idle,
+        if self.hold() == Some(Hold::Quarantined) {
+            return S::Quarantined;
+        }
+        match (self.mode, self.is_connected(now, stale_after_ms), self.busy) {
+            (RobotMode::Maintenance, _, _) => S::Maintenance,
+            (_, false, _) => S::Offline,
+            (RobotMode::Teleop, true, _) => S::Teleop,
+            (RobotMode::Evaluation, true, true) => S::Busy,
+            (RobotMode::Evaluation, true, false) => S::Idle,
         }
     }
 }
@@ -214,6 +219,9 @@ pub struct NewEpisode {
     /// (`portal_media::VideoInfo` as JSON).
     pub video_key: Option<String>,
     pub video: Option<String>,
+    /// The operator who drove a teleoperated episode (from its console session).
+    pub operator_id: Option<i64>,
+    pub notes: String,
 }
 
 /// One catalogued episode recording: its fields read through to the [`NewEpisode`] it was
@@ -238,6 +246,9 @@ impl std::ops::Deref for Episode {
 pub struct EpisodeFilter {
     pub robot_id: Option<i64>,
     pub task: Option<String>,
+    pub operator_id: Option<i64>,
+    /// Collection method, e.g. `teleop`.
+    pub source: Option<String>,
     pub limit: i64,
 }
 
@@ -444,4 +455,20 @@ pub enum TrialOutcome {
     PolicyFailed { error: String, episode_id: Option<String>, cause: portal_protocol::worker::TrialCause },
     /// The cell broke: the trial is queued again, up to the attempt limit.
     RobotFault { error: String },
+}
+
+/// A console session: while open, it holds the robot's exclusive control lock.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, sqlx::FromRow)]
+pub struct TeleopSession {
+    pub id: String,
+    pub robot_id: i64,
+    pub user_id: i64,
+    /// The operator's email at read time.
+    pub operator_email: String,
+    #[sqlx(try_from = "String")]
+    pub state: TeleopSessionState,
+    pub started_at: i64,
+    pub expires_at: i64,
+    pub ended_at: Option<i64>,
+    pub end_reason: String,
 }

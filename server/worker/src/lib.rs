@@ -8,6 +8,7 @@ pub mod episode;
 mod link;
 pub mod recording;
 mod robot;
+pub mod teleop;
 pub mod upload;
 
 pub use episode::{EpisodeOutcome, Provenance, VIDEO_HZ};

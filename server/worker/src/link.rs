@@ -29,6 +29,54 @@ struct Shared<R> {
     cancels: Arc<Mutex<std::collections::HashMap<i64, Arc<std::sync::atomic::AtomicBool>>>>,
     outbox: mpsc::UnboundedSender<WorkerMessage>,
     shutdown: watch::Receiver<bool>,
+    teleop: Arc<TeleopSlot>,
+}
+
+/// The teleop session of this cell, if one runs, and its latest state and frame.
+struct TeleopSlot {
+    state: watch::Sender<Option<portal_protocol::teleop::State>>,
+    frame: watch::Sender<Option<Vec<u8>>>,
+    active: Mutex<Option<ActiveSession>>,
+}
+
+struct ActiveSession {
+    id: String,
+    latest: Arc<Mutex<Option<crate::teleop::safety::Received>>>,
+    requests: std::sync::mpsc::Sender<crate::teleop::Request>,
+}
+
+impl TeleopSlot {
+    fn new() -> Self {
+        TeleopSlot { state: watch::channel(None).0, frame: watch::channel(None).0, active: Mutex::new(None) }
+    }
+
+    fn active_id(&self) -> Option<String> {
+        self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|a| a.id.clone())
+    }
+
+    /// Passes a request to the session `id`; `false` when no such session runs.
+    fn request(&self, id: &str, r: crate::teleop::Request) -> bool {
+        let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
+        active.as_ref().is_some_and(|a| a.id == id && a.requests.send(r).is_ok())
+    }
+
+    /// Keeps the newest command of session `id` (an older sequence number never replaces a newer one).
+    fn command(&self, id: &str, c: portal_protocol::teleop::Command) {
+        let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(a) = active.as_ref().filter(|a| a.id == id) {
+            let mut latest = a.latest.lock().unwrap_or_else(|p| p.into_inner());
+            if latest.is_none_or(|l| l.command.seq <= c.seq) {
+                *latest = Some(crate::teleop::safety::Received { command: c, at: std::time::Instant::now() });
+            }
+        }
+    }
+
+    /// Ends whatever session runs (the portal link was lost): its take is kept as interrupted.
+    fn close_active(&self, reason: &str) {
+        if let Some(a) = self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+            let _ = a.requests.send(crate::teleop::Request::Close { reason: reason.into(), link: Default::default() });
+        }
+    }
 }
 
 impl<R> Clone for Shared<R> {
@@ -41,6 +89,7 @@ impl<R> Clone for Shared<R> {
             cancels: self.cancels.clone(),
             outbox: self.outbox.clone(),
             shutdown: self.shutdown.clone(),
+            teleop: self.teleop.clone(),
         }
     }
 }
@@ -100,6 +149,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         cancels: Arc::default(),
         outbox,
         shutdown: shutdown.clone(),
+        teleop: Arc::new(TeleopSlot::new()),
     };
     tokio::spawn(upload_leftovers(shared.clone()));
     let mut backoff = Duration::from_millis(250);
@@ -112,6 +162,8 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         let mut welcomed = false;
         let mut link = Link { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
         let ended = session(&url, &config.token, &shared, &mut shutdown, &mut link).await;
+        // Safety: no console can reach the cell without the portal link.
+        shared.teleop.close_active("the link to the portal was lost");
         if welcomed {
             // The last connection worked: start over with short waits.
             backoff = Duration::from_millis(250);
@@ -397,8 +449,27 @@ async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown:
     }
     let mut seq = 0u64;
     let mut tick = tokio::time::interval(interval);
+    let mut states = shared.teleop.state.subscribe();
+    let mut frames = shared.teleop.frame.subscribe();
     loop {
         tokio::select! {
+            Ok(()) = states.changed() => {
+                let state = states.borrow_and_update().clone();
+                if let (Some(state), Some(session_id)) = (state, shared.teleop.active_id()) {
+                    let m = WorkerMessage::Teleop { session_id, report: portal_protocol::teleop::WorkerReport::State(state) };
+                    if ws.send(Message::text(m.encode())).await.is_err() {
+                        return Ended::Retry("connection lost".into());
+                    }
+                }
+            }
+            Ok(()) = frames.changed() => {
+                let frame = frames.borrow_and_update().clone();
+                if let Some(frame) = frame
+                    && ws.send(Message::binary(frame)).await.is_err()
+                {
+                    return Ended::Retry("connection lost".into());
+                }
+            }
             _ = tick.tick() => {
                 seq += 1;
                 let busy = shared.jobs.load(Ordering::SeqCst) > 0;
@@ -423,6 +494,7 @@ async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown:
                         shared.jobs.fetch_add(1, Ordering::SeqCst);
                         tokio::spawn(episode_job(shared.clone(), request_id, controller, conditions, robot_name.clone()));
                     }
+                    Ok(ServerMessage::Teleop { session_id, request }) => teleop_request(shared, session_id, request, &robot_name),
                     Ok(other) => tracing::warn!(?other, "unexpected message from the portal"),
                     Err(e) => tracing::warn!(error = %e, "undecodable message from the portal"),
                 },
@@ -443,6 +515,105 @@ async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown:
             }
         }
     }
+}
+
+/// Routes a teleop request: `open` starts a session job, the rest go to the running session.
+fn teleop_request<R: Robot>(shared: &Shared<R>, session_id: String, request: portal_protocol::teleop::WorkerRequest, robot_name: &str) {
+    use crate::teleop::Request;
+    use portal_protocol::teleop::{WorkerReport, WorkerRequest as W};
+    let r = match request {
+        W::Open { operator, conditions } => {
+            shared.jobs.fetch_add(1, Ordering::SeqCst);
+            tokio::spawn(teleop_job(shared.clone(), session_id, operator, conditions, robot_name.to_owned()));
+            return;
+        }
+        W::Command(c) => return shared.teleop.command(&session_id, c),
+        W::StartEpisode { labels, seed } => Request::Start { labels, seed },
+        W::StopEpisode { verdict, link } => Request::Stop { verdict, link },
+        W::DiscardEpisode {} => Request::Discard,
+        W::Stop {} => Request::EStop,
+        W::Close { reason, link } => Request::Close { reason, link },
+    };
+    if !shared.teleop.request(&session_id, r) {
+        let report = WorkerReport::Closed { reason: "no such teleop session runs on this cell".into() };
+        let _ = shared.outbox.send(WorkerMessage::Teleop { session_id, report });
+    }
+}
+
+/// One console session: takes the cell (after any session it replaces), runs the session
+/// loop on a blocking thread, uploads the takes it keeps and reports them in order.
+async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, operator: String, conditions: EpisodeConditions, robot_name: String) {
+    use crate::teleop::{SessionIo, SessionReport};
+    use portal_protocol::teleop::{TakeOutcome, WorkerReport};
+    let report = |report: WorkerReport| {
+        let _ = shared.outbox.send(WorkerMessage::Teleop { session_id: session_id.clone(), report });
+    };
+    // A newer session replaces an older one; a trial in progress keeps the cell.
+    shared.teleop.close_active("another console session took the cell");
+    let turn = match tokio::time::timeout(Duration::from_secs(5), shared.job_lock.clone().lock_owned()).await {
+        Ok(turn) => turn,
+        Err(_) => {
+            report(WorkerReport::Closed { reason: "the cell is busy with another job".into() });
+            job_done(&shared);
+            return;
+        }
+    };
+    let (requests, requests_rx) = std::sync::mpsc::channel();
+    let latest = Arc::new(Mutex::new(None));
+    *shared.teleop.active.lock().unwrap_or_else(|p| p.into_inner()) =
+        Some(ActiveSession { id: session_id.clone(), latest: latest.clone(), requests });
+    let (reports, mut reports_rx) = mpsc::unbounded_channel();
+    let uploader = shared.uploader.clone();
+    let io = SessionIo {
+        session_id: session_id.clone(),
+        operator,
+        robot_name,
+        conditions,
+        latest,
+        requests: requests_rx,
+        state: shared.teleop.state.clone(),
+        frame: shared.teleop.frame.clone(),
+        reports,
+        draft_path: Box::new(move |id| uploader.draft_path(id)),
+    };
+    let robot = shared.robot.clone();
+    let mut session = tokio::task::spawn_blocking(move || {
+        let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
+        crate::teleop::run_session(&mut *robot, io)
+    });
+    let forward = |r: SessionReport| {
+        let shared = shared.clone();
+        async move {
+            let r = match r {
+                SessionReport::Ended { take, outcome, episode_id: Some(id), detail } => {
+                    match shared.uploader.publish(&id, &mut shared.shutdown.clone()).await {
+                        Ok(_) => SessionReport::Ended { take, outcome, episode_id: Some(id), detail },
+                        Err(e) => SessionReport::Ended { take, outcome: TakeOutcome::Failed, episode_id: None, detail: e },
+                    }
+                }
+                other => other,
+            };
+            r.into_wire()
+        }
+    };
+    let reason = loop {
+        tokio::select! {
+            Some(r) = reports_rx.recv() => report(forward(r).await),
+            ended = &mut session => break ended.unwrap_or_else(|e| format!("the teleop session crashed: {e}")),
+        }
+    };
+    while let Ok(r) = reports_rx.try_recv() {
+        report(forward(r).await);
+    }
+    {
+        let mut active = shared.teleop.active.lock().unwrap_or_else(|p| p.into_inner());
+        if active.as_ref().is_some_and(|a| a.id == session_id) {
+            *active = None;
+        }
+    }
+    report(WorkerReport::Closed { reason });
+    end_job(&shared).await;
+    drop(turn);
 }
 
 /// Self-checks run beside the connection so heartbeats continue meanwhile (and wait for a

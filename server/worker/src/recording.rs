@@ -33,6 +33,7 @@ const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","de
 const JOINT_STATE_SCHEMA: &str = r#"{"title":"portal.JointState","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"name":{"type":"array","items":{"type":"string"}},"position":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"}}}"#;
 const ACTION_SCHEMA: &str = r#"{"title":"portal.JointCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"position":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"}}}"#;
 const INFERENCE_SCHEMA: &str = r#"{"title":"portal.PolicyQuery","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"latency_ms":{"type":"number"},"actions":{"type":"integer"}}}"#;
+const TELEOP_COMMAND_SCHEMA: &str = r#"{"title":"portal.TeleopCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"seq":{"type":["integer","null"]},"sent_ms":{"type":["number","null"]},"age_ms":{"type":["number","null"]},"linear":{"type":"array","items":{"type":"number"}},"angular":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"},"deadman":{"type":"boolean"},"holding":{"type":["string","null"]},"clamped":{"type":"array","items":{"type":"string"}}}}"#;
 const REWARD_SCHEMA: &str = r#"{"title":"portal.Reward","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"grams":{"type":"number"}}}"#;
 
 pub const JOINT_NAMES: [&str; 7] =
@@ -48,6 +49,22 @@ struct Channels {
     reward: u16,
     /// Created on first use: only policy episodes have queries.
     inference: Option<u16>,
+    /// Created on first use: only teleoperated episodes have operator commands.
+    teleop: Option<u16>,
+}
+
+/// One `/teleop/command` message.
+#[derive(Debug, Clone, Default)]
+pub struct TeleopCommandRecord {
+    pub seq: Option<u64>,
+    pub sent_ms: Option<f64>,
+    pub age_ms: Option<f64>,
+    pub linear: [f32; 3],
+    pub angular: [f32; 3],
+    pub gripper: f32,
+    pub deadman: bool,
+    pub holding: Option<&'static str>,
+    pub clamped: Vec<String>,
 }
 
 pub struct EpisodeRecorder {
@@ -73,6 +90,7 @@ impl EpisodeRecorder {
             action: writer.add_channel(ac, "/robot/command", "json", &none)?,
             reward: writer.add_channel(rw, "/task/reward", "json", &none)?,
             inference: None,
+            teleop: None,
         };
         Ok(Self { writer, channels, image_schema, cameras: BTreeMap::new(), sequence: 0, last_time: 0 })
     }
@@ -109,6 +127,35 @@ impl EpisodeRecorder {
             }
         };
         let v = json!({"timestamp": stamp(t_ns), "latency_ms": latency_ms, "actions": actions});
+        self.write(channel, t_ns, &v)
+    }
+
+    /// The raw operator command a control step saw (`/teleop/command`), what the safety filter
+    /// made of it, and how old it was: `None` fields when no command had arrived yet.
+    pub fn teleop_command(&mut self, t_ns: u64, c: &TeleopCommandRecord) -> Result<(), RecordingError> {
+        let channel = match self.channels.teleop {
+            Some(ch) => ch,
+            None => {
+                let schema = self.writer.add_schema("portal.TeleopCommand", "jsonschema", TELEOP_COMMAND_SCHEMA.as_bytes())?;
+                let ch = self.writer.add_channel(schema, "/teleop/command", "json", &BTreeMap::new())?;
+                self.channels.teleop = Some(ch);
+                ch
+            }
+        };
+        // JSON has no NaN: a refused non-finite command is recorded with nulls in its place.
+        let finite = |v: f32| if v.is_finite() { json!(v) } else { serde_json::Value::Null };
+        let v = json!({
+            "timestamp": stamp(t_ns),
+            "seq": c.seq,
+            "sent_ms": c.sent_ms.filter(|v| v.is_finite()),
+            "age_ms": c.age_ms,
+            "linear": c.linear.map(finite),
+            "angular": c.angular.map(finite),
+            "gripper": finite(c.gripper),
+            "deadman": c.deadman,
+            "holding": c.holding,
+            "clamped": c.clamped,
+        });
         self.write(channel, t_ns, &v)
     }
 

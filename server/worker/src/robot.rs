@@ -77,6 +77,9 @@ pub trait Robot: Send + 'static {
     }
     /// Ends the episode and measures its outcome.
     fn finish(&mut self) -> Result<Measured, RobotError>;
+    /// Clears a stop the cell made ([`RobotError::Stopped`]) so the arm follows commands
+    /// again: teleop re-arms this way once the operator released the deadman.
+    fn acknowledge_stop(&mut self) {}
 }
 
 /// A fault a simulated cell can be given on purpose (fault drills, tests of quarantine): it
@@ -201,6 +204,12 @@ impl Robot for SimRobot {
     fn expert_action(&mut self) -> Result<Option<Action>, RobotError> {
         let (sim, expert) = self.sim()?;
         Ok(if expert.done(sim) { None } else { Some(expert.act(sim)) })
+    }
+
+    fn acknowledge_stop(&mut self) {
+        if let Some((sim, _)) = self.episode.as_mut() {
+            sim.acknowledge_stop();
+        }
     }
 
     fn finish(&mut self) -> Result<Measured, RobotError> {

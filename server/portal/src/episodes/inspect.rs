@@ -54,6 +54,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
     let mut messages = 0u64;
     let mut problems = Vec::new();
     let mut seen_footer = false;
+    let mut motion = super::qa::Motion::default();
     let note = |problems: &mut Vec<String>, p: String| {
         if problems.len() < 20 && !problems.contains(&p) {
             problems.push(p);
@@ -93,6 +94,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
                 }
                 *last = header.log_time;
                 check_message(&channel.topic, &data, &mut |p| note(&mut problems, p));
+                motion.observe(&channel.topic, header.log_time, &data);
             }
             Record::Metadata(m) if m.name == "episode" => {
                 let duplicate = metadata.is_some();
@@ -116,6 +118,11 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
         None => note(&mut problems, "no summary statistics".into()),
         Some(n) if n != messages => note(&mut problems, format!("the summary counts {n} messages; the file holds {messages}")),
         _ => {}
+    }
+    if metadata.get("source").map(String::as_str) == Some("teleop") {
+        for p in motion.teleop_problems(&metadata) {
+            note(&mut problems, p);
+        }
     }
     let mut inspection = Inspection { channels, metadata, messages, problems };
     for topic in ["/robot/joint_states", "/robot/command"] {

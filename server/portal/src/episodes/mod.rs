@@ -9,6 +9,7 @@
 
 pub mod demo;
 pub mod inspect;
+pub mod qa;
 
 use axum::body::Body;
 use portal_protocol::api::EpisodeReceipt;
@@ -17,6 +18,17 @@ use portal_store::{Episode, NewEpisode, Robot};
 use crate::app::AppState;
 use crate::error::{AppError, AppResult};
 use crate::spool::{self, TempFile};
+
+/// Admins see every recording; an operator sees the takes they drove (evaluation rollouts stay
+/// with admins, TOTO: submitters get reward and video only).
+pub fn may_view(user: &portal_store::User, e: &Episode) -> bool {
+    user.role == portal_protocol::Role::Admin || (e.operator_id.is_some() && e.operator_id == Some(user.id))
+}
+
+/// The episode `id` if `user` may see it; otherwise not found (existence is not revealed).
+pub async fn visible(store: &dyn portal_store::Store, user: &portal_store::User, id: &str) -> AppResult<Episode> {
+    store.episode(id).await?.filter(|e| may_view(user, e)).ok_or_else(|| AppError::not_found("episode"))
+}
 
 fn blob_key(robot_id: i64, id: &str, sha256: &str) -> String {
     // The digest in the key means two different files can never overwrite each other.
@@ -71,6 +83,9 @@ pub async fn ingest(
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
     let mut new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
     check_split(app.store.as_ref(), robot, &new, &inspection.metadata).await?;
+    if new.source == "teleop" {
+        attach_operator(app.store.as_ref(), robot, &mut new, &inspection.metadata).await?;
+    }
 
     // The video is derived before the episode is catalogued, so a trial's result never points
     // at a recording whose video is still missing. A recording without usable camera images is
@@ -145,6 +160,27 @@ async fn check_split(
     }
 }
 
+/// A teleoperated take names the console session it was recorded in; the operator is taken
+/// from that session (never from the file), which must be this robot's.
+async fn attach_operator(
+    store: &dyn portal_store::Store,
+    robot: &Robot,
+    new: &mut NewEpisode,
+    meta: &std::collections::BTreeMap<String, String>,
+) -> AppResult<()> {
+    let session = match meta.get("teleop_session").map(|s| s.trim()).filter(|s| !s.is_empty() && s.len() <= 64) {
+        Some(id) => store.teleop_session(id).await?,
+        None => None,
+    };
+    let session = session.filter(|s| s.robot_id == robot.id).ok_or_else(|| {
+        AppError::Invalid("a teleoperated recording must name a console session of this robot in its `teleop_session` metadata".into())
+    })?;
+    new.operator_id = Some(session.user_id);
+    let notes = meta.get("notes").map(String::as_str).unwrap_or_default();
+    new.notes = notes.chars().filter(|c| *c == '\n' || !c.is_control()).take(portal_protocol::teleop::MAX_NOTES_CHARS).collect();
+    Ok(())
+}
+
 /// The catalogue row for a recording, from its `episode` metadata; refuses recordings whose
 /// metadata is missing what the catalogue needs or names a task the robot does not run.
 fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &inspect::Inspection) -> AppResult<NewEpisode> {
@@ -217,5 +253,7 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         metadata: serde_json::to_string(meta).expect("string maps serialise"),
         video_key: None,
         video: None,
+        operator_id: None,
+        notes: String::new(),
     })
 }

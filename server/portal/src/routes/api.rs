@@ -29,11 +29,12 @@ use crate::views;
         super::robots::worker_socket,
         super::submissions::create, super::submissions::list, super::submissions::show, super::submissions::cancel,
         super::submissions::package, super::submissions::example, super::submissions::worker_package,
-        super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording,
+        super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording, super::episodes::video,
+        super::teleop::socket,
         super::results::api, super::results::boards, super::results::video, super::results::events,
         super::ops::healthz, super::ops::readyz
     ),
-    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::teleop::Limits, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]

@@ -12,6 +12,7 @@ use portal_web::FlashKind;
 use serde::Deserialize;
 
 use crate::app::AppState;
+use crate::auth::CurrentUser;
 use crate::context::{RequestContext, redirect_with_flash};
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
@@ -61,30 +62,41 @@ pub struct ListQuery {
     limit: Option<i64>,
 }
 
-/// The episode catalogue, newest first (admins only: trial data stays with admins).
+/// The episode catalogue, newest first (admins only: trial data stays with admins; operators
+/// see their own takes under `/teleop/episodes`).
 #[utoipa::path(get, path = "/api/v1/episodes", tag = "episodes",
     params(("robot_id" = Option<i64>, Query), ("task" = Option<String>, Query), ("limit" = Option<i64>, Query, description = "at most 1000; default 100")),
     responses((status = 200, body = [EpisodeInfo]), (status = 403, body = portal_protocol::api::ErrorBody)))]
 pub async fn list(State(app): State<AppState>, QueryParams(q): QueryParams<ListQuery>) -> AppResult<Json<Vec<EpisodeInfo>>> {
-    let filter = EpisodeFilter { robot_id: q.robot_id, task: q.task, limit: q.limit.unwrap_or(100) };
+    let filter = EpisodeFilter { robot_id: q.robot_id, task: q.task, limit: q.limit.unwrap_or(100), ..Default::default() };
     Ok(Json(app.store.episodes(filter).await?.iter().map(views::episode_info).collect()))
 }
 
 #[utoipa::path(get, path = "/api/v1/episodes/{id}", tag = "episodes",
     responses((status = 200, body = EpisodeInfo), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn show(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Json<EpisodeInfo>> {
-    let e = app.store.episode(&id).await?.ok_or_else(|| AppError::not_found("episode"))?;
+pub async fn show(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>) -> AppResult<Json<EpisodeInfo>> {
+    let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
     Ok(Json(views::episode_info(&e)))
 }
 
 /// The MCAP master copy, streamed from the blob store.
 #[utoipa::path(get, path = "/api/v1/episodes/{id}/recording", tag = "episodes",
     responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn recording(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Response> {
-    let e = app.store.episode(&id).await?.ok_or_else(|| AppError::not_found("episode"))?;
+pub async fn recording(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>) -> AppResult<Response> {
+    let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
     let mut res = crate::spool::attachment(&app.blobs, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
     res.headers_mut().insert(SHA256_HEADER, HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
     Ok(res)
+}
+
+/// The episode's video (MP4, byte ranges honoured), for admins and the take's operator.
+#[utoipa::path(get, path = "/api/v1/episodes/{id}/video", tag = "episodes",
+    responses((status = 200, content_type = "video/mp4"), (status = 206, description = "the requested byte range"), (status = 404, body = portal_protocol::api::ErrorBody)))]
+pub async fn video(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>, headers: HeaderMap) -> AppResult<Response> {
+    let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
+    let key = e.recording.video_key.ok_or_else(|| AppError::not_found("video"))?;
+    let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
+    crate::spool::ranged(&app.blobs, &key, range, "video/mp4", "private, max-age=3600", &format!("episode-{id}.mp4")).await
 }
 
 /// Admin: ask a simulated cell to record a scripted-expert demonstration.

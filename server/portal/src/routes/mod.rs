@@ -12,6 +12,7 @@ mod pages;
 mod results;
 mod robots;
 pub(crate) mod submissions;
+mod teleop;
 
 use std::any::Any;
 
@@ -65,7 +66,7 @@ impl RouteTable {
 pub fn table() -> RouteTable {
     use Access::*;
     use Method as M;
-    let (signed_in, admin) = (Access::SIGNED_IN, Access::ADMIN);
+    let (signed_in, operator, admin) = (Access::SIGNED_IN, Access::OPERATOR, Access::ADMIN);
     RouteTable::new()
         // Pages
         .add(M::GET, "/", Public, get(pages::home))
@@ -77,6 +78,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/submissions/{id}", Public, get(submissions::page))
         .add(M::POST, "/submissions/{id}/cancel", signed_in, post(submissions::cancel_form))
         .add(M::GET, "/robots", Public, get(robots::page))
+        .add(M::GET, "/robots/{id}/teleop", operator, get(teleop::page))
+        .add(M::GET, "/teleop/episodes", operator, get(teleop::episodes))
         .add(M::GET, "/datasets", Public, get(pages::datasets))
         .add(M::GET, "/login", Public, get(auth::login_page))
         .add(M::POST, "/login", Public, post(auth::login))
@@ -103,6 +106,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/admin/robots/{id}", admin, get(robots::admin_detail))
         .add(M::POST, "/admin/robots/{id}/token", admin, post(robots::rotate_token))
         .add(M::POST, "/admin/robots/{id}/hold", admin, post(robots::set_hold))
+        .add(M::POST, "/admin/robots/{id}/mode", admin, post(robots::set_mode))
+        .add(M::POST, "/admin/robots/{id}/teleop/stop", admin, post(robots::teleop_stop))
         .add(M::POST, "/admin/robots/{id}/self-check", admin, post(robots::request_self_check))
         .add(M::POST, "/admin/robots/{id}/demonstration", admin, post(episodes::request_demo))
         // JSON API
@@ -115,6 +120,7 @@ pub fn table() -> RouteTable {
         .add(M::PATCH, "/api/v1/admin/users/{id}", admin, patch(api::admin_update_user))
         .add(M::GET, "/api/v1/robots", Public, get(api::robots))
         .add(M::GET, "/api/v1/worker", Robot, get(robots::worker_socket))
+        .add(M::GET, "/api/v1/robots/{id}/teleop", operator, get(teleop::socket))
         .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
         .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
         .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))
@@ -128,8 +134,10 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/submissions/{id}/package", signed_in, get(submissions::package))
         .add(M::GET, "/api/v1/tasks/{task}/example-policy", Public, get(submissions::example))
         .add(M::GET, "/api/v1/episodes", admin, get(episodes::list))
-        .add(M::GET, "/api/v1/episodes/{id}", admin, get(episodes::show))
-        .add(M::GET, "/api/v1/episodes/{id}/recording", admin, get(episodes::recording))
+        // Operators see their own takes; the handlers check per episode.
+        .add(M::GET, "/api/v1/episodes/{id}", operator, get(episodes::show))
+        .add(M::GET, "/api/v1/episodes/{id}/recording", operator, get(episodes::recording))
+        .add(M::GET, "/api/v1/episodes/{id}/video", operator, get(episodes::video))
         .add(M::GET, "/api/openapi.json", Public, get(api::openapi))
         // Operations and assets
         .add(M::GET, "/healthz", Public, get(ops::healthz))

@@ -4,9 +4,8 @@
 use std::convert::Infallible;
 use std::time::Duration;
 
-use axum::body::Body;
 use axum::extract::State;
-use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use portal_protocol::api::{Leaderboard, LeaderboardRow};
@@ -289,74 +288,9 @@ pub async fn video(
         None => return Err(not_found()),
     };
     let key = episode.recording.video_key.ok_or_else(not_found)?;
-    let size = app.blobs.size(&key).await.map_err(|e| AppError::Internal(e.into()))?;
     let cache = if sub.baseline.is_some() { "public, max-age=3600" } else { "private, max-age=3600" };
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
-    let common = |res: &mut Response| {
-        let h = res.headers_mut();
-        h.insert(header::CONTENT_TYPE, HeaderValue::from_static("video/mp4"));
-        h.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
-        h.insert(header::CACHE_CONTROL, HeaderValue::from_static(cache));
-        h.insert(header::CONTENT_DISPOSITION, HeaderValue::from_str(&format!("inline; filename=\"trial-{id}.mp4\"")).expect("ascii"));
-    };
-    match range.map(|r| parse_range(r, size)) {
-        None | Some(RangeAnswer::Ignore) => {
-            let (_, stream) = app.blobs.get_stream(&key).await.map_err(|e| AppError::Internal(e.into()))?;
-            let mut res = Body::from_stream(stream).into_response();
-            common(&mut res);
-            res.headers_mut().insert(header::CONTENT_LENGTH, HeaderValue::from(size));
-            Ok(res)
-        }
-        Some(RangeAnswer::Unsatisfiable) => {
-            let mut res = (StatusCode::RANGE_NOT_SATISFIABLE, "").into_response();
-            common(&mut res);
-            res.headers_mut().insert(header::CONTENT_RANGE, HeaderValue::from_str(&format!("bytes */{size}")).expect("ascii"));
-            Ok(res)
-        }
-        Some(RangeAnswer::Range(start, end)) => {
-            let bytes = app.blobs.get_range(&key, start..end + 1).await.map_err(|e| AppError::Internal(e.into()))?;
-            let mut res = (StatusCode::PARTIAL_CONTENT, bytes).into_response();
-            common(&mut res);
-            res.headers_mut().insert(header::CONTENT_RANGE, HeaderValue::from_str(&format!("bytes {start}-{end}/{size}")).expect("ascii"));
-            Ok(res)
-        }
-    }
-}
-
-#[derive(Debug, PartialEq)]
-enum RangeAnswer {
-    /// Inclusive byte range.
-    Range(u64, u64),
-    Unsatisfiable,
-    /// Not a single byte range we serve (multiple ranges, other units, garbage): send it all.
-    Ignore,
-}
-
-fn parse_range(value: &str, size: u64) -> RangeAnswer {
-    let Some(spec) = value.trim().strip_prefix("bytes=") else { return RangeAnswer::Ignore };
-    if spec.contains(',') {
-        return RangeAnswer::Ignore;
-    }
-    let Some((a, b)) = spec.trim().split_once('-') else { return RangeAnswer::Ignore };
-    let (a, b) = (a.trim(), b.trim());
-    let parse = |s: &str| s.parse::<u64>().ok();
-    let (start, end) = match (a.is_empty(), b.is_empty()) {
-        (false, true) => match parse(a) {
-            Some(s) => (s, size.saturating_sub(1)),
-            None => return RangeAnswer::Ignore,
-        },
-        (false, false) => match (parse(a), parse(b)) {
-            (Some(s), Some(e)) if s <= e => (s, e.min(size.saturating_sub(1))),
-            _ => return RangeAnswer::Ignore,
-        },
-        (true, false) => match parse(b) {
-            Some(0) => return RangeAnswer::Unsatisfiable,
-            Some(n) => (size.saturating_sub(n), size.saturating_sub(1)),
-            None => return RangeAnswer::Ignore,
-        },
-        (true, true) => return RangeAnswer::Ignore,
-    };
-    if size == 0 || start >= size { RangeAnswer::Unsatisfiable } else { RangeAnswer::Range(start, end) }
+    crate::spool::ranged(&app.blobs, &key, range, "video/mp4", cache, &format!("trial-{id}.mp4")).await
 }
 
 /// Server-sent events: one `status` event with the

@@ -5,7 +5,7 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use portal_protocol::Task;
 use portal_protocol::worker::{self, ServerMessage};
-use portal_store::{AuditActor, Hold, now_millis};
+use portal_store::{AuditActor, Hold, RobotMode, now_millis};
 use portal_web::FlashKind;
 use portal_web::pages::{AdminRobotPage, AdminRobotsPage, FormErrors, OneTimeSecret, RobotsPage, TaskChoice};
 
@@ -140,7 +140,7 @@ async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Opti
         events: events.iter().map(views::event_row).collect(),
         episodes: app
             .store
-            .episodes(portal_store::EpisodeFilter { robot_id: Some(id), task: None, limit: 50 })
+            .episodes(portal_store::EpisodeFilter { robot_id: Some(id), limit: 50, ..Default::default() })
             .await?
             .iter()
             .map(views::episode_row)
@@ -182,17 +182,66 @@ pub async fn set_hold(
         other => Some(
             other
                 .parse::<Hold>()
-                .map_err(|_| AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined, maintenance or clear")))?,
+                .map_err(|_| AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined or clear (maintenance is a mode)")))?,
         ),
     };
     let said = match hold {
         Some(Hold::Quarantined) => "quarantined",
-        Some(Hold::Maintenance) => "in maintenance",
-        None => "back in service",
+        None => "cleared",
     };
     let reason = format!("by {}", me.email);
     let robot = app.store.set_robot_hold(Some(AuditActor::user(me.id)), id, hold, &reason).await?;
     Ok(redirect_with_flash(&format!("/admin/robots/{id}"), FlashKind::Success, &format!("{} is {said}.", robot.name)))
+}
+
+#[derive(serde::Deserialize)]
+pub struct ModeForm {
+    #[serde(default)]
+    mode: String,
+}
+
+/// Admin: evaluation (the scheduler leases it trials), teleop (operators drive it) or maintenance.
+pub async fn set_mode(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    crate::extract::PageForm(form): crate::extract::PageForm<ModeForm>,
+) -> AppResult<Response> {
+    let mode: RobotMode =
+        form.mode.parse().map_err(|_| AppError::Invalid(format!("unknown mode {:.20}; expected evaluation, teleop or maintenance", form.mode)))?;
+    let to = format!("/admin/robots/{id}");
+    let robot = match app.store.set_robot_mode(AuditActor::user(me.id), id, mode, &format!("by {}", me.email)).await {
+        Ok(r) => r,
+        Err(e @ portal_store::StoreError::RobotBusy { .. }) => return Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string())))),
+        Err(e) => return Err(e.into()),
+    };
+    if mode != RobotMode::Teleop
+        && let Some(feed) = app.teleop.existing(id)
+    {
+        feed.kick(None, &format!("the robot was switched to {mode} mode"));
+    }
+    app.scheduler_wake.notify_one();
+    Ok(redirect_with_flash(&to, FlashKind::Success, &format!("{} is in {mode} mode.", robot.name)))
+}
+
+/// Admin e-stop of a teleop session: the arm holds at once (the worker disarms until the
+/// deadman is released) and the session ends, its take kept as interrupted.
+pub async fn teleop_stop(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let to = format!("/admin/robots/{id}");
+    let Some(session) = app.store.active_teleop_session(id, now_millis()).await? else {
+        return Ok(redirect_with_flash(&to, FlashKind::Info, &format!("No console is driving {}.", robot.name)));
+    };
+    let stop = ServerMessage::Teleop { session_id: session.id.clone(), request: portal_protocol::teleop::WorkerRequest::Stop {} };
+    let delivered = app.workers.send(id, Command::Send(stop));
+    let why = format!("e-stopped by {}", me.email);
+    let kicked = app.teleop.existing(id).is_some_and(|f| f.kick(Some(&session.id), &why));
+    if !kicked {
+        app.store.close_teleop_session(&session.id, &why, now_millis()).await?;
+    }
+    app.store.record_robot_event(id, "teleop_estop", &why).await?;
+    let said = if delivered { "The arm holds; the session ended." } else { "The session ended; the worker is not connected to this server, so its own watchdog holds the arm." };
+    Ok(redirect_with_flash(&to, FlashKind::Success, said))
 }
 
 pub async fn request_self_check(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {

@@ -1,0 +1,160 @@
+//! Quality checks of teleoperated takes, run on ingest beside the checks every recording gets
+//! (`inspect`): achieved control rate against nominal (ALOHA re-records below 84 %), minimum
+//! length, joint jumps between steps, joint limits, idle time at the start and the end, and
+//! operator commands the cell had to refuse. A failing take is flagged, never dropped.
+
+use portal_sim::kinematics::{DOF, LOWER, MAX_VELOCITY, UPPER};
+
+/// Below this share of the nominal control rate a take is flagged (ALOHA's threshold).
+pub const MIN_RATE_SHARE: f64 = 0.84;
+pub const MIN_LENGTH_S: f64 = 1.0;
+/// Longest stillness tolerated at either end of a take.
+pub const MAX_IDLE_S: f64 = 3.0;
+/// Joint motion below this counts as still (rad).
+const STILL_RAD: f64 = 1e-3;
+/// Joint states kept for the checks (an hour at 30 Hz); later ones are only counted.
+const MAX_STATES: usize = 108_000;
+
+/// Joint states and command counts collected in the one reading pass.
+#[derive(Debug, Default)]
+pub struct Motion {
+    states: Vec<(u64, [f64; DOF])>,
+    non_finite_commands: u64,
+    images: u64,
+    empty_images: u64,
+}
+
+impl Motion {
+    pub fn observe(&mut self, topic: &str, log_time: u64, data: &[u8]) {
+        match topic {
+            "/robot/joint_states" if self.states.len() < MAX_STATES => {
+                let Ok(v) = serde_json::from_slice::<serde_json::Value>(data) else { return };
+                let Some(p) = v["position"].as_array().filter(|a| a.len() == DOF) else { return };
+                let mut q = [0f64; DOF];
+                for (i, x) in p.iter().enumerate() {
+                    q[i] = x.as_f64().unwrap_or(f64::NAN);
+                }
+                self.states.push((log_time, q));
+            }
+            "/teleop/command" => {
+                let Ok(v) = serde_json::from_slice::<serde_json::Value>(data) else { return };
+                let all_finite = ["linear", "angular"]
+                    .iter()
+                    .all(|k| v[k].as_array().is_some_and(|a| a.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))))
+                    && v["gripper"].as_f64().is_some_and(f64::is_finite);
+                self.non_finite_commands += u64::from(!all_finite);
+            }
+            t if t.starts_with("/camera/") && t.ends_with("/rgb") => {
+                self.images += 1;
+                let empty = serde_json::from_slice::<serde_json::Value>(data).ok().and_then(|v| v["data"].as_str().map(str::len)).unwrap_or(0) < 16;
+                self.empty_images += u64::from(empty);
+            }
+            _ => {}
+        }
+    }
+
+    /// Problems of a teleoperated take, given its `episode` metadata.
+    pub fn teleop_problems(&self, meta: &std::collections::BTreeMap<String, String>) -> Vec<String> {
+        let mut out = Vec::new();
+        let hz = meta.get("control_hz").and_then(|v| v.parse::<f64>().ok()).filter(|h| h.is_finite() && *h > 0.0);
+        let s = &self.states;
+        if s.len() < 2 {
+            out.push("fewer than two joint states".into());
+            return out;
+        }
+        let span = (s[s.len() - 1].0.saturating_sub(s[0].0)) as f64 / 1e9;
+        if span < MIN_LENGTH_S {
+            out.push(format!("the take is {span:.2} s long; at least {MIN_LENGTH_S} s is needed"));
+        }
+        if let Some(hz) = hz
+            && span > 0.0
+        {
+            let achieved = (s.len() - 1) as f64 / span;
+            if achieved < MIN_RATE_SHARE * hz {
+                out.push(format!(
+                    "control rate {achieved:.1} Hz is {:.0}% of the nominal {hz} Hz (below {:.0}%)",
+                    achieved / hz * 100.0,
+                    MIN_RATE_SHARE * 100.0
+                ));
+            }
+        }
+        let nominal_dt = hz.map(|h| 1.0 / h).unwrap_or(1.0 / 30.0);
+        'pairs: for w in s.windows(2) {
+            let dt = ((w[1].0.saturating_sub(w[0].0)) as f64 / 1e9).max(nominal_dt);
+            for i in 0..DOF {
+                let d = (w[1].1[i] - w[0].1[i]).abs();
+                if !d.is_finite() || d > f64::from(MAX_VELOCITY[i]) * dt * 1.5 + 1e-3 {
+                    out.push(format!("joint {} jumped {d:.3} rad in one step", i + 1));
+                    break 'pairs;
+                }
+            }
+        }
+        if let Some(i) = (0..DOF).find(|&i| s.iter().any(|(_, q)| q[i] < f64::from(LOWER[i]) - 0.01 || q[i] > f64::from(UPPER[i]) + 0.01)) {
+            out.push(format!("joint {} left its limits", i + 1));
+        }
+        let moved = |a: &[f64; DOF], b: &[f64; DOF]| (0..DOF).any(|i| (a[i] - b[i]).abs() > STILL_RAD);
+        let first_move = s.iter().position(|(_, q)| moved(q, &s[0].1));
+        let last_move = s.iter().rposition(|(_, q)| moved(q, &s[s.len() - 1].1));
+        match (first_move, last_move) {
+            (None, _) | (_, None) => out.push("the arm never moved".into()),
+            (Some(a), Some(b)) => {
+                let idle_start = (s[a].0 - s[0].0) as f64 / 1e9;
+                let idle_end = (s[s.len() - 1].0 - s[b].0) as f64 / 1e9;
+                if idle_start > MAX_IDLE_S {
+                    out.push(format!("idle for {idle_start:.1} s at the start"));
+                }
+                if idle_end > MAX_IDLE_S {
+                    out.push(format!("idle for {idle_end:.1} s at the end"));
+                }
+            }
+        }
+        if self.non_finite_commands > 0 {
+            out.push(format!("{} operator commands were not finite (the cell refused them)", self.non_finite_commands));
+        }
+        if self.images == 0 || self.empty_images > 0 {
+            out.push(format!("{} of {} camera frames are empty", self.empty_images, self.images));
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn take(times_ms: impl Iterator<Item = u64>, q: impl Fn(usize) -> f64) -> Motion {
+        let mut m = Motion::default();
+        for (i, t) in times_ms.enumerate() {
+            let mut pos = portal_sim::kinematics::HOME.map(f64::from);
+            pos[0] += q(i);
+            let data = serde_json::json!({"position": pos}).to_string();
+            m.observe("/robot/joint_states", t * 1_000_000, data.as_bytes());
+        }
+        m.observe("/camera/front/rgb", 0, br#"{"data":"/9j/4AAQSkZJRgABAQAAAQABAAD","format":"jpeg"}"#);
+        m
+    }
+
+    fn meta() -> std::collections::BTreeMap<String, String> {
+        [("control_hz".to_owned(), "30".to_owned())].into()
+    }
+
+    #[test]
+    fn a_good_take_passes() {
+        let m = take((0..90).map(|i| i * 33), |i| i as f64 * 0.01);
+        assert_eq!(m.teleop_problems(&meta()), Vec::<String>::new());
+    }
+
+    #[test]
+    fn slow_short_jumpy_and_idle_takes_are_flagged() {
+        let slow = take((0..60).map(|i| i * 50), |i| i as f64 * 0.01);
+        assert!(slow.teleop_problems(&meta()).iter().any(|p| p.contains("control rate")), "{:?}", slow.teleop_problems(&meta()));
+        let short = take((0..10).map(|i| i * 33), |i| i as f64 * 0.01);
+        assert!(short.teleop_problems(&meta()).iter().any(|p| p.contains("long")));
+        let jumpy = take((0..90).map(|i| i * 33), |i| if i == 40 { 1.0 } else { i as f64 * 0.01 });
+        assert!(jumpy.teleop_problems(&meta()).iter().any(|p| p.contains("jumped")));
+        let idle = take((0..300).map(|i| i * 33), |i| if i < 150 { 0.0 } else { (i - 150) as f64 * 0.01 });
+        assert!(idle.teleop_problems(&meta()).iter().any(|p| p.contains("at the start")));
+        let still = take((0..90).map(|i| i * 33), |_| 0.0);
+        assert!(still.teleop_problems(&meta()).iter().any(|p| p.contains("never moved")));
+    }
+}

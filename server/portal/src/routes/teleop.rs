@@ -1,0 +1,138 @@
+//! The operator console, its WebSocket and the operator's demonstrations.
+
+use axum::extract::State;
+use axum::extract::ws::WebSocketUpgrade;
+use axum::http::{HeaderMap, header};
+use axum::response::{IntoResponse, Response};
+use portal_protocol::RobotMode;
+use portal_protocol::teleop::SUBPROTOCOL;
+use portal_store::{EpisodeFilter, now_millis};
+use portal_web::pages::{TeleopEpisodesPage, TeleopPage};
+use serde::Deserialize;
+
+use crate::app::AppState;
+use crate::auth::CurrentUser;
+use crate::context::{Principal, RequestContext};
+use crate::error::{AppError, AppResult};
+use crate::extract::{PathParams, QueryParams};
+use crate::teleop::console::{self, Opening};
+use crate::views;
+
+#[derive(Deserialize, Default)]
+pub struct ConsoleQuery {
+    #[serde(default)]
+    take_over: Option<String>,
+    #[serde(default)]
+    watch: Option<String>,
+}
+
+fn flag(v: &Option<String>) -> bool {
+    v.as_deref().is_some_and(|v| matches!(v, "1" | "true" | "yes"))
+}
+
+pub async fn page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    QueryParams(q): QueryParams<ConsoleQuery>,
+) -> AppResult<TeleopPage> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let now = now_millis();
+    let row = views::robot_row(&robot, now, app.robot_stale_after_ms());
+    let blocked = if robot.mode != RobotMode::Teleop {
+        Some(format!("{} is in {} mode; an admin switches it to teleop mode first.", robot.name, robot.mode))
+    } else if robot.hold().is_some() {
+        Some(format!("{} is quarantined; an admin clears it first.", robot.name))
+    } else if !robot.is_connected(now, app.robot_stale_after_ms()) {
+        Some(format!("{} is offline: its worker is not connected.", robot.name))
+    } else {
+        None
+    };
+    let task = robot.task_list().first().copied().unwrap_or(portal_protocol::Task::Scooping);
+    let split = portal_sim::split::of(task);
+    Ok(TeleopPage {
+        layout: ctx.layout(format!("Console · {}", robot.name)),
+        robot: row,
+        take_over: flag(&q.take_over) && me.role == portal_protocol::Role::Admin,
+        tasks: robot.task_list().iter().map(|t| t.to_string()).collect(),
+        targets: split.seen_targets().iter().map(|t| t.id.to_owned()).collect(),
+        materials: split.seen_materials().iter().map(|m| m.id.to_owned()).collect(),
+        locations: split.train_locations.iter().map(|l| l.as_str().to_owned()).collect(),
+        blocked,
+    })
+}
+
+/// The console's WebSocket, `portal.teleop.v1` (`docs/teleop.md`). Operators and admins
+/// only; a browser session must come from the portal's own origin. `?watch=1` watches
+/// read-only; `?take_over=1` (admins) takes the control lock from its holder.
+#[utoipa::path(get, path = "/api/v1/robots/{id}/teleop", tag = "teleop",
+    params(("id" = i64, Path, description = "robot id"),
+           ("watch" = Option<bool>, Query, description = "watch read-only"),
+           ("take_over" = Option<bool>, Query, description = "admins: take the control lock from its holder")),
+    responses(
+        (status = 101, description = "switching to the portal.teleop.v1 WebSocket protocol"),
+        (status = 400, body = portal_protocol::api::ErrorBody, description = "not a WebSocket upgrade, or the subprotocol is missing"),
+        (status = 403, body = portal_protocol::api::ErrorBody, description = "not an operator, or a cross-site browser request"),
+        (status = 404, body = portal_protocol::api::ErrorBody, description = "no such robot")))]
+pub async fn socket(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    QueryParams(q): QueryParams<ConsoleQuery>,
+    headers: HeaderMap,
+    upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> AppResult<Response> {
+    if matches!(ctx.principal, Principal::Session { .. }) {
+        let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());
+        let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
+        if !crate::teleop::same_origin(origin, &app.config.public_url, host) {
+            return Err(AppError::Forbidden("the console must be opened from this portal's own pages".into()));
+        }
+    }
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let offered = headers
+        .get_all(header::SEC_WEBSOCKET_PROTOCOL)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|p| p.trim() == SUBPROTOCOL);
+    let upgrade = upgrade.map_err(|e| AppError::BadRequest(format!("expected a WebSocket upgrade: {e}")))?;
+    if !offered {
+        return Err(AppError::BadRequest(format!("request the WebSocket subprotocol {SUBPROTOCOL}")));
+    }
+    let opening = Opening { control: !flag(&q.watch), take_over: flag(&q.take_over) && me.role == portal_protocol::Role::Admin };
+    Ok(upgrade
+        .protocols([SUBPROTOCOL])
+        .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
+        .on_upgrade(move |socket| console::serve(app, robot, me, opening, socket))
+        .into_response())
+}
+
+/// An operator's own teleoperated takes, newest first; admins see everyone's.
+pub async fn episodes(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser) -> AppResult<TeleopEpisodesPage> {
+    let all = me.role == portal_protocol::Role::Admin;
+    let filter = EpisodeFilter {
+        operator_id: (!all).then_some(me.id),
+        source: Some("teleop".into()),
+        limit: 200,
+        ..Default::default()
+    };
+    let episodes = app.store.episodes(filter).await?;
+    let robots = app.store.robots().await?;
+    let users = if all { app.store.list_users().await? } else { Vec::new() };
+    let rows = episodes
+        .iter()
+        .map(|e| {
+            let robot = robots.iter().find(|r| r.id == e.robot_id).map(|r| r.name.clone()).unwrap_or_default();
+            let operator = match e.operator_id {
+                Some(id) if id == me.id => me.email.clone(),
+                Some(id) => users.iter().find(|u| u.id == id).map(|u| u.email.clone()).unwrap_or_else(|| format!("user #{id}")),
+                None => "—".into(),
+            };
+            views::teleop_episode_row(e, robot, operator)
+        })
+        .collect();
+    Ok(TeleopEpisodesPage { layout: ctx.layout("Demonstrations"), all, episodes: rows })
+}

@@ -1,0 +1,91 @@
+//! What this server relays for each robot whose worker is connected here: the newest state and
+//! camera frame (watch channels: every console reads only the latest, so a slow one skips and
+//! never makes the server buffer), the session's events (a small broadcast ring), and which
+//! console session currently drives.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use bytes::Bytes;
+use tokio::sync::{broadcast, watch};
+
+/// The relay of one robot.
+pub struct Feed {
+    /// The newest `state` message, encoded for consoles.
+    pub state: watch::Sender<Option<Arc<str>>>,
+    /// The newest camera frame as it came from the worker (header + JPEG).
+    pub frame: watch::Sender<Option<Bytes>>,
+    /// Take and notice messages, encoded; a console that lags loses the oldest.
+    pub events: broadcast::Sender<Arc<str>>,
+    driver: Mutex<Option<Driver>>,
+}
+
+/// The console session driving the robot from this server.
+struct Driver {
+    session_id: String,
+    /// Told why when the session is ended from elsewhere (taken over, e-stop, worker gone).
+    kick: watch::Sender<Option<String>>,
+}
+
+impl Feed {
+    fn new() -> Self {
+        Feed { state: watch::channel(None).0, frame: watch::channel(None).0, events: broadcast::channel(64).0, driver: Mutex::new(None) }
+    }
+
+    /// Makes `session_id` the driving session here; the one it replaces is kicked. Returns
+    /// the receiver the new session is kicked through.
+    pub fn drive(&self, session_id: &str, replaced_because: &str) -> watch::Receiver<Option<String>> {
+        let (kick, kicked) = watch::channel(None);
+        let old = self.driver.lock().expect("feed lock").replace(Driver { session_id: session_id.into(), kick });
+        if let Some(old) = old {
+            old.kick.send_replace(Some(replaced_because.into()));
+        }
+        self.state.send_replace(None);
+        self.frame.send_replace(None);
+        kicked
+    }
+
+    /// Ends the driving session if it is `session_id`.
+    pub fn release(&self, session_id: &str) {
+        let mut driver = self.driver.lock().expect("feed lock");
+        if driver.as_ref().is_some_and(|d| d.session_id == session_id) {
+            *driver = None;
+        }
+    }
+
+    pub fn driving(&self) -> Option<String> {
+        self.driver.lock().expect("feed lock").as_ref().map(|d| d.session_id.clone())
+    }
+
+    /// Ends the driving session from outside (an e-stop, the worker ended it), telling it why.
+    pub fn kick(&self, session_id: Option<&str>, why: &str) -> bool {
+        let driver = self.driver.lock().expect("feed lock");
+        match driver.as_ref() {
+            Some(d) if session_id.is_none_or(|s| s == d.session_id) => {
+                d.kick.send_replace(Some(why.into()));
+                true
+            }
+            _ => false,
+        }
+    }
+
+    pub fn announce(&self, message: &portal_protocol::teleop::ServerMessage) {
+        let _ = self.events.send(message.encode().into());
+    }
+}
+
+#[derive(Default)]
+pub struct TeleopHub {
+    feeds: Mutex<HashMap<i64, Arc<Feed>>>,
+}
+
+impl TeleopHub {
+    pub fn feed(&self, robot_id: i64) -> Arc<Feed> {
+        self.feeds.lock().expect("hub lock").entry(robot_id).or_insert_with(|| Arc::new(Feed::new())).clone()
+    }
+
+    /// The feed only if one exists (the worker socket asks for every message).
+    pub fn existing(&self, robot_id: i64) -> Option<Arc<Feed>> {
+        self.feeds.lock().expect("hub lock").get(&robot_id).cloned()
+    }
+}

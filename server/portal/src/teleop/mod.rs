@@ -1,0 +1,194 @@
+//! Teleoperation (SPEC §5, `docs/teleop.md`): the rules a console session follows on the
+//! portal — who may drive, which labels a take may carry, what a verdict may say — and the
+//! link statistics a take is recorded with. The relay is in [`hub`], the console socket in
+//! [`console`]; safety itself lives on the worker, which checks every command again.
+
+pub mod console;
+pub mod hub;
+
+use portal_protocol::Task;
+use portal_protocol::teleop::{Labels, LinkStats, MAX_NOTES_CHARS, Verdict};
+use portal_protocol::worker::EpisodeConditions;
+use portal_store::Robot;
+
+use crate::app::AppState;
+use crate::error::{AppError, AppResult};
+
+/// A camera frame from a robot's worker: checked, and relayed when a console session drives
+/// the robot here (a frame still in flight after a session ended is dropped). `Err` is a
+/// protocol violation.
+pub fn relay_frame(app: &AppState, robot_id: i64, frame: bytes::Bytes) -> Result<(), String> {
+    portal_protocol::teleop::FrameHeader::decode(&frame)?;
+    if let Some(feed) = app.teleop.existing(robot_id)
+        && feed.driving().is_some()
+    {
+        feed.frame.send_replace(Some(frame));
+    }
+    Ok(())
+}
+
+/// A teleop report from a robot's worker, relayed to the consoles of its session.
+pub async fn relay_report(app: &AppState, robot_id: i64, session_id: &str, report: portal_protocol::teleop::WorkerReport) {
+    use portal_protocol::teleop::{NoticeLevel, ServerMessage, WorkerReport};
+    let Some(feed) = app.teleop.existing(robot_id) else { return };
+    let printable = |s: String| s.chars().filter(|c| !c.is_control()).take(500).collect::<String>();
+    match report {
+        WorkerReport::State(state) => {
+            if feed.driving().as_deref() == Some(session_id) {
+                feed.state.send_replace(Some(ServerMessage::State(state).encode().into()));
+            }
+        }
+        WorkerReport::Episode { take, outcome, episode_id, detail } => {
+            // A kept take is uploaded (and checked) before the worker reports it.
+            let checked = match &episode_id {
+                Some(id) => app.store.episode(id).await.ok().flatten(),
+                None => None,
+            };
+            feed.announce(&ServerMessage::Episode {
+                take,
+                outcome,
+                episode_id,
+                qa_status: checked.as_ref().map(|e| e.qa_status.clone()),
+                qa_detail: checked.map(|e| e.recording.qa_detail).unwrap_or_default(),
+                detail: printable(detail),
+            });
+        }
+        WorkerReport::Closed { reason } => {
+            let reason = printable(reason);
+            if feed.kick(Some(session_id), &format!("the cell ended the session: {reason}")) {
+                feed.announce(&ServerMessage::Notice { level: NoticeLevel::Warning, text: format!("the cell ended the session: {reason}") });
+            }
+        }
+    }
+}
+
+/// The scene a session opens on: a training condition of the robot's first task, chosen by
+/// `seed` (a console drives in it until the operator starts a labelled take).
+pub fn opening_conditions(robot: &Robot, seed: u64) -> AppResult<EpisodeConditions> {
+    let task = *robot.task_list().first().ok_or_else(|| AppError::Invalid("the robot is registered for no task".into()))?;
+    let (target, material, location, _) = portal_sim::split::of(task).training_sample(seed);
+    Ok(EpisodeConditions {
+        task: task.to_string(),
+        target: target.id.to_owned(),
+        material: material.id.to_owned(),
+        location: location.as_str().to_owned(),
+        seed,
+        lighting_intensity: 1.0,
+        lighting_azimuth_deg: 30.0,
+    })
+}
+
+/// The labels of a take: a task the robot runs and a training condition of it. Held-out
+/// conditions (TOTO §3.4) never enter demonstrations, so they are refused here already (and
+/// again when the recording is ingested).
+pub fn check_labels(robot: &Robot, labels: &Labels) -> AppResult<()> {
+    let task: Task = labels.task.parse().map_err(|_| AppError::Invalid(format!("unknown task {:.40}", labels.task)))?;
+    if !robot.runs(task) {
+        return Err(AppError::Invalid(format!("{} is not registered for {task}", robot.name)));
+    }
+    if let Some(why) = portal_sim::split::of(task).held_out_reason(&labels.target, &labels.material, &labels.location) {
+        return Err(AppError::Invalid(format!("{why}; demonstrations use training conditions only")));
+    }
+    Ok(())
+}
+
+/// The operator's verdict, cleaned: notes printable and bounded, an entered reward finite
+/// and plausible.
+pub fn check_verdict(mut v: Verdict) -> AppResult<Verdict> {
+    if v.notes.chars().count() > MAX_NOTES_CHARS {
+        return Err(AppError::Invalid(format!("notes may be at most {MAX_NOTES_CHARS} characters")));
+    }
+    v.notes = v.notes.chars().filter(|c| *c == '\n' || !c.is_control()).collect::<String>().trim().to_owned();
+    if let Some(g) = v.reward_g
+        && !(g.is_finite() && (0.0..=10_000.0).contains(&g))
+    {
+        return Err(AppError::Invalid("the reward must be between 0 and 10000 grams".into()));
+    }
+    Ok(v)
+}
+
+/// What a take's link statistics are built from.
+#[derive(Debug, Default, Clone)]
+pub struct TakeStats {
+    rtt_ms: Vec<f32>,
+    pub frames_delivered: u64,
+    pub frames_dropped: u64,
+    pub commands_dropped: u64,
+}
+
+/// A take of an hour at 100 Hz; beyond it samples are thinned, never grown.
+const MAX_RTT_SAMPLES: usize = 360_000;
+
+impl TakeStats {
+    pub fn round_trip(&mut self, ms: f32) {
+        if ms.is_finite() && (0.0..60_000.0).contains(&ms) && self.rtt_ms.len() < MAX_RTT_SAMPLES {
+            self.rtt_ms.push(ms);
+        }
+    }
+
+    pub fn link(&self) -> LinkStats {
+        let mut sorted = self.rtt_ms.clone();
+        sorted.sort_by(f32::total_cmp);
+        let q = |p: f64| {
+            (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize])
+        };
+        LinkStats {
+            rtt_p50_ms: q(0.50),
+            rtt_p95_ms: q(0.95),
+            rtt_p99_ms: q(0.99),
+            rtt_samples: sorted.len() as u32,
+            frames_dropped: self.frames_dropped,
+            frames_delivered: self.frames_delivered,
+            commands_dropped: self.commands_dropped,
+        }
+    }
+}
+
+/// A browser's WebSocket carries the session cookie to any site that opens it, so a
+/// cookie-authenticated console must come from the portal's own origin (API tokens are not
+/// sent by browsers on their own and need no such check).
+pub fn same_origin(origin: Option<&str>, public_url: &str, host: Option<&str>) -> bool {
+    let Some(origin) = origin.and_then(|o| url::Url::parse(o).ok()) else { return false };
+    let ours = url::Url::parse(public_url).ok().map(|u| u.origin());
+    if ours.as_ref() == Some(&origin.origin()) {
+        return true;
+    }
+    // Served on another address than the public URL names (e.g. 127.0.0.1 vs localhost):
+    // the origin must name exactly the host the request was sent to.
+    host.is_some_and(|h| origin.host_str().zip(origin.port_or_known_default()).is_some_and(|(oh, op)| {
+        let with_port = format!("{oh}:{op}");
+        h.eq_ignore_ascii_case(&with_port) || (origin.port().is_none() && h.eq_ignore_ascii_case(oh))
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn origins() {
+        let public = "http://127.0.0.1:8080";
+        assert!(same_origin(Some("http://127.0.0.1:8080"), public, None));
+        assert!(same_origin(Some("http://localhost:8080"), public, Some("localhost:8080")));
+        assert!(!same_origin(Some("http://evil.example"), public, Some("127.0.0.1:8080")));
+        assert!(!same_origin(Some("http://evil.example:8080"), public, Some("127.0.0.1:8080")));
+        assert!(!same_origin(None, public, Some("127.0.0.1:8080")));
+        assert!(!same_origin(Some("null"), public, Some("127.0.0.1:8080")));
+    }
+
+    #[test]
+    fn verdicts_and_stats() {
+        let v = check_verdict(Verdict { success: Some(true), reward_g: Some(12.5), notes: " ok\u{7}\nfine ".into() }).unwrap();
+        assert_eq!(v.notes, "ok\nfine");
+        assert!(check_verdict(Verdict { success: None, reward_g: Some(f32::NAN), notes: String::new() }).is_err());
+        assert!(check_verdict(Verdict { success: None, reward_g: Some(-1.0), notes: String::new() }).is_err());
+        assert!(check_verdict(Verdict { success: None, reward_g: None, notes: "x".repeat(MAX_NOTES_CHARS + 1) }).is_err());
+        let mut s = TakeStats::default();
+        for ms in 1..=100 {
+            s.round_trip(ms as f32);
+        }
+        s.round_trip(f32::NAN);
+        let l = s.link();
+        assert_eq!((l.rtt_p50_ms, l.rtt_p99_ms, l.rtt_samples), (Some(51.0), Some(99.0), 100));
+    }
+}

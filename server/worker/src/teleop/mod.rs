@@ -1,0 +1,442 @@
+//! Teleoperation on the worker (SPEC §5): one console session at a time drives the cell
+//! through the [`safety::SafetyFilter`], at the cell's control rate and paced to the wall
+//! clock, streaming state and camera frames with latest-value semantics (a slow link skips
+//! frames, nothing queues), and recording each take to MCAP like every other episode.
+//!
+//! The session runs on a blocking thread; the async side hands it the latest command (a
+//! slot, not a queue) and its requests (a channel), and uploads the takes it finishes.
+
+pub mod safety;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, TryRecvError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use portal_protocol::teleop::{
+    FrameHeader, HoldReason, Labels, Limits, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport,
+};
+use portal_protocol::worker::EpisodeConditions;
+use tokio::sync::{mpsc, watch};
+
+use crate::episode::VIDEO_HZ;
+use crate::recording::{EpisodeRecorder, TeleopCommandRecord};
+use crate::robot::{Robot, RobotError};
+use safety::{Received, SafetyFilter};
+
+/// No take runs longer than this.
+pub const MAX_TAKE_S: f32 = 300.0;
+/// Quality of the streamed camera JPEGs.
+const STREAM_JPEG_QUALITY: u8 = 80;
+
+/// A request of the running session, in the order the portal sent them.
+#[derive(Debug)]
+pub enum Request {
+    Start { labels: Labels, seed: u64 },
+    Stop { verdict: Verdict, link: LinkStats },
+    Discard,
+    EStop,
+    Close { reason: String, link: LinkStats },
+}
+
+/// What a session reads from and writes to.
+pub struct SessionIo {
+    pub session_id: String,
+    pub operator: String,
+    pub robot_name: String,
+    pub conditions: EpisodeConditions,
+    /// The newest command (a slot: a newer one replaces it).
+    pub latest: Arc<Mutex<Option<Received>>>,
+    pub requests: Receiver<Request>,
+    /// The newest state and frame (watch channels: readers see only the latest).
+    pub state: watch::Sender<Option<State>>,
+    pub frame: watch::Sender<Option<Vec<u8>>>,
+    /// Reports in order (take started, take ended with its recording to upload).
+    pub reports: mpsc::UnboundedSender<SessionReport>,
+    /// Where a take's recording is written (the uploader's draft path for an id).
+    pub draft_path: Box<dyn Fn(&str) -> PathBuf + Send>,
+}
+
+#[derive(Debug)]
+pub enum SessionReport {
+    Started { take: u32 },
+    /// A take ended; when `keep`, its recording (id) is to be uploaded before reporting.
+    Ended { take: u32, outcome: TakeOutcome, episode_id: Option<String>, detail: String },
+}
+
+impl SessionReport {
+    pub fn into_wire(self) -> WorkerReport {
+        match self {
+            SessionReport::Started { take } => WorkerReport::Episode { take, outcome: None, episode_id: None, detail: String::new() },
+            SessionReport::Ended { take, outcome, episode_id, detail } => {
+                WorkerReport::Episode { take, outcome: Some(outcome), episode_id, detail }
+            }
+        }
+    }
+}
+
+struct Take {
+    number: u32,
+    id: String,
+    path: PathBuf,
+    rec: EpisodeRecorder,
+    labels: Labels,
+    conditions: EpisodeConditions,
+    started: Instant,
+    steps: u64,
+    frames: u64,
+    /// Distinct commands the take applied, and steps held per reason.
+    commands: u64,
+    last_seq: Option<u64>,
+    holds: BTreeMap<&'static str, u64>,
+    clamped_steps: u64,
+    collision: Option<String>,
+}
+
+/// Runs the session until the portal closes it, the request channel goes away (the link was
+/// lost) or the cell fails; returns why it ended. A take running then is kept as interrupted.
+pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
+    let hz = robot.control_hz();
+    let period = Duration::from_secs_f32(1.0 / hz);
+    let cameras = robot.describe().cameras;
+    let video_every = (hz / VIDEO_HZ).round().max(1.0) as u64;
+    let mut filter = SafetyFilter::new(Limits::PANDA, hz);
+    let mut scene = io.conditions.clone();
+    if let Err(e) = robot.reset(&scene) {
+        return format!("the cell could not set the scene up: {e}");
+    }
+    let mut take: Option<Take> = None;
+    let mut takes = 0u32;
+    let mut step = 0u64;
+    let mut frame_seq = 0u32;
+    let mut detail = String::new();
+    let mut next = Instant::now();
+    let ended = 'session: loop {
+        loop {
+            let request = match io.requests.try_recv() {
+                Ok(r) => r,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    let reason = "the link to the portal was lost".to_owned();
+                    end_take(robot, &io, take.take(), TakeOutcome::Interrupted, None, LinkStats::default(), &reason);
+                    break 'session reason;
+                }
+            };
+            match request {
+                Request::Start { labels, seed } => {
+                    // Starting again while a take runs is a redo: the running take is dropped.
+                    end_take(robot, &io, take.take(), TakeOutcome::Discarded, None, LinkStats::default(), "redo");
+                    scene = conditions_of(&labels, seed, &scene);
+                    if let Err(e) = robot.reset(&scene) {
+                        let _ = io.reports.send(SessionReport::Ended {
+                            take: takes + 1,
+                            outcome: TakeOutcome::Failed,
+                            episode_id: None,
+                            detail: e.to_string(),
+                        });
+                        scene = io.conditions.clone();
+                        if robot.reset(&scene).is_err() {
+                            break 'session format!("the cell could not set the scene up: {e}");
+                        }
+                        continue;
+                    }
+                    takes += 1;
+                    let id = uuid::Uuid::new_v4().to_string();
+                    let path = (io.draft_path)(&id);
+                    match EpisodeRecorder::create(&path) {
+                        Ok(rec) => {
+                            take = Some(Take {
+                                number: takes,
+                                id,
+                                path,
+                                rec,
+                                labels,
+                                conditions: scene.clone(),
+                                started: Instant::now(),
+                                steps: 0,
+                                frames: 0,
+                                commands: 0,
+                                last_seq: None,
+                                holds: BTreeMap::new(),
+                                clamped_steps: 0,
+                                collision: None,
+                            });
+                            let _ = io.reports.send(SessionReport::Started { take: takes });
+                        }
+                        Err(e) => {
+                            let _ = io.reports.send(SessionReport::Ended {
+                                take: takes,
+                                outcome: TakeOutcome::Failed,
+                                episode_id: None,
+                                detail: e.to_string(),
+                            });
+                        }
+                    }
+                }
+                Request::Stop { verdict, link } => {
+                    if let Some(t) = take.take() {
+                        let conditions = t.conditions.clone();
+                        end_take(robot, &io, Some(t), TakeOutcome::Saved, Some(&verdict), link, "");
+                        // The next take starts from a fresh scene, as staff would reset a cell.
+                        scene = EpisodeConditions { seed: conditions.seed.wrapping_add(1), ..conditions };
+                        if let Err(e) = robot.reset(&scene) {
+                            break 'session format!("the cell could not set the scene up: {e}");
+                        }
+                    }
+                }
+                Request::Discard => {
+                    if let Some(t) = take.take() {
+                        end_take(robot, &io, Some(t), TakeOutcome::Discarded, None, LinkStats::default(), "");
+                        if let Err(e) = robot.reset(&scene) {
+                            break 'session format!("the cell could not set the scene up: {e}");
+                        }
+                    }
+                }
+                Request::EStop => {
+                    filter.disarm(HoldReason::Stopped);
+                    detail = "stopped: release the deadman to re-arm".into();
+                }
+                Request::Close { reason, link } => {
+                    end_take(robot, &io, take.take(), TakeOutcome::Interrupted, None, link, &reason);
+                    break 'session reason;
+                }
+            }
+        }
+        if let Some(t) = &take
+            && t.started.elapsed().as_secs_f32() > MAX_TAKE_S
+        {
+            let t = take.take();
+            end_take(robot, &io, t, TakeOutcome::Saved, None, LinkStats::default(), "the take reached its longest length");
+            let _ = robot.reset(&scene);
+        }
+
+        let obs = match robot.observe(true) {
+            Ok(o) => o,
+            Err(e) => break 'session format!("the cell failed: {e}"),
+        };
+        let now = Instant::now();
+        let latest = *io.latest.lock().unwrap_or_else(|p| p.into_inner());
+        let (decision, re_armed) = filter.decide(now, latest.as_ref(), &obs.joints, obs.gripper);
+        if re_armed {
+            robot.acknowledge_stop();
+            detail.clear();
+        }
+        if let Some(t) = take.as_mut() {
+            let t_ns = t.started.elapsed().as_nanos() as u64;
+            let recorded = (|| -> Result<(), crate::recording::RecordingError> {
+                t.rec.joint_state(t_ns, &obs.joints, obs.gripper)?;
+                if t.steps.is_multiple_of(video_every) {
+                    for (name, frame) in &obs.frames {
+                        t.rec.camera(t_ns, name, frame)?;
+                    }
+                    t.frames += u64::from(!obs.frames.is_empty());
+                }
+                t.rec.action(t_ns, &decision.action.joints, decision.action.gripper)?;
+                let c = latest.map(|r| r.command);
+                t.rec.teleop_command(
+                    t_ns,
+                    &TeleopCommandRecord {
+                        seq: c.map(|c| c.seq),
+                        sent_ms: c.map(|c| c.sent_ms),
+                        age_ms: latest.map(|r| now.saturating_duration_since(r.at).as_secs_f64() * 1e3),
+                        linear: c.map(|c| c.linear).unwrap_or_default(),
+                        angular: c.map(|c| c.angular).unwrap_or_default(),
+                        gripper: c.map(|c| c.gripper).unwrap_or_default(),
+                        deadman: c.is_some_and(|c| c.deadman),
+                        holding: decision.holding.map(HoldReason::as_str),
+                        clamped: decision.clamped.clone(),
+                    },
+                )
+            })();
+            if let Err(e) = recorded {
+                let failed = take.take().expect("a take is running");
+                let _ = std::fs::remove_file(&failed.path);
+                let _ = io.reports.send(SessionReport::Ended {
+                    take: failed.number,
+                    outcome: TakeOutcome::Failed,
+                    episode_id: None,
+                    detail: e.to_string(),
+                });
+            } else {
+                t.steps += 1;
+                if let Some(why) = decision.holding {
+                    *t.holds.entry(why.as_str()).or_default() += 1;
+                } else if let Some(c) = latest
+                    && t.last_seq != Some(c.command.seq)
+                {
+                    t.last_seq = Some(c.command.seq);
+                    t.commands += 1;
+                }
+                t.clamped_steps += u64::from(!decision.clamped.is_empty());
+            }
+        }
+        match robot.step(&decision.action) {
+            Ok(()) => {}
+            Err(RobotError::Stopped(stop)) => {
+                filter.disarm(HoldReason::Collision);
+                detail = format!("{}; release the deadman to re-arm", stop.detail);
+                if let Some(t) = take.as_mut() {
+                    t.collision.get_or_insert(stop.detail);
+                }
+            }
+            Err(e) => break 'session format!("the cell failed: {e}"),
+        }
+        step += 1;
+        let after = robot.observe(false).map(|o| (o.joints, o.gripper)).unwrap_or((decision.action.joints, decision.action.gripper));
+        let (_, rot, pos) = portal_sim::kinematics::flange(&after.0).to_scale_rotation_translation();
+        let holding = if filter.is_disarmed() { decision.holding.or(Some(HoldReason::Stopped)) } else { decision.holding };
+        io.state.send_replace(Some(State {
+            step,
+            ack_seq: latest.map(|r| r.command.seq),
+            echo_sent_ms: latest.map(|r| r.command.sent_ms).filter(|v| v.is_finite()),
+            joints: after.0,
+            gripper: after.1,
+            ee_position: pos.to_array(),
+            ee_orientation: rot.to_array(),
+            holding,
+            clamped: decision.clamped,
+            recording: take.as_ref().map(|t| Recording {
+                take: t.number,
+                elapsed_s: t.started.elapsed().as_secs_f32(),
+                labels: t.labels.clone(),
+            }),
+            detail: detail.clone(),
+        }));
+        if let Some((name, frame)) = obs.frames.first() {
+            let mut jpeg = Vec::new();
+            let encoded = jpeg_encoder::Encoder::new(&mut jpeg, STREAM_JPEG_QUALITY).encode(
+                &frame.rgb,
+                frame.width as u16,
+                frame.height as u16,
+                jpeg_encoder::ColorType::Rgb,
+            );
+            if encoded.is_ok() {
+                frame_seq = frame_seq.wrapping_add(1);
+                let header = FrameHeader {
+                    camera: cameras.iter().position(|c| c == name).unwrap_or(0) as u8,
+                    sequence: frame_seq,
+                    captured_us: SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0),
+                    width: frame.width as u16,
+                    height: frame.height as u16,
+                };
+                io.frame.send_replace(Some(header.encode(&jpeg)));
+            }
+        }
+        // Paced to the wall clock; a step that ran late does not make the next ones hurry.
+        next += period;
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        } else {
+            next = now;
+        }
+    };
+    io.state.send_replace(None);
+    io.frame.send_replace(None);
+    ended
+}
+
+fn conditions_of(labels: &Labels, seed: u64, current: &EpisodeConditions) -> EpisodeConditions {
+    EpisodeConditions {
+        task: labels.task.clone(),
+        target: labels.target.clone(),
+        material: labels.material.clone(),
+        location: labels.location.clone(),
+        seed,
+        lighting_intensity: current.lighting_intensity,
+        lighting_azimuth_deg: current.lighting_azimuth_deg,
+    }
+}
+
+/// Ends a take: kept ones are measured, written and reported for upload; discarded ones
+/// are deleted. Either way the cell's episode is over.
+fn end_take<R: Robot + ?Sized>(
+    robot: &mut R,
+    io: &SessionIo,
+    take: Option<Take>,
+    outcome: TakeOutcome,
+    verdict: Option<&Verdict>,
+    link: LinkStats,
+    why: &str,
+) {
+    let Some(t) = take else { return };
+    let measured = robot.finish();
+    if outcome == TakeOutcome::Discarded {
+        drop(t.rec);
+        let _ = std::fs::remove_file(&t.path);
+        let _ = io.reports.send(SessionReport::Ended { take: t.number, outcome, episode_id: None, detail: why.to_owned() });
+        return;
+    }
+    let hz = robot.control_hz();
+    let written = (|| -> Result<(), String> {
+        let measured = measured.map_err(|e| e.to_string())?;
+        let mut rec = t.rec;
+        let end = t.started.elapsed().as_nanos() as u64;
+        let entered = verdict.and_then(|v| v.reward_g).filter(|g| g.is_finite() && *g >= 0.0);
+        let reward = measured.reward_g.or(entered);
+        if let Some(g) = reward {
+            rec.reward(end, g).map_err(|e| e.to_string())?;
+        }
+        let success = verdict
+            .and_then(|v| v.success)
+            .or_else(|| measured.reward_g.map(|g| t.collision.is_none() && g > measured.success_threshold_g));
+        let duration_s = t.started.elapsed().as_secs_f32();
+        let opt = |v: Option<f32>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
+        let c = &t.conditions;
+        let mut meta: BTreeMap<String, String> = [
+            ("task", c.task.clone()),
+            ("target", c.target.clone()),
+            ("material", c.material.clone()),
+            ("location", c.location.clone()),
+            ("lighting_intensity", c.lighting_intensity.to_string()),
+            ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
+            ("seed", c.seed.to_string()),
+            ("source", "teleop".to_owned()),
+            ("actor", io.operator.clone()),
+            ("robot", io.robot_name.clone()),
+            ("cameras", robot.describe().cameras.join(",")),
+            ("control_hz", hz.to_string()),
+            ("video_hz", VIDEO_HZ.to_string()),
+            ("steps", t.steps.to_string()),
+            ("frames", t.frames.to_string()),
+            ("duration_s", format!("{duration_s:.3}")),
+            ("reward_g", opt(reward)),
+            ("reward_measured", measured.reward_g.is_some().to_string()),
+            ("success_threshold_g", measured.success_threshold_g.to_string()),
+            ("success", success.map(|s| s.to_string()).unwrap_or_default()),
+            ("teleop_session", io.session_id.clone()),
+            ("take", t.number.to_string()),
+            ("outcome", outcome.as_str().to_owned()),
+            ("end_reason", why.to_owned()),
+            ("notes", verdict.map(|v| v.notes.clone()).unwrap_or_default()),
+            ("commands_applied", t.commands.to_string()),
+            ("steps_clamped", t.clamped_steps.to_string()),
+            ("rtt_p50_ms", opt(link.rtt_p50_ms)),
+            ("rtt_p95_ms", opt(link.rtt_p95_ms)),
+            ("rtt_p99_ms", opt(link.rtt_p99_ms)),
+            ("rtt_samples", link.rtt_samples.to_string()),
+            ("frames_dropped", link.frames_dropped.to_string()),
+            ("frames_delivered", link.frames_delivered.to_string()),
+            ("commands_dropped", link.commands_dropped.to_string()),
+            ("deepest_contact", measured.deepest_contact.clone().unwrap_or_default()),
+            ("stop_cause", if t.collision.is_some() { "collision".into() } else { String::new() }),
+            ("stop_detail", t.collision.clone().unwrap_or_default()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_owned(), v))
+        .collect();
+        for (reason, n) in &t.holds {
+            meta.insert(format!("steps_held_{reason}"), n.to_string());
+        }
+        rec.finish(meta).map_err(|e| e.to_string())
+    })();
+    let report = match written {
+        Ok(()) => SessionReport::Ended { take: t.number, outcome, episode_id: Some(t.id), detail: why.to_owned() },
+        Err(e) => {
+            let _ = std::fs::remove_file(&t.path);
+            SessionReport::Ended { take: t.number, outcome: TakeOutcome::Failed, episode_id: None, detail: e }
+        }
+    };
+    let _ = io.reports.send(report);
+}

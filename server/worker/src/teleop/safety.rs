@@ -1,0 +1,238 @@
+//! The safety filter every teleop command passes on the worker, whoever sent it (SPEC §5):
+//! deadman, watchdog, speed limits, the workspace box, a per-step end-effector limit, joint
+//! position and velocity limits, and re-arming after a stop or a collision.
+//!
+//! It maps an end-effector velocity to joint targets with the arm's inverse kinematics and
+//! answers, once per control step, what the arm does: follow, or hold where it is.
+
+use std::time::{Duration, Instant};
+
+use portal_protocol::teleop::{Command, HoldReason, Limits};
+use portal_sim::kinematics::{self, DOF, Joints};
+use portal_sim::glam::{Mat4, Quat, Vec3};
+
+use crate::robot::Action;
+
+/// Joint targets stay this far inside the joint limits (rad).
+const JOINT_MARGIN_RAD: f32 = 0.02;
+/// A joint moves at most this share of its velocity limit under teleop.
+const VELOCITY_SHARE: f32 = 0.5;
+/// IK that cannot get the flange within this of the requested pose refuses the step.
+const MAX_IK_ERROR_M: f32 = 0.004;
+
+/// A command as the worker received it.
+#[derive(Debug, Clone, Copy)]
+pub struct Received {
+    pub command: Command,
+    pub at: Instant,
+}
+
+/// What the arm does this step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub action: Action,
+    /// `None` when the arm follows the command.
+    pub holding: Option<HoldReason>,
+    /// What was limited, e.g. `speed`, `workspace`, `joint velocity`.
+    pub clamped: Vec<String>,
+}
+
+pub struct SafetyFilter {
+    limits: Limits,
+    period: Duration,
+    /// After a stop or a collision, nothing moves until the deadman is seen released.
+    disarmed: Option<HoldReason>,
+    last_seq: Option<u64>,
+}
+
+impl SafetyFilter {
+    pub fn new(limits: Limits, control_hz: f32) -> Self {
+        SafetyFilter { limits, period: Duration::from_secs_f32(1.0 / control_hz), disarmed: None, last_seq: None }
+    }
+
+    /// The stop button, an e-stop or the cell's collision stop.
+    pub fn disarm(&mut self, why: HoldReason) {
+        self.disarmed = Some(why);
+    }
+
+    pub fn is_disarmed(&self) -> bool {
+        self.disarmed.is_some()
+    }
+
+    /// A command is used only if it is still fresh at the end of the step it drives, so the
+    /// arm is still no later than the watchdog after the last fresh command.
+    fn fresh(&self, now: Instant, r: &Received) -> bool {
+        now.saturating_duration_since(r.at) + self.period <= Duration::from_millis(self.limits.watchdog_ms)
+    }
+
+    /// Decides one control step from the arm's measured `joints` and `gripper` and the latest
+    /// command. Holding commands the measured position, which a position-controlled arm keeps.
+    /// `re_armed` is set when this call cleared a stop (the cell must then accept motion again).
+    pub fn decide(&mut self, now: Instant, latest: Option<&Received>, joints: &Joints, gripper: f32) -> (Decision, bool) {
+        let hold = |why| Decision { action: Action { joints: *joints, gripper }, holding: Some(why), clamped: Vec::new() };
+        let Some(r) = latest else { return (hold(HoldReason::Watchdog), false) };
+        let c = &r.command;
+        if !c.is_finite() {
+            return (hold(HoldReason::Refused), false);
+        }
+        if let Some(why) = self.disarmed {
+            if c.deadman {
+                return (hold(why), false);
+            }
+            self.disarmed = None;
+            return (hold(HoldReason::Deadman), true);
+        }
+        if !self.fresh(now, r) {
+            return (hold(HoldReason::Watchdog), false);
+        }
+        // A command older than one already applied is stale, whatever its arrival time.
+        if self.last_seq.is_some_and(|s| c.seq < s) {
+            return (hold(HoldReason::Watchdog), false);
+        }
+        self.last_seq = Some(c.seq);
+        if !c.deadman {
+            return (hold(HoldReason::Deadman), false);
+        }
+        let mut clamped = Vec::new();
+        let gripper_target = c.gripper.clamp(0.0, 1.0);
+        let dt = self.period.as_secs_f32();
+        let mut v = Vec3::from_array(c.linear);
+        if v.length() > self.limits.max_linear_m_s {
+            v = v.normalize() * self.limits.max_linear_m_s;
+            clamped.push("speed".to_owned());
+        }
+        let mut w = Vec3::from_array(c.angular);
+        if w.length() > self.limits.max_angular_rad_s {
+            w = w.normalize() * self.limits.max_angular_rad_s;
+            clamped.push("turn rate".to_owned());
+        }
+        if v.length() < 1e-6 && w.length() < 1e-6 {
+            return (Decision { action: Action { joints: *joints, gripper: gripper_target }, holding: None, clamped }, false);
+        }
+        let (_, rot, pos) = kinematics::flange(joints).to_scale_rotation_translation();
+        let (lo, hi) = (Vec3::from_array(self.limits.workspace_min), Vec3::from_array(self.limits.workspace_max));
+        let wanted = pos + v * dt;
+        let boxed = wanted.clamp(lo, hi);
+        if boxed != wanted {
+            clamped.push("workspace".to_owned());
+        }
+        let mut step = boxed - pos;
+        if step.length() > self.limits.max_step_m {
+            step = step.normalize() * self.limits.max_step_m;
+            clamped.push("step".to_owned());
+        }
+        let turn = if w.length() > 0.0 { Quat::from_scaled_axis(w * dt) } else { Quat::IDENTITY };
+        let target = Mat4::from_rotation_translation((turn * rot).normalize(), pos + step);
+        let (mut q, err) = kinematics::solve_ik(joints, target, Mat4::IDENTITY, 12);
+        if err > MAX_IK_ERROR_M + step.length() * 0.5 {
+            let mut d = hold(HoldReason::Refused);
+            d.clamped.push("unreachable".to_owned());
+            return (d, false);
+        }
+        // Scale the whole joint step so no joint exceeds its share of the velocity limit:
+        // the flange keeps its direction, only slower.
+        let mut scale = 1.0f32;
+        for i in 0..DOF {
+            let max = kinematics::MAX_VELOCITY[i] * VELOCITY_SHARE * dt;
+            let d = (q[i] - joints[i]).abs();
+            if d > max {
+                scale = scale.min(max / d);
+            }
+        }
+        if scale < 1.0 {
+            clamped.push("joint velocity".to_owned());
+        }
+        for i in 0..DOF {
+            let lo = kinematics::LOWER[i] + JOINT_MARGIN_RAD;
+            let hi = kinematics::UPPER[i] - JOINT_MARGIN_RAD;
+            let goal = joints[i] + (q[i] - joints[i]) * scale;
+            q[i] = goal.clamp(lo.min(joints[i]), hi.max(joints[i]));
+            if q[i] != goal {
+                clamped.push("joint limit".to_owned());
+            }
+        }
+        clamped.dedup();
+        (Decision { action: Action { joints: q, gripper: gripper_target }, holding: None, clamped }, false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cmd(seq: u64, linear: [f32; 3], deadman: bool) -> Received {
+        Received {
+            command: Command { seq, sent_ms: 0.0, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: None },
+            at: Instant::now(),
+        }
+    }
+
+    fn flange_pos(q: &Joints) -> Vec3 {
+        kinematics::flange(q).to_scale_rotation_translation().2
+    }
+
+    fn filter() -> SafetyFilter {
+        SafetyFilter::new(Limits::PANDA, 30.0)
+    }
+
+    #[test]
+    fn a_command_moves_the_flange_its_way_and_only_with_the_deadman() {
+        let mut f = filter();
+        let q = kinematics::HOME;
+        let (d, _) = f.decide(Instant::now(), Some(&cmd(1, [0.1, 0.0, 0.0], true)), &q, 0.0);
+        assert_eq!(d.holding, None);
+        let moved = flange_pos(&d.action.joints) - flange_pos(&q);
+        assert!((moved.x - 0.1 / 30.0).abs() < 5e-4 && moved.y.abs() < 5e-4 && moved.z.abs() < 5e-4, "{moved}");
+        let (d, _) = f.decide(Instant::now(), Some(&cmd(2, [0.1, 0.0, 0.0], false)), &q, 0.0);
+        assert_eq!((d.holding, d.action.joints), (Some(HoldReason::Deadman), q));
+    }
+
+    #[test]
+    fn stale_missing_refused_and_out_of_order_commands_hold() {
+        let mut f = filter();
+        let q = kinematics::HOME;
+        assert_eq!(f.decide(Instant::now(), None, &q, 0.0).0.holding, Some(HoldReason::Watchdog));
+        let old = cmd(1, [0.1, 0.0, 0.0], true);
+        // Fresh until 100 ms minus one step have passed, then held.
+        assert_eq!(f.decide(old.at + Duration::from_millis(60), Some(&old), &q, 0.0).0.holding, None);
+        assert_eq!(f.decide(old.at + Duration::from_millis(70), Some(&old), &q, 0.0).0.holding, Some(HoldReason::Watchdog));
+        let mut nan = cmd(5, [0.1, 0.0, 0.0], true);
+        nan.command.linear[1] = f32::INFINITY;
+        assert_eq!(f.decide(Instant::now(), Some(&nan), &q, 0.0).0.holding, Some(HoldReason::Refused));
+        let mut f = filter();
+        f.decide(Instant::now(), Some(&cmd(9, [0.1, 0.0, 0.0], true)), &q, 0.0);
+        assert_eq!(f.decide(Instant::now(), Some(&cmd(3, [0.1, 0.0, 0.0], true)), &q, 0.0).0.holding, Some(HoldReason::Watchdog));
+    }
+
+    #[test]
+    fn huge_commands_are_clamped_to_the_limits_and_the_box() {
+        let mut f = filter();
+        let mut q = kinematics::HOME;
+        let (d, _) = f.decide(Instant::now(), Some(&cmd(1, [1e6, -1e6, 1e6], true)), &q, 0.0);
+        let step = (flange_pos(&d.action.joints) - flange_pos(&q)).length();
+        assert!(step <= Limits::PANDA.max_step_m + 1e-3, "{step}");
+        assert!(d.clamped.contains(&"speed".to_owned()), "{:?}", d.clamped);
+        for i in 0..DOF {
+            assert!((d.action.joints[i] - q[i]).abs() <= kinematics::MAX_VELOCITY[i] / 30.0 + 1e-6);
+        }
+        // Driven down for long, the flange stops at the box's floor.
+        for seq in 2..400 {
+            let (d, _) = f.decide(Instant::now(), Some(&cmd(seq, [0.0, 0.0, -0.25], true)), &q, 0.0);
+            q = d.action.joints;
+        }
+        let z = flange_pos(&q).z;
+        assert!((z - Limits::PANDA.workspace_min[2]).abs() < 0.01, "{z}");
+    }
+
+    #[test]
+    fn a_stop_holds_until_the_deadman_is_released() {
+        let mut f = filter();
+        let q = kinematics::HOME;
+        f.disarm(HoldReason::Collision);
+        let (d, re) = f.decide(Instant::now(), Some(&cmd(1, [0.1, 0.0, 0.0], true)), &q, 0.0);
+        assert_eq!((d.holding, re), (Some(HoldReason::Collision), false));
+        let (d, re) = f.decide(Instant::now(), Some(&cmd(2, [0.0; 3], false)), &q, 0.0);
+        assert_eq!((d.holding, re), (Some(HoldReason::Deadman), true));
+        assert_eq!(f.decide(Instant::now(), Some(&cmd(3, [0.1, 0.0, 0.0], true)), &q, 0.0).0.holding, None);
+    }
+}
