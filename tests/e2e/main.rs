@@ -20,4 +20,5 @@ mod results;
 mod robots;
 mod scheduling;
 mod submissions;
+mod teleop;
 mod video;

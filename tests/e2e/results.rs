@@ -484,7 +484,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         tokio::time::sleep(Duration::from_millis(500)).await;
     }
     let rollouts =
-        t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("scooping".into()), limit: 100 }).await.unwrap();
+        t.store().episodes(portal_store::EpisodeFilter { task: Some("scooping".into()), limit: 100, ..Default::default() }).await.unwrap();
     assert!(rollouts.iter().all(|e| e.source == "policy"), "evaluation rollouts, the expert's too, are catalogued as policy episodes");
     let (status, page) = b.get_text(&format!("/submissions/{}", expert.id)).await;
     assert_eq!(status, StatusCode::OK);

@@ -130,7 +130,7 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     }
     // Every trial was recorded and catalogued as a policy episode (admins only).
     let episodes =
-        t.store().episodes(portal_store::EpisodeFilter { robot_id: None, task: Some("pouring".into()), limit: 100 }).await.unwrap();
+        t.store().episodes(portal_store::EpisodeFilter { task: Some("pouring".into()), limit: 100, ..Default::default() }).await.unwrap();
     assert_eq!(episodes.iter().filter(|e| e.source == "policy").count(), 36);
     // A trial's recording holds every policy query with its latency.
     let admin = t.create_user("admin@example.org", Role::Admin).await;

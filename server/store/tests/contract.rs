@@ -268,7 +268,7 @@ async fn episodes_a_repeated_upload_changes_nothing_and_another_digest_conflicts
     assert!(again);
     assert_eq!(same, e);
     assert!(matches!(s.insert_episode(new_episode("ep-1", r.id, "bb")).await, Err(StoreError::Conflict(_))));
-    let listed = s.episodes(EpisodeFilter { robot_id: Some(r.id), task: None, limit: 10 }).await.unwrap();
+    let listed = s.episodes(EpisodeFilter { robot_id: Some(r.id), limit: 10, ..Default::default() }).await.unwrap();
     assert_eq!(listed.len(), 1);
     assert_eq!(s.robot_events(r.id, 10).await.unwrap().iter().filter(|e| e.kind == "episode_recorded").count(), 1);
 }

@@ -179,6 +179,14 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
                 };
                 let request = match msg {
                     ClientMessage::Command(c) => {
+                        if !c.is_finite() {
+                            stats.lock().expect("stats").commands_dropped += 1;
+                            if last_refusal.elapsed() > Duration::from_secs(1) {
+                                last_refusal = Instant::now();
+                                say(NoticeLevel::Error, "refused: a command with a number out of range".into());
+                            }
+                            continue;
+                        }
                         if !limit.allow() {
                             stats.lock().expect("stats").commands_dropped += 1;
                             continue;

@@ -82,6 +82,9 @@ impl SafetyFilter {
             self.disarmed = None;
             return (hold(HoldReason::Deadman), true);
         }
+        if !c.deadman {
+            return (hold(HoldReason::Deadman), false);
+        }
         if !self.fresh(now, r) {
             return (hold(HoldReason::Watchdog), false);
         }
@@ -90,9 +93,6 @@ impl SafetyFilter {
             return (hold(HoldReason::Watchdog), false);
         }
         self.last_seq = Some(c.seq);
-        if !c.deadman {
-            return (hold(HoldReason::Deadman), false);
-        }
         let mut clamped = Vec::new();
         let gripper_target = c.gripper.clamp(0.0, 1.0);
         let dt = self.period.as_secs_f32();

@@ -1,0 +1,377 @@
+//! Teleoperation end to end: a real server with its in-process simulated cell (the ordinary
+//! worker over loopback), and real WebSocket consoles speaking `portal.teleop.v1`.
+
+use std::time::{Duration, Instant};
+
+use futures::{SinkExt, StreamExt};
+use portal_protocol::teleop::{self, ClientMessage, Command, FrameHeader, HoldReason, Labels, ServerMessage, State, Verdict};
+use portal_protocol::{Role, RobotMode};
+use portal_store::{AuditActor, EpisodeFilter};
+use reqwest::StatusCode;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::{self, Message};
+
+use crate::harness::*;
+
+pub type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A server whose one simulated scooping cell is connected and in teleop mode.
+pub async fn teleop_server() -> (TestServer, i64) {
+    let t = TestServer::start_with(|c| c.sim_cells = 1).await;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let robot = loop {
+        let robots = t.store().robots().await.unwrap();
+        if let Some(r) = robots.into_iter().find(|r| r.is_connected(portal_store::now_millis(), 5000)) {
+            break r;
+        }
+        assert!(Instant::now() < deadline, "the simulated cell never connected");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    t.store().set_robot_mode(AuditActor::CLI, robot.id, RobotMode::Teleop, "test").await.unwrap();
+    (t, robot.id)
+}
+
+pub async fn connect(t: &TestServer, token: &str, robot_id: i64, query: &str) -> Result<Ws, tungstenite::Error> {
+    let url = format!("{}/api/v1/robots/{robot_id}/teleop{query}", t.base.replace("http://", "ws://"));
+    let mut req = url.into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
+    tokio_tungstenite::connect_async(req).await.map(|(ws, _)| ws)
+}
+
+/// What a console has seen so far.
+#[derive(Default)]
+pub struct Seen {
+    pub states: Vec<(Instant, State)>,
+    pub frames: Vec<FrameHeader>,
+    pub notices: Vec<String>,
+    pub episodes: Vec<ServerMessage>,
+    pub closed: Option<String>,
+}
+
+/// Reads the console for `d`, or until `until` says enough.
+pub async fn read_for(ws: &mut Ws, seen: &mut Seen, d: Duration, until: impl Fn(&Seen) -> bool) {
+    let deadline = tokio::time::Instant::now() + d;
+    while !until(seen) {
+        let Ok(m) = tokio::time::timeout_at(deadline, ws.next()).await else { return };
+        match m {
+            Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t).expect("the portal speaks the protocol") {
+                ServerMessage::State(s) => seen.states.push((Instant::now(), s)),
+                ServerMessage::Notice { text, .. } => seen.notices.push(text),
+                e @ ServerMessage::Episode { .. } => seen.episodes.push(e),
+                w @ ServerMessage::Welcome { .. } => panic!("a second welcome: {w:?}"),
+            },
+            Some(Ok(Message::Binary(b))) => seen.frames.push(FrameHeader::decode(&b).expect("a camera frame")),
+            Some(Ok(Message::Close(f))) => {
+                seen.closed = Some(f.map(|f| f.reason.to_string()).unwrap_or_default());
+                return;
+            }
+            Some(Ok(_)) => {}
+            None | Some(Err(_)) => {
+                seen.closed.get_or_insert_with(String::new);
+                return;
+            }
+        }
+    }
+}
+
+pub async fn welcome(ws: &mut Ws) -> ServerMessage {
+    match ws.next().await {
+        Some(Ok(Message::Text(t))) => ServerMessage::decode(&t).unwrap(),
+        other => panic!("expected a welcome, got {other:?}"),
+    }
+}
+
+pub fn command(seq: u64, linear: [f32; 3], deadman: bool) -> String {
+    ClientMessage::Command(Command { seq, sent_ms: seq as f64, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: Some(2.0) })
+        .encode()
+}
+
+pub fn labels() -> Labels {
+    Labels { task: "scooping".into(), target: "blue-round-bowl".into(), material: "rice".into(), location: "front-left".into() }
+}
+
+/// Drives at `linear` for `d` at `hz`, reading states meanwhile; returns the next sequence number.
+pub async fn drive(ws: &mut Ws, seen: &mut Seen, mut seq: u64, linear: [f32; 3], d: Duration, hz: u32) -> u64 {
+    let end = Instant::now() + d;
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / hz as f64));
+    while Instant::now() < end {
+        tick.tick().await;
+        ws.send(Message::text(command(seq, linear, true))).await.unwrap();
+        seq += 1;
+        read_for(ws, seen, Duration::from_millis(1), |_| false).await;
+    }
+    seq
+}
+
+fn ee(s: &State) -> [f32; 3] {
+    s.ee_position
+}
+
+#[tokio::test]
+async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() {
+    let (t, robot_id) = teleop_server().await;
+    let operator = t.create_user("op@example.org", Role::Operator).await;
+    let token = t.token_for(&operator).await;
+    let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: true, limits, .. } = welcome(&mut ws).await else { panic!("not in control") };
+    assert_eq!(limits, teleop::Limits::PANDA);
+    let mut seen = Seen::default();
+    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty() && !s.frames.is_empty()).await;
+    let start = ee(&seen.states.last().expect("states stream").1);
+    let frame = seen.frames[0];
+    assert!(frame.width >= 64 && frame.height >= 48, "{frame:?}");
+
+    // Forward at 10 cm/s for a second: the flange goes forward, not sideways or down.
+    let seq = drive(&mut ws, &mut seen, 1, [0.1, 0.0, 0.0], Duration::from_secs(1), 30).await;
+    read_for(&mut ws, &mut seen, Duration::from_millis(150), |_| false).await;
+    let moved = ee(&seen.states.last().unwrap().1);
+    let dx = moved[0] - start[0];
+    assert!(dx > 0.05 && dx < 0.13, "moved {dx} m forward");
+    assert!((moved[1] - start[1]).abs() < 0.01 && (moved[2] - start[2]).abs() < 0.01, "{start:?} → {moved:?}");
+    assert!(seen.states.iter().any(|(_, s)| s.holding.is_none()));
+
+    // Releasing the deadman stops it at once.
+    ws.send(Message::text(command(seq, [0.1, 0.0, 0.0], false))).await.unwrap();
+    let n = seen.states.len();
+    read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.states.len() > n + 5).await;
+    let after: Vec<_> = seen.states[n + 2..].iter().map(|(_, s)| (s.holding, s.joints)).collect();
+    assert!(after.iter().all(|(h, q)| *h == Some(HoldReason::Deadman) && *q == after[0].1), "{after:?}");
+
+    // The watchdog: drive, then go silent; the arm is still within the budget.
+    let seq = drive(&mut ws, &mut seen, seq + 1, [0.0, 0.1, 0.0], Duration::from_millis(500), 30).await;
+    let last_sent = Instant::now();
+    let n = seen.states.len();
+    read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.states.len() > n + 10).await;
+    let held_at = seen.states[n..].iter().find(|(_, s)| s.holding == Some(HoldReason::Watchdog)).expect("the watchdog held").0;
+    let still = held_at.duration_since(last_sent);
+    eprintln!("teleop watchdog: the arm held {} ms after the last command", still.as_millis());
+    assert!(still < Duration::from_millis(150), "held only after {still:?}");
+    let tail: Vec<_> = seen.states[seen.states.len() - 5..].iter().map(|(_, s)| s.joints).collect();
+    assert!(tail.iter().all(|q| *q == tail[0]), "the arm still moves");
+    // Round trips are echoed for the console's latency readout.
+    assert!(seen.states.iter().any(|(_, s)| s.ack_seq == Some(seq - 1) && s.echo_sent_ms == Some((seq - 1) as f64)));
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted() {
+    let (t, robot_id) = teleop_server().await;
+    let operator = t.create_user("op@example.org", Role::Operator).await;
+    let token = t.token_for(&operator).await;
+    let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
+    welcome(&mut ws).await;
+    let mut seen = Seen::default();
+    ws.send(Message::text(ClientMessage::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
+    drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30).await;
+    // The browser vanishes: no close frame, the TCP connection just ends.
+    drop(ws);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let episode = loop {
+        let found = t.store().episodes(EpisodeFilter { source: Some("teleop".into()), limit: 10, ..Default::default() }).await.unwrap();
+        if let Some(e) = found.into_iter().next() {
+            break e;
+        }
+        assert!(Instant::now() < deadline, "the interrupted take never arrived");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let meta: serde_json::Value = serde_json::from_str(&episode.metadata).unwrap();
+    assert_eq!(meta["outcome"], "interrupted");
+    assert_eq!(meta["end_reason"], "the console disconnected");
+    assert_eq!(episode.operator_id, Some(operator.id));
+    assert_eq!((episode.target.as_str(), episode.material.as_str(), episode.location.as_str()), ("blue-round-bowl", "rice", "front-left"));
+    assert!(episode.steps >= 40, "{} steps", episode.steps);
+    // The lock is free again and the arm holds: the next console takes control at once.
+    let mut again = connect(&t, &token, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: true, .. } = welcome(&mut again).await else { panic!("the lock was not released") };
+    let mut seen = Seen::default();
+    read_for(&mut again, &mut seen, Duration::from_secs(20), |s| s.states.len() > 3).await;
+    assert!(seen.states.iter().all(|(_, s)| s.holding.is_some()));
+
+    // The recording is the operator's to download, and it is real MCAP with the raw commands.
+    let api = t.api(&token);
+    let res = api.get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let bytes = res.bytes().await.unwrap();
+    let mut topics = std::collections::BTreeMap::<String, usize>::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        *topics.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+    }
+    assert!(topics.get("/teleop/command").copied().unwrap_or(0) >= 40, "{topics:?}");
+    assert!(topics.contains_key("/camera/front/rgb") && topics.contains_key("/robot/joint_states"), "{topics:?}");
+    // Another operator cannot see it.
+    let other = t.create_user("other@example.org", Role::Operator).await;
+    let other_token = t.token_for(&other).await;
+    let res = t.api(&other_token).get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::NOT_FOUND);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
+    let (t, robot_id) = teleop_server().await;
+    let operator = t.create_user("op@example.org", Role::Operator).await;
+    let token = t.token_for(&operator).await;
+    let watcher_user = t.create_user("watch@example.org", Role::Operator).await;
+    let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
+    welcome(&mut ws).await;
+    let mut watcher = connect(&t, &t.token_for(&watcher_user).await, robot_id, "?watch=1").await.unwrap();
+    let ServerMessage::Welcome { control: false, .. } = welcome(&mut watcher).await else { panic!("a watcher got control") };
+    let mut seen = Seen::default();
+    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty()).await;
+
+    // Garbage of every kind is refused with a notice; the connection and the arm carry on.
+    let huge = format!(r#"{{"type":"stop_episode","verdict":{{"notes":"{}"}}}}"#, "x".repeat(8000));
+    for bad in ["not json".to_owned(), r#"{"type":"self_destruct"}"#.into(), command(1, [0.1, 0.0, 0.0], true).replace("0.1", "1e300"), huge] {
+        ws.send(Message::text(bad)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(1100)).await;
+    }
+    ws.send(Message::binary(vec![0u8; 64])).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.notices.len() >= 3).await;
+    assert!(seen.notices.iter().any(|n| n.contains("refused")), "{:?}", seen.notices);
+    let (_, s) = seen.states.last().unwrap();
+    assert_ne!(s.holding, None, "garbage moved the arm");
+
+    // Held-out labels are refused before anything is recorded.
+    let held_out = Labels { location: "front-right".into(), ..labels() };
+    ws.send(Message::text(ClientMessage::StartEpisode { labels: held_out }.encode())).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.notices.iter().any(|n| n.contains("held out"))).await;
+    assert!(seen.notices.iter().any(|n| n.contains("held out")), "{:?}", seen.notices);
+
+    // A huge step is clamped to the per-step limit, and a 1 kHz flood is thinned to the rate
+    // limit while the watcher keeps receiving and the server keeps answering.
+    ws.send(Message::text(ClientMessage::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
+    let before = ee(&seen.states.last().unwrap().1);
+    let n = seen.states.len();
+    let mut watched = Seen::default();
+    let flood_start = Instant::now();
+    let mut seq = 100;
+    while flood_start.elapsed() < Duration::from_secs(1) {
+        for _ in 0..10 {
+            ws.send(Message::text(command(seq, [1e6, 0.0, 0.0], true))).await.unwrap();
+            seq += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        read_for(&mut ws, &mut seen, Duration::from_millis(1), |_| false).await;
+        read_for(&mut watcher, &mut watched, Duration::from_millis(1), |_| false).await;
+    }
+    let health = reqwest::get(t.url("/healthz")).await.unwrap();
+    assert_eq!(health.status(), StatusCode::OK);
+    read_for(&mut ws, &mut seen, Duration::from_millis(300), |_| false).await;
+    let steps: Vec<_> = seen.states[n..].iter().map(|(_, s)| s).collect();
+    assert!(steps.iter().any(|s| s.clamped.iter().any(|c| c == "speed")), "no clamping reported");
+    for w in steps.windows(2) {
+        let d: f32 = (0..3).map(|i| (w[1].ee_position[i] - w[0].ee_position[i]).powi(2)).sum::<f32>().sqrt();
+        assert!(d <= teleop::Limits::PANDA.max_step_m * (w[1].step - w[0].step) as f32 + 1e-3, "a step of {d} m");
+    }
+    let after = steps.last().unwrap().ee_position;
+    assert!(after[0] > before[0], "the arm did not move under the clamped command");
+    read_for(&mut watcher, &mut watched, Duration::from_millis(300), |_| false).await;
+    assert!(watched.states.len() >= 15, "the watcher got {} states during the flood", watched.states.len());
+    // The watcher cannot drive.
+    watcher.send(Message::text(command(1, [0.1, 0.0, 0.0], true))).await.unwrap();
+    read_for(&mut watcher, &mut watched, Duration::from_secs(2), |s| !s.notices.is_empty()).await;
+    assert!(watched.notices.iter().any(|n| n.contains("watching")), "{:?}", watched.notices);
+
+    // The take records what the portal dropped.
+    let verdict = Verdict { success: Some(false), reward_g: None, notes: "flood test".into() };
+    ws.send(Message::text(ClientMessage::StopEpisode { verdict }.encode())).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(60), |s| s.episodes.iter().any(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))).await;
+    let Some(ServerMessage::Episode { episode_id: Some(id), outcome: Some(teleop::TakeOutcome::Saved), .. }) =
+        seen.episodes.iter().find(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))
+    else {
+        panic!("{:?}", seen.episodes)
+    };
+    let e = t.store().episode(id).await.unwrap().unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
+    let dropped: u64 = meta["commands_dropped"].as_str().unwrap().parse().unwrap();
+    assert!(dropped >= 500, "{dropped} commands dropped of a 1 kHz flood");
+    assert_eq!(e.notes, "flood test");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
+    let (t, robot_id) = teleop_server().await;
+    let a = t.create_user("a@example.org", Role::Operator).await;
+    let b = t.create_user("b@example.org", Role::Operator).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let researcher = t.create_user("r@example.org", Role::Researcher).await;
+    let (ta, tb, tadmin) = (t.token_for(&a).await, t.token_for(&b).await, t.token_for(&admin).await);
+
+    // Researchers and anonymous users cannot open the console or its socket.
+    let tr = t.token_for(&researcher).await;
+    assert!(matches!(connect(&t, &tr, robot_id, "").await, Err(tungstenite::Error::Http(r)) if r.status() == 403));
+    let anon = format!("{}/api/v1/robots/{robot_id}/teleop", t.base.replace("http://", "ws://"));
+    let mut req = anon.into_client_request().unwrap();
+    req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
+    assert!(matches!(tokio_tungstenite::connect_async(req).await, Err(tungstenite::Error::Http(r)) if r.status() == 401));
+    let rb = t.session_for(&researcher).await;
+    assert_eq!(rb.get(&format!("/robots/{robot_id}/teleop")).await.status(), StatusCode::FORBIDDEN);
+    // A browser session from another site is refused (the cookie would ride along).
+    let secret = t.session_secret(&a).await;
+    let mut req = format!("{}/api/v1/robots/{robot_id}/teleop", t.base.replace("http://", "ws://")).into_client_request().unwrap();
+    req.headers_mut().insert("cookie", format!("portal_session={secret}").parse().unwrap());
+    req.headers_mut().insert("origin", "http://evil.example".parse().unwrap());
+    req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
+    assert!(matches!(tokio_tungstenite::connect_async(req).await, Err(tungstenite::Error::Http(r)) if r.status() == 403));
+
+    // One operator drives; the second is told who and since when, and watches.
+    let mut wa = connect(&t, &ta, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: true, .. } = welcome(&mut wa).await else { panic!("a should drive") };
+    let mut wb = connect(&t, &tb, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: false, operator, .. } = welcome(&mut wb).await else { panic!("b must not drive") };
+    assert!(operator.starts_with("a@example.org since "), "{operator}");
+    let mut seen_b = Seen::default();
+    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| !s.notices.is_empty()).await;
+    assert!(seen_b.notices[0].starts_with("in use by a@example.org since "), "{:?}", seen_b.notices);
+
+    // A robot in teleop mode is never leased a trial, and it cannot leave evaluation while one runs.
+    let lease = t
+        .store()
+        .lease_trial(
+            robot_id,
+            &portal_protocol::CellClass::sim_default(),
+            &[portal_protocol::Task::Scooping],
+            "l",
+            portal_store::LeaseTerms { now: portal_store::now_millis(), lease_ms: 1000, usage_window_ms: 1000 },
+        )
+        .await
+        .unwrap();
+    assert!(lease.is_none());
+
+    // An admin takes over; a is told and loses control.
+    let mut wadmin = connect(&t, &tadmin, robot_id, "?take_over=1").await.unwrap();
+    let ServerMessage::Welcome { control: true, .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
+    let mut seen_a = Seen::default();
+    read_for(&mut wa, &mut seen_a, Duration::from_secs(5), |s| s.closed.is_some()).await;
+    assert!(seen_a.notices.iter().any(|n| n.contains("taken over by admin@example.org")), "{:?}", seen_a.notices);
+    // An operator's take_over is ignored: b still only watches.
+    let mut wb2 = connect(&t, &tb, robot_id, "?take_over=1").await.unwrap();
+    let ServerMessage::Welcome { control: false, .. } = welcome(&mut wb2).await else { panic!("an operator took over") };
+
+    // The admin's e-stop from the robot page ends the session and the arm holds.
+    let browser = t.session_for(&admin).await;
+    let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/teleop/stop"), &[]).await;
+    assert_eq!(res.status(), StatusCode::SEE_OTHER);
+    let mut seen_admin = Seen::default();
+    read_for(&mut wadmin, &mut seen_admin, Duration::from_secs(5), |s| s.closed.is_some()).await;
+    assert!(seen_admin.notices.iter().any(|n| n.contains("e-stopped by admin@example.org")), "{:?}", seen_admin.notices);
+    let events = t.store().robot_events(robot_id, 30).await.unwrap();
+    assert!(events.iter().any(|e| e.kind == "teleop_estop"), "{events:?}");
+
+    // Back in evaluation mode, a console only watches; an unknown mode is refused.
+    let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/mode"), &[("mode", "evaluation")]).await;
+    assert_eq!(res.status(), StatusCode::SEE_OTHER);
+    assert_eq!(t.store().robot(robot_id).await.unwrap().unwrap().mode, RobotMode::Evaluation);
+    let mut wc = connect(&t, &ta, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: false, .. } = welcome(&mut wc).await else { panic!("drove a robot in evaluation mode") };
+    let mut seen_c = Seen::default();
+    read_for(&mut wc, &mut seen_c, Duration::from_secs(5), |s| !s.notices.is_empty()).await;
+    assert!(seen_c.notices[0].contains("evaluation mode"), "{:?}", seen_c.notices);
+    let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/mode"), &[("mode", "flying")]).await;
+    assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    t.stop().await;
+}
