@@ -12,7 +12,6 @@ use crate::harness::*;
 enum Min {
     Anyone,
     Researcher,
-    #[allow(dead_code)] // no operator-only routes yet; teleoperation adds them
     Operator,
     Admin,
     /// Robot workers only: every user is turned away.
@@ -29,6 +28,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/submissions/{id}", Min::Anyone),
     ("POST", "/submissions/{id}/cancel", Min::Researcher),
     ("GET", "/robots", Min::Anyone),
+    ("GET", "/robots/{id}/teleop", Min::Operator),
+    ("GET", "/teleop/episodes", Min::Operator),
     ("GET", "/datasets", Min::Anyone),
     ("GET", "/login", Min::Anyone),
     ("POST", "/login", Min::Anyone),
@@ -55,6 +56,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/admin/robots/{id}", Min::Admin),
     ("POST", "/admin/robots/{id}/token", Min::Admin),
     ("POST", "/admin/robots/{id}/hold", Min::Admin),
+    ("POST", "/admin/robots/{id}/mode", Min::Admin),
+    ("POST", "/admin/robots/{id}/teleop/stop", Min::Admin),
     ("POST", "/admin/robots/{id}/self-check", Min::Admin),
     ("POST", "/admin/robots/{id}/demonstration", Min::Admin),
     ("GET", "/api/v1/me", Min::Researcher),
@@ -66,6 +69,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("PATCH", "/api/v1/admin/users/{id}", Min::Admin),
     ("GET", "/api/v1/robots", Min::Anyone),
     ("GET", "/api/v1/worker", Min::Robot),
+    ("GET", "/api/v1/robots/{id}/teleop", Min::Operator),
     ("PUT", "/api/v1/worker/episodes/{id}", Min::Robot),
     ("GET", "/api/v1/worker/trials/{id}/package", Min::Robot),
     ("POST", "/api/v1/submissions", Min::Researcher),
@@ -79,8 +83,10 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/submissions/{id}/package", Min::Researcher),
     ("GET", "/api/v1/tasks/{task}/example-policy", Min::Anyone),
     ("GET", "/api/v1/episodes", Min::Admin),
-    ("GET", "/api/v1/episodes/{id}", Min::Admin),
-    ("GET", "/api/v1/episodes/{id}/recording", Min::Admin),
+    // Operators reach their own takes; the handlers answer 404 for anyone else's.
+    ("GET", "/api/v1/episodes/{id}", Min::Operator),
+    ("GET", "/api/v1/episodes/{id}/recording", Min::Operator),
+    ("GET", "/api/v1/episodes/{id}/video", Min::Operator),
     ("GET", "/api/openapi.json", Min::Anyone),
     ("GET", "/healthz", Min::Anyone),
     ("GET", "/readyz", Min::Anyone),

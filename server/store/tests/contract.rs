@@ -75,6 +75,8 @@ fn new_episode(id: &str, robot_id: i64, sha256: &str) -> NewEpisode {
         metadata: "{}".into(),
         video_key: None,
         video: None,
+        operator_id: None,
+        notes: String::new(),
     }
 }
 
@@ -412,6 +414,69 @@ async fn evaluation_a_stopped_trial_is_never_a_success() {
     let t = s.trial(t.id).await.unwrap().unwrap();
     assert_eq!((t.success, t.reward_g, t.cause()), (Some(false), Some(35.0), Some(TrialCause::Collision)));
     assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished);
+}
+
+// --- teleop ---
+
+#[tokio::test]
+async fn teleop_a_robot_in_teleop_mode_is_never_leased_and_a_busy_one_cannot_be_taken() {
+    let s = TestDb::open().await;
+    let (_, _, r) = one_submission(&s, 2, "t@x.org").await;
+    let now = now_millis();
+    let op = user(&s, "op@x.org", Role::Operator).await;
+    // Not in teleop mode: no console may drive it.
+    let refused = s.open_teleop_session("s0", r.id, op.id, false, now, 10_000).await.unwrap_err();
+    assert!(matches!(refused, StoreError::WrongState { .. }), "{refused:?}");
+    // A running trial keeps the robot in evaluation.
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
+    let busy = s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Teleop, "t").await.unwrap_err();
+    assert!(matches!(busy, StoreError::RobotBusy { trial_id } if trial_id == t.id), "{busy:?}");
+    assert_eq!(s.robot(r.id).await.unwrap().unwrap().mode, RobotMode::Evaluation);
+    assert!(s.finish_trial(r.id, t.id, "l", finished(30.0), 3, now).await.unwrap());
+    let r = s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Teleop, "t").await.unwrap();
+    assert_eq!(r.mode, RobotMode::Teleop);
+    // In teleop mode the queued trial stays queued.
+    assert!(s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l2", terms(now)).await.unwrap().is_none());
+    // Maintenance is a mode, not a hold; quarantine stays a hold whatever the mode.
+    let m = s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Maintenance, "t").await.unwrap();
+    assert_eq!((m.mode, m.hold()), (RobotMode::Maintenance, None));
+    let back = s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Evaluation, "t").await.unwrap();
+    assert!(s.lease_trial(back.id, &back.cell_class, &[Task::Scooping], "l3", terms(now)).await.unwrap().is_some());
+}
+
+#[tokio::test]
+async fn teleop_one_console_holds_the_lock_until_it_ends_expires_or_is_taken_over() {
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Teleop, "t").await.unwrap();
+    let (a, b, admin) = (user(&s, "a@x.org", Role::Operator).await, user(&s, "b@x.org", Role::Operator).await, user(&s, "adm@x.org", Role::Admin).await);
+    let now = now_millis();
+    let first = s.open_teleop_session("s1", r.id, a.id, false, now, 10_000).await.unwrap();
+    assert_eq!((first.operator_email.as_str(), first.state), ("a@x.org", TeleopSessionState::Open));
+    let refused = s.open_teleop_session("s2", r.id, b.id, false, now + 1, 10_000).await.unwrap_err();
+    assert!(matches!(&refused, StoreError::TeleopInUse { by, since_ms } if by == "a@x.org" && *since_ms == now), "{refused:?}");
+    // Two consoles asking at once: exactly one gets the lock.
+    assert!(s.close_teleop_session("s1", "done", now + 2).await.unwrap());
+    assert!(!s.close_teleop_session("s1", "done", now + 2).await.unwrap(), "closing twice");
+    let race = futures::future::join_all(
+        ["r1", "r2", "r3"].iter().map(|id| s.open_teleop_session(id, r.id, b.id, false, now + 3, 10_000)),
+    )
+    .await;
+    assert_eq!(race.iter().filter(|r| r.is_ok()).count(), 1, "{race:?}");
+    let holder = race.iter().find_map(|r| r.as_ref().ok()).unwrap().id.clone();
+    // Renewal keeps it; expiry frees it for the next console.
+    assert!(s.renew_teleop_session(&holder, now + 4, 10_000).await.unwrap());
+    assert!(s.active_teleop_session(r.id, now + 5).await.unwrap().is_some());
+    assert!(s.active_teleop_session(r.id, now + 20_000).await.unwrap().is_none());
+    let later = s.open_teleop_session("s3", r.id, a.id, false, now + 20_000, 10_000).await.unwrap();
+    assert_eq!(s.teleop_session(&holder).await.unwrap().unwrap().end_reason, "the lock expired");
+    assert!(!s.renew_teleop_session(&holder, now + 20_001, 10_000).await.unwrap());
+    // An admin takes over; the operator's session is closed saying by whom.
+    s.open_teleop_session("s4", r.id, admin.id, true, now + 20_002, 10_000).await.unwrap();
+    assert_eq!(s.teleop_session(&later.id).await.unwrap().unwrap().end_reason, "taken over by adm@x.org");
+    // Leaving teleop mode closes the session.
+    s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Evaluation, "t").await.unwrap();
+    assert_eq!(s.teleop_session("s4").await.unwrap().unwrap().state, TeleopSessionState::Closed);
 }
 
 // --- results ---

@@ -84,6 +84,7 @@ pub async fn socket(
     headers: HeaderMap,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> AppResult<Response> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     if matches!(ctx.principal, Principal::Session { .. }) {
         let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());
         let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
@@ -91,7 +92,6 @@ pub async fn socket(
             return Err(AppError::Forbidden("the console must be opened from this portal's own pages".into()));
         }
     }
-    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let offered = headers
         .get_all(header::SEC_WEBSOCKET_PROTOCOL)
         .iter()
