@@ -3,9 +3,6 @@
 // page only says what the operator wants. The arm moves only while a motion key, a touch
 // button or the gamepad's LB is held (the deadman).
 
-const root = document.getElementById('console');
-if (root) start(root);
-
 const HZ = 30;
 const LINEAR = 0.15; // m/s per held key
 const ANGULAR = 0.6; // rad/s
@@ -200,3 +197,7 @@ function start(root) {
     });
   }, 1000 / HZ);
 }
+
+// Last, after the constants above exist.
+const root = document.getElementById('console');
+if (root) start(root);

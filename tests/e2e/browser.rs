@@ -341,3 +341,114 @@ async fn an_admin_opens_a_real_board_and_the_leaderboard_gets_a_tab_for_it() {
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }
+
+/// Holds `key` down for `ms`, as an operator would.
+async fn hold_key(c: &Client, key: char, ms: u64) {
+    use fantoccini::actions::{InputSource, KeyAction, KeyActions};
+    let keys = KeyActions::new("keyboard".into())
+        .then(KeyAction::Down { value: key })
+        .then(KeyAction::Pause { duration: Duration::from_millis(ms) })
+        .then(KeyAction::Up { value: key });
+    c.perform_actions(keys).await.unwrap();
+}
+
+async fn console_data(c: &Client, name: &str) -> String {
+    let v = c.execute(&format!("return document.getElementById('console').dataset['{name}'] || '';"), vec![]).await.unwrap();
+    v.as_str().unwrap_or_default().to_owned()
+}
+
+async fn wait_console(c: &Client, what: &str, script: &str) -> serde_json::Value {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let v = c.execute(script, vec![]).await.unwrap();
+        if !v.is_null() && v != serde_json::Value::Bool(false) {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "waited in vain for {what}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn ee(v: &str) -> Vec<f64> {
+    v.split(',').map(|x| x.parse().unwrap()).collect()
+}
+
+#[tokio::test]
+async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_with_its_qa_and_video() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let (t, robot_id) = crate::teleop::teleop_server().await;
+    let c = &chrome.client;
+    c.goto(&t.url("/signup")).await.unwrap();
+    fill(c, "#email", "olga@example.org").await;
+    fill(c, "#display_name", "Olga").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+    let me = t.store().credentials_by_email("olga@example.org").await.unwrap().unwrap().user;
+    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Operator).await.unwrap();
+
+    // From the robot list to the console; the camera streams and the console says who drives.
+    c.goto(&t.url("/robots")).await.unwrap();
+    click(c, &format!("tr[data-robot-id='{robot_id}'] a[href='/robots/{robot_id}/teleop']")).await;
+    wait_for_path(c, &format!("/robots/{robot_id}/teleop")).await;
+    wait_console(c, "camera frames", "return Number(document.getElementById('console').dataset.frames || 0) > 5;").await;
+    let role = c.find(Locator::Css("#role")).await.unwrap().text().await.unwrap();
+    assert_eq!(role, "you are driving");
+    let bindings = c.find(Locator::Css("#bindings")).await.unwrap().text().await.unwrap();
+    assert!(bindings.contains("forward") && bindings.contains("stop"), "{bindings}");
+    let picture = "return document.getElementById('camera').toDataURL('image/png');";
+    let before_img = c.execute(picture, vec![]).await.unwrap();
+    let before = ee(&console_data(c, "ee").await);
+
+    // W drives forward; the picture changes with the arm.
+    hold_key(c, 'w', 1200).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let after = ee(&console_data(c, "ee").await);
+    assert!(after[0] - before[0] > 0.05, "{before:?} → {after:?}");
+    let after_img = c.execute(picture, vec![]).await.unwrap();
+    assert_ne!(before_img, after_img, "the camera image did not change");
+    let rtt = c.find(Locator::Css("#rtt")).await.unwrap().text().await.unwrap();
+    assert!(rtt.ends_with(" ms"), "{rtt}");
+    screenshot(c, "console-desktop").await;
+
+    // A labelled take: start, drive, judge, save; its QA comes back to the console.
+    c.find(Locator::Css("#take-target option[value='blue-round-bowl']")).await.unwrap().click().await.unwrap();
+    c.find(Locator::Css("#take-material option[value='rice']")).await.unwrap().click().await.unwrap();
+    click(c, "#take-start").await;
+    wait_console(c, "the take to start", "return document.getElementById('console').dataset.recording === '1';").await;
+    hold_key(c, 's', 900).await;
+    hold_key(c, 'a', 900).await;
+    c.find(Locator::Css("#take-success option[value='yes']")).await.unwrap().click().await.unwrap();
+    fill(c, "#take-notes", "first <b>take</b>").await;
+    click(c, "#take-save").await;
+    let qa = wait_console(c, "the take's QA", "const q = document.getElementById('take-qa'); return q.dataset.qa ? [q.dataset.qa, q.textContent, q.dataset.episode] : null;").await;
+    assert_eq!(qa[0], "passed", "{qa}");
+    let episode = qa[2].as_str().unwrap().to_owned();
+
+    // The operator's demonstrations list it with its QA, notes and a playable video.
+    c.goto(&t.url("/teleop/episodes")).await.unwrap();
+    let card = c.find(Locator::Css(&format!("article[data-episode-id='{episode}']"))).await.unwrap();
+    assert_eq!(card.attr("data-qa").await.unwrap().as_deref(), Some("passed"));
+    let text = card.text().await.unwrap();
+    assert!(text.contains("first <b>take</b>") && text.contains("saved") && text.contains("blue-round-bowl"), "{text}");
+    let duration = wait_console(
+        c,
+        "the video's metadata",
+        &format!("const v = document.querySelector(\"article[data-episode-id='{episode}'] video\"); return v && v.readyState >= 1 ? v.duration : null;"),
+    )
+    .await;
+    assert!(duration.as_f64().unwrap() > 1.0, "{duration}");
+    screenshot(c, "teleop-episodes-desktop").await;
+
+    // Phone-sized: the console fits, with touch controls; so does the list.
+    c.set_window_size(390, 844).await.unwrap();
+    c.goto(&t.url(&format!("/robots/{robot_id}/teleop"))).await.unwrap();
+    wait_console(c, "camera frames on the phone", "return Number(document.getElementById('console').dataset.frames || 0) > 2;").await;
+    fits_width(c, "console (phone)").await;
+    let pad = c.execute("return getComputedStyle(document.getElementById('touch-pad')).display;", vec![]).await.unwrap();
+    assert_eq!(pad, "grid");
+    screenshot(c, "console-phone").await;
+    c.goto(&t.url("/teleop/episodes")).await.unwrap();
+    fits_width(c, "/teleop/episodes (phone)").await;
+    t.stop().await;
+}
