@@ -47,6 +47,10 @@ function start(root) {
   };
 
   ws.addEventListener('open', () => { $('conn').textContent = 'connected'; });
+  // Leaving the page releases the lock at once (and a page restored from the back-forward
+  // cache starts a fresh console).
+  window.addEventListener('pagehide', () => ws.close(1000, 'the page was closed'));
+  window.addEventListener('pageshow', (e) => { if (e.persisted) location.reload(); });
   ws.addEventListener('close', (e) => {
     $('conn').textContent = `closed${e.reason ? ': ' + e.reason : ''}`;
     control = false;

@@ -445,6 +445,8 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     c.goto(&t.url(&format!("/robots/{robot_id}/teleop"))).await.unwrap();
     wait_console(c, "camera frames on the phone", "return Number(document.getElementById('console').dataset.frames || 0) > 2;").await;
     fits_width(c, "console (phone)").await;
+    let role = c.find(Locator::Css("#role")).await.unwrap().text().await.unwrap();
+    assert_eq!(role, "you are driving", "leaving the console released the lock");
     let pad = c.execute("return getComputedStyle(document.getElementById('touch-pad')).display;", vec![]).await.unwrap();
     assert_eq!(pad, "grid");
     screenshot(c, "console-phone").await;

@@ -342,7 +342,8 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
         .unwrap();
     assert!(lease.is_none());
 
-    // An admin takes over; a is told and loses control.
+    // An admin takes over; a (still sending, as a console does) is told and loses control.
+    wa.send(Message::text(command(1, [0.0; 3], false))).await.unwrap();
     let mut wadmin = connect(&t, &tadmin, robot_id, "?take_over=1").await.unwrap();
     let ServerMessage::Welcome { control: true, .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
     let mut seen_a = Seen::default();

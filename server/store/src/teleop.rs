@@ -18,8 +18,9 @@ pub trait TeleopStore: Send + Sync {
     /// Opens a console session holding the robot's control lock until `now + ttl_ms`.
     /// Refuses [`StoreError::WrongState`] unless the robot is in teleop mode and not
     /// quarantined, [`StoreError::RobotBusy`] while a trial runs on it, and
-    /// [`StoreError::TeleopInUse`] while another session holds an unexpired lock, unless
-    /// `take_over` (an admin) closes that one first. Expired sessions are closed on the way.
+    /// [`StoreError::TeleopInUse`] while another operator's session holds an unexpired lock,
+    /// unless `take_over` (an admin) closes that one first; the same operator's own session is
+    /// taken over (a reload). Expired sessions are closed on the way.
     async fn open_teleop_session(
         &self,
         id: &str,
@@ -113,19 +114,23 @@ impl TeleopStore for SqlStore {
                 .await?;
         let me: String = sql("SELECT email FROM users WHERE id = $1").bind(user_id).scalar(&mut tx).await?;
         if let Some(h) = holder {
-            if !take_over {
+            // The same operator opening a console again (a reload, a second tab, a link that
+            // died without a goodbye) takes their own lock over.
+            if !take_over && h.user_id != user_id {
                 return Err(StoreError::TeleopInUse { by: h.operator_email, since_ms: h.started_at });
             }
-            let why = format!("taken over by {me}");
+            let why = if h.user_id == user_id { format!("reopened by {me}") } else { format!("taken over by {me}") };
             sql("UPDATE teleop_sessions SET state = 'closed', ended_at = $2, end_reason = $3 WHERE id = $1")
                 .bind(&h.id)
                 .bind(now)
                 .bind(&why)
                 .execute(&mut tx)
                 .await?;
-            event_insert(&mut tx, robot_id, "teleop_taken_over", &format!("{why} from {}", h.operator_email), now).await?;
-            audit_insert(&mut tx, AuditActor::user(user_id), "robot.teleop.take_over", &robot_target(&robot), &h.operator_email, now)
-                .await?;
+            if h.user_id != user_id {
+                event_insert(&mut tx, robot_id, "teleop_taken_over", &format!("{why} from {}", h.operator_email), now).await?;
+                audit_insert(&mut tx, AuditActor::user(user_id), "robot.teleop.take_over", &robot_target(&robot), &h.operator_email, now)
+                    .await?;
+            }
         }
         sql("INSERT INTO teleop_sessions (id, robot_id, user_id, state, started_at, expires_at) VALUES ($1, $2, $3, 'open', $4, $5)")
             .bind(id)

@@ -455,11 +455,16 @@ async fn teleop_one_console_holds_the_lock_until_it_ends_expires_or_is_taken_ove
     assert_eq!((first.operator_email.as_str(), first.state), ("a@x.org", TeleopSessionState::Open));
     let refused = s.open_teleop_session("s2", r.id, b.id, false, now + 1, 10_000).await.unwrap_err();
     assert!(matches!(&refused, StoreError::TeleopInUse { by, since_ms } if by == "a@x.org" && *since_ms == now), "{refused:?}");
+    // The same operator opening again takes their own lock (a reload).
+    let again = s.open_teleop_session("s1b", r.id, a.id, false, now + 1, 10_000).await.unwrap();
+    assert_eq!(s.teleop_session("s1").await.unwrap().unwrap().end_reason, "reopened by a@x.org");
+    let first = again;
     // Two consoles asking at once: exactly one gets the lock.
-    assert!(s.close_teleop_session("s1", "done", now + 2).await.unwrap());
-    assert!(!s.close_teleop_session("s1", "done", now + 2).await.unwrap(), "closing twice");
+    assert!(s.close_teleop_session(&first.id, "done", now + 2).await.unwrap());
+    assert!(!s.close_teleop_session(&first.id, "done", now + 2).await.unwrap(), "closing twice");
+    let c = user(&s, "c@x.org", Role::Operator).await;
     let race = futures::future::join_all(
-        ["r1", "r2", "r3"].iter().map(|id| s.open_teleop_session(id, r.id, b.id, false, now + 3, 10_000)),
+        [("r1", a.id), ("r2", b.id), ("r3", c.id)].iter().map(|(id, u)| s.open_teleop_session(id, r.id, *u, false, now + 3, 10_000)),
     )
     .await;
     assert_eq!(race.iter().filter(|r| r.is_ok()).count(), 1, "{race:?}");

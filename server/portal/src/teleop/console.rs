@@ -27,6 +27,9 @@ const RENEW_EVERY: Duration = Duration::from_secs(2);
 const DIRECT_QUEUE: usize = 32;
 /// Malformed messages tolerated before the connection is closed.
 const MAX_BAD_MESSAGES: u32 = 200;
+/// A driving console sends commands many times a second; this long without a word, it is gone
+/// (a link that died without closing) and its lock is released.
+const SILENT_AFTER: Duration = Duration::from_secs(5);
 /// Close code for a console refused by the protocol (as the worker protocol's).
 const BAD_MESSAGE: u16 = close::BAD_MESSAGE;
 
@@ -140,9 +143,11 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
     let mut last_refusal = Instant::now() - Duration::from_secs(10);
     let mut renew = tokio::time::interval(RENEW_EVERY);
     renew.tick().await;
+    let mut heard = Instant::now();
     let reason = loop {
         tokio::select! {
             incoming = stream.next() => {
+                heard = Instant::now();
                 let text = match incoming {
                     None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break "the console disconnected".to_owned(),
                     Some(Ok(Message::Text(t))) => t,
@@ -224,6 +229,9 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
             }
             _ = renew.tick(), if session.is_some() => {
                 let s = session.as_ref().expect("guarded");
+                if heard.elapsed() > SILENT_AFTER {
+                    break "the console went silent".into();
+                }
                 match app.store.renew_teleop_session(&s.id, now_millis(), LOCK_TTL_MS).await {
                     Ok(true) => {}
                     Ok(false) => break "the control lock was ended elsewhere".into(),
