@@ -257,6 +257,7 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
         read_for(&mut ws, &mut seen, Duration::from_millis(1), |_| false).await;
         read_for(&mut watcher, &mut watched, Duration::from_millis(1), |_| false).await;
     }
+    let flood_secs = flood_start.elapsed().as_secs_f64();
     let health = reqwest::get(t.url("/healthz")).await.unwrap();
     assert_eq!(health.status(), StatusCode::OK);
     read_for(&mut ws, &mut seen, Duration::from_millis(300), |_| false).await;
@@ -286,8 +287,12 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
     };
     let e = t.store().episode(id).await.unwrap().unwrap();
     let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
-    let dropped: u64 = meta["commands_dropped"].as_str().unwrap().parse().unwrap();
-    assert!(dropped >= 500, "{dropped} commands dropped of a 1 kHz flood");
+    let dropped: f64 = meta["commands_dropped"].as_str().unwrap().parse().unwrap();
+    // Whatever rate this machine reached, everything above 100 Hz (plus a burst of 10) was dropped.
+    let (sent, secs) = ((seq - 100) as f64, flood_secs);
+    let allowed = 100.0 * (secs + 0.2) + 10.0;
+    assert!(sent > 300.0, "the flood only reached {sent} commands in {secs} s");
+    assert!(dropped >= sent - allowed, "{dropped} of {sent} commands in {secs:.2} s dropped; at most {allowed} may pass");
     assert_eq!(e.notes, "flood test");
     t.stop().await;
 }
