@@ -421,7 +421,12 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     c.find(Locator::Css("#take-success option[value='yes']")).await.unwrap().click().await.unwrap();
     fill(c, "#take-notes", "first <b>take</b>").await;
     click(c, "#take-save").await;
-    let qa = wait_console(c, "the take's QA", "const q = document.getElementById('take-qa'); return q.dataset.qa ? [q.dataset.qa, q.textContent, q.dataset.episode] : null;").await;
+    let qa = wait_console(
+        c,
+        "the take's QA",
+        "const q = document.getElementById('take-qa'); return q.dataset.qa ? [q.dataset.qa, q.textContent, q.dataset.episode] : null;",
+    )
+    .await;
     assert_eq!(qa[0], "passed", "{qa}");
     let episode = qa[2].as_str().unwrap().to_owned();
 

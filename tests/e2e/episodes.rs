@@ -427,7 +427,8 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
         assert!(t.store().episode(&id).await.unwrap().is_none(), "{what} left a row");
     }
     // The catalogue holds no non-evaluation episode at a held-out condition.
-    let all = t.store().episodes(portal_store::EpisodeFilter { robot_id: Some(robot_id), limit: 1000, ..Default::default() }).await.unwrap();
+    let all =
+        t.store().episodes(portal_store::EpisodeFilter { robot_id: Some(robot_id), limit: 1000, ..Default::default() }).await.unwrap();
     assert!(all.iter().all(|e| split.held_out_reason(&e.target, &e.material, &e.location).is_none() || e.source == "policy"));
 
     // The recording of a trial this robot runs under a held-out condition is accepted.

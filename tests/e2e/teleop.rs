@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
 use portal_protocol::teleop::{self, ClientMessage, Command, FrameHeader, HoldReason, Labels, ServerMessage, State, Verdict};
-use portal_protocol::{Role, RobotMode};
+use portal_protocol::{RobotMode, Role};
 use portal_store::{AuditActor, EpisodeFilter};
 use reqwest::StatusCode;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -223,7 +223,9 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
 
     // Garbage of every kind is refused with a notice; the connection and the arm carry on.
     let huge = format!(r#"{{"type":"stop_episode","verdict":{{"notes":"{}"}}}}"#, "x".repeat(8000));
-    for bad in ["not json".to_owned(), r#"{"type":"self_destruct"}"#.into(), command(1, [0.1, 0.0, 0.0], true).replace("0.1", "1e300"), huge] {
+    for bad in
+        ["not json".to_owned(), r#"{"type":"self_destruct"}"#.into(), command(1, [0.1, 0.0, 0.0], true).replace("0.1", "1e300"), huge]
+    {
         ws.send(Message::text(bad)).await.unwrap();
         tokio::time::sleep(Duration::from_millis(1100)).await;
     }
@@ -279,7 +281,10 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
     // The take records what the portal dropped.
     let verdict = Verdict { success: Some(false), reward_g: None, notes: "flood test".into() };
     ws.send(Message::text(ClientMessage::StopEpisode { verdict }.encode())).await.unwrap();
-    read_for(&mut ws, &mut seen, Duration::from_secs(60), |s| s.episodes.iter().any(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))).await;
+    read_for(&mut ws, &mut seen, Duration::from_secs(60), |s| {
+        s.episodes.iter().any(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))
+    })
+    .await;
     let Some(ServerMessage::Episode { episode_id: Some(id), outcome: Some(teleop::TakeOutcome::Saved), .. }) =
         seen.episodes.iter().find(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))
     else {
@@ -369,7 +374,8 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
     assert!(events.iter().any(|e| e.kind == "teleop_estop"), "{events:?}");
 
     // Back in evaluation mode, a console only watches; an unknown mode is refused.
-    let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/mode"), &[("mode", "evaluation")]).await;
+    let res =
+        browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/mode"), &[("mode", "evaluation")]).await;
     assert_eq!(res.status(), StatusCode::SEE_OTHER);
     assert_eq!(t.store().robot(robot_id).await.unwrap().unwrap().mode, RobotMode::Evaluation);
     let mut wc = connect(&t, &ta, robot_id, "").await.unwrap();

@@ -199,7 +199,11 @@ mod tests {
                 "not open for submissions",
             ),
             (StoreError::LeaseHeldByAnother { trial_id: 7 }, StatusCode::CONFLICT, "trial 7 is held by another robot"),
-            (StoreError::TeleopInUse { by: "ada@example.org".into(), since_ms: 0 }, StatusCode::CONFLICT, "in use by ada@example.org since 1970-01-01 00:00 UTC"),
+            (
+                StoreError::TeleopInUse { by: "ada@example.org".into(), since_ms: 0 },
+                StatusCode::CONFLICT,
+                "in use by ada@example.org since 1970-01-01 00:00 UTC",
+            ),
             (StoreError::RobotBusy { trial_id: 3 }, StatusCode::CONFLICT, "running trial 3"),
             (StoreError::NotFound("robot"), StatusCode::NOT_FOUND, "robot not found"),
             (StoreError::Conflict("an account with this email already exists".into()), StatusCode::CONFLICT, "already exists"),

@@ -161,3 +161,22 @@ fn parse_range(value: &str, size: u64) -> RangeAnswer {
     };
     if size == 0 || start >= size { RangeAnswer::Unsatisfiable } else { RangeAnswer::Range(start, end) }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{RangeAnswer::*, parse_range};
+
+    #[test]
+    fn ranges() {
+        assert_eq!(parse_range("bytes=0-99", 1000), Range(0, 99));
+        assert_eq!(parse_range("bytes=900-", 1000), Range(900, 999));
+        assert_eq!(parse_range("bytes=-100", 1000), Range(900, 999));
+        assert_eq!(parse_range("bytes=0-5000", 1000), Range(0, 999));
+        assert_eq!(parse_range("bytes=1000-", 1000), Unsatisfiable);
+        assert_eq!(parse_range("bytes=-0", 1000), Unsatisfiable);
+        assert_eq!(parse_range("bytes=5-2", 1000), Ignore);
+        assert_eq!(parse_range("bytes=0-1,5-6", 1000), Ignore);
+        assert_eq!(parse_range("items=0-1", 1000), Ignore);
+        assert_eq!(parse_range("bytes=x-", 1000), Ignore);
+    }
+}

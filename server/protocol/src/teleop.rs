@@ -106,9 +106,13 @@ pub struct Verdict {
 pub enum ClientMessage {
     Command(Command),
     /// Start recording a take: the cell resets its scene to these labels.
-    StartEpisode { labels: Labels },
+    StartEpisode {
+        labels: Labels,
+    },
     /// End the take and keep it.
-    StopEpisode { verdict: Verdict },
+    StopEpisode {
+        verdict: Verdict,
+    },
     /// End the take and throw it away.
     DiscardEpisode {},
     /// The stop button: hold now; motion needs the deadman released and pressed again.
@@ -249,7 +253,10 @@ pub enum ServerMessage {
         detail: String,
     },
     /// Something the console should show (a refused message, a lost lock, an e-stop).
-    Notice { level: NoticeLevel, text: String },
+    Notice {
+        level: NoticeLevel,
+        text: String,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -265,21 +272,33 @@ pub enum NoticeLevel {
 #[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
 pub enum WorkerRequest {
     /// A console took control: set the scene up under `conditions` and stream state and frames.
-    Open { operator: String, conditions: EpisodeConditions },
+    Open {
+        operator: String,
+        conditions: EpisodeConditions,
+    },
     Command(Command),
-    StartEpisode { labels: Labels, seed: u64 },
-    StopEpisode { verdict: Verdict, link: LinkStats },
+    StartEpisode {
+        labels: Labels,
+        seed: u64,
+    },
+    StopEpisode {
+        verdict: Verdict,
+        link: LinkStats,
+    },
     DiscardEpisode {},
     Stop {},
     /// The console went away (`interrupted` ends a running take and keeps it).
-    Close { reason: String, link: LinkStats },
+    Close {
+        reason: String,
+        link: LinkStats,
+    },
 }
 
 /// Worker → portal teleop reports, inside [`crate::worker::WorkerMessage::Teleop`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
 pub enum WorkerReport {
-    State(State),
+    State(Box<State>),
     /// A take started (`outcome` absent) or ended; an ended, kept take is uploaded first.
     Episode {
         take: u32,
@@ -289,7 +308,9 @@ pub enum WorkerReport {
         detail: String,
     },
     /// The session ended on the worker (after `close`, or because the cell failed).
-    Closed { reason: String },
+    Closed {
+        reason: String,
+    },
 }
 
 /// Camera frames are binary WebSocket frames: this header, then one JPEG image.
@@ -390,10 +411,14 @@ mod tests {
         let text = c.encode();
         assert!(text.starts_with(r#"{"type":"command","seq":4"#), "{text}");
         assert_eq!(ClientMessage::decode(&text).unwrap(), c);
-        let start = r#"{"type":"start_episode","labels":{"task":"scooping","target":"blue-round-bowl","material":"rice","location":"front-left"}}"#;
+        let start =
+            r#"{"type":"start_episode","labels":{"task":"scooping","target":"blue-round-bowl","material":"rice","location":"front-left"}}"#;
         assert!(matches!(ClientMessage::decode(start).unwrap(), ClientMessage::StartEpisode { .. }));
         let stop = r#"{"type":"stop_episode","verdict":{"success":true,"notes":"clean"}}"#;
-        assert!(matches!(ClientMessage::decode(stop).unwrap(), ClientMessage::StopEpisode { verdict: Verdict { success: Some(true), .. } }));
+        assert!(matches!(
+            ClientMessage::decode(stop).unwrap(),
+            ClientMessage::StopEpisode { verdict: Verdict { success: Some(true), .. } }
+        ));
         let s = ServerMessage::Notice { level: NoticeLevel::Warning, text: "x".into() };
         assert_eq!(ServerMessage::decode(&s.encode()).unwrap(), s);
     }

@@ -10,9 +10,9 @@ pub mod kinematics;
 pub mod split;
 
 pub use cell::{Action, CONTROL_HZ, Sim};
+pub use conditions::{Conditions, Lighting, Location, MATERIALS, TARGETS};
 /// The linear algebra types the kinematics use, for callers that compute poses.
 pub use rapier3d::glamx::glam;
-pub use conditions::{Conditions, Lighting, Location, MATERIALS, TARGETS};
 
 pub mod self_check {
     //! The cell's self-check between jobs (TriFinger): the cell as it is, not a fresh one, so

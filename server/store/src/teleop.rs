@@ -48,9 +48,10 @@ impl TeleopStore for SqlStore {
         let lock = tx.dialect().row_lock;
         let current: Option<String> =
             sql(sqlx::AssertSqlSafe(format!("SELECT mode FROM robots WHERE id = $1{lock}"))).bind(id).scalar_optional(&mut tx).await?;
-        let current: RobotMode = current.ok_or(StoreError::NotFound("robot"))?.parse().map_err(|e: portal_protocol::UnknownValue| {
-            StoreError::Conflict(e.to_string())
-        })?;
+        let current: RobotMode = current
+            .ok_or(StoreError::NotFound("robot"))?
+            .parse()
+            .map_err(|e: portal_protocol::UnknownValue| StoreError::Conflict(e.to_string()))?;
         if mode != RobotMode::Evaluation
             && let Some(trial_id) = running_trial(&mut tx, id).await?
         {

@@ -449,7 +449,8 @@ async fn teleop_one_console_holds_the_lock_until_it_ends_expires_or_is_taken_ove
     let s = TestDb::open().await;
     let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
     s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Teleop, "t").await.unwrap();
-    let (a, b, admin) = (user(&s, "a@x.org", Role::Operator).await, user(&s, "b@x.org", Role::Operator).await, user(&s, "adm@x.org", Role::Admin).await);
+    let (a, b, admin) =
+        (user(&s, "a@x.org", Role::Operator).await, user(&s, "b@x.org", Role::Operator).await, user(&s, "adm@x.org", Role::Admin).await);
     let now = now_millis();
     let first = s.open_teleop_session("s1", r.id, a.id, false, now, 10_000).await.unwrap();
     assert_eq!((first.operator_email.as_str(), first.state), ("a@x.org", TeleopSessionState::Open));

@@ -405,7 +405,9 @@ async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown:
     };
     headers.insert("authorization", auth);
     headers.insert("sec-websocket-protocol", proto);
-    let mut ws = match tokio_tungstenite::connect_async(req).await {
+    // Nagle's algorithm would hold small state messages back until the last one is acknowledged
+    // (40 ms with delayed ACKs): teleop round trips need every message sent at once.
+    let mut ws = match tokio_tungstenite::connect_async_with_config(req, None, true).await {
         Ok((ws, _)) => ws,
         Err(tungstenite::Error::Http(res)) if res.status() == 401 => {
             return Ended::Fatal("the robot token was refused (unknown or revoked)".into());
@@ -456,7 +458,7 @@ async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown:
             Ok(()) = states.changed() => {
                 let state = states.borrow_and_update().clone();
                 if let (Some(state), Some(session_id)) = (state, shared.teleop.active_id()) {
-                    let m = WorkerMessage::Teleop { session_id, report: portal_protocol::teleop::WorkerReport::State(state) };
+                    let m = WorkerMessage::Teleop { session_id, report: portal_protocol::teleop::WorkerReport::State(Box::new(state)) };
                     if ws.send(Message::text(m.encode())).await.is_err() {
                         return Ended::Retry("connection lost".into());
                     }

@@ -46,7 +46,8 @@ impl Motion {
             }
             t if t.starts_with("/camera/") && t.ends_with("/rgb") => {
                 self.images += 1;
-                let empty = serde_json::from_slice::<serde_json::Value>(data).ok().and_then(|v| v["data"].as_str().map(str::len)).unwrap_or(0) < 16;
+                let empty =
+                    serde_json::from_slice::<serde_json::Value>(data).ok().and_then(|v| v["data"].as_str().map(str::len)).unwrap_or(0) < 16;
                 self.empty_images += u64::from(empty);
             }
             _ => {}
@@ -81,9 +82,9 @@ impl Motion {
         let nominal_dt = hz.map(|h| 1.0 / h).unwrap_or(1.0 / 30.0);
         'pairs: for w in s.windows(2) {
             let dt = ((w[1].0.saturating_sub(w[0].0)) as f64 / 1e9).max(nominal_dt);
-            for i in 0..DOF {
+            for (i, max) in MAX_VELOCITY.iter().enumerate() {
                 let d = (w[1].1[i] - w[0].1[i]).abs();
-                if !d.is_finite() || d > f64::from(MAX_VELOCITY[i]) * dt * 1.5 + 1e-3 {
+                if !d.is_finite() || d > f64::from(*max) * dt * 1.5 + 1e-3 {
                     out.push(format!("joint {} jumped {d:.3} rad in one step", i + 1));
                     break 'pairs;
                 }

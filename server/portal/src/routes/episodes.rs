@@ -74,7 +74,11 @@ pub async fn list(State(app): State<AppState>, QueryParams(q): QueryParams<ListQ
 
 #[utoipa::path(get, path = "/api/v1/episodes/{id}", tag = "episodes",
     responses((status = 200, body = EpisodeInfo), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn show(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>) -> AppResult<Json<EpisodeInfo>> {
+pub async fn show(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+) -> AppResult<Json<EpisodeInfo>> {
     let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
     Ok(Json(views::episode_info(&e)))
 }
@@ -82,7 +86,11 @@ pub async fn show(State(app): State<AppState>, CurrentUser(me): CurrentUser, Pat
 /// The MCAP master copy, streamed from the blob store.
 #[utoipa::path(get, path = "/api/v1/episodes/{id}/recording", tag = "episodes",
     responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn recording(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>) -> AppResult<Response> {
+pub async fn recording(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+) -> AppResult<Response> {
     let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
     let mut res = crate::spool::attachment(&app.blobs, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
     res.headers_mut().insert(SHA256_HEADER, HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
@@ -92,7 +100,12 @@ pub async fn recording(State(app): State<AppState>, CurrentUser(me): CurrentUser
 /// The episode's video (MP4, byte ranges honoured), for admins and the take's operator.
 #[utoipa::path(get, path = "/api/v1/episodes/{id}/video", tag = "episodes",
     responses((status = 200, content_type = "video/mp4"), (status = 206, description = "the requested byte range"), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn video(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>, headers: HeaderMap) -> AppResult<Response> {
+pub async fn video(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+    headers: HeaderMap,
+) -> AppResult<Response> {
     let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
     let key = e.recording.video_key.ok_or_else(|| AppError::not_found("video"))?;
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());

@@ -177,14 +177,13 @@ pub async fn set_hold(
     PathParams(id): PathParams<i64>,
     crate::extract::PageForm(form): crate::extract::PageForm<HoldForm>,
 ) -> AppResult<Response> {
-    let hold = match form.hold.as_str() {
-        "clear" => None,
-        other => Some(
-            other
-                .parse::<Hold>()
-                .map_err(|_| AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined or clear (maintenance is a mode)")))?,
-        ),
-    };
+    let hold =
+        match form.hold.as_str() {
+            "clear" => None,
+            other => Some(other.parse::<Hold>().map_err(|_| {
+                AppError::Invalid(format!("unknown hold {other:.20}; expected quarantined or clear (maintenance is a mode)"))
+            })?),
+        };
     let said = match hold {
         Some(Hold::Quarantined) => "quarantined",
         None => "cleared",
@@ -207,12 +206,16 @@ pub async fn set_mode(
     PathParams(id): PathParams<i64>,
     crate::extract::PageForm(form): crate::extract::PageForm<ModeForm>,
 ) -> AppResult<Response> {
-    let mode: RobotMode =
-        form.mode.parse().map_err(|_| AppError::Invalid(format!("unknown mode {:.20}; expected evaluation, teleop or maintenance", form.mode)))?;
+    let mode: RobotMode = form
+        .mode
+        .parse()
+        .map_err(|_| AppError::Invalid(format!("unknown mode {:.20}; expected evaluation, teleop or maintenance", form.mode)))?;
     let to = format!("/admin/robots/{id}");
     let robot = match app.store.set_robot_mode(AuditActor::user(me.id), id, mode, &format!("by {}", me.email)).await {
         Ok(r) => r,
-        Err(e @ portal_store::StoreError::RobotBusy { .. }) => return Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string())))),
+        Err(e @ portal_store::StoreError::RobotBusy { .. }) => {
+            return Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string()))));
+        }
         Err(e) => return Err(e.into()),
     };
     if mode != RobotMode::Teleop
@@ -226,7 +229,11 @@ pub async fn set_mode(
 
 /// Admin e-stop of a teleop session: the arm holds at once (the worker disarms until the
 /// deadman is released) and the session ends, its take kept as interrupted.
-pub async fn teleop_stop(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+pub async fn teleop_stop(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let to = format!("/admin/robots/{id}");
     let Some(session) = app.store.active_teleop_session(id, now_millis()).await? else {
@@ -240,7 +247,11 @@ pub async fn teleop_stop(State(app): State<AppState>, CurrentUser(me): CurrentUs
         app.store.close_teleop_session(&session.id, &why, now_millis()).await?;
     }
     app.store.record_robot_event(id, "teleop_estop", &why).await?;
-    let said = if delivered { "The arm holds; the session ended." } else { "The session ended; the worker is not connected to this server, so its own watchdog holds the arm." };
+    let said = if delivered {
+        "The arm holds; the session ended."
+    } else {
+        "The session ended; the worker is not connected to this server, so its own watchdog holds the arm."
+    };
     Ok(redirect_with_flash(&to, FlashKind::Success, said))
 }
 

@@ -9,9 +9,7 @@ use std::time::{Duration, Instant};
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket};
 use futures::stream::SplitSink;
 use futures::{SinkExt, StreamExt};
-use portal_protocol::teleop::{
-    ClientMessage, LOCK_TTL_MS, Limits, MAX_COMMAND_HZ, NoticeLevel, ServerMessage, WorkerRequest,
-};
+use portal_protocol::teleop::{ClientMessage, LOCK_TTL_MS, Limits, MAX_COMMAND_HZ, NoticeLevel, ServerMessage, WorkerRequest};
 use portal_protocol::worker::{self, close};
 use portal_store::{Robot, StoreError, User, now_millis};
 use tokio::sync::mpsc;
@@ -85,10 +83,8 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
         let id = uuid::Uuid::new_v4().to_string();
         match app.store.open_teleop_session(&id, robot.id, user.id, opening.take_over, now_millis(), LOCK_TTL_MS).await {
             Ok(s) => session = Some(s),
-            Err(StoreError::TeleopInUse { by, since_ms }) => first_notices.push(notice(
-                NoticeLevel::Warning,
-                format!("in use by {by} since {}; you are watching", portal_web::fmt_time(since_ms)),
-            )),
+            Err(StoreError::TeleopInUse { by, since_ms }) => first_notices
+                .push(notice(NoticeLevel::Warning, format!("in use by {by} since {}; you are watching", portal_web::fmt_time(since_ms)))),
             Err(e) => first_notices.push(notice(NoticeLevel::Error, format!("{}; you are watching", crate::error::AppError::from(e)))),
         }
     }

@@ -35,7 +35,7 @@ pub async fn relay_report(app: &AppState, robot_id: i64, session_id: &str, repor
     match report {
         WorkerReport::State(state) => {
             if feed.driving().as_deref() == Some(session_id) {
-                feed.state.send_replace(Some(ServerMessage::State(state).encode().into()));
+                feed.state.send_replace(Some(ServerMessage::State(*state).encode().into()));
             }
         }
         WorkerReport::Episode { take, outcome, episode_id, detail } => {
@@ -56,7 +56,10 @@ pub async fn relay_report(app: &AppState, robot_id: i64, session_id: &str, repor
         WorkerReport::Closed { reason } => {
             let reason = printable(reason);
             if feed.kick(Some(session_id), &format!("the cell ended the session: {reason}")) {
-                feed.announce(&ServerMessage::Notice { level: NoticeLevel::Warning, text: format!("the cell ended the session: {reason}") });
+                feed.announce(&ServerMessage::Notice {
+                    level: NoticeLevel::Warning,
+                    text: format!("the cell ended the session: {reason}"),
+                });
             }
         }
     }
@@ -129,9 +132,7 @@ impl TakeStats {
     pub fn link(&self) -> LinkStats {
         let mut sorted = self.rtt_ms.clone();
         sorted.sort_by(f32::total_cmp);
-        let q = |p: f64| {
-            (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize])
-        };
+        let q = |p: f64| (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize]);
         LinkStats {
             rtt_p50_ms: q(0.50),
             rtt_p95_ms: q(0.95),
@@ -155,10 +156,12 @@ pub fn same_origin(origin: Option<&str>, public_url: &str, host: Option<&str>) -
     }
     // Served on another address than the public URL names (e.g. 127.0.0.1 vs localhost):
     // the origin must name exactly the host the request was sent to.
-    host.is_some_and(|h| origin.host_str().zip(origin.port_or_known_default()).is_some_and(|(oh, op)| {
-        let with_port = format!("{oh}:{op}");
-        h.eq_ignore_ascii_case(&with_port) || (origin.port().is_none() && h.eq_ignore_ascii_case(oh))
-    }))
+    host.is_some_and(|h| {
+        origin.host_str().zip(origin.port_or_known_default()).is_some_and(|(oh, op)| {
+            let with_port = format!("{oh}:{op}");
+            h.eq_ignore_ascii_case(&with_port) || (origin.port().is_none() && h.eq_ignore_ascii_case(oh))
+        })
+    })
 }
 
 #[cfg(test)]

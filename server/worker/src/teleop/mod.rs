@@ -14,9 +14,7 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
-use portal_protocol::teleop::{
-    FrameHeader, HoldReason, Labels, Limits, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport,
-};
+use portal_protocol::teleop::{FrameHeader, HoldReason, Labels, Limits, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
 use portal_protocol::worker::EpisodeConditions;
 use tokio::sync::{mpsc, watch};
 
@@ -60,9 +58,16 @@ pub struct SessionIo {
 
 #[derive(Debug)]
 pub enum SessionReport {
-    Started { take: u32 },
+    Started {
+        take: u32,
+    },
     /// A take ended; when `keep`, its recording (id) is to be uploaded before reporting.
-    Ended { take: u32, outcome: TakeOutcome, episode_id: Option<String>, detail: String },
+    Ended {
+        take: u32,
+        outcome: TakeOutcome,
+        episode_id: Option<String>,
+        detail: String,
+    },
 }
 
 impl SessionReport {

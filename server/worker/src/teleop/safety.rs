@@ -8,8 +8,8 @@
 use std::time::{Duration, Instant};
 
 use portal_protocol::teleop::{Command, HoldReason, Limits};
-use portal_sim::kinematics::{self, DOF, Joints};
 use portal_sim::glam::{Mat4, Quat, Vec3};
+use portal_sim::kinematics::{self, DOF, Joints};
 
 use crate::robot::Action;
 
@@ -212,8 +212,8 @@ mod tests {
         let step = (flange_pos(&d.action.joints) - flange_pos(&q)).length();
         assert!(step <= Limits::PANDA.max_step_m + 1e-3, "{step}");
         assert!(d.clamped.contains(&"speed".to_owned()), "{:?}", d.clamped);
-        for i in 0..DOF {
-            assert!((d.action.joints[i] - q[i]).abs() <= kinematics::MAX_VELOCITY[i] / 30.0 + 1e-6);
+        for (i, max) in kinematics::MAX_VELOCITY.iter().enumerate() {
+            assert!((d.action.joints[i] - q[i]).abs() <= max / 30.0 + 1e-6);
         }
         // Driven down for long, the flange stops at the box's floor.
         for seq in 2..400 {
