@@ -377,7 +377,7 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
         ("target", "white-square-bowl"),
         ("material", "beans"),
         ("location", "front-left"),
-        ("source", "teleop"),
+        ("source", "replay"),
         ("actor", "op@example.org"),
     ]
     .into_iter()
@@ -425,6 +425,18 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
         let body = res.text().await.unwrap();
         assert!(body.contains("held out for evaluation"), "{what}: {body}");
         assert!(t.store().episode(&id).await.unwrap().is_none(), "{what} left a row");
+    }
+    // A teleoperated take at training conditions must name a console session of this robot:
+    // the operator comes from the session, never from the file.
+    for session in [None, Some("no-such-session")] {
+        let mut o = vec![("source", "teleop".to_owned())];
+        o.extend(session.map(|s| ("teleop_session", s.to_owned())));
+        let bytes = upload(&format!("teleop-{session:?}"), o);
+        let id = uuid::Uuid::new_v4().to_string();
+        let res = put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await;
+        assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY, "{session:?}");
+        assert!(res.text().await.unwrap().contains("console session"));
+        assert!(t.store().episode(&id).await.unwrap().is_none());
     }
     // The catalogue holds no non-evaluation episode at a held-out condition.
     let all =

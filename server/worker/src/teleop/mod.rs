@@ -328,12 +328,14 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
                 io.frame.send_replace(Some(header.encode(&jpeg)));
             }
         }
-        // Paced to the wall clock; a step that ran late does not make the next ones hurry.
+        // Paced to the wall clock. A step that ran a little late is caught up by the next ones,
+        // so the rate holds on average; one more than two periods late resets the schedule
+        // instead of rushing through a backlog.
         next += period;
         let now = Instant::now();
         if next > now {
             std::thread::sleep(next - now);
-        } else {
+        } else if now - next > 2 * period {
             next = now;
         }
     };
