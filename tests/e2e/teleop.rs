@@ -387,3 +387,43 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
     assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY);
     t.stop().await;
 }
+
+#[tokio::test]
+async fn a_console_on_another_server_of_the_portal_is_relayed_to_the_robots_server() {
+    let (a, robot_id) = teleop_server().await;
+    let db = a.config.storage.database.clone();
+    let b = TestServer::start_with(|c| c.storage.database = db).await;
+    let operator = a.create_user("op@example.org", Role::Operator).await;
+    let token = a.token_for(&operator).await;
+    // The robot's worker is connected to A; the console goes to B.
+    let mut ws = connect(&b, &token, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not in control through B") };
+    let mut seen = Seen::default();
+    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty() && !s.frames.is_empty()).await;
+    let start = ee(&seen.states.last().expect("states through B").1);
+    drive(&mut ws, &mut seen, 1, [0.1, 0.0, 0.0], Duration::from_millis(800), 30).await;
+    read_for(&mut ws, &mut seen, Duration::from_millis(150), |_| false).await;
+    let moved = ee(&seen.states.last().unwrap().1);
+    assert!(moved[0] - start[0] > 0.04, "{start:?} → {moved:?}");
+    // The lock is the same one: a console on A now only watches.
+    let other = a.create_user("other@example.org", Role::Operator).await;
+    let mut on_a = connect(&a, &a.token_for(&other).await, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: false, .. } = welcome(&mut on_a).await else { panic!("two consoles drive") };
+    // Closing the relayed console releases the lock on A.
+    ws.close(None).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while a.store().active_teleop_session(robot_id, portal_store::now_millis()).await.unwrap().is_some() {
+        assert!(Instant::now() < deadline, "the relayed console's lock was not released");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // A browser session through B is relayed too, its origin checked by B.
+    let secret = a.session_secret(&operator).await;
+    let mut req = format!("{}/api/v1/robots/{robot_id}/teleop", b.base.replace("http://", "ws://")).into_client_request().unwrap();
+    req.headers_mut().insert("cookie", format!("portal_session={secret}").parse().unwrap());
+    req.headers_mut().insert("origin", b.base.parse().unwrap());
+    req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
+    let (mut browser, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let ServerMessage::Welcome { control: true, .. } = welcome(&mut browser).await else { panic!("the browser session was not relayed") };
+    b.stop().await;
+    a.stop().await;
+}

@@ -42,6 +42,8 @@ pub struct App {
     pub leaderboards: crate::results::Leaderboards,
     /// Teleop relays of the robots connected here.
     pub teleop: crate::teleop::hub::TeleopHub,
+    /// The address this server listens on, once bound.
+    pub listening: std::sync::OnceLock<std::net::SocketAddr>,
 }
 
 /// The shared [`App`], cheap to clone (one reference count).
@@ -60,6 +62,17 @@ impl App {
         self.results_changed.send_modify(|n| *n = n.wrapping_add(1));
     }
 
+    /// How other servers of this portal reach this one: `relay_url`, or the address it listens
+    /// on (loopback when it listens on all addresses, which only suits one host).
+    pub fn relay_url(&self) -> String {
+        if let Some(u) = &self.config.relay_url {
+            return u.trim_end_matches('/').to_owned();
+        }
+        let addr = self.listening.get().copied().unwrap_or(self.config.bind);
+        let addr = if addr.ip().is_unspecified() { std::net::SocketAddr::from(([127, 0, 0, 1], addr.port())) } else { addr };
+        format!("http://{addr}")
+    }
+
     /// A robot counts as offline once three heartbeats are missed.
     pub fn robot_stale_after_ms(&self) -> i64 {
         (self.config.worker_heartbeat_ms * 3) as i64
@@ -76,6 +89,7 @@ impl AppState {
             results_changed: tokio::sync::watch::Sender::new(0),
             leaderboards: crate::results::Leaderboards::default(),
             teleop: Default::default(),
+            listening: std::sync::OnceLock::new(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config,
             store,

@@ -50,6 +50,10 @@ pub struct ServeArgs {
     /// The URL users reach the portal at; https:// makes cookies Secure.
     #[arg(long, env = "PORTAL_PUBLIC_URL")]
     pub public_url: Option<String>,
+    /// The URL other servers of this portal reach this one at, to relay teleop consoles to
+    /// the robots connected here [default: http://<the address it listens on>].
+    #[arg(long, env = "PORTAL_RELAY_URL")]
+    pub relay_url: Option<String>,
     /// Lifetime of a browser session in seconds [default: 604800 = 7 days].
     #[arg(long, env = "PORTAL_SESSION_TTL_SECS")]
     pub session_ttl_secs: Option<u64>,
@@ -120,6 +124,7 @@ struct FileConfig {
     database_url: Option<String>,
     sim_cells: Option<u32>,
     public_url: Option<String>,
+    relay_url: Option<String>,
     session_ttl_secs: Option<u64>,
     login_attempts_per_minute: Option<u32>,
     open_signup: Option<bool>,
@@ -161,6 +166,8 @@ pub struct Config {
     pub storage: StorageConfig,
     pub sim_cells: u32,
     pub public_url: String,
+    /// How other servers reach this one (`None`: the address it listens on).
+    pub relay_url: Option<String>,
     pub session_ttl_secs: u64,
     pub login_attempts_per_minute: u32,
     pub open_signup: bool,
@@ -243,6 +250,7 @@ impl Config {
             storage: StorageConfig::embedded(data_dir),
             sim_cells: 2,
             public_url: format!("http://{bind}"),
+            relay_url: None,
             session_ttl_secs: 7 * 24 * 3600,
             login_attempts_per_minute: 10,
             open_signup: true,
@@ -292,6 +300,7 @@ impl Config {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }
         cfg.public_url = serve.public_url.clone().or(file.public_url).unwrap_or_else(|| format!("http://{}", cfg.bind));
+        cfg.relay_url = serve.relay_url.clone().or(file.relay_url).filter(|u| !u.is_empty());
         cfg.validate()?;
         Ok(cfg)
     }

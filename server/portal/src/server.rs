@@ -46,6 +46,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         store.ensure_board(task.as_str(), &portal_protocol::CellClass::sim_default()).await.context("opening the simulated boards")?;
     }
     let state = AppState::new(config, store, blobs);
+    let _ = state.listening.set(addr);
     let maintenance = tokio::spawn(maintenance(state.clone()));
     let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone()));
     let (tx, rx) = oneshot::channel::<()>();

@@ -157,7 +157,7 @@ pub async fn serve_socket(app: AppState, robot: Robot, mut socket: WebSocket) {
     };
 
     let connection_id = uuid::Uuid::new_v4().to_string();
-    if let Err(e) = app.store.robot_connected(robot.id, &connection_id, &cameras, &agent, now_millis()).await {
+    if let Err(e) = app.store.robot_connected(robot.id, &connection_id, &cameras, &agent, &app.relay_url(), now_millis()).await {
         tracing::error!(robot_id = robot.id, error = %e, "recording a worker connection failed");
         close_with(&mut socket, 1011, "server error; retry later").await;
         return;

@@ -28,7 +28,7 @@ pub(crate) use api_token_columns;
 /// The columns of [`crate::Robot`].
 macro_rules! robot_columns {
     () => {
-        "id, name, robot_type, sim, cell_class, tasks, cameras, token_prefix, hold, mode, connection_id, busy, last_seen_at, agent, created_at"
+        "id, name, robot_type, sim, cell_class, tasks, cameras, token_prefix, hold, mode, connection_id, busy, last_seen_at, agent, created_at, connected_via"
     };
 }
 pub(crate) use robot_columns;

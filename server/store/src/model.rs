@@ -140,6 +140,9 @@ pub struct Robot {
     pub last_seen_at: Option<i64>,
     pub agent: String,
     pub created_at: i64,
+    /// The base URL of the portal server holding the current connection (how other servers
+    /// of the same database reach it to relay a console).
+    pub connected_via: Option<String>,
 }
 
 impl Robot {

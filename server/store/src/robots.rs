@@ -16,8 +16,9 @@ pub trait RobotStore: Send + Sync {
     async fn robot_by_token(&self, token_hash: &str) -> StoreResult<Option<Robot>>;
     /// Replaces the robot's token (audited); the old token stops working at once.
     async fn rotate_robot_token(&self, actor: AuditActor, id: i64, token_hash: &str, token_prefix: &str) -> StoreResult<Robot>;
-    /// Records a new live connection, replacing any previous one.
-    async fn robot_connected(&self, id: i64, connection_id: &str, cameras: &[String], agent: &str, now: i64) -> StoreResult<()>;
+    /// Records a new live connection, replacing any previous one; `via` is the base URL of the
+    /// server holding it.
+    async fn robot_connected(&self, id: i64, connection_id: &str, cameras: &[String], agent: &str, via: &str, now: i64) -> StoreResult<()>;
     /// Refreshes a live connection. `false` when `connection_id` is no longer the robot's
     /// current connection (it was replaced, or the token rotated).
     async fn robot_heartbeat(&self, id: i64, connection_id: &str, busy: bool, now: i64) -> StoreResult<bool>;
@@ -104,15 +105,16 @@ impl RobotStore for SqlStore {
         Ok(robot)
     }
 
-    async fn robot_connected(&self, id: i64, connection_id: &str, cameras: &[String], agent: &str, now: i64) -> StoreResult<()> {
+    async fn robot_connected(&self, id: i64, connection_id: &str, cameras: &[String], agent: &str, via: &str, now: i64) -> StoreResult<()> {
         let mut tx = self.db.begin_write().await?;
-        let done = sql("UPDATE robots SET connection_id = $2, cameras = $3, agent = $4, last_seen_at = $5, busy = FALSE \
-             WHERE id = $1")
+        let done = sql("UPDATE robots SET connection_id = $2, cameras = $3, agent = $4, last_seen_at = $5, busy = FALSE, \
+             connected_via = $6 WHERE id = $1")
         .bind(id)
         .bind(connection_id)
         .bind(cameras.join(","))
         .bind(agent)
         .bind(now)
+        .bind(via)
         .execute(&mut tx)
         .await?;
         if done == 0 {

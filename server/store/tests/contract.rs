@@ -246,8 +246,9 @@ async fn robots_only_the_current_connection_heartbeats_and_a_failed_check_quaran
     let s = TestDb::open().await;
     let r = s.create_robot(new_robot("cell-b", "t1"), AuditActor::CLI).await.unwrap();
     let now = now_millis();
-    s.robot_connected(r.id, "c1", &["front".into()], "test", now).await.unwrap();
-    s.robot_connected(r.id, "c2", &["front".into()], "test", now).await.unwrap();
+    s.robot_connected(r.id, "c1", &["front".into()], "test", "http://a", now).await.unwrap();
+    s.robot_connected(r.id, "c2", &["front".into()], "test", "http://b", now).await.unwrap();
+    assert_eq!(s.robot(r.id).await.unwrap().unwrap().connected_via.as_deref(), Some("http://b"));
     assert!(!s.robot_heartbeat(r.id, "c1", false, now).await.unwrap(), "a replaced connection is told so");
     assert!(s.robot_heartbeat(r.id, "c2", true, now).await.unwrap());
     s.robot_disconnected(r.id, "c1", "stale", now).await.unwrap();

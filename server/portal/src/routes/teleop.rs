@@ -1,7 +1,7 @@
 //! The operator console, its WebSocket and the operator's demonstrations.
 
-use axum::extract::State;
 use axum::extract::ws::WebSocketUpgrade;
+use axum::extract::{RawQuery, State};
 use axum::http::{HeaderMap, header};
 use axum::response::{IntoResponse, Response};
 use portal_protocol::RobotMode;
@@ -16,6 +16,7 @@ use crate::context::{Principal, RequestContext};
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
 use crate::teleop::console::{self, Opening};
+use crate::teleop::relay;
 use crate::views;
 
 #[derive(Deserialize, Default)]
@@ -81,6 +82,7 @@ pub async fn socket(
     CurrentUser(me): CurrentUser,
     PathParams(id): PathParams<i64>,
     QueryParams(q): QueryParams<ConsoleQuery>,
+    RawQuery(raw_query): RawQuery,
     headers: HeaderMap,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> AppResult<Response> {
@@ -101,6 +103,27 @@ pub async fn socket(
     let upgrade = upgrade.map_err(|e| AppError::BadRequest(format!("expected a WebSocket upgrade: {e}")))?;
     if !offered {
         return Err(AppError::BadRequest(format!("request the WebSocket subprotocol {SUBPROTOCOL}")));
+    }
+    // The robot's worker is connected to another server of this portal: relay to it.
+    let now = now_millis();
+    let relayed = headers.contains_key(relay::RELAYED_HEADER);
+    if !app.workers.is_connected_here(robot.id)
+        && !relayed
+        && let Some(via) =
+            robot.connected_via.clone().filter(|v| robot.is_connected(now, app.robot_stale_after_ms()) && *v != app.relay_url())
+    {
+        let header_of = |name: header::HeaderName, as_: &'static str| headers.get(name).and_then(|v| v.to_str().ok()).map(|v| (as_, v));
+        let auth = header_of(header::AUTHORIZATION, "authorization")
+            .or_else(|| header_of(header::COOKIE, "cookie"))
+            .ok_or_else(|| AppError::Unauthorized("sign in (or send an API token) to use this".into()))?;
+        let query = raw_query.map(|q| format!("?{q}")).unwrap_or_default();
+        let request = relay::upstream_request(&via, robot.id, &query, auth).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+        tracing::info!(robot_id = robot.id, %via, "relaying a console to the robot's server");
+        return Ok(upgrade
+            .protocols([SUBPROTOCOL])
+            .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
+            .on_upgrade(move |socket| relay::pump(socket, request))
+            .into_response());
     }
     let opening = Opening { control: !flag(&q.watch), take_over: flag(&q.take_over) && me.role == portal_protocol::Role::Admin };
     Ok(upgrade

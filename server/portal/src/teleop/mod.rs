@@ -5,6 +5,7 @@
 
 pub mod console;
 pub mod hub;
+pub mod relay;
 
 use portal_protocol::Task;
 use portal_protocol::teleop::{Labels, LinkStats, MAX_NOTES_CHARS, Verdict};
