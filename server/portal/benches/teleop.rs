@@ -1,6 +1,6 @@
 //! Teleoperation: relay round trip, watchdog, camera fan-out (`docs/benchmarks.md`).
 //!
-//! `cargo bench -p portal --bench teleop [sessions] [hz] [seconds]` (default 20, 100, 5).
+//! `cargo bench -p portal --bench teleop [-- sessions hz seconds]` (default 20, 100, 5).
 //!
 //! Every client disables Nagle's algorithm, as the worker and a browser do.
 //!

@@ -161,6 +161,19 @@ pub struct Provenance {
     pub extra: Vec<(String, String)>,
 }
 
+/// The `episode` metadata naming an episode's conditions, the same for every kind of episode.
+pub fn conditions_metadata(c: &EpisodeConditions) -> [(&'static str, String); 7] {
+    [
+        ("task", c.task.clone()),
+        ("target", c.target.clone()),
+        ("material", c.material.clone()),
+        ("location", c.location.clone()),
+        ("lighting_intensity", c.lighting_intensity.to_string()),
+        ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
+        ("seed", c.seed.to_string()),
+    ]
+}
+
 /// Runs an episode of `controller` on `robot` under `conditions`, recording it to `path`.
 pub fn run<R: Robot + ?Sized>(
     robot: &mut R,
@@ -250,13 +263,6 @@ pub fn run_with<R: Robot + ?Sized>(
     let is_trial = provenance.extra.iter().any(|(k, _)| k == "trial_id");
     let opt = |v: Option<String>| v.unwrap_or_default();
     let meta = [
-        ("task", c.task.clone()),
-        ("target", c.target.clone()),
-        ("material", c.material.clone()),
-        ("location", c.location.clone()),
-        ("lighting_intensity", c.lighting_intensity.to_string()),
-        ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
-        ("seed", c.seed.to_string()),
         // Collection method in the catalogue's terms: an evaluation trial is a policy rollout
         // whoever acts (the expert baseline too); otherwise the scripted expert's episodes are
         // demonstrations and the built-in baselines are policies.
@@ -292,7 +298,7 @@ pub fn run_with<R: Robot + ?Sized>(
         ("stop_cause", stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default()),
         ("stop_detail", stop.as_ref().map(|s| s.detail.clone()).unwrap_or_default()),
     ];
-    let mut meta: BTreeMap<String, String> = meta.into_iter().map(|(k, v)| (k.to_owned(), v)).collect();
+    let mut meta: BTreeMap<String, String> = conditions_metadata(c).into_iter().chain(meta).map(|(k, v)| (k.to_owned(), v)).collect();
     meta.extend(provenance.extra.iter().map(|(k, v)| (k.clone(), v.clone())));
     rec.finish(meta)?;
     Ok(EpisodeOutcome { stop, reward_g: measured.reward_g, success, duration_s, steps, frames })

@@ -27,6 +27,20 @@ pub struct ConsoleQuery {
     watch: Option<String>,
 }
 
+impl ConsoleQuery {
+    fn parse(raw: &str) -> Self {
+        let mut q = ConsoleQuery::default();
+        for (k, v) in url::form_urlencoded::parse(raw.as_bytes()) {
+            match &*k {
+                "take_over" => q.take_over = Some(v.chars().take(8).collect()),
+                "watch" => q.watch = Some(v.chars().take(8).collect()),
+                _ => {}
+            }
+        }
+        q
+    }
+}
+
 fn flag(v: &Option<String>) -> bool {
     v.as_deref().is_some_and(|v| matches!(v, "1" | "true" | "yes"))
 }
@@ -81,11 +95,12 @@ pub async fn socket(
     ctx: RequestContext,
     CurrentUser(me): CurrentUser,
     PathParams(id): PathParams<i64>,
-    QueryParams(q): QueryParams<ConsoleQuery>,
     RawQuery(raw_query): RawQuery,
     headers: HeaderMap,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> AppResult<Response> {
+    // Kept raw: a relayed console passes it on as it came.
+    let q = ConsoleQuery::parse(raw_query.as_deref().unwrap_or_default());
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     if matches!(ctx.principal, Principal::Session { .. }) {
         let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());

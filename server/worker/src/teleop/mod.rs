@@ -392,13 +392,6 @@ fn end_take<R: Robot + ?Sized>(
         let opt = |v: Option<f32>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
         let c = &t.conditions;
         let mut meta: BTreeMap<String, String> = [
-            ("task", c.task.clone()),
-            ("target", c.target.clone()),
-            ("material", c.material.clone()),
-            ("location", c.location.clone()),
-            ("lighting_intensity", c.lighting_intensity.to_string()),
-            ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
-            ("seed", c.seed.to_string()),
             ("source", "teleop".to_owned()),
             ("actor", io.operator.clone()),
             ("robot", io.robot_name.clone()),
@@ -431,6 +424,7 @@ fn end_take<R: Robot + ?Sized>(
             ("stop_detail", t.collision.clone().unwrap_or_default()),
         ]
         .into_iter()
+        .chain(crate::episode::conditions_metadata(c))
         .map(|(k, v)| (k.to_owned(), v))
         .collect();
         for (reason, n) in &t.holds {
