@@ -67,6 +67,14 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     let (ok, _, err) = run(&with(&["admin", "create-robot", "--name", "x", "--task", "juggling"]), "");
     assert!(!ok && err.contains("unknown task"), "{err}");
 
+    // Robot modes from the command line.
+    let (ok, out, err) = run(&with(&["admin", "set-mode", "--robot", "sim-pour-1", "--mode", "teleop"]), "");
+    assert!(ok && out.contains("sim-pour-1 is in teleop mode"), "{out} {err}");
+    let (ok, _, err) = run(&with(&["admin", "set-mode", "--robot", "sim-pour-1", "--mode", "flying"]), "");
+    assert!(!ok && err.contains("unknown robot mode"), "{err}");
+    let (ok, _, err) = run(&with(&["admin", "set-mode", "--robot", "ghost", "--mode", "teleop"]), "");
+    assert!(!ok && err.contains("no robot named ghost"), "{err}");
+
     // A server on the same data authenticates the token.
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();
@@ -79,12 +87,16 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
     assert_eq!((me["email"].as_str(), me["role"].as_str()), (Some("chief@example.org"), Some("admin")));
     let robots: Vec<serde_json::Value> = reqwest::get(format!("http://{}/api/v1/robots", server.addr)).await.unwrap().json().await.unwrap();
     assert_eq!(robots.len(), 1);
-    assert_eq!((robots[0]["name"].as_str(), robots[0]["kind"].as_str()), (Some("sim-pour-1"), Some("sim")));
+    assert_eq!(
+        (robots[0]["name"].as_str(), robots[0]["kind"].as_str(), robots[0]["mode"].as_str()),
+        (Some("sim-pour-1"), Some("sim"), Some("teleop"))
+    );
     let users = server.state.store.list_users().await.unwrap();
     assert_eq!(users.len(), 1, "failed commands wrote nothing");
     let audit = server.state.store.audit_log(10).await.unwrap();
-    assert_eq!(audit[0].action, "robot.create");
-    assert_eq!(audit[1].action, "user.create");
+    assert_eq!(audit[0].action, "robot.mode.teleop");
+    assert_eq!(audit[1].action, "robot.create");
+    assert_eq!(audit[2].action, "user.create");
     assert_eq!(audit[0].actor_id, None, "command-line actions are audited as such");
     server.shutdown().await.unwrap();
 }

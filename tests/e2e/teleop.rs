@@ -427,3 +427,23 @@ async fn a_console_on_another_server_of_the_portal_is_relayed_to_the_robots_serv
     b.stop().await;
     a.stop().await;
 }
+
+#[tokio::test]
+async fn a_console_that_goes_silent_loses_the_lock_and_the_arm_holds() {
+    let (t, robot_id) = teleop_server().await;
+    let operator = t.create_user("op@example.org", Role::Operator).await;
+    let token = t.token_for(&operator).await;
+    let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
+    let ServerMessage::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not in control") };
+    let mut seen = Seen::default();
+    drive(&mut ws, &mut seen, 1, [0.05, 0.0, 0.0], Duration::from_millis(300), 30).await;
+    // The socket stays open but nothing more is sent (a frozen tab, a half-open link).
+    let silent = Instant::now();
+    read_for(&mut ws, &mut seen, Duration::from_secs(12), |s| s.closed.is_some()).await;
+    assert!(seen.closed.is_some(), "the silent console kept the lock");
+    assert!(silent.elapsed() >= Duration::from_secs(5), "ended after only {:?}", silent.elapsed());
+    assert!(seen.notices.iter().any(|n| n.contains("went silent")), "{:?}", seen.notices);
+    assert!(seen.states.iter().rev().take(5).all(|(_, s)| s.holding == Some(HoldReason::Watchdog)));
+    assert!(t.store().active_teleop_session(robot_id, portal_store::now_millis()).await.unwrap().is_none());
+    t.stop().await;
+}

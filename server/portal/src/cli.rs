@@ -99,6 +99,15 @@ enum AdminCommand {
         #[arg(long)]
         role: Role,
     },
+    /// Set a robot's mode: evaluation (the scheduler leases it trials), teleop (operators drive
+    /// it) or maintenance. Refused while the robot runs a trial, unless the mode is evaluation.
+    SetMode {
+        /// The robot's name, e.g. sim-scooping.
+        #[arg(long)]
+        robot: String,
+        #[arg(long)]
+        mode: portal_protocol::RobotMode,
+    },
 }
 
 pub fn run() -> ExitCode {
@@ -197,6 +206,12 @@ async fn admin(store: &dyn portal_store::Store, cmd: AdminCommand) -> anyhow::Re
             let user = user_by_email(store, &email).await?;
             let user = store.set_user_role(AuditActor::CLI, user.id, role).await?;
             println!("user #{} <{}> now has role {}", user.id, user.email, user.role);
+        }
+        AdminCommand::SetMode { robot, mode } => {
+            let found = store.robots().await?.into_iter().find(|r| r.name == robot.trim());
+            let found = found.with_context(|| format!("no robot named {}", robot.trim()))?;
+            let robot = store.set_robot_mode(AuditActor::CLI, found.id, mode, "from the command line").await?;
+            println!("robot #{} {} is in {} mode", robot.id, robot.name, robot.mode);
         }
     }
     Ok(())
