@@ -7,6 +7,13 @@ function fmt(v, unit, digits = 1) {
   return v === null || v === undefined ? "—" : `${Number(v).toFixed(digits)} ${unit}`;
 }
 
+// Milliseconds with two significant digits below 10 ms, as `portal_web::fmt_ms` on the server.
+function fmtMs(v) {
+  if (v === null || v === undefined) return "—";
+  const d = !(v > 0) || v >= 10 ? 1 : v >= 1 ? 2 : Math.min(6, Math.max(1, 1 - Math.floor(Math.log10(v))));
+  return `${Number(v).toFixed(d)} ms`;
+}
+
 function pct(v) {
   return (100 * v).toFixed(1);
 }
@@ -60,7 +67,7 @@ function apply(s) {
     row.querySelector(".trial-reward").textContent = fmt(t.reward_g, "g");
     row.querySelector(".trial-success").textContent = t.success === null ? "—" : t.success ? "yes" : "no";
     row.querySelector(".trial-duration").textContent = t.duration_ms === null ? "—" : fmt(t.duration_ms / 1000, "s");
-    row.querySelector(".trial-inference").textContent = fmt(t.inference_ms, "ms");
+    row.querySelector(".trial-inference").textContent = fmtMs(t.inference_ms);
     row.querySelector(".trial-attempts").textContent = t.attempts;
     videoCell(row.querySelector(".trial-video"), t);
   }

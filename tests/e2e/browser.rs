@@ -229,6 +229,12 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
     }
     let reward = c.find(Locator::Css("#trials tbody tr .trial-reward")).await.unwrap().text().await.unwrap();
     assert!(reward.ends_with(" g"), "the first trial's reward is shown: {reward}");
+    // A fast policy's inference keeps its significant digits ("0.045 ms", never "0.0 ms"),
+    // and facts the submitter left empty are not shown.
+    let inference = c.find(Locator::Css("#trials tbody tr .trial-inference")).await.unwrap().text().await.unwrap();
+    assert!(inference.ends_with(" ms") && inference != "0.0 ms", "{inference}");
+    let facts = c.find(Locator::Id("submission")).await.unwrap().text().await.unwrap();
+    assert!(facts.contains("Method") && !facts.contains("Representation"), "{facts}");
     let counted = c.find(Locator::Css("#results .res-trials")).await.unwrap().text().await.unwrap();
     assert_ne!(counted, "0", "aggregates update live");
     click(c, "#trials button.play").await;
