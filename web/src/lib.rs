@@ -16,9 +16,7 @@ pub fn fmt_time(ms: i64) -> String {
 /// Milliseconds with the precision their size needs (two significant digits below 10 ms):
 /// `12.3 ms`, `1.23 ms`, `0.045 ms`, `0.0090 ms`. The same rule as `static/js/submission.js`.
 pub fn fmt_ms(ms: f64) -> String {
-    let digits = if !ms.is_finite() || ms <= 0.0 {
-        1
-    } else if ms >= 10.0 {
+    let digits = if !ms.is_finite() || ms <= 0.0 || ms >= 10.0 {
         1
     } else if ms >= 1.0 {
         2
