@@ -93,7 +93,8 @@ async fn send(socket: &mut WebSocket, msg: &ServerMessage) -> bool {
     socket.send(Message::Text(msg.encode().into())).await.is_ok()
 }
 
-async fn close_with(socket: &mut WebSocket, code: u16, reason: &str) {
+/// Closes with `code` and `reason` (cut to the 123 bytes a close frame allows).
+pub(crate) async fn close_with(socket: &mut WebSocket, code: u16, reason: &str) {
     // Close reasons are limited to 123 bytes by the WebSocket protocol.
     let mut reason = reason.to_owned();
     while reason.len() > 123 {

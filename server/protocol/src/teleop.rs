@@ -135,42 +135,19 @@ pub struct LinkStats {
     pub commands_dropped: u64,
 }
 
-/// Why the arm is holding still, when it is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum HoldReason {
-    /// The deadman is released.
-    Deadman,
-    /// No fresh valid command within the watchdog.
-    Watchdog,
-    /// The stop button or an admin's e-stop; release the deadman to re-arm.
-    Stopped,
-    /// The cell stopped the arm (a collision); release the deadman to re-arm.
-    Collision,
-    /// The last command was refused (non-finite numbers).
-    Refused,
-}
-
-impl HoldReason {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            HoldReason::Deadman => "deadman",
-            HoldReason::Watchdog => "watchdog",
-            HoldReason::Stopped => "stopped",
-            HoldReason::Collision => "collision",
-            HoldReason::Refused => "refused",
-        }
-    }
-}
-
-impl TakeOutcome {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            TakeOutcome::Saved => "saved",
-            TakeOutcome::Discarded => "discarded",
-            TakeOutcome::Interrupted => "interrupted",
-            TakeOutcome::Failed => "failed",
-        }
+text_enum! {
+    /// Why the arm is holding still, when it is.
+    pub enum HoldReason ("hold reason") {
+        /// The deadman is released.
+        Deadman => "deadman",
+        /// No fresh valid command within the watchdog.
+        Watchdog => "watchdog",
+        /// The stop button or an admin's e-stop; release the deadman to re-arm.
+        Stopped => "stopped",
+        /// The cell stopped the arm (a collision); release the deadman to re-arm.
+        Collision => "collision",
+        /// The last command was refused (non-finite numbers).
+        Refused => "refused",
     }
 }
 
@@ -208,17 +185,17 @@ pub struct State {
     pub detail: String,
 }
 
-/// A take's outcome.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TakeOutcome {
-    /// Stopped by the operator and kept.
-    Saved,
-    Discarded,
-    /// The link to the console was lost mid-take: kept, marked interrupted.
-    Interrupted,
-    /// Could not be recorded or uploaded.
-    Failed,
+text_enum! {
+    /// A take's outcome.
+    pub enum TakeOutcome ("take outcome") {
+        /// Stopped by the operator and kept.
+        Saved => "saved",
+        Discarded => "discarded",
+        /// The link to the console was lost mid-take: kept, marked interrupted.
+        Interrupted => "interrupted",
+        /// Could not be recorded or uploaded.
+        Failed => "failed",
+    }
 }
 
 /// Portal → console.

@@ -176,8 +176,7 @@ async fn attach_operator(
         AppError::Invalid("a teleoperated recording must name a console session of this robot in its `teleop_session` metadata".into())
     })?;
     new.operator_id = Some(session.user_id);
-    let notes = meta.get("notes").map(String::as_str).unwrap_or_default();
-    new.notes = notes.chars().filter(|c| *c == '\n' || !c.is_control()).take(portal_protocol::teleop::MAX_NOTES_CHARS).collect();
+    new.notes = crate::teleop::clean_notes(meta.get("notes").map(String::as_str).unwrap_or_default());
     Ok(())
 }
 

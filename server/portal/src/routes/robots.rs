@@ -211,48 +211,30 @@ pub async fn set_mode(
         .parse()
         .map_err(|_| AppError::Invalid(format!("unknown mode {:.20}; expected evaluation, teleop or maintenance", form.mode)))?;
     let to = format!("/admin/robots/{id}");
-    let robot = match app.store.set_robot_mode(AuditActor::user(me.id), id, mode, &format!("by {}", me.email)).await {
-        Ok(r) => r,
-        Err(e @ portal_store::StoreError::RobotBusy { .. }) => {
-            return Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string()))));
+    match crate::teleop::set_mode(&app, &me, id, mode).await {
+        Ok(robot) => Ok(redirect_with_flash(&to, FlashKind::Success, &format!("{} is in {mode} mode.", robot.name))),
+        Err(e @ AppError::Conflict(_)) => {
+            Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string()))))
         }
-        Err(e) => return Err(e.into()),
-    };
-    if mode != RobotMode::Teleop
-        && let Some(feed) = app.teleop.existing(id)
-    {
-        feed.kick(None, &format!("the robot was switched to {mode} mode"));
+        Err(e) => Err(e),
     }
-    app.scheduler_wake.notify_one();
-    Ok(redirect_with_flash(&to, FlashKind::Success, &format!("{} is in {mode} mode.", robot.name)))
 }
 
-/// Admin e-stop of a teleop session: the arm holds at once (the worker disarms until the
-/// deadman is released) and the session ends, its take kept as interrupted.
+/// Admin e-stop of the robot's console session (`teleop::estop`).
 pub async fn teleop_stop(
     State(app): State<AppState>,
     CurrentUser(me): CurrentUser,
     PathParams(id): PathParams<i64>,
 ) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
-    let to = format!("/admin/robots/{id}");
-    let Some(session) = app.store.active_teleop_session(id, now_millis()).await? else {
-        return Ok(redirect_with_flash(&to, FlashKind::Info, &format!("No console is driving {}.", robot.name)));
+    let said = match crate::teleop::estop(&app, &robot, &me).await? {
+        crate::teleop::EStop::NoSession => format!("No console is driving {}.", robot.name),
+        crate::teleop::EStop::Held => "The arm holds; the session ended.".into(),
+        crate::teleop::EStop::NotConnectedHere => {
+            "The session ended; the worker is not connected to this server, so its own watchdog holds the arm.".into()
+        }
     };
-    let stop = ServerMessage::Teleop { session_id: session.id.clone(), request: portal_protocol::teleop::WorkerRequest::Stop {} };
-    let delivered = app.workers.send(id, Command::Send(stop));
-    let why = format!("e-stopped by {}", me.email);
-    let kicked = app.teleop.existing(id).is_some_and(|f| f.kick(Some(&session.id), &why));
-    if !kicked {
-        app.store.close_teleop_session(&session.id, &why, now_millis()).await?;
-    }
-    app.store.record_robot_event(id, "teleop_estop", &why).await?;
-    let said = if delivered {
-        "The arm holds; the session ended."
-    } else {
-        "The session ended; the worker is not connected to this server, so its own watchdog holds the arm."
-    };
-    Ok(redirect_with_flash(&to, FlashKind::Success, said))
+    Ok(redirect_with_flash(&format!("/admin/robots/{id}"), FlashKind::Success, &said))
 }
 
 pub async fn request_self_check(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {

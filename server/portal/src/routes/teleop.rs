@@ -8,32 +8,31 @@ use portal_protocol::RobotMode;
 use portal_protocol::teleop::SUBPROTOCOL;
 use portal_store::{EpisodeFilter, now_millis};
 use portal_web::pages::{TeleopEpisodesPage, TeleopPage};
-use serde::Deserialize;
 
 use crate::app::AppState;
 use crate::auth::CurrentUser;
 use crate::context::{Principal, RequestContext};
 use crate::error::{AppError, AppResult};
-use crate::extract::{PathParams, QueryParams};
+use crate::extract::PathParams;
 use crate::teleop::console::{self, Opening};
 use crate::teleop::relay;
 use crate::views;
 
-#[derive(Deserialize, Default)]
-pub struct ConsoleQuery {
-    #[serde(default)]
-    take_over: Option<String>,
-    #[serde(default)]
-    watch: Option<String>,
+/// `?watch=1` and `?take_over=1` (`1`, `true` or `yes`); anything else is ignored.
+#[derive(Default)]
+struct ConsoleQuery {
+    take_over: bool,
+    watch: bool,
 }
 
 impl ConsoleQuery {
-    fn parse(raw: &str) -> Self {
+    fn parse(raw: Option<&str>) -> Self {
         let mut q = ConsoleQuery::default();
-        for (k, v) in url::form_urlencoded::parse(raw.as_bytes()) {
+        for (k, v) in url::form_urlencoded::parse(raw.unwrap_or_default().as_bytes()) {
+            let on = matches!(&*v, "1" | "true" | "yes");
             match &*k {
-                "take_over" => q.take_over = Some(v.chars().take(8).collect()),
-                "watch" => q.watch = Some(v.chars().take(8).collect()),
+                "take_over" => q.take_over = on,
+                "watch" => q.watch = on,
                 _ => {}
             }
         }
@@ -41,17 +40,14 @@ impl ConsoleQuery {
     }
 }
 
-fn flag(v: &Option<String>) -> bool {
-    v.as_deref().is_some_and(|v| matches!(v, "1" | "true" | "yes"))
-}
-
 pub async fn page(
     State(app): State<AppState>,
     ctx: RequestContext,
     CurrentUser(me): CurrentUser,
     PathParams(id): PathParams<i64>,
-    QueryParams(q): QueryParams<ConsoleQuery>,
+    RawQuery(raw_query): RawQuery,
 ) -> AppResult<TeleopPage> {
+    let q = ConsoleQuery::parse(raw_query.as_deref());
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let now = now_millis();
     let row = views::robot_row(&robot, now, app.robot_stale_after_ms());
@@ -69,7 +65,7 @@ pub async fn page(
     Ok(TeleopPage {
         layout: ctx.layout(format!("Console · {}", robot.name)),
         robot: row,
-        take_over: flag(&q.take_over) && me.role == portal_protocol::Role::Admin,
+        take_over: q.take_over && me.role == portal_protocol::Role::Admin,
         tasks: robot.task_list().iter().map(|t| t.to_string()).collect(),
         targets: split.seen_targets().iter().map(|t| t.id.to_owned()).collect(),
         materials: split.seen_materials().iter().map(|m| m.id.to_owned()).collect(),
@@ -100,7 +96,7 @@ pub async fn socket(
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> AppResult<Response> {
     // Kept raw: a relayed console passes it on as it came.
-    let q = ConsoleQuery::parse(raw_query.as_deref().unwrap_or_default());
+    let q = ConsoleQuery::parse(raw_query.as_deref());
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     if matches!(ctx.principal, Principal::Session { .. }) {
         let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());
@@ -119,28 +115,14 @@ pub async fn socket(
     if !offered {
         return Err(AppError::BadRequest(format!("request the WebSocket subprotocol {SUBPROTOCOL}")));
     }
-    // The robot's worker is connected to another server of this portal: relay to it.
-    let now = now_millis();
-    let relayed = headers.contains_key(relay::RELAYED_HEADER);
-    if !app.workers.is_connected_here(robot.id)
-        && !relayed
-        && let Some(via) =
-            robot.connected_via.clone().filter(|v| robot.is_connected(now, app.robot_stale_after_ms()) && *v != app.relay_url())
-    {
-        let header_of = |name: header::HeaderName, as_: &'static str| headers.get(name).and_then(|v| v.to_str().ok()).map(|v| (as_, v));
-        let auth = header_of(header::AUTHORIZATION, "authorization")
-            .or_else(|| header_of(header::COOKIE, "cookie"))
-            .ok_or_else(|| AppError::Unauthorized("sign in (or send an API token) to use this".into()))?;
-        let query = raw_query.map(|q| format!("?{q}")).unwrap_or_default();
-        let request = relay::upstream_request(&via, robot.id, &query, auth).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        tracing::info!(robot_id = robot.id, %via, "relaying a console to the robot's server");
+    if let Some(request) = relay::target(&app, &robot, &headers, raw_query.as_deref())? {
         return Ok(upgrade
             .protocols([SUBPROTOCOL])
             .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
             .on_upgrade(move |socket| relay::pump(socket, request))
             .into_response());
     }
-    let opening = Opening { control: !flag(&q.watch), take_over: flag(&q.take_over) && me.role == portal_protocol::Role::Admin };
+    let opening = Opening { control: !q.watch, take_over: q.take_over && me.role == portal_protocol::Role::Admin };
     Ok(upgrade
         .protocols([SUBPROTOCOL])
         .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)

@@ -28,8 +28,6 @@ const MAX_BAD_MESSAGES: u32 = 200;
 /// A driving console sends commands many times a second; this long without a word, it is gone
 /// (a link that died without closing) and its lock is released.
 const SILENT_AFTER: Duration = Duration::from_secs(5);
-/// Close code for a console refused by the protocol (as the worker protocol's).
-const BAD_MESSAGE: u16 = close::BAD_MESSAGE;
 
 pub struct Opening {
     /// Asks for control (the lock); otherwise the console only watches.
@@ -40,32 +38,6 @@ pub struct Opening {
 
 fn notice(level: NoticeLevel, text: impl Into<String>) -> Message {
     Message::Text(ServerMessage::Notice { level, text: text.into() }.encode().into())
-}
-
-/// A token bucket: the sustained command rate with a small burst.
-struct RateLimit {
-    tokens: f64,
-    last: Instant,
-}
-
-impl RateLimit {
-    const BURST: f64 = 10.0;
-
-    fn new() -> Self {
-        RateLimit { tokens: Self::BURST, last: Instant::now() }
-    }
-
-    fn allow(&mut self) -> bool {
-        let now = Instant::now();
-        self.tokens = (self.tokens + now.duration_since(self.last).as_secs_f64() * f64::from(MAX_COMMAND_HZ)).min(Self::BURST);
-        self.last = now;
-        if self.tokens >= 1.0 {
-            self.tokens -= 1.0;
-            true
-        } else {
-            false
-        }
-    }
 }
 
 /// The operator's name as recordings and other consoles show it.
@@ -134,7 +106,11 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
         let _ = direct.try_send(notice(level, text));
     };
 
-    let mut limit = RateLimit::new();
+    // The sustained command rate with a small burst.
+    let limit = governor::RateLimiter::direct(
+        governor::Quota::per_second(std::num::NonZeroU32::new(MAX_COMMAND_HZ).expect("non-zero"))
+            .allow_burst(std::num::NonZeroU32::new(10).expect("non-zero")),
+    );
     let mut bad = 0u32;
     let mut last_refusal = Instant::now() - Duration::from_secs(10);
     let mut renew = tokio::time::interval(RENEW_EVERY);
@@ -188,7 +164,7 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
                             }
                             continue;
                         }
-                        if !limit.allow() {
+                        if limit.check().is_err() {
                             stats.lock().expect("stats").commands_dropped += 1;
                             continue;
                         }
@@ -327,12 +303,8 @@ async fn write_loop(
     }
 }
 
-/// A console message refused before any session exists (e.g. the protocol is wrong).
+/// A console refused before any session exists (e.g. the relay target is unreachable).
 pub async fn refuse(mut socket: WebSocket, why: &str) {
     let _ = socket.send(notice(NoticeLevel::Error, why)).await;
-    let mut reason = why.to_owned();
-    while reason.len() > 123 {
-        reason.pop();
-    }
-    let _ = socket.send(Message::Close(Some(CloseFrame { code: BAD_MESSAGE, reason: reason.into() }))).await;
+    crate::workers::close_with(&mut socket, close::BAD_MESSAGE, why).await;
 }

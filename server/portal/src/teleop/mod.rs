@@ -14,6 +14,52 @@ use portal_store::Robot;
 
 use crate::app::AppState;
 use crate::error::{AppError, AppResult};
+use crate::workers::Command;
+
+/// Sets a robot's mode (audited as `by`); leaving teleop ends the console driving it here.
+/// A robot running a trial cannot leave evaluation (a conflict).
+pub async fn set_mode(app: &AppState, by: &portal_store::User, robot_id: i64, mode: portal_protocol::RobotMode) -> AppResult<Robot> {
+    let actor = portal_store::AuditActor::user(by.id);
+    let robot = app.store.set_robot_mode(actor, robot_id, mode, &format!("by {}", by.email)).await?;
+    if mode != portal_protocol::RobotMode::Teleop
+        && let Some(feed) = app.teleop.existing(robot_id)
+    {
+        feed.kick(None, &format!("the robot was switched to {mode} mode"));
+    }
+    app.scheduler_wake.notify_one();
+    Ok(robot)
+}
+
+/// What an e-stop did.
+pub enum EStop {
+    NoSession,
+    /// The worker was told to hold at once.
+    Held,
+    /// The worker is connected to another server; its watchdog holds the arm once the
+    /// session's commands stop.
+    NotConnectedHere,
+}
+
+/// An admin's e-stop: the arm holds at once (the worker disarms until the deadman is
+/// released) and the console session ends, its take kept as interrupted.
+pub async fn estop(app: &AppState, robot: &Robot, by: &portal_store::User) -> AppResult<EStop> {
+    let now = portal_store::now_millis();
+    let Some(session) = app.store.active_teleop_session(robot.id, now).await? else { return Ok(EStop::NoSession) };
+    let stop = portal_protocol::worker::ServerMessage::Teleop {
+        session_id: session.id.clone(),
+        request: portal_protocol::teleop::WorkerRequest::Stop {},
+    };
+    let delivered = app.workers.send(robot.id, Command::Send(stop));
+    let why = format!("e-stopped by {}", by.email);
+    // The console ending its session tells the worker and releases the lock; without a
+    // console here, the lock is released directly.
+    let kicked = app.teleop.existing(robot.id).is_some_and(|f| f.kick(Some(&session.id), &why));
+    if !kicked {
+        app.store.close_teleop_session(&session.id, &why, now).await?;
+    }
+    app.store.record_robot_event(robot.id, "teleop_estop", &why).await?;
+    Ok(if delivered { EStop::Held } else { EStop::NotConnectedHere })
+}
 
 /// A camera frame from a robot's worker: checked, and relayed when a console session drives
 /// the robot here (a frame still in flight after a session ended is dropped). `Err` is a
@@ -102,13 +148,19 @@ pub fn check_verdict(mut v: Verdict) -> AppResult<Verdict> {
     if v.notes.chars().count() > MAX_NOTES_CHARS {
         return Err(AppError::Invalid(format!("notes may be at most {MAX_NOTES_CHARS} characters")));
     }
-    v.notes = v.notes.chars().filter(|c| *c == '\n' || !c.is_control()).collect::<String>().trim().to_owned();
+    v.notes = clean_notes(&v.notes);
     if let Some(g) = v.reward_g
         && !(g.is_finite() && (0.0..=10_000.0).contains(&g))
     {
         return Err(AppError::Invalid("the reward must be between 0 and 10000 grams".into()));
     }
     Ok(v)
+}
+
+/// Operator notes as stored and shown: printable characters and line breaks, at most
+/// [`MAX_NOTES_CHARS`], trimmed.
+pub fn clean_notes(raw: &str) -> String {
+    raw.chars().filter(|c| *c == '\n' || !c.is_control()).take(MAX_NOTES_CHARS).collect::<String>().trim().to_owned()
 }
 
 /// What a take's link statistics are built from.

@@ -15,9 +15,35 @@ use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest};
 /// robot cannot bounce a console between them).
 pub const RELAYED_HEADER: &str = "x-portal-relayed";
 
+/// Where a console request for `robot` goes when this server does not hold its worker: the
+/// upstream request to the server that does, or `None` to serve it here (the worker is here,
+/// the robot is offline, or the request was relayed already).
+pub fn target(
+    app: &crate::app::AppState,
+    robot: &portal_store::Robot,
+    headers: &axum::http::HeaderMap,
+    raw_query: Option<&str>,
+) -> crate::error::AppResult<Option<tungstenite::handshake::client::Request>> {
+    use crate::error::AppError;
+    use axum::http::header;
+    if app.workers.is_connected_here(robot.id) || headers.contains_key(RELAYED_HEADER) {
+        return Ok(None);
+    }
+    let live = robot.is_connected(portal_store::now_millis(), app.robot_stale_after_ms());
+    let Some(via) = robot.connected_via.as_deref().filter(|v| live && *v != app.relay_url()) else { return Ok(None) };
+    let header_of = |name: header::HeaderName, as_: &'static str| headers.get(name).and_then(|v| v.to_str().ok()).map(|v| (as_, v));
+    let auth = header_of(header::AUTHORIZATION, "authorization")
+        .or_else(|| header_of(header::COOKIE, "cookie"))
+        .ok_or_else(|| AppError::Unauthorized("sign in (or send an API token) to use this".into()))?;
+    let query = raw_query.map(|q| format!("?{q}")).unwrap_or_default();
+    let request = upstream_request(via, robot.id, &query, auth).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
+    tracing::info!(robot_id = robot.id, %via, "relaying a console to the robot's server");
+    Ok(Some(request))
+}
+
 /// The upstream request for a console of robot `robot_id` with `query`, carrying `auth`
 /// (an `Authorization` or `Cookie` header value and which one it is).
-pub fn upstream_request(
+fn upstream_request(
     via: &str,
     robot_id: i64,
     query: &str,
