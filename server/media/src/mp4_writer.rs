@@ -25,6 +25,9 @@ pub struct Mp4Encoder {
     pending: Option<Mp4Sample>,
     frames: u32,
     last_ms: u64,
+    /// Media time units per second, and per frame for constant-rate files.
+    timescale: u32,
+    frame_ticks: Option<u64>,
 }
 
 fn encode_err(e: impl std::fmt::Display) -> MediaError {
@@ -49,7 +52,29 @@ impl Mp4Encoder {
             // A key frame every 2 s keeps seeking fast.
             .intra_frame_period(IntraFramePeriod::from_num_frames((fps * 2.0).round().max(1.0) as u32));
         let encoder = Encoder::with_api_config(OpenH264API::from_source(), config).map_err(encode_err)?;
-        Ok(Self { encoder, writer: None, width, height, fps, pending: None, frames: 0, last_ms: 0 })
+        Ok(Self {
+            encoder,
+            writer: None,
+            width,
+            height,
+            fps,
+            pending: None,
+            frames: 0,
+            last_ms: 0,
+            timescale: TIMESCALE,
+            frame_ticks: None,
+        })
+    }
+
+    /// A constant-rate file: frame `k` is shown at exactly `k / fps` seconds whatever its
+    /// `t_ns` (readers such as LeRobot's look frames up by `k / fps` with a 0.1 ms tolerance,
+    /// which a millisecond timescale cannot meet at 30 Hz).
+    pub fn constant_rate(width: u32, height: u32, fps: u32) -> Result<Self, MediaError> {
+        let fps = fps.clamp(1, 1000);
+        let mut enc = Self::new(width, height, fps as f32)?;
+        enc.timescale = fps * 1000;
+        enc.frame_ticks = Some(1000);
+        Ok(enc)
     }
 
     pub fn frames(&self) -> u32 {
@@ -98,10 +123,18 @@ impl Mp4Encoder {
             self.writer = Some(self.start(sps, pps)?);
         }
         if avcc.is_empty() {
+            if self.frame_ticks.is_some() {
+                return Err(MediaError::Encode("the encoder skipped a frame of a constant-rate video".into()));
+            }
             return Ok(()); // a skipped frame: the previous one is shown for longer
         }
-        let ms = frame.t_ns / 1_000_000;
-        let ms = if self.frames == 0 { 0 } else { ms.max(self.last_ms + 1) };
+        let ms = match self.frame_ticks {
+            Some(ticks) => u64::from(self.frames) * ticks,
+            None => {
+                let ms = frame.t_ns / 1_000_000;
+                if self.frames == 0 { 0 } else { ms.max(self.last_ms + 1) }
+            }
+        };
         self.flush_pending(ms)?;
         self.pending = Some(Mp4Sample { start_time: ms, duration: 0, rendering_offset: 0, is_sync, bytes: Bytes::from(avcc) });
         self.last_ms = ms;
@@ -115,13 +148,13 @@ impl Mp4Encoder {
             major_brand: brand("isom"),
             minor_version: 512,
             compatible_brands: vec![brand("isom"), brand("iso2"), brand("avc1"), brand("mp41")],
-            timescale: TIMESCALE,
+            timescale: self.timescale,
         };
         let mut writer = Mp4Writer::write_start(Cursor::new(Vec::new()), &config).map_err(encode_err)?;
         writer
             .add_track(&TrackConfig {
                 track_type: TrackType::Video,
-                timescale: TIMESCALE,
+                timescale: self.timescale,
                 language: "und".into(),
                 media_conf: MediaConfig::AvcConfig(AvcConfig {
                     width: self.width as u16,
@@ -147,13 +180,16 @@ impl Mp4Encoder {
         if self.frames == 0 {
             return Err(MediaError::NoFrames);
         }
-        let period_ms = (1000.0 / self.fps).round() as u64;
-        let end = self.last_ms + period_ms.max(1);
+        let period = match self.frame_ticks {
+            Some(ticks) => ticks,
+            None => ((1000.0 / self.fps).round() as u64).max(1),
+        };
+        let end = self.last_ms + period;
         self.flush_pending(end)?;
         let mut writer = self.writer.take().expect("frames were written");
         writer.write_end().map_err(encode_err)?;
         let bytes = writer.into_writer().into_inner();
-        let duration_s = end as f32 / 1000.0;
+        let duration_s = end as f32 / self.timescale as f32;
         // The rate actually achieved, which is what the player shows.
         let fps = (self.frames as f32 / duration_s * 10.0).round() / 10.0;
         Ok((

@@ -116,7 +116,7 @@ pub fn episode_info(e: &portal_store::Episode) -> portal_protocol::api::EpisodeI
         id: e.id.clone(),
         robot_id: e.robot_id,
         task: e.task.clone(),
-        source: e.source.clone(),
+        source: e.source,
         actor: e.actor.clone(),
         target: e.target.clone(),
         material: e.material.clone(),
@@ -129,7 +129,7 @@ pub fn episode_info(e: &portal_store::Episode) -> portal_protocol::api::EpisodeI
         frames: e.frames,
         bytes: e.bytes,
         sha256: e.sha256.clone(),
-        qa_status: e.qa_status.clone(),
+        qa_status: e.qa_status,
         qa_detail: e.qa_detail.clone(),
         recording_url: format!("/api/v1/episodes/{}/recording", e.id),
         created_at: e.created_at,
@@ -140,7 +140,7 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
     portal_web::pages::EpisodeRow {
         id: e.id.clone(),
         when: fmt_time(e.created_at),
-        source: e.source.clone(),
+        source: e.source.to_string(),
         actor: e.actor.clone(),
         conditions: format!(
             "{} · {} · {} · seed {}",
@@ -157,7 +157,7 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
         },
         duration: format!("{:.1} s", e.duration_ms as f64 / 1000.0),
         size: format!("{:.1} KiB", e.bytes as f64 / 1024.0),
-        qa: if e.qa_status == "passed" { "passed".into() } else { format!("failed: {}", e.qa_detail) },
+        qa: if e.qa_status == portal_protocol::QaStatus::Passed { "passed".into() } else { format!("failed: {}", e.qa_detail) },
     }
 }
 
@@ -187,7 +187,7 @@ pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: St
             (Some(d), Some(t)) => format!("{d} of {}", t.parse::<u64>().unwrap_or(0) + d.parse::<u64>().unwrap_or(0)),
             _ => "—".into(),
         },
-        qa_status: e.qa_status.clone(),
+        qa_status: e.qa_status.to_string(),
         qa_detail: e.qa_detail.clone(),
         notes: e.notes.clone(),
         has_video: e.video_key.is_some(),

@@ -157,8 +157,8 @@ pub struct EpisodeInfo {
     pub id: String,
     pub robot_id: i64,
     pub task: String,
-    /// Collection method: `expert`, `policy`, `teleop` or `replay`.
-    pub source: String,
+    /// Collection method.
+    pub source: crate::EpisodeSource,
     /// The policy or operator that acted.
     pub actor: String,
     pub target: String,
@@ -173,7 +173,7 @@ pub struct EpisodeInfo {
     pub bytes: i64,
     pub sha256: String,
     /// `passed` or `failed`, from the checks run on ingest; `qa_detail` says what failed.
-    pub qa_status: String,
+    pub qa_status: crate::QaStatus,
     pub qa_detail: String,
     /// Where admins download the MCAP file.
     pub recording_url: String,

@@ -66,6 +66,7 @@ impl std::error::Error for UnknownValue {}
 
 pub mod api;
 pub mod cell;
+pub mod dataset;
 pub mod role;
 pub mod state;
 pub mod task;
@@ -73,6 +74,7 @@ pub mod teleop;
 pub mod worker;
 
 pub use cell::CellClass;
+pub use dataset::{DataSplit, EpisodeSource, QaStatus, ReleaseState};
 pub use role::Role;
 pub use state::{Hold, RobotMode, SubmissionState, TeleopSessionState, TrialState};
 pub use task::Task;

@@ -14,8 +14,15 @@ pub trait EpisodeStore: Send + Sync {
     /// upload and changes nothing; the same id with another SHA-256 is a conflict.
     async fn insert_episode(&self, new: NewEpisode) -> StoreResult<(Episode, bool)>;
     async fn episode(&self, id: &str) -> StoreResult<Option<Episode>>;
-    /// Newest first.
+    /// The catalogue: episodes matching every field of `filter`, newest first, at most
+    /// `filter.limit` (1 to 1000).
     async fn episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<Episode>>;
+    /// Whether the episode is in a published release (anyone may then see it).
+    async fn episode_released(&self, id: &str) -> StoreResult<bool>;
+    /// Takes an episode out of the catalogue and returns it (the caller deletes its blobs).
+    /// Published releases keep their own copies and frozen attributes, so they do not change.
+    /// Refuses `EpisodeInUse` while an evaluation trial or a validation set names it.
+    async fn delete_episode(&self, id: &str) -> StoreResult<Episode>;
 }
 
 #[async_trait]
@@ -45,7 +52,7 @@ impl EpisodeStore for SqlStore {
         .bind(&new.id)
         .bind(new.robot_id)
         .bind(&new.task)
-        .bind(&new.source)
+        .bind(new.source.as_str())
         .bind(&new.actor)
         .bind(&new.target)
         .bind(&new.material)
@@ -59,7 +66,7 @@ impl EpisodeStore for SqlStore {
         .bind(new.bytes)
         .bind(&new.sha256)
         .bind(&new.blob_key)
-        .bind(&new.qa_status)
+        .bind(new.qa_status.as_str())
         .bind(&new.qa_detail)
         .bind(&new.metadata)
         .bind(now)
@@ -83,21 +90,82 @@ impl EpisodeStore for SqlStore {
             .await?)
     }
 
-    async fn episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<Episode>> {
+    async fn episodes(&self, f: EpisodeFilter) -> StoreResult<Vec<Episode>> {
+        let (after_at, after_id) = f.after.unzip();
         Ok(sql(concat!(
             "SELECT ",
             crate::columns::episode_columns!(),
             " FROM episodes \
-             WHERE ($1 IS NULL OR robot_id = $1) AND ($2 IS NULL OR task = $2) \
-             AND ($4 IS NULL OR operator_id = $4) AND ($5 IS NULL OR source = $5) \
-             ORDER BY created_at DESC, id LIMIT $3"
+             WHERE ($1 IS NULL OR task = $1) \
+             AND ($2 IS NULL OR robot_id IN (SELECT id FROM robots WHERE cell_class = $2)) \
+             AND ($3 IS NULL OR robot_id = $3) \
+             AND ($4 IS NULL OR robot_id IN (SELECT id FROM robots WHERE name = $4)) \
+             AND ($5 IS NULL OR target = $5) AND ($6 IS NULL OR material = $6) AND ($7 IS NULL OR location = $7) \
+             AND ($8 IS NULL OR source = $8) AND ($9 IS NULL OR success = $9) \
+             AND ($10 IS NULL OR reward_g >= $10) AND ($11 IS NULL OR reward_g <= $11) \
+             AND ($12 IS NULL OR steps >= $12) AND ($13 IS NULL OR steps <= $13) \
+             AND ($14 IS NULL OR actor = $14) AND ($15 IS NULL OR qa_status = $15) \
+             AND ($16 IS NULL OR created_at >= $16) AND ($17 IS NULL OR created_at < $17) \
+             AND ($18 IS NULL OR operator_id = $18) \
+             AND ($19 IS NULL OR id IN (SELECT episode_id FROM release_episodes WHERE release_id = $19)) \
+             AND ($20 IS NULL OR operator_id = $20 OR id IN (SELECT re.episode_id FROM release_episodes re \
+                  JOIN releases r ON r.id = re.release_id WHERE r.state = 'published')) \
+             AND ($21 IS NULL OR created_at < $21 OR (created_at = $21 AND id < $22)) \
+             ORDER BY created_at DESC, id DESC LIMIT $23"
         ))
-        .bind(filter.robot_id)
-        .bind(filter.task)
-        .bind(filter.limit.clamp(1, 1000))
-        .bind(filter.operator_id)
-        .bind(filter.source)
+        .bind(f.task)
+        .bind(f.cell_class)
+        .bind(f.robot_id)
+        .bind(f.robot_name)
+        .bind(f.target)
+        .bind(f.material)
+        .bind(f.location)
+        .bind(f.source.map(|s| s.as_str()))
+        .bind(f.success)
+        .bind(f.reward_min)
+        .bind(f.reward_max)
+        .bind(f.steps_min)
+        .bind(f.steps_max)
+        .bind(f.actor)
+        .bind(f.qa_status.map(|s| s.as_str()))
+        .bind(f.created_from)
+        .bind(f.created_before)
+        .bind(f.operator_id)
+        .bind(f.release_id)
+        .bind(f.visible_to)
+        .bind(after_at)
+        .bind(after_id)
+        .bind(f.limit.clamp(1, 1000))
         .fetch_all(&self.db)
         .await?)
+    }
+
+    async fn episode_released(&self, id: &str) -> StoreResult<bool> {
+        let n: i64 = sql("SELECT COUNT(*) FROM release_episodes re JOIN releases r ON r.id = re.release_id \
+                          WHERE re.episode_id = $1 AND r.state = 'published'")
+        .bind(id)
+        .scalar(&self.db)
+        .await?;
+        Ok(n > 0)
+    }
+
+    async fn delete_episode(&self, id: &str) -> StoreResult<Episode> {
+        let mut tx = self.db.begin_write().await?;
+        let episode: Episode = sql(concat!("SELECT ", crate::columns::episode_columns!(), " FROM episodes WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&mut tx)
+            .await?
+            .ok_or(StoreError::NotFound("episode"))?;
+        let trials: i64 = sql("SELECT COUNT(*) FROM trials WHERE episode_id = $1").bind(id).scalar(&mut tx).await?;
+        let sets: i64 = sql("SELECT COUNT(*) FROM validation_episodes WHERE episode_id = $1").bind(id).scalar(&mut tx).await?;
+        if trials > 0 || sets > 0 {
+            let by = if trials > 0 { "an evaluation trial's result" } else { "an offline-metric validation set" };
+            return Err(StoreError::EpisodeInUse { by });
+        }
+        sql("DELETE FROM episodes WHERE id = $1").bind(id).execute(&mut tx).await?;
+        let detail = format!("episode {} deleted from the catalogue", episode.id);
+        event_insert(&mut tx, episode.robot_id, "episode_deleted", &detail, crate::now_millis()).await?;
+        tx.commit().await?;
+        Ok(episode)
     }
 }

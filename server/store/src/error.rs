@@ -41,6 +41,12 @@ pub enum StoreError {
     /// The robot is running an evaluation trial; it cannot be taken for teleoperation.
     #[error("the robot is running trial {trial_id}; wait for it to finish")]
     RobotBusy { trial_id: i64 },
+    /// The episode is evidence something else relies on and stays in the catalogue.
+    #[error("this episode is used by {by}; it stays in the catalogue")]
+    EpisodeInUse { by: &'static str },
+    /// A release of this name and version exists or is being built.
+    #[error("release {name} {version} already exists; choose a new version")]
+    ReleaseExists { name: String, version: String },
     #[error("database error: {0}")]
     Database(sqlx::Error),
     #[error("database migration failed: {0}")]
@@ -68,4 +74,8 @@ pub(crate) fn conflict_on_unique(e: sqlx::Error, message: &str) -> StoreError {
         sqlx::Error::Database(db) if db.is_unique_violation() => StoreError::Conflict(message.to_owned()),
         _ => e.into(),
     }
+}
+
+pub(crate) fn is_unique_violation(e: &sqlx::Error) -> bool {
+    matches!(e, sqlx::Error::Database(db) if db.is_unique_violation())
 }

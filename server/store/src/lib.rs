@@ -10,6 +10,7 @@
 mod accounts;
 pub mod blob;
 mod columns;
+mod datasets;
 mod db;
 mod episodes;
 mod error;
@@ -31,6 +32,7 @@ use portal_protocol::{CellClass, Role, Task};
 
 pub use accounts::AccountStore;
 pub use blob::{BlobConfig, BlobStore};
+pub use datasets::DatasetStore;
 pub use episodes::EpisodeStore;
 pub use error::{StoreError, StoreResult};
 pub use evaluation::EvaluationStore;
@@ -84,7 +86,9 @@ pub async fn open(config: &DatabaseConfig) -> StoreResult<Arc<dyn Store>> {
 /// Relational persistence. Every method is a complete unit of work: a method that writes
 /// several rows does so in one transaction, so a failure leaves nothing half-written.
 #[async_trait]
-pub trait Store: AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + TeleopStore + Send + Sync + 'static {
+pub trait Store:
+    AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + TeleopStore + DatasetStore + Send + Sync + 'static
+{
     /// `sqlite` or `postgres`.
     fn backend(&self) -> &'static str;
     /// Cheap round trip used by `/readyz`.

@@ -1,6 +1,6 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::{CellClass, Role, SubmissionState, TrialState};
+use portal_protocol::{CellClass, DataSplit, EpisodeSource, QaStatus, ReleaseState, Role, SubmissionState, TrialState};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
@@ -201,7 +201,8 @@ pub struct NewEpisode {
     pub id: String,
     pub robot_id: i64,
     pub task: String,
-    pub source: String,
+    #[sqlx(try_from = "String")]
+    pub source: EpisodeSource,
     pub actor: String,
     pub target: String,
     pub material: String,
@@ -215,7 +216,8 @@ pub struct NewEpisode {
     pub bytes: i64,
     pub sha256: String,
     pub blob_key: String,
-    pub qa_status: String,
+    #[sqlx(try_from = "String")]
+    pub qa_status: QaStatus,
     pub qa_detail: String,
     pub metadata: String,
     /// The MP4 derived from the recording, already in the blob store, and its description
@@ -244,14 +246,37 @@ impl std::ops::Deref for Episode {
     }
 }
 
-/// Which episodes to list, newest first.
+/// Which episodes to list, newest first (`created_at`, then id, both descending). Every
+/// field narrows the list; `None` does not filter.
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeFilter {
-    pub robot_id: Option<i64>,
     pub task: Option<String>,
+    pub cell_class: Option<String>,
+    pub robot_id: Option<i64>,
+    pub robot_name: Option<String>,
+    pub target: Option<String>,
+    pub material: Option<String>,
+    pub location: Option<String>,
+    /// Collection method.
+    pub source: Option<EpisodeSource>,
+    pub success: Option<bool>,
+    pub reward_min: Option<f64>,
+    pub reward_max: Option<f64>,
+    pub steps_min: Option<i64>,
+    pub steps_max: Option<i64>,
+    pub actor: Option<String>,
+    pub qa_status: Option<QaStatus>,
+    /// Catalogued at or after / before these Unix milliseconds.
+    pub created_from: Option<i64>,
+    pub created_before: Option<i64>,
     pub operator_id: Option<i64>,
-    /// Collection method, e.g. `teleop`.
-    pub source: Option<String>,
+    /// Only episodes of this (published) release.
+    pub release_id: Option<i64>,
+    /// `Some(user)`: only episodes in a published release or driven by this user; `None`:
+    /// everything (admins).
+    pub visible_to: Option<i64>,
+    /// Keyset pagination: only episodes after this `(created_at, id)` in the list's order.
+    pub after: Option<(i64, String)>,
     pub limit: i64,
 }
 
@@ -474,4 +499,83 @@ pub struct TeleopSession {
     pub expires_at: i64,
     pub ended_at: Option<i64>,
     pub end_reason: String,
+}
+
+/// A dataset release (`releases`): the JSON columns are kept as text and read by the portal
+/// through `portal_protocol::dataset` types.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct Release {
+    pub id: i64,
+    pub name: String,
+    pub version: String,
+    #[sqlx(try_from = "String")]
+    pub state: ReleaseState,
+    pub license: String,
+    pub card: String,
+    pub selection: String,
+    pub blob_prefix: String,
+    pub created_by: Option<i64>,
+    pub created_at: i64,
+    pub heartbeat_at: i64,
+    pub published_at: Option<i64>,
+    pub stage: String,
+    pub progress_done: i64,
+    pub progress_total: i64,
+    pub error: String,
+    pub stats: String,
+    pub changelog: Option<String>,
+    pub episodes: i64,
+    pub bytes: i64,
+}
+
+/// What a new release row starts with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewReleaseRow {
+    pub name: String,
+    pub version: String,
+    pub license: String,
+    pub card: String,
+    pub selection: String,
+    pub blob_prefix: String,
+    pub created_by: Option<i64>,
+}
+
+/// One episode of a release, frozen at publication.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct ReleaseEpisode {
+    pub position: i64,
+    pub episode_id: String,
+    #[sqlx(try_from = "String")]
+    pub split: DataSplit,
+    pub task: String,
+    #[sqlx(try_from = "String")]
+    pub source: EpisodeSource,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub success: Option<bool>,
+    pub reward_g: Option<f64>,
+    pub steps: i64,
+    pub sha256: String,
+}
+
+/// One file of a release's manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct ReleaseFile {
+    pub path: String,
+    pub bytes: i64,
+    pub sha256: String,
+    pub blob_key: String,
+}
+
+/// Everything publication writes, in one transaction.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Publication {
+    pub episodes: Vec<ReleaseEpisode>,
+    pub files: Vec<ReleaseFile>,
+    pub stats: String,
+    pub changelog: String,
+    /// Per task, the validation split frozen as the task's next offline-metric set:
+    /// `(task, [(episode id, sha256)])`.
+    pub validation_sets: Vec<(String, Vec<(String, String)>)>,
 }

@@ -93,27 +93,9 @@ impl ResultStore for SqlStore {
     async fn freeze_validation_set(&self, task: &str, episodes: &[(String, String)]) -> StoreResult<ValidationSet> {
         let now = crate::now_millis();
         let mut tx = self.db.begin_write().await?;
-        let latest: Option<i64> = sql("SELECT MAX(version) FROM validation_sets WHERE task = $1").bind(task).scalar(&mut tx).await?;
-        let version = latest.unwrap_or(0) + 1;
-        sql("INSERT INTO validation_sets (task, version, created_at) VALUES ($1, $2, $3)")
-            .bind(task)
-            .bind(version)
-            .bind(now)
-            .execute(&mut tx)
-            .await
-            .map_err(|e| crate::error::conflict_on_unique(e, "another server froze this validation set version first"))?;
-        for (position, (episode_id, sha256)) in episodes.iter().enumerate() {
-            sql("INSERT INTO validation_episodes (task, version, position, episode_id, sha256) VALUES ($1, $2, $3, $4, $5)")
-                .bind(task)
-                .bind(version)
-                .bind(position as i64)
-                .bind(episode_id)
-                .bind(sha256)
-                .execute(&mut tx)
-                .await?;
-        }
+        let set = freeze_in(&mut tx, task, episodes, now).await?;
         tx.commit().await?;
-        Ok(ValidationSet { task: task.to_owned(), version, created_at: now, episodes: episodes.to_vec() })
+        Ok(set)
     }
 
     async fn expert_episodes_with_seeds(&self, task: &str, seeds: &[i64]) -> StoreResult<Vec<Episode>> {
@@ -146,4 +128,29 @@ impl ResultStore for SqlStore {
         .fetch_all(&self.db)
         .await?)
     }
+}
+
+/// Freezes the task's next validation set version inside `tx` (also used by release
+/// publication, so a release and its offline-metric set appear together).
+pub(crate) async fn freeze_in(tx: &mut crate::db::Tx, task: &str, episodes: &[(String, String)], now: i64) -> StoreResult<ValidationSet> {
+    let latest: Option<i64> = sql("SELECT MAX(version) FROM validation_sets WHERE task = $1").bind(task).scalar(&mut *tx).await?;
+    let version = latest.unwrap_or(0) + 1;
+    sql("INSERT INTO validation_sets (task, version, created_at) VALUES ($1, $2, $3)")
+        .bind(task)
+        .bind(version)
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(|e| crate::error::conflict_on_unique(e, "another server froze this validation set version first"))?;
+    for (position, (episode_id, sha256)) in episodes.iter().enumerate() {
+        sql("INSERT INTO validation_episodes (task, version, position, episode_id, sha256) VALUES ($1, $2, $3, $4, $5)")
+            .bind(task)
+            .bind(version)
+            .bind(position as i64)
+            .bind(episode_id)
+            .bind(sha256)
+            .execute(&mut *tx)
+            .await?;
+    }
+    Ok(ValidationSet { task: task.to_owned(), version, created_at: now, episodes: episodes.to_vec() })
 }

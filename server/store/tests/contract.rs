@@ -56,7 +56,7 @@ fn new_episode(id: &str, robot_id: i64, sha256: &str) -> NewEpisode {
         id: id.into(),
         robot_id,
         task: "scooping".into(),
-        source: "expert".into(),
+        source: portal_protocol::EpisodeSource::Expert,
         actor: "scripted-expert".into(),
         target: "white-square-bowl".into(),
         material: "beans".into(),
@@ -70,7 +70,7 @@ fn new_episode(id: &str, robot_id: i64, sha256: &str) -> NewEpisode {
         bytes: 1000,
         sha256: sha256.into(),
         blob_key: format!("episodes/{id}.mcap"),
-        qa_status: "passed".into(),
+        qa_status: portal_protocol::QaStatus::Passed,
         qa_detail: String::new(),
         metadata: "{}".into(),
         video_key: None,
@@ -516,4 +516,159 @@ async fn results_a_validation_set_version_is_frozen_once() {
     let next = s.freeze_validation_set("scooping", &[("ep-2".into(), "bb".into())]).await.unwrap();
     assert_eq!(next.label(), "scooping-v2");
     assert_eq!(s.validation_set("scooping").await.unwrap().unwrap().label(), "scooping-v2", "the newest is current");
+}
+
+// --- datasets ---
+
+fn release_row(name: &str, version: &str) -> NewReleaseRow {
+    NewReleaseRow {
+        name: name.into(),
+        version: version.into(),
+        license: "CC-BY-4.0".into(),
+        card: "{}".into(),
+        selection: "{}".into(),
+        blob_prefix: format!("datasets/{name}/{version}/x/"),
+        created_by: None,
+    }
+}
+
+fn release_episode(position: i64, e: &Episode, split: portal_protocol::DataSplit) -> ReleaseEpisode {
+    ReleaseEpisode {
+        position,
+        episode_id: e.id.clone(),
+        split,
+        task: e.task.clone(),
+        source: e.source,
+        target: e.target.clone(),
+        material: e.material.clone(),
+        location: e.location.clone(),
+        success: e.success,
+        reward_g: e.reward_g,
+        steps: e.steps,
+        sha256: e.sha256.clone(),
+    }
+}
+
+#[tokio::test]
+async fn datasets_the_catalogue_filters_pages_and_shows_researchers_released_episodes_only() {
+    use portal_protocol::{EpisodeSource, QaStatus};
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell-a", "t1"), AuditActor::CLI).await.unwrap();
+    let operator = user(&s, "op@example.org", Role::Operator).await;
+    let mut all = Vec::new();
+    for i in 0..12 {
+        let mut e = new_episode(&format!("ep-{i:02}"), r.id, &format!("{i:064}"));
+        e.material = if i % 3 == 0 { "pasta".into() } else { "beans".into() };
+        e.source = if i % 4 == 0 { EpisodeSource::Teleop } else { EpisodeSource::Expert };
+        e.operator_id = (i % 4 == 0).then_some(operator.id);
+        e.success = Some(i % 2 == 0);
+        e.reward_g = Some(i as f64 * 10.0);
+        e.steps = 100 + i;
+        e.qa_status = if i == 5 { QaStatus::Failed } else { QaStatus::Passed };
+        all.push(s.insert_episode(e).await.unwrap().0);
+    }
+    let f = |g: fn(&mut EpisodeFilter)| {
+        let mut filter = EpisodeFilter { limit: 100, ..Default::default() };
+        g(&mut filter);
+        filter
+    };
+    let count = |filter: EpisodeFilter| {
+        let s = &s;
+        async move { s.episodes(filter).await.unwrap().len() }
+    };
+    assert_eq!(count(f(|f| f.material = Some("pasta".into()))).await, 4);
+    assert_eq!(count(f(|f| f.source = Some(EpisodeSource::Teleop))).await, 3);
+    assert_eq!(count(f(|f| f.success = Some(true))).await, 6);
+    assert_eq!(count(f(|f| (f.reward_min, f.reward_max) = (Some(20.0), Some(50.0)))).await, 4);
+    assert_eq!(count(f(|f| (f.steps_min, f.steps_max) = (Some(110), None))).await, 2);
+    assert_eq!(count(f(|f| f.qa_status = Some(QaStatus::Failed))).await, 1);
+    assert_eq!(count(f(|f| f.robot_name = Some("cell-a".into()))).await, 12);
+    assert_eq!(count(f(|f| f.robot_name = Some("cell-b".into()))).await, 0);
+    assert_eq!(count(f(|f| f.cell_class = Some("panda-sim".into()))).await, 12);
+    assert_eq!(count(f(|f| (f.material, f.success) = (Some("beans".into()), Some(false)))).await, 4);
+
+    // Keyset pages cover the list once, newest first.
+    let mut seen = Vec::new();
+    let mut after = None;
+    loop {
+        let page = s.episodes(EpisodeFilter { limit: 5, after: after.clone(), ..Default::default() }).await.unwrap();
+        if page.is_empty() {
+            break;
+        }
+        after = page.last().map(|e| (e.created_at, e.id.clone()));
+        seen.extend(page.into_iter().map(|e| e.id.clone()));
+    }
+    let mut want: Vec<_> = all.iter().map(|e| (e.created_at, e.id.clone())).collect();
+    want.sort_by(|a, b| b.cmp(a));
+    assert_eq!(seen, want.into_iter().map(|w| w.1).collect::<Vec<_>>());
+
+    // A researcher sees nothing until a release is published; an operator sees their takes.
+    let researcher = user(&s, "r@example.org", Role::Researcher).await;
+    assert_eq!(count(EpisodeFilter { visible_to: Some(researcher.id), limit: 100, ..Default::default() }).await, 0);
+    assert_eq!(count(EpisodeFilter { visible_to: Some(operator.id), limit: 100, ..Default::default() }).await, 3);
+    let rel = s.create_release(release_row("toto", "1.0.0")).await.unwrap();
+    let publication = Publication {
+        episodes: vec![
+            release_episode(0, &all[1], portal_protocol::DataSplit::Train),
+            release_episode(1, &all[2], portal_protocol::DataSplit::Validation),
+        ],
+        files: vec![],
+        stats: "[]".into(),
+        changelog: "{}".into(),
+        validation_sets: vec![],
+    };
+    assert_eq!(
+        count(EpisodeFilter { visible_to: Some(researcher.id), limit: 100, ..Default::default() }).await,
+        0,
+        "building is not released"
+    );
+    s.publish_release(rel.id, publication).await.unwrap();
+    assert_eq!(count(EpisodeFilter { visible_to: Some(researcher.id), limit: 100, ..Default::default() }).await, 2);
+    assert_eq!(count(EpisodeFilter { release_id: Some(rel.id), limit: 100, ..Default::default() }).await, 2);
+    assert!(s.episode_released(&all[1].id).await.unwrap() && !s.episode_released(&all[3].id).await.unwrap());
+}
+
+#[tokio::test]
+async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_catalogue_loses_one() {
+    use portal_protocol::{DataSplit, ReleaseState};
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let a = s.insert_episode(new_episode("ep-a", r.id, "aa")).await.unwrap().0;
+    let b = s.insert_episode(new_episode("ep-b", r.id, "bb")).await.unwrap().0;
+    let rel = s.create_release(release_row("toto", "1.0.0")).await.unwrap();
+    assert_eq!(rel.state, ReleaseState::Building);
+    assert!(matches!(s.create_release(release_row("toto", "1.0.0")).await, Err(StoreError::ReleaseExists { .. })), "building counts");
+    assert!(s.release_progress(rel.id, "copying", 1, 2).await.unwrap());
+    let publication = Publication {
+        episodes: vec![release_episode(0, &a, DataSplit::Train), release_episode(1, &b, DataSplit::Validation)],
+        files: vec![ReleaseFile { path: "mcap/ep-a.mcap".into(), bytes: 10, sha256: "aa".into(), blob_key: "k".into() }],
+        stats: "[]".into(),
+        changelog: "{}".into(),
+        validation_sets: vec![("scooping".into(), vec![(b.id.clone(), b.sha256.clone())])],
+    };
+    let published = s.publish_release(rel.id, publication.clone()).await.unwrap();
+    assert_eq!((published.state, published.episodes, published.bytes), (ReleaseState::Published, 2, 10));
+    assert!(matches!(s.publish_release(rel.id, publication).await, Err(StoreError::WrongState { .. })));
+    assert!(!s.release_progress(rel.id, "late", 2, 2).await.unwrap(), "a published release takes no progress");
+    assert!(matches!(s.create_release(release_row("toto", "1.0.0")).await, Err(StoreError::ReleaseExists { .. })));
+    assert_eq!(s.validation_set("scooping").await.unwrap().unwrap().episodes, vec![(b.id.clone(), b.sha256.clone())]);
+
+    // The catalogue may lose an episode (not one a validation set uses); the release keeps it.
+    assert!(matches!(s.delete_episode(&b.id).await, Err(StoreError::EpisodeInUse { .. })));
+    s.delete_episode(&a.id).await.unwrap();
+    assert!(s.episode(&a.id).await.unwrap().is_none());
+    let frozen = s.release_episodes(rel.id).await.unwrap();
+    assert_eq!(frozen.iter().map(|e| e.episode_id.as_str()).collect::<Vec<_>>(), ["ep-a", "ep-b"]);
+    assert_eq!(s.release_files(rel.id).await.unwrap().len(), 1);
+
+    // A failed build frees its name and version and is never listed as published.
+    let broken = s.create_release(release_row("toto", "1.1.0")).await.unwrap();
+    s.fail_release(broken.id, "disk full").await.unwrap();
+    assert_eq!(s.release_by_id(broken.id).await.unwrap().unwrap().state, ReleaseState::Failed);
+    assert!(s.release("toto", "1.1.0").await.unwrap().is_none());
+    assert_eq!(s.releases(false).await.unwrap().len(), 1);
+    assert_eq!(s.releases(true).await.unwrap().len(), 2);
+    let again = s.create_release(release_row("toto", "1.1.0")).await.unwrap();
+    assert_eq!(s.stale_builds(again.heartbeat_at + 1).await.unwrap().iter().map(|r| r.id).collect::<Vec<_>>(), [again.id]);
+    assert!(s.stale_builds(again.heartbeat_at).await.unwrap().is_empty());
 }

@@ -13,6 +13,7 @@ pub mod qa;
 
 use axum::body::Body;
 use portal_protocol::api::EpisodeReceipt;
+use portal_protocol::{EpisodeSource, QaStatus};
 use portal_store::{Episode, NewEpisode, Robot};
 
 use crate::app::AppState;
@@ -83,7 +84,7 @@ pub async fn ingest(
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
     let mut new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
     check_split(app.store.as_ref(), robot, &new, &inspection.metadata).await?;
-    if new.source == "teleop" {
+    if new.source == EpisodeSource::Teleop {
         attach_operator(app.store.as_ref(), robot, &mut new, &inspection.metadata).await?;
     }
 
@@ -206,10 +207,9 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
     if !task.parse().is_ok_and(|t| robot.runs(t)) {
         return Err(AppError::Invalid(format!("this robot is not registered for task {task}")));
     }
-    let source = text("source")?;
-    if !["expert", "policy", "teleop", "replay"].contains(&source.as_str()) {
-        return Err(AppError::Invalid("the episode metadata `source` must be expert, policy, teleop or replay".into()));
-    }
+    let source: EpisodeSource = text("source")?
+        .parse()
+        .map_err(|_| AppError::Invalid("the episode metadata `source` must be expert, policy, teleop or replay".into()))?;
     let success = match meta.get("success").map(|s| s.trim()) {
         Some("true") => Some(true),
         Some("false") => Some(false),
@@ -247,7 +247,7 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         bytes: bytes as i64,
         sha256: sha256.to_owned(),
         blob_key: blob_key(robot.id, id, sha256),
-        qa_status: if problems.is_empty() { "passed" } else { "failed" }.into(),
+        qa_status: if problems.is_empty() { QaStatus::Passed } else { QaStatus::Failed },
         qa_detail: problems.join("; "),
         metadata: serde_json::to_string(meta).expect("string maps serialise"),
         video_key: None,

@@ -35,7 +35,7 @@ pub fn seeds(task: Task) -> Vec<i64> {
 /// expert's, QA passed, the first one per seed.
 pub fn complete(task: Task, recorded: &[Episode]) -> Option<Vec<(String, String)>> {
     let mut by_seed: HashMap<i64, &Episode> = HashMap::new();
-    for e in recorded.iter().filter(|e| e.qa_status == "passed" && e.actor == "scripted-expert") {
+    for e in recorded.iter().filter(|e| e.qa_status == portal_protocol::QaStatus::Passed && e.actor == "scripted-expert") {
         if let Some(seed) = e.seed {
             by_seed.entry(seed).or_insert(e);
         }

@@ -133,7 +133,12 @@ pub async fn socket(
 /// An operator's own teleoperated takes, newest first; admins see everyone's.
 pub async fn episodes(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser) -> AppResult<TeleopEpisodesPage> {
     let all = me.role == portal_protocol::Role::Admin;
-    let filter = EpisodeFilter { operator_id: (!all).then_some(me.id), source: Some("teleop".into()), limit: 200, ..Default::default() };
+    let filter = EpisodeFilter {
+        operator_id: (!all).then_some(me.id),
+        source: Some(portal_protocol::EpisodeSource::Teleop),
+        limit: 200,
+        ..Default::default()
+    };
     let episodes = app.store.episodes(filter).await?;
     let robots = app.store.robots().await?;
     let users = if all { app.store.list_users().await? } else { Vec::new() };

@@ -95,7 +95,7 @@ pub async fn relay_report(app: &AppState, robot_id: i64, session_id: &str, repor
                 take,
                 outcome,
                 episode_id,
-                qa_status: checked.as_ref().map(|e| e.qa_status.clone()),
+                qa_status: checked.as_ref().map(|e| e.qa_status.to_string()),
                 qa_detail: checked.map(|e| e.recording.qa_detail).unwrap_or_default(),
                 detail: printable(detail),
             });

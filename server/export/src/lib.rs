@@ -1,0 +1,608 @@
+//! Release exports derived from the MCAP masters (SPEC §6). Today one format: the LeRobot v3
+//! dataset layout, so researchers load a release with the tools they already use:
+//!
+//! ```text
+//! meta/info.json   meta/stats.json   meta/tasks.parquet   meta/episodes/chunk-000/file-000.parquet
+//! data/chunk-000/file-000.parquet    videos/observation.images.<camera>/chunk-000/file-000.mp4
+//! ```
+//!
+//! One row per control step (each `/robot/command` of the recording): the joint state at or
+//! before it (`observation.state`, 7 joints + gripper), the command (`action`, the same 8
+//! values), the reward so far and whether it is the last step. Timestamps are `frame_index /
+//! fps`, as LeRobot requires; the recorded times stay in the MCAP files. Video frame `k` of an
+//! episode is the newest camera image at or before step `k`, encoded at exactly `k / fps`.
+//! Episodes are appended to the current data and video files until a file holds
+//! [`ROWS_PER_DATA_FILE`] rows or [`FRAMES_PER_VIDEO_FILE`] frames, so memory stays bounded by
+//! one episode and one video file whatever the size of the release.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::builder::{FixedSizeListBuilder, Float32Builder, ListBuilder, StringBuilder};
+use arrow_array::{ArrayRef, BooleanArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use portal_media::{Mp4Encoder, RgbFrame};
+use serde_json::json;
+
+/// The LeRobot dataset format version written.
+pub const CODEBASE_VERSION: &str = "v3.0";
+/// Values per state and action row: seven joints and the gripper.
+pub const DIMS: usize = 8;
+pub const NAMES: [&str; DIMS] = ["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6", "joint_7", "gripper"];
+pub const ROWS_PER_DATA_FILE: usize = 500_000;
+pub const FRAMES_PER_VIDEO_FILE: u32 = 18_000;
+const CHUNK: usize = 0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("episode {episode}: {why}")]
+    Episode { episode: String, why: String },
+    #[error("writing parquet: {0}")]
+    Parquet(#[from] parquet::errors::ParquetError),
+    #[error("building columns: {0}")]
+    Arrow(#[from] arrow_schema::ArrowError),
+    #[error("encoding video: {0}")]
+    Media(#[from] portal_media::MediaError),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+/// An episode's catalogue attributes, written beside LeRobot's own columns in
+/// `meta/episodes` (prefixed `portal/`), so a split or a material can be selected without the
+/// portal.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attributes {
+    pub id: String,
+    pub task: String,
+    pub split: String,
+    pub source: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub success: Option<bool>,
+    pub reward_g: Option<f64>,
+}
+
+/// What one episode became.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSummary {
+    pub index: i64,
+    pub rows: usize,
+}
+
+/// One recording's control steps, read from its MCAP master.
+struct Steps {
+    /// Per row: time (ns), state, action.
+    rows: Vec<(u64, [f32; DIMS], [f32; DIMS])>,
+    rewards: Vec<(u64, f32)>,
+    /// Per camera: image messages (time, raw message) in time order, decoded on demand.
+    images: BTreeMap<String, Vec<(u64, Vec<u8>)>>,
+}
+
+fn eight(v: &serde_json::Value) -> Option<[f32; DIMS]> {
+    let p = v["position"].as_array()?;
+    if p.len() != 7 {
+        return None;
+    }
+    let mut out = [0f32; DIMS];
+    for (i, x) in p.iter().enumerate() {
+        out[i] = x.as_f64().filter(|x| x.is_finite())? as f32;
+    }
+    out[7] = v["gripper"].as_f64().filter(|x| x.is_finite()).unwrap_or(0.0) as f32;
+    Some(out)
+}
+
+fn read_steps(mcap: &[u8]) -> Result<Steps, String> {
+    let mut joints: Vec<(u64, [f32; DIMS])> = Vec::new();
+    let mut commands: Vec<(u64, [f32; DIMS])> = Vec::new();
+    let mut rewards = Vec::new();
+    let mut images: BTreeMap<String, Vec<(u64, Vec<u8>)>> = BTreeMap::new();
+    for m in mcap::MessageStream::new(mcap).map_err(|e| e.to_string())? {
+        let m = m.map_err(|e| e.to_string())?;
+        let topic = m.channel.topic.as_str();
+        let json = || serde_json::from_slice::<serde_json::Value>(&m.data).map_err(|e| format!("{topic}: {e}"));
+        match topic {
+            "/robot/joint_states" => joints.push((m.log_time, eight(&json()?).ok_or("a joint state without 7 finite positions")?)),
+            "/robot/command" => commands.push((m.log_time, eight(&json()?).ok_or("a command without 7 finite positions")?)),
+            "/task/reward" => rewards.push((m.log_time, json()?["grams"].as_f64().filter(|g| g.is_finite()).unwrap_or(0.0) as f32)),
+            t => {
+                if let Some(camera) = t.strip_prefix("/camera/").and_then(|c| c.strip_suffix("/rgb")) {
+                    images.entry(camera.to_owned()).or_default().push((m.log_time, m.data.to_vec()));
+                }
+            }
+        }
+    }
+    if commands.is_empty() {
+        return Err("the recording has no commands (/robot/command)".into());
+    }
+    if joints.is_empty() {
+        return Err("the recording has no joint states (/robot/joint_states)".into());
+    }
+    for series in [&mut joints, &mut commands] {
+        series.sort_by_key(|s| s.0);
+    }
+    rewards.sort_by_key(|r| r.0);
+    for frames in images.values_mut() {
+        frames.sort_by_key(|f| f.0);
+    }
+    let rows = commands.iter().map(|(t, action)| (*t, *newest(&joints, *t).unwrap_or(&joints[0].1), *action)).collect();
+    Ok(Steps { rows, rewards, images })
+}
+
+/// The newest sample at or before `t`.
+fn newest<T>(series: &[(u64, T)], t: u64) -> Option<&T> {
+    let i = series.partition_point(|(ts, _)| *ts <= t);
+    (i > 0).then(|| &series[i - 1].1)
+}
+
+fn newest_index<T>(series: &[(u64, T)], t: u64) -> usize {
+    series.partition_point(|(ts, _)| *ts <= t).saturating_sub(1)
+}
+
+/// Running per-dimension statistics for `meta/stats.json`.
+#[derive(Clone)]
+struct Stat {
+    min: Vec<f64>,
+    max: Vec<f64>,
+    sum: Vec<f64>,
+    sumsq: Vec<f64>,
+    count: u64,
+}
+
+impl Stat {
+    fn new(dims: usize) -> Self {
+        Stat { min: vec![f64::INFINITY; dims], max: vec![f64::NEG_INFINITY; dims], sum: vec![0.0; dims], sumsq: vec![0.0; dims], count: 0 }
+    }
+
+    fn add(&mut self, values: impl IntoIterator<Item = f64>) {
+        for (i, v) in values.into_iter().enumerate() {
+            self.min[i] = self.min[i].min(v);
+            self.max[i] = self.max[i].max(v);
+            self.sum[i] += v;
+            self.sumsq[i] += v * v;
+        }
+        self.count += 1;
+    }
+
+    /// `nest` wraps each value as `[[v]]`, the shape LeRobot gives image statistics (C×1×1).
+    fn json(&self, nest: bool) -> serde_json::Value {
+        let n = self.count.max(1) as f64;
+        let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
+        let std: Vec<f64> = self.sumsq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect();
+        let shape = |v: &[f64]| if nest { json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>()) } else { json!(v) };
+        json!({"min": shape(&self.min), "max": shape(&self.max), "mean": shape(&mean), "std": shape(&std), "count": [self.count]})
+    }
+}
+
+struct DataFile {
+    writer: ArrowWriter<File>,
+    rows: usize,
+}
+
+struct VideoFile {
+    encoder: Mp4Encoder,
+    frames: u32,
+}
+
+struct EpisodeRow {
+    index: i64,
+    task: String,
+    length: usize,
+    from: i64,
+    data_file: usize,
+    /// Per camera: (file index, from frame) in that file.
+    videos: BTreeMap<String, (usize, u32)>,
+    attributes: Attributes,
+}
+
+/// Writes a LeRobot v3 dataset under `root`, one episode at a time.
+pub struct LeRobotWriter {
+    root: PathBuf,
+    fps: u32,
+    tasks: Vec<String>,
+    robot_type: String,
+    schema: SchemaRef,
+    data: Option<DataFile>,
+    data_index: usize,
+    cameras: BTreeMap<String, (u32, u32)>,
+    videos: BTreeMap<String, VideoFile>,
+    video_index: BTreeMap<String, usize>,
+    episodes: Vec<EpisodeRow>,
+    next_row: i64,
+    state_stats: Stat,
+    action_stats: Stat,
+    reward_stats: Stat,
+    image_stats: BTreeMap<String, Stat>,
+    written: Vec<PathBuf>,
+}
+
+fn data_schema() -> SchemaRef {
+    let vector = || DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, true)), DIMS as i32);
+    Arc::new(Schema::new(vec![
+        Field::new("observation.state", vector(), false),
+        Field::new("action", vector(), false),
+        Field::new("timestamp", DataType::Float32, false),
+        Field::new("frame_index", DataType::Int64, false),
+        Field::new("episode_index", DataType::Int64, false),
+        Field::new("index", DataType::Int64, false),
+        Field::new("task_index", DataType::Int64, false),
+        Field::new("next.reward", DataType::Float32, false),
+        Field::new("next.done", DataType::Boolean, false),
+    ]))
+}
+
+fn props() -> WriterProperties {
+    WriterProperties::builder().set_compression(Compression::SNAPPY).set_created_by("robot-benchmark-portal".into()).build()
+}
+
+fn vectors(rows: impl Iterator<Item = [f32; DIMS]>) -> ArrayRef {
+    let mut b =
+        FixedSizeListBuilder::new(Float32Builder::new(), DIMS as i32).with_field(Arc::new(Field::new("item", DataType::Float32, true)));
+    for r in rows {
+        b.values().append_slice(&r);
+        b.append(true);
+    }
+    Arc::new(b.finish())
+}
+
+impl LeRobotWriter {
+    /// `tasks` gives each task its `task_index` (its position); every episode's task must be one
+    /// of them. `cameras` are the RGB cameras every episode must have.
+    pub fn new(root: &Path, fps: u32, tasks: Vec<String>, cameras: Vec<String>, robot_type: &str) -> Result<Self, ExportError> {
+        std::fs::create_dir_all(root)?;
+        Ok(LeRobotWriter {
+            root: root.to_owned(),
+            fps: fps.max(1),
+            tasks,
+            robot_type: robot_type.to_owned(),
+            schema: data_schema(),
+            data: None,
+            data_index: 0,
+            cameras: cameras.into_iter().map(|c| (c, (0, 0))).collect(),
+            videos: BTreeMap::new(),
+            video_index: BTreeMap::new(),
+            episodes: Vec::new(),
+            next_row: 0,
+            state_stats: Stat::new(DIMS),
+            action_stats: Stat::new(DIMS),
+            reward_stats: Stat::new(1),
+            image_stats: BTreeMap::new(),
+            written: Vec::new(),
+        })
+    }
+
+    fn path(&mut self, relative: String) -> Result<PathBuf, ExportError> {
+        let full = self.root.join(&relative);
+        if let Some(dir) = full.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        self.written.push(PathBuf::from(relative));
+        Ok(full)
+    }
+
+    fn video_key(camera: &str) -> String {
+        format!("observation.images.{camera}")
+    }
+
+    /// Appends the recording `mcap` (the whole MCAP file) as the next episode.
+    pub fn add_episode(&mut self, mcap: &[u8], attributes: Attributes) -> Result<EpisodeSummary, ExportError> {
+        let bad = |why: String| ExportError::Episode { episode: attributes.id.clone(), why };
+        let task_index = self
+            .tasks
+            .iter()
+            .position(|t| *t == attributes.task)
+            .ok_or_else(|| bad(format!("task {} is not in the release", attributes.task)))? as i64;
+        let steps = read_steps(mcap).map_err(bad)?;
+        for camera in self.cameras.keys() {
+            if steps.images.get(camera).is_none_or(|f| f.is_empty()) {
+                return Err(bad(format!("no images from camera {camera}")));
+            }
+        }
+        let index = self.episodes.len() as i64;
+        let n = steps.rows.len();
+
+        // Video first: a camera that changes size fails the episode before any row is written.
+        let cameras: Vec<String> = self.cameras.keys().cloned().collect();
+        let mut placements = BTreeMap::new();
+        for camera in cameras {
+            let frames = &steps.images[&camera];
+            if self.videos.get(&camera).is_some_and(|v| v.frames + n as u32 > FRAMES_PER_VIDEO_FILE && v.frames > 0) {
+                self.finish_video(&camera)?;
+            }
+            let mut decoded: Option<(usize, RgbFrame)> = None;
+            for (t, _, _) in &steps.rows {
+                let i = newest_index(frames, *t);
+                if decoded.as_ref().is_none_or(|(j, _)| *j != i) {
+                    let frame = portal_media::decode_image_message(&frames[i].1).map_err(|e| bad(format!("camera {camera}: {e}")))?;
+                    decoded = Some((i, frame));
+                }
+                let frame = &decoded.as_ref().expect("decoded above").1;
+                let size = self.cameras.get_mut(&camera).expect("known camera");
+                if *size == (0, 0) {
+                    *size = (frame.width, frame.height);
+                } else if *size != (frame.width, frame.height) {
+                    return Err(bad(format!(
+                        "camera {camera} is {}×{}, earlier episodes {}×{}",
+                        frame.width, frame.height, size.0, size.1
+                    )));
+                }
+                let video = match self.videos.get_mut(&camera) {
+                    Some(v) => v,
+                    None => {
+                        let encoder = Mp4Encoder::constant_rate(frame.width, frame.height, self.fps)?;
+                        self.videos.entry(camera.clone()).or_insert(VideoFile { encoder, frames: 0 })
+                    }
+                };
+                if placements.get(&camera).is_none() {
+                    placements.insert(camera.clone(), (*self.video_index.get(&camera).unwrap_or(&0), video.frames));
+                }
+                video.encoder.push(frame)?;
+                video.frames += 1;
+                let stat = self.image_stats.entry(camera.clone()).or_insert_with(|| Stat::new(3));
+                // A sparse sample (every 8th pixel) keeps the statistics cheap and representative.
+                for px in frame.rgb.chunks_exact(3).step_by(8) {
+                    stat.add(px.iter().map(|v| f64::from(*v) / 255.0));
+                }
+            }
+        }
+
+        if self.data.as_ref().is_some_and(|d| d.rows > 0 && d.rows + n > ROWS_PER_DATA_FILE) {
+            self.finish_data()?;
+        }
+        if self.data.is_none() {
+            let path = self.path(format!("data/chunk-{CHUNK:03}/file-{:03}.parquet", self.data_index))?;
+            let writer = ArrowWriter::try_new(File::create(path)?, self.schema.clone(), Some(props()))?;
+            self.data = Some(DataFile { writer, rows: 0 });
+        }
+        let from = self.next_row;
+        let rewards: Vec<f32> = steps.rows.iter().map(|(t, _, _)| *newest(&steps.rewards, *t).unwrap_or(&0.0)).collect();
+        for (_, state, action) in &steps.rows {
+            self.state_stats.add(state.iter().map(|v| f64::from(*v)));
+            self.action_stats.add(action.iter().map(|v| f64::from(*v)));
+        }
+        for r in &rewards {
+            self.reward_stats.add([f64::from(*r)]);
+        }
+        let batch = RecordBatch::try_new(
+            self.schema.clone(),
+            vec![
+                vectors(steps.rows.iter().map(|r| r.1)),
+                vectors(steps.rows.iter().map(|r| r.2)),
+                Arc::new(Float32Array::from_iter_values((0..n).map(|k| (k as f64 / f64::from(self.fps)) as f32))),
+                Arc::new(Int64Array::from_iter_values(0..n as i64)),
+                Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(index, n))),
+                Arc::new(Int64Array::from_iter_values(from..from + n as i64)),
+                Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(task_index, n))),
+                Arc::new(Float32Array::from(rewards)),
+                Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n)))),
+            ],
+        )?;
+        let data = self.data.as_mut().expect("opened above");
+        data.writer.write(&batch)?;
+        // One row group per episode: the writer never buffers more than one episode.
+        data.writer.flush()?;
+        data.rows += n;
+        self.next_row += n as i64;
+        self.episodes.push(EpisodeRow {
+            index,
+            task: attributes.task.clone(),
+            length: n,
+            from,
+            data_file: self.data_index,
+            videos: placements,
+            attributes,
+        });
+        Ok(EpisodeSummary { index, rows: n })
+    }
+
+    fn finish_data(&mut self) -> Result<(), ExportError> {
+        if let Some(d) = self.data.take() {
+            d.writer.close()?;
+            self.data_index += 1;
+        }
+        Ok(())
+    }
+
+    fn finish_video(&mut self, camera: &str) -> Result<(), ExportError> {
+        if let Some(v) = self.videos.remove(camera) {
+            let index = self.video_index.entry(camera.to_owned()).or_insert(0);
+            let file = *index;
+            *index += 1;
+            let (bytes, _) = v.encoder.finish()?;
+            let path = self.path(format!("videos/{}/chunk-{CHUNK:03}/file-{file:03}.mp4", Self::video_key(camera)))?;
+            std::fs::write(path, bytes)?;
+        }
+        Ok(())
+    }
+
+    /// Closes the data and video files and writes the metadata. Returns every file written,
+    /// relative to the root. `splits` maps a split name to its episode index range.
+    pub fn finish(mut self, splits: BTreeMap<String, (i64, i64)>) -> Result<Vec<PathBuf>, ExportError> {
+        self.finish_data()?;
+        for camera in self.cameras.keys().cloned().collect::<Vec<_>>() {
+            self.finish_video(&camera)?;
+        }
+        self.write_tasks()?;
+        self.write_episodes()?;
+        self.write_stats()?;
+        self.write_info(splits)?;
+        Ok(self.written)
+    }
+
+    fn write_tasks(&mut self) -> Result<(), ExportError> {
+        // LeRobot reads this with pandas and looks tasks up by the index, so the `task`
+        // column carries pandas' index metadata.
+        let pandas = json!({
+            "index_columns": ["task"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}
+            ],
+            "creator": {"library": "robot-benchmark-portal", "version": env!("CARGO_PKG_VERSION")},
+            "pandas_version": "2.2.0"
+        });
+        let schema = Arc::new(
+            Schema::new(vec![Field::new("task_index", DataType::Int64, false), Field::new("task", DataType::Utf8, false)])
+                .with_metadata(std::collections::HashMap::from([("pandas".to_owned(), pandas.to_string())])),
+        );
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(Int64Array::from_iter_values(0..self.tasks.len() as i64)),
+                Arc::new(StringArray::from_iter_values(self.tasks.iter())),
+            ],
+        )?;
+        let path = self.path("meta/tasks.parquet".into())?;
+        let mut w = ArrowWriter::try_new(File::create(path)?, schema, Some(props()))?;
+        w.write(&batch)?;
+        w.close()?;
+        Ok(())
+    }
+
+    fn write_episodes(&mut self) -> Result<(), ExportError> {
+        let eps = &self.episodes;
+        let ints = |f: &dyn Fn(&EpisodeRow) -> i64| -> ArrayRef { Arc::new(Int64Array::from_iter_values(eps.iter().map(f))) };
+        let texts = |f: &dyn Fn(&EpisodeRow) -> &str| -> ArrayRef { Arc::new(StringArray::from_iter_values(eps.iter().map(f))) };
+        let mut fields = vec![
+            Field::new("episode_index", DataType::Int64, false),
+            Field::new("tasks", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), false),
+            Field::new("length", DataType::Int64, false),
+            Field::new("dataset_from_index", DataType::Int64, false),
+            Field::new("dataset_to_index", DataType::Int64, false),
+            Field::new("data/chunk_index", DataType::Int64, false),
+            Field::new("data/file_index", DataType::Int64, false),
+        ];
+        let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new("item", DataType::Utf8, true)));
+        for e in eps {
+            tasks.values().append_value(&e.task);
+            tasks.append(true);
+        }
+        let mut columns: Vec<ArrayRef> = vec![
+            ints(&|e| e.index),
+            Arc::new(tasks.finish()),
+            ints(&|e| e.length as i64),
+            ints(&|e| e.from),
+            ints(&|e| e.from + e.length as i64),
+            ints(&|_| CHUNK as i64),
+            ints(&|e| e.data_file as i64),
+        ];
+        let fps = f64::from(self.fps);
+        for camera in self.cameras.keys() {
+            let key = Self::video_key(camera);
+            for (name, dtype) in [
+                ("chunk_index", DataType::Int64),
+                ("file_index", DataType::Int64),
+                ("from_timestamp", DataType::Float64),
+                ("to_timestamp", DataType::Float64),
+            ] {
+                fields.push(Field::new(format!("videos/{key}/{name}"), dtype, false));
+            }
+            let at = |e: &EpisodeRow| e.videos.get(camera).copied().unwrap_or((0, 0));
+            columns.push(ints(&|_| CHUNK as i64));
+            columns.push(ints(&|e| at(e).0 as i64));
+            columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| f64::from(at(e).1) / fps))));
+            columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| (f64::from(at(e).1) + e.length as f64) / fps))));
+        }
+        fields.push(Field::new("meta/episodes/chunk_index", DataType::Int64, false));
+        fields.push(Field::new("meta/episodes/file_index", DataType::Int64, false));
+        columns.push(ints(&|_| CHUNK as i64));
+        columns.push(ints(&|_| 0));
+        for name in ["portal/episode_id", "portal/split", "portal/source", "portal/target", "portal/material", "portal/location"] {
+            fields.push(Field::new(name, DataType::Utf8, false));
+        }
+        columns.push(texts(&|e| &e.attributes.id));
+        columns.push(texts(&|e| &e.attributes.split));
+        columns.push(texts(&|e| &e.attributes.source));
+        columns.push(texts(&|e| &e.attributes.target));
+        columns.push(texts(&|e| &e.attributes.material));
+        columns.push(texts(&|e| &e.attributes.location));
+        fields.push(Field::new("portal/success", DataType::Boolean, true));
+        fields.push(Field::new("portal/reward_g", DataType::Float64, true));
+        columns.push(Arc::new(BooleanArray::from_iter(eps.iter().map(|e| e.attributes.success))));
+        columns.push(Arc::new(Float64Array::from_iter(eps.iter().map(|e| e.attributes.reward_g))));
+        let schema = Arc::new(Schema::new(fields));
+        let batch = RecordBatch::try_new(schema.clone(), columns)?;
+        let path = self.path(format!("meta/episodes/chunk-{CHUNK:03}/file-000.parquet"))?;
+        let mut w = ArrowWriter::try_new(File::create(path)?, schema, Some(props()))?;
+        w.write(&batch)?;
+        w.close()?;
+        Ok(())
+    }
+
+    fn write_stats(&mut self) -> Result<(), ExportError> {
+        let rows = self.next_row.max(0) as u64;
+        let index_stat = |max: f64| json!({"min": [0], "max": [max], "mean": [max / 2.0], "std": [0.0], "count": [rows]});
+        let mut stats = serde_json::Map::new();
+        stats.insert("observation.state".into(), self.state_stats.json(false));
+        stats.insert("action".into(), self.action_stats.json(false));
+        stats.insert("next.reward".into(), self.reward_stats.json(false));
+        let longest = self.episodes.iter().map(|e| e.length).max().unwrap_or(1).saturating_sub(1) as f64;
+        stats.insert("frame_index".into(), index_stat(longest));
+        stats.insert("timestamp".into(), index_stat(longest / f64::from(self.fps)));
+        stats.insert("episode_index".into(), index_stat(self.episodes.len().saturating_sub(1) as f64));
+        stats.insert("index".into(), index_stat(rows.saturating_sub(1) as f64));
+        stats.insert("task_index".into(), index_stat(self.tasks.len().saturating_sub(1) as f64));
+        for (camera, s) in &self.image_stats {
+            stats.insert(Self::video_key(camera), s.json(true));
+        }
+        let path = self.path("meta/stats.json".into())?;
+        std::fs::write(path, serde_json::to_vec_pretty(&serde_json::Value::Object(stats)).expect("JSON"))?;
+        Ok(())
+    }
+
+    fn write_info(&mut self, splits: BTreeMap<String, (i64, i64)>) -> Result<(), ExportError> {
+        let scalar = |dtype: &str| json!({"dtype": dtype, "shape": [1], "names": null});
+        let mut features = serde_json::Map::new();
+        features.insert("observation.state".into(), json!({"dtype": "float32", "shape": [DIMS], "names": NAMES}));
+        features.insert("action".into(), json!({"dtype": "float32", "shape": [DIMS], "names": NAMES}));
+        for (camera, (w, h)) in &self.cameras {
+            features.insert(
+                Self::video_key(camera),
+                json!({
+                    "dtype": "video",
+                    "shape": [h, w, 3],
+                    "names": ["height", "width", "channels"],
+                    "info": {
+                        "video.height": h, "video.width": w, "video.codec": "h264", "video.pix_fmt": "yuv420p",
+                        "video.is_depth_map": false, "video.fps": self.fps, "video.channels": 3, "has_audio": false
+                    }
+                }),
+            );
+        }
+        for (name, dtype) in [
+            ("timestamp", "float32"),
+            ("frame_index", "int64"),
+            ("episode_index", "int64"),
+            ("index", "int64"),
+            ("task_index", "int64"),
+            ("next.reward", "float32"),
+            ("next.done", "bool"),
+        ] {
+            features.insert(name.into(), scalar(dtype));
+        }
+        let info = json!({
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": self.robot_type,
+            "total_episodes": self.episodes.len(),
+            "total_frames": self.next_row,
+            "total_tasks": self.tasks.len(),
+            "chunks_size": 1000,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": self.fps,
+            "splits": splits.iter().map(|(k, (a, b))| (k.clone(), json!(format!("{a}:{b}")))).collect::<serde_json::Map<_, _>>(),
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": if self.cameras.is_empty() { serde_json::Value::Null } else { json!("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4") },
+            "features": features,
+        });
+        let path = self.path("meta/info.json".into())?;
+        std::fs::write(path, serde_json::to_vec_pretty(&info).expect("JSON"))?;
+        Ok(())
+    }
+}
