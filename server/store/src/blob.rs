@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use bytes::Bytes;
-use futures::{Stream, StreamExt};
+use futures::{Stream, StreamExt, TryStreamExt};
 use object_store::aws::AmazonS3Builder;
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
@@ -150,6 +150,19 @@ impl BlobStore {
             Err(object_store::Error::NotFound { .. }) => Ok(false),
             Err(e) => Err(e.into()),
         }
+    }
+
+    /// Deletes every object under `prefix` (a build's leftovers); how many there were.
+    pub async fn delete_prefix(&self, prefix: &str) -> StoreResult<u64> {
+        let prefix = Self::key(prefix.trim_end_matches('/'))?;
+        let keys: Vec<ObjectPath> = self.inner.list(Some(&prefix)).map(|m| m.map(|m| m.location)).try_collect().await?;
+        for key in &keys {
+            match self.inner.delete(key).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(keys.len() as u64)
     }
 
     /// Deleting a missing object is not an error.
