@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use portal_protocol::Role;
-use portal_protocol::api::{EpisodeInfo, EpisodeReceipt, RobotInfo, RobotStatus};
+use portal_protocol::api::{EpisodeReceipt, RobotInfo, RobotStatus};
 use portal_protocol::worker::SHA256_HEADER;
 use portal_sim::camera::RgbdFrame;
 use portal_worker::recording::EpisodeRecorder;
@@ -16,7 +16,7 @@ use sha2::{Digest, Sha256};
 
 use crate::harness::*;
 
-fn sha256_hex(bytes: &[u8]) -> String {
+pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
@@ -26,7 +26,7 @@ fn synthetic_recording(path: &Path, task: &str, steps: u64) {
 }
 
 /// [`synthetic_recording`] with some metadata replaced.
-fn synthetic_recording_with(path: &Path, task: &str, steps: u64, overrides: &[(&str, &str)]) {
+pub(crate) fn synthetic_recording_with(path: &Path, task: &str, steps: u64, overrides: &[(&str, &str)]) {
     let mut rec = EpisodeRecorder::create(path).unwrap();
     let frame = RgbdFrame {
         width: 16,
@@ -66,7 +66,7 @@ fn synthetic_recording_with(path: &Path, task: &str, steps: u64, overrides: &[(&
 }
 
 /// Submits the pouring example package; the submission's id.
-async fn submit_example(t: &TestServer, token: &str, name: &str) -> i64 {
+pub(crate) async fn submit_example(t: &TestServer, token: &str, name: &str) -> i64 {
     let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap();
     let form = reqwest::multipart::Form::new()
         .text("task", "pouring")
@@ -78,7 +78,7 @@ async fn submit_example(t: &TestServer, token: &str, name: &str) -> i64 {
 }
 
 /// Waits for a submission's offline metric.
-async fn offline_metric(t: &TestServer, token: &str, id: i64, within: Duration) -> portal_protocol::api::OfflineMetric {
+pub(crate) async fn offline_metric(t: &TestServer, token: &str, id: i64, within: Duration) -> portal_protocol::api::OfflineMetric {
     let deadline = Instant::now() + within;
     loop {
         let s: portal_protocol::api::SubmissionStatus =
@@ -91,7 +91,7 @@ async fn offline_metric(t: &TestServer, token: &str, id: i64, within: Duration) 
     }
 }
 
-async fn put(t: &TestServer, token: &str, id: &str, sha: Option<&str>, body: Vec<u8>) -> reqwest::Response {
+pub(crate) async fn put(t: &TestServer, token: &str, id: &str, sha: Option<&str>, body: Vec<u8>) -> reqwest::Response {
     let mut req = t.api(token).put(t.url(&format!("/api/v1/worker/episodes/{id}"))).body(body);
     if let Some(sha) = sha {
         req = req.header(SHA256_HEADER, sha);
@@ -128,16 +128,16 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let api = t.api(&token);
     let deadline = Instant::now() + Duration::from_secs(120);
     let episode = loop {
-        let list: Vec<EpisodeInfo> =
-            api.get(t.url(&format!("/api/v1/episodes?robot_id={}", robot.id))).send().await.unwrap().json().await.unwrap();
-        if let Some(e) = list.into_iter().next() {
+        let page: portal_protocol::dataset::EpisodePage =
+            api.get(t.url(&format!("/api/v1/episodes?robot={}", robot.id))).send().await.unwrap().json().await.unwrap();
+        if let Some(e) = page.episodes.into_iter().next() {
             break e;
         }
         assert!(Instant::now() < deadline, "no episode was uploaded");
         tokio::time::sleep(Duration::from_millis(200)).await;
     };
     assert_eq!((episode.task.as_str(), episode.source.as_str(), episode.actor.as_str()), ("pouring", "expert", "scripted-expert"));
-    assert_eq!(episode.qa_status, "passed", "{}", episode.qa_detail);
+    assert_eq!(episode.qa_status.as_str(), "passed", "{}", episode.qa_detail);
     assert!(episode.steps > 100 && episode.frames > 30, "{episode:?}");
     assert!(episode.reward_g.is_some() && episode.success.is_some());
 
@@ -183,11 +183,12 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
         assert!(Instant::now() < deadline, "no self-check after the episode: {events:?}");
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-    // Researchers cannot see recordings.
+    // Researchers cannot see unreleased recordings: not listed, not found.
     let researcher = t.create_user("r@example.org", Role::Researcher).await;
     let rt = t.token_for(&researcher).await;
-    assert_eq!(t.api(&rt).get(t.url(&episode.recording_url)).send().await.unwrap().status(), StatusCode::FORBIDDEN);
-    assert_eq!(t.api(&rt).get(t.url("/api/v1/episodes")).send().await.unwrap().status(), StatusCode::FORBIDDEN);
+    assert_eq!(t.api(&rt).get(t.url(&episode.recording_url)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let page: portal_protocol::dataset::EpisodePage = t.api(&rt).get(t.url("/api/v1/episodes")).send().await.unwrap().json().await.unwrap();
+    assert!(page.episodes.is_empty(), "{page:?}");
 
     // A catalogue of 10,000 more expert recordings, all newer, changes nothing: the metric is
     // measured on the frozen validation set only.
@@ -199,8 +200,8 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
         portal_store::now_millis()
     ))
     .await;
-    // Freeze a validation set of the one real demonstration (the portal records its own
-    // 12-demonstration set with simulated cells; `validation_sets_are_recorded_and_frozen`).
+    // Freeze a validation set of the one real demonstration (releases freeze theirs; see
+    // `datasets::the_starter_release_is_recorded_published_and_becomes_the_offline_set`).
     let set = t.store().freeze_validation_set("pouring", &[(episode.id.clone(), episode.sha256.clone())]).await.unwrap();
     assert_eq!(set.label(), "pouring-v1");
 
@@ -355,7 +356,7 @@ async fn uploads_are_checked_and_bad_ones_leave_nothing_behind() {
     assert_eq!(blob_files(&t), 1);
     let e = t.store().episode(&id).await.unwrap().unwrap();
     assert_eq!((e.task.as_str(), e.seed, e.reward_g, e.success, e.steps, e.frames), ("scooping", Some(7), Some(12.5), Some(false), 30, 10));
-    assert_eq!(e.qa_status, "passed", "{}", e.qa_detail);
+    assert_eq!(e.qa_status.as_str(), "passed", "{}", e.qa_detail);
     t.stop().await;
 }
 
@@ -388,7 +389,7 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
     let id = uuid::Uuid::new_v4().to_string();
     assert_eq!(put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await.status(), StatusCode::CREATED);
     let e = t.store().episode(&id).await.unwrap().unwrap();
-    assert_eq!(e.qa_status, "failed");
+    assert_eq!(e.qa_status.as_str(), "failed");
     assert!(e.qa_detail.contains("finite joint positions") && e.qa_detail.contains("no camera images"), "{}", e.qa_detail);
     t.stop().await;
 }
@@ -441,7 +442,7 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
     // The catalogue holds no non-evaluation episode at a held-out condition.
     let all =
         t.store().episodes(portal_store::EpisodeFilter { robot_id: Some(robot_id), limit: 1000, ..Default::default() }).await.unwrap();
-    assert!(all.iter().all(|e| split.held_out_reason(&e.target, &e.material, &e.location).is_none() || e.source == "policy"));
+    assert!(all.iter().all(|e| split.held_out_reason(&e.target, &e.material, &e.location).is_none() || e.source.as_str() == "policy"));
 
     // The recording of a trial this robot runs under a held-out condition is accepted.
     let researcher = t.create_user("split@example.org", portal_protocol::Role::Researcher).await;
@@ -510,47 +511,3 @@ async fn the_worker_retries_an_upload_until_the_server_is_back() {
     t.stop().await;
 }
 
-#[tokio::test]
-async fn validation_sets_are_recorded_frozen_and_used_for_every_submission() {
-    let t = TestServer::start_with(|c| {
-        c.sim_cells = 2;
-        c.validation_sets = true;
-    })
-    .await;
-    // Submitted before any set exists: measured once the set is frozen.
-    let researcher = t.create_user("early@example.org", Role::Researcher).await;
-    let rt = t.token_for(&researcher).await;
-    let created = submit_example(&t, &rt, "early bird").await;
-
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let mut sets = Vec::new();
-    for task in portal_protocol::Task::ALL {
-        let set = loop {
-            if let Some(set) = t.store().validation_set(task.as_str()).await.unwrap() {
-                break set;
-            }
-            assert!(Instant::now() < deadline, "no validation set for {task}");
-            tokio::time::sleep(Duration::from_millis(500)).await;
-        };
-        assert_eq!((set.version, set.episodes.len()), (1, portal::results::validation::SET_SIZE), "{task}");
-        let split = portal_sim::split::of(task);
-        let seeds = portal::results::validation::seeds(task);
-        for (id, sha) in &set.episodes {
-            let e = t.store().episode(id).await.unwrap().expect("a catalogued episode");
-            assert_eq!((&e.sha256, e.source.as_str(), e.qa_status.as_str()), (sha, "expert", "passed"));
-            assert!(seeds.contains(&e.seed.unwrap()), "recorded at a validation seed");
-            assert_eq!(split.held_out_reason(&e.target, &e.material, &e.location), None, "at training conditions");
-        }
-        sets.push(set);
-    }
-    let offline = offline_metric(&t, &rt, created, Duration::from_secs(120)).await;
-    assert_eq!((offline.offline_metric_set.as_str(), offline.episodes), ("pouring-v1", 12));
-    // Frozen: a restart keeps the same sets.
-    let mut t = t;
-    t.stop_server().await;
-    t.start_again().await;
-    for set in &sets {
-        assert_eq!(t.store().validation_set(&set.task).await.unwrap().as_ref(), Some(set));
-    }
-    t.stop().await;
-}

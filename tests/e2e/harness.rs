@@ -40,7 +40,7 @@ impl TestServer {
         config.sim_cells = 0;
         // Baselines would keep the cells busy for minutes; the tests that want them say so.
         config.baselines = false;
-        config.validation_sets = false;
+        config.starter_demos = 0;
         let db = test_database(dir.path()).await;
         config.storage.database = db.config.clone();
         tweak(&mut config);

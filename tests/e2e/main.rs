@@ -13,6 +13,7 @@ mod browser;
 mod cell_classes;
 mod cells;
 mod cli;
+mod datasets;
 mod episodes;
 mod matrix;
 mod ops;

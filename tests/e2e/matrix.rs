@@ -30,7 +30,14 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/robots", Min::Anyone),
     ("GET", "/robots/{id}/teleop", Min::Operator),
     ("GET", "/teleop/episodes", Min::Operator),
+    ("GET", "/episodes", Min::Anyone),
+    // Released episodes are public, the rest admins' (and an operator's own takes).
+    ("GET", "/episodes/{id}", Min::Anyone),
     ("GET", "/datasets", Min::Anyone),
+    // Published releases are public; building and failed ones answer 404 except to admins.
+    ("GET", "/datasets/{name}/{version}", Min::Anyone),
+    ("GET", "/datasets/{name}/{version}/SHA256SUMS", Min::Anyone),
+    ("GET", "/datasets/{name}/{version}/files/{*path}", Min::Anyone),
     ("GET", "/login", Min::Anyone),
     ("POST", "/login", Min::Anyone),
     ("GET", "/signup", Min::Anyone),
@@ -82,11 +89,16 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("POST", "/api/v1/submissions/{id}/cancel", Min::Researcher),
     ("GET", "/api/v1/submissions/{id}/package", Min::Researcher),
     ("GET", "/api/v1/tasks/{task}/example-policy", Min::Anyone),
-    ("GET", "/api/v1/episodes", Min::Admin),
-    // Operators reach their own takes; the handlers answer 404 for anyone else's.
-    ("GET", "/api/v1/episodes/{id}", Min::Operator),
-    ("GET", "/api/v1/episodes/{id}/recording", Min::Operator),
-    ("GET", "/api/v1/episodes/{id}/video", Min::Operator),
+    // In the caller's view: released episodes for everyone, all for admins.
+    ("GET", "/api/v1/episodes", Min::Anyone),
+    // Released episodes for anyone, an operator's own takes, the rest 404 except to admins.
+    ("GET", "/api/v1/episodes/{id}", Min::Anyone),
+    ("DELETE", "/api/v1/episodes/{id}", Min::Admin),
+    ("GET", "/api/v1/episodes/{id}/recording", Min::Anyone),
+    ("GET", "/api/v1/episodes/{id}/video", Min::Anyone),
+    ("GET", "/api/v1/datasets", Min::Anyone),
+    ("POST", "/api/v1/datasets", Min::Admin),
+    ("GET", "/api/v1/datasets/{name}/{version}", Min::Anyone),
     ("GET", "/api/openapi.json", Min::Anyone),
     ("GET", "/healthz", Min::Anyone),
     ("GET", "/readyz", Min::Anyone),

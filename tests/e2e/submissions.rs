@@ -131,11 +131,11 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // Every trial was recorded and catalogued as a policy episode (admins only).
     let episodes =
         t.store().episodes(portal_store::EpisodeFilter { task: Some("pouring".into()), limit: 100, ..Default::default() }).await.unwrap();
-    assert_eq!(episodes.iter().filter(|e| e.source == "policy").count(), 36);
+    assert_eq!(episodes.iter().filter(|e| e.source.as_str() == "policy").count(), 36);
     // A trial's recording holds every policy query with its latency.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
-    let e = episodes.iter().find(|e| e.source == "policy").unwrap();
+    let e = episodes.iter().find(|e| e.source.as_str() == "policy").unwrap();
     let mcap_bytes =
         t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
     let queries: Vec<serde_json::Value> = mcap::MessageStream::new(&mcap_bytes)

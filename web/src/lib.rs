@@ -3,6 +3,7 @@
 //! View models are plain data prepared by the portal's handlers: templates never reach into
 //! the database, and everything they print is escaped by askama unless marked otherwise.
 
+pub mod datasets;
 pub mod layout;
 pub mod pages;
 

@@ -29,15 +29,6 @@ pub struct HomePage {
     pub robots: Vec<RobotSummary>,
 }
 
-/// A section of the portal that has nothing to show yet, with an honest explanation.
-#[derive(Template, WebTemplate)]
-#[template(path = "section.html")]
-pub struct SectionPage {
-    pub layout: Layout,
-    pub heading: String,
-    pub paragraphs: Vec<String>,
-}
-
 #[derive(Template, WebTemplate)]
 #[template(path = "login.html")]
 pub struct LoginPage {

@@ -42,14 +42,34 @@ const CHUNK: usize = 0;
 pub enum ExportError {
     #[error("episode {episode}: {why}")]
     Episode { episode: String, why: String },
+    // The inner errors are in the messages, not exposed as sources, so a printed chain does
+    // not say them twice.
     #[error("writing parquet: {0}")]
-    Parquet(#[from] parquet::errors::ParquetError),
+    Parquet(parquet::errors::ParquetError),
     #[error("building columns: {0}")]
-    Arrow(#[from] arrow_schema::ArrowError),
+    Arrow(arrow_schema::ArrowError),
     #[error("encoding video: {0}")]
-    Media(#[from] portal_media::MediaError),
+    Media(portal_media::MediaError),
     #[error(transparent)]
     Io(#[from] std::io::Error),
+}
+
+impl From<parquet::errors::ParquetError> for ExportError {
+    fn from(e: parquet::errors::ParquetError) -> Self {
+        ExportError::Parquet(e)
+    }
+}
+
+impl From<arrow_schema::ArrowError> for ExportError {
+    fn from(e: arrow_schema::ArrowError) -> Self {
+        ExportError::Arrow(e)
+    }
+}
+
+impl From<portal_media::MediaError> for ExportError {
+    fn from(e: portal_media::MediaError) -> Self {
+        ExportError::Media(e)
+    }
 }
 
 /// An episode's catalogue attributes, written beside LeRobot's own columns in
@@ -73,6 +93,29 @@ pub struct Attributes {
 pub struct EpisodeSummary {
     pub index: i64,
     pub rows: usize,
+}
+
+/// The H.264 encoder's smallest side, in pixels.
+const MIN_SIDE: u32 = 16;
+
+/// A camera smaller than the encoder takes is enlarged by a whole factor (nearest neighbour),
+/// so every pixel stays as recorded; `meta/info.json` gives the size written.
+fn enlarge_to_encode(frame: RgbFrame) -> RgbFrame {
+    let side = frame.width.min(frame.height).max(1);
+    if side >= MIN_SIDE {
+        return frame;
+    }
+    let k = MIN_SIDE.div_ceil(side);
+    let (w, h) = (frame.width * k, frame.height * k);
+    let mut rgb = Vec::with_capacity((w * h * 3) as usize);
+    for y in 0..h {
+        let row = ((y / k) * frame.width * 3) as usize;
+        for x in 0..w {
+            let at = row + ((x / k) * 3) as usize;
+            rgb.extend_from_slice(&frame.rgb[at..at + 3]);
+        }
+    }
+    RgbFrame { t_ns: frame.t_ns, width: w, height: h, rgb }
 }
 
 /// One recording's control steps, read from its MCAP master.
@@ -319,7 +362,7 @@ impl LeRobotWriter {
                 let i = newest_index(frames, *t);
                 if decoded.as_ref().is_none_or(|(j, _)| *j != i) {
                     let frame = portal_media::decode_image_message(&frames[i].1).map_err(|e| bad(format!("camera {camera}: {e}")))?;
-                    decoded = Some((i, frame));
+                    decoded = Some((i, enlarge_to_encode(frame)));
                 }
                 let frame = &decoded.as_ref().expect("decoded above").1;
                 let size = self.cameras.get_mut(&camera).expect("known camera");
@@ -604,5 +647,27 @@ impl LeRobotWriter {
         let path = self.path("meta/info.json".into())?;
         std::fs::write(path, serde_json::to_vec_pretty(&info).expect("JSON"))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_cameras_are_enlarged_by_a_whole_factor() {
+        let rgb: Vec<u8> = (0..16 * 12 * 3).map(|i| (i % 251) as u8).collect();
+        let big = enlarge_to_encode(RgbFrame { t_ns: 5, width: 16, height: 12, rgb: rgb.clone() });
+        assert_eq!((big.width, big.height, big.t_ns, big.rgb.len()), (32, 24, 5, 32 * 24 * 3));
+        // Pixel (x, y) of the original is the 2×2 block at (2x, 2y).
+        for (x, y) in [(0u32, 0u32), (15, 11), (7, 3)] {
+            let src = ((y * 16 + x) * 3) as usize;
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                let dst = (((2 * y + dy) * 32 + 2 * x + dx) * 3) as usize;
+                assert_eq!(big.rgb[dst..dst + 3], rgb[src..src + 3]);
+            }
+        }
+        let same = enlarge_to_encode(RgbFrame { t_ns: 0, width: 128, height: 96, rgb: vec![0; 128 * 96 * 3] });
+        assert_eq!((same.width, same.height), (128, 96));
     }
 }

@@ -179,7 +179,7 @@ async fn main() {
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 1;
     config.baselines = false;
-    config.validation_sets = false;
+    config.starter_demos = 0;
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);

@@ -42,6 +42,10 @@ pub struct App {
     pub leaderboards: crate::results::Leaderboards,
     /// Teleop relays of the robots connected here.
     pub teleop: crate::teleop::hub::TeleopHub,
+    /// Release builds running here.
+    pub builds: crate::datasets::build::Builds,
+    /// How far the starter release's demonstrations are, while they are recorded.
+    pub starter: crate::datasets::starter::Progress,
     /// The address this server listens on, once bound.
     pub listening: std::sync::OnceLock<std::net::SocketAddr>,
 }
@@ -89,6 +93,8 @@ impl AppState {
             results_changed: tokio::sync::watch::Sender::new(0),
             leaderboards: crate::results::Leaderboards::default(),
             teleop: Default::default(),
+            builds: Default::default(),
+            starter: Default::default(),
             listening: std::sync::OnceLock::new(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config,

@@ -97,11 +97,11 @@ pub struct ServeArgs {
     /// expert, zero-action, random) for every task [default: true].
     #[arg(long, env = "PORTAL_BASELINES")]
     pub baselines: Option<bool>,
-    /// With simulated cells, record each task's offline-metric validation set (12 expert
-    /// demonstrations at fixed seeds) when it has none, and measure submissions on it
-    /// [default: true].
-    #[arg(long, env = "PORTAL_VALIDATION_SETS")]
-    pub validation_sets: Option<bool>,
+    /// With simulated cells and no starter release yet, record this many scripted-expert
+    /// demonstrations per task and publish them as the `toto-sim` 1.0.0 release, whose
+    /// validation split is each task's offline-metric set; 0 turns it off [default: 50].
+    #[arg(long, env = "PORTAL_STARTER_DEMOS")]
+    pub starter_demos: Option<u32>,
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
@@ -139,7 +139,7 @@ struct FileConfig {
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
     baselines: Option<bool>,
-    validation_sets: Option<bool>,
+    starter_demos: Option<u32>,
     blob: Option<BlobConfig>,
 }
 
@@ -182,7 +182,10 @@ pub struct Config {
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
     pub baselines: bool,
-    pub validation_sets: bool,
+    pub starter_demos: u32,
+    /// A release build whose heartbeat is older than this is taken for dead (its server
+    /// stopped) and cleaned up; not a command-line setting.
+    pub release_stale_ms: u64,
 }
 
 impl StorageConfig {
@@ -265,7 +268,8 @@ impl Config {
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
             baselines: true,
-            validation_sets: true,
+            starter_demos: 50,
+            release_stale_ms: 30_000,
         }
     }
 
@@ -295,7 +299,7 @@ impl Config {
         pick!(trial_lease_ms);
         pick!(trial_max_attempts);
         pick!(baselines);
-        pick!(validation_sets);
+        pick!(starter_demos);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }

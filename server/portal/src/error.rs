@@ -125,7 +125,9 @@ impl From<StoreError> for AppError {
             StoreError::TeleopInUse { by, since_ms } => {
                 AppError::Conflict(format!("in use by {by} since {}", portal_web::fmt_time(since_ms)))
             }
-            e @ StoreError::RobotBusy { .. } => AppError::Conflict(e.to_string()),
+            e @ (StoreError::RobotBusy { .. } | StoreError::ReleaseExists { .. } | StoreError::EpisodeInUse { .. }) => {
+                AppError::Conflict(e.to_string())
+            }
             other => AppError::Internal(other.into()),
         }
     }
@@ -205,6 +207,12 @@ mod tests {
                 "in use by ada@example.org since 1970-01-01 00:00 UTC",
             ),
             (StoreError::RobotBusy { trial_id: 3 }, StatusCode::CONFLICT, "running trial 3"),
+            (
+                StoreError::ReleaseExists { name: "toto-sim".into(), version: "1.0.0".into() },
+                StatusCode::CONFLICT,
+                "release toto-sim 1.0.0 already exists",
+            ),
+            (StoreError::EpisodeInUse { by: "an evaluation trial" }, StatusCode::CONFLICT, "an evaluation trial"),
             (StoreError::NotFound("robot"), StatusCode::NOT_FOUND, "robot not found"),
             (StoreError::Conflict("an account with this email already exists".into()), StatusCode::CONFLICT, "already exists"),
             (StoreError::NoTrialGrid { task: "pouring".into() }, StatusCode::INTERNAL_SERVER_ERROR, "internal error"),

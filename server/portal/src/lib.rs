@@ -14,6 +14,7 @@ pub mod cells;
 pub mod cli;
 pub mod config;
 pub mod context;
+pub mod datasets;
 pub mod episodes;
 pub mod error;
 pub mod evaluation;

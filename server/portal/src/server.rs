@@ -20,8 +20,12 @@ pub struct RunningServer {
     serve: JoinHandle<std::io::Result<()>>,
     maintenance: JoinHandle<()>,
     scheduler: JoinHandle<()>,
-    /// Keeps the offline metric's validation sets (with simulated cells only).
-    validation: Option<JoinHandle<()>>,
+    /// Measures submissions on the offline metric's current validation sets.
+    validation: JoinHandle<()>,
+    /// Cleans up release builds whose server died.
+    reaper: JoinHandle<()>,
+    /// Records and publishes the starter release (with simulated cells only).
+    starter: Option<JoinHandle<()>>,
     cells: Option<crate::cells::Cells>,
 }
 
@@ -63,21 +67,23 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             })
             .await
     });
-    let mut validation = None;
+    let validation = tokio::spawn(crate::results::validation::run(state.clone()));
+    let reaper = tokio::spawn(crate::datasets::build::reap(state.clone()));
+    let mut starter = None;
     let cells = if sim_cells > 0 {
         let cells = crate::cells::start(&state, addr, sim_cells).await.context("starting simulated cells")?;
         tracing::info!(count = sim_cells, "simulated robot cells started");
         if state.config.baselines {
             crate::evaluation::baselines::ensure(&state).await.context("submitting the baselines")?;
         }
-        if state.config.validation_sets {
-            validation = Some(tokio::spawn(crate::results::validation::run(state.clone())));
+        if state.config.starter_demos > 0 {
+            starter = Some(tokio::spawn(crate::datasets::starter::run(state.clone())));
         }
         Some(cells)
     } else {
         None
     };
-    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, validation, cells })
+    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, validation, reaper, starter, cells })
 }
 
 /// Periodic housekeeping: expired sessions, idle rate-limit keys.
@@ -99,9 +105,13 @@ impl RunningServer {
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
         // No new trials go out while the cells stop.
         self.scheduler.abort();
-        if let Some(v) = &self.validation {
-            v.abort();
+        self.validation.abort();
+        if let Some(s) = &self.starter {
+            s.abort();
         }
+        // Builds stop where they stand; the next start's reaper removes what they left.
+        self.state.builds.abort_all();
+        self.reaper.abort();
         if let Some(cells) = self.cells.take() {
             cells.stop().await;
         }

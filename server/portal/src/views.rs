@@ -322,3 +322,104 @@ pub fn submission_status(
             .collect(),
     }
 }
+
+/// UTC ISO 8601 (`2026-12-16T08:00:00.000Z`), the API's time format.
+pub fn iso_time(ms: i64) -> String {
+    chrono::DateTime::from_timestamp_millis(ms).map(|t| t.format("%Y-%m-%dT%H:%M:%S%.3fZ").to_string()).unwrap_or_default()
+}
+
+/// `1.2 MiB`, for sizes on pages.
+pub fn fmt_bytes(n: i64) -> String {
+    let n = n.max(0) as f64;
+    match n {
+        n if n >= 1024.0 * 1024.0 * 1024.0 => format!("{:.1} GiB", n / 1024.0 / 1024.0 / 1024.0),
+        n if n >= 1024.0 * 1024.0 => format!("{:.1} MiB", n / 1024.0 / 1024.0),
+        n if n >= 1024.0 => format!("{:.1} KiB", n / 1024.0),
+        n => format!("{n} B"),
+    }
+}
+
+pub fn release_href(r: &portal_store::Release) -> String {
+    format!("/datasets/{}/{}", r.name, r.version)
+}
+
+fn release_stats(r: &portal_store::Release) -> Vec<portal_protocol::dataset::TaskStats> {
+    serde_json::from_str(&r.stats).unwrap_or_default()
+}
+
+pub fn release_row(r: &portal_store::Release) -> portal_web::datasets::ReleaseRow {
+    use portal_protocol::ReleaseState;
+    let stats = release_stats(r);
+    portal_web::datasets::ReleaseRow {
+        name: r.name.clone(),
+        version: r.version.clone(),
+        href: release_href(r),
+        state: r.state.to_string(),
+        license: r.license.clone(),
+        episodes: r.episodes as u64,
+        size: fmt_bytes(r.bytes),
+        tasks: stats.iter().map(|s| s.task.clone()).collect::<Vec<_>>().join(", "),
+        when: fmt_time(r.published_at.unwrap_or(r.created_at)),
+        progress: match r.state {
+            ReleaseState::Building if r.progress_total > 0 => format!("{}: {} of {}", r.stage, r.progress_done, r.progress_total),
+            ReleaseState::Building => "starting".into(),
+            _ => String::new(),
+        },
+        error: r.error.clone(),
+    }
+}
+
+pub fn release_info(r: &portal_store::Release) -> portal_protocol::dataset::ReleaseInfo {
+    use portal_protocol::ReleaseState;
+    portal_protocol::dataset::ReleaseInfo {
+        name: r.name.clone(),
+        version: r.version.clone(),
+        state: r.state,
+        license: r.license.clone(),
+        card: crate::datasets::card_of(r),
+        selection: serde_json::from_str(&r.selection).unwrap_or(portal_protocol::dataset::Selection {
+            filter: None,
+            include: vec![],
+            exclude: vec![],
+            validation_percent: crate::datasets::DEFAULT_VALIDATION_PERCENT,
+        }),
+        episodes: r.episodes as u64,
+        bytes: r.bytes as u64,
+        progress: (r.state == ReleaseState::Building).then(|| portal_protocol::dataset::BuildProgress {
+            stage: r.stage.clone(),
+            done: r.progress_done as u64,
+            total: r.progress_total as u64,
+        }),
+        error: (!r.error.is_empty()).then(|| r.error.clone()),
+        stats: release_stats(r),
+        changelog: r.changelog.as_deref().and_then(|c| serde_json::from_str(c).ok()),
+        created_at: iso_time(r.created_at),
+        published_at: r.published_at.map(iso_time),
+        url: release_href(r),
+    }
+}
+
+pub fn release_file_href(r: &portal_store::Release, path: &str) -> String {
+    format!("{}/files/{path}", release_href(r))
+}
+
+pub fn catalogue_row(e: &portal_store::Episode, robot: String) -> portal_web::datasets::CatalogueRow {
+    let row = episode_row(e);
+    portal_web::datasets::CatalogueRow {
+        id: e.id.clone(),
+        href: format!("/episodes/{}", e.id),
+        when: row.when,
+        task: e.task.clone(),
+        robot,
+        source: e.source.to_string(),
+        actor: e.actor.clone(),
+        conditions: row.conditions,
+        reward: row.reward,
+        success: row.success,
+        duration: row.duration,
+        size: row.size,
+        qa_status: e.qa_status.to_string(),
+        qa_detail: e.qa_detail.clone(),
+        has_video: e.video_key.is_some(),
+    }
+}

@@ -177,8 +177,9 @@ pub struct NewRelease {
     /// SPDX licence identifier, e.g. `CC-BY-4.0`.
     pub license: String,
     pub card: DatasetCard,
+    /// Which catalogue episodes to take (`{}` takes all); omitted, only `include` is taken.
     #[serde(default)]
-    pub filter: EpisodeQuery,
+    pub filter: Option<EpisodeQuery>,
     /// Episode ids added to the filter's matches.
     #[serde(default)]
     pub include: Vec<String>,
@@ -193,7 +194,7 @@ pub struct NewRelease {
 /// Which episodes a release holds and how it splits them, as it was asked for.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Selection {
-    pub filter: EpisodeQuery,
+    pub filter: Option<EpisodeQuery>,
     pub include: Vec<String>,
     pub exclude: Vec<String>,
     pub validation_percent: u8,

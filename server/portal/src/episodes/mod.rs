@@ -20,15 +20,20 @@ use crate::app::AppState;
 use crate::error::{AppError, AppResult};
 use crate::spool::{self, TempFile};
 
-/// Admins see every recording; an operator sees the takes they drove (evaluation rollouts stay
-/// with admins, TOTO: submitters get reward and video only).
-pub fn may_view(user: &portal_store::User, e: &Episode) -> bool {
-    user.role == portal_protocol::Role::Admin || (e.operator_id.is_some() && e.operator_id == Some(user.id))
-}
-
-/// The episode `id` if `user` may see it; otherwise not found (existence is not revealed).
-pub async fn visible(store: &dyn portal_store::Store, user: &portal_store::User, id: &str) -> AppResult<Episode> {
-    store.episode(id).await?.filter(|e| may_view(user, e)).ok_or_else(|| AppError::not_found("episode"))
+/// Takes an episode out of the catalogue and deletes its recording and video; published
+/// releases keep their own copies. Refuses while a trial or validation set relies on it.
+pub async fn delete(app: &AppState, id: &str) -> AppResult<()> {
+    if app.store.episode(id).await?.is_none() {
+        return Err(AppError::not_found("episode"));
+    }
+    let e = app.store.delete_episode(id).await?;
+    for key in [Some(e.blob_key.clone()), e.video_key.clone()].into_iter().flatten() {
+        if let Err(err) = app.blobs.delete(&key).await {
+            tracing::warn!(episode = id, key, error = %err, "deleting a removed episode's file failed");
+        }
+    }
+    tracing::info!(episode = id, "episode removed from the catalogue");
+    Ok(())
 }
 
 fn blob_key(robot_id: i64, id: &str, sha256: &str) -> String {

@@ -1,4 +1,4 @@
-//! Episode recordings: uploads from workers, the admin catalogue and downloads.
+//! Episode recordings: uploads from workers, the catalogue (API and pages) and downloads.
 
 use axum::Json;
 use axum::body::Body;
@@ -6,17 +6,17 @@ use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use portal_protocol::api::{EpisodeInfo, EpisodeReceipt};
+use portal_protocol::dataset::{EpisodePage, EpisodeQuery};
 use portal_protocol::worker::{Controller, SHA256_HEADER, ServerMessage};
-use portal_store::EpisodeFilter;
 use portal_web::FlashKind;
-use serde::Deserialize;
+use portal_web::datasets::{CataloguePage, EpisodePage as EpisodePageView};
 
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::{RequestContext, redirect_with_flash};
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
 use crate::workers::Command;
+use crate::datasets::catalogue;
 use crate::{episodes, views};
 
 /// Upload of one episode recording by the robot that made it.
@@ -55,61 +55,113 @@ pub async fn upload(
     }
 }
 
-#[derive(Deserialize)]
-pub struct ListQuery {
-    robot_id: Option<i64>,
-    task: Option<String>,
-    limit: Option<i64>,
-}
-
-/// The episode catalogue, newest first (admins only: trial data stays with admins; operators
-/// see their own takes under `/teleop/episodes`).
-#[utoipa::path(get, path = "/api/v1/episodes", tag = "episodes",
-    params(("robot_id" = Option<i64>, Query), ("task" = Option<String>, Query), ("limit" = Option<i64>, Query, description = "at most 1000; default 100")),
-    responses((status = 200, body = [EpisodeInfo]), (status = 403, body = portal_protocol::api::ErrorBody)))]
-pub async fn list(State(app): State<AppState>, QueryParams(q): QueryParams<ListQuery>) -> AppResult<Json<Vec<EpisodeInfo>>> {
-    let filter = EpisodeFilter { robot_id: q.robot_id, task: q.task, limit: q.limit.unwrap_or(100), ..Default::default() };
-    Ok(Json(app.store.episodes(filter).await?.iter().map(views::episode_info).collect()))
+/// The episode catalogue, newest first, in the caller's view: admins see every episode,
+/// everyone else the episodes of published releases (and an operator their own takes).
+#[utoipa::path(get, path = "/api/v1/episodes", tag = "episodes", params(EpisodeQuery),
+    responses((status = 200, body = EpisodePage), (status = 400, body = portal_protocol::api::ErrorBody, description = "an unknown filter name or a malformed value")))]
+pub async fn list(State(app): State<AppState>, ctx: RequestContext, QueryParams(q): QueryParams<EpisodeQuery>) -> AppResult<Json<EpisodePage>> {
+    Ok(Json(catalogue::api_page(app.store.as_ref(), ctx.user(), &q).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/episodes/{id}", tag = "episodes",
     responses((status = 200, body = EpisodeInfo), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn show(
-    State(app): State<AppState>,
-    CurrentUser(me): CurrentUser,
-    PathParams(id): PathParams<String>,
-) -> AppResult<Json<EpisodeInfo>> {
-    let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
+pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<String>) -> AppResult<Json<EpisodeInfo>> {
+    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
     Ok(Json(views::episode_info(&e)))
 }
 
 /// The MCAP master copy, streamed from the blob store.
 #[utoipa::path(get, path = "/api/v1/episodes/{id}/recording", tag = "episodes",
     responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
-pub async fn recording(
-    State(app): State<AppState>,
-    CurrentUser(me): CurrentUser,
-    PathParams(id): PathParams<String>,
-) -> AppResult<Response> {
-    let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
+pub async fn recording(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<String>) -> AppResult<Response> {
+    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
     let mut res = crate::spool::attachment(&app.blobs, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
     res.headers_mut().insert(SHA256_HEADER, HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
     Ok(res)
 }
 
-/// The episode's video (MP4, byte ranges honoured), for admins and the take's operator.
+/// The episode's video (MP4, byte ranges honoured).
 #[utoipa::path(get, path = "/api/v1/episodes/{id}/video", tag = "episodes",
     responses((status = 200, content_type = "video/mp4"), (status = 206, description = "the requested byte range"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn video(
     State(app): State<AppState>,
-    CurrentUser(me): CurrentUser,
+    ctx: RequestContext,
     PathParams(id): PathParams<String>,
     headers: HeaderMap,
 ) -> AppResult<Response> {
-    let e = episodes::visible(app.store.as_ref(), &me, &id).await?;
+    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
     let key = e.recording.video_key.ok_or_else(|| AppError::not_found("video"))?;
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
     crate::spool::ranged(&app.blobs, &key, range, "video/mp4", "private, max-age=3600", &format!("episode-{id}.mp4")).await
+}
+
+/// Admin: take an episode out of the catalogue (published releases keep their copies).
+#[utoipa::path(delete, path = "/api/v1/episodes/{id}", tag = "episodes",
+    responses((status = 204), (status = 404, body = portal_protocol::api::ErrorBody), (status = 409, body = portal_protocol::api::ErrorBody, description = "an evaluation trial or a validation set uses it")))]
+pub async fn delete(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<StatusCode> {
+    episodes::delete(&app, &id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+pub async fn delete_form(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Response> {
+    Ok(match episodes::delete(&app, &id).await {
+        Ok(()) => redirect_with_flash("/episodes", FlashKind::Info, &format!("Episode {id} was removed from the catalogue.")),
+        Err(e @ AppError::Conflict(_)) => redirect_with_flash(&format!("/episodes/{id}"), FlashKind::Error, &e.to_string()),
+        Err(e) => return Err(e),
+    })
+}
+
+async fn robot_names(app: &AppState) -> AppResult<std::collections::HashMap<i64, String>> {
+    Ok(app.store.robots().await?.into_iter().map(|r| (r.id, r.name)).collect())
+}
+
+/// The catalogue page: the API's filters as a form, a video preview per episode.
+pub async fn catalogue_page(State(app): State<AppState>, ctx: RequestContext, QueryParams(q): QueryParams<EpisodeQuery>) -> AppResult<CataloguePage> {
+    let (episodes, next) = catalogue::page(app.store.as_ref(), ctx.user(), &q).await?;
+    let names = robot_names(&app).await?;
+    let next_href = next.map(|cursor| {
+        let mut next_q = q.clone();
+        next_q.cursor = Some(cursor);
+        let pairs = serde_json::to_value(&next_q).ok().and_then(|v| v.as_object().cloned()).unwrap_or_default();
+        let mut url = url::form_urlencoded::Serializer::new(String::new());
+        for (k, v) in pairs {
+            let v = match v {
+                serde_json::Value::String(s) => s,
+                other => other.to_string(),
+            };
+            url.append_pair(&k, &v);
+        }
+        format!("/episodes?{}", url.finish())
+    });
+    let admin = ctx.user().is_some_and(|u| u.role == portal_protocol::Role::Admin);
+    let scope = match ctx.user().map(|u| u.role) {
+        Some(portal_protocol::Role::Admin) => "Every episode on this portal",
+        Some(portal_protocol::Role::Operator) => "Episodes of published releases and your own takes",
+        _ => "Episodes of published releases (evaluation rollouts and unreleased recordings stay with administrators)",
+    };
+    Ok(CataloguePage {
+        layout: ctx.layout("Episodes"),
+        filters: super::datasets::filter_values(&q),
+        tasks: portal_protocol::Task::ALL.iter().map(|t| t.as_str()).collect(),
+        sources: portal_protocol::EpisodeSource::ALL.iter().map(|s| s.as_str()).collect(),
+        episodes: episodes.iter().map(|e| views::catalogue_row(e, names.get(&e.robot_id).cloned().unwrap_or_default())).collect(),
+        next_href,
+        admin,
+        scope,
+    })
+}
+
+pub async fn episode_page(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<String>) -> AppResult<EpisodePageView> {
+    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
+    let robot = app.store.robot(e.robot_id).await?.map(|r| r.name).unwrap_or_default();
+    let metadata: std::collections::BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
+    Ok(EpisodePageView {
+        layout: ctx.layout(format!("Episode {}", &e.id[..8.min(e.id.len())])),
+        row: views::catalogue_row(&e, robot),
+        metadata: metadata.into_iter().collect(),
+        sha256: e.sha256.clone(),
+        admin: ctx.user().is_some_and(|u| u.role == portal_protocol::Role::Admin),
+    })
 }
 
 /// Admin: ask a simulated cell to record a scripted-expert demonstration.

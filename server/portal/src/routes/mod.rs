@@ -6,6 +6,7 @@ mod account;
 mod admin;
 mod api;
 mod auth;
+mod datasets;
 mod episodes;
 mod ops;
 mod pages;
@@ -80,7 +81,15 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/robots", Public, get(robots::page))
         .add(M::GET, "/robots/{id}/teleop", operator, get(teleop::page))
         .add(M::GET, "/teleop/episodes", operator, get(teleop::episodes))
-        .add(M::GET, "/datasets", Public, get(pages::datasets))
+        .add(M::GET, "/episodes", Public, get(episodes::catalogue_page))
+        // Public routes that check per episode: released ones are public, the rest admins'
+        // (and an operator's own takes).
+        .add(M::GET, "/episodes/{id}", Public, get(episodes::episode_page))
+        .add(M::GET, "/datasets", Public, get(datasets::page))
+        // Published releases are public; building and failed ones are admins'.
+        .add(M::GET, "/datasets/{name}/{version}", Public, get(datasets::release_page))
+        .add(M::GET, "/datasets/{name}/{version}/SHA256SUMS", Public, get(datasets::sums))
+        .add(M::GET, "/datasets/{name}/{version}/files/{*path}", Public, get(datasets::file))
         .add(M::GET, "/login", Public, get(auth::login_page))
         .add(M::POST, "/login", Public, post(auth::login))
         .add(M::GET, "/signup", Public, get(auth::signup_page))
@@ -101,6 +110,9 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/admin/grid", admin, get(submissions::admin_grid))
         .add(M::GET, "/admin/boards", admin, get(admin::boards))
         .add(M::POST, "/admin/boards", admin, post(admin::open_board))
+        .add(M::GET, "/admin/datasets", admin, get(datasets::admin_page))
+        .add(M::POST, "/admin/datasets", admin, post(datasets::admin_create))
+        .add(M::POST, "/admin/episodes/{id}/delete", admin, post(episodes::delete_form))
         .add(M::GET, "/admin/robots", admin, get(robots::admin_page))
         .add(M::POST, "/admin/robots", admin, post(robots::register))
         .add(M::GET, "/admin/robots/{id}", admin, get(robots::admin_detail))
@@ -133,11 +145,15 @@ pub fn table() -> RouteTable {
         .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
         .add(M::GET, "/api/v1/submissions/{id}/package", signed_in, get(submissions::package))
         .add(M::GET, "/api/v1/tasks/{task}/example-policy", Public, get(submissions::example))
-        .add(M::GET, "/api/v1/episodes", admin, get(episodes::list))
-        // Operators see their own takes; the handlers check per episode.
-        .add(M::GET, "/api/v1/episodes/{id}", operator, get(episodes::show))
-        .add(M::GET, "/api/v1/episodes/{id}/recording", operator, get(episodes::recording))
-        .add(M::GET, "/api/v1/episodes/{id}/video", operator, get(episodes::video))
+        .add(M::GET, "/api/v1/episodes", Public, get(episodes::list))
+        // Per episode: released ones are public, the rest admins' (and an operator's takes).
+        .add(M::GET, "/api/v1/episodes/{id}", Public, get(episodes::show))
+        .add(M::DELETE, "/api/v1/episodes/{id}", admin, delete(episodes::delete))
+        .add(M::GET, "/api/v1/episodes/{id}/recording", Public, get(episodes::recording))
+        .add(M::GET, "/api/v1/episodes/{id}/video", Public, get(episodes::video))
+        .add(M::GET, "/api/v1/datasets", Public, get(datasets::api_list))
+        .add(M::POST, "/api/v1/datasets", admin, post(datasets::api_create))
+        .add(M::GET, "/api/v1/datasets/{name}/{version}", Public, get(datasets::api_show))
         .add(M::GET, "/api/openapi.json", Public, get(api::openapi))
         // Operations and assets
         .add(M::GET, "/healthz", Public, get(ops::healthz))

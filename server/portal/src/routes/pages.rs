@@ -1,7 +1,7 @@
 use axum::extract::State;
 use axum::response::Redirect;
 use portal_protocol::Task;
-use portal_web::pages::{HomePage, RobotSummary, SectionPage, TaskSummary};
+use portal_web::pages::{HomePage, RobotSummary, TaskSummary};
 
 use crate::app::AppState;
 use crate::context::RequestContext;
@@ -53,12 +53,4 @@ pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult
 /// The first task's board; each board links to the others.
 pub async fn leaderboard() -> Redirect {
     Redirect::to(&format!("/leaderboard/{}", Task::ALL[0].as_str()))
-}
-
-fn section(ctx: &RequestContext, title: &str, paragraphs: &[&str]) -> SectionPage {
-    SectionPage { layout: ctx.layout(title), heading: title.into(), paragraphs: paragraphs.iter().map(|p| p.to_string()).collect() }
-}
-
-pub async fn datasets(ctx: RequestContext) -> SectionPage {
-    section(&ctx, "Datasets", &["No dataset releases have been published yet."])
 }

@@ -1,0 +1,82 @@
+//! The release's `README.md`: its dataset card (the seven datasheet sections), statistics,
+//! changelog, layout and how to load it, for readers who only have the files.
+
+use std::fmt::Write;
+
+use portal_protocol::dataset::{Changelog, TaskStats};
+use portal_store::Release;
+
+use super::Plan;
+
+fn pct(x: Option<f64>) -> String {
+    x.map(|v| format!("{:.0} %", v * 100.0)).unwrap_or_else(|| "—".into())
+}
+
+/// `a: 3, b: 1`, for a breakdown column.
+pub fn breakdown(m: &std::collections::BTreeMap<String, u64>) -> String {
+    m.iter().map(|(k, v)| format!("{k}: {v}")).collect::<Vec<_>>().join(", ")
+}
+
+pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, plan: &Plan) -> String {
+    let card = super::card_of(release);
+    let mut out = String::new();
+    let w = &mut out;
+    let _ = writeln!(w, "# {} {}\n", release.name, release.version);
+    let _ = writeln!(w, "Licence: `{}`. Published by the Robot Benchmark Portal. Files and their SHA-256 are listed in `SHA256SUMS`.\n", release.license);
+    for (title, text) in card.sections() {
+        let _ = writeln!(w, "## {title}\n\n{}\n", text.trim());
+    }
+    let _ = writeln!(w, "## Statistics\n");
+    let _ = writeln!(w, "| task | episodes | train | validation | mean length | success | mean reward | collection | materials | locations |");
+    let _ = writeln!(w, "|---|---|---|---|---|---|---|---|---|---|");
+    for s in stats {
+        let _ = writeln!(
+            w,
+            "| {} | {} | {} | {} | {:.1} s ({:.0} steps) | {} | {} | {} | {} | {} |",
+            s.task,
+            s.episodes,
+            s.train,
+            s.validation,
+            s.mean_length_s,
+            s.mean_length_steps,
+            pct(s.success_rate),
+            s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
+            breakdown(&s.by_source),
+            breakdown(&s.by_material),
+            breakdown(&s.by_location),
+        );
+    }
+    let _ = writeln!(w, "\n## Changelog\n");
+    match &changelog.previous {
+        Some(p) => {
+            let _ = writeln!(w, "Against {p}: {} episodes added, {} removed.\n", changelog.added.len(), changelog.removed.len());
+        }
+        None => {
+            let _ = writeln!(w, "First version: {} episodes.\n", changelog.added.len());
+        }
+    }
+    let _ = writeln!(
+        w,
+        "## Layout\n\n\
+         - `mcap/<episode>.mcap`: the master recordings (joint states, commands, camera images, reward), readable with any MCAP reader.\n\
+         - `lerobot/`: the same episodes in the LeRobot v3 layout at {fps} frames per second (cameras: {cams}); \
+         `meta/episodes` carries each episode's split and conditions as `portal/*` columns, and `meta/info.json` the split ranges.\n\n\
+         ## Splits\n\n\
+         An episode already in an earlier version keeps its split; any other is in validation when the first 8 bytes of \
+         SHA-256(\"{name}/<episode id>\"), as a big-endian number modulo 10 000, are below {pct} × 100; every task with two or \
+         more episodes has at least one of each. The validation split is the task's offline-metric set on the portal.\n\n\
+         ## Loading\n\n\
+         ```python\n\
+         import pyarrow.parquet as pq\n\
+         frames = pq.read_table(\"lerobot/data/chunk-000/file-000.parquet\").to_pandas()\n\
+         episodes = pq.read_table(\"lerobot/meta/episodes/chunk-000/file-000.parquet\").to_pandas()\n\
+         train = episodes[episodes[\"portal/split\"] == \"train\"][\"episode_index\"]\n\
+         ```\n\n\
+         With LeRobot: `LeRobotDataset(\"{name}\", root=\"lerobot\")`.",
+        fps = plan.fps,
+        cams = plan.cameras.join(", "),
+        name = release.name,
+        pct = serde_json::from_str::<portal_protocol::dataset::Selection>(&release.selection).map(|s| s.validation_percent).unwrap_or(super::DEFAULT_VALIDATION_PERCENT),
+    );
+    out
+}

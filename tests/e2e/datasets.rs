@@ -1,0 +1,547 @@
+//! Dataset releases and the episode catalogue, end to end: the starter release recorded by the
+//! simulated cells, builds, immutable publication, downloads checked against the manifest,
+//! the LeRobot export read by pyarrow, refusals, interrupted builds and the catalogue filters.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use portal_protocol::dataset::{EpisodePage, ReleaseInfo, ReleaseManifest};
+use portal_protocol::{DataSplit, ReleaseState, Role};
+use reqwest::StatusCode;
+use serde_json::json;
+
+use crate::episodes::{offline_metric, put, sha256_hex, submit_example, synthetic_recording_with};
+use crate::harness::*;
+
+fn card() -> serde_json::Value {
+    json!({
+        "motivation": "Tests.", "composition": "Synthetic pouring recordings.", "collection_process": "Written by the test.",
+        "preprocessing": "None.", "uses": "Testing releases.", "distribution": "Nowhere.", "maintenance": "Nobody."
+    })
+}
+
+fn release_request(name: &str, version: &str, filter: serde_json::Value) -> serde_json::Value {
+    json!({"name": name, "version": version, "license": "CC-BY-4.0", "card": card(), "filter": filter})
+}
+
+/// Uploads a synthetic recording (30 Hz, one front camera) as robot `token`; its id.
+async fn upload(t: &TestServer, token: &str, task: &str, steps: u64, overrides: &[(&str, &str)]) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("e.mcap");
+    let mut all = vec![("control_hz", "30"), ("cameras", "front")];
+    all.extend_from_slice(overrides);
+    synthetic_recording_with(&path, task, steps, &all);
+    let bytes = std::fs::read(&path).unwrap();
+    let id = uuid::Uuid::new_v4().to_string();
+    let res = put(t, token, &id, Some(&sha256_hex(&bytes)), bytes).await;
+    assert_eq!(res.status(), StatusCode::CREATED, "{}", res.text().await.unwrap());
+    let e = t.store().episode(&id).await.unwrap().unwrap();
+    assert_eq!(e.qa_status.as_str(), "passed", "{}", e.qa_detail);
+    id
+}
+
+async fn wait_published(t: &TestServer, name: &str, version: &str, within: Duration) -> ReleaseManifest {
+    let deadline = Instant::now() + within;
+    loop {
+        let all = t.store().releases(true).await.unwrap();
+        if let Some(r) = all.into_iter().find(|r| r.name == name && r.version == version) {
+            match r.state {
+                ReleaseState::Published => break,
+                ReleaseState::Failed => panic!("the build of {name} {version} failed: {}", r.error),
+                ReleaseState::Building => {}
+            }
+        }
+        assert!(Instant::now() < deadline, "{name} {version} was not published in time");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let res = reqwest::get(t.url(&format!("/api/v1/datasets/{name}/{version}"))).await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    res.json().await.unwrap()
+}
+
+/// Downloads every file of a release into `dir`, checking sizes and checksums against the
+/// manifest and against `SHA256SUMS`; the bytes by path.
+async fn download_all(t: &TestServer, m: &ReleaseManifest, dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    let sums = reqwest::get(t.url(&format!("{}/SHA256SUMS", m.release.url))).await.unwrap().text().await.unwrap();
+    let listed: BTreeMap<String, String> =
+        sums.lines().map(|l| l.split_once("  ").map(|(h, p)| (p.to_owned(), h.to_owned())).expect("sha256sum format")).collect();
+    assert_eq!(listed.len(), m.files.len());
+    let mut out = BTreeMap::new();
+    for f in &m.files {
+        let res = reqwest::get(t.url(&f.url)).await.unwrap();
+        assert_eq!(res.status(), StatusCode::OK, "{}", f.path);
+        let bytes = res.bytes().await.unwrap().to_vec();
+        assert_eq!(bytes.len() as u64, f.bytes, "{}", f.path);
+        assert_eq!(sha256_hex(&bytes), f.sha256, "{} matches its manifest checksum", f.path);
+        assert_eq!(listed[&f.path], f.sha256, "{} in SHA256SUMS", f.path);
+        let local = dir.join(&f.path);
+        std::fs::create_dir_all(local.parent().unwrap()).unwrap();
+        std::fs::write(&local, &bytes).unwrap();
+        out.insert(f.path.clone(), bytes);
+    }
+    out
+}
+
+/// A Python with pyarrow (and the `mcap` reader): `PORTAL_TEST_PYTHON` or `python3`. `None`
+/// when it has no pyarrow, unless `PORTAL_TEST_PYARROW=required` (CI).
+fn python() -> Option<PathBuf> {
+    let required = std::env::var("PORTAL_TEST_PYARROW").is_ok_and(|v| v == "required");
+    let python = PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
+    let ok = std::process::Command::new(&python).args(["-c", "import pyarrow, mcap"]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(!required, "PORTAL_TEST_PYARROW=required but {} cannot import pyarrow and mcap", python.display());
+        eprintln!("pyarrow or mcap not importable: skipping the outside-reader check (pip install pyarrow mcap)");
+        return None;
+    }
+    Some(python)
+}
+
+/// Reads a downloaded release with pyarrow and the Python MCAP reader: per exported episode,
+/// its rows, timestamps, first action and done flags, and the command count of its MCAP file.
+const READER: &str = r#"
+import json, sys, os
+import pyarrow.parquet as pq
+from mcap.reader import make_reader
+root = sys.argv[1]
+lr = os.path.join(root, "lerobot")
+info = json.load(open(os.path.join(lr, "meta", "info.json")))
+data = pq.read_table(os.path.join(lr, "data", "chunk-000", "file-000.parquet")).to_pydict()
+eps = pq.read_table(os.path.join(lr, "meta", "episodes", "chunk-000", "file-000.parquet")).to_pydict()
+tasks = pq.read_table(os.path.join(lr, "meta", "tasks.parquet")).to_pydict()
+fps = info["fps"]
+out = {"info": info, "tasks": tasks, "episodes": {}}
+for i, idx in enumerate(eps["episode_index"]):
+    eid = eps["portal/episode_id"][i]
+    rows = [r for r, e in enumerate(data["episode_index"]) if e == idx]
+    ts = [data["timestamp"][r] for r in rows]
+    frames = [data["frame_index"][r] for r in rows]
+    commands = []
+    with open(os.path.join(root, "mcap", eid + ".mcap"), "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/robot/command"]):
+            commands.append(json.loads(message.data)["position"])
+    out["episodes"][eid] = {
+        "index": idx, "split": eps["portal/split"][i], "length": eps["length"][i], "rows": len(rows),
+        "timestamps_ok": all(abs(t - k / fps) < 1e-4 for t, k in zip(ts, frames)) and frames == list(range(len(rows))),
+        "first_action": data["action"][rows[0]], "last_action": data["action"][rows[-1]],
+        "done": [data["next.done"][r] for r in rows].count(True), "last_done": data["next.done"][rows[-1]],
+        "mcap_commands": len(commands), "mcap_first": commands[0], "mcap_last": commands[-1],
+    }
+print(json.dumps(out))
+"#;
+
+fn read_with_python(python: &Path, root: &Path) -> serde_json::Value {
+    let out = std::process::Command::new(python).arg("-c").arg(READER).arg(root).output().unwrap();
+    assert!(out.status.success(), "the pyarrow reader failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn close(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+    let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
+    a.iter().zip(b).all(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-5)
+}
+
+/// What the outside readers saw agrees with the manifest and the masters.
+fn check_export(read: &serde_json::Value, m: &ReleaseManifest) {
+    let info = &read["info"];
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(info["total_episodes"].as_u64().unwrap(), m.split_episodes.len() as u64);
+    let eps = read["episodes"].as_object().unwrap();
+    assert_eq!(eps.len(), m.split_episodes.len());
+    for e in &m.split_episodes {
+        let r = &eps[&e.id];
+        assert_eq!(r["index"].as_i64().unwrap(), e.index, "{}", e.id);
+        assert_eq!(r["split"], e.split.as_str());
+        let rows = r["rows"].as_u64().unwrap();
+        assert_eq!(rows, r["mcap_commands"].as_u64().unwrap(), "one row per recorded command");
+        assert_eq!(rows, r["length"].as_u64().unwrap());
+        assert_eq!(rows as i64, e.steps, "{}", e.id);
+        assert_eq!(r["timestamps_ok"], true, "timestamps are frame_index / fps");
+        assert!(close(&r["first_action"], &r["mcap_first"]) && close(&r["last_action"], &r["mcap_last"]), "actions are the commands: {r}");
+        assert_eq!((r["done"].as_u64(), &r["last_done"]), (Some(1), &json!(true)));
+    }
+    // Splits are contiguous ranges, as info.json says.
+    for (split, range) in info["splits"].as_object().unwrap() {
+        let (a, b) = range.as_str().unwrap().split_once(':').unwrap();
+        let (a, b): (i64, i64) = (a.parse().unwrap(), b.parse().unwrap());
+        let members: BTreeSet<i64> = m.split_episodes.iter().filter(|e| e.split.as_str() == split).map(|e| e.index).collect();
+        assert_eq!(members, (a..b).collect::<BTreeSet<_>>(), "{split}");
+    }
+}
+
+#[tokio::test]
+async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set() {
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.starter_demos = 3;
+    })
+    .await;
+    // Submitted before any set exists: measured once the release freezes one.
+    let researcher = t.create_user("early@example.org", Role::Researcher).await;
+    let rt = t.token_for(&researcher).await;
+    let created = submit_example(&t, &rt, "early bird").await;
+
+    let m = wait_published(&t, "toto-sim", "1.0.0", Duration::from_secs(300)).await;
+    assert_eq!((m.release.license.as_str(), m.release.episodes), ("CC-BY-4.0", 6));
+    assert_eq!(m.release.stats.len(), 2, "both tasks: {:?}", m.release.stats);
+    for task in portal_protocol::Task::ALL {
+        let s = m.release.stats.iter().find(|s| s.task == task.as_str()).unwrap();
+        assert_eq!((s.episodes, s.train + s.validation, s.by_source.get("expert")), (3, 3, Some(&3)));
+        assert!(s.validation >= 1 && s.train >= 1, "{s:?}");
+        assert!(s.mean_length_steps > 50.0 && s.success_rate.is_some());
+        let seeds = portal::datasets::starter::seeds(task, 3);
+        let split = portal_sim::split::of(task);
+        let mut validation = Vec::new();
+        for e in m.split_episodes.iter().filter(|e| e.task == task.as_str()) {
+            let c = t.store().episode(&e.id).await.unwrap().unwrap();
+            assert!(seeds.contains(&c.seed.unwrap()), "recorded at a starter seed");
+            assert_eq!(split.held_out_reason(&c.target, &c.material, &c.location), None, "at training conditions");
+            if e.split == DataSplit::Validation {
+                validation.push((e.id.clone(), e.sha256.clone()));
+            }
+        }
+        // The validation split is the task's offline-metric set.
+        let set = t.store().validation_set(task.as_str()).await.unwrap().expect("a set");
+        assert_eq!((set.version, &set.episodes), (1, &validation));
+    }
+    let offline = offline_metric(&t, &rt, created, Duration::from_secs(120)).await;
+    assert_eq!(offline.offline_metric_set, "pouring-v1");
+
+    // Every file downloads and matches its checksum; ranges are honoured.
+    let dir = tempfile::tempdir().unwrap();
+    let files = download_all(&t, &m, dir.path()).await;
+    for path in ["README.md", "lerobot/meta/info.json", "lerobot/meta/stats.json", "lerobot/meta/tasks.parquet",
+                 "lerobot/meta/episodes/chunk-000/file-000.parquet", "lerobot/data/chunk-000/file-000.parquet",
+                 "lerobot/videos/observation.images.front/chunk-000/file-000.mp4"] {
+        assert!(files.contains_key(path), "{path} in {:?}", files.keys().collect::<Vec<_>>());
+    }
+    assert_eq!(files.keys().filter(|p| p.starts_with("mcap/")).count(), 6);
+    let readme = String::from_utf8(files["README.md"].clone()).unwrap();
+    assert!(readme.contains("## Collection process") && readme.contains("| pouring | 3 |"), "{readme}");
+    let video = m.files.iter().find(|f| f.path.ends_with(".mp4")).unwrap();
+    let res = t.browser().http.get(t.url(&video.url)).header("range", "bytes=10-19").send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::PARTIAL_CONTENT);
+    assert_eq!(res.bytes().await.unwrap().to_vec(), files[&video.path][10..20].to_vec());
+    if let Some(p) = crate::video::ffprobe(&files[&video.path]) {
+        let rows: i64 = m.split_episodes.iter().map(|e| e.steps).sum();
+        assert_eq!((p.codec.as_str(), i64::from(p.frames)), ("h264", rows), "one video frame per exported row");
+    }
+    if let Some(python) = python() {
+        check_export(&read_with_python(&python, dir.path()), &m);
+    }
+
+    // Released episodes are public in the catalogue now, with their recordings.
+    let page: EpisodePage = t.api(&rt).get(t.url("/api/v1/episodes?release=toto-sim@1.0.0")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(page.episodes.len(), 6);
+    let one = &page.episodes[0];
+    let res = reqwest::get(t.url(&one.recording_url)).await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    assert_eq!(sha256_hex(&res.bytes().await.unwrap()), one.sha256);
+
+    // An admin records one more demonstration and builds 1.1.0 from every expert episode.
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let at = t.token_for(&admin).await;
+    let pouring = t.store().robots().await.unwrap().into_iter().find(|r| r.name == "sim-pouring").unwrap();
+    let browser = t.session_for(&admin).await;
+    let res = browser.submit(&format!("/admin/robots/{}", pouring.id), &format!("/admin/robots/{}/demonstration", pouring.id), &[]).await;
+    assert_eq!(res.status(), StatusCode::SEE_OTHER);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let extra = loop {
+        let all: EpisodePage = t.api(&at).get(t.url("/api/v1/episodes?source=expert&task=pouring")).send().await.unwrap().json().await.unwrap();
+        if let Some(e) = all.episodes.iter().find(|e| !m.split_episodes.iter().any(|r| r.id == e.id)) {
+            break e.id.clone();
+        }
+        assert!(Instant::now() < deadline, "the extra demonstration never arrived");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    };
+    let res = t.api(&at).post(t.url("/api/v1/datasets")).json(&release_request("toto-sim", "1.1.0", json!({"source": "expert"}))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
+    let m2 = wait_published(&t, "toto-sim", "1.1.0", Duration::from_secs(120)).await;
+    let log = m2.release.changelog.clone().unwrap();
+    assert_eq!((log.previous.as_deref(), log.added.clone(), log.removed.len()), (Some("1.0.0"), vec![extra.clone()], 0));
+    for e in &m.split_episodes {
+        let again = m2.split_episodes.iter().find(|x| x.id == e.id).expect("kept");
+        assert_eq!(again.split, e.split, "an episode keeps its split across versions");
+    }
+    assert_eq!(t.store().validation_set("pouring").await.unwrap().unwrap().version, 2, "a new set version per release");
+    let (_, html) = browser.get_text("/datasets/toto-sim/1.1.0").await;
+    assert!(html.contains("Against 1.0.0: 1 episodes added, 0 removed") && html.contains("SHA256SUMS"), "{html}");
+
+    // Deleting a released training episode from the catalogue changes no release; one that a
+    // validation set relies on stays.
+    let train = m.split_episodes.iter().find(|e| e.split == DataSplit::Train && e.task == "scooping").unwrap();
+    let res = t.api(&at).delete(t.url(&format!("/api/v1/episodes/{}", train.id))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::NO_CONTENT);
+    assert!(t.store().episode(&train.id).await.unwrap().is_none());
+    let still = wait_published(&t, "toto-sim", "1.0.0", Duration::from_secs(1)).await;
+    assert_eq!(still.files, m.files, "the manifest is unchanged");
+    let copy = m.files.iter().find(|f| f.path == format!("mcap/{}.mcap", train.id)).unwrap();
+    let bytes = reqwest::get(t.url(&copy.url)).await.unwrap().bytes().await.unwrap();
+    assert_eq!(sha256_hex(&bytes), copy.sha256, "the release keeps its copy");
+    let held = t.store().validation_set("scooping").await.unwrap().unwrap().episodes[0].0.clone();
+    let res = t.api(&at).delete(t.url(&format!("/api/v1/episodes/{held}"))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::CONFLICT);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn release_requests_are_checked_and_refusals_write_nothing() {
+    let t = TestServer::start().await;
+    let (robot_id, robot) = t.register_robot("cell", &["pouring", "scooping"]).await;
+    let a = upload(&t, &robot, "pouring", 12, &[]).await;
+    let b = upload(&t, &robot, "pouring", 15, &[]).await;
+    let slow = upload(&t, &robot, "scooping", 9, &[("control_hz", "10")]).await;
+    // An evaluation rollout at a held-out location (only a trial could have uploaded it).
+    t.execute_sql(&format!(
+        "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, seed, duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at) \
+         VALUES ('00000000-0000-4000-8000-00000000beef', {robot_id}, 'pouring', 'policy', 'someone', 'white-square-bowl', 'beans', 'back-left', 1, 1000, 30, 10, 100, 'x', 'nowhere', 'passed', '', '{{\"control_hz\":\"30\",\"cameras\":\"front\"}}', 1)"
+    ))
+    .await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let at = t.token_for(&admin).await;
+    let api = t.api(&at);
+    let post = |body: serde_json::Value| {
+        let api = api.clone();
+        let url = t.url("/api/v1/datasets");
+        async move {
+            let res = api.post(url).json(&body).send().await.unwrap();
+            json_error(res).await
+        }
+    };
+    let base = || release_request("mine", "1.0.0", json!({"task": "pouring"}));
+    let with = |k: &str, v: serde_json::Value| {
+        let mut b = base();
+        b[k] = v;
+        b
+    };
+    let mut no_uses = base();
+    no_uses["card"]["uses"] = json!("  ");
+    let cases: Vec<(serde_json::Value, StatusCode, &str)> = vec![
+        (with("version", json!("1.0")), StatusCode::UNPROCESSABLE_ENTITY, "not a semantic version"),
+        (with("version", json!("v1.0.0")), StatusCode::UNPROCESSABLE_ENTITY, "not a semantic version"),
+        (with("name", json!("Mine/../x")), StatusCode::UNPROCESSABLE_ENTITY, "lowercase letters"),
+        (with("license", json!("free-ish")), StatusCode::UNPROCESSABLE_ENTITY, "SPDX"),
+        (no_uses, StatusCode::UNPROCESSABLE_ENTITY, "Uses section"),
+        (with("filter", json!({"task": "pouring", "material": "gold"})), StatusCode::UNPROCESSABLE_ENTITY, "selection is empty"),
+        (with("filter", json!({"tsak": "pouring"})), StatusCode::UNPROCESSABLE_ENTITY, "unknown field"),
+        (with("filter", json!({"from": "last week"})), StatusCode::BAD_REQUEST, "YYYY-MM-DD"),
+        (with("include", json!(["00000000-0000-4000-8000-00000000beef"])), StatusCode::UNPROCESSABLE_ENTITY, "held out for evaluation"),
+        (with("include", json!(["not-an-id"])), StatusCode::UNPROCESSABLE_ENTITY, "not an episode id"),
+        (with("filter", json!({})), StatusCode::UNPROCESSABLE_ENTITY, "different or unknown control rates"),
+        (with("validation_percent", json!(90)), StatusCode::UNPROCESSABLE_ENTITY, "between 1 and 50"),
+        (with("extra", json!(1)), StatusCode::UNPROCESSABLE_ENTITY, "unknown field"),
+    ];
+    for (body, status, says) in cases {
+        let (got, _, message) = post(body.clone()).await;
+        assert_eq!(got, status, "{body}: {message}");
+        assert!(message.contains(says), "{body}: {message}");
+    }
+    let res = t.api(&t.token_for(&t.create_user("r@example.org", Role::Researcher).await).await)
+        .post(t.url("/api/v1/datasets"))
+        .json(&base())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), StatusCode::FORBIDDEN);
+    assert!(t.store().releases(true).await.unwrap().is_empty(), "no refusal wrote a release");
+    assert!(!t.config.storage.data_dir.join("blobs").join("datasets").exists(), "no refusal wrote a file");
+
+    // The held-out rollout is never taken by a filter either; a duplicate is refused.
+    let res = api.post(t.url("/api/v1/datasets")).json(&with("filter", json!({"task": "pouring"}))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED);
+    let (dup, _, message) = post(base()).await;
+    assert_eq!(dup, StatusCode::CONFLICT, "{message}");
+    let m = wait_published(&t, "mine", "1.0.0", Duration::from_secs(60)).await;
+    let ids: BTreeSet<&str> = m.split_episodes.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids, BTreeSet::from([a.as_str(), b.as_str()]));
+    let (dup, _, message) = post(base()).await;
+    assert_eq!((dup, message.contains("already exists")), (StatusCode::CONFLICT, true), "{message}");
+    // Include-only releases take exactly the listed ids.
+    let mut only = release_request("single", "0.1.0", serde_json::Value::Null);
+    only["include"] = json!([slow]);
+    let res = api.post(t.url("/api/v1/datasets")).json(&only).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
+    let m = wait_published(&t, "single", "0.1.0", Duration::from_secs(60)).await;
+    assert_eq!(m.split_episodes.iter().map(|e| e.id.clone()).collect::<Vec<_>>(), vec![slow.clone()]);
+
+    // The catalogue API refuses unknown filters and bad paging.
+    for (q, says) in [("tsak=pouring", "unknown field"), ("limit=0", "limit"), ("cursor=zzz", "cursor"), ("success=maybe", "success"), ("release=nope", "name@version")] {
+        let (status, _, message) = json_error(api.get(t.url(&format!("/api/v1/episodes?{q}"))).send().await.unwrap()).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{q}: {message}");
+        assert!(message.contains(says), "{q}: {message}");
+    }
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_build_killed_half_way_leaves_nothing_published_and_no_files() {
+    let mut t = TestServer::start_with(|c| c.release_stale_ms = 1_000).await;
+    let (_, robot) = t.register_robot("cell", &["pouring"]).await;
+    for _ in 0..40 {
+        upload(&t, &robot, "pouring", 400, &[]).await;
+    }
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let at = t.token_for(&admin).await;
+    let res = t.api(&at).post(t.url("/api/v1/datasets")).json(&release_request("big", "1.0.0", json!({}))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED);
+    let info: ReleaseInfo = res.json().await.unwrap();
+    assert_eq!(info.state, ReleaseState::Building);
+    // Wait until it has written something, then stop the server under it.
+    let prefix = t.store().release("big", "1.0.0").await.unwrap().unwrap().blob_prefix;
+    let dir = t.config.storage.data_dir.join("blobs").join(&prefix);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !dir.join("mcap").exists() {
+        assert!(Instant::now() < deadline, "the build wrote nothing");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    t.stop_server().await;
+    t.start_again().await;
+    let r = t.store().release("big", "1.0.0").await.unwrap();
+    assert!(r.as_ref().is_none_or(|r| r.state != ReleaseState::Published), "the interrupted build was not published: {r:?}");
+    // The reaper finds the dead build within a few heartbeats and removes what it wrote.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let all = t.store().releases(true).await.unwrap();
+        if all.iter().all(|r| r.state == ReleaseState::Failed) && !dir.exists() {
+            assert!(all[0].error.contains("interrupted"), "{}", all[0].error);
+            break;
+        }
+        assert!(Instant::now() < deadline, "the dead build was not cleaned up: {all:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(reqwest::get(t.url("/datasets/big/1.0.0")).await.unwrap().status(), StatusCode::NOT_FOUND);
+    let listed: Vec<ReleaseInfo> = reqwest::get(t.url("/api/v1/datasets")).await.unwrap().json().await.unwrap();
+    assert!(listed.is_empty());
+    // A failed build does not hold its name and version.
+    let res = t.api(&at).post(t.url("/api/v1/datasets")).json(&release_request("big", "1.0.0", json!({}))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED);
+    let m = wait_published(&t, "big", "1.0.0", Duration::from_secs(120)).await;
+    assert_eq!(m.split_episodes.len(), 40);
+    t.stop().await;
+}
+
+/// A deterministic attribute of bulk episode `i`.
+fn pick<'a>(i: u64, salt: u64, options: &[&'a str]) -> &'a str {
+    options[((i.wrapping_mul(2_654_435_761) ^ salt.wrapping_mul(40_503)) % options.len() as u64) as usize]
+}
+
+#[tokio::test]
+async fn catalogue_filters_return_exactly_the_matching_episodes() {
+    let t = TestServer::start().await;
+    let (r1, _) = t.register_robot("alpha", &["pouring", "scooping"]).await;
+    let (r2, _) = t.register_robot("beta", &["pouring", "scooping"]).await;
+    const N: u64 = 600;
+    const DAY: i64 = 86_400_000;
+    let start = 1_767_225_600_000i64; // 2026-01-01T00:00:00Z
+    struct Row {
+        id: String,
+        robot: i64,
+        task: &'static str,
+        source: &'static str,
+        material: &'static str,
+        location: &'static str,
+        success: Option<bool>,
+        reward: f64,
+        steps: i64,
+        qa: &'static str,
+        created: i64,
+    }
+    let rows: Vec<Row> = (0..N)
+        .map(|i| Row {
+            id: format!("00000000-0000-4000-8000-{i:012}"),
+            robot: if i % 3 == 0 { r2 } else { r1 },
+            task: pick(i, 1, &["pouring", "scooping"]),
+            source: pick(i, 2, &["expert", "policy", "teleop", "replay"]),
+            material: pick(i, 3, &["beans", "rice", "water"]),
+            location: pick(i, 4, &["front-left", "front-centre", "back-right"]),
+            success: [Some(true), Some(false), None][(i % 3) as usize],
+            reward: (i % 50) as f64,
+            steps: 10 + (i % 200) as i64,
+            qa: pick(i, 5, &["passed", "passed", "failed"]),
+            // Several episodes share a timestamp: paging must not lose or repeat them.
+            created: start + (i as i64 / 4) * (DAY / 10),
+        })
+        .collect();
+    let values: Vec<String> = rows
+        .iter()
+        .map(|r| {
+            format!(
+                "('{}', {}, '{}', '{}', 'actor-{}', 'white-square-bowl', '{}', '{}', {}, {}, 1000, {}, 10, 100, 'x', 'nowhere', '{}', '', '{{}}', {})",
+                r.id,
+                r.robot,
+                r.task,
+                r.source,
+                r.source,
+                r.material,
+                r.location,
+                r.success.map(|s| if s { "TRUE" } else { "FALSE" }).unwrap_or("NULL"),
+                r.reward,
+                r.steps,
+                r.qa,
+                r.created
+            )
+        })
+        .collect();
+    for chunk in values.chunks(200) {
+        t.execute_sql(&format!(
+            "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, success, reward_g, duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at) VALUES {}",
+            chunk.join(", ")
+        ))
+        .await;
+    }
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let api = t.api(&t.token_for(&admin).await);
+    type Pred = Box<dyn Fn(&Row) -> bool>;
+    let day = move |d: i64| start + d * DAY;
+    let cases: Vec<(&str, Pred)> = vec![
+        ("", Box::new(|_| true)),
+        ("task=pouring", Box::new(|r| r.task == "pouring")),
+        ("task=scooping&source=teleop", Box::new(|r| r.task == "scooping" && r.source == "teleop")),
+        ("material=rice&location=back-right", Box::new(|r| r.material == "rice" && r.location == "back-right")),
+        ("success=true", Box::new(|r| r.success == Some(true))),
+        ("success=false&qa=failed", Box::new(|r| r.success == Some(false) && r.qa == "failed")),
+        ("reward_min=10&reward_max=20", Box::new(|r| (10.0..=20.0).contains(&r.reward))),
+        ("steps_min=150", Box::new(|r| r.steps >= 150)),
+        ("steps_max=40&task=pouring", Box::new(|r| r.steps <= 40 && r.task == "pouring")),
+        ("robot=beta", Box::new(move |r| r.robot == r2)),
+        (Box::leak(format!("robot={r1}&source=expert").into_boxed_str()), Box::new(move |r| r.robot == r1 && r.source == "expert")),
+        ("actor=actor-replay", Box::new(|r| r.source == "replay")),
+        ("cell_class=panda-sim&qa=passed", Box::new(|r| r.qa == "passed")),
+        ("from=2026-01-03&to=2026-01-05", Box::new(move |r| r.created >= day(2) && r.created < day(5))),
+        ("to=2026-01-01", Box::new(move |r| r.created < day(1))),
+    ];
+    for (query, pred) in cases {
+        let expected: BTreeSet<String> = rows.iter().filter(|r| pred(r)).map(|r| r.id.clone()).collect();
+        // Page through with an odd page size; every episode once, newest first.
+        let mut got: Vec<portal_protocol::api::EpisodeInfo> = Vec::new();
+        let mut cursor: Option<String> = None;
+        loop {
+            let mut url = format!("/api/v1/episodes?limit=37&{query}");
+            if let Some(c) = &cursor {
+                url.push_str(&format!("&cursor={c}"));
+            }
+            let res = api.get(t.url(&url)).send().await.unwrap();
+            assert_eq!(res.status(), StatusCode::OK, "{url}");
+            let page: EpisodePage = res.json().await.unwrap();
+            got.extend(page.episodes);
+            match page.next_cursor {
+                Some(c) => cursor = Some(c),
+                None => break,
+            }
+        }
+        let ids: Vec<String> = got.iter().map(|e| e.id.clone()).collect();
+        let unique: BTreeSet<String> = ids.iter().cloned().collect();
+        assert_eq!(unique.len(), ids.len(), "{query}: no episode twice");
+        assert_eq!(unique, expected, "{query}");
+        assert!(got.windows(2).all(|w| (w[0].created_at, &w[0].id) > (w[1].created_at, &w[1].id)), "{query}: newest first");
+    }
+    // Researchers see none of it (nothing is released); nor do visitors.
+    let researcher = t.create_user("r@example.org", Role::Researcher).await;
+    let page: EpisodePage = t.api(&t.token_for(&researcher).await).get(t.url("/api/v1/episodes")).send().await.unwrap().json().await.unwrap();
+    assert!(page.episodes.is_empty());
+    let page: EpisodePage = reqwest::get(t.url("/api/v1/episodes")).await.unwrap().json().await.unwrap();
+    assert!(page.episodes.is_empty());
+    let (status, _) = t.browser().get_text(&format!("/episodes/{}", rows[0].id)).await;
+    assert_eq!(status, StatusCode::NOT_FOUND);
+    t.stop().await;
+}

@@ -1,0 +1,185 @@
+//! View models of the episode catalogue and dataset release pages.
+
+use askama::Template;
+use askama_web::WebTemplate;
+
+use crate::Layout;
+use crate::pages::FormErrors;
+
+/// One release in a list.
+#[derive(Debug, Clone)]
+pub struct ReleaseRow {
+    pub name: String,
+    pub version: String,
+    pub href: String,
+    pub state: String,
+    pub license: String,
+    pub episodes: u64,
+    pub size: String,
+    pub tasks: String,
+    pub when: String,
+    /// "stage: done of total" while building.
+    pub progress: String,
+    pub error: String,
+}
+
+/// Demonstrations recorded for the starter release, per task.
+#[derive(Debug, Clone)]
+pub struct StarterRow {
+    pub task: String,
+    pub recorded: u32,
+    pub wanted: u32,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "datasets.html")]
+pub struct DatasetsPage {
+    pub layout: Layout,
+    pub releases: Vec<ReleaseRow>,
+    /// Builds in progress (admins also see failed ones).
+    pub building: Vec<ReleaseRow>,
+    pub starter: Vec<StarterRow>,
+    pub admin: bool,
+}
+
+/// TOTO Table 1, one task.
+#[derive(Debug, Clone)]
+pub struct StatRow {
+    pub task: String,
+    pub episodes: u64,
+    pub train: u64,
+    pub validation: u64,
+    pub frames: u64,
+    pub length: String,
+    pub success: String,
+    pub reward: String,
+    pub sources: String,
+    pub materials: String,
+    pub locations: String,
+    pub targets: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct FileRow {
+    pub path: String,
+    pub href: String,
+    pub size: String,
+    pub sha256: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct CardSection {
+    pub title: String,
+    pub text: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "release.html")]
+pub struct ReleasePage {
+    pub layout: Layout,
+    pub row: ReleaseRow,
+    pub published: bool,
+    pub sections: Vec<CardSection>,
+    pub stats: Vec<StatRow>,
+    pub previous: Option<String>,
+    pub added: Vec<String>,
+    pub removed: Vec<String>,
+    pub files: Vec<FileRow>,
+    pub manifest_href: String,
+    pub sums_href: String,
+    pub catalogue_href: String,
+    pub validation_percent: u8,
+    /// The `curl` line that fetches every file.
+    pub download_script: String,
+}
+
+/// One episode as the catalogue lists it.
+#[derive(Debug, Clone)]
+pub struct CatalogueRow {
+    pub id: String,
+    pub href: String,
+    pub when: String,
+    pub task: String,
+    pub robot: String,
+    pub source: String,
+    pub actor: String,
+    pub conditions: String,
+    pub reward: String,
+    pub success: &'static str,
+    pub duration: String,
+    pub size: String,
+    pub qa_status: String,
+    pub qa_detail: String,
+    pub has_video: bool,
+}
+
+/// The catalogue filter form's current values (blank: not filtered).
+#[derive(Debug, Clone, Default)]
+pub struct CatalogueFilters {
+    pub task: String,
+    pub cell_class: String,
+    pub robot: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub source: String,
+    pub success: String,
+    pub reward_min: String,
+    pub reward_max: String,
+    pub steps_min: String,
+    pub steps_max: String,
+    pub actor: String,
+    pub qa: String,
+    pub from: String,
+    pub to: String,
+    pub release: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "episodes.html")]
+pub struct CataloguePage {
+    pub layout: Layout,
+    pub filters: CatalogueFilters,
+    pub tasks: Vec<&'static str>,
+    pub sources: Vec<&'static str>,
+    pub episodes: Vec<CatalogueRow>,
+    pub next_href: Option<String>,
+    pub admin: bool,
+    /// What the viewer sees ("every episode", "released episodes and your takes", ...).
+    pub scope: &'static str,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "episode.html")]
+pub struct EpisodePage {
+    pub layout: Layout,
+    pub row: CatalogueRow,
+    pub metadata: Vec<(String, String)>,
+    pub sha256: String,
+    pub admin: bool,
+}
+
+/// The release form's values, kept when it comes back with errors.
+#[derive(Debug, Clone, Default)]
+pub struct ReleaseFormValues {
+    pub name: String,
+    pub version: String,
+    pub license: String,
+    pub sections: Vec<(&'static str, &'static str, String)>,
+    pub filters: CatalogueFilters,
+    pub only_included: bool,
+    pub include: String,
+    pub exclude: String,
+    pub validation_percent: String,
+}
+
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/datasets.html")]
+pub struct AdminDatasetsPage {
+    pub layout: Layout,
+    pub releases: Vec<ReleaseRow>,
+    pub form: ReleaseFormValues,
+    pub errors: FormErrors,
+    pub tasks: Vec<&'static str>,
+    pub sources: Vec<&'static str>,
+}
