@@ -210,9 +210,15 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
     // Every file downloads and matches its checksum; ranges are honoured.
     let dir = tempfile::tempdir().unwrap();
     let files = download_all(&t, &m, dir.path()).await;
-    for path in ["README.md", "lerobot/meta/info.json", "lerobot/meta/stats.json", "lerobot/meta/tasks.parquet",
-                 "lerobot/meta/episodes/chunk-000/file-000.parquet", "lerobot/data/chunk-000/file-000.parquet",
-                 "lerobot/videos/observation.images.front/chunk-000/file-000.mp4"] {
+    for path in [
+        "README.md",
+        "lerobot/meta/info.json",
+        "lerobot/meta/stats.json",
+        "lerobot/meta/tasks.parquet",
+        "lerobot/meta/episodes/chunk-000/file-000.parquet",
+        "lerobot/data/chunk-000/file-000.parquet",
+        "lerobot/videos/observation.images.front/chunk-000/file-000.mp4",
+    ] {
         assert!(files.contains_key(path), "{path} in {:?}", files.keys().collect::<Vec<_>>());
     }
     assert_eq!(files.keys().filter(|p| p.starts_with("mcap/")).count(), 6);
@@ -247,14 +253,21 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
     assert_eq!(res.status(), StatusCode::SEE_OTHER);
     let deadline = Instant::now() + Duration::from_secs(120);
     let extra = loop {
-        let all: EpisodePage = t.api(&at).get(t.url("/api/v1/episodes?source=expert&task=pouring")).send().await.unwrap().json().await.unwrap();
+        let all: EpisodePage =
+            t.api(&at).get(t.url("/api/v1/episodes?source=expert&task=pouring")).send().await.unwrap().json().await.unwrap();
         if let Some(e) = all.episodes.iter().find(|e| !m.split_episodes.iter().any(|r| r.id == e.id)) {
             break e.id.clone();
         }
         assert!(Instant::now() < deadline, "the extra demonstration never arrived");
         tokio::time::sleep(Duration::from_millis(300)).await;
     };
-    let res = t.api(&at).post(t.url("/api/v1/datasets")).json(&release_request("toto-sim", "1.1.0", json!({"source": "expert"}))).send().await.unwrap();
+    let res = t
+        .api(&at)
+        .post(t.url("/api/v1/datasets"))
+        .json(&release_request("toto-sim", "1.1.0", json!({"source": "expert"})))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
     let m2 = wait_published(&t, "toto-sim", "1.1.0", Duration::from_secs(120)).await;
     let log = m2.release.changelog.clone().unwrap();
@@ -336,7 +349,8 @@ async fn release_requests_are_checked_and_refusals_write_nothing() {
         assert_eq!(got, status, "{body}: {message}");
         assert!(message.contains(says), "{body}: {message}");
     }
-    let res = t.api(&t.token_for(&t.create_user("r@example.org", Role::Researcher).await).await)
+    let res = t
+        .api(&t.token_for(&t.create_user("r@example.org", Role::Researcher).await).await)
         .post(t.url("/api/v1/datasets"))
         .json(&base())
         .send()
@@ -365,7 +379,13 @@ async fn release_requests_are_checked_and_refusals_write_nothing() {
     assert_eq!(m.split_episodes.iter().map(|e| e.id.clone()).collect::<Vec<_>>(), vec![slow.clone()]);
 
     // The catalogue API refuses unknown filters and bad paging.
-    for (q, says) in [("tsak=pouring", "unknown field"), ("limit=0", "limit"), ("cursor=zzz", "cursor"), ("success=maybe", "success"), ("release=nope", "name@version")] {
+    for (q, says) in [
+        ("tsak=pouring", "unknown field"),
+        ("limit=0", "limit"),
+        ("cursor=zzz", "cursor"),
+        ("success=maybe", "success"),
+        ("release=nope", "name@version"),
+    ] {
         let (status, _, message) = json_error(api.get(t.url(&format!("/api/v1/episodes?{q}"))).send().await.unwrap()).await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{q}: {message}");
         assert!(message.contains(says), "{q}: {message}");
@@ -537,7 +557,8 @@ async fn catalogue_filters_return_exactly_the_matching_episodes() {
     }
     // Researchers see none of it (nothing is released); nor do visitors.
     let researcher = t.create_user("r@example.org", Role::Researcher).await;
-    let page: EpisodePage = t.api(&t.token_for(&researcher).await).get(t.url("/api/v1/episodes")).send().await.unwrap().json().await.unwrap();
+    let page: EpisodePage =
+        t.api(&t.token_for(&researcher).await).get(t.url("/api/v1/episodes")).send().await.unwrap().json().await.unwrap();
     assert!(page.episodes.is_empty());
     let page: EpisodePage = reqwest::get(t.url("/api/v1/episodes")).await.unwrap().json().await.unwrap();
     assert!(page.episodes.is_empty());

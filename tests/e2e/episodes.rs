@@ -510,4 +510,3 @@ async fn the_worker_retries_an_upload_until_the_server_is_back() {
     assert_eq!(t.store().episode(&id).await.unwrap().unwrap().sha256, sha);
     t.stop().await;
 }
-

@@ -485,7 +485,10 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     }
     let rollouts =
         t.store().episodes(portal_store::EpisodeFilter { task: Some("scooping".into()), limit: 100, ..Default::default() }).await.unwrap();
-    assert!(rollouts.iter().all(|e| e.source.as_str() == "policy"), "evaluation rollouts, the expert's too, are catalogued as policy episodes");
+    assert!(
+        rollouts.iter().all(|e| e.source.as_str() == "policy"),
+        "evaluation rollouts, the expert's too, are catalogued as policy episodes"
+    );
     let (status, page) = b.get_text(&format!("/submissions/{}", expert.id)).await;
     assert_eq!(status, StatusCode::OK);
     assert!(page.contains("Portal baseline") && !page.contains("Cancel submission"));

@@ -169,7 +169,11 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     drop(ws);
     let deadline = Instant::now() + Duration::from_secs(60);
     let episode = loop {
-        let found = t.store().episodes(EpisodeFilter { source: Some(portal_protocol::EpisodeSource::Teleop), limit: 10, ..Default::default() }).await.unwrap();
+        let found = t
+            .store()
+            .episodes(EpisodeFilter { source: Some(portal_protocol::EpisodeSource::Teleop), limit: 10, ..Default::default() })
+            .await
+            .unwrap();
         if let Some(e) = found.into_iter().next() {
             break e;
         }

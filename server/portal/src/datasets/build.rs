@@ -23,7 +23,6 @@ use sha2::{Digest, Sha256};
 use super::Plan;
 use crate::app::AppState;
 
-
 /// The builds running on this server, so shutdown can stop them.
 #[derive(Default)]
 pub struct Builds(Mutex<Vec<tokio::task::AbortHandle>>);
@@ -141,7 +140,8 @@ async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress,
     let mut frozen: Vec<ReleaseEpisode> = Vec::new();
     let mut frames: Vec<u64> = Vec::new();
     let mut writer = Some({
-        let (root, fps, tasks, cameras, robot_type) = (root.clone(), plan.fps, plan.tasks.clone(), plan.cameras.clone(), plan.robot_type.clone());
+        let (root, fps, tasks, cameras, robot_type) =
+            (root.clone(), plan.fps, plan.tasks.clone(), plan.cameras.clone(), plan.robot_type.clone());
         tokio::task::spawn_blocking(move || LeRobotWriter::new(&root, fps, tasks, cameras, &robot_type)).await??
     });
     let mut splits: BTreeMap<String, (i64, i64)> = BTreeMap::new();
@@ -221,7 +221,12 @@ async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress,
     let readme = super::card::readme(release, &stats, &changelog, &plan);
     let key = format!("{}/README.md", release.blob_prefix);
     app.blobs.put(&key, readme.clone().into_bytes().into()).await?;
-    files.push(ReleaseFile { path: "README.md".into(), bytes: readme.len() as i64, sha256: hex::encode(Sha256::digest(readme.as_bytes())), blob_key: key });
+    files.push(ReleaseFile {
+        path: "README.md".into(),
+        bytes: readme.len() as i64,
+        sha256: hex::encode(Sha256::digest(readme.as_bytes())),
+        blob_key: key,
+    });
     files.sort_by(|a, b| a.path.cmp(&b.path));
 
     let mut validation_sets: BTreeMap<String, Vec<(String, String)>> = BTreeMap::new();

@@ -22,12 +22,17 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
     let mut out = String::new();
     let w = &mut out;
     let _ = writeln!(w, "# {} {}\n", release.name, release.version);
-    let _ = writeln!(w, "Licence: `{}`. Published by the Robot Benchmark Portal. Files and their SHA-256 are listed in `SHA256SUMS`.\n", release.license);
+    let _ = writeln!(
+        w,
+        "Licence: `{}`. Published by the Robot Benchmark Portal. Files and their SHA-256 are listed in `SHA256SUMS`.\n",
+        release.license
+    );
     for (title, text) in card.sections() {
         let _ = writeln!(w, "## {title}\n\n{}\n", text.trim());
     }
     let _ = writeln!(w, "## Statistics\n");
-    let _ = writeln!(w, "| task | episodes | train | validation | mean length | success | mean reward | collection | materials | locations |");
+    let _ =
+        writeln!(w, "| task | episodes | train | validation | mean length | success | mean reward | collection | materials | locations |");
     let _ = writeln!(w, "|---|---|---|---|---|---|---|---|---|---|");
     for s in stats {
         let _ = writeln!(
@@ -76,7 +81,9 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
         fps = plan.fps,
         cams = plan.cameras.join(", "),
         name = release.name,
-        pct = serde_json::from_str::<portal_protocol::dataset::Selection>(&release.selection).map(|s| s.validation_percent).unwrap_or(super::DEFAULT_VALIDATION_PERCENT),
+        pct = serde_json::from_str::<portal_protocol::dataset::Selection>(&release.selection)
+            .map(|s| s.validation_percent)
+            .unwrap_or(super::DEFAULT_VALIDATION_PERCENT),
     );
     out
 }

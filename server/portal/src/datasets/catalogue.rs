@@ -88,9 +88,8 @@ pub async fn filter_seen_by(store: &dyn Store, visible_to: Option<i64>, q: &Epis
     let release_id = match q.release.as_deref() {
         None => None,
         Some(r) => {
-            let (name, version) = r
-                .split_once('@')
-                .ok_or_else(|| AppError::BadRequest("`release` is name@version, e.g. toto-sim@1.0.0".into()))?;
+            let (name, version) =
+                r.split_once('@').ok_or_else(|| AppError::BadRequest("`release` is name@version, e.g. toto-sim@1.0.0".into()))?;
             let found = store.release(name, version).await?.filter(|r| r.state == ReleaseState::Published);
             Some(found.ok_or_else(|| AppError::NotFound(format!("no published release {name} {version}")))?.id)
         }

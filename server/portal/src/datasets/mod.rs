@@ -44,7 +44,9 @@ pub struct Plan {
 /// Checks what an admin typed: name, semantic version, SPDX licence, the seven card sections.
 pub fn check_request(new: &NewRelease) -> AppResult<(semver::Version, u8)> {
     if !valid_dataset_name(&new.name) {
-        return Err(AppError::Invalid("a dataset name is 1 to 64 lowercase letters, digits and dashes, starting with a letter or digit".into()));
+        return Err(AppError::Invalid(
+            "a dataset name is 1 to 64 lowercase letters, digits and dashes, starting with a letter or digit".into(),
+        ));
     }
     let version = semver::Version::parse(new.version.trim()).map_err(|e| {
         AppError::Invalid(format!("{:?} is not a semantic version (MAJOR.MINOR.PATCH, e.g. 1.0.0): {e}", truncate(&new.version, 40)))
@@ -430,7 +432,8 @@ mod tests {
         let again = assign_splits("toto-sim", 20, &eps, &earlier);
         assert!(again[..10].iter().all(|s| *s == DataSplit::Validation));
         // Two episodes of a task: one of each, whatever the hash says.
-        let two = [episode("00000000-0000-4000-8000-000000000001", "scooping"), episode("00000000-0000-4000-8000-000000000002", "scooping")];
+        let two =
+            [episode("00000000-0000-4000-8000-000000000001", "scooping"), episode("00000000-0000-4000-8000-000000000002", "scooping")];
         let s = assign_splits("x", 1, &two, &HashMap::new());
         assert!(s.contains(&DataSplit::Train) && s.contains(&DataSplit::Validation));
         assert_eq!(assign_splits("x", 50, &two[..1], &HashMap::new()).len(), 1);

@@ -72,14 +72,13 @@ async fn round(app: &AppState, wanted: u32, asked: &mut HashMap<i64, (i64, Insta
         return Ok(true);
     }
     let now = portal_store::now_millis();
-    let cells: Vec<portal_store::Robot> = app
-        .store
-        .robots()
-        .await?
-        .into_iter()
-        .filter(|r| r.sim && app.workers.is_connected_here(r.id) && r.status(now, app.robot_stale_after_ms()) == RobotStatus::Idle)
-        .collect();
+    let cells: Vec<portal_store::Robot> =
+        app.store.robots().await?.into_iter().filter(|r| r.sim && app.workers.is_connected_here(r.id)).collect();
+    // Every task a simulated cell runs is in the release; requests go to idle cells only, so
+    // evaluation always comes first.
     let tasks: Vec<Task> = Task::ALL.into_iter().filter(|t| cells.iter().any(|c| c.runs(*t))).collect();
+    let cells: Vec<portal_store::Robot> =
+        cells.into_iter().filter(|r| r.status(now, app.robot_stale_after_ms()) == RobotStatus::Idle).collect();
     if tasks.is_empty() {
         return Ok(false);
     }
@@ -94,6 +93,8 @@ async fn round(app: &AppState, wanted: u32, asked: &mut HashMap<i64, (i64, Insta
         for e in recorded.iter().filter(|e| e.actor == "scripted-expert") {
             by_seed.entry(e.seed.unwrap_or_default()).or_default().push(e);
         }
+        // An answered request frees its cell.
+        asked.retain(|seed, _| !by_seed.contains_key(seed));
         // Seeds in order; a seed whose demonstration failed QA is passed over, not retried.
         let (mut taken, mut missing) = (Vec::new(), Vec::new());
         for seed in &seeds {

@@ -135,7 +135,9 @@ pub async fn file(
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
     let filename = f.path.rsplit('/').next().unwrap_or("file").to_owned();
     // Published files never change: they may be cached for good.
-    let mut res = crate::spool::ranged(&app.blobs, &f.blob_key, range, content_type(&f.path), "public, max-age=31536000, immutable", &filename).await?;
+    let mut res =
+        crate::spool::ranged(&app.blobs, &f.blob_key, range, content_type(&f.path), "public, max-age=31536000, immutable", &filename)
+            .await?;
     res.headers_mut().insert("x-content-sha256", HeaderValue::from_str(&f.sha256).expect("hex is header-safe"));
     Ok(res)
 }
@@ -175,7 +177,12 @@ pub async fn api_show(
     Ok(Json(ReleaseManifest {
         files: files
             .iter()
-            .map(|f| ManifestFile { path: f.path.clone(), bytes: f.bytes as u64, sha256: f.sha256.clone(), url: views::release_file_href(&r, &f.path) })
+            .map(|f| ManifestFile {
+                path: f.path.clone(),
+                bytes: f.bytes as u64,
+                sha256: f.sha256.clone(),
+                url: views::release_file_href(&r, &f.path),
+            })
             .collect(),
         split_episodes: episodes
             .into_iter()
@@ -205,10 +212,15 @@ pub async fn api_show(
         (status = 202, body = ReleaseInfo, description = "building"),
         (status = 409, body = portal_protocol::api::ErrorBody, description = "this name and version exists or is being built"),
         (status = 422, body = portal_protocol::api::ErrorBody, description = "invalid name, version, licence or card; an empty selection; a held-out condition")))]
-pub async fn api_create(State(app): State<AppState>, CurrentUser(me): CurrentUser, ApiJson(new): ApiJson<NewRelease>) -> AppResult<Response> {
+pub async fn api_create(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    ApiJson(new): ApiJson<NewRelease>,
+) -> AppResult<Response> {
     let r = datasets::start(&app, Some(&me), new).await?;
     let mut res = (StatusCode::ACCEPTED, Json(views::release_info(&r))).into_response();
-    res.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/api/v1/datasets/{}/{}", r.name, r.version)).expect("ascii"));
+    res.headers_mut()
+        .insert(header::LOCATION, HeaderValue::from_str(&format!("/api/v1/datasets/{}/{}", r.name, r.version)).expect("ascii"));
     Ok(res)
 }
 
@@ -224,15 +236,8 @@ const SECTIONS: [(&str, &str); 7] = [
 
 fn blank_form() -> ReleaseFormValues {
     let card = datasets::starter::card();
-    let texts = [
-        card.motivation,
-        card.composition,
-        card.collection_process,
-        card.preprocessing,
-        card.uses,
-        card.distribution,
-        card.maintenance,
-    ];
+    let texts =
+        [card.motivation, card.composition, card.collection_process, card.preprocessing, card.uses, card.distribution, card.maintenance];
     ReleaseFormValues {
         license: "CC-BY-4.0".into(),
         sections: SECTIONS.iter().zip(texts).map(|((n, t), x)| (*n, *t, x)).collect(),
@@ -338,7 +343,12 @@ fn to_request(f: &ReleaseFormValues) -> Result<NewRelease, String> {
     })
 }
 
-pub async fn admin_create(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser, body: Bytes) -> AppResult<Response> {
+pub async fn admin_create(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+    body: Bytes,
+) -> AppResult<Response> {
     let form = parse_form(&body);
     let outcome = match to_request(&form) {
         Ok(new) => datasets::start(&app, Some(&me), new).await.map_err(|e| (e.status(), e.to_string())),
@@ -348,7 +358,12 @@ pub async fn admin_create(State(app): State<AppState>, ctx: RequestContext, Curr
         Ok(r) => Ok(redirect_with_flash(
             &views::release_href(&r),
             FlashKind::Info,
-            &format!("Building {} {} from {} episodes; it is published when the build finishes.", r.name, r.version, r.progress_total.max(0)),
+            &format!(
+                "Building {} {} from {} episodes; it is published when the build finishes.",
+                r.name,
+                r.version,
+                r.progress_total.max(0)
+            ),
         )),
         Err((status, why)) if status.is_client_error() => {
             let mut errors = FormErrors::default();

@@ -13,10 +13,10 @@ use portal_web::datasets::{CataloguePage, EpisodePage as EpisodePageView};
 
 use crate::app::AppState;
 use crate::context::{RequestContext, redirect_with_flash};
+use crate::datasets::catalogue;
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
 use crate::workers::Command;
-use crate::datasets::catalogue;
 use crate::{episodes, views};
 
 /// Upload of one episode recording by the robot that made it.
@@ -59,7 +59,11 @@ pub async fn upload(
 /// everyone else the episodes of published releases (and an operator their own takes).
 #[utoipa::path(get, path = "/api/v1/episodes", tag = "episodes", params(EpisodeQuery),
     responses((status = 200, body = EpisodePage), (status = 400, body = portal_protocol::api::ErrorBody, description = "an unknown filter name or a malformed value")))]
-pub async fn list(State(app): State<AppState>, ctx: RequestContext, QueryParams(q): QueryParams<EpisodeQuery>) -> AppResult<Json<EpisodePage>> {
+pub async fn list(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    QueryParams(q): QueryParams<EpisodeQuery>,
+) -> AppResult<Json<EpisodePage>> {
     Ok(Json(catalogue::api_page(app.store.as_ref(), ctx.user(), &q).await?))
 }
 
@@ -116,7 +120,11 @@ async fn robot_names(app: &AppState) -> AppResult<std::collections::HashMap<i64,
 }
 
 /// The catalogue page: the API's filters as a form, a video preview per episode.
-pub async fn catalogue_page(State(app): State<AppState>, ctx: RequestContext, QueryParams(q): QueryParams<EpisodeQuery>) -> AppResult<CataloguePage> {
+pub async fn catalogue_page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    QueryParams(q): QueryParams<EpisodeQuery>,
+) -> AppResult<CataloguePage> {
     let (episodes, next) = catalogue::page(app.store.as_ref(), ctx.user(), &q).await?;
     let names = robot_names(&app).await?;
     let next_href = next.map(|cursor| {
@@ -151,7 +159,11 @@ pub async fn catalogue_page(State(app): State<AppState>, ctx: RequestContext, Qu
     })
 }
 
-pub async fn episode_page(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<String>) -> AppResult<EpisodePageView> {
+pub async fn episode_page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(id): PathParams<String>,
+) -> AppResult<EpisodePageView> {
     let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
     let robot = app.store.robot(e.robot_id).await?.map(|r| r.name).unwrap_or_default();
     let metadata: std::collections::BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
