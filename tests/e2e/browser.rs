@@ -472,3 +472,90 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     fits_width(c, "/teleop/episodes (phone)").await;
     t.stop().await;
 }
+
+#[tokio::test]
+async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let t = TestServer::start().await;
+    let c = &chrome.client;
+    let (_, robot) = t.register_robot("cell", &["pouring"]).await;
+    let mut ids = Vec::new();
+    for steps in [30, 45, 60] {
+        ids.push(crate::datasets::upload(&t, &robot, "pouring", steps, &[]).await);
+    }
+
+    // Before any release, the page says what there is instead.
+    c.goto(&t.url("/datasets")).await.unwrap();
+    let empty = c.find(Locator::Css(".empty-state")).await.unwrap().text().await.unwrap();
+    assert!(empty.contains("No dataset release") && empty.contains("episode catalogue"), "{empty}");
+
+    c.goto(&t.url("/signup")).await.unwrap();
+    fill(c, "#email", "curator@example.org").await;
+    fill(c, "#display_name", "Curator").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+    let me = t.store().credentials_by_email("curator@example.org").await.unwrap().unwrap().user;
+    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Admin).await.unwrap();
+
+    for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
+        c.set_window_size(width, height).await.unwrap();
+        for page in ["/admin/datasets", "/episodes"] {
+            c.goto(&t.url(page)).await.unwrap();
+            fits_width(c, &format!("{page} ({name})")).await;
+            screenshot(c, &format!("{}-{name}", page.trim_start_matches('/').replace('/', "-"))).await;
+        }
+    }
+    c.set_window_size(1280, 900).await.unwrap();
+    // The admin sees every episode in the catalogue, with filters.
+    c.goto(&t.url("/episodes?task=pouring&steps_min=40")).await.unwrap();
+    let cards = c.find_all(Locator::Css("#catalogue article")).await.unwrap();
+    assert_eq!(cards.len(), 2, "the 45- and 60-step episodes");
+
+    // A mistyped version comes back with the reason and the values kept.
+    c.goto(&t.url("/admin/datasets")).await.unwrap();
+    fill(c, "#r-name", "pour-demo").await;
+    fill(c, "#r-version", "1.0").await;
+    c.find(Locator::Css("#r-task option[value='pouring']")).await.unwrap().click().await.unwrap();
+    click(c, "#release-form button[type=submit]").await;
+    let error = c.wait().for_element(Locator::Css(".flash-error")).await.unwrap().text().await.unwrap();
+    assert!(error.contains("not a semantic version"), "{error}");
+    assert_eq!(c.find(Locator::Id("r-name")).await.unwrap().prop("value").await.unwrap().as_deref(), Some("pour-demo"));
+    fill(c, "#r-version", "1.0.0").await;
+    click(c, "#release-form button[type=submit]").await;
+    wait_for_path(c, "/datasets/pour-demo/1.0.0").await;
+    crate::datasets::wait_published(&t, "pour-demo", "1.0.0", Duration::from_secs(60)).await;
+
+    // A visitor (no account) reads the release page and finds its episodes in the catalogue.
+    c.delete_all_cookies().await.unwrap();
+    for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
+        c.set_window_size(width, height).await.unwrap();
+        for page in ["/datasets", "/datasets/pour-demo/1.0.0", "/episodes?release=pour-demo@1.0.0"] {
+            c.goto(&t.url(page)).await.unwrap();
+            fits_width(c, &format!("{page} ({name})")).await;
+            screenshot(c, &format!("{}-{name}", page.trim_start_matches('/').replace(['/', '?', '=', '@'], "-"))).await;
+        }
+    }
+    c.set_window_size(1280, 900).await.unwrap();
+    c.goto(&t.url("/datasets")).await.unwrap();
+    click(c, "#releases a[href='/datasets/pour-demo/1.0.0']").await;
+    wait_for_path(c, "/datasets/pour-demo/1.0.0").await;
+    let stats = c.find(Locator::Css("#release-stats tbody")).await.unwrap().text().await.unwrap();
+    assert!(stats.contains("pouring") && stats.contains("expert: 3"), "{stats}");
+    let files = c.find_all(Locator::Css("#release-files tbody tr")).await.unwrap();
+    assert!(files.len() >= 10, "MCAP masters, LeRobot files and the card: {}", files.len());
+    let sections = c.find_all(Locator::Css(".card-sections h3")).await.unwrap();
+    assert_eq!(sections.len(), 7, "the seven datasheet sections");
+    let changelog = c.find(Locator::Id("changelog")).await.unwrap().text().await.unwrap();
+    assert!(changelog.contains("First version: 3 episodes"), "{changelog}");
+    c.goto(&t.url("/episodes?release=pour-demo@1.0.0")).await.unwrap();
+    let cards = c.find_all(Locator::Css("#catalogue article")).await.unwrap();
+    assert_eq!(cards.len(), 3);
+    click(c, "#catalogue article h2 a").await;
+    let qa = c.wait().for_element(Locator::Id("qa-report")).await.unwrap().text().await.unwrap();
+    assert!(qa.contains("passed"), "{qa}");
+    assert!(c.find(Locator::Css("form[action$='/delete']")).await.is_err(), "visitors get no delete button");
+    fits_width(c, "/episodes/{id} (desktop)").await;
+    chrome.client.clone().close().await.unwrap();
+    t.stop().await;
+}

@@ -26,7 +26,7 @@ fn release_request(name: &str, version: &str, filter: serde_json::Value) -> serd
 }
 
 /// Uploads a synthetic recording (30 Hz, one front camera) as robot `token`; its id.
-async fn upload(t: &TestServer, token: &str, task: &str, steps: u64, overrides: &[(&str, &str)]) -> String {
+pub(crate) async fn upload(t: &TestServer, token: &str, task: &str, steps: u64, overrides: &[(&str, &str)]) -> String {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("e.mcap");
     let mut all = vec![("control_hz", "30"), ("cameras", "front")];
@@ -41,7 +41,7 @@ async fn upload(t: &TestServer, token: &str, task: &str, steps: u64, overrides: 
     id
 }
 
-async fn wait_published(t: &TestServer, name: &str, version: &str, within: Duration) -> ReleaseManifest {
+pub(crate) async fn wait_published(t: &TestServer, name: &str, version: &str, within: Duration) -> ReleaseManifest {
     let deadline = Instant::now() + within;
     loop {
         let all = t.store().releases(true).await.unwrap();

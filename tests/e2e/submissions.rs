@@ -149,7 +149,7 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     assert!(queries.iter().all(|q| q["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0) && q["actions"] == 8));
     assert_eq!(
         t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().status(),
-        StatusCode::FORBIDDEN,
+        StatusCode::NOT_FOUND,
         "researchers never get trial data"
     );
     // The owner downloads the package again, byte for byte.

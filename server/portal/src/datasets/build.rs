@@ -42,6 +42,14 @@ impl Builds {
     }
 }
 
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 #[derive(Clone)]
 struct Progress(Arc<Mutex<(&'static str, i64, i64)>>);
 
@@ -59,9 +67,11 @@ pub fn spawn(app: AppState, release: Release, plan: Plan) {
     let handle = tokio::spawn(async move {
         let progress = Progress(Arc::new(Mutex::new(("starting", 0, plan.episodes.len() as i64))));
         let cancelled = Arc::new(AtomicBool::new(false));
-        let ticker = tokio::spawn(heartbeat(app.clone(), release.id, progress.clone(), cancelled.clone()));
+        // Dropped with the build, however it ends (an abort at shutdown too): a heartbeat
+        // must never outlive its build, or the reaper would never clean up after it.
+        let _ticker = AbortOnDrop(tokio::spawn(heartbeat(app.clone(), release.id, progress.clone(), cancelled.clone())));
         let result = run(&app, &release, plan, &progress, &cancelled).await;
-        ticker.abort();
+        drop(_ticker);
         match result {
             Ok(published) => {
                 tracing::info!(release = %published.name, version = %published.version, episodes = published.episodes, bytes = published.bytes, "release published");
