@@ -381,7 +381,7 @@ impl LeRobotWriter {
                         self.videos.entry(camera.clone()).or_insert(VideoFile { encoder, frames: 0 })
                     }
                 };
-                if placements.get(&camera).is_none() {
+                if !placements.contains_key(&camera) {
                     placements.insert(camera.clone(), (*self.video_index.get(&camera).unwrap_or(&0), video.frames));
                 }
                 video.encoder.push(frame)?;

@@ -88,7 +88,11 @@ async fn main() {
             .unwrap();
     let admin = portal::accounts::sign_up(
         state.store.as_ref(),
-        portal::accounts::SignUp { email: "a@example.org".into(), display_name: "a".into(), password: "correct horse battery staple".into() },
+        portal::accounts::SignUp {
+            email: "a@example.org".into(),
+            display_name: "a".into(),
+            password: "correct horse battery staple".into(),
+        },
         Role::Admin,
         None,
     )
@@ -168,7 +172,8 @@ async fn main() {
         };
         let build_s = started.elapsed().as_secs_f64();
         assert_eq!(release.state, portal_protocol::ReleaseState::Published, "{}", release.error);
-        let lerobot: i64 = state.store.release_files(release.id).await.unwrap().iter().filter(|f| f.path.starts_with("lerobot/")).map(|f| f.bytes).sum();
+        let lerobot: i64 =
+            state.store.release_files(release.id).await.unwrap().iter().filter(|f| f.path.starts_with("lerobot/")).map(|f| f.bytes).sum();
         let mib = |b: f64| b / (1 << 20) as f64;
         println!(
             "| {n} | {:.1} MiB | {:.3} s ({:.0} MiB/s) | {:.2} s ({:.1} MiB/s) | {:.0}× | {:.1} MiB | {:.0} MiB |",
