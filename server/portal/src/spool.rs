@@ -83,7 +83,8 @@ pub async fn attachment(blobs: &BlobStore, key: &str, content_type: &'static str
 }
 
 /// Streams a stored blob inline, honouring a single HTTP byte `Range` (video players seek
-/// with them); other range forms get the whole file.
+/// with them, download tools resume with them); other range forms get the whole file. Neither
+/// is buffered, whatever its size.
 pub async fn ranged(
     blobs: &BlobStore,
     key: &str,
@@ -117,9 +118,10 @@ pub async fn ranged(
             Ok(res)
         }
         Some(RangeAnswer::Range(start, end)) => {
-            let bytes = blobs.get_range(key, start..end + 1).await.map_err(|e| AppError::Internal(e.into()))?;
-            let mut res = (StatusCode::PARTIAL_CONTENT, bytes).into_response();
+            let stream = blobs.get_range_stream(key, start..end + 1).await.map_err(|e| AppError::Internal(e.into()))?;
+            let mut res = (StatusCode::PARTIAL_CONTENT, Body::from_stream(stream)).into_response();
             common(&mut res);
+            res.headers_mut().insert(header::CONTENT_LENGTH, HeaderValue::from(end + 1 - start));
             res.headers_mut().insert(header::CONTENT_RANGE, HeaderValue::from_str(&format!("bytes {start}-{end}/{size}")).expect("ascii"));
             Ok(res)
         }

@@ -139,9 +139,15 @@ impl BlobStore {
         Ok(self.inner.head(&Self::key(key)?).await?.size)
     }
 
-    /// Bytes `range` of the object (for HTTP range requests: video players seek with them).
-    pub async fn get_range(&self, key: &str, range: std::ops::Range<u64>) -> StoreResult<Bytes> {
-        Ok(self.inner.get_range(&Self::key(key)?, range).await?)
+    /// Bytes `range` of the object as a stream, so a large range is never held in memory.
+    pub async fn get_range_stream(
+        &self,
+        key: &str,
+        range: std::ops::Range<u64>,
+    ) -> StoreResult<futures::stream::BoxStream<'static, StoreResult<Bytes>>> {
+        let options = object_store::GetOptions { range: Some(object_store::GetRange::Bounded(range)), ..Default::default() };
+        let result = self.inner.get_opts(&Self::key(key)?, options).await?;
+        Ok(result.into_stream().map(|c| c.map_err(StoreError::from)).boxed())
     }
 
     pub async fn exists(&self, key: &str) -> StoreResult<bool> {
