@@ -7,6 +7,9 @@
 //! each release is built through `POST /api/v1/datasets` and timed until it is published.
 //! Peak memory is the process's VmHWM after each build (sizes ascending, server in-process).
 
+mod common;
+use common::vm_hwm_mib;
+
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -15,17 +18,6 @@ use portal_sim::camera::RgbdFrame;
 use portal_store::NewEpisode;
 use portal_worker::recording::EpisodeRecorder;
 use sha2::{Digest, Sha256};
-
-fn vm_hwm_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .unwrap_or(f64::NAN)
-}
 
 /// One recording like a simulated cell's: the image changes every frame (a moving gradient
 /// with noise), so JPEG and H.264 do real work.

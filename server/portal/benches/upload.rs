@@ -7,22 +7,14 @@
 //! inference. Peak memory is the process's VmHWM before and after (server and client are in
 //! this process).
 
+mod common;
+use common::vm_hwm_mib;
+
 use std::io::Write;
 use std::time::Instant;
 
 use portal_protocol::{Role, Task};
 use reqwest::multipart::{Form, Part};
-
-fn vm_hwm_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .unwrap_or(f64::NAN)
-}
 
 fn make_package(path: &std::path::Path, mib: u64) {
     let model = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/fixtures/policies/valid.onnx")).unwrap();
