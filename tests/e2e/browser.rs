@@ -530,7 +530,7 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     c.delete_all_cookies().await.unwrap();
     for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
         c.set_window_size(width, height).await.unwrap();
-        for page in ["/datasets", "/datasets/pour-demo/1.0.0", "/episodes?release=pour-demo@1.0.0"] {
+        for page in ["/datasets", "/datasets/pour-demo/1.0.0", "/episodes?release=pour-demo@1.0.0", "/docs/datasets", "/docs/benchmarks"] {
             c.goto(&t.url(page)).await.unwrap();
             fits_width(c, &format!("{page} ({name})")).await;
             screenshot(c, &format!("{}-{name}", page.trim_start_matches('/').replace(['/', '?', '=', '@'], "-"))).await;

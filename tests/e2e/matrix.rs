@@ -38,6 +38,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/datasets/{name}/{version}", Min::Anyone),
     ("GET", "/datasets/{name}/{version}/SHA256SUMS", Min::Anyone),
     ("GET", "/datasets/{name}/{version}/files/{*path}", Min::Anyone),
+    ("GET", "/docs", Min::Anyone),
+    ("GET", "/docs/{page}", Min::Anyone),
     ("GET", "/login", Min::Anyone),
     ("POST", "/login", Min::Anyone),
     ("GET", "/signup", Min::Anyone),

@@ -106,3 +106,48 @@ async fn navigation_follows_the_role() {
     assert!(html.contains("href=\"/admin\"") && html.contains("href=\"/submit\""));
     assert!(html.contains("<a href=\"/robots\" aria-current=\"page\">"));
 }
+
+/// Every documentation page renders, every link between them (and from the pages that cite
+/// them) reaches a page and an anchor that exist, and nothing else is served under `/docs`.
+#[tokio::test]
+async fn the_documentation_is_served_and_its_links_resolve() {
+    let t = TestServer::start().await;
+    let b = t.browser();
+    let (status, index) = b.get_text("/docs").await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    let href = |html: &str| -> Vec<String> {
+        html.split("href=\"/docs").skip(1).filter_map(|rest| rest.split('"').next()).map(|s| format!("/docs{s}")).collect()
+    };
+    let pages: std::collections::BTreeSet<String> = href(&index).into_iter().filter(|h| h != "/docs").collect();
+    for p in ["/docs/datasets", "/docs/leaderboard", "/docs/policy-format", "/docs/scheduling", "/docs/architecture"] {
+        assert!(pages.contains(p), "{p} listed in {pages:?}");
+    }
+    let mut bodies = std::collections::BTreeMap::new();
+    for p in &pages {
+        let (status, html) = b.get_text(p).await;
+        assert_eq!(status, reqwest::StatusCode::OK, "{p}");
+        assert!(html.contains("id=\"doc\""), "{p}");
+        assert!(!html.contains("<script>alert"), "{p}");
+        bodies.insert(p.clone(), html);
+    }
+    let (_, board) = b.get_text("/leaderboard/pouring").await;
+    let mut links: Vec<(String, String)> = href(&board).into_iter().map(|l| ("/leaderboard/pouring".to_owned(), l)).collect();
+    for (from, html) in &bodies {
+        links.extend(href(html).into_iter().map(|l| (from.clone(), l)));
+    }
+    assert!(links.len() > 20, "{links:?}");
+    for (from, link) in links {
+        let (page, anchor) = link.split_once('#').map(|(p, a)| (p.to_owned(), Some(a.to_owned()))).unwrap_or((link.clone(), None));
+        if page == "/docs" {
+            continue;
+        }
+        let body = bodies.get(&page).unwrap_or_else(|| panic!("{from} links to {link}, which is not a page"));
+        if let Some(a) = anchor {
+            assert!(body.contains(&format!("id=\"{a}\"")), "{from} links to {link}, whose anchor does not exist");
+        }
+    }
+    for bad in ["/docs/nope", "/docs/..%2FREADME", "/docs/Datasets", "/docs/datasets.md"] {
+        assert_eq!(b.get(bad).await.status(), reqwest::StatusCode::NOT_FOUND, "{bad}");
+    }
+    t.stop().await;
+}

@@ -596,3 +596,25 @@ pub struct TeleopEpisodesPage {
     pub all: bool,
     pub episodes: Vec<TeleopEpisodeRow>,
 }
+
+/// One entry of a documentation page's table of contents.
+#[derive(Debug, Clone)]
+pub struct TocEntry {
+    pub level: u8,
+    pub text: String,
+    pub anchor: String,
+}
+
+/// A documentation page (`/docs/{page}`), or the index of them (`/docs`) when `html` is empty.
+#[derive(Template, WebTemplate)]
+#[template(path = "docs.html")]
+pub struct DocsPage {
+    pub layout: Layout,
+    pub title: String,
+    pub toc: Vec<TocEntry>,
+    /// Rendered from the project's own Markdown, raw HTML escaped (`portal::docs`).
+    pub html: String,
+    /// (address, title) of every page, for the index and the side list.
+    pub pages: Vec<(String, String)>,
+    pub current: String,
+}

@@ -15,6 +15,7 @@ pub mod cli;
 pub mod config;
 pub mod context;
 pub mod datasets;
+pub mod docs;
 pub mod episodes;
 pub mod error;
 pub mod evaluation;

@@ -7,6 +7,7 @@ mod admin;
 mod api;
 mod auth;
 mod datasets;
+mod docs;
 mod episodes;
 mod ops;
 mod pages;
@@ -90,6 +91,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/datasets/{name}/{version}", Public, get(datasets::release_page))
         .add(M::GET, "/datasets/{name}/{version}/SHA256SUMS", Public, get(datasets::sums))
         .add(M::GET, "/datasets/{name}/{version}/files/{*path}", Public, get(datasets::file))
+        .add(M::GET, "/docs", Public, get(docs::index))
+        .add(M::GET, "/docs/{page}", Public, get(docs::page))
         .add(M::GET, "/login", Public, get(auth::login_page))
         .add(M::POST, "/login", Public, post(auth::login))
         .add(M::GET, "/signup", Public, get(auth::signup_page))
