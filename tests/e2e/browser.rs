@@ -484,7 +484,9 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
         ids.push(crate::datasets::upload(&t, &robot, "pouring", steps, &[]).await);
     }
 
-    // Before any release, the page says what there is instead.
+    // Before any release, the pages say what there is instead.
+    let (_, home) = t.browser().get_text("/").await;
+    assert!(home.contains("no dataset release is published yet") && home.contains("href=\"/episodes\""), "{home}");
     c.goto(&t.url("/datasets")).await.unwrap();
     let empty = c.find(Locator::Css(".empty-state")).await.unwrap().text().await.unwrap();
     assert!(empty.contains("No dataset release") && empty.contains("episode catalogue"), "{empty}");
@@ -525,6 +527,9 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     click(c, "#release-form button[type=submit]").await;
     wait_for_path(c, "/datasets/pour-demo/1.0.0").await;
     crate::datasets::wait_published(&t, "pour-demo", "1.0.0", Duration::from_secs(60)).await;
+
+    let (_, home) = t.browser().get_text("/").await;
+    assert!(home.contains("href=\"/datasets/pour-demo/1.0.0\""), "the home page points at the release: {home}");
 
     // A visitor (no account) reads the release page and finds its episodes in the catalogue.
     c.delete_all_cookies().await.unwrap();

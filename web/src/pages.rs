@@ -27,6 +27,10 @@ pub struct HomePage {
     pub layout: Layout,
     pub tasks: Vec<TaskSummary>,
     pub robots: Vec<RobotSummary>,
+    /// The newest published release: (name and version, address).
+    pub latest_release: Option<(String, String)>,
+    /// While the starter release is recorded: demonstrations recorded and wanted, all tasks.
+    pub starter: Option<(u32, u32)>,
 }
 
 #[derive(Template, WebTemplate)]

@@ -47,7 +47,15 @@ pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult
             RobotSummary { name: row.name, kind: row.kind.into(), tasks: row.tasks, status: row.status }
         })
         .collect();
-    Ok(HomePage { layout: ctx.layout("Home"), tasks, robots })
+    let latest_release = app
+        .store
+        .releases(false)
+        .await?
+        .into_iter()
+        .next()
+        .map(|r| (format!("{} {}", r.name, r.version), crate::views::release_href(&r)));
+    let starter = app.starter.get().map(|p| p.iter().fold((0, 0), |(d, w), (_, done, wanted)| (d + done, w + wanted)));
+    Ok(HomePage { layout: ctx.layout("Home"), tasks, robots, latest_release, starter })
 }
 
 /// The first task's board; each board links to the others.
