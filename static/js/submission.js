@@ -47,6 +47,9 @@ function apply(s) {
   const state = document.getElementById("submission-state");
   state.textContent = s.state;
   state.className = `status state-${s.state}`;
+  // Once nothing is left to run, there is nothing to cancel.
+  const cancel = document.querySelector("form[action$='/cancel']");
+  if (cancel && !["validating", "queued", "running"].includes(s.state)) cancel.remove();
   document.getElementById("submission-queue").textContent =
     s.queue_position === null ? "—" : `${s.queue_position} trials ahead; next start about ${new Date(s.estimated_start).toLocaleTimeString()}`;
   if (s.offline) {

@@ -267,6 +267,23 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
     let (at, ready) = (seeked[0].as_f64().unwrap(), seeked[1].as_f64().unwrap());
     assert!((at - 6.0).abs() < 0.6 && ready >= 1.0, "seeked to {at} (readyState {ready})");
     screenshot(c, "submission-video").await;
+
+    // Cancelled elsewhere (a script with the owner's token): the open page follows, and its
+    // Cancel button goes without a reload.
+    assert!(c.find(Locator::Css("form[action$='/cancel']")).await.is_ok(), "a running submission can be cancelled");
+    let id = c.current_url().await.unwrap().path().trim_start_matches("/submissions/").to_owned();
+    let ada = t.store().credentials_by_email("ada@example.org").await.unwrap().unwrap().user;
+    let res = t.api(&t.token_for(&ada).await).post(t.url(&format!("/api/v1/submissions/{id}/cancel"))).send().await.unwrap();
+    assert!(res.status().is_success(), "{}", res.status());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let state = c.find(Locator::Id("submission-state")).await.unwrap().text().await.unwrap();
+        if state == "cancelled" && c.find(Locator::Css("form[action$='/cancel']")).await.is_err() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the live page still says {state} or still offers Cancel");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }
