@@ -566,3 +566,51 @@ async fn catalogue_filters_return_exactly_the_matching_episodes() {
     assert_eq!(status, StatusCode::NOT_FOUND);
     t.stop().await;
 }
+
+#[tokio::test]
+async fn a_build_that_fails_records_why_and_leaves_no_files() {
+    let t = TestServer::start().await;
+    let (_, robot) = t.register_robot("cell", &["pouring"]).await;
+    let mut good = Vec::new();
+    for _ in 0..5 {
+        good.push(upload(&t, &robot, "pouring", 30, &[]).await);
+    }
+    let bad = upload(&t, &robot, "pouring", 30, &[]).await;
+    // The master of the newest episode (last in its split, so the build has written files by
+    // then) changes behind the catalogue's back (disk corruption, a tampered bucket): the
+    // build must notice, publish nothing and delete what it wrote.
+    let key = t.store().episode(&bad).await.unwrap().unwrap().blob_key.clone();
+    let blobs = t.config.storage.data_dir.join("blobs");
+    std::fs::write(blobs.join(&key), b"not the recording that was catalogued").unwrap();
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let api = t.api(&t.token_for(&admin).await);
+    let res = api.post(t.url("/api/v1/datasets")).json(&release_request("broken", "1.0.0", json!({}))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let failed = loop {
+        let r = t.store().releases(true).await.unwrap().into_iter().next().unwrap();
+        if r.state != ReleaseState::Building {
+            break r;
+        }
+        assert!(Instant::now() < deadline, "the build neither failed nor finished");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(failed.state, ReleaseState::Failed);
+    assert!(failed.error.contains(&bad) && failed.error.contains("no longer matches"), "{}", failed.error);
+    assert!(!blobs.join(&failed.blob_prefix).exists(), "the failed build's files are gone");
+    // Admins see why; nobody else sees it at all.
+    let listed: Vec<ReleaseInfo> = api.get(t.url("/api/v1/datasets")).send().await.unwrap().json().await.unwrap();
+    assert_eq!((listed.len(), listed[0].state, listed[0].error.is_some()), (1, ReleaseState::Failed, true));
+    let public: Vec<ReleaseInfo> = reqwest::get(t.url("/api/v1/datasets")).await.unwrap().json().await.unwrap();
+    assert!(public.is_empty());
+    assert_eq!(reqwest::get(t.url("/datasets/broken/1.0.0")).await.unwrap().status(), StatusCode::NOT_FOUND);
+    // Without the damaged episode, the same name and version builds.
+    let mut again = release_request("broken", "1.0.0", json!({}));
+    again["exclude"] = json!([bad]);
+    let res = api.post(t.url("/api/v1/datasets")).json(&again).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED);
+    let m = wait_published(&t, "broken", "1.0.0", Duration::from_secs(60)).await;
+    let ids: BTreeSet<String> = m.split_episodes.iter().map(|e| e.id.clone()).collect();
+    assert_eq!(ids, good.into_iter().collect::<BTreeSet<_>>());
+    t.stop().await;
+}
