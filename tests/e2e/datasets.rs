@@ -555,6 +555,28 @@ async fn catalogue_filters_return_exactly_the_matching_episodes() {
         assert_eq!(unique, expected, "{query}");
         assert!(got.windows(2).all(|w| (w[0].created_at, &w[0].id) > (w[1].created_at, &w[1].id)), "{query}: newest first");
     }
+    // The page's next link keeps the filters and moves on by the cursor.
+    let browser = t.session_for(&admin).await;
+    let (_, first) = browser.get_text("/episodes?task=pouring&success=true&limit=7").await;
+    let next = first.split("id=\"next-page\"").next().and_then(|h| h.rsplit("href=\"").next()).and_then(|h| h.split('"').next()).unwrap();
+    // As a browser reads the attribute.
+    let next = next.replace("&#38;", "&").replace("&amp;", "&");
+    assert!(
+        next.contains("task=pouring") && next.contains("success=true") && next.contains("limit=7") && next.contains("cursor="),
+        "{next}"
+    );
+    let (status, second) = browser.get_text(&next).await;
+    assert_eq!(status, StatusCode::OK, "{next}");
+    let ids = |html: &str| html.split("data-episode-id=\"").skip(1).map(|s| s[..36].to_owned()).collect::<Vec<_>>();
+    let (a, b) = (ids(&first), ids(&second));
+    assert_eq!((a.len(), b.len()), (7, 7));
+    let expected: Vec<String> = {
+        let mut m: Vec<&Row> = rows.iter().filter(|r| r.task == "pouring" && r.success == Some(true)).collect();
+        m.sort_by(|x, y| (y.created, &y.id).cmp(&(x.created, &x.id)));
+        m.iter().take(14).map(|r| r.id.clone()).collect()
+    };
+    assert_eq!([a, b].concat(), expected, "two pages, in order, nothing repeated or skipped");
+
     // Researchers see none of it (nothing is released); nor do visitors.
     let researcher = t.create_user("r@example.org", Role::Researcher).await;
     let page: EpisodePage =

@@ -13,6 +13,8 @@
 //! - **Fan-out**: the simulated cell's camera (30 fps) to 10 watchers, one of which reads only
 //!   every 250 ms: frames delivered to each, with the process's CPU and resident memory.
 
+mod common;
+
 use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
@@ -160,14 +162,7 @@ fn cpu_seconds() -> f64 {
 }
 
 fn rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<f64>().ok())
-        .unwrap_or(0.0)
-        / 1024.0
+    common::status_mib("VmRSS")
 }
 
 #[tokio::main]

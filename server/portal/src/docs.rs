@@ -19,25 +19,30 @@ pub struct Page {
     pub html: String,
 }
 
-/// The pages, by name (the file name without `.md`), sorted.
-pub fn names() -> Vec<String> {
-    let mut names: Vec<String> =
-        DOCS.files().filter_map(|f| f.path().to_str()?.strip_suffix(".md").map(str::to_owned)).filter(|n| valid_name(n)).collect();
-    names.sort();
-    names
+/// Every page, rendered once (the files are compiled in and never change), sorted by name.
+static PAGES: std::sync::LazyLock<Vec<Page>> = std::sync::LazyLock::new(|| {
+    let mut pages: Vec<Page> = DOCS
+        .files()
+        .filter_map(|f| {
+            let name = f.path().to_str()?.strip_suffix(".md")?;
+            valid_name(name).then(|| render(name, f.contents_utf8().unwrap_or_default()))
+        })
+        .collect();
+    pages.sort_by(|a, b| a.name.cmp(&b.name));
+    pages
+});
+
+pub fn pages() -> &'static [Page] {
+    &PAGES
 }
 
 fn valid_name(name: &str) -> bool {
     !name.is_empty() && name.len() <= 64 && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
 }
 
-/// The page `name`, rendered; `None` for anything that is not one of the files.
-pub fn page(name: &str) -> Option<Page> {
-    if !valid_name(name) {
-        return None;
-    }
-    let text = DOCS.get_file(format!("{name}.md"))?.contents_utf8()?;
-    Some(render(name, text))
+/// The page `name` (a file name without `.md`); `None` for anything that is not one of them.
+pub fn page(name: &str) -> Option<&'static Page> {
+    PAGES.iter().find(|p| p.name == name)
 }
 
 /// GitHub's anchor rule, near enough: lower case, spaces to dashes, other punctuation dropped.
@@ -149,9 +154,9 @@ mod tests {
 
     #[test]
     fn every_file_is_a_page_and_nothing_else_is() {
-        let names = names();
+        let names: Vec<&str> = pages().iter().map(|p| p.name.as_str()).collect();
         for wanted in ["architecture", "datasets", "leaderboard", "policy-format", "scheduling"] {
-            assert!(names.iter().any(|n| n == wanted), "{wanted} in {names:?}");
+            assert!(names.contains(&wanted), "{wanted} in {names:?}");
             assert!(page(wanted).is_some_and(|p| !p.toc.is_empty()));
         }
         for bad in ["../README", "nope", "", "Datasets", "datasets.md", "a/b"] {

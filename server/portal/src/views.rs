@@ -423,3 +423,50 @@ pub fn catalogue_row(e: &portal_store::Episode, robot: String) -> portal_web::da
         has_video: e.video_key.is_some(),
     }
 }
+
+/// TOTO Table 1 rows of a release, for its page.
+pub fn stat_rows(info: &portal_protocol::dataset::ReleaseInfo) -> Vec<portal_web::datasets::StatRow> {
+    info.stats
+        .iter()
+        .map(|s| portal_web::datasets::StatRow {
+            task: s.task.clone(),
+            episodes: s.episodes,
+            train: s.train,
+            validation: s.validation,
+            frames: s.frames,
+            length: format!("{:.1} s ({:.0} steps)", s.mean_length_s, s.mean_length_steps),
+            success: crate::datasets::card::pct(s.success_rate),
+            reward: s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
+            sources: crate::datasets::card::breakdown(&s.by_source),
+            materials: crate::datasets::card::breakdown(&s.by_material),
+            locations: crate::datasets::card::breakdown(&s.by_location),
+            targets: crate::datasets::card::breakdown(&s.by_target),
+        })
+        .collect()
+}
+
+/// The catalogue filter form's values as they came in.
+pub fn filter_values(q: &portal_protocol::dataset::EpisodeQuery) -> portal_web::datasets::CatalogueFilters {
+    let s = |v: &Option<String>| v.clone().unwrap_or_default();
+    let n = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
+    let i = |v: Option<i64>| v.map(|x| x.to_string()).unwrap_or_default();
+    portal_web::datasets::CatalogueFilters {
+        task: q.task.map(|t| t.to_string()).unwrap_or_default(),
+        cell_class: q.cell_class.as_ref().map(|c| c.as_str().to_owned()).unwrap_or_default(),
+        robot: s(&q.robot),
+        target: s(&q.target),
+        material: s(&q.material),
+        location: s(&q.location),
+        source: q.source.map(|x| x.to_string()).unwrap_or_default(),
+        success: q.success.map(|x| x.to_string()).unwrap_or_default(),
+        reward_min: n(q.reward_min),
+        reward_max: n(q.reward_max),
+        steps_min: i(q.steps_min),
+        steps_max: i(q.steps_max),
+        actor: s(&q.actor),
+        qa: q.qa.map(|x| x.to_string()).unwrap_or_default(),
+        from: s(&q.from),
+        to: s(&q.to),
+        release: s(&q.release),
+    }
+}

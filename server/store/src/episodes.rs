@@ -2,6 +2,8 @@
 
 use async_trait::async_trait;
 
+use portal_protocol::ReleaseState;
+
 use crate::db::sql;
 use crate::robots::event_insert;
 use crate::*;
@@ -92,6 +94,10 @@ impl EpisodeStore for SqlStore {
 
     async fn episodes(&self, f: EpisodeFilter) -> StoreResult<Vec<Episode>> {
         let (after_at, after_id) = f.after.unzip();
+        let (released_only, operator) = match f.visibility {
+            EpisodeVisibility::All => (false, None),
+            EpisodeVisibility::Released { operator } => (true, operator),
+        };
         Ok(sql(concat!(
             "SELECT ",
             crate::columns::episode_columns!(),
@@ -108,10 +114,10 @@ impl EpisodeStore for SqlStore {
              AND ($16 IS NULL OR created_at >= $16) AND ($17 IS NULL OR created_at < $17) \
              AND ($18 IS NULL OR operator_id = $18) \
              AND ($19 IS NULL OR id IN (SELECT episode_id FROM release_episodes WHERE release_id = $19)) \
-             AND ($20 IS NULL OR operator_id = $20 OR id IN (SELECT re.episode_id FROM release_episodes re \
-                  JOIN releases r ON r.id = re.release_id WHERE r.state = 'published')) \
-             AND ($21 IS NULL OR created_at < $21 OR (created_at = $21 AND id < $22)) \
-             ORDER BY created_at DESC, id DESC LIMIT $23"
+             AND (NOT $20 OR operator_id = $21 OR id IN (SELECT re.episode_id FROM release_episodes re \
+                  JOIN releases r ON r.id = re.release_id WHERE r.state = $22)) \
+             AND ($23 IS NULL OR created_at < $23 OR (created_at = $23 AND id < $24)) \
+             ORDER BY created_at DESC, id DESC LIMIT $25"
         ))
         .bind(f.task)
         .bind(f.cell_class)
@@ -132,7 +138,9 @@ impl EpisodeStore for SqlStore {
         .bind(f.created_before)
         .bind(f.operator_id)
         .bind(f.release_id)
-        .bind(f.visible_to)
+        .bind(released_only)
+        .bind(operator)
+        .bind(ReleaseState::Published.as_str())
         .bind(after_at)
         .bind(after_id)
         .bind(f.limit.clamp(1, 1000))
@@ -142,8 +150,9 @@ impl EpisodeStore for SqlStore {
 
     async fn episode_released(&self, id: &str) -> StoreResult<bool> {
         let n: i64 = sql("SELECT COUNT(*) FROM release_episodes re JOIN releases r ON r.id = re.release_id \
-                          WHERE re.episode_id = $1 AND r.state = 'published'")
+                          WHERE re.episode_id = $1 AND r.state = $2")
         .bind(id)
+        .bind(ReleaseState::Published.as_str())
         .scalar(&self.db)
         .await?;
         Ok(n > 0)

@@ -246,6 +246,17 @@ impl std::ops::Deref for Episode {
     }
 }
 
+/// Whose view an episode list is in (SPEC §6: released data is public, the rest is not).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum EpisodeVisibility {
+    /// Every episode (admins).
+    #[default]
+    All,
+    /// Episodes of published releases, and the takes `operator` drove (`None`: a visitor or a
+    /// researcher, who drove none).
+    Released { operator: Option<i64> },
+}
+
 /// Which episodes to list, newest first (`created_at`, then id, both descending). Every
 /// field narrows the list; `None` does not filter.
 #[derive(Debug, Clone, Default)]
@@ -272,9 +283,8 @@ pub struct EpisodeFilter {
     pub operator_id: Option<i64>,
     /// Only episodes of this (published) release.
     pub release_id: Option<i64>,
-    /// `Some(user)`: only episodes in a published release or driven by this user; `None`:
-    /// everything (admins).
-    pub visible_to: Option<i64>,
+    /// Whose view the list is in.
+    pub visibility: EpisodeVisibility,
     /// Keyset pagination: only episodes after this `(created_at, id)` in the list's order.
     pub after: Option<(i64, String)>,
     pub limit: i64,

@@ -603,9 +603,15 @@ async fn datasets_the_catalogue_filters_pages_and_shows_researchers_released_epi
     assert_eq!(seen, want.into_iter().map(|w| w.1).collect::<Vec<_>>());
 
     // A researcher sees nothing until a release is published; an operator sees their takes.
-    let researcher = user(&s, "r@example.org", Role::Researcher).await;
-    assert_eq!(count(EpisodeFilter { visible_to: Some(researcher.id), limit: 100, ..Default::default() }).await, 0);
-    assert_eq!(count(EpisodeFilter { visible_to: Some(operator.id), limit: 100, ..Default::default() }).await, 3);
+    assert_eq!(
+        count(EpisodeFilter { visibility: EpisodeVisibility::Released { operator: None }, limit: 100, ..Default::default() }).await,
+        0
+    );
+    assert_eq!(
+        count(EpisodeFilter { visibility: EpisodeVisibility::Released { operator: Some(operator.id) }, limit: 100, ..Default::default() })
+            .await,
+        3
+    );
     let rel = s.create_release(release_row("toto", "1.0.0")).await.unwrap();
     let publication = Publication {
         episodes: vec![
@@ -618,12 +624,15 @@ async fn datasets_the_catalogue_filters_pages_and_shows_researchers_released_epi
         validation_sets: vec![],
     };
     assert_eq!(
-        count(EpisodeFilter { visible_to: Some(researcher.id), limit: 100, ..Default::default() }).await,
+        count(EpisodeFilter { visibility: EpisodeVisibility::Released { operator: None }, limit: 100, ..Default::default() }).await,
         0,
         "building is not released"
     );
     s.publish_release(rel.id, publication).await.unwrap();
-    assert_eq!(count(EpisodeFilter { visible_to: Some(researcher.id), limit: 100, ..Default::default() }).await, 2);
+    assert_eq!(
+        count(EpisodeFilter { visibility: EpisodeVisibility::Released { operator: None }, limit: 100, ..Default::default() }).await,
+        2
+    );
     assert_eq!(count(EpisodeFilter { release_id: Some(rel.id), limit: 100, ..Default::default() }).await, 2);
     assert!(s.episode_released(&all[1].id).await.unwrap() && !s.episode_released(&all[3].id).await.unwrap());
 }

@@ -8,7 +8,8 @@ use portal_store::Release;
 
 use super::Plan;
 
-fn pct(x: Option<f64>) -> String {
+/// `50 %`, or a dash when there is nothing to rate.
+pub fn pct(x: Option<f64>) -> String {
     x.map(|v| format!("{:.0} %", v * 100.0)).unwrap_or_else(|| "—".into())
 }
 

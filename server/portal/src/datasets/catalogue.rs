@@ -8,7 +8,7 @@
 use chrono::NaiveDate;
 use portal_protocol::dataset::{EpisodePage, EpisodeQuery};
 use portal_protocol::{ReleaseState, Role};
-use portal_store::{Episode, EpisodeFilter, Store, User};
+use portal_store::{Episode, EpisodeFilter, EpisodeVisibility, Store, User};
 
 use crate::error::{AppError, AppResult};
 
@@ -16,21 +16,19 @@ pub const DEFAULT_PAGE: i64 = 50;
 pub const MAX_PAGE: i64 = 500;
 
 /// Whose view a query runs in: `None` is a visitor who is not signed in.
-pub fn visibility(viewer: Option<&User>) -> Option<i64> {
+pub fn visibility(viewer: Option<&User>) -> EpisodeVisibility {
     match viewer {
-        Some(u) if u.role == Role::Admin => None,
-        Some(u) => Some(u.id),
-        // No account has id 0: only released episodes match.
-        None => Some(0),
+        Some(u) if u.role == Role::Admin => EpisodeVisibility::All,
+        viewer => EpisodeVisibility::Released { operator: viewer.map(|u| u.id) },
     }
 }
 
 /// Whether `viewer` may see episode `e` (its page, recording and video).
 pub async fn may_view(store: &dyn Store, viewer: Option<&User>, e: &Episode) -> AppResult<bool> {
     Ok(match visibility(viewer) {
-        None => true,
-        Some(id) if e.operator_id == Some(id) => true,
-        Some(_) => store.episode_released(&e.id).await?,
+        EpisodeVisibility::All => true,
+        EpisodeVisibility::Released { operator } if operator.is_some() && e.operator_id == operator => true,
+        EpisodeVisibility::Released { .. } => store.episode_released(&e.id).await?,
     })
 }
 
@@ -69,8 +67,8 @@ pub async fn filter(store: &dyn Store, viewer: Option<&User>, q: &EpisodeQuery) 
     filter_seen_by(store, visibility(viewer), q).await
 }
 
-/// [`filter`] with the visibility given directly (`None`: every episode, as admins see them).
-pub async fn filter_seen_by(store: &dyn Store, visible_to: Option<i64>, q: &EpisodeQuery) -> AppResult<EpisodeFilter> {
+/// [`filter`] in the view given directly (a release takes from every episode, as admins see them).
+pub async fn filter_seen_by(store: &dyn Store, visibility: EpisodeVisibility, q: &EpisodeQuery) -> AppResult<EpisodeFilter> {
     let limit = q.limit.unwrap_or(DEFAULT_PAGE);
     if !(1..=MAX_PAGE).contains(&limit) {
         return Err(AppError::BadRequest(format!("`limit` must be between 1 and {MAX_PAGE}")));
@@ -121,7 +119,7 @@ pub async fn filter_seen_by(store: &dyn Store, visible_to: Option<i64>, q: &Epis
         created_before,
         operator_id: None,
         release_id,
-        visible_to,
+        visibility,
         after: q.cursor.as_deref().map(parse_cursor).transpose()?,
         limit,
     })

@@ -127,7 +127,12 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
     let mut chosen: BTreeMap<String, Episode> = BTreeMap::new();
     let matched = match &sel.filter {
         Some(q) => {
-            let filter = catalogue::filter_seen_by(store, None, &EpisodeQuery { limit: Some(catalogue::MAX_PAGE), ..q.clone() }).await?;
+            let filter = catalogue::filter_seen_by(
+                store,
+                portal_store::EpisodeVisibility::All,
+                &EpisodeQuery { limit: Some(catalogue::MAX_PAGE), ..q.clone() },
+            )
+            .await?;
             catalogue::all(store, filter, MAX_RELEASE_EPISODES).await?
         }
         None => Vec::new(),
@@ -313,6 +318,8 @@ pub fn changelog(previous: Option<(&Release, &[ReleaseEpisode])>, current: &[Rel
 pub async fn start(app: &AppState, by: Option<&User>, new: NewRelease) -> AppResult<Release> {
     let (version, percent) = check_request(&new)?;
     let selection = selection(&new, percent)?;
+    // Answered before planning (which reads the whole selection); `create_release` refuses
+    // the same, race-free, for two requests at once.
     if let Some(existing) = app.store.release(&new.name, &new.version).await? {
         return Err(portal_store::StoreError::ReleaseExists { name: existing.name, version: existing.version }.into());
     }

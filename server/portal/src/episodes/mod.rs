@@ -23,9 +23,6 @@ use crate::spool::{self, TempFile};
 /// Takes an episode out of the catalogue and deletes its recording and video; published
 /// releases keep their own copies. Refuses while a trial or validation set relies on it.
 pub async fn delete(app: &AppState, id: &str) -> AppResult<()> {
-    if app.store.episode(id).await?.is_none() {
-        return Err(AppError::not_found("episode"));
-    }
     let e = app.store.delete_episode(id).await?;
     for key in [Some(e.blob_key.clone()), e.video_key.clone()].into_iter().flatten() {
         if let Err(err) = app.blobs.delete(&key).await {

@@ -10,9 +10,7 @@ use portal_protocol::dataset::{DatasetCard, EpisodeQuery, ManifestFile, NewRelea
 use portal_protocol::{EpisodeSource, ReleaseState, Role, Task};
 use portal_store::Release;
 use portal_web::FlashKind;
-use portal_web::datasets::{
-    AdminDatasetsPage, CardSection, CatalogueFilters, DatasetsPage, FileRow, ReleaseFormValues, ReleasePage, StarterRow, StatRow,
-};
+use portal_web::datasets::{AdminDatasetsPage, CardSection, DatasetsPage, FileRow, ReleaseFormValues, ReleasePage, StarterRow};
 use portal_web::pages::FormErrors;
 
 use crate::app::AppState;
@@ -46,27 +44,6 @@ pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult
     })
 }
 
-fn stat_rows(info: &ReleaseInfo) -> Vec<StatRow> {
-    let pct = |x: Option<f64>| x.map(|v| format!("{:.0} %", v * 100.0)).unwrap_or_else(|| "—".into());
-    info.stats
-        .iter()
-        .map(|s| StatRow {
-            task: s.task.clone(),
-            episodes: s.episodes,
-            train: s.train,
-            validation: s.validation,
-            frames: s.frames,
-            length: format!("{:.1} s ({:.0} steps)", s.mean_length_s, s.mean_length_steps),
-            success: pct(s.success_rate),
-            reward: s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
-            sources: datasets::card::breakdown(&s.by_source),
-            materials: datasets::card::breakdown(&s.by_material),
-            locations: datasets::card::breakdown(&s.by_location),
-            targets: datasets::card::breakdown(&s.by_target),
-        })
-        .collect()
-}
-
 pub async fn release_page(
     State(app): State<AppState>,
     ctx: RequestContext,
@@ -85,7 +62,7 @@ pub async fn release_page(
         layout: ctx.layout(format!("{} {}", r.name, r.version)),
         published: r.state == ReleaseState::Published,
         sections: info.card.sections().iter().map(|(t, x)| CardSection { title: (*t).into(), text: (*x).into() }).collect(),
-        stats: stat_rows(&info),
+        stats: views::stat_rows(&info),
         previous: changelog.previous,
         added: changelog.added,
         removed: changelog.removed,
@@ -373,31 +350,5 @@ pub async fn admin_create(
             Ok(res)
         }
         Err((_, why)) => Err(AppError::Internal(anyhow::anyhow!(why))),
-    }
-}
-
-/// The catalogue filter form's values as they came in.
-pub fn filter_values(q: &EpisodeQuery) -> CatalogueFilters {
-    let s = |v: &Option<String>| v.clone().unwrap_or_default();
-    let n = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
-    let i = |v: Option<i64>| v.map(|x| x.to_string()).unwrap_or_default();
-    CatalogueFilters {
-        task: q.task.map(|t| t.to_string()).unwrap_or_default(),
-        cell_class: q.cell_class.as_ref().map(|c| c.as_str().to_owned()).unwrap_or_default(),
-        robot: s(&q.robot),
-        target: s(&q.target),
-        material: s(&q.material),
-        location: s(&q.location),
-        source: q.source.map(|x| x.to_string()).unwrap_or_default(),
-        success: q.success.map(|x| x.to_string()).unwrap_or_default(),
-        reward_min: n(q.reward_min),
-        reward_max: n(q.reward_max),
-        steps_min: i(q.steps_min),
-        steps_max: i(q.steps_max),
-        actor: s(&q.actor),
-        qa: q.qa.map(|x| x.to_string()).unwrap_or_default(),
-        from: s(&q.from),
-        to: s(&q.to),
-        release: s(&q.release),
     }
 }

@@ -8,7 +8,7 @@ use crate::error::{AppError, AppResult};
 use crate::extract::PathParams;
 
 fn all_pages() -> Vec<(String, String)> {
-    docs::names().into_iter().filter_map(|n| docs::page(&n).map(|p| (format!("/docs/{n}"), p.title))).collect()
+    docs::pages().iter().map(|p| (format!("/docs/{}", p.name), p.title.clone())).collect()
 }
 
 pub async fn index(ctx: RequestContext) -> DocsPage {
@@ -26,10 +26,10 @@ pub async fn page(ctx: RequestContext, PathParams(name): PathParams<String>) -> 
     let p = docs::page(&name).ok_or_else(|| AppError::NotFound("there is no documentation page of that name; see /docs".into()))?;
     Ok(DocsPage {
         layout: ctx.layout(p.title.clone()),
-        toc: p.toc.into_iter().map(|(level, text, anchor)| TocEntry { level, text, anchor }).collect(),
-        html: p.html,
+        toc: p.toc.iter().map(|(level, text, anchor)| TocEntry { level: *level, text: text.clone(), anchor: anchor.clone() }).collect(),
+        html: p.html.clone(),
         pages: all_pages(),
         current: format!("/docs/{name}"),
-        title: p.title,
+        title: p.title.clone(),
     })
 }

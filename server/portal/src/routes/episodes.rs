@@ -127,20 +127,14 @@ pub async fn catalogue_page(
 ) -> AppResult<CataloguePage> {
     let (episodes, next) = catalogue::page(app.store.as_ref(), ctx.user(), &q).await?;
     let names = robot_names(&app).await?;
-    let next_href = next.map(|cursor| {
-        let mut next_q = q.clone();
-        next_q.cursor = Some(cursor);
-        let pairs = serde_json::to_value(&next_q).ok().and_then(|v| v.as_object().cloned()).unwrap_or_default();
-        let mut url = url::form_urlencoded::Serializer::new(String::new());
-        for (k, v) in pairs {
-            let v = match v {
-                serde_json::Value::String(s) => s,
-                other => other.to_string(),
-            };
-            url.append_pair(&k, &v);
+    let next_href = match next {
+        Some(cursor) => {
+            let query = serde_urlencoded::to_string(EpisodeQuery { cursor: Some(cursor), ..q.clone() })
+                .map_err(|e| AppError::Internal(e.into()))?;
+            Some(format!("/episodes?{query}"))
         }
-        format!("/episodes?{}", url.finish())
-    });
+        None => None,
+    };
     let admin = ctx.user().is_some_and(|u| u.role == portal_protocol::Role::Admin);
     let scope = match ctx.user().map(|u| u.role) {
         Some(portal_protocol::Role::Admin) => "Every episode on this portal",
@@ -149,7 +143,7 @@ pub async fn catalogue_page(
     };
     Ok(CataloguePage {
         layout: ctx.layout("Episodes"),
-        filters: super::datasets::filter_values(&q),
+        filters: views::filter_values(&q),
         tasks: portal_protocol::Task::ALL.iter().map(|t| t.as_str()).collect(),
         sources: portal_protocol::EpisodeSource::ALL.iter().map(|s| s.as_str()).collect(),
         episodes: episodes.iter().map(|e| views::catalogue_row(e, names.get(&e.robot_id).cloned().unwrap_or_default())).collect(),
