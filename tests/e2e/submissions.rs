@@ -32,6 +32,10 @@ async fn submit(t: &TestServer, token: &str, form: Form) -> reqwest::Response {
     t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap()
 }
 
+async fn validate(t: &TestServer, token: &str, form: Form) -> reqwest::Response {
+    t.api(token).post(t.url("/api/v1/submissions/validate")).multipart(form).send().await.unwrap()
+}
+
 async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
     t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
 }
@@ -225,58 +229,79 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     let user = t.create_user("r@example.org", Role::Researcher).await;
     let token = t.token_for(&user).await;
     use portal_protocol::Task::Pouring;
-    let cases: Vec<(&str, Form, StatusCode, &str)> = vec![
+    type MakeForm = Box<dyn Fn() -> Form>;
+    let cases: Vec<(&str, MakeForm, StatusCode, &str)> = vec![
         (
             "wrong input",
-            form("pouring", "a", package_with(Pouring, &fixture("wrong_input_shape.onnx"))),
+            Box::new(|| form("pouring", "a", package_with(Pouring, &fixture("wrong_input_shape.onnx")))),
             StatusCode::UNPROCESSABLE_ENTITY,
             "input \"image\" has shape [1, 3, 32, 32]",
         ),
         (
             "wrong output",
-            form("pouring", "a", package_with(Pouring, &fixture("wrong_output_shape.onnx"))),
+            Box::new(|| form("pouring", "a", package_with(Pouring, &fixture("wrong_output_shape.onnx")))),
             StatusCode::UNPROCESSABLE_ENTITY,
             "output \"actions\" has shape [1, 32, 2]",
         ),
-        ("nan", form("pouring", "a", package_with(Pouring, &fixture("nan_output.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "produced NaN"),
+        (
+            "nan",
+            Box::new(|| form("pouring", "a", package_with(Pouring, &fixture("nan_output.onnx")))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "produced NaN",
+        ),
         (
             "not onnx",
-            form("pouring", "a", package_with(Pouring, &fixture("not_onnx.onnx"))),
+            Box::new(|| form("pouring", "a", package_with(Pouring, &fixture("not_onnx.onnx")))),
             StatusCode::UNPROCESSABLE_ENTITY,
             "not a readable ONNX file",
         ),
-        ("not a package", form("pouring", "a", fixture("valid.onnx")), StatusCode::UNPROCESSABLE_ENTITY, "not a tar archive"),
+        ("not a package", Box::new(|| form("pouring", "a", fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "not a tar archive"),
         (
             "other task",
-            form("scooping", "a", package_with(Pouring, &fixture("valid.onnx"))),
+            Box::new(|| form("scooping", "a", package_with(Pouring, &fixture("valid.onnx")))),
             StatusCode::UNPROCESSABLE_ENTITY,
             "is for pouring",
         ),
         (
             "unknown task",
-            form("juggling", "a", package_with(Pouring, &fixture("valid.onnx"))),
+            Box::new(|| form("juggling", "a", package_with(Pouring, &fixture("valid.onnx")))),
             StatusCode::UNPROCESSABLE_ENTITY,
             "unknown task",
         ),
         (
             "no name",
-            form("pouring", " ", package_with(Pouring, &fixture("valid.onnx"))),
+            Box::new(|| form("pouring", " ", package_with(Pouring, &fixture("valid.onnx")))),
             StatusCode::UNPROCESSABLE_ENTITY,
             "name is required",
         ),
         (
             "bad link",
-            form("pouring", "a", package_with(Pouring, &fixture("valid.onnx"))).text("paper_url", "javascript:alert(1)"),
+            Box::new(|| form("pouring", "a", package_with(Pouring, &fixture("valid.onnx"))).text("paper_url", "javascript:alert(1)")),
             StatusCode::UNPROCESSABLE_ENTITY,
             "paper_url must be an http",
         ),
-        ("no file", Form::new().text("task", "pouring").text("name", "a"), StatusCode::UNPROCESSABLE_ENTITY, "attach the policy package"),
-        ("no file chosen in the browser", form("pouring", "a", Vec::new()), StatusCode::UNPROCESSABLE_ENTITY, "choose a package file"),
+        (
+            "no file",
+            Box::new(|| Form::new().text("task", "pouring").text("name", "a")),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "attach the policy package",
+        ),
+        (
+            "no file chosen in the browser",
+            Box::new(|| form("pouring", "a", Vec::new())),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "choose a package file",
+        ),
     ];
-    for (what, form, want, says) in cases {
-        let (got, _, error) = json_error(submit(&t, &token, form).await).await;
-        assert_eq!(got, want, "{what}: {error}");
+    for (what, form, want, says) in &cases {
+        let (got, _, error) = json_error(submit(&t, &token, form()).await).await;
+        assert_eq!(got, *want, "{what}: {error}");
         assert!(error.contains(says), "{what}: {error}");
+        // A dry run answers the same (it only lets the submission's name be left out).
+        if *what != "no name" {
+            let (got, _, dry) = json_error(validate(&t, &token, form()).await).await;
+            assert_eq!((got, &dry), (*want, &error), "dry run of {what}");
+        }
     }
     let res = t.api(&token).post(t.url("/api/v1/submissions")).body("plain").send().await.unwrap();
     assert_eq!(res.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
@@ -292,6 +317,29 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
         json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
     assert_eq!((got, code.as_str()), (StatusCode::TOO_MANY_REQUESTS, "quota_exceeded"), "{error}");
     assert_eq!(package_blobs(&t), 2);
+    // A dry run uses no quota and stores nothing, so it still answers with the quota spent.
+    let dry = validate(
+        &t,
+        &token,
+        Form::new().text("task", "pouring").part("package", Part::bytes(package_with(Pouring, &fixture("valid.onnx"))).file_name("p.tar")),
+    )
+    .await;
+    assert_eq!(dry.status(), StatusCode::OK);
+    let check: serde_json::Value = dry.json().await.unwrap();
+    assert_eq!(
+        (check["valid"].as_bool(), check["task"].as_str(), check["cell_class"].as_str()),
+        (Some(true), Some("pouring"), Some("panda-sim"))
+    );
+    assert_eq!(check["manifest"]["action"]["chunk"], 8, "{check}");
+    assert!(check["inference_ms"].as_f64().unwrap() > 0.0 && check["package_sha256"].as_str().unwrap().len() == 64, "{check}");
+    assert_eq!(package_blobs(&t), 2, "a dry run stores no package");
+    assert_eq!(t.store().submissions(Some(user.id), 100).await.unwrap().len(), 2, "nor a submission");
+    let stray = std::fs::read_dir(t.config.storage.data_dir.join("tmp"))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().contains("package"))
+        .count();
+    assert_eq!(stray, 0, "nor a temporary file");
     // Admins are exempt.
     let admin = t.create_user("a@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;

@@ -352,6 +352,22 @@ pub struct VideoInfo {
     pub duration_s: f32,
 }
 
+/// The answer to a dry run (`POST /api/v1/submissions/validate`): the package passed every
+/// check a submission gets; nothing was stored and no quota was used.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PackageCheck {
+    pub valid: bool,
+    pub task: String,
+    pub cell_class: String,
+    /// Median latency of 7 runs on stub observations.
+    pub inference_ms: f64,
+    pub package_sha256: String,
+    pub package_bytes: u64,
+    /// The parsed `policy.toml`.
+    #[schema(value_type = Object)]
+    pub manifest: serde_json::Value,
+}
+
 /// The answer to a submission upload.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct SubmissionCreated {

@@ -1,7 +1,8 @@
 //! Receiving a policy submission: the multipart upload streams to a temporary file (hashed,
 //! size-limited, never held whole in memory), the package is checked in the stub environment
 //! (manifest, model shapes, a run on stub observations, latency), and only a valid package is
-//! stored and queued. A rejected upload leaves no blob and no row and costs no quota.
+//! stored and queued. A rejected upload leaves no blob and no row and costs no quota; a dry
+//! run (`check` alone) answers the same errors and stores nothing either way.
 
 use std::path::{Path, PathBuf};
 
@@ -150,24 +151,61 @@ pub async fn validate_package(path: PathBuf, task: Task, max_model_bytes: u64, m
     checked.map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))
 }
 
-/// The whole upload: receive, check, store, queue.
-pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
-    let quota = quota_for(app, user);
+/// An upload that passed every check, still in its temporary file.
+pub struct Checked {
+    temp: TempFile,
+    task: Task,
+    cell_class: CellClass,
+    fields: Fields,
+    manifest: Manifest,
+    latency_ms: f64,
+    sha256: String,
+    bytes: u64,
+}
+
+impl Checked {
+    /// What a dry run answers: the checks passed, nothing was stored.
+    pub fn report(&self) -> portal_protocol::api::PackageCheck {
+        portal_protocol::api::PackageCheck {
+            valid: true,
+            task: self.task.to_string(),
+            cell_class: self.cell_class.to_string(),
+            inference_ms: self.latency_ms,
+            package_sha256: self.sha256.clone(),
+            package_bytes: self.bytes,
+            manifest: serde_json::to_value(&self.manifest).expect("manifests serialise"),
+        }
+    }
+}
+
+/// Receives an upload and runs every check a submission gets (fields, open board, the package
+/// in the stub environment), touching neither quota nor storage. `require_name` is false for a
+/// dry run, which may omit the submission's fields.
+pub async fn check(app: &AppState, form: Multipart, require_name: bool) -> AppResult<Checked> {
     let temp = TempFile::new(&app.config.storage.data_dir, "package").await?;
-    let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
+    let (mut fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
     // A browser form sent without a chosen file carries an empty `package` part.
     if bytes == 0 {
         return Err(AppError::Invalid("choose a package file (.tar or .tar.gz) to upload".into()));
+    }
+    if !require_name && fields.name.trim().is_empty() {
+        fields.name = "dry run".into();
     }
     let (task, cell_class, fields) = fields.checked()?;
     // A closed board is refused before the package is checked: the answer is the same.
     if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
         return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
     }
-    let (manifest, latency) =
+    let (manifest, latency_ms) =
         validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
+    Ok(Checked { temp, task, cell_class, fields, manifest, latency_ms, sha256, bytes })
+}
 
+/// The whole upload: receive, check, store, queue.
+pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
+    let quota = quota_for(app, user);
+    let Checked { temp, task, cell_class, fields, manifest, latency_ms, sha256, bytes } = check(app, form, true).await?;
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
     spool::store(&app.blobs, &temp, &key).await?;
     let new = NewSubmission {
@@ -186,7 +224,7 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
         package_sha256: sha256,
         package_bytes: bytes as i64,
         manifest: serde_json::to_string(&manifest).expect("manifests serialise"),
-        inference_ms: Some(latency),
+        inference_ms: Some(latency_ms),
     };
     match app.store.create_submission(new, quota, portal_store::now_millis()).await {
         Ok(s) => Ok(s),

@@ -27,7 +27,7 @@ use crate::views;
     paths(
         me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
         super::robots::worker_socket,
-        super::submissions::create, super::submissions::list, super::submissions::show, super::submissions::cancel,
+        super::submissions::create, super::submissions::validate, super::submissions::list, super::submissions::show, super::submissions::cancel,
         super::submissions::package, super::submissions::example, super::submissions::worker_package,
         super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording, super::episodes::video, super::episodes::delete,
         super::datasets::api_list, super::datasets::api_show, super::datasets::api_create, super::datasets::file,
@@ -35,7 +35,7 @@ use crate::views;
         super::results::api, super::results::boards, super::results::video, super::results::events,
         super::ops::healthz, super::ops::readyz
     ),
-    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::dataset::EpisodePage, portal_protocol::dataset::ReleaseInfo, portal_protocol::dataset::ReleaseManifest, portal_protocol::dataset::NewRelease, portal_protocol::dataset::DatasetCard, portal_protocol::dataset::Selection, portal_protocol::dataset::TaskStats, portal_protocol::dataset::Changelog, portal_protocol::dataset::ManifestFile, portal_protocol::dataset::ReleaseEpisodeInfo, portal_protocol::dataset::BuildProgress, portal_protocol::ReleaseState, portal_protocol::DataSplit, portal_protocol::EpisodeSource, portal_protocol::QaStatus, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::teleop::Limits, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::PackageCheck, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::dataset::EpisodePage, portal_protocol::dataset::ReleaseInfo, portal_protocol::dataset::ReleaseManifest, portal_protocol::dataset::NewRelease, portal_protocol::dataset::DatasetCard, portal_protocol::dataset::Selection, portal_protocol::dataset::TaskStats, portal_protocol::dataset::Changelog, portal_protocol::dataset::ManifestFile, portal_protocol::dataset::ReleaseEpisodeInfo, portal_protocol::dataset::BuildProgress, portal_protocol::ReleaseState, portal_protocol::DataSplit, portal_protocol::EpisodeSource, portal_protocol::QaStatus, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::teleop::Limits, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]

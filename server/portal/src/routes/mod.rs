@@ -139,6 +139,7 @@ pub fn table() -> RouteTable {
         .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
         .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
         .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))
+        .add(M::POST, "/api/v1/submissions/validate", signed_in, post(submissions::validate).layer(DefaultBodyLimit::disable()))
         .add(M::GET, "/api/v1/submissions", signed_in, get(submissions::list))
         .add(M::GET, "/api/v1/submissions/{id}", Public, get(submissions::show))
         .add(M::GET, "/api/v1/submissions/{id}/events", Public, get(results::events))

@@ -42,6 +42,25 @@ pub async fn create(
     Ok((StatusCode::CREATED, Json(crate::views::submission_created(&sub))).into_response())
 }
 
+/// A dry run of an upload: the same fields and checks as `POST /api/v1/submissions`, the same
+/// errors, but nothing is stored and no quota is used (the starter kit's `validate`).
+#[utoipa::path(post, path = "/api/v1/submissions/validate", tag = "submissions",
+    request_body(content_type = "multipart/form-data", description = "the package file and `task` (other fields optional)"),
+    responses(
+        (status = 200, body = portal_protocol::api::PackageCheck),
+        (status = 413, body = portal_protocol::api::ErrorBody, description = "larger than max_package_bytes"),
+        (status = 422, body = portal_protocol::api::ErrorBody, description = "the package or a field is invalid; the error says what")))]
+pub async fn validate(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+) -> AppResult<Json<portal_protocol::api::PackageCheck>> {
+    let form = form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))?;
+    let checked = submit::check(&app, form, false).await?;
+    tracing::info!(user_id = user.id, task = %checked.report().task, "package validated (dry run)");
+    Ok(Json(checked.report()))
+}
+
 #[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
