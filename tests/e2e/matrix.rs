@@ -85,6 +85,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("PUT", "/api/v1/worker/episodes/{id}", Min::Robot),
     ("GET", "/api/v1/worker/trials/{id}/package", Min::Robot),
     ("POST", "/api/v1/submissions", Min::Researcher),
+    ("POST", "/api/v1/submissions/validate", Min::Researcher),
     ("GET", "/api/v1/submissions", Min::Researcher),
     ("GET", "/api/v1/submissions/{id}", Min::Anyone),
     ("GET", "/api/v1/submissions/{id}/events", Min::Anyone),
