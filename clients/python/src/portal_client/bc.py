@@ -1,0 +1,314 @@
+"""A behaviour-cloning baseline in plain numpy: image + joints → a chunk of joint deltas.
+
+The model is a small MLP over the downsampled camera image (the policy's observation, as the
+worker resizes it) and the normalised joints. It predicts ``chunk`` actions spaced
+``30 / rate_hz`` control steps apart, as joint deltas from the joints at query time (the
+portal's ``mode = "delta"``) plus the gripper, so one query drives ``chunk × 30 / rate_hz``
+steps (TOTO's quasi open-loop execution). Normalisation is folded into the exported ONNX
+graph, so the package needs nothing but the portal.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .loader import Release, Steps
+
+CONTROL_HZ = 30
+# The portal's offline metric looks at most this many queries per demonstration.
+MAX_QUERIES_PER_EPISODE = 20
+
+
+@dataclass
+class Config:
+    task: str
+    width: int = 32
+    height: int = 24
+    chunk: int = 8
+    rate_hz: int = 10
+    hidden: int = 256
+    epochs: int = 40
+    batch: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    seed: int = 0
+    camera: str = "front"
+
+    @property
+    def stride(self) -> int:
+        if CONTROL_HZ % self.rate_hz:
+            raise ValueError(f"rate_hz must divide {CONTROL_HZ}")
+        return CONTROL_HZ // self.rate_hz
+
+
+@dataclass
+class Model:
+    config: Config
+    weights: list[np.ndarray]
+    img_mean: np.ndarray
+    img_scale: float
+    joint_mean: np.ndarray
+    joint_std: np.ndarray
+    out_mean: np.ndarray
+    out_std: np.ndarray
+    history: list[dict] = field(default_factory=list)
+
+    def features(self, images: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        return _features(images, joints, self.img_mean, self.img_scale, self.joint_mean, self.joint_std)
+
+    def predict(self, images: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """(N, chunk, 8): joint deltas and gripper per step of the chunk."""
+        y = _forward(self.weights, self.features(images, joints))[-1]
+        y = y * self.out_std + self.out_mean
+        return y.reshape(len(joints), self.config.chunk, 8)
+
+
+def image_vector(images: np.ndarray) -> np.ndarray:
+    """(N, H, W, 3) uint8 → (N, 3·H·W) in [0, 1], in NCHW order (the ONNX input's)."""
+    return (images.astype(np.float32) / 255.0).transpose(0, 3, 1, 2).reshape(len(images), -1)
+
+
+def _features(images, joints, img_mean, img_scale, joint_mean, joint_std) -> np.ndarray:
+    img = (image_vector(images) - img_mean) / img_scale
+    j = (joints - joint_mean) / joint_std
+    return np.concatenate([img, j], axis=1).astype(np.float32)
+
+
+def targets(steps: Steps, chunk: int, stride: int) -> np.ndarray:
+    """For every row: the recorded commands ``0, stride, …, (chunk-1)·stride`` steps ahead
+    (held at the episode's last command), as deltas from the row's joints, plus the gripper."""
+    out = np.zeros((len(steps), chunk, 8), np.float32)
+    for _, rows in steps.episodes():
+        n = rows.stop - rows.start
+        k = np.arange(n)
+        for i in range(chunk):
+            r = rows.start + np.minimum(k + i * stride, n - 1)
+            out[rows, i, :7] = steps.actions[r, :7] - steps.joints[rows]
+            out[rows, i, 7] = steps.actions[r, 7]
+    return out
+
+
+def _init(sizes: list[int], rng: np.random.Generator) -> list[np.ndarray]:
+    ws = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        ws.append((rng.standard_normal((a, b)) * np.sqrt(2.0 / a)).astype(np.float32))
+        ws.append(np.zeros(b, np.float32))
+    return ws
+
+
+def _forward(ws: list[np.ndarray], x: np.ndarray) -> list[np.ndarray]:
+    acts = [x]
+    for i in range(0, len(ws), 2):
+        z = acts[-1] @ ws[i] + ws[i + 1]
+        acts.append(np.maximum(z, 0) if i + 2 < len(ws) else z)
+    return acts
+
+
+def _backward(ws: list[np.ndarray], acts: list[np.ndarray], grad: np.ndarray) -> list[np.ndarray]:
+    grads = [None] * len(ws)
+    for i in range(len(ws) - 2, -1, -2):
+        grads[i] = acts[i // 2].T @ grad
+        grads[i + 1] = grad.sum(axis=0)
+        if i:
+            grad = (grad @ ws[i].T) * (acts[i // 2] > 0)
+    return grads
+
+
+def train(release: Release, config: Config, *, max_steps: int | None = None, log=print) -> tuple[Model, Steps]:
+    """Trains on the release's train split of ``config.task``; returns the model and the
+    validation split's steps (for :func:`offline_mse`)."""
+    started = time.monotonic()
+    train_steps = release.load(split="train", task=config.task, width=config.width, height=config.height,
+                               camera=config.camera)
+    val_steps = release.load(split="validation", task=config.task, width=config.width, height=config.height,
+                             camera=config.camera)
+    if len(train_steps) == 0:
+        raise ValueError(f"the release has no train episodes of {config.task}")
+    log(f"loaded {len(train_steps)} train and {len(val_steps)} validation steps "
+        f"in {time.monotonic() - started:.1f} s")
+    rng = np.random.default_rng(config.seed)
+    img = image_vector(train_steps.images)
+    img_mean = img.mean(axis=0)
+    img_scale = float(img.std()) or 1.0
+    joint_mean = train_steps.joints.mean(axis=0)
+    joint_std = np.maximum(train_steps.joints.std(axis=0), 1e-3)
+    x = _features(train_steps.images, train_steps.joints, img_mean, img_scale, joint_mean, joint_std)
+    y = targets(train_steps, config.chunk, config.stride).reshape(len(train_steps), -1)
+    out_mean = y.mean(axis=0)
+    out_std = np.maximum(y.std(axis=0), 1e-3)
+    yn = (y - out_mean) / out_std
+    ws = _init([x.shape[1], config.hidden, config.hidden, y.shape[1]], rng)
+    m = [np.zeros_like(w) for w in ws]
+    v = [np.zeros_like(w) for w in ws]
+    b1, b2, eps = 0.9, 0.999, 1e-8
+    step = 0
+    model = Model(config, ws, img_mean, img_scale, joint_mean, joint_std, out_mean, out_std)
+    for epoch in range(config.epochs):
+        order = rng.permutation(len(x))
+        losses = []
+        for at in range(0, len(order), config.batch):
+            idx = order[at:at + config.batch]
+            acts = _forward(ws, x[idx])
+            err = acts[-1] - yn[idx]
+            losses.append(float((err ** 2).mean()))
+            grads = _backward(ws, acts, 2 * err / err.size)
+            step += 1
+            lr = config.lr * 0.5 * (1 + np.cos(np.pi * min(epoch / max(config.epochs, 1), 1.0)))
+            for i, g in enumerate(grads):
+                g = g + config.weight_decay * ws[i]
+                m[i] = b1 * m[i] + (1 - b1) * g
+                v[i] = b2 * v[i] + (1 - b2) * g * g
+                ws[i] -= lr * (m[i] / (1 - b1 ** step)) / (np.sqrt(v[i] / (1 - b2 ** step)) + eps)
+            if max_steps is not None and step >= max_steps:
+                break
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses))}
+        if len(val_steps) and (epoch + 1 == config.epochs or (epoch + 1) % 10 == 0 or max_steps):
+            entry["offline_mse"] = offline_mse(model, val_steps)
+        model.history.append(entry)
+        log(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in entry.items()))
+        if max_steps is not None and step >= max_steps:
+            break
+    log(f"trained in {time.monotonic() - started:.1f} s")
+    return model, val_steps
+
+
+def offline_mse(model: Model, steps: Steps) -> float | None:
+    """The portal's offline metric (``docs/leaderboard.md``): at query points every ``chunk``
+    actions along each demonstration (at most 20 per episode), the chunk's absolute joint
+    targets against the recorded commands at the same times; mean squared error over the 7
+    joints, rad²."""
+    c = model.config
+    sse, count = 0.0, 0
+    for _, rows in steps.episodes():
+        n = rows.stop - rows.start
+        queries = np.arange(0, n, c.chunk * c.stride)[:MAX_QUERIES_PER_EPISODE]
+        at = rows.start + queries
+        pred = model.predict(steps.images[at], steps.joints[at])
+        for q, k in enumerate(queries):
+            for i in range(c.chunk):
+                r = k + i * c.stride
+                if r >= n:
+                    break
+                target = pred[q, i, :7] + steps.joints[rows.start + k]
+                sse += float(((target - steps.actions[rows.start + r, :7]) ** 2).sum())
+                count += 7
+    return sse / count if count else None
+
+
+def export_onnx(model: Model, path: str | Path) -> Path:
+    """Writes the model as ONNX: inputs ``image`` [1, 3, H, W] and ``joints`` [1, 7], output
+    ``actions`` [1, chunk, 8]; normalisation is part of the graph."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    c = model.config
+    w = model.weights
+    consts = {
+        "img_mean": model.img_mean.reshape(1, -1),
+        "img_inv": np.array([1.0 / model.img_scale], np.float32),
+        "joint_mean": model.joint_mean.reshape(1, 7),
+        "joint_inv": (1.0 / model.joint_std).reshape(1, 7),
+        "W1": w[0], "b1": w[1], "W2": w[2], "b2": w[3], "W3": w[4], "b3": w[5],
+        "out_std": model.out_std.reshape(1, -1),
+        "out_mean": model.out_mean.reshape(1, -1),
+        "flat": np.array([1, -1], np.int64),
+        "chunked": np.array([1, c.chunk, 8], np.int64),
+    }
+    inits = [numpy_helper.from_array(np.asarray(v, np.int64 if v.dtype == np.int64 else np.float32), name=k)
+             for k, v in consts.items()]
+    nodes = [
+        helper.make_node("Reshape", ["image", "flat"], ["img_flat"]),
+        helper.make_node("Sub", ["img_flat", "img_mean"], ["img_c"]),
+        helper.make_node("Mul", ["img_c", "img_inv"], ["img_n"]),
+        helper.make_node("Sub", ["joints", "joint_mean"], ["j_c"]),
+        helper.make_node("Mul", ["j_c", "joint_inv"], ["j_n"]),
+        helper.make_node("Concat", ["img_n", "j_n"], ["x"], axis=1),
+        helper.make_node("Gemm", ["x", "W1", "b1"], ["z1"]),
+        helper.make_node("Relu", ["z1"], ["h1"]),
+        helper.make_node("Gemm", ["h1", "W2", "b2"], ["z2"]),
+        helper.make_node("Relu", ["z2"], ["h2"]),
+        helper.make_node("Gemm", ["h2", "W3", "b3"], ["y"]),
+        helper.make_node("Mul", ["y", "out_std"], ["y_s"]),
+        helper.make_node("Add", ["y_s", "out_mean"], ["y_d"]),
+        helper.make_node("Reshape", ["y_d", "chunked"], ["actions"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "portal_client_bc",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, c.height, c.width]),
+         helper.make_tensor_value_info("joints", TensorProto.FLOAT, [1, 7])],
+        [helper.make_tensor_value_info("actions", TensorProto.FLOAT, [1, c.chunk, 8])],
+        inits,
+    )
+    onnx_model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)],
+                                   producer_name="portal-client")
+    onnx_model.ir_version = 8
+    onnx.checker.check_model(onnx_model)
+    path = Path(path)
+    onnx.save(onnx_model, str(path))
+    return path
+
+
+def manifest_toml(config: Config, model_file: str = "model.onnx") -> str:
+    """The ``policy.toml`` that matches :func:`export_onnx` (``docs/policy-format.md``)."""
+    return "\n".join([
+        "format = 1",
+        f'task = "{config.task}"',
+        "",
+        "[model]",
+        f'file = "{model_file}"',
+        "",
+        "[observation.image]",
+        'input = "image"',
+        f'camera = "{config.camera}"',
+        f"width = {config.width}",
+        f"height = {config.height}",
+        'layout = "nchw"',
+        "",
+        "[observation.joints]",
+        'input = "joints"',
+        "",
+        "[action]",
+        'output = "actions"',
+        f"chunk = {config.chunk}",
+        f"rate_hz = {config.rate_hz}",
+        'mode = "delta"',
+        "",
+    ])
+
+
+def write_package(model_path: str | Path, manifest: str, out: str | Path) -> Path:
+    """A policy package: a plain tar with ``policy.toml`` and the model at its top level."""
+    out = Path(out)
+    model_path = Path(model_path)
+    with tarfile.open(out, "w") as tar:
+        for name, data in [("policy.toml", manifest.encode()), (model_path.name, model_path.read_bytes())]:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            info.mode = 0o644
+            info.mtime = int(time.time())
+            tar.addfile(info, io.BytesIO(data))
+    return out
+
+
+def save_report(model: Model, path: str | Path, **extra) -> Path:
+    """Training settings and history as JSON, next to the package."""
+    path = Path(path)
+    path.write_text(json.dumps({"config": asdict(model.config), "history": model.history, **extra}, indent=1))
+    return path
+
+
+def export_package(model: Model, out_dir: str | Path) -> Path:
+    """``model.onnx``, ``policy.toml`` and ``policy.tar`` in ``out_dir``; returns the tar."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = export_onnx(model, out_dir / "model.onnx")
+    manifest = manifest_toml(model.config)
+    (out_dir / "policy.toml").write_text(manifest)
+    return write_package(onnx_path, manifest, out_dir / "policy.tar")

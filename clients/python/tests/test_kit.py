@@ -1,0 +1,232 @@
+"""The starter kit's loop against a real portal: download the starter release, load it, train
+a few steps, export, validate (a broken export gets the server's own error), submit, watch to
+the end; and the client's behaviour on errors."""
+
+from __future__ import annotations
+
+import hashlib
+import http.server
+import io
+import json
+import tarfile
+import threading
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx.reference import ReferenceEvaluator
+
+from portal_client import bc, cli, datasets
+from portal_client.api import ApiError, Client, NotSignedIn
+from portal_client.loader import Release, resize_nearest
+
+TASK = "pouring"
+
+
+@pytest.fixture(scope="module")
+def client(portal) -> Client:
+    return Client(portal.url, portal.token, progress=False)
+
+
+@pytest.fixture(scope="module")
+def release_dir(client, starter_release, tmp_path_factory) -> Path:
+    return datasets.download(client, "toto-sim", "1.0.0", tmp_path_factory.mktemp("release") / "toto-sim")
+
+
+def test_download_verifies_every_file_and_resumes(client, starter_release, release_dir):
+    files = starter_release["files"]
+    assert files, "the manifest lists the release's files"
+    for f in files:
+        path = release_dir / f["path"]
+        assert path.stat().st_size == f["bytes"], f["path"]
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == f["sha256"], f["path"]
+    assert json.loads((release_dir / "manifest.json").read_text())["version"] == "1.0.0"
+
+    # An interrupted download continues from where it stopped; a corrupted file is replaced.
+    video = next(f for f in files if f["path"].endswith(".mp4"))
+    target = release_dir / video["path"]
+    whole = target.read_bytes()
+    target.unlink()
+    target.with_name(target.name + ".part").write_bytes(whole[: len(whole) // 2])
+    parquet = next(f for f in files if f["path"].endswith("data/chunk-000/file-000.parquet"))
+    (release_dir / parquet["path"]).write_bytes(b"not the file")
+    datasets.download(client, "toto-sim", "1.0.0", release_dir)
+    assert target.read_bytes() == whole
+    assert not target.with_name(target.name + ".part").exists()
+    assert hashlib.sha256((release_dir / parquet["path"]).read_bytes()).hexdigest() == parquet["sha256"]
+
+    with pytest.raises(ApiError) as e:
+        datasets.download(client, "toto-sim", "9.9.9", release_dir / "none")
+    assert e.value.status == 404
+
+
+def test_unsafe_manifest_paths_are_refused():
+    for bad in ["../evil", "/etc/passwd", "a/../../b", "a\\b", ""]:
+        with pytest.raises(ValueError):
+            datasets._safe_relative(bad)
+
+
+def test_the_loader_yields_steps_as_a_policy_sees_them(starter_release, release_dir):
+    rel = Release(release_dir)
+    assert rel.fps == 30 and rel.cameras == ["front"]
+    episodes = {e["id"]: e for e in starter_release["split_episodes"]}
+    for split in ["train", "validation"]:
+        want = [e for e in episodes.values() if e["task"] == TASK and e["split"] == split]
+        steps = rel.load(split=split, task=TASK, width=32, height=24)
+        assert len(steps) == sum(e["steps"] for e in want), split
+        assert steps.images.shape == (len(steps), 24, 32, 3) and steps.images.dtype == np.uint8
+        assert steps.joints.shape == (len(steps), 7) and steps.actions.shape == (len(steps), 8)
+        assert np.isfinite(steps.joints).all() and np.isfinite(steps.actions).all()
+        # Frames move during an episode and are images, not blanks.
+        for _, rows in steps.episodes():
+            frames = steps.images[rows].astype(np.int32)
+            assert frames.std() > 5 and np.abs(frames[0] - frames[-1]).mean() > 0.5
+    # The frames are the video's own, resized as the worker resizes the camera image.
+    one = next(rel.iter_steps(split="train", task=TASK, width=128, height=96))
+    assert one.image.shape == (96, 128, 3) and one.frame_index == 0
+    grid = np.arange(12 * 16 * 3, dtype=np.uint8).reshape(12, 16, 3)
+    assert (resize_nearest(grid, 8, 6) == grid[::2, ::2]).all()
+
+
+@pytest.fixture(scope="module")
+def trained(release_dir, tmp_path_factory):
+    rel = Release(release_dir)
+    model, val = bc.train(rel, bc.Config(task=TASK, epochs=1), max_steps=40, log=lambda *_: None)
+    out = tmp_path_factory.mktemp("bc")
+    return model, val, bc.export_package(model, out)
+
+
+def test_the_exported_onnx_computes_what_the_model_does(trained):
+    model, val, tar = trained
+    onnx_path = tar.parent / "model.onnx"
+    onnx.checker.check_model(onnx.load(str(onnx_path)))
+    ref = ReferenceEvaluator(str(onnx_path))
+    for i in [0, len(val) // 2, len(val) - 1]:
+        image = bc.image_vector(val.images[i:i + 1]).reshape(1, 3, 24, 32)
+        (got,) = ref.run(None, {"image": image, "joints": val.joints[i:i + 1]})
+        assert got.shape == (1, 8, 8)
+        np.testing.assert_allclose(got[0], model.predict(val.images[i:i + 1], val.joints[i:i + 1])[0],
+                                   rtol=1e-4, atol=1e-4)
+    with tarfile.open(tar) as t:
+        assert sorted(t.getnames()) == ["model.onnx", "policy.toml"]
+
+
+def test_validate_asks_the_portal_and_a_broken_export_gets_its_error(client, trained, tmp_path, capsys):
+    model, _, tar = trained
+    check = client.validate(tar, TASK)
+    assert check["valid"] and check["task"] == TASK and check["manifest"]["action"]["mode"] == "delta"
+
+    # The manifest says 64×64 but the model takes 32×24: the portal's own words come back.
+    broken = bc.write_package(tar.parent / "model.onnx",
+                              bc.manifest_toml(bc.Config(task=TASK, width=64, height=64)), tmp_path / "broken.tar")
+    with pytest.raises(ApiError) as e:
+        client.validate(broken, TASK)
+    assert e.value.status == 422 and e.value.code == "invalid_input"
+    assert 'input "image" has shape [1, 3, 24, 32]' in e.value.message, e.value.message
+    assert cli.main(["--url", client.url, "--token", client.token, "validate", str(broken), "--task", TASK]) == 1
+    assert 'rejected: the package was rejected: input "image" has shape' in capsys.readouterr().err
+    # Nor does a dry run of the wrong task pass.
+    with pytest.raises(ApiError, match="is for pouring"):
+        client.validate(tar, "scooping")
+    assert client.submissions() == [], "dry runs store nothing"
+
+
+def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
+    model, val, tar = trained
+    code = cli.main(["--url", client.url, "--token", client.token, "submit", str(tar), "--task", TASK,
+                     "--name", "kit test BC", "--method", "BC", "--representation", "pixels", "--watch"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "submission " in out and ": finished" in out
+    assert out.count("  trial ") == 36, out
+    assert "score: mean reward" in out and "train locations:" in out and "test locations:" in out
+    assert "rank 1 of 1 on the pouring / panda-sim leaderboard" in out, out
+
+    sub = client.submissions()[0]
+    status = client.submission(sub["id"])
+    assert status["state"] == "finished" and status["results"]["all"]["trials"] == 36
+    # The portal measures the offline metric on the release's validation split; the kit's own
+    # computation of the same metric from the LeRobot export agrees with it.
+    offline = status["offline"]
+    assert offline and offline["offline_metric_set"].startswith(f"{TASK}-v"), status
+    mine = bc.offline_mse(model, val)
+    assert abs(mine - offline["mse"]) <= 0.2 * offline["mse"], (mine, offline)
+
+
+def test_errors_are_explained(portal):
+    with pytest.raises(NotSignedIn, match="the token was refused"):
+        Client(portal.url, "pat_not-a-token", progress=False).me()
+    with pytest.raises(NotSignedIn, match="no token is set"):
+        Client(portal.url, "", progress=False).me()
+    with pytest.raises(ConnectionError, match="cannot reach the portal"):
+        Client("http://127.0.0.1:9", "x", retries=1, progress=False).me()
+
+
+class _Flaky(http.server.BaseHTTPRequestHandler):
+    """Answers 503 to the first two requests of a path, then 200."""
+
+    seen: dict[str, int] = {}
+
+    def do_GET(self):
+        n = self.seen.get(self.path, 0)
+        self.seen[self.path] = n + 1
+        body, status = (b'{"error":"try later","code":"unavailable"}', 503) if n < 2 else (b"[]", 200)
+        if self.path == "/api/v1/datasets/broken/1.0.0":
+            body, status = b"<html>gateway</html>", 500
+        self.send_response(status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Retry-After", "0")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_retries_on_server_errors_and_reports_non_json_errors():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Flaky)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        c = Client(f"http://127.0.0.1:{server.server_port}", "t", retries=3, progress=False)
+        assert c.releases() == []
+        assert _Flaky.seen["/api/v1/datasets"] == 3
+        with pytest.raises(ApiError) as e:
+            c.release("broken", "1.0.0")
+        assert e.value.status == 500 and "gateway" in e.value.message
+        assert _Flaky.seen["/api/v1/datasets/broken/1.0.0"] == 4, "retried, then reported"
+    finally:
+        server.shutdown()
+
+
+def test_the_config_file_holds_the_token_privately(tmp_path, monkeypatch):
+    from portal_client import config
+
+    monkeypatch.setenv("PORTAL_CLIENT_CONFIG", str(tmp_path / "c" / "config.toml"))
+    monkeypatch.delenv("PORTAL_TOKEN", raising=False)
+    monkeypatch.delenv("PORTAL_URL", raising=False)
+    path = config.save("http://portal.example:8080", 'pat_"quoted"')
+    assert (path.stat().st_mode & 0o777) == 0o600
+    s = config.load()
+    assert (s.url, s.token) == ("http://portal.example:8080", 'pat_"quoted"')
+    monkeypatch.setenv("PORTAL_TOKEN", "pat_env")
+    assert config.load().token == "pat_env"
+    path.write_text("tokn = 'typo'\n")
+    with pytest.raises(ValueError, match="unknown settings"):
+        config.load()
+
+
+def test_a_package_is_streamed_not_read_whole(tmp_path):
+    from portal_client.api import _MultipartBody
+
+    big = tmp_path / "p.tar"
+    big.write_bytes(b"x" * (3 << 20))
+    body = _MultipartBody({"task": "pouring"}, "package", big, progress=False)
+    out = io.BytesIO()
+    while chunk := body.read(64 << 10):
+        assert len(chunk) <= 64 << 10
+        out.write(chunk)
+    data = out.getvalue()
+    assert len(data) == len(body)
+    assert data.count(b"x" * (3 << 20)) == 1 and b'name="task"\r\n\r\npouring' in data
