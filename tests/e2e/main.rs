@@ -20,6 +20,7 @@ mod ops;
 mod results;
 mod robots;
 mod scheduling;
+mod starter_kit;
 mod submissions;
 mod teleop;
 mod video;

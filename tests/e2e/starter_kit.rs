@@ -1,0 +1,52 @@
+//! The Python starter kit (`clients/python`) walks the researcher's loop against the real
+//! `portal serve` executable: its pytest suite starts the server itself (simulated cells, a
+//! small starter release) on this run's database and downloads, trains, validates, submits
+//! and watches. Needs a Python with the kit and pytest installed (`PORTAL_TEST_PYTHON`); CI
+//! sets `PORTAL_TEST_KIT=required`, elsewhere it is skipped with a note when missing.
+
+use std::path::PathBuf;
+use std::process::Stdio;
+use std::time::Duration;
+
+use portal_store::DatabaseConfig;
+
+use crate::harness::*;
+
+fn kit_python() -> Option<PathBuf> {
+    let required = std::env::var("PORTAL_TEST_KIT").is_ok_and(|v| v == "required");
+    let python = PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
+    let ok = std::process::Command::new(&python)
+        .args(["-c", "import portal_client, pytest"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(!required, "PORTAL_TEST_KIT=required but {} cannot import portal_client and pytest", python.display());
+        eprintln!("the starter kit is not installed: skipping its tests (pip install -e 'clients/python[test]')");
+        return None;
+    }
+    Some(python)
+}
+
+#[tokio::test]
+async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches() {
+    let Some(python) = kit_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let db = test_database(dir.path()).await;
+    let tests = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../clients/python/tests");
+    let mut cmd = tokio::process::Command::new(python);
+    cmd.args(["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--basetemp"])
+        .arg(dir.path().join("pytest"))
+        .arg(&tests)
+        .env("PORTAL_BIN", env!("CARGO_BIN_EXE_portal"))
+        .env_remove("PORTAL_TEST_URL")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true);
+    if let DatabaseConfig::Postgres { url } = &db.config {
+        cmd.env("PORTAL_KIT_DATABASE_URL", url);
+    }
+    let out = tokio::time::timeout(Duration::from_secs(1200), cmd.output()).await.expect("the kit's tests end within 20 minutes").unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "pytest failed:\n{stdout}\n{stderr}");
+    assert!(stdout.contains(" passed") && !stdout.contains("skipped"), "{stdout}");
+}
