@@ -40,6 +40,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/datasets/{name}/{version}/files/{*path}", Min::Anyone),
     ("GET", "/docs", Min::Anyone),
     ("GET", "/docs/{page}", Min::Anyone),
+    ("GET", "/downloads/{file}", Min::Anyone),
     ("GET", "/login", Min::Anyone),
     ("POST", "/login", Min::Anyone),
     ("GET", "/signup", Min::Anyone),

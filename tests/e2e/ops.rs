@@ -151,3 +151,37 @@ async fn the_documentation_is_served_and_its_links_resolve() {
     }
     t.stop().await;
 }
+
+#[tokio::test]
+async fn the_starter_kit_is_served_as_an_installable_archive_named_on_the_get_started_page() {
+    use std::io::Read;
+    let t = TestServer::start().await;
+    let b = t.browser();
+    let file = portal::starter_kit::file_name();
+    let (status, page) = b.get_text("/docs/get-started").await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    assert!(page.contains(&format!("/downloads/{file}")), "the page names the current archive");
+    let res = b.get(&format!("/downloads/{file}")).await;
+    assert_eq!(res.status(), reqwest::StatusCode::OK);
+    assert_eq!(res.headers()["content-type"], "application/gzip");
+    let bytes = res.bytes().await.unwrap();
+    let mut tar = Vec::new();
+    flate2::read::GzDecoder::new(&bytes[..]).read_to_end(&mut tar).unwrap();
+    let mut archive = tar::Archive::new(&tar[..]);
+    let names: Vec<String> = archive.entries().unwrap().map(|e| e.unwrap().path().unwrap().display().to_string()).collect();
+    let root = file.trim_end_matches(".tar.gz");
+    for want in ["pyproject.toml", "README.md", "src/portal_client/cli.py", "src/portal_client/bc.py"] {
+        assert!(names.contains(&format!("{root}/{want}")), "{want} in {names:?}");
+    }
+    assert!(
+        names.iter().all(|n| n.starts_with(&format!("{root}/")) && !n.contains("__pycache__") && !n.contains(".egg-info")),
+        "{names:?}"
+    );
+    for other in ["/downloads/portal_client-0.0.0.tar.gz", "/downloads/..%2FCargo.toml", "/downloads/x"] {
+        assert_eq!(b.get(other).await.status(), reqwest::StatusCode::NOT_FOUND, "{other}");
+    }
+    // The home page points a newcomer at the walk-through.
+    let (_, home) = b.get_text("/").await;
+    assert!(home.contains("href=\"/docs/get-started\""), "home links the get-started page");
+    t.stop().await;
+}

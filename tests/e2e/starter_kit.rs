@@ -15,10 +15,7 @@ use crate::harness::*;
 fn kit_python() -> Option<PathBuf> {
     let required = std::env::var("PORTAL_TEST_KIT").is_ok_and(|v| v == "required");
     let python = PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
-    let ok = std::process::Command::new(&python)
-        .args(["-c", "import portal_client, pytest"])
-        .output()
-        .is_ok_and(|o| o.status.success());
+    let ok = std::process::Command::new(&python).args(["-c", "import portal_client, pytest"]).output().is_ok_and(|o| o.status.success());
     if !ok {
         assert!(!required, "PORTAL_TEST_KIT=required but {} cannot import portal_client and pytest", python.display());
         eprintln!("the starter kit is not installed: skipping its tests (pip install -e 'clients/python[test]')");

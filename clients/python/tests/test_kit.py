@@ -230,3 +230,22 @@ def test_a_package_is_streamed_not_read_whole(tmp_path):
     data = out.getvalue()
     assert len(data) == len(body)
     assert data.count(b"x" * (3 << 20)) == 1 and b'name="task"\r\n\r\npouring' in data
+
+
+def test_pip_installs_the_kit_from_the_portal(portal, tmp_path):
+    """What the get-started page tells a newcomer to run, minus the dependencies (the venv
+    running these tests has them)."""
+    import subprocess
+    import sys
+
+    import portal_client
+
+    url = f"{portal.url}/downloads/portal_client-{portal_client.__version__}.tar.gz"
+    out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                          "--target", str(tmp_path / "site"), url], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    check = subprocess.run([sys.executable, "-c", "import portal_client, sys; print(portal_client.__file__)"],
+                           env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
+                           capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0 and str(tmp_path / "site") in check.stdout, check
+    assert (tmp_path / "site" / "bin" / "portal-client").exists(), "the command-line entry point is installed"

@@ -26,6 +26,7 @@ pub mod robots;
 pub mod routes;
 pub mod server;
 pub mod spool;
+pub mod starter_kit;
 pub mod telemetry;
 pub mod teleop;
 pub mod views;

@@ -33,3 +33,23 @@ pub async fn page(ctx: RequestContext, PathParams(name): PathParams<String>) -> 
         title: p.title.clone(),
     })
 }
+
+/// The starter kit as a source archive: `pip install <portal>/downloads/portal_client-<v>.tar.gz`.
+pub async fn download(PathParams(file): PathParams<String>) -> AppResult<axum::response::Response> {
+    use axum::http::{HeaderValue, header};
+    use axum::response::IntoResponse;
+    if file != crate::starter_kit::file_name() {
+        return Err(AppError::NotFound(format!(
+            "there is no download named {file:.80}; the starter kit is {}",
+            crate::starter_kit::file_name()
+        )));
+    }
+    let mut res = crate::starter_kit::archive().into_response();
+    let h = res.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/gzip"));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=3600"));
+    if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{file}\"")) {
+        h.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok(res)
+}

@@ -93,6 +93,7 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/datasets/{name}/{version}/files/{*path}", Public, get(datasets::file))
         .add(M::GET, "/docs", Public, get(docs::index))
         .add(M::GET, "/docs/{page}", Public, get(docs::page))
+        .add(M::GET, "/downloads/{file}", Public, get(docs::download))
         .add(M::GET, "/login", Public, get(auth::login_page))
         .add(M::POST, "/login", Public, post(auth::login))
         .add(M::GET, "/signup", Public, get(auth::signup_page))
