@@ -38,6 +38,9 @@ class Config:
     batch: int = 256
     lr: float = 1e-3
     weight_decay: float = 1e-5
+    # Gaussian noise (rad) added to the input joints in training, with the targets kept where
+    # the expert went: the model learns to steer back onto the demonstrations (cf. DART).
+    joint_noise: float = 0.0
     seed: int = 0
     camera: str = "front"
 
@@ -143,7 +146,7 @@ def train(release: Release, config: Config, *, max_steps: int | None = None, log
     y = targets(train_steps, config.chunk, config.stride).reshape(len(train_steps), -1)
     out_mean = y.mean(axis=0)
     out_std = np.maximum(y.std(axis=0), 1e-3)
-    yn = (y - out_mean) / out_std
+    joint_dims = np.tile(np.r_[np.ones(7, bool), False], config.chunk)
     ws = _init([x.shape[1], config.hidden, config.hidden, y.shape[1]], rng)
     m = [np.zeros_like(w) for w in ws]
     v = [np.zeros_like(w) for w in ws]
@@ -155,8 +158,15 @@ def train(release: Release, config: Config, *, max_steps: int | None = None, log
         losses = []
         for at in range(0, len(order), config.batch):
             idx = order[at:at + config.batch]
-            acts = _forward(ws, x[idx])
-            err = acts[-1] - yn[idx]
+            xb, yb = x[idx], y[idx]
+            if config.joint_noise > 0:
+                noise = (rng.standard_normal((len(idx), 7)) * config.joint_noise).astype(np.float32)
+                xb = xb.copy()
+                xb[:, -7:] += noise / joint_std
+                yb = yb.copy()
+                yb[:, joint_dims] -= np.tile(noise, config.chunk)
+            acts = _forward(ws, xb)
+            err = acts[-1] - (yb - out_mean) / out_std
             losses.append(float((err ** 2).mean()))
             grads = _backward(ws, acts, 2 * err / err.size)
             step += 1

@@ -64,7 +64,7 @@ def cmd_train(args) -> int:
 
     release = Release(args.release)
     cfg = bc.Config(task=args.task, width=args.width, height=args.height, chunk=args.chunk, rate_hz=args.rate_hz,
-                    hidden=args.hidden, epochs=args.epochs, seed=args.seed)
+                    hidden=args.hidden, epochs=args.epochs, joint_noise=args.joint_noise, seed=args.seed)
     model, val = bc.train(release, cfg, max_steps=args.max_steps)
     mse = bc.offline_mse(model, val) if len(val) else None
     tar = bc.export_package(model, args.out)
@@ -229,6 +229,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--chunk", type=int, default=bc_default("chunk"))
     s.add_argument("--rate-hz", type=int, default=bc_default("rate_hz"))
     s.add_argument("--hidden", type=int, default=bc_default("hidden"))
+    s.add_argument("--joint-noise", type=float, default=bc_default("joint_noise"),
+                   help="noise (rad) on the input joints in training, targets unchanged")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_train)
 
