@@ -17,17 +17,20 @@ use crate::harness::*;
 
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
-/// A robot cell that answers every trial immediately with a reward of its choosing.
+/// A robot cell that answers every trial immediately with a reward of its choosing, after
+/// uploading a small recording of it as its evidence (the server believes nothing else).
 pub(crate) struct FakeCell {
     ws: Ws,
     seq: u64,
     token: String,
+    base: String,
 }
 
 pub(crate) struct Leased {
     pub trial_id: i64,
     pub lease_id: String,
     pub submission_id: i64,
+    pub conditions: worker::EpisodeConditions,
 }
 
 impl FakeCell {
@@ -50,7 +53,7 @@ impl FakeCell {
             agent: "fake-cell".into(),
         };
         ws.send(Message::text(hello.encode())).await.unwrap();
-        let mut cell = FakeCell { ws, seq: 0, token: token.into() };
+        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into() };
         assert!(matches!(cell.next().await, Some(ServerMessage::Welcome { .. })));
         cell.heartbeat(false).await;
         cell
@@ -76,9 +79,9 @@ impl FakeCell {
     pub(crate) async fn next_trial(&mut self, within: Duration) -> Option<Leased> {
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
-            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, .. }) = self.next().await {
+            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, .. }) = self.next().await {
                 self.heartbeat(true).await;
-                return Some(Leased { trial_id, lease_id, submission_id });
+                return Some(Leased { trial_id, lease_id, submission_id, conditions });
             }
         }
         None
@@ -96,10 +99,68 @@ impl FakeCell {
         self.report(leased, report).await;
     }
 
+    /// Reports the result, uploading the recording it names first.
     pub(crate) async fn report(&mut self, leased: &Leased, report: TrialReport) {
+        match &report {
+            TrialReport::Finished { episode_id, reward_g, .. } => self.upload_recording(leased, episode_id, *reward_g).await,
+            TrialReport::PolicyFailed { episode_id: Some(id), .. } => self.upload_recording(leased, id, Some(0.0)).await,
+            _ => {}
+        }
+        self.report_only(leased, report).await;
+    }
+
+    /// Reports without uploading anything.
+    pub(crate) async fn report_only(&mut self, leased: &Leased, report: TrialReport) {
         let msg = WorkerMessage::TrialResult { trial_id: leased.trial_id, lease_id: leased.lease_id.clone(), report };
         self.ws.send(Message::text(msg.encode())).await.unwrap();
         self.heartbeat(false).await;
+    }
+}
+
+impl FakeCell {
+    /// A recording of `leased` under its conditions, with the trial in its metadata, uploaded
+    /// as this robot. Best effort: a trial this cell holds no lease on may be refused.
+    pub(crate) async fn upload_recording(&self, leased: &Leased, id: &str, reward: Option<f32>) {
+        self.upload_recording_with(leased, id, reward, &[]).await;
+    }
+
+    pub(crate) async fn upload_recording_with(
+        &self,
+        leased: &Leased,
+        id: &str,
+        reward: Option<f32>,
+        overrides: &[(&str, &str)],
+    ) -> reqwest::StatusCode {
+        let c = &leased.conditions;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.mcap");
+        let (seed, trial, sub) = (c.seed.to_string(), leased.trial_id.to_string(), leased.submission_id.to_string());
+        let reward = reward.map(|r| r.to_string()).unwrap_or_default();
+        let success = if reward.parse::<f32>().is_ok_and(|r| r > 20.0) { "true" } else { "false" };
+        let mut meta: Vec<(&str, &str)> = vec![
+            ("target", &c.target),
+            ("material", &c.material),
+            ("location", &c.location),
+            ("seed", &seed),
+            ("source", "policy"),
+            ("actor", "fake-cell policy"),
+            ("reward_g", &reward),
+            ("success", success),
+            ("trial_id", &trial),
+            ("submission_id", &sub),
+        ];
+        meta.extend_from_slice(overrides);
+        crate::episodes::synthetic_recording_with(&path, &c.task, 3, &meta);
+        let body = std::fs::read(&path).unwrap();
+        let res = reqwest::Client::new()
+            .put(format!("{}/api/v1/worker/episodes/{id}", self.base))
+            .bearer_auth(&self.token)
+            .header(worker::SHA256_HEADER, crate::episodes::sha256_hex(&body))
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        res.status()
     }
 }
 
@@ -570,5 +631,78 @@ async fn a_result_for_another_robots_lease_is_refused_and_recorded() {
         assert!(Instant::now() < deadline, "the holder's result was not recorded");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_trial() {
+    let t = TestServer::start().await;
+    let user = t.create_user("honest@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let id = submit(&t, &token, "checked").await;
+    let (a_id, a_token) = t.register_robot("cell-a", &["scooping"]).await;
+    let (_, b_token) = t.register_robot("cell-b", &["scooping"]).await;
+    let mut a = FakeCell::connect(&t.base, &a_token, "scooping").await;
+    let leased = a.next_trial(Duration::from_secs(10)).await.expect("a trial");
+    let b = FakeCell::connect(&t.base, &b_token, "scooping").await;
+    let finished = |episode: &str, reward: f32| TrialReport::Finished {
+        episode_id: episode.into(),
+        reward_g: Some(reward),
+        success: Some(false),
+        duration_ms: 15_000,
+        inference_ms: Some(1.0),
+        stop: None,
+    };
+    let other_trial = status(&t, &token, id).await.trials.iter().map(|tr| tr.id).find(|tr| *tr != leased.trial_id).unwrap();
+    let (other, seed) = (other_trial.to_string(), (leased.conditions.seed + 1).to_string());
+    let new_id = || uuid::Uuid::new_v4().to_string();
+    let ok = |s: reqwest::StatusCode| assert!(s.is_success(), "{s}");
+
+    let (unknown, by_b, elsewhere, reseeded, modest) = (new_id(), new_id(), new_id(), new_id(), new_id());
+    // Another robot's recording, even one that claims the trial.
+    ok(b.upload_recording_with(&leased, &by_b, Some(10.0), &[]).await);
+    ok(a.upload_recording_with(&leased, &elsewhere, Some(10.0), &[("trial_id", &other)]).await);
+    ok(a.upload_recording_with(&leased, &reseeded, Some(10.0), &[("seed", &seed)]).await);
+    ok(a.upload_recording_with(&leased, &modest, Some(3.0), &[]).await);
+    let cases: Vec<(&str, TrialReport)> = vec![
+        ("is not in the catalogue", finished(&unknown, 10.0)),
+        ("uploaded by another robot", finished(&by_b, 10.0)),
+        ("not for trial", finished(&elsewhere, 10.0)),
+        ("but the trial runs under", finished(&reseeded, 10.0)),
+        ("claims 50.000 g but its recording says 3.000", finished(&modest, 50.0)),
+        ("is not in the catalogue", TrialReport::PolicyFailed { error: "x".into(), episode_id: Some(unknown.clone()), cause: None }),
+    ];
+    for (n, (says, report)) in cases.into_iter().enumerate() {
+        a.report_only(&leased, report).await;
+        a.heartbeat(true).await;
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            let refused: Vec<_> =
+                t.store().robot_events(a_id, 50).await.unwrap().into_iter().filter(|e| e.kind == "report_refused").collect();
+            if refused.len() > n {
+                assert!(refused[0].detail.contains(says), "case {n}: {}", refused[0].detail);
+                assert!(refused[0].detail.contains(&format!("trial {}", leased.trial_id)), "{}", refused[0].detail);
+                break;
+            }
+            assert!(Instant::now() < deadline, "case {n} ({says}) was not refused");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+        assert_eq!((trial.state.as_str(), trial.reward_g), ("running", None), "case {n} changed nothing");
+    }
+
+    // With its own recording, the same result is taken.
+    a.finish(&leased, 12.0).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+        if trial.state == portal_protocol::TrialState::Finished {
+            assert_eq!(trial.reward_g, Some(12.0));
+            break;
+        }
+        assert!(Instant::now() < deadline, "the genuine result was not taken: {trial:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    drop(b);
     t.stop().await;
 }

@@ -5,6 +5,7 @@ pub mod baselines;
 pub mod boards;
 pub mod grid;
 pub mod queue;
+pub mod reports;
 pub mod scheduler;
 pub mod status;
 pub mod submit;
