@@ -1,7 +1,7 @@
 //! The package archive: a tar file (optionally gzip-compressed) holding `policy.toml` and the
 //! ONNX model it names, both at the top level. Uploads and the example downloads use it.
 
-use std::io::Read;
+use std::io::{Read, Seek, SeekFrom};
 
 use crate::manifest::Manifest;
 
@@ -15,20 +15,41 @@ pub struct Package {
     pub model: Vec<u8>,
 }
 
-/// Reads a package; `max_model_bytes` bounds what is read into memory.
-pub fn read(archive: impl Read, max_model_bytes: u64) -> Result<Package, String> {
-    let mut archive = std::io::BufReader::new(archive);
-    let gz = {
-        use std::io::BufRead;
-        let head = archive.fill_buf().map_err(|e| format!("reading the package: {e}"))?;
-        head.starts_with(&[0x1f, 0x8b])
-    };
-    let reader: Box<dyn Read> = if gz { Box::new(flate2::read::GzDecoder::new(archive)) } else { Box::new(archive) };
-    let mut tar = tar::Archive::new(reader);
+/// Compressed packages may expand at most this many times: real ONNX weights barely compress,
+/// while a bomb of zeros expands a thousandfold.
+pub const MAX_EXPANSION: u64 = 100;
+/// Below this unpacked size the expansion is not checked (small models of zeros are harmless).
+const EXPANSION_FREE_BYTES: u64 = 64 << 20;
+/// What besides the model a package may unpack to (the manifest, a readme, a licence).
+const OTHER_FILES_BYTES: u64 = 4 << 20;
+
+fn open<R: Read + Seek>(archive: &mut R) -> Result<(Box<dyn Read + '_>, bool), String> {
+    let io = |e: std::io::Error| format!("reading the package: {e}");
+    archive.seek(SeekFrom::Start(0)).map_err(io)?;
+    let mut magic = [0u8; 2];
+    let n = archive.read(&mut magic).map_err(io)?;
+    archive.seek(SeekFrom::Start(0)).map_err(io)?;
+    let gz = n == 2 && magic == [0x1f, 0x8b];
+    let reader = std::io::BufReader::new(archive);
+    Ok(if gz { (Box::new(flate2::read::GzDecoder::new(reader)), true) } else { (Box::new(reader), false) })
+}
+
+/// Reads a package; `max_model_bytes` bounds the model, the only large thing read into memory.
+///
+/// Two passes over the archive: the first reads `policy.toml` and checks every entry's kind,
+/// name and declared size without reading model data (refusing an archive that would unpack
+/// to more than the model limit allows, or that expands more than [`MAX_EXPANSION`] times);
+/// the second reads only the model the manifest names. So a package of several huge `.onnx`
+/// entries costs no memory, and one that lies about its sizes fails at the first.
+pub fn read<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Package, String> {
     let not_tar = |e: std::io::Error| format!("the package is not a tar archive (.tar or .tar.gz): {e}");
+    let packed = archive.seek(SeekFrom::End(0)).map_err(|e| format!("reading the package: {e}"))?;
+    let max_unpacked = max_model_bytes.saturating_add(OTHER_FILES_BYTES);
     let mut manifest_text = None;
-    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
-    let mut names = Vec::new();
+    let mut names: Vec<(String, u64)> = Vec::new();
+    let (reader, gz) = open(&mut archive)?;
+    let mut tar = tar::Archive::new(reader);
+    let mut unpacked = 0u64;
     for (n, entry) in tar.entries().map_err(not_tar)?.enumerate() {
         let mut entry = entry.map_err(not_tar)?;
         if n >= MAX_ENTRIES {
@@ -45,10 +66,22 @@ pub fn read(archive: impl Read, max_model_bytes: u64) -> Result<Package, String>
         if path.is_empty() || path.contains('/') || path.contains('\\') || path == ".." {
             return Err(format!("{path}: files must be at the top of the package, not in folders"));
         }
-        if names.contains(&path) {
+        if names.iter().any(|(name, _)| *name == path) {
             return Err(format!("{path} appears twice in the package"));
         }
-        names.push(path.clone());
+        unpacked = unpacked.saturating_add(entry.size());
+        if unpacked > max_unpacked {
+            return Err(format!(
+                "the package unpacks to more than {max_unpacked} bytes (the model limit of {max_model_bytes} and a little for other files); \
+                 leave out everything but policy.toml and the model it names"
+            ));
+        }
+        if gz && unpacked > EXPANSION_FREE_BYTES && unpacked > packed.saturating_mul(MAX_EXPANSION) {
+            return Err(format!(
+                "the package expands from {packed} to more than {unpacked} bytes, over {MAX_EXPANSION} times; real models do not compress like that"
+            ));
+        }
+        names.push((path.clone(), entry.size()));
         if path == "policy.toml" {
             if entry.size() > MAX_MANIFEST_BYTES {
                 return Err(format!("policy.toml is larger than {MAX_MANIFEST_BYTES} bytes"));
@@ -56,23 +89,37 @@ pub fn read(archive: impl Read, max_model_bytes: u64) -> Result<Package, String>
             let mut text = String::new();
             entry.read_to_string(&mut text).map_err(|_| "policy.toml is not UTF-8 text".to_owned())?;
             manifest_text = Some(text);
-        } else if path.ends_with(".onnx") {
-            if entry.size() > max_model_bytes {
-                return Err(format!("{path} is larger than {max_model_bytes} bytes"));
-            }
-            let mut bytes = Vec::with_capacity(entry.size() as usize);
-            entry.read_to_end(&mut bytes).map_err(not_tar)?;
-            files.push((path, bytes));
         }
     }
+    drop(tar);
     let text = manifest_text.ok_or("the package has no policy.toml at its top level")?;
     let manifest = Manifest::parse(&text)?;
-    let model = files
-        .into_iter()
-        .find(|(name, _)| *name == manifest.model.file)
-        .map(|(_, bytes)| bytes)
-        .ok_or_else(|| format!("policy.toml names the model {}, which is not in the package", manifest.model.file))?;
-    Ok(Package { manifest, model })
+    let wanted = &manifest.model.file;
+    let size = names
+        .iter()
+        .find(|(name, _)| name == wanted)
+        .map(|(_, size)| *size)
+        .ok_or_else(|| format!("policy.toml names the model {wanted}, which is not in the package"))?;
+    if size > max_model_bytes {
+        return Err(format!("{wanted} is larger than {max_model_bytes} bytes"));
+    }
+
+    let (reader, _) = open(&mut archive)?;
+    let mut tar = tar::Archive::new(reader);
+    for entry in tar.entries().map_err(not_tar)? {
+        let entry = entry.map_err(not_tar)?;
+        if entry.path().map_err(not_tar)?.to_string_lossy().trim_start_matches("./") != wanted.as_str() {
+            continue;
+        }
+        // Never more than the header declared (and was checked), whatever the data says.
+        let mut bytes = Vec::with_capacity(size as usize);
+        entry.take(size).read_to_end(&mut bytes).map_err(not_tar)?;
+        if bytes.len() as u64 != size {
+            return Err(format!("{wanted} is cut short in the package"));
+        }
+        return Ok(Package { manifest, model: bytes });
+    }
+    Err(format!("{wanted} changed between two reads of the package"))
 }
 
 /// Writes a package archive (uncompressed tar).

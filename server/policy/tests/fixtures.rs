@@ -53,13 +53,13 @@ fn each_broken_fixture_gets_its_own_clear_error() {
 fn packages_round_trip_and_malformed_ones_are_refused() {
     let manifest = Manifest::example(Task::Scooping);
     let archive = package::write(&manifest, &fixture("valid.onnx"));
-    let p = package::read(&archive[..], 1 << 20).unwrap();
+    let p = package::read(std::io::Cursor::new(&archive), 1 << 20).unwrap();
     assert_eq!(p.manifest, manifest);
     assert_eq!(p.model, fixture("valid.onnx"));
     // gzip works too.
     let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
     std::io::Write::write_all(&mut gz, &archive).unwrap();
-    assert!(package::read(&gz.finish().unwrap()[..], 1 << 20).is_ok());
+    assert!(package::read(std::io::Cursor::new(gz.finish().unwrap()), 1 << 20).is_ok());
 
     let tar_of = |entries: &[(&str, &[u8])]| {
         let mut b = tar::Builder::new(Vec::new());
@@ -83,7 +83,73 @@ fn packages_round_trip_and_malformed_ones_are_refused() {
         ("too big", tar_of(&[("policy.toml", toml.as_bytes()), ("model.onnx", &model)]), "larger than 100 bytes"),
     ] {
         let limit = if what == "too big" { 100 } else { 1 << 20 };
-        let err = package::read(&archive[..], limit).err().unwrap_or_else(|| panic!("{what} was accepted"));
+        let err = package::read(std::io::Cursor::new(&archive), limit).err().unwrap_or_else(|| panic!("{what} was accepted"));
         assert!(err.contains(says), "{what}: {err}");
     }
+}
+
+/// A tar with each entry's data streamed from a reader (so gigabytes cost no memory here).
+fn streamed_tar(out: impl std::io::Write, entries: Vec<(&str, u64, Box<dyn std::io::Read>)>) {
+    let mut b = tar::Builder::new(out);
+    for (name, size, data) in entries {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(size);
+        h.set_mode(0o644);
+        h.set_cksum();
+        b.append_data(&mut h, name, data).unwrap();
+    }
+    b.into_inner().unwrap();
+}
+
+#[test]
+fn archives_that_unpack_to_more_than_a_model_are_refused_before_they_are_read() {
+    use std::io::Read;
+    let manifest = Manifest::example(Task::Pouring);
+    let toml = manifest.to_toml().into_bytes();
+    let model = fixture("valid.onnx");
+    let zeros = |n: u64| -> Box<dyn std::io::Read> { Box::new(std::io::repeat(0).take(n)) };
+    let entries = |extra: u64, each: u64| {
+        let mut v: Vec<(&str, u64, Box<dyn std::io::Read>)> = vec![
+            ("policy.toml", toml.len() as u64, Box::new(std::io::Cursor::new(toml.clone()))),
+            ("model.onnx", model.len() as u64, Box::new(std::io::Cursor::new(model.clone()))),
+        ];
+        for name in ["a.onnx", "b.onnx", "c.onnx", "d.onnx", "e.onnx"].into_iter().take(extra as usize) {
+            v.push((name, each, zeros(each)));
+        }
+        v
+    };
+
+    // Five unused 2 MiB models in a plain tar, with a 4 MiB model limit: too much to unpack.
+    let mut plain = Vec::new();
+    streamed_tar(&mut plain, entries(5, 2 << 20));
+    let err = package::read(std::io::Cursor::new(&plain), 4 << 20).unwrap_err();
+    assert!(err.contains("unpacks to more than"), "{err}");
+    // One unused model is fine, and only the named one is read.
+    let mut one = Vec::new();
+    streamed_tar(&mut one, entries(1, 2 << 20));
+    assert_eq!(package::read(std::io::Cursor::new(&one), 4 << 20).unwrap().model, model);
+
+    // A .tar.gz of 450 MiB of zeros (about half a megabyte packed) is a bomb, not a model, even
+    // within the 512 MiB limit.
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    streamed_tar(&mut gz, entries(1, 450 << 20));
+    let bomb = gz.finish().unwrap();
+    assert!(bomb.len() < 4 << 20, "{}", bomb.len());
+    let err = package::read(std::io::Cursor::new(&bomb), 512 << 20).unwrap_err();
+    assert!(err.contains("over 100 times"), "{err}");
+
+    // The manifest may come after the model.
+    let tar_of = |entries: &[(&str, &[u8])]| {
+        let mut b = tar::Builder::new(Vec::new());
+        for (name, bytes) in entries {
+            let mut h = tar::Header::new_gnu();
+            h.set_size(bytes.len() as u64);
+            h.set_mode(0o644);
+            h.set_cksum();
+            b.append_data(&mut h, name, *bytes).unwrap();
+        }
+        b.into_inner().unwrap()
+    };
+    let reversed = tar_of(&[("model.onnx", &model), ("policy.toml", &toml)]);
+    assert_eq!(package::read(std::io::Cursor::new(&reversed), 1 << 20).unwrap().manifest, manifest);
 }
