@@ -89,6 +89,37 @@ def test_the_loader_yields_steps_as_a_policy_sees_them(starter_release, release_
     assert (resize_nearest(grid, 8, 6) == grid[::2, ::2]).all()
 
 
+def test_the_export_videos_show_what_the_camera_recorded(release_dir):
+    """The LeRobot videos are training data: each frame must be close to the camera image in
+    the MCAP master (JPEG, quality 90), not merely similar."""
+    import base64
+
+    import av
+    from mcap.reader import make_reader
+
+    rel = Release(release_dir)
+    ep = rel.select("train", TASK)[0]
+    steps = rel.load(split="train", task=TASK, width=128, height=96)
+    _, rows = next(steps.episodes())
+    codec = av.CodecContext.create("mjpeg", "r")
+    diffs, signed = [], []
+    with open(release_dir / "mcap" / f"{ep['portal/episode_id']}.mcap", "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/camera/front/rgb"]):
+            jpeg = base64.b64decode(json.loads(message.data)["data"])
+            camera = codec.decode(av.Packet(jpeg))[0].to_ndarray(format="rgb24").astype(int)
+            row = round(message.log_time / 1e9 * rel.fps)
+            if row < rows.stop - rows.start:
+                d = steps.images[rows.start + row].astype(int) - camera
+                diffs.append(np.abs(d).mean())
+                signed.append(d.reshape(-1, 3).mean(axis=0))
+    assert len(diffs) > 5
+    # Measured: 2.7 levels (the 20–30 quantiser of trial videos and a truncating colour
+    # conversion gave 3.0, a range mismatch would give well over 5, a frame off by a step more).
+    assert np.mean(diffs) < 3.0, f"video frames differ from the camera's by {np.mean(diffs):.2f} levels on average"
+    bias = np.mean(signed, axis=0)
+    assert np.abs(bias).max() < 2.5, f"the video's colours are shifted by {bias} levels (R, G, B)"
+
+
 @pytest.fixture(scope="module")
 def trained(release_dir, tmp_path_factory):
     rel = Release(release_dir)
@@ -110,6 +141,15 @@ def test_the_exported_onnx_computes_what_the_model_does(trained):
                                    rtol=1e-4, atol=1e-4)
     with tarfile.open(tar) as t:
         assert sorted(t.getnames()) == ["model.onnx", "policy.toml"]
+
+
+def test_a_pooled_model_exports_its_pooling(release_dir, tmp_path):
+    cfg = bc.Config(task=TASK, width=64, height=48, pool=4, epochs=1)
+    model, val = bc.train(Release(release_dir), cfg, max_steps=5, log=lambda *_: None)
+    ref = ReferenceEvaluator(str(bc.export_onnx(model, tmp_path / "m.onnx")))
+    image = (val.images[:1].astype(np.float32) / 255).transpose(0, 3, 1, 2)
+    (got,) = ref.run(None, {"image": image, "joints": val.joints[:1]})
+    np.testing.assert_allclose(got[0], model.predict(val.images[:1], val.joints[:1])[0], rtol=1e-4, atol=1e-4)
 
 
 def test_validate_asks_the_portal_and_a_broken_export_gets_its_error(client, trained, tmp_path, capsys):

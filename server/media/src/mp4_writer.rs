@@ -7,7 +7,7 @@ use bytes::Bytes;
 use mp4::{AvcConfig, MediaConfig, Mp4Config, Mp4Sample, Mp4Writer, TrackConfig, TrackType};
 use openh264::OpenH264API;
 use openh264::encoder::{Encoder, EncoderConfig, FrameRate, FrameType, IntraFramePeriod, QpRange, RateControlMode};
-use openh264::formats::{RgbSliceU8, YUVBuffer};
+use openh264::formats::YUVBuffer;
 
 use crate::{MediaError, RgbFrame, VideoInfo};
 
@@ -30,6 +30,46 @@ pub struct Mp4Encoder {
     frame_ticks: Option<u64>,
 }
 
+/// BT.601 limited-range I420, the colour space decoders assume for an unflagged H.264 stream,
+/// rounded (the encoder crate's own conversion truncates, darkening every frame by about 1.5
+/// levels), with each chroma sample the mean of its 2×2 block. `w` and `h` are even.
+fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let px = |x: usize, y: usize| {
+        let i = (y * w + x) * 3;
+        (f32::from(rgb[i]), f32::from(rgb[i + 1]), f32::from(rgb[i + 2]))
+    };
+    let byte = |v: f32| v.round().clamp(0.0, 255.0) as u8;
+    let mut out = vec![0u8; w * h + 2 * (w / 2) * (h / 2)];
+    let (luma, chroma) = out.split_at_mut(w * h);
+    let (us, vs) = chroma.split_at_mut((w / 2) * (h / 2));
+    for y in 0..h {
+        for x in 0..w {
+            let (r, g, b) = px(x, y);
+            luma[y * w + x] = byte(16.0 + 0.256_788 * r + 0.504_129 * g + 0.097_906 * b);
+        }
+    }
+    for j in 0..h / 2 {
+        for i in 0..w / 2 {
+            let (mut r, mut g, mut b) = (0.0, 0.0, 0.0);
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                let p = px(2 * i + dx, 2 * j + dy);
+                (r, g, b) = (r + p.0 / 4.0, g + p.1 / 4.0, b + p.2 / 4.0);
+            }
+            us[j * (w / 2) + i] = byte(128.0 - 0.148_223 * r - 0.290_993 * g + 0.439_216 * b);
+            vs[j * (w / 2) + i] = byte(128.0 + 0.439_216 * r - 0.367_788 * g - 0.071_427 * b);
+        }
+    }
+    out
+}
+
+/// Quantiser range of videos people watch (trial videos): small files, artifacts acceptable.
+const VIEWING_QP: (u8, u8) = (20, 30);
+/// Quantiser range of constant-rate videos, which are release exports: training data. At the
+/// viewing range a 128×96 frame differs from the camera's by about 3 levels on average, more
+/// than an arm's motion changes it between frames, and a policy trained on it learns the
+/// artifacts; at this range the difference is near the recording's own JPEG error.
+const TRAINING_QP: (u8, u8) = (8, 14);
+
 fn encode_err(e: impl std::fmt::Display) -> MediaError {
     MediaError::Encode(e.to_string())
 }
@@ -37,6 +77,10 @@ fn encode_err(e: impl std::fmt::Display) -> MediaError {
 impl Mp4Encoder {
     /// Frames must all be `width`×`height` (odd sizes lose their last row/column).
     pub fn new(width: u32, height: u32, fps: f32) -> Result<Self, MediaError> {
+        Self::with_qp(width, height, fps, VIEWING_QP)
+    }
+
+    fn with_qp(width: u32, height: u32, fps: f32, qp: (u8, u8)) -> Result<Self, MediaError> {
         let (width, height) = (width & !1, height & !1);
         if width < 16 || height < 16 || width > 4096 || height > 4096 {
             return Err(MediaError::Encode(format!("{width}×{height} is not a size this encoder takes (16 to 4096 pixels a side)")));
@@ -47,7 +91,7 @@ impl Mp4Encoder {
         let config = EncoderConfig::new()
             .max_frame_rate(FrameRate::from_hz(fps))
             .rate_control_mode(RateControlMode::Off)
-            .qp(QpRange::new(20, 30))
+            .qp(QpRange::new(qp.0, qp.1))
             .skip_frames(false)
             // A key frame every 2 s keeps seeking fast.
             .intra_frame_period(IntraFramePeriod::from_num_frames((fps * 2.0).round().max(1.0) as u32));
@@ -68,10 +112,10 @@ impl Mp4Encoder {
 
     /// A constant-rate file: frame `k` is shown at exactly `k / fps` seconds whatever its
     /// `t_ns` (readers such as LeRobot's look frames up by `k / fps` with a 0.1 ms tolerance,
-    /// which a millisecond timescale cannot meet at 30 Hz).
+    /// which a millisecond timescale cannot meet at 30 Hz). Encoded at training quality.
     pub fn constant_rate(width: u32, height: u32, fps: u32) -> Result<Self, MediaError> {
         let fps = fps.clamp(1, 1000);
-        let mut enc = Self::new(width, height, fps as f32)?;
+        let mut enc = Self::with_qp(width, height, fps as f32, TRAINING_QP)?;
         enc.timescale = fps * 1000;
         enc.frame_ticks = Some(1000);
         Ok(enc)
@@ -97,7 +141,7 @@ impl Mp4Encoder {
             cropped = (0..h).flat_map(|y| frame.rgb[y * stride..y * stride + w * 3].iter().copied()).collect::<Vec<u8>>();
             &cropped
         };
-        let yuv = YUVBuffer::from_rgb_source(RgbSliceU8::new(rgb, (w, h)));
+        let yuv = YUVBuffer::from_vec(rgb_to_i420(rgb, w, h), w, h);
         let stream = self.encoder.encode(&yuv).map_err(encode_err)?;
         let is_sync = stream.frame_type() == FrameType::IDR;
         let (mut sps, mut pps, mut avcc) = (None, None, Vec::new());

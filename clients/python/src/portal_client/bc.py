@@ -31,6 +31,9 @@ class Config:
     task: str
     width: int = 32
     height: int = 24
+    # The model may average pool × pool pixel blocks first (inside the ONNX graph), with a
+    # larger width and height: a smoother image input.
+    pool: int = 1
     chunk: int = 8
     rate_hz: int = 10
     hidden: int = 256
@@ -41,6 +44,13 @@ class Config:
     # Gaussian noise (rad) added to the input joints in training, with the targets kept where
     # the expert went: the model learns to steer back onto the demonstrations (cf. DART).
     joint_noise: float = 0.0
+    # Gaussian pixel noise (in 0..255 units) in training: the release's frames went through
+    # video compression, the live camera's did not; noise keeps the model from leaning on
+    # compression artifacts.
+    image_noise: float = 0.0
+    # Random per-sample contrast (×1 ± jitter) and brightness (± jitter / 3) in training,
+    # against the colour shift video compression puts between the release and the camera.
+    color_jitter: float = 0.0
     seed: int = 0
     camera: str = "front"
 
@@ -64,7 +74,8 @@ class Model:
     history: list[dict] = field(default_factory=list)
 
     def features(self, images: np.ndarray, joints: np.ndarray) -> np.ndarray:
-        return _features(images, joints, self.img_mean, self.img_scale, self.joint_mean, self.joint_std)
+        return _features(images, joints, self.img_mean, self.img_scale, self.joint_mean, self.joint_std,
+                         self.config.pool)
 
     def predict(self, images: np.ndarray, joints: np.ndarray) -> np.ndarray:
         """(N, chunk, 8): joint deltas and gripper per step of the chunk."""
@@ -73,13 +84,18 @@ class Model:
         return y.reshape(len(joints), self.config.chunk, 8)
 
 
-def image_vector(images: np.ndarray) -> np.ndarray:
-    """(N, H, W, 3) uint8 → (N, 3·H·W) in [0, 1], in NCHW order (the ONNX input's)."""
-    return (images.astype(np.float32) / 255.0).transpose(0, 3, 1, 2).reshape(len(images), -1)
+def image_vector(images: np.ndarray, pool: int = 1) -> np.ndarray:
+    """(N, H, W, 3) uint8 → (N, 3·H'·W') in [0, 1], in NCHW order (the ONNX input's), after
+    averaging ``pool × pool`` blocks (H' = H / pool), as the exported graph's AveragePool."""
+    x = images.astype(np.float32) / 255.0
+    if pool > 1:
+        n, h, w, c = x.shape
+        x = x[:, : h // pool * pool, : w // pool * pool].reshape(n, h // pool, pool, w // pool, pool, c).mean(axis=(2, 4))
+    return x.transpose(0, 3, 1, 2).reshape(len(images), -1)
 
 
-def _features(images, joints, img_mean, img_scale, joint_mean, joint_std) -> np.ndarray:
-    img = (image_vector(images) - img_mean) / img_scale
+def _features(images, joints, img_mean, img_scale, joint_mean, joint_std, pool) -> np.ndarray:
+    img = (image_vector(images, pool) - img_mean) / img_scale
     j = (joints - joint_mean) / joint_std
     return np.concatenate([img, j], axis=1).astype(np.float32)
 
@@ -137,12 +153,14 @@ def train(release: Release, config: Config, *, max_steps: int | None = None, log
     log(f"loaded {len(train_steps)} train and {len(val_steps)} validation steps "
         f"in {time.monotonic() - started:.1f} s")
     rng = np.random.default_rng(config.seed)
-    img = image_vector(train_steps.images)
+    if config.width % config.pool or config.height % config.pool:
+        raise ValueError(f"width and height must be multiples of pool ({config.pool})")
+    img = image_vector(train_steps.images, config.pool)
     img_mean = img.mean(axis=0)
     img_scale = float(img.std()) or 1.0
     joint_mean = train_steps.joints.mean(axis=0)
     joint_std = np.maximum(train_steps.joints.std(axis=0), 1e-3)
-    x = _features(train_steps.images, train_steps.joints, img_mean, img_scale, joint_mean, joint_std)
+    x = _features(train_steps.images, train_steps.joints, img_mean, img_scale, joint_mean, joint_std, config.pool)
     y = targets(train_steps, config.chunk, config.stride).reshape(len(train_steps), -1)
     out_mean = y.mean(axis=0)
     out_std = np.maximum(y.std(axis=0), 1e-3)
@@ -159,11 +177,20 @@ def train(release: Release, config: Config, *, max_steps: int | None = None, log
         for at in range(0, len(order), config.batch):
             idx = order[at:at + config.batch]
             xb, yb = x[idx], y[idx]
+            # Fancy indexing copied the batch: it may be changed in place.
+            img_dims = xb.shape[1] - 7
+            if config.color_jitter > 0:
+                j = config.color_jitter
+                gain = rng.uniform(1 - j, 1 + j, (len(idx), 1)).astype(np.float32)
+                shift = rng.uniform(-j / 3, j / 3, (len(idx), 1)).astype(np.float32)
+                raw = xb[:, :img_dims] * img_scale + img_mean
+                xb[:, :img_dims] = (gain * raw + shift - img_mean) / img_scale
+            if config.image_noise > 0:
+                xb[:, :img_dims] += rng.standard_normal((len(idx), img_dims), dtype=np.float32) * (
+                    config.image_noise / 255.0 / img_scale)
             if config.joint_noise > 0:
                 noise = (rng.standard_normal((len(idx), 7)) * config.joint_noise).astype(np.float32)
-                xb = xb.copy()
                 xb[:, -7:] += noise / joint_std
-                yb = yb.copy()
                 yb[:, joint_dims] -= np.tile(noise, config.chunk)
             acts = _forward(ws, xb)
             err = acts[-1] - (yb - out_mean) / out_std
@@ -233,8 +260,14 @@ def export_onnx(model: Model, path: str | Path) -> Path:
     }
     inits = [numpy_helper.from_array(np.asarray(v, np.int64 if v.dtype == np.int64 else np.float32), name=k)
              for k, v in consts.items()]
-    nodes = [
-        helper.make_node("Reshape", ["image", "flat"], ["img_flat"]),
+    pooled = "image"
+    nodes = []
+    if c.pool > 1:
+        nodes.append(helper.make_node("AveragePool", ["image"], ["pooled"], kernel_shape=[c.pool, c.pool],
+                                      strides=[c.pool, c.pool]))
+        pooled = "pooled"
+    nodes += [
+        helper.make_node("Reshape", [pooled, "flat"], ["img_flat"]),
         helper.make_node("Sub", ["img_flat", "img_mean"], ["img_c"]),
         helper.make_node("Mul", ["img_c", "img_inv"], ["img_n"]),
         helper.make_node("Sub", ["joints", "joint_mean"], ["j_c"]),
