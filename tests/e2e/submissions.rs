@@ -139,6 +139,8 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // A trial's recording holds every policy query with its latency.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
+    let me: serde_json::Value = t.api(&admin_token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
+    assert!(me["quota"].is_null(), "admins are exempt: {me}");
     let e = episodes.iter().find(|e| e.source.as_str() == "policy").unwrap();
     let mcap_bytes =
         t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
@@ -313,6 +315,15 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
         let res = submit(&t, &token, form("pouring", &format!("ok {n}"), package_with(Pouring, &fixture("valid.onnx")))).await;
         assert_eq!(res.status(), StatusCode::CREATED, "{n}");
     }
+    // The caller sees what is left, in the API and on the submit page.
+    let me: serde_json::Value = t.api(&token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
+    let q = &me["quota"];
+    assert_eq!((q["per_day"].as_i64(), q["used_today"].as_i64(), q["remaining_today"].as_i64()), (Some(2), Some(2), Some(0)), "{me}");
+    assert_eq!((q["concurrent"].as_i64(), q["active"].as_i64()), (Some(t.config.concurrent_submissions as i64), Some(2)), "{me}");
+    let next = q["next_at"].as_str().expect("when the next one is possible");
+    assert!(next.ends_with('Z') && chrono::DateTime::parse_from_rfc3339(next).is_ok(), "{next}");
+    let page = t.session_for(&user).await.get_text("/submit").await.1;
+    assert!(page.contains("0 of 2 submissions left today; 2 of"), "the submit page shows the quota");
     let (got, code, error) =
         json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
     assert_eq!((got, code.as_str()), (StatusCode::TOO_MANY_REQUESTS, "quota_exceeded"), "{error}");

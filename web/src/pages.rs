@@ -263,6 +263,8 @@ pub struct SubmitPage {
     /// Open cell classes, the simulated default first, with the tasks they take.
     pub cell_classes: Vec<(String, String)>,
     pub max_package_mib: u64,
+    /// What is left of the submitter's limits; `None` for admins (exempt).
+    pub quota: Option<String>,
     pub submissions: Vec<SubmissionRow>,
 }
 

@@ -194,6 +194,12 @@ def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
     assert abs(mine - offline["mse"]) <= 0.2 * offline["mse"], (mine, offline)
 
 
+def test_whoami_shows_the_quota(client, capsys):
+    assert cli.main(["--url", client.url, "--token", client.token, "whoami"]) == 0
+    out = capsys.readouterr().out
+    assert "researcher@example.org" in out and "submissions left today" in out, out
+
+
 def test_errors_are_explained(portal):
     with pytest.raises(NotSignedIn, match="the token was refused"):
         Client(portal.url, "pat_not-a-token", progress=False).me()

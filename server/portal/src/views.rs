@@ -40,8 +40,30 @@ pub fn token_info(t: &ApiToken) -> TokenInfo {
     }
 }
 
-pub fn me(u: &User) -> Me {
-    Me { id: u.id, email: u.email.clone(), display_name: u.display_name.clone(), role: u.role }
+pub fn me(u: &User, quota: Option<portal_protocol::api::QuotaStatus>) -> Me {
+    Me { id: u.id, email: u.email.clone(), display_name: u.display_name.clone(), role: u.role, quota }
+}
+
+pub fn quota_status(q: portal_store::Quota, used: portal_store::QuotaUsage) -> portal_protocol::api::QuotaStatus {
+    let remaining = (q.per_day - used.today).max(0);
+    portal_protocol::api::QuotaStatus {
+        per_day: q.per_day,
+        used_today: used.today,
+        remaining_today: remaining,
+        concurrent: q.concurrent,
+        active: used.active,
+        next_at: used.oldest_today.filter(|_| remaining == 0).map(|t| iso_time(t + 24 * 3600 * 1000)),
+    }
+}
+
+/// The submit page's line about the limits, e.g. "7 of 10 submissions left today; 1 of 3 queued or running".
+pub fn quota_line(q: &portal_protocol::api::QuotaStatus) -> String {
+    let mut line =
+        format!("{} of {} submissions left today; {} of {} queued or running", q.remaining_today, q.per_day, q.active, q.concurrent);
+    if let Some(next) = &q.next_at {
+        line.push_str(&format!("; the next one is possible at {} UTC", next.replace('T', " ").trim_end_matches('Z')));
+    }
+    line
 }
 
 pub fn admin_user(u: &User) -> AdminUser {

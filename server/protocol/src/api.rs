@@ -21,6 +21,25 @@ pub struct Me {
     pub email: String,
     pub display_name: String,
     pub role: Role,
+    /// The caller's submission limits and what is left of them; `null` for admins, who are
+    /// exempt.
+    pub quota: Option<QuotaStatus>,
+}
+
+/// Submission limits (`docs/scheduling.md#limits`) and their use now.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct QuotaStatus {
+    /// Submissions allowed in any 24 hours.
+    pub per_day: i64,
+    /// Of those, made in the last 24 hours.
+    pub used_today: i64,
+    pub remaining_today: i64,
+    /// Submissions allowed queued or running at once.
+    pub concurrent: i64,
+    /// Of those, queued or running now.
+    pub active: i64,
+    /// When one more becomes possible, if none is left today: UTC, ISO 8601.
+    pub next_at: Option<String>,
 }
 
 /// Liveness and readiness probes.

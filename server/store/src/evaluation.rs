@@ -7,6 +7,14 @@ use crate::db::{Exec, Tx, sql};
 use crate::*;
 
 /// Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
+const DAY_MS: i64 = 24 * 3600 * 1000;
+
+/// A user's submissions in the window, the oldest of them, and the active ones.
+const USAGE_SQL: &str = "SELECT \
+    (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND created_at > $2), \
+    (SELECT MIN(created_at) FROM submissions WHERE user_id = $1 AND created_at > $2), \
+    (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND state IN ('queued', 'running'))";
+
 #[async_trait]
 pub trait EvaluationStore: Send + Sync {
     /// Stores the task's grid positions that are missing (existing ones never change).
@@ -17,6 +25,9 @@ pub trait EvaluationStore: Send + Sync {
     /// limit; nothing is written then.
     async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission>;
     async fn submission(&self, id: i64) -> StoreResult<Option<Submission>>;
+    /// What counts against a user's quota at `now`: submissions created in the last 24 hours
+    /// (and when the oldest of them was), and those queued or running.
+    async fn submission_usage(&self, user_id: i64, now: i64) -> StoreResult<QuotaUsage>;
     /// Newest first; all users' when `user_id` is `None`.
     async fn submissions(&self, user_id: Option<i64>, limit: i64) -> StoreResult<Vec<Submission>>;
     /// In grid order.
@@ -103,16 +114,16 @@ impl EvaluationStore for SqlStore {
         .await?)
     }
 
+    async fn submission_usage(&self, user_id: i64, now: i64) -> StoreResult<QuotaUsage> {
+        let (today, oldest, active): (i64, Option<i64>, i64) = sql(USAGE_SQL).bind(user_id).bind(now - DAY_MS).fetch_one(&self.db).await?;
+        Ok(QuotaUsage { today, oldest_today: oldest, active })
+    }
+
     async fn create_submission(&self, new: NewSubmission, quota: Option<Quota>, now: i64) -> StoreResult<Submission> {
         let mut tx = self.db.begin_write().await?;
         if let Some(q) = quota {
-            let (today, active): (i64, i64) = sql("SELECT \
-                   (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND created_at > $2), \
-                   (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND state IN ('queued', 'running'))")
-            .bind(new.user_id)
-            .bind(now - 24 * 3600 * 1000)
-            .fetch_one(&mut tx)
-            .await?;
+            let (today, _, active): (i64, Option<i64>, i64) =
+                sql(USAGE_SQL).bind(new.user_id).bind(now - DAY_MS).fetch_one(&mut tx).await?;
             if today >= q.per_day {
                 return Err(StoreError::DailyQuota { used: today, limit: q.per_day });
             }

@@ -341,6 +341,17 @@ pub struct Quota {
     pub concurrent: i64,
 }
 
+/// What counts against a [`Quota`] now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct QuotaUsage {
+    /// Submissions created in the last 24 hours.
+    pub today: i64,
+    /// The oldest of those: one more is allowed 24 hours after it.
+    pub oldest_today: Option<i64>,
+    /// Submissions queued or running.
+    pub active: i64,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
 pub struct Submission {
     pub id: i64,

@@ -303,6 +303,10 @@ async fn evaluation_quotas_closed_boards_and_missing_grids_are_refused_and_write
         Err(StoreError::DailyQuota { used: 2, limit: 2 })
     ));
     assert_eq!(s.submissions(Some(u.id), 10).await.unwrap(), after, "refusals write nothing");
+    // What the quota counts: today's two (a cancelled one too), of which one is active.
+    assert_eq!(s.submission_usage(u.id, now).await.unwrap(), QuotaUsage { today: 2, oldest_today: Some(now), active: 1 });
+    let tomorrow = now + 24 * 3600 * 1000 + 1;
+    assert_eq!(s.submission_usage(u.id, tomorrow).await.unwrap(), QuotaUsage { today: 0, oldest_today: None, active: 1 });
     let real = "panda-real".parse::<CellClass>().unwrap();
     assert!(matches!(s.create_submission(new_submission(u.id, real), None, now).await, Err(StoreError::BoardClosed { .. })));
 }

@@ -30,6 +30,13 @@ def cmd_login(args) -> int:
 def cmd_whoami(args) -> int:
     me = _client(args).me()
     print(f"{me['display_name']} <{me['email']}>, {me['role']}")
+    q = me.get("quota")
+    if q:
+        line = (f"{q['remaining_today']} of {q['per_day']} submissions left today; "
+                f"{q['active']} of {q['concurrent']} queued or running")
+        print(line + (f"; the next one is possible at {q['next_at']}" if q.get("next_at") else ""))
+    elif "quota" in me:
+        print("no submission limits (admin)")
     return 0
 
 

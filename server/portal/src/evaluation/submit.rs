@@ -87,6 +87,13 @@ pub fn quota_for(app: &AppState, user: &User) -> Option<Quota> {
         .then(|| Quota { per_day: app.config.submissions_per_day as i64, concurrent: app.config.concurrent_submissions as i64 })
 }
 
+/// The user's limits and their use now; `None` for admins, who have none.
+pub async fn quota_status(app: &AppState, user: &User) -> AppResult<Option<portal_protocol::api::QuotaStatus>> {
+    let Some(q) = quota_for(app, user) else { return Ok(None) };
+    let used = app.store.submission_usage(user.id, portal_store::now_millis()).await?;
+    Ok(Some(crate::views::quota_status(q, used)))
+}
+
 /// Reads the multipart body: text fields, and the `package` file streamed to `dest`.
 async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fields, Option<(String, u64)>)> {
     let mut fields = Fields::default();

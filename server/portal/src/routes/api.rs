@@ -35,7 +35,7 @@ use crate::views;
         super::results::api, super::results::boards, super::results::video, super::results::events,
         super::ops::healthz, super::ops::readyz
     ),
-    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::PackageCheck, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::dataset::EpisodePage, portal_protocol::dataset::ReleaseInfo, portal_protocol::dataset::ReleaseManifest, portal_protocol::dataset::NewRelease, portal_protocol::dataset::DatasetCard, portal_protocol::dataset::Selection, portal_protocol::dataset::TaskStats, portal_protocol::dataset::Changelog, portal_protocol::dataset::ManifestFile, portal_protocol::dataset::ReleaseEpisodeInfo, portal_protocol::dataset::BuildProgress, portal_protocol::ReleaseState, portal_protocol::DataSplit, portal_protocol::EpisodeSource, portal_protocol::QaStatus, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::teleop::Limits, Me, UpdateMe, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::PackageCheck, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::dataset::EpisodePage, portal_protocol::dataset::ReleaseInfo, portal_protocol::dataset::ReleaseManifest, portal_protocol::dataset::NewRelease, portal_protocol::dataset::DatasetCard, portal_protocol::dataset::Selection, portal_protocol::dataset::TaskStats, portal_protocol::dataset::Changelog, portal_protocol::dataset::ManifestFile, portal_protocol::dataset::ReleaseEpisodeInfo, portal_protocol::dataset::BuildProgress, portal_protocol::ReleaseState, portal_protocol::DataSplit, portal_protocol::EpisodeSource, portal_protocol::QaStatus, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::teleop::Limits, Me, UpdateMe, portal_protocol::api::QuotaStatus, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]
@@ -57,8 +57,9 @@ pub async fn openapi() -> impl IntoResponse {
 /// The caller's account.
 #[utoipa::path(get, path = "/api/v1/me", tag = "account",
     responses((status = 200, body = Me), (status = 401, body = ErrorBody)))]
-pub async fn me(CurrentUser(user): CurrentUser) -> Json<Me> {
-    Json(views::me(&user))
+pub async fn me(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<Me>> {
+    let quota = crate::evaluation::submit::quota_status(&app, &user).await?;
+    Ok(Json(views::me(&user, quota)))
 }
 
 /// Change the caller's display name.
@@ -74,7 +75,8 @@ pub async fn update_me(
         let name = accounts::clean_display_name(&name).map_err(AppError::Invalid)?;
         user = app.store.set_display_name(user.id, &name).await?;
     }
-    Ok(Json(views::me(&user)))
+    let quota = crate::evaluation::submit::quota_status(&app, &user).await?;
+    Ok(Json(views::me(&user, quota)))
 }
 
 /// The caller's API tokens, newest first (secrets are never returned).

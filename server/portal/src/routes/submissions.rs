@@ -140,6 +140,7 @@ pub async fn submit_page(
     CurrentUser(user): CurrentUser,
 ) -> AppResult<portal_web::pages::SubmitPage> {
     let subs = app.store.submissions(Some(user.id), 100).await?;
+    let quota = submit::quota_status(&app, &user).await?.map(|q| crate::views::quota_line(&q));
     let mut cell_classes: Vec<(String, String)> = Vec::new();
     for b in app.store.boards().await? {
         match cell_classes.iter_mut().find(|(c, _)| *c == b.cell_class.as_str()) {
@@ -153,6 +154,7 @@ pub async fn submit_page(
         tasks: Task::ALL.iter().map(|t| t.as_str()).collect(),
         cell_classes,
         max_package_mib: app.config.max_package_bytes >> 20,
+        quota,
         submissions: subs
             .into_iter()
             .map(|s| portal_web::pages::SubmissionRow {
