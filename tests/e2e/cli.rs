@@ -103,6 +103,15 @@ async fn admin_commands_work_without_a_server_and_their_token_authenticates() {
 
 #[tokio::test]
 async fn serve_starts_from_environment_settings_and_stops_on_sigterm() {
+    serve_and_stop_with("-TERM").await;
+}
+
+#[tokio::test]
+async fn serve_stops_gracefully_on_sigint_too() {
+    serve_and_stop_with("-INT").await;
+}
+
+async fn serve_and_stop_with(signal: &str) {
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
     let mut cmd = Command::new(PORTAL);
@@ -142,10 +151,10 @@ async fn serve_starts_from_environment_settings_and_stops_on_sigterm() {
         assert!(dir.path().join("blobs").is_dir(), "blob store under the data dir");
     }
 
-    let status = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    let status = Command::new("kill").args([signal, &child.id().to_string()]).status().unwrap();
     assert!(status.success());
     let exit = child.wait().unwrap();
-    assert!(exit.success(), "clean exit on SIGTERM: {exit:?}");
+    assert!(exit.success(), "clean exit on {signal}: {exit:?}");
     // The reader ends at EOF, after the last line the server wrote.
     reader.join().unwrap();
     let rest: Vec<String> = rx.try_iter().collect();

@@ -185,3 +185,29 @@ async fn the_starter_kit_is_served_as_an_installable_archive_named_on_the_get_st
     assert!(home.contains("href=\"/docs/get-started\""), "home links the get-started page");
     t.stop().await;
 }
+
+#[tokio::test]
+async fn metrics_can_be_kept_for_the_scraper_alone() {
+    let t = TestServer::start_with(|c| c.metrics_token = Some("scrape-secret-42".into())).await;
+    let client = reqwest::Client::new();
+    let get = |auth: Option<&'static str>| {
+        let mut req = client.get(t.url("/metrics"));
+        if let Some(a) = auth {
+            req = req.header("authorization", a);
+        }
+        req.send()
+    };
+    for auth in [None, Some("Bearer wrong"), Some("Bearer scrape-secret-4"), Some("Basic c2NyYXBl")] {
+        let res = get(auth).await.unwrap();
+        assert_eq!(res.status(), reqwest::StatusCode::UNAUTHORIZED, "{auth:?}");
+        assert!(!res.text().await.unwrap().contains("portal_http_requests_total"));
+    }
+    // An admin's own API token is no scraper token either.
+    let admin = t.create_user("ops@example.org", portal_protocol::Role::Admin).await;
+    let token = t.token_for(&admin).await;
+    assert_eq!(client.get(t.url("/metrics")).bearer_auth(&token).send().await.unwrap().status(), reqwest::StatusCode::UNAUTHORIZED);
+    let res = get(Some("Bearer scrape-secret-42")).await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::OK);
+    assert!(res.text().await.unwrap().contains("portal_http_requests_total"));
+    t.stop().await;
+}

@@ -105,6 +105,10 @@ pub struct ServeArgs {
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
+    /// A secret that `/metrics` then requires as `Authorization: Bearer <token>` (for the
+    /// scraper); unset, `/metrics` is open [default: none].
+    #[arg(long, env = "PORTAL_METRICS_TOKEN", hide_env_values = true)]
+    pub metrics_token: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, clap::ValueEnum)]
@@ -132,6 +136,7 @@ struct FileConfig {
     worker_heartbeat_ms: Option<u64>,
     max_episode_bytes: Option<u64>,
     alert_webhook_url: Option<String>,
+    metrics_token: Option<String>,
     max_package_bytes: Option<u64>,
     submissions_per_day: Option<u32>,
     concurrent_submissions: Option<u32>,
@@ -175,6 +180,8 @@ pub struct Config {
     pub worker_heartbeat_ms: u64,
     pub max_episode_bytes: u64,
     pub alert_webhook_url: Option<String>,
+    /// When set, `/metrics` answers only with this bearer token.
+    pub metrics_token: Option<String>,
     pub max_package_bytes: u64,
     pub submissions_per_day: u32,
     pub concurrent_submissions: u32,
@@ -261,6 +268,7 @@ impl Config {
             worker_heartbeat_ms: 5000,
             max_episode_bytes: 1 << 30,
             alert_webhook_url: None,
+            metrics_token: None,
             max_package_bytes: 512 << 20,
             submissions_per_day: 10,
             concurrent_submissions: 3,
@@ -302,6 +310,9 @@ impl Config {
         pick!(starter_demos);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
+        }
+        if let Some(token) = serve.metrics_token.clone().or(file.metrics_token) {
+            cfg.metrics_token = Some(token).filter(|t| !t.is_empty());
         }
         cfg.public_url = serve.public_url.clone().or(file.public_url).unwrap_or_else(|| format!("http://{}", cfg.bind));
         cfg.relay_url = serve.relay_url.clone().or(file.relay_url).filter(|u| !u.is_empty());

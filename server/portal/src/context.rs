@@ -217,7 +217,9 @@ pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next)
     let mut cookies_out: Vec<Cookie<'static>> = Vec::new();
 
     let session_secret = cookie(req.headers(), SESSION_COOKIE).map(str::to_owned);
-    let principal = match bearer(req.headers()) {
+    // The scraper's bearer token is not an account's: `/metrics` checks it itself.
+    let credentials = if path == "/metrics" { None } else { bearer(req.headers()) };
+    let principal = match credentials {
         Some(Err(e)) => return e.into_response(),
         Some(Ok(token)) if token.starts_with(ROBOT_TOKEN_PREFIX) => match app.store.robot_by_token(&secrets::fingerprint(token)).await {
             Ok(Some(robot)) => Principal::Robot { robot },
@@ -317,9 +319,14 @@ pub async fn error_pages(req: Request, next: Next) -> Response {
     let ctx = req.extensions().get::<RequestContext>().cloned();
     let res = next.run(req).await;
     match ctx {
-        Some(ctx) if !ctx.path.starts_with("/api/") => render_html_errors(&ctx, res),
+        Some(ctx) if !is_machine_path(&ctx.path) => render_html_errors(&ctx, res),
         _ => res,
     }
+}
+
+/// The API and what probes and scrapers read: their errors stay JSON, never a sign-in redirect.
+fn is_machine_path(path: &str) -> bool {
+    path.starts_with("/api/") || matches!(path, "/metrics" | "/healthz" | "/readyz")
 }
 
 /// State-changing requests from browsers must echo the CSRF token (header or form field);

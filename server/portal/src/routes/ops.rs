@@ -22,8 +22,14 @@ pub async fn readyz(State(app): State<AppState>) -> AppResult<Json<Health>> {
     Ok(Json(Health { status: "ready".into() }))
 }
 
-/// Prometheus text exposition.
-pub async fn metrics(State(app): State<AppState>) -> Response {
+/// Prometheus text exposition; behind a bearer token when `metrics_token` is set.
+pub async fn metrics(State(app): State<AppState>, headers: axum::http::HeaderMap) -> Response {
+    if let Some(token) = &app.config.metrics_token {
+        let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+        if !given.is_some_and(|g| crate::auth::secrets::constant_time_eq(g.as_bytes(), token.as_bytes())) {
+            return AppError::Unauthorized("the metrics need the scraper's bearer token (metrics_token)".into()).into_response();
+        }
+    }
     let mut res = app.metrics.render().into_response();
     res.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/openmetrics-text; version=1.0.0; charset=utf-8"));
     res
