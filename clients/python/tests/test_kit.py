@@ -82,6 +82,13 @@ def test_the_loader_yields_steps_as_a_policy_sees_them(starter_release, release_
         for _, rows in steps.episodes():
             frames = steps.images[rows].astype(np.int32)
             assert frames.std() > 5 and np.abs(frames[0] - frames[-1]).mean() > 0.5
+    # The masters' camera frames line up with the same rows.
+    mcap = rel.load(split="validation", task=TASK, width=32, height=24, images="mcap")
+    video = rel.load(split="validation", task=TASK, width=32, height=24)
+    assert mcap.images.shape == video.images.shape and (mcap.joints == video.joints).all()
+    assert np.abs(mcap.images.astype(int) - video.images.astype(int)).mean() < 4
+    with pytest.raises(ValueError, match="images must be"):
+        rel.load(split="train", task=TASK, images="png")
     # The frames are the video's own, resized as the worker resizes the camera image.
     one = next(rel.iter_steps(split="train", task=TASK, width=128, height=96))
     assert one.image.shape == (96, 128, 3) and one.frame_index == 0
@@ -123,7 +130,7 @@ def test_the_export_videos_show_what_the_camera_recorded(release_dir):
 @pytest.fixture(scope="module")
 def trained(release_dir, tmp_path_factory):
     rel = Release(release_dir)
-    model, val = bc.train(rel, bc.Config(task=TASK, epochs=1), max_steps=40, log=lambda *_: None)
+    model, val = bc.train(rel, bc.Config(task=TASK, epochs=1, images="mcap"), max_steps=40, log=lambda *_: None)
     out = tmp_path_factory.mktemp("bc")
     return model, val, bc.export_package(model, out)
 
@@ -187,11 +194,11 @@ def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
     status = client.submission(sub["id"])
     assert status["state"] == "finished" and status["results"]["all"]["trials"] == 36
     # The portal measures the offline metric on the release's validation split; the kit's own
-    # computation of the same metric from the LeRobot export agrees with it.
+    # computation of it, on the same camera frames (the MCAP masters'), gives the same number.
     offline = status["offline"]
     assert offline and offline["offline_metric_set"].startswith(f"{TASK}-v"), status
     mine = bc.offline_mse(model, val)
-    assert abs(mine - offline["mse"]) <= 0.2 * offline["mse"], (mine, offline)
+    assert abs(mine - offline["mse"]) <= 0.01 * offline["mse"], (mine, offline)
 
 
 def test_whoami_shows_the_quota(client, capsys):

@@ -53,6 +53,9 @@ class Config:
     color_jitter: float = 0.0
     seed: int = 0
     camera: str = "front"
+    # Where training images come from: "video" (the LeRobot export) or "mcap" (the masters'
+    # JPEG camera frames, as recorded: what the portal's offline metric reads).
+    images: str = "video"
 
     @property
     def stride(self) -> int:
@@ -145,9 +148,9 @@ def train(release: Release, config: Config, *, max_steps: int | None = None, log
     validation split's steps (for :func:`offline_mse`)."""
     started = time.monotonic()
     train_steps = release.load(split="train", task=config.task, width=config.width, height=config.height,
-                               camera=config.camera)
+                               camera=config.camera, images=config.images)
     val_steps = release.load(split="validation", task=config.task, width=config.width, height=config.height,
-                             camera=config.camera)
+                             camera=config.camera, images=config.images)
     if len(train_steps) == 0:
         raise ValueError(f"the release has no train episodes of {config.task}")
     log(f"loaded {len(train_steps)} train and {len(val_steps)} validation steps "

@@ -72,7 +72,8 @@ def cmd_train(args) -> int:
     release = Release(args.release)
     cfg = bc.Config(task=args.task, width=args.width, height=args.height, chunk=args.chunk, rate_hz=args.rate_hz,
                     hidden=args.hidden, epochs=args.epochs, joint_noise=args.joint_noise,
-                    image_noise=args.image_noise, color_jitter=args.color_jitter, pool=args.pool, seed=args.seed)
+                    image_noise=args.image_noise, color_jitter=args.color_jitter, pool=args.pool,
+                    images=args.images, seed=args.seed)
     model, val = bc.train(release, cfg, max_steps=args.max_steps)
     mse = bc.offline_mse(model, val) if len(val) else None
     tar = bc.export_package(model, args.out)
@@ -243,6 +244,8 @@ def parser() -> argparse.ArgumentParser:
                    help="pixel noise (0..255) in training, for robustness to compression")
     s.add_argument("--color-jitter", type=float, default=bc_default("color_jitter"),
                    help="random contrast and brightness in training (0.1 = ±10 %%)")
+    s.add_argument("--images", choices=["video", "mcap"], default=bc_default("images"),
+                   help="train on the export's videos or the MCAP masters' camera frames")
     s.add_argument("--pool", type=int, default=bc_default("pool"), help="average pool × pool pixel blocks first")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_train)

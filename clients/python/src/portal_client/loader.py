@@ -92,15 +92,22 @@ class Release:
         return sorted({t for e in self.episodes for t in e["tasks"]})
 
     def load(self, *, split: str | None = None, task: str | None = None, width: int = 64, height: int = 64,
-             camera: str | None = None) -> Steps:
-        """Every step of the selected episodes, images resized to ``width × height``."""
+             camera: str | None = None, images: str = "video") -> Steps:
+        """Every step of the selected episodes, images resized to ``width × height``.
+
+        ``images="video"`` takes the frames from the LeRobot export's MP4 files;
+        ``images="mcap"`` from the camera messages in the MCAP masters (JPEG, as recorded),
+        which is what the portal's offline metric reads and closer to the live camera."""
+        if images not in ("video", "mcap"):
+            raise ValueError(f"images must be 'video' or 'mcap', not {images!r}")
         episodes = self.select(split, task)
         camera = camera or (self.cameras[0] if self.cameras else None)
         if camera not in self.cameras:
             raise ValueError(f"camera {camera!r} is not in this release (it has {self.cameras})")
         wanted = {e["episode_index"] for e in episodes}
         data = self._rows(episodes, wanted)
-        images = self._frames(episodes, camera, width, height)
+        frames_of = self._frames if images == "video" else self._mcap_frames
+        images = frames_of(episodes, camera, width, height)
         order = np.lexsort((data["frame_index"], data["episode_index"]))
         out = Steps(
             images=np.zeros((len(order), height, width, 3), np.uint8),
@@ -116,6 +123,40 @@ class Release:
             if len(frames) < n:
                 raise ValueError(f"episode {index}: {n} rows but only {len(frames)} video frames")
             out.images[rows] = frames[out.frame_index[rows]]
+        return out
+
+    def _mcap_frames(self, episodes: list[dict], camera: str, width: int, height: int) -> dict[int, np.ndarray]:
+        """Each row's newest camera frame at or before its command, from the MCAP master."""
+        import base64
+
+        import av
+        from mcap.reader import make_reader
+
+        topic = f"/camera/{camera}/rgb"
+        codec = av.CodecContext.create("mjpeg", "r")
+        out: dict[int, np.ndarray] = {}
+        for e in episodes:
+            path = self.root / "mcap" / f"{e['portal/episode_id']}.mcap"
+            if not path.exists():
+                raise FileNotFoundError(f"{path} is missing: download the release with its MCAP masters")
+            frames: list[tuple[int, np.ndarray]] = []
+            commands: list[int] = []
+            with open(path, "rb") as f:
+                for _, channel, message in make_reader(f).iter_messages(topics=[topic, "/robot/command"]):
+                    if channel.topic == topic:
+                        body = json.loads(message.data)
+                        if body.get("format") != "jpeg":
+                            raise ValueError(f"{path.name}: camera frames are {body.get('format')}, not jpeg")
+                        image = codec.decode(av.Packet(base64.b64decode(body["data"])))[0].to_ndarray(format="rgb24")
+                        frames.append((message.log_time, resize_nearest(image, width, height)))
+                    else:
+                        commands.append(message.log_time)
+            if not frames:
+                raise ValueError(f"{path.name} has no frames from camera {camera}")
+            times = np.array([t for t, _ in frames])
+            at = np.maximum(np.searchsorted(times, np.array(commands), side="right") - 1, 0)
+            stack = np.stack([img for _, img in frames])
+            out[e["episode_index"]] = stack[at]
         return out
 
     def iter_steps(self, **kw) -> Iterator[Step]:
