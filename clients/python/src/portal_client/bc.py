@@ -55,7 +55,7 @@ class Config:
     camera: str = "front"
     # Where training images come from: "video" (the LeRobot export) or "mcap" (the masters'
     # JPEG camera frames, as recorded: what the portal's offline metric reads).
-    images: str = "video"
+    images: str = "mcap"
 
     @property
     def stride(self) -> int:
