@@ -83,18 +83,9 @@ async fn download_all(t: &TestServer, m: &ReleaseManifest, dir: &Path) -> BTreeM
     out
 }
 
-/// A Python with pyarrow (and the `mcap` reader): `PORTAL_TEST_PYTHON` or `python3`. `None`
-/// when it has no pyarrow, unless `PORTAL_TEST_PYARROW=required` (CI).
+/// A Python with pyarrow and the `mcap` reader.
 fn python() -> Option<PathBuf> {
-    let required = std::env::var("PORTAL_TEST_PYARROW").is_ok_and(|v| v == "required");
-    let python = PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
-    let ok = std::process::Command::new(&python).args(["-c", "import pyarrow, mcap"]).output().is_ok_and(|o| o.status.success());
-    if !ok {
-        assert!(!required, "PORTAL_TEST_PYARROW=required but {} cannot import pyarrow and mcap", python.display());
-        eprintln!("pyarrow or mcap not importable: skipping the outside-reader check (pip install pyarrow mcap)");
-        return None;
-    }
-    Some(python)
+    python_with("pyarrow, mcap", "PORTAL_TEST_PYARROW", "pip install pyarrow mcap")
 }
 
 /// Reads a downloaded release with pyarrow and the Python MCAP reader: per exported episode,

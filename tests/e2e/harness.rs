@@ -232,3 +232,17 @@ pub async fn json_error(res: Response) -> (StatusCode, String, String) {
     let v: serde_json::Value = res.json().await.expect("JSON error body");
     (status, v["code"].as_str().unwrap_or_default().to_owned(), v["error"].as_str().unwrap_or_default().to_owned())
 }
+
+/// A Python that can import `modules`: `PORTAL_TEST_PYTHON` or `python3`. `None` (with a note
+/// on how to get them) when it cannot, unless the variable `required_by` is `required` (CI).
+pub fn python_with(modules: &str, required_by: &str, install: &str) -> Option<std::path::PathBuf> {
+    let required = std::env::var(required_by).is_ok_and(|v| v == "required");
+    let python = std::path::PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
+    let ok = std::process::Command::new(&python).args(["-c", &format!("import {modules}")]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(!required, "{required_by}=required but {} cannot import {modules}", python.display());
+        eprintln!("{} cannot import {modules}: skipping ({install})", python.display());
+        return None;
+    }
+    Some(python)
+}

@@ -12,21 +12,9 @@ use portal_store::DatabaseConfig;
 
 use crate::harness::*;
 
-fn kit_python() -> Option<PathBuf> {
-    let required = std::env::var("PORTAL_TEST_KIT").is_ok_and(|v| v == "required");
-    let python = PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
-    let ok = std::process::Command::new(&python).args(["-c", "import portal_client, pytest"]).output().is_ok_and(|o| o.status.success());
-    if !ok {
-        assert!(!required, "PORTAL_TEST_KIT=required but {} cannot import portal_client and pytest", python.display());
-        eprintln!("the starter kit is not installed: skipping its tests (pip install -e 'clients/python[test]')");
-        return None;
-    }
-    Some(python)
-}
-
 #[tokio::test]
 async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches() {
-    let Some(python) = kit_python() else { return };
+    let Some(python) = python_with("portal_client, pytest", "PORTAL_TEST_KIT", "pip install -e 'clients/python[test]'") else { return };
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
     let tests = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../clients/python/tests");

@@ -61,17 +61,6 @@ fn packages_round_trip_and_malformed_ones_are_refused() {
     std::io::Write::write_all(&mut gz, &archive).unwrap();
     assert!(package::read(std::io::Cursor::new(gz.finish().unwrap()), 1 << 20).is_ok());
 
-    let tar_of = |entries: &[(&str, &[u8])]| {
-        let mut b = tar::Builder::new(Vec::new());
-        for (name, bytes) in entries {
-            let mut h = tar::Header::new_gnu();
-            h.set_size(bytes.len() as u64);
-            h.set_mode(0o644);
-            h.set_cksum();
-            b.append_data(&mut h, name, *bytes).unwrap();
-        }
-        b.into_inner().unwrap()
-    };
     let toml = manifest.to_toml();
     let model = fixture("valid.onnx");
     for (what, archive, says) in [
@@ -86,6 +75,18 @@ fn packages_round_trip_and_malformed_ones_are_refused() {
         let err = package::read(std::io::Cursor::new(&archive), limit).err().unwrap_or_else(|| panic!("{what} was accepted"));
         assert!(err.contains(says), "{what}: {err}");
     }
+}
+
+fn tar_of(entries: &[(&str, &[u8])]) -> Vec<u8> {
+    let mut b = tar::Builder::new(Vec::new());
+    for (name, bytes) in entries {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(bytes.len() as u64);
+        h.set_mode(0o644);
+        h.set_cksum();
+        b.append_data(&mut h, name, *bytes).unwrap();
+    }
+    b.into_inner().unwrap()
 }
 
 /// A tar with each entry's data streamed from a reader (so gigabytes cost no memory here).
@@ -139,17 +140,6 @@ fn archives_that_unpack_to_more_than_a_model_are_refused_before_they_are_read() 
     assert!(err.contains("over 100 times"), "{err}");
 
     // The manifest may come after the model.
-    let tar_of = |entries: &[(&str, &[u8])]| {
-        let mut b = tar::Builder::new(Vec::new());
-        for (name, bytes) in entries {
-            let mut h = tar::Header::new_gnu();
-            h.set_size(bytes.len() as u64);
-            h.set_mode(0o644);
-            h.set_cksum();
-            b.append_data(&mut h, name, *bytes).unwrap();
-        }
-        b.into_inner().unwrap()
-    };
     let reversed = tar_of(&[("model.onnx", &model), ("policy.toml", &toml)]);
     assert_eq!(package::read(std::io::Cursor::new(&reversed), 1 << 20).unwrap().manifest, manifest);
 }
