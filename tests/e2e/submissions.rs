@@ -395,3 +395,61 @@ async fn only_owners_and_admins_see_a_submission_and_its_package() {
     assert_eq!(t.api(&owner_t).post(t.url(&cancel)).send().await.unwrap().status(), StatusCode::CONFLICT);
     t.stop().await;
 }
+
+#[tokio::test]
+async fn uploads_are_rate_limited_per_user_and_bounded_at_once() {
+    let t = TestServer::start_with(|c| {
+        c.uploads_per_hour = 3;
+        c.concurrent_uploads = 1;
+    })
+    .await;
+    use portal_protocol::Task::Pouring;
+    let broken = || form("pouring", "a", package_with(Pouring, &fixture("not_onnx.onnx")));
+    let valid = || form("pouring", "ok", package_with(Pouring, &fixture("valid.onnx")));
+
+    // Rejected uploads and dry runs count: the fourth in the hour is refused before it is read.
+    let eve = t.create_user("eve@example.org", Role::Researcher).await;
+    let eve_token = t.token_for(&eve).await;
+    for _ in 0..2 {
+        assert_eq!(submit(&t, &eve_token, broken()).await.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    }
+    assert_eq!(validate(&t, &eve_token, broken()).await.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let res = submit(&t, &eve_token, valid()).await;
+    assert_eq!(res.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(res.headers()["retry-after"].to_str().unwrap().parse::<u64>().unwrap() >= 1);
+    let (_, code, _) = json_error(res).await;
+    assert_eq!(code, "rate_limited");
+    assert!(t.store().submissions(Some(eve.id), 10).await.unwrap().is_empty());
+
+    // One upload slot: while a slow upload holds it, another user is told to come back.
+    let slow = t.create_user("slow@example.org", Role::Researcher).await;
+    let slow_token = t.token_for(&slow).await;
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, std::io::Error>>(4);
+    let body = reqwest::Body::wrap_stream(futures::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|chunk| (chunk, rx)) }));
+    let stalled = Form::new().text("task", "pouring").text("name", "slow").part("package", Part::stream(body).file_name("p.tar"));
+    let api = t.api(&slow_token);
+    let url = t.url("/api/v1/submissions");
+    let uploading = tokio::spawn(async move { api.post(url).multipart(stalled).send().await.unwrap().status() });
+    let package = package_with(Pouring, &fixture("valid.onnx"));
+    tx.send(Ok(package[..512].to_vec())).await.unwrap();
+    // Eve, out of her rate, learns when the slot is taken: the slot is checked first.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while json_error(validate(&t, &eve_token, valid()).await).await.1 != "uploads_busy" {
+        assert!(std::time::Instant::now() < deadline, "the slow upload never took the slot");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    let bob = t.create_user("bob@example.org", Role::Researcher).await;
+    let bob_token = t.token_for(&bob).await;
+    let busy = validate(&t, &bob_token, valid()).await;
+    assert_eq!(busy.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(busy.headers().contains_key("retry-after"));
+    assert_eq!(json_error(busy).await.1, "uploads_busy");
+    tx.send(Ok(package[512..].to_vec())).await.unwrap();
+    drop(tx);
+    assert_eq!(uploading.await.unwrap(), StatusCode::CREATED);
+    // The slot is free again, and a refusal for want of one did not use Bob's rate.
+    for _ in 0..3 {
+        assert_eq!(validate(&t, &bob_token, valid()).await.status(), StatusCode::OK);
+    }
+    t.stop().await;
+}

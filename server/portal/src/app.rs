@@ -28,6 +28,8 @@ pub struct App {
     pub config: Config,
     /// Failed sign-ins per account and per client address.
     pub limiter: LoginLimiter,
+    /// Bounds policy uploads per user and at once (`evaluation/uploads.rs`).
+    pub uploads: Arc<crate::evaluation::uploads::UploadGate>,
     /// Counters and histograms for `/metrics`.
     pub metrics: Metrics,
     /// The robot workers connected to this server, by robot id.
@@ -87,6 +89,7 @@ impl AppState {
     pub fn new(config: Config, store: Arc<dyn Store>, blobs: BlobStore) -> Self {
         AppState(Arc::new(App {
             limiter: LoginLimiter::new(config.login_attempts_per_minute),
+            uploads: Arc::new(crate::evaluation::uploads::UploadGate::new(config.uploads_per_hour, config.concurrent_uploads)),
             metrics: Metrics::new(),
             workers: WorkerHub::default(),
             scheduler_wake: tokio::sync::Notify::new(),

@@ -83,6 +83,13 @@ pub struct ServeArgs {
     /// Submissions a researcher may have queued or running at once [default: 3].
     #[arg(long, env = "PORTAL_CONCURRENT_SUBMISSIONS")]
     pub concurrent_submissions: Option<u32>,
+    /// Package uploads (accepted, rejected or dry runs) a user may send per hour [default: 30].
+    #[arg(long, env = "PORTAL_UPLOADS_PER_HOUR")]
+    pub uploads_per_hour: Option<u32>,
+    /// Package uploads this server receives at once; with `max_package_bytes` it bounds their
+    /// temporary disk use [default: 4].
+    #[arg(long, env = "PORTAL_CONCURRENT_UPLOADS")]
+    pub concurrent_uploads: Option<u32>,
     /// Slowest median inference at validation, in milliseconds [default: 500].
     #[arg(long, env = "PORTAL_MAX_INFERENCE_MS")]
     pub max_inference_ms: Option<u64>,
@@ -140,6 +147,8 @@ struct FileConfig {
     max_package_bytes: Option<u64>,
     submissions_per_day: Option<u32>,
     concurrent_submissions: Option<u32>,
+    uploads_per_hour: Option<u32>,
+    concurrent_uploads: Option<u32>,
     max_inference_ms: Option<u64>,
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
@@ -185,6 +194,10 @@ pub struct Config {
     pub max_package_bytes: u64,
     pub submissions_per_day: u32,
     pub concurrent_submissions: u32,
+    /// Package uploads per user per hour, accepted or not.
+    pub uploads_per_hour: u32,
+    /// Package uploads received at once by this server.
+    pub concurrent_uploads: usize,
     pub max_inference_ms: u64,
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
@@ -272,6 +285,8 @@ impl Config {
             max_package_bytes: 512 << 20,
             submissions_per_day: 10,
             concurrent_submissions: 3,
+            uploads_per_hour: 30,
+            concurrent_uploads: 4,
             max_inference_ms: 500,
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
@@ -303,6 +318,10 @@ impl Config {
         pick!(max_package_bytes);
         pick!(submissions_per_day);
         pick!(concurrent_submissions);
+        pick!(uploads_per_hour);
+        if let Some(n) = serve.concurrent_uploads.or(file.concurrent_uploads) {
+            cfg.concurrent_uploads = n.max(1) as usize;
+        }
         pick!(max_inference_ms);
         pick!(trial_lease_ms);
         pick!(trial_max_attempts);

@@ -97,6 +97,7 @@ async fn maintenance(state: AppState) {
             Err(e) => tracing::warn!(error = %e, "purging sessions failed"),
         }
         state.limiter.prune();
+        state.uploads.prune();
     }
 }
 

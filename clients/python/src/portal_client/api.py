@@ -144,7 +144,8 @@ class Client:
                     raise ConnectionError(f"cannot reach the portal at {self.url}: {e}") from e
                 time.sleep(_backoff(attempt))
                 continue
-            if res.status_code in retry_on and not last:
+            busy = upload and res.status_code == 429 and _code(res) == "uploads_busy"
+            if (res.status_code in retry_on or busy) and not last:
                 res.close()
                 time.sleep(_backoff(attempt, res.headers.get("Retry-After")))
                 continue
@@ -254,6 +255,13 @@ def _sse(res: requests.Response) -> Iterator[dict]:
                 event = value
             elif name == "data":
                 data.append(value)
+
+
+def _code(res: requests.Response) -> str:
+    try:
+        return str(res.json().get("code", ""))
+    except ValueError:
+        return ""
 
 
 def _quoted(name: str) -> str:

@@ -9,6 +9,7 @@ pub mod reports;
 pub mod scheduler;
 pub mod status;
 pub mod submit;
+pub mod uploads;
 
 use portal_protocol::worker::{TrialCause, TrialReport};
 use portal_store::TrialOutcome;

@@ -160,7 +160,9 @@ pub async fn validate_package(path: PathBuf, task: Task, max_model_bytes: u64, m
 
 /// An upload that passed every check, still in its temporary file.
 pub struct Checked {
+    /// Dropped after the temporary file (fields drop in order): the slot bounds disk use.
     temp: TempFile,
+    _slot: super::uploads::UploadSlot,
     task: Task,
     cell_class: CellClass,
     fields: Fields,
@@ -186,9 +188,11 @@ impl Checked {
 }
 
 /// Receives an upload and runs every check a submission gets (fields, open board, the package
-/// in the stub environment), touching neither quota nor storage. `require_name` is false for a
+/// in the stub environment), touching neither quota nor storage; within the user's upload
+/// rate and one of the server's upload slots (`uploads.rs`). `require_name` is false for a
 /// dry run, which may omit the submission's fields.
-pub async fn check(app: &AppState, form: Multipart, require_name: bool) -> AppResult<Checked> {
+pub async fn check(app: &AppState, user: &User, form: Multipart, require_name: bool) -> AppResult<Checked> {
+    let slot = app.uploads.admit(user.id)?;
     let temp = TempFile::new(&app.config.storage.data_dir, "package").await?;
     let (mut fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
@@ -206,13 +210,13 @@ pub async fn check(app: &AppState, form: Multipart, require_name: bool) -> AppRe
     }
     let (manifest, latency_ms) =
         validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
-    Ok(Checked { temp, task, cell_class, fields, manifest, latency_ms, sha256, bytes })
+    Ok(Checked { temp, _slot: slot, task, cell_class, fields, manifest, latency_ms, sha256, bytes })
 }
 
 /// The whole upload: receive, check, store, queue.
 pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
     let quota = quota_for(app, user);
-    let Checked { temp, task, cell_class, fields, manifest, latency_ms, sha256, bytes } = check(app, form, true).await?;
+    let Checked { temp, _slot, task, cell_class, fields, manifest, latency_ms, sha256, bytes } = check(app, user, form, true).await?;
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
     spool::store(&app.blobs, &temp, &key).await?;
     let new = NewSubmission {

@@ -56,7 +56,7 @@ pub async fn validate(
     form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> AppResult<Json<portal_protocol::api::PackageCheck>> {
     let form = form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))?;
-    let checked = submit::check(&app, form, false).await?;
+    let checked = submit::check(&app, &user, form, false).await?;
     tracing::info!(user_id = user.id, task = %checked.report().task, "package validated (dry run)");
     Ok(Json(checked.report()))
 }
