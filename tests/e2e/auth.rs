@@ -250,3 +250,54 @@ async fn closed_sign_up_refuses_new_accounts() {
     assert_eq!(res.status(), StatusCode::FORBIDDEN);
     assert!(t.store().list_users().await.unwrap().is_empty());
 }
+
+/// A browser whose requests arrive through a proxy that says they come from `client`.
+fn browser_from(t: &TestServer, client: &str) -> Browser {
+    let mut headers = reqwest::header::HeaderMap::new();
+    headers.insert("x-forwarded-for", client.parse().unwrap());
+    Browser {
+        http: reqwest::Client::builder()
+            .cookie_store(true)
+            .redirect(reqwest::redirect::Policy::none())
+            .default_headers(headers)
+            .build()
+            .unwrap(),
+        base: t.base.clone(),
+    }
+}
+
+#[tokio::test]
+async fn a_flood_from_one_address_does_not_lock_the_owner_out() {
+    let t = TestServer::start_with(|c| {
+        c.login_attempts_per_minute = 3;
+        c.trusted_proxies = vec!["127.0.0.1/32".parse().unwrap()];
+    })
+    .await;
+    t.create_user("owner@example.org", Role::Researcher).await;
+    let attacker = browser_from(&t, "198.51.100.7");
+    let mut limited = 0;
+    for _ in 0..12 {
+        if attacker.login("owner@example.org", "guess guess guess").await.status() == StatusCode::TOO_MANY_REQUESTS {
+            limited += 1;
+        }
+    }
+    assert_eq!(limited, 9, "the flooding address is stopped after its 3 attempts");
+    // The owner, from another address behind the same proxy, signs in.
+    let owner = browser_from(&t, "203.0.113.9");
+    assert_eq!(owner.login("owner@example.org", PASSWORD).await.status(), StatusCode::SEE_OTHER);
+    assert!(owner.me().await.is_some());
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn forwarded_addresses_are_believed_only_from_trusted_proxies() {
+    // No trusted proxy: a client that makes up X-Forwarded-For is still one address.
+    let t = TestServer::start_with(|c| c.login_attempts_per_minute = 3).await;
+    t.create_user("fay@example.org", Role::Researcher).await;
+    let mut statuses = Vec::new();
+    for i in 0..5 {
+        statuses.push(browser_from(&t, &format!("192.0.2.{i}")).login("nobody@example.org", "guess guess guess").await.status());
+    }
+    assert_eq!(statuses.iter().filter(|s| **s == StatusCode::TOO_MANY_REQUESTS).count(), 2, "{statuses:?}");
+    t.stop().await;
+}

@@ -57,10 +57,15 @@ pub struct ServeArgs {
     /// Lifetime of a browser session in seconds [default: 604800 = 7 days].
     #[arg(long, env = "PORTAL_SESSION_TTL_SECS")]
     pub session_ttl_secs: Option<u64>,
-    /// Failed-or-not login attempts allowed per client address and per account each minute
+    /// Failed-or-not login attempts allowed per client address (and per account from one
+    /// address) each minute; an account takes ten times that from all addresses together
     /// [default: 10].
     #[arg(long, env = "PORTAL_LOGIN_ATTEMPTS_PER_MINUTE")]
     pub login_attempts_per_minute: Option<u32>,
+    /// Reverse proxies (comma-separated addresses or CIDR blocks, e.g. `10.0.0.0/8,::1`) whose
+    /// `X-Forwarded-For` names the client, for the sign-in limits [default: none].
+    #[arg(long, env = "PORTAL_TRUSTED_PROXIES")]
+    pub trusted_proxies: Option<String>,
     /// Allow new accounts to sign up from the web [default: true].
     #[arg(long, env = "PORTAL_OPEN_SIGNUP")]
     pub open_signup: Option<bool>,
@@ -126,6 +131,19 @@ pub enum LogFormat {
     Json,
 }
 
+/// Addresses (a single host) and CIDR blocks.
+fn parse_proxies(list: &[String]) -> anyhow::Result<Vec<ipnet::IpNet>> {
+    list.iter()
+        .map(|s| s.trim())
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<ipnet::IpNet>()
+                .or_else(|_| s.parse::<std::net::IpAddr>().map(ipnet::IpNet::from))
+                .map_err(|_| anyhow::anyhow!("trusted_proxies: {s:?} is not an address or a CIDR block like 10.0.0.0/8"))
+        })
+        .collect()
+}
+
 /// `portal.toml`: every field optional.
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -138,6 +156,7 @@ struct FileConfig {
     relay_url: Option<String>,
     session_ttl_secs: Option<u64>,
     login_attempts_per_minute: Option<u32>,
+    trusted_proxies: Option<Vec<String>>,
     open_signup: Option<bool>,
     log_format: Option<LogFormat>,
     worker_heartbeat_ms: Option<u64>,
@@ -184,6 +203,8 @@ pub struct Config {
     pub relay_url: Option<String>,
     pub session_ttl_secs: u64,
     pub login_attempts_per_minute: u32,
+    /// Proxies whose `X-Forwarded-For` is believed (`auth::client_ip`).
+    pub trusted_proxies: Vec<ipnet::IpNet>,
     pub open_signup: bool,
     pub log_format: LogFormat,
     pub worker_heartbeat_ms: u64,
@@ -282,6 +303,7 @@ impl Config {
             max_episode_bytes: 1 << 30,
             alert_webhook_url: None,
             metrics_token: None,
+            trusted_proxies: Vec::new(),
             max_package_bytes: 512 << 20,
             submissions_per_day: 10,
             concurrent_submissions: 3,
@@ -330,6 +352,12 @@ impl Config {
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }
+        let proxies = match (&serve.trusted_proxies, &file.trusted_proxies) {
+            (Some(list), _) => list.split(',').map(str::to_owned).collect(),
+            (None, Some(list)) => list.clone(),
+            (None, None) => Vec::new(),
+        };
+        cfg.trusted_proxies = parse_proxies(&proxies)?;
         if let Some(token) = serve.metrics_token.clone().or(file.metrics_token) {
             cfg.metrics_token = Some(token).filter(|t| !t.is_empty());
         }

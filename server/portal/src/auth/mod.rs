@@ -6,6 +6,7 @@
 //! - [`access`]: the per-route role requirement, enforced by middleware from the route table.
 
 pub mod access;
+pub mod client;
 pub mod password;
 pub mod ratelimit;
 pub mod secrets;

@@ -56,11 +56,13 @@ pub struct LoginForm {
 pub async fn login(
     State(app): State<AppState>,
     ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: axum::http::HeaderMap,
     ctx: RequestContext,
     PageForm(form): PageForm<LoginForm>,
 ) -> AppResult<Response> {
     let account = form.email.trim().to_lowercase();
-    app.limiter.check(peer.ip(), Some(&account)).map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
+    let client = crate::auth::client::client_ip(peer.ip(), &headers, &app.config.trusted_proxies);
+    app.limiter.check(client, Some(&account)).map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
     let next = safe_next(form.next.as_deref());
     let user = match accounts::authenticate(app.store.as_ref(), &form.email, &form.password).await? {
         Ok(user) => user,
@@ -110,13 +112,15 @@ pub struct SignupForm {
 pub async fn signup(
     State(app): State<AppState>,
     ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: axum::http::HeaderMap,
     ctx: RequestContext,
     PageForm(form): PageForm<SignupForm>,
 ) -> AppResult<Response> {
     if !app.config.open_signup {
         return Err(AppError::Forbidden("sign-up is closed on this portal; ask an admin for an account".into()));
     }
-    app.limiter.check(peer.ip(), None).map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
+    let client = crate::auth::client::client_ip(peer.ip(), &headers, &app.config.trusted_proxies);
+    app.limiter.check(client, None).map_err(|retry_after_secs| AppError::RateLimited { retry_after_secs })?;
     // Echo back what was typed (bounded), never the password.
     let email_echo: String = form.email.chars().take(accounts::MAX_EMAIL).collect();
     let name_echo: String = form.display_name.chars().take(accounts::MAX_NAME).collect();
