@@ -453,3 +453,55 @@ async fn uploads_are_rate_limited_per_user_and_bounded_at_once() {
     }
     t.stop().await;
 }
+
+#[tokio::test]
+async fn hostile_models_are_checked_in_a_limited_child_and_refused() {
+    let t = TestServer::start_with(|c| {
+        c.validation_memory_mib = 1536;
+        c.validation_cpu_secs = 2;
+        c.validation_timeout_secs = 30;
+        c.concurrent_validations = 1;
+    })
+    .await;
+    let user = t.create_user("mallory@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    use portal_protocol::Task::Pouring;
+    let rss = || portal_rss_kib();
+    let before = rss();
+
+    // A 3 KB model that asks for a 4 GiB tensor, and one that multiplies two 8192² matrices.
+    let (got, _, error) =
+        json_error(validate(&t, &token, form("pouring", "a", package_with(Pouring, &fixture("memory_bomb.onnx")))).await).await;
+    assert_eq!(got, StatusCode::UNPROCESSABLE_ENTITY, "{error}");
+    assert!(error.contains("1536 MiB of memory"), "{error}");
+    let started = std::time::Instant::now();
+    let (got, _, error) =
+        json_error(submit(&t, &token, form("pouring", "b", package_with(Pouring, &fixture("cpu_bomb.onnx")))).await).await;
+    assert_eq!(got, StatusCode::UNPROCESSABLE_ENTITY, "{error}");
+    assert!(error.contains("2 s of CPU time"), "{error}");
+    assert!(started.elapsed() < std::time::Duration::from_secs(20), "stopped by the CPU limit, not the deadline");
+    // The server itself never held the model.
+    assert!(rss() < before + 200 * 1024, "server RSS grew from {before} to {} KiB", rss());
+
+    // One check at a time: while the CPU bomb holds the slot, another upload is told to wait.
+    let api = t.api(&token);
+    let url = t.url("/api/v1/submissions/validate");
+    let bomb = tokio::spawn(async move {
+        api.post(url).multipart(form("pouring", "c", package_with(Pouring, &fixture("cpu_bomb.onnx")))).send().await.unwrap().status()
+    });
+    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
+    let busy = validate(&t, &token, form("pouring", "d", package_with(Pouring, &fixture("valid.onnx")))).await;
+    assert_eq!(busy.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(busy.headers().contains_key("retry-after"));
+    assert_eq!(json_error(busy).await.1, "validations_busy");
+    assert_eq!(bomb.await.unwrap(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(validate(&t, &token, form("pouring", "e", package_with(Pouring, &fixture("valid.onnx")))).await.status(), StatusCode::OK);
+    assert!(t.store().submissions(Some(user.id), 10).await.unwrap().is_empty(), "nothing of the bombs is stored");
+    t.stop().await;
+}
+
+/// This process's resident set (the in-process server's), KiB.
+fn portal_rss_kib() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    status.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.split_whitespace().next()).and_then(|v| v.parse().ok()).unwrap()
+}

@@ -167,6 +167,12 @@ impl Policy {
     /// TOTO's stub environment: runs the policy on stub observations (a mid-grey and a
     /// patterned image at the ready pose), checks its outputs, and measures latency.
     pub fn validate(&self) -> Result<Validation, String> {
+        self.validate_within(f64::INFINITY)
+    }
+
+    /// [`Self::validate`], stopping at the first run slower than `budget_ms`: a policy that
+    /// is far too slow costs one run, not seven.
+    pub fn validate_within(&self, budget_ms: f64) -> Result<Validation, String> {
         let img = &self.manifest.observation.image;
         let (w, h) = (img.width, img.height);
         let grey = vec![128u8; (w * h * 3) as usize];
@@ -178,7 +184,11 @@ impl Policy {
             let input = self.image_input(frame, w, h);
             let started = Instant::now();
             let actions = self.infer(input, STUB_JOINTS)?;
-            times.push(started.elapsed().as_secs_f64() * 1e3);
+            let ms = started.elapsed().as_secs_f64() * 1e3;
+            if ms > budget_ms {
+                return Err(format!("inference takes {ms:.0} ms (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1));
+            }
+            times.push(ms);
             first.get_or_insert(actions[0]);
         }
         times.sort_by(f64::total_cmp);

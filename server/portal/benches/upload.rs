@@ -64,6 +64,9 @@ async fn main() {
     std::fs::remove_file(dir.path().join("copy.tar")).unwrap();
 
     let mut config = portal::Config::embedded(dir.path().join("data"));
+    // The checks run in the real `portal`, with room for a 1 GiB model.
+    config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
+    config.validation_memory_mib = 16 << 10;
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
     config.max_package_bytes = bytes + (1 << 20);

@@ -30,6 +30,8 @@ pub struct App {
     pub limiter: LoginLimiter,
     /// Bounds policy uploads per user and at once (`evaluation/uploads.rs`).
     pub uploads: Arc<crate::evaluation::uploads::UploadGate>,
+    /// Checks policy packages in limited child processes (`evaluation/sandbox.rs`).
+    pub sandbox: Arc<crate::evaluation::sandbox::Sandbox>,
     /// Counters and histograms for `/metrics`.
     pub metrics: Metrics,
     /// The robot workers connected to this server, by robot id.
@@ -90,6 +92,21 @@ impl AppState {
         AppState(Arc::new(App {
             limiter: LoginLimiter::new(config.login_attempts_per_minute),
             uploads: Arc::new(crate::evaluation::uploads::UploadGate::new(config.uploads_per_hour, config.concurrent_uploads)),
+            sandbox: Arc::new(crate::evaluation::sandbox::Sandbox::new(
+                match &config.checker_exe {
+                    Some(exe) => exe.clone(),
+                    // This executable; where it cannot be found, the one on the PATH.
+                    None => std::env::current_exe().unwrap_or_else(|_| "portal".into()),
+                },
+                crate::evaluation::sandbox::Limits {
+                    memory_bytes: config.validation_memory_mib << 20,
+                    cpu_secs: config.validation_cpu_secs.max(1),
+                    wall: std::time::Duration::from_secs(config.validation_timeout_secs.max(1)),
+                    max_model_bytes: config.max_package_bytes,
+                    max_inference_ms: config.max_inference_ms,
+                },
+                config.concurrent_validations as usize,
+            )),
             metrics: Metrics::new(),
             workers: WorkerHub::default(),
             scheduler_wake: tokio::sync::Notify::new(),

@@ -22,6 +22,8 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
+// Parsed once at start-up: the size of the largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 enum Command {
     /// Run the web portal.
     Serve(ServeArgs),
@@ -30,6 +32,25 @@ enum Command {
     /// Administrative tasks on the portal's data (no running server needed).
     #[command(subcommand)]
     Admin(AdminCommand),
+    /// Check a policy package under resource limits and print the verdict as JSON (what the
+    /// server runs in a child process for every upload; `evaluation/sandbox.rs`).
+    #[command(hide = true)]
+    CheckPackage(CheckPackageArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct CheckPackageArgs {
+    #[arg(long)]
+    task: portal_protocol::Task,
+    #[arg(long)]
+    memory_bytes: u64,
+    #[arg(long)]
+    cpu_secs: u64,
+    #[arg(long)]
+    max_model_bytes: u64,
+    #[arg(long)]
+    max_inference_ms: u64,
+    path: std::path::PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -112,6 +133,17 @@ enum AdminCommand {
 
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
+    // No runtime, no threads: the checker limits its own address space first.
+    if let Command::CheckPackage(a) = &cli.command {
+        let limits = crate::evaluation::sandbox::Limits {
+            memory_bytes: a.memory_bytes,
+            cpu_secs: a.cpu_secs,
+            wall: std::time::Duration::MAX,
+            max_model_bytes: a.max_model_bytes,
+            max_inference_ms: a.max_inference_ms,
+        };
+        return crate::evaluation::sandbox::child_main(&a.path, a.task, &limits);
+    }
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
@@ -130,6 +162,7 @@ pub fn run() -> ExitCode {
 
 async fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::CheckPackage(_) => unreachable!("handled before the runtime starts"),
         Command::Serve(args) => {
             let config = Config::from_args(&cli.storage, &args)?;
             crate::telemetry::init(config.log_format, "info,sqlx=warn,tower_http=warn");

@@ -88,6 +88,18 @@ pub struct ServeArgs {
     /// Submissions a researcher may have queued or running at once [default: 3].
     #[arg(long, env = "PORTAL_CONCURRENT_SUBMISSIONS")]
     pub concurrent_submissions: Option<u32>,
+    /// Address space a package check may use, MiB [default: 4096].
+    #[arg(long, env = "PORTAL_VALIDATION_MEMORY_MIB")]
+    pub validation_memory_mib: Option<u64>,
+    /// CPU time a package check may use, seconds [default: 60].
+    #[arg(long, env = "PORTAL_VALIDATION_CPU_SECS")]
+    pub validation_cpu_secs: Option<u64>,
+    /// Wall-clock time a package check may take, seconds [default: 120].
+    #[arg(long, env = "PORTAL_VALIDATION_TIMEOUT_SECS")]
+    pub validation_timeout_secs: Option<u64>,
+    /// Package checks one server runs at once; beyond, uploads get 429 [default: 2].
+    #[arg(long, env = "PORTAL_CONCURRENT_VALIDATIONS")]
+    pub concurrent_validations: Option<u32>,
     /// Package uploads (accepted, rejected or dry runs) a user may send per hour [default: 30].
     #[arg(long, env = "PORTAL_UPLOADS_PER_HOUR")]
     pub uploads_per_hour: Option<u32>,
@@ -168,6 +180,10 @@ struct FileConfig {
     concurrent_submissions: Option<u32>,
     uploads_per_hour: Option<u32>,
     concurrent_uploads: Option<u32>,
+    validation_memory_mib: Option<u64>,
+    validation_cpu_secs: Option<u64>,
+    validation_timeout_secs: Option<u64>,
+    concurrent_validations: Option<u32>,
     max_inference_ms: Option<u64>,
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
@@ -219,6 +235,14 @@ pub struct Config {
     pub uploads_per_hour: u32,
     /// Package uploads received at once by this server.
     pub concurrent_uploads: usize,
+    /// Limits of a package check's child process (`evaluation/sandbox.rs`).
+    pub validation_memory_mib: u64,
+    pub validation_cpu_secs: u64,
+    pub validation_timeout_secs: u64,
+    pub concurrent_validations: u32,
+    /// The executable whose `check-package` runs the checks; `None`: this one. Tests, which
+    /// run the server inside a test binary, point it at `portal`. Not a command-line setting.
+    pub checker_exe: Option<std::path::PathBuf>,
     pub max_inference_ms: u64,
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
@@ -309,6 +333,11 @@ impl Config {
             concurrent_submissions: 3,
             uploads_per_hour: 30,
             concurrent_uploads: 4,
+            validation_memory_mib: 4096,
+            validation_cpu_secs: 60,
+            validation_timeout_secs: 120,
+            concurrent_validations: 2,
+            checker_exe: None,
             max_inference_ms: 500,
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
@@ -341,6 +370,10 @@ impl Config {
         pick!(submissions_per_day);
         pick!(concurrent_submissions);
         pick!(uploads_per_hour);
+        pick!(validation_memory_mib);
+        pick!(validation_cpu_secs);
+        pick!(validation_timeout_secs);
+        pick!(concurrent_validations);
         if let Some(n) = serve.concurrent_uploads.or(file.concurrent_uploads) {
             cfg.concurrent_uploads = n.max(1) as usize;
         }

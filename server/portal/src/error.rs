@@ -36,6 +36,9 @@ pub enum AppError {
     /// Every upload slot of this server is taken (uploads are bounded to bound their disk use).
     #[error("the server is receiving as many uploads as it takes at once; try again in {retry_after_secs} s")]
     UploadsBusy { retry_after_secs: u64 },
+    /// Every package-checking slot of this server is taken (checks run in limited child processes).
+    #[error("the server is checking as many packages as it checks at once; try again in {retry_after_secs} s")]
+    ValidationsBusy { retry_after_secs: u64 },
     #[error("the service is not ready: {0}")]
     Unavailable(String),
     #[error("internal error")]
@@ -62,7 +65,9 @@ impl AppError {
             AppError::Conflict(_) => StatusCode::CONFLICT,
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::QuotaExceeded(_) => StatusCode::TOO_MANY_REQUESTS,
+            AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::ValidationsBusy { .. } | AppError::QuotaExceeded(_) => {
+                StatusCode::TOO_MANY_REQUESTS
+            }
             AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -80,6 +85,7 @@ impl AppError {
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
             AppError::RateLimited { .. } => "rate_limited",
             AppError::UploadsBusy { .. } => "uploads_busy",
+            AppError::ValidationsBusy { .. } => "validations_busy",
             AppError::QuotaExceeded(_) => "quota_exceeded",
             AppError::Unavailable(_) => "unavailable",
             AppError::Internal(_) => "internal",
@@ -104,7 +110,9 @@ impl IntoResponse for AppError {
             AppError::Unauthorized(_) => {
                 response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
-            AppError::RateLimited { retry_after_secs } | AppError::UploadsBusy { retry_after_secs } => {
+            AppError::RateLimited { retry_after_secs }
+            | AppError::UploadsBusy { retry_after_secs }
+            | AppError::ValidationsBusy { retry_after_secs } => {
                 if let Ok(v) = HeaderValue::from_str(&retry_after_secs.to_string()) {
                     response.headers_mut().insert(header::RETRY_AFTER, v);
                 }

@@ -4,10 +4,10 @@
 //! stored and queued. A rejected upload leaves no blob and no row and costs no quota; a dry
 //! run (`check` alone) answers the same errors and stores nothing either way.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use axum::extract::Multipart;
-use portal_policy::{Manifest, Policy, package};
+use portal_policy::Manifest;
 use portal_protocol::{CellClass, Role, Task};
 use portal_store::{NewSubmission, Quota, Submission, User};
 
@@ -135,29 +135,6 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
     Ok((fields, package))
 }
 
-/// Validates a package file in a blocking thread; the manifest and the median latency.
-pub async fn validate_package(path: PathBuf, task: Task, max_model_bytes: u64, max_inference_ms: u64) -> AppResult<(Manifest, f64)> {
-    let checked = tokio::task::spawn_blocking(move || -> Result<(Manifest, f64), String> {
-        let file = std::fs::File::open(&path).map_err(|e| format!("reading the package: {e}"))?;
-        let pkg = package::read(file, max_model_bytes)?;
-        if pkg.manifest.task != task {
-            return Err(format!("policy.toml is for {}, but the submission is for {task}", pkg.manifest.task));
-        }
-        let policy = Policy::load(&pkg.manifest, &pkg.model)?;
-        let v = policy.validate()?;
-        if v.latency_ms_median > max_inference_ms as f64 {
-            return Err(format!(
-                "inference takes {:.0} ms (median of 7 runs on stub observations); the limit is {max_inference_ms} ms",
-                v.latency_ms_median
-            ));
-        }
-        Ok((pkg.manifest, v.latency_ms_median))
-    })
-    .await
-    .map_err(|e| AppError::Internal(e.into()))?;
-    checked.map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))
-}
-
 /// An upload that passed every check, still in its temporary file.
 pub struct Checked {
     /// Dropped after the temporary file (fields drop in order): the slot bounds disk use.
@@ -208,8 +185,7 @@ pub async fn check(app: &AppState, user: &User, form: Multipart, require_name: b
     if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
         return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
     }
-    let (manifest, latency_ms) =
-        validate_package(temp.path().to_owned(), task, app.config.max_package_bytes, app.config.max_inference_ms).await?;
+    let (manifest, latency_ms) = app.sandbox.check(temp.path(), task).await?;
     Ok(Checked { temp, _slot: slot, task, cell_class, fields, manifest, latency_ms, sha256, bytes })
 }
 
