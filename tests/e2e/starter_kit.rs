@@ -2,7 +2,9 @@
 //! `portal serve` executable: its pytest suite starts the server itself (simulated cells, a
 //! small starter release) on this run's database and downloads, trains, validates, submits
 //! and watches. Needs a Python with the kit and pytest installed (`PORTAL_TEST_PYTHON`); CI
-//! sets `PORTAL_TEST_KIT=required`, elsewhere it is skipped with a note when missing.
+//! sets `PORTAL_TEST_KIT=required`, elsewhere it is skipped with a note when missing. With
+//! `PORTAL_TEST_S3_ENDPOINT` (an S3-compatible server on loopback, e.g. moto) the portal keeps
+//! all its blobs in a fresh bucket there and the suite checks that they are.
 
 use std::path::PathBuf;
 use std::process::Stdio;
@@ -29,6 +31,15 @@ async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches()
         .kill_on_drop(true);
     if let DatabaseConfig::Postgres { url } = &db.config {
         cmd.env("PORTAL_KIT_DATABASE_URL", url);
+    }
+    // With an S3-compatible server (CI's PostgreSQL pass), the portal keeps every blob there.
+    match std::env::var("PORTAL_TEST_S3_ENDPOINT") {
+        Ok(endpoint) if !endpoint.is_empty() => {
+            cmd.env("PORTAL_KIT_S3_ENDPOINT", endpoint);
+        }
+        _ => {
+            cmd.args(["-k", "not s3"]);
+        }
     }
     let out = tokio::time::timeout(Duration::from_secs(1200), cmd.output()).await.expect("the kit's tests end within 20 minutes").unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,9 @@ class Portal:
     url: str
     token: str
     admin_token: str | None
+    # (endpoint, bucket) when the portal keeps its blobs in S3, and its data directory.
+    s3: tuple[str, str] | None = None
+    data_dir: Path | None = None
 
 
 def _binary() -> Path:
@@ -57,6 +61,14 @@ def portal(tmp_path_factory) -> Portal:
     env.update({"PORTAL_DATA_DIR": str(data), "PORTAL_LOG_FORMAT": "json", "RUST_LOG": "info"})
     if os.environ.get("PORTAL_KIT_DATABASE_URL"):
         env["PORTAL_DATABASE_URL"] = os.environ["PORTAL_KIT_DATABASE_URL"]
+    s3 = os.environ.get("PORTAL_KIT_S3_ENDPOINT")
+    if s3:
+        # A fresh bucket on the S3-compatible server (moto in CI): every blob goes there.
+        bucket = f"portal-kit-{uuid.uuid4().hex[:12]}"
+        requests.put(f"{s3}/{bucket}", timeout=30).raise_for_status()
+        env.update({"PORTAL_S3_BUCKET": bucket, "PORTAL_S3_ENDPOINT": s3, "PORTAL_S3_REGION": "us-east-1",
+                    "PORTAL_S3_ALLOW_HTTP": "true", "PORTAL_S3_ACCESS_KEY_ID": "test",
+                    "PORTAL_S3_SECRET_ACCESS_KEY": "test"})
     _admin(binary, env, "create-user", "--email", "researcher@example.org", "--role", "researcher",
            stdin="a long password for tests\n")
     token = _admin(binary, env, "create-token", "--email", "researcher@example.org")
@@ -93,7 +105,7 @@ def portal(tmp_path_factory) -> Portal:
         if fields.get("message") == "portal listening":
             addr = fields["addr"]
     try:
-        yield Portal(f"http://{addr}", token, admin_token)
+        yield Portal(f"http://{addr}", token, admin_token, (s3, env["PORTAL_S3_BUCKET"]) if s3 else None, data)
     finally:
         proc.send_signal(signal.SIGTERM)
         try:

@@ -10,6 +10,8 @@ import io
 import json
 import tarfile
 import threading
+
+import requests
 from pathlib import Path
 
 import numpy as np
@@ -193,12 +195,39 @@ def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
     sub = client.submissions()[0]
     status = client.submission(sub["id"])
     assert status["state"] == "finished" and status["results"]["all"]["trials"] == 36
+    # A trial's evaluation video seeks: a byte range of a real MP4.
+    video = next(tr["video_url"] for tr in status["trials"] if tr.get("video_url"))
+    part = client.request("GET", video, ok=(206,), headers={"Range": "bytes=4-11"})
+    assert len(part.content) == 8 and part.content[:4] == b"ftyp", part.content
+    assert part.headers["Content-Range"].startswith("bytes 4-11/")
     # The portal measures the offline metric on the release's validation split; the kit's own
     # computation of it, on the same camera frames (the MCAP masters'), gives the same number.
     offline = status["offline"]
     assert offline and offline["offline_metric_set"].startswith(f"{TASK}-v"), status
     mine = bc.offline_mse(model, val)
     assert abs(mine - offline["mse"]) <= 0.01 * offline["mse"], (mine, offline)
+
+
+def test_with_s3_every_blob_is_in_the_bucket(portal, client, starter_release):
+    """Run with PORTAL_KIT_S3_ENDPOINT (CI's PostgreSQL pass): packages, recordings, videos and
+    release files all live in the bucket, none on the server's disk."""
+    if not portal.s3:
+        pytest.skip("the portal under test keeps its blobs on disk")
+    import re
+
+    endpoint, bucket = portal.s3
+    keys, token = [], None
+    while True:
+        params = {"list-type": "2", **({"continuation-token": token} if token else {})}
+        listing = requests.get(f"{endpoint}/{bucket}", params=params, timeout=30).text
+        keys += re.findall(r"<Key>([^<]+)</Key>", listing)
+        token = (re.findall(r"<NextContinuationToken>([^<]+)</NextContinuationToken>", listing) or [None])[0]
+        if not token:
+            break
+    for prefix in ["policies/", "episodes/", "videos/", "datasets/toto-sim/1.0.0/"]:
+        assert any(k.startswith(prefix) for k in keys), f"nothing under {prefix} in {keys[:20]}"
+    blobs = portal.data_dir / "blobs"
+    assert not blobs.exists() or not any(p.is_file() for p in blobs.rglob("*")), "blobs on local disk"
 
 
 def test_whoami_shows_the_quota(client, capsys):
