@@ -489,8 +489,19 @@ async fn hostile_models_are_checked_in_a_limited_child_and_refused() {
     let bomb = tokio::spawn(async move {
         api.post(url).multipart(form("pouring", "c", package_with(Pouring, &fixture("cpu_bomb.onnx")))).send().await.unwrap().status()
     });
-    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
-    let busy = validate(&t, &token, form("pouring", "d", package_with(Pouring, &fixture("valid.onnx")))).await;
+    // A second user asks, after the bomb has had time to take the slot, until it holds it (it
+    // does for its 2 s of CPU).
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let prober = t.create_user("prober@example.org", Role::Researcher).await;
+    let prober_token = t.token_for(&prober).await;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    let busy = loop {
+        let res = validate(&t, &prober_token, form("pouring", "d", package_with(Pouring, &fixture("valid.onnx")))).await;
+        if res.status() != StatusCode::OK || std::time::Instant::now() > deadline {
+            break res;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
     assert_eq!(busy.status(), StatusCode::TOO_MANY_REQUESTS);
     assert!(busy.headers().contains_key("retry-after"));
     assert_eq!(json_error(busy).await.1, "validations_busy");
