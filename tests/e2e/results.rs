@@ -311,6 +311,9 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
         close(num("test_success_rate"), row.test.success_rate, "csv test rate");
         assert_eq!(line[col("trials")], row.trials.to_string());
         assert_eq!(line[col("submitter")], row.submitter.clone().unwrap_or_default());
+        let finished = chrono::DateTime::parse_from_rfc3339(&line[col("finished_at")]).expect("ISO 8601 time");
+        assert_eq!(finished.timestamp_millis(), row.finished_at, "UTC, to the millisecond");
+        assert!(line[col("finished_at")].ends_with('Z'));
     }
     assert!(csv_text.contains("'=HYPERLINK"), "formula cells are defused: {csv_text}");
     assert!(!csv_text.contains(",=HYPERLINK") && !csv_text.contains("\"=HYPERLINK"));

@@ -70,7 +70,8 @@ pub fn row(r: &LeaderboardRow) -> String {
         text(r.submitter.as_deref().unwrap_or("")),
         r.baseline.to_string(),
         text(r.baseline_policy.as_deref().unwrap_or("")),
-        r.finished_at.to_string(),
+        // UTC, ISO 8601, as JSON elsewhere gives times and spreadsheets read them.
+        crate::views::iso_time(r.finished_at),
         num(r.offline_mse),
         text(r.offline_metric_set.as_deref().unwrap_or("")),
     ];
