@@ -516,3 +516,26 @@ fn portal_rss_kib() -> u64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap();
     status.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.split_whitespace().next()).and_then(|v| v.parse().ok()).unwrap()
 }
+
+#[tokio::test]
+async fn temporary_files_a_killed_server_left_are_swept_at_the_next_start() {
+    let mut t = TestServer::start().await;
+    t.stop_server().await;
+    // What a server killed mid-upload leaves: a half-written package nobody touches again.
+    let tmp = t.config.storage.data_dir.join("tmp");
+    std::fs::create_dir_all(&tmp).unwrap();
+    let (stale, fresh) = (tmp.join("package-left-by-a-killed-server"), tmp.join("package-of-a-live-upload"));
+    for f in [&stale, &fresh] {
+        std::fs::write(f, vec![0u8; 4096]).unwrap();
+    }
+    let two_hours_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(7200);
+    std::fs::File::options().write(true).open(&stale).unwrap().set_modified(two_hours_ago).unwrap();
+    t.start_again().await;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while stale.exists() {
+        assert!(std::time::Instant::now() < deadline, "the stale file is still there");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert!(fresh.exists(), "a file still being written (as another server's upload would be) is kept");
+    t.stop().await;
+}

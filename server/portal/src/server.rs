@@ -86,7 +86,8 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, validation, reaper, starter, cells })
 }
 
-/// Periodic housekeeping: expired sessions, idle rate-limit keys.
+/// Periodic housekeeping (the first round at start-up): expired sessions, idle rate-limit
+/// keys, temporary files a killed server left behind.
 async fn maintenance(state: AppState) {
     let mut tick = tokio::time::interval(Duration::from_secs(60));
     loop {
@@ -98,6 +99,10 @@ async fn maintenance(state: AppState) {
         }
         state.limiter.prune();
         state.uploads.prune();
+        let swept = crate::spool::sweep_stale(&state.config.storage.data_dir, crate::spool::STALE_TEMP_AFTER).await;
+        if swept > 0 {
+            tracing::info!(files = swept, "removed temporary files left by an earlier server");
+        }
     }
 }
 

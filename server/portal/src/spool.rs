@@ -20,6 +20,26 @@ use crate::error::{AppError, AppResult};
 /// A temporary file, deleted however the request ends.
 pub struct TempFile(pub PathBuf);
 
+/// A temporary file untouched this long was left by a server that died mid-request (a live
+/// upload writes to its file continuously; servers sharing the data directory keep theirs
+/// fresh).
+pub const STALE_TEMP_AFTER: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Deletes the temporary files under `data_dir/tmp` not modified for `older_than`; how many.
+pub async fn sweep_stale(data_dir: &Path, older_than: std::time::Duration) -> usize {
+    let dir = data_dir.join("tmp");
+    let Ok(mut entries) = tokio::fs::read_dir(&dir).await else { return 0 };
+    let mut removed = 0;
+    while let Ok(Some(entry)) = entries.next_entry().await {
+        let Ok(meta) = entry.metadata().await else { continue };
+        let stale = meta.is_file() && meta.modified().ok().and_then(|m| m.elapsed().ok()).is_some_and(|age| age > older_than);
+        if stale && tokio::fs::remove_file(entry.path()).await.is_ok() {
+            removed += 1;
+        }
+    }
+    removed
+}
+
 impl TempFile {
     /// A new name under `data_dir/tmp`.
     pub async fn new(data_dir: &Path, prefix: &str) -> AppResult<TempFile> {
