@@ -164,6 +164,19 @@ impl FakeCell {
     }
 }
 
+/// The trial once it is finished (within 10 s).
+async fn finished_trial(t: &TestServer, id: i64) -> portal_store::Trial {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let trial = t.store().trial(id).await.unwrap().unwrap();
+        if trial.state == portal_protocol::TrialState::Finished {
+            return trial;
+        }
+        assert!(Instant::now() < deadline, "trial {id} did not finish: {trial:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 pub(crate) fn valid_package(task: portal_protocol::Task) -> Vec<u8> {
     let model = std::fs::read(format!("{}/../../tests/fixtures/policies/valid.onnx", env!("CARGO_MANIFEST_DIR"))).unwrap();
     portal_policy::package::write(&portal_policy::Manifest::example(task), &model)
@@ -621,16 +634,7 @@ async fn a_result_for_another_robots_lease_is_refused_and_recorded() {
     assert_eq!((trial.state, trial.reward_g), (portal_protocol::TrialState::Running, None), "nothing changed");
     // The holder's own report is taken.
     a.finish(&leased, 30.0).await;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
-        if trial.state == portal_protocol::TrialState::Finished {
-            assert_eq!(trial.reward_g, Some(30.0));
-            break;
-        }
-        assert!(Instant::now() < deadline, "the holder's result was not recorded");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    assert_eq!(finished_trial(&t, leased.trial_id).await.reward_g, Some(30.0), "the holder's result is recorded");
     t.stop().await;
 }
 
@@ -693,16 +697,7 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
 
     // With its own recording, the same result is taken.
     a.finish(&leased, 12.0).await;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
-        if trial.state == portal_protocol::TrialState::Finished {
-            assert_eq!(trial.reward_g, Some(12.0));
-            break;
-        }
-        assert!(Instant::now() < deadline, "the genuine result was not taken: {trial:?}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    assert_eq!(finished_trial(&t, leased.trial_id).await.reward_g, Some(12.0), "the genuine result is taken");
     drop(b);
     t.stop().await;
 }

@@ -52,7 +52,7 @@ pub fn quota_status(q: portal_store::Quota, used: portal_store::QuotaUsage) -> p
         remaining_today: remaining,
         concurrent: q.concurrent,
         active: used.active,
-        next_at: used.oldest_today.filter(|_| remaining == 0).map(|t| iso_time(t + 24 * 3600 * 1000)),
+        next_at: used.oldest_today.filter(|_| remaining == 0).map(|t| iso_time(t + portal_store::QUOTA_WINDOW_MS)),
     }
 }
 

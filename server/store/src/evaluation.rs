@@ -7,7 +7,8 @@ use crate::db::{Exec, Tx, sql};
 use crate::*;
 
 /// Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
-const DAY_MS: i64 = 24 * 3600 * 1000;
+/// The window the daily quota counts submissions in.
+pub const QUOTA_WINDOW_MS: i64 = 24 * 3600 * 1000;
 
 /// A user's submissions in the window, the oldest of them, and the active ones.
 const USAGE_SQL: &str = "SELECT \
@@ -115,7 +116,8 @@ impl EvaluationStore for SqlStore {
     }
 
     async fn submission_usage(&self, user_id: i64, now: i64) -> StoreResult<QuotaUsage> {
-        let (today, oldest, active): (i64, Option<i64>, i64) = sql(USAGE_SQL).bind(user_id).bind(now - DAY_MS).fetch_one(&self.db).await?;
+        let (today, oldest, active): (i64, Option<i64>, i64) =
+            sql(USAGE_SQL).bind(user_id).bind(now - QUOTA_WINDOW_MS).fetch_one(&self.db).await?;
         Ok(QuotaUsage { today, oldest_today: oldest, active })
     }
 
@@ -123,7 +125,7 @@ impl EvaluationStore for SqlStore {
         let mut tx = self.db.begin_write().await?;
         if let Some(q) = quota {
             let (today, _, active): (i64, Option<i64>, i64) =
-                sql(USAGE_SQL).bind(new.user_id).bind(now - DAY_MS).fetch_one(&mut tx).await?;
+                sql(USAGE_SQL).bind(new.user_id).bind(now - QUOTA_WINDOW_MS).fetch_one(&mut tx).await?;
             if today >= q.per_day {
                 return Err(StoreError::DailyQuota { used: today, limit: q.per_day });
             }

@@ -35,7 +35,7 @@ pub use blob::{BlobConfig, BlobStore};
 pub use datasets::DatasetStore;
 pub use episodes::EpisodeStore;
 pub use error::{StoreError, StoreResult};
-pub use evaluation::EvaluationStore;
+pub use evaluation::{EvaluationStore, QUOTA_WINDOW_MS};
 pub use model::*;
 pub use postgres::PostgresStore;
 pub use queue::{LeaseTerms, QueueSnapshot, QueuedTrial, Usage};

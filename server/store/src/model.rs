@@ -346,7 +346,7 @@ pub struct Quota {
 pub struct QuotaUsage {
     /// Submissions created in the last 24 hours.
     pub today: i64,
-    /// The oldest of those: one more is allowed 24 hours after it.
+    /// The oldest of those: one more is allowed [`crate::QUOTA_WINDOW_MS`] after it.
     pub oldest_today: Option<i64>,
     /// Submissions queued or running.
     pub active: i64,

@@ -91,7 +91,6 @@ def _fetch(client: Client, f: dict, root: Path, bar) -> None:
                     for block in res.iter_content(CHUNK):
                         out.write(block)
                         bar.update(len(block))
-        bar.update(0)
         got = sha256_of(part)
         if part.stat().st_size == f["bytes"] and got == want:
             os.replace(part, target)

@@ -58,7 +58,8 @@ fn clean_link(field: &str, value: &str) -> AppResult<String> {
 }
 
 impl Fields {
-    fn checked(self) -> AppResult<(Task, CellClass, Fields)> {
+    /// `require_name` is false for a dry run, which need not name a submission.
+    fn checked(self, require_name: bool) -> AppResult<(Task, CellClass, Fields)> {
         let task: Task = self.task.trim().parse().map_err(|e: String| AppError::Invalid(format!("task: {e}")))?;
         let cell_class = match self.cell_class.trim() {
             "" => CellClass::sim_default(),
@@ -70,7 +71,7 @@ impl Fields {
             Fields {
                 task: task.to_string(),
                 cell_class: String::new(),
-                name: clean("name", &self.name, 100, true)?,
+                name: clean("name", &self.name, 100, require_name)?,
                 method: clean("method", &self.method, 100, false)?,
                 representation: clean("representation", &self.representation, 100, false)?,
                 description: clean("description", &self.description, 4000, false)?,
@@ -164,6 +165,11 @@ impl Checked {
     }
 }
 
+/// A multipart body, or the refusal of anything else.
+pub fn multipart(form: Result<Multipart, axum::extract::multipart::MultipartRejection>) -> AppResult<Multipart> {
+    form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))
+}
+
 /// Receives an upload and runs every check a submission gets (fields, open board, the package
 /// in the stub environment), touching neither quota nor storage; within the user's upload
 /// rate and one of the server's upload slots (`uploads.rs`). `require_name` is false for a
@@ -171,16 +177,13 @@ impl Checked {
 pub async fn check(app: &AppState, user: &User, form: Multipart, require_name: bool) -> AppResult<Checked> {
     let slot = app.uploads.admit(user.id)?;
     let temp = TempFile::new(&app.config.storage.data_dir, "package").await?;
-    let (mut fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
+    let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
     // A browser form sent without a chosen file carries an empty `package` part.
     if bytes == 0 {
         return Err(AppError::Invalid("choose a package file (.tar or .tar.gz) to upload".into()));
     }
-    if !require_name && fields.name.trim().is_empty() {
-        fields.name = "dry run".into();
-    }
-    let (task, cell_class, fields) = fields.checked()?;
+    let (task, cell_class, fields) = fields.checked(require_name)?;
     // A closed board is refused before the package is checked: the answer is the same.
     if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
         return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());

@@ -34,7 +34,7 @@ pub async fn create(
     CurrentUser(user): CurrentUser,
     form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> AppResult<Response> {
-    let form = form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))?;
+    let form = submit::multipart(form)?;
     let sub = submit::submit(&app, &user, form).await?;
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
     app.scheduler_wake.notify_one();
@@ -55,10 +55,10 @@ pub async fn validate(
     CurrentUser(user): CurrentUser,
     form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> AppResult<Json<portal_protocol::api::PackageCheck>> {
-    let form = form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))?;
-    let checked = submit::check(&app, &user, form, false).await?;
-    tracing::info!(user_id = user.id, task = %checked.report().task, "package validated (dry run)");
-    Ok(Json(checked.report()))
+    let form = submit::multipart(form)?;
+    let report = submit::check(&app, &user, form, false).await?.report();
+    tracing::info!(user_id = user.id, task = %report.task, "package validated (dry run)");
+    Ok(Json(report))
 }
 
 #[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
