@@ -238,6 +238,7 @@ async fn faulty_cell(t: &TestServer, name: &str, fault: portal_worker::SimFault)
         token,
         max_backoff: Duration::from_secs(1),
         spool_dir: t.config.storage.data_dir.join(format!("{name}-spool")),
+        policies: t.policy_runner(),
     };
     tokio::spawn(portal_worker::run(config, portal_worker::SimRobot::with_fault(portal_protocol::Task::Pouring, fault), stopped));
     (robot.id, stop)

@@ -99,6 +99,11 @@ impl TestServer {
         self.server.as_ref().expect("running").state.store.as_ref()
     }
 
+    /// Runs policies as this server's own cells do.
+    pub fn policy_runner(&self) -> portal_policy::Runner {
+        self.server.as_ref().expect("running").state.sandbox.runner(900)
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{}", self.base, path)
     }

@@ -17,6 +17,7 @@ mod datasets;
 mod episodes;
 mod matrix;
 mod ops;
+mod policies;
 mod results;
 mod robots;
 mod scheduling;

@@ -63,6 +63,9 @@ async fn provision(app: &AppState, name: &str, task: Task) -> anyhow::Result<Opt
     Ok(Some(token))
 }
 
+/// CPU time a trial's policy may use in all, as `portal worker` allows by default.
+const CELL_POLICY_CPU_SECS: u64 = 900;
+
 /// Provisions `count` simulated cells, one per task in turn, and starts them.
 pub async fn start(app: &AppState, addr: SocketAddr, count: u32) -> anyhow::Result<Cells> {
     let (stop, stopped) = watch::channel(false);
@@ -85,6 +88,7 @@ pub async fn start(app: &AppState, addr: SocketAddr, count: u32) -> anyhow::Resu
             token,
             max_backoff: Duration::from_secs(5),
             spool_dir: cell_dir(app, &name).join("spool"),
+            policies: app.sandbox.runner(CELL_POLICY_CPU_SECS),
         };
         let stopped = stopped.clone();
         tasks.push(tokio::spawn(async move {

@@ -36,6 +36,21 @@ enum Command {
     /// server runs in a child process for every upload; `evaluation/sandbox.rs`).
     #[command(hide = true)]
     CheckPackage(CheckPackageArgs),
+    /// Run a policy under resource limits, answering queries on standard input and output
+    /// (what workers and the offline metric start for every policy; `portal_policy::isolated`).
+    #[command(hide = true)]
+    PolicyRunner(PolicyRunnerArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct PolicyRunnerArgs {
+    #[arg(long)]
+    memory_bytes: u64,
+    #[arg(long)]
+    cpu_secs: u64,
+    #[arg(long)]
+    max_model_bytes: u64,
+    package: std::path::PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -75,6 +90,16 @@ struct WorkerArgs {
     /// is uploaded at the next start.
     #[arg(long, env = "PORTAL_WORKER_SPOOL_DIR", default_value = "worker-spool")]
     spool_dir: std::path::PathBuf,
+    /// Memory (address space) a trial's policy process may use, in MiB.
+    #[arg(long, default_value_t = 4096)]
+    policy_memory_mib: u64,
+    /// CPU time a trial's policy process may use over the whole trial, in seconds.
+    #[arg(long, default_value_t = 900)]
+    policy_cpu_secs: u64,
+    /// Wall-clock time the policy may take to answer one query, in milliseconds; a slower
+    /// answer fails the trial as the policy's fault.
+    #[arg(long, default_value_t = 2000)]
+    policy_query_timeout_ms: u64,
 }
 
 #[derive(Debug, Subcommand)]
@@ -144,6 +169,9 @@ pub fn run() -> ExitCode {
         };
         return crate::evaluation::sandbox::child_main(&a.path, a.task, &limits);
     }
+    if let Command::PolicyRunner(a) = &cli.command {
+        return crate::evaluation::sandbox::runner_main(&a.package, a.memory_bytes, a.cpu_secs, a.max_model_bytes);
+    }
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
@@ -162,7 +190,7 @@ pub fn run() -> ExitCode {
 
 async fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::CheckPackage(_) => unreachable!("handled before the runtime starts"),
+        Command::CheckPackage(_) | Command::PolicyRunner(_) => unreachable!("handled before the runtime starts"),
         Command::Serve(args) => {
             let config = Config::from_args(&cli.storage, &args)?;
             crate::telemetry::init(config.log_format, "info,sqlx=warn,tower_http=warn");
@@ -175,6 +203,16 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 token: args.token,
                 max_backoff: std::time::Duration::from_secs(args.max_backoff_secs.max(1)),
                 spool_dir: args.spool_dir,
+                policies: portal_policy::Runner {
+                    exe: std::env::current_exe().unwrap_or_else(|_| "portal".into()),
+                    limits: portal_policy::isolated::Limits {
+                        memory_bytes: args.policy_memory_mib << 20,
+                        cpu_secs: args.policy_cpu_secs.max(1),
+                        load_timeout: std::time::Duration::from_secs(120),
+                        query_timeout: std::time::Duration::from_millis(args.policy_query_timeout_ms.max(1)),
+                        max_model_bytes: args.policy_memory_mib << 20,
+                    },
+                },
             };
             let (stop, stopped) = tokio::sync::watch::channel(false);
             let signals = crate::server::ShutdownSignals::install()?;

@@ -82,9 +82,10 @@ impl RandomDriver {
 }
 
 /// Runs an ONNX policy quasi open-loop (TOTO): predict a chunk of actions from the current
-/// image and joints, execute them at the manifest's rate, then predict again.
+/// image and joints, execute them at the manifest's rate, then predict again. The policy runs
+/// wherever `Act` puts it: on a cell, in its own limited process (`portal_policy::isolated`).
 pub struct PolicyDriver {
-    policy: portal_policy::Policy,
+    policy: Box<dyn portal_policy::Act>,
     pending: std::collections::VecDeque<[f32; 8]>,
     /// Control steps the current action is still held for.
     hold: u32,
@@ -94,7 +95,7 @@ pub struct PolicyDriver {
 }
 
 impl PolicyDriver {
-    pub fn new(policy: portal_policy::Policy) -> Self {
+    pub fn new(policy: Box<dyn portal_policy::Act>) -> Self {
         PolicyDriver { policy, pending: Default::default(), hold: 0, current: None, base: [0.0; 7], latencies_ms: Vec::new() }
     }
 
@@ -111,12 +112,10 @@ impl PolicyDriver {
                     .iter()
                     .find(|(name, _)| name == camera)
                     .ok_or_else(|| RobotError::Fault(format!("no frame from camera {camera} at a policy query")))?;
-                let image = self.policy.image_input(&frame.rgb, frame.width, frame.height);
-                let started = Instant::now();
-                let chunk = self.policy.infer(image, obs.joints).map_err(EpisodeError::Policy)?;
-                self.latencies_ms.push(started.elapsed().as_secs_f64() * 1e3);
+                let q = self.policy.act(&frame.rgb, frame.width, frame.height, obs.joints).map_err(EpisodeError::Policy)?;
+                self.latencies_ms.push(q.latency_ms);
                 self.base = obs.joints;
-                self.pending.extend(chunk);
+                self.pending.extend(q.actions);
             }
             let a = self.pending.pop_front().expect("a chunk has at least one action");
             let mut joints = [0f32; 7];

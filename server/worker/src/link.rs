@@ -30,6 +30,8 @@ struct Shared<R> {
     outbox: mpsc::UnboundedSender<WorkerMessage>,
     shutdown: watch::Receiver<bool>,
     teleop: Arc<TeleopSlot>,
+    /// Starts each trial's policy in its own limited process.
+    policies: Arc<portal_policy::Runner>,
 }
 
 /// The teleop session of this cell, if one runs, and its latest state and frame.
@@ -90,6 +92,7 @@ impl<R> Clone for Shared<R> {
             outbox: self.outbox.clone(),
             shutdown: self.shutdown.clone(),
             teleop: self.teleop.clone(),
+            policies: self.policies.clone(),
         }
     }
 }
@@ -103,6 +106,8 @@ pub struct WorkerConfig {
     pub max_backoff: Duration,
     /// Where recordings wait until the portal has confirmed their upload.
     pub spool_dir: PathBuf,
+    /// How trial policies run: in a child process of this executable, under these limits.
+    pub policies: portal_policy::Runner,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -150,6 +155,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         outbox,
         shutdown: shutdown.clone(),
         teleop: Arc::new(TeleopSlot::new()),
+        policies: Arc::new(config.policies.clone()),
     };
     tokio::spawn(upload_leftovers(shared.clone()));
     let mut backoff = Duration::from_millis(250);
@@ -287,20 +293,16 @@ async fn trial_job<R: Robot>(
                 actor: format!("submission #{submission_id}"),
                 extra: vec![("trial_id".into(), trial_id.to_string()), ("submission_id".into(), submission_id.to_string())],
             };
-            let cancel = cancel.clone();
+            let (cancel, policies) = (cancel.clone(), shared.policies.clone());
             let ran = tokio::task::spawn_blocking(move || {
                 let mut driver = match policy {
                     TrialPolicy::Builtin { controller } => episode::Driver::builtin(controller, conditions.seed),
-                    TrialPolicy::Package { .. } => {
-                        let loaded = std::fs::File::open(&pkg)
-                            .map_err(|e| e.to_string())
-                            .and_then(|f| portal_policy::package::read(f, u64::MAX))
-                            .and_then(|p| portal_policy::Policy::load(&p.manifest, &p.model));
-                        match loaded {
-                            Ok(p) => episode::Driver::Policy(episode::PolicyDriver::new(p)),
-                            Err(e) => return Err(episode::EpisodeError::Policy(e)),
-                        }
-                    }
+                    // The policy is untrusted: it runs in a limited child, and whatever it
+                    // does there (over memory, over time, a crash) is its failure, not the cell's.
+                    TrialPolicy::Package { .. } => match policies.start(&pkg) {
+                        Ok(p) => episode::Driver::Policy(episode::PolicyDriver::new(Box::new(p))),
+                        Err(e) => return Err(episode::EpisodeError::Policy(e)),
+                    },
                 };
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
                 let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel))?;

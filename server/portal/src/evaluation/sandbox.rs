@@ -61,15 +61,38 @@ pub fn check_here(path: &Path, task: Task, max_model_bytes: u64, max_inference_m
 
 /// `portal check-package`: limits itself, checks, prints the verdict.
 pub fn child_main(path: &Path, task: Task, limits: &Limits) -> std::process::ExitCode {
-    for (resource, value) in [(rlimit::Resource::AS, limits.memory_bytes), (rlimit::Resource::CPU, limits.cpu_secs)] {
-        if let Err(e) = rlimit::setrlimit(resource, value, value) {
-            eprintln!("error: setting {resource:?}: {e}");
-            return std::process::ExitCode::FAILURE;
-        }
+    if let Err(e) = limit_self(limits.memory_bytes, limits.cpu_secs) {
+        eprintln!("error: {e}");
+        return std::process::ExitCode::FAILURE;
     }
     let verdict = check_here(path, task, limits.max_model_bytes, limits.max_inference_ms);
     println!("{}", serde_json::to_string(&verdict).expect("verdicts serialise"));
     std::process::ExitCode::SUCCESS
+}
+
+/// `portal policy-runner`: limits itself, then serves queries on its standard input and
+/// output (`portal_policy::isolated`).
+pub fn runner_main(path: &Path, memory_bytes: u64, cpu_secs: u64, max_model_bytes: u64) -> std::process::ExitCode {
+    if let Err(e) = limit_self(memory_bytes, cpu_secs) {
+        eprintln!("error: {e}");
+        return std::process::ExitCode::FAILURE;
+    }
+    let (mut input, mut output) = (std::io::stdin().lock(), std::io::stdout().lock());
+    match portal_policy::isolated::serve(path, max_model_bytes, &mut input, &mut output) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Caps this process's address space and CPU time (hard limits: the policy cannot raise them).
+fn limit_self(memory_bytes: u64, cpu_secs: u64) -> Result<(), String> {
+    for (resource, value) in [(rlimit::Resource::AS, memory_bytes), (rlimit::Resource::CPU, cpu_secs)] {
+        rlimit::setrlimit(resource, value, value).map_err(|e| format!("setting {resource:?}: {e}"))?;
+    }
+    Ok(())
 }
 
 /// Runs the checks of one package in a limited child process.
@@ -77,11 +100,35 @@ pub struct Sandbox {
     exe: PathBuf,
     limits: Limits,
     slots: Arc<Semaphore>,
+    /// Offline measurements run one at a time: they wait for their turn instead of refusing.
+    measuring: Semaphore,
 }
 
 impl Sandbox {
     pub fn new(exe: PathBuf, limits: Limits, concurrent: usize) -> Self {
-        Self { exe, limits, slots: Arc::new(Semaphore::new(concurrent.max(1))) }
+        Self { exe, limits, slots: Arc::new(Semaphore::new(concurrent.max(1))), measuring: Semaphore::new(1) }
+    }
+
+    /// How a policy that passed its check runs for real (the offline metric, this server's
+    /// simulated cells): under a check's memory limit, with `cpu_secs` over its whole life and
+    /// four times the inference limit per query (headroom for a loaded machine).
+    pub fn runner(&self, cpu_secs: u64) -> portal_policy::Runner {
+        let l = &self.limits;
+        portal_policy::Runner {
+            exe: self.exe.clone(),
+            limits: portal_policy::isolated::Limits {
+                memory_bytes: l.memory_bytes,
+                cpu_secs: cpu_secs.max(1),
+                load_timeout: l.wall,
+                query_timeout: Duration::from_millis(l.max_inference_ms.saturating_mul(4).max(1)),
+                max_model_bytes: l.max_model_bytes,
+            },
+        }
+    }
+
+    /// The turn of one offline measurement.
+    pub async fn measuring(&self) -> tokio::sync::SemaphorePermit<'_> {
+        self.measuring.acquire().await.expect("never closed")
     }
 
     /// The manifest and median latency, or why the package is refused. All slots busy is
@@ -128,36 +175,11 @@ impl Sandbox {
                 Err(_) => {}
             }
         }
-        Err(refused(over_budget(&status, &stderr, l)))
+        tracing::warn!(%stderr, ?status, "the package checker gave no verdict");
+        Err(refused(portal_policy::isolated::why_died(&status, &stderr, l.memory_bytes, l.cpu_secs)))
     }
 }
 
 fn refused(why: String) -> AppError {
     AppError::Invalid(format!("the package was rejected: {why}"))
-}
-
-/// Why a child died without a verdict: the policy went over a limit (or crashed the runtime).
-fn over_budget(status: &std::process::ExitStatus, stderr: &str, l: &Limits) -> String {
-    use std::os::unix::process::ExitStatusExt;
-    let mib = l.memory_bytes >> 20;
-    // Rust reports a refused allocation as "memory allocation of N bytes failed" (abort) or,
-    // from tract's own buffers, a panic "failed to allocate".
-    let memory = ["memory allocation", "failed to allocate", "out of memory", "capacity overflow"];
-    if memory.iter().any(|m| stderr.contains(m)) {
-        return format!("the model needs more than the {mib} MiB of memory a check may use");
-    }
-    match status.signal() {
-        // SIGXCPU at the soft limit, SIGKILL at the hard one.
-        Some(24) | Some(9) => format!("the model used more than the {} s of CPU time a check may use", l.cpu_secs),
-        Some(6) => format!("checking the model failed (it may need more than the {mib} MiB of memory a check may use)"),
-        Some(sig) => format!("checking the model crashed (signal {sig})"),
-        None => {
-            // A panic's message is the line after "panicked at"; otherwise the last line.
-            let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
-            let at = lines.iter().position(|l| l.contains("panicked at")).map(|i| i + 1);
-            let last = at.and_then(|i| lines.get(i)).or(lines.last()).copied().unwrap_or("no output");
-            tracing::warn!(%stderr, "the package checker failed");
-            format!("checking the model failed: {:.300}", last)
-        }
-    }
 }

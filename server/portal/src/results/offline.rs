@@ -9,9 +9,7 @@
 //! targets is compared with the expert's recorded commands at the same times. The metric is
 //! the mean squared error over the 7 joints, in rad².
 
-use std::sync::Arc;
-
-use portal_policy::{ActionMode, Policy};
+use portal_policy::{Act, ActionMode};
 use portal_store::Submission;
 
 use crate::app::AppState;
@@ -68,8 +66,8 @@ fn at<T>(series: &[(u64, T)], t: u64) -> Option<&T> {
 
 /// Sum of squared errors and number of joint values compared on one demonstration, over at
 /// most `max_queries` queries.
-pub fn demo_error(policy: &Policy, demo: &Demo, max_queries: usize) -> Result<(f64, u64, u64), String> {
-    let m = policy.manifest();
+pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Result<(f64, u64, u64), String> {
+    let m = policy.manifest().clone();
     let step_ns = 1_000_000_000 / u64::from(m.action.rate_hz);
     let chunk = m.action.chunk as u64;
     let (end, mut next) = (demo.commands.last().map(|c| c.0).unwrap_or(0), demo.frames.first().map(|f| f.0).unwrap_or(u64::MAX));
@@ -79,8 +77,7 @@ pub fn demo_error(policy: &Policy, demo: &Demo, max_queries: usize) -> Result<(f
             continue;
         }
         let Some(joints) = at(&demo.joints, *t) else { continue };
-        let image = policy.image_input(&frame.rgb, frame.width, frame.height);
-        let actions = policy.infer(image, *joints)?;
+        let actions = policy.act(&frame.rgb, frame.width, frame.height, *joints)?.actions;
         queries += 1;
         for (i, a) in actions.iter().enumerate() {
             let ti = t + i as u64 * step_ns;
@@ -106,23 +103,20 @@ pub fn demo_error(policy: &Policy, demo: &Demo, max_queries: usize) -> Result<(f
 /// result with the set's label. Nothing is stored when the task has no frozen set yet or the
 /// policy has no package. The package and each recording stream to temporary files (the
 /// recordings one at a time, each checked against the SHA-256 frozen with the set), so memory
-/// holds at most one recording, whatever the size of the catalogue.
+/// holds at most one recording, whatever the size of the catalogue. The policy runs in its
+/// own limited process (`Sandbox::runner`), one measurement at a time per server.
 pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<f64>> {
     let Some(key) = sub.package_key.clone() else { return Ok(None) };
     let Some(set) = app.store.validation_set(&sub.task).await? else { return Ok(None) };
+    let _turn = app.sandbox.measuring().await;
     let too_large = || crate::error::AppError::PayloadTooLarge("too large".into());
     let package = TempFile::new(&app.config.storage.data_dir, "offline-package").await?;
     let (_, stream) = app.blobs.get_stream(&key).await?;
     spool::write_hashed(package.path(), stream, app.config.max_package_bytes, too_large).await?;
+    let runner = app.sandbox.runner(cpu_budget_secs(app.config.validation_cpu_secs, app.config.max_inference_ms, set.episodes.len()));
     let path = package.path().to_owned();
-    let policy = tokio::task::spawn_blocking(move || -> Result<Policy, String> {
-        let file = std::fs::File::open(&path).map_err(|e| e.to_string())?;
-        let p = portal_policy::package::read(file, u64::MAX)?;
-        Policy::load(&p.manifest, &p.model)
-    })
-    .await?;
-    let policy = match policy {
-        Ok(p) => Arc::new(p),
+    let mut policy = match tokio::task::spawn_blocking(move || runner.start(&path)).await? {
+        Ok(p) => p,
         Err(why) => {
             tracing::warn!(submission = sub.id, %why, "the offline metric could not load the policy");
             return Ok(None);
@@ -137,13 +131,16 @@ pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<
         if &actual != sha256 {
             anyhow::bail!("validation episode {episode_id} no longer matches the SHA-256 frozen with {}", set.label());
         }
-        let (path, policy) = (file.path().to_owned(), policy.clone());
-        let one = tokio::task::spawn_blocking(move || -> Result<(f64, u64, u64), String> {
-            let bytes = std::fs::read(&path).map_err(|e| e.to_string())?;
-            let demo = read_demo(&bytes, &policy.manifest().observation.image.camera)?;
-            demo_error(&policy, &demo, MAX_QUERIES_PER_EPISODE)
+        let path = file.path().to_owned();
+        let (back, one) = tokio::task::spawn_blocking(move || {
+            let one = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|bytes| {
+                let demo = read_demo(&bytes, &policy.manifest().observation.image.camera)?;
+                demo_error(&mut policy, &demo, MAX_QUERIES_PER_EPISODE)
+            });
+            (policy, one)
         })
         .await?;
+        policy = back;
         match one {
             Ok((s, v, q)) => {
                 episodes += i64::from(q > 0);
@@ -164,6 +161,13 @@ pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<
     Ok(Some(mse))
 }
 
+/// CPU time a measurement's policy process may use: a package check's, plus twice the
+/// inference limit for every query it may be asked.
+fn cpu_budget_secs(check_secs: u64, max_inference_ms: u64, episodes: usize) -> u64 {
+    let queries = (episodes * MAX_QUERIES_PER_EPISODE) as u64;
+    check_secs + (queries * max_inference_ms * 2).div_ceil(1000)
+}
+
 /// Runs [`measure`] in the background (it reads recordings and runs the policy).
 pub fn spawn(app: &AppState, sub: &Submission) {
     let (app, sub) = (app.clone(), sub.clone());
@@ -174,4 +178,14 @@ pub fn spawn(app: &AppState, sub: &Submission) {
             Err(e) => tracing::warn!(submission = sub.id, error = %e, "measuring the offline metric failed"),
         }
     });
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_cpu_budget_grows_with_the_queries_a_set_asks() {
+        assert_eq!(super::cpu_budget_secs(60, 500, 0), 60);
+        // 10 demonstrations × 20 queries × 2 × 0.5 s.
+        assert_eq!(super::cpu_budget_secs(60, 500, 10), 260);
+    }
 }

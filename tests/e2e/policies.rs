@@ -1,0 +1,186 @@
+//! Policies run in limited child processes (`portal_policy::isolated`, `portal policy-runner`):
+//! a policy over its memory, CPU or per-query budget fails with the limit it broke, its process
+//! is gone, and the worker running it goes on with the next trial.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use portal_policy::isolated::Limits;
+use portal_policy::{Act, Manifest, Runner};
+use portal_protocol::api::{RobotInfo, RobotStatus};
+use portal_protocol::{Role, Task, worker::TrialCause};
+use portal_store::AuditActor;
+use reqwest::multipart::{Form, Part};
+
+use crate::harness::*;
+use crate::scheduling::status;
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(format!("{}/../../tests/fixtures/policies/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+}
+
+fn package(task: Task, model: &str) -> Vec<u8> {
+    portal_policy::package::write(&Manifest::example(task), &fixture(model))
+}
+
+fn runner(memory_mib: u64, cpu_secs: u64, query: Duration) -> Runner {
+    Runner {
+        exe: env!("CARGO_BIN_EXE_portal").into(),
+        limits: Limits {
+            memory_bytes: memory_mib << 20,
+            cpu_secs,
+            load_timeout: Duration::from_secs(60),
+            query_timeout: query,
+            max_model_bytes: 64 << 20,
+        },
+    }
+}
+
+fn saved(dir: &Path, model: &str) -> PathBuf {
+    let path = dir.join(format!("{model}.tar.gz"));
+    std::fs::write(&path, package(Task::Pouring, model)).unwrap();
+    path
+}
+
+/// One query on a mid-grey frame at the manifest's size.
+fn query(p: &mut dyn Act) -> Result<portal_policy::Query, String> {
+    let (w, h) = (p.manifest().observation.image.width, p.manifest().observation.image.height);
+    p.act(&vec![128; (w * h * 3) as usize], w, h, [0.1; 7])
+}
+
+fn gone(pid: u32) -> bool {
+    // Reaped by `Isolated`, so not even a zombie is left.
+    !Path::new(&format!("/proc/{pid}")).exists()
+}
+
+#[test]
+fn a_policy_answers_from_its_own_limited_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = runner(256, 10, Duration::from_secs(5)).start(&saved(dir.path(), "valid.onnx")).unwrap();
+    assert_ne!(p.pid(), std::process::id());
+    assert_eq!(p.manifest(), &Manifest::example(Task::Pouring));
+    for _ in 0..3 {
+        let q = query(&mut p).unwrap();
+        assert_eq!(q.actions.len(), 8);
+        assert!((q.actions[0][0] - 0.1).abs() < 1e-6, "the valid fixture holds the joints: {:?}", q.actions[0]);
+        assert!(q.latency_ms >= 0.0 && q.latency_ms < 5_000.0);
+    }
+    let pid = p.pid();
+    drop(p);
+    assert!(gone(pid));
+}
+
+#[test]
+fn a_policy_too_slow_for_its_query_deadline_fails_and_is_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    // About 2 GFLOP per query: never within 5 ms on this hardware.
+    let mut p = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
+    let started = Instant::now();
+    let error = query(&mut p).unwrap_err();
+    assert!(error.contains("longer than 5 ms to answer a query"), "{error}");
+    assert!(started.elapsed() < Duration::from_secs(2), "the deadline, not the query, ended it");
+    assert!(gone(p.pid()), "the child was killed");
+    assert_eq!(query(&mut p).unwrap_err(), error, "a stopped policy keeps its reason");
+}
+
+#[test]
+fn a_policy_over_its_memory_or_cpu_limit_fails_with_the_limit_it_broke() {
+    let dir = tempfile::tempdir().unwrap();
+    // 128 MiB of address space runs the valid policy but not one that expands 64 MiB per query.
+    let mut p = runner(128, 60, Duration::from_secs(30)).start(&saved(dir.path(), "valid.onnx")).unwrap();
+    query(&mut p).unwrap();
+    let mut p = runner(128, 60, Duration::from_secs(30)).start(&saved(dir.path(), "greedy.onnx")).unwrap();
+    let error = query(&mut p).unwrap_err();
+    assert!(error.contains("128 MiB of memory"), "{error}");
+    assert!(gone(p.pid()));
+
+    // One second of CPU in all: a policy that passes any single-query check runs out over a trial.
+    let mut p = runner(1024, 1, Duration::from_secs(30)).start(&saved(dir.path(), "slow.onnx")).unwrap();
+    let error = (0..1000).find_map(|_| query(&mut p).err()).expect("the CPU limit stops it");
+    assert!(error.contains("1 s of CPU time"), "{error}");
+    assert!(gone(p.pid()));
+}
+
+#[test]
+fn a_package_the_runner_cannot_load_is_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let error = runner(256, 10, Duration::from_secs(5)).start(&saved(dir.path(), "not_onnx.onnx")).err().expect("refused");
+    assert!(error.contains("not a readable ONNX file"), "{error}");
+    let path = dir.path().join("missing.tar.gz");
+    let error = runner(256, 10, Duration::from_secs(5)).start(&path).err().expect("refused");
+    assert!(error.contains("reading the package"), "{error}");
+}
+
+async fn robot(base: &str, name: &str) -> RobotInfo {
+    let list: Vec<RobotInfo> = reqwest::get(format!("{base}/api/v1/robots")).await.unwrap().json().await.unwrap();
+    list.into_iter().find(|r| r.name == name).expect("listed")
+}
+
+#[tokio::test]
+async fn a_worker_survives_a_policy_over_its_budget_and_runs_the_next_one() {
+    let t = TestServer::start().await;
+    let (robot_row, token) = portal::robots::register(t.store(), AuditActor::CLI, "small-cell", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    // A cell with less memory for policies than the portal checks with (a robot's own computer).
+    let mut policies = t.policy_runner();
+    policies.limits.memory_bytes = 128 << 20;
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let config = portal_worker::WorkerConfig {
+        server: t.base.clone(),
+        token,
+        max_backoff: Duration::from_secs(1),
+        spool_dir: t.config.storage.data_dir.join("small-cell-spool"),
+        policies,
+    };
+    tokio::spawn(portal_worker::run(config, portal_worker::SimRobot::new(Task::Pouring), stopped));
+
+    let user = t.create_user("greedy@example.org", Role::Researcher).await;
+    let pat = t.token_for(&user).await;
+    let upload = |name: &str, model: &str| {
+        Form::new()
+            .text("task", "pouring")
+            .text("name", name.to_owned())
+            .part("package", Part::bytes(package(Task::Pouring, model)).file_name("p.tar.gz"))
+    };
+    let res = t.api(&pat).post(t.url("/api/v1/submissions")).multipart(upload("greedy", "greedy.onnx")).send().await.unwrap();
+    assert_eq!(res.status(), 201, "the portal's own check allows 4 GiB: {}", res.text().await.unwrap());
+    let greedy = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let failed = loop {
+        let s = status(&t, &pat, greedy).await;
+        let failed: Vec<_> = s.trials.into_iter().filter(|tr| tr.state == "failed").collect();
+        if failed.len() >= 2 {
+            break failed;
+        }
+        assert!(Instant::now() < deadline, "no failed trials yet");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    for tr in &failed {
+        assert_eq!(tr.cause, Some(TrialCause::PolicyError), "{tr:?}");
+        assert!(tr.cause_detail.as_deref().unwrap_or("").contains("128 MiB of memory"), "{tr:?}");
+    }
+    // The cell was never blamed and is still connected.
+    let r = robot(&t.base, "small-cell").await;
+    assert!(matches!(r.status, RobotStatus::Idle | RobotStatus::Busy), "{:?}", r.status);
+    let events = t.store().robot_events(robot_row.id, 50).await.unwrap();
+    assert!(!events.iter().any(|e| e.kind == "quarantined" || e.kind == "self_check_failed"), "{events:?}");
+
+    // The same worker then runs a policy within its budget.
+    let res = t.api(&pat).post(t.url(&format!("/api/v1/submissions/{greedy}/cancel"))).send().await.unwrap();
+    assert!(res.status().is_success(), "{}", res.status());
+    let res = t.api(&pat).post(t.url("/api/v1/submissions")).multipart(upload("modest", "valid.onnx")).send().await.unwrap();
+    let modest = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let s = status(&t, &pat, modest).await;
+        if s.trials.iter().any(|tr| tr.state == "finished") {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the worker ran nothing after the greedy policy");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let _ = stop.send(true);
+    t.stop().await;
+}
