@@ -32,7 +32,7 @@ pub enum EpisodeError {
 pub enum Driver {
     Expert,
     Zero,
-    Random(RandomDriver),
+    Random(Box<RandomDriver>),
     Policy(PolicyDriver),
 }
 
@@ -42,7 +42,7 @@ impl Driver {
         match c {
             Controller::Expert => Driver::Expert,
             Controller::Zero => Driver::Zero,
-            Controller::Random => Driver::Random(RandomDriver::new(seed)),
+            Controller::Random => Driver::Random(Box::new(RandomDriver::new(seed))),
         }
     }
 }
