@@ -12,7 +12,7 @@ use crate::harness::*;
 
 const PORTAL: &str = env!("CARGO_BIN_EXE_portal");
 
-fn storage_args(db: &DatabaseConfig, dir: &std::path::Path) -> Vec<String> {
+pub(crate) fn storage_args(db: &DatabaseConfig, dir: &std::path::Path) -> Vec<String> {
     let mut args = vec!["--data-dir".to_string(), dir.display().to_string()];
     if let DatabaseConfig::Postgres { url } = db {
         args.extend(["--database-url".to_string(), url.clone()]);
@@ -20,7 +20,7 @@ fn storage_args(db: &DatabaseConfig, dir: &std::path::Path) -> Vec<String> {
     args
 }
 
-fn run(args: &[String], stdin: &str) -> (bool, String, String) {
+pub(crate) fn run(args: &[String], stdin: &str) -> (bool, String, String) {
     let mut child =
         Command::new(PORTAL).args(args).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("portal runs");
     // The command may exit without reading its input (bad arguments, or it needs none).

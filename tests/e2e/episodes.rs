@@ -21,7 +21,7 @@ pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 /// A small but complete recording written with the worker's recorder (no physics needed).
-fn synthetic_recording(path: &Path, task: &str, steps: u64) {
+pub(crate) fn synthetic_recording(path: &Path, task: &str, steps: u64) {
     synthetic_recording_with(path, task, steps, &[]);
 }
 
@@ -333,8 +333,7 @@ async fn uploads_are_checked_and_bad_ones_leave_nothing_behind() {
     // Nothing of the refused uploads remains.
     assert_eq!(blob_files(&t), 0);
     assert!(t.store().episode(&id).await.unwrap().is_none());
-    let tmp = t.config.storage.data_dir.join("tmp");
-    assert_eq!(std::fs::read_dir(&tmp).map(|d| d.count()).unwrap_or(0), 0, "temporary files are removed");
+    assert_eq!(upload_temp_files(&t.config.storage.data_dir), Vec::<std::path::PathBuf>::new(), "temporary files are removed");
 
     // Without a robot token: refused.
     let user = t.create_user("u@example.org", Role::Admin).await;

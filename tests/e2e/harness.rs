@@ -12,6 +12,18 @@ pub const PASSWORD: &str = "correct horse battery staple";
 
 pub use portal_store::testing::TestDatabase;
 
+/// Every file under `dir`, recursively.
+pub fn files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    entries.flatten().flat_map(|e| if e.path().is_dir() { files(&e.path()) } else { vec![e.path()] }).collect()
+}
+
+/// Temporary files of uploads under a data directory (the servers' scratch directories hold
+/// only their lock besides).
+pub fn upload_temp_files(data_dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    files(&data_dir.join("tmp")).into_iter().filter(|p| p.file_name().is_some_and(|n| n != ".lock")).collect()
+}
+
 pub async fn test_database(dir: &std::path::Path) -> TestDatabase {
     TestDatabase::new(dir).await
 }

@@ -15,6 +15,7 @@ mod cells;
 mod cli;
 mod datasets;
 mod episodes;
+mod faults;
 mod matrix;
 mod ops;
 mod policies;

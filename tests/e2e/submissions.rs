@@ -345,12 +345,7 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     assert!(check["inference_ms"].as_f64().unwrap() > 0.0 && check["package_sha256"].as_str().unwrap().len() == 64, "{check}");
     assert_eq!(package_blobs(&t), 2, "a dry run stores no package");
     assert_eq!(t.store().submissions(Some(user.id), 100).await.unwrap().len(), 2, "nor a submission");
-    let stray = std::fs::read_dir(t.config.storage.data_dir.join("tmp"))
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().contains("package"))
-        .count();
-    assert_eq!(stray, 0, "nor a temporary file");
+    assert_eq!(upload_temp_files(&t.config.storage.data_dir), Vec::<std::path::PathBuf>::new(), "nor a temporary file");
     // Admins are exempt.
     let admin = t.create_user("a@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
@@ -518,24 +513,33 @@ fn portal_rss_kib() -> u64 {
 }
 
 #[tokio::test]
-async fn temporary_files_a_killed_server_left_are_swept_at_the_next_start() {
+async fn temporary_files_of_servers_that_are_gone_are_swept_and_a_live_servers_are_kept() {
     let mut t = TestServer::start().await;
     t.stop_server().await;
-    // What a server killed mid-upload leaves: a half-written package nobody touches again.
     let tmp = t.config.storage.data_dir.join("tmp");
-    std::fs::create_dir_all(&tmp).unwrap();
-    let (stale, fresh) = (tmp.join("package-left-by-a-killed-server"), tmp.join("package-of-a-live-upload"));
+    // A server killed mid-upload: its scratch directory's lock is free, however recent its files.
+    let dead = tmp.join("0123456789abcdef0123456789abcdef");
+    std::fs::create_dir_all(&dead).unwrap();
+    std::fs::write(dead.join(".lock"), b"").unwrap();
+    std::fs::write(dead.join("package-half-written"), vec![0u8; 4096]).unwrap();
+    // Another live server on the same data directory: it holds its lock.
+    let live = tmp.join("fedcba9876543210fedcba9876543210");
+    std::fs::create_dir_all(&live).unwrap();
+    let held = std::fs::File::create(live.join(".lock")).unwrap();
+    held.lock().unwrap();
+    std::fs::write(live.join("package-being-written"), vec![0u8; 4096]).unwrap();
+    // Loose files from before per-server directories: by age only.
+    let (stale, fresh) = (tmp.join("package-left-long-ago"), tmp.join("package-of-unknown-age"));
     for f in [&stale, &fresh] {
         std::fs::write(f, vec![0u8; 4096]).unwrap();
     }
     let two_hours_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(7200);
     std::fs::File::options().write(true).open(&stale).unwrap().set_modified(two_hours_ago).unwrap();
     t.start_again().await;
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
-    while stale.exists() {
-        assert!(std::time::Instant::now() < deadline, "the stale file is still there");
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    assert!(fresh.exists(), "a file still being written (as another server's upload would be) is kept");
+    assert!(!dead.exists(), "a dead server's files are removed at once");
+    assert!(!stale.exists());
+    assert!(live.join("package-being-written").exists(), "a live server's upload is kept");
+    assert!(fresh.exists());
+    drop(held);
     t.stop().await;
 }

@@ -30,6 +30,8 @@ pub struct App {
     pub limiter: LoginLimiter,
     /// Bounds policy uploads per user and at once (`evaluation/uploads.rs`).
     pub uploads: Arc<crate::evaluation::uploads::UploadGate>,
+    /// This server's own directory for temporary files (`spool::ScratchDir`).
+    pub scratch: crate::spool::ScratchDir,
     /// Checks policy packages in limited child processes (`evaluation/sandbox.rs`).
     pub sandbox: Arc<crate::evaluation::sandbox::Sandbox>,
     /// Counters and histograms for `/metrics`.
@@ -88,8 +90,9 @@ impl App {
 }
 
 impl AppState {
-    pub fn new(config: Config, store: Arc<dyn Store>, blobs: BlobStore) -> Self {
-        AppState(Arc::new(App {
+    pub fn new(config: Config, store: Arc<dyn Store>, blobs: BlobStore) -> std::io::Result<Self> {
+        Ok(AppState(Arc::new(App {
+            scratch: crate::spool::ScratchDir::create(&config.storage.data_dir)?,
             limiter: LoginLimiter::new(config.login_attempts_per_minute),
             uploads: Arc::new(crate::evaluation::uploads::UploadGate::new(config.uploads_per_hour, config.concurrent_uploads)),
             sandbox: Arc::new(crate::evaluation::sandbox::Sandbox::new(
@@ -120,7 +123,7 @@ impl AppState {
             config,
             store,
             blobs,
-        }))
+        })))
     }
 }
 

@@ -35,6 +35,12 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         .await
         .with_context(|| format!("opening database {}", config.storage.database.describe()))?;
     let blobs = BlobStore::open(&config.storage.blob).context("opening blob store")?;
+    // What servers that are gone left behind, before this one adds its own.
+    let data_dir = config.storage.data_dir.clone();
+    let swept = tokio::task::spawn_blocking(move || crate::spool::sweep(&data_dir, crate::spool::STALE_TEMP_AFTER)).await?;
+    if swept > 0 {
+        tracing::info!(entries = swept, "removed temporary files left by servers that are gone");
+    }
     let listener = TcpListener::bind(config.bind).await.with_context(|| format!("binding {}", config.bind))?;
     let addr = listener.local_addr()?;
     tracing::info!(
@@ -49,7 +55,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         // Every task's simulated board is always open; real ones wait for an admin.
         store.ensure_board(task.as_str(), &portal_protocol::CellClass::sim_default()).await.context("opening the simulated boards")?;
     }
-    let state = AppState::new(config, store, blobs);
+    let state = AppState::new(config, store, blobs).context("creating this server's scratch directory")?;
     let _ = state.listening.set(addr);
     let maintenance = tokio::spawn(maintenance(state.clone()));
     let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone()));
@@ -99,9 +105,15 @@ async fn maintenance(state: AppState) {
         }
         state.limiter.prune();
         state.uploads.prune();
-        let swept = crate::spool::sweep_stale(&state.config.storage.data_dir, crate::spool::STALE_TEMP_AFTER).await;
-        if swept > 0 {
-            tracing::info!(files = swept, "removed temporary files left by an earlier server");
+        let (data_dir, blobs) = (state.config.storage.data_dir.clone(), state.blobs.clone());
+        let swept = tokio::task::spawn_blocking(move || {
+            (crate::spool::sweep(&data_dir, crate::spool::STALE_TEMP_AFTER), blobs.sweep_staging(crate::spool::STALE_TEMP_AFTER))
+        })
+        .await;
+        match swept {
+            Ok((0, 0)) => {}
+            Ok((temp, staging)) => tracing::info!(temp, staging, "removed files left by servers that are gone"),
+            Err(e) => tracing::warn!(error = %e, "sweeping temporary files failed"),
         }
     }
 }

@@ -1,4 +1,5 @@
-//! Large files in and out. Uploads land in `DATA_DIR/tmp` first: streamed to a temporary file
+//! Large files in and out. Uploads land in the server's scratch directory under `DATA_DIR/tmp`
+//! first: streamed to a temporary file
 //! while hashed and size-limited, checked there, and only then copied to the blob store.
 //! Downloads stream from the blob store without buffering.
 
@@ -20,32 +21,68 @@ use crate::error::{AppError, AppResult};
 /// A temporary file, deleted however the request ends.
 pub struct TempFile(pub PathBuf);
 
-/// A temporary file untouched this long was left by a server that died mid-request (a live
-/// upload writes to its file continuously; servers sharing the data directory keep theirs
-/// fresh).
+/// This server's own directory for temporary files, `DATA_DIR/tmp/<id>/`, with an exclusive
+/// lock on its `.lock` file held for as long as the server runs. Servers sharing a data
+/// directory each have their own, so one that starts can tell a dead server's leftovers (the
+/// lock is free, however the server died) from a live one's files.
+pub struct ScratchDir {
+    path: PathBuf,
+    _lock: std::fs::File,
+}
+
+/// Loose files directly under `DATA_DIR/tmp` (from versions before per-server directories)
+/// and half-made directories are removed once untouched this long.
 pub const STALE_TEMP_AFTER: std::time::Duration = std::time::Duration::from_secs(3600);
 
-/// Deletes the temporary files under `data_dir/tmp` not modified for `older_than`; how many.
-pub async fn sweep_stale(data_dir: &Path, older_than: std::time::Duration) -> usize {
-    let dir = data_dir.join("tmp");
-    let Ok(mut entries) = tokio::fs::read_dir(&dir).await else { return 0 };
+impl ScratchDir {
+    pub fn create(data_dir: &Path) -> std::io::Result<ScratchDir> {
+        let root = data_dir.join("tmp");
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        // Made under a dot name and renamed once locked, so a sweep never sees it unlocked.
+        let making = root.join(format!(".new-{id}"));
+        std::fs::create_dir_all(&making)?;
+        let lock = std::fs::File::create(making.join(".lock"))?;
+        lock.lock()?;
+        let path = root.join(&id);
+        std::fs::rename(&making, &path)?;
+        Ok(ScratchDir { path, _lock: lock })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// Removes what servers that are gone left under `DATA_DIR/tmp`: every server directory whose
+/// lock is free, and loose files or half-made directories untouched for `older_than`.
+/// Blocking; how many entries were removed.
+pub fn sweep(data_dir: &Path, older_than: std::time::Duration) -> usize {
+    let Ok(entries) = std::fs::read_dir(data_dir.join("tmp")) else { return 0 };
     let mut removed = 0;
-    while let Ok(Some(entry)) = entries.next_entry().await {
-        let Ok(meta) = entry.metadata().await else { continue };
-        let stale = meta.is_file() && meta.modified().ok().and_then(|m| m.elapsed().ok()).is_some_and(|age| age > older_than);
-        if stale && tokio::fs::remove_file(entry.path()).await.is_ok() {
-            removed += 1;
-        }
+    for entry in entries.flatten() {
+        let (path, Ok(meta)) = (entry.path(), entry.metadata()) else { continue };
+        let stale = || meta.modified().ok().and_then(|m| m.elapsed().ok()).is_some_and(|age| age > older_than);
+        let gone = if !meta.is_dir() {
+            stale() && std::fs::remove_file(&path).is_ok()
+        } else if entry.file_name().to_string_lossy().starts_with('.') {
+            stale() && std::fs::remove_dir_all(&path).is_ok()
+        } else {
+            // Taking the lock proves its server is gone; a directory without one never had a server.
+            let free = match std::fs::File::open(path.join(".lock")) {
+                Ok(lock) => lock.try_lock().is_ok(),
+                Err(e) => e.kind() == std::io::ErrorKind::NotFound && stale(),
+            };
+            free && std::fs::remove_dir_all(&path).is_ok()
+        };
+        removed += usize::from(gone);
     }
     removed
 }
 
 impl TempFile {
-    /// A new name under `data_dir/tmp`.
-    pub async fn new(data_dir: &Path, prefix: &str) -> AppResult<TempFile> {
-        let dir = data_dir.join("tmp");
-        tokio::fs::create_dir_all(&dir).await.map_err(|e| AppError::Internal(e.into()))?;
-        Ok(TempFile(dir.join(format!("{prefix}-{}", uuid::Uuid::new_v4()))))
+    /// A new name in this server's scratch directory.
+    pub fn new(scratch: &ScratchDir, prefix: &str) -> TempFile {
+        TempFile(scratch.path().join(format!("{prefix}-{}", uuid::Uuid::new_v4())))
     }
 
     pub fn path(&self) -> &Path {

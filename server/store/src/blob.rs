@@ -43,6 +43,8 @@ pub enum BlobConfig {
 pub struct BlobStore {
     inner: Arc<dyn ObjectStore>,
     description: String,
+    /// The directory of a local store.
+    local_root: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for BlobStore {
@@ -57,7 +59,7 @@ impl BlobStore {
             BlobConfig::Local { root } => {
                 std::fs::create_dir_all(root)?;
                 let fs = LocalFileSystem::new_with_prefix(root)?.with_automatic_cleanup(true);
-                Ok(Self { inner: Arc::new(fs), description: format!("local:{}", root.display()) })
+                Ok(Self { inner: Arc::new(fs), description: format!("local:{}", root.display()), local_root: Some(root.clone()) })
             }
             BlobConfig::S3 { bucket, region, endpoint, access_key_id, secret_access_key, allow_http } => {
                 let mut b = AmazonS3Builder::from_env().with_bucket_name(bucket).with_allow_http(*allow_http);
@@ -74,9 +76,38 @@ impl BlobStore {
                     b = b.with_secret_access_key(s);
                 }
                 let s3 = b.build().map_err(|e| StoreError::BlobConfig(e.to_string()))?;
-                Ok(Self { inner: Arc::new(s3), description: format!("s3://{bucket}") })
+                Ok(Self { inner: Arc::new(s3), description: format!("s3://{bucket}"), local_root: None })
             }
         }
+    }
+
+    /// Deletes the staging files of a local store (`KEY#N`, where a write goes before its
+    /// rename) untouched for `older_than`: a server killed mid-write leaves one, invisible
+    /// under its key but using disk. Blocking; how many were removed. (An S3 bucket drops
+    /// incomplete multipart uploads by its own lifecycle rule.)
+    pub fn sweep_staging(&self, older_than: std::time::Duration) -> usize {
+        fn walk(dir: &std::path::Path, older_than: std::time::Duration, removed: &mut usize) {
+            let Ok(entries) = std::fs::read_dir(dir) else { return };
+            for entry in entries.flatten() {
+                let (path, Ok(meta)) = (entry.path(), entry.metadata()) else { continue };
+                if meta.is_dir() {
+                    walk(&path, older_than, removed);
+                    continue;
+                }
+                let name = entry.file_name();
+                let staging =
+                    name.to_string_lossy().rsplit_once('#').is_some_and(|(_, n)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+                let stale = meta.modified().ok().and_then(|m| m.elapsed().ok()).is_some_and(|age| age > older_than);
+                if staging && stale && std::fs::remove_file(&path).is_ok() {
+                    *removed += 1;
+                }
+            }
+        }
+        let mut removed = 0;
+        if let Some(root) = &self.local_root {
+            walk(root, older_than, &mut removed);
+        }
+        removed
     }
 
     pub fn describe(&self) -> &str {
@@ -183,6 +214,25 @@ impl BlobStore {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_old_staging_files_are_swept() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = BlobStore::open(&BlobConfig::Local { root: dir.path().to_owned() }).unwrap();
+        let sub = dir.path().join("packages");
+        std::fs::create_dir_all(&sub).unwrap();
+        let names = ["old.tar#1", "fresh.tar#2", "old-blob#v2", "old-blob"];
+        for n in names {
+            std::fs::write(sub.join(n), b"x").unwrap();
+        }
+        let long_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(7200);
+        for n in ["old.tar#1", "old-blob#v2", "old-blob"] {
+            std::fs::File::options().write(true).open(sub.join(n)).unwrap().set_modified(long_ago).unwrap();
+        }
+        assert_eq!(store.sweep_staging(std::time::Duration::from_secs(3600)), 1);
+        let left: Vec<bool> = names.iter().map(|n| sub.join(n).exists()).collect();
+        assert_eq!(left, [false, true, true, true], "a fresh write and real blobs are kept");
+    }
 
     #[tokio::test]
     async fn local_round_trip_stream_and_delete() {

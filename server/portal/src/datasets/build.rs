@@ -143,7 +143,7 @@ async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress,
         }
         Ok(())
     };
-    let tmp = TempDir(app.config.storage.data_dir.join("tmp").join(format!("release-{}", uuid::Uuid::new_v4().simple())));
+    let tmp = TempDir(app.scratch.path().join(format!("release-{}", uuid::Uuid::new_v4().simple())));
     let root = tmp.0.join("lerobot");
     let total = plan.episodes.len() as i64;
     let mut files: Vec<ReleaseFile> = Vec::new();

@@ -71,7 +71,7 @@ pub async fn ingest(
         };
     }
 
-    let temp = TempFile::new(&app.config.storage.data_dir, "episode").await?;
+    let temp = TempFile::new(&app.scratch, "episode");
     let (actual, bytes) = spool::write_hashed(temp.path(), body.into_data_stream(), limit, || too_large(limit)).await?;
     if actual != sha256 {
         return Err(AppError::Invalid(format!(

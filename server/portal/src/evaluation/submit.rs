@@ -176,7 +176,7 @@ pub fn multipart(form: Result<Multipart, axum::extract::multipart::MultipartReje
 /// dry run, which may omit the submission's fields.
 pub async fn check(app: &AppState, user: &User, form: Multipart, require_name: bool) -> AppResult<Checked> {
     let slot = app.uploads.admit(user.id)?;
-    let temp = TempFile::new(&app.config.storage.data_dir, "package").await?;
+    let temp = TempFile::new(&app.scratch, "package");
     let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
     let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
     // A browser form sent without a chosen file carries an empty `package` part.

@@ -110,7 +110,7 @@ pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<
     let Some(set) = app.store.validation_set(&sub.task).await? else { return Ok(None) };
     let _turn = app.sandbox.measuring().await;
     let too_large = || crate::error::AppError::PayloadTooLarge("too large".into());
-    let package = TempFile::new(&app.config.storage.data_dir, "offline-package").await?;
+    let package = TempFile::new(&app.scratch, "offline-package");
     let (_, stream) = app.blobs.get_stream(&key).await?;
     spool::write_hashed(package.path(), stream, app.config.max_package_bytes, too_large).await?;
     let runner = app.sandbox.runner(cpu_budget_secs(app.config.validation_cpu_secs, app.config.max_inference_ms, set.episodes.len()));
@@ -125,7 +125,7 @@ pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<
     let (mut sse, mut values, mut queries, mut episodes) = (0.0, 0u64, 0u64, 0i64);
     for (episode_id, sha256) in &set.episodes {
         let Some(e) = app.store.episode(episode_id).await? else { anyhow::bail!("validation episode {episode_id} is gone") };
-        let file = TempFile::new(&app.config.storage.data_dir, "offline-demo").await?;
+        let file = TempFile::new(&app.scratch, "offline-demo");
         let (_, stream) = app.blobs.get_stream(&e.blob_key).await?;
         let (actual, _) = spool::write_hashed(file.path(), stream, app.config.max_episode_bytes, too_large).await?;
         if &actual != sha256 {

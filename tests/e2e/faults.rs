@@ -1,0 +1,210 @@
+//! Fault drills with real processes: a `portal serve` killed with SIGKILL in the middle of
+//! uploads, then started again on the same data.
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
+
+use portal_protocol::worker::SHA256_HEADER;
+use portal_store::DatabaseConfig;
+
+use crate::cli::{run, storage_args};
+use crate::episodes::{sha256_hex, synthetic_recording};
+use crate::harness::*;
+
+const PORTAL: &str = env!("CARGO_BIN_EXE_portal");
+
+/// A `portal serve` process.
+struct Serve {
+    child: Child,
+    addr: String,
+    _lines: Receiver<String>,
+}
+
+impl Serve {
+    fn start(dir: &Path, db: &DatabaseConfig) -> Serve {
+        let mut cmd = Command::new(PORTAL);
+        cmd.arg("serve")
+            .env("PORTAL_BIND", "127.0.0.1:0")
+            .env("PORTAL_DATA_DIR", dir)
+            .env("PORTAL_LOG_FORMAT", "json")
+            .env("PORTAL_SIM_CELLS", "0")
+            .env("PORTAL_BASELINES", "false")
+            .env("PORTAL_STARTER_DEMOS", "0")
+            .env_remove("RUST_LOG")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        if let DatabaseConfig::Postgres { url } = db {
+            cmd.env("PORTAL_DATABASE_URL", url);
+        }
+        let mut child = cmd.spawn().unwrap();
+        let stderr = child.stderr.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel::<String>();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let addr = loop {
+            let line = lines.recv_timeout(deadline.saturating_duration_since(Instant::now())).expect("the server logs its address");
+            let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+            if v["message"] == "portal listening" {
+                break v["addr"].as_str().unwrap().to_owned();
+            }
+        };
+        Serve { child, addr, _lines: lines }
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.addr)
+    }
+
+    /// SIGKILL: no shutdown code runs.
+    fn kill(mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Waits until a temporary file whose name starts with `prefix` holds at least `bytes`.
+fn wait_for_temp(dir: &Path, prefix: &str, bytes: u64) {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let found = upload_temp_files(dir)
+            .into_iter()
+            .any(|p| p.file_name().unwrap().to_string_lossy().starts_with(prefix) && std::fs::metadata(&p).is_ok_and(|m| m.len() >= bytes));
+        if found {
+            return;
+        }
+        assert!(Instant::now() < deadline, "no {prefix} upload in progress: {:?}", upload_temp_files(dir));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Sends a request's head and the first `sent` bytes of its `body`, and leaves it hanging.
+fn cut_request(addr: &str, head: &str, body: &[u8], sent: usize) -> TcpStream {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.write_all(head.as_bytes()).unwrap();
+    s.write_all(&body[..sent]).unwrap();
+    s.flush().unwrap();
+    s
+}
+
+#[tokio::test]
+async fn a_server_killed_mid_upload_leaves_nothing_behind_and_the_retries_complete() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = test_database(dir.path()).await;
+    let base = storage_args(&db.config, dir.path());
+    let with = |extra: &[&str]| -> Vec<String> { base.iter().cloned().chain(extra.iter().map(|s| s.to_string())).collect() };
+    let (ok, _, err) = run(&with(&["admin", "create-user", "--email", "drill@example.org"]), "a long enough password\n");
+    assert!(ok, "{err}");
+    let (ok, out, err) = run(&with(&["admin", "create-token", "--email", "drill@example.org"]), "");
+    assert!(ok, "{err}");
+    let pat = out.trim().to_owned();
+    let (ok, out, err) = run(&with(&["admin", "create-robot", "--name", "drill-cell", "--task", "pouring", "--sim"]), "");
+    assert!(ok, "{err}");
+    let robot_token = out.trim().to_owned();
+
+    let server = Serve::start(dir.path(), &db.config);
+    let blobs_before = files(&dir.path().join("blobs")).len();
+
+    // A 4 MiB package upload, cut after 2 MiB.
+    let boundary = "drillboundary";
+    let mut form = Vec::new();
+    for (name, value) in [("task", "pouring"), ("name", "cut off")] {
+        write!(form, "--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n").unwrap();
+    }
+    write!(
+        form,
+        "--{boundary}\r\nContent-Disposition: form-data; name=\"package\"; filename=\"p.tar.gz\"\r\nContent-Type: application/gzip\r\n\r\n"
+    )
+    .unwrap();
+    form.extend((0..4u32 << 20).map(|i| (i * 31 % 251) as u8));
+    write!(form, "\r\n--{boundary}--\r\n").unwrap();
+    let head = format!(
+        "POST /api/v1/submissions HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {pat}\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n",
+        server.addr,
+        form.len()
+    );
+    let _package = cut_request(&server.addr, &head, &form, 2 << 20);
+    wait_for_temp(dir.path(), "package-", 1 << 20);
+
+    // A robot's recording, cut halfway.
+    let recording = dir.path().join("recording.mcap");
+    synthetic_recording(&recording, "pouring", 600);
+    let bytes = std::fs::read(&recording).unwrap();
+    let id = uuid::Uuid::new_v4().to_string();
+    let head = format!(
+        "PUT /api/v1/worker/episodes/{id} HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {robot_token}\r\n{SHA256_HEADER}: {}\r\nContent-Type: application/octet-stream\r\nContent-Length: {}\r\n\r\n",
+        server.addr,
+        sha256_hex(&bytes),
+        bytes.len()
+    );
+    let _episode = cut_request(&server.addr, &head, &bytes, bytes.len() / 2);
+    wait_for_temp(dir.path(), "episode-", 1);
+
+    server.kill();
+    assert!(upload_temp_files(dir.path()).len() >= 2, "the kill left half-written uploads: {:?}", upload_temp_files(dir.path()));
+
+    let server = Serve::start(dir.path(), &db.config);
+    // Swept before the new server listens: no temporary file, no blob, no row.
+    assert_eq!(upload_temp_files(dir.path()), Vec::<PathBuf>::new());
+    assert_eq!(files(&dir.path().join("blobs")).len(), blobs_before, "no blob");
+    let store = portal_store::open(&db.config).await.unwrap();
+    assert!(store.episode(&id).await.unwrap().is_none(), "no episode row");
+    assert_eq!(store.submissions(None, 100).await.unwrap().len(), 0, "no submission row");
+    let client = reqwest::Client::new();
+
+    // The researcher uploads again; the worker, whose spool still holds the recording it
+    // never had confirmed, uploads it again by itself.
+    let package = crate::scheduling::valid_package(portal_protocol::Task::Pouring);
+    let form = reqwest::multipart::Form::new()
+        .text("task", "pouring")
+        .text("name", "second try")
+        .part("package", reqwest::multipart::Part::bytes(package).file_name("p.tar.gz"));
+    let res = client.post(server.url("/api/v1/submissions")).bearer_auth(&pat).multipart(form).send().await.unwrap();
+    assert_eq!(res.status(), 201, "{}", res.text().await.unwrap());
+    let scratch: Vec<_> = std::fs::read_dir(dir.path().join("tmp")).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert_eq!(scratch.len(), 1, "only the live server's scratch directory: {scratch:?}");
+    assert_eq!(upload_temp_files(dir.path()), Vec::<PathBuf>::new(), "the accepted upload's temporary file is gone too");
+    let spool = dir.path().join("worker-spool");
+    std::fs::create_dir_all(&spool).unwrap();
+    std::fs::copy(&recording, spool.join(format!("{id}.mcap"))).unwrap();
+    let mut worker = Command::new(PORTAL)
+        .args(["worker", "--server", &server.url(""), "--token", &robot_token, "--sim", "pouring", "--max-backoff-secs", "1"])
+        .arg("--spool-dir")
+        .arg(&spool)
+        .env_remove("RUST_LOG")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let stored = loop {
+        if let Some(e) = store.episode(&id).await.unwrap() {
+            break e;
+        }
+        assert!(Instant::now() < deadline, "the worker's retry never arrived");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(stored.recording.sha256, sha256_hex(&bytes));
+    while spool.join(format!("{id}.mcap")).exists() {
+        assert!(Instant::now() < deadline, "the worker kept a confirmed recording");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let _ = worker.kill();
+    let _ = worker.wait();
+    assert_eq!(store.submissions(None, 100).await.unwrap().len(), 1);
+    drop(server);
+}
