@@ -208,3 +208,154 @@ async fn a_server_killed_mid_upload_leaves_nothing_behind_and_the_retries_comple
     assert_eq!(store.submissions(None, 100).await.unwrap().len(), 1);
     drop(server);
 }
+
+/// A TCP relay in front of the real PostgreSQL server that can cut every connection and refuse
+/// new ones, then let them through again: what a database restart looks like from the portal.
+struct Relay {
+    port: u16,
+    up: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    cut: tokio::sync::watch::Sender<u64>,
+}
+
+impl Relay {
+    async fn start(upstream: String) -> Relay {
+        use std::sync::atomic::Ordering;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let cut = tokio::sync::watch::Sender::new(0u64);
+        let (open, cuts) = (up.clone(), cut.clone());
+        tokio::spawn(async move {
+            while let Ok((mut inbound, _)) = listener.accept().await {
+                if !open.load(Ordering::SeqCst) {
+                    continue; // dropped: the connection ends at once
+                }
+                let (mut cut_now, upstream) = (cuts.subscribe(), upstream.clone());
+                tokio::spawn(async move {
+                    let Ok(mut outbound) = tokio::net::TcpStream::connect(&upstream).await else { return };
+                    tokio::select! {
+                        _ = tokio::io::copy_bidirectional(&mut inbound, &mut outbound) => {}
+                        _ = cut_now.changed() => {}
+                    }
+                });
+            }
+        });
+        Relay { port, up, cut }
+    }
+
+    fn down(&self) {
+        self.up.store(false, std::sync::atomic::Ordering::SeqCst);
+        self.cut.send_modify(|n| *n += 1);
+    }
+
+    fn back(&self) {
+        self.up.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+async fn wait_status(url: &str, want: u16, within: Duration) -> Duration {
+    let (started, client) = (Instant::now(), reqwest::Client::new());
+    loop {
+        let got = client.get(url).timeout(Duration::from_secs(30)).send().await.map(|r| r.status().as_u16()).unwrap_or(0);
+        if got == want {
+            return started.elapsed();
+        }
+        assert!(started.elapsed() < within, "{url} answered {got}, not {want}, for {within:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test]
+async fn postgres_going_away_and_back_loses_no_result_and_runs_no_trial_twice() {
+    use crate::scheduling::{FakeCell, quick, status, submit};
+    use portal_protocol::worker::TrialReport;
+    let dir = tempfile::tempdir().unwrap();
+    let db = test_database(dir.path()).await;
+    let DatabaseConfig::Postgres { url } = &db.config else {
+        eprintln!("skipped: the database outage drill needs PostgreSQL (PORTAL_TEST_DATABASE_URL)");
+        return;
+    };
+    let mut proxied = url::Url::parse(url).unwrap();
+    let relay = Relay::start(format!("{}:{}", proxied.host_str().unwrap(), proxied.port().unwrap_or(5432))).await;
+    proxied.set_host(Some("127.0.0.1")).unwrap();
+    proxied.set_port(Some(relay.port)).unwrap();
+    let proxied = DatabaseConfig::Postgres { url: proxied.to_string() };
+    let t = TestServer::start_with(|c| {
+        quick(c);
+        // Heartbeats as deployed: the cell below pauses them while the test probes the outage.
+        c.worker_heartbeat_ms = 5_000;
+        c.trial_lease_ms = 30_000;
+        c.storage.database = proxied.clone();
+    })
+    .await;
+    let user = t.create_user("outage@example.org", portal_protocol::Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let sub = submit(&t, &token, "through an outage").await;
+    let (_, cell_token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &cell_token, "scooping").await;
+    let mut leased_ids = Vec::new();
+    for _ in 0..10 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        leased_ids.push(leased.trial_id);
+        cell.finish(&leased, 12.0).await;
+    }
+
+    // A trial ends while the database is away: its recording is in, its result is not yet.
+    let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+    leased_ids.push(leased.trial_id);
+    let episode_id = uuid::Uuid::new_v4().to_string();
+    cell.upload_recording(&leased, &episode_id, Some(12.0)).await;
+    relay.down();
+    let noticed = wait_status(&t.url("/readyz"), 503, Duration::from_secs(30)).await;
+    let report = TrialReport::Finished {
+        episode_id,
+        reward_g: Some(12.0),
+        success: Some(false),
+        duration_ms: 15_000,
+        inference_ms: Some(1.5),
+        stop: None,
+    };
+    cell.report_only(&leased, report).await;
+    cell.heartbeat(false).await;
+    // Requests fail cleanly meanwhile: a bounded wait, a 503 that says why, nothing half done.
+    let started = Instant::now();
+    let res = t.api(&token).get(t.url(&format!("/api/v1/submissions/{sub}"))).send().await.unwrap();
+    let waited = started.elapsed();
+    assert_eq!(res.status(), 503);
+    assert!(res.headers().contains_key("retry-after"));
+    let body: serde_json::Value = res.json().await.unwrap();
+    assert_eq!(body["code"], "database_unavailable", "{body}");
+    assert!(waited < Duration::from_secs(15), "a request waited {waited:?}");
+    let page = reqwest::get(t.url("/leaderboard")).await.unwrap();
+    assert_eq!(page.status(), 503);
+    assert!(page.text().await.unwrap().contains("database"), "the page says what is wrong");
+    cell.heartbeat(false).await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    cell.heartbeat(false).await;
+    relay.back();
+    let recovered = wait_status(&t.url("/readyz"), 200, Duration::from_secs(30)).await;
+
+    // The scheduler resumes; the cell runs the rest.
+    while leased_ids.len() < 36 {
+        let Some(leased) = cell.next_trial(Duration::from_secs(20)).await else { break };
+        leased_ids.push(leased.trial_id);
+        cell.finish(&leased, 12.0).await;
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let s = loop {
+        let s = status(&t, &token, sub).await;
+        if s.state == "finished" {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "the submission is {} after the outage", s.state);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let distinct: std::collections::HashSet<_> = leased_ids.iter().collect();
+    assert_eq!((leased_ids.len(), distinct.len()), (36, 36), "every trial leased once: {leased_ids:?}");
+    assert_eq!(s.trials.iter().filter(|tr| tr.state == "finished" && tr.attempts == 1).count(), 36, "{:?}", s.trials);
+    assert_eq!(s.results.all.trials, 36);
+    eprintln!(
+        "outage drill: 503 after {noticed:?}, a request during it waited {waited:?}, ready again {recovered:?} after the database was"
+    );
+    t.stop().await;
+}

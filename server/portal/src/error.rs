@@ -41,6 +41,9 @@ pub enum AppError {
     ValidationsBusy { retry_after_secs: u64 },
     #[error("the service is not ready: {0}")]
     Unavailable(String),
+    /// The database is away for the moment (restarting, unreachable); nothing was changed.
+    #[error("the portal's database is unreachable for the moment; nothing was changed, try again in a few seconds")]
+    DatabaseUnavailable,
     #[error("internal error")]
     Internal(#[from] anyhow::Error),
 }
@@ -68,7 +71,7 @@ impl AppError {
             AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::ValidationsBusy { .. } | AppError::QuotaExceeded(_) => {
                 StatusCode::TOO_MANY_REQUESTS
             }
-            AppError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            AppError::Unavailable(_) | AppError::DatabaseUnavailable => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -88,6 +91,7 @@ impl AppError {
             AppError::ValidationsBusy { .. } => "validations_busy",
             AppError::QuotaExceeded(_) => "quota_exceeded",
             AppError::Unavailable(_) => "unavailable",
+            AppError::DatabaseUnavailable => "database_unavailable",
             AppError::Internal(_) => "internal",
         }
     }
@@ -117,6 +121,9 @@ impl IntoResponse for AppError {
                     response.headers_mut().insert(header::RETRY_AFTER, v);
                 }
             }
+            AppError::DatabaseUnavailable => {
+                response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
             _ => {}
         }
         response.extensions_mut().insert(ErrorInfo { status, message });
@@ -139,6 +146,10 @@ impl From<StoreError> for AppError {
             }
             e @ (StoreError::RobotBusy { .. } | StoreError::ReleaseExists { .. } | StoreError::EpisodeInUse { .. }) => {
                 AppError::Conflict(e.to_string())
+            }
+            e @ StoreError::Unavailable(_) => {
+                tracing::warn!(error = %e, "request failed: the database is unreachable");
+                AppError::DatabaseUnavailable
             }
             other => AppError::Internal(other.into()),
         }

@@ -272,20 +272,7 @@ async fn run(
                     }
                     Ok(WorkerMessage::TrialResult { trial_id, lease_id, report }) => {
                         let outcome = crate::evaluation::trial_outcome(report);
-                        let max_attempts = app.config.trial_max_attempts as i64;
-                        // Unchecked (the database is away) is unaccepted: the lease runs out and the trial runs again.
-                        match crate::evaluation::reports::check(app.store.as_ref(), robot.id, trial_id, &outcome).await {
-                            Ok(Ok(())) => match app.store.finish_trial(robot.id, trial_id, &lease_id, outcome, max_attempts, now_millis()).await {
-                                Ok(true) => tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded"),
-                                Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
-                                Err(e @ portal_store::StoreError::LeaseHeldByAnother { .. }) => {
-                                    refused_report(app, robot, trial_id, &format!("it has no lease for it ({e})")).await
-                                }
-                                Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed"),
-                            },
-                            Ok(Err(refused)) => refused_report(app, robot, trial_id, &refused.to_string()).await,
-                            Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "checking a trial result failed"),
-                        }
+                        crate::evaluation::reports::accept(app, robot, trial_id, &lease_id, outcome).await;
                         app.notify_results();
                         app.scheduler_wake.notify_one();
                     }
@@ -322,14 +309,4 @@ async fn run(
             },
         }
     }
-}
-
-/// A result without its lease or its evidence: refused, with a history entry and an alert.
-async fn refused_report(app: &AppState, robot: &portal_store::Robot, trial_id: i64, why: &str) {
-    let why = format!("reported a result for trial {trial_id} that was refused: {why}");
-    tracing::warn!(robot_id = robot.id, "{why}");
-    if let Err(e) = app.store.record_robot_event(robot.id, "report_refused", &why).await {
-        tracing::error!(robot_id = robot.id, error = %e, "recording a refused report failed");
-    }
-    app.alerts.robot_report_refused(robot, &why);
 }

@@ -49,6 +49,10 @@ pub enum StoreError {
     ReleaseExists { name: String, version: String },
     #[error("database error: {0}")]
     Database(sqlx::Error),
+    /// The database cannot be reached right now (connections refused or cut, the server
+    /// restarting, the pool exhausted): the same request may work shortly.
+    #[error("the database is unreachable: {0}")]
+    Unavailable(sqlx::Error),
     #[error("database migration failed: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("blob store error: {0}")]
@@ -63,8 +67,27 @@ impl From<sqlx::Error> for StoreError {
     fn from(e: sqlx::Error) -> Self {
         match &e {
             sqlx::Error::RowNotFound => StoreError::NotFound("row"),
+            _ if is_unreachable(&e) => StoreError::Unavailable(e),
             _ => StoreError::Database(e),
         }
+    }
+}
+
+/// Errors that say the database is away rather than that the query is wrong: I/O and pool
+/// failures, and PostgreSQL's connection exceptions (SQLSTATE class 08) and shutdown states
+/// (57P01 admin shutdown, 57P02 crash shutdown, 57P03 cannot connect now).
+fn is_unreachable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::WorkerCrashed | sqlx::Error::Tls(_) => true,
+        sqlx::Error::Database(db) => db.code().is_some_and(|c| c.starts_with("08") || matches!(&*c, "57P01" | "57P02" | "57P03")),
+        _ => false,
+    }
+}
+
+impl StoreError {
+    /// Whether retrying the same operation later may succeed (the database was away).
+    pub fn is_transient(&self) -> bool {
+        matches!(self, StoreError::Unavailable(_))
     }
 }
 
