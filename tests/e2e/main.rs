@@ -16,6 +16,7 @@ mod cli;
 mod datasets;
 mod episodes;
 mod faults;
+mod fleet;
 mod matrix;
 mod ops;
 mod policies;

@@ -36,6 +36,8 @@ struct Link {
 #[derive(Default)]
 pub struct WorkerHub {
     links: Mutex<HashMap<i64, Link>>,
+    /// Set at shutdown: connections that arrive after it are sent away.
+    closing: std::sync::atomic::AtomicBool,
 }
 
 impl WorkerHub {
@@ -81,8 +83,10 @@ impl WorkerHub {
         self.links.lock().expect("hub lock").len()
     }
 
-    /// Asks every worker to go away (server shutdown); they reconnect to another server.
+    /// Asks every worker to go away (server shutdown) and sends away any that connect after;
+    /// they reconnect to another server, or to this one once it is back.
     pub fn close_all(&self, reason: &str) {
+        self.closing.store(true, std::sync::atomic::Ordering::SeqCst);
         for link in self.links.lock().expect("hub lock").values() {
             let _ = link.tx.try_send(Command::Close(close::GOING_AWAY, reason.into()));
         }
@@ -157,6 +161,10 @@ pub async fn serve_socket(app: AppState, robot: Robot, mut socket: WebSocket) {
         }
     };
 
+    if app.workers.closing.load(std::sync::atomic::Ordering::SeqCst) {
+        close_with(&mut socket, close::GOING_AWAY, "server shutting down").await;
+        return;
+    }
     let connection_id = uuid::Uuid::new_v4().to_string();
     if let Err(e) = app.store.robot_connected(robot.id, &connection_id, &cameras, &agent, &app.relay_url(), now_millis()).await {
         tracing::error!(robot_id = robot.id, error = %e, "recording a worker connection failed");
@@ -172,13 +180,16 @@ pub async fn serve_socket(app: AppState, robot: Robot, mut socket: WebSocket) {
     } else {
         "connection lost before welcome".to_owned()
     };
-    app.workers.unregister(robot.id, &connection_id);
+    // Nothing more reaches this connection: a trial sent now fails to send and stays queued.
+    commands.close();
     if let Some(feed) = app.teleop.existing(robot.id) {
         feed.kick(None, "the robot's worker disconnected");
     }
     if let Err(e) = app.store.robot_disconnected(robot.id, &connection_id, &reason, now_millis()).await {
         tracing::error!(robot_id = robot.id, error = %e, "recording a worker disconnect failed");
     }
+    // Last: a shutting-down server waits for this before it closes the database.
+    app.workers.unregister(robot.id, &connection_id);
     tracing::info!(robot_id = robot.id, robot = %robot.name, %reason, "worker disconnected");
 }
 
