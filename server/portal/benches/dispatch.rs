@@ -78,7 +78,10 @@ async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<
             msg = ws.next() => match msg {
                 Some(Ok(Message::Text(t))) => {
                     if let Ok(ServerMessage::RunTrial { trial_id, lease_id, .. }) = ServerMessage::decode(&t) {
-                        let report = TrialReport::Finished { episode_id: "bench".into(), reward_g: Some(1.0), success: Some(false), duration_ms: 1, inference_ms: Some(0.1), stop: None };
+                        // A result without a recording to check (a finished trial needs the
+                        // recording it names: `evaluation/reports.rs`), so the measurement stays
+                        // the scheduling path; `mixed_load` runs trials with their recordings.
+                        let report = TrialReport::PolicyFailed { error: "bench".into(), episode_id: None, cause: None };
                         let _ = ws.send(Message::text(WorkerMessage::TrialResult { trial_id, lease_id, report }.encode())).await;
                         seq += 1;
                         let _ = ws.send(Message::text(WorkerMessage::Heartbeat { seq, busy: false }.encode())).await;

@@ -44,6 +44,10 @@ pub struct App {
     pub scheduler_wake: tokio::sync::Notify,
     /// Bumped whenever a trial starts or ends here; live submission pages wait on it.
     pub results_changed: tokio::sync::watch::Sender<u64>,
+    /// Read requests served at once (`read_gate.rs`).
+    pub read_slots: tokio::sync::Semaphore,
+    /// Boards' queue positions, shared by status readers (`evaluation/queue.rs`).
+    pub queues: crate::evaluation::queue::QueueCache,
     /// Built leaderboards, rebuilt when their board changes.
     pub leaderboards: crate::results::Leaderboards,
     /// Teleop relays of the robots connected here.
@@ -115,6 +119,8 @@ impl AppState {
             scheduler_wake: tokio::sync::Notify::new(),
             results_changed: tokio::sync::watch::Sender::new(0),
             leaderboards: crate::results::Leaderboards::default(),
+            queues: Default::default(),
+            read_slots: tokio::sync::Semaphore::new(crate::read_gate::READ_SLOTS),
             teleop: Default::default(),
             builds: Default::default(),
             starter: Default::default(),
@@ -146,11 +152,13 @@ pub fn router(state: AppState) -> Router {
         .into_router()
         .fallback(routes::not_found)
         .method_not_allowed_fallback(routes::method_not_allowed)
-        // Request order: identify → flash → error pages → CSRF → handler (outer layers last).
+        // Request order: read gate → identify → flash → error pages → CSRF → handler (outer
+        // layers last).
         .layer(from_fn(context::csrf))
         .layer(from_fn(context::error_pages))
         .layer(from_fn(context::flash))
         .layer(from_fn_with_state(state.clone(), context::identify))
+        .layer(from_fn_with_state(state.clone(), crate::read_gate::gate))
         .layer(from_fn_with_state(state.clone(), metrics::track))
         .layer(DefaultBodyLimit::max(DEFAULT_BODY_LIMIT))
         .layer(CatchPanicLayer::custom(routes::panic_response));

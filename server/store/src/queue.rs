@@ -33,9 +33,18 @@ impl QueueSnapshot {
     /// How many trials of other submissions will be leased before `submission_id`'s next
     /// one; `None` when it has none queued.
     pub fn position(&self, submission_id: i64) -> Option<i64> {
-        let of_sub: std::collections::HashSet<i64> =
-            self.queued.iter().filter(|t| t.submission_id == submission_id).map(|t| t.trial_id).collect();
-        lease_order(&self.queued, &self.usage).iter().position(|id| of_sub.contains(id)).map(|p| p as i64)
+        self.positions().get(&submission_id).copied()
+    }
+
+    /// [`Self::position`] of every submission with a queued trial, from one pass of the lease
+    /// order: its first trial's place in it.
+    pub fn positions(&self) -> HashMap<i64, i64> {
+        let submission: HashMap<i64, i64> = self.queued.iter().map(|t| (t.trial_id, t.submission_id)).collect();
+        let mut positions = HashMap::new();
+        for (place, trial) in lease_order(&self.queued, &self.usage).iter().enumerate() {
+            positions.entry(submission[trial]).or_insert(place as i64);
+        }
+        positions
     }
 }
 
@@ -65,23 +74,45 @@ pub fn next<'a>(heads: &'a [QueuedTrial], usage: &Usage) -> Option<&'a QueuedTri
 /// The order in which `queued` (every queued trial of one board's active submissions) would
 /// be leased from now on if nothing else arrived: repeated [`next`], each lease counting as
 /// one more trial of its user's usage.
+///
+/// Computed in O(n log n): only a user's best head can be the next lease (their heads share
+/// the user's usage, the key's second part), so one candidate per user is kept in an ordered
+/// set, and a lease re-keys only its own user.
 pub fn lease_order(queued: &[QueuedTrial], usage: &Usage) -> Vec<i64> {
+    use std::collections::BTreeSet;
+    // A head within its user: priority (highest first), age, submission, position.
+    type Head = (i64, i64, i64, i64);
+    let head = |t: &QueuedTrial| (-t.priority, t.created_at, t.submission_id, t.position);
     let mut usage = usage.clone();
     let mut by_sub: HashMap<i64, Vec<&QueuedTrial>> = HashMap::new();
     for t in queued {
         by_sub.entry(t.submission_id).or_default().push(t);
     }
+    let mut heads: HashMap<i64, BTreeSet<Head>> = HashMap::new();
     for trials in by_sub.values_mut() {
         // Popped from the back: the lowest position last.
         trials.sort_by_key(|t| std::cmp::Reverse(t.position));
+        let first = trials.last().expect("grouped from at least one");
+        heads.entry(first.user_id).or_default().insert(head(first));
     }
+    // Each user's best head under the full key, with the user's usage in second place.
+    let candidate = |user: i64, h: &Head, usage: &Usage| (h.0, usage.get(&user).copied().unwrap_or(0), h.1, h.2, h.3, user);
+    let mut candidates: BTreeSet<(i64, i64, i64, i64, i64, i64)> =
+        heads.iter().map(|(user, hs)| candidate(*user, hs.first().expect("non-empty"), &usage)).collect();
     let mut order = Vec::with_capacity(queued.len());
-    loop {
-        let heads: Vec<QueuedTrial> = by_sub.values().filter_map(|v| v.last().map(|t| (*t).clone())).collect();
-        let Some(pick) = next(&heads, &usage) else { break };
-        order.push(pick.trial_id);
-        *usage.entry(pick.user_id).or_default() += 1;
-        by_sub.get_mut(&pick.submission_id).expect("a head's submission").pop();
+    while let Some((np, _, created, sub, pos, user)) = candidates.pop_first() {
+        let trials = by_sub.get_mut(&sub).expect("a head's submission");
+        let t = trials.pop().expect("a head is queued");
+        order.push(t.trial_id);
+        let mine = heads.get_mut(&user).expect("the user's heads");
+        mine.remove(&(np, created, sub, pos));
+        if let Some(after) = trials.last() {
+            mine.insert(head(after));
+        }
+        *usage.entry(user).or_default() += 1;
+        if let Some(best) = mine.first() {
+            candidates.insert(candidate(user, best, &usage));
+        }
     }
     order
 }
@@ -109,5 +140,49 @@ mod tests {
         assert_eq!(lease_order(&urgent, &usage), [10, 11, 12, 20, 21]);
         assert_eq!(next(&q, &usage).map(|t| t.trial_id), Some(20));
         assert!(lease_order(&[], &usage).is_empty());
+    }
+
+    /// The definition: repeated [`next`] over the heads, each lease counting as usage.
+    fn lease_order_by_definition(queued: &[QueuedTrial], usage: &Usage) -> Vec<i64> {
+        let mut usage = usage.clone();
+        let mut left = queued.to_vec();
+        let mut order = Vec::new();
+        loop {
+            let heads: Vec<QueuedTrial> = left
+                .iter()
+                .filter(|t| !left.iter().any(|o| o.submission_id == t.submission_id && o.position < t.position))
+                .cloned()
+                .collect();
+            let Some(pick) = next(&heads, &usage).cloned() else { break };
+            order.push(pick.trial_id);
+            *usage.entry(pick.user_id).or_default() += 1;
+            left.retain(|t| t.trial_id != pick.trial_id);
+        }
+        order
+    }
+
+    #[test]
+    fn the_fast_order_is_the_definition() {
+        // A small deterministic generator: users, priorities and ages collide on purpose.
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rand = |n: i64| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed % n as u64) as i64
+        };
+        for _ in 0..200 {
+            let mut q = Vec::new();
+            let mut id = 0;
+            for sub in 0..rand(8) + 1 {
+                let (user, priority, created) = (rand(3), rand(2) * 5, rand(4));
+                for position in 0..rand(5) + 1 {
+                    id += 1;
+                    q.push(QueuedTrial { trial_id: id, submission_id: sub, position, user_id: user, priority, created_at: created });
+                }
+            }
+            let usage = Usage::from([(0, rand(3)), (1, rand(3))]);
+            assert_eq!(lease_order(&q, &usage), lease_order_by_definition(&q, &usage), "{q:?} {usage:?}");
+        }
     }
 }

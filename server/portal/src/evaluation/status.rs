@@ -29,11 +29,18 @@ pub async fn owned(store: &dyn Store, user: &User, id: i64) -> AppResult<Submiss
 
 /// A submission's status as the API and its page show it: trials, results, queue position and
 /// start estimate (from the scheduler's own order), offline metric.
-pub async fn status(store: &dyn Store, sub: &Submission, stale_after_ms: i64) -> AppResult<SubmissionStatus> {
+pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<SubmissionStatus> {
+    let store = app.store.as_ref();
     let trials = store.trials(sub.id).await?;
     let now = portal_store::now_millis();
     let robots = store.robots().await?;
-    let wait = super::queue::wait(store, sub, &robots, now, stale_after_ms).await?;
+    let wait = if sub.is_active() {
+        let version = *app.results_changed.borrow();
+        let queue = app.queues.board(store, &sub.task, &sub.cell_class, version, now).await?;
+        super::queue::wait(&queue, sub, &robots, now, app.robot_stale_after_ms())
+    } else {
+        None
+    };
     let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
     let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
     Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results))

@@ -301,7 +301,7 @@ pub async fn video(
     responses((status = 200, content_type = "text/event-stream", description = "`status` events carrying SubmissionStatus JSON"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let sub = crate::evaluation::status::visible(app.store.as_ref(), ctx.user(), id).await?;
-    let first = crate::evaluation::status::status(app.store.as_ref(), &sub, app.robot_stale_after_ms()).await?;
+    let first = crate::evaluation::status::status(&app, &sub).await?;
     let changes = app.results_changed.subscribe();
     struct S {
         app: AppState,
@@ -326,7 +326,7 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
             // positions moving).
             let _ = tokio::time::timeout(Duration::from_secs(3), s.changes.changed()).await;
             let Ok(Some(sub)) = s.app.store.submission(s.id).await else { return None };
-            let Ok(status) = crate::evaluation::status::status(s.app.store.as_ref(), &sub, s.app.robot_stale_after_ms()).await else {
+            let Ok(status) = crate::evaluation::status::status(&s.app, &sub).await else {
                 continue;
             };
             let json = serde_json::to_string(&status).expect("status serialises");

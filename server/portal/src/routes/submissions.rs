@@ -65,7 +65,7 @@ pub async fn validate(
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
     let sub = status::visible(app.store.as_ref(), ctx.user(), id).await?;
-    Ok(Json(status::status(app.store.as_ref(), &sub, app.robot_stale_after_ms()).await?))
+    Ok(Json(status::status(&app, &sub).await?))
 }
 
 /// The caller's submissions (admins: everyone's), newest first, without trials.
@@ -174,7 +174,7 @@ pub async fn page(
     PathParams(id): PathParams<i64>,
 ) -> AppResult<portal_web::pages::SubmissionPage> {
     let sub = status::visible(app.store.as_ref(), ctx.user(), id).await?;
-    let status = status::status(app.store.as_ref(), &sub, app.robot_stale_after_ms()).await?;
+    let status = status::status(&app, &sub).await?;
     let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(|| "—".into());
     let may_cancel = ctx.user().is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin);
     let shown_as = if let Some(b) = &sub.baseline {
