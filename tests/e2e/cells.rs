@@ -30,14 +30,17 @@ async fn wait_for(base: &str, name: &str, want: RobotStatus, within: Duration) {
 #[tokio::test]
 async fn serve_starts_one_simulated_cell_per_task() {
     let t = TestServer::start_with(|c| c.sim_cells = 2).await;
-    for name in ["sim-scooping", "sim-pouring"] {
+    let names = [t.cell("scooping"), t.cell("pouring")];
+    for name in &names {
         wait_for(&t.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
     }
     let list = robots(&t.base).await;
     assert_eq!(list.len(), 2);
     assert!(list.iter().all(|r| r.kind == "sim"));
+    let port = t.base.rsplit(':').next().unwrap().to_owned();
+    assert!(names[0].starts_with("sim-scooping-") && names[0].ends_with(&format!("-{port}")), "host name and port: {}", names[0]);
     let (_, page) = t.browser().get_text("/robots").await;
-    assert!(page.contains("sim-scooping") && page.contains("sim-pouring") && page.contains("idle"));
+    assert!(page.contains(&names[0]) && page.contains(&names[1]) && page.contains("idle"));
     // Each cell checked itself on connecting.
     let deadline = Instant::now() + Duration::from_secs(60);
     for r in &list {
@@ -80,32 +83,56 @@ fn spawn_worker(base: &str, token: &str, spool: &std::path::Path) -> Worker {
 #[tokio::test]
 async fn cells_keep_their_tokens_across_restarts_and_servers_sharing_a_database_run_their_own() {
     let mut a = TestServer::start_with(|c| c.sim_cells = 2).await;
-    for name in ["sim-scooping", "sim-pouring"] {
+    let a_cells = [a.cell("scooping"), a.cell("pouring")];
+    for name in &a_cells {
         wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
     }
     a.stop_server().await;
     a.start_again().await;
-    for name in ["sim-scooping", "sim-pouring"] {
+    for name in &a_cells {
         wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
     }
     let rotations = a.store().audit_log(100).await.unwrap().into_iter().filter(|e| e.action == "robot.token").count();
     assert_eq!(rotations, 0, "a restart reuses the cells' tokens");
 
-    // A second server on the same database provisions cells of its own.
-    let db = a.config.storage.database.clone();
-    let b = TestServer::start_with(|c| {
+    // A second server on the same database and the same data directory runs cells of its own.
+    let (db, data_dir) = (a.config.storage.database.clone(), a.config.storage.data_dir.clone());
+    let shared = |c: &mut portal::Config| {
         c.sim_cells = 2;
-        c.storage.database = db;
-    })
-    .await;
-    for name in ["sim-scooping-2", "sim-pouring-2"] {
-        wait_for(&b.base, name, RobotStatus::Idle, Duration::from_secs(60)).await;
+        c.storage = portal::config::StorageConfig { database: db.clone(), ..portal::config::StorageConfig::embedded(&data_dir) };
+    };
+    let b = TestServer::start_with(shared).await;
+    for name in [b.cell("scooping"), b.cell("pouring")] {
+        wait_for(&b.base, &name, RobotStatus::Idle, Duration::from_secs(60)).await;
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
-    for name in ["sim-scooping", "sim-pouring"] {
+    for name in &a_cells {
         wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(5)).await;
     }
+    assert_eq!(robots(&a.base).await.len(), 4, "all four cells stay online");
+
+    // A third that takes a's instance name is refused: on a's data directory by its lock, on
+    // another by a's connected cells.
+    let a_instance = a.server.as_ref().unwrap().instance.clone();
+    for own_dir in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = portal::Config::embedded(if own_dir { dir.path().to_owned() } else { data_dir.clone() });
+        config.bind = "127.0.0.1:0".parse().unwrap();
+        config.storage.database = db.clone();
+        config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
+        (config.sim_cells, config.baselines, config.starter_demos) = (2, false, 0);
+        config.instance_name = Some(a_instance.clone());
+        let error = match portal::start(config).await {
+            Ok(_) => panic!("a second server named {a_instance} started"),
+            Err(e) => format!("{e:#}"),
+        };
+        let expected = if own_dir { "connected from another live server" } else { "another portal server on this data directory" };
+        assert!(error.contains(expected) && error.contains("--instance-name"), "{error}");
+    }
     assert_eq!(robots(&a.base).await.len(), 4);
+    for name in &a_cells {
+        wait_for(&a.base, name, RobotStatus::Idle, Duration::from_secs(5)).await;
+    }
     b.stop().await;
     a.stop().await;
 }

@@ -238,7 +238,7 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
     // An admin records one more demonstration and builds 1.1.0 from every expert episode.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let at = t.token_for(&admin).await;
-    let pouring = t.store().robots().await.unwrap().into_iter().find(|r| r.name == "sim-pouring").unwrap();
+    let pouring = t.store().robots().await.unwrap().into_iter().find(|r| r.name == t.cell("pouring")).unwrap();
     let browser = t.session_for(&admin).await;
     let res = browser.submit(&format!("/admin/robots/{}", pouring.id), &format!("/admin/robots/{}/demonstration", pouring.id), &[]).await;
     assert_eq!(res.status(), StatusCode::SEE_OTHER);

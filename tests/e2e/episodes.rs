@@ -115,10 +115,10 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let deadline = Instant::now() + Duration::from_secs(60);
     let robot = loop {
         let list: Vec<RobotInfo> = reqwest::get(t.url("/api/v1/robots")).await.unwrap().json().await.unwrap();
-        if let Some(r) = list.into_iter().find(|r| r.name == "sim-pouring" && r.status == RobotStatus::Idle) {
+        if let Some(r) = list.into_iter().find(|r| r.name == t.cell("pouring") && r.status == RobotStatus::Idle) {
             break r;
         }
-        assert!(Instant::now() < deadline, "sim-pouring never became idle");
+        assert!(Instant::now() < deadline, "{} never became idle", t.cell("pouring"));
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     let page = format!("/admin/robots/{}", robot.id);
@@ -165,7 +165,7 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     assert_eq!(counts["/camera/front/rgb"], episode.frames);
     let meta_index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
     let meta = mcap::read::metadata(&bytes, meta_index).unwrap().metadata;
-    assert_eq!(meta["robot"], "sim-pouring");
+    assert_eq!(meta["robot"], t.cell("pouring"));
     assert!(meta.contains_key("deepest_contact"), "the cell reports how deep the arm went into anything");
     assert_eq!(meta["seed"], episode.seed.unwrap().to_string());
 

@@ -111,6 +111,11 @@ impl TestServer {
         self.server.as_ref().expect("running").state.store.as_ref()
     }
 
+    /// The robot name of this server's first simulated cell for `task`.
+    pub fn cell(&self, task: &str) -> String {
+        format!("sim-{task}-{}", self.server.as_ref().expect("running").instance)
+    }
+
     /// Runs policies as this server's own cells do.
     pub fn policy_runner(&self) -> portal_policy::Runner {
         self.server.as_ref().expect("running").state.sandbox.runner(900)

@@ -47,6 +47,10 @@ pub struct ServeArgs {
     /// Simulated robot cells started in-process [default: 2].
     #[arg(long, env = "PORTAL_SIM_CELLS")]
     pub sim_cells: Option<u32>,
+    /// This server's name among servers sharing a database or data directory; its simulated
+    /// cells carry it (`sim-pouring-NAME`) [default: host name and port].
+    #[arg(long, env = "PORTAL_INSTANCE_NAME")]
+    pub instance_name: Option<String>,
     /// The URL users reach the portal at; https:// makes cookies Secure.
     #[arg(long, env = "PORTAL_PUBLIC_URL")]
     pub public_url: Option<String>,
@@ -164,6 +168,7 @@ struct FileConfig {
     data_dir: Option<PathBuf>,
     database_url: Option<String>,
     sim_cells: Option<u32>,
+    instance_name: Option<String>,
     public_url: Option<String>,
     relay_url: Option<String>,
     session_ttl_secs: Option<u64>,
@@ -214,6 +219,8 @@ pub struct Config {
     pub bind: SocketAddr,
     pub storage: StorageConfig,
     pub sim_cells: u32,
+    /// `None`: host name and port, once bound (`cells::instance_name`).
+    pub instance_name: Option<String>,
     pub public_url: String,
     /// How other servers reach this one (`None`: the address it listens on).
     pub relay_url: Option<String>,
@@ -317,6 +324,7 @@ impl Config {
             bind,
             storage: StorageConfig::embedded(data_dir),
             sim_cells: 2,
+            instance_name: None,
             public_url: format!("http://{bind}"),
             relay_url: None,
             session_ttl_secs: 7 * 24 * 3600,
@@ -396,6 +404,10 @@ impl Config {
         }
         cfg.public_url = serve.public_url.clone().or(file.public_url).unwrap_or_else(|| format!("http://{}", cfg.bind));
         cfg.relay_url = serve.relay_url.clone().or(file.relay_url).filter(|u| !u.is_empty());
+        cfg.instance_name = serve.instance_name.clone().or(file.instance_name).filter(|n| !n.is_empty());
+        if let Some(name) = &cfg.instance_name {
+            crate::cells::check_instance_name(name).map_err(|e| anyhow::anyhow!("--instance-name: {e}"))?;
+        }
         cfg.validate()?;
         Ok(cfg)
     }

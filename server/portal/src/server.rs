@@ -15,6 +15,8 @@ use crate::config::Config;
 /// A server listening on [`RunningServer::addr`] until [`RunningServer::shutdown`].
 pub struct RunningServer {
     pub addr: SocketAddr,
+    /// The name this server's simulated cells carry (`cells::instance_name`).
+    pub instance: String,
     pub state: AppState,
     shutdown: oneshot::Sender<()>,
     serve: JoinHandle<std::io::Result<()>>,
@@ -57,6 +59,23 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     }
     let state = AppState::new(config, store, blobs).context("creating this server's scratch directory")?;
     let _ = state.listening.set(addr);
+    // Cells are provisioned before the server serves, so a name taken by another live server
+    // stops this one before it answers anything; they connect once it listens.
+    let instance = crate::cells::instance_name(state.config.instance_name.as_deref(), addr);
+    let mut starter = None;
+    let cells = if sim_cells > 0 {
+        let cells = crate::cells::start(&state, &instance, addr, sim_cells).await.context("starting simulated cells")?;
+        tracing::info!(count = sim_cells, %instance, "simulated robot cells started");
+        if state.config.baselines {
+            crate::evaluation::baselines::ensure(&state).await.context("submitting the baselines")?;
+        }
+        if state.config.starter_demos > 0 {
+            starter = Some(tokio::spawn(crate::datasets::starter::run(state.clone())));
+        }
+        Some(cells)
+    } else {
+        None
+    };
     let maintenance = tokio::spawn(maintenance(state.clone()));
     let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone()));
     let (tx, rx) = oneshot::channel::<()>();
@@ -75,21 +94,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     });
     let validation = tokio::spawn(crate::results::validation::run(state.clone()));
     let reaper = tokio::spawn(crate::datasets::build::reap(state.clone()));
-    let mut starter = None;
-    let cells = if sim_cells > 0 {
-        let cells = crate::cells::start(&state, addr, sim_cells).await.context("starting simulated cells")?;
-        tracing::info!(count = sim_cells, "simulated robot cells started");
-        if state.config.baselines {
-            crate::evaluation::baselines::ensure(&state).await.context("submitting the baselines")?;
-        }
-        if state.config.starter_demos > 0 {
-            starter = Some(tokio::spawn(crate::datasets::starter::run(state.clone())));
-        }
-        Some(cells)
-    } else {
-        None
-    };
-    Ok(RunningServer { addr, state, shutdown: tx, serve, maintenance, scheduler, validation, reaper, starter, cells })
+    Ok(RunningServer { addr, instance, state, shutdown: tx, serve, maintenance, scheduler, validation, reaper, starter, cells })
 }
 
 /// Periodic housekeeping (the first round at start-up): expired sessions, idle rate-limit
