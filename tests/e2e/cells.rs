@@ -297,3 +297,46 @@ async fn a_degraded_simulated_cell_fails_its_self_check_and_is_quarantined() {
     }
     wait_for(&t.base, "healthy", RobotStatus::Idle, Duration::from_secs(10)).await;
 }
+
+#[tokio::test]
+async fn one_worker_process_runs_a_rack_of_cells() {
+    let t = TestServer::start().await;
+    let mut tokens = Vec::new();
+    for i in 0..3 {
+        let (_, token) = portal::robots::register(t.store(), AuditActor::CLI, &format!("rack-{i}"), "panda-sim", true, &["pouring".into()])
+            .await
+            .unwrap_or_else(|_| panic!("register"));
+        tokens.push(token);
+    }
+    let rack = |extra: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_portal"));
+        cmd.args(["worker", "--server", &t.base, "--sim", "pouring", "--cells", "3", "--max-backoff-secs", "1"]).args(extra);
+        cmd.env_remove("PORTAL_WORKER_TOKEN").stdout(Stdio::null());
+        cmd
+    };
+    // One token for three cells: refused before anything connects, saying why.
+    let out = rack(&["--token", &tokens[0]]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--cells 3 needs 3 robot tokens") && stderr.contains("1 was given"), "{stderr}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("tokens");
+    std::fs::write(&file, format!("{}\n\n{}\n{}\n", tokens[0], tokens[1], tokens[2])).unwrap();
+    let spool = dir.path().join("spool");
+    let child =
+        rack(&["--token-file", file.to_str().unwrap(), "--spool-dir", spool.to_str().unwrap()]).stderr(Stdio::null()).spawn().unwrap();
+    let _worker = Worker(child);
+    for i in 0..3 {
+        wait_for(&t.base, &format!("rack-{i}"), RobotStatus::Idle, Duration::from_secs(60)).await;
+        assert!(spool.join(format!("cell-{i}")).is_dir(), "each cell has its own spool");
+    }
+    // Each cell is its own robot with its own self-check.
+    for r in robots(&t.base).await {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !t.store().robot_events(r.id, 20).await.unwrap().iter().any(|e| e.kind == "self_check_passed") {
+            assert!(Instant::now() < deadline, "no self-check from {}", r.name);
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+    t.stop().await;
+}

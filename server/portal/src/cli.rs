@@ -73,9 +73,17 @@ struct WorkerArgs {
     /// The portal's URL, e.g. http://127.0.0.1:8080.
     #[arg(long, env = "PORTAL_WORKER_SERVER")]
     server: String,
-    /// The robot token from `portal admin create-robot` or the admin robot page.
-    #[arg(long, env = "PORTAL_WORKER_TOKEN", hide_env_values = true)]
-    token: String,
+    /// The robot token from `portal admin create-robot` or the admin robot page; with
+    /// `--cells N`, one per cell (repeat the flag, or separate them with commas).
+    #[arg(long, env = "PORTAL_WORKER_TOKEN", hide_env_values = true, value_delimiter = ',', required_unless_present = "token_file")]
+    token: Vec<String>,
+    /// A file with the robot tokens, one per line (one per cell).
+    #[arg(long, conflicts_with = "token")]
+    token_file: Option<std::path::PathBuf>,
+    /// Simulated cells this process runs, one robot (and token) each, each on its own thread:
+    /// a many-core machine as a rack of cells. With --sim only.
+    #[arg(long, default_value_t = 1, requires = "sim")]
+    cells: u32,
     /// Run the simulated cell for this task (scooping or pouring).
     #[arg(long, conflicts_with = "driver", required_unless_present = "driver")]
     sim: Option<portal_protocol::Task>,
@@ -188,6 +196,30 @@ pub fn run() -> ExitCode {
     }
 }
 
+/// The worker's robot tokens, exactly one per cell.
+fn worker_tokens(args: &WorkerArgs) -> anyhow::Result<Vec<String>> {
+    let tokens: Vec<String> = match &args.token_file {
+        Some(path) => std::fs::read_to_string(path)
+            .with_context(|| format!("reading the token file {}", path.display()))?
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .map(str::to_owned)
+            .collect(),
+        None => args.token.iter().map(|t| t.trim().to_owned()).filter(|t| !t.is_empty()).collect(),
+    };
+    let cells = args.cells.max(1) as usize;
+    if tokens.len() != cells {
+        bail!(
+            "--cells {cells} needs {cells} robot token{} (one per cell), but {} {} given; repeat --token or use --token-file",
+            if cells == 1 { "" } else { "s" },
+            tokens.len(),
+            if tokens.len() == 1 { "was" } else { "were" }
+        );
+    }
+    Ok(tokens)
+}
+
 async fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::CheckPackage(_) | Command::PolicyRunner(_) => unreachable!("handled before the runtime starts"),
@@ -198,11 +230,12 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Worker(args) => {
             crate::telemetry::init(Default::default(), "info");
-            let config = portal_worker::WorkerConfig {
-                server: args.server,
-                token: args.token,
+            let tokens = worker_tokens(&args)?;
+            let config = |token: String, spool_dir: std::path::PathBuf| portal_worker::WorkerConfig {
+                server: args.server.clone(),
+                token,
                 max_backoff: std::time::Duration::from_secs(args.max_backoff_secs.max(1)),
-                spool_dir: args.spool_dir,
+                spool_dir,
                 policies: portal_policy::Runner {
                     exe: std::env::current_exe().unwrap_or_else(|_| "portal".into()),
                     limits: portal_policy::isolated::Limits {
@@ -220,13 +253,32 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 signals.wait().await;
                 let _ = stop.send(true);
             });
-            match (args.sim, args.driver) {
-                (Some(task), _) => portal_worker::run(config, portal_worker::SimRobot::new(task), stopped).await?,
+            match (args.sim, args.driver.clone()) {
+                (Some(task), _) => {
+                    // Each cell its own robot, spool and link; one refused cell stops only itself.
+                    let mut cells = tokio::task::JoinSet::new();
+                    for (i, token) in tokens.into_iter().enumerate() {
+                        let spool = if args.cells > 1 { args.spool_dir.join(format!("cell-{i}")) } else { args.spool_dir.clone() };
+                        let (config, stopped) = (config(token, spool), stopped.clone());
+                        cells.spawn(async move { (i, portal_worker::run(config, portal_worker::SimRobot::new(task), stopped).await) });
+                    }
+                    let mut failed = 0;
+                    while let Some(done) = cells.join_next().await {
+                        if let (i, Err(e)) = done? {
+                            eprintln!("error: cell {i}: {e}");
+                            failed += 1;
+                        }
+                    }
+                    if failed > 0 {
+                        bail!("{failed} of {} cells stopped with an error", args.cells);
+                    }
+                }
                 (None, Some(addr)) => {
                     let robot = tokio::task::spawn_blocking(move || portal_worker::bridge::DriverRobot::connect(addr))
                         .await?
                         .context("connecting to the robot's driver")?;
-                    portal_worker::run(config, robot, stopped).await?
+                    let token = tokens.into_iter().next().expect("one token, checked");
+                    portal_worker::run(config(token, args.spool_dir.clone()), robot, stopped).await?
                 }
                 (None, None) => bail!("pass --sim TASK or --driver ADDRESS"),
             }
