@@ -261,7 +261,7 @@ async fn faulty_cell(t: &TestServer, name: &str, fault: portal_worker::SimFault)
         .unwrap_or_else(|_| panic!("register"));
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let config = portal_worker::WorkerConfig {
-        server: t.base.clone(),
+        servers: vec![t.base.clone()],
         token,
         max_backoff: Duration::from_secs(1),
         spool_dir: t.config.storage.data_dir.join(format!("{name}-spool")),

@@ -18,14 +18,19 @@ use crate::harness::*;
 const PORTAL: &str = env!("CARGO_BIN_EXE_portal");
 
 /// A `portal serve` process.
-struct Serve {
+pub(crate) struct Serve {
     child: Child,
-    addr: String,
+    pub addr: String,
     _lines: Receiver<String>,
 }
 
 impl Serve {
-    fn start(dir: &Path, db: &DatabaseConfig) -> Serve {
+    pub(crate) fn start(dir: &Path, db: &DatabaseConfig) -> Serve {
+        Self::start_with(dir, db, &[])
+    }
+
+    /// With more settings in its environment.
+    pub(crate) fn start_with(dir: &Path, db: &DatabaseConfig, env: &[(&str, String)]) -> Serve {
         let mut cmd = Command::new(PORTAL);
         cmd.arg("serve")
             .env("PORTAL_BIND", "127.0.0.1:0")
@@ -40,6 +45,7 @@ impl Serve {
         if let DatabaseConfig::Postgres { url } = db {
             cmd.env("PORTAL_DATABASE_URL", url);
         }
+        cmd.envs(env.iter().map(|(k, v)| (k, v)));
         let mut child = cmd.spawn().unwrap();
         let stderr = child.stderr.take().unwrap();
         let (tx, lines) = std::sync::mpsc::channel::<String>();
@@ -59,12 +65,12 @@ impl Serve {
         Serve { child, addr, _lines: lines }
     }
 
-    fn url(&self, path: &str) -> String {
+    pub(crate) fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.addr)
     }
 
     /// SIGKILL: no shutdown code runs.
-    fn kill(mut self) {
+    pub(crate) fn kill(mut self) {
         self.child.kill().unwrap();
         self.child.wait().unwrap();
     }

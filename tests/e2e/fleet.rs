@@ -74,7 +74,7 @@ async fn a_hundred_workers_reconnect_after_a_restart_and_no_trial_is_leased_twic
         let (_, token) = t.register_robot(&format!("rack-{i:03}"), &["pouring"]).await;
         let (stop, stopped) = tokio::sync::watch::channel(false);
         let config = portal_worker::WorkerConfig {
-            server: t.base.clone(),
+            servers: vec![t.base.clone()],
             token,
             max_backoff: Duration::from_secs(2),
             spool_dir: t.config.storage.data_dir.join(format!("rack-{i:03}")),

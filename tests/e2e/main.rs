@@ -18,6 +18,7 @@ mod episodes;
 mod faults;
 mod fleet;
 mod matrix;
+mod multinode;
 mod ops;
 mod policies;
 mod results;

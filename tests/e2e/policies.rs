@@ -127,7 +127,7 @@ async fn a_worker_survives_a_policy_over_its_budget_and_runs_the_next_one() {
     policies.limits.memory_bytes = 128 << 20;
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let config = portal_worker::WorkerConfig {
-        server: t.base.clone(),
+        servers: vec![t.base.clone()],
         token,
         max_backoff: Duration::from_secs(1),
         spool_dir: t.config.storage.data_dir.join("small-cell-spool"),

@@ -131,7 +131,7 @@ pub async fn start(app: &AppState, instance: &str, addr: SocketAddr, count: u32)
     let mut tasks = Vec::new();
     for (task, name, token) in cells {
         let config = WorkerConfig {
-            server: format!("http://{host}"),
+            servers: vec![format!("http://{host}")],
             token,
             max_backoff: Duration::from_secs(5),
             spool_dir: cell_dir(app, &name).join("spool"),

@@ -70,9 +70,10 @@ struct CheckPackageArgs {
 
 #[derive(Debug, clap::Args)]
 struct WorkerArgs {
-    /// The portal's URL, e.g. http://127.0.0.1:8080.
-    #[arg(long, env = "PORTAL_WORKER_SERVER")]
-    server: String,
+    /// The portal's URL, e.g. http://127.0.0.1:8080. Repeat it (or separate with commas) for
+    /// several servers of one portal: a lost connection moves on to the next.
+    #[arg(long, env = "PORTAL_WORKER_SERVER", value_delimiter = ',', required = true)]
+    server: Vec<String>,
     /// The robot token from `portal admin create-robot` or the admin robot page; with
     /// `--cells N`, one per cell (repeat the flag, or separate them with commas).
     #[arg(long, env = "PORTAL_WORKER_TOKEN", hide_env_values = true, value_delimiter = ',', required_unless_present = "token_file")]
@@ -232,7 +233,7 @@ async fn dispatch(cli: Cli) -> anyhow::Result<()> {
             crate::telemetry::init(Default::default(), "info");
             let tokens = worker_tokens(&args)?;
             let config = |token: String, spool_dir: std::path::PathBuf| portal_worker::WorkerConfig {
-                server: args.server.clone(),
+                servers: args.server.clone(),
                 token,
                 max_backoff: std::time::Duration::from_secs(args.max_backoff_secs.max(1)),
                 spool_dir,

@@ -99,8 +99,10 @@ impl<R> Clone for Shared<R> {
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
-    /// The portal's base URL, e.g. `http://127.0.0.1:8080`.
-    pub server: String,
+    /// The portal's base URLs, e.g. `http://127.0.0.1:8080`: the first is tried first, and a
+    /// lost or failed connection moves on to the next (servers of one portal behind no load
+    /// balancer, or a second route to it).
+    pub servers: Vec<String>,
     pub token: String,
     /// Longest wait between reconnection (and upload) attempts.
     pub max_backoff: Duration,
@@ -143,8 +145,10 @@ fn worker_url(server: &str) -> Result<String, RunError> {
 
 /// Keeps `robot` connected until `shutdown` turns true or the server refuses the worker.
 pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::Receiver<bool>) -> Result<(), RunError> {
-    let url = worker_url(&config.server)?;
-    let uploader = Uploader::new(&config.server, &config.token, config.spool_dir.clone(), config.max_backoff).map_err(RunError::Spool)?;
+    let urls = config.servers.iter().map(|s| worker_url(s)).collect::<Result<Vec<_>, _>>()?;
+    let first = config.servers.first().ok_or_else(|| RunError::BadUrl("no server given".into()))?;
+    let uploader = Uploader::new(first, &config.token, config.spool_dir.clone(), config.max_backoff).map_err(RunError::Spool)?;
+    let mut current = 0;
     let (outbox, mut outgoing) = mpsc::unbounded_channel();
     let shared = Shared {
         robot: Arc::new(Mutex::new(robot)),
@@ -167,7 +171,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         }
         let mut welcomed = false;
         let mut link = Link { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
-        let ended = session(&url, &config.token, &shared, &mut shutdown, &mut link).await;
+        let ended = session(&urls[current], &config.servers[current], &config.token, &shared, &mut shutdown, &mut link).await;
         // Safety: no console can reach the cell without the portal link.
         shared.teleop.close_active("the link to the portal was lost");
         if welcomed {
@@ -181,6 +185,8 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
                 return Err(RunError::Refused(why));
             }
             Ended::Retry(why) => {
+                // The next server (the same one when there is only one).
+                current = (current + 1) % urls.len();
                 let jitter = rand::rng().random_range(0.8..1.2);
                 let wait = backoff.mul_f64(jitter);
                 tracing::warn!(%why, retry_in_ms = wait.as_millis() as u64, "disconnected from the portal");
@@ -395,7 +401,14 @@ struct Link<'a> {
     unsent: &'a mut Option<WorkerMessage>,
 }
 
-async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown: &mut watch::Receiver<bool>, link: &mut Link<'_>) -> Ended {
+async fn session<R: Robot>(
+    url: &str,
+    server: &str,
+    token: &str,
+    shared: &Shared<R>,
+    shutdown: &mut watch::Receiver<bool>,
+    link: &mut Link<'_>,
+) -> Ended {
     let robot = &shared.robot;
     let mut req = match url.into_client_request() {
         Ok(r) => r,
@@ -431,8 +444,9 @@ async fn session<R: Robot>(url: &str, token: &str, shared: &Shared<R>, shutdown:
     let (interval, robot_name) = match ws.next().await {
         Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
             Ok(ServerMessage::Welcome { heartbeat_interval_ms, robot_id, name }) => {
-                tracing::info!(robot_id, %name, "connected to the portal");
+                tracing::info!(robot_id, %name, %server, "connected to the portal");
                 *link.welcomed = true;
+                shared.uploader.use_server(server);
                 (Duration::from_millis(heartbeat_interval_ms.max(50)), name)
             }
             other => return Ended::Retry(format!("expected welcome, got {other:?}")),

@@ -30,7 +30,9 @@ pub enum UploadError {
 #[derive(Clone)]
 pub struct Uploader {
     client: reqwest::Client,
-    base: String,
+    /// The portal the worker is (or was last) connected to: uploads follow the link when it
+    /// fails over to another server.
+    base: std::sync::Arc<std::sync::RwLock<String>>,
     token: String,
     spool: PathBuf,
     max_backoff: Duration,
@@ -46,7 +48,17 @@ impl Uploader {
             }
         }
         let client = reqwest::Client::builder().connect_timeout(Duration::from_secs(10)).build().map_err(std::io::Error::other)?;
-        Ok(Uploader { client, base: server.trim_end_matches('/').to_owned(), token: token.to_owned(), spool, max_backoff })
+        let base = std::sync::Arc::new(std::sync::RwLock::new(server.trim_end_matches('/').to_owned()));
+        Ok(Uploader { client, base, token: token.to_owned(), spool, max_backoff })
+    }
+
+    /// Sends uploads and downloads to `server` from now on.
+    pub fn use_server(&self, server: &str) {
+        *self.base.write().unwrap_or_else(|p| p.into_inner()) = server.trim_end_matches('/').to_owned();
+    }
+
+    fn base(&self) -> String {
+        self.base.read().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     /// Where a new episode is recorded; it becomes pending once renamed by [`Self::seal`].
@@ -93,12 +105,12 @@ impl Uploader {
     pub async fn upload(&self, id: &str, shutdown: &mut watch::Receiver<bool>) -> Result<EpisodeReceipt, UploadError> {
         let path = self.spool.join(format!("{id}.mcap"));
         let (sha256, size) = digest(&path).await?;
-        let url = format!("{}/api/v1/worker/episodes/{id}", self.base);
         let mut backoff = Duration::from_millis(500);
         loop {
             if *shutdown.borrow() {
                 return Err(UploadError::Shutdown);
             }
+            let url = format!("{}/api/v1/worker/episodes/{id}", self.base());
             let why = match self.attempt(&url, &path, &sha256, size).await {
                 Ok(receipt) if receipt.sha256 == sha256 => {
                     tracing::info!(episode = id, bytes = size, duplicate = receipt.duplicate, "recording uploaded");
@@ -156,7 +168,7 @@ impl Uploader {
     pub async fn download(&self, path: &str, dest: &Path, sha256: &str) -> Result<u64, String> {
         use futures::StreamExt;
         use tokio::io::AsyncWriteExt;
-        let url = format!("{}{path}", self.base);
+        let url = format!("{}{path}", self.base());
         let mut last = String::new();
         for attempt in 0..4u32 {
             if attempt > 0 {
