@@ -8,6 +8,8 @@
 //! in the window after every cell is idle. Every trial is a real one: physics, camera, the
 //! policy in its own limited process, the MCAP recording, its upload, the video.
 
+mod common;
+
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -33,21 +35,7 @@ async fn point(cells: usize, seconds: u64) -> f64 {
     let user = portal::accounts::sign_up(store.as_ref(), input, Role::Researcher, None).await.ok().unwrap();
     let token = portal::accounts::issue_api_token(store.as_ref(), user.id, "bench", None).await.ok().unwrap().1;
 
-    let mut tokens = Vec::new();
-    for i in 0..cells {
-        let (_, t) = portal::robots::register(
-            store.as_ref(),
-            portal_store::AuditActor::CLI,
-            &format!("rack-{i}"),
-            "panda-sim",
-            true,
-            &["pouring".into()],
-        )
-        .await
-        .ok()
-        .unwrap();
-        tokens.push(t);
-    }
+    let tokens = common::register_robots(store.as_ref(), "rack", cells, "pouring").await;
     let token_file = dir.path().join("tokens");
     std::fs::write(&token_file, tokens.join("\n")).unwrap();
     let mut worker = Command::new(env!("CARGO_BIN_EXE_portal"))

@@ -1,55 +1,23 @@
 //! Scheduler dispatch rate with 100 connected workers, against the database's own rate for the
 //! same lease-and-finish transactions without any worker, in the same run.
 //!
-//! `cargo bench -p portal --bench dispatch` (workers and submissions as arguments, default 100
-//! and 10). Each worker speaks portal.worker.v1 over a real WebSocket and answers every trial
+//! `cargo bench -p portal --bench dispatch` (workers, submissions and servers as arguments,
+//! default 100, 10 and 1; with 2 servers on the same database the workers are spread over
+//! both). Each worker speaks portal.worker.v1 over a real WebSocket and answers every trial
 //! at once, so the measurement is the portal's scheduling path: lease, dispatch message,
 //! result, settle. SQLite by default; `PORTAL_TEST_DATABASE_URL` for PostgreSQL.
+
+mod common;
+use common::{database, queued_submission};
 
 use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
 use portal_protocol::Role;
 use portal_protocol::worker::{self, ServerMessage, TrialReport, WorkerMessage};
-use portal_store::{NewSubmission, TrialOutcome};
+use portal_store::TrialOutcome;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-
-fn new_submission(user_id: i64, n: usize) -> NewSubmission {
-    NewSubmission {
-        user_id,
-        task: "scooping".into(),
-        cell_class: portal_protocol::CellClass::sim_default(),
-        name: format!("bench {n}"),
-        method: String::new(),
-        representation: String::new(),
-        description: String::new(),
-        paper_url: String::new(),
-        code_url: String::new(),
-        anonymous: false,
-        baseline: None,
-        package_key: None,
-        package_sha256: "0".repeat(64),
-        package_bytes: 0,
-        manifest: "{}".into(),
-        inference_ms: None,
-    }
-}
-
-async fn database(dir: &std::path::Path) -> portal_store::DatabaseConfig {
-    match std::env::var("PORTAL_TEST_DATABASE_URL") {
-        Ok(url) if !url.is_empty() => {
-            use sqlx::Connection;
-            let name = format!("portal_bench_{}", std::process::id());
-            let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
-            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\""))).execute(&mut conn).await.unwrap();
-            let mut u = url::Url::parse(&url).unwrap();
-            u.set_path(&format!("/{name}"));
-            portal_store::DatabaseConfig::Postgres { url: u.to_string() }
-        }
-        _ => portal_store::DatabaseConfig::Sqlite { path: dir.join("portal.db") },
-    }
-}
 
 async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<bool>) -> usize {
     let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
@@ -99,15 +67,24 @@ async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<
 async fn main() {
     let workers: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(100);
     let submissions: usize = std::env::args().nth(2).and_then(|a| a.parse().ok()).unwrap_or(10);
+    let servers: usize = std::env::args().nth(3).and_then(|a| a.parse().ok()).unwrap_or(1).max(1);
     let dir = tempfile::tempdir().unwrap();
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
     config.worker_heartbeat_ms = 2000;
-    config.storage.database = database(dir.path()).await;
-    let server = portal::start(config).await.unwrap();
+    config.storage.database = database(dir.path(), "dispatch").await;
+    let server = portal::start(config.clone()).await.unwrap();
+    // More servers on the same database, each with its own data directory and scheduler.
+    let mut others = Vec::new();
+    for k in 1..servers {
+        let mut c = config.clone();
+        c.storage.data_dir = dir.path().join(format!("server-{k}"));
+        others.push(portal::start(c).await.unwrap());
+    }
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
+    let bases: Vec<String> = std::iter::once(base.clone()).chain(others.iter().map(|s| format!("http://{}", s.addr))).collect();
     let input = portal::accounts::SignUp {
         email: "bench@example.org".into(),
         display_name: "bench".into(),
@@ -123,7 +100,7 @@ async fn main() {
     let trials = submissions * 36;
     store.ensure_board("scooping", &portal_protocol::CellClass::sim_default()).await.unwrap();
     for n in 0..submissions {
-        store.create_submission(new_submission(user.id, n), None, portal_store::now_millis()).await.unwrap();
+        store.create_submission(queued_submission(user.id, "scooping", n), None, portal_store::now_millis()).await.unwrap();
     }
     let started = Instant::now();
     let mut direct = 0;
@@ -169,7 +146,9 @@ async fn main() {
         tokens.push(token);
     }
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
-    let handles: Vec<_> = tokens.into_iter().map(|t| tokio::spawn(worker(base.clone(), t, stop.clone()))).collect();
+    // Workers spread evenly over the servers.
+    let handles: Vec<_> =
+        tokens.into_iter().enumerate().map(|(i, t)| tokio::spawn(worker(bases[i % bases.len()].clone(), t, stop.clone()))).collect();
     // Wait for every cell to be idle before the clock starts.
     let stale = server.state.robot_stale_after_ms();
     loop {
@@ -188,9 +167,12 @@ async fn main() {
     }
     let mut ids = Vec::new();
     for n in 0..submissions {
-        ids.push(store.create_submission(new_submission(user.id, n), None, portal_store::now_millis()).await.unwrap().id);
+        ids.push(store.create_submission(queued_submission(user.id, "scooping", n), None, portal_store::now_millis()).await.unwrap().id);
     }
     server.state.scheduler_wake.notify_one();
+    for s in &others {
+        s.state.scheduler_wake.notify_one();
+    }
     let started = Instant::now();
     loop {
         let mut all = true;
@@ -210,11 +192,14 @@ async fn main() {
     }
     let busy = per_worker.iter().filter(|n| **n > 0).count();
     let rate = trials as f64 / elapsed;
-    println!("backend: {}", store.backend());
+    println!("backend: {}, servers: {servers}", store.backend());
     println!("direct store lease+finish (1 robot, no network): {direct_rate:.0} trials/s");
     println!(
         "scheduler with {workers} WebSocket workers: {trials} trials in {elapsed:.2} s = {rate:.0} trials/s ({busy} workers got work)"
     );
     println!("ratio scheduler/direct: {:.2}", rate / direct_rate);
+    for s in others {
+        s.shutdown().await.unwrap();
+    }
     server.shutdown().await.unwrap();
 }

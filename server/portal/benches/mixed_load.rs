@@ -14,7 +14,7 @@
 //! two cores the server and every client here share.
 
 mod common;
-use common::status_mib;
+use common::{database, queued_submission, register_robots, status_mib};
 
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
@@ -23,7 +23,6 @@ use std::time::{Duration, Instant};
 use futures::{SinkExt, StreamExt};
 use portal_protocol::worker::{self, ServerMessage, TrialReport, WorkerMessage};
 use portal_protocol::{Role, Task};
-use portal_store::NewSubmission;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
@@ -49,42 +48,6 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     v[((v.len() - 1) as f64 * p).round() as usize]
-}
-
-async fn database(dir: &std::path::Path) -> portal_store::DatabaseConfig {
-    match std::env::var("PORTAL_TEST_DATABASE_URL") {
-        Ok(url) if !url.is_empty() => {
-            use sqlx::Connection;
-            let name = format!("portal_bench_mixed_{}", std::process::id());
-            let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
-            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\""))).execute(&mut conn).await.unwrap();
-            let mut u = url::Url::parse(&url).unwrap();
-            u.set_path(&format!("/{name}"));
-            portal_store::DatabaseConfig::Postgres { url: u.to_string() }
-        }
-        _ => portal_store::DatabaseConfig::Sqlite { path: dir.join("portal.db") },
-    }
-}
-
-fn queued_submission(user_id: i64, n: usize) -> NewSubmission {
-    NewSubmission {
-        user_id,
-        task: "pouring".into(),
-        cell_class: portal_protocol::CellClass::sim_default(),
-        name: format!("queued {n}"),
-        method: String::new(),
-        representation: String::new(),
-        description: String::new(),
-        paper_url: String::new(),
-        code_url: String::new(),
-        anonymous: false,
-        baseline: None,
-        package_key: None,
-        package_sha256: "0".repeat(64),
-        package_bytes: 0,
-        manifest: "{}".into(),
-        inference_ms: None,
-    }
 }
 
 /// A recording of one trial with its conditions and result in the metadata.
@@ -234,7 +197,7 @@ async fn main() {
     config.submissions_per_day = 100_000;
     config.concurrent_submissions = 100_000;
     config.concurrent_uploads = uploaders;
-    config.storage.database = database(dir.path()).await;
+    config.storage.database = database(dir.path(), "mixed").await;
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
@@ -251,7 +214,7 @@ async fn main() {
     let owner = portal::accounts::sign_up(store.as_ref(), signup(0), Role::Researcher, None).await.ok().unwrap();
     let needed = (cells as u64 * seconds).div_ceil(TRIAL_TIME.as_secs() * 36) as usize + 1;
     for n in 0..needed {
-        store.create_submission(queued_submission(owner.id, n), None, portal_store::now_millis()).await.unwrap();
+        store.create_submission(queued_submission(owner.id, "pouring", n), None, portal_store::now_millis()).await.unwrap();
     }
     let mut tokens = Vec::new();
     for n in 1..=uploaders {
@@ -280,21 +243,7 @@ async fn main() {
     // Loaded.
     let record = Arc::new(Mutex::new(Record::default()));
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
-    let mut cell_tokens = Vec::new();
-    for i in 0..cells {
-        let (_, token) = portal::robots::register(
-            store.as_ref(),
-            portal_store::AuditActor::CLI,
-            &format!("cell-{i:03}"),
-            "panda-sim",
-            true,
-            &["pouring".into()],
-        )
-        .await
-        .ok()
-        .unwrap();
-        cell_tokens.push(token);
-    }
+    let cell_tokens = register_robots(store.as_ref(), "cell", cells, "pouring").await;
     let rss_start = status_mib("VmRSS");
     let started = Instant::now();
     let cell_handles: Vec<_> = cell_tokens.into_iter().map(|t| tokio::spawn(cell(base.clone(), t, stop.clone(), record.clone()))).collect();

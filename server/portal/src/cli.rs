@@ -42,14 +42,21 @@ enum Command {
     PolicyRunner(PolicyRunnerArgs),
 }
 
+/// What a policy's child process may use (both hidden subcommands).
 #[derive(Debug, clap::Args)]
-struct PolicyRunnerArgs {
+struct ChildLimits {
     #[arg(long)]
     memory_bytes: u64,
     #[arg(long)]
     cpu_secs: u64,
     #[arg(long)]
     max_model_bytes: u64,
+}
+
+#[derive(Debug, clap::Args)]
+struct PolicyRunnerArgs {
+    #[command(flatten)]
+    limits: ChildLimits,
     package: std::path::PathBuf,
 }
 
@@ -57,12 +64,8 @@ struct PolicyRunnerArgs {
 struct CheckPackageArgs {
     #[arg(long)]
     task: portal_protocol::Task,
-    #[arg(long)]
-    memory_bytes: u64,
-    #[arg(long)]
-    cpu_secs: u64,
-    #[arg(long)]
-    max_model_bytes: u64,
+    #[command(flatten)]
+    limits: ChildLimits,
     #[arg(long)]
     max_inference_ms: u64,
     path: std::path::PathBuf,
@@ -170,16 +173,17 @@ pub fn run() -> ExitCode {
     // No runtime, no threads: the checker limits its own address space first.
     if let Command::CheckPackage(a) = &cli.command {
         let limits = crate::evaluation::sandbox::Limits {
-            memory_bytes: a.memory_bytes,
-            cpu_secs: a.cpu_secs,
+            memory_bytes: a.limits.memory_bytes,
+            cpu_secs: a.limits.cpu_secs,
             wall: std::time::Duration::MAX,
-            max_model_bytes: a.max_model_bytes,
+            max_model_bytes: a.limits.max_model_bytes,
             max_inference_ms: a.max_inference_ms,
         };
         return crate::evaluation::sandbox::child_main(&a.path, a.task, &limits);
     }
     if let Command::PolicyRunner(a) = &cli.command {
-        return crate::evaluation::sandbox::runner_main(&a.package, a.memory_bytes, a.cpu_secs, a.max_model_bytes);
+        let l = &a.limits;
+        return crate::evaluation::sandbox::runner_main(&a.package, l.memory_bytes, l.cpu_secs, l.max_model_bytes);
     }
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,

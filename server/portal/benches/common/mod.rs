@@ -18,3 +18,57 @@ pub fn status_mib(field: &str) -> f64 {
 pub fn vm_hwm_mib() -> f64 {
     status_mib("VmHWM")
 }
+
+/// A fresh database for a benchmark: PostgreSQL with `PORTAL_TEST_DATABASE_URL`, else a SQLite
+/// file in `dir`.
+#[allow(dead_code)] // not every benchmark has a database of its own
+pub async fn database(dir: &std::path::Path, label: &str) -> portal_store::DatabaseConfig {
+    match std::env::var("PORTAL_TEST_DATABASE_URL") {
+        Ok(url) if !url.is_empty() => {
+            use sqlx::Connection;
+            let name = format!("portal_bench_{label}_{}", std::process::id());
+            let mut conn = sqlx::PgConnection::connect(&url).await.unwrap();
+            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{name}\""))).execute(&mut conn).await.unwrap();
+            let mut u = url::Url::parse(&url).unwrap();
+            u.set_path(&format!("/{name}"));
+            portal_store::DatabaseConfig::Postgres { url: u.to_string() }
+        }
+        _ => portal_store::DatabaseConfig::Sqlite { path: dir.join("portal.db") },
+    }
+}
+
+/// A queued submission with no package (the benchmark's cells answer without running it).
+#[allow(dead_code)]
+pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::NewSubmission {
+    portal_store::NewSubmission {
+        user_id,
+        task: task.into(),
+        cell_class: portal_protocol::CellClass::sim_default(),
+        name: format!("bench {n}"),
+        method: String::new(),
+        representation: String::new(),
+        description: String::new(),
+        paper_url: String::new(),
+        code_url: String::new(),
+        anonymous: false,
+        baseline: None,
+        package_key: None,
+        package_sha256: "0".repeat(64),
+        package_bytes: 0,
+        manifest: "{}".into(),
+        inference_ms: None,
+    }
+}
+
+/// Registers simulated robots `{prefix}-0`… for `task`; their tokens.
+#[allow(dead_code)]
+pub async fn register_robots(store: &dyn portal_store::Store, prefix: &str, n: usize, task: &str) -> Vec<String> {
+    let mut tokens = Vec::new();
+    for i in 0..n {
+        let name = format!("{prefix}-{i:03}");
+        let (_, token) =
+            portal::robots::register(store, portal_store::AuditActor::CLI, &name, "panda-sim", true, &[task.into()]).await.ok().unwrap();
+        tokens.push(token);
+    }
+    tokens
+}
