@@ -120,7 +120,9 @@ async fn two_servers_on_one_database_and_bucket_are_one_portal() {
     }
 
     // A dies mid-evaluation; its cell carries on through B.
+    let cell_a = store.robots().await.unwrap().into_iter().find(|r| r.name == "cell-a").unwrap().id;
     a.kill();
+    let killed_at = portal_store::now_millis();
     let deadline = Instant::now() + Duration::from_secs(180);
     let done = loop {
         if let Some(s) = status(&client, &b, &pat, id).await.filter(|s| s.state == "finished") {
@@ -136,8 +138,11 @@ async fn two_servers_on_one_database_and_bucket_are_one_portal() {
     // At most the trial whose result died with A ran again.
     let attempts: i64 = done.trials.iter().map(|t| t.attempts).sum();
     assert!(attempts <= 37, "{attempts} runs for 36 trials");
-    let ran_on: HashSet<_> = store.trials(id).await.unwrap().iter().filter_map(|t| t.robot_id).collect();
+    let trials = store.trials(id).await.unwrap();
+    let ran_on: HashSet<_> = trials.iter().filter_map(|t| t.robot_id).collect();
     assert_eq!(ran_on.len(), 2);
+    let moved = trials.iter().filter(|t| t.robot_id == Some(cell_a) && t.finished_at.is_some_and(|f| f > killed_at)).count();
+    assert!(moved > 0, "A's cell ran nothing after A died: it did not move to B");
 
     // Videos (recorded through either server, kept in the bucket) play through B.
     for t in done.trials.iter().take(6) {
