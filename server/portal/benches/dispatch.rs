@@ -14,25 +14,12 @@ use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
 use portal_protocol::Role;
-use portal_protocol::worker::{self, ServerMessage, TrialReport, WorkerMessage};
+use portal_protocol::worker::{ServerMessage, TrialReport, WorkerMessage};
 use portal_store::TrialOutcome;
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<bool>) -> usize {
-    let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
-    req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
-    let hello = WorkerMessage::Hello {
-        protocol: worker::VERSION,
-        robot_type: "panda".into(),
-        tasks: vec!["scooping".into()],
-        cameras: vec!["front".into()],
-        sim: true,
-        agent: "bench".into(),
-    };
-    ws.send(Message::text(hello.encode())).await.unwrap();
+    let mut ws = common::connect_worker(&base, &token, "panda", "scooping").await;
     let mut seq = 0;
     let mut done = 0;
     let mut tick = tokio::time::interval(Duration::from_millis(400));

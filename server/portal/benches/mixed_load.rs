@@ -24,7 +24,6 @@ use futures::{SinkExt, StreamExt};
 use portal_protocol::worker::{self, ServerMessage, TrialReport, WorkerMessage};
 use portal_protocol::{Role, Task};
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 const TRIAL_TIME: Duration = Duration::from_secs(2);
 
@@ -92,19 +91,7 @@ fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &work
 /// A cell: runs every trial it is given for `TRIAL_TIME`, uploads its recording, reports.
 /// Returns the trials it reported.
 async fn cell(base: String, token: String, stop: tokio::sync::watch::Receiver<bool>, record: Arc<Mutex<Record>>) -> Vec<i64> {
-    let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
-    req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
-    let hello = WorkerMessage::Hello {
-        protocol: worker::VERSION,
-        robot_type: "panda-sim".into(),
-        tasks: vec!["pouring".into()],
-        cameras: vec!["front".into()],
-        sim: true,
-        agent: "bench cell".into(),
-    };
-    ws.send(Message::text(hello.encode())).await.unwrap();
+    let mut ws = common::connect_worker(&base, &token, "panda-sim", "pouring").await;
     let (client, dir) = (reqwest::Client::new(), tempfile::tempdir().unwrap());
     let (mut seq, mut reported) = (0u64, Vec::new());
     let mut tick = tokio::time::interval(Duration::from_millis(1000));

@@ -72,3 +72,30 @@ pub async fn register_robots(store: &dyn portal_store::Store, prefix: &str, n: u
     }
     tokens
 }
+
+/// A simulated cell's worker connection that has said hello (`robot_type`, one `task`).
+#[allow(dead_code)]
+pub async fn connect_worker(
+    base: &str,
+    token: &str,
+    robot_type: &str,
+    task: &str,
+) -> tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>> {
+    use futures::SinkExt;
+    use portal_protocol::worker::{self, WorkerMessage};
+    use tokio_tungstenite::tungstenite::{Message, client::IntoClientRequest};
+    let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let hello = WorkerMessage::Hello {
+        protocol: worker::VERSION,
+        robot_type: robot_type.into(),
+        tasks: vec![task.into()],
+        cameras: vec!["front".into()],
+        sim: true,
+        agent: "bench".into(),
+    };
+    ws.send(Message::text(hello.encode())).await.unwrap();
+    ws
+}
