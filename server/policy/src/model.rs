@@ -1,7 +1,6 @@
 //! Loading, checking and running an ONNX policy with tract.
 
 use std::sync::Arc;
-use std::time::Instant;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_hir::infer::Factoid;
@@ -164,40 +163,35 @@ impl Policy {
         Ok(flat.chunks_exact(ACTION_WIDTH).map(|c| c.try_into().expect("chunks of 8")).collect())
     }
 
-    /// TOTO's stub environment: runs the policy on stub observations (a mid-grey and a
-    /// patterned image at the ready pose), checks its outputs, and measures latency.
-    pub fn validate(&self) -> Result<Validation, String> {
-        self.validate_within(f64::INFINITY)
+    /// [`validate`] in this process, with no latency budget.
+    pub fn validate(&mut self) -> Result<Validation, String> {
+        validate(self, f64::INFINITY)
     }
+}
 
-    /// [`Self::validate`], stopping at the first run slower than `budget_ms`: a policy that
-    /// is far too slow costs one run, not seven.
-    pub fn validate_within(&self, budget_ms: f64) -> Result<Validation, String> {
-        let img = &self.manifest.observation.image;
-        let (w, h) = (img.width, img.height);
-        let grey = vec![128u8; (w * h * 3) as usize];
-        let pattern: Vec<u8> = (0..w * h * 3).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
-        let mut times = Vec::new();
-        let mut first = None;
-        for round in 0..7 {
-            let frame = if round % 2 == 0 { &grey } else { &pattern };
-            let input = self.image_input(frame, w, h);
-            let started = Instant::now();
-            let actions = self.infer(input, STUB_JOINTS)?;
-            let ms = started.elapsed().as_secs_f64() * 1e3;
-            if ms > budget_ms {
-                return Err(format!("inference takes {ms:.0} ms (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1));
-            }
-            times.push(ms);
-            first.get_or_insert(actions[0]);
+/// TOTO's stub environment: runs the policy (here, or in its limited child process) on stub
+/// observations (a mid-grey and a patterned image at the ready pose), checks its outputs, and
+/// measures latency where it runs, stopping at the first run slower than `budget_ms`: a policy
+/// that is far too slow costs one run, not seven.
+pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validation, String> {
+    let img = &policy.manifest().observation.image;
+    let (w, h) = (img.width, img.height);
+    let grey = vec![128u8; (w * h * 3) as usize];
+    let pattern: Vec<u8> = (0..w * h * 3).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
+    let mut times = Vec::new();
+    let mut first = None;
+    for round in 0..7 {
+        let frame = if round % 2 == 0 { &grey } else { &pattern };
+        let q = policy.act(frame, w, h, STUB_JOINTS)?;
+        let ms = q.latency_ms;
+        if ms > budget_ms {
+            return Err(format!("inference takes {ms:.0} ms (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1));
         }
-        times.sort_by(f64::total_cmp);
-        Ok(Validation {
-            latency_ms_median: times[times.len() / 2],
-            latency_ms_max: times[times.len() - 1],
-            first_action: first.expect("ran"),
-        })
+        times.push(ms);
+        first.get_or_insert(q.actions[0]);
     }
+    times.sort_by(f64::total_cmp);
+    Ok(Validation { latency_ms_median: times[times.len() / 2], latency_ms_max: times[times.len() - 1], first_action: first.expect("ran") })
 }
 
 fn root_cause(e: &TractError) -> String {

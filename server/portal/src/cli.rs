@@ -32,43 +32,21 @@ enum Command {
     /// Administrative tasks on the portal's data (no running server needed).
     #[command(subcommand)]
     Admin(AdminCommand),
-    /// Check a policy package under resource limits and print the verdict as JSON (what the
-    /// server runs in a child process for every upload; `evaluation/sandbox.rs`).
-    #[command(hide = true)]
-    CheckPackage(CheckPackageArgs),
     /// Run a policy under resource limits, answering queries on standard input and output
     /// (what workers and the offline metric start for every policy; `portal_policy::isolated`).
     #[command(hide = true)]
     PolicyRunner(PolicyRunnerArgs),
 }
 
-/// What a policy's child process may use (both hidden subcommands).
 #[derive(Debug, clap::Args)]
-struct ChildLimits {
+struct PolicyRunnerArgs {
     #[arg(long)]
     memory_bytes: u64,
     #[arg(long)]
     cpu_secs: u64,
     #[arg(long)]
     max_model_bytes: u64,
-}
-
-#[derive(Debug, clap::Args)]
-struct PolicyRunnerArgs {
-    #[command(flatten)]
-    limits: ChildLimits,
     package: std::path::PathBuf,
-}
-
-#[derive(Debug, clap::Args)]
-struct CheckPackageArgs {
-    #[arg(long)]
-    task: portal_protocol::Task,
-    #[command(flatten)]
-    limits: ChildLimits,
-    #[arg(long)]
-    max_inference_ms: u64,
-    path: std::path::PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -171,19 +149,8 @@ enum AdminCommand {
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
     // No runtime, no threads: the checker limits its own address space first.
-    if let Command::CheckPackage(a) = &cli.command {
-        let limits = crate::evaluation::sandbox::Limits {
-            memory_bytes: a.limits.memory_bytes,
-            cpu_secs: a.limits.cpu_secs,
-            wall: std::time::Duration::MAX,
-            max_model_bytes: a.limits.max_model_bytes,
-            max_inference_ms: a.max_inference_ms,
-        };
-        return crate::evaluation::sandbox::child_main(&a.path, a.task, &limits);
-    }
     if let Command::PolicyRunner(a) = &cli.command {
-        let l = &a.limits;
-        return crate::evaluation::sandbox::runner_main(&a.package, l.memory_bytes, l.cpu_secs, l.max_model_bytes);
+        return crate::evaluation::sandbox::runner_main(&a.package, a.memory_bytes, a.cpu_secs, a.max_model_bytes);
     }
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
@@ -227,7 +194,7 @@ fn worker_tokens(args: &WorkerArgs) -> anyhow::Result<Vec<String>> {
 
 async fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::CheckPackage(_) | Command::PolicyRunner(_) => unreachable!("handled before the runtime starts"),
+        Command::PolicyRunner(_) => unreachable!("handled before the runtime starts"),
         Command::Serve(args) => {
             let config = Config::from_args(&cli.storage, &args)?;
             crate::telemetry::init(config.log_format, "info,sqlx=warn,tower_http=warn");

@@ -247,7 +247,7 @@ pub struct Config {
     pub validation_cpu_secs: u64,
     pub validation_timeout_secs: u64,
     pub concurrent_validations: u32,
-    /// The executable whose `check-package` runs the checks; `None`: this one. Tests, which
+    /// The executable whose `policy-runner` runs the checks and the offline metric; `None`: this one. Tests, which
     /// run the server inside a test binary, point it at `portal`. Not a command-line setting.
     pub checker_exe: Option<std::path::PathBuf>,
     pub max_inference_ms: u64,
