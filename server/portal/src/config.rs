@@ -98,7 +98,7 @@ pub struct ServeArgs {
     /// CPU time a package check may use, seconds [default: 60].
     #[arg(long, env = "PORTAL_VALIDATION_CPU_SECS")]
     pub validation_cpu_secs: Option<u64>,
-    /// Wall-clock time a package check may take, seconds [default: 120].
+    /// Wall-clock time a package check may take to load the model, seconds [default: 120].
     #[arg(long, env = "PORTAL_VALIDATION_TIMEOUT_SECS")]
     pub validation_timeout_secs: Option<u64>,
     /// Package checks one server runs at once; beyond, uploads get 429 [default: 2].
