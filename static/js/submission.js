@@ -51,7 +51,7 @@ function apply(s) {
   const cancel = document.querySelector("form[action$='/cancel']");
   if (cancel && !["validating", "queued", "running"].includes(s.state)) cancel.remove();
   document.getElementById("submission-queue").textContent =
-    s.queue_position === null ? "—" : `${s.queue_position} trials ahead; next start about ${new Date(s.estimated_start).toLocaleTimeString()}`;
+    s.queue_position === null ? "—" : `${s.queue_position} trials ahead; next start about ${new Date(s.estimated_start).toLocaleTimeString([], { timeZoneName: "short" })}`;
   if (s.offline) {
     document.getElementById("offline").textContent =
       `Offline metric (TOTO §6.4): ${s.offline.mse.toFixed(4)} rad² mean squared joint-action error on ${s.offline.episodes} held-out expert demonstrations (${s.offline.queries} policy queries).`;

@@ -21,6 +21,14 @@ async fn tokens_over_the_api() {
     assert_eq!(list.len(), 2);
     let body = api.get(t.url("/api/v1/tokens")).send().await.unwrap().text().await.unwrap();
     assert!(!body.contains(&created.secret), "secrets are never listed");
+    // Every API time is UTC ISO 8601 to the millisecond, the same text as the CSV exports.
+    let raw: serde_json::Value = serde_json::from_str(&body).unwrap();
+    for field in ["created_at", "expires_at"] {
+        let text = raw[0][field].as_str().or(raw[1][field].as_str()).unwrap_or_else(|| panic!("{field} is text: {body}"));
+        let at = chrono::DateTime::parse_from_rfc3339(text).unwrap_or_else(|e| panic!("{field} {text:?}: {e}"));
+        assert!(text.ends_with('Z') && text.len() == "2026-12-17T07:18:45.123Z".len(), "{field}: {text}");
+        assert!((at.timestamp_millis() - portal_store::now_millis()).abs() < 8 * 86_400_000, "{field}: {text}");
+    }
 
     let res = api.delete(t.url(&format!("/api/v1/tokens/{}", created.token.id))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::NO_CONTENT);

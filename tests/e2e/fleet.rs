@@ -106,6 +106,7 @@ async fn a_hundred_workers_reconnect_after_a_restart_and_no_trial_is_leased_twic
             paper_url: String::new(),
             code_url: String::new(),
             anonymous: false,
+            visibility: portal_protocol::EntryVisibility::Public,
             baseline: Some(controller.into()),
             package_key: None,
             package_sha256: String::new(),

@@ -27,6 +27,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     // Public routes that decide per submission (baselines are public, others 404).
     ("GET", "/submissions/{id}", Min::Anyone),
     ("POST", "/submissions/{id}/cancel", Min::Researcher),
+    ("POST", "/submissions/{id}/withdraw", Min::Researcher),
     ("GET", "/robots", Min::Anyone),
     ("GET", "/robots/{id}/teleop", Min::Operator),
     ("GET", "/teleop/episodes", Min::Operator),
@@ -94,6 +95,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/leaderboard/{task}", Min::Anyone),
     ("GET", "/api/v1/boards", Min::Anyone),
     ("POST", "/api/v1/submissions/{id}/cancel", Min::Researcher),
+    ("POST", "/api/v1/submissions/{id}/withdraw", Min::Researcher),
     ("GET", "/api/v1/submissions/{id}/package", Min::Researcher),
     ("GET", "/api/v1/tasks/{task}/example-policy", Min::Anyone),
     // In the caller's view: released episodes for everyone, all for admins.

@@ -71,10 +71,21 @@ fn independent_stats(trials: &[&(i64, String, f64, bool)]) -> Stats {
     let z = 1.959_963_984_540_054_f64;
     let lo = (p + z * z / (2.0 * n) - z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt()) / (1.0 + z * z / n);
     let hi = (p + z * z / (2.0 * n) + z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt()) / (1.0 + z * z / n);
+    // Student's t 97.5 % quantiles from published tables, for the trial counts this test has.
+    let t = match trials.len() - 1 {
+        16 => 2.1199,
+        17 => 2.1098,
+        34 => 2.0322,
+        35 => 2.0301,
+        df => panic!("no tabulated t for {df} degrees of freedom"),
+    };
+    let half = t * var.sqrt() / n.sqrt();
     Stats {
         trials: trials.len() as u32,
         reward_mean: Some(mean),
         reward_std: Some(var.sqrt()),
+        reward_ci_low: Some(mean - half),
+        reward_ci_high: Some(mean + half),
         successes: k as u32,
         success_rate: Some(p),
         success_ci_low: Some(lo.max(0.0)),
@@ -91,6 +102,12 @@ fn same_stats(api: &Stats, mine: &Stats, what: &str) {
     assert_eq!((api.trials, api.successes), (mine.trials, mine.successes), "{what}");
     close(api.reward_mean, mine.reward_mean, &format!("{what} mean"));
     close(api.reward_std, mine.reward_std, &format!("{what} std"));
+    // The tables give four digits: the interval agrees to what they carry.
+    let near = |a: Option<f64>, b: Option<f64>, w: &str| {
+        assert!((a.unwrap() - b.unwrap()).abs() < 2e-3 * b.unwrap().abs().max(1.0), "{what} {w}: {a:?} vs {b:?}")
+    };
+    near(api.reward_ci_low, mine.reward_ci_low, "reward ci low");
+    near(api.reward_ci_high, mine.reward_ci_high, "reward ci high");
     close(api.success_rate, mine.success_rate, &format!("{what} rate"));
     close(api.success_ci_low, mine.success_ci_low, &format!("{what} ci low"));
     close(api.success_ci_high, mine.success_ci_high, &format!("{what} ci high"));
@@ -242,6 +259,8 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
                 trials: row.trials,
                 reward_mean: row.reward_mean,
                 reward_std: row.reward_std,
+                reward_ci_low: row.reward_ci_low,
+                reward_ci_high: row.reward_ci_high,
                 successes: row.train.successes + row.test.successes,
                 success_rate: row.success_rate,
                 success_ci_low: row.success_ci_low,
@@ -331,9 +350,22 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     assert!(!html.contains(hostile), "raw script");
     assert!(!html.contains("<b>MoCo"), "raw b");
     assert!(escaped_script(&html), "hostile text escaped");
-    assert!(html.contains("<svg") && html.contains("class=\"mark-test\""), "the chart is on the page");
+    // The chart plots what ranks (mean reward with its interval) by default, success as a
+    // second view; its labels write ranks and ties as the table does.
+    assert!(html.contains("<svg") && html.matches("class=\"mark-reward\"").count() == 4, "the reward chart is on the page");
+    let labels: Vec<String> =
+        html.split("text-anchor=\"end\" fill=\"currentColor\">").skip(1).map(|s| s.split(' ').next().unwrap().to_owned()).collect();
+    let table: Vec<String> = board.rows.iter().map(|r| format!("{}{}", r.rank, if r.paired_p.is_some() { "=" } else { "" })).collect();
+    assert_eq!(labels, table, "chart labels carry the table's ranks");
+    assert!(html.contains(&format!("{}<span class=\"tied\"", board.rows.iter().find(|r| r.paired_p.is_some()).unwrap().rank)));
+    let (_, success) = b.get_text("/leaderboard/scooping?chart=success").await;
+    assert!(
+        success.contains("class=\"mark-test\"") && success.contains("class=\"mark-train\"") && !success.contains("class=\"mark-reward\"")
+    );
     let (_, svg) = b.get_text("/leaderboard/scooping/chart.svg").await;
     assert!(svg.starts_with("<svg") && !svg.contains(hostile) && escaped_script(&svg));
+    let (_, svg) = b.get_text("/leaderboard/scooping/chart.svg?chart=success").await;
+    assert!(svg.contains("class=\"mark-test\"") && escaped_script(&svg));
 
     // Anonymity: Bob's name and address appear nowhere public.
     for view in ["", "?view=best", "?sort=submitter&order=desc"] {
@@ -394,18 +426,21 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
         board.rows[1..3].iter().map(|r| r.submission_id).collect::<Vec<_>>()
     );
 
-    // Trial data stays with the submitter and admins.
+    // A finished public entry's page, status and trials are everyone's: the board links them.
     let alice_sub = format!("/api/v1/submissions/{}", subs[0]);
-    assert_eq!(t.api(&ct).get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
-    assert_eq!(anon.get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
-    assert_eq!(anon.get(t.url(&format!("{alice_sub}/events"))).send().await.unwrap().status(), StatusCode::NOT_FOUND);
-    assert_eq!(b.get(&format!("/submissions/{}", subs[0])).await.status(), StatusCode::NOT_FOUND);
+    assert_eq!(t.api(&ct).get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::OK);
+    let public: SubmissionStatus = anon.get(t.url(&alice_sub)).send().await.unwrap().json().await.unwrap();
+    assert_eq!((public.trials.len(), public.visibility), (36, portal_protocol::EntryVisibility::Public));
+    assert_eq!(b.get(&format!("/submissions/{}", subs[0])).await.status(), StatusCode::OK);
+    assert!(html.contains(&format!("href=\"/submissions/{}\"", subs[0])), "the public board links public entries");
+    // The anonymous entry's page names nobody either.
+    let (status, mystery) = b.get_text(&format!("/submissions/{}", subs[3])).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(!mystery.contains("Bob") && !mystery.contains("bob.hidden") && mystery.contains("Anonymous"), "identity leak on the page");
+    // The cancelled submission never reached the board: it stays its owner's.
+    assert_eq!(anon.get(t.url(&format!("/api/v1/submissions/{cancelled}"))).send().await.unwrap().status(), StatusCode::NOT_FOUND);
     assert_eq!(t.api(&adt).get(t.url(&alice_sub)).send().await.unwrap().status(), StatusCode::OK);
-    // Only the owner's browser gets a link from the leaderboard to the submission page.
-    assert!(!html.contains(&format!("href=\"/submissions/{}\"", subs[0])));
     let alice_browser = t.session_for(&alice).await;
-    let (_, mine) = alice_browser.get_text("/leaderboard/scooping").await;
-    assert!(mine.contains(&format!("href=\"/submissions/{}\"", subs[0])) && !mine.contains(&format!("href=\"/submissions/{}\"", subs[2])));
     // The owner's page escapes the description and shows the aggregates.
     let (_, page) = alice_browser.get_text(&format!("/submissions/{}", subs[1])).await;
     assert!(!page.contains("<img src=x") && (page.contains("&lt;img src=x") || page.contains("&#60;img src=x")), "description escaped");
@@ -526,6 +561,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         paper_url: again.paper_url,
         code_url: again.code_url,
         anonymous: false,
+        visibility: portal_protocol::EntryVisibility::Public,
         baseline: again.baseline,
         package_key: None,
         package_sha256: String::new(),
@@ -535,5 +571,128 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
     };
     assert!(t.store().create_submission(copy, None, 0).await.is_err(), "a second expert baseline for scooping");
     second.stop().await;
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn private_entries_rank_on_their_owners_board_only_and_withdrawn_ones_leave_every_board() {
+    let t = TestServer::start_with(|c| {
+        quick(c);
+        c.trial_lease_ms = 20_000;
+    })
+    .await;
+    let alice = t.create_user("alice@example.org", Role::Researcher).await;
+    let carol = t.create_user("carol@example.org", Role::Researcher).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let (at, ct, adt) = (t.token_for(&alice).await, t.token_for(&carol).await, t.token_for(&admin).await);
+    let public = submit(&t, &at, &[("name", "Public entry")]).await;
+    let secret = submit(&t, &ct, &[("name", "Secret entry"), ("visibility", "private")]).await;
+    let res = t
+        .api(&ct)
+        .post(t.url("/api/v1/submissions"))
+        .multipart(
+            Form::new()
+                .text("task", "scooping")
+                .text("name", "x")
+                .text("visibility", "friends")
+                .part("package", Part::bytes(valid_package(portal_protocol::Task::Scooping)).file_name("p.tar")),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(res.text().await.unwrap().contains("visibility"), "an unknown visibility is named");
+
+    // The private entry scores far better than the public one.
+    let mut which = HashMap::new();
+    for (k, id) in [(0, secret), (1, public)] {
+        for tr in t.store().trials(id).await.unwrap() {
+            which.insert(tr.id, (k, tr.position));
+        }
+    }
+    let (_, token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut done = 0;
+    while done < 72 {
+        assert!(Instant::now() < deadline, "{done} trials done");
+        if let Some(leased) = cell.next_trial(Duration::from_secs(1)).await {
+            let (k, pos) = which[&leased.trial_id];
+            cell.report(&leased, outcome(k, pos)).await;
+            done += 1;
+        }
+    }
+    let board_of = |token: Option<String>| {
+        let (t, c) = (&t, reqwest::Client::new());
+        async move {
+            let mut req = c.get(t.url("/api/v1/leaderboard/scooping"));
+            if let Some(token) = token {
+                req = req.bearer_auth(token);
+            }
+            let res = req.send().await.unwrap();
+            let cache = res.headers()["cache-control"].to_str().unwrap().to_owned();
+            (res.json::<Leaderboard>().await.unwrap(), cache)
+        }
+    };
+    let ids = |b: &Leaderboard| b.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let (carols, cache) = loop {
+        let (b, cache) = board_of(Some(ct.clone())).await;
+        if b.rows.len() == 2 || Instant::now() > deadline {
+            break (b, cache);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    // Carol's board ranks her private entry among the public ones, for her eyes only.
+    assert_eq!(ids(&carols), vec![secret, public]);
+    assert!(carols.personal && cache.contains("private") && cache.contains("no-store"), "{cache}");
+    assert_eq!(carols.rows[0].visibility, portal_protocol::EntryVisibility::Private);
+    // Everyone else sees the public board: the public entry first, its rank untouched by the
+    // better private one.
+    for (who, token) in [("anonymous", None), ("alice", Some(at.clone()))] {
+        let (b, cache) = board_of(token).await;
+        assert_eq!(ids(&b), vec![public], "{who}");
+        assert!(!b.personal && cache.starts_with("public"), "{who}: {cache}");
+        assert_eq!((b.rows[0].rank, b.rows[0].paired_p), (1, None), "{who}");
+    }
+    let (admins, _) = board_of(Some(adt.clone())).await;
+    assert_eq!(ids(&admins), vec![secret, public], "admins see every entry");
+    let (_, page) = t.browser().get_text("/leaderboard/scooping").await;
+    assert!(!page.contains("Secret entry") && page.contains("Public entry"));
+    let (_, page) = t.session_for(&carol).await.get_text("/leaderboard/scooping").await;
+    assert!(page.contains("Secret entry") && page.contains("badge-private") && page.contains("id=\"personal-board\""));
+    // The private entry's page and trials stay with Carol and admins.
+    let secret_url = t.url(&format!("/api/v1/submissions/{secret}"));
+    assert_eq!(reqwest::get(&secret_url).await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(t.api(&at).get(&secret_url).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(t.api(&ct).get(&secret_url).send().await.unwrap().status(), StatusCode::OK);
+    assert_eq!(t.api(&adt).get(&secret_url).send().await.unwrap().status(), StatusCode::OK);
+    let res = t.api(&ct).post(t.url(&format!("/api/v1/submissions/{secret}/withdraw"))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::CONFLICT, "a private entry is on no public board to leave");
+
+    // Alice withdraws hers from her browser: the public board empties, admins see it as withdrawn.
+    let alice_browser = t.session_for(&alice).await;
+    let (_, page) = alice_browser.get_text(&format!("/submissions/{public}")).await;
+    assert!(page.contains("id=\"withdraw-form\""), "the owner is offered Withdraw");
+    let from = format!("/submissions/{public}");
+    let res = alice_browser.submit(&from, &format!("/submissions/{public}/withdraw"), &[]).await;
+    assert!(res.status().is_redirection(), "{}", res.status());
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let (b, _) = board_of(None).await;
+        if b.rows.is_empty() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the withdrawn entry stayed: {:?}", ids(&b));
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let (carols, _) = board_of(Some(ct.clone())).await;
+    assert_eq!(ids(&carols), vec![secret]);
+    let (admins, _) = board_of(Some(adt.clone())).await;
+    assert_eq!((ids(&admins), admins.withdrawn.iter().map(|r| r.submission_id).collect::<Vec<_>>()), (vec![secret], vec![public]));
+    let (_, page) = t.session_for(&admin).await.get_text("/leaderboard/scooping").await;
+    assert!(page.contains("id=\"withdrawn\"") && page.contains("Public entry"));
+    let (_, page) = alice_browser.get_text(&format!("/submissions/{public}")).await;
+    assert!(page.contains("withdrawn from the leaderboard") && !page.contains("id=\"withdraw-form\""));
     t.stop().await;
 }

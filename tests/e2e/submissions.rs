@@ -211,17 +211,50 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     assert_eq!(res.bytes().await.unwrap().to_vec(), mp4[100..200].to_vec());
     let res = t.api(&token).get(&url).header("range", format!("bytes={}-", mp4.len() + 10)).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::RANGE_NOT_SATISFIABLE);
-    // The video is the submitter's and the admins': others get 404, as if it did not exist.
+    // A finished public entry's evidence is everyone's: its page, status and videos.
     let other = t.create_user("other@example.org", Role::Researcher).await;
     let other_token = t.token_for(&other).await;
-    assert_eq!(t.api(&other_token).get(&url).send().await.unwrap().status(), StatusCode::NOT_FOUND);
-    assert_eq!(reqwest::get(&url).await.unwrap().status(), StatusCode::NOT_FOUND);
+    let page = format!("/submissions/{}", created.id);
+    assert_eq!(t.api(&other_token).get(&url).send().await.unwrap().status(), StatusCode::OK);
+    assert_eq!(reqwest::get(&url).await.unwrap().status(), StatusCode::OK);
+    assert_eq!(reqwest::get(t.url(&page)).await.unwrap().status(), StatusCode::OK);
     assert_eq!(t.api(&admin_token).get(&url).send().await.unwrap().status(), StatusCode::OK);
     // The finished submission is on the leaderboard with the same statistics as its page.
     let board: portal_protocol::api::Leaderboard = reqwest::get(t.url("/api/v1/leaderboard/pouring")).await.unwrap().json().await.unwrap();
     let row = board.rows.iter().find(|r| r.submission_id == created.id).expect("on the leaderboard");
     assert_eq!((row.trials, row.reward_mean, row.success_rate), (36, done.results.all.reward_mean, done.results.all.success_rate));
     assert_eq!(row.submitter.as_deref(), Some(user.display_name.as_str()));
+
+    // Withdrawn by its owner: off every public board, its evidence back to owner and admins.
+    let withdraw = t.url(&format!("/api/v1/submissions/{}/withdraw", created.id));
+    assert_eq!(t.api(&other_token).post(&withdraw).send().await.unwrap().status(), StatusCode::NOT_FOUND, "not theirs");
+    let res = t.api(&token).post(&withdraw).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let s: SubmissionStatus = res.json().await.unwrap();
+    assert!(s.withdrawn_at.is_some() && s.state == "finished");
+    let again = t.api(&token).post(&withdraw).send().await.unwrap();
+    assert_eq!(again.status(), StatusCode::CONFLICT);
+    assert!(again.text().await.unwrap().contains("already withdrawn"));
+    assert_eq!(t.api(&other_token).get(&url).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(reqwest::get(&url).await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(reqwest::get(t.url(&page)).await.unwrap().status(), StatusCode::NOT_FOUND);
+    assert_eq!(t.api(&token).get(&url).send().await.unwrap().status(), StatusCode::OK, "the owner keeps it");
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    loop {
+        let board: portal_protocol::api::Leaderboard =
+            reqwest::get(t.url("/api/v1/leaderboard/pouring")).await.unwrap().json().await.unwrap();
+        if board.rows.iter().all(|r| r.submission_id != created.id) {
+            assert!(board.withdrawn.is_empty(), "withdrawn entries are for admins");
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "the withdrawn entry stayed on the board");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let admin_board: portal_protocol::api::Leaderboard =
+        t.api(&admin_token).get(t.url("/api/v1/leaderboard/pouring")).send().await.unwrap().json().await.unwrap();
+    let w = admin_board.withdrawn.iter().find(|r| r.submission_id == created.id).expect("admins see the withdrawn entry");
+    assert_eq!((w.rank, w.trials), (0, 36));
+    assert!(admin_board.rows.iter().all(|r| r.submission_id != created.id));
     t.stop().await;
 }
 

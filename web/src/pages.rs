@@ -356,6 +356,10 @@ pub struct SubmissionPage {
     pub shown_as: String,
     pub offline: String,
     pub may_cancel: bool,
+    /// Public, private or withdrawn, in words.
+    pub visibility: String,
+    /// The viewer may take this finished public entry off the board.
+    pub may_withdraw: bool,
     pub results: Vec<StatsRow>,
     pub state: String,
     pub active: bool,
@@ -436,6 +440,8 @@ pub struct AdminBoardsPage {
 /// One marker of the leaderboard chart: success rate at `x`, its CI from `lo` to `hi`.
 #[derive(Debug, Clone)]
 pub struct ChartMark {
+    /// `mark-reward`, `mark-train` or `mark-test`: its shape and colour.
+    pub class: &'static str,
     pub x: String,
     pub lo: String,
     pub hi: String,
@@ -449,14 +455,18 @@ pub struct ChartRow {
     pub label_y: String,
     pub band_y: String,
     pub shaded: bool,
-    pub train: Option<ChartMark>,
-    pub test: Option<ChartMark>,
+    pub marks: Vec<ChartMark>,
 }
 
 /// Geometry of the server-rendered SVG chart (numbers preformatted).
 #[derive(Debug, Clone)]
 pub struct LeaderboardChart {
     pub task: String,
+    /// `reward` or `success`.
+    pub kind: &'static str,
+    pub title: String,
+    /// Where the empty chart's message goes.
+    pub empty_y: String,
     pub width: String,
     pub height: String,
     pub plot_x0: String,
@@ -491,6 +501,10 @@ pub struct LeaderboardEntry {
     pub submitter: String,
     pub anonymous: bool,
     pub baseline: bool,
+    /// Ranked on its owner's and admins' boards only.
+    pub private: bool,
+    /// When its owner withdrew it (admins see withdrawn entries).
+    pub withdrawn: Option<String>,
     pub reward: String,
     pub success: String,
     pub success_ci: String,
@@ -527,7 +541,14 @@ pub struct LeaderboardPage {
     pub best_href: String,
     pub columns: Vec<SortLink>,
     pub rows: Vec<LeaderboardEntry>,
+    /// The ranking includes private entries only this viewer sees.
+    pub personal: bool,
+    /// Withdrawn entries, unranked (admins only; empty for others).
+    pub withdrawn: Vec<LeaderboardEntry>,
     pub chart: LeaderboardChart,
+    /// The same page with the reward (ranking) chart, and with the success chart.
+    pub reward_chart_href: String,
+    pub success_chart_href: String,
     /// Always false: the chart is inline (the include shares the standalone SVG's template).
     pub standalone: bool,
     pub total: usize,

@@ -267,6 +267,8 @@ pub fn entry_view(e: &crate::results::Entry, viewer: Option<&portal_store::User>
         submitter: r.submitter.clone().unwrap_or_else(|| "Anonymous".into()),
         anonymous: r.submitter.is_none(),
         baseline: r.baseline,
+        private: r.visibility == portal_protocol::EntryVisibility::Private,
+        withdrawn: r.withdrawn_at.map(portal_web::fmt_time),
         reward: match (r.reward_mean, r.reward_std) {
             (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
             _ => "—".into(),
@@ -313,6 +315,8 @@ pub fn submission_status(
         method: sub.method.clone(),
         representation: sub.representation.clone(),
         anonymous: sub.anonymous,
+        visibility: sub.visibility,
+        withdrawn_at: sub.withdrawn_at,
         state: sub.state.to_string(),
         queue_position,
         estimated_start,
@@ -345,10 +349,7 @@ pub fn submission_status(
     }
 }
 
-/// UTC ISO 8601 (`2026-12-16T08:00:00.000Z`), the API's time format.
-pub fn iso_time(ms: i64) -> String {
-    chrono::DateTime::from_timestamp_millis(ms).map(|t| t.format("%Y-%m-%dT%H:%M:%S%.3fZ").to_string()).unwrap_or_default()
-}
+pub use portal_protocol::time::format as iso_time;
 
 /// `1.2 MiB`, for sizes on pages.
 pub fn fmt_bytes(n: i64) -> String {

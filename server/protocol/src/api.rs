@@ -63,10 +63,18 @@ pub struct TokenInfo {
     pub name: String,
     /// The first characters of the secret, to tell tokens apart.
     pub prefix: String,
-    /// Unix milliseconds.
+    /// UTC, ISO 8601 (as every time in this API).
+    #[serde(with = "crate::time::iso")]
+    #[schema(value_type = String, format = DateTime)]
     pub created_at: i64,
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub expires_at: Option<i64>,
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub last_used_at: Option<i64>,
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub revoked_at: Option<i64>,
     /// `active`, `revoked` or `expired`.
     pub status: String,
@@ -97,7 +105,9 @@ pub struct AdminUser {
     pub display_name: String,
     pub role: Role,
     pub disabled: bool,
-    /// Unix milliseconds.
+    /// UTC, ISO 8601 (as every time in this API).
+    #[serde(with = "crate::time::iso")]
+    #[schema(value_type = String, format = DateTime)]
     pub created_at: i64,
 }
 
@@ -156,7 +166,9 @@ pub struct RobotInfo {
     pub cell_class: CellClass,
     pub status: RobotStatus,
     pub mode: crate::RobotMode,
-    /// Unix milliseconds of the last message from the cell.
+    /// When the cell last sent anything (UTC, ISO 8601).
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub last_seen_at: Option<i64>,
 }
 
@@ -196,7 +208,9 @@ pub struct EpisodeInfo {
     pub qa_detail: String,
     /// Where admins download the MCAP file.
     pub recording_url: String,
-    /// Unix milliseconds.
+    /// UTC, ISO 8601 (as every time in this API).
+    #[serde(with = "crate::time::iso")]
+    #[schema(value_type = String, format = DateTime)]
     pub created_at: i64,
 }
 
@@ -209,18 +223,32 @@ pub struct SubmissionStatus {
     pub method: String,
     pub representation: String,
     pub anonymous: bool,
+    /// `public` (everyone sees it once finished) or `private` (owner and admins).
+    pub visibility: crate::EntryVisibility,
+    /// When the owner withdrew it from the board.
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
+    pub withdrawn_at: Option<i64>,
     /// The cell class every trial runs on and whose board the submission is ranked on.
     pub cell_class: CellClass,
     /// `validating`, `rejected`, `queued`, `running`, `finished`, `cancelled` or `failed`.
     pub state: String,
     /// Trials of other submissions queued ahead of this one's next trial (an estimate).
     pub queue_position: Option<i64>,
-    /// When this submission's next trial is expected to start, Unix milliseconds (estimate).
+    /// When this submission's next trial is expected to start (an estimate).
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub estimated_start: Option<i64>,
     /// Median inference latency measured at validation.
     pub inference_ms: Option<f64>,
+    #[serde(with = "crate::time::iso")]
+    #[schema(value_type = String, format = DateTime)]
     pub created_at: i64,
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub started_at: Option<i64>,
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
     pub finished_at: Option<i64>,
     /// Aggregates over the trials that count so far (finished, or failed by the policy).
     pub results: Results,
@@ -239,6 +267,9 @@ pub struct Stats {
     pub reward_mean: Option<f64>,
     /// Sample standard deviation (n − 1) of the reward in grams; 0 for a single trial.
     pub reward_std: Option<f64>,
+    /// 95 % confidence interval of the mean reward (Student's t); `null` below 2 trials.
+    pub reward_ci_low: Option<f64>,
+    pub reward_ci_high: Option<f64>,
     pub successes: u32,
     pub success_rate: Option<f64>,
     /// Wilson score interval, 95 %.
@@ -290,6 +321,9 @@ pub struct LeaderboardRow {
     pub trials: u32,
     pub reward_mean: Option<f64>,
     pub reward_std: Option<f64>,
+    /// 95 % confidence interval of the mean reward (Student's t).
+    pub reward_ci_low: Option<f64>,
+    pub reward_ci_high: Option<f64>,
     pub success_rate: Option<f64>,
     pub success_ci_low: Option<f64>,
     pub success_ci_high: Option<f64>,
@@ -300,8 +334,16 @@ pub struct LeaderboardRow {
     pub offline_mse: Option<f64>,
     /// That validation set, e.g. `scooping-v1`; `null` with `offline_mse`.
     pub offline_metric_set: Option<String>,
-    /// When the evaluation finished, Unix milliseconds.
+    /// When the evaluation finished.
+    #[serde(with = "crate::time::iso")]
+    #[schema(value_type = String, format = DateTime)]
     pub finished_at: i64,
+    /// `private` entries are on the boards of their owner and admins only.
+    pub visibility: crate::EntryVisibility,
+    /// When the owner withdrew the entry (admins only see withdrawn entries, unranked).
+    #[serde(with = "crate::time::iso_opt")]
+    #[schema(value_type = Option<String>, format = DateTime)]
+    pub withdrawn_at: Option<i64>,
 }
 
 /// A board submissions can be evaluated on (`GET /api/v1/boards`).
@@ -324,7 +366,12 @@ pub struct Leaderboard {
     pub view: String,
     /// How rows are ordered (ranks never change with it).
     pub sort: String,
+    /// True when the ranking includes private entries only this caller sees.
+    pub personal: bool,
     pub rows: Vec<LeaderboardRow>,
+    /// Entries their owners withdrew (admins only; rank 0, not ranked).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub withdrawn: Vec<LeaderboardRow>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -71,10 +71,11 @@ pub mod role;
 pub mod state;
 pub mod task;
 pub mod teleop;
+pub mod time;
 pub mod worker;
 
 pub use cell::CellClass;
 pub use dataset::{DataSplit, EpisodeSource, QaStatus, ReleaseState};
 pub use role::Role;
-pub use state::{Hold, RobotMode, SubmissionState, TeleopSessionState, TrialState};
+pub use state::{EntryVisibility, Hold, RobotMode, SubmissionState, TeleopSessionState, TrialState};
 pub use task::Task;

@@ -104,3 +104,13 @@ mod tests {
         assert_eq!(TrialState::ALL.iter().filter(|s| s.counts()).count(), 2);
     }
 }
+
+text_enum! {
+    /// Who sees a submission's leaderboard entry (`submissions.visibility`, migration 0013).
+    pub enum EntryVisibility ("entry visibility") {
+        /// Everyone, once finished: its board entry, page, trial results and videos.
+        Public => "public",
+        /// Its owner and admins only, ranked on a board only they see.
+        Private => "private",
+    }
+}

@@ -1,6 +1,7 @@
 //! Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
 
 use async_trait::async_trait;
+use portal_protocol::EntryVisibility;
 
 use crate::accounts::audit_insert;
 use crate::db::{Exec, Tx, sql};
@@ -73,6 +74,10 @@ pub trait EvaluationStore: Send + Sync {
     async fn cancel_submission(&self, id: i64, actor: AuditActor) -> StoreResult<(Submission, Vec<i64>)>;
     /// Admin priority override (audited).
     async fn set_submission_priority(&self, id: i64, priority: i64, actor: AuditActor) -> StoreResult<Submission>;
+    /// Takes a finished public entry off every board (audited); the submission, its trials
+    /// and videos stay for its owner and admins. Refuses ([`StoreError::WrongState`]) one
+    /// that is private, unfinished or already withdrawn.
+    async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
     /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
     /// Opens the board for the portal itself (each task's simulated board, at start); an
@@ -148,8 +153,8 @@ impl EvaluationStore for SqlStore {
         }
         let sub: Submission = sql(concat!(
             "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
-             anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17) RETURNING ",
+             anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class, visibility) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17, $18) RETURNING ",
             crate::columns::submission_columns!()
         ))
         .bind(new.user_id)
@@ -169,6 +174,7 @@ impl EvaluationStore for SqlStore {
         .bind(new.inference_ms)
         .bind(now)
         .bind(new.cell_class.as_str())
+        .bind(new.visibility.as_str())
         .fetch_one(&mut tx)
         .await?;
         for (condition_id, position) in grid {
@@ -462,6 +468,36 @@ impl EvaluationStore for SqlStore {
                 .await?
                 .ok_or(StoreError::NotFound("submission"))?;
         audit_insert(&mut tx, actor, "submission.priority", &format!("submission #{id}"), &priority.to_string(), now).await?;
+        tx.commit().await?;
+        Ok(sub)
+    }
+
+    async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission> {
+        let mut tx = self.db.begin_write().await?;
+        let withdrawn: Option<Submission> = sql(concat!(
+            "UPDATE submissions SET withdrawn_at = $1 \
+             WHERE id = $2 AND state = 'finished' AND visibility = 'public' AND withdrawn_at IS NULL RETURNING ",
+            crate::columns::submission_columns!()
+        ))
+        .bind(now)
+        .bind(id)
+        .fetch_optional(&mut tx)
+        .await?;
+        let Some(sub) = withdrawn else {
+            let found: Option<Submission> =
+                sql(concat!("SELECT ", crate::columns::submission_columns!(), " FROM submissions WHERE id = $1"))
+                    .bind(id)
+                    .fetch_optional(&mut tx)
+                    .await?;
+            let found = found.ok_or(StoreError::NotFound("submission"))?;
+            let state = match (found.withdrawn_at, found.visibility) {
+                (Some(_), _) => "already withdrawn".to_owned(),
+                (None, EntryVisibility::Private) => "private".to_owned(),
+                (None, EntryVisibility::Public) => found.state.to_string(),
+            };
+            return Err(StoreError::WrongState { what: "submission", state, allowed: "finished public", action: "withdrawn" });
+        };
+        audit_insert(&mut tx, actor, "submission.withdraw", &format!("submission #{id}"), &sub.name, now).await?;
         tx.commit().await?;
         Ok(sub)
     }

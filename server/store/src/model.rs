@@ -1,6 +1,6 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::{CellClass, DataSplit, EpisodeSource, QaStatus, ReleaseState, Role, SubmissionState, TrialState};
+use portal_protocol::{CellClass, DataSplit, EntryVisibility, EpisodeSource, QaStatus, ReleaseState, Role, SubmissionState, TrialState};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
@@ -326,6 +326,7 @@ pub struct NewSubmission {
     pub paper_url: String,
     pub code_url: String,
     pub anonymous: bool,
+    pub visibility: EntryVisibility,
     pub baseline: Option<String>,
     pub package_key: Option<String>,
     pub package_sha256: String,
@@ -386,11 +387,20 @@ pub struct Submission {
     pub offline_queries: Option<i64>,
     /// The validation set it was measured on, e.g. `scooping-v1`.
     pub offline_set: Option<String>,
+    #[sqlx(try_from = "String")]
+    pub visibility: EntryVisibility,
+    /// When its owner took the public entry off the board (kept for audit).
+    pub withdrawn_at: Option<i64>,
 }
 
 impl Submission {
     pub fn is_active(&self) -> bool {
         self.state.is_active()
+    }
+
+    /// On the board everyone sees: public, finished and not withdrawn.
+    pub fn is_public_entry(&self) -> bool {
+        self.visibility == EntryVisibility::Public && self.withdrawn_at.is_none() && self.state == SubmissionState::Finished
     }
 }
 

@@ -12,8 +12,8 @@ pub trait ResultStore: Send + Sync {
     async fn finished_submissions(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
     /// Every trial of the board's finished submissions, by submission and grid position.
     async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>>;
-    /// Changes whenever the board does: (finished submissions, latest finish).
-    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64)>;
+    /// Changes whenever the board does: (finished submissions, latest finish, withdrawn ones).
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64, i64)>;
     /// Records the offline action error of a submission's policy (TOTO §6.4) and the label of
     /// the validation set it was measured on (`None`: it could not be measured on that set).
     async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> StoreResult<()>;
@@ -53,10 +53,9 @@ impl ResultStore for SqlStore {
         .await?)
     }
 
-    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64)> {
-        Ok(sql(
-            "SELECT COUNT(*), COALESCE(MAX(finished_at), 0) FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished'",
-        )
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64, i64)> {
+        Ok(sql("SELECT COUNT(*), COALESCE(MAX(finished_at), 0), COUNT(withdrawn_at) \
+             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished'")
         .bind(task)
         .bind(cell_class.as_str())
         .fetch_one(&self.db)

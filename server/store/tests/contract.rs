@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use portal_protocol::worker::TrialCause;
-use portal_protocol::{CellClass, Role, Task};
+use portal_protocol::{CellClass, EntryVisibility, Role, Task};
 use portal_store::*;
 
 /// A store on a database of its own (dropped with it).
@@ -108,6 +108,7 @@ fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
         paper_url: String::new(),
         code_url: String::new(),
         anonymous: false,
+        visibility: portal_protocol::EntryVisibility::Public,
         baseline: None,
         package_key: Some("policies/x.tar".into()),
         package_sha256: "0".repeat(64),
@@ -505,6 +506,35 @@ async fn results_the_board_changes_version_when_a_submission_finishes() {
     assert_eq!(s.finished_submissions("scooping", &sim).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
     assert_eq!(s.trial_results("scooping", &sim).await.unwrap().len(), 1);
     assert!(s.finished_submissions("scooping", &"panda-real".parse::<CellClass>().unwrap()).await.unwrap().is_empty(), "classes never mix");
+}
+
+#[tokio::test]
+async fn results_only_a_finished_public_entry_is_withdrawn_once_and_the_board_changes() {
+    let s = TestDb::open().await;
+    let sim = CellClass::sim_default();
+    let (u, sub, r) = one_submission(&s, 1, "w@x.org").await;
+    let actor = AuditActor::user(u.id);
+    let early = s.withdraw_submission(sub.id, actor, now_millis()).await.unwrap_err();
+    assert!(matches!(&early, StoreError::WrongState { state, .. } if state == "queued"), "{early:?}");
+    let now = now_millis();
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
+    s.finish_trial(r.id, t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
+    let before = s.leaderboard_version("scooping", &sim).await.unwrap();
+    let gone = s.withdraw_submission(sub.id, actor, now + 2).await.unwrap();
+    assert_eq!((gone.withdrawn_at, gone.visibility), (Some(now + 2), EntryVisibility::Public));
+    assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before, "a withdrawal changes the board");
+    let twice = s.withdraw_submission(sub.id, actor, now + 3).await.unwrap_err();
+    assert!(matches!(&twice, StoreError::WrongState { state, .. } if state == "already withdrawn"), "{twice:?}");
+    assert_eq!(s.submission(sub.id).await.unwrap().unwrap().withdrawn_at, Some(now + 2), "the first time stands");
+    assert!(matches!(s.withdraw_submission(999_999, actor, now).await, Err(StoreError::NotFound(_))));
+    // A private entry is stored as such and is never withdrawn (it is on no public board).
+    let private = s
+        .create_submission(NewSubmission { visibility: EntryVisibility::Private, ..new_submission(u.id, sim.clone()) }, None, now)
+        .await
+        .unwrap();
+    assert_eq!(s.submission(private.id).await.unwrap().unwrap().visibility, EntryVisibility::Private);
+    let refused = s.withdraw_submission(private.id, actor, now).await.unwrap_err();
+    assert!(matches!(&refused, StoreError::WrongState { .. }), "{refused:?}");
 }
 
 #[tokio::test]

@@ -194,16 +194,21 @@ class Client:
 
     def submit(self, package, task: str, name: str, *, method: str = "", representation: str = "",
                description: str = "", paper_url: str = "", code_url: str = "", anonymous: bool = False,
-               cell_class: str = "") -> dict:
+               cell_class: str = "", private: bool = False) -> dict:
         fields = {"task": task, "name": name, "method": method, "representation": representation,
                   "description": description, "paper_url": paper_url, "code_url": code_url,
-                  "anonymous": "true" if anonymous else "false"}
+                  "anonymous": "true" if anonymous else "false",
+                  "visibility": "private" if private else "public"}
         if cell_class:
             fields["cell_class"] = cell_class
         return self._upload("/api/v1/submissions", fields, package, ok=(201,))
 
     def submission(self, submission_id: int) -> dict:
         return self.get_json(f"/api/v1/submissions/{int(submission_id)}")
+
+    def withdraw(self, submission_id: int) -> dict:
+        """Takes a finished public entry off the leaderboard (it stays visible to you and admins)."""
+        return self.request("POST", f"/api/v1/submissions/{int(submission_id)}/withdraw").json()
 
     def submissions(self) -> list[dict]:
         return self.get_json("/api/v1/submissions")

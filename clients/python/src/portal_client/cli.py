@@ -106,7 +106,7 @@ def cmd_submit(args) -> int:
     created = client.submit(args.package, args.task, args.name, method=args.method,
                             representation=args.representation, description=args.description,
                             paper_url=args.paper_url, code_url=args.code_url, anonymous=args.anonymous,
-                            cell_class=args.cell_class or "")
+                            cell_class=args.cell_class or "", private=args.private)
     print(f"submission {created['id']} is {created['state']}: {client.url}{created['url']}")
     if args.watch:
         return watch(client, created["id"])
@@ -266,6 +266,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--paper-url", default="")
     s.add_argument("--code-url", default="")
     s.add_argument("--anonymous", action="store_true")
+    s.add_argument("--private", action="store_true",
+                   help="rank it on a board only you (and admins) see; public entries show their trials to everyone")
     s.add_argument("--cell-class")
     s.add_argument("--watch", action="store_true", help="follow it until it ends")
     s.set_defaults(func=cmd_submit)

@@ -51,6 +51,7 @@ pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::Ne
         paper_url: String::new(),
         code_url: String::new(),
         anonymous: false,
+        visibility: portal_protocol::EntryVisibility::Public,
         baseline: None,
         package_key: None,
         package_sha256: "0".repeat(64),

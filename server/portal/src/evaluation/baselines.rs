@@ -92,6 +92,7 @@ pub async fn ensure_on(app: &AppState, task: Task, cell_class: &CellClass) -> an
             paper_url: String::new(),
             code_url: String::new(),
             anonymous: false,
+            visibility: portal_protocol::EntryVisibility::Public,
             baseline: Some(c.as_str().into()),
             package_key: None,
             package_sha256: String::new(),

@@ -6,9 +6,10 @@ use portal_store::{Store, Submission, User};
 
 use crate::error::{AppError, AppResult};
 
-/// Who may see a submission: its submitter and admins; everyone for baselines.
+/// Who may see a submission: its submitter and admins; everyone for baselines and for
+/// finished public entries on the board (not private or withdrawn ones).
 pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
-    crate::results::may_view(user, sub.user_id, sub.baseline.is_some())
+    crate::results::may_view(user, sub.user_id, sub.baseline.is_some() || sub.is_public_entry())
 }
 
 /// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
@@ -25,6 +26,17 @@ pub async fn owned(store: &dyn Store, user: &User, id: i64) -> AppResult<Submiss
         Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
         _ => Err(AppError::not_found("submission")),
     }
+}
+
+/// Takes the caller's finished public entry off the board (admins may withdraw any); the
+/// submission stays, visible to its owner and admins, and is shown as withdrawn to admins.
+pub async fn withdraw(store: &dyn Store, user: &User, id: i64) -> AppResult<Submission> {
+    let sub = owned(store, user, id).await?;
+    if sub.baseline.is_some() {
+        let state = "a built-in baseline".to_owned();
+        return Err(portal_store::StoreError::WrongState { what: "submission", state, allowed: "uploaded", action: "withdrawn" }.into());
+    }
+    Ok(store.withdraw_submission(sub.id, portal_store::AuditActor::user(user.id), portal_store::now_millis()).await?)
 }
 
 /// A submission's status as the API and its page show it: trials, results, queue position and

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use axum::extract::Multipart;
 use portal_policy::Manifest;
-use portal_protocol::{CellClass, Role, Task};
+use portal_protocol::{CellClass, EntryVisibility, Role, Task};
 use portal_store::{NewSubmission, Quota, Submission, User};
 
 use crate::app::AppState;
@@ -30,6 +30,8 @@ pub struct Fields {
     pub paper_url: String,
     pub code_url: String,
     pub anonymous: bool,
+    /// `public` (the default when empty) or `private`.
+    pub visibility: String,
 }
 
 fn clean(field: &str, value: &str, max: usize, required: bool) -> AppResult<String> {
@@ -59,15 +61,20 @@ fn clean_link(field: &str, value: &str) -> AppResult<String> {
 
 impl Fields {
     /// `require_name` is false for a dry run, which need not name a submission.
-    fn checked(self, require_name: bool) -> AppResult<(Task, CellClass, Fields)> {
+    fn checked(self, require_name: bool) -> AppResult<(Task, CellClass, EntryVisibility, Fields)> {
         let task: Task = self.task.trim().parse().map_err(|e: String| AppError::Invalid(format!("task: {e}")))?;
         let cell_class = match self.cell_class.trim() {
             "" => CellClass::sim_default(),
             c => c.parse().map_err(|e| AppError::Invalid(format!("cell_class: {e}")))?,
         };
+        let visibility = match self.visibility.trim() {
+            "" => EntryVisibility::Public,
+            v => v.parse().map_err(|e| AppError::Invalid(format!("visibility: {e}")))?,
+        };
         Ok((
             task,
             cell_class,
+            visibility,
             Fields {
                 task: task.to_string(),
                 cell_class: String::new(),
@@ -78,6 +85,7 @@ impl Fields {
                 paper_url: clean_link("paper_url", &self.paper_url)?,
                 code_url: clean_link("code_url", &self.code_url)?,
                 anonymous: self.anonymous,
+                visibility: String::new(),
             },
         ))
     }
@@ -130,6 +138,7 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
             "paper_url" => fields.paper_url = value,
             "code_url" => fields.code_url = value,
             "anonymous" => fields.anonymous = matches!(value.trim(), "true" | "on" | "1" | "yes"),
+            "visibility" => fields.visibility = value,
             _ => {} // `_csrf` and fields of newer clients
         }
     }
@@ -143,6 +152,7 @@ pub struct Checked {
     _slot: super::uploads::UploadSlot,
     task: Task,
     cell_class: CellClass,
+    visibility: EntryVisibility,
     fields: Fields,
     manifest: Manifest,
     latency_ms: f64,
@@ -183,19 +193,20 @@ pub async fn check(app: &AppState, user: &User, form: Multipart, require_name: b
     if bytes == 0 {
         return Err(AppError::Invalid("choose a package file (.tar or .tar.gz) to upload".into()));
     }
-    let (task, cell_class, fields) = fields.checked(require_name)?;
+    let (task, cell_class, visibility, fields) = fields.checked(require_name)?;
     // A closed board is refused before the package is checked: the answer is the same.
     if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
         return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
     }
     let (manifest, latency_ms) = app.sandbox.check(temp.path(), task).await?;
-    Ok(Checked { temp, _slot: slot, task, cell_class, fields, manifest, latency_ms, sha256, bytes })
+    Ok(Checked { temp, _slot: slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes })
 }
 
 /// The whole upload: receive, check, store, queue.
 pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
     let quota = quota_for(app, user);
-    let Checked { temp, _slot, task, cell_class, fields, manifest, latency_ms, sha256, bytes } = check(app, user, form, true).await?;
+    let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes } =
+        check(app, user, form, true).await?;
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
     spool::store(&app.blobs, &temp, &key).await?;
     let new = NewSubmission {
@@ -209,6 +220,7 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
         paper_url: fields.paper_url,
         code_url: fields.code_url,
         anonymous: fields.anonymous,
+        visibility,
         baseline: None,
         package_key: Some(key.clone()),
         package_sha256: sha256,

@@ -59,6 +59,7 @@ pub fn row(r: &LeaderboardRow) -> String {
         success_rate: r.success_rate,
         success_ci_low: r.success_ci_low,
         success_ci_high: r.success_ci_high,
+        ..Stats::default()
     };
     let mut cells = vec![
         r.rank.to_string(),

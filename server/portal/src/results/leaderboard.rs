@@ -34,7 +34,9 @@ pub struct Entry {
 impl Entry {
     /// Whether `viewer` may open the entry's submission page (trial rewards and videos).
     pub fn visible_to(&self, viewer: Option<&portal_store::User>) -> bool {
-        super::may_view(viewer, self.user_id, self.row.baseline)
+        let public =
+            self.row.baseline || (self.row.visibility == portal_protocol::EntryVisibility::Public && self.row.withdrawn_at.is_none());
+        super::may_view(viewer, self.user_id, public)
     }
 }
 
@@ -42,14 +44,30 @@ impl Entry {
 pub struct Board {
     pub task: String,
     pub cell_class: CellClass,
-    version: (i64, i64),
+    version: (i64, i64, i64),
     built: Instant,
     /// When the version was last confirmed unchanged (milliseconds since `built`).
     checked_ms: std::sync::atomic::AtomicU64,
-    /// Ranked, in rank order.
+    /// The public board everyone sees: public entries ranked, in rank order.
     pub all: Vec<Entry>,
-    /// Each submitter's best entry, ranked among themselves.
+    /// Each submitter's best public entry, ranked among themselves.
     pub best: Vec<Entry>,
+    /// Finished private entries, unranked: they join the ranking only for whoever may see
+    /// them (their owner, admins), so a private entry never moves a public rank.
+    private: Vec<Entry>,
+    /// Public entries their owners withdrew (kept for audit; admins see them, unranked).
+    pub withdrawn: Vec<Entry>,
+    /// Every entry's trials, for ranking a viewer's own board.
+    trials: HashMap<i64, Vec<TrialResult>>,
+}
+
+/// The ranked views one viewer sees: the public board, or, for the owner of private entries
+/// (and admins), the public entries with those ranked among them.
+pub struct Ranked<'a> {
+    all: std::borrow::Cow<'a, [Entry]>,
+    best: std::borrow::Cow<'a, [Entry]>,
+    /// Ranked for this viewer alone (it holds private entries): never cache it publicly.
+    pub personal: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
@@ -109,6 +127,30 @@ impl Sort {
 }
 
 impl Board {
+    /// What `viewer` sees ranked: private entries only join for their owner and admins.
+    pub fn for_viewer(&self, viewer: Option<&portal_store::User>) -> Ranked<'_> {
+        let theirs: Vec<&Entry> = match viewer {
+            Some(u) if u.role == portal_protocol::Role::Admin => self.private.iter().collect(),
+            Some(u) => self.private.iter().filter(|e| e.user_id == u.id).collect(),
+            None => Vec::new(),
+        };
+        if theirs.is_empty() {
+            return Ranked { all: self.all.as_slice().into(), best: self.best.as_slice().into(), personal: false };
+        }
+        let (all, best) = rank_views(self.all.iter().chain(theirs).cloned().collect(), &self.trials);
+        Ranked { all: all.into(), best: best.into(), personal: true }
+    }
+
+    /// The withdrawn entries `viewer` may see: all of them for admins, none for others.
+    pub fn withdrawn_for(&self, viewer: Option<&portal_store::User>) -> &[Entry] {
+        match viewer {
+            Some(u) if u.role == portal_protocol::Role::Admin => &self.withdrawn,
+            _ => &[],
+        }
+    }
+}
+
+impl Ranked<'_> {
     pub fn entries(&self, view: View) -> &[Entry] {
         match view {
             View::All => &self.all,
@@ -213,7 +255,7 @@ impl Leaderboards {
     }
 }
 
-async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64)) -> portal_store::StoreResult<Board> {
+async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64, i64)) -> portal_store::StoreResult<Board> {
     let mut subs = store.finished_submissions(task, cell_class).await?;
     // One column, one validation set: values measured on an older set are left out until
     // they are measured again on the current one.
@@ -224,7 +266,26 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
     }
     let results = store.trial_results(task, cell_class).await?;
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
-    let (all, best) = build(subs, results, &names);
+    let mut trials: HashMap<i64, Vec<TrialResult>> = HashMap::new();
+    for t in results {
+        trials.entry(t.submission_id).or_default().push(t);
+    }
+    let (mut public, mut private, mut withdrawn) = (Vec::new(), Vec::new(), Vec::new());
+    for s in subs {
+        let r = stats::results(trials.get(&s.id).map(Vec::as_slice).unwrap_or_default());
+        if r.all.trials == 0 {
+            continue;
+        }
+        let (visibility, withdrawn_at) = (s.visibility, s.withdrawn_at);
+        let e = entry(s, r, &names);
+        match (visibility, withdrawn_at) {
+            (_, Some(_)) => withdrawn.push(e),
+            (portal_protocol::EntryVisibility::Private, None) => private.push(e),
+            (portal_protocol::EntryVisibility::Public, None) => public.push(e),
+        }
+    }
+    let (all, best) = rank_views(public, &trials);
+    withdrawn.sort_by_key(|e| std::cmp::Reverse(e.row.withdrawn_at));
     Ok(Board {
         task: task.to_owned(),
         cell_class: cell_class.clone(),
@@ -233,22 +294,14 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
         checked_ms: Default::default(),
         all,
         best,
+        private,
+        withdrawn,
+        trials,
     })
 }
 
-/// Builds both views from the task's finished submissions and their trials.
-pub fn build(subs: Vec<Submission>, results: Vec<TrialResult>, names: &HashMap<i64, String>) -> (Vec<Entry>, Vec<Entry>) {
-    let mut trials: HashMap<i64, Vec<TrialResult>> = HashMap::new();
-    for t in results {
-        trials.entry(t.submission_id).or_default().push(t);
-    }
-    let mut entries: Vec<Entry> = subs
-        .into_iter()
-        .filter_map(|s| {
-            let r = stats::results(trials.get(&s.id).map(Vec::as_slice).unwrap_or_default());
-            (r.all.trials > 0).then(|| entry(s, r, names))
-        })
-        .collect();
+/// Ranks entries into both views: every entry, and each submitter's best.
+fn rank_views(mut entries: Vec<Entry>, trials: &HashMap<i64, Vec<TrialResult>>) -> (Vec<Entry>, Vec<Entry>) {
     // Best mean reward first; then success rate, then whoever finished first.
     entries.sort_by(|a, b| {
         let key = |v: Option<f64>| v.unwrap_or(f64::NEG_INFINITY);
@@ -263,8 +316,8 @@ pub fn build(subs: Vec<Submission>, results: Vec<TrialResult>, names: &HashMap<i
     let mut seen = HashSet::new();
     let mut best: Vec<Entry> =
         entries.iter().filter(|e| e.row.baseline || e.row.submitter.is_none() || seen.insert(e.user_id)).cloned().collect();
-    rank(&mut entries, &trials);
-    rank(&mut best, &trials);
+    rank(&mut entries, trials);
+    rank(&mut best, trials);
     (entries, best)
 }
 
@@ -294,6 +347,8 @@ fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, S
             trials: r.all.trials,
             reward_mean: r.all.reward_mean,
             reward_std: r.all.reward_std,
+            reward_ci_low: r.all.reward_ci_low,
+            reward_ci_high: r.all.reward_ci_high,
             success_rate: r.all.success_rate,
             success_ci_low: r.all.success_ci_low,
             success_ci_high: r.all.success_ci_high,
@@ -302,6 +357,8 @@ fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, S
             offline_mse: s.offline_mse,
             offline_metric_set: s.offline_set,
             finished_at: s.finished_at.unwrap_or(s.created_at),
+            visibility: s.visibility,
+            withdrawn_at: s.withdrawn_at,
         },
     }
 }

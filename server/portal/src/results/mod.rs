@@ -8,10 +8,10 @@ pub mod offline;
 pub mod stats;
 pub mod validation;
 
-pub use leaderboard::{Board, Entry, Leaderboards, Sort, View};
+pub use leaderboard::{Board, Entry, Leaderboards, Ranked, Sort, View};
 
-/// Who sees a submission's trial results and videos: its submitter and admins; everyone for
-/// baselines.
-pub fn may_view(viewer: Option<&portal_store::User>, owner_id: i64, baseline: bool) -> bool {
-    baseline || viewer.is_some_and(|u| u.id == owner_id || u.role == portal_protocol::Role::Admin)
+/// Who sees a submission's page, trial results and videos: its submitter and admins; everyone
+/// for `public` ones (baselines, and finished public entries still on the board).
+pub fn may_view(viewer: Option<&portal_store::User>, owner_id: i64, public: bool) -> bool {
+    public || viewer.is_some_and(|u| u.id == owner_id || u.role == portal_protocol::Role::Admin)
 }

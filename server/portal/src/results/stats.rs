@@ -22,6 +22,32 @@ pub fn sample_std(x: &[f64]) -> Option<f64> {
     Some((x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64).sqrt())
 }
 
+/// The 97.5 % quantile of Student's t with `df` degrees of freedom: tabulated to 30, then
+/// the Cornish–Fisher expansion around the normal (error below 1e-4 from there on).
+pub fn t975(df: u32) -> f64 {
+    const TABLE: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
+        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::INFINITY,
+        1..=30 => TABLE[df as usize - 1],
+        _ => {
+            let (z, v) = (Z95, f64::from(df));
+            z + (z.powi(3) + z) / (4.0 * v) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v)
+        }
+    }
+}
+
+/// The 95 % confidence interval of a mean from its sample (Student's t); `None` below two
+/// values, where it is unbounded.
+pub fn mean_interval(mean: f64, std: f64, n: u32) -> Option<(f64, f64)> {
+    (n >= 2).then(|| {
+        let half = t975(n - 1) * std / f64::from(n).sqrt();
+        (mean - half, mean + half)
+    })
+}
+
 /// The Wilson score interval for `k` successes in `n` trials at 95 %.
 pub fn wilson(k: u32, n: u32) -> Option<(f64, f64)> {
     if n == 0 || k > n {
@@ -45,10 +71,14 @@ pub fn stats<'a>(trials: impl IntoIterator<Item = &'a TrialResult>) -> Stats {
     let n = counted.len() as u32;
     let successes = counted.iter().filter(|t| t.success == Some(true)).count() as u32;
     let ci = wilson(successes, n);
+    let (reward_mean, reward_std) = (mean(&rewards), sample_std(&rewards));
+    let reward_ci = reward_mean.zip(reward_std).and_then(|(m, s)| mean_interval(m, s, rewards.len() as u32));
     Stats {
         trials: n,
-        reward_mean: mean(&rewards),
-        reward_std: sample_std(&rewards),
+        reward_mean,
+        reward_std,
+        reward_ci_low: reward_ci.map(|c| c.0),
+        reward_ci_high: reward_ci.map(|c| c.1),
         successes,
         success_rate: (n > 0).then(|| f64::from(successes) / f64::from(n)),
         success_ci_low: ci.map(|c| c.0),
@@ -123,6 +153,18 @@ mod tests {
         assert_eq!(sample_std(&[5.0]), Some(0.0));
         let s = sample_std(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).unwrap();
         assert!((s - 2.138_089_935).abs() < 1e-6, "{s}");
+    }
+
+    #[test]
+    fn t_quantiles_and_mean_intervals() {
+        // Published 97.5 % quantiles: df 35 → 2.0301, 60 → 2.0003, 120 → 1.9799.
+        for (df, q) in [(1, 12.706), (10, 2.228), (35, 2.0301), (60, 2.0003), (120, 1.9799)] {
+            assert!((t975(df) - q).abs() < 2e-4, "df {df}: {}", t975(df));
+        }
+        assert!(t975(30) > t975(31) && t975(31) > Z95);
+        let (lo, hi) = mean_interval(10.0, 6.0, 36).unwrap();
+        assert!((lo - (10.0 - 2.0301)).abs() < 1e-3 && (hi - (10.0 + 2.0301)).abs() < 1e-3, "{lo} {hi}");
+        assert_eq!(mean_interval(10.0, 0.0, 1), None);
     }
 
     #[test]

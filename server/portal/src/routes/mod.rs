@@ -79,6 +79,7 @@ pub fn table() -> RouteTable {
         // Public routes that check per submission: baselines are public, others their owner's.
         .add(M::GET, "/submissions/{id}", Public, get(submissions::page))
         .add(M::POST, "/submissions/{id}/cancel", signed_in, post(submissions::cancel_form))
+        .add(M::POST, "/submissions/{id}/withdraw", signed_in, post(submissions::withdraw_form))
         .add(M::GET, "/robots", Public, get(robots::page))
         .add(M::GET, "/robots/{id}/teleop", operator, get(teleop::page))
         .add(M::GET, "/teleop/episodes", operator, get(teleop::episodes))
@@ -148,6 +149,7 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/leaderboard/{task}", Public, get(results::api))
         .add(M::GET, "/api/v1/boards", Public, get(results::boards))
         .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
+        .add(M::POST, "/api/v1/submissions/{id}/withdraw", signed_in, post(submissions::withdraw))
         .add(M::GET, "/api/v1/submissions/{id}/package", signed_in, get(submissions::package))
         .add(M::GET, "/api/v1/tasks/{task}/example-policy", Public, get(submissions::example))
         .add(M::GET, "/api/v1/episodes", Public, get(episodes::list))

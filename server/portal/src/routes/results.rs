@@ -30,6 +30,7 @@ pub struct BoardQuery {
     sort: Option<Sort>,
     order: Option<Order>,
     format: Option<Format>,
+    chart: Option<chart::Kind>,
     page: Option<usize>,
     limit: Option<usize>,
     offset: Option<usize>,
@@ -79,7 +80,18 @@ async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task
     Ok((task, cell_class, classes))
 }
 
-fn query_string(cell_class: &CellClass, view: View, sort: Sort, descending: bool, page: usize) -> String {
+/// What a leaderboard link shows: everything but the page number.
+#[derive(Clone, Copy)]
+struct Shown<'a> {
+    cell_class: &'a CellClass,
+    view: View,
+    sort: Sort,
+    descending: bool,
+    chart: chart::Kind,
+}
+
+fn query_string(s: Shown<'_>, page: usize) -> String {
+    let Shown { cell_class, view, sort, descending, chart } = s;
     let mut q = vec![];
     if cell_class.as_str() != CellClass::SIM_DEFAULT {
         q.push(format!("cell_class={cell_class}"));
@@ -89,6 +101,9 @@ fn query_string(cell_class: &CellClass, view: View, sort: Sort, descending: bool
     }
     if sort != Sort::Rank || descending {
         q.push(format!("sort={}&order={}", sort.as_str(), if descending { "desc" } else { "asc" }));
+    }
+    if chart != chart::Kind::default() {
+        q.push(format!("chart={}", chart.as_str()));
     }
     if page > 1 {
         q.push(format!("page={page}"));
@@ -105,9 +120,13 @@ pub async fn page(
 ) -> AppResult<LeaderboardPage> {
     let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
     let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let viewer = ctx.user();
+    let ranked = board.for_viewer(viewer);
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
-    let sorted = board.sorted(view, sort, descending);
+    let kind = q.chart.unwrap_or_default();
+    let shown_as = Shown { cell_class: &cell_class, view, sort, descending, chart: kind };
+    let sorted = ranked.sorted(view, sort, descending);
     let total = sorted.len();
     let pages = total.div_ceil(PAGE_SIZE).max(1);
     let page = q.page.unwrap_or(1).clamp(1, pages);
@@ -136,13 +155,12 @@ pub async fn page(
             } else {
                 "ascending"
             };
-            SortLink { label, href: format!("{base}{}", query_string(&cell_class, view, s, next_desc, 1)), aria }
+            SortLink { label, href: format!("{base}{}", query_string(Shown { sort: s, descending: next_desc, ..shown_as }, 1)), aria }
         })
         .collect();
-    let viewer = ctx.user();
     let api = format!("/api/v1/leaderboard/{}", task.as_str());
     let export_q = |fmt: &str| {
-        let q = query_string(&cell_class, view, sort, descending, 1);
+        let q = query_string(Shown { chart: chart::Kind::default(), ..shown_as }, 1);
         if q.is_empty() { format!("{api}?format={fmt}") } else { format!("{api}{q}&format={fmt}") }
     };
     Ok(LeaderboardPage {
@@ -153,23 +171,30 @@ pub async fn page(
         cell_classes: classes
             .iter()
             .map(|c| {
-                let href = format!("{base}{}", query_string(c, View::All, Sort::Rank, false, 1));
+                let href = format!(
+                    "{base}{}",
+                    query_string(Shown { cell_class: c, view: View::All, sort: Sort::Rank, descending: false, chart: kind }, 1)
+                );
                 (c.to_string(), c.describe(), href, *c == cell_class)
             })
             .collect(),
         tasks: Task::ALL.iter().map(|t| (t.as_str(), *t == task)).collect(),
         best: view == View::Best,
-        all_href: format!("{base}{}", query_string(&cell_class, View::All, sort, descending, 1)),
-        best_href: format!("{base}{}", query_string(&cell_class, View::Best, sort, descending, 1)),
+        all_href: format!("{base}{}", query_string(Shown { view: View::All, ..shown_as }, 1)),
+        best_href: format!("{base}{}", query_string(Shown { view: View::Best, ..shown_as }, 1)),
         columns,
-        chart: chart::chart(task.as_str(), &shown),
+        chart: chart::chart(task.as_str(), &shown, kind),
+        reward_chart_href: format!("{base}{}#chart", query_string(Shown { chart: chart::Kind::Reward, ..shown_as }, page)),
+        success_chart_href: format!("{base}{}#chart", query_string(Shown { chart: chart::Kind::Success, ..shown_as }, page)),
         standalone: false,
         rows: shown.iter().map(|e| entry_view(e, viewer)).collect(),
+        personal: ranked.personal,
+        withdrawn: board.withdrawn_for(viewer).iter().map(|e| entry_view(e, viewer)).collect(),
         total,
         page,
         pages,
-        prev_href: (page > 1).then(|| format!("{base}{}", query_string(&cell_class, view, sort, descending, page - 1))),
-        next_href: (page < pages).then(|| format!("{base}{}", query_string(&cell_class, view, sort, descending, page + 1))),
+        prev_href: (page > 1).then(|| format!("{base}{}", query_string(shown_as, page - 1))),
+        next_href: (page < pages).then(|| format!("{base}{}", query_string(shown_as, page + 1))),
         json_href: export_q("json"),
         csv_href: export_q("csv"),
     })
@@ -185,8 +210,10 @@ pub async fn chart_svg(
     let (task, cell_class, _) = board_of(&app, &task, &q).await?;
     let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
     let (sort, descending) = q.sort();
-    let sorted = board.sorted(q.view.unwrap_or_default(), sort, descending);
-    let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted), standalone: true }
+    // The embeddable chart is the public board's, whoever asks.
+    let public = board.for_viewer(None);
+    let sorted = public.sorted(q.view.unwrap_or_default(), sort, descending);
+    let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted, q.chart.unwrap_or_default()), standalone: true }
         .render()
         .map_err(|e| AppError::Internal(e.into()))?;
     Ok(([(header::CONTENT_TYPE, "image/svg+xml; charset=utf-8"), (header::CACHE_CONTROL, "public, max-age=30")], svg).into_response())
@@ -204,21 +231,24 @@ pub async fn chart_svg(
     responses((status = 200, body = Leaderboard), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn api(
     State(app): State<AppState>,
+    ctx: RequestContext,
     PathParams(task): PathParams<String>,
     QueryParams(q): QueryParams<BoardQuery>,
 ) -> AppResult<Response> {
     let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
     let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let ranked = board.for_viewer(ctx.user());
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
-    let rows: Vec<&LeaderboardRow> = board
+    let rows: Vec<&LeaderboardRow> = ranked
         .sorted(view, sort, descending)
         .into_iter()
         .skip(q.offset.unwrap_or(0))
         .take(q.limit.unwrap_or(usize::MAX))
         .map(|e| &e.row)
         .collect();
-    let cache = (header::CACHE_CONTROL, "public, max-age=10");
+    // A board with private entries is this caller's alone.
+    let cache = (header::CACHE_CONTROL, if ranked.personal { "private, no-store" } else { "public, max-age=10" });
     if q.format == Some(Format::Csv) {
         let mut body = csv::header();
         for r in &rows {
@@ -242,7 +272,9 @@ pub async fn api(
         cell_classes: classes,
         view: view.as_str().to_owned(),
         sort: format!("{} {}", sort.as_str(), if descending { "desc" } else { "asc" }),
+        personal: ranked.personal,
         rows: rows.into_iter().cloned().collect(),
+        withdrawn: board.withdrawn_for(ctx.user()).iter().map(|e| LeaderboardRow { rank: 0, paired_p: None, ..e.row.clone() }).collect(),
     };
     Ok(([cache], axum::Json(board)).into_response())
 }

@@ -94,6 +94,20 @@ pub async fn cancel(
     Ok(Json(crate::views::submission_created(&sub)))
 }
 
+/// Takes a finished public entry off the leaderboard; it stays visible to its owner and admins.
+#[utoipa::path(post, path = "/api/v1/submissions/{id}/withdraw", tag = "submissions",
+    responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody),
+               (status = 409, body = portal_protocol::api::ErrorBody, description = "not a finished public entry, or already withdrawn")))]
+pub async fn withdraw(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Json<SubmissionStatus>> {
+    let sub = status::withdraw(app.store.as_ref(), &user, id).await?;
+    tracing::info!(user_id = user.id, submission = sub.id, "entry withdrawn from its board");
+    Ok(Json(status::status(&app, &sub).await?))
+}
+
 /// The uploaded package (owner and admins only).
 #[utoipa::path(get, path = "/api/v1/submissions/{id}/package", tag = "submissions",
     responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
@@ -177,6 +191,13 @@ pub async fn page(
     let status = status::status(&app, &sub).await?;
     let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(|| "—".into());
     let may_cancel = ctx.user().is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin);
+    let visibility = match (sub.visibility, sub.withdrawn_at) {
+        (_, Some(at)) => format!("withdrawn from the leaderboard {} (visible to its owner and admins only)", portal_web::fmt_time(at)),
+        (portal_protocol::EntryVisibility::Private, None) => "private: ranked on a board only its owner and admins see".into(),
+        (portal_protocol::EntryVisibility::Public, None) if sub.baseline.is_some() => "public (built-in baseline)".into(),
+        (portal_protocol::EntryVisibility::Public, None) => "public: on the leaderboard with its trials and videos once finished".into(),
+    };
+    let may_withdraw = may_cancel && sub.baseline.is_none() && sub.is_public_entry();
     let shown_as = if let Some(b) = &sub.baseline {
         format!("{} (built-in {b} baseline)", crate::results::leaderboard::BASELINE_SUBMITTER)
     } else if sub.anonymous {
@@ -205,6 +226,8 @@ pub async fn page(
         created: portal_web::fmt_time(sub.created_at),
         active: sub.is_active(),
         may_cancel,
+        visibility,
+        may_withdraw,
         shown_as,
         offline,
         results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
@@ -264,6 +287,16 @@ pub async fn cancel_form(
 ) -> AppResult<Response> {
     let Json(done) = cancel(State(app), CurrentUser(user), PathParams(id)).await?;
     Ok(crate::context::redirect_with_flash(&done.url, portal_web::FlashKind::Success, "The submission was cancelled."))
+}
+
+pub async fn withdraw_form(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let sub = status::withdraw(app.store.as_ref(), &user, id).await?;
+    let msg = "The entry was withdrawn from the leaderboard. Its page and trials stay visible to you and to admins.";
+    Ok(crate::context::redirect_with_flash(&format!("/submissions/{}", sub.id), portal_web::FlashKind::Success, msg))
 }
 
 // --- admin ---
