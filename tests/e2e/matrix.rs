@@ -23,6 +23,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/leaderboard", Min::Anyone),
     ("GET", "/leaderboard/{task}", Min::Anyone),
     ("GET", "/leaderboard/{task}/chart.svg", Min::Anyone),
+    ("GET", "/compare", Min::Anyone),
     ("GET", "/submit", Min::Researcher),
     // Public routes that decide per submission (baselines are public, others 404).
     ("GET", "/submissions/{id}", Min::Anyone),
@@ -93,6 +94,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/submissions/{id}/events", Min::Anyone),
     ("GET", "/api/v1/trials/{id}/video", Min::Anyone),
     ("GET", "/api/v1/leaderboard/{task}", Min::Anyone),
+    ("GET", "/api/v1/compare", Min::Anyone),
     ("GET", "/api/v1/boards", Min::Anyone),
     ("POST", "/api/v1/submissions/{id}/cancel", Min::Researcher),
     ("POST", "/api/v1/submissions/{id}/withdraw", Min::Researcher),

@@ -72,13 +72,11 @@ fn independent_stats(trials: &[&(i64, String, f64, bool)]) -> Stats {
     let lo = (p + z * z / (2.0 * n) - z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt()) / (1.0 + z * z / n);
     let hi = (p + z * z / (2.0 * n) + z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt()) / (1.0 + z * z / n);
     // Student's t 97.5 % quantiles from published tables, for the trial counts this test has.
-    let t = match trials.len() - 1 {
-        16 => 2.1199,
-        17 => 2.1098,
-        34 => 2.0322,
-        35 => 2.0301,
-        df => panic!("no tabulated t for {df} degrees of freedom"),
-    };
+    const PUBLISHED: [f64; 35] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
+        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042, 2.0395, 2.0369, 2.0345, 2.0322, 2.0301,
+    ];
+    let t = PUBLISHED[trials.len() - 2];
     let half = t * var.sqrt() / n.sqrt();
     Stats {
         trials: trials.len() as u32,
@@ -310,6 +308,58 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     assert_eq!(r1.rank, r2.rank, "indistinguishable entries share a rank");
     assert_eq!(board.rows[0].submission_id, subs[0]);
     assert!(board.rows[1].rank == 2 && board.rows[3].rank == 4, "{:?}", board.rows.iter().map(|r| r.rank).collect::<Vec<_>>());
+
+    // Breakdown by condition: each factor value's statistics, recomputed from the grid.
+    let status: SubmissionStatus =
+        t.api(&adt).get(t.url(&format!("/api/v1/submissions/{}", subs[0]))).send().await.unwrap().json().await.unwrap();
+    let location_of: BTreeMap<i64, String> = status.trials.iter().map(|tr| (tr.position, tr.location.clone())).collect();
+    let locations: std::collections::BTreeSet<&String> = location_of.values().collect();
+    assert!(locations.len() >= 2);
+    for loc in locations {
+        let part: Vec<_> = expected[0].iter().filter(|t| &location_of[&t.0] == loc).collect();
+        let api = status.breakdown.iter().find(|f| f.factor == "location" && &f.value == loc).expect("every location is broken down");
+        same_stats(&api.stats, &independent_stats(&part), &format!("location {loc}"));
+    }
+    let split = status.breakdown.iter().find(|f| f.factor == "split" && f.value == "test").unwrap();
+    assert_eq!(split.stats, status.results.test, "the split rows are the page's train/test rows");
+    for factor in ["target", "material"] {
+        let n: u32 = status.breakdown.iter().filter(|f| f.factor == factor).map(|f| f.stats.trials).sum();
+        assert_eq!(n, 36, "{factor}: every counted trial in exactly one group");
+    }
+    let (_, page) = b.get_text(&format!("/submissions/{}", subs[0])).await;
+    assert!(page.contains("id=\"breakdown\"") && page.contains("data-factor=\"location\""));
+    let (_, board_page) = b.get_text("/leaderboard/scooping").await;
+    assert!(board_page.contains("id=\"board-breakdown\"") && board_page.contains("id=\"compare-form\""));
+
+    // Two entries compared trial by trial: the same sign test that ranked them.
+    let compare = |a: i64, b: i64| {
+        let (t, anon) = (&t, &anon);
+        async move { anon.get(t.url(&format!("/api/v1/compare?a={a}&b={b}"))).send().await.unwrap() }
+    };
+    for (ka, kb) in [(1, 2), (0, 3)] {
+        let c: portal_protocol::api::Comparison = compare(subs[ka], subs[kb]).await.json().await.unwrap();
+        let (p, wins, losses) = sign_p(&expected[ka], &expected[kb]);
+        assert_eq!((c.a_wins, c.b_wins), (wins, losses), "{ka} vs {kb}");
+        close(Some(c.p_value), Some(p), "comparison p");
+        assert_eq!(c.significant, p < 0.05);
+        assert_eq!(c.pairs.len(), 36);
+        let counted = c.pairs.iter().filter(|p| p.better.as_deref() == Some("a")).count() as u32;
+        assert_eq!(counted, wins, "the rows agree with the counts");
+    }
+    let tied: portal_protocol::api::Comparison = compare(subs[1], subs[2]).await.json().await.unwrap();
+    assert!(!tied.significant, "the two 30 g entries share a rank and do not differ");
+    assert_eq!(compare(subs[0], subs[0]).await.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(compare(subs[0], cancelled).await.status(), StatusCode::NOT_FOUND, "an entry the caller cannot see");
+    let (status, cmp_page) = b.get_text(&format!("/compare?a={}&b={}", subs[0], subs[3])).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(
+        cmp_page.contains("id=\"verdict\"") && cmp_page.contains("Anonymous") && !cmp_page.contains("Bob"),
+        "no identity on the comparison"
+    );
+    let (status, _) = b.get_text(&format!("/compare?a={}&b={}", subs[0], subs[1])).await;
+    assert_eq!(status, StatusCode::OK);
+    let (_, cmp_hostile) = b.get_text(&format!("/compare?a={}&b={}", subs[1], subs[0])).await;
+    assert!(!cmp_hostile.contains(hostile) && escaped_script(&cmp_hostile));
 
     // CSV = JSON.
     let res = anon.get(t.url("/api/v1/leaderboard/scooping?format=csv")).send().await.unwrap();

@@ -300,6 +300,110 @@ pub fn video_caption(v: &portal_protocol::api::VideoInfo) -> String {
     )
 }
 
+/// One factor value of a breakdown (TOTO Fig. 4): mean reward and success with intervals.
+#[derive(Debug, Clone)]
+pub struct BreakdownRow {
+    pub factor: String,
+    pub value: String,
+    /// The first row of its factor (the template starts a group there).
+    pub first: bool,
+    pub trials: u32,
+    pub reward: String,
+    pub reward_ci: String,
+    pub success: String,
+    pub success_ci: String,
+}
+
+impl BreakdownRow {
+    pub fn rows(breakdown: &[portal_protocol::api::FactorStats]) -> Vec<BreakdownRow> {
+        breakdown
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                let s = &f.stats;
+                BreakdownRow {
+                    factor: f.factor.clone(),
+                    value: f.value.clone(),
+                    first: i == 0 || breakdown[i - 1].factor != f.factor,
+                    trials: s.trials,
+                    reward: s.reward_mean.map(|m| format!("{m:.1} g")).unwrap_or_else(|| "—".into()),
+                    reward_ci: match (s.reward_ci_low, s.reward_ci_high) {
+                        (Some(l), Some(h)) => format!("{l:.1}–{h:.1} g"),
+                        _ => "—".into(),
+                    },
+                    success: s
+                        .success_rate
+                        .map(|r| format!("{:.0} % ({}/{})", r * 100.0, s.successes, s.trials))
+                        .unwrap_or_else(|| "—".into()),
+                    success_ci: match (s.success_ci_low, s.success_ci_high) {
+                        (Some(l), Some(h)) => format!("{:.0}–{:.0} %", l * 100.0, h * 100.0),
+                        _ => "—".into(),
+                    },
+                }
+            })
+            .collect()
+    }
+}
+
+/// The first entries of a board side by side, by condition factor (TOTO Fig. 4).
+#[derive(Debug, Clone, Default)]
+pub struct BoardBreakdown {
+    /// Column heads: rank label and name.
+    pub entries: Vec<String>,
+    pub rows: Vec<BoardBreakdownRow>,
+}
+
+#[derive(Debug, Clone)]
+pub struct BoardBreakdownRow {
+    pub factor: String,
+    pub value: String,
+    pub first: bool,
+    /// Per entry: the cell's text and its intervals (a tooltip).
+    pub cells: Vec<(String, String)>,
+}
+
+impl BoardBreakdown {
+    /// `entries`: (column head, that entry's breakdown), all over the same grid.
+    pub fn new(entries: Vec<(String, Vec<portal_protocol::api::FactorStats>)>) -> Self {
+        let Some((_, first)) = entries.first() else { return Self::default() };
+        let rows = first
+            .iter()
+            .enumerate()
+            .map(|(i, f)| BoardBreakdownRow {
+                factor: f.factor.clone(),
+                value: f.value.clone(),
+                first: i == 0 || first[i - 1].factor != f.factor,
+                cells: entries
+                    .iter()
+                    .map(|(_, b)| match b.iter().find(|x| x.factor == f.factor && x.value == f.value).map(|x| &x.stats) {
+                        Some(s) if s.trials > 0 => (
+                            format!(
+                                "{} · {}",
+                                s.reward_mean.map(|m| format!("{m:.1} g")).unwrap_or_else(|| "—".into()),
+                                s.success_rate.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
+                            ),
+                            format!(
+                                "{} trials; reward 95 % CI {}; success 95 % CI {}",
+                                s.trials,
+                                match (s.reward_ci_low, s.reward_ci_high) {
+                                    (Some(l), Some(h)) => format!("{l:.1}–{h:.1} g"),
+                                    _ => "—".into(),
+                                },
+                                match (s.success_ci_low, s.success_ci_high) {
+                                    (Some(l), Some(h)) => format!("{:.0}–{:.0} %", l * 100.0, h * 100.0),
+                                    _ => "—".into(),
+                                }
+                            ),
+                        ),
+                        _ => ("—".into(), String::new()),
+                    })
+                    .collect(),
+            })
+            .collect();
+        BoardBreakdown { entries: entries.into_iter().map(|(head, _)| head).collect(), rows }
+    }
+}
+
 /// One line of a submission's aggregates.
 #[derive(Debug, Clone)]
 pub struct StatsRow {
@@ -361,6 +465,10 @@ pub struct SubmissionPage {
     /// The viewer may take this finished public entry off the board.
     pub may_withdraw: bool,
     pub results: Vec<StatsRow>,
+    /// By split, location, target and material.
+    pub breakdown: Vec<BreakdownRow>,
+    /// Other entries of the same board the viewer may compare this one with: (id, label).
+    pub compare_with: Vec<(i64, String)>,
     pub state: String,
     pub active: bool,
     pub queue: String,
@@ -545,6 +653,10 @@ pub struct LeaderboardPage {
     pub personal: bool,
     /// Withdrawn entries, unranked (admins only; empty for others).
     pub withdrawn: Vec<LeaderboardEntry>,
+    /// The first entries shown, by condition factor.
+    pub breakdown: BoardBreakdown,
+    /// Entries on this page the viewer may open and compare: (id, label).
+    pub comparable: Vec<(i64, String)>,
     pub chart: LeaderboardChart,
     /// The same page with the reward (ranking) chart, and with the success chart.
     pub reward_chart_href: String,
@@ -644,4 +756,42 @@ pub struct DocsPage {
     /// (address, title) of every page, for the index and the side list.
     pub pages: Vec<(String, String)>,
     pub current: String,
+}
+
+/// One grid position of a comparison.
+#[derive(Debug, Clone)]
+pub struct CompareRow {
+    pub position: i64,
+    pub split: String,
+    pub conditions: String,
+    pub a: String,
+    pub b: String,
+    pub difference: String,
+    /// `a`, `b`, `tie` or empty (not both counted).
+    pub better: String,
+}
+
+/// Two entries of one board side by side.
+#[derive(Template, WebTemplate)]
+#[template(path = "compare.html")]
+pub struct ComparePage {
+    pub layout: Layout,
+    pub task: String,
+    pub cell_class: String,
+    pub board_href: String,
+    pub a_name: String,
+    pub b_name: String,
+    pub a_href: String,
+    pub b_href: String,
+    pub a_submitter: String,
+    pub b_submitter: String,
+    /// All, train and test for each: (label, A, B).
+    pub summary: Vec<(&'static str, String, String)>,
+    pub a_wins: u32,
+    pub b_wins: u32,
+    pub ties: u32,
+    pub p_value: String,
+    pub verdict: String,
+    pub rows: Vec<CompareRow>,
+    pub json_href: String,
 }

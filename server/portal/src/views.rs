@@ -298,10 +298,12 @@ pub fn submission_status(
     queue_position: Option<i64>,
     estimated_start: Option<i64>,
     results: portal_protocol::api::Results,
+    breakdown: Vec<portal_protocol::api::FactorStats>,
 ) -> portal_protocol::api::SubmissionStatus {
     use portal_protocol::api::{SubmissionStatus, TrialStatus};
     SubmissionStatus {
         results,
+        breakdown,
         offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {
             (Some(mse), Some(episodes), Some(queries), Some(offline_metric_set)) => {
                 Some(portal_protocol::api::OfflineMetric { mse, offline_metric_set, episodes, queries })
@@ -491,5 +493,67 @@ pub fn filter_values(q: &portal_protocol::dataset::EpisodeQuery) -> portal_web::
         from: s(&q.from),
         to: s(&q.to),
         release: s(&q.release),
+    }
+}
+
+/// A comparison as its page shows it.
+pub fn compare_page(layout: portal_web::Layout, c: &portal_protocol::api::Comparison) -> portal_web::pages::ComparePage {
+    let cell = |s: &portal_protocol::api::Stats| match (s.reward_mean, s.reward_ci_low, s.reward_ci_high) {
+        (Some(m), Some(lo), Some(hi)) => format!("{m:.1} g (95 % CI {lo:.1}–{hi:.1}) · {}", split_cell_rate(s)),
+        (Some(m), _, _) => format!("{m:.1} g · {}", split_cell_rate(s)),
+        _ => "—".into(),
+    };
+    let trial = |reward: Option<f64>, success: Option<bool>| match reward {
+        Some(r) => format!("{r:.1} g{}", if success == Some(true) { " ✓" } else { "" }),
+        None => "not counted".into(),
+    };
+    let who = |s: &Option<String>| s.clone().unwrap_or_else(|| "Anonymous".into());
+    let verdict = if c.significant {
+        format!("{} is better beyond chance at the 5 % level, so they hold different ranks", if c.a_wins > c.b_wins { "A" } else { "B" })
+    } else {
+        "not a significant difference at the 5 % level, so they may share a rank".to_owned()
+    };
+    portal_web::pages::ComparePage {
+        layout,
+        task: c.task.clone(),
+        cell_class: c.cell_class.to_string(),
+        board_href: leaderboard_href(&c.task, &c.cell_class),
+        a_name: c.a.name.clone(),
+        b_name: c.b.name.clone(),
+        a_href: format!("/submissions/{}", c.a.submission_id),
+        b_href: format!("/submissions/{}", c.b.submission_id),
+        a_submitter: who(&c.a.submitter),
+        b_submitter: who(&c.b.submitter),
+        summary: vec![
+            ("All trials", cell(&c.a.results.all), cell(&c.b.results.all)),
+            ("Train locations", cell(&c.a.results.train), cell(&c.b.results.train)),
+            ("Test locations", cell(&c.a.results.test), cell(&c.b.results.test)),
+        ],
+        a_wins: c.a_wins,
+        b_wins: c.b_wins,
+        ties: c.ties,
+        p_value: format!("{:.3}", c.p_value),
+        verdict,
+        rows: c
+            .pairs
+            .iter()
+            .map(|p| portal_web::pages::CompareRow {
+                position: p.position,
+                split: p.split.clone(),
+                conditions: format!("{} · {} · {} · seed {}", p.target, p.material, p.location, p.seed),
+                a: trial(p.a_reward_g, p.a_success),
+                b: trial(p.b_reward_g, p.b_success),
+                difference: p.difference_g.map(|d| format!("{d:+.1} g")).unwrap_or_else(|| "—".into()),
+                better: p.better.clone().unwrap_or_default(),
+            })
+            .collect(),
+        json_href: format!("/api/v1/compare?a={}&b={}", c.a.submission_id, c.b.submission_id),
+    }
+}
+
+fn split_cell_rate(s: &portal_protocol::api::Stats) -> String {
+    match s.success_rate {
+        Some(r) => format!("{:.0} % success ({}/{})", r * 100.0, s.successes, s.trials),
+        None => "—".into(),
     }
 }

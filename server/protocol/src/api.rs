@@ -252,6 +252,8 @@ pub struct SubmissionStatus {
     pub finished_at: Option<i64>,
     /// Aggregates over the trials that count so far (finished, or failed by the policy).
     pub results: Results,
+    /// The same by each value of each condition factor: split, location, target, material.
+    pub breakdown: Vec<FactorStats>,
     /// The offline sanity metric (TOTO §6.4), once measured; `null` while there is no
     /// validation set for the task or for built-in policies.
     pub offline: Option<OfflineMetric>,
@@ -283,6 +285,65 @@ pub struct Results {
     pub all: Stats,
     pub train: Stats,
     pub test: Stats,
+}
+
+/// The statistics of the trials that share one value of one condition factor (TOTO Fig. 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FactorStats {
+    /// `split`, `location`, `target` or `material`.
+    pub factor: String,
+    /// e.g. `test`, `bin-left`, `cup`, `beans`.
+    pub value: String,
+    pub stats: Stats,
+}
+
+/// Two entries of one board side by side (`GET /api/v1/compare?a=&b=`): their trials on the
+/// same conditions and the paired sign test the ranking uses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Comparison {
+    pub task: String,
+    pub cell_class: CellClass,
+    pub a: ComparedEntry,
+    pub b: ComparedEntry,
+    /// One per grid position, in grid order.
+    pub pairs: Vec<PairedTrial>,
+    /// Positions where A's reward was higher, lower, and the same (within 1 mg); only
+    /// positions where both have a counted trial take part.
+    pub a_wins: u32,
+    pub b_wins: u32,
+    pub ties: u32,
+    /// Exact two-sided sign-test p-value.
+    pub p_value: f64,
+    /// p < 0.05: the rewards differ beyond what chance explains.
+    pub significant: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ComparedEntry {
+    pub submission_id: i64,
+    pub name: String,
+    /// `null` for anonymous entries.
+    pub submitter: Option<String>,
+    pub results: Results,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PairedTrial {
+    pub position: i64,
+    pub split: String,
+    pub target: String,
+    pub material: String,
+    pub location: String,
+    pub seed: i64,
+    /// Counted rewards (`null`: not counted, e.g. a robot fault or still to run).
+    pub a_reward_g: Option<f64>,
+    pub b_reward_g: Option<f64>,
+    pub a_success: Option<bool>,
+    pub b_success: Option<bool>,
+    /// A − B, when both count.
+    pub difference_g: Option<f64>,
+    /// `a`, `b` or `tie`, when both count.
+    pub better: Option<String>,
 }
 
 /// The policy's joint-action error against held-out expert demonstrations.

@@ -54,6 +54,28 @@ pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<S
         None
     };
     let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
-    let results = crate::results::stats::results(&trials.iter().map(portal_store::Trial::result).collect::<Vec<_>>());
-    Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results))
+    let counted: Vec<portal_store::TrialResult> = trials.iter().map(portal_store::Trial::result).collect();
+    let results = crate::results::stats::results(&counted);
+    let breakdown = crate::results::breakdown::by_condition(&counted, &grid_of(&trials));
+    Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results, breakdown))
+}
+
+/// The conditions a submission's trials ran on, by grid position.
+pub fn grid_of(trials: &[portal_store::Trial]) -> std::collections::HashMap<i64, portal_store::TrialCondition> {
+    trials
+        .iter()
+        .map(|t| {
+            let c = portal_store::TrialCondition {
+                id: 0,
+                task: t.task.clone(),
+                position: t.position,
+                split: t.split.clone(),
+                target: t.target.clone(),
+                material: t.material.clone(),
+                location: t.location.clone(),
+                seed: t.seed,
+            };
+            (t.position, c)
+        })
+        .collect()
 }

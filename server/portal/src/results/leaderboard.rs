@@ -59,6 +59,8 @@ pub struct Board {
     pub withdrawn: Vec<Entry>,
     /// Every entry's trials, for ranking a viewer's own board.
     trials: HashMap<i64, Vec<TrialResult>>,
+    /// The task's trial conditions by grid position, for breakdowns.
+    grid: HashMap<i64, portal_store::TrialCondition>,
 }
 
 /// The ranked views one viewer sees: the public board, or, for the owner of private entries
@@ -139,6 +141,11 @@ impl Board {
         }
         let (all, best) = rank_views(self.all.iter().chain(theirs).cloned().collect(), &self.trials);
         Ranked { all: all.into(), best: best.into(), personal: true }
+    }
+
+    /// An entry's results by condition factor (empty for one not on this board).
+    pub fn breakdown(&self, submission_id: i64) -> Vec<portal_protocol::api::FactorStats> {
+        self.trials.get(&submission_id).map(|t| super::breakdown::by_condition(t, &self.grid)).unwrap_or_default()
     }
 
     /// The withdrawn entries `viewer` may see: all of them for admins, none for others.
@@ -265,6 +272,7 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
         s.offline_set = None;
     }
     let results = store.trial_results(task, cell_class).await?;
+    let grid = store.trial_grid(task).await?.into_iter().map(|c| (c.position, c)).collect();
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let mut trials: HashMap<i64, Vec<TrialResult>> = HashMap::new();
     for t in results {
@@ -297,6 +305,7 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
         private,
         withdrawn,
         trials,
+        grid,
     })
 }
 

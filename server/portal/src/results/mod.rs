@@ -1,6 +1,7 @@
 //! Results: per-submission aggregates, the per-task leaderboard with paired-comparison ranks,
 //! its CSV export and SVG chart (`docs/leaderboard.md`).
 
+pub mod breakdown;
 pub mod chart;
 pub mod csv;
 pub mod leaderboard;

@@ -74,6 +74,7 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/", Public, get(pages::home))
         .add(M::GET, "/leaderboard", Public, get(pages::leaderboard))
         .add(M::GET, "/leaderboard/{task}", Public, get(results::page))
+        .add(M::GET, "/compare", Public, get(results::compare_page))
         .add(M::GET, "/leaderboard/{task}/chart.svg", Public, get(results::chart_svg))
         .add(M::GET, "/submit", signed_in, get(submissions::submit_page))
         // Public routes that check per submission: baselines are public, others their owner's.
@@ -147,6 +148,7 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/submissions/{id}/events", Public, get(results::events))
         .add(M::GET, "/api/v1/trials/{id}/video", Public, get(results::video))
         .add(M::GET, "/api/v1/leaderboard/{task}", Public, get(results::api))
+        .add(M::GET, "/api/v1/compare", Public, get(results::compare_api))
         .add(M::GET, "/api/v1/boards", Public, get(results::boards))
         .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
         .add(M::POST, "/api/v1/submissions/{id}/withdraw", signed_in, post(submissions::withdraw))

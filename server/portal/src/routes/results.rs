@@ -21,6 +21,8 @@ use crate::results::{Entry, Sort, View, chart, csv};
 use crate::views::entry_view;
 
 const PAGE_SIZE: usize = 50;
+/// Entries side by side in the page's breakdown table (more would not fit a screen).
+const BREAKDOWN_ENTRIES: usize = 4;
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -190,6 +192,18 @@ pub async fn page(
         rows: shown.iter().map(|e| entry_view(e, viewer)).collect(),
         personal: ranked.personal,
         withdrawn: board.withdrawn_for(viewer).iter().map(|e| entry_view(e, viewer)).collect(),
+        breakdown: portal_web::pages::BoardBreakdown::new(
+            shown
+                .iter()
+                .take(BREAKDOWN_ENTRIES)
+                .map(|e| (format!("{} {}", chart::rank_label(e), e.row.name), board.breakdown(e.row.submission_id)))
+                .collect(),
+        ),
+        comparable: shown
+            .iter()
+            .filter(|e| e.visible_to(viewer))
+            .map(|e| (e.row.submission_id, format!("{} {}", chart::rank_label(e), e.row.name)))
+            .collect(),
         total,
         page,
         pages,
@@ -372,4 +386,34 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
     let mut res = Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response();
     res.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
     Ok(res)
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompareQuery {
+    a: i64,
+    b: i64,
+}
+
+/// Two entries of one board trial by trial, with the paired sign test the ranking uses.
+#[utoipa::path(get, path = "/api/v1/compare", tag = "results",
+    params(("a" = i64, Query, description = "a submission id"), ("b" = i64, Query, description = "another of the same board")),
+    responses((status = 200, body = portal_protocol::api::Comparison), (status = 404, body = portal_protocol::api::ErrorBody),
+               (status = 422, body = portal_protocol::api::ErrorBody, description = "the same entry twice, or entries of different boards")))]
+pub async fn compare_api(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    QueryParams(q): QueryParams<CompareQuery>,
+) -> AppResult<axum::Json<portal_protocol::api::Comparison>> {
+    Ok(axum::Json(crate::results::breakdown::compare(app.store.as_ref(), ctx.user(), q.a, q.b).await?))
+}
+
+/// `GET /compare?a=&b=`.
+pub async fn compare_page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    QueryParams(q): QueryParams<CompareQuery>,
+) -> AppResult<portal_web::pages::ComparePage> {
+    let c = crate::results::breakdown::compare(app.store.as_ref(), ctx.user(), q.a, q.b).await?;
+    Ok(crate::views::compare_page(ctx.layout(format!("Compare {} and {}", c.a.name, c.b.name)), &c))
 }

@@ -198,6 +198,20 @@ pub async fn page(
         (portal_protocol::EntryVisibility::Public, None) => "public: on the leaderboard with its trials and videos once finished".into(),
     };
     let may_withdraw = may_cancel && sub.baseline.is_none() && sub.is_public_entry();
+    // Finished entries compare with the others of their board the viewer may open.
+    let compare_with = if sub.state == portal_protocol::SubmissionState::Finished {
+        let board = app.leaderboards.get(app.store.as_ref(), &sub.task, &sub.cell_class).await?;
+        let ranked = board.for_viewer(ctx.user());
+        ranked
+            .entries(crate::results::View::All)
+            .iter()
+            .filter(|e| e.row.submission_id != sub.id && e.visible_to(ctx.user()))
+            .take(100)
+            .map(|e| (e.row.submission_id, format!("{} {}", crate::results::chart::rank_label(e), e.row.name)))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let shown_as = if let Some(b) = &sub.baseline {
         format!("{} (built-in {b} baseline)", crate::results::leaderboard::BASELINE_SUBMITTER)
     } else if sub.anonymous {
@@ -228,6 +242,8 @@ pub async fn page(
         may_cancel,
         visibility,
         may_withdraw,
+        compare_with,
+        breakdown: portal_web::pages::BreakdownRow::rows(&status.breakdown),
         shown_as,
         offline,
         results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
