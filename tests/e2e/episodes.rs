@@ -200,6 +200,24 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
         portal_store::now_millis()
     ))
     .await;
+    // The robot's page pages its recordings: 25 at a time, newest first, no row twice.
+    let admin_browser = t.session_for(&admin).await;
+    let rows = |html: &str| -> Vec<String> {
+        let table = html.split("id=\"robot-episodes\"").nth(1).unwrap().split("</table>").next().unwrap();
+        table.split("/api/v1/episodes/").skip(1).map(|s| s.split('/').next().unwrap().to_owned()).collect()
+    };
+    let (_, first) = admin_browser.get_text(&format!("/admin/robots/{}", robot.id)).await;
+    let older =
+        first.split("id=\"episodes-older\"").next().unwrap().rsplit("href=\"").next().unwrap().split('"').next().unwrap().to_owned();
+    let (_, second) = admin_browser.get_text(&older).await;
+    let (a, b) = (rows(&first), rows(&second));
+    assert_eq!((a.len(), b.len()), (25, 25), "{older}");
+    assert_eq!(a[0], "bulk-10000", "newest first");
+    assert!(a.iter().all(|id| !b.contains(id)), "pages do not overlap");
+    assert_eq!(b[0], "bulk-9975");
+    assert!(second.contains("← Newest"));
+    assert_eq!(admin_browser.get(&format!("/admin/robots/{}?episodes_after=nonsense", robot.id)).await.status(), StatusCode::BAD_REQUEST);
+
     // Freeze a validation set of the one real demonstration (releases freeze theirs; see
     // `datasets::the_starter_release_is_recorded_published_and_becomes_the_offline_set`).
     let set = t.store().freeze_validation_set("pouring", &[(episode.id.clone(), episode.sha256.clone())]).await.unwrap();

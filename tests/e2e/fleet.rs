@@ -4,9 +4,9 @@
 
 use std::time::{Duration, Instant};
 
+use portal_protocol::Task;
 use portal_protocol::api::{RobotInfo, RobotStatus};
 use portal_protocol::worker::{CheckOutcome, EpisodeConditions};
-use portal_protocol::{CellClass, Task};
 use portal_sim::camera::RgbdFrame;
 use portal_store::NewSubmission;
 use portal_worker::{Action, Measured, Observation, Robot, RobotDescription, RobotError};
@@ -95,25 +95,7 @@ async fn a_hundred_workers_reconnect_after_a_restart_and_no_trial_is_leased_twic
     let system = t.create_user("fleet-owner@example.org", portal_protocol::Role::Researcher).await;
     let mut subs = Vec::new();
     for controller in ["zero", "random"] {
-        let new = NewSubmission {
-            user_id: system.id,
-            task: "pouring".into(),
-            cell_class: CellClass::sim_default(),
-            name: format!("fleet {controller}"),
-            method: "built-in baseline".into(),
-            representation: "none".into(),
-            description: String::new(),
-            paper_url: String::new(),
-            code_url: String::new(),
-            anonymous: false,
-            visibility: portal_protocol::EntryVisibility::Public,
-            baseline: Some(controller.into()),
-            package_key: None,
-            package_sha256: String::new(),
-            package_bytes: 0,
-            manifest: "{}".into(),
-            inference_ms: None,
-        };
+        let new = NewSubmission { name: format!("fleet {controller}"), ..baseline_submission(system.id, controller) };
         subs.push(t.store().create_submission(new, None, portal_store::now_millis()).await.unwrap().id);
     }
     t.server.as_ref().unwrap().state.scheduler_wake.notify_one();

@@ -270,3 +270,27 @@ pub fn python_with(modules: &str, required_by: &str, install: &str) -> Option<st
     }
     Some(python)
 }
+
+/// A built-in baseline's submission (no package) of `controller` on the simulated pouring
+/// board, owned by `user_id`.
+pub fn baseline_submission(user_id: i64, controller: &str) -> portal_store::NewSubmission {
+    portal_store::NewSubmission {
+        user_id,
+        task: "pouring".into(),
+        cell_class: portal_protocol::CellClass::sim_default(),
+        name: format!("baseline {controller}"),
+        method: "built-in baseline".into(),
+        representation: "none".into(),
+        description: String::new(),
+        paper_url: String::new(),
+        code_url: String::new(),
+        anonymous: false,
+        visibility: portal_protocol::EntryVisibility::Public,
+        baseline: Some(controller.into()),
+        package_key: None,
+        package_sha256: String::new(),
+        package_bytes: 0,
+        manifest: "{}".into(),
+        inference_ms: None,
+    }
+}

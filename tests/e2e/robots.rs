@@ -284,6 +284,12 @@ async fn a_failed_self_check_quarantines_until_an_admin_clears_it() {
     wait_status(&t, id, RobotStatus::Quarantined).await;
     let (_, admin_home) = a.get_text("/admin").await;
     assert!(admin_home.contains("checked") && admin_home.contains("quarantined"), "admins are alerted");
+    // The dashboard counts the quarantine of the last 24 hours and shows the failed check.
+    let quarantines = admin_home.split("id=\"stat-quarantines\"><span class=\"n\">").nth(1).unwrap();
+    assert!(quarantines.starts_with("1<"), "one quarantine today");
+    let robots = admin_home.split("id=\"dashboard-robots\"").nth(1).unwrap();
+    assert!(robots.contains("class=\"check-failed\"") && robots.contains("failed "), "the last self-check, failed");
+    assert!(admin_home.contains("id=\"quarantines\"") && admin_home.contains("self-check failed"));
     let (_, page) = a.get_text(&format!("/admin/robots/{id}")).await;
     assert!(page.contains("camera: FAILED (frame is all black)"), "the failure is explained");
     let alert = tokio::time::timeout(Duration::from_secs(10), alerts.recv()).await.expect("a webhook alert").unwrap();

@@ -449,6 +449,46 @@ async fn admins_see_the_queue_and_grid_and_requeue_a_trial() {
         queue.contains("queued &#60;one&#62;") && queue.contains("r@example.org") && queue.contains("0 of 36 trials done"),
         "escaped and listed: {queue}"
     );
+    // The queue lists active submissions by default, filters, and pages older ones.
+    let done = submit(&t, &token, "cancelled one").await;
+    assert_eq!(t.api(&token).post(t.url(&format!("/api/v1/submissions/{done}/cancel"))).send().await.unwrap().status(), 200);
+    let (_, active) = browser.get_text("/admin/queue").await;
+    assert!(active.contains(&format!("id=\"submission-{id}\"")) && !active.contains(&format!("id=\"submission-{done}\"")));
+    let (_, all) = browser.get_text("/admin/queue?show=all").await;
+    assert!(all.contains(&format!("id=\"submission-{done}\"")));
+    let (_, pouring) = browser.get_text("/admin/queue?show=all&task=pouring").await;
+    assert!(!pouring.contains(&format!("id=\"submission-{id}\"")), "task filter");
+    let (_, nobody) = browser.get_text("/admin/queue?owner=nobody%40example.org").await;
+    assert!(nobody.contains("id=\"queue-empty\""), "an unknown owner matches nothing");
+    let (_, theirs) = browser.get_text("/admin/queue?owner=R%40Example.org").await;
+    assert!(theirs.contains(&format!("id=\"submission-{id}\"")), "owner filter, any case");
+    assert_eq!(browser.get("/admin/queue?task=juggling").await.status(), reqwest::StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(browser.get("/admin/queue?show=everything").await.status(), reqwest::StatusCode::BAD_REQUEST);
+    for i in 0..26 {
+        let new = portal_store::NewSubmission { name: format!("old {i}"), baseline: None, ..baseline_submission(admin.id, "zero") };
+        let old = t.store().create_submission(new, None, portal_store::now_millis()).await.unwrap();
+        t.store().cancel_submission(old.id, portal_store::AuditActor::CLI).await.unwrap();
+    }
+    let (_, first_page) = browser.get_text("/admin/queue?show=all").await;
+    assert_eq!(first_page.matches("class=\"queue-entry\"").count(), 25);
+    let older = first_page
+        .split("rel=\"next\"")
+        .next()
+        .unwrap()
+        .rsplit("href=\"")
+        .next()
+        .unwrap()
+        .split('"')
+        .next()
+        .unwrap()
+        .replace("&#38;", "&")
+        .replace("&amp;", "&");
+    let (_, second_page) = browser.get_text(&older).await;
+    assert!(
+        second_page.contains(&format!("id=\"submission-{id}\"")) && second_page.contains(&format!("id=\"submission-{done}\"")),
+        "{older}"
+    );
+    assert!(!second_page.contains("old 25"), "no row on both pages");
 
     let res = browser.submit("/admin/queue", &format!("/admin/queue/{id}/priority"), &[("priority", "5")]).await;
     assert_eq!(res.status(), reqwest::StatusCode::SEE_OTHER);
@@ -461,14 +501,30 @@ async fn admins_see_the_queue_and_grid_and_requeue_a_trial() {
     let first = cell.next_trial(Duration::from_secs(10)).await.unwrap();
     cell.finish(&first, 10.0).await;
     let second = cell.next_trial(Duration::from_secs(10)).await.unwrap();
-    // Re-queue the finished first trial: it is leased again after the one in flight.
-    let res = browser.submit("/admin/queue", &format!("/admin/trials/{}/requeue", first.trial_id), &[]).await;
+    // Re-queueing the finished first trial asks first, naming the result it overwrites; it is
+    // leased again after the one in flight only once confirmed.
+    let requeue = format!("/admin/trials/{}/requeue", first.trial_id);
+    let res = browser.submit("/admin/queue", &requeue, &[]).await;
+    assert_eq!(res.status(), reqwest::StatusCode::OK);
+    let ask = res.text().await.unwrap();
+    assert!(ask.contains("id=\"requeue-loses\"") && ask.contains("10.0 g") && ask.contains("name=\"confirm\" value=\"yes\""), "{ask}");
+    assert_eq!(t.store().trial(first.trial_id).await.unwrap().unwrap().state, portal_protocol::TrialState::Finished, "nothing changed yet");
+    let res = browser.submit("/admin/queue", &requeue, &[("confirm", "yes")]).await;
     assert_eq!(res.status(), reqwest::StatusCode::SEE_OTHER);
     cell.finish(&second, 10.0).await;
     let again = cell.next_trial(Duration::from_secs(10)).await.unwrap();
     assert_eq!(again.trial_id, first.trial_id);
     let audit: Vec<String> = t.store().audit_log(10).await.unwrap().into_iter().map(|e| e.action).collect();
     assert!(audit.contains(&"trial.requeue".to_owned()) && audit.contains(&"submission.priority".to_owned()), "{audit:?}");
+    // The dashboard: what waits and since when, what runs, the robots and the recent uploads.
+    let (_, home) = browser.get_text("/admin").await;
+    let stat = |id: &str| home.split(&format!("id=\"{id}\"><span class=\"n\">")).nth(1).unwrap().split('<').next().unwrap().to_owned();
+    assert_eq!(stat("stat-running"), "1", "the re-queued trial runs");
+    assert_eq!(stat("stat-queued"), "34");
+    assert!(home.contains("oldest since"), "when the oldest waiting submission arrived");
+    let uploads = home.split("id=\"recent-uploads\"").nth(1).unwrap();
+    assert!(uploads.contains("old 25") && uploads.contains("old 18") && !uploads.contains("old 17"), "the 8 newest uploads");
+    assert!(home.split("id=\"dashboard-robots\"").nth(1).unwrap().contains(">cell</a>"));
     t.stop().await;
 }
 

@@ -255,6 +255,14 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     let w = admin_board.withdrawn.iter().find(|r| r.submission_id == created.id).expect("admins see the withdrawn entry");
     assert_eq!((w.rank, w.trials), (0, 36));
     assert!(admin_board.rows.iter().all(|r| r.submission_id != created.id));
+
+    // The robot pages link each trial's recording to its submission.
+    let trial_robot = t.store().trials(created.id).await.unwrap()[0].robot_id.unwrap();
+    let (_, robot_page) = t.session_for(&admin).await.get_text(&format!("/admin/robots/{trial_robot}")).await;
+    assert!(
+        robot_page.contains(&format!("<a href=\"/submissions/{}\" class=\"trial-of\">", created.id)),
+        "trial episodes link to their submission"
+    );
     t.stop().await;
 }
 

@@ -144,6 +144,32 @@ pub struct AdminHomePage {
     pub recent: Vec<AuditRow>,
     /// Robots taken out of service by a failed self-check (or an admin), needing attention.
     pub alerts: Vec<RobotRow>,
+    /// Trials waiting for a cell and running now.
+    pub queued: i64,
+    pub running: i64,
+    /// "since 07:12 UTC (34 min)", or empty when nothing waits.
+    pub oldest_waiting: String,
+    /// Robots per status, e.g. ("idle", 3), every status with at least one.
+    pub robots_by_status: Vec<(String, usize)>,
+    /// Every robot with its last self-check: (row, "passed 2026-12-17 07:00 UTC", passed).
+    pub robots: Vec<(RobotRow, String, bool)>,
+    /// In the last 24 hours.
+    pub policy_failures: i64,
+    pub robot_faults: i64,
+    /// Quarantines in the last 24 hours: (robot id, robot name, when, why).
+    pub quarantines: Vec<(i64, String, String, String)>,
+    pub uploads: Vec<UploadRow>,
+}
+
+/// A recent upload on the admin dashboard.
+#[derive(Debug, Clone)]
+pub struct UploadRow {
+    pub id: i64,
+    pub name: String,
+    pub owner: String,
+    pub task: String,
+    pub state: String,
+    pub created: String,
 }
 
 #[derive(Template, WebTemplate)]
@@ -233,6 +259,8 @@ pub struct EpisodeRow {
     pub duration: String,
     pub size: String,
     pub qa: String,
+    /// The trial's submission, for an evaluation recording.
+    pub submission: Option<i64>,
 }
 
 #[derive(Template, WebTemplate)]
@@ -243,6 +271,9 @@ pub struct AdminRobotPage {
     pub last_self_check: String,
     pub events: Vec<EventRow>,
     pub episodes: Vec<EpisodeRow>,
+    /// The newest episodes, and the next page of older ones.
+    pub episodes_first_href: Option<String>,
+    pub episodes_older_href: Option<String>,
     pub secret_once: Option<OneTimeSecret>,
 }
 
@@ -481,6 +512,8 @@ pub struct SubmissionPage {
 pub struct QueueTrialRow {
     pub id: i64,
     pub position: i64,
+    /// The reward, when it has one.
+    pub result: String,
     pub state: String,
     pub robot: String,
     pub attempts: i64,
@@ -506,6 +539,30 @@ pub struct QueueRow {
 pub struct AdminQueuePage {
     pub layout: Layout,
     pub submissions: Vec<QueueRow>,
+    /// Every submission, not only active ones.
+    pub all: bool,
+    /// The task filter ("" for every task), the tasks to choose from, and the owner filter.
+    pub task: String,
+    pub tasks: Vec<&'static str>,
+    pub owner: String,
+    pub first_page: bool,
+    pub first_href: String,
+    pub next_href: Option<String>,
+}
+
+/// Asks before a re-run overwrites a trial's result.
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/requeue.html")]
+pub struct RequeueConfirmPage {
+    pub layout: Layout,
+    pub trial_id: i64,
+    /// 1-based.
+    pub position: i64,
+    pub submission_id: i64,
+    pub submission: String,
+    pub conditions: String,
+    /// What the re-run overwrites, in words.
+    pub lost: Vec<String>,
 }
 
 #[derive(Debug, Clone)]

@@ -180,6 +180,7 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
         duration: format!("{:.1} s", e.duration_ms as f64 / 1000.0),
         size: format!("{:.1} KiB", e.bytes as f64 / 1024.0),
         qa: if e.qa_status == portal_protocol::QaStatus::Passed { "passed".into() } else { format!("failed: {}", e.qa_detail) },
+        submission: None,
     }
 }
 
@@ -352,6 +353,17 @@ pub fn submission_status(
 }
 
 pub use portal_protocol::time::format as iso_time;
+
+/// A duration as people say it: "45 s", "12 min", "3 h 5 min", "2 d 4 h".
+pub fn age(ms: i64) -> String {
+    let s = ms.max(0) / 1000;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min", s / 60),
+        3600..86_400 => format!("{} h {} min", s / 3600, s % 3600 / 60),
+        _ => format!("{} d {} h", s / 86_400, s % 86_400 / 3600),
+    }
+}
 
 /// `1.2 MiB`, for sizes on pages.
 pub fn fmt_bytes(n: i64) -> String {

@@ -87,6 +87,15 @@ pub trait EvaluationStore: Send + Sync {
     async fn open_board(&self, task: &str, cell_class: &CellClass, actor: AuditActor) -> StoreResult<Board>;
     /// Every open board, by task and class.
     async fn boards(&self) -> StoreResult<Vec<Board>>;
+    /// What the admin dashboard shows of the queue at `now`: trials waiting and running, when
+    /// the oldest waiting one's submission arrived, and trials that failed since `since`.
+    async fn queue_overview(&self, since: i64) -> StoreResult<QueueOverview>;
+    /// A page of submissions for the admin queue, newest first: `active` only queued and
+    /// running ones; `task` and `user_id` narrow it; `before` is the last id of the previous
+    /// page (keyset paging).
+    async fn submissions_page(&self, filter: &SubmissionFilter) -> StoreResult<Vec<Submission>>;
+    /// The trials that recorded these episodes: (episode id, trial id, submission id).
+    async fn trials_of_episodes(&self, episode_ids: &[String]) -> StoreResult<Vec<(String, i64, i64)>>;
     /// The board's built-in baseline submissions, in any state.
     async fn baselines(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
 }
@@ -455,6 +464,56 @@ impl EvaluationStore for SqlStore {
         audit_insert(&mut tx, actor, "submission.cancel", &format!("submission #{id}"), "", now).await?;
         tx.commit().await?;
         Ok((sub, robots))
+    }
+
+    async fn queue_overview(&self, since: i64) -> StoreResult<QueueOverview> {
+        let (queued, running, oldest): (i64, i64, Option<i64>) = sql("SELECT \
+             (SELECT COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
+               WHERE t.state = 'queued' AND s.state IN ('queued', 'running')), \
+             (SELECT COUNT(*) FROM trials WHERE state = 'running'), \
+             (SELECT MIN(s.created_at) FROM submissions s WHERE s.state IN ('queued', 'running') \
+               AND EXISTS (SELECT 1 FROM trials t WHERE t.submission_id = s.id AND t.state = 'queued'))")
+        .fetch_one(&self.db)
+        .await?;
+        let (failed, faults): (i64, i64) = sql("SELECT \
+             (SELECT COUNT(*) FROM trials WHERE state = 'failed' AND finished_at >= $1), \
+             (SELECT COUNT(*) FROM trials WHERE state = 'robot_fault' AND finished_at >= $1)")
+        .bind(since)
+        .fetch_one(&self.db)
+        .await?;
+        Ok(QueueOverview { queued, running, oldest_queued_since: oldest, policy_failures: failed, robot_faults: faults })
+    }
+
+    async fn submissions_page(&self, f: &SubmissionFilter) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions \
+             WHERE ($1 = 0 OR state IN ('queued', 'running', 'validating')) AND ($2 IS NULL OR task = $2) \
+               AND ($3 IS NULL OR user_id = $3) AND ($4 IS NULL OR id < $4) \
+             ORDER BY id DESC LIMIT $5"
+        ))
+        .bind(i64::from(f.active))
+        .bind(&f.task)
+        .bind(f.user_id)
+        .bind(f.before)
+        .bind(f.limit)
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn trials_of_episodes(&self, episode_ids: &[String]) -> StoreResult<Vec<(String, i64, i64)>> {
+        if episode_ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        // Placeholders only: the ids themselves are bound.
+        let marks: Vec<String> = (1..=episode_ids.len()).map(|i| format!("${i}")).collect();
+        let text = format!("SELECT episode_id, id, submission_id FROM trials WHERE episode_id IN ({})", marks.join(", "));
+        let mut q = sql(sqlx::AssertSqlSafe(text));
+        for id in episode_ids {
+            q = q.bind(id);
+        }
+        Ok(q.fetch_all(&self.db).await?)
     }
 
     async fn set_submission_priority(&self, id: i64, priority: i64, actor: AuditActor) -> StoreResult<Submission> {

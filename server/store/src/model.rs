@@ -335,6 +335,31 @@ pub struct NewSubmission {
     pub inference_ms: Option<f64>,
 }
 
+/// The queue as the admin dashboard shows it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct QueueOverview {
+    /// Trials waiting for a cell, of active submissions.
+    pub queued: i64,
+    pub running: i64,
+    /// When the oldest submission with a waiting trial arrived.
+    pub oldest_queued_since: Option<i64>,
+    /// Trials the policy failed, and robot faults, since the overview's `since`.
+    pub policy_failures: i64,
+    pub robot_faults: i64,
+}
+
+/// Which submissions a page of the admin queue lists.
+#[derive(Debug, Clone, Default)]
+pub struct SubmissionFilter {
+    /// Queued, running or validating only.
+    pub active: bool,
+    pub task: Option<String>,
+    pub user_id: Option<i64>,
+    /// Ids below this one (the previous page's last).
+    pub before: Option<i64>,
+    pub limit: i64,
+}
+
 /// Limits on a user's submissions; `None` for admins.
 #[derive(Debug, Clone, Copy)]
 pub struct Quota {

@@ -33,6 +33,10 @@ pub trait RobotStore: Send + Sync {
     async fn record_robot_event(&self, id: i64, kind: &str, detail: &str) -> StoreResult<()>;
     /// Newest first.
     async fn robot_events(&self, id: i64, limit: i64) -> StoreResult<Vec<RobotEvent>>;
+    /// Every robot's events of `kinds` since `since`, newest first.
+    async fn recent_robot_events(&self, kinds: &[&str], since: i64, limit: i64) -> StoreResult<Vec<RobotEvent>>;
+    /// Each robot's latest self-check (passed or failed), if it ever had one.
+    async fn last_self_checks(&self) -> StoreResult<Vec<RobotEvent>>;
 }
 
 #[async_trait]
@@ -204,6 +208,34 @@ impl RobotStore for SqlStore {
              WHERE robot_id = $1 ORDER BY id DESC LIMIT $2")
         .bind(id)
         .bind(limit)
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn recent_robot_events(&self, kinds: &[&str], since: i64, limit: i64) -> StoreResult<Vec<RobotEvent>> {
+        let mut events: Vec<RobotEvent> = Vec::new();
+        // One indexed query per kind (a handful), merged: no dialect-specific array binding.
+        for kind in kinds {
+            let mut some: Vec<RobotEvent> = sql("SELECT id, robot_id, kind, detail, created_at FROM robot_events \
+                 WHERE kind = $1 AND created_at >= $2 ORDER BY id DESC LIMIT $3")
+            .bind(*kind)
+            .bind(since)
+            .bind(limit)
+            .fetch_all(&self.db)
+            .await?;
+            events.append(&mut some);
+        }
+        events.sort_by_key(|e| std::cmp::Reverse(e.id));
+        events.truncate(limit.max(0) as usize);
+        Ok(events)
+    }
+
+    async fn last_self_checks(&self) -> StoreResult<Vec<RobotEvent>> {
+        // The kinds `record_self_check` writes.
+        Ok(sql("SELECT e.id, e.robot_id, e.kind, e.detail, e.created_at FROM robot_events e \
+             WHERE e.id = (SELECT MAX(x.id) FROM robot_events x \
+                           WHERE x.robot_id = e.robot_id AND x.kind IN ('self_check_passed', 'self_check_failed')) \
+             ORDER BY e.robot_id")
         .fetch_all(&self.db)
         .await?)
     }

@@ -51,11 +51,11 @@ pub fn cursor_of(e: &Episode) -> String {
     format!("{}.{}", e.created_at, e.id)
 }
 
-fn parse_cursor(c: &str) -> AppResult<(i64, String)> {
+pub fn parse_cursor(c: &str) -> AppResult<(i64, String)> {
     let bad = || AppError::BadRequest("`cursor` is not one this server gave out; start again without it".into());
     let (at, id) = c.split_once('.').ok_or_else(bad)?;
     let at = at.parse::<i64>().map_err(|_| bad())?;
-    if id.is_empty() || id.len() > 64 || !id.bytes().all(|b| b.is_ascii_hexdigit() || b == b'-') {
+    if id.is_empty() || id.len() > 64 || !id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-') {
         return Err(bad());
     }
     Ok((at, id.to_owned()))

@@ -13,17 +13,48 @@ use crate::error::{AppError, AppResult};
 use crate::extract::{PageForm, PathParams};
 use crate::views;
 
+/// What needs attention: the queue, robots by status with their last self-check, failures
+/// and quarantines in the last 24 hours, recent uploads and admin actions.
 pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminHomePage> {
-    let users = app.store.list_users().await?;
-    let recent = app.store.audit_log(10).await?;
+    let store = app.store.as_ref();
+    let users = store.list_users().await?;
+    let recent = store.audit_log(10).await?;
     let now = portal_store::now_millis();
-    let alerts = app
-        .store
-        .robots()
-        .await?
+    let day_ago = now - 24 * 3600 * 1000;
+    let robots = store.robots().await?;
+    let alerts = robots
         .iter()
         .filter(|r| r.hold() == Some(portal_store::Hold::Quarantined))
         .map(|r| views::robot_row(r, now, app.robot_stale_after_ms()))
+        .collect();
+    let queue = store.queue_overview(day_ago).await?;
+    let checks: std::collections::HashMap<i64, portal_store::RobotEvent> =
+        store.last_self_checks().await?.into_iter().map(|e| (e.robot_id, e)).collect();
+    let names: std::collections::HashMap<i64, &str> = robots.iter().map(|r| (r.id, r.name.as_str())).collect();
+    let emails: std::collections::HashMap<i64, &str> = users.iter().map(|u| (u.id, u.email.as_str())).collect();
+    let rows: Vec<portal_web::pages::RobotRow> = robots.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect();
+    let mut by_status: Vec<(String, usize)> = Vec::new();
+    for r in &rows {
+        match by_status.iter_mut().find(|(s, _)| *s == r.status) {
+            Some((_, n)) => *n += 1,
+            None => by_status.push((r.status.clone(), 1)),
+        }
+    }
+    by_status.sort();
+    let uploads = store
+        .submissions(None, 30)
+        .await?
+        .into_iter()
+        .filter(|s| s.baseline.is_none())
+        .take(8)
+        .map(|s| portal_web::pages::UploadRow {
+            id: s.id,
+            owner: emails.get(&s.user_id).map(|e| e.to_string()).unwrap_or_else(|| format!("user #{}", s.user_id)),
+            name: s.name,
+            task: s.task,
+            state: s.state.to_string(),
+            created: portal_web::fmt_time(s.created_at),
+        })
         .collect();
     Ok(AdminHomePage {
         layout: ctx.layout("Admin"),
@@ -33,6 +64,35 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
         disabled: users.iter().filter(|u| u.disabled).count(),
         recent: recent.iter().map(views::audit_row).collect(),
         alerts,
+        queued: queue.queued,
+        running: queue.running,
+        oldest_waiting: queue
+            .oldest_queued_since
+            .map(|t| format!("since {} ({})", portal_web::fmt_time(t), views::age(now - t)))
+            .unwrap_or_default(),
+        robots_by_status: by_status,
+        robots: robots
+            .iter()
+            .zip(rows)
+            .map(|(r, row)| match checks.get(&r.id) {
+                Some(e) => {
+                    let passed = e.kind == "self_check_passed";
+                    let what = if passed { "passed" } else { "failed" };
+                    let detail = if e.detail.is_empty() { String::new() } else { format!(": {}", e.detail) };
+                    (row, format!("{what} {}{detail}", portal_web::fmt_time(e.created_at)), passed)
+                }
+                None => (row, "never".into(), true),
+            })
+            .collect(),
+        policy_failures: queue.policy_failures,
+        robot_faults: queue.robot_faults,
+        quarantines: store
+            .recent_robot_events(&["quarantined"], day_ago, 20)
+            .await?
+            .into_iter()
+            .map(|e| (e.robot_id, names.get(&e.robot_id).unwrap_or(&"?").to_string(), portal_web::fmt_time(e.created_at), e.detail))
+            .collect(),
+        uploads,
     })
 }
 

@@ -118,7 +118,23 @@ pub async fn register(State(app): State<AppState>, ctx: RequestContext, CurrentU
     }
 }
 
-async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Option<OneTimeSecret>) -> AppResult<AdminRobotPage> {
+/// Episodes per page of a robot's page.
+const EPISODE_PAGE: i64 = 25;
+
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotPageQuery {
+    /// The cursor of the previous page's last episode.
+    episodes_after: Option<String>,
+}
+
+async fn detail(
+    app: &AppState,
+    ctx: &RequestContext,
+    id: i64,
+    secret_once: Option<OneTimeSecret>,
+    q: RobotPageQuery,
+) -> AppResult<AdminRobotPage> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let events = app.store.robot_events(id, 200).await?;
     let last_self_check = events
@@ -133,24 +149,39 @@ async fn detail(app: &AppState, ctx: &RequestContext, id: i64, secret_once: Opti
             )
         })
         .unwrap_or_else(|| "never".into());
+    let after = q.episodes_after.as_deref().map(crate::datasets::catalogue::parse_cursor).transpose()?;
+    let filter = portal_store::EpisodeFilter { robot_id: Some(id), after, limit: EPISODE_PAGE + 1, ..Default::default() };
+    let episodes = app.store.episodes(filter).await?;
+    // Evaluation recordings link to the submission whose trial they are.
+    let ids: Vec<String> = episodes.iter().filter(|e| e.source == portal_protocol::EpisodeSource::Policy).map(|e| e.id.clone()).collect();
+    let trials: std::collections::HashMap<String, i64> =
+        app.store.trials_of_episodes(&ids).await?.into_iter().map(|(episode, _, submission)| (episode, submission)).collect();
     Ok(AdminRobotPage {
         layout: ctx.layout(format!("Robot {}", robot.name)),
         robot: views::robot_row(&robot, now_millis(), app.robot_stale_after_ms()),
         last_self_check,
         events: events.iter().map(views::event_row).collect(),
-        episodes: app
-            .store
-            .episodes(portal_store::EpisodeFilter { robot_id: Some(id), limit: 50, ..Default::default() })
-            .await?
+        episodes_first_href: q.episodes_after.is_some().then(|| format!("/admin/robots/{id}#episodes")),
+        episodes_older_href: (episodes.len() as i64 > EPISODE_PAGE)
+            .then(|| episodes.get(EPISODE_PAGE as usize - 1))
+            .flatten()
+            .map(|e| format!("/admin/robots/{id}?episodes_after={}#episodes", crate::datasets::catalogue::cursor_of(e))),
+        episodes: episodes
             .iter()
-            .map(views::episode_row)
+            .take(EPISODE_PAGE as usize)
+            .map(|e| portal_web::pages::EpisodeRow { submission: trials.get(&e.id).copied(), ..views::episode_row(e) })
             .collect(),
         secret_once,
     })
 }
 
-pub async fn admin_detail(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<AdminRobotPage> {
-    detail(&app, &ctx, id, None).await
+pub async fn admin_detail(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(id): PathParams<i64>,
+    crate::extract::QueryParams(q): crate::extract::QueryParams<RobotPageQuery>,
+) -> AppResult<AdminRobotPage> {
+    detail(&app, &ctx, id, None, q).await
 }
 
 pub async fn rotate_token(
@@ -162,7 +193,7 @@ pub async fn rotate_token(
     let (robot, secret) = robots::rotate_token(app.store.as_ref(), AuditActor::user(me.id), id).await?;
     app.workers.send(id, Command::Close(worker::close::REVOKED, "the robot token was revoked".into()));
     let issued = OneTimeSecret::robot_token(&robot.name, secret);
-    Ok(no_store(detail(&app, &ctx, id, Some(issued)).await?))
+    Ok(no_store(detail(&app, &ctx, id, Some(issued), RobotPageQuery::default()).await?))
 }
 
 #[derive(serde::Deserialize)]

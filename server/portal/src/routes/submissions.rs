@@ -317,16 +317,65 @@ pub async fn withdraw_form(
 
 // --- admin ---
 
-pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> AppResult<portal_web::pages::AdminQueuePage> {
-    let users: std::collections::HashMap<i64, String> = app.store.list_users().await?.into_iter().map(|u| (u.id, u.email)).collect();
+/// Submissions per page of the admin queue.
+const QUEUE_PAGE: i64 = 25;
+
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QueueQuery {
+    /// `active` (the default: queued, running, validating) or `all`.
+    show: Option<QueueShow>,
+    task: Option<String>,
+    /// The owner's e-mail address.
+    owner: Option<String>,
+    /// The last id of the previous page.
+    before: Option<i64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum QueueShow {
+    #[default]
+    Active,
+    All,
+}
+
+pub async fn admin_queue(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    crate::extract::QueryParams(q): crate::extract::QueryParams<QueueQuery>,
+) -> AppResult<portal_web::pages::AdminQueuePage> {
+    let users = app.store.list_users().await?;
+    let emails: std::collections::HashMap<i64, String> = users.iter().map(|u| (u.id, u.email.clone())).collect();
     let robots: std::collections::HashMap<i64, String> = app.store.robots().await?.into_iter().map(|r| (r.id, r.name)).collect();
+    let show = q.show.unwrap_or_default();
+    let task = match q.task.as_deref().map(str::trim).filter(|t| !t.is_empty()) {
+        Some(t) => Some(t.parse::<portal_protocol::Task>().map_err(|e| AppError::Invalid(format!("task: {e}")))?.to_string()),
+        None => None,
+    };
+    let owner = q.owner.as_deref().map(str::trim).filter(|o| !o.is_empty()).map(str::to_lowercase);
+    let user_id = match &owner {
+        // An address nobody has matches nothing (not everything).
+        Some(o) => Some(users.iter().find(|u| &u.email == o).map(|u| u.id).unwrap_or(-1)),
+        None => None,
+    };
+    let filter = portal_store::SubmissionFilter {
+        active: show == QueueShow::Active,
+        task: task.clone(),
+        user_id,
+        before: q.before,
+        limit: QUEUE_PAGE + 1,
+    };
+    let mut page = app.store.submissions_page(&filter).await?;
+    let more = page.len() as i64 > QUEUE_PAGE;
+    page.truncate(QUEUE_PAGE as usize);
     let mut rows = Vec::new();
-    for s in app.store.submissions(None, 200).await? {
+    for s in &page {
         let trials = app.store.trials(s.id).await?;
         let done = trials.iter().filter(|t| !t.state.is_open()).count();
         rows.push(portal_web::pages::QueueRow {
             id: s.id,
-            owner: users.get(&s.user_id).cloned().unwrap_or_else(|| format!("user #{}", s.user_id)),
+            owner: emails.get(&s.user_id).cloned().unwrap_or_else(|| format!("user #{}", s.user_id)),
             progress: format!("{done} of {} trials done", trials.len()),
             created: portal_web::fmt_time(s.created_at),
             active: s.is_active(),
@@ -340,17 +389,44 @@ pub async fn admin_queue(State(app): State<AppState>, ctx: RequestContext) -> Ap
                         .map(|r| robots.get(&r).cloned().unwrap_or_else(|| format!("robot #{r}")))
                         .unwrap_or_else(|| "—".into()),
                     attempts: t.attempts,
+                    result: t.reward_g.map(|r| format!("{r:.1} g")).unwrap_or_default(),
                     error: t.error,
                     state: t.state.to_string(),
                 })
                 .collect(),
-            name: s.name,
-            task: s.task,
+            name: s.name.clone(),
+            task: s.task.clone(),
             state: s.state.to_string(),
             priority: s.priority,
         });
     }
-    Ok(portal_web::pages::AdminQueuePage { layout: ctx.layout("Evaluation queue"), submissions: rows })
+    let link = |before: Option<i64>| {
+        let mut parts = Vec::new();
+        if show == QueueShow::All {
+            parts.push("show=all".to_owned());
+        }
+        if let Some(t) = &task {
+            parts.push(format!("task={t}"));
+        }
+        if let Some(o) = &owner {
+            parts.push(serde_urlencoded::to_string([("owner", o)]).unwrap_or_default());
+        }
+        if let Some(b) = before {
+            parts.push(format!("before={b}"));
+        }
+        if parts.is_empty() { "/admin/queue".to_owned() } else { format!("/admin/queue?{}", parts.join("&")) }
+    };
+    Ok(portal_web::pages::AdminQueuePage {
+        layout: ctx.layout("Evaluation queue"),
+        all: show == QueueShow::All,
+        task: task.clone().unwrap_or_default(),
+        tasks: portal_protocol::Task::ALL.iter().map(|t| t.as_str()).collect(),
+        owner: owner.clone().unwrap_or_default(),
+        first_page: q.before.is_none(),
+        first_href: link(None),
+        next_href: more.then(|| link(page.last().map(|s| s.id))),
+        submissions: rows,
+    })
 }
 
 pub async fn admin_grid(State(app): State<AppState>, ctx: RequestContext) -> AppResult<portal_web::pages::AdminGridPage> {
@@ -397,11 +473,55 @@ pub async fn admin_priority(
     ))
 }
 
+#[derive(Debug, Default, serde::Deserialize)]
+pub struct RequeueForm {
+    /// `yes` once the admin saw what the re-run overwrites.
+    #[serde(default)]
+    confirm: String,
+}
+
+/// Re-queues an ended trial. One with a result is re-run only once the admin confirmed on a
+/// page that names the result, video and board standing it overwrites.
 pub async fn admin_requeue(
     State(app): State<AppState>,
+    ctx: RequestContext,
     CurrentUser(me): CurrentUser,
     PathParams(id): PathParams<i64>,
+    crate::extract::PageForm(form): crate::extract::PageForm<RequeueForm>,
 ) -> AppResult<Response> {
+    let trial = app.store.trial(id).await?.ok_or_else(|| AppError::not_found("trial"))?;
+    let has_result = trial.reward_g.is_some() || trial.episode_id.is_some();
+    if has_result && form.confirm != "yes" {
+        use axum::response::IntoResponse;
+        let sub = app.store.submission(trial.submission_id).await?.ok_or_else(|| AppError::not_found("submission"))?;
+        let mut lost = Vec::new();
+        if let Some(r) = trial.reward_g {
+            let outcome = match trial.success {
+                Some(true) => ", a success",
+                Some(false) => ", not a success",
+                None => "",
+            };
+            lost.push(format!("its result: {r:.1} g{outcome} ({})", trial.state));
+        } else {
+            lost.push(format!("its outcome ({}: {})", trial.state, trial.error));
+        }
+        if trial.video.is_some() {
+            lost.push("its evaluation video (the recording stays in the catalogue)".into());
+        }
+        if sub.state == portal_protocol::SubmissionState::Finished {
+            lost.push(format!("the entry's place on the {} leaderboard until the trial has run again", sub.task));
+        }
+        let page = portal_web::pages::RequeueConfirmPage {
+            layout: ctx.layout("Re-queue a trial?"),
+            trial_id: trial.id,
+            position: trial.position + 1,
+            submission_id: sub.id,
+            submission: sub.name,
+            conditions: format!("{} · {} · {} · seed {}", trial.target, trial.material, trial.location, trial.seed),
+            lost,
+        };
+        return Ok(page.into_response());
+    }
     let trial = app.store.requeue_trial(id, AuditActor::user(me.id)).await?;
     app.scheduler_wake.notify_one();
     Ok(crate::context::redirect_with_flash(
