@@ -28,8 +28,13 @@ function statsCells(row, s) {
     s.success_ci_low === null ? "—" : `${pct(s.success_ci_low)}–${pct(s.success_ci_high)} %`;
 }
 
-function caption(v) {
-  return v ? `H.264 · ${v.width}×${v.height} · ${v.fps} fps · ${v.duration_s.toFixed(1)} s · camera ${v.camera}` : "";
+// What the player says about the trial it shows, as `portal_web::pages::trial_caption` does.
+function caption(t) {
+  const v = t.video;
+  const outcome = t.success === null ? t.state : t.success ? "success" : "no success";
+  const reward = t.reward_g === null ? "no reward" : `${t.reward_g.toFixed(1)} g`;
+  const what = `Trial ${t.position + 1} · ${t.split} · ${t.target} · ${t.material} · ${t.location} · seed ${t.seed} — ${reward}, ${outcome}`;
+  return v ? `${what}. H.264 · ${v.width}×${v.height} · ${v.fps} fps · ${v.duration_s.toFixed(1)} s · camera ${v.camera}` : what;
 }
 
 function videoCell(cell, t) {
@@ -38,7 +43,7 @@ function videoCell(cell, t) {
   b.type = "button";
   b.className = "link play";
   b.dataset.src = t.video_url;
-  b.dataset.caption = caption(t.video);
+  b.dataset.caption = caption(t);
   b.textContent = "play";
   cell.replaceChildren(b);
 }
@@ -76,17 +81,28 @@ function apply(s) {
   }
 }
 
-// One player below the table; a "play" button loads its trial's video into it.
+// One player; a "play" button opens it in a row right below its trial, so the page stays
+// where the reader is (nothing scrolls), and the caption says which trial it is.
 document.addEventListener("click", (e) => {
   const b = e.target.closest("button.play");
   if (!b) return;
   const fig = document.getElementById("player");
   const video = document.getElementById("player-video");
+  const row = b.closest("tr");
+  let holder = document.getElementById("player-row");
+  if (!holder) {
+    holder = document.createElement("tr");
+    holder.id = "player-row";
+    const cell = document.createElement("td");
+    cell.colSpan = row.children.length;
+    holder.append(cell);
+  }
+  if (holder.previousElementSibling !== row) row.after(holder);
+  holder.firstElementChild.append(fig);
   fig.hidden = false;
   video.src = b.dataset.src;
   document.getElementById("player-caption").textContent = b.dataset.caption;
   video.play().catch(() => {});
-  fig.scrollIntoView({ block: "nearest" });
 });
 
 if (id && facts.dataset.active === "true" && "EventSource" in window) {

@@ -581,3 +581,141 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }
+
+/// A page at both widths: it fits (tables scroll inside their wrappers), and its screenshot is
+/// saved when asked (`PORTAL_TEST_SCREENSHOTS`).
+async fn at_both_widths(c: &Client, url: &str, name: &str) {
+    for (width, height, size) in [(1280, 900, "desktop"), (390, 844, "phone")] {
+        c.set_window_size(width, height).await.unwrap();
+        c.goto(url).await.unwrap();
+        fits_width(c, &format!("{name} ({size})")).await;
+        // The menu keeps to one row at every width.
+        let tops = c
+            .execute("return [...document.querySelectorAll('.nav li')].map(li => Math.round(li.getBoundingClientRect().top));", vec![])
+            .await
+            .unwrap();
+        let tops: Vec<i64> = tops.as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+        assert!(tops.windows(2).all(|w| w[0] == w[1]), "{name} ({size}): the menu wraps: {tops:?}");
+        screenshot(c, &format!("{name}-{size}")).await;
+    }
+}
+
+#[tokio::test]
+async fn a_researcher_judges_entries_and_an_admin_sees_what_needs_attention_at_desktop_and_phone_sizes() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let t = TestServer::start_with(crate::scheduling::quick).await;
+    let c = &chrome.client;
+    let alice = t.create_user("alice@example.org", portal_protocol::Role::Researcher).await;
+    let token = t.token_for(&alice).await;
+    let mut subs = Vec::new();
+    for (name, visibility) in [("Strong <policy>", "public"), ("Weaker one", "public"), ("My secret", "private")] {
+        let form = reqwest::multipart::Form::new()
+            .text("task", "scooping")
+            .text("name", name)
+            .text("method", "BC")
+            .text("visibility", visibility)
+            .part(
+                "package",
+                reqwest::multipart::Part::bytes(crate::scheduling::valid_package(portal_protocol::Task::Scooping)).file_name("p.tar"),
+            );
+        let res = t.api(&token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
+        assert_eq!(res.status(), StatusCode::CREATED);
+        subs.push(res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id);
+    }
+    let mut positions = std::collections::HashMap::new();
+    for (k, id) in subs.iter().enumerate() {
+        for tr in t.store().trials(*id).await.unwrap() {
+            positions.insert(tr.id, (k, tr.position));
+        }
+    }
+    let (robot_id, robot_token) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = crate::scheduling::FakeCell::connect(&t.base, &robot_token, "scooping").await;
+    for _ in 0..3 * 36 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        let (k, pos) = positions[&leased.trial_id];
+        cell.finish(&leased, [40.0, 25.0, 60.0][k] + (pos % 7) as f32).await;
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while t.store().submission(subs[1]).await.unwrap().unwrap().state != portal_protocol::SubmissionState::Finished {
+        assert!(Instant::now() < deadline, "not finished");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    // A visitor: the board ranks by reward and says so in its chart; on a phone the rank, entry
+    // and reward columns stay in view and a hint says the rest scrolls.
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    at_both_widths(c, &t.url("/leaderboard/scooping"), "leaderboard").await;
+    let key = c
+        .execute(
+            "const r = document.querySelector('#leaderboard tbody tr'); \
+             return ['.lb-rank', '.lb-name', '.lb-reward'].map(s => r.querySelector(s).getBoundingClientRect().right <= window.innerWidth); ",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(key, serde_json::json!([true, true, true]), "key columns fit a phone");
+    let wrap = c.execute("const w = document.getElementById('leaderboard-wrap'); return [w.scrollWidth > w.clientWidth, getComputedStyle(document.querySelector('.scroll-hint')).display];", vec![]).await.unwrap();
+    assert_eq!(wrap, serde_json::json!([true, "block"]), "the rest scrolls, with a visible hint");
+    let page = c.source().await.unwrap();
+    assert!(page.contains("mark-reward") && !page.contains("My secret"), "the reward chart; no private entry");
+    c.set_window_size(1280, 900).await.unwrap();
+    c.goto(&t.url("/leaderboard/scooping")).await.unwrap();
+    let hint = c.execute("return getComputedStyle(document.querySelector('.scroll-hint')).display;", vec![]).await.unwrap();
+    assert_eq!(hint, "none", "no hint where everything fits");
+    click(c, "#compare-form button[type=submit]").await;
+    wait_for_path(c, "/compare").await;
+    let verdict = c.find(Locator::Id("verdict")).await.unwrap().text().await.unwrap();
+    assert!(verdict.contains("A better on") && verdict.contains("sign test p "), "{verdict}");
+    let compare_url = c.current_url().await.unwrap();
+    at_both_widths(c, compare_url.as_ref(), "compare").await;
+    at_both_widths(c, &t.url(&format!("/submissions/{}", subs[0])), "submission-public").await;
+    let h1 = c.find(Locator::Css("h1")).await.unwrap().text().await.unwrap();
+    assert_eq!(h1, "Strong <policy>", "text, not markup");
+    let rows = c.execute("return document.querySelectorAll('#breakdown tbody tr').length;", vec![]).await.unwrap();
+    assert!(rows.as_u64().unwrap() >= 6, "a breakdown by split, location, target and material: {rows}");
+    assert!(c.find(Locator::Id("withdraw-form")).await.is_err(), "only the owner may withdraw");
+
+    // Alice signs in: her private entry is on her board, and she may withdraw her public one.
+    c.goto(&t.url("/login")).await.unwrap();
+    fill(c, "#email", "alice@example.org").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/").await;
+    at_both_widths(c, &t.url("/leaderboard/scooping"), "leaderboard-owner").await;
+    let notice = c.find(Locator::Id("personal-board")).await.unwrap().text().await.unwrap();
+    assert!(notice.contains("private entries that only you"), "{notice}");
+    assert!(c.source().await.unwrap().contains("My secret"));
+    at_both_widths(c, &t.url("/submit"), "submit").await;
+    let visibility =
+        c.execute("return [...document.querySelectorAll('#visibility input')].map(i => [i.value, i.checked]);", vec![]).await.unwrap();
+    assert_eq!(visibility, serde_json::json!([["public", true], ["private", false]]));
+    at_both_widths(c, &t.url(&format!("/submissions/{}", subs[1])), "submission-owner").await;
+    c.execute("window.confirm = () => true;", vec![]).await.unwrap();
+    click(c, "#withdraw-form button").await;
+    let flash = c.wait().for_element(Locator::Css(".flash-success")).await.unwrap().text().await.unwrap();
+    assert!(flash.contains("withdrawn"), "{flash}");
+
+    // An admin: the dashboard, the queue with its filters, the robot page, and the re-queue
+    // confirmation naming the result it overwrites.
+    t.store().set_user_role(portal_store::AuditActor::CLI, alice.id, portal_protocol::Role::Admin).await.unwrap();
+    at_both_widths(c, &t.url("/admin"), "admin").await;
+    let waiting = c.find(Locator::Css("#stat-queued .n")).await.unwrap().text().await.unwrap();
+    assert_eq!(waiting, "0");
+    assert!(c.find(Locator::Css("#recent-uploads")).await.unwrap().text().await.unwrap().contains("Weaker one"));
+    at_both_widths(c, &t.url("/admin/queue"), "admin-queue").await;
+    assert!(c.find(Locator::Id("queue-empty")).await.is_ok(), "nothing is active");
+    at_both_widths(c, &t.url("/admin/queue?show=all"), "admin-queue-all").await;
+    at_both_widths(c, &t.url(&format!("/admin/robots/{robot_id}")), "admin-robot").await;
+    c.set_window_size(1280, 900).await.unwrap();
+    c.goto(&t.url("/admin/queue?show=all")).await.unwrap();
+    c.execute("document.querySelector('.queue-entry details').open = true;", vec![]).await.unwrap();
+    click(c, ".queue-entry form[action$='/requeue'] button").await;
+    let loses = c.wait().for_element(Locator::Id("requeue-loses")).await.unwrap().text().await.unwrap();
+    assert!(loses.contains(" g") && loses.contains("leaderboard"), "{loses}");
+    screenshot(c, "admin-requeue-desktop").await;
+    c.set_window_size(390, 844).await.unwrap();
+    fits_width(c, "re-queue confirmation (phone)").await;
+    screenshot(c, "admin-requeue-phone").await;
+    chrome.client.clone().close().await.unwrap();
+    t.stop().await;
+}

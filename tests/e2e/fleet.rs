@@ -43,7 +43,7 @@ impl Robot for StandIn {
         } else {
             Vec::new()
         };
-        Ok(Observation { time_ns: self.time_ns, joints: self.joints, gripper: 0.0, frames })
+        Ok(Observation { time_ns: self.time_ns, joints: self.joints, gripper: 0.0, frames, video: Vec::new() })
     }
     fn step(&mut self, action: &Action) -> Result<(), RobotError> {
         std::thread::sleep(self.step);

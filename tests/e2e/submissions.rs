@@ -153,6 +153,23 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // 12 s at 10 actions/s in chunks of 8: a query every 0.8 s.
     assert_eq!(queries.len(), 15, "{queries:?}");
     assert!(queries.iter().all(|q| q["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0) && q["actions"] == 8));
+    // The policy observed its 128 × 96 front camera; the trial's video camera (320 × 240, the
+    // same view) is recorded beside it for people, one frame per camera frame.
+    let size_of = |topic: &str| -> Vec<(u32, u32)> {
+        mcap::MessageStream::new(&mcap_bytes)
+            .unwrap()
+            .map(|m| m.unwrap())
+            .filter(|m| m.channel.topic == topic)
+            .map(|m| {
+                let f = portal_media::decode_image_message(&m.data).unwrap();
+                (f.width, f.height)
+            })
+            .collect()
+    };
+    let (camera, video) = (size_of("/camera/front/rgb"), size_of("/video/front/rgb"));
+    assert!(!camera.is_empty() && camera.iter().all(|s| *s == (128, 96)), "{:?}", camera.first());
+    assert_eq!(video.len(), camera.len());
+    assert!(video.iter().all(|s| *s == (320, 240)));
     assert_eq!(
         t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().status(),
         StatusCode::NOT_FOUND,
@@ -167,7 +184,7 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     for trial in &done.trials {
         let v = trial.video.as_ref().unwrap_or_else(|| panic!("trial {} has no video", trial.id));
         assert_eq!(trial.video_url.as_deref(), Some(format!("/api/v1/trials/{}/video", trial.id).as_str()));
-        assert_eq!((v.codec.as_str(), v.width, v.height, v.camera.as_str()), ("h264", 128, 96, "front"));
+        assert_eq!((v.codec.as_str(), v.width, v.height, v.camera.as_str()), ("h264", 320, 240, "front"));
         assert!((v.duration_s - 12.0).abs() < 0.5 && (v.fps - 10.0).abs() < 0.5, "{v:?}");
     }
     let trial = &done.trials[0];
@@ -178,7 +195,7 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     assert_eq!(res.headers()["accept-ranges"], "bytes");
     let mp4 = res.bytes().await.unwrap().to_vec();
     let decoded = crate::video::decode_mp4(&mp4);
-    assert_eq!((decoded.width, decoded.height), (128, 96));
+    assert_eq!((decoded.width, decoded.height), (320, 240));
     assert_eq!(decoded.frames as u32, trial.video.as_ref().unwrap().frames);
     assert!(decoded.duration_ms > 11_000, "{}", decoded.duration_ms);
     assert!(decoded.mean_luma > 10.0 && decoded.mean_luma < 245.0, "a real picture, not a blank: {}", decoded.mean_luma);

@@ -318,7 +318,31 @@ pub struct TrialRow {
     pub video_caption: String,
 }
 
-/// "H.264 · 128×96 · 10 fps · 12.0 s · camera front".
+/// What the player says about a trial: its conditions, reward and outcome, then the video
+/// ("Trial 5 · train · bowl · beans · front-left · seed 4 — 23.4 g, success. H.264 · …").
+pub fn trial_caption(t: &portal_protocol::api::TrialStatus) -> String {
+    let outcome = match t.success {
+        Some(true) => "success".to_owned(),
+        Some(false) => "no success".to_owned(),
+        None => t.state.clone(),
+    };
+    let reward = t.reward_g.map(|r| format!("{r:.1} g")).unwrap_or_else(|| "no reward".into());
+    let what = format!(
+        "Trial {} · {} · {} · {} · {} · seed {} — {reward}, {outcome}",
+        t.position + 1,
+        t.split,
+        t.target,
+        t.material,
+        t.location,
+        t.seed
+    );
+    match &t.video {
+        Some(v) => format!("{what}. {}", video_caption(v)),
+        None => what,
+    }
+}
+
+/// "H.264 · 320×240 · 10 fps · 12.0 s · camera front".
 pub fn video_caption(v: &portal_protocol::api::VideoInfo) -> String {
     format!(
         "{} · {}×{} · {} fps · {:.1} s · camera {}",

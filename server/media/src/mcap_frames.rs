@@ -21,19 +21,24 @@ pub struct CameraFrames {
     reader: LinearReader,
     /// channel id → camera name, for `/camera/<name>/rgb` channels.
     cameras: HashMap<u16, String>,
+    /// The same for `/video/<name>/rgb`: frames recorded for people, not policies.
+    videos: HashMap<u16, String>,
     chosen: Option<(u16, String)>,
     first_ns: Option<u64>,
     last_ns: Option<u64>,
     fps: f32,
 }
 
-/// Opens the recording; the first RGB camera that delivers an image is the one encoded.
+/// Opens the recording. A recording with an evaluation video (`/video/<name>/rgb`, written
+/// before the first camera frame) gives that; otherwise the first RGB camera that delivers an
+/// image is the one encoded.
 pub fn camera_frames(path: &Path) -> Result<CameraFrames, MediaError> {
     let options = LinearReaderOptions::default().with_record_length_limit(MAX_RECORD_BYTES).with_validate_chunk_crcs(true);
     Ok(CameraFrames {
         file: File::open(path)?,
         reader: LinearReader::new_with_options(options),
         cameras: HashMap::new(),
+        videos: HashMap::new(),
         chosen: None,
         first_ns: None,
         last_ns: None,
@@ -73,6 +78,8 @@ impl CameraFrames {
                 Record::Channel(c) => {
                     if let Some(name) = c.topic.strip_prefix("/camera/").and_then(|t| t.strip_suffix("/rgb")) {
                         self.cameras.insert(c.id, name.to_owned());
+                    } else if let Some(name) = c.topic.strip_prefix("/video/").and_then(|t| t.strip_suffix("/rgb")) {
+                        self.videos.insert(c.id, name.to_owned());
                     }
                 }
                 Record::Metadata(m) if m.name == "episode" => {
@@ -81,7 +88,15 @@ impl CameraFrames {
                     }
                 }
                 Record::Message { header, data } => {
-                    let Some(name) = self.cameras.get(&header.channel_id) else { continue };
+                    // Once a video channel is known, camera frames are not what is encoded.
+                    let name = match (self.videos.get(&header.channel_id), self.videos.is_empty()) {
+                        (Some(name), _) => name,
+                        (None, true) => match self.cameras.get(&header.channel_id) {
+                            Some(name) => name,
+                            None => continue,
+                        },
+                        (None, false) => continue,
+                    };
                     match &self.chosen {
                         None => self.chosen = Some((header.channel_id, name.clone())),
                         Some((id, _)) if *id != header.channel_id => continue,

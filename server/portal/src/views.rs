@@ -544,7 +544,7 @@ pub fn compare_page(layout: portal_web::Layout, c: &portal_protocol::api::Compar
         a_wins: c.a_wins,
         b_wins: c.b_wins,
         ties: c.ties,
-        p_value: format!("{:.3}", c.p_value),
+        p_value: if c.p_value < 0.001 { "< 0.001".into() } else { format!("= {:.3}", c.p_value) },
         verdict,
         rows: c
             .pairs

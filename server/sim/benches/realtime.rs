@@ -4,13 +4,14 @@
 //! condition of the task's split (3 seen locations × 3 seen targets × 3 seen materials = 27,
 //! or the first TRIALS of them), rendering the default camera at the 10 Hz video rate, on one
 //! thread. The baseline is real time: RTF = simulated seconds / wall seconds (median over
-//! trials), also reported for the physics alone in the same run. It also reports how deep the
+//! trials), also reported for the physics alone and for an evaluation trial's rendering (the
+//! front camera and the 320 × 240 video camera, both at 10 Hz) in the same run. It also reports how deep the
 //! arm and tool went into the table or a container (the deepest contact over all trials).
 
 use std::time::Instant;
 
 use portal_protocol::Task;
-use portal_sim::camera::{CameraConfig, render};
+use portal_sim::camera::{CameraConfig, Renderer};
 use portal_sim::cell::success_threshold_g;
 use portal_sim::expert::Expert;
 use portal_sim::{Conditions, Sim};
@@ -23,7 +24,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() {
     let limit: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(usize::MAX);
     let cam = CameraConfig::default();
-    println!("camera {}x{}, video frames at 10 Hz", cam.width, cam.height);
+    let video = CameraConfig::video();
+    println!("camera {}x{} (+ video {}x{} in trials), frames at 10 Hz", cam.width, cam.height, video.width, video.height);
     for task in Task::ALL {
         let split = portal_sim::split::of(task);
         let mut conditions = Vec::new();
@@ -36,21 +38,31 @@ fn main() {
         }
         conditions.truncate(limit);
         let trials = conditions.len();
-        let (mut rtf_render, mut rtf_physics, mut successes, mut rewards, mut deepest) = (Vec::new(), Vec::new(), 0, Vec::new(), 0f32);
+        let (mut rtf_render, mut rtf_physics, mut rtf_trial, mut successes, mut rewards, mut deepest) =
+            (Vec::new(), Vec::new(), Vec::new(), 0, Vec::new(), 0f32);
         for c in &conditions {
-            for with_camera in [false, true] {
+            // 0: physics only, 1: the front camera (a demonstration), 2: camera and video (a trial).
+            for cameras in 0..3 {
+                let with_camera = cameras > 0;
                 let mut sim = Sim::new(c).unwrap();
                 let expert = Expert::new(&sim);
+                // As a cell renders an episode: each camera keeps its fixed scene between frames.
+                let (mut front, mut hd) = (Renderer::new(cam), Renderer::new(video));
                 let t0 = Instant::now();
                 while !expert.done(&sim) {
                     let a = expert.act(&sim);
                     sim.step(&a);
                     if with_camera && sim.steps().is_multiple_of(3) {
-                        std::hint::black_box(render(&sim, &cam));
+                        std::hint::black_box(front.render(&sim));
+                        if cameras == 2 {
+                            std::hint::black_box(hd.render(&sim));
+                        }
                     }
                 }
                 let rtf = sim.time() as f64 / t0.elapsed().as_secs_f64();
-                if with_camera {
+                if cameras == 2 {
+                    rtf_trial.push(rtf);
+                } else if with_camera {
                     rtf_render.push(rtf);
                     let r = sim.reward_g();
                     rewards.push(r as f64);
@@ -64,8 +76,9 @@ fn main() {
             }
         }
         println!(
-            "{task:>9}: RTF median {:.1}x with camera ({:.1}x physics only); expert success {successes}/{trials} = {:.0}% (threshold {} g), median reward {:.1} g, deepest contact {:.0} mm",
+            "{task:>9}: RTF median {:.1}x with camera, {:.1}x with camera and video ({:.1}x physics only); expert success {successes}/{trials} = {:.0}% (threshold {} g), median reward {:.1} g, deepest contact {:.0} mm",
             median(rtf_render),
+            median(rtf_trial),
             median(rtf_physics),
             100.0 * successes as f64 / trials as f64,
             success_threshold_g(task),

@@ -17,6 +17,14 @@ pub struct CameraConfig {
     pub look_at: [f32; 3],
 }
 
+impl CameraConfig {
+    /// The evaluation video's camera: the front camera's view at 320 × 240, for people to
+    /// judge a trial by (policies keep observing the front camera at their own size).
+    pub fn video() -> Self {
+        CameraConfig { width: 320, height: 240, ..CameraConfig::default() }
+    }
+}
+
 impl Default for CameraConfig {
     /// The cell's front camera: across the table, looking at the workspace.
     fn default() -> Self {
@@ -54,47 +62,174 @@ impl RgbdFrame {
     }
 }
 
-pub fn render(sim: &Sim, cam: &CameraConfig) -> RgbdFrame {
-    let (w, h) = (cam.width.max(1), cam.height.max(1));
-    let eye = Vec3::from(cam.eye);
-    let forward = (Vec3::from(cam.look_at) - eye).normalize();
-    let right = forward.cross(Vec3::Z).normalize();
-    let up = right.cross(forward);
-    let tan = (cam.fov_deg.to_radians() / 2.0).tan();
-    let aspect = w as f32 / h as f32;
-    let lighting = sim.conditions.lighting;
-    let az = lighting.azimuth_deg.to_radians();
-    let light = Vec3::new(az.cos() * 0.6, az.sin() * 0.6, 0.8).normalize();
+/// The camera's rays and how the scene is lit: what every pixel of every frame shares.
+struct View {
+    w: u32,
+    h: u32,
+    eye: Vec3,
+    forward: Vec3,
+    right: Vec3,
+    up: Vec3,
+    tan: f32,
+    aspect: f32,
+    light: Vec3,
+    intensity: f32,
+}
 
-    let world = sim.world();
-    let pipeline = world.query_pipeline();
+impl View {
+    fn new(sim: &Sim, cam: &CameraConfig) -> View {
+        let (w, h) = (cam.width.max(1), cam.height.max(1));
+        let eye = Vec3::from(cam.eye);
+        let forward = (Vec3::from(cam.look_at) - eye).normalize();
+        let right = forward.cross(Vec3::Z).normalize();
+        let up = right.cross(forward);
+        let lighting = sim.conditions.lighting;
+        let az = lighting.azimuth_deg.to_radians();
+        let light = Vec3::new(az.cos() * 0.6, az.sin() * 0.6, 0.8).normalize();
+        View {
+            w,
+            h,
+            eye,
+            forward,
+            right,
+            up,
+            tan: (cam.fov_deg.to_radians() / 2.0).tan(),
+            aspect: w as f32 / h as f32,
+            light,
+            intensity: lighting.intensity,
+        }
+    }
+
+    fn ray(&self, u: u32, v: u32) -> Ray {
+        let x = (2.0 * (u as f32 + 0.5) / self.w as f32 - 1.0) * self.tan * self.aspect;
+        let y = (1.0 - 2.0 * (v as f32 + 0.5) / self.h as f32) * self.tan;
+        Ray::new(self.eye, (self.forward + self.right * x + self.up * y).normalize())
+    }
+
+    /// One pixel: (rgb, depth) of the nearest collider the filter admits along its ray.
+    fn shade(&self, sim: &Sim, filter: QueryFilter<'_>, u: u32, v: u32) -> ([u8; 3], u16) {
+        let world = sim.world();
+        let ray = self.ray(u, v);
+        match world.query_pipeline_with_filter(filter).cast_ray_and_get_normal(&ray, MAX_RANGE_M, true) {
+            Some((handle, hit)) => {
+                let data = world.colliders[handle].user_data;
+                let base = [(data >> 16) as u8, (data >> 8) as u8, data as u8];
+                let diffuse = hit.normal.dot(self.light).max(0.0);
+                let shade = (0.35 + 0.65 * diffuse) * self.intensity;
+                let z = hit.time_of_impact * ray.dir.dot(self.forward) * 1000.0;
+                (base.map(|c| (c as f32 * shade).clamp(0.0, 255.0) as u8), z.round().clamp(1.0, u16::MAX as f32) as u16)
+            }
+            None => (BACKGROUND.map(|c| (c as f32 * self.intensity).min(255.0) as u8), NO_DEPTH),
+        }
+    }
+
+    /// The pixel rectangle (inclusive) the box can cover, or `None` when part of it is behind
+    /// the camera (then any pixel may see it).
+    fn footprint(&self, mins: Vec3, maxs: Vec3) -> Option<(u32, u32, u32, u32)> {
+        let (mut u0, mut u1, mut v0, mut v1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+        for i in 0..8 {
+            let p = Vec3::new(
+                if i & 1 == 0 { mins.x } else { maxs.x },
+                if i & 2 == 0 { mins.y } else { maxs.y },
+                if i & 4 == 0 { mins.z } else { maxs.z },
+            );
+            let d = p - self.eye;
+            let z = d.dot(self.forward);
+            if z < 1e-3 {
+                return None;
+            }
+            let u = (d.dot(self.right) / (z * self.tan * self.aspect) + 1.0) * self.w as f32 / 2.0 - 0.5;
+            let v = (1.0 - d.dot(self.up) / (z * self.tan)) * self.h as f32 / 2.0 - 0.5;
+            (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
+        }
+        // A pixel margin covers rounding; off-screen boxes cover nothing.
+        let (u0, v0) = ((u0 - 1.0).floor().max(0.0), (v0 - 1.0).floor().max(0.0));
+        let (u1, v1) = ((u1 + 1.0).ceil().min(self.w as f32 - 1.0), (v1 + 1.0).ceil().min(self.h as f32 - 1.0));
+        (u0 <= u1 && v0 <= v1).then_some((u0 as u32, v0 as u32, u1 as u32, v1 as u32))
+    }
+}
+
+/// Renders one frame from scratch, every ray cast against the whole scene.
+pub fn render(sim: &Sim, cam: &CameraConfig) -> RgbdFrame {
+    let view = View::new(sim, cam);
+    let (w, h) = (view.w, view.h);
     let mut rgb = Vec::with_capacity((w * h * 3) as usize);
     let mut depth_mm = Vec::with_capacity((w * h) as usize);
     for v in 0..h {
         for u in 0..w {
-            let x = (2.0 * (u as f32 + 0.5) / w as f32 - 1.0) * tan * aspect;
-            let y = (1.0 - 2.0 * (v as f32 + 0.5) / h as f32) * tan;
-            let dir = (forward + right * x + up * y).normalize();
-            let ray = Ray::new(eye, dir);
-            match pipeline.cast_ray_and_get_normal(&ray, MAX_RANGE_M, true) {
-                Some((handle, hit)) => {
-                    let data = world.colliders[handle].user_data;
-                    let base = [(data >> 16) as u8, (data >> 8) as u8, data as u8];
-                    let n = hit.normal;
-                    let diffuse = n.dot(light).max(0.0);
-                    let shade = (0.35 + 0.65 * diffuse) * lighting.intensity;
-                    rgb.extend(base.iter().map(|c| (*c as f32 * shade).clamp(0.0, 255.0) as u8));
-                    let z = hit.time_of_impact * dir.dot(forward) * 1000.0;
-                    depth_mm.push(z.round().clamp(1.0, u16::MAX as f32) as u16);
-                }
-                None => {
-                    rgb.extend(BACKGROUND.iter().map(|c| (*c as f32 * lighting.intensity).min(255.0) as u8));
-                    depth_mm.push(NO_DEPTH);
-                }
-            }
+            let (c, d) = view.shade(sim, QueryFilter::default(), u, v);
+            rgb.extend(c);
+            depth_mm.push(d);
         }
     }
     RgbdFrame { width: w, height: h, rgb, depth_mm }
+}
+
+/// A camera that renders an episode's frames. Fixed colliders (table, containers, walls) do
+/// not move during an episode, so what a ray sees of them is cast once, on the first frame;
+/// later frames cast again only the rays that can meet something moving (the pixels that the
+/// projected bounding box of a moving collider covers) and keep the rest. The frames are
+/// the same as casting every ray every time (`tests::cached_frames_equal_full_renders`: the
+/// same depth everywhere, the same colour but where two fixed surfaces touch), at a fraction
+/// of the rays. One renderer serves one episode: [`Renderer::reset`] it for the
+/// next scene.
+pub struct Renderer {
+    cam: CameraConfig,
+    /// Per pixel, what the fixed scene alone shows.
+    fixed: Option<Vec<([u8; 3], u16)>>,
+}
+
+impl Renderer {
+    pub fn new(cam: CameraConfig) -> Renderer {
+        Renderer { cam, fixed: None }
+    }
+
+    pub fn config(&self) -> &CameraConfig {
+        &self.cam
+    }
+
+    /// Forgets the fixed scene (a new episode, or a scene that changed).
+    pub fn reset(&mut self) {
+        self.fixed = None;
+    }
+
+    pub fn render(&mut self, sim: &Sim) -> RgbdFrame {
+        let view = View::new(sim, &self.cam);
+        let (w, h) = (view.w, view.h);
+        let fixed = self.fixed.get_or_insert_with(|| {
+            let only_fixed = QueryFilter::only_fixed();
+            (0..h).flat_map(|v| (0..w).map(move |u| (u, v))).map(|(u, v)| view.shade(sim, only_fixed, u, v)).collect()
+        });
+        // Pixels something moving may cover.
+        let world = sim.world();
+        let mut moving = vec![false; (w * h) as usize];
+        for (_, c) in world.colliders.iter() {
+            let is_fixed = c.parent().and_then(|b| world.bodies.get(b)).is_none_or(|b| b.is_fixed());
+            if is_fixed {
+                continue;
+            }
+            let aabb = c.compute_aabb();
+            match view.footprint(aabb.mins, aabb.maxs) {
+                Some((u0, v0, u1, v1)) => {
+                    for v in v0..=v1 {
+                        moving[(v * w + u0) as usize..=(v * w + u1) as usize].fill(true);
+                    }
+                }
+                None => moving.fill(true),
+            }
+        }
+        let mut rgb = Vec::with_capacity((w * h * 3) as usize);
+        let mut depth_mm = Vec::with_capacity((w * h) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                let i = (v * w + u) as usize;
+                let (c, d) = if moving[i] { view.shade(sim, QueryFilter::default(), u, v) } else { fixed[i] };
+                rgb.extend(c);
+                depth_mm.push(d);
+            }
+        }
+        RgbdFrame { width: w, height: h, rgb, depth_mm }
+    }
 }
 
 #[cfg(test)]
@@ -122,5 +257,30 @@ mod tests {
         let dim = render(&Sim::new(&c).unwrap(), &cam);
         let sum = |f: &RgbdFrame| f.rgb.iter().map(|v| *v as u64).sum::<u64>();
         assert!(sum(&dim) < sum(&f) * 6 / 10);
+    }
+
+    #[test]
+    fn cached_frames_equal_full_renders() {
+        for (task, target, material) in [(Task::Scooping, "red-wide-bowl", "beans"), (Task::Pouring, "white-square-bowl", "rice")] {
+            let c = Conditions::new(task, target, material, Location::FrontCentre, 7);
+            let mut sim = Sim::new(&c).unwrap();
+            let expert = crate::expert::Expert::new(&sim);
+            let mut cached = Renderer::new(CameraConfig::video());
+            for step in 0..240 {
+                if step % 40 == 0 {
+                    let full = render(&sim, &CameraConfig::video());
+                    let fast = cached.render(&sim);
+                    // Depth is the same everywhere. Where two fixed surfaces touch (a bowl's
+                    // base on the table) both are hit at the same distance and the BVH's order
+                    // picks one; that order shifts as things move, so a full render flickers
+                    // between the two there and the cached one does not.
+                    assert_eq!(fast.depth_mm, full.depth_mm, "{task} step {step}: depth");
+                    let recoloured = (0..full.depth_mm.len()).filter(|&i| fast.rgb[3 * i..3 * i + 3] != full.rgb[3 * i..3 * i + 3]).count();
+                    assert!(recoloured * 100 < full.depth_mm.len(), "{task} step {step}: {recoloured} pixels change colour");
+                }
+                let a = expert.act(&sim);
+                sim.step(&a);
+            }
+        }
     }
 }

@@ -352,7 +352,7 @@ impl Robot for DriverRobot {
             return Err(fault("more frames than cameras"));
         }
         let frames = state.frames.into_iter().map(|f| self.frame(f)).collect::<Result<_, _>>()?;
-        Ok(Observation { time_ns: state.time_ns, joints, gripper: state.gripper as f32, frames })
+        Ok(Observation { time_ns: state.time_ns, joints, gripper: state.gripper as f32, frames, video: Vec::new() })
     }
 
     fn step(&mut self, action: &Action) -> Result<(), RobotError> {

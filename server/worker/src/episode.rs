@@ -216,6 +216,10 @@ pub fn run_with<R: Robot + ?Sized>(
         let obs = robot.observe(steps % every == 0 || query)?;
         t = obs.time_ns;
         rec.joint_state(t, &obs.joints, obs.gripper)?;
+        // The video frame goes first, so a reader meets the video channel before the camera's.
+        for (name, frame) in &obs.video {
+            rec.video(t, name, frame)?;
+        }
         for (name, frame) in &obs.frames {
             rec.camera(t, name, frame)?;
         }

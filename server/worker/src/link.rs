@@ -311,7 +311,10 @@ async fn trial_job<R: Robot>(
                     },
                 };
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
-                let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel))?;
+                robot.set_video(true);
+                let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel));
+                robot.set_video(false);
+                let outcome = outcome?;
                 let latency = match &driver {
                     episode::Driver::Policy(p) => Some(p.mean_latency_ms()),
                     _ => None,

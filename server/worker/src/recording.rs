@@ -72,6 +72,8 @@ pub struct EpisodeRecorder {
     channels: Channels,
     image_schema: u16,
     cameras: BTreeMap<String, (u16, u16)>,
+    /// `/video/<name>/rgb` channels.
+    videos: BTreeMap<String, u16>,
     sequence: u32,
     last_time: u64,
 }
@@ -92,7 +94,7 @@ impl EpisodeRecorder {
             inference: None,
             teleop: None,
         };
-        Ok(Self { writer, channels, image_schema, cameras: BTreeMap::new(), sequence: 0, last_time: 0 })
+        Ok(Self { writer, channels, image_schema, cameras: BTreeMap::new(), videos: BTreeMap::new(), sequence: 0, last_time: 0 })
     }
 
     fn write(&mut self, channel_id: u16, t_ns: u64, value: &serde_json::Value) -> Result<(), RecordingError> {
@@ -196,6 +198,26 @@ impl EpisodeRecorder {
         let depth = json!({"timestamp": stamp(t_ns), "frame_id": frame_id, "data": STANDARD.encode(&png_bytes), "format": "png"});
         self.write(rgb_ch, t_ns, &rgb)?;
         self.write(depth_ch, t_ns, &depth)
+    }
+
+    /// One frame of the evaluation video: `/video/<name>/rgb` (JPEG), the same
+    /// `foxglove.CompressedImage` as the cameras but not an observation, so catalogues,
+    /// QA and dataset exports (which read `/camera/*`) leave it alone.
+    pub fn video(&mut self, t_ns: u64, name: &str, frame: &RgbdFrame) -> Result<(), RecordingError> {
+        let channel = match self.videos.get(name) {
+            Some(c) => *c,
+            None => {
+                let c = self.writer.add_channel(self.image_schema, &format!("/video/{name}/rgb"), "json", &BTreeMap::new())?;
+                self.videos.insert(name.to_owned(), c);
+                c
+            }
+        };
+        let mut jpeg = Vec::new();
+        jpeg_encoder::Encoder::new(&mut jpeg, 85)
+            .encode(&frame.rgb, frame.width as u16, frame.height as u16, jpeg_encoder::ColorType::Rgb)
+            .map_err(|e| RecordingError::Image(e.to_string()))?;
+        let v = json!({"timestamp": stamp(t_ns), "frame_id": format!("{name}_video"), "data": STANDARD.encode(&jpeg), "format": "jpeg"});
+        self.write(channel, t_ns, &v)
     }
 
     /// Writes the `episode` metadata record and the summary, and closes the file.

@@ -2,7 +2,7 @@
 
 use portal_protocol::Task;
 use portal_protocol::worker::{CheckOutcome, EpisodeConditions, Stop, TrialCause};
-use portal_sim::camera::{CameraConfig, RgbdFrame};
+use portal_sim::camera::{CameraConfig, Renderer, RgbdFrame};
 use portal_sim::expert::Expert;
 use portal_sim::{Conditions, Lighting, Location, Sim};
 
@@ -41,6 +41,9 @@ pub struct Observation {
     pub gripper: f32,
     /// Only when asked for: (camera name, frame).
     pub frames: Vec<(String, RgbdFrame)>,
+    /// With the frames, while [`Robot::set_video`] is on: the evaluation video's frames, by
+    /// the camera they show.
+    pub video: Vec<(String, RgbdFrame)>,
 }
 
 /// How an episode ended, as the cell measured it.
@@ -68,6 +71,10 @@ pub trait Robot: Send + 'static {
     fn reset(&mut self, conditions: &EpisodeConditions) -> Result<(), RobotError>;
     /// The current state, with camera frames when `cameras` is set.
     fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError>;
+    /// Evaluation trials also record a video for people to judge them by, at a higher
+    /// resolution than policies observe (`Observation::video`). Cells without a video camera
+    /// record none; the portal then makes the video from the first camera.
+    fn set_video(&mut self, _on: bool) {}
     /// Applies one joint-position command and returns after one control period;
     /// [`RobotError::Stopped`] when the cell stopped the arm instead.
     fn step(&mut self, action: &Action) -> Result<(), RobotError>;
@@ -96,6 +103,11 @@ pub enum SimFault {
 pub struct SimRobot {
     task: Task,
     camera: CameraConfig,
+    /// The evaluation video's camera, while a trial records one.
+    video: Option<CameraConfig>,
+    /// This episode's renderers (front camera, video camera), which keep the fixed scene
+    /// between frames; made at the first frame after `reset`.
+    renderers: (Option<Renderer>, Option<Renderer>),
     episode: Option<(Sim, Expert)>,
     /// The scene the last episode left, which the self-check examines.
     last: Option<Sim>,
@@ -104,7 +116,7 @@ pub struct SimRobot {
 
 impl SimRobot {
     pub fn new(task: Task) -> Self {
-        SimRobot { task, camera: CameraConfig::default(), episode: None, last: None, fault: None }
+        SimRobot { task, camera: CameraConfig::default(), video: None, renderers: (None, None), episode: None, last: None, fault: None }
     }
 
     /// A cell with a standing fault.
@@ -173,15 +185,31 @@ impl Robot for SimRobot {
         let sim = self.build(&conditions).map_err(RobotError::Unsupported)?;
         let expert = Expert::new(&sim);
         self.episode = Some((sim, expert));
+        // A new scene: nothing of the last one's fixed parts may be reused.
+        self.renderers = (None, None);
         Ok(())
     }
 
     fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError> {
-        let camera = self.camera;
-        let (sim, _) = self.sim()?;
+        let (camera, video) = (self.camera, self.video);
+        let Some((sim, _)) = self.episode.as_ref() else {
+            return Err(RobotError::Unsupported("no episode is running (reset first)".into()));
+        };
         let time_ns = (sim.steps() as f64 / portal_sim::CONTROL_HZ as f64 * 1e9) as u64;
-        let frames = if cameras { vec![("front".to_owned(), portal_sim::camera::render(sim, &camera))] } else { Vec::new() };
-        Ok(Observation { time_ns, joints: sim.joints(), gripper: sim.gripper(), frames })
+        let (front, hd) = &mut self.renderers;
+        let frames =
+            if cameras { vec![("front".to_owned(), front.get_or_insert_with(|| Renderer::new(camera)).render(sim))] } else { Vec::new() };
+        let video = match video {
+            Some(v) if cameras => vec![("front".to_owned(), hd.get_or_insert_with(|| Renderer::new(v)).render(sim))],
+            _ => Vec::new(),
+        };
+        Ok(Observation { time_ns, joints: sim.joints(), gripper: sim.gripper(), frames, video })
+    }
+
+    fn set_video(&mut self, on: bool) {
+        // A blind cell's video is as blind as its camera.
+        self.video = on.then_some(CameraConfig { width: 320, height: 240, ..self.camera });
+        self.renderers.1 = None;
     }
 
     fn step(&mut self, action: &Action) -> Result<(), RobotError> {

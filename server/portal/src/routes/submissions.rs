@@ -282,7 +282,7 @@ pub async fn page(
                 inference: t.inference_ms.map(portal_web::fmt_ms).unwrap_or_else(|| "—".into()),
                 attempts: t.attempts,
                 video_url: t.video_url.clone(),
-                video_caption: t.video.as_ref().map(portal_web::pages::video_caption).unwrap_or_default(),
+                video_caption: portal_web::pages::trial_caption(t),
             })
             .collect(),
         name: sub.name,
@@ -354,11 +354,8 @@ pub async fn admin_queue(
         None => None,
     };
     let owner = q.owner.as_deref().map(str::trim).filter(|o| !o.is_empty()).map(str::to_lowercase);
-    let user_id = match &owner {
-        // An address nobody has matches nothing (not everything).
-        Some(o) => Some(users.iter().find(|u| &u.email == o).map(|u| u.id).unwrap_or(-1)),
-        None => None,
-    };
+    // An address nobody has matches nothing (not everything).
+    let user_id = owner.as_ref().map(|o| users.iter().find(|u| &u.email == o).map_or(-1, |u| u.id));
     let filter = portal_store::SubmissionFilter {
         active: show == QueueShow::Active,
         task: task.clone(),
