@@ -689,6 +689,8 @@ async fn a_researcher_judges_entries_and_an_admin_sees_what_needs_attention_at_d
     let visibility =
         c.execute("return [...document.querySelectorAll('#visibility input')].map(i => [i.value, i.checked]);", vec![]).await.unwrap();
     assert_eq!(visibility, serde_json::json!([["public", true], ["private", false]]));
+    let radio = c.execute("return document.querySelector('#visibility input').getBoundingClientRect().width;", vec![]).await.unwrap();
+    assert!(radio.as_f64().unwrap() < 40.0, "a radio button, not a stretched field: {radio}");
     at_both_widths(c, &t.url(&format!("/submissions/{}", subs[1])), "submission-owner").await;
     c.execute("window.confirm = () => true;", vec![]).await.unwrap();
     click(c, "#withdraw-form button").await;
