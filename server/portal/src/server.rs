@@ -139,9 +139,10 @@ impl RunningServer {
             cells.stop().await;
         }
         // Upgraded WebSockets are not tracked by the HTTP server's graceful shutdown: ask the
-        // workers to go away and give them a moment to record their disconnects.
+        // workers to go away and give them a moment to hand in results already on their way
+        // (up to 2 s, `workers::drain_results`) and record their disconnects.
         self.state.workers.close_all("server shutting down");
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(4);
         while self.state.workers.connected_here() > 0 && tokio::time::Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }

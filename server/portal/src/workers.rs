@@ -193,6 +193,33 @@ pub async fn serve_socket(app: AppState, robot: Robot, mut socket: WebSocket) {
     tracing::info!(robot_id = robot.id, robot = %robot.name, %reason, "worker disconnected");
 }
 
+async fn trial_result(app: &AppState, robot: &Robot, trial_id: i64, lease_id: &str, report: portal_protocol::worker::TrialReport) {
+    let outcome = crate::evaluation::trial_outcome(report);
+    crate::evaluation::reports::accept(app, robot, trial_id, lease_id, outcome).await;
+    app.notify_results();
+    app.scheduler_wake.notify_one();
+}
+
+/// After a shutdown's close frame: a result the worker sent before it read the frame is
+/// already on its way and would be lost with the connection (the worker believes it sent),
+/// so results are still recorded until the worker answers the close, for a short while.
+/// Anything the worker had not sent yet stays in its outbox for the next server.
+async fn drain_results(app: &AppState, robot: &Robot, socket: &mut WebSocket) {
+    let until = tokio::time::Instant::now() + Duration::from_secs(2);
+    while let Ok(Some(Ok(msg))) = tokio::time::timeout_at(until, socket.recv()).await {
+        let Message::Text(text) = msg else {
+            if matches!(msg, Message::Close(_)) {
+                return;
+            }
+            continue;
+        };
+        if let Ok(WorkerMessage::TrialResult { trial_id, lease_id, report }) = WorkerMessage::decode(&text) {
+            tracing::info!(robot_id = robot.id, trial_id, "a result that crossed the shutdown is recorded");
+            trial_result(app, robot, trial_id, &lease_id, report).await;
+        }
+    }
+}
+
 /// The message loop; returns why the connection ended.
 async fn run(
     app: &AppState,
@@ -281,12 +308,7 @@ async fn run(
                             tracing::error!(robot_id = robot.id, error = %e, "recording an episode failure failed");
                         }
                     }
-                    Ok(WorkerMessage::TrialResult { trial_id, lease_id, report }) => {
-                        let outcome = crate::evaluation::trial_outcome(report);
-                        crate::evaluation::reports::accept(app, robot, trial_id, &lease_id, outcome).await;
-                        app.notify_results();
-                        app.scheduler_wake.notify_one();
-                    }
+                    Ok(WorkerMessage::TrialResult { trial_id, lease_id, report }) => trial_result(app, robot, trial_id, &lease_id, report).await,
                     Ok(WorkerMessage::Teleop { session_id, report }) => crate::teleop::relay_report(app, robot.id, &session_id, report).await,
                     Ok(WorkerMessage::Hello { .. }) => {
                         close_with(socket, close::BAD_MESSAGE, "hello was already sent").await;
@@ -314,6 +336,9 @@ async fn run(
                 }
                 Some(Command::Close(code, why)) => {
                     close_with(socket, code, &why).await;
+                    if code == close::GOING_AWAY {
+                        drain_results(app, robot, socket).await;
+                    }
                     return why;
                 }
                 None => return "server dropped the connection".into(),

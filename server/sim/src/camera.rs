@@ -108,18 +108,29 @@ impl View {
 
     /// One pixel: (rgb, depth) of the nearest collider the filter admits along its ray.
     fn shade(&self, sim: &Sim, filter: QueryFilter<'_>, u: u32, v: u32) -> ([u8; 3], u16) {
+        self.shade_within(sim, filter, u, v, MAX_RANGE_M).map_or_else(|| self.background(), |(c, d, _)| (c, d))
+    }
+
+    fn background(&self) -> ([u8; 3], u16) {
+        (BACKGROUND.map(|c| (c as f32 * self.intensity).min(255.0) as u8), NO_DEPTH)
+    }
+
+    /// The nearest collider the filter admits closer than `max_toi` along the pixel's ray:
+    /// (rgb, depth, distance).
+    fn shade_within(&self, sim: &Sim, filter: QueryFilter<'_>, u: u32, v: u32, max_toi: f32) -> Option<([u8; 3], u16, f32)> {
         let world = sim.world();
         let ray = self.ray(u, v);
-        match world.query_pipeline_with_filter(filter).cast_ray_and_get_normal(&ray, MAX_RANGE_M, true) {
-            Some((handle, hit)) => {
+        let (handle, hit) = world.query_pipeline_with_filter(filter).cast_ray_and_get_normal(&ray, max_toi, true)?;
+        {
+            {
                 let data = world.colliders[handle].user_data;
                 let base = [(data >> 16) as u8, (data >> 8) as u8, data as u8];
                 let diffuse = hit.normal.dot(self.light).max(0.0);
                 let shade = (0.35 + 0.65 * diffuse) * self.intensity;
                 let z = hit.time_of_impact * ray.dir.dot(self.forward) * 1000.0;
-                (base.map(|c| (c as f32 * shade).clamp(0.0, 255.0) as u8), z.round().clamp(1.0, u16::MAX as f32) as u16)
+                let colour = base.map(|c| (c as f32 * shade).clamp(0.0, 255.0) as u8);
+                Some((colour, z.round().clamp(1.0, u16::MAX as f32) as u16, hit.time_of_impact))
             }
-            None => (BACKGROUND.map(|c| (c as f32 * self.intensity).min(255.0) as u8), NO_DEPTH),
         }
     }
 
@@ -175,8 +186,8 @@ pub fn render(sim: &Sim, cam: &CameraConfig) -> RgbdFrame {
 /// next scene.
 pub struct Renderer {
     cam: CameraConfig,
-    /// Per pixel, what the fixed scene alone shows.
-    fixed: Option<Vec<([u8; 3], u16)>>,
+    /// Per pixel, what the fixed scene alone shows, and how far along the ray.
+    fixed: Option<Vec<([u8; 3], u16, f32)>>,
 }
 
 impl Renderer {
@@ -198,7 +209,11 @@ impl Renderer {
         let (w, h) = (view.w, view.h);
         let fixed = self.fixed.get_or_insert_with(|| {
             let only_fixed = QueryFilter::only_fixed();
-            (0..h).flat_map(|v| (0..w).map(move |u| (u, v))).map(|(u, v)| view.shade(sim, only_fixed, u, v)).collect()
+            let (bg, nothing) = view.background();
+            (0..h)
+                .flat_map(|v| (0..w).map(move |u| (u, v)))
+                .map(|(u, v)| view.shade_within(sim, only_fixed, u, v, MAX_RANGE_M).unwrap_or((bg, nothing, MAX_RANGE_M)))
+                .collect()
         });
         // Pixels something moving may cover.
         let world = sim.world();
@@ -223,7 +238,12 @@ impl Renderer {
         for v in 0..h {
             for u in 0..w {
                 let i = (v * w + u) as usize;
-                let (c, d) = if moving[i] { view.shade(sim, QueryFilter::default(), u, v) } else { fixed[i] };
+                let (fc, fd, ftoi) = fixed[i];
+                // Only what moves needs casting, and only nearer than the fixed scene's hit.
+                let (c, d) = match moving[i].then(|| view.shade_within(sim, QueryFilter::exclude_fixed(), u, v, ftoi)).flatten() {
+                    Some((c, d, _)) => (c, d),
+                    None => (fc, fd),
+                };
                 rgb.extend(c);
                 depth_mm.push(d);
             }
