@@ -2,7 +2,7 @@
 //! database, against a static file of the same bytes served by tower-http's `ServeFile`, in
 //! the same run and under the same load (and the same bytes from memory, the transport's floor).
 //!
-//! `cargo bench --profile dev -p portal --bench leaderboard` (submissions, requests and
+//! `cargo bench -p portal --bench leaderboard` (bench profile; submissions, requests and
 //! concurrency as arguments; default 10000, 3000, 16). SQLite. Reports the cold build of the
 //! board (every trial read and ranked), then median and p99 latency and requests/s for the
 //! page and for the static file.
