@@ -89,14 +89,8 @@ impl CameraFrames {
                 }
                 Record::Message { header, data } => {
                     // Once a video channel is known, camera frames are not what is encoded.
-                    let name = match (self.videos.get(&header.channel_id), self.videos.is_empty()) {
-                        (Some(name), _) => name,
-                        (None, true) => match self.cameras.get(&header.channel_id) {
-                            Some(name) => name,
-                            None => continue,
-                        },
-                        (None, false) => continue,
-                    };
+                    let encoded = if self.videos.is_empty() { &self.cameras } else { &self.videos };
+                    let Some(name) = encoded.get(&header.channel_id) else { continue };
                     match &self.chosen {
                         None => self.chosen = Some((header.channel_id, name.clone())),
                         Some((id, _)) if *id != header.channel_id => continue,

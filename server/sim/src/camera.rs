@@ -21,8 +21,23 @@ impl CameraConfig {
     /// The evaluation video's camera: the front camera's view at 320 × 240, for people to
     /// judge a trial by (policies keep observing the front camera at their own size).
     pub fn video() -> Self {
-        CameraConfig { width: 320, height: 240, ..CameraConfig::default() }
+        CameraConfig::default().at_video_size()
     }
+
+    /// This camera's view at the evaluation video's size.
+    pub fn at_video_size(self) -> Self {
+        CameraConfig { width: 320, height: 240, ..self }
+    }
+}
+
+/// What a moving collider's box can cover on screen.
+enum Footprint {
+    /// Part of it is behind the camera: any pixel may see it.
+    Everything,
+    /// Off screen.
+    Nothing,
+    /// Pixels `(u0, v0)` to `(u1, v1)`, inclusive.
+    Pixels(u32, u32, u32, u32),
 }
 
 impl Default for CameraConfig {
@@ -121,22 +136,17 @@ impl View {
         let world = sim.world();
         let ray = self.ray(u, v);
         let (handle, hit) = world.query_pipeline_with_filter(filter).cast_ray_and_get_normal(&ray, max_toi, true)?;
-        {
-            {
-                let data = world.colliders[handle].user_data;
-                let base = [(data >> 16) as u8, (data >> 8) as u8, data as u8];
-                let diffuse = hit.normal.dot(self.light).max(0.0);
-                let shade = (0.35 + 0.65 * diffuse) * self.intensity;
-                let z = hit.time_of_impact * ray.dir.dot(self.forward) * 1000.0;
-                let colour = base.map(|c| (c as f32 * shade).clamp(0.0, 255.0) as u8);
-                Some((colour, z.round().clamp(1.0, u16::MAX as f32) as u16, hit.time_of_impact))
-            }
-        }
+        let data = world.colliders[handle].user_data;
+        let base = [(data >> 16) as u8, (data >> 8) as u8, data as u8];
+        let diffuse = hit.normal.dot(self.light).max(0.0);
+        let shade = (0.35 + 0.65 * diffuse) * self.intensity;
+        let z = hit.time_of_impact * ray.dir.dot(self.forward) * 1000.0;
+        let colour = base.map(|c| (c as f32 * shade).clamp(0.0, 255.0) as u8);
+        Some((colour, z.round().clamp(1.0, u16::MAX as f32) as u16, hit.time_of_impact))
     }
 
-    /// The pixel rectangle (inclusive) the box can cover, or `None` when part of it is behind
-    /// the camera (then any pixel may see it).
-    fn footprint(&self, mins: Vec3, maxs: Vec3) -> Option<(u32, u32, u32, u32)> {
+    /// The pixels the box can cover.
+    fn footprint(&self, mins: Vec3, maxs: Vec3) -> Footprint {
         let (mut u0, mut u1, mut v0, mut v1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
         for i in 0..8 {
             let p = Vec3::new(
@@ -147,7 +157,7 @@ impl View {
             let d = p - self.eye;
             let z = d.dot(self.forward);
             if z < 1e-3 {
-                return None;
+                return Footprint::Everything;
             }
             let u = (d.dot(self.right) / (z * self.tan * self.aspect) + 1.0) * self.w as f32 / 2.0 - 0.5;
             let v = (1.0 - d.dot(self.up) / (z * self.tan)) * self.h as f32 / 2.0 - 0.5;
@@ -156,7 +166,7 @@ impl View {
         // A pixel margin covers rounding; off-screen boxes cover nothing.
         let (u0, v0) = ((u0 - 1.0).floor().max(0.0), (v0 - 1.0).floor().max(0.0));
         let (u1, v1) = ((u1 + 1.0).ceil().min(self.w as f32 - 1.0), (v1 + 1.0).ceil().min(self.h as f32 - 1.0));
-        (u0 <= u1 && v0 <= v1).then_some((u0 as u32, v0 as u32, u1 as u32, v1 as u32))
+        if u0 <= u1 && v0 <= v1 { Footprint::Pixels(u0 as u32, v0 as u32, u1 as u32, v1 as u32) } else { Footprint::Nothing }
     }
 }
 
@@ -225,12 +235,13 @@ impl Renderer {
             }
             let aabb = c.compute_aabb();
             match view.footprint(aabb.mins, aabb.maxs) {
-                Some((u0, v0, u1, v1)) => {
+                Footprint::Pixels(u0, v0, u1, v1) => {
                     for v in v0..=v1 {
                         moving[(v * w + u0) as usize..=(v * w + u1) as usize].fill(true);
                     }
                 }
-                None => moving.fill(true),
+                Footprint::Everything => moving.fill(true),
+                Footprint::Nothing => {}
             }
         }
         let mut rgb = Vec::with_capacity((w * h * 3) as usize);

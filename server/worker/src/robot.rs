@@ -208,7 +208,7 @@ impl Robot for SimRobot {
 
     fn set_video(&mut self, on: bool) {
         // A blind cell's video is as blind as its camera.
-        self.video = on.then_some(CameraConfig { width: 320, height: 240, ..self.camera });
+        self.video = on.then_some(self.camera.at_video_size());
         self.renderers.1 = None;
     }
 

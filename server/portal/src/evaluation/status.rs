@@ -9,7 +9,9 @@ use crate::error::{AppError, AppResult};
 /// Who may see a submission: its submitter and admins; everyone for baselines and for
 /// finished public entries on the board (not private or withdrawn ones).
 pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
-    crate::results::may_view(user, sub.user_id, sub.baseline.is_some() || sub.is_public_entry())
+    let finished = sub.state == portal_protocol::SubmissionState::Finished;
+    let public = crate::results::shown_publicly(sub.baseline.is_some(), sub.visibility, sub.withdrawn_at, finished);
+    crate::results::may_view(user, sub.user_id, public)
 }
 
 /// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
@@ -56,26 +58,8 @@ pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<S
     let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
     let counted: Vec<portal_store::TrialResult> = trials.iter().map(portal_store::Trial::result).collect();
     let results = crate::results::stats::results(&counted);
-    let breakdown = crate::results::breakdown::by_condition(&counted, &grid_of(&trials));
+    let breakdown = crate::results::breakdown::by_condition(
+        counted.iter().zip(&trials).map(|(r, t)| (r, [t.split.as_str(), t.location.as_str(), t.target.as_str(), t.material.as_str()])),
+    );
     Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results, breakdown))
-}
-
-/// The conditions a submission's trials ran on, by grid position.
-pub fn grid_of(trials: &[portal_store::Trial]) -> std::collections::HashMap<i64, portal_store::TrialCondition> {
-    trials
-        .iter()
-        .map(|t| {
-            let c = portal_store::TrialCondition {
-                id: 0,
-                task: t.task.clone(),
-                position: t.position,
-                split: t.split.clone(),
-                target: t.target.clone(),
-                material: t.material.clone(),
-                location: t.location.clone(),
-                seed: t.seed,
-            };
-            (t.position, c)
-        })
-        .collect()
 }

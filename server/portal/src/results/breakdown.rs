@@ -13,23 +13,18 @@ use crate::error::{AppError, AppResult};
 /// The factors, in the order pages show them.
 pub const FACTORS: [&str; 4] = ["split", "location", "target", "material"];
 
-fn value(c: &TrialCondition, factor: usize) -> &str {
-    match factor {
-        0 => &c.split,
-        1 => &c.location,
-        2 => &c.target,
-        _ => &c.material,
-    }
+/// A grid position's value of each factor, in [`FACTORS`] order.
+pub fn factors(c: &TrialCondition) -> [&str; 4] {
+    [&c.split, &c.location, &c.target, &c.material]
 }
 
-/// The statistics of `results` per factor value, factors in [`FACTORS`] order and values
-/// alphabetically; positions missing from `grid` are left out.
-pub fn by_condition(results: &[TrialResult], grid: &HashMap<i64, TrialCondition>) -> Vec<FactorStats> {
+/// The statistics of the trials per factor value (each trial with its condition's
+/// [`factors`]), factors in [`FACTORS`] order and values alphabetically.
+pub fn by_condition<'a>(trials: impl IntoIterator<Item = (&'a TrialResult, [&'a str; 4])>) -> Vec<FactorStats> {
     let mut groups: BTreeMap<(usize, &str), Vec<&TrialResult>> = BTreeMap::new();
-    for t in results {
-        let Some(c) = grid.get(&t.position) else { continue };
-        for f in 0..FACTORS.len() {
-            groups.entry((f, value(c, f))).or_default().push(t);
+    for (t, values) in trials {
+        for (f, v) in values.into_iter().enumerate() {
+            groups.entry((f, v)).or_default().push(t);
         }
     }
     groups
@@ -64,13 +59,11 @@ pub fn paired_trials(a: &[TrialResult], b: &[TrialResult], grid: &HashMap<i64, T
                 b_success: y.and_then(|v| v.1),
                 difference_g: difference,
                 // The sign test's own tie rule, so the page's counts are the test's.
-                better: difference.map(|d| stats::sign_test([d])).map(|t| {
-                    if t.wins > 0 {
-                        "a"
-                    } else if t.losses > 0 {
-                        "b"
-                    } else {
-                        "tie"
+                better: difference.map(|d| {
+                    match stats::sign_of(d) {
+                        std::cmp::Ordering::Greater => "a",
+                        std::cmp::Ordering::Less => "b",
+                        std::cmp::Ordering::Equal => "tie",
                     }
                     .to_owned()
                 }),
@@ -95,7 +88,7 @@ pub async fn compare(store: &dyn Store, viewer: Option<&User>, a: i64, b: i64) -
         )));
     }
     let (ta, tb) = (store.trials(a).await?, store.trials(b).await?);
-    let grid = crate::evaluation::status::grid_of(&ta);
+    let grid: HashMap<i64, TrialCondition> = store.trial_grid(&sa.task).await?.into_iter().map(|c| (c.position, c)).collect();
     let (ra, rb): (Vec<TrialResult>, Vec<TrialResult>) = (ta.iter().map(|t| t.result()).collect(), tb.iter().map(|t| t.result()).collect());
     let (pairs, test) = paired_trials(&ra, &rb, &grid);
     Ok(Comparison {
@@ -113,13 +106,11 @@ pub async fn compare(store: &dyn Store, viewer: Option<&User>, a: i64, b: i64) -
 }
 
 async fn compared(store: &dyn Store, s: &Submission, results: &[TrialResult]) -> AppResult<ComparedEntry> {
-    let submitter = if s.baseline.is_some() {
-        Some(super::leaderboard::BASELINE_SUBMITTER.to_owned())
-    } else if s.anonymous {
-        None
-    } else {
-        store.user(s.user_id).await?.map(|u| u.display_name)
+    let name = match s.baseline.is_none() && !s.anonymous {
+        true => store.user(s.user_id).await?.map(|u| u.display_name),
+        false => None,
     };
+    let submitter = super::leaderboard::shown_submitter(s, name);
     Ok(ComparedEntry { submission_id: s.id, name: s.name.clone(), submitter, results: stats::results(results) })
 }
 
@@ -152,13 +143,14 @@ mod tests {
 
     #[test]
     fn groups_every_factor_value_and_skips_what_does_not_count() {
-        let results = vec![
+        let results = [
             trial(0, 10.0, TrialState::Finished),
             trial(1, 30.0, TrialState::Finished),
             trial(2, 50.0, TrialState::Finished),
             trial(3, 99.0, TrialState::RobotFault),
         ];
-        let b = by_condition(&results, &grid());
+        let grid = grid();
+        let b = by_condition(results.iter().filter_map(|t| Some((t, factors(grid.get(&t.position)?)))));
         let find = |f: &str, v: &str| b.iter().find(|s| s.factor == f && s.value == v).unwrap().stats.clone();
         assert_eq!((find("split", "train").trials, find("split", "train").reward_mean), (2, Some(20.0)));
         assert_eq!((find("split", "test").trials, find("split", "test").reward_mean), (1, Some(50.0)));

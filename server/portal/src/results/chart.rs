@@ -93,12 +93,6 @@ fn reward_mark(e: &Entry, axis: &Axis, y: f64) -> Option<ChartMark> {
     })
 }
 
-/// The rank as the table writes it: `3`, or `3=` when the entry cannot be told apart from
-/// the first entry of its rank group.
-pub fn rank_label(e: &Entry) -> String {
-    format!("{}{}", e.row.rank, if e.row.paired_p.is_some() { "=" } else { "" })
-}
-
 pub fn chart(task: &str, entries: &[&Entry], kind: Kind) -> LeaderboardChart {
     let shown = &entries[..entries.len().min(MAX_ROWS)];
     let axis = match kind {
@@ -110,7 +104,7 @@ pub fn chart(task: &str, entries: &[&Entry], kind: Kind) -> LeaderboardChart {
         .enumerate()
         .map(|(i, e)| {
             let y = TOP + ROW_H * i as f64 + ROW_H / 2.0;
-            let mut label: String = format!("{} {}", rank_label(e), e.row.name);
+            let mut label = e.label();
             if label.chars().count() > 34 {
                 label = label.chars().take(33).collect::<String>() + "…";
             }

@@ -34,9 +34,33 @@ pub struct Entry {
 impl Entry {
     /// Whether `viewer` may open the entry's submission page (trial rewards and videos).
     pub fn visible_to(&self, viewer: Option<&portal_store::User>) -> bool {
-        let public =
-            self.row.baseline || (self.row.visibility == portal_protocol::EntryVisibility::Public && self.row.withdrawn_at.is_none());
+        // Every entry of a board is finished.
+        let public = super::shown_publicly(self.row.baseline, self.row.visibility, self.row.withdrawn_at, true);
         super::may_view(viewer, self.user_id, public)
+    }
+
+    /// The rank as the table writes it: `3`, or `3=` when the entry cannot be told apart from
+    /// the first entry of its rank group.
+    pub fn rank_label(&self) -> String {
+        format!("{}{}", self.row.rank, if self.row.paired_p.is_some() { "=" } else { "" })
+    }
+
+    /// Rank and name, as the chart, the breakdown's heads and the compare forms name it.
+    pub fn label(&self) -> String {
+        format!("{} {}", self.rank_label(), self.row.name)
+    }
+}
+
+/// The name a submission is shown under on public pages: the baselines' owner name, nobody
+/// for an anonymous entry, else the submitter's display name (`display_name`, looked up by the
+/// caller only for entries that show one).
+pub fn shown_submitter(s: &Submission, display_name: Option<String>) -> Option<String> {
+    if s.baseline.is_some() {
+        Some(BASELINE_SUBMITTER.to_owned())
+    } else if s.anonymous {
+        None
+    } else {
+        Some(display_name.unwrap_or_else(|| format!("user {}", s.user_id)))
     }
 }
 
@@ -145,7 +169,8 @@ impl Board {
 
     /// An entry's results by condition factor (empty for one not on this board).
     pub fn breakdown(&self, submission_id: i64) -> Vec<portal_protocol::api::FactorStats> {
-        self.trials.get(&submission_id).map(|t| super::breakdown::by_condition(t, &self.grid)).unwrap_or_default()
+        let trials = self.trials.get(&submission_id).map(Vec::as_slice).unwrap_or_default();
+        super::breakdown::by_condition(trials.iter().filter_map(|t| Some((t, super::breakdown::factors(self.grid.get(&t.position)?)))))
     }
 
     /// The withdrawn entries `viewer` may see: all of them for admins, none for others.
@@ -158,6 +183,11 @@ impl Board {
 }
 
 impl Ranked<'_> {
+    /// The entries of `view` that `viewer` may open and compare, but `except`: (id, label).
+    pub fn comparable(&self, view: View, viewer: Option<&portal_store::User>, except: Option<i64>) -> Vec<(i64, String)> {
+        comparable(self.entries(view).iter(), viewer, except)
+    }
+
     pub fn entries(&self, view: View) -> &[Entry] {
         match view {
             View::All => &self.all,
@@ -309,6 +339,19 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
     })
 }
 
+/// Of `entries`, those `viewer` may open, but `except`, as compare forms list them.
+pub fn comparable<'a>(
+    entries: impl IntoIterator<Item = &'a Entry>,
+    viewer: Option<&portal_store::User>,
+    except: Option<i64>,
+) -> Vec<(i64, String)> {
+    entries
+        .into_iter()
+        .filter(|e| Some(e.row.submission_id) != except && e.visible_to(viewer))
+        .map(|e| (e.row.submission_id, e.label()))
+        .collect()
+}
+
 /// Ranks entries into both views: every entry, and each submitter's best.
 fn rank_views(mut entries: Vec<Entry>, trials: &HashMap<i64, Vec<TrialResult>>) -> (Vec<Entry>, Vec<Entry>) {
     // Best mean reward first; then success rate, then whoever finished first.
@@ -331,13 +374,7 @@ fn rank_views(mut entries: Vec<Entry>, trials: &HashMap<i64, Vec<TrialResult>>) 
 }
 
 fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, String>) -> Entry {
-    let submitter = if s.baseline.is_some() {
-        Some(BASELINE_SUBMITTER.to_owned())
-    } else if s.anonymous {
-        None
-    } else {
-        Some(names.get(&s.user_id).cloned().unwrap_or_else(|| format!("user {}", s.user_id)))
-    };
+    let submitter = shown_submitter(&s, names.get(&s.user_id).cloned());
     Entry {
         user_id: s.user_id,
         row: LeaderboardRow {

@@ -105,18 +105,27 @@ pub struct SignTest {
     pub p_value: f64,
 }
 
+/// A paired reward difference as the sign test counts it: rewards are grams from a scale, so
+/// differences below a milligram are ties.
+pub fn sign_of(d: f64) -> std::cmp::Ordering {
+    if d > 1e-3 {
+        std::cmp::Ordering::Greater
+    } else if d < -1e-3 {
+        std::cmp::Ordering::Less
+    } else {
+        std::cmp::Ordering::Equal
+    }
+}
+
 /// The exact two-sided sign test: ties are dropped, and under the null hypothesis each
 /// remaining pair is a fair coin. `p = min(1, 2 · P[X ≤ min(wins, losses)])`, X ~ Bin(n, ½).
 pub fn sign_test(diffs: impl IntoIterator<Item = f64>) -> SignTest {
     let (mut wins, mut losses, mut ties) = (0u32, 0u32, 0u32);
     for d in diffs {
-        // Rewards are grams from a scale: differences below a milligram are ties.
-        if d > 1e-3 {
-            wins += 1;
-        } else if d < -1e-3 {
-            losses += 1;
-        } else {
-            ties += 1;
+        match sign_of(d) {
+            std::cmp::Ordering::Greater => wins += 1,
+            std::cmp::Ordering::Less => losses += 1,
+            std::cmp::Ordering::Equal => ties += 1,
         }
     }
     let n = wins + losses;

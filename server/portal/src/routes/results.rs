@@ -193,17 +193,9 @@ pub async fn page(
         personal: ranked.personal,
         withdrawn: board.withdrawn_for(viewer).iter().map(|e| entry_view(e, viewer)).collect(),
         breakdown: portal_web::pages::BoardBreakdown::new(
-            shown
-                .iter()
-                .take(BREAKDOWN_ENTRIES)
-                .map(|e| (format!("{} {}", chart::rank_label(e), e.row.name), board.breakdown(e.row.submission_id)))
-                .collect(),
+            shown.iter().take(BREAKDOWN_ENTRIES).map(|e| (e.label(), board.breakdown(e.row.submission_id))).collect(),
         ),
-        comparable: shown
-            .iter()
-            .filter(|e| e.visible_to(viewer))
-            .map(|e| (e.row.submission_id, format!("{} {}", chart::rank_label(e), e.row.name)))
-            .collect(),
+        comparable: crate::results::leaderboard::comparable(shown.iter().copied(), viewer, None),
         total,
         page,
         pages,
@@ -288,7 +280,8 @@ pub async fn api(
         sort: format!("{} {}", sort.as_str(), if descending { "desc" } else { "asc" }),
         personal: ranked.personal,
         rows: rows.into_iter().cloned().collect(),
-        withdrawn: board.withdrawn_for(ctx.user()).iter().map(|e| LeaderboardRow { rank: 0, paired_p: None, ..e.row.clone() }).collect(),
+        // Never ranked: rank 0, as `Leaderboard::withdrawn` documents.
+        withdrawn: board.withdrawn_for(ctx.user()).iter().map(|e| e.row.clone()).collect(),
     };
     Ok(([cache], axum::Json(board)).into_response())
 }

@@ -201,14 +201,9 @@ pub async fn page(
     // Finished entries compare with the others of their board the viewer may open.
     let compare_with = if sub.state == portal_protocol::SubmissionState::Finished {
         let board = app.leaderboards.get(app.store.as_ref(), &sub.task, &sub.cell_class).await?;
-        let ranked = board.for_viewer(ctx.user());
-        ranked
-            .entries(crate::results::View::All)
-            .iter()
-            .filter(|e| e.row.submission_id != sub.id && e.visible_to(ctx.user()))
-            .take(100)
-            .map(|e| (e.row.submission_id, format!("{} {}", crate::results::chart::rank_label(e), e.row.name)))
-            .collect()
+        let mut others = board.for_viewer(ctx.user()).comparable(crate::results::View::All, ctx.user(), Some(sub.id));
+        others.truncate(100);
+        others
     } else {
         Vec::new()
     };
