@@ -23,15 +23,23 @@ const EXPANSION_FREE_BYTES: u64 = 64 << 20;
 /// What besides the model a package may unpack to (the manifest, a readme, a licence).
 const OTHER_FILES_BYTES: u64 = 4 << 20;
 
-fn open<R: Read + Seek>(archive: &mut R) -> Result<(Box<dyn Read + '_>, bool), String> {
+fn is_gzip<R: Read + Seek>(archive: &mut R) -> Result<bool, String> {
     let io = |e: std::io::Error| format!("reading the package: {e}");
     archive.seek(SeekFrom::Start(0)).map_err(io)?;
     let mut magic = [0u8; 2];
     let n = archive.read(&mut magic).map_err(io)?;
     archive.seek(SeekFrom::Start(0)).map_err(io)?;
-    let gz = n == 2 && magic == [0x1f, 0x8b];
-    let reader = std::io::BufReader::new(archive);
-    Ok(if gz { (Box::new(flate2::read::GzDecoder::new(reader)), true) } else { (Box::new(reader), false) })
+    Ok(n == 2 && magic == [0x1f, 0x8b])
+}
+
+fn not_tar(e: std::io::Error) -> String {
+    format!("the package is not a tar archive (.tar or .tar.gz): {e}")
+}
+
+/// What the first pass learnt: the manifest, and the declared size of the model it names.
+struct Listing {
+    manifest: Manifest,
+    model_bytes: u64,
 }
 
 /// Reads a package; `max_model_bytes` bounds the model, the only large thing read into memory.
@@ -40,17 +48,38 @@ fn open<R: Read + Seek>(archive: &mut R) -> Result<(Box<dyn Read + '_>, bool), S
 /// name and declared size without reading model data (refusing an archive that would unpack
 /// to more than the model limit allows, or that expands more than [`MAX_EXPANSION`] times);
 /// the second reads only the model the manifest names. So a package of several huge `.onnx`
-/// entries costs no memory, and one that lies about its sizes fails at the first.
+/// entries costs no memory, and one that lies about its sizes fails at the first. A plain tar
+/// is read by seeking past every entry's data it does not need, so a package's other files
+/// (and, in the first pass, the model) are never read at all; a compressed one must be
+/// decompressed through.
 pub fn read<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Package, String> {
-    let not_tar = |e: std::io::Error| format!("the package is not a tar archive (.tar or .tar.gz): {e}");
     let packed = archive.seek(SeekFrom::End(0)).map_err(|e| format!("reading the package: {e}"))?;
+    if is_gzip(&mut archive)? {
+        let listing = {
+            let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(std::io::BufReader::new(&mut archive)));
+            list(tar.entries().map_err(not_tar)?, max_model_bytes, packed, true)?
+        };
+        archive.seek(SeekFrom::Start(0)).map_err(|e| format!("reading the package: {e}"))?;
+        let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(std::io::BufReader::new(&mut archive)));
+        model(tar.entries().map_err(not_tar)?, listing)
+    } else {
+        let listing = {
+            let mut tar = tar::Archive::new(std::io::BufReader::new(&mut archive));
+            list(tar.entries_with_seek().map_err(not_tar)?, max_model_bytes, packed, false)?
+        };
+        archive.seek(SeekFrom::Start(0)).map_err(|e| format!("reading the package: {e}"))?;
+        let mut tar = tar::Archive::new(std::io::BufReader::new(&mut archive));
+        model(tar.entries_with_seek().map_err(not_tar)?, listing)
+    }
+}
+
+/// The first pass: every entry checked by its header, only `policy.toml` read.
+fn list<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, max_model_bytes: u64, packed: u64, gz: bool) -> Result<Listing, String> {
     let max_unpacked = max_model_bytes.saturating_add(OTHER_FILES_BYTES);
     let mut manifest_text = None;
     let mut names: Vec<(String, u64)> = Vec::new();
-    let (reader, gz) = open(&mut archive)?;
-    let mut tar = tar::Archive::new(reader);
     let mut unpacked = 0u64;
-    for (n, entry) in tar.entries().map_err(not_tar)?.enumerate() {
+    for (n, entry) in entries.enumerate() {
         let mut entry = entry.map_err(not_tar)?;
         if n >= MAX_ENTRIES {
             return Err(format!("the package holds more than {MAX_ENTRIES} files; it needs only policy.toml and the model"));
@@ -68,6 +97,11 @@ pub fn read<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Pack
         }
         if names.iter().any(|(name, _)| *name == path) {
             return Err(format!("{path} appears twice in the package"));
+        }
+        // Skipped by seeking, a plain tar's entry is never read: its header must not claim
+        // more data than the archive holds.
+        if !gz && entry.raw_file_position().saturating_add(entry.size()) > packed {
+            return Err(format!("{path} is cut short in the package"));
         }
         unpacked = unpacked.saturating_add(entry.size());
         if unpacked > max_unpacked {
@@ -91,22 +125,24 @@ pub fn read<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Pack
             manifest_text = Some(text);
         }
     }
-    drop(tar);
     let text = manifest_text.ok_or("the package has no policy.toml at its top level")?;
     let manifest = Manifest::parse(&text)?;
     let wanted = &manifest.model.file;
-    let size = names
+    let model_bytes = names
         .iter()
         .find(|(name, _)| name == wanted)
         .map(|(_, size)| *size)
         .ok_or_else(|| format!("policy.toml names the model {wanted}, which is not in the package"))?;
-    if size > max_model_bytes {
+    if model_bytes > max_model_bytes {
         return Err(format!("{wanted} is larger than {max_model_bytes} bytes"));
     }
+    Ok(Listing { manifest, model_bytes })
+}
 
-    let (reader, _) = open(&mut archive)?;
-    let mut tar = tar::Archive::new(reader);
-    for entry in tar.entries().map_err(not_tar)? {
+/// The second pass: the model the manifest names, and nothing else.
+fn model<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, listing: Listing) -> Result<Package, String> {
+    let (wanted, size) = (&listing.manifest.model.file, listing.model_bytes);
+    for entry in entries {
         let entry = entry.map_err(not_tar)?;
         if entry.path().map_err(not_tar)?.to_string_lossy().trim_start_matches("./") != wanted.as_str() {
             continue;
@@ -117,7 +153,7 @@ pub fn read<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Pack
         if bytes.len() as u64 != size {
             return Err(format!("{wanted} is cut short in the package"));
         }
-        return Ok(Package { manifest, model: bytes });
+        return Ok(Package { manifest: listing.manifest, model: bytes });
     }
     Err(format!("{wanted} changed between two reads of the package"))
 }

@@ -143,3 +143,35 @@ fn archives_that_unpack_to_more_than_a_model_are_refused_before_they_are_read() 
     let reversed = tar_of(&[("model.onnx", &model), ("policy.toml", &toml)]);
     assert_eq!(package::read(std::io::Cursor::new(&reversed), 1 << 20).unwrap().manifest, manifest);
 }
+
+#[test]
+fn a_plain_tar_is_read_past_its_unused_files_and_a_cut_short_one_is_refused() {
+    let manifest = Manifest::example(Task::Pouring);
+    let toml = manifest.to_toml().into_bytes();
+    let model = fixture("valid.onnx");
+    let filler = vec![7u8; 3 << 20];
+    let archive = tar_of(&[("policy.toml", &toml), ("weights.bin", &filler), ("model.onnx", &model)]);
+    // Counts the bytes read: the filler is seeked past, never read.
+    struct Counting<R>(R, u64);
+    impl<R: std::io::Read> std::io::Read for Counting<R> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = self.0.read(buf)?;
+            self.1 += n as u64;
+            Ok(n)
+        }
+    }
+    impl<R: std::io::Seek> std::io::Seek for Counting<R> {
+        fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+            self.0.seek(pos)
+        }
+    }
+    let mut counting = Counting(std::io::Cursor::new(&archive), 0);
+    assert_eq!(package::read(&mut counting, 8 << 20).unwrap().model, model);
+    assert!(counting.1 < 1 << 20, "read {} bytes of a {} byte archive", counting.1, archive.len());
+
+    // Cut inside the filler: its header claims more than the archive holds.
+    let header_end = archive.windows(11).position(|w| w == b"weights.bin").unwrap() + 512;
+    let cut = &archive[..header_end + (1 << 20)];
+    let err = package::read(std::io::Cursor::new(cut), 8 << 20).unwrap_err();
+    assert!(err.contains("weights.bin is cut short"), "{err}");
+}

@@ -1,6 +1,6 @@
 //! Large files in and out. Uploads land in the server's scratch directory under `DATA_DIR/tmp`
-//! first: streamed to a temporary file
-//! while hashed and size-limited, checked there, and only then copied to the blob store.
+//! first: streamed to a temporary file while hashed and size-limited, checked there, and only
+//! then moved into the blob store (renamed, for a local one on the same disk).
 //! Downloads stream from the blob store without buffering.
 
 use std::path::{Path, PathBuf};
@@ -119,10 +119,10 @@ where
     Ok((hex::encode(hasher.finalize()), size))
 }
 
-/// Copies a checked temporary file into the blob store under `key`.
-pub async fn store(blobs: &BlobStore, temp: &TempFile, key: &str) -> AppResult<()> {
-    let file = tokio::fs::File::open(temp.path()).await.map_err(|e| AppError::Internal(e.into()))?;
-    blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await.map_err(|e| AppError::Internal(e.into()))?;
+/// Moves a checked temporary file into the blob store under `key` (a local store renames
+/// it: its bytes cross the disk once, when they arrive).
+pub async fn store(blobs: &BlobStore, temp: TempFile, key: &str) -> AppResult<()> {
+    blobs.put_file(key, temp.path()).await.map_err(|e| AppError::Internal(e.into()))?;
     Ok(())
 }
 

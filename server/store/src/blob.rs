@@ -43,8 +43,8 @@ pub enum BlobConfig {
 pub struct BlobStore {
     inner: Arc<dyn ObjectStore>,
     description: String,
-    /// The directory of a local store.
-    local_root: Option<PathBuf>,
+    /// The directory of a local store, and the store itself (to place whole files in it).
+    local: Option<(PathBuf, Arc<LocalFileSystem>)>,
 }
 
 impl std::fmt::Debug for BlobStore {
@@ -58,8 +58,8 @@ impl BlobStore {
         match config {
             BlobConfig::Local { root } => {
                 std::fs::create_dir_all(root)?;
-                let fs = LocalFileSystem::new_with_prefix(root)?.with_automatic_cleanup(true);
-                Ok(Self { inner: Arc::new(fs), description: format!("local:{}", root.display()), local_root: Some(root.clone()) })
+                let fs = Arc::new(LocalFileSystem::new_with_prefix(root)?.with_automatic_cleanup(true));
+                Ok(Self { inner: fs.clone(), description: format!("local:{}", root.display()), local: Some((root.clone(), fs)) })
             }
             BlobConfig::S3 { bucket, region, endpoint, access_key_id, secret_access_key, allow_http } => {
                 let mut b = AmazonS3Builder::from_env().with_bucket_name(bucket).with_allow_http(*allow_http);
@@ -76,7 +76,7 @@ impl BlobStore {
                     b = b.with_secret_access_key(s);
                 }
                 let s3 = b.build().map_err(|e| StoreError::BlobConfig(e.to_string()))?;
-                Ok(Self { inner: Arc::new(s3), description: format!("s3://{bucket}"), local_root: None })
+                Ok(Self { inner: Arc::new(s3), description: format!("s3://{bucket}"), local: None })
             }
         }
     }
@@ -104,7 +104,7 @@ impl BlobStore {
             }
         }
         let mut removed = 0;
-        if let Some(root) = &self.local_root {
+        if let Some((root, _)) = &self.local {
             walk(root, older_than, &mut removed);
         }
         removed
@@ -151,6 +151,37 @@ impl BlobStore {
             }
         }
         writer.finish().await?;
+        Ok(written)
+    }
+
+    /// Moves the finished file at `path` into the store under `key`; the file is gone
+    /// afterwards. A local store on the same file system renames it, so its bytes are not
+    /// copied at all; otherwise it is streamed in (and then removed).
+    pub async fn put_file(&self, key: &str, path: &std::path::Path) -> StoreResult<u64> {
+        let location = Self::key(key)?;
+        if let Some((_, fs)) = &self.local {
+            let target = fs.path_to_filesystem(&location)?;
+            let (from, to) = (path.to_owned(), target.clone());
+            let renamed = tokio::task::spawn_blocking(move || -> std::io::Result<u64> {
+                let size = std::fs::metadata(&from)?.len();
+                if let Some(dir) = to.parent() {
+                    std::fs::create_dir_all(dir)?;
+                }
+                std::fs::rename(&from, &to)?;
+                Ok(size)
+            })
+            .await
+            .map_err(std::io::Error::other)?;
+            match renamed {
+                Ok(size) => return Ok(size),
+                // Another file system (a blob root mounted elsewhere): copy instead.
+                Err(e) if e.kind() == std::io::ErrorKind::CrossesDevices => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let file = tokio::fs::File::open(path).await?;
+        let written = self.put_stream(key, tokio_util::io::ReaderStream::new(file)).await?;
+        tokio::fs::remove_file(path).await?;
         Ok(written)
     }
 

@@ -105,7 +105,7 @@ pub async fn ingest(
         Err(why) => tracing::warn!(episode = id, error = %why, "no video for this recording"),
     }
 
-    spool::store(&app.blobs, &temp, &new.blob_key).await?;
+    spool::store(&app.blobs, temp, &new.blob_key).await?;
     let keys: Vec<String> = [Some(new.blob_key.clone()), new.video_key.clone()].into_iter().flatten().collect();
     match app.store.insert_episode(new).await {
         Ok((episode, duplicate)) => Ok((receipt(&episode, duplicate), !duplicate)),

@@ -208,7 +208,7 @@ pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<S
     let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes } =
         check(app, user, form, true).await?;
     let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
-    spool::store(&app.blobs, &temp, &key).await?;
+    spool::store(&app.blobs, temp, &key).await?;
     let new = NewSubmission {
         user_id: user.id,
         task: task.to_string(),
