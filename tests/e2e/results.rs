@@ -707,8 +707,24 @@ async fn private_entries_rank_on_their_owners_board_only_and_withdrawn_ones_leav
     }
     let (admins, _) = board_of(Some(adt.clone())).await;
     assert_eq!(ids(&admins), vec![secret, public], "admins see every entry");
-    let (_, page) = t.browser().get_text("/leaderboard/scooping").await;
+    // Anonymous visitors share one rendering of the page (`page_cache.rs`), each with their own
+    // CSRF token in it, which their forms can use; a browser revisiting gets 304.
+    let (ann, bob) = (t.browser(), t.browser());
+    let first = ann.get("/leaderboard/scooping").await;
+    let etag = first.headers()["etag"].to_str().unwrap().to_owned();
+    assert_eq!(first.headers()["cache-control"], "private, no-cache");
+    let page = first.text().await.unwrap();
     assert!(!page.contains("Secret entry") && page.contains("Public entry"));
+    let (_, bobs) = bob.get_text("/leaderboard/scooping").await;
+    let (ann_csrf, bob_csrf) = (extract_meta_csrf(&page).unwrap(), extract_meta_csrf(&bobs).unwrap());
+    assert_ne!(ann_csrf, bob_csrf);
+    assert_eq!(page.replace(&ann_csrf, "T"), bobs.replace(&bob_csrf, "T"), "the same page but for the token");
+    let res = bob.post_form("/login", &[("_csrf", &bob_csrf), ("email", "bob@example.org"), ("password", "not it at all")]).await;
+    assert_ne!(res.status(), StatusCode::FORBIDDEN, "the cached page's token is bob's own");
+    let revisit = ann.http.get(t.url("/leaderboard/scooping")).header("if-none-match", &etag).send().await.unwrap();
+    assert_eq!(revisit.status(), StatusCode::NOT_MODIFIED);
+    let other = bob.http.get(t.url("/leaderboard/scooping")).header("if-none-match", &etag).send().await.unwrap();
+    assert_eq!(other.status(), StatusCode::OK, "an ETag is per visitor");
     let (_, page) = t.session_for(&carol).await.get_text("/leaderboard/scooping").await;
     assert!(page.contains("Secret entry") && page.contains("badge-private") && page.contains("id=\"personal-board\""));
     // The private entry's page and trials stay with Carol and admins.
@@ -736,6 +752,9 @@ async fn private_entries_rank_on_their_owners_board_only_and_withdrawn_ones_leav
         assert!(Instant::now() < deadline, "the withdrawn entry stayed: {:?}", ids(&b));
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+    let after = ann.http.get(t.url("/leaderboard/scooping")).header("if-none-match", &etag).send().await.unwrap();
+    assert_eq!(after.status(), StatusCode::OK, "a new board version is a new page");
+    assert!(!after.text().await.unwrap().contains("Public entry"));
     let (carols, _) = board_of(Some(ct.clone())).await;
     assert_eq!(ids(&carols), vec![secret]);
     let (admins, _) = board_of(Some(adt.clone())).await;

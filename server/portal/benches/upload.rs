@@ -1,11 +1,12 @@
 //! Policy upload throughput and peak memory for a 1 GiB package, against copying the same
 //! file on the same disk in the same run.
 //!
-//! `cargo bench -p portal --bench upload` (size in MiB as an argument, default 1024). The
-//! package holds the valid fixture model plus a large `weights.bin` the validation reads past,
-//! so the run measures the upload path (streaming, hashing, the tar scan, the blob copy), not
-//! inference. Peak memory is the process's VmHWM before and after (server and client are in
-//! this process).
+//! `cargo bench -p portal --bench upload` (sizes in MiB as arguments, default 1024; three
+//! rounds each, alternated with the copy, medians). The package holds the valid fixture model
+//! plus a large `weights.bin` the validation seeks past, so the run measures the upload path
+//! (streaming, hashing, the tar scan, moving it into the blob store), not inference. Peak
+//! memory is the process's VmHWM before the first upload and after each size (server and
+//! client are in this process).
 
 mod common;
 use common::vm_hwm_mib;
@@ -49,27 +50,30 @@ fn make_package(path: &std::path::Path, mib: u64) {
     tar.into_inner().unwrap().flush().unwrap();
 }
 
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 #[tokio::main]
 async fn main() {
-    let mib: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(1024);
+    let mut sizes: Vec<u64> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    if sizes.is_empty() {
+        sizes.push(1024);
+    }
+    sizes.sort_unstable();
+    let rounds = 3;
     let dir = tempfile::tempdir().unwrap();
-    let package = dir.path().join("package.tar");
-    make_package(&package, mib);
-    let bytes = std::fs::metadata(&package).unwrap().len();
-
-    // Baseline: the same bytes copied file to file on the same disk.
-    let started = Instant::now();
-    std::fs::copy(&package, dir.path().join("copy.tar")).unwrap();
-    let copy_s = started.elapsed().as_secs_f64();
-    std::fs::remove_file(dir.path().join("copy.tar")).unwrap();
-
     let mut config = portal::Config::embedded(dir.path().join("data"));
     // The checks run in the real `portal`, with room for a 1 GiB model.
     config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
     config.validation_memory_mib = 16 << 10;
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
-    config.max_package_bytes = bytes + (1 << 20);
+    config.max_package_bytes = (sizes[sizes.len() - 1] << 20) + (1 << 20);
+    // Every round is an upload by the same account.
+    config.uploads_per_hour = 1000;
+    config.submissions_per_day = 1000;
     let server = portal::start(config).await.unwrap();
     let base = format!("http://{}", server.addr);
     let input = portal::accounts::SignUp {
@@ -80,27 +84,51 @@ async fn main() {
     let user = portal::accounts::sign_up(server.state.store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
     let token = portal::accounts::issue_api_token(server.state.store.as_ref(), user.id, "bench", None).await.ok().unwrap().1;
     let client = reqwest::Client::new();
+    let start_rss = vm_hwm_mib();
 
-    let before = vm_hwm_mib();
-    let started = Instant::now();
-    let file = tokio::fs::File::open(&package).await.unwrap();
-    let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file));
-    let form = Form::new()
-        .text("task", "pouring")
-        .text("name", "big")
-        .part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
-    let res = client.post(format!("{base}/api/v1/submissions")).bearer_auth(&token).multipart(form).send().await.unwrap();
-    let status = res.status();
-    let text = res.text().await.unwrap();
-    let upload_s = started.elapsed().as_secs_f64();
-    let after = vm_hwm_mib();
-    assert_eq!(status, 201, "{text}");
+    println!("| package | raw copy | upload | ratio (time) | peak RSS growth |");
+    println!("|---|---|---|---|---|");
+    for mib in sizes {
+        let package = dir.path().join("package.tar");
+        make_package(&package, mib);
+        let bytes = std::fs::metadata(&package).unwrap().len();
+        // Alternated, so drift on a shared machine hits both alike; medians of the rounds.
+        let (mut copies, mut uploads) = (Vec::new(), Vec::new());
+        for round in 0..rounds {
+            // Baseline: the same bytes copied file to file on the same disk.
+            let started = Instant::now();
+            std::fs::copy(&package, dir.path().join("copy.tar")).unwrap();
+            copies.push(started.elapsed().as_secs_f64());
+            std::fs::remove_file(dir.path().join("copy.tar")).unwrap();
+
+            let started = Instant::now();
+            let file = tokio::fs::File::open(&package).await.unwrap();
+            let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file));
+            let form = Form::new()
+                .text("task", "pouring")
+                .text("name", format!("big {mib} {round}"))
+                .part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
+            let res = client.post(format!("{base}/api/v1/submissions")).bearer_auth(&token).multipart(form).send().await.unwrap();
+            let status = res.status();
+            let text = res.text().await.unwrap();
+            uploads.push(started.elapsed().as_secs_f64());
+            assert_eq!(status, 201, "{text}");
+            // The stored blob is the whole package, byte for byte in size.
+            let id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["id"].as_i64().unwrap();
+            let sub = server.state.store.submission(id).await.unwrap().unwrap();
+            assert_eq!(server.state.blobs.size(sub.package_key.as_deref().unwrap()).await.unwrap(), bytes);
+        }
+        let (copy_s, upload_s) = (median(copies), median(uploads));
+        let mib_s = |s: f64| bytes as f64 / s / (1 << 20) as f64;
+        println!(
+            "| {:.0} MiB | {copy_s:.2} s ({:.0} MiB/s) | {upload_s:.2} s ({:.0} MiB/s) | {:.2}× | +{:.0} MiB |",
+            bytes as f64 / (1 << 20) as f64,
+            mib_s(copy_s),
+            mib_s(upload_s),
+            upload_s / copy_s,
+            vm_hwm_mib() - start_rss
+        );
+    }
+    println!("peak RSS before the first upload: {start_rss:.0} MiB (server and client in this process)");
     server.shutdown().await.unwrap();
-
-    let mib_s = |s: f64| bytes as f64 / s / (1 << 20) as f64;
-    println!("package: {:.0} MiB", bytes as f64 / (1 << 20) as f64);
-    println!("raw copy: {copy_s:.2} s ({:.0} MiB/s)", mib_s(copy_s));
-    println!("upload (stream, hash, validate, store): {upload_s:.2} s ({:.0} MiB/s)", mib_s(upload_s));
-    println!("ratio upload/copy time: {:.2}x", upload_s / copy_s);
-    println!("peak RSS: {before:.0} MiB before, {after:.0} MiB after (+{:.0} MiB)", after - before);
 }

@@ -21,6 +21,7 @@ pub mod error;
 pub mod evaluation;
 pub mod extract;
 pub mod metrics;
+pub mod page_cache;
 pub mod read_gate;
 pub mod results;
 pub mod robots;

@@ -85,6 +85,8 @@ pub struct Board {
     trials: HashMap<i64, Vec<TrialResult>>,
     /// The task's trial conditions by grid position, for breakdowns.
     grid: HashMap<i64, portal_store::TrialCondition>,
+    /// This version's pages as anonymous visitors see them, rendered once each.
+    pub pages: crate::page_cache::PageCache,
 }
 
 /// The ranked views one viewer sees: the public board, or, for the owner of private entries
@@ -336,6 +338,7 @@ async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i
         withdrawn,
         trials,
         grid,
+        pages: Default::default(),
     })
 }
 

@@ -113,21 +113,63 @@ fn query_string(s: Shown<'_>, page: usize) -> String {
     if q.is_empty() { String::new() } else { format!("?{}", q.join("&")) }
 }
 
-/// `GET /leaderboard/{task}`.
+/// `GET /leaderboard/{task}`. Anonymous visitors all see the same page but for their CSRF
+/// token, so theirs is rendered once per board version and query (`page_cache.rs`).
 pub async fn page(
     State(app): State<AppState>,
     ctx: RequestContext,
     PathParams(task): PathParams<String>,
     QueryParams(q): QueryParams<BoardQuery>,
-) -> AppResult<LeaderboardPage> {
+    headers: HeaderMap,
+) -> AppResult<Response> {
+    use askama::Template;
     let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
     let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let view = q.view.unwrap_or_default();
+    let (sort, descending) = q.sort();
+    let kind = q.chart.unwrap_or_default();
+    let shown_as = Shown { cell_class: &cell_class, view, sort, descending, chart: kind };
+    let shared = ctx.user().is_none() && ctx.flash.is_none();
+    // The open classes are in the key: they are the page's tabs.
+    let key = shared.then(|| {
+        let tabs: Vec<&str> = classes.iter().map(CellClass::as_str).collect();
+        format!("{}{}|{}", task.as_str(), query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","))
+    });
+    if let Some(page) = key.as_deref().and_then(|k| board.pages.get(k)) {
+        return Ok(page.respond(&ctx.csrf, &headers));
+    }
+    let page = leaderboard_page(&ctx, &board, &q, task, &cell_class, &classes, shared)?;
+    let html = page.render().map_err(|e| AppError::Internal(e.into()))?;
+    Ok(match key {
+        Some(key) => board.pages.insert(key, &html, "private, no-cache").respond(&ctx.csrf, &headers),
+        None => {
+            let cache = if page.personal { "private, no-store" } else { "private, no-cache" };
+            ([(header::CACHE_CONTROL, cache)], axum::response::Html(html)).into_response()
+        }
+    })
+}
+
+/// The leaderboard page as `ctx`'s viewer sees it; `shared`: rendered for every anonymous
+/// visitor, with the CSRF marker for the token.
+fn leaderboard_page(
+    ctx: &RequestContext,
+    board: &crate::results::Board,
+    q: &BoardQuery,
+    task: Task,
+    cell_class: &CellClass,
+    classes: &[CellClass],
+    shared: bool,
+) -> AppResult<LeaderboardPage> {
     let viewer = ctx.user();
     let ranked = board.for_viewer(viewer);
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
     let kind = q.chart.unwrap_or_default();
-    let shown_as = Shown { cell_class: &cell_class, view, sort, descending, chart: kind };
+    let shown_as = Shown { cell_class, view, sort, descending, chart: kind };
+    let mut layout = ctx.layout(format!("Leaderboard: {} ({})", task.as_str(), cell_class.describe()));
+    if shared {
+        layout.csrf = crate::page_cache::csrf_marker().to_owned();
+    }
     let sorted = ranked.sorted(view, sort, descending);
     let total = sorted.len();
     let pages = total.div_ceil(PAGE_SIZE).max(1);
@@ -166,7 +208,7 @@ pub async fn page(
         if q.is_empty() { format!("{api}?format={fmt}") } else { format!("{api}{q}&format={fmt}") }
     };
     Ok(LeaderboardPage {
-        layout: ctx.layout(format!("Leaderboard: {} ({})", task.as_str(), cell_class.describe())),
+        layout,
         task: task.as_str().to_owned(),
         cell_class: cell_class.to_string(),
         cell_class_label: cell_class.describe(),
@@ -177,7 +219,7 @@ pub async fn page(
                     "{base}{}",
                     query_string(Shown { cell_class: c, view: View::All, sort: Sort::Rank, descending: false, chart: kind }, 1)
                 );
-                (c.to_string(), c.describe(), href, *c == cell_class)
+                (c.to_string(), c.describe(), href, c == cell_class)
             })
             .collect(),
         tasks: Task::ALL.iter().map(|t| (t.as_str(), *t == task)).collect(),
