@@ -765,3 +765,80 @@ async fn private_entries_rank_on_their_owners_board_only_and_withdrawn_ones_leav
     assert!(page.contains("withdrawn from the leaderboard") && !page.contains("id=\"withdraw-form\""));
     t.stop().await;
 }
+
+/// Inserts finished scooping submissions `from..to` of `user_id` (finished at `1000 + i`),
+/// each with every grid position's trial; submission `i` scores about `i` grams.
+async fn finished_entries(t: &TestServer, user_id: i64, from: i64, to: i64, extra: &str) {
+    t.execute_sql(&format!(
+        "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, anonymous, \
+           state, package_sha256, package_bytes, manifest, created_at, started_at, finished_at{}) \
+         WITH RECURSIVE n(i) AS (SELECT {from} UNION ALL SELECT i + 1 FROM n WHERE i < {}) \
+         SELECT {user_id}, 'scooping', 'Entry ' || i, 'BC', '', '', '', '', FALSE, 'finished', '', 0, '{{}}', i, i, 1000 + i{} FROM n",
+        if extra.is_empty() { "" } else { ", visibility" },
+        to - 1,
+        if extra.is_empty() { String::new() } else { format!(", '{extra}'") },
+    ))
+    .await;
+    t.execute_sql(&format!(
+        "INSERT INTO trials (submission_id, condition_id, position, state, attempts, reward_g, success, duration_ms, started_at, finished_at) \
+         SELECT s.id, c.id, c.position, 'finished', 1, CAST(SUBSTR(s.name, 7) AS INTEGER) + (c.position % 5) * 0.5, \
+           CASE WHEN CAST(SUBSTR(s.name, 7) AS INTEGER) > 7 THEN TRUE ELSE FALSE END, 1000, 0, 0 \
+         FROM submissions s JOIN trial_conditions c ON c.task = s.task \
+         WHERE s.finished_at >= {} AND s.finished_at < {} AND NOT EXISTS (SELECT 1 FROM trials x WHERE x.submission_id = s.id)",
+        1000 + from,
+        1000 + to
+    ))
+    .await;
+}
+
+#[tokio::test]
+async fn a_board_after_new_results_is_updated_from_the_previous_one_and_equals_a_full_rebuild() {
+    use portal::results::{Board, Leaderboards};
+    let t = TestServer::start().await;
+    let (alice, bob) =
+        (t.create_user("alice@example.org", Role::Researcher).await, t.create_user("bob@example.org", Role::Researcher).await);
+    let sim = portal_protocol::CellClass::sim_default();
+    let rows = |b: &Board| {
+        let json = |v: &[portal::results::Entry]| serde_json::to_value(v.iter().map(|e| &e.row).collect::<Vec<_>>()).unwrap();
+        (json(&b.all), json(&b.best), json(b.for_viewer(Some(&bob)).entries(portal::results::View::All)))
+    };
+    let full = || async { Leaderboards::default().get(t.store(), "scooping", &sim).await.unwrap() };
+    let cache = Leaderboards::default();
+    let next = || async {
+        // The version is re-checked at most once a second.
+        tokio::time::sleep(Duration::from_millis(1100)).await;
+        cache.get(t.store(), "scooping", &sim).await.unwrap()
+    };
+
+    finished_entries(&t, alice.id, 1, 7, "").await;
+    let first = cache.get(t.store(), "scooping", &sim).await.unwrap();
+    assert!(!first.incremental);
+    assert_eq!(first.all.len(), 6);
+
+    // Three more finish, one better than all, one of them private: read in part.
+    finished_entries(&t, bob.id, 7, 9, "").await;
+    finished_entries(&t, bob.id, 9, 10, "private").await;
+    let second = next().await;
+    assert!(second.incremental, "only new results: the board is updated, not read whole");
+    assert_eq!(second.all.len(), 8);
+    assert_eq!(second.all[0].row.name, "Entry 8");
+    assert_eq!(rows(&second), rows(&*full().await));
+
+    // One goes back to the queue (a re-run trial): read whole, and it leaves the board.
+    t.execute_sql("UPDATE submissions SET state = 'running' WHERE name = 'Entry 3'").await;
+    let third = next().await;
+    assert!(!third.incremental && third.all.iter().all(|e| e.row.name != "Entry 3"));
+    // It finishes again, later: updated, back on the board.
+    t.execute_sql("UPDATE submissions SET state = 'finished', finished_at = 5000 WHERE name = 'Entry 3'").await;
+    let fourth = next().await;
+    assert!(fourth.incremental);
+    assert_eq!(rows(&fourth), rows(&*full().await));
+    assert_eq!(fourth.all.len(), 8);
+
+    // A withdrawal is read whole.
+    t.execute_sql("UPDATE submissions SET withdrawn_at = 6000 WHERE name = 'Entry 8'").await;
+    let fifth = next().await;
+    assert!(!fifth.incremental && fifth.withdrawn.len() == 1);
+    assert_eq!(rows(&fifth), rows(&*full().await));
+    t.stop().await;
+}

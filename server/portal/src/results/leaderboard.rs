@@ -3,8 +3,9 @@
 //!
 //! Building it reads every trial of the task's finished submissions, so boards are cached per
 //! task and rebuilt only when the store's version of the task changes (a submission finished)
-//! or after [`MAX_AGE`] (display names may change). Several servers on one database each keep
-//! their own cache and see each other's results through the version check.
+//! or after [`MAX_AGE`] (display names may change). When the change is only newly finished
+//! submissions, the rebuild reads just those and re-ranks in memory. Several servers on one
+//! database each keep their own cache and see each other's results through the version check.
 
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
@@ -20,6 +21,8 @@ const MAX_AGE: Duration = Duration::from_secs(30);
 /// The version is checked at most this often per task: a finished submission shows up within
 /// a second, and a busy page costs no query per request.
 const RECHECK: Duration = Duration::from_secs(1);
+
+type Grid = HashMap<i64, portal_store::TrialCondition>;
 
 /// Shown instead of the built-in baselines' owner account.
 pub const BASELINE_SUBMITTER: &str = "Portal baseline";
@@ -70,6 +73,11 @@ pub struct Board {
     pub cell_class: CellClass,
     version: (i64, i64, i64),
     built: Instant,
+    /// When the board was last read whole: after [`MAX_AGE`] it is read whole again, for
+    /// what the version does not show (display names, offline metrics).
+    read_in_full: Instant,
+    /// Made from the previous board and what finished since, rather than read whole.
+    pub incremental: bool,
     /// When the version was last confirmed unchanged (milliseconds since `built`).
     checked_ms: std::sync::atomic::AtomicU64,
     /// The public board everyone sees: public entries ranked, in rank order.
@@ -83,8 +91,12 @@ pub struct Board {
     pub withdrawn: Vec<Entry>,
     /// Every entry's trials, for ranking a viewer's own board.
     trials: HashMap<i64, Vec<TrialResult>>,
+    /// Every finished submission the board was made from (some may have no counted trial).
+    members: HashSet<i64>,
     /// The task's trial conditions by grid position, for breakdowns.
-    grid: HashMap<i64, portal_store::TrialCondition>,
+    grid: Arc<Grid>,
+    /// The validation set whose offline metric the entries show.
+    offline_set: Option<String>,
     /// This version's pages as anonymous visitors see them, rendered once each.
     pub pages: crate::page_cache::PageCache,
 }
@@ -267,13 +279,13 @@ impl Leaderboards {
         let cached = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).cloned();
         let age_ms = |b: &Board| b.built.elapsed().as_millis() as u64;
         if let Some(b) = &cached
-            && b.built.elapsed() < MAX_AGE
+            && b.read_in_full.elapsed() < MAX_AGE
             && age_ms(b).saturating_sub(b.checked_ms.load(Relaxed)) < RECHECK.as_millis() as u64
         {
             return Ok(b.clone());
         }
         let version = store.leaderboard_version(task, cell_class).await?;
-        let fresh = |b: &Arc<Board>| b.version == version && b.built.elapsed() < MAX_AGE;
+        let fresh = |b: &Arc<Board>| b.version == version && b.read_in_full.elapsed() < MAX_AGE;
         if let Some(b) = cached.as_ref().filter(|b| fresh(b)) {
             b.checked_ms.store(age_ms(b), Relaxed);
             return Ok(b.clone());
@@ -285,61 +297,150 @@ impl Leaderboards {
             (Err(_), Some(stale)) => return Ok(stale),
             (Err(_), None) => self.rebuild.lock().await,
         };
-        if let Some(b) = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).filter(|b| fresh(b)) {
+        let current = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).cloned();
+        if let Some(b) = current.as_ref().filter(|b| fresh(b)) {
             return Ok(b.clone());
         }
-        let board = Arc::new(load(store, task, cell_class, version).await?);
+        let updated = match current.filter(|b| b.read_in_full.elapsed() < MAX_AGE) {
+            Some(old) => updated(store, &old, version).await?,
+            None => None,
+        };
+        let board = match updated {
+            Some(b) => Arc::new(b),
+            None => Arc::new(load(store, task, cell_class, version).await?),
+        };
         self.boards.lock().unwrap_or_else(|p| p.into_inner()).insert(id, board.clone());
         Ok(board)
     }
 }
 
-async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64, i64)) -> portal_store::StoreResult<Board> {
-    let mut subs = store.finished_submissions(task, cell_class).await?;
-    // One column, one validation set: values measured on an older set are left out until
-    // they are measured again on the current one.
-    let current = store.validation_set(task).await?.map(|v| v.label());
-    for s in subs.iter_mut().filter(|s| s.offline_set.is_none() || s.offline_set != current) {
-        s.offline_mse = None;
-        s.offline_set = None;
+/// What a board is made of, before ranking.
+#[derive(Default)]
+struct Parts {
+    public: Vec<Entry>,
+    private: Vec<Entry>,
+    withdrawn: Vec<Entry>,
+    trials: HashMap<i64, Vec<TrialResult>>,
+    members: HashSet<i64>,
+}
+
+impl Parts {
+    /// Adds finished submissions (replacing any already here) with their trials; `names` has
+    /// the display names of their submitters, `offline_set` the current validation set.
+    fn add(&mut self, subs: Vec<Submission>, results: Vec<TrialResult>, names: &HashMap<i64, String>, offline_set: Option<&str>) {
+        let ids: HashSet<i64> = subs.iter().map(|s| s.id).collect();
+        for list in [&mut self.public, &mut self.private, &mut self.withdrawn] {
+            list.retain(|e| !ids.contains(&e.row.submission_id));
+        }
+        for id in &ids {
+            self.trials.remove(id);
+        }
+        for t in results.into_iter().filter(|t| ids.contains(&t.submission_id)) {
+            self.trials.entry(t.submission_id).or_default().push(t);
+        }
+        for mut s in subs {
+            self.members.insert(s.id);
+            // One column, one validation set: values measured on an older set are left out
+            // until they are measured again on the current one.
+            if s.offline_set.is_none() || s.offline_set.as_deref() != offline_set {
+                s.offline_mse = None;
+                s.offline_set = None;
+            }
+            let r = stats::results(self.trials.get(&s.id).map(Vec::as_slice).unwrap_or_default());
+            if r.all.trials == 0 {
+                continue;
+            }
+            let (visibility, withdrawn_at) = (s.visibility, s.withdrawn_at);
+            let e = entry(s, r, names);
+            match (visibility, withdrawn_at) {
+                (_, Some(_)) => self.withdrawn.push(e),
+                (portal_protocol::EntryVisibility::Private, None) => self.private.push(e),
+                (portal_protocol::EntryVisibility::Public, None) => self.public.push(e),
+            }
+        }
     }
+
+    fn board(
+        mut self,
+        task: &str,
+        cell_class: &CellClass,
+        version: (i64, i64, i64),
+        grid: Arc<Grid>,
+        offline_set: Option<String>,
+        read_in_full: Instant,
+    ) -> Board {
+        let (all, best) = rank_views(self.public, &self.trials);
+        self.withdrawn.sort_by_key(|e| std::cmp::Reverse(e.row.withdrawn_at));
+        Board {
+            task: task.to_owned(),
+            cell_class: cell_class.clone(),
+            version,
+            built: Instant::now(),
+            incremental: false,
+            read_in_full,
+            checked_ms: Default::default(),
+            all,
+            best,
+            private: self.private,
+            withdrawn: self.withdrawn,
+            trials: self.trials,
+            members: self.members,
+            grid,
+            offline_set,
+            pages: Default::default(),
+        }
+    }
+}
+
+/// Reads the whole board.
+async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64, i64)) -> portal_store::StoreResult<Board> {
+    let subs = store.finished_submissions(task, cell_class).await?;
+    let current = store.validation_set(task).await?.map(|v| v.label());
     let results = store.trial_results(task, cell_class).await?;
     let grid = store.trial_grid(task).await?.into_iter().map(|c| (c.position, c)).collect();
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
-    let mut trials: HashMap<i64, Vec<TrialResult>> = HashMap::new();
-    for t in results {
-        trials.entry(t.submission_id).or_default().push(t);
+    let mut parts = Parts::default();
+    parts.add(subs, results, &names, current.as_deref());
+    Ok(parts.board(task, cell_class, version, Arc::new(grid), current, Instant::now()))
+}
+
+/// The board after `old`, reading only the submissions that finished since `old` was read
+/// (and their trials) and re-ranking in memory; `None` when the change is not only that (an
+/// entry withdrawn or gone back to the queue, a new validation set), which needs [`load`].
+async fn updated(store: &dyn Store, old: &Board, version: (i64, i64, i64)) -> portal_store::StoreResult<Option<Board>> {
+    let ((count, latest, withdrawn), (old_count, old_latest, old_withdrawn)) = (version, old.version);
+    if withdrawn != old_withdrawn || latest < old_latest {
+        return Ok(None);
     }
-    let (mut public, mut private, mut withdrawn) = (Vec::new(), Vec::new(), Vec::new());
-    for s in subs {
-        let r = stats::results(trials.get(&s.id).map(Vec::as_slice).unwrap_or_default());
-        if r.all.trials == 0 {
-            continue;
-        }
-        let (visibility, withdrawn_at) = (s.visibility, s.withdrawn_at);
-        let e = entry(s, r, &names);
-        match (visibility, withdrawn_at) {
-            (_, Some(_)) => withdrawn.push(e),
-            (portal_protocol::EntryVisibility::Private, None) => private.push(e),
-            (portal_protocol::EntryVisibility::Public, None) => public.push(e),
+    let current = store.validation_set(&old.task).await?.map(|v| v.label());
+    if current != old.offline_set {
+        return Ok(None);
+    }
+    // Ties on the millisecond: what finished at `old_latest` is read again (and replaces itself).
+    let subs = store.finished_submissions_since(&old.task, &old.cell_class, old_latest).await?;
+    let new = subs.iter().filter(|s| !old.members.contains(&s.id)).count() as i64;
+    // Anything else that changed (an entry left the board, one finished with an older
+    // timestamp) shows in the count.
+    if old_count + new != count {
+        return Ok(None);
+    }
+    let results = store.trial_results_since(&old.task, &old.cell_class, old_latest).await?;
+    let mut names = HashMap::new();
+    for user_id in subs.iter().filter(|s| s.baseline.is_none() && !s.anonymous).map(|s| s.user_id).collect::<HashSet<_>>() {
+        if let Some(u) = store.user(user_id).await? {
+            names.insert(user_id, u.display_name);
         }
     }
-    let (all, best) = rank_views(public, &trials);
-    withdrawn.sort_by_key(|e| std::cmp::Reverse(e.row.withdrawn_at));
-    Ok(Board {
-        task: task.to_owned(),
-        cell_class: cell_class.clone(),
-        version,
-        built: Instant::now(),
-        checked_ms: Default::default(),
-        all,
-        best,
-        private,
-        withdrawn,
-        trials,
-        grid,
-        pages: Default::default(),
-    })
+    let mut parts = Parts {
+        public: old.all.clone(),
+        private: old.private.clone(),
+        withdrawn: old.withdrawn.clone(),
+        trials: old.trials.clone(),
+        members: old.members.clone(),
+    };
+    parts.add(subs, results, &names, current.as_deref());
+    let board = parts.board(&old.task, &old.cell_class, version, old.grid.clone(), current, old.read_in_full);
+    Ok(Some(Board { incremental: true, ..board }))
 }
 
 /// Of `entries`, those `viewer` may open, but `except`, as compare forms list them.
@@ -422,6 +523,7 @@ fn rank(entries: &mut [Entry], trials: &HashMap<i64, Vec<TrialResult>>) {
         let of = |e: &Entry| trials.get(&e.row.submission_id).unwrap_or(&none);
         let Some(l) = leader else {
             entries[i].row.rank = 1;
+            entries[i].row.paired_p = None;
             leader = Some(i);
             continue;
         };
