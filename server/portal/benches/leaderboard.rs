@@ -5,7 +5,7 @@
 //! `cargo bench -p portal --bench leaderboard` (bench profile; submissions, requests and
 //! concurrency as arguments; default 10000, 3000, 16). SQLite. Reports the cold build of the
 //! board (every trial read and ranked), then median and p99 latency and requests/s for the
-//! page and for the static file.
+//! page and for the static file, then the board's rebuild after one new result.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -38,6 +38,27 @@ async fn seed(db: &std::path::Path, submissions: usize) {
            (SELECT s.id AS sid, c.id AS cid, (s.id % 50) + ((s.id * 7919 + c.position * 104729) % 500) / 10.0 AS r \
             FROM submissions s JOIN trial_conditions c ON c.task = s.task) x \
          JOIN submissions s ON s.id = x.sid JOIN trial_conditions c ON c.id = x.cid".into())
+    .execute(&mut c)
+    .await
+    .unwrap();
+}
+
+/// One more finished submission (number `i`) with its 36 trials, finished after all others.
+async fn add_one(db: &std::path::Path, i: usize) {
+    let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}", db.display())).await.unwrap();
+    let run = |sql: String| sqlx::query(sqlx::AssertSqlSafe(sql));
+    run(format!(
+        "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, anonymous, \
+           state, package_sha256, package_bytes, manifest, created_at, started_at, finished_at) \
+         SELECT MIN(id), 'scooping', 'Policy {i}', 'BC', 'R3M', '', '', '', 0, 'finished', '', 0, '{{}}', {i}, {i}, 2000000 + {i} FROM users"
+    ))
+    .execute(&mut c)
+    .await
+    .unwrap();
+    run("INSERT INTO trials (submission_id, condition_id, position, state, attempts, reward_g, success, duration_ms, started_at, finished_at) \
+         SELECT s.id, c.id, c.position, 'finished', 1, (s.id % 50) + c.position, 1, 12000, 0, 0 \
+         FROM submissions s JOIN trial_conditions c ON c.task = s.task WHERE s.id = (SELECT MAX(id) FROM submissions)"
+        .into())
     .execute(&mut c)
     .await
     .unwrap();
@@ -135,5 +156,20 @@ async fn main() {
     println!("same bytes from memory: median {mm:.2} ms, p99 {mp:.2} ms, {mr:.0} requests/s");
     println!("ratio (page / static file): median latency {:.2}x, p99 {:.2}x, throughput {:.2}x", pm / sm, pp / sp, pr / sr);
     println!("ratio (page / memory):      median latency {:.2}x, p99 {:.2}x, throughput {:.2}x", pm / mm, pp / mp, pr / mr);
+
+    // One more result: the next board is updated from this one, not read whole (median of 5).
+    let sim = portal_protocol::CellClass::sim_default();
+    let mut rebuilds = Vec::new();
+    for k in 0..5 {
+        add_one(&dir.path().join("portal.db"), submissions + 1 + k).await;
+        // The version is re-checked at most once a second.
+        tokio::time::sleep(Duration::from_millis(1100)).await;
+        let started = Instant::now();
+        let board = server.state.leaderboards.get(server.state.store.as_ref(), "scooping", &sim).await.unwrap();
+        rebuilds.push(started.elapsed().as_secs_f64() * 1e3);
+        assert!(board.incremental && board.all.len() == submissions + 1 + k, "{} entries", board.all.len());
+    }
+    rebuilds.sort_by(f64::total_cmp);
+    println!("board rebuild after one new result (incremental): median {:.1} ms (of 5: {:.1}–{:.1} ms)", rebuilds[2], rebuilds[0], rebuilds[4]);
     server.shutdown().await.unwrap();
 }
