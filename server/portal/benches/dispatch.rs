@@ -18,11 +18,13 @@ use portal_protocol::worker::{ServerMessage, TrialReport, WorkerMessage};
 use portal_store::TrialOutcome;
 use tokio_tungstenite::tungstenite::Message;
 
-async fn worker(base: String, token: String, stop: tokio::sync::watch::Receiver<bool>) -> usize {
+/// Behaves as the real worker does on the wire: a heartbeat at the interval the server's
+/// welcome names, and one as soon as a job is done (the cell is free again).
+async fn worker(base: String, token: String, heartbeat_ms: u64, stop: tokio::sync::watch::Receiver<bool>) -> usize {
     let mut ws = common::connect_worker(&base, &token, "panda", "scooping").await;
     let mut seq = 0;
     let mut done = 0;
-    let mut tick = tokio::time::interval(Duration::from_millis(400));
+    let mut tick = tokio::time::interval(Duration::from_millis(heartbeat_ms));
     loop {
         tokio::select! {
             _ = tick.tick() => {
@@ -134,8 +136,11 @@ async fn main() {
     }
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
     // Workers spread evenly over the servers.
-    let handles: Vec<_> =
-        tokens.into_iter().enumerate().map(|(i, t)| tokio::spawn(worker(bases[i % bases.len()].clone(), t, stop.clone()))).collect();
+    let handles: Vec<_> = tokens
+        .into_iter()
+        .enumerate()
+        .map(|(i, t)| tokio::spawn(worker(bases[i % bases.len()].clone(), t, config.worker_heartbeat_ms, stop.clone())))
+        .collect();
     // Wait for every cell to be idle before the clock starts.
     let stale = server.state.robot_stale_after_ms();
     loop {

@@ -170,6 +170,9 @@ async fn main() {
         assert!(board.incremental && board.all.len() == submissions + 1 + k, "{} entries", board.all.len());
     }
     rebuilds.sort_by(f64::total_cmp);
-    println!("board rebuild after one new result (incremental): median {:.1} ms (of 5: {:.1}–{:.1} ms)", rebuilds[2], rebuilds[0], rebuilds[4]);
+    println!(
+        "board rebuild after one new result (incremental): median {:.1} ms (of 5: {:.1}–{:.1} ms)",
+        rebuilds[2], rebuilds[0], rebuilds[4]
+    );
     server.shutdown().await.unwrap();
 }

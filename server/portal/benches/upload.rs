@@ -103,7 +103,9 @@ async fn main() {
 
             let started = Instant::now();
             let file = tokio::fs::File::open(&package).await.unwrap();
-            let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::new(file));
+            // Read in 1 MiB pieces, as upload tools do (4 KiB reads of a tokio file would
+            // measure the client's thread hops).
+            let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::with_capacity(file, 1 << 20));
             let form = Form::new()
                 .text("task", "pouring")
                 .text("name", format!("big {mib} {round}"))

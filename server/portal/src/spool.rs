@@ -103,9 +103,15 @@ where
     S: Stream<Item = Result<Bytes, E>> + Unpin,
     E: std::fmt::Display,
 {
-    let mut file = tokio::fs::File::create(path).await.map_err(|e| AppError::Internal(e.into()))?;
+    // Network chunks are a few KiB; each write of a tokio file is a hop to a blocking thread,
+    // so they are gathered into writes of about a megabyte (the hops, not the disk, were what
+    // bounded a large upload).
+    const WRITE_BYTES: usize = 1 << 20;
+    let internal = |e: std::io::Error| AppError::Internal(e.into());
+    let mut file = tokio::fs::File::create(path).await.map_err(internal)?;
     let mut hasher = Sha256::new();
     let mut size = 0u64;
+    let mut pending = Vec::with_capacity(WRITE_BYTES);
     while let Some(chunk) = chunks.next().await {
         let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
         size += chunk.len() as u64;
@@ -113,9 +119,14 @@ where
             return Err(too_large());
         }
         hasher.update(&chunk);
-        file.write_all(&chunk).await.map_err(|e| AppError::Internal(e.into()))?;
+        pending.extend_from_slice(&chunk);
+        if pending.len() >= WRITE_BYTES {
+            file.write_all(&pending).await.map_err(internal)?;
+            pending.clear();
+        }
     }
-    file.flush().await.map_err(|e| AppError::Internal(e.into()))?;
+    file.write_all(&pending).await.map_err(internal)?;
+    file.flush().await.map_err(internal)?;
     Ok((hex::encode(hasher.finalize()), size))
 }
 

@@ -23,6 +23,8 @@ const MAX_AGE: Duration = Duration::from_secs(30);
 const RECHECK: Duration = Duration::from_secs(1);
 
 type Grid = HashMap<i64, portal_store::TrialCondition>;
+/// Each entry's trials, in grid order; shared between a board and the next one made from it.
+type Trials = HashMap<i64, Arc<Vec<TrialResult>>>;
 
 /// Shown instead of the built-in baselines' owner account.
 pub const BASELINE_SUBMITTER: &str = "Portal baseline";
@@ -90,7 +92,7 @@ pub struct Board {
     /// Public entries their owners withdrew (kept for audit; admins see them, unranked).
     pub withdrawn: Vec<Entry>,
     /// Every entry's trials, for ranking a viewer's own board.
-    trials: HashMap<i64, Vec<TrialResult>>,
+    trials: Trials,
     /// Every finished submission the board was made from (some may have no counted trial).
     members: HashSet<i64>,
     /// The task's trial conditions by grid position, for breakdowns.
@@ -183,7 +185,7 @@ impl Board {
 
     /// An entry's results by condition factor (empty for one not on this board).
     pub fn breakdown(&self, submission_id: i64) -> Vec<portal_protocol::api::FactorStats> {
-        let trials = self.trials.get(&submission_id).map(Vec::as_slice).unwrap_or_default();
+        let trials = self.trials.get(&submission_id).map(|t| t.as_slice()).unwrap_or_default();
         super::breakdown::by_condition(trials.iter().filter_map(|t| Some((t, super::breakdown::factors(self.grid.get(&t.position)?)))))
     }
 
@@ -320,7 +322,7 @@ struct Parts {
     public: Vec<Entry>,
     private: Vec<Entry>,
     withdrawn: Vec<Entry>,
-    trials: HashMap<i64, Vec<TrialResult>>,
+    trials: Trials,
     members: HashSet<i64>,
 }
 
@@ -335,8 +337,13 @@ impl Parts {
         for id in &ids {
             self.trials.remove(id);
         }
+        let mut read: HashMap<i64, Vec<TrialResult>> = HashMap::new();
         for t in results.into_iter().filter(|t| ids.contains(&t.submission_id)) {
-            self.trials.entry(t.submission_id).or_default().push(t);
+            read.entry(t.submission_id).or_default().push(t);
+        }
+        for (id, mut trials) in read {
+            trials.sort_by_key(|t| t.position);
+            self.trials.insert(id, Arc::new(trials));
         }
         for mut s in subs {
             self.members.insert(s.id);
@@ -346,7 +353,7 @@ impl Parts {
                 s.offline_mse = None;
                 s.offline_set = None;
             }
-            let r = stats::results(self.trials.get(&s.id).map(Vec::as_slice).unwrap_or_default());
+            let r = stats::results(self.trials.get(&s.id).map(|t| t.as_slice()).unwrap_or_default());
             if r.all.trials == 0 {
                 continue;
             }
@@ -457,7 +464,7 @@ pub fn comparable<'a>(
 }
 
 /// Ranks entries into both views: every entry, and each submitter's best.
-fn rank_views(mut entries: Vec<Entry>, trials: &HashMap<i64, Vec<TrialResult>>) -> (Vec<Entry>, Vec<Entry>) {
+fn rank_views(mut entries: Vec<Entry>, trials: &Trials) -> (Vec<Entry>, Vec<Entry>) {
     // Best mean reward first; then success rate, then whoever finished first.
     entries.sort_by(|a, b| {
         let key = |v: Option<f64>| v.unwrap_or(f64::NEG_INFINITY);
@@ -516,11 +523,10 @@ fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, S
 /// Walks the entries in order: an entry starts a new rank group (rank = its position) when
 /// the paired sign test against the current group's first entry rejects "no difference" at
 /// [`stats::ALPHA`]; otherwise it shares that entry's rank.
-fn rank(entries: &mut [Entry], trials: &HashMap<i64, Vec<TrialResult>>) {
-    let none: Vec<TrialResult> = Vec::new();
+fn rank(entries: &mut [Entry], trials: &Trials) {
     let mut leader: Option<usize> = None;
     for i in 0..entries.len() {
-        let of = |e: &Entry| trials.get(&e.row.submission_id).unwrap_or(&none);
+        let of = |e: &Entry| trials.get(&e.row.submission_id).map(|t| t.as_slice()).unwrap_or_default();
         let Some(l) = leader else {
             entries[i].row.rank = 1;
             entries[i].row.paired_p = None;

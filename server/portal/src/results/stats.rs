@@ -145,11 +145,31 @@ pub fn sign_test(diffs: impl IntoIterator<Item = f64>) -> SignTest {
 /// Pairs two entries' rewards by grid position (the trial conditions are identical) and
 /// tests whether `a` and `b` differ; only positions where both have a counted trial pair.
 pub fn paired(a: &[TrialResult], b: &[TrialResult]) -> SignTest {
-    let reward_at = |trials: &[TrialResult]| -> std::collections::BTreeMap<i64, f64> {
-        trials.iter().filter(|t| counts(t)).filter_map(|t| Some((t.position, t.reward_g?))).collect()
-    };
-    let (ra, rb) = (reward_at(a), reward_at(b));
-    sign_test(ra.iter().filter_map(|(pos, x)| rb.get(pos).map(|y| x - y)))
+    fn reward_at(trials: &[TrialResult]) -> impl Iterator<Item = (i64, f64)> + '_ {
+        trials.iter().filter(|t| counts(t)).filter_map(|t| Some((t.position, t.reward_g?)))
+    }
+    let by_position = |t: &[TrialResult]| t.windows(2).all(|w| w[0].position < w[1].position);
+    if !(by_position(a) && by_position(b)) {
+        let rb: std::collections::BTreeMap<i64, f64> = reward_at(b).collect();
+        let ra: std::collections::BTreeMap<i64, f64> = reward_at(a).collect();
+        return sign_test(ra.iter().filter_map(|(pos, x)| rb.get(pos).map(|y| x - y)));
+    }
+    // Both in grid order (as boards keep them): pair them in one walk, nothing allocated.
+    let (mut ra, mut rb) = (reward_at(a).peekable(), reward_at(b).peekable());
+    sign_test(std::iter::from_fn(move || {
+        loop {
+            let (&(pa, x), &(pb, y)) = (ra.peek()?, rb.peek()?);
+            match pa.cmp(&pb) {
+                std::cmp::Ordering::Less => _ = ra.next(),
+                std::cmp::Ordering::Greater => _ = rb.next(),
+                std::cmp::Ordering::Equal => {
+                    ra.next();
+                    rb.next();
+                    return Some(x - y);
+                }
+            }
+        }
+    }))
 }
 
 #[cfg(test)]
@@ -187,6 +207,35 @@ mod tests {
         assert_eq!(lo, 0.0);
         assert!((hi - 0.0964).abs() < 5e-4, "{hi}");
         assert_eq!(wilson(0, 0), None);
+    }
+
+    #[test]
+    fn pairing_in_grid_order_and_in_any_order_agree() {
+        let trial = |position: i64, reward: f64, state: portal_protocol::TrialState| TrialResult {
+            submission_id: 0,
+            position,
+            split: "train".into(),
+            state,
+            reward_g: Some(reward),
+            success: Some(false),
+        };
+        use portal_protocol::TrialState::{Finished, RobotFault};
+        // Gaps on either side, a trial that does not count, ties.
+        let a: Vec<TrialResult> =
+            [(0, 5.0, Finished), (1, 3.0, Finished), (2, 9.0, RobotFault), (4, 2.0, Finished), (5, 7.0, Finished), (7, 1.0, Finished)]
+                .into_iter()
+                .map(|(p, r, s)| trial(p, r, s))
+                .collect();
+        let b: Vec<TrialResult> = [(1, 1.0), (2, 1.0), (3, 4.0), (4, 2.0), (5, 1.0), (6, 1.0), (7, 3.0)]
+            .into_iter()
+            .map(|(p, r)| trial(p, r, Finished))
+            .collect();
+        let walked = paired(&a, &b);
+        assert_eq!((walked.wins, walked.losses, walked.ties), (2, 1, 1));
+        let (mut ra, mut rb) = (a.clone(), b.clone());
+        ra.reverse();
+        rb.swap(0, 3);
+        assert_eq!(paired(&ra, &rb), walked);
     }
 
     #[test]
