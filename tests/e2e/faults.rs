@@ -158,7 +158,8 @@ async fn a_server_killed_mid_upload_leaves_nothing_behind_and_the_retries_comple
         bytes.len()
     );
     let _episode = cut_request(&server.addr, &head, &bytes, bytes.len() / 2);
-    wait_for_temp(dir.path(), "episode-", 1);
+    // Half an episode may still sit in the server's 1 MiB write buffer: its file is enough.
+    wait_for_temp(dir.path(), "episode-", 0);
 
     server.kill();
     assert!(upload_temp_files(dir.path()).len() >= 2, "the kill left half-written uploads: {:?}", upload_temp_files(dir.path()));
