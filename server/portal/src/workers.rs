@@ -205,7 +205,7 @@ async fn trial_result(app: &AppState, robot: &Robot, trial_id: i64, lease_id: &s
 /// so results are still recorded until the worker answers the close, for a short while.
 /// Anything the worker had not sent yet stays in its outbox for the next server.
 async fn drain_results(app: &AppState, robot: &Robot, socket: &mut WebSocket) {
-    let until = tokio::time::Instant::now() + Duration::from_secs(2);
+    let until = tokio::time::Instant::now() + Duration::from_secs(5);
     while let Ok(Some(Ok(msg))) = tokio::time::timeout_at(until, socket.recv()).await {
         let Message::Text(text) = msg else {
             if matches!(msg, Message::Close(_)) {
