@@ -140,10 +140,9 @@ impl RunningServer {
         }
         // Upgraded WebSockets are not tracked by the HTTP server's graceful shutdown: ask the
         // workers to go away and give them a moment to hand in results already on their way
-        // (up to 5 s, `workers::drain_results`: a hundred busy workers on a loaded machine
-        // needed more than 2) and record their disconnects.
+        // (`workers::DRAIN_AFTER_CLOSE`) and to record their disconnects.
         self.state.workers.close_all("server shutting down");
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(8);
+        let deadline = tokio::time::Instant::now() + crate::workers::DRAIN_AFTER_CLOSE + Duration::from_secs(3);
         while self.state.workers.connected_here() > 0 && tokio::time::Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }

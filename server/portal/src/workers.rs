@@ -200,12 +200,17 @@ async fn trial_result(app: &AppState, robot: &Robot, trial_id: i64, lease_id: &s
     app.scheduler_wake.notify_one();
 }
 
+/// How long results are still recorded after a going-away close ([`drain_results`]): a
+/// hundred busy workers on a loaded machine needed more than 2 s.
+pub const DRAIN_AFTER_CLOSE: Duration = Duration::from_secs(5);
+
 /// After a shutdown's close frame: a result the worker sent before it read the frame is
 /// already on its way and would be lost with the connection (the worker believes it sent),
-/// so results are still recorded until the worker answers the close, for a short while.
-/// Anything the worker had not sent yet stays in its outbox for the next server.
+/// so results are still recorded until the worker answers the close, for
+/// [`DRAIN_AFTER_CLOSE`] at most. Anything the worker had not sent yet stays in its outbox
+/// for the next server.
 async fn drain_results(app: &AppState, robot: &Robot, socket: &mut WebSocket) {
-    let until = tokio::time::Instant::now() + Duration::from_secs(5);
+    let until = tokio::time::Instant::now() + DRAIN_AFTER_CLOSE;
     while let Ok(Some(Ok(msg))) = tokio::time::timeout_at(until, socket.recv()).await {
         let Message::Text(text) = msg else {
             if matches!(msg, Message::Close(_)) {

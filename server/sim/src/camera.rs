@@ -205,10 +205,6 @@ impl Renderer {
         Renderer { cam, fixed: None }
     }
 
-    pub fn config(&self) -> &CameraConfig {
-        &self.cam
-    }
-
     /// Forgets the fixed scene (a new episode, or a scene that changed).
     pub fn reset(&mut self) {
         self.fixed = None;

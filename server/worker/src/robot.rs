@@ -138,8 +138,12 @@ impl SimRobot {
     }
 
     fn sim(&mut self) -> Result<&mut (Sim, Expert), RobotError> {
-        self.episode.as_mut().ok_or_else(|| RobotError::Unsupported("no episode is running (reset first)".into()))
+        self.episode.as_mut().ok_or_else(no_episode)
     }
+}
+
+fn no_episode() -> RobotError {
+    RobotError::Unsupported("no episode is running (reset first)".into())
 }
 
 /// The simulator's conditions for a wire request, refusing names it does not know.
@@ -192,9 +196,8 @@ impl Robot for SimRobot {
 
     fn observe(&mut self, cameras: bool) -> Result<Observation, RobotError> {
         let (camera, video) = (self.camera, self.video);
-        let Some((sim, _)) = self.episode.as_ref() else {
-            return Err(RobotError::Unsupported("no episode is running (reset first)".into()));
-        };
+        // Not `self.sim()`: the renderers are borrowed beside the scene.
+        let (sim, _) = self.episode.as_ref().ok_or_else(no_episode)?;
         let time_ns = (sim.steps() as f64 / portal_sim::CONTROL_HZ as f64 * 1e9) as u64;
         let (front, hd) = &mut self.renderers;
         let frames =
