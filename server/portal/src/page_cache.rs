@@ -14,6 +14,10 @@ use axum::response::{IntoResponse, Response};
 /// Entries per cache; past it the cache starts again (the common pages come straight back).
 const MAX_PAGES: usize = 256;
 
+/// What a page carrying a visitor's token may be cached as: by their browser only, and
+/// revalidated (with its ETag) before reuse.
+pub const CACHE_CONTROL: &str = "private, no-cache";
+
 /// Stands for the visitor's CSRF token while a shared page is rendered: random per process,
 /// so no stored text (an entry's name, say) can be mistaken for it.
 pub fn csrf_marker() -> &'static str {
@@ -26,14 +30,13 @@ pub struct CachedPage {
     parts: Vec<String>,
     /// Unique per rendering, for ETags.
     id: u64,
-    cache_control: &'static str,
 }
 
 impl CachedPage {
-    fn new(html: &str, cache_control: &'static str) -> CachedPage {
+    fn new(html: &str) -> CachedPage {
         static NEXT: AtomicU64 = AtomicU64::new(1);
         let parts = html.split(csrf_marker()).map(str::to_owned).collect();
-        CachedPage { parts, id: NEXT.fetch_add(1, Ordering::Relaxed), cache_control }
+        CachedPage { parts, id: NEXT.fetch_add(1, Ordering::Relaxed) }
     }
 
     fn etag(&self, csrf: &str) -> String {
@@ -49,7 +52,7 @@ impl CachedPage {
         let headers = |res: &mut Response| {
             let h = res.headers_mut();
             h.insert(header::ETAG, HeaderValue::from_str(&etag).expect("ascii"));
-            h.insert(header::CACHE_CONTROL, HeaderValue::from_static(self.cache_control));
+            h.insert(header::CACHE_CONTROL, HeaderValue::from_static(CACHE_CONTROL));
         };
         let matches = request
             .get_all(header::IF_NONE_MATCH)
@@ -94,8 +97,8 @@ impl PageCache {
     }
 
     /// Keeps `html` (rendered with [`csrf_marker`] for the token) under `key`.
-    pub fn insert(&self, key: String, html: &str, cache_control: &'static str) -> Arc<CachedPage> {
-        let page = Arc::new(CachedPage::new(html, cache_control));
+    pub fn insert(&self, key: String, html: &str) -> Arc<CachedPage> {
+        let page = Arc::new(CachedPage::new(html));
         let mut pages = self.pages.lock().unwrap_or_else(|p| p.into_inner());
         if pages.len() >= MAX_PAGES {
             pages.clear();
@@ -117,7 +120,7 @@ mod tests {
     async fn each_visitor_gets_their_own_token_and_a_matching_etag_gets_304() {
         let cache = PageCache::default();
         let html = format!("<meta content=\"{m}\"><p>x</p><input value=\"{m}\">", m = csrf_marker());
-        let page = cache.insert("k".into(), &html, "private, no-cache");
+        let page = cache.insert("k".into(), &html);
         assert!(cache.get("k").is_some() && cache.get("other").is_none());
 
         let a = page.respond("tokenA", &HeaderMap::new());
@@ -132,7 +135,7 @@ mod tests {
         assert_eq!(page.respond("tokenA", &conditional).status(), StatusCode::NOT_MODIFIED);
         assert_eq!(page.respond("tokenB", &conditional).status(), StatusCode::OK, "another visitor's ETag does not match");
         // A new rendering (a new board version) has a new ETag.
-        let again = cache.insert("k".into(), &html, "private, no-cache");
+        let again = cache.insert("k".into(), &html);
         assert_eq!(again.respond("tokenA", &conditional).status(), StatusCode::OK);
     }
 }

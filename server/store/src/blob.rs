@@ -160,8 +160,7 @@ impl BlobStore {
     pub async fn put_file(&self, key: &str, path: &std::path::Path) -> StoreResult<u64> {
         let location = Self::key(key)?;
         if let Some((_, fs)) = &self.local {
-            let target = fs.path_to_filesystem(&location)?;
-            let (from, to) = (path.to_owned(), target.clone());
+            let (from, to) = (path.to_owned(), fs.path_to_filesystem(&location)?);
             let renamed = tokio::task::spawn_blocking(move || -> std::io::Result<u64> {
                 let size = std::fs::metadata(&from)?.len();
                 if let Some(dir) = to.parent() {
@@ -180,7 +179,8 @@ impl BlobStore {
             }
         }
         let file = tokio::fs::File::open(path).await?;
-        let written = self.put_stream(key, tokio_util::io::ReaderStream::new(file)).await?;
+        // Megabyte reads: each read of a tokio file is a hop to a blocking thread.
+        let written = self.put_stream(key, tokio_util::io::ReaderStream::with_capacity(file, 1 << 20)).await?;
         tokio::fs::remove_file(path).await?;
         Ok(written)
     }
@@ -245,6 +245,21 @@ impl BlobStore {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_file_put_into_a_local_store_is_moved_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let blobs = BlobStore::open(&BlobConfig::Local { root: dir.path().join("blobs") }).unwrap();
+        let file = dir.path().join("upload");
+        let bytes: Vec<u8> = (0..3_000_000u32).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&file, &bytes).unwrap();
+        assert_eq!(blobs.put_file("policies/1/a.tar", &file).await.unwrap(), bytes.len() as u64);
+        assert!(!file.exists(), "the file was moved, not copied");
+        assert_eq!(blobs.get("policies/1/a.tar").await.unwrap(), bytes);
+        // A missing file is an error and leaves nothing under the key.
+        assert!(blobs.put_file("policies/1/b.tar", &file).await.is_err());
+        assert!(!blobs.exists("policies/1/b.tar").await.unwrap());
+    }
 
     #[test]
     fn only_old_staging_files_are_swept() {

@@ -8,14 +8,11 @@ use crate::*;
 /// Results: what leaderboards are built from, and the offline metric with its validation sets.
 #[async_trait]
 pub trait ResultStore: Send + Sync {
-    /// The board's finished submissions, oldest first: the leaderboard's entries.
-    async fn finished_submissions(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>>;
-    /// Every trial of the board's finished submissions, by submission and grid position.
-    async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>>;
-    /// The board's submissions finished at or after `since` (epoch ms), oldest first.
-    async fn finished_submissions_since(&self, task: &str, cell_class: &CellClass, since: i64) -> StoreResult<Vec<Submission>>;
-    /// The trials of [`ResultStore::finished_submissions_since`], by submission and position.
-    async fn trial_results_since(&self, task: &str, cell_class: &CellClass, since: i64) -> StoreResult<Vec<TrialResult>>;
+    /// The board's finished submissions, oldest first: the leaderboard's entries; with
+    /// `since` (epoch ms), only those finished then or later (a board's update).
+    async fn finished_submissions(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<Submission>>;
+    /// Every trial of those submissions, by submission and grid position.
+    async fn trial_results(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<TrialResult>>;
     /// Changes whenever the board does: (finished submissions, latest finish, withdrawn ones).
     async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64, i64)>;
     /// Records the offline action error of a submission's policy (TOTO §6.4) and the label of
@@ -34,35 +31,13 @@ pub trait ResultStore: Send + Sync {
 
 #[async_trait]
 impl ResultStore for SqlStore {
-    async fn finished_submissions(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<Submission>> {
+    async fn finished_submissions(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<Submission>> {
         Ok(sql(concat!(
             "SELECT ",
             crate::columns::submission_columns!(),
             " FROM submissions \
-             WHERE task = $1 AND cell_class = $2 AND state = 'finished' ORDER BY finished_at, id"
-        ))
-        .bind(task)
-        .bind(cell_class.as_str())
-        .fetch_all(&self.db)
-        .await?)
-    }
-
-    async fn trial_results(&self, task: &str, cell_class: &CellClass) -> StoreResult<Vec<TrialResult>> {
-        Ok(sql("SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
-             FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
-             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' ORDER BY t.submission_id, t.position")
-        .bind(task)
-        .bind(cell_class.as_str())
-        .fetch_all(&self.db)
-        .await?)
-    }
-
-    async fn finished_submissions_since(&self, task: &str, cell_class: &CellClass, since: i64) -> StoreResult<Vec<Submission>> {
-        Ok(sql(concat!(
-            "SELECT ",
-            crate::columns::submission_columns!(),
-            " FROM submissions \
-             WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND finished_at >= $3 ORDER BY finished_at, id"
+             WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND ($3 IS NULL OR finished_at >= $3) \
+             ORDER BY finished_at, id"
         ))
         .bind(task)
         .bind(cell_class.as_str())
@@ -71,10 +46,10 @@ impl ResultStore for SqlStore {
         .await?)
     }
 
-    async fn trial_results_since(&self, task: &str, cell_class: &CellClass, since: i64) -> StoreResult<Vec<TrialResult>> {
+    async fn trial_results(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<TrialResult>> {
         Ok(sql("SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
              FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
-             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND s.finished_at >= $3 \
+             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND ($3 IS NULL OR s.finished_at >= $3) \
              ORDER BY t.submission_id, t.position")
         .bind(task)
         .bind(cell_class.as_str())

@@ -503,9 +503,18 @@ async fn results_the_board_changes_version_when_a_submission_finishes() {
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     s.finish_trial(r.id, t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
     assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before);
-    assert_eq!(s.finished_submissions("scooping", &sim).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
-    assert_eq!(s.trial_results("scooping", &sim).await.unwrap().len(), 1);
-    assert!(s.finished_submissions("scooping", &"panda-real".parse::<CellClass>().unwrap()).await.unwrap().is_empty(), "classes never mix");
+    assert_eq!(s.finished_submissions("scooping", &sim, None).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
+    assert_eq!(s.trial_results("scooping", &sim, None).await.unwrap().len(), 1);
+    assert!(
+        s.finished_submissions("scooping", &"panda-real".parse::<CellClass>().unwrap(), None).await.unwrap().is_empty(),
+        "classes never mix"
+    );
+    // A board's update reads only what finished since.
+    let finished_at = s.submission(sub.id).await.unwrap().unwrap().finished_at.unwrap();
+    assert_eq!(s.finished_submissions("scooping", &sim, Some(finished_at)).await.unwrap().len(), 1);
+    assert_eq!(s.trial_results("scooping", &sim, Some(finished_at)).await.unwrap().len(), 1);
+    assert!(s.finished_submissions("scooping", &sim, Some(finished_at + 1)).await.unwrap().is_empty());
+    assert!(s.trial_results("scooping", &sim, Some(finished_at + 1)).await.unwrap().is_empty());
 }
 
 #[tokio::test]

@@ -58,8 +58,7 @@ pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<S
     let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
     let counted: Vec<portal_store::TrialResult> = trials.iter().map(portal_store::Trial::result).collect();
     let results = crate::results::stats::results(&counted);
-    let breakdown = crate::results::breakdown::by_condition(
-        counted.iter().zip(&trials).map(|(r, t)| (r, [t.split.as_str(), t.location.as_str(), t.target.as_str(), t.material.as_str()])),
-    );
+    let breakdown =
+        crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
     Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results, breakdown))
 }

@@ -18,6 +18,11 @@ pub fn factors(c: &TrialCondition) -> [&str; 4] {
     [&c.split, &c.location, &c.target, &c.material]
 }
 
+/// The same for a trial, which carries its condition's values.
+pub fn trial_factors(t: &portal_store::Trial) -> [&str; 4] {
+    [&t.split, &t.location, &t.target, &t.material]
+}
+
 /// The statistics of the trials per factor value (each trial with its condition's
 /// [`factors`]), factors in [`FACTORS`] order and values alphabetically.
 pub fn by_condition<'a>(trials: impl IntoIterator<Item = (&'a TrialResult, [&'a str; 4])>) -> Vec<FactorStats> {

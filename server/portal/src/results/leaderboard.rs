@@ -401,9 +401,9 @@ impl Parts {
 
 /// Reads the whole board.
 async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64, i64)) -> portal_store::StoreResult<Board> {
-    let subs = store.finished_submissions(task, cell_class).await?;
+    let subs = store.finished_submissions(task, cell_class, None).await?;
     let current = store.validation_set(task).await?.map(|v| v.label());
-    let results = store.trial_results(task, cell_class).await?;
+    let results = store.trial_results(task, cell_class, None).await?;
     let grid = store.trial_grid(task).await?.into_iter().map(|c| (c.position, c)).collect();
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let mut parts = Parts::default();
@@ -424,14 +424,14 @@ async fn updated(store: &dyn Store, old: &Board, version: (i64, i64, i64)) -> po
         return Ok(None);
     }
     // Ties on the millisecond: what finished at `old_latest` is read again (and replaces itself).
-    let subs = store.finished_submissions_since(&old.task, &old.cell_class, old_latest).await?;
+    let subs = store.finished_submissions(&old.task, &old.cell_class, Some(old_latest)).await?;
     let new = subs.iter().filter(|s| !old.members.contains(&s.id)).count() as i64;
     // Anything else that changed (an entry left the board, one finished with an older
     // timestamp) shows in the count.
     if old_count + new != count {
         return Ok(None);
     }
-    let results = store.trial_results_since(&old.task, &old.cell_class, old_latest).await?;
+    let results = store.trial_results(&old.task, &old.cell_class, Some(old_latest)).await?;
     let mut names = HashMap::new();
     for user_id in subs.iter().filter(|s| s.baseline.is_none() && !s.anonymous).map(|s| s.user_id).collect::<HashSet<_>>() {
         if let Some(u) = store.user(user_id).await? {

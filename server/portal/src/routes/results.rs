@@ -130,20 +130,20 @@ pub async fn page(
     let kind = q.chart.unwrap_or_default();
     let shown_as = Shown { cell_class: &cell_class, view, sort, descending, chart: kind };
     let shared = ctx.user().is_none() && ctx.flash.is_none();
-    // The open classes are in the key: they are the page's tabs.
+    // The cache is the board's own; the open classes are in the key, being the page's tabs.
     let key = shared.then(|| {
         let tabs: Vec<&str> = classes.iter().map(CellClass::as_str).collect();
-        format!("{}{}|{}", task.as_str(), query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","))
+        format!("{}|{}", query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","))
     });
     if let Some(page) = key.as_deref().and_then(|k| board.pages.get(k)) {
         return Ok(page.respond(&ctx.csrf, &headers));
     }
-    let page = leaderboard_page(&ctx, &board, &q, task, &cell_class, &classes, shared)?;
+    let page = leaderboard_page(&ctx, &board, shown_as, q.page, task, &classes, shared)?;
     let html = page.render().map_err(|e| AppError::Internal(e.into()))?;
     Ok(match key {
-        Some(key) => board.pages.insert(key, &html, "private, no-cache").respond(&ctx.csrf, &headers),
+        Some(key) => board.pages.insert(key, &html).respond(&ctx.csrf, &headers),
         None => {
-            let cache = if page.personal { "private, no-store" } else { "private, no-cache" };
+            let cache = if page.personal { "private, no-store" } else { crate::page_cache::CACHE_CONTROL };
             ([(header::CACHE_CONTROL, cache)], axum::response::Html(html)).into_response()
         }
     })
@@ -154,18 +154,15 @@ pub async fn page(
 fn leaderboard_page(
     ctx: &RequestContext,
     board: &crate::results::Board,
-    q: &BoardQuery,
+    shown_as: Shown<'_>,
+    page: Option<usize>,
     task: Task,
-    cell_class: &CellClass,
     classes: &[CellClass],
     shared: bool,
 ) -> AppResult<LeaderboardPage> {
     let viewer = ctx.user();
     let ranked = board.for_viewer(viewer);
-    let view = q.view.unwrap_or_default();
-    let (sort, descending) = q.sort();
-    let kind = q.chart.unwrap_or_default();
-    let shown_as = Shown { cell_class, view, sort, descending, chart: kind };
+    let Shown { cell_class, view, sort, descending, chart: kind } = shown_as;
     let mut layout = ctx.layout(format!("Leaderboard: {} ({})", task.as_str(), cell_class.describe()));
     if shared {
         layout.csrf = crate::page_cache::csrf_marker().to_owned();
@@ -173,7 +170,7 @@ fn leaderboard_page(
     let sorted = ranked.sorted(view, sort, descending);
     let total = sorted.len();
     let pages = total.div_ceil(PAGE_SIZE).max(1);
-    let page = q.page.unwrap_or(1).clamp(1, pages);
+    let page = page.unwrap_or(1).clamp(1, pages);
     let shown: Vec<&Entry> = sorted.iter().skip((page - 1) * PAGE_SIZE).take(PAGE_SIZE).copied().collect();
     let base = format!("/leaderboard/{}", task.as_str());
     let columns = Sort::ALL
