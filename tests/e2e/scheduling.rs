@@ -43,7 +43,7 @@ impl FakeCell {
         let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
         req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
         req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
-        let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+        let (mut ws, _) = tokio_tungstenite::connect_async_with_config(req, None, true).await.unwrap();
         let hello = WorkerMessage::Hello {
             protocol: worker::VERSION,
             robot_type: robot_type.into(),
@@ -350,7 +350,15 @@ async fn a_lost_workers_trial_is_requeued_and_completed_once() {
         }
     }
     assert!(done.values().all(|n| *n == 1), "each trial ran once on the healthy cell: {done:?}");
-    let s = status(&t, &token, id).await;
+    // The last result may still be on its way in (the re-queued trial is often the last one).
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let s = loop {
+        let s = status(&t, &token, id).await;
+        if s.state == "finished" || Instant::now() > deadline {
+            break s;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
     let retried = s.trials.iter().find(|tr| tr.id == taken.trial_id).unwrap();
     assert_eq!((retried.state.as_str(), retried.attempts, retried.reward_g), ("finished", 2, Some(25.0)));
 

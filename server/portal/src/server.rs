@@ -57,6 +57,13 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         // Every task's simulated board is always open; real ones wait for an admin.
         store.ensure_board(task.as_str(), &portal_protocol::CellClass::sim_default()).await.context("opening the simulated boards")?;
     }
+    // Workers could not heartbeat while no server was up: their trials' leases get a full term
+    // from now, so a restart re-queues only trials whose worker does not come back.
+    let extended =
+        store.extend_leases_to(portal_store::now_millis(), config.trial_lease_ms as i64).await.context("extending trial leases")?;
+    if extended > 0 {
+        tracing::info!(trials = extended, "running trials' leases extended for their workers to reconnect");
+    }
     let state = AppState::new(config, store, blobs).context("creating this server's scratch directory")?;
     let _ = state.listening.set(addr);
     // Cells are provisioned before the server serves, so a name taken by another live server

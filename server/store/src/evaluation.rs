@@ -53,6 +53,9 @@ pub trait EvaluationStore: Send + Sync {
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
     /// Extends the leases a robot holds (its heartbeats); returns how many.
     async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
+    /// Gives every running trial's lease at least `lease_ms` from `now` (a starting server:
+    /// its workers could not heartbeat while it was down); returns how many were extended.
+    async fn extend_leases_to(&self, now: i64, lease_ms: i64) -> StoreResult<u64>;
     /// Records how a leased trial ended, reported by `robot_id`; `false` when the lease is no
     /// longer valid (expired and re-queued, or cancelled), in which case nothing changes.
     /// Refuses ([`StoreError::LeaseHeldByAnother`]) a running trial's lease presented by a
@@ -325,6 +328,13 @@ impl EvaluationStore for SqlStore {
             .await?)
     }
 
+    async fn extend_leases_to(&self, now: i64, lease_ms: i64) -> StoreResult<u64> {
+        Ok(sql("UPDATE trials SET lease_expires_at = $1 WHERE state = 'running' AND lease_expires_at < $1")
+            .bind(now + lease_ms)
+            .execute(&self.db)
+            .await?)
+    }
+
     async fn finish_trial(
         &self,
         robot_id: i64,
@@ -405,6 +415,15 @@ impl EvaluationStore for SqlStore {
     }
 
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>> {
+        // The scheduler asks every round and nearly always nothing expired: look first, so a
+        // round takes no write lock (SQLite has one for the whole file) for nothing.
+        let any: Option<i64> = sql("SELECT id FROM trials WHERE state = 'running' AND lease_expires_at < $1 LIMIT 1")
+            .bind(now)
+            .scalar_optional(&self.db)
+            .await?;
+        if any.is_none() {
+            return Ok(Vec::new());
+        }
         let mut tx = self.db.begin_write().await?;
         let expired: Vec<(i64, i64, i64)> =
             sql("SELECT id, submission_id, attempts FROM trials WHERE state = 'running' AND lease_expires_at < $1")

@@ -390,6 +390,21 @@ async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
 }
 
 #[tokio::test]
+async fn evaluation_a_starting_server_gives_running_leases_a_full_term_and_never_shortens_one() {
+    let s = TestDb::open().await;
+    let (_, _, r) = one_submission(&s, 1, "g@x.org").await;
+    let now = now_millis();
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().expect("leased");
+    let expires = s.trial(t.id).await.unwrap().unwrap().lease_expires_at.unwrap();
+    assert_eq!(s.extend_leases_to(now, 1).await.unwrap(), 0, "a longer lease stays as it is");
+    assert_eq!(s.trial(t.id).await.unwrap().unwrap().lease_expires_at, Some(expires));
+    let later = expires + 5_000;
+    assert_eq!(s.extend_leases_to(later, 10_000).await.unwrap(), 1);
+    assert_eq!(s.expire_leases(later + 9_999, 3).await.unwrap(), Vec::<i64>::new(), "the new term holds");
+    assert_eq!(s.expire_leases(later + 10_001, 3).await.unwrap(), vec![t.id]);
+}
+
+#[tokio::test]
 async fn evaluation_wrong_states_are_refused() {
     let s = TestDb::open().await;
     let (u, sub, _) = one_submission(&s, 1, "w@x.org").await;
