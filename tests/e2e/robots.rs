@@ -24,7 +24,7 @@ async fn connect_raw(t: &TestServer, token: &str, subprotocol: Option<&str>) -> 
     if let Some(p) = subprotocol {
         req.headers_mut().insert("sec-websocket-protocol", p.parse().unwrap());
     }
-    tokio_tungstenite::connect_async(req).await.map(|(ws, _)| ws)
+    tokio_tungstenite::connect_async_with_config(req, None, true).await.map(|(ws, _)| ws)
 }
 
 fn hello(tasks: &[&str]) -> String {

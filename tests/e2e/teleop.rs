@@ -36,7 +36,7 @@ pub async fn connect(t: &TestServer, token: &str, robot_id: i64, query: &str) ->
     let mut req = url.into_client_request().unwrap();
     req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
     req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
-    tokio_tungstenite::connect_async(req).await.map(|(ws, _)| ws)
+    tokio_tungstenite::connect_async_with_config(req, None, true).await.map(|(ws, _)| ws)
 }
 
 /// What a console has seen so far.
@@ -426,7 +426,7 @@ async fn a_console_on_another_server_of_the_portal_is_relayed_to_the_robots_serv
     req.headers_mut().insert("cookie", format!("portal_session={secret}").parse().unwrap());
     req.headers_mut().insert("origin", b.base.parse().unwrap());
     req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
-    let (mut browser, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let (mut browser, _) = tokio_tungstenite::connect_async_with_config(req, None, true).await.unwrap();
     let ServerMessage::Welcome { control: true, .. } = welcome(&mut browser).await else { panic!("the browser session was not relayed") };
     b.stop().await;
     a.stop().await;

@@ -88,7 +88,9 @@ pub async fn connect_worker(
     let mut req = format!("{}/api/v1/worker", base.replace("http://", "ws://")).into_client_request().unwrap();
     req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
     req.headers_mut().insert("sec-websocket-protocol", worker::SUBPROTOCOL.parse().unwrap());
-    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    // Nagle off, as the real worker's link has it: a result and the heartbeat right behind it
+    // would otherwise wait for the server's delayed ACK (40 ms) on every trial.
+    let (mut ws, _) = tokio_tungstenite::connect_async_with_config(req, None, true).await.unwrap();
     let hello = WorkerMessage::Hello {
         protocol: worker::VERSION,
         robot_type: robot_type.into(),
