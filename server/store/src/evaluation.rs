@@ -415,15 +415,6 @@ impl EvaluationStore for SqlStore {
     }
 
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>> {
-        // The scheduler asks every round and nearly always nothing expired: look first, so a
-        // round takes no write lock (SQLite has one for the whole file) for nothing.
-        let any: Option<i64> = sql("SELECT id FROM trials WHERE state = 'running' AND lease_expires_at < $1 LIMIT 1")
-            .bind(now)
-            .scalar_optional(&self.db)
-            .await?;
-        if any.is_none() {
-            return Ok(Vec::new());
-        }
         let mut tx = self.db.begin_write().await?;
         let expired: Vec<(i64, i64, i64)> =
             sql("SELECT id, submission_id, attempts FROM trials WHERE state = 'running' AND lease_expires_at < $1")
