@@ -22,6 +22,7 @@ pub struct RunningServer {
     serve: JoinHandle<std::io::Result<()>>,
     maintenance: JoinHandle<()>,
     scheduler: JoinHandle<()>,
+    stop_scheduler: tokio::sync::watch::Sender<bool>,
     /// Measures submissions on the offline metric's current validation sets.
     validation: JoinHandle<()>,
     /// Cleans up release builds whose server died.
@@ -84,7 +85,8 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         None
     };
     let maintenance = tokio::spawn(maintenance(state.clone()));
-    let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone()));
+    let (stop_scheduler, stop) = tokio::sync::watch::channel(false);
+    let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone(), stop));
     let (tx, rx) = oneshot::channel::<()>();
     let app = router(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
     // Responses leave in several writes (streamed bodies); without TCP_NODELAY, Nagle's
@@ -101,7 +103,20 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     });
     let validation = tokio::spawn(crate::results::validation::run(state.clone()));
     let reaper = tokio::spawn(crate::datasets::build::reap(state.clone()));
-    Ok(RunningServer { addr, instance, state, shutdown: tx, serve, maintenance, scheduler, validation, reaper, starter, cells })
+    Ok(RunningServer {
+        addr,
+        instance,
+        state,
+        shutdown: tx,
+        serve,
+        maintenance,
+        scheduler,
+        stop_scheduler,
+        validation,
+        reaper,
+        starter,
+        cells,
+    })
 }
 
 /// Periodic housekeeping (the first round at start-up): expired sessions, idle rate-limit
@@ -133,8 +148,13 @@ async fn maintenance(state: AppState) {
 impl RunningServer {
     /// Stops accepting connections, lets in-flight requests finish, closes the database.
     pub async fn shutdown(mut self) -> anyhow::Result<()> {
-        // No new trials go out while the cells stop.
-        self.scheduler.abort();
+        // No new trials go out while the cells stop. The round under way finishes (it may
+        // have leased a trial it has yet to send); aborting it could strand that lease.
+        let _ = self.stop_scheduler.send(true);
+        if tokio::time::timeout(Duration::from_secs(10), &mut self.scheduler).await.is_err() {
+            tracing::warn!("the scheduler's last round did not finish in 10 s; stopped");
+            self.scheduler.abort();
+        }
         self.validation.abort();
         if let Some(s) = &self.starter {
             s.abort();

@@ -85,14 +85,21 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
     Ok(dispatched)
 }
 
-/// Runs rounds until the server stops; woken early by new submissions and finished trials.
-pub async fn run(app: AppState) {
-    loop {
+/// Runs rounds until `stop` is set; woken early by new submissions and finished trials.
+///
+/// A stop is only seen between rounds: a round cancelled halfway could leave a trial leased
+/// in the database but never sent to its cell, so nobody would renew it and it would run a
+/// second time once its lease expired.
+pub async fn run(app: AppState, mut stop: tokio::sync::watch::Receiver<bool>) {
+    while !*stop.borrow() {
         match dispatch_round(&app).await {
             Ok(n) if n > 0 => continue,
             Ok(_) => {}
             Err(e) => tracing::warn!(error = %e, "a scheduling round failed"),
         }
-        let _ = tokio::time::timeout(ROUND, app.scheduler_wake.notified()).await;
+        tokio::select! {
+            _ = tokio::time::timeout(ROUND, app.scheduler_wake.notified()) => {}
+            _ = stop.changed() => {}
+        }
     }
 }
