@@ -174,6 +174,12 @@ pub(crate) fn sql(text: impl SqlSafeStr) -> Query {
     Query { text: text.into_sql_str(), args: Vec::new() }
 }
 
+/// `count` parameters numbered from `first`, comma-separated: the inside of an `IN (...)`
+/// whose values are bound, never spliced in.
+pub(crate) fn placeholders(first: usize, count: usize) -> String {
+    (first..first + count).map(|i| format!("${i}")).collect::<Vec<_>>().join(", ")
+}
+
 /// Binds every argument to a sqlx query builder of either backend.
 macro_rules! bound {
     ($query:expr, $args:expr) => {{
@@ -206,6 +212,12 @@ macro_rules! run {
 impl Query {
     pub fn bind(mut self, value: impl Into<Arg>) -> Self {
         self.args.push(value.into());
+        self
+    }
+
+    /// Binds each value in turn (the list behind [`placeholders`]).
+    pub fn bind_all<A: Into<Arg>>(mut self, values: impl IntoIterator<Item = A>) -> Self {
+        self.args.extend(values.into_iter().map(Into::into));
         self
     }
 

@@ -4,7 +4,9 @@ use async_trait::async_trait;
 use portal_protocol::EntryVisibility;
 
 use crate::accounts::audit_insert;
-use crate::db::{Exec, Tx, sql};
+use std::collections::{HashMap, HashSet, VecDeque};
+
+use crate::db::{Exec, Tx, placeholders, sql};
 use crate::*;
 
 /// Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
@@ -47,7 +49,15 @@ pub trait EvaluationStore: Send + Sync {
         tasks: &[Task],
         lease_id: &str,
         terms: LeaseTerms,
-    ) -> StoreResult<Option<Trial>>;
+    ) -> StoreResult<Option<Trial>> {
+        let request = LeaseRequest { robot_id, cell_class: cell_class.clone(), tasks: tasks.to_vec(), lease_id: lease_id.to_owned() };
+        Ok(self.lease_trials(std::slice::from_ref(&request), terms).await?.pop().map(|(_, trial)| trial))
+    }
+    /// [`Self::lease_trial`] for several robots in one transaction, in the order given, with
+    /// the same result as leasing for each in turn (each lease counts in fair share before
+    /// the next robot's pick); a robot named twice is leased at most one trial. Returns the
+    /// trials leased, each with its robot, in request order.
+    async fn lease_trials(&self, requests: &[LeaseRequest], terms: LeaseTerms) -> StoreResult<Vec<(i64, Trial)>>;
     /// Every queued trial of the board's active submissions for robots running `task`, and
     /// each user's usage in the window: what [`queue::lease_order`] predicts the order from.
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
@@ -232,76 +242,118 @@ impl EvaluationStore for SqlStore {
         Ok(sql(concat!(crate::columns::trial_select!(), "WHERE t.id = $1")).bind(id).fetch_optional(&self.db).await?)
     }
 
-    async fn lease_trial(
-        &self,
-        robot_id: i64,
-        cell_class: &CellClass,
-        tasks: &[Task],
-        lease_id: &str,
-        terms: LeaseTerms,
-    ) -> StoreResult<Option<Trial>> {
+    async fn lease_trials(&self, requests: &[LeaseRequest], terms: LeaseTerms) -> StoreResult<Vec<(i64, Trial)>> {
         let LeaseTerms { now, lease_ms, usage_window_ms } = terms;
-        if tasks.is_empty() {
-            return Ok(None);
+        let requests: Vec<&LeaseRequest> = requests.iter().filter(|r| !r.tasks.is_empty()).collect();
+        if requests.is_empty() {
+            return Ok(Vec::new());
         }
-        // Any number of tasks in one parameter: task names are plain words (no commas).
-        let task_list = format!(",{},", tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join(","));
+        let robot_ids: Vec<i64> = requests.iter().map(|r| r.robot_id).collect();
         let mut tx = self.db.begin_write().await?;
         // Only a robot in evaluation mode and on no hold is leased a trial, decided under the
-        // robot's row lock that mode changes take too (`TeleopStore::set_robot_mode`).
+        // robots' row locks that mode changes take too (`TeleopStore::set_robot_mode`); taken
+        // in id order, so two transactions locking several robots cannot deadlock.
         let lock = tx.dialect().row_lock;
-        let eligible: Option<String> = sql(sqlx::AssertSqlSafe(format!("SELECT mode FROM robots WHERE id = $1 AND hold IS NULL{lock}")))
-            .bind(robot_id)
-            .scalar_optional(&mut tx)
-            .await?;
-        if eligible.as_deref() != Some(RobotMode::Evaluation.as_str()) {
-            return Ok(None);
+        let text =
+            format!("SELECT id, mode FROM robots WHERE hold IS NULL AND id IN ({}) ORDER BY id{lock}", placeholders(1, robot_ids.len()));
+        let modes: Vec<(i64, String)> = sql(sqlx::AssertSqlSafe(text)).bind_all(&robot_ids).fetch_all(&mut tx).await?;
+        let mut free: HashSet<i64> =
+            modes.into_iter().filter(|(_, mode)| mode == RobotMode::Evaluation.as_str()).map(|(id, _)| id).collect();
+        let text =
+            format!("SELECT DISTINCT robot_id FROM trials WHERE state = 'running' AND robot_id IN ({})", placeholders(1, robot_ids.len()));
+        let holding: Vec<i64> = sql(sqlx::AssertSqlSafe(text)).bind_all(&robot_ids).scalars(&mut tx).await?;
+        for id in holding {
+            free.remove(&id);
         }
-        let holding: Option<i64> =
-            sql("SELECT id FROM trials WHERE robot_id = $1 AND state = 'running' LIMIT 1").bind(robot_id).scalar_optional(&mut tx).await?;
-        if holding.is_some() {
-            return Ok(None);
+        if free.is_empty() {
+            return Ok(Vec::new());
         }
-        let mut heads: Vec<QueuedTrial> = sql(concat!(
-            crate::columns::queued_select!(),
-            "AND t.position = \
-             (SELECT MIN(h.position) FROM trials h WHERE h.submission_id = t.submission_id AND h.state = 'queued')"
-        ))
-        .bind(cell_class.as_str())
-        .bind(&task_list)
-        .fetch_all(&mut tx)
-        .await?;
-        let usage = usage_since(&mut tx, now - usage_window_ms).await?;
-        // The order is decided in Rust (`queue::next`), the same function that predicts
-        // queue positions. Claiming is optimistic: a trial another server claimed
-        // meanwhile updates no row, and the next head is tried.
-        let trial_id = loop {
-            let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { return Ok(None) };
-            let updated = sql("UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
-                 attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'")
-            .bind(robot_id)
-            .bind(lease_id)
-            .bind(now + lease_ms)
-            .bind(now)
-            .bind(pick.trial_id)
-            .execute(&mut tx)
-            .await?;
-            if updated == 1 {
-                break pick.trial_id;
+        let mut usage = usage_since(&mut tx, now - usage_window_ms).await?;
+        // Each board's submissions (by class and task list), loaded when a robot of the board
+        // first asks, and each submission's queued trials known so far in grid order; this
+        // transaction's own leases advance them in memory.
+        let mut boards: HashMap<(String, String), Vec<i64>> = HashMap::new();
+        let mut upcoming: HashMap<i64, Upcoming> = HashMap::new();
+        let mut leased: Vec<(i64, i64, i64)> = Vec::new();
+        for (index, r) in requests.iter().enumerate() {
+            if !free.remove(&r.robot_id) {
+                continue;
             }
-            heads.retain(|h| h.trial_id != pick.trial_id);
-        };
+            // Any number of tasks in one parameter: task names are plain words (no commas).
+            let task_list = format!(",{},", r.tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join(","));
+            let board = (r.cell_class.as_str().to_owned(), task_list);
+            if !boards.contains_key(&board) {
+                let heads: Vec<QueuedTrial> = sql(concat!(
+                    crate::columns::queued_select!(),
+                    "AND t.position = \
+                     (SELECT MIN(h.position) FROM trials h WHERE h.submission_id = t.submission_id AND h.state = 'queued')"
+                ))
+                .bind(&board.0)
+                .bind(&board.1)
+                .fetch_all(&mut tx)
+                .await?;
+                let subs = heads.iter().map(|h| h.submission_id).collect();
+                for head in heads {
+                    upcoming.entry(head.submission_id).or_insert_with(|| Upcoming::new(head));
+                }
+                boards.insert(board.clone(), subs);
+            }
+            // A submission may have more queued trials than are loaded: the next ones are
+            // fetched when its loaded ones are used up, as many as robots are still asking.
+            let wanted = (requests.len() - index) as i64;
+            let picked = loop {
+                let mut heads = Vec::new();
+                for sub in &boards[&board] {
+                    let u = upcoming.get_mut(sub).expect("every board's submission is loaded");
+                    if u.queued.is_empty() && !u.complete {
+                        u.fetch_more(&mut tx, wanted).await?;
+                    }
+                    heads.extend(u.queued.front().cloned());
+                }
+                // The order is decided in Rust (`queue::next`), the same function that
+                // predicts queue positions. Claiming is optimistic: a trial another server
+                // claimed meanwhile updates no row, and the next head is tried.
+                let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { break None };
+                let claimed = sql("UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
+                     attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'")
+                .bind(r.robot_id)
+                .bind(&r.lease_id)
+                .bind(now + lease_ms)
+                .bind(now)
+                .bind(pick.trial_id)
+                .execute(&mut tx)
+                .await?;
+                upcoming.get_mut(&pick.submission_id).expect("picked from the loaded").pop();
+                if claimed == 1 {
+                    break Some(pick);
+                }
+            };
+            if let Some(pick) = picked {
+                *usage.entry(pick.user_id).or_default() += 1;
+                leased.push((r.robot_id, pick.trial_id, pick.submission_id));
+            }
+        }
+        if leased.is_empty() {
+            return Ok(Vec::new());
+        }
         // Busy until the worker says otherwise: nothing else is offered to it meanwhile.
-        sql("UPDATE robots SET busy = TRUE WHERE id = $1").bind(robot_id).execute(&mut tx).await?;
-        sql("UPDATE submissions SET state = 'running', started_at = COALESCE(started_at, $1) \
-             WHERE id = (SELECT submission_id FROM trials WHERE id = $2) AND state = 'queued'")
-        .bind(now)
-        .bind(trial_id)
-        .execute(&mut tx)
-        .await?;
-        let trial = trial_by_id(&mut tx, trial_id).await?;
+        let robots: Vec<i64> = leased.iter().map(|l| l.0).collect();
+        let text = format!("UPDATE robots SET busy = TRUE WHERE id IN ({})", placeholders(1, robots.len()));
+        sql(sqlx::AssertSqlSafe(text)).bind_all(&robots).execute(&mut tx).await?;
+        let mut subs: Vec<i64> = leased.iter().map(|l| l.2).collect();
+        subs.sort_unstable();
+        subs.dedup();
+        let text = format!(
+            "UPDATE submissions SET state = 'running', started_at = COALESCE(started_at, $1) WHERE state = 'queued' AND id IN ({})",
+            placeholders(2, subs.len())
+        );
+        sql(sqlx::AssertSqlSafe(text)).bind(now).bind_all(&subs).execute(&mut tx).await?;
+        let ids: Vec<i64> = leased.iter().map(|l| l.1).collect();
+        let text = format!(concat!(crate::columns::trial_select!(), "WHERE t.id IN ({})"), placeholders(1, ids.len()));
+        let mut trials: HashMap<i64, Trial> =
+            sql(sqlx::AssertSqlSafe(text)).bind_all(&ids).fetch_all::<Trial>(&mut tx).await?.into_iter().map(|t| (t.id, t)).collect();
         tx.commit().await?;
-        Ok(Some(trial))
+        Ok(leased.into_iter().filter_map(|(robot, trial, _)| Some((robot, trials.remove(&trial)?))).collect())
     }
 
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot> {
@@ -415,6 +467,16 @@ impl EvaluationStore for SqlStore {
     }
 
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>> {
+        // Almost every scheduling round finds none: looking first keeps those rounds off
+        // SQLite's write lock, which every lease and result queues for. What expired is read
+        // again under the lock.
+        let any: Option<i64> = sql("SELECT id FROM trials WHERE state = 'running' AND lease_expires_at < $1 LIMIT 1")
+            .bind(now)
+            .scalar_optional(&self.db)
+            .await?;
+        if any.is_none() {
+            return Ok(Vec::new());
+        }
         let mut tx = self.db.begin_write().await?;
         let expired: Vec<(i64, i64, i64)> =
             sql("SELECT id, submission_id, attempts FROM trials WHERE state = 'running' AND lease_expires_at < $1")
@@ -517,13 +579,8 @@ impl EvaluationStore for SqlStore {
             return Ok(Vec::new());
         }
         // Placeholders only: the ids themselves are bound.
-        let marks: Vec<String> = (1..=episode_ids.len()).map(|i| format!("${i}")).collect();
-        let text = format!("SELECT episode_id, id, submission_id FROM trials WHERE episode_id IN ({})", marks.join(", "));
-        let mut q = sql(sqlx::AssertSqlSafe(text));
-        for id in episode_ids {
-            q = q.bind(id);
-        }
-        Ok(q.fetch_all(&self.db).await?)
+        let text = format!("SELECT episode_id, id, submission_id FROM trials WHERE episode_id IN ({})", placeholders(1, episode_ids.len()));
+        Ok(sql(sqlx::AssertSqlSafe(text)).bind_all(episode_ids).fetch_all(&self.db).await?)
     }
 
     async fn set_submission_priority(&self, id: i64, priority: i64, actor: AuditActor) -> StoreResult<Submission> {
@@ -687,6 +744,42 @@ pub(crate) async fn usage_since(conn: &mut impl Exec, since: i64) -> StoreResult
     .fetch_all(&mut *conn)
     .await?;
     Ok(rows.into_iter().collect())
+}
+
+/// A submission's queued trials that a lease transaction knows of, in grid order.
+struct Upcoming {
+    queued: VecDeque<QueuedTrial>,
+    /// The last trial taken off `queued`: later ones come after its position.
+    last: QueuedTrial,
+    /// Nothing after `queued` was queued when it was loaded.
+    complete: bool,
+}
+
+impl Upcoming {
+    fn new(head: QueuedTrial) -> Self {
+        Upcoming { last: head.clone(), queued: VecDeque::from([head]), complete: false }
+    }
+
+    fn pop(&mut self) {
+        if let Some(t) = self.queued.pop_front() {
+            self.last = t;
+        }
+    }
+
+    /// Loads up to `wanted` more queued trials after the last one taken.
+    async fn fetch_more(&mut self, tx: &mut Tx, wanted: i64) -> StoreResult<()> {
+        let rows: Vec<(i64, i64)> = sql("SELECT id, position FROM trials \
+             WHERE submission_id = $1 AND state = 'queued' AND position > $2 ORDER BY position LIMIT $3")
+        .bind(self.last.submission_id)
+        .bind(self.last.position)
+        .bind(wanted)
+        .fetch_all(&mut *tx)
+        .await?;
+        self.complete = (rows.len() as i64) < wanted;
+        let template = self.last.clone();
+        self.queued.extend(rows.into_iter().map(|(trial_id, position)| QueuedTrial { trial_id, position, ..template.clone() }));
+        Ok(())
+    }
 }
 
 pub(crate) async fn trial_by_id(conn: &mut impl Exec, id: i64) -> StoreResult<Trial> {

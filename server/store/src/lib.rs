@@ -38,7 +38,7 @@ pub use error::{StoreError, StoreResult};
 pub use evaluation::{EvaluationStore, QUOTA_WINDOW_MS};
 pub use model::*;
 pub use postgres::PostgresStore;
-pub use queue::{LeaseTerms, QueueSnapshot, QueuedTrial, Usage};
+pub use queue::{LeaseRequest, LeaseTerms, QueueSnapshot, QueuedTrial, Usage};
 pub use results::ResultStore;
 pub use robots::RobotStore;
 pub use sqlite::SqliteStore;

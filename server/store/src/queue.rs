@@ -58,6 +58,16 @@ pub struct LeaseTerms {
     pub usage_window_ms: i64,
 }
 
+/// An idle robot asking for its next trial ([`crate::EvaluationStore::lease_trials`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LeaseRequest {
+    pub robot_id: i64,
+    pub cell_class: portal_protocol::CellClass,
+    pub tasks: Vec<portal_protocol::Task>,
+    /// The lease the trial is leased under; the robot names it in its result.
+    pub lease_id: String,
+}
+
 /// Trials each user started in the usage window.
 pub type Usage = HashMap<i64, i64>;
 

@@ -373,6 +373,73 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
 }
 
 #[tokio::test]
+async fn evaluation_a_batch_of_leases_is_the_same_as_leasing_one_robot_at_a_time() {
+    let s = TestDb::open().await;
+    board(&s, 3).await;
+    let (a, b) = (user(&s, "a@x.org", Role::Researcher).await, user(&s, "b@x.org", Role::Researcher).await);
+    let now = now_millis();
+    // User a submitted first and twice, b in between: fair share alternates the users.
+    for (u, at) in [(&a, now - 3000), (&b, now - 2000), (&a, now - 1000)] {
+        s.create_submission(new_submission(u.id, CellClass::sim_default()), None, at).await.unwrap();
+    }
+    let mut cells = Vec::new();
+    for i in 0..9 {
+        cells.push(s.create_robot(new_robot(&format!("cell-{i}"), &format!("t{i}")), AuditActor::CLI).await.unwrap());
+    }
+    // Cells that must get nothing: one in teleop mode, one quarantined, one of another class
+    // (no board), and one already running a trial.
+    s.set_robot_mode(AuditActor::CLI, cells[6].id, RobotMode::Teleop, "t").await.unwrap();
+    s.set_robot_hold(Some(AuditActor::CLI), cells[7].id, Some(portal_protocol::Hold::Quarantined), "t").await.unwrap();
+    let real = s
+        .create_robot(
+            NewRobot { sim: false, cell_class: "panda-real".parse::<CellClass>().unwrap(), ..new_robot("arm", "tr") },
+            AuditActor::CLI,
+        )
+        .await
+        .unwrap();
+    let sim = CellClass::sim_default();
+    let first = s.lease_trial(cells[8].id, &sim, &[Task::Scooping], "first", terms(now)).await.unwrap().unwrap();
+    // What one robot at a time would get from here: the queue's predicted order.
+    let snapshot = s.queue("scooping", &sim, now, 86_400_000).await.unwrap();
+    let predicted = portal_store::queue::lease_order(&snapshot.queued, &snapshot.usage);
+    assert_eq!(predicted.len(), 8);
+    let request = |r: &Robot, lease: &str| LeaseRequest {
+        robot_id: r.id,
+        cell_class: r.cell_class.clone(),
+        tasks: vec![Task::Scooping],
+        lease_id: lease.into(),
+    };
+    // Cell 0 is named twice; cells 6, 7, 8 and the real arm get nothing.
+    let mut requests: Vec<LeaseRequest> = cells.iter().enumerate().map(|(i, r)| request(r, &format!("lease-{i}"))).collect();
+    requests.insert(3, request(&cells[0], "again"));
+    requests.push(request(&real, "real"));
+    let leased = s.lease_trials(&requests, terms(now)).await.unwrap();
+    let robots: Vec<i64> = leased.iter().map(|(r, _)| *r).collect();
+    assert_eq!(robots, cells[..6].iter().map(|r| r.id).collect::<Vec<_>>(), "eligible cells, once each, in request order");
+    let trials: Vec<i64> = leased.iter().map(|(_, t)| t.id).collect();
+    assert_eq!(trials, predicted[..6], "the order one robot at a time would have had");
+    assert!(!trials.contains(&first.id));
+    for (i, (robot, t)) in leased.iter().enumerate() {
+        assert_eq!(
+            (t.robot_id, t.lease_id.clone(), t.state),
+            (Some(*robot), Some(format!("lease-{i}")), portal_protocol::TrialState::Running)
+        );
+        assert!(s.robot(*robot).await.unwrap().unwrap().busy);
+    }
+    for sub in s.submissions(None, 10).await.unwrap() {
+        assert_eq!(sub.state, portal_protocol::SubmissionState::Running, "every submission started");
+    }
+    // The two trials left go to the next batch, and its third cell gets nothing.
+    let mut more = Vec::new();
+    for i in 0..3 {
+        let r = s.create_robot(new_robot(&format!("more-{i}"), &format!("m{i}")), AuditActor::CLI).await.unwrap();
+        more.push(request(&r, &format!("more-{i}")));
+    }
+    let rest: Vec<i64> = s.lease_trials(&more, terms(now)).await.unwrap().iter().map(|(_, t)| t.id).collect();
+    assert_eq!(rest, predicted[6..]);
+}
+
+#[tokio::test]
 async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
     let s = TestDb::open().await;
     let (_, sub, r) = one_submission(&s, 1, "e@x.org").await;

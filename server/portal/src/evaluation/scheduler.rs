@@ -7,11 +7,12 @@
 //! database, so servers sharing one database never hand out the same trial twice; heartbeats
 //! from a busy worker renew its lease, and the worker's `trial_result` ends it.
 
+use std::collections::HashMap;
 use std::time::Duration;
 
 use portal_protocol::api::RobotStatus;
 use portal_protocol::worker::{Controller, EpisodeConditions, ServerMessage, TrialPolicy};
-use portal_store::{Trial, TrialOutcome, now_millis};
+use portal_store::{LeaseRequest, Submission, Trial, TrialOutcome, now_millis};
 
 use crate::app::AppState;
 use crate::workers::Command;
@@ -32,6 +33,11 @@ pub fn conditions_of(t: &Trial) -> EpisodeConditions {
     }
 }
 
+/// At most this many robots are leased trials in one transaction: a round with more idle
+/// robots takes several, so no transaction holds SQLite's write lock (or PostgreSQL's row
+/// locks) for long while results wait.
+const LEASES_PER_TRANSACTION: usize = 32;
+
 /// One round; returns how many trials were dispatched.
 pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
     let now = now_millis();
@@ -40,49 +46,68 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
     if !expired.is_empty() {
         tracing::warn!(trials = ?expired, "trial leases expired; re-queued");
     }
+    let stale_after = app.robot_stale_after_ms();
+    let mut robots = app.store.robots().await?;
+    robots.retain(|r| app.workers.is_connected_here(r.id) && r.status(now, stale_after) == RobotStatus::Idle);
+    let requests: Vec<LeaseRequest> = robots
+        .iter()
+        .map(|r| LeaseRequest {
+            robot_id: r.id,
+            cell_class: r.cell_class.clone(),
+            tasks: r.task_list(),
+            lease_id: uuid::Uuid::new_v4().to_string(),
+        })
+        .collect();
+    let names: HashMap<i64, &str> = robots.iter().map(|r| (r.id, r.name.as_str())).collect();
+    let lease_ms = app.config.trial_lease_ms as i64;
+    let mut submissions: HashMap<i64, Submission> = HashMap::new();
     let mut dispatched = 0;
-    for robot in app.store.robots().await? {
-        if !app.workers.is_connected_here(robot.id) || robot.status(now, app.robot_stale_after_ms()) != RobotStatus::Idle {
-            continue;
-        }
-        let lease_id = uuid::Uuid::new_v4().to_string();
-        let lease_ms = app.config.trial_lease_ms as i64;
-        let Some(trial) = app
-            .store
-            .lease_trial(
-                robot.id,
-                &robot.cell_class,
-                &robot.task_list(),
-                &lease_id,
-                portal_store::LeaseTerms { now, lease_ms, usage_window_ms: USAGE_WINDOW_MS },
-            )
-            .await?
-        else {
-            continue;
-        };
-        let Some(sub) = app.store.submission(trial.submission_id).await? else { continue };
-        let msg = ServerMessage::RunTrial {
-            trial_id: trial.id,
-            lease_id: lease_id.clone(),
-            submission_id: sub.id,
-            policy: match sub.baseline.as_deref().and_then(Controller::parse) {
-                Some(controller) => TrialPolicy::Builtin { controller },
-                None => {
-                    TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() }
+    for chunk in requests.chunks(LEASES_PER_TRANSACTION) {
+        let terms = portal_store::LeaseTerms { now, lease_ms, usage_window_ms: USAGE_WINDOW_MS };
+        // From here on the leases are committed: every one is sent or given back, and a
+        // failure with one trial must not strand the others.
+        for (robot_id, trial) in app.store.lease_trials(chunk, terms).await? {
+            let lease_id = &chunk.iter().find(|r| r.robot_id == robot_id).expect("leased for a request").lease_id;
+            if !submissions.contains_key(&trial.submission_id) {
+                match app.store.submission(trial.submission_id).await {
+                    Ok(Some(sub)) => {
+                        submissions.insert(sub.id, sub);
+                    }
+                    Ok(None) => continue,
+                    Err(e) => {
+                        tracing::warn!(trial = trial.id, error = %e, "reading a leased trial's submission failed; the lease will expire and re-queue it");
+                        continue;
+                    }
                 }
-            },
-            conditions: conditions_of(&trial),
-        };
-        if app.workers.send(robot.id, Command::Send(msg)) {
-            tracing::info!(trial = trial.id, submission = sub.id, robot = %robot.name, "trial dispatched");
-            app.notify_results();
-            dispatched += 1;
-        } else {
-            let outcome = TrialOutcome::RobotFault { error: "the robot's connection went away before dispatch".into() };
-            app.store.finish_trial(robot.id, trial.id, &lease_id, outcome, max_attempts, now).await?;
+            }
+            let sub = &submissions[&trial.submission_id];
+            if app.workers.send(robot_id, Command::Send(run_trial(&trial, lease_id, sub))) {
+                tracing::info!(trial = trial.id, submission = sub.id, robot = %names[&robot_id], "trial dispatched");
+                app.notify_results();
+                dispatched += 1;
+            } else {
+                let outcome = TrialOutcome::RobotFault { error: "the robot's connection went away before dispatch".into() };
+                if let Err(e) = app.store.finish_trial(robot_id, trial.id, lease_id, outcome, max_attempts, now).await {
+                    tracing::warn!(trial = trial.id, error = %e, "giving back an undelivered lease failed; it will expire and re-queue the trial");
+                }
+            }
         }
     }
     Ok(dispatched)
+}
+
+/// The message that hands a leased trial to its cell.
+fn run_trial(trial: &Trial, lease_id: &str, sub: &Submission) -> ServerMessage {
+    ServerMessage::RunTrial {
+        trial_id: trial.id,
+        lease_id: lease_id.to_owned(),
+        submission_id: sub.id,
+        policy: match sub.baseline.as_deref().and_then(Controller::parse) {
+            Some(controller) => TrialPolicy::Builtin { controller },
+            None => TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() },
+        },
+        conditions: conditions_of(trial),
+    }
 }
 
 /// Runs rounds until `stop` is set; woken early by new submissions and finished trials.
