@@ -136,13 +136,18 @@ impl View {
         let world = sim.world();
         let ray = self.ray(u, v);
         let (handle, hit) = world.query_pipeline_with_filter(filter).cast_ray_and_get_normal(&ray, max_toi, true)?;
-        let data = world.colliders[handle].user_data;
+        Some(self.lit(&world.colliders[handle], &ray, &hit))
+    }
+
+    /// What a ray that hit `collider` shows: (rgb, depth, distance).
+    fn lit(&self, collider: &Collider, ray: &Ray, hit: &RayIntersection) -> ([u8; 3], u16, f32) {
+        let data = collider.user_data;
         let base = [(data >> 16) as u8, (data >> 8) as u8, data as u8];
         let diffuse = hit.normal.dot(self.light).max(0.0);
         let shade = (0.35 + 0.65 * diffuse) * self.intensity;
         let z = hit.time_of_impact * ray.dir.dot(self.forward) * 1000.0;
         let colour = base.map(|c| (c as f32 * shade).clamp(0.0, 255.0) as u8);
-        Some((colour, z.round().clamp(1.0, u16::MAX as f32) as u16, hit.time_of_impact))
+        (colour, z.round().clamp(1.0, u16::MAX as f32) as u16, hit.time_of_impact)
     }
 
     /// The pixels the box can cover.
@@ -189,7 +194,8 @@ pub fn render(sim: &Sim, cam: &CameraConfig) -> RgbdFrame {
 /// A camera that renders an episode's frames. Fixed colliders (table, containers, walls) do
 /// not move during an episode, so what a ray sees of them is cast once, on the first frame;
 /// later frames cast again only the rays that can meet something moving (the pixels that the
-/// projected bounding box of a moving collider covers) and keep the rest. The frames are
+/// projected bounding box of a moving collider covers), each against the moving colliders
+/// whose box covers that pixel rather than the whole scene, and keep the rest. The frames are
 /// the same as casting every ray every time (`tests::cached_frames_equal_full_renders`: the
 /// same depth everywhere, the same colour but where two fixed surfaces touch), at a fraction
 /// of the rays. One renderer serves one episode: [`Renderer::reset`] it for the
@@ -221,23 +227,44 @@ impl Renderer {
                 .map(|(u, v)| view.shade_within(sim, only_fixed, u, v, MAX_RANGE_M).unwrap_or((bg, nothing, MAX_RANGE_M)))
                 .collect()
         });
-        // Pixels something moving may cover.
+        // Which moving colliders each pixel may see, one list per pixel (`first[i]..first[i + 1]`
+        // of `seen_by`, indices into `boxes`): a re-cast ray is tested against those shapes
+        // alone instead of walking the whole scene's tree.
         let world = sim.world();
-        let mut moving = vec![false; (w * h) as usize];
+        let mut everywhere: Vec<&Collider> = Vec::new();
+        let mut boxes: Vec<(&Collider, [u32; 4])> = Vec::new();
         for (_, c) in world.colliders.iter() {
             let is_fixed = c.parent().and_then(|b| world.bodies.get(b)).is_none_or(|b| b.is_fixed());
-            if is_fixed {
+            if is_fixed || !c.is_enabled() {
                 continue;
             }
             let aabb = c.compute_aabb();
             match view.footprint(aabb.mins, aabb.maxs) {
-                Footprint::Pixels(u0, v0, u1, v1) => {
-                    for v in v0..=v1 {
-                        moving[(v * w + u0) as usize..=(v * w + u1) as usize].fill(true);
-                    }
-                }
-                Footprint::Everything => moving.fill(true),
+                Footprint::Pixels(u0, v0, u1, v1) => boxes.push((c, [u0, v0, u1, v1])),
+                Footprint::Everything => everywhere.push(c),
                 Footprint::Nothing => {}
+            }
+        }
+        let mut first = vec![0u32; (w * h + 1) as usize];
+        for (_, [u0, v0, u1, v1]) in &boxes {
+            for v in *v0..=*v1 {
+                for n in &mut first[(v * w + u0 + 1) as usize..=(v * w + u1 + 1) as usize] {
+                    *n += 1;
+                }
+            }
+        }
+        for i in 1..first.len() {
+            first[i] += first[i - 1];
+        }
+        let mut filled = first.clone();
+        let mut seen_by = vec![0u32; first[(w * h) as usize] as usize];
+        for (k, (_, [u0, v0, u1, v1])) in boxes.iter().enumerate() {
+            for v in *v0..=*v1 {
+                for u in *u0..=*u1 {
+                    let i = (v * w + u) as usize;
+                    seen_by[filled[i] as usize] = k as u32;
+                    filled[i] += 1;
+                }
             }
         }
         let mut rgb = Vec::with_capacity((w * h * 3) as usize);
@@ -246,11 +273,21 @@ impl Renderer {
             for u in 0..w {
                 let i = (v * w + u) as usize;
                 let (fc, fd, ftoi) = fixed[i];
+                let candidates = &seen_by[first[i] as usize..first[i + 1] as usize];
                 // Only what moves needs casting, and only nearer than the fixed scene's hit.
-                let (c, d) = match moving[i].then(|| view.shade_within(sim, QueryFilter::exclude_fixed(), u, v, ftoi)).flatten() {
-                    Some((c, d, _)) => (c, d),
-                    None => (fc, fd),
-                };
+                let mut nearest: Option<([u8; 3], u16, f32)> = None;
+                if !candidates.is_empty() || !everywhere.is_empty() {
+                    let ray = view.ray(u, v);
+                    for c in everywhere.iter().copied().chain(candidates.iter().map(|k| boxes[*k as usize].0)) {
+                        let within = nearest.map_or(ftoi, |n| n.2);
+                        if let Some(hit) = c.shape().cast_ray_and_get_normal(c.position(), &ray, within, true)
+                            && (nearest.is_none() || hit.time_of_impact < within)
+                        {
+                            nearest = Some(view.lit(c, &ray, &hit));
+                        }
+                    }
+                }
+                let (c, d) = nearest.map_or((fc, fd), |(c, d, _)| (c, d));
                 rgb.extend(c);
                 depth_mm.push(d);
             }
