@@ -12,7 +12,6 @@ use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
 use futures::{Stream, StreamExt};
 use sha2::{Digest, Sha256};
-use tokio::io::AsyncWriteExt;
 
 use portal_store::BlobStore;
 
@@ -103,31 +102,46 @@ where
     S: Stream<Item = Result<Bytes, E>> + Unpin,
     E: std::fmt::Display,
 {
-    // Network chunks are a few KiB; each write of a tokio file is a hop to a blocking thread,
-    // so they are gathered into writes of about a megabyte (the hops, not the disk, were what
-    // bounded a large upload).
-    const WRITE_BYTES: usize = 1 << 20;
+    // Network chunks are a few KiB: they are gathered into pieces of about a megabyte, which
+    // one blocking thread hashes and writes while the next piece arrives. Each piece is moved
+    // there, not copied again (a tokio file copies every write into a buffer of its own), and
+    // at most two wait, so memory stays flat whatever the size.
+    const PIECE_BYTES: usize = 1 << 20;
     let internal = |e: std::io::Error| AppError::Internal(e.into());
-    let mut file = tokio::fs::File::create(path).await.map_err(internal)?;
-    let mut hasher = Sha256::new();
+    let file = tokio::fs::File::create(path).await.map_err(internal)?.into_std().await;
+    let (pieces, mut arriving) = tokio::sync::mpsc::channel::<Vec<u8>>(2);
+    let writer = tokio::task::spawn_blocking(move || -> std::io::Result<String> {
+        use std::io::Write;
+        let mut file = file;
+        let mut hasher = Sha256::new();
+        while let Some(piece) = arriving.blocking_recv() {
+            hasher.update(&piece);
+            file.write_all(&piece)?;
+        }
+        file.flush()?;
+        Ok(hex::encode(hasher.finalize()))
+    });
     let mut size = 0u64;
-    let mut pending = Vec::with_capacity(WRITE_BYTES);
+    let mut pending = Vec::with_capacity(PIECE_BYTES);
     while let Some(chunk) = chunks.next().await {
+        // Returning early drops `pieces`: the writer stops, and the caller deletes the file.
         let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
         size += chunk.len() as u64;
         if size > limit {
             return Err(too_large());
         }
-        hasher.update(&chunk);
         pending.extend_from_slice(&chunk);
-        if pending.len() >= WRITE_BYTES {
-            file.write_all(&pending).await.map_err(internal)?;
-            pending.clear();
+        if pending.len() >= PIECE_BYTES {
+            let piece = std::mem::replace(&mut pending, Vec::with_capacity(PIECE_BYTES));
+            if pieces.send(piece).await.is_err() {
+                break; // the writer failed: its error is below
+            }
         }
     }
-    file.write_all(&pending).await.map_err(internal)?;
-    file.flush().await.map_err(internal)?;
-    Ok((hex::encode(hasher.finalize()), size))
+    let _ = pieces.send(pending).await;
+    drop(pieces);
+    let sha256 = writer.await.map_err(|e| AppError::Internal(e.into()))?.map_err(internal)?;
+    Ok((sha256, size))
 }
 
 /// Moves a checked temporary file into the blob store under `key` (a local store renames
