@@ -32,14 +32,22 @@ pub(crate) struct Dialect {
     /// so two trials of one submission ending at once on different connections cannot both
     /// see the other still running and leave the submission unsettled.
     pub row_lock: &'static str,
+    /// Appended to a subquery that picks a row to claim: PostgreSQL skips a row another
+    /// transaction holds instead of waiting for it (SQLite has one writer at a time anyway).
+    pub skip_locked: &'static str,
 }
 
-const SQLITE: Dialect =
-    Dialect { name: "sqlite", lock_active_admins: "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE", row_lock: "" };
+const SQLITE: Dialect = Dialect {
+    name: "sqlite",
+    lock_active_admins: "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE",
+    row_lock: "",
+    skip_locked: "",
+};
 const POSTGRES: Dialect = Dialect {
     name: "postgres",
     lock_active_admins: "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE FOR UPDATE",
     row_lock: " FOR UPDATE",
+    skip_locked: " FOR UPDATE SKIP LOCKED",
 };
 
 impl Db {

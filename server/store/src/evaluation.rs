@@ -269,6 +269,12 @@ impl EvaluationStore for SqlStore {
             return Ok(Vec::new());
         }
         let mut usage = usage_since(&mut tx, now - usage_window_ms).await?;
+        let claim = format!(
+            "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
+             attempts = attempts + 1, started_at = $4 \
+             WHERE id = (SELECT id FROM trials WHERE id = $5 AND state = 'queued'{})",
+            tx.dialect().skip_locked
+        );
         // Each board's submissions (by class and task list), loaded when a robot of the board
         // first asks, and each submission's queued trials known so far in grid order; this
         // transaction's own leases advance them in memory.
@@ -315,17 +321,18 @@ impl EvaluationStore for SqlStore {
                 }
                 // The order is decided in Rust (`queue::next`), the same function that
                 // predicts queue positions. Claiming is optimistic: a trial another server
-                // claimed meanwhile updates no row, and the next head is tried.
+                // claimed meanwhile, or is claiming in a transaction still open, updates no
+                // row, and the next head is tried. Never waiting for another's claim is what
+                // keeps two servers' batches, claiming in different orders, from deadlocking.
                 let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { break None };
-                let claimed = sql("UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
-                     attempts = attempts + 1, started_at = $4 WHERE id = $5 AND state = 'queued'")
-                .bind(r.robot_id)
-                .bind(&r.lease_id)
-                .bind(now + lease_ms)
-                .bind(now)
-                .bind(pick.trial_id)
-                .execute(&mut tx)
-                .await?;
+                let claimed = sql(sqlx::AssertSqlSafe(claim.clone()))
+                    .bind(r.robot_id)
+                    .bind(&r.lease_id)
+                    .bind(now + lease_ms)
+                    .bind(now)
+                    .bind(pick.trial_id)
+                    .execute(&mut tx)
+                    .await?;
                 upcoming.get_mut(&pick.submission_id).expect("picked from the loaded").pop();
                 if claimed == 1 {
                     break Some(pick);
