@@ -118,6 +118,12 @@ fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
     }
 }
 
+/// A real robot of a class no board is open for.
+async fn real_arm(s: &TestDb) -> Robot {
+    let new = NewRobot { sim: false, cell_class: "panda-real".parse::<CellClass>().unwrap(), ..new_robot("arm", "tr") };
+    s.create_robot(new, AuditActor::CLI).await.unwrap()
+}
+
 /// A scooping board of `positions`, one researcher's submission on it and one simulated cell.
 async fn one_submission(s: &TestDb, positions: i64, email: &str) -> (User, Submission, Robot) {
     board(s, positions).await;
@@ -345,13 +351,7 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     let holding = robots[holder.iter().position(Option::is_some).unwrap()].id;
     assert!(s.lease_trial(holding, &sim, &tasks, "again", terms(now)).await.unwrap().is_none(), "one lease per robot");
     // A robot of another class gets nothing.
-    let real = s
-        .create_robot(
-            NewRobot { sim: false, cell_class: "panda-real".parse::<CellClass>().unwrap(), ..new_robot("arm", "tr") },
-            AuditActor::CLI,
-        )
-        .await
-        .unwrap();
+    let real = real_arm(&s).await;
     assert!(s.lease_trial(real.id, &real.cell_class, &tasks, "x", terms(now)).await.unwrap().is_none());
     let trial = s.trial(leased[0]).await.unwrap().unwrap();
     let lease = trial.lease_id.clone().unwrap();
@@ -390,13 +390,7 @@ async fn evaluation_a_batch_of_leases_is_the_same_as_leasing_one_robot_at_a_time
     // (no board), and one already running a trial.
     s.set_robot_mode(AuditActor::CLI, cells[6].id, RobotMode::Teleop, "t").await.unwrap();
     s.set_robot_hold(Some(AuditActor::CLI), cells[7].id, Some(portal_protocol::Hold::Quarantined), "t").await.unwrap();
-    let real = s
-        .create_robot(
-            NewRobot { sim: false, cell_class: "panda-real".parse::<CellClass>().unwrap(), ..new_robot("arm", "tr") },
-            AuditActor::CLI,
-        )
-        .await
-        .unwrap();
+    let real = real_arm(&s).await;
     let sim = CellClass::sim_default();
     let first = s.lease_trial(cells[8].id, &sim, &[Task::Scooping], "first", terms(now)).await.unwrap().unwrap();
     // What one robot at a time would get from here: the queue's predicted order.
