@@ -196,6 +196,20 @@ pub(crate) async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionSt
     t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
 }
 
+/// The submission's status once it is finished (within 10 s): the last result a cell sent
+/// may still be on its way in.
+async fn finished_status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let s = status(t, token, id).await;
+        if s.state == "finished" {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "submission {id} is still {}", s.state);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// A result recorded straight on the store, for trials leased without a cell.
 pub(crate) fn direct_finish() -> portal_store::TrialOutcome {
     portal_store::TrialOutcome::Finished {
@@ -350,15 +364,8 @@ async fn a_lost_workers_trial_is_requeued_and_completed_once() {
         }
     }
     assert!(done.values().all(|n| *n == 1), "each trial ran once on the healthy cell: {done:?}");
-    // The last result may still be on its way in (the re-queued trial is often the last one).
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let s = loop {
-        let s = status(&t, &token, id).await;
-        if s.state == "finished" || Instant::now() > deadline {
-            break s;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    };
+    // The re-queued trial is often the last one.
+    let s = finished_status(&t, &token, id).await;
     let retried = s.trials.iter().find(|tr| tr.id == taken.trial_id).unwrap();
     assert_eq!((retried.state.as_str(), retried.attempts, retried.reward_g), ("finished", 2, Some(25.0)));
 
@@ -603,15 +610,7 @@ async fn failing_on_purpose_never_raises_a_score() {
             cell.finish(&leased, reward(p)).await;
         }
     }
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let (h, c) = loop {
-        let (h, c) = (status(&t, &token, honest).await, status(&t, &token, crasher).await);
-        if (h.state.as_str(), c.state.as_str()) == ("finished", "finished") {
-            break (h, c);
-        }
-        assert!(Instant::now() < deadline, "still {} and {}", h.state, c.state);
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    };
+    let (h, c) = (finished_status(&t, &token, honest).await, finished_status(&t, &token, crasher).await);
     assert_eq!(c.results.all.trials, 36, "every trial counts, the failed ones included");
     assert!(c.results.all.reward_mean.unwrap() <= h.results.all.reward_mean.unwrap());
     assert!(c.results.all.success_rate.unwrap() <= h.results.all.success_rate.unwrap());

@@ -60,14 +60,34 @@ macro_rules! board_columns {
 }
 pub(crate) use board_columns;
 
-/// Queued trials of active submissions on one board: `$1` the cell class, `$2` the robot's
-/// tasks as `,a,b,`; append `AND …` or `ORDER BY …`.
+/// The columns of a [`crate::QueuedTrial`] (`t` a trial, `s` its submission).
+macro_rules! queued_columns {
+    () => {
+        "t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at"
+    };
+}
+pub(crate) use queued_columns;
+
+/// Submission `s` is active on one board: `$1` the cell class, `$2` the robot's tasks as
+/// `,a,b,`.
+macro_rules! active_on_board {
+    () => {
+        "s.state IN ('queued', 'running') AND s.cell_class = $1 AND $2 LIKE ('%,' || s.task || ',%')"
+    };
+}
+pub(crate) use active_on_board;
+
+/// Queued trials of active submissions on one board ([`active_on_board`]'s parameters);
+/// append `AND …` or `ORDER BY …`.
 macro_rules! queued_select {
     () => {
-        "SELECT t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at \
-         FROM trials t JOIN submissions s ON s.id = t.submission_id \
-         WHERE t.state = 'queued' AND s.state IN ('queued', 'running') AND s.cell_class = $1 \
-           AND $2 LIKE ('%,' || s.task || ',%') "
+        concat!(
+            "SELECT ",
+            crate::columns::queued_columns!(),
+            " FROM trials t JOIN submissions s ON s.id = t.submission_id WHERE t.state = 'queued' AND ",
+            crate::columns::active_on_board!(),
+            " "
+        )
     };
 }
 pub(crate) use queued_select;

@@ -292,15 +292,18 @@ impl EvaluationStore for SqlStore {
                 // One probe of the (submission, position) index per active submission for its
                 // first queued trial: comparing every queued trial with its submission's
                 // minimum grew with the square of the trials per submission.
-                let heads: Vec<QueuedTrial> =
-                    sql("SELECT t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at \
-                     FROM submissions s JOIN trials t ON t.id = \
+                let heads: Vec<QueuedTrial> = sql(concat!(
+                    "SELECT ",
+                    crate::columns::queued_columns!(),
+                    " FROM submissions s JOIN trials t ON t.id = \
                        (SELECT h.id FROM trials h WHERE h.submission_id = s.id AND h.state = 'queued' ORDER BY h.position LIMIT 1) \
-                     WHERE s.state IN ('queued', 'running') AND s.cell_class = $1 AND $2 LIKE ('%,' || s.task || ',%')")
-                    .bind(&board.0)
-                    .bind(&board.1)
-                    .fetch_all(&mut tx)
-                    .await?;
+                     WHERE ",
+                    crate::columns::active_on_board!()
+                ))
+                .bind(&board.0)
+                .bind(&board.1)
+                .fetch_all(&mut tx)
+                .await?;
                 let subs = heads.iter().map(|h| h.submission_id).collect();
                 for head in heads {
                     upcoming.entry(head.submission_id).or_insert_with(|| Upcoming::new(head));

@@ -62,10 +62,10 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
     let lease_ms = app.config.trial_lease_ms as i64;
     let mut submissions: HashMap<i64, Submission> = HashMap::new();
     let mut dispatched = 0;
+    let terms = portal_store::LeaseTerms { now, lease_ms, usage_window_ms: USAGE_WINDOW_MS };
     for chunk in requests.chunks(LEASES_PER_TRANSACTION) {
-        let terms = portal_store::LeaseTerms { now, lease_ms, usage_window_ms: USAGE_WINDOW_MS };
-        // From here on the leases are committed: every one is sent or given back, and a
-        // failure with one trial must not strand the others.
+        // From here on the leases are committed: each is sent, given back, or (when even that
+        // fails) left to expire, and a failure with one trial must not strand the others.
         for (robot_id, trial) in app.store.lease_trials(chunk, terms).await? {
             let lease_id = &chunk.iter().find(|r| r.robot_id == robot_id).expect("leased for a request").lease_id;
             if !submissions.contains_key(&trial.submission_id) {
@@ -73,7 +73,10 @@ pub async fn dispatch_round(app: &AppState) -> anyhow::Result<usize> {
                     Ok(Some(sub)) => {
                         submissions.insert(sub.id, sub);
                     }
-                    Ok(None) => continue,
+                    Ok(None) => {
+                        tracing::warn!(trial = trial.id, "a leased trial's submission is gone; the lease will expire");
+                        continue;
+                    }
                     Err(e) => {
                         tracing::warn!(trial = trial.id, error = %e, "reading a leased trial's submission failed; the lease will expire and re-queue it");
                         continue;
