@@ -7,6 +7,8 @@
 //! trials), also reported for the physics alone and for an evaluation trial's rendering (the
 //! front camera and the 320 × 240 video camera, both at 10 Hz) in the same run. It also reports how deep the
 //! arm and tool went into the table or a container (the deepest contact over all trials).
+//! Then, per material, the same three RTFs and the grain count: how the cost grows with the
+//! number of grains the physics moves.
 
 use std::time::Instant;
 
@@ -40,6 +42,8 @@ fn main() {
         let trials = conditions.len();
         let (mut rtf_render, mut rtf_physics, mut rtf_trial, mut successes, mut rewards, mut deepest) =
             (Vec::new(), Vec::new(), Vec::new(), 0, Vec::new(), 0f32);
+        // Per material, in first-seen order: (material, grains, [physics, camera, camera + video]).
+        let mut by_material: Vec<(String, usize, [Vec<f64>; 3])> = Vec::new();
         for c in &conditions {
             // 0: physics only, 1: the front camera (a demonstration), 2: camera and video (a trial).
             for cameras in 0..3 {
@@ -60,6 +64,14 @@ fn main() {
                     }
                 }
                 let rtf = sim.time() as f64 / t0.elapsed().as_secs_f64();
+                let row = match by_material.iter().position(|(m, ..)| *m == c.material) {
+                    Some(i) => i,
+                    None => {
+                        by_material.push((c.material.clone(), sim.particle_count(), Default::default()));
+                        by_material.len() - 1
+                    }
+                };
+                by_material[row].2[cameras].push(rtf);
                 if cameras == 2 {
                     rtf_trial.push(rtf);
                 } else if with_camera {
@@ -85,5 +97,15 @@ fn main() {
             median(rewards),
             deepest * 1000.0,
         );
+        for (material, grains, [physics, camera, trial]) in by_material {
+            let n = physics.len();
+            println!(
+                "{:>11} {material} ({grains} grains, {n} trials): RTF median {:.1}x with camera, {:.1}x with camera and video, {:.1}x physics only",
+                "",
+                median(camera),
+                median(trial),
+                median(physics),
+            );
+        }
     }
 }
