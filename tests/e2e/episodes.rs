@@ -280,6 +280,59 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     t.stop().await;
 }
 
+/// Reads every camera frame of a recording with the Python `mcap` reader and PyAV (FFmpeg's
+/// decoders): per topic, each frame's format, size and pixels (RGB as bytes, depth as 16-bit).
+const FRAME_READER: &str = r#"
+import base64, json, sys
+import av
+from mcap.reader import make_reader
+decoders = {"jpeg": ("mjpeg", "rgb24"), "png": ("png", "gray16le")}
+out = {}
+with open(sys.argv[1], "rb") as f:
+    for _, channel, message in make_reader(f).iter_messages(topics=["/camera/front/rgb", "/camera/front/depth"]):
+        body = json.loads(message.data)
+        codec, fmt = decoders[body["format"]]
+        frame = av.CodecContext.create(codec, "r").decode(av.Packet(base64.b64decode(body["data"])))[0]
+        pixels = frame.to_ndarray(format=fmt)
+        out.setdefault(channel.topic, []).append({"format": body["format"], "size": [frame.width, frame.height], "pixels": pixels.flatten().tolist()})
+print(json.dumps(out))
+"#;
+
+#[test]
+fn recorded_camera_frames_decode_in_outside_readers_with_depth_exact() {
+    let Some(python) = python_with("mcap, av", "PORTAL_TEST_PYARROW", "pip install mcap av") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("frames.mcap");
+    // Depth over the whole 16-bit range, so a wrong byte order or a lossy step shows.
+    let (w, h) = (40u32, 30u32);
+    let depth_mm: Vec<u16> = (0..w * h).map(|i| (i * 2731 % 65536) as u16).collect();
+    let rgb: Vec<u8> = (0..w * h).flat_map(|i| [(i % w * 6) as u8, (i / w * 8) as u8, 128]).collect();
+    let frame = RgbdFrame { width: w, height: h, rgb: rgb.clone(), depth_mm: depth_mm.clone() };
+    let mut rec = EpisodeRecorder::create(&path).unwrap();
+    for i in 0..3u64 {
+        rec.camera(i * 100_000_000, "front", &frame).unwrap();
+    }
+    rec.finish(BTreeMap::new()).unwrap();
+
+    let out = std::process::Command::new(&python).arg("-c").arg(FRAME_READER).arg(&path).output().unwrap();
+    assert!(out.status.success(), "the outside reader failed: {}", String::from_utf8_lossy(&out.stderr));
+    let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (rgb_frames, depth_frames) = (read["/camera/front/rgb"].as_array().unwrap(), read["/camera/front/depth"].as_array().unwrap());
+    assert_eq!((rgb_frames.len(), depth_frames.len()), (3, 3));
+    for d in depth_frames {
+        assert_eq!((d["format"].as_str(), &d["size"]), (Some("png"), &serde_json::json!([w, h])));
+        let pixels: Vec<u16> = d["pixels"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u16).collect();
+        assert!(pixels == depth_mm, "depth is lossless, in millimetres");
+    }
+    for c in rgb_frames {
+        assert_eq!((c["format"].as_str(), &c["size"]), (Some("jpeg"), &serde_json::json!([w, h])));
+        let pixels: Vec<u8> = c["pixels"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u8).collect();
+        // JPEG at quality 90 is lossy: close on average, not equal.
+        let error = pixels.iter().zip(&rgb).map(|(a, b)| f64::from(a.abs_diff(*b))).sum::<f64>() / rgb.len() as f64;
+        assert!(pixels.len() == rgb.len() && error < 4.0, "mean RGB error {error:.2}");
+    }
+}
+
 #[tokio::test]
 async fn uploads_are_checked_and_bad_ones_leave_nothing_behind() {
     let t = TestServer::start_with(|c| c.max_episode_bytes = 256 * 1024).await;

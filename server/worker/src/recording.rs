@@ -189,6 +189,9 @@ impl EpisodeRecorder {
             let mut enc = png::Encoder::new(&mut png_bytes, w, h);
             enc.set_color(png::ColorType::Grayscale);
             enc.set_depth(png::BitDepth::Sixteen);
+            // fdeflate: half the recorder's time went to the default level's deflate, a fresh
+            // compressor (zeroed tables) per frame included; this one is a few percent larger.
+            enc.set_compression(png::Compression::Fast);
             let mut writer = enc.write_header().map_err(|e| RecordingError::Image(e.to_string()))?;
             let be: Vec<u8> = frame.depth_mm.iter().flat_map(|d| d.to_be_bytes()).collect();
             writer.write_image_data(&be).map_err(|e| RecordingError::Image(e.to_string()))?;
