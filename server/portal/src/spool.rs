@@ -103,26 +103,24 @@ where
     E: std::fmt::Display,
 {
     // Network chunks are a few KiB: they are gathered into pieces of about a megabyte, which
-    // one blocking thread hashes and writes while the next piece arrives. Each piece is moved
-    // there, not copied again (a tokio file copies every write into a buffer of its own), and
-    // at most two wait, so memory stays flat whatever the size.
+    // one blocking thread hashes and writes (one vectored write per piece, straight from the
+    // chunks: no copy in user space) while the next piece arrives. At most two wait, so memory
+    // stays flat whatever the size.
     const PIECE_BYTES: usize = 1 << 20;
     let internal = |e: std::io::Error| AppError::Internal(e.into());
     let file = tokio::fs::File::create(path).await.map_err(internal)?.into_std().await;
-    let (pieces, mut arriving) = tokio::sync::mpsc::channel::<Vec<u8>>(2);
+    let (pieces, mut arriving) = tokio::sync::mpsc::channel::<Vec<Bytes>>(2);
     let writer = tokio::task::spawn_blocking(move || -> std::io::Result<String> {
-        use std::io::Write;
         let mut file = file;
         let mut hasher = Sha256::new();
         while let Some(piece) = arriving.blocking_recv() {
-            hasher.update(&piece);
-            file.write_all(&piece)?;
+            piece.iter().for_each(|chunk| hasher.update(chunk));
+            write_all_chunks(&mut file, &piece)?;
         }
-        file.flush()?;
         Ok(hex::encode(hasher.finalize()))
     });
     let mut size = 0u64;
-    let mut pending = Vec::with_capacity(PIECE_BYTES);
+    let (mut pending, mut pending_bytes) = (Vec::new(), 0);
     while let Some(chunk) = chunks.next().await {
         // Returning early drops `pieces`: the writer stops, and the caller deletes the file.
         let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
@@ -130,10 +128,11 @@ where
         if size > limit {
             return Err(too_large());
         }
-        pending.extend_from_slice(&chunk);
-        if pending.len() >= PIECE_BYTES {
-            let piece = std::mem::replace(&mut pending, Vec::with_capacity(PIECE_BYTES));
-            if pieces.send(piece).await.is_err() {
+        pending_bytes += chunk.len();
+        pending.push(chunk);
+        if pending_bytes >= PIECE_BYTES {
+            pending_bytes = 0;
+            if pieces.send(std::mem::take(&mut pending)).await.is_err() {
                 break; // the writer failed: its error is below
             }
         }
@@ -142,6 +141,22 @@ where
     drop(pieces);
     let sha256 = writer.await.map_err(|e| AppError::Internal(e.into()))?.map_err(internal)?;
     Ok((sha256, size))
+}
+
+/// Writes every chunk, in order, with as few `writev` calls as the kernel allows.
+fn write_all_chunks(file: &mut std::fs::File, chunks: &[Bytes]) -> std::io::Result<()> {
+    use std::io::{IoSlice, Write};
+    let mut slices: Vec<IoSlice> = chunks.iter().filter(|c| !c.is_empty()).map(|c| IoSlice::new(c)).collect();
+    let mut rest = &mut slices[..];
+    while !rest.is_empty() {
+        match file.write_vectored(rest) {
+            Ok(0) => return Err(std::io::ErrorKind::WriteZero.into()),
+            Ok(n) => IoSlice::advance_slices(&mut rest, n),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
 }
 
 /// Moves a checked temporary file into the blob store under `key` (a local store renames
@@ -248,7 +263,39 @@ fn parse_range(value: &str, size: u64) -> RangeAnswer {
 
 #[cfg(test)]
 mod tests {
-    use super::{RangeAnswer::*, parse_range};
+    use super::{RangeAnswer::*, parse_range, write_hashed};
+    use crate::error::AppError;
+    use bytes::Bytes;
+    use sha2::{Digest, Sha256};
+
+    /// Uneven chunks (empty ones among them) over about 3 MB: several pieces and a partial one.
+    fn chunks() -> Vec<Bytes> {
+        (0..3000usize).map(|i| Bytes::from(vec![(i % 251) as u8; (i * 37) % 2000])).collect()
+    }
+
+    #[tokio::test]
+    async fn write_hashed_writes_and_hashes_every_chunk_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("upload");
+        let all: Vec<u8> = chunks().iter().flat_map(|c| c.iter().copied()).collect();
+        let stream = futures::stream::iter(chunks().into_iter().map(Ok::<_, std::io::Error>));
+        let (sha256, size) = write_hashed(&path, stream, u64::MAX, || AppError::BadRequest("too large".into())).await.unwrap();
+        assert_eq!(size, all.len() as u64);
+        assert!(std::fs::read(&path).unwrap() == all, "the file holds every byte, in order");
+        assert_eq!(sha256, hex::encode(Sha256::digest(&all)));
+    }
+
+    #[tokio::test]
+    async fn write_hashed_refuses_past_the_limit_and_a_broken_stream() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("upload");
+        let stream = futures::stream::iter(chunks().into_iter().map(Ok::<_, std::io::Error>));
+        let too_large = write_hashed(&path, stream, 1_000_000, || AppError::BadRequest("too large".into())).await;
+        assert!(matches!(too_large, Err(AppError::BadRequest(m)) if m == "too large"));
+        let broken = futures::stream::iter(vec![Ok(Bytes::from_static(b"abc")), Err(std::io::Error::other("reset"))]);
+        let broken = write_hashed(&path, broken, u64::MAX, || AppError::BadRequest("too large".into())).await;
+        assert!(matches!(broken, Err(AppError::BadRequest(m)) if m.contains("broke off")));
+    }
 
     #[test]
     fn ranges() {
