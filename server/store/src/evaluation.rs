@@ -13,6 +13,16 @@ use crate::*;
 /// The window the daily quota counts submissions in.
 pub const QUOTA_WINDOW_MS: i64 = 24 * 3600 * 1000;
 
+/// Trials queued per `INSERT` statement when a submission's grid is queued.
+const TRIAL_ROWS_PER_INSERT: usize = 250;
+
+/// The statement that queues `rows` trials of one submission: `$1` is the submission, then a
+/// condition and a position per row.
+fn insert_trials_sql(rows: usize) -> String {
+    let values: Vec<String> = (0..rows).map(|i| format!("($1, ${}, ${}, 'queued')", 2 + 2 * i, 3 + 2 * i)).collect();
+    format!("INSERT INTO trials (submission_id, condition_id, position, state) VALUES {}", values.join(", "))
+}
+
 /// A user's submissions in the window, the oldest of them, and the active ones.
 const USAGE_SQL: &str = "SELECT \
     (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND created_at > $2), \
@@ -199,11 +209,13 @@ impl EvaluationStore for SqlStore {
         .bind(new.visibility.as_str())
         .fetch_one(&mut tx)
         .await?;
-        for (condition_id, position) in grid {
-            sql("INSERT INTO trials (submission_id, condition_id, position, state) VALUES ($1, $2, $3, 'queued')")
+        // One statement per few hundred trials, not one per trial: a submission's whole grid
+        // is queued in one or two round trips. 2 parameters a row stays far below either
+        // backend's limit on bound parameters.
+        for rows in grid.chunks(TRIAL_ROWS_PER_INSERT) {
+            sql(sqlx::AssertSqlSafe(insert_trials_sql(rows.len())))
                 .bind(sub.id)
-                .bind(condition_id)
-                .bind(position)
+                .bind_all(rows.iter().flat_map(|&(c, p)| [c, p]))
                 .execute(&mut tx)
                 .await?;
         }
@@ -797,4 +809,16 @@ impl Upcoming {
 
 pub(crate) async fn trial_by_id(conn: &mut impl Exec, id: i64) -> StoreResult<Trial> {
     Ok(sql(concat!(crate::columns::trial_select!(), "WHERE t.id = $1")).bind(id).fetch_one(&mut *conn).await?)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_grid_is_queued_with_one_submission_parameter_and_two_per_trial() {
+        assert_eq!(
+            super::insert_trials_sql(3),
+            "INSERT INTO trials (submission_id, condition_id, position, state) VALUES \
+             ($1, $2, $3, 'queued'), ($1, $4, $5, 'queued'), ($1, $6, $7, 'queued')"
+        );
+    }
 }
