@@ -54,9 +54,8 @@ async fn worker(base: String, token: String, heartbeat_ms: u64, stop: tokio::syn
 
 #[tokio::main]
 async fn main() {
-    let workers: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(100);
-    let submissions: usize = std::env::args().nth(2).and_then(|a| a.parse().ok()).unwrap_or(10);
-    let servers: usize = std::env::args().nth(3).and_then(|a| a.parse().ok()).unwrap_or(1).max(1);
+    let (workers, submissions): (usize, usize) = (common::arg(1, 100), common::arg(2, 10));
+    let servers = common::arg(3, 1usize).max(1);
     let dir = tempfile::tempdir().unwrap();
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();

@@ -14,7 +14,7 @@
 //! two cores the server and every client here share.
 
 mod common;
-use common::{database, queued_submission, register_robots, status_mib};
+use common::{arg, database, queued_submission, register_robots, status_mib};
 
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
@@ -170,8 +170,7 @@ async fn read(client: &reqwest::Client, base: &str, route: &'static str, path: &
 
 #[tokio::main]
 async fn main() {
-    let arg = |n: usize, default: u64| std::env::args().nth(n).and_then(|a| a.parse().ok()).unwrap_or(default);
-    let (seconds, readers, uploaders, cells) = (arg(1, 60), arg(2, 200) as usize, arg(3, 20) as usize, arg(4, 100) as usize);
+    let (seconds, readers, uploaders, cells): (u64, usize, usize, usize) = (arg(1, 60), arg(2, 200), arg(3, 20), arg(4, 100));
     let dir = tempfile::tempdir().unwrap();
     let mut config = portal::Config::embedded(dir.path().join("data"));
     config.bind = "127.0.0.1:0".parse().unwrap();

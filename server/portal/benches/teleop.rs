@@ -167,8 +167,7 @@ fn rss_mib() -> f64 {
 
 #[tokio::main]
 async fn main() {
-    let arg = |i: usize, d: f64| std::env::args().nth(i).and_then(|a| a.parse().ok()).unwrap_or(d);
-    let (sessions, hz, secs) = (arg(1, 20.0) as usize, arg(2, 100.0) as u32, arg(3, 5.0));
+    let (sessions, hz, secs): (usize, u32, f64) = (common::arg(1, 20), common::arg(2, 100), common::arg(3, 5.0));
     let dir = tempfile::tempdir().unwrap();
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();

@@ -13,6 +13,13 @@ pub fn status_mib(field: &str) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// The `n`th (from 1) positional argument, or `default`: `cargo bench` adds `--bench`, which
+/// is skipped wherever it stands (the binary may also be run by hand).
+#[allow(dead_code)] // not every benchmark takes positional arguments
+pub fn arg<T: std::str::FromStr>(n: usize, default: T) -> T {
+    std::env::args().skip(1).filter(|a| a != "--bench").nth(n - 1).and_then(|a| a.parse().ok()).unwrap_or(default)
+}
+
 /// The process's peak resident memory.
 #[allow(dead_code)] // not every benchmark reports the peak
 pub fn vm_hwm_mib() -> f64 {
