@@ -47,8 +47,9 @@ pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<S
     let store = app.store.as_ref();
     let trials = store.trials(sub.id).await?;
     let now = portal_store::now_millis();
-    let robots = store.robots().await?;
+    // Only a submission still queued or running has a wait, and only the wait needs the robots.
     let wait = if sub.is_active() {
+        let robots = store.robots().await?;
         let version = *app.results_changed.borrow();
         let queue = app.queues.board(store, &sub.task, &sub.cell_class, version, now).await?;
         super::queue::wait(&queue, sub, &robots, now, app.robot_stale_after_ms())
