@@ -19,7 +19,7 @@ const TRIAL_ROWS_PER_INSERT: usize = 250;
 /// The statement that queues `rows` trials of one submission: `$1` is the submission, then a
 /// condition and a position per row.
 fn insert_trials_sql(rows: usize) -> String {
-    let values: Vec<String> = (0..rows).map(|i| format!("($1, ${}, ${}, 'queued')", 2 + 2 * i, 3 + 2 * i)).collect();
+    let values: Vec<String> = (0..rows).map(|i| format!("($1, {}, 'queued')", placeholders(2 + 2 * i, 2))).collect();
     format!("INSERT INTO trials (submission_id, condition_id, position, state) VALUES {}", values.join(", "))
 }
 
