@@ -8,8 +8,9 @@ use std::time::{Duration, Instant};
 use portal_protocol::Role;
 use portal_protocol::api::{EpisodeReceipt, RobotInfo, RobotStatus};
 use portal_protocol::worker::SHA256_HEADER;
+use portal_recording::reader::Contents;
+use portal_recording::{EpisodeRecorder, Topic};
 use portal_sim::camera::RgbdFrame;
-use portal_worker::recording::EpisodeRecorder;
 use portal_worker::upload::Uploader;
 use reqwest::StatusCode;
 use sha2::{Digest, Sha256};
@@ -39,7 +40,7 @@ pub(crate) fn synthetic_recording_with(path: &Path, task: &str, steps: u64, over
         let q = [0.1 * i as f32, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8];
         rec.joint_state(t, &q, 0.0).unwrap();
         if i % 3 == 0 {
-            rec.camera(t, "front", &frame).unwrap();
+            rec.camera(t, "front", &portal_worker::episode::rgbd(&frame)).unwrap();
         }
         rec.action(t, &q, 0.0).unwrap();
     }
@@ -62,7 +63,7 @@ pub(crate) fn synthetic_recording_with(path: &Path, task: &str, steps: u64, over
     .chain(overrides.iter().copied())
     .map(|(k, v)| (k.to_owned(), v.to_owned()))
     .collect();
-    rec.finish(meta).unwrap();
+    rec.finish(meta.into()).unwrap();
 }
 
 /// Submits the pouring example package; the submission's id.
@@ -147,24 +148,20 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let bytes = res.bytes().await.unwrap();
     assert_eq!(bytes.len() as i64, episode.bytes);
     assert_eq!(sha256_hex(&bytes), episode.sha256);
-    let summary = mcap::Summary::read(&bytes).unwrap().expect("summary");
-    let schemas: BTreeMap<String, String> =
-        summary.channels.values().map(|c| (c.topic.clone(), c.schema.as_ref().unwrap().name.clone())).collect();
+    let contents = Contents::read(&bytes[..]).unwrap();
+    let schemas = contents.schemas();
     assert_eq!(schemas["/camera/front/rgb"], "foxglove.CompressedImage");
     assert_eq!(schemas["/camera/front/depth"], "foxglove.CompressedImage");
     assert_eq!(schemas["/robot/joint_states"], "portal.JointState");
-    let mut counts: BTreeMap<String, i64> = BTreeMap::new();
-    let mut last: BTreeMap<String, u64> = BTreeMap::new();
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        let prev = last.insert(m.channel.topic.clone(), m.log_time).unwrap_or(0);
-        assert!(m.log_time >= prev, "monotonic on {}", m.channel.topic);
-        *counts.entry(m.channel.topic.clone()).or_default() += 1;
+    let mut last: BTreeMap<&Topic, u64> = BTreeMap::new();
+    for (topic, time, _) in &contents.messages {
+        let prev = last.insert(topic, *time).unwrap_or(0);
+        assert!(*time >= prev, "monotonic on {topic}");
     }
-    assert_eq!(counts["/robot/command"], episode.steps);
-    assert_eq!(counts["/camera/front/rgb"], episode.frames);
-    let meta_index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
-    let meta = mcap::read::metadata(&bytes, meta_index).unwrap().metadata;
+    let counts = contents.counts();
+    assert_eq!(counts["/robot/command"] as i64, episode.steps);
+    assert_eq!(counts["/camera/front/rgb"] as i64, episode.frames);
+    let meta = contents.metadata.expect("episode metadata").into_entries();
     assert_eq!(meta["robot"], t.cell("pouring"));
     assert!(meta.contains_key("deepest_contact"), "the cell reports how deep the arm went into anything");
     assert_eq!(meta["seed"], episode.seed.unwrap().to_string());
@@ -229,16 +226,15 @@ async fn an_expert_demonstration_is_recorded_uploaded_and_read_back() {
     let created = submit_example(&t, &rt, "offline check").await;
     let offline = offline_metric(&t, &rt, created, Duration::from_secs(60)).await;
     let (mut joints, mut commands, mut frames) = (Vec::new(), Vec::new(), Vec::new());
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
+    for (topic, time, data) in &contents.messages {
         let q = || -> Vec<f64> {
-            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            let v: serde_json::Value = serde_json::from_slice(data).unwrap();
             v["position"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32 as f64).collect()
         };
-        match m.channel.topic.as_str() {
-            "/robot/joint_states" => joints.push((m.log_time, q())),
-            "/robot/command" => commands.push((m.log_time, q())),
-            "/camera/front/rgb" => frames.push((m.log_time, m.data.to_vec())),
+        match topic {
+            Topic::JointStates => joints.push((*time, q())),
+            Topic::Command => commands.push((*time, q())),
+            Topic::CameraRgb(c) if c == "front" => frames.push((*time, data.clone())),
             _ => {}
         }
     }
@@ -310,9 +306,9 @@ fn recorded_camera_frames_decode_in_outside_readers_with_depth_exact() {
     let frame = RgbdFrame { width: w, height: h, rgb: rgb.clone(), depth_mm: depth_mm.clone() };
     let mut rec = EpisodeRecorder::create(&path).unwrap();
     for i in 0..3u64 {
-        rec.camera(i * 100_000_000, "front", &frame).unwrap();
+        rec.camera(i * 100_000_000, "front", &portal_worker::episode::rgbd(&frame)).unwrap();
     }
-    rec.finish(BTreeMap::new()).unwrap();
+    rec.finish(Default::default()).unwrap();
 
     let out = std::process::Command::new(&python).arg("-c").arg(FRAME_READER).arg(&path).output().unwrap();
     assert!(out.status.success(), "the outside reader failed: {}", String::from_utf8_lossy(&out.stderr));
@@ -443,7 +439,7 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
         rec.joint_state(i * 1000, &q, 0.0).unwrap();
         rec.action(i * 1000, &q, 0.0).unwrap();
     }
-    let meta = [
+    let meta: BTreeMap<String, String> = [
         ("task", "scooping"),
         ("target", "white-square-bowl"),
         ("material", "beans"),
@@ -454,7 +450,7 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v.to_owned()))
     .collect();
-    rec.finish(meta).unwrap();
+    rec.finish(meta.into()).unwrap();
     let bytes = std::fs::read(&path).unwrap();
     let id = uuid::Uuid::new_v4().to_string();
     assert_eq!(put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await.status(), StatusCode::CREATED);

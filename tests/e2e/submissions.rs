@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 
 use portal_protocol::Role;
 use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
+use portal_recording::Topic;
 use reqwest::StatusCode;
 use reqwest::multipart::{Form, Part};
 
@@ -144,29 +145,25 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     let e = episodes.iter().find(|e| e.source.as_str() == "policy").unwrap();
     let mcap_bytes =
         t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
-    let queries: Vec<serde_json::Value> = mcap::MessageStream::new(&mcap_bytes)
-        .unwrap()
-        .map(|m| m.unwrap())
-        .filter(|m| m.channel.topic == "/policy/query")
-        .map(|m| serde_json::from_slice(&m.data).unwrap())
-        .collect();
+    let recording = portal_recording::reader::Contents::read(&mcap_bytes[..]).unwrap();
+    let queries = recording.decoded::<portal_recording::PolicyQuery>(&Topic::PolicyQuery).unwrap();
     // 12 s at 10 actions/s in chunks of 8: a query every 0.8 s.
     assert_eq!(queries.len(), 15, "{queries:?}");
-    assert!(queries.iter().all(|q| q["latency_ms"].as_f64().is_some_and(|ms| ms >= 0.0) && q["actions"] == 8));
+    assert!(queries.iter().all(|(_, q)| q.latency_ms >= 0.0 && q.actions == 8));
     // The policy observed its 128 × 96 front camera; the trial's video camera (320 × 240, the
     // same view) is recorded beside it for people, one frame per camera frame.
-    let size_of = |topic: &str| -> Vec<(u32, u32)> {
-        mcap::MessageStream::new(&mcap_bytes)
+    let size_of = |topic: Topic| -> Vec<(u32, u32)> {
+        recording
+            .decoded::<portal_recording::CompressedImage>(&topic)
             .unwrap()
-            .map(|m| m.unwrap())
-            .filter(|m| m.channel.topic == topic)
-            .map(|m| {
-                let f = portal_media::decode_image_message(&m.data).unwrap();
+            .iter()
+            .map(|(_, image)| {
+                let f = portal_media::decode_jpeg(image).unwrap();
                 (f.width, f.height)
             })
             .collect()
     };
-    let (camera, video) = (size_of("/camera/front/rgb"), size_of("/video/front/rgb"));
+    let (camera, video) = (size_of(Topic::CameraRgb("front".into())), size_of(Topic::VideoRgb("front".into())));
     assert!(!camera.is_empty() && camera.iter().all(|s| *s == (128, 96)), "{:?}", camera.first());
     assert_eq!(video.len(), camera.len());
     assert!(video.iter().all(|s| *s == (320, 240)));

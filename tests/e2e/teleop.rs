@@ -198,10 +198,7 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     let res = api.get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
     let bytes = res.bytes().await.unwrap();
-    let mut topics = std::collections::BTreeMap::<String, usize>::new();
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        *topics.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
-    }
+    let topics = portal_recording::reader::Contents::read(&bytes[..]).unwrap().counts();
     assert!(topics.get("/teleop/command").copied().unwrap_or(0) >= 40, "{topics:?}");
     assert!(topics.contains_key("/camera/front/rgb") && topics.contains_key("/robot/joint_states"), "{topics:?}");
     // Another operator cannot see it.

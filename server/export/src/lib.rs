@@ -27,6 +27,8 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use portal_media::{Mp4Encoder, RgbFrame};
+use portal_recording::series::{newest, newest_index};
+use portal_recording::{JointCommand, JointState, Reader, Reward, Topic};
 use serde_json::json;
 
 /// The LeRobot dataset format version written.
@@ -127,16 +129,12 @@ struct Steps {
     images: BTreeMap<String, Vec<(u64, Vec<u8>)>>,
 }
 
-fn eight(v: &serde_json::Value) -> Option<[f32; DIMS]> {
-    let p = v["position"].as_array()?;
-    if p.len() != 7 {
-        return None;
-    }
+/// Seven joints and the gripper (0 when not finite: the expert's fixed gripper has none).
+fn eight(joints: Option<[f32; 7]>, gripper: f64) -> Option<[f32; DIMS]> {
+    let q = joints?;
     let mut out = [0f32; DIMS];
-    for (i, x) in p.iter().enumerate() {
-        out[i] = x.as_f64().filter(|x| x.is_finite())? as f32;
-    }
-    out[7] = v["gripper"].as_f64().filter(|x| x.is_finite()).unwrap_or(0.0) as f32;
+    out[..7].copy_from_slice(&q);
+    out[7] = if gripper.is_finite() { gripper as f32 } else { 0.0 };
     Some(out)
 }
 
@@ -145,26 +143,30 @@ fn read_steps(mcap: &[u8]) -> Result<Steps, String> {
     let mut commands: Vec<(u64, [f32; DIMS])> = Vec::new();
     let mut rewards = Vec::new();
     let mut images: BTreeMap<String, Vec<(u64, Vec<u8>)>> = BTreeMap::new();
-    for m in mcap::MessageStream::new(mcap).map_err(|e| e.to_string())? {
-        let m = m.map_err(|e| e.to_string())?;
-        let topic = m.channel.topic.as_str();
-        let json = || serde_json::from_slice::<serde_json::Value>(&m.data).map_err(|e| format!("{topic}: {e}"));
-        match topic {
-            "/robot/joint_states" => joints.push((m.log_time, eight(&json()?).ok_or("a joint state without 7 finite positions")?)),
-            "/robot/command" => commands.push((m.log_time, eight(&json()?).ok_or("a command without 7 finite positions")?)),
-            "/task/reward" => rewards.push((m.log_time, json()?["grams"].as_f64().filter(|g| g.is_finite()).unwrap_or(0.0) as f32)),
-            t => {
-                if let Some(camera) = t.strip_prefix("/camera/").and_then(|c| c.strip_suffix("/rgb")) {
-                    images.entry(camera.to_owned()).or_default().push((m.log_time, m.data.to_vec()));
-                }
+    let mut reader = Reader::new(mcap);
+    while let Some(m) = reader.next_message().map_err(|e| e.to_string())? {
+        match m.topic() {
+            Topic::JointStates => {
+                let s: JointState = m.decode()?;
+                joints.push((m.log_time, eight(s.joints(), s.gripper).ok_or("a joint state without 7 finite positions")?));
             }
+            Topic::Command => {
+                let c: JointCommand = m.decode()?;
+                commands.push((m.log_time, eight(c.joints(), c.gripper).ok_or("a command without 7 finite positions")?));
+            }
+            Topic::Reward => {
+                let grams = m.decode::<Reward>().map_or(f64::NAN, |r| r.grams);
+                rewards.push((m.log_time, if grams.is_finite() { grams as f32 } else { 0.0 }));
+            }
+            Topic::CameraRgb(camera) => images.entry(camera.clone()).or_default().push((m.log_time, m.data.to_vec())),
+            _ => {}
         }
     }
     if commands.is_empty() {
-        return Err("the recording has no commands (/robot/command)".into());
+        return Err(format!("the recording has no commands ({})", Topic::Command));
     }
     if joints.is_empty() {
-        return Err("the recording has no joint states (/robot/joint_states)".into());
+        return Err(format!("the recording has no joint states ({})", Topic::JointStates));
     }
     for series in [&mut joints, &mut commands] {
         series.sort_by_key(|s| s.0);
@@ -175,16 +177,6 @@ fn read_steps(mcap: &[u8]) -> Result<Steps, String> {
     }
     let rows = commands.iter().map(|(t, action)| (*t, *newest(&joints, *t).unwrap_or(&joints[0].1), *action)).collect();
     Ok(Steps { rows, rewards, images })
-}
-
-/// The newest sample at or before `t`.
-fn newest<T>(series: &[(u64, T)], t: u64) -> Option<&T> {
-    let i = series.partition_point(|(ts, _)| *ts <= t);
-    (i > 0).then(|| &series[i - 1].1)
-}
-
-fn newest_index<T>(series: &[(u64, T)], t: u64) -> usize {
-    series.partition_point(|(ts, _)| *ts <= t).saturating_sub(1)
 }
 
 /// Running per-dimension statistics for `meta/stats.json`.

@@ -6,7 +6,7 @@
 mod mcap_frames;
 mod mp4_writer;
 
-pub use mcap_frames::{CameraFrames, camera_frames, decode_image_message};
+pub use mcap_frames::{CameraFrames, camera_frames, decode_image_message, decode_jpeg};
 pub use mp4_writer::Mp4Encoder;
 
 pub use portal_protocol::api::VideoInfo;

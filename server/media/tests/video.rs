@@ -1,11 +1,11 @@
 //! Videos are read back with an independent reader (the `mp4` crate's parser) and decoded with
 //! OpenH264's decoder; frames must come back close to what went in.
 
-use std::collections::BTreeMap;
 use std::io::Cursor;
 
-use base64::Engine;
 use portal_media::{Mp4Encoder, RgbFrame, mp4_from_mcap};
+use portal_recording::writer::RecordingWriter;
+use portal_recording::{CompressedImage, EpisodeMetadata, Topic};
 
 /// A moving gradient, so consecutive frames differ and P-frames carry real motion.
 fn frame(i: u32, w: u32, h: u32) -> RgbFrame {
@@ -83,24 +83,18 @@ fn odd_sizes_are_cropped_and_size_changes_refused() {
     assert!(Mp4Encoder::new(8, 8, 10.0).is_err(), "too small for the encoder");
 }
 
-fn write_mcap(path: &std::path::Path, frames: &[RgbFrame], format: &str) {
+fn write_mcap(path: &std::path::Path, frames: &[RgbFrame], format: &'static str) {
     let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    let mut w = mcap::Writer::new(file).unwrap();
-    let schema = w.add_schema("foxglove.CompressedImage", "jsonschema", b"{}").unwrap();
-    let ch = w.add_channel(schema, "/camera/front/rgb", "json", &BTreeMap::new()).unwrap();
-    let other = w.add_channel(schema, "/camera/wrist/rgb", "json", &BTreeMap::new()).unwrap();
-    for (seq, f) in frames.iter().enumerate() {
+    let mut w = RecordingWriter::new(file).unwrap();
+    for f in frames {
         let mut jpeg = Vec::new();
         jpeg_encoder::Encoder::new(&mut jpeg, 90).encode(&f.rgb, f.width as u16, f.height as u16, jpeg_encoder::ColorType::Rgb).unwrap();
-        let msg = serde_json::json!({"format": format, "data": base64::engine::general_purpose::STANDARD.encode(&jpeg)});
-        let data = serde_json::to_vec(&msg).unwrap();
         let t = 5_000_000_000 + f.t_ns;
-        for channel in [ch, other] {
-            let header = mcap::records::MessageHeader { channel_id: channel, sequence: seq as u32, log_time: t, publish_time: t };
-            w.write_to_known_channel(&header, &data).unwrap();
+        for camera in ["front", "wrist"] {
+            w.write(&Topic::CameraRgb(camera.into()), t, &CompressedImage::new(t, String::new(), format, &jpeg)).unwrap();
         }
     }
-    w.finish().unwrap();
+    w.finish(EpisodeMetadata::new()).unwrap();
 }
 
 #[test]

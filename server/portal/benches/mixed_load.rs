@@ -51,7 +51,7 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 
 /// A recording of one trial with its conditions and result in the metadata.
 fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &worker::EpisodeConditions) {
-    use portal_worker::recording::EpisodeRecorder;
+    use portal_recording::EpisodeRecorder;
     let mut rec = EpisodeRecorder::create(path).unwrap();
     let frame = portal_sim::camera::RgbdFrame { width: 64, height: 48, rgb: vec![128; 64 * 48 * 3], depth_mm: vec![900; 64 * 48] };
     let steps = 30u64;
@@ -60,7 +60,7 @@ fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &work
         let q = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
         rec.joint_state(t, &q, 0.0).unwrap();
         if i % 3 == 0 {
-            rec.camera(t, "front", &frame).unwrap();
+            rec.camera(t, "front", &portal_worker::episode::rgbd(&frame)).unwrap();
         }
         rec.action(t, &q, 0.0).unwrap();
     }
@@ -85,7 +85,7 @@ fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &work
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v.to_owned()))
     .collect();
-    rec.finish(meta).unwrap();
+    rec.finish(meta.into()).unwrap();
 }
 
 /// A cell: runs every trial it is given for `TRIAL_TIME`, uploads its recording, reports.

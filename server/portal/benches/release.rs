@@ -14,9 +14,9 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use portal_protocol::{EpisodeSource, QaStatus, Role};
+use portal_recording::EpisodeRecorder;
 use portal_sim::camera::RgbdFrame;
 use portal_store::NewEpisode;
-use portal_worker::recording::EpisodeRecorder;
 use sha2::{Digest, Sha256};
 
 /// One recording like a simulated cell's: the image changes every frame (a moving gradient
@@ -39,7 +39,7 @@ fn record(path: &std::path::Path, seed: u64) -> Vec<u8> {
                 })
                 .collect();
             let frame = RgbdFrame { width: w, height: h, rgb, depth_mm: vec![600; (w * h) as usize] };
-            rec.camera(t, "front", &frame).unwrap();
+            rec.camera(t, "front", &portal_worker::episode::rgbd(&frame)).unwrap();
         }
         rec.action(t, &q, 0.0).unwrap();
     }
@@ -59,7 +59,7 @@ fn record(path: &std::path::Path, seed: u64) -> Vec<u8> {
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v.to_owned()))
     .collect();
-    rec.finish(meta).unwrap();
+    rec.finish(meta.into()).unwrap();
     std::fs::read(path).unwrap()
 }
 

@@ -1,6 +1,7 @@
 //! Conversions from store rows to page view models and API wire types.
 
 use portal_protocol::api::{AdminUser, Me, TokenInfo};
+use portal_recording::metadata as keys;
 use portal_store::{ApiToken, AuditEntry, User, now_millis};
 use portal_web::fmt_time;
 use portal_web::pages::{AuditRow, TokenRow, UserRow};
@@ -187,10 +188,10 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
 /// A teleoperated take as `/teleop/episodes` lists it; latency and dropped frames come from
 /// the recording's metadata, as written on the worker.
 pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: String) -> portal_web::pages::TeleopEpisodeRow {
-    let meta: std::collections::BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
-    let m = |k: &str| meta.get(k).filter(|v| !v.is_empty()).cloned();
+    let meta = crate::episodes::metadata(e);
+    let m = |k: &str| meta.get(k).filter(|v| !v.is_empty()).map(str::to_owned);
     let ms = |k: &str| m(k).and_then(|v| v.parse::<f64>().ok()).map(|v| format!("{v:.1}"));
-    let latency = match (ms("rtt_p50_ms"), ms("rtt_p95_ms"), ms("rtt_p99_ms")) {
+    let latency = match (ms(keys::RTT_P50_MS), ms(keys::RTT_P95_MS), ms(keys::RTT_P99_MS)) {
         (Some(a), Some(b), Some(c)) => format!("{a} / {b} / {c} ms"),
         _ => "—".into(),
     };
@@ -201,12 +202,12 @@ pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: St
         robot,
         operator,
         conditions: format!("{} · {} · {} · {}", e.task, e.target, e.material, e.location),
-        outcome: m("outcome").unwrap_or_else(|| "saved".into()),
+        outcome: m(keys::OUTCOME).unwrap_or_else(|| "saved".into()),
         success: row.success.into(),
         reward: row.reward,
         duration: row.duration,
         latency,
-        dropped_frames: match (m("frames_dropped"), m("frames_delivered")) {
+        dropped_frames: match (m(keys::FRAMES_DROPPED), m(keys::FRAMES_DELIVERED)) {
             (Some(d), Some(t)) => format!("{d} of {}", t.parse::<u64>().unwrap_or(0) + d.parse::<u64>().unwrap_or(0)),
             _ => "—".into(),
         },

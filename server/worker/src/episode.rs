@@ -1,13 +1,14 @@
 //! Running one episode on any [`Robot`] and recording it: the same loop for the simulator and
 //! a real arm, whoever acts (the scripted expert now; policies and operators use it too).
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
 use portal_protocol::worker::{Controller, EpisodeConditions};
+use portal_recording::metadata::{self as meta, EpisodeMetadata};
+use portal_recording::{EpisodeRecorder, RecordingError, RgbdImage};
+use portal_sim::camera::RgbdFrame;
 
-use crate::recording::{EpisodeRecorder, RecordingError};
 use crate::robot::{Action, Robot, RobotError};
 
 /// Video and observation frames are rendered at this rate.
@@ -163,14 +164,19 @@ pub struct Provenance {
 /// The `episode` metadata naming an episode's conditions, the same for every kind of episode.
 pub fn conditions_metadata(c: &EpisodeConditions) -> [(&'static str, String); 7] {
     [
-        ("task", c.task.clone()),
-        ("target", c.target.clone()),
-        ("material", c.material.clone()),
-        ("location", c.location.clone()),
-        ("lighting_intensity", c.lighting_intensity.to_string()),
-        ("lighting_azimuth_deg", c.lighting_azimuth_deg.to_string()),
-        ("seed", c.seed.to_string()),
+        (meta::TASK, c.task.clone()),
+        (meta::TARGET, c.target.clone()),
+        (meta::MATERIAL, c.material.clone()),
+        (meta::LOCATION, c.location.clone()),
+        (meta::LIGHTING_INTENSITY, c.lighting_intensity.to_string()),
+        (meta::LIGHTING_AZIMUTH_DEG, c.lighting_azimuth_deg.to_string()),
+        (meta::SEED, c.seed.to_string()),
     ]
+}
+
+/// A camera frame as the recorder takes it.
+pub fn rgbd(frame: &RgbdFrame) -> RgbdImage<'_> {
+    RgbdImage { width: frame.width, height: frame.height, rgb: &frame.rgb, depth_mm: &frame.depth_mm }
 }
 
 /// Runs an episode of `controller` on `robot` under `conditions`, recording it to `path`.
@@ -218,10 +224,10 @@ pub fn run_with<R: Robot + ?Sized>(
         rec.joint_state(t, &obs.joints, obs.gripper)?;
         // The video frame goes first, so a reader meets the video channel before the camera's.
         for (name, frame) in &obs.video {
-            rec.video(t, name, frame)?;
+            rec.video(t, name, &rgbd(frame))?;
         }
         for (name, frame) in &obs.frames {
-            rec.camera(t, name, frame)?;
+            rec.camera(t, name, &rgbd(frame))?;
         }
         frames += u64::from(!obs.frames.is_empty());
         let action = match driver {
@@ -263,46 +269,46 @@ pub fn run_with<R: Robot + ?Sized>(
     let success = measured.reward_g.map(|g| stop.is_none() && g > measured.success_threshold_g);
     let duration_s = steps as f32 / hz;
     let c = conditions;
-    let is_trial = provenance.extra.iter().any(|(k, _)| k == "trial_id");
+    let is_trial = provenance.extra.iter().any(|(k, _)| k == meta::TRIAL_ID);
     let opt = |v: Option<String>| v.unwrap_or_default();
-    let meta = [
+    let mut metadata: EpisodeMetadata = conditions_metadata(c).into_iter().collect();
+    metadata.extend([
         // Collection method in the catalogue's terms: an evaluation trial is a policy rollout
         // whoever acts (the expert baseline too); otherwise the scripted expert's episodes are
         // demonstrations and the built-in baselines are policies.
-        ("source", if matches!(driver, Driver::Expert) && !is_trial { "expert" } else { "policy" }.to_owned()),
-        ("actor", provenance.actor.clone()),
-        ("robot", provenance.robot.clone()),
-        ("cameras", cameras.join(",")),
-        ("control_hz", hz.to_string()),
-        ("video_hz", VIDEO_HZ.to_string()),
-        ("steps", steps.to_string()),
-        ("frames", frames.to_string()),
-        ("duration_s", format!("{duration_s:.3}")),
-        ("reward_g", opt(measured.reward_g.map(|g| format!("{g:.3}")))),
-        ("success_threshold_g", measured.success_threshold_g.to_string()),
-        ("success", opt(success.map(|s| s.to_string()))),
-        ("step_latency_max_ms", format!("{cmd_latency_max_ms:.3}")),
-        ("wall_time_ms", started.elapsed().as_millis().to_string()),
+        (meta::SOURCE, if matches!(driver, Driver::Expert) && !is_trial { "expert" } else { "policy" }.to_owned()),
+        (meta::ACTOR, provenance.actor.clone()),
+        (meta::ROBOT, provenance.robot.clone()),
+        (meta::CAMERAS, cameras.join(",")),
+        (meta::CONTROL_HZ, hz.to_string()),
+        (meta::VIDEO_HZ, VIDEO_HZ.to_string()),
+        (meta::STEPS, steps.to_string()),
+        (meta::FRAMES, frames.to_string()),
+        (meta::DURATION_S, format!("{duration_s:.3}")),
+        (meta::REWARD_G, opt(measured.reward_g.map(|g| format!("{g:.3}")))),
+        (meta::SUCCESS_THRESHOLD_G, measured.success_threshold_g.to_string()),
+        (meta::SUCCESS, opt(success.map(|s| s.to_string()))),
+        (meta::STEP_LATENCY_MAX_MS, format!("{cmd_latency_max_ms:.3}")),
+        (meta::WALL_TIME_MS, started.elapsed().as_millis().to_string()),
         (
-            "inference_ms_mean",
+            meta::INFERENCE_MS_MEAN,
             match driver {
                 Driver::Policy(p) => format!("{:.3}", p.mean_latency_ms()),
                 _ => String::new(),
             },
         ),
         (
-            "policy_queries",
+            meta::POLICY_QUERIES,
             match driver {
                 Driver::Policy(p) => p.latencies_ms.len().to_string(),
                 _ => String::new(),
             },
         ),
-        ("deepest_contact", measured.deepest_contact.clone().unwrap_or_default()),
-        ("stop_cause", stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default()),
-        ("stop_detail", stop.as_ref().map(|s| s.detail.clone()).unwrap_or_default()),
-    ];
-    let mut meta: BTreeMap<String, String> = conditions_metadata(c).into_iter().chain(meta).map(|(k, v)| (k.to_owned(), v)).collect();
-    meta.extend(provenance.extra.iter().map(|(k, v)| (k.clone(), v.clone())));
-    rec.finish(meta)?;
+        (meta::DEEPEST_CONTACT, measured.deepest_contact.clone().unwrap_or_default()),
+        (meta::STOP_CAUSE, stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default()),
+        (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).unwrap_or_default()),
+    ]);
+    metadata.extend(provenance.extra.iter().cloned());
+    rec.finish(metadata)?;
     Ok(EpisodeOutcome { stop, reward_g: measured.reward_g, success, duration_s, steps, frames })
 }

@@ -6,7 +6,6 @@
 pub mod bridge;
 pub mod episode;
 mod link;
-pub mod recording;
 mod robot;
 pub mod teleop;
 pub mod upload;

@@ -297,7 +297,10 @@ async fn trial_job<R: Robot>(
             let provenance = Provenance {
                 robot: robot_name,
                 actor: format!("submission #{submission_id}"),
-                extra: vec![("trial_id".into(), trial_id.to_string()), ("submission_id".into(), submission_id.to_string())],
+                extra: vec![
+                    (portal_recording::metadata::TRIAL_ID.into(), trial_id.to_string()),
+                    (portal_recording::metadata::SUBMISSION_ID.into(), submission_id.to_string()),
+                ],
             };
             let (cancel, policies) = (cancel.clone(), shared.policies.clone());
             let ran = tokio::task::spawn_blocking(move || {

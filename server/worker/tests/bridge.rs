@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use base64::Engine;
 use base64::engine::general_purpose::STANDARD;
 use portal_protocol::worker::{Controller, EpisodeConditions};
+use portal_recording::reader::Contents;
 use portal_worker::bridge::{DriverAddr, DriverRobot};
 use portal_worker::{Action, Provenance, Robot, RobotError, episode};
 use serde_json::{Value, json};
@@ -140,9 +141,7 @@ fn conditions() -> EpisodeConditions {
 
 /// The `episode` metadata record of a recording.
 fn episode_metadata(bytes: &[u8]) -> std::collections::BTreeMap<String, String> {
-    let summary = mcap::Summary::read(bytes).unwrap().unwrap();
-    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").unwrap();
-    mcap::read::metadata(bytes, index).unwrap().metadata
+    Contents::read(bytes).unwrap().metadata.unwrap().into_entries()
 }
 
 fn provenance() -> Provenance {
@@ -167,14 +166,9 @@ fn an_episode_runs_on_a_real_cell_through_the_driver() {
     assert_eq!((outcome.reward_g, outcome.success), (Some(12.5), Some(false)));
 
     let bytes = std::fs::read(&path).unwrap();
-    let mut counts = std::collections::BTreeMap::<String, u64>::new();
-    let mut last = 0;
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        assert!(m.log_time >= last);
-        last = m.log_time;
-        *counts.entry(m.channel.topic.clone()).or_default() += 1;
-    }
+    let contents = Contents::read(&bytes[..]).unwrap();
+    assert!(contents.messages.windows(2).all(|w| w[0].1 <= w[1].1));
+    let counts = contents.counts();
     assert_eq!(counts["/robot/command"], 360);
     assert_eq!(counts["/camera/front/rgb"], 120);
     assert_eq!(counts["/camera/front/depth"], 120);

@@ -1,9 +1,9 @@
 //! A scripted-expert episode recorded to MCAP and read back.
 
-use std::collections::BTreeMap;
-
 use portal_protocol::Task;
 use portal_protocol::worker::{Controller, EpisodeConditions};
+use portal_recording::reader::Contents;
+use portal_recording::{CompressedImage, JointCommand, JointState, Reward, Topic};
 use portal_worker::{Provenance, SimRobot, episode};
 
 #[test]
@@ -24,67 +24,50 @@ fn an_expert_episode_is_recorded_to_a_valid_mcap() {
     let outcome = episode::run(&mut robot, Controller::Expert, &conditions, &provenance, &path).unwrap();
     assert!(outcome.steps > 200 && outcome.frames > 60, "{outcome:?}");
 
-    let bytes = std::fs::read(&path).unwrap();
-    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary section");
-    let topics: BTreeMap<String, String> =
-        summary.channels.values().map(|c| (c.topic.clone(), c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default())).collect();
+    let file = std::fs::File::open(&path).unwrap();
+    let contents = Contents::read(std::io::BufReader::new(file)).unwrap();
+    let topics = contents.schemas();
     assert_eq!(topics["/camera/front/rgb"], "foxglove.CompressedImage");
     assert_eq!(topics["/camera/front/depth"], "foxglove.CompressedImage");
     assert_eq!(topics["/robot/joint_states"], "portal.JointState");
     assert_eq!(topics["/robot/command"], "portal.JointCommand");
     assert_eq!(topics["/task/reward"], "portal.Reward");
-    assert!(!summary.chunk_indexes.is_empty(), "chunked and indexed");
-    assert!(summary.chunk_indexes.iter().all(|c| c.compression == "zstd"));
 
-    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
     let mut last = 0u64;
-    let mut reward = None;
-    for msg in mcap::MessageStream::new(&bytes).unwrap() {
-        let msg = msg.unwrap();
-        assert!(msg.log_time >= last, "timestamps are monotonic");
-        last = msg.log_time;
-        *counts.entry(msg.channel.topic.clone()).or_default() += 1;
-        let v: serde_json::Value = serde_json::from_slice(&msg.data).unwrap();
-        match msg.channel.topic.as_str() {
-            "/camera/front/rgb" => {
-                let jpeg = base64_decode(v["data"].as_str().unwrap());
-                assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a JPEG");
-                assert_eq!(&jpeg[jpeg.len() - 2..], &[0xFF, 0xD9]);
-                assert_eq!(v["format"], "jpeg");
-            }
-            "/camera/front/depth" => {
-                let png = base64_decode(v["data"].as_str().unwrap());
-                assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "a PNG");
-            }
-            "/robot/joint_states" => assert_eq!(v["position"].as_array().unwrap().len(), 7),
-            "/task/reward" => reward = v["grams"].as_f64(),
-            _ => {}
-        }
+    for (_, t, _) in &contents.messages {
+        assert!(*t >= last, "timestamps are monotonic");
+        last = *t;
     }
+    let front = || "front".to_owned();
+    for (_, image) in contents.decoded::<CompressedImage>(&Topic::CameraRgb(front())).unwrap() {
+        let jpeg = image.bytes().unwrap();
+        assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a JPEG");
+        assert_eq!(&jpeg[jpeg.len() - 2..], &[0xFF, 0xD9]);
+        assert_eq!(image.format, "jpeg");
+    }
+    for (_, image) in contents.decoded::<CompressedImage>(&Topic::CameraDepth(front())).unwrap() {
+        assert_eq!(&image.bytes().unwrap()[..8], b"\x89PNG\r\n\x1a\n", "a PNG");
+    }
+    assert!(contents.decoded::<JointState>(&Topic::JointStates).unwrap().iter().all(|(_, s)| s.joints().is_some()));
+    let rewards = contents.decoded::<Reward>(&Topic::Reward).unwrap();
+    let counts = contents.counts();
     // The state after the last command is recorded too.
     assert_eq!(counts["/robot/joint_states"], outcome.steps + 1);
     assert_eq!(counts["/robot/command"], outcome.steps);
     assert_eq!(counts["/camera/front/rgb"], outcome.frames);
     assert_eq!(counts["/camera/front/depth"], outcome.frames);
-    assert_eq!(counts["/task/reward"], 1);
-    assert!((reward.unwrap() - outcome.reward_g.unwrap() as f64).abs() < 1e-3);
-    let stats = summary.stats.unwrap();
-    assert_eq!(stats.message_count, counts.values().sum::<u64>());
+    assert_eq!(rewards.len(), 1);
+    assert!((rewards[0].1.grams - outcome.reward_g.unwrap() as f64).abs() < 1e-3);
+    assert_eq!(contents.statistics, Some(counts.values().sum::<u64>()));
 
-    let index = summary.metadata_indexes.iter().find(|m| m.name == "episode").expect("episode metadata");
-    let meta = mcap::read::metadata(&bytes, index).unwrap().metadata;
-    assert_eq!(meta["task"], "pouring");
-    assert_eq!(meta["seed"], "5");
-    assert_eq!(meta["location"], "front-right");
-    assert_eq!(meta["source"], "expert");
-    assert_eq!(meta["actor"], "scripted-expert");
-    assert_eq!(meta["robot"], "sim-pouring");
-    assert_eq!(meta["success"], outcome.success.unwrap().to_string());
-}
-
-fn base64_decode(s: &str) -> Vec<u8> {
-    use base64::Engine;
-    base64::engine::general_purpose::STANDARD.decode(s).unwrap()
+    let meta = contents.metadata.expect("episode metadata");
+    assert_eq!(meta.get("task"), Some("pouring"));
+    assert_eq!(meta.get("seed"), Some("5"));
+    assert_eq!(meta.get("location"), Some("front-right"));
+    assert_eq!(meta.get("source"), Some("expert"));
+    assert_eq!(meta.get("actor"), Some("scripted-expert"));
+    assert_eq!(meta.get("robot"), Some("sim-pouring"));
+    assert_eq!(meta.get("success"), Some(outcome.success.unwrap().to_string().as_str()));
 }
 
 /// The random baseline moves (unlike zero-action), stays inside the joint limits, is the same
@@ -107,15 +90,9 @@ fn the_random_baseline_is_a_repeatable_random_walk_within_the_limits() {
         let path = dir.path().join(name);
         let mut robot = SimRobot::new(Task::Pouring);
         let outcome = episode::run(&mut robot, Controller::Random, &conditions, &provenance, &path).unwrap_or_else(|e| panic!("{e}"));
-        let mut commands = Vec::new();
-        let bytes = std::fs::read(&path).unwrap();
-        for m in mcap::MessageStream::new(&bytes).unwrap() {
-            let m = m.unwrap();
-            if m.channel.topic == "/robot/command" {
-                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-                commands.push(v["position"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<f32>>());
-            }
-        }
+        let contents = Contents::read(std::fs::File::open(&path).unwrap()).unwrap();
+        let commands: Vec<[f32; 7]> =
+            contents.decoded::<JointCommand>(&Topic::Command).unwrap().iter().map(|(_, c)| c.joints().unwrap()).collect();
         (outcome, commands)
     };
     let (a, ca) = run("a.mcap");

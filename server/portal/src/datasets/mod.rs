@@ -172,10 +172,10 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
     let mut rates = BTreeSet::new();
     let mut camera_sets = BTreeSet::new();
     for e in chosen.values() {
-        let meta: BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
-        let hz = meta.get("control_hz").and_then(|v| v.parse::<f64>().ok()).filter(|h| h.is_finite() && *h >= 1.0).unwrap_or(0.0);
+        let meta = crate::episodes::metadata(e);
+        let hz = meta.control_hz().filter(|h| *h >= 1.0).unwrap_or(0.0);
         rates.insert(hz.round() as u32);
-        camera_sets.insert(meta.get("cameras").cloned().unwrap_or_default());
+        camera_sets.insert(meta.get(portal_recording::metadata::CAMERAS).unwrap_or_default().to_owned());
     }
     if rates.len() != 1 || rates.contains(&0) {
         return Err(AppError::Invalid(format!(

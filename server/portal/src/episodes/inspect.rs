@@ -1,21 +1,16 @@
 //! Reading an uploaded MCAP recording before it is accepted: one streaming pass over the file
-//! (bounded memory, chunk CRCs checked) that collects channels, message counts and times, the
-//! `episode` metadata record, and the quality checks run on ingest.
+//! with the recording crate's reader (bounded memory, chunk and summary CRCs checked) that
+//! collects channels, message counts and times, the `episode` metadata record, and the quality
+//! checks run on ingest.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Read;
 use std::path::Path;
 
-use mcap::records::Record;
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-
-/// No single record (a chunk, an image) may be larger than this.
-const MAX_RECORD_BYTES: usize = 64 * 1024 * 1024;
-const MAX_CHANNELS: usize = 64;
+use portal_recording::{CompressedImage, EpisodeMetadata, Event, JointCommand, JointState, Reader, Topic, topics};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChannelStats {
-    pub topic: String,
+    pub topic: Topic,
     pub schema: String,
     pub messages: u64,
 }
@@ -24,15 +19,15 @@ pub struct ChannelStats {
 #[derive(Debug, Clone)]
 pub struct Inspection {
     pub channels: BTreeMap<u16, ChannelStats>,
-    pub metadata: BTreeMap<String, String>,
+    pub metadata: EpisodeMetadata,
     pub messages: u64,
     /// Quality problems found; empty when the recording passed every check.
     pub problems: Vec<String>,
 }
 
 impl Inspection {
-    pub fn messages_on(&self, topic: &str) -> u64 {
-        self.channels.values().filter(|c| c.topic == topic).map(|c| c.messages).sum()
+    pub fn messages_on(&self, topic: &Topic) -> u64 {
+        self.channels.values().filter(|c| c.topic == *topic).map(|c| c.messages).sum()
     }
 }
 
@@ -40,76 +35,45 @@ impl Inspection {
 /// (not MCAP, corrupt, truncated, no `episode` metadata); quality problems of a readable
 /// recording are listed in [`Inspection::problems`] instead.
 pub fn inspect(path: &Path) -> Result<Inspection, String> {
-    let mut file = std::fs::File::open(path).map_err(|e| format!("reading the upload: {e}"))?;
-    let options = LinearReaderOptions::default()
-        .with_record_length_limit(MAX_RECORD_BYTES)
-        .with_validate_chunk_crcs(true)
-        .with_validate_summary_section_crc(true);
-    let mut reader = LinearReader::new_with_options(options);
-    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let file = std::fs::File::open(path).map_err(|e| format!("reading the upload: {e}"))?;
+    let mut reader = Reader::new(std::io::BufReader::new(file));
     let mut channels: BTreeMap<u16, ChannelStats> = BTreeMap::new();
     let mut last_time: HashMap<u16, u64> = HashMap::new();
     let mut metadata = None;
     let mut statistics = None;
     let mut messages = 0u64;
     let mut problems = Vec::new();
-    let mut seen_footer = false;
     let mut motion = super::qa::Motion::default();
     let note = |problems: &mut Vec<String>, p: String| {
         if problems.len() < 20 && !problems.contains(&p) {
             problems.push(p);
         }
     };
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| format!("not a valid MCAP file: {e}"))?;
-        let (opcode, data) = match event {
-            LinearReadEvent::ReadRequest(need) => {
-                let n = file.read(reader.insert(need)).map_err(|e| format!("reading the upload: {e}"))?;
-                reader.notify_read(n);
-                continue;
+    while let Some(event) = reader.next().map_err(|e| e.to_string())? {
+        match event {
+            Event::Channel(c) => {
+                channels.insert(c.id, ChannelStats { topic: c.topic.clone(), schema: c.schema.clone(), messages: 0 });
             }
-            LinearReadEvent::Record { opcode, data } => (opcode, data),
-        };
-        let record = mcap::parse_record(opcode, data).map_err(|e| format!("not a valid MCAP file: {e}"))?;
-        match record {
-            Record::Schema { header, .. } => {
-                schemas.insert(header.id, header.name);
-            }
-            Record::Channel(c) => {
-                if !channels.contains_key(&c.id) && channels.len() >= MAX_CHANNELS {
-                    return Err(format!("more than {MAX_CHANNELS} channels"));
-                }
-                let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                channels.entry(c.id).or_insert(ChannelStats { topic: c.topic, schema, messages: 0 });
-            }
-            Record::Message { header, data } => {
+            Event::Message(m) => {
                 messages += 1;
-                let Some(channel) = channels.get_mut(&header.channel_id) else {
-                    return Err(format!("a message on channel {} that was never defined", header.channel_id));
-                };
+                let channel = channels.get_mut(&m.channel.id).expect("the reader refuses messages on undefined channels");
                 channel.messages += 1;
-                let last = last_time.entry(header.channel_id).or_insert(0);
-                if header.log_time < *last {
+                let last = last_time.entry(m.channel.id).or_insert(0);
+                if m.log_time < *last {
                     note(&mut problems, format!("timestamps go backwards on {}", channel.topic));
                 }
-                *last = header.log_time;
-                check_message(&channel.topic, &data, &mut |p| note(&mut problems, p));
-                motion.observe(&channel.topic, header.log_time, &data);
+                *last = m.log_time;
+                check_message(&m, &mut |p| note(&mut problems, p));
+                motion.observe(m.topic(), m.log_time, m.data);
             }
-            Record::Metadata(m) if m.name == "episode" => {
-                let duplicate = metadata.is_some();
-                metadata = Some(m.metadata);
-                if duplicate {
+            Event::Metadata { name, entries } if name == topics::EPISODE_METADATA => {
+                if metadata.replace(EpisodeMetadata::from(entries)).is_some() {
                     return Err("more than one `episode` metadata record".into());
                 }
             }
-            Record::Statistics(s) => statistics = Some(s.message_count),
-            Record::Footer(_) => seen_footer = true,
-            _ => {}
+            Event::Metadata { .. } => {}
+            Event::Statistics { message_count } => statistics = Some(message_count),
         }
-    }
-    if !seen_footer {
-        return Err("the recording is truncated (no footer)".into());
     }
     let Some(metadata) = metadata else {
         return Err("the recording has no `episode` metadata record".into());
@@ -119,40 +83,43 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
         Some(n) if n != messages => note(&mut problems, format!("the summary counts {n} messages; the file holds {messages}")),
         _ => {}
     }
-    if metadata.get("source").map(String::as_str) == Some("teleop") {
+    if metadata.is_teleop() {
         for p in motion.teleop_problems(&metadata) {
             note(&mut problems, p);
         }
     }
     let mut inspection = Inspection { channels, metadata, messages, problems };
-    for topic in ["/robot/joint_states", "/robot/command"] {
-        if inspection.messages_on(topic) == 0 {
+    for topic in [Topic::JointStates, Topic::Command] {
+        if inspection.messages_on(&topic) == 0 {
             inspection.problems.push(format!("no messages on {topic}"));
         }
     }
-    let has_camera =
-        inspection.channels.values().any(|c| c.topic.ends_with("/rgb") && c.messages > 0 && c.schema == "foxglove.CompressedImage");
+    let has_camera = inspection.channels.values().any(|c| {
+        matches!(c.topic, Topic::CameraRgb(_) | Topic::VideoRgb(_)) && c.messages > 0 && c.schema == topics::COMPRESSED_IMAGE_SCHEMA
+    });
     if !has_camera {
         inspection.problems.push("no camera images".into());
     }
     Ok(inspection)
 }
 
-/// Per-message checks: decodable JSON, finite joint values, image formats.
-fn check_message(topic: &str, data: &[u8], note: &mut dyn FnMut(String)) {
-    let finite_array = |v: &serde_json::Value, n: usize| {
-        v.as_array().is_some_and(|a| a.len() == n && a.iter().all(|x| x.as_f64().is_some_and(f64::is_finite)))
+/// Per-message checks: decodable messages, finite joint values, image formats.
+fn check_message(m: &portal_recording::Message, note: &mut dyn FnMut(String)) {
+    let topic = m.topic();
+    let joints = match topic {
+        Topic::JointStates => m.decode::<JointState>().map(|s| s.joints()),
+        Topic::Command => m.decode::<JointCommand>().map(|c| c.joints()),
+        Topic::CameraRgb(_) | Topic::CameraDepth(_) => {
+            if !m.decode::<CompressedImage>().is_ok_and(|i| matches!(i.format.as_ref(), "jpeg" | "png")) {
+                note(format!("{topic}: a message that is not a JPEG or PNG CompressedImage"));
+            }
+            return;
+        }
+        _ => return,
     };
-    match topic {
-        "/robot/joint_states" | "/robot/command" => match serde_json::from_slice::<serde_json::Value>(data) {
-            Ok(v) if finite_array(&v["position"], 7) => {}
-            Ok(_) => note(format!("{topic}: a message without 7 finite joint positions")),
-            Err(_) => note(format!("{topic}: a message that is not JSON")),
-        },
-        t if t.starts_with("/camera/") => match serde_json::from_slice::<serde_json::Value>(data) {
-            Ok(v) if matches!(v["format"].as_str(), Some("jpeg" | "png")) && v["data"].is_string() => {}
-            _ => note(format!("{topic}: a message that is not a JPEG or PNG CompressedImage")),
-        },
-        _ => {}
+    match joints {
+        Ok(Some(_)) => {}
+        Ok(None) => note(format!("{topic}: a message without 7 finite joint positions")),
+        Err(_) => note(format!("{topic}: a message that is not a {}", topic.schema().unwrap_or("message"))),
     }
 }

@@ -14,6 +14,8 @@ pub mod qa;
 use axum::body::Body;
 use portal_protocol::api::EpisodeReceipt;
 use portal_protocol::{EpisodeSource, QaStatus};
+use portal_recording::Topic;
+use portal_recording::metadata::{self as keys, EpisodeMetadata};
 use portal_store::{Episode, NewEpisode, Robot};
 
 use crate::app::AppState;
@@ -31,6 +33,11 @@ pub async fn delete(app: &AppState, id: &str) -> AppResult<()> {
     }
     tracing::info!(episode = id, "episode removed from the catalogue");
     Ok(())
+}
+
+/// A catalogued episode's `episode` metadata record, as its recording held it.
+pub fn metadata(e: &Episode) -> EpisodeMetadata {
+    serde_json::from_str(&e.metadata).unwrap_or_default()
 }
 
 fn blob_key(robot_id: i64, id: &str, sha256: &str) -> String {
@@ -135,17 +142,12 @@ fn receipt(e: &Episode, duplicate: bool) -> EpisodeReceipt {
 /// material is accepted only as the recording of an evaluation trial this robot is running
 /// under those very conditions. Nothing else (demonstrations, teleoperation, replays) can
 /// carry one into the catalogue and from there into a dataset release.
-async fn check_split(
-    store: &dyn portal_store::Store,
-    robot: &Robot,
-    new: &NewEpisode,
-    meta: &std::collections::BTreeMap<String, String>,
-) -> AppResult<()> {
+async fn check_split(store: &dyn portal_store::Store, robot: &Robot, new: &NewEpisode, meta: &EpisodeMetadata) -> AppResult<()> {
     let task: portal_protocol::Task = new.task.parse().map_err(AppError::Invalid)?;
     let Some(why) = portal_sim::split::of(task).held_out_reason(&new.target, &new.material, &new.location) else { return Ok(()) };
     // Whatever the recording calls itself, only a trial this robot is running under these
     // very conditions vouches for it.
-    let trial = match meta.get("trial_id").and_then(|t| t.trim().parse::<i64>().ok()) {
+    let trial = match meta.trial_id() {
         Some(id) => store.trial(id).await?,
         None => None,
     };
@@ -165,13 +167,8 @@ async fn check_split(
 
 /// A teleoperated take names the console session it was recorded in; the operator is taken
 /// from that session (never from the file), which must be this robot's.
-async fn attach_operator(
-    store: &dyn portal_store::Store,
-    robot: &Robot,
-    new: &mut NewEpisode,
-    meta: &std::collections::BTreeMap<String, String>,
-) -> AppResult<()> {
-    let session = match meta.get("teleop_session").map(|s| s.trim()).filter(|s| !s.is_empty() && s.len() <= 64) {
+async fn attach_operator(store: &dyn portal_store::Store, robot: &Robot, new: &mut NewEpisode, meta: &EpisodeMetadata) -> AppResult<()> {
+    let session = match meta.text(keys::TELEOP_SESSION).filter(|s| s.len() <= 64) {
         Some(id) => store.teleop_session(id).await?,
         None => None,
     };
@@ -179,7 +176,7 @@ async fn attach_operator(
         AppError::Invalid("a teleoperated recording must name a console session of this robot in its `teleop_session` metadata".into())
     })?;
     new.operator_id = Some(session.user_id);
-    new.notes = crate::teleop::clean_notes(meta.get("notes").map(String::as_str).unwrap_or_default());
+    new.notes = crate::teleop::clean_notes(meta.get(keys::NOTES).unwrap_or_default());
     Ok(())
 }
 
@@ -188,14 +185,14 @@ async fn attach_operator(
 fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &inspect::Inspection) -> AppResult<NewEpisode> {
     let meta = &ins.metadata;
     let text = |key: &str| -> AppResult<String> {
-        let v = meta.get(key).map(|v| v.trim()).unwrap_or_default();
+        let v = meta.text(key).unwrap_or_default();
         if v.is_empty() || v.len() > 200 || v.chars().any(char::is_control) {
             return Err(AppError::Invalid(format!("the episode metadata needs a `{key}` of 1 to 200 printable characters")));
         }
         Ok(v.to_owned())
     };
     let number = |key: &str| -> AppResult<Option<f64>> {
-        match meta.get(key).map(|v| v.trim()).filter(|v| !v.is_empty()) {
+        match meta.text(key) {
             None => Ok(None),
             Some(v) => v
                 .parse::<f64>()
@@ -205,29 +202,29 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
                 .ok_or_else(|| AppError::Invalid(format!("the episode metadata `{key}` must be a number"))),
         }
     };
-    let task = text("task")?;
+    let task = text(keys::TASK)?;
     if !task.parse().is_ok_and(|t| robot.runs(t)) {
         return Err(AppError::Invalid(format!("this robot is not registered for task {task}")));
     }
-    let source: EpisodeSource = text("source")?
+    let source: EpisodeSource = text(keys::SOURCE)?
         .parse()
         .map_err(|_| AppError::Invalid("the episode metadata `source` must be expert, policy, teleop or replay".into()))?;
-    let success = match meta.get("success").map(|s| s.trim()) {
+    let success = match meta.text(keys::SUCCESS) {
         Some("true") => Some(true),
         Some("false") => Some(false),
-        None | Some("") => None,
+        None => None,
         Some(_) => return Err(AppError::Invalid("the episode metadata `success` must be true or false".into())),
     };
-    let seed = match meta.get("seed") {
+    let seed = match meta.get(keys::SEED) {
         None => None,
         Some(s) => {
             Some(s.trim().parse::<u64>().map_err(|_| AppError::Invalid("the episode metadata `seed` must be a whole number".into()))? as i64)
         }
     };
     let count = |key: &str| -> AppResult<i64> { Ok(number(key)?.unwrap_or(0.0).clamp(0.0, 1e12) as i64) };
-    let steps = count("steps")?;
+    let steps = count(keys::STEPS)?;
     let mut problems = ins.problems.clone();
-    let states = ins.messages_on("/robot/joint_states") as i64;
+    let states = ins.messages_on(&Topic::JointStates) as i64;
     if steps > 0 && (states - steps).abs() > 1 {
         problems.push(format!("{states} joint states for {steps} control steps"));
     }
@@ -236,16 +233,16 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         robot_id: robot.id,
         task,
         source,
-        actor: text("actor")?,
-        target: text("target")?,
-        material: text("material")?,
-        location: text("location")?,
+        actor: text(keys::ACTOR)?,
+        target: text(keys::TARGET)?,
+        material: text(keys::MATERIAL)?,
+        location: text(keys::LOCATION)?,
         seed,
-        reward_g: number("reward_g")?,
+        reward_g: number(keys::REWARD_G)?,
         success,
-        duration_ms: (number("duration_s")?.unwrap_or(0.0).clamp(0.0, 1e9) * 1000.0) as i64,
+        duration_ms: (number(keys::DURATION_S)?.unwrap_or(0.0).clamp(0.0, 1e9) * 1000.0) as i64,
         steps,
-        frames: count("frames")?,
+        frames: count(keys::FRAMES)?,
         bytes: bytes as i64,
         sha256: sha256.to_owned(),
         blob_key: blob_key(robot.id, id, sha256),

@@ -3,6 +3,8 @@
 //! length, joint jumps between steps, joint limits, idle time at the start and the end, and
 //! operator commands the cell had to refuse. A failing take is flagged, never dropped.
 
+use portal_recording::metadata::EpisodeMetadata;
+use portal_recording::{CompressedImage, JointState, TeleopCommand, Topic};
 use portal_sim::kinematics::{DOF, LOWER, MAX_VELOCITY, UPPER};
 
 /// Below this share of the nominal control rate a take is flagged (ALOHA's threshold).
@@ -25,29 +27,21 @@ pub struct Motion {
 }
 
 impl Motion {
-    pub fn observe(&mut self, topic: &str, log_time: u64, data: &[u8]) {
+    pub fn observe(&mut self, topic: &Topic, log_time: u64, data: &[u8]) {
         match topic {
-            "/robot/joint_states" if self.states.len() < MAX_STATES => {
-                let Ok(v) = serde_json::from_slice::<serde_json::Value>(data) else { return };
-                let Some(p) = v["position"].as_array().filter(|a| a.len() == DOF) else { return };
-                let mut q = [0f64; DOF];
-                for (i, x) in p.iter().enumerate() {
-                    q[i] = x.as_f64().unwrap_or(f64::NAN);
-                }
+            Topic::JointStates if self.states.len() < MAX_STATES => {
+                let Ok(state) = serde_json::from_slice::<JointState>(data) else { return };
+                let Ok(q) = <[f64; DOF]>::try_from(state.position) else { return };
                 self.states.push((log_time, q));
             }
-            "/teleop/command" => {
-                let Ok(v) = serde_json::from_slice::<serde_json::Value>(data) else { return };
-                let all_finite = ["linear", "angular"]
-                    .iter()
-                    .all(|k| v[k].as_array().is_some_and(|a| a.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))))
-                    && v["gripper"].as_f64().is_some_and(f64::is_finite);
+            Topic::TeleopCommand => {
+                let Ok(c) = serde_json::from_slice::<TeleopCommand>(data) else { return };
+                let all_finite = c.linear.iter().chain(&c.angular).chain([&c.gripper]).all(|v| v.is_some_and(f64::is_finite));
                 self.non_finite_commands += u64::from(!all_finite);
             }
-            t if t.starts_with("/camera/") && t.ends_with("/rgb") => {
+            Topic::CameraRgb(_) => {
                 self.images += 1;
-                let empty =
-                    serde_json::from_slice::<serde_json::Value>(data).ok().and_then(|v| v["data"].as_str().map(str::len)).unwrap_or(0) < 16;
+                let empty = serde_json::from_slice::<CompressedImage>(data).map_or(0, |i| i.data.len()) < 16;
                 self.empty_images += u64::from(empty);
             }
             _ => {}
@@ -55,9 +49,9 @@ impl Motion {
     }
 
     /// Problems of a teleoperated take, given its `episode` metadata.
-    pub fn teleop_problems(&self, meta: &std::collections::BTreeMap<String, String>) -> Vec<String> {
+    pub fn teleop_problems(&self, meta: &EpisodeMetadata) -> Vec<String> {
         let mut out = Vec::new();
-        let hz = meta.get("control_hz").and_then(|v| v.parse::<f64>().ok()).filter(|h| h.is_finite() && *h > 0.0);
+        let hz = meta.control_hz();
         let s = &self.states;
         if s.len() < 2 {
             out.push("fewer than two joint states".into());
@@ -129,14 +123,14 @@ mod tests {
             let mut pos = portal_sim::kinematics::HOME.map(f64::from);
             pos[0] += q(i);
             let data = serde_json::json!({"position": pos}).to_string();
-            m.observe("/robot/joint_states", t * 1_000_000, data.as_bytes());
+            m.observe(&Topic::JointStates, t * 1_000_000, data.as_bytes());
         }
-        m.observe("/camera/front/rgb", 0, br#"{"data":"/9j/4AAQSkZJRgABAQAAAQABAAD","format":"jpeg"}"#);
+        m.observe(&Topic::CameraRgb("front".into()), 0, br#"{"data":"/9j/4AAQSkZJRgABAQAAAQABAAD","format":"jpeg"}"#);
         m
     }
 
-    fn meta() -> std::collections::BTreeMap<String, String> {
-        [("control_hz".to_owned(), "30".to_owned())].into()
+    fn meta() -> EpisodeMetadata {
+        [(portal_recording::metadata::CONTROL_HZ, "30")].into_iter().collect()
     }
 
     #[test]

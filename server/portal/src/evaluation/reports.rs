@@ -6,6 +6,7 @@
 
 use std::time::Duration;
 
+use portal_recording::metadata as keys;
 use portal_store::{Episode, Robot, Store, StoreError, StoreResult, Trial, TrialOutcome, now_millis};
 
 use crate::app::AppState;
@@ -45,10 +46,9 @@ pub fn vouch(robot_id: i64, trial: &Trial, episode: Option<&Episode>, outcome: &
     if e.robot_id != robot_id {
         return Err(ReportRefused::OtherRobot(e.id.clone()));
     }
-    let meta: std::collections::BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
-    let named = |key: &str| meta.get(key).and_then(|v| v.trim().parse::<i64>().ok());
-    if named("trial_id") != Some(trial.id) || named("submission_id") != Some(trial.submission_id) {
-        let recorded = match (meta.get("trial_id"), meta.get("submission_id")) {
+    let meta = crate::episodes::metadata(e);
+    if meta.trial_id() != Some(trial.id) || meta.submission_id() != Some(trial.submission_id) {
+        let recorded = match (meta.get(keys::TRIAL_ID), meta.get(keys::SUBMISSION_ID)) {
             (Some(t), Some(s)) => format!("trial {t:.20} of submission {s:.20}"),
             _ => "no trial".into(),
         };

@@ -10,6 +10,8 @@
 //! the mean squared error over the 7 joints, in rad².
 
 use portal_policy::{Act, ActionMode};
+use portal_recording::series::newest;
+use portal_recording::{CompressedImage, JointCommand, JointState, Reader, Topic};
 use portal_store::Submission;
 
 use crate::app::AppState;
@@ -26,43 +28,26 @@ pub struct Demo {
     pub commands: Vec<(u64, [f32; 7])>,
 }
 
-fn seven(v: &serde_json::Value) -> Option<[f32; 7]> {
-    let a = v["position"].as_array()?;
-    let mut q = [0f32; 7];
-    if a.len() != 7 {
-        return None;
-    }
-    for (i, x) in a.iter().enumerate() {
-        q[i] = x.as_f64().filter(|x| x.is_finite())? as f32;
-    }
-    Some(q)
-}
-
 /// Reads the camera (the policy's), joint states and commands of a recording.
 pub fn read_demo(mcap: &[u8], camera: &str) -> Result<Demo, String> {
-    let rgb_topic = format!("/camera/{camera}/rgb");
     let mut demo = Demo::default();
-    for m in mcap::MessageStream::new(mcap).map_err(|e| e.to_string())? {
-        let m = m.map_err(|e| e.to_string())?;
+    let mut reader = Reader::new(mcap);
+    while let Some(m) = reader.next_message().map_err(|e| e.to_string())? {
         let t = m.log_time;
-        match m.channel.topic.as_str() {
-            topic if topic == rgb_topic => demo.frames.push((t, portal_media::decode_image_message(&m.data).map_err(|e| e.to_string())?)),
-            "/robot/joint_states" | "/robot/command" => {
-                let v: serde_json::Value = serde_json::from_slice(&m.data).map_err(|e| e.to_string())?;
-                let q = seven(&v).ok_or("a joint message without 7 finite positions")?;
-                if m.channel.topic == "/robot/command" { demo.commands.push((t, q)) } else { demo.joints.push((t, q)) }
+        match m.topic() {
+            Topic::CameraRgb(name) if name == camera => {
+                let image: CompressedImage = m.decode()?;
+                demo.frames.push((t, portal_media::decode_jpeg(&image).map_err(|e| e.to_string())?));
             }
+            Topic::JointStates => demo.joints.push((t, m.decode::<JointState>()?.joints().ok_or(NOT_SEVEN)?)),
+            Topic::Command => demo.commands.push((t, m.decode::<JointCommand>()?.joints().ok_or(NOT_SEVEN)?)),
             _ => {}
         }
     }
     Ok(demo)
 }
 
-/// The latest sample at or before `t`.
-fn at<T>(series: &[(u64, T)], t: u64) -> Option<&T> {
-    let i = series.partition_point(|(ts, _)| *ts <= t);
-    (i > 0).then(|| &series[i - 1].1)
-}
+const NOT_SEVEN: &str = "a joint message without 7 finite positions";
 
 /// Sum of squared errors and number of joint values compared on one demonstration, over at
 /// most `max_queries` queries.
@@ -76,7 +61,7 @@ pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Resu
         if *t < next || queries as usize >= max_queries {
             continue;
         }
-        let Some(joints) = at(&demo.joints, *t) else { continue };
+        let Some(joints) = newest(&demo.joints, *t) else { continue };
         let actions = policy.act(&frame.rgb, frame.width, frame.height, *joints)?.actions;
         queries += 1;
         for (i, a) in actions.iter().enumerate() {
@@ -84,7 +69,7 @@ pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Resu
             if ti > end {
                 break;
             }
-            let Some(expert) = at(&demo.commands, ti) else { continue };
+            let Some(expert) = newest(&demo.commands, ti) else { continue };
             for j in 0..7 {
                 let predicted = match m.action.mode {
                     ActionMode::Absolute => a[j],

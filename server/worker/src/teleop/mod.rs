@@ -19,8 +19,10 @@ use portal_protocol::worker::EpisodeConditions;
 use tokio::sync::{mpsc, watch};
 
 use crate::episode::VIDEO_HZ;
-use crate::recording::{EpisodeRecorder, TeleopCommandRecord};
 use crate::robot::{Robot, RobotError};
+use portal_recording::messages::finite;
+use portal_recording::metadata::{self as meta, EpisodeMetadata};
+use portal_recording::{EpisodeRecorder, RecordingError, TeleopCommand};
 use safety::{Received, SafetyFilter};
 
 /// No take runs longer than this.
@@ -229,11 +231,11 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
         }
         if let Some(t) = take.as_mut() {
             let t_ns = t.started.elapsed().as_nanos() as u64;
-            let recorded = (|| -> Result<(), crate::recording::RecordingError> {
+            let recorded = (|| -> Result<(), RecordingError> {
                 t.rec.joint_state(t_ns, &obs.joints, obs.gripper)?;
                 if t.steps.is_multiple_of(video_every) {
                     for (name, frame) in &obs.frames {
-                        t.rec.camera(t_ns, name, frame)?;
+                        t.rec.camera(t_ns, name, &crate::episode::rgbd(frame))?;
                     }
                     t.frames += u64::from(!obs.frames.is_empty());
                 }
@@ -241,16 +243,17 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
                 let c = latest.map(|r| r.command);
                 t.rec.teleop_command(
                     t_ns,
-                    &TeleopCommandRecord {
+                    TeleopCommand {
                         seq: c.map(|c| c.seq),
                         sent_ms: c.map(|c| c.sent_ms),
                         age_ms: latest.map(|r| now.saturating_duration_since(r.at).as_secs_f64() * 1e3),
-                        linear: c.map(|c| c.linear).unwrap_or_default(),
-                        angular: c.map(|c| c.angular).unwrap_or_default(),
-                        gripper: c.map(|c| c.gripper).unwrap_or_default(),
+                        linear: c.map(|c| c.linear).unwrap_or_default().map(finite),
+                        angular: c.map(|c| c.angular).unwrap_or_default().map(finite),
+                        gripper: finite(c.map(|c| c.gripper).unwrap_or_default()),
                         deadman: c.is_some_and(|c| c.deadman),
-                        holding: decision.holding.map(HoldReason::as_str),
+                        holding: decision.holding.map(|h| h.as_str().to_owned()),
                         clamped: decision.clamped.clone(),
+                        ..Default::default()
                     },
                 )
             })();
@@ -391,46 +394,43 @@ fn end_take<R: Robot + ?Sized>(
         let duration_s = t.started.elapsed().as_secs_f32();
         let opt = |v: Option<f32>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
         let c = &t.conditions;
-        let mut meta: BTreeMap<String, String> = [
-            ("source", "teleop".to_owned()),
-            ("actor", io.operator.clone()),
-            ("robot", io.robot_name.clone()),
-            ("cameras", robot.describe().cameras.join(",")),
-            ("control_hz", hz.to_string()),
-            ("video_hz", VIDEO_HZ.to_string()),
-            ("steps", t.steps.to_string()),
-            ("frames", t.frames.to_string()),
-            ("duration_s", format!("{duration_s:.3}")),
-            ("reward_g", opt(reward)),
-            ("reward_measured", measured.reward_g.is_some().to_string()),
-            ("success_threshold_g", measured.success_threshold_g.to_string()),
-            ("success", success.map(|s| s.to_string()).unwrap_or_default()),
-            ("teleop_session", io.session_id.clone()),
-            ("take", t.number.to_string()),
-            ("outcome", outcome.as_str().to_owned()),
-            ("end_reason", why.to_owned()),
-            ("notes", verdict.map(|v| v.notes.clone()).unwrap_or_default()),
-            ("commands_applied", t.commands.to_string()),
-            ("steps_clamped", t.clamped_steps.to_string()),
-            ("rtt_p50_ms", opt(link.rtt_p50_ms)),
-            ("rtt_p95_ms", opt(link.rtt_p95_ms)),
-            ("rtt_p99_ms", opt(link.rtt_p99_ms)),
-            ("rtt_samples", link.rtt_samples.to_string()),
-            ("frames_dropped", link.frames_dropped.to_string()),
-            ("frames_delivered", link.frames_delivered.to_string()),
-            ("commands_dropped", link.commands_dropped.to_string()),
-            ("deepest_contact", measured.deepest_contact.clone().unwrap_or_default()),
-            ("stop_cause", if t.collision.is_some() { "collision".into() } else { String::new() }),
-            ("stop_detail", t.collision.clone().unwrap_or_default()),
-        ]
-        .into_iter()
-        .chain(crate::episode::conditions_metadata(c))
-        .map(|(k, v)| (k.to_owned(), v))
-        .collect();
+        let mut metadata: EpisodeMetadata = crate::episode::conditions_metadata(c).into_iter().collect();
+        metadata.extend([
+            (meta::SOURCE, "teleop".to_owned()),
+            (meta::ACTOR, io.operator.clone()),
+            (meta::ROBOT, io.robot_name.clone()),
+            (meta::CAMERAS, robot.describe().cameras.join(",")),
+            (meta::CONTROL_HZ, hz.to_string()),
+            (meta::VIDEO_HZ, VIDEO_HZ.to_string()),
+            (meta::STEPS, t.steps.to_string()),
+            (meta::FRAMES, t.frames.to_string()),
+            (meta::DURATION_S, format!("{duration_s:.3}")),
+            (meta::REWARD_G, opt(reward)),
+            (meta::REWARD_MEASURED, measured.reward_g.is_some().to_string()),
+            (meta::SUCCESS_THRESHOLD_G, measured.success_threshold_g.to_string()),
+            (meta::SUCCESS, success.map(|s| s.to_string()).unwrap_or_default()),
+            (meta::TELEOP_SESSION, io.session_id.clone()),
+            (meta::TAKE, t.number.to_string()),
+            (meta::OUTCOME, outcome.as_str().to_owned()),
+            (meta::END_REASON, why.to_owned()),
+            (meta::NOTES, verdict.map(|v| v.notes.clone()).unwrap_or_default()),
+            (meta::COMMANDS_APPLIED, t.commands.to_string()),
+            (meta::STEPS_CLAMPED, t.clamped_steps.to_string()),
+            (meta::RTT_P50_MS, opt(link.rtt_p50_ms)),
+            (meta::RTT_P95_MS, opt(link.rtt_p95_ms)),
+            (meta::RTT_P99_MS, opt(link.rtt_p99_ms)),
+            (meta::RTT_SAMPLES, link.rtt_samples.to_string()),
+            (meta::FRAMES_DROPPED, link.frames_dropped.to_string()),
+            (meta::FRAMES_DELIVERED, link.frames_delivered.to_string()),
+            (meta::COMMANDS_DROPPED, link.commands_dropped.to_string()),
+            (meta::DEEPEST_CONTACT, measured.deepest_contact.clone().unwrap_or_default()),
+            (meta::STOP_CAUSE, if t.collision.is_some() { "collision".into() } else { String::new() }),
+            (meta::STOP_DETAIL, t.collision.clone().unwrap_or_default()),
+        ]);
         for (reason, n) in &t.holds {
-            meta.insert(format!("steps_held_{reason}"), n.to_string());
+            metadata.set(meta::steps_held(reason), n.to_string());
         }
-        rec.finish(meta).map_err(|e| e.to_string())
+        rec.finish(metadata).map_err(|e| e.to_string())
     })();
     let report = match written {
         Ok(()) => SessionReport::Ended { take: t.number, outcome, episode_id: Some(t.id), detail: why.to_owned() },

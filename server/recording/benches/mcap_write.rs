@@ -1,6 +1,6 @@
 //! MCAP recording throughput against writing the same bytes raw, in one run.
 //!
-//! `cargo bench -p portal-worker --bench mcap_write [-- ROUNDS [STEPS...]]`. Payloads are a
+//! `cargo bench -p portal-recording --bench mcap_write [-- ROUNDS [STEPS...]]`. Payloads are a
 //! recorded episode's messages (JSON: joint states, commands, base64 JPEG/PNG camera frames).
 //! Three ways of writing them are timed, each ROUNDS times (median reported):
 //! raw `BufWriter` of the payload bytes (the baseline), the mcap writer with zstd chunks, and
@@ -14,9 +14,9 @@ use std::time::Instant;
 
 use mcap::records::MessageHeader;
 use portal_protocol::Task;
+use portal_recording::{EpisodeMetadata, EpisodeRecorder, RgbdImage};
 use portal_sim::camera::{CameraConfig, render};
 use portal_sim::{Conditions, Location, Sim};
-use portal_worker::recording::EpisodeRecorder;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -31,10 +31,11 @@ fn record(path: &std::path::Path, sim: &Sim, frame: &portal_sim::camera::RgbdFra
         rec.joint_state(t, &sim.joints(), 1.0).unwrap();
         rec.action(t, &sim.joints(), 1.0).unwrap();
         if s % 3 == 0 {
-            rec.camera(t, "front", frame).unwrap();
+            let image = RgbdImage { width: frame.width, height: frame.height, rgb: &frame.rgb, depth_mm: &frame.depth_mm };
+            rec.camera(t, "front", &image).unwrap();
         }
     }
-    rec.finish(BTreeMap::new()).unwrap();
+    rec.finish(EpisodeMetadata::new()).unwrap();
 }
 
 fn main() {

@@ -1,0 +1,184 @@
+//! The `episode` metadata record: what an episode was (task, conditions, seed), who acted, and
+//! how it went (timing, reward, stop). An MCAP metadata record is a map of strings, so the values
+//! are text; the keys are named here once, and [`EpisodeMetadata`] reads them typed. Readers
+//! treat every value as hostile: the recording comes from a robot's host.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+// The conditions, the same for every kind of episode.
+pub const TASK: &str = "task";
+pub const TARGET: &str = "target";
+pub const MATERIAL: &str = "material";
+pub const LOCATION: &str = "location";
+pub const LIGHTING_INTENSITY: &str = "lighting_intensity";
+pub const LIGHTING_AZIMUTH_DEG: &str = "lighting_azimuth_deg";
+pub const SEED: &str = "seed";
+
+// Who and what recorded it.
+/// Collection method: `expert`, `policy`, `teleop` or `replay`.
+pub const SOURCE: &str = "source";
+/// The policy or operator that acted.
+pub const ACTOR: &str = "actor";
+pub const ROBOT: &str = "robot";
+/// The cameras, comma-separated.
+pub const CAMERAS: &str = "cameras";
+pub const CONTROL_HZ: &str = "control_hz";
+pub const VIDEO_HZ: &str = "video_hz";
+/// The evaluation trial and submission an episode is the recording of.
+pub const TRIAL_ID: &str = "trial_id";
+pub const SUBMISSION_ID: &str = "submission_id";
+
+// How it went.
+pub const STEPS: &str = "steps";
+pub const FRAMES: &str = "frames";
+pub const DURATION_S: &str = "duration_s";
+pub const REWARD_G: &str = "reward_g";
+pub const SUCCESS_THRESHOLD_G: &str = "success_threshold_g";
+pub const SUCCESS: &str = "success";
+pub const STEP_LATENCY_MAX_MS: &str = "step_latency_max_ms";
+pub const WALL_TIME_MS: &str = "wall_time_ms";
+pub const INFERENCE_MS_MEAN: &str = "inference_ms_mean";
+pub const POLICY_QUERIES: &str = "policy_queries";
+/// The deepest the arm went into anything, as the cell measured it.
+pub const DEEPEST_CONTACT: &str = "deepest_contact";
+/// Why the cell stopped the episode early, and the details.
+pub const STOP_CAUSE: &str = "stop_cause";
+pub const STOP_DETAIL: &str = "stop_detail";
+
+// Teleoperated takes.
+/// The console session the take was recorded in (the portal takes the operator from it).
+pub const TELEOP_SESSION: &str = "teleop_session";
+pub const TAKE: &str = "take";
+pub const OUTCOME: &str = "outcome";
+pub const END_REASON: &str = "end_reason";
+pub const NOTES: &str = "notes";
+/// Whether the reward was measured by the cell (else the operator entered it).
+pub const REWARD_MEASURED: &str = "reward_measured";
+pub const COMMANDS_APPLIED: &str = "commands_applied";
+pub const STEPS_CLAMPED: &str = "steps_clamped";
+pub const RTT_P50_MS: &str = "rtt_p50_ms";
+pub const RTT_P95_MS: &str = "rtt_p95_ms";
+pub const RTT_P99_MS: &str = "rtt_p99_ms";
+pub const RTT_SAMPLES: &str = "rtt_samples";
+pub const FRAMES_DROPPED: &str = "frames_dropped";
+pub const FRAMES_DELIVERED: &str = "frames_delivered";
+pub const COMMANDS_DROPPED: &str = "commands_dropped";
+
+/// Steps the safety filter held still for `reason` (`steps_held_<reason>`).
+pub fn steps_held(reason: &str) -> String {
+    format!("steps_held_{reason}")
+}
+
+/// The highest nominal video rate a reader believes; anything above is a hostile value.
+const MAX_VIDEO_HZ: f64 = 120.0;
+
+/// An `episode` metadata record. Serialises as the plain string map it is (the catalogue keeps
+/// it as JSON).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct EpisodeMetadata(BTreeMap<String, String>);
+
+impl EpisodeMetadata {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Sets `key`; a later value replaces an earlier one.
+    pub fn set(&mut self, key: impl Into<String>, value: impl Into<String>) -> &mut Self {
+        self.0.insert(key.into(), value.into());
+        self
+    }
+
+    /// Sets every pair, in order.
+    pub fn extend<K: Into<String>, V: Into<String>>(&mut self, pairs: impl IntoIterator<Item = (K, V)>) -> &mut Self {
+        for (k, v) in pairs {
+            self.set(k, v);
+        }
+        self
+    }
+
+    /// The value as written.
+    pub fn get(&self, key: &str) -> Option<&str> {
+        self.0.get(key).map(String::as_str)
+    }
+
+    /// The value trimmed, when it is not empty.
+    pub fn text(&self, key: &str) -> Option<&str> {
+        self.get(key).map(str::trim).filter(|v| !v.is_empty())
+    }
+
+    /// A whole number.
+    pub fn int(&self, key: &str) -> Option<i64> {
+        self.text(key)?.parse().ok()
+    }
+
+    /// A finite number.
+    pub fn number(&self, key: &str) -> Option<f64> {
+        self.text(key)?.parse::<f64>().ok().filter(|v| v.is_finite())
+    }
+
+    pub fn trial_id(&self) -> Option<i64> {
+        self.int(TRIAL_ID)
+    }
+
+    pub fn submission_id(&self) -> Option<i64> {
+        self.int(SUBMISSION_ID)
+    }
+
+    /// The nominal control rate, when it is a positive number.
+    pub fn control_hz(&self) -> Option<f64> {
+        self.number(CONTROL_HZ).filter(|h| *h > 0.0)
+    }
+
+    /// The nominal rate of the camera or video frames, when it is believable.
+    pub fn video_hz(&self) -> Option<f64> {
+        self.number(VIDEO_HZ).filter(|h| *h > 0.0 && *h <= MAX_VIDEO_HZ)
+    }
+
+    pub fn is_teleop(&self) -> bool {
+        self.get(SOURCE) == Some("teleop")
+    }
+
+    pub fn entries(&self) -> &BTreeMap<String, String> {
+        &self.0
+    }
+
+    pub fn into_entries(self) -> BTreeMap<String, String> {
+        self.0
+    }
+}
+
+impl From<BTreeMap<String, String>> for EpisodeMetadata {
+    fn from(map: BTreeMap<String, String>) -> Self {
+        EpisodeMetadata(map)
+    }
+}
+
+impl<K: Into<String>, V: Into<String>> FromIterator<(K, V)> for EpisodeMetadata {
+    fn from_iter<I: IntoIterator<Item = (K, V)>>(pairs: I) -> Self {
+        let mut m = EpisodeMetadata::new();
+        m.extend(pairs);
+        m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn values_are_read_typed_and_hostile_ones_are_nothing() {
+        let m: EpisodeMetadata =
+            [(TRIAL_ID, " 42 "), (SUBMISSION_ID, "4x"), (CONTROL_HZ, "30"), (VIDEO_HZ, "1e9"), (SOURCE, "teleop"), (NOTES, "  ")]
+                .into_iter()
+                .collect();
+        assert_eq!((m.trial_id(), m.submission_id()), (Some(42), None));
+        assert_eq!((m.control_hz(), m.video_hz()), (Some(30.0), None));
+        assert!(m.is_teleop());
+        assert_eq!((m.get(NOTES), m.text(NOTES)), (Some("  "), None));
+        assert_eq!(serde_json::to_string(&m).unwrap(), serde_json::to_string(m.entries()).unwrap());
+        assert_eq!(steps_held("deadman"), "steps_held_deadman");
+    }
+}
