@@ -260,8 +260,14 @@ pub async fn json_error(res: Response) -> (StatusCode, String, String) {
 /// A Python that can import `modules`: `PORTAL_TEST_PYTHON` or `python3`. `None` (with a note
 /// on how to get them) when it cannot, unless the variable `required_by` is `required` (CI).
 pub fn python_with(modules: &str, required_by: &str, install: &str) -> Option<std::path::PathBuf> {
+    python_in(None, modules, required_by, install)
+}
+
+/// [`python_with`] for the interpreter `python` (else `PORTAL_TEST_PYTHON`, else `python3`).
+pub fn python_in(python: Option<String>, modules: &str, required_by: &str, install: &str) -> Option<std::path::PathBuf> {
     let required = std::env::var(required_by).is_ok_and(|v| v == "required");
-    let python = std::path::PathBuf::from(std::env::var("PORTAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into()));
+    let python = python.or_else(|| std::env::var("PORTAL_TEST_PYTHON").ok()).unwrap_or_else(|| "python3".into());
+    let python = std::path::PathBuf::from(python);
     let ok = std::process::Command::new(&python).args(["-c", &format!("import {modules}")]).output().is_ok_and(|o| o.status.success());
     if !ok {
         assert!(!required, "{required_by}=required but {} cannot import {modules}", python.display());

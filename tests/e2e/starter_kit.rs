@@ -1,8 +1,10 @@
 //! The Python starter kit (`clients/python`) walks the researcher's loop against the real
 //! `portal serve` executable: its pytest suite starts the server itself (simulated cells, a
 //! small starter release) on this run's database and downloads, trains, validates, submits
-//! and watches. Needs a Python with the kit and pytest installed (`PORTAL_TEST_PYTHON`); CI
-//! sets `PORTAL_TEST_KIT=required`, elsewhere it is skipped with a note when missing. With
+//! and watches. Needs a Python with the kit and its `test` extra installed
+//! (`PORTAL_TEST_KIT_PYTHON`, else `PORTAL_TEST_PYTHON`); CI installs it into a venv of its
+//! own from a running portal's download URL, as `docs/get-started.md` tells a researcher, and
+//! sets `PORTAL_TEST_KIT=required`; elsewhere it is skipped with a note when missing. With
 //! `PORTAL_TEST_S3_ENDPOINT` (an S3-compatible server on loopback, e.g. moto) the portal keeps
 //! all its blobs in a fresh bucket there and the suite checks that they are.
 
@@ -16,7 +18,9 @@ use crate::harness::*;
 
 #[tokio::test]
 async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches() {
-    let Some(python) = python_with("portal_client, pytest", "PORTAL_TEST_KIT", "pip install -e 'clients/python[test]'") else { return };
+    let kit = std::env::var("PORTAL_TEST_KIT_PYTHON").ok().filter(|p| !p.is_empty());
+    let install = "pip install 'portal-client[test] @ http://127.0.0.1:8080/downloads/portal_client-0.1.0.tar.gz'";
+    let Some(python) = python_in(kit, "portal_client, pytest", "PORTAL_TEST_KIT", install) else { return };
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
     let tests = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../clients/python/tests");
