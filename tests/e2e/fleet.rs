@@ -98,7 +98,7 @@ async fn a_hundred_workers_reconnect_after_a_restart_and_no_trial_is_leased_twic
         let new = NewSubmission { name: format!("fleet {controller}"), ..baseline_submission(system.id, controller) };
         subs.push(t.store().create_submission(new, None, portal_store::now_millis()).await.unwrap().id);
     }
-    t.server.as_ref().unwrap().state.scheduler_wake.notify_one();
+    t.server.as_ref().unwrap().state.signals.wake_scheduler();
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         let busy = robots(&t).await.iter().filter(|r| r.status == RobotStatus::Busy).count();

@@ -2,7 +2,7 @@
 //! table: a route added to the app without an entry here fails `every_route_has_an_entry`,
 //! and `each_role_gets_exactly_what_the_matrix_says` calls every route as every role.
 
-use portal::auth::Access;
+use portal::routes::Access;
 use portal_protocol::Role;
 use reqwest::{Method, StatusCode};
 

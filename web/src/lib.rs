@@ -9,9 +9,17 @@ pub mod pages;
 
 pub use layout::{Flash, FlashKind, Layout, NavItem, Viewer};
 
+/// What a page shows where a value is missing.
+pub const MISSING: &str = "—";
+
+/// [`MISSING`], as an owned string (`value.unwrap_or_else(missing)`).
+pub fn missing() -> String {
+    MISSING.into()
+}
+
 /// `2026-12-14 16:13 UTC` for a Unix-millisecond timestamp.
 pub fn fmt_time(ms: i64) -> String {
-    chrono::DateTime::from_timestamp_millis(ms).map(|t| t.format("%Y-%m-%d %H:%M UTC").to_string()).unwrap_or_else(|| "—".into())
+    chrono::DateTime::from_timestamp_millis(ms).map(|t| t.format("%Y-%m-%d %H:%M UTC").to_string()).unwrap_or_else(missing)
 }
 
 /// Milliseconds with the precision their size needs (two significant digits below 10 ms):

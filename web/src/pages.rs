@@ -4,6 +4,7 @@ use askama::Template;
 use askama_web::WebTemplate;
 
 use crate::Layout;
+use crate::missing;
 
 /// Validation messages keyed by form field, shown next to the field.
 #[derive(Debug, Clone, Default)]
@@ -381,18 +382,15 @@ impl BreakdownRow {
                     value: f.value.clone(),
                     first: i == 0 || breakdown[i - 1].factor != f.factor,
                     trials: s.trials,
-                    reward: s.reward_mean.map(|m| format!("{m:.1} g")).unwrap_or_else(|| "—".into()),
+                    reward: s.reward_mean.map(|m| format!("{m:.1} g")).unwrap_or_else(missing),
                     reward_ci: match (s.reward_ci_low, s.reward_ci_high) {
                         (Some(l), Some(h)) => format!("{l:.1}–{h:.1} g"),
-                        _ => "—".into(),
+                        _ => missing(),
                     },
-                    success: s
-                        .success_rate
-                        .map(|r| format!("{:.0} % ({}/{})", r * 100.0, s.successes, s.trials))
-                        .unwrap_or_else(|| "—".into()),
+                    success: s.success_rate.map(|r| format!("{:.0} % ({}/{})", r * 100.0, s.successes, s.trials)).unwrap_or_else(missing),
                     success_ci: match (s.success_ci_low, s.success_ci_high) {
                         (Some(l), Some(h)) => format!("{:.0}–{:.0} %", l * 100.0, h * 100.0),
-                        _ => "—".into(),
+                        _ => missing(),
                     },
                 }
             })
@@ -434,23 +432,23 @@ impl BoardBreakdown {
                         Some(s) if s.trials > 0 => (
                             format!(
                                 "{} · {}",
-                                s.reward_mean.map(|m| format!("{m:.1} g")).unwrap_or_else(|| "—".into()),
-                                s.success_rate.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
+                                s.reward_mean.map(|m| format!("{m:.1} g")).unwrap_or_else(missing),
+                                s.success_rate.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(missing)
                             ),
                             format!(
                                 "{} trials; reward 95 % CI {}; success 95 % CI {}",
                                 s.trials,
                                 match (s.reward_ci_low, s.reward_ci_high) {
                                     (Some(l), Some(h)) => format!("{l:.1}–{h:.1} g"),
-                                    _ => "—".into(),
+                                    _ => missing(),
                                 },
                                 match (s.success_ci_low, s.success_ci_high) {
                                     (Some(l), Some(h)) => format!("{:.0}–{:.0} %", l * 100.0, h * 100.0),
-                                    _ => "—".into(),
+                                    _ => missing(),
                                 }
                             ),
                         ),
-                        _ => ("—".into(), String::new()),
+                        _ => (missing(), String::new()),
                     })
                     .collect(),
             })
@@ -486,12 +484,12 @@ impl StatsRow {
             trials,
             reward: match (mean, std) {
                 (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
-                _ => "—".into(),
+                _ => missing(),
             },
-            success: rate.map(|r| format!("{:.1} % ({successes}/{trials})", r * 100.0)).unwrap_or_else(|| "—".into()),
+            success: rate.map(|r| format!("{:.1} % ({successes}/{trials})", r * 100.0)).unwrap_or_else(missing),
             ci: match (lo, hi) {
                 (Some(l), Some(h)) => format!("{:.1}–{:.1} %", l * 100.0, h * 100.0),
-                _ => "—".into(),
+                _ => missing(),
             },
         }
     }

@@ -49,7 +49,7 @@ async fn point(cells: usize, seconds: u64) -> f64 {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let stale = server.state.robot_stale_after_ms();
+    let stale = server.state.config.robot_stale_after_ms();
     loop {
         let now = portal_store::now_millis();
         let idle = store.robots().await.unwrap().iter().filter(|r| r.status(now, stale) == portal_protocol::api::RobotStatus::Idle).count();

@@ -141,7 +141,7 @@ async fn main() {
         .map(|(i, t)| tokio::spawn(worker(bases[i % bases.len()].clone(), t, config.worker_heartbeat_ms, stop.clone())))
         .collect();
     // Wait for every cell to be idle before the clock starts.
-    let stale = server.state.robot_stale_after_ms();
+    let stale = server.state.config.robot_stale_after_ms();
     loop {
         let now = portal_store::now_millis();
         let idle = store
@@ -160,9 +160,9 @@ async fn main() {
     for n in 0..submissions {
         ids.push(store.create_submission(queued_submission(user.id, "scooping", n), None, portal_store::now_millis()).await.unwrap().id);
     }
-    server.state.scheduler_wake.notify_one();
+    server.state.signals.wake_scheduler();
     for s in &others {
-        s.state.scheduler_wake.notify_one();
+        s.state.signals.wake_scheduler();
     }
     let started = Instant::now();
     loop {

@@ -187,7 +187,7 @@ async fn main() {
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
-    portal::evaluation::baselines::ensure(&server.state).await.unwrap();
+    portal::evaluation::baselines::ensure(server.state.store.as_ref(), &server.state.signals).await.unwrap();
     let baselines: Vec<i64> =
         store.baselines("pouring", &portal_protocol::CellClass::sim_default()).await.unwrap().iter().map(|s| s.id).collect();
 

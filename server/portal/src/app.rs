@@ -1,23 +1,16 @@
-//! Application state and the assembled router with its middleware stack.
+//! Application state: what this server's parts share, built once at start. Domain modules
+//! never see it whole; each takes what it uses, and the handles below hand each of them
+//! exactly its part (a handler calls `app.dispatcher()`, never reads the scheduler's fields).
 
 use std::sync::Arc;
-use std::time::Duration;
 
-use axum::Router;
-use axum::extract::DefaultBodyLimit;
-use axum::http::{HeaderName, HeaderValue, Request, header};
-use axum::middleware::{from_fn, from_fn_with_state};
 use portal_store::{BlobStore, Store};
-use tower_http::catch_panic::CatchPanicLayer;
-use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
-use tower_http::set_header::SetResponseHeaderLayer;
-use tower_http::trace::TraceLayer;
 
 use crate::auth::ratelimit::LoginLimiter;
 use crate::config::Config;
 use crate::metrics::Metrics;
+use crate::signals::Signals;
 use crate::workers::WorkerHub;
-use crate::{context, metrics, routes};
 
 /// What every handler and background task shares; handlers get it as [`AppState`].
 pub struct App {
@@ -31,31 +24,29 @@ pub struct App {
     /// Bounds policy uploads per user and at once (`evaluation/uploads.rs`).
     pub uploads: Arc<crate::evaluation::uploads::UploadGate>,
     /// This server's own directory for temporary files (`spool::ScratchDir`).
-    pub scratch: crate::spool::ScratchDir,
+    pub scratch: Arc<crate::spool::ScratchDir>,
     /// Checks policy packages in limited child processes (`evaluation/sandbox.rs`).
     pub sandbox: Arc<crate::evaluation::sandbox::Sandbox>,
     /// Counters and histograms for `/metrics`.
     pub metrics: Metrics,
     /// The robot workers connected to this server, by robot id.
-    pub workers: WorkerHub,
+    pub workers: Arc<WorkerHub>,
     /// Outgoing alert webhooks (quarantined cells, refused robot reports).
     pub alerts: crate::alerts::Alerts,
-    /// Wakes this server's scheduler (a new submission, a finished trial, an idle robot).
-    pub scheduler_wake: tokio::sync::Notify,
-    /// Bumped whenever a trial starts or ends here; live submission pages wait on it.
-    pub results_changed: tokio::sync::watch::Sender<u64>,
+    /// Wake-ups of the scheduler and of live submission pages.
+    pub signals: Arc<Signals>,
     /// Read requests served at once (`read_gate.rs`).
-    pub read_slots: tokio::sync::Semaphore,
+    pub read_slots: Arc<tokio::sync::Semaphore>,
     /// Boards' queue positions, shared by status readers (`evaluation/queue.rs`).
     pub queues: crate::evaluation::queue::QueueCache,
     /// Built leaderboards, rebuilt when their board changes.
     pub leaderboards: crate::results::Leaderboards,
     /// Teleop relays of the robots connected here.
-    pub teleop: crate::teleop::hub::TeleopHub,
+    pub teleop: Arc<crate::teleop::hub::TeleopHub>,
     /// Release builds running here.
-    pub builds: crate::datasets::build::Builds,
+    pub builds: Arc<crate::datasets::build::Builds>,
     /// How far the starter release's demonstrations are, while they are recorded.
-    pub starter: crate::datasets::starter::Progress,
+    pub starter_progress: Arc<crate::datasets::starter::Progress>,
     /// The address this server listens on, once bound.
     pub listening: std::sync::OnceLock<std::net::SocketAddr>,
 }
@@ -72,8 +63,125 @@ impl std::ops::Deref for AppState {
 }
 
 impl App {
-    pub fn notify_results(&self) {
-        self.results_changed.send_modify(|n| *n = n.wrapping_add(1));
+    /// Teleoperation's part: modes, e-stops, the relays of robots connected here.
+    pub fn teleop(&self) -> crate::teleop::Teleop {
+        crate::teleop::Teleop {
+            store: self.store.clone(),
+            feeds: self.teleop.clone(),
+            workers: self.workers.clone(),
+            signals: self.signals.clone(),
+        }
+    }
+
+    /// Taking trial results from robots.
+    pub fn reports(&self) -> crate::evaluation::reports::Reports {
+        crate::evaluation::reports::Reports {
+            store: self.store.clone(),
+            alerts: self.alerts.clone(),
+            signals: self.signals.clone(),
+            max_attempts: i64::from(self.config.trial_max_attempts),
+        }
+    }
+
+    /// What each worker connection uses.
+    pub fn worker_links(&self) -> crate::workers::WorkerLinks {
+        crate::workers::WorkerLinks {
+            store: self.store.clone(),
+            hub: self.workers.clone(),
+            teleop: self.teleop(),
+            reports: self.reports(),
+            signals: self.signals.clone(),
+            alerts: self.alerts.clone(),
+            relay_url: self.relay_url(),
+            heartbeat_ms: self.config.worker_heartbeat_ms,
+            trial_lease_ms: self.config.trial_lease_ms as i64,
+        }
+    }
+
+    /// The scheduler's rounds.
+    pub fn dispatcher(&self) -> crate::evaluation::scheduler::Dispatcher {
+        crate::evaluation::scheduler::Dispatcher {
+            store: self.store.clone(),
+            workers: self.workers.clone(),
+            signals: self.signals.clone(),
+            max_attempts: i64::from(self.config.trial_max_attempts),
+            lease_ms: self.config.trial_lease_ms as i64,
+            stale_after_ms: self.config.robot_stale_after_ms(),
+        }
+    }
+
+    /// Receiving policy uploads.
+    pub fn submissions(&self) -> crate::evaluation::submit::Submissions {
+        crate::evaluation::submit::Submissions {
+            store: self.store.clone(),
+            blobs: self.blobs.clone(),
+            scratch: self.scratch.clone(),
+            sandbox: self.sandbox.clone(),
+            uploads: self.uploads.clone(),
+            limits: crate::evaluation::submit::Limits {
+                per_day: self.config.submissions_per_day,
+                concurrent: self.config.concurrent_submissions,
+                max_package_bytes: self.config.max_package_bytes,
+            },
+        }
+    }
+
+    /// What a submission's status is read from.
+    pub fn status_sources(&self) -> crate::evaluation::status::StatusSources<'_> {
+        crate::evaluation::status::StatusSources {
+            store: self.store.as_ref(),
+            queues: &self.queues,
+            results_version: self.signals.results_version(),
+            stale_after_ms: self.config.robot_stale_after_ms(),
+        }
+    }
+
+    /// Building dataset releases.
+    pub fn builder(&self) -> crate::datasets::build::Builder {
+        crate::datasets::build::Builder {
+            store: self.store.clone(),
+            blobs: self.blobs.clone(),
+            scratch: self.scratch.clone(),
+            builds: self.builds.clone(),
+            stale_ms: self.config.release_stale_ms,
+        }
+    }
+
+    /// Recording and publishing the starter release.
+    pub fn starter(&self) -> crate::datasets::starter::Starter {
+        crate::datasets::starter::Starter {
+            builder: self.builder(),
+            workers: self.workers.clone(),
+            progress: self.starter_progress.clone(),
+            wanted: self.config.starter_demos,
+            stale_after_ms: self.config.robot_stale_after_ms(),
+        }
+    }
+
+    /// The offline metric's measurements.
+    pub fn offline(&self) -> crate::results::offline::Offline {
+        crate::results::offline::Offline {
+            store: self.store.clone(),
+            blobs: self.blobs.clone(),
+            scratch: self.scratch.clone(),
+            sandbox: self.sandbox.clone(),
+            limits: crate::results::offline::Limits {
+                max_package_bytes: self.config.max_package_bytes,
+                max_episode_bytes: self.config.max_episode_bytes,
+                check_cpu_secs: self.config.validation_cpu_secs,
+                max_inference_ms: self.config.max_inference_ms,
+            },
+        }
+    }
+
+    /// Receiving recordings from robots.
+    pub fn ingest(&self) -> crate::episodes::Ingest<'_> {
+        crate::episodes::Ingest {
+            store: self.store.as_ref(),
+            blobs: &self.blobs,
+            scratch: &self.scratch,
+            max_bytes: self.config.max_episode_bytes,
+        }
     }
 
     /// How other servers of this portal reach this one: `relay_url`, or the address it listens
@@ -86,17 +194,12 @@ impl App {
         let addr = if addr.ip().is_unspecified() { std::net::SocketAddr::from(([127, 0, 0, 1], addr.port())) } else { addr };
         format!("http://{addr}")
     }
-
-    /// A robot counts as offline once three heartbeats are missed.
-    pub fn robot_stale_after_ms(&self) -> i64 {
-        (self.config.worker_heartbeat_ms * 3) as i64
-    }
 }
 
 impl AppState {
     pub fn new(config: Config, store: Arc<dyn Store>, blobs: BlobStore) -> std::io::Result<Self> {
         Ok(AppState(Arc::new(App {
-            scratch: crate::spool::ScratchDir::create(&config.storage.data_dir)?,
+            scratch: Arc::new(crate::spool::ScratchDir::create(&config.storage.data_dir)?),
             limiter: LoginLimiter::new(config.login_attempts_per_minute),
             uploads: Arc::new(crate::evaluation::uploads::UploadGate::new(config.uploads_per_hour, config.concurrent_uploads)),
             sandbox: Arc::new(crate::evaluation::sandbox::Sandbox::new(
@@ -115,15 +218,14 @@ impl AppState {
                 config.concurrent_validations as usize,
             )),
             metrics: Metrics::new(),
-            workers: WorkerHub::default(),
-            scheduler_wake: tokio::sync::Notify::new(),
-            results_changed: tokio::sync::watch::Sender::new(0),
+            workers: Default::default(),
+            signals: Default::default(),
             leaderboards: crate::results::Leaderboards::default(),
             queues: Default::default(),
-            read_slots: tokio::sync::Semaphore::new(crate::read_gate::READ_SLOTS),
+            read_slots: Arc::new(tokio::sync::Semaphore::new(crate::read_gate::READ_SLOTS)),
             teleop: Default::default(),
             builds: Default::default(),
-            starter: Default::default(),
+            starter_progress: Default::default(),
             listening: std::sync::OnceLock::new(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config,
@@ -131,59 +233,4 @@ impl AppState {
             blobs,
         })))
     }
-}
-
-/// Largest request body accepted by default (routes that take uploads raise their own limit).
-pub const DEFAULT_BODY_LIMIT: usize = 1024 * 1024;
-
-const CSP: &str = "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; \
-                   connect-src 'self'; media-src 'self'; object-src 'none'; frame-ancestors 'none'; \
-                   base-uri 'none'; form-action 'self'";
-
-pub fn router(state: AppState) -> Router {
-    let request_id = HeaderName::from_static("x-request-id");
-    let security_headers = [
-        (header::CONTENT_SECURITY_POLICY, CSP),
-        (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
-        (header::X_FRAME_OPTIONS, "DENY"),
-        (header::REFERRER_POLICY, "same-origin"),
-    ];
-    let mut router = routes::table()
-        .into_router()
-        .fallback(routes::not_found)
-        .method_not_allowed_fallback(routes::method_not_allowed)
-        // Request order: read gate → identify → flash → error pages → CSRF → handler (outer
-        // layers last).
-        .layer(from_fn(context::csrf))
-        .layer(from_fn(context::error_pages))
-        .layer(from_fn(context::flash))
-        .layer(from_fn_with_state(state.clone(), context::identify))
-        .layer(from_fn_with_state(state.clone(), crate::read_gate::gate))
-        .layer(from_fn_with_state(state.clone(), metrics::track))
-        .layer(DefaultBodyLimit::max(DEFAULT_BODY_LIMIT))
-        .layer(CatchPanicLayer::custom(routes::panic_response));
-    for (name, value) in security_headers {
-        router = router.layer(SetResponseHeaderLayer::if_not_present(name, HeaderValue::from_static(value)));
-    }
-    if state.config.secure_cookies() {
-        // Served over https: browsers that saw it once never fall back to plain http.
-        router = router.layer(SetResponseHeaderLayer::if_not_present(
-            header::STRICT_TRANSPORT_SECURITY,
-            HeaderValue::from_static("max-age=31536000; includeSubDomains"),
-        ));
-    }
-    router
-        .layer(
-            TraceLayer::new_for_http()
-                .make_span_with(|req: &Request<_>| {
-                    let id = req.headers().get("x-request-id").and_then(|v| v.to_str().ok()).unwrap_or("-");
-                    tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
-                })
-                .on_response(|res: &axum::http::Response<_>, latency: Duration, _span: &tracing::Span| {
-                    tracing::info!(status = res.status().as_u16(), latency_ms = latency.as_millis() as u64, "response");
-                }),
-        )
-        .layer(PropagateRequestIdLayer::new(request_id.clone()))
-        .layer(SetRequestIdLayer::new(request_id, MakeRequestUuid))
-        .with_state(state)
 }

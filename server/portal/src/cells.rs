@@ -20,8 +20,11 @@ use portal_worker::{SimRobot, WorkerConfig};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
-use crate::app::AppState;
+use portal_store::Store;
+
 use crate::auth::secrets;
+use crate::config::Config;
+use crate::evaluation::sandbox::Sandbox;
 use crate::robots;
 
 pub struct Cells {
@@ -36,36 +39,9 @@ pub fn cell_name(instance: &str, task: Task, index: usize) -> String {
     if index == 0 { format!("sim-{task}-{instance}") } else { format!("sim-{task}-{instance}-{}", index + 1) }
 }
 
-/// At most this long: the name goes into robot names (64 characters at most).
-const MAX_INSTANCE_NAME: usize = 40;
-
-/// An instance name is lower-case letters, digits and `-`.
-pub fn check_instance_name(name: &str) -> Result<(), String> {
-    let ok = !name.is_empty()
-        && name.len() <= MAX_INSTANCE_NAME
-        && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
-        && !name.starts_with('-');
-    if ok { Ok(()) } else { Err(format!("an instance name is 1 to {MAX_INSTANCE_NAME} lower-case letters, digits and -, e.g. web-2")) }
-}
-
-/// This server's instance name: the configured one, or the host name and the port it listens
-/// on (`gpu-node-3-8080`), which no other live server can share.
-pub fn instance_name(configured: Option<&str>, addr: SocketAddr) -> String {
-    if let Some(name) = configured {
-        return name.to_owned();
-    }
-    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").ok().or_else(|| std::env::var("HOSTNAME").ok()).unwrap_or_default();
-    let mut host: String = host.trim().to_ascii_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
-    host = host.trim_matches('-').chars().take(MAX_INSTANCE_NAME - 6).collect();
-    if host.is_empty() {
-        host = "portal".into();
-    }
-    format!("{host}-{}", addr.port())
-}
-
 /// Takes the instance's lock on this data directory, or says who has it.
-fn lock_instance(app: &AppState, instance: &str) -> anyhow::Result<std::fs::File> {
-    let dir = app.config.storage.data_dir.join("instances");
+fn lock_instance(data_dir: &Path, instance: &str) -> anyhow::Result<std::fs::File> {
+    let dir = data_dir.join("instances");
     std::fs::create_dir_all(&dir)?;
     let file = std::fs::File::create(dir.join(format!("{instance}.lock")))?;
     match file.try_lock() {
@@ -77,8 +53,8 @@ fn lock_instance(app: &AppState, instance: &str) -> anyhow::Result<std::fs::File
     }
 }
 
-fn cell_dir(app: &AppState, name: &str) -> PathBuf {
-    app.config.storage.data_dir.join("cells").join(name)
+fn cell_dir(data_dir: &Path, name: &str) -> PathBuf {
+    data_dir.join("cells").join(name)
 }
 
 fn write_token(dir: &Path, token: &str) -> std::io::Result<()> {
@@ -93,20 +69,20 @@ fn write_token(dir: &Path, token: &str) -> std::io::Result<()> {
 
 /// The token for cell `name`, registering or re-keying the robot when needed; refused when a
 /// live server elsewhere runs the cell (it uses this instance name too).
-async fn provision(app: &AppState, instance: &str, name: &str, task: Task) -> anyhow::Result<String> {
-    let dir = cell_dir(app, name);
+async fn provision(store: &dyn Store, config: &Config, instance: &str, name: &str, task: Task) -> anyhow::Result<String> {
+    let dir = cell_dir(&config.storage.data_dir, name);
     let saved = std::fs::read_to_string(dir.join("token")).ok().map(|t| t.trim().to_owned());
-    let existing = app.store.robots().await?.into_iter().find(|r| r.name == name);
+    let existing = store.robots().await?.into_iter().find(|r| r.name == name);
     let token = match (existing, saved) {
-        (None, _) => robots::register(app.store.as_ref(), AuditActor::CLI, name, "panda-sim", true, &[task.to_string()]).await?.1,
-        (Some(robot), Some(saved)) if app.store.robot_by_token(&secrets::fingerprint(&saved)).await?.is_some_and(|r| r.id == robot.id) => {
+        (None, _) => robots::register(store, AuditActor::CLI, name, "panda-sim", true, &[task.to_string()]).await?.1,
+        (Some(robot), Some(saved)) if store.robot_by_token(&secrets::fingerprint(&saved)).await?.is_some_and(|r| r.id == robot.id) => {
             return Ok(saved);
         }
-        (Some(robot), _) if robot.is_connected(now_millis(), app.robot_stale_after_ms()) => anyhow::bail!(
+        (Some(robot), _) if robot.is_connected(now_millis(), config.robot_stale_after_ms()) => anyhow::bail!(
             "cell {name} is connected from another live server that runs as instance {instance}; give this server its own --instance-name"
         ),
         // Ours from an earlier start whose token file is gone, or abandoned: take it.
-        (Some(robot), _) => robots::rotate_token(app.store.as_ref(), AuditActor::CLI, robot.id).await?.1,
+        (Some(robot), _) => robots::rotate_token(store, AuditActor::CLI, robot.id).await?.1,
     };
     write_token(&dir, &token)?;
     Ok(token)
@@ -117,15 +93,22 @@ const CELL_POLICY_CPU_SECS: u64 = 900;
 
 /// Provisions `count` simulated cells of `instance`, one per task in turn, and starts them
 /// (they connect once the server listens at `addr`).
-pub async fn start(app: &AppState, instance: &str, addr: SocketAddr, count: u32) -> anyhow::Result<Cells> {
-    let lock = lock_instance(app, instance)?;
+pub async fn start(
+    store: &dyn Store,
+    config: &Config,
+    sandbox: &Sandbox,
+    instance: &str,
+    addr: SocketAddr,
+    count: u32,
+) -> anyhow::Result<Cells> {
+    let lock = lock_instance(&config.storage.data_dir, instance)?;
     let (stop, stopped) = watch::channel(false);
     let host = if addr.ip().is_unspecified() { SocketAddr::from(([127, 0, 0, 1], addr.port())) } else { addr };
     let mut cells = Vec::new();
     for i in 0..count as usize {
         let task = Task::ALL[i % Task::ALL.len()];
         let name = cell_name(instance, task, i / Task::ALL.len());
-        let token = provision(app, instance, &name, task).await?;
+        let token = provision(store, config, instance, &name, task).await?;
         cells.push((task, name, token));
     }
     let mut tasks = Vec::new();
@@ -134,8 +117,8 @@ pub async fn start(app: &AppState, instance: &str, addr: SocketAddr, count: u32)
             servers: vec![format!("http://{host}")],
             token,
             max_backoff: Duration::from_secs(5),
-            spool_dir: cell_dir(app, &name).join("spool"),
-            policies: app.sandbox.runner(CELL_POLICY_CPU_SECS),
+            spool_dir: cell_dir(&config.storage.data_dir, &name).join("spool"),
+            policies: sandbox.runner(CELL_POLICY_CPU_SECS),
         };
         let stopped = stopped.clone();
         tasks.push(tokio::spawn(async move {
@@ -162,15 +145,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn instance_names_are_checked_and_default_to_host_and_port() {
-        assert!(check_instance_name("web-2").is_ok());
-        for bad in ["", "Web", "a b", "-x", "ü", &"x".repeat(41)] {
-            assert!(check_instance_name(bad).is_err(), "{bad:?}");
-        }
-        let addr: SocketAddr = "127.0.0.1:8123".parse().unwrap();
-        assert_eq!(instance_name(Some("web-2"), addr), "web-2");
-        let default = instance_name(None, addr);
-        assert!(default.ends_with("-8123") && check_instance_name(&default).is_ok(), "{default}");
+    fn cells_are_named_for_their_instance() {
         assert_eq!(cell_name("web-2", Task::Pouring, 0), "sim-pouring-web-2");
         assert_eq!(cell_name("web-2", Task::Pouring, 1), "sim-pouring-web-2-2");
     }

@@ -219,7 +219,7 @@ pub struct Config {
     pub bind: SocketAddr,
     pub storage: StorageConfig,
     pub sim_cells: u32,
-    /// `None`: host name and port, once bound (`cells::instance_name`).
+    /// `None`: host name and port, once bound (`instance::instance_name`).
     pub instance_name: Option<String>,
     pub public_url: String,
     /// How other servers reach this one (`None`: the address it listens on).
@@ -406,7 +406,7 @@ impl Config {
         cfg.relay_url = serve.relay_url.clone().or(file.relay_url).filter(|u| !u.is_empty());
         cfg.instance_name = serve.instance_name.clone().or(file.instance_name).filter(|n| !n.is_empty());
         if let Some(name) = &cfg.instance_name {
-            crate::cells::check_instance_name(name).map_err(|e| anyhow::anyhow!("--instance-name: {e}"))?;
+            crate::instance::check_instance_name(name).map_err(|e| anyhow::anyhow!("--instance-name: {e}"))?;
         }
         cfg.validate()?;
         Ok(cfg)
@@ -447,6 +447,11 @@ impl Config {
     /// Cookies get `Secure` when users reach the portal over https.
     pub fn secure_cookies(&self) -> bool {
         self.public_url.starts_with("https://")
+    }
+
+    /// A robot counts as offline once three heartbeats are missed.
+    pub fn robot_stale_after_ms(&self) -> i64 {
+        (self.worker_heartbeat_ms * 3) as i64
     }
 }
 

@@ -20,7 +20,6 @@ use portal_store::{User, now_millis};
 use portal_web::pages::ErrorPage;
 use portal_web::{Flash, FlashKind, Layout, Viewer};
 
-use crate::app::AppState;
 use crate::auth::secrets;
 use crate::error::{AppError, ErrorInfo};
 
@@ -159,12 +158,13 @@ pub fn append_cookie(res: &mut Response, c: &Cookie<'_>) {
     }
 }
 
-pub fn session_cookie(app: &AppState, secret: String) -> Cookie<'static> {
+/// The session cookie, living `ttl_secs` (the session's own lifetime).
+pub fn session_cookie(ttl_secs: u64, secret: String) -> Cookie<'static> {
     Cookie::build((SESSION_COOKIE, secret))
         .path("/")
         .http_only(true)
         .same_site(SameSite::Lax)
-        .max_age(cookie::time::Duration::seconds(app.config.session_ttl_secs as i64))
+        .max_age(cookie::time::Duration::seconds(ttl_secs as i64))
         .build()
 }
 
@@ -204,13 +204,27 @@ async fn check_csrf(req: Request, expected: &str) -> Result<Request, AppError> {
     Ok(Request::from_parts(parts, Body::from(bytes)))
 }
 
-// The request flow, outermost first (`app::router` adds them in this order):
+// The request flow, outermost first (`routes::router` adds them in this order):
 // `identify` → `flash` → `error_pages` → `csrf` → the handler.
+
+/// What [`identify`] needs: the store its credentials are looked up in, and whether cookies
+/// must be `Secure`.
+#[derive(Clone)]
+pub struct Identify {
+    store: std::sync::Arc<dyn portal_store::Store>,
+    secure_cookies: bool,
+}
+
+impl Identify {
+    pub fn new(store: std::sync::Arc<dyn portal_store::Store>, config: &crate::config::Config) -> Self {
+        Identify { store, secure_cookies: config.secure_cookies() }
+    }
+}
 
 /// Identifies the caller (robot token, API token, browser session or nobody) and the CSRF
 /// token their forms must echo, and puts the [`RequestContext`] in the request. A bad bearer
 /// token is refused here; a dead session cookie is removed.
-pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
+pub async fn identify(State(app): State<Identify>, mut req: Request, next: Next) -> Response {
     let path = req.uri().path().to_owned();
     let is_api = path.starts_with("/api/");
     let now = now_millis();
@@ -272,7 +286,7 @@ pub async fn identify(State(app): State<AppState>, mut req: Request, next: Next)
     for c in &cookies_out {
         append_cookie(&mut res, c);
     }
-    if app.config.secure_cookies() {
+    if app.secure_cookies {
         secure_every_cookie(&mut res);
     }
     res

@@ -1,9 +1,9 @@
 //! The Robot Benchmark Portal web application.
 //!
-//! Layout: [`config`] resolves settings; [`server`] opens the store and serves [`app::router`];
+//! Layout: [`config`] resolves settings; [`server`] opens the store and serves [`routes::router`];
 //! [`routes`] is the route table (every route with its required role) and thin handlers;
 //! [`context`] identifies the caller and enforces CSRF; [`accounts`] holds the account rules;
-//! [`auth`] the primitives (passwords, secrets, rate limits, access checks).
+//! [`auth`] the primitives (passwords, secrets, rate limits).
 
 pub mod accounts;
 pub mod alerts;
@@ -20,6 +20,7 @@ pub mod episodes;
 pub mod error;
 pub mod evaluation;
 pub mod extract;
+pub mod instance;
 pub mod metrics;
 pub mod page_cache;
 pub mod read_gate;
@@ -27,11 +28,13 @@ pub mod results;
 pub mod robots;
 pub mod routes;
 pub mod server;
+pub mod signals;
 pub mod spool;
 pub mod starter_kit;
 pub mod telemetry;
 pub mod teleop;
 pub mod views;
+pub mod visibility;
 pub mod workers;
 
 pub use config::Config;

@@ -11,8 +11,6 @@ use axum::http::Method;
 use axum::middleware::Next;
 use axum::response::Response;
 
-use crate::app::AppState;
-
 /// Read requests served at once; the database pools have 8 (SQLite) and 16 (PostgreSQL).
 pub const READ_SLOTS: usize = 6;
 
@@ -23,10 +21,10 @@ fn gated(req: &Request) -> bool {
         && !matches!(path, "/healthz" | "/readyz" | "/metrics")
 }
 
-pub async fn gate(State(app): State<AppState>, req: Request, next: Next) -> Response {
+pub async fn gate(State(slots): State<std::sync::Arc<tokio::sync::Semaphore>>, req: Request, next: Next) -> Response {
     if !gated(&req) {
         return next.run(req).await;
     }
-    let _permit = app.read_slots.acquire().await.expect("never closed");
+    let _permit = slots.acquire().await.expect("never closed");
     next.run(req).await
 }

@@ -9,13 +9,14 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
-use crate::app::{AppState, router};
+use crate::app::AppState;
 use crate::config::Config;
+use crate::routes::router;
 
 /// A server listening on [`RunningServer::addr`] until [`RunningServer::shutdown`].
 pub struct RunningServer {
     pub addr: SocketAddr,
-    /// The name this server's simulated cells carry (`cells::instance_name`).
+    /// The name this server's simulated cells carry (`instance::instance_name`).
     pub instance: String,
     pub state: AppState,
     shutdown: oneshot::Sender<()>,
@@ -69,16 +70,18 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let _ = state.listening.set(addr);
     // Cells are provisioned before the server serves, so a name taken by another live server
     // stops this one before it answers anything; they connect once it listens.
-    let instance = crate::cells::instance_name(state.config.instance_name.as_deref(), addr);
+    let instance = crate::instance::instance_name(state.config.instance_name.as_deref(), addr);
     let mut starter = None;
     let cells = if sim_cells > 0 {
-        let cells = crate::cells::start(&state, &instance, addr, sim_cells).await.context("starting simulated cells")?;
+        let cells = crate::cells::start(state.store.as_ref(), &state.config, &state.sandbox, &instance, addr, sim_cells)
+            .await
+            .context("starting simulated cells")?;
         tracing::info!(count = sim_cells, %instance, "simulated robot cells started");
         if state.config.baselines {
-            crate::evaluation::baselines::ensure(&state).await.context("submitting the baselines")?;
+            crate::evaluation::baselines::ensure(state.store.as_ref(), &state.signals).await.context("submitting the baselines")?;
         }
         if state.config.starter_demos > 0 {
-            starter = Some(tokio::spawn(crate::datasets::starter::run(state.clone())));
+            starter = Some(tokio::spawn(crate::datasets::starter::run(state.starter())));
         }
         Some(cells)
     } else {
@@ -86,7 +89,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     };
     let maintenance = tokio::spawn(maintenance(state.clone()));
     let (stop_scheduler, stop) = tokio::sync::watch::channel(false);
-    let scheduler = tokio::spawn(crate::evaluation::scheduler::run(state.clone(), stop));
+    let scheduler = tokio::spawn(state.dispatcher().run(stop));
     let (tx, rx) = oneshot::channel::<()>();
     let app = router(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
     // Responses leave in several writes (streamed bodies); without TCP_NODELAY, Nagle's
@@ -101,8 +104,8 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             })
             .await
     });
-    let validation = tokio::spawn(crate::results::validation::run(state.clone()));
-    let reaper = tokio::spawn(crate::datasets::build::reap(state.clone()));
+    let validation = tokio::spawn(crate::results::validation::run(state.offline()));
+    let reaper = tokio::spawn(crate::datasets::build::reap(state.builder()));
     Ok(RunningServer {
         addr,
         instance,

@@ -5,6 +5,7 @@ use portal_recording::metadata as keys;
 use portal_store::{ApiToken, AuditEntry, User, now_millis};
 use portal_web::fmt_time;
 use portal_web::pages::{AuditRow, TokenRow, UserRow};
+use portal_web::{MISSING, missing};
 
 pub fn token_status(t: &ApiToken, now: i64) -> &'static str {
     if t.revoked_at.is_some() {
@@ -43,18 +44,6 @@ pub fn token_info(t: &ApiToken) -> TokenInfo {
 
 pub fn me(u: &User, quota: Option<portal_protocol::api::QuotaStatus>) -> Me {
     Me { id: u.id, email: u.email.clone(), display_name: u.display_name.clone(), role: u.role, quota }
-}
-
-pub fn quota_status(q: portal_store::Quota, used: portal_store::QuotaUsage) -> portal_protocol::api::QuotaStatus {
-    let remaining = (q.per_day - used.today).max(0);
-    portal_protocol::api::QuotaStatus {
-        per_day: q.per_day,
-        used_today: used.today,
-        remaining_today: remaining,
-        concurrent: q.concurrent,
-        active: used.active,
-        next_at: used.oldest_today.filter(|_| remaining == 0).map(|t| iso_time(t + portal_store::QUOTA_WINDOW_MS)),
-    }
 }
 
 /// The submit page's line about the limits, e.g. "7 of 10 submissions left today; 1 of 3 queued or running".
@@ -110,9 +99,9 @@ pub fn robot_row(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> port
         status: r.status(now, stale_after_ms).as_str().to_owned(),
         mode: r.mode.as_str(),
         last_seen: r.last_seen_at.map(fmt_time).unwrap_or_else(|| "never".into()),
-        cameras: if r.cameras.is_empty() { "—".into() } else { r.camera_list().join(", ") },
+        cameras: if r.cameras.is_empty() { missing() } else { r.camera_list().join(", ") },
         token_prefix: r.token_prefix.clone(),
-        agent: if r.agent.is_empty() { "—".into() } else { r.agent.clone() },
+        agent: if r.agent.is_empty() { missing() } else { r.agent.clone() },
     }
 }
 
@@ -134,31 +123,6 @@ pub fn event_row(e: &portal_store::RobotEvent) -> portal_web::pages::EventRow {
     portal_web::pages::EventRow { when: fmt_time(e.created_at), kind: e.kind.clone(), detail: e.detail.clone() }
 }
 
-pub fn episode_info(e: &portal_store::Episode) -> portal_protocol::api::EpisodeInfo {
-    portal_protocol::api::EpisodeInfo {
-        id: e.id.clone(),
-        robot_id: e.robot_id,
-        task: e.task.clone(),
-        source: e.source,
-        actor: e.actor.clone(),
-        target: e.target.clone(),
-        material: e.material.clone(),
-        location: e.location.clone(),
-        seed: e.seed,
-        reward_g: e.reward_g,
-        success: e.success,
-        duration_ms: e.duration_ms,
-        steps: e.steps,
-        frames: e.frames,
-        bytes: e.bytes,
-        sha256: e.sha256.clone(),
-        qa_status: e.qa_status,
-        qa_detail: e.qa_detail.clone(),
-        recording_url: format!("/api/v1/episodes/{}/recording", e.id),
-        created_at: e.created_at,
-    }
-}
-
 pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
     portal_web::pages::EpisodeRow {
         id: e.id.clone(),
@@ -170,13 +134,13 @@ pub fn episode_row(e: &portal_store::Episode) -> portal_web::pages::EpisodeRow {
             e.target,
             e.material,
             e.location,
-            e.seed.map(|s| s.to_string()).unwrap_or_else(|| "—".into())
+            e.seed.map(|s| s.to_string()).unwrap_or_else(missing)
         ),
-        reward: e.reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
+        reward: e.reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(missing),
         success: match e.success {
             Some(true) => "yes",
             Some(false) => "no",
-            None => "—",
+            None => MISSING,
         },
         duration: format!("{:.1} s", e.duration_ms as f64 / 1000.0),
         size: format!("{:.1} KiB", e.bytes as f64 / 1024.0),
@@ -193,7 +157,7 @@ pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: St
     let ms = |k: &str| m(k).and_then(|v| v.parse::<f64>().ok()).map(|v| format!("{v:.1}"));
     let latency = match (ms(keys::RTT_P50_MS), ms(keys::RTT_P95_MS), ms(keys::RTT_P99_MS)) {
         (Some(a), Some(b), Some(c)) => format!("{a} / {b} / {c} ms"),
-        _ => "—".into(),
+        _ => missing(),
     };
     let row = episode_row(e);
     portal_web::pages::TeleopEpisodeRow {
@@ -209,13 +173,116 @@ pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: St
         latency,
         dropped_frames: match (m(keys::FRAMES_DROPPED), m(keys::FRAMES_DELIVERED)) {
             (Some(d), Some(t)) => format!("{d} of {}", t.parse::<u64>().unwrap_or(0) + d.parse::<u64>().unwrap_or(0)),
-            _ => "—".into(),
+            _ => missing(),
         },
         qa_status: e.qa_status.to_string(),
         qa_detail: e.qa_detail.clone(),
         notes: e.notes.clone(),
         has_video: e.video_key.is_some(),
         size: row.size,
+    }
+}
+
+/// A submission's page: its status as the API gives it, what the viewer may do with it, the
+/// entries it compares with, and the submitter's display name (when it is shown by name).
+pub fn submission_page(
+    layout: portal_web::Layout,
+    sub: portal_store::Submission,
+    status: portal_protocol::api::SubmissionStatus,
+    viewer: Option<&User>,
+    compare_with: Vec<(i64, String)>,
+    submitter: Option<String>,
+) -> portal_web::pages::SubmissionPage {
+    let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(missing);
+    let may_cancel = viewer.is_some_and(|u| u.id == sub.user_id || u.role == portal_protocol::Role::Admin);
+    let visibility = match (sub.visibility, sub.withdrawn_at) {
+        (_, Some(at)) => format!("withdrawn from the leaderboard {} (visible to its owner and admins only)", portal_web::fmt_time(at)),
+        (portal_protocol::EntryVisibility::Private, None) => "private: ranked on a board only its owner and admins see".into(),
+        (portal_protocol::EntryVisibility::Public, None) if sub.baseline.is_some() => "public (built-in baseline)".into(),
+        (portal_protocol::EntryVisibility::Public, None) => "public: on the leaderboard with its trials and videos once finished".into(),
+    };
+    let may_withdraw = may_cancel && sub.baseline.is_none() && sub.is_public_entry();
+    let shown_as = if let Some(b) = &sub.baseline {
+        format!("{} (built-in {b} baseline)", crate::results::leaderboard::BASELINE_SUBMITTER)
+    } else if sub.anonymous {
+        "Anonymous".into()
+    } else if viewer.is_some_and(|u| u.id == sub.user_id) {
+        "you (by your display name)".into()
+    } else {
+        submitter.unwrap_or_default()
+    };
+    let r = &status.results;
+    let offline = match (&status.offline, sub.baseline.is_some()) {
+        (Some(o), _) => format!(
+            "{:.4} rad² mean squared joint-action error on validation set {} ({} held-out expert demonstrations, {} policy queries)",
+            o.mse, o.offline_metric_set, o.episodes, o.queries
+        ),
+        (None, true) => "not applicable to built-in policies".into(),
+        (None, false) => "not measured yet: the task's validation set is still being recorded, or the measurement is under way".into(),
+    };
+    portal_web::pages::SubmissionPage {
+        layout,
+        id: sub.id,
+        cell_class: sub.cell_class.to_string(),
+        board_href: leaderboard_href(&sub.task, &sub.cell_class),
+        queue: status.queue_position.map(|q| format!("{q} trials ahead")).unwrap_or_else(missing),
+        inference: sub.inference_ms.map(portal_web::fmt_ms).unwrap_or_else(missing),
+        created: portal_web::fmt_time(sub.created_at),
+        active: sub.is_active(),
+        may_cancel,
+        visibility,
+        may_withdraw,
+        compare_with,
+        breakdown: portal_web::pages::BreakdownRow::rows(&status.breakdown),
+        shown_as,
+        offline,
+        results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
+            .into_iter()
+            .map(|(label, s)| {
+                portal_web::pages::StatsRow::new(
+                    label,
+                    s.trials,
+                    s.reward_mean,
+                    s.reward_std,
+                    s.successes,
+                    s.success_rate,
+                    s.success_ci_low,
+                    s.success_ci_high,
+                )
+            })
+            .collect(),
+        trials: status
+            .trials
+            .iter()
+            .map(|t| portal_web::pages::TrialRow {
+                id: t.id,
+                position: t.position,
+                split: t.split.clone(),
+                conditions: format!("{} · {} · {} · seed {}", t.target, t.material, t.location, t.seed),
+                state: t.state.clone(),
+                cause: t.cause.as_ref().map(|c| c.as_str().replace('_', " ")).unwrap_or_else(missing),
+                cause_detail: t.cause_detail.clone().unwrap_or_default(),
+                reward: opt(t.reward_g, "g"),
+                success: match t.success {
+                    Some(true) => "yes",
+                    Some(false) => "no",
+                    None => MISSING,
+                },
+                duration: t.duration_ms.map(|d| format!("{:.1} s", d as f64 / 1000.0)).unwrap_or_else(missing),
+                inference: t.inference_ms.map(portal_web::fmt_ms).unwrap_or_else(missing),
+                attempts: t.attempts,
+                video_url: t.video_url.clone(),
+                video_caption: portal_web::pages::trial_caption(t),
+            })
+            .collect(),
+        name: sub.name,
+        task: sub.task,
+        method: sub.method,
+        representation: sub.representation,
+        description: sub.description,
+        paper_url: sub.paper_url,
+        code_url: sub.code_url,
+        state: sub.state.to_string(),
     }
 }
 
@@ -244,12 +311,12 @@ fn public_link(url: &str) -> Option<String> {
 }
 
 fn pct(v: Option<f64>) -> String {
-    v.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(|| "—".into())
+    v.map(|r| format!("{:.0} %", r * 100.0)).unwrap_or_else(missing)
 }
 
 fn split_cell(s: &portal_protocol::api::Stats) -> String {
     if s.trials == 0 {
-        return "—".into();
+        return missing();
     }
     let reward = s.reward_mean.map(|m| format!(" · {m:.0} g")).unwrap_or_default();
     format!("{}/{} ({}){reward}", s.successes, s.trials, pct(s.success_rate))
@@ -273,7 +340,7 @@ pub fn entry_view(e: &crate::results::Entry, viewer: Option<&portal_store::User>
         withdrawn: r.withdrawn_at.map(portal_web::fmt_time),
         reward: match (r.reward_mean, r.reward_std) {
             (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
-            _ => "—".into(),
+            _ => missing(),
         },
         success: pct(r.success_rate),
         success_ci: match (r.success_ci_low, r.success_ci_high) {
@@ -285,71 +352,11 @@ pub fn entry_view(e: &crate::results::Entry, viewer: Option<&portal_store::User>
         trials: r.trials,
         offline: match (r.offline_mse, &r.offline_metric_set) {
             (Some(m), Some(set)) => format!("{m:.4} rad² ({set})"),
-            _ => "—".into(),
+            _ => missing(),
         },
         date: portal_web::fmt_time(r.finished_at),
         paper_url: public_link(&r.paper_url),
         code_url: public_link(&r.code_url),
-    }
-}
-
-/// A submission and its trials as the API's `SubmissionStatus`.
-pub fn submission_status(
-    sub: &portal_store::Submission,
-    trials: Vec<portal_store::Trial>,
-    queue_position: Option<i64>,
-    estimated_start: Option<i64>,
-    results: portal_protocol::api::Results,
-    breakdown: Vec<portal_protocol::api::FactorStats>,
-) -> portal_protocol::api::SubmissionStatus {
-    use portal_protocol::api::{SubmissionStatus, TrialStatus};
-    SubmissionStatus {
-        results,
-        breakdown,
-        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {
-            (Some(mse), Some(episodes), Some(queries), Some(offline_metric_set)) => {
-                Some(portal_protocol::api::OfflineMetric { mse, offline_metric_set, episodes, queries })
-            }
-            _ => None,
-        },
-        id: sub.id,
-        task: sub.task.clone(),
-        cell_class: sub.cell_class.clone(),
-        name: sub.name.clone(),
-        method: sub.method.clone(),
-        representation: sub.representation.clone(),
-        anonymous: sub.anonymous,
-        visibility: sub.visibility,
-        withdrawn_at: sub.withdrawn_at,
-        state: sub.state.to_string(),
-        queue_position,
-        estimated_start,
-        inference_ms: sub.inference_ms,
-        created_at: sub.created_at,
-        started_at: sub.started_at,
-        finished_at: sub.finished_at,
-        trials: trials
-            .into_iter()
-            .map(|t| TrialStatus {
-                cause: t.cause(),
-                cause_detail: t.cause().map(|_| t.error.clone()),
-                id: t.id,
-                position: t.position,
-                state: t.state.to_string(),
-                split: t.split,
-                target: t.target,
-                material: t.material,
-                location: t.location,
-                seed: t.seed,
-                reward_g: t.reward_g,
-                success: t.success,
-                duration_ms: t.duration_ms,
-                inference_ms: t.inference_ms,
-                attempts: t.attempts,
-                video_url: t.video.is_some().then(|| format!("/api/v1/trials/{}/video", t.id)),
-                video: t.video.as_deref().and_then(|v| serde_json::from_str(v).ok()),
-            })
-            .collect(),
     }
 }
 
@@ -474,7 +481,7 @@ pub fn stat_rows(info: &portal_protocol::dataset::ReleaseInfo) -> Vec<portal_web
             frames: s.frames,
             length: format!("{:.1} s ({:.0} steps)", s.mean_length_s, s.mean_length_steps),
             success: crate::datasets::card::pct(s.success_rate),
-            reward: s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
+            reward: s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(missing),
             sources: crate::datasets::card::breakdown(&s.by_source),
             materials: crate::datasets::card::breakdown(&s.by_material),
             locations: crate::datasets::card::breakdown(&s.by_location),
@@ -514,7 +521,7 @@ pub fn compare_page(layout: portal_web::Layout, c: &portal_protocol::api::Compar
     let cell = |s: &portal_protocol::api::Stats| match (s.reward_mean, s.reward_ci_low, s.reward_ci_high) {
         (Some(m), Some(lo), Some(hi)) => format!("{m:.1} g (95 % CI {lo:.1}–{hi:.1}) · {}", split_cell_rate(s)),
         (Some(m), _, _) => format!("{m:.1} g · {}", split_cell_rate(s)),
-        _ => "—".into(),
+        _ => missing(),
     };
     let trial = |reward: Option<f64>, success: Option<bool>| match reward {
         Some(r) => format!("{r:.1} g{}", if success == Some(true) { " ✓" } else { "" }),
@@ -556,7 +563,7 @@ pub fn compare_page(layout: portal_web::Layout, c: &portal_protocol::api::Compar
                 conditions: format!("{} · {} · {} · seed {}", p.target, p.material, p.location, p.seed),
                 a: trial(p.a_reward_g, p.a_success),
                 b: trial(p.b_reward_g, p.b_success),
-                difference: p.difference_g.map(|d| format!("{d:+.1} g")).unwrap_or_else(|| "—".into()),
+                difference: p.difference_g.map(|d| format!("{d:+.1} g")).unwrap_or_else(missing),
                 better: p.better.clone().unwrap_or_default(),
             })
             .collect(),
@@ -567,6 +574,6 @@ pub fn compare_page(layout: portal_web::Layout, c: &portal_protocol::api::Compar
 fn split_cell_rate(s: &portal_protocol::api::Stats) -> String {
     match s.success_rate {
         Some(r) => format!("{:.0} % success ({}/{})", r * 100.0, s.successes, s.trials),
-        None => "—".into(),
+        None => missing(),
     }
 }

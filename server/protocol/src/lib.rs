@@ -71,6 +71,7 @@ pub mod role;
 pub mod state;
 pub mod task;
 pub mod teleop;
+pub mod text;
 pub mod time;
 pub mod worker;
 

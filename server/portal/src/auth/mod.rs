@@ -1,14 +1,13 @@
-//! Who is calling, and what they may do.
+//! Credentials and the limits on using them.
 //!
 //! - [`secrets`]: random tokens and their SHA-256 fingerprints (only fingerprints are stored);
 //! - [`password`]: argon2id hashing, off the async runtime;
 //! - [`ratelimit`]: login attempt limits;
-//! - [`access`]: the per-route role requirement, enforced by middleware from the route table.
+//! - [`client`]: the client address behind trusted proxies.
+//!
+//! Who may call which route is declared with the route (`routes::access`).
 
-pub mod access;
 pub mod client;
 pub mod password;
 pub mod ratelimit;
 pub mod secrets;
-
-pub use access::{Access, CurrentUser};

@@ -17,11 +17,22 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use portal_export::{Attributes, LeRobotWriter};
 use portal_protocol::DataSplit;
-use portal_store::{Publication, Release, ReleaseEpisode, ReleaseFile};
+use portal_store::{BlobStore, Publication, Release, ReleaseEpisode, ReleaseFile, Store};
 use sha2::{Digest, Sha256};
 
 use super::Plan;
-use crate::app::AppState;
+use crate::spool::ScratchDir;
+
+/// What building releases uses: the store, the blob store the files go to, this server's
+/// scratch directory, the builds running here, and when a build counts as dead.
+#[derive(Clone)]
+pub struct Builder {
+    pub store: Arc<dyn Store>,
+    pub blobs: BlobStore,
+    pub scratch: Arc<ScratchDir>,
+    pub builds: Arc<Builds>,
+    pub stale_ms: u64,
+}
 
 /// The builds running on this server, so shutdown can stop them.
 #[derive(Default)]
@@ -62,15 +73,16 @@ impl Progress {
     }
 }
 
-pub fn spawn(app: AppState, release: Release, plan: Plan) {
-    let builds = app.clone();
+/// Builds `release` from `plan` in the background.
+pub fn spawn(b: Builder, release: Release, plan: Plan) {
+    let builds = b.builds.clone();
     let handle = tokio::spawn(async move {
         let progress = Progress(Arc::new(Mutex::new(("starting", 0, plan.episodes.len() as i64))));
         let cancelled = Arc::new(AtomicBool::new(false));
         // Dropped with the build, however it ends (an abort at shutdown too): a heartbeat
         // must never outlive its build, or the reaper would never clean up after it.
-        let _ticker = AbortOnDrop(tokio::spawn(heartbeat(app.clone(), release.id, progress.clone(), cancelled.clone())));
-        let result = run(&app, &release, plan, &progress, &cancelled).await;
+        let _ticker = AbortOnDrop(tokio::spawn(heartbeat(b.clone(), release.id, progress.clone(), cancelled.clone())));
+        let result = run(&b, &release, plan, &progress, &cancelled).await;
         drop(_ticker);
         match result {
             Ok(published) => {
@@ -78,34 +90,34 @@ pub fn spawn(app: AppState, release: Release, plan: Plan) {
             }
             Err(e) => {
                 tracing::warn!(release = %release.name, version = %release.version, error = format!("{e:#}"), "release build failed");
-                discard(&app, &release, &format!("{e:#}")).await;
+                discard(&b, &release, &format!("{e:#}")).await;
             }
         }
     });
-    builds.builds.add(handle.abort_handle());
+    builds.add(handle.abort_handle());
 }
 
 /// Renews the heartbeat with the current progress; a release that is no longer building
 /// (declared dead by another server) cancels the build.
-async fn heartbeat(app: AppState, id: i64, progress: Progress, cancelled: Arc<AtomicBool>) {
+async fn heartbeat(b: Builder, id: i64, progress: Progress, cancelled: Arc<AtomicBool>) {
     loop {
         let (stage, done, total) = progress.get();
-        match app.store.release_progress(id, stage, done, total).await {
+        match b.store.release_progress(id, stage, done, total).await {
             Ok(true) => {}
             Ok(false) => cancelled.store(true, Ordering::SeqCst),
             Err(e) => tracing::warn!(release = id, error = %e, "recording build progress failed"),
         }
         // Well inside the staleness limit, so a live build is never taken for dead.
-        tokio::time::sleep(Duration::from_millis((app.config.release_stale_ms / 4).clamp(50, 2_000))).await;
+        tokio::time::sleep(Duration::from_millis((b.stale_ms / 4).clamp(50, 2_000))).await;
     }
 }
 
 /// Marks the release failed and deletes every blob it wrote.
-async fn discard(app: &AppState, release: &Release, why: &str) {
-    if let Err(e) = app.store.fail_release(release.id, why).await {
+async fn discard(b: &Builder, release: &Release, why: &str) {
+    if let Err(e) = b.store.fail_release(release.id, why).await {
         tracing::warn!(release = release.id, error = %e, "marking the build failed");
     }
-    match app.blobs.delete_prefix(&release.blob_prefix).await {
+    match b.blobs.delete_prefix(&release.blob_prefix).await {
         Ok(n) => tracing::info!(release = release.id, blobs = n, "a failed build's files deleted"),
         Err(e) => tracing::warn!(release = release.id, error = %e, "deleting a failed build's files"),
     }
@@ -130,20 +142,20 @@ async fn hash_file(path: PathBuf) -> anyhow::Result<(String, u64)> {
     .await?
 }
 
-async fn upload_file(app: &AppState, key: &str, path: &Path) -> anyhow::Result<()> {
+async fn upload_file(b: &Builder, key: &str, path: &Path) -> anyhow::Result<()> {
     let file = tokio::fs::File::open(path).await?;
-    app.blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await?;
+    b.blobs.put_stream(key, tokio_util::io::ReaderStream::new(file)).await?;
     Ok(())
 }
 
-async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress, cancelled: &AtomicBool) -> anyhow::Result<Release> {
+async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, cancelled: &AtomicBool) -> anyhow::Result<Release> {
     let stop = || -> anyhow::Result<()> {
         if cancelled.load(Ordering::SeqCst) {
             bail!("the build was declared dead by another server");
         }
         Ok(())
     };
-    let tmp = TempDir(app.scratch.path().join(format!("release-{}", uuid::Uuid::new_v4().simple())));
+    let tmp = TempDir(b.scratch.path().join(format!("release-{}", uuid::Uuid::new_v4().simple())));
     let root = tmp.0.join("lerobot");
     let total = plan.episodes.len() as i64;
     let mut files: Vec<ReleaseFile> = Vec::new();
@@ -159,14 +171,14 @@ async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress,
     for (position, (e, split)) in plan.episodes.iter().enumerate() {
         stop()?;
         progress.set("copying recordings and writing the LeRobot export", position as i64, total);
-        let bytes = app.blobs.get(&e.blob_key).await.with_context(|| format!("reading the recording of episode {}", e.id))?;
+        let bytes = b.blobs.get(&e.blob_key).await.with_context(|| format!("reading the recording of episode {}", e.id))?;
         let actual = hex::encode(Sha256::digest(&bytes));
         if actual != e.sha256 {
             bail!("episode {}'s recording no longer matches its catalogued SHA-256 ({actual} ≠ {})", e.id, e.sha256);
         }
         let path = format!("mcap/{}.mcap", e.id);
         let key = format!("{}/{path}", release.blob_prefix);
-        app.blobs.put(&key, bytes.clone()).await?;
+        b.blobs.put(&key, bytes.clone()).await?;
         files.push(ReleaseFile { path, bytes: bytes.len() as i64, sha256: e.sha256.clone(), blob_key: key });
 
         let attributes = Attributes {
@@ -218,19 +230,19 @@ async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress,
         let (sha256, bytes) = hash_file(local.clone()).await?;
         let path = format!("lerobot/{}", relative.to_string_lossy().replace('\\', "/"));
         let key = format!("{}/{path}", release.blob_prefix);
-        upload_file(app, &key, &local).await?;
+        upload_file(b, &key, &local).await?;
         files.push(ReleaseFile { path, bytes: bytes as i64, sha256, blob_key: key });
     }
 
     let stats = super::stats(&frozen, &frames, plan.fps);
     let previous_episodes = match &plan.previous {
-        Some(p) => Some(app.store.release_episodes(p.id).await?),
+        Some(p) => Some(b.store.release_episodes(p.id).await?),
         None => None,
     };
     let changelog = super::changelog(plan.previous.as_ref().zip(previous_episodes.as_deref()), &frozen);
     let readme = super::card::readme(release, &stats, &changelog, &plan);
     let key = format!("{}/README.md", release.blob_prefix);
-    app.blobs.put(&key, readme.clone().into_bytes().into()).await?;
+    b.blobs.put(&key, readme.clone().into_bytes().into()).await?;
     files.push(ReleaseFile {
         path: "README.md".into(),
         bytes: readme.len() as i64,
@@ -252,19 +264,19 @@ async fn run(app: &AppState, release: &Release, plan: Plan, progress: &Progress,
         changelog: serde_json::to_string(&changelog)?,
         validation_sets: validation_sets.into_iter().collect(),
     };
-    Ok(app.store.publish_release(release.id, publication).await?)
+    Ok(b.store.publish_release(release.id, publication).await?)
 }
 
 /// Builds whose heartbeat stopped (their server died) are failed and their files deleted.
-pub async fn reap(app: AppState) {
-    let stale = Duration::from_millis(app.config.release_stale_ms.max(1));
+pub async fn reap(b: Builder) {
+    let stale = Duration::from_millis(b.stale_ms.max(1));
     loop {
         let before = portal_store::now_millis() - stale.as_millis() as i64;
-        match app.store.stale_builds(before).await {
+        match b.store.stale_builds(before).await {
             Ok(dead) => {
                 for r in dead {
                     tracing::warn!(release = %r.name, version = %r.version, "a release build was interrupted; cleaning up");
-                    discard(&app, &r, "the build was interrupted (its server stopped); start it again").await;
+                    discard(&b, &r, "the build was interrupted (its server stopped); start it again").await;
                 }
             }
             Err(e) => tracing::warn!(error = %e, "looking for interrupted release builds failed"),

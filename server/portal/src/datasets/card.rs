@@ -7,10 +7,11 @@ use portal_protocol::dataset::{Changelog, TaskStats};
 use portal_store::Release;
 
 use super::Plan;
+use portal_web::missing;
 
 /// `50 %`, or a dash when there is nothing to rate.
 pub fn pct(x: Option<f64>) -> String {
-    x.map(|v| format!("{:.0} %", v * 100.0)).unwrap_or_else(|| "—".into())
+    x.map(|v| format!("{:.0} %", v * 100.0)).unwrap_or_else(missing)
 }
 
 /// `a: 3, b: 1`, for a breakdown column.
@@ -46,7 +47,7 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
             s.mean_length_s,
             s.mean_length_steps,
             pct(s.success_rate),
-            s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(|| "—".into()),
+            s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(missing),
             breakdown(&s.by_source),
             breakdown(&s.by_material),
             breakdown(&s.by_location),

@@ -1,43 +1,16 @@
 //! The episode catalogue's query language (`GET /api/v1/episodes`, `/episodes`, a release's
-//! filter): an [`EpisodeQuery`] becomes a store [`EpisodeFilter`] with its visibility rule.
-//!
-//! Who sees what (SPEC §6): admins see every episode; anyone else sees the episodes of
-//! published releases, and an operator also the takes they drove. Evaluation rollouts and
-//! unreleased demonstrations therefore stay with admins until a release carries them.
+//! filter): an [`EpisodeQuery`] becomes a store [`EpisodeFilter`] with the viewer's visibility
+//! (`visibility::episodes_seen_by`).
 
 use chrono::NaiveDate;
+use portal_protocol::ReleaseState;
 use portal_protocol::dataset::{EpisodePage, EpisodeQuery};
-use portal_protocol::{ReleaseState, Role};
 use portal_store::{Episode, EpisodeFilter, EpisodeVisibility, Store, User};
 
 use crate::error::{AppError, AppResult};
 
 pub const DEFAULT_PAGE: i64 = 50;
 pub const MAX_PAGE: i64 = 500;
-
-/// Whose view a query runs in: `None` is a visitor who is not signed in.
-pub fn visibility(viewer: Option<&User>) -> EpisodeVisibility {
-    match viewer {
-        Some(u) if u.role == Role::Admin => EpisodeVisibility::All,
-        viewer => EpisodeVisibility::Released { operator: viewer.map(|u| u.id) },
-    }
-}
-
-/// Whether `viewer` may see episode `e` (its page, recording and video).
-pub async fn may_view(store: &dyn Store, viewer: Option<&User>, e: &Episode) -> AppResult<bool> {
-    Ok(match visibility(viewer) {
-        EpisodeVisibility::All => true,
-        EpisodeVisibility::Released { operator } if operator.is_some() && e.operator_id == operator => true,
-        EpisodeVisibility::Released { .. } => store.episode_released(&e.id).await?,
-    })
-}
-
-/// The episode `id` if `viewer` may see it; otherwise not found (existence is not revealed).
-pub async fn visible(store: &dyn Store, viewer: Option<&User>, id: &str) -> AppResult<Episode> {
-    let not_found = || AppError::not_found("episode");
-    let e = store.episode(id).await?.ok_or_else(not_found)?;
-    if may_view(store, viewer, &e).await? { Ok(e) } else { Err(not_found()) }
-}
 
 /// `YYYY-MM-DD` as Unix milliseconds at 00:00 UTC.
 fn day_start(field: &str, value: &str) -> AppResult<i64> {
@@ -64,7 +37,7 @@ pub fn parse_cursor(c: &str) -> AppResult<(i64, String)> {
 /// The store filter for `q` in `viewer`'s view; a release named `name@version` must be
 /// published.
 pub async fn filter(store: &dyn Store, viewer: Option<&User>, q: &EpisodeQuery) -> AppResult<EpisodeFilter> {
-    filter_seen_by(store, visibility(viewer), q).await
+    filter_seen_by(store, crate::visibility::episodes_seen_by(viewer), q).await
 }
 
 /// [`filter`] in the view given directly (a release takes from every episode, as admins see them).
@@ -136,7 +109,7 @@ pub async fn page(store: &dyn Store, viewer: Option<&User>, q: &EpisodeQuery) ->
 
 pub async fn api_page(store: &dyn Store, viewer: Option<&User>, q: &EpisodeQuery) -> AppResult<EpisodePage> {
     let (episodes, next_cursor) = page(store, viewer, q).await?;
-    Ok(EpisodePage { episodes: episodes.iter().map(crate::views::episode_info).collect(), next_cursor })
+    Ok(EpisodePage { episodes: episodes.iter().map(episode_info).collect(), next_cursor })
 }
 
 /// Every episode matching `filter` (all pages), up to `cap`; `Err` when there are more.
@@ -154,6 +127,32 @@ pub async fn all(store: &dyn Store, mut filter: EpisodeFilter, cap: usize) -> Ap
         if !full {
             return Ok(out);
         }
+    }
+}
+
+/// An episode as the catalogue API lists it.
+pub fn episode_info(e: &portal_store::Episode) -> portal_protocol::api::EpisodeInfo {
+    portal_protocol::api::EpisodeInfo {
+        id: e.id.clone(),
+        robot_id: e.robot_id,
+        task: e.task.clone(),
+        source: e.source,
+        actor: e.actor.clone(),
+        target: e.target.clone(),
+        material: e.material.clone(),
+        location: e.location.clone(),
+        seed: e.seed,
+        reward_g: e.reward_g,
+        success: e.success,
+        duration_ms: e.duration_ms,
+        steps: e.steps,
+        frames: e.frames,
+        bytes: e.bytes,
+        sha256: e.sha256.clone(),
+        qa_status: e.qa_status,
+        qa_detail: e.qa_detail.clone(),
+        recording_url: format!("/api/v1/episodes/{}/recording", e.id),
+        created_at: e.created_at,
     }
 }
 

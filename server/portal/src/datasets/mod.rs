@@ -20,7 +20,6 @@ use portal_protocol::{DataSplit, QaStatus, ReleaseState};
 use portal_store::{Episode, NewReleaseRow, Release, ReleaseEpisode, Store, User};
 use sha2::{Digest, Sha256};
 
-use crate::app::AppState;
 use crate::error::{AppError, AppResult};
 
 pub const MAX_RELEASE_EPISODES: usize = 20_000;
@@ -315,15 +314,16 @@ pub fn changelog(previous: Option<(&Release, &[ReleaseEpisode])>, current: &[Rel
 /// Starts building the release `new` asks for: checked, planned, recorded as building, and
 /// handed to a background builder. Refuses `ReleaseExists` for a name and version that is
 /// published or being built.
-pub async fn start(app: &AppState, by: Option<&User>, new: NewRelease) -> AppResult<Release> {
+pub async fn start(builder: &build::Builder, by: Option<&User>, new: NewRelease) -> AppResult<Release> {
+    let store = builder.store.as_ref();
     let (version, percent) = check_request(&new)?;
     let selection = selection(&new, percent)?;
     // Answered before planning (which reads the whole selection); `create_release` refuses
     // the same, race-free, for two requests at once.
-    if let Some(existing) = app.store.release(&new.name, &new.version).await? {
+    if let Some(existing) = store.release(&new.name, &new.version).await? {
         return Err(portal_store::StoreError::ReleaseExists { name: existing.name, version: existing.version }.into());
     }
-    let plan = plan(app.store.as_ref(), &new.name, &version, &selection).await?;
+    let plan = plan(store, &new.name, &version, &selection).await?;
     let row = NewReleaseRow {
         blob_prefix: format!("datasets/{}/{}/{}", new.name, new.version, uuid::Uuid::new_v4().simple()),
         name: new.name,
@@ -333,9 +333,9 @@ pub async fn start(app: &AppState, by: Option<&User>, new: NewRelease) -> AppRes
         selection: serde_json::to_string(&selection).expect("a selection serialises"),
         created_by: by.map(|u| u.id),
     };
-    let release = app.store.create_release(row).await?;
+    let release = store.create_release(row).await?;
     tracing::info!(release = %release.name, version = %release.version, episodes = plan.episodes.len(), "release build started");
-    build::spawn(app.clone(), release.clone(), plan);
+    build::spawn(builder.clone(), release.clone(), plan);
     Ok(release)
 }
 

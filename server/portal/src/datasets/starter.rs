@@ -5,7 +5,7 @@
 //! so serving and evaluation are never delayed; progress shows on `/datasets`.
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use portal_protocol::api::RobotStatus;
@@ -13,8 +13,8 @@ use portal_protocol::dataset::{DatasetCard, NewRelease};
 use portal_protocol::worker::{Controller, ServerMessage};
 use portal_protocol::{QaStatus, ReleaseState, Task};
 
-use crate::app::AppState;
-use crate::workers::Command;
+use super::build::Builder;
+use crate::workers::{WorkerCommand, WorkerHub};
 
 pub const NAME: &str = "toto-sim";
 pub const VERSION: &str = "1.0.0";
@@ -45,8 +45,20 @@ impl Progress {
     }
 }
 
-pub async fn run(app: AppState) {
-    let wanted = app.config.starter_demos.min(MAX_DEMOS);
+/// What making the starter release uses: the builder it hands the release to, the cells
+/// connected here, where progress shows, and how many demonstrations a task gets.
+pub struct Starter {
+    pub builder: Builder,
+    pub workers: Arc<WorkerHub>,
+    pub progress: Arc<Progress>,
+    pub wanted: u32,
+    pub stale_after_ms: i64,
+}
+
+/// Records the starter demonstrations and publishes the release, or returns at once when
+/// none are wanted.
+pub async fn run(app: Starter) {
+    let wanted = app.wanted.min(MAX_DEMOS);
     if wanted == 0 {
         return;
     }
@@ -54,7 +66,7 @@ pub async fn run(app: AppState) {
     loop {
         match round(&app, wanted, &mut asked).await {
             Ok(true) => {
-                app.starter.set(None);
+                app.progress.set(None);
                 return;
             }
             Ok(false) => {}
@@ -65,20 +77,20 @@ pub async fn run(app: AppState) {
 }
 
 /// One round; `true` once the starter release is published (by any server).
-async fn round(app: &AppState, wanted: u32, asked: &mut HashMap<i64, (i64, Instant)>) -> anyhow::Result<bool> {
-    let releases = app.store.releases(true).await?;
+async fn round(app: &Starter, wanted: u32, asked: &mut HashMap<i64, (i64, Instant)>) -> anyhow::Result<bool> {
+    let store = app.builder.store.as_ref();
+    let releases = store.releases(true).await?;
     let ours = || releases.iter().filter(|r| r.name == NAME);
     if ours().any(|r| r.state == ReleaseState::Published) {
         return Ok(true);
     }
     let now = portal_store::now_millis();
     let cells: Vec<portal_store::Robot> =
-        app.store.robots().await?.into_iter().filter(|r| r.sim && app.workers.is_connected_here(r.id)).collect();
+        store.robots().await?.into_iter().filter(|r| r.sim && app.workers.is_connected_here(r.id)).collect();
     // Every task a simulated cell runs is in the release; requests go to idle cells only, so
     // evaluation always comes first.
     let tasks: Vec<Task> = Task::ALL.into_iter().filter(|t| cells.iter().any(|c| c.runs(*t))).collect();
-    let cells: Vec<portal_store::Robot> =
-        cells.into_iter().filter(|r| r.status(now, app.robot_stale_after_ms()) == RobotStatus::Idle).collect();
+    let cells: Vec<portal_store::Robot> = cells.into_iter().filter(|r| r.status(now, app.stale_after_ms) == RobotStatus::Idle).collect();
     if tasks.is_empty() {
         return Ok(false);
     }
@@ -88,7 +100,7 @@ async fn round(app: &AppState, wanted: u32, asked: &mut HashMap<i64, (i64, Insta
     let mut complete = true;
     for task in &tasks {
         let seeds = seeds(*task, MAX_DEMOS);
-        let recorded = app.store.expert_episodes_with_seeds(task.as_str(), &seeds[..(wanted as usize * 2).min(seeds.len())]).await?;
+        let recorded = store.expert_episodes_with_seeds(task.as_str(), &seeds[..(wanted as usize * 2).min(seeds.len())]).await?;
         let mut by_seed: BTreeMap<i64, Vec<&portal_store::Episode>> = BTreeMap::new();
         for e in recorded.iter().filter(|e| e.actor == "scripted-expert") {
             by_seed.entry(e.seed.unwrap_or_default()).or_default().push(e);
@@ -120,18 +132,18 @@ async fn round(app: &AppState, wanted: u32, asked: &mut HashMap<i64, (i64, Insta
                 let Some(cell) = free.next() else { break };
                 let conditions = crate::episodes::demo::training_conditions(*task, *seed as u64);
                 let msg = ServerMessage::RecordEpisode { request_id: *seed as u64, controller: Controller::Expert, conditions };
-                if app.workers.send(cell.id, Command::Send(msg)) {
+                if app.workers.send(cell.id, WorkerCommand::Send(msg)) {
                     asked.insert(*seed, (cell.id, Instant::now()));
                 }
             }
         }
         include.extend(taken);
     }
-    app.starter.set(Some(progress));
+    app.progress.set(Some(progress));
     if !complete || ours().any(|r| r.state == ReleaseState::Building) {
         return Ok(false);
     }
-    match super::start(app, None, request(include)).await {
+    match super::start(&app.builder, None, request(include)).await {
         Ok(r) => tracing::info!(release = %r.name, version = %r.version, "starter demonstrations recorded; building the starter release"),
         // Another server started it first.
         Err(crate::error::AppError::Conflict(_)) => {}

@@ -16,18 +16,17 @@ use portal_protocol::api::EpisodeReceipt;
 use portal_protocol::{EpisodeSource, QaStatus};
 use portal_recording::Topic;
 use portal_recording::metadata::{self as keys, EpisodeMetadata};
-use portal_store::{Episode, NewEpisode, Robot};
+use portal_store::{BlobStore, Episode, NewEpisode, Robot, Store};
 
-use crate::app::AppState;
 use crate::error::{AppError, AppResult};
-use crate::spool::{self, TempFile};
+use crate::spool::{self, ScratchDir, TempFile};
 
 /// Takes an episode out of the catalogue and deletes its recording and video; published
 /// releases keep their own copies. Refuses while a trial or validation set relies on it.
-pub async fn delete(app: &AppState, id: &str) -> AppResult<()> {
-    let e = app.store.delete_episode(id).await?;
+pub async fn delete(store: &dyn Store, blobs: &BlobStore, id: &str) -> AppResult<()> {
+    let e = store.delete_episode(id).await?;
     for key in [Some(e.blob_key.clone()), e.video_key.clone()].into_iter().flatten() {
-        if let Err(err) = app.blobs.delete(&key).await {
+        if let Err(err) = blobs.delete(&key).await {
             tracing::warn!(episode = id, key, error = %err, "deleting a removed episode's file failed");
         }
     }
@@ -57,16 +56,25 @@ pub fn parse_upload_names(id: &str, sha256: Option<&str>) -> AppResult<(String, 
     Ok((id, sha))
 }
 
+/// What receiving recordings uses: the store and blob store, this server's scratch
+/// directory, and the largest recording accepted.
+pub struct Ingest<'a> {
+    pub store: &'a dyn Store,
+    pub blobs: &'a BlobStore,
+    pub scratch: &'a ScratchDir,
+    pub max_bytes: u64,
+}
+
 /// Receives one upload; `Ok((receipt, created))`.
 pub async fn ingest(
-    app: &AppState,
+    app: Ingest<'_>,
     robot: &Robot,
     id: &str,
     sha256: &str,
     content_length: Option<u64>,
     body: Body,
 ) -> AppResult<(EpisodeReceipt, bool)> {
-    let limit = app.config.max_episode_bytes;
+    let limit = app.max_bytes;
     if content_length.is_some_and(|n| n > limit) {
         return Err(too_large(limit));
     }
@@ -78,7 +86,7 @@ pub async fn ingest(
         };
     }
 
-    let temp = TempFile::new(&app.scratch, "episode");
+    let temp = TempFile::new(app.scratch, "episode");
     let (actual, bytes) = spool::write_hashed(temp.path(), body.into_data_stream(), limit, || too_large(limit)).await?;
     if actual != sha256 {
         return Err(AppError::Invalid(format!(
@@ -92,9 +100,9 @@ pub async fn ingest(
         .map_err(|e| AppError::Internal(e.into()))?
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
     let mut new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
-    check_split(app.store.as_ref(), robot, &new, &inspection.metadata).await?;
+    check_split(app.store, robot, &new, &inspection.metadata).await?;
     if new.source == EpisodeSource::Teleop {
-        attach_operator(app.store.as_ref(), robot, &mut new, &inspection.metadata).await?;
+        attach_operator(app.store, robot, &mut new, &inspection.metadata).await?;
     }
 
     // The video is derived before the episode is catalogued, so a trial's result never points
@@ -112,7 +120,7 @@ pub async fn ingest(
         Err(why) => tracing::warn!(episode = id, error = %why, "no video for this recording"),
     }
 
-    spool::store(&app.blobs, temp, &new.blob_key).await?;
+    spool::store(app.blobs, temp, &new.blob_key).await?;
     let keys: Vec<String> = [Some(new.blob_key.clone()), new.video_key.clone()].into_iter().flatten().collect();
     match app.store.insert_episode(new).await {
         Ok((episode, duplicate)) => Ok((receipt(&episode, duplicate), !duplicate)),

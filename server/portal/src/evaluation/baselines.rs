@@ -13,9 +13,9 @@
 
 use portal_protocol::worker::Controller;
 use portal_protocol::{CellClass, Role, Task};
-use portal_store::{AuditActor, NewSubmission, NewUser, User};
+use portal_store::{AuditActor, NewSubmission, NewUser, Store, User};
 
-use crate::app::AppState;
+use crate::signals::Signals;
 
 pub const SYSTEM_EMAIL: &str = "baselines@portal.invalid";
 
@@ -33,8 +33,8 @@ fn describe(c: Controller) -> (&'static str, &'static str, &'static str) {
     }
 }
 
-async fn system_user(app: &AppState) -> anyhow::Result<User> {
-    if let Some(c) = app.store.credentials_by_email(SYSTEM_EMAIL).await? {
+async fn system_user(store: &dyn Store) -> anyhow::Result<User> {
+    if let Some(c) = store.credentials_by_email(SYSTEM_EMAIL).await? {
         return Ok(c.user);
     }
     // A password nobody knows, and the account disabled on top: it only owns submissions.
@@ -46,15 +46,15 @@ async fn system_user(app: &AppState) -> anyhow::Result<User> {
         password_hash: hash,
         role: Role::Researcher,
     };
-    let user = match app.store.create_user(new, None).await {
+    let user = match store.create_user(new, None).await {
         Ok(u) => u,
         // Another server created it first.
         Err(portal_store::StoreError::Conflict(_)) => {
-            app.store.credentials_by_email(SYSTEM_EMAIL).await?.ok_or_else(|| anyhow::anyhow!("the baseline account vanished"))?.user
+            store.credentials_by_email(SYSTEM_EMAIL).await?.ok_or_else(|| anyhow::anyhow!("the baseline account vanished"))?.user
         }
         Err(e) => return Err(e.into()),
     };
-    Ok(app.store.set_user_disabled(AuditActor::CLI, user.id, true).await?)
+    Ok(store.set_user_disabled(AuditActor::CLI, user.id, true).await?)
 }
 
 /// The baselines a board of `cell_class` can run.
@@ -64,20 +64,20 @@ pub fn controllers_for(cell_class: &CellClass) -> &'static [Controller] {
 
 /// Submits the baselines of each task's simulated board that has none yet; returns how many
 /// were submitted.
-pub async fn ensure(app: &AppState) -> anyhow::Result<usize> {
+pub async fn ensure(store: &dyn Store, signals: &Signals) -> anyhow::Result<usize> {
     let mut submitted = 0;
     for task in Task::ALL {
-        submitted += ensure_on(app, task, &CellClass::sim_default()).await?;
+        submitted += ensure_on(store, signals, task, &CellClass::sim_default()).await?;
     }
     Ok(submitted)
 }
 
 /// Submits the baselines `cell_class` can run on the board of `task`, unless it has some.
-pub async fn ensure_on(app: &AppState, task: Task, cell_class: &CellClass) -> anyhow::Result<usize> {
-    if !app.store.baselines(task.as_str(), cell_class).await?.is_empty() {
+pub async fn ensure_on(store: &dyn Store, signals: &Signals, task: Task, cell_class: &CellClass) -> anyhow::Result<usize> {
+    if !store.baselines(task.as_str(), cell_class).await?.is_empty() {
         return Ok(0);
     }
-    let user = system_user(app).await?;
+    let user = system_user(store).await?;
     let mut submitted = 0;
     for &c in controllers_for(cell_class) {
         let (name, representation, description) = describe(c);
@@ -100,19 +100,19 @@ pub async fn ensure_on(app: &AppState, task: Task, cell_class: &CellClass) -> an
             manifest: "{}".into(),
             inference_ms: None,
         };
-        match app.store.create_submission(new, None, portal_store::now_millis()).await {
+        match store.create_submission(new, None, portal_store::now_millis()).await {
             Ok(sub) => {
                 tracing::info!(submission = sub.id, task = %task, %cell_class, baseline = c.as_str(), "baseline submitted");
                 submitted += 1;
             }
             // A unique index allows one of each per board: another server starting at the
             // same moment submitted it first.
-            Err(_) if app.store.baselines(task.as_str(), cell_class).await?.iter().any(|b| b.baseline.as_deref() == Some(c.as_str())) => {}
+            Err(_) if store.baselines(task.as_str(), cell_class).await?.iter().any(|b| b.baseline.as_deref() == Some(c.as_str())) => {}
             Err(e) => return Err(e.into()),
         }
     }
     if submitted > 0 {
-        app.scheduler_wake.notify_one();
+        signals.wake_scheduler();
     }
     Ok(submitted)
 }

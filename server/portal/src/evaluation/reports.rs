@@ -4,12 +4,14 @@
 //! recorded for the trial and submission (its metadata), under the trial's conditions and
 //! seed, and with the reward the result claims. Anything else is refused and alerts admins.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use portal_recording::metadata as keys;
 use portal_store::{Episode, Robot, Store, StoreError, StoreResult, Trial, TrialOutcome, now_millis};
 
-use crate::app::AppState;
+use crate::alerts::Alerts;
+use crate::signals::Signals;
 
 /// Why a result was refused; each names what did not match.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -96,63 +98,74 @@ pub async fn check(store: &dyn Store, robot_id: i64, trial_id: i64, outcome: &Tr
 /// trial is re-queued once the database is back (and a late result for it is ignored).
 const KEEP_RESULT_FOR: Duration = Duration::from_secs(600);
 
-/// Takes a robot's result for `trial_id`: checked, then recorded under its lease. A result
-/// that cannot be checked or recorded because the database is away is kept in memory and
-/// retried until it is back, so a short outage neither loses a result nor runs its trial
-/// again.
-pub async fn accept(app: &AppState, robot: &Robot, trial_id: i64, lease_id: &str, outcome: TrialOutcome) {
-    match try_accept(app, robot, trial_id, lease_id, outcome.clone()).await {
-        Ok(()) => {}
-        Err(e) if e.is_transient() => {
-            tracing::warn!(robot_id = robot.id, trial = trial_id, error = %e, "the database is away; the trial result is kept and retried");
-            let (app, robot, lease_id) = (app.clone(), robot.clone(), lease_id.to_owned());
-            tokio::spawn(async move {
-                let (started, mut pause) = (tokio::time::Instant::now(), Duration::from_millis(250));
-                loop {
-                    tokio::time::sleep(pause).await;
-                    match try_accept(&app, &robot, trial_id, &lease_id, outcome.clone()).await {
-                        Err(e) if e.is_transient() && started.elapsed() < KEEP_RESULT_FOR => {
-                            pause = (pause * 2).min(Duration::from_secs(5))
-                        }
-                        Err(e) => {
-                            tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed");
-                            return;
-                        }
-                        Ok(()) => {
-                            tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded once the database was back");
-                            app.notify_results();
-                            app.scheduler_wake.notify_one();
-                            return;
+/// What taking trial results uses: the store, the alerts for refused ones, the wake-ups of
+/// this server's scheduler and live pages, and how often a trial may be attempted.
+#[derive(Clone)]
+pub struct Reports {
+    pub store: Arc<dyn Store>,
+    pub alerts: Alerts,
+    pub signals: Arc<Signals>,
+    pub max_attempts: i64,
+}
+
+impl Reports {
+    /// Takes a robot's result for `trial_id`: checked, then recorded under its lease. A result
+    /// that cannot be checked or recorded because the database is away is kept in memory and
+    /// retried until it is back, so a short outage neither loses a result nor runs its trial
+    /// again.
+    pub async fn accept(&self, robot: &Robot, trial_id: i64, lease_id: &str, outcome: TrialOutcome) {
+        match self.try_accept(robot, trial_id, lease_id, outcome.clone()).await {
+            Ok(()) => {}
+            Err(e) if e.is_transient() => {
+                tracing::warn!(robot_id = robot.id, trial = trial_id, error = %e, "the database is away; the trial result is kept and retried");
+                let (reports, robot, lease_id) = (self.clone(), robot.clone(), lease_id.to_owned());
+                tokio::spawn(async move {
+                    let (started, mut pause) = (tokio::time::Instant::now(), Duration::from_millis(250));
+                    loop {
+                        tokio::time::sleep(pause).await;
+                        match reports.try_accept(&robot, trial_id, &lease_id, outcome.clone()).await {
+                            Err(e) if e.is_transient() && started.elapsed() < KEEP_RESULT_FOR => {
+                                pause = (pause * 2).min(Duration::from_secs(5))
+                            }
+                            Err(e) => {
+                                tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed");
+                                return;
+                            }
+                            Ok(()) => {
+                                tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded once the database was back");
+                                reports.signals.results_changed();
+                                reports.signals.wake_scheduler();
+                                return;
+                            }
                         }
                     }
-                }
-            });
+                });
+            }
+            Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed"),
         }
-        Err(e) => tracing::error!(robot_id = robot.id, trial = trial_id, error = %e, "recording a trial result failed"),
     }
-}
 
-async fn try_accept(app: &AppState, robot: &Robot, trial_id: i64, lease_id: &str, outcome: TrialOutcome) -> StoreResult<()> {
-    if let Err(refused) = check(app.store.as_ref(), robot.id, trial_id, &outcome).await? {
-        refuse(app, robot, trial_id, &refused.to_string()).await;
-        return Ok(());
+    async fn try_accept(&self, robot: &Robot, trial_id: i64, lease_id: &str, outcome: TrialOutcome) -> StoreResult<()> {
+        if let Err(refused) = check(self.store.as_ref(), robot.id, trial_id, &outcome).await? {
+            self.refuse(robot, trial_id, &refused.to_string()).await;
+            return Ok(());
+        }
+        match self.store.finish_trial(robot.id, trial_id, lease_id, outcome, self.max_attempts, now_millis()).await {
+            Ok(true) => tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded"),
+            Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
+            Err(e @ StoreError::LeaseHeldByAnother { .. }) => self.refuse(robot, trial_id, &format!("it has no lease for it ({e})")).await,
+            Err(e) => return Err(e),
+        }
+        Ok(())
     }
-    let max_attempts = app.config.trial_max_attempts as i64;
-    match app.store.finish_trial(robot.id, trial_id, lease_id, outcome, max_attempts, now_millis()).await {
-        Ok(true) => tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded"),
-        Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
-        Err(e @ StoreError::LeaseHeldByAnother { .. }) => refuse(app, robot, trial_id, &format!("it has no lease for it ({e})")).await,
-        Err(e) => return Err(e),
-    }
-    Ok(())
-}
 
-/// A refused report: an event on the robot and an alert to admins.
-async fn refuse(app: &AppState, robot: &Robot, trial_id: i64, why: &str) {
-    let why = format!("reported a result for trial {trial_id} that was refused: {why}");
-    tracing::warn!(robot_id = robot.id, "{why}");
-    if let Err(e) = app.store.record_robot_event(robot.id, "report_refused", &why).await {
-        tracing::error!(robot_id = robot.id, error = %e, "recording a refused report failed");
+    /// A refused report: an event on the robot and an alert to admins.
+    async fn refuse(&self, robot: &Robot, trial_id: i64, why: &str) {
+        let why = format!("reported a result for trial {trial_id} that was refused: {why}");
+        tracing::warn!(robot_id = robot.id, "{why}");
+        if let Err(e) = self.store.record_robot_event(robot.id, "report_refused", &why).await {
+            tracing::error!(robot_id = robot.id, error = %e, "recording a refused report failed");
+        }
+        self.alerts.robot_report_refused(robot, &why);
     }
-    app.alerts.robot_report_refused(robot, &why);
 }

@@ -1,39 +1,15 @@
 //! Who may see or act on a submission, and its status as clients see it.
 
-use portal_protocol::Role;
 use portal_protocol::api::SubmissionStatus;
 use portal_store::{Store, Submission, User};
 
-use crate::error::{AppError, AppResult};
-
-/// Who may see a submission: its submitter and admins; everyone for baselines and for
-/// finished public entries on the board (not private or withdrawn ones).
-pub fn may_view(user: Option<&User>, sub: &Submission) -> bool {
-    let finished = sub.state == portal_protocol::SubmissionState::Finished;
-    let public = crate::results::shown_publicly(sub.baseline.is_some(), sub.visibility, sub.withdrawn_at, finished);
-    crate::results::may_view(user, sub.user_id, public)
-}
-
-/// Loads a submission its caller may see. Others get 404, so ids do not reveal what exists.
-pub async fn visible(store: &dyn Store, user: Option<&User>, id: i64) -> AppResult<Submission> {
-    match store.submission(id).await? {
-        Some(s) if may_view(user, &s) => Ok(s),
-        _ => Err(AppError::not_found("submission")),
-    }
-}
-
-/// Loads a submission its caller may act on (cancel, download): the owner's, or any for admins.
-pub async fn owned(store: &dyn Store, user: &User, id: i64) -> AppResult<Submission> {
-    match store.submission(id).await? {
-        Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
-        _ => Err(AppError::not_found("submission")),
-    }
-}
+use super::queue::QueueCache;
+use crate::error::AppResult;
 
 /// Takes the caller's finished public entry off the board (admins may withdraw any); the
 /// submission stays, visible to its owner and admins, and is shown as withdrawn to admins.
 pub async fn withdraw(store: &dyn Store, user: &User, id: i64) -> AppResult<Submission> {
-    let sub = owned(store, user, id).await?;
+    let sub = crate::visibility::own_submission(store, user, id).await?;
     if sub.baseline.is_some() {
         let state = "a built-in baseline".to_owned();
         return Err(portal_store::StoreError::WrongState { what: "submission", state, allowed: "uploaded", action: "withdrawn" }.into());
@@ -41,18 +17,27 @@ pub async fn withdraw(store: &dyn Store, user: &User, id: i64) -> AppResult<Subm
     Ok(store.withdraw_submission(sub.id, portal_store::AuditActor::user(user.id), portal_store::now_millis()).await?)
 }
 
+/// What a submission's status is read from: the store, the boards' queue positions (kept
+/// per version of this server's results), and when a robot counts as offline.
+#[derive(Clone, Copy)]
+pub struct StatusSources<'a> {
+    pub store: &'a dyn Store,
+    pub queues: &'a QueueCache,
+    pub results_version: u64,
+    pub stale_after_ms: i64,
+}
+
 /// A submission's status as the API and its page show it: trials, results, queue position and
 /// start estimate (from the scheduler's own order), offline metric.
-pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<SubmissionStatus> {
-    let store = app.store.as_ref();
+pub async fn status(from: StatusSources<'_>, sub: &Submission) -> AppResult<SubmissionStatus> {
+    let store = from.store;
     let trials = store.trials(sub.id).await?;
     let now = portal_store::now_millis();
     // Only a submission still queued or running has a wait, and only the wait needs the robots.
     let wait = if sub.is_active() {
         let robots = store.robots().await?;
-        let version = *app.results_changed.borrow();
-        let queue = app.queues.board(store, &sub.task, &sub.cell_class, version, now).await?;
-        super::queue::wait(&queue, sub, &robots, now, app.robot_stale_after_ms())
+        let queue = from.queues.board(store, &sub.task, &sub.cell_class, from.results_version, now).await?;
+        super::queue::wait(&queue, sub, &robots, now, from.stale_after_ms)
     } else {
         None
     };
@@ -61,5 +46,65 @@ pub async fn status(app: &crate::app::AppState, sub: &Submission) -> AppResult<S
     let results = crate::results::stats::results(&counted);
     let breakdown =
         crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
-    Ok(crate::views::submission_status(sub, trials, queue_position, estimated_start, results, breakdown))
+    Ok(submission_status(sub, trials, queue_position, estimated_start, results, breakdown))
+}
+
+/// A submission and its trials as the API's `SubmissionStatus`.
+fn submission_status(
+    sub: &portal_store::Submission,
+    trials: Vec<portal_store::Trial>,
+    queue_position: Option<i64>,
+    estimated_start: Option<i64>,
+    results: portal_protocol::api::Results,
+    breakdown: Vec<portal_protocol::api::FactorStats>,
+) -> portal_protocol::api::SubmissionStatus {
+    use portal_protocol::api::{SubmissionStatus, TrialStatus};
+    SubmissionStatus {
+        results,
+        breakdown,
+        offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {
+            (Some(mse), Some(episodes), Some(queries), Some(offline_metric_set)) => {
+                Some(portal_protocol::api::OfflineMetric { mse, offline_metric_set, episodes, queries })
+            }
+            _ => None,
+        },
+        id: sub.id,
+        task: sub.task.clone(),
+        cell_class: sub.cell_class.clone(),
+        name: sub.name.clone(),
+        method: sub.method.clone(),
+        representation: sub.representation.clone(),
+        anonymous: sub.anonymous,
+        visibility: sub.visibility,
+        withdrawn_at: sub.withdrawn_at,
+        state: sub.state.to_string(),
+        queue_position,
+        estimated_start,
+        inference_ms: sub.inference_ms,
+        created_at: sub.created_at,
+        started_at: sub.started_at,
+        finished_at: sub.finished_at,
+        trials: trials
+            .into_iter()
+            .map(|t| TrialStatus {
+                cause: t.cause(),
+                cause_detail: t.cause().map(|_| t.error.clone()),
+                id: t.id,
+                position: t.position,
+                state: t.state.to_string(),
+                split: t.split,
+                target: t.target,
+                material: t.material,
+                location: t.location,
+                seed: t.seed,
+                reward_g: t.reward_g,
+                success: t.success,
+                duration_ms: t.duration_ms,
+                inference_ms: t.inference_ms,
+                attempts: t.attempts,
+                video_url: t.video.is_some().then(|| format!("/api/v1/trials/{}/video", t.id)),
+                video: t.video.as_deref().and_then(|v| serde_json::from_str(v).ok()),
+            })
+            .collect(),
+    }
 }

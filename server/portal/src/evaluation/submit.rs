@@ -5,15 +5,17 @@
 //! run (`check` alone) answers the same errors and stores nothing either way.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use axum::extract::Multipart;
 use portal_policy::Manifest;
 use portal_protocol::{CellClass, EntryVisibility, Role, Task};
-use portal_store::{NewSubmission, Quota, Submission, User};
+use portal_store::{BlobStore, NewSubmission, Quota, QuotaUsage, Store, Submission, User};
 
-use crate::app::AppState;
+use super::sandbox::Sandbox;
+use super::uploads::UploadGate;
 use crate::error::{AppError, AppResult};
-use crate::spool::{self, TempFile};
+use crate::spool::{self, ScratchDir, TempFile};
 
 const MAX_FIELD_BYTES: usize = 16 * 1024;
 
@@ -91,16 +93,43 @@ impl Fields {
     }
 }
 
-pub fn quota_for(app: &AppState, user: &User) -> Option<Quota> {
-    (user.role != Role::Admin)
-        .then(|| Quota { per_day: app.config.submissions_per_day as i64, concurrent: app.config.concurrent_submissions as i64 })
+/// What receiving submissions uses: the store and blob store, this server's scratch
+/// directory, package checks and upload slots, and the limits.
+#[derive(Clone)]
+pub struct Submissions {
+    pub store: Arc<dyn Store>,
+    pub blobs: BlobStore,
+    pub scratch: Arc<ScratchDir>,
+    pub sandbox: Arc<Sandbox>,
+    pub uploads: Arc<UploadGate>,
+    pub limits: Limits,
 }
 
-/// The user's limits and their use now; `None` for admins, who have none.
-pub async fn quota_status(app: &AppState, user: &User) -> AppResult<Option<portal_protocol::api::QuotaStatus>> {
-    let Some(q) = quota_for(app, user) else { return Ok(None) };
-    let used = app.store.submission_usage(user.id, portal_store::now_millis()).await?;
-    Ok(Some(crate::views::quota_status(q, used)))
+/// A researcher's limits (admins have none) and the largest package.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub per_day: u32,
+    pub concurrent: u32,
+    pub max_package_bytes: u64,
+}
+
+impl Limits {
+    pub fn quota_for(&self, user: &User) -> Option<Quota> {
+        (user.role != Role::Admin).then_some(Quota { per_day: self.per_day as i64, concurrent: self.concurrent as i64 })
+    }
+}
+
+/// A quota and its use as the API shows it.
+fn quota_status(q: Quota, used: QuotaUsage) -> portal_protocol::api::QuotaStatus {
+    let remaining = (q.per_day - used.today).max(0);
+    portal_protocol::api::QuotaStatus {
+        per_day: q.per_day,
+        used_today: used.today,
+        remaining_today: remaining,
+        concurrent: q.concurrent,
+        active: used.active,
+        next_at: used.oldest_today.filter(|_| remaining == 0).map(|t| portal_protocol::time::format(t + portal_store::QUOTA_WINDOW_MS)),
+    }
 }
 
 /// Reads the multipart body: text fields, and the `package` file streamed to `dest`.
@@ -180,59 +209,68 @@ pub fn multipart(form: Result<Multipart, axum::extract::multipart::MultipartReje
     form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))
 }
 
-/// Receives an upload and runs every check a submission gets (fields, open board, the package
-/// in the stub environment), touching neither quota nor storage; within the user's upload
-/// rate and one of the server's upload slots (`uploads.rs`). `require_name` is false for a
-/// dry run, which may omit the submission's fields.
-pub async fn check(app: &AppState, user: &User, form: Multipart, require_name: bool) -> AppResult<Checked> {
-    let slot = app.uploads.admit(user.id)?;
-    let temp = TempFile::new(&app.scratch, "package");
-    let (fields, package) = receive(form, temp.path(), app.config.max_package_bytes).await?;
-    let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
-    // A browser form sent without a chosen file carries an empty `package` part.
-    if bytes == 0 {
-        return Err(AppError::Invalid("choose a package file (.tar or .tar.gz) to upload".into()));
+impl Submissions {
+    /// The user's limits and their use now; `None` for admins, who have none.
+    pub async fn quota_status(&self, user: &User) -> AppResult<Option<portal_protocol::api::QuotaStatus>> {
+        let Some(q) = self.limits.quota_for(user) else { return Ok(None) };
+        let used = self.store.submission_usage(user.id, portal_store::now_millis()).await?;
+        Ok(Some(quota_status(q, used)))
     }
-    let (task, cell_class, visibility, fields) = fields.checked(require_name)?;
-    // A closed board is refused before the package is checked: the answer is the same.
-    if !app.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
-        return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
-    }
-    let (manifest, latency_ms) = app.sandbox.check(temp.path(), task).await?;
-    Ok(Checked { temp, _slot: slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes })
-}
 
-/// The whole upload: receive, check, store, queue.
-pub async fn submit(app: &AppState, user: &User, form: Multipart) -> AppResult<Submission> {
-    let quota = quota_for(app, user);
-    let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes } =
-        check(app, user, form, true).await?;
-    let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
-    spool::store(&app.blobs, temp, &key).await?;
-    let new = NewSubmission {
-        user_id: user.id,
-        task: task.to_string(),
-        cell_class,
-        name: fields.name,
-        method: fields.method,
-        representation: fields.representation,
-        description: fields.description,
-        paper_url: fields.paper_url,
-        code_url: fields.code_url,
-        anonymous: fields.anonymous,
-        visibility,
-        baseline: None,
-        package_key: Some(key.clone()),
-        package_sha256: sha256,
-        package_bytes: bytes as i64,
-        manifest: serde_json::to_string(&manifest).expect("manifests serialise"),
-        inference_ms: Some(latency_ms),
-    };
-    match app.store.create_submission(new, quota, portal_store::now_millis()).await {
-        Ok(s) => Ok(s),
-        Err(e) => {
-            let _ = app.blobs.delete(&key).await;
-            Err(e.into())
+    /// Receives an upload and runs every check a submission gets (fields, open board, the package
+    /// in the stub environment), touching neither quota nor storage; within the user's upload
+    /// rate and one of the server's upload slots (`uploads.rs`). `require_name` is false for a
+    /// dry run, which may omit the submission's fields.
+    pub async fn check(&self, user: &User, form: Multipart, require_name: bool) -> AppResult<Checked> {
+        let slot = self.uploads.admit(user.id)?;
+        let temp = TempFile::new(&self.scratch, "package");
+        let (fields, package) = receive(form, temp.path(), self.limits.max_package_bytes).await?;
+        let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
+        // A browser form sent without a chosen file carries an empty `package` part.
+        if bytes == 0 {
+            return Err(AppError::Invalid("choose a package file (.tar or .tar.gz) to upload".into()));
+        }
+        let (task, cell_class, visibility, fields) = fields.checked(require_name)?;
+        // A closed board is refused before the package is checked: the answer is the same.
+        if !self.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
+            return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
+        }
+        let (manifest, latency_ms) = self.sandbox.check(temp.path(), task).await?;
+        Ok(Checked { temp, _slot: slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes })
+    }
+
+    /// The whole upload: receive, check, store, queue.
+    pub async fn submit(&self, user: &User, form: Multipart) -> AppResult<Submission> {
+        let quota = self.limits.quota_for(user);
+        let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes } =
+            self.check(user, form, true).await?;
+        let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
+        spool::store(&self.blobs, temp, &key).await?;
+        let new = NewSubmission {
+            user_id: user.id,
+            task: task.to_string(),
+            cell_class,
+            name: fields.name,
+            method: fields.method,
+            representation: fields.representation,
+            description: fields.description,
+            paper_url: fields.paper_url,
+            code_url: fields.code_url,
+            anonymous: fields.anonymous,
+            visibility,
+            baseline: None,
+            package_key: Some(key.clone()),
+            package_sha256: sha256,
+            package_bytes: bytes as i64,
+            manifest: serde_json::to_string(&manifest).expect("manifests serialise"),
+            inference_ms: Some(latency_ms),
+        };
+        match self.store.create_submission(new, quota, portal_store::now_millis()).await {
+            Ok(s) => Ok(s),
+            Err(e) => {
+                let _ = self.blobs.delete(&key).await;
+                Err(e.into())
+            }
         }
     }
 }

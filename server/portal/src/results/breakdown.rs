@@ -84,8 +84,8 @@ pub async fn compare(store: &dyn Store, viewer: Option<&User>, a: i64, b: i64) -
     if a == b {
         return Err(AppError::Invalid("choose two different entries to compare".into()));
     }
-    let sa = crate::evaluation::status::visible(store, viewer, a).await?;
-    let sb = crate::evaluation::status::visible(store, viewer, b).await?;
+    let sa = crate::visibility::submission(store, viewer, a).await?;
+    let sb = crate::visibility::submission(store, viewer, b).await?;
     if (sa.task.as_str(), &sa.cell_class) != (sb.task.as_str(), &sb.cell_class) {
         return Err(AppError::Invalid(format!(
             "entry {a} is on the {} board of {} and entry {b} on the {} board of {}: only entries of one board ran the same conditions on the same cells",

@@ -72,7 +72,7 @@ pub fn row(r: &LeaderboardRow) -> String {
         r.baseline.to_string(),
         text(r.baseline_policy.as_deref().unwrap_or("")),
         // UTC, ISO 8601, as JSON elsewhere gives times and spreadsheets read them.
-        crate::views::iso_time(r.finished_at),
+        portal_protocol::time::format(r.finished_at),
         num(r.offline_mse),
         text(r.offline_metric_set.as_deref().unwrap_or("")),
     ];

@@ -40,8 +40,8 @@ impl Entry {
     /// Whether `viewer` may open the entry's submission page (trial rewards and videos).
     pub fn visible_to(&self, viewer: Option<&portal_store::User>) -> bool {
         // Every entry of a board is finished.
-        let public = super::shown_publicly(self.row.baseline, self.row.visibility, self.row.withdrawn_at, true);
-        super::may_view(viewer, self.user_id, public)
+        let public = crate::visibility::shown_publicly(self.row.baseline, self.row.visibility, self.row.withdrawn_at, true);
+        crate::visibility::may_view(viewer, self.user_id, public)
     }
 
     /// The rank as the table writes it: `3`, or `3=` when the entry cannot be told apart from

@@ -12,10 +12,10 @@
 use portal_policy::{Act, ActionMode};
 use portal_recording::series::newest;
 use portal_recording::{CompressedImage, JointCommand, JointState, Reader, Topic};
-use portal_store::Submission;
+use portal_store::{BlobStore, Store, Submission};
 
-use crate::app::AppState;
-use crate::spool::{self, TempFile};
+use crate::evaluation::sandbox::Sandbox;
+use crate::spool::{self, ScratchDir, TempFile};
 
 /// At most this many queries per demonstration keep the cost bounded.
 pub const MAX_QUERIES_PER_EPISODE: usize = 20;
@@ -84,66 +84,100 @@ pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Resu
     Ok((sse, values, queries))
 }
 
-/// Measures a submission's policy on its task's current validation set and stores the
-/// result with the set's label. Nothing is stored when the task has no frozen set yet or the
-/// policy has no package. The package and each recording stream to temporary files (the
-/// recordings one at a time, each checked against the SHA-256 frozen with the set), so memory
-/// holds at most one recording, whatever the size of the catalogue. The policy runs in its
-/// own limited process (`Sandbox::runner`), one measurement at a time per server.
-pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<f64>> {
-    let Some(key) = sub.package_key.clone() else { return Ok(None) };
-    let Some(set) = app.store.validation_set(&sub.task).await? else { return Ok(None) };
-    let _turn = app.sandbox.measuring().await;
-    let too_large = || crate::error::AppError::PayloadTooLarge("too large".into());
-    let package = TempFile::new(&app.scratch, "offline-package");
-    let (_, stream) = app.blobs.get_stream(&key).await?;
-    spool::write_hashed(package.path(), stream, app.config.max_package_bytes, too_large).await?;
-    let runner = app.sandbox.runner(cpu_budget_secs(app.config.validation_cpu_secs, app.config.max_inference_ms, set.episodes.len()));
-    let path = package.path().to_owned();
-    let mut policy = match tokio::task::spawn_blocking(move || runner.start(&path)).await? {
-        Ok(p) => p,
-        Err(why) => {
-            tracing::warn!(submission = sub.id, %why, "the offline metric could not load the policy");
-            return Ok(None);
-        }
-    };
-    let (mut sse, mut values, mut queries, mut episodes) = (0.0, 0u64, 0u64, 0i64);
-    for (episode_id, sha256) in &set.episodes {
-        let Some(e) = app.store.episode(episode_id).await? else { anyhow::bail!("validation episode {episode_id} is gone") };
-        let file = TempFile::new(&app.scratch, "offline-demo");
-        let (_, stream) = app.blobs.get_stream(&e.blob_key).await?;
-        let (actual, _) = spool::write_hashed(file.path(), stream, app.config.max_episode_bytes, too_large).await?;
-        if &actual != sha256 {
-            anyhow::bail!("validation episode {episode_id} no longer matches the SHA-256 frozen with {}", set.label());
-        }
-        let path = file.path().to_owned();
-        let (back, one) = tokio::task::spawn_blocking(move || {
-            let one = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|bytes| {
-                let demo = read_demo(&bytes, &policy.manifest().observation.image.camera)?;
-                demo_error(&mut policy, &demo, MAX_QUERIES_PER_EPISODE)
-            });
-            (policy, one)
-        })
-        .await?;
-        policy = back;
-        match one {
-            Ok((s, v, q)) => {
-                episodes += i64::from(q > 0);
-                (sse, values, queries) = (sse + s, values + v, queries + q);
-            }
+/// What measuring uses: the store, the blob store with the packages and recordings, this
+/// server's scratch directory, the policy sandbox, and the limits of a measurement.
+#[derive(Clone)]
+pub struct Offline {
+    pub store: std::sync::Arc<dyn Store>,
+    pub blobs: BlobStore,
+    pub scratch: std::sync::Arc<ScratchDir>,
+    pub sandbox: std::sync::Arc<Sandbox>,
+    pub limits: Limits,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub max_package_bytes: u64,
+    pub max_episode_bytes: u64,
+    /// CPU seconds a package check may use; a measurement gets that and more per query.
+    pub check_cpu_secs: u64,
+    pub max_inference_ms: u64,
+}
+
+impl Offline {
+    /// Measures a submission's policy on its task's current validation set and stores the
+    /// result with the set's label. Nothing is stored when the task has no frozen set yet or the
+    /// policy has no package. The package and each recording stream to temporary files (the
+    /// recordings one at a time, each checked against the SHA-256 frozen with the set), so memory
+    /// holds at most one recording, whatever the size of the catalogue. The policy runs in its
+    /// own limited process (`Sandbox::runner`), one measurement at a time per server.
+    pub async fn measure(&self, sub: &Submission) -> anyhow::Result<Option<f64>> {
+        let Some(key) = sub.package_key.clone() else { return Ok(None) };
+        let Some(set) = self.store.validation_set(&sub.task).await? else { return Ok(None) };
+        let _turn = self.sandbox.measuring().await;
+        let too_large = || crate::error::AppError::PayloadTooLarge("too large".into());
+        let package = TempFile::new(&self.scratch, "offline-package");
+        let (_, stream) = self.blobs.get_stream(&key).await?;
+        spool::write_hashed(package.path(), stream, self.limits.max_package_bytes, too_large).await?;
+        let runner = self.sandbox.runner(cpu_budget_secs(self.limits.check_cpu_secs, self.limits.max_inference_ms, set.episodes.len()));
+        let path = package.path().to_owned();
+        let mut policy = match tokio::task::spawn_blocking(move || runner.start(&path)).await? {
+            Ok(p) => p,
             Err(why) => {
-                tracing::warn!(submission = sub.id, %why, "the offline metric could not be measured");
+                tracing::warn!(submission = sub.id, %why, "the offline metric could not load the policy");
                 return Ok(None);
             }
+        };
+        let (mut sse, mut values, mut queries, mut episodes) = (0.0, 0u64, 0u64, 0i64);
+        for (episode_id, sha256) in &set.episodes {
+            let Some(e) = self.store.episode(episode_id).await? else { anyhow::bail!("validation episode {episode_id} is gone") };
+            let file = TempFile::new(&self.scratch, "offline-demo");
+            let (_, stream) = self.blobs.get_stream(&e.blob_key).await?;
+            let (actual, _) = spool::write_hashed(file.path(), stream, self.limits.max_episode_bytes, too_large).await?;
+            if &actual != sha256 {
+                anyhow::bail!("validation episode {episode_id} no longer matches the SHA-256 frozen with {}", set.label());
+            }
+            let path = file.path().to_owned();
+            let (back, one) = tokio::task::spawn_blocking(move || {
+                let one = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|bytes| {
+                    let demo = read_demo(&bytes, &policy.manifest().observation.image.camera)?;
+                    demo_error(&mut policy, &demo, MAX_QUERIES_PER_EPISODE)
+                });
+                (policy, one)
+            })
+            .await?;
+            policy = back;
+            match one {
+                Ok((s, v, q)) => {
+                    episodes += i64::from(q > 0);
+                    (sse, values, queries) = (sse + s, values + v, queries + q);
+                }
+                Err(why) => {
+                    tracing::warn!(submission = sub.id, %why, "the offline metric could not be measured");
+                    return Ok(None);
+                }
+            }
         }
+        if values == 0 {
+            tracing::warn!(submission = sub.id, "the validation set gave nothing to compare");
+            return Ok(None);
+        }
+        let mse = sse / values as f64;
+        self.store.set_offline_metric(sub.id, &set.label(), Some(mse), episodes, queries as i64).await?;
+        Ok(Some(mse))
     }
-    if values == 0 {
-        tracing::warn!(submission = sub.id, "the validation set gave nothing to compare");
-        return Ok(None);
+
+    /// Runs [`measure`] in the background (it reads recordings and runs the policy).
+    pub fn spawn(&self, sub: &Submission) {
+        let (offline, sub) = (self.clone(), sub.clone());
+        tokio::spawn(async move {
+            match offline.measure(&sub).await {
+                Ok(Some(mse)) => tracing::info!(submission = sub.id, mse, "offline action error measured"),
+                Ok(None) => {}
+                Err(e) => tracing::warn!(submission = sub.id, error = %e, "measuring the offline metric failed"),
+            }
+        });
     }
-    let mse = sse / values as f64;
-    app.store.set_offline_metric(sub.id, &set.label(), Some(mse), episodes, queries as i64).await?;
-    Ok(Some(mse))
 }
 
 /// CPU time a measurement's policy process may use: a package check's, plus twice the
@@ -151,18 +185,6 @@ pub async fn measure(app: &AppState, sub: &Submission) -> anyhow::Result<Option<
 fn cpu_budget_secs(check_secs: u64, max_inference_ms: u64, episodes: usize) -> u64 {
     let queries = (episodes * MAX_QUERIES_PER_EPISODE) as u64;
     check_secs + (queries * max_inference_ms * 2).div_ceil(1000)
-}
-
-/// Runs [`measure`] in the background (it reads recordings and runs the policy).
-pub fn spawn(app: &AppState, sub: &Submission) {
-    let (app, sub) = (app.clone(), sub.clone());
-    tokio::spawn(async move {
-        match measure(&app, &sub).await {
-            Ok(Some(mse)) => tracing::info!(submission = sub.id, mse, "offline action error measured"),
-            Ok(None) => {}
-            Err(e) => tracing::warn!(submission = sub.id, error = %e, "measuring the offline metric failed"),
-        }
-    });
 }
 
 #[cfg(test)]

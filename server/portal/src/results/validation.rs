@@ -8,16 +8,17 @@ use std::time::Duration;
 
 use portal_protocol::Task;
 
-use crate::app::AppState;
+use super::offline::Offline;
 
 const ROUND: Duration = Duration::from_secs(5);
 /// Submissions re-measured per round, so one round never runs for long.
 const MEASURE_PER_ROUND: i64 = 20;
 
-pub async fn run(app: AppState) {
+/// Measures, round after round, what is not yet measured on its task's current set.
+pub async fn run(offline: Offline) {
     loop {
         for task in Task::ALL {
-            if let Err(e) = step(&app, task).await {
+            if let Err(e) = step(&offline, task).await {
                 tracing::warn!(%task, error = %e, "measuring the offline metric failed");
             }
         }
@@ -25,13 +26,14 @@ pub async fn run(app: AppState) {
     }
 }
 
-async fn step(app: &AppState, task: Task) -> anyhow::Result<()> {
-    let Some(set) = app.store.validation_set(task.as_str()).await? else { return Ok(()) };
-    for sub in app.store.submissions_to_measure(task.as_str(), &set.label(), MEASURE_PER_ROUND).await? {
-        match super::offline::measure(app, &sub).await {
+async fn step(offline: &Offline, task: Task) -> anyhow::Result<()> {
+    let store = offline.store.as_ref();
+    let Some(set) = store.validation_set(task.as_str()).await? else { return Ok(()) };
+    for sub in store.submissions_to_measure(task.as_str(), &set.label(), MEASURE_PER_ROUND).await? {
+        match offline.measure(&sub).await {
             Ok(Some(mse)) => tracing::info!(submission = sub.id, set = %set.label(), mse, "offline action error measured"),
             // Unmeasurable (a broken package): marked so it is not tried every round.
-            Ok(None) => app.store.set_offline_metric(sub.id, &set.label(), None, 0, 0).await?,
+            Ok(None) => store.set_offline_metric(sub.id, &set.label(), None, 0, 0).await?,
             Err(e) => tracing::warn!(submission = sub.id, error = %e, "measuring the offline metric failed"),
         }
     }

@@ -5,9 +5,9 @@ use portal_web::pages::{AccountPage, FormErrors, OneTimeSecret};
 use portal_web::{FlashKind, fmt_time};
 use serde::Deserialize;
 
+use super::CurrentUser;
 use crate::accounts;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::{RequestContext, redirect_with_flash};
 use crate::error::{AppError, AppResult};
 use crate::extract::{PageForm, PathParams};

@@ -6,8 +6,8 @@ use portal_web::FlashKind;
 use portal_web::pages::{AdminAuditPage, AdminHomePage, AdminUsersPage};
 use serde::Deserialize;
 
+use super::CurrentUser;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::{RequestContext, redirect_with_flash};
 use crate::error::{AppError, AppResult};
 use crate::extract::{PageForm, PathParams};
@@ -25,14 +25,15 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
     let alerts = robots
         .iter()
         .filter(|r| r.hold() == Some(portal_store::Hold::Quarantined))
-        .map(|r| views::robot_row(r, now, app.robot_stale_after_ms()))
+        .map(|r| views::robot_row(r, now, app.config.robot_stale_after_ms()))
         .collect();
     let queue = store.queue_overview(day_ago).await?;
     let checks: std::collections::HashMap<i64, portal_store::RobotEvent> =
         store.last_self_checks().await?.into_iter().map(|e| (e.robot_id, e)).collect();
     let names: std::collections::HashMap<i64, &str> = robots.iter().map(|r| (r.id, r.name.as_str())).collect();
     let emails: std::collections::HashMap<i64, &str> = users.iter().map(|u| (u.id, u.email.as_str())).collect();
-    let rows: Vec<portal_web::pages::RobotRow> = robots.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect();
+    let rows: Vec<portal_web::pages::RobotRow> =
+        robots.iter().map(|r| views::robot_row(r, now, app.config.robot_stale_after_ms())).collect();
     let mut by_status: Vec<(String, usize)> = Vec::new();
     for r in &rows {
         match by_status.iter_mut().find(|(s, _)| *s == r.status) {
@@ -192,8 +193,16 @@ pub async fn open_board(
     CurrentUser(me): CurrentUser,
     PageForm(form): PageForm<OpenBoardForm>,
 ) -> AppResult<Response> {
-    let (board, baselines) =
-        crate::evaluation::boards::open(&app, AuditActor::user(me.id), &form.task, &form.cell_class, form.baselines.is_some()).await?;
+    let (board, baselines) = crate::evaluation::boards::open(
+        app.store.as_ref(),
+        &app.leaderboards,
+        &app.signals,
+        AuditActor::user(me.id),
+        &form.task,
+        &form.cell_class,
+        form.baselines.is_some(),
+    )
+    .await?;
     let extra = if baselines > 0 { format!(" {baselines} baselines submitted.") } else { String::new() };
     Ok(redirect_with_flash(
         "/admin/boards",

@@ -11,9 +11,9 @@ use portal_store::AuditActor;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
+use super::CurrentUser;
 use crate::accounts;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, PathParams};
 use crate::views;
@@ -58,7 +58,7 @@ pub async fn openapi() -> impl IntoResponse {
 #[utoipa::path(get, path = "/api/v1/me", tag = "account",
     responses((status = 200, body = Me), (status = 401, body = ErrorBody)))]
 pub async fn me(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<Me>> {
-    let quota = crate::evaluation::submit::quota_status(&app, &user).await?;
+    let quota = app.submissions().quota_status(&user).await?;
     Ok(Json(views::me(&user, quota)))
 }
 
@@ -75,7 +75,7 @@ pub async fn update_me(
         let name = accounts::clean_display_name(&name).map_err(AppError::Invalid)?;
         user = app.store.set_display_name(user.id, &name).await?;
     }
-    let quota = crate::evaluation::submit::quota_status(&app, &user).await?;
+    let quota = app.submissions().quota_status(&user).await?;
     Ok(Json(views::me(&user, quota)))
 }
 
@@ -150,5 +150,5 @@ pub async fn admin_update_user(
 pub async fn robots(State(app): State<AppState>) -> AppResult<Json<Vec<RobotInfo>>> {
     let now = portal_store::now_millis();
     let rows = app.store.robots().await?;
-    Ok(Json(rows.iter().map(|r| views::robot_info(r, now, app.robot_stale_after_ms())).collect()))
+    Ok(Json(rows.iter().map(|r| views::robot_info(r, now, app.config.robot_stale_after_ms())).collect()))
 }

@@ -84,7 +84,7 @@ pub async fn login(
     let secret = accounts::start_session(app.store.as_ref(), &user, app.config.session_ttl_secs).await?;
     tracing::info!(user_id = user.id, "logged in");
     let mut res = redirect_with_flash(&next, FlashKind::Success, &format!("Welcome back, {}.", user.display_name));
-    append_cookie(&mut res, &session_cookie(&app, secret));
+    append_cookie(&mut res, &session_cookie(app.config.session_ttl_secs, secret));
     Ok(res)
 }
 
@@ -131,7 +131,7 @@ pub async fn signup(
             let secret = accounts::start_session(app.store.as_ref(), &user, app.config.session_ttl_secs).await?;
             let mut res =
                 redirect_with_flash("/account", FlashKind::Success, &format!("Welcome, {}! Your account is ready.", user.display_name));
-            append_cookie(&mut res, &session_cookie(&app, secret));
+            append_cookie(&mut res, &session_cookie(app.config.session_ttl_secs, secret));
             Ok(res)
         }
         Err(SignUpError::Invalid(errors)) => Ok((

@@ -13,8 +13,8 @@ use portal_web::FlashKind;
 use portal_web::datasets::{AdminDatasetsPage, CardSection, DatasetsPage, FileRow, ReleaseFormValues, ReleasePage, StarterRow};
 use portal_web::pages::FormErrors;
 
+use super::CurrentUser;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::{RequestContext, redirect_with_flash};
 use crate::error::{AppError, AppResult};
 use crate::extract::{ApiJson, PathParams};
@@ -34,7 +34,7 @@ pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult
     let admin = is_admin(&ctx);
     let all = app.store.releases(admin).await?;
     let (published, others): (Vec<&Release>, Vec<&Release>) = all.iter().partition(|r| r.state == ReleaseState::Published);
-    let starter = app.starter.get().unwrap_or_default();
+    let starter = app.starter_progress.get().unwrap_or_default();
     Ok(DatasetsPage {
         layout: ctx.layout("Datasets"),
         releases: published.into_iter().map(views::release_row).collect(),
@@ -194,7 +194,7 @@ pub async fn api_create(
     CurrentUser(me): CurrentUser,
     ApiJson(new): ApiJson<NewRelease>,
 ) -> AppResult<Response> {
-    let r = datasets::start(&app, Some(&me), new).await?;
+    let r = datasets::start(&app.builder(), Some(&me), new).await?;
     let mut res = (StatusCode::ACCEPTED, Json(views::release_info(&r))).into_response();
     res.headers_mut()
         .insert(header::LOCATION, HeaderValue::from_str(&format!("/api/v1/datasets/{}/{}", r.name, r.version)).expect("ascii"));
@@ -328,7 +328,7 @@ pub async fn admin_create(
 ) -> AppResult<Response> {
     let form = parse_form(&body);
     let outcome = match to_request(&form) {
-        Ok(new) => datasets::start(&app, Some(&me), new).await.map_err(|e| (e.status(), e.to_string())),
+        Ok(new) => datasets::start(&app.builder(), Some(&me), new).await.map_err(|e| (e.status(), e.to_string())),
         Err(why) => Err((StatusCode::UNPROCESSABLE_ENTITY, why)),
     };
     match outcome {

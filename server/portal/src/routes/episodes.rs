@@ -16,7 +16,7 @@ use crate::context::{RequestContext, redirect_with_flash};
 use crate::datasets::catalogue;
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
-use crate::workers::Command;
+use crate::workers::WorkerCommand;
 use crate::{episodes, views};
 
 /// Upload of one episode recording by the robot that made it.
@@ -42,7 +42,7 @@ pub async fn upload(
     let announced = headers.get(SHA256_HEADER).and_then(|v| v.to_str().ok());
     let (id, sha) = episodes::parse_upload_names(&id, announced)?;
     let length = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse().ok());
-    match episodes::ingest(&app, &robot, &id, &sha, length, body).await {
+    match episodes::ingest(app.ingest(), &robot, &id, &sha, length, body).await {
         Ok((receipt, created)) => {
             tracing::info!(robot_id = robot.id, episode = %receipt.id, bytes = receipt.bytes, created, "episode uploaded");
             let status = if created { StatusCode::CREATED } else { StatusCode::OK };
@@ -70,15 +70,15 @@ pub async fn list(
 #[utoipa::path(get, path = "/api/v1/episodes/{id}", tag = "episodes",
     responses((status = 200, body = EpisodeInfo), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<String>) -> AppResult<Json<EpisodeInfo>> {
-    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
-    Ok(Json(views::episode_info(&e)))
+    let e = crate::visibility::episode(app.store.as_ref(), ctx.user(), &id).await?;
+    Ok(Json(catalogue::episode_info(&e)))
 }
 
 /// The MCAP master copy, streamed from the blob store.
 #[utoipa::path(get, path = "/api/v1/episodes/{id}/recording", tag = "episodes",
     responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn recording(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<String>) -> AppResult<Response> {
-    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
+    let e = crate::visibility::episode(app.store.as_ref(), ctx.user(), &id).await?;
     let mut res = crate::spool::attachment(&app.blobs, &e.blob_key, "application/octet-stream", &format!("episode-{}.mcap", e.id)).await?;
     res.headers_mut().insert(SHA256_HEADER, HeaderValue::from_str(&e.sha256).expect("hex is header-safe"));
     Ok(res)
@@ -93,7 +93,7 @@ pub async fn video(
     PathParams(id): PathParams<String>,
     headers: HeaderMap,
 ) -> AppResult<Response> {
-    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
+    let e = crate::visibility::episode(app.store.as_ref(), ctx.user(), &id).await?;
     let key = e.recording.video_key.ok_or_else(|| AppError::not_found("video"))?;
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
     crate::spool::ranged(&app.blobs, &key, range, "video/mp4", "private, max-age=3600", &format!("episode-{id}.mp4")).await
@@ -103,12 +103,12 @@ pub async fn video(
 #[utoipa::path(delete, path = "/api/v1/episodes/{id}", tag = "episodes",
     responses((status = 204), (status = 404, body = portal_protocol::api::ErrorBody), (status = 409, body = portal_protocol::api::ErrorBody, description = "an evaluation trial or a validation set uses it")))]
 pub async fn delete(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<StatusCode> {
-    episodes::delete(&app, &id).await?;
+    episodes::delete(app.store.as_ref(), &app.blobs, &id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 pub async fn delete_form(State(app): State<AppState>, PathParams(id): PathParams<String>) -> AppResult<Response> {
-    Ok(match episodes::delete(&app, &id).await {
+    Ok(match episodes::delete(app.store.as_ref(), &app.blobs, &id).await {
         Ok(()) => redirect_with_flash("/episodes", FlashKind::Info, &format!("Episode {id} was removed from the catalogue.")),
         Err(e @ AppError::Conflict(_)) => redirect_with_flash(&format!("/episodes/{id}"), FlashKind::Error, &e.to_string()),
         Err(e) => return Err(e),
@@ -158,7 +158,7 @@ pub async fn episode_page(
     ctx: RequestContext,
     PathParams(id): PathParams<String>,
 ) -> AppResult<EpisodePageView> {
-    let e = catalogue::visible(app.store.as_ref(), ctx.user(), &id).await?;
+    let e = crate::visibility::episode(app.store.as_ref(), ctx.user(), &id).await?;
     let robot = app.store.robot(e.robot_id).await?.map(|r| r.name).unwrap_or_default();
     let metadata: std::collections::BTreeMap<String, String> = serde_json::from_str(&e.metadata).unwrap_or_default();
     Ok(EpisodePageView {
@@ -184,7 +184,7 @@ pub async fn request_demo(State(app): State<AppState>, PathParams(id): PathParam
     let conditions = episodes::demo::training_conditions(task, seed);
     let said = format!("{} · {} · {} · seed {seed}", conditions.target, conditions.material, conditions.location);
     let msg = ServerMessage::RecordEpisode { request_id: portal_store::now_millis() as u64, controller: Controller::Expert, conditions };
-    if app.workers.send(id, Command::Send(msg)) {
+    if app.workers.send(id, WorkerCommand::Send(msg)) {
         Ok(redirect_with_flash(
             &to,
             FlashKind::Info,

@@ -2,6 +2,7 @@
 //! table, and the route × role matrix test reads it, so a route cannot exist without a
 //! declared access level, nor be added without the test noticing.
 
+pub mod access;
 mod account;
 mod admin;
 mod api;
@@ -17,18 +18,24 @@ pub(crate) mod submissions;
 mod teleop;
 
 use std::any::Any;
+use std::time::Duration;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
-use axum::http::Method;
-use axum::middleware::from_fn_with_state;
+use axum::http::{HeaderName, HeaderValue, Method, Request, header};
+use axum::middleware::{from_fn, from_fn_with_state};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, delete, get, patch, post, put};
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::set_header::SetResponseHeaderLayer;
+use tower_http::trace::TraceLayer;
 
+pub use access::{Access, CurrentUser};
 pub use api::ApiDoc;
 
 use crate::app::AppState;
-use crate::auth::Access;
+use crate::context;
 use crate::error::AppError;
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -50,7 +57,7 @@ impl RouteTable {
 
     fn add(mut self, method: Method, path: &'static str, access: Access, handler: MethodRouter<AppState>) -> Self {
         self.specs.push(RouteSpec { method, path, access });
-        let guarded = handler.route_layer(from_fn_with_state(access, crate::auth::access::require));
+        let guarded = handler.route_layer(from_fn_with_state(access, access::require));
         self.router = self.router.route(path, guarded);
         self
     }
@@ -190,4 +197,60 @@ pub fn panic_response(panic: Box<dyn Any + Send + 'static>) -> Response {
     let detail =
         panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
     AppError::Internal(anyhow::anyhow!("handler panicked: {detail}")).into_response()
+}
+
+/// Largest request body accepted by default (routes that take uploads raise their own limit).
+pub const DEFAULT_BODY_LIMIT: usize = 1024 * 1024;
+
+const CSP: &str = "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; \
+                   connect-src 'self'; media-src 'self'; object-src 'none'; frame-ancestors 'none'; \
+                   base-uri 'none'; form-action 'self'";
+
+/// The whole application: the route table behind its middleware stack.
+pub fn router(state: AppState) -> Router {
+    let request_id = HeaderName::from_static("x-request-id");
+    let security_headers = [
+        (header::CONTENT_SECURITY_POLICY, CSP),
+        (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+        (header::X_FRAME_OPTIONS, "DENY"),
+        (header::REFERRER_POLICY, "same-origin"),
+    ];
+    let mut router = table()
+        .into_router()
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        // Request order: read gate → identify → flash → error pages → CSRF → handler (outer
+        // layers last).
+        .layer(from_fn(context::csrf))
+        .layer(from_fn(context::error_pages))
+        .layer(from_fn(context::flash))
+        .layer(from_fn_with_state(context::Identify::new(state.store.clone(), &state.config), context::identify))
+        .layer(from_fn_with_state(state.read_slots.clone(), crate::read_gate::gate))
+        .layer(from_fn_with_state(state.metrics.clone(), crate::metrics::track))
+        .layer(DefaultBodyLimit::max(DEFAULT_BODY_LIMIT))
+        .layer(CatchPanicLayer::custom(panic_response));
+    for (name, value) in security_headers {
+        router = router.layer(SetResponseHeaderLayer::if_not_present(name, HeaderValue::from_static(value)));
+    }
+    if state.config.secure_cookies() {
+        // Served over https: browsers that saw it once never fall back to plain http.
+        router = router.layer(SetResponseHeaderLayer::if_not_present(
+            header::STRICT_TRANSPORT_SECURITY,
+            HeaderValue::from_static("max-age=31536000; includeSubDomains"),
+        ));
+    }
+    router
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(|req: &Request<_>| {
+                    let id = req.headers().get("x-request-id").and_then(|v| v.to_str().ok()).unwrap_or("-");
+                    tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
+                })
+                .on_response(|res: &axum::http::Response<_>, latency: Duration, _span: &tracing::Span| {
+                    tracing::info!(status = res.status().as_u16(), latency_ms = latency.as_millis() as u64, "response");
+                }),
+        )
+        .layer(PropagateRequestIdLayer::new(request_id.clone()))
+        .layer(SetRequestIdLayer::new(request_id, MakeRequestUuid))
+        .with_state(state)
 }

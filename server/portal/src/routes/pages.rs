@@ -43,13 +43,13 @@ pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult
         .await?
         .iter()
         .map(|r| {
-            let row = crate::views::robot_row(r, now, app.robot_stale_after_ms());
+            let row = crate::views::robot_row(r, now, app.config.robot_stale_after_ms());
             RobotSummary { name: row.name, kind: row.kind.into(), tasks: row.tasks, status: row.status }
         })
         .collect();
     let latest_release =
         app.store.releases(false).await?.into_iter().next().map(|r| (format!("{} {}", r.name, r.version), crate::views::release_href(&r)));
-    let starter = app.starter.get().map(|p| p.iter().fold((0, 0), |(d, w), (_, done, wanted)| (d + done, w + wanted)));
+    let starter = app.starter_progress.get().map(|p| p.iter().fold((0, 0), |(d, w), (_, done, wanted)| (d + done, w + wanted)));
     Ok(HomePage { layout: ctx.layout("Home"), tasks, robots, latest_release, starter })
 }
 

@@ -358,7 +358,7 @@ pub async fn video(
     let not_found = || AppError::not_found("video");
     let trial = app.store.trial(id).await?.ok_or_else(not_found)?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(not_found)?;
-    if !crate::evaluation::status::may_view(ctx.user(), &sub) {
+    if !crate::visibility::may_view_submission(ctx.user(), &sub) {
         return Err(not_found());
     }
     let episode = match &trial.episode_id {
@@ -378,9 +378,9 @@ pub async fn video(
     params(("id" = i64, Path, description = "submission id")),
     responses((status = 200, content_type = "text/event-stream", description = "`status` events carrying SubmissionStatus JSON"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
-    let sub = crate::evaluation::status::visible(app.store.as_ref(), ctx.user(), id).await?;
-    let first = crate::evaluation::status::status(&app, &sub).await?;
-    let changes = app.results_changed.subscribe();
+    let sub = crate::visibility::submission(app.store.as_ref(), ctx.user(), id).await?;
+    let first = crate::evaluation::status::status(app.status_sources(), &sub).await?;
+    let changes = app.signals.watch_results();
     struct S {
         app: AppState,
         id: i64,
@@ -404,7 +404,7 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
             // positions moving).
             let _ = tokio::time::timeout(Duration::from_secs(3), s.changes.changed()).await;
             let Ok(Some(sub)) = s.app.store.submission(s.id).await else { return None };
-            let Ok(status) = crate::evaluation::status::status(&s.app, &sub).await else {
+            let Ok(status) = crate::evaluation::status::status(s.app.status_sources(), &sub).await else {
                 continue;
             };
             let json = serde_json::to_string(&status).expect("status serialises");

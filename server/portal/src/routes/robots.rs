@@ -9,12 +9,12 @@ use portal_store::{AuditActor, Hold, RobotMode, now_millis};
 use portal_web::FlashKind;
 use portal_web::pages::{AdminRobotPage, AdminRobotsPage, FormErrors, OneTimeSecret, RobotsPage, TaskChoice};
 
+use super::CurrentUser;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::{RequestContext, redirect_with_flash};
 use crate::error::{AppError, AppResult};
 use crate::extract::PathParams;
-use crate::workers::Command;
+use crate::workers::WorkerCommand;
 use crate::{robots, views};
 
 pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult<RobotsPage> {
@@ -22,7 +22,7 @@ pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult
     let rows = app.store.robots().await?;
     Ok(RobotsPage {
         layout: ctx.layout("Robots"),
-        robots: rows.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect(),
+        robots: rows.iter().map(|r| views::robot_row(r, now, app.config.robot_stale_after_ms())).collect(),
     })
 }
 
@@ -65,7 +65,7 @@ async fn admin_list(
     let rows = app.store.robots().await?;
     Ok(AdminRobotsPage {
         layout: ctx.layout("Robot cells"),
-        robots: rows.iter().map(|r| views::robot_row(r, now, app.robot_stale_after_ms())).collect(),
+        robots: rows.iter().map(|r| views::robot_row(r, now, app.config.robot_stale_after_ms())).collect(),
         secret_once,
         tasks: Task::ALL.iter().map(|t| TaskChoice { name: t.as_str(), checked: form.tasks.iter().any(|x| x == t.as_str()) }).collect(),
         name: form.name,
@@ -158,7 +158,7 @@ async fn detail(
         app.store.trials_of_episodes(&ids).await?.into_iter().map(|(episode, _, submission)| (episode, submission)).collect();
     Ok(AdminRobotPage {
         layout: ctx.layout(format!("Robot {}", robot.name)),
-        robot: views::robot_row(&robot, now_millis(), app.robot_stale_after_ms()),
+        robot: views::robot_row(&robot, now_millis(), app.config.robot_stale_after_ms()),
         last_self_check,
         events: events.iter().map(views::event_row).collect(),
         episodes_first_href: q.episodes_after.is_some().then(|| format!("/admin/robots/{id}#episodes")),
@@ -191,7 +191,7 @@ pub async fn rotate_token(
     PathParams(id): PathParams<i64>,
 ) -> AppResult<Response> {
     let (robot, secret) = robots::rotate_token(app.store.as_ref(), AuditActor::user(me.id), id).await?;
-    app.workers.send(id, Command::Close(worker::close::REVOKED, "the robot token was revoked".into()));
+    app.workers.send(id, WorkerCommand::Close(worker::close::REVOKED, "the robot token was revoked".into()));
     let issued = OneTimeSecret::robot_token(&robot.name, secret);
     Ok(no_store(detail(&app, &ctx, id, Some(issued), RobotPageQuery::default()).await?))
 }
@@ -242,7 +242,7 @@ pub async fn set_mode(
         .parse()
         .map_err(|_| AppError::Invalid(format!("unknown mode {:.20}; expected evaluation, teleop or maintenance", form.mode)))?;
     let to = format!("/admin/robots/{id}");
-    match crate::teleop::set_mode(&app, &me, id, mode).await {
+    match app.teleop().set_mode(&me, id, mode).await {
         Ok(robot) => Ok(redirect_with_flash(&to, FlashKind::Success, &format!("{} is in {mode} mode.", robot.name))),
         Err(e @ AppError::Conflict(_)) => {
             Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string()))))
@@ -258,7 +258,7 @@ pub async fn teleop_stop(
     PathParams(id): PathParams<i64>,
 ) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
-    let said = match crate::teleop::estop(&app, &robot, &me).await? {
+    let said = match app.teleop().estop(&robot, &me).await? {
         crate::teleop::EStop::NoSession => format!("No console is driving {}.", robot.name),
         crate::teleop::EStop::Held => "The arm holds; the session ended.".into(),
         crate::teleop::EStop::NotConnectedHere => {
@@ -272,7 +272,7 @@ pub async fn request_self_check(State(app): State<AppState>, PathParams(id): Pat
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let request_id = now_millis() as u64;
     let to = format!("/admin/robots/{id}");
-    if app.workers.send(id, Command::Send(ServerMessage::RunSelfCheck { request_id })) {
+    if app.workers.send(id, WorkerCommand::Send(ServerMessage::RunSelfCheck { request_id })) {
         Ok(redirect_with_flash(
             &to,
             FlashKind::Info,
@@ -314,5 +314,5 @@ pub async fn worker_socket(
     Ok(upgrade
         .protocols([worker::SUBPROTOCOL])
         .max_message_size(4 * 1024 * 1024)
-        .on_upgrade(move |socket| crate::workers::serve_socket(app, robot, socket)))
+        .on_upgrade(move |socket| crate::workers::serve_socket(app.worker_links(), robot, socket)))
 }

@@ -9,13 +9,14 @@ use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
 use portal_protocol::{Role, Task, TrialState};
 use portal_store::AuditActor;
 
+use super::CurrentUser;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::RequestContext;
 use crate::error::{AppError, AppResult};
 use crate::evaluation::{status, submit};
 use crate::extract::PathParams;
-use crate::workers::Command;
+use crate::workers::WorkerCommand;
+use portal_web::missing;
 
 /// The example policy every task offers, as a ready package archive.
 static EXAMPLE_MODEL: &[u8] = include_bytes!("../../../../tests/fixtures/policies/valid.onnx");
@@ -35,10 +36,10 @@ pub async fn create(
     form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> AppResult<Response> {
     let form = submit::multipart(form)?;
-    let sub = submit::submit(&app, &user, form).await?;
+    let sub = app.submissions().submit(&user, form).await?;
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
-    app.scheduler_wake.notify_one();
-    crate::results::offline::spawn(&app, &sub);
+    app.signals.wake_scheduler();
+    app.offline().spawn(&sub);
     Ok((StatusCode::CREATED, Json(crate::views::submission_created(&sub))).into_response())
 }
 
@@ -56,7 +57,7 @@ pub async fn validate(
     form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
 ) -> AppResult<Json<portal_protocol::api::PackageCheck>> {
     let form = submit::multipart(form)?;
-    let report = submit::check(&app, &user, form, false).await?.report();
+    let report = app.submissions().check(&user, form, false).await?.report();
     tracing::info!(user_id = user.id, task = %report.task, "package validated (dry run)");
     Ok(Json(report))
 }
@@ -64,8 +65,8 @@ pub async fn validate(
 #[utoipa::path(get, path = "/api/v1/submissions/{id}", tag = "submissions",
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
-    let sub = status::visible(app.store.as_ref(), ctx.user(), id).await?;
-    Ok(Json(status::status(&app, &sub).await?))
+    let sub = crate::visibility::submission(app.store.as_ref(), ctx.user(), id).await?;
+    Ok(Json(status::status(app.status_sources(), &sub).await?))
 }
 
 /// The caller's submissions (admins: everyone's), newest first, without trials.
@@ -83,12 +84,12 @@ pub async fn cancel(
     CurrentUser(user): CurrentUser,
     PathParams(id): PathParams<i64>,
 ) -> AppResult<Json<SubmissionCreated>> {
-    let sub = status::owned(app.store.as_ref(), &user, id).await?;
+    let sub = crate::visibility::own_submission(app.store.as_ref(), &user, id).await?;
     let running = app.store.trials(sub.id).await?.into_iter().filter(|t| t.state == TrialState::Running).collect::<Vec<_>>();
     let (sub, robots) = app.store.cancel_submission(sub.id, AuditActor::user(user.id)).await?;
     for t in running {
         if let Some(robot) = t.robot_id.filter(|r| robots.contains(r)) {
-            app.workers.send(robot, Command::Send(portal_protocol::worker::ServerMessage::CancelTrial { trial_id: t.id }));
+            app.workers.send(robot, WorkerCommand::Send(portal_protocol::worker::ServerMessage::CancelTrial { trial_id: t.id }));
         }
     }
     Ok(Json(crate::views::submission_created(&sub)))
@@ -105,14 +106,14 @@ pub async fn withdraw(
 ) -> AppResult<Json<SubmissionStatus>> {
     let sub = status::withdraw(app.store.as_ref(), &user, id).await?;
     tracing::info!(user_id = user.id, submission = sub.id, "entry withdrawn from its board");
-    Ok(Json(status::status(&app, &sub).await?))
+    Ok(Json(status::status(app.status_sources(), &sub).await?))
 }
 
 /// The uploaded package (owner and admins only).
 #[utoipa::path(get, path = "/api/v1/submissions/{id}/package", tag = "submissions",
     responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn package(State(app): State<AppState>, CurrentUser(user): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
-    let sub = status::owned(app.store.as_ref(), &user, id).await?;
+    let sub = crate::visibility::own_submission(app.store.as_ref(), &user, id).await?;
     let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
     crate::spool::attachment(&app.blobs, &key, "application/x-tar", &format!("submission-{id}.tar")).await
 }
@@ -154,7 +155,7 @@ pub async fn submit_page(
     CurrentUser(user): CurrentUser,
 ) -> AppResult<portal_web::pages::SubmitPage> {
     let subs = app.store.submissions(Some(user.id), 100).await?;
-    let quota = submit::quota_status(&app, &user).await?.map(|q| crate::views::quota_line(&q));
+    let quota = app.submissions().quota_status(&user).await?.map(|q| crate::views::quota_line(&q));
     let mut cell_classes: Vec<(String, String)> = Vec::new();
     for b in app.store.boards().await? {
         match cell_classes.iter_mut().find(|(c, _)| *c == b.cell_class.as_str()) {
@@ -187,17 +188,8 @@ pub async fn page(
     ctx: RequestContext,
     PathParams(id): PathParams<i64>,
 ) -> AppResult<portal_web::pages::SubmissionPage> {
-    let sub = status::visible(app.store.as_ref(), ctx.user(), id).await?;
-    let status = status::status(&app, &sub).await?;
-    let opt = |v: Option<f64>, unit: &str| v.map(|v| format!("{v:.1} {unit}")).unwrap_or_else(|| "—".into());
-    let may_cancel = ctx.user().is_some_and(|u| u.id == sub.user_id || u.role == Role::Admin);
-    let visibility = match (sub.visibility, sub.withdrawn_at) {
-        (_, Some(at)) => format!("withdrawn from the leaderboard {} (visible to its owner and admins only)", portal_web::fmt_time(at)),
-        (portal_protocol::EntryVisibility::Private, None) => "private: ranked on a board only its owner and admins see".into(),
-        (portal_protocol::EntryVisibility::Public, None) if sub.baseline.is_some() => "public (built-in baseline)".into(),
-        (portal_protocol::EntryVisibility::Public, None) => "public: on the leaderboard with its trials and videos once finished".into(),
-    };
-    let may_withdraw = may_cancel && sub.baseline.is_none() && sub.is_public_entry();
+    let sub = crate::visibility::submission(app.store.as_ref(), ctx.user(), id).await?;
+    let status = status::status(app.status_sources(), &sub).await?;
     // Finished entries compare with the others of their board the viewer may open.
     let compare_with = if sub.state == portal_protocol::SubmissionState::Finished {
         let board = app.leaderboards.get(app.store.as_ref(), &sub.task, &sub.cell_class).await?;
@@ -207,88 +199,13 @@ pub async fn page(
     } else {
         Vec::new()
     };
-    let shown_as = if let Some(b) = &sub.baseline {
-        format!("{} (built-in {b} baseline)", crate::results::leaderboard::BASELINE_SUBMITTER)
-    } else if sub.anonymous {
-        "Anonymous".into()
-    } else if ctx.user().is_some_and(|u| u.id == sub.user_id) {
-        "you (by your display name)".into()
+    let submitter = if sub.baseline.is_none() && !sub.anonymous && ctx.user().is_none_or(|u| u.id != sub.user_id) {
+        app.store.user(sub.user_id).await?.map(|u| u.display_name)
     } else {
-        app.store.user(sub.user_id).await?.map(|u| u.display_name).unwrap_or_default()
+        None
     };
-    let r = &status.results;
-    let offline = match (&status.offline, sub.baseline.is_some()) {
-        (Some(o), _) => format!(
-            "{:.4} rad² mean squared joint-action error on validation set {} ({} held-out expert demonstrations, {} policy queries)",
-            o.mse, o.offline_metric_set, o.episodes, o.queries
-        ),
-        (None, true) => "not applicable to built-in policies".into(),
-        (None, false) => "not measured yet: the task's validation set is still being recorded, or the measurement is under way".into(),
-    };
-    Ok(portal_web::pages::SubmissionPage {
-        layout: ctx.layout(format!("Submission {}", sub.name)),
-        id: sub.id,
-        cell_class: sub.cell_class.to_string(),
-        board_href: crate::views::leaderboard_href(&sub.task, &sub.cell_class),
-        queue: status.queue_position.map(|q| format!("{q} trials ahead")).unwrap_or_else(|| "—".into()),
-        inference: sub.inference_ms.map(portal_web::fmt_ms).unwrap_or_else(|| "—".into()),
-        created: portal_web::fmt_time(sub.created_at),
-        active: sub.is_active(),
-        may_cancel,
-        visibility,
-        may_withdraw,
-        compare_with,
-        breakdown: portal_web::pages::BreakdownRow::rows(&status.breakdown),
-        shown_as,
-        offline,
-        results: [("All trials", &r.all), ("Train locations", &r.train), ("Test locations", &r.test)]
-            .into_iter()
-            .map(|(label, s)| {
-                portal_web::pages::StatsRow::new(
-                    label,
-                    s.trials,
-                    s.reward_mean,
-                    s.reward_std,
-                    s.successes,
-                    s.success_rate,
-                    s.success_ci_low,
-                    s.success_ci_high,
-                )
-            })
-            .collect(),
-        trials: status
-            .trials
-            .iter()
-            .map(|t| portal_web::pages::TrialRow {
-                id: t.id,
-                position: t.position,
-                split: t.split.clone(),
-                conditions: format!("{} · {} · {} · seed {}", t.target, t.material, t.location, t.seed),
-                state: t.state.clone(),
-                cause: t.cause.as_ref().map(|c| c.as_str().replace('_', " ")).unwrap_or_else(|| "—".into()),
-                cause_detail: t.cause_detail.clone().unwrap_or_default(),
-                reward: opt(t.reward_g, "g"),
-                success: match t.success {
-                    Some(true) => "yes",
-                    Some(false) => "no",
-                    None => "—",
-                },
-                duration: t.duration_ms.map(|d| format!("{:.1} s", d as f64 / 1000.0)).unwrap_or_else(|| "—".into()),
-                inference: t.inference_ms.map(portal_web::fmt_ms).unwrap_or_else(|| "—".into()),
-                attempts: t.attempts,
-                video_url: t.video_url.clone(),
-                video_caption: portal_web::pages::trial_caption(t),
-            })
-            .collect(),
-        name: sub.name,
-        task: sub.task,
-        method: sub.method,
-        representation: sub.representation,
-        description: sub.description,
-        paper_url: sub.paper_url,
-        code_url: sub.code_url,
-        state: sub.state.to_string(),
-    })
+    let layout = ctx.layout(format!("Submission {}", sub.name));
+    Ok(crate::views::submission_page(layout, sub, status, ctx.user(), compare_with, submitter))
 }
 
 pub async fn cancel_form(
@@ -376,10 +293,7 @@ pub async fn admin_queue(
                 .map(|t| portal_web::pages::QueueTrialRow {
                     id: t.id,
                     position: t.position,
-                    robot: t
-                        .robot_id
-                        .map(|r| robots.get(&r).cloned().unwrap_or_else(|| format!("robot #{r}")))
-                        .unwrap_or_else(|| "—".into()),
+                    robot: t.robot_id.map(|r| robots.get(&r).cloned().unwrap_or_else(|| format!("robot #{r}"))).unwrap_or_else(missing),
                     attempts: t.attempts,
                     result: t.reward_g.map(|r| format!("{r:.1} g")).unwrap_or_default(),
                     error: t.error,
@@ -457,7 +371,7 @@ pub async fn admin_priority(
         return Err(AppError::Invalid("priority must be between -100 and 100".into()));
     }
     app.store.set_submission_priority(id, form.priority, AuditActor::user(me.id)).await?;
-    app.scheduler_wake.notify_one();
+    app.signals.wake_scheduler();
     Ok(crate::context::redirect_with_flash(
         "/admin/queue",
         portal_web::FlashKind::Success,
@@ -515,7 +429,7 @@ pub async fn admin_requeue(
         return Ok(page.into_response());
     }
     let trial = app.store.requeue_trial(id, AuditActor::user(me.id)).await?;
-    app.scheduler_wake.notify_one();
+    app.signals.wake_scheduler();
     Ok(crate::context::redirect_with_flash(
         "/admin/queue",
         portal_web::FlashKind::Success,

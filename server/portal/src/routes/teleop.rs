@@ -9,14 +9,15 @@ use portal_protocol::teleop::SUBPROTOCOL;
 use portal_store::{EpisodeFilter, now_millis};
 use portal_web::pages::{TeleopEpisodesPage, TeleopPage};
 
+use super::CurrentUser;
 use crate::app::AppState;
-use crate::auth::CurrentUser;
 use crate::context::{Principal, RequestContext};
 use crate::error::{AppError, AppResult};
 use crate::extract::PathParams;
 use crate::teleop::console::{self, Opening};
 use crate::teleop::relay;
 use crate::views;
+use portal_web::missing;
 
 /// `?watch=1` and `?take_over=1` (`1`, `true` or `yes`); anything else is ignored.
 #[derive(Default)]
@@ -50,12 +51,12 @@ pub async fn page(
     let q = ConsoleQuery::parse(raw_query.as_deref());
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let now = now_millis();
-    let row = views::robot_row(&robot, now, app.robot_stale_after_ms());
+    let row = views::robot_row(&robot, now, app.config.robot_stale_after_ms());
     let blocked = if robot.mode != RobotMode::Teleop {
         Some(format!("{} is in {} mode; an admin switches it to teleop mode first.", robot.name, robot.mode))
     } else if robot.hold().is_some() {
         Some(format!("{} is quarantined; an admin clears it first.", robot.name))
-    } else if !robot.is_connected(now, app.robot_stale_after_ms()) {
+    } else if !robot.is_connected(now, app.config.robot_stale_after_ms()) {
         Some(format!("{} is offline: its worker is not connected.", robot.name))
     } else {
         None
@@ -115,7 +116,9 @@ pub async fn socket(
     if !offered {
         return Err(AppError::BadRequest(format!("request the WebSocket subprotocol {SUBPROTOCOL}")));
     }
-    if let Some(request) = relay::target(&app, &robot, &headers, raw_query.as_deref())? {
+    let relay_url = app.relay_url();
+    let here = relay::Here { workers: &app.workers, relay_url: &relay_url, stale_after_ms: app.config.robot_stale_after_ms() };
+    if let Some(request) = relay::target(here, &robot, &headers, raw_query.as_deref())? {
         return Ok(upgrade
             .protocols([SUBPROTOCOL])
             .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
@@ -126,7 +129,7 @@ pub async fn socket(
     Ok(upgrade
         .protocols([SUBPROTOCOL])
         .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
-        .on_upgrade(move |socket| console::serve(app, robot, me, opening, socket))
+        .on_upgrade(move |socket| console::serve(app.teleop(), robot, me, opening, socket))
         .into_response())
 }
 
@@ -149,7 +152,7 @@ pub async fn episodes(State(app): State<AppState>, ctx: RequestContext, CurrentU
             let operator = match e.operator_id {
                 Some(id) if id == me.id => me.email.clone(),
                 Some(id) => users.iter().find(|u| u.id == id).map(|u| u.email.clone()).unwrap_or_else(|| format!("user #{id}")),
-                None => "—".into(),
+                None => missing(),
             };
             views::teleop_episode_row(e, robot, operator)
         })

@@ -11,13 +11,12 @@ use futures::stream::SplitSink;
 use futures::{SinkExt, StreamExt};
 use portal_protocol::teleop::{ClientMessage, LOCK_TTL_MS, Limits, MAX_COMMAND_HZ, NoticeLevel, ServerMessage, WorkerRequest};
 use portal_protocol::worker::{self, close};
-use portal_store::{Robot, StoreError, User, now_millis};
-use tokio::sync::mpsc;
+use portal_store::{Robot, StoreError, TeleopSession, User, now_millis};
+use tokio::sync::{mpsc, watch};
 
 use super::hub::Feed;
-use super::{TakeStats, check_labels, check_verdict, opening_conditions};
-use crate::app::AppState;
-use crate::workers::Command;
+use super::{TakeStats, Teleop, check_labels, check_verdict, opening_conditions};
+use crate::workers::{WorkerCommand, close_with};
 
 /// How often an open session renews its lock (well inside [`LOCK_TTL_MS`]).
 const RENEW_EVERY: Duration = Duration::from_secs(2);
@@ -42,57 +41,39 @@ fn notice(level: NoticeLevel, text: impl Into<String>) -> Message {
 
 /// The operator's name as recordings and other consoles show it.
 pub fn operator_name(u: &User) -> String {
-    let name: String = u.display_name.chars().filter(|c| !c.is_control()).take(60).collect();
+    let name = portal_protocol::text::printable(&u.display_name, 60);
     if name.trim().is_empty() { format!("operator #{}", u.id) } else { name.trim().to_owned() }
 }
 
-pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, socket: WebSocket) {
-    let feed = app.teleop.feed(robot.id);
-    let (mut sink, mut stream) = socket.split();
-    let mut first_notices = Vec::new();
-    let mut session = None;
-    if opening.control {
-        let id = uuid::Uuid::new_v4().to_string();
-        match app.store.open_teleop_session(&id, robot.id, user.id, opening.take_over, now_millis(), LOCK_TTL_MS).await {
-            Ok(s) => session = Some(s),
-            Err(StoreError::TeleopInUse { by, since_ms }) => first_notices
-                .push(notice(NoticeLevel::Warning, format!("in use by {by} since {}; you are watching", portal_web::fmt_time(since_ms)))),
-            Err(e) => first_notices.push(notice(NoticeLevel::Error, format!("{}; you are watching", crate::error::AppError::from(e)))),
-        }
+/// Refusals said to a console at most once a second, however fast it sends what is refused.
+struct Refusals {
+    last: Instant,
+}
+
+impl Refusals {
+    fn new() -> Self {
+        Refusals { last: Instant::now() - Duration::from_secs(10) }
     }
-    let mut kicked = None;
-    if let Some(s) = &session {
-        let opened = opening_conditions(&robot, rand::random::<u32>() as u64).map(|conditions| open_request(&s.id, &user, conditions));
-        let sent = opened.is_ok_and(|m| app.workers.send(robot.id, Command::Send(m)));
-        if sent {
-            kicked = Some(feed.drive(&s.id, &format!("taken over by {}", user.email)));
-        } else {
-            let _ = app.store.close_teleop_session(&s.id, "the robot's worker is not connected to this server", now_millis()).await;
-            first_notices.push(notice(
-                NoticeLevel::Error,
-                "the robot's worker is not connected to this server (it may be offline, or connected to another server of this portal); you are watching",
-            ));
-            session = None;
+
+    /// `true` when this refusal may be said now.
+    fn may_say(&mut self) -> bool {
+        let due = self.last.elapsed() > Duration::from_secs(1);
+        if due {
+            self.last = Instant::now();
         }
+        due
     }
-    let welcome = ServerMessage::Welcome {
-        control: session.is_some(),
-        robot_id: robot.id,
-        robot: robot.name.clone(),
-        session_id: session.as_ref().map(|s| s.id.clone()),
-        operator: match (&session, app.store.active_teleop_session(robot.id, now_millis()).await) {
-            (Some(_), _) => user.email.clone(),
-            (None, Ok(Some(s))) => format!("{} since {}", s.operator_email, portal_web::fmt_time(s.started_at)),
-            (None, _) => String::new(),
-        },
-        cameras: robot.camera_list(),
-        control_hz: portal_sim::CONTROL_HZ,
-        limits: Limits::PANDA,
-        tasks: robot.task_list().iter().map(|t| t.to_string()).collect(),
-    };
+}
+
+/// Serves one console until it goes, and ends its session however that happens.
+pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, socket: WebSocket) {
+    let feed = teleop.feeds.feed(robot.id);
+    let (mut sink, stream) = socket.split();
+    let (session, kicked, first_notices) = open_session(&teleop, &robot, &user, &opening, &feed).await;
+    let welcome = welcome(&teleop, &robot, &user, session.as_ref()).await;
     if sink.send(Message::Text(welcome.encode().into())).await.is_err() {
         if let Some(s) = &session {
-            end(&app, &robot, &feed, &s.id, "the console went away", &TakeStats::default()).await;
+            end(&teleop, &robot, &feed, &s.id, "the console went away", &TakeStats::default()).await;
         }
         return;
     }
@@ -101,131 +82,242 @@ pub async fn serve(app: AppState, robot: Robot, user: User, opening: Opening, so
     }
     let stats = Arc::new(Mutex::new(TakeStats::default()));
     let (direct, direct_rx) = mpsc::channel(DIRECT_QUEUE);
-    let mut writer = tokio::spawn(write_loop(sink, feed.clone(), direct_rx, session.is_some().then(|| stats.clone())));
-    let say = |level, text: String| {
-        let _ = direct.try_send(notice(level, text));
+    let writer = tokio::spawn(write_loop(sink, feed.clone(), direct_rx, session.is_some().then(|| stats.clone())));
+    let console = Console {
+        teleop,
+        robot,
+        session,
+        stats,
+        direct,
+        // The sustained command rate with a small burst.
+        limit: governor::RateLimiter::direct(
+            governor::Quota::per_second(std::num::NonZeroU32::new(MAX_COMMAND_HZ).expect("non-zero"))
+                .allow_burst(std::num::NonZeroU32::new(10).expect("non-zero")),
+        ),
+        bad: 0,
+        refusals: Refusals::new(),
+        heard: Instant::now(),
     };
+    console.run(stream, kicked, writer, feed).await;
+}
 
-    // The sustained command rate with a small burst.
-    let limit = governor::RateLimiter::direct(
-        governor::Quota::per_second(std::num::NonZeroU32::new(MAX_COMMAND_HZ).expect("non-zero"))
-            .allow_burst(std::num::NonZeroU32::new(10).expect("non-zero")),
-    );
-    let mut bad = 0u32;
-    let mut last_refusal = Instant::now() - Duration::from_secs(10);
-    let mut renew = tokio::time::interval(RENEW_EVERY);
-    renew.tick().await;
-    let mut heard = Instant::now();
-    let reason = loop {
-        tokio::select! {
-            incoming = stream.next() => {
-                heard = Instant::now();
-                let text = match incoming {
-                    None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break "the console disconnected".to_owned(),
-                    Some(Ok(Message::Text(t))) => t,
-                    Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
-                    Some(Ok(Message::Binary(_))) => {
-                        bad += 1;
-                        if last_refusal.elapsed() > Duration::from_secs(1) {
-                            last_refusal = Instant::now();
-                            say(NoticeLevel::Error, "the console sends JSON text messages only".into());
-                        }
-                        if bad > MAX_BAD_MESSAGES { break "too many malformed messages".into() }
-                        continue;
-                    }
-                };
-                let Some(s) = &session else {
-                    if last_refusal.elapsed() > Duration::from_secs(1) {
-                        last_refusal = Instant::now();
-                        say(NoticeLevel::Warning, "this console is watching; it cannot drive".into());
-                    }
-                    continue;
-                };
-                let msg = match ClientMessage::decode(&text) {
-                    Ok(m) => m,
-                    Err(e) => {
-                        bad += 1;
-                        stats.lock().expect("stats").commands_dropped += 1;
-                        if last_refusal.elapsed() > Duration::from_secs(1) {
-                            last_refusal = Instant::now();
-                            say(NoticeLevel::Error, format!("refused: {e}"));
-                        }
-                        if bad > MAX_BAD_MESSAGES { break "too many malformed messages".into() }
-                        continue;
-                    }
-                };
-                let request = match msg {
-                    ClientMessage::Command(c) => {
-                        if !c.is_finite() {
-                            stats.lock().expect("stats").commands_dropped += 1;
-                            if last_refusal.elapsed() > Duration::from_secs(1) {
-                                last_refusal = Instant::now();
-                                say(NoticeLevel::Error, "refused: a command with a number out of range".into());
-                            }
-                            continue;
-                        }
-                        if limit.check().is_err() {
-                            stats.lock().expect("stats").commands_dropped += 1;
-                            continue;
-                        }
-                        if let Some(rtt) = c.rtt_ms {
-                            stats.lock().expect("stats").round_trip(rtt);
-                        }
-                        let m = worker::ServerMessage::Teleop { session_id: s.id.clone(), request: WorkerRequest::Command(c) };
-                        app.workers.send_teleop_command(robot.id, m);
-                        continue;
-                    }
-                    ClientMessage::StartEpisode { labels } => match check_labels(&robot, &labels) {
-                        Ok(()) => {
-                            *stats.lock().expect("stats") = TakeStats::default();
-                            WorkerRequest::StartEpisode { labels, seed: rand::random::<u32>() as u64 }
-                        }
-                        Err(e) => {
-                            say(NoticeLevel::Error, e.to_string());
-                            continue;
-                        }
-                    },
-                    ClientMessage::StopEpisode { verdict } => match check_verdict(verdict) {
-                        Ok(verdict) => WorkerRequest::StopEpisode { verdict, link: stats.lock().expect("stats").link() },
-                        Err(e) => {
-                            say(NoticeLevel::Error, e.to_string());
-                            continue;
-                        }
-                    },
-                    ClientMessage::DiscardEpisode {} => WorkerRequest::DiscardEpisode {},
-                    ClientMessage::Stop {} => WorkerRequest::Stop {},
-                };
-                if !app.workers.send(robot.id, Command::Send(worker::ServerMessage::Teleop { session_id: s.id.clone(), request })) {
-                    say(NoticeLevel::Error, "the robot's worker is not connected; the request was not delivered".into());
-                }
-            }
-            _ = renew.tick(), if session.is_some() => {
-                let s = session.as_ref().expect("guarded");
-                if heard.elapsed() > SILENT_AFTER {
-                    break "the console went silent".into();
-                }
-                match app.store.renew_teleop_session(&s.id, now_millis(), LOCK_TTL_MS).await {
-                    Ok(true) => {}
-                    Ok(false) => break "the control lock was ended elsewhere".into(),
-                    Err(e) => tracing::warn!(robot_id = robot.id, error = %e, "renewing a teleop lock failed"),
-                }
-            }
-            Ok(()) = async { match kicked.as_mut() { Some(k) => k.changed().await, None => std::future::pending().await } } => {
-                let why = kicked.as_ref().and_then(|k| k.borrow().clone()).unwrap_or_default();
-                break why;
-            }
-            _ = &mut writer => break "the console disconnected".into(),
+/// Takes the control lock when the console asks for it and tells the worker to open the
+/// session; otherwise (or when that fails) the console watches, with notices saying why.
+async fn open_session(
+    teleop: &Teleop,
+    robot: &Robot,
+    user: &User,
+    opening: &Opening,
+    feed: &Feed,
+) -> (Option<TeleopSession>, Option<watch::Receiver<Option<String>>>, Vec<Message>) {
+    let mut notices = Vec::new();
+    if !opening.control {
+        return (None, None, notices);
+    }
+    let id = uuid::Uuid::new_v4().to_string();
+    let session = match teleop.store.open_teleop_session(&id, robot.id, user.id, opening.take_over, now_millis(), LOCK_TTL_MS).await {
+        Ok(s) => s,
+        Err(StoreError::TeleopInUse { by, since_ms }) => {
+            notices
+                .push(notice(NoticeLevel::Warning, format!("in use by {by} since {}; you are watching", portal_web::fmt_time(since_ms))));
+            return (None, None, notices);
+        }
+        Err(e) => {
+            notices.push(notice(NoticeLevel::Error, format!("{}; you are watching", crate::error::AppError::from(e))));
+            return (None, None, notices);
         }
     };
-    if let Some(s) = &session {
-        let _ = direct.try_send(notice(NoticeLevel::Warning, format!("control ended: {reason}")));
-        let taken = stats.lock().expect("stats").clone();
-        end(&app, &robot, &feed, &s.id, &reason, &taken).await;
+    let opened = opening_conditions(robot, rand::random::<u32>() as u64).map(|conditions| open_request(&session.id, user, conditions));
+    if opened.is_ok_and(|m| teleop.workers.send(robot.id, WorkerCommand::Send(m))) {
+        let kicked = feed.drive(&session.id, &format!("taken over by {}", user.email));
+        return (Some(session), Some(kicked), notices);
     }
-    // Let the writer deliver the last words, then close.
-    let _ = direct.try_send(Message::Close(Some(CloseFrame { code: 1000, reason: Utf8Bytes::from_static("session ended") })));
-    drop(direct);
-    let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
+    let _ = teleop.store.close_teleop_session(&session.id, "the robot's worker is not connected to this server", now_millis()).await;
+    notices.push(notice(
+        NoticeLevel::Error,
+        "the robot's worker is not connected to this server (it may be offline, or connected to another server of this portal); you are watching",
+    ));
+    (None, None, notices)
+}
+
+async fn welcome(teleop: &Teleop, robot: &Robot, user: &User, session: Option<&TeleopSession>) -> ServerMessage {
+    ServerMessage::Welcome {
+        control: session.is_some(),
+        robot_id: robot.id,
+        robot: robot.name.clone(),
+        session_id: session.map(|s| s.id.clone()),
+        operator: match (session, teleop.store.active_teleop_session(robot.id, now_millis()).await) {
+            (Some(_), _) => user.email.clone(),
+            (None, Ok(Some(s))) => format!("{} since {}", s.operator_email, portal_web::fmt_time(s.started_at)),
+            (None, _) => String::new(),
+        },
+        cameras: robot.camera_list(),
+        control_hz: portal_sim::CONTROL_HZ,
+        limits: Limits::PANDA,
+        tasks: robot.task_list().iter().map(|t| t.to_string()).collect(),
+    }
+}
+
+/// An open console: its session (when it drives), what it has been refused, and when it was
+/// last heard from.
+struct Console {
+    teleop: Teleop,
+    robot: Robot,
+    session: Option<TeleopSession>,
+    stats: Arc<Mutex<TakeStats>>,
+    /// The console's own replies, ahead of the feed.
+    direct: mpsc::Sender<Message>,
+    limit: governor::DefaultDirectRateLimiter,
+    bad: u32,
+    refusals: Refusals,
+    heard: Instant,
+}
+
+/// What an event leaves the console to do.
+enum Next {
+    Continue,
+    /// The session ends, for this reason.
+    End(String),
+}
+
+impl Console {
+    async fn run(
+        mut self,
+        mut stream: futures::stream::SplitStream<WebSocket>,
+        mut kicked: Option<watch::Receiver<Option<String>>>,
+        mut writer: tokio::task::JoinHandle<()>,
+        feed: Arc<Feed>,
+    ) {
+        let mut renew = tokio::time::interval(RENEW_EVERY);
+        renew.tick().await;
+        let reason = loop {
+            let next = tokio::select! {
+                incoming = stream.next() => {
+                    self.heard = Instant::now();
+                    match incoming {
+                        None | Some(Err(_)) | Some(Ok(Message::Close(_))) => Next::End("the console disconnected".into()),
+                        Some(Ok(Message::Text(t))) => self.on_text(&t),
+                        Some(Ok(Message::Ping(_) | Message::Pong(_))) => Next::Continue,
+                        Some(Ok(Message::Binary(_))) => self.on_malformed("the console sends JSON text messages only".into()),
+                    }
+                }
+                _ = renew.tick(), if self.session.is_some() => self.renew().await,
+                Ok(()) = async { match kicked.as_mut() { Some(k) => k.changed().await, None => std::future::pending().await } } => {
+                    Next::End(kicked.as_ref().and_then(|k| k.borrow().clone()).unwrap_or_default())
+                }
+                _ = &mut writer => Next::End("the console disconnected".into()),
+            };
+            if let Next::End(why) = next {
+                break why;
+            }
+        };
+        if let Some(s) = &self.session {
+            self.say(NoticeLevel::Warning, format!("control ended: {reason}"));
+            let taken = self.stats.lock().expect("stats").clone();
+            end(&self.teleop, &self.robot, &feed, &s.id, &reason, &taken).await;
+        }
+        // Let the writer deliver the last words, then close.
+        let _ = self.direct.try_send(Message::Close(Some(CloseFrame { code: 1000, reason: Utf8Bytes::from_static("session ended") })));
+        drop(self.direct);
+        let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
+    }
+
+    fn say(&self, level: NoticeLevel, text: String) {
+        let _ = self.direct.try_send(notice(level, text));
+    }
+
+    /// Says `why` when a refusal is due.
+    fn refuse(&mut self, level: NoticeLevel, why: impl FnOnce() -> String) {
+        if self.refusals.may_say() {
+            self.say(level, why());
+        }
+    }
+
+    /// Something the console should not have sent; too many of them end it.
+    fn on_malformed(&mut self, why: String) -> Next {
+        self.bad += 1;
+        self.refuse(NoticeLevel::Error, || why);
+        if self.bad > MAX_BAD_MESSAGES { Next::End("too many malformed messages".into()) } else { Next::Continue }
+    }
+
+    fn on_text(&mut self, text: &str) -> Next {
+        let Some(session_id) = self.session.as_ref().map(|s| s.id.clone()) else {
+            self.refuse(NoticeLevel::Warning, || "this console is watching; it cannot drive".into());
+            return Next::Continue;
+        };
+        let msg = match ClientMessage::decode(text) {
+            Ok(m) => m,
+            Err(e) => {
+                self.stats.lock().expect("stats").commands_dropped += 1;
+                return self.on_malformed(format!("refused: {e}"));
+            }
+        };
+        let request = match msg {
+            ClientMessage::Command(c) => {
+                self.on_command(&session_id, c);
+                return Next::Continue;
+            }
+            ClientMessage::StartEpisode { labels } => match check_labels(&self.robot, &labels) {
+                Ok(()) => {
+                    *self.stats.lock().expect("stats") = TakeStats::default();
+                    WorkerRequest::StartEpisode { labels, seed: rand::random::<u32>() as u64 }
+                }
+                Err(e) => {
+                    self.say(NoticeLevel::Error, e.to_string());
+                    return Next::Continue;
+                }
+            },
+            ClientMessage::StopEpisode { verdict } => match check_verdict(verdict) {
+                Ok(verdict) => WorkerRequest::StopEpisode { verdict, link: self.stats.lock().expect("stats").link() },
+                Err(e) => {
+                    self.say(NoticeLevel::Error, e.to_string());
+                    return Next::Continue;
+                }
+            },
+            ClientMessage::DiscardEpisode {} => WorkerRequest::DiscardEpisode {},
+            ClientMessage::Stop {} => WorkerRequest::Stop {},
+        };
+        let delivered = self.teleop.workers.send(self.robot.id, WorkerCommand::Send(worker::ServerMessage::Teleop { session_id, request }));
+        if !delivered {
+            self.say(NoticeLevel::Error, "the robot's worker is not connected; the request was not delivered".into());
+        }
+        Next::Continue
+    }
+
+    /// A motion command: relayed into the worker's newest-command slot unless it is out of
+    /// range or over the rate.
+    fn on_command(&mut self, session_id: &str, c: portal_protocol::teleop::Command) {
+        if !c.is_finite() {
+            self.stats.lock().expect("stats").commands_dropped += 1;
+            self.refuse(NoticeLevel::Error, || "refused: a command with a number out of range".into());
+            return;
+        }
+        if self.limit.check().is_err() {
+            self.stats.lock().expect("stats").commands_dropped += 1;
+            return;
+        }
+        if let Some(rtt) = c.rtt_ms {
+            self.stats.lock().expect("stats").round_trip(rtt);
+        }
+        let m = worker::ServerMessage::Teleop { session_id: session_id.to_owned(), request: WorkerRequest::Command(c) };
+        self.teleop.workers.send_teleop_command(self.robot.id, m);
+    }
+
+    /// Keeps the control lock while the console is heard from.
+    async fn renew(&mut self) -> Next {
+        let s = self.session.as_ref().expect("only with a session");
+        if self.heard.elapsed() > SILENT_AFTER {
+            return Next::End("the console went silent".into());
+        }
+        match self.teleop.store.renew_teleop_session(&s.id, now_millis(), LOCK_TTL_MS).await {
+            Ok(true) => Next::Continue,
+            Ok(false) => Next::End("the control lock was ended elsewhere".into()),
+            Err(e) => {
+                tracing::warn!(robot_id = self.robot.id, error = %e, "renewing a teleop lock failed");
+                Next::Continue
+            }
+        }
+    }
 }
 
 fn open_request(session_id: &str, user: &User, conditions: portal_protocol::worker::EpisodeConditions) -> worker::ServerMessage {
@@ -237,13 +329,13 @@ fn open_request(session_id: &str, user: &User, conditions: portal_protocol::work
 
 /// Ends a session: the worker stops the arm (a running take is kept as interrupted), the lock
 /// is released, and this server stops relaying for it.
-async fn end(app: &AppState, robot: &Robot, feed: &Feed, session_id: &str, reason: &str, stats: &TakeStats) {
+async fn end(teleop: &Teleop, robot: &Robot, feed: &Feed, session_id: &str, reason: &str, stats: &TakeStats) {
     let close = worker::ServerMessage::Teleop {
         session_id: session_id.to_owned(),
         request: WorkerRequest::Close { reason: reason.to_owned(), link: stats.link() },
     };
-    app.workers.send(robot.id, Command::Send(close));
-    if let Err(e) = app.store.close_teleop_session(session_id, reason, now_millis()).await {
+    teleop.workers.send(robot.id, WorkerCommand::Send(close));
+    if let Err(e) = teleop.store.close_teleop_session(session_id, reason, now_millis()).await {
         tracing::error!(robot_id = robot.id, error = %e, "closing a teleop session failed");
     }
     feed.release(session_id);
@@ -306,5 +398,5 @@ async fn write_loop(
 /// A console refused before any session exists (e.g. the relay target is unreachable).
 pub async fn refuse(mut socket: WebSocket, why: &str) {
     let _ = socket.send(notice(NoticeLevel::Error, why)).await;
-    crate::workers::close_with(&mut socket, close::BAD_MESSAGE, why).await;
+    close_with(&mut socket, close::BAD_MESSAGE, why).await;
 }

@@ -7,27 +7,26 @@ pub mod console;
 pub mod hub;
 pub mod relay;
 
+use std::sync::Arc;
+
 use portal_protocol::Task;
 use portal_protocol::teleop::{Labels, LinkStats, MAX_NOTES_CHARS, Verdict};
+use portal_protocol::text::{printable, printable_lines};
 use portal_protocol::worker::EpisodeConditions;
-use portal_store::Robot;
+use portal_store::{Robot, Store};
 
-use crate::app::AppState;
 use crate::error::{AppError, AppResult};
-use crate::workers::Command;
+use crate::signals::Signals;
+use crate::workers::{WorkerCommand, WorkerHub};
 
-/// Sets a robot's mode (audited as `by`); leaving teleop ends the console driving it here.
-/// A robot running a trial cannot leave evaluation (a conflict).
-pub async fn set_mode(app: &AppState, by: &portal_store::User, robot_id: i64, mode: portal_protocol::RobotMode) -> AppResult<Robot> {
-    let actor = portal_store::AuditActor::user(by.id);
-    let robot = app.store.set_robot_mode(actor, robot_id, mode, &format!("by {}", by.email)).await?;
-    if mode != portal_protocol::RobotMode::Teleop
-        && let Some(feed) = app.teleop.existing(robot_id)
-    {
-        feed.kick(None, &format!("the robot was switched to {mode} mode"));
-    }
-    app.scheduler_wake.notify_one();
-    Ok(robot)
+/// What teleoperation uses of this server: the store (modes, sessions), the relays of the
+/// robots connected here, the worker links, and the scheduler's wake-up.
+#[derive(Clone)]
+pub struct Teleop {
+    pub store: Arc<dyn Store>,
+    pub feeds: Arc<hub::TeleopHub>,
+    pub workers: Arc<WorkerHub>,
+    pub signals: Arc<Signals>,
 }
 
 /// What an e-stop did.
@@ -40,74 +39,96 @@ pub enum EStop {
     NotConnectedHere,
 }
 
-/// An admin's e-stop: the arm holds at once (the worker disarms until the deadman is
-/// released) and the console session ends, its take kept as interrupted.
-pub async fn estop(app: &AppState, robot: &Robot, by: &portal_store::User) -> AppResult<EStop> {
-    let now = portal_store::now_millis();
-    let Some(session) = app.store.active_teleop_session(robot.id, now).await? else { return Ok(EStop::NoSession) };
-    let stop = portal_protocol::worker::ServerMessage::Teleop {
-        session_id: session.id.clone(),
-        request: portal_protocol::teleop::WorkerRequest::Stop {},
-    };
-    let delivered = app.workers.send(robot.id, Command::Send(stop));
-    let why = format!("e-stopped by {}", by.email);
-    // The console ending its session tells the worker and releases the lock; without a
-    // console here, the lock is released directly.
-    let kicked = app.teleop.existing(robot.id).is_some_and(|f| f.kick(Some(&session.id), &why));
-    if !kicked {
-        app.store.close_teleop_session(&session.id, &why, now).await?;
+impl Teleop {
+    /// Sets a robot's mode (audited as `by`); leaving teleop ends the console driving it here.
+    /// A robot running a trial cannot leave evaluation (a conflict).
+    pub async fn set_mode(&self, by: &portal_store::User, robot_id: i64, mode: portal_protocol::RobotMode) -> AppResult<Robot> {
+        let actor = portal_store::AuditActor::user(by.id);
+        let robot = self.store.set_robot_mode(actor, robot_id, mode, &format!("by {}", by.email)).await?;
+        if mode != portal_protocol::RobotMode::Teleop
+            && let Some(feed) = self.feeds.existing(robot_id)
+        {
+            feed.kick(None, &format!("the robot was switched to {mode} mode"));
+        }
+        self.signals.wake_scheduler();
+        Ok(robot)
     }
-    app.store.record_robot_event(robot.id, "teleop_estop", &why).await?;
-    Ok(if delivered { EStop::Held } else { EStop::NotConnectedHere })
-}
 
-/// A camera frame from a robot's worker: checked, and relayed when a console session drives
-/// the robot here (a frame still in flight after a session ended is dropped). `Err` is a
-/// protocol violation.
-pub fn relay_frame(app: &AppState, robot_id: i64, frame: bytes::Bytes) -> Result<(), String> {
-    portal_protocol::teleop::FrameHeader::decode(&frame)?;
-    if let Some(feed) = app.teleop.existing(robot_id)
-        && feed.driving().is_some()
-    {
-        feed.frame.send_replace(Some(frame));
+    /// An admin's e-stop: the arm holds at once (the worker disarms until the deadman is
+    /// released) and the console session ends, its take kept as interrupted.
+    pub async fn estop(&self, robot: &Robot, by: &portal_store::User) -> AppResult<EStop> {
+        let now = portal_store::now_millis();
+        let Some(session) = self.store.active_teleop_session(robot.id, now).await? else { return Ok(EStop::NoSession) };
+        let stop = portal_protocol::worker::ServerMessage::Teleop {
+            session_id: session.id.clone(),
+            request: portal_protocol::teleop::WorkerRequest::Stop {},
+        };
+        let delivered = self.workers.send(robot.id, WorkerCommand::Send(stop));
+        let why = format!("e-stopped by {}", by.email);
+        // The console ending its session tells the worker and releases the lock; without a
+        // console here, the lock is released directly.
+        let kicked = self.feeds.existing(robot.id).is_some_and(|f| f.kick(Some(&session.id), &why));
+        if !kicked {
+            self.store.close_teleop_session(&session.id, &why, now).await?;
+        }
+        self.store.record_robot_event(robot.id, "teleop_estop", &why).await?;
+        Ok(if delivered { EStop::Held } else { EStop::NotConnectedHere })
     }
-    Ok(())
-}
 
-/// A teleop report from a robot's worker, relayed to the consoles of its session.
-pub async fn relay_report(app: &AppState, robot_id: i64, session_id: &str, report: portal_protocol::teleop::WorkerReport) {
-    use portal_protocol::teleop::{NoticeLevel, ServerMessage, WorkerReport};
-    let Some(feed) = app.teleop.existing(robot_id) else { return };
-    let printable = |s: String| s.chars().filter(|c| !c.is_control()).take(500).collect::<String>();
-    match report {
-        WorkerReport::State(state) => {
-            if feed.driving().as_deref() == Some(session_id) {
-                feed.state.send_replace(Some(ServerMessage::State(*state).encode().into()));
+    /// A camera frame from a robot's worker: checked, and relayed when a console session
+    /// drives the robot here (a frame still in flight after a session ended is dropped).
+    /// `Err` is a protocol violation.
+    pub fn relay_frame(&self, robot_id: i64, frame: bytes::Bytes) -> Result<(), String> {
+        portal_protocol::teleop::FrameHeader::decode(&frame)?;
+        if let Some(feed) = self.feeds.existing(robot_id)
+            && feed.driving().is_some()
+        {
+            feed.frame.send_replace(Some(frame));
+        }
+        Ok(())
+    }
+
+    /// A teleop report from a robot's worker, relayed to the consoles of its session.
+    pub async fn relay_report(&self, robot_id: i64, session_id: &str, report: portal_protocol::teleop::WorkerReport) {
+        use portal_protocol::teleop::{NoticeLevel, ServerMessage, WorkerReport};
+        let Some(feed) = self.feeds.existing(robot_id) else { return };
+        match report {
+            WorkerReport::State(state) => {
+                if feed.driving().as_deref() == Some(session_id) {
+                    feed.state.send_replace(Some(ServerMessage::State(*state).encode().into()));
+                }
             }
-        }
-        WorkerReport::Episode { take, outcome, episode_id, detail } => {
-            // A kept take is uploaded (and checked) before the worker reports it.
-            let checked = match &episode_id {
-                Some(id) => app.store.episode(id).await.ok().flatten(),
-                None => None,
-            };
-            feed.announce(&ServerMessage::Episode {
-                take,
-                outcome,
-                episode_id,
-                qa_status: checked.as_ref().map(|e| e.qa_status.to_string()),
-                qa_detail: checked.map(|e| e.recording.qa_detail).unwrap_or_default(),
-                detail: printable(detail),
-            });
-        }
-        WorkerReport::Closed { reason } => {
-            let reason = printable(reason);
-            if feed.kick(Some(session_id), &format!("the cell ended the session: {reason}")) {
-                feed.announce(&ServerMessage::Notice {
-                    level: NoticeLevel::Warning,
-                    text: format!("the cell ended the session: {reason}"),
+            WorkerReport::Episode { take, outcome, episode_id, detail } => {
+                // A kept take is uploaded (and checked) before the worker reports it.
+                let checked = match &episode_id {
+                    Some(id) => self.store.episode(id).await.ok().flatten(),
+                    None => None,
+                };
+                feed.announce(&ServerMessage::Episode {
+                    take,
+                    outcome,
+                    episode_id,
+                    qa_status: checked.as_ref().map(|e| e.qa_status.to_string()),
+                    qa_detail: checked.map(|e| e.recording.qa_detail).unwrap_or_default(),
+                    detail: printable(&detail, 500),
                 });
             }
+            WorkerReport::Closed { reason } => {
+                let reason = printable(&reason, 500);
+                if feed.kick(Some(session_id), &format!("the cell ended the session: {reason}")) {
+                    feed.announce(&ServerMessage::Notice {
+                        level: NoticeLevel::Warning,
+                        text: format!("the cell ended the session: {reason}"),
+                    });
+                }
+            }
+        }
+    }
+
+    /// The robot's worker left this server: a console driving it here ends.
+    pub fn worker_disconnected(&self, robot_id: i64) {
+        if let Some(feed) = self.feeds.existing(robot_id) {
+            feed.kick(None, "the robot's worker disconnected");
         }
     }
 }
@@ -160,7 +181,7 @@ pub fn check_verdict(mut v: Verdict) -> AppResult<Verdict> {
 /// Operator notes as stored and shown: printable characters and line breaks, at most
 /// [`MAX_NOTES_CHARS`], trimmed.
 pub fn clean_notes(raw: &str) -> String {
-    raw.chars().filter(|c| *c == '\n' || !c.is_control()).take(MAX_NOTES_CHARS).collect::<String>().trim().to_owned()
+    printable_lines(raw, MAX_NOTES_CHARS).trim().to_owned()
 }
 
 /// What a take's link statistics are built from.

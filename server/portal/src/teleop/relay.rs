@@ -15,22 +15,31 @@ use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest};
 /// robot cannot bounce a console between them).
 pub const RELAYED_HEADER: &str = "x-portal-relayed";
 
+/// What deciding where a console goes needs to know of this server.
+#[derive(Clone, Copy)]
+pub struct Here<'a> {
+    pub workers: &'a crate::workers::WorkerHub,
+    /// How other servers reach this one.
+    pub relay_url: &'a str,
+    pub stale_after_ms: i64,
+}
+
 /// Where a console request for `robot` goes when this server does not hold its worker: the
 /// upstream request to the server that does, or `None` to serve it here (the worker is here,
 /// the robot is offline, or the request was relayed already).
 pub fn target(
-    app: &crate::app::AppState,
+    here: Here<'_>,
     robot: &portal_store::Robot,
     headers: &axum::http::HeaderMap,
     raw_query: Option<&str>,
 ) -> crate::error::AppResult<Option<tungstenite::handshake::client::Request>> {
     use crate::error::AppError;
     use axum::http::header;
-    if app.workers.is_connected_here(robot.id) || headers.contains_key(RELAYED_HEADER) {
+    if here.workers.is_connected_here(robot.id) || headers.contains_key(RELAYED_HEADER) {
         return Ok(None);
     }
-    let live = robot.is_connected(portal_store::now_millis(), app.robot_stale_after_ms());
-    let Some(via) = robot.connected_via.as_deref().filter(|v| live && *v != app.relay_url()) else { return Ok(None) };
+    let live = robot.is_connected(portal_store::now_millis(), here.stale_after_ms);
+    let Some(via) = robot.connected_via.as_deref().filter(|v| live && *v != here.relay_url) else { return Ok(None) };
     let header_of = |name: header::HeaderName, as_: &'static str| headers.get(name).and_then(|v| v.to_str().ok()).map(|v| (as_, v));
     let auth = header_of(header::AUTHORIZATION, "authorization")
         .or_else(|| header_of(header::COOKIE, "cookie"))

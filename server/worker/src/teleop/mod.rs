@@ -106,230 +106,27 @@ struct Take {
 pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
     let hz = robot.control_hz();
     let period = Duration::from_secs_f32(1.0 / hz);
-    let cameras = robot.describe().cameras;
-    let video_every = (hz / VIDEO_HZ).round().max(1.0) as u64;
-    let mut filter = SafetyFilter::new(Limits::PANDA, hz);
-    let mut scene = io.conditions.clone();
+    let scene = io.conditions.clone();
     if let Err(e) = robot.reset(&scene) {
         return format!("the cell could not set the scene up: {e}");
     }
-    let mut take: Option<Take> = None;
-    let mut takes = 0u32;
-    let mut step = 0u64;
-    let mut frame_seq = 0u32;
-    let mut detail = String::new();
+    let mut session = Session {
+        cameras: robot.describe().cameras,
+        video_every: (hz / VIDEO_HZ).round().max(1.0) as u64,
+        filter: SafetyFilter::new(Limits::PANDA, hz),
+        robot,
+        io,
+        scene,
+        take: None,
+        takes: 0,
+        step: 0,
+        frame_seq: 0,
+        detail: String::new(),
+    };
     let mut next = Instant::now();
-    let ended = 'session: loop {
-        loop {
-            let request = match io.requests.try_recv() {
-                Ok(r) => r,
-                Err(TryRecvError::Empty) => break,
-                Err(TryRecvError::Disconnected) => {
-                    let reason = "the link to the portal was lost".to_owned();
-                    end_take(robot, &io, take.take(), TakeOutcome::Interrupted, None, LinkStats::default(), &reason);
-                    break 'session reason;
-                }
-            };
-            match request {
-                Request::Start { labels, seed } => {
-                    // Starting again while a take runs is a redo: the running take is dropped.
-                    end_take(robot, &io, take.take(), TakeOutcome::Discarded, None, LinkStats::default(), "redo");
-                    scene = conditions_of(&labels, seed, &scene);
-                    if let Err(e) = robot.reset(&scene) {
-                        let _ = io.reports.send(SessionReport::Ended {
-                            take: takes + 1,
-                            outcome: TakeOutcome::Failed,
-                            episode_id: None,
-                            detail: e.to_string(),
-                        });
-                        scene = io.conditions.clone();
-                        if robot.reset(&scene).is_err() {
-                            break 'session format!("the cell could not set the scene up: {e}");
-                        }
-                        continue;
-                    }
-                    takes += 1;
-                    let id = uuid::Uuid::new_v4().to_string();
-                    let path = (io.draft_path)(&id);
-                    match EpisodeRecorder::create(&path) {
-                        Ok(rec) => {
-                            take = Some(Take {
-                                number: takes,
-                                id,
-                                path,
-                                rec,
-                                labels,
-                                conditions: scene.clone(),
-                                started: Instant::now(),
-                                steps: 0,
-                                frames: 0,
-                                commands: 0,
-                                last_seq: None,
-                                holds: BTreeMap::new(),
-                                clamped_steps: 0,
-                                collision: None,
-                            });
-                            let _ = io.reports.send(SessionReport::Started { take: takes });
-                        }
-                        Err(e) => {
-                            let _ = io.reports.send(SessionReport::Ended {
-                                take: takes,
-                                outcome: TakeOutcome::Failed,
-                                episode_id: None,
-                                detail: e.to_string(),
-                            });
-                        }
-                    }
-                }
-                Request::Stop { verdict, link } => {
-                    if let Some(t) = take.take() {
-                        let conditions = t.conditions.clone();
-                        end_take(robot, &io, Some(t), TakeOutcome::Saved, Some(&verdict), link, "");
-                        // The next take starts from a fresh scene, as staff would reset a cell.
-                        scene = EpisodeConditions { seed: conditions.seed.wrapping_add(1), ..conditions };
-                        if let Err(e) = robot.reset(&scene) {
-                            break 'session format!("the cell could not set the scene up: {e}");
-                        }
-                    }
-                }
-                Request::Discard => {
-                    if let Some(t) = take.take() {
-                        end_take(robot, &io, Some(t), TakeOutcome::Discarded, None, LinkStats::default(), "");
-                        if let Err(e) = robot.reset(&scene) {
-                            break 'session format!("the cell could not set the scene up: {e}");
-                        }
-                    }
-                }
-                Request::EStop => {
-                    filter.disarm(HoldReason::Stopped);
-                    detail = "stopped: release the deadman to re-arm".into();
-                }
-                Request::Close { reason, link } => {
-                    end_take(robot, &io, take.take(), TakeOutcome::Interrupted, None, link, &reason);
-                    break 'session reason;
-                }
-            }
-        }
-        if let Some(t) = &take
-            && t.started.elapsed().as_secs_f32() > MAX_TAKE_S
-        {
-            let t = take.take();
-            end_take(robot, &io, t, TakeOutcome::Saved, None, LinkStats::default(), "the take reached its longest length");
-            let _ = robot.reset(&scene);
-        }
-
-        let obs = match robot.observe(true) {
-            Ok(o) => o,
-            Err(e) => break 'session format!("the cell failed: {e}"),
-        };
-        let now = Instant::now();
-        let latest = *io.latest.lock().unwrap_or_else(|p| p.into_inner());
-        let (decision, re_armed) = filter.decide(now, latest.as_ref(), &obs.joints, obs.gripper);
-        if re_armed {
-            robot.acknowledge_stop();
-            detail.clear();
-        }
-        if let Some(t) = take.as_mut() {
-            let t_ns = t.started.elapsed().as_nanos() as u64;
-            let recorded = (|| -> Result<(), RecordingError> {
-                t.rec.joint_state(t_ns, &obs.joints, obs.gripper)?;
-                if t.steps.is_multiple_of(video_every) {
-                    for (name, frame) in &obs.frames {
-                        t.rec.camera(t_ns, name, &crate::episode::rgbd(frame))?;
-                    }
-                    t.frames += u64::from(!obs.frames.is_empty());
-                }
-                t.rec.action(t_ns, &decision.action.joints, decision.action.gripper)?;
-                let c = latest.map(|r| r.command);
-                t.rec.teleop_command(
-                    t_ns,
-                    TeleopCommand {
-                        seq: c.map(|c| c.seq),
-                        sent_ms: c.map(|c| c.sent_ms),
-                        age_ms: latest.map(|r| now.saturating_duration_since(r.at).as_secs_f64() * 1e3),
-                        linear: c.map(|c| c.linear).unwrap_or_default().map(finite),
-                        angular: c.map(|c| c.angular).unwrap_or_default().map(finite),
-                        gripper: finite(c.map(|c| c.gripper).unwrap_or_default()),
-                        deadman: c.is_some_and(|c| c.deadman),
-                        holding: decision.holding.map(|h| h.as_str().to_owned()),
-                        clamped: decision.clamped.clone(),
-                        ..Default::default()
-                    },
-                )
-            })();
-            if let Err(e) = recorded {
-                let failed = take.take().expect("a take is running");
-                let _ = std::fs::remove_file(&failed.path);
-                let _ = io.reports.send(SessionReport::Ended {
-                    take: failed.number,
-                    outcome: TakeOutcome::Failed,
-                    episode_id: None,
-                    detail: e.to_string(),
-                });
-            } else {
-                t.steps += 1;
-                if let Some(why) = decision.holding {
-                    *t.holds.entry(why.as_str()).or_default() += 1;
-                } else if let Some(c) = latest
-                    && t.last_seq != Some(c.command.seq)
-                {
-                    t.last_seq = Some(c.command.seq);
-                    t.commands += 1;
-                }
-                t.clamped_steps += u64::from(!decision.clamped.is_empty());
-            }
-        }
-        match robot.step(&decision.action) {
-            Ok(()) => {}
-            Err(RobotError::Stopped(stop)) => {
-                filter.disarm(HoldReason::Collision);
-                detail = format!("{}; release the deadman to re-arm", stop.detail);
-                if let Some(t) = take.as_mut() {
-                    t.collision.get_or_insert(stop.detail);
-                }
-            }
-            Err(e) => break 'session format!("the cell failed: {e}"),
-        }
-        step += 1;
-        let after = robot.observe(false).map(|o| (o.joints, o.gripper)).unwrap_or((decision.action.joints, decision.action.gripper));
-        let (_, rot, pos) = portal_sim::kinematics::flange(&after.0).to_scale_rotation_translation();
-        let holding = if filter.is_disarmed() { decision.holding.or(Some(HoldReason::Stopped)) } else { decision.holding };
-        io.state.send_replace(Some(State {
-            step,
-            ack_seq: latest.map(|r| r.command.seq),
-            echo_sent_ms: latest.map(|r| r.command.sent_ms).filter(|v| v.is_finite()),
-            joints: after.0,
-            gripper: after.1,
-            ee_position: pos.to_array(),
-            ee_orientation: rot.to_array(),
-            holding,
-            clamped: decision.clamped,
-            recording: take.as_ref().map(|t| Recording {
-                take: t.number,
-                elapsed_s: t.started.elapsed().as_secs_f32(),
-                labels: t.labels.clone(),
-            }),
-            detail: detail.clone(),
-        }));
-        if let Some((name, frame)) = obs.frames.first() {
-            let mut jpeg = Vec::new();
-            let encoded = jpeg_encoder::Encoder::new(&mut jpeg, STREAM_JPEG_QUALITY).encode(
-                &frame.rgb,
-                frame.width as u16,
-                frame.height as u16,
-                jpeg_encoder::ColorType::Rgb,
-            );
-            if encoded.is_ok() {
-                frame_seq = frame_seq.wrapping_add(1);
-                let header = FrameHeader {
-                    camera: cameras.iter().position(|c| c == name).unwrap_or(0) as u8,
-                    sequence: frame_seq,
-                    captured_us: SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0),
-                    width: frame.width as u16,
-                    height: frame.height as u16,
-                };
-                io.frame.send_replace(Some(header.encode(&jpeg)));
-            }
+    let ended = loop {
+        if let Err(why) = session.handle_requests().and_then(|()| session.tick()) {
+            break why;
         }
         // Paced to the wall clock. A step that ran a little late is caught up by the next ones,
         // so the rate holds on average; one more than two periods late resets the schedule
@@ -342,9 +139,261 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
             next = now;
         }
     };
-    io.state.send_replace(None);
-    io.frame.send_replace(None);
+    session.io.state.send_replace(None);
+    session.io.frame.send_replace(None);
     ended
+}
+
+/// A session's state between control steps. Its methods return `Err(why)` when the session
+/// ends.
+struct Session<'r, R: Robot + ?Sized> {
+    robot: &'r mut R,
+    io: SessionIo,
+    filter: SafetyFilter,
+    cameras: Vec<String>,
+    /// Camera frames are recorded every this many steps.
+    video_every: u64,
+    /// The scene the cell is set up in (the next take's, once one ended).
+    scene: EpisodeConditions,
+    take: Option<Take>,
+    takes: u32,
+    step: u64,
+    frame_seq: u32,
+    /// Why the arm holds, as the console shows it.
+    detail: String,
+}
+
+impl<R: Robot + ?Sized> Session<'_, R> {
+    fn end_take(&mut self, outcome: TakeOutcome, verdict: Option<&Verdict>, link: LinkStats, why: &str) {
+        let take = self.take.take();
+        end_take(self.robot, &self.io, take, outcome, verdict, link, why);
+    }
+
+    fn reset(&mut self) -> Result<(), String> {
+        self.robot.reset(&self.scene).map_err(|e| format!("the cell could not set the scene up: {e}"))
+    }
+
+    /// Every request the portal sent since the last step, in order.
+    fn handle_requests(&mut self) -> Result<(), String> {
+        loop {
+            match self.io.requests.try_recv() {
+                Ok(r) => self.on_request(r)?,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    let reason = "the link to the portal was lost".to_owned();
+                    self.end_take(TakeOutcome::Interrupted, None, LinkStats::default(), &reason);
+                    return Err(reason);
+                }
+            }
+        }
+        if self.take.as_ref().is_some_and(|t| t.started.elapsed().as_secs_f32() > MAX_TAKE_S) {
+            self.end_take(TakeOutcome::Saved, None, LinkStats::default(), "the take reached its longest length");
+            let _ = self.robot.reset(&self.scene);
+        }
+        Ok(())
+    }
+
+    fn on_request(&mut self, request: Request) -> Result<(), String> {
+        match request {
+            Request::Start { labels, seed } => self.start_take(labels, seed)?,
+            Request::Stop { verdict, link } => {
+                if let Some(conditions) = self.take.as_ref().map(|t| t.conditions.clone()) {
+                    self.end_take(TakeOutcome::Saved, Some(&verdict), link, "");
+                    // The next take starts from a fresh scene, as staff would reset a cell.
+                    self.scene = EpisodeConditions { seed: conditions.seed.wrapping_add(1), ..conditions };
+                    self.reset()?;
+                }
+            }
+            Request::Discard => {
+                if self.take.is_some() {
+                    self.end_take(TakeOutcome::Discarded, None, LinkStats::default(), "");
+                    self.reset()?;
+                }
+            }
+            Request::EStop => {
+                self.filter.disarm(HoldReason::Stopped);
+                self.detail = "stopped: release the deadman to re-arm".into();
+            }
+            Request::Close { reason, link } => {
+                self.end_take(TakeOutcome::Interrupted, None, link, &reason);
+                return Err(reason);
+            }
+        }
+        Ok(())
+    }
+
+    /// Starts a take with `labels`; starting again while a take runs is a redo: the running
+    /// take is dropped.
+    fn start_take(&mut self, labels: Labels, seed: u64) -> Result<(), String> {
+        self.end_take(TakeOutcome::Discarded, None, LinkStats::default(), "redo");
+        let failed = |take: u32, detail: String| SessionReport::Ended { take, outcome: TakeOutcome::Failed, episode_id: None, detail };
+        self.scene = conditions_of(&labels, seed, &self.scene);
+        if let Err(e) = self.robot.reset(&self.scene) {
+            let _ = self.io.reports.send(failed(self.takes + 1, e.to_string()));
+            self.scene = self.io.conditions.clone();
+            if self.robot.reset(&self.scene).is_err() {
+                return Err(format!("the cell could not set the scene up: {e}"));
+            }
+            return Ok(());
+        }
+        self.takes += 1;
+        let id = uuid::Uuid::new_v4().to_string();
+        let path = (self.io.draft_path)(&id);
+        match EpisodeRecorder::create(&path) {
+            Ok(rec) => {
+                self.take = Some(Take {
+                    number: self.takes,
+                    id,
+                    path,
+                    rec,
+                    labels,
+                    conditions: self.scene.clone(),
+                    started: Instant::now(),
+                    steps: 0,
+                    frames: 0,
+                    commands: 0,
+                    last_seq: None,
+                    holds: BTreeMap::new(),
+                    clamped_steps: 0,
+                    collision: None,
+                });
+                let _ = self.io.reports.send(SessionReport::Started { take: self.takes });
+            }
+            Err(e) => {
+                let _ = self.io.reports.send(failed(self.takes, e.to_string()));
+            }
+        }
+        Ok(())
+    }
+
+    /// One control step: observe, let the safety filter decide on the newest command, record
+    /// it into the running take, move, and publish the state and a camera frame.
+    fn tick(&mut self) -> Result<(), String> {
+        let obs = self.robot.observe(true).map_err(|e| format!("the cell failed: {e}"))?;
+        let now = Instant::now();
+        let latest = *self.io.latest.lock().unwrap_or_else(|p| p.into_inner());
+        let (decision, re_armed) = self.filter.decide(now, latest.as_ref(), &obs.joints, obs.gripper);
+        if re_armed {
+            self.robot.acknowledge_stop();
+            self.detail.clear();
+        }
+        self.record(&obs, latest.as_ref(), &decision, now);
+        match self.robot.step(&decision.action) {
+            Ok(()) => {}
+            Err(RobotError::Stopped(stop)) => {
+                self.filter.disarm(HoldReason::Collision);
+                self.detail = format!("{}; release the deadman to re-arm", stop.detail);
+                if let Some(t) = self.take.as_mut() {
+                    t.collision.get_or_insert(stop.detail);
+                }
+            }
+            Err(e) => return Err(format!("the cell failed: {e}")),
+        }
+        self.step += 1;
+        self.publish_state(latest.as_ref(), decision);
+        self.publish_frame(&obs);
+        Ok(())
+    }
+
+    /// Writes the step into the running take; a take that cannot be written fails.
+    fn record(&mut self, obs: &crate::robot::Observation, latest: Option<&Received>, decision: &safety::Decision, now: Instant) {
+        let Some(t) = self.take.as_mut() else { return };
+        let t_ns = t.started.elapsed().as_nanos() as u64;
+        let recorded = (|| -> Result<(), RecordingError> {
+            t.rec.joint_state(t_ns, &obs.joints, obs.gripper)?;
+            if t.steps.is_multiple_of(self.video_every) {
+                for (name, frame) in &obs.frames {
+                    t.rec.camera(t_ns, name, &crate::episode::rgbd(frame))?;
+                }
+                t.frames += u64::from(!obs.frames.is_empty());
+            }
+            t.rec.action(t_ns, &decision.action.joints, decision.action.gripper)?;
+            let c = latest.map(|r| r.command);
+            t.rec.teleop_command(
+                t_ns,
+                TeleopCommand {
+                    seq: c.map(|c| c.seq),
+                    sent_ms: c.map(|c| c.sent_ms),
+                    age_ms: latest.map(|r| now.saturating_duration_since(r.at).as_secs_f64() * 1e3),
+                    linear: c.map(|c| c.linear).unwrap_or_default().map(finite),
+                    angular: c.map(|c| c.angular).unwrap_or_default().map(finite),
+                    gripper: finite(c.map(|c| c.gripper).unwrap_or_default()),
+                    deadman: c.is_some_and(|c| c.deadman),
+                    holding: decision.holding.map(|h| h.as_str().to_owned()),
+                    clamped: decision.clamped.clone(),
+                    ..Default::default()
+                },
+            )
+        })();
+        if let Err(e) = recorded {
+            let failed = self.take.take().expect("a take is running");
+            let _ = std::fs::remove_file(&failed.path);
+            let _ = self.io.reports.send(SessionReport::Ended {
+                take: failed.number,
+                outcome: TakeOutcome::Failed,
+                episode_id: None,
+                detail: e.to_string(),
+            });
+            return;
+        }
+        t.steps += 1;
+        if let Some(why) = decision.holding {
+            *t.holds.entry(why.as_str()).or_default() += 1;
+        } else if let Some(c) = latest
+            && t.last_seq != Some(c.command.seq)
+        {
+            t.last_seq = Some(c.command.seq);
+            t.commands += 1;
+        }
+        t.clamped_steps += u64::from(!decision.clamped.is_empty());
+    }
+
+    /// The state the consoles see: where the arm is after the step, and why it holds.
+    fn publish_state(&mut self, latest: Option<&Received>, decision: safety::Decision) {
+        let after = self.robot.observe(false).map(|o| (o.joints, o.gripper)).unwrap_or((decision.action.joints, decision.action.gripper));
+        let (_, rot, pos) = portal_sim::kinematics::flange(&after.0).to_scale_rotation_translation();
+        let holding = if self.filter.is_disarmed() { decision.holding.or(Some(HoldReason::Stopped)) } else { decision.holding };
+        self.io.state.send_replace(Some(State {
+            step: self.step,
+            ack_seq: latest.map(|r| r.command.seq),
+            echo_sent_ms: latest.map(|r| r.command.sent_ms).filter(|v| v.is_finite()),
+            joints: after.0,
+            gripper: after.1,
+            ee_position: pos.to_array(),
+            ee_orientation: rot.to_array(),
+            holding,
+            clamped: decision.clamped,
+            recording: self.take.as_ref().map(|t| Recording {
+                take: t.number,
+                elapsed_s: t.started.elapsed().as_secs_f32(),
+                labels: t.labels.clone(),
+            }),
+            detail: self.detail.clone(),
+        }));
+    }
+
+    /// The first camera's frame, as a streamed JPEG with its header.
+    fn publish_frame(&mut self, obs: &crate::robot::Observation) {
+        let Some((name, frame)) = obs.frames.first() else { return };
+        let mut jpeg = Vec::new();
+        let encoded = jpeg_encoder::Encoder::new(&mut jpeg, STREAM_JPEG_QUALITY).encode(
+            &frame.rgb,
+            frame.width as u16,
+            frame.height as u16,
+            jpeg_encoder::ColorType::Rgb,
+        );
+        if encoded.is_ok() {
+            self.frame_seq = self.frame_seq.wrapping_add(1);
+            let header = FrameHeader {
+                camera: self.cameras.iter().position(|c| c == name).unwrap_or(0) as u8,
+                sequence: self.frame_seq,
+                captured_us: SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0),
+                width: frame.width as u16,
+                height: frame.height as u16,
+            };
+            self.io.frame.send_replace(Some(header.encode(&jpeg)));
+        }
+    }
 }
 
 fn conditions_of(labels: &Labels, seed: u64, current: &EpisodeConditions) -> EpisodeConditions {

@@ -1,0 +1,72 @@
+//! Who may see what: every visibility rule of the portal, in one place, each a function of
+//! the viewer and the thing (and the store where the answer needs it). Handlers and domain
+//! modules ask here; none decides it itself. Unseen things are "not found", so ids never
+//! reveal what exists.
+
+use portal_protocol::{EntryVisibility, Role, SubmissionState};
+use portal_store::{Episode, EpisodeVisibility, Store, Submission, User};
+
+use crate::error::{AppError, AppResult};
+
+/// Whether a submission's page, trials and videos are everyone's: baselines always; uploads
+/// once finished, if public and not withdrawn.
+pub fn shown_publicly(baseline: bool, visibility: EntryVisibility, withdrawn_at: Option<i64>, finished: bool) -> bool {
+    baseline || (finished && visibility == EntryVisibility::Public && withdrawn_at.is_none())
+}
+
+/// Who sees a submission's page, trial results and videos: its submitter and admins; everyone
+/// for `public` ones ([`shown_publicly`]).
+pub fn may_view(viewer: Option<&User>, owner_id: i64, public: bool) -> bool {
+    public || viewer.is_some_and(|u| u.id == owner_id || u.role == Role::Admin)
+}
+
+/// Who may see a submission: its submitter and admins; everyone for baselines and for
+/// finished public entries on the board (not private or withdrawn ones).
+pub fn may_view_submission(viewer: Option<&User>, sub: &Submission) -> bool {
+    let finished = sub.state == SubmissionState::Finished;
+    may_view(viewer, sub.user_id, shown_publicly(sub.baseline.is_some(), sub.visibility, sub.withdrawn_at, finished))
+}
+
+/// The submission `id` if `viewer` may see it.
+pub async fn submission(store: &dyn Store, viewer: Option<&User>, id: i64) -> AppResult<Submission> {
+    match store.submission(id).await? {
+        Some(s) if may_view_submission(viewer, &s) => Ok(s),
+        _ => Err(AppError::not_found("submission")),
+    }
+}
+
+/// The submission `id` if `user` may act on it (cancel, download, withdraw): the owner's, or
+/// any for admins.
+pub async fn own_submission(store: &dyn Store, user: &User, id: i64) -> AppResult<Submission> {
+    match store.submission(id).await? {
+        Some(s) if s.user_id == user.id || user.role == Role::Admin => Ok(s),
+        _ => Err(AppError::not_found("submission")),
+    }
+}
+
+/// Which episodes a viewer's catalogue queries see (SPEC §6): admins every episode; anyone
+/// else the episodes of published releases, and an operator also the takes they drove.
+/// Evaluation rollouts and unreleased demonstrations therefore stay with admins until a
+/// release carries them. `None` is a visitor who is not signed in.
+pub fn episodes_seen_by(viewer: Option<&User>) -> EpisodeVisibility {
+    match viewer {
+        Some(u) if u.role == Role::Admin => EpisodeVisibility::All,
+        viewer => EpisodeVisibility::Released { operator: viewer.map(|u| u.id) },
+    }
+}
+
+/// Whether `viewer` may see episode `e` (its page, recording and video).
+pub async fn may_view_episode(store: &dyn Store, viewer: Option<&User>, e: &Episode) -> AppResult<bool> {
+    Ok(match episodes_seen_by(viewer) {
+        EpisodeVisibility::All => true,
+        EpisodeVisibility::Released { operator } if operator.is_some() && e.operator_id == operator => true,
+        EpisodeVisibility::Released { .. } => store.episode_released(&e.id).await?,
+    })
+}
+
+/// The episode `id` if `viewer` may see it.
+pub async fn episode(store: &dyn Store, viewer: Option<&User>, id: &str) -> AppResult<Episode> {
+    let not_found = || AppError::not_found("episode");
+    let e = store.episode(id).await?.ok_or_else(not_found)?;
+    if may_view_episode(store, viewer, &e).await? { Ok(e) } else { Err(not_found()) }
+}
