@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
-use portal_protocol::teleop::{self, ClientMessage, Command, FrameHeader, HoldReason, Labels, ServerMessage, State, Verdict};
+use portal_protocol::teleop::{self, FrameHeader, FromConsole, HoldReason, Labels, OperatorCommand, State, ToConsole, Verdict};
 use portal_protocol::{RobotMode, Role};
 use portal_store::{AuditActor, EpisodeFilter};
 use reqwest::StatusCode;
@@ -45,7 +45,7 @@ pub struct Seen {
     pub states: Vec<(Instant, State)>,
     pub frames: Vec<FrameHeader>,
     pub notices: Vec<String>,
-    pub episodes: Vec<ServerMessage>,
+    pub episodes: Vec<ToConsole>,
     pub closed: Option<String>,
 }
 
@@ -55,11 +55,11 @@ pub async fn read_for(ws: &mut Ws, seen: &mut Seen, d: Duration, until: impl Fn(
     while !until(seen) {
         let Ok(m) = tokio::time::timeout_at(deadline, ws.next()).await else { return };
         match m {
-            Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t).expect("the portal speaks the protocol") {
-                ServerMessage::State(s) => seen.states.push((Instant::now(), s)),
-                ServerMessage::Notice { text, .. } => seen.notices.push(text),
-                e @ ServerMessage::Episode { .. } => seen.episodes.push(e),
-                w @ ServerMessage::Welcome { .. } => panic!("a second welcome: {w:?}"),
+            Some(Ok(Message::Text(t))) => match ToConsole::decode(&t).expect("the portal speaks the protocol") {
+                ToConsole::State(s) => seen.states.push((Instant::now(), s)),
+                ToConsole::Notice { text, .. } => seen.notices.push(text),
+                e @ ToConsole::Episode { .. } => seen.episodes.push(e),
+                w @ ToConsole::Welcome { .. } => panic!("a second welcome: {w:?}"),
             },
             Some(Ok(Message::Binary(b))) => seen.frames.push(FrameHeader::decode(&b).expect("a camera frame")),
             Some(Ok(Message::Close(f))) => {
@@ -75,15 +75,15 @@ pub async fn read_for(ws: &mut Ws, seen: &mut Seen, d: Duration, until: impl Fn(
     }
 }
 
-pub async fn welcome(ws: &mut Ws) -> ServerMessage {
+pub async fn welcome(ws: &mut Ws) -> ToConsole {
     match ws.next().await {
-        Some(Ok(Message::Text(t))) => ServerMessage::decode(&t).unwrap(),
+        Some(Ok(Message::Text(t))) => ToConsole::decode(&t).unwrap(),
         other => panic!("expected a welcome, got {other:?}"),
     }
 }
 
 pub fn command(seq: u64, linear: [f32; 3], deadman: bool) -> String {
-    ClientMessage::Command(Command { seq, sent_ms: seq as f64, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: Some(2.0) })
+    FromConsole::Command(OperatorCommand { seq, sent_ms: seq as f64, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: Some(2.0) })
         .encode()
 }
 
@@ -114,7 +114,7 @@ async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() 
     let operator = t.create_user("op@example.org", Role::Operator).await;
     let token = t.token_for(&operator).await;
     let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: true, limits, .. } = welcome(&mut ws).await else { panic!("not in control") };
+    let ToConsole::Welcome { control: true, limits, .. } = welcome(&mut ws).await else { panic!("not in control") };
     assert_eq!(limits, teleop::Limits::PANDA);
     let mut seen = Seen::default();
     read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty() && !s.frames.is_empty()).await;
@@ -162,7 +162,7 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
     welcome(&mut ws).await;
     let mut seen = Seen::default();
-    ws.send(Message::text(ClientMessage::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
     read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
     drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30).await;
     // The browser vanishes: no close frame, the TCP connection just ends.
@@ -188,7 +188,7 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     assert!(episode.steps >= 40, "{} steps", episode.steps);
     // The lock is free again and the arm holds: the next console takes control at once.
     let mut again = connect(&t, &token, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: true, .. } = welcome(&mut again).await else { panic!("the lock was not released") };
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut again).await else { panic!("the lock was not released") };
     let mut seen = Seen::default();
     read_for(&mut again, &mut seen, Duration::from_secs(20), |s| s.states.len() > 3).await;
     assert!(seen.states.iter().all(|(_, s)| s.holding.is_some()));
@@ -218,7 +218,7 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
     let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
     welcome(&mut ws).await;
     let mut watcher = connect(&t, &t.token_for(&watcher_user).await, robot_id, "?watch=1").await.unwrap();
-    let ServerMessage::Welcome { control: false, .. } = welcome(&mut watcher).await else { panic!("a watcher got control") };
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut watcher).await else { panic!("a watcher got control") };
     let mut seen = Seen::default();
     read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty()).await;
 
@@ -238,13 +238,13 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
 
     // Held-out labels are refused before anything is recorded.
     let held_out = Labels { location: "front-right".into(), ..labels() };
-    ws.send(Message::text(ClientMessage::StartEpisode { labels: held_out }.encode())).await.unwrap();
+    ws.send(Message::text(FromConsole::StartEpisode { labels: held_out }.encode())).await.unwrap();
     read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.notices.iter().any(|n| n.contains("held out"))).await;
     assert!(seen.notices.iter().any(|n| n.contains("held out")), "{:?}", seen.notices);
 
     // A huge step is clamped to the per-step limit, and a 1 kHz flood is thinned to the rate
     // limit while the watcher keeps receiving and the server keeps answering.
-    ws.send(Message::text(ClientMessage::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
     read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
     let before = ee(&seen.states.last().unwrap().1);
     let n = seen.states.len();
@@ -281,13 +281,13 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
 
     // The take records what the portal dropped.
     let verdict = Verdict { success: Some(false), reward_g: None, notes: "flood test".into() };
-    ws.send(Message::text(ClientMessage::StopEpisode { verdict }.encode())).await.unwrap();
+    ws.send(Message::text(FromConsole::StopEpisode { verdict }.encode())).await.unwrap();
     read_for(&mut ws, &mut seen, Duration::from_secs(60), |s| {
-        s.episodes.iter().any(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))
+        s.episodes.iter().any(|e| matches!(e, ToConsole::Episode { outcome: Some(_), .. }))
     })
     .await;
-    let Some(ServerMessage::Episode { episode_id: Some(id), outcome: Some(teleop::TakeOutcome::Saved), .. }) =
-        seen.episodes.iter().find(|e| matches!(e, ServerMessage::Episode { outcome: Some(_), .. }))
+    let Some(ToConsole::Episode { episode_id: Some(id), outcome: Some(teleop::TakeOutcome::Saved), .. }) =
+        seen.episodes.iter().find(|e| matches!(e, ToConsole::Episode { outcome: Some(_), .. }))
     else {
         panic!("{:?}", seen.episodes)
     };
@@ -331,9 +331,9 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
 
     // One operator drives; the second is told who and since when, and watches.
     let mut wa = connect(&t, &ta, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: true, .. } = welcome(&mut wa).await else { panic!("a should drive") };
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut wa).await else { panic!("a should drive") };
     let mut wb = connect(&t, &tb, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: false, operator, .. } = welcome(&mut wb).await else { panic!("b must not drive") };
+    let ToConsole::Welcome { control: false, operator, .. } = welcome(&mut wb).await else { panic!("b must not drive") };
     assert!(operator.starts_with("a@example.org since "), "{operator}");
     let mut seen_b = Seen::default();
     read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| !s.notices.is_empty()).await;
@@ -356,13 +356,13 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
     // An admin takes over; a (still sending, as a console does) is told and loses control.
     wa.send(Message::text(command(1, [0.0; 3], false))).await.unwrap();
     let mut wadmin = connect(&t, &tadmin, robot_id, "?take_over=1").await.unwrap();
-    let ServerMessage::Welcome { control: true, .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
     let mut seen_a = Seen::default();
     read_for(&mut wa, &mut seen_a, Duration::from_secs(5), |s| s.closed.is_some()).await;
     assert!(seen_a.notices.iter().any(|n| n.contains("taken over by admin@example.org")), "{:?}", seen_a.notices);
     // An operator's take_over is ignored: b still only watches.
     let mut wb2 = connect(&t, &tb, robot_id, "?take_over=1").await.unwrap();
-    let ServerMessage::Welcome { control: false, .. } = welcome(&mut wb2).await else { panic!("an operator took over") };
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut wb2).await else { panic!("an operator took over") };
 
     // The admin's e-stop from the robot page ends the session and the arm holds.
     let browser = t.session_for(&admin).await;
@@ -380,7 +380,7 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
     assert_eq!(res.status(), StatusCode::SEE_OTHER);
     assert_eq!(t.store().robot(robot_id).await.unwrap().unwrap().mode, RobotMode::Evaluation);
     let mut wc = connect(&t, &ta, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: false, .. } = welcome(&mut wc).await else { panic!("drove a robot in evaluation mode") };
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut wc).await else { panic!("drove a robot in evaluation mode") };
     let mut seen_c = Seen::default();
     read_for(&mut wc, &mut seen_c, Duration::from_secs(5), |s| !s.notices.is_empty()).await;
     assert!(seen_c.notices[0].contains("evaluation mode"), "{:?}", seen_c.notices);
@@ -398,7 +398,7 @@ async fn a_console_on_another_server_of_the_portal_is_relayed_to_the_robots_serv
     let token = a.token_for(&operator).await;
     // The robot's worker is connected to A; the console goes to B.
     let mut ws = connect(&b, &token, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not in control through B") };
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not in control through B") };
     let mut seen = Seen::default();
     read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty() && !s.frames.is_empty()).await;
     let start = ee(&seen.states.last().expect("states through B").1);
@@ -409,7 +409,7 @@ async fn a_console_on_another_server_of_the_portal_is_relayed_to_the_robots_serv
     // The lock is the same one: a console on A now only watches.
     let other = a.create_user("other@example.org", Role::Operator).await;
     let mut on_a = connect(&a, &a.token_for(&other).await, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: false, .. } = welcome(&mut on_a).await else { panic!("two consoles drive") };
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut on_a).await else { panic!("two consoles drive") };
     // Closing the relayed console releases the lock on A.
     ws.close(None).await.unwrap();
     let deadline = Instant::now() + Duration::from_secs(10);
@@ -424,7 +424,7 @@ async fn a_console_on_another_server_of_the_portal_is_relayed_to_the_robots_serv
     req.headers_mut().insert("origin", b.base.parse().unwrap());
     req.headers_mut().insert("sec-websocket-protocol", teleop::SUBPROTOCOL.parse().unwrap());
     let (mut browser, _) = tokio_tungstenite::connect_async_with_config(req, None, true).await.unwrap();
-    let ServerMessage::Welcome { control: true, .. } = welcome(&mut browser).await else { panic!("the browser session was not relayed") };
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut browser).await else { panic!("the browser session was not relayed") };
     b.stop().await;
     a.stop().await;
 }
@@ -435,7 +435,7 @@ async fn a_console_that_goes_silent_loses_the_lock_and_the_arm_holds() {
     let operator = t.create_user("op@example.org", Role::Operator).await;
     let token = t.token_for(&operator).await;
     let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
-    let ServerMessage::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not in control") };
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not in control") };
     let mut seen = Seen::default();
     drive(&mut ws, &mut seen, 1, [0.05, 0.0, 0.0], Duration::from_millis(300), 30).await;
     // The socket stays open but nothing more is sent (a frozen tab, a half-open link).

@@ -18,7 +18,7 @@ mod common;
 use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
-use portal_protocol::teleop::{self, ClientMessage, Command, ServerMessage as Console, State, WorkerReport, WorkerRequest};
+use portal_protocol::teleop::{self, FromConsole, OperatorCommand, State, ToConsole, WorkerReport, WorkerRequest};
 use portal_protocol::worker::{self, ServerMessage, WorkerMessage};
 use portal_protocol::{RobotMode, Role};
 use portal_store::AuditActor;
@@ -37,7 +37,7 @@ fn summary(mut v: Vec<f64>) -> (f64, f64, usize) {
 }
 
 fn command(seq: u64, sent_ms: f64) -> String {
-    ClientMessage::Command(Command { seq, sent_ms, linear: [0.0; 3], angular: [0.0; 3], gripper: 0.0, deadman: false, rtt_ms: None })
+    FromConsole::Command(OperatorCommand { seq, sent_ms, linear: [0.0; 3], angular: [0.0; 3], gripper: 0.0, deadman: false, rtt_ms: None })
         .encode()
 }
 
@@ -116,8 +116,8 @@ async fn drive(ws: Ws, hz: u32, secs: f64, epoch: Instant, portal: bool) -> Vec<
     while let Some(Ok(m)) = rx.next().await {
         let Message::Text(t) = m else { continue };
         let sent = if portal {
-            match Console::decode(&t) {
-                Ok(Console::State(s)) if s.ack_seq != last => {
+            match ToConsole::decode(&t) {
+                Ok(ToConsole::State(s)) if s.ack_seq != last => {
                     last = s.ack_seq;
                     s.echo_sent_ms
                 }
@@ -231,15 +231,23 @@ async fn main() {
     for _ in 0..20 {
         for _ in 0..10 {
             seq += 1;
-            let c = Command { seq, sent_ms: 0.0, linear: [0.0, 0.02, 0.0], angular: [0.0; 3], gripper: 0.0, deadman: true, rtt_ms: None };
-            ws.send(Message::text(ClientMessage::Command(c).encode())).await.unwrap();
+            let c = OperatorCommand {
+                seq,
+                sent_ms: 0.0,
+                linear: [0.0, 0.02, 0.0],
+                angular: [0.0; 3],
+                gripper: 0.0,
+                deadman: true,
+                rtt_ms: None,
+            };
+            ws.send(Message::text(FromConsole::Command(c).encode())).await.unwrap();
             tokio::time::sleep(Duration::from_millis(33)).await;
         }
         let last = Instant::now();
         loop {
             match ws.next().await {
                 Some(Ok(Message::Text(t))) => {
-                    if let Ok(Console::State(s)) = Console::decode(&t)
+                    if let Ok(ToConsole::State(s)) = ToConsole::decode(&t)
                         && s.holding == Some(teleop::HoldReason::Watchdog)
                     {
                         held_after.push(last.elapsed().as_secs_f64() * 1e3);
@@ -268,8 +276,8 @@ async fn main() {
                 m = ws.next() => if m.is_none() { return },
                 _ = tokio::time::sleep(Duration::from_millis(33)) => {
                     seq += 1;
-                    let c = Command { seq, sent_ms: 0.0, linear: [0.0; 3], angular: [0.0; 3], gripper: 0.0, deadman: false, rtt_ms: None };
-                    if ws.send(Message::text(ClientMessage::Command(c).encode())).await.is_err() { return }
+                    let c = OperatorCommand { seq, sent_ms: 0.0, linear: [0.0; 3], angular: [0.0; 3], gripper: 0.0, deadman: false, rtt_ms: None };
+                    if ws.send(Message::text(FromConsole::Command(c).encode())).await.is_err() { return }
                 }
             }
         }

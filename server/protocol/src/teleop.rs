@@ -51,7 +51,7 @@ impl Limits {
 /// One operator command: an end-effector velocity (base frame), the gripper, and the deadman.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Command {
+pub struct OperatorCommand {
     /// Increasing per console connection; older or repeated numbers are ignored.
     pub seq: u64,
     /// The console's clock when it sent this, milliseconds (echoed back to measure the round trip).
@@ -69,7 +69,7 @@ pub struct Command {
     pub rtt_ms: Option<f32>,
 }
 
-impl Command {
+impl OperatorCommand {
     /// Every number is finite (the worker refuses the command otherwise).
     pub fn is_finite(&self) -> bool {
         self.sent_ms.is_finite() && self.linear.iter().chain(&self.angular).all(|v| v.is_finite()) && self.gripper.is_finite()
@@ -103,8 +103,8 @@ pub struct Verdict {
 /// Console → portal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
-pub enum ClientMessage {
-    Command(Command),
+pub enum FromConsole {
+    Command(OperatorCommand),
     /// Start recording a take: the cell resets its scene to these labels.
     StartEpisode {
         labels: Labels,
@@ -201,7 +201,7 @@ text_enum! {
 /// Portal → console.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
-pub enum ServerMessage {
+pub enum ToConsole {
     /// First message: who this connection is and what the cell offers.
     Welcome {
         /// True for the operator holding the lock; false for a read-only watcher.
@@ -253,7 +253,7 @@ pub enum WorkerRequest {
         operator: String,
         conditions: EpisodeConditions,
     },
-    Command(Command),
+    Command(OperatorCommand),
     StartEpisode {
         labels: Labels,
         seed: u64,
@@ -353,7 +353,7 @@ impl FrameHeader {
     }
 }
 
-impl ClientMessage {
+impl FromConsole {
     pub fn decode(text: &str) -> Result<Self, crate::worker::DecodeError> {
         if text.len() > MAX_CLIENT_TEXT_BYTES {
             return Err(crate::worker::DecodeError::TooLarge(text.len()));
@@ -365,7 +365,7 @@ impl ClientMessage {
     }
 }
 
-impl ServerMessage {
+impl ToConsole {
     pub fn encode(&self) -> String {
         serde_json::to_string(self).expect("console messages serialise")
     }
@@ -378,31 +378,28 @@ impl ServerMessage {
 mod tests {
     use super::*;
 
-    fn command() -> Command {
-        Command { seq: 4, sent_ms: 1234.5, linear: [0.1, 0.0, 0.0], angular: [0.0; 3], gripper: 0.0, deadman: true, rtt_ms: None }
+    fn command() -> OperatorCommand {
+        OperatorCommand { seq: 4, sent_ms: 1234.5, linear: [0.1, 0.0, 0.0], angular: [0.0; 3], gripper: 0.0, deadman: true, rtt_ms: None }
     }
 
     #[test]
     fn console_messages_round_trip() {
-        let c = ClientMessage::Command(command());
+        let c = FromConsole::Command(command());
         let text = c.encode();
         assert!(text.starts_with(r#"{"type":"command","seq":4"#), "{text}");
-        assert_eq!(ClientMessage::decode(&text).unwrap(), c);
+        assert_eq!(FromConsole::decode(&text).unwrap(), c);
         let start =
             r#"{"type":"start_episode","labels":{"task":"scooping","target":"blue-round-bowl","material":"rice","location":"front-left"}}"#;
-        assert!(matches!(ClientMessage::decode(start).unwrap(), ClientMessage::StartEpisode { .. }));
+        assert!(matches!(FromConsole::decode(start).unwrap(), FromConsole::StartEpisode { .. }));
         let stop = r#"{"type":"stop_episode","verdict":{"success":true,"notes":"clean"}}"#;
-        assert!(matches!(
-            ClientMessage::decode(stop).unwrap(),
-            ClientMessage::StopEpisode { verdict: Verdict { success: Some(true), .. } }
-        ));
-        let s = ServerMessage::Notice { level: NoticeLevel::Warning, text: "x".into() };
-        assert_eq!(ServerMessage::decode(&s.encode()).unwrap(), s);
+        assert!(matches!(FromConsole::decode(stop).unwrap(), FromConsole::StopEpisode { verdict: Verdict { success: Some(true), .. } }));
+        let s = ToConsole::Notice { level: NoticeLevel::Warning, text: "x".into() };
+        assert_eq!(ToConsole::decode(&s.encode()).unwrap(), s);
     }
 
     #[test]
     fn hostile_console_messages_are_refused() {
-        let ok = ClientMessage::Command(command()).encode();
+        let ok = FromConsole::Command(command()).encode();
         for bad in [
             "",
             "{}",
@@ -414,13 +411,13 @@ mod tests {
             &ok.replace("[0.1,0.0,0.0]", "[0.1,0.0]"),
             &ok.replace("1234.5", "NaN"),
         ] {
-            assert!(ClientMessage::decode(bad).is_err(), "{bad}");
+            assert!(FromConsole::decode(bad).is_err(), "{bad}");
         }
         let huge = format!(r#"{{"type":"stop_episode","verdict":{{"notes":"{}"}}}}"#, "x".repeat(MAX_CLIENT_TEXT_BYTES));
-        assert!(matches!(ClientMessage::decode(&huge), Err(crate::worker::DecodeError::TooLarge(_))));
+        assert!(matches!(FromConsole::decode(&huge), Err(crate::worker::DecodeError::TooLarge(_))));
         // JSON cannot carry NaN, but a huge number overflows f32 to infinity: refused later.
         let inf = ok.replace("[0.1,0.0,0.0]", "[1e300,0.0,0.0]");
-        if let Ok(ClientMessage::Command(c)) = ClientMessage::decode(&inf) {
+        if let Ok(FromConsole::Command(c)) = FromConsole::decode(&inf) {
             assert!(!c.is_finite());
         }
     }

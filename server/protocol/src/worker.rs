@@ -390,10 +390,10 @@ mod tests {
 
     #[test]
     fn teleop_messages_nest_their_requests() {
-        use crate::teleop::{Command, WorkerReport, WorkerRequest};
+        use crate::teleop::{OperatorCommand, WorkerReport, WorkerRequest};
         let cmd = ServerMessage::Teleop {
             session_id: "s".into(),
-            request: WorkerRequest::Command(Command {
+            request: WorkerRequest::Command(OperatorCommand {
                 seq: 1,
                 sent_ms: 2.0,
                 linear: [0.0; 3],

@@ -3,7 +3,9 @@
 use async_trait::async_trait;
 
 use crate::db::{Exec, Tx, sql};
-use crate::*;
+use crate::{
+    ApiToken, AuditActor, AuditEntry, Credentials, NewApiToken, NewSession, NewUser, Role, Session, SqlStore, StoreError, StoreResult, User,
+};
 
 #[derive(sqlx::FromRow)]
 struct SessionRow {

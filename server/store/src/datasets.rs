@@ -5,7 +5,7 @@ use async_trait::async_trait;
 use portal_protocol::ReleaseState;
 
 use crate::db::sql;
-use crate::*;
+use crate::{NewReleaseRow, Publication, Release, ReleaseEpisode, ReleaseFile, SqlStore, StoreError, StoreResult, now_millis};
 
 /// Dataset releases (SPEC §6).
 #[async_trait]

@@ -6,7 +6,7 @@ use portal_protocol::ReleaseState;
 
 use crate::db::sql;
 use crate::robots::event_insert;
-use crate::*;
+use crate::{Episode, EpisodeFilter, EpisodeVisibility, NewEpisode, SqlStore, StoreError, StoreResult};
 
 /// The episode catalogue: recordings as they are uploaded.
 #[async_trait]

@@ -7,7 +7,11 @@ use crate::accounts::audit_insert;
 use std::collections::{HashMap, HashSet, VecDeque};
 
 use crate::db::{Exec, Tx, placeholders, sql};
-use crate::*;
+use crate::{
+    AuditActor, Board, CellClass, LeaseRequest, LeaseTerms, NewCondition, NewSubmission, QueueOverview, QueueSnapshot, QueuedTrial, Quota,
+    QuotaUsage, RobotMode, SqlStore, StoreError, StoreResult, Submission, SubmissionFilter, Task, Trial, TrialCondition, TrialOutcome,
+    Usage,
+};
 
 /// Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
 /// The window the daily quota counts submissions in.

@@ -3,7 +3,7 @@
 use async_trait::async_trait;
 
 use crate::db::sql;
-use crate::*;
+use crate::{CellClass, Episode, SqlStore, StoreResult, Submission, TrialResult, ValidationSet};
 
 /// Results: what leaderboards are built from, and the offline metric with its validation sets.
 #[async_trait]

@@ -4,7 +4,7 @@ use async_trait::async_trait;
 
 use crate::accounts::audit_insert;
 use crate::db::{Exec, sql};
-use crate::*;
+use crate::{AuditActor, Hold, NewRobot, Robot, RobotEvent, SqlStore, StoreError, StoreResult};
 
 /// Robot cells: registration, tokens, live connections, holds, self-checks and history.
 #[async_trait]

@@ -6,7 +6,7 @@ use async_trait::async_trait;
 use crate::accounts::audit_insert;
 use crate::db::sql;
 use crate::robots::{event_insert, robot_target};
-use crate::*;
+use crate::{AuditActor, Robot, RobotMode, SqlStore, StoreError, StoreResult, TeleopSession};
 
 /// Robot modes and console sessions.
 #[async_trait]

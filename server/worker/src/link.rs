@@ -63,7 +63,7 @@ impl TeleopSlot {
     }
 
     /// Keeps the newest command of session `id` (an older sequence number never replaces a newer one).
-    fn command(&self, id: &str, c: portal_protocol::teleop::Command) {
+    fn command(&self, id: &str, c: portal_protocol::teleop::OperatorCommand) {
         let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(a) = active.as_ref().filter(|a| a.id == id) {
             let mut latest = a.latest.lock().unwrap_or_else(|p| p.into_inner());
@@ -170,7 +170,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
             return Ok(());
         }
         let mut welcomed = false;
-        let mut link = Link { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
+        let mut link = RunState { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
         let ended = session(&urls[current], &config.servers[current], &config.token, &shared, &mut shutdown, &mut link).await;
         // Safety: no console can reach the cell without the portal link.
         shared.teleop.close_active("the link to the portal was lost");
@@ -399,7 +399,7 @@ async fn self_check<R: Robot>(robot: &Arc<Mutex<R>>, request_id: Option<u64>) ->
 }
 
 /// Per-run state a connection reads and updates.
-struct Link<'a> {
+struct RunState<'a> {
     checked_once: &'a mut bool,
     welcomed: &'a mut bool,
     outgoing: &'a mut mpsc::UnboundedReceiver<WorkerMessage>,
@@ -413,7 +413,7 @@ async fn session<R: Robot>(
     token: &str,
     shared: &Shared<R>,
     shutdown: &mut watch::Receiver<bool>,
-    link: &mut Link<'_>,
+    link: &mut RunState<'_>,
 ) -> Ended {
     let robot = &shared.robot;
     let mut req = match url.into_client_request() {

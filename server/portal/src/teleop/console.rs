@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket};
 use futures::stream::SplitSink;
 use futures::{SinkExt, StreamExt};
-use portal_protocol::teleop::{ClientMessage, LOCK_TTL_MS, Limits, MAX_COMMAND_HZ, NoticeLevel, ServerMessage, WorkerRequest};
+use portal_protocol::teleop::{FromConsole, LOCK_TTL_MS, Limits, MAX_COMMAND_HZ, NoticeLevel, ToConsole, WorkerRequest};
 use portal_protocol::worker::{self, close};
 use portal_store::{Robot, StoreError, TeleopSession, User, now_millis};
 use tokio::sync::{mpsc, watch};
@@ -36,7 +36,7 @@ pub struct Opening {
 }
 
 fn notice(level: NoticeLevel, text: impl Into<String>) -> Message {
-    Message::Text(ServerMessage::Notice { level, text: text.into() }.encode().into())
+    Message::Text(ToConsole::Notice { level, text: text.into() }.encode().into())
 }
 
 /// The operator's name as recordings and other consoles show it.
@@ -140,8 +140,8 @@ async fn open_session(
     (None, None, notices)
 }
 
-async fn welcome(teleop: &Teleop, robot: &Robot, user: &User, session: Option<&TeleopSession>) -> ServerMessage {
-    ServerMessage::Welcome {
+async fn welcome(teleop: &Teleop, robot: &Robot, user: &User, session: Option<&TeleopSession>) -> ToConsole {
+    ToConsole::Welcome {
         control: session.is_some(),
         robot_id: robot.id,
         robot: robot.name.clone(),
@@ -245,7 +245,7 @@ impl Console {
             self.refuse(NoticeLevel::Warning, || "this console is watching; it cannot drive".into());
             return Next::Continue;
         };
-        let msg = match ClientMessage::decode(text) {
+        let msg = match FromConsole::decode(text) {
             Ok(m) => m,
             Err(e) => {
                 self.stats.lock().expect("stats").commands_dropped += 1;
@@ -253,11 +253,11 @@ impl Console {
             }
         };
         let request = match msg {
-            ClientMessage::Command(c) => {
+            FromConsole::Command(c) => {
                 self.on_command(&session_id, c);
                 return Next::Continue;
             }
-            ClientMessage::StartEpisode { labels } => match check_labels(&self.robot, &labels) {
+            FromConsole::StartEpisode { labels } => match check_labels(&self.robot, &labels) {
                 Ok(()) => {
                     *self.stats.lock().expect("stats") = TakeStats::default();
                     WorkerRequest::StartEpisode { labels, seed: rand::random::<u32>() as u64 }
@@ -267,15 +267,15 @@ impl Console {
                     return Next::Continue;
                 }
             },
-            ClientMessage::StopEpisode { verdict } => match check_verdict(verdict) {
+            FromConsole::StopEpisode { verdict } => match check_verdict(verdict) {
                 Ok(verdict) => WorkerRequest::StopEpisode { verdict, link: self.stats.lock().expect("stats").link() },
                 Err(e) => {
                     self.say(NoticeLevel::Error, e.to_string());
                     return Next::Continue;
                 }
             },
-            ClientMessage::DiscardEpisode {} => WorkerRequest::DiscardEpisode {},
-            ClientMessage::Stop {} => WorkerRequest::Stop {},
+            FromConsole::DiscardEpisode {} => WorkerRequest::DiscardEpisode {},
+            FromConsole::Stop {} => WorkerRequest::Stop {},
         };
         let delivered = self.teleop.workers.send(self.robot.id, WorkerCommand::Send(worker::ServerMessage::Teleop { session_id, request }));
         if !delivered {
@@ -286,7 +286,7 @@ impl Console {
 
     /// A motion command: relayed into the worker's newest-command slot unless it is out of
     /// range or over the rate.
-    fn on_command(&mut self, session_id: &str, c: portal_protocol::teleop::Command) {
+    fn on_command(&mut self, session_id: &str, c: portal_protocol::teleop::OperatorCommand) {
         if !c.is_finite() {
             self.stats.lock().expect("stats").commands_dropped += 1;
             self.refuse(NoticeLevel::Error, || "refused: a command with a number out of range".into());

@@ -69,7 +69,7 @@ impl Feed {
         }
     }
 
-    pub fn announce(&self, message: &portal_protocol::teleop::ServerMessage) {
+    pub fn announce(&self, message: &portal_protocol::teleop::ToConsole) {
         let _ = self.events.send(message.encode().into());
     }
 }

@@ -90,12 +90,12 @@ impl Teleop {
 
     /// A teleop report from a robot's worker, relayed to the consoles of its session.
     pub async fn relay_report(&self, robot_id: i64, session_id: &str, report: portal_protocol::teleop::WorkerReport) {
-        use portal_protocol::teleop::{NoticeLevel, ServerMessage, WorkerReport};
+        use portal_protocol::teleop::{NoticeLevel, ToConsole, WorkerReport};
         let Some(feed) = self.feeds.existing(robot_id) else { return };
         match report {
             WorkerReport::State(state) => {
                 if feed.driving().as_deref() == Some(session_id) {
-                    feed.state.send_replace(Some(ServerMessage::State(*state).encode().into()));
+                    feed.state.send_replace(Some(ToConsole::State(*state).encode().into()));
                 }
             }
             WorkerReport::Episode { take, outcome, episode_id, detail } => {
@@ -104,7 +104,7 @@ impl Teleop {
                     Some(id) => self.store.episode(id).await.ok().flatten(),
                     None => None,
                 };
-                feed.announce(&ServerMessage::Episode {
+                feed.announce(&ToConsole::Episode {
                     take,
                     outcome,
                     episode_id,
@@ -116,7 +116,7 @@ impl Teleop {
             WorkerReport::Closed { reason } => {
                 let reason = printable(&reason, 500);
                 if feed.kick(Some(session_id), &format!("the cell ended the session: {reason}")) {
-                    feed.announce(&ServerMessage::Notice {
+                    feed.announce(&ToConsole::Notice {
                         level: NoticeLevel::Warning,
                         text: format!("the cell ended the session: {reason}"),
                     });

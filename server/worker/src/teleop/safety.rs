@@ -7,7 +7,7 @@
 
 use std::time::{Duration, Instant};
 
-use portal_protocol::teleop::{Command, HoldReason, Limits};
+use portal_protocol::teleop::{HoldReason, Limits, OperatorCommand};
 use portal_sim::glam::{Mat4, Quat, Vec3};
 use portal_sim::kinematics::{self, DOF, Joints};
 
@@ -23,7 +23,7 @@ const MAX_IK_ERROR_M: f32 = 0.004;
 /// A command as the worker received it.
 #[derive(Debug, Clone, Copy)]
 pub struct Received {
-    pub command: Command,
+    pub command: OperatorCommand,
     pub at: Instant,
 }
 
@@ -162,7 +162,7 @@ mod tests {
 
     fn cmd(seq: u64, linear: [f32; 3], deadman: bool) -> Received {
         Received {
-            command: Command { seq, sent_ms: 0.0, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: None },
+            command: OperatorCommand { seq, sent_ms: 0.0, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: None },
             at: Instant::now(),
         }
     }
