@@ -203,7 +203,7 @@ pub fn submission_page(
     };
     let may_withdraw = may_cancel && sub.baseline.is_none() && sub.is_public_entry();
     let shown_as = if let Some(b) = &sub.baseline {
-        format!("{} (built-in {b} baseline)", crate::results::leaderboard::BASELINE_SUBMITTER)
+        format!("{} (built-in {b} baseline)", crate::visibility::BASELINE_SUBMITTER)
     } else if sub.anonymous {
         "Anonymous".into()
     } else if viewer.is_some_and(|u| u.id == sub.user_id) {

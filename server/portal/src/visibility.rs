@@ -8,6 +8,22 @@ use portal_store::{Episode, EpisodeVisibility, Store, Submission, User};
 
 use crate::error::{AppError, AppResult};
 
+/// Shown instead of the built-in baselines' owner account.
+pub const BASELINE_SUBMITTER: &str = "Portal baseline";
+
+/// The name a submission is shown under on public pages: the baselines' owner name, nobody
+/// for an anonymous entry, else the submitter's display name (`display_name`, looked up by the
+/// caller only for entries that show one).
+pub fn shown_submitter(s: &Submission, display_name: Option<String>) -> Option<String> {
+    if s.baseline.is_some() {
+        Some(BASELINE_SUBMITTER.to_owned())
+    } else if s.anonymous {
+        None
+    } else {
+        Some(display_name.unwrap_or_else(|| format!("user {}", s.user_id)))
+    }
+}
+
 /// Whether a submission's page, trials and videos are everyone's: baselines always; uploads
 /// once finished, if public and not withdrawn.
 pub fn shown_publicly(baseline: bool, visibility: EntryVisibility, withdrawn_at: Option<i64>, finished: bool) -> bool {

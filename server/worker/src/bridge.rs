@@ -370,7 +370,7 @@ impl Robot for DriverRobot {
         match &done["protective_stop"] {
             serde_json::Value::Null => Ok(()),
             serde_json::Value::String(why) => {
-                let detail = why.chars().filter(|c| !c.is_control()).take(300).collect::<String>();
+                let detail = portal_protocol::text::printable(why, 300);
                 Err(RobotError::Stopped(portal_protocol::worker::Stop {
                     cause: portal_protocol::worker::TrialCause::ProtectiveStop,
                     detail,

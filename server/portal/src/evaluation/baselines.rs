@@ -42,7 +42,7 @@ async fn system_user(store: &dyn Store) -> anyhow::Result<User> {
     let hash = crate::auth::password::hash(secret).await?;
     let new = NewUser {
         email: SYSTEM_EMAIL.into(),
-        display_name: crate::results::leaderboard::BASELINE_SUBMITTER.into(),
+        display_name: crate::visibility::BASELINE_SUBMITTER.into(),
         password_hash: hash,
         role: Role::Researcher,
     };

@@ -17,7 +17,7 @@ use portal_store::TrialOutcome;
 
 /// Text from a worker is bounded and stripped of control characters before it is stored.
 fn clean_text(s: &str) -> String {
-    s.chars().filter(|c| !c.is_control()).take(1000).collect()
+    portal_protocol::text::printable(s, 1000)
 }
 
 pub fn trial_outcome(report: TrialReport) -> TrialOutcome {

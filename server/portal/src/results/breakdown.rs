@@ -115,7 +115,7 @@ async fn compared(store: &dyn Store, s: &Submission, results: &[TrialResult]) ->
         true => store.user(s.user_id).await?.map(|u| u.display_name),
         false => None,
     };
-    let submitter = super::leaderboard::shown_submitter(s, name);
+    let submitter = crate::visibility::shown_submitter(s, name);
     Ok(ComparedEntry { submission_id: s.id, name: s.name.clone(), submitter, results: stats::results(results) })
 }
 

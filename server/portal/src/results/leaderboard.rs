@@ -26,9 +26,6 @@ type Grid = HashMap<i64, portal_store::TrialCondition>;
 /// Each entry's trials, in grid order; shared between a board and the next one made from it.
 type Trials = HashMap<i64, Arc<Vec<TrialResult>>>;
 
-/// Shown instead of the built-in baselines' owner account.
-pub const BASELINE_SUBMITTER: &str = "Portal baseline";
-
 /// One row with what authorization needs and what the JSON must not show.
 #[derive(Debug, Clone)]
 pub struct Entry {
@@ -53,19 +50,6 @@ impl Entry {
     /// Rank and name, as the chart, the breakdown's heads and the compare forms name it.
     pub fn label(&self) -> String {
         format!("{} {}", self.rank_label(), self.row.name)
-    }
-}
-
-/// The name a submission is shown under on public pages: the baselines' owner name, nobody
-/// for an anonymous entry, else the submitter's display name (`display_name`, looked up by the
-/// caller only for entries that show one).
-pub fn shown_submitter(s: &Submission, display_name: Option<String>) -> Option<String> {
-    if s.baseline.is_some() {
-        Some(BASELINE_SUBMITTER.to_owned())
-    } else if s.anonymous {
-        None
-    } else {
-        Some(display_name.unwrap_or_else(|| format!("user {}", s.user_id)))
     }
 }
 
@@ -485,7 +469,7 @@ fn rank_views(mut entries: Vec<Entry>, trials: &Trials) -> (Vec<Entry>, Vec<Entr
 }
 
 fn entry(s: Submission, r: portal_protocol::api::Results, names: &HashMap<i64, String>) -> Entry {
-    let submitter = shown_submitter(&s, names.get(&s.user_id).cloned());
+    let submitter = crate::visibility::shown_submitter(&s, names.get(&s.user_id).cloned());
     Entry {
         user_id: s.user_id,
         row: LeaderboardRow {
