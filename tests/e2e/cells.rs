@@ -340,3 +340,38 @@ async fn one_worker_process_runs_a_rack_of_cells() {
     }
     t.stop().await;
 }
+
+/// A cell that breaks during a trial (its camera is knocked away) fails the self-check it
+/// runs before reporting: the trial is void, the cell's fault, and runs again on a healthy
+/// cell; the broken cell is quarantined.
+#[tokio::test]
+async fn a_trial_on_a_cell_that_fails_its_self_check_right_after_is_void_and_runs_again() {
+    let t = TestServer::start().await;
+    let (broken, _stop) = faulty_cell(&t, "knocked", portal_worker::SimFault::BlindAfterEpisode).await;
+    wait_for(&t.base, "knocked", RobotStatus::Idle, Duration::from_secs(60)).await;
+    let admin = t.create_user("admin@example.org", portal_protocol::Role::Admin).await;
+    let sub = t.store().create_submission(baseline_submission(admin.id, "zero"), None, portal_store::now_millis()).await.unwrap();
+    wait_for(&t.base, "knocked", RobotStatus::Quarantined, Duration::from_secs(120)).await;
+    let events = t.store().robot_events(broken, 50).await.unwrap();
+    let fault = events.iter().find(|e| e.kind == "robot_fault").unwrap_or_else(|| panic!("{events:?}"));
+    assert!(fault.detail.contains("the self-check after the trial failed"), "{}", fault.detail);
+    let trials = t.store().trials(sub.id).await.unwrap();
+    let voided = trials.iter().find(|tr| tr.attempts > 0).expect("the cell ran a trial");
+    assert_eq!((voided.state.as_str(), voided.reward_g), ("queued", None), "the void trial waits for another cell: {voided:?}");
+    // A healthy cell runs it again; it counts once, from there.
+    let (_, token) = portal::robots::register(t.store(), AuditActor::CLI, "healthy", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    let _worker = spawn_worker(&t.base, &token, &t.config.storage.data_dir.join("healthy-spool"));
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let again = t.store().trial(voided.id).await.unwrap().unwrap();
+        if again.state == portal_protocol::TrialState::Finished {
+            assert_eq!(again.attempts, 2, "{again:?}");
+            assert_ne!(again.robot_id, Some(broken));
+            break;
+        }
+        assert!(Instant::now() < deadline, "the void trial did not run again: {again:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}

@@ -45,7 +45,7 @@ fn saved(dir: &Path, model: &str) -> PathBuf {
 /// One query on a mid-grey frame at the manifest's size.
 fn query(p: &mut dyn Act) -> Result<portal_policy::Query, String> {
     let (w, h) = (p.manifest().observation.image.width, p.manifest().observation.image.height);
-    p.act(&vec![128; (w * h * 3) as usize], w, h, [0.1; 7])
+    p.act(&vec![128; (w * h * 3) as usize], w, h, [0.1; 7]).map_err(|f| f.to_string())
 }
 
 fn gone(pid: u32) -> bool {
@@ -84,6 +84,35 @@ fn a_policy_too_slow_for_its_query_deadline_fails_and_is_stopped() {
 }
 
 #[test]
+fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
+    let dir = tempfile::tempdir().unwrap();
+    // A slow policy spends its deadline computing: its own failure.
+    let mut slow = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
+    let frame = |p: &dyn Act| {
+        let image = &p.manifest().observation.image;
+        (vec![128u8; (image.width * image.height * 3) as usize], image.width, image.height)
+    };
+    let (rgb, w, h) = frame(&slow);
+    let failure = slow.act(&rgb, w, h, [0.1; 7]).unwrap_err();
+    assert!(!failure.is_host(), "{failure}");
+    // A quick one that gets no CPU at all (stopped, as on a host too busy to schedule it)
+    // misses the same kind of deadline through no fault of its own.
+    let mut quick = runner(256, 60, Duration::from_millis(300)).start(&saved(dir.path(), "valid.onnx")).unwrap();
+    let stopped = std::process::Command::new("kill").args(["-STOP", &quick.pid().to_string()]).status().unwrap();
+    assert!(stopped.success());
+    let (rgb, w, h) = frame(&quick);
+    let failure = quick.act(&rgb, w, h, [0.1; 7]).unwrap_err();
+    assert!(failure.is_host(), "{failure}");
+    assert!(failure.to_string().contains("the cell's host was too busy"), "{failure}");
+    assert!(gone(quick.pid()), "the child was killed all the same");
+    // A runner that cannot be started at all is the host's failure too.
+    let mut missing = runner(256, 10, Duration::from_secs(5));
+    missing.exe = dir.path().join("no-such-portal");
+    let failure = missing.start(&saved(dir.path(), "valid.onnx")).err().expect("no runner");
+    assert!(failure.is_host() && failure.to_string().contains("starting the policy runner"), "{failure}");
+}
+
+#[test]
 fn a_policy_over_its_memory_or_cpu_limit_fails_with_the_limit_it_broke() {
     let dir = tempfile::tempdir().unwrap();
     // 128 MiB of address space runs the valid policy but not one that expands 64 MiB per query.
@@ -105,10 +134,10 @@ fn a_policy_over_its_memory_or_cpu_limit_fails_with_the_limit_it_broke() {
 fn a_package_the_runner_cannot_load_is_refused_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
     let error = runner(256, 10, Duration::from_secs(5)).start(&saved(dir.path(), "not_onnx.onnx")).err().expect("refused");
-    assert!(error.contains("not a readable ONNX file"), "{error}");
+    assert!(!error.is_host() && error.to_string().contains("not a readable ONNX file"), "{error}");
     let path = dir.path().join("missing.tar.gz");
     let error = runner(256, 10, Duration::from_secs(5)).start(&path).err().expect("refused");
-    assert!(error.contains("reading the package"), "{error}");
+    assert!(!error.is_host() && error.to_string().contains("reading the package"), "{error}");
 }
 
 async fn robot(base: &str, name: &str) -> RobotInfo {
@@ -181,6 +210,54 @@ async fn a_worker_survives_a_policy_over_its_budget_and_runs_the_next_one() {
         assert!(Instant::now() < deadline, "the worker ran nothing after the greedy policy");
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+    let _ = stop.send(true);
+    t.stop().await;
+}
+
+/// A cell that cannot start the policy runner (here: it is missing; out of processes or file
+/// descriptors alike) is at fault, not the policy: the trial goes back to the queue, the
+/// cell's history counts the fault, and nothing counts against the submission.
+#[tokio::test]
+async fn a_cell_that_cannot_start_the_policy_runner_is_at_fault_not_the_policy() {
+    let t = TestServer::start_with(|c| c.trial_max_attempts = 2).await;
+    let (robot_row, token) = portal::robots::register(t.store(), AuditActor::CLI, "no-runner", "panda-sim", true, &["pouring".into()])
+        .await
+        .unwrap_or_else(|_| panic!("register"));
+    let mut policies = t.policy_runner();
+    policies.exe = t.config.storage.data_dir.join("no-such-portal");
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let config = portal_worker::WorkerConfig {
+        servers: vec![t.base.clone()],
+        token,
+        max_backoff: Duration::from_secs(1),
+        spool_dir: t.config.storage.data_dir.join("no-runner-spool"),
+        policies,
+    };
+    tokio::spawn(portal_worker::run(config, portal_worker::SimRobot::new(Task::Pouring), stopped));
+    let user = t.create_user("researcher@example.org", Role::Researcher).await;
+    let pat = t.token_for(&user).await;
+    let form = Form::new()
+        .text("task", "pouring")
+        .text("name", "fine")
+        .part("package", Part::bytes(package(Task::Pouring, "valid.onnx")).file_name("p.tar.gz"));
+    let res = t.api(&pat).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
+    assert_eq!(res.status(), 201, "{}", res.text().await.unwrap());
+    let id = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+    // Two attempts on the only cell, then the trial is a robot fault.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let gave_up = loop {
+        let s = status(&t, &pat, id).await;
+        assert!(s.trials.iter().all(|tr| tr.state != "failed" && tr.cause.is_none()), "the policy was blamed: {:?}", s.trials);
+        if let Some(tr) = s.trials.iter().find(|tr| tr.state == "robot_fault") {
+            break tr.clone();
+        }
+        assert!(Instant::now() < deadline, "no trial gave up");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    assert_eq!(gave_up.attempts, 2, "{gave_up:?}");
+    let faults: Vec<_> = t.store().robot_events(robot_row.id, 50).await.unwrap().into_iter().filter(|e| e.kind == "robot_fault").collect();
+    assert!(faults.len() >= 2, "the cell's fault count moved once per attempt: {faults:?}");
+    assert!(faults.iter().all(|e| e.detail.contains("starting the policy runner")), "{faults:?}");
     let _ = stop.send(true);
     t.stop().await;
 }

@@ -42,7 +42,12 @@ fn outcome(k: usize, position: i64) -> TrialReport {
         (0, _) => finished(60.0 + (p * 7.0) % 13.0),
         (1, _) => finished(30.0 + (p * 5.0) % 11.0),
         (2, _) => finished(30.0 + (p * 3.0) % 11.0),
-        (3, 3) => TrialReport::PolicyFailed { error: "NaN actions".into(), episode_id: None, cause: None },
+        (3, 3) => TrialReport::PolicyFailed {
+            error: "NaN actions".into(),
+            episode_id: Some(uuid::Uuid::new_v4().to_string()),
+            cause: None,
+            loading: false,
+        },
         (3, 5) => TrialReport::RobotFault { error: "gripper jammed".into() },
         (3, 0 | 1) => finished(25.0),
         (3, _) => finished(10.0 + p % 5.0),

@@ -99,11 +99,19 @@ impl FakeCell {
         self.report(leased, report).await;
     }
 
-    /// Reports the result, uploading the recording it names first.
+    /// Reports the result, uploading the recording it names first: one that says what the
+    /// report says (reward, success, why it stopped), as a real cell's does.
     pub(crate) async fn report(&mut self, leased: &Leased, report: TrialReport) {
         match &report {
-            TrialReport::Finished { episode_id, reward_g, .. } => self.upload_recording(leased, episode_id, *reward_g).await,
-            TrialReport::PolicyFailed { episode_id: Some(id), .. } => self.upload_recording(leased, id, Some(0.0)).await,
+            TrialReport::Finished { episode_id, reward_g, success, stop, .. } => {
+                let cause = stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default();
+                let success = success.map(|s| s.to_string()).unwrap_or_default();
+                self.upload_recording_with(leased, episode_id, *reward_g, &[("stop_cause", &cause), ("success", &success)]).await;
+            }
+            TrialReport::PolicyFailed { episode_id: Some(id), cause, .. } => {
+                let cause = cause.unwrap_or(worker::TrialCause::PolicyError).to_string();
+                self.upload_recording_with(leased, id, Some(0.0), &[("stop_cause", &cause), ("success", "false")]).await;
+            }
             _ => {}
         }
         self.report_only(leased, report).await;
@@ -591,15 +599,16 @@ async fn failing_on_purpose_never_raises_a_score() {
         done += 1;
         let p = t.store().trial(leased.trial_id).await.unwrap().unwrap().position;
         if leased.submission_id == crasher && p < 6 {
-            // Its six worst conditions: three inference failures and three collisions that
-            // still claim a success.
+            // Its six worst conditions: three inference failures and three collisions, which
+            // are no success whatever they measured.
             let report = if p < 3 {
-                TrialReport::PolicyFailed { error: "inference returned NaN".into(), episode_id: None, cause: None }
+                let episode_id = Some(uuid::Uuid::new_v4().to_string());
+                TrialReport::PolicyFailed { error: "inference returned NaN".into(), episode_id, cause: None, loading: false }
             } else {
                 TrialReport::Finished {
                     episode_id: uuid::Uuid::new_v4().to_string(),
                     reward_g: Some(reward(p)),
-                    success: Some(true),
+                    success: Some(false),
                     duration_ms: 4_000,
                     inference_ms: Some(1.0),
                     stop: Some(Stop { cause: TrialCause::Collision, detail: "the tool went 40 mm into the table at 4.0 s".into() }),
@@ -712,32 +721,53 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
     let mut a = FakeCell::connect(&t.base, &a_token, "scooping").await;
     let leased = a.next_trial(Duration::from_secs(10)).await.expect("a trial");
     let b = FakeCell::connect(&t.base, &b_token, "scooping").await;
-    let finished = |episode: &str, reward: f32| TrialReport::Finished {
+    let claimed = |episode: &str, reward: f32, success: bool, stop: Option<worker::Stop>| TrialReport::Finished {
         episode_id: episode.into(),
         reward_g: Some(reward),
-        success: Some(false),
+        success: Some(success),
         duration_ms: 15_000,
         inference_ms: Some(1.0),
-        stop: None,
+        stop,
     };
+    let finished = |episode: &str, reward: f32| claimed(episode, reward, false, None);
     let other_trial = status(&t, &token, id).await.trials.iter().map(|tr| tr.id).find(|tr| *tr != leased.trial_id).unwrap();
     let (other, seed) = (other_trial.to_string(), (leased.conditions.seed + 1).to_string());
     let new_id = || uuid::Uuid::new_v4().to_string();
     let ok = |s: reqwest::StatusCode| assert!(s.is_success(), "{s}");
 
     let (unknown, by_b, elsewhere, reseeded, modest) = (new_id(), new_id(), new_id(), new_id(), new_id());
+    let (failed, collided, clean) = (new_id(), new_id(), new_id());
     // Another robot's recording, even one that claims the trial.
     ok(b.upload_recording_with(&leased, &by_b, Some(10.0), &[]).await);
     ok(a.upload_recording_with(&leased, &elsewhere, Some(10.0), &[("trial_id", &other)]).await);
     ok(a.upload_recording_with(&leased, &reseeded, Some(10.0), &[("seed", &seed)]).await);
     ok(a.upload_recording_with(&leased, &modest, Some(3.0), &[]).await);
+    // Recordings of an episode that ended in the policy's failure, one the cell stopped for a
+    // collision, and one that ran to its end without a success.
+    ok(a.upload_recording_with(&leased, &failed, Some(0.0), &[("stop_cause", "policy_error"), ("success", "false")]).await);
+    ok(a.upload_recording_with(&leased, &collided, Some(10.0), &[("stop_cause", "collision")]).await);
+    ok(a.upload_recording_with(&leased, &clean, Some(30.0), &[("success", "false")]).await);
+    let collision = || Some(worker::Stop { cause: worker::TrialCause::Collision, detail: "the tool hit the table".into() });
+    let policy_failed =
+        |episode_id: Option<String>, cause| TrialReport::PolicyFailed { error: "x".into(), episode_id, cause, loading: false };
     let cases: Vec<(&str, TrialReport)> = vec![
         ("is not in the catalogue", finished(&unknown, 10.0)),
         ("uploaded by another robot", finished(&by_b, 10.0)),
         ("not for trial", finished(&elsewhere, 10.0)),
         ("but the trial runs under", finished(&reseeded, 10.0)),
         ("claims 50.000 g but its recording says 3.000", finished(&modest, 50.0)),
-        ("is not in the catalogue", TrialReport::PolicyFailed { error: "x".into(), episode_id: Some(unknown.clone()), cause: None }),
+        ("is not in the catalogue", policy_failed(Some(unknown.clone()), None)),
+        // A success its recording does not show, a stop it does not show, a stop it hides.
+        ("claims success true but its recording says false", claimed(&clean, 30.0, true, None)),
+        ("stopped: collision but its recording says it ran to its end", claimed(&clean, 30.0, false, collision())),
+        ("ran to its end but its recording says it stopped: collision", finished(&collided, 10.0)),
+        ("ran to its end but its recording says it stopped: policy_error", finished(&failed, 0.0)),
+        // A policy failure is taken with its recording only (unless it failed loading).
+        ("must name the recording of the episode up to the failure", policy_failed(None, None)),
+        (
+            "stopped: unstable_physics but its recording says it stopped: policy_error",
+            policy_failed(Some(failed.clone()), Some(worker::TrialCause::UnstablePhysics)),
+        ),
     ];
     for (n, (says, report)) in cases.into_iter().enumerate() {
         a.report_only(&leased, report).await;
@@ -761,6 +791,24 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
     // With its own recording, the same result is taken.
     a.finish(&leased, 12.0).await;
     assert_eq!(finished_trial(&t, leased.trial_id).await.reward_g, Some(12.0), "the genuine result is taken");
+    // So is a policy's failure with the recording that shows it, and one that failed loading,
+    // before its first step, with none.
+    for loading in [false, true] {
+        let leased = a.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        let episode_id = (!loading).then(new_id);
+        let report = TrialReport::PolicyFailed { error: "NaN actions".into(), episode_id, cause: None, loading };
+        a.report(&leased, report).await;
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let trial = loop {
+            let trial = t.store().trial(leased.trial_id).await.unwrap().unwrap();
+            if trial.state == portal_protocol::TrialState::Failed {
+                break trial;
+            }
+            assert!(Instant::now() < deadline, "loading {loading}: the failure was not taken: {trial:?}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        assert_eq!((trial.cause(), trial.reward_g), (Some(worker::TrialCause::PolicyError), Some(0.0)), "loading {loading}: {trial:?}");
+    }
     drop(b);
     t.stop().await;
 }

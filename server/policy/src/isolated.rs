@@ -16,6 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use crate::failure::{self, Failure};
 use crate::model::ACTION_WIDTH;
 use crate::{Manifest, Policy};
 
@@ -31,7 +32,7 @@ pub struct Query {
 pub trait Act: Send {
     fn manifest(&self) -> &Manifest;
     /// One query on an RGB frame (`width × height × 3` bytes) at the current joints.
-    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, String>;
+    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure>;
 }
 
 impl Act for Policy {
@@ -39,7 +40,7 @@ impl Act for Policy {
         Policy::manifest(self)
     }
 
-    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, String> {
+    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure> {
         let image = self.image_input(rgb, width, height);
         let started = Instant::now();
         let actions = self.infer(image, joints)?;
@@ -148,7 +149,7 @@ pub fn serve(package: &Path, max_model_bytes: u64, input: &mut impl Read, output
                 q.actions.iter().flatten().for_each(|x| b.extend(x.to_le_bytes()));
                 write_frame(output, TAG_ACTIONS, &b)?;
             }
-            Err(why) => write_frame(output, TAG_ERROR, why.as_bytes())?,
+            Err(why) => write_frame(output, TAG_ERROR, why.to_string().as_bytes())?,
         }
     }
     Ok(())
@@ -170,12 +171,14 @@ pub struct Isolated {
     manifest: Manifest,
     limits: Limits,
     /// Set once the child is gone: every later query gets the same answer.
-    dead: Option<String>,
+    dead: Option<Failure>,
 }
 
 impl Runner {
-    /// Starts a child for the package at `package` and waits until its model is loaded.
-    pub fn start(&self, package: &Path) -> Result<Isolated, String> {
+    /// Starts a child for the package at `package` and waits until its model is loaded. A
+    /// child that cannot be started (no such runner, no processes or descriptors left) is the
+    /// host's failure, not the policy's.
+    pub fn start(&self, package: &Path) -> Result<Isolated, Failure> {
         let l = &self.limits;
         let mut child = Command::new(&self.exe)
             .arg("policy-runner")
@@ -187,7 +190,7 @@ impl Runner {
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
-            .map_err(|e| format!("starting the policy runner {}: {e}", self.exe.display()))?;
+            .map_err(|e| Failure::Host(format!("starting the policy runner {}: {e}", self.exe.display())))?;
         let (mut out, mut err) = (child.stdout.take().expect("piped"), child.stderr.take().expect("piped"));
         let (tx, replies) = std::sync::mpsc::channel();
         std::thread::Builder::new()
@@ -205,7 +208,7 @@ impl Runner {
                     }
                 }
             })
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| Failure::Host(format!("starting a thread for the policy runner: {e}")))?;
         let stderr = Arc::new(Mutex::new(Vec::new()));
         let kept = stderr.clone();
         let stderr_reader = std::thread::Builder::new()
@@ -218,7 +221,7 @@ impl Runner {
                     kept.extend_from_slice(&buf[..n.min(room)]);
                 }
             })
-            .map_err(|e| e.to_string())?;
+            .map_err(|e| Failure::Host(format!("starting a thread for the policy runner: {e}")))?;
         let stdin = child.stdin.take();
         let mut me = Isolated {
             child,
@@ -230,12 +233,14 @@ impl Runner {
             limits: l.clone(),
             dead: None,
         };
-        match me.reply(l.load_timeout, "load the model")? {
+        let cpu = failure::cpu_time(me.child.id());
+        match me.reply(l.load_timeout, "load the model", cpu)? {
             (TAG_READY, body) => {
-                me.manifest = serde_json::from_slice(&body).map_err(|e| me.fail(format!("the policy runner sent a bad manifest: {e}")))?;
+                me.manifest = serde_json::from_slice(&body)
+                    .map_err(|e| me.fail(Failure::Host(format!("the policy runner sent a bad manifest: {e}"))))?;
                 Ok(me)
             }
-            (_, body) => Err(me.fail(String::from_utf8_lossy(&body).into_owned())),
+            (_, body) => Err(me.fail(Failure::Policy(String::from_utf8_lossy(&body).into_owned()))),
         }
     }
 }
@@ -246,25 +251,27 @@ impl Isolated {
         self.child.id()
     }
 
-    /// The next frame; a missed deadline or a dead child ends the child for good.
-    fn reply(&mut self, deadline: Duration, doing: &str) -> Result<(u8, Vec<u8>), String> {
+    /// The next frame; a missed deadline or a dead child ends the child for good. `cpu_before`
+    /// is the child's CPU time when the wait began: a deadline missed while the child barely
+    /// ran was the host's doing.
+    fn reply(&mut self, deadline: Duration, doing: &str, cpu_before: Option<Duration>) -> Result<(u8, Vec<u8>), Failure> {
         if let Some(why) = &self.dead {
             return Err(why.clone());
         }
         match self.replies.recv_timeout(deadline) {
             Ok(Reply::Frame(tag @ (TAG_READY | TAG_ACTIONS), body)) => Ok((tag, body)),
             Ok(Reply::Frame(TAG_ERROR, body)) => Ok((TAG_ERROR, body)),
-            Ok(Reply::Frame(tag, _)) => Err(self.fail(format!("the policy runner sent an unknown frame {tag}"))),
+            Ok(Reply::Frame(tag, _)) => Err(self.fail(Failure::Host(format!("the policy runner sent an unknown frame {tag}")))),
             Err(RecvTimeoutError::Timeout) => {
-                let ms = deadline.as_millis();
-                Err(self.fail(format!("the policy took longer than {ms} ms to {doing}; the limit is {ms} ms")))
+                let used = cpu_before.zip(failure::cpu_time(self.child.id())).map(|(a, b)| b.saturating_sub(a));
+                Err(self.fail(failure::missed_deadline(deadline, used, doing)))
             }
-            Ok(Reply::Ended(Some(e))) => Err(self.fail(format!("the policy runner sent a malformed frame: {e}"))),
+            Ok(Reply::Ended(Some(e))) => Err(self.fail(Failure::Host(format!("the policy runner sent a malformed frame: {e}")))),
             Ok(Reply::Ended(None)) | Err(RecvTimeoutError::Disconnected) => {
                 // Its output closed: the child is exiting (a live one gets a moment, then is killed).
                 let started = Instant::now();
                 let status = loop {
-                    match self.child.try_wait().map_err(|e| e.to_string())? {
+                    match self.child.try_wait().map_err(|e| Failure::Host(e.to_string()))? {
                         Some(status) => break status,
                         None if started.elapsed() > Duration::from_secs(2) => {
                             let _ = self.child.kill();
@@ -276,13 +283,13 @@ impl Isolated {
                     let _ = reader.join();
                 }
                 let stderr = String::from_utf8_lossy(&self.stderr.lock().unwrap_or_else(|p| p.into_inner())).into_owned();
-                Err(self.fail(why_died(&status, &stderr, self.limits.memory_bytes, self.limits.cpu_secs)))
+                Err(self.fail(Failure::Policy(why_died(&status, &stderr, self.limits.memory_bytes, self.limits.cpu_secs))))
             }
         }
     }
 
     /// Kills the child and remembers why.
-    fn fail(&mut self, why: String) -> String {
+    fn fail(&mut self, why: Failure) -> Failure {
         let _ = self.child.kill();
         let _ = self.child.wait();
         self.stdin = None;
@@ -296,19 +303,20 @@ impl Act for Isolated {
         &self.manifest
     }
 
-    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, String> {
+    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure> {
         if let Some(why) = &self.dead {
             return Err(why.clone());
         }
-        let Some(stdin) = self.stdin.as_mut() else { return Err("the policy runner is closed".into()) };
+        let cpu = failure::cpu_time(self.child.id());
+        let Some(stdin) = self.stdin.as_mut() else { return Err(Failure::Host("the policy runner is closed".into())) };
         // A failed write means the child is gone; the reply says why.
         let _ = write_frame(stdin, TAG_QUERY, &query_body(rgb, width, height, joints));
-        let (tag, body) = self.reply(self.limits.query_timeout, "answer a query")?;
+        let (tag, body) = self.reply(self.limits.query_timeout, "answer a query", cpu)?;
         if tag == TAG_ERROR {
-            return Err(String::from_utf8_lossy(&body).into_owned());
+            return Err(Failure::Policy(String::from_utf8_lossy(&body).into_owned()));
         }
         if body.len() < 8 || (body.len() - 8) % (4 * ACTION_WIDTH) != 0 || body.len() == 8 {
-            return Err(self.fail("the policy runner sent a malformed answer".into()));
+            return Err(self.fail(Failure::Host("the policy runner sent a malformed answer".into())));
         }
         let latency_ms = f64::from_le_bytes(body[..8].try_into().expect("8 bytes"));
         let actions = body[8..].chunks_exact(4 * ACTION_WIDTH).map(|c| std::array::from_fn(|i| f32_at(c, 4 * i))).collect();

@@ -165,7 +165,7 @@ impl Policy {
 
     /// [`validate`] in this process, with no latency budget.
     pub fn validate(&mut self) -> Result<Validation, String> {
-        validate(self, f64::INFINITY)
+        validate(self, f64::INFINITY).map_err(|f| f.to_string())
     }
 }
 
@@ -173,7 +173,7 @@ impl Policy {
 /// observations (a mid-grey and a patterned image at the ready pose), checks its outputs, and
 /// measures latency where it runs, stopping at the first run slower than `budget_ms`: a policy
 /// that is far too slow costs one run, not seven.
-pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validation, String> {
+pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validation, crate::Failure> {
     let img = &policy.manifest().observation.image;
     let (w, h) = (img.width, img.height);
     let grey = vec![128u8; (w * h * 3) as usize];
@@ -185,7 +185,8 @@ pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validatio
         let q = policy.act(frame, w, h, STUB_JOINTS)?;
         let ms = q.latency_ms;
         if ms > budget_ms {
-            return Err(format!("inference takes {ms:.0} ms (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1));
+            let why = format!("inference takes {ms:.0} ms (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1);
+            return Err(crate::Failure::Policy(why));
         }
         times.push(ms);
         first.get_or_insert(q.actions[0]);

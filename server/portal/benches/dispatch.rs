@@ -38,7 +38,7 @@ async fn worker(base: String, token: String, heartbeat_ms: u64, stop: tokio::syn
                         // A result without a recording to check (a finished trial needs the
                         // recording it names: `evaluation/reports.rs`), so the measurement stays
                         // the scheduling path; `mixed_load` runs trials with their recordings.
-                        let report = TrialReport::PolicyFailed { error: "bench".into(), episode_id: None, cause: None };
+                        let report = TrialReport::PolicyFailed { error: "bench".into(), episode_id: None, cause: None, loading: true };
                         let _ = ws.send(Message::text(WorkerMessage::TrialResult { trial_id, lease_id, report }.encode())).await;
                         seq += 1;
                         let _ = ws.send(Message::text(WorkerMessage::Heartbeat { seq, busy: false }.encode())).await;

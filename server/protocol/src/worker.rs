@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 4;
+pub const VERSION: u32 = 5;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -100,7 +100,9 @@ pub enum TrialReport {
         stop: Option<Stop>,
     },
     /// The policy broke (non-finite actions, inference error, or physics it drove into a
-    /// blow-up): a failure of the policy, reward 0.
+    /// blow-up): a failure of the policy, reward 0. The recording of the episode up to the
+    /// failure (`episode_id`) is its evidence; only a policy that failed `loading`, before the
+    /// first control step, has none.
     PolicyFailed {
         error: String,
         #[serde(default)]
@@ -108,6 +110,9 @@ pub enum TrialReport {
         /// `policy_error` when absent.
         #[serde(default)]
         cause: Option<TrialCause>,
+        /// It failed while loading: no step ran, nothing was recorded.
+        #[serde(default)]
+        loading: bool,
     },
     /// The cell broke; the trial is retried elsewhere and never counts against the policy.
     RobotFault { error: String },
@@ -293,7 +298,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":4"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":5"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });

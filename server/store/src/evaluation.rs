@@ -467,7 +467,7 @@ impl EvaluationStore for SqlStore {
                 .execute(&mut tx)
                 .await?;
             }
-            TrialOutcome::PolicyFailed { error, episode_id, cause } => {
+            TrialOutcome::PolicyFailed { error, episode_id, cause, .. } => {
                 sql("UPDATE trials SET state = 'failed', reward_g = 0, success = FALSE, error = $1, episode_id = $2, \
                      finished_at = $3, lease_id = NULL, lease_expires_at = NULL, cause = $5 WHERE id = $4")
                 .bind(error)

@@ -535,8 +535,9 @@ pub enum TrialOutcome {
         stop: Option<(portal_protocol::worker::TrialCause, String)>,
     },
     /// The policy broke (NaN actions, inference error, a physics blow-up): a failure of the
-    /// policy, reward 0.
-    PolicyFailed { error: String, episode_id: Option<String>, cause: portal_protocol::worker::TrialCause },
+    /// policy, reward 0. `loading`: it failed before its first step, so `episode_id` may be
+    /// absent (the portal checks that evidence; it is not stored).
+    PolicyFailed { error: String, episode_id: Option<String>, cause: portal_protocol::worker::TrialCause, loading: bool },
     /// The cell broke: the trial is queued again, up to the attempt limit.
     RobotFault { error: String },
 }

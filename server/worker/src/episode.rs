@@ -22,9 +22,14 @@ pub enum EpisodeError {
     Robot(#[from] RobotError),
     #[error(transparent)]
     Recording(#[from] RecordingError),
-    /// The policy broke: its fault, not the cell's.
+    /// The policy broke: its fault, not the cell's. Mid-episode, [`run_with`] records it in
+    /// the episode's outcome instead (the recording is the evidence).
     #[error("the policy failed: {0}")]
     Policy(String),
+    /// The policy would not load: it failed before the first control step, so there is no
+    /// recording, only the runner's verdict.
+    #[error("the policy failed to load: {0}")]
+    PolicyLoad(String),
     #[error("the episode was cancelled")]
     Cancelled,
 }
@@ -113,7 +118,11 @@ impl PolicyDriver {
                     .iter()
                     .find(|(name, _)| name == camera)
                     .ok_or_else(|| RobotError::Fault(format!("no frame from camera {camera} at a policy query")))?;
-                let q = self.policy.act(&frame.rgb, frame.width, frame.height, obs.joints).map_err(EpisodeError::Policy)?;
+                let q = self.policy.act(&frame.rgb, frame.width, frame.height, obs.joints).map_err(|f| match f {
+                    portal_policy::Failure::Policy(why) => EpisodeError::Policy(why),
+                    // The host failed the policy (too busy to give it its time): the cell's fault.
+                    portal_policy::Failure::Host(why) => EpisodeError::Robot(RobotError::Fault(why)),
+                })?;
                 self.latencies_ms.push(q.latency_ms);
                 self.base = obs.joints;
                 self.pending.extend(q.actions);
@@ -143,6 +152,8 @@ impl PolicyDriver {
 pub struct EpisodeOutcome {
     /// Why the cell stopped the episode early, if it did.
     pub stop: Option<portal_protocol::worker::Stop>,
+    /// The policy failed at this step: the episode ended there, and its recording says so.
+    pub policy_error: Option<String>,
     pub reward_g: Option<f32>,
     pub success: Option<bool>,
     pub duration_s: f32,
@@ -177,6 +188,12 @@ pub fn conditions_metadata(c: &EpisodeConditions) -> [(&'static str, String); 7]
 /// A camera frame as the recorder takes it.
 pub fn rgbd(frame: &RgbdFrame) -> RgbdImage<'_> {
     RgbdImage { width: frame.width, height: frame.height, rgb: &frame.rgb, depth_mm: &frame.depth_mm }
+}
+
+/// Why an episode ended early, as its recording names it: the cell's stop, or the policy's
+/// failure.
+pub fn stop_cause(stop: Option<&portal_protocol::worker::Stop>, policy_error: Option<&str>) -> Option<portal_protocol::worker::TrialCause> {
+    stop.map(|s| s.cause).or(policy_error.map(|_| portal_protocol::worker::TrialCause::PolicyError))
 }
 
 /// Runs an episode of `controller` on `robot` under `conditions`, recording it to `path`.
@@ -214,6 +231,7 @@ pub fn run_with<R: Robot + ?Sized>(
     let mut cmd_latency_max_ms = 0f64;
     let mut hold = None;
     let mut stop = None;
+    let mut policy_error = None;
     while steps < max_steps {
         if cancel.is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
             return Err(EpisodeError::Cancelled);
@@ -236,12 +254,22 @@ pub fn run_with<R: Robot + ?Sized>(
             Driver::Random(r) => Some(r.act(&obs)),
             Driver::Policy(p) => {
                 let queries = p.latencies_ms.len();
-                let action = p.act(&obs)?;
-                if p.latencies_ms.len() > queries {
-                    let chunk = p.policy.manifest().action.chunk;
-                    rec.policy_query(t, *p.latencies_ms.last().expect("just measured"), chunk)?;
+                match p.act(&obs) {
+                    Ok(action) => {
+                        if p.latencies_ms.len() > queries {
+                            let chunk = p.policy.manifest().action.chunk;
+                            rec.policy_query(t, *p.latencies_ms.last().expect("just measured"), chunk)?;
+                        }
+                        Some(action)
+                    }
+                    // The episode ends here; what the policy did so far is recorded and
+                    // uploaded, as the evidence of its failure.
+                    Err(EpisodeError::Policy(why)) => {
+                        policy_error = Some(why);
+                        break;
+                    }
+                    Err(e) => return Err(e),
                 }
-                Some(action)
             }
         };
         let Some(action) = action else { break };
@@ -266,7 +294,7 @@ pub fn run_with<R: Robot + ?Sized>(
     if let Some(g) = measured.reward_g {
         rec.reward(end, g)?;
     }
-    let success = measured.reward_g.map(|g| stop.is_none() && g > measured.success_threshold_g);
+    let success = measured.reward_g.map(|g| stop.is_none() && policy_error.is_none() && g > measured.success_threshold_g);
     let duration_s = steps as f32 / hz;
     let c = conditions;
     let is_trial = provenance.extra.iter().any(|(k, _)| k == meta::TRIAL_ID);
@@ -305,10 +333,10 @@ pub fn run_with<R: Robot + ?Sized>(
             },
         ),
         (meta::DEEPEST_CONTACT, measured.deepest_contact.clone().unwrap_or_default()),
-        (meta::STOP_CAUSE, stop.as_ref().map(|s| s.cause.to_string()).unwrap_or_default()),
-        (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).unwrap_or_default()),
+        (meta::STOP_CAUSE, stop_cause(stop.as_ref(), policy_error.as_deref()).map(|c| c.to_string()).unwrap_or_default()),
+        (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).or(policy_error.clone()).unwrap_or_default()),
     ]);
     metadata.extend(provenance.extra.iter().cloned());
     rec.finish(metadata)?;
-    Ok(EpisodeOutcome { stop, reward_g: measured.reward_g, success, duration_s, steps, frames })
+    Ok(EpisodeOutcome { stop, policy_error, reward_g: measured.reward_g, success, duration_s, steps, frames })
 }

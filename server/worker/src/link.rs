@@ -310,7 +310,10 @@ async fn trial_job<R: Robot>(
                     // does there (over memory, over time, a crash) is its failure, not the cell's.
                     TrialPolicy::Package { .. } => match policies.start(&pkg) {
                         Ok(p) => episode::Driver::Policy(episode::PolicyDriver::new(Box::new(p))),
-                        Err(e) => return Err(episode::EpisodeError::Policy(e)),
+                        Err(portal_policy::Failure::Policy(e)) => return Err(episode::EpisodeError::PolicyLoad(e)),
+                        Err(portal_policy::Failure::Host(e)) => {
+                            return Err(episode::EpisodeError::Robot(crate::robot::RobotError::Fault(e)));
+                        }
                     },
                 };
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
@@ -327,42 +330,15 @@ async fn trial_job<R: Robot>(
             .await;
             let _ = std::fs::remove_file(&package);
             match ran {
-                Ok(Ok((outcome, latency))) => {
-                    // A blow-up under the policy's commands is the policy's failure, unless the
-                    // cell's own self-check then fails: then the cell was broken.
-                    let physics = outcome.stop.as_ref().filter(|s| s.cause == TrialCause::UnstablePhysics).map(|s| s.detail.clone());
-                    let cell_broken = match &physics {
-                        Some(_) => {
-                            let report = self_check(&shared.robot, None).await;
-                            let broken = matches!(report, WorkerMessage::SelfCheck { passed: false, .. });
-                            let _ = shared.outbox.send(report);
-                            broken
-                        }
-                        None => false,
-                    };
-                    match (shared.uploader.publish(&id, &mut shared.shutdown.clone()).await, physics) {
-                        (Err(error), _) => TrialReport::RobotFault { error },
-                        (Ok(_), Some(detail)) if cell_broken => {
-                            TrialReport::RobotFault { error: format!("{detail}; the self-check after it failed") }
-                        }
-                        (Ok(_), Some(detail)) => {
-                            TrialReport::PolicyFailed { error: detail, episode_id: Some(id), cause: Some(TrialCause::UnstablePhysics) }
-                        }
-                        (Ok(_), None) => TrialReport::Finished {
-                            episode_id: id,
-                            reward_g: outcome.reward_g,
-                            success: outcome.success,
-                            duration_ms: (outcome.duration_s * 1000.0) as u64,
-                            inference_ms: latency.map(|ms| ms as f32),
-                            stop: outcome.stop,
-                        },
-                    }
-                }
+                Ok(Ok((outcome, latency))) => match shared.uploader.publish(&id, &mut shared.shutdown.clone()).await {
+                    Err(error) => TrialReport::RobotFault { error },
+                    Ok(_) => trial_report(id, outcome, latency),
+                },
                 Ok(Err(e)) => {
                     shared.uploader.discard(&id);
                     match e {
-                        episode::EpisodeError::Policy(error) => {
-                            TrialReport::PolicyFailed { error, episode_id: None, cause: Some(TrialCause::PolicyError) }
+                        episode::EpisodeError::PolicyLoad(error) => {
+                            TrialReport::PolicyFailed { error, episode_id: None, cause: Some(TrialCause::PolicyError), loading: true }
                         }
                         other => TrialReport::RobotFault { error: other.to_string() },
                     }
@@ -374,11 +350,56 @@ async fn trial_job<R: Robot>(
             }
         }
     };
+    // A cell that fails its self-check right after a trial may have been broken during it: the
+    // trial is void (re-queued on a healthy cell), whatever the policy seemed to do. The check
+    // goes first, so the portal quarantines the cell before it hears of the trial.
+    let check = self_check(&shared.robot, None).await;
+    let broken = matches!(&check, WorkerMessage::SelfCheck { passed: false, .. });
+    let _ = shared.outbox.send(check);
+    let report = match report {
+        TrialReport::RobotFault { .. } => report,
+        other if broken => TrialReport::RobotFault { error: format!("{}; the self-check after the trial failed", describe(&other)) },
+        other => other,
+    };
     shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).remove(&trial_id);
     if !cancel.load(Ordering::Relaxed) {
         let _ = shared.outbox.send(WorkerMessage::TrialResult { trial_id, lease_id, report });
     }
-    end_job(&shared).await;
+    job_done(&shared);
+}
+
+/// The report of an episode that ran and whose recording is uploaded as `id`: finished, or
+/// the policy's failure (its error, or physics it drove into a blow-up), the recording its
+/// evidence either way.
+fn trial_report(id: String, outcome: episode::EpisodeOutcome, latency: Option<f64>) -> portal_protocol::worker::TrialReport {
+    use portal_protocol::worker::TrialReport;
+    if let Some(error) = outcome.policy_error {
+        return TrialReport::PolicyFailed { error, episode_id: Some(id), cause: Some(TrialCause::PolicyError), loading: false };
+    }
+    match outcome.stop {
+        Some(stop) if stop.cause == TrialCause::UnstablePhysics => {
+            TrialReport::PolicyFailed { error: stop.detail, episode_id: Some(id), cause: Some(TrialCause::UnstablePhysics), loading: false }
+        }
+        stop => TrialReport::Finished {
+            episode_id: id,
+            reward_g: outcome.reward_g,
+            success: outcome.success,
+            duration_ms: (outcome.duration_s * 1000.0) as u64,
+            inference_ms: latency.map(|ms| ms as f32),
+            stop,
+        },
+    }
+}
+
+/// What a report said, for the robot fault that voids it.
+fn describe(report: &portal_protocol::worker::TrialReport) -> String {
+    use portal_protocol::worker::TrialReport;
+    match report {
+        TrialReport::Finished { stop: Some(s), .. } => format!("the trial stopped: {}", s.detail),
+        TrialReport::Finished { .. } => "the trial ran".into(),
+        TrialReport::PolicyFailed { error, .. } => error.clone(),
+        TrialReport::RobotFault { error } => error.clone(),
+    }
 }
 
 fn actor_name(controller: Controller) -> &'static str {

@@ -97,6 +97,9 @@ pub enum SimFault {
     BlindCamera,
     /// Every scene the cell builds has a corrupted (NaN) physics state.
     CorruptPhysics,
+    /// The camera is knocked away during the first episode: the cell passes its first
+    /// self-check and fails the one after that episode.
+    BlindAfterEpisode,
 }
 
 /// The simulated TOTO cell for one task.
@@ -251,6 +254,9 @@ impl Robot for SimRobot {
             deepest_contact: sim.deepest_contact().map(|c| c.to_string()),
         };
         self.last = Some(sim);
+        if self.fault == Some(SimFault::BlindAfterEpisode) {
+            self.camera = CameraConfig { eye: [0.0, 0.0, 3.0], look_at: [0.0, 0.0, 10.0], ..self.camera };
+        }
         Ok(measured)
     }
 }

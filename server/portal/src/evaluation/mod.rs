@@ -31,10 +31,11 @@ pub fn trial_outcome(report: TrialReport) -> TrialOutcome {
             episode_id: Some(clean_text(&episode_id)),
             stop: stop.map(|s| (s.cause, clean_text(&s.detail))),
         },
-        TrialReport::PolicyFailed { error, episode_id, cause } => TrialOutcome::PolicyFailed {
+        TrialReport::PolicyFailed { error, episode_id, cause, loading } => TrialOutcome::PolicyFailed {
             error: clean_text(&error),
             episode_id: episode_id.map(|e| clean_text(&e)),
             cause: cause.unwrap_or(TrialCause::PolicyError),
+            loading,
         },
         TrialReport::RobotFault { error } => TrialOutcome::RobotFault { error: clean_text(&error) },
     }

@@ -2,11 +2,15 @@
 //! uploaded for this very trial. The lease itself is checked by the store (`finish_trial`);
 //! here, the episode a result names must be in the catalogue, uploaded by the reporting robot,
 //! recorded for the trial and submission (its metadata), under the trial's conditions and
-//! seed, and with the reward the result claims. Anything else is refused and alerts admins.
+//! seed, and say what the result claims: the reward, success and why the episode stopped (a
+//! collision, a protective stop, the policy's failure). A policy failure needs its recording
+//! too, unless the policy failed loading, before its first step; a robot fault needs none.
+//! Anything else is refused and alerts admins.
 
 use std::sync::Arc;
 use std::time::Duration;
 
+use portal_protocol::worker::TrialCause;
 use portal_recording::metadata as keys;
 use portal_store::{Episode, Robot, Store, StoreError, StoreResult, Trial, TrialOutcome, now_millis};
 
@@ -28,6 +32,20 @@ pub enum ReportRefused {
     OtherConditions { episode: String, recorded: String, expected: String },
     #[error("the result claims {claimed} g but its recording says {recorded}")]
     RewardMismatch { claimed: String, recorded: String },
+    #[error("the result claims success {claimed} but its recording says {recorded}")]
+    SuccessMismatch { claimed: String, recorded: String },
+    #[error("the result says the episode {claimed} but its recording says it {recorded}")]
+    StopMismatch { claimed: String, recorded: String },
+    #[error("a policy failure during the episode must name the recording of the episode up to the failure")]
+    NoFailureRecording,
+}
+
+fn success(v: Option<bool>) -> String {
+    v.map_or_else(|| "unknown".into(), |s| s.to_string())
+}
+
+fn stopped(cause: Option<TrialCause>) -> String {
+    cause.map_or_else(|| "ran to its end".into(), |c| format!("stopped: {c}"))
 }
 
 fn grams(v: Option<f64>) -> String {
@@ -36,13 +54,18 @@ fn grams(v: Option<f64>) -> String {
 
 /// Checks the recording `outcome` names against `trial`, for `robot_id`.
 pub fn vouch(robot_id: i64, trial: &Trial, episode: Option<&Episode>, outcome: &TrialOutcome) -> Result<(), ReportRefused> {
-    let (episode_id, reward) = match outcome {
+    // What the recording must say: the reward (finished trials), success, and why it stopped.
+    let (episode_id, reward, claimed_success, claimed_stop) = match outcome {
         TrialOutcome::RobotFault { .. } => return Ok(()),
-        // A policy can fail before anything was recorded (it did not load, its first query broke).
-        TrialOutcome::PolicyFailed { episode_id: None, .. } => return Ok(()),
-        TrialOutcome::PolicyFailed { episode_id: Some(id), .. } => (id, None),
+        // Only a policy that did not load failed before anything was recorded; the runner's
+        // verdict is the evidence then.
+        TrialOutcome::PolicyFailed { episode_id: None, loading: true, .. } => return Ok(()),
+        TrialOutcome::PolicyFailed { episode_id: None, .. } => return Err(ReportRefused::NoFailureRecording),
+        TrialOutcome::PolicyFailed { episode_id: Some(id), cause, .. } => (id, None, Some(false), Some(*cause)),
         TrialOutcome::Finished { episode_id: None, .. } => return Err(ReportRefused::NoEpisode),
-        TrialOutcome::Finished { episode_id: Some(id), reward_g, .. } => (id, Some(*reward_g)),
+        TrialOutcome::Finished { episode_id: Some(id), reward_g, success, stop, .. } => {
+            (id, Some(*reward_g), *success, stop.as_ref().map(|(cause, _)| *cause))
+        }
     };
     let e = episode.filter(|e| e.id == *episode_id).ok_or_else(|| ReportRefused::UnknownEpisode(episode_id.clone()))?;
     if e.robot_id != robot_id {
@@ -73,6 +96,23 @@ pub fn vouch(robot_id: i64, trial: &Trial, episode: Option<&Episode>, outcome: &
         if !agree {
             return Err(ReportRefused::RewardMismatch { claimed: grams(claimed), recorded: grams(e.reward_g) });
         }
+    }
+    let recorded_stop = meta.text(keys::STOP_CAUSE).map(|c| c.parse::<TrialCause>());
+    let recorded_stop = match recorded_stop {
+        None => None,
+        Some(Ok(c)) => Some(c),
+        Some(Err(_)) => {
+            return Err(ReportRefused::StopMismatch { claimed: stopped(claimed_stop), recorded: "stopped for an unknown reason".into() });
+        }
+    };
+    if recorded_stop != claimed_stop {
+        return Err(ReportRefused::StopMismatch { claimed: stopped(claimed_stop), recorded: stopped(recorded_stop) });
+    }
+    // A stopped or failed episode is no success on either side; otherwise both say the same.
+    let agrees =
+        if claimed_stop.is_some() { claimed_success != Some(true) && e.success != Some(true) } else { claimed_success == e.success };
+    if !agrees {
+        return Err(ReportRefused::SuccessMismatch { claimed: success(claimed_success), recorded: success(e.success) });
     }
     Ok(())
 }
@@ -150,8 +190,21 @@ impl Reports {
             self.refuse(robot, trial_id, &refused.to_string()).await;
             return Ok(());
         }
+        let fault = match &outcome {
+            TrialOutcome::RobotFault { error } => Some(error.clone()),
+            _ => None,
+        };
         match self.store.finish_trial(robot.id, trial_id, lease_id, outcome, self.max_attempts, now_millis()).await {
-            Ok(true) => tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded"),
+            Ok(true) => {
+                tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded");
+                // The cell's fault count: its history's `robot_fault` entries.
+                if let Some(error) = fault {
+                    let detail = format!("trial {trial_id} failed on this cell (not the policy's doing): {error}");
+                    if let Err(e) = self.store.record_robot_event(robot.id, "robot_fault", &detail).await {
+                        tracing::warn!(robot_id = robot.id, error = %e, "recording a robot fault failed");
+                    }
+                }
+            }
             Ok(false) => tracing::warn!(robot_id = robot.id, trial = trial_id, "a result for a lease that is no longer valid; ignored"),
             Err(e @ StoreError::LeaseHeldByAnother { .. }) => self.refuse(robot, trial_id, &format!("it has no lease for it ({e})")).await,
             Err(e) => return Err(e),

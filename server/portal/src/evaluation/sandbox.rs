@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
+use portal_policy::Failure;
 use portal_policy::{Act, Manifest};
 use portal_protocol::Task;
 use tokio::sync::Semaphore;
@@ -101,17 +102,21 @@ impl Sandbox {
         // only stops one that never answers (with room for the pipe on a loaded machine).
         let runner = self.runner_with(self.limits.cpu_secs, Duration::from_millis(budget_ms.saturating_mul(2) + 1000));
         let path = path.to_owned();
-        let checked = tokio::task::spawn_blocking(move || -> Result<(Manifest, f64), String> {
+        let checked = tokio::task::spawn_blocking(move || -> Result<(Manifest, f64), Failure> {
             let mut policy = runner.start(&path)?;
             let manifest = policy.manifest().clone();
             if manifest.task != task {
-                return Err(format!("policy.toml is for {}, but the submission is for {task}", manifest.task));
+                return Err(Failure::Policy(format!("policy.toml is for {}, but the submission is for {task}", manifest.task)));
             }
             let v = portal_policy::model::validate(&mut policy, budget_ms as f64)?;
             Ok((manifest, v.latency_ms_median))
         })
         .await
         .map_err(|e| AppError::Internal(e.into()))?;
-        checked.map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))
+        // Only what the package does refuses it; a check the host could not run is tried again.
+        checked.map_err(|failure| match failure {
+            Failure::Policy(why) => AppError::Invalid(format!("the package was rejected: {why}")),
+            Failure::Host(why) => AppError::Unavailable(format!("the package could not be checked now ({why}); send it again")),
+        })
     }
 }

@@ -9,7 +9,7 @@
 //! targets is compared with the expert's recorded commands at the same times. The metric is
 //! the mean squared error over the 7 joints, in rad².
 
-use portal_policy::{Act, ActionMode};
+use portal_policy::{Act, ActionMode, Failure};
 use portal_recording::series::newest;
 use portal_recording::{CompressedImage, JointCommand, JointState, Reader, Topic};
 use portal_store::{BlobStore, Store, Submission};
@@ -51,7 +51,7 @@ const NOT_SEVEN: &str = "a joint message without 7 finite positions";
 
 /// Sum of squared errors and number of joint values compared on one demonstration, over at
 /// most `max_queries` queries.
-pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Result<(f64, u64, u64), String> {
+pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Result<(f64, u64, u64), Failure> {
     let m = policy.manifest().clone();
     let step_ns = 1_000_000_000 / u64::from(m.action.rate_hz);
     let chunk = m.action.chunk as u64;
@@ -123,7 +123,9 @@ impl Offline {
         let path = package.path().to_owned();
         let mut policy = match tokio::task::spawn_blocking(move || runner.start(&path)).await? {
             Ok(p) => p,
-            Err(why) => {
+            // This server could not run it now: measured again in a later round.
+            Err(Failure::Host(why)) => anyhow::bail!("the policy could not be started here: {why}"),
+            Err(Failure::Policy(why)) => {
                 tracing::warn!(submission = sub.id, %why, "the offline metric could not load the policy");
                 return Ok(None);
             }
@@ -139,8 +141,8 @@ impl Offline {
             }
             let path = file.path().to_owned();
             let (back, one) = tokio::task::spawn_blocking(move || {
-                let one = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|bytes| {
-                    let demo = read_demo(&bytes, &policy.manifest().observation.image.camera)?;
+                let one = std::fs::read(&path).map_err(|e| Failure::Host(e.to_string())).and_then(|bytes| {
+                    let demo = read_demo(&bytes, &policy.manifest().observation.image.camera).map_err(Failure::Host)?;
                     demo_error(&mut policy, &demo, MAX_QUERIES_PER_EPISODE)
                 });
                 (policy, one)
@@ -152,7 +154,8 @@ impl Offline {
                     episodes += i64::from(q > 0);
                     (sse, values, queries) = (sse + s, values + v, queries + q);
                 }
-                Err(why) => {
+                Err(Failure::Host(why)) => anyhow::bail!("the measurement was interrupted here: {why}"),
+                Err(Failure::Policy(why)) => {
                     tracing::warn!(submission = sub.id, %why, "the offline metric could not be measured");
                     return Ok(None);
                 }
