@@ -28,12 +28,17 @@ pub(crate) fn synthetic_recording(path: &Path, task: &str, steps: u64) {
 
 /// [`synthetic_recording`] with some metadata replaced.
 pub(crate) fn synthetic_recording_with(path: &Path, task: &str, steps: u64, overrides: &[(&str, &str)]) {
+    synthetic_recording_sized(path, task, steps, overrides, (16, 12));
+}
+
+/// [`synthetic_recording_with`] with a `width × height` camera.
+pub(crate) fn synthetic_recording_sized(path: &Path, task: &str, steps: u64, overrides: &[(&str, &str)], (width, height): (u32, u32)) {
     let mut rec = EpisodeRecorder::create(path).unwrap();
     let frame = RgbdFrame {
-        width: 16,
-        height: 12,
-        rgb: (0..16 * 12 * 3).map(|i| (i * 7 % 251) as u8).collect(),
-        depth_mm: (0..16 * 12).map(|i| 500 + i as u16).collect(),
+        width,
+        height,
+        rgb: (0..width * height * 3).map(|i| (i * 7 % 251) as u8).collect(),
+        depth_mm: (0..width * height).map(|i| 500 + i as u16).collect(),
     };
     for i in 0..steps {
         let t = i * 33_333_333;

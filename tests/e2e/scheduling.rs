@@ -24,6 +24,8 @@ pub(crate) struct FakeCell {
     seq: u64,
     token: String,
     base: String,
+    /// The camera size of its recordings: the default 16 × 12 is too small for a video.
+    pub(crate) frame: (u32, u32),
 }
 
 pub(crate) struct Leased {
@@ -53,7 +55,7 @@ impl FakeCell {
             agent: "fake-cell".into(),
         };
         ws.send(Message::text(hello.encode())).await.unwrap();
-        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into() };
+        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into(), frame: (16, 12) };
         assert!(matches!(cell.next().await, Some(ServerMessage::Welcome { .. })));
         cell.heartbeat(false).await;
         cell
@@ -158,7 +160,7 @@ impl FakeCell {
             ("submission_id", &sub),
         ];
         meta.extend_from_slice(overrides);
-        crate::episodes::synthetic_recording_with(&path, &c.task, 3, &meta);
+        crate::episodes::synthetic_recording_sized(&path, &c.task, 3, &meta, self.frame);
         let body = std::fs::read(&path).unwrap();
         let res = reqwest::Client::new()
             .put(format!("{}/api/v1/worker/episodes/{id}", self.base))
@@ -810,5 +812,50 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
         assert_eq!((trial.cause(), trial.reward_g), (Some(worker::TrialCause::PolicyError), Some(0.0)), "loading {loading}: {trial:?}");
     }
     drop(b);
+    t.stop().await;
+}
+
+/// The scripted expert's trials at held-out conditions keep their rewards on the board, but
+/// their videos would demonstrate what must stay held out: admins only. Its other videos, and
+/// every policy's own, stay public.
+#[tokio::test]
+async fn the_experts_videos_at_held_out_conditions_are_for_admins_only() {
+    let t = TestServer::start().await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let admin_token = t.token_for(&admin).await;
+    let expert = t.store().create_submission(baseline_submission(admin.id, "expert"), None, portal_store::now_millis()).await.unwrap();
+    let (_, token) = t.register_robot("cell", &["pouring"]).await;
+    let mut cell = FakeCell::connect(&t.base, &token, "pouring").await;
+    cell.frame = (32, 24);
+    for _ in 0..36 {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        cell.finish(&leased, 42.0).await;
+    }
+    let url = t.url(&format!("/api/v1/submissions/{}", expert.id));
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let public: SubmissionStatus = loop {
+        let s: SubmissionStatus = reqwest::get(&url).await.unwrap().json().await.unwrap();
+        if s.trials.iter().all(|tr| tr.state == "finished") {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "{:?}", s.trials.iter().map(|t| &t.state).collect::<Vec<_>>());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let split = portal_sim::split::of(portal_protocol::Task::Pouring);
+    let (held, seen): (Vec<_>, Vec<_>) =
+        public.trials.iter().partition(|tr| split.held_out_reason(&tr.target, &tr.material, &tr.location).is_some());
+    assert!(!held.is_empty() && !seen.is_empty());
+    assert!(public.trials.iter().all(|tr| tr.reward_g == Some(42.0)), "every reward is public");
+    assert!(seen.iter().all(|tr| tr.video_url.is_some()), "training conditions' videos are public");
+    assert!(held.iter().all(|tr| tr.video_url.is_none() && tr.video.is_none()), "no held-out video is listed");
+    for tr in &held {
+        let video = t.url(&format!("/api/v1/trials/{}/video", tr.id));
+        assert_eq!(reqwest::get(&video).await.unwrap().status(), reqwest::StatusCode::NOT_FOUND);
+        let res = t.api(&admin_token).get(&video).send().await.unwrap();
+        assert_eq!(res.status(), reqwest::StatusCode::OK);
+        assert_eq!(res.headers()["cache-control"], "private, max-age=3600");
+    }
+    let as_admin: SubmissionStatus = t.api(&admin_token).get(&url).send().await.unwrap().json().await.unwrap();
+    assert!(as_admin.trials.iter().all(|tr| tr.video_url.is_some()), "admins see them all");
     t.stop().await;
 }

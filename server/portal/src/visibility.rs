@@ -4,7 +4,7 @@
 //! reveal what exists.
 
 use portal_protocol::{EntryVisibility, Role, SubmissionState};
-use portal_store::{Episode, EpisodeVisibility, Store, Submission, User};
+use portal_store::{Episode, EpisodeVisibility, Store, Submission, Trial, User};
 
 use crate::error::{AppError, AppResult};
 
@@ -41,6 +41,24 @@ pub fn may_view(viewer: Option<&User>, owner_id: i64, public: bool) -> bool {
 pub fn may_view_submission(viewer: Option<&User>, sub: &Submission) -> bool {
     let finished = sub.state == SubmissionState::Finished;
     may_view(viewer, sub.user_id, shown_publicly(sub.baseline.is_some(), sub.visibility, sub.withdrawn_at, finished))
+}
+
+/// Whether a trial shows a held-out condition being done right: the scripted expert's trials
+/// at a test location or with a held-out object or material. Their rewards are results like
+/// any other, but a video of the expert there would be a demonstration of what must stay held
+/// out (TOTO §3.4), so only admins see it. Policies' own videos are results and stay public.
+pub fn demonstrates_held_out(sub: &Submission, trial: &Trial) -> bool {
+    sub.baseline.as_deref() == Some(portal_protocol::worker::Controller::Expert.as_str())
+        && trial
+            .task
+            .parse()
+            .is_ok_and(|task| portal_sim::split::of(task).held_out_reason(&trial.target, &trial.material, &trial.location).is_some())
+}
+
+/// Who sees a trial's video: whoever sees its submission, except that a video that
+/// [`demonstrates_held_out`] is for admins only.
+pub fn may_view_trial_video(viewer: Option<&User>, sub: &Submission, trial: &Trial) -> bool {
+    may_view_submission(viewer, sub) && (!demonstrates_held_out(sub, trial) || viewer.is_some_and(|u| u.role == Role::Admin))
 }
 
 /// The submission `id` if `viewer` may see it.

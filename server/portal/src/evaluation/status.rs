@@ -29,7 +29,9 @@ pub struct StatusSources<'a> {
 
 /// A submission's status as the API and its page show it: trials, results, queue position and
 /// start estimate (from the scheduler's own order), offline metric.
-pub async fn status(from: StatusSources<'_>, sub: &Submission) -> AppResult<SubmissionStatus> {
+/// Trial videos are listed for `viewer` only where they may watch them
+/// (`visibility::may_view_trial_video`).
+pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&User>) -> AppResult<SubmissionStatus> {
     let store = from.store;
     let trials = store.trials(sub.id).await?;
     let now = portal_store::now_millis();
@@ -46,7 +48,7 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission) -> AppResult<Subm
     let results = crate::results::stats::results(&counted);
     let breakdown =
         crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
-    Ok(submission_status(sub, trials, queue_position, estimated_start, results, breakdown))
+    Ok(submission_status(sub, trials, queue_position, estimated_start, results, breakdown, viewer))
 }
 
 /// A submission and its trials as the API's `SubmissionStatus`.
@@ -57,6 +59,7 @@ fn submission_status(
     estimated_start: Option<i64>,
     results: portal_protocol::api::Results,
     breakdown: Vec<portal_protocol::api::FactorStats>,
+    viewer: Option<&User>,
 ) -> portal_protocol::api::SubmissionStatus {
     use portal_protocol::api::{SubmissionStatus, TrialStatus};
     SubmissionStatus {
@@ -86,24 +89,27 @@ fn submission_status(
         finished_at: sub.finished_at,
         trials: trials
             .into_iter()
-            .map(|t| TrialStatus {
-                cause: t.cause(),
-                cause_detail: t.cause().map(|_| t.error.clone()),
-                id: t.id,
-                position: t.position,
-                state: t.state.to_string(),
-                split: t.split,
-                target: t.target,
-                material: t.material,
-                location: t.location,
-                seed: t.seed,
-                reward_g: t.reward_g,
-                success: t.success,
-                duration_ms: t.duration_ms,
-                inference_ms: t.inference_ms,
-                attempts: t.attempts,
-                video_url: t.video.is_some().then(|| format!("/api/v1/trials/{}/video", t.id)),
-                video: t.video.as_deref().and_then(|v| serde_json::from_str(v).ok()),
+            .map(|t| {
+                let watchable = t.video.is_some() && crate::visibility::may_view_trial_video(viewer, sub, &t);
+                TrialStatus {
+                    cause: t.cause(),
+                    cause_detail: t.cause().map(|_| t.error.clone()),
+                    id: t.id,
+                    position: t.position,
+                    state: t.state.to_string(),
+                    split: t.split,
+                    target: t.target,
+                    material: t.material,
+                    location: t.location,
+                    seed: t.seed,
+                    reward_g: t.reward_g,
+                    success: t.success,
+                    duration_ms: t.duration_ms,
+                    inference_ms: t.inference_ms,
+                    attempts: t.attempts,
+                    video_url: watchable.then(|| format!("/api/v1/trials/{}/video", t.id)),
+                    video: t.video.as_deref().filter(|_| watchable).and_then(|v| serde_json::from_str(v).ok()),
+                }
             })
             .collect(),
     }

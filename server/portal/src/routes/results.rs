@@ -358,7 +358,7 @@ pub async fn video(
     let not_found = || AppError::not_found("video");
     let trial = app.store.trial(id).await?.ok_or_else(not_found)?;
     let sub = app.store.submission(trial.submission_id).await?.ok_or_else(not_found)?;
-    if !crate::visibility::may_view_submission(ctx.user(), &sub) {
+    if !crate::visibility::may_view_trial_video(ctx.user(), &sub, &trial) {
         return Err(not_found());
     }
     let episode = match &trial.episode_id {
@@ -366,7 +366,8 @@ pub async fn video(
         None => return Err(not_found()),
     };
     let key = episode.recording.video_key.ok_or_else(not_found)?;
-    let cache = if sub.baseline.is_some() { "public, max-age=3600" } else { "private, max-age=3600" };
+    let public = sub.baseline.is_some() && !crate::visibility::demonstrates_held_out(&sub, &trial);
+    let cache = if public { "public, max-age=3600" } else { "private, max-age=3600" };
     let range = headers.get(header::RANGE).and_then(|v| v.to_str().ok());
     crate::spool::ranged(&app.blobs, &key, range, "video/mp4", cache, &format!("trial-{id}.mp4")).await
 }
@@ -379,10 +380,11 @@ pub async fn video(
     responses((status = 200, content_type = "text/event-stream", description = "`status` events carrying SubmissionStatus JSON"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let sub = crate::visibility::submission(app.store.as_ref(), ctx.user(), id).await?;
-    let first = crate::evaluation::status::status(app.status_sources(), &sub).await?;
+    let first = crate::evaluation::status::status(app.status_sources(), &sub, ctx.user()).await?;
     let changes = app.signals.watch_results();
     struct S {
         app: AppState,
+        viewer: Option<portal_store::User>,
         id: i64,
         last: String,
         pending: Option<String>,
@@ -391,7 +393,7 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
     }
     let json = serde_json::to_string(&first).expect("status serialises");
     let done = !sub.is_active() && sub.state != portal_protocol::SubmissionState::Validating;
-    let state = S { app, id, last: json.clone(), pending: Some(json), changes, done };
+    let state = S { app, viewer: ctx.user().cloned(), id, last: json.clone(), pending: Some(json), changes, done };
     let stream = futures::stream::unfold(state, |mut s| async move {
         loop {
             if let Some(p) = s.pending.take() {
@@ -404,7 +406,7 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
             // positions moving).
             let _ = tokio::time::timeout(Duration::from_secs(3), s.changes.changed()).await;
             let Ok(Some(sub)) = s.app.store.submission(s.id).await else { return None };
-            let Ok(status) = crate::evaluation::status::status(s.app.status_sources(), &sub).await else {
+            let Ok(status) = crate::evaluation::status::status(s.app.status_sources(), &sub, s.viewer.as_ref()).await else {
                 continue;
             };
             let json = serde_json::to_string(&status).expect("status serialises");

@@ -66,7 +66,7 @@ pub async fn validate(
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn show(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>) -> AppResult<Json<SubmissionStatus>> {
     let sub = crate::visibility::submission(app.store.as_ref(), ctx.user(), id).await?;
-    Ok(Json(status::status(app.status_sources(), &sub).await?))
+    Ok(Json(status::status(app.status_sources(), &sub, ctx.user()).await?))
 }
 
 /// The caller's submissions (admins: everyone's), newest first, without trials.
@@ -106,7 +106,7 @@ pub async fn withdraw(
 ) -> AppResult<Json<SubmissionStatus>> {
     let sub = status::withdraw(app.store.as_ref(), &user, id).await?;
     tracing::info!(user_id = user.id, submission = sub.id, "entry withdrawn from its board");
-    Ok(Json(status::status(app.status_sources(), &sub).await?))
+    Ok(Json(status::status(app.status_sources(), &sub, Some(&user)).await?))
 }
 
 /// The uploaded package (owner and admins only).
@@ -189,7 +189,7 @@ pub async fn page(
     PathParams(id): PathParams<i64>,
 ) -> AppResult<portal_web::pages::SubmissionPage> {
     let sub = crate::visibility::submission(app.store.as_ref(), ctx.user(), id).await?;
-    let status = status::status(app.status_sources(), &sub).await?;
+    let status = status::status(app.status_sources(), &sub, ctx.user()).await?;
     // Finished entries compare with the others of their board the viewer may open.
     let compare_with = if sub.state == portal_protocol::SubmissionState::Finished {
         let board = app.leaderboards.get(app.store.as_ref(), &sub.task, &sub.cell_class).await?;
