@@ -48,6 +48,14 @@ function videoCell(cell, t) {
   cell.replaceChildren(b);
 }
 
+// The same words as the page's first rendering (`views::queue_line`), times in UTC as everywhere.
+function queueLine(s) {
+  if (s.queue_position === null) return "—";
+  const ahead = `${s.queue_position} trials ahead`;
+  if (s.estimated_start) return `${ahead}; next start about ${s.estimated_start.slice(0, 16).replace("T", " ")} UTC`;
+  return s.queue_note ? `${ahead}; ${s.queue_note}` : ahead;
+}
+
 function apply(s) {
   const state = document.getElementById("submission-state");
   state.textContent = s.state;
@@ -55,8 +63,7 @@ function apply(s) {
   // Once nothing is left to run, there is nothing to cancel.
   const cancel = document.querySelector("form[action$='/cancel']");
   if (cancel && !["validating", "queued", "running"].includes(s.state)) cancel.remove();
-  document.getElementById("submission-queue").textContent =
-    s.queue_position === null ? "—" : `${s.queue_position} trials ahead; next start about ${new Date(s.estimated_start).toLocaleTimeString([], { timeZoneName: "short" })}`;
+  document.getElementById("submission-queue").textContent = queueLine(s);
   if (s.offline) {
     document.getElementById("offline").textContent =
       `Offline metric (TOTO §6.4): ${s.offline.mse.toFixed(4)} rad² mean squared joint-action error on ${s.offline.episodes} held-out expert demonstrations (${s.offline.queries} policy queries).`;

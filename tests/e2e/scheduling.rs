@@ -254,10 +254,14 @@ async fn one_users_burst_does_not_starve_anothers_first_submission() {
     assert_eq!(status(&t, &at, a_subs[0]).await.queue_position, Some(0));
     // A's and B's trials alternate; A's second submission starts after both first ones.
     assert_eq!(status(&t, &at, a_subs[1]).await.queue_position, Some(72));
-    assert!(s.estimated_start.is_some());
+    // No cell can run them yet: no time is made up.
+    assert_eq!(s.estimated_start, None);
+    assert!(s.queue_note.as_deref().unwrap_or("").contains("no panda-sim cell for scooping can run it now"), "{:?}", s.queue_note);
 
     let (_, token) = t.register_robot("cell", &["scooping"]).await;
     let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
+    let s = status(&t, &bt, b_sub).await;
+    assert!(s.estimated_start.is_some() && s.queue_note.is_none(), "{s:?}");
     let mut order = Vec::new();
     while order.len() < 6 {
         let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");

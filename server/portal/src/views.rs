@@ -183,6 +183,17 @@ pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: St
     }
 }
 
+/// Where a submission stands in its queue, as its page says it (and `static/js/submission.js`
+/// the same way): the trials ahead, and the start estimate in UTC or why there is none.
+pub fn queue_line(position: Option<i64>, estimated_start: Option<i64>, note: Option<&str>) -> String {
+    match (position, estimated_start, note) {
+        (Some(q), Some(at), _) => format!("{q} trials ahead; next start about {}", fmt_time(at)),
+        (Some(q), None, Some(note)) => format!("{q} trials ahead; {note}"),
+        (Some(q), None, None) => format!("{q} trials ahead"),
+        (None, ..) => missing(),
+    }
+}
+
 /// A submission's page: its status as the API gives it, what the viewer may do with it, the
 /// entries it compares with, and the submitter's display name (when it is shown by name).
 pub fn submission_page(
@@ -225,7 +236,7 @@ pub fn submission_page(
         id: sub.id,
         cell_class: sub.cell_class.to_string(),
         board_href: leaderboard_href(&sub.task, &sub.cell_class),
-        queue: status.queue_position.map(|q| format!("{q} trials ahead")).unwrap_or_else(missing),
+        queue: queue_line(status.queue_position, status.estimated_start, status.queue_note.as_deref()),
         inference: sub.inference_ms.map(portal_web::fmt_ms).unwrap_or_else(missing),
         created: portal_web::fmt_time(sub.created_at),
         active: sub.is_active(),

@@ -235,10 +235,14 @@ pub struct SubmissionStatus {
     pub state: String,
     /// Trials of other submissions queued ahead of this one's next trial (an estimate).
     pub queue_position: Option<i64>,
-    /// When this submission's next trial is expected to start (an estimate).
+    /// When this submission's next trial is expected to start (an estimate from the board's
+    /// recent time per trial on the cells that can run it now); absent when none can.
     #[serde(with = "crate::time::iso_opt")]
     #[schema(value_type = Option<String>, format = DateTime)]
     pub estimated_start: Option<i64>,
+    /// Why there is no start estimate for a queued submission (no cell can run it now).
+    #[serde(default)]
+    pub queue_note: Option<String>,
     /// Median inference latency measured at validation.
     pub inference_ms: Option<f64>,
     #[serde(with = "crate::time::iso")]

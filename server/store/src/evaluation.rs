@@ -72,8 +72,9 @@ pub trait EvaluationStore: Send + Sync {
     /// the next robot's pick); a robot named twice is leased at most one trial. Returns the
     /// trials leased, each with its robot, in request order.
     async fn lease_trials(&self, requests: &[LeaseRequest], terms: LeaseTerms) -> StoreResult<Vec<(i64, Trial)>>;
-    /// Every queued trial of the board's active submissions for robots running `task`, and
-    /// each user's usage in the window: what [`queue::lease_order`] predicts the order from.
+    /// Every queued trial of the board's active submissions for robots running `task`, each
+    /// user's usage in the window (what [`queue::lease_order`] predicts the order from), and
+    /// how long the board's last [`queue::RECENT_TRIALS`] trials took (what waits are timed by).
     async fn queue(&self, task: &str, cell_class: &CellClass, now: i64, usage_window_ms: i64) -> StoreResult<QueueSnapshot>;
     /// Extends the leases a robot holds (its heartbeats); returns how many.
     async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64>;
@@ -398,7 +399,16 @@ impl EvaluationStore for SqlStore {
         .bind(cell_class.as_str())
         .scalar(&self.db)
         .await?;
-        Ok(QueueSnapshot { queued, usage, running })
+        let recent_trial_ms: Vec<i64> =
+            sql("SELECT t.finished_at - t.started_at FROM trials t JOIN submissions s ON s.id = t.submission_id \
+             WHERE t.state IN ('finished', 'failed') AND s.task = $1 AND s.cell_class = $2 \
+             AND t.started_at IS NOT NULL AND t.finished_at >= t.started_at ORDER BY t.finished_at DESC LIMIT $3")
+            .bind(task)
+            .bind(cell_class.as_str())
+            .bind(crate::queue::RECENT_TRIALS)
+            .scalars(&self.db)
+            .await?;
+        Ok(QueueSnapshot { queued, usage, running, recent_trial_ms })
     }
 
     async fn renew_leases(&self, robot_id: i64, now: i64, lease_ms: i64) -> StoreResult<u64> {

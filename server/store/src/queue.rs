@@ -27,9 +27,23 @@ pub struct QueueSnapshot {
     pub usage: Usage,
     /// Trials of the board running now.
     pub running: i64,
+    /// How long the board's recently ended trials took on their cells (lease to result, ms),
+    /// newest first: what a wait is estimated from.
+    pub recent_trial_ms: Vec<i64>,
 }
 
+/// How many recent trials a board's time per trial is the median of.
+pub const RECENT_TRIALS: i64 = 50;
+
 impl QueueSnapshot {
+    /// The median time a trial of this board has recently taken on a cell; `None` before any
+    /// ended.
+    pub fn median_trial_ms(&self) -> Option<i64> {
+        let mut times = self.recent_trial_ms.clone();
+        times.sort_unstable();
+        (!times.is_empty()).then(|| times[times.len() / 2])
+    }
+
     /// How many trials of other submissions will be leased before `submission_id`'s next
     /// one; `None` when it has none queued.
     pub fn position(&self, submission_id: i64) -> Option<i64> {

@@ -56,3 +56,61 @@ impl Drop for TestDatabase {
         }
     }
 }
+
+/// A queued submission of the default simulated class for `task`, as unit tests of rules
+/// over rows need one.
+pub fn submission(id: i64, task: &str) -> crate::Submission {
+    crate::Submission {
+        id,
+        user_id: 1,
+        task: task.into(),
+        cell_class: portal_protocol::CellClass::sim_default(),
+        name: format!("submission {id}"),
+        method: String::new(),
+        representation: String::new(),
+        description: String::new(),
+        paper_url: String::new(),
+        code_url: String::new(),
+        anonymous: false,
+        baseline: None,
+        state: portal_protocol::SubmissionState::Queued,
+        priority: 0,
+        package_key: None,
+        package_sha256: String::new(),
+        package_bytes: 0,
+        manifest: "{}".into(),
+        inference_ms: None,
+        error: String::new(),
+        created_at: 0,
+        started_at: None,
+        finished_at: None,
+        offline_mse: None,
+        offline_episodes: None,
+        offline_queries: None,
+        offline_set: None,
+        visibility: portal_protocol::EntryVisibility::Public,
+        withdrawn_at: None,
+    }
+}
+
+/// An idle simulated robot for `task` in evaluation mode, connected and seen at `now`.
+pub fn robot(id: i64, task: &str, now: i64) -> crate::Robot {
+    crate::Robot {
+        id,
+        name: format!("cell-{id}"),
+        robot_type: "panda".into(),
+        sim: true,
+        cell_class: portal_protocol::CellClass::sim_default(),
+        tasks: task.into(),
+        cameras: "front".into(),
+        token_prefix: String::new(),
+        hold: None,
+        mode: portal_protocol::RobotMode::Evaluation,
+        connection_id: Some(format!("connection-{id}")),
+        busy: false,
+        last_seen_at: Some(now),
+        agent: String::new(),
+        created_at: 0,
+        connected_via: None,
+    }
+}

@@ -359,8 +359,11 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
         !s.finish_trial(trial.robot_id.unwrap(), trial.id, "not-the-lease", finished(30.0), 3, now).await.unwrap(),
         "a stale lease is ignored"
     );
-    assert!(s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(30.0), 3, now).await.unwrap());
+    assert!(s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(30.0), 3, now + 4_000).await.unwrap());
     assert!(!s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(99.0), 3, now).await.unwrap(), "finished once");
+    // The board's waits are timed by how long its trials took on their cells.
+    let snapshot = s.queue(&trial.task, &sim, now, 86_400_000).await.unwrap();
+    assert_eq!((snapshot.recent_trial_ms.clone(), snapshot.median_trial_ms()), (vec![4_000], Some(4_000)));
     // Another robot presenting a running trial's lease is refused.
     let other = s.trial(leased[1]).await.unwrap().unwrap();
     let intruder = robots.iter().find(|r| Some(r.id) != other.robot_id).unwrap();

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use portal_protocol::{CellClass, Task};
+use portal_protocol::{CellClass, RobotMode, Task};
 use portal_store::{Robot, Store, StoreResult, Submission};
 
 use super::scheduler::USAGE_WINDOW_MS;
@@ -30,6 +30,8 @@ pub struct BoardQueue {
     pub positions: HashMap<i64, i64>,
     /// Trials of the board running now.
     pub running: i64,
+    /// The median time a trial of the board recently took on a cell (lease to result).
+    pub trial_ms: Option<i64>,
 }
 
 #[derive(Clone)]
@@ -83,22 +85,34 @@ impl QueueCache {
             },
         };
         let snapshot = store.queue(task, cell_class, now, USAGE_WINDOW_MS).await?;
-        let queue = Arc::new(BoardQueue { positions: snapshot.positions(), running: snapshot.running });
+        let queue =
+            Arc::new(BoardQueue { positions: snapshot.positions(), running: snapshot.running, trial_ms: snapshot.median_trial_ms() });
         *slot.cached.lock().expect("queue slot lock") = Some(Cached { at: Instant::now(), version, queue: queue.clone() });
         Ok(queue)
     }
 }
 
 /// The prediction for one submission.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Wait {
     /// Trials of other submissions leased before this one's next trial.
     pub position: i64,
-    /// When that trial is expected to start, Unix milliseconds.
-    pub estimated_start: i64,
+    /// When that trial is expected to start, Unix milliseconds; `None` when no cell can take
+    /// it now (then [`Wait::note`] says why).
+    pub estimated_start: Option<i64>,
+    pub note: Option<String>,
 }
 
-/// `None` unless the submission has a queued trial.
+/// Before a board's first trial ends there is no measured time per trial: the task's horizon
+/// and the setup around it are the first guess.
+fn first_guess_ms(task: &str) -> i64 {
+    task.parse::<Task>().map(|t| (t.horizon_s() * 1000.0) as i64 + 3000).unwrap_or(20_000)
+}
+
+/// `None` unless the submission has a queued trial. The trials ahead (and those running, about
+/// half done) are shared out over the cells that can take the board's trials now: of its
+/// class and task, in evaluation mode, without a hold, connected. The time per trial is the
+/// board's recent median on its cells.
 pub fn wait(queue: &BoardQueue, sub: &Submission, robots: &[Robot], now: i64, stale_after_ms: i64) -> Option<Wait> {
     if !sub.is_active() {
         return None;
@@ -109,14 +123,46 @@ pub fn wait(queue: &BoardQueue, sub: &Submission, robots: &[Robot], now: i64, st
         .filter(|r| {
             r.cell_class == sub.cell_class
                 && sub.task.parse().is_ok_and(|t| r.runs(t))
+                && r.mode == RobotMode::Evaluation
                 && r.hold().is_none()
                 && r.is_connected(now, stale_after_ms)
         })
-        .count()
-        .max(1) as i64;
-    // A trial takes about the task's horizon plus setup on a cell.
-    let per_trial_ms = sub.task.parse::<Task>().map(|t| (t.horizon_s() * 1000.0) as i64 + 3000).unwrap_or(20_000);
-    // The trials ahead (and any running, about half done) shared out over the board's cells.
+        .count() as i64;
+    if cells == 0 {
+        let note = format!(
+            "no {} cell for {} can run it now (none is connected, healthy and in evaluation mode); it starts when one can",
+            sub.cell_class, sub.task
+        );
+        return Some(Wait { position, estimated_start: None, note: Some(note) });
+    }
+    let per_trial_ms = queue.trial_ms.unwrap_or_else(|| first_guess_ms(&sub.task));
     let estimated_start = now + (position * per_trial_ms + queue.running * per_trial_ms / 2) / cells;
-    Some(Wait { position, estimated_start })
+    Some(Wait { position, estimated_start: Some(estimated_start), note: None })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_cells_that_can_take_the_trials_count_and_none_is_said() {
+        let queue = BoardQueue { positions: [(1, 4)].into(), running: 2, trial_ms: Some(10_000) };
+        let sub = portal_store::testing::submission(1, "pouring");
+        let now = 1_000_000;
+        let mut evaluating = portal_store::testing::robot(1, "pouring", now);
+        let mut teleop = portal_store::testing::robot(2, "pouring", now);
+        teleop.mode = RobotMode::Teleop;
+        let w = wait(&queue, &sub, &[evaluating.clone(), teleop.clone()], now, 15_000).unwrap();
+        // 4 trials ahead and 2 half-done, at the board's 10 s per trial, on the one cell.
+        assert_eq!(w, Wait { position: 4, estimated_start: Some(now + 50_000), note: None });
+        let w = wait(&queue, &sub, &[teleop], now, 15_000).unwrap();
+        assert_eq!((w.position, w.estimated_start), (4, None));
+        assert!(w.note.unwrap().contains("no panda-sim cell for pouring can run it now"));
+        evaluating.last_seen_at = Some(now - 60_000);
+        assert_eq!(wait(&queue, &sub, &[evaluating], now, 15_000).unwrap().estimated_start, None, "an offline cell does not count");
+        // Before any trial ended, the task's horizon and setup.
+        let fresh = BoardQueue { trial_ms: None, ..queue };
+        let w = wait(&fresh, &sub, &[portal_store::testing::robot(1, "pouring", now)], now, 15_000).unwrap();
+        assert_eq!(w.estimated_start, Some(now + 5 * (12_000 + 3000)));
+    }
 }

@@ -43,12 +43,15 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&U
     } else {
         None
     };
-    let (queue_position, estimated_start) = (wait.map(|w| w.position), wait.map(|w| w.estimated_start));
+    let (queue_position, estimated_start) = (wait.as_ref().map(|w| w.position), wait.as_ref().and_then(|w| w.estimated_start));
+    let queue_note = wait.and_then(|w| w.note);
     let counted: Vec<portal_store::TrialResult> = trials.iter().map(portal_store::Trial::result).collect();
     let results = crate::results::stats::results(&counted);
     let breakdown =
         crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
-    Ok(submission_status(sub, trials, queue_position, estimated_start, results, breakdown, viewer))
+    let mut status = submission_status(sub, trials, queue_position, estimated_start, results, breakdown, viewer);
+    status.queue_note = queue_note;
+    Ok(status)
 }
 
 /// A submission and its trials as the API's `SubmissionStatus`.
@@ -83,6 +86,7 @@ fn submission_status(
         state: sub.state.to_string(),
         queue_position,
         estimated_start,
+        queue_note: None,
         inference_ms: sub.inference_ms,
         created_at: sub.created_at,
         started_at: sub.started_at,
