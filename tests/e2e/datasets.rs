@@ -627,3 +627,40 @@ async fn a_build_that_fails_records_why_and_leaves_no_files() {
     assert_eq!(ids, good.into_iter().collect::<BTreeSet<_>>());
     t.stop().await;
 }
+
+/// Published is permanent: a reaper that listed a build as dead (its heartbeat came late) while
+/// the builder was publishing it deletes nothing of the published release.
+#[tokio::test]
+async fn a_reaper_racing_a_publication_deletes_nothing_of_the_published_release() {
+    let t = TestServer::start().await;
+    let (_, robot) = t.register_robot("cell", &["pouring"]).await;
+    for _ in 0..4 {
+        upload(&t, &robot, "pouring", 90, &[]).await;
+    }
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let at = t.token_for(&admin).await;
+    let res = t.api(&at).post(t.url("/api/v1/datasets")).json(&release_request("raced", "1.0.0", json!({}))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED);
+    let manifest = wait_published(&t, "raced", "1.0.0", Duration::from_secs(120)).await;
+    let published = t.store().release("raced", "1.0.0").await.unwrap().unwrap();
+    let files = |prefix: &str| -> usize {
+        fn count(dir: &Path) -> usize {
+            std::fs::read_dir(dir).map(|d| d.flatten().map(|e| if e.path().is_dir() { count(&e.path()) } else { 1 }).sum()).unwrap_or(0)
+        }
+        count(&t.config.storage.data_dir.join("blobs").join(prefix))
+    };
+    let before = files(&published.blob_prefix);
+    assert!(before >= manifest.files.len(), "{before} files for a manifest of {}", manifest.files.len());
+    // The reaper's view from just before the publication committed.
+    let seen_building = portal_store::Release { state: ReleaseState::Building, ..published.clone() };
+    let builder = t.server.as_ref().unwrap().state.builder();
+    portal::datasets::build::discard(&builder, &seen_building, "the build was interrupted (its server stopped)").await;
+    assert_eq!(files(&published.blob_prefix), before, "not one file of the published release was deleted");
+    let after = t.store().release_by_id(published.id).await.unwrap().unwrap();
+    assert_eq!((after.state, after.error.as_str()), (ReleaseState::Published, ""));
+    let readme = manifest.files.iter().find(|f| f.path == "README.md").unwrap();
+    let res = reqwest::get(t.url(&format!("/datasets/raced/1.0.0/files/{}", readme.path))).await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    assert_eq!(sha256_hex(&res.bytes().await.unwrap()), readme.sha256);
+    t.stop().await;
+}

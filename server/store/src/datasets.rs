@@ -20,8 +20,9 @@ pub trait DatasetStore: Send + Sync {
     /// statistics and changelog, and for each task with validation episodes the next version
     /// of its offline-metric validation set. Refuses `WrongState` unless it is building.
     async fn publish_release(&self, id: i64, publication: Publication) -> StoreResult<Release>;
-    /// Marks a building release failed with the reason (a no-op for any other state).
-    async fn fail_release(&self, id: i64, error: &str) -> StoreResult<()>;
+    /// Marks a building release failed with the reason; `false` (and nothing changes) for any
+    /// other state. Only the caller that made it fail owns its files from then on.
+    async fn fail_release(&self, id: i64, error: &str) -> StoreResult<bool>;
     /// Building releases whose heartbeat is older than `before` (Unix ms): dead builders.
     async fn stale_builds(&self, before: i64) -> StoreResult<Vec<Release>>;
     /// Newest first; with `all`, also building and failed ones.
@@ -149,14 +150,14 @@ impl DatasetStore for SqlStore {
         Ok(row)
     }
 
-    async fn fail_release(&self, id: i64, error: &str) -> StoreResult<()> {
-        sql("UPDATE releases SET state = 'failed', error = $2, heartbeat_at = $3 WHERE id = $1 AND state = 'building'")
+    async fn fail_release(&self, id: i64, error: &str) -> StoreResult<bool> {
+        let n = sql("UPDATE releases SET state = 'failed', error = $2, heartbeat_at = $3 WHERE id = $1 AND state = 'building'")
             .bind(id)
             .bind(error.chars().take(2000).collect::<String>())
             .bind(now_millis())
             .execute(&self.db)
             .await?;
-        Ok(())
+        Ok(n == 1)
     }
 
     async fn stale_builds(&self, before: i64) -> StoreResult<Vec<Release>> {

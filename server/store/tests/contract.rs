@@ -781,6 +781,8 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
     assert_eq!((published.state, published.episodes, published.bytes), (ReleaseState::Published, 2, 10));
     assert!(matches!(s.publish_release(rel.id, publication).await, Err(StoreError::WrongState { .. })));
     assert!(!s.release_progress(rel.id, "late", 2, 2).await.unwrap(), "a published release takes no progress");
+    assert!(!s.fail_release(rel.id, "a late reaper").await.unwrap(), "a published release cannot fail");
+    assert_eq!(s.release_by_id(rel.id).await.unwrap().unwrap().state, ReleaseState::Published);
     assert!(matches!(s.create_release(release_row("toto", "1.0.0")).await, Err(StoreError::ReleaseExists { .. })));
     assert_eq!(s.validation_set("scooping").await.unwrap().unwrap().episodes, vec![(b.id.clone(), b.sha256.clone())]);
 
@@ -794,7 +796,8 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
 
     // A failed build frees its name and version and is never listed as published.
     let broken = s.create_release(release_row("toto", "1.1.0")).await.unwrap();
-    s.fail_release(broken.id, "disk full").await.unwrap();
+    assert!(s.fail_release(broken.id, "disk full").await.unwrap());
+    assert!(!s.fail_release(broken.id, "again").await.unwrap(), "failed once");
     assert_eq!(s.release_by_id(broken.id).await.unwrap().unwrap().state, ReleaseState::Failed);
     assert!(s.release("toto", "1.1.0").await.unwrap().is_none());
     assert_eq!(s.releases(false).await.unwrap().len(), 1);

@@ -112,10 +112,21 @@ async fn heartbeat(b: Builder, id: i64, progress: Progress, cancelled: Arc<Atomi
     }
 }
 
-/// Marks the release failed and deletes every blob it wrote.
-async fn discard(b: &Builder, release: &Release, why: &str) {
-    if let Err(e) = b.store.fail_release(release.id, why).await {
-        tracing::warn!(release = release.id, error = %e, "marking the build failed");
+/// Marks the release failed and deletes every blob it wrote, if it is still building: a
+/// release published meanwhile (a reaper that saw a late heartbeat racing the builder's
+/// publication) or already failed by someone else is left as it is. Published is permanent.
+pub async fn discard(b: &Builder, release: &Release, why: &str) {
+    match b.store.fail_release(release.id, why).await {
+        Ok(true) => {}
+        Ok(false) => {
+            tracing::info!(release = release.id, "the build is no longer building (published or failed elsewhere); its files stay");
+            return;
+        }
+        Err(e) => {
+            // Without knowing its state, nothing of it is deleted; the reaper tries again.
+            tracing::warn!(release = release.id, error = %e, "marking the build failed");
+            return;
+        }
     }
     match b.blobs.delete_prefix(&release.blob_prefix).await {
         Ok(n) => tracing::info!(release = release.id, blobs = n, "a failed build's files deleted"),
