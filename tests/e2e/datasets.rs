@@ -107,19 +107,60 @@ for i, idx in enumerate(eps["episode_index"]):
     rows = [r for r, e in enumerate(data["episode_index"]) if e == idx]
     ts = [data["timestamp"][r] for r in rows]
     frames = [data["frame_index"][r] for r in rows]
-    commands = []
+    commands, command_times, rewards = [], [], []
     with open(os.path.join(root, "mcap", eid + ".mcap"), "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages(topics=["/robot/command"]):
-            commands.append(json.loads(message.data)["position"])
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/robot/command", "/task/reward"], log_time_order=True):
+            body = json.loads(message.data)
+            if channel.topic == "/robot/command":
+                commands.append(body["position"])
+                command_times.append(message.log_time)
+            else:
+                rewards.append((message.log_time, body["grams"]))
+    # What each row's reward must be: the newest recorded reward at or before its command.
+    expected = [([g for t, g in rewards if t <= ct] or [0.0])[-1] for ct in command_times]
     out["episodes"][eid] = {
         "index": idx, "split": eps["portal/split"][i], "length": eps["length"][i], "rows": len(rows),
         "timestamps_ok": all(abs(t - k / fps) < 1e-4 for t, k in zip(ts, frames)) and frames == list(range(len(rows))),
         "first_action": data["action"][rows[0]], "last_action": data["action"][rows[-1]],
         "done": [data["next.done"][r] for r in rows].count(True), "last_done": data["next.done"][rows[-1]],
         "mcap_commands": len(commands), "mcap_first": commands[0], "mcap_last": commands[-1],
+        "rewards_ok": all(abs(data["next.reward"][r] - g) < 1e-3 for r, g in zip(rows, expected)),
+        "reward_levels": len(set(data["next.reward"][r] for r in rows)),
+        "successes": [data["next.success"][r] for r in rows].count(True), "last_success": data["next.success"][rows[-1]],
+        "episode_success": eps["portal/success"][i],
     }
+out["stats"] = json.load(open(os.path.join(lr, "meta", "stats.json")))
 print(json.dumps(out))
 "#;
+
+/// What `lerobot-doctor check` may say of a release and why it is the data's, not the
+/// export's: the scripted expert holds still at the start and the end of its demonstrations
+/// ("frozen" actions; the card says so), and the gripper never moves in these tasks ("zero
+/// variance", "constant dimension"; its statistics are a constant's, `CONSTANT_STD`). "N/M
+/// episode(s) flagged" sums up the per-episode warnings, each of which is checked on its own.
+const DATAS_OWN: &[&str] = &["frozen", "zero variance", "constant dimension", "episode(s) flagged"];
+
+/// `lerobot-doctor` (a tool this project did not write) checks an exported release: nothing it
+/// fails, and no warning of its that the export could have caused.
+fn doctor_finds_nothing_of_the_exports_doing(lerobot: &Path) {
+    let Some(python) = python_with("lerobot_doctor", "PORTAL_TEST_PYARROW", "pip install lerobot-doctor") else { return };
+    let run = "import sys; from lerobot_doctor.cli import main; sys.argv = ['lerobot-doctor', 'check', sys.argv[1], '--json']; main()";
+    let out = std::process::Command::new(&python).arg("-c").arg(run).arg(lerobot).output().unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("lerobot-doctor said no report ({e}): {}", String::from_utf8_lossy(&out.stderr)));
+    let mut complaints = Vec::new();
+    for check in report["checks"].as_array().unwrap() {
+        for m in check["messages"].as_array().unwrap() {
+            let (severity, text) = (m["severity"].as_str().unwrap(), m["message"].as_str().unwrap());
+            // A reward, done or success column that never varies would be the export's.
+            let data = DATAS_OWN.iter().any(|d| text.to_lowercase().contains(d)) && !text.starts_with("next.");
+            if severity == "FAIL" || (severity == "WARN" && !data) {
+                complaints.push(format!("{} {severity}: {text}", check["name"]));
+            }
+        }
+    }
+    assert!(complaints.is_empty(), "lerobot-doctor:\n{}\n{report:#}", complaints.join("\n"));
+}
 
 fn read_with_python(python: &Path, root: &Path) -> serde_json::Value {
     let out = std::process::Command::new(python).arg("-c").arg(READER).arg(root).output().unwrap();
@@ -150,6 +191,18 @@ fn check_export(read: &serde_json::Value, m: &ReleaseManifest) {
         assert_eq!(r["timestamps_ok"], true, "timestamps are frame_index / fps");
         assert!(close(&r["first_action"], &r["mcap_first"]) && close(&r["last_action"], &r["mcap_last"]), "actions are the commands: {r}");
         assert_eq!((r["done"].as_u64(), &r["last_done"]), (Some(1), &json!(true)));
+        assert_eq!(r["rewards_ok"], true, "each row carries the reward so far at its step: {}", e.id);
+        if e.reward_g.is_some_and(|g| g > 0.0) {
+            assert!(r["reward_levels"].as_u64().unwrap() > 1, "the reward grows over the episode, row by row: {}", e.id);
+        }
+        // `next.success` only on the last row, and only for a success.
+        let succeeded = r["episode_success"] == json!(true);
+        assert_eq!((r["successes"].as_u64(), &r["last_success"]), (Some(u64::from(succeeded)), &json!(succeeded)), "{}", e.id);
+    }
+    // Every feature of the data has its statistics.
+    let stats = read["stats"].as_object().unwrap();
+    for feature in ["observation.state", "action", "next.reward", "next.done", "next.success"] {
+        assert!(stats.contains_key(feature), "stats.json has {feature}");
     }
     // Splits are contiguous ranges, as info.json says.
     for (split, range) in info["splits"].as_object().unwrap() {
@@ -226,6 +279,7 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
     if let Some(python) = python() {
         check_export(&read_with_python(&python, dir.path()), &m);
     }
+    doctor_finds_nothing_of_the_exports_doing(&dir.path().join("lerobot"));
 
     // Released episodes are public in the catalogue now, with their recordings.
     let page: EpisodePage = t.api(&rt).get(t.url("/api/v1/episodes?release=toto-sim@1.0.0")).send().await.unwrap().json().await.unwrap();

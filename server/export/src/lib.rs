@@ -8,7 +8,10 @@
 //!
 //! One row per control step (each `/robot/command` of the recording): the joint state at or
 //! before it (`observation.state`, 7 joints + gripper), the command (`action`, the same 8
-//! values), the reward so far and whether it is the last step. Timestamps are `frame_index /
+//! values), the reward so far after it (`next.reward`: the newest `/task/reward` at or before
+//! the step; the simulator records one per step, a real cell only the final one), whether it is
+//! the last step (`next.done`) and, on the last step only, whether the episode succeeded
+//! (`next.success`). Timestamps are `frame_index /
 //! fps`, as LeRobot requires; the recorded times stay in the MCAP files. Video frame `k` of an
 //! episode is the newest camera image at or before step `k`, encoded at exactly `k / fps`.
 //! Episodes are appended to the current data and video files until a file holds
@@ -179,6 +182,9 @@ fn read_steps(mcap: &[u8]) -> Result<Steps, String> {
     Ok(Steps { rows, rewards, images })
 }
 
+/// The std `meta/stats.json` gives a constant dimension (see [`Stat::json`]).
+pub const CONSTANT_STD: f64 = 1e-6;
+
 /// Running per-dimension statistics for `meta/stats.json`.
 #[derive(Clone)]
 struct Stat {
@@ -205,10 +211,19 @@ impl Stat {
     }
 
     /// `nest` wraps each value as `[[v]]`, the shape LeRobot gives image statistics (C×1×1).
+    /// A dimension the data never varies (`min == max`, the expert's fixed gripper) gets
+    /// [`CONSTANT_STD`] as its std: normalising by it leaves the value at 0 and unnormalising
+    /// gives the constant back, where a std of 0 would divide by zero.
     fn json(&self, nest: bool) -> serde_json::Value {
         let n = self.count.max(1) as f64;
         let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
-        let std: Vec<f64> = self.sumsq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect();
+        let std: Vec<f64> = self
+            .sumsq
+            .iter()
+            .zip(&mean)
+            .zip(self.min.iter().zip(&self.max))
+            .map(|((q, m), (lo, hi))| if lo == hi { CONSTANT_STD } else { (q / n - m * m).max(0.0).sqrt() })
+            .collect();
         let shape = |v: &[f64]| if nest { json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>()) } else { json!(v) };
         json!({"min": shape(&self.min), "max": shape(&self.max), "mean": shape(&mean), "std": shape(&std), "count": [self.count]})
     }
@@ -252,6 +267,8 @@ pub struct LeRobotWriter {
     state_stats: Stat,
     action_stats: Stat,
     reward_stats: Stat,
+    done_stats: Stat,
+    success_stats: Stat,
     image_stats: BTreeMap<String, Stat>,
     written: Vec<PathBuf>,
 }
@@ -268,6 +285,7 @@ fn data_schema() -> SchemaRef {
         Field::new("task_index", DataType::Int64, false),
         Field::new("next.reward", DataType::Float32, false),
         Field::new("next.done", DataType::Boolean, false),
+        Field::new("next.success", DataType::Boolean, false),
     ]))
 }
 
@@ -306,6 +324,8 @@ impl LeRobotWriter {
             state_stats: Stat::new(DIMS),
             action_stats: Stat::new(DIMS),
             reward_stats: Stat::new(1),
+            done_stats: Stat::new(1),
+            success_stats: Stat::new(1),
             image_stats: BTreeMap::new(),
             written: Vec::new(),
         })
@@ -400,8 +420,12 @@ impl LeRobotWriter {
             self.state_stats.add(state.iter().map(|v| f64::from(*v)));
             self.action_stats.add(action.iter().map(|v| f64::from(*v)));
         }
-        for r in &rewards {
+        let succeeded = attributes.success == Some(true);
+        for (k, r) in rewards.iter().enumerate() {
+            let last = k + 1 == n;
             self.reward_stats.add([f64::from(*r)]);
+            self.done_stats.add([f64::from(u8::from(last))]);
+            self.success_stats.add([f64::from(u8::from(last && succeeded))]);
         }
         let batch = RecordBatch::try_new(
             self.schema.clone(),
@@ -415,6 +439,7 @@ impl LeRobotWriter {
                 Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(task_index, n))),
                 Arc::new(Float32Array::from(rewards)),
                 Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n)))),
+                Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n && succeeded)))),
             ],
         )?;
         let data = self.data.as_mut().expect("opened above");
@@ -577,6 +602,8 @@ impl LeRobotWriter {
         stats.insert("observation.state".into(), self.state_stats.json(false));
         stats.insert("action".into(), self.action_stats.json(false));
         stats.insert("next.reward".into(), self.reward_stats.json(false));
+        stats.insert("next.done".into(), self.done_stats.json(false));
+        stats.insert("next.success".into(), self.success_stats.json(false));
         let longest = self.episodes.iter().map(|e| e.length).max().unwrap_or(1).saturating_sub(1) as f64;
         stats.insert("frame_index".into(), index_stat(longest));
         stats.insert("timestamp".into(), index_stat(longest / f64::from(self.fps)));
@@ -618,6 +645,7 @@ impl LeRobotWriter {
             ("task_index", "int64"),
             ("next.reward", "float32"),
             ("next.done", "bool"),
+            ("next.success", "bool"),
         ] {
             features.insert(name.into(), scalar(dtype));
         }

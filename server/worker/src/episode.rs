@@ -278,6 +278,11 @@ pub fn run_with<R: Robot + ?Sized>(
         let stepped = robot.step(&action);
         cmd_latency_max_ms = cmd_latency_max_ms.max(sent.elapsed().as_secs_f64() * 1e3);
         steps += 1;
+        // The reward so far after this step, at the step's time: a dataset row carries what
+        // its action earned (LeRobot's `next.reward`), not only the episode's total.
+        if let Some(g) = robot.reward_so_far() {
+            rec.reward(t, g)?;
+        }
         match stepped {
             Ok(()) => {}
             // The episode ends where the cell stopped it; what happened so far is recorded

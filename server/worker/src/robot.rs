@@ -87,6 +87,11 @@ pub trait Robot: Send + 'static {
     /// Clears a stop the cell made ([`RobotError::Stopped`]) so the arm follows commands
     /// again: teleop re-arms this way once the operator released the deadman.
     fn acknowledge_stop(&mut self) {}
+    /// The task's reward so far, where the cell can measure it during an episode (the
+    /// simulator can; a real cell's scale says it at the end, in [`Robot::finish`]).
+    fn reward_so_far(&mut self) -> Option<f32> {
+        None
+    }
 }
 
 /// A fault a simulated cell can be given on purpose (fault drills, tests of quarantine): it
@@ -244,6 +249,10 @@ impl Robot for SimRobot {
         if let Some((sim, _)) = self.episode.as_mut() {
             sim.acknowledge_stop();
         }
+    }
+
+    fn reward_so_far(&mut self) -> Option<f32> {
+        self.episode.as_ref().map(|(sim, _)| sim.reward_g())
     }
 
     fn finish(&mut self) -> Result<Measured, RobotError> {

@@ -56,8 +56,10 @@ fn an_expert_episode_is_recorded_to_a_valid_mcap() {
     assert_eq!(counts["/robot/command"], outcome.steps);
     assert_eq!(counts["/camera/front/rgb"], outcome.frames);
     assert_eq!(counts["/camera/front/depth"], outcome.frames);
-    assert_eq!(rewards.len(), 1);
-    assert!((rewards[0].1.grams - outcome.reward_g.unwrap() as f64).abs() < 1e-3);
+    // The reward so far after every step, then the final one.
+    assert_eq!(rewards.len() as u64, outcome.steps + 1);
+    assert!(rewards.windows(2).all(|w| w[0].0 <= w[1].0));
+    assert!((rewards.last().unwrap().1.grams - outcome.reward_g.unwrap() as f64).abs() < 1e-3);
     assert_eq!(contents.statistics, Some(counts.values().sum::<u64>()));
 
     let meta = contents.metadata.expect("episode metadata");

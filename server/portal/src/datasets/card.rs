@@ -67,7 +67,13 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
         "## Layout\n\n\
          - `mcap/<episode>.mcap`: the master recordings (joint states, commands, camera images, reward), readable with any MCAP reader.\n\
          - `lerobot/`: the same episodes in the LeRobot v3 layout at {fps} frames per second (cameras: {cams}); \
-         `meta/episodes` carries each episode's split and conditions as `portal/*` columns, and `meta/info.json` the split ranges.\n\n\
+         `meta/episodes` carries each episode's split and conditions as `portal/*` columns, and `meta/info.json` the split ranges. \
+         Each row's `next.reward` is the reward (grams in the target) so far after its step, `next.done` marks the last row and \
+         `next.success` is true on the last row of a successful episode.\n\n\
+         ## What the data holds\n\n\
+         The scripted expert holds still for a moment at the start and the end of each demonstration (tools such as \
+         lerobot-doctor report these steps as frozen actions), and in these tasks the gripper never moves: `meta/stats.json` \
+         gives a dimension that never varies (its min equals its max) a std of {constant_std}, so normalising by it is defined.\n\n\
          ## Splits\n\n\
          An episode already in an earlier version keeps its split; any other is in validation when the first 8 bytes of \
          SHA-256(\"{name}/<episode id>\"), as a big-endian number modulo 10 000, are below {pct} × 100; every task with two or \
@@ -82,6 +88,7 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
          With LeRobot: `LeRobotDataset(\"{name}\", root=\"lerobot\")`.",
         fps = plan.fps,
         cams = plan.cameras.join(", "),
+        constant_std = portal_export::CONSTANT_STD,
         name = release.name,
         pct = serde_json::from_str::<portal_protocol::dataset::Selection>(&release.selection)
             .map(|s| s.validation_percent)

@@ -290,6 +290,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             Err(e) => return Err(format!("the cell failed: {e}")),
         }
         self.step += 1;
+        self.record_reward();
         self.publish_state(latest.as_ref(), decision);
         self.publish_frame(&obs);
         Ok(())
@@ -346,6 +347,22 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             t.commands += 1;
         }
         t.clamped_steps += u64::from(!decision.clamped.is_empty());
+    }
+
+    /// The reward so far after the step, into the running take, where the cell measures it.
+    fn record_reward(&mut self) {
+        let Some(g) = self.robot.reward_so_far() else { return };
+        let Some(t) = self.take.as_mut() else { return };
+        if let Err(e) = t.rec.reward(t.started.elapsed().as_nanos() as u64, g) {
+            let failed = self.take.take().expect("a take is running");
+            let _ = std::fs::remove_file(&failed.path);
+            let _ = self.io.reports.send(SessionReport::Ended {
+                take: failed.number,
+                outcome: TakeOutcome::Failed,
+                episode_id: None,
+                detail: e.to_string(),
+            });
+        }
     }
 
     /// The state the consoles see: where the arm is after the step, and why it holds.
