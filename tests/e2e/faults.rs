@@ -279,7 +279,7 @@ async fn postgres_going_away_and_back_loses_no_result_and_runs_no_trial_twice() 
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
     let DatabaseConfig::Postgres { url } = &db.config else {
-        eprintln!("skipped: the database outage drill needs PostgreSQL (PORTAL_TEST_DATABASE_URL)");
+        assert!(skip_without(false, "PORTAL_TEST_POSTGRES", "PostgreSQL (PORTAL_TEST_DATABASE_URL)"));
         return;
     };
     let mut proxied = url::Url::parse(url).unwrap();

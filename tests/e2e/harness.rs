@@ -257,6 +257,19 @@ pub async fn json_error(res: Response) -> (StatusCode, String, String) {
     (status, v["code"].as_str().unwrap_or_default().to_owned(), v["error"].as_str().unwrap_or_default().to_owned())
 }
 
+/// Whether a test that needs `what` (a PostgreSQL server, an S3 server) must be skipped: it
+/// is when `available` is false, unless the variable `required_by` is `required` (CI's
+/// PostgreSQL pass), which makes a missing server a failure instead of a silent pass.
+pub fn skip_without(available: bool, required_by: &str, what: &str) -> bool {
+    if available {
+        return false;
+    }
+    let required = std::env::var(required_by).is_ok_and(|v| v == "required");
+    assert!(!required, "{required_by}=required but this test has no {what}");
+    eprintln!("skipped: this test needs {what}");
+    true
+}
+
 /// A Python that can import `modules`: `PORTAL_TEST_PYTHON` or `python3`. `None` (with a note
 /// on how to get them) when it cannot, unless the variable `required_by` is `required` (CI).
 pub fn python_with(modules: &str, required_by: &str, install: &str) -> Option<std::path::PathBuf> {

@@ -35,8 +35,9 @@ async fn two_servers_on_one_database_and_bucket_are_one_portal() {
     let endpoint = std::env::var("PORTAL_TEST_S3_ENDPOINT").unwrap_or_default();
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
-    if endpoint.is_empty() || !matches!(db.config, DatabaseConfig::Postgres { .. }) {
-        eprintln!("skipped: the multi-node test needs PostgreSQL and an S3 server (PORTAL_TEST_DATABASE_URL, PORTAL_TEST_S3_ENDPOINT)");
+    if skip_without(matches!(db.config, DatabaseConfig::Postgres { .. }), "PORTAL_TEST_POSTGRES", "PostgreSQL (PORTAL_TEST_DATABASE_URL)")
+        || skip_without(!endpoint.is_empty(), "PORTAL_TEST_S3", "an S3 server (PORTAL_TEST_S3_ENDPOINT)")
+    {
         return;
     }
     let bucket = format!("portal-multinode-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);

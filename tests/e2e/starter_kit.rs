@@ -42,6 +42,7 @@ async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches()
             cmd.env("PORTAL_KIT_S3_ENDPOINT", endpoint);
         }
         _ => {
+            assert!(skip_without(false, "PORTAL_TEST_S3", "an S3 server (PORTAL_TEST_S3_ENDPOINT) for the kit's S3 case"));
             cmd.args(["-k", "not s3"]);
         }
     }
