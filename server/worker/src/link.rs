@@ -62,14 +62,12 @@ impl TeleopSlot {
         active.as_ref().is_some_and(|a| a.id == id && a.requests.send(r).is_ok())
     }
 
-    /// Keeps the newest command of session `id` (an older sequence number never replaces a newer one).
+    /// Keeps the newest command of session `id` (`safety::Received::keep_newer`).
     fn command(&self, id: &str, c: portal_protocol::teleop::OperatorCommand) {
         let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(a) = active.as_ref().filter(|a| a.id == id) {
             let mut latest = a.latest.lock().unwrap_or_else(|p| p.into_inner());
-            if latest.is_none_or(|l| l.command.seq <= c.seq) {
-                *latest = Some(crate::teleop::safety::Received { command: c, at: std::time::Instant::now() });
-            }
+            crate::teleop::safety::Received::keep_newer(&mut latest, c, std::time::Instant::now());
         }
     }
 

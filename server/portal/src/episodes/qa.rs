@@ -1,10 +1,11 @@
 //! Quality checks of teleoperated takes, run on ingest beside the checks every recording gets
 //! (`inspect`): achieved control rate against nominal (ALOHA re-records below 84 %), minimum
 //! length, joint jumps between steps, joint limits, idle time at the start and the end, and
-//! operator commands the cell had to refuse. A failing take is flagged, never dropped.
+//! the share of the operator's commands the portal dropped on the way (malformed, out of
+//! range or over the rate). A failing take is flagged, never dropped.
 
-use portal_recording::metadata::EpisodeMetadata;
-use portal_recording::{CompressedImage, JointState, TeleopCommand, Topic};
+use portal_recording::metadata::{self as keys, EpisodeMetadata};
+use portal_recording::{CompressedImage, JointState, Topic};
 use portal_sim::kinematics::{DOF, LOWER, MAX_VELOCITY, UPPER};
 
 /// Below this share of the nominal control rate a take is flagged (ALOHA's threshold).
@@ -16,12 +17,14 @@ pub const MAX_IDLE_S: f64 = 3.0;
 const STILL_RAD: f64 = 1e-3;
 /// Joint states kept for the checks (an hour at 30 Hz); later ones are only counted.
 const MAX_STATES: usize = 108_000;
+/// Above this share of the operator's commands dropped by the portal, the take did not get
+/// what the operator sent.
+pub const MAX_DROPPED_SHARE: f64 = 0.05;
 
 /// Joint states and command counts collected in the one reading pass.
 #[derive(Debug, Default)]
 pub struct Motion {
     states: Vec<(u64, [f64; DOF])>,
-    non_finite_commands: u64,
     images: u64,
     empty_images: u64,
 }
@@ -33,11 +36,6 @@ impl Motion {
                 let Ok(state) = serde_json::from_slice::<JointState>(data) else { return };
                 let Ok(q) = <[f64; DOF]>::try_from(state.position) else { return };
                 self.states.push((log_time, q));
-            }
-            Topic::TeleopCommand => {
-                let Ok(c) = serde_json::from_slice::<TeleopCommand>(data) else { return };
-                let all_finite = c.linear.iter().chain(&c.angular).chain([&c.gripper]).all(|v| v.is_some_and(f64::is_finite));
-                self.non_finite_commands += u64::from(!all_finite);
             }
             Topic::CameraRgb(_) => {
                 self.images += 1;
@@ -103,8 +101,16 @@ impl Motion {
                 }
             }
         }
-        if self.non_finite_commands > 0 {
-            out.push(format!("{} operator commands were not finite (the cell refused them)", self.non_finite_commands));
+        // The link statistics the portal measured (never what the browser says): commands it
+        // dropped before they reached the cell.
+        let count = |key| meta.number(key).unwrap_or(0.0).max(0.0);
+        let (dropped, applied) = (count(keys::COMMANDS_DROPPED), count(keys::COMMANDS_APPLIED));
+        if dropped > 0.0 && dropped / (dropped + applied) > MAX_DROPPED_SHARE {
+            out.push(format!(
+                "the portal dropped {dropped:.0} of {:.0} operator commands (malformed, out of range or over the rate; at most {:.0}%)",
+                dropped + applied,
+                MAX_DROPPED_SHARE * 100.0
+            ));
         }
         if self.images == 0 || self.empty_images > 0 {
             out.push(format!("{} of {} camera frames are empty", self.empty_images, self.images));
@@ -131,6 +137,17 @@ mod tests {
 
     fn meta() -> EpisodeMetadata {
         [(portal_recording::metadata::CONTROL_HZ, "30")].into_iter().collect()
+    }
+
+    #[test]
+    fn a_take_whose_commands_the_portal_dropped_is_flagged() {
+        let m = take((0..90).map(|i| i * 33), |i| i as f64 * 0.01);
+        let with = |dropped: &str, applied: &str| -> EpisodeMetadata {
+            [(keys::CONTROL_HZ, "30"), (keys::COMMANDS_DROPPED, dropped), (keys::COMMANDS_APPLIED, applied)].into_iter().collect()
+        };
+        assert_eq!(m.teleop_problems(&with("2", "98")), Vec::<String>::new(), "a few dropped are fine");
+        let problems = m.teleop_problems(&with("30", "70"));
+        assert!(problems.iter().any(|p| p.contains("the portal dropped 30 of 100 operator commands")), "{problems:?}");
     }
 
     #[test]

@@ -27,6 +27,20 @@ pub struct Received {
     pub at: Instant,
 }
 
+impl Received {
+    /// Puts `command`, arrived `at`, in the newest-command slot if its sequence number is
+    /// strictly newer: an older one never replaces a newer one, and a repeated one (a resend,
+    /// a replay) never refreshes the arrival time the watchdog counts from, so it cannot keep
+    /// the arm moving past the watchdog. `true` when it was kept.
+    pub fn keep_newer(slot: &mut Option<Received>, command: OperatorCommand, at: Instant) -> bool {
+        let newer = slot.is_none_or(|l| l.command.seq < command.seq);
+        if newer {
+            *slot = Some(Received { command, at });
+        }
+        newer
+    }
+}
+
 /// What the arm does this step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decision {
@@ -158,6 +172,29 @@ impl SafetyFilter {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn only_a_strictly_newer_sequence_number_refreshes_the_command() {
+        use super::*;
+        let c = |seq| OperatorCommand { seq, sent_ms: 0.0, linear: [0.1, 0.0, 0.0], angular: [0.0; 3], gripper: 0.0, deadman: true, rtt_ms: None };
+        let t0 = Instant::now();
+        let mut slot = None;
+        assert!(Received::keep_newer(&mut slot, c(5), t0));
+        let later = t0 + Duration::from_millis(200);
+        assert!(!Received::keep_newer(&mut slot, c(5), later), "a repeat is not kept");
+        assert_eq!(slot.unwrap().at, t0, "and does not refresh the watchdog");
+        assert!(!Received::keep_newer(&mut slot, c(4), later));
+        assert!(Received::keep_newer(&mut slot, c(6), later));
+        assert_eq!((slot.unwrap().command.seq, slot.unwrap().at), (6, later));
+        // The repeated command is therefore stale once its first arrival is: the arm holds.
+        let mut filter = SafetyFilter::new(Limits::PANDA, 30.0);
+        let mut slot = None;
+        Received::keep_newer(&mut slot, c(9), t0);
+        Received::keep_newer(&mut slot, c(9), later);
+        let home = portal_sim::kinematics::HOME;
+        let (d, _) = filter.decide(later, slot.as_ref(), &home, 0.0);
+        assert_eq!(d.holding, Some(HoldReason::Watchdog));
+    }
+
     use super::*;
 
     fn cmd(seq: u64, linear: [f32; 3], deadman: bool) -> Received {
