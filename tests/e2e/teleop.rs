@@ -448,3 +448,34 @@ async fn a_console_that_goes_silent_loses_the_lock_and_the_arm_holds() {
     assert!(t.store().active_teleop_session(robot_id, portal_store::now_millis()).await.unwrap().is_none());
     t.stop().await;
 }
+
+/// A console that closes its WebSocket, a watcher's or the driver's, gets the close answered at
+/// once (an ordinary client otherwise waits out its close timeout).
+#[tokio::test]
+async fn a_consoles_close_is_answered_at_once() {
+    let (t, robot_id) = teleop_server().await;
+    let operator = t.create_user("op@example.org", Role::Operator).await;
+    let watcher = t.create_user("watch@example.org", Role::Operator).await;
+    let (op_token, watch_token) = (t.token_for(&operator).await, t.token_for(&watcher).await);
+    let mut driving = connect(&t, &op_token, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut driving).await else { panic!("no control") };
+    let mut watching = connect(&t, &watch_token, robot_id, "?watch=1").await.unwrap();
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut watching).await else { panic!("a watcher got control") };
+    for (who, ws) in [("the watcher", &mut watching), ("the driver", &mut driving)] {
+        let started = Instant::now();
+        ws.send(Message::Close(None)).await.unwrap();
+        // What is still on its way may come first; then the server's close frame.
+        let answered = tokio::time::timeout(Duration::from_secs(3), async {
+            while let Some(Ok(m)) = ws.next().await {
+                if matches!(m, Message::Close(_)) {
+                    return true;
+                }
+            }
+            false
+        })
+        .await;
+        assert_eq!(answered, Ok(true), "{who}'s close was not answered");
+        assert!(started.elapsed() < Duration::from_secs(1), "{who}'s close took {:?}", started.elapsed());
+    }
+    t.stop().await;
+}

@@ -390,6 +390,10 @@ async fn write_loop(
         };
         let closing = matches!(msg, Message::Close(_));
         if sink.send(msg).await.is_err() || closing {
+            // A console that closed first has the answer to its close queued by the WebSocket
+            // already, and what we send after is refused: closing the sink sends that answer
+            // (at once, rather than the console waiting out its close timeout).
+            let _ = sink.close().await;
             return;
         }
     }

@@ -175,7 +175,15 @@ mod tests {
     #[test]
     fn only_a_strictly_newer_sequence_number_refreshes_the_command() {
         use super::*;
-        let c = |seq| OperatorCommand { seq, sent_ms: 0.0, linear: [0.1, 0.0, 0.0], angular: [0.0; 3], gripper: 0.0, deadman: true, rtt_ms: None };
+        let c = |seq| OperatorCommand {
+            seq,
+            sent_ms: 0.0,
+            linear: [0.1, 0.0, 0.0],
+            angular: [0.0; 3],
+            gripper: 0.0,
+            deadman: true,
+            rtt_ms: None,
+        };
         let t0 = Instant::now();
         let mut slot = None;
         assert!(Received::keep_newer(&mut slot, c(5), t0));
