@@ -82,9 +82,12 @@ pub async fn welcome(ws: &mut Ws) -> ToConsole {
     }
 }
 
+/// What this console claims its round trip is: nothing the portal's statistics may believe.
+pub const CLAIMED_RTT_MS: f32 = 4321.0;
+
 pub fn command(seq: u64, linear: [f32; 3], deadman: bool) -> String {
-    FromConsole::Command(OperatorCommand { seq, sent_ms: seq as f64, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: Some(2.0) })
-        .encode()
+    let c = OperatorCommand { seq, sent_ms: seq as f64, linear, angular: [0.0; 3], gripper: 0.0, deadman, rtt_ms: Some(CLAIMED_RTT_MS) };
+    FromConsole::Command(c).encode()
 }
 
 pub fn labels() -> Labels {
@@ -184,6 +187,11 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     assert_eq!(meta["outcome"], "interrupted");
     assert_eq!(meta["end_reason"], "the console disconnected");
     assert_eq!(episode.operator_id, Some(operator.id));
+    // The take's round trips are the portal's own measurements (ping and pong to the console,
+    // command to acknowledging state from the cell), not what the console claimed.
+    let ms = |k: &str| meta[k].as_str().and_then(|v| v.parse::<f64>().ok());
+    assert!(meta["rtt_samples"].as_str().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0) > 0, "{meta}");
+    assert!(ms("rtt_p99_ms").is_some_and(|p| p < 1000.0 && p != f64::from(CLAIMED_RTT_MS)), "{meta}");
     assert_eq!((episode.target.as_str(), episode.material.as_str(), episode.location.as_str()), ("blue-round-bowl", "rice", "front-left"));
     assert!(episode.steps >= 40, "{} steps", episode.steps);
     // The lock is free again and the arm holds: the next console takes control at once.

@@ -27,6 +27,10 @@ const MAX_BAD_MESSAGES: u32 = 200;
 /// A driving console sends commands many times a second; this long without a word, it is gone
 /// (a link that died without closing) and its lock is released.
 const SILENT_AFTER: Duration = Duration::from_secs(5);
+/// How often the portal pings a console to time the link to it.
+const PING_EVERY: Duration = Duration::from_secs(1);
+/// Commands remembered until the cell acknowledges them (a few seconds at the highest rate).
+const MAX_UNACKED: usize = 512;
 
 pub struct Opening {
     /// Asks for control (the lock); otherwise the console only watches.
@@ -97,6 +101,7 @@ pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, s
         bad: 0,
         refusals: Refusals::new(),
         heard: Instant::now(),
+        round_trips: RoundTrips::default(),
     };
     console.run(stream, kicked, writer, feed).await;
 }
@@ -171,6 +176,61 @@ struct Console {
     bad: u32,
     refusals: Refusals,
     heard: Instant,
+    round_trips: RoundTrips,
+}
+
+/// A console's round trips as the portal measures them, never as the browser reports them:
+/// the link to the console by WebSocket ping and pong, plus the cell's leg, from relaying a
+/// command to the state that acknowledges it. Together they are what the operator waits for
+/// between pressing a key and seeing the arm answer.
+#[derive(Default)]
+struct RoundTrips {
+    /// Commands relayed to the cell and when, oldest first.
+    relayed: std::collections::VecDeque<(u64, Instant)>,
+    /// The ping on its way: its number and when it left.
+    ping: Option<(u64, Instant)>,
+    pings: u64,
+    /// The newest console link round trip.
+    console: Option<Duration>,
+}
+
+impl RoundTrips {
+    fn relayed(&mut self, seq: u64) {
+        if self.relayed.len() >= MAX_UNACKED {
+            self.relayed.pop_front();
+        }
+        self.relayed.push_back((seq, Instant::now()));
+    }
+
+    /// The next ping's payload.
+    fn ping(&mut self) -> Message {
+        self.pings += 1;
+        self.ping = Some((self.pings, Instant::now()));
+        Message::Ping(self.pings.to_be_bytes().to_vec().into())
+    }
+
+    fn pong(&mut self, payload: &[u8]) {
+        if let Some((id, sent)) = self.ping
+            && payload == id.to_be_bytes()
+        {
+            self.console = Some(sent.elapsed());
+            self.ping = None;
+        }
+    }
+
+    /// The cell acknowledged `seq` in a state that reached this server `at`: the round trip
+    /// of that command, once the console's link has been timed.
+    fn acked(&mut self, seq: u64, at: Instant) -> Option<Duration> {
+        while self.relayed.front().is_some_and(|(s, _)| *s < seq) {
+            self.relayed.pop_front();
+        }
+        let (s, sent) = *self.relayed.front()?;
+        if s != seq {
+            return None;
+        }
+        self.relayed.pop_front();
+        Some(at.saturating_duration_since(sent) + self.console?)
+    }
 }
 
 /// What an event leaves the console to do.
@@ -190,16 +250,38 @@ impl Console {
     ) {
         let mut renew = tokio::time::interval(RENEW_EVERY);
         renew.tick().await;
+        let mut ping = tokio::time::interval(PING_EVERY);
+        let mut acks = feed.acks.subscribe();
+        acks.borrow_and_update();
         let reason = loop {
             let next = tokio::select! {
                 incoming = stream.next() => {
-                    self.heard = Instant::now();
+                    // A browser answers pings even from a frozen tab: only what the console
+                    // sends counts as hearing from it.
+                    if matches!(incoming, Some(Ok(Message::Text(_) | Message::Binary(_)))) {
+                        self.heard = Instant::now();
+                    }
                     match incoming {
                         None | Some(Err(_)) | Some(Ok(Message::Close(_))) => Next::End("the console disconnected".into()),
                         Some(Ok(Message::Text(t))) => self.on_text(&t),
-                        Some(Ok(Message::Ping(_) | Message::Pong(_))) => Next::Continue,
+                        Some(Ok(Message::Pong(payload))) => {
+                            self.round_trips.pong(&payload);
+                            Next::Continue
+                        }
+                        Some(Ok(Message::Ping(_))) => Next::Continue,
                         Some(Ok(Message::Binary(_))) => self.on_malformed("the console sends JSON text messages only".into()),
                     }
+                }
+                _ = ping.tick(), if self.session.is_some() => {
+                    let _ = self.direct.try_send(self.round_trips.ping());
+                    Next::Continue
+                }
+                Ok(()) = acks.changed(), if self.session.is_some() => {
+                    let ack = *acks.borrow_and_update();
+                    if let Some(rtt) = ack.and_then(|(seq, at)| self.round_trips.acked(seq, at)) {
+                        self.stats.lock().expect("stats").round_trip(rtt.as_secs_f32() * 1e3);
+                    }
+                    Next::Continue
                 }
                 _ = renew.tick(), if self.session.is_some() => self.renew().await,
                 Ok(()) = async { match kicked.as_mut() { Some(k) => k.changed().await, None => std::future::pending().await } } => {
@@ -296,9 +378,7 @@ impl Console {
             self.stats.lock().expect("stats").commands_dropped += 1;
             return;
         }
-        if let Some(rtt) = c.rtt_ms {
-            self.stats.lock().expect("stats").round_trip(rtt);
-        }
+        self.round_trips.relayed(c.seq);
         let m = worker::ServerMessage::Teleop { session_id: session_id.to_owned(), request: WorkerRequest::Command(c) };
         self.teleop.workers.send_teleop_command(self.robot.id, m);
     }

@@ -17,6 +17,9 @@ pub struct Feed {
     pub frame: watch::Sender<Option<Bytes>>,
     /// Take and notice messages, encoded; a console that lags loses the oldest.
     pub events: broadcast::Sender<Arc<str>>,
+    /// The newest command the cell acknowledged (`ack_seq` of its state) and when the state
+    /// reached this server: what the driving console times the cell's leg of a round trip by.
+    pub acks: watch::Sender<Option<(u64, std::time::Instant)>>,
     driver: Mutex<Option<Driver>>,
 }
 
@@ -29,7 +32,13 @@ struct Driver {
 
 impl Feed {
     fn new() -> Self {
-        Feed { state: watch::channel(None).0, frame: watch::channel(None).0, events: broadcast::channel(64).0, driver: Mutex::new(None) }
+        Feed {
+            state: watch::channel(None).0,
+            frame: watch::channel(None).0,
+            events: broadcast::channel(64).0,
+            acks: watch::channel(None).0,
+            driver: Mutex::new(None),
+        }
     }
 
     /// Makes `session_id` the driving session here; the one it replaces is kicked. Returns

@@ -95,6 +95,9 @@ impl Teleop {
         match report {
             WorkerReport::State(state) => {
                 if feed.driving().as_deref() == Some(session_id) {
+                    if let Some(seq) = state.ack_seq {
+                        feed.acks.send_replace(Some((seq, std::time::Instant::now())));
+                    }
                     feed.state.send_replace(Some(ToConsole::State(*state).encode().into()));
                 }
             }
