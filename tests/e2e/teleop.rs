@@ -487,3 +487,31 @@ async fn a_consoles_close_is_answered_at_once() {
     }
     t.stop().await;
 }
+
+/// A robot of a family the portal has no limits or kinematics for is not teleoperated: the
+/// console is told why and closed, and nothing reaches its worker.
+#[tokio::test]
+async fn a_robot_family_without_limits_is_not_teleoperated() {
+    let t = TestServer::start().await;
+    let (robot_id, token) = t.register_robot_as("ur5-1", &["pouring"], "ur5", false).await;
+    let _cell = crate::scheduling::FakeCell::connect_as(&t.base, &token, "pouring", "ur5", false).await;
+    t.store().set_robot_mode(AuditActor::CLI, robot_id, RobotMode::Teleop, "test").await.unwrap();
+    let operator = t.create_user("op@example.org", Role::Operator).await;
+    let mut ws = connect(&t, &t.token_for(&operator).await, robot_id, "").await.unwrap();
+    let mut said = Vec::new();
+    let closed = tokio::time::timeout(Duration::from_secs(5), async {
+        while let Some(Ok(m)) = ws.next().await {
+            match m {
+                Message::Text(text) => said.push(text.to_string()),
+                Message::Close(_) => return true,
+                _ => {}
+            }
+        }
+        false
+    })
+    .await;
+    assert_eq!(closed, Ok(true), "{said:?}");
+    assert!(said.iter().any(|s| s.contains("no limits or kinematics for ur5 robots")), "{said:?}");
+    assert!(t.store().active_teleop_session(robot_id, portal_store::now_millis()).await.unwrap().is_none());
+    t.stop().await;
+}

@@ -38,6 +38,11 @@ impl CellClass {
         self.0.ends_with("-sim")
     }
 
+    /// The robot family, e.g. `panda`.
+    pub fn family(&self) -> &str {
+        self.0.strip_suffix("-sim").or_else(|| self.0.strip_suffix("-real")).unwrap_or(&self.0)
+    }
+
     /// What the class says in a sentence, e.g. "simulated panda".
     pub fn describe(&self) -> String {
         match self.0.strip_suffix("-sim") {

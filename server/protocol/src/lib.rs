@@ -67,6 +67,7 @@ impl std::error::Error for UnknownValue {}
 pub mod api;
 pub mod cell;
 pub mod dataset;
+pub mod robot;
 pub mod role;
 pub mod state;
 pub mod task;

@@ -138,6 +138,8 @@ pub struct DriverRobot {
     tasks: Vec<Task>,
     task: Option<Task>,
     last_time: Option<u64>,
+    /// The joints of the last observation: where a command's limits start from.
+    last_joints: Option<[f32; 7]>,
     timeout: Duration,
 }
 
@@ -175,6 +177,7 @@ impl DriverRobot {
             tasks: Vec::new(),
             task: None,
             last_time: None,
+            last_joints: None,
             timeout: REQUEST_TIMEOUT,
         };
         let hello = robot.handshake()?;
@@ -205,6 +208,12 @@ impl DriverRobot {
         }
         if hello.robot_type.is_empty() || hello.robot_type.len() > 64 {
             return Err(fault("the driver's robot_type must be 1 to 64 characters"));
+        }
+        // Commands are kept within the family's joint limits, speed, step and workspace: a
+        // family the worker has no limits or kinematics for is not driven at all.
+        let class = portal_protocol::CellClass::of(&hello.robot_type, false).map_err(|e| fault(e.to_string()))?;
+        if portal_protocol::robot::profile(&class).is_none() {
+            return Err(fault(portal_protocol::robot::no_profile(&class)));
         }
         Ok(hello)
     }
@@ -352,6 +361,7 @@ impl Robot for DriverRobot {
             return Err(fault("more frames than cameras"));
         }
         let frames = state.frames.into_iter().map(|f| self.frame(f)).collect::<Result<_, _>>()?;
+        self.last_joints = Some(joints);
         Ok(Observation { time_ns: state.time_ns, joints, gripper: state.gripper as f32, frames, video: Vec::new() })
     }
 
@@ -359,10 +369,15 @@ impl Robot for DriverRobot {
         if !action.joints.iter().all(|q| q.is_finite()) || !action.gripper.is_finite() {
             return Err(RobotError::Unsupported("refusing a command that is not finite".into()));
         }
-        // Safety lives on the robot side: never send a target outside the joint limits.
+        // Safety lives on the robot side: a target is kept inside the joint limits, and from
+        // the arm's last measured joints within the speed, step and workspace limits an
+        // operator's commands get (the family's profile, checked at connect).
         let mut joints = action.joints;
         for (i, q) in joints.iter_mut().enumerate() {
             *q = q.clamp(LOWER[i], UPPER[i]);
+        }
+        if let (Some(from), Some(profile)) = (self.last_joints, portal_protocol::robot::profile_of(&self.hello.robot_type)) {
+            joints = crate::teleop::safety::limit_target(&profile.limits, &from, &joints, 1.0 / self.hello.control_hz.max(1.0)).0;
         }
         let gripper = action.gripper.clamp(0.0, 1.0);
         let done = self.request(&json!({"op": "command", "joints": joints, "gripper": gripper}), "done", self.timeout)?;

@@ -39,7 +39,10 @@ fn serve(mode: &str, conn: std::os::unix::net::UnixStream) {
         let Ok(line) = line else { return };
         let req: Value = serde_json::from_str(&line).unwrap();
         let reply = match req["op"].as_str().unwrap() {
-            "hello" => json!({"op": "hello", "protocol": 1, "robot_type": "fake-arm", "tasks": ["pouring"], "cameras": ["front"], "control_hz": 30.0}).to_string(),
+            "hello" => {
+                json!({"op": "hello", "protocol": 1, "robot_type": "panda", "tasks": ["pouring"], "cameras": ["front"], "control_hz": 30.0})
+                    .to_string()
+            }
             "self_check" => json!({"op": "self_check", "checks": [{"name": "arm", "passed": true, "detail": "homed"}]}).to_string(),
             "reset" => {
                 assert_eq!(req["conditions"]["task"], "pouring");
@@ -155,7 +158,7 @@ fn an_episode_runs_on_a_real_cell_through_the_driver() {
     let _driver = start_driver("good", &socket);
     let mut robot = DriverRobot::connect(DriverAddr::Unix(socket.clone())).unwrap();
     let d = robot.describe();
-    assert_eq!((d.robot_type.as_str(), d.sim, d.cameras.as_slice()), ("fake-arm", false, &["front".to_owned()][..]));
+    assert_eq!((d.robot_type.as_str(), d.sim, d.cameras.as_slice()), ("panda", false, &["front".to_owned()][..]));
     assert_eq!(d.tasks, vec![portal_protocol::Task::Pouring]);
     assert!(robot.self_check().iter().all(|c| c.passed));
 
@@ -204,6 +207,21 @@ fn commands_are_clamped_to_the_joint_limits() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("driver.sock");
     let _driver = start_driver("good", &socket);
+    let mut robot = DriverRobot::connect(DriverAddr::Unix(socket.clone())).unwrap();
+    // Once the arm's joints are known, a policy's leap gets the limits an operator's command
+    // gets: half the joint's speed limit per step, and 1 cm of flange travel per step.
+    robot.reset(&conditions()).unwrap();
+    let from = robot.observe(false).unwrap().joints;
+    let mut leap = from;
+    leap[0] += 1.0;
+    robot.step(&Action { joints: leap, gripper: 0.0 }).unwrap();
+    let q = robot.observe(false).unwrap().joints;
+    let most = 0.5 * portal_sim::kinematics::MAX_VELOCITY[0] / 30.0;
+    assert!(q[0] > from[0] && q[0] - from[0] <= most + 1e-4, "{} rad in one step (at most {most})", q[0] - from[0]);
+    let travel = (portal_sim::kinematics::flange(&q).w_axis - portal_sim::kinematics::flange(&from).w_axis).truncate().length();
+    assert!(travel <= portal_protocol::teleop::Limits::PANDA.max_step_m + 1e-4, "{travel} m");
+    // Before it knows them (a fresh connection), the joint limits still hold.
+    drop(robot);
     let mut robot = DriverRobot::connect(DriverAddr::Unix(socket)).unwrap();
     robot.reset(&conditions()).unwrap();
     robot.step(&Action { joints: [10.0, -10.0, 0.0, 1.0, 0.0, 9.0, -9.0], gripper: 3.0 }).unwrap();

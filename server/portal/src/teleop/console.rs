@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket};
 use futures::stream::SplitSink;
 use futures::{SinkExt, StreamExt};
-use portal_protocol::teleop::{FromConsole, LOCK_TTL_MS, Limits, MAX_COMMAND_HZ, NoticeLevel, ToConsole, WorkerRequest};
+use portal_protocol::teleop::{FromConsole, LOCK_TTL_MS, MAX_COMMAND_HZ, NoticeLevel, ToConsole, WorkerRequest};
 use portal_protocol::worker::{self, close};
 use portal_store::{Robot, StoreError, TeleopSession, User, now_millis};
 use tokio::sync::{mpsc, watch};
@@ -69,12 +69,17 @@ impl Refusals {
     }
 }
 
-/// Serves one console until it goes, and ends its session however that happens.
+/// Serves one console until it goes, and ends its session however that happens. A robot of a
+/// family the portal has no limits for is not teleoperated at all.
 pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, socket: WebSocket) {
+    let Some(profile) = portal_protocol::robot::profile(&robot.cell_class) else {
+        refuse(socket, &portal_protocol::robot::no_profile(&robot.cell_class)).await;
+        return;
+    };
     let feed = teleop.feeds.feed(robot.id);
     let (mut sink, stream) = socket.split();
     let (session, kicked, first_notices) = open_session(&teleop, &robot, &user, &opening, &feed).await;
-    let welcome = welcome(&teleop, &robot, &user, session.as_ref()).await;
+    let welcome = welcome(&teleop, &robot, &user, session.as_ref(), profile).await;
     if sink.send(Message::Text(welcome.encode().into())).await.is_err() {
         if let Some(s) = &session {
             end(&teleop, &robot, &feed, &s.id, "the console went away", &TakeStats::default()).await;
@@ -145,7 +150,13 @@ async fn open_session(
     (None, None, notices)
 }
 
-async fn welcome(teleop: &Teleop, robot: &Robot, user: &User, session: Option<&TeleopSession>) -> ToConsole {
+async fn welcome(
+    teleop: &Teleop,
+    robot: &Robot,
+    user: &User,
+    session: Option<&TeleopSession>,
+    profile: &portal_protocol::robot::RobotProfile,
+) -> ToConsole {
     ToConsole::Welcome {
         control: session.is_some(),
         robot_id: robot.id,
@@ -157,8 +168,8 @@ async fn welcome(teleop: &Teleop, robot: &Robot, user: &User, session: Option<&T
             (None, _) => String::new(),
         },
         cameras: robot.camera_list(),
-        control_hz: portal_sim::CONTROL_HZ,
-        limits: Limits::PANDA,
+        control_hz: profile.control_hz,
+        limits: profile.limits,
         tasks: robot.task_list().iter().map(|t| t.to_string()).collect(),
     }
 }

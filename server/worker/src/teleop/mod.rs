@@ -14,7 +14,7 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
-use portal_protocol::teleop::{FrameHeader, HoldReason, Labels, Limits, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
+use portal_protocol::teleop::{FrameHeader, HoldReason, Labels, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
 use portal_protocol::worker::EpisodeConditions;
 use tokio::sync::{mpsc, watch};
 
@@ -106,14 +106,21 @@ struct Take {
 pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
     let hz = robot.control_hz();
     let period = Duration::from_secs_f32(1.0 / hz);
+    let description = robot.describe();
+    // The limits and kinematics of the cell's own robot family; without them nothing drives.
+    let Some(profile) = portal_protocol::robot::profile_of(&description.robot_type) else {
+        return portal_protocol::CellClass::of(&description.robot_type, description.sim)
+            .map(|c| portal_protocol::robot::no_profile(&c))
+            .unwrap_or_else(|e| e.to_string());
+    };
     let scene = io.conditions.clone();
     if let Err(e) = robot.reset(&scene) {
         return format!("the cell could not set the scene up: {e}");
     }
     let mut session = Session {
-        cameras: robot.describe().cameras,
+        cameras: description.cameras,
         video_every: (hz / VIDEO_HZ).round().max(1.0) as u64,
-        filter: SafetyFilter::new(Limits::PANDA, hz),
+        filter: SafetyFilter::new(profile.limits, hz),
         robot,
         io,
         scene,

@@ -137,41 +137,111 @@ impl SafetyFilter {
         }
         let turn = if w.length() > 0.0 { Quat::from_scaled_axis(w * dt) } else { Quat::IDENTITY };
         let target = Mat4::from_rotation_translation((turn * rot).normalize(), pos + step);
-        let (mut q, err) = kinematics::solve_ik(joints, target, Mat4::IDENTITY, 12);
+        let (q, err) = kinematics::solve_ik(joints, target, Mat4::IDENTITY, 12);
         if err > MAX_IK_ERROR_M + step.length() * 0.5 {
             let mut d = hold(HoldReason::Refused);
             d.clamped.push("unreachable".to_owned());
             return (d, false);
         }
-        // Scale the whole joint step so no joint exceeds its share of the velocity limit:
-        // the flange keeps its direction, only slower.
-        let mut scale = 1.0f32;
-        for i in 0..DOF {
-            let max = kinematics::MAX_VELOCITY[i] * VELOCITY_SHARE * dt;
-            let d = (q[i] - joints[i]).abs();
-            if d > max {
-                scale = scale.min(max / d);
-            }
-        }
-        if scale < 1.0 {
-            clamped.push("joint velocity".to_owned());
-        }
-        for i in 0..DOF {
-            let lo = kinematics::LOWER[i] + JOINT_MARGIN_RAD;
-            let hi = kinematics::UPPER[i] - JOINT_MARGIN_RAD;
-            let goal = joints[i] + (q[i] - joints[i]) * scale;
-            q[i] = goal.clamp(lo.min(joints[i]), hi.max(joints[i]));
-            if q[i] != goal {
-                clamped.push("joint limit".to_owned());
-            }
-        }
+        let q = limit_joint_step(joints, &q, dt, &mut clamped);
         clamped.dedup();
         (Decision { action: Action { joints: q, gripper: gripper_target }, holding: None, clamped }, false)
     }
 }
 
+/// Scales the whole step from `joints` to `q` so no joint exceeds its share of the velocity
+/// limit in `dt` (the flange keeps its direction, only slower), and keeps every joint inside
+/// its limits with a margin (never pushing one that is already outside further out).
+fn limit_joint_step(joints: &Joints, q: &Joints, dt: f32, clamped: &mut Vec<String>) -> Joints {
+    let mut scale = 1.0f32;
+    for i in 0..DOF {
+        let max = kinematics::MAX_VELOCITY[i] * VELOCITY_SHARE * dt;
+        let d = (q[i] - joints[i]).abs();
+        if d > max {
+            scale = scale.min(max / d);
+        }
+    }
+    if scale < 1.0 {
+        clamped.push("joint velocity".to_owned());
+    }
+    let mut out = *q;
+    for i in 0..DOF {
+        let lo = kinematics::LOWER[i] + JOINT_MARGIN_RAD;
+        let hi = kinematics::UPPER[i] - JOINT_MARGIN_RAD;
+        let goal = joints[i] + (q[i] - joints[i]) * scale;
+        out[i] = goal.clamp(lo.min(joints[i]), hi.max(joints[i]));
+        if out[i] != goal {
+            clamped.push("joint limit".to_owned());
+        }
+    }
+    out
+}
+
+/// How far `p` is outside the box (0 inside).
+fn outside(limits: &Limits, p: Vec3) -> f32 {
+    let (lo, hi) = (Vec3::from_array(limits.workspace_min), Vec3::from_array(limits.workspace_max));
+    (p - p.clamp(lo, hi)).length()
+}
+
+/// The limits a policy's joint target gets on a real cell, the same as an operator's command
+/// (`docs/scheduling.md`): each joint within its share of the velocity limit and inside its
+/// limits, the flange at most `max_step_m` per step, and never leaving the workspace box (a
+/// flange already outside may only come back). Returns the target kept and what was limited.
+pub fn limit_target(limits: &Limits, joints: &Joints, target: &Joints, dt: f32) -> (Joints, Vec<String>) {
+    let mut clamped = Vec::new();
+    let mut q = limit_joint_step(joints, target, dt, &mut clamped);
+    let flange = |q: &Joints| kinematics::flange(q).to_scale_rotation_translation().2;
+    let (from, to) = (flange(joints), flange(&q));
+    let step = (to - from).length();
+    if step > limits.max_step_m {
+        let scale = limits.max_step_m / step;
+        for i in 0..DOF {
+            q[i] = joints[i] + (q[i] - joints[i]) * scale;
+        }
+        clamped.push("step".to_owned());
+    }
+    if outside(limits, flange(&q)) > outside(limits, from).max(0.0) + 1e-4 {
+        clamped.push("workspace".to_owned());
+        q = *joints;
+    }
+    clamped.dedup();
+    (q, clamped)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_policy_target_on_a_real_cell_keeps_the_operators_limits() {
+        use super::*;
+        let home = kinematics::HOME;
+        let dt = 1.0 / 30.0;
+        // A small move passes as it is.
+        let mut near = home;
+        near[0] += 0.01;
+        assert_eq!(limit_target(&Limits::PANDA, &home, &near, dt), (near, Vec::new()));
+        // A leap is slowed to the joints' share of their speed, and the flange to 1 cm a step.
+        let mut far = home;
+        far[0] += 1.0;
+        let (q, clamped) = limit_target(&Limits::PANDA, &home, &far, dt);
+        assert!(clamped.contains(&"joint velocity".to_owned()), "{clamped:?}");
+        let moved = (kinematics::flange(&q).w_axis - kinematics::flange(&home).w_axis).truncate().length();
+        assert!(moved <= Limits::PANDA.max_step_m + 1e-4, "{moved}");
+        // A target that takes the flange out of the box is held.
+        let mut low = Limits::PANDA;
+        low.workspace_max[2] = kinematics::flange(&home).w_axis.z + 0.001;
+        let up = [(1, -0.02), (1, 0.02), (3, 0.02), (3, -0.02)]
+            .into_iter()
+            .map(|(j, d)| {
+                let mut q = home;
+                q[j] += d;
+                q
+            })
+            .find(|q| kinematics::flange(q).w_axis.z > low.workspace_max[2])
+            .expect("some joint raises the flange");
+        let (q, clamped) = limit_target(&low, &home, &up, dt);
+        assert_eq!((q, clamped.contains(&"workspace".to_owned())), (home, true), "{clamped:?}");
+    }
+
     #[test]
     fn only_a_strictly_newer_sequence_number_refreshes_the_command() {
         use super::*;
