@@ -120,7 +120,7 @@ async fn cells_keep_their_tokens_across_restarts_and_servers_sharing_a_database_
         config.bind = "127.0.0.1:0".parse().unwrap();
         config.storage.database = db.clone();
         config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
-        (config.sim_cells, config.baselines, config.starter_demos) = (2, false, 0);
+        (config.sim_cells, config.baselines, config.starter_demos, config.offline_demos) = (2, false, 0, 0);
         config.instance_name = Some(a_instance.clone());
         let error = match portal::start(config).await {
             Ok(_) => panic!("a second server named {a_instance} started"),

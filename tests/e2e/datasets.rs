@@ -214,18 +214,20 @@ fn check_export(read: &serde_json::Value, m: &ReleaseManifest) {
 }
 
 #[tokio::test]
-async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set() {
+async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_set_is_never_released() {
     let t = TestServer::start_with(|c| {
         c.sim_cells = 2;
         c.starter_demos = 3;
+        c.offline_demos = 2;
     })
     .await;
-    // Submitted before any set exists: measured once the release freezes one.
+    // Submitted before any set exists: measured once the portal freezes one.
     let researcher = t.create_user("early@example.org", Role::Researcher).await;
     let rt = t.token_for(&researcher).await;
     let created = submit_example(&t, &rt, "early bird").await;
 
     let m = wait_published(&t, "toto-sim", "1.0.0", Duration::from_secs(300)).await;
+    let mut held_out = BTreeSet::new();
     assert_eq!((m.release.license.as_str(), m.release.episodes), ("CC-BY-4.0", 6));
     assert_eq!(m.release.stats.len(), 2, "both tasks: {:?}", m.release.stats);
     for task in portal_protocol::Task::ALL {
@@ -235,18 +237,21 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
         assert!(s.mean_length_steps > 50.0 && s.success_rate.is_some());
         let seeds = portal::datasets::starter::seeds(task, 3);
         let split = portal_sim::split::of(task);
-        let mut validation = Vec::new();
         for e in m.split_episodes.iter().filter(|e| e.task == task.as_str()) {
             let c = t.store().episode(&e.id).await.unwrap().unwrap();
             assert!(seeds.contains(&c.seed.unwrap()), "recorded at a starter seed");
             assert_eq!(split.held_out_reason(&c.target, &c.material, &c.location), None, "at training conditions");
-            if e.split == DataSplit::Validation {
-                validation.push((e.id.clone(), e.sha256.clone()));
-            }
         }
-        // The validation split is the task's offline-metric set.
+        // The offline metric's set is the portal's own recordings at the same conditions, in no release.
         let set = t.store().validation_set(task.as_str()).await.unwrap().expect("a set");
-        assert_eq!((set.version, &set.episodes), (1, &validation));
+        assert_eq!((set.version, set.episodes.len()), (1, 2));
+        for (id, _) in &set.episodes {
+            let c = t.store().episode(id).await.unwrap().unwrap();
+            assert!(portal::results::metric_set::seeds(task, 2).contains(&c.seed.unwrap()), "recorded at the set's own seed");
+            assert_eq!(split.held_out_reason(&c.target, &c.material, &c.location), None, "at training conditions");
+            assert!(!m.split_episodes.iter().any(|e| &e.id == id), "never released");
+            held_out.insert(id.clone());
+        }
     }
     let offline = offline_metric(&t, &rt, created, Duration::from_secs(120)).await;
     assert_eq!(offline.offline_metric_set, "pouring-v1");
@@ -281,6 +286,21 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
     }
     doctor_finds_nothing_of_the_exports_doing(&dir.path().join("lerobot"));
 
+    // Nobody but an admin reads the set: its episodes are not public, and not the researcher's.
+    for id in &held_out {
+        for token in [None, Some(&rt)] {
+            let req = t.browser().http.get(t.url(&format!("/api/v1/episodes/{id}")));
+            let res = match token {
+                Some(token) => req.bearer_auth(token),
+                None => req,
+            }
+            .send()
+            .await
+            .unwrap();
+            assert_eq!(res.status(), StatusCode::NOT_FOUND, "{id}");
+        }
+    }
+
     // Released episodes are public in the catalogue now, with their recordings.
     let page: EpisodePage = t.api(&rt).get(t.url("/api/v1/episodes?release=toto-sim@1.0.0")).send().await.unwrap().json().await.unwrap();
     assert_eq!(page.episodes.len(), 6);
@@ -300,7 +320,7 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
     let extra = loop {
         let all: EpisodePage =
             t.api(&at).get(t.url("/api/v1/episodes?source=expert&task=pouring")).send().await.unwrap().json().await.unwrap();
-        if let Some(e) = all.episodes.iter().find(|e| !m.split_episodes.iter().any(|r| r.id == e.id)) {
+        if let Some(e) = all.episodes.iter().find(|e| !m.split_episodes.iter().any(|r| r.id == e.id) && !held_out.contains(&e.id)) {
             break e.id.clone();
         }
         assert!(Instant::now() < deadline, "the extra demonstration never arrived");
@@ -321,12 +341,18 @@ async fn the_starter_release_is_recorded_published_and_becomes_the_offline_set()
         let again = m2.split_episodes.iter().find(|x| x.id == e.id).expect("kept");
         assert_eq!(again.split, e.split, "an episode keeps its split across versions");
     }
-    assert_eq!(t.store().validation_set("pouring").await.unwrap().unwrap().version, 2, "a new set version per release");
+    assert!(m2.split_episodes.iter().all(|e| !held_out.contains(&e.id)), "a filter never takes the set's episodes");
+    assert_eq!(t.store().validation_set("pouring").await.unwrap().unwrap().version, 1, "a release changes no offline-metric set");
+    let mut with_held = release_request("toto-sim", "1.2.0", serde_json::Value::Null);
+    with_held["include"] = json!([held_out.first().unwrap()]);
+    let (status, _, message) = json_error(t.api(&at).post(t.url("/api/v1/datasets")).json(&with_held).send().await.unwrap()).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{message}");
+    assert!(message.contains("offline metric's private set"), "{message}");
     let (_, html) = browser.get_text("/datasets/toto-sim/1.1.0").await;
     assert!(html.contains("Against 1.0.0: 1 episodes added, 0 removed") && html.contains("SHA256SUMS"), "{html}");
 
-    // Deleting a released training episode from the catalogue changes no release; one that a
-    // validation set relies on stays.
+    // Deleting a released training episode from the catalogue changes no release; one that the
+    // offline metric's set relies on stays.
     let train = m.split_episodes.iter().find(|e| e.split == DataSplit::Train && e.task == "scooping").unwrap();
     let res = t.api(&at).delete(t.url(&format!("/api/v1/episodes/{}", train.id))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::NO_CONTENT);
@@ -353,6 +379,15 @@ async fn release_requests_are_checked_and_refusals_write_nothing() {
     t.execute_sql(&format!(
         "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, seed, duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at) \
          VALUES ('00000000-0000-4000-8000-00000000beef', {robot_id}, 'pouring', 'policy', 'someone', 'white-square-bowl', 'beans', 'back-left', 1, 1000, 30, 10, 100, 'x', 'nowhere', 'passed', '', '{{\"control_hz\":\"30\",\"cameras\":\"front\"}}', 1)"
+    ))
+    .await;
+    // A demonstration of the offline metric's private set, at training conditions.
+    let seed = portal::results::metric_set::seeds(portal_protocol::Task::Pouring, 1)[0];
+    let c = portal::episodes::demo::training_conditions(portal_protocol::Task::Pouring, seed as u64);
+    t.execute_sql(&format!(
+        "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, seed, duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at) \
+         VALUES ('00000000-0000-4000-8000-0000000000fe', {robot_id}, 'pouring', 'expert', 'scripted-expert', '{}', '{}', '{}', {seed}, 1000, 30, 10, 100, 'y', 'nowhere', 'passed', '', '{{\"control_hz\":\"30\",\"cameras\":\"front\"}}', 1)",
+        c.target, c.material, c.location
     ))
     .await;
     let admin = t.create_user("admin@example.org", Role::Admin).await;
@@ -385,6 +420,11 @@ async fn release_requests_are_checked_and_refusals_write_nothing() {
         (with("filter", json!({"from": "last week"})), StatusCode::BAD_REQUEST, "YYYY-MM-DD"),
         (with("include", json!(["00000000-0000-4000-8000-00000000beef"])), StatusCode::UNPROCESSABLE_ENTITY, "held out for evaluation"),
         (with("include", json!(["not-an-id"])), StatusCode::UNPROCESSABLE_ENTITY, "not an episode id"),
+        (
+            with("include", json!(["00000000-0000-4000-8000-0000000000fe"])),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "offline metric's private set",
+        ),
         (with("filter", json!({})), StatusCode::UNPROCESSABLE_ENTITY, "different or unknown control rates"),
         (with("validation_percent", json!(90)), StatusCode::UNPROCESSABLE_ENTITY, "between 1 and 50"),
         (with("extra", json!(1)), StatusCode::UNPROCESSABLE_ENTITY, "unknown field"),
@@ -405,7 +445,8 @@ async fn release_requests_are_checked_and_refusals_write_nothing() {
     assert!(t.store().releases(true).await.unwrap().is_empty(), "no refusal wrote a release");
     assert!(!t.config.storage.data_dir.join("blobs").join("datasets").exists(), "no refusal wrote a file");
 
-    // The held-out rollout is never taken by a filter either; a duplicate is refused.
+    // The held-out rollout and the private set's demonstration are never taken by a filter
+    // either; a duplicate is refused.
     let res = api.post(t.url("/api/v1/datasets")).json(&with("filter", json!({"task": "pouring"}))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::ACCEPTED);
     let (dup, _, message) = post(base()).await;

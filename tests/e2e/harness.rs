@@ -53,6 +53,7 @@ impl TestServer {
         // Baselines would keep the cells busy for minutes; the tests that want them say so.
         config.baselines = false;
         config.starter_demos = 0;
+        config.offline_demos = 0;
         // The server runs inside this test binary: its package checks run the real `portal`.
         config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
         let db = test_database(dir.path()).await;

@@ -22,6 +22,8 @@ import requests
 
 ROOT = Path(__file__).resolve().parents[3]
 STARTER_DEMOS = 3
+# Demonstrations per task in the portal's private offline-metric set.
+OFFLINE_DEMOS = 2
 
 
 @dataclass
@@ -76,7 +78,7 @@ def portal(tmp_path_factory) -> Portal:
            stdin="a long password for tests\n")
     admin_token = _admin(binary, env, "create-token", "--email", "admin@example.org")
     env.update({"PORTAL_BIND": "127.0.0.1:0", "PORTAL_SIM_CELLS": "2", "PORTAL_BASELINES": "false",
-                "PORTAL_STARTER_DEMOS": str(STARTER_DEMOS)})
+                "PORTAL_STARTER_DEMOS": str(STARTER_DEMOS), "PORTAL_OFFLINE_DEMOS": str(OFFLINE_DEMOS)})
     log = open(data / "serve.log", "w")
     proc = subprocess.Popen([str(binary), "serve"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)

@@ -8,6 +8,7 @@ import hashlib
 import http.server
 import io
 import json
+import math
 import tarfile
 import threading
 
@@ -200,12 +201,13 @@ def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
     part = client.request("GET", video, ok=(206,), headers={"Range": "bytes=4-11"})
     assert len(part.content) == 8 and part.content[:4] == b"ftyp", part.content
     assert part.headers["Content-Range"].startswith("bytes 4-11/")
-    # The portal measures the offline metric on the release's validation split; the kit's own
-    # computation of it, on the same camera frames (the MCAP masters'), gives the same number.
+    # The portal measures the offline metric on its private set (recorded at the training
+    # conditions, in no release), so the kit's own number on the release's validation split is
+    # a researcher's estimate of it, on other demonstrations.
     offline = status["offline"]
     assert offline and offline["offline_metric_set"].startswith(f"{TASK}-v"), status
-    mine = bc.offline_mse(model, val)
-    assert abs(mine - offline["mse"]) <= 0.01 * offline["mse"], (mine, offline)
+    assert offline["episodes"] >= 1 and offline["queries"] > 0, offline
+    assert math.isfinite(offline["mse"]) and offline["mse"] > 0, offline
 
 
 def test_with_s3_every_blob_is_in_the_bucket(portal, client, starter_release):

@@ -158,6 +158,16 @@ impl App {
         }
     }
 
+    /// Recording the offline metric's private set.
+    pub fn metric_set(&self) -> crate::results::metric_set::MetricSet {
+        crate::results::metric_set::MetricSet {
+            store: self.store.clone(),
+            workers: self.workers.clone(),
+            wanted: self.config.offline_demos,
+            stale_after_ms: self.config.robot_stale_after_ms(),
+        }
+    }
+
     /// The offline metric's measurements.
     pub fn offline(&self) -> crate::results::offline::Offline {
         crate::results::offline::Offline {

@@ -126,10 +126,15 @@ pub struct ServeArgs {
     #[arg(long, env = "PORTAL_BASELINES")]
     pub baselines: Option<bool>,
     /// With simulated cells and no starter release yet, record this many scripted-expert
-    /// demonstrations per task and publish them as the `toto-sim` 1.0.0 release, whose
-    /// validation split is each task's offline-metric set; 0 turns it off [default: 50].
+    /// demonstrations per task and publish them as the `toto-sim` 1.0.0 release; 0 turns it
+    /// off [default: 50].
     #[arg(long, env = "PORTAL_STARTER_DEMOS")]
     pub starter_demos: Option<u32>,
+    /// With simulated cells, record this many scripted-expert demonstrations per task as the
+    /// offline metric's private set (never released); 0 records none, and the metric waits
+    /// for a set [default: 10].
+    #[arg(long, env = "PORTAL_OFFLINE_DEMOS")]
+    pub offline_demos: Option<u32>,
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
@@ -194,6 +199,7 @@ struct FileConfig {
     trial_max_attempts: Option<u32>,
     baselines: Option<bool>,
     starter_demos: Option<u32>,
+    offline_demos: Option<u32>,
     blob: Option<BlobConfig>,
 }
 
@@ -255,6 +261,7 @@ pub struct Config {
     pub trial_max_attempts: u32,
     pub baselines: bool,
     pub starter_demos: u32,
+    pub offline_demos: u32,
     /// A release build whose heartbeat is older than this is taken for dead (its server
     /// stopped) and cleaned up; not a command-line setting.
     pub release_stale_ms: u64,
@@ -351,6 +358,7 @@ impl Config {
             trial_max_attempts: 3,
             baselines: true,
             starter_demos: 50,
+            offline_demos: 10,
             release_stale_ms: 30_000,
         }
     }
@@ -390,6 +398,7 @@ impl Config {
         pick!(trial_max_attempts);
         pick!(baselines);
         pick!(starter_demos);
+        pick!(offline_demos);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }

@@ -28,7 +28,8 @@ pub struct RunningServer {
     validation: JoinHandle<()>,
     /// Cleans up release builds whose server died.
     reaper: JoinHandle<()>,
-    /// Records and publishes the starter release (with simulated cells only).
+    /// Records the offline metric's private set and the starter release (with simulated
+    /// cells only).
     starter: Option<JoinHandle<()>>,
     cells: Option<crate::cells::Cells>,
 }
@@ -80,8 +81,8 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         if state.config.baselines {
             crate::evaluation::baselines::ensure(state.store.as_ref(), &state.signals).await.context("submitting the baselines")?;
         }
-        if state.config.starter_demos > 0 {
-            starter = Some(tokio::spawn(crate::datasets::starter::run(state.starter())));
+        if state.config.starter_demos > 0 || state.config.offline_demos > 0 {
+            starter = Some(tokio::spawn(commission(state.metric_set(), state.starter())));
         }
         Some(cells)
     } else {
@@ -124,6 +125,29 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
 
 /// Periodic housekeeping (the first round at start-up): expired sessions, idle rate-limit
 /// keys, temporary files a killed server left behind.
+/// Records the demonstrations the portal needs itself (`episodes::commissioned`), round after
+/// round until both are done: first the offline metric's private set, then the starter
+/// release, sharing the cells.
+async fn commission(metric: crate::results::metric_set::MetricSet, starter: crate::datasets::starter::Starter) {
+    let mut requests = crate::episodes::commissioned::Requests::default();
+    let (mut metric_done, mut starter_done) = (false, false);
+    while !(metric_done && starter_done) {
+        if !metric_done {
+            match metric.step(&mut requests).await {
+                Ok(done) => metric_done = done,
+                Err(e) => tracing::warn!(error = %e, "recording the offline metric's set failed; trying again"),
+            }
+        }
+        if !starter_done {
+            match starter.step(&mut requests).await {
+                Ok(done) => starter_done = done,
+                Err(e) => tracing::warn!(error = %e, "making the starter release failed; trying again"),
+            }
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+}
+
 async fn maintenance(state: AppState) {
     let mut tick = tokio::time::interval(Duration::from_secs(60));
     loop {

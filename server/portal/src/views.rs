@@ -225,7 +225,7 @@ pub fn submission_page(
     let r = &status.results;
     let offline = match (&status.offline, sub.baseline.is_some()) {
         (Some(o), _) => format!(
-            "{:.4} rad² mean squared joint-action error on validation set {} ({} held-out expert demonstrations, {} policy queries)",
+            "{:.4} rad² mean squared joint-action error on the private set {} ({} held-out expert demonstrations, {} policy queries)",
             o.mse, o.offline_metric_set, o.episodes, o.queries
         ),
         (None, true) => "not applicable to built-in policies".into(),

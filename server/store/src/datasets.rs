@@ -130,9 +130,6 @@ impl DatasetStore for SqlStore {
                 .execute(&mut tx)
                 .await?;
         }
-        for (task, episodes) in &p.validation_sets {
-            crate::results::freeze_in(&mut tx, task, episodes, now).await?;
-        }
         let row: Release = sql(concat!(
             "UPDATE releases SET state = 'published', published_at = $2, heartbeat_at = $2, stats = $3, changelog = $4, \
              episodes = $5, bytes = $6, stage = 'published', progress_done = progress_total WHERE id = $1 RETURNING ",

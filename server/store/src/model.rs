@@ -632,7 +632,4 @@ pub struct Publication {
     pub files: Vec<ReleaseFile>,
     pub stats: String,
     pub changelog: String,
-    /// Per task, the validation split frozen as the task's next offline-metric set:
-    /// `(task, [(episode id, sha256)])`.
-    pub validation_sets: Vec<(String, Vec<(String, String)>)>,
 }

@@ -1,4 +1,5 @@
-//! Results: what leaderboards are built from, and the offline metric with its validation sets.
+//! Results: what leaderboards are built from, and the offline metric with its private
+//! validation sets (recorded by the portal for the purpose, never released).
 
 use async_trait::async_trait;
 
@@ -134,9 +135,8 @@ impl ResultStore for SqlStore {
     }
 }
 
-/// Freezes the task's next validation set version inside `tx` (also used by release
-/// publication, so a release and its offline-metric set appear together).
-pub(crate) async fn freeze_in(tx: &mut crate::db::Tx, task: &str, episodes: &[(String, String)], now: i64) -> StoreResult<ValidationSet> {
+/// Freezes the task's next validation set version inside `tx`.
+async fn freeze_in(tx: &mut crate::db::Tx, task: &str, episodes: &[(String, String)], now: i64) -> StoreResult<ValidationSet> {
     let latest: Option<i64> = sql("SELECT MAX(version) FROM validation_sets WHERE task = $1").bind(task).scalar(&mut *tx).await?;
     let version = latest.unwrap_or(0) + 1;
     sql("INSERT INTO validation_sets (task, version, created_at) VALUES ($1, $2, $3)")

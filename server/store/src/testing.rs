@@ -114,3 +114,36 @@ pub fn robot(id: i64, task: &str, now: i64) -> crate::Robot {
         connected_via: None,
     }
 }
+
+/// A catalogued, QA-passed expert demonstration `id` of `task` at training conditions.
+pub fn episode(id: &str, task: &str) -> crate::Episode {
+    crate::Episode {
+        recording: crate::NewEpisode {
+            id: id.into(),
+            robot_id: 1,
+            task: task.into(),
+            source: portal_protocol::EpisodeSource::Expert,
+            actor: "scripted-expert".into(),
+            target: String::new(),
+            material: String::new(),
+            location: String::new(),
+            seed: None,
+            reward_g: None,
+            success: None,
+            duration_ms: 0,
+            steps: 0,
+            frames: 0,
+            bytes: 0,
+            sha256: format!("sha-of-{id}"),
+            blob_key: format!("episodes/{id}.mcap"),
+            qa_status: portal_protocol::QaStatus::Passed,
+            qa_detail: String::new(),
+            metadata: "{}".into(),
+            video_key: None,
+            video: None,
+            operator_id: None,
+            notes: String::new(),
+        },
+        created_at: 0,
+    }
+}

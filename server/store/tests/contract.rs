@@ -743,7 +743,6 @@ async fn datasets_the_catalogue_filters_pages_and_shows_researchers_released_epi
         files: vec![],
         stats: "[]".into(),
         changelog: "{}".into(),
-        validation_sets: vec![],
     };
     assert_eq!(
         count(EpisodeFilter { visibility: EpisodeVisibility::Released { operator: None }, limit: 100, ..Default::default() }).await,
@@ -775,7 +774,6 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
         files: vec![ReleaseFile { path: "mcap/ep-a.mcap".into(), bytes: 10, sha256: "aa".into(), blob_key: "k".into() }],
         stats: "[]".into(),
         changelog: "{}".into(),
-        validation_sets: vec![("scooping".into(), vec![(b.id.clone(), b.sha256.clone())])],
     };
     let published = s.publish_release(rel.id, publication.clone()).await.unwrap();
     assert_eq!((published.state, published.episodes, published.bytes), (ReleaseState::Published, 2, 10));
@@ -784,7 +782,9 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
     assert!(!s.fail_release(rel.id, "a late reaper").await.unwrap(), "a published release cannot fail");
     assert_eq!(s.release_by_id(rel.id).await.unwrap().unwrap().state, ReleaseState::Published);
     assert!(matches!(s.create_release(release_row("toto", "1.0.0")).await, Err(StoreError::ReleaseExists { .. })));
-    assert_eq!(s.validation_set("scooping").await.unwrap().unwrap().episodes, vec![(b.id.clone(), b.sha256.clone())]);
+    // A release's validation split is the researchers'; the offline metric's set is frozen apart.
+    assert_eq!(s.validation_set("scooping").await.unwrap(), None, "publication freezes no offline-metric set");
+    s.freeze_validation_set("scooping", &[(b.id.clone(), b.sha256.clone())]).await.unwrap();
 
     // The catalogue may lose an episode (not one a validation set uses); the release keeps it.
     assert!(matches!(s.delete_episode(&b.id).await, Err(StoreError::EpisodeInUse { .. })));

@@ -16,7 +16,6 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use portal_export::{Attributes, LeRobotWriter};
-use portal_protocol::DataSplit;
 use portal_store::{BlobStore, Publication, Release, ReleaseEpisode, ReleaseFile, Store};
 use sha2::{Digest, Sha256};
 
@@ -262,19 +261,10 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
     });
     files.sort_by(|a, b| a.path.cmp(&b.path));
 
-    let mut validation_sets: BTreeMap<String, Vec<(String, String)>> = BTreeMap::new();
-    for e in frozen.iter().filter(|e| e.split == DataSplit::Validation) {
-        validation_sets.entry(e.task.clone()).or_default().push((e.episode_id.clone(), e.sha256.clone()));
-    }
     stop()?;
     progress.set("publishing", 0, 1);
-    let publication = Publication {
-        episodes: frozen,
-        files,
-        stats: serde_json::to_string(&stats)?,
-        changelog: serde_json::to_string(&changelog)?,
-        validation_sets: validation_sets.into_iter().collect(),
-    };
+    let publication =
+        Publication { episodes: frozen, files, stats: serde_json::to_string(&stats)?, changelog: serde_json::to_string(&changelog)? };
     Ok(b.store.publish_release(release.id, publication).await?)
 }
 

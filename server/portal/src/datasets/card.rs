@@ -77,7 +77,8 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
          ## Splits\n\n\
          An episode already in an earlier version keeps its split; any other is in validation when the first 8 bytes of \
          SHA-256(\"{name}/<episode id>\"), as a big-endian number modulo 10 000, are below {pct} × 100; every task with two or \
-         more episodes has at least one of each. The validation split is the task's offline-metric set on the portal.\n\n\
+         more episodes has at least one of each. The validation split is for your own validation: the portal's offline metric \
+         is measured on a private set it records at the same training conditions, which no release holds.\n\n\
          ## Loading\n\n\
          ```python\n\
          import pyarrow.parquet as pq\n\

@@ -141,8 +141,12 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
             Ok(t) => t,
             Err(_) => continue,
         };
-        // Filter matches at test conditions are evaluation rollouts: never released.
-        if portal_sim::split::of(task).held_out_reason(&e.target, &e.material, &e.location).is_none() && !excluded.contains(e.id.as_str()) {
+        // Filter matches at test conditions are evaluation rollouts, and the offline metric's
+        // set is private: neither is ever released.
+        if portal_sim::split::of(task).held_out_reason(&e.target, &e.material, &e.location).is_none()
+            && !crate::results::metric_set::is_held_out(&e)
+            && !excluded.contains(e.id.as_str())
+        {
             chosen.insert(e.id.clone(), e);
         }
     }
@@ -154,6 +158,11 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
         let task: portal_protocol::Task = e.task.parse().map_err(AppError::Invalid)?;
         if let Some(why) = portal_sim::split::of(task).held_out_reason(&e.target, &e.material, &e.location) {
             return Err(AppError::Invalid(format!("included episode {id} cannot be released: {why} (TOTO §3.4)")));
+        }
+        if crate::results::metric_set::is_held_out(&e) {
+            return Err(AppError::Invalid(format!(
+                "included episode {id} cannot be released: it was recorded for the offline metric's private set, which no release holds"
+            )));
         }
         if e.qa_status != QaStatus::Passed {
             return Err(AppError::Invalid(format!("included episode {id} failed QA ({})", e.qa_detail)));

@@ -7,6 +7,7 @@
 //! idempotent: the worker picks the episode id, and repeating an upload that was already
 //! stored confirms it again.
 
+pub mod commissioned;
 pub mod demo;
 pub mod inspect;
 pub mod qa;

@@ -5,6 +5,7 @@ pub mod breakdown;
 pub mod chart;
 pub mod csv;
 pub mod leaderboard;
+pub mod metric_set;
 pub mod offline;
 pub mod stats;
 pub mod validation;

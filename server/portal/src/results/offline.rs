@@ -2,7 +2,7 @@
 //! held-out demonstrations, measured without a robot.
 //!
 //! The validation set of a task is a frozen, versioned list of expert demonstrations with
-//! their SHA-256 (`validation.rs`), recorded for the purpose and never given to submitters,
+//! their SHA-256 (`metric_set.rs`), recorded by the portal for the purpose and in no release,
 //! so they are held out from anything a policy was trained on; every value names the set it
 //! was measured on. At each query point (every `chunk` policy steps along a
 //! demonstration) the policy sees the recorded camera frame and joints; its chunk of joint

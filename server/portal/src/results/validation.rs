@@ -1,8 +1,7 @@
-//! The offline metric's validation sets (TOTO §6.4): per task a frozen, versioned list of
-//! demonstrations with the SHA-256 of every recording. A new version comes with every
-//! published dataset release (its validation split, `datasets::build`); this loop measures
-//! every submission not yet measured on its task's current version, and boards show only
-//! values measured on it.
+//! Measuring the offline metric (TOTO §6.4) on each task's current private set
+//! (`metric_set.rs`: a frozen, versioned list of demonstrations with the SHA-256 of every
+//! recording): this loop measures every submission not yet measured on its task's current
+//! version, and boards show only values measured on it.
 
 use std::time::Duration;
 

@@ -1,0 +1,129 @@
+//! Expert demonstrations the portal records for itself: the offline metric's private set
+//! (`results::metric_set`) and the starter release (`datasets::starter`). Each asks for fixed
+//! seeds per task at the task's training conditions; a request goes to one idle simulated cell
+//! connected here at a time, so evaluation always comes first, and one left unanswered is asked
+//! again after a while. Both purposes share one [`Requests`], so a cell never gets two.
+
+use std::collections::{BTreeMap, HashMap};
+use std::time::{Duration, Instant};
+
+use portal_protocol::api::RobotStatus;
+use portal_protocol::worker::{Controller, ServerMessage};
+use portal_protocol::{QaStatus, Task};
+use portal_store::{Episode, Robot, Store, StoreResult};
+
+use crate::workers::{WorkerCommand, WorkerHub};
+
+/// The controller that records every commissioned demonstration.
+pub const ACTOR: &str = "scripted-expert";
+/// A requested demonstration that has not arrived is asked for again after this long.
+const RETRY_AFTER: Duration = Duration::from_secs(180);
+
+/// The simulated cells connected to this server: the tasks they run, and the idle ones.
+pub struct Cells {
+    pub tasks: Vec<Task>,
+    pub idle: Vec<Robot>,
+}
+
+/// The simulated cells connected here.
+pub async fn cells(store: &dyn Store, workers: &WorkerHub, stale_after_ms: i64) -> StoreResult<Cells> {
+    let now = portal_store::now_millis();
+    let cells: Vec<Robot> = store.robots().await?.into_iter().filter(|r| r.sim && workers.is_connected_here(r.id)).collect();
+    let tasks = Task::ALL.into_iter().filter(|t| cells.iter().any(|c| c.runs(*t))).collect();
+    let idle = cells.into_iter().filter(|r| r.status(now, stale_after_ms) == RobotStatus::Idle).collect();
+    Ok(Cells { tasks, idle })
+}
+
+/// What the catalogue holds of a task's commissioned seeds, taken in seed order until
+/// `wanted` are passed or missing.
+#[derive(Debug, Default)]
+pub struct Recorded {
+    /// The demonstrations that passed QA, in seed order.
+    pub taken: Vec<Episode>,
+    /// Seeds with no demonstration yet.
+    pub missing: Vec<i64>,
+    /// Seeds that have one, passed or not (a request for them is answered).
+    pub answered: Vec<i64>,
+}
+
+impl Recorded {
+    pub fn complete(&self) -> bool {
+        self.missing.is_empty()
+    }
+}
+
+/// How far `seeds` (in order) are towards `wanted` passed demonstrations of `task`. A seed
+/// whose demonstration failed QA is passed over for the next, never asked again.
+pub async fn recorded(store: &dyn Store, task: Task, seeds: &[i64], wanted: u32) -> StoreResult<Recorded> {
+    let wanted = wanted as usize;
+    let looked_at = &seeds[..(wanted * 2).min(seeds.len())];
+    let found = store.expert_episodes_with_seeds(task.as_str(), looked_at).await?;
+    Ok(take(found, seeds, wanted))
+}
+
+fn take(found: Vec<Episode>, seeds: &[i64], wanted: usize) -> Recorded {
+    let mut by_seed: BTreeMap<i64, Vec<Episode>> = BTreeMap::new();
+    for e in found.into_iter().filter(|e| e.actor == ACTOR) {
+        by_seed.entry(e.seed.unwrap_or_default()).or_default().push(e);
+    }
+    let mut out = Recorded { answered: by_seed.keys().copied().collect(), ..Recorded::default() };
+    for seed in seeds {
+        if out.taken.len() + out.missing.len() >= wanted {
+            break;
+        }
+        match by_seed.remove(seed) {
+            Some(es) => out.taken.extend(es.into_iter().find(|e| e.qa_status == QaStatus::Passed)),
+            None => out.missing.push(*seed),
+        }
+    }
+    out
+}
+
+/// The requests out: seed → (cell, when asked).
+#[derive(Default)]
+pub struct Requests {
+    asked: HashMap<i64, (i64, Instant)>,
+}
+
+impl Requests {
+    /// Asks free idle cells that run `task` for its missing seeds; an answered request frees
+    /// its cell, an expired one is asked again.
+    pub fn ask(&mut self, workers: &WorkerHub, idle: &[Robot], task: Task, recorded: &Recorded) {
+        self.asked.retain(|seed, (_, at)| at.elapsed() < RETRY_AFTER && !recorded.answered.contains(seed));
+        let busy: Vec<i64> = self.asked.values().map(|(robot, _)| *robot).collect();
+        let mut free = idle.iter().filter(|c| c.runs(task) && !busy.contains(&c.id));
+        let pending: Vec<i64> = recorded.missing.iter().copied().filter(|s| !self.asked.contains_key(s)).collect();
+        for seed in &pending {
+            let Some(cell) = free.next() else { break };
+            let conditions = super::demo::training_conditions(task, *seed as u64);
+            let msg = ServerMessage::RecordEpisode { request_id: *seed as u64, controller: Controller::Expert, conditions };
+            if workers.send(cell.id, WorkerCommand::Send(msg)) {
+                self.asked.insert(*seed, (cell.id, Instant::now()));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(id: &str, seed: i64, qa: QaStatus) -> Episode {
+        let mut e = portal_store::testing::episode(id, "pouring");
+        e.recording.seed = Some(seed);
+        e.recording.actor = ACTOR.into();
+        e.recording.qa_status = qa;
+        e
+    }
+
+    #[test]
+    fn a_failed_seed_is_passed_over_and_the_rest_are_missing_in_order() {
+        let found = vec![episode("a", 1, QaStatus::Passed), episode("b", 2, QaStatus::Failed), episode("c", 4, QaStatus::Passed)];
+        let r = take(found, &[1, 2, 3, 4, 5, 6], 4);
+        let ids: Vec<&str> = r.taken.iter().map(|e| e.id.as_str()).collect();
+        // 1 and 4 passed, 2 failed (passed over), 3 and 5 missing: the four wanted.
+        assert_eq!((ids, r.missing, r.answered), (vec!["a", "c"], vec![3, 5], vec![1, 2, 4]));
+        assert!(!take(Vec::new(), &[1, 2], 2).complete());
+        assert!(take(vec![episode("a", 1, QaStatus::Passed)], &[1, 2], 1).complete());
+    }
+}
