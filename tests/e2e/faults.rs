@@ -366,3 +366,184 @@ async fn postgres_going_away_and_back_loses_no_result_and_runs_no_trial_twice() 
     );
     t.stop().await;
 }
+
+/// A trial result as the front saw it: (connection number, trial, lease, episode).
+type SeenResult = (usize, i64, String, Option<String>);
+type Shared<T> = std::sync::Arc<std::sync::Mutex<Vec<T>>>;
+
+/// A server in front of the portal that passes HTTP through and relays worker WebSockets,
+/// reading what the worker sends: it swallows the first trial result and drops both sides of
+/// that connection without a close, as a server dying with the result in flight would.
+struct LossyFront {
+    url: String,
+    /// Every trial result the worker sent.
+    results: Shared<SeenResult>,
+    /// Every acknowledgement the portal sent: (trial, lease).
+    acks: Shared<(i64, String)>,
+}
+
+#[derive(Clone)]
+struct Front {
+    upstream: String,
+    http: reqwest::Client,
+    connections: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    swallowed: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    results: Shared<SeenResult>,
+    acks: Shared<(i64, String)>,
+}
+
+impl LossyFront {
+    async fn start(upstream: &str) -> LossyFront {
+        use axum::extract::{State, WebSocketUpgrade};
+        use axum::http::HeaderMap;
+        let front = Front {
+            upstream: upstream.to_owned(),
+            http: reqwest::Client::new(),
+            connections: Default::default(),
+            swallowed: Default::default(),
+            results: Default::default(),
+            acks: Default::default(),
+        };
+        let (results, acks) = (front.results.clone(), front.acks.clone());
+        let ws = |State(f): State<Front>, headers: HeaderMap, up: WebSocketUpgrade| async move {
+            let auth = headers.get("authorization").cloned();
+            up.protocols([portal_protocol::worker::SUBPROTOCOL]).on_upgrade(move |socket| relay(f, socket, auth))
+        };
+        let app = axum::Router::new().route("/api/v1/worker", axum::routing::get(ws)).fallback(pass).with_state(front);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        tokio::spawn(async move { axum::serve(listener, app).await });
+        LossyFront { url, results, acks }
+    }
+}
+
+/// Relays one worker connection to the portal, reading both ways.
+async fn relay(f: Front, mut down: axum::extract::ws::WebSocket, auth: Option<axum::http::HeaderValue>) {
+    use axum::extract::ws::Message as Down;
+    use futures::{SinkExt, StreamExt};
+    use portal_protocol::worker::{ServerMessage, TrialReport, WorkerMessage};
+    use tokio_tungstenite::tungstenite::Message as Up;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let n = f.connections.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    let mut req = format!("{}/api/v1/worker", f.upstream.replace("http://", "ws://")).into_client_request().unwrap();
+    if let Some(auth) = auth {
+        req.headers_mut().insert("authorization", auth.to_str().unwrap().parse().unwrap());
+    }
+    req.headers_mut().insert("sec-websocket-protocol", portal_protocol::worker::SUBPROTOCOL.parse().unwrap());
+    let Ok((mut up, _)) = tokio_tungstenite::connect_async(req).await else { return };
+    loop {
+        tokio::select! {
+            m = down.recv() => match m {
+                Some(Ok(Down::Text(t))) => {
+                    if let Ok(WorkerMessage::TrialResult { trial_id, lease_id, report }) = WorkerMessage::decode(&t) {
+                        let episode = match &report {
+                            TrialReport::Finished { episode_id, .. } => Some(episode_id.clone()),
+                            _ => None,
+                        };
+                        f.results.lock().unwrap().push((n, trial_id, lease_id, episode));
+                        if !f.swallowed.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                            return; // the "server" died with it: both sides drop, no close
+                        }
+                    }
+                    if up.send(Up::text(t.as_str())).await.is_err() {
+                        return;
+                    }
+                }
+                Some(Ok(Down::Binary(b))) => {
+                    if up.send(Up::binary(b)).await.is_err() {
+                        return;
+                    }
+                }
+                Some(Ok(_)) => {}
+                _ => return,
+            },
+            m = up.next() => match m {
+                Some(Ok(Up::Text(t))) => {
+                    if let Ok(ServerMessage::ResultAck { trial_id, lease_id }) = ServerMessage::decode(&t) {
+                        f.acks.lock().unwrap().push((trial_id, lease_id));
+                    }
+                    if down.send(Down::Text(t.as_str().into())).await.is_err() {
+                        return;
+                    }
+                }
+                Some(Ok(Up::Binary(b))) => {
+                    if down.send(Down::Binary(b)).await.is_err() {
+                        return;
+                    }
+                }
+                Some(Ok(_)) => {}
+                _ => return,
+            },
+        }
+    }
+}
+
+/// Passes a plain HTTP request (uploads, package downloads) through to the portal.
+async fn pass(axum::extract::State(f): axum::extract::State<Front>, req: axum::extract::Request) -> axum::response::Response {
+    let url = format!("{}{}", f.upstream, req.uri().path_and_query().map(|p| p.as_str()).unwrap_or("/"));
+    let mut out = f.http.request(req.method().clone(), url);
+    for (k, v) in req.headers() {
+        if k != "host" {
+            out = out.header(k, v);
+        }
+    }
+    let body = axum::body::to_bytes(req.into_body(), usize::MAX).await.unwrap();
+    let res = out.body(body).send().await.unwrap();
+    let mut back = axum::response::Response::builder().status(res.status());
+    for (k, v) in res.headers() {
+        if k != "transfer-encoding" && k != "connection" {
+            back = back.header(k, v);
+        }
+    }
+    back.body(axum::body::Body::from(res.bytes().await.unwrap())).unwrap()
+}
+
+#[tokio::test]
+async fn a_result_lost_with_its_server_is_sent_again_and_its_trial_never_runs_twice() {
+    use crate::scheduling::{quick, submit};
+    let t = TestServer::start_with(|c| {
+        quick(c);
+        // Long enough that a re-run would need the lease to lapse, short enough that one would.
+        c.trial_lease_ms = 5_000;
+    })
+    .await;
+    let (_, robot) = t.register_robot("cell", &["scooping"]).await;
+    let front = LossyFront::start(&t.base).await;
+    let spool = tempfile::tempdir().unwrap();
+    let mut worker = Command::new(PORTAL)
+        .args(["worker", "--sim", "scooping", "--max-backoff-secs", "1", "--token", &robot, "--server", &front.url])
+        .arg("--spool-dir")
+        .arg(spool.path())
+        .env_remove("PORTAL_WORKER_TOKEN")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let user = t.create_user("lost@example.org", portal_protocol::Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let sub = submit(&t, &token, "lost in flight").await;
+
+    // The first result dies with its "server"; the worker sends it again on its next
+    // connection, and the portal acknowledges it.
+    let deadline = Instant::now() + Duration::from_secs(180);
+    let (trial_id, lease_id, episode) = loop {
+        let first = front.results.lock().unwrap().first().cloned();
+        if let Some((_, trial, lease, episode)) = first
+            && front.acks.lock().unwrap().contains(&(trial, lease.clone()))
+        {
+            break (trial, lease, episode);
+        }
+        assert!(Instant::now() < deadline, "no result was sent again and acknowledged: {:?}", front.results.lock().unwrap());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let sent: Vec<usize> = front.results.lock().unwrap().iter().filter(|r| r.1 == trial_id && r.2 == lease_id).map(|r| r.0).collect();
+    assert!(sent.len() >= 2 && sent[0] < sent[1], "sent again on a later connection: {sent:?}");
+    let trial = t.store().trial(trial_id).await.unwrap().unwrap();
+    assert_eq!(trial.state, portal_protocol::TrialState::Finished, "{trial:?}");
+    assert_eq!(trial.attempts, 1, "the trial ran once: {trial:?}");
+    assert_eq!(trial.episode_id, episode, "its result is the first run's");
+    let _ = t.api(&token).post(t.url(&format!("/api/v1/submissions/{sub}/cancel"))).send().await;
+    let _ = worker.kill();
+    let _ = worker.wait();
+    t.stop().await;
+}

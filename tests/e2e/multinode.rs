@@ -136,9 +136,18 @@ async fn two_servers_on_one_database_and_bucket_are_one_portal() {
     assert_eq!((done.trials.len(), distinct.len()), (36, 36));
     assert!(done.trials.iter().all(|t| t.state == "finished"), "{:?}", done.trials.iter().map(|t| &t.state).collect::<Vec<_>>());
     assert_eq!(done.results.all.trials, 36, "each trial counted once");
-    // At most the trial whose result died with A ran again.
-    let attempts: i64 = done.trials.iter().map(|t| t.attempts).sum();
-    assert!(attempts <= 37, "{attempts} runs for 36 trials");
+    // No trial ran twice: a result in flight when A died was kept by its worker and sent
+    // again through B. Each trial has exactly one recording, its result's.
+    let recordings =
+        store.episodes(portal_store::EpisodeFilter { task: Some("pouring".into()), limit: 1000, ..Default::default() }).await.unwrap();
+    let mut runs: std::collections::BTreeMap<String, usize> = Default::default();
+    for e in &recordings {
+        if let Some(trial) = portal::episodes::metadata(e).get(portal_recording::metadata::TRIAL_ID) {
+            *runs.entry(trial.to_owned()).or_default() += 1;
+        }
+    }
+    assert_eq!(runs.len(), 36, "{runs:?}");
+    assert!(runs.values().all(|n| *n == 1), "a trial ran twice: {runs:?}");
     let trials = store.trials(id).await.unwrap();
     let ran_on: HashSet<_> = trials.iter().filter_map(|t| t.robot_id).collect();
     assert_eq!(ran_on.len(), 2);

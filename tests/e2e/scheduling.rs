@@ -89,6 +89,17 @@ impl FakeCell {
         None
     }
 
+    /// The next result acknowledgement within `within`: (trial, lease).
+    pub(crate) async fn next_ack(&mut self, within: Duration) -> Option<(i64, String)> {
+        let deadline = Instant::now() + within;
+        while Instant::now() < deadline {
+            if let Some(ServerMessage::ResultAck { trial_id, lease_id }) = self.next().await {
+                return Some((trial_id, lease_id));
+            }
+        }
+        None
+    }
+
     pub(crate) async fn finish(&mut self, leased: &Leased, reward: f32) {
         let report = TrialReport::Finished {
             episode_id: uuid::Uuid::new_v4().to_string(),
@@ -713,6 +724,46 @@ async fn a_result_for_another_robots_lease_is_refused_and_recorded() {
     // The holder's own report is taken.
     a.finish(&leased, 30.0).await;
     assert_eq!(finished_trial(&t, leased.trial_id).await.reward_g, Some(30.0), "the holder's result is recorded");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn every_decided_result_is_acknowledged_and_one_sent_again_changes_nothing() {
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("acked@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    submit(&t, &token, "acknowledged").await;
+    let (_, robot) = t.register_robot("cell", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &robot, "scooping").await;
+    let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+    let report = TrialReport::Finished {
+        episode_id: uuid::Uuid::new_v4().to_string(),
+        reward_g: Some(31.0),
+        success: Some(true),
+        duration_ms: 15_000,
+        inference_ms: Some(1.5),
+        stop: None,
+    };
+    cell.report(&leased, report.clone()).await;
+    let ack = Some((leased.trial_id, leased.lease_id.clone()));
+    assert_eq!(cell.next_ack(Duration::from_secs(10)).await, ack, "a recorded result is acknowledged");
+    let recorded = finished_trial(&t, leased.trial_id).await;
+    assert_eq!((recorded.reward_g, recorded.attempts), (Some(31.0), 1));
+    // The acknowledgement was lost on the way, so the cell sends the same result again (to
+    // this server or another): it is acknowledged again and changes nothing.
+    cell.report_only(&leased, report).await;
+    assert_eq!(cell.next_ack(Duration::from_secs(10)).await, ack, "a result sent again is acknowledged");
+    assert_eq!(t.store().trial(leased.trial_id).await.unwrap().unwrap(), recorded, "and changes nothing");
+    // A refused result is decided too: the cell must not keep sending it.
+    let forged = Leased {
+        trial_id: leased.trial_id,
+        lease_id: "not-a-lease".into(),
+        submission_id: leased.submission_id,
+        conditions: leased.conditions.clone(),
+    };
+    cell.report_only(&forged, TrialReport::RobotFault { error: "made up".into() }).await;
+    assert_eq!(cell.next_ack(Duration::from_secs(10)).await, Some((leased.trial_id, "not-a-lease".into())));
+    assert_eq!(t.store().trial(leased.trial_id).await.unwrap().unwrap(), recorded);
     t.stop().await;
 }
 

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 5;
+pub const VERSION: u32 = 6;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -168,6 +168,10 @@ pub enum ServerMessage {
     RunTrial { trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions },
     /// Stop the trial now (its submission was cancelled); no result is expected.
     CancelTrial { trial_id: i64 },
+    /// The portal has decided on this `trial_result` (recorded, refused, or for a lease no
+    /// longer valid) and will not lose it: the worker may forget it (version 6). Until then the
+    /// worker keeps the result and sends it again, to this server or the next.
+    ResultAck { trial_id: i64, lease_id: String },
     /// A request of the teleop session `session_id` (version 4): open it, a command, a take,
     /// a stop, close it.
     Teleop { session_id: String, request: crate::teleop::WorkerRequest },
@@ -298,12 +302,15 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":5"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":6"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
         let w = ServerMessage::Welcome { robot_id: 1, name: "a".into(), heartbeat_interval_ms: 5 };
         assert_eq!(ServerMessage::decode(&w.encode()).unwrap(), w);
+        let ack = ServerMessage::decode(r#"{"type":"result_ack","trial_id":9,"lease_id":"l-1"}"#).unwrap();
+        assert_eq!(ack, ServerMessage::ResultAck { trial_id: 9, lease_id: "l-1".into() });
+        assert!(ServerMessage::decode(r#"{"type":"result_ack","trial_id":9}"#).is_err(), "the lease is part of it");
     }
 
     #[test]

@@ -14,6 +14,7 @@ use tokio_tungstenite::tungstenite::{self, Message};
 
 use crate::Robot;
 use crate::episode::{self, Provenance};
+use crate::unacked::Unacked;
 use crate::upload::Uploader;
 
 /// What every connection of one worker shares: the robot, its running jobs and the messages
@@ -28,6 +29,8 @@ struct Shared<R> {
     /// Cancel flags of running trials.
     cancels: Arc<Mutex<std::collections::HashMap<i64, Arc<std::sync::atomic::AtomicBool>>>>,
     outbox: mpsc::UnboundedSender<WorkerMessage>,
+    /// Trial results no server has acknowledged yet.
+    unacked: Arc<Unacked>,
     shutdown: watch::Receiver<bool>,
     teleop: Arc<TeleopSlot>,
     /// Starts each trial's policy in its own limited process.
@@ -88,6 +91,7 @@ impl<R> Clone for Shared<R> {
             job_lock: self.job_lock.clone(),
             cancels: self.cancels.clone(),
             outbox: self.outbox.clone(),
+            unacked: self.unacked.clone(),
             shutdown: self.shutdown.clone(),
             teleop: self.teleop.clone(),
             policies: self.policies.clone(),
@@ -155,6 +159,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         job_lock: Arc::default(),
         cancels: Arc::default(),
         outbox,
+        unacked: Arc::default(),
         shutdown: shutdown.clone(),
         teleop: Arc::new(TeleopSlot::new()),
         policies: Arc::new(config.policies.clone()),
@@ -256,11 +261,17 @@ async fn end_job<R: Robot>(shared: &Shared<R>) {
 }
 
 /// Ends a job and tells the portal at once that the cell is free again, so the next job need
-/// not wait for the next heartbeat.
+/// not wait for the next heartbeat; with a result still unacknowledged the cell stays busy (the
+/// acknowledgement frees it), so the portal keeps the trial's lease alive meanwhile.
 fn job_done<R>(shared: &Shared<R>) {
-    if shared.jobs.fetch_sub(1, Ordering::SeqCst) == 1 {
+    if shared.jobs.fetch_sub(1, Ordering::SeqCst) == 1 && shared.unacked.is_empty() {
         let _ = shared.outbox.send(WorkerMessage::Heartbeat { seq: 0, busy: false });
     }
+}
+
+/// Busy while a job runs or a trial's result waits for its acknowledgement.
+fn busy<R>(shared: &Shared<R>) -> bool {
+    shared.jobs.load(Ordering::SeqCst) > 0 || !shared.unacked.is_empty()
 }
 
 /// Runs one leased trial: fetch the package, run the policy, upload the recording, report.
@@ -361,7 +372,7 @@ async fn trial_job<R: Robot>(
     };
     shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).remove(&trial_id);
     if !cancel.load(Ordering::Relaxed) {
-        let _ = shared.outbox.send(WorkerMessage::TrialResult { trial_id, lease_id, report });
+        let _ = shared.outbox.send(shared.unacked.keep(trial_id, lease_id, report, std::time::Instant::now()));
     }
     job_done(&shared);
 }
@@ -484,11 +495,16 @@ async fn session<R: Robot>(
         *link.checked_once = true;
         spawn_self_check(shared, None);
     }
-    if let Some(m) = link.unsent.take()
-        && ws.send(Message::text(m.encode())).await.is_err()
-    {
-        *link.unsent = Some(m);
-        return Ended::Retry("connection lost".into());
+    // Results no server acknowledged go first (the last server may have died with them), then
+    // whatever failed to send; a trial result among those is one of the kept ones.
+    let unsent = link.unsent.take().filter(|m| !matches!(m, WorkerMessage::TrialResult { .. }));
+    for m in shared.unacked.all(std::time::Instant::now()).into_iter().chain(unsent) {
+        if ws.send(Message::text(m.encode())).await.is_err() {
+            if !matches!(m, WorkerMessage::TrialResult { .. }) {
+                *link.unsent = Some(m);
+            }
+            return Ended::Retry("connection lost".into());
+        }
     }
     let mut seq = 0u64;
     let mut tick = tokio::time::interval(interval);
@@ -515,10 +531,11 @@ async fn session<R: Robot>(
             }
             _ = tick.tick() => {
                 seq += 1;
-                let busy = shared.jobs.load(Ordering::SeqCst) > 0;
-                let hb = WorkerMessage::Heartbeat { seq, busy };
-                if ws.send(Message::text(hb.encode())).await.is_err() {
-                    return Ended::Retry("connection lost".into());
+                let hb = WorkerMessage::Heartbeat { seq, busy: busy(shared) };
+                for m in std::iter::once(hb).chain(shared.unacked.due(std::time::Instant::now())) {
+                    if ws.send(Message::text(m.encode())).await.is_err() {
+                        return Ended::Retry("connection lost".into());
+                    }
                 }
             }
             msg = ws.next() => match msg {
@@ -527,6 +544,15 @@ async fn session<R: Robot>(
                     Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, policy, conditions }) => {
                         shared.jobs.fetch_add(1, Ordering::SeqCst);
                         tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, policy, conditions, robot_name.clone()));
+                    }
+                    Ok(ServerMessage::ResultAck { trial_id, lease_id }) => {
+                        // The last thing keeping the cell busy: say it is free at once.
+                        if shared.unacked.acknowledged(trial_id, &lease_id) && !busy(shared) {
+                            seq += 1;
+                            if ws.send(Message::text(WorkerMessage::Heartbeat { seq, busy: false }.encode())).await.is_err() {
+                                return Ended::Retry("connection lost".into());
+                            }
+                        }
                     }
                     Ok(ServerMessage::CancelTrial { trial_id }) => {
                         if let Some(flag) = shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).get(&trial_id) {
@@ -547,6 +573,12 @@ async fn session<R: Robot>(
                 None => return Ended::Retry("connection closed".into()),
             },
             Some(m) = link.outgoing.recv() => {
+                // A result acknowledged before its queued copy went out need not go again.
+                if let WorkerMessage::TrialResult { trial_id, lease_id, .. } = &m
+                    && !shared.unacked.contains(*trial_id, lease_id)
+                {
+                    continue;
+                }
                 if ws.send(Message::text(m.encode())).await.is_err() {
                     *link.unsent = Some(m);
                     return Ended::Retry("connection lost".into());

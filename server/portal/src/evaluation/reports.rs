@@ -149,13 +149,22 @@ pub struct Reports {
 }
 
 impl Reports {
-    /// Takes a robot's result for `trial_id`: checked, then recorded under its lease. A result
-    /// that cannot be checked or recorded because the database is away is kept in memory and
+    /// Takes a robot's result for `trial_id`: checked, then recorded under its lease, and
+    /// `acknowledge` runs once it is decided (recorded, refused, or for a lease no longer
+    /// valid: a result sent again is idempotent), so the worker may forget it. A result that
+    /// cannot be checked or recorded because the database is away is kept in memory and
     /// retried until it is back, so a short outage neither loses a result nor runs its trial
-    /// again.
-    pub async fn accept(&self, robot: &Robot, trial_id: i64, lease_id: &str, outcome: TrialOutcome) {
+    /// again; unacknowledged, the worker still holds it for the next server if this one dies.
+    pub async fn accept(
+        &self,
+        robot: &Robot,
+        trial_id: i64,
+        lease_id: &str,
+        outcome: TrialOutcome,
+        acknowledge: impl FnOnce() + Send + 'static,
+    ) {
         match self.try_accept(robot, trial_id, lease_id, outcome.clone()).await {
-            Ok(()) => {}
+            Ok(()) => acknowledge(),
             Err(e) if e.is_transient() => {
                 tracing::warn!(robot_id = robot.id, trial = trial_id, error = %e, "the database is away; the trial result is kept and retried");
                 let (reports, robot, lease_id) = (self.clone(), robot.clone(), lease_id.to_owned());
@@ -172,6 +181,7 @@ impl Reports {
                                 return;
                             }
                             Ok(()) => {
+                                acknowledge();
                                 tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded once the database was back");
                                 reports.signals.results_changed();
                                 reports.signals.wake_scheduler();

@@ -264,7 +264,14 @@ impl Connection {
 
     async fn on_trial_result(&mut self, trial_id: i64, lease_id: &str, report: worker::TrialReport) {
         let outcome = crate::evaluation::trial_outcome(report);
-        self.links.reports.accept(&self.robot, trial_id, lease_id, outcome).await;
+        // The worker keeps the result until told it is decided, through whichever connection
+        // of the robot's is here by then (a lost acknowledgement only means it is sent again).
+        let (hub, robot_id, ack) =
+            (self.links.hub.clone(), self.robot.id, ServerMessage::ResultAck { trial_id, lease_id: lease_id.to_owned() });
+        let acknowledge = move || {
+            hub.send(robot_id, WorkerCommand::Send(ack));
+        };
+        self.links.reports.accept(&self.robot, trial_id, lease_id, outcome, acknowledge).await;
         self.links.signals.results_changed();
         self.links.signals.wake_scheduler();
     }
