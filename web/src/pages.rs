@@ -540,6 +540,8 @@ pub struct QueueTrialRow {
     pub robot: String,
     pub attempts: i64,
     pub error: String,
+    /// It ended (not cancelled): an admin may run it again.
+    pub requeueable: bool,
 }
 
 #[derive(Debug, Clone)]

@@ -13,6 +13,9 @@ text_enum! {
         /// The cell failed it `trial_max_attempts` times: never counted.
         RobotFault => "robot_fault",
         Cancelled => "cancelled",
+        /// An admin's e-stop ended it while it ran: never counted; the admin re-queued it or
+        /// dropped it (migration 0015).
+        StoppedByAdmin => "stopped_by_admin",
     }
 }
 
@@ -20,6 +23,12 @@ impl TrialState {
     /// Still to run or running.
     pub fn is_open(self) -> bool {
         matches!(self, TrialState::Queued | TrialState::Running)
+    }
+
+    /// An admin may put it back in the queue: it ended, and not because its submission was
+    /// cancelled.
+    pub fn can_requeue(self) -> bool {
+        !self.is_open() && self != TrialState::Cancelled
     }
 
     /// Counts for the policy in its statistics (finished, or failed by the policy).

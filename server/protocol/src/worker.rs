@@ -168,6 +168,11 @@ pub enum ServerMessage {
     RunTrial { trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions },
     /// Stop the trial now (its submission was cancelled); no result is expected.
     CancelTrial { trial_id: i64 },
+    /// An admin's e-stop (version 6): whatever moves the arm stops at once and nothing moves it
+    /// again by itself. A running trial or episode ends with no result and no self-check (which
+    /// would move the arm), a console session holds as after its stop button. The portal
+    /// holds the robot until an admin clears it.
+    EStop { reason: String },
     /// The portal has decided on this `trial_result` (recorded, refused, or for a lease no
     /// longer valid) and will not lose it: the worker may forget it (version 6). Until then the
     /// worker keeps the result and sends it again, to this server or the next.

@@ -108,6 +108,10 @@ pub trait EvaluationStore: Send + Sync {
     async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
     /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
+    /// An admin's e-stop of `robot_id` (audited): the trial it runs, if any, ends
+    /// `stopped_by_admin` with `reason`, its lease void (a late result for it is ignored) and
+    /// never counted. Returns that trial.
+    async fn stop_running_trial(&self, robot_id: i64, actor: AuditActor, reason: &str, now: i64) -> StoreResult<Option<Trial>>;
     /// Opens the board for the portal itself (each task's simulated board, at start); an
     /// open board stays as it is.
     async fn ensure_board(&self, task: &str, cell_class: &CellClass) -> StoreResult<()>;
@@ -673,12 +677,11 @@ impl EvaluationStore for SqlStore {
         let found: Option<(i64, String)> =
             sql("SELECT submission_id, state FROM trials WHERE id = $1").bind(id).fetch_optional(&mut tx).await?;
         let (submission_id, state) = found.ok_or(StoreError::NotFound("trial"))?;
-        let ended = state.parse::<portal_protocol::TrialState>().is_ok_and(|s| !s.is_open() && s != portal_protocol::TrialState::Cancelled);
-        if !ended {
+        if !state.parse::<portal_protocol::TrialState>().is_ok_and(portal_protocol::TrialState::can_requeue) {
             return Err(StoreError::WrongState {
                 what: "trial",
                 state: state.to_string(),
-                allowed: "finished, failed or faulted",
+                allowed: "finished, failed, faulted or stopped by an admin",
                 action: "re-queued",
             });
         }
@@ -696,6 +699,27 @@ impl EvaluationStore for SqlStore {
         let trial = trial_by_id(&mut tx, id).await?;
         tx.commit().await?;
         Ok(trial)
+    }
+
+    async fn stop_running_trial(&self, robot_id: i64, actor: AuditActor, reason: &str, now: i64) -> StoreResult<Option<Trial>> {
+        let mut tx = self.db.begin_write().await?;
+        let running: Option<(i64, i64)> = sql("SELECT id, submission_id FROM trials WHERE robot_id = $1 AND state = 'running' ORDER BY id LIMIT 1")
+            .bind(robot_id)
+            .fetch_optional(&mut tx)
+            .await?;
+        let Some((id, submission_id)) = running else { return Ok(None) };
+        sql("UPDATE trials SET state = 'stopped_by_admin', error = $1, lease_id = NULL, lease_expires_at = NULL, finished_at = $2 \
+             WHERE id = $3")
+        .bind(reason)
+        .bind(now)
+        .bind(id)
+        .execute(&mut tx)
+        .await?;
+        settle_submission(&mut tx, submission_id, now).await?;
+        audit_insert(&mut tx, actor, "trial.estop", &format!("trial #{id} of submission #{submission_id}"), reason, now).await?;
+        let trial = trial_by_id(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(Some(trial))
     }
 
     async fn ensure_board(&self, task: &str, cell_class: &CellClass) -> StoreResult<()> {

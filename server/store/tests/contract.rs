@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use portal_protocol::worker::TrialCause;
-use portal_protocol::{CellClass, EntryVisibility, Role, Task};
+use portal_protocol::{CellClass, EntryVisibility, Role, Task, TrialState};
 use portal_store::*;
 
 /// A store on a database of its own (dropped with it).
@@ -499,6 +499,27 @@ async fn evaluation_a_stopped_trial_is_never_a_success() {
     let t = s.trial(t.id).await.unwrap().unwrap();
     assert_eq!((t.success, t.reward_g, t.cause()), (Some(false), Some(35.0), Some(TrialCause::Collision)));
     assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished);
+}
+
+#[tokio::test]
+async fn evaluation_an_estopped_trial_is_never_counted_its_late_result_is_ignored_and_it_can_run_again() {
+    let s = TestDb::open().await;
+    let (_, sub, r) = one_submission(&s, 1, "stop@x.org").await;
+    let now = now_millis();
+    assert_eq!(s.stop_running_trial(r.id, AuditActor::CLI, "e-stopped", now).await.unwrap(), None, "nothing runs");
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
+    let stopped = s.stop_running_trial(r.id, AuditActor::CLI, "e-stopped by an admin", now).await.unwrap().expect("the running trial");
+    assert_eq!((stopped.id, stopped.state, stopped.lease_id.as_deref()), (t.id, TrialState::StoppedByAdmin, None));
+    assert!(!stopped.state.counts() && !stopped.state.is_open());
+    assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished, "nothing left to run");
+    // The cell's result, on its way when the stop came, changes nothing.
+    assert!(!s.finish_trial(r.id, t.id, "l", finished(30.0), 3, now).await.unwrap());
+    assert_eq!(s.trial(t.id).await.unwrap().unwrap().state, TrialState::StoppedByAdmin);
+    // Re-queued, it runs again and counts.
+    assert_eq!(s.requeue_trial(t.id, AuditActor::CLI).await.unwrap().state, TrialState::Queued);
+    let again = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l2", terms(now)).await.unwrap().unwrap();
+    assert!(s.finish_trial(r.id, again.id, "l2", finished(30.0), 3, now).await.unwrap());
+    assert_eq!(s.trial(t.id).await.unwrap().unwrap().state, TrialState::Finished);
 }
 
 // --- teleop ---

@@ -26,8 +26,8 @@ struct Shared<R> {
     /// Jobs (episodes, trials) run one at a time, in the order they arrived: the cell is one
     /// robot. A job that arrives while another runs waits instead of being refused.
     job_lock: Arc<tokio::sync::Mutex<()>>,
-    /// Cancel flags of running trials.
-    cancels: Arc<Mutex<std::collections::HashMap<i64, Arc<std::sync::atomic::AtomicBool>>>>,
+    /// The stop flags of the jobs that arrived and have not ended (waiting or running).
+    stops: Arc<Mutex<Vec<Arc<JobStop>>>>,
     outbox: mpsc::UnboundedSender<WorkerMessage>,
     /// Trial results no server has acknowledged yet.
     unacked: Arc<Unacked>,
@@ -35,6 +35,40 @@ struct Shared<R> {
     teleop: Arc<TeleopSlot>,
     /// Starts each trial's policy in its own limited process.
     policies: Arc<portal_policy::Runner>,
+}
+
+/// How a job is told to stop: its trial's cancellation, or an admin's e-stop (which also skips
+/// the self-check after it, since that moves the arm).
+struct JobStop {
+    trial_id: Option<i64>,
+    cancelled: std::sync::atomic::AtomicBool,
+    estopped: std::sync::atomic::AtomicBool,
+}
+
+impl JobStop {
+    fn estopped(&self) -> bool {
+        self.estopped.load(Ordering::SeqCst)
+    }
+}
+
+/// Registers a job's stop flag from its arrival to its end.
+struct JobGuard<'a> {
+    stops: &'a Mutex<Vec<Arc<JobStop>>>,
+    stop: Arc<JobStop>,
+}
+
+impl<'a> JobGuard<'a> {
+    fn new(stops: &'a Mutex<Vec<Arc<JobStop>>>, trial_id: Option<i64>) -> Self {
+        let stop = Arc::new(JobStop { trial_id, cancelled: Default::default(), estopped: Default::default() });
+        stops.lock().unwrap_or_else(|p| p.into_inner()).push(stop.clone());
+        JobGuard { stops, stop }
+    }
+}
+
+impl Drop for JobGuard<'_> {
+    fn drop(&mut self) {
+        self.stops.lock().unwrap_or_else(|p| p.into_inner()).retain(|s| !Arc::ptr_eq(s, &self.stop));
+    }
 }
 
 /// The teleop session of this cell, if one runs, and its latest state and frame.
@@ -74,6 +108,13 @@ impl TeleopSlot {
         }
     }
 
+    /// Holds whatever session runs (an admin's e-stop), as its stop button does.
+    fn estop_active(&self) {
+        if let Some(a) = self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+            let _ = a.requests.send(crate::teleop::Request::EStop);
+        }
+    }
+
     /// Ends whatever session runs (the portal link was lost): its take is kept as interrupted.
     fn close_active(&self, reason: &str) {
         if let Some(a) = self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
@@ -89,7 +130,7 @@ impl<R> Clone for Shared<R> {
             uploader: self.uploader.clone(),
             jobs: self.jobs.clone(),
             job_lock: self.job_lock.clone(),
-            cancels: self.cancels.clone(),
+            stops: self.stops.clone(),
             outbox: self.outbox.clone(),
             unacked: self.unacked.clone(),
             shutdown: self.shutdown.clone(),
@@ -157,7 +198,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         uploader,
         jobs: Arc::default(),
         job_lock: Arc::default(),
-        cancels: Arc::default(),
+        stops: Arc::default(),
         outbox,
         unacked: Arc::default(),
         shutdown: shutdown.clone(),
@@ -225,14 +266,23 @@ async fn episode_job<R: Robot>(
     conditions: EpisodeConditions,
     robot_name: String,
 ) {
+    let guard = JobGuard::new(&shared.stops, None);
+    let stop = guard.stop.clone();
     let _turn = shared.job_lock.clone().lock_owned().await;
+    if stop.estopped() {
+        let _ = shared.outbox.send(WorkerMessage::EpisodeFailed { request_id, error: "the cell was e-stopped".into() });
+        job_done(&shared);
+        return;
+    }
     let id = uuid::Uuid::new_v4().to_string();
     let draft = shared.uploader.draft_path(&id);
     let robot = shared.robot.clone();
     let provenance = Provenance { robot: robot_name, actor: actor_name(controller).into(), extra: Vec::new() };
+    let halt = stop.clone();
     let ran = tokio::task::spawn_blocking(move || {
         let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
-        episode::run(&mut *robot, controller, &conditions, &provenance, &draft)
+        let mut driver = episode::Driver::builtin(controller, conditions.seed);
+        episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&halt.cancelled))
     })
     .await;
     let answer = match ran {
@@ -250,7 +300,13 @@ async fn episode_job<R: Robot>(
         }
     };
     let _ = shared.outbox.send(answer);
-    end_job(&shared).await;
+    if stop.estopped() {
+        // Nothing moves the arm after an e-stop, the self-check neither.
+        job_done(&shared);
+    } else {
+        end_job(&shared).await;
+    }
+    drop(guard);
 }
 
 /// Every job ends with a self-check (TriFinger: between jobs) and frees the cell.
@@ -285,11 +341,10 @@ async fn trial_job<R: Robot>(
     robot_name: String,
 ) {
     use portal_protocol::worker::TrialReport;
-    let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).insert(trial_id, cancel.clone());
+    let guard = JobGuard::new(&shared.stops, Some(trial_id));
+    let stop = guard.stop.clone();
     let _turn = shared.job_lock.clone().lock_owned().await;
-    if cancel.load(Ordering::Relaxed) {
-        shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).remove(&trial_id);
+    if stop.cancelled.load(Ordering::SeqCst) {
         job_done(&shared);
         return;
     }
@@ -311,7 +366,7 @@ async fn trial_job<R: Robot>(
                     (portal_recording::metadata::SUBMISSION_ID.into(), submission_id.to_string()),
                 ],
             };
-            let (cancel, policies) = (cancel.clone(), shared.policies.clone());
+            let (halt, policies) = (stop.clone(), shared.policies.clone());
             let ran = tokio::task::spawn_blocking(move || {
                 let mut driver = match policy {
                     TrialPolicy::Builtin { controller } => episode::Driver::builtin(controller, conditions.seed),
@@ -327,7 +382,7 @@ async fn trial_job<R: Robot>(
                 };
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
                 robot.set_video(true);
-                let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&cancel));
+                let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&halt.cancelled));
                 robot.set_video(false);
                 let outcome = outcome?;
                 let latency = match &driver {
@@ -359,6 +414,12 @@ async fn trial_job<R: Robot>(
             }
         }
     };
+    // An e-stopped trial ends there: no result (the portal ended it), and no self-check, which
+    // would move the arm.
+    if stop.estopped() {
+        job_done(&shared);
+        return;
+    }
     // A cell that fails its self-check right after a trial may have been broken during it: the
     // trial is void (re-queued on a healthy cell), whatever the policy seemed to do. The check
     // goes first, so the portal quarantines the cell before it hears of the trial.
@@ -370,8 +431,7 @@ async fn trial_job<R: Robot>(
         other if broken => TrialReport::RobotFault { error: format!("{}; the self-check after the trial failed", describe(&other)) },
         other => other,
     };
-    shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).remove(&trial_id);
-    if !cancel.load(Ordering::Relaxed) {
+    if !stop.cancelled.load(Ordering::SeqCst) {
         let _ = shared.outbox.send(shared.unacked.keep(trial_id, lease_id, report, std::time::Instant::now()));
     }
     job_done(&shared);
@@ -555,10 +615,11 @@ async fn session<R: Robot>(
                         }
                     }
                     Ok(ServerMessage::CancelTrial { trial_id }) => {
-                        if let Some(flag) = shared.cancels.lock().unwrap_or_else(|p| p.into_inner()).get(&trial_id) {
-                            flag.store(true, Ordering::Relaxed);
+                        for stop in shared.stops.lock().unwrap_or_else(|p| p.into_inner()).iter().filter(|s| s.trial_id == Some(trial_id)) {
+                            stop.cancelled.store(true, Ordering::SeqCst);
                         }
                     }
+                    Ok(ServerMessage::EStop { reason }) => estop(shared, &reason),
                     Ok(ServerMessage::RecordEpisode { request_id, controller, conditions }) => {
                         shared.jobs.fetch_add(1, Ordering::SeqCst);
                         tokio::spawn(episode_job(shared.clone(), request_id, controller, conditions, robot_name.clone()));
@@ -590,6 +651,17 @@ async fn session<R: Robot>(
             }
         }
     }
+}
+
+/// An admin's e-stop: every job that arrived stops where it is (a running episode ends at its
+/// next control step), with no self-check after, and a console session holds.
+fn estop<R>(shared: &Shared<R>, reason: &str) {
+    tracing::warn!(%reason, "e-stop");
+    for stop in shared.stops.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+        stop.estopped.store(true, Ordering::SeqCst);
+        stop.cancelled.store(true, Ordering::SeqCst);
+    }
+    shared.teleop.estop_active();
 }
 
 /// Routes a teleop request: `open` starts a session job, the rest go to the running session.

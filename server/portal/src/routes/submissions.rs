@@ -297,6 +297,7 @@ pub async fn admin_queue(
                     attempts: t.attempts,
                     result: t.reward_g.map(|r| format!("{r:.1} g")).unwrap_or_default(),
                     error: t.error,
+                    requeueable: t.state.can_requeue(),
                     state: t.state.to_string(),
                 })
                 .collect(),
