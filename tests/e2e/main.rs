@@ -25,6 +25,7 @@ mod results;
 mod robots;
 mod scheduling;
 mod starter_kit;
+mod stops;
 mod submissions;
 mod teleop;
 mod video;

@@ -172,8 +172,9 @@ async fn protocol_violations_get_clear_close_reasons() {
     let t = TestServer::start().await;
     let (id, token) = register(&t, "strict", &["pouring"]).await;
     let wrong_version = hello(&["pouring"]).replace(&format!("\"protocol\":{}", worker::VERSION), "\"protocol\":99");
+    let speaks = format!("protocol {}", worker::VERSION);
     let cases: Vec<(&str, Message, u16, &str)> = vec![
-        ("wrong version", Message::text(wrong_version), close::UNSUPPORTED_VERSION, "protocol 4"),
+        ("wrong version", Message::text(wrong_version), close::UNSUPPORTED_VERSION, &speaks),
         ("not json", Message::text("hello there"), close::BAD_MESSAGE, "malformed"),
         ("unknown type", Message::text(r#"{"type":"launch"}"#), close::BAD_MESSAGE, "malformed"),
         ("heartbeat first", Message::text(WorkerMessage::Heartbeat { seq: 1, busy: false }.encode()), close::BAD_MESSAGE, "hello"),

@@ -374,7 +374,7 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
 
     // The admin's e-stop from the robot page ends the session and the arm holds.
     let browser = t.session_for(&admin).await;
-    let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/teleop/stop"), &[]).await;
+    let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/estop"), &[]).await;
     assert_eq!(res.status(), StatusCode::SEE_OTHER);
     let mut seen_admin = Seen::default();
     read_for(&mut wadmin, &mut seen_admin, Duration::from_secs(5), |s| s.closed.is_some()).await;

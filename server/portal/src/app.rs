@@ -49,6 +49,8 @@ pub struct App {
     pub starter_progress: Arc<crate::datasets::starter::Progress>,
     /// The address this server listens on, once bound.
     pub listening: std::sync::OnceLock<std::net::SocketAddr>,
+    /// Requests to other servers of the portal (relayed stops and mode changes).
+    pub peers: reqwest::Client,
 }
 
 /// The shared [`App`], cheap to clone (one reference count).
@@ -168,6 +170,18 @@ impl App {
         }
     }
 
+    /// An admin's e-stops and mode changes, carried out by the robot's own server.
+    pub fn stops(&self) -> crate::stops::Stops {
+        crate::stops::Stops {
+            store: self.store.clone(),
+            teleop: self.teleop(),
+            alerts: self.alerts.clone(),
+            http: self.peers.clone(),
+            relay_url: self.relay_url(),
+            stale_after_ms: self.config.robot_stale_after_ms(),
+        }
+    }
+
     /// The offline metric's measurements.
     pub fn offline(&self) -> crate::results::offline::Offline {
         crate::results::offline::Offline {
@@ -237,6 +251,7 @@ impl AppState {
             builds: Default::default(),
             starter_progress: Default::default(),
             listening: std::sync::OnceLock::new(),
+            peers: reqwest::Client::new(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
             config,
             store,

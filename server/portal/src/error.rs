@@ -39,6 +39,10 @@ pub enum AppError {
     /// Every package-checking slot of this server is taken (checks run in limited child processes).
     #[error("the server is checking as many packages as it checks at once; try again in {retry_after_secs} s")]
     ValidationsBusy { retry_after_secs: u64 },
+    /// A request relayed from another server of the portal for a robot whose worker is not
+    /// connected here after all (it moved): the asking server handles it.
+    #[error("the robot's worker is not connected to this server")]
+    WorkerElsewhere,
     #[error("the service is not ready: {0}")]
     Unavailable(String),
     /// The database is away for the moment (restarting, unreachable); nothing was changed.
@@ -65,7 +69,7 @@ impl AppError {
             AppError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
-            AppError::Conflict(_) => StatusCode::CONFLICT,
+            AppError::Conflict(_) | AppError::WorkerElsewhere => StatusCode::CONFLICT,
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::ValidationsBusy { .. } | AppError::QuotaExceeded(_) => {
@@ -84,6 +88,7 @@ impl AppError {
             AppError::Forbidden(_) => "forbidden",
             AppError::NotFound(_) => "not_found",
             AppError::Conflict(_) => "conflict",
+            AppError::WorkerElsewhere => "worker_elsewhere",
             AppError::PayloadTooLarge(_) => "payload_too_large",
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
             AppError::RateLimited { .. } => "rate_limited",

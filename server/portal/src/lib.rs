@@ -31,6 +31,7 @@ pub mod server;
 pub mod signals;
 pub mod spool;
 pub mod starter_kit;
+pub mod stops;
 pub mod telemetry;
 pub mod teleop;
 pub mod views;

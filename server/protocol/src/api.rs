@@ -507,3 +507,71 @@ pub struct SubmissionCreated {
     pub url: String,
     pub inference_ms: Option<f64>,
 }
+
+text_enum! {
+    /// What becomes of the evaluation trial an admin's e-stop ended: it is never scored either way.
+    pub enum AfterStop ("what becomes of the stopped trial") {
+        /// Back in the queue at once, for any healthy cell.
+        Requeue => "requeue",
+        /// Left `stopped_by_admin`: its submission finishes without it.
+        Drop => "drop",
+    }
+}
+
+text_enum! {
+    /// How an admin's stop or mode change reached the robot.
+    pub enum Delivery ("delivery") {
+        /// Its worker is connected to the server that was asked.
+        Here => "here",
+        /// Carried out by the server its worker is connected to, at once.
+        Relayed => "relayed",
+        /// Its worker seemed connected, but no server of the portal could reach it: done in the
+        /// database, and the robot quarantined until an admin clears it.
+        Undeliverable => "undeliverable",
+        /// No worker is connected: done in the database, with nothing to tell.
+        Offline => "offline",
+    }
+}
+
+/// `POST /api/v1/robots/{id}/estop`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EStopRequest {
+    /// What becomes of an evaluation trial the stop ends [default: requeue].
+    #[serde(default)]
+    pub trial: Option<AfterStop>,
+}
+
+/// What an admin's e-stop did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EStopReport {
+    pub robot_id: i64,
+    /// A console session was driving the robot and has ended (its take kept as interrupted).
+    pub console_stopped: bool,
+    /// The console's arm was seen holding before the session ended.
+    pub hold_confirmed: bool,
+    /// The evaluation trial the stop ended, and what became of it.
+    pub trial_id: Option<i64>,
+    pub trial: Option<AfterStop>,
+    pub delivery: Delivery,
+    /// The same in words, for the admin.
+    pub message: String,
+}
+
+/// `POST /api/v1/robots/{id}/mode`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ModeRequest {
+    pub mode: crate::RobotMode,
+}
+
+/// What an admin's mode change did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ModeReport {
+    pub robot_id: i64,
+    pub mode: crate::RobotMode,
+    /// A console driving the robot was ended because the robot left teleop mode.
+    pub console_stopped: bool,
+    pub delivery: Delivery,
+    pub message: String,
+}

@@ -703,10 +703,11 @@ impl EvaluationStore for SqlStore {
 
     async fn stop_running_trial(&self, robot_id: i64, actor: AuditActor, reason: &str, now: i64) -> StoreResult<Option<Trial>> {
         let mut tx = self.db.begin_write().await?;
-        let running: Option<(i64, i64)> = sql("SELECT id, submission_id FROM trials WHERE robot_id = $1 AND state = 'running' ORDER BY id LIMIT 1")
-            .bind(robot_id)
-            .fetch_optional(&mut tx)
-            .await?;
+        let running: Option<(i64, i64)> =
+            sql("SELECT id, submission_id FROM trials WHERE robot_id = $1 AND state = 'running' ORDER BY id LIMIT 1")
+                .bind(robot_id)
+                .fetch_optional(&mut tx)
+                .await?;
         let Some((id, submission_id)) = running else { return Ok(None) };
         sql("UPDATE trials SET state = 'stopped_by_admin', error = $1, lease_id = NULL, lease_expires_at = NULL, finished_at = $2 \
              WHERE id = $3")

@@ -132,7 +132,7 @@ pub fn table() -> RouteTable {
         .add(M::POST, "/admin/robots/{id}/token", admin, post(robots::rotate_token))
         .add(M::POST, "/admin/robots/{id}/hold", admin, post(robots::set_hold))
         .add(M::POST, "/admin/robots/{id}/mode", admin, post(robots::set_mode))
-        .add(M::POST, "/admin/robots/{id}/teleop/stop", admin, post(robots::teleop_stop))
+        .add(M::POST, "/admin/robots/{id}/estop", admin, post(robots::estop))
         .add(M::POST, "/admin/robots/{id}/self-check", admin, post(robots::request_self_check))
         .add(M::POST, "/admin/robots/{id}/demonstration", admin, post(episodes::request_demo))
         // JSON API
@@ -146,6 +146,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/robots", Public, get(api::robots))
         .add(M::GET, "/api/v1/worker", Robot, get(robots::worker_socket))
         .add(M::GET, "/api/v1/robots/{id}/teleop", operator, get(teleop::socket))
+        .add(M::POST, "/api/v1/robots/{id}/estop", admin, post(robots::api_estop))
+        .add(M::POST, "/api/v1/robots/{id}/mode", admin, post(robots::api_set_mode))
         .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
         .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
         .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))

@@ -230,10 +230,13 @@ pub struct ModeForm {
     mode: String,
 }
 
-/// Admin: evaluation (the scheduler leases it trials), teleop (operators drive it) or maintenance.
+/// Admin: evaluation (the scheduler leases it trials), teleop (operators drive it) or
+/// maintenance, carried out by the robot's own server (`stops`).
 pub async fn set_mode(
     State(app): State<AppState>,
     CurrentUser(me): CurrentUser,
+    ctx: RequestContext,
+    headers: HeaderMap,
     PathParams(id): PathParams<i64>,
     crate::extract::PageForm(form): crate::extract::PageForm<ModeForm>,
 ) -> AppResult<Response> {
@@ -242,8 +245,8 @@ pub async fn set_mode(
         .parse()
         .map_err(|_| AppError::Invalid(format!("unknown mode {:.20}; expected evaluation, teleop or maintenance", form.mode)))?;
     let to = format!("/admin/robots/{id}");
-    match app.teleop().set_mode(&me, id, mode).await {
-        Ok(robot) => Ok(redirect_with_flash(&to, FlashKind::Success, &format!("{} is in {mode} mode.", robot.name))),
+    match app.stops().set_mode(id, &me, mode, &crate::stops::Forward::of(&headers, &ctx)).await {
+        Ok(done) => Ok(redirect_with_flash(&to, flash_kind(done.delivery), &done.message)),
         Err(e @ AppError::Conflict(_)) => {
             Ok(redirect_with_flash(&to, FlashKind::Error, &format!("{}.", crate::context::capitalize(&e.to_string()))))
         }
@@ -251,21 +254,75 @@ pub async fn set_mode(
     }
 }
 
-/// Admin e-stop of the robot's console session (`teleop::estop`).
-pub async fn teleop_stop(
+/// `POST /api/v1/robots/{id}/mode`: the same for API clients (and for another server of the
+/// portal relaying an admin's click).
+#[utoipa::path(post, path = "/api/v1/robots/{id}/mode", tag = "robots", request_body = portal_protocol::api::ModeRequest,
+    params(("id" = i64, Path, description = "robot id")),
+    responses((status = 200, body = portal_protocol::api::ModeReport), (status = 404, body = portal_protocol::api::ErrorBody),
+        (status = 409, body = portal_protocol::api::ErrorBody, description = "a trial runs on it, or (relayed) its worker is not connected here")))]
+pub async fn api_set_mode(
     State(app): State<AppState>,
     CurrentUser(me): CurrentUser,
+    ctx: RequestContext,
+    headers: HeaderMap,
     PathParams(id): PathParams<i64>,
+    crate::extract::ApiJson(req): crate::extract::ApiJson<portal_protocol::api::ModeRequest>,
+) -> AppResult<axum::Json<portal_protocol::api::ModeReport>> {
+    Ok(axum::Json(app.stops().set_mode(id, &me, req.mode, &crate::stops::Forward::of(&headers, &ctx)).await?))
+}
+
+#[derive(serde::Deserialize)]
+pub struct EStopForm {
+    #[serde(default)]
+    trial: String,
+}
+
+/// Admin e-stop (`stops::Stops::estop`): whatever moves the arm stops, on the robot's own server.
+pub async fn estop(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    ctx: RequestContext,
+    headers: HeaderMap,
+    PathParams(id): PathParams<i64>,
+    crate::extract::PageForm(form): crate::extract::PageForm<EStopForm>,
 ) -> AppResult<Response> {
+    let then = after_stop(&form.trial)?;
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
-    let said = match app.teleop().estop(&robot, &me).await? {
-        crate::teleop::EStop::NoSession => format!("No console is driving {}.", robot.name),
-        crate::teleop::EStop::Held => "The arm holds; the session ended.".into(),
-        crate::teleop::EStop::NotConnectedHere => {
-            "The session ended; the worker is not connected to this server, so its own watchdog holds the arm.".into()
-        }
-    };
-    Ok(redirect_with_flash(&format!("/admin/robots/{id}"), FlashKind::Success, &said))
+    let done = app.stops().estop(&robot, &me, then, &crate::stops::Forward::of(&headers, &ctx)).await?;
+    Ok(redirect_with_flash(&format!("/admin/robots/{id}"), flash_kind(done.delivery), &done.message))
+}
+
+/// `POST /api/v1/robots/{id}/estop`: the same for API clients (and for another server of the
+/// portal relaying an admin's click).
+#[utoipa::path(post, path = "/api/v1/robots/{id}/estop", tag = "robots", request_body = portal_protocol::api::EStopRequest,
+    params(("id" = i64, Path, description = "robot id")),
+    responses((status = 200, body = portal_protocol::api::EStopReport), (status = 404, body = portal_protocol::api::ErrorBody),
+        (status = 409, body = portal_protocol::api::ErrorBody, description = "(relayed) its worker is not connected here")))]
+pub async fn api_estop(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    ctx: RequestContext,
+    headers: HeaderMap,
+    PathParams(id): PathParams<i64>,
+    crate::extract::ApiJson(req): crate::extract::ApiJson<portal_protocol::api::EStopRequest>,
+) -> AppResult<axum::Json<portal_protocol::api::EStopReport>> {
+    let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
+    let then = req.trial.unwrap_or(portal_protocol::api::AfterStop::Requeue);
+    Ok(axum::Json(app.stops().estop(&robot, &me, then, &crate::stops::Forward::of(&headers, &ctx)).await?))
+}
+
+fn after_stop(raw: &str) -> AppResult<portal_protocol::api::AfterStop> {
+    if raw.is_empty() {
+        return Ok(portal_protocol::api::AfterStop::Requeue);
+    }
+    raw.parse().map_err(|_| AppError::Invalid(format!("unknown choice {raw:.20} for the stopped trial; expected requeue or drop")))
+}
+
+fn flash_kind(delivery: portal_protocol::api::Delivery) -> FlashKind {
+    match delivery {
+        portal_protocol::api::Delivery::Undeliverable => FlashKind::Error,
+        _ => FlashKind::Success,
+    }
 }
 
 pub async fn request_self_check(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {

@@ -20,6 +20,9 @@ pub struct Feed {
     /// The newest command the cell acknowledged (`ack_seq` of its state) and when the state
     /// reached this server: what the driving console times the cell's leg of a round trip by.
     pub acks: watch::Sender<Option<(u64, std::time::Instant)>>,
+    /// The driving session's newest state: its step and why the arm holds (`None`: it follows
+    /// the operator). What an e-stop watches to see the arm hold before the session ends.
+    pub holding: watch::Sender<Option<(u64, Option<portal_protocol::teleop::HoldReason>)>>,
     driver: Mutex<Option<Driver>>,
 }
 
@@ -37,6 +40,7 @@ impl Feed {
             frame: watch::channel(None).0,
             events: broadcast::channel(64).0,
             acks: watch::channel(None).0,
+            holding: watch::channel(None).0,
             driver: Mutex::new(None),
         }
     }
@@ -51,6 +55,7 @@ impl Feed {
         }
         self.state.send_replace(None);
         self.frame.send_replace(None);
+        self.holding.send_replace(None);
         kicked
     }
 

@@ -29,50 +29,67 @@ pub struct Teleop {
     pub signals: Arc<Signals>,
 }
 
-/// What an e-stop did.
-pub enum EStop {
-    NoSession,
-    /// The worker was told to hold at once.
-    Held,
-    /// The worker is connected to another server; its watchdog holds the arm once the
-    /// session's commands stop.
-    NotConnectedHere,
+/// How long an e-stop waits to see a driving console's arm hold before it ends the session.
+const HOLD_CONFIRM: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// What an e-stop did to the robot's console session.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ConsoleStop {
+    pub stopped: bool,
+    /// The arm was seen holding before the session ended.
+    pub hold_confirmed: bool,
 }
 
 impl Teleop {
-    /// Sets a robot's mode (audited as `by`); leaving teleop ends the console driving it here.
-    /// A robot running a trial cannot leave evaluation (a conflict).
-    pub async fn set_mode(&self, by: &portal_store::User, robot_id: i64, mode: portal_protocol::RobotMode) -> AppResult<Robot> {
+    /// Sets a robot's mode (audited as `by`); leaving teleop ends the console session at once:
+    /// the one driving here, or, driving from nowhere (its server gone), closed in the database.
+    /// A robot running a trial cannot leave evaluation (a conflict). Returns the robot and
+    /// whether a console session ended.
+    pub async fn set_mode(&self, by: &portal_store::User, robot_id: i64, mode: portal_protocol::RobotMode) -> AppResult<(Robot, bool)> {
         let actor = portal_store::AuditActor::user(by.id);
         let robot = self.store.set_robot_mode(actor, robot_id, mode, &format!("by {}", by.email)).await?;
-        if mode != portal_protocol::RobotMode::Teleop
-            && let Some(feed) = self.feeds.existing(robot_id)
-        {
-            feed.kick(None, &format!("the robot was switched to {mode} mode"));
+        let mut ended = false;
+        if mode != portal_protocol::RobotMode::Teleop {
+            let why = format!("the robot was switched to {mode} mode");
+            ended = self.feeds.existing(robot_id).is_some_and(|f| f.kick(None, &why));
+            if !ended && let Some(s) = self.store.active_teleop_session(robot_id, portal_store::now_millis()).await? {
+                self.store.close_teleop_session(&s.id, &why, portal_store::now_millis()).await?;
+                ended = true;
+            }
         }
         self.signals.wake_scheduler();
-        Ok(robot)
+        Ok((robot, ended))
     }
 
-    /// An admin's e-stop: the arm holds at once (the worker disarms until the deadman is
-    /// released) and the console session ends, its take kept as interrupted.
-    pub async fn estop(&self, robot: &Robot, by: &portal_store::User) -> AppResult<EStop> {
-        let now = portal_store::now_millis();
-        let Some(session) = self.store.active_teleop_session(robot.id, now).await? else { return Ok(EStop::NoSession) };
-        let stop = portal_protocol::worker::ServerMessage::Teleop {
-            session_id: session.id.clone(),
-            request: portal_protocol::teleop::WorkerRequest::Stop {},
-        };
-        let delivered = self.workers.send(robot.id, WorkerCommand::Send(stop));
-        let why = format!("e-stopped by {}", by.email);
+    /// An admin's e-stop where the robot's worker is connected: the worker stops whatever
+    /// moves the arm (`e_stop`), and a console session driving here is seen holding (or
+    /// [`HOLD_CONFIRM`] passes), then ends with its take kept as interrupted; one driving from
+    /// nowhere (its server gone) is closed in the database. `None`: the worker is not connected
+    /// here, nothing was sent or changed.
+    pub async fn estop_here(&self, robot: &Robot, reason: &str) -> AppResult<Option<ConsoleStop>> {
+        use portal_protocol::teleop::HoldReason;
+        let session = self.store.active_teleop_session(robot.id, portal_store::now_millis()).await?;
+        let feed =
+            self.feeds.existing(robot.id).filter(|f| session.as_ref().is_some_and(|s| f.driving().as_deref() == Some(s.id.as_str())));
+        let mut holding = feed.as_ref().map(|f| f.holding.subscribe());
+        let from_step = holding.as_ref().and_then(|h| h.borrow().as_ref().map(|(step, _)| *step));
+        let stop = portal_protocol::worker::ServerMessage::EStop { reason: reason.to_owned() };
+        if !self.workers.send(robot.id, WorkerCommand::Send(stop)) {
+            return Ok(None);
+        }
+        let Some(session) = session else { return Ok(Some(ConsoleStop::default())) };
+        let mut hold_confirmed = false;
+        if let Some(h) = holding.as_mut() {
+            let held = |v: &Option<(u64, Option<HoldReason>)>| matches!(v, Some((step, Some(HoldReason::Stopped))) if from_step.is_none_or(|from| *step > from));
+            hold_confirmed = matches!(tokio::time::timeout(HOLD_CONFIRM, h.wait_for(held)).await, Ok(Ok(_)));
+        }
         // The console ending its session tells the worker and releases the lock; without a
         // console here, the lock is released directly.
-        let kicked = self.feeds.existing(robot.id).is_some_and(|f| f.kick(Some(&session.id), &why));
-        if !kicked {
-            self.store.close_teleop_session(&session.id, &why, now).await?;
+        if !feed.is_some_and(|f| f.kick(Some(&session.id), reason)) {
+            self.store.close_teleop_session(&session.id, reason, portal_store::now_millis()).await?;
         }
-        self.store.record_robot_event(robot.id, "teleop_estop", &why).await?;
-        Ok(if delivered { EStop::Held } else { EStop::NotConnectedHere })
+        self.store.record_robot_event(robot.id, "teleop_estop", reason).await?;
+        Ok(Some(ConsoleStop { stopped: true, hold_confirmed }))
     }
 
     /// A camera frame from a robot's worker: checked, and relayed when a console session
@@ -98,6 +115,7 @@ impl Teleop {
                     if let Some(seq) = state.ack_seq {
                         feed.acks.send_replace(Some((seq, std::time::Instant::now())));
                     }
+                    feed.holding.send_replace(Some((state.step, state.holding)));
                     feed.state.send_replace(Some(ToConsole::State(*state).encode().into()));
                 }
             }
