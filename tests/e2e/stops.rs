@@ -185,6 +185,13 @@ async fn an_estop_on_another_server_ends_an_evaluation_trial_unscored_and_the_ad
         a.api(&rt).get(a.url(&format!("/api/v1/submissions/{sub}"))).send().await.unwrap().json().await.unwrap();
     assert!(status.trials.iter().any(|t| t.state == "stopped_by_admin"));
     let _ = a.api(&rt).post(a.url(&format!("/api/v1/submissions/{sub}/cancel"))).send().await;
+    // An idle cell in evaluation mode is held too: the scheduler would otherwise move it again.
+    let robot_id = a.store().robots().await.unwrap()[0].id;
+    a.store().set_robot_hold(None, robot_id, None, "checked").await.unwrap();
+    let report: EStopReport = post(&a, &at, &format!("/api/v1/robots/{robot_id}/estop"), json!({})).await.json().await.unwrap();
+    assert_eq!((report.delivery, report.trial_id), (Delivery::Here, None), "{report:?}");
+    assert!(report.message.contains("quarantined"), "{}", report.message);
+    assert_eq!(a.store().robot(robot_id).await.unwrap().unwrap().hold(), Some(Hold::Quarantined));
     b.stop().await;
     a.stop().await;
 }

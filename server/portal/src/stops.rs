@@ -6,8 +6,9 @@
 //!
 //! An e-stop stops whatever moves the arm: a console session holds and ends (its take kept as
 //! interrupted), and an evaluation trial ends `stopped_by_admin`, never scored, re-queued or
-//! dropped as the admin chose; the robot is then quarantined until an admin clears it, so the
-//! scheduler gives it nothing more.
+//! dropped as the admin chose. A robot in evaluation mode is then quarantined until an admin
+//! clears it, so the scheduler gives it nothing more; one in teleop mode moves again only when
+//! an operator opens a console and drives.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -91,7 +92,12 @@ impl Stops {
             Route::Here => {
                 if let Some(console) = self.teleop.estop_here(robot, &reason).await? {
                     let trial = self.end_trial(robot, by, then, &reason).await?;
-                    return Ok(report(robot.id, console, trial, then, Delivery::Here));
+                    let held = trial.is_some() || robot.mode == RobotMode::Evaluation;
+                    if held && trial.is_none() {
+                        // The scheduler (or a commissioned recording) would move it again.
+                        self.hold(robot, by, &format!("{reason}; clear the hold when the cell is safe to run again")).await?;
+                    }
+                    return Ok(report(robot.id, console, trial, then, held, Delivery::Here));
                 }
             }
             _ if forward.relayed => return Err(AppError::WorkerElsewhere),
@@ -120,12 +126,17 @@ impl Stops {
         if then == AfterStop::Requeue {
             self.store.requeue_trial(trial.id, actor).await?;
         }
-        let hold = format!("{reason} during trial {}; clear the hold when the cell is safe to run again", trial.id);
-        let held = self.store.set_robot_hold(Some(actor), robot.id, Some(Hold::Quarantined), &hold).await?;
-        self.alerts.robot_quarantined(&held, &hold);
+        self.hold(robot, by, &format!("{reason} during trial {}; clear the hold when the cell is safe to run again", trial.id)).await?;
         self.teleop.signals.wake_scheduler();
         self.teleop.signals.results_changed();
         Ok(Some(trial.id))
+    }
+
+    /// Quarantines the robot after a stop, so nothing is given to it until an admin clears it.
+    async fn hold(&self, robot: &Robot, by: &User, why: &str) -> AppResult<()> {
+        let held = self.store.set_robot_hold(Some(AuditActor::user(by.id)), robot.id, Some(Hold::Quarantined), why).await?;
+        self.alerts.robot_quarantined(&held, why);
+        Ok(())
     }
 
     /// No server reaches the worker: the database is told (the console session closed, the
@@ -139,13 +150,16 @@ impl Stops {
         }
         let trial = self.end_trial(robot, by, then, reason).await?;
         if trial.is_none() {
-            let hold = format!("{reason}, but the stop could not be delivered ({why}); clear the hold once the cell is checked");
-            let held = self.store.set_robot_hold(Some(AuditActor::user(by.id)), robot.id, Some(Hold::Quarantined), &hold).await?;
-            self.alerts.robot_quarantined(&held, &hold);
+            self.hold(
+                robot,
+                by,
+                &format!("{reason}, but the stop could not be delivered ({why}); clear the hold once the cell is checked"),
+            )
+            .await?;
         }
         self.store.record_robot_event(robot.id, "estop_undelivered", &format!("{reason}: {why}")).await?;
         tracing::error!(robot_id = robot.id, %why, "an e-stop could not be delivered");
-        let mut done = report(robot.id, console, trial, then, Delivery::Undeliverable);
+        let mut done = report(robot.id, console, trial, then, false, Delivery::Undeliverable);
         done.message = format!(
             "The stop could not be delivered: {why}. {} is quarantined; check the cell before clearing it. {}",
             robot.name, done.message
@@ -232,7 +246,15 @@ impl Stops {
     }
 }
 
-fn report(robot_id: i64, console: crate::teleop::ConsoleStop, trial: Option<i64>, then: AfterStop, delivery: Delivery) -> EStopReport {
+/// What the admin is told; `held`: the robot was quarantined though no trial ended.
+fn report(
+    robot_id: i64,
+    console: crate::teleop::ConsoleStop,
+    trial: Option<i64>,
+    then: AfterStop,
+    held: bool,
+    delivery: Delivery,
+) -> EStopReport {
     let mut said = Vec::new();
     if console.stopped {
         said.push(
@@ -248,6 +270,9 @@ fn report(robot_id: i64, console: crate::teleop::ConsoleStop, trial: Option<i64>
     }
     if said.is_empty() {
         said.push("nothing was moving the arm".into());
+    }
+    if held && trial.is_none() {
+        said.push("the robot is quarantined until you clear it, so the scheduler gives it nothing".into());
     }
     let mut message = said.join("; ");
     if let Some(first) = message.get(..1) {
