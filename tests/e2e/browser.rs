@@ -425,7 +425,8 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
 
     // W drives forward; the picture changes with the arm.
     hold_key(c, 'w', 1200).await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    let moved = format!("return Number((document.getElementById('console').dataset.ee || '0').split(',')[0]) - {} > 0.05;", before[0]);
+    wait_console(c, "the arm to move forward", &moved).await;
     let after = ee(&console_data(c, "ee").await);
     assert!(after[0] - before[0] > 0.05, "{before:?} → {after:?}");
     let after_img = c.execute(picture, vec![]).await.unwrap();
@@ -450,14 +451,9 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
         "const q = document.getElementById('take-qa'); return q.dataset.qa ? [q.dataset.qa, q.textContent, q.dataset.episode] : null;",
     )
     .await;
-    // On a machine this loaded (other tests, Chromium) the cell may fall below 84 % of its
-    // control rate; QA then says exactly that, and nothing else may fail.
-    let report = qa[1].as_str().unwrap();
-    let only_slow = report.starts_with("QA failed: control rate") && !report.contains(';');
-    assert!(qa[0] == "passed" || only_slow, "{qa}");
-    if only_slow {
-        eprintln!("teleop browser test: {report}");
-    }
+    // The take passes QA: the camera stream is encoded off the control thread, so the cell
+    // keeps its control rate with Chromium and other tests beside it.
+    assert_eq!(qa[0], "passed", "{qa}");
     let episode = qa[2].as_str().unwrap().to_owned();
 
     // The operator's demonstrations list it with its QA, notes and a playable video.

@@ -397,7 +397,8 @@ async fn a_lost_workers_trial_is_requeued_and_completed_once() {
     // A late answer under the lost lease changes nothing.
     let mut back = FakeCell::connect(&t.base, &t1, "scooping").await;
     back.finish(&taken, 99.0).await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The portal acknowledges it once it has decided (here: ignored, the lease is gone).
+    assert_eq!(back.next_ack(Duration::from_secs(10)).await, Some((taken.trial_id, taken.lease_id.clone())), "the late result was decided");
     let s = status(&t, &token, id).await;
     assert_eq!(s.state, "finished");
     assert_eq!(s.trials.iter().find(|tr| tr.id == taken.trial_id).unwrap().reward_g, Some(25.0));

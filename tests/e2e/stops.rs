@@ -166,7 +166,7 @@ async fn an_estop_on_another_server_ends_an_evaluation_trial_unscored_and_the_ad
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         println!("evaluation e-stop ({then}): the cell was idle {:?} after the click", click.elapsed());
-        tokio::time::sleep(Duration::from_millis(500)).await;
+        // The report came once the trial was ended in the database.
         let trial = a.store().trial(running.id).await.unwrap().unwrap();
         match then {
             AfterStop::Drop => {

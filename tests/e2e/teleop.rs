@@ -146,10 +146,20 @@ async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() 
     let last_sent = Instant::now();
     let n = seen.states.len();
     read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.states.len() > n + 10).await;
-    let held_at = seen.states[n..].iter().find(|(_, s)| s.holding == Some(HoldReason::Watchdog)).expect("the watchdog held").0;
-    let still = held_at.duration_since(last_sent);
-    eprintln!("teleop watchdog: the arm held {} ms after the last command", still.as_millis());
-    assert!(still < Duration::from_millis(150), "held only after {still:?}");
+    // Counted in the cell's control steps from the one that first saw the last command (30 Hz:
+    // 33 ms each), so a loaded machine's transport delays do not enter it: ~100 ms is 3 steps,
+    // one more for the step the deadline falls in.
+    let first_seen =
+        (n.saturating_sub(30)..seen.states.len()).find(|i| seen.states[*i].1.ack_seq == Some(seq - 1)).expect("the last command arrived");
+    let held =
+        (first_seen..seen.states.len()).find(|i| seen.states[*i].1.holding == Some(HoldReason::Watchdog)).expect("the watchdog held");
+    let steps = seen.states[held].1.step - seen.states[first_seen].1.step;
+    eprintln!(
+        "teleop watchdog: the arm held {steps} control steps ({} ms here) after the last command",
+        (seen.states[held].0 - last_sent).as_millis()
+    );
+    let budget = (teleop::WATCHDOG_MS as f64 / (1000.0 / 30.0)).ceil() as u64 + 1;
+    assert!(steps <= budget, "held only {steps} control steps after the last command (at most {budget})");
     let tail: Vec<_> = seen.states[seen.states.len() - 5..].iter().map(|(_, s)| s.joints).collect();
     assert!(tail.iter().all(|q| *q == tail[0]), "the arm still moves");
     // Round trips are echoed for the console's latency readout.
@@ -167,9 +177,27 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     let mut seen = Seen::default();
     ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
     read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
-    drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30).await;
+    // Another operator watches the arm move.
+    let watcher = t.create_user("watcher@example.org", Role::Operator).await;
+    let mut ww = connect(&t, &t.token_for(&watcher).await, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut ww).await else { panic!("the watcher drove") };
+    let mut watched = Seen::default();
+    tokio::join!(
+        drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30),
+        read_for(&mut ww, &mut watched, Duration::from_millis(1500), |_| false)
+    );
     // The browser vanishes: no close frame, the TCP connection just ends.
     drop(ws);
+    let dropped = Instant::now();
+    read_for(&mut ww, &mut watched, Duration::from_secs(3), |_| false).await;
+    let ee_at = |i: usize| watched.states[i].1.ee_position;
+    let moved = |i: usize, j: usize| ee_at(i).iter().zip(ee_at(j)).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+    let before: Vec<usize> = (0..watched.states.len()).filter(|i| watched.states[*i].0 < dropped).collect();
+    assert!(before.len() > 10 && moved(before[before.len() - 10], before[before.len() - 1]) > 0.002, "the arm was not moving");
+    // The session ends at once: the cell no longer steps the arm, and the stream stops.
+    let last = watched.states.last().unwrap().0;
+    assert!(last < dropped + Duration::from_millis(500), "states went on {:?} after the drop", last - dropped);
+    drop(ww);
     let deadline = Instant::now() + Duration::from_secs(60);
     let episode = loop {
         let found = t
@@ -194,12 +222,9 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     assert!(ms("rtt_p99_ms").is_some_and(|p| p < 1000.0 && p != f64::from(CLAIMED_RTT_MS)), "{meta}");
     assert_eq!((episode.target.as_str(), episode.material.as_str(), episode.location.as_str()), ("blue-round-bowl", "rice", "front-left"));
     assert!(episode.steps >= 40, "{} steps", episode.steps);
-    // The lock is free again and the arm holds: the next console takes control at once.
+    // The lock is free again: the next console takes control at once.
     let mut again = connect(&t, &token, robot_id, "").await.unwrap();
     let ToConsole::Welcome { control: true, .. } = welcome(&mut again).await else { panic!("the lock was not released") };
-    let mut seen = Seen::default();
-    read_for(&mut again, &mut seen, Duration::from_secs(20), |s| s.states.len() > 3).await;
-    assert!(seen.states.iter().all(|(_, s)| s.holding.is_some()));
 
     // The recording is the operator's to download, and it is real MCAP with the raw commands.
     let api = t.api(&token);
@@ -372,7 +397,8 @@ async fn locks_modes_e_stop_take_over_and_who_may_open_the_console() {
     let mut wb2 = connect(&t, &tb, robot_id, "?take_over=1").await.unwrap();
     let ToConsole::Welcome { control: false, .. } = welcome(&mut wb2).await else { panic!("an operator took over") };
 
-    // The admin's e-stop from the robot page ends the session and the arm holds.
+    // The admin's e-stop from the robot page ends the session (that a commanded arm holds at
+    // once, on any server, is `stops.rs`'s to show).
     let browser = t.session_for(&admin).await;
     let res = browser.submit(&format!("/admin/robots/{robot_id}"), &format!("/admin/robots/{robot_id}/estop"), &[]).await;
     assert_eq!(res.status(), StatusCode::SEE_OTHER);

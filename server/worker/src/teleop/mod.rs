@@ -7,14 +7,15 @@
 //! slot, not a queue) and its requests (a channel), and uploads the takes it finishes.
 
 pub mod safety;
+mod stream;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
-use portal_protocol::teleop::{FrameHeader, HoldReason, Labels, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
+use portal_protocol::teleop::{HoldReason, Labels, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
 use portal_protocol::worker::EpisodeConditions;
 use tokio::sync::{mpsc, watch};
 
@@ -24,11 +25,10 @@ use portal_recording::messages::finite;
 use portal_recording::metadata::{self as meta, EpisodeMetadata};
 use portal_recording::{EpisodeRecorder, RecordingError, TeleopCommand};
 use safety::{Received, SafetyFilter};
+use stream::FrameStream;
 
 /// No take runs longer than this.
 pub const MAX_TAKE_S: f32 = 300.0;
-/// Quality of the streamed camera JPEGs.
-const STREAM_JPEG_QUALITY: u8 = 80;
 
 /// A request of the running session, in the order the portal sent them.
 #[derive(Debug)]
@@ -120,6 +120,7 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
     let mut session = Session {
         cameras: description.cameras,
         video_every: (hz / VIDEO_HZ).round().max(1.0) as u64,
+        stream: FrameStream::start(io.frame.clone()),
         filter: SafetyFilter::new(profile.limits, hz),
         robot,
         io,
@@ -127,7 +128,6 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
         take: None,
         takes: 0,
         step: 0,
-        frame_seq: 0,
         detail: String::new(),
     };
     let mut next = Instant::now();
@@ -147,6 +147,7 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
         }
     };
     session.io.state.send_replace(None);
+    drop(session.stream);
     session.io.frame.send_replace(None);
     ended
 }
@@ -165,7 +166,8 @@ struct Session<'r, R: Robot + ?Sized> {
     take: Option<Take>,
     takes: u32,
     step: u64,
-    frame_seq: u32,
+    /// The console's camera stream (encoded on its own thread).
+    stream: FrameStream,
     /// Why the arm holds, as the console shows it.
     detail: String,
 }
@@ -396,27 +398,11 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         }));
     }
 
-    /// The first camera's frame, as a streamed JPEG with its header.
+    /// The first camera's frame, to the console's stream.
     fn publish_frame(&mut self, obs: &crate::robot::Observation) {
         let Some((name, frame)) = obs.frames.first() else { return };
-        let mut jpeg = Vec::new();
-        let encoded = jpeg_encoder::Encoder::new(&mut jpeg, STREAM_JPEG_QUALITY).encode(
-            &frame.rgb,
-            frame.width as u16,
-            frame.height as u16,
-            jpeg_encoder::ColorType::Rgb,
-        );
-        if encoded.is_ok() {
-            self.frame_seq = self.frame_seq.wrapping_add(1);
-            let header = FrameHeader {
-                camera: self.cameras.iter().position(|c| c == name).unwrap_or(0) as u8,
-                sequence: self.frame_seq,
-                captured_us: SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0),
-                width: frame.width as u16,
-                height: frame.height as u16,
-            };
-            self.io.frame.send_replace(Some(header.encode(&jpeg)));
-        }
+        let camera = self.cameras.iter().position(|c| c == name).unwrap_or(0) as u8;
+        self.stream.offer(camera, frame.width, frame.height, &frame.rgb);
     }
 }
 
