@@ -162,6 +162,52 @@ fn doctor_finds_nothing_of_the_exports_doing(lerobot: &Path) {
     assert!(complaints.is_empty(), "lerobot-doctor:\n{}\n{report:#}", complaints.join("\n"));
 }
 
+/// Opens an exported release with the real LeRobot loader (`LeRobotDataset` of the `lerobot`
+/// package): its length, episodes, a frame's decoded video and its task text.
+const LEROBOT_LOADER: &str = r#"
+import json, sys
+try:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+except ImportError:
+    from lerobot.common.datasets.lerobot_dataset import LeRobotDataset
+ds = LeRobotDataset("portal/release", root=sys.argv[1])
+first, last = ds[0], ds[len(ds) - 1]
+image = first["observation.images.front"]
+print(json.dumps({
+    "len": len(ds), "episodes": ds.num_episodes, "fps": ds.fps,
+    "image_shape": list(image.shape), "image_dtype": str(image.dtype),
+    "image_range": [float(image.min()), float(image.max())],
+    "task": first["task"], "task_type": type(first["task"]).__name__,
+    "keys": sorted(first.keys()),
+    "last_reward": float(last["next.reward"]), "last_done": bool(last["next.done"]),
+}))
+"#;
+
+/// The real LeRobot loader opens the release, when `PORTAL_TEST_LEROBOT` names a Python that
+/// has the `lerobot` package (it pulls PyTorch, too heavy for every CI run).
+fn lerobot_loads(lerobot: &Path, m: &ReleaseManifest) {
+    let Ok(python) = std::env::var("PORTAL_TEST_LEROBOT") else {
+        eprintln!("PORTAL_TEST_LEROBOT is not set: the LeRobot loader is not tried (pip install lerobot)");
+        return;
+    };
+    let out = std::process::Command::new(&python).env("HF_HUB_OFFLINE", "1").arg("-c").arg(LEROBOT_LOADER).arg(lerobot).output().unwrap();
+    assert!(out.status.success(), "LeRobotDataset could not open the release: {}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().last().unwrap_or_default();
+    println!("LeRobotDataset: {line}");
+    let got: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+    let rows: i64 = m.split_episodes.iter().map(|e| e.steps).sum();
+    assert_eq!(got["len"].as_i64(), Some(rows), "{got}");
+    assert_eq!(got["episodes"].as_u64(), Some(m.split_episodes.len() as u64), "{got}");
+    let shape: Vec<u64> = got["image_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    assert!(shape.len() == 3 && shape[0] == 3 && shape[1] >= 48 && shape[2] >= 64, "a decoded RGB frame: {got}");
+    let range: Vec<f64> = got["image_range"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!(range[1] > range[0] && range[1] <= 1.0 && range[0] >= 0.0, "a real picture, not a blank one: {got}");
+    assert_eq!(got["task_type"], "str", "{got}");
+    assert!(!got["task"].as_str().unwrap_or_default().is_empty(), "{got}");
+    assert_eq!(got["last_done"], true, "{got}");
+}
+
 fn read_with_python(python: &Path, root: &Path) -> serde_json::Value {
     let out = std::process::Command::new(python).arg("-c").arg(READER).arg(root).output().unwrap();
     assert!(out.status.success(), "the pyarrow reader failed: {}", String::from_utf8_lossy(&out.stderr));
@@ -285,6 +331,7 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
         check_export(&read_with_python(&python, dir.path()), &m);
     }
     doctor_finds_nothing_of_the_exports_doing(&dir.path().join("lerobot"));
+    lerobot_loads(&dir.path().join("lerobot"), &m);
 
     // Nobody but an admin reads the set: its episodes are not public, and not the researcher's.
     for id in &held_out {

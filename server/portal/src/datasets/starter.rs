@@ -78,7 +78,9 @@ impl Starter {
         for task in cells.tasks {
             let recorded = commissioned::recorded(store, task, &seeds(task, MAX_DEMOS), wanted).await?;
             progress.push((task, recorded.taken.len() as u32, wanted));
-            if !recorded.complete() {
+            if recorded.complete() {
+                requests.settle(&recorded);
+            } else {
                 complete = false;
                 requests.ask(&self.workers, &cells.idle, task, &recorded);
             }

@@ -89,7 +89,7 @@ impl Requests {
     /// Asks free idle cells that run `task` for its missing seeds; an answered request frees
     /// its cell, an expired one is asked again.
     pub fn ask(&mut self, workers: &WorkerHub, idle: &[Robot], task: Task, recorded: &Recorded) {
-        self.asked.retain(|seed, (_, at)| at.elapsed() < RETRY_AFTER && !recorded.answered.contains(seed));
+        self.settle(recorded);
         let busy: Vec<i64> = self.asked.values().map(|(robot, _)| *robot).collect();
         let mut free = idle.iter().filter(|c| c.runs(task) && !busy.contains(&c.id));
         let pending: Vec<i64> = recorded.missing.iter().copied().filter(|s| !self.asked.contains_key(s)).collect();
@@ -101,6 +101,13 @@ impl Requests {
                 self.asked.insert(*seed, (cell.id, Instant::now()));
             }
         }
+    }
+
+    /// Forgets the requests `recorded` has answered, freeing their cells; each purpose settles
+    /// every task it looks at, complete or not, or its last requests would hold their cells
+    /// until they expired.
+    pub fn settle(&mut self, recorded: &Recorded) {
+        self.asked.retain(|seed, (_, at)| at.elapsed() < RETRY_AFTER && !recorded.answered.contains(seed));
     }
 }
 
@@ -114,6 +121,15 @@ mod tests {
         e.recording.actor = ACTOR.into();
         e.recording.qa_status = qa;
         e
+    }
+
+    #[test]
+    fn an_answered_request_frees_its_cell_for_the_next_purpose() {
+        let mut requests = Requests::default();
+        requests.asked.insert(7, (1, Instant::now()));
+        requests.asked.insert(8, (2, Instant::now()));
+        requests.settle(&take(vec![episode("a", 7, QaStatus::Passed)], &[7], 1));
+        assert_eq!(requests.asked.keys().collect::<Vec<_>>(), vec![&8], "cell 1 is free again, cell 2 still asked");
     }
 
     #[test]

@@ -60,6 +60,7 @@ impl MetricSet {
                 done = false;
                 continue;
             }
+            requests.settle(&recorded);
             let episodes: Vec<(String, String)> = recorded.taken.iter().map(|e| (e.id.clone(), e.sha256.clone())).collect();
             let current = store.validation_set(task.as_str()).await?;
             if episodes.is_empty() || current.is_some_and(|s| s.episodes == episodes) {
