@@ -271,6 +271,10 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     let researcher = t.create_user("early@example.org", Role::Researcher).await;
     let rt = t.token_for(&researcher).await;
     let created = submit_example(&t, &rt, "early bird").await;
+    // Cancelled at once, so its 36 trials do not hold the pouring cell (evaluation comes before
+    // commissioned recordings); the offline metric measures it all the same.
+    let res = t.api(&rt).post(t.url(&format!("/api/v1/submissions/{created}/cancel"))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK, "{}", res.text().await.unwrap());
 
     let m = wait_published(&t, "toto-sim", "1.0.0", Duration::from_secs(300)).await;
     let mut held_out = BTreeSet::new();

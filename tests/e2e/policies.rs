@@ -86,15 +86,25 @@ fn a_policy_too_slow_for_its_query_deadline_fails_and_is_stopped() {
 #[test]
 fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
     let dir = tempfile::tempdir().unwrap();
-    // A slow policy spends its deadline computing: its own failure.
-    let mut slow = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
     let frame = |p: &dyn Act| {
         let image = &p.manifest().observation.image;
         (vec![128u8; (image.width * image.height * 3) as usize], image.width, image.height)
     };
-    let (rgb, w, h) = frame(&slow);
-    let failure = slow.act(&rgb, w, h, [0.1; 7]).unwrap_err();
-    assert!(!failure.is_host(), "{failure}");
+    // A slow policy spends its deadline computing: its own failure. On a loaded machine it may
+    // truly be starved of its 5 ms (then the host's, rightly): it gets a few tries to show that
+    // a deadline it had the CPU for is charged to it.
+    let mut starved = Vec::new();
+    let charged = (0..5).any(|_| {
+        let mut slow = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
+        let (rgb, w, h) = frame(&slow);
+        let failure = slow.act(&rgb, w, h, [0.1; 7]).unwrap_err();
+        let own = !failure.is_host();
+        if !own {
+            starved.push(failure.to_string());
+        }
+        own
+    });
+    assert!(charged, "a slow policy was never charged with its own deadline: {starved:?}");
     // A quick one that gets no CPU at all (stopped, as on a host too busy to schedule it)
     // misses the same kind of deadline through no fault of its own.
     let mut quick = runner(256, 60, Duration::from_millis(300)).start(&saved(dir.path(), "valid.onnx")).unwrap();

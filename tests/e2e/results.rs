@@ -570,7 +570,19 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         assert_ne!(held_out.state, "robot_fault", "{held_out:?}");
         if held_out.state == "finished" {
             assert_eq!(held_out.attempts, 1, "its recording was accepted the first time: {held_out:?}");
-            assert!(held_out.video_url.is_some());
+            // Its reward counts, but its video would demonstrate the held-out object: admins only.
+            assert!(held_out.reward_g.is_some() && held_out.video_url.is_none(), "{held_out:?}");
+            let admin = t.create_user("video-admin@example.org", Role::Admin).await;
+            let s: SubmissionStatus = t
+                .api(&t.token_for(&admin).await)
+                .get(t.url(&format!("/api/v1/submissions/{}", expert.id)))
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            assert!(s.trials[1].video_url.is_some(), "an admin sees it: {:?}", s.trials[1]);
             break;
         }
         assert!(Instant::now() < deadline, "the held-out-object trial never finished: {held_out:?}");
