@@ -75,9 +75,11 @@ mod tests {
             Duration::from_nanos(stat.split_whitespace().next().unwrap().parse().unwrap())
         };
         let (before, total) = (me(), cpu_time(std::process::id()).expect("linux"));
+        // Spins until 20 ms of CPU time are counted: on a loaded machine that takes longer than
+        // 20 ms of wall time, but a counter that did not grow would never get there.
         let spin = std::time::Instant::now();
-        while spin.elapsed() < Duration::from_millis(30) {}
-        assert!(me() >= before + Duration::from_millis(20));
+        while me() < before + Duration::from_millis(20) && spin.elapsed() < Duration::from_secs(10) {}
+        assert!(me() >= before + Duration::from_millis(20), "this thread's CPU time did not grow in {:?}", spin.elapsed());
         assert!(cpu_time(std::process::id()).unwrap() >= total.min(before));
     }
 }
