@@ -336,14 +336,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             )
         })();
         if let Err(e) = recorded {
-            let failed = self.take.take().expect("a take is running");
-            let _ = std::fs::remove_file(&failed.path);
-            let _ = self.io.reports.send(SessionReport::Ended {
-                take: failed.number,
-                outcome: TakeOutcome::Failed,
-                episode_id: None,
-                detail: e.to_string(),
-            });
+            self.fail_take(&e);
             return;
         }
         t.steps += 1;
@@ -363,15 +356,20 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         let Some(g) = self.robot.reward_so_far() else { return };
         let Some(t) = self.take.as_mut() else { return };
         if let Err(e) = t.rec.reward(t.started.elapsed().as_nanos() as u64, g) {
-            let failed = self.take.take().expect("a take is running");
-            let _ = std::fs::remove_file(&failed.path);
-            let _ = self.io.reports.send(SessionReport::Ended {
-                take: failed.number,
-                outcome: TakeOutcome::Failed,
-                episode_id: None,
-                detail: e.to_string(),
-            });
+            self.fail_take(&e);
         }
+    }
+
+    /// A take that cannot be written fails: its file is removed and the console told why.
+    fn fail_take(&mut self, e: &RecordingError) {
+        let Some(failed) = self.take.take() else { return };
+        let _ = std::fs::remove_file(&failed.path);
+        let _ = self.io.reports.send(SessionReport::Ended {
+            take: failed.number,
+            outcome: TakeOutcome::Failed,
+            episode_id: None,
+            detail: e.to_string(),
+        });
     }
 
     /// The state the consoles see: where the arm is after the step, and why it holds.
