@@ -27,6 +27,9 @@ impl Robot for StandIn {
     fn describe(&self) -> RobotDescription {
         RobotDescription { robot_type: "panda-sim".into(), tasks: vec![Task::Pouring], cameras: vec!["front".into()], sim: true }
     }
+    fn software(&self) -> portal_protocol::provenance::CellSoftware {
+        portal_protocol::provenance::CellSoftware::Simulator { name: "stand-in".into(), version: "0".into(), fingerprint: "none".into() }
+    }
     fn self_check(&mut self) -> Vec<CheckOutcome> {
         vec![CheckOutcome { name: "stand-in".into(), passed: true, detail: String::new() }]
     }

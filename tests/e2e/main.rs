@@ -21,6 +21,7 @@ mod matrix;
 mod multinode;
 mod ops;
 mod policies;
+mod provenance;
 mod results;
 mod robots;
 mod scheduling;

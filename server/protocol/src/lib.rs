@@ -65,8 +65,10 @@ impl std::fmt::Display for UnknownValue {
 impl std::error::Error for UnknownValue {}
 
 pub mod api;
+pub mod build;
 pub mod cell;
 pub mod dataset;
+pub mod provenance;
 pub mod robot;
 pub mod role;
 pub mod state;

@@ -30,6 +30,38 @@ pub const VIDEO_HZ: &str = "video_hz";
 pub const TRIAL_ID: &str = "trial_id";
 pub const SUBMISSION_ID: &str = "submission_id";
 
+// What produced it (`portal_protocol::provenance`): the cell's class and software, the
+// worker's build, and the policy's bytes.
+pub const CELL_CLASS: &str = "cell_class";
+pub const SIMULATOR: &str = "simulator";
+pub const SIMULATOR_VERSION: &str = "simulator_version";
+pub const PHYSICS_FINGERPRINT: &str = "physics_fingerprint";
+pub const DRIVER: &str = "driver";
+pub const DRIVER_VERSION: &str = "driver_version";
+pub const CALIBRATION: &str = "calibration";
+pub const WORKER_VERSION: &str = "worker_version";
+pub const WORKER_COMMIT: &str = "worker_commit";
+/// The SHA-256 of a trial's policy package, or `builtin:<controller>` for a built-in one.
+pub const POLICY: &str = "policy";
+
+/// The `episode` metadata naming a cell's software.
+pub fn software(s: &portal_protocol::provenance::CellSoftware) -> [(&'static str, String); 3] {
+    use portal_protocol::provenance::CellSoftware as S;
+    match s {
+        S::Simulator { name, version, fingerprint } => {
+            [(SIMULATOR, name.clone()), (SIMULATOR_VERSION, version.clone()), (PHYSICS_FINGERPRINT, fingerprint.clone())]
+        }
+        S::Driver { name, version, calibration } => {
+            [(DRIVER, name.clone()), (DRIVER_VERSION, version.clone()), (CALIBRATION, calibration.clone())]
+        }
+    }
+}
+
+/// The `episode` metadata naming the build of the worker that recorded it.
+pub fn worker_build(b: &portal_protocol::build::Build) -> [(&'static str, String); 2] {
+    [(WORKER_VERSION, b.version.clone()), (WORKER_COMMIT, b.commit.clone())]
+}
+
 // How it went.
 pub const STEPS: &str = "steps";
 pub const FRAMES: &str = "frames";

@@ -6,6 +6,7 @@ pub mod camera;
 pub mod cell;
 pub mod conditions;
 pub mod expert;
+pub mod fingerprint;
 pub mod kinematics;
 pub mod split;
 

@@ -95,6 +95,20 @@ struct DriverHello {
     tasks: Vec<String>,
     cameras: Vec<String>,
     control_hz: f32,
+    /// The driver's own name and version, recorded with every result [optional].
+    #[serde(default)]
+    driver: Option<DriverIdentity>,
+    /// A hash of the cell's calibration (camera intrinsics and extrinsics, scale, ...), so a
+    /// recalibrated cell is told apart [optional].
+    #[serde(default)]
+    calibration: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DriverIdentity {
+    name: String,
+    version: String,
 }
 
 #[derive(Debug, Deserialize)]
@@ -173,7 +187,15 @@ impl DriverRobot {
         let mut robot = DriverRobot {
             addr,
             conn: None,
-            hello: DriverHello { protocol: PROTOCOL, robot_type: String::new(), tasks: Vec::new(), cameras: Vec::new(), control_hz: 30.0 },
+            hello: DriverHello {
+                protocol: PROTOCOL,
+                robot_type: String::new(),
+                tasks: Vec::new(),
+                cameras: Vec::new(),
+                control_hz: 30.0,
+                driver: None,
+                calibration: None,
+            },
             tasks: Vec::new(),
             task: None,
             last_time: None,
@@ -208,6 +230,15 @@ impl DriverRobot {
         }
         if hello.robot_type.is_empty() || hello.robot_type.len() > 64 {
             return Err(fault("the driver's robot_type must be 1 to 64 characters"));
+        }
+        let declared_ok = |s: &str| !s.is_empty() && s.len() <= 128 && s.chars().all(|c| c.is_ascii_graphic());
+        if let Some(d) = &hello.driver
+            && !(declared_ok(&d.name) && declared_ok(&d.version))
+        {
+            return Err(fault("the driver's name and version must be 1 to 128 printable characters without spaces"));
+        }
+        if hello.calibration.as_deref().is_some_and(|c| !declared_ok(c)) {
+            return Err(fault("the driver's calibration hash must be 1 to 128 printable characters without spaces"));
         }
         // Commands are kept within the family's joint limits, speed, step and workspace: a
         // family the worker has no limits or kinematics for is not driven at all.
@@ -309,6 +340,14 @@ impl Robot for DriverRobot {
             cameras: self.hello.cameras.clone(),
             sim: false,
         }
+    }
+
+    fn software(&self) -> portal_protocol::provenance::CellSoftware {
+        use portal_protocol::provenance::UNDECLARED;
+        let (name, version) =
+            self.hello.driver.as_ref().map_or((UNDECLARED.into(), UNDECLARED.into()), |d| (d.name.clone(), d.version.clone()));
+        let calibration = self.hello.calibration.clone().unwrap_or_else(|| UNDECLARED.into());
+        portal_protocol::provenance::CellSoftware::Driver { name, version, calibration }
     }
 
     fn self_check(&mut self) -> Vec<CheckOutcome> {

@@ -172,6 +172,17 @@ pub struct Provenance {
     pub extra: Vec<(String, String)>,
 }
 
+/// The `episode` metadata naming what recorded an episode: the cell's class and software and
+/// this worker's build (a trial adds its policy), the same for every kind of episode.
+pub fn produced_by<R: Robot + ?Sized>(robot: &R) -> Vec<(&'static str, String)> {
+    let d = robot.describe();
+    let class = portal_protocol::CellClass::of(&d.robot_type, d.sim).map(|c| c.to_string()).unwrap_or(d.robot_type);
+    let mut out = vec![(meta::CELL_CLASS, class)];
+    out.extend(meta::software(&robot.software()));
+    out.extend(meta::worker_build(&portal_protocol::build::Build::this()));
+    out
+}
+
 /// The `episode` metadata naming an episode's conditions, the same for every kind of episode.
 pub fn conditions_metadata(c: &EpisodeConditions) -> [(&'static str, String); 7] {
     [
@@ -341,6 +352,7 @@ pub fn run_with<R: Robot + ?Sized>(
         (meta::STOP_CAUSE, stop_cause(stop.as_ref(), policy_error.as_deref()).map(|c| c.to_string()).unwrap_or_default()),
         (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).or(policy_error.clone()).unwrap_or_default()),
     ]);
+    metadata.extend(produced_by(robot));
     metadata.extend(provenance.extra.iter().cloned());
     rec.finish(metadata)?;
     Ok(EpisodeOutcome { stop, policy_error, reward_g: measured.reward_g, success, duration_s, steps, frames })

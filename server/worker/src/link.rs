@@ -277,7 +277,11 @@ async fn episode_job<R: Robot>(
     let id = uuid::Uuid::new_v4().to_string();
     let draft = shared.uploader.draft_path(&id);
     let robot = shared.robot.clone();
-    let provenance = Provenance { robot: robot_name, actor: actor_name(controller).into(), extra: Vec::new() };
+    let provenance = Provenance {
+        robot: robot_name,
+        actor: actor_name(controller).into(),
+        extra: vec![(portal_recording::metadata::POLICY.into(), format!("builtin:{}", controller.as_str()))],
+    };
     let halt = stop.clone();
     let ran = tokio::task::spawn_blocking(move || {
         let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
@@ -307,6 +311,15 @@ async fn episode_job<R: Robot>(
         end_job(&shared).await;
     }
     drop(guard);
+}
+
+/// What a trial's recording names as its policy: the package's SHA-256, or the built-in
+/// controller.
+fn policy_of(policy: &TrialPolicy) -> String {
+    match policy {
+        TrialPolicy::Package { sha256, .. } => sha256.clone(),
+        TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
+    }
 }
 
 /// Every job ends with a self-check (TriFinger: between jobs) and frees the cell.
@@ -364,6 +377,7 @@ async fn trial_job<R: Robot>(
                 extra: vec![
                     (portal_recording::metadata::TRIAL_ID.into(), trial_id.to_string()),
                     (portal_recording::metadata::SUBMISSION_ID.into(), submission_id.to_string()),
+                    (portal_recording::metadata::POLICY.into(), policy_of(&policy)),
                 ],
             };
             let (halt, policies) = (stop.clone(), shared.policies.clone());

@@ -63,6 +63,10 @@ pub struct Measured {
 /// (physics, hardware I/O): the worker calls them from a blocking thread.
 pub trait Robot: Send + 'static {
     fn describe(&self) -> RobotDescription;
+    /// The software that moves the cell, as its recordings name it (a simulator's physics
+    /// fingerprint, a driver's declared version and calibration). Called where blocking is
+    /// fine: the simulator's fingerprint is computed on first use.
+    fn software(&self) -> portal_protocol::provenance::CellSoftware;
     /// Physics/hardware sanity, camera, and reaching the home pose.
     fn self_check(&mut self) -> Vec<CheckOutcome>;
     /// Control rate of [`Robot::step`], Hz.
@@ -124,6 +128,14 @@ pub struct SimRobot {
 
 impl SimRobot {
     pub fn new(task: Task) -> Self {
+        // The physics fingerprint takes a moment (once per process): started now, so the
+        // first episode finds it ready.
+        std::thread::Builder::new()
+            .name("physics-fingerprint".into())
+            .spawn(|| {
+                portal_sim::fingerprint::physics();
+            })
+            .ok();
         SimRobot { task, camera: CameraConfig::default(), video: None, renderers: (None, None), episode: None, last: None, fault: None }
     }
 
@@ -175,6 +187,15 @@ pub fn sim_conditions(task: Task, c: &EpisodeConditions) -> Result<Conditions, R
 impl Robot for SimRobot {
     fn describe(&self) -> RobotDescription {
         RobotDescription { robot_type: "panda-sim".into(), tasks: vec![self.task], cameras: vec!["front".into()], sim: true }
+    }
+
+    fn software(&self) -> portal_protocol::provenance::CellSoftware {
+        use portal_sim::fingerprint;
+        portal_protocol::provenance::CellSoftware::Simulator {
+            name: fingerprint::SIMULATOR.into(),
+            version: fingerprint::VERSION.into(),
+            fingerprint: fingerprint::physics().into(),
+        }
     }
 
     fn self_check(&mut self) -> Vec<CheckOutcome> {

@@ -40,8 +40,16 @@ fn serve(mode: &str, conn: std::os::unix::net::UnixStream) {
         let req: Value = serde_json::from_str(&line).unwrap();
         let reply = match req["op"].as_str().unwrap() {
             "hello" => {
-                json!({"op": "hello", "protocol": 1, "robot_type": "panda", "tasks": ["pouring"], "cameras": ["front"], "control_hz": 30.0})
-                    .to_string()
+                let mut hello = json!({"op": "hello", "protocol": 1, "robot_type": "panda", "tasks": ["pouring"], "cameras": ["front"], "control_hz": 30.0});
+                match mode {
+                    "good" => {
+                        hello["driver"] = json!({"name": "lab-driver", "version": "2.3.1"});
+                        hello["calibration"] = json!("sha256:c0ffee");
+                    }
+                    "bad_identity" => hello["driver"] = json!({"name": "lab driver; rm -rf /", "version": "1"}),
+                    _ => {}
+                }
+                hello.to_string()
             }
             "self_check" => json!({"op": "self_check", "checks": [{"name": "arm", "passed": true, "detail": "homed"}]}).to_string(),
             "reset" => {
@@ -177,6 +185,39 @@ fn an_episode_runs_on_a_real_cell_through_the_driver() {
     assert_eq!(counts["/camera/front/depth"], 120);
     let meta = episode_metadata(&bytes);
     assert_eq!((meta["source"].as_str(), meta["robot"].as_str(), meta["reward_g"].as_str()), ("policy", "lab-arm", "12.500"));
+    // What produced it: the real cell's class, the driver it declared, this worker's build.
+    let build = portal_protocol::build::Build::this();
+    for (k, v) in [
+        ("cell_class", "panda-real"),
+        ("driver", "lab-driver"),
+        ("driver_version", "2.3.1"),
+        ("calibration", "sha256:c0ffee"),
+        ("worker_version", build.version.as_str()),
+        ("worker_commit", build.commit.as_str()),
+    ] {
+        assert_eq!(meta.get(k).map(String::as_str), Some(v), "{k}: {meta:?}");
+    }
+}
+
+#[test]
+fn a_driver_that_declares_nothing_is_recorded_as_undeclared_and_a_hostile_identity_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("quiet.sock");
+    let _driver = start_driver("quiet", &socket);
+    let robot = DriverRobot::connect(DriverAddr::Unix(socket)).unwrap();
+    let undeclared = portal_protocol::provenance::UNDECLARED.to_owned();
+    assert_eq!(
+        robot.software(),
+        portal_protocol::provenance::CellSoftware::Driver {
+            name: undeclared.clone(),
+            version: undeclared.clone(),
+            calibration: undeclared
+        }
+    );
+    let socket = dir.path().join("hostile.sock");
+    let _driver = start_driver("bad_identity", &socket);
+    let err = DriverRobot::connect(DriverAddr::Unix(socket)).map(|_| ()).unwrap_err();
+    assert!(err.to_string().contains("name and version"), "{err}");
 }
 
 #[test]

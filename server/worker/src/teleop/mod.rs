@@ -452,6 +452,7 @@ fn end_take<R: Robot + ?Sized>(
         let opt = |v: Option<f32>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
         let c = &t.conditions;
         let mut metadata: EpisodeMetadata = crate::episode::conditions_metadata(c).into_iter().collect();
+        metadata.extend(crate::episode::produced_by(robot));
         metadata.extend([
             (meta::SOURCE, "teleop".to_owned()),
             (meta::ACTOR, io.operator.clone()),

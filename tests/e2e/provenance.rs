@@ -1,0 +1,74 @@
+//! What produced a result, as its recording says: the cell's class, the simulator and its
+//! physics fingerprint, the worker's build and the policy's bytes, read back with the Python
+//! MCAP reader (a tool this project did not write).
+
+use std::time::{Duration, Instant};
+
+use portal_protocol::Role;
+use portal_protocol::state::TrialState;
+
+use crate::episodes::submit_example;
+use crate::harness::*;
+
+/// Prints a recording's `episode` metadata record as JSON.
+const METADATA: &str = r#"
+import json, sys
+from mcap.reader import make_reader
+with open(sys.argv[1], "rb") as f:
+    records = [m for m in make_reader(f).iter_metadata() if m.name == "episode"]
+print(json.dumps(records[0].metadata))
+"#;
+
+#[tokio::test]
+async fn a_trials_recording_names_the_cell_the_simulator_the_build_and_the_policy_that_produced_it() {
+    let t = TestServer::start_with(|c| c.sim_cells = 2).await;
+    let researcher = t.create_user("r@example.org", Role::Researcher).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let sub = submit_example(&t, &t.token_for(&researcher).await, "provenance").await;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let trial = loop {
+        if let Some(tr) = t.store().trials(sub).await.unwrap().into_iter().find(|tr| tr.state == TrialState::Finished) {
+            break tr;
+        }
+        assert!(Instant::now() < deadline, "no trial finished");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let _ = t.api(&t.token_for(&researcher).await).post(t.url(&format!("/api/v1/submissions/{sub}/cancel"))).send().await;
+    let episode = trial.episode_id.clone().expect("a finished trial has its recording");
+    let res = t.api(&t.token_for(&admin).await).get(t.url(&format!("/api/v1/episodes/{episode}/recording"))).send().await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::OK);
+    let bytes = res.bytes().await.unwrap();
+
+    let build = portal_protocol::build::Build::this();
+    let package = t.store().submission(sub).await.unwrap().unwrap().package_sha256;
+    let expected = [
+        ("cell_class", "panda-sim".to_owned()),
+        ("simulator", "portal-sim".to_owned()),
+        ("simulator_version", portal_sim::fingerprint::VERSION.to_owned()),
+        ("physics_fingerprint", portal_sim::fingerprint::physics().to_owned()),
+        ("worker_version", build.version.clone()),
+        ("worker_commit", build.commit.clone()),
+        ("policy", package.clone()),
+        ("seed", trial.seed.to_string()),
+        ("trial_id", trial.id.to_string()),
+    ];
+    // The portal's own reader and the catalogue say the same ...
+    let stored = t.store().episode(&episode).await.unwrap().unwrap();
+    let ours: serde_json::Value = serde_json::from_str(&stored.metadata).unwrap();
+    for (k, v) in &expected {
+        assert_eq!(ours[*k].as_str(), Some(v.as_str()), "{k} in the catalogue: {ours}");
+    }
+    assert!(package.len() == 64 && portal_sim::fingerprint::physics().starts_with("sha256:"), "{package}");
+    // ... as the Python MCAP reader does.
+    let Some(python) = python_with("mcap", "PORTAL_TEST_PYARROW", "pip install mcap") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("trial.mcap");
+    std::fs::write(&path, &bytes).unwrap();
+    let out = std::process::Command::new(&python).arg("-c").arg(METADATA).arg(&path).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let theirs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for (k, v) in &expected {
+        assert_eq!(theirs[*k].as_str(), Some(v.as_str()), "{k} as the mcap reader reads it: {theirs}");
+    }
+    t.stop().await;
+}
