@@ -65,7 +65,8 @@ pub trait Robot: Send + 'static {
     fn describe(&self) -> RobotDescription;
     /// The software that moves the cell, as its recordings name it (a simulator's physics
     /// fingerprint, a driver's declared version and calibration). Called where blocking is
-    /// fine: the simulator's fingerprint is computed on first use.
+    /// fine: the simulator's fingerprint is computed on first use, once the first episode is
+    /// written (not at start, where it would compete with the self-check's step timing).
     fn software(&self) -> portal_protocol::provenance::CellSoftware;
     /// Physics/hardware sanity, camera, and reaching the home pose.
     fn self_check(&mut self) -> Vec<CheckOutcome>;
@@ -128,14 +129,6 @@ pub struct SimRobot {
 
 impl SimRobot {
     pub fn new(task: Task) -> Self {
-        // The physics fingerprint takes a moment (once per process): started now, so the
-        // first episode finds it ready.
-        std::thread::Builder::new()
-            .name("physics-fingerprint".into())
-            .spawn(|| {
-                portal_sim::fingerprint::physics();
-            })
-            .ok();
         SimRobot { task, camera: CameraConfig::default(), video: None, renderers: (None, None), episode: None, last: None, fault: None }
     }
 
