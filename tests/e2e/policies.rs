@@ -73,14 +73,25 @@ fn a_policy_answers_from_its_own_limited_process() {
 #[test]
 fn a_policy_too_slow_for_its_query_deadline_fails_and_is_stopped() {
     let dir = tempfile::tempdir().unwrap();
-    // About 2 GFLOP per query: never within 5 ms on this hardware.
-    let mut p = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
-    let started = Instant::now();
-    let error = query(&mut p).unwrap_err();
-    assert!(error.contains("longer than 5 ms to answer a query"), "{error}");
-    assert!(started.elapsed() < Duration::from_secs(2), "the deadline, not the query, ended it");
-    assert!(gone(p.pid()), "the child was killed");
-    assert_eq!(query(&mut p).unwrap_err(), error, "a stopped policy keeps its reason");
+    // About 2 GFLOP per query: never within 5 ms on this hardware. On a loaded machine the
+    // policy may truly be starved of its 5 ms (then it is the host's, rightly): it gets a few
+    // tries to miss the deadline computing.
+    let mut starved = Vec::new();
+    for _ in 0..5 {
+        let mut p = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
+        let started = Instant::now();
+        let error = query(&mut p).unwrap_err();
+        assert!(started.elapsed() < Duration::from_secs(2), "the deadline, not the query, ended it");
+        assert!(gone(p.pid()), "the child was killed");
+        assert_eq!(query(&mut p).unwrap_err(), error, "a stopped policy keeps its reason");
+        if error.contains("the cell's host was too busy") {
+            starved.push(error);
+            continue;
+        }
+        assert!(error.contains("longer than 5 ms to answer a query"), "{error}");
+        return;
+    }
+    panic!("the slow policy was starved on every try: {starved:?}");
 }
 
 #[test]
