@@ -26,6 +26,8 @@ pub(crate) struct FakeCell {
     base: String,
     /// The camera size of its recordings: the default 16 × 12 is too small for a video.
     pub(crate) frame: (u32, u32),
+    /// Its cell class, which its recordings name.
+    class: String,
 }
 
 pub(crate) struct Leased {
@@ -33,6 +35,8 @@ pub(crate) struct Leased {
     pub lease_id: String,
     pub submission_id: i64,
     pub conditions: worker::EpisodeConditions,
+    /// What its recording names as the policy: the package's SHA-256 or `builtin:<controller>`.
+    pub policy: String,
 }
 
 impl FakeCell {
@@ -55,7 +59,8 @@ impl FakeCell {
             agent: "fake-cell".into(),
         };
         ws.send(Message::text(hello.encode())).await.unwrap();
-        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into(), frame: (16, 12) };
+        let class = portal_protocol::CellClass::of(robot_type, sim).unwrap().to_string();
+        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into(), frame: (16, 12), class };
         assert!(matches!(cell.next().await, Some(ServerMessage::Welcome { .. })));
         cell.heartbeat(false).await;
         cell
@@ -81,9 +86,13 @@ impl FakeCell {
     pub(crate) async fn next_trial(&mut self, within: Duration) -> Option<Leased> {
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
-            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, .. }) = self.next().await {
+            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, policy }) = self.next().await {
+                let policy = match policy {
+                    worker::TrialPolicy::Package { sha256, .. } => sha256,
+                    worker::TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
+                };
                 self.heartbeat(true).await;
-                return Some(Leased { trial_id, lease_id, submission_id, conditions });
+                return Some(Leased { trial_id, lease_id, submission_id, conditions, policy });
             }
         }
         None
@@ -169,6 +178,8 @@ impl FakeCell {
             ("success", success),
             ("trial_id", &trial),
             ("submission_id", &sub),
+            ("policy", &leased.policy),
+            ("cell_class", &self.class),
         ];
         meta.extend_from_slice(overrides);
         crate::episodes::synthetic_recording_sized(&path, &c.task, 3, &meta, self.frame);
@@ -761,6 +772,7 @@ async fn every_decided_result_is_acknowledged_and_one_sent_again_changes_nothing
         lease_id: "not-a-lease".into(),
         submission_id: leased.submission_id,
         conditions: leased.conditions.clone(),
+        policy: leased.policy.clone(),
     };
     cell.report_only(&forged, TrialReport::RobotFault { error: "made up".into() }).await;
     assert_eq!(cell.next_ack(Duration::from_secs(10)).await, Some((leased.trial_id, "not-a-lease".into())));
@@ -795,6 +807,12 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
 
     let (unknown, by_b, elsewhere, reseeded, modest) = (new_id(), new_id(), new_id(), new_id(), new_id());
     let (failed, collided, clean) = (new_id(), new_id(), new_id());
+    let (impostor, anonymous, real) = (new_id(), new_id(), new_id());
+    // Recordings of another policy, of none named, and claiming a real cell.
+    let another = "0".repeat(64);
+    ok(a.upload_recording_with(&leased, &impostor, Some(10.0), &[("policy", &another)]).await);
+    ok(a.upload_recording_with(&leased, &anonymous, Some(10.0), &[("policy", "")]).await);
+    ok(a.upload_recording_with(&leased, &real, Some(10.0), &[("cell_class", "panda-real")]).await);
     // Another robot's recording, even one that claims the trial.
     ok(b.upload_recording_with(&leased, &by_b, Some(10.0), &[]).await);
     ok(a.upload_recording_with(&leased, &elsewhere, Some(10.0), &[("trial_id", &other)]).await);
@@ -814,6 +832,9 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
         ("not for trial", finished(&elsewhere, 10.0)),
         ("but the trial runs under", finished(&reseeded, 10.0)),
         ("claims 50.000 g but its recording says 3.000", finished(&modest, 50.0)),
+        ("names the policy 0000000000", finished(&impostor, 10.0)),
+        ("names the policy nothing", finished(&anonymous, 10.0)),
+        ("names the cell class panda-real, but the trial's is panda-sim", finished(&real, 10.0)),
         ("is not in the catalogue", policy_failed(Some(unknown.clone()), None)),
         // A success its recording does not show, a stop it does not show, a stop it hides.
         ("claims success true but its recording says false", claimed(&clean, 30.0, true, None)),

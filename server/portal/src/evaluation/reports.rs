@@ -38,6 +38,26 @@ pub enum ReportRefused {
     StopMismatch { claimed: String, recorded: String },
     #[error("a policy failure during the episode must name the recording of the episode up to the failure")]
     NoFailureRecording,
+    #[error("episode {episode:.64} names {what} {recorded:.80}, but the trial's is {expected}")]
+    OtherProducer { episode: String, what: &'static str, recorded: String, expected: String },
+}
+
+/// What must have produced a trial's recording: its submission's policy and cell class.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Producer {
+    /// The package's SHA-256, or `builtin:<controller>` for a baseline.
+    pub policy: String,
+    pub cell_class: String,
+}
+
+impl Producer {
+    pub fn of(sub: &portal_store::Submission) -> Producer {
+        let policy = match &sub.baseline {
+            Some(controller) => format!("builtin:{controller}"),
+            None => sub.package_sha256.clone(),
+        };
+        Producer { policy, cell_class: sub.cell_class.to_string() }
+    }
 }
 
 fn success(v: Option<bool>) -> String {
@@ -53,7 +73,13 @@ fn grams(v: Option<f64>) -> String {
 }
 
 /// Checks the recording `outcome` names against `trial`, for `robot_id`.
-pub fn vouch(robot_id: i64, trial: &Trial, episode: Option<&Episode>, outcome: &TrialOutcome) -> Result<(), ReportRefused> {
+pub fn vouch(
+    robot_id: i64,
+    trial: &Trial,
+    producer: &Producer,
+    episode: Option<&Episode>,
+    outcome: &TrialOutcome,
+) -> Result<(), ReportRefused> {
     // What the recording must say: the reward (finished trials), success, and why it stopped.
     let (episode_id, reward, claimed_success, claimed_stop) = match outcome {
         TrialOutcome::RobotFault { .. } => return Ok(()),
@@ -86,6 +112,20 @@ pub fn vouch(robot_id: i64, trial: &Trial, episode: Option<&Episode>, outcome: &
     );
     if e.task != trial.task || recorded != expected {
         return Err(ReportRefused::OtherConditions { episode: e.id.clone(), recorded, expected });
+    }
+    // It was produced by the trial's policy on a cell of the trial's class.
+    for (what, key, expected) in
+        [("the policy", keys::POLICY, &producer.policy), ("the cell class", keys::CELL_CLASS, &producer.cell_class)]
+    {
+        let recorded = meta.text(key).unwrap_or("nothing");
+        if recorded != expected.as_str() {
+            return Err(ReportRefused::OtherProducer {
+                episode: e.id.clone(),
+                what,
+                recorded: recorded.into(),
+                expected: expected.clone(),
+            });
+        }
     }
     if let Some(claimed) = reward {
         let agree = match (claimed, e.reward_g) {
@@ -131,7 +171,8 @@ pub async fn check(store: &dyn Store, robot_id: i64, trial_id: i64, outcome: &Tr
         Some(id) => store.episode(id).await?,
         None => None,
     };
-    Ok(vouch(robot_id, &trial, episode.as_ref(), outcome))
+    let Some(sub) = store.submission(trial.submission_id).await? else { return Ok(Ok(())) };
+    Ok(vouch(robot_id, &trial, &Producer::of(&sub), episode.as_ref(), outcome))
 }
 
 /// How long a result is kept and retried while the database is away. Past the lease, the
