@@ -352,8 +352,16 @@ async fn a_trial_on_a_cell_that_fails_its_self_check_right_after_is_void_and_run
     let admin = t.create_user("admin@example.org", portal_protocol::Role::Admin).await;
     let sub = t.store().create_submission(baseline_submission(admin.id, "zero"), None, portal_store::now_millis()).await.unwrap();
     wait_for(&t.base, "knocked", RobotStatus::Quarantined, Duration::from_secs(120)).await;
-    let events = t.store().robot_events(broken, 50).await.unwrap();
-    let fault = events.iter().find(|e| e.kind == "robot_fault").unwrap_or_else(|| panic!("{events:?}"));
+    // The failed check goes first (the cell is quarantined), the void trial's report after it.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let fault = loop {
+        let events = t.store().robot_events(broken, 50).await.unwrap();
+        if let Some(f) = events.iter().find(|e| e.kind == "robot_fault") {
+            break f.clone();
+        }
+        assert!(Instant::now() < deadline, "no robot fault reported: {events:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
     assert!(fault.detail.contains("the self-check after the trial failed"), "{}", fault.detail);
     let trials = t.store().trials(sub.id).await.unwrap();
     let voided = trials.iter().find(|tr| tr.attempts > 0).expect("the cell ran a trial");
