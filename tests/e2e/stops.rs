@@ -61,7 +61,7 @@ async fn an_estop_a_mode_change_and_a_take_over_on_another_server_reach_the_robo
     assert_eq!((report.delivery, report.console_stopped, report.hold_confirmed), (Delivery::Relayed, true, true), "{report:?}");
     assert!(seen.closed.is_some(), "the session ended");
     let ee = |i: usize| seen.states[i].1.ee_position;
-    let moved = |i: usize, j: usize| ee(i).iter().zip(ee(j)).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+    let moved = |i: usize, j: usize| crate::teleop::travel(&seen.states[i].1, &seen.states[j].1);
     // It was moving right up to the click ...
     let before: Vec<usize> = (0..seen.states.len()).filter(|i| seen.states[*i].0 < click).collect();
     let recent = *before.iter().find(|i| click - seen.states[**i].0 < Duration::from_millis(300)).expect("states before the click");

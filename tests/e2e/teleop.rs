@@ -111,6 +111,11 @@ fn ee(s: &State) -> [f32; 3] {
     s.ee_position
 }
 
+/// How far the flange moved between two states, on its largest axis (m).
+pub fn travel(a: &State, b: &State) -> f32 {
+    a.ee_position.iter().zip(b.ee_position).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max)
+}
+
 #[tokio::test]
 async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() {
     let (t, robot_id) = teleop_server().await;
@@ -190,8 +195,7 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     drop(ws);
     let dropped = Instant::now();
     read_for(&mut ww, &mut watched, Duration::from_secs(3), |_| false).await;
-    let ee_at = |i: usize| watched.states[i].1.ee_position;
-    let moved = |i: usize, j: usize| ee_at(i).iter().zip(ee_at(j)).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max);
+    let moved = |i: usize, j: usize| travel(&watched.states[i].1, &watched.states[j].1);
     let before: Vec<usize> = (0..watched.states.len()).filter(|i| watched.states[*i].0 < dropped).collect();
     assert!(before.len() > 10 && moved(before[before.len() - 10], before[before.len() - 1]) > 0.002, "the arm was not moving");
     // The session ends at once: the cell no longer steps the arm, and the stream stops.

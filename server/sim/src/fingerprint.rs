@@ -6,8 +6,8 @@
 //! the scripted expert driving it for a second) hashed bit for bit after every control step,
 //! with a rendered camera frame at the end. The declared parameters (control rate, the
 //! materials, the targets, the video camera) are hashed too, so a change to one of them shows
-//! even where the probe would not touch it. The simulator is deterministic, so the same build
-//! on the same architecture always gives the same fingerprint.
+//! even where the probe would not touch it. The simulator is deterministic, so computing it
+//! again gives the same fingerprint.
 
 use std::sync::OnceLock;
 

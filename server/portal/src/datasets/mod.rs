@@ -359,35 +359,13 @@ mod tests {
     use portal_protocol::EpisodeSource;
 
     fn episode(id: &str, task: &str) -> Episode {
-        Episode {
-            recording: portal_store::NewEpisode {
-                id: id.into(),
-                robot_id: 1,
-                task: task.into(),
-                source: EpisodeSource::Expert,
-                actor: "scripted-expert".into(),
-                target: "t".into(),
-                material: "m".into(),
-                location: "l".into(),
-                seed: None,
-                reward_g: Some(10.0),
-                success: Some(true),
-                duration_ms: 0,
-                steps: 100,
-                frames: 0,
-                bytes: 0,
-                sha256: "0".repeat(64),
-                blob_key: String::new(),
-                qa_status: QaStatus::Passed,
-                qa_detail: String::new(),
-                metadata: "{}".into(),
-                video_key: None,
-                video: None,
-                operator_id: None,
-                notes: String::new(),
-            },
-            created_at: 0,
-        }
+        let mut e = portal_store::testing::episode(id, task);
+        e.recording.source = EpisodeSource::Expert;
+        e.recording.actor = "scripted-expert".into();
+        (e.recording.target, e.recording.material, e.recording.location) = ("t".into(), "m".into(), "l".into());
+        (e.recording.reward_g, e.recording.success, e.recording.steps) = (Some(10.0), Some(true), 100);
+        e.recording.sha256 = "0".repeat(64);
+        e
     }
 
     fn card() -> DatasetCard {

@@ -3,7 +3,7 @@
 //! frame and moves on; a frame that arrives while the previous one is still being encoded is
 //! skipped, as a slow link skips frames.
 
-use std::sync::mpsc::{SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use std::time::SystemTime;
 
@@ -65,9 +65,8 @@ impl FrameStream {
     pub fn offer(&self, camera: u8, width: u32, height: u32, rgb: &[u8]) {
         let (Some(tx), Ok(width), Ok(height)) = (&self.tx, u16::try_from(width), u16::try_from(height)) else { return };
         let captured_us = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0);
-        match tx.try_send(Raw { camera, width, height, rgb: rgb.to_vec(), captured_us }) {
-            Ok(()) | Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {}
-        }
+        // Full: the encoder is busy, this frame is skipped; disconnected: the session ends.
+        let _ = tx.try_send(Raw { camera, width, height, rgb: rgb.to_vec(), captured_us });
     }
 }
 
