@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::http::HeaderMap;
-use portal_protocol::api::{AfterStop, Delivery, EStopReport, ModeReport};
+use portal_protocol::api::{AfterStop, Delivery, EStopReport, EStopRequest, ModeReport, ModeRequest};
 use portal_protocol::{Hold, RobotMode};
 use portal_store::{AuditActor, Robot, Store, User};
 
@@ -102,7 +102,7 @@ impl Stops {
             }
             _ if forward.relayed => return Err(AppError::WorkerElsewhere),
             Route::Elsewhere(via) => {
-                let body = serde_json::json!({ "trial": then });
+                let body = EStopRequest { trial: Some(then) };
                 match self.relay::<EStopReport>(&via, &format!("/api/v1/robots/{}/estop", robot.id), &body, forward).await {
                     Ok(mut done) => {
                         done.delivery = Delivery::Relayed;
@@ -183,7 +183,7 @@ impl Stops {
             }
             _ if forward.relayed => Err(AppError::WorkerElsewhere),
             Route::Elsewhere(via) => {
-                let body = serde_json::json!({ "mode": mode });
+                let body = ModeRequest { mode };
                 match self.relay::<ModeReport>(&via, &format!("/api/v1/robots/{robot_id}/mode"), &body, forward).await {
                     Ok(mut done) => {
                         done.delivery = Delivery::Relayed;
@@ -221,7 +221,7 @@ impl Stops {
         &self,
         via: &str,
         path: &str,
-        body: &serde_json::Value,
+        body: &impl serde::Serialize,
         forward: &Forward,
     ) -> Result<T, String> {
         let mut req = self
@@ -231,7 +231,7 @@ impl Stops {
             .header(RELAYED_HEADER, "1")
             .header("content-type", "application/json")
             .header(forward.auth.0, forward.auth.1.as_str())
-            .body(body.to_string());
+            .body(serde_json::to_vec(body).map_err(|e| format!("the request could not be written: {e}"))?);
         if let Some(csrf) = &forward.csrf {
             req = req.header(CSRF_HEADER, csrf.as_str());
         }
