@@ -41,6 +41,18 @@ pub(crate) async fn upload(t: &TestServer, token: &str, task: &str, steps: u64, 
     id
 }
 
+/// The offline metric's frozen set for `task`, once the portal has recorded it.
+async fn wait_set(t: &TestServer, task: portal_protocol::Task, within: Duration) -> portal_store::ValidationSet {
+    let deadline = tokio::time::Instant::now() + within;
+    loop {
+        if let Some(set) = t.store().validation_set(task.as_str()).await.unwrap() {
+            return set;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "no offline metric set for {task:?} within {within:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
 pub(crate) async fn wait_published(t: &TestServer, name: &str, version: &str, within: Duration) -> ReleaseManifest {
     let deadline = Instant::now() + within;
     loop {
@@ -293,7 +305,8 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
             assert_eq!(split.held_out_reason(&c.target, &c.material, &c.location), None, "at training conditions");
         }
         // The offline metric's set is the portal's own recordings at the same conditions, in no release.
-        let set = t.store().validation_set(task.as_str()).await.unwrap().expect("a set");
+        // The set and the release are recorded side by side; either may finish first.
+        let set = wait_set(&t, task, Duration::from_secs(120)).await;
         assert_eq!((set.version, set.episodes.len()), (1, 2));
         for (id, _) in &set.episodes {
             let c = t.store().episode(id).await.unwrap().unwrap();

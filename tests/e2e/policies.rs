@@ -95,6 +95,24 @@ fn a_policy_too_slow_for_its_query_deadline_fails_and_is_stopped() {
 }
 
 #[test]
+fn a_policy_slow_at_its_check_is_refused_by_the_time_it_computed() {
+    let dir = tempfile::tempdir().unwrap();
+    // About 2 GFLOP per query against a 5 ms budget; the query deadline is far away. Its CPU
+    // time is read from its own process: slow on a CPU, not just late on a busy machine.
+    let mut slow = runner(1024, 60, Duration::from_secs(30)).start(&saved(dir.path(), "slow.onnx")).unwrap();
+    let q = query(&mut slow).unwrap();
+    let cpu = q.cpu_ms.expect("the child's CPU time is read on Linux");
+    assert!(cpu > 5.0 && q.latency_ms > 5.0, "{q:?}");
+    let refused = portal_policy::model::validate(&mut slow, 5.0).unwrap_err();
+    assert!(!refused.is_host(), "{refused}");
+    assert!(refused.to_string().contains("of it on a CPU (run 1 on stub observations); the limit is 5 ms"), "{refused}");
+    // A quick one passes the same check.
+    let mut valid = runner(256, 10, Duration::from_secs(5)).start(&saved(dir.path(), "valid.onnx")).unwrap();
+    let v = portal_policy::model::validate(&mut valid, 500.0).unwrap();
+    assert!(v.latency_ms_median <= v.latency_ms_max, "{v:?}");
+}
+
+#[test]
 fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
     let dir = tempfile::tempdir().unwrap();
     let frame = |p: &dyn Act| {

@@ -59,6 +59,12 @@ pub fn cpu_time(pid: u32) -> Option<Duration> {
     Some(Duration::from_nanos(ns))
 }
 
+/// CPU time used so far by the calling thread.
+pub fn thread_cpu_time() -> Option<Duration> {
+    let stat = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    Some(Duration::from_nanos(stat.split_whitespace().next()?.parse().ok()?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -70,10 +76,7 @@ mod tests {
         assert!(!missed_deadline(d, Some(Duration::from_millis(390)), "answer").is_host());
         assert!(!missed_deadline(d, None, "answer").is_host());
         // This thread's own time, which only grows while it runs.
-        let me = || {
-            let stat = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap();
-            Duration::from_nanos(stat.split_whitespace().next().unwrap().parse().unwrap())
-        };
+        let me = || thread_cpu_time().expect("linux");
         let (before, total) = (me(), cpu_time(std::process::id()).expect("linux"));
         // Spins until 20 ms of CPU time are counted: on a loaded machine that takes longer than
         // 20 ms of wall time, but a counter that did not grow would never get there.

@@ -26,6 +26,9 @@ pub struct Query {
     pub actions: Vec<[f32; ACTION_WIDTH]>,
     /// The policy's own inference time, measured where it ran.
     pub latency_ms: f64,
+    /// CPU time spent on the query where that can be read: on a busy host the wall-clock
+    /// latency grows while this does not.
+    pub cpu_ms: Option<f64>,
 }
 
 /// Anything that maps an observation to a chunk of actions.
@@ -42,9 +45,10 @@ impl Act for Policy {
 
     fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure> {
         let image = self.image_input(rgb, width, height);
-        let started = Instant::now();
+        let (started, cpu) = (Instant::now(), failure::thread_cpu_time());
         let actions = self.infer(image, joints)?;
-        Ok(Query { actions, latency_ms: started.elapsed().as_secs_f64() * 1e3 })
+        let cpu_ms = cpu.zip(failure::thread_cpu_time()).map(|(a, b)| b.saturating_sub(a).as_secs_f64() * 1e3);
+        Ok(Query { actions, latency_ms: started.elapsed().as_secs_f64() * 1e3, cpu_ms })
     }
 }
 
@@ -320,7 +324,9 @@ impl Act for Isolated {
         }
         let latency_ms = f64::from_le_bytes(body[..8].try_into().expect("8 bytes"));
         let actions = body[8..].chunks_exact(4 * ACTION_WIDTH).map(|c| std::array::from_fn(|i| f32_at(c, 4 * i))).collect();
-        Ok(Query { actions, latency_ms })
+        // The child's whole time for the query (decoding the frame too): a little over its own.
+        let cpu_ms = cpu.zip(failure::cpu_time(self.child.id())).map(|(a, b)| b.saturating_sub(a).as_secs_f64() * 1e3);
+        Ok(Query { actions, latency_ms, cpu_ms })
     }
 }
 

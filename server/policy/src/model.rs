@@ -172,7 +172,8 @@ impl Policy {
 /// TOTO's stub environment: runs the policy (here, or in its limited child process) on stub
 /// observations (a mid-grey and a patterned image at the ready pose), checks its outputs, and
 /// measures latency where it runs, stopping at the first run slower than `budget_ms`: a policy
-/// that is far too slow costs one run, not seven.
+/// that is far too slow costs one run, not seven. A run is slow by its wall-clock time and its
+/// CPU time both (where that can be read): a busy host stretches the first, not the second.
 pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validation, crate::Failure> {
     let img = &policy.manifest().observation.image;
     let (w, h) = (img.width, img.height);
@@ -184,8 +185,9 @@ pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validatio
         let frame = if round % 2 == 0 { &grey } else { &pattern };
         let q = policy.act(frame, w, h, STUB_JOINTS)?;
         let ms = q.latency_ms;
-        if ms > budget_ms {
-            let why = format!("inference takes {ms:.0} ms (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1);
+        if ms > budget_ms && q.cpu_ms.is_none_or(|cpu| cpu > budget_ms) {
+            let cpu = q.cpu_ms.map(|c| format!(", {c:.0} ms of it on a CPU")).unwrap_or_default();
+            let why = format!("inference takes {ms:.0} ms{cpu} (run {} on stub observations); the limit is {budget_ms:.0} ms", round + 1);
             return Err(crate::Failure::Policy(why));
         }
         times.push(ms);
@@ -203,4 +205,39 @@ fn root_cause(e: &TractError) -> String {
         s = format!("{s} ({root})");
     }
     s.chars().take(400).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Act, Failure, Manifest, Query};
+
+    /// Answers every query after `wall_ms`, of which `cpu_ms` computing.
+    struct Timed {
+        manifest: Manifest,
+        wall_ms: f64,
+        cpu_ms: Option<f64>,
+    }
+
+    impl Act for Timed {
+        fn manifest(&self) -> &Manifest {
+            &self.manifest
+        }
+        fn act(&mut self, _: &[u8], _: u32, _: u32, _: [f32; 7]) -> Result<Query, Failure> {
+            Ok(Query { actions: vec![[0.0; ACTION_WIDTH]], latency_ms: self.wall_ms, cpu_ms: self.cpu_ms })
+        }
+    }
+
+    #[test]
+    fn a_run_is_slow_only_when_the_policy_computed_for_it() {
+        let timed = |wall_ms, cpu_ms| Timed { manifest: Manifest::example(portal_protocol::Task::Pouring), wall_ms, cpu_ms };
+        // Starved by a busy host: slow on the clock, quick on the CPU.
+        assert!(validate(&mut timed(600.0, Some(120.0)), 500.0).is_ok());
+        // Computing the whole time, on one thread or several.
+        for cpu in [Some(590.0), Some(1100.0), None] {
+            let err = validate(&mut timed(600.0, cpu), 500.0).unwrap_err();
+            assert!(matches!(&err, Failure::Policy(why) if why.contains("takes 600 ms") && why.contains("limit is 500 ms")), "{err:?}");
+        }
+        assert_eq!(validate(&mut timed(40.0, Some(39.0)), 500.0).unwrap().latency_ms_median, 40.0);
+    }
 }
