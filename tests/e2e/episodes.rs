@@ -538,7 +538,7 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
             break leased;
         }
         let done = crate::scheduling::direct_finish();
-        t.store().finish_trial(leased.robot_id.unwrap(), leased.id, "l", done, 3, now).await.unwrap();
+        t.store().finish_trial(leased.robot_id.unwrap(), leased.id, "l", done, None, 3, now).await.unwrap();
     };
     let bytes = upload(
         "trial",

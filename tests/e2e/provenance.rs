@@ -1,6 +1,7 @@
 //! What produced a result, as its recording says: the cell's class, the simulator and its
-//! physics fingerprint, the worker's build and the policy's bytes, read back with the Python
-//! MCAP reader (a tool this project did not write).
+//! physics fingerprint, the worker's build, the grid and the policy's bytes, read back with
+//! the Python MCAP reader (a tool this project did not write); and the same record in the
+//! database and the API, with the robot and the server's build.
 
 use std::time::{Duration, Instant};
 
@@ -20,7 +21,7 @@ print(json.dumps(records[0].metadata))
 "#;
 
 #[tokio::test]
-async fn a_trials_recording_names_the_cell_the_simulator_the_build_and_the_policy_that_produced_it() {
+async fn a_trials_provenance_is_the_same_in_its_recording_the_database_and_the_api() {
     let t = TestServer::start_with(|c| c.sim_cells = 2).await;
     let researcher = t.create_user("r@example.org", Role::Researcher).await;
     let admin = t.create_user("admin@example.org", Role::Admin).await;
@@ -41,16 +42,48 @@ async fn a_trials_recording_names_the_cell_the_simulator_the_build_and_the_polic
 
     let build = portal_protocol::build::Build::this();
     let package = t.store().submission(sub).await.unwrap().unwrap().package_sha256;
+    // The database's record, written with the result ...
+    let record = t.store().trial_provenance(sub).await.unwrap().remove(&trial.id).expect("a finished trial's provenance");
+    let robot = t.store().robots().await.unwrap().into_iter().find(|r| Some(r.id) == trial.robot_id).unwrap();
+    let software = portal_protocol::provenance::CellSoftware::Simulator {
+        name: "portal-sim".into(),
+        version: portal_sim::fingerprint::VERSION.into(),
+        fingerprint: portal_sim::fingerprint::physics().into(),
+    };
+    assert_eq!(
+        (&record.episode_id, record.robot_id, &record.robot, record.cell_class.as_str(), &record.software),
+        (&episode, robot.id, &robot.name, "panda-sim", &software)
+    );
+    assert_eq!((&record.worker, &record.server, record.grid_version, record.seed), (&build, &build, 1, trial.seed));
+    assert_eq!(record.policy, package);
+    // ... is what the API says of the trial ...
+    let res = t.api(&t.token_for(&researcher).await).get(t.url(&format!("/api/v1/submissions/{sub}"))).send().await.unwrap();
+    let status: portal_protocol::api::SubmissionStatus = res.json().await.unwrap();
+    let api = status.trials.into_iter().find(|tr| tr.id == trial.id).unwrap().provenance;
+    assert_eq!(api.as_ref(), Some(&record), "the API's record");
+    // ... and what the submission's page shows.
+    let (code, page) = t.session_for(&researcher).await.get_text(&format!("/submissions/{sub}")).await;
+    assert_eq!(code, reqwest::StatusCode::OK);
+    let table = &page[page.find(r#"id="provenance""#).expect("the provenance table")..];
+    for shown in
+        [&record.robot, &format!("simulator portal-sim {}", portal_sim::fingerprint::VERSION), &record.worker.short(), &record.policy]
+    {
+        assert!(table.contains(shown.as_str()), "{shown} on the page");
+    }
+    assert!(table.contains(portal_sim::fingerprint::physics()), "the fingerprint on the page");
+    // ... and what the recording says (the server's build excepted: the server is not the recorder).
     let expected = [
-        ("cell_class", "panda-sim".to_owned()),
+        ("cell_class", record.cell_class.clone()),
         ("simulator", "portal-sim".to_owned()),
         ("simulator_version", portal_sim::fingerprint::VERSION.to_owned()),
         ("physics_fingerprint", portal_sim::fingerprint::physics().to_owned()),
-        ("worker_version", build.version.clone()),
-        ("worker_commit", build.commit.clone()),
-        ("policy", package.clone()),
-        ("seed", trial.seed.to_string()),
+        ("worker_version", record.worker.version.clone()),
+        ("worker_commit", record.worker.commit.clone()),
+        ("grid_version", record.grid_version.to_string()),
+        ("policy", record.policy.clone()),
+        ("seed", record.seed.to_string()),
         ("trial_id", trial.id.to_string()),
+        ("robot", record.robot.clone()),
     ];
     // The portal's own reader and the catalogue say the same ...
     let stored = t.store().episode(&episode).await.unwrap().unwrap();

@@ -13,6 +13,8 @@ use reqwest::multipart::{Form, Part};
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
+use portal_recording::metadata as keys;
+
 use crate::harness::*;
 
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
@@ -28,8 +30,11 @@ pub(crate) struct FakeCell {
     pub(crate) frame: (u32, u32),
     /// Its cell class, which its recordings name.
     class: String,
+    /// What its recordings name as its software: a simulator or a driver, by its sim flag.
+    pub(crate) software: portal_protocol::provenance::CellSoftware,
 }
 
+#[derive(Clone)]
 pub(crate) struct Leased {
     pub trial_id: i64,
     pub lease_id: String,
@@ -37,6 +42,7 @@ pub(crate) struct Leased {
     pub conditions: worker::EpisodeConditions,
     /// What its recording names as the policy: the package's SHA-256 or `builtin:<controller>`.
     pub policy: String,
+    pub grid_version: u32,
 }
 
 impl FakeCell {
@@ -60,7 +66,13 @@ impl FakeCell {
         };
         ws.send(Message::text(hello.encode())).await.unwrap();
         let class = portal_protocol::CellClass::of(robot_type, sim).unwrap().to_string();
-        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into(), frame: (16, 12), class };
+        use portal_protocol::provenance::CellSoftware;
+        let software = if sim {
+            CellSoftware::Simulator { name: "fake-sim".into(), version: "0.0.1".into(), fingerprint: format!("sha256:{}", "f".repeat(64)) }
+        } else {
+            CellSoftware::Driver { name: "fake-driver".into(), version: "0.0.1".into(), calibration: "undeclared".into() }
+        };
+        let mut cell = FakeCell { ws, seq: 0, token: token.into(), base: base.into(), frame: (16, 12), class, software };
         assert!(matches!(cell.next().await, Some(ServerMessage::Welcome { .. })));
         cell.heartbeat(false).await;
         cell
@@ -86,13 +98,14 @@ impl FakeCell {
     pub(crate) async fn next_trial(&mut self, within: Duration) -> Option<Leased> {
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
-            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, policy }) = self.next().await {
+            if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, policy, grid_version }) = self.next().await
+            {
                 let policy = match policy {
                     worker::TrialPolicy::Package { sha256, .. } => sha256,
                     worker::TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
                 };
                 self.heartbeat(true).await;
-                return Some(Leased { trial_id, lease_id, submission_id, conditions, policy });
+                return Some(Leased { trial_id, lease_id, submission_id, conditions, policy, grid_version });
             }
         }
         None
@@ -165,6 +178,7 @@ impl FakeCell {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("r.mcap");
         let (seed, trial, sub) = (c.seed.to_string(), leased.trial_id.to_string(), leased.submission_id.to_string());
+        let grid = leased.grid_version.to_string();
         let reward = reward.map(|r| r.to_string()).unwrap_or_default();
         let success = if reward.parse::<f32>().is_ok_and(|r| r > 20.0) { "true" } else { "false" };
         let mut meta: Vec<(&str, &str)> = vec![
@@ -180,7 +194,13 @@ impl FakeCell {
             ("submission_id", &sub),
             ("policy", &leased.policy),
             ("cell_class", &self.class),
+            ("grid_version", &grid),
         ];
+        let produced: Vec<(&str, String)> = keys::software(&self.software)
+            .into_iter()
+            .chain(keys::worker_build(&portal_protocol::build::Build { version: "0.0.1".into(), commit: "fake".into() }))
+            .collect();
+        meta.extend(produced.iter().map(|(k, v)| (*k, v.as_str())));
         meta.extend_from_slice(overrides);
         crate::episodes::synthetic_recording_sized(&path, &c.task, 3, &meta, self.frame);
         let body = std::fs::read(&path).unwrap();
@@ -340,7 +360,7 @@ async fn predicted_queue_order_is_the_order_trials_start() {
                     .unwrap()
                     .expect("a queued trial");
                 let done = direct_finish();
-                assert!(store.finish_trial(leased.robot_id.unwrap(), leased.id, "direct", done, 3, now).await.unwrap());
+                assert!(store.finish_trial(leased.robot_id.unwrap(), leased.id, "direct", done, None, 3, now).await.unwrap());
                 ran.push(leased.submission_id);
             }
             ran
@@ -767,13 +787,7 @@ async fn every_decided_result_is_acknowledged_and_one_sent_again_changes_nothing
     assert_eq!(cell.next_ack(Duration::from_secs(10)).await, ack, "a result sent again is acknowledged");
     assert_eq!(t.store().trial(leased.trial_id).await.unwrap().unwrap(), recorded, "and changes nothing");
     // A refused result is decided too: the cell must not keep sending it.
-    let forged = Leased {
-        trial_id: leased.trial_id,
-        lease_id: "not-a-lease".into(),
-        submission_id: leased.submission_id,
-        conditions: leased.conditions.clone(),
-        policy: leased.policy.clone(),
-    };
+    let forged = Leased { lease_id: "not-a-lease".into(), ..leased.clone() };
     cell.report_only(&forged, TrialReport::RobotFault { error: "made up".into() }).await;
     assert_eq!(cell.next_ack(Duration::from_secs(10)).await, Some((leased.trial_id, "not-a-lease".into())));
     assert_eq!(t.store().trial(leased.trial_id).await.unwrap().unwrap(), recorded);
@@ -808,6 +822,13 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
     let (unknown, by_b, elsewhere, reseeded, modest) = (new_id(), new_id(), new_id(), new_id(), new_id());
     let (failed, collided, clean) = (new_id(), new_id(), new_id());
     let (impostor, anonymous, real) = (new_id(), new_id(), new_id());
+    let (unfingerprinted, mixed, unbuilt, other_grid) = (new_id(), new_id(), new_id(), new_id());
+    // Recordings that do not say what moved the cell, say a simulator and a driver at once,
+    // name no worker build, or come from another grid.
+    ok(a.upload_recording_with(&leased, &unfingerprinted, Some(10.0), &[("physics_fingerprint", "")]).await);
+    ok(a.upload_recording_with(&leased, &mixed, Some(10.0), &[("driver", "franka"), ("driver_version", "2"), ("calibration", "x")]).await);
+    ok(a.upload_recording_with(&leased, &unbuilt, Some(10.0), &[("worker_commit", "")]).await);
+    ok(a.upload_recording_with(&leased, &other_grid, Some(10.0), &[("grid_version", "0")]).await);
     // Recordings of another policy, of none named, and claiming a real cell.
     let another = "0".repeat(64);
     ok(a.upload_recording_with(&leased, &impostor, Some(10.0), &[("policy", &another)]).await);
@@ -835,6 +856,10 @@ async fn a_result_is_believed_only_with_the_recording_this_robot_made_of_that_tr
         ("names the policy 0000000000", finished(&impostor, 10.0)),
         ("names the policy nothing", finished(&anonymous, 10.0)),
         ("names the cell class panda-real, but the trial's is panda-sim", finished(&real, 10.0)),
+        ("does not say which simulator or driver moved the cell", finished(&unfingerprinted, 10.0)),
+        ("does not say which simulator or driver moved the cell", finished(&mixed, 10.0)),
+        ("does not say which worker build recorded it", finished(&unbuilt, 10.0)),
+        ("names the grid version 0, but the trial's is 1", finished(&other_grid, 10.0)),
         ("is not in the catalogue", policy_failed(Some(unknown.clone()), None)),
         // A success its recording does not show, a stop it does not show, a stop it hides.
         ("claims success true but its recording says false", claimed(&clean, 30.0, true, None)),

@@ -319,6 +319,72 @@ pub struct TrialRow {
     pub video_caption: String,
 }
 
+/// One group of trials that the same software produced: the same robot, cell software,
+/// worker and server builds, grid and policy (the seed and recording differ per trial).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProducedByRow {
+    /// Trial numbers as the table counts them, in ranges: "1–12, 14".
+    pub trials: String,
+    pub robot: String,
+    pub cell_class: String,
+    /// `simulator portal-sim 0.1.0` or `driver franka 2.3`.
+    pub software: String,
+    /// The physics fingerprint, or the driver's calibration hash.
+    pub identity_label: &'static str,
+    pub identity: String,
+    pub worker: String,
+    pub server: String,
+    pub grid: String,
+    pub policy: String,
+}
+
+impl ProducedByRow {
+    /// The groups of `trials` that have a provenance record, in order of their first trial.
+    pub fn rows(trials: &[portal_protocol::api::TrialStatus]) -> Vec<ProducedByRow> {
+        use portal_protocol::provenance::CellSoftware;
+        let mut rows: Vec<(ProducedByRow, Vec<i64>)> = Vec::new();
+        for t in trials {
+            let Some(p) = &t.provenance else { continue };
+            let (kind, identity_label, identity) = match &p.software {
+                CellSoftware::Simulator { fingerprint, .. } => ("simulator", "physics", fingerprint.clone()),
+                CellSoftware::Driver { calibration, .. } => ("driver", "calibration", calibration.clone()),
+            };
+            let row = ProducedByRow {
+                trials: String::new(),
+                robot: p.robot.clone(),
+                cell_class: p.cell_class.clone(),
+                software: format!("{kind} {}", p.software.label()),
+                identity_label,
+                identity,
+                worker: p.worker.short(),
+                server: p.server.short(),
+                grid: format!("v{}", p.grid_version),
+                policy: p.policy.clone(),
+            };
+            match rows.iter_mut().find(|(r, _)| *r == row) {
+                Some((_, positions)) => positions.push(t.position + 1),
+                None => rows.push((row, vec![t.position + 1])),
+            }
+        }
+        rows.into_iter().map(|(row, positions)| ProducedByRow { trials: ranges(&positions), ..row }).collect()
+    }
+}
+
+/// `[1, 2, 3, 5]` as "1–3, 5".
+fn ranges(sorted: &[i64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < sorted.len() {
+        let start = sorted[i];
+        while i + 1 < sorted.len() && sorted[i + 1] == sorted[i] + 1 {
+            i += 1;
+        }
+        out.push(if sorted[i] == start { start.to_string() } else { format!("{start}–{}", sorted[i]) });
+        i += 1;
+    }
+    out.join(", ")
+}
+
 /// What the player says about a trial: its conditions, reward and outcome, then the video
 /// ("Trial 5 · train · bowl · beans · front-left · seed 4 — 23.4 g, success. H.264 · …").
 pub fn trial_caption(t: &portal_protocol::api::TrialStatus) -> String {
@@ -528,6 +594,8 @@ pub struct SubmissionPage {
     pub inference: String,
     pub created: String,
     pub trials: Vec<TrialRow>,
+    /// What produced the trials' results, grouped.
+    pub produced_by: Vec<ProducedByRow>,
 }
 
 #[derive(Debug, Clone)]
@@ -875,4 +943,57 @@ pub struct ComparePage {
     pub verdict: String,
     pub rows: Vec<CompareRow>,
     pub json_href: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use portal_protocol::api::TrialStatus;
+    use portal_protocol::build::Build;
+    use portal_protocol::provenance::{CellSoftware, TrialProvenance};
+
+    fn trial(position: i64, robot: &str, fingerprint: Option<&str>) -> TrialStatus {
+        let build = Build { version: "0.1.0".into(), commit: "0123456789abcdef0123".into() };
+        let provenance = fingerprint.map(|f| TrialProvenance {
+            episode_id: format!("e{position}"),
+            robot_id: 1,
+            robot: robot.into(),
+            cell_class: "panda-sim".into(),
+            software: CellSoftware::Simulator { name: "portal-sim".into(), version: "0.1.0".into(), fingerprint: f.into() },
+            worker: build.clone(),
+            server: build.clone(),
+            grid_version: 1,
+            seed: position,
+            policy: "builtin:expert".into(),
+            recorded_at: 0,
+        });
+        let mut t: TrialStatus = serde_json::from_value(serde_json::json!({
+            "id": position, "position": position, "state": "finished", "split": "train", "target": "t", "material": "m",
+            "location": "l", "seed": position, "reward_g": null, "success": null, "duration_ms": null, "inference_ms": null,
+            "attempts": 1, "cause": null, "cause_detail": null, "video_url": null, "video": null
+        }))
+        .unwrap();
+        t.provenance = provenance;
+        t
+    }
+
+    #[test]
+    fn trials_are_grouped_by_what_produced_them_in_ranges() {
+        let trials = [
+            trial(0, "sim-1", Some("sha256:a")),
+            trial(1, "sim-1", Some("sha256:a")),
+            trial(2, "sim-2", Some("sha256:a")),
+            trial(3, "sim-1", Some("sha256:a")),
+            trial(4, "sim-1", Some("sha256:b")),
+            trial(5, "sim-1", None),
+        ];
+        let rows = ProducedByRow::rows(&trials);
+        let got: Vec<(&str, &str, &str)> = rows.iter().map(|r| (r.trials.as_str(), r.robot.as_str(), r.identity.as_str())).collect();
+        assert_eq!(got, [("1–2, 4", "sim-1", "sha256:a"), ("3", "sim-2", "sha256:a"), ("5", "sim-1", "sha256:b")]);
+        assert_eq!(
+            (rows[0].software.as_str(), rows[0].worker.as_str(), rows[0].grid.as_str()),
+            ("simulator portal-sim 0.1.0", "0.1.0+0123456789ab", "v1")
+        );
+        assert_eq!(ranges(&[]), "");
+    }
 }

@@ -111,7 +111,7 @@ async fn main() {
             episode_id: None,
             stop: None,
         };
-        store.finish_trial(probe.id, t.id, "lease", outcome, 3, portal_store::now_millis()).await.unwrap();
+        store.finish_trial(probe.id, t.id, "lease", outcome, None, 3, portal_store::now_millis()).await.unwrap();
         direct += 1;
     }
     let direct_rate = direct as f64 / started.elapsed().as_secs_f64();

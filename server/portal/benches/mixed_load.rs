@@ -49,8 +49,21 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-/// A recording of one trial with its conditions and result in the metadata.
-fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &worker::EpisodeConditions) {
+/// A trial a bench cell runs.
+struct Running {
+    trial_id: i64,
+    lease_id: String,
+    submission_id: i64,
+    conditions: worker::EpisodeConditions,
+    /// What the recording names as the policy.
+    policy: String,
+    grid_version: u32,
+    since: Instant,
+}
+
+/// A recording of one trial with its conditions, result and provenance in the metadata.
+fn recording(path: &std::path::Path, r: &Running) {
+    let (trial_id, submission_id, c) = (r.trial_id, r.submission_id, &r.conditions);
     use portal_recording::EpisodeRecorder;
     let mut rec = EpisodeRecorder::create(path).unwrap();
     let frame = portal_sim::camera::RgbdFrame { width: 64, height: 48, rgb: vec![128; 64 * 48 * 3], depth_mm: vec![900; 64 * 48] };
@@ -65,8 +78,13 @@ fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &work
         rec.action(t, &q, 0.0).unwrap();
     }
     rec.reward(steps * 100_000_000, 1.0).unwrap();
-    let (seed, trial, sub) = (c.seed.to_string(), trial_id.to_string(), submission_id.to_string());
-    let meta: BTreeMap<String, String> = [
+    let (seed, trial, sub, grid) = (c.seed.to_string(), trial_id.to_string(), submission_id.to_string(), r.grid_version.to_string());
+    let software = portal_protocol::provenance::CellSoftware::Simulator {
+        name: "bench-sim".into(),
+        version: "0".into(),
+        fingerprint: format!("sha256:{}", "0".repeat(64)),
+    };
+    let mut meta: BTreeMap<String, String> = [
         ("task", c.task.as_str()),
         ("target", &c.target),
         ("material", &c.material),
@@ -81,10 +99,17 @@ fn recording(path: &std::path::Path, trial_id: i64, submission_id: i64, c: &work
         ("success", "false"),
         ("trial_id", &trial),
         ("submission_id", &sub),
+        ("policy", &r.policy),
+        ("cell_class", "panda-sim"),
+        ("grid_version", &grid),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v.to_owned()))
     .collect();
+    let produced = portal_recording::metadata::software(&software)
+        .into_iter()
+        .chain(portal_recording::metadata::worker_build(&portal_protocol::build::Build::this()));
+    meta.extend(produced.map(|(k, v)| (k.to_owned(), v)));
     rec.finish(meta.into()).unwrap();
 }
 
@@ -95,17 +120,18 @@ async fn cell(base: String, token: String, stop: tokio::sync::watch::Receiver<bo
     let (client, dir) = (reqwest::Client::new(), tempfile::tempdir().unwrap());
     let (mut seq, mut reported) = (0u64, Vec::new());
     let mut tick = tokio::time::interval(Duration::from_millis(1000));
-    let mut running: Option<(i64, String, i64, worker::EpisodeConditions, Instant)> = None;
+    let mut running: Option<Running> = None;
     loop {
         tokio::select! {
             _ = tick.tick() => {
                 if *stop.borrow() && running.is_none() {
                     return reported;
                 }
-                if let Some((trial_id, lease_id, submission_id, conditions, _)) = running.take_if(|r| r.4.elapsed() >= TRIAL_TIME) {
+                if let Some(run) = running.take_if(|r| r.since.elapsed() >= TRIAL_TIME) {
+                    let (trial_id, lease_id) = (run.trial_id, run.lease_id.clone());
                     let id = uuid::Uuid::new_v4().to_string();
                     let path = dir.path().join(format!("{id}.mcap"));
-                    recording(&path, trial_id, submission_id, &conditions);
+                    recording(&path, &run);
                     let body = std::fs::read(&path).unwrap();
                     let sha = portal_store_sha(&body);
                     let sent = Instant::now();
@@ -136,10 +162,15 @@ async fn cell(base: String, token: String, stop: tokio::sync::watch::Receiver<bo
                 Some(Ok(Message::Text(t))) => {
                     // Past the end a cell takes no new work (its lease runs out and the trial is
                     // queued again), so the run ends when the running trials do.
-                    if let Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, .. }) = ServerMessage::decode(&t)
+                    if let Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, policy, grid_version }) =
+                        ServerMessage::decode(&t)
                         && !*stop.borrow()
                     {
-                        running = Some((trial_id, lease_id, submission_id, conditions, Instant::now()));
+                        let policy = match policy {
+                            worker::TrialPolicy::Package { sha256, .. } => sha256,
+                            worker::TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
+                        };
+                        running = Some(Running { trial_id, lease_id, submission_id, conditions, policy, grid_version, since: Instant::now() });
                     }
                 }
                 Some(Ok(_)) => {}

@@ -262,6 +262,7 @@ pub fn submission_page(
                 )
             })
             .collect(),
+        produced_by: portal_web::pages::ProducedByRow::rows(&status.trials),
         trials: status
             .trials
             .iter()

@@ -467,6 +467,13 @@ pub struct TrialStatus {
     /// `<video>` element and supports range requests for seeking.
     pub video_url: Option<String>,
     pub video: Option<VideoInfo>,
+    /// What produced the result (`docs/leaderboard.md`, Provenance): the robot and its cell
+    /// class, its simulator (with the physics fingerprint) or driver, the worker's and the
+    /// server's builds, the grid version, the seed and the policy; read from the trial's
+    /// recording when the result was recorded. `null` until then, and for a policy that failed
+    /// to load (nothing ran).
+    #[serde(default)]
+    pub provenance: Option<crate::provenance::TrialProvenance>,
 }
 
 /// What a video is, as stated next to the player.

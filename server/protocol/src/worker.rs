@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 6;
+pub const VERSION: u32 = 7;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -165,7 +165,9 @@ pub enum ServerMessage {
     RecordEpisode { request_id: u64, controller: Controller, conditions: EpisodeConditions },
     /// Run a trial of a submission's policy under `conditions`, record and upload the
     /// episode, and answer with `trial_result`. Heartbeats renew the lease meanwhile.
-    RunTrial { trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions },
+    /// `grid_version` (version 7) names the task's grid of trial conditions the trial is
+    /// part of; the recording carries it.
+    RunTrial { trial_id: i64, lease_id: String, submission_id: i64, policy: TrialPolicy, conditions: EpisodeConditions, grid_version: u32 },
     /// Stop the trial now (its submission was cancelled); no result is expected.
     CancelTrial { trial_id: i64 },
     /// An admin's e-stop (version 6): whatever moves the arm stops at once and nothing moves it
@@ -307,7 +309,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":6"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":7"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });

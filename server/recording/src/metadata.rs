@@ -43,6 +43,12 @@ pub const WORKER_VERSION: &str = "worker_version";
 pub const WORKER_COMMIT: &str = "worker_commit";
 /// The SHA-256 of a trial's policy package, or `builtin:<controller>` for a built-in one.
 pub const POLICY: &str = "policy";
+/// The version of the task's grid of trial conditions a trial is part of.
+pub const GRID_VERSION: &str = "grid_version";
+
+/// The longest provenance value a reader believes: names, versions, commits and hashes are
+/// all far shorter.
+const MAX_PROVENANCE_CHARS: usize = 128;
 
 /// The `episode` metadata naming a cell's software.
 pub fn software(s: &portal_protocol::provenance::CellSoftware) -> [(&'static str, String); 3] {
@@ -169,6 +175,44 @@ impl EpisodeMetadata {
         self.number(VIDEO_HZ).filter(|h| *h > 0.0 && *h <= MAX_VIDEO_HZ)
     }
 
+    /// A provenance value: present, at most [`MAX_PROVENANCE_CHARS`] and printable.
+    fn provenance(&self, key: &str) -> Option<String> {
+        let v = self.text(key)?;
+        (v.chars().count() <= MAX_PROVENANCE_CHARS && !v.chars().any(char::is_control)).then(|| v.to_owned())
+    }
+
+    /// The cell software the recording names, when it names all of a simulator's or a
+    /// driver's values (and not a mix of both).
+    pub fn cell_software(&self) -> Option<portal_protocol::provenance::CellSoftware> {
+        use portal_protocol::provenance::CellSoftware as S;
+        let sim = (self.provenance(SIMULATOR), self.provenance(SIMULATOR_VERSION), self.provenance(PHYSICS_FINGERPRINT));
+        let driver = (self.provenance(DRIVER), self.provenance(DRIVER_VERSION), self.provenance(CALIBRATION));
+        match (sim, driver) {
+            ((Some(name), Some(version), Some(fingerprint)), (None, None, None)) => Some(S::Simulator { name, version, fingerprint }),
+            ((None, None, None), (Some(name), Some(version), Some(calibration))) => Some(S::Driver { name, version, calibration }),
+            _ => None,
+        }
+    }
+
+    /// The build of the worker that recorded it.
+    pub fn worker_build(&self) -> Option<portal_protocol::build::Build> {
+        Some(portal_protocol::build::Build { version: self.provenance(WORKER_VERSION)?, commit: self.provenance(WORKER_COMMIT)? })
+    }
+
+    /// The cell class, when it is a believable value.
+    pub fn cell_class(&self) -> Option<String> {
+        self.provenance(CELL_CLASS)
+    }
+
+    /// The policy, when it is a believable value.
+    pub fn policy(&self) -> Option<String> {
+        self.provenance(POLICY)
+    }
+
+    pub fn grid_version(&self) -> Option<u32> {
+        self.text(GRID_VERSION)?.parse().ok()
+    }
+
     pub fn is_teleop(&self) -> bool {
         self.get(SOURCE) == Some("teleop")
     }
@@ -212,5 +256,36 @@ mod tests {
         assert_eq!((m.get(NOTES), m.text(NOTES)), (Some("  "), None));
         assert_eq!(serde_json::to_string(&m).unwrap(), serde_json::to_string(m.entries()).unwrap());
         assert_eq!(steps_held("deadman"), "steps_held_deadman");
+    }
+
+    #[test]
+    fn provenance_reads_back_what_was_written_and_nothing_half_or_hostile() {
+        use portal_protocol::provenance::CellSoftware;
+        let sim = CellSoftware::Simulator { name: "portal-sim".into(), version: "0.1.0".into(), fingerprint: "sha256:ab".into() };
+        let build = portal_protocol::build::Build::this();
+        let mut m = EpisodeMetadata::new();
+        m.extend(software(&sim)).extend(worker_build(&build)).extend([(GRID_VERSION, "1"), (CELL_CLASS, "panda-sim")]);
+        assert_eq!((m.cell_software(), m.worker_build(), m.grid_version()), (Some(sim), Some(build), Some(1)));
+        assert_eq!(m.cell_class().as_deref(), Some("panda-sim"));
+        // A driver's values beside a simulator's name neither.
+        let driver = CellSoftware::Driver {
+            name: "franka".into(),
+            version: "2".into(),
+            calibration: portal_protocol::provenance::UNDECLARED.into(),
+        };
+        let mut both = m.clone();
+        both.extend(software(&driver));
+        assert_eq!(both.cell_software(), None);
+        let mut real = EpisodeMetadata::new();
+        real.extend(software(&driver));
+        assert_eq!(real.cell_software(), Some(driver));
+        // Half a simulator, an overlong or a control-character value, a negative grid: nothing.
+        for (key, value) in [(SIMULATOR_VERSION, ""), (PHYSICS_FINGERPRINT, &"f".repeat(129)), (SIMULATOR, "sim\u{7}")] {
+            let mut bad = m.clone();
+            bad.set(key, value);
+            assert_eq!(bad.cell_software(), None, "{key}={value:?}");
+        }
+        m.set(WORKER_COMMIT, "abc\ndef").set(GRID_VERSION, "-1");
+        assert_eq!((m.worker_build(), m.grid_version()), (None, None));
     }
 }

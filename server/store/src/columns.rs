@@ -52,6 +52,16 @@ macro_rules! submission_columns {
 }
 pub(crate) use submission_columns;
 
+/// The columns of [`crate::model::ProvenanceRow`].
+macro_rules! provenance_columns {
+    () => {
+        "trial_id, episode_id, robot_id, robot_name, cell_class, software_kind, software_name, software_version, \
+         physics_fingerprint, calibration, worker_version, worker_commit, server_version, server_commit, grid_version, seed, \
+         policy, recorded_at"
+    };
+}
+pub(crate) use provenance_columns;
+
 /// The columns of [`crate::Board`].
 macro_rules! board_columns {
     () => {

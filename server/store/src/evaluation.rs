@@ -6,7 +6,11 @@ use portal_protocol::EntryVisibility;
 use crate::accounts::audit_insert;
 use std::collections::{HashMap, HashSet, VecDeque};
 
+use portal_protocol::provenance::{CellSoftware, TrialProvenance};
+
+use crate::columns::provenance_columns;
 use crate::db::{Exec, Tx, placeholders, sql};
+use crate::model::ProvenanceRow;
 use crate::{
     AuditActor, Board, CellClass, LeaseRequest, LeaseTerms, NewCondition, NewSubmission, QueueOverview, QueueSnapshot, QueuedTrial, Quota,
     QuotaUsage, RobotMode, SqlStore, StoreError, StoreResult, Submission, SubmissionFilter, Task, Trial, TrialCondition, TrialOutcome,
@@ -81,19 +85,24 @@ pub trait EvaluationStore: Send + Sync {
     /// Gives every running trial's lease at least `lease_ms` from `now` (a starting server:
     /// its workers could not heartbeat while it was down); returns how many were extended.
     async fn extend_leases_to(&self, now: i64, lease_ms: i64) -> StoreResult<u64>;
-    /// Records how a leased trial ended, reported by `robot_id`; `false` when the lease is no
+    /// Records how a leased trial ended, reported by `robot_id`, and (for a finished or failed
+    /// trial) what produced the result, in one transaction; `false` when the lease is no
     /// longer valid (expired and re-queued, or cancelled), in which case nothing changes.
     /// Refuses ([`StoreError::LeaseHeldByAnother`]) a running trial's lease presented by a
-    /// robot that does not hold it.
+    /// robot that does not hold it. A trial that runs again replaces its record.
+    #[allow(clippy::too_many_arguments)]
     async fn finish_trial(
         &self,
         robot_id: i64,
         trial_id: i64,
         lease_id: &str,
         outcome: TrialOutcome,
+        provenance: Option<&TrialProvenance>,
         max_attempts: i64,
         now: i64,
     ) -> StoreResult<bool>;
+    /// What produced each result of a submission's trials, by trial id.
+    async fn trial_provenance(&self, submission_id: i64) -> StoreResult<HashMap<i64, TrialProvenance>>;
     /// Re-queues trials whose lease expired (or marks them robot faults after
     /// `max_attempts`); returns their ids.
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>>;
@@ -436,6 +445,7 @@ impl EvaluationStore for SqlStore {
         trial_id: i64,
         lease_id: &str,
         outcome: TrialOutcome,
+        provenance: Option<&TrialProvenance>,
         max_attempts: i64,
         now: i64,
     ) -> StoreResult<bool> {
@@ -458,6 +468,7 @@ impl EvaluationStore for SqlStore {
                 None => Ok(false),
             };
         };
+        let scored = !matches!(outcome, TrialOutcome::RobotFault { .. });
         match outcome {
             TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id, stop } => {
                 // A stopped trial is never a success, whatever the cell said.
@@ -504,9 +515,24 @@ impl EvaluationStore for SqlStore {
                 .await?;
             }
         }
+        if let Some(p) = provenance.filter(|_| scored) {
+            insert_provenance(&mut tx, trial_id, p).await?;
+        }
         settle_submission(&mut tx, submission_id, now).await?;
         tx.commit().await?;
         Ok(true)
+    }
+
+    async fn trial_provenance(&self, submission_id: i64) -> StoreResult<HashMap<i64, TrialProvenance>> {
+        let rows: Vec<ProvenanceRow> = sql(concat!(
+            "SELECT ",
+            provenance_columns!(),
+            " FROM trial_provenance WHERE trial_id IN (SELECT id FROM trials WHERE submission_id = $1)"
+        ))
+        .bind(submission_id)
+        .fetch_all(&self.db)
+        .await?;
+        Ok(rows.into_iter().map(ProvenanceRow::into_record).collect())
     }
 
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>> {
@@ -773,6 +799,50 @@ impl EvaluationStore for SqlStore {
         .fetch_all(&self.db)
         .await?)
     }
+}
+
+/// Writes (or replaces) the record of what produced trial `trial_id`'s result.
+async fn insert_provenance(tx: &mut Tx, trial_id: i64, p: &TrialProvenance) -> StoreResult<()> {
+    let (name, version) = match &p.software {
+        CellSoftware::Simulator { name, version, .. } | CellSoftware::Driver { name, version, .. } => (name, version),
+    };
+    let calibration = match &p.software {
+        CellSoftware::Driver { calibration, .. } => Some(calibration.as_str()),
+        CellSoftware::Simulator { .. } => None,
+    };
+    sql(concat!(
+        "INSERT INTO trial_provenance (",
+        provenance_columns!(),
+        ") VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18) \
+         ON CONFLICT (trial_id) DO UPDATE SET episode_id = excluded.episode_id, robot_id = excluded.robot_id, \
+         robot_name = excluded.robot_name, cell_class = excluded.cell_class, software_kind = excluded.software_kind, \
+         software_name = excluded.software_name, software_version = excluded.software_version, \
+         physics_fingerprint = excluded.physics_fingerprint, calibration = excluded.calibration, \
+         worker_version = excluded.worker_version, worker_commit = excluded.worker_commit, \
+         server_version = excluded.server_version, server_commit = excluded.server_commit, \
+         grid_version = excluded.grid_version, seed = excluded.seed, policy = excluded.policy, recorded_at = excluded.recorded_at"
+    ))
+    .bind(trial_id)
+    .bind(&p.episode_id)
+    .bind(p.robot_id)
+    .bind(&p.robot)
+    .bind(&p.cell_class)
+    .bind(p.software.kind().as_str())
+    .bind(name)
+    .bind(version)
+    .bind(p.software.fingerprint())
+    .bind(calibration)
+    .bind(&p.worker.version)
+    .bind(&p.worker.commit)
+    .bind(&p.server.version)
+    .bind(&p.server.commit)
+    .bind(i64::from(p.grid_version))
+    .bind(p.seed)
+    .bind(&p.policy)
+    .bind(p.recorded_at)
+    .execute(&mut *tx)
+    .await?;
+    Ok(())
 }
 
 /// A submission whose trials have all ended is finished (or failed, when every trial

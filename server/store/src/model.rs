@@ -633,3 +633,55 @@ pub struct Publication {
     pub stats: String,
     pub changelog: String,
 }
+
+/// A row of `trial_provenance`, as [`portal_protocol::provenance::TrialProvenance`] is stored.
+#[derive(Debug, Clone, sqlx::FromRow)]
+pub(crate) struct ProvenanceRow {
+    pub trial_id: i64,
+    pub episode_id: String,
+    pub robot_id: i64,
+    pub robot_name: String,
+    pub cell_class: String,
+    #[sqlx(try_from = "String")]
+    pub software_kind: portal_protocol::provenance::SoftwareKind,
+    pub software_name: String,
+    pub software_version: String,
+    pub physics_fingerprint: Option<String>,
+    pub calibration: Option<String>,
+    pub worker_version: String,
+    pub worker_commit: String,
+    pub server_version: String,
+    pub server_commit: String,
+    pub grid_version: i64,
+    pub seed: i64,
+    pub policy: String,
+    pub recorded_at: i64,
+}
+
+impl ProvenanceRow {
+    /// The record, with its trial's id.
+    pub fn into_record(self) -> (i64, portal_protocol::provenance::TrialProvenance) {
+        use portal_protocol::build::Build;
+        use portal_protocol::provenance::{CellSoftware, SoftwareKind, TrialProvenance};
+        let (name, version) = (self.software_name, self.software_version);
+        // The CHECK constraints keep the kind's own value present.
+        let software = match self.software_kind {
+            SoftwareKind::Simulator => CellSoftware::Simulator { name, version, fingerprint: self.physics_fingerprint.unwrap_or_default() },
+            SoftwareKind::Driver => CellSoftware::Driver { name, version, calibration: self.calibration.unwrap_or_default() },
+        };
+        let record = TrialProvenance {
+            episode_id: self.episode_id,
+            robot_id: self.robot_id,
+            robot: self.robot_name,
+            cell_class: self.cell_class,
+            software,
+            worker: Build { version: self.worker_version, commit: self.worker_commit },
+            server: Build { version: self.server_version, commit: self.server_commit },
+            grid_version: u32::try_from(self.grid_version).unwrap_or(0),
+            seed: self.seed,
+            policy: self.policy,
+            recorded_at: self.recorded_at,
+        };
+        (self.trial_id, record)
+    }
+}

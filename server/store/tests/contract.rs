@@ -356,11 +356,11 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     let trial = s.trial(leased[0]).await.unwrap().unwrap();
     let lease = trial.lease_id.clone().unwrap();
     assert!(
-        !s.finish_trial(trial.robot_id.unwrap(), trial.id, "not-the-lease", finished(30.0), 3, now).await.unwrap(),
+        !s.finish_trial(trial.robot_id.unwrap(), trial.id, "not-the-lease", finished(30.0), None, 3, now).await.unwrap(),
         "a stale lease is ignored"
     );
-    assert!(s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(30.0), 3, now + 4_000).await.unwrap());
-    assert!(!s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(99.0), 3, now).await.unwrap(), "finished once");
+    assert!(s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(30.0), None, 3, now + 4_000).await.unwrap());
+    assert!(!s.finish_trial(trial.robot_id.unwrap(), trial.id, &lease, finished(99.0), None, 3, now).await.unwrap(), "finished once");
     // The board's waits are timed by how long its trials took on their cells.
     let snapshot = s.queue(&trial.task, &sim, now, 86_400_000).await.unwrap();
     assert_eq!((snapshot.recent_trial_ms.clone(), snapshot.median_trial_ms()), (vec![4_000], Some(4_000)));
@@ -368,7 +368,7 @@ async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     let other = s.trial(leased[1]).await.unwrap().unwrap();
     let intruder = robots.iter().find(|r| Some(r.id) != other.robot_id).unwrap();
     assert!(matches!(
-        s.finish_trial(intruder.id, other.id, other.lease_id.as_deref().unwrap(), finished(99.0), 3, now).await,
+        s.finish_trial(intruder.id, other.id, other.lease_id.as_deref().unwrap(), finished(99.0), None, 3, now).await,
         Err(StoreError::LeaseHeldByAnother { .. })
     ));
     assert_eq!(s.trial(other.id).await.unwrap().unwrap().state, portal_protocol::TrialState::Running, "nothing changed");
@@ -495,7 +495,7 @@ async fn evaluation_a_stopped_trial_is_never_a_success() {
         episode_id: None,
         stop: Some((TrialCause::Collision, "the tool went 12 mm into the table".into())),
     };
-    assert!(s.finish_trial(r.id, t.id, "l", stopped, 3, now).await.unwrap());
+    assert!(s.finish_trial(r.id, t.id, "l", stopped, None, 3, now).await.unwrap());
     let t = s.trial(t.id).await.unwrap().unwrap();
     assert_eq!((t.success, t.reward_g, t.cause()), (Some(false), Some(35.0), Some(TrialCause::Collision)));
     assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished);
@@ -513,13 +513,61 @@ async fn evaluation_an_estopped_trial_is_never_counted_its_late_result_is_ignore
     assert!(!stopped.state.counts() && !stopped.state.is_open());
     assert_eq!(s.submission(sub.id).await.unwrap().unwrap().state, portal_protocol::SubmissionState::Finished, "nothing left to run");
     // The cell's result, on its way when the stop came, changes nothing.
-    assert!(!s.finish_trial(r.id, t.id, "l", finished(30.0), 3, now).await.unwrap());
+    assert!(!s.finish_trial(r.id, t.id, "l", finished(30.0), None, 3, now).await.unwrap());
     assert_eq!(s.trial(t.id).await.unwrap().unwrap().state, TrialState::StoppedByAdmin);
     // Re-queued, it runs again and counts.
     assert_eq!(s.requeue_trial(t.id, AuditActor::CLI).await.unwrap().state, TrialState::Queued);
     let again = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l2", terms(now)).await.unwrap().unwrap();
-    assert!(s.finish_trial(r.id, again.id, "l2", finished(30.0), 3, now).await.unwrap());
+    assert!(s.finish_trial(r.id, again.id, "l2", finished(30.0), None, 3, now).await.unwrap());
     assert_eq!(s.trial(t.id).await.unwrap().unwrap().state, TrialState::Finished);
+}
+
+#[tokio::test]
+async fn evaluation_a_result_is_stored_with_what_produced_it_and_a_rerun_replaces_it() {
+    use portal_protocol::build::Build;
+    use portal_protocol::provenance::{CellSoftware, TrialProvenance};
+    let s = TestDb::open().await;
+    let (_, sub, r) = one_submission(&s, 2, "prov@x.org").await;
+    let now = now_millis();
+    let record = |episode: &str, software: CellSoftware| TrialProvenance {
+        episode_id: episode.into(),
+        robot_id: r.id,
+        robot: r.name.clone(),
+        cell_class: r.cell_class.to_string(),
+        software,
+        worker: Build { version: "0.1.0".into(), commit: "w".repeat(40) },
+        server: Build { version: "0.1.0".into(), commit: "unknown".into() },
+        grid_version: 1,
+        seed: 101,
+        policy: "builtin:expert".into(),
+        recorded_at: now,
+    };
+    let sim = CellSoftware::Simulator { name: "portal-sim".into(), version: "0.1.0".into(), fingerprint: "sha256:aa".into() };
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
+    let first = record("e1", sim.clone());
+    assert!(s.finish_trial(r.id, t.id, "l", finished(30.0), Some(&first), 3, now).await.unwrap());
+    // A robot fault stores none, even if one is given: nothing it recorded counts.
+    let faulted = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l2", terms(now)).await.unwrap().unwrap();
+    let fault = TrialOutcome::RobotFault { error: "camera lost".into() };
+    assert!(s.finish_trial(r.id, faulted.id, "l2", fault, Some(&first), 3, now).await.unwrap());
+    let stored = s.trial_provenance(sub.id).await.unwrap();
+    assert_eq!(stored.len(), 1, "{stored:?}");
+    assert_eq!(stored[&t.id], first);
+    // An admin re-queues the finished trial; run again on another cell's software, its new
+    // record replaces the old one.
+    assert_eq!(s.requeue_trial(t.id, AuditActor::CLI).await.unwrap().state, TrialState::Queued);
+    let mut ran = Vec::new();
+    for lease in ["l3", "l4"] {
+        let leased = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], lease, terms(now)).await.unwrap().unwrap();
+        let driver = record(lease, CellSoftware::Driver { name: "franka".into(), version: "2".into(), calibration: "undeclared".into() });
+        assert!(s.finish_trial(r.id, leased.id, lease, finished(20.0), Some(&driver), 3, now).await.unwrap());
+        ran.push((leased.id, driver));
+    }
+    let stored = s.trial_provenance(sub.id).await.unwrap();
+    assert_eq!(stored.len(), 2);
+    for (id, record) in ran {
+        assert_eq!(stored[&id], record);
+    }
 }
 
 // --- teleop ---
@@ -538,7 +586,7 @@ async fn teleop_a_robot_in_teleop_mode_is_never_leased_and_a_busy_one_cannot_be_
     let busy = s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Teleop, "t").await.unwrap_err();
     assert!(matches!(busy, StoreError::RobotBusy { trial_id } if trial_id == t.id), "{busy:?}");
     assert_eq!(s.robot(r.id).await.unwrap().unwrap().mode, RobotMode::Evaluation);
-    assert!(s.finish_trial(r.id, t.id, "l", finished(30.0), 3, now).await.unwrap());
+    assert!(s.finish_trial(r.id, t.id, "l", finished(30.0), None, 3, now).await.unwrap());
     let r = s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Teleop, "t").await.unwrap();
     assert_eq!(r.mode, RobotMode::Teleop);
     // In teleop mode the queued trial stays queued.
@@ -601,7 +649,7 @@ async fn results_the_board_changes_version_when_a_submission_finishes() {
     let (_, sub, r) = one_submission(&s, 1, "v@x.org").await;
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
-    s.finish_trial(r.id, t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
+    s.finish_trial(r.id, t.id, "l", finished(25.0), None, 3, now + 1).await.unwrap();
     assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before);
     assert_eq!(s.finished_submissions("scooping", &sim, None).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
     assert_eq!(s.trial_results("scooping", &sim, None).await.unwrap().len(), 1);
@@ -627,7 +675,7 @@ async fn results_only_a_finished_public_entry_is_withdrawn_once_and_the_board_ch
     assert!(matches!(&early, StoreError::WrongState { state, .. } if state == "queued"), "{early:?}");
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
-    s.finish_trial(r.id, t.id, "l", finished(25.0), 3, now + 1).await.unwrap();
+    s.finish_trial(r.id, t.id, "l", finished(25.0), None, 3, now + 1).await.unwrap();
     let before = s.leaderboard_version("scooping", &sim).await.unwrap();
     let gone = s.withdraw_submission(sub.id, actor, now + 2).await.unwrap();
     assert_eq!((gone.withdrawn_at, gone.visibility), (Some(now + 2), EntryVisibility::Public));

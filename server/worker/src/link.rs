@@ -343,17 +343,20 @@ fn busy<R>(shared: &Shared<R>) -> bool {
     shared.jobs.load(Ordering::SeqCst) > 0 || !shared.unacked.is_empty()
 }
 
-/// Runs one leased trial: fetch the package, run the policy, upload the recording, report.
-async fn trial_job<R: Robot>(
-    shared: Shared<R>,
+/// A trial as `run_trial` hands it over.
+struct TrialJob {
     trial_id: i64,
     lease_id: String,
     submission_id: i64,
     policy: TrialPolicy,
     conditions: EpisodeConditions,
-    robot_name: String,
-) {
+    grid_version: u32,
+}
+
+/// Runs one leased trial: fetch the package, run the policy, upload the recording, report.
+async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: String) {
     use portal_protocol::worker::TrialReport;
+    let TrialJob { trial_id, lease_id, submission_id, policy, conditions, grid_version } = job;
     let guard = JobGuard::new(&shared.stops, Some(trial_id));
     let stop = guard.stop.clone();
     let _turn = shared.job_lock.clone().lock_owned().await;
@@ -378,6 +381,7 @@ async fn trial_job<R: Robot>(
                     (portal_recording::metadata::TRIAL_ID.into(), trial_id.to_string()),
                     (portal_recording::metadata::SUBMISSION_ID.into(), submission_id.to_string()),
                     (portal_recording::metadata::POLICY.into(), policy_of(&policy)),
+                    (portal_recording::metadata::GRID_VERSION.into(), grid_version.to_string()),
                 ],
             };
             let (halt, policies) = (stop.clone(), shared.policies.clone());
@@ -615,9 +619,10 @@ async fn session<R: Robot>(
             msg = ws.next() => match msg {
                 Some(Ok(Message::Text(t))) => match ServerMessage::decode(&t) {
                     Ok(ServerMessage::RunSelfCheck { request_id }) => spawn_self_check(shared, Some(request_id)),
-                    Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, policy, conditions }) => {
+                    Ok(ServerMessage::RunTrial { trial_id, lease_id, submission_id, policy, conditions, grid_version }) => {
                         shared.jobs.fetch_add(1, Ordering::SeqCst);
-                        tokio::spawn(trial_job(shared.clone(), trial_id, lease_id, submission_id, policy, conditions, robot_name.clone()));
+                        let job = TrialJob { trial_id, lease_id, submission_id, policy, conditions, grid_version };
+                        tokio::spawn(trial_job(shared.clone(), job, robot_name.clone()));
                     }
                     Ok(ServerMessage::ResultAck { trial_id, lease_id }) => {
                         // The last thing keeping the cell busy: say it is free at once.

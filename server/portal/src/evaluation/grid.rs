@@ -8,6 +8,11 @@ use portal_store::NewCondition;
 
 pub const SEEDS: [i64; 3] = [101, 202, 303];
 
+/// The grid's version, recorded with every trial's result: raised with any change to
+/// [`conditions`], so results on two grids are never compared (a unit test pins the grid's
+/// contents to this number).
+pub const VERSION: u32 = 1;
+
 /// The grid, from the task's one split definition (`portal_sim::split`). Lighting is nominal
 /// in every trial.
 pub fn conditions(task: Task) -> Vec<NewCondition> {
@@ -61,6 +66,19 @@ mod tests {
             assert!(grid.iter().filter(|c| c.split == "train").all(|c| !test_locations.contains(&c.location)));
             assert!(grid.iter().any(|c| c.material == "pasta"), "held-out material is evaluated");
             assert_eq!(grid, conditions(task), "deterministic");
+            // Changing the grid without raising VERSION would put results of two grids on one
+            // board: raise VERSION, then pin the new contents here.
+            use sha2::Digest;
+            let mut h = sha2::Sha256::new();
+            for c in &grid {
+                h.update(format!("{}|{}|{}|{}|{}|{}\n", c.position, c.split, c.target, c.material, c.location, c.seed));
+            }
+            let pinned = match (VERSION, task) {
+                (1, Task::Scooping) => "1b7ae6017c7a71e0dead22b90083628a6042104f48cd7f20caca807f1edb1163",
+                (1, Task::Pouring) => "0b57207527d5f01878579bd341a6d9c70c9adfd3176be4fdf3c85d7e99c87db2",
+                (v, _) => panic!("pin grid version {v}'s contents"),
+            };
+            assert_eq!(hex::encode(h.finalize()), pinned, "{task}'s grid changed: raise grid::VERSION");
             // The grid's sides are the split's: train rows are training conditions except for
             // the held-out object and material trials, and no test row is.
             let split = portal_sim::split::of(task);

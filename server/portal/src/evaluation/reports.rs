@@ -5,11 +5,13 @@
 //! seed, and say what the result claims: the reward, success and why the episode stopped (a
 //! collision, a protective stop, the policy's failure). A policy failure needs its recording
 //! too, unless the policy failed loading, before its first step; a robot fault needs none.
-//! Anything else is refused and alerts admins.
+//! Anything else is refused and alerts admins. A believed result is stored with what produced
+//! it, read from the same recording ([`provenance`]).
 
 use std::sync::Arc;
 use std::time::Duration;
 
+use portal_protocol::provenance::TrialProvenance;
 use portal_protocol::worker::TrialCause;
 use portal_recording::metadata as keys;
 use portal_store::{Episode, Robot, Store, StoreError, StoreResult, Trial, TrialOutcome, now_millis};
@@ -40,6 +42,8 @@ pub enum ReportRefused {
     NoFailureRecording,
     #[error("episode {episode:.64} names {what} {recorded:.80}, but the trial's is {expected}")]
     OtherProducer { episode: String, what: &'static str, recorded: String, expected: String },
+    #[error("episode {episode:.64} does not say {what}")]
+    NoProvenance { episode: String, what: &'static str },
 }
 
 /// What must have produced a trial's recording: its submission's policy and cell class.
@@ -157,11 +161,51 @@ pub fn vouch(
     Ok(())
 }
 
-/// Loads what [`vouch`] needs and checks it.
-pub async fn check(store: &dyn Store, robot_id: i64, trial_id: i64, outcome: &TrialOutcome) -> StoreResult<Result<(), ReportRefused>> {
+/// What produced the result [`vouch`] believed, read from its recording `e`: the cell's
+/// software, the worker's build and the grid, with `robot` and this server's build. A
+/// recording that does not say all of it is refused, as is one of another grid.
+pub fn provenance(robot: &Robot, trial: &Trial, e: &Episode, now: i64) -> Result<TrialProvenance, ReportRefused> {
+    let meta = crate::episodes::metadata(e);
+    let missing = |what| ReportRefused::NoProvenance { episode: e.id.clone(), what };
+    let software = meta.cell_software().ok_or_else(|| missing("which simulator or driver moved the cell"))?;
+    let worker = meta.worker_build().ok_or_else(|| missing("which worker build recorded it"))?;
+    let grid_version = meta.grid_version().ok_or_else(|| missing("which grid of trial conditions the trial is from"))?;
+    if grid_version != crate::evaluation::grid::VERSION {
+        return Err(ReportRefused::OtherProducer {
+            episode: e.id.clone(),
+            what: "the grid version",
+            recorded: grid_version.to_string(),
+            expected: crate::evaluation::grid::VERSION.to_string(),
+        });
+    }
+    // `vouch` has matched these with the submission's.
+    let (cell_class, policy) = (meta.cell_class().unwrap_or_default(), meta.policy().unwrap_or_default());
+    Ok(TrialProvenance {
+        episode_id: e.id.clone(),
+        robot_id: robot.id,
+        robot: robot.name.clone(),
+        cell_class,
+        software,
+        worker,
+        server: portal_protocol::build::Build::this(),
+        grid_version,
+        seed: trial.seed,
+        policy,
+        recorded_at: now,
+    })
+}
+
+/// Loads what [`vouch`] needs and checks it; for a result with a recording, what produced it.
+pub async fn check(
+    store: &dyn Store,
+    robot: &Robot,
+    trial_id: i64,
+    outcome: &TrialOutcome,
+) -> StoreResult<Result<Option<TrialProvenance>, ReportRefused>> {
+    let robot_id = robot.id;
     let Some(trial) = store.trial(trial_id).await?.filter(|t| t.robot_id == Some(robot_id)) else {
         // A stale or foreign lease: the store decides (ignored, or refused as another's).
-        return Ok(Ok(()));
+        return Ok(Ok(None));
     };
     let id = match outcome {
         TrialOutcome::Finished { episode_id: Some(id), .. } | TrialOutcome::PolicyFailed { episode_id: Some(id), .. } => Some(id),
@@ -171,8 +215,15 @@ pub async fn check(store: &dyn Store, robot_id: i64, trial_id: i64, outcome: &Tr
         Some(id) => store.episode(id).await?,
         None => None,
     };
-    let Some(sub) = store.submission(trial.submission_id).await? else { return Ok(Ok(())) };
-    Ok(vouch(robot_id, &trial, &Producer::of(&sub), episode.as_ref(), outcome))
+    let Some(sub) = store.submission(trial.submission_id).await? else { return Ok(Ok(None)) };
+    if let Err(refused) = vouch(robot_id, &trial, &Producer::of(&sub), episode.as_ref(), outcome) {
+        return Ok(Err(refused));
+    }
+    // Only a robot fault and a policy that failed loading have no recording to read.
+    Ok(match &episode {
+        Some(e) if !matches!(outcome, TrialOutcome::RobotFault { .. }) => provenance(robot, &trial, e, now_millis()).map(Some),
+        _ => Ok(None),
+    })
 }
 
 /// How long a result is kept and retried while the database is away. Past the lease, the
@@ -237,15 +288,18 @@ impl Reports {
     }
 
     async fn try_accept(&self, robot: &Robot, trial_id: i64, lease_id: &str, outcome: TrialOutcome) -> StoreResult<()> {
-        if let Err(refused) = check(self.store.as_ref(), robot.id, trial_id, &outcome).await? {
-            self.refuse(robot, trial_id, &refused.to_string()).await;
-            return Ok(());
-        }
+        let provenance = match check(self.store.as_ref(), robot, trial_id, &outcome).await? {
+            Ok(provenance) => provenance,
+            Err(refused) => {
+                self.refuse(robot, trial_id, &refused.to_string()).await;
+                return Ok(());
+            }
+        };
         let fault = match &outcome {
             TrialOutcome::RobotFault { error } => Some(error.clone()),
             _ => None,
         };
-        match self.store.finish_trial(robot.id, trial_id, lease_id, outcome, self.max_attempts, now_millis()).await {
+        match self.store.finish_trial(robot.id, trial_id, lease_id, outcome, provenance.as_ref(), self.max_attempts, now_millis()).await {
             Ok(true) => {
                 tracing::info!(robot_id = robot.id, trial = trial_id, "trial result recorded");
                 // The cell's fault count: its history's `robot_fault` entries.

@@ -103,7 +103,7 @@ impl Dispatcher {
                     dispatched += 1;
                 } else {
                     let outcome = TrialOutcome::RobotFault { error: "the robot's connection went away before dispatch".into() };
-                    if let Err(e) = self.store.finish_trial(robot_id, trial.id, lease_id, outcome, max_attempts, now).await {
+                    if let Err(e) = self.store.finish_trial(robot_id, trial.id, lease_id, outcome, None, max_attempts, now).await {
                         tracing::warn!(trial = trial.id, error = %e, "giving back an undelivered lease failed; it will expire and re-queue the trial");
                     }
                 }
@@ -124,6 +124,7 @@ fn run_trial(trial: &Trial, lease_id: &str, sub: &Submission) -> ServerMessage {
             None => TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() },
         },
         conditions: conditions_of(trial),
+        grid_version: super::grid::VERSION,
     }
 }
 

@@ -51,6 +51,10 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&U
         crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
     let mut status = submission_status(sub, trials, queue_position, estimated_start, results, breakdown, viewer);
     status.queue_note = queue_note;
+    let mut provenance = store.trial_provenance(sub.id).await?;
+    for t in &mut status.trials {
+        t.provenance = provenance.remove(&t.id);
+    }
     Ok(status)
 }
 
@@ -113,6 +117,7 @@ fn submission_status(
                     attempts: t.attempts,
                     video_url: watchable.then(|| format!("/api/v1/trials/{}/video", t.id)),
                     video: t.video.as_deref().filter(|_| watchable).and_then(|v| serde_json::from_str(v).ok()),
+                    provenance: None,
                 }
             })
             .collect(),
