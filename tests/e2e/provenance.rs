@@ -20,6 +20,31 @@ with open(sys.argv[1], "rb") as f:
 print(json.dumps(records[0].metadata))
 "#;
 
+/// Counts, independently of the portal, what a recording cost its cell: joint states, the
+/// time between consecutive ones where a joint moved over 1e-3 rad (gaps over 1 s excluded),
+/// and gripper closes (above 0.6 after being below 0.4).
+const WEAR: &str = r#"
+import json, sys
+from mcap.reader import make_reader
+steps, motion_ns, cycles, last, was_open = 0, 0, 0, None, False
+with open(sys.argv[1], "rb") as f:
+    for schema, channel, message in make_reader(f).iter_messages(topics=[sys.argv[2]]):
+        s = json.loads(message.data)
+        q = s["position"]
+        steps += 1
+        if last is not None:
+            dt = message.log_time - last[0]
+            if dt <= 1_000_000_000 and any(abs(a - b) > 1e-3 for a, b in zip(q, last[1])):
+                motion_ns += dt
+        last = (message.log_time, q)
+        g = s.get("gripper") or 0.0
+        if g < 0.4:
+            was_open = True
+        elif g > 0.6 and was_open:
+            was_open, cycles = False, cycles + 1
+print(json.dumps({"steps": steps, "motion_ms": motion_ns // 1_000_000, "gripper_cycles": cycles}))
+"#;
+
 #[tokio::test]
 async fn a_trials_provenance_is_the_same_in_its_recording_the_database_and_the_api() {
     let t = TestServer::start_with(|c| c.sim_cells = 2).await;
@@ -103,5 +128,30 @@ async fn a_trials_provenance_is_the_same_in_its_recording_the_database_and_the_a
     for (k, v) in &expected {
         assert_eq!(theirs[*k].as_str(), Some(v.as_str()), "{k} as the mcap reader reads it: {theirs}");
     }
+
+    // The wear the portal counted on ingest is what the recording shows ...
+    let topic = portal_recording::Topic::JointStates.to_string();
+    let out = std::process::Command::new(&python).arg("-c").arg(WEAR).arg(&path).arg(&topic).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let counted: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (counted["steps"].as_i64(), counted["motion_ms"].as_i64(), counted["gripper_cycles"].as_i64()),
+        (Some(stored.steps), Some(stored.motion_ms), Some(stored.gripper_cycles)),
+        "the mcap reader's count"
+    );
+    assert!(stored.motion_ms > 0, "the expert moved the arm");
+    // ... and the robot's totals, on its page and in /metrics, include it.
+    let wear = t.store().robot_wear().await.unwrap().into_iter().find(|w| w.robot_id == robot.id).unwrap();
+    assert!(wear.trials >= 1 && wear.control_steps >= stored.steps && wear.motion_ms >= stored.motion_ms, "{wear:?}");
+    let (code, page) = t.session_for(&admin).await.get_text(&format!("/admin/robots/{}", robot.id)).await;
+    assert_eq!(code, reqwest::StatusCode::OK);
+    let shown = &page[page.find(r#"id="robot-wear""#).expect("the wear list")..];
+    assert!(shown.contains(&format!("<dd data-wear=\"0\">{}</dd>", wear.trials)), "{shown:.400}");
+    assert!(shown.contains(&format!("<dd data-wear=\"2\">{}</dd>", wear.control_steps)), "{shown:.400}");
+    let metrics = reqwest::get(t.url("/metrics")).await.unwrap().text().await.unwrap();
+    let series = format!(r#"portal_robot_trials{{robot="{}",cell_class="panda-sim"}} "#, robot.name);
+    let line = metrics.lines().find(|l| l.starts_with(&series)).unwrap_or_else(|| panic!("{series} in {metrics}"));
+    assert!(line[series.len()..].parse::<i64>().unwrap() >= 1, "{line}");
+    assert!(metrics.contains(&format!(r#"portal_robot_motion_seconds{{robot="{}",cell_class="panda-sim"}}"#, robot.name)));
     t.stop().await;
 }

@@ -270,6 +270,8 @@ pub struct AdminRobotPage {
     pub layout: Layout,
     pub robot: RobotRow,
     pub last_self_check: String,
+    /// Wear and use so far: (what, how much).
+    pub wear: Vec<(&'static str, String)>,
     pub events: Vec<EventRow>,
     pub episodes: Vec<EpisodeRow>,
     /// The newest episodes, and the next page of older ones.

@@ -131,6 +131,8 @@ async fn main() {
                 video: None,
                 operator_id: None,
                 notes: String::new(),
+                motion_ms: 0,
+                gripper_cycles: 0,
             };
             state.store.insert_episode(new).await.unwrap();
             keys.push(key);

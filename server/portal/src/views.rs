@@ -589,3 +589,15 @@ fn split_cell_rate(s: &portal_protocol::api::Stats) -> String {
         None => missing(),
     }
 }
+
+/// A robot's wear and use as the robot page lists it.
+pub fn wear_rows(w: &portal_store::RobotWear) -> Vec<(&'static str, String)> {
+    let motion_s = w.motion_ms / 1000;
+    vec![
+        ("Trials", w.trials.to_string()),
+        ("Episodes", w.episodes.to_string()),
+        ("Control steps", w.control_steps.to_string()),
+        ("In motion", format!("{} h {:02} min {:02} s", motion_s / 3600, motion_s / 60 % 60, motion_s % 60)),
+        ("Gripper cycles", w.gripper_cycles.to_string()),
+    ]
+}

@@ -37,7 +37,8 @@ pub(crate) use robot_columns;
 macro_rules! episode_columns {
     () => {
         "id, robot_id, task, source, actor, target, material, location, seed, reward_g, success, \
-         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes"
+         duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes, \
+         motion_ms, gripper_cycles"
     };
 }
 pub(crate) use episode_columns;

@@ -46,8 +46,9 @@ impl EpisodeStore for SqlStore {
         let episode: Episode = sql(concat!(
             "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, \
              seed, reward_g, success, duration_ms, steps, frames, bytes, sha256, blob_key, \
-             qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25) \
+             qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes, motion_ms, gripper_cycles) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25, \
+             $26, $27) \
              RETURNING ",
             crate::columns::episode_columns!()
         ))
@@ -76,6 +77,8 @@ impl EpisodeStore for SqlStore {
         .bind(&new.video)
         .bind(new.operator_id)
         .bind(&new.notes)
+        .bind(new.motion_ms)
+        .bind(new.gripper_cycles)
         .fetch_one(&mut tx)
         .await?;
         let detail =

@@ -227,6 +227,9 @@ pub struct NewEpisode {
     /// The operator who drove a teleoperated episode (from its console session).
     pub operator_id: Option<i64>,
     pub notes: String,
+    /// Wear it cost the cell, counted from the recording: time in motion and gripper cycles.
+    pub motion_ms: i64,
+    pub gripper_cycles: i64,
 }
 
 /// One catalogued episode recording: its fields read through to the [`NewEpisode`] it was
@@ -684,4 +687,17 @@ impl ProvenanceRow {
         };
         (self.trial_id, record)
     }
+}
+
+/// What a robot has done so far (TriFinger's cluster logs count the same): trial results
+/// recorded on it, the episodes it recorded, their control steps, the time its arm was in
+/// motion and its gripper cycles, all summed from its recordings.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, sqlx::FromRow)]
+pub struct RobotWear {
+    pub robot_id: i64,
+    pub trials: i64,
+    pub episodes: i64,
+    pub control_steps: i64,
+    pub motion_ms: i64,
+    pub gripper_cycles: i64,
 }

@@ -4,7 +4,7 @@ use async_trait::async_trait;
 
 use crate::accounts::audit_insert;
 use crate::db::{Exec, sql};
-use crate::{AuditActor, Hold, NewRobot, Robot, RobotEvent, SqlStore, StoreError, StoreResult};
+use crate::{AuditActor, Hold, NewRobot, Robot, RobotEvent, RobotWear, SqlStore, StoreError, StoreResult};
 
 /// Robot cells: registration, tokens, live connections, holds, self-checks and history.
 #[async_trait]
@@ -37,6 +37,8 @@ pub trait RobotStore: Send + Sync {
     async fn recent_robot_events(&self, kinds: &[&str], since: i64, limit: i64) -> StoreResult<Vec<RobotEvent>>;
     /// Each robot's latest self-check (passed or failed), if it ever had one.
     async fn last_self_checks(&self) -> StoreResult<Vec<RobotEvent>>;
+    /// Each robot's wear and use so far (every robot, including unused ones), by robot id.
+    async fn robot_wear(&self) -> StoreResult<Vec<RobotWear>>;
 }
 
 #[async_trait]
@@ -201,6 +203,19 @@ impl RobotStore for SqlStore {
 
     async fn record_robot_event(&self, id: i64, kind: &str, detail: &str) -> StoreResult<()> {
         event_insert(&mut &self.db, id, kind, detail, crate::now_millis()).await
+    }
+
+    async fn robot_wear(&self) -> StoreResult<Vec<RobotWear>> {
+        // PostgreSQL sums BIGINTs as NUMERIC: cast back.
+        Ok(sql("SELECT r.id AS robot_id, \
+               (SELECT COUNT(*) FROM trial_provenance p WHERE p.robot_id = r.id) AS trials, \
+               COUNT(e.id) AS episodes, \
+               CAST(COALESCE(SUM(e.steps), 0) AS BIGINT) AS control_steps, \
+               CAST(COALESCE(SUM(e.motion_ms), 0) AS BIGINT) AS motion_ms, \
+               CAST(COALESCE(SUM(e.gripper_cycles), 0) AS BIGINT) AS gripper_cycles \
+             FROM robots r LEFT JOIN episodes e ON e.robot_id = r.id GROUP BY r.id ORDER BY r.id")
+        .fetch_all(&self.db)
+        .await?)
     }
 
     async fn robot_events(&self, id: i64, limit: i64) -> StoreResult<Vec<RobotEvent>> {

@@ -143,6 +143,8 @@ pub fn episode(id: &str, task: &str) -> crate::Episode {
             video: None,
             operator_id: None,
             notes: String::new(),
+            motion_ms: 0,
+            gripper_cycles: 0,
         },
         created_at: 0,
     }

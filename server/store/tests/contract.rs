@@ -77,6 +77,8 @@ fn new_episode(id: &str, robot_id: i64, sha256: &str) -> NewEpisode {
         video: None,
         operator_id: None,
         notes: String::new(),
+        motion_ms: 0,
+        gripper_cycles: 0,
     }
 }
 
@@ -281,6 +283,25 @@ async fn episodes_a_repeated_upload_changes_nothing_and_another_digest_conflicts
     let listed = s.episodes(EpisodeFilter { robot_id: Some(r.id), limit: 10, ..Default::default() }).await.unwrap();
     assert_eq!(listed.len(), 1);
     assert_eq!(s.robot_events(r.id, 10).await.unwrap().iter().filter(|e| e.kind == "episode_recorded").count(), 1);
+}
+
+#[tokio::test]
+async fn robots_wear_sums_each_robots_recordings_and_results() {
+    let s = TestDb::open().await;
+    let worn = s.create_robot(new_robot("worn", "t1"), AuditActor::CLI).await.unwrap();
+    let idle = s.create_robot(new_robot("idle", "t2"), AuditActor::CLI).await.unwrap();
+    for (id, motion_ms, gripper_cycles) in [("w-1", 4_000, 3), ("w-2", 6_500, 0)] {
+        s.insert_episode(NewEpisode { motion_ms, gripper_cycles, ..new_episode(id, worn.id, id) }).await.unwrap();
+    }
+    // A repeated upload counts once.
+    s.insert_episode(NewEpisode { motion_ms: 4_000, gripper_cycles: 3, ..new_episode("w-1", worn.id, "w-1") }).await.unwrap();
+    let wear = s.robot_wear().await.unwrap();
+    let of = |id| wear.iter().find(|w| w.robot_id == id).cloned().unwrap();
+    assert_eq!(
+        of(worn.id),
+        RobotWear { robot_id: worn.id, trials: 0, episodes: 2, control_steps: 660, motion_ms: 10_500, gripper_cycles: 3 }
+    );
+    assert_eq!(of(idle.id), RobotWear { robot_id: idle.id, ..Default::default() });
 }
 
 // --- evaluation ---

@@ -11,6 +11,7 @@ pub mod commissioned;
 pub mod demo;
 pub mod inspect;
 pub mod qa;
+pub mod wear;
 
 use axum::body::Body;
 use portal_protocol::api::EpisodeReceipt;
@@ -262,5 +263,7 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         video: None,
         operator_id: None,
         notes: String::new(),
+        motion_ms: ins.wear.motion_ms(),
+        gripper_cycles: ins.wear.gripper_cycles as i64,
     })
 }
