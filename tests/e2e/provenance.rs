@@ -155,3 +155,110 @@ async fn a_trials_provenance_is_the_same_in_its_recording_the_database_and_the_a
     assert!(metrics.contains(&format!(r#"portal_robot_motion_seconds{{robot="{}",cell_class="panda-sim"}}"#, robot.name)));
     t.stop().await;
 }
+
+/// Runs every trial `cell` is leased until `n` are done, each with a reward by position.
+async fn run_trials(cell: &mut crate::scheduling::FakeCell, n: usize) {
+    for _ in 0..n {
+        let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        let reward = 10.0 + (leased.conditions.seed % 7) as f32;
+        cell.finish(&leased, reward).await;
+    }
+}
+
+async fn leaderboard(t: &TestServer, query: &str) -> portal_protocol::api::Leaderboard {
+    let res = reqwest::get(t.url(&format!("/api/v1/leaderboard/scooping{query}"))).await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::OK, "{query}");
+    res.json().await.unwrap()
+}
+
+#[tokio::test]
+async fn new_physics_starts_a_new_board_and_the_old_one_is_archived_unchanged() {
+    use crate::scheduling::{FakeCell, quick, status, submit};
+    use portal_protocol::provenance::CellSoftware;
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("physics@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let physics = |c: char| format!("sha256:{}", c.to_string().repeat(64));
+    let sim =
+        |c: char| CellSoftware::Simulator { name: "fake-sim".into(), version: format!("0.{}", c as u8 - b'a'), fingerprint: physics(c) };
+    let (_, a_token) = t.register_robot("cell-a", &["scooping"]).await;
+    let (_, b_token) = t.register_robot("cell-b", &["scooping"]).await;
+
+    // Two entries under physics A.
+    let (first, second) = (submit(&t, &token, "first").await, submit(&t, &token, "second").await);
+    let mut a = FakeCell::connect(&t.base, &a_token, "scooping").await;
+    a.software = sim('a');
+    run_trials(&mut a, 72).await;
+    drop(a);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let before = loop {
+        let board = leaderboard(&t, "").await;
+        if board.rows.len() == 2 {
+            break board;
+        }
+        assert!(Instant::now() < deadline, "both entries on the board: {board:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let shown = before.physics.clone().expect("a simulated board names its physics");
+    assert_eq!((shown.fingerprint, shown.simulator.as_deref(), shown.current), (Some(physics('a')), Some("fake-sim 0.0"), true));
+    assert_eq!(t.store().submission(first).await.unwrap().unwrap().physics, Some(physics('a')));
+
+    // A cell with other physics records its first result: the board is now B's and empty.
+    let third = submit(&t, &token, "third").await;
+    let mut b = FakeCell::connect(&t.base, &b_token, "scooping").await;
+    b.software = sim('b');
+    run_trials(&mut b, 1).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let empty = loop {
+        let board = leaderboard(&t, "").await;
+        if board.physics.as_ref().and_then(|p| p.fingerprint.clone()) == Some(physics('b')) {
+            break board;
+        }
+        assert!(Instant::now() < deadline, "the board follows the newest result's physics: {board:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert!(empty.rows.is_empty(), "a new physics starts an empty board: {:?}", empty.rows);
+    let listed: Vec<(Option<String>, i64, bool)> =
+        empty.physics_boards.iter().map(|p| (p.fingerprint.clone(), p.entries, p.current)).collect();
+    assert_eq!(listed, [(Some(physics('b')), 0, true), (Some(physics('a')), 2, false)]);
+    // The archived board is what it was, at its own link.
+    let archived_url = empty.physics_boards[1].leaderboard_url.clone();
+    assert_eq!(archived_url, format!("/api/v1/leaderboard/scooping?physics={}", physics('a')));
+    let archived: portal_protocol::api::Leaderboard = reqwest::get(t.url(&archived_url)).await.unwrap().json().await.unwrap();
+    assert_eq!(archived.rows, before.rows, "archived unchanged");
+    assert!(!archived.physics.unwrap().current);
+    let page = reqwest::get(t.url(&format!("/leaderboard/scooping?physics={}", physics('a')))).await.unwrap().text().await.unwrap();
+    assert!(page.contains("Archived board.") && page.contains("fake-sim 0.0"), "the page says so");
+    let page = reqwest::get(t.url("/leaderboard/scooping")).await.unwrap().text().await.unwrap();
+    assert!(page.contains(&format!("Simulator: fake-sim 0.1 · physics {}", physics('b'))), "the live page names its simulator");
+    assert_eq!(reqwest::get(t.url("/api/v1/leaderboard/scooping?physics=sha256:nope")).await.unwrap().status(), 404);
+
+    // The third finishes under B: alone on B's board; A's unchanged; the two are not compared.
+    run_trials(&mut b, 35).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while status(&t, &token, third).await.state != "finished" {
+        assert!(Instant::now() < deadline, "the third entry finishes");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Boards are re-checked at most once a second.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let after = leaderboard(&t, "").await;
+        if !after.rows.is_empty() {
+            assert_eq!(after.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(), [third]);
+            break;
+        }
+        assert!(Instant::now() < deadline, "the third entry on B's board");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(t.store().submission(third).await.unwrap().unwrap().physics, Some(physics('b')));
+    let archived: portal_protocol::api::Leaderboard = reqwest::get(t.url(&archived_url)).await.unwrap().json().await.unwrap();
+    assert_eq!(archived.rows, before.rows, "still unchanged");
+    let res = reqwest::get(t.url(&format!("/api/v1/compare?a={first}&b={third}"))).await.unwrap();
+    let (code, _, message) = json_error(res).await;
+    assert_eq!(code, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "entries of two physics are not compared");
+    assert!(message.contains(&format!("under physics {}", physics('a'))), "{message}");
+    let res = reqwest::get(t.url(&format!("/api/v1/compare?a={first}&b={second}"))).await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::OK, "entries of one physics are");
+    t.stop().await;
+}

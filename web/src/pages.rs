@@ -784,10 +784,27 @@ pub struct SortLink {
     pub aria: &'static str,
 }
 
+/// A physics board of a simulated class, as the leaderboard names and links it.
+#[derive(Debug, Clone)]
+pub struct PhysicsView {
+    /// e.g. "portal-sim 0.1.0 · physics sha256:…".
+    pub label: String,
+    pub href: String,
+    /// The board's live physics.
+    pub current: bool,
+    pub entries: i64,
+}
+
 #[derive(Template, WebTemplate)]
 #[template(path = "leaderboard.html")]
 pub struct LeaderboardPage {
     pub layout: Layout,
+    /// The physics of the entries shown (simulated classes).
+    pub physics: Option<PhysicsView>,
+    /// Showing an archived physics, not the current one.
+    pub archived: bool,
+    /// Every physics board of this task and class.
+    pub physics_boards: Vec<PhysicsView>,
     pub task: String,
     pub cell_class: String,
     /// e.g. "simulated panda".

@@ -437,6 +437,30 @@ pub struct Leaderboard {
     /// Entries their owners withdrew (admins only; rank 0, not ranked).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub withdrawn: Vec<LeaderboardRow>,
+    /// On a simulated class, the physics whose entries these are (the board's current one
+    /// unless `?physics=` asked for an archived one); `null` on a real class.
+    #[serde(default)]
+    pub physics: Option<PhysicsInfo>,
+    /// Every physics of a simulated board with finished entries, and the current one, newest
+    /// first; each links its own board.
+    #[serde(default)]
+    pub physics_boards: Vec<PhysicsInfo>,
+}
+
+/// One physics of a simulated board (`docs/leaderboard.md`, Boards and physics).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PhysicsInfo {
+    /// `sha256:…`; `mixed` for entries whose trials ran under several; `null` for entries
+    /// finished before physics was recorded.
+    pub fingerprint: Option<String>,
+    /// The simulator that has it, e.g. `portal-sim 0.1.0`.
+    pub simulator: Option<String>,
+    /// The physics the board's newest result ran under: its board is the live one, the
+    /// others are archived.
+    pub current: bool,
+    /// Finished entries of this physics.
+    pub entries: i64,
+    pub leaderboard_url: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -860,12 +860,17 @@ pub(crate) async fn settle_submission(conn: &mut Tx, submission_id: i64, now: i6
     .await?;
     if open == 0 {
         let state = if faulted == total { "failed" } else { "finished" };
-        sql("UPDATE submissions SET state = $1, finished_at = $2 WHERE id = $3 AND state IN ('queued', 'running')")
-            .bind(state)
-            .bind(now)
-            .bind(submission_id)
-            .execute(&mut *conn)
-            .await?;
+        // Its board is the physics its counted trials ran under (`docs/leaderboard.md`).
+        sql("UPDATE submissions SET state = $1, finished_at = $2, physics = (\
+               SELECT CASE WHEN COUNT(DISTINCT p.physics_fingerprint) > 1 THEN 'mixed' ELSE MIN(p.physics_fingerprint) END \
+               FROM trial_provenance p JOIN trials t ON t.id = p.trial_id \
+               WHERE t.submission_id = $3 AND t.state IN ('finished', 'failed')) \
+             WHERE id = $3 AND state IN ('queued', 'running')")
+        .bind(state)
+        .bind(now)
+        .bind(submission_id)
+        .execute(&mut *conn)
+        .await?;
     }
     Ok(())
 }

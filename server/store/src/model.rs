@@ -419,6 +419,9 @@ pub struct Submission {
     pub visibility: EntryVisibility,
     /// When its owner took the public entry off the board (kept for audit).
     pub withdrawn_at: Option<i64>,
+    /// The physics fingerprint its counted trials ran under, set when it finishes: `mixed`
+    /// when they ran under several, `None` on real cells (and before results recorded it).
+    pub physics: Option<String>,
 }
 
 impl Submission {
@@ -700,4 +703,44 @@ pub struct RobotWear {
     pub control_steps: i64,
     pub motion_ms: i64,
     pub gripper_cycles: i64,
+}
+
+/// Which finished entries of a board: all of them (a real cell class), those whose trials ran
+/// under one physics fingerprint (or `mixed`), or those finished before physics was recorded.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize)]
+pub enum BoardPhysics {
+    Any,
+    Unrecorded,
+    Of(String),
+}
+
+impl BoardPhysics {
+    /// The filter's two query parameters: a mode (0 any, 1 unrecorded, 2 one value) and the value.
+    pub(crate) fn params(&self) -> (i64, Option<String>) {
+        match self {
+            BoardPhysics::Any => (0, None),
+            BoardPhysics::Unrecorded => (1, None),
+            BoardPhysics::Of(p) => (2, Some(p.clone())),
+        }
+    }
+}
+
+/// The physics a simulated board has seen: the one its newest trial result ran under, and
+/// its finished entries by physics.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct PhysicsBoards {
+    /// The physics fingerprint of the board's newest recorded trial result, with its simulator.
+    pub current: Option<(String, String)>,
+    /// Finished entries by physics (`None`: from before physics was recorded), newest first.
+    pub boards: Vec<PhysicsBoard>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, sqlx::FromRow)]
+pub struct PhysicsBoard {
+    pub physics: Option<String>,
+    pub entries: i64,
+    pub last_finished_at: i64,
+    /// `portal-sim 0.1.0`, from a trial recorded under it.
+    #[sqlx(default)]
+    pub simulator: Option<String>,
 }

@@ -4,18 +4,40 @@
 use async_trait::async_trait;
 
 use crate::db::sql;
-use crate::{CellClass, Episode, SqlStore, StoreResult, Submission, TrialResult, ValidationSet};
+use crate::{BoardPhysics, CellClass, Episode, PhysicsBoard, PhysicsBoards, SqlStore, StoreResult, Submission, TrialResult, ValidationSet};
+
+/// The [`BoardPhysics`] condition on `$col`, with its mode and value in parameters `$mode`
+/// and `$value` ([`BoardPhysics::params`]).
+macro_rules! physics_filter {
+    ($col:literal, $mode:literal, $value:literal) => {
+        concat!("(", $mode, " = 0 OR (", $mode, " = 1 AND ", $col, " IS NULL) OR (", $mode, " = 2 AND ", $col, " = ", $value, "))")
+    };
+}
 
 /// Results: what leaderboards are built from, and the offline metric with its validation sets.
 #[async_trait]
 pub trait ResultStore: Send + Sync {
-    /// The board's finished submissions, oldest first: the leaderboard's entries; with
-    /// `since` (epoch ms), only those finished then or later (a board's update).
-    async fn finished_submissions(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<Submission>>;
+    /// The board's finished submissions of `physics`, oldest first: the leaderboard's entries;
+    /// with `since` (epoch ms), only those finished then or later (a board's update).
+    async fn finished_submissions(
+        &self,
+        task: &str,
+        cell_class: &CellClass,
+        physics: &BoardPhysics,
+        since: Option<i64>,
+    ) -> StoreResult<Vec<Submission>>;
     /// Every trial of those submissions, by submission and grid position.
-    async fn trial_results(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<TrialResult>>;
+    async fn trial_results(
+        &self,
+        task: &str,
+        cell_class: &CellClass,
+        physics: &BoardPhysics,
+        since: Option<i64>,
+    ) -> StoreResult<Vec<TrialResult>>;
     /// Changes whenever the board does: (finished submissions, latest finish, withdrawn ones).
-    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64, i64)>;
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass, physics: &BoardPhysics) -> StoreResult<(i64, i64, i64)>;
+    /// The physics of the board's newest trial result and its finished entries by physics.
+    async fn physics_boards(&self, task: &str, cell_class: &CellClass) -> StoreResult<PhysicsBoards>;
     /// Records the offline action error of a submission's policy (TOTO §6.4) and the label of
     /// the validation set it was measured on (`None`: it could not be measured on that set).
     async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> StoreResult<()>;
@@ -32,40 +54,97 @@ pub trait ResultStore: Send + Sync {
 
 #[async_trait]
 impl ResultStore for SqlStore {
-    async fn finished_submissions(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<Submission>> {
+    async fn finished_submissions(
+        &self,
+        task: &str,
+        cell_class: &CellClass,
+        physics: &BoardPhysics,
+        since: Option<i64>,
+    ) -> StoreResult<Vec<Submission>> {
+        let (mode, value) = physics.params();
         Ok(sql(concat!(
             "SELECT ",
             crate::columns::submission_columns!(),
             " FROM submissions \
-             WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND ($3 IS NULL OR finished_at >= $3) \
-             ORDER BY finished_at, id"
+             WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND ($3 IS NULL OR finished_at >= $3) AND ",
+            physics_filter!("physics", "$4", "$5"),
+            " ORDER BY finished_at, id"
         ))
         .bind(task)
         .bind(cell_class.as_str())
         .bind(since)
+        .bind(mode)
+        .bind(value)
         .fetch_all(&self.db)
         .await?)
     }
 
-    async fn trial_results(&self, task: &str, cell_class: &CellClass, since: Option<i64>) -> StoreResult<Vec<TrialResult>> {
-        Ok(sql("SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
+    async fn trial_results(
+        &self,
+        task: &str,
+        cell_class: &CellClass,
+        physics: &BoardPhysics,
+        since: Option<i64>,
+    ) -> StoreResult<Vec<TrialResult>> {
+        let (mode, value) = physics.params();
+        Ok(sql(concat!(
+            "SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
              FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
-             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND ($3 IS NULL OR s.finished_at >= $3) \
-             ORDER BY t.submission_id, t.position")
+             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND ($3 IS NULL OR s.finished_at >= $3) AND ",
+            physics_filter!("s.physics", "$4", "$5"),
+            " ORDER BY t.submission_id, t.position"
+        ))
         .bind(task)
         .bind(cell_class.as_str())
         .bind(since)
+        .bind(mode)
+        .bind(value)
         .fetch_all(&self.db)
         .await?)
     }
 
-    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass) -> StoreResult<(i64, i64, i64)> {
-        Ok(sql("SELECT COUNT(*), COALESCE(MAX(finished_at), 0), COUNT(withdrawn_at) \
-             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished'")
+    async fn leaderboard_version(&self, task: &str, cell_class: &CellClass, physics: &BoardPhysics) -> StoreResult<(i64, i64, i64)> {
+        let (mode, value) = physics.params();
+        Ok(sql(concat!(
+            "SELECT COUNT(*), COALESCE(MAX(finished_at), 0), COUNT(withdrawn_at) \
+             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND ",
+            physics_filter!("physics", "$3", "$4")
+        ))
         .bind(task)
         .bind(cell_class.as_str())
+        .bind(mode)
+        .bind(value)
         .fetch_one(&self.db)
         .await?)
+    }
+
+    async fn physics_boards(&self, task: &str, cell_class: &CellClass) -> StoreResult<PhysicsBoards> {
+        // The newest result first: recorded_at is indexed, and a board's newest is near the end.
+        let current: Option<(String, String, String)> = sql("SELECT p.physics_fingerprint, p.software_name, p.software_version \
+             FROM trial_provenance p JOIN trials t ON t.id = p.trial_id JOIN submissions s ON s.id = t.submission_id \
+             WHERE s.task = $1 AND s.cell_class = $2 AND p.physics_fingerprint IS NOT NULL \
+             ORDER BY p.recorded_at DESC, p.trial_id DESC LIMIT 1")
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_optional(&self.db)
+        .await?;
+        let mut boards: Vec<PhysicsBoard> = sql("SELECT physics, COUNT(*) AS entries, MAX(finished_at) AS last_finished_at \
+             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished' \
+             GROUP BY physics ORDER BY MAX(finished_at) DESC")
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_all(&self.db)
+        .await?;
+        for b in &mut boards {
+            let Some(physics) = &b.physics else { continue };
+            let sim: Option<(String, String)> =
+                sql("SELECT software_name, software_version FROM trial_provenance WHERE physics_fingerprint = $1 LIMIT 1")
+                    .bind(physics)
+                    .fetch_optional(&self.db)
+                    .await?;
+            b.simulator = sim.map(|(name, version)| format!("{name} {version}"));
+        }
+        Ok(PhysicsBoards { current: current.map(|(p, name, version)| (p, format!("{name} {version}"))), boards })
     }
 
     async fn set_offline_metric(&self, id: i64, set: &str, mse: Option<f64>, episodes: i64, queries: i64) -> StoreResult<()> {

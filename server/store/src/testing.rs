@@ -90,6 +90,7 @@ pub fn submission(id: i64, task: &str) -> crate::Submission {
         offline_set: None,
         visibility: portal_protocol::EntryVisibility::Public,
         withdrawn_at: None,
+        physics: None,
     }
 }
 

@@ -666,24 +666,27 @@ async fn teleop_one_console_holds_the_lock_until_it_ends_expires_or_is_taken_ove
 async fn results_the_board_changes_version_when_a_submission_finishes() {
     let s = TestDb::open().await;
     let sim = CellClass::sim_default();
-    let before = s.leaderboard_version("scooping", &sim).await.unwrap();
+    let before = s.leaderboard_version("scooping", &sim, &BoardPhysics::Any).await.unwrap();
     let (_, sub, r) = one_submission(&s, 1, "v@x.org").await;
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     s.finish_trial(r.id, t.id, "l", finished(25.0), None, 3, now + 1).await.unwrap();
-    assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before);
-    assert_eq!(s.finished_submissions("scooping", &sim, None).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(), [sub.id]);
-    assert_eq!(s.trial_results("scooping", &sim, None).await.unwrap().len(), 1);
+    assert_ne!(s.leaderboard_version("scooping", &sim, &BoardPhysics::Any).await.unwrap(), before);
+    assert_eq!(
+        s.finished_submissions("scooping", &sim, &BoardPhysics::Any, None).await.unwrap().iter().map(|s| s.id).collect::<Vec<_>>(),
+        [sub.id]
+    );
+    assert_eq!(s.trial_results("scooping", &sim, &BoardPhysics::Any, None).await.unwrap().len(), 1);
     assert!(
-        s.finished_submissions("scooping", &"panda-real".parse::<CellClass>().unwrap(), None).await.unwrap().is_empty(),
+        s.finished_submissions("scooping", &"panda-real".parse::<CellClass>().unwrap(), &BoardPhysics::Any, None).await.unwrap().is_empty(),
         "classes never mix"
     );
     // A board's update reads only what finished since.
     let finished_at = s.submission(sub.id).await.unwrap().unwrap().finished_at.unwrap();
-    assert_eq!(s.finished_submissions("scooping", &sim, Some(finished_at)).await.unwrap().len(), 1);
-    assert_eq!(s.trial_results("scooping", &sim, Some(finished_at)).await.unwrap().len(), 1);
-    assert!(s.finished_submissions("scooping", &sim, Some(finished_at + 1)).await.unwrap().is_empty());
-    assert!(s.trial_results("scooping", &sim, Some(finished_at + 1)).await.unwrap().is_empty());
+    assert_eq!(s.finished_submissions("scooping", &sim, &BoardPhysics::Any, Some(finished_at)).await.unwrap().len(), 1);
+    assert_eq!(s.trial_results("scooping", &sim, &BoardPhysics::Any, Some(finished_at)).await.unwrap().len(), 1);
+    assert!(s.finished_submissions("scooping", &sim, &BoardPhysics::Any, Some(finished_at + 1)).await.unwrap().is_empty());
+    assert!(s.trial_results("scooping", &sim, &BoardPhysics::Any, Some(finished_at + 1)).await.unwrap().is_empty());
 }
 
 #[tokio::test]
@@ -697,10 +700,10 @@ async fn results_only_a_finished_public_entry_is_withdrawn_once_and_the_board_ch
     let now = now_millis();
     let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
     s.finish_trial(r.id, t.id, "l", finished(25.0), None, 3, now + 1).await.unwrap();
-    let before = s.leaderboard_version("scooping", &sim).await.unwrap();
+    let before = s.leaderboard_version("scooping", &sim, &BoardPhysics::Any).await.unwrap();
     let gone = s.withdraw_submission(sub.id, actor, now + 2).await.unwrap();
     assert_eq!((gone.withdrawn_at, gone.visibility), (Some(now + 2), EntryVisibility::Public));
-    assert_ne!(s.leaderboard_version("scooping", &sim).await.unwrap(), before, "a withdrawal changes the board");
+    assert_ne!(s.leaderboard_version("scooping", &sim, &BoardPhysics::Any).await.unwrap(), before, "a withdrawal changes the board");
     let twice = s.withdraw_submission(sub.id, actor, now + 3).await.unwrap_err();
     assert!(matches!(&twice, StoreError::WrongState { state, .. } if state == "already withdrawn"), "{twice:?}");
     assert_eq!(s.submission(sub.id).await.unwrap().unwrap().withdrawn_at, Some(now + 2), "the first time stands");

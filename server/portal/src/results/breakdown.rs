@@ -92,6 +92,16 @@ pub async fn compare(store: &dyn Store, viewer: Option<&User>, a: i64, b: i64) -
             sa.cell_class, sa.task, sb.cell_class, sb.task
         )));
     }
+    // Physics of two simulators are not comparable either; a submission still running has
+    // none yet and is compared as its trials come.
+    if sa.cell_class.is_sim() && sa.physics.is_some() && sb.physics.is_some() && sa.physics != sb.physics {
+        let p = |s: &Submission| s.physics.clone().unwrap_or_default();
+        return Err(AppError::Invalid(format!(
+            "entry {a} ran under physics {} and entry {b} under {}: only entries of one physics are compared",
+            p(&sa),
+            p(&sb)
+        )));
+    }
     let (ta, tb) = (store.trials(a).await?, store.trials(b).await?);
     let grid: HashMap<i64, TrialCondition> = store.trial_grid(&sa.task).await?.into_iter().map(|c| (c.position, c)).collect();
     let (ra, rb): (Vec<TrialResult>, Vec<TrialResult>) = (ta.iter().map(|t| t.result()).collect(), tb.iter().map(|t| t.result()).collect());

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use portal_protocol::CellClass;
 use portal_protocol::api::LeaderboardRow;
-use portal_store::{Store, Submission, TrialResult};
+use portal_store::{BoardPhysics, PhysicsBoards, Store, Submission, TrialResult};
 
 use super::stats;
 
@@ -57,6 +57,8 @@ impl Entry {
 pub struct Board {
     pub task: String,
     pub cell_class: CellClass,
+    /// Whose physics' entries it holds: one fingerprint's on a simulated class.
+    pub physics: BoardPhysics,
     version: (i64, i64, i64),
     built: Instant,
     /// When the board was last read whole: after [`MAX_AGE`] it is read whole again, for
@@ -224,10 +226,12 @@ impl Ranked<'_> {
     }
 }
 
-/// The cache, per task and cell class.
+/// The cache, per task, cell class and physics.
 #[derive(Default)]
 pub struct Leaderboards {
-    boards: Mutex<HashMap<(String, CellClass), Arc<Board>>>,
+    boards: Mutex<HashMap<(String, CellClass, BoardPhysics), Arc<Board>>>,
+    /// Each simulated board's physics, re-read at most once a second.
+    physics: Mutex<HashMap<(String, CellClass), (Instant, Arc<PhysicsBoards>)>>,
     /// One rebuild at a time.
     rebuild: tokio::sync::Mutex<()>,
     /// The open boards (task, cell class) and when they were read: they change only when an
@@ -259,9 +263,57 @@ impl Leaderboards {
         Ok(classes)
     }
 
-    pub async fn get(&self, store: &dyn Store, task: &str, cell_class: &CellClass) -> portal_store::StoreResult<Arc<Board>> {
-        use std::sync::atomic::Ordering::Relaxed;
+    /// The physics of a simulated board (`docs/leaderboard.md`): the fingerprint of its newest
+    /// trial result, and its finished entries by physics. Empty for a real class.
+    pub async fn physics_boards(
+        &self,
+        store: &dyn Store,
+        task: &str,
+        cell_class: &CellClass,
+    ) -> portal_store::StoreResult<Arc<PhysicsBoards>> {
+        if !cell_class.is_sim() {
+            return Ok(Arc::default());
+        }
         let id = (task.to_owned(), cell_class.clone());
+        let cached = self.physics.lock().unwrap_or_else(|p| p.into_inner()).get(&id).cloned();
+        if let Some((_, boards)) = cached.filter(|(at, _)| at.elapsed() < RECHECK) {
+            return Ok(boards);
+        }
+        let boards = Arc::new(store.physics_boards(task, cell_class).await?);
+        self.physics.lock().unwrap_or_else(|p| p.into_inner()).insert(id, (Instant::now(), boards.clone()));
+        Ok(boards)
+    }
+
+    /// The physics a board shows unless asked for another: a simulated board's current one
+    /// (so a new simulator starts a new, empty board and the old one is archived); every entry
+    /// of a real class. A simulated board with no recorded physics yet shows the entries
+    /// finished before physics was recorded.
+    pub async fn current_physics(&self, store: &dyn Store, task: &str, cell_class: &CellClass) -> portal_store::StoreResult<BoardPhysics> {
+        if !cell_class.is_sim() {
+            return Ok(BoardPhysics::Any);
+        }
+        Ok(match &self.physics_boards(store, task, cell_class).await?.current {
+            Some((fingerprint, _)) => BoardPhysics::Of(fingerprint.clone()),
+            None => BoardPhysics::Unrecorded,
+        })
+    }
+
+    /// The board as it is now: its current physics' entries.
+    pub async fn get(&self, store: &dyn Store, task: &str, cell_class: &CellClass) -> portal_store::StoreResult<Arc<Board>> {
+        let physics = self.current_physics(store, task, cell_class).await?;
+        self.get_on(store, task, cell_class, physics).await
+    }
+
+    /// The board of one physics (an archived one, or the current).
+    pub async fn get_on(
+        &self,
+        store: &dyn Store,
+        task: &str,
+        cell_class: &CellClass,
+        physics: BoardPhysics,
+    ) -> portal_store::StoreResult<Arc<Board>> {
+        use std::sync::atomic::Ordering::Relaxed;
+        let id = (task.to_owned(), cell_class.clone(), physics.clone());
         let cached = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).cloned();
         let age_ms = |b: &Board| b.built.elapsed().as_millis() as u64;
         if let Some(b) = &cached
@@ -270,7 +322,7 @@ impl Leaderboards {
         {
             return Ok(b.clone());
         }
-        let version = store.leaderboard_version(task, cell_class).await?;
+        let version = store.leaderboard_version(task, cell_class, &physics).await?;
         let fresh = |b: &Arc<Board>| b.version == version && b.read_in_full.elapsed() < MAX_AGE;
         if let Some(b) = cached.as_ref().filter(|b| fresh(b)) {
             b.checked_ms.store(age_ms(b), Relaxed);
@@ -293,7 +345,7 @@ impl Leaderboards {
         };
         let board = match updated {
             Some(b) => Arc::new(b),
-            None => Arc::new(load(store, task, cell_class, version).await?),
+            None => Arc::new(load(store, task, cell_class, &physics, version).await?),
         };
         self.boards.lock().unwrap_or_else(|p| p.into_inner()).insert(id, board.clone());
         Ok(board)
@@ -351,10 +403,12 @@ impl Parts {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn board(
         mut self,
         task: &str,
         cell_class: &CellClass,
+        physics: &BoardPhysics,
         version: (i64, i64, i64),
         grid: Arc<Grid>,
         offline_set: Option<String>,
@@ -365,6 +419,7 @@ impl Parts {
         Board {
             task: task.to_owned(),
             cell_class: cell_class.clone(),
+            physics: physics.clone(),
             version,
             built: Instant::now(),
             incremental: false,
@@ -384,15 +439,21 @@ impl Parts {
 }
 
 /// Reads the whole board.
-async fn load(store: &dyn Store, task: &str, cell_class: &CellClass, version: (i64, i64, i64)) -> portal_store::StoreResult<Board> {
-    let subs = store.finished_submissions(task, cell_class, None).await?;
+async fn load(
+    store: &dyn Store,
+    task: &str,
+    cell_class: &CellClass,
+    physics: &BoardPhysics,
+    version: (i64, i64, i64),
+) -> portal_store::StoreResult<Board> {
+    let subs = store.finished_submissions(task, cell_class, physics, None).await?;
     let current = store.validation_set(task).await?.map(|v| v.label());
-    let results = store.trial_results(task, cell_class, None).await?;
+    let results = store.trial_results(task, cell_class, physics, None).await?;
     let grid = store.trial_grid(task).await?.into_iter().map(|c| (c.position, c)).collect();
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let mut parts = Parts::default();
     parts.add(subs, results, &names, current.as_deref());
-    Ok(parts.board(task, cell_class, version, Arc::new(grid), current, Instant::now()))
+    Ok(parts.board(task, cell_class, physics, version, Arc::new(grid), current, Instant::now()))
 }
 
 /// The board after `old`, reading only the submissions that finished since `old` was read
@@ -408,14 +469,14 @@ async fn updated(store: &dyn Store, old: &Board, version: (i64, i64, i64)) -> po
         return Ok(None);
     }
     // Ties on the millisecond: what finished at `old_latest` is read again (and replaces itself).
-    let subs = store.finished_submissions(&old.task, &old.cell_class, Some(old_latest)).await?;
+    let subs = store.finished_submissions(&old.task, &old.cell_class, &old.physics, Some(old_latest)).await?;
     let new = subs.iter().filter(|s| !old.members.contains(&s.id)).count() as i64;
     // Anything else that changed (an entry left the board, one finished with an older
     // timestamp) shows in the count.
     if old_count + new != count {
         return Ok(None);
     }
-    let results = store.trial_results(&old.task, &old.cell_class, Some(old_latest)).await?;
+    let results = store.trial_results(&old.task, &old.cell_class, &old.physics, Some(old_latest)).await?;
     let mut names = HashMap::new();
     for user_id in subs.iter().filter(|s| s.baseline.is_none() && !s.anonymous).map(|s| s.user_id).collect::<HashSet<_>>() {
         if let Some(u) = store.user(user_id).await? {
@@ -430,7 +491,7 @@ async fn updated(store: &dyn Store, old: &Board, version: (i64, i64, i64)) -> po
         members: old.members.clone(),
     };
     parts.add(subs, results, &names, current.as_deref());
-    let board = parts.board(&old.task, &old.cell_class, version, old.grid.clone(), current, old.read_in_full);
+    let board = parts.board(&old.task, &old.cell_class, &old.physics, version, old.grid.clone(), current, old.read_in_full);
     Ok(Some(Board { incremental: true, ..board }))
 }
 

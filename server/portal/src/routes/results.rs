@@ -8,7 +8,7 @@ use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use portal_protocol::api::{Leaderboard, LeaderboardRow};
+use portal_protocol::api::{Leaderboard, LeaderboardRow, PhysicsInfo};
 use portal_protocol::{CellClass, Task};
 use portal_web::pages::{LeaderboardPage, SortLink};
 use serde::Deserialize;
@@ -19,6 +19,7 @@ use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
 use crate::results::{Entry, Sort, View, chart, csv};
 use crate::views::entry_view;
+use portal_store::BoardPhysics;
 
 const PAGE_SIZE: usize = 50;
 /// Entries side by side in the page's breakdown table (more would not fit a screen).
@@ -28,6 +29,8 @@ const BREAKDOWN_ENTRIES: usize = 4;
 #[serde(deny_unknown_fields)]
 pub struct BoardQuery {
     cell_class: Option<String>,
+    /// An archived physics board: a fingerprint, `mixed` or `unrecorded`.
+    physics: Option<String>,
     view: Option<View>,
     sort: Option<Sort>,
     order: Option<Order>,
@@ -68,8 +71,9 @@ fn task_of(task: &str) -> AppResult<Task> {
 }
 
 /// The board a request names: its task and `?cell_class=` (the simulated class when absent),
-/// which must be open for the task, and every class open for the task (for tabs and links).
-async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task, CellClass, Vec<CellClass>)> {
+/// which must be open for the task, every class open for the task (for tabs and links), and
+/// the physics it shows: the current one, or the archived one `?physics=` names.
+async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<Chosen> {
     let task = task_of(task)?;
     let cell_class = match q.cell_class.as_deref().map(str::trim) {
         None | Some("") => CellClass::sim_default(),
@@ -79,13 +83,86 @@ async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<(Task
     if !classes.contains(&cell_class) {
         return Err(AppError::not_found("board"));
     }
-    Ok((task, cell_class, classes))
+    let store = app.store.as_ref();
+    let boards = app.leaderboards.physics_boards(store, task.as_str(), &cell_class).await?;
+    let current = app.leaderboards.current_physics(store, task.as_str(), &cell_class).await?;
+    let physics = match q.physics.as_deref().map(str::trim) {
+        None | Some("") => current.clone(),
+        Some(_) if !cell_class.is_sim() => return Err(AppError::not_found("board")),
+        Some("unrecorded") if boards.boards.iter().any(|b| b.physics.is_none()) => BoardPhysics::Unrecorded,
+        Some(p) if boards.boards.iter().any(|b| b.physics.as_deref() == Some(p)) || current == BoardPhysics::Of(p.to_owned()) => {
+            BoardPhysics::Of(p.to_owned())
+        }
+        Some(_) => return Err(AppError::not_found("board")),
+    };
+    Ok(Chosen { task, cell_class, classes, archived: physics != current, physics, boards, current })
+}
+
+/// What [`board_of`] chose.
+struct Chosen {
+    task: Task,
+    cell_class: CellClass,
+    classes: Vec<CellClass>,
+    physics: BoardPhysics,
+    /// Not the board's current physics.
+    archived: bool,
+    current: BoardPhysics,
+    boards: std::sync::Arc<portal_store::PhysicsBoards>,
+}
+
+impl Chosen {
+    /// The `?physics=` value of `p`, when it is not the current one.
+    fn physics_param(&self, p: &BoardPhysics) -> Option<String> {
+        match p {
+            _ if *p == self.current => None,
+            BoardPhysics::Of(f) => Some(f.clone()),
+            BoardPhysics::Unrecorded => Some("unrecorded".into()),
+            BoardPhysics::Any => None,
+        }
+    }
+
+    /// The shown physics and every physics board, as the API and the page list them.
+    fn physics_info(&self, url: impl Fn(Option<&str>) -> String) -> (Option<PhysicsInfo>, Vec<PhysicsInfo>) {
+        if !self.cell_class.is_sim() {
+            return (None, Vec::new());
+        }
+        let info = |p: BoardPhysics, simulator: Option<String>, entries: i64| PhysicsInfo {
+            fingerprint: match &p {
+                BoardPhysics::Of(f) => Some(f.clone()),
+                _ => None,
+            },
+            simulator,
+            current: p == self.current,
+            entries,
+            leaderboard_url: url(self.physics_param(&p).as_deref()),
+        };
+        let of = |b: &portal_store::PhysicsBoard| match &b.physics {
+            Some(f) => BoardPhysics::Of(f.clone()),
+            None => BoardPhysics::Unrecorded,
+        };
+        let mut all: Vec<PhysicsInfo> = Vec::new();
+        if let Some((f, simulator)) = &self.boards.current
+            && !self.boards.boards.iter().any(|b| b.physics.as_deref() == Some(f.as_str()))
+        {
+            // The current physics before any entry finished under it: its board starts empty.
+            all.push(info(BoardPhysics::Of(f.clone()), Some(simulator.clone()), 0));
+        }
+        all.extend(self.boards.boards.iter().map(|b| info(of(b), b.simulator.clone(), b.entries)));
+        let shown = all.iter().find(|i| match &self.physics {
+            BoardPhysics::Of(f) => i.fingerprint.as_deref() == Some(f.as_str()),
+            _ => i.fingerprint.is_none(),
+        });
+        let shown = shown.cloned().or_else(|| (self.physics == BoardPhysics::Unrecorded).then(|| info(BoardPhysics::Unrecorded, None, 0)));
+        (shown, all)
+    }
 }
 
 /// What a leaderboard link shows: everything but the page number.
 #[derive(Clone, Copy)]
 struct Shown<'a> {
     cell_class: &'a CellClass,
+    /// `?physics=`: an archived physics board.
+    physics: Option<&'a str>,
     view: View,
     sort: Sort,
     descending: bool,
@@ -93,10 +170,13 @@ struct Shown<'a> {
 }
 
 fn query_string(s: Shown<'_>, page: usize) -> String {
-    let Shown { cell_class, view, sort, descending, chart } = s;
+    let Shown { cell_class, physics, view, sort, descending, chart } = s;
     let mut q = vec![];
     if cell_class.as_str() != CellClass::SIM_DEFAULT {
         q.push(format!("cell_class={cell_class}"));
+    }
+    if let Some(p) = physics {
+        q.push(format!("physics={p}"));
     }
     if view != View::All {
         q.push(format!("view={}", view.as_str()));
@@ -123,22 +203,26 @@ pub async fn page(
     headers: HeaderMap,
 ) -> AppResult<Response> {
     use askama::Template;
-    let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
-    let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let chosen = board_of(&app, &task, &q).await?;
+    let (task, cell_class, classes) = (chosen.task, &chosen.cell_class, &chosen.classes);
+    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), cell_class, chosen.physics.clone()).await?;
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
     let kind = q.chart.unwrap_or_default();
-    let shown_as = Shown { cell_class: &cell_class, view, sort, descending, chart: kind };
+    let param = chosen.physics_param(&chosen.physics);
+    let shown_as = Shown { cell_class, physics: param.as_deref(), view, sort, descending, chart: kind };
     let shared = ctx.user().is_none() && ctx.flash.is_none();
-    // The cache is the board's own; the open classes are in the key, being the page's tabs.
+    // The cache is the board's own; the open classes and the physics boards are in the key,
+    // being the page's tabs and links.
     let key = shared.then(|| {
         let tabs: Vec<&str> = classes.iter().map(CellClass::as_str).collect();
-        format!("{}|{}", query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","))
+        let physics: Vec<String> = chosen.boards.boards.iter().map(|b| format!("{:?}:{}", b.physics, b.entries)).collect();
+        format!("{}|{}|{:?}|{}", query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","), chosen.current, physics.join(","))
     });
     if let Some(page) = key.as_deref().and_then(|k| board.pages.get(k)) {
         return Ok(page.respond(&ctx.csrf, &headers));
     }
-    let page = leaderboard_page(&ctx, &board, shown_as, q.page, task, &classes, shared)?;
+    let page = leaderboard_page(&ctx, &board, shown_as, q.page, &chosen, shared)?;
     let html = page.render().map_err(|e| AppError::Internal(e.into()))?;
     Ok(match key {
         Some(key) => board.pages.insert(key, &html).respond(&ctx.csrf, &headers),
@@ -156,13 +240,17 @@ fn leaderboard_page(
     board: &crate::results::Board,
     shown_as: Shown<'_>,
     page: Option<usize>,
-    task: Task,
-    classes: &[CellClass],
+    chosen: &Chosen,
     shared: bool,
 ) -> AppResult<LeaderboardPage> {
+    let (task, classes) = (chosen.task, chosen.classes.as_slice());
+    let base = format!("/leaderboard/{}", task.as_str());
+    let (physics, physics_boards) = chosen.physics_info(|p| {
+        format!("{base}{}", query_string(Shown { physics: p, view: View::All, sort: Sort::Rank, descending: false, ..shown_as }, 1))
+    });
     let viewer = ctx.user();
     let ranked = board.for_viewer(viewer);
-    let Shown { cell_class, view, sort, descending, chart: kind } = shown_as;
+    let Shown { cell_class, view, sort, descending, chart: kind, .. } = shown_as;
     let mut layout = ctx.layout(format!("Leaderboard: {} ({})", task.as_str(), cell_class.describe()));
     if shared {
         layout.csrf = crate::page_cache::csrf_marker().to_owned();
@@ -172,7 +260,6 @@ fn leaderboard_page(
     let pages = total.div_ceil(PAGE_SIZE).max(1);
     let page = page.unwrap_or(1).clamp(1, pages);
     let shown: Vec<&Entry> = sorted.iter().skip((page - 1) * PAGE_SIZE).take(PAGE_SIZE).copied().collect();
-    let base = format!("/leaderboard/{}", task.as_str());
     let columns = Sort::ALL
         .iter()
         .map(|&s| {
@@ -214,7 +301,10 @@ fn leaderboard_page(
             .map(|c| {
                 let href = format!(
                     "{base}{}",
-                    query_string(Shown { cell_class: c, view: View::All, sort: Sort::Rank, descending: false, chart: kind }, 1)
+                    query_string(
+                        Shown { cell_class: c, physics: None, view: View::All, sort: Sort::Rank, descending: false, chart: kind },
+                        1
+                    )
                 );
                 (c.to_string(), c.describe(), href, c == cell_class)
             })
@@ -242,7 +332,21 @@ fn leaderboard_page(
         next_href: (page < pages).then(|| format!("{base}{}", query_string(shown_as, page + 1))),
         json_href: export_q("json"),
         csv_href: export_q("csv"),
+        physics: physics.map(|p| physics_view(&p)),
+        archived: chosen.archived,
+        physics_boards: physics_boards.iter().map(physics_view).collect(),
     })
+}
+
+/// A physics board as the page names and links it.
+fn physics_view(p: &PhysicsInfo) -> portal_web::pages::PhysicsView {
+    let label = match (&p.fingerprint, &p.simulator) {
+        (Some(f), _) if f == "mixed" => "entries whose trials ran under several physics".to_owned(),
+        (Some(f), Some(sim)) => format!("{sim} · physics {f}"),
+        (Some(f), None) => format!("physics {f}"),
+        (None, _) => "entries finished before physics was recorded".to_owned(),
+    };
+    portal_web::pages::PhysicsView { label, href: p.leaderboard_url.clone(), current: p.current, entries: p.entries }
 }
 
 /// `GET /leaderboard/{task}/chart.svg`: the chart of the first entries, for embedding.
@@ -252,8 +356,9 @@ pub async fn chart_svg(
     QueryParams(q): QueryParams<BoardQuery>,
 ) -> AppResult<Response> {
     use askama::Template;
-    let (task, cell_class, _) = board_of(&app, &task, &q).await?;
-    let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let chosen = board_of(&app, &task, &q).await?;
+    let task = chosen.task;
+    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), &chosen.cell_class, chosen.physics.clone()).await?;
     let (sort, descending) = q.sort();
     // The embeddable chart is the public board's, whoever asks.
     let public = board.for_viewer(None);
@@ -280,8 +385,9 @@ pub async fn api(
     PathParams(task): PathParams<String>,
     QueryParams(q): QueryParams<BoardQuery>,
 ) -> AppResult<Response> {
-    let (task, cell_class, classes) = board_of(&app, &task, &q).await?;
-    let board = app.leaderboards.get(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let chosen = board_of(&app, &task, &q).await?;
+    let (task, cell_class) = (chosen.task, chosen.cell_class.clone());
+    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), &cell_class, chosen.physics.clone()).await?;
     let ranked = board.for_viewer(ctx.user());
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
@@ -311,16 +417,30 @@ pub async fn api(
         )
             .into_response());
     }
+    let api_url = |p: Option<&str>| {
+        let mut q = Vec::new();
+        if cell_class.as_str() != CellClass::SIM_DEFAULT {
+            q.push(format!("cell_class={cell_class}"));
+        }
+        if let Some(p) = p {
+            q.push(format!("physics={p}"));
+        }
+        let q = if q.is_empty() { String::new() } else { format!("?{}", q.join("&")) };
+        format!("/api/v1/leaderboard/{}{q}", task.as_str())
+    };
+    let (physics, physics_boards) = chosen.physics_info(api_url);
     let board = Leaderboard {
         task: task.as_str().to_owned(),
         cell_class,
-        cell_classes: classes,
+        cell_classes: chosen.classes.clone(),
         view: view.as_str().to_owned(),
         sort: format!("{} {}", sort.as_str(), if descending { "desc" } else { "asc" }),
         personal: ranked.personal,
         rows: rows.into_iter().cloned().collect(),
         // Never ranked: rank 0, as `Leaderboard::withdrawn` documents.
         withdrawn: board.withdrawn_for(ctx.user()).iter().map(|e| e.row.clone()).collect(),
+        physics,
+        physics_boards,
     };
     Ok(([cache], axum::Json(board)).into_response())
 }
