@@ -336,11 +336,11 @@ mod tests {
 
     #[test]
     fn trial_policies_on_the_wire() {
-        let c = r#""conditions":{"task":"pouring","target":"blue-round-bowl","material":"rice","location":"front-left","seed":3}"#;
+        let c = r#""conditions":{"task":"pouring","target":"blue-round-bowl","material":"rice","location":"front-left","seed":3},"grid_version":1"#;
         let builtin = format!(
             r#"{{"type":"run_trial","trial_id":1,"lease_id":"l","submission_id":2,"policy":{{"kind":"builtin","controller":"random"}},{c}}}"#
         );
-        let ServerMessage::RunTrial { policy: TrialPolicy::Builtin { controller: Controller::Random }, .. } =
+        let ServerMessage::RunTrial { policy: TrialPolicy::Builtin { controller: Controller::Random }, grid_version: 1, .. } =
             ServerMessage::decode(&builtin).unwrap()
         else {
             panic!("not a built-in trial")
@@ -355,6 +355,9 @@ mod tests {
         assert!(ServerMessage::decode(&v1).is_err());
         assert!(ServerMessage::decode(&builtin.replace("builtin", "remote")).is_err());
         assert!(ServerMessage::decode(&builtin.replace("random", "oracle")).is_err());
+        // Version 6's, without the grid version, and a negative one.
+        assert!(ServerMessage::decode(&builtin.replace(r#","grid_version":1"#, "")).is_err());
+        assert!(ServerMessage::decode(&builtin.replace(r#""grid_version":1"#, r#""grid_version":-1"#)).is_err());
         assert_eq!(Controller::ALL.map(Controller::as_str).map(|s| Controller::parse(s).unwrap()), Controller::ALL);
     }
 
