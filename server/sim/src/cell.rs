@@ -534,6 +534,16 @@ impl Sim {
     }
 
     /// A fault drill: makes one particle's state NaN, as a corrupted physics state would.
+    /// Scales the friction of every collider in the scene: a drifted cell (a worn gripper, a
+    /// dusty table) for fault drills and the tests that must catch one. Its physics
+    /// fingerprint, computed from the simulator's own probe scenes, does not change: like a
+    /// real cell's drift, only its results show it.
+    pub fn scale_friction(&mut self, factor: f32) {
+        for (_, c) in self.world.colliders.iter_mut() {
+            c.set_friction(c.friction() * factor);
+        }
+    }
+
     pub fn inject_nan(&mut self) {
         if let Some(h) = self.particles.first() {
             self.world.bodies[*h].set_translation(Vec3::splat(f32::NAN), true);

@@ -101,8 +101,11 @@ pub trait Robot: Send + 'static {
 
 /// A fault a simulated cell can be given on purpose (fault drills, tests of quarantine): it
 /// stays with the cell, as a real defect would.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum SimFault {
+    /// Every scene's friction is scaled by this factor: the cell drifted, yet passes its
+    /// self-check and declares the same physics fingerprint.
+    Friction(f32),
     /// The camera looks at nothing.
     BlindCamera,
     /// Every scene the cell builds has a corrupted (NaN) physics state.
@@ -144,8 +147,10 @@ impl SimRobot {
 
     fn build(&self, conditions: &Conditions) -> Result<Sim, String> {
         let mut sim = Sim::new(conditions)?;
-        if self.fault == Some(SimFault::CorruptPhysics) {
-            sim.inject_nan();
+        match self.fault {
+            Some(SimFault::CorruptPhysics) => sim.inject_nan(),
+            Some(SimFault::Friction(factor)) => sim.scale_friction(factor),
+            _ => {}
         }
         Ok(sim)
     }

@@ -109,3 +109,31 @@ fn the_random_baseline_is_a_repeatable_random_walk_within_the_limits() {
         }
     }
 }
+
+#[test]
+fn the_same_trial_on_two_cells_gives_the_same_reward_bits_and_a_drifted_cell_does_not() {
+    use portal_worker::Robot;
+    use portal_worker::SimFault;
+    let dir = tempfile::tempdir().unwrap();
+    let conditions = EpisodeConditions {
+        task: "scooping".into(),
+        target: "white-square-bowl".into(),
+        material: "beans".into(),
+        location: "front-left".into(),
+        seed: 101,
+        lighting_intensity: 1.0,
+        lighting_azimuth_deg: 30.0,
+    };
+    let provenance = Provenance { robot: "sim".into(), actor: "scripted-expert".into(), extra: Vec::new() };
+    let run = |name: &str, mut robot: SimRobot| {
+        let outcome = episode::run(&mut robot, Controller::Expert, &conditions, &provenance, &dir.path().join(name)).unwrap();
+        (outcome.reward_g.expect("a simulated cell weighs").to_bits(), robot.software())
+    };
+    let (a, software) = run("a.mcap", SimRobot::new(Task::Scooping));
+    let (b, same) = run("b.mcap", SimRobot::new(Task::Scooping));
+    assert_eq!((a, &software), (b, &same), "deterministic: bit for bit");
+    // A cell whose friction drifted declares the same physics, and measures something else.
+    let (drifted, declared) = run("c.mcap", SimRobot::with_fault(Task::Scooping, SimFault::Friction(0.2)));
+    assert_eq!(declared, software, "drift does not show in the fingerprint");
+    assert_ne!(drifted, a, "but in the result: {} g vs {} g", f32::from_bits(drifted), f32::from_bits(a));
+}

@@ -373,6 +373,7 @@ pub async fn chart_svg(
 #[utoipa::path(get, path = "/api/v1/leaderboard/{task}", tag = "results",
     params(("task" = String, Path, description = "scooping or pouring"),
            ("cell_class" = Option<String>, Query, description = "the board's cell class, e.g. panda-real (default: panda-sim); 404 unless open"),
+           ("physics" = Option<String>, Query, description = "a simulated board's archived physics: a fingerprint listed in physics_boards, mixed or unrecorded (default: the current physics); 404 for any other"),
            ("view" = Option<String>, Query, description = "all (default) or best (each submitter's best entry)"),
            ("sort" = Option<String>, Query, description = "rank, name, submitter, reward, success, train, test, trials or date"),
            ("order" = Option<String>, Query, description = "asc or desc"),
