@@ -312,5 +312,6 @@ pub fn baseline_submission(user_id: i64, controller: &str) -> portal_store::NewS
         package_bytes: 0,
         manifest: "{}".into(),
         inference_ms: None,
+        rerun_of: None,
     }
 }

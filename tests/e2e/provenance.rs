@@ -262,3 +262,96 @@ async fn new_physics_starts_a_new_board_and_the_old_one_is_archived_unchanged() 
     assert_eq!(res.status(), reqwest::StatusCode::OK, "entries of one physics are");
     t.stop().await;
 }
+
+#[tokio::test]
+async fn an_exact_rerun_reproduces_or_names_the_trials_cells_and_provenance_that_differ() {
+    use crate::scheduling::{FakeCell, quick, status, submit};
+    let t = TestServer::start_with(quick).await;
+    let user = t.create_user("rerun@example.org", Role::Researcher).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let (token, admin_token) = (t.token_for(&user).await, t.token_for(&admin).await);
+    let (a_id, a_token) = t.register_robot("cell-a", &["scooping"]).await;
+    let (b_id, b_token) = t.register_robot("cell-b", &["scooping"]).await;
+    let reward = |seed: u64| 10.0 + (seed % 7) as f32 + 0.123;
+    let original = submit(&t, &token, "original").await;
+    let rerun = |id: i64| {
+        let (t, admin_token) = (&t, admin_token.clone());
+        async move { t.api(&admin_token).post(t.url(&format!("/api/v1/submissions/{id}/rerun"))).send().await.unwrap() }
+    };
+    assert_eq!(rerun(original).await.status(), reqwest::StatusCode::CONFLICT, "an unfinished submission is not re-run");
+    let mut a = FakeCell::connect(&t.base, &a_token, "scooping").await;
+    for _ in 0..36 {
+        let leased = a.next_trial(Duration::from_secs(10)).await.expect("a trial");
+        a.finish(&leased, reward(leased.conditions.seed)).await;
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while status(&t, &token, original).await.state != "finished" {
+        assert!(Instant::now() < deadline, "the original finishes");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Only admins re-run.
+    let res = t.api(&token).post(t.url(&format!("/api/v1/submissions/{original}/rerun"))).send().await.unwrap();
+    assert_eq!(res.status(), reqwest::StatusCode::FORBIDDEN);
+
+    let verdict = |id: i64| {
+        let (t, admin_token) = (&t, admin_token.clone());
+        async move {
+            let deadline = Instant::now() + Duration::from_secs(20);
+            loop {
+                let s = status(t, &admin_token, id).await;
+                if let Some(v) = s.rerun_verdict {
+                    return (v, s.rerun_detail.unwrap_or_default());
+                }
+                assert!(Instant::now() < deadline, "re-run {id} was never compared ({})", s.state);
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        }
+    };
+    // The same cell gives the same results: reproduced.
+    let res = rerun(original).await;
+    assert_eq!(res.status(), reqwest::StatusCode::CREATED);
+    let same = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+    for _ in 0..36 {
+        let leased = a.next_trial(Duration::from_secs(10)).await.expect("a re-run trial");
+        assert_eq!(leased.submission_id, same);
+        a.finish(&leased, reward(leased.conditions.seed)).await;
+    }
+    let (v, detail) = verdict(same).await;
+    assert_eq!((v, detail.as_str()), (portal_protocol::api::RerunVerdict::Reproduced, "all 36 trials compared reproduced bit for bit"));
+    assert_eq!(rerun(same).await.status(), reqwest::StatusCode::CONFLICT, "a re-run is not re-run");
+
+    // Another cell declaring the same physics that measures one trial differently: caught.
+    drop(a);
+    let res = rerun(original).await;
+    let drifted = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+    let mut b = FakeCell::connect(&t.base, &b_token, "scooping").await;
+    let mut odd = None;
+    for i in 0..36 {
+        let leased = b.next_trial(Duration::from_secs(10)).await.expect("a re-run trial");
+        let mut r = reward(leased.conditions.seed);
+        if i == 7 {
+            r += 0.5;
+            odd = Some(t.store().trial(leased.trial_id).await.unwrap().unwrap().position);
+        }
+        b.finish(&leased, r).await;
+    }
+    let (v, detail) = verdict(drifted).await;
+    assert_eq!(v, portal_protocol::api::RerunVerdict::Mismatch, "{detail}");
+    let odd = odd.unwrap();
+    assert!(detail.starts_with(&format!("1 of 36 trials compared differ: trial {} (seed ", odd + 1)), "{detail}");
+    assert!(detail.contains("robot cell-a (fake-sim 0.0.1, physics sha256:ffff") && detail.contains("robot cell-b (fake-sim"), "{detail}");
+    for robot in [a_id, b_id] {
+        let events = t.store().robot_events(robot, 20).await.unwrap();
+        assert!(events.iter().any(|e| e.kind == "rerun_mismatch" && e.detail.contains(&format!("Re-run #{drifted}"))), "{events:?}");
+    }
+    // Judged once: the verdict stays, and a second judging round finds nothing.
+    assert!(t.store().unjudged_reruns(10).await.unwrap().is_empty());
+    // Re-runs are on no board, and the page says what it is.
+    let board = leaderboard(&t, "").await;
+    assert_eq!(board.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(), [original]);
+    let (_, page) = t.session_for(&admin).await.get_text(&format!("/submissions/{drifted}")).await;
+    assert!(page.contains(&format!("submission #{original}")) && page.contains("rerun-mismatch"), "the re-run's page");
+    let (_, page) = t.session_for(&admin).await.get_text(&format!("/submissions/{original}")).await;
+    assert!(page.contains("id=\"rerun-form\""), "admins may re-run a finished simulated entry from its page");
+    t.stop().await;
+}

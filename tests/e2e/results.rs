@@ -635,6 +635,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         package_bytes: 0,
         manifest: "{}".into(),
         inference_ms: None,
+        rerun_of: None,
     };
     assert!(t.store().create_submission(copy, None, 0).await.is_err(), "a second expert baseline for scooping");
     second.stop().await;

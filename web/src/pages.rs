@@ -598,6 +598,11 @@ pub struct SubmissionPage {
     pub trials: Vec<TrialRow>,
     /// What produced the trials' results, grouped.
     pub produced_by: Vec<ProducedByRow>,
+    /// An exact re-run: the submission it re-runs, and once compared, the verdict and why.
+    pub rerun_of: Option<i64>,
+    pub rerun_verdict: Option<(String, String)>,
+    /// The viewer (an admin) may queue an exact re-run of this finished simulated submission.
+    pub may_rerun: bool,
 }
 
 #[derive(Debug, Clone)]

@@ -1,5 +1,6 @@
 //! Admin alerts beyond the admin pages: when a robot is quarantined by a failed self-check or
-//! reports a result for a trial it does not hold, a JSON notice is POSTed to the configured
+//! reports a result for a trial it does not hold, or an exact re-run did not reproduce its
+//! original, a JSON notice is POSTed to the configured
 //! `alert_webhook_url` (Slack-style incoming webhooks, a pager bridge, ...). Delivery is best effort with a few retries and never blocks the
 //! worker connection that caused it.
 
@@ -32,17 +33,34 @@ impl Alerts {
         self.send("robot.report_refused", robot, &format!("Robot {} {reason}", robot.name), reason);
     }
 
+    /// An exact re-run did not reproduce its original (`evaluation/reruns.rs`).
+    pub fn reproducibility(&self, rerun: i64, original: i64, text: &str, detail: &str) {
+        let body = json!({
+            "event": "rerun.mismatch",
+            "text": text,
+            "rerun": {"id": rerun, "url": format!("{}/submissions/{rerun}", self.portal)},
+            "original": {"id": original, "url": format!("{}/submissions/{original}", self.portal)},
+            "reason": detail,
+            "at": portal_store::now_millis(),
+        });
+        self.post(body, 0);
+    }
+
     fn send(&self, event: &str, robot: &Robot, text: &str, reason: &str) {
-        let Some((client, url)) = self.hook.clone() else { return };
         let body = json!({
             "event": event,
             "text": text,
             "robot": {"id": robot.id, "name": robot.name, "url": format!("{}/admin/robots/{}", self.portal, robot.id)},
             "reason": reason,
             "at": portal_store::now_millis(),
-        })
-        .to_string();
-        let robot_id = robot.id;
+        });
+        self.post(body, robot.id);
+    }
+
+    /// Delivers `body` in the background; `robot_id` (0 for none) names it in the logs.
+    fn post(&self, body: serde_json::Value, robot_id: i64) {
+        let Some((client, url)) = self.hook.clone() else { return };
+        let body = body.to_string();
         tokio::spawn(async move {
             for attempt in 1..=4u32 {
                 let sent = client.post(&url).header("content-type", "application/json").body(body.clone()).send().await;

@@ -160,6 +160,11 @@ impl App {
         }
     }
 
+    /// Comparing finished exact re-runs with their originals.
+    pub fn reruns(&self) -> crate::evaluation::reruns::Reruns {
+        crate::evaluation::reruns::Reruns { store: self.store.clone(), alerts: self.alerts.clone(), signals: self.signals.clone() }
+    }
+
     /// Recording the offline metric's private set.
     pub fn metric_set(&self) -> crate::results::metric_set::MetricSet {
         crate::results::metric_set::MetricSet {

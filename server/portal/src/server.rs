@@ -26,6 +26,8 @@ pub struct RunningServer {
     stop_scheduler: tokio::sync::watch::Sender<bool>,
     /// Measures submissions on the offline metric's current validation sets.
     validation: JoinHandle<()>,
+    /// Compares finished exact re-runs with their originals.
+    reruns: JoinHandle<()>,
     /// Cleans up release builds whose server died.
     reaper: JoinHandle<()>,
     /// Records the offline metric's private set and the starter release (with simulated
@@ -107,6 +109,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     });
     let validation = tokio::spawn(crate::results::validation::run(state.offline()));
     let reaper = tokio::spawn(crate::datasets::build::reap(state.builder()));
+    let reruns = tokio::spawn(state.reruns().run());
     Ok(RunningServer {
         addr,
         instance,
@@ -117,6 +120,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         scheduler,
         stop_scheduler,
         validation,
+        reruns,
         reaper,
         starter,
         cells,
@@ -183,6 +187,7 @@ impl RunningServer {
             self.scheduler.abort();
         }
         self.validation.abort();
+        self.reruns.abort();
         if let Some(s) = &self.starter {
             s.abort();
         }

@@ -263,6 +263,12 @@ pub fn submission_page(
             })
             .collect(),
         produced_by: portal_web::pages::ProducedByRow::rows(&status.trials),
+        rerun_of: sub.rerun_of,
+        rerun_verdict: status.rerun_verdict.map(|v| (v.to_string(), status.rerun_detail.clone().unwrap_or_default())),
+        may_rerun: viewer.is_some_and(|u| u.role == portal_protocol::Role::Admin)
+            && sub.rerun_of.is_none()
+            && sub.cell_class.is_sim()
+            && sub.state == portal_protocol::SubmissionState::Finished,
         trials: status
             .trials
             .iter()

@@ -261,6 +261,14 @@ pub struct SubmissionStatus {
     /// The offline sanity metric (TOTO §6.4), once measured; `null` while there is no
     /// validation set for the task or for built-in policies.
     pub offline: Option<OfflineMetric>,
+    /// For an exact re-run (admins): the submission it re-runs, and once it finished and was
+    /// compared, what it showed and the trials that differed.
+    #[serde(default)]
+    pub rerun_of: Option<i64>,
+    #[serde(default)]
+    pub rerun_verdict: Option<RerunVerdict>,
+    #[serde(default)]
+    pub rerun_detail: Option<String>,
     pub trials: Vec<TrialStatus>,
 }
 
@@ -605,4 +613,17 @@ pub struct ModeReport {
     pub console_stopped: bool,
     pub delivery: Delivery,
     pub message: String,
+}
+
+text_enum! {
+    /// What an exact re-run of a finished submission showed (`docs/leaderboard.md`, Exact re-runs).
+    pub enum RerunVerdict ("re-run verdict") {
+        /// Every trial that ran under the same physics as the original's gave the same reward
+        /// and success, bit for bit.
+        Reproduced => "reproduced",
+        /// At least one such trial did not: a reproducibility alert was raised.
+        Mismatch => "mismatch",
+        /// No trial ran under the original's physics: nothing could be compared.
+        Incomparable => "incomparable",
+    }
 }

@@ -103,6 +103,13 @@ pub trait EvaluationStore: Send + Sync {
     ) -> StoreResult<bool>;
     /// What produced each result of a submission's trials, by trial id.
     async fn trial_provenance(&self, submission_id: i64) -> StoreResult<HashMap<i64, TrialProvenance>>;
+    /// Finished exact re-runs not compared yet, oldest first.
+    async fn unjudged_reruns(&self, limit: i64) -> StoreResult<Vec<Submission>>;
+    /// Records a finished re-run's verdict; `false` when it already has one (another server
+    /// compared it first), in which case nothing changes.
+    async fn judge_rerun(&self, id: i64, verdict: portal_protocol::api::RerunVerdict, detail: &str) -> StoreResult<bool>;
+    /// The re-runs of a submission, newest first.
+    async fn reruns_of(&self, id: i64) -> StoreResult<Vec<Submission>>;
     /// Re-queues trials whose lease expired (or marks them robot faults after
     /// `max_attempts`); returns their ids.
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>>;
@@ -203,8 +210,10 @@ impl EvaluationStore for SqlStore {
         }
         let sub: Submission = sql(concat!(
             "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
-             anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class, visibility) \
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17, $18) RETURNING ",
+             anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class, visibility, \
+             rerun_of, priority) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17, $18, $19, \
+             CASE WHEN $19 IS NULL THEN 0 ELSE 1 END) RETURNING ",
             crate::columns::submission_columns!()
         ))
         .bind(new.user_id)
@@ -225,6 +234,7 @@ impl EvaluationStore for SqlStore {
         .bind(now)
         .bind(new.cell_class.as_str())
         .bind(new.visibility.as_str())
+        .bind(new.rerun_of)
         .fetch_one(&mut tx)
         .await?;
         // One statement per few hundred trials, not one per trial: a submission's whole grid
@@ -521,6 +531,35 @@ impl EvaluationStore for SqlStore {
         settle_submission(&mut tx, submission_id, now).await?;
         tx.commit().await?;
         Ok(true)
+    }
+
+    async fn unjudged_reruns(&self, limit: i64) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions WHERE rerun_of IS NOT NULL AND state = 'finished' AND rerun_verdict IS NULL ORDER BY finished_at, id LIMIT $1"
+        ))
+        .bind(limit)
+        .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn judge_rerun(&self, id: i64, verdict: portal_protocol::api::RerunVerdict, detail: &str) -> StoreResult<bool> {
+        let changed = sql("UPDATE submissions SET rerun_verdict = $1, rerun_detail = $2 \
+             WHERE id = $3 AND rerun_of IS NOT NULL AND rerun_verdict IS NULL")
+        .bind(verdict.as_str())
+        .bind(detail)
+        .bind(id)
+        .execute(&self.db)
+        .await?;
+        Ok(changed == 1)
+    }
+
+    async fn reruns_of(&self, id: i64) -> StoreResult<Vec<Submission>> {
+        Ok(sql(concat!("SELECT ", crate::columns::submission_columns!(), " FROM submissions WHERE rerun_of = $1 ORDER BY id DESC"))
+            .bind(id)
+            .fetch_all(&self.db)
+            .await?)
     }
 
     async fn trial_provenance(&self, submission_id: i64) -> StoreResult<HashMap<i64, TrialProvenance>> {

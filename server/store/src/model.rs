@@ -336,6 +336,8 @@ pub struct NewSubmission {
     pub package_bytes: i64,
     pub manifest: String,
     pub inference_ms: Option<f64>,
+    /// An exact re-run of this finished submission: on no board, compared with it.
+    pub rerun_of: Option<i64>,
 }
 
 /// The queue as the admin dashboard shows it.
@@ -422,9 +424,22 @@ pub struct Submission {
     /// The physics fingerprint its counted trials ran under, set when it finishes: `mixed`
     /// when they ran under several, `None` on real cells (and before results recorded it).
     pub physics: Option<String>,
+    /// The submission this one re-runs exactly (`None` for every other).
+    pub rerun_of: Option<i64>,
+    /// A `portal_protocol::api::RerunVerdict`, once the finished re-run was compared; see
+    /// [`Submission::rerun_verdict`].
+    #[sqlx(rename = "rerun_verdict")]
+    pub rerun_verdict_text: Option<String>,
+    pub rerun_detail: String,
 }
 
 impl Submission {
+    /// What its comparison with the original showed (the CHECK constraint keeps the column
+    /// to known verdicts).
+    pub fn rerun_verdict(&self) -> Option<portal_protocol::api::RerunVerdict> {
+        self.rerun_verdict_text.as_deref().and_then(|v| v.parse().ok())
+    }
+
     pub fn is_active(&self) -> bool {
         self.state.is_active()
     }

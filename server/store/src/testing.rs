@@ -91,6 +91,9 @@ pub fn submission(id: i64, task: &str) -> crate::Submission {
         visibility: portal_protocol::EntryVisibility::Public,
         withdrawn_at: None,
         physics: None,
+        rerun_of: None,
+        rerun_verdict_text: None,
+        rerun_detail: String::new(),
     }
 }
 
@@ -148,5 +151,35 @@ pub fn episode(id: &str, task: &str) -> crate::Episode {
             gripper_cycles: 0,
         },
         created_at: 0,
+    }
+}
+
+/// A queued trial `id` of submission `submission_id` at grid `position` (seed 100 + position).
+pub fn trial(id: i64, submission_id: i64, position: i64) -> crate::Trial {
+    crate::Trial {
+        id,
+        submission_id,
+        position,
+        state: portal_protocol::TrialState::Queued,
+        robot_id: None,
+        lease_id: None,
+        lease_expires_at: None,
+        attempts: 0,
+        reward_g: None,
+        success: None,
+        duration_ms: None,
+        inference_ms: None,
+        episode_id: None,
+        error: String::new(),
+        cause: None,
+        started_at: None,
+        finished_at: None,
+        split: "train".into(),
+        task: "scooping".into(),
+        target: "white-square-bowl".into(),
+        material: "beans".into(),
+        location: "front-left".into(),
+        seed: 100 + position,
+        video: None,
     }
 }

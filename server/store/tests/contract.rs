@@ -117,6 +117,7 @@ fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
         package_bytes: 10,
         manifest: "{}".into(),
         inference_ms: Some(1.0),
+        rerun_of: None,
     }
 }
 
@@ -687,6 +688,57 @@ async fn results_the_board_changes_version_when_a_submission_finishes() {
     assert_eq!(s.trial_results("scooping", &sim, &BoardPhysics::Any, Some(finished_at)).await.unwrap().len(), 1);
     assert!(s.finished_submissions("scooping", &sim, &BoardPhysics::Any, Some(finished_at + 1)).await.unwrap().is_empty());
     assert!(s.trial_results("scooping", &sim, &BoardPhysics::Any, Some(finished_at + 1)).await.unwrap().is_empty());
+}
+
+#[tokio::test]
+async fn results_a_board_holds_one_physics_and_no_reruns_and_a_rerun_is_judged_once() {
+    use portal_protocol::api::RerunVerdict;
+    use portal_protocol::provenance::{CellSoftware, TrialProvenance};
+    let s = TestDb::open().await;
+    let sim = CellClass::sim_default();
+    let (u, sub, r) = one_submission(&s, 1, "p@x.org").await;
+    let now = now_millis();
+    let record = |fingerprint: &str| TrialProvenance {
+        episode_id: "e".into(),
+        robot_id: r.id,
+        robot: r.name.clone(),
+        cell_class: "panda-sim".into(),
+        software: CellSoftware::Simulator { name: "portal-sim".into(), version: "0.1.0".into(), fingerprint: fingerprint.into() },
+        worker: portal_protocol::build::Build::this(),
+        server: portal_protocol::build::Build::this(),
+        grid_version: 1,
+        seed: 1,
+        policy: "p".into(),
+        recorded_at: now,
+    };
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l", terms(now)).await.unwrap().unwrap();
+    s.finish_trial(r.id, t.id, "l", finished(25.0), Some(&record("sha256:a")), 3, now).await.unwrap();
+    assert_eq!(s.submission(sub.id).await.unwrap().unwrap().physics.as_deref(), Some("sha256:a"));
+    let of = |p: &str| BoardPhysics::Of(p.into());
+    let ids = |subs: Vec<Submission>| subs.into_iter().map(|s| s.id).collect::<Vec<_>>();
+    assert_eq!(ids(s.finished_submissions("scooping", &sim, &of("sha256:a"), None).await.unwrap()), [sub.id]);
+    assert!(s.finished_submissions("scooping", &sim, &of("sha256:b"), None).await.unwrap().is_empty());
+    assert!(s.finished_submissions("scooping", &sim, &BoardPhysics::Unrecorded, None).await.unwrap().is_empty());
+    // A re-run under other physics: on no board, and not the board's current physics.
+    let copy = NewSubmission { rerun_of: Some(sub.id), ..new_submission(u.id, sim.clone()) };
+    let rerun = s.create_submission(copy, None, now).await.unwrap();
+    assert_eq!((rerun.rerun_of, rerun.priority), (Some(sub.id), 1), "re-runs go first");
+    let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "l2", terms(now)).await.unwrap().unwrap();
+    assert_eq!(t.submission_id, rerun.id);
+    s.finish_trial(r.id, t.id, "l2", finished(25.0), Some(&record("sha256:b")), 3, now + 1).await.unwrap();
+    assert_eq!(ids(s.finished_submissions("scooping", &sim, &BoardPhysics::Any, None).await.unwrap()), [sub.id]);
+    let boards = s.physics_boards("scooping", &sim).await.unwrap();
+    assert_eq!(boards.current, Some(("sha256:a".into(), "portal-sim 0.1.0".into())));
+    assert_eq!(boards.boards.iter().map(|b| (b.physics.clone(), b.entries)).collect::<Vec<_>>(), [(Some("sha256:a".into()), 1)]);
+    // Judged once, whoever asks.
+    assert_eq!(ids(s.unjudged_reruns(10).await.unwrap()), [rerun.id]);
+    assert!(s.judge_rerun(rerun.id, RerunVerdict::Incomparable, "other physics").await.unwrap());
+    assert!(!s.judge_rerun(rerun.id, RerunVerdict::Mismatch, "again").await.unwrap());
+    assert!(!s.judge_rerun(sub.id, RerunVerdict::Mismatch, "not a re-run").await.unwrap());
+    let judged = s.submission(rerun.id).await.unwrap().unwrap();
+    assert_eq!((judged.rerun_verdict(), judged.rerun_detail.as_str()), (Some(RerunVerdict::Incomparable), "other physics"));
+    assert!(s.unjudged_reruns(10).await.unwrap().is_empty());
+    assert_eq!(ids(s.reruns_of(sub.id).await.unwrap()), [rerun.id]);
 }
 
 #[tokio::test]

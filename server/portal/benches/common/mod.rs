@@ -65,6 +65,7 @@ pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::Ne
         package_bytes: 0,
         manifest: "{}".into(),
         inference_ms: None,
+        rerun_of: None,
     }
 }
 

@@ -99,6 +99,7 @@ pub async fn ensure_on(store: &dyn Store, signals: &Signals, task: Task, cell_cl
             package_bytes: 0,
             manifest: "{}".into(),
             inference_ms: None,
+            rerun_of: None,
         };
         match store.create_submission(new, None, portal_store::now_millis()).await {
             Ok(sub) => {

@@ -6,6 +6,7 @@ pub mod boards;
 pub mod grid;
 pub mod queue;
 pub mod reports;
+pub mod reruns;
 pub mod sandbox;
 pub mod scheduler;
 pub mod status;

@@ -264,6 +264,7 @@ impl Submissions {
             package_bytes: bytes as i64,
             manifest: serde_json::to_string(&manifest).expect("manifests serialise"),
             inference_ms: Some(latency_ms),
+            rerun_of: None,
         };
         match self.store.create_submission(new, quota, portal_store::now_millis()).await {
             Ok(s) => Ok(s),

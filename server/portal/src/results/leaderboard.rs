@@ -226,12 +226,15 @@ impl Ranked<'_> {
     }
 }
 
+/// A value and when it was read.
+type ReadAt<T> = (Instant, Arc<T>);
+
 /// The cache, per task, cell class and physics.
 #[derive(Default)]
 pub struct Leaderboards {
     boards: Mutex<HashMap<(String, CellClass, BoardPhysics), Arc<Board>>>,
     /// Each simulated board's physics, re-read at most once a second.
-    physics: Mutex<HashMap<(String, CellClass), (Instant, Arc<PhysicsBoards>)>>,
+    physics: Mutex<HashMap<(String, CellClass), ReadAt<PhysicsBoards>>>,
     /// One rebuild at a time.
     rebuild: tokio::sync::Mutex<()>,
     /// The open boards (task, cell class) and when they were read: they change only when an

@@ -95,6 +95,32 @@ pub async fn cancel(
     Ok(Json(crate::views::submission_created(&sub)))
 }
 
+/// Admins: queues an exact re-run of a finished simulated submission (`docs/leaderboard.md`,
+/// Exact re-runs): a private copy at admin priority, on no board, compared with the original
+/// once it finishes.
+#[utoipa::path(post, path = "/api/v1/submissions/{id}/rerun", tag = "submissions",
+    responses((status = 201, body = SubmissionCreated), (status = 404, body = portal_protocol::api::ErrorBody),
+               (status = 409, body = portal_protocol::api::ErrorBody, description = "not finished, evaluated on real cells, or a re-run itself")))]
+pub async fn rerun(
+    State(app): State<AppState>,
+    CurrentUser(admin): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<(axum::http::StatusCode, Json<SubmissionCreated>)> {
+    let copy = crate::evaluation::reruns::request(app.store.as_ref(), &admin, id).await?;
+    app.signals.wake_scheduler();
+    Ok((axum::http::StatusCode::CREATED, Json(crate::views::submission_created(&copy))))
+}
+
+pub async fn rerun_form(
+    State(app): State<AppState>,
+    CurrentUser(admin): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let (_, Json(copy)) = rerun(State(app), CurrentUser(admin), PathParams(id)).await?;
+    let msg = "The re-run is queued; once it finishes it is compared with the original trial by trial.";
+    Ok(crate::context::redirect_with_flash(&copy.url, portal_web::FlashKind::Success, msg))
+}
+
 /// Takes a finished public entry off the leaderboard; it stays visible to its owner and admins.
 #[utoipa::path(post, path = "/api/v1/submissions/{id}/withdraw", tag = "submissions",
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody),
