@@ -831,7 +831,7 @@ impl EvaluationStore for SqlStore {
             "SELECT ",
             crate::columns::submission_columns!(),
             " FROM submissions \
-             WHERE task = $1 AND cell_class = $2 AND baseline IS NOT NULL ORDER BY id"
+             WHERE task = $1 AND cell_class = $2 AND baseline IS NOT NULL AND rerun_of IS NULL ORDER BY id"
         ))
         .bind(task)
         .bind(cell_class.as_str())

@@ -739,6 +739,14 @@ async fn results_a_board_holds_one_physics_and_no_reruns_and_a_rerun_is_judged_o
     assert_eq!((judged.rerun_verdict(), judged.rerun_detail.as_str()), (Some(RerunVerdict::Incomparable), "other physics"));
     assert!(s.unjudged_reruns(10).await.unwrap().is_empty());
     assert_eq!(ids(s.reruns_of(sub.id).await.unwrap()), [rerun.id]);
+    // A baseline is one per board, but its re-runs are copies on no board.
+    let baseline = NewSubmission { baseline: Some("zero".into()), ..new_submission(u.id, sim.clone()) };
+    let zero = s.create_submission(baseline.clone(), None, now).await.unwrap();
+    assert!(s.create_submission(baseline.clone(), None, now).await.is_err(), "one zero baseline per board");
+    for _ in 0..2 {
+        s.create_submission(NewSubmission { rerun_of: Some(zero.id), ..baseline.clone() }, None, now).await.unwrap();
+    }
+    assert_eq!(ids(s.baselines("scooping", &sim).await.unwrap()), [zero.id]);
 }
 
 #[tokio::test]
