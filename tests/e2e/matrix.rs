@@ -60,6 +60,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/admin/queue", Min::Admin),
     ("POST", "/admin/queue/{id}/priority", Min::Admin),
     ("POST", "/admin/trials/{id}/requeue", Min::Admin),
+    ("POST", "/admin/submissions/{id}/rerun", Min::Admin),
     ("GET", "/admin/grid", Min::Admin),
     ("GET", "/admin/boards", Min::Admin),
     ("POST", "/admin/boards", Min::Admin),
@@ -100,6 +101,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/boards", Min::Anyone),
     ("POST", "/api/v1/submissions/{id}/cancel", Min::Researcher),
     ("POST", "/api/v1/submissions/{id}/withdraw", Min::Researcher),
+    ("POST", "/api/v1/submissions/{id}/rerun", Min::Admin),
     ("GET", "/api/v1/submissions/{id}/package", Min::Researcher),
     ("GET", "/api/v1/tasks/{task}/example-policy", Min::Anyone),
     // In the caller's view: released episodes for everyone, all for admins.
