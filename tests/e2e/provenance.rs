@@ -266,7 +266,29 @@ async fn new_physics_starts_a_new_board_and_the_old_one_is_archived_unchanged() 
 #[tokio::test]
 async fn an_exact_rerun_reproduces_or_names_the_trials_cells_and_provenance_that_differ() {
     use crate::scheduling::{FakeCell, quick, status, submit};
-    let t = TestServer::start_with(quick).await;
+    // The lab's webhook, and a second server on the same database: both compare re-runs.
+    let (tx, mut alerts) = tokio::sync::mpsc::unbounded_channel::<String>();
+    let hook = axum::Router::new().route(
+        "/hook",
+        axum::routing::post(move |body: String| {
+            let _ = tx.send(body);
+            async { "ok" }
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let hook_url = format!("http://{}/hook", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, hook).await });
+    let with_hook = |c: &mut portal::Config| {
+        quick(c);
+        c.alert_webhook_url = Some(hook_url.clone());
+    };
+    let t = TestServer::start_with(with_hook).await;
+    let db = t.config.storage.database.clone();
+    let other = TestServer::start_with(|c| {
+        with_hook(c);
+        c.storage.database = db;
+    })
+    .await;
     let user = t.create_user("rerun@example.org", Role::Researcher).await;
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let (token, admin_token) = (t.token_for(&user).await, t.token_for(&admin).await);
@@ -340,12 +362,23 @@ async fn an_exact_rerun_reproduces_or_names_the_trials_cells_and_provenance_that
     let odd = odd.unwrap();
     assert!(detail.starts_with(&format!("1 of 36 trials compared differ: trial {} (seed ", odd + 1)), "{detail}");
     assert!(detail.contains("robot cell-a (fake-sim 0.0.1, physics sha256:ffff") && detail.contains("robot cell-b (fake-sim"), "{detail}");
+    // Both servers compare re-runs; one of them judged it, once: one alert, one entry per cell.
+    let alert = tokio::time::timeout(Duration::from_secs(10), alerts.recv()).await.expect("a webhook alert").unwrap();
+    let alert: serde_json::Value = serde_json::from_str(&alert).unwrap();
+    assert_eq!(
+        (alert["event"].as_str(), alert["rerun"]["id"].as_i64(), alert["original"]["id"].as_i64()),
+        (Some("rerun.mismatch"), Some(drifted), Some(original))
+    );
+    assert!(alert["reason"].as_str().unwrap().contains("robot cell-b"), "{alert}");
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    assert!(alerts.try_recv().is_err(), "alerted once, not once per server");
     for robot in [a_id, b_id] {
-        let events = t.store().robot_events(robot, 20).await.unwrap();
-        assert!(events.iter().any(|e| e.kind == "rerun_mismatch" && e.detail.contains(&format!("Re-run #{drifted}"))), "{events:?}");
+        let events = t.store().robot_events(robot, 50).await.unwrap();
+        let entries = events.iter().filter(|e| e.kind == "rerun_mismatch" && e.detail.contains(&format!("Re-run #{drifted}"))).count();
+        assert_eq!(entries, 1, "{events:?}");
     }
-    // Judged once: the verdict stays, and a second judging round finds nothing.
     assert!(t.store().unjudged_reruns(10).await.unwrap().is_empty());
+    other.stop().await;
     // Re-runs are on no board, and the page says what it is.
     let board = leaderboard(&t, "").await;
     assert_eq!(board.rows.iter().map(|r| r.submission_id).collect::<Vec<_>>(), [original]);
