@@ -386,5 +386,14 @@ async fn an_exact_rerun_reproduces_or_names_the_trials_cells_and_provenance_that
     assert!(page.contains(&format!("submission #{original}")) && page.contains("rerun-mismatch"), "the re-run's page");
     let (_, page) = t.session_for(&admin).await.get_text(&format!("/submissions/{original}")).await;
     assert!(page.contains("id=\"rerun-form\""), "admins may re-run a finished simulated entry from its page");
+    assert!(
+        page.contains(&format!("<a href=\"/submissions/{drifted}\">#{drifted}</a> <span class=\"status rerun-mismatch\">")),
+        "and see its re-runs"
+    );
+    let listed: Vec<(i64, Option<portal_protocol::api::RerunVerdict>)> =
+        status(&t, &admin_token, original).await.reruns.into_iter().map(|r| (r.id, r.verdict)).collect();
+    use portal_protocol::api::RerunVerdict::{Mismatch, Reproduced};
+    assert_eq!(listed, [(drifted, Some(Mismatch)), (same, Some(Reproduced))]);
+    assert!(status(&t, &token, original).await.reruns.is_empty(), "the owner does not see the admins' re-runs");
     t.stop().await;
 }

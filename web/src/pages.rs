@@ -603,6 +603,8 @@ pub struct SubmissionPage {
     pub rerun_verdict: Option<(String, String)>,
     /// The viewer (an admin) may queue an exact re-run of this finished simulated submission.
     pub may_rerun: bool,
+    /// Its exact re-runs (admins): (id, state or verdict).
+    pub reruns: Vec<(i64, String)>,
 }
 
 #[derive(Debug, Clone)]

@@ -264,6 +264,7 @@ pub fn submission_page(
             .collect(),
         produced_by: portal_web::pages::ProducedByRow::rows(&status.trials),
         rerun_of: sub.rerun_of,
+        reruns: status.reruns.iter().map(|r| (r.id, r.verdict.map(|v| v.to_string()).unwrap_or_else(|| r.state.clone()))).collect(),
         rerun_verdict: status.rerun_verdict.map(|v| (v.to_string(), status.rerun_detail.clone().unwrap_or_default())),
         may_rerun: viewer.is_some_and(|u| u.role == portal_protocol::Role::Admin)
             && sub.rerun_of.is_none()

@@ -269,6 +269,9 @@ pub struct SubmissionStatus {
     pub rerun_verdict: Option<RerunVerdict>,
     #[serde(default)]
     pub rerun_detail: Option<String>,
+    /// Its exact re-runs, newest first, with their verdicts once compared (admins only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub reruns: Vec<RerunSummary>,
     pub trials: Vec<TrialStatus>,
 }
 
@@ -453,6 +456,14 @@ pub struct Leaderboard {
     /// first; each links its own board.
     #[serde(default)]
     pub physics_boards: Vec<PhysicsInfo>,
+}
+
+/// An exact re-run of a submission, as its original lists it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RerunSummary {
+    pub id: i64,
+    pub state: String,
+    pub verdict: Option<RerunVerdict>,
 }
 
 /// One physics of a simulated board (`docs/leaderboard.md`, Boards and physics).

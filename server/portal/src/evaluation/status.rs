@@ -51,6 +51,14 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&U
         crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
     let mut status = submission_status(sub, trials, queue_position, estimated_start, results, breakdown, viewer);
     status.queue_note = queue_note;
+    if viewer.is_some_and(|u| u.role == portal_protocol::Role::Admin) {
+        status.reruns = store
+            .reruns_of(sub.id)
+            .await?
+            .into_iter()
+            .map(|r| portal_protocol::api::RerunSummary { id: r.id, state: r.state.to_string(), verdict: r.rerun_verdict() })
+            .collect();
+    }
     let mut provenance = store.trial_provenance(sub.id).await?;
     for t in &mut status.trials {
         t.provenance = provenance.remove(&t.id);
@@ -82,6 +90,7 @@ fn submission_status(
         rerun_of: sub.rerun_of,
         rerun_verdict: sub.rerun_verdict(),
         rerun_detail: sub.rerun_verdict().map(|_| sub.rerun_detail.clone()),
+        reruns: Vec::new(),
         task: sub.task.clone(),
         cell_class: sub.cell_class.clone(),
         name: sub.name.clone(),
