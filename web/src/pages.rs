@@ -63,6 +63,8 @@ pub struct TokenRow {
     pub expires: String,
     /// `active`, `revoked` or `expired`.
     pub status: &'static str,
+    /// It still works: its owner may revoke it.
+    pub active: bool,
 }
 
 /// A secret just issued (an API or robot token): the only time it is ever shown.
@@ -202,13 +204,18 @@ pub struct RobotRow {
     pub id: i64,
     pub name: String,
     pub robot_type: String,
-    /// `sim` or `real`.
+    /// `sim` or `real`, as shown.
     pub kind: &'static str,
+    pub sim: bool,
     pub tasks: String,
     /// offline, idle, busy, quarantined, maintenance, teleop.
-    pub status: String,
+    pub status: &'static str,
+    pub quarantined: bool,
     /// evaluation, teleop or maintenance.
     pub mode: &'static str,
+    pub teleop: bool,
+    /// Every mode an admin may set, and whether it is the robot's: (mode, current).
+    pub modes: Vec<(&'static str, bool)>,
     pub last_seen: String,
     pub cameras: String,
     pub token_prefix: String,

@@ -26,6 +26,7 @@ pub fn token_row(t: &ApiToken) -> TokenRow {
         last_used: t.last_used_at.map(fmt_time).unwrap_or_else(|| "never".into()),
         expires: t.expires_at.map(fmt_time).unwrap_or_else(|| "never".into()),
         status: token_status(t, now_millis()),
+        active: t.revoked_at.is_none() && t.is_live(now_millis()),
     }
 }
 
@@ -95,9 +96,13 @@ pub fn robot_row(r: &portal_store::Robot, now: i64, stale_after_ms: i64) -> port
         name: r.name.clone(),
         robot_type: r.robot_type.clone(),
         kind: if r.sim { "sim" } else { "real" },
+        sim: r.sim,
         tasks: r.task_list().iter().map(|t| t.as_str()).collect::<Vec<_>>().join(", "),
-        status: r.status(now, stale_after_ms).as_str().to_owned(),
+        status: r.status(now, stale_after_ms).as_str(),
+        quarantined: r.status(now, stale_after_ms) == portal_protocol::api::RobotStatus::Quarantined,
         mode: r.mode.as_str(),
+        teleop: r.mode == portal_store::RobotMode::Teleop,
+        modes: portal_store::RobotMode::ALL.iter().map(|m| (m.as_str(), *m == r.mode)).collect(),
         last_seen: r.last_seen_at.map(fmt_time).unwrap_or_else(|| "never".into()),
         cameras: if r.cameras.is_empty() { missing() } else { r.camera_list().join(", ") },
         token_prefix: r.token_prefix.clone(),

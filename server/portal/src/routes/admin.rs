@@ -38,7 +38,7 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
     for r in &rows {
         match by_status.iter_mut().find(|(s, _)| *s == r.status) {
             Some((_, n)) => *n += 1,
-            None => by_status.push((r.status.clone(), 1)),
+            None => by_status.push((r.status.to_owned(), 1)),
         }
     }
     by_status.sort();

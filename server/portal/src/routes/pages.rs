@@ -44,7 +44,7 @@ pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult
         .iter()
         .map(|r| {
             let row = crate::views::robot_row(r, now, app.config.robot_stale_after_ms());
-            RobotSummary { name: row.name, kind: row.kind.into(), tasks: row.tasks, status: row.status }
+            RobotSummary { name: row.name, kind: row.kind.into(), tasks: row.tasks, status: row.status.to_owned() }
         })
         .collect();
     let latest_release =
