@@ -315,3 +315,19 @@ pub fn baseline_submission(user_id: i64, controller: &str) -> portal_store::NewS
         rerun_of: None,
     }
 }
+
+/// A webhook receiver standing in for the lab's chat or pager: its URL, and the bodies it got.
+pub async fn webhook() -> (String, tokio::sync::mpsc::UnboundedReceiver<String>) {
+    let (tx, received) = tokio::sync::mpsc::unbounded_channel::<String>();
+    let hook = axum::Router::new().route(
+        "/hook",
+        axum::routing::post(move |body: String| {
+            let _ = tx.send(body);
+            async { "ok" }
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}/hook", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, hook).await });
+    (url, received)
+}

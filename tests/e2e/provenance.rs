@@ -267,17 +267,7 @@ async fn new_physics_starts_a_new_board_and_the_old_one_is_archived_unchanged() 
 async fn an_exact_rerun_reproduces_or_names_the_trials_cells_and_provenance_that_differ() {
     use crate::scheduling::{FakeCell, quick, status, submit};
     // The lab's webhook, and a second server on the same database: both compare re-runs.
-    let (tx, mut alerts) = tokio::sync::mpsc::unbounded_channel::<String>();
-    let hook = axum::Router::new().route(
-        "/hook",
-        axum::routing::post(move |body: String| {
-            let _ = tx.send(body);
-            async { "ok" }
-        }),
-    );
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let hook_url = format!("http://{}/hook", listener.local_addr().unwrap());
-    tokio::spawn(async move { axum::serve(listener, hook).await });
+    let (hook_url, mut alerts) = webhook().await;
     let with_hook = |c: &mut portal::Config| {
         quick(c);
         c.alert_webhook_url = Some(hook_url.clone());

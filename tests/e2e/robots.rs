@@ -253,18 +253,7 @@ async fn a_new_token_disconnects_the_old_worker() {
 
 #[tokio::test]
 async fn a_failed_self_check_quarantines_until_an_admin_clears_it() {
-    // A webhook receiver standing in for the lab's chat or pager.
-    let (tx, mut alerts) = tokio::sync::mpsc::unbounded_channel::<String>();
-    let hook = axum::Router::new().route(
-        "/hook",
-        axum::routing::post(move |body: String| {
-            let _ = tx.send(body);
-            async { "ok" }
-        }),
-    );
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let hook_url = format!("http://{}/hook", listener.local_addr().unwrap());
-    tokio::spawn(async move { axum::serve(listener, hook).await });
+    let (hook_url, mut alerts) = webhook().await;
     let t = TestServer::start_with(|c| c.alert_webhook_url = Some(hook_url)).await;
     let admin = t.create_user("check@example.org", Role::Admin).await;
     let (id, token) = register(&t, "checked", &["pouring"]).await;
