@@ -141,7 +141,7 @@ async fn a_trials_provenance_is_the_same_in_its_recording_the_database_and_the_a
     );
     assert!(stored.motion_ms > 0, "the expert moved the arm");
     // ... and the robot's totals, on its page and in /metrics, include it.
-    let wear = t.store().robot_wear().await.unwrap().into_iter().find(|w| w.robot_id == robot.id).unwrap();
+    let wear = t.store().robot_wear(Some(robot.id)).await.unwrap().pop().unwrap();
     assert!(wear.trials >= 1 && wear.control_steps >= stored.steps && wear.motion_ms >= stored.motion_ms, "{wear:?}");
     let (code, page) = t.session_for(&admin).await.get_text(&format!("/admin/robots/{}", robot.id)).await;
     assert_eq!(code, reqwest::StatusCode::OK);
@@ -255,8 +255,12 @@ async fn new_physics_starts_a_new_board_and_the_old_one_is_archived_unchanged() 
     let archived: portal_protocol::api::Leaderboard = reqwest::get(t.url(&archived_url)).await.unwrap().json().await.unwrap();
     assert_eq!(archived.rows, before.rows, "still unchanged");
     let res = reqwest::get(t.url(&format!("/api/v1/compare?a={first}&b={third}"))).await.unwrap();
-    let (code, _, message) = json_error(res).await;
-    assert_eq!(code, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "entries of two physics are not compared");
+    let (code, kind, message) = json_error(res).await;
+    assert_eq!(
+        (code, kind.as_str()),
+        (reqwest::StatusCode::UNPROCESSABLE_ENTITY, "not_comparable"),
+        "entries of two physics are not compared"
+    );
     assert!(message.contains(&format!("under physics {}", physics('a'))), "{message}");
     let res = reqwest::get(t.url(&format!("/api/v1/compare?a={first}&b={second}"))).await.unwrap();
     assert_eq!(res.status(), reqwest::StatusCode::OK, "entries of one physics are");

@@ -77,15 +77,15 @@ impl Metrics {
 
     /// Sets the robots' wear gauges to `robots`' values (robots gone since the last scrape
     /// are dropped).
-    pub fn set_wear<'a>(&self, robots: impl IntoIterator<Item = (&'a portal_store::Robot, &'a portal_store::RobotWear)>) {
+    pub fn set_wear(&self, robots: &[portal_store::RobotWear]) {
         let w = &self.wear;
         w.trials.clear();
         w.episodes.clear();
         w.control_steps.clear();
         w.motion_seconds.clear();
         w.gripper_cycles.clear();
-        for (robot, wear) in robots {
-            let labels = RobotLabels { robot: robot.name.clone(), cell_class: robot.cell_class.to_string() };
+        for wear in robots {
+            let labels = RobotLabels { robot: wear.robot.clone(), cell_class: wear.cell_class.clone() };
             w.trials.get_or_create(&labels).set(wear.trials);
             w.episodes.get_or_create(&labels).set(wear.episodes);
             w.control_steps.get_or_create(&labels).set(wear.control_steps);

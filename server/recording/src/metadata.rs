@@ -199,16 +199,6 @@ impl EpisodeMetadata {
         Some(portal_protocol::build::Build { version: self.provenance(WORKER_VERSION)?, commit: self.provenance(WORKER_COMMIT)? })
     }
 
-    /// The cell class, when it is a believable value.
-    pub fn cell_class(&self) -> Option<String> {
-        self.provenance(CELL_CLASS)
-    }
-
-    /// The policy, when it is a believable value.
-    pub fn policy(&self) -> Option<String> {
-        self.provenance(POLICY)
-    }
-
     pub fn grid_version(&self) -> Option<u32> {
         self.text(GRID_VERSION)?.parse().ok()
     }
@@ -266,7 +256,6 @@ mod tests {
         let mut m = EpisodeMetadata::new();
         m.extend(software(&sim)).extend(worker_build(&build)).extend([(GRID_VERSION, "1"), (CELL_CLASS, "panda-sim")]);
         assert_eq!((m.cell_software(), m.worker_build(), m.grid_version()), (Some(sim), Some(build), Some(1)));
-        assert_eq!(m.cell_class().as_deref(), Some("panda-sim"));
         // A driver's values beside a simulator's name neither.
         let driver = CellSoftware::Driver {
             name: "franka".into(),

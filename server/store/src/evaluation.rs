@@ -899,7 +899,8 @@ pub(crate) async fn settle_submission(conn: &mut Tx, submission_id: i64, now: i6
     .await?;
     if open == 0 {
         let state = if faulted == total { "failed" } else { "finished" };
-        // Its board is the physics its counted trials ran under (`docs/leaderboard.md`).
+        // Its board is the physics its counted trials ran under (`docs/leaderboard.md`);
+        // 'mixed' is `MIXED_PHYSICS`.
         sql("UPDATE submissions SET state = $1, finished_at = $2, physics = (\
                SELECT CASE WHEN COUNT(DISTINCT p.physics_fingerprint) > 1 THEN 'mixed' ELSE MIN(p.physics_fingerprint) END \
                FROM trial_provenance p JOIN trials t ON t.id = p.trial_id \

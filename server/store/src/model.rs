@@ -421,8 +421,8 @@ pub struct Submission {
     pub visibility: EntryVisibility,
     /// When its owner took the public entry off the board (kept for audit).
     pub withdrawn_at: Option<i64>,
-    /// The physics fingerprint its counted trials ran under, set when it finishes: `mixed`
-    /// when they ran under several, `None` on real cells (and before results recorded it).
+    /// The physics fingerprint its counted trials ran under, set when it finishes:
+    /// [`MIXED_PHYSICS`] when they ran under several, `None` on real cells (and before results recorded it).
     pub physics: Option<String>,
     /// The submission this one re-runs exactly (`None` for every other).
     pub rerun_of: Option<i64>,
@@ -713,6 +713,9 @@ impl ProvenanceRow {
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, sqlx::FromRow)]
 pub struct RobotWear {
     pub robot_id: i64,
+    /// The robot's name and cell class, as `/metrics` labels its values.
+    pub robot: String,
+    pub cell_class: String,
     pub trials: i64,
     pub episodes: i64,
     pub control_steps: i64,
@@ -754,8 +757,9 @@ pub struct PhysicsBoards {
 pub struct PhysicsBoard {
     pub physics: Option<String>,
     pub entries: i64,
-    pub last_finished_at: i64,
     /// `portal-sim 0.1.0`, from a trial recorded under it.
-    #[sqlx(default)]
     pub simulator: Option<String>,
 }
+
+/// A finished submission's `physics` when its counted trials ran under several.
+pub const MIXED_PHYSICS: &str = "mixed";

@@ -129,22 +129,16 @@ impl ResultStore for SqlStore {
         .bind(cell_class.as_str())
         .fetch_optional(&self.db)
         .await?;
-        let mut boards: Vec<PhysicsBoard> = sql("SELECT physics, COUNT(*) AS entries, MAX(finished_at) AS last_finished_at \
-             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND rerun_of IS NULL \
-             GROUP BY physics ORDER BY MAX(finished_at) DESC")
+        // Each physics' simulator from one trial recorded under it (the fingerprint is indexed).
+        let boards: Vec<PhysicsBoard> = sql("SELECT s.physics, COUNT(*) AS entries, \
+               (SELECT p.software_name || ' ' || p.software_version FROM trial_provenance p \
+                WHERE p.physics_fingerprint = s.physics LIMIT 1) AS simulator \
+             FROM submissions s WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND s.rerun_of IS NULL \
+             GROUP BY s.physics ORDER BY MAX(s.finished_at) DESC")
         .bind(task)
         .bind(cell_class.as_str())
         .fetch_all(&self.db)
         .await?;
-        for b in &mut boards {
-            let Some(physics) = &b.physics else { continue };
-            let sim: Option<(String, String)> =
-                sql("SELECT software_name, software_version FROM trial_provenance WHERE physics_fingerprint = $1 LIMIT 1")
-                    .bind(physics)
-                    .fetch_optional(&self.db)
-                    .await?;
-            b.simulator = sim.map(|(name, version)| format!("{name} {version}"));
-        }
         Ok(PhysicsBoards { current: current.map(|(p, name, version)| (p, format!("{name} {version}"))), boards })
     }
 

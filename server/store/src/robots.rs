@@ -37,8 +37,9 @@ pub trait RobotStore: Send + Sync {
     async fn recent_robot_events(&self, kinds: &[&str], since: i64, limit: i64) -> StoreResult<Vec<RobotEvent>>;
     /// Each robot's latest self-check (passed or failed), if it ever had one.
     async fn last_self_checks(&self) -> StoreResult<Vec<RobotEvent>>;
-    /// Each robot's wear and use so far (every robot, including unused ones), by robot id.
-    async fn robot_wear(&self) -> StoreResult<Vec<RobotWear>>;
+    /// Each robot's wear and use so far (every robot, including unused ones, or only
+    /// `robot_id`), by robot id.
+    async fn robot_wear(&self, robot_id: Option<i64>) -> StoreResult<Vec<RobotWear>>;
 }
 
 #[async_trait]
@@ -205,15 +206,17 @@ impl RobotStore for SqlStore {
         event_insert(&mut &self.db, id, kind, detail, crate::now_millis()).await
     }
 
-    async fn robot_wear(&self) -> StoreResult<Vec<RobotWear>> {
+    async fn robot_wear(&self, robot_id: Option<i64>) -> StoreResult<Vec<RobotWear>> {
         // PostgreSQL sums BIGINTs as NUMERIC: cast back.
-        Ok(sql("SELECT r.id AS robot_id, \
+        Ok(sql("SELECT r.id AS robot_id, r.name AS robot, r.cell_class, \
                (SELECT COUNT(*) FROM trial_provenance p WHERE p.robot_id = r.id) AS trials, \
                COUNT(e.id) AS episodes, \
                CAST(COALESCE(SUM(e.steps), 0) AS BIGINT) AS control_steps, \
                CAST(COALESCE(SUM(e.motion_ms), 0) AS BIGINT) AS motion_ms, \
                CAST(COALESCE(SUM(e.gripper_cycles), 0) AS BIGINT) AS gripper_cycles \
-             FROM robots r LEFT JOIN episodes e ON e.robot_id = r.id GROUP BY r.id ORDER BY r.id")
+             FROM robots r LEFT JOIN episodes e ON e.robot_id = r.id WHERE ($1 IS NULL OR r.id = $1) \
+             GROUP BY r.id, r.name, r.cell_class ORDER BY r.id")
+        .bind(robot_id)
         .fetch_all(&self.db)
         .await?)
     }

@@ -296,13 +296,12 @@ async fn robots_wear_sums_each_robots_recordings_and_results() {
     }
     // A repeated upload counts once.
     s.insert_episode(NewEpisode { motion_ms: 4_000, gripper_cycles: 3, ..new_episode("w-1", worn.id, "w-1") }).await.unwrap();
-    let wear = s.robot_wear().await.unwrap();
+    let wear = s.robot_wear(None).await.unwrap();
     let of = |id| wear.iter().find(|w| w.robot_id == id).cloned().unwrap();
-    assert_eq!(
-        of(worn.id),
-        RobotWear { robot_id: worn.id, trials: 0, episodes: 2, control_steps: 660, motion_ms: 10_500, gripper_cycles: 3 }
-    );
-    assert_eq!(of(idle.id), RobotWear { robot_id: idle.id, ..Default::default() });
+    let named = |r: &Robot| RobotWear { robot_id: r.id, robot: r.name.clone(), cell_class: r.cell_class.to_string(), ..Default::default() };
+    assert_eq!(of(worn.id), RobotWear { episodes: 2, control_steps: 660, motion_ms: 10_500, gripper_cycles: 3, ..named(&worn) });
+    assert_eq!(of(idle.id), named(&idle));
+    assert_eq!(s.robot_wear(Some(idle.id)).await.unwrap(), [named(&idle)], "one robot's");
 }
 
 // --- evaluation ---

@@ -46,7 +46,6 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
     let mut messages = 0u64;
     let mut problems = Vec::new();
     let mut motion = super::qa::Motion::default();
-    let mut wear = super::wear::Wear::default();
     let note = |problems: &mut Vec<String>, p: String| {
         if problems.len() < 20 && !problems.contains(&p) {
             problems.push(p);
@@ -68,7 +67,6 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
                 *last = m.log_time;
                 check_message(&m, &mut |p| note(&mut problems, p));
                 motion.observe(m.topic(), m.log_time, m.data);
-                wear.observe(m.topic(), m.log_time, m.data);
             }
             Event::Metadata { name, entries } if name == topics::EPISODE_METADATA => {
                 if metadata.replace(EpisodeMetadata::from(entries)).is_some() {
@@ -92,6 +90,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
             note(&mut problems, p);
         }
     }
+    let wear = motion.wear().clone();
     let mut inspection = Inspection { channels, metadata, messages, problems, wear };
     for topic in [Topic::JointStates, Topic::Command] {
         if inspection.messages_on(&topic) == 0 {

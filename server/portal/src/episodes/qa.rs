@@ -14,28 +14,33 @@ pub const MIN_LENGTH_S: f64 = 1.0;
 /// Longest stillness tolerated at either end of a take.
 pub const MAX_IDLE_S: f64 = 3.0;
 /// Joint motion below this counts as still (rad).
-const STILL_RAD: f64 = 1e-3;
+pub const STILL_RAD: f64 = 1e-3;
 /// Joint states kept for the checks (an hour at 30 Hz); later ones are only counted.
 const MAX_STATES: usize = 108_000;
 /// Above this share of the operator's commands dropped by the portal, the take did not get
 /// what the operator sent.
 pub const MAX_DROPPED_SHARE: f64 = 0.05;
 
-/// Joint states and command counts collected in the one reading pass.
+/// Joint states and command counts collected in the one reading pass, and the wear every
+/// joint state adds to.
 #[derive(Debug, Default)]
 pub struct Motion {
     states: Vec<(u64, [f64; DOF])>,
     images: u64,
     empty_images: u64,
+    wear: super::wear::Wear,
 }
 
 impl Motion {
     pub fn observe(&mut self, topic: &Topic, log_time: u64, data: &[u8]) {
         match topic {
-            Topic::JointStates if self.states.len() < MAX_STATES => {
+            Topic::JointStates => {
                 let Ok(state) = serde_json::from_slice::<JointState>(data) else { return };
                 let Ok(q) = <[f64; DOF]>::try_from(state.position) else { return };
-                self.states.push((log_time, q));
+                self.wear.step(log_time, &q, state.gripper);
+                if self.states.len() < MAX_STATES {
+                    self.states.push((log_time, q));
+                }
             }
             Topic::CameraRgb(_) => {
                 self.images += 1;
@@ -44,6 +49,11 @@ impl Motion {
             }
             _ => {}
         }
+    }
+
+    /// What the recording cost its cell.
+    pub fn wear(&self) -> &super::wear::Wear {
+        &self.wear
     }
 
     /// Problems of a teleoperated take, given its `episode` metadata.

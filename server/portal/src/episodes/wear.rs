@@ -1,12 +1,12 @@
 //! What an episode cost its cell in wear, counted from its recording on ingest (TriFinger's
 //! cluster logs count the same per robot): control steps, the time the arm was in motion, and
-//! gripper cycles. A robot's totals are the sums over its recordings (`robots::wear`).
+//! gripper cycles. The QA pass (`qa::Motion`) feeds it each joint state it decodes; a robot's
+//! totals are the sums over its recordings (`RobotStore::robot_wear`).
 
-use portal_recording::{JointState, Topic};
 use portal_sim::kinematics::DOF;
 
-/// A joint step smaller than this (rad) is the arm standing still.
-const STILL_RAD: f64 = 1e-3;
+use super::qa::STILL_RAD;
+
 /// A gap between joint states longer than this (a paused take) counts as no motion.
 const MAX_STEP_NS: u64 = 1_000_000_000;
 /// The gripper (0 open … 1 closed) closes when it passes `CLOSED` after being below `OPEN`:
@@ -14,7 +14,7 @@ const MAX_STEP_NS: u64 = 1_000_000_000;
 const CLOSED: f64 = 0.6;
 const OPEN: f64 = 0.4;
 
-/// Counted in the one reading pass over a recording, in constant memory.
+/// Counted over a recording's joint states, in constant memory.
 #[derive(Debug, Default, Clone, PartialEq)]
 pub struct Wear {
     pub control_steps: u64,
@@ -25,12 +25,8 @@ pub struct Wear {
 }
 
 impl Wear {
-    pub fn observe(&mut self, topic: &Topic, log_time: u64, data: &[u8]) {
-        if *topic != Topic::JointStates {
-            return;
-        }
-        let Ok(state) = serde_json::from_slice::<JointState>(data) else { return };
-        let Ok(q) = <[f64; DOF]>::try_from(state.position) else { return };
+    /// One joint state at `log_time`; a state with a non-finite joint counts nothing.
+    pub fn step(&mut self, log_time: u64, q: &[f64; DOF], gripper: f64) {
         if q.iter().any(|v| !v.is_finite()) {
             return;
         }
@@ -41,12 +37,11 @@ impl Wear {
                 self.motion_ns += dt;
             }
         }
-        self.last = Some((log_time, q));
-        let g = state.gripper;
-        if g.is_finite() {
-            if g < OPEN {
+        self.last = Some((log_time, *q));
+        if gripper.is_finite() {
+            if gripper < OPEN {
                 self.gripper_open = true;
-            } else if g > CLOSED && self.gripper_open {
+            } else if gripper > CLOSED && self.gripper_open {
                 self.gripper_open = false;
                 self.gripper_cycles += 1;
             }
@@ -60,7 +55,7 @@ impl Wear {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
+    use portal_recording::{JointState, Topic};
 
     fn state(q0: f32, gripper: f32) -> Vec<u8> {
         serde_json::to_vec(&JointState::new(0, &[q0, 0.0, 0.0, -2.0, 0.0, 1.5, 0.7], gripper)).unwrap()
@@ -68,22 +63,25 @@ mod tests {
 
     #[test]
     fn counts_steps_motion_and_full_gripper_cycles_only() {
-        let mut w = Wear::default();
+        // Through the QA pass, as ingest counts it.
+        let mut m = crate::episodes::qa::Motion::default();
         let ms = 1_000_000u64;
         // 10 steps 100 ms apart: still for 3, moving for 4, still again.
         let q0 = [0.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.4, 0.4];
         // Open, closed, hovering at the threshold, open, closed: two cycles.
         let g = [0.0, 0.9, 0.55, 0.65, 0.59, 0.1, 0.2, 1.0, 1.0, 0.9];
         for i in 0..10 {
-            w.observe(&Topic::JointStates, i as u64 * 100 * ms, &state(q0[i], g[i]));
+            m.observe(&Topic::JointStates, i as u64 * 100 * ms, &state(q0[i], g[i]));
         }
+        let w = m.wear();
         assert_eq!((w.control_steps, w.motion_ms(), w.gripper_cycles), (10, 400, 2));
         // Other topics, undecodable, short or non-finite states count nothing; a long pause is no motion.
-        w.observe(&Topic::Command, 0, &state(1.0, 0.0));
-        w.observe(&Topic::JointStates, 2_000 * ms, b"{");
-        w.observe(&Topic::JointStates, 2_000 * ms, br#"{"position":[1,2],"gripper":0}"#);
-        w.observe(&Topic::JointStates, 2_000 * ms, br#"{"position":[null,0,0,0,0,0,0],"gripper":0}"#);
-        w.observe(&Topic::JointStates, 9_000 * ms, &state(3.0, 0.0));
+        m.observe(&Topic::Command, 0, &state(1.0, 0.0));
+        m.observe(&Topic::JointStates, 2_000 * ms, b"{");
+        m.observe(&Topic::JointStates, 2_000 * ms, br#"{"position":[1,2],"gripper":0}"#);
+        m.observe(&Topic::JointStates, 2_000 * ms, br#"{"position":[null,0,0,0,0,0,0],"gripper":0}"#);
+        m.observe(&Topic::JointStates, 9_000 * ms, &state(3.0, 0.0));
+        let w = m.wear();
         assert_eq!((w.control_steps, w.motion_ms(), w.gripper_cycles), (11, 400, 2));
     }
 }

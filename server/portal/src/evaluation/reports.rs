@@ -162,9 +162,10 @@ pub fn vouch(
 }
 
 /// What produced the result [`vouch`] believed, read from its recording `e`: the cell's
-/// software, the worker's build and the grid, with `robot` and this server's build. A
-/// recording that does not say all of it is refused, as is one of another grid.
-pub fn provenance(robot: &Robot, trial: &Trial, e: &Episode, now: i64) -> Result<TrialProvenance, ReportRefused> {
+/// software, the worker's build and the grid, with `robot`, this server's build and the
+/// `producer` the recording was matched with. A recording that does not say all of it is
+/// refused, as is one of another grid.
+pub fn provenance(robot: &Robot, trial: &Trial, producer: &Producer, e: &Episode, now: i64) -> Result<TrialProvenance, ReportRefused> {
     let meta = crate::episodes::metadata(e);
     let missing = |what| ReportRefused::NoProvenance { episode: e.id.clone(), what };
     let software = meta.cell_software().ok_or_else(|| missing("which simulator or driver moved the cell"))?;
@@ -178,8 +179,8 @@ pub fn provenance(robot: &Robot, trial: &Trial, e: &Episode, now: i64) -> Result
             expected: crate::evaluation::grid::VERSION.to_string(),
         });
     }
-    // `vouch` has matched these with the submission's.
-    let (cell_class, policy) = (meta.cell_class().unwrap_or_default(), meta.policy().unwrap_or_default());
+    // The recording names these exactly: `vouch` matched them.
+    let Producer { policy, cell_class } = producer.clone();
     Ok(TrialProvenance {
         episode_id: e.id.clone(),
         robot_id: robot.id,
@@ -216,12 +217,13 @@ pub async fn check(
         None => None,
     };
     let Some(sub) = store.submission(trial.submission_id).await? else { return Ok(Ok(None)) };
-    if let Err(refused) = vouch(robot_id, &trial, &Producer::of(&sub), episode.as_ref(), outcome) {
+    let producer = Producer::of(&sub);
+    if let Err(refused) = vouch(robot_id, &trial, &producer, episode.as_ref(), outcome) {
         return Ok(Err(refused));
     }
     // Only a robot fault and a policy that failed loading have no recording to read.
     Ok(match &episode {
-        Some(e) if !matches!(outcome, TrialOutcome::RobotFault { .. }) => provenance(robot, &trial, e, now_millis()).map(Some),
+        Some(e) if !matches!(outcome, TrialOutcome::RobotFault { .. }) => provenance(robot, &trial, &producer, e, now_millis()).map(Some),
         _ => Ok(None),
     })
 }

@@ -164,8 +164,11 @@ impl Reruns {
                 let text = format!("Re-run #{} of submission #{original_id} did not reproduce it: {detail}", rerun.id);
                 self.alerts.reproducibility(rerun.id, original_id, &text, &detail);
                 let robots: std::collections::BTreeSet<i64> = op.values().chain(rp.values()).map(|p| p.robot_id).collect();
+                let entry: String = text.chars().take(2000).collect();
                 for robot in robots {
-                    let _ = store.record_robot_event(robot, "rerun_mismatch", &text.chars().take(2000).collect::<String>()).await;
+                    if let Err(e) = store.record_robot_event(robot, "rerun_mismatch", &entry).await {
+                        tracing::warn!(robot_id = robot, error = %e, "recording a re-run mismatch in the robot's history failed");
+                    }
                 }
             }
             self.signals.results_changed();

@@ -87,7 +87,7 @@ pub async fn compare(store: &dyn Store, viewer: Option<&User>, a: i64, b: i64) -
     let sa = crate::visibility::submission(store, viewer, a).await?;
     let sb = crate::visibility::submission(store, viewer, b).await?;
     if (sa.task.as_str(), &sa.cell_class) != (sb.task.as_str(), &sb.cell_class) {
-        return Err(AppError::Invalid(format!(
+        return Err(AppError::NotComparable(format!(
             "entry {a} is on the {} board of {} and entry {b} on the {} board of {}: only entries of one board ran the same conditions on the same cells",
             sa.cell_class, sa.task, sb.cell_class, sb.task
         )));
@@ -96,7 +96,7 @@ pub async fn compare(store: &dyn Store, viewer: Option<&User>, a: i64, b: i64) -
     // none yet and is compared as its trials come.
     if sa.cell_class.is_sim() && sa.physics.is_some() && sb.physics.is_some() && sa.physics != sb.physics {
         let p = |s: &Submission| s.physics.clone().unwrap_or_default();
-        return Err(AppError::Invalid(format!(
+        return Err(AppError::NotComparable(format!(
             "entry {a} ran under physics {} and entry {b} under {}: only entries of one physics are compared",
             p(&sa),
             p(&sb)

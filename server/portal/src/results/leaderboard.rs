@@ -53,12 +53,18 @@ impl Entry {
     }
 }
 
-#[derive(Debug)]
-pub struct Board {
+/// Which board: a task, a cell class and whose physics' entries (one fingerprint's on a
+/// simulated class).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct BoardKey {
     pub task: String,
     pub cell_class: CellClass,
-    /// Whose physics' entries it holds: one fingerprint's on a simulated class.
     pub physics: BoardPhysics,
+}
+
+#[derive(Debug)]
+pub struct Board {
+    pub key: BoardKey,
     version: (i64, i64, i64),
     built: Instant,
     /// When the board was last read whole: after [`MAX_AGE`] it is read whole again, for
@@ -232,7 +238,7 @@ type ReadAt<T> = (Instant, Arc<T>);
 /// The cache, per task, cell class and physics.
 #[derive(Default)]
 pub struct Leaderboards {
-    boards: Mutex<HashMap<(String, CellClass, BoardPhysics), Arc<Board>>>,
+    boards: Mutex<HashMap<BoardKey, Arc<Board>>>,
     /// Each simulated board's physics, re-read at most once a second.
     physics: Mutex<HashMap<(String, CellClass), ReadAt<PhysicsBoards>>>,
     /// One rebuild at a time.
@@ -287,18 +293,9 @@ impl Leaderboards {
         Ok(boards)
     }
 
-    /// The physics a board shows unless asked for another: a simulated board's current one
-    /// (so a new simulator starts a new, empty board and the old one is archived); every entry
-    /// of a real class. A simulated board with no recorded physics yet shows the entries
-    /// finished before physics was recorded.
+    /// The physics a board shows unless asked for another ([`super::physics::current`]).
     pub async fn current_physics(&self, store: &dyn Store, task: &str, cell_class: &CellClass) -> portal_store::StoreResult<BoardPhysics> {
-        if !cell_class.is_sim() {
-            return Ok(BoardPhysics::Any);
-        }
-        Ok(match &self.physics_boards(store, task, cell_class).await?.current {
-            Some((fingerprint, _)) => BoardPhysics::Of(fingerprint.clone()),
-            None => BoardPhysics::Unrecorded,
-        })
+        Ok(super::physics::current(cell_class, &*self.physics_boards(store, task, cell_class).await?))
     }
 
     /// The board as it is now: its current physics' entries.
@@ -316,7 +313,7 @@ impl Leaderboards {
         physics: BoardPhysics,
     ) -> portal_store::StoreResult<Arc<Board>> {
         use std::sync::atomic::Ordering::Relaxed;
-        let id = (task.to_owned(), cell_class.clone(), physics.clone());
+        let id = BoardKey { task: task.to_owned(), cell_class: cell_class.clone(), physics };
         let cached = self.boards.lock().unwrap_or_else(|p| p.into_inner()).get(&id).cloned();
         let age_ms = |b: &Board| b.built.elapsed().as_millis() as u64;
         if let Some(b) = &cached
@@ -325,7 +322,7 @@ impl Leaderboards {
         {
             return Ok(b.clone());
         }
-        let version = store.leaderboard_version(task, cell_class, &physics).await?;
+        let version = store.leaderboard_version(task, cell_class, &id.physics).await?;
         let fresh = |b: &Arc<Board>| b.version == version && b.read_in_full.elapsed() < MAX_AGE;
         if let Some(b) = cached.as_ref().filter(|b| fresh(b)) {
             b.checked_ms.store(age_ms(b), Relaxed);
@@ -348,7 +345,7 @@ impl Leaderboards {
         };
         let board = match updated {
             Some(b) => Arc::new(b),
-            None => Arc::new(load(store, task, cell_class, &physics, version).await?),
+            None => Arc::new(load(store, &id, version).await?),
         };
         self.boards.lock().unwrap_or_else(|p| p.into_inner()).insert(id, board.clone());
         Ok(board)
@@ -406,12 +403,9 @@ impl Parts {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn board(
         mut self,
-        task: &str,
-        cell_class: &CellClass,
-        physics: &BoardPhysics,
+        key: &BoardKey,
         version: (i64, i64, i64),
         grid: Arc<Grid>,
         offline_set: Option<String>,
@@ -420,9 +414,7 @@ impl Parts {
         let (all, best) = rank_views(self.public, &self.trials);
         self.withdrawn.sort_by_key(|e| std::cmp::Reverse(e.row.withdrawn_at));
         Board {
-            task: task.to_owned(),
-            cell_class: cell_class.clone(),
-            physics: physics.clone(),
+            key: key.clone(),
             version,
             built: Instant::now(),
             incremental: false,
@@ -442,13 +434,8 @@ impl Parts {
 }
 
 /// Reads the whole board.
-async fn load(
-    store: &dyn Store,
-    task: &str,
-    cell_class: &CellClass,
-    physics: &BoardPhysics,
-    version: (i64, i64, i64),
-) -> portal_store::StoreResult<Board> {
+async fn load(store: &dyn Store, key: &BoardKey, version: (i64, i64, i64)) -> portal_store::StoreResult<Board> {
+    let BoardKey { task, cell_class, physics } = key;
     let subs = store.finished_submissions(task, cell_class, physics, None).await?;
     let current = store.validation_set(task).await?.map(|v| v.label());
     let results = store.trial_results(task, cell_class, physics, None).await?;
@@ -456,7 +443,7 @@ async fn load(
     let names: HashMap<i64, String> = store.list_users().await?.into_iter().map(|u| (u.id, u.display_name)).collect();
     let mut parts = Parts::default();
     parts.add(subs, results, &names, current.as_deref());
-    Ok(parts.board(task, cell_class, physics, version, Arc::new(grid), current, Instant::now()))
+    Ok(parts.board(key, version, Arc::new(grid), current, Instant::now()))
 }
 
 /// The board after `old`, reading only the submissions that finished since `old` was read
@@ -467,19 +454,20 @@ async fn updated(store: &dyn Store, old: &Board, version: (i64, i64, i64)) -> po
     if withdrawn != old_withdrawn || latest < old_latest {
         return Ok(None);
     }
-    let current = store.validation_set(&old.task).await?.map(|v| v.label());
+    let BoardKey { task, cell_class, physics } = &old.key;
+    let current = store.validation_set(task).await?.map(|v| v.label());
     if current != old.offline_set {
         return Ok(None);
     }
     // Ties on the millisecond: what finished at `old_latest` is read again (and replaces itself).
-    let subs = store.finished_submissions(&old.task, &old.cell_class, &old.physics, Some(old_latest)).await?;
+    let subs = store.finished_submissions(task, cell_class, physics, Some(old_latest)).await?;
     let new = subs.iter().filter(|s| !old.members.contains(&s.id)).count() as i64;
     // Anything else that changed (an entry left the board, one finished with an older
     // timestamp) shows in the count.
     if old_count + new != count {
         return Ok(None);
     }
-    let results = store.trial_results(&old.task, &old.cell_class, &old.physics, Some(old_latest)).await?;
+    let results = store.trial_results(task, cell_class, physics, Some(old_latest)).await?;
     let mut names = HashMap::new();
     for user_id in subs.iter().filter(|s| s.baseline.is_none() && !s.anonymous).map(|s| s.user_id).collect::<HashSet<_>>() {
         if let Some(u) = store.user(user_id).await? {
@@ -494,7 +482,7 @@ async fn updated(store: &dyn Store, old: &Board, version: (i64, i64, i64)) -> po
         members: old.members.clone(),
     };
     parts.add(subs, results, &names, current.as_deref());
-    let board = parts.board(&old.task, &old.cell_class, &old.physics, version, old.grid.clone(), current, old.read_in_full);
+    let board = parts.board(&old.key, version, old.grid.clone(), current, old.read_in_full);
     Ok(Some(Board { incremental: true, ..board }))
 }
 

@@ -7,6 +7,7 @@ pub mod csv;
 pub mod leaderboard;
 pub mod metric_set;
 pub mod offline;
+pub mod physics;
 pub mod stats;
 pub mod validation;
 

@@ -31,12 +31,9 @@ pub async fn metrics(State(app): State<AppState>, headers: axum::http::HeaderMap
         }
     }
     // The robots' wear comes from the database; without it the rest is still served.
-    match (app.store.robots().await, app.store.robot_wear().await) {
-        (Ok(robots), Ok(wear)) => {
-            let by_id: std::collections::HashMap<i64, &portal_store::RobotWear> = wear.iter().map(|w| (w.robot_id, w)).collect();
-            app.metrics.set_wear(robots.iter().filter_map(|r| by_id.get(&r.id).map(|w| (r, *w))));
-        }
-        (Err(e), _) | (_, Err(e)) => tracing::warn!(error = %e, "reading the robots' wear for /metrics failed"),
+    match app.store.robot_wear(None).await {
+        Ok(wear) => app.metrics.set_wear(&wear),
+        Err(e) => tracing::warn!(error = %e, "reading the robots' wear for /metrics failed"),
     }
     let mut res = app.metrics.render().into_response();
     res.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/openmetrics-text; version=1.0.0; charset=utf-8"));

@@ -17,9 +17,9 @@ use crate::app::AppState;
 use crate::context::RequestContext;
 use crate::error::{AppError, AppResult};
 use crate::extract::{PathParams, QueryParams};
+use crate::results::physics::Choice;
 use crate::results::{Entry, Sort, View, chart, csv};
 use crate::views::entry_view;
-use portal_store::BoardPhysics;
 
 const PAGE_SIZE: usize = 50;
 /// Entries side by side in the page's breakdown table (more would not fit a screen).
@@ -83,19 +83,9 @@ async fn board_of(app: &AppState, task: &str, q: &BoardQuery) -> AppResult<Chose
     if !classes.contains(&cell_class) {
         return Err(AppError::not_found("board"));
     }
-    let store = app.store.as_ref();
-    let boards = app.leaderboards.physics_boards(store, task.as_str(), &cell_class).await?;
-    let current = app.leaderboards.current_physics(store, task.as_str(), &cell_class).await?;
-    let physics = match q.physics.as_deref().map(str::trim) {
-        None | Some("") => current.clone(),
-        Some(_) if !cell_class.is_sim() => return Err(AppError::not_found("board")),
-        Some("unrecorded") if boards.boards.iter().any(|b| b.physics.is_none()) => BoardPhysics::Unrecorded,
-        Some(p) if boards.boards.iter().any(|b| b.physics.as_deref() == Some(p)) || current == BoardPhysics::Of(p.to_owned()) => {
-            BoardPhysics::Of(p.to_owned())
-        }
-        Some(_) => return Err(AppError::not_found("board")),
-    };
-    Ok(Chosen { task, cell_class, classes, archived: physics != current, physics, boards, current })
+    let boards = app.leaderboards.physics_boards(app.store.as_ref(), task.as_str(), &cell_class).await?;
+    let choice = Choice::new(&cell_class, boards, q.physics.as_deref()).ok_or_else(|| AppError::not_found("board"))?;
+    Ok(Chosen { task, cell_class, classes, choice })
 }
 
 /// What [`board_of`] chose.
@@ -103,58 +93,8 @@ struct Chosen {
     task: Task,
     cell_class: CellClass,
     classes: Vec<CellClass>,
-    physics: BoardPhysics,
-    /// Not the board's current physics.
-    archived: bool,
-    current: BoardPhysics,
-    boards: std::sync::Arc<portal_store::PhysicsBoards>,
-}
-
-impl Chosen {
-    /// The `?physics=` value of `p`, when it is not the current one.
-    fn physics_param(&self, p: &BoardPhysics) -> Option<String> {
-        match p {
-            _ if *p == self.current => None,
-            BoardPhysics::Of(f) => Some(f.clone()),
-            BoardPhysics::Unrecorded => Some("unrecorded".into()),
-            BoardPhysics::Any => None,
-        }
-    }
-
-    /// The shown physics and every physics board, as the API and the page list them.
-    fn physics_info(&self, url: impl Fn(Option<&str>) -> String) -> (Option<PhysicsInfo>, Vec<PhysicsInfo>) {
-        if !self.cell_class.is_sim() {
-            return (None, Vec::new());
-        }
-        let info = |p: BoardPhysics, simulator: Option<String>, entries: i64| PhysicsInfo {
-            fingerprint: match &p {
-                BoardPhysics::Of(f) => Some(f.clone()),
-                _ => None,
-            },
-            simulator,
-            current: p == self.current,
-            entries,
-            leaderboard_url: url(self.physics_param(&p).as_deref()),
-        };
-        let of = |b: &portal_store::PhysicsBoard| match &b.physics {
-            Some(f) => BoardPhysics::Of(f.clone()),
-            None => BoardPhysics::Unrecorded,
-        };
-        let mut all: Vec<PhysicsInfo> = Vec::new();
-        if let Some((f, simulator)) = &self.boards.current
-            && !self.boards.boards.iter().any(|b| b.physics.as_deref() == Some(f.as_str()))
-        {
-            // The current physics before any entry finished under it: its board starts empty.
-            all.push(info(BoardPhysics::Of(f.clone()), Some(simulator.clone()), 0));
-        }
-        all.extend(self.boards.boards.iter().map(|b| info(of(b), b.simulator.clone(), b.entries)));
-        let shown = all.iter().find(|i| match &self.physics {
-            BoardPhysics::Of(f) => i.fingerprint.as_deref() == Some(f.as_str()),
-            _ => i.fingerprint.is_none(),
-        });
-        let shown = shown.cloned().or_else(|| (self.physics == BoardPhysics::Unrecorded).then(|| info(BoardPhysics::Unrecorded, None, 0)));
-        (shown, all)
-    }
+    /// Which of its physics boards.
+    choice: Choice,
 }
 
 /// What a leaderboard link shows: everything but the page number.
@@ -205,19 +145,20 @@ pub async fn page(
     use askama::Template;
     let chosen = board_of(&app, &task, &q).await?;
     let (task, cell_class, classes) = (chosen.task, &chosen.cell_class, &chosen.classes);
-    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), cell_class, chosen.physics.clone()).await?;
+    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), cell_class, chosen.choice.physics.clone()).await?;
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
     let kind = q.chart.unwrap_or_default();
-    let param = chosen.physics_param(&chosen.physics);
+    let param = chosen.choice.param(&chosen.choice.physics);
     let shown_as = Shown { cell_class, physics: param.as_deref(), view, sort, descending, chart: kind };
     let shared = ctx.user().is_none() && ctx.flash.is_none();
     // The cache is the board's own; the open classes and the physics boards are in the key,
     // being the page's tabs and links.
     let key = shared.then(|| {
         let tabs: Vec<&str> = classes.iter().map(CellClass::as_str).collect();
-        let physics: Vec<String> = chosen.boards.boards.iter().map(|b| format!("{:?}:{}", b.physics, b.entries)).collect();
-        format!("{}|{}|{:?}|{}", query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","), chosen.current, physics.join(","))
+        let listed = chosen.choice.listing(|_| String::new()).1;
+        let physics: Vec<String> = listed.iter().map(|b| format!("{:?}:{}:{}", b.fingerprint, b.entries, b.current)).collect();
+        format!("{}|{}|{}", query_string(shown_as, q.page.unwrap_or(1)), tabs.join(","), physics.join(","))
     });
     if let Some(page) = key.as_deref().and_then(|k| board.pages.get(k)) {
         return Ok(page.respond(&ctx.csrf, &headers));
@@ -245,7 +186,7 @@ fn leaderboard_page(
 ) -> AppResult<LeaderboardPage> {
     let (task, classes) = (chosen.task, chosen.classes.as_slice());
     let base = format!("/leaderboard/{}", task.as_str());
-    let (physics, physics_boards) = chosen.physics_info(|p| {
+    let (physics, physics_boards) = chosen.choice.listing(|p| {
         format!("{base}{}", query_string(Shown { physics: p, view: View::All, sort: Sort::Rank, descending: false, ..shown_as }, 1))
     });
     let viewer = ctx.user();
@@ -333,7 +274,7 @@ fn leaderboard_page(
         json_href: export_q("json"),
         csv_href: export_q("csv"),
         physics: physics.map(|p| physics_view(&p)),
-        archived: chosen.archived,
+        archived: chosen.choice.archived(),
         physics_boards: physics_boards.iter().map(physics_view).collect(),
     })
 }
@@ -341,7 +282,7 @@ fn leaderboard_page(
 /// A physics board as the page names and links it.
 fn physics_view(p: &PhysicsInfo) -> portal_web::pages::PhysicsView {
     let label = match (&p.fingerprint, &p.simulator) {
-        (Some(f), _) if f == "mixed" => "entries whose trials ran under several physics".to_owned(),
+        (Some(f), _) if f == portal_store::MIXED_PHYSICS => "entries whose trials ran under several physics".to_owned(),
         (Some(f), Some(sim)) => format!("{sim} · physics {f}"),
         (Some(f), None) => format!("physics {f}"),
         (None, _) => "entries finished before physics was recorded".to_owned(),
@@ -358,7 +299,7 @@ pub async fn chart_svg(
     use askama::Template;
     let chosen = board_of(&app, &task, &q).await?;
     let task = chosen.task;
-    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), &chosen.cell_class, chosen.physics.clone()).await?;
+    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), &chosen.cell_class, chosen.choice.physics.clone()).await?;
     let (sort, descending) = q.sort();
     // The embeddable chart is the public board's, whoever asks.
     let public = board.for_viewer(None);
@@ -388,7 +329,7 @@ pub async fn api(
 ) -> AppResult<Response> {
     let chosen = board_of(&app, &task, &q).await?;
     let (task, cell_class) = (chosen.task, chosen.cell_class.clone());
-    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), &cell_class, chosen.physics.clone()).await?;
+    let board = app.leaderboards.get_on(app.store.as_ref(), task.as_str(), &cell_class, chosen.choice.physics.clone()).await?;
     let ranked = board.for_viewer(ctx.user());
     let view = q.view.unwrap_or_default();
     let (sort, descending) = q.sort();
@@ -418,18 +359,11 @@ pub async fn api(
         )
             .into_response());
     }
-    let api_url = |p: Option<&str>| {
-        let mut q = Vec::new();
-        if cell_class.as_str() != CellClass::SIM_DEFAULT {
-            q.push(format!("cell_class={cell_class}"));
-        }
-        if let Some(p) = p {
-            q.push(format!("physics={p}"));
-        }
-        let q = if q.is_empty() { String::new() } else { format!("?{}", q.join("&")) };
-        format!("/api/v1/leaderboard/{}{q}", task.as_str())
-    };
-    let (physics, physics_boards) = chosen.physics_info(api_url);
+    let (physics, physics_boards) = chosen.choice.listing(|p| {
+        let link =
+            Shown { cell_class: &cell_class, physics: p, view: View::All, sort: Sort::Rank, descending: false, chart: Default::default() };
+        format!("/api/v1/leaderboard/{}{}", task.as_str(), query_string(link, 1))
+    });
     let board = Leaderboard {
         task: task.as_str().to_owned(),
         cell_class,

@@ -156,7 +156,7 @@ async fn detail(
     let ids: Vec<String> = episodes.iter().filter(|e| e.source == portal_protocol::EpisodeSource::Policy).map(|e| e.id.clone()).collect();
     let trials: std::collections::HashMap<String, i64> =
         app.store.trials_of_episodes(&ids).await?.into_iter().map(|(episode, _, submission)| (episode, submission)).collect();
-    let wear = app.store.robot_wear().await?.into_iter().find(|w| w.robot_id == id).unwrap_or_default();
+    let wear = app.store.robot_wear(Some(id)).await?.pop().unwrap_or_default();
     Ok(AdminRobotPage {
         wear: views::wear_rows(&wear),
         layout: ctx.layout(format!("Robot {}", robot.name)),
