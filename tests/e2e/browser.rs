@@ -399,6 +399,8 @@ fn ee(v: &str) -> Vec<f64> {
 #[tokio::test]
 async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_with_its_qa_and_video() {
     let Some(chrome) = Chrome::launch().await else { return };
+    // The take must keep its control rate to pass QA: no other test's cells share the CPU.
+    let _alone = crate::harness::realtime::alone().await;
     let (t, robot_id) = crate::teleop::teleop_server().await;
     let c = &chrome.client;
     c.goto(&t.url("/signup")).await.unwrap();
@@ -452,7 +454,7 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     )
     .await;
     // The take passes QA: the camera stream is encoded off the control thread, so the cell
-    // keeps its control rate with Chromium and other tests beside it.
+    // keeps its control rate with Chromium beside it.
     assert_eq!(qa[0], "passed", "{qa}");
     let episode = qa[2].as_str().unwrap().to_owned();
 

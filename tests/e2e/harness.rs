@@ -36,6 +36,8 @@ pub struct TestServer {
     pub config: Config,
     /// Dropped after the server (fields drop in order).
     pub _db: TestDatabase,
+    /// Counts this server's simulated cells against [`realtime`] tests.
+    _cells: Option<realtime::Cells>,
 }
 
 impl TestServer {
@@ -59,9 +61,10 @@ impl TestServer {
         let db = test_database(dir.path()).await;
         config.storage.database = db.config.clone();
         tweak(&mut config);
+        let cells = if config.sim_cells > 0 { realtime::cells().await } else { None };
         let server = portal::start(config.clone()).await.expect("server starts");
         let base = format!("http://{}", server.addr);
-        Self { server: Some(server), base, _dir: dir, config, _db: db }
+        Self { server: Some(server), base, _dir: dir, config, _db: db, _cells: cells }
     }
 
     /// Stops the server but keeps its data, so [`Self::start_again`] can bring it back.
@@ -330,4 +333,94 @@ pub async fn webhook() -> (String, tokio::sync::mpsc::UnboundedReceiver<String>)
     let url = format!("http://{}/hook", listener.local_addr().unwrap());
     tokio::spawn(async move { axum::serve(listener, hook).await });
     (url, received)
+}
+
+/// Tests that judge a cell's wall-clock control rate (a teleop take must keep 84 % of it to
+/// pass QA) run while no other test's simulated cells compete for the CPU, as a real cell has
+/// its own computer. Other tests hold [`Cells`] while their servers run cells; a real-time test
+/// holds [`Alone`]. Both waits are bounded, so a test that starts a second server while a
+/// real-time test waits (neither can then go on) only costs time, never hangs.
+pub mod realtime {
+    use std::cell::Cell;
+    use std::sync::Mutex;
+    use std::time::{Duration, Instant};
+
+    #[derive(Default)]
+    struct Gate {
+        /// Servers running simulated cells.
+        cells: usize,
+        /// A real-time test waits or runs.
+        alone: bool,
+    }
+
+    static GATE: Mutex<Gate> = Mutex::new(Gate { cells: 0, alone: false });
+    const POLL: Duration = Duration::from_millis(50);
+
+    thread_local! {
+        /// Set on the real-time test's own thread: its own cells do not wait for it.
+        static HOLDER: Cell<bool> = const { Cell::new(false) };
+    }
+
+    fn gate() -> std::sync::MutexGuard<'static, Gate> {
+        GATE.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A server's simulated cells, counted until dropped.
+    pub struct Cells(());
+
+    impl Drop for Cells {
+        fn drop(&mut self) {
+            gate().cells -= 1;
+        }
+    }
+
+    /// Waits (at most two minutes) while a real-time test runs, then counts a server's cells.
+    pub async fn cells() -> Option<Cells> {
+        if HOLDER.with(Cell::get) {
+            return None;
+        }
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            {
+                let mut g = gate();
+                if !g.alone || Instant::now() > deadline {
+                    g.cells += 1;
+                    return Some(Cells(()));
+                }
+            }
+            tokio::time::sleep(POLL).await;
+        }
+    }
+
+    /// The CPU to this test's cells, until dropped.
+    pub struct Alone(());
+
+    impl Drop for Alone {
+        fn drop(&mut self) {
+            HOLDER.with(|h| h.set(false));
+            gate().alone = false;
+        }
+    }
+
+    /// Waits for any other real-time test, then (at most three minutes) for every other
+    /// test's cells to stop.
+    pub async fn alone() -> Alone {
+        loop {
+            {
+                let mut g = gate();
+                if !g.alone {
+                    g.alone = true;
+                    break;
+                }
+            }
+            tokio::time::sleep(POLL).await;
+        }
+        HOLDER.with(|h| h.set(true));
+        let guard = Alone(());
+        let deadline = Instant::now() + Duration::from_secs(180);
+        while gate().cells > 0 && Instant::now() < deadline {
+            tokio::time::sleep(POLL).await;
+        }
+        guard
+    }
 }
