@@ -56,6 +56,8 @@ impl TestServer {
         config.baselines = false;
         config.starter_demos = 0;
         config.offline_demos = 0;
+        // Canary blocks would run before every test's trials; the canary tests turn them on.
+        config.canary_trials = 0;
         // The server runs inside this test binary: its package checks run the real `portal`.
         config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
         let db = test_database(dir.path()).await;

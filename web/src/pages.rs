@@ -161,6 +161,8 @@ pub struct AdminHomePage {
     pub robot_faults: i64,
     /// Quarantines in the last 24 hours: (robot id, robot name, when, why).
     pub quarantines: Vec<(i64, String, String, String)>,
+    /// Cells whose canary runs are failing, running or due: (robot id, robot name, standing, what).
+    pub canaries: Vec<(i64, String, &'static str, String)>,
     pub uploads: Vec<UploadRow>,
 }
 
@@ -279,6 +281,12 @@ pub struct AdminRobotPage {
     pub last_self_check: String,
     /// Wear and use so far: (what, how much).
     pub wear: Vec<(&'static str, String)>,
+    /// Its canary runs: the reference policy (`None` when the cell has none), the newest
+    /// blocks first, the chart of the last ones (oldest left) and the trials they marked.
+    pub canary_policy: Option<String>,
+    pub canaries: Vec<CanaryRow>,
+    pub canary_chart: CanaryChart,
+    pub marked: Vec<MarkedTrialRow>,
     pub events: Vec<EventRow>,
     pub episodes: Vec<EpisodeRow>,
     /// The newest episodes, and the next page of older ones.
@@ -326,6 +334,8 @@ pub struct TrialRow {
     pub attempts: i64,
     pub video_url: Option<String>,
     pub video_caption: String,
+    /// The robot that ran it failed its next canary block.
+    pub reverify: bool,
 }
 
 /// One group of trials that the same software produced: the same robot, cell software,
@@ -575,6 +585,10 @@ impl StatsRow {
 pub struct SubmissionPage {
     pub layout: Layout,
     pub id: i64,
+    /// Trials whose robot failed its next canary block (`docs/scheduling.md`, Canary runs).
+    pub needs_reverify: usize,
+    /// This is a robot's canary block: on no board.
+    pub canary_robot: Option<i64>,
     pub name: String,
     pub task: String,
     pub cell_class: String,
@@ -1029,4 +1043,51 @@ mod tests {
         );
         assert_eq!(ranges(&[]), "");
     }
+}
+
+/// One canary block on a robot's page.
+#[derive(Debug, Clone)]
+pub struct CanaryRow {
+    pub id: i64,
+    pub submission_id: i64,
+    pub when: String,
+    pub reason: String,
+    /// `running`, `passed`, `failed` or `cancelled` (also its CSS class).
+    pub state: String,
+    pub failed: bool,
+    /// `exact`, `history` or empty while running.
+    pub method: String,
+    /// "2 of 3 succeeded, mean 31.20 g", or empty while running.
+    pub outcome: String,
+    pub detail: String,
+    pub marked: i64,
+}
+
+/// The chart of a robot's last canary blocks: one bar each, as tall as its mean reward
+/// against the tallest, coloured by its state.
+#[derive(Debug, Clone, Default)]
+pub struct CanaryChart {
+    pub width: u32,
+    pub height: u32,
+    pub bars: Vec<CanaryBar>,
+}
+
+#[derive(Debug, Clone)]
+pub struct CanaryBar {
+    pub x: u32,
+    pub y: u32,
+    pub height: u32,
+    /// `canary-passed`, `canary-failed`, ...
+    pub class: String,
+    pub title: String,
+}
+
+/// A trial a failed canary block marked for re-verification.
+#[derive(Debug, Clone)]
+pub struct MarkedTrialRow {
+    pub trial_id: i64,
+    pub submission_id: i64,
+    pub position: i64,
+    pub finished: String,
+    pub outcome: String,
 }

@@ -1,5 +1,5 @@
 //! Admin alerts beyond the admin pages: when a robot is quarantined by a failed self-check or
-//! reports a result for a trial it does not hold, or an exact re-run did not reproduce its
+//! reports a result for a trial it does not hold, a robot failed its canary block, or an exact re-run did not reproduce its
 //! original, a JSON notice is POSTed to the configured
 //! `alert_webhook_url` (Slack-style incoming webhooks, a pager bridge, ...). Delivery is best effort with a few retries and never blocks the
 //! worker connection that caused it.
@@ -31,6 +31,16 @@ impl Alerts {
     /// A robot reported a result for a trial it does not hold.
     pub fn robot_report_refused(&self, robot: &Robot, reason: &str) {
         self.send("robot.report_refused", robot, &format!("Robot {} {reason}", robot.name), reason);
+    }
+
+    /// A robot failed its canary block (`evaluation/canaries.rs`): it was quarantined and the
+    /// trials it ran since its last good block were marked for re-verification.
+    pub fn canary_failed(&self, robot: &Robot, canary: i64, marked: i64, detail: &str) {
+        let text = format!(
+            "Robot {} failed canary block #{canary} and was quarantined; {marked} trials it ran since its last good block need re-verification: {detail}",
+            robot.name
+        );
+        self.send("canary.failed", robot, &text, detail);
     }
 
     /// An exact re-run did not reproduce its original (`evaluation/reruns.rs`).

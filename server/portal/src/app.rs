@@ -47,6 +47,10 @@ pub struct App {
     pub builds: Arc<crate::datasets::build::Builds>,
     /// How far the starter release's demonstrations are, while they are recorded.
     pub starter_progress: Arc<crate::datasets::starter::Progress>,
+    /// The scripted expert's outcomes on this server's simulator, by conditions: what canary
+    /// blocks are judged against (`evaluation/canaries.rs`).
+    pub canary_references:
+        Arc<std::sync::Mutex<std::collections::HashMap<(String, String, String, String, i64), crate::evaluation::canaries::Expected>>>,
     /// The address this server listens on, once bound.
     pub listening: std::sync::OnceLock<std::net::SocketAddr>,
     /// Requests to other servers of the portal (relayed stops and mode changes).
@@ -165,6 +169,20 @@ impl App {
         crate::evaluation::reruns::Reruns { store: self.store.clone(), alerts: self.alerts.clone(), signals: self.signals.clone() }
     }
 
+    /// Scheduling and judging canary blocks.
+    pub fn canaries(&self) -> crate::evaluation::canaries::Canaries {
+        crate::evaluation::canaries::Canaries {
+            store: self.store.clone(),
+            workers: self.workers.clone(),
+            alerts: self.alerts.clone(),
+            signals: self.signals.clone(),
+            config: self.config.canaries(),
+            stale_after_ms: self.config.robot_stale_after_ms(),
+            scratch: self.scratch.clone(),
+            references: self.canary_references.clone(),
+        }
+    }
+
     /// Recording the offline metric's private set.
     pub fn metric_set(&self) -> crate::results::metric_set::MetricSet {
         crate::results::metric_set::MetricSet {
@@ -255,6 +273,7 @@ impl AppState {
             teleop: Default::default(),
             builds: Default::default(),
             starter_progress: Default::default(),
+            canary_references: Default::default(),
             listening: std::sync::OnceLock::new(),
             peers: reqwest::Client::new(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),

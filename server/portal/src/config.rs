@@ -135,6 +135,17 @@ pub struct ServeArgs {
     /// for a set [default: 10].
     #[arg(long, env = "PORTAL_OFFLINE_DEMOS")]
     pub offline_demos: Option<u32>,
+    /// Trials in each cell's canary block (the frozen reference policy on fixed training
+    /// conditions, `docs/scheduling.md`); 0 turns canaries off [default: 3].
+    #[arg(long, env = "PORTAL_CANARY_TRIALS")]
+    pub canary_trials: Option<u32>,
+    /// A canary block after this many trials of other submissions on a cell; 0 never
+    /// [default: 50].
+    #[arg(long, env = "PORTAL_CANARY_EVERY_TRIALS")]
+    pub canary_every_trials: Option<u32>,
+    /// A canary block after this many hours since a cell's last; 0 never [default: 24].
+    #[arg(long, env = "PORTAL_CANARY_EVERY_HOURS")]
+    pub canary_every_hours: Option<u32>,
     /// URL that robot alerts (a quarantined robot) are POSTed to as JSON [default: none].
     #[arg(long, env = "PORTAL_ALERT_WEBHOOK_URL")]
     pub alert_webhook_url: Option<String>,
@@ -200,6 +211,9 @@ struct FileConfig {
     baselines: Option<bool>,
     starter_demos: Option<u32>,
     offline_demos: Option<u32>,
+    canary_trials: Option<u32>,
+    canary_every_trials: Option<u32>,
+    canary_every_hours: Option<u32>,
     blob: Option<BlobConfig>,
 }
 
@@ -262,6 +276,9 @@ pub struct Config {
     pub baselines: bool,
     pub starter_demos: u32,
     pub offline_demos: u32,
+    pub canary_trials: u32,
+    pub canary_every_trials: u32,
+    pub canary_every_hours: u32,
     /// A release build whose heartbeat is older than this is taken for dead (its server
     /// stopped) and cleaned up; not a command-line setting.
     pub release_stale_ms: u64,
@@ -359,6 +376,9 @@ impl Config {
             baselines: true,
             starter_demos: 50,
             offline_demos: 10,
+            canary_trials: 3,
+            canary_every_trials: 50,
+            canary_every_hours: 24,
             release_stale_ms: 30_000,
         }
     }
@@ -399,6 +419,9 @@ impl Config {
         pick!(baselines);
         pick!(starter_demos);
         pick!(offline_demos);
+        pick!(canary_trials);
+        pick!(canary_every_trials);
+        pick!(canary_every_hours);
         if let Some(url) = serve.alert_webhook_url.clone().or(file.alert_webhook_url) {
             cfg.alert_webhook_url = Some(url).filter(|u| !u.is_empty());
         }
@@ -461,6 +484,14 @@ impl Config {
     /// A robot counts as offline once three heartbeats are missed.
     pub fn robot_stale_after_ms(&self) -> i64 {
         (self.worker_heartbeat_ms * 3) as i64
+    }
+
+    pub fn canaries(&self) -> crate::evaluation::canaries::CanaryConfig {
+        crate::evaluation::canaries::CanaryConfig {
+            block: self.canary_trials,
+            every_trials: self.canary_every_trials,
+            every_hours: self.canary_every_hours,
+        }
     }
 }
 

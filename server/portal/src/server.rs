@@ -28,6 +28,7 @@ pub struct RunningServer {
     validation: JoinHandle<()>,
     /// Compares finished exact re-runs with their originals.
     reruns: JoinHandle<()>,
+    canaries: JoinHandle<()>,
     /// Cleans up release builds whose server died.
     reaper: JoinHandle<()>,
     /// Records the offline metric's private set and the starter release (with simulated
@@ -110,6 +111,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let validation = tokio::spawn(crate::results::validation::run(state.offline()));
     let reaper = tokio::spawn(crate::datasets::build::reap(state.builder()));
     let reruns = tokio::spawn(state.reruns().run());
+    let canaries = tokio::spawn(state.canaries().run());
     Ok(RunningServer {
         addr,
         instance,
@@ -121,6 +123,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         stop_scheduler,
         validation,
         reruns,
+        canaries,
         reaper,
         starter,
         cells,
@@ -188,6 +191,7 @@ impl RunningServer {
         }
         self.validation.abort();
         self.reruns.abort();
+        self.canaries.abort();
         if let Some(s) = &self.starter {
             s.abort();
         }

@@ -271,8 +271,11 @@ pub fn submission_page(
         rerun_of: sub.rerun_of,
         reruns: status.reruns.iter().map(|r| (r.id, r.verdict.map(|v| v.to_string()).unwrap_or_else(|| r.state.clone()))).collect(),
         rerun_verdict: status.rerun_verdict.map(|v| (v.to_string(), status.rerun_detail.clone().unwrap_or_default())),
+        needs_reverify: status.trials.iter().filter(|t| t.reverify == Some(portal_protocol::api::Reverify::Needed)).count(),
+        canary_robot: sub.canary_robot_id,
         may_rerun: viewer.is_some_and(|u| u.role == portal_protocol::Role::Admin)
             && sub.rerun_of.is_none()
+            && sub.canary_robot_id.is_none()
             && sub.cell_class.is_sim()
             && sub.state == portal_protocol::SubmissionState::Finished,
         trials: status
@@ -297,6 +300,7 @@ pub fn submission_page(
                 attempts: t.attempts,
                 video_url: t.video_url.clone(),
                 video_caption: portal_web::pages::trial_caption(t),
+                reverify: t.reverify == Some(portal_protocol::api::Reverify::Needed),
             })
             .collect(),
         name: sub.name,
@@ -612,4 +616,113 @@ pub fn wear_rows(w: &portal_store::RobotWear) -> Vec<(&'static str, String)> {
         ("In motion", format!("{} h {:02} min {:02} s", motion_s / 3600, motion_s / 60 % 60, motion_s % 60)),
         ("Gripper cycles", w.gripper_cycles.to_string()),
     ]
+}
+
+/// A robot's canary blocks, newest first, as its page lists them.
+pub fn canary_rows(canaries: &[portal_store::Canary]) -> Vec<portal_web::pages::CanaryRow> {
+    canaries
+        .iter()
+        .map(|c| {
+            let outcome = match (c.trials, c.successes) {
+                (Some(n), Some(k)) if c.state != portal_protocol::api::CanaryState::Running => {
+                    format!("{k} of {n} succeeded{}", c.mean_reward_g.map(|m| format!(", mean {m:.2} g")).unwrap_or_default())
+                }
+                _ => String::new(),
+            };
+            portal_web::pages::CanaryRow {
+                id: c.id,
+                submission_id: c.submission_id,
+                when: fmt_time(c.created_at),
+                reason: c.reason.to_string(),
+                state: c.state.to_string(),
+                failed: c.state == portal_protocol::api::CanaryState::Failed,
+                method: c.method().map(|m| m.to_string()).unwrap_or_default(),
+                outcome,
+                detail: c.detail.clone(),
+                marked: c.marked,
+            }
+        })
+        .collect()
+}
+
+/// Bars of the last 40 blocks, oldest left, each as tall as its mean reward against the
+/// tallest (a block without reward a stub).
+pub fn canary_chart(canaries: &[portal_store::Canary]) -> portal_web::pages::CanaryChart {
+    const SHOWN: usize = 40;
+    const HEIGHT: u32 = 60;
+    let shown: Vec<&portal_store::Canary> = canaries.iter().take(SHOWN).collect();
+    let top = shown.iter().filter_map(|c| c.mean_reward_g).fold(0.0f64, f64::max);
+    let bars = shown
+        .iter()
+        .rev()
+        .enumerate()
+        .map(|(i, c)| {
+            let share = match c.mean_reward_g {
+                Some(m) if top > 0.0 => (m / top).clamp(0.0, 1.0),
+                _ => 0.0,
+            };
+            let height = ((share * f64::from(HEIGHT - 4)).round() as u32).max(2);
+            let mean = c.mean_reward_g.map(|m| format!(", mean {m:.2} g")).unwrap_or_default();
+            portal_web::pages::CanaryBar {
+                x: i as u32 * 14,
+                y: HEIGHT - height,
+                height,
+                class: format!("canary-{}", c.state),
+                title: format!("block #{} {}: {}{mean}", c.id, fmt_time(c.created_at), c.state),
+            }
+        })
+        .collect::<Vec<_>>();
+    portal_web::pages::CanaryChart { width: (bars.len() as u32 * 14).max(14), height: HEIGHT, bars }
+}
+
+/// Trials marked for re-verification, as the robot's page lists them.
+pub fn marked_rows(trials: &[portal_store::Trial]) -> Vec<portal_web::pages::MarkedTrialRow> {
+    trials
+        .iter()
+        .map(|t| portal_web::pages::MarkedTrialRow {
+            trial_id: t.id,
+            submission_id: t.submission_id,
+            position: t.position,
+            finished: t.finished_at.map(fmt_time).unwrap_or_default(),
+            outcome: format!("{}{}", t.state, t.reward_g.map(|g| format!(", {g:.2} g")).unwrap_or_default()),
+        })
+        .collect()
+}
+
+pub fn canary_info(c: &portal_store::Canary) -> portal_protocol::api::CanaryInfo {
+    portal_protocol::api::CanaryInfo {
+        id: c.id,
+        robot_id: c.robot_id,
+        submission_id: c.submission_id,
+        reason: c.reason,
+        policy: c.policy.clone(),
+        state: c.state,
+        method: c.method(),
+        trials: c.trials,
+        successes: c.successes,
+        mean_reward_g: c.mean_reward_g,
+        detail: c.detail.clone(),
+        marked: c.marked,
+        created_at: c.created_at,
+        judged_at: c.judged_at,
+    }
+}
+
+/// The dashboard's list of cells whose canary runs are failing, running or due.
+pub fn canary_standings(
+    standings: &[(i64, crate::evaluation::canaries::Standing)],
+    names: &std::collections::HashMap<i64, &str>,
+) -> Vec<(i64, String, &'static str, String)> {
+    use crate::evaluation::canaries::Standing;
+    standings
+        .iter()
+        .map(|(id, s)| {
+            let what = match s {
+                Standing::Failing(c) => format!("block #{} failed {}: {}", c.id, c.judged_at.map(fmt_time).unwrap_or_default(), c.detail),
+                Standing::Running(c) => format!("block #{} ({}) since {}", c.id, c.reason, fmt_time(c.created_at)),
+                Standing::Due(reason) => format!("a block is due ({reason})"),
+            };
+            (*id, names.get(id).map(|n| n.to_string()).unwrap_or_default(), s.as_str(), what)
+        })
+        .collect()
 }

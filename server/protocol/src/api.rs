@@ -517,6 +517,11 @@ pub struct TrialStatus {
     /// to load (nothing ran).
     #[serde(default)]
     pub provenance: Option<crate::provenance::TrialProvenance>,
+    /// `needed` when the robot that ran it failed its next canary block (`docs/scheduling.md`,
+    /// Canary runs): the result stands until an admin re-queues it or clears the mark
+    /// (`cleared`); `null` otherwise.
+    #[serde(default)]
+    pub reverify: Option<Reverify>,
 }
 
 /// What a video is, as stated next to the player.
@@ -637,4 +642,108 @@ text_enum! {
         /// No trial ran under the original's physics: nothing could be compared.
         Incomparable => "incomparable",
     }
+}
+
+text_enum! {
+    /// Whether a trial's result is trusted after its robot's canary (`trials.reverify`).
+    pub enum Reverify ("re-verification mark") {
+        /// The robot failed its next canary block after this trial: re-queue it or clear it.
+        Needed => "needed",
+        /// An admin looked at it and kept the result.
+        Cleared => "cleared",
+    }
+}
+
+text_enum! {
+    /// Where a canary block stands (`canaries.state`).
+    pub enum CanaryState ("canary state") {
+        /// Its trials are queued or running on its robot.
+        Running => "running",
+        /// It gave what the robot's reference says.
+        Passed => "passed",
+        /// It did not: the robot was quarantined and its trials since the last good block marked.
+        Failed => "failed",
+        /// Cancelled by an admin or ended without a counted trial; judges nothing.
+        Cancelled => "cancelled",
+    }
+}
+
+text_enum! {
+    /// Why a canary block was scheduled (`canaries.reason`).
+    pub enum CanaryReason ("canary reason") {
+        /// The robot had never run one.
+        First => "first",
+        /// The robot ran the configured number of trials since its last block.
+        Trials => "trials",
+        /// The configured hours passed since its last block.
+        Hours => "hours",
+        /// The robot came back to evaluation (from teleop or maintenance, or a cleared hold).
+        Returned => "returned",
+        /// An admin asked for one.
+        Admin => "admin",
+    }
+}
+
+text_enum! {
+    /// How a canary block was judged.
+    pub enum CanaryMethod ("canary method") {
+        /// A simulated cell under this server's physics: every reward and success must equal
+        /// what this server's own simulator gives for the block, bit for bit.
+        Exact => "exact",
+        /// A real cell (or a simulator this server cannot reproduce): a one-sided sequential
+        /// test against the robot's own passed blocks.
+        History => "history",
+    }
+}
+
+/// One canary block of a robot (`GET /api/v1/admin/robots/{id}/canaries`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CanaryInfo {
+    pub id: i64,
+    pub robot_id: i64,
+    /// The block's submission (private, on no board).
+    pub submission_id: i64,
+    pub reason: CanaryReason,
+    /// The frozen reference policy, e.g. `builtin:expert`.
+    pub policy: String,
+    pub state: CanaryState,
+    pub method: Option<CanaryMethod>,
+    pub trials: Option<i64>,
+    pub successes: Option<i64>,
+    pub mean_reward_g: Option<f64>,
+    pub detail: String,
+    /// Trials marked for re-verification when it failed.
+    pub marked: i64,
+    pub created_at: i64,
+    pub judged_at: Option<i64>,
+}
+
+text_enum! {
+    /// What an admin does with trials marked for re-verification.
+    pub enum ReverifyAction ("re-verification action") {
+        /// Runs them again (on a healthy cell); the mark goes with the old result.
+        Requeue => "requeue",
+        /// Keeps their results.
+        Clear => "clear",
+    }
+}
+
+/// `POST /api/v1/admin/robots/{id}/reverify`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReverifyRequest {
+    pub action: ReverifyAction,
+    /// Only these of the robot's marked trials; all of them when absent.
+    #[serde(default)]
+    pub trials: Option<Vec<i64>>,
+}
+
+/// What a re-verification action did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ReverifyReport {
+    pub action: ReverifyAction,
+    /// Trials re-queued or cleared.
+    pub trials: i64,
+    /// Trials of the robot still marked.
+    pub still_marked: i64,
 }

@@ -49,7 +49,7 @@ macro_rules! submission_columns {
         "id, user_id, task, cell_class, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
          state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
          started_at, finished_at, offline_mse, offline_episodes, offline_queries, offline_set, visibility, withdrawn_at, physics, \
-         rerun_of, rerun_verdict, rerun_detail"
+         rerun_of, rerun_verdict, rerun_detail, canary_robot_id"
     };
 }
 pub(crate) use submission_columns;
@@ -75,7 +75,7 @@ pub(crate) use board_columns;
 /// The columns of a [`crate::QueuedTrial`] (`t` a trial, `s` its submission).
 macro_rules! queued_columns {
     () => {
-        "t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at"
+        "t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at, s.canary_robot_id AS target_robot"
     };
 }
 pub(crate) use queued_columns;
@@ -109,7 +109,7 @@ macro_rules! trial_select {
     () => {
         "SELECT t.id, t.submission_id, t.position, t.state, t.robot_id, t.lease_id, t.lease_expires_at, t.attempts, \
          t.reward_g, t.success, t.duration_ms, t.inference_ms, t.episode_id, t.error, t.cause, t.started_at, t.finished_at, \
-         c.split, c.task, c.target, c.material, c.location, c.seed, e.video \
+         c.split, c.task, c.target, c.material, c.location, c.seed, e.video, t.reverify \
          FROM trials t JOIN trial_conditions c ON c.id = t.condition_id LEFT JOIN episodes e ON e.id = t.episode_id "
     };
 }

@@ -360,7 +360,7 @@ impl EvaluationStore for SqlStore {
                     if u.queued.is_empty() && !u.complete {
                         u.fetch_more(&mut tx, wanted).await?;
                     }
-                    heads.extend(u.queued.front().cloned());
+                    heads.extend(u.queued.front().filter(|h| h.for_robot(r.robot_id)).cloned());
                 }
                 // The order is decided in Rust (`queue::next`), the same function that
                 // predicts queue positions. Claiming is optimistic: a trial another server
@@ -751,8 +751,8 @@ impl EvaluationStore for SqlStore {
             });
         }
         sql("UPDATE trials SET state = 'queued', attempts = 0, robot_id = NULL, reward_g = NULL, success = NULL, \
-             duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', cause = NULL, started_at = NULL, finished_at = NULL \
-             WHERE id = $1")
+             duration_ms = NULL, inference_ms = NULL, episode_id = NULL, error = '', cause = NULL, started_at = NULL, finished_at = NULL, \
+             reverify = NULL, reverify_canary_id = NULL WHERE id = $1")
         .bind(id)
         .execute(&mut tx)
         .await?;
@@ -831,7 +831,7 @@ impl EvaluationStore for SqlStore {
             "SELECT ",
             crate::columns::submission_columns!(),
             " FROM submissions \
-             WHERE task = $1 AND cell_class = $2 AND baseline IS NOT NULL AND rerun_of IS NULL ORDER BY id"
+             WHERE task = $1 AND cell_class = $2 AND baseline IS NOT NULL AND rerun_of IS NULL AND canary_robot_id IS NULL ORDER BY id"
         ))
         .bind(task)
         .bind(cell_class.as_str())

@@ -9,6 +9,7 @@
 
 mod accounts;
 pub mod blob;
+mod canaries;
 mod columns;
 mod datasets;
 mod db;
@@ -32,6 +33,7 @@ use portal_protocol::{CellClass, Role, Task};
 
 pub use accounts::AccountStore;
 pub use blob::{BlobConfig, BlobStore};
+pub use canaries::{CANARY_PRIORITY, CanaryStore};
 pub use datasets::DatasetStore;
 pub use episodes::EpisodeStore;
 pub use error::{StoreError, StoreResult};
@@ -87,7 +89,7 @@ pub async fn open(config: &DatabaseConfig) -> StoreResult<Arc<dyn Store>> {
 /// several rows does so in one transaction, so a failure leaves nothing half-written.
 #[async_trait]
 pub trait Store:
-    AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + TeleopStore + DatasetStore + Send + Sync + 'static
+    AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + TeleopStore + DatasetStore + CanaryStore + Send + Sync + 'static
 {
     /// `sqlite` or `postgres`.
     fn backend(&self) -> &'static str;

@@ -431,6 +431,9 @@ pub struct Submission {
     #[sqlx(rename = "rerun_verdict")]
     pub rerun_verdict_text: Option<String>,
     pub rerun_detail: String,
+    /// The robot whose canary block this is (`docs/scheduling.md`, Canary runs): only it is
+    /// leased the trials, and the submission is on no board.
+    pub canary_robot_id: Option<i64>,
 }
 
 impl Submission {
@@ -508,9 +511,18 @@ pub struct Trial {
     pub seed: i64,
     /// The video of the trial's recording (`portal_media::VideoInfo` as JSON), once there is one.
     pub video: Option<String>,
+    /// A `portal_protocol::api::Reverify` mark; see [`Trial::reverify`].
+    #[sqlx(rename = "reverify")]
+    pub reverify_text: Option<String>,
 }
 
 impl Trial {
+    /// Whether its robot's next canary put the result in doubt (the CHECK constraint keeps
+    /// the column to known marks).
+    pub fn reverify(&self) -> Option<portal_protocol::api::Reverify> {
+        self.reverify_text.as_deref().and_then(|v| v.parse().ok())
+    }
+
     /// Why the policy's trial ended early or failed, if it did (the CHECK constraint keeps
     /// the column to known causes).
     pub fn cause(&self) -> Option<portal_protocol::worker::TrialCause> {
@@ -763,3 +775,70 @@ pub struct PhysicsBoard {
 
 /// A finished submission's `physics` when its counted trials ran under several.
 pub const MIXED_PHYSICS: &str = "mixed";
+
+/// One canary block of a robot (`canaries`; `docs/scheduling.md`, Canary runs).
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct Canary {
+    pub id: i64,
+    pub robot_id: i64,
+    pub submission_id: i64,
+    #[sqlx(try_from = "String")]
+    pub reason: portal_protocol::api::CanaryReason,
+    pub policy: String,
+    #[sqlx(try_from = "String")]
+    pub state: portal_protocol::api::CanaryState,
+    /// A `portal_protocol::api::CanaryMethod` once judged; see [`Canary::method`].
+    #[sqlx(rename = "method")]
+    pub method_text: Option<String>,
+    pub trials: Option<i64>,
+    pub successes: Option<i64>,
+    pub mean_reward_g: Option<f64>,
+    pub detail: String,
+    pub marked: i64,
+    pub created_at: i64,
+    pub judged_at: Option<i64>,
+}
+
+impl Canary {
+    pub fn method(&self) -> Option<portal_protocol::api::CanaryMethod> {
+        self.method_text.as_deref().and_then(|m| m.parse().ok())
+    }
+}
+
+/// A canary block to schedule: the reference policy (a built-in controller) at `positions` of
+/// the task's grid, for `robot_id` only.
+#[derive(Debug, Clone)]
+pub struct NewCanary {
+    pub robot_id: i64,
+    /// Owns the block's submission (the portal's own account: no researcher's quota).
+    pub user_id: i64,
+    pub reason: portal_protocol::api::CanaryReason,
+    pub task: String,
+    pub cell_class: CellClass,
+    /// The built-in controller, e.g. `expert`.
+    pub controller: String,
+    pub positions: Vec<i64>,
+    pub name: String,
+}
+
+/// How a finished canary block was judged.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CanaryVerdict {
+    pub state: portal_protocol::api::CanaryState,
+    pub method: Option<portal_protocol::api::CanaryMethod>,
+    pub trials: i64,
+    pub successes: i64,
+    pub mean_reward_g: Option<f64>,
+    pub detail: String,
+}
+
+/// What decides whether a robot's next canary block is due.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CanaryInputs {
+    /// Its newest block, in any state.
+    pub last: Option<Canary>,
+    /// Trials of other submissions it finished since its newest block was scheduled.
+    pub trials_since: i64,
+    /// When it last came back to evaluation (a mode change to evaluation or a cleared hold).
+    pub returned_at: Option<i64>,
+}

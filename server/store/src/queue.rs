@@ -17,6 +17,15 @@ pub struct QueuedTrial {
     pub user_id: i64,
     pub priority: i64,
     pub created_at: i64,
+    /// Only this robot may be leased it (a canary block's trial).
+    pub target_robot: Option<i64>,
+}
+
+impl QueuedTrial {
+    /// Whether `robot_id` may be leased it.
+    pub fn for_robot(&self, robot_id: i64) -> bool {
+        self.target_robot.is_none_or(|r| r == robot_id)
+    }
 }
 
 /// What a board's queue looks like now.
@@ -146,7 +155,7 @@ mod tests {
     use super::*;
 
     fn t(trial_id: i64, submission_id: i64, position: i64, user_id: i64, created_at: i64) -> QueuedTrial {
-        QueuedTrial { trial_id, submission_id, position, user_id, priority: 0, created_at }
+        QueuedTrial { trial_id, submission_id, position, user_id, priority: 0, created_at, target_robot: None }
     }
 
     #[test]
@@ -202,7 +211,15 @@ mod tests {
                 let (user, priority, created) = (rand(3), rand(2) * 5, rand(4));
                 for position in 0..rand(5) + 1 {
                     id += 1;
-                    q.push(QueuedTrial { trial_id: id, submission_id: sub, position, user_id: user, priority, created_at: created });
+                    q.push(QueuedTrial {
+                        trial_id: id,
+                        submission_id: sub,
+                        position,
+                        user_id: user,
+                        priority,
+                        created_at: created,
+                        target_robot: None,
+                    });
                 }
             }
             let usage = Usage::from([(0, rand(3)), (1, rand(3))]);

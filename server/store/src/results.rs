@@ -66,7 +66,7 @@ impl ResultStore for SqlStore {
             "SELECT ",
             crate::columns::submission_columns!(),
             " FROM submissions \
-             WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND rerun_of IS NULL AND ($3 IS NULL OR finished_at >= $3) AND ",
+             WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND rerun_of IS NULL AND canary_robot_id IS NULL AND ($3 IS NULL OR finished_at >= $3) AND ",
             physics_filter!("physics", "$4", "$5"),
             " ORDER BY finished_at, id"
         ))
@@ -90,7 +90,7 @@ impl ResultStore for SqlStore {
         Ok(sql(concat!(
             "SELECT t.submission_id, t.position, c.split, t.state, t.reward_g, t.success \
              FROM trials t JOIN submissions s ON s.id = t.submission_id JOIN trial_conditions c ON c.id = t.condition_id \
-             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND s.rerun_of IS NULL \
+             WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND s.rerun_of IS NULL AND s.canary_robot_id IS NULL \
                AND ($3 IS NULL OR s.finished_at >= $3) AND ",
             physics_filter!("s.physics", "$4", "$5"),
             " ORDER BY t.submission_id, t.position"
@@ -108,7 +108,7 @@ impl ResultStore for SqlStore {
         let (mode, value) = physics.params();
         Ok(sql(concat!(
             "SELECT COUNT(*), COALESCE(MAX(finished_at), 0), COUNT(withdrawn_at) \
-             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND rerun_of IS NULL AND ",
+             FROM submissions WHERE task = $1 AND cell_class = $2 AND state = 'finished' AND rerun_of IS NULL AND canary_robot_id IS NULL AND ",
             physics_filter!("physics", "$3", "$4")
         ))
         .bind(task)
@@ -123,7 +123,7 @@ impl ResultStore for SqlStore {
         // The newest result first: recorded_at is indexed, and a board's newest is near the end.
         let current: Option<(String, String, String)> = sql("SELECT p.physics_fingerprint, p.software_name, p.software_version \
              FROM trial_provenance p JOIN trials t ON t.id = p.trial_id JOIN submissions s ON s.id = t.submission_id \
-             WHERE s.task = $1 AND s.cell_class = $2 AND s.rerun_of IS NULL AND p.physics_fingerprint IS NOT NULL \
+             WHERE s.task = $1 AND s.cell_class = $2 AND s.rerun_of IS NULL AND s.canary_robot_id IS NULL AND p.physics_fingerprint IS NOT NULL \
              ORDER BY p.recorded_at DESC, p.trial_id DESC LIMIT 1")
         .bind(task)
         .bind(cell_class.as_str())
@@ -133,7 +133,7 @@ impl ResultStore for SqlStore {
         let boards: Vec<PhysicsBoard> = sql("SELECT s.physics, COUNT(*) AS entries, \
                (SELECT p.software_name || ' ' || p.software_version FROM trial_provenance p \
                 WHERE p.physics_fingerprint = s.physics LIMIT 1) AS simulator \
-             FROM submissions s WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND s.rerun_of IS NULL \
+             FROM submissions s WHERE s.task = $1 AND s.cell_class = $2 AND s.state = 'finished' AND s.rerun_of IS NULL AND s.canary_robot_id IS NULL \
              GROUP BY s.physics ORDER BY MAX(s.finished_at) DESC")
         .bind(task)
         .bind(cell_class.as_str())
@@ -198,7 +198,7 @@ impl ResultStore for SqlStore {
             "SELECT ",
             crate::columns::submission_columns!(),
             " FROM submissions \
-             WHERE task = $1 AND package_key IS NOT NULL AND rerun_of IS NULL AND (offline_set IS NULL OR offline_set <> $2) \
+             WHERE task = $1 AND package_key IS NOT NULL AND rerun_of IS NULL AND canary_robot_id IS NULL AND (offline_set IS NULL OR offline_set <> $2) \
              ORDER BY id LIMIT $3"
         ))
         .bind(task)

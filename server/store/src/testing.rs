@@ -94,6 +94,7 @@ pub fn submission(id: i64, task: &str) -> crate::Submission {
         rerun_of: None,
         rerun_verdict_text: None,
         rerun_detail: String::new(),
+        canary_robot_id: None,
     }
 }
 
@@ -181,5 +182,6 @@ pub fn trial(id: i64, submission_id: i64, position: i64) -> crate::Trial {
         location: "front-left".into(),
         seed: 100 + position,
         video: None,
+        reverify_text: None,
     }
 }

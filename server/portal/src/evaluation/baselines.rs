@@ -33,7 +33,7 @@ fn describe(c: Controller) -> (&'static str, &'static str, &'static str) {
     }
 }
 
-async fn system_user(store: &dyn Store) -> anyhow::Result<User> {
+pub(crate) async fn system_user(store: &dyn Store) -> anyhow::Result<User> {
     if let Some(c) = store.credentials_by_email(SYSTEM_EMAIL).await? {
         return Ok(c.user);
     }

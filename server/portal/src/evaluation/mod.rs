@@ -3,6 +3,7 @@
 
 pub mod baselines;
 pub mod boards;
+pub mod canaries;
 pub mod grid;
 pub mod queue;
 pub mod reports;

@@ -112,6 +112,7 @@ fn submission_status(
             .map(|t| {
                 let watchable = t.video.is_some() && crate::visibility::may_view_trial_video(viewer, sub, &t);
                 TrialStatus {
+                    reverify: t.reverify(),
                     cause: t.cause(),
                     cause_detail: t.cause().map(|_| t.error.clone()),
                     id: t.id,

@@ -57,7 +57,10 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
             created: portal_web::fmt_time(s.created_at),
         })
         .collect();
+    let standings = crate::evaluation::canaries::standings(store, &app.config.canaries(), &robots, now).await?;
+    let canaries = views::canary_standings(&standings, &names);
     Ok(AdminHomePage {
+        canaries,
         layout: ctx.layout("Admin"),
         users_total: users.len(),
         admins: users.iter().filter(|u| u.role == Role::Admin).count(),

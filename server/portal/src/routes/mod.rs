@@ -7,6 +7,7 @@ mod account;
 mod admin;
 mod api;
 mod auth;
+mod canaries;
 mod datasets;
 mod docs;
 mod episodes;
@@ -136,6 +137,8 @@ pub fn table() -> RouteTable {
         .add(M::POST, "/admin/robots/{id}/estop", admin, post(robots::estop))
         .add(M::POST, "/admin/robots/{id}/self-check", admin, post(robots::request_self_check))
         .add(M::POST, "/admin/robots/{id}/demonstration", admin, post(episodes::request_demo))
+        .add(M::POST, "/admin/robots/{id}/canary", admin, post(canaries::start_form))
+        .add(M::POST, "/admin/robots/{id}/reverify", admin, post(canaries::reverify_form))
         // JSON API
         .add(M::GET, "/api/v1/me", signed_in, get(api::me))
         .add(M::PATCH, "/api/v1/me", signed_in, patch(api::update_me))
@@ -149,6 +152,9 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/robots/{id}/teleop", operator, get(teleop::socket))
         .add(M::POST, "/api/v1/robots/{id}/estop", admin, post(robots::api_estop))
         .add(M::POST, "/api/v1/robots/{id}/mode", admin, post(robots::api_set_mode))
+        .add(M::GET, "/api/v1/admin/robots/{id}/canaries", admin, get(canaries::list))
+        .add(M::POST, "/api/v1/admin/robots/{id}/canaries", admin, post(canaries::start))
+        .add(M::POST, "/api/v1/admin/robots/{id}/reverify", admin, post(canaries::reverify))
         .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
         .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
         .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))

@@ -157,8 +157,14 @@ async fn detail(
     let trials: std::collections::HashMap<String, i64> =
         app.store.trials_of_episodes(&ids).await?.into_iter().map(|(episode, _, submission)| (episode, submission)).collect();
     let wear = app.store.robot_wear(Some(id)).await?.pop().unwrap_or_default();
+    let canaries = app.store.canaries(id, 100).await?;
+    let marked = app.store.reverify_trials(id).await?;
     Ok(AdminRobotPage {
         wear: views::wear_rows(&wear),
+        canary_policy: crate::evaluation::canaries::reference_policy(&robot).map(|c| format!("builtin:{}", c.as_str())),
+        canary_chart: views::canary_chart(&canaries),
+        canaries: views::canary_rows(&canaries),
+        marked: views::marked_rows(&marked),
         layout: ctx.layout(format!("Robot {}", robot.name)),
         robot: views::robot_row(&robot, now_millis(), app.config.robot_stale_after_ms()),
         last_self_check,
