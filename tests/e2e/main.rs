@@ -10,6 +10,7 @@ mod api;
 mod auth;
 mod bad_input;
 mod browser;
+mod canaries;
 mod cell_classes;
 mod cells;
 mod cli;

@@ -37,10 +37,12 @@ pub fn may_view(viewer: Option<&User>, owner_id: i64, public: bool) -> bool {
 }
 
 /// Who may see a submission: its submitter and admins; everyone for baselines and for
-/// finished public entries on the board (not private or withdrawn ones).
+/// finished public entries on the board (not private or withdrawn ones). A canary block (a
+/// cell's health check, run with the scripted expert) is admins' only.
 pub fn may_view_submission(viewer: Option<&User>, sub: &Submission) -> bool {
     let finished = sub.state == SubmissionState::Finished;
-    may_view(viewer, sub.user_id, shown_publicly(sub.baseline.is_some(), sub.visibility, sub.withdrawn_at, finished))
+    let public = sub.canary_robot_id.is_none() && shown_publicly(sub.baseline.is_some(), sub.visibility, sub.withdrawn_at, finished);
+    may_view(viewer, sub.user_id, public)
 }
 
 /// Whether a trial shows a held-out condition being done right: the scripted expert's trials
