@@ -958,3 +958,80 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
     assert_eq!(s.stale_builds(again.heartbeat_at + 1).await.unwrap().iter().map(|r| r.id).collect::<Vec<_>>(), [again.id]);
     assert!(s.stale_builds(again.heartbeat_at).await.unwrap().is_empty());
 }
+
+#[tokio::test]
+async fn canaries_one_block_per_robot_leased_to_it_only_judged_once_marking_what_ran_since_the_last_good_one() {
+    use portal_protocol::api::{CanaryMethod, CanaryReason, CanaryState, Reverify};
+    let s = TestDb::open().await;
+    let (u, sub, r) = one_submission(&s, 4, "c@x.org").await;
+    let other = s.create_robot(new_robot("other", "t2"), AuditActor::CLI).await.unwrap();
+    let block = |robot: &Robot, reason| NewCanary {
+        robot_id: robot.id,
+        user_id: u.id,
+        reason,
+        task: "scooping".into(),
+        cell_class: CellClass::sim_default(),
+        controller: "expert".into(),
+        positions: vec![0, 2],
+        name: format!("canary: {}", robot.name),
+    };
+    // Times in the past: a hold cleared now comes after them.
+    let mut now = now_millis() - 60_000;
+    let verdict = |state| CanaryVerdict { state, method: Some(CanaryMethod::Exact), trials: 2, successes: 2, mean_reward_g: Some(30.0), detail: "d".into() };
+    // Runs a block to its end on `robot` and judges it `state`.
+    let run_block = async |reason, state, now: &mut i64| {
+        let c = s.start_canary(block(&r, reason), *now).await.unwrap().expect("scheduled");
+        assert!(s.start_canary(block(&r, CanaryReason::Admin), *now).await.unwrap().is_none(), "one running block per robot");
+        // Another robot of the class is never leased this robot's block.
+        assert!(s.lease_trial(other.id, &other.cell_class, &[Task::Scooping], "o", terms(*now)).await.unwrap().is_none_or(|t| t.submission_id != c.submission_id));
+        let _ = s.set_robot_hold(None, other.id, Some(Hold::Quarantined), "keep it out of the way").await;
+        for i in 0..2 {
+            *now += 10;
+            let lease = format!("c{}-{i}", c.id);
+            let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], &lease, terms(*now)).await.unwrap().unwrap();
+            assert_eq!(t.submission_id, c.submission_id, "the block goes before everything else queued for its robot");
+            s.finish_trial(r.id, t.id, &lease, finished(30.0), None, 3, *now).await.unwrap();
+        }
+        assert_eq!(s.ended_canaries(10).await.unwrap().iter().map(|e| e.id).collect::<Vec<_>>(), [c.id]);
+        *now += 10;
+        assert!(s.judge_canary(c.id, &verdict(state), *now).await.unwrap());
+        assert!(!s.judge_canary(c.id, &verdict(CanaryState::Passed), *now).await.unwrap(), "judged once");
+        c
+    };
+    let first = run_block(CanaryReason::First, CanaryState::Passed, &mut now).await;
+    assert_eq!(s.canaries(r.id, 10).await.unwrap()[0].state, CanaryState::Passed);
+    // Two trials of the researcher's entry, then a failing block: both are marked, the robot
+    // quarantined.
+    let mut ran = Vec::new();
+    for i in 0..2 {
+        now += 10;
+        let lease = format!("r{i}");
+        let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], &lease, terms(now)).await.unwrap().unwrap();
+        assert_eq!(t.submission_id, sub.id);
+        s.finish_trial(r.id, t.id, &lease, finished(25.0), None, 3, now).await.unwrap();
+        ran.push(t.id);
+    }
+    let inputs = s.canary_inputs(r.id).await.unwrap();
+    assert_eq!((inputs.last.map(|c| c.id), inputs.trials_since), (Some(first.id), 2));
+    let failed = run_block(CanaryReason::Trials, CanaryState::Failed, &mut now).await;
+    let judged = s.canaries(r.id, 1).await.unwrap().remove(0);
+    assert_eq!((judged.id, judged.state, judged.marked, judged.method()), (failed.id, CanaryState::Failed, 2, Some(CanaryMethod::Exact)));
+    assert_eq!(s.robot(r.id).await.unwrap().unwrap().hold(), Some(Hold::Quarantined));
+    assert_eq!(s.reverify_trials(r.id).await.unwrap().iter().map(|t| t.id).collect::<Vec<_>>(), ran);
+    let block_trials = s.trials(failed.submission_id).await.unwrap();
+    assert!(block_trials.iter().all(|t| t.reverify().is_none()), "a block's own trials are never marked");
+    // Clearing one keeps its result; re-queueing the other clears its mark.
+    assert_eq!(s.clear_reverify(r.id, Some(&[ran[0]]), AuditActor::user(u.id)).await.unwrap(), 1);
+    assert_eq!(s.trial(ran[0]).await.unwrap().unwrap().reverify(), Some(Reverify::Cleared));
+    let again = s.requeue_trial(ran[1], AuditActor::user(u.id)).await.unwrap();
+    assert_eq!((again.state, again.reverify()), (TrialState::Queued, None));
+    assert!(s.reverify_trials(r.id).await.unwrap().is_empty());
+    assert_eq!(s.clear_reverify(r.id, None, AuditActor::user(u.id)).await.unwrap(), 0);
+    // Back in service: the return is what makes the next block due.
+    s.set_robot_hold(Some(AuditActor::user(u.id)), r.id, None, "fixed").await.unwrap();
+    let inputs = s.canary_inputs(r.id).await.unwrap();
+    assert!(inputs.returned_at.is_some_and(|at| at > failed.created_at), "{inputs:?}");
+    assert_eq!(s.latest_canaries().await.unwrap().iter().map(|c| c.id).collect::<Vec<_>>(), [failed.id]);
+    // Blocks are on no board and no baseline.
+    assert!(s.baselines("scooping", &CellClass::sim_default()).await.unwrap().is_empty());
+}
