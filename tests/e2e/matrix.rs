@@ -76,6 +76,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("POST", "/admin/robots/{id}/estop", Min::Admin),
     ("POST", "/admin/robots/{id}/self-check", Min::Admin),
     ("POST", "/admin/robots/{id}/canary", Min::Admin),
+    ("POST", "/admin/submissions/{id}/reevaluate", Min::Admin),
+    ("POST", "/api/v1/submissions/{id}/reevaluate", Min::Admin),
     ("POST", "/admin/robots/{id}/reverify", Min::Admin),
     ("POST", "/admin/robots/{id}/demonstration", Min::Admin),
     ("GET", "/api/v1/me", Min::Researcher),

@@ -157,6 +157,16 @@ async fn a_trials_provenance_is_the_same_in_its_recording_the_database_and_the_a
 }
 
 /// Runs every trial `cell` is leased until `n` are done, each with a reward by position.
+/// Runs every trial the cell is offered until none comes for a while; how many.
+async fn drain(cell: &mut crate::scheduling::FakeCell) -> usize {
+    let mut n = 0;
+    while let Some(leased) = cell.next_trial(Duration::from_secs(3)).await {
+        cell.finish(&leased, 10.0 + (leased.conditions.seed % 7) as f32).await;
+        n += 1;
+    }
+    n
+}
+
 async fn run_trials(cell: &mut crate::scheduling::FakeCell, n: usize) {
     for _ in 0..n {
         let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");
@@ -264,6 +274,91 @@ async fn new_physics_starts_a_new_board_and_the_old_one_is_archived_unchanged() 
     assert!(message.contains(&format!("under physics {}", physics('a'))), "{message}");
     let res = reqwest::get(t.url(&format!("/api/v1/compare?a={first}&b={second}"))).await.unwrap();
     assert_eq!(res.status(), reqwest::StatusCode::OK, "entries of one physics are");
+
+    // An admin re-evaluates an archived entry: a new entry of its owner, on B's board; the
+    // original stays on A's, unchanged.
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let admin_token = t.token_for(&admin).await;
+    let reevaluate = |id: i64, token: String| {
+        let t = &t;
+        async move { t.api(&token).post(t.url(&format!("/api/v1/submissions/{id}/reevaluate"))).send().await.unwrap() }
+    };
+    let (_, page) = t.session_for(&admin).await.get_text(&format!("/submissions/{first}")).await;
+    assert!(page.contains("id=\"reevaluate-form\""), "an archived entry offers re-evaluation to admins");
+    let (_, page) = t.session_for(&admin).await.get_text(&format!("/submissions/{third}")).await;
+    assert!(!page.contains("id=\"reevaluate-form\""), "an entry of the current physics does not");
+    assert_eq!(reevaluate(first, token.clone()).await.status(), reqwest::StatusCode::FORBIDDEN, "admins only");
+    assert_eq!(reevaluate(third, admin_token.clone()).await.status(), reqwest::StatusCode::CONFLICT, "on the live board already");
+    let res = reevaluate(first, admin_token.clone()).await;
+    assert_eq!(res.status(), reqwest::StatusCode::CREATED);
+    let copy = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+    assert_eq!(reevaluate(first, admin_token.clone()).await.status(), reqwest::StatusCode::CONFLICT, "once");
+    let copied = t.store().submission(copy).await.unwrap().unwrap();
+    assert_eq!((copied.user_id, copied.name.as_str(), copied.reevaluation_of), (user.id, "first", Some(first)), "the owner's entry");
+    run_trials(&mut b, 36).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let rows: Vec<i64> = leaderboard(&t, "").await.rows.iter().map(|r| r.submission_id).collect();
+        if rows.len() == 2 {
+            assert_eq!(rows.iter().copied().collect::<std::collections::BTreeSet<_>>(), [third, copy].into());
+            break;
+        }
+        assert!(Instant::now() < deadline, "the re-evaluation on B's board: {rows:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let archived: portal_protocol::api::Leaderboard = reqwest::get(t.url(&archived_url)).await.unwrap().json().await.unwrap();
+    assert_eq!(archived.rows, before.rows, "the archived board keeps the original");
+    let s = status(&t, &token, first).await;
+    assert_eq!(s.reevaluated_as, Some(copy));
+    assert_eq!(status(&t, &token, copy).await.reevaluation_of, Some(first));
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_server_with_new_physics_re_evaluates_its_boards_baselines_once() {
+    use crate::scheduling::{FakeCell, quick};
+    use portal_protocol::provenance::CellSoftware;
+    let t = TestServer::start_with(quick).await;
+    let (store, signals) = (t.store(), portal::signals::Signals::default());
+    let sim = portal_protocol::CellClass::sim_default();
+    let ensure = || portal::evaluation::baselines::ensure_on(store, &signals, portal_protocol::Task::Scooping, &sim);
+    assert_eq!(ensure().await.unwrap(), 3, "the expert, zero and random baselines");
+    let (_, token) = t.register_robot("old-physics", &["scooping"]).await;
+    let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
+    cell.software =
+        CellSoftware::Simulator { name: "portal-sim".into(), version: "0.0.9".into(), fingerprint: format!("sha256:{}", "0".repeat(64)) };
+    assert_eq!(drain(&mut cell).await, 108);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while store.baselines("scooping", &sim).await.unwrap().iter().any(|b| b.state != portal_protocol::SubmissionState::Finished) {
+        assert!(Instant::now() < deadline, "the baselines finish: {:?}", store.baselines("scooping", &sim).await.unwrap());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // This server's simulator has other physics: each baseline is re-evaluated, once.
+    assert_eq!(ensure().await.unwrap(), 3);
+    assert_eq!(ensure().await.unwrap(), 0, "once, even before the copies finish");
+    let baselines = store.baselines("scooping", &sim).await.unwrap();
+    let copies: Vec<_> = baselines.iter().filter(|b| b.reevaluation_of.is_some()).collect();
+    assert_eq!(copies.len(), 3);
+    for c in &copies {
+        let original = baselines.iter().find(|b| Some(b.id) == c.reevaluation_of).unwrap();
+        assert_eq!((&c.baseline, c.visibility), (&original.baseline, original.visibility));
+    }
+    // Run under this server's physics, they are current: nothing more to re-evaluate.
+    cell.software = CellSoftware::Simulator {
+        name: "portal-sim".into(),
+        version: portal_sim::fingerprint::VERSION.into(),
+        fingerprint: portal_sim::fingerprint::physics().into(),
+    };
+    assert_eq!(drain(&mut cell).await, 108);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while store.baselines("scooping", &sim).await.unwrap().iter().any(|b| b.state != portal_protocol::SubmissionState::Finished) {
+        assert!(Instant::now() < deadline, "the copies finish");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(ensure().await.unwrap(), 0);
+    let board = leaderboard(&t, "").await;
+    assert_eq!(board.rows.len(), 3, "the new physics board has its baselines");
+    assert!(board.rows.iter().all(|r| copies.iter().any(|c| c.id == r.submission_id)));
     t.stop().await;
 }
 

@@ -624,6 +624,11 @@ pub struct SubmissionPage {
     pub rerun_verdict: Option<(String, String)>,
     /// The viewer (an admin) may queue an exact re-run of this finished simulated submission.
     pub may_rerun: bool,
+    /// An admin may re-evaluate it on the current physics; the entry it re-evaluates and the
+    /// one that re-evaluates it.
+    pub may_reevaluate: bool,
+    pub reevaluation_of: Option<i64>,
+    pub reevaluated_as: Option<i64>,
     /// Its exact re-runs (admins): (id, state or verdict).
     pub reruns: Vec<(i64, String)>,
 }

@@ -273,6 +273,9 @@ pub fn submission_page(
         rerun_verdict: status.rerun_verdict.map(|v| (v.to_string(), status.rerun_detail.clone().unwrap_or_default())),
         needs_reverify: status.trials.iter().filter(|t| t.reverify == Some(portal_protocol::api::Reverify::Needed)).count(),
         canary_robot: sub.canary_robot_id,
+        may_reevaluate: false,
+        reevaluation_of: status.reevaluation_of,
+        reevaluated_as: status.reevaluated_as,
         may_rerun: viewer.is_some_and(|u| u.role == portal_protocol::Role::Admin)
             && sub.rerun_of.is_none()
             && sub.canary_robot_id.is_none()

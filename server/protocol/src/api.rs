@@ -269,6 +269,12 @@ pub struct SubmissionStatus {
     pub rerun_verdict: Option<RerunVerdict>,
     #[serde(default)]
     pub rerun_detail: Option<String>,
+    /// The entry of an archived physics board this one evaluates again, and the entry that
+    /// re-evaluates this one (`docs/leaderboard.md`, Boards and physics).
+    #[serde(default)]
+    pub reevaluation_of: Option<i64>,
+    #[serde(default)]
+    pub reevaluated_as: Option<i64>,
     /// Its exact re-runs, newest first, with their verdicts once compared (admins only).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub reruns: Vec<RerunSummary>,

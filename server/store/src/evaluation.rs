@@ -110,6 +110,14 @@ pub trait EvaluationStore: Send + Sync {
     async fn judge_rerun(&self, id: i64, verdict: portal_protocol::api::RerunVerdict, detail: &str) -> StoreResult<bool>;
     /// The re-runs of a submission, newest first.
     async fn reruns_of(&self, id: i64) -> StoreResult<Vec<Submission>>;
+    /// Queues entry `id` again as a new entry (audited): the same owner, package or built-in
+    /// controller, name, visibility and offline metric, every grid trial, at priority 1 and
+    /// under no quota; it lands on the board of the physics it runs under. Refuses
+    /// ([`StoreError::Conflict`]) an entry that was re-evaluated already. The caller checks
+    /// that the entry is one to re-evaluate.
+    async fn reevaluate(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
+    /// The entry that re-evaluates `id`, if any.
+    async fn reevaluation_of(&self, id: i64) -> StoreResult<Option<Submission>>;
     /// Re-queues trials whose lease expired (or marks them robot faults after
     /// `max_attempts`); returns their ids.
     async fn expire_leases(&self, now: i64, max_attempts: i64) -> StoreResult<Vec<i64>>;
@@ -553,6 +561,51 @@ impl EvaluationStore for SqlStore {
         .execute(&self.db)
         .await?;
         Ok(changed == 1)
+    }
+
+    async fn reevaluate(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission> {
+        let mut tx = self.db.begin_write().await?;
+        let copied = sql(concat!(
+            "INSERT INTO submissions (user_id, task, cell_class, name, method, representation, description, paper_url, code_url, \
+             anonymous, baseline, state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, \
+             offline_mse, offline_episodes, offline_queries, offline_set, visibility, reevaluation_of) \
+             SELECT user_id, task, cell_class, name, method, representation, description, paper_url, code_url, \
+             anonymous, baseline, 'queued', 1, package_key, package_sha256, package_bytes, manifest, inference_ms, $1, \
+             offline_mse, offline_episodes, offline_queries, offline_set, visibility, id FROM submissions WHERE id = $2 \
+             RETURNING ",
+            crate::columns::submission_columns!()
+        ))
+        .bind(now)
+        .bind(id)
+        .fetch_optional(&mut tx)
+        .await;
+        let copy: Submission = match copied {
+            Ok(Some(copy)) => copy,
+            Ok(None) => return Err(StoreError::NotFound("submission")),
+            Err(e) if crate::error::is_unique_violation(&e) => {
+                return Err(StoreError::Conflict(format!("submission #{id} was re-evaluated already")));
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let grid: Vec<(i64, i64)> =
+            sql("SELECT id, position FROM trial_conditions WHERE task = $1 ORDER BY position").bind(&copy.task).fetch_all(&mut tx).await?;
+        for rows in grid.chunks(TRIAL_ROWS_PER_INSERT) {
+            sql(sqlx::AssertSqlSafe(insert_trials_sql(rows.len())))
+                .bind(copy.id)
+                .bind_all(rows.iter().flat_map(|&(c, p)| [c, p]))
+                .execute(&mut tx)
+                .await?;
+        }
+        audit_insert(&mut tx, actor, "submission.reevaluate", &format!("submission #{id}"), &format!("as #{}", copy.id), now).await?;
+        tx.commit().await?;
+        Ok(copy)
+    }
+
+    async fn reevaluation_of(&self, id: i64) -> StoreResult<Option<Submission>> {
+        Ok(sql(concat!("SELECT ", crate::columns::submission_columns!(), " FROM submissions WHERE reevaluation_of = $1"))
+            .bind(id)
+            .fetch_optional(&self.db)
+            .await?)
     }
 
     async fn reruns_of(&self, id: i64) -> StoreResult<Vec<Submission>> {

@@ -434,6 +434,9 @@ pub struct Submission {
     /// The robot whose canary block this is (`docs/scheduling.md`, Canary runs): only it is
     /// leased the trials, and the submission is on no board.
     pub canary_robot_id: Option<i64>,
+    /// The entry of an archived physics board this one evaluates again (`docs/leaderboard.md`,
+    /// Boards and physics).
+    pub reevaluation_of: Option<i64>,
 }
 
 impl Submission {

@@ -95,6 +95,7 @@ pub fn submission(id: i64, task: &str) -> crate::Submission {
         rerun_verdict_text: None,
         rerun_detail: String::new(),
         canary_robot_id: None,
+        reevaluation_of: None,
     }
 }
 

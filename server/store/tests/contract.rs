@@ -977,13 +977,25 @@ async fn canaries_one_block_per_robot_leased_to_it_only_judged_once_marking_what
     };
     // Times in the past: a hold cleared now comes after them.
     let mut now = now_millis() - 60_000;
-    let verdict = |state| CanaryVerdict { state, method: Some(CanaryMethod::Exact), trials: 2, successes: 2, mean_reward_g: Some(30.0), detail: "d".into() };
+    let verdict = |state| CanaryVerdict {
+        state,
+        method: Some(CanaryMethod::Exact),
+        trials: 2,
+        successes: 2,
+        mean_reward_g: Some(30.0),
+        detail: "d".into(),
+    };
     // Runs a block to its end on `robot` and judges it `state`.
     let run_block = async |reason, state, now: &mut i64| {
         let c = s.start_canary(block(&r, reason), *now).await.unwrap().expect("scheduled");
         assert!(s.start_canary(block(&r, CanaryReason::Admin), *now).await.unwrap().is_none(), "one running block per robot");
         // Another robot of the class is never leased this robot's block.
-        assert!(s.lease_trial(other.id, &other.cell_class, &[Task::Scooping], "o", terms(*now)).await.unwrap().is_none_or(|t| t.submission_id != c.submission_id));
+        assert!(
+            s.lease_trial(other.id, &other.cell_class, &[Task::Scooping], "o", terms(*now))
+                .await
+                .unwrap()
+                .is_none_or(|t| t.submission_id != c.submission_id)
+        );
         let _ = s.set_robot_hold(None, other.id, Some(Hold::Quarantined), "keep it out of the way").await;
         for i in 0..2 {
             *now += 10;

@@ -57,6 +57,28 @@ pub(crate) async fn system_user(store: &dyn Store) -> anyhow::Result<User> {
     Ok(store.set_user_disabled(AuditActor::CLI, user.id, true).await?)
 }
 
+/// Re-evaluates each of `baselines` that is the newest of its line (not re-evaluated yet),
+/// finished under physics other than `ours`; returns how many.
+async fn reevaluate_stale(store: &dyn Store, baselines: &[portal_store::Submission], ours: &str) -> anyhow::Result<usize> {
+    let mut queued = 0;
+    for b in baselines {
+        let newest = !baselines.iter().any(|other| other.reevaluation_of == Some(b.id));
+        if !newest || b.state != portal_protocol::SubmissionState::Finished || b.physics.as_deref() == Some(ours) {
+            continue;
+        }
+        match store.reevaluate(b.id, AuditActor::CLI, portal_store::now_millis()).await {
+            Ok(copy) => {
+                tracing::info!(baseline = b.id, copy = copy.id, was = ?b.physics, now = ours, "baseline re-evaluated on new physics");
+                queued += 1;
+            }
+            // Another server starting at the same moment did it first.
+            Err(portal_store::StoreError::Conflict(_)) => {}
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(queued)
+}
+
 /// The baselines a board of `cell_class` can run.
 pub fn controllers_for(cell_class: &CellClass) -> &'static [Controller] {
     if cell_class.is_sim() { &Controller::ALL } else { &[Controller::Zero, Controller::Random] }
@@ -73,9 +95,20 @@ pub async fn ensure(store: &dyn Store, signals: &Signals) -> anyhow::Result<usiz
 }
 
 /// Submits the baselines `cell_class` can run on the board of `task`, unless it has some.
+/// A simulated board's baselines that finished under other physics than this server's
+/// simulator are re-evaluated instead (each once), so a new physics board gets its reference
+/// numbers too.
 pub async fn ensure_on(store: &dyn Store, signals: &Signals, task: Task, cell_class: &CellClass) -> anyhow::Result<usize> {
-    if !store.baselines(task.as_str(), cell_class).await?.is_empty() {
-        return Ok(0);
+    let existing = store.baselines(task.as_str(), cell_class).await?;
+    if !existing.is_empty() {
+        if !cell_class.is_sim() {
+            return Ok(0);
+        }
+        let n = reevaluate_stale(store, &existing, portal_sim::fingerprint::physics()).await?;
+        if n > 0 {
+            signals.wake_scheduler();
+        }
+        return Ok(n);
     }
     let user = system_user(store).await?;
     let mut submitted = 0;

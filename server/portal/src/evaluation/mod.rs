@@ -6,6 +6,7 @@ pub mod boards;
 pub mod canaries;
 pub mod grid;
 pub mod queue;
+pub mod reevaluations;
 pub mod reports;
 pub mod reruns;
 pub mod sandbox;

@@ -59,6 +59,9 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&U
             .map(|r| portal_protocol::api::RerunSummary { id: r.id, state: r.state.to_string(), verdict: r.rerun_verdict() })
             .collect();
     }
+    if sub.state == portal_protocol::SubmissionState::Finished {
+        status.reevaluated_as = store.reevaluation_of(sub.id).await?.map(|s| s.id);
+    }
     let mut provenance = store.trial_provenance(sub.id).await?;
     for t in &mut status.trials {
         t.provenance = provenance.remove(&t.id);
@@ -88,6 +91,8 @@ fn submission_status(
         },
         id: sub.id,
         rerun_of: sub.rerun_of,
+        reevaluation_of: sub.reevaluation_of,
+        reevaluated_as: None,
         rerun_verdict: sub.rerun_verdict(),
         rerun_detail: sub.rerun_verdict().map(|_| sub.rerun_detail.clone()),
         reruns: Vec::new(),

@@ -121,6 +121,33 @@ pub async fn rerun_form(
     Ok(crate::context::redirect_with_flash(&copy.url, portal_web::FlashKind::Success, msg))
 }
 
+/// Admins: runs a finished entry of a simulated board's archived physics again as a new entry
+/// of its owner (`docs/leaderboard.md`, Boards and physics): every grid trial, at priority 1 and
+/// under no quota; it lands on the board of the physics it runs under, and the original stays
+/// on its archived board.
+#[utoipa::path(post, path = "/api/v1/submissions/{id}/reevaluate", tag = "submissions",
+    responses((status = 201, body = SubmissionCreated), (status = 404, body = portal_protocol::api::ErrorBody),
+               (status = 409, body = portal_protocol::api::ErrorBody, description = "not finished, of a real class, on the current physics already, a re-run or canary block, or re-evaluated already")))]
+pub async fn reevaluate(
+    State(app): State<AppState>,
+    CurrentUser(admin): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<(axum::http::StatusCode, Json<SubmissionCreated>)> {
+    let copy = crate::evaluation::reevaluations::request(app.store.as_ref(), portal_store::AuditActor::user(admin.id), id).await?;
+    app.signals.wake_scheduler();
+    Ok((axum::http::StatusCode::CREATED, Json(crate::views::submission_created(&copy))))
+}
+
+pub async fn reevaluate_form(
+    State(app): State<AppState>,
+    CurrentUser(admin): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let (_, Json(copy)) = reevaluate(State(app), CurrentUser(admin), PathParams(id)).await?;
+    let msg = "The re-evaluation is queued as a new entry; it lands on the board of the physics it runs under.";
+    Ok(crate::context::redirect_with_flash(&copy.url, portal_web::FlashKind::Success, msg))
+}
+
 /// Takes a finished public entry off the leaderboard; it stays visible to its owner and admins.
 #[utoipa::path(post, path = "/api/v1/submissions/{id}/withdraw", tag = "submissions",
     responses((status = 200, body = SubmissionStatus), (status = 404, body = portal_protocol::api::ErrorBody),
@@ -230,8 +257,13 @@ pub async fn page(
     } else {
         None
     };
+    let may_reevaluate = ctx.user().is_some_and(|u| u.role == portal_protocol::Role::Admin)
+        && status.reevaluated_as.is_none()
+        && crate::evaluation::reevaluations::check(app.store.as_ref(), &sub).await.is_ok();
     let layout = ctx.layout(format!("Submission {}", sub.name));
-    Ok(crate::views::submission_page(layout, sub, status, ctx.user(), compare_with, submitter))
+    let mut page = crate::views::submission_page(layout, sub, status, ctx.user(), compare_with, submitter);
+    page.may_reevaluate = may_reevaluate;
+    Ok(page)
 }
 
 pub async fn cancel_form(
