@@ -223,22 +223,86 @@ async fn a_drifted_cell_fails_its_canary_is_quarantined_and_exactly_its_trials_s
     t.stop().await;
 }
 
+/// Waits until the robot's newest block is `id` and judged.
+async fn verdict_of(t: &TestServer, robot: i64, id: i64) -> Canary {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let c = t.store().canaries(robot, 1).await.unwrap().remove(0);
+        if c.id == id && c.state != CanaryState::Running {
+            return c;
+        }
+        assert!(Instant::now() < deadline, "block {id} was never judged: {c:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 #[tokio::test]
-async fn only_admins_start_canary_blocks_and_real_cells_have_none() {
-    let t = TestServer::start_with(|c| c.canary_trials = 2).await;
+async fn a_real_cell_runs_the_onnx_reference_and_is_judged_against_its_own_history() {
+    // Default heartbeats: the fake cell is silent while the test waits for verdicts.
+    let t = TestServer::start_with(|c| (c.canary_trials, c.canary_every_trials, c.canary_every_hours) = (2, 0, 0)).await;
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let researcher = t.create_user("r@example.org", Role::Researcher).await;
-    let (real, _) = t.register_robot_as("real-1", &["pouring"], "panda", false).await;
+    let api = t.api(&t.token_for(&admin).await);
+    let (robot, token) = t.register_robot_as("real-1", &["pouring"], "panda", false).await;
+    let mut cell = crate::scheduling::FakeCell::connect_as(&t.base, &token, "pouring", "panda", false).await;
+    let reference = portal::evaluation::canaries::Reference::Onnx.label(portal_protocol::Task::Pouring);
+    // Runs the robot's next block, each trial with `reward`; the block.
+    async fn run(t: &TestServer, cell: &mut crate::scheduling::FakeCell, token: &str, reference: &str, reward: f32) -> i64 {
+        let mut block = None;
+        for _ in 0..2 {
+            let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a canary trial");
+            assert_eq!(leased.policy, reference, "the pinned ONNX reference policy");
+            // The cell downloads it as any package, and gets the pinned bytes.
+            let res = t.api(token).get(t.url(&format!("/api/v1/worker/trials/{}/package", leased.trial_id))).send().await.unwrap();
+            assert_eq!(res.status(), StatusCode::OK);
+            assert_eq!(portal::evaluation::reference::sha256_hex(&res.bytes().await.unwrap()), reference);
+            block = Some(leased.submission_id);
+            cell.finish(&leased, reward).await;
+        }
+        block.unwrap()
+    }
+    let request = |api: reqwest::Client| {
+        let url = t.url(&format!("/api/v1/admin/robots/{robot}/canaries"));
+        async move { api.post(url).send().await.unwrap() }
+    };
+    // Its first block starts its history; the next two add to it; then each is tested.
+    for (n, reward) in [30.0, 31.0, 29.0, 30.5].into_iter().enumerate() {
+        if n > 0 {
+            let res = request(api.clone()).await;
+            assert_eq!(res.status(), StatusCode::CREATED);
+        }
+        let sub = run(&t, &mut cell, &token, &reference, reward).await;
+        let id = t.store().canaries(robot, 1).await.unwrap()[0].id;
+        let c = verdict_of(&t, robot, id).await;
+        assert_eq!((c.submission_id, c.state, c.method()), (sub, CanaryState::Passed, Some(CanaryMethod::History)), "{c:?}");
+        if n < 3 {
+            assert!(c.detail.starts_with(&format!("building the cell's history: {n} of 3")), "{}", c.detail);
+        } else {
+            assert!(c.detail.contains("within the cell's history of 3 blocks"), "{}", c.detail);
+        }
+    }
+    // The cell's scale reads low: a fifth block fails on reward and success alike.
+    assert_eq!(request(api.clone()).await.status(), StatusCode::CREATED);
+    run(&t, &mut cell, &token, &reference, 5.0).await;
+    let id = t.store().canaries(robot, 1).await.unwrap()[0].id;
+    let c = verdict_of(&t, robot, id).await;
+    assert_eq!((c.reason, c.state), (CanaryReason::Admin, CanaryState::Failed), "{c:?}");
+    assert!(c.detail.contains("0 of 2 succeeded") && c.detail.contains("mean reward 5.00 g"), "{}", c.detail);
+    assert_eq!(t.store().robot(robot).await.unwrap().unwrap().hold(), Some(portal_store::Hold::Quarantined));
+
+    // Only admins start blocks; an unknown robot is not found.
+    let res = t.api(&t.token_for(&researcher).await).post(t.url(&format!("/api/v1/admin/robots/{robot}/canaries"))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::FORBIDDEN);
+    assert_eq!(api.post(t.url("/api/v1/admin/robots/999999/canaries")).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_block_is_leased_to_its_robot_only_and_one_runs_at_a_time() {
+    let t = TestServer::start_with(|c| c.canary_trials = 2).await;
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
     let (sim, _) = t.register_robot("sim-1", &["pouring"]).await;
     let api = t.api(&t.token_for(&admin).await);
-    let res = api.post(t.url(&format!("/api/v1/admin/robots/{real}/canaries"))).send().await.unwrap();
-    assert_eq!(res.status(), StatusCode::CONFLICT);
-    let body: serde_json::Value = res.json().await.unwrap();
-    assert!(body["error"].as_str().unwrap().contains("a panda-real cell"), "{body}");
-    let res = api.post(t.url("/api/v1/admin/robots/999999/canaries")).send().await.unwrap();
-    assert_eq!(res.status(), StatusCode::NOT_FOUND);
-    let res = t.api(&t.token_for(&researcher).await).post(t.url(&format!("/api/v1/admin/robots/{sim}/canaries"))).send().await.unwrap();
-    assert_eq!(res.status(), StatusCode::FORBIDDEN);
     // A block on demand, for a cell that is not even connected; a second one waits.
     let res = api.post(t.url(&format!("/api/v1/admin/robots/{sim}/canaries"))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::CREATED);

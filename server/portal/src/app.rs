@@ -49,8 +49,7 @@ pub struct App {
     pub starter_progress: Arc<crate::datasets::starter::Progress>,
     /// The scripted expert's outcomes on this server's simulator, by conditions: what canary
     /// blocks are judged against (`evaluation/canaries.rs`).
-    pub canary_references:
-        Arc<std::sync::Mutex<std::collections::HashMap<(String, String, String, String, i64), crate::evaluation::canaries::Expected>>>,
+    pub canary_references: crate::evaluation::canaries::References,
     /// The address this server listens on, once bound.
     pub listening: std::sync::OnceLock<std::net::SocketAddr>,
     /// Requests to other servers of the portal (relayed stops and mode changes).
@@ -173,6 +172,7 @@ impl App {
     pub fn canaries(&self) -> crate::evaluation::canaries::Canaries {
         crate::evaluation::canaries::Canaries {
             store: self.store.clone(),
+            blobs: self.blobs.clone(),
             workers: self.workers.clone(),
             alerts: self.alerts.clone(),
             signals: self.signals.clone(),

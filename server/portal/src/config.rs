@@ -135,7 +135,7 @@ pub struct ServeArgs {
     /// for a set [default: 10].
     #[arg(long, env = "PORTAL_OFFLINE_DEMOS")]
     pub offline_demos: Option<u32>,
-    /// Trials in each cell's canary block (the frozen reference policy on fixed training
+    /// Trials in each cell's canary block (a frozen reference policy on fixed training
     /// conditions, `docs/scheduling.md`); 0 turns canaries off [default: 3].
     #[arg(long, env = "PORTAL_CANARY_TRIALS")]
     pub canary_trials: Option<u32>,

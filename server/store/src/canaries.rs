@@ -7,7 +7,7 @@ use portal_protocol::api::{CanaryState, Reverify};
 use crate::accounts::audit_insert;
 use crate::db::{Tx, placeholders, sql};
 use crate::robots::event_insert;
-use crate::{AuditActor, Canary, CanaryInputs, CanaryVerdict, NewCanary, SqlStore, StoreError, StoreResult, Trial};
+use crate::{AuditActor, Canary, CanaryInputs, CanaryPolicy, CanaryVerdict, NewCanary, SqlStore, StoreError, StoreResult, Trial};
 
 /// A canary block's trials are leased before everything else queued for its robot.
 pub const CANARY_PRIORITY: i64 = 2;
@@ -65,16 +65,26 @@ impl CanaryStore for SqlStore {
         if grid.len() != new.positions.len() {
             return Err(StoreError::NoTrialGrid { task: new.task.clone() });
         }
+        let (baseline, key, sha256, bytes, manifest) = match &new.policy {
+            CanaryPolicy::Builtin(c) => (Some(c.as_str()), None, "", 0, "{}"),
+            CanaryPolicy::Package { key, sha256, bytes, manifest } => {
+                (None, Some(key.as_str()), sha256.as_str(), *bytes, manifest.as_str())
+            }
+        };
         let submission_id: i64 =
             sql("INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
-             anonymous, baseline, state, package_sha256, package_bytes, manifest, created_at, cell_class, visibility, \
+             anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, created_at, cell_class, visibility, \
              priority, canary_robot_id) \
              VALUES ($1, $2, $3, 'canary', '', 'A canary block: the frozen reference policy on fixed conditions.', '', '', \
-             FALSE, $4, 'queued', '', 0, '{}', $5, $6, 'private', $7, $8) RETURNING id")
+             FALSE, $4, 'queued', $5, $6, $7, $8, $9, $10, 'private', $11, $12) RETURNING id")
             .bind(new.user_id)
             .bind(&new.task)
             .bind(&new.name)
-            .bind(&new.controller)
+            .bind(baseline)
+            .bind(key)
+            .bind(sha256)
+            .bind(bytes)
+            .bind(manifest)
             .bind(now)
             .bind(new.cell_class.as_str())
             .bind(CANARY_PRIORITY)
@@ -95,7 +105,7 @@ impl CanaryStore for SqlStore {
         .bind(new.robot_id)
         .bind(submission_id)
         .bind(new.reason.as_str())
-        .bind(format!("builtin:{}", new.controller))
+        .bind(new.policy.label())
         .bind(now)
         .scalar(&mut tx)
         .await

@@ -818,10 +818,28 @@ pub struct NewCanary {
     pub reason: portal_protocol::api::CanaryReason,
     pub task: String,
     pub cell_class: CellClass,
-    /// The built-in controller, e.g. `expert`.
-    pub controller: String,
+    pub policy: CanaryPolicy,
     pub positions: Vec<i64>,
     pub name: String,
+}
+
+/// The frozen reference policy a canary block runs.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CanaryPolicy {
+    /// A built-in controller, e.g. `expert`.
+    Builtin(String),
+    /// A policy package in the blob store.
+    Package { key: String, sha256: String, bytes: i64, manifest: String },
+}
+
+impl CanaryPolicy {
+    /// As recordings name a policy: `builtin:<controller>` or the package's SHA-256.
+    pub fn label(&self) -> String {
+        match self {
+            CanaryPolicy::Builtin(c) => format!("builtin:{c}"),
+            CanaryPolicy::Package { sha256, .. } => sha256.clone(),
+        }
+    }
 }
 
 /// How a finished canary block was judged.

@@ -971,7 +971,7 @@ async fn canaries_one_block_per_robot_leased_to_it_only_judged_once_marking_what
         reason,
         task: "scooping".into(),
         cell_class: CellClass::sim_default(),
-        controller: "expert".into(),
+        policy: CanaryPolicy::Builtin("expert".into()),
         positions: vec![0, 2],
         name: format!("canary: {}", robot.name),
     };

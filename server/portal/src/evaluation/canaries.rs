@@ -1,16 +1,16 @@
-//! Canary runs (`docs/scheduling.md`, Canary runs): each simulated cell regularly runs a
-//! frozen reference policy, the scripted expert, on a fixed block of training conditions, as
-//! a private submission only it is leased. A block is due on a new cell, after the configured
-//! number of trials or hours, and when the cell comes back to evaluation (from teleop or
-//! maintenance, or a cleared hold).
+//! Canary runs (`docs/scheduling.md`, Canary runs): each cell regularly runs a frozen
+//! reference policy (the scripted expert on simulated cells, the ONNX reference policy on real
+//! ones) on a fixed block of training conditions, as a private submission only it is leased.
+//! A block is due on a new cell, after the configured number of trials or hours, and when the
+//! cell comes back to evaluation (from teleop or maintenance, or a cleared hold).
 //!
 //! Under this server's own physics a block is judged exactly: every reward and success must
-//! equal, bit for bit, what this server's simulator gives for the same conditions. A cell
-//! declaring other physics is judged against its own history instead ([`history`]). A failed
-//! block quarantines the cell, alerts, and marks the trials it ran since its last good block
-//! as needing re-verification. Each server schedules and judges blocks for the cells connected
-//! to it; one running block per robot (a unique index) and a verdict written once keep two
-//! servers from doing either twice.
+//! equal, bit for bit, what this server's simulator gives for the same conditions. A real cell,
+//! or one declaring other physics, is judged against its own history instead ([`history`]). A
+//! failed block quarantines the cell, alerts, and marks the trials it ran since its last good
+//! block as needing re-verification. Each server schedules and judges blocks for the cells
+//! connected to it; one running block per robot (a unique index) and a verdict written once
+//! keep two servers from doing either twice.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -40,10 +40,29 @@ pub struct CanaryConfig {
     pub every_hours: u32,
 }
 
-/// The frozen reference policy of a cell, if it has one: the scripted expert on simulated
-/// cells. Real cells have none yet (`docs/scheduling.md`).
-pub fn reference_policy(robot: &Robot) -> Option<Controller> {
-    robot.sim.then_some(Controller::Expert)
+/// A cell's frozen reference policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reference {
+    /// The scripted expert (simulated cells: it needs the simulator's state).
+    Expert,
+    /// The ONNX reference policy shipped with the portal (`evaluation/reference.rs`).
+    Onnx,
+}
+
+impl Reference {
+    /// As recordings and blocks name it: `builtin:expert` or the package's SHA-256.
+    pub fn label(self, task: Task) -> String {
+        match self {
+            Reference::Expert => format!("builtin:{}", Controller::Expert.as_str()),
+            Reference::Onnx => super::reference::sha256_hex(&super::reference::package(task)),
+        }
+    }
+}
+
+/// The frozen reference policy of a cell: the scripted expert on simulated cells, the ONNX
+/// reference policy on real ones.
+pub fn reference_policy(robot: &Robot) -> Reference {
+    if robot.sim { Reference::Expert } else { Reference::Onnx }
 }
 
 /// Why the robot's next block is due at `now`, if it is.
@@ -232,10 +251,19 @@ fn simulate(task: Task, trial: &Trial, scratch: &crate::spool::ScratchDir) -> an
     Ok(Expected { reward_g: out.reward_g.filter(|g| g.is_finite()).map(f64::from), success })
 }
 
+/// Trial conditions as the reference outcomes are keyed: task, target, material, location, seed.
+type ConditionsKey = (String, String, String, String, i64);
+
+/// The scripted expert's outcomes on this server's simulator, by conditions: deterministic, so
+/// each is computed once per server.
+pub type References = Arc<Mutex<HashMap<ConditionsKey, Expected>>>;
+
 /// What scheduling and judging canaries uses.
 #[derive(Clone)]
 pub struct Canaries {
     pub store: Arc<dyn Store>,
+    /// Where the ONNX reference policy's package is kept for cells to download.
+    pub blobs: portal_store::BlobStore,
     pub workers: Arc<WorkerHub>,
     pub alerts: Alerts,
     pub signals: Arc<Signals>,
@@ -245,7 +273,7 @@ pub struct Canaries {
     pub scratch: Arc<crate::spool::ScratchDir>,
     /// The expert's outcome by (task, target, material, location, seed), from this server's
     /// simulator: deterministic, so computed once.
-    pub references: Arc<Mutex<HashMap<(String, String, String, String, i64), Expected>>>,
+    pub references: References,
 }
 
 impl Canaries {
@@ -257,10 +285,23 @@ impl Canaries {
     /// Schedules a block on the robot now, for `reason`. `None` when one is running already.
     /// Refuses ([`StoreError::WrongState`]) a cell without a reference policy.
     pub async fn request(&self, robot: &Robot, reason: CanaryReason) -> AppResult<Option<Canary>> {
-        let (Some(controller), Some(task)) = (reference_policy(robot), robot.task_list().first().copied()) else {
-            let state = if robot.sim { "registered for no task".to_owned() } else { format!("a {} cell", robot.cell_class) };
-            let allowed = "a simulated cell (the scripted expert is the reference policy)";
+        let Some(task) = robot.task_list().first().copied() else {
+            let (state, allowed) = ("registered for no task".to_owned(), "a cell registered for a task");
             return Err(StoreError::WrongState { what: "robot", state, allowed, action: "given a canary block" }.into());
+        };
+        let policy = match reference_policy(robot) {
+            Reference::Expert => portal_store::CanaryPolicy::Builtin(Controller::Expert.as_str().into()),
+            Reference::Onnx => {
+                // Content-addressed: every server stores the same bytes under the same key.
+                let package = super::reference::package(task);
+                let sha256 = super::reference::sha256_hex(&package);
+                let key = format!("canary/{sha256}.tar");
+                let bytes = package.len() as i64;
+                if !self.blobs.exists(&key).await? {
+                    self.blobs.put(&key, package.into()).await?;
+                }
+                portal_store::CanaryPolicy::Package { key, sha256, bytes, manifest: super::reference::manifest(task) }
+            }
         };
         let grid = self.store.trial_grid(task.as_str()).await?;
         let positions = positions(&grid, self.config.block.max(1));
@@ -271,7 +312,7 @@ impl Canaries {
             reason,
             task: task.as_str().into(),
             cell_class: robot.cell_class.clone(),
-            controller: controller.as_str().into(),
+            policy,
             positions,
             name: format!("canary: {} ({reason})", robot.name).chars().take(120).collect(),
         };
@@ -295,7 +336,6 @@ impl Canaries {
                 || !robot.is_connected(now, self.stale_after_ms)
                 || robot.mode != RobotMode::Evaluation
                 || robot.hold().is_some()
-                || reference_policy(&robot).is_none()
             {
                 continue;
             }
@@ -422,7 +462,7 @@ impl Standing {
 pub async fn standings(store: &dyn Store, config: &CanaryConfig, robots: &[Robot], now: i64) -> StoreResult<Vec<(i64, Standing)>> {
     let latest: HashMap<i64, Canary> = store.latest_canaries().await?.into_iter().map(|c| (c.robot_id, c)).collect();
     let mut out = Vec::new();
-    for r in robots.iter().filter(|r| reference_policy(r).is_some()) {
+    for r in robots {
         match latest.get(&r.id) {
             Some(c) if c.state == CanaryState::Failed => out.push((r.id, Standing::Failing(c.clone()))),
             Some(c) if c.state == CanaryState::Running => out.push((r.id, Standing::Running(c.clone()))),

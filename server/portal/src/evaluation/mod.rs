@@ -7,6 +7,7 @@ pub mod canaries;
 pub mod grid;
 pub mod queue;
 pub mod reevaluations;
+pub mod reference;
 pub mod reports;
 pub mod reruns;
 pub mod sandbox;

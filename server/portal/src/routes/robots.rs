@@ -161,7 +161,7 @@ async fn detail(
     let marked = app.store.reverify_trials(id).await?;
     Ok(AdminRobotPage {
         wear: views::wear_rows(&wear),
-        canary_policy: crate::evaluation::canaries::reference_policy(&robot).map(|c| format!("builtin:{}", c.as_str())),
+        canary_policy: robot.task_list().first().map(|task| crate::evaluation::canaries::reference_policy(&robot).label(*task)),
         canary_chart: views::canary_chart(&canaries),
         canaries: views::canary_rows(&canaries),
         marked: views::marked_rows(&marked),

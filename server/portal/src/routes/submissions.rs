@@ -18,9 +18,6 @@ use crate::extract::PathParams;
 use crate::workers::WorkerCommand;
 use portal_web::missing;
 
-/// The example policy every task offers, as a ready package archive.
-static EXAMPLE_MODEL: &[u8] = include_bytes!("../../../../tests/fixtures/policies/valid.onnx");
-
 /// Upload a policy package (multipart: `package`, `task`, `name`, `method`, `representation`,
 /// `description`, `paper_url`, `code_url`, `anonymous`).
 #[utoipa::path(post, path = "/api/v1/submissions", tag = "submissions",
@@ -192,7 +189,7 @@ pub async fn worker_package(
     responses((status = 200, content_type = "application/x-tar"), (status = 404, body = portal_protocol::api::ErrorBody)))]
 pub async fn example(PathParams(task): PathParams<String>) -> AppResult<Response> {
     let task: Task = task.parse().map_err(AppError::NotFound)?;
-    let archive = portal_policy::package::write(&portal_policy::Manifest::example(task), EXAMPLE_MODEL);
+    let archive = crate::evaluation::reference::package(task);
     let mut res = archive.into_response();
     let h = res.headers_mut();
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/x-tar"));
