@@ -46,7 +46,7 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
         .submissions(None, 30)
         .await?
         .into_iter()
-        .filter(|s| s.baseline.is_none())
+        .filter(|s| s.baseline.is_none() && s.canary_robot_id.is_none())
         .take(8)
         .map(|s| portal_web::pages::UploadRow {
             id: s.id,
