@@ -21,6 +21,7 @@ async fn point(cells: usize, seconds: u64) -> f64 {
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
     config.baselines = false;
+    config.canary_trials = 0;
     config.starter_demos = 0;
     config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
     (config.submissions_per_day, config.concurrent_submissions, config.uploads_per_hour) = (1000, 1000, 1000);

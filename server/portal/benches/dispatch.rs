@@ -60,6 +60,8 @@ async fn main() {
     let mut config = portal::Config::embedded(dir.path());
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
+    // Canary blocks would be trials of their own on every new cell.
+    config.canary_trials = 0;
     config.worker_heartbeat_ms = 2000;
     config.storage.database = database(dir.path(), "dispatch").await;
     let server = portal::start(config.clone()).await.unwrap();

@@ -110,6 +110,7 @@ async fn main() {
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
     config.baselines = false;
+    config.canary_trials = 0;
     let server = portal::start(config).await.unwrap();
     let seeded = Instant::now();
     seed(&dir.path().join("portal.db"), submissions).await;

@@ -206,6 +206,8 @@ async fn main() {
     let mut config = portal::Config::embedded(dir.path().join("data"));
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 0;
+    // Canary blocks would be trials of their own on every new cell.
+    config.canary_trials = 0;
     config.checker_exe = Some(env!("CARGO_BIN_EXE_portal").into());
     config.worker_heartbeat_ms = 2_000;
     config.trial_lease_ms = 30_000;

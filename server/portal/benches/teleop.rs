@@ -173,7 +173,10 @@ async fn main() {
     config.bind = "127.0.0.1:0".parse().unwrap();
     config.sim_cells = 1;
     config.baselines = false;
+    config.canary_trials = 0;
     config.starter_demos = 0;
+    // The cell would record the offline metric's demonstrations meanwhile, a core of physics.
+    config.offline_demos = 0;
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
@@ -226,9 +229,19 @@ async fn main() {
     };
     store.set_robot_mode(AuditActor::CLI, cell.id, RobotMode::Teleop, "bench").await.unwrap();
     let mut ws = console(&base, &token, cell.id, "").await;
+    // The session is open at the cell (its scene set up) once its first state arrives.
+    loop {
+        if let Some(Ok(Message::Text(t))) = ws.next().await
+            && matches!(ToConsole::decode(&t), Ok(ToConsole::State(_)))
+        {
+            break;
+        }
+    }
     let mut held_after = Vec::new();
     let mut seq = 0;
     for _ in 0..20 {
+        // Timed from the moment the last command left, not one control period later.
+        let mut last = Instant::now();
         for _ in 0..10 {
             seq += 1;
             let c = OperatorCommand {
@@ -241,9 +254,9 @@ async fn main() {
                 rtt_ms: None,
             };
             ws.send(Message::text(FromConsole::Command(c).encode())).await.unwrap();
+            last = Instant::now();
             tokio::time::sleep(Duration::from_millis(33)).await;
         }
-        let last = Instant::now();
         loop {
             match ws.next().await {
                 Some(Ok(Message::Text(t))) => {

@@ -7,6 +7,11 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The read buffer a WebSocket end of this protocol or the console's keeps: tungstenite zeroes
+/// the free part of it before every read (128 KiB by default, a sixth of the relay's CPU at 20
+/// consoles), and larger messages grow it as they need.
+pub const READ_BUFFER_BYTES: usize = 8 * 1024;
+
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
 pub const VERSION: u32 = 7;

@@ -536,7 +536,7 @@ async fn session<R: Robot>(
     headers.insert("sec-websocket-protocol", proto);
     // Nagle's algorithm would hold small state messages back until the last one is acknowledged
     // (40 ms with delayed ACKs): teleop round trips need every message sent at once.
-    let mut ws = match tokio_tungstenite::connect_async_with_config(req, None, true).await {
+    let mut ws = match tokio_tungstenite::connect_async_with_config(req, Some(ws_config()), true).await {
         Ok((ws, _)) => ws,
         Err(tungstenite::Error::Http(res)) if res.status() == 401 => {
             return Ended::Fatal("the robot token was refused (unknown or revoked)".into());
@@ -811,4 +811,9 @@ mod tests {
         assert_eq!(super::worker_url("https://portal.example.org/x").unwrap(), "wss://portal.example.org/api/v1/worker");
         assert!(super::worker_url("ftp://x").is_err());
     }
+}
+
+/// The link's WebSocket settings: a small read buffer (`worker::READ_BUFFER_BYTES`).
+fn ws_config() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig {
+    tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default().read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES)
 }

@@ -379,5 +379,6 @@ pub async fn worker_socket(
     Ok(upgrade
         .protocols([worker::SUBPROTOCOL])
         .max_message_size(4 * 1024 * 1024)
+        .read_buffer_size(worker::READ_BUFFER_BYTES)
         .on_upgrade(move |socket| crate::workers::serve_socket(app.worker_links(), robot, socket)))
 }

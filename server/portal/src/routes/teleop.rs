@@ -122,6 +122,7 @@ pub async fn socket(
         return Ok(upgrade
             .protocols([SUBPROTOCOL])
             .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
+            .read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES)
             .on_upgrade(move |socket| relay::pump(socket, request))
             .into_response());
     }
@@ -129,6 +130,7 @@ pub async fn socket(
     Ok(upgrade
         .protocols([SUBPROTOCOL])
         .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
+        .read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES)
         .on_upgrade(move |socket| console::serve(app.teleop(), robot, me, opening, socket))
         .into_response())
 }

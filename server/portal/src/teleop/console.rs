@@ -264,6 +264,9 @@ impl Console {
         let mut ping = tokio::time::interval(PING_EVERY);
         let mut acks = feed.acks.subscribe();
         acks.borrow_and_update();
+        // The lock's renewal is a database write: it runs beside the loop, never in it, so
+        // no command waits for it (the relay's tail at 20 sessions was these writes).
+        let mut renewal: Option<tokio::task::JoinHandle<portal_store::StoreResult<bool>>> = None;
         let reason = loop {
             let next = tokio::select! {
                 incoming = stream.next() => {
@@ -294,7 +297,17 @@ impl Console {
                     }
                     Next::Continue
                 }
-                _ = renew.tick(), if self.session.is_some() => self.renew().await,
+                _ = renew.tick(), if self.session.is_some() && renewal.is_none() => match self.renew() {
+                    Ok(handle) => {
+                        renewal = Some(handle);
+                        Next::Continue
+                    }
+                    Err(end) => end,
+                },
+                done = async { renewal.as_mut().expect("guarded by is_some").await }, if renewal.is_some() => {
+                    renewal = None;
+                    self.renewed(done)
+                }
                 Ok(()) = async { match kicked.as_mut() { Some(k) => k.changed().await, None => std::future::pending().await } } => {
                     Next::End(kicked.as_ref().and_then(|k| k.borrow().clone()).unwrap_or_default())
                 }
@@ -394,15 +407,25 @@ impl Console {
         self.teleop.workers.send_teleop_command(self.robot.id, m);
     }
 
-    /// Keeps the control lock while the console is heard from.
-    async fn renew(&mut self) -> Next {
+    /// Keeps the control lock while the console is heard from: starts the renewal, or ends
+    /// the session of a console gone silent.
+    fn renew(&mut self) -> Result<tokio::task::JoinHandle<portal_store::StoreResult<bool>>, Next> {
         let s = self.session.as_ref().expect("only with a session");
         if self.heard.elapsed() > SILENT_AFTER {
-            return Next::End("the console went silent".into());
+            return Err(Next::End("the console went silent".into()));
         }
-        match self.teleop.store.renew_teleop_session(&s.id, now_millis(), LOCK_TTL_MS).await {
-            Ok(true) => Next::Continue,
-            Ok(false) => Next::End("the control lock was ended elsewhere".into()),
+        let (store, id) = (self.teleop.store.clone(), s.id.clone());
+        Ok(tokio::spawn(async move { store.renew_teleop_session(&id, now_millis(), LOCK_TTL_MS).await }))
+    }
+
+    fn renewed(&mut self, done: Result<portal_store::StoreResult<bool>, tokio::task::JoinError>) -> Next {
+        match done {
+            Ok(Ok(true)) => Next::Continue,
+            Ok(Ok(false)) => Next::End("the control lock was ended elsewhere".into()),
+            Ok(Err(e)) => {
+                tracing::warn!(robot_id = self.robot.id, error = %e, "renewing a teleop lock failed");
+                Next::Continue
+            }
             Err(e) => {
                 tracing::warn!(robot_id = self.robot.id, error = %e, "renewing a teleop lock failed");
                 Next::Continue

@@ -75,7 +75,16 @@ fn upstream_request(
 
 /// Pumps messages both ways until either side ends.
 pub async fn pump(client: WebSocket, request: tungstenite::handshake::client::Request) {
-    let upstream = match tokio_tungstenite::connect_async_with_config(request, None, true).await {
+    let upstream = match tokio_tungstenite::connect_async_with_config(
+        request,
+        Some(
+            tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
+                .read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES),
+        ),
+        true,
+    )
+    .await
+    {
         Ok((ws, _)) => ws,
         Err(e) => {
             super::console::refuse(client, &format!("the server this robot is connected to could not be reached: {e}")).await;

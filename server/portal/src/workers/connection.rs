@@ -107,7 +107,7 @@ pub async fn serve_socket(links: WorkerLinks, robot: Robot, mut socket: WebSocke
     let (commands, teleop_commands) = links.hub.register(robot.id, &connection_id);
     tracing::info!(robot_id = robot.id, robot = %robot.name, %agent, "worker connected");
     let welcome = ServerMessage::Welcome { robot_id: robot.id, name: robot.name.clone(), heartbeat_interval_ms: links.heartbeat_ms };
-    let mut connection = Connection { links, robot, connection_id, socket, commands, teleop_commands };
+    let mut connection = Connection { links, robot, connection_id, socket, commands, teleop_commands, heartbeat: None, next_busy: None };
     let reason = if connection.send(&welcome).await { connection.run().await } else { "connection lost before welcome".to_owned() };
     connection.end(&reason).await;
 }
@@ -120,6 +120,19 @@ struct Connection {
     socket: WebSocket,
     commands: mpsc::Receiver<WorkerCommand>,
     teleop_commands: watch::Receiver<Option<ServerMessage>>,
+    /// The heartbeat being recorded: a database write, run beside the loop so the teleop
+    /// states behind it in the socket never wait for it.
+    heartbeat: Option<tokio::task::JoinHandle<Heartbeat>>,
+    /// The busy flag of a heartbeat that arrived meanwhile (only the newest one matters; they
+    /// are recorded in order, one at a time).
+    next_busy: Option<bool>,
+}
+
+/// What recording a heartbeat found.
+enum Heartbeat {
+    Recorded,
+    /// The robot's row names another connection: this one ends with this close code and reason.
+    Superseded(u16, &'static str),
 }
 
 /// What an event leaves the loop to do.
@@ -156,6 +169,10 @@ impl Connection {
                     }
                 }
                 command = self.commands.recv() => self.on_command(command).await,
+                done = async { self.heartbeat.as_mut().expect("guarded by is_some").await }, if self.heartbeat.is_some() => {
+                    self.heartbeat = None;
+                    self.on_heartbeat_recorded(done).await
+                }
             };
             if let Next::End(why) = next {
                 return why;
@@ -196,7 +213,7 @@ impl Connection {
     async fn on_message(&mut self, msg: WorkerMessage) -> Next {
         let robot_id = self.robot.id;
         match msg {
-            WorkerMessage::Heartbeat { busy, .. } => return self.on_heartbeat(busy).await,
+            WorkerMessage::Heartbeat { busy, .. } => self.on_heartbeat(busy),
             WorkerMessage::SelfCheck { passed, checks, .. } => {
                 let detail = checks
                     .iter()
@@ -237,27 +254,48 @@ impl Connection {
         Next::Continue
     }
 
-    async fn on_heartbeat(&mut self, busy: bool) -> Next {
-        let (store, robot_id) = (&self.links.store, self.robot.id);
-        match store.robot_heartbeat(robot_id, &self.connection_id, busy, now_millis()).await {
-            Ok(true) if busy => {
-                if let Err(e) = store.renew_leases(robot_id, now_millis(), self.links.trial_lease_ms).await {
-                    tracing::warn!(robot_id, error = %e, "renewing trial leases failed");
+    /// Records a heartbeat beside the loop, after the one being recorded, if any.
+    fn on_heartbeat(&mut self, busy: bool) {
+        if self.heartbeat.is_some() {
+            self.next_busy = Some(busy);
+            return;
+        }
+        let (store, signals, robot_id) = (self.links.store.clone(), self.links.signals.clone(), self.robot.id);
+        let (connection_id, lease_ms) = (self.connection_id.clone(), self.links.trial_lease_ms);
+        self.heartbeat = Some(tokio::spawn(async move {
+            match store.robot_heartbeat(robot_id, &connection_id, busy, now_millis()).await {
+                Ok(true) if busy => {
+                    if let Err(e) = store.renew_leases(robot_id, now_millis(), lease_ms).await {
+                        tracing::warn!(robot_id, error = %e, "renewing trial leases failed");
+                    }
                 }
+                Ok(true) => signals.wake_scheduler(),
+                Ok(false) => {
+                    // The row no longer names this connection: replaced elsewhere or token rotated.
+                    let revoked = store.robot(robot_id).await.ok().flatten().is_none_or(|r| r.connection_id.is_none());
+                    return if revoked {
+                        Heartbeat::Superseded(close::REVOKED, "the robot token was revoked")
+                    } else {
+                        Heartbeat::Superseded(close::REPLACED, "a newer connection for this robot took over")
+                    };
+                }
+                Err(e) => tracing::warn!(robot_id, error = %e, "recording a heartbeat failed"),
             }
-            Ok(true) => self.links.signals.wake_scheduler(),
-            Ok(false) => {
-                // The row no longer names this connection: replaced elsewhere or token rotated.
-                let revoked = store.robot(robot_id).await.ok().flatten().is_none_or(|r| r.connection_id.is_none());
-                let (code, why) = if revoked {
-                    (close::REVOKED, "the robot token was revoked")
-                } else {
-                    (close::REPLACED, "a newer connection for this robot took over")
-                };
+            Heartbeat::Recorded
+        }));
+    }
+
+    async fn on_heartbeat_recorded(&mut self, done: Result<Heartbeat, tokio::task::JoinError>) -> Next {
+        match done {
+            Ok(Heartbeat::Superseded(code, why)) => {
                 close_with(&mut self.socket, code, why).await;
                 return Next::End(why.into());
             }
-            Err(e) => tracing::warn!(robot_id, error = %e, "recording a heartbeat failed"),
+            Ok(Heartbeat::Recorded) => {}
+            Err(e) => tracing::warn!(robot_id = self.robot.id, error = %e, "recording a heartbeat failed"),
+        }
+        if let Some(busy) = self.next_busy.take() {
+            self.on_heartbeat(busy);
         }
         Next::Continue
     }
