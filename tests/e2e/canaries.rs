@@ -58,7 +58,7 @@ async fn a_drifted_cell_fails_its_canary_is_quarantined_and_exactly_its_trials_s
     let (hook_url, mut alerts) = webhook().await;
     let canaries = |c: &mut portal::Config| {
         crate::scheduling::quick(c);
-        (c.canary_trials, c.canary_every_trials, c.canary_every_hours) = (2, 3, 0);
+        (c.canary_trials, c.canary_every_trials, c.canary_every_hours) = (1, 3, 0);
         c.alert_webhook_url = Some(hook_url.clone());
     };
     let t = TestServer::start_with(canaries).await;
@@ -82,8 +82,8 @@ async fn a_drifted_cell_fails_its_canary_is_quarantined_and_exactly_its_trials_s
         (CanaryReason::First, CanaryState::Passed, Some(CanaryMethod::Exact)),
         "{first:?}"
     );
-    assert_eq!((first.trials, first.successes.is_some()), (Some(2), true));
-    assert_eq!(first.detail, "all 2 trials gave this server's simulator's rewards bit for bit");
+    assert_eq!((first.trials, first.successes.is_some()), (Some(1), true));
+    assert_eq!(first.detail, "its one trial gave this server's simulator's rewards bit for bit");
     assert_eq!(first.policy, "builtin:expert");
 
     // A researcher's entry runs; after 3 of its trials the next block is due, and passes.

@@ -137,7 +137,8 @@ pub fn judge_exact(trials: &[&Trial], expected: &HashMap<i64, Expected>) -> Cana
     }
     let mut verdict = summary(trials, CanaryMethod::Exact);
     if differing.is_empty() {
-        verdict.detail = format!("all {} trials gave this server's simulator's rewards bit for bit", trials.len());
+        let which = if trials.len() == 1 { "its one trial".to_owned() } else { format!("all {} trials", trials.len()) };
+        verdict.detail = format!("{which} gave this server's simulator's rewards bit for bit");
     } else {
         verdict.state = CanaryState::Failed;
         let more = differing.len().saturating_sub(NAMED);
