@@ -803,6 +803,11 @@ fn closed(frame: Option<tungstenite::protocol::CloseFrame>) -> Ended {
     }
 }
 
+/// The link's WebSocket settings: a small read buffer (`worker::READ_BUFFER_BYTES`).
+fn ws_config() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig {
+    tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default().read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES)
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -811,9 +816,4 @@ mod tests {
         assert_eq!(super::worker_url("https://portal.example.org/x").unwrap(), "wss://portal.example.org/api/v1/worker");
         assert!(super::worker_url("ftp://x").is_err());
     }
-}
-
-/// The link's WebSocket settings: a small read buffer (`worker::READ_BUFFER_BYTES`).
-fn ws_config() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig {
-    tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default().read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES)
 }
