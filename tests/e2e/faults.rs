@@ -39,6 +39,8 @@ impl Serve {
             .env("PORTAL_SIM_CELLS", "0")
             .env("PORTAL_BASELINES", "false")
             .env("PORTAL_STARTER_DEMOS", "0")
+            // A canary block would run on each new cell first: trials these tests do not count.
+            .env("PORTAL_CANARY_TRIALS", "0")
             .env_remove("RUST_LOG")
             .stdout(Stdio::null())
             .stderr(Stdio::piped());
