@@ -87,26 +87,7 @@ async fn a_drifted_cell_fails_its_canary_is_quarantined_and_exactly_its_trials_s
     assert_eq!(first.policy, "builtin:expert");
 
     // A researcher's entry runs; after 3 of its trials the next block is due, and passes.
-    let new = NewSubmission {
-        user_id: researcher.id,
-        task: "pouring".into(),
-        cell_class: portal_protocol::CellClass::sim_default(),
-        name: "held pose".into(),
-        method: "zero".into(),
-        representation: String::new(),
-        description: String::new(),
-        paper_url: String::new(),
-        code_url: String::new(),
-        anonymous: false,
-        visibility: portal_protocol::EntryVisibility::Public,
-        baseline: Some("zero".into()),
-        package_key: None,
-        package_sha256: String::new(),
-        package_bytes: 0,
-        manifest: "{}".into(),
-        inference_ms: None,
-        rerun_of: None,
-    };
+    let new = NewSubmission { name: "held pose".into(), method: "zero".into(), ..baseline_submission(researcher.id, "zero") };
     let sub = t.store().create_submission(new, None, portal_store::now_millis()).await.unwrap().id;
     let second = judged(&t, robot, 2).await;
     assert_eq!((second.reason, second.state), (CanaryReason::Trials, CanaryState::Passed), "{second:?}");
@@ -212,13 +193,14 @@ async fn a_drifted_cell_fails_its_canary_is_quarantined_and_exactly_its_trials_s
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let res = other.api(&admin_token).post(other.url(&format!("/api/v1/admin/robots/{robot}/canaries"))).send().await.unwrap();
-    let fourth_running = t.store().canaries(robot, 1).await.unwrap()[0].state == CanaryState::Running;
-    if fourth_running {
-        assert_eq!(res.status(), StatusCode::CONFLICT, "one block at a time, whichever server asks");
-    }
+    // The block's one expert trial takes seconds and verdicts come every 2 s: it is running.
+    assert_eq!(res.status(), StatusCode::CONFLICT, "one block at a time, whichever server asks");
     let fourth = judged(&t, robot, 4).await;
     assert_eq!((fourth.reason, fourth.state), (CanaryReason::Returned, CanaryState::Passed), "{fourth:?}");
-    assert!(t.store().canaries(robot, 50).await.unwrap().len() <= 5, "scheduled once, not once per server");
+    let mut reasons: Vec<CanaryReason> = t.store().canaries(robot, 50).await.unwrap().iter().map(|c| c.reason).collect();
+    reasons.reverse();
+    use CanaryReason::{First, Returned, Trials};
+    assert_eq!(reasons[..4], [First, Trials, Trials, Returned], "each scheduled once, not once per server");
     other.stop().await;
     t.stop().await;
 }

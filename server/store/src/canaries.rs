@@ -29,11 +29,11 @@ pub trait CanaryStore: Send + Sync {
     async fn canary_inputs(&self, robot_id: i64) -> StoreResult<CanaryInputs>;
     /// Running blocks whose submission has ended (finished, failed or cancelled), oldest first.
     async fn ended_canaries(&self, limit: i64) -> StoreResult<Vec<Canary>>;
-    /// Records a block's verdict, once: `false` when it was judged already (by another
-    /// server), and nothing changes. A failed block, in the same transaction, quarantines its
+    /// Records a block's verdict, once: how many trials it marked, or `None` when it was
+    /// judged already (by another server) and nothing changes. A failed block, in the same transaction, quarantines its
     /// robot and marks `needed` every trial of other submissions the robot finished since its
     /// last passed block ended (all of them when it never passed one).
-    async fn judge_canary(&self, id: i64, verdict: &CanaryVerdict, now: i64) -> StoreResult<bool>;
+    async fn judge_canary(&self, id: i64, verdict: &CanaryVerdict, now: i64) -> StoreResult<Option<i64>>;
     /// The robot's trials marked `needed`, oldest first.
     async fn reverify_trials(&self, robot_id: i64) -> StoreResult<Vec<Trial>>;
     /// Clears the robot's `needed` marks, or those of `trials` among them (audited): the
@@ -159,7 +159,7 @@ impl CanaryStore for SqlStore {
         Ok(sql(sqlx::AssertSqlSafe(text)).bind(limit.clamp(1, 1000)).fetch_all(&self.db).await?)
     }
 
-    async fn judge_canary(&self, id: i64, verdict: &CanaryVerdict, now: i64) -> StoreResult<bool> {
+    async fn judge_canary(&self, id: i64, verdict: &CanaryVerdict, now: i64) -> StoreResult<Option<i64>> {
         let mut tx = self.db.begin_write().await?;
         let judged = sql("UPDATE canaries SET state = $1, method = $2, trials = $3, successes = $4, mean_reward_g = $5, \
              detail = $6, judged_at = $7 WHERE id = $8 AND state = 'running'")
@@ -174,8 +174,9 @@ impl CanaryStore for SqlStore {
         .execute(&mut tx)
         .await?;
         if judged == 0 {
-            return Ok(false);
+            return Ok(None);
         }
+        let mut marked = 0;
         let canary = canary_by_id(&mut tx, id).await?;
         let robot = canary.robot_id;
         let summary: String = format!("canary block #{id} {}: {}", verdict.state, verdict.detail).chars().take(2000).collect();
@@ -188,7 +189,7 @@ impl CanaryStore for SqlStore {
                     .bind(id)
                     .scalar(&mut tx)
                     .await?;
-                let marked = sql("UPDATE trials SET reverify = $1, reverify_canary_id = $2 \
+                marked = sql("UPDATE trials SET reverify = $1, reverify_canary_id = $2 \
                      WHERE robot_id = $3 AND state IN ('finished', 'failed') AND finished_at > $4 AND reverify IS NULL \
                      AND submission_id IN (SELECT id FROM submissions WHERE canary_robot_id IS NULL)")
                 .bind(Reverify::Needed.as_str())
@@ -196,8 +197,8 @@ impl CanaryStore for SqlStore {
                 .bind(robot)
                 .bind(since.unwrap_or(0))
                 .execute(&mut tx)
-                .await?;
-                sql("UPDATE canaries SET marked = $1 WHERE id = $2").bind(marked as i64).bind(id).execute(&mut tx).await?;
+                .await? as i64;
+                sql("UPDATE canaries SET marked = $1 WHERE id = $2").bind(marked).bind(id).execute(&mut tx).await?;
                 sql("UPDATE robots SET hold = 'quarantined' WHERE id = $1").bind(robot).execute(&mut tx).await?;
                 event_insert(&mut tx, robot, "canary_failed", &summary, now).await?;
                 event_insert(
@@ -213,7 +214,7 @@ impl CanaryStore for SqlStore {
             CanaryState::Cancelled | CanaryState::Running => event_insert(&mut tx, robot, "canary_cancelled", &summary, now).await?,
         }
         tx.commit().await?;
-        Ok(true)
+        Ok(Some(marked))
     }
 
     async fn reverify_trials(&self, robot_id: i64) -> StoreResult<Vec<Trial>> {

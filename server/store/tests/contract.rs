@@ -1006,8 +1006,8 @@ async fn canaries_one_block_per_robot_leased_to_it_only_judged_once_marking_what
         }
         assert_eq!(s.ended_canaries(10).await.unwrap().iter().map(|e| e.id).collect::<Vec<_>>(), [c.id]);
         *now += 10;
-        assert!(s.judge_canary(c.id, &verdict(state), *now).await.unwrap());
-        assert!(!s.judge_canary(c.id, &verdict(CanaryState::Passed), *now).await.unwrap(), "judged once");
+        assert!(s.judge_canary(c.id, &verdict(state), *now).await.unwrap().is_some());
+        assert_eq!(s.judge_canary(c.id, &verdict(CanaryState::Passed), *now).await.unwrap(), None, "judged once");
         c
     };
     let first = run_block(CanaryReason::First, CanaryState::Passed, &mut now).await;

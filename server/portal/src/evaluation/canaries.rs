@@ -407,15 +407,12 @@ impl Canaries {
         for canary in self.store.ended_canaries(20).await? {
             let verdict = self.verdict(&canary).await?;
             let now = portal_store::now_millis();
-            if !self.store.judge_canary(canary.id, &verdict, now).await? {
-                continue;
-            }
+            let Some(marked) = self.store.judge_canary(canary.id, &verdict, now).await? else { continue };
             judged += 1;
             tracing::info!(canary = canary.id, robot_id = canary.robot_id, state = %verdict.state, detail = %verdict.detail, "canary block judged");
             if verdict.state == CanaryState::Failed
                 && let Some(robot) = self.store.robot(canary.robot_id).await?
             {
-                let marked = self.store.canaries(robot.id, 1).await?.first().map_or(0, |c| c.marked);
                 tracing::warn!(robot = %robot.name, canary = canary.id, marked, "canary failed; robot quarantined");
                 self.alerts.canary_failed(&robot, canary.id, marked, &verdict.detail);
             }

@@ -427,7 +427,7 @@ impl Console {
                 Next::Continue
             }
             Err(e) => {
-                tracing::warn!(robot_id = self.robot.id, error = %e, "renewing a teleop lock failed");
+                tracing::warn!(robot_id = self.robot.id, error = %e, "the lock renewal task failed");
                 Next::Continue
             }
         }
