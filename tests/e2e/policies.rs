@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use portal_policy::isolated::Limits;
-use portal_policy::{Act, Manifest, Runner};
+use portal_policy::{Act, Isolated, Manifest, Runner};
 use portal_protocol::api::{RobotInfo, RobotStatus};
 use portal_protocol::{Role, Task, worker::TrialCause};
 use portal_store::AuditActor;
@@ -43,9 +43,15 @@ fn saved(dir: &Path, model: &str) -> PathBuf {
 }
 
 /// One query on a mid-grey frame at the manifest's size.
-fn query(p: &mut dyn Act) -> Result<portal_policy::Query, String> {
+fn query(p: &mut Isolated) -> Result<portal_policy::Query, String> {
     let (w, h) = (p.manifest().observation.image.width, p.manifest().observation.image.height);
-    p.act(&vec![128; (w * h * 3) as usize], w, h, [0.1; 7]).map_err(|f| f.to_string())
+    ask(p, &vec![128; (w * h * 3) as usize], w, h).map_err(|f| f.to_string())
+}
+
+/// One query on `rgb` from the front camera, at joints of 0.1 rad.
+fn ask(p: &mut Isolated, rgb: &[u8], width: u32, height: u32) -> Result<portal_policy::Query, portal_policy::Failure> {
+    let frames = [portal_policy::Frame { camera: "front", rgb, width, height }];
+    p.act(&portal_policy::Observation { frames: &frames, joints: [0.1; 7], gripper: 0.0 })
 }
 
 fn gone(pid: u32) -> bool {
@@ -103,19 +109,19 @@ fn a_policy_slow_at_its_check_is_refused_by_the_time_it_computed() {
     let q = query(&mut slow).unwrap();
     let cpu = q.cpu_ms.expect("the child's CPU time is read on Linux");
     assert!(cpu > 5.0 && q.latency_ms > 5.0, "{q:?}");
-    let refused = portal_policy::model::validate(&mut slow, 5.0).unwrap_err();
+    let refused = portal_policy::model::validate(&mut slow, portal_policy::Stub::of(&Manifest::example(Task::Pouring)), 5.0).unwrap_err();
     assert!(!refused.is_host(), "{refused}");
     assert!(refused.to_string().contains("of it on a CPU (run 1 on stub observations); the limit is 5 ms"), "{refused}");
     // A quick one passes the same check.
     let mut valid = runner(256, 10, Duration::from_secs(5)).start(&saved(dir.path(), "valid.onnx")).unwrap();
-    let v = portal_policy::model::validate(&mut valid, 500.0).unwrap();
+    let v = portal_policy::model::validate(&mut valid, portal_policy::Stub::of(&Manifest::example(Task::Pouring)), 500.0).unwrap();
     assert!(v.latency_ms_median <= v.latency_ms_max, "{v:?}");
 }
 
 #[test]
 fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
     let dir = tempfile::tempdir().unwrap();
-    let frame = |p: &dyn Act| {
+    let frame = |p: &Isolated| {
         let image = &p.manifest().observation.image;
         (vec![128u8; (image.width * image.height * 3) as usize], image.width, image.height)
     };
@@ -126,7 +132,7 @@ fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
     let charged = (0..5).any(|_| {
         let mut slow = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
         let (rgb, w, h) = frame(&slow);
-        let failure = slow.act(&rgb, w, h, [0.1; 7]).unwrap_err();
+        let failure = ask(&mut slow, &rgb, w, h).unwrap_err();
         let own = !failure.is_host();
         if !own {
             starved.push(failure.to_string());
@@ -140,7 +146,7 @@ fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
     let stopped = std::process::Command::new("kill").args(["-STOP", &quick.pid().to_string()]).status().unwrap();
     assert!(stopped.success());
     let (rgb, w, h) = frame(&quick);
-    let failure = quick.act(&rgb, w, h, [0.1; 7]).unwrap_err();
+    let failure = ask(&mut quick, &rgb, w, h).unwrap_err();
     assert!(failure.is_host(), "{failure}");
     assert!(failure.to_string().contains("the cell's host was too busy"), "{failure}");
     assert!(gone(quick.pid()), "the child was killed all the same");

@@ -18,37 +18,104 @@ use std::time::{Duration, Instant};
 
 use crate::failure::{self, Failure};
 use crate::model::ACTION_WIDTH;
+use crate::manifest::ActionMode;
 use crate::{Manifest, Policy};
 
 /// One query's answer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Query {
+    /// The actions to execute, in order (for a remote policy, the first `horizon` of its chunk).
     pub actions: Vec<[f32; ACTION_WIDTH]>,
-    /// The policy's own inference time, measured where it ran.
+    /// The policy's own inference time, measured where it ran (for a remote policy, the
+    /// round trip).
     pub latency_ms: f64,
     /// CPU time spent on the query where that can be read: on a busy host the wall-clock
     /// latency grows while this does not.
     pub cpu_ms: Option<f64>,
+    /// What a remote policy's server said and sent, as evidence (none for ONNX policies).
+    pub remote: Option<RemoteTiming>,
 }
 
-/// Anything that maps an observation to a chunk of actions.
+/// One remote query's evidence: the round trip as the cell measured it, what the server says
+/// it spent, and the bytes each way.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RemoteTiming {
+    pub round_trip_ms: f64,
+    /// openpi's `server_timing.infer_ms` and `policy_timing.infer_ms`, when sent.
+    pub server_infer_ms: Option<f64>,
+    pub policy_infer_ms: Option<f64>,
+    pub sent_bytes: u64,
+    pub received_bytes: u64,
+}
+
+/// One camera frame at a query: RGB8, `width × height × 3` bytes.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    pub camera: &'a str,
+    pub rgb: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+}
+
+/// What a policy sees at a query: every camera's frame, the joints and the gripper.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    pub frames: &'a [Frame<'a>],
+    pub joints: [f32; 7],
+    /// Opening in [0, 1].
+    pub gripper: f32,
+}
+
+impl<'a> Observation<'a> {
+    pub fn frame(&self, camera: &str) -> Result<&Frame<'a>, Failure> {
+        self.frames
+            .iter()
+            .find(|f| f.camera == camera)
+            .ok_or_else(|| Failure::Host(format!("no frame from camera {camera} at a policy query")))
+    }
+}
+
+/// How a policy's actions are executed: each held for `steps_per_action` control steps,
+/// absolute or relative to the joints at the query.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Execution {
+    pub rate_hz: u32,
+    pub steps_per_action: u32,
+    pub mode: ActionMode,
+    /// Actions executed per query (TOTO's quasi open-loop chunk, a remote policy's horizon).
+    pub per_query: usize,
+}
+
+impl Execution {
+    pub fn of(manifest: &Manifest) -> Execution {
+        Execution {
+            rate_hz: manifest.action.rate_hz,
+            steps_per_action: manifest.steps_per_action(),
+            mode: manifest.action.mode,
+            per_query: manifest.action.chunk,
+        }
+    }
+}
+
+/// Anything that maps an observation to a chunk of actions: an ONNX model here or in its
+/// child process, or a policy served over the network (`portal-remote`).
 pub trait Act: Send {
-    fn manifest(&self) -> &Manifest;
-    /// One query on an RGB frame (`width × height × 3` bytes) at the current joints.
-    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure>;
+    fn execution(&self) -> Execution;
+    fn act(&mut self, obs: &Observation<'_>) -> Result<Query, Failure>;
 }
 
 impl Act for Policy {
-    fn manifest(&self) -> &Manifest {
-        Policy::manifest(self)
+    fn execution(&self) -> Execution {
+        Execution::of(self.manifest())
     }
 
-    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure> {
-        let image = self.image_input(rgb, width, height);
+    fn act(&mut self, obs: &Observation<'_>) -> Result<Query, Failure> {
+        let frame = obs.frame(&self.manifest().observation.image.camera)?;
+        let image = self.image_input(frame.rgb, frame.width, frame.height);
         let (started, cpu) = (Instant::now(), failure::thread_cpu_time());
-        let actions = self.infer(image, joints)?;
+        let actions = self.infer(image, obs.joints)?;
         let cpu_ms = cpu.zip(failure::thread_cpu_time()).map(|(a, b)| b.saturating_sub(a).as_secs_f64() * 1e3);
-        Ok(Query { actions, latency_ms: started.elapsed().as_secs_f64() * 1e3, cpu_ms })
+        Ok(Query { actions, latency_ms: started.elapsed().as_secs_f64() * 1e3, cpu_ms, remote: None })
     }
 }
 
@@ -146,7 +213,9 @@ pub fn serve(package: &Path, max_model_bytes: u64, input: &mut impl Read, output
         if rgb.len() as u64 != u64::from(width) * u64::from(height) * 3 {
             return Err(std::io::Error::other("a query whose image does not match its size"));
         }
-        match policy.act(rgb, width, height, joints) {
+        let camera = policy.manifest().observation.image.camera.clone();
+        let frames = [Frame { camera: &camera, rgb, width, height }];
+        match policy.act(&Observation { frames: &frames, joints, gripper: 0.0 }) {
             Ok(q) => {
                 let mut b = Vec::with_capacity(8 + q.actions.len() * ACTION_WIDTH * 4);
                 b.extend(q.latency_ms.to_le_bytes());
@@ -302,19 +371,26 @@ impl Isolated {
     }
 }
 
-impl Act for Isolated {
-    fn manifest(&self) -> &Manifest {
+impl Isolated {
+    pub fn manifest(&self) -> &Manifest {
         &self.manifest
     }
+}
 
-    fn act(&mut self, rgb: &[u8], width: u32, height: u32, joints: [f32; 7]) -> Result<Query, Failure> {
+impl Act for Isolated {
+    fn execution(&self) -> Execution {
+        Execution::of(&self.manifest)
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> Result<Query, Failure> {
         if let Some(why) = &self.dead {
             return Err(why.clone());
         }
+        let frame = *obs.frame(&self.manifest.observation.image.camera)?;
         let cpu = failure::cpu_time(self.child.id());
         let Some(stdin) = self.stdin.as_mut() else { return Err(Failure::Host("the policy runner is closed".into())) };
         // A failed write means the child is gone; the reply says why.
-        let _ = write_frame(stdin, TAG_QUERY, &query_body(rgb, width, height, joints));
+        let _ = write_frame(stdin, TAG_QUERY, &query_body(frame.rgb, frame.width, frame.height, obs.joints));
         let (tag, body) = self.reply(self.limits.query_timeout, "answer a query", cpu)?;
         if tag == TAG_ERROR {
             return Err(Failure::Policy(String::from_utf8_lossy(&body).into_owned()));
@@ -326,7 +402,7 @@ impl Act for Isolated {
         let actions = body[8..].chunks_exact(4 * ACTION_WIDTH).map(|c| std::array::from_fn(|i| f32_at(c, 4 * i))).collect();
         // The child's whole time for the query (decoding the frame too): a little over its own.
         let cpu_ms = cpu.zip(failure::cpu_time(self.child.id())).map(|(a, b)| b.saturating_sub(a).as_secs_f64() * 1e3);
-        Ok(Query { actions, latency_ms, cpu_ms })
+        Ok(Query { actions, latency_ms, cpu_ms, remote: None })
     }
 }
 

@@ -165,7 +165,24 @@ impl Policy {
 
     /// [`validate`] in this process, with no latency budget.
     pub fn validate(&mut self) -> Result<Validation, String> {
-        validate(self, f64::INFINITY).map_err(|f| f.to_string())
+        let manifest = self.manifest.clone();
+        validate(self, Stub::of(&manifest), f64::INFINITY).map_err(|f| f.to_string())
+    }
+}
+
+/// The stub observations' frames: one per camera, all of one size.
+#[derive(Debug, Clone)]
+pub struct Stub {
+    pub cameras: Vec<String>,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Stub {
+    /// Frames of the size an ONNX policy takes, from the camera it names.
+    pub fn of(manifest: &Manifest) -> Stub {
+        let img = &manifest.observation.image;
+        Stub { cameras: vec![img.camera.clone()], width: img.width, height: img.height }
     }
 }
 
@@ -174,16 +191,16 @@ impl Policy {
 /// measures latency where it runs, stopping at the first run slower than `budget_ms`: a policy
 /// that is far too slow costs one run, not seven. A run is slow by its wall-clock time and its
 /// CPU time both (where that can be read): a busy host stretches the first, not the second.
-pub fn validate(policy: &mut dyn crate::Act, budget_ms: f64) -> Result<Validation, crate::Failure> {
-    let img = &policy.manifest().observation.image;
-    let (w, h) = (img.width, img.height);
+pub fn validate(policy: &mut dyn crate::Act, stub: Stub, budget_ms: f64) -> Result<Validation, crate::Failure> {
+    let (w, h) = (stub.width, stub.height);
     let grey = vec![128u8; (w * h * 3) as usize];
     let pattern: Vec<u8> = (0..w * h * 3).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();
     let mut times = Vec::new();
     let mut first = None;
     for round in 0..7 {
         let frame = if round % 2 == 0 { &grey } else { &pattern };
-        let q = policy.act(frame, w, h, STUB_JOINTS)?;
+        let frames: Vec<crate::Frame<'_>> = stub.cameras.iter().map(|camera| crate::Frame { camera, rgb: frame, width: w, height: h }).collect();
+        let q = policy.act(&crate::Observation { frames: &frames, joints: STUB_JOINTS, gripper: 1.0 })?;
         let ms = q.latency_ms;
         if ms > budget_ms && q.cpu_ms.is_none_or(|cpu| cpu > budget_ms) {
             let cpu = q.cpu_ms.map(|c| format!(", {c:.0} ms of it on a CPU")).unwrap_or_default();
@@ -220,24 +237,25 @@ mod tests {
     }
 
     impl Act for Timed {
-        fn manifest(&self) -> &Manifest {
-            &self.manifest
+        fn execution(&self) -> crate::Execution {
+            crate::Execution::of(&self.manifest)
         }
-        fn act(&mut self, _: &[u8], _: u32, _: u32, _: [f32; 7]) -> Result<Query, Failure> {
-            Ok(Query { actions: vec![[0.0; ACTION_WIDTH]], latency_ms: self.wall_ms, cpu_ms: self.cpu_ms })
+        fn act(&mut self, _: &crate::Observation<'_>) -> Result<Query, Failure> {
+            Ok(Query { actions: vec![[0.0; ACTION_WIDTH]], latency_ms: self.wall_ms, cpu_ms: self.cpu_ms, remote: None })
         }
     }
 
     #[test]
     fn a_run_is_slow_only_when_the_policy_computed_for_it() {
+        let stub = || Stub { cameras: vec!["front".into()], width: 16, height: 16 };
         let timed = |wall_ms, cpu_ms| Timed { manifest: Manifest::example(portal_protocol::Task::Pouring), wall_ms, cpu_ms };
         // Starved by a busy host: slow on the clock, quick on the CPU.
-        assert!(validate(&mut timed(600.0, Some(120.0)), 500.0).is_ok());
+        assert!(validate(&mut timed(600.0, Some(120.0)), stub(), 500.0).is_ok());
         // Computing the whole time, on one thread or several.
         for cpu in [Some(590.0), Some(1100.0), None] {
-            let err = validate(&mut timed(600.0, cpu), 500.0).unwrap_err();
+            let err = validate(&mut timed(600.0, cpu), stub(), 500.0).unwrap_err();
             assert!(matches!(&err, Failure::Policy(why) if why.contains("takes 600 ms") && why.contains("limit is 500 ms")), "{err:?}");
         }
-        assert_eq!(validate(&mut timed(40.0, Some(39.0)), 500.0).unwrap().latency_ms_median, 40.0);
+        assert_eq!(validate(&mut timed(40.0, Some(39.0)), stub(), 500.0).unwrap().latency_ms_median, 40.0);
     }
 }

@@ -4,6 +4,7 @@
 use std::io::{Read, Seek, SeekFrom};
 
 use crate::manifest::Manifest;
+use crate::remote::{self, RemoteManifest};
 
 const MAX_ENTRIES: usize = 16;
 const MAX_MANIFEST_BYTES: u64 = 64 * 1024;
@@ -42,6 +43,19 @@ struct Listing {
     model_bytes: u64,
 }
 
+/// What a package holds: an ONNX model and its manifest, or a remote policy's manifest alone.
+#[derive(Debug, Clone)]
+pub enum Contents {
+    Onnx(Package),
+    Remote(RemoteManifest),
+}
+
+/// The first pass's finding: a model to read next, or a remote policy (nothing more to read).
+enum Found {
+    Onnx(Listing),
+    Remote(RemoteManifest),
+}
+
 /// Reads a package; `max_model_bytes` bounds the model, the only large thing read into memory.
 ///
 /// Two passes over the archive: the first reads `policy.toml` and checks every entry's kind,
@@ -52,29 +66,43 @@ struct Listing {
 /// is read by seeking past every entry's data it does not need, so a package's other files
 /// (and, in the first pass, the model) are never read at all; a compressed one must be
 /// decompressed through.
-pub fn read<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Package, String> {
+pub fn read<R: Read + Seek>(archive: R, max_model_bytes: u64) -> Result<Package, String> {
+    match read_any(archive, max_model_bytes)? {
+        Contents::Onnx(p) => Ok(p),
+        Contents::Remote(_) => Err("policy.toml declares a remote policy (format = 2): there is no model here to run".into()),
+    }
+}
+
+/// [`read`] for either kind of package.
+pub fn read_any<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Contents, String> {
     let packed = archive.seek(SeekFrom::End(0)).map_err(|e| format!("reading the package: {e}"))?;
     if is_gzip(&mut archive)? {
         let listing = {
             let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(std::io::BufReader::new(&mut archive)));
-            list(tar.entries().map_err(not_tar)?, max_model_bytes, packed, true)?
+            match list(tar.entries().map_err(not_tar)?, max_model_bytes, packed, true)? {
+                Found::Remote(m) => return Ok(Contents::Remote(m)),
+                Found::Onnx(l) => l,
+            }
         };
         archive.seek(SeekFrom::Start(0)).map_err(|e| format!("reading the package: {e}"))?;
         let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(std::io::BufReader::new(&mut archive)));
-        model(tar.entries().map_err(not_tar)?, listing)
+        model(tar.entries().map_err(not_tar)?, listing).map(Contents::Onnx)
     } else {
         let listing = {
             let mut tar = tar::Archive::new(std::io::BufReader::new(&mut archive));
-            list(tar.entries_with_seek().map_err(not_tar)?, max_model_bytes, packed, false)?
+            match list(tar.entries_with_seek().map_err(not_tar)?, max_model_bytes, packed, false)? {
+                Found::Remote(m) => return Ok(Contents::Remote(m)),
+                Found::Onnx(l) => l,
+            }
         };
         archive.seek(SeekFrom::Start(0)).map_err(|e| format!("reading the package: {e}"))?;
         let mut tar = tar::Archive::new(std::io::BufReader::new(&mut archive));
-        model(tar.entries_with_seek().map_err(not_tar)?, listing)
+        model(tar.entries_with_seek().map_err(not_tar)?, listing).map(Contents::Onnx)
     }
 }
 
 /// The first pass: every entry checked by its header, only `policy.toml` read.
-fn list<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, max_model_bytes: u64, packed: u64, gz: bool) -> Result<Listing, String> {
+fn list<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, max_model_bytes: u64, packed: u64, gz: bool) -> Result<Found, String> {
     let max_unpacked = max_model_bytes.saturating_add(OTHER_FILES_BYTES);
     let mut manifest_text = None;
     let mut names: Vec<(String, u64)> = Vec::new();
@@ -126,6 +154,13 @@ fn list<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, max_model_bytes: u64, pa
         }
     }
     let text = manifest_text.ok_or("the package has no policy.toml at its top level")?;
+    if remote::format_of(&text)? == 2 {
+        let manifest = RemoteManifest::parse(&text)?;
+        if let Some((other, _)) = names.iter().find(|(name, _)| name != "policy.toml") {
+            return Err(format!("a remote policy's package holds only policy.toml; leave out {other}"));
+        }
+        return Ok(Found::Remote(manifest));
+    }
     let manifest = Manifest::parse(&text)?;
     let wanted = &manifest.model.file;
     let model_bytes = names
@@ -136,7 +171,7 @@ fn list<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, max_model_bytes: u64, pa
     if model_bytes > max_model_bytes {
         return Err(format!("{wanted} is larger than {max_model_bytes} bytes"));
     }
-    Ok(Listing { manifest, model_bytes })
+    Ok(Found::Onnx(Listing { manifest, model_bytes }))
 }
 
 /// The second pass: the model the manifest names, and nothing else.
@@ -158,8 +193,17 @@ fn model<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, listing: Listing) -> Re
     Err(format!("{wanted} changed between two reads of the package"))
 }
 
+/// Writes a remote policy's package: `policy.toml` alone.
+pub fn write_remote(manifest: &RemoteManifest) -> Vec<u8> {
+    tar_of(&[("policy.toml", manifest.to_toml().as_bytes())])
+}
+
 /// Writes a package archive (uncompressed tar).
 pub fn write(manifest: &Manifest, model: &[u8]) -> Vec<u8> {
+    tar_of(&[("policy.toml", manifest.to_toml().as_bytes()), (&manifest.model.file, model)])
+}
+
+fn tar_of(files: &[(&str, &[u8])]) -> Vec<u8> {
     let mut builder = tar::Builder::new(Vec::new());
     let mut add = |name: &str, bytes: &[u8]| {
         let mut header = tar::Header::new_gnu();
@@ -169,7 +213,8 @@ pub fn write(manifest: &Manifest, model: &[u8]) -> Vec<u8> {
         header.set_cksum();
         builder.append_data(&mut header, name, bytes).expect("writing to memory");
     };
-    add("policy.toml", manifest.to_toml().as_bytes());
-    add(&manifest.model.file, model);
+    for (name, bytes) in files {
+        add(name, bytes);
+    }
     builder.into_inner().expect("writing to memory")
 }

@@ -122,6 +122,20 @@ pub struct PolicyQuery {
     pub latency_ms: f64,
     #[serde(default)]
     pub timestamp: Stamp,
+    /// A remote policy's query: the round trip, the server's own timings and the bytes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub remote: Option<RemoteQuery>,
+}
+
+/// The evidence of one query of a remote policy (`docs/remote-policies.md`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RemoteQuery {
+    pub round_trip_ms: f64,
+    /// openpi's `server_timing.infer_ms` and `policy_timing.infer_ms`, when the server sent them.
+    pub server_infer_ms: Option<f64>,
+    pub policy_infer_ms: Option<f64>,
+    pub sent_bytes: u64,
+    pub received_bytes: u64,
 }
 
 /// `/teleop/command` (`portal.TeleopCommand`): the raw operator command a control step saw,
@@ -192,7 +206,7 @@ pub(crate) fn json_schema(name: &str) -> &'static str {
             r#"{"title":"portal.JointCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"position":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"}}}"#
         }
         POLICY_QUERY_SCHEMA => {
-            r#"{"title":"portal.PolicyQuery","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"latency_ms":{"type":"number"},"actions":{"type":"integer"}}}"#
+            r#"{"title":"portal.PolicyQuery","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"latency_ms":{"type":"number"},"actions":{"type":"integer"},"remote":{"type":"object","properties":{"round_trip_ms":{"type":"number"},"server_infer_ms":{"type":["number","null"]},"policy_infer_ms":{"type":["number","null"]},"sent_bytes":{"type":"integer"},"received_bytes":{"type":"integer"}}}}}"#
         }
         TELEOP_COMMAND_SCHEMA => {
             r#"{"title":"portal.TeleopCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"seq":{"type":["integer","null"]},"sent_ms":{"type":["number","null"]},"age_ms":{"type":["number","null"]},"linear":{"type":"array","items":{"type":"number"}},"angular":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"},"deadman":{"type":"boolean"},"holding":{"type":["string","null"]},"clamped":{"type":"array","items":{"type":"string"}}}}"#

@@ -13,7 +13,7 @@ use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 use serde::Serialize;
 
-use crate::messages::{CompressedImage, JointCommand, JointState, PolicyQuery, Reward, Stamp, TeleopCommand, json_schema};
+use crate::messages::{CompressedImage, JointCommand, JointState, PolicyQuery, RemoteQuery, Reward, Stamp, TeleopCommand, json_schema};
 use crate::metadata::EpisodeMetadata;
 use crate::topics::{self, Topic};
 
@@ -144,8 +144,8 @@ impl EpisodeRecorder {
     }
 
     /// One policy query: how long inference took and how many actions it returned.
-    pub fn policy_query(&mut self, t_ns: u64, latency_ms: f64, actions: usize) -> Result<(), RecordingError> {
-        self.out.write(&Topic::PolicyQuery, t_ns, &PolicyQuery { actions, latency_ms, timestamp: Stamp::from_ns(t_ns) })
+    pub fn policy_query(&mut self, t_ns: u64, latency_ms: f64, actions: usize, remote: Option<RemoteQuery>) -> Result<(), RecordingError> {
+        self.out.write(&Topic::PolicyQuery, t_ns, &PolicyQuery { actions, latency_ms, timestamp: Stamp::from_ns(t_ns), remote })
     }
 
     /// The operator command a control step saw (`/teleop/command`), stamped here with `t_ns`.

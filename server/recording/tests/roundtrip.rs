@@ -30,7 +30,7 @@ fn record(path: &std::path::Path) -> EpisodeMetadata {
         if i % 3 == 0 {
             rec.video(t, "front", &frame).unwrap();
             rec.camera(t, "front", &frame).unwrap();
-            rec.policy_query(t, 1.5, 8).unwrap();
+            rec.policy_query(t, 1.5, 8, None).unwrap();
         }
         let command = TeleopCommand { seq: Some(i), linear: [finite(0.1), finite(f32::NAN), None], deadman: true, ..Default::default() };
         rec.teleop_command(t, command).unwrap();

@@ -98,11 +98,24 @@ pub struct PolicyDriver {
     current: Option<Action>,
     base: [f32; 7],
     pub latencies_ms: Vec<f64>,
+    /// Each remote query's evidence, in order (none for ONNX policies).
+    pub remote: Vec<portal_policy::RemoteTiming>,
+    /// The newest query's action count and evidence, until it is recorded.
+    last_query: Option<(usize, Option<portal_policy::RemoteTiming>)>,
 }
 
 impl PolicyDriver {
     pub fn new(policy: Box<dyn portal_policy::Act>) -> Self {
-        PolicyDriver { policy, pending: Default::default(), hold: 0, current: None, base: [0.0; 7], latencies_ms: Vec::new() }
+        PolicyDriver {
+            policy,
+            pending: Default::default(),
+            hold: 0,
+            current: None,
+            base: [0.0; 7],
+            latencies_ms: Vec::new(),
+            remote: Vec::new(),
+            last_query: None,
+        }
     }
 
     fn needs_query(&self) -> bool {
@@ -110,33 +123,38 @@ impl PolicyDriver {
     }
 
     fn act(&mut self, obs: &crate::Observation) -> Result<Action, EpisodeError> {
+        let execution = self.policy.execution();
         if self.hold == 0 {
             if self.pending.is_empty() {
-                let camera = &self.policy.manifest().observation.image.camera;
-                let (_, frame) = obs
+                let frames: Vec<portal_policy::Frame<'_>> = obs
                     .frames
                     .iter()
-                    .find(|(name, _)| name == camera)
-                    .ok_or_else(|| RobotError::Fault(format!("no frame from camera {camera} at a policy query")))?;
-                let q = self.policy.act(&frame.rgb, frame.width, frame.height, obs.joints).map_err(|f| match f {
+                    .map(|(camera, f)| portal_policy::Frame { camera, rgb: &f.rgb, width: f.width, height: f.height })
+                    .collect();
+                let seen = portal_policy::Observation { frames: &frames, joints: obs.joints, gripper: obs.gripper };
+                let q = self.policy.act(&seen).map_err(|f| match f {
                     portal_policy::Failure::Policy(why) => EpisodeError::Policy(why),
                     // The host failed the policy (too busy to give it its time): the cell's fault.
                     portal_policy::Failure::Host(why) => EpisodeError::Robot(RobotError::Fault(why)),
                 })?;
                 self.latencies_ms.push(q.latency_ms);
+                self.last_query = Some((q.actions.len(), q.remote));
+                if let Some(r) = q.remote {
+                    self.remote.push(r);
+                }
                 self.base = obs.joints;
                 self.pending.extend(q.actions);
             }
             let a = self.pending.pop_front().expect("a chunk has at least one action");
             let mut joints = [0f32; 7];
             for (i, j) in joints.iter_mut().enumerate() {
-                *j = match self.policy.manifest().action.mode {
+                *j = match execution.mode {
                     portal_policy::ActionMode::Absolute => a[i],
                     portal_policy::ActionMode::Delta => self.base[i] + a[i],
                 };
             }
             self.current = Some(Action { joints, gripper: a[7].clamp(0.0, 1.0) });
-            self.hold = self.policy.manifest().steps_per_action();
+            self.hold = execution.steps_per_action;
         }
         self.hold -= 1;
         Ok(self.current.expect("set above"))
@@ -144,6 +162,16 @@ impl PolicyDriver {
 
     pub fn mean_latency_ms(&self) -> f64 {
         if self.latencies_ms.is_empty() { 0.0 } else { self.latencies_ms.iter().sum::<f64>() / self.latencies_ms.len() as f64 }
+    }
+}
+
+fn remote_query(r: portal_policy::RemoteTiming) -> portal_recording::messages::RemoteQuery {
+    portal_recording::messages::RemoteQuery {
+        round_trip_ms: r.round_trip_ms,
+        server_infer_ms: r.server_infer_ms,
+        policy_infer_ms: r.policy_infer_ms,
+        sent_bytes: r.sent_bytes,
+        received_bytes: r.received_bytes,
     }
 }
 
@@ -264,12 +292,11 @@ pub fn run_with<R: Robot + ?Sized>(
             Driver::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
             Driver::Random(r) => Some(r.act(&obs)),
             Driver::Policy(p) => {
-                let queries = p.latencies_ms.len();
                 match p.act(&obs) {
                     Ok(action) => {
-                        if p.latencies_ms.len() > queries {
-                            let chunk = p.policy.manifest().action.chunk;
-                            rec.policy_query(t, *p.latencies_ms.last().expect("just measured"), chunk)?;
+                        if let Some((actions, remote)) = p.last_query.take() {
+                            let latency = *p.latencies_ms.last().expect("just measured");
+                            rec.policy_query(t, latency, actions, remote.map(remote_query))?;
                         }
                         Some(action)
                     }

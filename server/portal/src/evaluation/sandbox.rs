@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use portal_policy::Failure;
-use portal_policy::{Act, Manifest};
+use portal_policy::Manifest;
 use portal_protocol::Task;
 use tokio::sync::Semaphore;
 
@@ -108,7 +108,7 @@ impl Sandbox {
             if manifest.task != task {
                 return Err(Failure::Policy(format!("policy.toml is for {}, but the submission is for {task}", manifest.task)));
             }
-            let v = portal_policy::model::validate(&mut policy, budget_ms as f64)?;
+            let v = portal_policy::model::validate(&mut policy, portal_policy::Stub::of(&manifest), budget_ms as f64)?;
             Ok((manifest, v.latency_ms_median))
         })
         .await

@@ -51,10 +51,10 @@ const NOT_SEVEN: &str = "a joint message without 7 finite positions";
 
 /// Sum of squared errors and number of joint values compared on one demonstration, over at
 /// most `max_queries` queries.
-pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Result<(f64, u64, u64), Failure> {
-    let m = policy.manifest().clone();
-    let step_ns = 1_000_000_000 / u64::from(m.action.rate_hz);
-    let chunk = m.action.chunk as u64;
+pub fn demo_error(policy: &mut dyn Act, demo: &Demo, camera: &str, max_queries: usize) -> Result<(f64, u64, u64), Failure> {
+    let m = policy.execution();
+    let step_ns = 1_000_000_000 / u64::from(m.rate_hz);
+    let chunk = m.per_query as u64;
     let (end, mut next) = (demo.commands.last().map(|c| c.0).unwrap_or(0), demo.frames.first().map(|f| f.0).unwrap_or(u64::MAX));
     let (mut sse, mut values, mut queries) = (0.0, 0u64, 0u64);
     for (t, frame) in &demo.frames {
@@ -62,7 +62,8 @@ pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Resu
             continue;
         }
         let Some(joints) = newest(&demo.joints, *t) else { continue };
-        let actions = policy.act(&frame.rgb, frame.width, frame.height, *joints)?.actions;
+        let frames = [portal_policy::Frame { camera, rgb: &frame.rgb, width: frame.width, height: frame.height }];
+        let actions = policy.act(&portal_policy::Observation { frames: &frames, joints: *joints, gripper: 0.0 })?.actions;
         queries += 1;
         for (i, a) in actions.iter().enumerate() {
             let ti = t + i as u64 * step_ns;
@@ -71,7 +72,7 @@ pub fn demo_error(policy: &mut dyn Act, demo: &Demo, max_queries: usize) -> Resu
             }
             let Some(expert) = newest(&demo.commands, ti) else { continue };
             for j in 0..7 {
-                let predicted = match m.action.mode {
+                let predicted = match m.mode {
                     ActionMode::Absolute => a[j],
                     ActionMode::Delta => joints[j] + a[j],
                 };
@@ -142,8 +143,9 @@ impl Offline {
             let path = file.path().to_owned();
             let (back, one) = tokio::task::spawn_blocking(move || {
                 let one = std::fs::read(&path).map_err(|e| Failure::Host(e.to_string())).and_then(|bytes| {
-                    let demo = read_demo(&bytes, &policy.manifest().observation.image.camera).map_err(Failure::Host)?;
-                    demo_error(&mut policy, &demo, MAX_QUERIES_PER_EPISODE)
+                    let camera = policy.manifest().observation.image.camera.clone();
+                    let demo = read_demo(&bytes, &camera).map_err(Failure::Host)?;
+                    demo_error(&mut policy, &demo, &camera, MAX_QUERIES_PER_EPISODE)
                 });
                 (policy, one)
             })
