@@ -318,6 +318,7 @@ pub fn baseline_submission(user_id: i64, controller: &str) -> portal_store::NewS
         manifest: "{}".into(),
         inference_ms: None,
         rerun_of: None,
+        max_sessions: None,
     }
 }
 

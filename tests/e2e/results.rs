@@ -61,7 +61,7 @@ fn expected_trials(k: usize, grid: &[(i64, String)]) -> Vec<(i64, String, f64, b
         .filter_map(|(pos, split)| match outcome(k, *pos) {
             TrialReport::Finished { reward_g, success, .. } => Some((*pos, split.clone(), f64::from(reward_g.unwrap()), success.unwrap())),
             TrialReport::PolicyFailed { .. } => Some((*pos, split.clone(), 0.0, false)),
-            TrialReport::RobotFault { .. } => None,
+            TrialReport::RobotFault { .. } | TrialReport::PolicyUnreachable { .. } => None,
         })
         .collect()
 }
@@ -636,6 +636,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         manifest: "{}".into(),
         inference_ms: None,
         rerun_of: None,
+        max_sessions: None,
     };
     assert!(t.store().create_submission(copy, None, 0).await.is_err(), "a second expert baseline for scooping");
     second.stop().await;

@@ -101,7 +101,7 @@ impl FakeCell {
             if let Some(ServerMessage::RunTrial { trial_id, lease_id, submission_id, conditions, policy, grid_version }) = self.next().await
             {
                 let policy = match policy {
-                    worker::TrialPolicy::Package { sha256, .. } => sha256,
+                    worker::TrialPolicy::Package { sha256, .. } | worker::TrialPolicy::Remote { sha256, .. } => sha256,
                     worker::TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
                 };
                 self.heartbeat(true).await;

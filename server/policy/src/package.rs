@@ -101,6 +101,23 @@ pub fn read_any<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<
     }
 }
 
+/// A remote policy's manifest, or `None` for an ONNX package, from the first pass alone: the
+/// model is neither read nor size-checked here (its check reads it).
+pub fn remote_manifest<R: Read + Seek>(mut archive: R) -> Result<Option<RemoteManifest>, String> {
+    let packed = archive.seek(SeekFrom::End(0)).map_err(|e| format!("reading the package: {e}"))?;
+    let found = if is_gzip(&mut archive)? {
+        let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(std::io::BufReader::new(&mut archive)));
+        list(tar.entries().map_err(not_tar)?, u64::MAX / 4, packed, true)?
+    } else {
+        let mut tar = tar::Archive::new(std::io::BufReader::new(&mut archive));
+        list(tar.entries_with_seek().map_err(not_tar)?, u64::MAX / 4, packed, false)?
+    };
+    Ok(match found {
+        Found::Remote(m) => Some(m),
+        Found::Onnx(_) => None,
+    })
+}
+
 /// The first pass: every entry checked by its header, only `policy.toml` read.
 fn list<'a, X: Read + 'a>(entries: tar::Entries<'a, X>, max_model_bytes: u64, packed: u64, gz: bool) -> Result<Found, String> {
     let max_unpacked = max_model_bytes.saturating_add(OTHER_FILES_BYTES);

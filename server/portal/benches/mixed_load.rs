@@ -167,7 +167,7 @@ async fn cell(base: String, token: String, stop: tokio::sync::watch::Receiver<bo
                         && !*stop.borrow()
                     {
                         let policy = match policy {
-                            worker::TrialPolicy::Package { sha256, .. } => sha256,
+                            worker::TrialPolicy::Package { sha256, .. } | worker::TrialPolicy::Remote { sha256, .. } => sha256,
                             worker::TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
                         };
                         running = Some(Running { trial_id, lease_id, submission_id, conditions, policy, grid_version, since: Instant::now() });

@@ -98,8 +98,18 @@ impl App {
             signals: self.signals.clone(),
             alerts: self.alerts.clone(),
             relay_url: self.relay_url(),
+            remote_failed_starts: i64::from(self.config.remote_failed_starts),
             heartbeat_ms: self.config.worker_heartbeat_ms,
             trial_lease_ms: self.config.trial_lease_ms as i64,
+        }
+    }
+
+    /// The portal's settings for remote policies.
+    pub fn remote_terms(&self) -> crate::evaluation::remote::RemoteTerms {
+        crate::evaluation::remote::RemoteTerms {
+            allow_private: self.config.allow_private_policy_hosts,
+            max_latency_ms: self.config.max_remote_latency_ms,
+            failed_starts: self.config.remote_failed_starts,
         }
     }
 
@@ -110,6 +120,7 @@ impl App {
             workers: self.workers.clone(),
             signals: self.signals.clone(),
             max_attempts: i64::from(self.config.trial_max_attempts),
+            remote: self.remote_terms(),
             lease_ms: self.config.trial_lease_ms as i64,
             stale_after_ms: self.config.robot_stale_after_ms(),
         }
@@ -123,6 +134,7 @@ impl App {
             scratch: self.scratch.clone(),
             sandbox: self.sandbox.clone(),
             uploads: self.uploads.clone(),
+            remote: self.remote_terms(),
             limits: crate::evaluation::submit::Limits {
                 per_day: self.config.submissions_per_day,
                 concurrent: self.config.concurrent_submissions,

@@ -114,6 +114,19 @@ pub struct ServeArgs {
     /// Slowest median inference at validation, in milliseconds [default: 500].
     #[arg(long, env = "PORTAL_MAX_INFERENCE_MS")]
     pub max_inference_ms: Option<u64>,
+    /// Slowest median round trip of a remote policy at its check, in milliseconds [default: the
+    /// policy's own open-loop horizon, its chunk's execution time]. A trial's query may take
+    /// four times the bound (at least 2 s) before it fails (`docs/remote-policies.md`).
+    #[arg(long, env = "PORTAL_MAX_REMOTE_LATENCY_MS")]
+    pub max_remote_latency_ms: Option<u64>,
+    /// Let remote policies be served from loopback, private and link-local addresses (labs on
+    /// one network, tests) [default: false].
+    #[arg(long, env = "PORTAL_ALLOW_PRIVATE_POLICY_HOSTS", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_private_policy_hosts: Option<bool>,
+    /// Trial starts in a row that find a remote policy's server unreachable before its
+    /// submission is paused `policy_unreachable` [default: 3].
+    #[arg(long, env = "PORTAL_REMOTE_FAILED_STARTS")]
+    pub remote_failed_starts: Option<u32>,
     /// How long a trial lease lasts without a heartbeat from its robot, in milliseconds
     /// [default: 30000].
     #[arg(long, env = "PORTAL_TRIAL_LEASE_MS")]
@@ -206,6 +219,9 @@ struct FileConfig {
     validation_timeout_secs: Option<u64>,
     concurrent_validations: Option<u32>,
     max_inference_ms: Option<u64>,
+    max_remote_latency_ms: Option<u64>,
+    allow_private_policy_hosts: Option<bool>,
+    remote_failed_starts: Option<u32>,
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
     baselines: Option<bool>,
@@ -271,6 +287,10 @@ pub struct Config {
     /// run the server inside a test binary, point it at `portal`. Not a command-line setting.
     pub checker_exe: Option<std::path::PathBuf>,
     pub max_inference_ms: u64,
+    /// `None`: each remote policy's open-loop horizon.
+    pub max_remote_latency_ms: Option<u64>,
+    pub allow_private_policy_hosts: bool,
+    pub remote_failed_starts: u32,
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
     pub baselines: bool,
@@ -371,6 +391,9 @@ impl Config {
             concurrent_validations: 2,
             checker_exe: None,
             max_inference_ms: 500,
+            max_remote_latency_ms: None,
+            allow_private_policy_hosts: false,
+            remote_failed_starts: 3,
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
             baselines: true,
@@ -414,6 +437,11 @@ impl Config {
             cfg.concurrent_uploads = n.max(1) as usize;
         }
         pick!(max_inference_ms);
+        if let Some(ms) = serve.max_remote_latency_ms.or(file.max_remote_latency_ms) {
+            cfg.max_remote_latency_ms = Some(ms);
+        }
+        pick!(allow_private_policy_hosts);
+        pick!(remote_failed_starts);
         pick!(trial_lease_ms);
         pick!(trial_max_attempts);
         pick!(baselines);
@@ -457,6 +485,9 @@ impl Config {
         }
         if self.trial_lease_ms < 1000 || self.trial_lease_ms < self.worker_heartbeat_ms * 2 {
             bail!("trial_lease_ms must be at least 1000 and at least two heartbeat intervals");
+        }
+        if self.remote_failed_starts == 0 {
+            bail!("remote_failed_starts must be at least 1");
         }
         if self.trial_max_attempts == 0 || self.max_package_bytes < 1024 {
             bail!("trial_max_attempts must be at least 1 and max_package_bytes at least 1024");

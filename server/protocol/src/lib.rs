@@ -81,5 +81,5 @@ pub mod worker;
 pub use cell::CellClass;
 pub use dataset::{DataSplit, EpisodeSource, QaStatus, ReleaseState};
 pub use role::Role;
-pub use state::{EntryVisibility, Hold, RobotMode, SubmissionState, TeleopSessionState, TrialState};
+pub use state::{EntryVisibility, Hold, PauseReason, RobotMode, SubmissionState, TeleopSessionState, TrialState};
 pub use task::Task;

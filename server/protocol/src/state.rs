@@ -82,6 +82,16 @@ text_enum! {
     }
 }
 
+text_enum! {
+    /// Why a queued submission's trials are not leased until its owner resumes it
+    /// (migration 0023).
+    pub enum PauseReason ("pause reason") {
+        /// Its remote policy server could not be reached when trials started, several times in
+        /// a row (`docs/remote-policies.md`).
+        PolicyUnreachable => "policy_unreachable",
+    }
+}
+
 impl SubmissionState {
     /// Still being evaluated (or about to be): it may be cancelled, and it counts against the
     /// concurrent-submission quota.

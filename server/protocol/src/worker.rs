@@ -14,7 +14,7 @@ pub const READ_BUFFER_BYTES: usize = 8 * 1024;
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 7;
+pub const VERSION: u32 = 8;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -121,6 +121,9 @@ pub enum TrialReport {
     },
     /// The cell broke; the trial is retried elsewhere and never counts against the policy.
     RobotFault { error: String },
+    /// A remote policy's server could not be reached when the trial started (version 8):
+    /// nothing ran, nothing counts; the trial is queued again.
+    PolicyUnreachable { error: String },
 }
 
 text_enum! {
@@ -198,6 +201,20 @@ pub enum TrialPolicy {
     Package { url: String, sha256: String },
     /// A built-in baseline run by the cell itself.
     Builtin { controller: Controller },
+    /// A policy its owner serves (version 8, `docs/remote-policies.md`): the package at `url`
+    /// (checked against `sha256`) holds the `policy.toml` that says where and how; the cell
+    /// connects for the trial, sends `api_key` (if any) to that host only, and gives each
+    /// query `query_timeout_ms`. `allow_private` is the portal's
+    /// `--allow-private-policy-hosts`.
+    Remote {
+        url: String,
+        sha256: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        api_key: Option<String>,
+        query_timeout_ms: u64,
+        #[serde(default)]
+        allow_private: bool,
+    },
 }
 
 /// Who acts during an episode.

@@ -79,6 +79,14 @@ pub const STEP_LATENCY_MAX_MS: &str = "step_latency_max_ms";
 pub const WALL_TIME_MS: &str = "wall_time_ms";
 pub const INFERENCE_MS_MEAN: &str = "inference_ms_mean";
 pub const POLICY_QUERIES: &str = "policy_queries";
+/// A remote policy's trial (`docs/remote-policies.md`): the SHA-256 of the metadata frame its
+/// server sent (which server, and which build of it, answered), and its queries' round trips
+/// and bytes (each query's are on `/policy/query`).
+pub const REMOTE_METADATA_SHA256: &str = "remote_metadata_sha256";
+pub const REMOTE_ROUND_TRIP_MS_P50: &str = "remote_round_trip_ms_p50";
+pub const REMOTE_ROUND_TRIP_MS_P99: &str = "remote_round_trip_ms_p99";
+pub const REMOTE_SENT_BYTES: &str = "remote_sent_bytes";
+pub const REMOTE_RECEIVED_BYTES: &str = "remote_received_bytes";
 /// The deepest the arm went into anything, as the cell measured it.
 pub const DEEPEST_CONTACT: &str = "deepest_contact";
 /// Why the cell stopped the episode early, and the details.

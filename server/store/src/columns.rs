@@ -49,7 +49,7 @@ macro_rules! submission_columns {
         "id, user_id, task, cell_class, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
          state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
          started_at, finished_at, offline_mse, offline_episodes, offline_queries, offline_set, visibility, withdrawn_at, physics, \
-         rerun_of, rerun_verdict, rerun_detail, canary_robot_id, reevaluation_of"
+         rerun_of, rerun_verdict, rerun_detail, canary_robot_id, reevaluation_of, max_sessions, paused, paused_detail"
     };
 }
 pub(crate) use submission_columns;
@@ -75,16 +75,17 @@ pub(crate) use board_columns;
 /// The columns of a [`crate::QueuedTrial`] (`t` a trial, `s` its submission).
 macro_rules! queued_columns {
     () => {
-        "t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at, s.canary_robot_id AS target_robot"
+        "t.id AS trial_id, t.submission_id, t.position, s.user_id, s.priority, s.created_at, s.canary_robot_id AS target_robot, \
+         s.max_sessions"
     };
 }
 pub(crate) use queued_columns;
 
-/// Submission `s` is active on one board: `$1` the cell class, `$2` the robot's tasks as
+/// Submission `s` is active (and not paused) on one board: `$1` the cell class, `$2` the robot's tasks as
 /// `,a,b,`.
 macro_rules! active_on_board {
     () => {
-        "s.state IN ('queued', 'running') AND s.cell_class = $1 AND $2 LIKE ('%,' || s.task || ',%')"
+        "s.state IN ('queued', 'running') AND s.paused IS NULL AND s.cell_class = $1 AND $2 LIKE ('%,' || s.task || ',%')"
     };
 }
 pub(crate) use active_on_board;

@@ -130,6 +130,9 @@ pub trait EvaluationStore: Send + Sync {
     /// and videos stay for its owner and admins. Refuses ([`StoreError::WrongState`]) one
     /// that is private, unfinished or already withdrawn.
     async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
+    /// Lets a paused submission's trials be leased again (audited), its failed starts
+    /// forgotten. Refuses ([`StoreError::WrongState`]) one that is not paused.
+    async fn resume_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
     /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
     /// An admin's e-stop of `robot_id` (audited): the trial it runs, if any, ends
@@ -219,9 +222,9 @@ impl EvaluationStore for SqlStore {
         let sub: Submission = sql(concat!(
             "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
              anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class, visibility, \
-             rerun_of, priority) \
+             rerun_of, priority, max_sessions) \
              VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17, $18, $19, \
-             CASE WHEN $19 IS NULL THEN 0 ELSE 1 END) RETURNING ",
+             CASE WHEN $19 IS NULL THEN 0 ELSE 1 END, $20) RETURNING ",
             crate::columns::submission_columns!()
         ))
         .bind(new.user_id)
@@ -243,6 +246,7 @@ impl EvaluationStore for SqlStore {
         .bind(new.cell_class.as_str())
         .bind(new.visibility.as_str())
         .bind(new.rerun_of)
+        .bind(new.max_sessions)
         .fetch_one(&mut tx)
         .await?;
         // One statement per few hundred trials, not one per trial: a submission's whole grid
@@ -368,7 +372,7 @@ impl EvaluationStore for SqlStore {
                     if u.queued.is_empty() && !u.complete {
                         u.fetch_more(&mut tx, wanted).await?;
                     }
-                    heads.extend(u.queued.front().filter(|h| h.for_robot(r.robot_id)).cloned());
+                    heads.extend(u.queued.front().filter(|h| h.for_robot(r.robot_id) && !u.full).cloned());
                 }
                 // The order is decided in Rust (`queue::next`), the same function that
                 // predicts queue positions. Claiming is optimistic: a trial another server
@@ -376,6 +380,24 @@ impl EvaluationStore for SqlStore {
                 // row, and the next head is tried. Never waiting for another's claim is what
                 // keeps two servers' batches, claiming in different orders, from deadlocking.
                 let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { break None };
+                // A submission limited to `max_sessions` trials at once (a served policy) is
+                // counted under its row's lock, this transaction's own leases included; one
+                // another server holds is passed over this round rather than waited for.
+                if let Some(max) = pick.max_sessions {
+                    let room: Option<i64> = sql(sqlx::AssertSqlSafe(format!(
+                        "SELECT $2 - (SELECT COUNT(*) FROM trials r WHERE r.submission_id = s.id AND r.state = 'running') \
+                         FROM submissions s WHERE s.id = $1{}",
+                        tx.dialect().skip_locked
+                    )))
+                    .bind(pick.submission_id)
+                    .bind(max)
+                    .scalar_optional(&mut tx)
+                    .await?;
+                    if room.is_none_or(|left| left <= 0) {
+                        upcoming.get_mut(&pick.submission_id).expect("picked from the loaded").full = true;
+                        continue;
+                    }
+                }
                 let claimed = sql(sqlx::AssertSqlSafe(claim.clone()))
                     .bind(r.robot_id)
                     .bind(&r.lease_id)
@@ -486,7 +508,14 @@ impl EvaluationStore for SqlStore {
                 None => Ok(false),
             };
         };
-        let scored = !matches!(outcome, TrialOutcome::RobotFault { .. });
+        let scored = !matches!(outcome, TrialOutcome::RobotFault { .. } | TrialOutcome::PolicyUnreachable { .. });
+        if scored {
+            // The policy was reached: a pause counts failed starts in a row.
+            sql("UPDATE submissions SET failed_starts = 0 WHERE id = $1 AND failed_starts > 0")
+                .bind(submission_id)
+                .execute(&mut tx)
+                .await?;
+        }
         match outcome {
             TrialOutcome::Finished { reward_g, success, duration_ms, inference_ms, episode_id, stop } => {
                 // A stopped trial is never a success, whatever the cell said.
@@ -532,6 +561,22 @@ impl EvaluationStore for SqlStore {
                 .execute(&mut tx)
                 .await?;
             }
+            TrialOutcome::PolicyUnreachable { error, pause_after } => {
+                sql("UPDATE trials SET state = 'queued', error = $1, robot_id = NULL, lease_id = NULL, lease_expires_at = NULL, \
+                     attempts = attempts - 1 WHERE id = $2")
+                .bind(&error)
+                .bind(trial_id)
+                .execute(&mut tx)
+                .await?;
+                sql("UPDATE submissions SET failed_starts = failed_starts + 1, \
+                     paused = CASE WHEN failed_starts + 1 >= $1 THEN 'policy_unreachable' ELSE paused END, \
+                     paused_detail = CASE WHEN failed_starts + 1 >= $1 THEN $2 ELSE paused_detail END WHERE id = $3")
+                .bind(pause_after)
+                .bind(&error)
+                .bind(submission_id)
+                .execute(&mut tx)
+                .await?;
+            }
         }
         if let Some(p) = provenance.filter(|_| scored) {
             insert_provenance(&mut tx, trial_id, p).await?;
@@ -568,10 +613,10 @@ impl EvaluationStore for SqlStore {
         let copied = sql(concat!(
             "INSERT INTO submissions (user_id, task, cell_class, name, method, representation, description, paper_url, code_url, \
              anonymous, baseline, state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, \
-             offline_mse, offline_episodes, offline_queries, offline_set, visibility, reevaluation_of) \
+             offline_mse, offline_episodes, offline_queries, offline_set, visibility, reevaluation_of, max_sessions) \
              SELECT user_id, task, cell_class, name, method, representation, description, paper_url, code_url, \
              anonymous, baseline, 'queued', 1, package_key, package_sha256, package_bytes, manifest, inference_ms, $1, \
-             offline_mse, offline_episodes, offline_queries, offline_set, visibility, id FROM submissions WHERE id = $2 \
+             offline_mse, offline_episodes, offline_queries, offline_set, visibility, id, max_sessions FROM submissions WHERE id = $2 \
              RETURNING ",
             crate::columns::submission_columns!()
         ))
@@ -789,6 +834,25 @@ impl EvaluationStore for SqlStore {
         Ok(sub)
     }
 
+    async fn resume_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission> {
+        let mut tx = self.db.begin_write().await?;
+        let resumed: Option<Submission> = sql(concat!(
+            "UPDATE submissions SET paused = NULL, paused_detail = '', failed_starts = 0 WHERE id = $1 AND paused IS NOT NULL RETURNING ",
+            crate::columns::submission_columns!()
+        ))
+        .bind(id)
+        .fetch_optional(&mut tx)
+        .await?;
+        let Some(sub) = resumed else {
+            let state: Option<String> = sql("SELECT state FROM submissions WHERE id = $1").bind(id).scalar_optional(&mut tx).await?;
+            let state = state.ok_or(StoreError::NotFound("submission"))?;
+            return Err(StoreError::WrongState { what: "submission", state, allowed: "paused", action: "resumed" });
+        };
+        audit_insert(&mut tx, actor, "submission.resume", &format!("submission #{id}"), &sub.name, now).await?;
+        tx.commit().await?;
+        Ok(sub)
+    }
+
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial> {
         let now = crate::now_millis();
         let mut tx = self.db.begin_write().await?;
@@ -985,11 +1049,13 @@ struct Upcoming {
     last: QueuedTrial,
     /// Nothing after `queued` was queued when it was loaded.
     complete: bool,
+    /// It runs as many trials as its `max_sessions` allows: nothing more this transaction.
+    full: bool,
 }
 
 impl Upcoming {
     fn new(head: QueuedTrial) -> Self {
-        Upcoming { last: head.clone(), queued: VecDeque::from([head]), complete: false }
+        Upcoming { last: head.clone(), queued: VecDeque::from([head]), complete: false, full: false }
     }
 
     fn pop(&mut self) {

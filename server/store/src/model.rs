@@ -1,6 +1,6 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::{CellClass, DataSplit, EntryVisibility, EpisodeSource, QaStatus, ReleaseState, Role, SubmissionState, TrialState};
+use portal_protocol::{CellClass, DataSplit, EntryVisibility, EpisodeSource, PauseReason, QaStatus, ReleaseState, Role, SubmissionState, TrialState};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
@@ -338,6 +338,8 @@ pub struct NewSubmission {
     pub inference_ms: Option<f64>,
     /// An exact re-run of this finished submission: on no board, compared with it.
     pub rerun_of: Option<i64>,
+    /// At most this many trials at once (a remote policy's `max_sessions`).
+    pub max_sessions: Option<i64>,
 }
 
 /// The queue as the admin dashboard shows it.
@@ -437,9 +439,20 @@ pub struct Submission {
     /// The entry of an archived physics board this one evaluates again (`docs/leaderboard.md`,
     /// Boards and physics).
     pub reevaluation_of: Option<i64>,
+    /// At most this many of its trials run at once (a remote policy's `max_sessions`).
+    pub max_sessions: Option<i64>,
+    /// A [`PauseReason`]: why none of its trials is leased until its owner resumes it (the
+    /// CHECK constraint keeps the column to known reasons); see [`Submission::paused`].
+    #[sqlx(rename = "paused")]
+    pub paused_text: Option<String>,
+    pub paused_detail: String,
 }
 
 impl Submission {
+    pub fn paused(&self) -> Option<PauseReason> {
+        self.paused_text.as_deref().and_then(|v| v.parse().ok())
+    }
+
     /// What its comparison with the original showed (the CHECK constraint keeps the column
     /// to known verdicts).
     pub fn rerun_verdict(&self) -> Option<portal_protocol::api::RerunVerdict> {
@@ -576,6 +589,10 @@ pub enum TrialOutcome {
     PolicyFailed { error: String, episode_id: Option<String>, cause: portal_protocol::worker::TrialCause, loading: bool },
     /// The cell broke: the trial is queued again, up to the attempt limit.
     RobotFault { error: String },
+    /// The remote policy's server could not be reached when the trial started: the trial is
+    /// queued again (the attempt not counted, the cell not blamed), and after `pause_after`
+    /// such starts in a row the submission is paused `policy_unreachable` with `error`.
+    PolicyUnreachable { error: String, pause_after: i64 },
 }
 
 /// A console session: while open, it holds the robot's exclusive control lock.

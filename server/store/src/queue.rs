@@ -19,6 +19,8 @@ pub struct QueuedTrial {
     pub created_at: i64,
     /// Only this robot may be leased it (a canary block's trial).
     pub target_robot: Option<i64>,
+    /// Its submission runs at most this many trials at once.
+    pub max_sessions: Option<i64>,
 }
 
 impl QueuedTrial {
@@ -155,7 +157,7 @@ mod tests {
     use super::*;
 
     fn t(trial_id: i64, submission_id: i64, position: i64, user_id: i64, created_at: i64) -> QueuedTrial {
-        QueuedTrial { trial_id, submission_id, position, user_id, priority: 0, created_at, target_robot: None }
+        QueuedTrial { trial_id, submission_id, position, user_id, priority: 0, created_at, target_robot: None, max_sessions: None }
     }
 
     #[test]
@@ -219,6 +221,7 @@ mod tests {
                         priority,
                         created_at: created,
                         target_robot: None,
+                        max_sessions: None,
                     });
                 }
             }

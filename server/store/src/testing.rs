@@ -96,6 +96,9 @@ pub fn submission(id: i64, task: &str) -> crate::Submission {
         rerun_detail: String::new(),
         canary_robot_id: None,
         reevaluation_of: None,
+        max_sessions: None,
+        paused_text: None,
+        paused_detail: String::new(),
     }
 }
 

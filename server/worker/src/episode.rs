@@ -30,6 +30,10 @@ pub enum EpisodeError {
     /// recording, only the runner's verdict.
     #[error("the policy failed to load: {0}")]
     PolicyLoad(String),
+    /// A remote policy's server could not be reached at the start: nothing ran, nobody's fault
+    /// is known, nothing counts.
+    #[error("the policy server could not be reached: {0}")]
+    Unreachable(String),
     #[error("the episode was cancelled")]
     Cancelled,
 }
@@ -379,6 +383,19 @@ pub fn run_with<R: Robot + ?Sized>(
         (meta::STOP_CAUSE, stop_cause(stop.as_ref(), policy_error.as_deref()).map(|c| c.to_string()).unwrap_or_default()),
         (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).or(policy_error.clone()).unwrap_or_default()),
     ]);
+    if let Driver::Policy(p) = driver
+        && !p.remote.is_empty()
+    {
+        let mut trips: Vec<f64> = p.remote.iter().map(|r| r.round_trip_ms).collect();
+        trips.sort_by(f64::total_cmp);
+        let at = |q: f64| trips[((trips.len() - 1) as f64 * q).round() as usize];
+        metadata.extend([
+            (meta::REMOTE_ROUND_TRIP_MS_P50, format!("{:.3}", at(0.5))),
+            (meta::REMOTE_ROUND_TRIP_MS_P99, format!("{:.3}", at(0.99))),
+            (meta::REMOTE_SENT_BYTES, p.remote.iter().map(|r| r.sent_bytes).sum::<u64>().to_string()),
+            (meta::REMOTE_RECEIVED_BYTES, p.remote.iter().map(|r| r.received_bytes).sum::<u64>().to_string()),
+        ]);
+    }
     metadata.extend(produced_by(robot));
     metadata.extend(provenance.extra.iter().cloned());
     rec.finish(metadata)?;

@@ -317,9 +317,38 @@ async fn episode_job<R: Robot>(
 /// controller.
 fn policy_of(policy: &TrialPolicy) -> String {
     match policy {
-        TrialPolicy::Package { sha256, .. } => sha256.clone(),
+        TrialPolicy::Package { sha256, .. } | TrialPolicy::Remote { sha256, .. } => sha256.clone(),
         TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
     }
+}
+
+/// Connects to the remote policy the package at `pkg` names, for one trial.
+fn remote_policy(
+    handle: tokio::runtime::Handle,
+    pkg: &std::path::Path,
+    api_key: Option<String>,
+    query_timeout_ms: u64,
+    allow_private: bool,
+) -> Result<portal_remote::Remote, episode::EpisodeError> {
+    use episode::EpisodeError;
+    let host = |e: String| EpisodeError::Robot(crate::robot::RobotError::Fault(e));
+    let file = std::fs::File::open(pkg).map_err(|e| host(format!("reading the policy package: {e}")))?;
+    let manifest = match portal_policy::package::read_any(file, 1 << 20).map_err(host)? {
+        portal_policy::Contents::Remote(m) => m,
+        portal_policy::Contents::Onnx(_) => return Err(host("the portal sent an ONNX package as a remote policy".into())),
+    };
+    let url = manifest.remote.url.clone().ok_or_else(|| host("the remote policy has no url".into()))?;
+    let options = portal_remote::remote::Options {
+        api_key,
+        allow_private,
+        limits: portal_remote::Limits::default(),
+        query_timeout: std::time::Duration::from_millis(query_timeout_ms.max(1)),
+    };
+    portal_remote::Remote::connect(handle, manifest, &url, &options).map_err(|e| match e {
+        portal_remote::Error::Unreachable(why) => EpisodeError::Unreachable(why),
+        // It answered, but not as a policy: the policy's failure, before any step.
+        other => EpisodeError::PolicyLoad(other.to_string()),
+    })
 }
 
 /// Every job ends with a self-check (TriFinger: between jobs) and frees the cell.
@@ -367,7 +396,9 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
     let id = uuid::Uuid::new_v4().to_string();
     let package = shared.uploader.draft_path(&format!("trial-{trial_id}-package"));
     let fetched = match &policy {
-        TrialPolicy::Package { url, sha256 } => shared.uploader.download(url, &package, sha256).await.map(|_| ()),
+        TrialPolicy::Package { url, sha256 } | TrialPolicy::Remote { url, sha256, .. } => {
+            shared.uploader.download(url, &package, sha256).await.map(|_| ())
+        }
         TrialPolicy::Builtin { .. } => Ok(()),
     };
     let report = match fetched {
@@ -385,6 +416,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                 ],
             };
             let (halt, policies) = (stop.clone(), shared.policies.clone());
+            let (handle, mut provenance) = (tokio::runtime::Handle::current(), provenance);
             let ran = tokio::task::spawn_blocking(move || {
                 let mut driver = match policy {
                     TrialPolicy::Builtin { controller } => episode::Driver::builtin(controller, conditions.seed),
@@ -397,6 +429,15 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                             return Err(episode::EpisodeError::Robot(crate::robot::RobotError::Fault(e)));
                         }
                     },
+                    // Nothing untrusted runs here, but every byte from the network is hostile
+                    // (`portal_remote`).
+                    TrialPolicy::Remote { api_key, query_timeout_ms, allow_private, .. } => {
+                        let remote = remote_policy(handle, &pkg, api_key, query_timeout_ms, allow_private)?;
+                        provenance
+                            .extra
+                            .push((portal_recording::metadata::REMOTE_METADATA_SHA256.into(), remote.session().metadata_sha256.clone()));
+                        episode::Driver::Policy(episode::PolicyDriver::new(Box::new(remote)))
+                    }
                 };
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
                 robot.set_video(true);
@@ -422,6 +463,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                         episode::EpisodeError::PolicyLoad(error) => {
                             TrialReport::PolicyFailed { error, episode_id: None, cause: Some(TrialCause::PolicyError), loading: true }
                         }
+                        episode::EpisodeError::Unreachable(error) => TrialReport::PolicyUnreachable { error },
                         other => TrialReport::RobotFault { error: other.to_string() },
                     }
                 }
@@ -445,7 +487,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
     let broken = matches!(&check, WorkerMessage::SelfCheck { passed: false, .. });
     let _ = shared.outbox.send(check);
     let report = match report {
-        TrialReport::RobotFault { .. } => report,
+        TrialReport::RobotFault { .. } | TrialReport::PolicyUnreachable { .. } => report,
         other if broken => TrialReport::RobotFault { error: format!("{}; the self-check after the trial failed", describe(&other)) },
         other => other,
     };
@@ -485,7 +527,7 @@ fn describe(report: &portal_protocol::worker::TrialReport) -> String {
         TrialReport::Finished { stop: Some(s), .. } => format!("the trial stopped: {}", s.detail),
         TrialReport::Finished { .. } => "the trial ran".into(),
         TrialReport::PolicyFailed { error, .. } => error.clone(),
-        TrialReport::RobotFault { error } => error.clone(),
+        TrialReport::RobotFault { error } | TrialReport::PolicyUnreachable { error } => error.clone(),
     }
 }
 

@@ -66,6 +66,7 @@ pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::Ne
         manifest: "{}".into(),
         inference_ms: None,
         rerun_of: None,
+        max_sessions: None,
     }
 }
 

@@ -8,6 +8,7 @@ pub mod grid;
 pub mod queue;
 pub mod reevaluations;
 pub mod reference;
+pub mod remote;
 pub mod reports;
 pub mod reruns;
 pub mod sandbox;
@@ -24,7 +25,8 @@ fn clean_text(s: &str) -> String {
     portal_protocol::text::printable(s, 1000)
 }
 
-pub fn trial_outcome(report: TrialReport) -> TrialOutcome {
+/// What a worker's report means for the store; `pause_after` is `--remote-failed-starts`.
+pub fn trial_outcome(report: TrialReport, pause_after: i64) -> TrialOutcome {
     let finite = |v: Option<f32>| v.filter(|x| x.is_finite()).map(f64::from);
     match report {
         TrialReport::Finished { episode_id, reward_g, success, duration_ms, inference_ms, stop } => TrialOutcome::Finished {
@@ -42,5 +44,6 @@ pub fn trial_outcome(report: TrialReport) -> TrialOutcome {
             loading,
         },
         TrialReport::RobotFault { error } => TrialOutcome::RobotFault { error: clean_text(&error) },
+        TrialReport::PolicyUnreachable { error } => TrialOutcome::PolicyUnreachable { error: clean_text(&error), pause_after },
     }
 }

@@ -86,7 +86,8 @@ pub fn vouch(
 ) -> Result<(), ReportRefused> {
     // What the recording must say: the reward (finished trials), success, and why it stopped.
     let (episode_id, reward, claimed_success, claimed_stop) = match outcome {
-        TrialOutcome::RobotFault { .. } => return Ok(()),
+        // Nothing ran: there is nothing to record, and nothing is scored.
+        TrialOutcome::RobotFault { .. } | TrialOutcome::PolicyUnreachable { .. } => return Ok(()),
         // Only a policy that did not load failed before anything was recorded; the runner's
         // verdict is the evidence then.
         TrialOutcome::PolicyFailed { episode_id: None, loading: true, .. } => return Ok(()),

@@ -55,6 +55,7 @@ pub async fn request(store: &dyn Store, admin: &User, id: i64) -> AppResult<Subm
         manifest: sub.manifest.clone(),
         inference_ms: sub.inference_ms,
         rerun_of: Some(sub.id),
+        max_sessions: sub.max_sessions,
     };
     Ok(store.create_submission(new, None, portal_store::now_millis()).await?)
 }

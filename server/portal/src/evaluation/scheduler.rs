@@ -47,6 +47,7 @@ pub struct Dispatcher {
     pub workers: Arc<WorkerHub>,
     pub signals: Arc<Signals>,
     pub max_attempts: i64,
+    pub remote: super::remote::RemoteTerms,
     pub lease_ms: i64,
     pub stale_after_ms: i64,
 }
@@ -97,7 +98,7 @@ impl Dispatcher {
                     }
                 }
                 let sub = &submissions[&trial.submission_id];
-                if self.workers.send(robot_id, WorkerCommand::Send(run_trial(&trial, lease_id, sub))) {
+                if self.workers.send(robot_id, WorkerCommand::Send(run_trial(&trial, lease_id, sub, &self.remote))) {
                     tracing::info!(trial = trial.id, submission = sub.id, robot = %names[&robot_id], "trial dispatched");
                     self.signals.results_changed();
                     dispatched += 1;
@@ -114,14 +115,22 @@ impl Dispatcher {
 }
 
 /// The message that hands a leased trial to its cell.
-fn run_trial(trial: &Trial, lease_id: &str, sub: &Submission) -> ServerMessage {
+fn run_trial(trial: &Trial, lease_id: &str, sub: &Submission, remote: &super::remote::RemoteTerms) -> ServerMessage {
+    let (url, sha256) = (format!("/api/v1/worker/trials/{}/package", trial.id), sub.package_sha256.clone());
     ServerMessage::RunTrial {
         trial_id: trial.id,
         lease_id: lease_id.to_owned(),
         submission_id: sub.id,
-        policy: match sub.baseline.as_deref().and_then(Controller::parse) {
-            Some(controller) => TrialPolicy::Builtin { controller },
-            None => TrialPolicy::Package { url: format!("/api/v1/worker/trials/{}/package", trial.id), sha256: sub.package_sha256.clone() },
+        policy: match (sub.baseline.as_deref().and_then(Controller::parse), super::remote::manifest_of(sub)) {
+            (Some(controller), _) => TrialPolicy::Builtin { controller },
+            (None, Some(m)) => TrialPolicy::Remote {
+                url,
+                sha256,
+                api_key: None,
+                query_timeout_ms: remote.query_timeout_ms(&m),
+                allow_private: remote.allow_private,
+            },
+            (None, None) => TrialPolicy::Package { url, sha256 },
         },
         conditions: conditions_of(trial),
         grid_version: super::grid::VERSION,

@@ -8,7 +8,6 @@ use std::path::Path;
 use std::sync::Arc;
 
 use axum::extract::Multipart;
-use portal_policy::Manifest;
 use portal_protocol::{CellClass, EntryVisibility, Role, Task};
 use portal_store::{BlobStore, NewSubmission, Quota, QuotaUsage, Store, Submission, User};
 
@@ -34,6 +33,8 @@ pub struct Fields {
     pub anonymous: bool,
     /// `public` (the default when empty) or `private`.
     pub visibility: String,
+    /// A remote policy's API key (`docs/remote-policies.md`).
+    pub api_key: String,
 }
 
 fn clean(field: &str, value: &str, max: usize, required: bool) -> AppResult<String> {
@@ -88,6 +89,7 @@ impl Fields {
                 code_url: clean_link("code_url", &self.code_url)?,
                 anonymous: self.anonymous,
                 visibility: String::new(),
+                api_key: self.api_key,
             },
         ))
     }
@@ -102,6 +104,7 @@ pub struct Submissions {
     pub scratch: Arc<ScratchDir>,
     pub sandbox: Arc<Sandbox>,
     pub uploads: Arc<UploadGate>,
+    pub remote: super::remote::RemoteTerms,
     pub limits: Limits,
 }
 
@@ -168,6 +171,7 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
             "code_url" => fields.code_url = value,
             "anonymous" => fields.anonymous = matches!(value.trim(), "true" | "on" | "1" | "yes"),
             "visibility" => fields.visibility = value,
+            "api_key" => fields.api_key = value,
             _ => {} // `_csrf` and fields of newer clients
         }
     }
@@ -183,7 +187,10 @@ pub struct Checked {
     cell_class: CellClass,
     visibility: EntryVisibility,
     fields: Fields,
-    manifest: Manifest,
+    /// The ONNX package's or remote policy's manifest, as stored.
+    manifest: serde_json::Value,
+    /// A remote policy's `max_sessions`.
+    max_sessions: Option<i64>,
     latency_ms: f64,
     sha256: String,
     bytes: u64,
@@ -199,7 +206,7 @@ impl Checked {
             inference_ms: self.latency_ms,
             package_sha256: self.sha256.clone(),
             package_bytes: self.bytes,
-            manifest: serde_json::to_value(&self.manifest).expect("manifests serialise"),
+            manifest: self.manifest.clone(),
         }
     }
 }
@@ -235,14 +242,44 @@ impl Submissions {
         if !self.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
             return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
         }
-        let (manifest, latency_ms) = self.sandbox.check(temp.path(), task).await?;
-        Ok(Checked { temp, _slot: slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes })
+        let path = temp.path().to_owned();
+        let remote = tokio::task::spawn_blocking(move || {
+            std::fs::File::open(&path).map_err(|e| format!("reading the package: {e}")).and_then(portal_policy::package::remote_manifest)
+        })
+        .await
+        .map_err(|e| AppError::Internal(e.into()))?
+        .map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))?;
+        let (manifest, latency_ms, max_sessions) = match remote {
+            Some(m) => {
+                if m.task != task {
+                    return Err(AppError::Invalid(format!(
+                        "the package was rejected: policy.toml is for {}, but the submission is for {task}",
+                        m.task
+                    )));
+                }
+                if !fields.api_key.trim().is_empty() {
+                    return Err(AppError::Invalid(
+                        "api_key: this portal cannot keep API keys yet; serve the policy without one (behind an address allowlist)".into(),
+                    ));
+                }
+                let checked = self.remote.check(&m, None).await?;
+                (serde_json::to_value(&m).expect("manifests serialise"), checked.latency_ms_median, Some(i64::from(m.remote.max_sessions)))
+            }
+            None => {
+                if !fields.api_key.trim().is_empty() {
+                    return Err(AppError::Invalid("api_key is for remote policies; an ONNX package needs none".into()));
+                }
+                let (m, latency_ms) = self.sandbox.check(temp.path(), task).await?;
+                (serde_json::to_value(&m).expect("manifests serialise"), latency_ms, None)
+            }
+        };
+        Ok(Checked { temp, _slot: slot, task, cell_class, visibility, fields, manifest, max_sessions, latency_ms, sha256, bytes })
     }
 
     /// The whole upload: receive, check, store, queue.
     pub async fn submit(&self, user: &User, form: Multipart) -> AppResult<Submission> {
         let quota = self.limits.quota_for(user);
-        let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, latency_ms, sha256, bytes } =
+        let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, max_sessions, latency_ms, sha256, bytes } =
             self.check(user, form, true).await?;
         let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
         spool::store(&self.blobs, temp, &key).await?;
@@ -262,9 +299,10 @@ impl Submissions {
             package_key: Some(key.clone()),
             package_sha256: sha256,
             package_bytes: bytes as i64,
-            manifest: serde_json::to_string(&manifest).expect("manifests serialise"),
+            manifest: manifest.to_string(),
             inference_ms: Some(latency_ms),
             rerun_of: None,
+            max_sessions,
         };
         match self.store.create_submission(new, quota, portal_store::now_millis()).await {
             Ok(s) => Ok(s),

@@ -36,6 +36,8 @@ pub struct WorkerLinks {
     pub alerts: Alerts,
     /// How other servers reach this one (`robots.connected_via`).
     pub relay_url: String,
+    /// `--remote-failed-starts`: unreachable starts in a row that pause a remote policy.
+    pub remote_failed_starts: i64,
     pub heartbeat_ms: u64,
     pub trial_lease_ms: i64,
 }
@@ -301,7 +303,7 @@ impl Connection {
     }
 
     async fn on_trial_result(&mut self, trial_id: i64, lease_id: &str, report: worker::TrialReport) {
-        let outcome = crate::evaluation::trial_outcome(report);
+        let outcome = crate::evaluation::trial_outcome(report, self.links.remote_failed_starts);
         // The worker keeps the result until told it is decided, through whichever connection
         // of the robot's is here by then (a lost acknowledgement only means it is sent again).
         let (hub, robot_id, ack) =

@@ -1,0 +1,66 @@
+//! Remote policies on the portal's side (`docs/remote-policies.md`): the check a served policy
+//! gets at submission (the stub environment over the network), the terms its trials run under,
+//! and reading a submission's contract back.
+
+use portal_policy::RemoteManifest;
+use portal_store::Submission;
+
+use crate::error::{AppError, AppResult};
+
+/// The portal's settings for remote policies.
+#[derive(Debug, Clone, Copy)]
+pub struct RemoteTerms {
+    /// `--allow-private-policy-hosts`.
+    pub allow_private: bool,
+    /// `--max-remote-latency-ms`; `None`: each policy's open-loop horizon.
+    pub max_latency_ms: Option<u64>,
+    /// `--remote-failed-starts`.
+    pub failed_starts: u32,
+}
+
+/// A query's deadline is this many times the latency bound, and at least [`MIN_QUERY_MS`].
+const QUERY_SLACK: f64 = 4.0;
+const MIN_QUERY_MS: u64 = 2000;
+
+impl RemoteTerms {
+    /// The slowest median round trip a policy may have at its check.
+    pub fn latency_bound_ms(&self, m: &RemoteManifest) -> f64 {
+        self.max_latency_ms.map_or_else(|| m.horizon_ms(), |ms| ms as f64)
+    }
+
+    /// One query's deadline in a trial: a reply after it is never executed.
+    pub fn query_timeout_ms(&self, m: &RemoteManifest) -> u64 {
+        ((self.latency_bound_ms(m) * QUERY_SLACK) as u64).max(MIN_QUERY_MS)
+    }
+
+    pub fn options(&self, m: &RemoteManifest, api_key: Option<String>) -> portal_remote::remote::Options {
+        portal_remote::remote::Options {
+            api_key,
+            allow_private: self.allow_private,
+            limits: portal_remote::Limits::default(),
+            query_timeout: std::time::Duration::from_millis(self.query_timeout_ms(m)),
+        }
+    }
+
+    /// The stub environment over the network; a failure is a 422 naming the exact problem.
+    pub async fn check(&self, m: &RemoteManifest, api_key: Option<String>) -> AppResult<portal_remote::remote::Checked> {
+        let Some(url) = &m.remote.url else {
+            return Err(AppError::Invalid(
+                "the package was rejected: agent = true needs the outbound agent, which this portal does not run yet; \
+                 serve the policy at a ws:// or wss:// url instead"
+                    .into(),
+            ));
+        };
+        portal_remote::remote::check(m, url, &self.options(m, api_key), self.latency_bound_ms(m))
+            .await
+            .map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))
+    }
+}
+
+/// The contract of a remote policy's submission; `None` for ONNX packages and baselines.
+pub fn manifest_of(sub: &Submission) -> Option<RemoteManifest> {
+    if sub.baseline.is_some() {
+        return None;
+    }
+    serde_json::from_str::<RemoteManifest>(&sub.manifest).ok()
+}
