@@ -602,6 +602,10 @@ pub struct SubmissionPage {
     pub shown_as: String,
     pub offline: String,
     pub may_cancel: bool,
+    /// Why its trials do not start until its owner resumes it, in words (`docs/remote-policies.md`).
+    pub paused: Option<String>,
+    /// A remote policy's kind and endpoint in words; `None` for ONNX packages and baselines.
+    pub remote: Option<String>,
     /// Public, private or withdrawn, in words.
     pub visibility: String,
     /// The viewer may take this finished public entry off the board.

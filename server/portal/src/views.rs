@@ -246,6 +246,18 @@ pub fn submission_page(
         created: portal_web::fmt_time(sub.created_at),
         active: sub.is_active(),
         may_cancel,
+        paused: sub.paused().map(|reason| match reason {
+            portal_protocol::PauseReason::PolicyUnreachable => {
+                format!("its policy server could not be reached when trials started: {}", sub.paused_detail)
+            }
+        }),
+        remote: crate::evaluation::remote::manifest_of(&sub).map(|m| {
+            let owner = viewer.is_some_and(|u| u.id == sub.user_id || u.role == portal_protocol::Role::Admin);
+            match (&m.remote.url, owner) {
+                (Some(url), true) => format!("served by its owner at {url} (at most {} trials at once)", m.remote.max_sessions),
+                _ => "served by its owner (an openpi-compatible policy server)".into(),
+            }
+        }),
         visibility,
         may_withdraw,
         compare_with,

@@ -243,8 +243,18 @@ pub struct SubmissionStatus {
     /// Why there is no start estimate for a queued submission (no cell can run it now).
     #[serde(default)]
     pub queue_note: Option<String>,
-    /// Median inference latency measured at validation.
+    /// Median inference latency measured at validation (a remote policy's round trip).
     pub inference_ms: Option<f64>,
+    /// `onnx`, `remote` (a policy its owner serves, `docs/remote-policies.md`) or `builtin`.
+    #[serde(default)]
+    pub policy_kind: String,
+    /// Why none of its trials start until its owner resumes it (`policy_unreachable`), and
+    /// the detail.
+    #[serde(default)]
+    #[schema(value_type = Option<String>)]
+    pub paused: Option<crate::PauseReason>,
+    #[serde(default)]
+    pub paused_detail: Option<String>,
     #[serde(with = "crate::time::iso")]
     #[schema(value_type = String, format = DateTime)]
     pub created_at: i64,

@@ -109,6 +109,14 @@ fn submission_status(
         estimated_start,
         queue_note: None,
         inference_ms: sub.inference_ms,
+        policy_kind: match (&sub.baseline, super::remote::manifest_of(sub)) {
+            (Some(_), _) => "builtin",
+            (None, Some(_)) => "remote",
+            (None, None) => "onnx",
+        }
+        .into(),
+        paused: sub.paused(),
+        paused_detail: sub.paused().map(|_| sub.paused_detail.clone()),
         created_at: sub.created_at,
         started_at: sub.started_at,
         finished_at: sub.finished_at,

@@ -88,6 +88,7 @@ pub fn table() -> RouteTable {
         // Public routes that check per submission: baselines are public, others their owner's.
         .add(M::GET, "/submissions/{id}", Public, get(submissions::page))
         .add(M::POST, "/submissions/{id}/cancel", signed_in, post(submissions::cancel_form))
+        .add(M::POST, "/submissions/{id}/resume", signed_in, post(submissions::resume_form))
         .add(M::POST, "/submissions/{id}/withdraw", signed_in, post(submissions::withdraw_form))
         .add(M::GET, "/robots", Public, get(robots::page))
         .add(M::GET, "/robots/{id}/teleop", operator, get(teleop::page))
@@ -168,6 +169,7 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/compare", Public, get(results::compare_api))
         .add(M::GET, "/api/v1/boards", Public, get(results::boards))
         .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
+        .add(M::POST, "/api/v1/submissions/{id}/resume", signed_in, post(submissions::resume))
         .add(M::POST, "/api/v1/submissions/{id}/withdraw", signed_in, post(submissions::withdraw))
         .add(M::POST, "/api/v1/submissions/{id}/rerun", admin, post(submissions::rerun))
         .add(M::POST, "/api/v1/submissions/{id}/reevaluate", admin, post(submissions::reevaluate))

@@ -92,6 +92,31 @@ pub async fn cancel(
     Ok(Json(crate::views::submission_created(&sub)))
 }
 
+/// Lets a paused submission's trials start again (its owner or an admin), e.g. once its policy
+/// server is back (`docs/remote-policies.md`).
+#[utoipa::path(post, path = "/api/v1/submissions/{id}/resume", tag = "submissions",
+    responses((status = 200, body = SubmissionCreated), (status = 404, body = portal_protocol::api::ErrorBody),
+               (status = 409, body = portal_protocol::api::ErrorBody, description = "not paused")))]
+pub async fn resume(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Json<SubmissionCreated>> {
+    let sub = crate::visibility::own_submission(app.store.as_ref(), &user, id).await?;
+    let sub = app.store.resume_submission(sub.id, AuditActor::user(user.id), portal_store::now_millis()).await?;
+    app.signals.wake_scheduler();
+    Ok(Json(crate::views::submission_created(&sub)))
+}
+
+pub async fn resume_form(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
+    let Json(done) = resume(State(app), CurrentUser(user), PathParams(id)).await?;
+    Ok(crate::context::redirect_with_flash(&done.url, portal_web::FlashKind::Success, "The submission was resumed."))
+}
+
 /// Admins: queues an exact re-run of a finished simulated submission (`docs/leaderboard.md`,
 /// Exact re-runs): a private copy at admin priority, on no board, compared with the original
 /// once it finishes.
