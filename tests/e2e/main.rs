@@ -23,6 +23,7 @@ mod multinode;
 mod ops;
 mod policies;
 mod provenance;
+mod remote;
 mod results;
 mod robots;
 mod scheduling;

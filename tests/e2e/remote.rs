@@ -1,0 +1,214 @@
+//! Remote policies (`docs/remote-policies.md`) against a real openpi-compatible server: the
+//! test server in `tests/openpi/policy_server.py` is built on `openpi-client`'s own
+//! `msgpack_numpy` and the `websockets` package, and serves the numpy twin of the ONNX fixture
+//! `valid.onnx`. Its Python (`PORTAL_TEST_OPENPI_PYTHON`, a venv of its own: openpi-client
+//! pins numpy<2) is required in CI (`PORTAL_TEST_OPENPI=required`).
+
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use portal_policy::RemoteManifest;
+use portal_policy::remote::{Image, Keyed, Resize};
+use portal_protocol::Role;
+use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
+use reqwest::StatusCode;
+use reqwest::multipart::{Form, Part};
+use tokio::io::AsyncBufReadExt;
+
+use crate::harness::*;
+
+/// A running `policy_server.py`; killed when dropped.
+struct PolicyServer {
+    _child: tokio::process::Child,
+    port: u16,
+}
+
+impl PolicyServer {
+    /// `None` (skipped) without the server's Python, unless CI requires it.
+    async fn start(mode: &str, extra: &[&str]) -> Option<PolicyServer> {
+        let python = python_in(
+            std::env::var("PORTAL_TEST_OPENPI_PYTHON").ok(),
+            "openpi_client, websockets",
+            "PORTAL_TEST_OPENPI",
+            "python3 -m venv /tmp/openpi && /tmp/openpi/bin/pip install openpi-client websockets; PORTAL_TEST_OPENPI_PYTHON=/tmp/openpi/bin/python",
+        )?;
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/openpi/policy_server.py");
+        let mut child = tokio::process::Command::new(python)
+            .arg(script)
+            .args(["--port", "0", "--mode", mode])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .kill_on_drop(true)
+            .spawn()
+            .expect("the policy server starts");
+        let mut lines = tokio::io::BufReader::new(child.stdout.take().expect("piped")).lines();
+        let line = tokio::time::timeout(Duration::from_secs(30), lines.next_line()).await.expect("it says its port").unwrap().unwrap();
+        let port = line.strip_prefix("port ").and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("{line}"));
+        Some(PolicyServer { _child: child, port })
+    }
+
+    fn url(&self) -> String {
+        format!("ws://127.0.0.1:{}", self.port)
+    }
+}
+
+/// The remote twin of the ONNX example package: the same 64×64 front image (stretched, as the
+/// ONNX path resizes it), the joints, chunks of 8 executed whole at 10 Hz.
+fn twin(url: &str) -> RemoteManifest {
+    let mut m = RemoteManifest::example(portal_protocol::Task::Pouring, url);
+    m.observation.images.insert("front".into(), Image { key: "observation/image".into(), width: 64, height: 64, resize: Resize::Stretch });
+    m.observation.gripper = Some(Keyed { key: "observation/gripper_position".into() });
+    m
+}
+
+fn form(name: &str, package: Vec<u8>) -> Form {
+    Form::new().text("task", "pouring").text("name", name.to_owned()).part("package", Part::bytes(package).file_name("policy.tar"))
+}
+
+async fn post(t: &TestServer, token: &str, path: &str, form: Form) -> reqwest::Response {
+    t.api(token).post(t.url(path)).multipart(form).send().await.unwrap()
+}
+
+async fn status(t: &TestServer, token: &str, id: i64) -> SubmissionStatus {
+    t.api(token).get(t.url(&format!("/api/v1/submissions/{id}"))).send().await.unwrap().json().await.unwrap()
+}
+
+async fn finished(t: &TestServer, token: &str, id: i64, within: Duration) -> SubmissionStatus {
+    let deadline = Instant::now() + within;
+    loop {
+        let s = status(t, token, id).await;
+        if s.state == "finished" {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "not finished in time: {:?}", s.trials.iter().map(|t| (&t.state, &t.cause_detail)).collect::<Vec<_>>());
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+}
+
+#[tokio::test]
+async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_refused_with_the_reason() {
+    let Some(ok) = PolicyServer::start("ok", &[]).await else { return };
+    let t = TestServer::start_with(|c| c.allow_private_policy_hosts = true).await;
+    let user = t.create_user("served@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let package = |url: &str| portal_policy::package::write_remote(&twin(url));
+
+    let res = post(&t, &token, "/api/v1/submissions/validate", form("twin", package(&ok.url()))).await;
+    assert_eq!(res.status(), StatusCode::OK);
+    let check: portal_protocol::api::PackageCheck = res.json().await.unwrap();
+    assert!(check.valid && check.inference_ms > 0.0, "{check:?}");
+    assert_eq!(check.manifest["remote"]["url"], ok.url());
+
+    let mut refused = vec![
+        ("no-metadata", vec![], "before sending its metadata".to_owned()),
+        ("text-error", vec![], "the policy server reported an error: Traceback".into()),
+        ("wrong-shape", vec![], "actions has shape [10, 7]; policy.toml declares [8, 8]".into()),
+        ("nan", vec![], "actions holds NaN at step 1, value 3".into()),
+        ("huge-claim", vec![], "claims 1073741824 bytes".into()),
+        ("too-large", vec![], "the server sent too much".into()),
+        // The check's deadline is 4 × the 800 ms horizon: a reply 5 s late is never waited for.
+        ("late", vec!["--late-ms", "5000"], "no reply within 3200 ms".into()),
+        ("redirect", vec![], "HTTP 302 Found instead of opening a WebSocket (redirects are not followed)".into()),
+    ];
+    let mut servers = Vec::new();
+    for (mode, extra, _) in &refused {
+        servers.push(PolicyServer::start(mode, extra).await.expect("started above"));
+    }
+    refused.push(("closed port", vec![], "connecting to 127.0.0.1:1".into()));
+    for (i, (mode, _, says)) in refused.iter().enumerate() {
+        let url = servers.get(i).map(PolicyServer::url).unwrap_or_else(|| "ws://127.0.0.1:1".into());
+        let started = Instant::now();
+        let (code, _, message) = json_error(post(&t, &token, "/api/v1/submissions", form(mode, package(&url))).await).await;
+        assert_eq!(code, StatusCode::UNPROCESSABLE_ENTITY, "{mode}: {message}");
+        assert!(message.contains(says), "{mode}: {message}");
+        assert!(started.elapsed() < Duration::from_secs(15), "{mode} took {:?}", started.elapsed());
+    }
+    // The contract is checked before anything connects; agents are not run yet.
+    let mut agent = twin(&ok.url());
+    agent.remote.url = None;
+    agent.remote.agent = true;
+    let (code, _, message) =
+        json_error(post(&t, &token, "/api/v1/submissions", form("agent", portal_policy::package::write_remote(&agent))).await).await;
+    assert_eq!((code, message.contains("agent = true needs the outbound agent")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
+    let mut extra = portal_policy::package::write_remote(&twin(&ok.url()));
+    extra = {
+        let mut b = tar::Builder::new(Vec::new());
+        let mut a = tar::Archive::new(&extra[..]);
+        for e in a.entries().unwrap() {
+            let mut e = e.unwrap();
+            let mut h = e.header().clone();
+            let mut data = Vec::new();
+            std::io::Read::read_to_end(&mut e, &mut data).unwrap();
+            b.append_data(&mut h, "policy.toml", &data[..]).unwrap();
+        }
+        let mut h = tar::Header::new_gnu();
+        h.set_size(3);
+        h.set_cksum();
+        b.append_data(&mut h, "model.onnx", &b"abc"[..]).unwrap();
+        b.into_inner().unwrap()
+    };
+    let (code, _, message) = json_error(post(&t, &token, "/api/v1/submissions", form("extra", extra)).await).await;
+    assert_eq!((code, message.contains("holds only policy.toml; leave out model.onnx")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
+    // Nothing was stored and no quota spent.
+    assert!(t.store().submissions(None, 100).await.unwrap().is_empty());
+    t.stop().await;
+
+    // A portal that does not allow private hosts refuses the same server by its address.
+    let t = TestServer::start().await;
+    let user = t.create_user("served@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let (code, _, message) = json_error(post(&t, &token, "/api/v1/submissions", form("local", package(&ok.url()))).await).await;
+    assert_eq!(code, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(message.contains("127.0.0.1, a loopback address; this portal reaches only public policy servers"), "{message}");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_its_own() {
+    let Some(ok) = PolicyServer::start("ok", &[]).await else { return };
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+        c.trial_lease_ms = 10_000;
+        c.allow_private_policy_hosts = true;
+    })
+    .await;
+    let user = t.create_user("twins@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let onnx = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap().to_vec();
+    let res = post(&t, &token, "/api/v1/submissions", form("onnx twin", onnx)).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    let onnx: SubmissionCreated = res.json().await.unwrap();
+    let res = post(&t, &token, "/api/v1/submissions", form("served twin", portal_policy::package::write_remote(&twin(&ok.url())))).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    let remote: SubmissionCreated = res.json().await.unwrap();
+
+    let (a, b) = (finished(&t, &token, onnx.id, Duration::from_secs(900)).await, finished(&t, &token, remote.id, Duration::from_secs(900)).await);
+    assert_eq!((a.policy_kind.as_str(), b.policy_kind.as_str()), ("onnx", "remote"));
+    assert_eq!((a.trials.len(), b.trials.len()), (36, 36));
+    for (x, y) in a.trials.iter().zip(&b.trials) {
+        assert_eq!(x.position, y.position);
+        assert_eq!((y.state.as_str(), y.attempts), ("finished", 1), "{y:?}");
+        assert_eq!((x.reward_g, x.success), (y.reward_g, y.success), "trial {}: the simulator is deterministic", x.position);
+    }
+    // Each remote trial's recording says which server answered and what each query cost.
+    let trial = t.store().trials(remote.id).await.unwrap().remove(0);
+    let episode = t.store().episode(trial.episode_id.as_deref().expect("recorded")).await.unwrap().unwrap();
+    let meta = portal::episodes::metadata(&episode);
+    let sha = meta.text(portal_recording::metadata::REMOTE_METADATA_SHA256).expect("the metadata digest");
+    assert_eq!(sha.len(), 64);
+    assert!(meta.text(portal_recording::metadata::REMOTE_ROUND_TRIP_MS_P99).is_some_and(|v| v.parse::<f64>().unwrap() > 0.0));
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let admin_token = t.token_for(&admin).await;
+    let mcap = t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap().bytes().await.unwrap();
+    let recording = portal_recording::reader::Contents::read(&mcap[..]).unwrap();
+    let queries: Vec<portal_recording::PolicyQuery> =
+        recording.decoded(&portal_recording::Topic::PolicyQuery).unwrap().into_iter().map(|(_, q)| q).collect();
+    assert!(!queries.is_empty());
+    for q in &queries {
+        let r = q.remote.as_ref().expect("a remote query's evidence");
+        assert!(r.round_trip_ms > 0.0 && r.server_infer_ms.is_some() && r.policy_infer_ms.is_some(), "{r:?}");
+        assert!(r.sent_bytes > 64 * 64 * 3 && r.received_bytes > 8 * 8 * 4, "{r:?}");
+    }
+    t.stop().await;
+}

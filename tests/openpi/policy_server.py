@@ -1,0 +1,127 @@
+#!/usr/bin/env python3
+"""An openpi-compatible policy server for the portal's tests.
+
+It speaks exactly what openpi's ``WebsocketPolicyServer`` speaks, with openpi's own wire code:
+``openpi_client.msgpack_numpy`` for every message and the ``websockets`` package for the
+socket (no permessage-deflate, no size cap). The server sends its metadata first, then answers
+each observation with one reply, adding ``server_timing``; a policy exception goes out as a
+text frame with the traceback and the connection closes with 1011. ``GET /healthz`` answers
+``OK``. It prints ``port <n>`` once it listens.
+
+The policy is the numpy twin of ``tests/fixtures/policies/valid.onnx``: it holds the joints it
+is given, nudging the last one by 0.01 × the image's mean brightness, for a chunk of 8. The
+``--mode`` makes it misbehave in one way, for the tests of hostile servers.
+
+Run: python policy_server.py [--port 0] [--mode ok]   (needs: pip install openpi-client websockets)
+"""
+
+import argparse
+import asyncio
+import http
+import logging
+import sys
+import time
+import traceback
+
+import numpy as np
+import websockets.asyncio.server as ws_server
+import websockets.frames
+from openpi_client import msgpack_numpy
+
+MODES = ["ok", "no-metadata", "text-error", "wrong-shape", "nan", "huge-claim", "too-large", "late", "redirect", "error-at-3"]
+
+
+class HoldPolicy:
+    """valid.onnx in numpy: image [64, 64, 3] uint8 + joints [7] -> actions [8, 8]."""
+
+    def infer(self, obs: dict) -> dict:
+        joints = np.asarray(obs["observation/joint_position"], dtype=np.float32)
+        image = np.asarray(obs["observation/image"], dtype=np.float32) / np.float32(255.0)
+        mean = image.mean(dtype=np.float32)
+        step = np.zeros(8, dtype=np.float32)
+        step[:7] = joints
+        step[6] = joints[6] + np.float32(0.01) * mean
+        return {"actions": np.tile(step, (8, 1))}
+
+
+def main() -> None:
+    # Its misbehaving modes break connections on purpose: no tracebacks on the test's output.
+    logging.getLogger("websockets").setLevel(logging.CRITICAL)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--mode", choices=MODES, default="ok")
+    parser.add_argument("--late-ms", type=int, default=3000, help="how late the late mode replies")
+    args = parser.parse_args()
+    asyncio.run(serve(args))
+
+
+async def serve(args) -> None:
+    policy = HoldPolicy()
+    packer = msgpack_numpy.Packer()
+
+    async def handler(ws):
+        if args.mode == "no-metadata":
+            await ws.close()
+            return
+        await ws.send(packer.pack({"policy": "hold", "mode": args.mode}))
+        prev_total = None
+        queries = 0
+        while True:
+            try:
+                obs = msgpack_numpy.unpackb(await ws.recv())
+            except websockets.ConnectionClosed:
+                return
+            queries += 1
+            start = time.monotonic()
+            try:
+                if args.mode == "text-error" or (args.mode == "error-at-3" and queries == 3):
+                    raise RuntimeError("the policy fell over <script>alert(1)</script>")
+                action = policy.infer(obs)
+                if args.mode == "wrong-shape":
+                    action["actions"] = np.zeros((10, 7), dtype=np.float32)
+                if args.mode == "nan":
+                    action["actions"][1, 3] = np.nan
+                infer_ms = (time.monotonic() - start) * 1000
+                action["policy_timing"] = {"infer_ms": infer_ms}
+                action["server_timing"] = {"infer_ms": infer_ms}
+                if prev_total is not None:
+                    action["server_timing"]["prev_total_ms"] = prev_total
+                if args.mode == "huge-claim":
+                    # A bin that claims 1 GiB in a frame of a few bytes.
+                    await ws.send(b"\x81\xa7actions\xc6\x40\x00\x00\x00" + b"\x00" * 16)
+                    continue
+                if args.mode == "too-large":
+                    await ws.send(b"\x00" * (5 << 20))
+                    continue
+                if args.mode == "late" and queries >= 2:
+                    await asyncio.sleep(args.late_ms / 1000)
+                await ws.send(packer.pack(action))
+                prev_total = (time.monotonic() - start) * 1000
+            except websockets.ConnectionClosed:
+                return
+            except Exception:
+                await ws.send(traceback.format_exc())
+                await ws.close(code=websockets.frames.CloseCode.INTERNAL_ERROR, reason="Internal server error")
+                return
+
+    def process_request(connection, request):
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if args.mode == "redirect":
+            response = connection.respond(http.HTTPStatus.FOUND, "")
+            response.headers["Location"] = "ws://127.0.0.1:1/elsewhere"
+            return response
+        return None
+
+    async with ws_server.serve(handler, "127.0.0.1", args.port, compression=None, max_size=None,
+                               process_request=process_request) as server:
+        port = server.sockets[0].getsockname()[1]
+        print(f"port {port}", flush=True)
+        await server.serve_forever()
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except KeyboardInterrupt:
+        sys.exit(0)
