@@ -95,6 +95,13 @@ def cmd_validate(args) -> int:
             return 1
         raise
     m = check["manifest"]
+    if "remote" in m:
+        # A policy its owner serves (format 2): the round trip, each camera's size, the horizon.
+        images = ", ".join(f"{name} {i['width']}×{i['height']}" for name, i in m["observation"]["images"].items())
+        print(f"valid for {check['task']} on {check['cell_class']}: median round trip {check['inference_ms']:.2f} ms, "
+              f"images {images}, {m['action']['horizon']} of each chunk of {m['action']['chunk']} "
+              f"at {m['action']['rate_hz']} Hz (nothing was stored)")
+        return 0
     print(f"valid for {check['task']} on {check['cell_class']}: median inference {check['inference_ms']:.2f} ms, "
           f"image {m['observation']['image']['width']}×{m['observation']['image']['height']}, "
           f"chunk {m['action']['chunk']} at {m['action']['rate_hz']} Hz (nothing was stored)")
