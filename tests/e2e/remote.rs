@@ -80,7 +80,11 @@ async fn finished(t: &TestServer, token: &str, id: i64, within: Duration) -> Sub
         if s.state == "finished" {
             return s;
         }
-        assert!(Instant::now() < deadline, "not finished in time: {:?}", s.trials.iter().map(|t| (&t.state, &t.cause_detail)).collect::<Vec<_>>());
+        assert!(
+            Instant::now() < deadline,
+            "not finished in time: {:?}",
+            s.trials.iter().map(|t| (&t.state, &t.cause_detail)).collect::<Vec<_>>()
+        );
         tokio::time::sleep(Duration::from_millis(500)).await;
     }
 }
@@ -148,7 +152,11 @@ async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_ref
         b.into_inner().unwrap()
     };
     let (code, _, message) = json_error(post(&t, &token, "/api/v1/submissions", form("extra", extra)).await).await;
-    assert_eq!((code, message.contains("holds only policy.toml; leave out model.onnx")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
+    assert_eq!(
+        (code, message.contains("holds only policy.toml; leave out model.onnx")),
+        (StatusCode::UNPROCESSABLE_ENTITY, true),
+        "{message}"
+    );
     // Nothing was stored and no quota spent.
     assert!(t.store().submissions(None, 100).await.unwrap().is_empty());
     t.stop().await;
@@ -183,7 +191,8 @@ async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_it
     assert_eq!(res.status(), StatusCode::CREATED);
     let remote: SubmissionCreated = res.json().await.unwrap();
 
-    let (a, b) = (finished(&t, &token, onnx.id, Duration::from_secs(900)).await, finished(&t, &token, remote.id, Duration::from_secs(900)).await);
+    let (a, b) =
+        (finished(&t, &token, onnx.id, Duration::from_secs(900)).await, finished(&t, &token, remote.id, Duration::from_secs(900)).await);
     assert_eq!((a.policy_kind.as_str(), b.policy_kind.as_str()), ("onnx", "remote"));
     assert_eq!((a.trials.len(), b.trials.len()), (36, 36));
     for (x, y) in a.trials.iter().zip(&b.trials) {
@@ -200,7 +209,8 @@ async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_it
     assert!(meta.text(portal_recording::metadata::REMOTE_ROUND_TRIP_MS_P99).is_some_and(|v| v.parse::<f64>().unwrap() > 0.0));
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
-    let mcap = t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap().bytes().await.unwrap();
+    let mcap =
+        t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap().bytes().await.unwrap();
     let recording = portal_recording::reader::Contents::read(&mcap[..]).unwrap();
     let queries: Vec<portal_recording::PolicyQuery> =
         recording.decoded(&portal_recording::Topic::PolicyQuery).unwrap().into_iter().map(|(_, q)| q).collect();

@@ -17,8 +17,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::failure::{self, Failure};
-use crate::model::ACTION_WIDTH;
 use crate::manifest::ActionMode;
+use crate::model::ACTION_WIDTH;
 use crate::{Manifest, Policy};
 
 /// One query's answer.

@@ -199,7 +199,8 @@ pub fn validate(policy: &mut dyn crate::Act, stub: Stub, budget_ms: f64) -> Resu
     let mut first = None;
     for round in 0..7 {
         let frame = if round % 2 == 0 { &grey } else { &pattern };
-        let frames: Vec<crate::Frame<'_>> = stub.cameras.iter().map(|camera| crate::Frame { camera, rgb: frame, width: w, height: h }).collect();
+        let frames: Vec<crate::Frame<'_>> =
+            stub.cameras.iter().map(|camera| crate::Frame { camera, rgb: frame, width: w, height: h }).collect();
         let q = policy.act(&crate::Observation { frames: &frames, joints: STUB_JOINTS, gripper: 1.0 })?;
         let ms = q.latency_ms;
         if ms > budget_ms && q.cpu_ms.is_none_or(|cpu| cpu > budget_ms) {

@@ -216,7 +216,8 @@ impl RemoteManifest {
             task,
             remote: Endpoint { url: Some(url.into()), agent: false, max_sessions: 1 },
             observation: Observation {
-                images: [("front".to_owned(), Image { key: "observation/image".into(), width: 224, height: 224, resize: Resize::Pad })].into(),
+                images: [("front".to_owned(), Image { key: "observation/image".into(), width: 224, height: 224, resize: Resize::Pad })]
+                    .into(),
                 joints: Keyed { key: "observation/joint_position".into() },
                 gripper: Some(Keyed { key: "observation/gripper_position".into() }),
                 prompt: None,

@@ -25,10 +25,9 @@ pub async fn resolve(url: &str, allow_private: bool) -> Result<Target, String> {
     let addrs: Vec<SocketAddr> = match &host {
         url::Host::Ipv4(ip) => vec![SocketAddr::new(IpAddr::V4(*ip), port)],
         url::Host::Ipv6(ip) => vec![SocketAddr::new(IpAddr::V6(*ip), port)],
-        url::Host::Domain(name) => tokio::net::lookup_host((name.as_str(), port))
-            .await
-            .map_err(|e| format!("the host {name} cannot be resolved: {e}"))?
-            .collect(),
+        url::Host::Domain(name) => {
+            tokio::net::lookup_host((name.as_str(), port)).await.map_err(|e| format!("the host {name} cannot be resolved: {e}"))?.collect()
+        }
     };
     let first = *addrs.first().ok_or_else(|| format!("the host {host} has no addresses"))?;
     if allow_private {
@@ -36,11 +35,7 @@ pub async fn resolve(url: &str, allow_private: bool) -> Result<Target, String> {
     }
     match addrs.iter().find(|a| is_public(a.ip())) {
         Some(addr) => Ok(Target { url, addr: *addr }),
-        None => Err(format!(
-            "{host} is at {}, a {} address; this portal reaches only public policy servers",
-            first.ip(),
-            kind(first.ip())
-        )),
+        None => Err(format!("{host} is at {}, a {} address; this portal reaches only public policy servers", first.ip(), kind(first.ip()))),
     }
 }
 

@@ -122,22 +122,19 @@ impl Session {
         let _ = tcp.set_nodelay(true);
         let mut request = target.url.as_str().into_client_request().map_err(|e| Error::Unreachable(e.to_string()))?;
         if let Some(key) = api_key {
-            let value = format!("Api-Key {key}")
-                .parse()
-                .map_err(|_| Error::Unreachable("the API key is not a valid header value".into()))?;
+            let value =
+                format!("Api-Key {key}").parse().map_err(|_| Error::Unreachable("the API key is not a valid header value".into()))?;
             request.headers_mut().insert(tungstenite::http::header::AUTHORIZATION, value);
         }
         let config = WebSocketConfig::default()
             .max_message_size(Some(limits.max_reply_bytes))
             .max_frame_size(Some(limits.max_reply_bytes))
             .read_buffer_size(8 * 1024);
-        let (ws, _) = tokio::time::timeout(
-            limits.connect_timeout,
-            tokio_tungstenite::client_async_tls_with_config(request, tcp, Some(config), None),
-        )
-        .await
-        .map_err(|_| Error::Unreachable(format!("the WebSocket handshake with {} timed out", target.addr)))?
-        .map_err(handshake_error)?;
+        let (ws, _) =
+            tokio::time::timeout(limits.connect_timeout, tokio_tungstenite::client_async_tls_with_config(request, tcp, Some(config), None))
+                .await
+                .map_err(|_| Error::Unreachable(format!("the WebSocket handshake with {} timed out", target.addr)))?
+                .map_err(handshake_error)?;
         let (sink, mut stream) = ws.split();
         let (tx, frames) = mpsc::channel(2);
         // Reading is what answers pings (tungstenite queues the pong and flushes it on the
@@ -176,7 +173,9 @@ impl Session {
         };
         let first = tokio::time::timeout(limits.metadata_timeout, session.frames.recv()).await;
         let bytes = match first {
-            Err(_) => return Err(session.fail(Error::Unreachable(format!("no metadata within {:?} of connecting", limits.metadata_timeout)))),
+            Err(_) => {
+                return Err(session.fail(Error::Unreachable(format!("no metadata within {:?} of connecting", limits.metadata_timeout))));
+            }
             Ok(Some(Incoming::Binary(b))) => b,
             Ok(Some(Incoming::Text(t))) => return Err(session.fail(Error::Policy(excerpt(&t)))),
             Ok(Some(Incoming::Ended(why))) => {
@@ -185,7 +184,8 @@ impl Session {
             Ok(None) => return Err(session.fail(Error::Unreachable("the server closed the connection before sending its metadata".into()))),
         };
         session.bytes += bytes.len() as u64;
-        let metadata = msgpack::decode(&bytes).map_err(|e| session.fail(Error::Protocol(format!("the metadata is not msgpack-numpy: {e}"))))?;
+        let metadata =
+            msgpack::decode(&bytes).map_err(|e| session.fail(Error::Protocol(format!("the metadata is not msgpack-numpy: {e}"))))?;
         if !matches!(metadata, Value::Map(_)) {
             return Err(session.fail(Error::Protocol(format!("the metadata is {}, not a map", metadata.kind()))));
         }

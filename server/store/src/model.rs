@@ -1,6 +1,8 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
-use portal_protocol::{CellClass, DataSplit, EntryVisibility, EpisodeSource, PauseReason, QaStatus, ReleaseState, Role, SubmissionState, TrialState};
+use portal_protocol::{
+    CellClass, DataSplit, EntryVisibility, EpisodeSource, PauseReason, QaStatus, ReleaseState, Role, SubmissionState, TrialState,
+};
 use serde::Serialize;
 
 pub fn now_millis() -> i64 {
