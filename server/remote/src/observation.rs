@@ -56,9 +56,19 @@ pub fn resize(frame: &Frame<'_>, image: &Image) -> Vec<u8> {
     out
 }
 
-/// The actions to execute (the first `horizon` of the reply's chunk) and the server's timings;
-/// the error names exactly what is wrong with the reply.
-pub fn decode(m: &RemoteManifest, reply: &Value) -> Result<(Vec<[f32; ACTION_DIM]>, Option<f64>, Option<f64>), String> {
+/// A reply's actions to execute and the server's own timings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decoded {
+    /// The first `horizon` of the reply's chunk.
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    /// openpi's `server_timing.infer_ms` and `policy_timing.infer_ms`.
+    pub server_infer_ms: Option<f64>,
+    pub policy_infer_ms: Option<f64>,
+}
+
+/// The actions to execute and the server's timings; the error names exactly what is wrong
+/// with the reply.
+pub fn decode(m: &RemoteManifest, reply: &Value) -> Result<Decoded, String> {
     if !matches!(reply, Value::Map(_)) {
         return Err(format!("the reply is {}, not a map", reply.kind()));
     }
@@ -81,7 +91,7 @@ pub fn decode(m: &RemoteManifest, reply: &Value) -> Result<(Vec<[f32; ACTION_DIM
     }
     let executed = flat.chunks_exact(ACTION_DIM).take(m.action.horizon).map(|c| c.try_into().expect("chunks of 8")).collect();
     let timing = |section: &str| reply.get(section).and_then(|t| t.get("infer_ms")).and_then(Value::as_f64).filter(|v| v.is_finite());
-    Ok((executed, timing("server_timing"), timing("policy_timing")))
+    Ok(Decoded { actions: executed, server_infer_ms: timing("server_timing"), policy_infer_ms: timing("policy_timing") })
 }
 
 /// The evidence of one query.
@@ -138,8 +148,8 @@ mod tests {
                 (Value::str("server_timing"), Value::Map(vec![(Value::str("infer_ms"), Value::F64(3.5))])),
             ])
         };
-        let (actions, server, policy) = decode(&m, &reply(vec![8, 8], vec![0.25; 64])).unwrap();
-        assert_eq!((actions.len(), server, policy), (8, Some(3.5), None));
+        let d = decode(&m, &reply(vec![8, 8], vec![0.25; 64])).unwrap();
+        assert_eq!((d.actions.len(), d.server_infer_ms, d.policy_infer_ms), (8, Some(3.5), None));
         let e = decode(&m, &reply(vec![10, 7], vec![0.0; 70])).unwrap_err();
         assert_eq!(e, "actions has shape [10, 7]; policy.toml declares [8, 8]");
         let mut nan = vec![0.0; 64];
@@ -149,6 +159,6 @@ mod tests {
         assert!(decode(&m, &Value::UInt(3)).unwrap_err().contains("not a map"));
         let mut short = m.clone();
         short.action.horizon = 3;
-        assert_eq!(decode(&short, &reply(vec![8, 8], vec![0.0; 64])).unwrap().0.len(), 3);
+        assert_eq!(decode(&short, &reply(vec![8, 8], vec![0.0; 64])).unwrap().actions.len(), 3);
     }
 }

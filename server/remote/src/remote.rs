@@ -57,10 +57,10 @@ impl Remote {
 async fn query(manifest: &RemoteManifest, session: &mut Session, obs: &Observation<'_>, deadline: Duration) -> Result<Query, Failure> {
     let body = observation::encode(manifest, obs).map_err(Failure::Host)?;
     let reply = session.infer(body, deadline).await.map_err(|e| Failure::Policy(e.to_string()))?;
-    let (actions, server, policy) =
+    let decoded =
         observation::decode(manifest, &reply.value).map_err(|why| Failure::Policy(session.fail(Error::Protocol(why)).to_string()))?;
-    let timing = observation::timing(&reply, server, policy);
-    Ok(Query { actions, latency_ms: timing.round_trip_ms, cpu_ms: None, remote: Some(timing) })
+    let timing = observation::timing(&reply, decoded.server_infer_ms, decoded.policy_infer_ms);
+    Ok(Query { actions: decoded.actions, latency_ms: timing.round_trip_ms, cpu_ms: None, remote: Some(timing) })
 }
 
 impl Act for Remote {

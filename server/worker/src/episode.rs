@@ -43,7 +43,7 @@ pub enum Driver {
     Expert,
     Zero,
     Random(Box<RandomDriver>),
-    Policy(PolicyDriver),
+    Policy(Box<PolicyDriver>),
 }
 
 impl Driver {

@@ -423,7 +423,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                     // The policy is untrusted: it runs in a limited child, and whatever it
                     // does there (over memory, over time, a crash) is its failure, not the cell's.
                     TrialPolicy::Package { .. } => match policies.start(&pkg) {
-                        Ok(p) => episode::Driver::Policy(episode::PolicyDriver::new(Box::new(p))),
+                        Ok(p) => episode::Driver::Policy(Box::new(episode::PolicyDriver::new(Box::new(p)))),
                         Err(portal_policy::Failure::Policy(e)) => return Err(episode::EpisodeError::PolicyLoad(e)),
                         Err(portal_policy::Failure::Host(e)) => {
                             return Err(episode::EpisodeError::Robot(crate::robot::RobotError::Fault(e)));
@@ -436,7 +436,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                         provenance
                             .extra
                             .push((portal_recording::metadata::REMOTE_METADATA_SHA256.into(), remote.session().metadata_sha256.clone()));
-                        episode::Driver::Policy(episode::PolicyDriver::new(Box::new(remote)))
+                        episode::Driver::Policy(Box::new(episode::PolicyDriver::new(Box::new(remote))))
                     }
                 };
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
