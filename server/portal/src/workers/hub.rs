@@ -11,6 +11,8 @@ use tokio::sync::{mpsc, watch};
 
 /// What this server asks of a worker connected here.
 #[derive(Debug)]
+// Almost every command is a `Send`: boxing it would allocate for each message to no gain.
+#[allow(clippy::large_enum_variant)]
 pub enum WorkerCommand {
     Send(ServerMessage),
     Close(u16, String),
