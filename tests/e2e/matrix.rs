@@ -28,6 +28,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     // Public routes that decide per submission (baselines are public, others 404).
     ("GET", "/submissions/{id}", Min::Anyone),
     ("POST", "/submissions/{id}/cancel", Min::Researcher),
+    ("POST", "/submissions/{id}/resume", Min::Researcher),
     ("POST", "/submissions/{id}/withdraw", Min::Researcher),
     ("GET", "/robots", Min::Anyone),
     ("GET", "/robots/{id}/teleop", Min::Operator),
@@ -107,6 +108,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/compare", Min::Anyone),
     ("GET", "/api/v1/boards", Min::Anyone),
     ("POST", "/api/v1/submissions/{id}/cancel", Min::Researcher),
+    ("POST", "/api/v1/submissions/{id}/resume", Min::Researcher),
     ("POST", "/api/v1/submissions/{id}/withdraw", Min::Researcher),
     ("POST", "/api/v1/submissions/{id}/rerun", Min::Admin),
     ("GET", "/api/v1/submissions/{id}/package", Min::Researcher),

@@ -331,7 +331,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":7"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":8"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });
