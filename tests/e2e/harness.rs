@@ -319,6 +319,7 @@ pub fn baseline_submission(user_id: i64, controller: &str) -> portal_store::NewS
         inference_ms: None,
         rerun_of: None,
         max_sessions: None,
+        secret: None,
     }
 }
 

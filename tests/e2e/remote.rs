@@ -113,6 +113,7 @@ async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_ref
         // The check's deadline is 4 × the 800 ms horizon: a reply 5 s late is never waited for.
         ("late", vec!["--late-ms", "5000"], "no reply within 3200 ms".into()),
         ("redirect", vec![], "HTTP 302 Found instead of opening a WebSocket (redirects are not followed)".into()),
+        ("ok", vec!["--api-key", "sk-test-1"], "HTTP 401 Unauthorized instead of opening a WebSocket".into()),
     ];
     let mut servers = Vec::new();
     for (mode, extra, _) in &refused {
@@ -173,7 +174,8 @@ async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_ref
 
 #[tokio::test]
 async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_its_own() {
-    let Some(ok) = PolicyServer::start("ok", &[]).await else { return };
+    // Behind a key, as a proxy in front of openpi would check it: the trials must bring it.
+    let Some(ok) = PolicyServer::start("ok", &["--api-key", "sk-twin-secret"]).await else { return };
     let t = TestServer::start_with(|c| {
         c.sim_cells = 2;
         c.worker_heartbeat_ms = 1000;
@@ -187,13 +189,22 @@ async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_it
     let res = post(&t, &token, "/api/v1/submissions", form("onnx twin", onnx)).await;
     assert_eq!(res.status(), StatusCode::CREATED);
     let onnx: SubmissionCreated = res.json().await.unwrap();
-    let res = post(&t, &token, "/api/v1/submissions", form("served twin", portal_policy::package::write_remote(&twin(&ok.url())))).await;
+    let served = || form("served twin", portal_policy::package::write_remote(&twin(&ok.url())));
+    let (code, _, message) = json_error(post(&t, &token, "/api/v1/submissions", served()).await).await;
+    assert_eq!((code, message.contains("HTTP 401")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
+    let res = post(&t, &token, "/api/v1/submissions", served().text("api_key", "sk-twin-secret")).await;
     assert_eq!(res.status(), StatusCode::CREATED);
     let remote: SubmissionCreated = res.json().await.unwrap();
+    // Sealed at rest, never shown again.
+    let sealed = t.store().submission_secret(remote.id).await.unwrap().expect("kept while it runs");
+    assert!(!sealed.sealed.contains(&hex::encode("sk-twin-secret")) && !sealed.sealed.contains("sk-twin-secret"));
+    let shown = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}", remote.id))).send().await.unwrap().text().await.unwrap();
+    assert!(!shown.contains("sk-twin-secret"), "{shown}");
 
     let (a, b) =
         (finished(&t, &token, onnx.id, Duration::from_secs(900)).await, finished(&t, &token, remote.id, Duration::from_secs(900)).await);
     assert_eq!((a.policy_kind.as_str(), b.policy_kind.as_str()), ("onnx", "remote"));
+    assert!(t.store().submission_secret(remote.id).await.unwrap().is_none(), "the key is deleted when the submission finishes");
     assert_eq!((a.trials.len(), b.trials.len()), (36, 36));
     for (x, y) in a.trials.iter().zip(&b.trials) {
         assert_eq!(x.position, y.position);

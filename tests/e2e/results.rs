@@ -637,6 +637,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         inference_ms: None,
         rerun_of: None,
         max_sessions: None,
+        secret: None,
     };
     assert!(t.store().create_submission(copy, None, 0).await.is_err(), "a second expert baseline for scooping");
     second.stop().await;

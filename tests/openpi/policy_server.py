@@ -51,6 +51,7 @@ def main() -> None:
     parser.add_argument("--port", type=int, default=0)
     parser.add_argument("--mode", choices=MODES, default="ok")
     parser.add_argument("--late-ms", type=int, default=3000, help="how late the late mode replies")
+    parser.add_argument("--api-key", help="answer only clients sending `Authorization: Api-Key <this>` (as a proxy in front of openpi would)")
     args = parser.parse_args()
     asyncio.run(serve(args))
 
@@ -107,6 +108,8 @@ async def serve(args) -> None:
     def process_request(connection, request):
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if args.api_key and request.headers.get("Authorization") != f"Api-Key {args.api_key}":
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid API key is required\n")
         if args.mode == "redirect":
             response = connection.respond(http.HTTPStatus.FOUND, "")
             response.headers["Location"] = "ws://127.0.0.1:1/elsewhere"

@@ -27,6 +27,8 @@ pub struct App {
     pub scratch: Arc<crate::spool::ScratchDir>,
     /// Checks policy packages in limited child processes (`evaluation/sandbox.rs`).
     pub sandbox: Arc<crate::evaluation::sandbox::Sandbox>,
+    /// Seals remote policies' API keys at rest (`secrets.rs`).
+    pub secrets: Arc<crate::secrets::Secrets>,
     /// Counters and histograms for `/metrics`.
     pub metrics: Metrics,
     /// The robot workers connected to this server, by robot id.
@@ -121,6 +123,7 @@ impl App {
             signals: self.signals.clone(),
             max_attempts: i64::from(self.config.trial_max_attempts),
             remote: self.remote_terms(),
+            secrets: self.secrets.clone(),
             lease_ms: self.config.trial_lease_ms as i64,
             stale_after_ms: self.config.robot_stale_after_ms(),
         }
@@ -135,6 +138,7 @@ impl App {
             sandbox: self.sandbox.clone(),
             uploads: self.uploads.clone(),
             remote: self.remote_terms(),
+            secrets: self.secrets.clone(),
             limits: crate::evaluation::submit::Limits {
                 per_day: self.config.submissions_per_day,
                 concurrent: self.config.concurrent_submissions,
@@ -276,6 +280,13 @@ impl AppState {
                 },
                 config.concurrent_validations as usize,
             )),
+            secrets: Arc::new(
+                match &config.secrets_key_file {
+                    Some(path) => crate::secrets::Secrets::load(path, false),
+                    None => crate::secrets::Secrets::load(&config.storage.data_dir.join("secrets.key"), true),
+                }
+                .map_err(|e| std::io::Error::other(format!("{e:#}")))?,
+            ),
             metrics: Metrics::new(),
             workers: Default::default(),
             signals: Default::default(),

@@ -123,6 +123,10 @@ pub struct ServeArgs {
     /// one network, tests) [default: false].
     #[arg(long, env = "PORTAL_ALLOW_PRIVATE_POLICY_HOSTS", num_args = 0..=1, default_missing_value = "true")]
     pub allow_private_policy_hosts: Option<bool>,
+    /// The key (64 hex digits) remote policies' API keys are sealed with at rest; every server
+    /// of one database needs the same [default: `<data_dir>/secrets.key`, created on first start].
+    #[arg(long, env = "PORTAL_SECRETS_KEY_FILE")]
+    pub secrets_key_file: Option<PathBuf>,
     /// Trial starts in a row that find a remote policy's server unreachable before its
     /// submission is paused `policy_unreachable` [default: 3].
     #[arg(long, env = "PORTAL_REMOTE_FAILED_STARTS")]
@@ -221,6 +225,7 @@ struct FileConfig {
     max_inference_ms: Option<u64>,
     max_remote_latency_ms: Option<u64>,
     allow_private_policy_hosts: Option<bool>,
+    secrets_key_file: Option<PathBuf>,
     remote_failed_starts: Option<u32>,
     trial_lease_ms: Option<u64>,
     trial_max_attempts: Option<u32>,
@@ -290,6 +295,8 @@ pub struct Config {
     /// `None`: each remote policy's open-loop horizon.
     pub max_remote_latency_ms: Option<u64>,
     pub allow_private_policy_hosts: bool,
+    /// `None`: `<data_dir>/secrets.key`, created when missing.
+    pub secrets_key_file: Option<PathBuf>,
     pub remote_failed_starts: u32,
     pub trial_lease_ms: u64,
     pub trial_max_attempts: u32,
@@ -393,6 +400,7 @@ impl Config {
             max_inference_ms: 500,
             max_remote_latency_ms: None,
             allow_private_policy_hosts: false,
+            secrets_key_file: None,
             remote_failed_starts: 3,
             trial_lease_ms: 30_000,
             trial_max_attempts: 3,
@@ -441,6 +449,9 @@ impl Config {
             cfg.max_remote_latency_ms = Some(ms);
         }
         pick!(allow_private_policy_hosts);
+        if let Some(path) = serve.secrets_key_file.clone().or(file.secrets_key_file.clone()) {
+            cfg.secrets_key_file = Some(path);
+        }
         pick!(remote_failed_starts);
         pick!(trial_lease_ms);
         pick!(trial_max_attempts);

@@ -27,6 +27,7 @@ pub mod read_gate;
 pub mod results;
 pub mod robots;
 pub mod routes;
+pub mod secrets;
 pub mod server;
 pub mod signals;
 pub mod spool;

@@ -13,8 +13,8 @@ use crate::db::{Exec, Tx, placeholders, sql};
 use crate::model::ProvenanceRow;
 use crate::{
     AuditActor, Board, CellClass, LeaseRequest, LeaseTerms, NewCondition, NewSubmission, QueueOverview, QueueSnapshot, QueuedTrial, Quota,
-    QuotaUsage, RobotMode, SqlStore, StoreError, StoreResult, Submission, SubmissionFilter, Task, Trial, TrialCondition, TrialOutcome,
-    Usage,
+    QuotaUsage, RobotMode, SealedSecret, SqlStore, StoreError, StoreResult, Submission, SubmissionFilter, Task, Trial, TrialCondition,
+    TrialOutcome, Usage,
 };
 
 /// Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
@@ -130,6 +130,8 @@ pub trait EvaluationStore: Send + Sync {
     /// and videos stay for its owner and admins. Refuses ([`StoreError::WrongState`]) one
     /// that is private, unfinished or already withdrawn.
     async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
+    /// A remote policy's sealed API key, while its submission is queued or running.
+    async fn submission_secret(&self, id: i64) -> StoreResult<Option<SealedSecret>>;
     /// Lets a paused submission's trials be leased again (audited), its failed starts
     /// forgotten. Refuses ([`StoreError::WrongState`]) one that is not paused.
     async fn resume_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
@@ -249,6 +251,14 @@ impl EvaluationStore for SqlStore {
         .bind(new.max_sessions)
         .fetch_one(&mut tx)
         .await?;
+        if let Some(secret) = &new.secret {
+            sql("INSERT INTO submission_secrets (submission_id, nonce, sealed) VALUES ($1, $2, $3)")
+                .bind(sub.id)
+                .bind(&secret.nonce)
+                .bind(&secret.sealed)
+                .execute(&mut tx)
+                .await?;
+        }
         // One statement per few hundred trials, not one per trial: a submission's whole grid
         // is queued in one or two round trips. 2 parameters a row stays far below either
         // backend's limit on bound parameters.
@@ -739,6 +749,7 @@ impl EvaluationStore for SqlStore {
         .bind(id)
         .fetch_one(&mut tx)
         .await?;
+        sql("DELETE FROM submission_secrets WHERE submission_id = $1").bind(id).execute(&mut tx).await?;
         audit_insert(&mut tx, actor, "submission.cancel", &format!("submission #{id}"), "", now).await?;
         tx.commit().await?;
         Ok((sub, robots))
@@ -832,6 +843,10 @@ impl EvaluationStore for SqlStore {
         audit_insert(&mut tx, actor, "submission.withdraw", &format!("submission #{id}"), &sub.name, now).await?;
         tx.commit().await?;
         Ok(sub)
+    }
+
+    async fn submission_secret(&self, id: i64) -> StoreResult<Option<SealedSecret>> {
+        Ok(sql("SELECT nonce, sealed FROM submission_secrets WHERE submission_id = $1").bind(id).fetch_optional(&self.db).await?)
     }
 
     async fn resume_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission> {
@@ -1028,6 +1043,8 @@ pub(crate) async fn settle_submission(conn: &mut Tx, submission_id: i64, now: i6
         .bind(submission_id)
         .execute(&mut *conn)
         .await?;
+        // An ended submission's API key is of no more use: it is not kept.
+        sql("DELETE FROM submission_secrets WHERE submission_id = $1").bind(submission_id).execute(&mut *conn).await?;
     }
     Ok(())
 }

@@ -342,6 +342,18 @@ pub struct NewSubmission {
     pub rerun_of: Option<i64>,
     /// At most this many trials at once (a remote policy's `max_sessions`).
     pub max_sessions: Option<i64>,
+    /// A remote policy's API key, sealed by the portal; stored with the submission in one
+    /// transaction and deleted when it ends.
+    pub secret: Option<SealedSecret>,
+}
+
+/// A secret as the store keeps it: sealed by the portal (`secrets.rs`), never in the clear.
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+pub struct SealedSecret {
+    /// Hex.
+    pub nonce: String,
+    /// Hex: the ciphertext and its tag.
+    pub sealed: String,
 }
 
 /// The queue as the admin dashboard shows it.

@@ -119,6 +119,7 @@ fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
         inference_ms: Some(1.0),
         rerun_of: None,
         max_sessions: None,
+        secret: None,
     }
 }
 

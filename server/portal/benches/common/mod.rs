@@ -67,6 +67,7 @@ pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::Ne
         inference_ms: None,
         rerun_of: None,
         max_sessions: None,
+        secret: None,
     }
 }
 

@@ -134,6 +134,7 @@ pub async fn ensure_on(store: &dyn Store, signals: &Signals, task: Task, cell_cl
             inference_ms: None,
             rerun_of: None,
             max_sessions: None,
+            secret: None,
         };
         match store.create_submission(new, None, portal_store::now_millis()).await {
             Ok(sub) => {

@@ -56,6 +56,7 @@ pub async fn request(store: &dyn Store, admin: &User, id: i64) -> AppResult<Subm
         inference_ms: sub.inference_ms,
         rerun_of: Some(sub.id),
         max_sessions: sub.max_sessions,
+        secret: None,
     };
     Ok(store.create_submission(new, None, portal_store::now_millis()).await?)
 }

@@ -48,11 +48,33 @@ pub struct Dispatcher {
     pub signals: Arc<Signals>,
     pub max_attempts: i64,
     pub remote: super::remote::RemoteTerms,
+    pub secrets: std::sync::Arc<crate::secrets::Secrets>,
     pub lease_ms: i64,
     pub stale_after_ms: i64,
 }
 
 impl Dispatcher {
+    /// A remote policy's API key, opened for the cell that runs its trial (the worker link is
+    /// the robot's authenticated socket); `None` for every other policy.
+    async fn api_key(&self, sub: &Submission) -> Option<String> {
+        super::remote::manifest_of(sub)?;
+        let sealed = match self.store.submission_secret(sub.id).await {
+            Ok(sealed) => sealed?,
+            Err(e) => {
+                tracing::warn!(submission = sub.id, error = %e, "reading a remote policy's API key failed; the trial goes without it");
+                return None;
+            }
+        };
+        let key = self.secrets.open(&sealed, &crate::secrets::submission_binding(sub.user_id, &sub.package_sha256));
+        if key.is_none() {
+            tracing::error!(
+                submission = sub.id,
+                "a remote policy's API key does not open with this server's key: give every server the same --secrets-key-file"
+            );
+        }
+        key
+    }
+
     /// One round; returns how many trials were dispatched.
     pub async fn dispatch_round(&self) -> anyhow::Result<usize> {
         let now = now_millis();
@@ -98,7 +120,8 @@ impl Dispatcher {
                     }
                 }
                 let sub = &submissions[&trial.submission_id];
-                if self.workers.send(robot_id, WorkerCommand::Send(run_trial(&trial, lease_id, sub, &self.remote))) {
+                let api_key = self.api_key(sub).await;
+                if self.workers.send(robot_id, WorkerCommand::Send(run_trial(&trial, lease_id, sub, &self.remote, api_key))) {
                     tracing::info!(trial = trial.id, submission = sub.id, robot = %names[&robot_id], "trial dispatched");
                     self.signals.results_changed();
                     dispatched += 1;
@@ -115,7 +138,13 @@ impl Dispatcher {
 }
 
 /// The message that hands a leased trial to its cell.
-fn run_trial(trial: &Trial, lease_id: &str, sub: &Submission, remote: &super::remote::RemoteTerms) -> ServerMessage {
+fn run_trial(
+    trial: &Trial,
+    lease_id: &str,
+    sub: &Submission,
+    remote: &super::remote::RemoteTerms,
+    api_key: Option<String>,
+) -> ServerMessage {
     let (url, sha256) = (format!("/api/v1/worker/trials/{}/package", trial.id), sub.package_sha256.clone());
     ServerMessage::RunTrial {
         trial_id: trial.id,
@@ -126,7 +155,7 @@ fn run_trial(trial: &Trial, lease_id: &str, sub: &Submission, remote: &super::re
             (None, Some(m)) => TrialPolicy::Remote {
                 url,
                 sha256,
-                api_key: None,
+                api_key,
                 query_timeout_ms: remote.query_timeout_ms(&m),
                 allow_private: remote.allow_private,
             },

@@ -105,6 +105,7 @@ pub struct Submissions {
     pub sandbox: Arc<Sandbox>,
     pub uploads: Arc<UploadGate>,
     pub remote: super::remote::RemoteTerms,
+    pub secrets: Arc<crate::secrets::Secrets>,
     pub limits: Limits,
 }
 
@@ -133,6 +134,22 @@ fn quota_status(q: Quota, used: QuotaUsage) -> portal_protocol::api::QuotaStatus
         active: used.active,
         next_at: used.oldest_today.filter(|_| remaining == 0).map(|t| portal_protocol::time::format(t + portal_store::QUOTA_WINDOW_MS)),
     }
+}
+
+/// Longest API key accepted.
+const MAX_API_KEY_CHARS: usize = 1024;
+
+/// A remote policy's API key from its form field: `None` when empty; sent as one header value,
+/// so printable ASCII only.
+fn api_key(field: &str) -> AppResult<Option<String>> {
+    let key = field.trim();
+    if key.is_empty() {
+        return Ok(None);
+    }
+    if key.len() > MAX_API_KEY_CHARS || !key.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(AppError::Invalid(format!("api_key must be 1 to {MAX_API_KEY_CHARS} printable ASCII characters without spaces")));
+    }
+    Ok(Some(key.to_owned()))
 }
 
 /// Reads the multipart body: text fields, and the `package` file streamed to `dest`.
@@ -257,12 +274,7 @@ impl Submissions {
                         m.task
                     )));
                 }
-                if !fields.api_key.trim().is_empty() {
-                    return Err(AppError::Invalid(
-                        "api_key: this portal cannot keep API keys yet; serve the policy without one (behind an address allowlist)".into(),
-                    ));
-                }
-                let checked = self.remote.check(&m, None).await?;
+                let checked = self.remote.check(&m, api_key(&fields.api_key)?).await?;
                 (serde_json::to_value(&m).expect("manifests serialise"), checked.latency_ms_median, Some(i64::from(m.remote.max_sessions)))
             }
             None => {
@@ -281,6 +293,8 @@ impl Submissions {
         let quota = self.limits.quota_for(user);
         let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, max_sessions, latency_ms, sha256, bytes } =
             self.check(user, form, true).await?;
+        // Sealed before it reaches the database, bound to its owner and package; never shown again.
+        let secret = api_key(&fields.api_key)?.map(|key| self.secrets.seal(&key, &crate::secrets::submission_binding(user.id, &sha256)));
         let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());
         spool::store(&self.blobs, temp, &key).await?;
         let new = NewSubmission {
@@ -303,6 +317,7 @@ impl Submissions {
             inference_ms: Some(latency_ms),
             rerun_of: None,
             max_sessions,
+            secret,
         };
         match self.store.create_submission(new, quota, portal_store::now_millis()).await {
             Ok(s) => Ok(s),
