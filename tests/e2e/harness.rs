@@ -320,6 +320,7 @@ pub fn baseline_submission(user_id: i64, controller: &str) -> portal_store::NewS
         rerun_of: None,
         max_sessions: None,
         secret: None,
+        paused: None,
     }
 }
 

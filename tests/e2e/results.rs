@@ -638,6 +638,7 @@ async fn baselines_are_submitted_once_and_run_on_the_simulated_cells() {
         rerun_of: None,
         max_sessions: None,
         secret: None,
+        paused: None,
     };
     assert!(t.store().create_submission(copy, None, 0).await.is_err(), "a second expert baseline for scooping");
     second.stop().await;

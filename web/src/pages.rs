@@ -604,6 +604,8 @@ pub struct SubmissionPage {
     pub may_cancel: bool,
     /// Why its trials do not start until its owner resumes it, in words (`docs/remote-policies.md`).
     pub paused: Option<String>,
+    /// Its owner may resume it (paused because its policy was unreachable).
+    pub may_resume: bool,
     /// A remote policy's kind and endpoint in words; `None` for ONNX packages and baselines.
     pub remote: Option<String>,
     /// Public, private or withdrawn, in words.

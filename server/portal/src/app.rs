@@ -29,6 +29,8 @@ pub struct App {
     pub sandbox: Arc<crate::evaluation::sandbox::Sandbox>,
     /// Seals remote policies' API keys at rest (`secrets.rs`).
     pub secrets: Arc<crate::secrets::Secrets>,
+    /// The agents of remote policies connected here (`evaluation/agents.rs`).
+    pub agents: Arc<crate::evaluation::agents::AgentHub>,
     /// Counters and histograms for `/metrics`.
     pub metrics: Metrics,
     /// The robot workers connected to this server, by robot id.
@@ -287,6 +289,7 @@ impl AppState {
                 }
                 .map_err(|e| std::io::Error::other(format!("{e:#}")))?,
             ),
+            agents: Default::default(),
             metrics: Metrics::new(),
             workers: Default::default(),
             signals: Default::default(),

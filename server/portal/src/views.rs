@@ -246,10 +246,15 @@ pub fn submission_page(
         created: portal_web::fmt_time(sub.created_at),
         active: sub.is_active(),
         may_cancel,
+        may_resume: may_cancel && sub.paused() == Some(portal_protocol::PauseReason::PolicyUnreachable),
         paused: sub.paused().map(|reason| match reason {
             portal_protocol::PauseReason::PolicyUnreachable => {
                 format!("its policy server could not be reached when trials started: {}", sub.paused_detail)
             }
+            portal_protocol::PauseReason::AwaitingAgent if sub.paused_detail.is_empty() => {
+                format!("waiting for its agent: run `portal-client serve-policy {}` where the policy is served", sub.id)
+            }
+            portal_protocol::PauseReason::AwaitingAgent => format!("waiting for its agent: {}", sub.paused_detail),
         }),
         remote: crate::evaluation::remote::manifest_of(&sub).map(|m| {
             let owner = viewer.is_some_and(|u| u.id == sub.user_id || u.role == portal_protocol::Role::Admin);

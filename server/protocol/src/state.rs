@@ -89,6 +89,9 @@ text_enum! {
         /// Its remote policy server could not be reached when trials started, several times in
         /// a row (`docs/remote-policies.md`).
         PolicyUnreachable => "policy_unreachable",
+        /// Its policy is served by its owner's agent (`agent = true`), which has not connected
+        /// and passed the submission's check yet.
+        AwaitingAgent => "awaiting_agent",
     }
 }
 

@@ -205,7 +205,9 @@ pub enum TrialPolicy {
     /// (checked against `sha256`) holds the `policy.toml` that says where and how; the cell
     /// connects for the trial, sends `api_key` (if any) to that host only, and gives each
     /// query `query_timeout_ms`. `allow_private` is the portal's
-    /// `--allow-private-policy-hosts`.
+    /// `--allow-private-policy-hosts`. A policy served by its owner's agent (`agent = true`) is
+    /// reached through `relay` instead: a WebSocket path on this portal (robot token), which the
+    /// portal relays to the agent.
     Remote {
         url: String,
         sha256: String,
@@ -214,6 +216,8 @@ pub enum TrialPolicy {
         query_timeout_ms: u64,
         #[serde(default)]
         allow_private: bool,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        relay: Option<String>,
     },
 }
 

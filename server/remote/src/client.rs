@@ -69,7 +69,10 @@ pub enum Error {
     Closed(String),
 }
 
-type Ws = WebSocketStream<MaybeTlsStream<TcpStream>>;
+/// What a session's socket may run over: TCP (and TLS) to a policy server, or an in-process
+/// pipe to a policy's agent (`portal` relays it).
+pub trait Io: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static {}
+impl<T: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static> Io for T {}
 
 enum Incoming {
     Binary(Vec<u8>),
@@ -78,8 +81,8 @@ enum Incoming {
 }
 
 /// One open session: the metadata, then lock-step queries.
-pub struct Session {
-    sink: Option<futures::stream::SplitSink<Ws, Message>>,
+pub struct Session<S: Io = MaybeTlsStream<TcpStream>> {
+    sink: Option<futures::stream::SplitSink<WebSocketStream<S>, Message>>,
     frames: mpsc::Receiver<Incoming>,
     reader: tokio::task::JoinHandle<()>,
     limits: Limits,
@@ -89,7 +92,8 @@ pub struct Session {
     pub metadata: Value,
     /// SHA-256 of the metadata frame's bytes: which server (and build of it) answered.
     pub metadata_sha256: String,
-    pub peer: SocketAddr,
+    /// Where it is connected (`None` for a pipe).
+    pub peer: Option<SocketAddr>,
 }
 
 /// One reply and what it cost.
@@ -112,29 +116,42 @@ fn handshake_error(e: tungstenite::Error) -> Error {
     }
 }
 
+/// The settings every session's socket gets: replies capped, a small read buffer.
+pub fn socket_config(limits: &Limits) -> WebSocketConfig {
+    WebSocketConfig::default()
+        .max_message_size(Some(limits.max_reply_bytes))
+        .max_frame_size(Some(limits.max_reply_bytes))
+        .read_buffer_size(8 * 1024)
+}
+
 impl Session {
     /// Connects to `target` (already checked, see [`crate::address`]) and reads the metadata.
-    pub async fn connect(target: &crate::address::Target, api_key: Option<&str>, limits: Limits) -> Result<Session, Error> {
+    /// `authorization` is the whole header value (`Api-Key …` for a policy server).
+    pub async fn connect(target: &crate::address::Target, authorization: Option<&str>, limits: Limits) -> Result<Session, Error> {
         let tcp = tokio::time::timeout(limits.connect_timeout, TcpStream::connect(target.addr))
             .await
             .map_err(|_| Error::Unreachable(format!("connecting to {} timed out after {:?}", target.addr, limits.connect_timeout)))?
             .map_err(|e| Error::Unreachable(format!("connecting to {}: {e}", target.addr)))?;
         let _ = tcp.set_nodelay(true);
         let mut request = target.url.as_str().into_client_request().map_err(|e| Error::Unreachable(e.to_string()))?;
-        if let Some(key) = api_key {
-            let value =
-                format!("Api-Key {key}").parse().map_err(|_| Error::Unreachable("the API key is not a valid header value".into()))?;
+        if let Some(value) = authorization {
+            let value = value.parse().map_err(|_| Error::Unreachable("the API key is not a valid header value".into()))?;
             request.headers_mut().insert(tungstenite::http::header::AUTHORIZATION, value);
         }
-        let config = WebSocketConfig::default()
-            .max_message_size(Some(limits.max_reply_bytes))
-            .max_frame_size(Some(limits.max_reply_bytes))
-            .read_buffer_size(8 * 1024);
-        let (ws, _) =
-            tokio::time::timeout(limits.connect_timeout, tokio_tungstenite::client_async_tls_with_config(request, tcp, Some(config), None))
-                .await
-                .map_err(|_| Error::Unreachable(format!("the WebSocket handshake with {} timed out", target.addr)))?
-                .map_err(handshake_error)?;
+        let (ws, _) = tokio::time::timeout(
+            limits.connect_timeout,
+            tokio_tungstenite::client_async_tls_with_config(request, tcp, Some(socket_config(&limits)), None),
+        )
+        .await
+        .map_err(|_| Error::Unreachable(format!("the WebSocket handshake with {} timed out", target.addr)))?
+        .map_err(handshake_error)?;
+        Session::over(ws, Some(target.addr), limits).await
+    }
+}
+
+impl<S: Io> Session<S> {
+    /// A session on an open WebSocket: reads the metadata.
+    pub async fn over(ws: WebSocketStream<S>, peer: Option<SocketAddr>, limits: Limits) -> Result<Session<S>, Error> {
         let (sink, mut stream) = ws.split();
         let (tx, frames) = mpsc::channel(2);
         // Reading is what answers pings (tungstenite queues the pong and flushes it on the
@@ -169,7 +186,7 @@ impl Session {
             dead: None,
             metadata: Value::Nil,
             metadata_sha256: String::new(),
-            peer: target.addr,
+            peer,
         };
         let first = tokio::time::timeout(limits.metadata_timeout, session.frames.recv()).await;
         let bytes = match first {
@@ -254,7 +271,7 @@ impl Session {
     }
 }
 
-impl Drop for Session {
+impl<S: Io> Drop for Session<S> {
     fn drop(&mut self) {
         self.reader.abort();
     }

@@ -12,6 +12,7 @@ use crate::observation;
 /// Where and how a remote policy is reached.
 #[derive(Debug, Clone)]
 pub struct Options {
+    /// The policy server's API key, sent as `Authorization: Api-Key …`.
     pub api_key: Option<String>,
     /// `--allow-private-policy-hosts`.
     pub allow_private: bool,
@@ -23,7 +24,16 @@ pub struct Options {
 /// Opens a session with the policy `manifest` names at `url`.
 pub async fn open(url: &str, options: &Options) -> Result<Session, Error> {
     let target = crate::address::resolve(url, options.allow_private).await.map_err(Error::Unreachable)?;
-    Session::connect(&target, options.api_key.as_deref(), options.limits).await
+    let authorization = options.api_key.as_ref().map(|k| format!("Api-Key {k}"));
+    Session::connect(&target, authorization.as_deref(), options.limits).await
+}
+
+/// Opens a session through this cell's portal, which relays it to the policy's agent
+/// (`agent = true`): `url` is the portal's relay for the trial, `bearer` the robot's token.
+pub async fn open_relayed(url: &str, bearer: &str, limits: Limits) -> Result<Session, Error> {
+    // The cell's own portal: trusted, wherever it is.
+    let target = crate::address::resolve(url, true).await.map_err(Error::Unreachable)?;
+    Session::connect(&target, Some(&format!("Bearer {bearer}")), limits).await
 }
 
 /// A remote policy, driven synchronously from a cell's episode thread.
@@ -42,6 +52,18 @@ impl Remote {
         Ok(Remote { manifest, session, handle, query_timeout: options.query_timeout })
     }
 
+    /// [`Remote::connect`] through the cell's portal to the policy's agent.
+    pub fn relayed(
+        handle: tokio::runtime::Handle,
+        manifest: RemoteManifest,
+        url: &str,
+        bearer: &str,
+        options: &Options,
+    ) -> Result<Remote, Error> {
+        let session = handle.block_on(open_relayed(url, bearer, options.limits))?;
+        Ok(Remote { manifest, session, handle, query_timeout: options.query_timeout })
+    }
+
     pub fn session(&self) -> &Session {
         &self.session
     }
@@ -54,7 +76,12 @@ impl Remote {
 }
 
 /// One query through `session`, its reply checked against the contract.
-async fn query(manifest: &RemoteManifest, session: &mut Session, obs: &Observation<'_>, deadline: Duration) -> Result<Query, Failure> {
+async fn query<S: crate::client::Io>(
+    manifest: &RemoteManifest,
+    session: &mut Session<S>,
+    obs: &Observation<'_>,
+    deadline: Duration,
+) -> Result<Query, Failure> {
     let body = observation::encode(manifest, obs).map_err(Failure::Host)?;
     let reply = session.infer(body, deadline).await.map_err(|e| Failure::Policy(e.to_string()))?;
     let decoded =
@@ -92,7 +119,17 @@ const STUB_JOINTS: [f32; 7] = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
 /// reply, and compare the median round trip with `max_latency_ms`. The error says exactly what
 /// went wrong.
 pub async fn check(manifest: &RemoteManifest, url: &str, options: &Options, max_latency_ms: f64) -> Result<Checked, String> {
-    let mut session = open(url, options).await.map_err(|e| e.to_string())?;
+    let session = open(url, options).await.map_err(|e| e.to_string())?;
+    check_session(manifest, session, options.query_timeout, max_latency_ms).await
+}
+
+/// [`check`] on a session already open (a policy's agent, relayed by the portal).
+pub async fn check_session<S: crate::client::Io>(
+    manifest: &RemoteManifest,
+    mut session: Session<S>,
+    query_timeout: Duration,
+    max_latency_ms: f64,
+) -> Result<Checked, String> {
     let n = (STUB_WIDTH * STUB_HEIGHT * 3) as usize;
     let grey = vec![128u8; n];
     let pattern: Vec<u8> = (0..n).map(|i| ((i as u32).wrapping_mul(2654435761) >> 13) as u8).collect();
@@ -102,7 +139,7 @@ pub async fn check(manifest: &RemoteManifest, url: &str, options: &Options, max_
         let frames: Vec<Frame<'_>> =
             manifest.observation.images.keys().map(|camera| Frame { camera, rgb, width: STUB_WIDTH, height: STUB_HEIGHT }).collect();
         let obs = Observation { frames: &frames, joints: STUB_JOINTS, gripper: 1.0 };
-        let q = query(manifest, &mut session, &obs, options.query_timeout).await.map_err(|f| match f {
+        let q = query(manifest, &mut session, &obs, query_timeout).await.map_err(|f| match f {
             Failure::Policy(why) | Failure::Host(why) => format!("stub observation {}: {why}", round + 1),
         })?;
         times.push(q.latency_ms);

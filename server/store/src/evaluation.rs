@@ -130,10 +130,18 @@ pub trait EvaluationStore: Send + Sync {
     /// and videos stay for its owner and admins. Refuses ([`StoreError::WrongState`]) one
     /// that is private, unfinished or already withdrawn.
     async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
+    /// Records a submission's latency at its check (an agent's policy is checked after upload).
+    async fn set_inference_ms(&self, id: i64, ms: f64) -> StoreResult<()>;
+    /// Ends a pause for `reason` only (e.g. its agent connected and passed the check);
+    /// `false` when it was not paused for it.
+    async fn clear_pause(&self, id: i64, reason: portal_protocol::PauseReason) -> StoreResult<bool>;
+    /// Says why a submission stays paused for `reason`, e.g. what its agent's check found.
+    async fn note_pause(&self, id: i64, reason: portal_protocol::PauseReason, detail: &str) -> StoreResult<()>;
     /// A remote policy's sealed API key, while its submission is queued or running.
     async fn submission_secret(&self, id: i64) -> StoreResult<Option<SealedSecret>>;
-    /// Lets a paused submission's trials be leased again (audited), its failed starts
-    /// forgotten. Refuses ([`StoreError::WrongState`]) one that is not paused.
+    /// Lets a submission paused `policy_unreachable` be leased again (audited), its failed starts
+    /// forgotten. Refuses ([`StoreError::WrongState`]) any other (one waiting for its agent is
+    /// resumed by the agent's check, never by hand).
     async fn resume_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
     /// Admin: puts one finished, failed or faulted trial back in the queue (audited).
     async fn requeue_trial(&self, id: i64, actor: AuditActor) -> StoreResult<Trial>;
@@ -224,9 +232,9 @@ impl EvaluationStore for SqlStore {
         let sub: Submission = sql(concat!(
             "INSERT INTO submissions (user_id, task, name, method, representation, description, paper_url, code_url, \
              anonymous, baseline, state, package_key, package_sha256, package_bytes, manifest, inference_ms, created_at, cell_class, visibility, \
-             rerun_of, priority, max_sessions) \
+             rerun_of, priority, max_sessions, paused) \
              VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, 'queued', $11, $12, $13, $14, $15, $16, $17, $18, $19, \
-             CASE WHEN $19 IS NULL THEN 0 ELSE 1 END, $20) RETURNING ",
+             CASE WHEN $19 IS NULL THEN 0 ELSE 1 END, $20, $21) RETURNING ",
             crate::columns::submission_columns!()
         ))
         .bind(new.user_id)
@@ -249,6 +257,7 @@ impl EvaluationStore for SqlStore {
         .bind(new.visibility.as_str())
         .bind(new.rerun_of)
         .bind(new.max_sessions)
+        .bind(new.paused.map(|p| p.as_str()))
         .fetch_one(&mut tx)
         .await?;
         if let Some(secret) = &new.secret {
@@ -845,6 +854,30 @@ impl EvaluationStore for SqlStore {
         Ok(sub)
     }
 
+    async fn set_inference_ms(&self, id: i64, ms: f64) -> StoreResult<()> {
+        sql("UPDATE submissions SET inference_ms = $1 WHERE id = $2").bind(ms).bind(id).execute(&self.db).await?;
+        Ok(())
+    }
+
+    async fn clear_pause(&self, id: i64, reason: portal_protocol::PauseReason) -> StoreResult<bool> {
+        let n = sql("UPDATE submissions SET paused = NULL, paused_detail = '', failed_starts = 0 WHERE id = $1 AND paused = $2")
+            .bind(id)
+            .bind(reason.as_str())
+            .execute(&self.db)
+            .await?;
+        Ok(n == 1)
+    }
+
+    async fn note_pause(&self, id: i64, reason: portal_protocol::PauseReason, detail: &str) -> StoreResult<()> {
+        sql("UPDATE submissions SET paused_detail = $1 WHERE id = $2 AND paused = $3")
+            .bind(detail)
+            .bind(id)
+            .bind(reason.as_str())
+            .execute(&self.db)
+            .await?;
+        Ok(())
+    }
+
     async fn submission_secret(&self, id: i64) -> StoreResult<Option<SealedSecret>> {
         Ok(sql("SELECT nonce, sealed FROM submission_secrets WHERE submission_id = $1").bind(id).fetch_optional(&self.db).await?)
     }
@@ -852,7 +885,7 @@ impl EvaluationStore for SqlStore {
     async fn resume_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission> {
         let mut tx = self.db.begin_write().await?;
         let resumed: Option<Submission> = sql(concat!(
-            "UPDATE submissions SET paused = NULL, paused_detail = '', failed_starts = 0 WHERE id = $1 AND paused IS NOT NULL RETURNING ",
+            "UPDATE submissions SET paused = NULL, paused_detail = '', failed_starts = 0 WHERE id = $1 AND paused = 'policy_unreachable' RETURNING ",
             crate::columns::submission_columns!()
         ))
         .bind(id)
@@ -861,7 +894,7 @@ impl EvaluationStore for SqlStore {
         let Some(sub) = resumed else {
             let state: Option<String> = sql("SELECT state FROM submissions WHERE id = $1").bind(id).scalar_optional(&mut tx).await?;
             let state = state.ok_or(StoreError::NotFound("submission"))?;
-            return Err(StoreError::WrongState { what: "submission", state, allowed: "paused", action: "resumed" });
+            return Err(StoreError::WrongState { what: "submission", state, allowed: "paused because its policy was unreachable", action: "resumed" });
         };
         audit_insert(&mut tx, actor, "submission.resume", &format!("submission #{id}"), &sub.name, now).await?;
         tx.commit().await?;

@@ -345,6 +345,8 @@ pub struct NewSubmission {
     /// A remote policy's API key, sealed by the portal; stored with the submission in one
     /// transaction and deleted when it ends.
     pub secret: Option<SealedSecret>,
+    /// Queued but paused from the start (a policy whose agent has not connected yet).
+    pub paused: Option<PauseReason>,
 }
 
 /// A secret as the store keeps it: sealed by the portal (`secrets.rs`), never in the clear.

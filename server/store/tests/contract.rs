@@ -120,6 +120,7 @@ fn new_submission(user_id: i64, cell_class: CellClass) -> NewSubmission {
         rerun_of: None,
         max_sessions: None,
         secret: None,
+        paused: None,
     }
 }
 

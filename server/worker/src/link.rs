@@ -329,6 +329,7 @@ fn remote_policy(
     api_key: Option<String>,
     query_timeout_ms: u64,
     allow_private: bool,
+    relay: Option<(String, String)>,
 ) -> Result<portal_remote::Remote, episode::EpisodeError> {
     use episode::EpisodeError;
     let host = |e: String| EpisodeError::Robot(crate::robot::RobotError::Fault(e));
@@ -337,14 +338,21 @@ fn remote_policy(
         portal_policy::Contents::Remote(m) => m,
         portal_policy::Contents::Onnx(_) => return Err(host("the portal sent an ONNX package as a remote policy".into())),
     };
-    let url = manifest.remote.url.clone().ok_or_else(|| host("the remote policy has no url".into()))?;
     let options = portal_remote::remote::Options {
         api_key,
         allow_private,
         limits: portal_remote::Limits::default(),
         query_timeout: std::time::Duration::from_millis(query_timeout_ms.max(1)),
     };
-    portal_remote::Remote::connect(handle, manifest, &url, &options).map_err(|e| match e {
+    let connected = match relay {
+        // The owner's agent, through this cell's portal.
+        Some((url, token)) => portal_remote::Remote::relayed(handle, manifest, &url, &token, &options),
+        None => {
+            let url = manifest.remote.url.clone().ok_or_else(|| host("the remote policy has no url".into()))?;
+            portal_remote::Remote::connect(handle, manifest, &url, &options)
+        }
+    };
+    connected.map_err(|e| match e {
         portal_remote::Error::Unreachable(why) => EpisodeError::Unreachable(why),
         // It answered, but not as a policy: the policy's failure, before any step.
         other => EpisodeError::PolicyLoad(other.to_string()),
@@ -416,7 +424,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                 ],
             };
             let (halt, policies) = (stop.clone(), shared.policies.clone());
-            let (handle, mut provenance) = (tokio::runtime::Handle::current(), provenance);
+            let (handle, mut provenance, uploader) = (tokio::runtime::Handle::current(), provenance, shared.uploader.clone());
             let ran = tokio::task::spawn_blocking(move || {
                 let mut driver = match policy {
                     TrialPolicy::Builtin { controller } => episode::Driver::builtin(controller, conditions.seed),
@@ -431,8 +439,9 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                     },
                     // Nothing untrusted runs here, but every byte from the network is hostile
                     // (`portal_remote`).
-                    TrialPolicy::Remote { api_key, query_timeout_ms, allow_private, .. } => {
-                        let remote = remote_policy(handle, &pkg, api_key, query_timeout_ms, allow_private)?;
+                    TrialPolicy::Remote { api_key, query_timeout_ms, allow_private, relay, .. } => {
+                        let relay = relay.map(|path| uploader.socket_url(&path));
+                        let remote = remote_policy(handle, &pkg, api_key, query_timeout_ms, allow_private, relay)?;
                         provenance
                             .extra
                             .push((portal_recording::metadata::REMOTE_METADATA_SHA256.into(), remote.session().metadata_sha256.clone()));

@@ -57,6 +57,14 @@ impl Uploader {
         *self.base.write().unwrap_or_else(|p| p.into_inner()) = server.trim_end_matches('/').to_owned();
     }
 
+    /// A WebSocket URL for `path` on the portal this worker is connected to, and the robot
+    /// token to open it with (a relayed remote policy's session).
+    pub fn socket_url(&self, path: &str) -> (String, String) {
+        let base = self.base();
+        let ws = base.strip_prefix("https://").map(|b| format!("wss://{b}")).or_else(|| base.strip_prefix("http://").map(|b| format!("ws://{b}")));
+        (format!("{}{path}", ws.unwrap_or(base)), self.token.clone())
+    }
+
     fn base(&self) -> String {
         self.base.read().unwrap_or_else(|p| p.into_inner()).clone()
     }

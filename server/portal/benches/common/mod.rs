@@ -68,6 +68,7 @@ pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::Ne
         rerun_of: None,
         max_sessions: None,
         secret: None,
+        paused: None,
     }
 }
 

@@ -135,6 +135,7 @@ pub async fn ensure_on(store: &dyn Store, signals: &Signals, task: Task, cell_cl
             rerun_of: None,
             max_sessions: None,
             secret: None,
+            paused: None,
         };
         match store.create_submission(new, None, portal_store::now_millis()).await {
             Ok(sub) => {

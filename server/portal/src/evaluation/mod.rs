@@ -1,6 +1,7 @@
 //! Evaluation: the trial grid, policy submissions and the scheduler that runs their trials on
 //! robot cells (`docs/scheduling.md`).
 
+pub mod agents;
 pub mod baselines;
 pub mod boards;
 pub mod canaries;

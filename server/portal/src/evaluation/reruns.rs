@@ -57,6 +57,7 @@ pub async fn request(store: &dyn Store, admin: &User, id: i64) -> AppResult<Subm
         rerun_of: Some(sub.id),
         max_sessions: sub.max_sessions,
         secret: None,
+        paused: None,
     };
     Ok(store.create_submission(new, None, portal_store::now_millis()).await?)
 }

@@ -158,6 +158,7 @@ fn run_trial(
                 api_key,
                 query_timeout_ms: remote.query_timeout_ms(&m),
                 allow_private: remote.allow_private,
+                relay: m.remote.agent.then(|| format!("/api/v1/worker/trials/{}/policy", trial.id)),
             },
             (None, None) => TrialPolicy::Package { url, sha256 },
         },

@@ -208,7 +208,8 @@ pub struct Checked {
     manifest: serde_json::Value,
     /// A remote policy's `max_sessions`.
     max_sessions: Option<i64>,
-    latency_ms: f64,
+    /// `None` for an agent's policy, measured when the agent connects.
+    latency_ms: Option<f64>,
     sha256: String,
     bytes: u64,
 }
@@ -220,7 +221,7 @@ impl Checked {
             valid: true,
             task: self.task.to_string(),
             cell_class: self.cell_class.to_string(),
-            inference_ms: self.latency_ms,
+            inference_ms: self.latency_ms.unwrap_or(0.0),
             package_sha256: self.sha256.clone(),
             package_bytes: self.bytes,
             manifest: self.manifest.clone(),
@@ -274,15 +275,25 @@ impl Submissions {
                         m.task
                     )));
                 }
-                let checked = self.remote.check(&m, api_key(&fields.api_key)?).await?;
-                (serde_json::to_value(&m).expect("manifests serialise"), checked.latency_ms_median, Some(i64::from(m.remote.max_sessions)))
+                let value = serde_json::to_value(&m).expect("manifests serialise");
+                let sessions = Some(i64::from(m.remote.max_sessions));
+                if m.remote.agent {
+                    // Checked over the network when its agent first connects; it waits till then.
+                    if !fields.api_key.trim().is_empty() {
+                        return Err(AppError::Invalid("api_key is for a policy server at a url; an agent needs none".into()));
+                    }
+                    (value, None, sessions)
+                } else {
+                    let checked = self.remote.check(&m, api_key(&fields.api_key)?).await?;
+                    (value, Some(checked.latency_ms_median), sessions)
+                }
             }
             None => {
                 if !fields.api_key.trim().is_empty() {
                     return Err(AppError::Invalid("api_key is for remote policies; an ONNX package needs none".into()));
                 }
                 let (m, latency_ms) = self.sandbox.check(temp.path(), task).await?;
-                (serde_json::to_value(&m).expect("manifests serialise"), latency_ms, None)
+                (serde_json::to_value(&m).expect("manifests serialise"), Some(latency_ms), None)
             }
         };
         Ok(Checked { temp, _slot: slot, task, cell_class, visibility, fields, manifest, max_sessions, latency_ms, sha256, bytes })
@@ -314,10 +325,11 @@ impl Submissions {
             package_sha256: sha256,
             package_bytes: bytes as i64,
             manifest: manifest.to_string(),
-            inference_ms: Some(latency_ms),
+            inference_ms: latency_ms,
             rerun_of: None,
             max_sessions,
             secret,
+            paused: latency_ms.is_none().then_some(portal_protocol::PauseReason::AwaitingAgent),
         };
         match self.store.create_submission(new, quota, portal_store::now_millis()).await {
             Ok(s) => Ok(s),

@@ -28,7 +28,7 @@ use crate::views;
         me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
         super::robots::worker_socket, super::robots::api_estop, super::robots::api_set_mode,
         super::canaries::list, super::canaries::start, super::canaries::reverify,
-        super::submissions::create, super::submissions::validate, super::submissions::list, super::submissions::show, super::submissions::cancel, super::submissions::resume, super::submissions::withdraw, super::submissions::rerun, super::submissions::reevaluate,
+        super::submissions::create, super::submissions::validate, super::submissions::list, super::submissions::show, super::submissions::cancel, super::submissions::resume, super::agents::control, super::agents::session, super::agents::relay, super::submissions::withdraw, super::submissions::rerun, super::submissions::reevaluate,
         super::submissions::package, super::submissions::example, super::submissions::worker_package,
         super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording, super::episodes::video, super::episodes::delete,
         super::datasets::api_list, super::datasets::api_show, super::datasets::api_create, super::datasets::file,

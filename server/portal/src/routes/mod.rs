@@ -5,6 +5,7 @@
 pub mod access;
 mod account;
 mod admin;
+mod agents;
 mod api;
 mod auth;
 mod canaries;
@@ -151,6 +152,7 @@ pub fn table() -> RouteTable {
         .add(M::PATCH, "/api/v1/admin/users/{id}", admin, patch(api::admin_update_user))
         .add(M::GET, "/api/v1/robots", Public, get(api::robots))
         .add(M::GET, "/api/v1/worker", Robot, get(robots::worker_socket))
+        .add(M::GET, "/api/v1/worker/trials/{id}/policy", Robot, get(agents::relay))
         .add(M::GET, "/api/v1/robots/{id}/teleop", operator, get(teleop::socket))
         .add(M::POST, "/api/v1/robots/{id}/estop", admin, post(robots::api_estop))
         .add(M::POST, "/api/v1/robots/{id}/mode", admin, post(robots::api_set_mode))
@@ -170,6 +172,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/api/v1/boards", Public, get(results::boards))
         .add(M::POST, "/api/v1/submissions/{id}/cancel", signed_in, post(submissions::cancel))
         .add(M::POST, "/api/v1/submissions/{id}/resume", signed_in, post(submissions::resume))
+        .add(M::GET, "/api/v1/submissions/{id}/agent", signed_in, get(agents::control))
+        .add(M::GET, "/api/v1/submissions/{id}/agent/sessions/{session}", signed_in, get(agents::session))
         .add(M::POST, "/api/v1/submissions/{id}/withdraw", signed_in, post(submissions::withdraw))
         .add(M::POST, "/api/v1/submissions/{id}/rerun", admin, post(submissions::rerun))
         .add(M::POST, "/api/v1/submissions/{id}/reevaluate", admin, post(submissions::reevaluate))
