@@ -233,3 +233,107 @@ async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_it
     }
     t.stop().await;
 }
+
+/// `portal-client serve-policy` from the kit's Python (`PORTAL_TEST_KIT_PYTHON`); killed when
+/// dropped.
+struct Agent {
+    child: tokio::process::Child,
+}
+
+impl Agent {
+    async fn start(t: &TestServer, token: &str, submission: i64, how: &[&str]) -> Option<Agent> {
+        let kit = std::env::var("PORTAL_TEST_KIT_PYTHON").ok().filter(|p| !p.is_empty());
+        let install = "pip install -e 'clients/python[test]'";
+        let python = python_in(kit, "portal_client.agent", "PORTAL_TEST_KIT", install)?;
+        let child = tokio::process::Command::new(python)
+            .args(["-m", "portal_client.cli", "--url", &t.url(""), "--token", token, "serve-policy", &submission.to_string()])
+            .args(how)
+            .stdout(Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .expect("the agent starts");
+        Some(Agent { child })
+    }
+
+    async fn kill(mut self) {
+        let _ = self.child.kill().await;
+    }
+}
+
+async fn counted(t: &TestServer, token: &str, id: i64) -> usize {
+    status(t, token, id).await.trials.iter().filter(|t| matches!(t.state.as_str(), "finished" | "failed")).count()
+}
+
+async fn until(what: &str, within: Duration, mut done: impl AsyncFnMut() -> bool) {
+    let deadline = Instant::now() + within;
+    while !done().await {
+        assert!(Instant::now() < deadline, "{what}: not within {within:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+#[tokio::test]
+async fn an_agent_dials_out_passes_the_check_serves_trials_and_comes_back_after_it_is_killed() {
+    let Some(local) = PolicyServer::start("ok", &[]).await else { return };
+    // A portal with its defaults: no private policy hosts. The agent reaches the portal, not
+    // the other way round.
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+        c.trial_lease_ms = 10_000;
+    })
+    .await;
+    let user = t.create_user("agent@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    let mut manifest = twin("ws://unused");
+    manifest.remote.url = None;
+    manifest.remote.agent = true;
+    let res = post(&t, &token, "/api/v1/submissions", form("served by an agent", portal_policy::package::write_remote(&manifest))).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    let sub: SubmissionCreated = res.json().await.unwrap();
+    let s = status(&t, &token, sub.id).await;
+    assert_eq!((s.paused, s.state.as_str()), (Some(portal_protocol::PauseReason::AwaitingAgent), "queued"));
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(counted(&t, &token, sub.id).await, 0, "nothing runs before the agent's check");
+    // Another user's token is refused, and so is a submission that is not an agent's.
+    let other = t.create_user("other@example.org", Role::Researcher).await;
+    let other_token = t.token_for(&other).await;
+    let refused = t.api(&other_token).get(t.url(&format!("/api/v1/submissions/{}/agent", sub.id))).send().await.unwrap();
+    assert_eq!(refused.status(), StatusCode::NOT_FOUND);
+
+    // Forwarding to a local openpi server: the check passes through the agent, trials start.
+    let agent = Agent::start(&t, &token, sub.id, &["--forward", &local.url()]).await.expect("the kit's Python");
+    until("the agent's check", Duration::from_secs(60), async || status(&t, &token, sub.id).await.paused.is_none()).await;
+    let s = status(&t, &token, sub.id).await;
+    assert!(s.inference_ms.is_some_and(|ms| ms > 0.0), "the check's round trip: {:?}", s.inference_ms);
+    until("two trials", Duration::from_secs(120), async || counted(&t, &token, sub.id).await >= 2).await;
+    // Killed mid-episode or between trials: a trial it was serving fails as the policy's (its
+    // connection closed), the next starts find no agent (not scored).
+    agent.kill().await;
+    let before = counted(&t, &token, sub.id).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    // Back, serving a Python object this time: trials go on.
+    let policy = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/openpi/hold_policy.py:HoldPolicy");
+    let _agent = Agent::start(&t, &token, sub.id, &["--policy", policy]).await.expect("the kit's Python");
+    let s = status(&t, &token, sub.id).await;
+    if s.paused == Some(portal_protocol::PauseReason::PolicyUnreachable) {
+        let resumed = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/resume", sub.id))).send().await.unwrap();
+        assert_eq!(resumed.status(), StatusCode::OK);
+    }
+    until("two more trials", Duration::from_secs(180), async || counted(&t, &token, sub.id).await >= before + 2).await;
+    let s = status(&t, &token, sub.id).await;
+    let finished: Vec<_> = s.trials.iter().filter(|t| t.state == "finished").collect();
+    assert!(finished.len() >= 3, "{:?}", s.trials.iter().map(|t| (&t.state, &t.cause_detail)).collect::<Vec<_>>());
+    for trial in s.trials.iter().filter(|t| t.state == "failed") {
+        assert_eq!(trial.cause, Some(portal_protocol::worker::TrialCause::PolicyError), "{trial:?}");
+    }
+    let trials = t.store().trials(sub.id).await.unwrap();
+    let recorded = trials.iter().rev().find(|t| t.state == portal_protocol::TrialState::Finished).expect("a finished trial");
+    let episode = t.store().episode(recorded.episode_id.as_deref().unwrap()).await.unwrap().unwrap();
+    let meta = portal::episodes::metadata(&episode);
+    assert_eq!(meta.text(portal_recording::metadata::REMOTE_METADATA_SHA256).map(str::len), Some(64));
+    // Enough: the rest of the grid would only repeat this.
+    let cancelled = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/cancel", sub.id))).send().await.unwrap();
+    assert_eq!(cancelled.status(), StatusCode::OK);
+    t.stop().await;
+}

@@ -8,9 +8,8 @@ each observation with one reply, adding ``server_timing``; a policy exception go
 text frame with the traceback and the connection closes with 1011. ``GET /healthz`` answers
 ``OK``. It prints ``port <n>`` once it listens.
 
-The policy is the numpy twin of ``tests/fixtures/policies/valid.onnx``: it holds the joints it
-is given, nudging the last one by 0.01 × the image's mean brightness, for a chunk of 8. The
-``--mode`` makes it misbehave in one way, for the tests of hostile servers.
+The policy is ``hold_policy.HoldPolicy``, the numpy twin of ``tests/fixtures/policies/valid.onnx``.
+The ``--mode`` makes it misbehave in one way, for the tests of hostile servers.
 
 Run: python policy_server.py [--port 0] [--mode ok]   (needs: pip install openpi-client websockets)
 """
@@ -28,20 +27,9 @@ import websockets.asyncio.server as ws_server
 import websockets.frames
 from openpi_client import msgpack_numpy
 
+from hold_policy import HoldPolicy
+
 MODES = ["ok", "no-metadata", "text-error", "wrong-shape", "nan", "huge-claim", "too-large", "late", "redirect", "error-at-3"]
-
-
-class HoldPolicy:
-    """valid.onnx in numpy: image [64, 64, 3] uint8 + joints [7] -> actions [8, 8]."""
-
-    def infer(self, obs: dict) -> dict:
-        joints = np.asarray(obs["observation/joint_position"], dtype=np.float32)
-        image = np.asarray(obs["observation/image"], dtype=np.float32) / np.float32(255.0)
-        mean = image.mean(dtype=np.float32)
-        step = np.zeros(8, dtype=np.float32)
-        step[:7] = joints
-        step[6] = joints[6] + np.float32(0.01) * mean
-        return {"actions": np.tile(step, (8, 1))}
 
 
 def main() -> None:

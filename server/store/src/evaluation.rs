@@ -894,7 +894,12 @@ impl EvaluationStore for SqlStore {
         let Some(sub) = resumed else {
             let state: Option<String> = sql("SELECT state FROM submissions WHERE id = $1").bind(id).scalar_optional(&mut tx).await?;
             let state = state.ok_or(StoreError::NotFound("submission"))?;
-            return Err(StoreError::WrongState { what: "submission", state, allowed: "paused because its policy was unreachable", action: "resumed" });
+            return Err(StoreError::WrongState {
+                what: "submission",
+                state,
+                allowed: "paused because its policy was unreachable",
+                action: "resumed",
+            });
         };
         audit_insert(&mut tx, actor, "submission.resume", &format!("submission #{id}"), &sub.name, now).await?;
         tx.commit().await?;

@@ -61,7 +61,10 @@ impl Uploader {
     /// token to open it with (a relayed remote policy's session).
     pub fn socket_url(&self, path: &str) -> (String, String) {
         let base = self.base();
-        let ws = base.strip_prefix("https://").map(|b| format!("wss://{b}")).or_else(|| base.strip_prefix("http://").map(|b| format!("ws://{b}")));
+        let ws = base
+            .strip_prefix("https://")
+            .map(|b| format!("wss://{b}"))
+            .or_else(|| base.strip_prefix("http://").map(|b| format!("ws://{b}")));
         (format!("{}{path}", ws.unwrap_or(base)), self.token.clone())
     }
 

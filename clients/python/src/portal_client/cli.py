@@ -108,6 +108,24 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def cmd_serve_policy(args) -> int:
+    import asyncio
+
+    from . import agent
+
+    client = _client(args)
+    if not client.token:
+        raise ValueError("serve-policy needs your API token: portal-client login, or --token")
+    policy = agent.load_policy(args.policy) if args.policy else None
+    try:
+        asyncio.run(agent.serve(client.url, client.token, args.id, policy=policy, forward=args.forward,
+                                log=lambda m: print(m, flush=True)))
+    except SystemExit as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_submit(args) -> int:
     client = _client(args)
     created = client.submit(args.package, args.task, args.name, method=args.method,
@@ -282,6 +300,20 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("watch", help="follow a submission's trials to its score and rank")
     s.add_argument("id", type=int)
     s.set_defaults(func=cmd_watch)
+
+    s = sub.add_parser(
+        "serve-policy",
+        help="serve a policy to the portal from here, dialing out (agent = true in policy.toml)",
+        description="Serve submission ID's policy (policy.toml: [remote] agent = true) from this machine. "
+                    "The agent dials out to the portal, so nothing here needs to be reachable; the portal "
+                    "relays each trial's observations to it and its actions back. Give a Python object "
+                    "with infer(obs) -> dict (--policy) or a local openpi-compatible server (--forward).",
+    )
+    s.add_argument("id", type=int, help="the submission to serve")
+    how = s.add_mutually_exclusive_group(required=True)
+    how.add_argument("--policy", metavar="FILE.py:NAME|MODULE:NAME", help="an object (or class) with infer(obs) -> dict")
+    how.add_argument("--forward", metavar="WS_URL", help="a local openpi-compatible server, e.g. ws://127.0.0.1:8000")
+    s.set_defaults(func=cmd_serve_policy)
 
     s = sub.add_parser("leaderboard", help="a task's leaderboard")
     s.add_argument("task")

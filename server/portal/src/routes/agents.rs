@@ -9,10 +9,10 @@ use axum::response::Response;
 use portal_protocol::TrialState;
 
 use crate::app::AppState;
+use crate::context::RequestContext;
 use crate::error::{AppError, AppResult};
 use crate::evaluation::agents::{self, SUBPROTOCOL};
 use crate::extract::PathParams;
-use crate::context::RequestContext;
 use crate::routes::access::CurrentUser;
 
 type Upgrade = Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>;
@@ -27,12 +27,22 @@ fn offers(headers: &HeaderMap, protocol: &str) -> bool {
 }
 
 /// The agent's own submission, if it is one served by an agent and still running.
-async fn agent_submission(app: &AppState, user: &portal_store::User, id: i64) -> AppResult<(portal_store::Submission, portal_policy::RemoteManifest)> {
+async fn agent_submission(
+    app: &AppState,
+    user: &portal_store::User,
+    id: i64,
+) -> AppResult<(portal_store::Submission, portal_policy::RemoteManifest)> {
     let sub = crate::visibility::own_submission(app.store.as_ref(), user, id).await?;
     let manifest = agents::agent_manifest(&sub)
         .ok_or_else(|| AppError::Invalid(format!("submission #{id} is not served by an agent (its policy.toml has no agent = true)")))?;
     if !sub.is_active() {
-        return Err(portal_store::StoreError::WrongState { what: "submission", state: sub.state.to_string(), allowed: "queued or running", action: "served" }.into());
+        return Err(portal_store::StoreError::WrongState {
+            what: "submission",
+            state: sub.state.to_string(),
+            allowed: "queued or running",
+            action: "served",
+        }
+        .into());
     }
     Ok((sub, manifest))
 }
@@ -88,7 +98,12 @@ pub async fn session(
 #[utoipa::path(get, path = "/api/v1/worker/trials/{id}/policy", tag = "robots",
     responses((status = 101, description = "the session, in openpi's wire format"), (status = 404, body = portal_protocol::api::ErrorBody),
               (status = 503, body = portal_protocol::api::ErrorBody, description = "the policy's agent is not connected")))]
-pub async fn relay(State(app): State<AppState>, ctx: RequestContext, PathParams(id): PathParams<i64>, upgrade: Upgrade) -> AppResult<Response> {
+pub async fn relay(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(id): PathParams<i64>,
+    upgrade: Upgrade,
+) -> AppResult<Response> {
     let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
     let trial = app.store.trial(id).await?.filter(|t| t.robot_id == Some(robot.id) && t.state == TrialState::Running);
     let trial = trial.ok_or_else(|| AppError::not_found("running trial of this robot"))?;
