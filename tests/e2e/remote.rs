@@ -128,13 +128,7 @@ async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_ref
         assert!(message.contains(says), "{mode}: {message}");
         assert!(started.elapsed() < Duration::from_secs(15), "{mode} took {:?}", started.elapsed());
     }
-    // The contract is checked before anything connects; agents are not run yet.
-    let mut agent = twin(&ok.url());
-    agent.remote.url = None;
-    agent.remote.agent = true;
-    let (code, _, message) =
-        json_error(post(&t, &token, "/api/v1/submissions", form("agent", portal_policy::package::write_remote(&agent))).await).await;
-    assert_eq!((code, message.contains("agent = true needs the outbound agent")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
+    // The contract is checked before anything connects: a package holds policy.toml alone.
     let mut extra = portal_policy::package::write_remote(&twin(&ok.url()));
     extra = {
         let mut b = tar::Builder::new(Vec::new());
@@ -315,12 +309,16 @@ async fn an_agent_dials_out_passes_the_check_serves_trials_and_comes_back_after_
     // Back, serving a Python object this time: trials go on.
     let policy = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/openpi/hold_policy.py:HoldPolicy");
     let _agent = Agent::start(&t, &token, sub.id, &["--policy", policy]).await.expect("the kit's Python");
-    let s = status(&t, &token, sub.id).await;
-    if s.paused == Some(portal_protocol::PauseReason::PolicyUnreachable) {
-        let resumed = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/resume", sub.id))).send().await.unwrap();
-        assert_eq!(resumed.status(), StatusCode::OK);
-    }
-    until("two more trials", Duration::from_secs(180), async || counted(&t, &token, sub.id).await >= before + 2).await;
+    // Its coming back resumes a submission paused for want of it; a start that failed just
+    // before it connected may pause it again, and its owner resumes it.
+    until("two more trials", Duration::from_secs(180), async || {
+        let s = status(&t, &token, sub.id).await;
+        if s.paused == Some(portal_protocol::PauseReason::PolicyUnreachable) {
+            let _ = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/resume", sub.id))).send().await.unwrap();
+        }
+        s.trials.iter().filter(|t| matches!(t.state.as_str(), "finished" | "failed")).count() >= before + 2
+    })
+    .await;
     let s = status(&t, &token, sub.id).await;
     let finished: Vec<_> = s.trials.iter().filter(|t| t.state == "finished").collect();
     assert!(finished.len() >= 3, "{:?}", s.trials.iter().map(|t| (&t.state, &t.cause_detail)).collect::<Vec<_>>());

@@ -129,6 +129,12 @@ pub async fn serve_control(
 ) {
     let (id, mut outbox) = hub.register(sub.id);
     tracing::info!(submission = sub.id, "a policy's agent connected");
+    // Paused because no agent answered: its agent coming back is what resuming waited for.
+    if sub.paused() == Some(PauseReason::PolicyUnreachable)
+        && store.clear_pause(sub.id, PauseReason::PolicyUnreachable).await.unwrap_or(false)
+    {
+        signals.wake_scheduler();
+    }
     if sub.paused() == Some(PauseReason::AwaitingAgent) {
         let (hub, store) = (hub.clone(), store.clone());
         tokio::spawn(async move {
