@@ -166,41 +166,30 @@ async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_ref
     t.stop().await;
 }
 
-#[tokio::test]
-async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_its_own() {
+/// The remote twin of the ONNX example, served behind an API key, scores exactly as the
+/// example did (`onnx`, finished on `t`'s simulated cells): the simulator is deterministic.
+/// Called by `submissions::the_example_package_is_evaluated_on_all_36_trials`, so the 36 ONNX
+/// trials run once; `t` must allow private policy hosts.
+pub async fn the_remote_twin_scores_exactly_as(t: &TestServer, token: &str, onnx: &SubmissionStatus) {
     // Behind a key, as a proxy in front of openpi would check it: the trials must bring it.
     let Some(ok) = PolicyServer::start("ok", &["--api-key", "sk-twin-secret"]).await else { return };
-    let t = TestServer::start_with(|c| {
-        c.sim_cells = 2;
-        c.worker_heartbeat_ms = 1000;
-        c.trial_lease_ms = 10_000;
-        c.allow_private_policy_hosts = true;
-    })
-    .await;
-    let user = t.create_user("twins@example.org", Role::Researcher).await;
-    let token = t.token_for(&user).await;
-    let onnx = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap().bytes().await.unwrap().to_vec();
-    let res = post(&t, &token, "/api/v1/submissions", form("onnx twin", onnx)).await;
-    assert_eq!(res.status(), StatusCode::CREATED);
-    let onnx: SubmissionCreated = res.json().await.unwrap();
     let served = || form("served twin", portal_policy::package::write_remote(&twin(&ok.url())));
-    let (code, _, message) = json_error(post(&t, &token, "/api/v1/submissions", served()).await).await;
+    let (code, _, message) = json_error(post(t, token, "/api/v1/submissions", served()).await).await;
     assert_eq!((code, message.contains("HTTP 401")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
-    let res = post(&t, &token, "/api/v1/submissions", served().text("api_key", "sk-twin-secret")).await;
+    let res = post(t, token, "/api/v1/submissions", served().text("api_key", "sk-twin-secret")).await;
     assert_eq!(res.status(), StatusCode::CREATED);
     let remote: SubmissionCreated = res.json().await.unwrap();
     // Sealed at rest, never shown again.
     let sealed = t.store().submission_secret(remote.id).await.unwrap().expect("kept while it runs");
     assert!(!sealed.sealed.contains(&hex::encode("sk-twin-secret")) && !sealed.sealed.contains("sk-twin-secret"));
-    let shown = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}", remote.id))).send().await.unwrap().text().await.unwrap();
+    let shown = t.api(token).get(t.url(&format!("/api/v1/submissions/{}", remote.id))).send().await.unwrap().text().await.unwrap();
     assert!(!shown.contains("sk-twin-secret"), "{shown}");
 
-    let (a, b) =
-        (finished(&t, &token, onnx.id, Duration::from_secs(900)).await, finished(&t, &token, remote.id, Duration::from_secs(900)).await);
-    assert_eq!((a.policy_kind.as_str(), b.policy_kind.as_str()), ("onnx", "remote"));
+    let b = finished(t, token, remote.id, Duration::from_secs(900)).await;
+    assert_eq!((onnx.policy_kind.as_str(), b.policy_kind.as_str()), ("onnx", "remote"));
     assert!(t.store().submission_secret(remote.id).await.unwrap().is_none(), "the key is deleted when the submission finishes");
-    assert_eq!((a.trials.len(), b.trials.len()), (36, 36));
-    for (x, y) in a.trials.iter().zip(&b.trials) {
+    assert_eq!((onnx.trials.len(), b.trials.len()), (36, 36));
+    for (x, y) in onnx.trials.iter().zip(&b.trials) {
         assert_eq!(x.position, y.position);
         assert_eq!((y.state.as_str(), y.attempts), ("finished", 1), "{y:?}");
         assert_eq!((x.reward_g, x.success), (y.reward_g, y.success), "trial {}: the simulator is deterministic", x.position);
@@ -212,7 +201,7 @@ async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_it
     let sha = meta.text(portal_recording::metadata::REMOTE_METADATA_SHA256).expect("the metadata digest");
     assert_eq!(sha.len(), 64);
     assert!(meta.text(portal_recording::metadata::REMOTE_ROUND_TRIP_MS_P99).is_some_and(|v| v.parse::<f64>().unwrap() > 0.0));
-    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let admin = t.create_user("twin-admin@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
     let mcap =
         t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", episode.id))).send().await.unwrap().bytes().await.unwrap();
@@ -225,7 +214,6 @@ async fn a_served_policy_scores_exactly_as_its_onnx_twin_and_its_failures_are_it
         assert!(r.round_trip_ms > 0.0 && r.server_infer_ms.is_some() && r.policy_infer_ms.is_some(), "{r:?}");
         assert!(r.sent_bytes > 64 * 64 * 3 && r.received_bytes > 8 * 8 * 4, "{r:?}");
     }
-    t.stop().await;
 }
 
 /// `portal-client serve-policy` from the kit's Python (`PORTAL_TEST_KIT_PYTHON`); killed when
@@ -330,6 +318,9 @@ async fn an_agent_dials_out_passes_the_check_serves_trials_and_comes_back_after_
     let episode = t.store().episode(recorded.episode_id.as_deref().unwrap()).await.unwrap().unwrap();
     let meta = portal::episodes::metadata(&episode);
     assert_eq!(meta.text(portal_recording::metadata::REMOTE_METADATA_SHA256).map(str::len), Some(64));
+    // Its page says how it is served and how its round trips are distributed.
+    let (_, page) = t.session_for(&user).await.get_text(&format!("/submissions/{}", sub.id)).await;
+    assert!(page.contains("agent (portal-client serve-policy)") && page.contains("round trip per trial"), "{page}");
     // Enough: the rest of the grid would only repeat this.
     let cancelled = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/cancel", sub.id))).send().await.unwrap();
     assert_eq!(cancelled.status(), StatusCode::OK);

@@ -105,7 +105,14 @@ async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counte
 
 #[tokio::test]
 async fn the_example_package_is_evaluated_on_all_36_trials() {
-    let t = with_sim_cells().await;
+    // Private policy hosts allowed: its remote twin is served on loopback at the end.
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+        c.trial_lease_ms = 10_000;
+        c.allow_private_policy_hosts = true;
+    })
+    .await;
     let user = t.create_user("researcher@example.org", Role::Researcher).await;
     let token = t.token_for(&user).await;
     let example = reqwest::get(t.url("/api/v1/tasks/pouring/example-policy")).await.unwrap();
@@ -277,6 +284,8 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
         robot_page.contains(&format!("<a href=\"/submissions/{}\" class=\"trial-of\">", created.id)),
         "trial episodes link to their submission"
     );
+    // The same policy served over openpi's protocol scores exactly the same (`remote.rs`).
+    crate::remote::the_remote_twin_scores_exactly_as(&t, &token, &done).await;
     t.stop().await;
 }
 

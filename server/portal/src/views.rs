@@ -258,9 +258,24 @@ pub fn submission_page(
         }),
         remote: crate::evaluation::remote::manifest_of(&sub).map(|m| {
             let owner = viewer.is_some_and(|u| u.id == sub.user_id || u.role == portal_protocol::Role::Admin);
-            match (&m.remote.url, owner) {
-                (Some(url), true) => format!("served by its owner at {url} (at most {} trials at once)", m.remote.max_sessions),
+            let served = match (&m.remote.url, m.remote.agent, owner) {
+                (_, true, _) => {
+                    format!("served by its owner's agent (portal-client serve-policy), at most {} trials at once", m.remote.max_sessions)
+                }
+                (Some(url), _, true) => format!("served by its owner at {url}, at most {} trials at once", m.remote.max_sessions),
                 _ => "served by its owner (an openpi-compatible policy server)".into(),
+            };
+            // The distribution of its trials' mean round trips (each trial's queries are in its recording).
+            let mut trips: Vec<f64> = status.trials.iter().filter_map(|t| t.inference_ms).collect();
+            trips.sort_by(f64::total_cmp);
+            match trips.len() {
+                0 => served,
+                n => format!(
+                    "{served}; round trip per trial (mean of its queries): median {}, 90th percentile {}, slowest {} over {n} trials",
+                    portal_web::fmt_ms(trips[n / 2]),
+                    portal_web::fmt_ms(trips[((n - 1) as f64 * 0.9).round() as usize]),
+                    portal_web::fmt_ms(trips[n - 1])
+                ),
             }
         }),
         visibility,

@@ -109,9 +109,9 @@ pub struct Checked {
     pub latency_ms_max: f64,
 }
 
-/// The cells' camera size, for the stub observations.
-pub const STUB_WIDTH: u32 = 320;
-pub const STUB_HEIGHT: u32 = 240;
+/// The cells' policy camera size (the `front` camera), for the stub observations.
+pub const STUB_WIDTH: u32 = 128;
+pub const STUB_HEIGHT: u32 = 96;
 const STUB_JOINTS: [f32; 7] = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785];
 
 /// The stub environment over the network: connect, read the metadata, send seven stub
