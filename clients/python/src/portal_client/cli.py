@@ -98,6 +98,11 @@ def cmd_validate(args) -> int:
     if "remote" in m:
         # A policy its owner serves (format 2): the round trip, each camera's size, the horizon.
         images = ", ".join(f"{name} {i['width']}×{i['height']}" for name, i in m["observation"]["images"].items())
+        if m["remote"].get("agent"):
+            print(f"valid for {check['task']} on {check['cell_class']}: images {images}, {m['action']['horizon']} of each chunk of "
+                  f"{m['action']['chunk']} at {m['action']['rate_hz']} Hz; served by an agent, so the portal checks it over the "
+                  f"network when `portal-client serve-policy <id>` first connects (nothing was stored)")
+            return 0
         print(f"valid for {check['task']} on {check['cell_class']}: median round trip {check['inference_ms']:.2f} ms, "
               f"images {images}, {m['action']['horizon']} of each chunk of {m['action']['chunk']} "
               f"at {m['action']['rate_hz']} Hz (nothing was stored)")
