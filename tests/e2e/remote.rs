@@ -282,6 +282,13 @@ async fn an_agent_dials_out_passes_the_check_serves_trials_and_comes_back_after_
     let other_token = t.token_for(&other).await;
     let refused = t.api(&other_token).get(t.url(&format!("/api/v1/submissions/{}/agent", sub.id))).send().await.unwrap();
     assert_eq!(refused.status(), StatusCode::NOT_FOUND);
+    // A session nobody asked for, and a cell's relay for a trial it does not hold, are not there.
+    let bogus = t.api(&token).get(t.url(&format!("/api/v1/submissions/{}/agent/sessions/made-up", sub.id))).send().await.unwrap();
+    assert_eq!(bogus.status(), StatusCode::NOT_FOUND);
+    let (_, robot_token) = t.register_robot("stranger", &["pouring"]).await;
+    let trial = t.store().trials(sub.id).await.unwrap().remove(0);
+    let relay = t.api(&robot_token).get(t.url(&format!("/api/v1/worker/trials/{}/policy", trial.id))).send().await.unwrap();
+    assert_eq!(relay.status(), StatusCode::NOT_FOUND);
 
     // Forwarding to a local openpi server: the check passes through the agent, trials start.
     let agent = Agent::start(&t, &token, sub.id, &["--forward", &local.url()]).await.expect("the kit's Python");
