@@ -7,3 +7,6 @@ ALTER TABLE submissions ADD COLUMN max_sessions INTEGER CHECK (max_sessions IS N
 ALTER TABLE submissions ADD COLUMN paused TEXT CHECK (paused IS NULL OR paused IN ('policy_unreachable', 'awaiting_agent'));
 ALTER TABLE submissions ADD COLUMN paused_detail TEXT NOT NULL DEFAULT '';
 ALTER TABLE submissions ADD COLUMN failed_starts INTEGER NOT NULL DEFAULT 0;
+-- Which server holds the control socket of a policy's agent (its relay URL), so a cell on another
+-- server is relayed there; NULL while none does.
+ALTER TABLE submissions ADD COLUMN agent_via TEXT;

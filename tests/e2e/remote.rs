@@ -333,3 +333,36 @@ async fn an_agent_dials_out_passes_the_check_serves_trials_and_comes_back_after_
     assert_eq!(cancelled.status(), StatusCode::OK);
     t.stop().await;
 }
+
+#[tokio::test]
+async fn a_cell_on_one_server_reaches_the_agent_connected_to_another() {
+    let Some(local) = PolicyServer::start("ok", &[]).await else { return };
+    // A runs the cells; B, on the same database, holds the agent.
+    let a = TestServer::start_with(|c| {
+        c.sim_cells = 2;
+        c.worker_heartbeat_ms = 1000;
+        c.trial_lease_ms = 10_000;
+    })
+    .await;
+    let database = a.config.storage.database.clone();
+    let b = TestServer::start_with(move |c| c.storage.database = database).await;
+    let user = a.create_user("two-servers@example.org", Role::Researcher).await;
+    let token = a.token_for(&user).await;
+    let mut manifest = twin("ws://unused");
+    manifest.remote.url = None;
+    manifest.remote.agent = true;
+    let res = post(&a, &token, "/api/v1/submissions", form("agent on B", portal_policy::package::write_remote(&manifest))).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    let sub: SubmissionCreated = res.json().await.unwrap();
+    let _agent = Agent::start(&b, &token, sub.id, &["--forward", &local.url()]).await.expect("the kit's Python");
+    until("the agent's check on B", Duration::from_secs(60), async || status(&a, &token, sub.id).await.paused.is_none()).await;
+    assert_eq!(a.store().submission(sub.id).await.unwrap().unwrap().agent_via.as_deref(), Some(b.url("").trim_end_matches('/')));
+    until("two trials on A's cell through B", Duration::from_secs(180), async || counted(&a, &token, sub.id).await >= 2).await;
+    let s = status(&a, &token, sub.id).await;
+    let finished = s.trials.iter().filter(|t| t.state == "finished").count();
+    assert!(finished >= 2, "{:?}", s.trials.iter().map(|t| (&t.state, &t.cause_detail)).collect::<Vec<_>>());
+    let cancelled = a.api(&token).post(a.url(&format!("/api/v1/submissions/{}/cancel", sub.id))).send().await.unwrap();
+    assert_eq!(cancelled.status(), StatusCode::OK);
+    b.stop().await;
+    a.stop().await;
+}

@@ -108,6 +108,17 @@ impl App {
         }
     }
 
+    /// Serving the agents of remote policies (`evaluation/agents.rs`).
+    pub fn agents(&self) -> crate::evaluation::agents::Agents {
+        crate::evaluation::agents::Agents {
+            hub: self.agents.clone(),
+            store: self.store.clone(),
+            terms: self.remote_terms(),
+            signals: self.signals.clone(),
+            relay_url: self.relay_url(),
+        }
+    }
+
     /// The portal's settings for remote policies.
     pub fn remote_terms(&self) -> crate::evaluation::remote::RemoteTerms {
         crate::evaluation::remote::RemoteTerms {

@@ -49,7 +49,7 @@ macro_rules! submission_columns {
         "id, user_id, task, cell_class, name, method, representation, description, paper_url, code_url, anonymous, baseline, \
          state, priority, package_key, package_sha256, package_bytes, manifest, inference_ms, error, created_at, \
          started_at, finished_at, offline_mse, offline_episodes, offline_queries, offline_set, visibility, withdrawn_at, physics, \
-         rerun_of, rerun_verdict, rerun_detail, canary_robot_id, reevaluation_of, max_sessions, paused, paused_detail"
+         rerun_of, rerun_verdict, rerun_detail, canary_robot_id, reevaluation_of, max_sessions, paused, paused_detail, agent_via"
     };
 }
 pub(crate) use submission_columns;

@@ -130,6 +130,10 @@ pub trait EvaluationStore: Send + Sync {
     /// and videos stay for its owner and admins. Refuses ([`StoreError::WrongState`]) one
     /// that is private, unfinished or already withdrawn.
     async fn withdraw_submission(&self, id: i64, actor: AuditActor, now: i64) -> StoreResult<Submission>;
+    /// Says which server (its relay URL) holds the agent of submission `id` now.
+    async fn agent_connected(&self, id: i64, via: &str) -> StoreResult<()>;
+    /// Forgets that `via` holds the agent of `id`, unless another server took it over since.
+    async fn agent_disconnected(&self, id: i64, via: &str) -> StoreResult<()>;
     /// Records a submission's latency at its check (an agent's policy is checked after upload).
     async fn set_inference_ms(&self, id: i64, ms: f64) -> StoreResult<()>;
     /// Ends a pause for `reason` only (e.g. its agent connected and passed the check);
@@ -852,6 +856,16 @@ impl EvaluationStore for SqlStore {
         audit_insert(&mut tx, actor, "submission.withdraw", &format!("submission #{id}"), &sub.name, now).await?;
         tx.commit().await?;
         Ok(sub)
+    }
+
+    async fn agent_connected(&self, id: i64, via: &str) -> StoreResult<()> {
+        sql("UPDATE submissions SET agent_via = $1 WHERE id = $2").bind(via).bind(id).execute(&self.db).await?;
+        Ok(())
+    }
+
+    async fn agent_disconnected(&self, id: i64, via: &str) -> StoreResult<()> {
+        sql("UPDATE submissions SET agent_via = NULL WHERE id = $1 AND agent_via = $2").bind(id).bind(via).execute(&self.db).await?;
+        Ok(())
     }
 
     async fn set_inference_ms(&self, id: i64, ms: f64) -> StoreResult<()> {

@@ -462,6 +462,8 @@ pub struct Submission {
     #[sqlx(rename = "paused")]
     pub paused_text: Option<String>,
     pub paused_detail: String,
+    /// The relay URL of the server holding its agent's control socket (`agent = true`).
+    pub agent_via: Option<String>,
 }
 
 impl Submission {

@@ -99,6 +99,7 @@ pub fn submission(id: i64, task: &str) -> crate::Submission {
         max_sessions: None,
         paused_text: None,
         paused_detail: String::new(),
+        agent_via: None,
     }
 }
 

@@ -70,6 +70,10 @@ impl AgentHub {
         }
     }
 
+    pub fn is_connected(&self, submission: i64) -> bool {
+        self.links.lock().unwrap_or_else(|p| p.into_inner()).contains_key(&submission)
+    }
+
     pub fn tell(&self, submission: i64, message: ToAgent) {
         if let Some(l) = self.links.lock().unwrap_or_else(|p| p.into_inner()).get(&submission) {
             let _ = l.control.send(message);
@@ -116,19 +120,27 @@ pub fn agent_manifest(sub: &Submission) -> Option<RemoteManifest> {
     super::remote::manifest_of(sub).filter(|m| m.remote.agent)
 }
 
+/// What serving agents uses: the hub, the store, the terms of remote policies, the scheduler's
+/// wake-up and how other servers reach this one.
+#[derive(Clone)]
+pub struct Agents {
+    pub hub: Arc<AgentHub>,
+    pub store: Arc<dyn Store>,
+    pub terms: super::remote::RemoteTerms,
+    pub signals: Arc<crate::signals::Signals>,
+    pub relay_url: String,
+}
+
 /// Serves an agent's control socket until it closes; the first one to connect to a submission
 /// waiting for its agent runs the submission's check through it.
-pub async fn serve_control(
-    hub: Arc<AgentHub>,
-    store: Arc<dyn Store>,
-    terms: super::remote::RemoteTerms,
-    signals: Arc<crate::signals::Signals>,
-    sub: Submission,
-    manifest: RemoteManifest,
-    socket: WebSocket,
-) {
+pub async fn serve_control(agents: Agents, sub: Submission, manifest: RemoteManifest, socket: WebSocket) {
+    let Agents { hub, store, terms, signals, relay_url } = agents;
     let (id, mut outbox) = hub.register(sub.id);
     tracing::info!(submission = sub.id, "a policy's agent connected");
+    // Cells on other servers are relayed here.
+    if let Err(e) = store.agent_connected(sub.id, &relay_url).await {
+        tracing::warn!(submission = sub.id, error = %e, "recording where a policy's agent is failed: cells on other servers will not find it");
+    }
     // Paused because no agent answered: its agent coming back is what resuming waited for.
     if sub.paused() == Some(PauseReason::PolicyUnreachable)
         && store.clear_pause(sub.id, PauseReason::PolicyUnreachable).await.unwrap_or(false)
@@ -174,6 +186,9 @@ pub async fn serve_control(
         }
     }
     hub.unregister(sub.id, id);
+    if !hub.is_connected(sub.id) {
+        let _ = store.agent_disconnected(sub.id, &relay_url).await;
+    }
     tracing::info!(submission = sub.id, "a policy's agent disconnected");
 }
 
@@ -203,8 +218,9 @@ async fn check_through_agent(
     checked
 }
 
-/// Pipes a cell's side (a tungstenite stream: the cell's socket, or the check's pipe) and the
-/// agent's session socket to each other, frame for frame, until either ends.
+/// Pipes a tungstenite stream (the check's pipe to the agent's session; or, relaying a cell to
+/// another server, that server's side) and an axum socket (the agent's session; or the cell)
+/// to each other, frame for frame, until either ends.
 pub async fn pipe<S>(cell: tokio_tungstenite::WebSocketStream<S>, agent: WebSocket)
 where
     S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
