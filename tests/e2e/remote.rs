@@ -366,3 +366,30 @@ async fn a_cell_on_one_server_reaches_the_agent_connected_to_another() {
     b.stop().await;
     a.stop().await;
 }
+
+#[tokio::test]
+async fn a_session_answers_the_servers_keepalive_pings_while_the_cell_waits() {
+    // websockets' own keepalive, every 0.2 s with 0.2 s to answer (openpi's is 20 s and 20 s):
+    // a client that did not read its socket while the scene resets would be dropped.
+    let Some(server) = PolicyServer::start("ok", &["--ping-interval", "0.2"]).await else { return };
+    let m = twin(&server.url());
+    let options = portal_remote::remote::Options {
+        api_key: None,
+        allow_private: true,
+        limits: portal_remote::Limits::default(),
+        query_timeout: Duration::from_secs(5),
+    };
+    let mut session = portal_remote::remote::open(&server.url(), &options).await.expect("connected");
+    let rgb = vec![100u8; 64 * 64 * 3];
+    let frames = [portal_policy::Frame { camera: "front", rgb: &rgb, width: 64, height: 64 }];
+    let obs = portal_policy::Observation { frames: &frames, joints: [0.2; 7], gripper: 1.0 };
+    for _ in 0..2 {
+        // Idle for ten keepalive rounds, then a query on the same connection.
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let reply =
+            session.infer(portal_remote::observation::encode(&m, &obs).unwrap(), Duration::from_secs(5)).await.expect("still connected");
+        let decoded = portal_remote::observation::decode(&m, &reply.value).unwrap();
+        assert!((decoded.actions[0][0] - 0.2).abs() < 1e-6, "{:?}", decoded.actions[0]);
+    }
+    session.close().await;
+}

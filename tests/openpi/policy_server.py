@@ -39,6 +39,8 @@ def main() -> None:
     parser.add_argument("--port", type=int, default=0)
     parser.add_argument("--mode", choices=MODES, default="ok")
     parser.add_argument("--late-ms", type=int, default=3000, help="how late the late mode replies")
+    parser.add_argument("--ping-interval", type=float, default=20.0,
+                        help="websockets' keepalive (openpi's default: 20 s, and 20 s to answer)")
     parser.add_argument("--api-key", help="answer only clients sending `Authorization: Api-Key <this>` (as a proxy in front of openpi would)")
     args = parser.parse_args()
     asyncio.run(serve(args))
@@ -105,7 +107,8 @@ async def serve(args) -> None:
         return None
 
     async with ws_server.serve(handler, "127.0.0.1", args.port, compression=None, max_size=None,
-                               process_request=process_request) as server:
+                               process_request=process_request, ping_interval=args.ping_interval,
+                               ping_timeout=args.ping_interval) as server:
         port = server.sockets[0].getsockname()[1]
         print(f"port {port}", flush=True)
         await server.serve_forever()
