@@ -18,7 +18,7 @@ use tokio::io::AsyncBufReadExt;
 use crate::harness::*;
 
 /// A running `policy_server.py`; killed when dropped.
-struct PolicyServer {
+pub struct PolicyServer {
     _child: tokio::process::Child,
     port: u16,
 }
@@ -166,13 +166,13 @@ async fn a_served_policy_is_checked_over_the_network_and_hostile_servers_are_ref
     t.stop().await;
 }
 
-/// The remote twin of the ONNX example, served behind an API key, scores exactly as the
-/// example did (`onnx`, finished on `t`'s simulated cells): the simulator is deterministic.
-/// Called by `submissions::the_example_package_is_evaluated_on_all_36_trials`, so the 36 ONNX
-/// trials run once; `t` must allow private policy hosts.
-pub async fn the_remote_twin_scores_exactly_as(t: &TestServer, token: &str, onnx: &SubmissionStatus) {
+/// The remote twin of the ONNX example, served behind an API key, submitted beside the example
+/// by `submissions::the_example_package_is_evaluated_on_all_36_trials` (so the 36 ONNX trials
+/// run once, and the two on two cells at once); `t` must allow private policy hosts. `None`
+/// (skipped) without the policy server's Python. Keep the server until [`the_twin_scored_as`].
+pub async fn submit_the_remote_twin(t: &TestServer, token: &str) -> Option<(PolicyServer, i64)> {
     // Behind a key, as a proxy in front of openpi would check it: the trials must bring it.
-    let Some(ok) = PolicyServer::start("ok", &["--api-key", "sk-twin-secret"]).await else { return };
+    let ok = PolicyServer::start("ok", &["--api-key", "sk-twin-secret"]).await?;
     let served = || form("served twin", portal_policy::package::write_remote(&twin(&ok.url())));
     let (code, _, message) = json_error(post(t, token, "/api/v1/submissions", served()).await).await;
     assert_eq!((code, message.contains("HTTP 401")), (StatusCode::UNPROCESSABLE_ENTITY, true), "{message}");
@@ -184,10 +184,15 @@ pub async fn the_remote_twin_scores_exactly_as(t: &TestServer, token: &str, onnx
     assert!(!sealed.sealed.contains(&hex::encode("sk-twin-secret")) && !sealed.sealed.contains("sk-twin-secret"));
     let shown = t.api(token).get(t.url(&format!("/api/v1/submissions/{}", remote.id))).send().await.unwrap().text().await.unwrap();
     assert!(!shown.contains("sk-twin-secret"), "{shown}");
+    Some((ok, remote.id))
+}
 
-    let b = finished(t, token, remote.id, Duration::from_secs(900)).await;
+/// The twin scores exactly as the ONNX example did (`onnx`, finished): the simulator is
+/// deterministic. Its recordings carry the server's digest and each query's evidence.
+pub async fn the_twin_scored_as(t: &TestServer, token: &str, onnx: &SubmissionStatus, twin_id: i64) {
+    let b = finished(t, token, twin_id, Duration::from_secs(900)).await;
     assert_eq!((onnx.policy_kind.as_str(), b.policy_kind.as_str()), ("onnx", "remote"));
-    assert!(t.store().submission_secret(remote.id).await.unwrap().is_none(), "the key is deleted when the submission finishes");
+    assert!(t.store().submission_secret(twin_id).await.unwrap().is_none(), "the key is deleted when the submission finishes");
     assert_eq!((onnx.trials.len(), b.trials.len()), (36, 36));
     for (x, y) in onnx.trials.iter().zip(&b.trials) {
         assert_eq!(x.position, y.position);
@@ -195,7 +200,7 @@ pub async fn the_remote_twin_scores_exactly_as(t: &TestServer, token: &str, onnx
         assert_eq!((x.reward_g, x.success), (y.reward_g, y.success), "trial {}: the simulator is deterministic", x.position);
     }
     // Each remote trial's recording says which server answered and what each query cost.
-    let trial = t.store().trials(remote.id).await.unwrap().remove(0);
+    let trial = t.store().trials(twin_id).await.unwrap().remove(0);
     let episode = t.store().episode(trial.episode_id.as_deref().expect("recorded")).await.unwrap().unwrap();
     let meta = portal::episodes::metadata(&episode);
     let sha = meta.text(portal_recording::metadata::REMOTE_METADATA_SHA256).expect("the metadata digest");

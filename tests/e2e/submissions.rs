@@ -105,9 +105,10 @@ async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counte
 
 #[tokio::test]
 async fn the_example_package_is_evaluated_on_all_36_trials() {
-    // Private policy hosts allowed: its remote twin is served on loopback at the end.
+    // Private policy hosts allowed: its remote twin is served on loopback, on a second pouring
+    // cell (cells alternate scooping, pouring).
     let t = TestServer::start_with(|c| {
-        c.sim_cells = 2;
+        c.sim_cells = 4;
         c.worker_heartbeat_ms = 1000;
         c.trial_lease_ms = 10_000;
         c.allow_private_policy_hosts = true;
@@ -122,6 +123,8 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     assert_eq!(res.status(), StatusCode::CREATED);
     let created: SubmissionCreated = res.json().await.unwrap();
     assert!(created.inference_ms.is_some_and(|ms| ms > 0.0));
+    // The same policy served over openpi's protocol runs beside it (`remote.rs`).
+    let twin = crate::remote::submit_the_remote_twin(&t, &token).await;
 
     let deadline = Instant::now() + Duration::from_secs(600);
     let done = loop {
@@ -143,13 +146,14 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
     // Every trial was recorded and catalogued as a policy episode (admins only).
     let episodes =
         t.store().episodes(portal_store::EpisodeFilter { task: Some("pouring".into()), limit: 100, ..Default::default() }).await.unwrap();
-    assert_eq!(episodes.iter().filter(|e| e.source.as_str() == "policy").count(), 36);
+    let ours = |e: &&portal_store::Episode| portal::episodes::metadata(e).submission_id() == Some(created.id);
+    assert_eq!(episodes.iter().filter(ours).filter(|e| e.source.as_str() == "policy").count(), 36);
     // A trial's recording holds every policy query with its latency.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
     let me: serde_json::Value = t.api(&admin_token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
     assert!(me["quota"].is_null(), "admins are exempt: {me}");
-    let e = episodes.iter().find(|e| e.source.as_str() == "policy").unwrap();
+    let e = episodes.iter().filter(ours).find(|e| e.source.as_str() == "policy").unwrap();
     let mcap_bytes =
         t.api(&admin_token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
     let recording = portal_recording::reader::Contents::read(&mcap_bytes[..]).unwrap();
@@ -284,8 +288,10 @@ async fn the_example_package_is_evaluated_on_all_36_trials() {
         robot_page.contains(&format!("<a href=\"/submissions/{}\" class=\"trial-of\">", created.id)),
         "trial episodes link to their submission"
     );
-    // The same policy served over openpi's protocol scores exactly the same (`remote.rs`).
-    crate::remote::the_remote_twin_scores_exactly_as(&t, &token, &done).await;
+    // ...and scores exactly the same.
+    if let Some((_server, twin_id)) = twin {
+        crate::remote::the_twin_scored_as(&t, &token, &done, twin_id).await;
+    }
     t.stop().await;
 }
 
