@@ -112,12 +112,23 @@ fn first_guess_ms(task: &str) -> i64 {
 /// `None` unless the submission has a queued trial. The trials ahead (and those running, about
 /// half done) are shared out over the cells that can take the board's trials now: of its
 /// class and task, in evaluation mode, without a hold, connected. The time per trial is the
-/// board's recent median on its cells.
-pub fn wait(queue: &BoardQueue, sub: &Submission, robots: &[Robot], now: i64, stale_after_ms: i64) -> Option<Wait> {
+/// board's recent median on its cells. A paused submission has no estimate (the note says
+/// why), and one running as many trials as its `max_sessions` allows (`own_running`) starts its
+/// next no sooner than one of those ends.
+pub fn wait(queue: &BoardQueue, sub: &Submission, robots: &[Robot], now: i64, stale_after_ms: i64, own_running: i64) -> Option<Wait> {
     if !sub.is_active() {
         return None;
     }
     let position = *queue.positions.get(&sub.id)?;
+    if let Some(reason) = sub.paused() {
+        let note = match reason {
+            portal_protocol::PauseReason::PolicyUnreachable => "paused: its policy server could not be reached; it starts when resumed",
+            portal_protocol::PauseReason::AwaitingAgent => {
+                "paused: it starts once its agent (portal-client serve-policy) has connected and passed the check"
+            }
+        };
+        return Some(Wait { position, estimated_start: None, note: Some(note.into()) });
+    }
     let cells = robots
         .iter()
         .filter(|r| {
@@ -136,7 +147,11 @@ pub fn wait(queue: &BoardQueue, sub: &Submission, robots: &[Robot], now: i64, st
         return Some(Wait { position, estimated_start: None, note: Some(note) });
     }
     let per_trial_ms = queue.trial_ms.unwrap_or_else(|| first_guess_ms(&sub.task));
-    let estimated_start = now + (position * per_trial_ms + queue.running * per_trial_ms / 2) / cells;
+    let mut estimated_start = now + (position * per_trial_ms + queue.running * per_trial_ms / 2) / cells;
+    if sub.max_sessions.is_some_and(|max| own_running >= max) {
+        // Its own running trials, about half done, hold every session it may have.
+        estimated_start = estimated_start.max(now + per_trial_ms / 2);
+    }
     Some(Wait { position, estimated_start: Some(estimated_start), note: None })
 }
 
@@ -152,17 +167,38 @@ mod tests {
         let mut evaluating = portal_store::testing::robot(1, "pouring", now);
         let mut teleop = portal_store::testing::robot(2, "pouring", now);
         teleop.mode = RobotMode::Teleop;
-        let w = wait(&queue, &sub, &[evaluating.clone(), teleop.clone()], now, 15_000).unwrap();
+        let w = wait(&queue, &sub, &[evaluating.clone(), teleop.clone()], now, 15_000, 0).unwrap();
         // 4 trials ahead and 2 half-done, at the board's 10 s per trial, on the one cell.
         assert_eq!(w, Wait { position: 4, estimated_start: Some(now + 50_000), note: None });
-        let w = wait(&queue, &sub, &[teleop], now, 15_000).unwrap();
+        let w = wait(&queue, &sub, &[teleop], now, 15_000, 0).unwrap();
         assert_eq!((w.position, w.estimated_start), (4, None));
         assert!(w.note.unwrap().contains("no panda-sim cell for pouring can run it now"));
         evaluating.last_seen_at = Some(now - 60_000);
-        assert_eq!(wait(&queue, &sub, &[evaluating], now, 15_000).unwrap().estimated_start, None, "an offline cell does not count");
+        assert_eq!(
+            wait(&queue, &sub, &[evaluating.clone()], now, 15_000, 0).unwrap().estimated_start,
+            None,
+            "an offline cell does not count"
+        );
         // Before any trial ended, the task's horizon and setup.
         let fresh = BoardQueue { trial_ms: None, ..queue };
-        let w = wait(&fresh, &sub, &[portal_store::testing::robot(1, "pouring", now)], now, 15_000).unwrap();
+        let w = wait(&fresh, &sub, &[portal_store::testing::robot(1, "pouring", now)], now, 15_000, 0).unwrap();
         assert_eq!(w.estimated_start, Some(now + 5 * (12_000 + 3000)));
+    }
+
+    #[test]
+    fn a_remote_policy_at_its_session_limit_or_paused_waits_for_itself() {
+        let now = 1_000_000;
+        let cells: Vec<_> = (1..=4).map(|i| portal_store::testing::robot(i, "pouring", now)).collect();
+        // First in line, nothing else running, four cells: it would start at once...
+        let queue = BoardQueue { positions: [(1, 0)].into(), running: 1, trial_ms: Some(10_000) };
+        let mut sub = portal_store::testing::submission(1, "pouring");
+        sub.max_sessions = Some(1);
+        assert_eq!(wait(&queue, &sub, &cells, now, 15_000, 0).unwrap().estimated_start, Some(now + 1_250));
+        // ...but its one session is busy with its own running trial.
+        assert_eq!(wait(&queue, &sub, &cells, now, 15_000, 1).unwrap().estimated_start, Some(now + 5_000));
+        sub.paused_text = Some("awaiting_agent".into());
+        let w = wait(&queue, &sub, &cells, now, 15_000, 0).unwrap();
+        assert_eq!(w.estimated_start, None);
+        assert!(w.note.unwrap().contains("its agent"));
     }
 }

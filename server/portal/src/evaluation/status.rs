@@ -39,7 +39,8 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&U
     let wait = if sub.is_active() {
         let robots = store.robots().await?;
         let queue = from.queues.board(store, &sub.task, &sub.cell_class, from.results_version, now).await?;
-        super::queue::wait(&queue, sub, &robots, now, from.stale_after_ms)
+        let own_running = trials.iter().filter(|t| t.state == portal_protocol::TrialState::Running).count() as i64;
+        super::queue::wait(&queue, sub, &robots, now, from.stale_after_ms, own_running)
     } else {
         None
     };
