@@ -229,6 +229,9 @@ pub fn submission_page(
     };
     let r = &status.results;
     let offline = match (&status.offline, sub.baseline.is_some()) {
+        (None, false) if crate::evaluation::remote::manifest_of(&sub).is_some() => {
+            "not measured for a remote policy: it would send the private held-out demonstrations to the policy's owner".into()
+        }
         (Some(o), _) => format!(
             "{:.4} rad² mean squared joint-action error on the private set {} ({} held-out expert demonstrations, {} policy queries)",
             o.mse, o.offline_metric_set, o.episodes, o.queries

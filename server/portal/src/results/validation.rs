@@ -29,6 +29,11 @@ async fn step(offline: &Offline, task: Task) -> anyhow::Result<()> {
     let store = offline.store.as_ref();
     let Some(set) = store.validation_set(task.as_str()).await? else { return Ok(()) };
     for sub in store.submissions_to_measure(task.as_str(), &set.label(), MEASURE_PER_ROUND).await? {
+        // Never measured: it would send the private set's observations to the policy's owner.
+        if crate::evaluation::remote::manifest_of(&sub).is_some() {
+            store.set_offline_metric(sub.id, &set.label(), None, 0, 0).await?;
+            continue;
+        }
         match offline.measure(&sub).await {
             Ok(Some(mse)) => tracing::info!(submission = sub.id, set = %set.label(), mse, "offline action error measured"),
             // Unmeasurable (a broken package): marked so it is not tried every round.
