@@ -151,13 +151,7 @@ async fn main() {
 
     // The portal with one robot holding a trial of a submission served by an agent.
     let dir = tempfile::tempdir().unwrap();
-    let mut config = portal::Config::embedded(dir.path());
-    config.bind = "127.0.0.1:0".parse().unwrap();
-    config.sim_cells = 0;
-    config.baselines = false;
-    config.canary_trials = 0;
-    config.starter_demos = 0;
-    config.offline_demos = 0;
+    let config = common::quiet_config(dir.path());
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);

@@ -169,14 +169,8 @@ fn rss_mib() -> f64 {
 async fn main() {
     let (sessions, hz, secs): (usize, u32, f64) = (common::arg(1, 20), common::arg(2, 100), common::arg(3, 5.0));
     let dir = tempfile::tempdir().unwrap();
-    let mut config = portal::Config::embedded(dir.path());
-    config.bind = "127.0.0.1:0".parse().unwrap();
+    let mut config = common::quiet_config(dir.path());
     config.sim_cells = 1;
-    config.baselines = false;
-    config.canary_trials = 0;
-    config.starter_demos = 0;
-    // The cell would record the offline metric's demonstrations meanwhile, a core of physics.
-    config.offline_demos = 0;
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);

@@ -113,3 +113,17 @@ pub async fn connect_worker(
     ws.send(Message::text(hello.encode())).await.unwrap();
     ws
 }
+
+/// The embedded configuration of a bench's portal on loopback (any port) that does nothing by
+/// itself: no simulated cells, baselines, canary blocks, starter or offline demonstrations.
+#[allow(dead_code)]
+pub fn quiet_config(dir: &std::path::Path) -> portal::Config {
+    let mut config = portal::Config::embedded(dir);
+    config.bind = "127.0.0.1:0".parse().unwrap();
+    config.sim_cells = 0;
+    config.baselines = false;
+    config.canary_trials = 0;
+    config.starter_demos = 0;
+    config.offline_demos = 0;
+    config
+}
