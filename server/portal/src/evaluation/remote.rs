@@ -42,13 +42,13 @@ impl RemoteTerms {
         }
     }
 
-    /// The stub environment over the network; a failure is a 422 naming the exact problem.
+    /// The stub environment over the network, for a policy at a `url`; a failure is a 422
+    /// naming the exact problem. (An agent's policy is checked through its agent,
+    /// `agents.rs`.)
     pub async fn check(&self, m: &RemoteManifest, api_key: Option<String>) -> AppResult<portal_remote::remote::Checked> {
         let Some(url) = &m.remote.url else {
             return Err(AppError::Invalid(
-                "the package was rejected: agent = true needs the outbound agent, which this portal does not run yet; \
-                 serve the policy at a ws:// or wss:// url instead"
-                    .into(),
+                "the package was rejected: a policy served by an agent is checked when its agent connects".into(),
             ));
         };
         portal_remote::remote::check(m, url, &self.options(m, api_key), self.latency_bound_ms(m))
