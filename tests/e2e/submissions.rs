@@ -327,7 +327,19 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
             StatusCode::UNPROCESSABLE_ENTITY,
             "not a readable ONNX file",
         ),
-        ("not a package", Box::new(|| form("pouring", "a", fixture("valid.onnx"))), StatusCode::UNPROCESSABLE_ENTITY, "not a tar archive"),
+        // The easy mistake: the model instead of its package, said plainly.
+        (
+            "a bare model",
+            Box::new(|| form("pouring", "a", fixture("valid.onnx"))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "this is an ONNX model, not a policy package: put it in a tar archive beside its policy.toml",
+        ),
+        (
+            "not a package",
+            Box::new(|| form("pouring", "a", [0x89, b'P', b'N', b'G', 0, 1, 2, 0xff, 0xfe].repeat(200))),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "not a tar archive",
+        ),
         (
             "other task",
             Box::new(|| form("scooping", "a", package_with(Pouring, &fixture("valid.onnx")))),
@@ -369,6 +381,7 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
         let (got, _, error) = json_error(submit(&t, &token, form()).await).await;
         assert_eq!(got, *want, "{what}: {error}");
         assert!(error.contains(says), "{what}: {error}");
+        assert!(error.chars().all(|c| !c.is_control() && c != '\u{fffd}'), "{what}: binary echoed back: {error:?}");
         // A dry run answers the same (it only lets the submission's name be left out).
         if *what != "no name" {
             let (got, _, dry) = json_error(validate(&t, &token, form()).await).await;

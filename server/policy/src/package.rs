@@ -34,7 +34,30 @@ fn is_gzip<R: Read + Seek>(archive: &mut R) -> Result<bool, String> {
 }
 
 fn not_tar(e: std::io::Error) -> String {
+    // The reader's error may quote the bytes it met: never echo them.
+    let e = portal_protocol::text::printable(&e.to_string(), 200);
+    let e: String = e.chars().filter(|c| c.is_ascii_graphic() || *c == ' ').collect();
     format!("the package is not a tar archive (.tar or .tar.gz): {e}")
+}
+
+/// An ONNX model (a protobuf `ModelProto`) begins with its `ir_version` (field 1, a small
+/// varint) and then another of its fields: producer name, graph or opset imports.
+fn looks_like_onnx(head: &[u8]) -> bool {
+    matches!(head, [0x08, v, next, ..] if (3..=20).contains(v) && matches!(next, 0x12 | 0x1a | 0x3a | 0x42))
+}
+
+/// The refusal of an ONNX model sent where its package belongs: an easy mistake, said plainly.
+const ONNX_NOT_PACKAGE: &str = "this is an ONNX model, not a policy package: put it in a tar archive beside its policy.toml \
+     (`tar cf policy.tar policy.toml model.onnx`, or `portal_client.bc.write_package`; docs/policy-format.md) and send the archive";
+
+/// Refuses, before any tar reading, a file that is an ONNX model instead of a package.
+fn refuse_bare_model<R: Read + Seek>(archive: &mut R) -> Result<(), String> {
+    let io = |e: std::io::Error| format!("reading the package: {e}");
+    archive.seek(SeekFrom::Start(0)).map_err(io)?;
+    let mut head = [0u8; 3];
+    let n = archive.read(&mut head).map_err(io)?;
+    archive.seek(SeekFrom::Start(0)).map_err(io)?;
+    if looks_like_onnx(&head[..n]) { Err(ONNX_NOT_PACKAGE.into()) } else { Ok(()) }
 }
 
 /// What the first pass learnt: the manifest, and the declared size of the model it names.
@@ -75,6 +98,7 @@ pub fn read<R: Read + Seek>(archive: R, max_model_bytes: u64) -> Result<Package,
 
 /// [`read`] for either kind of package.
 pub fn read_any<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<Contents, String> {
+    refuse_bare_model(&mut archive)?;
     let packed = archive.seek(SeekFrom::End(0)).map_err(|e| format!("reading the package: {e}"))?;
     if is_gzip(&mut archive)? {
         let listing = {
@@ -104,6 +128,7 @@ pub fn read_any<R: Read + Seek>(mut archive: R, max_model_bytes: u64) -> Result<
 /// A remote policy's manifest, or `None` for an ONNX package, from the first pass alone: the
 /// model is neither read nor size-checked here (its check reads it).
 pub fn remote_manifest<R: Read + Seek>(mut archive: R) -> Result<Option<RemoteManifest>, String> {
+    refuse_bare_model(&mut archive)?;
     let packed = archive.seek(SeekFrom::End(0)).map_err(|e| format!("reading the package: {e}"))?;
     let found = if is_gzip(&mut archive)? {
         let mut tar = tar::Archive::new(flate2::read::GzDecoder::new(std::io::BufReader::new(&mut archive)));
