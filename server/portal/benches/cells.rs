@@ -28,13 +28,7 @@ async fn point(cells: usize, seconds: u64) -> f64 {
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
-    let input = portal::accounts::SignUp {
-        email: "bench@example.org".into(),
-        display_name: "bench".into(),
-        password: "a long bench password".into(),
-    };
-    let user = portal::accounts::sign_up(store.as_ref(), input, Role::Researcher, None).await.ok().unwrap();
-    let token = portal::accounts::issue_api_token(store.as_ref(), user.id, "bench", None).await.ok().unwrap().1;
+    let (_, token) = common::user_with_token(store.as_ref(), "bench", Role::Researcher).await;
 
     let tokens = common::register_robots(store.as_ref(), "rack", cells, "pouring").await;
     let token_file = dir.path().join("tokens");

@@ -155,13 +155,7 @@ async fn main() {
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
-    let input = portal::accounts::SignUp {
-        email: "owner@example.org".into(),
-        display_name: "owner".into(),
-        password: "a long bench password".into(),
-    };
-    let owner = portal::accounts::sign_up(store.as_ref(), input, Role::Admin, None).await.ok().unwrap();
-    let token = portal::accounts::issue_api_token(store.as_ref(), owner.id, "bench", None).await.ok().unwrap().1;
+    let (owner, token) = common::user_with_token(store.as_ref(), "owner", Role::Admin).await;
     let (robot, robot_token) =
         portal::robots::register(store.as_ref(), AuditActor::CLI, "cell", "panda-sim", true, &["pouring".into()]).await.ok().unwrap();
     store.set_robot_mode(AuditActor::CLI, robot.id, RobotMode::Evaluation, "bench").await.unwrap();

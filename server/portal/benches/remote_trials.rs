@@ -94,13 +94,7 @@ async fn main() {
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
-    let input = portal::accounts::SignUp {
-        email: "bench@example.org".into(),
-        display_name: "bench".into(),
-        password: "a long bench password".into(),
-    };
-    let user = portal::accounts::sign_up(store.as_ref(), input, Role::Researcher, None).await.ok().unwrap();
-    let token = portal::accounts::issue_api_token(store.as_ref(), user.id, "bench", None).await.ok().unwrap().1;
+    let (_, token) = common::user_with_token(store.as_ref(), "bench", Role::Researcher).await;
     let client = reqwest::Client::new();
     let onnx = client.get(format!("{base}/api/v1/tasks/pouring/example-policy")).send().await.unwrap().bytes().await.unwrap().to_vec();
     let addr = policy_server().await;

@@ -124,7 +124,6 @@ impl App {
         crate::evaluation::remote::RemoteTerms {
             allow_private: self.config.allow_private_policy_hosts,
             max_latency_ms: self.config.max_remote_latency_ms,
-            failed_starts: self.config.remote_failed_starts,
         }
     }
 

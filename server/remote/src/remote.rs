@@ -67,12 +67,6 @@ impl Remote {
     pub fn session(&self) -> &Session {
         &self.session
     }
-
-    /// Closes the session politely.
-    pub fn close(self) {
-        let Remote { session, handle, .. } = self;
-        handle.block_on(session.close());
-    }
 }
 
 /// One query through `session`, its reply checked against the contract.

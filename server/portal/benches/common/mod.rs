@@ -127,3 +127,16 @@ pub fn quiet_config(dir: &std::path::Path) -> portal::Config {
     config.offline_demos = 0;
     config
 }
+
+/// A user of `role` signed up as `name@example.org`, and an API token of theirs.
+#[allow(dead_code)]
+pub async fn user_with_token(store: &dyn portal_store::Store, name: &str, role: portal_protocol::Role) -> (portal_store::User, String) {
+    let input = portal::accounts::SignUp {
+        email: format!("{name}@example.org"),
+        display_name: name.into(),
+        password: "a long bench password".into(),
+    };
+    let user = portal::accounts::sign_up(store, input, role, None).await.ok().unwrap();
+    let token = portal::accounts::issue_api_token(store, user.id, "bench", None).await.ok().unwrap().1;
+    (user, token)
+}

@@ -192,6 +192,27 @@ pub async fn serve_control(agents: Agents, sub: Submission, manifest: RemoteMani
     tracing::info!(submission = sub.id, "a policy's agent disconnected");
 }
 
+/// The relay route for `trial_id` on the server `via` (a relay URL) that holds the policy's
+/// agent, opened with the cell's credentials before the cell's own socket is accepted: a server
+/// that cannot be reached is an error the cell hears as a 503 (an unreachable start).
+pub async fn connect_to_agent_server(
+    via: &str,
+    trial_id: i64,
+    auth: axum::http::HeaderValue,
+) -> Result<tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>, String> {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let (url, _) = crate::teleop::relay::socket_url(via, &format!("/api/v1/worker/trials/{trial_id}/policy"))?;
+    let mut req = url.into_client_request().map_err(|e| e.to_string())?;
+    req.headers_mut().insert(crate::teleop::relay::RELAYED_HEADER, "1".parse().expect("a token"));
+    req.headers_mut().insert(axum::http::header::AUTHORIZATION, auth);
+    let config = portal_remote::client::socket_config(&portal_remote::Limits::default());
+    let (other, _) = tokio_tungstenite::connect_async_with_config(req, Some(config), true)
+        .await
+        .map_err(|e| format!("the server holding the policy's agent could not be reached: {e}"))?;
+    tracing::info!(trial = trial_id, %via, "relaying a cell's policy session to the agent's server");
+    Ok(other)
+}
+
 /// The submission's check (the stub environment), on a session the agent opens, with the
 /// portal's own client at the other end of an in-process pipe.
 async fn check_through_agent(

@@ -14,8 +14,6 @@ pub struct RemoteTerms {
     pub allow_private: bool,
     /// `--max-remote-latency-ms`; `None`: each policy's open-loop horizon.
     pub max_latency_ms: Option<u64>,
-    /// `--remote-failed-starts`.
-    pub failed_starts: u32,
 }
 
 /// A query's deadline is this many times the latency bound, and at least [`MIN_QUERY_MS`].

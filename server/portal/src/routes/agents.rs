@@ -116,40 +116,16 @@ pub async fn relay(
         .map_err(|e| AppError::BadRequest(format!("expected a WebSocket upgrade: {e}")))?
         .max_message_size(portal_remote::Limits::default().max_reply_bytes);
     // The agent holds its control socket on another server of this portal: the cell is relayed
-    // there (once: a relayed request is served where it lands). The upstream is opened first,
-    // so a server that cannot be reached is a 503 the cell counts as unreachable.
+    // there, once (a relayed request is served where it lands).
     let relayed = headers.contains_key(crate::teleop::relay::RELAYED_HEADER);
     if !app.agents.is_connected(sub.id)
         && !relayed
         && let Some(via) = sub.agent_via.as_deref().filter(|v| *v != app.relay_url())
     {
         let auth = headers.get(header::AUTHORIZATION).cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
-        let request = upstream(via, id, auth).map_err(|e| AppError::Internal(anyhow::anyhow!(e)))?;
-        let config = portal_remote::client::socket_config(&portal_remote::Limits::default());
-        let (other, _) = tokio_tungstenite::connect_async_with_config(request, Some(config), true)
-            .await
-            .map_err(|e| AppError::Unavailable(format!("the server holding the policy's agent could not be reached: {e}")))?;
-        tracing::info!(trial = id, %via, "relaying a cell's policy session to the agent's server");
+        let other = agents::connect_to_agent_server(via, id, auth).await.map_err(AppError::Unavailable)?;
         return Ok(upgrade.on_upgrade(move |cell| agents::pipe(other, cell)));
     }
     let agent = app.agents.open_session(sub.id).await.map_err(AppError::Unavailable)?;
     Ok(upgrade.on_upgrade(move |cell| agents::pipe_sockets(cell, agent)))
-}
-
-/// The same relay route on the server `via` (a relay URL), carrying the cell's credentials.
-fn upstream(
-    via: &str,
-    trial_id: i64,
-    auth: axum::http::HeaderValue,
-) -> Result<tokio_tungstenite::tungstenite::handshake::client::Request, String> {
-    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-    let base = url::Url::parse(via).map_err(|e| format!("the agent's server address {via:?} is not a URL: {e}"))?;
-    let scheme = if base.scheme() == "https" { "wss" } else { "ws" };
-    let host = base.host_str().ok_or("the agent's server address has no host")?;
-    let port = base.port_or_known_default().unwrap_or(80);
-    let mut req =
-        format!("{scheme}://{host}:{port}/api/v1/worker/trials/{trial_id}/policy").into_client_request().map_err(|e| e.to_string())?;
-    req.headers_mut().insert(crate::teleop::relay::RELAYED_HEADER, "1".parse().expect("a token"));
-    req.headers_mut().insert(header::AUTHORIZATION, auth);
-    Ok(req)
 }

@@ -50,6 +50,15 @@ pub fn target(
     Ok(Some(request))
 }
 
+/// The WebSocket URL of `path` on the server `via` (another server's relay URL), and `via` parsed.
+pub fn socket_url(via: &str, path: &str) -> Result<(String, url::Url), String> {
+    let base = url::Url::parse(via).map_err(|e| format!("the server address {via:?} is not a URL: {e}"))?;
+    let scheme = if base.scheme() == "https" { "wss" } else { "ws" };
+    let host = base.host_str().ok_or("the server address has no host")?;
+    let port = base.port_or_known_default().unwrap_or(80);
+    Ok((format!("{scheme}://{host}:{port}{path}"), base))
+}
+
 /// The upstream request for a console of robot `robot_id` with `query`, carrying `auth`
 /// (an `Authorization` or `Cookie` header value and which one it is).
 fn upstream_request(
@@ -58,11 +67,8 @@ fn upstream_request(
     query: &str,
     auth: (&'static str, &str),
 ) -> Result<tungstenite::handshake::client::Request, String> {
-    let base = url::Url::parse(via).map_err(|e| format!("the robot's server address {via:?} is not a URL: {e}"))?;
-    let scheme = if base.scheme() == "https" { "wss" } else { "ws" };
-    let host = base.host_str().ok_or("the robot's server address has no host")?;
-    let port = base.port_or_known_default().unwrap_or(80);
-    let url = format!("{scheme}://{host}:{port}/api/v1/robots/{robot_id}/teleop{query}");
+    let (url, base) = socket_url(via, &format!("/api/v1/robots/{robot_id}/teleop{query}"))?;
+    let (host, port) = (base.host_str().unwrap_or_default().to_owned(), base.port_or_known_default().unwrap_or(80));
     let mut req = url.into_client_request().map_err(|e| e.to_string())?;
     let h = req.headers_mut();
     h.insert("sec-websocket-protocol", portal_protocol::teleop::SUBPROTOCOL.parse().expect("a token"));
