@@ -48,6 +48,20 @@ async fn judged(t: &TestServer, robot: i64, n: usize) -> Canary {
     }
 }
 
+/// Submission `sub`'s trials once none of them runs on `robot` (a quarantined cell finishes
+/// the trial it holds, and leases no other).
+async fn idle(t: &TestServer, sub: i64, robot: i64) -> Vec<portal_store::Trial> {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let trials = t.store().trials(sub).await.unwrap();
+        if !trials.iter().any(|tr| tr.robot_id == Some(robot) && tr.state == TrialState::Running) {
+            return trials;
+        }
+        assert!(Instant::now() < deadline, "the quarantined cell never finished its trial");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 /// The last trial of a block to finish.
 async fn ended_at(t: &TestServer, block: &Canary) -> i64 {
     t.store().trials(block.submission_id).await.unwrap().iter().filter_map(|tr| tr.finished_at).max().expect("a judged block ran")
@@ -107,20 +121,35 @@ async fn a_drifted_cell_fails_its_canary_is_quarantined_and_exactly_its_trials_s
     assert_eq!(r.hold(), Some(portal_store::Hold::Quarantined));
 
     // Exactly the trials it finished since its last good block ended are marked; none before.
-    let trials = t.store().trials(sub).await.unwrap();
+    // A trial it leased before the verdict and finishes after it is marked when it finishes.
+    let trials = idle(&t, sub, robot).await;
     let ran_here = |tr: &&portal_store::Trial| tr.robot_id == Some(robot) && tr.state.counts();
     let expected: BTreeSet<i64> = trials.iter().filter(ran_here).filter(|tr| tr.finished_at > Some(good_until)).map(|tr| tr.id).collect();
     let before: Vec<&portal_store::Trial> = trials.iter().filter(ran_here).filter(|tr| tr.finished_at <= Some(good_until)).collect();
     assert!(!expected.is_empty() && before.len() >= 3, "{} marked, {} before", expected.len(), before.len());
     let marked: BTreeSet<i64> = trials.iter().filter(|tr| tr.reverify() == Some(Reverify::Needed)).map(|tr| tr.id).collect();
     assert_eq!(marked, expected);
+    let late = trials.iter().filter(|tr| expected.contains(&tr.id) && tr.finished_at >= third.judged_at).count();
+    let third = t.store().canaries(robot, 50).await.unwrap().into_iter().find(|c| c.id == third.id).unwrap();
     assert_eq!(third.marked as usize, expected.len());
 
     // One alert, though both servers judge blocks; the robot's history says what happened.
     let alert = tokio::time::timeout(Duration::from_secs(10), alerts.recv()).await.expect("a webhook alert").unwrap();
     let alert: serde_json::Value = serde_json::from_str(&alert).unwrap();
     assert_eq!((alert["event"].as_str(), alert["robot"]["id"].as_i64()), (Some("canary.failed"), Some(robot)));
-    assert!(alert["text"].as_str().unwrap().contains(&format!("{} trials it ran since its last good block", expected.len())), "{alert}");
+    // The alert counts what the verdict marked, before any trial that was still running ended.
+    let text = alert["text"].as_str().unwrap();
+    let said: usize = text
+        .split(" trials it ran since its last good block")
+        .next()
+        .and_then(|s| s.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .expect(text);
+    assert!(
+        said <= expected.len() && said + late >= expected.len(),
+        "{said} of {} ({late} finished after the verdict): {alert}",
+        expected.len()
+    );
     tokio::time::sleep(Duration::from_secs(3)).await;
     assert!(alerts.try_recv().is_err(), "alerted once, not once per server");
     let events = t.store().robot_events(robot, 200).await.unwrap();

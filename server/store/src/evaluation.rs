@@ -2,6 +2,8 @@
 
 use async_trait::async_trait;
 use portal_protocol::EntryVisibility;
+use portal_protocol::Hold;
+use portal_protocol::api::{CanaryState, Reverify};
 
 use crate::accounts::audit_insert;
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -604,6 +606,9 @@ impl EvaluationStore for SqlStore {
         if let Some(p) = provenance.filter(|_| scored) {
             insert_provenance(&mut tx, trial_id, p).await?;
         }
+        if scored {
+            mark_if_quarantined(&mut tx, robot_id, trial_id).await?;
+        }
         settle_submission(&mut tx, submission_id, now).await?;
         tx.commit().await?;
         Ok(true)
@@ -1065,6 +1070,33 @@ async fn insert_provenance(tx: &mut Tx, trial_id: i64, p: &TrialProvenance) -> S
     .bind(p.recorded_at)
     .execute(&mut *tx)
     .await?;
+    Ok(())
+}
+
+/// A trial leased before its cell's canary block failed and finished after the verdict is as
+/// suspect as those the verdict marked: it is marked too, against that block.
+async fn mark_if_quarantined(tx: &mut Tx, robot_id: i64, trial_id: i64) -> StoreResult<()> {
+    let failed: Option<i64> = sql("SELECT k.id FROM canaries k JOIN robots r ON r.id = k.robot_id \
+         WHERE k.robot_id = $1 AND r.hold = $2 AND k.state = $3 AND NOT EXISTS \
+         (SELECT 1 FROM canaries l WHERE l.robot_id = k.robot_id AND l.id > k.id AND l.state = $4) \
+         ORDER BY k.id DESC LIMIT 1")
+    .bind(robot_id)
+    .bind(Hold::Quarantined.as_str())
+    .bind(CanaryState::Failed.as_str())
+    .bind(CanaryState::Passed.as_str())
+    .scalar_optional(&mut *tx)
+    .await?;
+    let Some(canary) = failed else { return Ok(()) };
+    let marked = sql("UPDATE trials SET reverify = $1, reverify_canary_id = $2 WHERE id = $3 AND reverify IS NULL \
+         AND submission_id IN (SELECT id FROM submissions WHERE canary_robot_id IS NULL)")
+    .bind(Reverify::Needed.as_str())
+    .bind(canary)
+    .bind(trial_id)
+    .execute(&mut *tx)
+    .await?;
+    if marked > 0 {
+        sql("UPDATE canaries SET marked = marked + 1 WHERE id = $1").bind(canary).execute(&mut *tx).await?;
+    }
     Ok(())
 }
 

@@ -1028,18 +1028,36 @@ async fn canaries_one_block_per_robot_leased_to_it_only_judged_once_marking_what
     }
     let inputs = s.canary_inputs(r.id).await.unwrap();
     assert_eq!((inputs.last.map(|c| c.id), inputs.trials_since), (Some(first.id), 2));
-    let failed = run_block(CanaryReason::Trials, CanaryState::Failed, &mut now).await;
+    // The failing block ends and the robot leases another trial before the verdict: that one,
+    // finished after the verdict, is marked when it finishes.
+    let failed = s.start_canary(block(&r, CanaryReason::Trials), now).await.unwrap().expect("scheduled");
+    for i in 0..2 {
+        now += 10;
+        let lease = format!("c{}-{i}", failed.id);
+        let t = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], &lease, terms(now)).await.unwrap().unwrap();
+        s.finish_trial(r.id, t.id, &lease, finished(30.0), None, 3, now).await.unwrap();
+    }
+    now += 10;
+    let in_flight = s.lease_trial(r.id, &r.cell_class, &[Task::Scooping], "late", terms(now)).await.unwrap().unwrap();
+    assert_eq!(in_flight.submission_id, sub.id);
+    now += 10;
+    assert_eq!(s.judge_canary(failed.id, &verdict(CanaryState::Failed), now).await.unwrap(), Some(2));
+    now += 10;
+    s.finish_trial(r.id, in_flight.id, "late", finished(25.0), None, 3, now).await.unwrap();
+    ran.push(in_flight.id);
     let judged = s.canaries(r.id, 1).await.unwrap().remove(0);
-    assert_eq!((judged.id, judged.state, judged.marked, judged.method()), (failed.id, CanaryState::Failed, 2, Some(CanaryMethod::Exact)));
+    assert_eq!((judged.id, judged.state, judged.marked, judged.method()), (failed.id, CanaryState::Failed, 3, Some(CanaryMethod::Exact)));
     assert_eq!(s.robot(r.id).await.unwrap().unwrap().hold(), Some(Hold::Quarantined));
     assert_eq!(s.reverify_trials(r.id).await.unwrap().iter().map(|t| t.id).collect::<Vec<_>>(), ran);
     let block_trials = s.trials(failed.submission_id).await.unwrap();
     assert!(block_trials.iter().all(|t| t.reverify().is_none()), "a block's own trials are never marked");
-    // Clearing one keeps its result; re-queueing the other clears its mark.
+    // Clearing one keeps its result; re-queueing the others clears their marks.
     assert_eq!(s.clear_reverify(r.id, Some(&[ran[0]]), AuditActor::user(u.id)).await.unwrap(), 1);
     assert_eq!(s.trial(ran[0]).await.unwrap().unwrap().reverify(), Some(Reverify::Cleared));
-    let again = s.requeue_trial(ran[1], AuditActor::user(u.id)).await.unwrap();
-    assert_eq!((again.state, again.reverify()), (TrialState::Queued, None));
+    for &id in &ran[1..] {
+        let again = s.requeue_trial(id, AuditActor::user(u.id)).await.unwrap();
+        assert_eq!((again.state, again.reverify()), (TrialState::Queued, None));
+    }
     assert!(s.reverify_trials(r.id).await.unwrap().is_empty());
     assert_eq!(s.clear_reverify(r.id, None, AuditActor::user(u.id)).await.unwrap(), 0);
     // Back in service: the return is what makes the next block due.
