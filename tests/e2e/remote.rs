@@ -17,6 +17,17 @@ use tokio::io::AsyncBufReadExt;
 
 use crate::harness::*;
 
+/// The policy server's Python (`PORTAL_TEST_OPENPI_PYTHON`); `None` (skip) without it, unless
+/// CI requires it.
+pub fn openpi_python() -> Option<std::path::PathBuf> {
+    python_in(
+        std::env::var("PORTAL_TEST_OPENPI_PYTHON").ok(),
+        "openpi_client, websockets",
+        "PORTAL_TEST_OPENPI",
+        "python3 -m venv /tmp/openpi && /tmp/openpi/bin/pip install openpi-client websockets; PORTAL_TEST_OPENPI_PYTHON=/tmp/openpi/bin/python",
+    )
+}
+
 /// A running `policy_server.py`; killed when dropped.
 pub struct PolicyServer {
     _child: tokio::process::Child,
@@ -26,12 +37,7 @@ pub struct PolicyServer {
 impl PolicyServer {
     /// `None` (skipped) without the server's Python, unless CI requires it.
     async fn start(mode: &str, extra: &[&str]) -> Option<PolicyServer> {
-        let python = python_in(
-            std::env::var("PORTAL_TEST_OPENPI_PYTHON").ok(),
-            "openpi_client, websockets",
-            "PORTAL_TEST_OPENPI",
-            "python3 -m venv /tmp/openpi && /tmp/openpi/bin/pip install openpi-client websockets; PORTAL_TEST_OPENPI_PYTHON=/tmp/openpi/bin/python",
-        )?;
+        let python = openpi_python()?;
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/openpi/policy_server.py");
         let mut child = tokio::process::Command::new(python)
             .arg(script)

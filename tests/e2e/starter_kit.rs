@@ -6,7 +6,9 @@
 //! own from a running portal's download URL, as `docs/get-started.md` tells a researcher, and
 //! sets `PORTAL_TEST_KIT=required`; elsewhere it is skipped with a note when missing. With
 //! `PORTAL_TEST_S3_ENDPOINT` (an S3-compatible server on loopback, e.g. moto) the portal keeps
-//! all its blobs in a fresh bucket there and the suite checks that they are.
+//! all its blobs in a fresh bucket there and the suite checks that they are. With the openpi
+//! policy server's Python (`PORTAL_TEST_OPENPI_PYTHON`) the suite serves the model it trained
+//! over openpi's wire and checks that it scores exactly as its ONNX export did.
 
 use std::path::PathBuf;
 use std::process::Stdio;
@@ -36,6 +38,7 @@ async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches()
     if let DatabaseConfig::Postgres { url } = &db.config {
         cmd.env("PORTAL_KIT_DATABASE_URL", url);
     }
+    let mut deselect = Vec::new();
     // With an S3-compatible server (CI's PostgreSQL pass), the portal keeps every blob there.
     match std::env::var("PORTAL_TEST_S3_ENDPOINT") {
         Ok(endpoint) if !endpoint.is_empty() => {
@@ -43,8 +46,18 @@ async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches()
         }
         _ => {
             assert!(skip_without(false, "PORTAL_TEST_S3", "an S3 server (PORTAL_TEST_S3_ENDPOINT) for the kit's S3 case"));
-            cmd.args(["-k", "not s3"]);
+            deselect.push("not s3");
         }
+    }
+    // The trained model served by an openpi server gets the ONNX package's rewards.
+    match crate::remote::openpi_python() {
+        Some(openpi) => {
+            cmd.env("PORTAL_KIT_OPENPI_PYTHON", openpi);
+        }
+        None => deselect.push("not openpi"),
+    }
+    if !deselect.is_empty() {
+        cmd.args(["-k", &deselect.join(" and ")]);
     }
     let out = tokio::time::timeout(Duration::from_secs(1200), cmd.output()).await.expect("the kit's tests end within 20 minutes").unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));

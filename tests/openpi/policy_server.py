@@ -8,10 +8,13 @@ each observation with one reply, adding ``server_timing``; a policy exception go
 text frame with the traceback and the connection closes with 1011. ``GET /healthz`` answers
 ``OK``. It prints ``port <n>`` once it listens.
 
-The policy is ``hold_policy.HoldPolicy``, the numpy twin of ``tests/fixtures/policies/valid.onnx``.
+The policy is ``hold_policy.HoldPolicy``, the numpy twin of ``tests/fixtures/policies/valid.onnx``,
+or with ``--bc model.npz`` the starter kit's trained behaviour-cloning model
+(``portal_client.bc.Policy``, numpy only, imported from this checkout's ``clients/python``).
 The ``--mode`` makes it misbehave in one way, for the tests of hostile servers.
 
-Run: python policy_server.py [--port 0] [--mode ok]   (needs: pip install openpi-client websockets)
+Run: python policy_server.py [--port 0] [--mode ok] [--bc model.npz]
+(needs: pip install openpi-client websockets)
 """
 
 import argparse
@@ -21,6 +24,8 @@ import logging
 import sys
 import time
 import traceback
+
+from pathlib import Path
 
 import numpy as np
 import websockets.asyncio.server as ws_server
@@ -41,20 +46,29 @@ def main() -> None:
     parser.add_argument("--late-ms", type=int, default=3000, help="how late the late mode replies")
     parser.add_argument("--ping-interval", type=float, default=20.0,
                         help="websockets' keepalive (openpi's default: 20 s, and 20 s to answer)")
+    parser.add_argument("--bc", metavar="MODEL.npz", help="serve the starter kit's trained model instead")
     parser.add_argument("--api-key", help="answer only clients sending `Authorization: Api-Key <this>` (as a proxy in front of openpi would)")
     args = parser.parse_args()
     asyncio.run(serve(args))
 
 
 async def serve(args) -> None:
-    policy = HoldPolicy()
+    if args.bc:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "clients" / "python" / "src"))
+        from portal_client.bc import Policy
+
+        policy = Policy(args.bc)
+        metadata = {**policy.metadata, "mode": args.mode}
+    else:
+        policy = HoldPolicy()
+        metadata = {"policy": "hold", "mode": args.mode}
     packer = msgpack_numpy.Packer()
 
     async def handler(ws):
         if args.mode == "no-metadata":
             await ws.close()
             return
-        await ws.send(packer.pack({"policy": "hold", "mode": args.mode}))
+        await ws.send(packer.pack(metadata))
         prev_total = None
         queries = 0
         while True:

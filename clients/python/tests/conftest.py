@@ -78,7 +78,9 @@ def portal(tmp_path_factory) -> Portal:
            stdin="a long password for tests\n")
     admin_token = _admin(binary, env, "create-token", "--email", "admin@example.org")
     env.update({"PORTAL_BIND": "127.0.0.1:0", "PORTAL_SIM_CELLS": "2", "PORTAL_BASELINES": "false",
-                "PORTAL_STARTER_DEMOS": str(STARTER_DEMOS), "PORTAL_OFFLINE_DEMOS": str(OFFLINE_DEMOS)})
+                "PORTAL_STARTER_DEMOS": str(STARTER_DEMOS), "PORTAL_OFFLINE_DEMOS": str(OFFLINE_DEMOS),
+                # The tests serve policies on loopback.
+                "PORTAL_ALLOW_PRIVATE_POLICY_HOSTS": "true"})
     log = open(data / "serve.log", "w")
     proc = subprocess.Popen([str(binary), "serve"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)

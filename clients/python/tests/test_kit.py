@@ -9,8 +9,12 @@ import http.server
 import io
 import json
 import math
+import os
+import subprocess
+import sys
 import tarfile
 import threading
+import time
 
 import requests
 from pathlib import Path
@@ -153,6 +157,26 @@ def test_the_exported_onnx_computes_what_the_model_does(trained):
         assert sorted(t.getnames()) == ["model.onnx", "policy.toml"]
 
 
+def test_the_served_model_computes_what_the_onnx_export_does(trained):
+    """``bc.Policy`` (the saved ``model.npz``, as ``serve-policy --bc`` and an openpi server
+    serve it) on the remote contract's observation: the same actions as the exported graph."""
+    model, val, tar = trained
+    ref = ReferenceEvaluator(str(tar.parent / "model.onnx"))
+    served = bc.Policy(tar.parent / "model.npz")
+    assert served.metadata["task"] == TASK and served.metadata["image"] == [24, 32, 3]
+    for i in [0, len(val) // 2, len(val) - 1]:
+        obs = {bc.IMAGE_KEY: val.images[i], bc.JOINTS_KEY: val.joints[i]}
+        got = served.infer(obs)["actions"]
+        assert got.shape == (8, 8) and got.dtype == np.float32
+        (want,) = ref.run(None, {"image": bc.image_vector(val.images[i:i + 1]).reshape(1, 3, 24, 32),
+                                 "joints": val.joints[i:i + 1]})
+        np.testing.assert_array_equal(got, want[0])
+    with pytest.raises(ValueError, match=r"uint8 \[24, 32, 3\]"):
+        served.infer({bc.IMAGE_KEY: np.zeros((24, 32, 3), np.float32), bc.JOINTS_KEY: val.joints[0]})
+    manifest = bc.remote_manifest_toml(model.config)
+    assert "agent = true" in manifest and 'resize = "stretch"' in manifest and "horizon = 8" in manifest
+
+
 def test_a_pooled_model_exports_its_pooling(release_dir, tmp_path):
     cfg = bc.Config(task=TASK, width=64, height=48, pool=4, epochs=1)
     model, val = bc.train(Release(release_dir), cfg, max_steps=5, log=lambda *_: None)
@@ -160,6 +184,23 @@ def test_a_pooled_model_exports_its_pooling(release_dir, tmp_path):
     image = (val.images[:1].astype(np.float32) / 255).transpose(0, 3, 1, 2)
     (got,) = ref.run(None, {"image": image, "joints": val.joints[:1]})
     np.testing.assert_allclose(got[0], model.predict(val.images[:1], val.joints[:1])[0], rtol=1e-4, atol=1e-4)
+
+
+def test_train_writes_the_package_and_the_model_to_serve(client, release_dir, tmp_path, capsys):
+    out = tmp_path / "bc"
+    assert cli.main(["train", "--release", str(release_dir), "--task", TASK, "--out", str(out), "--epochs", "1",
+                     "--max-steps", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert f"package: {out / 'policy.tar'}" in printed and f"--bc {out / 'model.npz'}" in printed, printed
+    assert {p.name for p in out.iterdir()} >= {"model.onnx", "policy.toml", "policy.tar", "model.npz", "served.tar",
+                                               "training.json"}
+    with tarfile.open(out / "served.tar") as t:
+        assert t.getnames() == ["policy.toml"]
+    # The agent's package passes the portal's contract check (nothing to reach until it runs).
+    check = client.validate(out / "served.tar", TASK)
+    assert check["valid"] and check["manifest"]["remote"]["agent"] is True, check
+    assert bc.Policy(out / "model.npz").infer(
+        {bc.IMAGE_KEY: np.zeros((24, 32, 3), np.uint8), bc.JOINTS_KEY: np.zeros(7, np.float32)})["actions"].shape == (8, 8)
 
 
 def test_validate_asks_the_portal_and_a_broken_export_gets_its_error(client, trained, tmp_path, capsys):
@@ -208,6 +249,83 @@ def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
     assert offline and offline["offline_metric_set"].startswith(f"{TASK}-v"), status
     assert offline["episodes"] >= 1 and offline["queries"] > 0, offline
     assert math.isfinite(offline["mse"]) and offline["mse"] > 0, offline
+
+
+def _by_position(status: dict) -> dict:
+    return {tr["position"]: (tr["state"], tr["reward_g"], tr["success"]) for tr in status["trials"]}
+
+
+def _entry(client, name: str) -> dict:
+    return next(st for st in map(client.submission, (s["id"] for s in client.submissions())) if st["name"] == name)
+
+
+def _onnx_entry(client) -> dict:
+    return _entry(client, "kit test BC")
+
+
+def test_the_same_model_served_over_openpi_scores_the_same(client, trained, tmp_path, capsys):
+    """The trained model served by an openpi-compatible server (``tests/openpi/policy_server.py``
+    on openpi-client's own msgpack_numpy, in the Python of ``PORTAL_KIT_OPENPI_PYTHON``) gets
+    exactly the ONNX package's rewards on the whole grid: the simulator is deterministic."""
+    python = os.environ.get("PORTAL_KIT_OPENPI_PYTHON")
+    if not python:
+        pytest.skip("PORTAL_KIT_OPENPI_PYTHON: a Python with openpi-client and websockets")
+    model, _, tar = trained
+    server = Path(__file__).resolve().parents[3] / "tests" / "openpi" / "policy_server.py"
+    proc = subprocess.Popen([python, str(server), "--bc", str(tar.parent / "model.npz")], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("port "), f"the policy server did not start: {line!r}"
+        package = bc.write_remote_package(bc.remote_manifest_toml(model.config, url=f"ws://127.0.0.1:{line.split()[1]}"),
+                                          tmp_path / "served.tar")
+        check = client.validate(package, TASK)
+        assert check["valid"] and check["manifest"]["remote"]["url"].startswith("ws://127.0.0.1:"), check
+        code = cli.main(["--url", client.url, "--token", client.token, "submit", str(package), "--task", TASK,
+                         "--name", "kit test BC, served", "--method", "BC", "--representation", "pixels", "--watch"])
+        out = capsys.readouterr().out
+        assert code == 0 and ": finished" in out, out
+        served = _entry(client, "kit test BC, served")
+    finally:
+        proc.kill()
+        proc.wait()
+    onnx_entry = _onnx_entry(client)
+    assert (onnx_entry["policy_kind"], served["policy_kind"]) == ("onnx", "remote")
+    assert len(served["trials"]) == 36
+    assert _by_position(served) == _by_position(onnx_entry)
+    # Not a grid of zeros: trials tell the two apart if anything differs.
+    assert len({reward for _, reward, _ in _by_position(served).values()}) > 5, served["trials"]
+
+
+def test_the_same_model_served_by_the_agent_scores_the_same(client, trained, tmp_path):
+    """``portal-client serve-policy ID --bc model.npz`` (the agent dials out; nothing here is
+    reachable) drives the same trials to the ONNX package's rewards; the entry is cancelled once
+    a few trials have run."""
+    model, _, tar = trained
+    package = bc.write_remote_package(bc.remote_manifest_toml(model.config), tmp_path / "agent.tar")
+    created = client.submit(package, TASK, "kit test BC, agent", method="BC", representation="pixels")
+    sid = created["id"]
+    assert client.submission(sid)["paused"] == "awaiting_agent"
+    agent = subprocess.Popen([sys.executable, "-m", "portal_client.cli", "--url", client.url, "--token", client.token,
+                              "serve-policy", str(sid), "--bc", str(tar.parent / "model.npz")],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while True:
+            status = client.submission(sid)
+            done = [tr for tr in status["trials"] if tr["state"] not in ("queued", "running")]
+            if len(done) >= 4:
+                break
+            assert time.monotonic() < deadline, f"no trials ran: {status}"
+            time.sleep(0.5)
+        client.cancel(sid)
+    finally:
+        agent.terminate()
+        out, _ = agent.communicate(timeout=30)
+    assert f"serving submission #{sid}" in out and "the portal's check passed" in out, out
+    onnx_entry = _by_position(_onnx_entry(client))
+    for tr in done:
+        assert (tr["state"], tr["reward_g"], tr["success"]) == onnx_entry[tr["position"]], tr
 
 
 def test_with_s3_every_blob_is_in_the_bucket(portal, client, starter_release):

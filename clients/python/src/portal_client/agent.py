@@ -6,7 +6,9 @@ then one per trial) it is told to open a session socket, on which it serves exac
 openpi policy server serves: its metadata first, then one reply per observation. It serves
 
 * a Python object with an ``infer(obs: dict) -> dict`` method (``--policy file.py:Name`` or
-  ``--policy package.module:name``; a class is instantiated with no arguments), or
+  ``--policy package.module:name``; a class is instantiated with no arguments; its
+  ``metadata`` attribute, if any, is the session's first frame),
+* the starter kit's trained model (``--bc model.npz``, :class:`portal_client.bc.Policy`), or
 * a local openpi-compatible server (``--forward ws://127.0.0.1:8000``), one fresh connection
   to it per session, frames passed through unchanged.
 
@@ -103,7 +105,7 @@ async def _session(base, headers, submission, session, policy, forward, metadata
                 async with connect(forward, compression=None, max_size=None) as local:
                     await _pipe(portal, local)
             else:
-                await _serve_object(portal, policy, metadata or {})
+                await _serve_object(portal, policy, metadata or getattr(policy, "metadata", None) or {})
     except (OSError, websockets.ConnectionClosed, websockets.InvalidHandshake) as e:
         log(f"session {session[:8]} ended: {e}")
 

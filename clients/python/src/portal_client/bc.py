@@ -17,9 +17,12 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from .loader import Release, Steps
+if TYPE_CHECKING:  # Serving a model (Policy, load_model) needs numpy only.
+    from .loader import Release, Steps
 
 CONTROL_HZ = 30
 # The portal's offline metric looks at most this many queries per demonstration.
@@ -242,48 +245,60 @@ def offline_mse(model: Model, steps: Steps) -> float | None:
     return sse / count if count else None
 
 
+def graph_constants(model: Model) -> dict[str, np.ndarray]:
+    """The exported graph's constants, float32 as stored: :func:`export_onnx` and
+    :class:`Policy` compute from exactly these."""
+    w = model.weights
+    f32 = np.float32
+    return {
+        "img_mean": np.asarray(model.img_mean, f32).reshape(1, -1),
+        "img_inv": np.array([1.0 / model.img_scale], f32),
+        "joint_mean": np.asarray(model.joint_mean, f32).reshape(1, 7),
+        "joint_inv": (1.0 / np.asarray(model.joint_std, np.float64)).astype(f32).reshape(1, 7),
+        "W1": w[0], "b1": w[1], "W2": w[2], "b2": w[3], "W3": w[4], "b3": w[5],
+        "out_std": np.asarray(model.out_std, f32).reshape(1, -1),
+        "out_mean": np.asarray(model.out_mean, f32).reshape(1, -1),
+    }
+
+
 def export_onnx(model: Model, path: str | Path) -> Path:
     """Writes the model as ONNX: inputs ``image`` [1, 3, H, W] and ``joints`` [1, 7], output
-    ``actions`` [1, chunk, 8]; normalisation is part of the graph."""
+    ``actions`` [1, chunk, 8]; normalisation is part of the graph. The graph computes in
+    float64 from float32 inputs and weights, and rounds its output to float32 once: any
+    runtime (and :class:`Policy`, serving the same model over the network) then gives the same
+    float32 actions to the bit, whatever order its matrix products sum in. Physics amplifies
+    a last-bit difference into another trial."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     c = model.config
-    w = model.weights
-    consts = {
-        "img_mean": model.img_mean.reshape(1, -1),
-        "img_inv": np.array([1.0 / model.img_scale], np.float32),
-        "joint_mean": model.joint_mean.reshape(1, 7),
-        "joint_inv": (1.0 / model.joint_std).reshape(1, 7),
-        "W1": w[0], "b1": w[1], "W2": w[2], "b2": w[3], "W3": w[4], "b3": w[5],
-        "out_std": model.out_std.reshape(1, -1),
-        "out_mean": model.out_mean.reshape(1, -1),
-        "flat": np.array([1, -1], np.int64),
-        "chunked": np.array([1, c.chunk, 8], np.int64),
-    }
-    inits = [numpy_helper.from_array(np.asarray(v, np.int64 if v.dtype == np.int64 else np.float32), name=k)
-             for k, v in consts.items()]
-    pooled = "image"
-    nodes = []
+    consts = graph_constants(model)
+    inits = [numpy_helper.from_array(np.asarray(v, np.float32), name=k) for k, v in consts.items()]
+    inits += [numpy_helper.from_array(np.array([1, -1], np.int64), name="flat"),
+              numpy_helper.from_array(np.array([1, c.chunk, 8], np.int64), name="chunked")]
+    double = TensorProto.DOUBLE
+    nodes = [helper.make_node("Cast", [k], [f"{k}_d"], to=double) for k in ["image", "joints", *consts]]
+    pooled = "image_d"
     if c.pool > 1:
-        nodes.append(helper.make_node("AveragePool", ["image"], ["pooled"], kernel_shape=[c.pool, c.pool],
+        nodes.append(helper.make_node("AveragePool", ["image_d"], ["pooled"], kernel_shape=[c.pool, c.pool],
                                       strides=[c.pool, c.pool]))
         pooled = "pooled"
     nodes += [
         helper.make_node("Reshape", [pooled, "flat"], ["img_flat"]),
-        helper.make_node("Sub", ["img_flat", "img_mean"], ["img_c"]),
-        helper.make_node("Mul", ["img_c", "img_inv"], ["img_n"]),
-        helper.make_node("Sub", ["joints", "joint_mean"], ["j_c"]),
-        helper.make_node("Mul", ["j_c", "joint_inv"], ["j_n"]),
+        helper.make_node("Sub", ["img_flat", "img_mean_d"], ["img_c"]),
+        helper.make_node("Mul", ["img_c", "img_inv_d"], ["img_n"]),
+        helper.make_node("Sub", ["joints_d", "joint_mean_d"], ["j_c"]),
+        helper.make_node("Mul", ["j_c", "joint_inv_d"], ["j_n"]),
         helper.make_node("Concat", ["img_n", "j_n"], ["x"], axis=1),
-        helper.make_node("Gemm", ["x", "W1", "b1"], ["z1"]),
+        helper.make_node("Gemm", ["x", "W1_d", "b1_d"], ["z1"]),
         helper.make_node("Relu", ["z1"], ["h1"]),
-        helper.make_node("Gemm", ["h1", "W2", "b2"], ["z2"]),
+        helper.make_node("Gemm", ["h1", "W2_d", "b2_d"], ["z2"]),
         helper.make_node("Relu", ["z2"], ["h2"]),
-        helper.make_node("Gemm", ["h2", "W3", "b3"], ["y"]),
-        helper.make_node("Mul", ["y", "out_std"], ["y_s"]),
-        helper.make_node("Add", ["y_s", "out_mean"], ["y_d"]),
-        helper.make_node("Reshape", ["y_d", "chunked"], ["actions"]),
+        helper.make_node("Gemm", ["h2", "W3_d", "b3_d"], ["y"]),
+        helper.make_node("Mul", ["y", "out_std_d"], ["y_s"]),
+        helper.make_node("Add", ["y_s", "out_mean_d"], ["y_d"]),
+        helper.make_node("Reshape", ["y_d", "chunked"], ["actions_d"]),
+        helper.make_node("Cast", ["actions_d"], ["actions"], to=TensorProto.FLOAT),
     ]
     graph = helper.make_graph(
         nodes, "portal_client_bc",
@@ -331,10 +346,14 @@ def manifest_toml(config: Config, model_file: str = "model.onnx") -> str:
 
 def write_package(model_path: str | Path, manifest: str, out: str | Path) -> Path:
     """A policy package: a plain tar with ``policy.toml`` and the model at its top level."""
-    out = Path(out)
     model_path = Path(model_path)
+    return _tar(out, [("policy.toml", manifest.encode()), (model_path.name, model_path.read_bytes())])
+
+
+def _tar(out: str | Path, files: list[tuple[str, bytes]]) -> Path:
+    out = Path(out)
     with tarfile.open(out, "w") as tar:
-        for name, data in [("policy.toml", manifest.encode()), (model_path.name, model_path.read_bytes())]:
+        for name, data in files:
             info = tarfile.TarInfo(name)
             info.size = len(data)
             info.mode = 0o644
@@ -351,10 +370,111 @@ def save_report(model: Model, path: str | Path, **extra) -> Path:
 
 
 def export_package(model: Model, out_dir: str | Path) -> Path:
-    """``model.onnx``, ``policy.toml`` and ``policy.tar`` in ``out_dir``; returns the tar."""
+    """``model.onnx``, ``policy.toml`` and ``policy.tar`` in ``out_dir``, and the weights as
+    ``model.npz`` (to serve the same model, :class:`Policy`); returns the tar."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = export_onnx(model, out_dir / "model.onnx")
+    save_model(model, out_dir / "model.npz")
     manifest = manifest_toml(model.config)
     (out_dir / "policy.toml").write_text(manifest)
     return write_package(onnx_path, manifest, out_dir / "policy.tar")
+
+
+# The remote contract's keys (openpi's DROID names, docs/remote-policies.md).
+IMAGE_KEY = "observation/image"
+JOINTS_KEY = "observation/joint_position"
+
+
+def remote_manifest_toml(config: Config, url: str | None = None, max_sessions: int = 1) -> str:
+    """``policy.toml`` format 2 for the model served as a :class:`Policy`: at ``url`` (an
+    openpi-compatible server), or through ``portal-client serve-policy`` (``url=None``). It is
+    the ONNX package's contract: the same image, stretched as the ONNX input is, every action of
+    each chunk executed."""
+    where = f'url = "{url}"' if url else "agent = true"
+    return "\n".join([
+        "format = 2",
+        f'task = "{config.task}"',
+        "",
+        "[remote]",
+        where,
+        f"max_sessions = {max_sessions}",
+        "",
+        f"[observation.images.{config.camera}]",
+        f'key = "{IMAGE_KEY}"',
+        f"width = {config.width}",
+        f"height = {config.height}",
+        'resize = "stretch"',
+        "",
+        "[observation.joints]",
+        f'key = "{JOINTS_KEY}"',
+        "",
+        "[action]",
+        'key = "actions"',
+        f"chunk = {config.chunk}",
+        f"horizon = {config.chunk}",
+        f"rate_hz = {config.rate_hz}",
+        'mode = "delta"',
+        "",
+    ])
+
+
+def write_remote_package(manifest: str, out: str | Path) -> Path:
+    """A remote policy's package: a plain tar holding only ``policy.toml``."""
+    return _tar(out, [("policy.toml", manifest.encode())])
+
+
+def save_model(model: Model, path: str | Path) -> Path:
+    """The weights, normalisation and settings as one ``.npz`` (no pickles): :func:`load_model`."""
+    path = Path(path)
+    arrays = {f"w{i}": w for i, w in enumerate(model.weights)}
+    arrays.update(img_mean=model.img_mean, img_scale=np.float64(model.img_scale), joint_mean=model.joint_mean,
+                  joint_std=model.joint_std, out_mean=model.out_mean, out_std=model.out_std,
+                  config=np.array(json.dumps(asdict(model.config))))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def load_model(path: str | Path) -> Model:
+    """A model saved by :func:`save_model` (``model.npz`` from ``portal-client train``)."""
+    with np.load(Path(path), allow_pickle=False) as z:
+        config = Config(**json.loads(str(z["config"])))
+        weights = [z[f"w{i}"] for i in range(sum(1 for k in z.files if k.startswith("w")))]
+        return Model(config, weights, z["img_mean"], float(z["img_scale"]), z["joint_mean"], z["joint_std"],
+                     z["out_mean"], z["out_std"])
+
+
+class Policy:
+    """The model as an openpi policy: ``infer(obs)`` answers :func:`remote_manifest_toml`'s
+    contract. Serve it with ``portal-client serve-policy ID --bc model.npz`` or from any
+    openpi-compatible server. It computes what the exported ONNX graph computes, operation by
+    operation, in float64 from the same float32 constants, rounding to float32 at the end: the
+    same actions to the bit as the ONNX package on the same observation."""
+
+    def __init__(self, model: Model | str | Path):
+        self.model = model if isinstance(model, Model) else load_model(model)
+        c = self.model.config
+        self._k = {k: v.astype(np.float64) for k, v in graph_constants(self.model).items()}
+        self.metadata = {"policy": "portal-client bc", "task": c.task, "image": [c.height, c.width, 3],
+                         "chunk": c.chunk, "rate_hz": c.rate_hz}
+
+    def infer(self, obs: dict) -> dict:
+        c, k = self.model.config, self._k
+        image = np.asarray(obs[IMAGE_KEY])
+        if image.shape != (c.height, c.width, 3) or image.dtype != np.uint8:
+            raise ValueError(f"{IMAGE_KEY} must be uint8 [{c.height}, {c.width}, 3], not {image.dtype} {list(image.shape)}")
+        joints = np.asarray(obs[JOINTS_KEY], np.float32).reshape(1, 7).astype(np.float64)
+        # The ONNX input: bytes / 255 in float32 (as the portal computes it), NCHW.
+        x = (image.astype(np.float32).transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float64)
+        if c.pool > 1:
+            p = c.pool
+            x = x.reshape(1, 3, c.height // p, p, c.width // p, p).mean(axis=(3, 5))
+        h = np.concatenate([(x.reshape(1, -1) - k["img_mean"]) * k["img_inv"],
+                            (joints - k["joint_mean"]) * k["joint_inv"]], axis=1)
+        for i in (1, 2, 3):
+            h = h @ k[f"W{i}"] + k[f"b{i}"]
+            if i < 3:
+                h = np.maximum(h, 0.0)
+        y = h * k["out_std"] + k["out_mean"]
+        return {"actions": y.reshape(c.chunk, 8).astype(np.float32)}

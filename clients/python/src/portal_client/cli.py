@@ -77,11 +77,14 @@ def cmd_train(args) -> int:
     model, val = bc.train(release, cfg, max_steps=args.max_steps)
     mse = bc.offline_mse(model, val) if len(val) else None
     tar = bc.export_package(model, args.out)
+    served = bc.write_remote_package(bc.remote_manifest_toml(cfg), Path(args.out) / "served.tar")
     bc.save_report(model, Path(args.out) / "training.json", offline_mse=mse,
                    release=str(release.root), train_episodes=len(release.select("train", args.task)),
                    validation_episodes=len(release.select("validation", args.task)))
     print(f"offline MSE on the validation split: {mse:.5f} rad²" if mse is not None else "no validation split")
     print(f"package: {tar}")
+    print(f"or serve the same model yourself: submit {served}, then portal-client serve-policy <id> "
+          f"--bc {Path(args.out) / 'model.npz'}")
     return 0
 
 
@@ -121,7 +124,12 @@ def cmd_serve_policy(args) -> int:
     client = _client(args)
     if not client.token:
         raise ValueError("serve-policy needs your API token: portal-client login, or --token")
-    policy = agent.load_policy(args.policy) if args.policy else None
+    if args.bc:
+        from .bc import Policy
+
+        policy = Policy(args.bc)
+    else:
+        policy = agent.load_policy(args.policy) if args.policy else None
     try:
         asyncio.run(agent.serve(client.url, client.token, args.id, policy=policy, forward=args.forward,
                                 log=lambda m: print(m, flush=True)))
@@ -260,7 +268,7 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("train", help="train the behaviour-cloning example and export a package")
     s.add_argument("--release", required=True, help="a downloaded release directory")
     s.add_argument("--task", required=True, choices=["scooping", "pouring"])
-    s.add_argument("--out", required=True, help="directory for model.onnx, policy.toml, policy.tar")
+    s.add_argument("--out", required=True, help="directory for model.onnx, policy.toml, policy.tar, model.npz, served.tar")
     s.add_argument("--epochs", type=int, default=bc_default("epochs"))
     s.add_argument("--max-steps", type=int, help="stop after this many gradient steps (a smoke test)")
     s.add_argument("--width", type=int, default=bc_default("width"))
@@ -317,6 +325,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("id", type=int, help="the submission to serve")
     how = s.add_mutually_exclusive_group(required=True)
     how.add_argument("--policy", metavar="FILE.py:NAME|MODULE:NAME", help="an object (or class) with infer(obs) -> dict")
+    how.add_argument("--bc", metavar="MODEL.npz", help="the behaviour-cloning model portal-client train saved (model.npz)")
     how.add_argument("--forward", metavar="WS_URL", help="a local openpi-compatible server, e.g. ws://127.0.0.1:8000")
     s.set_defaults(func=cmd_serve_policy)
 
