@@ -76,8 +76,10 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
          gives a dimension that never varies (its min equals its max) a std of {constant_std}, so normalising by it is defined.\n\n\
          ## Splits\n\n\
          An episode already in an earlier version keeps its split; any other is in validation when the first 8 bytes of \
-         SHA-256(\"{name}/<episode id>\"), as a big-endian number modulo 10 000, are below {pct} × 100; every task with two or \
-         more episodes has at least one of each. The validation split is for your own validation: the portal's offline metric \
+         SHA-256(\"{name}/<task>/<source>/<target>/<material>/<location>/<seed>\") (its episode id in place of the scene for \
+         an episode without a seed), as a big-endian number modulo 10 000, are below {pct} × 100; every task with two or \
+         more episodes has at least one of each. The same recordings split the same way on every install, and two takes of \
+         one scene are on the same side. The validation split is for your own validation: the portal's offline metric \
          is measured on a private set it records at the same training conditions, which no release holds.\n\n\
          ## Loading\n\n\
          ```python\n\

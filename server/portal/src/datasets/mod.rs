@@ -28,7 +28,8 @@ pub const MAX_MANUAL_IDS: usize = 10_000;
 pub const DEFAULT_VALIDATION_PERCENT: u8 = 20;
 
 /// What a release will hold, in export order: train episodes first, then validation, each by
-/// task and catalogue time, so every split is one contiguous range of LeRobot episode indices.
+/// task, then seeded episodes by seed and scene, then the rest by catalogue time, so every
+/// split is one contiguous range of LeRobot episode indices.
 #[derive(Debug, Clone)]
 pub struct Plan {
     pub episodes: Vec<(Episode, DataSplit)>,
@@ -208,9 +209,13 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
     let episodes: Vec<Episode> = chosen.into_values().collect();
     let splits = assign_splits(name, sel.validation_percent, &episodes, &earlier);
     let mut ordered: Vec<(Episode, DataSplit)> = episodes.into_iter().zip(splits).collect();
-    ordered.sort_by(|(a, sa), (b, sb)| {
-        (*sa != DataSplit::Train, &a.task, a.created_at, &a.id).cmp(&(*sb != DataSplit::Train, &b.task, b.created_at, &b.id))
-    });
+    // Seeded episodes by scene, not by when they were catalogued: the same recordings get the
+    // same episode indices on every install.
+    let order = |e: &Episode, split: DataSplit| {
+        let scene = e.seed.map(|_| split_key(e));
+        (split != DataSplit::Train, e.task.clone(), scene.is_none(), e.seed, scene, e.created_at, e.id.clone())
+    };
+    ordered.sort_by_cached_key(|(e, split)| order(e, *split));
     let tasks: BTreeSet<String> = ordered.iter().map(|(e, _)| e.task.clone()).collect();
     Ok(Plan {
         episodes: ordered,
@@ -222,10 +227,20 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
     })
 }
 
+/// What an episode's split is drawn from: its scene (`task/source/target/material/location/seed`)
+/// when it has a seed, so the same recordings split the same way on every install (episode ids
+/// are random) and two takes of one scene never land on both sides; its id otherwise.
+pub fn split_key(e: &Episode) -> String {
+    match e.seed {
+        Some(seed) => format!("{}/{}/{}/{}/{}/{seed}", e.task, e.source.as_str(), e.target, e.material, e.location),
+        None => e.id.clone(),
+    }
+}
+
 /// The split hash of an episode in dataset `name`: the first 8 bytes of
-/// SHA-256("name/episode-id") as a big-endian number, modulo 10 000.
-pub fn split_hash(name: &str, episode_id: &str) -> u64 {
-    let digest = Sha256::digest(format!("{name}/{episode_id}").as_bytes());
+/// SHA-256("name/" + [`split_key`]) as a big-endian number, modulo 10 000.
+pub fn split_hash(name: &str, e: &Episode) -> u64 {
+    let digest = Sha256::digest(format!("{name}/{}", split_key(e)).as_bytes());
     u64::from_be_bytes(digest[..8].try_into().expect("8 bytes")) % 10_000
 }
 
@@ -238,7 +253,7 @@ pub fn assign_splits(name: &str, percent: u8, episodes: &[Episode], earlier: &Ha
         .iter()
         .map(|e| match earlier.get(&e.id) {
             Some(s) => *s,
-            None if split_hash(name, &e.id) < u64::from(percent) * 100 => DataSplit::Validation,
+            None if split_hash(name, e) < u64::from(percent) * 100 => DataSplit::Validation,
             None => DataSplit::Train,
         })
         .collect();
@@ -249,7 +264,7 @@ pub fn assign_splits(name: &str, percent: u8, episodes: &[Episode], earlier: &Ha
     for members in by_task.values().filter(|m| m.len() >= 2) {
         // Only new episodes move; earlier ones keep their split.
         let movable: Vec<usize> = members.iter().copied().filter(|i| !earlier.contains_key(&episodes[*i].id)).collect();
-        let key = |i: &usize| (split_hash(name, &episodes[*i].id), episodes[*i].id.clone());
+        let key = |i: &usize| (split_hash(name, &episodes[*i]), split_key(&episodes[*i]), episodes[*i].id.clone());
         for (want, pick_low) in [(DataSplit::Validation, true), (DataSplit::Train, false)] {
             if members.iter().any(|i| splits[*i] == want) {
                 continue;
@@ -419,7 +434,7 @@ mod tests {
         let validation = splits.iter().filter(|s| **s == DataSplit::Validation).count();
         assert!((20..=60).contains(&validation), "about a fifth: {validation}");
         for (e, s) in eps.iter().zip(&splits) {
-            assert_eq!(*s == DataSplit::Validation, split_hash("toto-sim", &e.id) < 2000);
+            assert_eq!(*s == DataSplit::Validation, split_hash("toto-sim", e) < 2000);
         }
         // An earlier version's split wins over the hash.
         let earlier: HashMap<String, DataSplit> = eps.iter().take(10).map(|e| (e.id.clone(), DataSplit::Validation)).collect();
@@ -431,6 +446,27 @@ mod tests {
         let s = assign_splits("x", 1, &two, &HashMap::new());
         assert!(s.contains(&DataSplit::Train) && s.contains(&DataSplit::Validation));
         assert_eq!(assign_splits("x", 50, &two[..1], &HashMap::new()).len(), 1);
+    }
+
+    #[test]
+    fn seeded_episodes_split_by_their_scene_not_their_random_id() {
+        let seeded = |id: &str, seed: i64| {
+            let mut e = episode(id, "pouring");
+            e.recording.seed = Some(seed);
+            e
+        };
+        // The same scenes recorded on two installs get other ids, and the same splits.
+        let a: Vec<Episode> = (0..100).map(|i| seeded(&format!("00000000-0000-4000-8000-{i:012}"), 7_000 + i)).collect();
+        let b: Vec<Episode> = (0..100).map(|i| seeded(&format!("00000000-0000-4000-9000-{:012}", 999 - i), 7_000 + i)).collect();
+        let splits = assign_splits("toto-sim", 20, &a, &HashMap::new());
+        assert_eq!(splits, assign_splits("toto-sim", 20, &b, &HashMap::new()));
+        assert!(splits.contains(&DataSplit::Validation) && splits.contains(&DataSplit::Train));
+        assert_eq!(split_key(&a[3]), "pouring/expert/t/m/l/7003");
+        // Two takes of one scene are on the same side; the scene's conditions are in the key.
+        assert_eq!(split_hash("toto-sim", &a[5]), split_hash("toto-sim", &seeded("another-take", 7_005)));
+        let mut elsewhere = seeded("x", 7_005);
+        elsewhere.recording.location = "other".into();
+        assert_ne!(split_key(&elsewhere), split_key(&a[5]));
     }
 
     #[test]
