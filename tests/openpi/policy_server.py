@@ -9,11 +9,12 @@ text frame with the traceback and the connection closes with 1011. ``GET /health
 ``OK``. It prints ``port <n>`` once it listens.
 
 The policy is ``hold_policy.HoldPolicy``, the numpy twin of ``tests/fixtures/policies/valid.onnx``,
-or with ``--bc model.npz`` the starter kit's trained behaviour-cloning model
-(``portal_client.bc.Policy``, numpy only, imported from this checkout's ``clients/python``).
+or with ``--model model.npz`` a model the starter kit trained (``portal_client.learners.policy``:
+behaviour cloning or nearest neighbours, numpy only, imported from this checkout's
+``clients/python``).
 The ``--mode`` makes it misbehave in one way, for the tests of hostile servers.
 
-Run: python policy_server.py [--port 0] [--mode ok] [--bc model.npz]
+Run: python policy_server.py [--port 0] [--mode ok] [--model model.npz]
 (needs: pip install openpi-client websockets)
 """
 
@@ -46,18 +47,18 @@ def main() -> None:
     parser.add_argument("--late-ms", type=int, default=3000, help="how late the late mode replies")
     parser.add_argument("--ping-interval", type=float, default=20.0,
                         help="websockets' keepalive (openpi's default: 20 s, and 20 s to answer)")
-    parser.add_argument("--bc", metavar="MODEL.npz", help="serve the starter kit's trained model instead")
+    parser.add_argument("--model", metavar="MODEL.npz", help="serve a model the starter kit trained instead")
     parser.add_argument("--api-key", help="answer only clients sending `Authorization: Api-Key <this>` (as a proxy in front of openpi would)")
     args = parser.parse_args()
     asyncio.run(serve(args))
 
 
 async def serve(args) -> None:
-    if args.bc:
+    if args.model:
         sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "clients" / "python" / "src"))
-        from portal_client.bc import Policy
+        from portal_client import learners
 
-        policy = Policy(args.bc)
+        policy = learners.policy(args.model)
         metadata = {**policy.metadata, "mode": args.mode}
     else:
         policy = HoldPolicy()

@@ -4,6 +4,7 @@ the end; and the client's behaviour on errors."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import http.server
 import io
@@ -24,7 +25,7 @@ import onnx
 import pytest
 from onnx.reference import ReferenceEvaluator
 
-from portal_client import bc, cli, datasets
+from portal_client import bc, cli, datasets, learners, vinn
 from portal_client.api import ApiError, Client, NotSignedIn
 from portal_client.loader import Release, resize_nearest
 
@@ -158,7 +159,7 @@ def test_the_exported_onnx_computes_what_the_model_does(trained):
 
 
 def test_the_served_model_computes_what_the_onnx_export_does(trained):
-    """``bc.Policy`` (the saved ``model.npz``, as ``serve-policy --bc`` and an openpi server
+    """``bc.Policy`` (the saved ``model.npz``, as ``serve-policy --model`` and an openpi server
     serve it) on the remote contract's observation: the same actions as the exported graph."""
     model, val, tar = trained
     ref = ReferenceEvaluator(str(tar.parent / "model.onnx"))
@@ -191,7 +192,7 @@ def test_train_writes_the_package_and_the_model_to_serve(client, release_dir, tm
     assert cli.main(["train", "--release", str(release_dir), "--task", TASK, "--out", str(out), "--epochs", "1",
                      "--max-steps", "2"]) == 0
     printed = capsys.readouterr().out
-    assert f"package: {out / 'policy.tar'}" in printed and f"--bc {out / 'model.npz'}" in printed, printed
+    assert f"package: {out / 'policy.tar'}" in printed and f"--model {out / 'model.npz'}" in printed, printed
     assert {p.name for p in out.iterdir()} >= {"model.onnx", "policy.toml", "policy.tar", "model.npz", "served.tar",
                                                "training.json"}
     with tarfile.open(out / "served.tar") as t:
@@ -201,6 +202,45 @@ def test_train_writes_the_package_and_the_model_to_serve(client, release_dir, tm
     assert check["valid"] and check["manifest"]["remote"]["agent"] is True, check
     assert bc.Policy(out / "model.npz").infer(
         {bc.IMAGE_KEY: np.zeros((24, 32, 3), np.uint8), bc.JOINTS_KEY: np.zeros(7, np.float32)})["actions"].shape == (8, 8)
+
+
+@pytest.fixture(scope="module")
+def neighbours(release_dir, tmp_path_factory):
+    model, val = vinn.fit(Release(release_dir), vinn.Config(task=TASK, images="mcap"), log=lambda *_: None)
+    return model, val, vinn.export_package(model, tmp_path_factory.mktemp("vinn"))
+
+
+def test_the_nearest_neighbour_learner_exports_what_it_serves(neighbours, release_dir):
+    """TOTO's second baseline: its ONNX graph (a distance, TopK, Gather and weighted sum) and the
+    served model give the same actions to the bit, and it acts as its nearest demonstrations did."""
+    model, val, tar = neighbours
+    onnx_path = tar.parent / "model.onnx"
+    onnx.checker.check_model(onnx.load(str(onnx_path)))
+    ref = ReferenceEvaluator(str(onnx_path))
+    served = learners.policy(tar.parent / "model.npz")
+    assert isinstance(served, vinn.Policy) and served.metadata["k"] == 8
+    assert len(model.table) == len(np.unique(model.table, axis=0)), "no two rows alike: no ties among the nearest"
+    for i in [0, len(val) // 2, len(val) - 1]:
+        got = served.infer({bc.IMAGE_KEY: val.images[i], bc.JOINTS_KEY: val.joints[i]})["actions"]
+        (want,) = ref.run(None, {"image": bc.image_vector(val.images[i:i + 1]).reshape(1, 3, 24, 32),
+                                 "joints": val.joints[i:i + 1]})
+        assert got.shape == (8, 8)
+        np.testing.assert_array_equal(got, want[0])
+    # With one neighbour, a training step's own observation gets exactly what its demonstration
+    # commanded from there: its nearest row is itself.
+    steps = Release(release_dir).load(split="train", task=TASK, width=32, height=24, images="mcap")
+    one = vinn.Policy(dataclasses.replace(model, config=dataclasses.replace(model.config, k=1)))
+    for i in [5, len(steps) // 2]:
+        z = vinn._embed((model.img_mean, model.basis, model.joint_mean, model.joint_scale),
+                        bc.image_vector(steps.images[i:i + 1]), steps.joints[i:i + 1]).astype(np.float32)
+        row = np.flatnonzero((model.table == z).all(axis=1))
+        assert len(row) == 1
+        got = one.infer({bc.IMAGE_KEY: steps.images[i], bc.JOINTS_KEY: steps.joints[i]})["actions"]
+        np.testing.assert_array_equal(got.reshape(-1), model.actions[row[0]])
+    mse = bc.offline_mse(model, val)
+    assert mse is not None and math.isfinite(mse)
+    with pytest.raises(ValueError, match="not a behaviour-cloning model"):
+        bc.load_model(tar.parent / "model.npz")
 
 
 def test_validate_asks_the_portal_and_a_broken_export_gets_its_error(client, trained, tmp_path, capsys):
@@ -272,7 +312,7 @@ def test_the_same_model_served_over_openpi_scores_the_same(client, trained, tmp_
         pytest.skip("PORTAL_KIT_OPENPI_PYTHON: a Python with openpi-client and websockets")
     model, _, tar = trained
     server = Path(__file__).resolve().parents[3] / "tests" / "openpi" / "policy_server.py"
-    proc = subprocess.Popen([python, str(server), "--bc", str(tar.parent / "model.npz")], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([python, str(server), "--model", str(tar.parent / "model.npz")], stdout=subprocess.PIPE,
                             text=True)
     try:
         line = proc.stdout.readline()
@@ -297,17 +337,15 @@ def test_the_same_model_served_over_openpi_scores_the_same(client, trained, tmp_
     assert len({reward for _, reward, _ in _by_position(served).values()}) > 5, served["trials"]
 
 
-def test_the_same_model_served_by_the_agent_scores_the_same(client, trained, tmp_path):
-    """``portal-client serve-policy ID --bc model.npz`` (the agent dials out; nothing here is
-    reachable) drives the same trials to the ONNX package's rewards; the entry is cancelled once
-    a few trials have run."""
-    model, _, tar = trained
-    package = bc.write_remote_package(bc.remote_manifest_toml(model.config), tmp_path / "agent.tar")
-    created = client.submit(package, TASK, "kit test BC, agent", method="BC", representation="pixels")
-    sid = created["id"]
+def _agent_matches(client, config, model_npz: Path, onnx_name: str, name: str, tmp_path: Path) -> None:
+    """Submits ``config``'s agent package, serves ``model_npz`` with ``portal-client serve-policy
+    --model`` (it dials out: nothing here is reachable) until a few trials ran, cancels, and
+    checks those trials got the ONNX entry ``onnx_name``'s rewards."""
+    package = bc.write_remote_package(bc.remote_manifest_toml(config), tmp_path / "agent.tar")
+    sid = client.submit(package, TASK, name, method="baseline", representation="pixels")["id"]
     assert client.submission(sid)["paused"] == "awaiting_agent"
     agent = subprocess.Popen([sys.executable, "-m", "portal_client.cli", "--url", client.url, "--token", client.token,
-                              "serve-policy", str(sid), "--bc", str(tar.parent / "model.npz")],
+                              "serve-policy", str(sid), "--model", str(model_npz)],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 300
@@ -323,9 +361,27 @@ def test_the_same_model_served_by_the_agent_scores_the_same(client, trained, tmp
         agent.terminate()
         out, _ = agent.communicate(timeout=30)
     assert f"serving submission #{sid}" in out and "the portal's check passed" in out, out
-    onnx_entry = _by_position(_onnx_entry(client))
+    onnx_entry = _by_position(_entry(client, onnx_name))
     for tr in done:
         assert (tr["state"], tr["reward_g"], tr["success"]) == onnx_entry[tr["position"]], tr
+
+
+def test_the_same_model_served_by_the_agent_scores_the_same(client, trained, tmp_path):
+    model, _, tar = trained
+    _agent_matches(client, model.config, tar.parent / "model.npz", "kit test BC", "kit test BC, agent", tmp_path)
+
+
+def test_the_nearest_neighbour_learner_is_evaluated_and_served_alike(client, neighbours, tmp_path, capsys):
+    """The portal runs the nearest-neighbour graph (tract's TopK, Gather, Softmax in float64) to
+    a score, and the same model served through the agent gets the same rewards."""
+    model, _, tar = neighbours
+    check = client.validate(tar, TASK)
+    assert check["valid"] and check["inference_ms"] > 0, check
+    code = cli.main(["--url", client.url, "--token", client.token, "submit", str(tar), "--task", TASK,
+                     "--name", "kit test VINN", "--method", "VINN", "--representation", "pixels", "--watch"])
+    out = capsys.readouterr().out
+    assert code == 0 and ": finished" in out and out.count("  trial ") == 36, out
+    _agent_matches(client, model.config, tar.parent / "model.npz", "kit test VINN", "kit test VINN, agent", tmp_path)
 
 
 def test_with_s3_every_blob_is_in_the_bucket(portal, client, starter_release):

@@ -8,7 +8,7 @@ openpi policy server serves: its metadata first, then one reply per observation.
 * a Python object with an ``infer(obs: dict) -> dict`` method (``--policy file.py:Name`` or
   ``--policy package.module:name``; a class is instantiated with no arguments; its
   ``metadata`` attribute, if any, is the session's first frame),
-* the starter kit's trained model (``--bc model.npz``, :class:`portal_client.bc.Policy`), or
+* a model the starter kit trained (``--model model.npz``, :func:`portal_client.learners.policy`), or
 * a local openpi-compatible server (``--forward ws://127.0.0.1:8000``), one fresh connection
   to it per session, frames passed through unchanged.
 

@@ -362,10 +362,10 @@ def _tar(out: str | Path, files: list[tuple[str, bytes]]) -> Path:
     return out
 
 
-def save_report(model: Model, path: str | Path, **extra) -> Path:
-    """Training settings and history as JSON, next to the package."""
+def save_report(model, path: str | Path, **extra) -> Path:
+    """Training settings and history (a BC or nearest-neighbour model) as JSON, next to the package."""
     path = Path(path)
-    path.write_text(json.dumps({"config": asdict(model.config), "history": model.history, **extra}, indent=1))
+    path.write_text(json.dumps({"config": asdict(model.config), "history": getattr(model, "history", []), **extra}, indent=1))
     return path
 
 
@@ -428,7 +428,7 @@ def save_model(model: Model, path: str | Path) -> Path:
     """The weights, normalisation and settings as one ``.npz`` (no pickles): :func:`load_model`."""
     path = Path(path)
     arrays = {f"w{i}": w for i, w in enumerate(model.weights)}
-    arrays.update(img_mean=model.img_mean, img_scale=np.float64(model.img_scale), joint_mean=model.joint_mean,
+    arrays.update(learner=np.array("bc"), img_mean=model.img_mean, img_scale=np.float64(model.img_scale), joint_mean=model.joint_mean,
                   joint_std=model.joint_std, out_mean=model.out_mean, out_std=model.out_std,
                   config=np.array(json.dumps(asdict(model.config))))
     with open(path, "wb") as f:
@@ -439,15 +439,17 @@ def save_model(model: Model, path: str | Path) -> Path:
 def load_model(path: str | Path) -> Model:
     """A model saved by :func:`save_model` (``model.npz`` from ``portal-client train``)."""
     with np.load(Path(path), allow_pickle=False) as z:
+        if "learner" in z.files and str(z["learner"]) != "bc":
+            raise ValueError(f"{path} is not a behaviour-cloning model (portal_client.bc.save_model)")
         config = Config(**json.loads(str(z["config"])))
-        weights = [z[f"w{i}"] for i in range(sum(1 for k in z.files if k.startswith("w")))]
+        weights = [z[f"w{i}"] for i in range(sum(1 for k in z.files if k[0] == "w" and k[1:].isdigit()))]
         return Model(config, weights, z["img_mean"], float(z["img_scale"]), z["joint_mean"], z["joint_std"],
                      z["out_mean"], z["out_std"])
 
 
 class Policy:
     """The model as an openpi policy: ``infer(obs)`` answers :func:`remote_manifest_toml`'s
-    contract. Serve it with ``portal-client serve-policy ID --bc model.npz`` or from any
+    contract. Serve it with ``portal-client serve-policy ID --model model.npz`` or from any
     openpi-compatible server. It computes what the exported ONNX graph computes, operation by
     operation, in float64 from the same float32 constants, rounding to float32 at the end: the
     same actions to the bit as the ONNX package on the same observation."""

@@ -70,21 +70,30 @@ def cmd_train(args) -> int:
     from .loader import Release
 
     release = Release(args.release)
-    cfg = bc.Config(task=args.task, width=args.width, height=args.height, chunk=args.chunk, rate_hz=args.rate_hz,
-                    hidden=args.hidden, epochs=args.epochs, joint_noise=args.joint_noise,
-                    image_noise=args.image_noise, color_jitter=args.color_jitter, pool=args.pool,
-                    images=args.images, seed=args.seed)
-    model, val = bc.train(release, cfg, max_steps=args.max_steps)
+    if args.learner == "vinn":
+        from . import vinn
+
+        cfg = vinn.Config(task=args.task, width=args.width, height=args.height, chunk=args.chunk, rate_hz=args.rate_hz,
+                          pool=args.pool, k=args.k, components=args.components, joint_weight=args.joint_weight,
+                          images=args.images, seed=args.seed)
+        model, val = vinn.fit(release, cfg)
+        tar = vinn.export_package(model, args.out)
+    else:
+        cfg = bc.Config(task=args.task, width=args.width, height=args.height, chunk=args.chunk, rate_hz=args.rate_hz,
+                        hidden=args.hidden, epochs=args.epochs, joint_noise=args.joint_noise,
+                        image_noise=args.image_noise, color_jitter=args.color_jitter, pool=args.pool,
+                        images=args.images, seed=args.seed)
+        model, val = bc.train(release, cfg, max_steps=args.max_steps)
+        tar = bc.export_package(model, args.out)
     mse = bc.offline_mse(model, val) if len(val) else None
-    tar = bc.export_package(model, args.out)
     served = bc.write_remote_package(bc.remote_manifest_toml(cfg), Path(args.out) / "served.tar")
-    bc.save_report(model, Path(args.out) / "training.json", offline_mse=mse,
+    bc.save_report(model, Path(args.out) / "training.json", learner=args.learner, offline_mse=mse,
                    release=str(release.root), train_episodes=len(release.select("train", args.task)),
                    validation_episodes=len(release.select("validation", args.task)))
     print(f"offline MSE on the validation split: {mse:.5f} rad²" if mse is not None else "no validation split")
     print(f"package: {tar}")
     print(f"or serve the same model yourself: submit {served}, then portal-client serve-policy <id> "
-          f"--bc {Path(args.out) / 'model.npz'}")
+          f"--model {Path(args.out) / 'model.npz'}")
     return 0
 
 
@@ -124,10 +133,10 @@ def cmd_serve_policy(args) -> int:
     client = _client(args)
     if not client.token:
         raise ValueError("serve-policy needs your API token: portal-client login, or --token")
-    if args.bc:
-        from .bc import Policy
+    if args.model:
+        from . import learners
 
-        policy = Policy(args.bc)
+        policy = learners.policy(args.model)
     else:
         policy = agent.load_policy(args.policy) if args.policy else None
     try:
@@ -265,7 +274,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--lerobot-only", action="store_true", help="skip the MCAP masters")
     s.set_defaults(func=cmd_download)
 
-    s = sub.add_parser("train", help="train the behaviour-cloning example and export a package")
+    s = sub.add_parser("train", help="train a baseline (behaviour cloning or nearest neighbours) and export a package")
+    s.add_argument("--learner", choices=["bc", "vinn"], default="bc",
+                   help="bc: an MLP trained by behaviour cloning; vinn: the k nearest demonstration steps vote (TOTO's VINN)")
     s.add_argument("--release", required=True, help="a downloaded release directory")
     s.add_argument("--task", required=True, choices=["scooping", "pouring"])
     s.add_argument("--out", required=True, help="directory for model.onnx, policy.toml, policy.tar, model.npz, served.tar")
@@ -285,6 +296,11 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--images", choices=["video", "mcap"], default=bc_default("images"),
                    help="train on the export's videos or the MCAP masters' camera frames")
     s.add_argument("--pool", type=int, default=bc_default("pool"), help="average pool × pool pixel blocks first")
+    s.add_argument("--k", type=int, default=vinn_default("k"), help="vinn: neighbours that vote")
+    s.add_argument("--components", type=int, default=vinn_default("components"),
+                   help="vinn: principal components of the image in the embedding")
+    s.add_argument("--joint-weight", type=float, default=vinn_default("joint_weight"),
+                   help="vinn: how much the joints count in the embedding against the image")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_train)
 
@@ -325,7 +341,7 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("id", type=int, help="the submission to serve")
     how = s.add_mutually_exclusive_group(required=True)
     how.add_argument("--policy", metavar="FILE.py:NAME|MODULE:NAME", help="an object (or class) with infer(obs) -> dict")
-    how.add_argument("--bc", metavar="MODEL.npz", help="the behaviour-cloning model portal-client train saved (model.npz)")
+    how.add_argument("--model", metavar="MODEL.npz", help="a model portal-client train saved (model.npz, BC or nearest neighbours)")
     how.add_argument("--forward", metavar="WS_URL", help="a local openpi-compatible server, e.g. ws://127.0.0.1:8000")
     s.set_defaults(func=cmd_serve_policy)
 
@@ -334,6 +350,12 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--cell-class")
     s.set_defaults(func=cmd_leaderboard)
     return p
+
+
+def vinn_default(name: str):
+    from .vinn import Config
+
+    return getattr(Config(task="pouring"), name)
 
 
 def bc_default(name: str):
