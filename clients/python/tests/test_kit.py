@@ -187,10 +187,11 @@ def test_a_pooled_model_exports_its_pooling(release_dir, tmp_path):
     np.testing.assert_allclose(got[0], model.predict(val.images[:1], val.joints[:1])[0], rtol=1e-4, atol=1e-4)
 
 
-def test_train_writes_the_package_and_the_model_to_serve(client, release_dir, tmp_path, capsys):
-    out = tmp_path / "bc"
-    assert cli.main(["train", "--release", str(release_dir), "--task", TASK, "--out", str(out), "--epochs", "1",
-                     "--max-steps", "2"]) == 0
+@pytest.mark.parametrize("learner", ["bc", "vinn"])
+def test_train_writes_the_package_and_the_model_to_serve(client, release_dir, tmp_path, capsys, learner):
+    out = tmp_path / learner
+    assert cli.main(["train", "--learner", learner, "--release", str(release_dir), "--task", TASK, "--out", str(out),
+                     "--epochs", "1", "--max-steps", "2"]) == 0
     printed = capsys.readouterr().out
     assert f"package: {out / 'policy.tar'}" in printed and f"--model {out / 'model.npz'}" in printed, printed
     assert {p.name for p in out.iterdir()} >= {"model.onnx", "policy.toml", "policy.tar", "model.npz", "served.tar",
@@ -200,7 +201,9 @@ def test_train_writes_the_package_and_the_model_to_serve(client, release_dir, tm
     # The agent's package passes the portal's contract check (nothing to reach until it runs).
     check = client.validate(out / "served.tar", TASK)
     assert check["valid"] and check["manifest"]["remote"]["agent"] is True, check
-    assert bc.Policy(out / "model.npz").infer(
+    assert learners.learner_of(out / "model.npz") == learner
+    assert json.loads((out / "training.json").read_text())["learner"] == learner
+    assert learners.policy(out / "model.npz").infer(
         {bc.IMAGE_KEY: np.zeros((24, 32, 3), np.uint8), bc.JOINTS_KEY: np.zeros(7, np.float32)})["actions"].shape == (8, 8)
 
 
