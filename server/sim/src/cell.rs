@@ -1,10 +1,11 @@
-//! The simulated cell: a position-controlled Panda-like arm carrying a scoop or a cup, bowls
-//! on a table, and granular material made of many small rigid spheres.
+//! The simulated cell: a Panda-like arm under joint impedance control carrying a scoop or a
+//! cup, bowls on a table, and granular material made of many small rigid spheres.
 //!
-//! The arm is kinematic — an industrial arm under joint position control follows its targets
-//! regardless of the few grams it pushes — so its links and tool move exactly as commanded
-//! (within joint and velocity limits) and push the dynamic particles. The world is z-up, in
-//! metres, with the robot base at the origin on the table top (z = 0).
+//! The arm is dynamic ([`crate::arm`]): its links are driven towards the commanded targets by
+//! joint springs with the Panda's torque limits, so it pushes the material and the containers
+//! with real forces and yields on contact. A contact force past the reflex threshold, held
+//! for a moment, stops it as a Panda's collision reflex does ([`Reflex`]). The world is z-up,
+//! in metres, with the robot base at the origin on the table top (z = 0).
 
 use portal_protocol::Task;
 use rand::{Rng, SeedableRng};
@@ -12,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::glam::{Mat4, Quat, Vec3};
 use rapier3d::prelude::*;
 
+use crate::arm::Arm;
 use crate::conditions::{Conditions, Shape, TargetObject};
 use crate::kinematics::{self, DOF, Joints};
 
@@ -38,19 +40,38 @@ pub struct Action {
     pub gripper: f32,
 }
 
-/// Penetration of the arm or tool into the table, the target or the source bowl beyond which
-/// the cell stops the arm: a collision. Scraping the source bowl's floor with the scoop, as
-/// scooping does, stays well below it (the scripted expert's deepest is about 6 mm).
-pub const COLLISION_DEPTH_M: f32 = 0.010;
+/// The collision reflex: when the arm stops itself, as a Panda's does. A contact of the arm or
+/// tool with the table or a container whose force stays past `force_n` for `hold_s` is a
+/// collision, as is a penetration past `safety_depth_m` (which a stiff contact never reaches:
+/// a safety net under the force reflex). Scraping the source bowl's floor, as scooping does,
+/// presses with a few newtons.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reflex {
+    pub force_n: f32,
+    pub hold_s: f32,
+    pub safety_depth_m: f32,
+}
 
-/// A contact of the arm or tool with the table or a container: the deepest of an episode, or
-/// the collision that stopped it.
+impl Default for Reflex {
+    /// 40 N: the upper nominal Cartesian force threshold of Franka's default collision
+    /// behaviour in `franka_ros2` (`{40, 40, 40, 35, 35, 35}`, N and N·m, with torque
+    /// thresholds from 35 N·m at the base to 24 N·m at the wrist), held for 20 ms (two
+    /// physics steps: a single step's impulse is not a sustained force).
+    fn default() -> Self {
+        Reflex { force_n: 40.0, hold_s: 0.02, safety_depth_m: 0.02 }
+    }
+}
+
+/// A contact of the arm or tool with the table or a container: the strongest of an episode,
+/// or the collision that stopped it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Contact {
     /// `link 3` … `link 7`, or `tool`.
     pub part: String,
     /// `table`, `target` or `source bowl`.
     pub obstacle: &'static str,
+    /// Contact force on the arm from that obstacle, newtons.
+    pub force_n: f32,
     /// Penetration depth, metres.
     pub depth_m: f32,
     /// Episode time of the contact, seconds.
@@ -59,12 +80,26 @@ pub struct Contact {
 
 impl std::fmt::Display for Contact {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "the {} went {:.0} mm into the {} at {:.1} s", self.part, self.depth_m * 1000.0, self.obstacle, self.at_s)
+        write!(
+            f,
+            "the {} hit the {} with {:.0} N ({:.0} mm deep) at {:.1} s",
+            self.part,
+            self.obstacle,
+            self.force_n,
+            self.depth_m * 1000.0,
+            self.at_s
+        )
     }
 }
 
 /// A container open at the top (+z of its frame), bottom at z = 0: bowls, the scoop, the cup.
 fn container_parts(shape: Shape, inner_width: f32, height: f32) -> Vec<(Pose, SharedShape)> {
+    container_parts_with_lip(shape, inner_width, height, None)
+}
+
+/// [`container_parts`] whose +x wall is only `lip` high, if given: the scoop's leading edge,
+/// over which the material flows in as it is dragged mouth forward (a dustpan, not a box).
+fn container_parts_with_lip(shape: Shape, inner_width: f32, height: f32, lip: Option<f32>) -> Vec<(Pose, SharedShape)> {
     let a = inner_width / 2.0;
     let mut parts = vec![(Pose::from_translation(Vec3::new(0.0, 0.0, -WALL / 2.0)), SharedShape::cuboid(a + WALL, a + WALL, WALL / 2.0))];
     let sides = match shape {
@@ -76,8 +111,9 @@ fn container_parts(shape: Shape, inner_width: f32, height: f32) -> Vec<(Pose, Sh
     for i in 0..sides {
         let angle = i as f32 * std::f32::consts::TAU / sides as f32;
         let rot = Quat::from_rotation_z(angle);
-        let centre = rot * Vec3::new(a + WALL / 2.0, 0.0, height / 2.0);
-        parts.push((Pose::from_parts(centre, rot), SharedShape::cuboid(WALL / 2.0, half_len, height / 2.0)));
+        let h = if i == 0 { lip.unwrap_or(height) } else { height };
+        let centre = rot * Vec3::new(a + WALL / 2.0, 0.0, h / 2.0);
+        parts.push((Pose::from_parts(centre, rot), SharedShape::cuboid(WALL / 2.0, half_len, h / 2.0)));
     }
     parts
 }
@@ -100,6 +136,8 @@ struct Tool {
     shape: Shape,
     inner_width: f32,
     height: f32,
+    /// The leading (+x) wall's height, when lower than the others.
+    lip: Option<f32>,
     /// Container frame (bottom centre, opening +z) in the flange frame.
     in_flange: Mat4,
 }
@@ -108,12 +146,13 @@ fn tool_for(task: Task) -> Tool {
     match task {
         Task::Scooping => {
             let height = 0.025;
-            Tool { shape: Shape::Square, inner_width: 0.07, height, in_flange: scoop_in_flange(height) }
+            Tool { shape: Shape::Square, inner_width: 0.07, height, lip: Some(SCOOP_LIP_M), in_flange: scoop_in_flange(height) }
         }
         Task::Pouring => Tool {
             shape: Shape::Octagon,
             inner_width: 0.07,
             height: 0.09,
+            lip: None,
             // Opening towards the flange (as in TOTO): the bottom farther out along its z axis.
             in_flange: Mat4::from_translation(Vec3::new(0.0, 0.0, 0.20)) * Mat4::from_rotation_x(std::f32::consts::PI),
         },
@@ -134,6 +173,9 @@ fn scoop_in_flange(height: f32) -> Mat4 {
     let at = Vec3::new(-SCOOP_HANDLE_M, 0.0, height / 2.0);
     Mat4::from_cols(x.extend(0.0), z.cross(x).extend(0.0), z.extend(0.0), at.extend(1.0)).inverse()
 }
+
+/// The scoop's leading edge: its wall away from the handle is this high, the others 25 mm.
+pub const SCOOP_LIP_M: f32 = 0.008;
 
 /// Where the scooping task's source bowl stands.
 pub const SOURCE_BOWL: (f32, f32) = (0.45, -0.24);
@@ -157,10 +199,10 @@ pub struct Sim {
     pub conditions: Conditions,
     target: &'static TargetObject,
     tool: Tool,
+    /// The measured joints, after the last physics step.
     q: Joints,
     gripper: f32,
-    links: Vec<RigidBodyHandle>,
-    tool_body: RigidBodyHandle,
+    arm: Arm,
     particles: Vec<RigidBodyHandle>,
     particle_mass_g: f32,
     target_frame: Mat4,
@@ -169,10 +211,15 @@ pub struct Sim {
     arm_parts: Vec<(ColliderHandle, String)>,
     /// What the arm must not drive into.
     obstacles: Vec<(ColliderHandle, &'static str)>,
+    /// The strongest contact so far.
+    strongest: Option<Contact>,
     /// The deepest penetration so far.
     deepest: Option<Contact>,
-    /// The contact past [`COLLISION_DEPTH_M`] that stopped the arm, if any.
+    /// The contact that tripped the reflex and stopped the arm, if any.
     collision: Option<Contact>,
+    reflex: Reflex,
+    /// Seconds the contact force has been past the reflex threshold without a break.
+    over_force_s: f32,
     /// Off once a stop was acknowledged for a recovery move (the self-check's homing).
     collision_stops: bool,
 }
@@ -220,43 +267,38 @@ impl Sim {
             obstacles.push((h, "target"));
         }
 
-        // The arm: one kinematic capsule per link, posed from forward kinematics.
+        // The arm: one capsule per link around the segment to the next joint, and the tool on
+        // the flange.
         let mut q = kinematics::HOME;
         for (i, qi) in q.iter_mut().enumerate() {
             *qi = (*qi + rng.random_range(-0.06..0.06)).clamp(kinematics::LOWER[i], kinematics::UPPER[i]);
         }
-        let frames = kinematics::frames(&q);
-        let mut links = Vec::new();
-        let mut arm_parts = Vec::new();
-        let mut prev = Mat4::IDENTITY;
-        for (i, frame) in frames.iter().enumerate() {
-            let body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(prev)));
-            let local_end = prev.inverse().transform_point3(frame.w_axis.truncate());
-            if local_end.length() > 1e-4 {
-                let h = world.insert_collider(
-                    ColliderBuilder::capsule_from_endpoints(Vec3::ZERO, local_end, LINK_RADIUS).user_data(rgb_data([230, 230, 235])),
-                    Some(body),
-                );
-                // The base link stands on the table: it is bolted there, not colliding.
-                if i > 0 {
-                    // Franka's numbering: the segment ending at the flange is link 7.
-                    arm_parts.push((h, format!("link {i}")));
-                }
-            }
-            links.push(body);
-            prev = *frame;
-        }
-
-        // The tool on the flange.
         let tool = tool_for(conditions.task);
+        let frames = kinematics::frames(&q);
         let tool_pose = frames[DOF] * tool.in_flange;
-        let tool_body = world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(pose_of(tool_pose)));
-        for (pose, shape) in container_parts(tool.shape, tool.inner_width, tool.height) {
-            let h = world.insert_collider(
-                ColliderBuilder::new(shape).position(pose).friction(0.5).user_data(rgb_data([90, 90, 100])),
-                Some(tool_body),
-            );
-            arm_parts.push((h, "tool".to_owned()));
+        let link_collider = |_: usize, end: Vec3| {
+            (end.length() > 1e-4).then(|| {
+                ColliderBuilder::capsule_from_endpoints(Vec3::ZERO, end, LINK_RADIUS).friction(0.5).user_data(rgb_data([230, 230, 235]))
+            })
+        };
+        // The tool's parts in link 7's frame (the flange is FLANGE_D along its z axis).
+        let in_link7 = frames[DOF - 1].inverse() * tool_pose;
+        let tool_parts = container_parts_with_lip(tool.shape, tool.inner_width, tool.height, tool.lip)
+            .into_iter()
+            .map(|(pose, shape)| {
+                ColliderBuilder::new(shape).position(pose_of(in_link7) * pose).friction(0.5).user_data(rgb_data([90, 90, 100]))
+            })
+            .collect();
+        let (arm, colliders) = Arm::build(&mut world, &q, link_collider, tool_parts);
+        let mut arm_parts = Vec::new();
+        for (h, link) in colliders {
+            // The base link stands on the table: it is bolted there, not colliding. Franka's
+            // numbering: the segment ending at the flange is link 7.
+            match link {
+                0 => {}
+                l if l <= DOF => arm_parts.push((h, format!("link {l}"))),
+                _ => arm_parts.push((h, "tool".to_owned())),
+            }
         }
 
         // Granular material: jittered layers inside its starting container.
@@ -308,16 +350,18 @@ impl Sim {
             tool,
             q,
             gripper: 1.0,
-            links,
-            tool_body,
+            arm,
             particles,
             particle_mass_g,
             target_frame,
             steps: 0,
             arm_parts,
             obstacles,
+            strongest: None,
             deepest: None,
             collision: None,
+            reflex: Reflex::default(),
+            over_force_s: 0.0,
             collision_stops: true,
         };
         for _ in 0..(SETTLE_S * CONTROL_HZ * SUBSTEPS as f32) as usize {
@@ -364,39 +408,36 @@ impl Sim {
         &self.world
     }
 
-    /// Advances one control period towards `action`'s joint targets, within the joint limits
-    /// and velocity limits. Non-finite targets hold the current position.
+    /// Advances one control period towards `action`'s joint targets: the controller's target
+    /// moves there within the joint and velocity limits, interpolated over the physics steps,
+    /// and the arm follows it as far as contacts let it. Non-finite targets hold the current
+    /// target.
     pub fn step(&mut self, action: &Action) {
         let dt = 1.0 / CONTROL_HZ;
-        let mut goal = self.q;
+        let start = self.arm.setpoint();
+        let mut goal = start;
         for (i, g) in goal.iter_mut().enumerate() {
             let t = action.joints[i];
             if t.is_finite() {
                 let t = t.clamp(kinematics::LOWER[i], kinematics::UPPER[i]);
                 let max = kinematics::MAX_VELOCITY[i] * dt;
-                *g = self.q[i] + (t - self.q[i]).clamp(-max, max);
+                *g = start[i] + (t - start[i]).clamp(-max, max);
             }
         }
         if action.gripper.is_finite() {
             self.gripper = action.gripper.clamp(0.0, 1.0);
         }
-        let start = self.q;
+        let velocity: Joints = std::array::from_fn(|i| (goal[i] - start[i]) / dt);
         for s in 1..=SUBSTEPS {
-            if self.collision.is_some() {
-                // Stopped: the arm holds where the collision happened; the material settles.
-                let q = self.q;
-                self.pose_arm(&q);
-                self.world.step();
-                continue;
+            // Stopped: the brakes hold the arm where the collision happened; the material
+            // settles.
+            if self.collision.is_none() {
+                let f = s as f32 / SUBSTEPS as f32;
+                let target: Joints = std::array::from_fn(|i| start[i] + (goal[i] - start[i]) * f);
+                self.arm.command(&mut self.world, &target, &velocity);
             }
-            let f = s as f32 / SUBSTEPS as f32;
-            let mut q = start;
-            for i in 0..DOF {
-                q[i] = start[i] + (goal[i] - start[i]) * f;
-            }
-            self.pose_arm(&q);
             self.world.step();
-            self.q = if s == SUBSTEPS { goal } else { q };
+            self.q = self.arm.joints(&self.world);
             self.measure_contacts();
         }
         self.steps += 1;
@@ -409,16 +450,44 @@ impl Sim {
     }
 
     /// Acknowledges a collision stop so the arm can be moved out again, as an operator jogs an
-    /// arm out of a collision: the arm follows commands again and contacts no longer stop it in
-    /// this scene (episodes always start on a new one). Returns the stop it cleared.
+    /// arm out of a collision: the brakes release, the arm follows commands again and contacts
+    /// no longer stop it in this scene (episodes always start on a new one). Returns the stop
+    /// it cleared.
     pub fn acknowledge_stop(&mut self) -> Option<Contact> {
         self.collision_stops = false;
+        self.arm.release(&mut self.world);
         self.collision.take()
     }
 
-    /// Keeps the deepest penetration of an arm part into an obstacle.
+    /// The reflex this cell's arm stops itself with.
+    pub fn reflex(&self) -> Reflex {
+        self.reflex
+    }
+
+    /// Sets the collision reflex (a cell configured with other thresholds).
+    pub fn set_reflex(&mut self, reflex: Reflex) {
+        self.reflex = reflex;
+    }
+
+    /// After a physics step: the contact forces the table and the containers put on the arm
+    /// and how deep it went into them, the strongest and deepest kept, and the reflex.
     fn measure_contacts(&mut self) {
-        let mut worst: Option<(f32, usize, usize)> = None;
+        let dt = self.world.integration_parameters.dt;
+        let mut total = Vec3::ZERO;
+        let mut strongest: Option<(f32, usize, usize)> = None;
+        for (ai, (a, _)) in self.arm_parts.iter().enumerate() {
+            for pair in self.world.narrow_phase.contact_pairs_with(*a) {
+                let other = if pair.collider1 == *a { pair.collider2 } else { pair.collider1 };
+                let Some(oi) = self.obstacles.iter().position(|(o, _)| *o == other) else { continue };
+                let force = pair.total_impulse() / dt;
+                total += if pair.collider1 == *a { force } else { -force };
+                let magnitude = force.length();
+                if magnitude > 0.0 && strongest.is_none_or(|(m, _, _)| magnitude > m) {
+                    strongest = Some((magnitude, ai, oi));
+                }
+            }
+        }
+        let mut deepest: Option<(f32, usize, usize)> = None;
         for (ai, (a, _)) in self.arm_parts.iter().enumerate() {
             let ca = &self.world.colliders[*a];
             let aabb = ca.compute_aabb();
@@ -430,20 +499,40 @@ impl Sim {
                 let contact = rapier3d::parry::query::contact(ca.position(), ca.shape(), co.position(), co.shape(), 0.0);
                 if let Ok(Some(c)) = contact
                     && c.dist < 0.0
-                    && worst.is_none_or(|(d, _, _)| -c.dist > d)
+                    && deepest.is_none_or(|(d, _, _)| -c.dist > d)
                 {
-                    worst = Some((-c.dist, ai, oi));
+                    deepest = Some((-c.dist, ai, oi));
                 }
             }
         }
-        let Some((depth, ai, oi)) = worst else { return };
-        let contact = Contact { part: self.arm_parts[ai].1.clone(), obstacle: self.obstacles[oi].1, depth_m: depth, at_s: self.time() };
-        if depth > COLLISION_DEPTH_M && self.collision.is_none() && self.collision_stops {
-            self.collision = Some(contact.clone());
+        let force = total.length();
+        let depth = deepest.map_or(0.0, |d| d.0);
+        self.over_force_s = if force > self.reflex.force_n { self.over_force_s + dt } else { 0.0 };
+        let tripped = self.over_force_s >= self.reflex.hold_s - 1e-6 || depth > self.reflex.safety_depth_m;
+        let (parts, obstacles, at_s) = (&self.arm_parts, &self.obstacles, self.time());
+        let contact = |(_, ai, oi): (f32, usize, usize)| Contact {
+            part: parts[ai].1.clone(),
+            obstacle: obstacles[oi].1,
+            force_n: force,
+            depth_m: depth,
+            at_s,
+        };
+        if tripped && self.collision.is_none() && self.collision_stops {
+            let hit = contact(if self.over_force_s > 0.0 { strongest.or(deepest) } else { deepest.or(strongest) }.expect("a contact"));
+            self.collision = Some(hit);
+            self.arm.brake(&mut self.world);
         }
-        if self.deepest.as_ref().is_none_or(|d| depth > d.depth_m) {
-            self.deepest = Some(contact);
+        if let Some(s) = strongest.filter(|_| self.strongest.as_ref().is_none_or(|c| force > c.force_n)) {
+            self.strongest = Some(contact(s));
         }
+        if let Some(d) = deepest.filter(|_| self.deepest.as_ref().is_none_or(|c| depth > c.depth_m)) {
+            self.deepest = Some(contact(d));
+        }
+    }
+
+    /// The strongest contact force the table or a container put on the arm so far.
+    pub fn strongest_contact(&self) -> Option<&Contact> {
+        self.strongest.as_ref()
     }
 
     /// How far above the table top the arm's links (beside the base) and the tool's outer
@@ -474,17 +563,6 @@ impl Sim {
     /// The deepest contact of the arm or tool with the table or a container so far.
     pub fn deepest_contact(&self) -> Option<&Contact> {
         self.deepest.as_ref()
-    }
-
-    fn pose_arm(&mut self, q: &Joints) {
-        let frames = kinematics::frames(q);
-        let mut prev = Mat4::IDENTITY;
-        for (i, frame) in frames.iter().enumerate() {
-            self.world.bodies[self.links[i]].set_next_kinematic_position(pose_of(prev));
-            prev = *frame;
-        }
-        let tool = frames[DOF] * self.tool.in_flange;
-        self.world.bodies[self.tool_body].set_next_kinematic_position(pose_of(tool));
     }
 
     /// Grams of material inside the target container.
@@ -603,6 +681,9 @@ impl Sim {
         for q in self.q {
             eat(q);
         }
+        for v in self.arm.velocities(&self.world) {
+            eat(v);
+        }
         for handle in &self.particles {
             let b = &self.world.bodies[*handle];
             let (p, v) = (b.translation(), b.linvel());
@@ -652,12 +733,15 @@ mod tests {
         let wild = Action { joints: [10.0, -10.0, f32::NAN, 10.0, -10.0, 10.0, f32::INFINITY], gripper: f32::NAN };
         sim.step(&wild);
         let after = sim.joints();
+        // The controller's target moves within the limits; the arm follows it closely.
+        let target = sim.arm.setpoint();
         for i in 0..DOF {
-            let moved = (after[i] - before[i]).abs();
-            assert!(moved <= kinematics::MAX_VELOCITY[i] / CONTROL_HZ + 1e-5, "joint {i} moved {moved}");
-            assert!(after[i] >= kinematics::LOWER[i] && after[i] <= kinematics::UPPER[i]);
+            let moved = (target[i] - before[i]).abs();
+            assert!(moved <= kinematics::MAX_VELOCITY[i] / CONTROL_HZ + 1e-5, "joint {i}'s target moved {moved}");
+            assert!((after[i] - before[i]).abs() <= kinematics::MAX_VELOCITY[i] / CONTROL_HZ * 1.1, "joint {i}");
+            assert!(target[i] >= kinematics::LOWER[i] && target[i] <= kinematics::UPPER[i]);
         }
-        assert_eq!(after[2], before[2], "NaN targets hold position");
+        assert_eq!(target[2], before[2], "NaN targets hold the target");
         assert_eq!(sim.gripper(), 1.0);
     }
 
@@ -682,16 +766,23 @@ mod tests {
                 assert!(steps < 90, "{task}: no collision after 3 s");
             }
             let hit = sim.collision().unwrap().clone();
-            // Caught within one substep of motion: past the threshold, not far through.
-            assert!(hit.depth_m > COLLISION_DEPTH_M && hit.depth_m < 0.04, "{task}: {hit}");
-            assert_eq!(hit.obstacle, "table", "{task}: {hit}");
-            assert!(hit.to_string().contains("into the table"), "{hit}");
-            // Stopped: later commands move nothing.
-            let stopped = sim.joints();
-            for _ in 0..5 {
+            // The force reflex caught it: past the threshold, before it went far in.
+            assert!(hit.force_n > Reflex::default().force_n && hit.depth_m < Reflex::default().safety_depth_m, "{task}: {hit}");
+            // Down through the target bowl or beside it into the table.
+            assert!(["table", "target"].contains(&hit.obstacle), "{task}: {hit}");
+            assert!(hit.to_string().contains(&format!("hit the {} with", hit.obstacle)), "{hit}");
+            // Stopped: it comes to rest within a centimetre or two of where it hit, and stays
+            // there, whatever is commanded.
+            let at_hit = kinematics::flange(&sim.joints()).w_axis.truncate();
+            for _ in 0..15 {
                 sim.step(&dive);
             }
-            assert_eq!(sim.joints(), stopped, "{task}");
+            let rest = sim.joints();
+            let drift = (kinematics::flange(&rest).w_axis.truncate() - at_hit).length();
+            assert!(drift < 0.02, "{task}: the flange moved {:.1} mm after the stop", drift * 1e3);
+            sim.step(&dive);
+            let moved = sim.joints().iter().zip(rest).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(moved < 1e-3, "{task}: still moving {moved} rad per step after the stop");
             assert!(sim.physics_sane());
         }
     }

@@ -120,13 +120,16 @@ fn scooping_plan(source: Vec3, target: Vec3) -> Vec<Waypoint> {
     let (from, to) = (source - 0.025 * along, source + 0.025 * along);
     // Low enough to take a full scoop, high enough that the pitched lip scrapes the bowl's
     // floor by no more than ~6 mm (the collision threshold is 10 mm).
-    let dig = 0.014;
+    let env = |k: &str, d: f32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let dig = env("DIG", 0.014);
+    let pitch = env("PITCH", 20.0);
+    let drag = env("DRAG", 1.0);
     let dump = target.with_z(0.12);
     vec![
         wp(from.with_z(0.15), orient(heading, 0.0, 0.0), 1.2),
-        wp(from.with_z(dig), orient(heading, 20.0, 0.0), 1.6),
-        wp(to.with_z(dig), orient(heading, 20.0, 0.0), 1.0),
-        wp(to.with_z(dig + 0.03), orient(heading, 10.0, 0.0), 0.5),
+        wp(from.with_z(dig), orient(heading, pitch, 0.0), 1.6),
+        wp(to.with_z(dig), orient(heading, pitch, 0.0), drag),
+        wp(to.with_z(dig + 0.03), orient(heading, env("LIFT", pitch / 2.0), 0.0), 0.5),
         wp(to.with_z(0.16), orient(heading, 0.0, 0.0), 1.4),
         wp(dump.with_z(0.16), orient(heading, 0.0, 0.0), 2.0),
         wp(dump, orient(heading, 0.0, 0.0), 0.7),

@@ -7,7 +7,7 @@ use rapier3d::glamx::glam::{Mat4, Quat, Vec3};
 pub const DOF: usize = 7;
 
 /// (a, d, alpha) per joint, Craig's convention: T_i = RotX(alpha) · TransX(a) · RotZ(q_i) · TransZ(d).
-const DH: [(f32, f32, f32); DOF] = [
+pub(crate) const DH: [(f32, f32, f32); DOF] = [
     (0.0, 0.333, 0.0),
     (0.0, 0.0, -std::f32::consts::FRAC_PI_2),
     (0.0, 0.316, std::f32::consts::FRAC_PI_2),

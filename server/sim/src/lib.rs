@@ -2,6 +2,7 @@
 //! 30 Hz, granular material of rigid spheres (rapier3d), the scooping and pouring tasks with
 //! their variation factors, an RGB-D camera rendered on the CPU, and scripted experts.
 
+pub mod arm;
 pub mod camera;
 pub mod cell;
 pub mod conditions;

@@ -1,7 +1,7 @@
 //! Whole episodes: determinism and the scripted experts' success.
 
 use portal_protocol::Task;
-use portal_sim::cell::{COLLISION_DEPTH_M, success_threshold_g};
+use portal_sim::cell::{Reflex, success_threshold_g};
 use portal_sim::expert::{Expert, run_episode};
 use portal_sim::{Conditions, Location, Sim};
 
@@ -29,10 +29,11 @@ fn same_seed_and_actions_give_bit_identical_trials_and_seeds_differ() {
 }
 
 /// Runs the expert on every training condition of the task's split (seen locations, objects
-/// and materials); (successes, episodes, deepest contact with the table or a container, m).
+/// and materials); (successes, episodes, the strongest contact force on the arm from the table
+/// or a container, N).
 fn expert_on_training_conditions(task: Task) -> (usize, usize, f32) {
     let split = portal_sim::split::of(task);
-    let (mut n, mut ok, mut deepest) = (0, 0, 0f32);
+    let (mut n, mut ok, mut strongest) = (0, 0, 0f32);
     for loc in split.train_locations {
         for t in split.seen_targets() {
             for m in split.seen_materials() {
@@ -43,24 +44,27 @@ fn expert_on_training_conditions(task: Task) -> (usize, usize, f32) {
                 assert_eq!(sim.collision(), None, "{task} {c:?}");
                 n += 1;
                 ok += usize::from(reward > success_threshold_g(task));
-                deepest = deepest.max(sim.deepest_contact().map_or(0.0, |c| c.depth_m));
+                let force = sim.strongest_contact().map_or(0.0, |c| c.force_n);
+                eprintln!("{task} {} {} {:?}: {reward:.1} g, strongest contact {force:.1} N", t.id, m.id, loc);
+                strongest = strongest.max(force);
             }
         }
     }
-    (ok, n, deepest)
+    (ok, n, strongest)
 }
 
 #[test]
 fn the_pouring_expert_succeeds_on_training_conditions_without_touching_anything() {
-    let (ok, n, deepest) = expert_on_training_conditions(Task::Pouring);
-    assert!(ok * 10 >= n * 8, "pouring expert succeeded {ok}/{n}");
-    assert_eq!(deepest, 0.0, "the pouring expert's arm and cup never enter the table or a container");
+    let (ok, n, strongest) = expert_on_training_conditions(Task::Pouring);
+    assert!(ok * 10 >= n * 9, "pouring expert succeeded {ok}/{n}");
+    assert_eq!(strongest, 0.0, "the pouring expert's arm and cup never touch the table or a container");
 }
 
 #[test]
-fn the_scooping_expert_succeeds_on_training_conditions_and_only_scrapes_the_source_bowl() {
-    let (ok, n, deepest) = expert_on_training_conditions(Task::Scooping);
-    assert!(ok * 10 >= n * 8, "scooping expert succeeded {ok}/{n}");
-    // Scooping scrapes the source bowl's floor; it never comes near a collision.
-    assert!(deepest < COLLISION_DEPTH_M * 0.7, "the scooping expert went {:.1} mm deep", deepest * 1000.0);
+fn the_scooping_expert_succeeds_on_training_conditions_and_presses_on_the_bowl_under_the_reflex() {
+    let (ok, n, strongest) = expert_on_training_conditions(Task::Scooping);
+    assert!(ok * 10 >= n * 9, "scooping expert succeeded {ok}/{n}");
+    // Scooping presses the scoop on the source bowl's floor and slides along it, well under
+    // the force that trips the reflex.
+    assert!(strongest > 0.0 && strongest < Reflex::default().force_n * 0.7, "the scooping expert pressed with {strongest:.1} N");
 }
