@@ -54,7 +54,7 @@ impl Robot for StandIn {
         Ok(())
     }
     fn finish(&mut self) -> Result<Measured, RobotError> {
-        Ok(Measured { reward_g: Some(1.0), success_threshold_g: 10.0, deepest_contact: None })
+        Ok(Measured { reward_g: Some(1.0), success_threshold_g: 10.0, deepest_contact: None, strongest_contact: None })
     }
 }
 

@@ -520,7 +520,7 @@ pub struct TrialStatus {
     /// `policy_error` or `unstable_physics`; `null` for a trial that ran to its end (and for
     /// robot faults, which never count against the policy).
     pub cause: Option<crate::worker::TrialCause>,
-    /// What the cell reported about it, e.g. "the tool went 40 mm into the table at 3.1 s".
+    /// What the cell reported about it, e.g. "collision: the tool hit the table with 52 N (3 mm deep) at 3.1 s".
     pub cause_detail: Option<String>,
     /// The evaluation video (MP4, H.264), once the trial's recording is in; plays in a
     /// `<video>` element and supports range requests for seeking.

@@ -180,7 +180,7 @@ pub struct State {
     #[serde(default)]
     pub clamped: Vec<String>,
     pub recording: Option<Recording>,
-    /// e.g. "collision: the tool went 12 mm into the table".
+    /// e.g. "collision: the tool hit the table with 52 N (3 mm deep) at 4.2 s".
     #[serde(default)]
     pub detail: String,
 }

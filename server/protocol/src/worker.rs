@@ -147,7 +147,7 @@ text_enum! {
 pub struct Stop {
     /// `collision` or `protective_stop`.
     pub cause: TrialCause,
-    /// What happened, e.g. "the tool went 12 mm into the table at 4.2 s".
+    /// What happened, e.g. "collision: the tool hit the table with 52 N (3 mm deep) at 4.2 s".
     pub detail: String,
 }
 

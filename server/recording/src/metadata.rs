@@ -89,6 +89,8 @@ pub const REMOTE_SENT_BYTES: &str = "remote_sent_bytes";
 pub const REMOTE_RECEIVED_BYTES: &str = "remote_received_bytes";
 /// The deepest the arm went into anything, as the cell measured it.
 pub const DEEPEST_CONTACT: &str = "deepest_contact";
+/// The strongest force the table or a container put on the arm, as the cell measured it.
+pub const STRONGEST_CONTACT: &str = "strongest_contact";
 /// Why the cell stopped the episode early, and the details.
 pub const STOP_CAUSE: &str = "stop_cause";
 pub const STOP_DETAIL: &str = "stop_detail";

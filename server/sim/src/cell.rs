@@ -174,8 +174,10 @@ fn scoop_in_flange(height: f32) -> Mat4 {
     Mat4::from_cols(x.extend(0.0), z.cross(x).extend(0.0), z.extend(0.0), at.extend(1.0)).inverse()
 }
 
-/// The scoop's leading edge: its wall away from the handle is this high, the others 25 mm.
-pub const SCOOP_LIP_M: f32 = 0.008;
+/// The scoop's leading edge: its wall away from the handle is this high, the others 25 mm, so
+/// material dragged against it flows in (with four 25 mm walls the arm, pressed on the bowl's
+/// floor as a real arm is, gathered about a fifth of what it does with the edge).
+pub const SCOOP_LIP_M: f32 = 0.004;
 
 /// Where the scooping task's source bowl stands.
 pub const SOURCE_BOWL: (f32, f32) = (0.45, -0.24);

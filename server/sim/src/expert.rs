@@ -110,31 +110,33 @@ impl Expert {
 }
 
 /// Scooping with the scoop on its handle (`cell::SCOOP_HANDLE_M`), heading along +y the whole
-/// time so the scoop stays square to the source bowl: sink into the material with the mouth
-/// pitched forward, drag across the bowl, level it while lifting, carry it over the target,
-/// then roll it about the handle so the material falls out on the side away from the robot.
+/// time so the scoop stays square to the source bowl: lower it onto the bowl's floor with its
+/// low leading edge (`cell::SCOOP_LIP_M`) pitched forward, drag it across so the material
+/// flows in over the edge, level it, lift it tilted back so nothing spills over the edge,
+/// carry it over the target, then roll it about the handle so the material falls out on the
+/// side away from the robot.
 fn scooping_plan(source: Vec3, target: Vec3) -> Vec<Waypoint> {
     let heading = std::f32::consts::FRAC_PI_2;
     let along = Vec3::Y;
     // The scoop (8.2 cm outside) has ±2.9 cm to travel in the 14 cm bowl; keep clear of its walls.
     let (from, to) = (source - 0.025 * along, source + 0.025 * along);
-    // Low enough to take a full scoop, high enough that the pitched lip scrapes the bowl's
-    // floor by no more than ~6 mm (the collision threshold is 10 mm).
-    let env = |k: &str, d: f32| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
-    let dig = env("DIG", 0.014);
-    let pitch = env("PITCH", 20.0);
-    let drag = env("DRAG", 1.0);
+    // Commanded 2 to 3 mm below where the pitched edge meets the floor: the arm yields and the
+    // edge slides along the floor pressing with a few newtons (the reflex trips at 40).
+    let dig = 0.012;
+    let pitch = 15.0;
+    // Tilted back while carried: the material rests against the handle's wall, not the edge.
+    let carry = -10.0;
     let dump = target.with_z(0.12);
     vec![
         wp(from.with_z(0.15), orient(heading, 0.0, 0.0), 1.2),
         wp(from.with_z(dig), orient(heading, pitch, 0.0), 1.6),
-        wp(to.with_z(dig), orient(heading, pitch, 0.0), drag),
-        wp(to.with_z(dig + 0.03), orient(heading, env("LIFT", pitch / 2.0), 0.0), 0.5),
-        wp(to.with_z(0.16), orient(heading, 0.0, 0.0), 1.4),
-        wp(dump.with_z(0.16), orient(heading, 0.0, 0.0), 2.0),
-        wp(dump, orient(heading, 0.0, 0.0), 0.7),
-        wp(dump, orient(heading, 0.0, 150.0), 1.0),
-        wp(dump, orient(heading, 0.0, 150.0), 1.0),
+        wp(to.with_z(dig), orient(heading, pitch, 0.0), 1.6),
+        wp(to.with_z(dig + 0.03), orient(heading, 0.0, 0.0), 0.5),
+        wp(to.with_z(0.16), orient(heading, carry, 0.0), 1.4),
+        wp(dump.with_z(0.16), orient(heading, carry, 0.0), 2.0),
+        wp(dump, orient(heading, carry, 0.0), 0.7),
+        wp(dump, orient(heading, carry, 150.0), 1.0),
+        wp(dump, orient(heading, carry, 150.0), 1.0),
         wp(dump.with_z(0.18), orient(heading, 0.0, 0.0), 1.0),
     ]
 }

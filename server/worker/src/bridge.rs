@@ -444,7 +444,7 @@ impl Robot for DriverRobot {
                     as f32,
             ),
         };
-        Ok(Measured { reward_g, success_threshold_g: task.success_threshold_g(), deepest_contact: None })
+        Ok(Measured { reward_g, success_threshold_g: task.success_threshold_g(), deepest_contact: None, strongest_contact: None })
     }
 }
 

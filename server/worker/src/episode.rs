@@ -380,6 +380,7 @@ pub fn run_with<R: Robot + ?Sized>(
             },
         ),
         (meta::DEEPEST_CONTACT, measured.deepest_contact.clone().unwrap_or_default()),
+        (meta::STRONGEST_CONTACT, measured.strongest_contact.clone().unwrap_or_default()),
         (meta::STOP_CAUSE, stop_cause(stop.as_ref(), policy_error.as_deref()).map(|c| c.to_string()).unwrap_or_default()),
         (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).or(policy_error.clone()).unwrap_or_default()),
     ]);

@@ -54,8 +54,11 @@ pub struct Measured {
     pub reward_g: Option<f32>,
     pub success_threshold_g: f32,
     /// The deepest the arm or tool went into the table or a container, where the cell
-    /// measures it (the simulator), e.g. "the tool went 12 mm into the table at 4.1 s".
+    /// measures it (the simulator), e.g. "the tool hit the table with 3 N (12 mm deep) at 4.1 s".
     pub deepest_contact: Option<String>,
+    /// The strongest contact force on the arm from the table or a container, where the cell
+    /// measures it, e.g. "the tool hit the source bowl with 6 N (2 mm deep) at 3.1 s".
+    pub strongest_contact: Option<String>,
 }
 
 /// A robot cell as the worker drives it: the simulator or a real arm behind the driver bridge,
@@ -280,6 +283,7 @@ impl Robot for SimRobot {
             reward_g: Some(sim.reward_g()),
             success_threshold_g: sim.success_threshold_g(),
             deepest_contact: sim.deepest_contact().map(|c| c.to_string()),
+            strongest_contact: sim.strongest_contact().map(|c| c.to_string()),
         };
         self.last = Some(sim);
         if self.fault == Some(SimFault::BlindAfterEpisode) {

@@ -482,6 +482,7 @@ fn end_take<R: Robot + ?Sized>(
             (meta::FRAMES_DELIVERED, link.frames_delivered.to_string()),
             (meta::COMMANDS_DROPPED, link.commands_dropped.to_string()),
             (meta::DEEPEST_CONTACT, measured.deepest_contact.clone().unwrap_or_default()),
+            (meta::STRONGEST_CONTACT, measured.strongest_contact.clone().unwrap_or_default()),
             (meta::STOP_CAUSE, if t.collision.is_some() { "collision".into() } else { String::new() }),
             (meta::STOP_DETAIL, t.collision.clone().unwrap_or_default()),
         ]);
