@@ -288,7 +288,7 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     let res = t.api(&rt).post(t.url(&format!("/api/v1/submissions/{created}/cancel"))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK, "{}", res.text().await.unwrap());
 
-    let m = wait_published(&t, "toto-sim", "1.0.0", Duration::from_secs(300)).await;
+    let m = wait_published(&t, "toto-sim", "2.0.0", Duration::from_secs(300)).await;
     let mut held_out = BTreeSet::new();
     assert_eq!((m.release.license.as_str(), m.release.episodes), ("CC-BY-4.0", 6));
     assert_eq!(m.release.stats.len(), 2, "both tasks: {:?}", m.release.stats);
@@ -366,14 +366,14 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     }
 
     // Released episodes are public in the catalogue now, with their recordings.
-    let page: EpisodePage = t.api(&rt).get(t.url("/api/v1/episodes?release=toto-sim@1.0.0")).send().await.unwrap().json().await.unwrap();
+    let page: EpisodePage = t.api(&rt).get(t.url("/api/v1/episodes?release=toto-sim@2.0.0")).send().await.unwrap().json().await.unwrap();
     assert_eq!(page.episodes.len(), 6);
     let one = &page.episodes[0];
     let res = reqwest::get(t.url(&one.recording_url)).await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
     assert_eq!(sha256_hex(&res.bytes().await.unwrap()), one.sha256);
 
-    // An admin records one more demonstration and builds 1.1.0 from every expert episode.
+    // An admin records one more demonstration and builds 2.1.0 from every expert episode.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let at = t.token_for(&admin).await;
     let pouring = t.store().robots().await.unwrap().into_iter().find(|r| r.name == t.cell("pouring")).unwrap();
@@ -393,27 +393,27 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     let res = t
         .api(&at)
         .post(t.url("/api/v1/datasets"))
-        .json(&release_request("toto-sim", "1.1.0", json!({"source": "expert"})))
+        .json(&release_request("toto-sim", "2.1.0", json!({"source": "expert"})))
         .send()
         .await
         .unwrap();
     assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
-    let m2 = wait_published(&t, "toto-sim", "1.1.0", Duration::from_secs(120)).await;
+    let m2 = wait_published(&t, "toto-sim", "2.1.0", Duration::from_secs(120)).await;
     let log = m2.release.changelog.clone().unwrap();
-    assert_eq!((log.previous.as_deref(), log.added.clone(), log.removed.len()), (Some("1.0.0"), vec![extra.clone()], 0));
+    assert_eq!((log.previous.as_deref(), log.added.clone(), log.removed.len()), (Some("2.0.0"), vec![extra.clone()], 0));
     for e in &m.split_episodes {
         let again = m2.split_episodes.iter().find(|x| x.id == e.id).expect("kept");
         assert_eq!(again.split, e.split, "an episode keeps its split across versions");
     }
     assert!(m2.split_episodes.iter().all(|e| !held_out.contains(&e.id)), "a filter never takes the set's episodes");
     assert_eq!(t.store().validation_set("pouring").await.unwrap().unwrap().version, 1, "a release changes no offline-metric set");
-    let mut with_held = release_request("toto-sim", "1.2.0", serde_json::Value::Null);
+    let mut with_held = release_request("toto-sim", "2.2.0", serde_json::Value::Null);
     with_held["include"] = json!([held_out.first().unwrap()]);
     let (status, _, message) = json_error(t.api(&at).post(t.url("/api/v1/datasets")).json(&with_held).send().await.unwrap()).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{message}");
     assert!(message.contains("offline metric's private set"), "{message}");
-    let (_, html) = browser.get_text("/datasets/toto-sim/1.1.0").await;
-    assert!(html.contains("Against 1.0.0: 1 episodes added, 0 removed") && html.contains("SHA256SUMS"), "{html}");
+    let (_, html) = browser.get_text("/datasets/toto-sim/2.1.0").await;
+    assert!(html.contains("Against 2.0.0: 1 episodes added, 0 removed") && html.contains("SHA256SUMS"), "{html}");
 
     // Deleting a released training episode from the catalogue changes no release; one that the
     // offline metric's set relies on stays.
@@ -421,7 +421,7 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     let res = t.api(&at).delete(t.url(&format!("/api/v1/episodes/{}", train.id))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::NO_CONTENT);
     assert!(t.store().episode(&train.id).await.unwrap().is_none());
-    let still = wait_published(&t, "toto-sim", "1.0.0", Duration::from_secs(1)).await;
+    let still = wait_published(&t, "toto-sim", "2.0.0", Duration::from_secs(1)).await;
     assert_eq!(still.files, m.files, "the manifest is unchanged");
     let copy = m.files.iter().find(|f| f.path == format!("mcap/{}.mcap", train.id)).unwrap();
     let bytes = reqwest::get(t.url(&copy.url)).await.unwrap().bytes().await.unwrap();

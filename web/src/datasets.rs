@@ -39,6 +39,8 @@ pub struct DatasetsPage {
     /// Builds in progress (admins also see failed ones).
     pub building: Vec<ReleaseRow>,
     pub starter: Vec<StarterRow>,
+    /// The starter release's version, while it is being recorded.
+    pub starter_version: &'static str,
     pub admin: bool,
 }
 

@@ -124,7 +124,7 @@ def starter_release(portal) -> dict:
     """The starter release's manifest, once the portal has recorded and published it."""
     deadline = time.monotonic() + 900
     while time.monotonic() < deadline:
-        res = requests.get(f"{portal.url}/api/v1/datasets/toto-sim/1.0.0", timeout=30)
+        res = requests.get(f"{portal.url}/api/v1/datasets/toto-sim/2.0.0", timeout=30)
         if res.status_code == 200 and res.json()["state"] == "published":
             return res.json()
         time.sleep(2)

@@ -39,7 +39,7 @@ def client(portal) -> Client:
 
 @pytest.fixture(scope="module")
 def release_dir(client, starter_release, tmp_path_factory) -> Path:
-    return datasets.download(client, "toto-sim", "1.0.0", tmp_path_factory.mktemp("release") / "toto-sim")
+    return datasets.download(client, "toto-sim", "2.0.0", tmp_path_factory.mktemp("release") / "toto-sim")
 
 
 def test_download_verifies_every_file_and_resumes(client, starter_release, release_dir):
@@ -49,7 +49,7 @@ def test_download_verifies_every_file_and_resumes(client, starter_release, relea
         path = release_dir / f["path"]
         assert path.stat().st_size == f["bytes"], f["path"]
         assert hashlib.sha256(path.read_bytes()).hexdigest() == f["sha256"], f["path"]
-    assert json.loads((release_dir / "manifest.json").read_text())["version"] == "1.0.0"
+    assert json.loads((release_dir / "manifest.json").read_text())["version"] == "2.0.0"
 
     # An interrupted download continues from where it stopped; a corrupted file is replaced.
     video = next(f for f in files if f["path"].endswith(".mp4"))
@@ -59,7 +59,7 @@ def test_download_verifies_every_file_and_resumes(client, starter_release, relea
     target.with_name(target.name + ".part").write_bytes(whole[: len(whole) // 2])
     parquet = next(f for f in files if f["path"].endswith("data/chunk-000/file-000.parquet"))
     (release_dir / parquet["path"]).write_bytes(b"not the file")
-    datasets.download(client, "toto-sim", "1.0.0", release_dir)
+    datasets.download(client, "toto-sim", "2.0.0", release_dir)
     assert target.read_bytes() == whole
     assert not target.with_name(target.name + ".part").exists()
     assert hashlib.sha256((release_dir / parquet["path"]).read_bytes()).hexdigest() == parquet["sha256"]
@@ -403,7 +403,7 @@ def test_with_s3_every_blob_is_in_the_bucket(portal, client, starter_release):
         token = (re.findall(r"<NextContinuationToken>([^<]+)</NextContinuationToken>", listing) or [None])[0]
         if not token:
             break
-    for prefix in ["policies/", "episodes/", "videos/", "datasets/toto-sim/1.0.0/"]:
+    for prefix in ["policies/", "episodes/", "videos/", "datasets/toto-sim/2.0.0/"]:
         assert any(k.startswith(prefix) for k in keys), f"nothing under {prefix} in {keys[:20]}"
     blobs = portal.data_dir / "blobs"
     assert not blobs.exists() or not any(p.is_file() for p in blobs.rglob("*")), "blobs on local disk"

@@ -6,7 +6,8 @@
 //! thread. The baseline is real time: RTF = simulated seconds / wall seconds (median over
 //! trials), also reported for the physics alone and for an evaluation trial's rendering (the
 //! front camera and the 320 × 240 video camera, both at 10 Hz) in the same run. It also reports how deep the
-//! arm and tool went into the table or a container (the deepest contact over all trials).
+//! arm and tool went into the table or a container and the strongest contact force on them
+//! (over all trials).
 //! Then, per material, the same three RTFs and the grain count: how the cost grows with the
 //! number of grains the physics moves.
 
@@ -40,8 +41,8 @@ fn main() {
         }
         conditions.truncate(limit);
         let trials = conditions.len();
-        let (mut rtf_render, mut rtf_physics, mut rtf_trial, mut successes, mut rewards, mut deepest) =
-            (Vec::new(), Vec::new(), Vec::new(), 0, Vec::new(), 0f32);
+        let (mut rtf_render, mut rtf_physics, mut rtf_trial, mut successes, mut rewards, mut deepest, mut strongest) =
+            (Vec::new(), Vec::new(), Vec::new(), 0, Vec::new(), 0f32, 0f32);
         // Per material, in first-seen order: (material, grains, [physics, camera, camera + video]).
         let mut by_material: Vec<(String, usize, [Vec<f64>; 3])> = Vec::new();
         for c in &conditions {
@@ -82,13 +83,14 @@ fn main() {
                         successes += 1;
                     }
                     deepest = deepest.max(sim.deepest_contact().map_or(0.0, |c| c.depth_m));
+                    strongest = strongest.max(sim.strongest_contact().map_or(0.0, |c| c.force_n));
                 } else {
                     rtf_physics.push(rtf);
                 }
             }
         }
         println!(
-            "{task:>9}: RTF median {:.1}x with camera, {:.1}x with camera and video ({:.1}x physics only); expert success {successes}/{trials} = {:.0}% (threshold {} g), median reward {:.1} g, deepest contact {:.0} mm",
+            "{task:>9}: RTF median {:.1}x with camera, {:.1}x with camera and video ({:.1}x physics only); expert success {successes}/{trials} = {:.0}% (threshold {} g), median reward {:.1} g, deepest contact {:.0} mm, strongest {:.1} N",
             median(rtf_render),
             median(rtf_trial),
             median(rtf_physics),
@@ -96,6 +98,7 @@ fn main() {
             success_threshold_g(task),
             median(rewards),
             deepest * 1000.0,
+            strongest,
         );
         for (material, grains, [physics, camera, trial]) in by_material {
             let n = physics.len();

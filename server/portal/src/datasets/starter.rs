@@ -1,7 +1,8 @@
 //! The starter release (TOTO §3.3: "train offline" needs data from day one): on the first
 //! start of a portal with simulated cells, the scripted expert records `starter_demos`
 //! demonstrations per task at fixed seeds on the training conditions, and they are published
-//! as `toto-sim` 1.0.0. Recording runs in the background (`episodes::commissioned`), one
+//! as `toto-sim` 2.0.0 (1.0.0 was recorded on the kinematic arm of simulator 1; a portal
+//! upgraded from it keeps that release and records this one). Recording runs in the background (`episodes::commissioned`), one
 //! request per idle cell at a time, so serving and evaluation are never delayed; progress shows
 //! on `/datasets`.
 
@@ -15,7 +16,7 @@ use crate::episodes::commissioned::{self, Requests};
 use crate::workers::WorkerHub;
 
 pub const NAME: &str = "toto-sim";
-pub const VERSION: &str = "1.0.0";
+pub const VERSION: &str = "2.0.0";
 pub const LICENSE: &str = "CC-BY-4.0";
 /// Seeds per task reserved for starter demonstrations.
 pub const MAX_DEMOS: u32 = 1000;
@@ -62,7 +63,7 @@ impl Starter {
         }
         let store = self.builder.store.as_ref();
         let releases = store.releases(true).await?;
-        let ours = || releases.iter().filter(|r| r.name == NAME);
+        let ours = || releases.iter().filter(|r| r.name == NAME && r.version == VERSION);
         if ours().any(|r| r.state == ReleaseState::Published) {
             self.progress.set(None);
             return Ok(true);

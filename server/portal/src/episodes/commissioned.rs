@@ -58,12 +58,15 @@ pub async fn recorded(store: &dyn Store, task: Task, seeds: &[i64], wanted: u32)
     let wanted = wanted as usize;
     let looked_at = &seeds[..(wanted * 2).min(seeds.len())];
     let found = store.expert_episodes_with_seeds(task.as_str(), looked_at).await?;
-    Ok(take(found, seeds, wanted))
+    Ok(take(found, seeds, wanted, portal_sim::fingerprint::physics()))
 }
 
-fn take(found: Vec<Episode>, seeds: &[i64], wanted: usize) -> Recorded {
+/// Only demonstrations recorded under `physics` (this server's simulator) count: one from an
+/// earlier simulator is of other physics, and is recorded again.
+fn take(found: Vec<Episode>, seeds: &[i64], wanted: usize, physics: &str) -> Recorded {
     let mut by_seed: BTreeMap<i64, Vec<Episode>> = BTreeMap::new();
-    for e in found.into_iter().filter(|e| e.actor == ACTOR) {
+    let current = |e: &Episode| crate::episodes::metadata(e).text(portal_recording::metadata::PHYSICS_FINGERPRINT) == Some(physics);
+    for e in found.into_iter().filter(|e| e.actor == ACTOR && current(e)) {
         by_seed.entry(e.seed.unwrap_or_default()).or_default().push(e);
     }
     let mut out = Recorded { answered: by_seed.keys().copied().collect(), ..Recorded::default() };
@@ -115,12 +118,23 @@ impl Requests {
 mod tests {
     use super::*;
 
+    const PHYSICS: &str = "sha256:new";
+
     fn episode(id: &str, seed: i64, qa: QaStatus) -> Episode {
         let mut e = portal_store::testing::episode(id, "pouring");
         e.recording.seed = Some(seed);
         e.recording.actor = ACTOR.into();
         e.recording.qa_status = qa;
+        e.recording.metadata = serde_json::json!({ portal_recording::metadata::PHYSICS_FINGERPRINT: PHYSICS }).to_string();
         e
+    }
+
+    #[test]
+    fn a_demonstration_of_earlier_physics_is_recorded_again() {
+        let mut old = episode("old", 1, QaStatus::Passed);
+        old.recording.metadata = serde_json::json!({ portal_recording::metadata::PHYSICS_FINGERPRINT: "sha256:old" }).to_string();
+        let r = take(vec![old, episode("b", 2, QaStatus::Passed)], &[1, 2], 2, PHYSICS);
+        assert_eq!((r.taken.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), r.missing), (vec!["b"], vec![1]));
     }
 
     #[test]
@@ -128,18 +142,18 @@ mod tests {
         let mut requests = Requests::default();
         requests.asked.insert(7, (1, Instant::now()));
         requests.asked.insert(8, (2, Instant::now()));
-        requests.settle(&take(vec![episode("a", 7, QaStatus::Passed)], &[7], 1));
+        requests.settle(&take(vec![episode("a", 7, QaStatus::Passed)], &[7], 1, PHYSICS));
         assert_eq!(requests.asked.keys().collect::<Vec<_>>(), vec![&8], "cell 1 is free again, cell 2 still asked");
     }
 
     #[test]
     fn a_failed_seed_is_passed_over_and_the_rest_are_missing_in_order() {
         let found = vec![episode("a", 1, QaStatus::Passed), episode("b", 2, QaStatus::Failed), episode("c", 4, QaStatus::Passed)];
-        let r = take(found, &[1, 2, 3, 4, 5, 6], 4);
+        let r = take(found, &[1, 2, 3, 4, 5, 6], 4, PHYSICS);
         let ids: Vec<&str> = r.taken.iter().map(|e| e.id.as_str()).collect();
         // 1 and 4 passed, 2 failed (passed over), 3 and 5 missing: the four wanted.
         assert_eq!((ids, r.missing, r.answered), (vec!["a", "c"], vec![3, 5], vec![1, 2, 4]));
-        assert!(!take(Vec::new(), &[1, 2], 2).complete());
-        assert!(take(vec![episode("a", 1, QaStatus::Passed)], &[1, 2], 1).complete());
+        assert!(!take(Vec::new(), &[1, 2], 2, PHYSICS).complete());
+        assert!(take(vec![episode("a", 1, QaStatus::Passed)], &[1, 2], 1, PHYSICS).complete());
     }
 }

@@ -40,6 +40,7 @@ pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult
         releases: published.into_iter().map(views::release_row).collect(),
         building: others.into_iter().map(views::release_row).collect(),
         starter: starter.into_iter().map(|(task, recorded, wanted)| StarterRow { task: task.to_string(), recorded, wanted }).collect(),
+        starter_version: crate::datasets::starter::VERSION,
         admin,
     })
 }
