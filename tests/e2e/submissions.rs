@@ -90,7 +90,8 @@ async fn a_policy_that_dives_into_the_table_is_stopped_by_a_collision_and_counte
         assert_eq!((trial.state.as_str(), trial.attempts, trial.success), ("finished", 1, Some(false)), "{trial:?}");
         assert_eq!(trial.cause, Some(portal_protocol::worker::TrialCause::Collision), "{trial:?}");
         let detail = trial.cause_detail.as_deref().unwrap_or_default();
-        assert!(detail.contains("collision: the ") && detail.contains(" mm into the "), "{detail}");
+        // The force reflex stopped it: what hit what, how hard, how deep, when.
+        assert!(detail.starts_with("collision: the ") && detail.contains(" hit the ") && detail.contains(" N ("), "{detail}");
         assert!(trial.reward_g.is_some() && trial.video.is_some(), "the scale was read and the trial recorded: {trial:?}");
     }
     // Counted in every statistic: the results, both splits and the leaderboard row.

@@ -135,16 +135,20 @@ async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() 
     read_for(&mut ws, &mut seen, Duration::from_millis(150), |_| false).await;
     let moved = ee(&seen.states.last().unwrap().1);
     let dx = moved[0] - start[0];
-    assert!(dx > 0.05 && dx < 0.13, "moved {dx} m forward");
+    // (The last command holds until the watchdog, and the arm, a dynamic one, settles after.)
+    assert!(dx > 0.05 && dx < 0.15, "moved {dx} m forward");
     assert!((moved[1] - start[1]).abs() < 0.01 && (moved[2] - start[2]).abs() < 0.01, "{start:?} → {moved:?}");
     assert!(seen.states.iter().any(|(_, s)| s.holding.is_none()));
 
-    // Releasing the deadman stops it at once.
+    // Releasing the deadman stops it at once: the (dynamic) arm comes to rest within a few
+    // millimetres, and stays there.
     ws.send(Message::text(command(seq, [0.1, 0.0, 0.0], false))).await.unwrap();
     let n = seen.states.len();
     read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.states.len() > n + 5).await;
-    let after: Vec<_> = seen.states[n + 2..].iter().map(|(_, s)| (s.holding, s.joints)).collect();
-    assert!(after.iter().all(|(h, q)| *h == Some(HoldReason::Deadman) && *q == after[0].1), "{after:?}");
+    let after: Vec<&State> = seen.states[n + 2..].iter().map(|(_, s)| s).collect();
+    assert!(after.iter().all(|s| s.holding == Some(HoldReason::Deadman)), "{after:?}");
+    let coasted = after.iter().map(|s| travel(after[0], s)).fold(0.0, f32::max);
+    assert!(coasted < 0.003, "the flange went on {:.1} mm after the deadman", coasted * 1e3);
 
     // The watchdog: drive, then go silent; the arm is still within the budget.
     let seq = drive(&mut ws, &mut seen, seq + 1, [0.0, 0.1, 0.0], Duration::from_millis(500), 30).await;
@@ -165,8 +169,11 @@ async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() 
     );
     let budget = (teleop::WATCHDOG_MS as f64 / (1000.0 / 30.0)).ceil() as u64 + 1;
     assert!(steps <= budget, "held only {steps} control steps after the last command (at most {budget})");
-    let tail: Vec<_> = seen.states[seen.states.len() - 5..].iter().map(|(_, s)| s.joints).collect();
-    assert!(tail.iter().all(|q| *q == tail[0]), "the arm still moves");
+    // Held, the arm settles on its last target within a fraction of a second, then rests.
+    read_for(&mut ws, &mut seen, Duration::from_secs(1), |_| false).await;
+    let tail: Vec<&State> = seen.states[seen.states.len() - 5..].iter().map(|(_, s)| s).collect();
+    let drift: Vec<f32> = tail.iter().map(|s| travel(tail[0], s)).collect();
+    assert!(drift.iter().all(|d| *d < 0.0005), "the arm still moves: {drift:?} m, {:?}", tail.iter().map(|s| (s.holding, s.joints)).collect::<Vec<_>>());
     // Round trips are echoed for the console's latency readout.
     assert!(seen.states.iter().any(|(_, s)| s.ack_seq == Some(seq - 1) && s.echo_sent_ms == Some((seq - 1) as f64)));
     t.stop().await;

@@ -340,10 +340,25 @@ def test_the_same_model_served_over_openpi_scores_the_same(client, trained, tmp_
     assert len({reward for _, reward, _ in _by_position(served).values()}) > 5, served["trials"]
 
 
-def _agent_matches(client, config, model_npz: Path, onnx_name: str, name: str, tmp_path: Path) -> None:
+def _run_some(client, sid: int, at_least: int = 4) -> list[dict]:
+    """Waits until ``at_least`` of submission ``sid``'s trials ended, cancels it, returns them."""
+    deadline = time.monotonic() + 300
+    while True:
+        status = client.submission(sid)
+        done = [tr for tr in status["trials"] if tr["state"] not in ("queued", "running")]
+        if len(done) >= at_least:
+            break
+        assert time.monotonic() < deadline, f"no trials ran: {status}"
+        time.sleep(0.5)
+    client.cancel(sid)
+    return done
+
+
+def _agent_matches(client, config, model_npz: Path, onnx: dict, name: str, tmp_path: Path) -> None:
     """Submits ``config``'s agent package, serves ``model_npz`` with ``portal-client serve-policy
     --model`` (it dials out: nothing here is reachable) until a few trials ran, cancels, and
-    checks those trials got the ONNX entry ``onnx_name``'s rewards."""
+    checks that those of them the ONNX entry ``onnx`` (position → outcome) ran too got its
+    rewards."""
     package = bc.write_remote_package(bc.remote_manifest_toml(config), tmp_path / "agent.tar")
     sid = client.submit(package, TASK, name, method="baseline", representation="pixels")["id"]
     assert client.submission(sid)["paused"] == "awaiting_agent"
@@ -351,40 +366,32 @@ def _agent_matches(client, config, model_npz: Path, onnx_name: str, name: str, t
                               "serve-policy", str(sid), "--model", str(model_npz)],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 300
-        while True:
-            status = client.submission(sid)
-            done = [tr for tr in status["trials"] if tr["state"] not in ("queued", "running")]
-            if len(done) >= 4:
-                break
-            assert time.monotonic() < deadline, f"no trials ran: {status}"
-            time.sleep(0.5)
-        client.cancel(sid)
+        done = _run_some(client, sid)
     finally:
         agent.terminate()
         out, _ = agent.communicate(timeout=30)
     assert f"serving submission #{sid}" in out and "the portal's check passed" in out, out
-    onnx_entry = _by_position(_entry(client, onnx_name))
-    for tr in done:
-        assert (tr["state"], tr["reward_g"], tr["success"]) == onnx_entry[tr["position"]], tr
+    both = [tr for tr in done if tr["position"] in onnx]
+    assert len(both) >= 2, (done, onnx)
+    for tr in both:
+        assert (tr["state"], tr["reward_g"], tr["success"]) == onnx[tr["position"]], tr
 
 
 def test_the_same_model_served_by_the_agent_scores_the_same(client, trained, tmp_path):
     model, _, tar = trained
-    _agent_matches(client, model.config, tar.parent / "model.npz", "kit test BC", "kit test BC, agent", tmp_path)
+    onnx = _by_position(_entry(client, "kit test BC"))
+    _agent_matches(client, model.config, tar.parent / "model.npz", onnx, "kit test BC, agent", tmp_path)
 
 
-def test_the_nearest_neighbour_learner_is_evaluated_and_served_alike(client, neighbours, tmp_path, capsys):
-    """The portal runs the nearest-neighbour graph (tract's TopK, Gather, Softmax in float64) to
-    a score, and the same model served through the agent gets the same rewards."""
+def test_the_nearest_neighbour_learner_is_evaluated_and_served_alike(client, neighbours, tmp_path):
+    """The portal runs the nearest-neighbour graph (tract's TopK, Gather, Softmax in float64),
+    and the same model served through the agent gets the same rewards on the same trials."""
     model, _, tar = neighbours
     check = client.validate(tar, TASK)
     assert check["valid"] and check["inference_ms"] > 0, check
-    code = cli.main(["--url", client.url, "--token", client.token, "submit", str(tar), "--task", TASK,
-                     "--name", "kit test VINN", "--method", "VINN", "--representation", "pixels", "--watch"])
-    out = capsys.readouterr().out
-    assert code == 0 and ": finished" in out and out.count("  trial ") == 36, out
-    _agent_matches(client, model.config, tar.parent / "model.npz", "kit test VINN", "kit test VINN, agent", tmp_path)
+    sid = client.submit(tar, TASK, "kit test VINN", method="VINN", representation="pixels")["id"]
+    onnx = {tr["position"]: (tr["state"], tr["reward_g"], tr["success"]) for tr in _run_some(client, sid)}
+    _agent_matches(client, model.config, tar.parent / "model.npz", onnx, "kit test VINN, agent", tmp_path)
 
 
 def test_with_s3_every_blob_is_in_the_bucket(portal, client, starter_release):

@@ -28,6 +28,9 @@ pub const MAX_TORQUE_NM: [f32; DOF] = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
 /// arm is as compliant as a Panda under those gains (about 1 N per millimetre at the tool).
 pub const STIFFNESS: [f32; DOF] = [600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0];
 pub const DAMPING: [f32; DOF] = [50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0];
+/// Viscous joint friction (N·m·s/rad): what stops an arm that is told, step after step, to be
+/// where it is (its targets then carry its own velocity, and the controller resists nothing).
+const FRICTION: [f32; DOF] = [1.0, 1.0, 1.0, 1.0, 0.5, 0.5, 0.5];
 /// Reflected rotor inertia per joint (kg·m²): the gearboxes' share of each joint's inertia,
 /// which keeps the light distal links from being flung by a contact.
 const ARMATURE: [f32; DOF] = [0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1];
@@ -129,6 +132,7 @@ impl Arm {
             for (i, (_, dof)) in arm.links.iter().enumerate() {
                 disp[*dof] = q[i];
                 mb.armature_mut()[*dof] = ARMATURE[i];
+                mb.damping_mut()[*dof] = FRICTION[i];
             }
             mb.apply_displacements(&disp);
             mb.forward_kinematics(&world.bodies, false);

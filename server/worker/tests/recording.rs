@@ -115,8 +115,10 @@ fn the_same_trial_on_two_cells_gives_the_same_reward_bits_and_a_drifted_cell_doe
     use portal_worker::Robot;
     use portal_worker::SimFault;
     let dir = tempfile::tempdir().unwrap();
+    // Pouring: how the grains slide out of the cup is all friction (a scoop's catch of 11 mm
+    // beans can come out the same, grain for grain, on a drifted cell).
     let conditions = EpisodeConditions {
-        task: "scooping".into(),
+        task: "pouring".into(),
         target: "white-square-bowl".into(),
         material: "beans".into(),
         location: "front-left".into(),
@@ -129,11 +131,11 @@ fn the_same_trial_on_two_cells_gives_the_same_reward_bits_and_a_drifted_cell_doe
         let outcome = episode::run(&mut robot, Controller::Expert, &conditions, &provenance, &dir.path().join(name)).unwrap();
         (outcome.reward_g.expect("a simulated cell weighs").to_bits(), robot.software())
     };
-    let (a, software) = run("a.mcap", SimRobot::new(Task::Scooping));
-    let (b, same) = run("b.mcap", SimRobot::new(Task::Scooping));
+    let (a, software) = run("a.mcap", SimRobot::new(Task::Pouring));
+    let (b, same) = run("b.mcap", SimRobot::new(Task::Pouring));
     assert_eq!((a, &software), (b, &same), "deterministic: bit for bit");
     // A cell whose friction drifted declares the same physics, and measures something else.
-    let (drifted, declared) = run("c.mcap", SimRobot::with_fault(Task::Scooping, SimFault::Friction(0.2)));
+    let (drifted, declared) = run("c.mcap", SimRobot::with_fault(Task::Pouring, SimFault::Friction(0.5)));
     assert_eq!(declared, software, "drift does not show in the fingerprint");
     assert_ne!(drifted, a, "but in the result: {} g vs {} g", f32::from_bits(drifted), f32::from_bits(a));
 }

@@ -57,16 +57,20 @@ pub struct SafetyFilter {
     /// After a stop or a collision, nothing moves until the deadman is seen released.
     disarmed: Option<HoldReason>,
     last_seq: Option<u64>,
+    /// What the arm was last told to go to: where a hold keeps it.
+    target: Option<Joints>,
 }
 
 impl SafetyFilter {
     pub fn new(limits: Limits, control_hz: f32) -> Self {
-        SafetyFilter { limits, period: Duration::from_secs_f32(1.0 / control_hz), disarmed: None, last_seq: None }
+        SafetyFilter { limits, period: Duration::from_secs_f32(1.0 / control_hz), disarmed: None, last_seq: None, target: None }
     }
 
     /// The stop button, an e-stop or the cell's collision stop.
     pub fn disarm(&mut self, why: HoldReason) {
         self.disarmed = Some(why);
+        // Held where it stopped, not at the target that may have driven it into something.
+        self.target = None;
     }
 
     pub fn is_disarmed(&self) -> bool {
@@ -80,10 +84,19 @@ impl SafetyFilter {
     }
 
     /// Decides one control step from the arm's measured `joints` and `gripper` and the latest
-    /// command. Holding commands the measured position, which a position-controlled arm keeps.
-    /// `re_armed` is set when this call cleared a stop (the cell must then accept motion again).
+    /// command. Holding keeps the last target (the measured position when there is none): an
+    /// arm under impedance control told each step to be where it is measured coasts, since
+    /// nothing then resists its motion. `re_armed` is set when this call cleared a stop (the
+    /// cell must then accept motion again).
     pub fn decide(&mut self, now: Instant, latest: Option<&Received>, joints: &Joints, gripper: f32) -> (Decision, bool) {
-        let hold = |why| Decision { action: Action { joints: *joints, gripper }, holding: Some(why), clamped: Vec::new() };
+        let (decision, re_armed) = self.decide_from(now, latest, joints, gripper);
+        self.target = Some(decision.action.joints);
+        (decision, re_armed)
+    }
+
+    fn decide_from(&mut self, now: Instant, latest: Option<&Received>, joints: &Joints, gripper: f32) -> (Decision, bool) {
+        let held = self.target.unwrap_or(*joints);
+        let hold = |why| Decision { action: Action { joints: held, gripper }, holding: Some(why), clamped: Vec::new() };
         let Some(r) = latest else { return (hold(HoldReason::Watchdog), false) };
         let c = &r.command;
         if !c.is_finite() {
@@ -121,7 +134,7 @@ impl SafetyFilter {
             clamped.push("turn rate".to_owned());
         }
         if v.length() < 1e-6 && w.length() < 1e-6 {
-            return (Decision { action: Action { joints: *joints, gripper: gripper_target }, holding: None, clamped }, false);
+            return (Decision { action: Action { joints: held, gripper: gripper_target }, holding: None, clamped }, false);
         }
         let (_, rot, pos) = kinematics::flange(joints).to_scale_rotation_translation();
         let (lo, hi) = (Vec3::from_array(self.limits.workspace_min), Vec3::from_array(self.limits.workspace_max));
@@ -298,8 +311,10 @@ mod tests {
         assert_eq!(d.holding, None);
         let moved = flange_pos(&d.action.joints) - flange_pos(&q);
         assert!((moved.x - 0.1 / 30.0).abs() < 5e-4 && moved.y.abs() < 5e-4 && moved.z.abs() < 5e-4, "{moved}");
+        // Held at the target it was just given (the arm, measured at `q`, is on its way there).
+        let target = d.action.joints;
         let (d, _) = f.decide(Instant::now(), Some(&cmd(2, [0.1, 0.0, 0.0], false)), &q, 0.0);
-        assert_eq!((d.holding, d.action.joints), (Some(HoldReason::Deadman), q));
+        assert_eq!((d.holding, d.action.joints), (Some(HoldReason::Deadman), target));
     }
 
     #[test]
