@@ -512,23 +512,36 @@ impl Sim {
         self.over_force_s = if force > self.reflex.force_n { self.over_force_s + dt } else { 0.0 };
         let tripped = self.over_force_s >= self.reflex.hold_s - 1e-6 || depth > self.reflex.safety_depth_m;
         let (parts, obstacles, at_s) = (&self.arm_parts, &self.obstacles, self.time());
+        let scooping = self.conditions.task == Task::Scooping;
+        let colliders = &self.world.colliders;
+        // The source bowl's floor lies on the table top: a part pressing on it inside the
+        // bowl presses on the bowl, whichever of the two coplanar surfaces the solver chose.
+        let named = |ai: usize, oi: usize| {
+            let c = colliders[parts[ai].0].compute_aabb().center();
+            let in_source = (c.x - SOURCE_BOWL.0).abs() < SOURCE_WIDTH / 2.0 && (c.y - SOURCE_BOWL.1).abs() < SOURCE_WIDTH / 2.0;
+            if scooping && in_source && obstacles[oi].1 == "table" { "source bowl" } else { obstacles[oi].1 }
+        };
         let contact = |(_, ai, oi): (f32, usize, usize)| Contact {
             part: parts[ai].1.clone(),
-            obstacle: obstacles[oi].1,
+            obstacle: named(ai, oi),
             force_n: force,
             depth_m: depth,
             at_s,
         };
-        if tripped && self.collision.is_none() && self.collision_stops {
-            let hit = contact(if self.over_force_s > 0.0 { strongest.or(deepest) } else { deepest.or(strongest) }.expect("a contact"));
+        let hit = (tripped && self.collision.is_none() && self.collision_stops)
+            .then(|| if self.over_force_s > 0.0 { strongest.or(deepest) } else { deepest.or(strongest) }.map(contact))
+            .flatten();
+        let stronger = strongest.filter(|_| self.strongest.as_ref().is_none_or(|c| force > c.force_n)).map(contact);
+        let deeper = deepest.filter(|_| self.deepest.as_ref().is_none_or(|c| depth > c.depth_m)).map(contact);
+        if let Some(hit) = hit {
             self.collision = Some(hit);
             self.arm.brake(&mut self.world);
         }
-        if let Some(s) = strongest.filter(|_| self.strongest.as_ref().is_none_or(|c| force > c.force_n)) {
-            self.strongest = Some(contact(s));
+        if stronger.is_some() {
+            self.strongest = stronger;
         }
-        if let Some(d) = deepest.filter(|_| self.deepest.as_ref().is_none_or(|c| depth > c.depth_m)) {
-            self.deepest = Some(contact(d));
+        if deeper.is_some() {
+            self.deepest = deeper;
         }
     }
 
