@@ -173,7 +173,11 @@ async fn a_command_moves_the_arm_its_way_the_deadman_and_the_watchdog_hold_it() 
     read_for(&mut ws, &mut seen, Duration::from_secs(1), |_| false).await;
     let tail: Vec<&State> = seen.states[seen.states.len() - 5..].iter().map(|(_, s)| s).collect();
     let drift: Vec<f32> = tail.iter().map(|s| travel(tail[0], s)).collect();
-    assert!(drift.iter().all(|d| *d < 0.0005), "the arm still moves: {drift:?} m, {:?}", tail.iter().map(|s| (s.holding, s.joints)).collect::<Vec<_>>());
+    assert!(
+        drift.iter().all(|d| *d < 0.0005),
+        "the arm still moves: {drift:?} m, {:?}",
+        tail.iter().map(|s| (s.holding, s.joints)).collect::<Vec<_>>()
+    );
     // Round trips are echoed for the console's latency readout.
     assert!(seen.states.iter().any(|(_, s)| s.ack_seq == Some(seq - 1) && s.echo_sent_ms == Some((seq - 1) as f64)));
     t.stop().await;

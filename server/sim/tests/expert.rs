@@ -12,12 +12,14 @@ fn same_seed_and_actions_give_bit_identical_trials_and_seeds_differ() {
         let run = |c: &Conditions| {
             let mut sim = Sim::new(c).unwrap();
             let expert = Expert::new(&sim);
+            // The whole episode: the arm's joints and velocities and every grain, each step.
             let mut digests = Vec::new();
-            for _ in 0..90 {
+            while !expert.done(&sim) {
                 let a = expert.act(&sim);
                 sim.step(&a);
                 digests.push(sim.state_digest());
             }
+            assert!(digests.len() > 300, "{task}: a whole episode");
             (digests, sim.reward_g().to_bits())
         };
         let a = run(&c);
