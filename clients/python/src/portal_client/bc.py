@@ -268,52 +268,79 @@ def export_onnx(model: Model, path: str | Path) -> Path:
     runtime (and :class:`Policy`, serving the same model over the network) then gives the same
     float32 actions to the bit, whatever order its matrix products sum in. Physics amplifies
     a last-bit difference into another trial."""
+    from onnx import helper
+
+    def body(image: str) -> list:
+        return [
+            helper.make_node("Sub", [image, "img_mean_d"], ["img_c"]),
+            helper.make_node("Mul", ["img_c", "img_inv_d"], ["img_n"]),
+            helper.make_node("Sub", ["joints_d", "joint_mean_d"], ["j_c"]),
+            helper.make_node("Mul", ["j_c", "joint_inv_d"], ["j_n"]),
+            helper.make_node("Concat", ["img_n", "j_n"], ["x"], axis=1),
+            helper.make_node("Gemm", ["x", "W1_d", "b1_d"], ["z1"]),
+            helper.make_node("Relu", ["z1"], ["h1"]),
+            helper.make_node("Gemm", ["h1", "W2_d", "b2_d"], ["z2"]),
+            helper.make_node("Relu", ["z2"], ["h2"]),
+            helper.make_node("Gemm", ["h2", "W3_d", "b3_d"], ["y"]),
+            helper.make_node("Mul", ["y", "out_std_d"], ["y_s"]),
+            helper.make_node("Add", ["y_s", "out_mean_d"], ["y_d"]),
+        ]
+
+    return float64_graph("portal_client_bc", model.config, graph_constants(model), {}, body, "y_d", path)
+
+
+def float64_graph(name: str, config, consts: dict[str, np.ndarray], ints: dict[str, list[int]], body,
+                  output: str, path: str | Path) -> Path:
+    """The kit's ONNX graphs: ``image`` [1, 3, H, W] and ``joints`` [1, 7] (float32) in, cast to
+    float64 with every constant (``<name>_d``), the image pooled and flattened, ``body(image)``'s
+    nodes, and ``output`` (float64, ``chunk × 8`` per row) rounded to float32 ``actions``
+    [1, chunk, 8] once, at the end."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    c = model.config
-    consts = graph_constants(model)
+    c = config
     inits = [numpy_helper.from_array(np.asarray(v, np.float32), name=k) for k, v in consts.items()]
-    inits += [numpy_helper.from_array(np.array([1, -1], np.int64), name="flat"),
-              numpy_helper.from_array(np.array([1, c.chunk, 8], np.int64), name="chunked")]
-    double = TensorProto.DOUBLE
-    nodes = [helper.make_node("Cast", [k], [f"{k}_d"], to=double) for k in ["image", "joints", *consts]]
+    ints = {"flat": [1, -1], "chunked": [1, c.chunk, 8], **ints}
+    inits += [numpy_helper.from_array(np.array(v, np.int64), name=k) for k, v in ints.items()]
+    nodes = [helper.make_node("Cast", [k], [f"{k}_d"], to=TensorProto.DOUBLE) for k in ["image", "joints", *consts]]
     pooled = "image_d"
     if c.pool > 1:
         nodes.append(helper.make_node("AveragePool", ["image_d"], ["pooled"], kernel_shape=[c.pool, c.pool],
                                       strides=[c.pool, c.pool]))
         pooled = "pooled"
-    nodes += [
-        helper.make_node("Reshape", [pooled, "flat"], ["img_flat"]),
-        helper.make_node("Sub", ["img_flat", "img_mean_d"], ["img_c"]),
-        helper.make_node("Mul", ["img_c", "img_inv_d"], ["img_n"]),
-        helper.make_node("Sub", ["joints_d", "joint_mean_d"], ["j_c"]),
-        helper.make_node("Mul", ["j_c", "joint_inv_d"], ["j_n"]),
-        helper.make_node("Concat", ["img_n", "j_n"], ["x"], axis=1),
-        helper.make_node("Gemm", ["x", "W1_d", "b1_d"], ["z1"]),
-        helper.make_node("Relu", ["z1"], ["h1"]),
-        helper.make_node("Gemm", ["h1", "W2_d", "b2_d"], ["z2"]),
-        helper.make_node("Relu", ["z2"], ["h2"]),
-        helper.make_node("Gemm", ["h2", "W3_d", "b3_d"], ["y"]),
-        helper.make_node("Mul", ["y", "out_std_d"], ["y_s"]),
-        helper.make_node("Add", ["y_s", "out_mean_d"], ["y_d"]),
-        helper.make_node("Reshape", ["y_d", "chunked"], ["actions_d"]),
-        helper.make_node("Cast", ["actions_d"], ["actions"], to=TensorProto.FLOAT),
-    ]
+    nodes.append(helper.make_node("Reshape", [pooled, "flat"], ["img_flat"]))
+    nodes += body("img_flat")
+    nodes += [helper.make_node("Reshape", [output, "chunked"], ["actions_d"]),
+              helper.make_node("Cast", ["actions_d"], ["actions"], to=TensorProto.FLOAT)]
     graph = helper.make_graph(
-        nodes, "portal_client_bc",
+        nodes, name,
         [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, c.height, c.width]),
          helper.make_tensor_value_info("joints", TensorProto.FLOAT, [1, 7])],
         [helper.make_tensor_value_info("actions", TensorProto.FLOAT, [1, c.chunk, 8])],
         inits,
     )
-    onnx_model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)],
-                                   producer_name="portal-client")
+    onnx_model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="portal-client")
     onnx_model.ir_version = 8
     onnx.checker.check_model(onnx_model)
     path = Path(path)
     onnx.save(onnx_model, str(path))
     return path
+
+
+def observation_inputs(config, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The remote contract's observation as the exported graphs see it, in float64: the image
+    vector (bytes / 255 in float32, as the portal computes the ONNX input, NCHW, pooled,
+    flattened: [1, D]) and the joints [1, 7]."""
+    c = config
+    image = np.asarray(obs[IMAGE_KEY])
+    if image.shape != (c.height, c.width, 3) or image.dtype != np.uint8:
+        raise ValueError(f"{IMAGE_KEY} must be uint8 [{c.height}, {c.width}, 3], not {image.dtype} {list(image.shape)}")
+    joints = np.asarray(obs[JOINTS_KEY], np.float32).reshape(1, 7).astype(np.float64)
+    x = (image.astype(np.float32).transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float64)
+    if c.pool > 1:
+        p = c.pool
+        x = x.reshape(1, 3, c.height // p, p, c.width // p, p).mean(axis=(3, 5))
+    return x.reshape(1, -1), joints
 
 
 def manifest_toml(config: Config, model_file: str = "model.onnx") -> str:
@@ -463,16 +490,8 @@ class Policy:
 
     def infer(self, obs: dict) -> dict:
         c, k = self.model.config, self._k
-        image = np.asarray(obs[IMAGE_KEY])
-        if image.shape != (c.height, c.width, 3) or image.dtype != np.uint8:
-            raise ValueError(f"{IMAGE_KEY} must be uint8 [{c.height}, {c.width}, 3], not {image.dtype} {list(image.shape)}")
-        joints = np.asarray(obs[JOINTS_KEY], np.float32).reshape(1, 7).astype(np.float64)
-        # The ONNX input: bytes / 255 in float32 (as the portal computes it), NCHW.
-        x = (image.astype(np.float32).transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float64)
-        if c.pool > 1:
-            p = c.pool
-            x = x.reshape(1, 3, c.height // p, p, c.width // p, p).mean(axis=(3, 5))
-        h = np.concatenate([(x.reshape(1, -1) - k["img_mean"]) * k["img_inv"],
+        x, joints = observation_inputs(c, obs)
+        h = np.concatenate([(x - k["img_mean"]) * k["img_inv"],
                             (joints - k["joint_mean"]) * k["joint_inv"]], axis=1)
         for i in (1, 2, 3):
             h = h @ k[f"W{i}"] + k[f"b{i}"]

@@ -145,61 +145,32 @@ def graph_constants(model: Model) -> dict[str, np.ndarray]:
 
 def export_onnx(model: Model, path: str | Path) -> Path:
     """The model as ONNX with BC's inputs and output (``image`` [1, 3, H, W], ``joints`` [1, 7]
-    → ``actions`` [1, chunk, 8]), in float64 inside."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    → ``actions`` [1, chunk, 8]), in float64 inside (:func:`bc.float64_graph`)."""
+    from onnx import helper
 
-    c = model.config
-    consts = graph_constants(model)
-    k = min(c.k, len(model.table))
-    inits = [numpy_helper.from_array(v, name=name) for name, v in consts.items()]
-    inits += [numpy_helper.from_array(np.array([1, -1], np.int64), name="flat"),
-              numpy_helper.from_array(np.array([k], np.int64), name="k"),
-              numpy_helper.from_array(np.array([1, c.chunk, 8], np.int64), name="chunked"),
-              numpy_helper.from_array(np.array([1], np.int64), name="axis1")]
-    double = TensorProto.DOUBLE
-    nodes = [helper.make_node("Cast", [n], [f"{n}_d"], to=double) for n in ["image", "joints", *consts]]
-    pooled = "image_d"
-    if c.pool > 1:
-        nodes.append(helper.make_node("AveragePool", ["image_d"], ["pooled"], kernel_shape=[c.pool, c.pool],
-                                      strides=[c.pool, c.pool]))
-        pooled = "pooled"
-    nodes += [
-        helper.make_node("Reshape", [pooled, "flat"], ["img_flat"]),
-        helper.make_node("Sub", ["img_flat", "img_mean_d"], ["img_c"]),
-        helper.make_node("MatMul", ["img_c", "basis_d"], ["img_z"]),
-        helper.make_node("Sub", ["joints_d", "joint_mean_d"], ["j_c"]),
-        helper.make_node("Mul", ["j_c", "joint_scale_d"], ["j_z"]),
-        helper.make_node("Concat", ["img_z", "j_z"], ["z"], axis=1),
-        # Squared distances to every row: (table - z)², summed per row.
-        helper.make_node("Sub", ["table_d", "z"], ["diff"]),
-        helper.make_node("Mul", ["diff", "diff"], ["sq"]),
-        helper.make_node("ReduceSum", ["sq", "axis1"], ["d2"], keepdims=0),
-        helper.make_node("Unsqueeze", ["d2", "flat_axis0"], ["d2_row"]),
-        helper.make_node("TopK", ["d2_row", "k"], ["near_d2", "near"], axis=1, largest=0, sorted=1),
-        helper.make_node("Sqrt", ["near_d2"], ["near_d"]),
-        helper.make_node("Mul", ["near_d", "neg_inv_temperature_d"], ["logits"]),
-        helper.make_node("Softmax", ["logits"], ["weights"], axis=1),
-        helper.make_node("Squeeze", ["near", "flat_axis0"], ["near_flat"]),
-        helper.make_node("Gather", ["actions_table_d", "near_flat"], ["votes"], axis=0),
-        helper.make_node("MatMul", ["weights", "votes"], ["mixed"]),
-        helper.make_node("Reshape", ["mixed", "chunked"], ["actions_d"]),
-        helper.make_node("Cast", ["actions_d"], ["actions"], to=TensorProto.FLOAT),
-    ]
-    inits.append(numpy_helper.from_array(np.array([0], np.int64), name="flat_axis0"))
-    graph = helper.make_graph(
-        nodes, "portal_client_vinn",
-        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, c.height, c.width]),
-         helper.make_tensor_value_info("joints", TensorProto.FLOAT, [1, 7])],
-        [helper.make_tensor_value_info("actions", TensorProto.FLOAT, [1, c.chunk, 8])],
-        inits,
-    )
-    onnx_model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="portal-client")
-    onnx_model.ir_version = 8
-    onnx.checker.check_model(onnx_model)
-    path = Path(path)
-    onnx.save(onnx_model, str(path))
-    return path
+    def body(image: str) -> list:
+        return [
+            helper.make_node("Sub", [image, "img_mean_d"], ["img_c"]),
+            helper.make_node("MatMul", ["img_c", "basis_d"], ["img_z"]),
+            helper.make_node("Sub", ["joints_d", "joint_mean_d"], ["j_c"]),
+            helper.make_node("Mul", ["j_c", "joint_scale_d"], ["j_z"]),
+            helper.make_node("Concat", ["img_z", "j_z"], ["z"], axis=1),
+            # Squared distances to every row: (table - z)², summed per row.
+            helper.make_node("Sub", ["table_d", "z"], ["diff"]),
+            helper.make_node("Mul", ["diff", "diff"], ["sq"]),
+            helper.make_node("ReduceSum", ["sq", "axis1"], ["d2"], keepdims=0),
+            helper.make_node("Unsqueeze", ["d2", "axis0"], ["d2_row"]),
+            helper.make_node("TopK", ["d2_row", "k"], ["near_d2", "near"], axis=1, largest=0, sorted=1),
+            helper.make_node("Sqrt", ["near_d2"], ["near_d"]),
+            helper.make_node("Mul", ["near_d", "neg_inv_temperature_d"], ["logits"]),
+            helper.make_node("Softmax", ["logits"], ["weights"], axis=1),
+            helper.make_node("Squeeze", ["near", "axis0"], ["near_flat"]),
+            helper.make_node("Gather", ["actions_table_d", "near_flat"], ["votes"], axis=0),
+            helper.make_node("MatMul", ["weights", "votes"], ["mixed"]),
+        ]
+
+    ints = {"k": [min(model.config.k, len(model.table))], "axis0": [0], "axis1": [1]}
+    return bc.float64_graph("portal_client_vinn", model.config, graph_constants(model), ints, body, "mixed", path)
 
 
 def save_model(model: Model, path: str | Path) -> Path:
@@ -247,16 +218,8 @@ class Policy:
 
     def infer(self, obs: dict) -> dict:
         c, k = self.model.config, self._k
-        image = np.asarray(obs[bc.IMAGE_KEY])
-        if image.shape != (c.height, c.width, 3) or image.dtype != np.uint8:
-            raise ValueError(f"{bc.IMAGE_KEY} must be uint8 [{c.height}, {c.width}, 3], not {image.dtype} {list(image.shape)}")
-        joints = np.asarray(obs[bc.JOINTS_KEY], np.float32).reshape(1, 7).astype(np.float64)
-        x = (image.astype(np.float32).transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float64)
-        if c.pool > 1:
-            p = c.pool
-            x = x.reshape(1, 3, c.height // p, p, c.width // p, p).mean(axis=(3, 5))
-        z = np.concatenate([(x.reshape(1, -1) - k["img_mean"]) @ k["basis"],
-                            (joints - k["joint_mean"]) * k["joint_scale"]], axis=1)
+        x, joints = bc.observation_inputs(c, obs)
+        z = np.concatenate([(x - k["img_mean"]) @ k["basis"], (joints - k["joint_mean"]) * k["joint_scale"]], axis=1)
         diff = k["table"] - z
         d2 = (diff * diff).sum(axis=1)
         near = np.argsort(d2, kind="stable")[: self._n]
