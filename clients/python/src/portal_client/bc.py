@@ -30,7 +30,11 @@ MAX_QUERIES_PER_EPISODE = 20
 
 
 @dataclass
-class Config:
+class Contract:
+    """What a kit policy sees and does, whichever learner made it: the camera image at
+    ``width × height`` and the joints, ``chunk`` joint deltas (+ gripper) per query at
+    ``rate_hz``; ``images`` is where training takes the frames from."""
+
     task: str
     width: int = 32
     height: int = 24
@@ -39,6 +43,21 @@ class Config:
     pool: int = 1
     chunk: int = 8
     rate_hz: int = 10
+    seed: int = 0
+    camera: str = "front"
+    # Where training images come from: "video" (the LeRobot export) or "mcap" (the masters'
+    # JPEG camera frames, as recorded: what the portal's offline metric reads).
+    images: str = "mcap"
+
+    @property
+    def stride(self) -> int:
+        if CONTROL_HZ % self.rate_hz:
+            raise ValueError(f"rate_hz must divide {CONTROL_HZ}")
+        return CONTROL_HZ // self.rate_hz
+
+
+@dataclass
+class Config(Contract):
     hidden: int = 256
     epochs: int = 40
     batch: int = 256
@@ -54,17 +73,6 @@ class Config:
     # Random per-sample contrast (×1 ± jitter) and brightness (± jitter / 3) in training,
     # against the colour shift video compression puts between the release and the camera.
     color_jitter: float = 0.0
-    seed: int = 0
-    camera: str = "front"
-    # Where training images come from: "video" (the LeRobot export) or "mcap" (the masters'
-    # JPEG camera frames, as recorded: what the portal's offline metric reads).
-    images: str = "mcap"
-
-    @property
-    def stride(self) -> int:
-        if CONTROL_HZ % self.rate_hz:
-            raise ValueError(f"rate_hz must divide {CONTROL_HZ}")
-        return CONTROL_HZ // self.rate_hz
 
 
 @dataclass

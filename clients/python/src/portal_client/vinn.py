@@ -37,28 +37,13 @@ PCA_SAMPLE = 4096
 
 
 @dataclass
-class Config:
-    task: str
-    width: int = 32
-    height: int = 24
-    pool: int = 1
-    chunk: int = 8
-    rate_hz: int = 10
+class Config(bc.Contract):
     # Neighbours that vote, and the embedding's image components.
     k: int = 8
     components: int = 32
     joint_weight: float = 1.0
     # None: the mean distance to the nearest other row in training.
     temperature: float | None = None
-    seed: int = 0
-    camera: str = "front"
-    images: str = "mcap"
-
-    @property
-    def stride(self) -> int:
-        if bc.CONTROL_HZ % self.rate_hz:
-            raise ValueError(f"rate_hz must divide {bc.CONTROL_HZ}")
-        return bc.CONTROL_HZ // self.rate_hz
 
 
 @dataclass
