@@ -50,38 +50,6 @@ fn reply() -> Vec<u8> {
     ]))
 }
 
-/// Serves one openpi session on `ws`: metadata, then `reply` to every binary frame.
-async fn serve_session<S>(mut ws: tokio_tungstenite::WebSocketStream<S>, reply: Vec<u8>)
-where
-    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
-{
-    if ws.send(Message::binary(portal_remote::msgpack::encode(&Value::Map(vec![])))).await.is_err() {
-        return;
-    }
-    while let Some(Ok(m)) = ws.next().await {
-        if m.is_binary() && ws.send(Message::binary(reply.clone())).await.is_err() {
-            return;
-        }
-    }
-}
-
-/// A policy server on loopback; its address.
-async fn policy_server() -> std::net::SocketAddr {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    tokio::spawn(async move {
-        while let Ok((tcp, _)) = listener.accept().await {
-            let _ = tcp.set_nodelay(true);
-            tokio::spawn(async move {
-                if let Ok(ws) = tokio_tungstenite::accept_async(tcp).await {
-                    serve_session(ws, reply()).await;
-                }
-            });
-        }
-    });
-    addr
-}
-
 /// `queries` round trips of the plain client; milliseconds each.
 async fn baseline(addr: std::net::SocketAddr, observation: &[u8], queries: usize) -> Vec<f64> {
     let (mut ws, _) = tokio_tungstenite::connect_async_with_config(format!("ws://{addr}"), None, true).await.unwrap();
@@ -128,7 +96,7 @@ async fn agent(base: String, token: String, submission: i64) {
                 .unwrap();
             req.headers_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
             let (ws, _) = tokio_tungstenite::connect_async_with_config(req, None, true).await.unwrap();
-            tokio::spawn(serve_session(ws, reply()));
+            tokio::spawn(common::serve_session(ws, |_| reply()));
         }
     }
 }
@@ -140,7 +108,7 @@ async fn main() {
     let frame: Vec<u8> = (0..320 * 240 * 3).map(|i| (i % 251) as u8).collect();
     let frames = [Frame { camera: "front", rgb: &frame, width: 320, height: 240 }];
     let observation = portal_remote::observation::encode(&m, &Observation { frames: &frames, joints: [0.1; 7], gripper: 1.0 }).unwrap();
-    let addr = policy_server().await;
+    let addr = common::policy_server(|_| reply()).await;
     let url = format!("ws://{addr}");
     let options = portal_remote::remote::Options {
         api_key: None,

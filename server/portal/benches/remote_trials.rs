@@ -14,11 +14,9 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use futures::{SinkExt, StreamExt};
 use portal_policy::remote::{Image, RemoteManifest, Resize};
 use portal_protocol::Role;
 use portal_remote::msgpack::{NdArray, Value};
-use tokio_tungstenite::tungstenite::Message;
 
 /// valid.onnx's computation: hold the joints, nudge the last by 0.01 × the image's mean.
 fn hold(obs: &Value) -> Vec<u8> {
@@ -31,31 +29,6 @@ fn hold(obs: &Value) -> Vec<u8> {
     step[6] = joints[6] + 0.01 * mean;
     let chunk: Vec<f32> = (0..8).flat_map(|_| step).collect();
     portal_remote::msgpack::encode(&Value::Map(vec![(Value::str("actions"), Value::NdArray(NdArray::f32(vec![8, 8], &chunk)))]))
-}
-
-async fn policy_server() -> std::net::SocketAddr {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    tokio::spawn(async move {
-        while let Ok((tcp, _)) = listener.accept().await {
-            let _ = tcp.set_nodelay(true);
-            tokio::spawn(async move {
-                let Ok(mut ws) = tokio_tungstenite::accept_async(tcp).await else { return };
-                if ws.send(Message::binary(portal_remote::msgpack::encode(&Value::Map(vec![])))).await.is_err() {
-                    return;
-                }
-                while let Some(Ok(m)) = ws.next().await {
-                    if let Message::Binary(b) = m {
-                        let obs = portal_remote::msgpack::decode(&b).unwrap();
-                        if ws.send(Message::binary(hold(&obs))).await.is_err() {
-                            return;
-                        }
-                    }
-                }
-            });
-        }
-    });
-    addr
 }
 
 async fn grid(client: &reqwest::Client, base: &str, token: &str, store: &dyn portal_store::Store, name: &str, package: Vec<u8>) -> f64 {
@@ -97,7 +70,7 @@ async fn main() {
     let (_, token) = common::user_with_token(store.as_ref(), "bench", Role::Researcher).await;
     let client = reqwest::Client::new();
     let onnx = client.get(format!("{base}/api/v1/tasks/pouring/example-policy")).send().await.unwrap().bytes().await.unwrap().to_vec();
-    let addr = policy_server().await;
+    let addr = common::policy_server(|frame| hold(&portal_remote::msgpack::decode(frame).unwrap())).await;
     let mut m = RemoteManifest::example(portal_protocol::Task::Pouring, &format!("ws://{addr}"));
     m.observation.images.insert("front".into(), Image { key: "observation/image".into(), width: 64, height: 64, resize: Resize::Stretch });
     let remote = portal_policy::package::write_remote(&m);

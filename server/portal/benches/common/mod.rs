@@ -140,3 +140,44 @@ pub async fn user_with_token(store: &dyn portal_store::Store, name: &str, role: 
     let token = portal::accounts::issue_api_token(store, user.id, "bench", None).await.ok().unwrap().1;
     (user, token)
 }
+
+/// Serves one openpi session on `ws`: empty metadata first, then `answer(frame)` to every
+/// binary frame, as an openpi policy server does.
+#[allow(dead_code)]
+pub async fn serve_session<S>(mut ws: tokio_tungstenite::WebSocketStream<S>, answer: fn(&[u8]) -> Vec<u8>)
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+{
+    use futures::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let metadata = portal_remote::msgpack::encode(&portal_remote::msgpack::Value::Map(vec![]));
+    if ws.send(Message::binary(metadata)).await.is_err() {
+        return;
+    }
+    while let Some(Ok(m)) = ws.next().await {
+        if let Message::Binary(frame) = m
+            && ws.send(Message::binary(answer(&frame))).await.is_err()
+        {
+            return;
+        }
+    }
+}
+
+/// An openpi-compatible policy server on loopback answering every observation with `answer`;
+/// its address.
+#[allow(dead_code)]
+pub async fn policy_server(answer: fn(&[u8]) -> Vec<u8>) -> std::net::SocketAddr {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move {
+        while let Ok((tcp, _)) = listener.accept().await {
+            let _ = tcp.set_nodelay(true);
+            tokio::spawn(async move {
+                if let Ok(ws) = tokio_tungstenite::accept_async(tcp).await {
+                    serve_session(ws, answer).await;
+                }
+            });
+        }
+    });
+    addr
+}
