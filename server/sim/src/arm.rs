@@ -38,7 +38,7 @@ const ARMATURE: [f32; DOF] = [0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1];
 /// The arm in the world: its bodies (base, links 1 to 7) and joints.
 pub struct Arm {
     /// Index 0 is the base (fixed), 1..=7 the moving links; link 7 carries the tool.
-    pub bodies: Vec<RigidBodyHandle>,
+    bodies: Vec<RigidBodyHandle>,
     joints: Vec<MultibodyJointHandle>,
     /// Each joint's link in the multibody, and its index among the generalised coordinates.
     links: [(usize, usize); DOF],
@@ -184,11 +184,7 @@ impl Arm {
     }
 
     /// Releases the brakes (an operator's recovery move); the arm follows commands again.
-    pub fn release(&mut self, _world: &mut PhysicsWorld) {
+    pub fn release(&mut self) {
         self.braked = false;
-    }
-
-    pub fn braked(&self) -> bool {
-        self.braked
     }
 }

@@ -457,13 +457,8 @@ impl Sim {
     /// it cleared.
     pub fn acknowledge_stop(&mut self) -> Option<Contact> {
         self.collision_stops = false;
-        self.arm.release(&mut self.world);
+        self.arm.release();
         self.collision.take()
-    }
-
-    /// The reflex this cell's arm stops itself with.
-    pub fn reflex(&self) -> Reflex {
-        self.reflex
     }
 
     /// Sets the collision reflex (a cell configured with other thresholds).
@@ -766,6 +761,21 @@ mod tests {
             let sim = Sim::new(&Conditions::new(Task::Scooping, "white-square-bowl", material, Location::FrontLeft, 1)).unwrap();
             assert_eq!(sim.particle_count(), grains, "{material}");
         }
+    }
+
+    #[test]
+    fn the_reflex_threshold_decides_what_is_a_collision() {
+        // The expert presses the scoop on the source bowl's floor with 5 to 6 N: under the
+        // default reflex, a collision for one set at 3 N.
+        let c = Conditions::new(Task::Scooping, "white-square-bowl", "beans", Location::FrontLeft, 11);
+        let mut gentle = Sim::new(&c).unwrap();
+        gentle.set_reflex(Reflex { force_n: 3.0, ..Reflex::default() });
+        let reward = crate::expert::run_episode(&mut gentle);
+        let hit = gentle.collision().expect("a 3 N reflex trips on the scrape").clone();
+        assert_eq!((hit.part.as_str(), hit.obstacle), ("tool", "source bowl"), "{hit}");
+        assert!(hit.force_n > 3.0 && hit.force_n < Reflex::default().force_n, "{hit}");
+        let mut default = Sim::new(&c).unwrap();
+        assert!(crate::expert::run_episode(&mut default) > reward && default.collision().is_none());
     }
 
     #[test]

@@ -474,7 +474,7 @@ def save_model(model: Model, path: str | Path) -> Path:
 def load_model(path: str | Path) -> Model:
     """A model saved by :func:`save_model` (``model.npz`` from ``portal-client train``)."""
     with np.load(Path(path), allow_pickle=False) as z:
-        if "learner" in z.files and str(z["learner"]) != "bc":
+        if "learner" not in z.files or str(z["learner"]) != "bc":
             raise ValueError(f"{path} is not a behaviour-cloning model (portal_client.bc.save_model)")
         config = Config(**json.loads(str(z["config"])))
         weights = [z[f"w{i}"] for i in range(sum(1 for k in z.files if k[0] == "w" and k[1:].isdigit()))]

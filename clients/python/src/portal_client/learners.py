@@ -15,7 +15,9 @@ LEARNERS = {"bc": bc, "vinn": vinn}
 def learner_of(path: str | Path) -> str:
     """Which learner saved ``model.npz``."""
     with np.load(Path(path), allow_pickle=False) as z:
-        return str(z["learner"]) if "learner" in z.files else "bc"
+        if "learner" not in z.files:
+            raise ValueError(f"{path} is not a model portal-client train saved")
+        return str(z["learner"])
 
 
 def policy(path: str | Path):
