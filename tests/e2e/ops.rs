@@ -169,7 +169,8 @@ async fn the_starter_kit_is_served_as_an_installable_archive_named_on_the_get_st
     flate2::read::GzDecoder::new(&bytes[..]).read_to_end(&mut tar).unwrap();
     let mut archive = tar::Archive::new(&tar[..]);
     let names: Vec<String> = archive.entries().unwrap().map(|e| e.unwrap().path().unwrap().display().to_string()).collect();
-    let root = file.trim_end_matches(".tar.gz");
+    let root = format!("portal_client-{}", portal::starter_kit::version());
+    assert!(portal::starter_kit::version().starts_with("0.1.0+k"), "{root}");
     for want in ["pyproject.toml", "README.md", "src/portal_client/cli.py", "src/portal_client/bc.py"] {
         assert!(names.contains(&format!("{root}/{want}")), "{want} in {names:?}");
     }
@@ -177,7 +178,31 @@ async fn the_starter_kit_is_served_as_an_installable_archive_named_on_the_get_st
         names.iter().all(|n| n.starts_with(&format!("{root}/")) && !n.contains("__pycache__") && !n.contains(".egg-info")),
         "{names:?}"
     );
-    for other in ["/downloads/portal_client-0.0.0.tar.gz", "/downloads/..%2FCargo.toml", "/downloads/x"] {
+    // The archive's pyproject carries the version with the digest of the kit's files.
+    let mut pyproject = String::new();
+    tar::Archive::new(&tar[..])
+        .entries()
+        .unwrap()
+        .map(|e| e.unwrap())
+        .find(|e| e.path().unwrap().ends_with("pyproject.toml"))
+        .unwrap()
+        .read_to_string(&mut pyproject)
+        .unwrap();
+    assert!(pyproject.contains(&format!("\nversion = \"{}\"\n", portal::starter_kit::version())), "{pyproject}");
+    // Caches revalidate: the same address serves a new kit after an upgrade.
+    let res = b.get(&format!("/downloads/{file}")).await;
+    assert_eq!(res.headers()["cache-control"], "no-cache");
+    let etag = res.headers()["etag"].to_str().unwrap().to_owned();
+    let again = reqwest::Client::new().get(t.url(&format!("/downloads/{file}"))).header("if-none-match", &etag).send().await.unwrap();
+    assert_eq!(again.status(), reqwest::StatusCode::NOT_MODIFIED);
+    assert_eq!(again.headers()["etag"].to_str().unwrap(), etag);
+    assert!(again.bytes().await.unwrap().is_empty());
+    let other = reqwest::Client::new().get(t.url(&format!("/downloads/{file}"))).header("if-none-match", "\"0000\"").send().await.unwrap();
+    assert_eq!(other.status(), reqwest::StatusCode::OK);
+    // The old, versioned address is gone: pip would keep what it built from it for good.
+    for other in
+        ["/downloads/portal_client-0.1.0.tar.gz", "/downloads/portal_client-0.0.0.tar.gz", "/downloads/..%2FCargo.toml", "/downloads/x"]
+    {
         assert_eq!(b.get(other).await.status(), reqwest::StatusCode::NOT_FOUND, "{other}");
     }
     // The home page points a newcomer at the walk-through.

@@ -21,8 +21,9 @@ use crate::harness::*;
 #[tokio::test]
 async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches() {
     let kit = std::env::var("PORTAL_TEST_KIT_PYTHON").ok().filter(|p| !p.is_empty());
-    let install = "pip install 'portal-client[test] @ http://127.0.0.1:8080/downloads/portal_client-0.1.0.tar.gz'";
+    let install = "pip install 'portal-client[test] @ http://127.0.0.1:8080/downloads/portal_client.tar.gz'";
     let Some(python) = python_in(kit, "portal_client, pytest", "PORTAL_TEST_KIT", install) else { return };
+    same_kit_as_this_checkout(&python);
     let dir = tempfile::tempdir().unwrap();
     let db = test_database(dir.path()).await;
     let tests = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../clients/python/tests");
@@ -63,4 +64,29 @@ async fn the_python_starter_kit_downloads_trains_validates_submits_and_watches()
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "pytest failed:\n{stdout}\n{stderr}");
     assert!(stdout.contains(" passed") && !stdout.contains("skipped"), "{stdout}");
+}
+
+/// The Python's kit must be this checkout's: a kit left over from an older portal (pip's
+/// wheel cache once handed one out) fails here with the file that differs, not deep in pytest.
+fn same_kit_as_this_checkout(python: &std::path::Path) {
+    let out = std::process::Command::new(python)
+        .args(["-c", "import os, portal_client; print(os.path.dirname(portal_client.__file__))"])
+        .output()
+        .unwrap();
+    let installed = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
+    let src = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../clients/python/src/portal_client");
+    for entry in std::fs::read_dir(&src).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "py") {
+            let name = path.file_name().unwrap();
+            let theirs = std::fs::read(installed.join(name)).ok();
+            assert!(
+                theirs.as_deref() == Some(&std::fs::read(&path).unwrap()[..]),
+                "{} has a different starter kit from this checkout's ({} {}); reinstall it from the portal's /downloads/portal_client.tar.gz",
+                python.display(),
+                installed.join(name).display(),
+                if theirs.is_some() { "differs" } else { "is missing" }
+            );
+        }
+    }
 }

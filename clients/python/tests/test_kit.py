@@ -11,6 +11,7 @@ import io
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import tarfile
@@ -502,18 +503,26 @@ def test_a_package_is_streamed_not_read_whole(tmp_path):
 
 def test_pip_installs_the_kit_from_the_portal(portal, tmp_path):
     """What the get-started page tells a newcomer to run, minus the dependencies (the venv
-    running these tests has them)."""
-    import subprocess
-    import sys
-
-    import portal_client
-
-    url = f"{portal.url}/downloads/portal_client-{portal_client.__version__}.tar.gz"
+    running these tests has them). The kit installed is this checkout's, and its version
+    names its files."""
+    src = Path(__file__).resolve().parents[1] / "src" / "portal_client"
+    url = f"{portal.url}/downloads/portal_client.tar.gz"
     out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
                           "--target", str(tmp_path / "site"), url], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    check = subprocess.run([sys.executable, "-c", "import portal_client, sys; print(portal_client.__file__)"],
+    check = subprocess.run([sys.executable, "-c", "import portal_client, sys; print(portal_client.__file__); "
+                            "print(portal_client.__version__)"],
                            env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"},
                            capture_output=True, text=True, timeout=60)
     assert check.returncode == 0 and str(tmp_path / "site") in check.stdout, check
+    version = check.stdout.split()[-1]
+    assert re.fullmatch(r"0\.1\.0\+k[0-9a-f]{12}", version), version
+    installed = tmp_path / "site" / "portal_client"
+    for f in src.glob("*.py"):
+        assert (installed / f.name).read_bytes() == f.read_bytes(), f"{f.name} as installed differs"
     assert (tmp_path / "site" / "bin" / "portal-client").exists(), "the command-line entry point is installed"
+    # Asking again with the ETag gets 304: caches revalidate instead of keeping an old kit.
+    first = requests.get(url, timeout=30)
+    assert first.headers["Cache-Control"] == "no-cache" and first.headers["ETag"]
+    again = requests.get(url, headers={"If-None-Match": first.headers["ETag"]}, timeout=30)
+    assert again.status_code == 304 and not again.content

@@ -2,7 +2,19 @@
 submit and watch (`docs/get-started.md`)."""
 
 __all__ = ["ApiError", "Client", "Release"]
-__version__ = "0.1.0"
+
+def _installed_version() -> str:
+    # The portal serves the kit as `0.1.0+k<digest of its files>`: the label says which kit
+    # this is. A checkout installed with `pip install -e` reports pyproject's plain version.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("portal-client")
+    except PackageNotFoundError:
+        return "0.1.0"
+
+
+__version__ = _installed_version()
 
 
 def __getattr__(name: str):

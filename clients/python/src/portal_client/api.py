@@ -12,9 +12,9 @@ from typing import Any, Iterator
 import requests
 from tqdm import tqdm
 
-from . import config
+from . import __version__, config
 
-USER_AGENT = "portal-client/0.1"
+USER_AGENT = f"portal-client/{__version__}"
 # Idempotent requests are retried on any 5xx; uploads only when nothing can have been stored.
 RETRY_STATUS_ANY = {500, 502, 503, 504}
 RETRY_STATUS_UPLOAD = {502, 503, 504}

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from . import __version__
 from . import config as settings
 from .api import ApiError, Client
 
@@ -255,6 +256,7 @@ def cmd_leaderboard(args) -> int:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="portal-client", description="The Robot Benchmark Portal starter kit: download a release, train offline, validate, submit, watch.")
+    p.add_argument("--version", action="version", version=f"portal-client {__version__}")
     p.add_argument("--url", help="the portal's address (default: PORTAL_URL, the config file, "
                                  f"or {settings.DEFAULT_URL})")
     p.add_argument("--token", help="an API token (default: PORTAL_TOKEN or the config file)")

@@ -34,22 +34,37 @@ pub async fn page(ctx: RequestContext, PathParams(name): PathParams<String>) -> 
     })
 }
 
-/// The starter kit as a source archive: `pip install <portal>/downloads/portal_client-<v>.tar.gz`.
-pub async fn download(PathParams(file): PathParams<String>) -> AppResult<axum::response::Response> {
-    use axum::http::{HeaderValue, header};
+/// The starter kit as a source archive: `pip install <portal>/downloads/portal_client.tar.gz`.
+/// Caches must ask again (`no-cache`) and are answered by `ETag`: the same address serves a
+/// new kit after the portal is upgraded.
+pub async fn download(headers: axum::http::HeaderMap, PathParams(file): PathParams<String>) -> AppResult<axum::response::Response> {
+    use crate::starter_kit;
+    use axum::http::{HeaderValue, StatusCode, header};
     use axum::response::IntoResponse;
-    if file != crate::starter_kit::file_name() {
+    if file != starter_kit::file_name() {
         return Err(AppError::NotFound(format!(
-            "there is no download named {file:.80}; the starter kit is {}",
-            crate::starter_kit::file_name()
+            "there is no download named {file:.80}; the starter kit is /downloads/{}",
+            starter_kit::file_name()
         )));
     }
-    let mut res = crate::starter_kit::archive().into_response();
+    let etag = format!("\"{}\"", starter_kit::digest());
+    let fresh = headers
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|t| matches!(t.trim(), "*") || t.trim().trim_start_matches("W/") == etag);
+    let mut res = if fresh { StatusCode::NOT_MODIFIED.into_response() } else { starter_kit::archive().into_response() };
     let h = res.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/gzip"));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=3600"));
-    if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{file}\"")) {
-        h.insert(header::CONTENT_DISPOSITION, v);
+    if !fresh {
+        h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/gzip"));
+        if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{file}\"")) {
+            h.insert(header::CONTENT_DISPOSITION, v);
+        }
+    }
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    if let Ok(v) = HeaderValue::from_str(&etag) {
+        h.insert(header::ETAG, v);
     }
     Ok(res)
 }
