@@ -823,3 +823,68 @@ async fn a_reaper_racing_a_publication_deletes_nothing_of_the_published_release(
     assert_eq!(sha256_hex(&res.bytes().await.unwrap()), readme.sha256);
     t.stop().await;
 }
+
+/// Compares two MCAP files record by record with the Python reader: prints, as JSON, whether
+/// their messages (topic, log time, data) are the same and the metadata keys whose values differ.
+const MCAP_DIFF: &str = r#"
+import json, sys
+from mcap.reader import make_reader
+def read(path):
+    r = make_reader(open(path, "rb"))
+    msgs = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in r.iter_messages(log_time_order=False)]
+    meta = {}
+    for rec in r.iter_metadata():
+        meta.update({f"{rec.name}/{k}": v for k, v in rec.metadata.items()})
+    return msgs, meta
+(ma, da), (mb, db) = read(sys.argv[1]), read(sys.argv[2])
+print(json.dumps({"messages": len(ma), "same_messages": ma == mb,
+                  "metadata_differs": sorted(k for k in set(da) | set(db) if da.get(k) != db.get(k)),
+                  "values": {k: [da.get(k), db.get(k)] for k in set(da) | set(db) if da.get(k) != db.get(k)}}))
+"#;
+
+#[tokio::test]
+async fn two_fresh_portals_record_the_same_starter_release() {
+    let start = || {
+        TestServer::start_with(|c| {
+            c.sim_cells = 2;
+            c.starter_demos = 2;
+            c.offline_demos = 0;
+        })
+    };
+    let (a, b) = tokio::join!(start(), start());
+    let within = Duration::from_secs(300);
+    let (ma, mb) = tokio::join!(wait_published(&a, "toto-sim", "2.0.0", within), wait_published(&b, "toto-sim", "2.0.0", within));
+    // The same episodes, under the same ids, in the same splits.
+    let episodes = |m: &ReleaseManifest| {
+        m.split_episodes.iter().map(|e| (e.index, e.id.clone(), e.split, e.task.clone(), e.steps)).collect::<Vec<_>>()
+    };
+    assert_eq!(episodes(&ma), episodes(&mb));
+    assert_eq!(ma.split_episodes.len(), 4);
+    // The same files, byte for byte, but the MCAP masters: the same messages, and metadata that
+    // differs only where it names the cell and its timing (docs/datasets.md).
+    let files = |m: &ReleaseManifest| m.files.iter().map(|f| f.path.clone()).collect::<Vec<_>>();
+    assert_eq!(files(&ma), files(&mb));
+    let (da, db) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (fa, fb) = tokio::join!(download_all(&a, &ma, da.path()), download_all(&b, &mb, db.path()));
+    let python = python();
+    for (x, y) in ma.files.iter().zip(&mb.files) {
+        if !x.path.starts_with("mcap/") {
+            assert_eq!(x.sha256, y.sha256, "{} differs between the two installs", x.path);
+            continue;
+        }
+        let Some(python) = &python else { continue };
+        let (pa, pb) = (da.path().join(&x.path), db.path().join(&y.path));
+        std::fs::write(&pa, &fa[&x.path]).unwrap();
+        std::fs::write(&pb, &fb[&y.path]).unwrap();
+        let out = std::process::Command::new(python).args(["-c", MCAP_DIFF]).arg(&pa).arg(&pb).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let diff: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert!(diff["messages"].as_u64().unwrap() > 100 && diff["same_messages"] == true, "{}: {diff}", x.path);
+        // Which cell recorded it (named for its host and port) and how long it took.
+        let allowed = ["episode/robot", "episode/step_latency_max_ms", "episode/wall_time_ms"];
+        let differs = diff["metadata_differs"].as_array().unwrap();
+        assert!(differs.iter().all(|k| allowed.contains(&k.as_str().unwrap())), "{}: {diff}", x.path);
+    }
+    a.stop().await;
+    b.stop().await;
+}

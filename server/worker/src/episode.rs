@@ -215,6 +215,22 @@ pub fn produced_by<R: Robot + ?Sized>(robot: &R) -> Vec<(&'static str, String)> 
     out
 }
 
+/// The id of a recording a portal asked for (a built-in controller under given conditions).
+/// On a simulated cell it is derived from the physics fingerprint, the controller and the
+/// conditions, because the episode is a function of them: every install of one portal version
+/// records its starter release under the same ids, so the release's split and files are the
+/// same everywhere (`docs/datasets.md`). A real cell never repeats an episode: a random id.
+pub fn recording_id<R: Robot + ?Sized>(robot: &R, controller: Controller, conditions: &EpisodeConditions) -> String {
+    const NAMESPACE: uuid::Uuid = uuid::Uuid::from_u128(0x8c1f_7a52_4d0e_4b6a_9e3d_2f61_c0b8_5a17);
+    match robot.software() {
+        portal_protocol::provenance::CellSoftware::Simulator { fingerprint, .. } => {
+            let key = serde_json::to_string(&(fingerprint, controller.as_str(), conditions)).expect("plain data serialises");
+            uuid::Uuid::new_v5(&NAMESPACE, key.as_bytes()).to_string()
+        }
+        portal_protocol::provenance::CellSoftware::Driver { .. } => uuid::Uuid::new_v4().to_string(),
+    }
+}
+
 /// The `episode` metadata naming an episode's conditions, the same for every kind of episode.
 pub fn conditions_metadata(c: &EpisodeConditions) -> [(&'static str, String); 7] {
     [
@@ -401,4 +417,31 @@ pub fn run_with<R: Robot + ?Sized>(
     metadata.extend(provenance.extra.iter().cloned());
     rec.finish(metadata)?;
     Ok(EpisodeOutcome { stop, policy_error, reward_g: measured.reward_g, success, duration_s, steps, frames })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn conditions(seed: u64) -> EpisodeConditions {
+        EpisodeConditions {
+            task: "pouring".into(),
+            target: "white-square-bowl".into(),
+            material: "beans".into(),
+            location: "front-left".into(),
+            seed,
+            lighting_intensity: 1.0,
+            lighting_azimuth_deg: 30.0,
+        }
+    }
+
+    #[test]
+    fn a_simulated_recording_is_named_by_its_physics_controller_and_conditions() {
+        let robot = crate::SimRobot::new(portal_protocol::Task::Pouring);
+        let id = recording_id(&robot, Controller::Expert, &conditions(7));
+        assert_eq!(recording_id(&robot, Controller::Expert, &conditions(7)), id, "the same recording, the same id");
+        assert_eq!(uuid::Uuid::parse_str(&id).unwrap().get_version_num(), 5);
+        assert_ne!(recording_id(&robot, Controller::Expert, &conditions(8)), id);
+        assert_ne!(recording_id(&robot, Controller::Random, &conditions(7)), id);
+    }
 }

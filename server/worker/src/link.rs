@@ -274,9 +274,22 @@ async fn episode_job<R: Robot>(
         job_done(&shared);
         return;
     }
-    let id = uuid::Uuid::new_v4().to_string();
-    let draft = shared.uploader.draft_path(&id);
     let robot = shared.robot.clone();
+    let named = (robot.clone(), conditions.clone());
+    let id = match tokio::task::spawn_blocking(move || {
+        let robot = named.0.lock().unwrap_or_else(|p| p.into_inner());
+        episode::recording_id(&*robot, controller, &named.1)
+    })
+    .await
+    {
+        Ok(id) => id,
+        Err(e) => {
+            let _ = shared.outbox.send(WorkerMessage::EpisodeFailed { request_id, error: format!("the cell could not be asked: {e}") });
+            job_done(&shared);
+            return;
+        }
+    };
+    let draft = shared.uploader.draft_path(&id);
     let provenance = Provenance {
         robot: robot_name,
         actor: actor_name(controller).into(),
