@@ -333,7 +333,11 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     }
     let (_, page) = b.get_text(&format!("/submissions/{}", subs[0])).await;
     assert!(page.contains("id=\"breakdown\"") && page.contains("data-factor=\"location\""));
+    // What a success is stands beside the successes: scooping's 20 g.
+    assert!(page.contains("<span id=\"success-rule\">more than 20 g in the target</span>") && page.contains("(&gt; 20 g)"));
+    assert_eq!(status.success_threshold_g, 20.0);
     let (_, board_page) = b.get_text("/leaderboard/scooping").await;
+    assert!(board_page.contains("A trial is a success with more than 20 g in the target"));
     assert!(board_page.contains("id=\"board-breakdown\"") && board_page.contains("id=\"compare-form\""));
 
     // Two entries compared trial by trial: the same sign test that ranked them.
@@ -363,6 +367,16 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     );
     let (status, _) = b.get_text(&format!("/compare?a={}&b={}", subs[0], subs[1])).await;
     assert_eq!(status, StatusCode::OK);
+    // One entry named: its page, at the picker of what to compare it with; none: the boards.
+    let plain = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
+    for (query, to) in [(format!("a={}", subs[0]), format!("/submissions/{}#compare-form", subs[0])), ("".into(), "/leaderboard".into())] {
+        let res = plain.get(t.url(&format!("/compare?{query}"))).send().await.unwrap();
+        assert!(res.status().is_redirection(), "{query}");
+        assert_eq!(res.headers()["location"], to.as_str());
+    }
+    let res = anon.get(t.url(&format!("/api/v1/compare?a={}", subs[0]))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(res.text().await.unwrap().contains("name two entries of one board"));
     let (_, cmp_hostile) = b.get_text(&format!("/compare?a={}&b={}", subs[1], subs[0])).await;
     assert!(!cmp_hostile.contains(hostile) && escaped_script(&cmp_hostile));
 

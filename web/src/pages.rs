@@ -584,6 +584,8 @@ impl StatsRow {
 #[template(path = "submission.html")]
 pub struct SubmissionPage {
     pub layout: Layout,
+    /// Grams in the target above which a trial counts as a success.
+    pub success_threshold_g: f32,
     pub id: i64,
     /// Trials whose robot failed its next canary block (`docs/scheduling.md`, Canary runs).
     pub needs_reverify: usize,
@@ -838,6 +840,8 @@ pub struct PhysicsView {
 #[template(path = "leaderboard.html")]
 pub struct LeaderboardPage {
     pub layout: Layout,
+    /// Grams in the target above which a trial counts as a success.
+    pub success_threshold_g: f32,
     /// The physics of the entries shown (simulated classes).
     pub physics: Option<PhysicsView>,
     /// Showing an archived physics, not the current one.

@@ -219,6 +219,9 @@ pub struct EpisodeInfo {
 pub struct SubmissionStatus {
     pub id: i64,
     pub task: String,
+    /// Grams in the target above which a trial counts as a success (the task's threshold).
+    #[serde(default)]
+    pub success_threshold_g: f32,
     pub name: String,
     pub method: String,
     pub representation: String,

@@ -207,6 +207,8 @@ def watch(client: Client, submission_id: int, out=print) -> int:
             reward = f"{tr['reward_g']:.1f} g" if tr.get("reward_g") is not None else "-"
             if tr["state"] == "finished":
                 outcome = "success" if tr.get("success") else "no success"
+                if not tr.get("success") and status.get("success_threshold_g"):
+                    outcome += f" (needs > {status['success_threshold_g']:g} g)"
             else:
                 outcome = tr["state"].replace("_", " ")
             if tr.get("cause"):

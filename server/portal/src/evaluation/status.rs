@@ -82,6 +82,7 @@ fn submission_status(
 ) -> portal_protocol::api::SubmissionStatus {
     use portal_protocol::api::{SubmissionStatus, TrialStatus};
     SubmissionStatus {
+        success_threshold_g: sub.task.parse().map_or(0.0, portal_protocol::Task::success_threshold_g),
         results,
         breakdown,
         offline: match (sub.offline_mse, sub.offline_episodes, sub.offline_queries, sub.offline_set.clone()) {

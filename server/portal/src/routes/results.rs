@@ -234,6 +234,7 @@ fn leaderboard_page(
     };
     Ok(LeaderboardPage {
         layout,
+        success_threshold_g: task.success_threshold_g(),
         task: task.as_str().to_owned(),
         cell_class: cell_class.to_string(),
         cell_class_label: cell_class.describe(),
@@ -480,8 +481,14 @@ pub async fn events(State(app): State<AppState>, ctx: RequestContext, PathParams
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CompareQuery {
-    a: i64,
-    b: i64,
+    a: Option<i64>,
+    b: Option<i64>,
+}
+
+impl CompareQuery {
+    fn both(&self) -> AppResult<(i64, i64)> {
+        self.a.zip(self.b).ok_or_else(|| AppError::Invalid("name two entries of one board: ?a=<submission id>&b=<submission id>".into()))
+    }
 }
 
 /// Two entries of one board trial by trial, with the paired sign test the ranking uses.
@@ -494,15 +501,23 @@ pub async fn compare_api(
     ctx: RequestContext,
     QueryParams(q): QueryParams<CompareQuery>,
 ) -> AppResult<axum::Json<portal_protocol::api::Comparison>> {
-    Ok(axum::Json(crate::results::breakdown::compare(app.store.as_ref(), ctx.user(), q.a, q.b).await?))
+    let (a, b) = q.both()?;
+    Ok(axum::Json(crate::results::breakdown::compare(app.store.as_ref(), ctx.user(), a, b).await?))
 }
 
-/// `GET /compare?a=&b=`.
+/// `GET /compare?a=&b=`. With one entry named, its page's picker of what to compare it with;
+/// with none, the boards.
 pub async fn compare_page(
     State(app): State<AppState>,
     ctx: RequestContext,
     QueryParams(q): QueryParams<CompareQuery>,
-) -> AppResult<portal_web::pages::ComparePage> {
-    let c = crate::results::breakdown::compare(app.store.as_ref(), ctx.user(), q.a, q.b).await?;
-    Ok(crate::views::compare_page(ctx.layout(format!("Compare {} and {}", c.a.name, c.b.name)), &c))
+) -> AppResult<Response> {
+    use axum::response::Redirect;
+    let (a, b) = match (q.a, q.b) {
+        (Some(a), Some(b)) => (a, b),
+        (Some(one), None) | (None, Some(one)) => return Ok(Redirect::to(&format!("/submissions/{one}#compare-form")).into_response()),
+        (None, None) => return Ok(Redirect::to("/leaderboard").into_response()),
+    };
+    let c = crate::results::breakdown::compare(app.store.as_ref(), ctx.user(), a, b).await?;
+    Ok(crate::views::compare_page(ctx.layout(format!("Compare {} and {}", c.a.name, c.b.name)), &c).into_response())
 }
