@@ -70,6 +70,16 @@ def test_download_verifies_every_file_and_resumes(client, starter_release, relea
     assert e.value.status == 404
 
 
+def test_train_help_says_every_default(capsys):
+    with pytest.raises(SystemExit):
+        cli.parser().parse_args(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for option, default in [("--epochs", bc.Config.epochs), ("--chunk", bc.Config.chunk), ("--learner", "bc"),
+                            ("--k", vinn.Config.k), ("--seed", 0)]:
+        assert f"(default: {default})" in text.split(option, 2)[-1].split("--", 1)[0], option
+    assert "(default: None)" not in text
+
+
 def test_unsafe_manifest_paths_are_refused():
     for bad in ["../evil", "/etc/passwd", "a/../../b", "a\\b", ""]:
         with pytest.raises(ValueError):

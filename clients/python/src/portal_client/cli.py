@@ -256,6 +256,15 @@ def cmd_leaderboard(args) -> int:
     return 0
 
 
+class _Defaults(argparse.ArgumentDefaultsHelpFormatter):
+    """Says each option's default, but not of what has none or must be given."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.required:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="portal-client", description="The Robot Benchmark Portal starter kit: download a release, train offline, validate, submit, watch.")
     p.add_argument("--version", action="version", version=f"portal-client {__version__}")
@@ -278,19 +287,20 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--lerobot-only", action="store_true", help="skip the MCAP masters")
     s.set_defaults(func=cmd_download)
 
-    s = sub.add_parser("train", help="train a baseline (behaviour cloning or nearest neighbours) and export a package")
+    s = sub.add_parser("train", help="train a baseline (behaviour cloning or nearest neighbours) and export a package",
+                       formatter_class=_Defaults)
     s.add_argument("--learner", choices=["bc", "vinn"], default="bc",
                    help="bc: an MLP trained by behaviour cloning; vinn: the k nearest demonstration steps vote (TOTO's VINN)")
     s.add_argument("--release", required=True, help="a downloaded release directory")
-    s.add_argument("--task", required=True, choices=["scooping", "pouring"])
+    s.add_argument("--task", required=True, choices=["scooping", "pouring"], help="the task to learn")
     s.add_argument("--out", required=True, help="directory for model.onnx, policy.toml, policy.tar, model.npz, served.tar")
-    s.add_argument("--epochs", type=int, default=bc_default("epochs"))
+    s.add_argument("--epochs", type=int, default=bc_default("epochs"), help="bc: passes over the training split")
     s.add_argument("--max-steps", type=int, help="stop after this many gradient steps (a smoke test)")
-    s.add_argument("--width", type=int, default=bc_default("width"))
-    s.add_argument("--height", type=int, default=bc_default("height"))
-    s.add_argument("--chunk", type=int, default=bc_default("chunk"))
-    s.add_argument("--rate-hz", type=int, default=bc_default("rate_hz"))
-    s.add_argument("--hidden", type=int, default=bc_default("hidden"))
+    s.add_argument("--width", type=int, default=bc_default("width"), help="the camera image's width the model sees (pixels)")
+    s.add_argument("--height", type=int, default=bc_default("height"), help="the camera image's height the model sees (pixels)")
+    s.add_argument("--chunk", type=int, default=bc_default("chunk"), help="actions per query")
+    s.add_argument("--rate-hz", type=int, default=bc_default("rate_hz"), help="how often the chunk's actions follow each other")
+    s.add_argument("--hidden", type=int, default=bc_default("hidden"), help="bc: units per hidden layer")
     s.add_argument("--joint-noise", type=float, default=bc_default("joint_noise"),
                    help="noise (rad) on the input joints in training, targets unchanged")
     s.add_argument("--image-noise", type=float, default=bc_default("image_noise"),
@@ -305,7 +315,7 @@ def parser() -> argparse.ArgumentParser:
                    help="vinn: principal components of the image in the embedding")
     s.add_argument("--joint-weight", type=float, default=vinn_default("joint_weight"),
                    help="vinn: how much the joints count in the embedding against the image")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="of the initial weights and the batches")
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("validate", help="run the portal's upload checks on a package; stores nothing")
