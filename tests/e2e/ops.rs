@@ -205,6 +205,12 @@ async fn the_starter_kit_is_served_as_an_installable_archive_named_on_the_get_st
     {
         assert_eq!(b.get(other).await.status(), reqwest::StatusCode::NOT_FOUND, "{other}");
     }
+    // Served by a portal with its own address, the commands name it.
+    let named = TestServer::start_with(|c| c.public_url = "https://robots.example.org".into()).await;
+    let (_, page) = named.browser().get_text("/docs/get-started").await;
+    assert!(page.contains(&format!("pip install https://robots.example.org/downloads/{file}")), "the portal's own address");
+    assert!(!page.contains("127.0.0.1:8080"));
+    named.stop().await;
     // The home page points a newcomer at the walk-through.
     let (_, home) = b.get_text("/").await;
     assert!(home.contains("href=\"/docs/get-started\""), "home links the get-started page");

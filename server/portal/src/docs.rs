@@ -45,6 +45,23 @@ pub fn page(name: &str) -> Option<&'static Page> {
     PAGES.iter().find(|p| p.name == name)
 }
 
+/// The address the Markdown's commands use: a portal started on one's own machine.
+pub const EXAMPLE_ADDRESS: &str = "http://127.0.0.1:8080";
+
+/// A rendered page as this portal serves it: its commands name this portal's own address
+/// (`public_url`) where the Markdown names [`EXAMPLE_ADDRESS`], so they can be copied as they
+/// are.
+pub fn with_address(html: &str, public_url: &str) -> String {
+    let url = public_url.trim_end_matches('/');
+    // Listening on every interface says nothing of the address clients use.
+    let unspecified = url::Url::parse(url).ok().and_then(|u| u.host_str().map(|h| h == "0.0.0.0" || h == "[::]")).unwrap_or(true);
+    if url == EXAMPLE_ADDRESS || unspecified {
+        return html.to_owned();
+    }
+    let escaped = url.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;");
+    html.replace(EXAMPLE_ADDRESS, &escaped)
+}
+
 /// GitHub's anchor rule, near enough: lower case, spaces to dashes, other punctuation dropped.
 pub fn slug(text: &str) -> String {
     text.trim()
@@ -134,6 +151,18 @@ pub fn render(name: &str, markdown: &str) -> Page {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn served_commands_name_the_portals_own_address_escaped() {
+        let html = "<code>pip install http://127.0.0.1:8080/downloads/portal_client.tar.gz</code>";
+        assert_eq!(with_address(html, "http://127.0.0.1:8080/"), html);
+        assert_eq!(
+            with_address(html, "https://robots.example.org/"),
+            "<code>pip install https://robots.example.org/downloads/portal_client.tar.gz</code>"
+        );
+        assert!(with_address(html, "https://x.org/a?b=<script>").contains("https://x.org/a?b=&lt;script&gt;/downloads"));
+        assert_eq!(with_address(html, "http://0.0.0.0:8080"), html, "no address to copy");
+    }
 
     #[test]
     fn links_anchors_and_raw_html() {

@@ -2,6 +2,9 @@
 
 use portal_web::pages::{DocsPage, TocEntry};
 
+use axum::extract::State;
+
+use crate::app::AppState;
 use crate::context::RequestContext;
 use crate::docs;
 use crate::error::{AppError, AppResult};
@@ -22,12 +25,12 @@ pub async fn index(ctx: RequestContext) -> DocsPage {
     }
 }
 
-pub async fn page(ctx: RequestContext, PathParams(name): PathParams<String>) -> AppResult<DocsPage> {
+pub async fn page(State(app): State<AppState>, ctx: RequestContext, PathParams(name): PathParams<String>) -> AppResult<DocsPage> {
     let p = docs::page(&name).ok_or_else(|| AppError::NotFound("there is no documentation page of that name; see /docs".into()))?;
     Ok(DocsPage {
         layout: ctx.layout(p.title.clone()),
         toc: p.toc.iter().map(|(level, text, anchor)| TocEntry { level: *level, text: text.clone(), anchor: anchor.clone() }).collect(),
-        html: p.html.clone(),
+        html: docs::with_address(&p.html, &app.config.public_url),
         pages: all_pages(),
         current: format!("/docs/{name}"),
         title: p.title.clone(),
