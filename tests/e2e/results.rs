@@ -396,6 +396,8 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
         close(num("reward_mean"), row.reward_mean, "csv mean");
         close(num("reward_std"), row.reward_std, "csv std");
         close(num("success_ci_low"), row.success_ci_low, "csv ci");
+        close(num("reward_ci_low"), row.reward_ci_low, "csv reward ci");
+        close(num("test_reward_ci_high"), row.test.reward_ci_high, "csv test reward ci");
         close(num("test_success_rate"), row.test.success_rate, "csv test rate");
         assert_eq!(line[col("trials")], row.trials.to_string());
         assert_eq!(line[col("submitter")], row.submitter.clone().unwrap_or_default());
@@ -415,6 +417,9 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     for row in &board.rows {
         let reward = format!("{:.1} ± {:.1} g", row.reward_mean.unwrap(), row.reward_std.unwrap());
         assert!(html.contains(&reward), "page shows {reward}");
+        // And the interval it ranks by, under it.
+        let ci = format!("95 % CI {:.1}–{:.1} g", row.reward_ci_low.unwrap(), row.reward_ci_high.unwrap());
+        assert!(html.contains(&ci), "page shows {ci}");
     }
     assert!(!html.contains(hostile), "raw script");
     assert!(!html.contains("<b>MoCo"), "raw b");

@@ -806,6 +806,8 @@ pub struct LeaderboardEntry {
     /// When its owner withdrew it (admins see withdrawn entries).
     pub withdrawn: Option<String>,
     pub reward: String,
+    /// The 95 % interval of the mean reward, the quantity the board ranks by.
+    pub reward_ci: String,
     pub success: String,
     pub success_ci: String,
     pub train: String,

@@ -80,6 +80,13 @@ def test_train_help_says_every_default(capsys):
     assert "(default: None)" not in text
 
 
+def test_the_kit_prints_the_portals_reward_interval():
+    stats = {"trials": 36, "reward_mean": 5.1, "reward_std": 11.0, "reward_ci_low": 1.39, "reward_ci_high": 8.81,
+             "successes": 1, "success_ci_low": 0.005, "success_ci_high": 0.14}
+    assert "(95 % CI 1.4–8.8)" in cli.describe(stats), "the portal's Student's t interval, not one of the kit's own"
+    assert "CI" not in cli.describe({**stats, "reward_ci_low": None, "reward_ci_high": None})
+
+
 def test_unsafe_manifest_paths_are_refused():
     for bad in ["../evil", "/etc/passwd", "a/../../b", "a\\b", ""]:
         with pytest.raises(ValueError):

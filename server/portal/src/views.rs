@@ -409,6 +409,10 @@ pub fn entry_view(e: &crate::results::Entry, viewer: Option<&portal_store::User>
             (Some(m), Some(s)) => format!("{m:.1} ± {s:.1} g"),
             _ => missing(),
         },
+        reward_ci: match (r.reward_ci_low, r.reward_ci_high) {
+            (Some(lo), Some(hi)) => format!("95 % CI {lo:.1}–{hi:.1} g"),
+            _ => String::new(),
+        },
         success: pct(r.success_rate),
         success_ci: match (r.success_ci_low, r.success_ci_high) {
             (Some(lo), Some(hi)) => format!("95 % CI {:.0}–{:.0} %", lo * 100.0, hi * 100.0),

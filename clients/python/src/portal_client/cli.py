@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -166,12 +165,10 @@ def cmd_watch(args) -> int:
 
 
 def interval(stats: dict) -> tuple[float, float] | None:
-    """95 % normal interval of the mean reward from the trials' mean and sample deviation."""
-    n, mean, sd = stats.get("trials") or 0, stats.get("reward_mean"), stats.get("reward_std")
-    if not n or mean is None or sd is None:
-        return None
-    half = 1.96 * sd / math.sqrt(n)
-    return mean - half, mean + half
+    """The 95 % interval of the mean reward as the portal computes it (Student's t), the one
+    its board ranks by and shows."""
+    lo, hi = stats.get("reward_ci_low"), stats.get("reward_ci_high")
+    return None if lo is None or hi is None else (lo, hi)
 
 
 def describe(stats: dict) -> str:
@@ -249,7 +246,7 @@ def cmd_leaderboard(args) -> int:
     print(f"{board['task']} on {board['cell_class']}: {len(board['rows'])} entries")
     for r in board["rows"]:
         who = r["submitter"] or "anonymous"
-        ci = interval({"trials": r["trials"], "reward_mean": r["reward_mean"], "reward_std": r["reward_std"]})
+        ci = interval(r)
         ci_text = f" ({ci[0]:.1f}–{ci[1]:.1f})" if ci else ""
         print(f"{r['rank']:>3}  {r['name'][:40]:<40} {who[:20]:<20} {r['reward_mean'] or 0:6.1f} g{ci_text}  "
               f"success {(r['success_rate'] or 0) * 100:3.0f} %  n={r['trials']}")

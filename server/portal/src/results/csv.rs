@@ -3,7 +3,17 @@
 
 use portal_protocol::api::{LeaderboardRow, Stats};
 
-const STAT_COLUMNS: [&str; 7] = ["trials", "reward_mean", "reward_std", "success_rate", "success_ci_low", "success_ci_high", "successes"];
+const STAT_COLUMNS: [&str; 9] = [
+    "trials",
+    "reward_mean",
+    "reward_std",
+    "reward_ci_low",
+    "reward_ci_high",
+    "success_rate",
+    "success_ci_low",
+    "success_ci_high",
+    "successes",
+];
 
 pub fn header() -> String {
     let mut cols: Vec<String> = [
@@ -38,11 +48,13 @@ fn num(v: Option<f64>) -> String {
     v.map(|x| format!("{x}")).unwrap_or_default()
 }
 
-fn stats(s: &Stats) -> [String; 7] {
+fn stats(s: &Stats) -> [String; 9] {
     [
         s.trials.to_string(),
         num(s.reward_mean),
         num(s.reward_std),
+        num(s.reward_ci_low),
+        num(s.reward_ci_high),
         num(s.success_rate),
         num(s.success_ci_low),
         num(s.success_ci_high),
@@ -55,11 +67,12 @@ pub fn row(r: &LeaderboardRow) -> String {
         trials: r.trials,
         reward_mean: r.reward_mean,
         reward_std: r.reward_std,
+        reward_ci_low: r.reward_ci_low,
+        reward_ci_high: r.reward_ci_high,
         successes: r.train.successes + r.test.successes,
         success_rate: r.success_rate,
         success_ci_low: r.success_ci_low,
         success_ci_high: r.success_ci_high,
-        ..Stats::default()
     };
     let mut cells = vec![
         r.rank.to_string(),
