@@ -87,7 +87,7 @@ fn independent_stats(trials: &[&(i64, String, f64, bool)]) -> Stats {
         trials: trials.len() as u32,
         reward_mean: Some(mean),
         reward_std: Some(var.sqrt()),
-        reward_ci_low: Some(mean - half),
+        reward_ci_low: Some((mean - half).max(0.0)),
         reward_ci_high: Some(mean + half),
         successes: k as u32,
         success_rate: Some(p),
@@ -338,6 +338,9 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     assert_eq!(status.success_threshold_g, 20.0);
     let (_, board_page) = b.get_text("/leaderboard/scooping").await;
     assert!(board_page.contains("A trial is a success with more than 20 g in the target"));
+    for p in [&page, &board_page] {
+        assert!(p.contains("class=\"breakdown-paired\""), "the paired target and material rows are explained");
+    }
     assert!(board_page.contains("id=\"board-breakdown\"") && board_page.contains("id=\"compare-form\""));
 
     // Two entries compared trial by trial: the same sign test that ranked them.

@@ -584,6 +584,8 @@ impl StatsRow {
 #[template(path = "submission.html")]
 pub struct SubmissionPage {
     pub layout: Layout,
+    /// The grid pairs each target with one material: the breakdown says their rows repeat.
+    pub breakdown_paired: bool,
     /// Grams in the target above which a trial counts as a success.
     pub success_threshold_g: f32,
     pub id: i64,
@@ -842,6 +844,8 @@ pub struct PhysicsView {
 #[template(path = "leaderboard.html")]
 pub struct LeaderboardPage {
     pub layout: Layout,
+    /// The grid pairs each target with one material: the breakdown says their rows repeat.
+    pub breakdown_paired: bool,
     /// Grams in the target above which a trial counts as a success.
     pub success_threshold_g: f32,
     /// The physics of the entries shown (simulated classes).

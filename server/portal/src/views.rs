@@ -242,6 +242,7 @@ pub fn submission_page(
     portal_web::pages::SubmissionPage {
         layout,
         success_threshold_g: sub.task.parse().map_or(f32::NAN, portal_protocol::Task::success_threshold_g),
+        breakdown_paired: sub.task.parse().is_ok_and(crate::evaluation::grid::targets_pair_materials),
         id: sub.id,
         cell_class: sub.cell_class.to_string(),
         board_href: leaderboard_href(&sub.task, &sub.cell_class),

@@ -50,9 +50,26 @@ pub fn conditions(task: Task) -> Vec<NewCondition> {
     out
 }
 
+/// Whether every target of the grid comes with one material only: then a breakdown's material
+/// rows only regroup its target rows (a material's row holds the trials of its targets' rows).
+pub fn targets_pair_materials(task: Task) -> bool {
+    let mut by_target = std::collections::HashMap::<String, std::collections::BTreeSet<String>>::new();
+    for c in conditions(task) {
+        by_target.entry(c.target).or_default().insert(c.material);
+    }
+    by_target.values().all(|s| s.len() == 1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_grid_pairs_each_target_with_one_material() {
+        for task in Task::ALL {
+            assert!(targets_pair_materials(task), "{task}: the pages say the two factors group the same trials");
+        }
+    }
 
     #[test]
     fn thirty_six_trials_half_on_unseen_locations() {

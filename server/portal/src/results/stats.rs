@@ -77,7 +77,9 @@ pub fn stats<'a>(trials: impl IntoIterator<Item = &'a TrialResult>) -> Stats {
         trials: n,
         reward_mean,
         reward_std,
-        reward_ci_low: reward_ci.map(|c| c.0),
+        // A reward is grams on a scale: an interval's lower end stops at 0 g, as Wilson's
+        // stops at 0 %.
+        reward_ci_low: reward_ci.map(|c| c.0.max(0.0)),
         reward_ci_high: reward_ci.map(|c| c.1),
         successes,
         success_rate: (n > 0).then(|| f64::from(successes) / f64::from(n)),

@@ -235,6 +235,7 @@ fn leaderboard_page(
     Ok(LeaderboardPage {
         layout,
         success_threshold_g: task.success_threshold_g(),
+        breakdown_paired: crate::evaluation::grid::targets_pair_materials(task),
         task: task.as_str().to_owned(),
         cell_class: cell_class.to_string(),
         cell_class_label: cell_class.describe(),
