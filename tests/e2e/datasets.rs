@@ -288,6 +288,22 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     let res = t.api(&rt).post(t.url(&format!("/api/v1/submissions/{created}/cancel"))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK, "{}", res.text().await.unwrap());
 
+    // Asked for before it exists, the starter release says how far along it is.
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let said = loop {
+        let res = reqwest::get(t.url("/api/v1/datasets/toto-sim/2.0.0")).await.unwrap();
+        let (status, body) = (res.status(), res.text().await.unwrap());
+        if status == StatusCode::NOT_FOUND && body.contains("is being recorded by this portal's simulated cells") {
+            break body;
+        }
+        assert!(status == StatusCode::NOT_FOUND && Instant::now() < deadline, "{status} {body}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert!(said.contains("pouring ") && said.contains(" of 3") && said.contains("demonstrations"), "{said}");
+    let (_, page) = t.browser().get_text("/datasets").await;
+    if page.contains("id=\"starter-progress\"") {
+        assert!(page.contains("id=\"starter-note\">toto-sim 2.0.0 "), "the datasets page says it too");
+    }
     let m = wait_published(&t, "toto-sim", "2.0.0", Duration::from_secs(300)).await;
     let mut held_out = BTreeSet::new();
     assert_eq!((m.release.license.as_str(), m.release.episodes), ("CC-BY-4.0", 6));

@@ -41,6 +41,8 @@ pub struct DatasetsPage {
     pub starter: Vec<StarterRow>,
     /// The starter release's version, while it is being recorded.
     pub starter_version: &'static str,
+    /// Where it stands and about how long it has to go.
+    pub starter_note: String,
     pub admin: bool,
 }
 

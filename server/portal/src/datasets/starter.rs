@@ -29,16 +29,55 @@ pub fn seeds(task: Task, n: u32) -> Vec<i64> {
     (0..i64::from(n.min(MAX_DEMOS))).map(|i| base + i).collect()
 }
 
-/// Per task: demonstrations recorded and wanted, while the starter release is being made.
+/// Per task: demonstrations recorded and wanted, while the starter release is being made, and
+/// when this server first saw how many were recorded (for the pace).
 #[derive(Default)]
-pub struct Progress(Mutex<Option<Vec<(Task, u32, u32)>>>);
+pub struct Progress(Mutex<ProgressState>);
+
+#[derive(Default)]
+struct ProgressState {
+    tasks: Option<Vec<(Task, u32, u32)>>,
+    first: Option<(std::time::Instant, u32)>,
+}
 
 impl Progress {
     pub fn get(&self) -> Option<Vec<(Task, u32, u32)>> {
-        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).tasks.clone()
     }
+
     fn set(&self, v: Option<Vec<(Task, u32, u32)>>) {
-        *self.0.lock().unwrap_or_else(|p| p.into_inner()) = v;
+        let mut state = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let recorded = v.as_ref().map(|t| t.iter().map(|(_, done, _)| done).sum::<u32>());
+        state.first = match (state.first, recorded) {
+            (_, None) => None,
+            (None, Some(n)) => Some((std::time::Instant::now(), n)),
+            (first, Some(_)) => first,
+        };
+        state.tasks = v;
+    }
+
+    /// Where the starter release stands, for a researcher asking for it before it exists:
+    /// "recorded: pouring 12 of 50, scooping 10 of 50 demonstrations; about 4 min to go", or
+    /// that it is being built. `None` when no starter release is being made here.
+    pub fn describe(&self) -> Option<String> {
+        let state = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let tasks = state.tasks.as_ref()?;
+        let (done, wanted) = tasks.iter().fold((0, 0), |(d, w), (_, done, wanted)| (d + done, w + wanted));
+        if done >= wanted {
+            return Some(format!(
+                "{NAME} {VERSION}: all {wanted} demonstrations are recorded and the release is being built; it is published within minutes"
+            ));
+        }
+        let each = tasks.iter().map(|(task, done, wanted)| format!("{task} {done} of {wanted}")).collect::<Vec<_>>().join(", ");
+        let eta = state.first.and_then(|(at, first)| {
+            let (since, paced) = (at.elapsed().as_secs_f64(), f64::from(done.saturating_sub(first)));
+            (paced >= 1.0).then(|| since / paced * f64::from(wanted - done))
+        });
+        let eta = eta.map_or_else(
+            || "how long it takes shows once a few are recorded".to_owned(),
+            |s| format!("about {} min to go", (s / 60.0).ceil().max(1.0)),
+        );
+        Some(format!("{NAME} {VERSION} is being recorded by this portal's simulated cells: {each} demonstrations; {eta}"))
     }
 }
 
@@ -148,6 +187,21 @@ pub fn card() -> DatasetCard {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn progress_says_how_far_along_and_then_that_it_is_built() {
+        let p = Progress::default();
+        assert_eq!(p.describe(), None);
+        p.set(Some(vec![(Task::Pouring, 0, 50), (Task::Scooping, 2, 50)]));
+        let said = p.describe().unwrap();
+        assert!(said.contains("pouring 0 of 50, scooping 2 of 50 demonstrations") && said.contains("once a few are recorded"), "{said}");
+        p.set(Some(vec![(Task::Pouring, 10, 50), (Task::Scooping, 12, 50)]));
+        assert!(p.describe().unwrap().contains("min to go"), "a pace once more are recorded");
+        p.set(Some(vec![(Task::Pouring, 50, 50), (Task::Scooping, 50, 50)]));
+        assert!(p.describe().unwrap().contains("being built"));
+        p.set(None);
+        assert_eq!(p.describe(), None);
+    }
 
     #[test]
     fn seeds_are_fixed_distinct_and_at_training_conditions() {

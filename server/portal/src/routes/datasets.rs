@@ -26,8 +26,14 @@ fn is_admin(ctx: &RequestContext) -> bool {
 
 /// A release by name and version: published ones for everyone, the rest for admins only.
 async fn find(app: &AppState, ctx: &RequestContext, name: &str, version: &str) -> AppResult<Release> {
-    let r = app.store.release(name, version).await?.ok_or_else(|| AppError::not_found("release"))?;
-    if r.state == ReleaseState::Published || is_admin(ctx) { Ok(r) } else { Err(AppError::not_found("release")) }
+    use crate::datasets::starter;
+    // The starter release, asked for before it is published, says how far along it is.
+    let missing = || match app.starter_progress.describe() {
+        Some(progress) if (name, version) == (starter::NAME, starter::VERSION) => AppError::NotFound(progress),
+        _ => AppError::not_found("release"),
+    };
+    let r = app.store.release(name, version).await?.ok_or_else(missing)?;
+    if r.state == ReleaseState::Published || is_admin(ctx) { Ok(r) } else { Err(missing()) }
 }
 
 pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult<DatasetsPage> {
@@ -41,6 +47,7 @@ pub async fn page(State(app): State<AppState>, ctx: RequestContext) -> AppResult
         building: others.into_iter().map(views::release_row).collect(),
         starter: starter.into_iter().map(|(task, recorded, wanted)| StarterRow { task: task.to_string(), recorded, wanted }).collect(),
         starter_version: crate::datasets::starter::VERSION,
+        starter_note: app.starter_progress.describe().unwrap_or_default(),
         admin,
     })
 }
