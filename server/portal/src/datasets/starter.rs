@@ -73,10 +73,11 @@ impl Progress {
             let (since, paced) = (at.elapsed().as_secs_f64(), f64::from(done.saturating_sub(first)));
             (paced >= 1.0).then(|| since / paced * f64::from(wanted - done))
         });
-        let eta = eta.map_or_else(
-            || "how long it takes shows once a few are recorded".to_owned(),
-            |s| format!("about {} min to go", (s / 60.0).ceil().max(1.0)),
-        );
+        let eta = match eta {
+            Some(s) => format!("about {} min to go", (s / 60.0).ceil().max(1.0)),
+            // Cells run evaluation trials (the built-in baselines' first) before recordings.
+            None => "the cells record them when they have no trials to run; how long it takes shows once a few are recorded".to_owned(),
+        };
         Some(format!("{NAME} {VERSION} is being recorded by this portal's simulated cells: {each} demonstrations; {eta}"))
     }
 }
