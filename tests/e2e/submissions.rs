@@ -430,6 +430,23 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     assert_eq!(package_blobs(&t), 2, "a dry run stores no package");
     assert_eq!(t.store().submissions(Some(user.id), 100).await.unwrap().len(), 2, "nor a submission");
     assert_eq!(upload_temp_files(&t.config.storage.data_dir), Vec::<std::path::PathBuf>::new(), "nor a temporary file");
+    // Cancelled before any trial ran, a submission gives its place back (no cell runs here).
+    let first = t.store().submissions(Some(user.id), 100).await.unwrap().into_iter().map(|s| s.id).min().unwrap();
+    let res = t.api(&token).post(t.url(&format!("/api/v1/submissions/{first}/cancel"))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let me: serde_json::Value = t.api(&token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(me["quota"]["remaining_today"].as_i64(), Some(1), "{me}");
+    let res = submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await;
+    assert_eq!(res.status(), StatusCode::CREATED, "the refunded place is used");
+    // A trial that started keeps a cancelled submission on the count.
+    let (robot_id, _) = t.register_robot("quota-cell", &["pouring"]).await;
+    let robot = t.store().robot(robot_id).await.unwrap().unwrap();
+    let terms = portal_store::LeaseTerms { now: portal_store::now_millis(), lease_ms: 60_000, usage_window_ms: 1 };
+    let leased = t.store().lease_trial(robot_id, &robot.cell_class, &[Pouring], "l", terms).await.unwrap().expect("a trial");
+    let res = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/cancel", leased.submission_id))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let me: serde_json::Value = t.api(&token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(me["quota"]["remaining_today"].as_i64(), Some(0), "{me}");
     // Admins are exempt.
     let admin = t.create_user("a@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;

@@ -34,9 +34,13 @@ fn insert_trials_sql(rows: usize) -> String {
 }
 
 /// A user's submissions in the window, the oldest of them, and the active ones.
+/// A submission cancelled before any of its trials was leased used no cell: it gives its
+/// place in the daily quota back.
 const USAGE_SQL: &str = "SELECT \
-    (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND created_at > $2), \
-    (SELECT MIN(created_at) FROM submissions WHERE user_id = $1 AND created_at > $2), \
+    (SELECT COUNT(*) FROM submissions s WHERE s.user_id = $1 AND s.created_at > $2 AND NOT (s.state = 'cancelled' \
+        AND NOT EXISTS (SELECT 1 FROM trials t WHERE t.submission_id = s.id AND t.attempts > 0))), \
+    (SELECT MIN(created_at) FROM submissions s WHERE s.user_id = $1 AND s.created_at > $2 AND NOT (s.state = 'cancelled' \
+        AND NOT EXISTS (SELECT 1 FROM trials t WHERE t.submission_id = s.id AND t.attempts > 0))), \
     (SELECT COUNT(*) FROM submissions WHERE user_id = $1 AND state IN ('queued', 'running'))";
 
 #[async_trait]
