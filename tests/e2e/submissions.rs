@@ -408,6 +408,10 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     assert!(next.ends_with('Z') && chrono::DateTime::parse_from_rfc3339(next).is_ok(), "{next}");
     let page = t.session_for(&user).await.get_text("/submit").await.1;
     assert!(page.contains("0 of 2 submissions left today; 2 of"), "the submit page shows the quota");
+    assert!(
+        page.contains("id=\"submit-blocked\">No submissions left today until ") && page.contains("id=\"submit-button\" disabled"),
+        "the form says it cannot submit now, and its button is off"
+    );
     let (got, code, error) =
         json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
     assert_eq!((got, code.as_str()), (StatusCode::TOO_MANY_REQUESTS, "quota_exceeded"), "{error}");
@@ -436,6 +440,8 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     assert_eq!(res.status(), StatusCode::OK);
     let me: serde_json::Value = t.api(&token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
     assert_eq!(me["quota"]["remaining_today"].as_i64(), Some(1), "{me}");
+    let page = t.session_for(&user).await.get_text("/submit").await.1;
+    assert!(!page.contains("id=\"submit-blocked\"") && !page.contains("id=\"submit-button\" disabled"), "open again");
     let res = submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await;
     assert_eq!(res.status(), StatusCode::CREATED, "the refunded place is used");
     // A trial that started keeps a cancelled submission on the count.

@@ -314,6 +314,9 @@ pub struct SubmitPage {
     pub max_package_mib: u64,
     /// What is left of the submitter's limits; `None` for admins (exempt).
     pub quota: Option<String>,
+    /// Why a submission cannot be made now (a limit reached): the form's button is off and says
+    /// so; the dry run stays available.
+    pub blocked: Option<String>,
     pub submissions: Vec<SubmissionRow>,
 }
 

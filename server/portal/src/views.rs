@@ -57,6 +57,18 @@ pub fn quota_line(q: &portal_protocol::api::QuotaStatus) -> String {
     line
 }
 
+/// Why the limits refuse a submission now, if they do: what the upload would be refused with.
+pub fn quota_block(q: &portal_protocol::api::QuotaStatus) -> Option<String> {
+    if q.remaining_today <= 0 {
+        let when = q.next_at.as_deref().map(|n| format!(" until {} UTC", n.replace('T', " ").trim_end_matches('Z'))).unwrap_or_default();
+        Some(format!("No submissions left today{when}: the daily limit of {} is reached.", q.per_day))
+    } else if q.active >= q.concurrent {
+        Some(format!("{} of your submissions are queued or running, the most at once; submit again when one has finished.", q.active))
+    } else {
+        None
+    }
+}
+
 pub fn admin_user(u: &User) -> AdminUser {
     AdminUser {
         id: u.id,

@@ -230,7 +230,9 @@ pub async fn submit_page(
     CurrentUser(user): CurrentUser,
 ) -> AppResult<portal_web::pages::SubmitPage> {
     let subs = app.store.submissions(Some(user.id), 100).await?;
-    let quota = app.submissions().quota_status(&user).await?.map(|q| crate::views::quota_line(&q));
+    let status = app.submissions().quota_status(&user).await?;
+    let quota = status.as_ref().map(crate::views::quota_line);
+    let blocked = status.as_ref().and_then(crate::views::quota_block);
     let mut cell_classes: Vec<(String, String)> = Vec::new();
     for b in app.store.boards().await? {
         match cell_classes.iter_mut().find(|(c, _)| *c == b.cell_class.as_str()) {
@@ -245,6 +247,7 @@ pub async fn submit_page(
         cell_classes,
         max_package_mib: app.config.max_package_bytes >> 20,
         quota,
+        blocked,
         submissions: subs
             .into_iter()
             .map(|s| portal_web::pages::SubmissionRow {
