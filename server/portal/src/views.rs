@@ -476,6 +476,15 @@ fn release_stats(r: &portal_store::Release) -> Vec<portal_protocol::dataset::Tas
     serde_json::from_str(&r.stats).unwrap_or_default()
 }
 
+/// The release to suggest to a newcomer among published ones (newest first): the one with
+/// episodes of the most tasks, the newest of those; not simply the newest, which may hold one
+/// task only.
+pub fn suggested_release(published: &[portal_store::Release]) -> Option<&portal_store::Release> {
+    let tasks = |r: &portal_store::Release| release_stats(r).iter().filter(|s| s.episodes > 0).count();
+    let most = published.iter().map(tasks).max()?;
+    published.iter().find(|r| tasks(r) == most)
+}
+
 pub fn release_row(r: &portal_store::Release) -> portal_web::datasets::ReleaseRow {
     use portal_protocol::ReleaseState;
     let stats = release_stats(r);
@@ -781,4 +790,49 @@ pub fn canary_standings(
             (*id, names.get(id).map(|n| n.to_string()).unwrap_or_default(), s.as_str(), what)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn release(id: i64, name: &str, tasks: &[&str]) -> portal_store::Release {
+        let stats: Vec<portal_protocol::dataset::TaskStats> =
+            tasks.iter().map(|t| portal_protocol::dataset::TaskStats { task: (*t).into(), episodes: 5, ..Default::default() }).collect();
+        portal_store::Release {
+            id,
+            name: name.into(),
+            version: "1.0.0".into(),
+            state: portal_protocol::ReleaseState::Published,
+            license: "CC-BY-4.0".into(),
+            card: "{}".into(),
+            selection: "{}".into(),
+            blob_prefix: String::new(),
+            created_by: None,
+            created_at: id,
+            heartbeat_at: id,
+            published_at: Some(id),
+            stage: String::new(),
+            progress_done: 0,
+            progress_total: 0,
+            error: String::new(),
+            stats: serde_json::to_string(&stats).unwrap(),
+            changelog: None,
+            episodes: 5 * tasks.len() as i64,
+            bytes: 0,
+        }
+    }
+
+    #[test]
+    fn a_newcomer_is_pointed_at_the_newest_release_of_the_most_tasks() {
+        // Newest first, as the store lists them.
+        let published = [
+            release(3, "pouring-only", &["pouring"]),
+            release(2, "both", &["pouring", "scooping"]),
+            release(1, "old-both", &["pouring", "scooping"]),
+        ];
+        assert_eq!(suggested_release(&published).map(|r| r.name.as_str()), Some("both"));
+        assert_eq!(suggested_release(&published[..1]).map(|r| r.name.as_str()), Some("pouring-only"));
+        assert!(suggested_release(&[]).is_none());
+    }
 }

@@ -47,8 +47,9 @@ pub async fn home(State(app): State<AppState>, ctx: RequestContext) -> AppResult
             RobotSummary { name: row.name, kind: row.kind.into(), tasks: row.tasks, status: row.status.to_owned() }
         })
         .collect();
+    let published = app.store.releases(false).await?;
     let latest_release =
-        app.store.releases(false).await?.into_iter().next().map(|r| (format!("{} {}", r.name, r.version), crate::views::release_href(&r)));
+        crate::views::suggested_release(&published).map(|r| (format!("{} {}", r.name, r.version), crate::views::release_href(r)));
     let starter = app.starter_progress.get().map(|p| p.iter().fold((0, 0), |(d, w), (_, done, wanted)| (d + done, w + wanted)));
     Ok(HomePage { layout: ctx.layout("Home"), tasks, robots, latest_release, starter })
 }
