@@ -680,7 +680,12 @@ async fn failing_on_purpose_never_raises_a_score() {
         (hit.state.as_str(), hit.cause, hit.success, hit.reward_g),
         ("finished", Some(TrialCause::Collision), Some(false), Some(reward(4) as f64))
     );
-    assert!(hit.cause_detail.unwrap().contains("into the table"));
+    let detail = hit.cause_detail.unwrap();
+    assert!(detail.contains("into the table"));
+    // On the page the detail is written out, not a tooltip a phone cannot show.
+    let (_, page) = t.session_for(&user).await.get_text(&format!("/submissions/{crasher}")).await;
+    let escaped = detail.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&#34;").replace('\'', "&#39;");
+    assert!(page.contains(&format!("<div class=\"muted trial-cause-detail\">{escaped}</div>")), "{detail}");
     assert_eq!((by_position(&c, 10).cause, by_position(&h, 4).cause), (None, None), "trials that ran to their end have no cause");
     // The JSON spells it for clients.
     let raw: serde_json::Value =
