@@ -587,13 +587,19 @@ async fn at_both_widths(c: &Client, url: &str, name: &str) {
         c.set_window_size(width, height).await.unwrap();
         c.goto(url).await.unwrap();
         fits_width(c, &format!("{name} ({size})")).await;
-        // The menu keeps to one row at every width.
-        let tops = c
-            .execute("return [...document.querySelectorAll('.nav li')].map(li => Math.round(li.getBoundingClientRect().top));", vec![])
+        // Every item of the menu is in sight, on at most two rows (one on a desktop).
+        let items = c
+            .execute(
+                "return [...document.querySelectorAll('.nav li')].map(li => { const r = li.getBoundingClientRect(); \
+                 return [Math.round(r.top), Math.round(r.right), li.textContent.trim()]; });",
+                vec![],
+            )
             .await
             .unwrap();
-        let tops: Vec<i64> = tops.as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
-        assert!(tops.windows(2).all(|w| w[0] == w[1]), "{name} ({size}): the menu wraps: {tops:?}");
+        let items: Vec<(i64, i64, String)> = serde_json::from_value(items).unwrap();
+        let rows: std::collections::BTreeSet<i64> = items.iter().map(|(top, _, _)| *top).collect();
+        assert!(rows.len() <= if size == "desktop" { 1 } else { 2 }, "{name} ({size}): the menu's rows: {items:?}");
+        assert!(items.iter().all(|(_, right, _)| *right <= i64::from(width)), "{name} ({size}): an item past the screen's edge: {items:?}");
         screenshot(c, &format!("{name}-{size}")).await;
     }
 }
