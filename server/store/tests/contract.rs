@@ -326,7 +326,15 @@ async fn evaluation_quotas_closed_boards_and_missing_grids_are_refused_and_write
         s.create_submission(new_submission(u.id, sim()), quota, now).await,
         Err(StoreError::ConcurrentQuota { active: 1, limit: 1 })
     ));
+    // Cancelled before any of its trials was leased, a submission gives its place back.
     s.cancel_submission(first.id, AuditActor::user(u.id)).await.unwrap();
+    assert_eq!(s.submission_usage(u.id, now).await.unwrap(), QuotaUsage { today: 0, oldest_today: None, active: 0 });
+    let second = s.create_submission(new_submission(u.id, sim()), quota, now).await.unwrap();
+    // One whose trial was leased still counts once cancelled.
+    let robot = s.create_robot(new_robot("quota-cell", "tq"), AuditActor::CLI).await.unwrap();
+    let leased = s.lease_trial(robot.id, &sim(), &[Task::Scooping], "q", terms(now)).await.unwrap().expect("a trial");
+    assert_eq!(leased.submission_id, second.id);
+    s.cancel_submission(second.id, AuditActor::user(u.id)).await.unwrap();
     s.create_submission(new_submission(u.id, sim()), quota, now).await.unwrap();
     let after = s.submissions(Some(u.id), 10).await.unwrap();
     assert!(matches!(
@@ -334,7 +342,7 @@ async fn evaluation_quotas_closed_boards_and_missing_grids_are_refused_and_write
         Err(StoreError::DailyQuota { used: 2, limit: 2 })
     ));
     assert_eq!(s.submissions(Some(u.id), 10).await.unwrap(), after, "refusals write nothing");
-    // What the quota counts: today's two (a cancelled one too), of which one is active.
+    // What the quota counts: today's two (the leased, cancelled one too), one of them active.
     assert_eq!(s.submission_usage(u.id, now).await.unwrap(), QuotaUsage { today: 2, oldest_today: Some(now), active: 1 });
     let tomorrow = now + 24 * 3600 * 1000 + 1;
     assert_eq!(s.submission_usage(u.id, tomorrow).await.unwrap(), QuotaUsage { today: 0, oldest_today: None, active: 1 });
