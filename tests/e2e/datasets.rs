@@ -904,3 +904,19 @@ async fn two_fresh_portals_record_the_same_starter_release() {
     a.stop().await;
     b.stop().await;
 }
+
+#[tokio::test]
+async fn a_starter_release_asked_for_before_any_cell_records_it_says_so() {
+    let t = TestServer::start_with(|c| c.starter_demos = 5).await;
+    let res = reqwest::get(t.url("/api/v1/datasets/toto-sim/2.0.0")).await.unwrap();
+    assert_eq!(res.status(), StatusCode::NOT_FOUND);
+    assert!(res.text().await.unwrap().contains("toto-sim 2.0.0 is not recorded yet"));
+    let other = reqwest::get(t.url("/api/v1/datasets/toto-sim/9.9.9")).await.unwrap().text().await.unwrap();
+    assert!(other.contains("release not found"), "{other}");
+    t.stop().await;
+    // A portal that makes none says only that there is none.
+    let t = TestServer::start().await;
+    let res = reqwest::get(t.url("/api/v1/datasets/toto-sim/2.0.0")).await.unwrap().text().await.unwrap();
+    assert!(res.contains("release not found"), "{res}");
+    t.stop().await;
+}
