@@ -409,7 +409,7 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     let page = t.session_for(&user).await.get_text("/submit").await.1;
     assert!(page.contains("0 of 2 submissions left today; 2 of"), "the submit page shows the quota");
     assert!(
-        page.contains("id=\"submit-blocked\">No submissions left today until ") && page.contains("id=\"submit-button\" disabled"),
+        page.contains("id=\"submit-blocked\">Submitting is off: daily quota reached: 2 of 2 submissions in the last 24 hours; the next one is possible at ") && page.contains("id=\"submit-button\" disabled"),
         "the form says it cannot submit now, and its button is off"
     );
     let (got, code, error) =

@@ -58,7 +58,7 @@ pub fn with_address(html: &str, public_url: &str) -> String {
     if url == EXAMPLE_ADDRESS || unspecified {
         return html.to_owned();
     }
-    let escaped = url.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;");
+    let escaped = askama::filters::escape(url, askama::filters::Html).map_or_else(|e| match e {}, |s| s.to_string());
     html.replace(EXAMPLE_ADDRESS, &escaped)
 }
 
@@ -160,7 +160,8 @@ mod tests {
             with_address(html, "https://robots.example.org/"),
             "<code>pip install https://robots.example.org/downloads/portal_client.tar.gz</code>"
         );
-        assert!(with_address(html, "https://x.org/a?b=<script>").contains("https://x.org/a?b=&lt;script&gt;/downloads"));
+        let hostile = with_address(html, "https://x.org/a?b=<script>");
+        assert!(hostile.contains("https://x.org/a?b=&#60;script&#62;/downloads") && !hostile.contains("<script>"), "{hostile}");
         assert_eq!(with_address(html, "http://0.0.0.0:8080"), html, "no address to copy");
     }
 

@@ -25,6 +25,17 @@ pub fn csrf_marker() -> &'static str {
     MARKER.get_or_init(|| format!("csrf{}", uuid::Uuid::new_v4().simple()))
 }
 
+/// Whether the request's `If-None-Match` names `etag` (quoted; a weak `W/` form matches too):
+/// then the answer is `304`.
+pub fn etag_matches(request: &HeaderMap, etag: &str) -> bool {
+    request
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|t| t.trim().trim_start_matches("W/") == etag)
+}
+
 /// One rendered page, split where the CSRF token goes.
 pub struct CachedPage {
     parts: Vec<String>,
@@ -54,13 +65,7 @@ impl CachedPage {
             h.insert(header::ETAG, HeaderValue::from_str(&etag).expect("ascii"));
             h.insert(header::CACHE_CONTROL, HeaderValue::from_static(CACHE_CONTROL));
         };
-        let matches = request
-            .get_all(header::IF_NONE_MATCH)
-            .iter()
-            .filter_map(|v| v.to_str().ok())
-            .flat_map(|v| v.split(','))
-            .any(|t| t.trim().trim_start_matches("W/") == etag);
-        if matches {
+        if etag_matches(request, &etag) {
             let mut res = StatusCode::NOT_MODIFIED.into_response();
             headers(&mut res);
             return res;

@@ -35,11 +35,8 @@ pub fn file_name() -> &'static str {
 pub fn digest() -> &'static str {
     static DIGEST: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
         use sha2::Digest;
-        let mut files = Vec::new();
-        collect(&KIT, &mut files);
-        files.sort_by(|a, b| a.0.cmp(&b.0));
         let mut h = sha2::Sha256::new();
-        for (path, contents) in files {
+        for (path, contents) in files() {
             for part in [path.as_bytes(), contents] {
                 h.update((part.len() as u64).to_le_bytes());
                 h.update(part);
@@ -48,6 +45,14 @@ pub fn digest() -> &'static str {
         hex::encode(h.finalize())
     });
     &DIGEST
+}
+
+/// The kit's files to serve, by path.
+fn files() -> Vec<(String, &'static [u8])> {
+    let mut files = Vec::new();
+    collect(&KIT, &mut files);
+    files.sort_by(|a, b| a.0.cmp(&b.0));
+    files
 }
 
 fn collect<'a>(dir: &'a Dir<'a>, out: &mut Vec<(String, &'a [u8])>) {
@@ -82,9 +87,7 @@ pub fn archive() -> &'static [u8] {
     static ARCHIVE: std::sync::LazyLock<Vec<u8>> = std::sync::LazyLock::new(|| {
         let gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
         let mut tar = tar::Builder::new(gz);
-        let mut files = Vec::new();
-        collect(&KIT, &mut files);
-        for (path, contents) in files {
+        for (path, contents) in files() {
             let contents = served(&path, contents);
             let mut header = tar::Header::new_gnu();
             header.set_size(contents.len() as u64);

@@ -51,19 +51,25 @@ pub fn me(u: &User, quota: Option<portal_protocol::api::QuotaStatus>) -> Me {
 pub fn quota_line(q: &portal_protocol::api::QuotaStatus) -> String {
     let mut line =
         format!("{} of {} submissions left today; {} of {} queued or running", q.remaining_today, q.per_day, q.active, q.concurrent);
-    if let Some(next) = &q.next_at {
-        line.push_str(&format!("; the next one is possible at {} UTC", next.replace('T', " ").trim_end_matches('Z')));
-    }
+    line.push_str(&next_possible(q));
     line
 }
 
-/// Why the limits refuse a submission now, if they do: what the upload would be refused with.
+/// "; the next one is possible at 2026-12-24 14:00:00.000 UTC" when none is left today.
+fn next_possible(q: &portal_protocol::api::QuotaStatus) -> String {
+    q.next_at
+        .as_deref()
+        .map(|n| format!("; the next one is possible at {} UTC", n.replace('T', " ").trim_end_matches('Z')))
+        .unwrap_or_default()
+}
+
+/// Why the limits refuse a submission now, if they do: the refusal the upload would get.
 pub fn quota_block(q: &portal_protocol::api::QuotaStatus) -> Option<String> {
+    use portal_store::StoreError;
     if q.remaining_today <= 0 {
-        let when = q.next_at.as_deref().map(|n| format!(" until {} UTC", n.replace('T', " ").trim_end_matches('Z'))).unwrap_or_default();
-        Some(format!("No submissions left today{when}: the daily limit of {} is reached.", q.per_day))
+        Some(format!("Submitting is off: {}{}.", StoreError::DailyQuota { used: q.used_today, limit: q.per_day }, next_possible(q)))
     } else if q.active >= q.concurrent {
-        Some(format!("{} of your submissions are queued or running, the most at once; submit again when one has finished.", q.active))
+        Some(format!("Submitting is off: {}.", StoreError::ConcurrentQuota { active: q.active, limit: q.concurrent }))
     } else {
         None
     }

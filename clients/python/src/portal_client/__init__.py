@@ -5,13 +5,14 @@ __all__ = ["ApiError", "Client", "Release"]
 
 def _installed_version() -> str:
     # The portal serves the kit as `0.1.0+k<digest of its files>`: the label says which kit
-    # this is. A checkout installed with `pip install -e` reports pyproject's plain version.
+    # this is. A checkout installed with `pip install -e` reports pyproject's plain version;
+    # one imported without being installed has none.
     from importlib.metadata import PackageNotFoundError, version
 
     try:
         return version("portal-client")
     except PackageNotFoundError:
-        return "0.1.0"
+        return "0+unknown"
 
 
 __version__ = _installed_version()

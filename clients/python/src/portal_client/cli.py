@@ -312,7 +312,7 @@ def parser() -> argparse.ArgumentParser:
                    help="vinn: principal components of the image in the embedding")
     s.add_argument("--joint-weight", type=float, default=vinn_default("joint_weight"),
                    help="vinn: how much the joints count in the embedding against the image")
-    s.add_argument("--seed", type=int, default=0, help="of the initial weights and the batches")
+    s.add_argument("--seed", type=int, default=0, help="of the random draws (bc: initial weights and batches; vinn: the images its embedding is fitted on)")
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("validate", help="run the portal's upload checks on a package; stores nothing")

@@ -82,6 +82,22 @@ impl Progress {
     }
 }
 
+/// What to answer someone asking for release `name` `version` before it is published, when
+/// that is the starter release and this portal makes it (`wanted` demonstrations a task): how
+/// far along it is, or that no cell has started on it yet.
+pub fn not_published_yet(progress: &Progress, wanted: u32, name: &str, version: &str) -> Option<String> {
+    if (name, version) != (NAME, VERSION) {
+        return None;
+    }
+    progress.describe().or_else(|| {
+        (wanted > 0).then(|| {
+            format!(
+                "{NAME} {VERSION} is not recorded yet: this portal records it on its simulated cells once they are connected; /datasets shows how far along it is"
+            )
+        })
+    })
+}
+
 /// What making the starter release uses: the builder it hands the release to, the cells
 /// connected here, where progress shows, and how many demonstrations a task gets.
 pub struct Starter {

@@ -26,15 +26,9 @@ fn is_admin(ctx: &RequestContext) -> bool {
 
 /// A release by name and version: published ones for everyone, the rest for admins only.
 async fn find(app: &AppState, ctx: &RequestContext, name: &str, version: &str) -> AppResult<Release> {
-    use crate::datasets::starter;
-    // The starter release, asked for before it is published, says how far along it is.
-    let starter_asked = (name, version) == (starter::NAME, starter::VERSION);
-    let missing = || match app.starter_progress.describe() {
-        Some(progress) if starter_asked => AppError::NotFound(progress),
-        None if starter_asked && app.config.starter_demos > 0 => AppError::NotFound(format!(
-            "{name} {version} is not recorded yet: this portal records it on its simulated cells once they are connected; /datasets shows how far along it is"
-        )),
-        _ => AppError::not_found("release"),
+    let missing = || {
+        crate::datasets::starter::not_published_yet(&app.starter_progress, app.config.starter_demos, name, version)
+            .map_or_else(|| AppError::not_found("release"), AppError::NotFound)
     };
     let r = app.store.release(name, version).await?.ok_or_else(missing)?;
     if r.state == ReleaseState::Published || is_admin(ctx) { Ok(r) } else { Err(missing()) }

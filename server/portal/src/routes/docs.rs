@@ -51,12 +51,7 @@ pub async fn download(headers: axum::http::HeaderMap, PathParams(file): PathPara
         )));
     }
     let etag = format!("\"{}\"", starter_kit::digest());
-    let fresh = headers
-        .get_all(header::IF_NONE_MATCH)
-        .iter()
-        .filter_map(|v| v.to_str().ok())
-        .flat_map(|v| v.split(','))
-        .any(|t| matches!(t.trim(), "*") || t.trim().trim_start_matches("W/") == etag);
+    let fresh = crate::page_cache::etag_matches(&headers, &etag);
     let mut res = if fresh { StatusCode::NOT_MODIFIED.into_response() } else { starter_kit::archive().into_response() };
     let h = res.headers_mut();
     if !fresh {
