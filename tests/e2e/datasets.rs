@@ -293,7 +293,9 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     let said = loop {
         let res = reqwest::get(t.url("/api/v1/datasets/toto-sim/2.0.0")).await.unwrap();
         let (status, body) = (res.status(), res.text().await.unwrap());
-        if status == StatusCode::NOT_FOUND && body.contains("is being recorded by this portal's simulated cells") {
+        // Progress names the tasks of the cells connected so far: wait for both.
+        let recording = body.contains("is being recorded by this portal's simulated cells");
+        if status == StatusCode::NOT_FOUND && recording && body.contains("pouring ") && body.contains("scooping ") {
             break body;
         }
         assert!(status == StatusCode::NOT_FOUND && Instant::now() < deadline, "{status} {body}");
