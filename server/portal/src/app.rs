@@ -37,6 +37,8 @@ pub struct App {
     pub workers: Arc<WorkerHub>,
     /// Outgoing alert webhooks (quarantined cells, refused robot reports).
     pub alerts: crate::alerts::Alerts,
+    /// Users' e-mail notifications; `None` without `smtp_url`.
+    pub mailer: Option<crate::notify::email::Mailer>,
     /// Wake-ups of the scheduler and of live submission pages.
     pub signals: Arc<Signals>,
     /// Read requests served at once (`read_gate.rs`).
@@ -196,6 +198,17 @@ impl App {
         crate::evaluation::reruns::Reruns { store: self.store.clone(), alerts: self.alerts.clone(), signals: self.signals.clone() }
     }
 
+    /// Telling users their work is done (`notify/`).
+    pub fn notifier(&self) -> crate::notify::Notifier {
+        crate::notify::Notifier {
+            store: self.store.clone(),
+            mailer: self.mailer.clone(),
+            portal_url: self.config.public_url.trim_end_matches('/').to_owned(),
+            allow_private: self.config.allow_private_webhook_hosts,
+            poll: std::time::Duration::from_millis(self.config.notify_poll_ms.max(50)),
+        }
+    }
+
     /// Scheduling and judging canary blocks.
     pub fn canaries(&self) -> crate::evaluation::canaries::Canaries {
         crate::evaluation::canaries::Canaries {
@@ -313,6 +326,7 @@ impl AppState {
             listening: std::sync::OnceLock::new(),
             peers: reqwest::Client::new(),
             alerts: crate::alerts::Alerts::new(config.alert_webhook_url.as_deref(), &config.public_url),
+            mailer: crate::notify::email::Mailer::new(&config).map_err(|e| std::io::Error::other(format!("{e:#}")))?,
             config,
             store,
             blobs,

@@ -123,6 +123,19 @@ pub struct ServeArgs {
     /// one network, tests) [default: false].
     #[arg(long, env = "PORTAL_ALLOW_PRIVATE_POLICY_HOSTS", num_args = 0..=1, default_missing_value = "true")]
     pub allow_private_policy_hosts: Option<bool>,
+    /// The SMTP server users' e-mail notifications go through: `smtps://user:password@host:465`
+    /// (TLS), `smtp://user:password@host:587?tls=required` (STARTTLS), or plain
+    /// `smtp://127.0.0.1:25` for a local relay only [default: none: no e-mail].
+    #[arg(long, env = "PORTAL_SMTP_URL", hide_env_values = true)]
+    pub smtp_url: Option<String>,
+    /// The sender of those e-mails, e.g. `Robot Benchmark Portal <portal@lab.example.org>`
+    /// [default: `Robot Benchmark Portal <portal@<public_url's host>>`].
+    #[arg(long, env = "PORTAL_SMTP_FROM")]
+    pub smtp_from: Option<String>,
+    /// Let users' notification webhooks be on loopback, private and link-local addresses
+    /// (labs on one network, tests) [default: false].
+    #[arg(long, env = "PORTAL_ALLOW_PRIVATE_WEBHOOK_HOSTS", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_private_webhook_hosts: Option<bool>,
     /// The key (64 hex digits) remote policies' API keys are sealed with at rest; every server
     /// of one database needs the same [default: `<data_dir>/secrets.key`, created on first start].
     #[arg(long, env = "PORTAL_SECRETS_KEY_FILE")]
@@ -225,6 +238,9 @@ struct FileConfig {
     max_inference_ms: Option<u64>,
     max_remote_latency_ms: Option<u64>,
     allow_private_policy_hosts: Option<bool>,
+    smtp_url: Option<String>,
+    smtp_from: Option<String>,
+    allow_private_webhook_hosts: Option<bool>,
     secrets_key_file: Option<PathBuf>,
     remote_failed_starts: Option<u32>,
     trial_lease_ms: Option<u64>,
@@ -295,6 +311,13 @@ pub struct Config {
     /// `None`: each remote policy's open-loop horizon.
     pub max_remote_latency_ms: Option<u64>,
     pub allow_private_policy_hosts: bool,
+    /// Users' e-mail notifications (`notify/`); `None`: none are sent.
+    pub smtp_url: Option<String>,
+    /// `None`: the portal's name at its public host.
+    pub smtp_from: Option<String>,
+    pub allow_private_webhook_hosts: bool,
+    /// How often the notifier looks for work that ended (ms). Not a command-line setting.
+    pub notify_poll_ms: u64,
     /// `None`: `<data_dir>/secrets.key`, created when missing.
     pub secrets_key_file: Option<PathBuf>,
     pub remote_failed_starts: u32,
@@ -400,6 +423,10 @@ impl Config {
             max_inference_ms: 500,
             max_remote_latency_ms: None,
             allow_private_policy_hosts: false,
+            smtp_url: None,
+            smtp_from: None,
+            allow_private_webhook_hosts: false,
+            notify_poll_ms: 2000,
             secrets_key_file: None,
             remote_failed_starts: 3,
             trial_lease_ms: 30_000,
@@ -449,6 +476,9 @@ impl Config {
             cfg.max_remote_latency_ms = Some(ms);
         }
         pick!(allow_private_policy_hosts);
+        pick!(allow_private_webhook_hosts);
+        cfg.smtp_url = serve.smtp_url.clone().or(file.smtp_url.clone()).filter(|u| !u.is_empty());
+        cfg.smtp_from = serve.smtp_from.clone().or(file.smtp_from.clone()).filter(|f| !f.is_empty());
         if let Some(path) = serve.secrets_key_file.clone().or(file.secrets_key_file.clone()) {
             cfg.secrets_key_file = Some(path);
         }
@@ -514,6 +544,10 @@ impl Config {
         }
         if self.login_attempts_per_minute == 0 {
             bail!("login_attempts_per_minute must be at least 1");
+        }
+        // A broken SMTP setting is said at start, not at the first notification.
+        if self.smtp_url.is_some() {
+            crate::notify::email::Mailer::new(self).context("smtp_url / smtp_from")?;
         }
         Ok(())
     }

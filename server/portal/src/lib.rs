@@ -22,6 +22,7 @@ pub mod evaluation;
 pub mod extract;
 pub mod instance;
 pub mod metrics;
+pub mod notify;
 pub mod page_cache;
 pub mod read_gate;
 pub mod results;

@@ -28,6 +28,7 @@ pub struct RunningServer {
     validation: JoinHandle<()>,
     /// Compares finished exact re-runs with their originals.
     reruns: JoinHandle<()>,
+    notifier: JoinHandle<()>,
     canaries: JoinHandle<()>,
     /// Cleans up release builds whose server died.
     reaper: JoinHandle<()>,
@@ -111,6 +112,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let validation = tokio::spawn(crate::results::validation::run(state.offline()));
     let reaper = tokio::spawn(crate::datasets::build::reap(state.builder()));
     let reruns = tokio::spawn(state.reruns().run());
+    let notifier = tokio::spawn(state.notifier().run());
     let canaries = tokio::spawn(state.canaries().run());
     Ok(RunningServer {
         addr,
@@ -123,6 +125,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         stop_scheduler,
         validation,
         reruns,
+        notifier,
         canaries,
         reaper,
         starter,
@@ -191,6 +194,7 @@ impl RunningServer {
         }
         self.validation.abort();
         self.reruns.abort();
+        self.notifier.abort();
         self.canaries.abort();
         if let Some(s) = &self.starter {
             s.abort();

@@ -2,7 +2,8 @@
 //!
 //! [`Store`] is the one interface the web app and the admin commands use for relational data,
 //! made of one trait per domain ([`AccountStore`], [`RobotStore`], [`EpisodeStore`],
-//! [`EvaluationStore`], [`ResultStore`]), each in its own file with its SQL.
+//! [`EvaluationStore`], [`ResultStore`], [`NotificationStore`], ...), each in its own file
+//! with its SQL.
 //! [`SqlStore`] implements it once, on SQLite (the embedded default, [`SqliteStore::open`]) or
 //! PostgreSQL (for several servers at scale, [`PostgresStore::connect`]); the same tests run
 //! on both. Large artifacts go to the [`BlobStore`].
@@ -17,6 +18,7 @@ mod episodes;
 mod error;
 mod evaluation;
 pub mod model;
+mod notifications;
 mod postgres;
 pub mod queue;
 mod results;
@@ -39,6 +41,7 @@ pub use episodes::EpisodeStore;
 pub use error::{StoreError, StoreResult};
 pub use evaluation::{EvaluationStore, QUOTA_WINDOW_MS};
 pub use model::*;
+pub use notifications::{Ended, NotificationSettings, NotificationStore};
 pub use postgres::PostgresStore;
 pub use queue::{LeaseRequest, LeaseTerms, QueueSnapshot, QueuedTrial, Usage};
 pub use results::ResultStore;
@@ -89,7 +92,18 @@ pub async fn open(config: &DatabaseConfig) -> StoreResult<Arc<dyn Store>> {
 /// several rows does so in one transaction, so a failure leaves nothing half-written.
 #[async_trait]
 pub trait Store:
-    AccountStore + RobotStore + EpisodeStore + EvaluationStore + ResultStore + TeleopStore + DatasetStore + CanaryStore + Send + Sync + 'static
+    AccountStore
+    + RobotStore
+    + EpisodeStore
+    + EvaluationStore
+    + ResultStore
+    + TeleopStore
+    + DatasetStore
+    + CanaryStore
+    + NotificationStore
+    + Send
+    + Sync
+    + 'static
 {
     /// `sqlite` or `postgres`.
     fn backend(&self) -> &'static str;
