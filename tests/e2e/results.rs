@@ -17,7 +17,8 @@ use crate::harness::*;
 use crate::scheduling::{FakeCell, quick, valid_package};
 
 async fn submit(t: &TestServer, token: &str, fields: &[(&str, &str)]) -> i64 {
-    let mut form = Form::new().text("task", "scooping");
+    // One package, several entries on purpose.
+    let mut form = Form::new().text("task", "scooping").text("allow_duplicate", "true");
     for (k, v) in fields {
         form = form.text(k.to_string(), v.to_string());
     }
@@ -429,7 +430,8 @@ async fn leaderboard_statistics_ranks_and_exports_match_an_independent_computati
     assert!(escaped_script(&html), "hostile text escaped");
     // The chart plots what ranks (mean reward with its interval) by default, success as a
     // second view; its labels write ranks and ties as the table does.
-    assert!(html.contains("<svg") && html.matches("class=\"mark-reward\"").count() == 4, "the reward chart is on the page");
+    // (Twice: laid out for wide screens, and for phones with each label above its line.)
+    assert!(html.contains("<svg") && html.matches("class=\"mark-reward\"").count() == 8, "the reward chart is on the page");
     let labels: Vec<String> =
         html.split("text-anchor=\"end\" fill=\"currentColor\">").skip(1).map(|s| s.split(' ').next().unwrap().to_owned()).collect();
     let table: Vec<String> = board.rows.iter().map(|r| format!("{}{}", r.rank, if r.paired_p.is_some() { "=" } else { "" })).collect();

@@ -113,6 +113,11 @@ pub struct AccountPage {
     pub secret_once: Option<OneTimeSecret>,
     pub token_name: String,
     pub token_expires_days: String,
+    /// How the user is told that their work is done.
+    pub notify_email: bool,
+    pub notify_webhook: String,
+    /// The portal sends e-mail (it has an SMTP server).
+    pub email_available: bool,
     pub errors: FormErrors,
 }
 
@@ -766,6 +771,11 @@ pub struct ChartRow {
 /// Geometry of the server-rendered SVG chart (numbers preformatted).
 #[derive(Debug, Clone)]
 pub struct LeaderboardChart {
+    /// The SVG's element id prefix (a page may hold the wide and the compact chart).
+    pub id: &'static str,
+    /// `end` when labels stand left of their lines, `start` when above them.
+    pub label_anchor: &'static str,
+    pub row_h: String,
     pub task: String,
     /// `reward` or `success`.
     pub kind: &'static str,
@@ -878,6 +888,8 @@ pub struct LeaderboardPage {
     /// Entries on this page the viewer may open and compare: (id, label).
     pub comparable: Vec<(i64, String)>,
     pub chart: LeaderboardChart,
+    /// The same chart laid out for a phone (labels above their lines).
+    pub compact_chart: LeaderboardChart,
     /// The same page with the reward (ranking) chart, and with the success chart.
     pub reward_chart_href: String,
     pub success_chart_href: String,

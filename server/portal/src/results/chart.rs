@@ -8,12 +8,54 @@ use portal_web::pages::{ChartMark, ChartRow, LeaderboardChart};
 
 use super::Entry;
 
-const WIDTH: f64 = 760.0;
-const LABEL_W: f64 = 250.0;
-const PLOT_X0: f64 = LABEL_W + 20.0;
-const PLOT_X1: f64 = WIDTH - 30.0;
-const ROW_H: f64 = 30.0;
 const TOP: f64 = 44.0;
+
+/// Where a chart's labels and lines go: beside each other on a wide screen, the label above
+/// its line on a phone (where beside it the plot would not fit, and would scroll the best
+/// entries, drawn furthest right, out of sight).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    Wide,
+    Compact,
+}
+
+impl Layout {
+    fn width(self) -> f64 {
+        match self {
+            Layout::Wide => 760.0,
+            Layout::Compact => 360.0,
+        }
+    }
+    /// Where the labels end (wide) or start (compact).
+    fn label_x(self) -> f64 {
+        match self {
+            Layout::Wide => 250.0,
+            Layout::Compact => 8.0,
+        }
+    }
+    fn plot_x0(self) -> f64 {
+        match self {
+            Layout::Wide => 270.0,
+            Layout::Compact => 16.0,
+        }
+    }
+    fn plot_x1(self) -> f64 {
+        self.width() - 30.0
+    }
+    fn row_h(self) -> f64 {
+        match self {
+            Layout::Wide => 30.0,
+            Layout::Compact => 42.0,
+        }
+    }
+    /// The row's label baseline and its marks' centre line, below the row's top.
+    fn label_and_line(self) -> (f64, f64) {
+        match self {
+            Layout::Wide => (19.0, 15.0),
+            Layout::Compact => (14.0, 28.0),
+        }
+    }
+}
 /// More lines than this make the chart unreadable; the table has the rest.
 pub const MAX_ROWS: usize = 25;
 
@@ -41,23 +83,27 @@ impl Kind {
 struct Axis {
     max: f64,
     step: f64,
+    /// Where 0 and `max` are drawn.
+    x0: f64,
+    x1: f64,
 }
 
 impl Axis {
     fn x(&self, v: f64) -> f64 {
-        PLOT_X0 + (v / self.max).clamp(0.0, 1.0) * (PLOT_X1 - PLOT_X0)
+        self.x0 + (v / self.max).clamp(0.0, 1.0) * (self.x1 - self.x0)
     }
 }
 
 /// An axis from 0 to at least `v` with at most 5 "nice" steps (1, 2, 2.5 or 5 × 10ⁿ).
-fn nice_axis(v: f64) -> Axis {
+fn nice_axis(v: f64, layout: Layout) -> Axis {
+    let (x0, x1) = (layout.plot_x0(), layout.plot_x1());
     if !(v.is_finite() && v > 0.0) {
-        return Axis { max: 100.0, step: 25.0 };
+        return Axis { max: 100.0, step: 25.0, x0, x1 };
     }
     let rough = v / 5.0;
     let mag = 10f64.powf(rough.log10().floor());
     let step = [1.0, 2.0, 2.5, 5.0, 10.0].into_iter().map(|m| m * mag).find(|s| *s >= rough).unwrap_or(10.0 * mag);
-    Axis { max: (v / step - 1e-9).ceil().max(1.0) * step, step }
+    Axis { max: (v / step - 1e-9).ceil().max(1.0) * step, step, x0, x1 }
 }
 
 fn success_mark(s: &Stats, axis: &Axis, y: f64, class: &'static str) -> Option<ChartMark> {
@@ -93,20 +139,25 @@ fn reward_mark(e: &Entry, axis: &Axis, y: f64) -> Option<ChartMark> {
     })
 }
 
-pub fn chart(task: &str, entries: &[&Entry], kind: Kind) -> LeaderboardChart {
+pub fn chart(task: &str, entries: &[&Entry], kind: Kind, layout: Layout) -> LeaderboardChart {
     let shown = &entries[..entries.len().min(MAX_ROWS)];
     let axis = match kind {
-        Kind::Success => Axis { max: 1.0, step: 0.25 },
-        Kind::Reward => nice_axis(shown.iter().filter_map(|e| e.row.reward_ci_high.or(e.row.reward_mean)).fold(0.0, f64::max)),
+        Kind::Success => Axis { max: 1.0, step: 0.25, x0: layout.plot_x0(), x1: layout.plot_x1() },
+        Kind::Reward => {
+            nice_axis(shown.iter().filter_map(|e| e.row.reward_ci_high.or(e.row.reward_mean)).fold(0.0, f64::max), layout)
+        }
     };
+    let (row_h, (label_dy, line_dy)) = (layout.row_h(), layout.label_and_line());
     let rows: Vec<ChartRow> = shown
         .iter()
         .enumerate()
         .map(|(i, e)| {
-            let y = TOP + ROW_H * i as f64 + ROW_H / 2.0;
+            let top = TOP + row_h * i as f64;
+            let y = top + line_dy;
             let mut label = e.label();
-            if label.chars().count() > 34 {
-                label = label.chars().take(33).collect::<String>() + "…";
+            let longest = if layout == Layout::Wide { 34 } else { 48 };
+            if label.chars().count() > longest {
+                label = label.chars().take(longest - 1).collect::<String>() + "…";
             }
             let marks = match kind {
                 Kind::Reward => reward_mark(e, &axis, y).into_iter().collect(),
@@ -117,10 +168,10 @@ pub fn chart(task: &str, entries: &[&Entry], kind: Kind) -> LeaderboardChart {
                         .collect()
                 }
             };
-            ChartRow { label, label_y: format!("{:.1}", y + 4.0), band_y: format!("{:.1}", y - ROW_H / 2.0), shaded: i % 2 == 1, marks }
+            ChartRow { label, label_y: format!("{:.1}", top + label_dy), band_y: format!("{top:.1}"), shaded: i % 2 == 1, marks }
         })
         .collect();
-    let height = TOP + ROW_H * rows.len().max(1) as f64 + 30.0;
+    let height = TOP + row_h * rows.len().max(1) as f64 + 30.0;
     // An empty chart has no grid: its message stands alone instead of across the lines.
     let ticks = if rows.is_empty() {
         Vec::new()
@@ -145,14 +196,23 @@ pub fn chart(task: &str, entries: &[&Entry], kind: Kind) -> LeaderboardChart {
             Kind::Reward => format!("Mean reward (grams) with 95 % confidence intervals, {task}"),
             Kind::Success => format!("Success rate with 95 % Wilson intervals on train and test locations, {task}"),
         },
-        width: format!("{WIDTH:.0}"),
+        id: match layout {
+            Layout::Wide => "chart",
+            Layout::Compact => "chart-compact",
+        },
+        label_anchor: match layout {
+            Layout::Wide => "end",
+            Layout::Compact => "start",
+        },
+        row_h: format!("{row_h:.0}"),
+        width: format!("{:.0}", layout.width()),
         height: format!("{height:.0}"),
-        plot_x0: format!("{PLOT_X0:.1}"),
-        plot_x1: format!("{PLOT_X1:.1}"),
+        plot_x0: format!("{:.1}", layout.plot_x0()),
+        plot_x1: format!("{:.1}", layout.plot_x1()),
         plot_top: format!("{:.1}", TOP),
         plot_bottom: format!("{:.1}", height - 30.0),
         axis_label_y: format!("{:.1}", height - 10.0),
-        label_x: format!("{:.1}", LABEL_W),
+        label_x: format!("{:.1}", layout.label_x()),
         empty_y: format!("{:.1}", TOP + 4.0),
         ticks,
         rows,
@@ -166,7 +226,7 @@ mod tests {
     #[test]
     fn nice_bounds() {
         let bounds = |v: f64| {
-            let a = nice_axis(v);
+            let a = nice_axis(v, Layout::Wide);
             (a.max, a.step)
         };
         assert_eq!(bounds(37.0), (40.0, 10.0));

@@ -257,7 +257,8 @@ fn leaderboard_page(
         all_href: format!("{base}{}", query_string(Shown { view: View::All, ..shown_as }, 1)),
         best_href: format!("{base}{}", query_string(Shown { view: View::Best, ..shown_as }, 1)),
         columns,
-        chart: chart::chart(task.as_str(), &shown, kind),
+        chart: chart::chart(task.as_str(), &shown, kind, chart::Layout::Wide),
+        compact_chart: chart::chart(task.as_str(), &shown, kind, chart::Layout::Compact),
         reward_chart_href: format!("{base}{}#chart", query_string(Shown { chart: chart::Kind::Reward, ..shown_as }, page)),
         success_chart_href: format!("{base}{}#chart", query_string(Shown { chart: chart::Kind::Success, ..shown_as }, page)),
         standalone: false,
@@ -306,7 +307,7 @@ pub async fn chart_svg(
     // The embeddable chart is the public board's, whoever asks.
     let public = board.for_viewer(None);
     let sorted = public.sorted(q.view.unwrap_or_default(), sort, descending);
-    let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted, q.chart.unwrap_or_default()), standalone: true }
+    let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted, q.chart.unwrap_or_default(), chart::Layout::Wide), standalone: true }
         .render()
         .map_err(|e| AppError::Internal(e.into()))?;
     Ok(([(header::CONTENT_TYPE, "image/svg+xml; charset=utf-8"), (header::CACHE_CONTROL, "public, max-age=30")], svg).into_response())
