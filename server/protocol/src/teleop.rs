@@ -160,6 +160,31 @@ pub struct Recording {
     pub labels: Labels,
 }
 
+/// Which way the operator camera looks, in the robot's base frame, flattened onto the table:
+/// unit vectors of the screen's right and of "away from the viewer" (into the picture). A
+/// console that drives "as the screen shows" turns its keys into base-frame motion with them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScreenAxes {
+    pub right: [f32; 2],
+    pub away: [f32; 2],
+}
+
+impl ScreenAxes {
+    /// The axes of a camera at `eye` looking at `look_at`; `None` for one looking straight
+    /// down or up (no direction on the table is "away" then).
+    pub fn of_camera(eye: [f32; 3], look_at: [f32; 3]) -> Option<ScreenAxes> {
+        let (dx, dy) = (look_at[0] - eye[0], look_at[1] - eye[1]);
+        let n = (dx * dx + dy * dy).sqrt();
+        if !n.is_finite() || n < 1e-3 {
+            return None;
+        }
+        let away = [dx / n, dy / n];
+        // The forward direction crossed with up (+z), as the renderer builds its right vector.
+        Some(ScreenAxes { right: [away[1], -away[0]], away })
+    }
+}
+
 /// The robot's state once per control step (worker → portal → consoles).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -183,6 +208,9 @@ pub struct State {
     /// e.g. "collision: the tool hit the table with 52 N (3 mm deep) at 4.2 s".
     #[serde(default)]
     pub detail: String,
+    /// Where the streamed camera looks, when the cell knows (a simulated cell does).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub view: Option<ScreenAxes>,
 }
 
 text_enum! {
@@ -234,6 +262,18 @@ pub enum ToConsole {
         level: NoticeLevel,
         text: String,
     },
+    /// Who drives changed: sent to every console of the robot when a session starts or ends,
+    /// and to a driving console whose control ended (before the portal closes it). A console
+    /// whose own `session_id` (from its welcome) is not `session_id` no longer drives.
+    Control {
+        /// The session driving now; `None` when no one drives.
+        session_id: Option<String>,
+        /// Who drives now, e.g. "ada@example.org"; empty when no one does.
+        operator: String,
+        /// What happened and who did it, e.g. "taken over by admin@example.org".
+        #[serde(default)]
+        detail: String,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -252,6 +292,10 @@ pub enum WorkerRequest {
     Open {
         operator: String,
         conditions: EpisodeConditions,
+        /// The number the session's first take gets: takes are numbered on from the operator's
+        /// kept takes on the robot, not from 1 in every session.
+        #[serde(default)]
+        first_take: u32,
     },
     Command(OperatorCommand),
     StartEpisode {
@@ -395,6 +439,9 @@ mod tests {
         assert!(matches!(FromConsole::decode(stop).unwrap(), FromConsole::StopEpisode { verdict: Verdict { success: Some(true), .. } }));
         let s = ToConsole::Notice { level: NoticeLevel::Warning, text: "x".into() };
         assert_eq!(ToConsole::decode(&s.encode()).unwrap(), s);
+        let c = ToConsole::Control { session_id: None, operator: String::new(), detail: "taken over by b@example.org".into() };
+        assert!(c.encode().starts_with(r#"{"type":"control","session_id":null"#), "{}", c.encode());
+        assert_eq!(ToConsole::decode(&c.encode()).unwrap(), c);
     }
 
     #[test]

@@ -28,6 +28,12 @@ impl CameraConfig {
     pub fn at_video_size(self) -> Self {
         CameraConfig { width: 320, height: 240, ..self }
     }
+
+    /// The screen's right and "into the picture" on the table, for a console that drives the
+    /// arm the way this camera shows it.
+    pub fn screen_axes(&self) -> Option<portal_protocol::teleop::ScreenAxes> {
+        portal_protocol::teleop::ScreenAxes::of_camera(self.eye, self.look_at)
+    }
 }
 
 /// What a moving collider's box can cover on screen.
@@ -346,5 +352,28 @@ mod tests {
                 sim.step(&a);
             }
         }
+    }
+
+    /// A point moved along the camera's screen axes moves on screen the way they say, as the
+    /// renderer projects it: right goes right, away goes up the picture.
+    #[test]
+    fn screen_axes_follow_the_picture() {
+        let sim = Sim::new(&Conditions::new(Task::Scooping, "red-wide-bowl", "beans", Location::FrontCentre, 3)).unwrap();
+        for cam in [CameraConfig::default(), CameraConfig { eye: [0.2, -1.0, 0.8], look_at: [0.5, 0.0, 0.0], ..CameraConfig::video() }] {
+            let view = View::new(&sim, &cam);
+            let axes = cam.screen_axes().unwrap();
+            let at = |p: Vec3| match view.footprint(p, p) {
+                Footprint::Pixels(u0, v0, u1, v1) => ((u0 + u1) as f32 / 2.0, (v0 + v1) as f32 / 2.0),
+                _ => panic!("{p} is off screen"),
+            };
+            let p = Vec3::from(cam.look_at) + Vec3::new(0.0, 0.0, 0.1);
+            let (u, v) = at(p);
+            let (ur, vr) = at(p + Vec3::new(axes.right[0], axes.right[1], 0.0) * 0.1);
+            let (ua, va) = at(p + Vec3::new(axes.away[0], axes.away[1], 0.0) * 0.1);
+            assert!(ur > u + 5.0 && (vr - v).abs() < (ur - u) / 3.0, "right moved ({u}, {v}) to ({ur}, {vr})");
+            assert!(va < v - 2.0 && (ua - u).abs() < (v - va) / 2.0, "away moved ({u}, {v}) to ({ua}, {va})");
+        }
+        let straight_down = CameraConfig { eye: [0.5, 0.0, 1.0], look_at: [0.5, 0.0, 0.0], ..CameraConfig::default() };
+        assert_eq!(straight_down.screen_axes(), None);
     }
 }

@@ -83,6 +83,12 @@ pub trait Robot: Send + 'static {
     /// resolution than policies observe (`Observation::video`). Cells without a video camera
     /// record none; the portal then makes the video from the first camera.
     fn set_video(&mut self, _on: bool) {}
+    /// Which way the camera a console streams looks (the video camera's view when the cell
+    /// has one), so the console can drive the arm the way its picture shows; `None` when the
+    /// cell does not know.
+    fn screen_axes(&self) -> Option<portal_protocol::teleop::ScreenAxes> {
+        None
+    }
     /// Applies one joint-position command and returns after one control period;
     /// [`RobotError::Stopped`] when the cell stopped the arm instead.
     fn step(&mut self, action: &Action) -> Result<(), RobotError>;
@@ -243,6 +249,10 @@ impl Robot for SimRobot {
         // A blind cell's video is as blind as its camera.
         self.video = on.then_some(self.camera.at_video_size());
         self.renderers.1 = None;
+    }
+
+    fn screen_axes(&self) -> Option<portal_protocol::teleop::ScreenAxes> {
+        self.video.unwrap_or(self.camera).screen_axes()
     }
 
     fn step(&mut self, action: &Action) -> Result<(), RobotError> {

@@ -19,7 +19,6 @@ use portal_protocol::teleop::{HoldReason, Labels, LinkStats, Recording, State, T
 use portal_protocol::worker::EpisodeConditions;
 use tokio::sync::{mpsc, watch};
 
-use crate::episode::VIDEO_HZ;
 use crate::robot::{Robot, RobotError};
 use portal_recording::messages::finite;
 use portal_recording::metadata::{self as meta, EpisodeMetadata};
@@ -46,6 +45,8 @@ pub struct SessionIo {
     pub operator: String,
     pub robot_name: String,
     pub conditions: EpisodeConditions,
+    /// The number of the session's first take (numbers go on from the operator's earlier takes).
+    pub first_take: u32,
     /// The newest command (a slot: a newer one replaces it).
     pub latest: Arc<Mutex<Option<Received>>>,
     pub requests: Receiver<Request>,
@@ -117,16 +118,22 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
     if let Err(e) = robot.reset(&scene) {
         return format!("the cell could not set the scene up: {e}");
     }
+    // Takes are counted from the first one's number (0 from an older portal counts as 1).
+    let takes = io.first_take.max(1) - 1;
+    // The operator watches the video camera (as evaluation videos show the cell), not the
+    // small image policies observe.
+    robot.set_video(true);
     let mut session = Session {
         cameras: description.cameras,
-        video_every: (hz / VIDEO_HZ).round().max(1.0) as u64,
+        frame_every: frame_every(hz),
+        view: robot.screen_axes(),
         stream: FrameStream::start(io.frame.clone()),
         filter: SafetyFilter::new(profile.limits, hz),
         robot,
         io,
         scene,
         take: None,
-        takes: 0,
+        takes,
         step: 0,
         detail: String::new(),
     };
@@ -146,6 +153,7 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
             next = now;
         }
     };
+    session.robot.set_video(false);
     session.io.state.send_replace(None);
     drop(session.stream);
     session.io.frame.send_replace(None);
@@ -159,8 +167,10 @@ struct Session<'r, R: Robot + ?Sized> {
     io: SessionIo,
     filter: SafetyFilter,
     cameras: Vec<String>,
-    /// Camera frames are recorded every this many steps.
-    video_every: u64,
+    /// The cameras are rendered, streamed and recorded every this many steps.
+    frame_every: u64,
+    /// Where the streamed camera looks, for consoles that drive as the screen shows.
+    view: Option<portal_protocol::teleop::ScreenAxes>,
     /// The scene the cell is set up in (the next take's, once one ended).
     scene: EpisodeConditions,
     take: Option<Take>,
@@ -278,7 +288,8 @@ impl<R: Robot + ?Sized> Session<'_, R> {
     /// One control step: observe, let the safety filter decide on the newest command, record
     /// it into the running take, move, and publish the state and a camera frame.
     fn tick(&mut self) -> Result<(), String> {
-        let obs = self.robot.observe(true).map_err(|e| format!("the cell failed: {e}"))?;
+        let cameras = self.step.is_multiple_of(self.frame_every);
+        let obs = self.robot.observe(cameras).map_err(|e| format!("the cell failed: {e}"))?;
         let now = Instant::now();
         let latest = *self.io.latest.lock().unwrap_or_else(|p| p.into_inner());
         let (decision, re_armed) = self.filter.decide(now, latest.as_ref(), &obs.joints, obs.gripper);
@@ -311,12 +322,14 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         let t_ns = t.started.elapsed().as_nanos() as u64;
         let recorded = (|| -> Result<(), RecordingError> {
             t.rec.joint_state(t_ns, &obs.joints, obs.gripper)?;
-            if t.steps.is_multiple_of(self.video_every) {
-                for (name, frame) in &obs.frames {
-                    t.rec.camera(t_ns, name, &crate::episode::rgbd(frame))?;
-                }
-                t.frames += u64::from(!obs.frames.is_empty());
+            // The video frame goes first, so a reader meets the video channel before the camera's.
+            for (name, frame) in &obs.video {
+                t.rec.video(t_ns, name, &crate::episode::rgbd(frame))?;
             }
+            for (name, frame) in &obs.frames {
+                t.rec.camera(t_ns, name, &crate::episode::rgbd(frame))?;
+            }
+            t.frames += u64::from(!obs.frames.is_empty());
             t.rec.action(t_ns, &decision.action.joints, decision.action.gripper)?;
             let c = latest.map(|r| r.command);
             t.rec.teleop_command(
@@ -393,12 +406,14 @@ impl<R: Robot + ?Sized> Session<'_, R> {
                 labels: t.labels.clone(),
             }),
             detail: self.detail.clone(),
+            view: self.view,
         }));
     }
 
-    /// The first camera's frame, to the console's stream.
+    /// The video camera's frame (the first camera's on a cell without one), to the console's
+    /// stream.
     fn publish_frame(&mut self, obs: &crate::robot::Observation) {
-        let Some((name, frame)) = obs.frames.first() else { return };
+        let Some((name, frame)) = obs.video.first().or(obs.frames.first()) else { return };
         let camera = self.cameras.iter().position(|c| c == name).unwrap_or(0) as u8;
         self.stream.offer(camera, frame.width, frame.height, &frame.rgb);
     }
@@ -414,6 +429,14 @@ fn conditions_of(labels: &Labels, seed: u64, current: &EpisodeConditions) -> Epi
         lighting_intensity: current.lighting_intensity,
         lighting_azimuth_deg: current.lighting_azimuth_deg,
     }
+}
+
+/// The operator camera's rate: enough for driving by eye, at half the cost of every step.
+pub const OPERATOR_CAMERA_HZ: f32 = 15.0;
+
+/// Steps between camera frames at control rate `hz`.
+fn frame_every(hz: f32) -> u64 {
+    (hz / OPERATOR_CAMERA_HZ).round().max(1.0) as u64
 }
 
 /// Ends a take: kept ones are measured, written and reported for upload; discarded ones
@@ -459,7 +482,7 @@ fn end_take<R: Robot + ?Sized>(
             (meta::ROBOT, io.robot_name.clone()),
             (meta::CAMERAS, robot.describe().cameras.join(",")),
             (meta::CONTROL_HZ, hz.to_string()),
-            (meta::VIDEO_HZ, VIDEO_HZ.to_string()),
+            (meta::VIDEO_HZ, (hz / frame_every(hz) as f32).to_string()),
             (meta::STEPS, t.steps.to_string()),
             (meta::FRAMES, t.frames.to_string()),
             (meta::DURATION_S, format!("{duration_s:.3}")),
