@@ -115,10 +115,15 @@ impl TeleopSlot {
         }
     }
 
-    /// Ends whatever session runs (the portal link was lost): its take is kept as interrupted.
-    fn close_active(&self, reason: &str) {
-        if let Some(a) = self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
-            let _ = a.requests.send(crate::teleop::Request::Close { reason: reason.into(), link: Default::default() });
+    /// Ends whatever session runs (the portal link was lost, or a newer session replaces it):
+    /// its take is kept as interrupted. `true` when a session was running.
+    fn close_active(&self, reason: &str) -> bool {
+        match self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+            Some(a) => {
+                let _ = a.requests.send(crate::teleop::Request::Close { reason: reason.into(), link: Default::default() });
+                true
+            }
+            None => false,
         }
     }
 }
@@ -217,7 +222,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         let mut link = RunState { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
         let ended = session(&urls[current], &config.servers[current], &config.token, &shared, &mut shutdown, &mut link).await;
         // Safety: no console can reach the cell without the portal link.
-        shared.teleop.close_active("the link to the portal was lost");
+        let _ = shared.teleop.close_active("the link to the portal was lost");
         if welcomed {
             // The last connection worked: start over with short waits.
             backoff = Duration::from_millis(250);
@@ -752,9 +757,10 @@ fn teleop_request<R: Robot>(shared: &Shared<R>, session_id: String, request: por
     use crate::teleop::Request;
     use portal_protocol::teleop::{WorkerReport, WorkerRequest as W};
     let r = match request {
-        W::Open { operator, conditions } => {
+        W::Open { operator, conditions, first_take } => {
             shared.jobs.fetch_add(1, Ordering::SeqCst);
-            tokio::spawn(teleop_job(shared.clone(), session_id, operator, conditions, robot_name.to_owned()));
+            let opening = TeleopOpening { operator, conditions, first_take, robot_name: robot_name.to_owned() };
+            tokio::spawn(teleop_job(shared.clone(), session_id, opening));
             return;
         }
         W::Command(c) => return shared.teleop.command(&session_id, c),
@@ -770,17 +776,34 @@ fn teleop_request<R: Robot>(shared: &Shared<R>, session_id: String, request: por
     }
 }
 
+/// How long a console session waits for a cell busy with another job before it gives up...
+const BUSY_CELL_WAIT: Duration = Duration::from_secs(5);
+/// ...and for the console session it replaces to keep its take and self-check the arm.
+const REPLACED_SESSION_WAIT: Duration = Duration::from_secs(60);
+
+/// What a console session opens with.
+struct TeleopOpening {
+    operator: String,
+    conditions: EpisodeConditions,
+    first_take: u32,
+    robot_name: String,
+}
+
 /// One console session: takes the cell (after any session it replaces), runs the session
 /// loop on a blocking thread, uploads the takes it keeps and reports them in order.
-async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, operator: String, conditions: EpisodeConditions, robot_name: String) {
+async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, opening: TeleopOpening) {
+    let TeleopOpening { operator, conditions, first_take, robot_name } = opening;
     use crate::teleop::{SessionIo, SessionReport};
     use portal_protocol::teleop::{TakeOutcome, WorkerReport};
     let report = |report: WorkerReport| {
         let _ = shared.outbox.send(WorkerMessage::Teleop { session_id: session_id.clone(), report });
     };
-    // A newer session replaces an older one; a trial in progress keeps the cell.
-    shared.teleop.close_active("another console session took the cell");
-    let turn = match tokio::time::timeout(Duration::from_secs(5), shared.job_lock.clone().lock_owned()).await {
+    // A newer session replaces an older one; a trial in progress keeps the cell. The session
+    // replaced first keeps its take (encoded and uploaded) and self-checks the arm, which takes
+    // longer than a console should wait for a trial it cannot interrupt.
+    let replacing = shared.teleop.close_active("another console session took the cell");
+    let wait = if replacing { REPLACED_SESSION_WAIT } else { BUSY_CELL_WAIT };
+    let turn = match tokio::time::timeout(wait, shared.job_lock.clone().lock_owned()).await {
         Ok(turn) => turn,
         Err(_) => {
             report(WorkerReport::Closed { reason: "the cell is busy with another job".into() });
@@ -799,6 +822,7 @@ async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, operator: S
         operator,
         robot_name,
         conditions,
+        first_take,
         latest,
         requests: requests_rx,
         state: shared.teleop.state.clone(),
