@@ -36,6 +36,16 @@ form?.addEventListener("submit", (event) => {
       progress.value = 100;
       message.textContent = `Accepted: submission #${body.id} is ${body.state}. Opening it…`;
       setTimeout(() => { window.location.assign(body.url); }, 1200);
+    } else if (body.code === "duplicate_package" && xhr.getResponseHeader("Location")) {
+      // The same package again: link the first entry and offer to enter it anyway.
+      button.disabled = false;
+      const first = document.createElement("a");
+      first.href = xhr.getResponseHeader("Location");
+      first.textContent = `your earlier entry of it (${first.getAttribute("href")})`;
+      message.replaceChildren("Not accepted: you entered this package on this board already; see ", first,
+        ". To make a new entry of it anyway, tick the box below and upload again.");
+      message.className = "field-error";
+      document.getElementById("duplicate-choice").hidden = false;
     } else {
       button.disabled = false;
       message.textContent = `Not accepted: ${body.error ?? xhr.statusText}`;

@@ -7,6 +7,10 @@ const HZ = 30;
 const LINEAR = 0.15; // m/s per held key
 const ANGULAR = 0.6; // rad/s
 const DEAD_ZONE = 0.15;
+// QA flags a take idle for longer than this at its start or its end (docs/teleop.md, Takes);
+// a joint that moved less than STILL_RAD did not move.
+const MAX_IDLE_S = 3;
+const STILL_RAD = 1e-3;
 
 const KEYS = {
   KeyW: ['x', 1], ArrowUp: ['x', 1], KeyS: ['x', -1], ArrowDown: ['x', -1],
@@ -28,6 +32,29 @@ function start(root) {
   let lastAck = null;
   let frames = 0, lastSeq = null, dropped = 0, fpsAt = performance.now();
   let gamepadA = false;
+  let mySession = null;
+  let ended = false;
+  let idle = null;
+  // Which way the streamed camera looks (from the cell's state), and the frame of reference
+  // the keys move in: "screen" turns them by the camera's view, "base" is the robot's own.
+  let view = null;
+  const frameSelect = $('frame');
+  const setFrame = (value) => {
+    const wanted = value === 'base' || !view ? 'base' : 'screen';
+    frameSelect.value = wanted;
+    root.dataset.frame = wanted;
+    for (const el of root.querySelectorAll('[data-screen]')) el.textContent = el.dataset[wanted];
+    $('frame-hint').textContent = view
+      ? (wanted === 'screen' ? 'The keys move the tool the way the picture shows it.' : 'The keys move the tool in the robot base\'s frame: forward is away from the base, left as the base faces.')
+      : 'This cell does not say where its camera looks: the keys move the tool in the robot base\'s frame.';
+  };
+  frameSelect.addEventListener('change', () => {
+    try { localStorage.setItem('portal.teleop.frame', frameSelect.value); } catch (_) { /* private mode */ }
+    setFrame(frameSelect.value);
+  });
+  const preferredFrame = () => { try { return localStorage.getItem('portal.teleop.frame') || 'screen'; } catch (_) { return 'screen'; } };
+  frameSelect.querySelector('option[value=screen]').disabled = true;
+  setFrame('base');
 
   const url = new URL(`/api/v1/robots/${root.dataset.robotId}/teleop`, location.href);
   url.protocol = location.protocol === 'https:' ? 'wss:' : 'ws:';
@@ -46,6 +73,41 @@ function start(root) {
     while (list.children.length > 20) list.lastChild.remove();
   };
 
+  const banner = (level, text, offer) => {
+    const b = $('console-banner');
+    b.className = `console-banner flash flash-${level}`;
+    $('banner-text').textContent = text;
+    $('banner-drive').hidden = !offer;
+    $('banner-watch').hidden = !offer;
+    b.hidden = false;
+    root.dataset.banner = text;
+  };
+  const unbanner = () => { $('console-banner').hidden = true; root.dataset.banner = ''; };
+
+  // Control ended (taken over, e-stopped, the mode switched, the link lost): said at the top at
+  // once, with who did it; the controls freeze and the console offers to drive again or watch.
+  function lost(detail, nowDriving) {
+    if (ended) return;
+    ended = true;
+    const wasDriving = control;
+    control = false;
+    held.clear();
+    touchHeld.clear();
+    const take = root.dataset.recording;
+    const parts = [wasDriving ? `You no longer drive ${root.dataset.robotName || 'this robot'}: ${detail}.` : `The console closed: ${detail}.`];
+    if (nowDriving) parts.push(`${nowDriving} drives now.`);
+    if (wasDriving) parts.push(take ? `The arm holds; take ${take} was kept as interrupted.` : 'The arm holds.');
+    banner('error', parts.join(' '), true);
+    for (const el of root.querySelectorAll('button, input, select, textarea')) el.disabled = true;
+    $('role').textContent = nowDriving ? `not driving · driven by ${nowDriving}` : 'not driving';
+    $('holding').textContent = '—';
+    if (take) $('take-status').textContent = `Take ${take} interrupted (kept).`;
+    $('take-idle').hidden = true;
+    root.dataset.recording = '';
+    root.dataset.control = 'false';
+    root.dataset.state = 'ended';
+  }
+
   ws.addEventListener('open', () => { $('conn').textContent = 'connected'; });
   // Leaving the page releases the lock at once (and a page restored from the back-forward
   // cache starts a fresh console).
@@ -53,8 +115,7 @@ function start(root) {
   window.addEventListener('pageshow', (e) => { if (e.persisted) location.reload(); });
   ws.addEventListener('close', (e) => {
     $('conn').textContent = `closed${e.reason ? ': ' + e.reason : ''}`;
-    control = false;
-    $('role').textContent = 'disconnected';
+    lost(e.reason && e.reason !== 'session ended' ? e.reason : 'the link to the portal closed', null);
     root.dataset.state = 'closed';
   });
   ws.addEventListener('message', (e) => {
@@ -62,8 +123,13 @@ function start(root) {
     const m = JSON.parse(e.data);
     if (m.type === 'welcome') {
       control = m.control;
+      mySession = m.session_id;
+      root.dataset.robotName = m.robot;
       $('role').textContent = m.control ? 'you are driving' : `watching${m.operator ? ' · driven by ' + m.operator : ''}`;
       root.dataset.control = String(m.control);
+      if (!m.control && !m.operator) banner('info', 'No one is driving this robot. You are watching.', true);
+    } else if (m.type === 'control') {
+      controlChanged(m);
     } else if (m.type === 'state') {
       state(m);
     } else if (m.type === 'episode') {
@@ -73,7 +139,67 @@ function start(root) {
     }
   });
 
+  // Who drives changed. A driving console that is no longer the driving session lost control;
+  // a watcher follows who drives.
+  function controlChanged(m) {
+    if (control) {
+      if (m.session_id !== mySession) lost(m.detail || 'control ended', m.operator);
+      return;
+    }
+    if (ended) return;
+    if (m.session_id) {
+      $('role').textContent = `watching · driven by ${m.operator}`;
+      unbanner();
+    } else {
+      $('role').textContent = 'watching · no one is driving';
+      banner('info', `No one is driving this robot now (${m.detail}). You are watching.`, true);
+    }
+  }
+
+  // A countdown to QA's idle limit while a take records: idle at the start until the arm first
+  // moves, idle at the end once it stops.
+  function idleCountdown(s) {
+    const el = $('take-idle');
+    if (!s.recording || !control) {
+      idle = null;
+      el.hidden = true;
+      root.dataset.idle = '';
+      return;
+    }
+    const t = s.recording.elapsed_s;
+    if (!idle || idle.take !== s.recording.take) idle = { take: s.recording.take, ref: s.joints, movedAt: null };
+    if (s.joints.some((q, i) => Math.abs(q - idle.ref[i]) > STILL_RAD)) {
+      idle.ref = s.joints;
+      idle.movedAt = t;
+    }
+    const since = idle.movedAt === null ? t : t - idle.movedAt;
+    if (since < 1) {
+      el.hidden = true;
+      root.dataset.idle = '';
+      return;
+    }
+    const left = MAX_IDLE_S - since;
+    if (idle.movedAt === null) {
+      el.textContent = left > 0
+        ? `Move within ${left.toFixed(1)} s: QA fails a take idle for more than ${MAX_IDLE_S} s at its start.`
+        : `Idle for more than ${MAX_IDLE_S} s at the start: this take will fail QA. Redo it.`;
+      root.dataset.idle = 'start';
+    } else {
+      el.textContent = left > 0
+        ? `Idle ${since.toFixed(1)} s: move, or stop and save within ${left.toFixed(1)} s (QA fails more than ${MAX_IDLE_S} s idle at the end).`
+        : `Idle for more than ${MAX_IDLE_S} s: saved now, this take fails QA (idle at the end). Move again first.`;
+      root.dataset.idle = 'end';
+    }
+    el.hidden = false;
+  }
+
   function state(s) {
+    if (ended) return;
+    if (s.view && !view) {
+      view = s.view;
+      frameSelect.querySelector('option[value=screen]').disabled = false;
+      setFrame(preferredFrame());
+    }
     if (s.echo_sent_ms != null && s.ack_seq !== lastAck) {
       lastAck = s.ack_seq;
       const rtt = performance.now() - s.echo_sent_ms;
@@ -89,15 +215,19 @@ function start(root) {
     $('ee').textContent = `x ${p[0]} y ${p[1]} z ${p[2]} m`;
     root.dataset.ee = s.ee_position.join(',');
     $('joints').textContent = s.joints.map((q) => q.toFixed(3)).join(' ');
-    $('take-status').textContent = s.recording ? `Recording take ${s.recording.take} · ${s.recording.elapsed_s.toFixed(1)} s` : 'No take running.';
+    if (s.recording) $('take-status').textContent = `Recording take ${s.recording.take} · ${s.recording.elapsed_s.toFixed(1)} s`;
+    else if (root.dataset.recording) $('take-status').textContent = 'No take running.';
     root.dataset.recording = s.recording ? String(s.recording.take) : '';
+    idleCountdown(s);
   }
 
   function episode(m) {
     const said = { saved: 'saved', discarded: 'discarded', interrupted: 'interrupted (kept)', failed: 'failed' };
+    if (ended) return;
     if (!m.outcome) {
       $('take-status').textContent = `Recording take ${m.take}…`;
       $('take-qa').textContent = '';
+      root.dataset.recording = String(m.take);
       return;
     }
     $('take-status').textContent = `Take ${m.take} ${said[m.outcome] || m.outcome}${m.detail ? ': ' + m.detail : ''}.`;
@@ -108,6 +238,7 @@ function start(root) {
   }
 
   async function frame(buf) {
+    if (ended) return;
     const v = new DataView(buf);
     if (buf.byteLength < 26 || v.getUint32(0) !== 0x50544631) return;
     const sequence = v.getUint32(8);
@@ -122,25 +253,39 @@ function start(root) {
     } catch (_) { /* a frame that does not decode is skipped */ }
     const now = performance.now();
     if (now - fpsAt >= 1000) {
-      $('fps').textContent = `${(frames * 1000 / (now - fpsAt)).toFixed(0)} fps`;
+      $('fps').textContent = `${(frames * 1000 / (now - fpsAt)).toFixed(0)} fps · ${v.getUint16(20)}×${v.getUint16(22)}`;
       $('dropped').textContent = String(dropped);
       frames = 0;
       fpsAt = now;
     }
   }
 
+  // The Stop button stops the arm for whoever presses it: a watcher's stop holds the driver's
+  // arm too, and the portal tells every console who stopped it.
   function stop() {
     held.clear();
     touchHeld.clear();
+    if (ws.readyState !== WebSocket.OPEN) {
+      notice('error', 'not connected: this Stop reached no robot');
+      return;
+    }
     send({ type: 'stop' });
-    notice('info', 'stopped: release every key and button to re-arm');
+    if (control) notice('info', 'stopped: release every key and button to re-arm');
   }
+
+  const gripperButton = document.querySelector('#touch-pad [data-gripper]');
+  const toggleGripper = () => {
+    gripper = gripper ? 0 : 1;
+    gripperButton.setAttribute('aria-pressed', String(gripper === 1));
+    gripperButton.textContent = gripper ? 'Open gripper' : 'Close gripper';
+    root.dataset.gripperWanted = String(gripper);
+  };
 
   const typing = (e) => ['INPUT', 'TEXTAREA', 'SELECT'].includes(e.target.tagName);
   document.addEventListener('keydown', (e) => {
     if (typing(e)) return;
     if (e.code === 'Space' || e.code === 'Escape') { e.preventDefault(); stop(); return; }
-    if (e.code === 'KeyG' && !e.repeat) { gripper = gripper ? 0 : 1; return; }
+    if (e.code === 'KeyG' && !e.repeat) { toggleGripper(); return; }
     if (KEYS[e.code]) { e.preventDefault(); held.add(e.code); }
   });
   document.addEventListener('keyup', (e) => { held.delete(e.code); });
@@ -153,13 +298,22 @@ function start(root) {
     b.addEventListener('pointerdown', on);
     for (const ev of ['pointerup', 'pointerleave', 'pointercancel']) b.addEventListener(ev, off);
   }
-  document.querySelector('#touch-pad [data-gripper]').addEventListener('click', () => { gripper = gripper ? 0 : 1; });
+  gripperButton.addEventListener('click', toggleGripper);
+  // Enter in a field of the take form must never reload the page (and end the take).
+  $('take-form').addEventListener('submit', (e) => e.preventDefault());
 
   const labels = () => ({ task: $('take-task').value, target: $('take-target').value, material: $('take-material').value, location: $('take-location').value });
   $('take-start').addEventListener('click', () => send({ type: 'start_episode', labels: labels() }));
   $('take-redo').addEventListener('click', () => { send({ type: 'discard_episode' }); send({ type: 'start_episode', labels: labels() }); });
-  $('take-discard').addEventListener('click', () => send({ type: 'discard_episode' }));
+  const noTake = (what) => {
+    if (root.dataset.recording) return false;
+    $('take-status').textContent = `No take is running: nothing to ${what}. Press Start take first.`;
+    notice('warning', `nothing to ${what}: no take is running`);
+    return true;
+  };
+  $('take-discard').addEventListener('click', () => { if (!noTake('discard')) send({ type: 'discard_episode' }); });
   $('take-save').addEventListener('click', () => {
+    if (noTake('save')) return;
     const s = $('take-success').value;
     const r = $('take-reward').value;
     send({ type: 'stop_episode', verdict: { success: s === '' ? null : s === 'yes', reward_g: r === '' ? null : Number(r), notes: $('take-notes').value } });
@@ -184,16 +338,22 @@ function start(root) {
         axis.yaw += -dz(pad.axes[2] || 0);
       }
       const a = pad.buttons[0] && pad.buttons[0].pressed;
-      if (a && !gamepadA) gripper = gripper ? 0 : 1;
+      if (a && !gamepadA) toggleGripper();
       gamepadA = a;
     }
     const clamp = (v) => Math.max(-1, Math.min(1, v));
+    // Forward/back and left/right in the chosen frame, turned into the base's x and y: on the
+    // screen, forward is into the picture and left is against the screen's right.
+    let [vx, vy] = [clamp(axis.x), clamp(axis.y)];
+    if (view && root.dataset.frame === 'screen') {
+      [vx, vy] = [view.away[0] * vx - view.right[0] * vy, view.away[1] * vx - view.right[1] * vy];
+    }
     seq += 1;
     send({
       type: 'command',
       seq,
       sent_ms: performance.now(),
-      linear: [clamp(axis.x) * LINEAR, clamp(axis.y) * LINEAR, clamp(axis.z) * LINEAR],
+      linear: [vx * LINEAR, vy * LINEAR, clamp(axis.z) * LINEAR],
       angular: [0, 0, clamp(axis.yaw) * ANGULAR],
       gripper,
       deadman,

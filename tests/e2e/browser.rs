@@ -268,6 +268,24 @@ async fn a_researcher_submits_through_the_form_and_watches_it_run() {
     assert!((at - 6.0).abs() < 0.6 && ready >= 1.0, "seeked to {at} (readyState {ready})");
     screenshot(c, "submission-video").await;
 
+    // The same package again: the form links the running entry and offers to enter it anyway.
+    let entry = c.current_url().await.unwrap();
+    c.goto(&t.url("/submit")).await.unwrap();
+    assert!(!c.find(Locator::Id("duplicate-choice")).await.unwrap().is_displayed().await.unwrap(), "no choice before it is needed");
+    c.find(Locator::Css("#package")).await.unwrap().send_keys(&package.display().to_string()).await.unwrap();
+    fill(c, "#name", "again").await;
+    click(c, "#submit-button").await;
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while !c.find(Locator::Id("duplicate-choice")).await.unwrap().is_displayed().await.unwrap() {
+        assert!(Instant::now() < deadline, "the duplicate was not reported");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let link = c.find(Locator::Css("#upload-message a")).await.unwrap().attr("href").await.unwrap();
+    assert_eq!(link.as_deref(), Some(entry.path()), "the message links the first entry");
+    assert!(c.find(Locator::Id("submit-button")).await.unwrap().is_enabled().await.unwrap(), "the form can be sent again");
+    assert_eq!(c.current_url().await.unwrap().path(), "/submit", "nothing was entered");
+    c.goto(entry.as_str()).await.unwrap();
+
     // Cancelled elsewhere (a script with the owner's token): the open page follows, and its
     // Cancel button goes without a reload.
     assert!(c.find(Locator::Css("form[action$='/cancel']")).await.is_ok(), "a running submission can be cancelled");
@@ -396,6 +414,136 @@ fn ee(v: &str) -> Vec<f64> {
     v.split(',').map(|x| x.parse().unwrap()).collect()
 }
 
+/// Signs up in the browser (which stays signed in) and is made an operator.
+async fn sign_up_operator(c: &Client, t: &TestServer, email: &str, name: &str) {
+    c.goto(&t.url("/signup")).await.unwrap();
+    fill(c, "#email", email).await;
+    fill(c, "#display_name", name).await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+    let me = t.store().credentials_by_email(email).await.unwrap().unwrap().user;
+    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Operator).await.unwrap();
+}
+
+async fn text_of(c: &Client, css: &str) -> String {
+    c.find(Locator::Css(css)).await.unwrap_or_else(|e| panic!("{css}: {e}")).text().await.unwrap()
+}
+
+#[tokio::test]
+async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops_the_arm_for_watchers_too() {
+    use crate::teleop::{Seen, connect, drive, read_for, welcome};
+    use portal_protocol::teleop::{HoldReason, ToConsole};
+    let Some(chrome) = Chrome::launch().await else { return };
+    let (t, robot_id) = crate::teleop::teleop_server().await;
+    let c = &chrome.client;
+    sign_up_operator(c, &t, "olga@example.org", "Olga").await;
+    let admin = t.create_user("admin@example.org", portal_protocol::Role::Admin).await;
+    let admin_token = t.token_for(&admin).await;
+    let console = format!("/robots/{robot_id}/teleop");
+    c.goto(&t.url(&console)).await.unwrap();
+    wait_console(c, "camera frames", "return Number(document.getElementById('console').dataset.frames || 0) > 2;").await;
+    assert_eq!(text_of(c, "#role").await, "you are driving");
+
+    // Enter in the Reward field does not reload the page (the security policy forbids inline
+    // handlers; a reload would end the take).
+    c.execute("window.__still_here = true;", vec![]).await.unwrap();
+    let reward = c.find(Locator::Css("#take-reward")).await.unwrap();
+    reward.send_keys(&format!("12{}", char::from(fantoccini::key::Key::Enter))).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    assert_eq!(c.execute("return window.__still_here === true;", vec![]).await.unwrap(), serde_json::json!(true), "Enter reloaded the console");
+    assert_eq!(text_of(c, "#role").await, "you are driving");
+
+    // Save with no take running says so.
+    click(c, "#take-save").await;
+    assert!(text_of(c, "#take-status").await.contains("No take is running: nothing to save"));
+
+    // G closes the gripper with no motion key held.
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    hold_key(c, 'g', 60).await;
+    wait_console(c, "the gripper to close on G", "return document.getElementById('gripper').textContent === 'closed';").await;
+
+    // A take whose arm stays still counts down to QA's idle limit: at its start, or (when
+    // the arm settled by a millirad as the take began, which QA counts as a move) at its end.
+    click(c, "#take-start").await;
+    wait_console(c, "the take to start", "return document.getElementById('console').dataset.recording !== '';").await;
+    let take = console_data(c, "recording").await;
+    let idle = wait_console(c, "the idle countdown", "const r = document.getElementById('console'); return r.dataset.idle ? [r.dataset.idle, document.getElementById('take-idle').textContent] : null;").await;
+    let text = idle[1].as_str().unwrap();
+    match idle[0].as_str() {
+        Some("start") => assert!(text.starts_with("Move within ") && text.contains("QA fails"), "{idle}"),
+        Some("end") => assert!(text.starts_with("Idle ") && text.contains("within") && text.contains("QA fails"), "{idle}"),
+        _ => panic!("{idle}"),
+    }
+
+    // An admin takes over: the console says so at its top, with who, freezes and offers a way back.
+    let mut wadmin = connect(&t, &admin_token, robot_id, "?take_over=1").await.unwrap();
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
+    // (The admin's console sends commands at rest meanwhile, as a browser's does: the portal
+    // ends a driving console it stops hearing from.)
+    let mut seen = Seen::default();
+    let browser = async {
+        let banner = wait_console(c, "the take-over banner", "const b = document.getElementById('console-banner'); return b.hidden ? null : b.innerText;").await;
+        let banner = banner.as_str().unwrap().to_owned();
+        assert!(banner.contains("taken over by admin@example.org") && banner.contains(&format!("take {take} was kept as interrupted")), "{banner}");
+        let top = c.execute("return document.getElementById('console-banner').getBoundingClientRect().top < window.innerHeight / 2;", vec![]).await.unwrap();
+        assert_eq!(top, serde_json::json!(true), "the notice is not at the top");
+        let frozen = c.execute("return ['take-start', 'take-save', 'stop'].every((id) => document.getElementById(id).disabled);", vec![]).await.unwrap();
+        assert_eq!(frozen, serde_json::json!(true), "the controls stayed live");
+        assert_eq!(text_of(c, "#role").await, "not driving · driven by admin@example.org");
+        screenshot(c, "console-taken-over").await;
+
+        // Watching from the banner; the admin drives forward with the deadman held and the
+        // watcher's Stop holds the arm.
+        click(c, "#banner-watch").await;
+        wait_console(c, "the watching console", "return document.getElementById('role').textContent.startsWith('watching · driven by admin@example.org');").await;
+    };
+    tokio::select! {
+        () = browser => {}
+        _ = drive(&mut wadmin, &mut seen, 1, [0.0; 3], Duration::from_secs(120), 10) => panic!("the browser's part outlasted the admin's console"),
+    }
+    assert!(seen.closed.is_none() && !seen.states.is_empty(), "the admin's console got no state: {:?} {:?}", seen.closed, seen.notices);
+    tokio::join!(drive(&mut wadmin, &mut seen, 100_000, [0.1, 0.0, 0.0], Duration::from_millis(2500), 30), async {
+        tokio::time::sleep(Duration::from_millis(900)).await;
+        click(c, "#stop").await;
+    });
+    let stopped = seen.states.iter().position(|(_, s)| s.holding == Some(HoldReason::Stopped)).expect("the watcher's Stop did not stop the arm");
+    let held = &seen.states[stopped..];
+    assert!(held.len() > 20 && held.iter().all(|(_, s)| s.holding == Some(HoldReason::Stopped)), "the arm did not stay stopped");
+    assert!(crate::teleop::travel(&held[0].1, &held[held.len() - 1].1) < 0.003, "the arm moved after the stop");
+    wait_console(c, "the stop's notice", "return document.getElementById('notices').textContent.includes('olga@example.org (watching) stopped the arm');").await;
+
+    // The driver leaves: the watcher is told no one drives, and offered control.
+    let _ = futures::SinkExt::close(&mut wadmin).await;
+    read_for(&mut wadmin, &mut seen, Duration::from_secs(2), |s| s.closed.is_some()).await;
+    wait_console(c, "no one driving", "return document.getElementById('role').textContent === 'watching · no one is driving';").await;
+    assert!(text_of(c, "#console-banner").await.contains("No one is driving"));
+
+    // On a phone the camera, the Stop button and the touch pad share the screen; the next take
+    // is numbered on from the first.
+    c.set_window_size(390, 844).await.unwrap();
+    c.goto(&t.url(&console)).await.unwrap();
+    wait_console(c, "camera frames on the phone", "return Number(document.getElementById('console').dataset.frames || 0) > 2;").await;
+    let fits = c
+        .execute(
+            "const cam = document.getElementById('camera').getBoundingClientRect(); \
+             const pad = document.getElementById('touch-pad').getBoundingClientRect(); \
+             return [cam.top >= 0, pad.bottom <= window.innerHeight, cam.height > 150, pad.height > 100, window.innerHeight, pad.bottom];",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(fits.as_array().unwrap()[..4], [true, true, true, true].map(serde_json::Value::Bool), "camera and pad do not share the screen: {fits}");
+    wait_console(c, "the gripper's state", "return document.getElementById('gripper').textContent === 'open';").await;
+    click(c, "#touch-pad [data-gripper]").await;
+    wait_console(c, "the gripper to close on its button", "return document.getElementById('gripper').textContent === 'closed';").await;
+    click(c, "#take-start").await;
+    let next = wait_console(c, "the next take", "return document.getElementById('console').dataset.recording || null;").await;
+    assert_eq!(next.as_str().unwrap().parse::<u32>().unwrap(), take.parse::<u32>().unwrap() + 1, "take numbers restarted");
+    screenshot(c, "console-phone-take").await;
+    t.stop().await;
+}
+
 #[tokio::test]
 async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_with_its_qa_and_video() {
     let Some(chrome) = Chrome::launch().await else { return };
@@ -403,14 +551,7 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     let _alone = crate::harness::realtime::alone().await;
     let (t, robot_id) = crate::teleop::teleop_server().await;
     let c = &chrome.client;
-    c.goto(&t.url("/signup")).await.unwrap();
-    fill(c, "#email", "olga@example.org").await;
-    fill(c, "#display_name", "Olga").await;
-    fill(c, "#password", PASSWORD).await;
-    click(c, "form.stack button[type=submit]").await;
-    wait_for_path(c, "/account").await;
-    let me = t.store().credentials_by_email("olga@example.org").await.unwrap().unwrap().user;
-    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Operator).await.unwrap();
+    sign_up_operator(c, &t, "olga@example.org", "Olga").await;
 
     // From the robot list to the console; the camera streams and the console says who drives.
     c.goto(&t.url("/robots")).await.unwrap();
@@ -425,14 +566,35 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     let before_img = c.execute(picture, vec![]).await.unwrap();
     let before = ee(&console_data(c, "ee").await);
 
-    // W drives forward; the picture changes with the arm.
+    // The operator camera streams at the video's size, not the policy's 128 × 96.
+    wait_console(c, "the camera's size", "return document.getElementById('fps').textContent.includes('320×240');").await;
+
+    // The keys move the tool as the picture shows it: the camera faces the robot from across
+    // the table (+x), so W (into the picture) moves it towards the base (−x) and A (left on
+    // the screen) to −y; the picture changes with the arm.
+    assert_eq!(console_data(c, "frame").await, "screen");
     hold_key(c, 'w', 1200).await;
-    let moved = format!("return Number((document.getElementById('console').dataset.ee || '0').split(',')[0]) - {} > 0.05;", before[0]);
-    wait_console(c, "the arm to move forward", &moved).await;
+    let moved = format!("return {} - Number((document.getElementById('console').dataset.ee || '0').split(',')[0]) > 0.05;", before[0]);
+    wait_console(c, "the arm to move into the picture", &moved).await;
     let after = ee(&console_data(c, "ee").await);
-    assert!(after[0] - before[0] > 0.05, "{before:?} → {after:?}");
+    assert!(before[0] - after[0] > 0.05 && (after[1] - before[1]).abs() < 0.02, "{before:?} → {after:?}");
     let after_img = c.execute(picture, vec![]).await.unwrap();
     assert_ne!(before_img, after_img, "the camera image did not change");
+    let y = |v: &[f64]| v[1];
+    hold_key(c, 'a', 600).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let left = ee(&console_data(c, "ee").await);
+    assert!(y(&after) - y(&left) > 0.03, "A did not move the tool left on the screen: {after:?} → {left:?}");
+    // In the base's frame (the operator's choice, kept for next time) A is the base's left, +y.
+    c.find(Locator::Css("#frame option[value='base']")).await.unwrap().click().await.unwrap();
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    assert!(text_of(c, "#bindings").await.contains("as the base faces"), "the key list did not follow the frame");
+    hold_key(c, 'a', 600).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let base_left = ee(&console_data(c, "ee").await);
+    assert!(y(&base_left) - y(&left) > 0.03, "A in the base's frame did not move the tool to +y: {left:?} → {base_left:?}");
+    c.find(Locator::Css("#frame option[value='screen']")).await.unwrap().click().await.unwrap();
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
     let rtt = c.find(Locator::Css("#rtt")).await.unwrap().text().await.unwrap();
     assert!(rtt.ends_with(" ms"), "{rtt}");
     screenshot(c, "console-desktop").await;
@@ -541,7 +703,52 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     fill(c, "#r-version", "1.0.0").await;
     click(c, "#release-form button[type=submit]").await;
     wait_for_path(c, "/datasets/pour-demo/1.0.0").await;
+    let flash = c.find(Locator::Css(".flash")).await.unwrap().text().await.unwrap();
+    assert!(flash.contains("Building pour-demo 1.0.0 from 3 episodes"), "the size is known from the start: {flash}");
     crate::datasets::wait_published(&t, "pour-demo", "1.0.0", Duration::from_secs(60)).await;
+    // The page opens the published release by itself (or was published when it loaded).
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while c.find(Locator::Id("release-stats")).await.is_err() {
+        assert!(Instant::now() < deadline, "the release page never showed the published release");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+
+    // A build in progress (a row no builder works on, so the test sets its pace): the page
+    // follows its progress and its failure without a reload.
+    let row = portal_store::NewReleaseRow {
+        name: "slow".into(),
+        version: "1.0.0".into(),
+        license: "CC-BY-4.0".into(),
+        card: "{}".into(),
+        selection: "{}".into(),
+        blob_prefix: "datasets/slow/1.0.0/x/".into(),
+        created_by: None,
+    };
+    let slow = t.store().create_release(row).await.unwrap();
+    assert!(t.store().release_progress(slow.id, "copying", 0, 4).await.unwrap());
+    c.goto(&t.url("/datasets/slow/1.0.0")).await.unwrap();
+    c.execute("window.samePage = true;", vec![]).await.unwrap();
+    assert_eq!(text_of(c, "#build-progress").await, "copying: 0 of 4");
+    assert!(t.store().release_progress(slow.id, "copying", 3, 4).await.unwrap());
+    let live = |script: &'static str, what: &'static str| async move {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while c.execute(script, vec![]).await.unwrap() != serde_json::Value::Bool(true) {
+            assert!(Instant::now() < deadline, "{what}");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    };
+    live(
+        "return document.getElementById('build-progress').textContent === 'copying: 3 of 4' && document.getElementById('build-bar').value === 3;",
+        "the page did not follow the build's progress",
+    )
+    .await;
+    assert!(t.store().fail_release(slow.id, "the disk is full").await.unwrap());
+    live(
+        "return document.getElementById('build-status').textContent === 'failed' && document.getElementById('build-progress').textContent === 'the disk is full';",
+        "the page did not say the build failed",
+    )
+    .await;
+    assert_eq!(c.execute("return window.samePage === true;", vec![]).await.unwrap(), serde_json::Value::Bool(true), "no reload");
 
     let (_, home) = t.browser().get_text("/").await;
     assert!(home.contains("href=\"/datasets/pour-demo/1.0.0\""), "the home page points at the release: {home}");
@@ -556,12 +763,27 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
             screenshot(c, &format!("{}-{name}", page.trim_start_matches('/').replace(['/', '?', '=', '@'], "-"))).await;
         }
     }
+    // On a phone the release page stays short: one line per file (a digest's start, the whole
+    // one in SHA256SUMS), and the statistics, one column per task, are not cut off.
+    c.set_window_size(390, 844).await.unwrap();
+    c.goto(&t.url("/datasets/pour-demo/1.0.0")).await.unwrap();
+    let v = c
+        .execute(
+            "const t = document.getElementById('release-stats');              return [Math.max(...[...document.querySelectorAll('#release-files code.digest')].map(d => d.getBoundingClientRect().height)),                      t.scrollWidth - t.parentElement.clientWidth];",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert!(v[0].as_f64().unwrap() < 24.0, "a digest wraps over lines on a phone: {v:?}");
+    assert!(v[1].as_f64().unwrap() <= 1.0, "the statistics table is cut off on a phone: {v:?}");
     c.set_window_size(1280, 900).await.unwrap();
     c.goto(&t.url("/datasets")).await.unwrap();
     click(c, "#releases a[href='/datasets/pour-demo/1.0.0']").await;
     wait_for_path(c, "/datasets/pour-demo/1.0.0").await;
-    let stats = c.find(Locator::Css("#release-stats tbody")).await.unwrap().text().await.unwrap();
+    let stats = c.find(Locator::Css("#release-stats")).await.unwrap().text().await.unwrap().to_lowercase();
     assert!(stats.contains("pouring") && stats.contains("expert: 3"), "{stats}");
+    let width = c.execute("const t = document.getElementById('release-stats'); return t.scrollWidth - t.parentElement.clientWidth;", vec![]).await.unwrap();
+    assert!(width.as_f64().unwrap() <= 1.0, "the statistics table is cut off on a desktop: {width}");
     let files = c.find_all(Locator::Css("#release-files tbody tr")).await.unwrap();
     assert!(files.len() >= 10, "MCAP masters, LeRobot files and the card: {}", files.len());
     let sections = c.find_all(Locator::Css(".card-sections h3")).await.unwrap();
@@ -618,6 +840,7 @@ async fn a_researcher_judges_entries_and_an_admin_sees_what_needs_attention_at_d
             .text("name", name)
             .text("method", "BC")
             .text("visibility", visibility)
+            .text("allow_duplicate", "true")
             .part(
                 "package",
                 reqwest::multipart::Part::bytes(crate::scheduling::valid_package(portal_protocol::Task::Scooping)).file_name("p.tar"),
@@ -658,6 +881,20 @@ async fn a_researcher_judges_entries_and_an_admin_sees_what_needs_attention_at_d
         .await
         .unwrap();
     assert_eq!(key, serde_json::json!([true, true, true]), "key columns fit a phone");
+    // The phone's chart puts each label above its line: every entry's mark, the best one
+    // (furthest right) included, is in view without scrolling, at a readable scale.
+    let chart = c
+        .execute(
+            "const k = document.querySelector('.chart-compact'); \
+             const marks = [...k.querySelectorAll('.mark-reward path')].map(m => m.getBoundingClientRect()); \
+             return [getComputedStyle(document.querySelector('.chart-wide')).display, marks.length > 0, \
+                     marks.every(m => m.left >= 0 && m.right <= window.innerWidth), \
+                     k.querySelector('svg').getBoundingClientRect().width / 360 > 0.85];",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(chart, serde_json::json!(["none", true, true, true]), "the phone's chart shows every entry");
     let wrap = c.execute("const w = document.getElementById('leaderboard-wrap'); return [w.scrollWidth > w.clientWidth, getComputedStyle(document.querySelector('.scroll-hint')).display];", vec![]).await.unwrap();
     assert_eq!(wrap, serde_json::json!([true, "block"]), "the rest scrolls, with a visible hint");
     let page = c.source().await.unwrap();

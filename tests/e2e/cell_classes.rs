@@ -18,6 +18,8 @@ async fn submit_on(t: &TestServer, token: &str, name: &str, cell_class: &str) ->
         .text("task", "scooping")
         .text("cell_class", cell_class.to_owned())
         .text("name", name.to_owned())
+        // One package, several entries on purpose.
+        .text("allow_duplicate", "true")
         .part("package", Part::bytes(valid_package(portal_protocol::Task::Scooping)).file_name("p.tar"));
     t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap()
 }

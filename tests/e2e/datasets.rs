@@ -21,7 +21,7 @@ fn card() -> serde_json::Value {
     })
 }
 
-fn release_request(name: &str, version: &str, filter: serde_json::Value) -> serde_json::Value {
+pub(crate) fn release_request(name: &str, version: &str, filter: serde_json::Value) -> serde_json::Value {
     json!({"name": name, "version": version, "license": "CC-BY-4.0", "card": card(), "filter": filter})
 }
 
@@ -416,6 +416,10 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
         .await
         .unwrap();
     assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
+    // Both admin actions are audited; the portal's own starter build is not an admin's.
+    let actions: Vec<(String, String)> = t.store().audit_log(50).await.unwrap().into_iter().map(|e| (e.action, e.target)).collect();
+    assert!(actions.contains(&("release.build".into(), "release toto-sim 2.1.0".into())), "{actions:?}");
+    assert!(actions.iter().any(|(a, _)| a == "robot.demonstration") && !actions.iter().any(|(_, t)| t == "release toto-sim 2.0.0"), "{actions:?}");
     let m2 = wait_published(&t, "toto-sim", "2.1.0", Duration::from_secs(120)).await;
     let log = m2.release.changelog.clone().unwrap();
     assert_eq!((log.previous.as_deref(), log.added.clone(), log.removed.len()), (Some("2.0.0"), vec![extra.clone()], 0));

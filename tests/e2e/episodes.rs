@@ -77,6 +77,7 @@ pub(crate) async fn submit_example(t: &TestServer, token: &str, name: &str) -> i
     let form = reqwest::multipart::Form::new()
         .text("task", "pouring")
         .text("name", name.to_owned())
+        .text("allow_duplicate", "true")
         .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
     let created: portal_protocol::api::SubmissionCreated =
         t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap().json().await.unwrap();

@@ -20,6 +20,7 @@ mod faults;
 mod fleet;
 mod matrix;
 mod multinode;
+mod notifications;
 mod ops;
 mod policies;
 mod provenance;

@@ -422,6 +422,8 @@ async fn an_exact_rerun_reproduces_or_names_the_trials_cells_and_provenance_that
     let res = rerun(original).await;
     assert_eq!(res.status(), reqwest::StatusCode::CREATED);
     let same = res.json::<portal_protocol::api::SubmissionCreated>().await.unwrap().id;
+    let audited = t.store().audit_log(20).await.unwrap().into_iter().filter(|e| e.action == "submission.rerun").collect::<Vec<_>>();
+    assert!(audited.len() == 1 && audited[0].detail == format!("as #{same}"), "only the accepted re-run is audited: {audited:?}");
     for _ in 0..36 {
         let leased = a.next_trial(Duration::from_secs(10)).await.expect("a re-run trial");
         assert_eq!(leased.submission_id, same);

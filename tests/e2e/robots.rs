@@ -298,7 +298,7 @@ async fn a_failed_self_check_quarantines_until_an_admin_clears_it() {
     let res = a.submit(&format!("/admin/robots/{id}"), &format!("/admin/robots/{id}/hold"), &[("hold", "explode")]).await;
     assert_eq!(res.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let audit: Vec<String> = t.store().audit_log(5).await.unwrap().into_iter().map(|e| e.action).collect();
-    assert!(audit.contains(&"robot.cleared".to_string()), "{audit:?}");
+    assert!(audit.contains(&"robot.cleared".to_string()) && audit.contains(&"robot.self_check".to_string()), "{audit:?}");
 }
 
 #[tokio::test]

@@ -238,6 +238,8 @@ pub(crate) async fn submit(t: &TestServer, token: &str, name: &str) -> i64 {
     let form = Form::new()
         .text("task", "scooping")
         .text("name", name.to_owned())
+        // One package, several entries on purpose.
+        .text("allow_duplicate", "true")
         .part("package", Part::bytes(valid_package(portal_protocol::Task::Scooping)).file_name("p.tar"));
     let res = t.api(token).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
     assert_eq!(res.status(), reqwest::StatusCode::CREATED);

@@ -76,6 +76,12 @@ async fn an_estop_a_mode_change_and_a_take_over_on_another_server_reach_the_robo
         assert!(moved(held, i) < 1e-4, "the arm moved after the e-stop: {:?} → {:?}", ee(held), ee(i));
     }
     println!("e-stop on B, worker on A: the arm held {took:?} after the click");
+    // Audited once, by the server that carried it out, with what it did.
+    let estops = |log: Vec<portal_store::AuditEntry>| log.into_iter().filter(|e| e.action == "robot.estop").collect::<Vec<_>>();
+    let audited = estops(a.store().audit_log(50).await.unwrap());
+    assert_eq!(audited.len(), 1, "{audited:?}");
+    assert_eq!(audited[0].actor_id, Some(admin.id));
+    assert!(audited[0].target.starts_with(&format!("robot #{robot_id} ")) && audited[0].detail.contains("console session ended"), "{audited:?}");
 
     // A mode change on B ends a console driving through B at once, not at a lock renewal.
     let mut ws = connect(&b, &ot, robot_id, "").await.unwrap();
@@ -124,6 +130,8 @@ async fn an_estop_a_mode_change_and_a_take_over_on_another_server_reach_the_robo
     assert_eq!(robot.hold(), Some(Hold::Quarantined));
     let events = a.store().robot_events(robot_id, 30).await.unwrap();
     assert!(events.iter().any(|e| e.kind == "estop_undelivered"), "{events:?}");
+    let audited = estops(a.store().audit_log(50).await.unwrap());
+    assert!(audited.len() == 2 && audited[0].detail.contains("could not be delivered"), "{audited:?}");
     b.stop().await;
     a.stop().await;
 }

@@ -395,8 +395,10 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     assert!(t.store().submissions(Some(user.id), 100).await.unwrap().is_empty());
 
     // The rejections cost no quota: two valid uploads go through, the third is over the limit.
+    // (One package throughout, so every entry after the first says it is meant as another.)
+    let again = |name: &str| form("pouring", name, package_with(Pouring, &fixture("valid.onnx"))).text("allow_duplicate", "true");
     for n in 0..2 {
-        let res = submit(&t, &token, form("pouring", &format!("ok {n}"), package_with(Pouring, &fixture("valid.onnx")))).await;
+        let res = submit(&t, &token, again(&format!("ok {n}"))).await;
         assert_eq!(res.status(), StatusCode::CREATED, "{n}");
     }
     // The caller sees what is left, in the API and on the submit page.
@@ -412,15 +414,17 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
         page.contains("id=\"submit-blocked\">Submitting is off: daily quota reached: 2 of 2 submissions in the last 24 hours; the next one is possible at ") && page.contains("id=\"submit-button\" disabled"),
         "the form says it cannot submit now, and its button is off"
     );
-    let (got, code, error) =
-        json_error(submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await).await;
+    let (got, code, error) = json_error(submit(&t, &token, again("third")).await).await;
     assert_eq!((got, code.as_str()), (StatusCode::TOO_MANY_REQUESTS, "quota_exceeded"), "{error}");
     assert_eq!(package_blobs(&t), 2);
     // A dry run uses no quota and stores nothing, so it still answers with the quota spent.
     let dry = validate(
         &t,
         &token,
-        Form::new().text("task", "pouring").part("package", Part::bytes(package_with(Pouring, &fixture("valid.onnx"))).file_name("p.tar")),
+        Form::new()
+            .text("task", "pouring")
+            .text("allow_duplicate", "true")
+            .part("package", Part::bytes(package_with(Pouring, &fixture("valid.onnx"))).file_name("p.tar")),
     )
     .await;
     assert_eq!(dry.status(), StatusCode::OK);
@@ -442,7 +446,7 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     assert_eq!(me["quota"]["remaining_today"].as_i64(), Some(1), "{me}");
     let page = t.session_for(&user).await.get_text("/submit").await.1;
     assert!(!page.contains("id=\"submit-blocked\"") && !page.contains("id=\"submit-button\" disabled"), "open again");
-    let res = submit(&t, &token, form("pouring", "third", package_with(Pouring, &fixture("valid.onnx")))).await;
+    let res = submit(&t, &token, again("third")).await;
     assert_eq!(res.status(), StatusCode::CREATED, "the refunded place is used");
     // A trial that started keeps a cancelled submission on the count.
     let (robot_id, _) = t.register_robot("quota-cell", &["pouring"]).await;
@@ -457,9 +461,52 @@ async fn invalid_packages_are_refused_with_clear_errors_and_cost_nothing() {
     let admin = t.create_user("a@example.org", Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
     for n in 0..3 {
-        let res = submit(&t, &admin_token, form("pouring", &format!("admin {n}"), package_with(Pouring, &fixture("valid.onnx")))).await;
+        let res = submit(&t, &admin_token, again(&format!("admin {n}"))).await;
         assert_eq!(res.status(), StatusCode::CREATED);
     }
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn the_same_package_twice_is_refused_with_a_link_to_the_first_unless_it_is_meant() {
+    let t = TestServer::start().await;
+    let user = t.create_user("twice@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    use portal_protocol::Task::{Pouring, Scooping};
+    let package = || package_with(Pouring, &fixture("valid.onnx"));
+    let first: SubmissionCreated = submit(&t, &token, form("pouring", "first <b>", package())).await.json().await.unwrap();
+    // Again, under another name: refused before anything is checked, stored or counted.
+    let res = submit(&t, &token, form("pouring", "second", package())).await;
+    assert_eq!(res.status(), StatusCode::CONFLICT);
+    assert_eq!(res.headers()["location"], format!("/submissions/{}", first.id).as_str());
+    let (_, code, error) = json_error(res).await;
+    assert_eq!(code, "duplicate_package");
+    assert!(error.contains(&format!("submission #{} \"first <b>\" (/submissions/{})", first.id, first.id)), "{error}");
+    assert!(error.contains("allow_duplicate=true") && error.contains("--allow-duplicate"), "{error}");
+    // The dry run says so as well, so the kit's validate step warns before a submit.
+    let (got, code, _) = json_error(validate(&t, &token, form("pouring", "", package())).await).await;
+    assert_eq!((got, code.as_str()), (StatusCode::CONFLICT, "duplicate_package"));
+    assert_eq!(t.store().submissions(Some(user.id), 10).await.unwrap().len(), 1);
+    assert_eq!(package_blobs(&t), 1);
+    let me: serde_json::Value = t.api(&token).get(t.url("/api/v1/me")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(me["quota"]["used_today"].as_i64(), Some(1), "the refusal spent no quota: {me}");
+    // Meant: a new entry.
+    let res = submit(&t, &token, form("pouring", "second", package()).text("allow_duplicate", "true")).await;
+    assert_eq!(res.status(), StatusCode::CREATED);
+    // Another user's entry of the same bytes, or another board, is no duplicate.
+    let other = t.create_user("other@example.org", Role::Researcher).await;
+    assert_eq!(submit(&t, &t.token_for(&other).await, form("pouring", "mine", package())).await.status(), StatusCode::CREATED);
+    let scooping = package_with(Scooping, &fixture("valid.onnx"));
+    assert_eq!(submit(&t, &token, form("scooping", "scoop", scooping)).await.status(), StatusCode::CREATED);
+    // Once the entries of it are cancelled, the package may be entered again plainly.
+    for s in t.store().submissions(Some(user.id), 10).await.unwrap().iter().filter(|s| s.task == "pouring") {
+        let res = t.api(&token).post(t.url(&format!("/api/v1/submissions/{}/cancel", s.id))).send().await.unwrap();
+        assert_eq!(res.status(), StatusCode::OK);
+    }
+    assert_eq!(submit(&t, &token, form("pouring", "third", package())).await.status(), StatusCode::CREATED);
+    // The submit page offers the choice.
+    let page = t.session_for(&user).await.get_text("/submit").await.1;
+    assert!(page.contains("id=\"allow_duplicate\" name=\"allow_duplicate\""), "the page has the box");
     t.stop().await;
 }
 

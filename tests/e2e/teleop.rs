@@ -46,6 +46,8 @@ pub struct Seen {
     pub frames: Vec<FrameHeader>,
     pub notices: Vec<String>,
     pub episodes: Vec<ToConsole>,
+    /// `control` messages: the session driving now, who, and what happened.
+    pub controls: Vec<(Option<String>, String, String)>,
     pub closed: Option<String>,
 }
 
@@ -59,6 +61,7 @@ pub async fn read_for(ws: &mut Ws, seen: &mut Seen, d: Duration, until: impl Fn(
                 ToConsole::State(s) => seen.states.push((Instant::now(), s)),
                 ToConsole::Notice { text, .. } => seen.notices.push(text),
                 e @ ToConsole::Episode { .. } => seen.episodes.push(e),
+                ToConsole::Control { session_id, operator, detail } => seen.controls.push((session_id, operator, detail)),
                 w @ ToConsole::Welcome { .. } => panic!("a second welcome: {w:?}"),
             },
             Some(Ok(Message::Binary(b))) => seen.frames.push(FrameHeader::decode(&b).expect("a camera frame")),
@@ -202,6 +205,11 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
         drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30),
         read_for(&mut ww, &mut watched, Duration::from_millis(1500), |_| false)
     );
+    // The operator camera: the video camera's 320 × 240 view at 15 frames a second (every
+    // other control step), with where it looks for consoles that drive as it shows.
+    assert!(!seen.frames.is_empty() && seen.frames.iter().all(|f| (f.width, f.height) == (320, 240)), "{:?}", seen.frames.first());
+    let view = seen.states.last().and_then(|(_, s)| s.view).expect("the state says where the camera looks");
+    assert!(view.away[0] < -0.9 && view.right[1] > 0.9, "the front camera faces the robot from +x: {view:?}");
     // The browser vanishes: no close frame, the TCP connection just ends.
     drop(ws);
     let dropped = Instant::now();
@@ -249,6 +257,16 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     let topics = portal_recording::reader::Contents::read(&bytes[..]).unwrap().counts();
     assert!(topics.get("/teleop/command").copied().unwrap_or(0) >= 40, "{topics:?}");
     assert!(topics.contains_key("/camera/front/rgb") && topics.contains_key("/robot/joint_states"), "{topics:?}");
+    // The take's video is the operator camera's, at its rate: one frame every other step.
+    let videos = topics.get("/video/front/rgb").copied().unwrap_or(0) as i64;
+    assert!((videos - (episode.steps + 1) / 2).abs() <= 1, "{videos} video frames for {} steps", episode.steps);
+    assert_eq!(meta["video_hz"], "15");
+    let res = api.get(t.url(&format!("/api/v1/episodes/{}/video", episode.id))).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    if let Some(p) = crate::video::ffprobe(&res.bytes().await.unwrap()) {
+        assert_eq!((p.codec.as_str(), p.width, p.height), ("h264", 320, 240), "{p:?}");
+        assert!((i64::from(p.frames) - videos).abs() <= 1, "{p:?} for {videos} recorded frames");
+    }
     // Another operator cannot see it.
     let other = t.create_user("other@example.org", Role::Operator).await;
     let other_token = t.token_for(&other).await;
@@ -555,4 +573,128 @@ async fn a_robot_family_without_limits_is_not_teleoperated() {
     assert!(said.iter().any(|s| s.contains("no limits or kinematics for ur5 robots")), "{said:?}");
     assert!(t.store().active_teleop_session(robot_id, portal_store::now_millis()).await.unwrap().is_none());
     t.stop().await;
+}
+
+#[tokio::test]
+async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_numbered_on() {
+    let (t, robot_id) = teleop_server().await;
+    let a = t.create_user("a@example.org", Role::Operator).await;
+    let b = t.create_user("b@example.org", Role::Operator).await;
+    let (ta, tb) = (t.token_for(&a).await, t.token_for(&b).await);
+    let mut wa = connect(&t, &ta, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: true, session_id: Some(first_session), .. } = welcome(&mut wa).await else { panic!("a should drive") };
+    let mut wb = connect(&t, &tb, robot_id, "?watch=1").await.unwrap();
+    let ToConsole::Welcome { control: false, .. } = welcome(&mut wb).await else { panic!("b must watch") };
+    let (mut seen_a, mut seen_b) = (Seen::default(), Seen::default());
+
+    // A watcher's command is refused, saying the Stop button still works.
+    wb.send(Message::text(command(1, [0.1, 0.0, 0.0], true))).await.unwrap();
+    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| !s.notices.is_empty()).await;
+    assert!(seen_b.notices.iter().any(|n| n.contains("cannot drive") && n.contains("Stop")), "{:?}", seen_b.notices);
+
+    // a drives forward, holding the deadman throughout; b presses Stop meanwhile. The arm holds
+    // (stopped) while a still holds the deadman, and both consoles are told who stopped it.
+    let stop = FromConsole::Stop {}.encode();
+    let seq = drive(&mut wa, &mut seen_a, 1, [0.1, 0.0, 0.0], Duration::from_millis(1000), 30).await;
+    read_for(&mut wa, &mut seen_a, Duration::from_secs(10), |s| s.states.len() > 5).await;
+    assert!(travel(&seen_a.states[0].1, &seen_a.states.last().unwrap().1) > 0.01, "the arm was not moving first");
+    let moving = seen_a.states.len();
+    let seq = tokio::join!(drive(&mut wa, &mut seen_a, seq, [0.1, 0.0, 0.0], Duration::from_millis(2000), 30), async {
+        wb.send(Message::text(stop.clone())).await.unwrap();
+        read_for(&mut wb, &mut seen_b, Duration::from_secs(2), |s| s.notices.iter().any(|n| n.contains("stopped the arm"))).await;
+    })
+    .0;
+    let first_stopped =
+        moving + seen_a.states[moving..].iter().position(|(_, s)| s.holding == Some(HoldReason::Stopped)).expect("the arm never stopped");
+    let held: Vec<&State> = seen_a.states[first_stopped..].iter().map(|(_, s)| s).collect();
+    assert!(held.len() > 20, "{} states after the stop", held.len());
+    assert!(held.iter().all(|s| s.holding == Some(HoldReason::Stopped)), "the stop did not hold while the deadman stayed held");
+    assert!(travel(held[0], held[held.len() - 1]) < 0.003, "the arm moved after the watcher's stop");
+    read_for(&mut wa, &mut seen_a, Duration::from_secs(2), |s| s.notices.iter().any(|n| n.contains("stopped the arm"))).await;
+    for notices in [&seen_a.notices, &seen_b.notices] {
+        assert!(notices.iter().any(|n| n.starts_with("b@example.org (watching) stopped the arm")), "{notices:?}");
+    }
+    let events = t.store().robot_events(robot_id, 30).await.unwrap();
+    assert!(events.iter().any(|e| e.kind == "teleop_watcher_stop" && e.detail.contains("b@example.org")), "{events:?}");
+    // Released and pressed again, the deadman re-arms the arm for its driver.
+    ws_send(&mut wa, command(seq, [0.0; 3], false)).await;
+    read_for(&mut wa, &mut seen_a, Duration::from_millis(200), |_| false).await;
+    let before = seen_a.states.last().unwrap().1.clone();
+    let seq = drive(&mut wa, &mut seen_a, seq + 1, [0.1, 0.0, 0.0], Duration::from_millis(1000), 30).await;
+    assert!(travel(&before, &seen_a.states.last().unwrap().1) > 0.01, "the arm did not re-arm");
+
+    // The gripper closes without the deadman (no motion key held), and the arm stays put.
+    let before = seen_a.states.last().unwrap().1.clone();
+    let mut tick = tokio::time::interval(Duration::from_millis(33));
+    for s in 0..45 {
+        tick.tick().await;
+        let c = OperatorCommand { seq: seq + s, sent_ms: 0.0, linear: [0.0; 3], angular: [0.0; 3], gripper: 1.0, deadman: false, rtt_ms: None };
+        ws_send(&mut wa, FromConsole::Command(c).encode()).await;
+        read_for(&mut wa, &mut seen_a, Duration::from_millis(1), |_| false).await;
+    }
+    read_for(&mut wa, &mut seen_a, Duration::from_millis(300), |_| false).await;
+    let after = &seen_a.states.last().unwrap().1;
+    assert!(after.gripper >= 0.5 && before.gripper < 0.5, "the gripper did not close without the deadman: {} → {}", before.gripper, after.gripper);
+    assert!(travel(&before, after) < 0.003, "the arm moved without the deadman");
+
+    // A take, then a new session: its take is numbered on, not from 1.
+    ws_send(&mut wa, FromConsole::StartEpisode { labels: labels() }.encode()).await;
+    read_for(&mut wa, &mut seen_a, Duration::from_secs(20), |s| !s.episodes.is_empty()).await;
+    assert!(matches!(seen_a.episodes[0], ToConsole::Episode { take: 1, outcome: None, .. }), "{:?}", seen_a.episodes);
+    ws_send(&mut wa, FromConsole::DiscardEpisode {}.encode()).await;
+    read_for(&mut wa, &mut seen_a, Duration::from_secs(20), |s| s.episodes.len() >= 2).await;
+
+    // a leaves: the watcher hears that no one drives, and why.
+    let _ = wa.close(None).await;
+    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| s.controls.iter().any(|c| c.0.is_none())).await;
+    let ended = seen_b.controls.iter().find(|c| c.0.is_none()).unwrap_or_else(|| panic!("{:?}", seen_b.controls));
+    assert!(ended.2.contains("the console disconnected"), "{ended:?}");
+    // With no one driving, a watcher's Stop says there is nothing to stop.
+    ws_send(&mut wb, stop.clone()).await;
+    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| s.notices.iter().any(|n| n.contains("nothing to stop"))).await;
+    assert!(seen_b.notices.iter().any(|n| n.contains("nothing to stop")), "{:?}", seen_b.notices);
+
+    let mut wa2 = connect(&t, &ta, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: true, session_id: Some(second_session), .. } = welcome(&mut wa2).await else { panic!("a should drive again") };
+    assert_ne!(first_session, second_session);
+    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| s.controls.iter().any(|c| c.0.as_deref() == Some(second_session.as_str()))).await;
+    assert!(seen_b.controls.iter().any(|c| c.0.as_deref() == Some(second_session.as_str()) && c.1 == "a@example.org"), "{:?}", seen_b.controls);
+    let mut seen_a2 = Seen::default();
+    // As the console does, it records once the arm's state flows.
+    read_for(&mut wa2, &mut seen_a2, Duration::from_secs(20), |s| !s.states.is_empty()).await;
+    ws_send(&mut wa2, FromConsole::StartEpisode { labels: labels() }.encode()).await;
+    read_for(&mut wa2, &mut seen_a2, Duration::from_secs(20), |s| !s.episodes.is_empty()).await;
+    assert!(
+        matches!(seen_a2.episodes.first(), Some(ToConsole::Episode { take: 2, outcome: None, .. })),
+        "{:?} {:?}",
+        seen_a2.episodes,
+        seen_a2.notices
+    );
+
+    // Taken over, the driver is told directly what happened, by whom and who drives now.
+    let admin = t.create_user("admin@example.org", Role::Admin).await;
+    let mut wadmin = connect(&t, &t.token_for(&admin).await, robot_id, "?take_over=1").await.unwrap();
+    let ToConsole::Welcome { control: true, session_id: Some(admin_session), .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
+    read_for(&mut wa2, &mut seen_a2, Duration::from_secs(5), |s| s.closed.is_some()).await;
+    assert!(
+        seen_a2.controls.iter().any(|c| c.0.as_deref() == Some(admin_session.as_str()) && c.1 == "admin@example.org" && c.2 == "taken over by admin@example.org"),
+        "{:?}",
+        seen_a2.controls
+    );
+    // The new driver's console gets the arm's state once the replaced session has kept its
+    // take and self-checked the arm (it sends commands at rest meanwhile, as a browser's does).
+    let mut seen_admin = Seen::default();
+    let (mut seq, deadline) = (1, Instant::now() + Duration::from_secs(60));
+    while seen_admin.states.is_empty() && seen_admin.closed.is_none() && Instant::now() < deadline {
+        seq = drive(&mut wadmin, &mut seen_admin, seq, [0.0; 3], Duration::from_millis(300), 10).await;
+    }
+    assert!(!seen_admin.states.is_empty(), "the admin's console gets no state: {:?} {:?}", seen_admin.notices, seen_admin.closed);
+    let before = seen_admin.states.last().unwrap().1.clone();
+    drive(&mut wadmin, &mut seen_admin, seq, [0.1, 0.0, 0.0], Duration::from_millis(1000), 30).await;
+    assert!(travel(&before, &seen_admin.states.last().unwrap().1) > 0.01, "the admin could not drive after taking over");
+    t.stop().await;
+}
+
+async fn ws_send(ws: &mut Ws, text: String) {
+    ws.send(Message::text(text)).await.unwrap();
 }

@@ -20,6 +20,9 @@ pub struct ReleaseRow {
     pub when: String,
     /// "stage: done of total" while building.
     pub progress: String,
+    /// The same as numbers, for the page's progress bar.
+    pub progress_done: i64,
+    pub progress_total: i64,
     pub error: String,
 }
 
@@ -69,6 +72,14 @@ pub struct FileRow {
     pub href: String,
     pub size: String,
     pub sha256: String,
+}
+
+impl FileRow {
+    /// The digest's first 12 hex digits: enough to tell files apart on a page (SHA256SUMS and
+    /// the manifest carry the whole digest, and the cell's title shows it).
+    pub fn short_sha(&self) -> &str {
+        self.sha256.get(..12).unwrap_or(&self.sha256)
+    }
 }
 
 #[derive(Debug, Clone)]

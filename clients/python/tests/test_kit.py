@@ -294,6 +294,13 @@ def test_submit_and_watch_to_the_score_and_rank(client, trained, capsys):
     assert out.count("  trial ") == 36, out
     assert "score: mean reward" in out and "train locations:" in out and "test locations:" in out
     assert "rank 1 of 1 on the pouring / panda-sim leaderboard" in out, out
+    # The same package again is refused, naming the entry and the flag that enters it anyway.
+    entries = len(client.submissions())
+    code = cli.main(["--url", client.url, "--token", client.token, "submit", str(tar), "--task", TASK,
+                     "--name", "kit test BC again"])
+    err = capsys.readouterr().err
+    assert code == 1 and "you entered this package on this board already" in err and "--allow-duplicate" in err, err
+    assert len(client.submissions()) == entries
 
     sub = client.submissions()[0]
     status = client.submission(sub["id"])

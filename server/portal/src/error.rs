@@ -31,6 +31,12 @@ pub enum AppError {
     /// Two entries that ran on different boards or physics, which are never compared.
     #[error("{0}")]
     NotComparable(String),
+    /// The user entered this very package on this board already; a second entry needs
+    /// `allow_duplicate` (or a re-run of the first).
+    #[error(
+        "you entered this package on this board already: submission #{id} \"{name}\" (/submissions/{id}). To enter it again as a new entry (say, a remote policy now serving another model), send allow_duplicate=true (portal-client submit --allow-duplicate; on the submit page, tick \"Enter this package again\"); it counts against your quota"
+    )]
+    DuplicatePackage { id: i64, name: String },
     /// A per-user limit (daily submissions, concurrent submissions).
     #[error("{0}")]
     QuotaExceeded(String),
@@ -72,7 +78,7 @@ impl AppError {
             AppError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
-            AppError::Conflict(_) | AppError::WorkerElsewhere => StatusCode::CONFLICT,
+            AppError::Conflict(_) | AppError::WorkerElsewhere | AppError::DuplicatePackage { .. } => StatusCode::CONFLICT,
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::ValidationsBusy { .. } | AppError::QuotaExceeded(_) => {
@@ -93,6 +99,7 @@ impl AppError {
             AppError::NotFound(_) => "not_found",
             AppError::Conflict(_) => "conflict",
             AppError::WorkerElsewhere => "worker_elsewhere",
+            AppError::DuplicatePackage { .. } => "duplicate_package",
             AppError::PayloadTooLarge(_) => "payload_too_large",
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
             AppError::RateLimited { .. } => "rate_limited",
@@ -132,6 +139,12 @@ impl IntoResponse for AppError {
             }
             AppError::DatabaseUnavailable => {
                 response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
+            // Where the entry it duplicates is, for clients to link to.
+            AppError::DuplicatePackage { id, .. } => {
+                if let Ok(v) = HeaderValue::from_str(&format!("/submissions/{id}")) {
+                    response.headers_mut().insert(header::LOCATION, v);
+                }
             }
             _ => {}
         }

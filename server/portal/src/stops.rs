@@ -86,7 +86,16 @@ impl Stops {
     }
 
     /// An admin's e-stop of `robot`; `then` says what becomes of an evaluation trial it ends.
+    /// Audited by the server that carried it out (or found it undeliverable), with what it did.
     pub async fn estop(&self, robot: &Robot, by: &User, then: AfterStop, forward: &Forward) -> AppResult<EStopReport> {
+        let done = self.carry_out_estop(robot, by, then, forward).await?;
+        if done.delivery != Delivery::Relayed {
+            self.store.record_audit(AuditActor::user(by.id), "robot.estop", &robot.audit_target(), &done.message).await?;
+        }
+        Ok(done)
+    }
+
+    async fn carry_out_estop(&self, robot: &Robot, by: &User, then: AfterStop, forward: &Forward) -> AppResult<EStopReport> {
         let reason = format!("e-stopped by {}", by.email);
         match self.route(robot) {
             Route::Here => {

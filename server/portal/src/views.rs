@@ -509,6 +509,8 @@ pub fn release_row(r: &portal_store::Release) -> portal_web::datasets::ReleaseRo
             ReleaseState::Building => "starting".into(),
             _ => String::new(),
         },
+        progress_done: r.progress_done.max(0),
+        progress_total: r.progress_total.max(0),
         error: r.error.clone(),
     }
 }

@@ -56,6 +56,28 @@ pub struct UpdateMe {
     pub display_name: Option<String>,
 }
 
+/// How the caller is told that their work is done (`docs/notifications.md`): what
+/// `GET /api/v1/me/notifications` answers.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Notifications {
+    /// An e-mail to the account's address.
+    pub email: bool,
+    /// A JSON POST to this `http(s)://` URL; empty for none.
+    pub webhook_url: String,
+    /// Whether this portal sends e-mail at all (it has an SMTP server configured).
+    pub email_available: bool,
+}
+
+/// `PUT /api/v1/me/notifications`: the whole choice.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SetNotifications {
+    #[serde(default)]
+    pub email: bool,
+    #[serde(default)]
+    pub webhook_url: String,
+}
+
 /// An API token as listed (never its secret).
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct TokenInfo {

@@ -14,12 +14,26 @@ pub struct Target {
     pub addr: SocketAddr,
 }
 
-/// Parses and resolves `url`; the error says what is wrong with it.
+/// Parses and resolves a policy server's `url`; the error says what is wrong with it.
 pub async fn resolve(url: &str, allow_private: bool) -> Result<Target, String> {
-    let url = url::Url::parse(url).map_err(|e| format!("{url:?} is not a URL: {e}"))?;
-    if !matches!(url.scheme(), "ws" | "wss") {
-        return Err(format!("policy servers are reached over ws:// or wss://, not {}://", url.scheme()));
+    let parsed = url::Url::parse(url).map_err(|e| format!("{url:?} is not a URL: {e}"))?;
+    if !matches!(parsed.scheme(), "ws" | "wss") {
+        return Err(format!("policy servers are reached over ws:// or wss://, not {}://", parsed.scheme()));
     }
+    resolve_checked(parsed, "policy servers", allow_private).await
+}
+
+/// The same for an HTTP endpoint a user names (a notification webhook): `http(s)://` only,
+/// `what` names such endpoints in the refusal.
+pub async fn resolve_http(url: &str, what: &str, allow_private: bool) -> Result<Target, String> {
+    let parsed = url::Url::parse(url).map_err(|e| format!("{url:?} is not a URL: {e}"))?;
+    if !matches!(parsed.scheme(), "http" | "https") {
+        return Err(format!("{what} are reached over http:// or https://, not {}://", parsed.scheme()));
+    }
+    resolve_checked(parsed, what, allow_private).await
+}
+
+async fn resolve_checked(url: url::Url, what: &str, allow_private: bool) -> Result<Target, String> {
     let host = url.host().ok_or("the URL has no host")?.to_owned();
     let port = url.port_or_known_default().ok_or("the URL has no port")?;
     let addrs: Vec<SocketAddr> = match &host {
@@ -35,7 +49,7 @@ pub async fn resolve(url: &str, allow_private: bool) -> Result<Target, String> {
     }
     match addrs.iter().find(|a| is_public(a.ip())) {
         Some(addr) => Ok(Target { url, addr: *addr }),
-        None => Err(format!("{host} is at {}, a {} address; this portal reaches only public policy servers", first.ip(), kind(first.ip()))),
+        None => Err(format!("{host} is at {}, a {} address; this portal reaches only public {what}", first.ip(), kind(first.ip()))),
     }
 }
 

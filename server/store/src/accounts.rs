@@ -50,6 +50,9 @@ pub trait AccountStore: Send + Sync {
     /// The enabled user owning a live (unrevoked, unexpired) token; marks it used.
     async fn user_by_api_token(&self, token_hash: &str, now: i64) -> StoreResult<Option<User>>;
     async fn audit_log(&self, limit: i64) -> StoreResult<Vec<AuditEntry>>;
+    /// Audits an admin action that writes nothing else here (an e-stop, a request sent to a
+    /// robot); actions that change rows audit inside their own transaction instead.
+    async fn record_audit(&self, actor: AuditActor, action: &str, target: &str, detail: &str) -> StoreResult<()>;
 }
 
 #[async_trait]
@@ -266,6 +269,10 @@ impl AccountStore for SqlStore {
         .bind(limit)
         .fetch_all(&self.db)
         .await?)
+    }
+
+    async fn record_audit(&self, actor: AuditActor, action: &str, target: &str, detail: &str) -> StoreResult<()> {
+        audit_insert(&mut &self.db, actor, action, target, detail, crate::now_millis()).await
     }
 }
 

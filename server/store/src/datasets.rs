@@ -43,6 +43,7 @@ macro_rules! release_columns {
          stage, progress_done, progress_total, error, stats, changelog, episodes, bytes"
     };
 }
+pub(crate) use release_columns;
 
 #[async_trait]
 impl DatasetStore for SqlStore {
@@ -74,6 +75,12 @@ impl DatasetStore for SqlStore {
         .fetch_one(&mut tx)
         .await
         .map_err(|e| if crate::error::is_unique_violation(&e) { exists() } else { e.into() })?;
+        // An admin's build is audited; the portal's own starter release has no actor.
+        if let Some(by) = new.created_by {
+            let target = format!("release {} {}", row.name, row.version);
+            let detail: String = format!("license {}; selection {}", row.license, row.selection).chars().take(500).collect();
+            crate::accounts::audit_insert(&mut tx, crate::AuditActor(Some(by)), "release.build", &target, &detail, now).await?;
+        }
         tx.commit().await?;
         Ok(row)
     }

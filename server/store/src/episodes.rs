@@ -5,8 +5,9 @@ use async_trait::async_trait;
 use portal_protocol::ReleaseState;
 
 use crate::db::sql;
+use crate::accounts::audit_insert;
 use crate::robots::event_insert;
-use crate::{Episode, EpisodeFilter, EpisodeVisibility, NewEpisode, SqlStore, StoreError, StoreResult};
+use crate::{AuditActor, Episode, EpisodeFilter, EpisodeVisibility, NewEpisode, SqlStore, StoreError, StoreResult};
 
 /// The episode catalogue: recordings as they are uploaded.
 #[async_trait]
@@ -24,7 +25,7 @@ pub trait EpisodeStore: Send + Sync {
     /// Takes an episode out of the catalogue and returns it (the caller deletes its blobs).
     /// Published releases keep their own copies and frozen attributes, so they do not change.
     /// Refuses `EpisodeInUse` while an evaluation trial or a validation set names it.
-    async fn delete_episode(&self, id: &str) -> StoreResult<Episode>;
+    async fn delete_episode(&self, id: &str, actor: AuditActor) -> StoreResult<Episode>;
 }
 
 #[async_trait]
@@ -161,7 +162,7 @@ impl EpisodeStore for SqlStore {
         Ok(n > 0)
     }
 
-    async fn delete_episode(&self, id: &str) -> StoreResult<Episode> {
+    async fn delete_episode(&self, id: &str, actor: AuditActor) -> StoreResult<Episode> {
         let mut tx = self.db.begin_write().await?;
         let episode: Episode = sql(concat!("SELECT ", crate::columns::episode_columns!(), " FROM episodes WHERE id = $1"))
             .bind(id)
@@ -176,7 +177,10 @@ impl EpisodeStore for SqlStore {
         }
         sql("DELETE FROM episodes WHERE id = $1").bind(id).execute(&mut tx).await?;
         let detail = format!("episode {} deleted from the catalogue", episode.id);
-        event_insert(&mut tx, episode.robot_id, "episode_deleted", &detail, crate::now_millis()).await?;
+        let now = crate::now_millis();
+        event_insert(&mut tx, episode.robot_id, "episode_deleted", &detail, now).await?;
+        let what = format!("{} {} by robot #{}", episode.task, episode.source, episode.robot_id);
+        audit_insert(&mut tx, actor, "episode.delete", &format!("episode {}", episode.id), &what, now).await?;
         tx.commit().await?;
         Ok(episode)
     }

@@ -58,6 +58,9 @@ pub trait EvaluationStore: Send + Sync {
     async fn submission_usage(&self, user_id: i64, now: i64) -> StoreResult<QuotaUsage>;
     /// Newest first; all users' when `user_id` is `None`.
     async fn submissions(&self, user_id: Option<i64>, limit: i64) -> StoreResult<Vec<Submission>>;
+    /// The user's newest entry of this very package (by its SHA-256) on the task's board of
+    /// `cell_class` that still counts: not rejected, cancelled or failed, and not a re-run.
+    async fn same_package(&self, user_id: i64, package_sha256: &str, task: &str, cell_class: &CellClass) -> StoreResult<Option<Submission>>;
     /// In grid order.
     async fn trials(&self, submission_id: i64) -> StoreResult<Vec<Trial>>;
     async fn trial(&self, id: i64) -> StoreResult<Option<Trial>>;
@@ -309,6 +312,23 @@ impl EvaluationStore for SqlStore {
         .bind(user_id)
         .bind(limit.clamp(1, 10_000))
         .fetch_all(&self.db)
+        .await?)
+    }
+
+    async fn same_package(&self, user_id: i64, package_sha256: &str, task: &str, cell_class: &CellClass) -> StoreResult<Option<Submission>> {
+        Ok(sql(concat!(
+            "SELECT ",
+            crate::columns::submission_columns!(),
+            " FROM submissions \
+             WHERE user_id = $1 AND package_sha256 = $2 AND task = $3 AND cell_class = $4 AND rerun_of IS NULL \
+               AND state NOT IN ('rejected', 'cancelled', 'failed') \
+             ORDER BY created_at DESC, id DESC LIMIT 1"
+        ))
+        .bind(user_id)
+        .bind(package_sha256)
+        .bind(task)
+        .bind(cell_class.as_str())
+        .fetch_optional(&self.db)
         .await?)
     }
 

@@ -148,6 +148,11 @@ pub struct Robot {
 }
 
 impl Robot {
+    /// How the audit log names a robot.
+    pub fn audit_target(&self) -> String {
+        format!("robot #{} {}", self.id, self.name)
+    }
+
     /// The tasks it is registered for (stored comma-separated; names no longer known are
     /// skipped).
     pub fn task_list(&self) -> Vec<portal_protocol::Task> {

@@ -272,5 +272,5 @@ pub(crate) async fn event_insert(conn: &mut impl Exec, robot_id: i64, kind: &str
 
 /// How the audit log names a robot.
 pub(crate) fn robot_target(r: &Robot) -> String {
-    format!("robot #{} {}", r.id, r.name)
+    r.audit_target()
 }

@@ -38,6 +38,10 @@ pub trait TeleopStore: Send + Sync {
     async fn teleop_session(&self, id: &str) -> StoreResult<Option<TeleopSession>>;
     /// The session holding the robot's lock at `now`, if any.
     async fn active_teleop_session(&self, robot_id: i64, now: i64) -> StoreResult<Option<TeleopSession>>;
+    /// Notes that a session reached take number `take` (never lowers it).
+    async fn note_teleop_take(&self, id: &str, take: u32) -> StoreResult<()>;
+    /// The highest take number the operator's sessions on the robot reached (0: none yet).
+    async fn last_teleop_take(&self, robot_id: i64, user_id: i64) -> StoreResult<u32>;
 }
 
 #[async_trait]
@@ -146,6 +150,20 @@ impl TeleopStore for SqlStore {
         let session = sql(concat!(crate::columns::teleop_session_select!(), "WHERE s.id = $1")).bind(id).fetch_one(&mut tx).await?;
         tx.commit().await?;
         Ok(session)
+    }
+
+    async fn note_teleop_take(&self, id: &str, take: u32) -> StoreResult<()> {
+        sql("UPDATE teleop_sessions SET takes = $2 WHERE id = $1 AND takes < $2").bind(id).bind(i64::from(take)).execute(&self.db).await?;
+        Ok(())
+    }
+
+    async fn last_teleop_take(&self, robot_id: i64, user_id: i64) -> StoreResult<u32> {
+        let last: Option<i64> = sql("SELECT MAX(takes) FROM teleop_sessions WHERE robot_id = $1 AND user_id = $2")
+            .bind(robot_id)
+            .bind(user_id)
+            .scalar(&self.db)
+            .await?;
+        Ok(u32::try_from(last.unwrap_or(0)).unwrap_or(u32::MAX))
     }
 
     async fn renew_teleop_session(&self, id: &str, now: i64, ttl_ms: i64) -> StoreResult<bool> {

@@ -351,6 +351,31 @@ async fn evaluation_quotas_closed_boards_and_missing_grids_are_refused_and_write
 }
 
 #[tokio::test]
+async fn evaluation_the_same_package_is_found_on_its_own_board_for_its_owner_while_it_counts() {
+    let s = TestDb::open().await;
+    board(&s, 2).await;
+    let sim = CellClass::sim_default;
+    let (u, other) = (user(&s, "dup@x.org", Role::Researcher).await, user(&s, "other@x.org", Role::Researcher).await);
+    let sha = "0".repeat(64);
+    assert_eq!(s.same_package(u.id, &sha, "scooping", &sim()).await.unwrap(), None, "nothing entered yet");
+    let first = s.create_submission(new_submission(u.id, sim()), None, now_millis()).await.unwrap();
+    let found = s.same_package(u.id, &sha, "scooping", &sim()).await.unwrap().expect("the first entry");
+    assert_eq!(found.id, first.id);
+    assert_eq!(s.same_package(other.id, &sha, "scooping", &sim()).await.unwrap(), None, "another user's entry is theirs");
+    assert_eq!(s.same_package(u.id, &"1".repeat(64), "scooping", &sim()).await.unwrap(), None, "another package");
+    assert_eq!(s.same_package(u.id, &sha, "pouring", &sim()).await.unwrap(), None, "another task's board");
+    let real = "panda-real".parse::<CellClass>().unwrap();
+    assert_eq!(s.same_package(u.id, &sha, "scooping", &real).await.unwrap(), None, "another class's board");
+    // The newest of two counting entries is the one named.
+    let second = s.create_submission(new_submission(u.id, sim()), None, now_millis() + 1).await.unwrap();
+    assert_eq!(s.same_package(u.id, &sha, "scooping", &sim()).await.unwrap().map(|f| f.id), Some(second.id));
+    // A cancelled entry no longer counts.
+    s.cancel_submission(second.id, AuditActor::user(u.id)).await.unwrap();
+    s.cancel_submission(first.id, AuditActor::user(u.id)).await.unwrap();
+    assert_eq!(s.same_package(u.id, &sha, "scooping", &sim()).await.unwrap(), None, "cancelled entries do not count");
+}
+
+#[tokio::test]
 async fn evaluation_a_trial_is_leased_once_and_a_stale_lease_changes_nothing() {
     let s = TestDb::open().await;
     board(&s, 3).await;
@@ -666,6 +691,15 @@ async fn teleop_one_console_holds_the_lock_until_it_ends_expires_or_is_taken_ove
     // An admin takes over; the operator's session is closed saying by whom.
     s.open_teleop_session("s4", r.id, admin.id, true, now + 20_002, 10_000).await.unwrap();
     assert_eq!(s.teleop_session(&later.id).await.unwrap().unwrap().end_reason, "taken over by adm@x.org");
+    // Take numbers go on from the operator's highest on this robot, never lowered.
+    assert_eq!(s.last_teleop_take(r.id, a.id).await.unwrap(), 0);
+    s.note_teleop_take("s1", 3).await.unwrap();
+    s.note_teleop_take(&later.id, 5).await.unwrap();
+    s.note_teleop_take(&later.id, 2).await.unwrap();
+    s.note_teleop_take("s4", 9).await.unwrap();
+    assert_eq!(s.last_teleop_take(r.id, a.id).await.unwrap(), 5);
+    assert_eq!(s.last_teleop_take(r.id, admin.id).await.unwrap(), 9);
+    assert_eq!(s.last_teleop_take(r.id, b.id).await.unwrap(), 0);
     // Leaving teleop mode closes the session.
     s.set_robot_mode(AuditActor::CLI, r.id, RobotMode::Evaluation, "t").await.unwrap();
     assert_eq!(s.teleop_session("s4").await.unwrap().unwrap().state, TeleopSessionState::Closed);
@@ -928,9 +962,13 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
     let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
     let a = s.insert_episode(new_episode("ep-a", r.id, "aa")).await.unwrap().0;
     let b = s.insert_episode(new_episode("ep-b", r.id, "bb")).await.unwrap().0;
-    let rel = s.create_release(release_row("toto", "1.0.0")).await.unwrap();
+    let admin = user(&s, "builder@x.org", Role::Admin).await;
+    let rel = s.create_release(NewReleaseRow { created_by: Some(admin.id), ..release_row("toto", "1.0.0") }).await.unwrap();
     assert_eq!(rel.state, ReleaseState::Building);
+    let audit = &s.audit_log(1).await.unwrap()[0];
+    assert_eq!((audit.action.as_str(), audit.target.as_str(), audit.actor_id), ("release.build", "release toto 1.0.0", Some(admin.id)));
     assert!(matches!(s.create_release(release_row("toto", "1.0.0")).await, Err(StoreError::ReleaseExists { .. })), "building counts");
+    assert_eq!(s.audit_log(10).await.unwrap().iter().filter(|e| e.action == "release.build").count(), 1, "a refused build is not audited");
     assert!(s.release_progress(rel.id, "copying", 1, 2).await.unwrap());
     let publication = Publication {
         episodes: vec![release_episode(0, &a, DataSplit::Train), release_episode(1, &b, DataSplit::Validation)],
@@ -950,8 +988,9 @@ async fn datasets_a_release_is_published_once_and_keeps_its_episodes_when_the_ca
     s.freeze_validation_set("scooping", &[(b.id.clone(), b.sha256.clone())]).await.unwrap();
 
     // The catalogue may lose an episode (not one a validation set uses); the release keeps it.
-    assert!(matches!(s.delete_episode(&b.id).await, Err(StoreError::EpisodeInUse { .. })));
-    s.delete_episode(&a.id).await.unwrap();
+    assert!(matches!(s.delete_episode(&b.id, AuditActor::CLI).await, Err(StoreError::EpisodeInUse { .. })));
+    s.delete_episode(&a.id, AuditActor::CLI).await.unwrap();
+    assert_eq!(s.audit_log(1).await.unwrap()[0].action, "episode.delete", "audited");
     assert!(s.episode(&a.id).await.unwrap().is_none());
     let frozen = s.release_episodes(rel.id).await.unwrap();
     assert_eq!(frozen.iter().map(|e| e.episode_id.as_str()).collect::<Vec<_>>(), ["ep-a", "ep-b"]);

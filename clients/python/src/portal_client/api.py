@@ -194,11 +194,14 @@ class Client:
 
     def submit(self, package, task: str, name: str, *, method: str = "", representation: str = "",
                description: str = "", paper_url: str = "", code_url: str = "", anonymous: bool = False,
-               cell_class: str = "", private: bool = False) -> dict:
+               cell_class: str = "", private: bool = False, allow_duplicate: bool = False) -> dict:
+        """Enters a package. The portal refuses (409, code ``duplicate_package``) a package you
+        entered on this board already, naming that entry, unless ``allow_duplicate``."""
         fields = {"task": task, "name": name, "method": method, "representation": representation,
                   "description": description, "paper_url": paper_url, "code_url": code_url,
                   "anonymous": "true" if anonymous else "false",
-                  "visibility": "private" if private else "public"}
+                  "visibility": "private" if private else "public",
+                  "allow_duplicate": "true" if allow_duplicate else "false"}
         if cell_class:
             fields["cell_class"] = cell_class
         return self._upload("/api/v1/submissions", fields, package, ok=(201,))

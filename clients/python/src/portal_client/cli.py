@@ -153,7 +153,8 @@ def cmd_submit(args) -> int:
     created = client.submit(args.package, args.task, args.name, method=args.method,
                             representation=args.representation, description=args.description,
                             paper_url=args.paper_url, code_url=args.code_url, anonymous=args.anonymous,
-                            cell_class=args.cell_class or "", private=args.private)
+                            cell_class=args.cell_class or "", private=args.private,
+                            allow_duplicate=args.allow_duplicate)
     print(f"submission {created['id']} is {created['state']}: {client.url}{created['url']}")
     if args.watch:
         return watch(client, created["id"])
@@ -334,6 +335,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--private", action="store_true",
                    help="rank it on a board only you (and admins) see; public entries show their trials to everyone")
     s.add_argument("--cell-class")
+    s.add_argument("--allow-duplicate", action="store_true",
+                   help="enter a package you entered on this board already as a new entry (it counts against your quota)")
     s.add_argument("--watch", action="store_true", help="follow it until it ends")
     s.set_defaults(func=cmd_submit)
 

@@ -357,7 +357,12 @@ pub async fn start(builder: &build::Builder, by: Option<&User>, new: NewRelease)
         selection: serde_json::to_string(&selection).expect("a selection serialises"),
         created_by: by.map(|u| u.id),
     };
-    let release = store.create_release(row).await?;
+    let mut release = store.create_release(row).await?;
+    // Its size is known now: the page and the answer say "0 of N" from the start.
+    let total = plan.episodes.len() as i64;
+    if store.release_progress(release.id, "starting", 0, total).await? {
+        (release.stage, release.progress_done, release.progress_total) = ("starting".into(), 0, total);
+    }
     tracing::info!(release = %release.name, version = %release.version, episodes = plan.episodes.len(), "release build started");
     build::spawn(builder.clone(), release.clone(), plan);
     Ok(release)

@@ -25,8 +25,8 @@ use crate::spool::{self, ScratchDir, TempFile};
 
 /// Takes an episode out of the catalogue and deletes its recording and video; published
 /// releases keep their own copies. Refuses while a trial or validation set relies on it.
-pub async fn delete(store: &dyn Store, blobs: &BlobStore, id: &str) -> AppResult<()> {
-    let e = store.delete_episode(id).await?;
+pub async fn delete(store: &dyn Store, blobs: &BlobStore, id: &str, by: &portal_store::User) -> AppResult<()> {
+    let e = store.delete_episode(id, portal_store::AuditActor::user(by.id)).await?;
     for key in [Some(e.blob_key.clone()), e.video_key.clone()].into_iter().flatten() {
         if let Err(err) = blobs.delete(&key).await {
             tracing::warn!(episode = id, key, error = %err, "deleting a removed episode's file failed");

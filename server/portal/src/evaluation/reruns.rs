@@ -11,7 +11,7 @@ use std::time::Duration;
 use portal_protocol::api::RerunVerdict;
 use portal_protocol::provenance::TrialProvenance;
 use portal_protocol::{EntryVisibility, SubmissionState};
-use portal_store::{NewSubmission, Store, StoreError, StoreResult, Submission, Trial, User};
+use portal_store::{AuditActor, NewSubmission, Store, StoreError, StoreResult, Submission, Trial, User};
 
 use crate::alerts::Alerts;
 use crate::error::{AppError, AppResult};
@@ -59,7 +59,9 @@ pub async fn request(store: &dyn Store, admin: &User, id: i64) -> AppResult<Subm
         secret: None,
         paused: None,
     };
-    Ok(store.create_submission(new, None, portal_store::now_millis()).await?)
+    let copy = store.create_submission(new, None, portal_store::now_millis()).await?;
+    store.record_audit(AuditActor::user(admin.id), "submission.rerun", &format!("submission #{}", sub.id), &format!("as #{}", copy.id)).await?;
+    Ok(copy)
 }
 
 /// A submission's trials and what produced each.

@@ -35,6 +35,8 @@ pub struct Fields {
     pub visibility: String,
     /// A remote policy's API key (`docs/remote-policies.md`).
     pub api_key: String,
+    /// Enter a package this user entered on this board already, as a new entry.
+    pub allow_duplicate: bool,
 }
 
 fn clean(field: &str, value: &str, max: usize, required: bool) -> AppResult<String> {
@@ -90,6 +92,7 @@ impl Fields {
                 anonymous: self.anonymous,
                 visibility: String::new(),
                 api_key: self.api_key,
+                allow_duplicate: self.allow_duplicate,
             },
         ))
     }
@@ -187,6 +190,7 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
             "paper_url" => fields.paper_url = value,
             "code_url" => fields.code_url = value,
             "anonymous" => fields.anonymous = matches!(value.trim(), "true" | "on" | "1" | "yes"),
+            "allow_duplicate" => fields.allow_duplicate = matches!(value.trim(), "true" | "on" | "1" | "yes"),
             "visibility" => fields.visibility = value,
             "api_key" => fields.api_key = value,
             _ => {} // `_csrf` and fields of newer clients
@@ -259,6 +263,13 @@ impl Submissions {
         // A closed board is refused before the package is checked: the answer is the same.
         if !self.store.boards().await?.iter().any(|b| b.task == task.as_str() && b.cell_class == cell_class) {
             return Err(portal_store::StoreError::BoardClosed { task: task.to_string(), cell_class: cell_class.to_string() }.into());
+        }
+        // The same package twice is most often a mistake that spends quota on a duplicate
+        // entry; the dry run says so too, before anything is spent.
+        if !fields.allow_duplicate
+            && let Some(first) = self.store.same_package(user.id, &sha256, task.as_str(), &cell_class).await?
+        {
+            return Err(AppError::DuplicatePackage { id: first.id, name: portal_protocol::text::printable(&first.name, 120) });
         }
         let path = temp.path().to_owned();
         let remote = tokio::task::spawn_blocking(move || {

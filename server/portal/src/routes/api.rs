@@ -25,7 +25,7 @@ use crate::views;
         description = "Authenticate with `Authorization: Bearer <token>`; create tokens on your account page or with `portal admin create-token`. Errors are `{\"error\", \"code\"}` objects."
     ),
     paths(
-        me, update_me, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
+        me, update_me, notifications, set_notifications, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
         super::robots::worker_socket, super::robots::api_estop, super::robots::api_set_mode,
         super::canaries::list, super::canaries::start, super::canaries::reverify,
         super::submissions::create, super::submissions::validate, super::submissions::list, super::submissions::show, super::submissions::cancel, super::submissions::resume, super::agents::control, super::agents::session, super::agents::relay, super::submissions::withdraw, super::submissions::rerun, super::submissions::reevaluate,
@@ -36,7 +36,7 @@ use crate::views;
         super::results::api, super::results::compare_api, super::results::boards, super::results::video, super::results::events,
         super::ops::healthz, super::ops::readyz
     ),
-    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::PackageCheck, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::dataset::EpisodePage, portal_protocol::dataset::ReleaseInfo, portal_protocol::dataset::ReleaseManifest, portal_protocol::dataset::NewRelease, portal_protocol::dataset::DatasetCard, portal_protocol::dataset::Selection, portal_protocol::dataset::TaskStats, portal_protocol::dataset::Changelog, portal_protocol::dataset::ManifestFile, portal_protocol::dataset::ReleaseEpisodeInfo, portal_protocol::dataset::BuildProgress, portal_protocol::ReleaseState, portal_protocol::DataSplit, portal_protocol::EpisodeSource, portal_protocol::QaStatus, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::api::CanaryInfo, portal_protocol::api::CanaryReason, portal_protocol::api::CanaryState, portal_protocol::api::CanaryMethod, portal_protocol::api::ReverifyRequest, portal_protocol::api::ReverifyReport, portal_protocol::api::ReverifyAction, portal_protocol::api::Reverify, portal_protocol::api::EStopRequest, portal_protocol::api::EStopReport, portal_protocol::api::ModeRequest, portal_protocol::api::ModeReport, portal_protocol::api::AfterStop, portal_protocol::api::Delivery, portal_protocol::teleop::Limits, Me, UpdateMe, portal_protocol::api::QuotaStatus, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
+    components(schemas(portal_protocol::api::SubmissionStatus, portal_protocol::api::TrialStatus, portal_protocol::api::SubmissionCreated, portal_protocol::api::PackageCheck, portal_protocol::api::EpisodeInfo, portal_protocol::api::EpisodeReceipt, portal_protocol::dataset::EpisodePage, portal_protocol::dataset::ReleaseInfo, portal_protocol::dataset::ReleaseManifest, portal_protocol::dataset::NewRelease, portal_protocol::dataset::DatasetCard, portal_protocol::dataset::Selection, portal_protocol::dataset::TaskStats, portal_protocol::dataset::Changelog, portal_protocol::dataset::ManifestFile, portal_protocol::dataset::ReleaseEpisodeInfo, portal_protocol::dataset::BuildProgress, portal_protocol::ReleaseState, portal_protocol::DataSplit, portal_protocol::EpisodeSource, portal_protocol::QaStatus, portal_protocol::api::Leaderboard, portal_protocol::api::LeaderboardRow, portal_protocol::api::BoardInfo, portal_protocol::CellClass, portal_protocol::api::Stats, portal_protocol::api::Results, portal_protocol::api::VideoInfo, portal_protocol::api::OfflineMetric, RobotInfo, RobotStatus, portal_protocol::RobotMode, portal_protocol::api::CanaryInfo, portal_protocol::api::CanaryReason, portal_protocol::api::CanaryState, portal_protocol::api::CanaryMethod, portal_protocol::api::ReverifyRequest, portal_protocol::api::ReverifyReport, portal_protocol::api::ReverifyAction, portal_protocol::api::Reverify, portal_protocol::api::EStopRequest, portal_protocol::api::EStopReport, portal_protocol::api::ModeRequest, portal_protocol::api::ModeReport, portal_protocol::api::AfterStop, portal_protocol::api::Delivery, portal_protocol::teleop::Limits, Me, UpdateMe, portal_protocol::api::Notifications, portal_protocol::api::SetNotifications, portal_protocol::api::QuotaStatus, TokenInfo, NewToken, CreatedToken, AdminUser, UpdateUser, ErrorBody, Health)),
     modifiers(&BearerAuth),
     security(("bearer" = []))
 )]
@@ -78,6 +78,25 @@ pub async fn update_me(
     }
     let quota = app.submissions().quota_status(&user).await?;
     Ok(Json(views::me(&user, quota)))
+}
+
+/// How the caller is told that their work is done (`docs/notifications.md`).
+#[utoipa::path(get, path = "/api/v1/me/notifications", tag = "account",
+    responses((status = 200, body = portal_protocol::api::Notifications), (status = 401, body = ErrorBody)))]
+pub async fn notifications(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<portal_protocol::api::Notifications>> {
+    Ok(Json(crate::notify::settings(app.store.as_ref(), user.id, app.mailer.is_some()).await?))
+}
+
+/// Sets the whole choice: e-mail (where the portal sends it) and/or a webhook URL.
+#[utoipa::path(put, path = "/api/v1/me/notifications", tag = "account", request_body = portal_protocol::api::SetNotifications,
+    responses((status = 200, body = portal_protocol::api::Notifications), (status = 401, body = ErrorBody), (status = 415, body = ErrorBody),
+        (status = 422, body = ErrorBody, description = "e-mail on a portal that sends none, or a webhook URL that is not a public http(s) endpoint")))]
+pub async fn set_notifications(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+    ApiJson(body): ApiJson<portal_protocol::api::SetNotifications>,
+) -> AppResult<Json<portal_protocol::api::Notifications>> {
+    Ok(Json(crate::notify::save(&app.notifier(), user.id, body).await?))
 }
 
 /// The caller's API tokens, newest first (secrets are never returned).

@@ -33,17 +33,24 @@ pub async fn list(State(app): State<AppState>, PathParams(id): PathParams<i64>) 
     params(("id" = i64, Path, description = "robot id")),
     responses((status = 201, body = CanaryInfo), (status = 404, body = portal_protocol::api::ErrorBody),
         (status = 409, body = portal_protocol::api::ErrorBody, description = "a block is running already, or the cell has no reference policy")))]
-pub async fn start(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<(StatusCode, Json<CanaryInfo>)> {
+pub async fn start(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<(StatusCode, Json<CanaryInfo>)> {
     let robot = robot(&app, id).await?;
     match app.canaries().request(&robot, CanaryReason::Admin).await? {
-        Some(c) => Ok((StatusCode::CREATED, Json(crate::views::canary_info(&c)))),
+        Some(c) => {
+            app.store.record_audit(AuditActor::user(me.id), "robot.canary", &robot.audit_target(), &format!("block #{}", c.id)).await?;
+            Ok((StatusCode::CREATED, Json(crate::views::canary_info(&c))))
+        }
         None => Err(AppError::Conflict(format!("robot {} is running a canary block already", robot.name))),
     }
 }
 
-pub async fn start_form(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+pub async fn start_form(State(app): State<AppState>, me: CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
     let to = format!("/admin/robots/{id}#canaries");
-    Ok(match start(State(app), PathParams(id)).await {
+    Ok(match start(State(app), me, PathParams(id)).await {
         Ok((_, Json(c))) => {
             redirect_with_flash(&to, FlashKind::Success, &format!("Canary block #{} is queued; it runs next on this cell.", c.id))
         }

@@ -30,7 +30,14 @@ async fn find(app: &AppState, ctx: &RequestContext, name: &str, version: &str) -
         crate::datasets::starter::not_published_yet(&app.starter_progress, app.config.starter_demos, name, version)
             .map_or_else(|| AppError::not_found("release"), AppError::NotFound)
     };
-    let r = app.store.release(name, version).await?.ok_or_else(missing)?;
+    let r = match app.store.release(name, version).await? {
+        Some(r) => r,
+        // Admins also see the newest failed build of it, with its reason.
+        None if is_admin(ctx) => {
+            app.store.releases(true).await?.into_iter().find(|r| r.name == name && r.version == version).ok_or_else(missing)?
+        }
+        None => return Err(missing()),
+    };
     if r.state == ReleaseState::Published || is_admin(ctx) { Ok(r) } else { Err(missing()) }
 }
 

@@ -114,6 +114,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/account", signed_in, get(account::page))
         .add(M::POST, "/account/tokens", signed_in, post(account::create_token))
         .add(M::POST, "/account/tokens/{id}/revoke", signed_in, post(account::revoke_token))
+        .add(M::POST, "/account/notifications", signed_in, post(account::save_notifications))
+        .add(M::POST, "/account/notifications/test", signed_in, post(account::test_notification))
         .add(M::GET, "/admin", admin, get(admin::index))
         .add(M::GET, "/admin/users", admin, get(admin::users))
         .add(M::POST, "/admin/users/{id}/role", admin, post(admin::set_role))
@@ -145,6 +147,8 @@ pub fn table() -> RouteTable {
         // JSON API
         .add(M::GET, "/api/v1/me", signed_in, get(api::me))
         .add(M::PATCH, "/api/v1/me", signed_in, patch(api::update_me))
+        .add(M::GET, "/api/v1/me/notifications", signed_in, get(api::notifications))
+        .add(M::PUT, "/api/v1/me/notifications", signed_in, put(api::set_notifications))
         .add(M::GET, "/api/v1/tokens", signed_in, get(api::list_tokens))
         .add(M::POST, "/api/v1/tokens", signed_in, post(api::create_token))
         .add(M::DELETE, "/api/v1/tokens/{id}", signed_in, delete(api::revoke_token))

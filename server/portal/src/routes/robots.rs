@@ -333,11 +333,16 @@ fn flash_kind(delivery: portal_protocol::api::Delivery) -> FlashKind {
     }
 }
 
-pub async fn request_self_check(State(app): State<AppState>, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+pub async fn request_self_check(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let request_id = now_millis() as u64;
     let to = format!("/admin/robots/{id}");
     if app.workers.send(id, WorkerCommand::Send(ServerMessage::RunSelfCheck { request_id })) {
+        app.store.record_audit(AuditActor::user(me.id), "robot.self_check", &robot.audit_target(), "requested").await?;
         Ok(redirect_with_flash(
             &to,
             FlashKind::Info,

@@ -95,6 +95,8 @@ pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, s
     let console = Console {
         teleop,
         robot,
+        who: user.email.clone(),
+        feed: feed.clone(),
         session,
         stats,
         direct,
@@ -137,9 +139,21 @@ async fn open_session(
             return (None, None, notices);
         }
     };
-    let opened = opening_conditions(robot, rand::random::<u32>() as u64).map(|conditions| open_request(&session.id, user, conditions));
+    // Takes are numbered on from the operator's earlier sessions on this robot.
+    let first_take = match teleop.store.last_teleop_take(robot.id, user.id).await {
+        Ok(last) => last.saturating_add(1),
+        Err(e) => {
+            tracing::warn!(robot_id = robot.id, error = %e, "reading the last take number failed");
+            1
+        }
+    };
+    let opened =
+        opening_conditions(robot, rand::random::<u32>() as u64).map(|conditions| open_request(&session.id, user, conditions, first_take));
     if opened.is_ok_and(|m| teleop.workers.send(robot.id, WorkerCommand::Send(m))) {
+        let replaced = feed.driving().is_some();
         let kicked = feed.drive(&session.id, &format!("taken over by {}", user.email));
+        let detail = if replaced { format!("taken over by {}", user.email) } else { format!("{} took control", user.email) };
+        feed.announce(&ToConsole::Control { session_id: Some(session.id.clone()), operator: user.email.clone(), detail });
         return (Some(session), Some(kicked), notices);
     }
     let _ = teleop.store.close_teleop_session(&session.id, "the robot's worker is not connected to this server", now_millis()).await;
@@ -179,6 +193,9 @@ async fn welcome(
 struct Console {
     teleop: Teleop,
     robot: Robot,
+    /// Who this console is (the e-mail, as the lock and the audit trail name people).
+    who: String,
+    feed: Arc<Feed>,
     session: Option<TeleopSession>,
     stats: Arc<Mutex<TakeStats>>,
     /// The console's own replies, ahead of the feed.
@@ -319,6 +336,14 @@ impl Console {
         };
         if let Some(s) = &self.session {
             self.say(NoticeLevel::Warning, format!("control ended: {reason}"));
+            // Said to this console directly: the broadcast may not reach a console closing now.
+            let now = feed.driving().filter(|d| *d != s.id);
+            let operator = match &now {
+                Some(_) => self.teleop.store.active_teleop_session(self.robot.id, now_millis()).await.ok().flatten().map(|a| a.operator_email),
+                None => None,
+            };
+            let control = ToConsole::Control { session_id: now, operator: operator.unwrap_or_default(), detail: reason.clone() };
+            let _ = self.direct.try_send(Message::Text(control.encode().into()));
             let taken = self.stats.lock().expect("stats").clone();
             end(&self.teleop, &self.robot, &feed, &s.id, &reason, &taken).await;
         }
@@ -348,7 +373,12 @@ impl Console {
 
     fn on_text(&mut self, text: &str) -> Next {
         let Some(session_id) = self.session.as_ref().map(|s| s.id.clone()) else {
-            self.refuse(NoticeLevel::Warning, || "this console is watching; it cannot drive".into());
+            // Whoever may watch a robot may stop it, as anyone in a lab may hit its stop.
+            if matches!(FromConsole::decode(text), Ok(FromConsole::Stop {})) {
+                self.watcher_stop();
+            } else {
+                self.refuse(NoticeLevel::Warning, || "this console is watching; it cannot drive (its Stop button still stops the arm)".into());
+            }
             return Next::Continue;
         };
         let msg = match FromConsole::decode(text) {
@@ -388,6 +418,30 @@ impl Console {
             self.say(NoticeLevel::Error, "the robot's worker is not connected; the request was not delivered".into());
         }
         Next::Continue
+    }
+
+    /// A watcher's Stop: the arm of the session driving here holds, as at the driver's own
+    /// Stop (motion re-arms once the driver releases every key), and every console of the
+    /// robot is told who stopped it. Rate-limited like commands; a refused one is said.
+    fn watcher_stop(&mut self) {
+        if self.limit.check().is_err() {
+            return self.refuse(NoticeLevel::Warning, || "too many stops at once; the first one holds the arm".into());
+        }
+        let Some(driving) = self.feed.driving() else {
+            return self.say(NoticeLevel::Info, "no one is driving this robot from a console: there is nothing to stop".into());
+        };
+        let stop = worker::ServerMessage::Teleop { session_id: driving, request: WorkerRequest::Stop {} };
+        if !self.teleop.workers.send(self.robot.id, WorkerCommand::Send(stop)) {
+            return self.say(NoticeLevel::Error, "the robot's worker is not connected; the stop was not delivered".into());
+        }
+        let text = format!("{} (watching) stopped the arm; it holds until the driver releases every key and button", self.who);
+        self.feed.announce(&ToConsole::Notice { level: NoticeLevel::Warning, text: text.clone() });
+        let (store, robot_id) = (self.teleop.store.clone(), self.robot.id);
+        tokio::spawn(async move {
+            if let Err(e) = store.record_robot_event(robot_id, "teleop_watcher_stop", &text).await {
+                tracing::warn!(robot_id, error = %e, "recording a watcher's stop failed");
+            }
+        });
     }
 
     /// A motion command: relayed into the worker's newest-command slot unless it is out of
@@ -434,10 +488,10 @@ impl Console {
     }
 }
 
-fn open_request(session_id: &str, user: &User, conditions: portal_protocol::worker::EpisodeConditions) -> worker::ServerMessage {
+fn open_request(session_id: &str, user: &User, conditions: portal_protocol::worker::EpisodeConditions, first_take: u32) -> worker::ServerMessage {
     worker::ServerMessage::Teleop {
         session_id: session_id.to_owned(),
-        request: WorkerRequest::Open { operator: operator_name(user), conditions },
+        request: WorkerRequest::Open { operator: operator_name(user), conditions, first_take },
     }
 }
 
@@ -453,6 +507,10 @@ async fn end(teleop: &Teleop, robot: &Robot, feed: &Feed, session_id: &str, reas
         tracing::error!(robot_id = robot.id, error = %e, "closing a teleop session failed");
     }
     feed.release(session_id);
+    // A session that replaced this one has announced itself already.
+    if feed.driving().is_none() {
+        feed.announce(&ToConsole::Control { session_id: None, operator: String::new(), detail: format!("control ended: {reason}") });
+    }
     tracing::info!(robot_id = robot.id, session = session_id, reason, "teleop session ended");
 }
 

@@ -50,7 +50,7 @@ impl Teleop {
         let robot = self.store.set_robot_mode(actor, robot_id, mode, &format!("by {}", by.email)).await?;
         let mut ended = false;
         if mode != portal_protocol::RobotMode::Teleop {
-            let why = format!("the robot was switched to {mode} mode");
+            let why = format!("the robot was switched to {mode} mode by {}", by.email);
             ended = self.feeds.existing(robot_id).is_some_and(|f| f.kick(None, &why));
             if !ended && let Some(s) = self.store.active_teleop_session(robot_id, portal_store::now_millis()).await? {
                 self.store.close_teleop_session(&s.id, &why, portal_store::now_millis()).await?;
@@ -120,6 +120,12 @@ impl Teleop {
                 }
             }
             WorkerReport::Episode { take, outcome, episode_id, detail } => {
+                // The next session numbers its takes on from the highest one started.
+                if outcome.is_none()
+                    && let Err(e) = self.store.note_teleop_take(session_id, take).await
+                {
+                    tracing::warn!(robot_id, error = %e, "noting a take number failed");
+                }
                 // A kept take is uploaded (and checked) before the worker reports it.
                 let checked = match &episode_id {
                     Some(id) => self.store.episode(id).await.ok().flatten(),

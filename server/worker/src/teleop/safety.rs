@@ -109,14 +109,18 @@ impl SafetyFilter {
             self.disarmed = None;
             return (hold(HoldReason::Deadman), true);
         }
-        if !c.deadman {
-            return (hold(HoldReason::Deadman), false);
-        }
-        if !self.fresh(now, r) {
-            return (hold(HoldReason::Watchdog), false);
-        }
         // A command older than one already applied is stale, whatever its arrival time.
-        if self.last_seq.is_some_and(|s| c.seq < s) {
+        let current = self.fresh(now, r) && self.last_seq.is_none_or(|s| c.seq >= s);
+        if !c.deadman {
+            // The deadman guards the arm's motion; opening or closing the gripper in place
+            // follows a current command without it (never while stopped, above).
+            let mut d = hold(HoldReason::Deadman);
+            if current {
+                d.action.gripper = c.gripper.clamp(0.0, 1.0);
+            }
+            return (d, false);
+        }
+        if !current {
             return (hold(HoldReason::Watchdog), false);
         }
         self.last_seq = Some(c.seq);
@@ -364,5 +368,27 @@ mod tests {
         let (d, re) = f.decide(Instant::now(), Some(&cmd(2, [0.0; 3], false)), &q, 0.0);
         assert_eq!((d.holding, re), (Some(HoldReason::Deadman), true));
         assert_eq!(f.decide(Instant::now(), Some(&cmd(3, [0.1, 0.0, 0.0], true)), &q, 0.0).0.holding, None);
+    }
+
+    #[test]
+    fn the_gripper_follows_a_current_command_without_the_deadman_but_never_while_stopped() {
+        let mut f = filter();
+        let q = kinematics::HOME;
+        let close = |seq, deadman| {
+            let mut r = cmd(seq, [0.1, 0.0, 0.0], deadman);
+            r.command.gripper = 1.0;
+            r
+        };
+        // No motion key held: the arm holds where it is, the gripper closes.
+        let (d, _) = f.decide(Instant::now(), Some(&close(1, false)), &q, 0.0);
+        assert_eq!((d.holding, d.action.joints, d.action.gripper), (Some(HoldReason::Deadman), q, 1.0));
+        // A stale command moves nothing, the gripper neither.
+        let mut stale = close(2, false);
+        stale.at = Instant::now() - Duration::from_secs(1);
+        assert_eq!(f.decide(Instant::now(), Some(&stale), &q, 0.3).0.action.gripper, 0.3);
+        // Stopped: the gripper stays as measured until the stop is cleared.
+        f.disarm(HoldReason::Stopped);
+        let (d, _) = f.decide(Instant::now(), Some(&close(3, true)), &q, 0.0);
+        assert_eq!((d.holding, d.action.gripper), (Some(HoldReason::Stopped), 0.0));
     }
 }
