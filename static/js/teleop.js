@@ -292,6 +292,12 @@ function start(root) {
   window.addEventListener('blur', () => held.clear());
   $('stop').addEventListener('click', stop);
 
+  // On a phone the console is the page: camera, Stop and pad in one screen, not under the menu.
+  const touchPad = $('touch-pad');
+  if (getComputedStyle(touchPad).display !== 'none' && touchPad.getBoundingClientRect().bottom > window.innerHeight) {
+    window.scrollTo(0, window.scrollY + document.querySelector('.console-view').getBoundingClientRect().top - 8);
+  }
+
   for (const b of document.querySelectorAll('#touch-pad [data-move]')) {
     const on = (e) => { e.preventDefault(); touchHeld.add(b.dataset.move); };
     const off = () => touchHeld.delete(b.dataset.move);

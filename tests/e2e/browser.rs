@@ -451,7 +451,11 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
     let reward = c.find(Locator::Css("#take-reward")).await.unwrap();
     reward.send_keys(&format!("12{}", char::from(fantoccini::key::Key::Enter))).await.unwrap();
     tokio::time::sleep(Duration::from_millis(800)).await;
-    assert_eq!(c.execute("return window.__still_here === true;", vec![]).await.unwrap(), serde_json::json!(true), "Enter reloaded the console");
+    assert_eq!(
+        c.execute("return window.__still_here === true;", vec![]).await.unwrap(),
+        serde_json::json!(true),
+        "Enter reloaded the console"
+    );
     assert_eq!(text_of(c, "#role").await, "you are driving");
 
     // Save with no take running says so.
@@ -483,12 +487,26 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
     // ends a driving console it stops hearing from.)
     let mut seen = Seen::default();
     let browser = async {
-        let banner = wait_console(c, "the take-over banner", "const b = document.getElementById('console-banner'); return b.hidden ? null : b.innerText;").await;
+        let banner = wait_console(
+            c,
+            "the take-over banner",
+            "const b = document.getElementById('console-banner'); return b.hidden ? null : b.innerText;",
+        )
+        .await;
         let banner = banner.as_str().unwrap().to_owned();
-        assert!(banner.contains("taken over by admin@example.org") && banner.contains(&format!("take {take} was kept as interrupted")), "{banner}");
-        let top = c.execute("return document.getElementById('console-banner').getBoundingClientRect().top < window.innerHeight / 2;", vec![]).await.unwrap();
+        assert!(
+            banner.contains("taken over by admin@example.org") && banner.contains(&format!("take {take} was kept as interrupted")),
+            "{banner}"
+        );
+        let top = c
+            .execute("return document.getElementById('console-banner').getBoundingClientRect().top < window.innerHeight / 2;", vec![])
+            .await
+            .unwrap();
         assert_eq!(top, serde_json::json!(true), "the notice is not at the top");
-        let frozen = c.execute("return ['take-start', 'take-save', 'stop'].every((id) => document.getElementById(id).disabled);", vec![]).await.unwrap();
+        let frozen = c
+            .execute("return ['take-start', 'take-save', 'stop'].every((id) => document.getElementById(id).disabled);", vec![])
+            .await
+            .unwrap();
         assert_eq!(frozen, serde_json::json!(true), "the controls stayed live");
         assert_eq!(text_of(c, "#role").await, "not driving · driven by admin@example.org");
         screenshot(c, "console-taken-over").await;
@@ -496,22 +514,40 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
         // Watching from the banner; the admin drives forward with the deadman held and the
         // watcher's Stop holds the arm.
         click(c, "#banner-watch").await;
-        wait_console(c, "the watching console", "return document.getElementById('role').textContent.startsWith('watching · driven by admin@example.org');").await;
+        wait_console(
+            c,
+            "the watching console",
+            "return document.getElementById('role').textContent.startsWith('watching · driven by admin@example.org');",
+        )
+        .await;
     };
     tokio::select! {
         () = browser => {}
         _ = drive(&mut wadmin, &mut seen, 1, [0.0; 3], Duration::from_secs(120), 10) => panic!("the browser's part outlasted the admin's console"),
+    }
+    // The admin's session starts once the replaced one has uploaded its take and checked
+    // itself: keep the console alive at rest until states stream.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut seq = 1_000;
+    while seen.states.is_empty() && seen.closed.is_none() && Instant::now() < deadline {
+        seq = drive(&mut wadmin, &mut seen, seq, [0.0; 3], Duration::from_millis(300), 10).await;
     }
     assert!(seen.closed.is_none() && !seen.states.is_empty(), "the admin's console got no state: {:?} {:?}", seen.closed, seen.notices);
     tokio::join!(drive(&mut wadmin, &mut seen, 100_000, [0.1, 0.0, 0.0], Duration::from_millis(2500), 30), async {
         tokio::time::sleep(Duration::from_millis(900)).await;
         click(c, "#stop").await;
     });
-    let stopped = seen.states.iter().position(|(_, s)| s.holding == Some(HoldReason::Stopped)).expect("the watcher's Stop did not stop the arm");
+    let stopped =
+        seen.states.iter().position(|(_, s)| s.holding == Some(HoldReason::Stopped)).expect("the watcher's Stop did not stop the arm");
     let held = &seen.states[stopped..];
     assert!(held.len() > 20 && held.iter().all(|(_, s)| s.holding == Some(HoldReason::Stopped)), "the arm did not stay stopped");
     assert!(crate::teleop::travel(&held[0].1, &held[held.len() - 1].1) < 0.003, "the arm moved after the stop");
-    wait_console(c, "the stop's notice", "return document.getElementById('notices').textContent.includes('olga@example.org (watching) stopped the arm');").await;
+    wait_console(
+        c,
+        "the stop's notice",
+        "return document.getElementById('notices').textContent.includes('olga@example.org (watching) stopped the arm');",
+    )
+    .await;
 
     // The driver leaves: the watcher is told no one drives, and offered control.
     let _ = futures::SinkExt::close(&mut wadmin).await;
@@ -533,7 +569,11 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
         )
         .await
         .unwrap();
-    assert_eq!(fits.as_array().unwrap()[..4], [true, true, true, true].map(serde_json::Value::Bool), "camera and pad do not share the screen: {fits}");
+    assert_eq!(
+        fits.as_array().unwrap()[..4],
+        [true, true, true, true].map(serde_json::Value::Bool),
+        "camera and pad do not share the screen: {fits}"
+    );
     wait_console(c, "the gripper's state", "return document.getElementById('gripper').textContent === 'open';").await;
     click(c, "#touch-pad [data-gripper]").await;
     wait_console(c, "the gripper to close on its button", "return document.getElementById('gripper').textContent === 'closed';").await;
@@ -561,7 +601,7 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     let role = c.find(Locator::Css("#role")).await.unwrap().text().await.unwrap();
     assert_eq!(role, "you are driving");
     let bindings = c.find(Locator::Css("#bindings")).await.unwrap().text().await.unwrap();
-    assert!(bindings.contains("forward") && bindings.contains("stop"), "{bindings}");
+    assert!(bindings.contains("away from") && bindings.contains("stop"), "{bindings}");
     let picture = "return document.getElementById('camera').toDataURL('image/png');";
     let before_img = c.execute(picture, vec![]).await.unwrap();
     let before = ee(&console_data(c, "ee").await);
@@ -782,7 +822,10 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     wait_for_path(c, "/datasets/pour-demo/1.0.0").await;
     let stats = c.find(Locator::Css("#release-stats")).await.unwrap().text().await.unwrap().to_lowercase();
     assert!(stats.contains("pouring") && stats.contains("expert: 3"), "{stats}");
-    let width = c.execute("const t = document.getElementById('release-stats'); return t.scrollWidth - t.parentElement.clientWidth;", vec![]).await.unwrap();
+    let width = c
+        .execute("const t = document.getElementById('release-stats'); return t.scrollWidth - t.parentElement.clientWidth;", vec![])
+        .await
+        .unwrap();
     assert!(width.as_f64().unwrap() <= 1.0, "the statistics table is cut off on a desktop: {width}");
     let files = c.find_all(Locator::Css("#release-files tbody tr")).await.unwrap();
     assert!(files.len() >= 10, "MCAP masters, LeRobot files and the card: {}", files.len());

@@ -325,7 +325,10 @@ async fn a_block_is_leased_to_its_robot_only_and_one_runs_at_a_time() {
     let res = api.post(t.url(&format!("/api/v1/admin/robots/{sim}/canaries"))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::CONFLICT);
     let audited: Vec<_> = t.store().audit_log(20).await.unwrap().into_iter().filter(|e| e.action == "robot.canary").collect();
-    assert!(audited.len() == 1 && audited[0].detail == format!("block #{}", block.id), "the block is audited, the refusal not: {audited:?}");
+    assert!(
+        audited.len() == 1 && audited[0].detail == format!("block #{}", block.id),
+        "the block is audited, the refusal not: {audited:?}"
+    );
     // Its trials are leased to its robot only: another cell of the class gets its own first
     // block, never this one's.
     let (other_id, other_token) = t.register_robot("sim-2", &["pouring"]).await;

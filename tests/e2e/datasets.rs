@@ -419,7 +419,10 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
     // Both admin actions are audited; the portal's own starter build is not an admin's.
     let actions: Vec<(String, String)> = t.store().audit_log(50).await.unwrap().into_iter().map(|e| (e.action, e.target)).collect();
     assert!(actions.contains(&("release.build".into(), "release toto-sim 2.1.0".into())), "{actions:?}");
-    assert!(actions.iter().any(|(a, _)| a == "robot.demonstration") && !actions.iter().any(|(_, t)| t == "release toto-sim 2.0.0"), "{actions:?}");
+    assert!(
+        actions.iter().any(|(a, _)| a == "robot.demonstration") && !actions.iter().any(|(_, t)| t == "release toto-sim 2.0.0"),
+        "{actions:?}"
+    );
     let m2 = wait_published(&t, "toto-sim", "2.1.0", Duration::from_secs(120)).await;
     let log = m2.release.changelog.clone().unwrap();
     assert_eq!((log.previous.as_deref(), log.added.clone(), log.removed.len()), (Some("2.0.0"), vec![extra.clone()], 0));

@@ -161,7 +161,10 @@ async fn work_that_ends_is_told_by_email_and_webhook_to_whoever_asked_and_to_no_
     assert!(finished["submission"]["reward_mean"].as_f64().unwrap() > 10.0, "{finished}");
     assert!(finished["url"].as_str().unwrap().ends_with(&format!("/submissions/{id}")), "{finished}");
     let mail = smtp.wait_for(&format!("Subject: Submission #{id} \"told <one>\" finished"), Duration::from_secs(20)).await;
-    assert!(mail.contains("finished: mean reward") && mail.contains("95 % interval") && mail.contains(&format!("/submissions/{id}")), "{mail}");
+    assert!(
+        mail.contains("finished: mean reward") && mail.contains("95 % interval") && mail.contains(&format!("/submissions/{id}")),
+        "{mail}"
+    );
     let _ = other;
 
     // A teleoperated take that failed QA is told to its operator (catalogued here directly:
@@ -189,7 +192,13 @@ async fn work_that_ends_is_told_by_email_and_webhook_to_whoever_asked_and_to_no_
     for steps in [30, 40] {
         crate::datasets::upload(&t, &uploader, "pouring", steps, &[]).await;
     }
-    let res = t.api(&at).post(t.url("/api/v1/datasets")).json(&crate::datasets::release_request("told", "1.0.0", json!({"source": "expert"}))).send().await.unwrap();
+    let res = t
+        .api(&at)
+        .post(t.url("/api/v1/datasets"))
+        .json(&crate::datasets::release_request("told", "1.0.0", json!({"source": "expert"})))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
     let published = next_event(&mut hook3, "release.published", Duration::from_secs(60)).await;
     assert_eq!((published["release"]["name"].as_str(), published["release"]["episodes"].as_i64()), (Some("told"), Some(2)), "{published}");

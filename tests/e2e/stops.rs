@@ -81,7 +81,10 @@ async fn an_estop_a_mode_change_and_a_take_over_on_another_server_reach_the_robo
     let audited = estops(a.store().audit_log(50).await.unwrap());
     assert_eq!(audited.len(), 1, "{audited:?}");
     assert_eq!(audited[0].actor_id, Some(admin.id));
-    assert!(audited[0].target.starts_with(&format!("robot #{robot_id} ")) && audited[0].detail.contains("console session ended"), "{audited:?}");
+    assert!(
+        audited[0].target.starts_with(&format!("robot #{robot_id} ")) && audited[0].detail.contains("console session ended"),
+        "{audited:?}"
+    );
 
     // A mode change on B ends a console driving through B at once, not at a lock renewal.
     let mut ws = connect(&b, &ot, robot_id, "").await.unwrap();

@@ -582,7 +582,9 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     let b = t.create_user("b@example.org", Role::Operator).await;
     let (ta, tb) = (t.token_for(&a).await, t.token_for(&b).await);
     let mut wa = connect(&t, &ta, robot_id, "").await.unwrap();
-    let ToConsole::Welcome { control: true, session_id: Some(first_session), .. } = welcome(&mut wa).await else { panic!("a should drive") };
+    let ToConsole::Welcome { control: true, session_id: Some(first_session), .. } = welcome(&mut wa).await else {
+        panic!("a should drive")
+    };
     let mut wb = connect(&t, &tb, robot_id, "?watch=1").await.unwrap();
     let ToConsole::Welcome { control: false, .. } = welcome(&mut wb).await else { panic!("b must watch") };
     let (mut seen_a, mut seen_b) = (Seen::default(), Seen::default());
@@ -628,13 +630,19 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     let mut tick = tokio::time::interval(Duration::from_millis(33));
     for s in 0..45 {
         tick.tick().await;
-        let c = OperatorCommand { seq: seq + s, sent_ms: 0.0, linear: [0.0; 3], angular: [0.0; 3], gripper: 1.0, deadman: false, rtt_ms: None };
+        let c =
+            OperatorCommand { seq: seq + s, sent_ms: 0.0, linear: [0.0; 3], angular: [0.0; 3], gripper: 1.0, deadman: false, rtt_ms: None };
         ws_send(&mut wa, FromConsole::Command(c).encode()).await;
         read_for(&mut wa, &mut seen_a, Duration::from_millis(1), |_| false).await;
     }
     read_for(&mut wa, &mut seen_a, Duration::from_millis(300), |_| false).await;
     let after = &seen_a.states.last().unwrap().1;
-    assert!(after.gripper >= 0.5 && before.gripper < 0.5, "the gripper did not close without the deadman: {} → {}", before.gripper, after.gripper);
+    assert!(
+        after.gripper >= 0.5 && before.gripper < 0.5,
+        "the gripper did not close without the deadman: {} → {}",
+        before.gripper,
+        after.gripper
+    );
     assert!(travel(&before, after) < 0.003, "the arm moved without the deadman");
 
     // A take, then a new session: its take is numbered on, not from 1.
@@ -655,10 +663,17 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     assert!(seen_b.notices.iter().any(|n| n.contains("nothing to stop")), "{:?}", seen_b.notices);
 
     let mut wa2 = connect(&t, &ta, robot_id, "").await.unwrap();
-    let ToConsole::Welcome { control: true, session_id: Some(second_session), .. } = welcome(&mut wa2).await else { panic!("a should drive again") };
+    let ToConsole::Welcome { control: true, session_id: Some(second_session), .. } = welcome(&mut wa2).await else {
+        panic!("a should drive again")
+    };
     assert_ne!(first_session, second_session);
-    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| s.controls.iter().any(|c| c.0.as_deref() == Some(second_session.as_str()))).await;
-    assert!(seen_b.controls.iter().any(|c| c.0.as_deref() == Some(second_session.as_str()) && c.1 == "a@example.org"), "{:?}", seen_b.controls);
+    read_for(&mut wb, &mut seen_b, Duration::from_secs(5), |s| s.controls.iter().any(|c| c.0.as_deref() == Some(second_session.as_str())))
+        .await;
+    assert!(
+        seen_b.controls.iter().any(|c| c.0.as_deref() == Some(second_session.as_str()) && c.1 == "a@example.org"),
+        "{:?}",
+        seen_b.controls
+    );
     let mut seen_a2 = Seen::default();
     // As the console does, it records once the arm's state flows.
     read_for(&mut wa2, &mut seen_a2, Duration::from_secs(20), |s| !s.states.is_empty()).await;
@@ -674,10 +689,14 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     // Taken over, the driver is told directly what happened, by whom and who drives now.
     let admin = t.create_user("admin@example.org", Role::Admin).await;
     let mut wadmin = connect(&t, &t.token_for(&admin).await, robot_id, "?take_over=1").await.unwrap();
-    let ToConsole::Welcome { control: true, session_id: Some(admin_session), .. } = welcome(&mut wadmin).await else { panic!("the admin should drive") };
+    let ToConsole::Welcome { control: true, session_id: Some(admin_session), .. } = welcome(&mut wadmin).await else {
+        panic!("the admin should drive")
+    };
     read_for(&mut wa2, &mut seen_a2, Duration::from_secs(5), |s| s.closed.is_some()).await;
     assert!(
-        seen_a2.controls.iter().any(|c| c.0.as_deref() == Some(admin_session.as_str()) && c.1 == "admin@example.org" && c.2 == "taken over by admin@example.org"),
+        seen_a2.controls.iter().any(|c| c.0.as_deref() == Some(admin_session.as_str())
+            && c.1 == "admin@example.org"
+            && c.2 == "taken over by admin@example.org"),
         "{:?}",
         seen_a2.controls
     );

@@ -4,8 +4,8 @@ use async_trait::async_trait;
 
 use portal_protocol::ReleaseState;
 
-use crate::db::sql;
 use crate::accounts::audit_insert;
+use crate::db::sql;
 use crate::robots::event_insert;
 use crate::{AuditActor, Episode, EpisodeFilter, EpisodeVisibility, NewEpisode, SqlStore, StoreError, StoreResult};
 

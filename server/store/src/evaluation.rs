@@ -60,7 +60,8 @@ pub trait EvaluationStore: Send + Sync {
     async fn submissions(&self, user_id: Option<i64>, limit: i64) -> StoreResult<Vec<Submission>>;
     /// The user's newest entry of this very package (by its SHA-256) on the task's board of
     /// `cell_class` that still counts: not rejected, cancelled or failed, and not a re-run.
-    async fn same_package(&self, user_id: i64, package_sha256: &str, task: &str, cell_class: &CellClass) -> StoreResult<Option<Submission>>;
+    async fn same_package(&self, user_id: i64, package_sha256: &str, task: &str, cell_class: &CellClass)
+    -> StoreResult<Option<Submission>>;
     /// In grid order.
     async fn trials(&self, submission_id: i64) -> StoreResult<Vec<Trial>>;
     async fn trial(&self, id: i64) -> StoreResult<Option<Trial>>;
@@ -315,7 +316,13 @@ impl EvaluationStore for SqlStore {
         .await?)
     }
 
-    async fn same_package(&self, user_id: i64, package_sha256: &str, task: &str, cell_class: &CellClass) -> StoreResult<Option<Submission>> {
+    async fn same_package(
+        &self,
+        user_id: i64,
+        package_sha256: &str,
+        task: &str,
+        cell_class: &CellClass,
+    ) -> StoreResult<Option<Submission>> {
         Ok(sql(concat!(
             "SELECT ",
             crate::columns::submission_columns!(),

@@ -60,7 +60,9 @@ pub async fn request(store: &dyn Store, admin: &User, id: i64) -> AppResult<Subm
         paused: None,
     };
     let copy = store.create_submission(new, None, portal_store::now_millis()).await?;
-    store.record_audit(AuditActor::user(admin.id), "submission.rerun", &format!("submission #{}", sub.id), &format!("as #{}", copy.id)).await?;
+    store
+        .record_audit(AuditActor::user(admin.id), "submission.rerun", &format!("submission #{}", sub.id), &format!("as #{}", copy.id))
+        .await?;
     Ok(copy)
 }
 

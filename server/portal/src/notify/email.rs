@@ -19,13 +19,18 @@ impl Mailer {
     pub fn new(config: &Config) -> anyhow::Result<Option<Mailer>> {
         let Some(url) = &config.smtp_url else { return Ok(None) };
         let transport = AsyncSmtpTransport::<Tokio1Executor>::from_url(url)
-            .context("smtp_url must be smtp://host:port (plain, for a local relay), smtp://…?tls=required (STARTTLS) or smtps://host:port (TLS)")?
+            .context(
+                "smtp_url must be smtp://host:port (plain, for a local relay), smtp://…?tls=required (STARTTLS) or smtps://host:port (TLS)",
+            )?
             .timeout(Some(Duration::from_secs(15)))
             .build();
         let from = match &config.smtp_from {
             Some(f) => f.parse::<Mailbox>().with_context(|| format!("smtp_from {f:?} is not an address like Name <user@host>"))?,
             None => {
-                let host = url::Url::parse(&config.public_url).ok().and_then(|u| u.host_str().map(str::to_owned)).unwrap_or_else(|| "localhost".into());
+                let host = url::Url::parse(&config.public_url)
+                    .ok()
+                    .and_then(|u| u.host_str().map(str::to_owned))
+                    .unwrap_or_else(|| "localhost".into());
                 format!("Robot Benchmark Portal <portal@{host}>").parse::<Mailbox>().context("the default sender from public_url's host")?
             }
         };

@@ -87,9 +87,17 @@ impl Notifier {
                 if settings.email {
                     match &this.mailer {
                         Some(m) => {
-                            let body = format!("{}\n\n{}\n\n-- \nSent because you asked to be told on {}/account#notifications.\n", notice.text, notice.url, this.portal_url);
+                            let body = format!(
+                                "{}\n\n{}\n\n-- \nSent because you asked to be told on {}/account#notifications.\n",
+                                notice.text, notice.url, this.portal_url
+                            );
                             if let Err(e) = m.send(&user.email, &notice.subject, &body).await {
-                                tracing::warn!(user_id = user.id, event = notice.event, error = format!("{e:#}"), "an e-mail notification failed");
+                                tracing::warn!(
+                                    user_id = user.id,
+                                    event = notice.event,
+                                    error = format!("{e:#}"),
+                                    "an e-mail notification failed"
+                                );
                             }
                         }
                         None => tracing::warn!(user_id = user.id, "a user asked for e-mail but this portal has no smtp_url"),
@@ -145,11 +153,15 @@ impl Notifier {
         let mut said = Vec::new();
         if settings.email {
             let Some(m) = &self.mailer else { return Err("this portal sends no e-mail (no smtp_url)".into()) };
-            m.send(&user.email, &notice.subject, &format!("{}\n\n{}\n", notice.text, notice.url)).await.map_err(|e| format!("the e-mail failed: {e:#}"))?;
+            m.send(&user.email, &notice.subject, &format!("{}\n\n{}\n", notice.text, notice.url))
+                .await
+                .map_err(|e| format!("the e-mail failed: {e:#}"))?;
             said.push(format!("an e-mail to {}", user.email));
         }
         if !settings.webhook_url.is_empty() {
-            webhook::post(&settings.webhook_url, &notice.webhook_body(), self.allow_private).await.map_err(|e| format!("the webhook failed: {e}"))?;
+            webhook::post(&settings.webhook_url, &notice.webhook_body(), self.allow_private)
+                .await
+                .map_err(|e| format!("the webhook failed: {e}"))?;
             said.push("a POST to your webhook".into());
         }
         if said.is_empty() {
@@ -160,7 +172,11 @@ impl Notifier {
 }
 
 /// A user's choice as the API and the account page show it.
-pub async fn settings(store: &dyn Store, user_id: i64, email_available: bool) -> crate::error::AppResult<portal_protocol::api::Notifications> {
+pub async fn settings(
+    store: &dyn Store,
+    user_id: i64,
+    email_available: bool,
+) -> crate::error::AppResult<portal_protocol::api::Notifications> {
     let s = store.notification_settings(user_id).await?;
     Ok(portal_protocol::api::Notifications { email: s.email, webhook_url: s.webhook_url, email_available })
 }
@@ -222,7 +238,15 @@ fn take_notice(e: &Episode, portal: &str) -> Option<Notice> {
         e.id, r.task, r.target, r.material, r.location, r.robot_id, r.qa_detail
     );
     let object = json!({"id": e.id, "task": r.task, "robot_id": r.robot_id, "qa_status": r.qa_status.as_str(), "qa_detail": r.qa_detail, "url": url});
-    Some(Notice { user_id: operator, event: "take.qa_failed", subject: format!("A take on robot #{} failed QA", r.robot_id), text, url, kind: "episode", object })
+    Some(Notice {
+        user_id: operator,
+        event: "take.qa_failed",
+        subject: format!("A take on robot #{} failed QA", r.robot_id),
+        text,
+        url,
+        kind: "episode",
+        object,
+    })
 }
 
 /// The admin who asked for a release hears how its build ended.
@@ -242,7 +266,8 @@ fn release_notice(r: &Release, portal: &str) -> Option<Notice> {
         ),
         _ => return None,
     };
-    let object = json!({"name": r.name, "version": r.version, "state": r.state.as_str(), "episodes": r.episodes, "bytes": r.bytes, "url": url});
+    let object =
+        json!({"name": r.name, "version": r.version, "state": r.state.as_str(), "episodes": r.episodes, "bytes": r.bytes, "url": url});
     Some(Notice { user_id, event, subject, text, url, kind: "release", object })
 }
 

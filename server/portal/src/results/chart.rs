@@ -143,9 +143,7 @@ pub fn chart(task: &str, entries: &[&Entry], kind: Kind, layout: Layout) -> Lead
     let shown = &entries[..entries.len().min(MAX_ROWS)];
     let axis = match kind {
         Kind::Success => Axis { max: 1.0, step: 0.25, x0: layout.plot_x0(), x1: layout.plot_x1() },
-        Kind::Reward => {
-            nice_axis(shown.iter().filter_map(|e| e.row.reward_ci_high.or(e.row.reward_mean)).fold(0.0, f64::max), layout)
-        }
+        Kind::Reward => nice_axis(shown.iter().filter_map(|e| e.row.reward_ci_high.or(e.row.reward_mean)).fold(0.0, f64::max), layout),
     };
     let (row_h, (label_dy, line_dy)) = (layout.row_h(), layout.label_and_line());
     let rows: Vec<ChartRow> = shown

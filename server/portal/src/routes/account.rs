@@ -128,7 +128,11 @@ pub async fn save_notifications(
                 (false, false) => "by webhook",
                 (false, true) => "never (notifications are off)",
             };
-            Ok(redirect_with_flash("/account#notifications", FlashKind::Success, &format!("Saved: you are told when your work is done {said}.")))
+            Ok(redirect_with_flash(
+                "/account#notifications",
+                FlashKind::Success,
+                &format!("Saved: you are told when your work is done {said}."),
+            ))
         }
         Err(AppError::Invalid(why)) => {
             let mut errors = FormErrors::default();

@@ -83,7 +83,10 @@ pub async fn update_me(
 /// How the caller is told that their work is done (`docs/notifications.md`).
 #[utoipa::path(get, path = "/api/v1/me/notifications", tag = "account",
     responses((status = 200, body = portal_protocol::api::Notifications), (status = 401, body = ErrorBody)))]
-pub async fn notifications(State(app): State<AppState>, CurrentUser(user): CurrentUser) -> AppResult<Json<portal_protocol::api::Notifications>> {
+pub async fn notifications(
+    State(app): State<AppState>,
+    CurrentUser(user): CurrentUser,
+) -> AppResult<Json<portal_protocol::api::Notifications>> {
     Ok(Json(crate::notify::settings(app.store.as_ref(), user.id, app.mailer.is_some()).await?))
 }
 

@@ -8,8 +8,8 @@ use axum::response::{IntoResponse, Response};
 use portal_protocol::api::{EpisodeInfo, EpisodeReceipt};
 use portal_protocol::dataset::{EpisodePage, EpisodeQuery};
 use portal_protocol::worker::{Controller, SHA256_HEADER, ServerMessage};
-use portal_web::FlashKind;
 use portal_store::AuditActor;
+use portal_web::FlashKind;
 use portal_web::datasets::{CataloguePage, EpisodePage as EpisodePageView};
 
 use super::CurrentUser;
@@ -104,12 +104,20 @@ pub async fn video(
 /// Admin: take an episode out of the catalogue (published releases keep their copies).
 #[utoipa::path(delete, path = "/api/v1/episodes/{id}", tag = "episodes",
     responses((status = 204), (status = 404, body = portal_protocol::api::ErrorBody), (status = 409, body = portal_protocol::api::ErrorBody, description = "an evaluation trial or a validation set uses it")))]
-pub async fn delete(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>) -> AppResult<StatusCode> {
+pub async fn delete(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+) -> AppResult<StatusCode> {
     episodes::delete(app.store.as_ref(), &app.blobs, &id, &me).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
-pub async fn delete_form(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<String>) -> AppResult<Response> {
+pub async fn delete_form(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+) -> AppResult<Response> {
     Ok(match episodes::delete(app.store.as_ref(), &app.blobs, &id, &me).await {
         Ok(()) => redirect_with_flash("/episodes", FlashKind::Info, &format!("Episode {id} was removed from the catalogue.")),
         Err(e @ AppError::Conflict(_)) => redirect_with_flash(&format!("/episodes/{id}"), FlashKind::Error, &e.to_string()),
@@ -173,7 +181,11 @@ pub async fn episode_page(
 }
 
 /// Admin: ask a simulated cell to record a scripted-expert demonstration.
-pub async fn request_demo(State(app): State<AppState>, CurrentUser(me): CurrentUser, PathParams(id): PathParams<i64>) -> AppResult<Response> {
+pub async fn request_demo(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+) -> AppResult<Response> {
     let robot = app.store.robot(id).await?.ok_or_else(|| AppError::not_found("robot"))?;
     let to = format!("/admin/robots/{id}");
     let Some(task) = robot.task_list().first().copied() else {

@@ -307,9 +307,12 @@ pub async fn chart_svg(
     // The embeddable chart is the public board's, whoever asks.
     let public = board.for_viewer(None);
     let sorted = public.sorted(q.view.unwrap_or_default(), sort, descending);
-    let svg = portal_web::pages::ChartSvg { chart: chart::chart(task.as_str(), &sorted, q.chart.unwrap_or_default(), chart::Layout::Wide), standalone: true }
-        .render()
-        .map_err(|e| AppError::Internal(e.into()))?;
+    let svg = portal_web::pages::ChartSvg {
+        chart: chart::chart(task.as_str(), &sorted, q.chart.unwrap_or_default(), chart::Layout::Wide),
+        standalone: true,
+    }
+    .render()
+    .map_err(|e| AppError::Internal(e.into()))?;
     Ok(([(header::CONTENT_TYPE, "image/svg+xml; charset=utf-8"), (header::CACHE_CONTROL, "public, max-age=30")], svg).into_response())
 }
 

@@ -339,7 +339,9 @@ impl Console {
             // Said to this console directly: the broadcast may not reach a console closing now.
             let now = feed.driving().filter(|d| *d != s.id);
             let operator = match &now {
-                Some(_) => self.teleop.store.active_teleop_session(self.robot.id, now_millis()).await.ok().flatten().map(|a| a.operator_email),
+                Some(_) => {
+                    self.teleop.store.active_teleop_session(self.robot.id, now_millis()).await.ok().flatten().map(|a| a.operator_email)
+                }
                 None => None,
             };
             let control = ToConsole::Control { session_id: now, operator: operator.unwrap_or_default(), detail: reason.clone() };
@@ -377,7 +379,9 @@ impl Console {
             if matches!(FromConsole::decode(text), Ok(FromConsole::Stop {})) {
                 self.watcher_stop();
             } else {
-                self.refuse(NoticeLevel::Warning, || "this console is watching; it cannot drive (its Stop button still stops the arm)".into());
+                self.refuse(NoticeLevel::Warning, || {
+                    "this console is watching; it cannot drive (its Stop button still stops the arm)".into()
+                });
             }
             return Next::Continue;
         };
@@ -488,7 +492,12 @@ impl Console {
     }
 }
 
-fn open_request(session_id: &str, user: &User, conditions: portal_protocol::worker::EpisodeConditions, first_take: u32) -> worker::ServerMessage {
+fn open_request(
+    session_id: &str,
+    user: &User,
+    conditions: portal_protocol::worker::EpisodeConditions,
+    first_take: u32,
+) -> worker::ServerMessage {
     worker::ServerMessage::Teleop {
         session_id: session_id.to_owned(),
         request: WorkerRequest::Open { operator: operator_name(user), conditions, first_take },
