@@ -128,6 +128,11 @@ for i, idx in enumerate(eps["episode_index"]):
                 command_times.append(message.log_time)
             else:
                 rewards.append((message.log_time, body["grams"]))
+    # The fixed-rate grid from the commands' recorded times, drawn here on its own: the
+    # command nearest each grid time, and how far it was.
+    period = 1e9 / fps
+    grid_rows = round((command_times[-1] - command_times[0]) / period) + 1
+    errors = [min(abs(ct - (command_times[0] + k * period)) for ct in command_times) / 1e6 for k in range(grid_rows)]
     # What each row's reward must be: the newest recorded reward at or before its command.
     expected = [([g for t, g in rewards if t <= ct] or [0.0])[-1] for ct in command_times]
     out["episodes"][eid] = {
@@ -140,6 +145,9 @@ for i, idx in enumerate(eps["episode_index"]):
         "reward_levels": len(set(data["next.reward"][r] for r in rows)),
         "successes": [data["next.success"][r] for r in rows].count(True), "last_success": data["next.success"][rows[-1]],
         "episode_success": eps["portal/success"][i],
+        "grid_rows": grid_rows,
+        "resampling_max_ms": [eps["portal/resampling_error_max_ms"][i], max(errors)],
+        "resampling_mean_ms": [eps["portal/resampling_error_mean_ms"][i], sum(errors) / len(errors)],
     }
 out["stats"] = json.load(open(os.path.join(lr, "meta", "stats.json")))
 print(json.dumps(out))
@@ -244,6 +252,11 @@ fn check_export(read: &serde_json::Value, m: &ReleaseManifest) {
         assert_eq!(r["split"], e.split.as_str());
         let rows = r["rows"].as_u64().unwrap();
         assert_eq!(rows, r["mcap_commands"].as_u64().unwrap(), "one row per recorded command");
+        assert_eq!(rows, r["grid_rows"].as_u64().unwrap(), "a simulated cell keeps its rate: its grid is its commands");
+        for key in ["resampling_max_ms", "resampling_mean_ms"] {
+            let [written, measured] = [0, 1].map(|i| r[key][i].as_f64().unwrap());
+            assert!((written - measured).abs() < 1e-3 && written < 1.0, "{key}: {written} written, {measured} measured: {}", e.id);
+        }
         assert_eq!(rows, r["length"].as_u64().unwrap());
         assert_eq!(rows as i64, e.steps, "{}", e.id);
         assert_eq!(r["timestamps_ok"], true, "timestamps are frame_index / fps");

@@ -6,8 +6,12 @@
 //! data/chunk-000/file-000.parquet    videos/observation.images.<camera>/chunk-000/file-000.mp4
 //! ```
 //!
-//! One row per control step (each `/robot/command` of the recording): the joint state at or
-//! before it (`observation.state`, 7 joints + gripper), the command (`action`, the same 8
+//! One row per step of a fixed-rate grid at the release's rate, drawn from the recorded
+//! command times (`/robot/command`; [`portal_recording::series::grid`]): a loop that kept its
+//! rate gives one row per command, a slowed one repeats the command nearest each grid time, and
+//! how far the picked commands were from their grid times is in `meta/episodes`
+//! (`portal/resampling_error_max_ms`, `_mean_ms`). Each row holds the joint state at or
+//! before its command (`observation.state`, 7 joints + gripper), the command (`action`, the same 8
 //! values), the reward so far after it (`next.reward`: the newest `/task/reward` at or before
 //! the step; the simulator records one per step, a real cell only the final one), whether it is
 //! the last step (`next.done`) and, on the last step only, whether the episode succeeded
@@ -30,7 +34,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use portal_media::{Mp4Encoder, RgbFrame};
-use portal_recording::series::{newest, newest_index};
+use portal_recording::series::{grid, newest, newest_index};
 use portal_recording::{JointCommand, JointState, Reader, Reward, Topic};
 use serde_json::json;
 
@@ -125,8 +129,10 @@ fn enlarge_to_encode(frame: RgbFrame) -> RgbFrame {
 
 /// One recording's control steps, read from its MCAP master.
 struct Steps {
-    /// Per row: time (ns), state, action.
+    /// Per grid row: the picked command's time (ns), state, action.
     rows: Vec<(u64, [f32; DIMS], [f32; DIMS])>,
+    /// How far the picked commands were from their grid times: largest and mean (ns).
+    resampling_error_ns: (u64, u64),
     rewards: Vec<(u64, f32)>,
     /// Per camera: image messages (time, raw message) in time order, decoded on demand.
     images: BTreeMap<String, Vec<(u64, Vec<u8>)>>,
@@ -141,7 +147,13 @@ fn eight(joints: Option<[f32; 7]>, gripper: f64) -> Option<[f32; DIMS]> {
     Some(out)
 }
 
-fn read_steps(mcap: &[u8]) -> Result<Steps, String> {
+/// A grid may hold this many rows per recorded command, plus [`GRID_SLACK_S`] of rows: more
+/// means the recording's times span far more than its commands (an hour-long gap), which no
+/// fixed-rate row could honestly stand for.
+const GRID_ROWS_PER_COMMAND: usize = 4;
+const GRID_SLACK_S: usize = 10;
+
+fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
     let mut joints: Vec<(u64, [f32; DIMS])> = Vec::new();
     let mut commands: Vec<(u64, [f32; DIMS])> = Vec::new();
     let mut rewards = Vec::new();
@@ -178,8 +190,21 @@ fn read_steps(mcap: &[u8]) -> Result<Steps, String> {
     for frames in images.values_mut() {
         frames.sort_by_key(|f| f.0);
     }
-    let rows = commands.iter().map(|(t, action)| (*t, *newest(&joints, *t).unwrap_or(&joints[0].1), *action)).collect();
-    Ok(Steps { rows, rewards, images })
+    let times: Vec<u64> = commands.iter().map(|c| c.0).collect();
+    let max_rows = commands.len() * GRID_ROWS_PER_COMMAND + GRID_SLACK_S * fps as usize;
+    let Some(g) = grid(&times, f64::from(fps), max_rows) else {
+        let span = (times[times.len() - 1] - times[0]) as f64 / 1e9;
+        return Err(format!("its {} commands span {span:.1} s: more than a {fps} Hz grid can stand for", commands.len()));
+    };
+    let rows = g
+        .picks
+        .iter()
+        .map(|&j| {
+            let (t, action) = commands[j];
+            (t, *newest(&joints, t).unwrap_or(&joints[0].1), action)
+        })
+        .collect();
+    Ok(Steps { rows, resampling_error_ns: (g.max_error_ns, g.mean_error_ns), rewards, images })
 }
 
 /// The std `meta/stats.json` gives a constant dimension (see [`Stat::json`]).
@@ -247,6 +272,7 @@ struct EpisodeRow {
     data_file: usize,
     /// Per camera: (file index, from frame) in that file.
     videos: BTreeMap<String, (usize, u32)>,
+    resampling_error_ns: (u64, u64),
     attributes: Attributes,
 }
 
@@ -352,7 +378,7 @@ impl LeRobotWriter {
             .iter()
             .position(|t| *t == attributes.task)
             .ok_or_else(|| bad(format!("task {} is not in the release", attributes.task)))? as i64;
-        let steps = read_steps(mcap).map_err(bad)?;
+        let steps = read_steps(mcap, self.fps).map_err(bad)?;
         for camera in self.cameras.keys() {
             if steps.images.get(camera).is_none_or(|f| f.is_empty()) {
                 return Err(bad(format!("no images from camera {camera}")));
@@ -455,6 +481,7 @@ impl LeRobotWriter {
             from,
             data_file: self.data_index,
             videos: placements,
+            resampling_error_ns: steps.resampling_error_ns,
             attributes,
         });
         Ok(EpisodeSummary { index, rows: n })
@@ -586,6 +613,10 @@ impl LeRobotWriter {
         fields.push(Field::new("portal/reward_g", DataType::Float64, true));
         columns.push(Arc::new(BooleanArray::from_iter(eps.iter().map(|e| e.attributes.success))));
         columns.push(Arc::new(Float64Array::from_iter(eps.iter().map(|e| e.attributes.reward_g))));
+        fields.push(Field::new("portal/resampling_error_max_ms", DataType::Float64, false));
+        fields.push(Field::new("portal/resampling_error_mean_ms", DataType::Float64, false));
+        columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.0 as f64 / 1e6))));
+        columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.1 as f64 / 1e6))));
         let schema = Arc::new(Schema::new(fields));
         let batch = RecordBatch::try_new(schema.clone(), columns)?;
         let path = self.path(format!("meta/episodes/chunk-{CHUNK:03}/file-000.parquet"))?;
@@ -673,6 +704,93 @@ impl LeRobotWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+    fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> &'a T {
+        batch.column_by_name(name).unwrap_or_else(|| panic!("no {name}")).as_any().downcast_ref::<T>().expect(name)
+    }
+
+    #[test]
+    fn a_slowed_take_is_drawn_on_the_grid_and_says_how_far_its_steps_were() {
+        // Ten commands at 10 Hz, a stall (the next one 400 ms late), five more at 10 Hz; each
+        // command's first joint is its number, so the rows show which command they hold.
+        let dir = tempfile::tempdir().unwrap();
+        let master = dir.path().join("take.mcap");
+        let mut rec = portal_recording::EpisodeRecorder::create(&master).unwrap();
+        let (rgb, depth) = (vec![90u8; 32 * 24 * 3], vec![500u16; 32 * 24]);
+        let mut times: Vec<u64> = (0..10u64).map(|k| 1_000 + k * 100_000_000).collect();
+        times.extend((0..5u64).map(|k| 1_000 + 1_300_000_000 + k * 100_000_000));
+        for (i, &t) in times.iter().enumerate() {
+            let q = [i as f32, 0.0, 0.0, -2.0, 0.0, 2.0, 0.8];
+            rec.joint_state(t, &q, 0.0).unwrap();
+            rec.camera(t, "front", &portal_recording::RgbdImage { width: 32, height: 24, rgb: &rgb, depth_mm: &depth }).unwrap();
+            rec.action(t, &q, 0.0).unwrap();
+            rec.reward(t, i as f32).unwrap();
+        }
+        rec.finish([("control_hz", "10")].into_iter().collect()).unwrap();
+        let root = dir.path().join("out");
+        let mut w = LeRobotWriter::new(&root, 10, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
+        let attributes = Attributes {
+            id: "e1".into(),
+            task: "pouring".into(),
+            split: "train".into(),
+            source: "teleop".into(),
+            target: "t".into(),
+            material: "m".into(),
+            location: "l".into(),
+            success: Some(true),
+            reward_g: Some(14.0),
+        };
+        let summary = w.add_episode(&std::fs::read(&master).unwrap(), attributes).unwrap();
+        assert_eq!(summary.rows, 18, "0 … 1.7 s at 10 Hz");
+        w.finish(BTreeMap::from([("train".into(), (0, 1))])).unwrap();
+
+        let read = |path: &str| {
+            let file = File::open(root.join(path)).unwrap();
+            ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap().next().unwrap().unwrap()
+        };
+        let data = read("data/chunk-000/file-000.parquet");
+        let actions = column::<arrow_array::FixedSizeListArray>(&data, "action");
+        let picked: Vec<f32> =
+            (0..data.num_rows()).map(|k| actions.value(k).as_any().downcast_ref::<Float32Array>().unwrap().value(0)).collect();
+        assert_eq!(picked, [0., 1., 2., 3., 4., 5., 6., 7., 8., 9., 9., 9., 10., 10., 11., 12., 13., 14.]);
+        let stamps = column::<Float32Array>(&data, "timestamp");
+        assert_eq!((stamps.value(0), stamps.value(17)), (0.0, 1.7));
+        let episodes = read("meta/episodes/chunk-000/file-000.parquet");
+        assert_eq!(column::<Int64Array>(&episodes, "length").value(0), 18);
+        assert_eq!(column::<Float64Array>(&episodes, "portal/resampling_error_max_ms").value(0), 200.0);
+        let mean = column::<Float64Array>(&episodes, "portal/resampling_error_mean_ms").value(0);
+        assert!((mean - 400.0 / 18.0).abs() < 1e-6, "{mean}");
+    }
+
+    #[test]
+    fn a_recording_whose_times_no_grid_can_hold_is_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let master = dir.path().join("gap.mcap");
+        let mut rec = portal_recording::EpisodeRecorder::create(&master).unwrap();
+        let (rgb, depth) = (vec![90u8; 32 * 24 * 3], vec![500u16; 32 * 24]);
+        for t in [0u64, 3_600_000_000_000] {
+            let q = [0.0, 0.0, 0.0, -2.0, 0.0, 2.0, 0.8];
+            rec.joint_state(t, &q, 0.0).unwrap();
+            rec.camera(t, "front", &portal_recording::RgbdImage { width: 32, height: 24, rgb: &rgb, depth_mm: &depth }).unwrap();
+            rec.action(t, &q, 0.0).unwrap();
+        }
+        rec.finish([("control_hz", "30")].into_iter().collect()).unwrap();
+        let mut w = LeRobotWriter::new(&dir.path().join("out"), 30, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
+        let attributes = Attributes {
+            id: "gap".into(),
+            task: "pouring".into(),
+            split: "train".into(),
+            source: "teleop".into(),
+            target: "t".into(),
+            material: "m".into(),
+            location: "l".into(),
+            success: None,
+            reward_g: None,
+        };
+        let e = w.add_episode(&std::fs::read(&master).unwrap(), attributes).unwrap_err().to_string();
+        assert_eq!(e, "episode gap: its 2 commands span 3600.0 s: more than a 30 Hz grid can stand for");
+    }
 
     #[test]
     fn small_cameras_are_enlarged_by_a_whole_factor() {

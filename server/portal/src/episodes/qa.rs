@@ -2,7 +2,8 @@
 //! (`inspect`): achieved control rate against nominal (ALOHA re-records below 84 %), minimum
 //! length, joint jumps between steps, joint limits, idle time at the start and the end, and
 //! the share of the operator's commands the portal dropped on the way (malformed, out of
-//! range or over the rate). A failing take is flagged, never dropped.
+//! range or over the rate), and how far its commands were from the fixed-rate grid a dataset
+//! export draws its rows on (a stalled loop). A failing take is flagged, never dropped.
 
 use portal_recording::metadata::{self as keys, EpisodeMetadata};
 use portal_recording::{CompressedImage, JointState, Topic};
@@ -20,12 +21,16 @@ const MAX_STATES: usize = 108_000;
 /// Above this share of the operator's commands dropped by the portal, the take did not get
 /// what the operator sent.
 pub const MAX_DROPPED_SHARE: f64 = 0.05;
+/// Farthest a command may be from its grid time (the loop stalled for about twice this): the
+/// export would repeat one command for that long and call it motion at the nominal rate.
+pub const MAX_RESAMPLING_ERROR_S: f64 = 0.25;
 
 /// Joint states and command counts collected in the one reading pass, and the wear every
 /// joint state adds to.
 #[derive(Debug, Default)]
 pub struct Motion {
     states: Vec<(u64, [f64; DOF])>,
+    commands: Vec<u64>,
     images: u64,
     empty_images: u64,
     wear: super::wear::Wear,
@@ -42,6 +47,7 @@ impl Motion {
                     self.states.push((log_time, q));
                 }
             }
+            Topic::Command if self.commands.len() < MAX_STATES => self.commands.push(log_time),
             Topic::CameraRgb(_) => {
                 self.images += 1;
                 let empty = serde_json::from_slice::<CompressedImage>(data).map_or(0, |i| i.data.len()) < 16;
@@ -54,6 +60,15 @@ impl Motion {
     /// What the recording cost its cell.
     pub fn wear(&self) -> &super::wear::Wear {
         &self.wear
+    }
+
+    /// The take's commands on the grid at its nominal rate, as an export draws them.
+    pub fn resampling(&self, meta: &EpisodeMetadata) -> Option<portal_recording::series::Grid> {
+        let mut times = self.commands.clone();
+        times.sort_unstable();
+        let hz = meta.control_hz()?;
+        // The export's bound (`portal_export`): four rows per command plus 10 s.
+        portal_recording::series::grid(&times, hz, times.len() * 4 + (10.0 * hz) as usize)
     }
 
     /// Problems of a teleoperated take, given its `episode` metadata.
@@ -122,6 +137,20 @@ impl Motion {
                 MAX_DROPPED_SHARE * 100.0
             ));
         }
+        if let Some(hz) = hz
+            && !self.commands.is_empty()
+        {
+            match self.resampling(meta) {
+                None => out.push(format!("the commands' times span far more than a {hz} Hz grid of them can stand for")),
+                Some(g) if g.max_error_ns as f64 / 1e9 > MAX_RESAMPLING_ERROR_S => out.push(format!(
+                    "a command was {:.0} ms from its time on the {hz} Hz grid (at most {:.0} ms; mean {:.1} ms): the control loop stalled",
+                    g.max_error_ns as f64 / 1e6,
+                    MAX_RESAMPLING_ERROR_S * 1e3,
+                    g.mean_error_ns as f64 / 1e6
+                )),
+                Some(_) => {}
+            }
+        }
         if self.images == 0 || self.empty_images > 0 {
             out.push(format!("{} of {} camera frames are empty", self.empty_images, self.images));
         }
@@ -140,6 +169,7 @@ mod tests {
             pos[0] += q(i);
             let data = serde_json::json!({"position": pos}).to_string();
             m.observe(&Topic::JointStates, t * 1_000_000, data.as_bytes());
+            m.observe(&Topic::Command, t * 1_000_000, data.as_bytes());
         }
         m.observe(&Topic::CameraRgb("front".into()), 0, br#"{"data":"/9j/4AAQSkZJRgABAQAAAQABAAD","format":"jpeg"}"#);
         m
@@ -158,6 +188,24 @@ mod tests {
         assert_eq!(m.teleop_problems(&with("2", "98")), Vec::<String>::new(), "a few dropped are fine");
         let problems = m.teleop_problems(&with("30", "70"));
         assert!(problems.iter().any(|p| p.contains("the portal dropped 30 of 100 operator commands")), "{problems:?}");
+    }
+
+    #[test]
+    fn a_stalled_loop_is_flagged_with_how_far_its_commands_were_from_the_grid() {
+        // 30 Hz with a 600 ms stall in the middle, the rate otherwise kept (above 84 %).
+        let times = (0..90u64).map(|i| i * 33).chain((90..200u64).map(|i| 600 + i * 33));
+        let m = take(times, |i| i as f64 * 0.005);
+        let g = m.resampling(&meta()).unwrap();
+        assert_eq!((g.picks.len(), g.max_error_ns / 1_000), (216, 303_333), "{g:?}");
+        let problems = m.teleop_problems(&meta());
+        assert_eq!(problems.len(), 1, "{problems:?}");
+        assert!(problems[0].starts_with("a command was 3") && problems[0].contains("the control loop stalled"), "{problems:?}");
+        // The same take without the stall passes: its commands come every 33 ms, not 33.3, so
+        // the grid skips two of them, none farther than half a step from its time.
+        let steady = take((0..200u64).map(|i| i * 33), |i| i as f64 * 0.005);
+        assert_eq!(steady.teleop_problems(&meta()), Vec::<String>::new());
+        let g = steady.resampling(&meta()).unwrap();
+        assert_eq!((g.picks.len(), g.max_error_ns / 1_000), (198, 16_333));
     }
 
     #[test]
