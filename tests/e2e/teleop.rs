@@ -257,9 +257,10 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     let topics = portal_recording::reader::Contents::read(&bytes[..]).unwrap().counts();
     assert!(topics.get("/teleop/command").copied().unwrap_or(0) >= 40, "{topics:?}");
     assert!(topics.contains_key("/camera/front/rgb") && topics.contains_key("/robot/joint_states"), "{topics:?}");
-    // The take's video is the operator camera's, at its rate: one frame every other step.
+    // The take's video is the operator camera's, at its rate: one frame every other step (down
+    // to every fourth where the loop ran late: a due frame is skipped, never two in a row).
     let videos = topics.get("/video/front/rgb").copied().unwrap_or(0) as i64;
-    assert!((videos - (episode.steps + 1) / 2).abs() <= 1, "{videos} video frames for {} steps", episode.steps);
+    assert!(videos <= (episode.steps + 1) / 2 + 1 && videos >= episode.steps / 4 - 1, "{videos} video frames for {} steps", episode.steps);
     assert_eq!(meta["video_hz"], "15");
     let res = api.get(t.url(&format!("/api/v1/episodes/{}/video", episode.id))).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);
@@ -625,7 +626,11 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     let seq = drive(&mut wa, &mut seen_a, seq + 1, [0.1, 0.0, 0.0], Duration::from_millis(1000), 30).await;
     assert!(travel(&before, &seen_a.states.last().unwrap().1) > 0.01, "the arm did not re-arm");
 
-    // The gripper closes without the deadman (no motion key held), and the arm stays put.
+    // The gripper closes without the deadman (no motion key held), and the arm stays put
+    // (measured once the dynamic arm has settled from the drive).
+    ws_send(&mut wa, command(seq, [0.0; 3], false)).await;
+    read_for(&mut wa, &mut seen_a, Duration::from_millis(600), |_| false).await;
+    let seq = seq + 1;
     let before = seen_a.states.last().unwrap().1.clone();
     let mut tick = tokio::time::interval(Duration::from_millis(33));
     for s in 0..45 {

@@ -126,6 +126,8 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
     let mut session = Session {
         cameras: description.cameras,
         frame_every: frame_every(hz),
+        behind: false,
+        skipped_frame: false,
         view: robot.screen_axes(),
         stream: FrameStream::start(io.frame.clone()),
         filter: SafetyFilter::new(profile.limits, hz),
@@ -147,6 +149,7 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
         // instead of rushing through a backlog.
         next += period;
         let now = Instant::now();
+        session.behind = next <= now;
         if next > now {
             std::thread::sleep(next - now);
         } else if now - next > 2 * period {
@@ -169,6 +172,12 @@ struct Session<'r, R: Robot + ?Sized> {
     cameras: Vec<String>,
     /// The cameras are rendered, streamed and recorded every this many steps.
     frame_every: u64,
+    /// The loop runs late: a camera frame due now is skipped (the control rate comes first),
+    /// never two in a row. Skipped, not deferred: the frames keep their cadence, one shown for
+    /// twice as long, so the take's video stays a whole number of periods apart.
+    behind: bool,
+    /// The last due camera frame was skipped.
+    skipped_frame: bool,
     /// Where the streamed camera looks, for consoles that drive as the screen shows.
     view: Option<portal_protocol::teleop::ScreenAxes>,
     /// The scene the cell is set up in (the next take's, once one ended).
@@ -288,7 +297,11 @@ impl<R: Robot + ?Sized> Session<'_, R> {
     /// One control step: observe, let the safety filter decide on the newest command, record
     /// it into the running take, move, and publish the state and a camera frame.
     fn tick(&mut self) -> Result<(), String> {
-        let cameras = self.step.is_multiple_of(self.frame_every);
+        let due = self.step.is_multiple_of(self.frame_every);
+        let cameras = due && (!self.behind || self.skipped_frame);
+        if due {
+            self.skipped_frame = !cameras;
+        }
         let obs = self.robot.observe(cameras).map_err(|e| format!("the cell failed: {e}"))?;
         let now = Instant::now();
         let latest = *self.io.latest.lock().unwrap_or_else(|p| p.into_inner());
