@@ -706,20 +706,11 @@ mod tests {
     use super::*;
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-    fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> &'a T {
-        batch.column_by_name(name).unwrap_or_else(|| panic!("no {name}")).as_any().downcast_ref::<T>().expect(name)
-    }
-
-    #[test]
-    fn a_slowed_take_is_drawn_on_the_grid_and_says_how_far_its_steps_were() {
-        // Ten commands at 10 Hz, a stall (the next one 400 ms late), five more at 10 Hz; each
-        // command's first joint is its number, so the rows show which command they hold.
-        let dir = tempfile::tempdir().unwrap();
-        let master = dir.path().join("take.mcap");
-        let mut rec = portal_recording::EpisodeRecorder::create(&master).unwrap();
+    /// A recording with one joint state, camera image, command and reward at each of `times`;
+    /// command `i`'s first joint is `i`, so the rows show which command they hold.
+    fn record(path: &Path, times: &[u64], hz: &str) -> Vec<u8> {
+        let mut rec = portal_recording::EpisodeRecorder::create(path).unwrap();
         let (rgb, depth) = (vec![90u8; 32 * 24 * 3], vec![500u16; 32 * 24]);
-        let mut times: Vec<u64> = (0..10u64).map(|k| 1_000 + k * 100_000_000).collect();
-        times.extend((0..5u64).map(|k| 1_000 + 1_300_000_000 + k * 100_000_000));
         for (i, &t) in times.iter().enumerate() {
             let q = [i as f32, 0.0, 0.0, -2.0, 0.0, 2.0, 0.8];
             rec.joint_state(t, &q, 0.0).unwrap();
@@ -727,21 +718,38 @@ mod tests {
             rec.action(t, &q, 0.0).unwrap();
             rec.reward(t, i as f32).unwrap();
         }
-        rec.finish([("control_hz", "10")].into_iter().collect()).unwrap();
-        let root = dir.path().join("out");
-        let mut w = LeRobotWriter::new(&root, 10, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
-        let attributes = Attributes {
-            id: "e1".into(),
+        rec.finish([("control_hz", hz)].into_iter().collect()).unwrap();
+        std::fs::read(path).unwrap()
+    }
+
+    fn attributes(id: &str) -> Attributes {
+        Attributes {
+            id: id.into(),
             task: "pouring".into(),
             split: "train".into(),
             source: "teleop".into(),
             target: "t".into(),
             material: "m".into(),
             location: "l".into(),
-            success: Some(true),
-            reward_g: Some(14.0),
-        };
-        let summary = w.add_episode(&std::fs::read(&master).unwrap(), attributes).unwrap();
+            success: None,
+            reward_g: None,
+        }
+    }
+
+    fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> &'a T {
+        batch.column_by_name(name).unwrap_or_else(|| panic!("no {name}")).as_any().downcast_ref::<T>().expect(name)
+    }
+
+    #[test]
+    fn a_slowed_take_is_drawn_on_the_grid_and_says_how_far_its_steps_were() {
+        // Ten commands at 10 Hz, a stall (the next one 400 ms late), five more at 10 Hz.
+        let dir = tempfile::tempdir().unwrap();
+        let mut times: Vec<u64> = (0..10u64).map(|k| 1_000 + k * 100_000_000).collect();
+        times.extend((0..5u64).map(|k| 1_000 + 1_300_000_000 + k * 100_000_000));
+        let mcap = record(&dir.path().join("take.mcap"), &times, "10");
+        let root = dir.path().join("out");
+        let mut w = LeRobotWriter::new(&root, 10, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
+        let summary = w.add_episode(&mcap, attributes("e1")).unwrap();
         assert_eq!(summary.rows, 18, "0 … 1.7 s at 10 Hz");
         w.finish(BTreeMap::from([("train".into(), (0, 1))])).unwrap();
 
@@ -766,29 +774,9 @@ mod tests {
     #[test]
     fn a_recording_whose_times_no_grid_can_hold_is_refused_by_name() {
         let dir = tempfile::tempdir().unwrap();
-        let master = dir.path().join("gap.mcap");
-        let mut rec = portal_recording::EpisodeRecorder::create(&master).unwrap();
-        let (rgb, depth) = (vec![90u8; 32 * 24 * 3], vec![500u16; 32 * 24]);
-        for t in [0u64, 3_600_000_000_000] {
-            let q = [0.0, 0.0, 0.0, -2.0, 0.0, 2.0, 0.8];
-            rec.joint_state(t, &q, 0.0).unwrap();
-            rec.camera(t, "front", &portal_recording::RgbdImage { width: 32, height: 24, rgb: &rgb, depth_mm: &depth }).unwrap();
-            rec.action(t, &q, 0.0).unwrap();
-        }
-        rec.finish([("control_hz", "30")].into_iter().collect()).unwrap();
+        let mcap = record(&dir.path().join("gap.mcap"), &[0, 3_600_000_000_000], "30");
         let mut w = LeRobotWriter::new(&dir.path().join("out"), 30, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
-        let attributes = Attributes {
-            id: "gap".into(),
-            task: "pouring".into(),
-            split: "train".into(),
-            source: "teleop".into(),
-            target: "t".into(),
-            material: "m".into(),
-            location: "l".into(),
-            success: None,
-            reward_g: None,
-        };
-        let e = w.add_episode(&std::fs::read(&master).unwrap(), attributes).unwrap_err().to_string();
+        let e = w.add_episode(&mcap, attributes("gap")).unwrap_err().to_string();
         assert_eq!(e, "episode gap: its 2 commands span 3600.0 s: more than a 30 Hz grid can stand for");
     }
 
