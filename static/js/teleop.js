@@ -286,6 +286,15 @@ function start(root) {
     if (typing(e)) return;
     if (e.code === 'Space' || e.code === 'Escape') { e.preventDefault(); stop(); return; }
     if (e.code === 'KeyG' && !e.repeat) { toggleGripper(); return; }
+    // Record-time keys, as LeRobot's recorder has them: Enter starts a take or ends it and
+    // saves it with the outcome chosen, Backspace re-records with the same labels, Delete
+    // discards. (A focused button or link keeps Enter for itself.)
+    const take = { Enter: root.dataset.recording ? 'take-save' : 'take-start', NumpadEnter: root.dataset.recording ? 'take-save' : 'take-start', Backspace: 'take-redo', Delete: 'take-discard' }[e.code];
+    if (take && !(e.code.endsWith('Enter') && ['BUTTON', 'A'].includes(e.target.tagName))) {
+      e.preventDefault();
+      if (!e.repeat) $(take).click();
+      return;
+    }
     if (KEYS[e.code]) { e.preventDefault(); held.add(e.code); }
   });
   document.addEventListener('keyup', (e) => { held.delete(e.code); });

@@ -642,13 +642,25 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     // A labelled take: start, drive, judge, save; its QA comes back to the console.
     c.find(Locator::Css("#take-target option[value='blue-round-bowl']")).await.unwrap().click().await.unwrap();
     c.find(Locator::Css("#take-material option[value='rice']")).await.unwrap().click().await.unwrap();
-    click(c, "#take-start").await;
-    wait_console(c, "the take to start", "return document.getElementById('console').dataset.recording === '1';").await;
+    // By the record-time keys: Enter starts, Backspace re-records, Enter stops and saves.
+    let enter = char::from(fantoccini::key::Key::Enter);
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    hold_key(c, enter, 30).await;
+    wait_console(c, "the take to start on Enter", "return document.getElementById('console').dataset.recording === '1';").await;
+    hold_key(c, char::from(fantoccini::key::Key::Backspace), 30).await;
+    wait_console(c, "the take to be recorded again on Backspace", "return document.getElementById('console').dataset.recording === '2';")
+        .await;
+    let labels = c
+        .execute("return [document.getElementById('take-target').value, document.getElementById('take-material').value];", vec![])
+        .await
+        .unwrap();
+    assert_eq!(labels, serde_json::json!(["blue-round-bowl", "rice"]), "the redo kept the labels");
     hold_key(c, 's', 900).await;
     hold_key(c, 'a', 900).await;
     c.find(Locator::Css("#take-success option[value='yes']")).await.unwrap().click().await.unwrap();
     fill(c, "#take-notes", "first <b>take</b>").await;
-    click(c, "#take-save").await;
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    hold_key(c, enter, 30).await;
     let qa = wait_console(
         c,
         "the take's QA",
