@@ -166,7 +166,7 @@ impl From<StoreError> for AppError {
             StoreError::TeleopInUse { by, since_ms } => {
                 AppError::Conflict(format!("in use by {by} since {}", portal_web::fmt_time(since_ms)))
             }
-            e @ (StoreError::RobotBusy { .. } | StoreError::ReleaseExists { .. } | StoreError::EpisodeInUse { .. }) => {
+            e @ (StoreError::RobotBusy { .. } | StoreError::ReleaseExists { .. } | StoreError::EpisodeInUse { .. } | StoreError::TakeKept { .. }) => {
                 AppError::Conflict(e.to_string())
             }
             e @ StoreError::Unavailable(_) => {
@@ -258,6 +258,7 @@ mod tests {
                 "release toto-sim 1.0.0 already exists",
             ),
             (StoreError::EpisodeInUse { by: "an evaluation trial" }, StatusCode::CONFLICT, "an evaluation trial"),
+            (StoreError::TakeKept { why: "only your newest take can be deleted".into() }, StatusCode::CONFLICT, "only your newest take"),
             (StoreError::NotFound("robot"), StatusCode::NOT_FOUND, "robot not found"),
             (StoreError::Conflict("an account with this email already exists".into()), StatusCode::CONFLICT, "already exists"),
             (StoreError::NoTrialGrid { task: "pouring".into() }, StatusCode::INTERNAL_SERVER_ERROR, "internal error"),

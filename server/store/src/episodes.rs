@@ -2,7 +2,7 @@
 
 use async_trait::async_trait;
 
-use portal_protocol::ReleaseState;
+use portal_protocol::{EpisodeSource, ReleaseState};
 
 use crate::accounts::audit_insert;
 use crate::db::sql;
@@ -26,6 +26,14 @@ pub trait EpisodeStore: Send + Sync {
     /// Published releases keep their own copies and frozen attributes, so they do not change.
     /// Refuses `EpisodeInUse` while an evaluation trial or a validation set names it.
     async fn delete_episode(&self, id: &str, actor: AuditActor) -> StoreResult<Episode>;
+    /// An operator deletes their own newest take, recorded at or after `not_before`: in one
+    /// transaction it leaves the catalogue for `discarded_takes` (the row as JSON; its blobs
+    /// stay, the caller does not delete them), with an `episode.discard` audit entry and a
+    /// robot event. `NotFound` unless it is a teleoperated take of `operator_id` (another
+    /// operator's takes are not theirs to know of); `TakeKept` when a newer take of theirs
+    /// exists, it is older than `not_before`, or a release holds it; `EpisodeInUse` as
+    /// [`Self::delete_episode`].
+    async fn discard_take(&self, id: &str, operator_id: i64, not_before: i64, now: i64) -> StoreResult<Episode>;
 }
 
 #[async_trait]
@@ -181,6 +189,62 @@ impl EpisodeStore for SqlStore {
         event_insert(&mut tx, episode.robot_id, "episode_deleted", &detail, now).await?;
         let what = format!("{} {} by robot #{}", episode.task, episode.source, episode.robot_id);
         audit_insert(&mut tx, actor, "episode.delete", &format!("episode {}", episode.id), &what, now).await?;
+        tx.commit().await?;
+        Ok(episode)
+    }
+
+    async fn discard_take(&self, id: &str, operator_id: i64, not_before: i64, now: i64) -> StoreResult<Episode> {
+        let mut tx = self.db.begin_write().await?;
+        let episode: Episode = sql(concat!(
+            "SELECT ",
+            crate::columns::episode_columns!(),
+            " FROM episodes WHERE id = $1 AND source = $2 AND operator_id = $3"
+        ))
+        .bind(id)
+        .bind(EpisodeSource::Teleop.as_str())
+        .bind(operator_id)
+        .fetch_optional(&mut tx)
+        .await?
+        .ok_or(StoreError::NotFound("episode"))?;
+        let newer: i64 = sql("SELECT COUNT(*) FROM episodes WHERE source = $1 AND operator_id = $2 \
+             AND (created_at > $3 OR (created_at = $3 AND id > $4))")
+        .bind(EpisodeSource::Teleop.as_str())
+        .bind(operator_id)
+        .bind(episode.created_at)
+        .bind(id)
+        .scalar(&mut tx)
+        .await?;
+        if newer > 0 {
+            return Err(StoreError::TakeKept { why: "only your newest take can be deleted; this one has newer takes after it".into() });
+        }
+        if episode.created_at < not_before {
+            return Err(StoreError::TakeKept { why: "the take was saved too long ago to delete it yourself; ask an admin".into() });
+        }
+        let released: i64 = sql("SELECT COUNT(*) FROM release_episodes WHERE episode_id = $1").bind(id).scalar(&mut tx).await?;
+        if released > 0 {
+            return Err(StoreError::TakeKept { why: "a dataset release holds the take; it stays".into() });
+        }
+        let trials: i64 = sql("SELECT COUNT(*) FROM trials WHERE episode_id = $1").bind(id).scalar(&mut tx).await?;
+        let sets: i64 = sql("SELECT COUNT(*) FROM validation_episodes WHERE episode_id = $1").bind(id).scalar(&mut tx).await?;
+        if trials > 0 || sets > 0 {
+            let by = if trials > 0 { "an evaluation trial's result" } else { "an offline-metric validation set" };
+            return Err(StoreError::EpisodeInUse { by });
+        }
+        let row = serde_json::to_string(&episode).map_err(|e| StoreError::Conflict(format!("the take cannot be kept: {e}")))?;
+        sql("INSERT INTO discarded_takes (id, robot_id, operator_id, blob_key, episode, discarded_at) VALUES ($1, $2, $3, $4, $5, $6)")
+            .bind(id)
+            .bind(episode.robot_id)
+            .bind(operator_id)
+            .bind(&episode.blob_key)
+            .bind(row)
+            .bind(now)
+            .execute(&mut tx)
+            .await?;
+        sql("DELETE FROM episodes WHERE id = $1").bind(id).execute(&mut tx).await?;
+        let detail = format!("take {} deleted by its operator", episode.id);
+        event_insert(&mut tx, episode.robot_id, "episode_discarded", &detail, now).await?;
+        let what = format!("{} take on robot #{}, kept in discarded_takes", episode.task, episode.robot_id);
+        audit_insert(&mut tx, AuditActor::user(operator_id), "episode.discard", &format!("episode {}", episode.id), &what, now).await?;
         tx.commit().await?;
         Ok(episode)
     }

@@ -44,6 +44,9 @@ pub enum StoreError {
     /// The episode is evidence something else relies on and stays in the catalogue.
     #[error("this episode is used by {by}; it stays in the catalogue")]
     EpisodeInUse { by: &'static str },
+    /// An operator's delete of a take the rules keep (not the newest, too old, released).
+    #[error("{why}")]
+    TakeKept { why: String },
     /// A release of this name and version exists or is being built.
     #[error("release {name} {version} already exists; choose a new version")]
     ReleaseExists { name: String, version: String },

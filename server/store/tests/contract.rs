@@ -1115,3 +1115,46 @@ async fn canaries_one_block_per_robot_leased_to_it_only_judged_once_marking_what
     // Blocks are on no board and no baseline.
     assert!(s.baselines("scooping", &CellClass::sim_default()).await.unwrap().is_empty());
 }
+
+#[tokio::test]
+async fn episodes_an_operator_deletes_only_their_newest_take_soon_after_and_it_is_kept_aside() {
+    use portal_protocol::{DataSplit, EpisodeSource};
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let op = user(&s, "op@x.org", Role::Operator).await;
+    let other = user(&s, "other@x.org", Role::Operator).await;
+    let take = |id: &str| NewEpisode { source: EpisodeSource::Teleop, operator_id: Some(op.id), ..new_episode(id, r.id, id) };
+    let a = s.insert_episode(take("take-a")).await.unwrap().0;
+    let b = s.insert_episode(take("take-b")).await.unwrap().0;
+    let expert = s.insert_episode(new_episode("expert", r.id, "ee")).await.unwrap().0;
+    let now = portal_store::now_millis();
+
+    // Not theirs to know of: another operator's take, or no take at all.
+    for (id, who) in [(&b.id, other.id), (&expert.id, op.id), (&"nope".to_owned(), op.id)] {
+        assert!(matches!(s.discard_take(id, who, 0, now).await, Err(StoreError::NotFound(_))), "{id} by {who}");
+    }
+    // Kept: an older take, or the newest saved before the window.
+    let kept = |r: StoreResult<Episode>| match r {
+        Err(StoreError::TakeKept { why }) => why,
+        other => panic!("{other:?}"),
+    };
+    assert!(kept(s.discard_take(&a.id, op.id, 0, now).await).contains("newest"));
+    assert!(kept(s.discard_take(&b.id, op.id, b.created_at + 1, now).await).contains("too long ago"));
+    assert!(s.episode(&b.id).await.unwrap().is_some(), "a refusal changes nothing");
+
+    // The newest, in time: out of the catalogue, audited, its blob key left to the caller.
+    let gone = s.discard_take(&b.id, op.id, b.created_at, now).await.unwrap();
+    assert_eq!(gone.blob_key, b.blob_key);
+    assert!(s.episode(&b.id).await.unwrap().is_none());
+    let audit = &s.audit_log(1).await.unwrap()[0];
+    assert_eq!((audit.action.as_str(), audit.target.as_str(), audit.actor_id), ("episode.discard", "episode take-b", Some(op.id)));
+    assert!(matches!(s.discard_take(&b.id, op.id, 0, now).await, Err(StoreError::NotFound(_))), "once");
+
+    // The take before it is now the newest, but a release holds it.
+    let rel = s.create_release(release_row("toto", "1.0.0")).await.unwrap();
+    let publication =
+        Publication { episodes: vec![release_episode(0, &a, DataSplit::Train)], files: vec![], stats: "[]".into(), changelog: "{}".into() };
+    s.publish_release(rel.id, publication).await.unwrap();
+    assert!(kept(s.discard_take(&a.id, op.id, 0, now).await).contains("release"));
+    assert!(s.episode(&a.id).await.unwrap().is_some());
+}

@@ -36,6 +36,19 @@ pub async fn delete(store: &dyn Store, blobs: &BlobStore, id: &str, by: &portal_
     Ok(())
 }
 
+/// How long after saving a take its operator may delete it themselves ("delete my last take",
+/// as LeRobot's recorder offers right after a take); later only an admin can.
+pub const TAKE_DISCARD_WINDOW_MS: i64 = 10 * 60_000;
+
+/// An operator deletes their newest take within [`TAKE_DISCARD_WINDOW_MS`] of saving it. A soft
+/// delete: the take leaves the catalogue, its row is kept in `discarded_takes` and its
+/// recording in the blob store, and the audit log says who and when.
+pub async fn discard_take(store: &dyn Store, id: &str, by: &portal_store::User, now: i64) -> AppResult<Episode> {
+    let e = store.discard_take(id, by.id, now - TAKE_DISCARD_WINDOW_MS, now).await?;
+    tracing::info!(episode = id, operator = by.id, "take deleted by its operator");
+    Ok(e)
+}
+
 /// A catalogued episode's `episode` metadata record, as its recording held it.
 pub fn metadata(e: &Episode) -> EpisodeMetadata {
     serde_json::from_str(&e.metadata).unwrap_or_default()

@@ -147,6 +147,7 @@ pub fn table() -> RouteTable {
         // JSON API
         .add(M::GET, "/api/v1/me", signed_in, get(api::me))
         .add(M::PATCH, "/api/v1/me", signed_in, patch(api::update_me))
+        .add(M::POST, "/api/v1/teleop/episodes/{id}/discard", operator, post(teleop::discard_take))
         .add(M::GET, "/api/v1/me/notifications", signed_in, get(api::notifications))
         .add(M::PUT, "/api/v1/me/notifications", signed_in, put(api::set_notifications))
         .add(M::GET, "/api/v1/tokens", signed_in, get(api::list_tokens))

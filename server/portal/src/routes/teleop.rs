@@ -161,3 +161,17 @@ pub async fn episodes(State(app): State<AppState>, ctx: RequestContext, CurrentU
         .collect();
     Ok(TeleopEpisodesPage { layout: ctx.layout("Demonstrations"), all, episodes: rows })
 }
+
+/// An operator deletes their newest take soon after saving it (`episodes::discard_take`).
+#[utoipa::path(post, path = "/api/v1/teleop/episodes/{id}/discard", tag = "teleop",
+    responses((status = 204, description = "the take left the catalogue; it is kept for admins"),
+        (status = 404, body = portal_protocol::api::ErrorBody, description = "not a take of yours"),
+        (status = 409, body = portal_protocol::api::ErrorBody, description = "not your newest take, saved over 10 minutes ago, or in a release")))]
+pub async fn discard_take(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+) -> AppResult<axum::http::StatusCode> {
+    crate::episodes::discard_take(app.store.as_ref(), &id, &me, now_millis()).await?;
+    Ok(axum::http::StatusCode::NO_CONTENT)
+}
