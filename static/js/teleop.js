@@ -3,7 +3,11 @@
 // page only says what the operator wants. The arm moves only while a motion key, a touch
 // button or the gamepad's LB is held (the deadman).
 
+import { csrfToken } from '/static/js/portal.js';
+
 const HZ = 30;
+// An operator may delete their newest take this long after saving it (episodes::TAKE_DISCARD_WINDOW_MS).
+const TAKE_DELETE_WINDOW_MS = 10 * 60_000;
 const LINEAR = 0.15; // m/s per held key
 const ANGULAR = 0.6; // rad/s
 const DEAD_ZONE = 0.15;
@@ -227,6 +231,7 @@ function start(root) {
     if (!m.outcome) {
       $('take-status').textContent = `Recording take ${m.take}…`;
       $('take-qa').textContent = '';
+      offerDelete(null);
       root.dataset.recording = String(m.take);
       return;
     }
@@ -235,7 +240,42 @@ function start(root) {
     qa.textContent = m.qa_status ? `QA ${m.qa_status}${m.qa_detail ? ': ' + m.qa_detail : ''}` : '';
     qa.dataset.qa = m.qa_status || '';
     if (m.episode_id) qa.dataset.episode = m.episode_id;
+    offerDelete(m.episode_id && control ? { id: m.episode_id, take: m.take } : null);
   }
+
+  // "Delete this take": the newest take, for a while after it was saved (the portal decides).
+  let deleteTimer = null;
+  function offerDelete(take) {
+    clearTimeout(deleteTimer);
+    const row = $('take-delete-row');
+    row.hidden = !take;
+    row.dataset.episode = take ? take.id : '';
+    row.dataset.take = take ? String(take.take) : '';
+    if (take) deleteTimer = setTimeout(() => offerDelete(null), TAKE_DELETE_WINDOW_MS);
+  }
+  $('take-delete').addEventListener('click', async () => {
+    const row = $('take-delete-row');
+    const id = row.dataset.episode;
+    if (!id) return;
+    $('take-delete').disabled = true;
+    try {
+      const res = await fetch(`/api/v1/teleop/episodes/${encodeURIComponent(id)}/discard`, {
+        method: 'POST', credentials: 'same-origin', headers: { 'X-CSRF-Token': csrfToken(), Accept: 'application/json' },
+      });
+      if (res.ok) {
+        $('take-status').textContent = `Take ${row.dataset.take} deleted: it left your demonstrations (an admin can still see it).`;
+        $('take-qa').dataset.deleted = id;
+        offerDelete(null);
+      } else {
+        const body = await res.json().catch(() => ({}));
+        $('take-status').textContent = `The take was not deleted: ${body.error || `HTTP ${res.status}`}.`;
+      }
+    } catch (e) {
+      $('take-status').textContent = `The take was not deleted: ${e.message}.`;
+    } finally {
+      $('take-delete').disabled = false;
+    }
+  });
 
   async function frame(buf) {
     if (ended) return;

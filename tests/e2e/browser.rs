@@ -581,6 +581,24 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
     let next = wait_console(c, "the next take", "return document.getElementById('console').dataset.recording || null;").await;
     assert_eq!(next.as_str().unwrap().parse::<u32>().unwrap(), take.parse::<u32>().unwrap() + 1, "take numbers restarted");
     screenshot(c, "console-phone-take").await;
+
+    // Saved, the newest take can be deleted by its operator at once: it leaves the catalogue,
+    // the audit log says so, and the offer goes away.
+    click(c, "#take-save").await;
+    let saved = wait_console(
+        c,
+        "the delete offer",
+        "const r = document.getElementById('take-delete-row'); return r.hidden ? null : r.dataset.episode;",
+    )
+    .await;
+    let saved = saved.as_str().unwrap().to_owned();
+    assert!(t.store().episode(&saved).await.unwrap().is_some());
+    click(c, "#take-delete").await;
+    wait_console(c, "the take's delete", "return document.getElementById('take-status').textContent.includes('deleted') || null;").await;
+    assert!(t.store().episode(&saved).await.unwrap().is_none(), "the deleted take is still catalogued");
+    let audit = t.store().audit_log(10).await.unwrap();
+    assert!(audit.iter().any(|a| a.action == "episode.discard" && a.target == format!("episode {saved}")), "{audit:?}");
+    assert_eq!(c.execute("return document.getElementById('take-delete-row').hidden;", vec![]).await.unwrap(), serde_json::json!(true));
     t.stop().await;
 }
 

@@ -166,9 +166,10 @@ impl From<StoreError> for AppError {
             StoreError::TeleopInUse { by, since_ms } => {
                 AppError::Conflict(format!("in use by {by} since {}", portal_web::fmt_time(since_ms)))
             }
-            e @ (StoreError::RobotBusy { .. } | StoreError::ReleaseExists { .. } | StoreError::EpisodeInUse { .. } | StoreError::TakeKept { .. }) => {
-                AppError::Conflict(e.to_string())
-            }
+            e @ (StoreError::RobotBusy { .. }
+            | StoreError::ReleaseExists { .. }
+            | StoreError::EpisodeInUse { .. }
+            | StoreError::TakeKept { .. }) => AppError::Conflict(e.to_string()),
             e @ StoreError::Unavailable(_) => {
                 tracing::warn!(error = %e, "request failed: the database is unreachable");
                 AppError::DatabaseUnavailable
