@@ -95,6 +95,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/api/v1/robots", Min::Anyone),
     ("GET", "/api/v1/worker", Min::Robot),
     ("GET", "/api/v1/robots/{id}/teleop", Min::Operator),
+    ("POST", "/api/v1/teleop/episodes/{id}/discard", Min::Operator),
     ("POST", "/api/v1/robots/{id}/estop", Min::Admin),
     ("POST", "/api/v1/robots/{id}/mode", Min::Admin),
     ("GET", "/api/v1/admin/robots/{id}/canaries", Min::Admin),
