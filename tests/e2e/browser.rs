@@ -22,6 +22,9 @@ pub struct Chrome {
     pub client: Client,
     driver: Child,
     _profile: tempfile::TempDir,
+    /// A browser competes for the CPU as a server's cells do: a real-time test runs without
+    /// other tests' browsers beside it.
+    _competes: Option<crate::harness::realtime::Cells>,
 }
 
 impl Drop for Chrome {
@@ -42,6 +45,7 @@ impl Chrome {
             eprintln!("skipping browser test: chromium and chromedriver not found (apt-get install chromium chromium-driver)");
             return None;
         };
+        let competes = crate::harness::realtime::cells().await;
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
         let driver = Command::new(driver)
             .arg(format!("--port={port}"))
@@ -65,7 +69,7 @@ impl Chrome {
         let caps = caps.as_object().unwrap().clone().into_iter().collect();
         let url = format!("http://127.0.0.1:{port}");
         let deadline = Instant::now() + Duration::from_secs(30);
-        Some(Chrome { client: loop_connect(&url, caps, deadline).await, driver, _profile: profile })
+        Some(Chrome { client: loop_connect(&url, caps, deadline).await, driver, _profile: profile, _competes: competes })
     }
 }
 
@@ -604,9 +608,10 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
 
 #[tokio::test]
 async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_with_its_qa_and_video() {
-    let Some(chrome) = Chrome::launch().await else { return };
-    // The take must keep its control rate to pass QA: no other test's cells share the CPU.
+    // The take must keep its control rate to pass QA: no other test's cells or browsers share
+    // the CPU (alone first, so this test's own browser does not count against it).
     let _alone = crate::harness::realtime::alone().await;
+    let Some(chrome) = Chrome::launch().await else { return };
     let (t, robot_id) = crate::teleop::teleop_server().await;
     let c = &chrome.client;
     sign_up_operator(c, &t, "olga@example.org", "Olga").await;

@@ -342,7 +342,8 @@ pub async fn webhook() -> (String, tokio::sync::mpsc::UnboundedReceiver<String>)
 
 /// Tests that judge a cell's wall-clock control rate (a teleop take must keep 84 % of it to
 /// pass QA) run while no other test's simulated cells compete for the CPU, as a real cell has
-/// its own computer. Other tests hold [`Cells`] while their servers run cells; a real-time test
+/// its own computer. Other tests hold [`Cells`] while their servers run cells or a browser runs
+/// (`browser::Chrome`); a real-time test
 /// holds [`Alone`]. Both waits are bounded, so a test that starts a second server while a
 /// real-time test waits (neither can then go on) only costs time, never hangs.
 pub mod realtime {
@@ -364,6 +365,9 @@ pub mod realtime {
     thread_local! {
         /// Set on the real-time test's own thread: its own cells do not wait for it.
         static HOLDER: Cell<bool> = const { Cell::new(false) };
+        /// [`Cells`] this test's thread holds: a test already competing does not wait for a
+        /// real-time test (that one waits for it), so the two never wait for each other.
+        static HELD: Cell<usize> = const { Cell::new(0) };
     }
 
     fn gate() -> std::sync::MutexGuard<'static, Gate> {
@@ -375,6 +379,7 @@ pub mod realtime {
 
     impl Drop for Cells {
         fn drop(&mut self) {
+            HELD.with(|h| h.set(h.get().saturating_sub(1)));
             gate().cells -= 1;
         }
     }
@@ -388,8 +393,9 @@ pub mod realtime {
         loop {
             {
                 let mut g = gate();
-                if !g.alone || Instant::now() > deadline {
+                if !g.alone || HELD.with(Cell::get) > 0 || Instant::now() > deadline {
                     g.cells += 1;
+                    HELD.with(|h| h.set(h.get() + 1));
                     return Some(Cells(()));
                 }
             }
