@@ -151,7 +151,14 @@ fn eight(joints: Option<[f32; 7]>, gripper: f64) -> Option<[f32; DIMS]> {
 /// means the recording's times span far more than its commands (an hour-long gap), which no
 /// fixed-rate row could honestly stand for.
 const GRID_ROWS_PER_COMMAND: usize = 4;
-const GRID_SLACK_S: usize = 10;
+const GRID_SLACK_S: f64 = 10.0;
+
+/// The fixed-rate grid at `hz` an export draws from the sorted command `times` (ns), within
+/// the export's bound; `None` where no grid could honestly stand for them. Teleop QA judges a
+/// take by the same grid.
+pub fn command_grid(times: &[u64], hz: f64) -> Option<portal_recording::series::Grid> {
+    grid(times, hz, times.len() * GRID_ROWS_PER_COMMAND + (GRID_SLACK_S * hz) as usize)
+}
 
 fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
     let mut joints: Vec<(u64, [f32; DIMS])> = Vec::new();
@@ -191,8 +198,7 @@ fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
         frames.sort_by_key(|f| f.0);
     }
     let times: Vec<u64> = commands.iter().map(|c| c.0).collect();
-    let max_rows = commands.len() * GRID_ROWS_PER_COMMAND + GRID_SLACK_S * fps as usize;
-    let Some(g) = grid(&times, f64::from(fps), max_rows) else {
+    let Some(g) = command_grid(&times, f64::from(fps)) else {
         let span = (times[times.len() - 1] - times[0]) as f64 / 1e9;
         return Err(format!("its {} commands span {span:.1} s: more than a {fps} Hz grid can stand for", commands.len()));
     };

@@ -1,9 +1,9 @@
 //! Evaluation: the trial grid, submissions and their trials, leases and the queue, boards and baselines.
 
 use async_trait::async_trait;
-use portal_protocol::EntryVisibility;
 use portal_protocol::Hold;
 use portal_protocol::api::{CanaryState, Reverify};
+use portal_protocol::{EntryVisibility, SubmissionState};
 
 use crate::accounts::audit_insert;
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -328,13 +328,16 @@ impl EvaluationStore for SqlStore {
             crate::columns::submission_columns!(),
             " FROM submissions \
              WHERE user_id = $1 AND package_sha256 = $2 AND task = $3 AND cell_class = $4 AND rerun_of IS NULL \
-               AND state NOT IN ('rejected', 'cancelled', 'failed') \
+               AND state NOT IN ($5, $6, $7) \
              ORDER BY created_at DESC, id DESC LIMIT 1"
         ))
         .bind(user_id)
         .bind(package_sha256)
         .bind(task)
         .bind(cell_class.as_str())
+        .bind(SubmissionState::Rejected.as_str())
+        .bind(SubmissionState::Cancelled.as_str())
+        .bind(SubmissionState::Failed.as_str())
         .fetch_optional(&self.db)
         .await?)
     }

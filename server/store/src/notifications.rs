@@ -2,6 +2,7 @@
 //! that has ended (`notified_at`), so that of several servers exactly one tells its owner.
 
 use async_trait::async_trait;
+use portal_protocol::{ReleaseState, SubmissionState};
 
 use crate::columns::{episode_columns, submission_columns};
 use crate::db::sql;
@@ -82,14 +83,16 @@ impl NotificationStore for SqlStore {
         let subs: Vec<Submission> = sql(concat!(
             "SELECT ",
             submission_columns!(),
-            " FROM submissions WHERE notified_at IS NULL AND state IN ('finished', 'failed', 'cancelled') \
-             ORDER BY id LIMIT $1"
+            " FROM submissions WHERE notified_at IS NULL AND state IN ($2, $3, $4) ORDER BY id LIMIT $1"
         ))
         .bind(limit)
+        .bind(SubmissionState::Finished.as_str())
+        .bind(SubmissionState::Failed.as_str())
+        .bind(SubmissionState::Cancelled.as_str())
         .fetch_all(&self.db)
         .await?;
         for s in subs {
-            if claim_row(self, "submissions", Id::Int(s.id), now).await? && s.state != portal_protocol::SubmissionState::Cancelled {
+            if claim_row(self, "submissions", Id::Int(s.id), now).await? && s.state != SubmissionState::Cancelled {
                 ended.push(Ended::Submission(Box::new(s)));
             }
         }
@@ -106,9 +109,11 @@ impl NotificationStore for SqlStore {
         let releases: Vec<Release> = sql(concat!(
             "SELECT ",
             crate::datasets::release_columns!(),
-            " FROM releases WHERE notified_at IS NULL AND state IN ('published', 'failed') ORDER BY id LIMIT $1"
+            " FROM releases WHERE notified_at IS NULL AND state IN ($2, $3) ORDER BY id LIMIT $1"
         ))
         .bind(limit)
+        .bind(ReleaseState::Published.as_str())
+        .bind(ReleaseState::Failed.as_str())
         .fetch_all(&self.db)
         .await?;
         for r in releases {

@@ -66,9 +66,7 @@ impl Motion {
     pub fn resampling(&self, meta: &EpisodeMetadata) -> Option<portal_recording::series::Grid> {
         let mut times = self.commands.clone();
         times.sort_unstable();
-        let hz = meta.control_hz()?;
-        // The export's bound (`portal_export`): four rows per command plus 10 s.
-        portal_recording::series::grid(&times, hz, times.len() * 4 + (10.0 * hz) as usize)
+        portal_export::command_grid(&times, meta.control_hz()?)
     }
 
     /// Problems of a teleoperated take, given its `episode` metadata.

@@ -117,20 +117,7 @@ impl Notifier {
     async fn notice(&self, ended: &Ended) -> portal_store::StoreResult<Option<Notice>> {
         Ok(match ended {
             Ended::Submission(s) => {
-                let trials: Vec<TrialResult> = self
-                    .store
-                    .trials(s.id)
-                    .await?
-                    .into_iter()
-                    .map(|t| TrialResult {
-                        submission_id: t.submission_id,
-                        position: t.position,
-                        split: t.split,
-                        state: t.state,
-                        reward_g: t.reward_g,
-                        success: t.success,
-                    })
-                    .collect();
+                let trials: Vec<TrialResult> = self.store.trials(s.id).await?.iter().map(|t| t.result()).collect();
                 submission_notice(s, &crate::results::stats::stats(&trials), &self.portal_url)
             }
             Ended::Episode(e) => take_notice(e, &self.portal_url),
