@@ -198,3 +198,69 @@ pub struct AdminDatasetsPage {
     pub tasks: Vec<&'static str>,
     pub sources: Vec<&'static str>,
 }
+
+/// One episode in the review queue.
+#[derive(Debug, Clone)]
+pub struct ReviewQueueRow {
+    pub id: String,
+    pub short: String,
+    pub href: String,
+    pub task: String,
+    pub source: String,
+    pub when: String,
+    pub reason: String,
+    pub current: bool,
+}
+
+/// One quality metric of the episode under review; `flagged` when it is out of bounds.
+#[derive(Debug, Clone)]
+pub struct ReviewMetric {
+    pub label: &'static str,
+    pub value: String,
+    pub bound: String,
+    pub flagged: bool,
+}
+
+/// The command trace: one polyline per joint, in a `width` × `height` plot.
+#[derive(Debug, Clone)]
+pub struct ReviewTrace {
+    pub joints: Vec<(usize, String)>,
+    pub width: f64,
+    pub height: f64,
+    pub span: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct ReviewItem {
+    pub row: CatalogueRow,
+    pub review: &'static str,
+    pub review_label: &'static str,
+    pub review_detail: String,
+    /// Who decided last and when, or that ingest did.
+    pub reviewed: String,
+    pub operator: String,
+    pub notes: String,
+    pub metrics: Vec<ReviewMetric>,
+    pub trace: Option<ReviewTrace>,
+    /// Why there is no trace.
+    pub trace_note: String,
+}
+
+/// `/admin/review`: the queue of one review state and the episode being reviewed.
+#[derive(Template, WebTemplate)]
+#[template(path = "admin/review.html")]
+pub struct ReviewPage {
+    pub layout: Layout,
+    /// (value, label, selected)
+    pub states: Vec<(&'static str, &'static str, bool)>,
+    pub tasks: Vec<(&'static str, bool)>,
+    pub state: &'static str,
+    pub state_label: &'static str,
+    pub task: String,
+    pub queue: Vec<ReviewQueueRow>,
+    pub item: Option<ReviewItem>,
+    pub prev_href: String,
+    pub next_href: String,
+    /// The episode shown after a decision on this one.
+    pub next_id: String,
+}

@@ -95,7 +95,16 @@ pub struct Attributes {
     pub location: String,
     pub success: Option<bool>,
     pub reward_g: Option<f64>,
+    /// The review state that let it in (`accepted`), for readers who filter on it.
+    pub review: String,
+    /// The quality metrics named in [`QUALITY_METRICS`], in that order (`None`: not measured).
+    pub quality: [Option<f64>; QUALITY_METRICS.len()],
 }
+
+/// The per-episode quality metrics in `meta/episodes`, each as `portal/quality_<name>`
+/// (the portal's `EpisodeQuality` fields of the same names).
+pub const QUALITY_METRICS: [&str; 7] =
+    ["duration_ratio", "jerk_rms", "idle_share", "dropped_frame_share", "latency_spike_share", "rtt_p99_ms", "intervention_share"];
 
 /// What one episode became.
 #[derive(Debug, Clone, PartialEq)]
@@ -623,6 +632,12 @@ impl LeRobotWriter {
         fields.push(Field::new("portal/resampling_error_mean_ms", DataType::Float64, false));
         columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.0 as f64 / 1e6))));
         columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.1 as f64 / 1e6))));
+        fields.push(Field::new("portal/review", DataType::Utf8, false));
+        columns.push(texts(&|e| &e.attributes.review));
+        for (i, name) in QUALITY_METRICS.iter().enumerate() {
+            fields.push(Field::new(format!("portal/quality_{name}"), DataType::Float64, true));
+            columns.push(Arc::new(Float64Array::from_iter(eps.iter().map(|e| e.attributes.quality[i]))));
+        }
         let schema = Arc::new(Schema::new(fields));
         let batch = RecordBatch::try_new(schema.clone(), columns)?;
         let path = self.path(format!("meta/episodes/chunk-{CHUNK:03}/file-000.parquet"))?;
@@ -739,6 +754,8 @@ mod tests {
             location: "l".into(),
             success: None,
             reward_g: None,
+            review: "accepted".into(),
+            quality: [Some(1.0), Some(42.0), None, None, None, None, None],
         }
     }
 
@@ -773,6 +790,9 @@ mod tests {
         let episodes = read("meta/episodes/chunk-000/file-000.parquet");
         assert_eq!(column::<Int64Array>(&episodes, "length").value(0), 18);
         assert_eq!(column::<Float64Array>(&episodes, "portal/resampling_error_max_ms").value(0), 200.0);
+        assert_eq!(column::<StringArray>(&episodes, "portal/review").value(0), "accepted");
+        let jerk = column::<Float64Array>(&episodes, "portal/quality_jerk_rms");
+        assert_eq!((jerk.value(0), column::<Float64Array>(&episodes, "portal/quality_idle_share").is_null(0)), (42.0, true));
         let mean = column::<Float64Array>(&episodes, "portal/resampling_error_mean_ms").value(0);
         assert!((mean - 400.0 / 18.0).abs() < 1e-6, "{mean}");
     }

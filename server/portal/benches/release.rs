@@ -133,6 +133,9 @@ async fn main() {
                 notes: String::new(),
                 motion_ms: 0,
                 gripper_cycles: 0,
+                review: portal_protocol::ReviewState::Accepted,
+                review_detail: String::new(),
+                quality: "{}".into(),
             };
             state.store.insert_episode(new).await.unwrap();
             keys.push(key);

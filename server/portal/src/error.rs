@@ -37,6 +37,9 @@ pub enum AppError {
         "you entered this package on this board already: submission #{id} \"{name}\" (/submissions/{id}). To enter it again as a new entry (say, a remote policy now serving another model), send allow_duplicate=true (portal-client submit --allow-duplicate; on the submit page, tick \"Enter this package again\"); it counts against your quota"
     )]
     DuplicatePackage { id: i64, name: String },
+    /// A review decision the rules refuse (accepting an episode that failed QA).
+    #[error("{0}")]
+    ReviewRefused(String),
     /// A per-user limit (daily submissions, concurrent submissions).
     #[error("{0}")]
     QuotaExceeded(String),
@@ -78,7 +81,9 @@ impl AppError {
             AppError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
-            AppError::Conflict(_) | AppError::WorkerElsewhere | AppError::DuplicatePackage { .. } => StatusCode::CONFLICT,
+            AppError::Conflict(_) | AppError::WorkerElsewhere | AppError::DuplicatePackage { .. } | AppError::ReviewRefused(_) => {
+                StatusCode::CONFLICT
+            }
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::ValidationsBusy { .. } | AppError::QuotaExceeded(_) => {
@@ -100,6 +105,7 @@ impl AppError {
             AppError::Conflict(_) => "conflict",
             AppError::WorkerElsewhere => "worker_elsewhere",
             AppError::DuplicatePackage { .. } => "duplicate_package",
+            AppError::ReviewRefused(_) => "review_refused",
             AppError::PayloadTooLarge(_) => "payload_too_large",
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
             AppError::RateLimited { .. } => "rate_limited",

@@ -800,6 +800,105 @@ pub fn canary_standings(
         .collect()
 }
 
+/// The episode under review: its catalogue row, review state, quality metrics against the
+/// bounds that hold takes for review, and its command trace (or why there is none).
+pub fn review_item(
+    e: &portal_store::Episode,
+    robot: String,
+    operator: String,
+    reviewer: Option<String>,
+    trace: Result<Option<crate::episodes::trace::Trace>, String>,
+) -> portal_web::datasets::ReviewItem {
+    use crate::episodes::review as r;
+    let q = r::quality(e);
+    let human = r::human_collected(e.source);
+    let fixed = |x: Option<f64>, unit: &str, digits: usize| x.map(|v| format!("{v:.digits$}{unit}")).unwrap_or_else(missing);
+    let share = |x: Option<f64>| x.map(|v| format!("{:.1} %", v * 100.0)).unwrap_or_else(missing);
+    let bound = |text: String| if human { text } else { "not applied (machine-collected)".into() };
+    let metric = |label, value: String, bound_text: String, out: Option<bool>| portal_web::datasets::ReviewMetric {
+        label,
+        value,
+        bound: bound(bound_text),
+        flagged: human && out.unwrap_or(false),
+    };
+    let metrics = vec![
+        metric(
+            "Length against the task's median take",
+            fixed(q.duration_ratio, "×", 2),
+            format!("{:.2}× or {:.0}×", 1.0 / r::MAX_DURATION_RATIO, r::MAX_DURATION_RATIO),
+            q.duration_ratio.map(|x| !(1.0 / r::MAX_DURATION_RATIO..=r::MAX_DURATION_RATIO).contains(&x)),
+        ),
+        metric(
+            "Jerk (RMS)",
+            fixed(q.jerk_rms, " rad/s³", 0),
+            format!("{:.0} rad/s³", r::MAX_JERK_RMS),
+            q.jerk_rms.map(|x| x > r::MAX_JERK_RMS),
+        ),
+        metric("Idle steps", share(q.idle_share), share(Some(r::MAX_IDLE_SHARE)), q.idle_share.map(|x| x > r::MAX_IDLE_SHARE)),
+        metric(
+            "Camera frames the console dropped",
+            share(q.dropped_frame_share),
+            share(Some(r::MAX_DROPPED_FRAME_SHARE)),
+            q.dropped_frame_share.map(|x| x > r::MAX_DROPPED_FRAME_SHARE),
+        ),
+        metric(
+            "Late control steps (over twice the period)",
+            share(q.latency_spike_share),
+            share(Some(r::MAX_LATENCY_SPIKE_SHARE)),
+            q.latency_spike_share.map(|x| x > r::MAX_LATENCY_SPIKE_SHARE),
+        ),
+        metric(
+            "Operator link round trip, p99",
+            fixed(q.rtt_p99_ms, " ms", 0),
+            format!("{:.0} ms", r::MAX_RTT_P99_MS),
+            q.rtt_p99_ms.map(|x| x > r::MAX_RTT_P99_MS),
+        ),
+        metric(
+            "Steps the operator drove (assisted takes)",
+            share(q.intervention_share),
+            share(Some(r::MAX_INTERVENTION_SHARE)),
+            q.intervention_share.map(|x| x > r::MAX_INTERVENTION_SHARE),
+        ),
+        portal_web::datasets::ReviewMetric {
+            label: "Commands' distance from the export's grid (max / mean)",
+            value: match (q.resampling_error_max_ms, q.resampling_error_mean_ms) {
+                (Some(a), Some(b)) => format!("{a:.1} / {b:.1} ms"),
+                _ => missing(),
+            },
+            bound: format!("QA fails a take beyond {:.0} ms", crate::episodes::qa::MAX_RESAMPLING_ERROR_S * 1e3),
+            flagged: false,
+        },
+    ];
+    let (trace, trace_note) = match trace {
+        Ok(Some(t)) => (
+            Some(portal_web::datasets::ReviewTrace {
+                joints: t.joints.into_iter().enumerate().map(|(i, p)| (i + 1, p)).collect(),
+                width: crate::episodes::trace::WIDTH,
+                height: crate::episodes::trace::HEIGHT,
+                span: format!("{:.1} s ({} commands)", t.span_s, t.commands),
+            }),
+            String::new(),
+        ),
+        Ok(None) => (None, "No command trace: the recording holds fewer than two commands.".into()),
+        Err(why) => (None, format!("No command trace: {why}.")),
+    };
+    portal_web::datasets::ReviewItem {
+        review: e.review.as_str(),
+        review_label: e.review.label(),
+        review_detail: e.review_detail.clone(),
+        reviewed: match (reviewer, e.reviewed_at) {
+            (Some(who), Some(at)) => format!("decided by {who}, {}", fmt_time(at)),
+            _ => "as ingest decided".into(),
+        },
+        operator,
+        notes: e.notes.clone(),
+        metrics,
+        trace,
+        trace_note,
+        row: catalogue_row(e, robot),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

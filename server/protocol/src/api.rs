@@ -228,6 +228,10 @@ pub struct EpisodeInfo {
     /// `passed` or `failed`, from the checks run on ingest; `qa_detail` says what failed.
     pub qa_status: crate::QaStatus,
     pub qa_detail: String,
+    /// Whether a release may take it, and why (`review_detail`).
+    pub review: crate::ReviewState,
+    pub review_detail: String,
+    pub quality: crate::EpisodeQuality,
     /// Where admins download the MCAP file.
     pub recording_url: String,
     /// UTC, ISO 8601 (as every time in this API).

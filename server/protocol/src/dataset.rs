@@ -27,6 +27,73 @@ text_enum! {
 }
 
 text_enum! {
+    /// Whether a catalogued episode may enter a release (`episodes.review`): set on ingest from
+    /// QA and the episode's quality metrics ([`EpisodeQuality`]), changed by admins on the
+    /// review page. Releases take accepted episodes only.
+    pub enum ReviewState ("review state") {
+        Accepted => "accepted",
+        Rejected => "rejected",
+        NeedsReview => "needs_review",
+    }
+}
+
+impl ReviewState {
+    /// How people read it.
+    pub fn label(self) -> &'static str {
+        match self {
+            ReviewState::Accepted => "accepted",
+            ReviewState::Rejected => "rejected",
+            ReviewState::NeedsReview => "needs review",
+        }
+    }
+}
+
+/// Per-episode quality metrics, measured on ingest from the recording and its link
+/// statistics (`episodes.quality`, `meta/episodes` of an export). A metric that does not
+/// apply to the episode (no camera link, no earlier takes to compare with) is absent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EpisodeQuality {
+    /// Length against the median length of the same task's accepted takes (1.0 = typical).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_ratio: Option<f64>,
+    /// Root-mean-square jerk of the joint positions, rad/s³.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jerk_rms: Option<f64>,
+    /// Share of control steps in which no joint moved.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub idle_share: Option<f64>,
+    /// Share of camera frames the console link dropped on the way to the operator.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dropped_frame_share: Option<f64>,
+    /// Share of control steps that came more than twice the nominal period after the one
+    /// before (the loop or the link stalled).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency_spike_share: Option<f64>,
+    /// The operator link's 99th-percentile round trip, ms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rtt_p99_ms: Option<f64>,
+    /// Share of control steps in which the operator, not a policy, drove (policy-assisted
+    /// takes only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intervention_share: Option<f64>,
+    /// How far the recorded command times were from the export's fixed-rate grid, ms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resampling_error_max_ms: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resampling_error_mean_ms: Option<f64>,
+}
+
+/// A reviewer's decision (`POST /api/v1/episodes/{id}/review`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReviewDecision {
+    pub state: ReviewState,
+    /// Why, shown beside the state (at most 500 characters).
+    #[serde(default)]
+    pub note: String,
+}
+
+text_enum! {
     /// A release's life (`releases.state`): built in the background, then published in one
     /// transaction; a failed or interrupted build keeps its row for the record, its files are
     /// deleted and its name and version are free again.
@@ -113,6 +180,9 @@ pub struct EpisodeQuery {
     pub actor: Option<String>,
     #[serde(default, deserialize_with = "blank_none", skip_serializing_if = "Option::is_none")]
     pub qa: Option<QaStatus>,
+    /// Review state (`accepted`, `rejected`, `needs_review`).
+    #[serde(default, deserialize_with = "blank_none", skip_serializing_if = "Option::is_none")]
+    pub review: Option<ReviewState>,
     /// Recorded on or after this UTC date (`YYYY-MM-DD`).
     #[serde(default, deserialize_with = "blank_none", skip_serializing_if = "Option::is_none")]
     pub from: Option<String>,
@@ -230,6 +300,15 @@ pub struct TaskStats {
     pub by_material: std::collections::BTreeMap<String, u64>,
     pub by_location: std::collections::BTreeMap<String, u64>,
     pub by_target: std::collections::BTreeMap<String, u64>,
+    /// People who drove the release's human-collected takes, and how many takes those are.
+    #[serde(default)]
+    pub operators: u64,
+    #[serde(default)]
+    pub takes: u64,
+    /// Episodes the selection matched that review kept out, by review state
+    /// (`rejected`, `needs_review`).
+    #[serde(default)]
+    pub left_out_by_review: std::collections::BTreeMap<String, u64>,
 }
 
 /// Episodes added and removed against the previous published version of the same dataset.
@@ -320,6 +399,16 @@ mod tests {
         assert!(serde_json::from_value::<EpisodeQuery>(serde_json::json!({"limit": "many"})).is_err());
         let round: EpisodeQuery = serde_json::from_str(&serde_json::to_string(&q).unwrap()).unwrap();
         assert_eq!(round, q);
+    }
+
+    #[test]
+    fn review_decisions_take_known_states_only() {
+        let d: ReviewDecision = serde_json::from_str(r#"{"state":"needs_review"}"#).unwrap();
+        assert_eq!((d.state, d.note.as_str()), (ReviewState::NeedsReview, ""));
+        for bad in [r#"{"state":"maybe"}"#, r#"{"state":"accepted","by":"me"}"#, r#"{"note":"x"}"#, "[]"] {
+            assert!(serde_json::from_str::<ReviewDecision>(bad).is_err(), "{bad}");
+        }
+        assert_eq!(serde_json::to_string(&ReviewState::NeedsReview).unwrap(), r#""needs_review""#);
     }
 
     #[test]

@@ -79,7 +79,7 @@ pub mod time;
 pub mod worker;
 
 pub use cell::CellClass;
-pub use dataset::{DataSplit, EpisodeSource, QaStatus, ReleaseState};
+pub use dataset::{DataSplit, EpisodeQuality, EpisodeSource, QaStatus, ReleaseState, ReviewState};
 pub use role::Role;
 pub use state::{EntryVisibility, Hold, PauseReason, RobotMode, SubmissionState, TeleopSessionState, TrialState};
 pub use task::Task;

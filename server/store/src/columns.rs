@@ -38,7 +38,7 @@ macro_rules! episode_columns {
     () => {
         "id, robot_id, task, source, actor, target, material, location, seed, reward_g, success, \
          duration_ms, steps, frames, bytes, sha256, blob_key, qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes, \
-         motion_ms, gripper_cycles"
+         motion_ms, gripper_cycles, review, review_detail, quality, reviewed_by, reviewed_at"
     };
 }
 pub(crate) use episode_columns;

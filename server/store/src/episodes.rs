@@ -2,7 +2,7 @@
 
 use async_trait::async_trait;
 
-use portal_protocol::{EpisodeSource, ReleaseState};
+use portal_protocol::{EpisodeSource, ReleaseState, ReviewState};
 
 use crate::accounts::audit_insert;
 use crate::db::sql;
@@ -34,6 +34,11 @@ pub trait EpisodeStore: Send + Sync {
     /// exists, it is older than `not_before`, or a release holds it; `EpisodeInUse` as
     /// [`Self::delete_episode`].
     async fn discard_take(&self, id: &str, operator_id: i64, not_before: i64, now: i64) -> StoreResult<Episode>;
+    /// A reviewer sets an episode's review state with the reason shown beside it, in one
+    /// transaction with an `episode.review` audit entry (old and new state). `NotFound` when
+    /// there is no such episode. Setting the state it already has changes nothing and writes
+    /// no audit entry.
+    async fn review_episode(&self, id: &str, state: ReviewState, detail: &str, by: i64, now: i64) -> StoreResult<Episode>;
 }
 
 #[async_trait]
@@ -55,9 +60,10 @@ impl EpisodeStore for SqlStore {
         let episode: Episode = sql(concat!(
             "INSERT INTO episodes (id, robot_id, task, source, actor, target, material, location, \
              seed, reward_g, success, duration_ms, steps, frames, bytes, sha256, blob_key, \
-             qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes, motion_ms, gripper_cycles) \
+             qa_status, qa_detail, metadata, created_at, video_key, video, operator_id, notes, motion_ms, gripper_cycles, \
+             review, review_detail, quality) \
              VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25, \
-             $26, $27) \
+             $26, $27, $28, $29, $30) \
              RETURNING ",
             crate::columns::episode_columns!()
         ))
@@ -88,10 +94,20 @@ impl EpisodeStore for SqlStore {
         .bind(&new.notes)
         .bind(new.motion_ms)
         .bind(new.gripper_cycles)
+        .bind(new.review.as_str())
+        .bind(&new.review_detail)
+        .bind(&new.quality)
         .fetch_one(&mut tx)
         .await?;
-        let detail =
-            format!("episode {} ({} by {}, {} bytes, QA {})", episode.id, episode.source, episode.actor, episode.bytes, episode.qa_status);
+        let detail = format!(
+            "episode {} ({} by {}, {} bytes, QA {}, {})",
+            episode.id,
+            episode.source,
+            episode.actor,
+            episode.bytes,
+            episode.qa_status,
+            episode.review.label()
+        );
         event_insert(&mut tx, new.robot_id, "episode_recorded", &detail, now).await?;
         tx.commit().await?;
         Ok((episode, false))
@@ -129,6 +145,7 @@ impl EpisodeStore for SqlStore {
              AND (NOT $20 OR operator_id = $21 OR id IN (SELECT re.episode_id FROM release_episodes re \
                   JOIN releases r ON r.id = re.release_id WHERE r.state = $22)) \
              AND ($23 IS NULL OR created_at < $23 OR (created_at = $23 AND id < $24)) \
+             AND ($26 IS NULL OR review = $26) \
              ORDER BY created_at DESC, id DESC LIMIT $25"
         ))
         .bind(f.task)
@@ -156,6 +173,7 @@ impl EpisodeStore for SqlStore {
         .bind(after_at)
         .bind(after_id)
         .bind(f.limit.clamp(1, 1000))
+        .bind(f.review.map(|r| r.as_str()))
         .fetch_all(&self.db)
         .await?)
     }
@@ -247,5 +265,37 @@ impl EpisodeStore for SqlStore {
         audit_insert(&mut tx, AuditActor::user(operator_id), "episode.discard", &format!("episode {}", episode.id), &what, now).await?;
         tx.commit().await?;
         Ok(episode)
+    }
+
+    async fn review_episode(&self, id: &str, state: ReviewState, detail: &str, by: i64, now: i64) -> StoreResult<Episode> {
+        let mut tx = self.db.begin_write().await?;
+        let before: Episode = sql(concat!("SELECT ", crate::columns::episode_columns!(), " FROM episodes WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&mut tx)
+            .await?
+            .ok_or(StoreError::NotFound("episode"))?;
+        if before.review == state && before.review_detail == detail {
+            return Ok(before);
+        }
+        let after: Episode = sql(concat!(
+            "UPDATE episodes SET review = $2, review_detail = $3, reviewed_by = $4, reviewed_at = $5 WHERE id = $1 RETURNING ",
+            crate::columns::episode_columns!()
+        ))
+        .bind(id)
+        .bind(state.as_str())
+        .bind(detail)
+        .bind(by)
+        .bind(now)
+        .fetch_one(&mut tx)
+        .await?;
+        let what = format!(
+            "{} → {}{}",
+            before.review.label(),
+            state.label(),
+            if detail.is_empty() { String::new() } else { format!(": {detail}") }
+        );
+        audit_insert(&mut tx, AuditActor::user(by), "episode.review", &format!("episode {id}"), &what, now).await?;
+        tx.commit().await?;
+        Ok(after)
     }
 }

@@ -1,7 +1,8 @@
 //! Rows as the rest of the portal sees them. Timestamps are Unix milliseconds, UTC.
 
 use portal_protocol::{
-    CellClass, DataSplit, EntryVisibility, EpisodeSource, PauseReason, QaStatus, ReleaseState, Role, SubmissionState, TrialState,
+    CellClass, DataSplit, EntryVisibility, EpisodeSource, PauseReason, QaStatus, ReleaseState, ReviewState, Role, SubmissionState,
+    TrialState,
 };
 use serde::Serialize;
 
@@ -237,6 +238,12 @@ pub struct NewEpisode {
     /// Wear it cost the cell, counted from the recording: time in motion and gripper cycles.
     pub motion_ms: i64,
     pub gripper_cycles: i64,
+    /// Whether a release may take it (set on ingest from QA and `quality`), and why.
+    #[sqlx(try_from = "String")]
+    pub review: ReviewState,
+    pub review_detail: String,
+    /// `portal_protocol::EpisodeQuality` as JSON.
+    pub quality: String,
 }
 
 /// One catalogued episode recording: its fields read through to the [`NewEpisode`] it was
@@ -247,6 +254,9 @@ pub struct Episode {
     #[serde(flatten)]
     pub recording: NewEpisode,
     pub created_at: i64,
+    /// Who last changed the review state by hand, and when (`None`: as ingest set it).
+    pub reviewed_by: Option<i64>,
+    pub reviewed_at: Option<i64>,
 }
 
 impl std::ops::Deref for Episode {
@@ -287,6 +297,7 @@ pub struct EpisodeFilter {
     pub steps_max: Option<i64>,
     pub actor: Option<String>,
     pub qa_status: Option<QaStatus>,
+    pub review: Option<ReviewState>,
     /// Catalogued at or after / before these Unix milliseconds.
     pub created_from: Option<i64>,
     pub created_before: Option<i64>,

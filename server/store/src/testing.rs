@@ -155,8 +155,13 @@ pub fn episode(id: &str, task: &str) -> crate::Episode {
             notes: String::new(),
             motion_ms: 0,
             gripper_cycles: 0,
+            review: portal_protocol::ReviewState::Accepted,
+            review_detail: String::new(),
+            quality: "{}".into(),
         },
         created_at: 0,
+        reviewed_by: None,
+        reviewed_at: None,
     }
 }
 

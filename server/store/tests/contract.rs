@@ -79,6 +79,9 @@ fn new_episode(id: &str, robot_id: i64, sha256: &str) -> NewEpisode {
         notes: String::new(),
         motion_ms: 0,
         gripper_cycles: 0,
+        review: portal_protocol::ReviewState::Accepted,
+        review_detail: String::new(),
+        quality: "{}".into(),
     }
 }
 
@@ -1157,4 +1160,43 @@ async fn episodes_an_operator_deletes_only_their_newest_take_soon_after_and_it_i
     s.publish_release(rel.id, publication).await.unwrap();
     assert!(kept(s.discard_take(&a.id, op.id, 0, now).await).contains("release"));
     assert!(s.episode(&a.id).await.unwrap().is_some());
+}
+
+#[tokio::test]
+async fn episodes_carry_a_review_state_that_filters_the_catalogue_and_changes_are_audited() {
+    use portal_protocol::ReviewState;
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    let admin = user(&s, "admin@x.org", Role::Admin).await;
+    let flagged = NewEpisode {
+        review: ReviewState::NeedsReview,
+        review_detail: "idle for most of the take".into(),
+        quality: r#"{"idle_share":0.8}"#.into(),
+        ..new_episode("flagged", r.id, "f")
+    };
+    let e = s.insert_episode(flagged).await.unwrap().0;
+    assert_eq!((e.review, e.quality.as_str(), e.reviewed_by), (ReviewState::NeedsReview, r#"{"idle_share":0.8}"#, None));
+    s.insert_episode(new_episode("fine", r.id, "g")).await.unwrap();
+    let ids = |review| {
+        let s = &s;
+        async move {
+            let f = EpisodeFilter { review, limit: 100, ..Default::default() };
+            s.episodes(f).await.unwrap().into_iter().map(|e| e.id.clone()).collect::<Vec<_>>()
+        }
+    };
+    assert_eq!(ids(Some(ReviewState::NeedsReview)).await, ["flagged"]);
+    assert_eq!(ids(Some(ReviewState::Accepted)).await, ["fine"]);
+
+    let now = portal_store::now_millis();
+    let after = s.review_episode("flagged", ReviewState::Rejected, "the scoop missed the bowl", admin.id, now).await.unwrap();
+    assert_eq!((after.review, after.review_detail.as_str()), (ReviewState::Rejected, "the scoop missed the bowl"));
+    assert_eq!((after.reviewed_by, after.reviewed_at), (Some(admin.id), Some(now)));
+    let audit = &s.audit_log(1).await.unwrap()[0];
+    assert_eq!((audit.action.as_str(), audit.target.as_str(), audit.actor_id), ("episode.review", "episode flagged", Some(admin.id)));
+    assert!(audit.detail.starts_with("needs review → rejected"), "{}", audit.detail);
+    // The same decision again is no new event.
+    s.review_episode("flagged", ReviewState::Rejected, "the scoop missed the bowl", admin.id, now + 5).await.unwrap();
+    assert_eq!(s.audit_log(10).await.unwrap().iter().filter(|a| a.action == "episode.review").count(), 1);
+    assert!(ids(Some(ReviewState::NeedsReview)).await.is_empty());
+    assert!(matches!(s.review_episode("nope", ReviewState::Accepted, "", admin.id, now).await, Err(StoreError::NotFound(_))));
 }

@@ -201,6 +201,12 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
             location: e.location.clone(),
             success: e.success,
             reward_g: e.reward_g,
+            review: e.review.to_string(),
+            quality: {
+                // By field name, so the export's columns and the metrics cannot drift apart.
+                let q = serde_json::to_value(crate::episodes::review::quality(e)).unwrap_or_default();
+                portal_export::QUALITY_METRICS.map(|name| q.get(name).and_then(serde_json::Value::as_f64))
+            },
         };
         let mut w = writer.take().expect("the writer is back after each episode");
         let (w, summary) = tokio::task::spawn_blocking(move || {
@@ -244,7 +250,8 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
         files.push(ReleaseFile { path, bytes: bytes as i64, sha256, blob_key: key });
     }
 
-    let stats = super::stats(&frozen, &frames, plan.fps);
+    let mut stats = super::stats(&frozen, &frames, plan.fps);
+    super::collection_stats(&mut stats, &plan);
     let previous_episodes = match &plan.previous {
         Some(p) => Some(b.store.release_episodes(p.id).await?),
         None => None,

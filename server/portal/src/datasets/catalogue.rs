@@ -88,6 +88,7 @@ pub async fn filter_seen_by(store: &dyn Store, visibility: EpisodeVisibility, q:
         steps_max: q.steps_max,
         actor: q.actor.clone(),
         qa_status: q.qa,
+        review: q.review,
         created_from,
         created_before,
         operator_id: None,
@@ -151,6 +152,9 @@ pub fn episode_info(e: &portal_store::Episode) -> portal_protocol::api::EpisodeI
         sha256: e.sha256.clone(),
         qa_status: e.qa_status,
         qa_detail: e.qa_detail.clone(),
+        review: e.review,
+        review_detail: e.review_detail.clone(),
+        quality: crate::episodes::review::quality(e),
         recording_url: format!("/api/v1/episodes/{}/recording", e.id),
         created_at: e.created_at,
     }

@@ -16,7 +16,7 @@ pub mod starter;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use portal_protocol::dataset::{Changelog, DatasetCard, EpisodeQuery, NewRelease, Selection, TaskStats, valid_dataset_name};
-use portal_protocol::{DataSplit, QaStatus, ReleaseState};
+use portal_protocol::{DataSplit, QaStatus, ReleaseState, ReviewState};
 use portal_store::{Episode, NewReleaseRow, Release, ReleaseEpisode, Store, User};
 use sha2::{Digest, Sha256};
 
@@ -39,6 +39,8 @@ pub struct Plan {
     pub robot_type: String,
     /// The published version this one is compared with (the highest lower version).
     pub previous: Option<Release>,
+    /// Task → review state → episodes the filter matched that review kept out.
+    pub left_out: BTreeMap<String, BTreeMap<String, u64>>,
 }
 
 /// Checks what an admin typed: name, semantic version, SPDX licence, the seven card sections.
@@ -91,7 +93,11 @@ pub fn selection(new: &NewRelease, percent: u8) -> AppResult<Selection> {
             if filter.qa == Some(QaStatus::Failed) {
                 return Err(AppError::Invalid("a release holds only episodes that passed QA".into()));
             }
+            if filter.review.is_some_and(|r| r != ReviewState::Accepted) {
+                return Err(AppError::Invalid("a release holds only accepted episodes (see the review page)".into()));
+            }
             filter.qa = Some(QaStatus::Passed);
+            filter.review = Some(ReviewState::Accepted);
             filter.cursor = None;
             filter.limit = None;
             Some(filter)
@@ -125,30 +131,32 @@ pub async fn previous(store: &dyn Store, name: &str, version: &semver::Version) 
 pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel: &Selection) -> AppResult<Plan> {
     let excluded: BTreeSet<&str> = sel.exclude.iter().map(String::as_str).collect();
     let mut chosen: BTreeMap<String, Episode> = BTreeMap::new();
-    let matched = match &sel.filter {
-        Some(q) => {
-            let filter = catalogue::filter_seen_by(
-                store,
-                portal_store::EpisodeVisibility::All,
-                &EpisodeQuery { limit: Some(catalogue::MAX_PAGE), ..q.clone() },
-            )
-            .await?;
-            catalogue::all(store, filter, MAX_RELEASE_EPISODES).await?
-        }
-        None => Vec::new(),
+    let query =
+        |q: &EpisodeQuery, review: ReviewState| EpisodeQuery { limit: Some(catalogue::MAX_PAGE), review: Some(review), ..q.clone() };
+    // Filter matches at test conditions are evaluation rollouts, and the offline metric's set
+    // is private: neither is ever released.
+    let releasable = |e: &Episode| {
+        e.task.parse::<portal_protocol::Task>().is_ok_and(|task| {
+            portal_sim::split::of(task).held_out_reason(&e.target, &e.material, &e.location).is_none()
+                && !crate::results::metric_set::is_held_out(e)
+                && !excluded.contains(e.id.as_str())
+        })
     };
-    for e in matched {
-        let task: portal_protocol::Task = match e.task.parse() {
-            Ok(t) => t,
-            Err(_) => continue,
-        };
-        // Filter matches at test conditions are evaluation rollouts, and the offline metric's
-        // set is private: neither is ever released.
-        if portal_sim::split::of(task).held_out_reason(&e.target, &e.material, &e.location).is_none()
-            && !crate::results::metric_set::is_held_out(&e)
-            && !excluded.contains(e.id.as_str())
-        {
-            chosen.insert(e.id.clone(), e);
+    let mut left_out: BTreeMap<String, BTreeMap<String, u64>> = BTreeMap::new();
+    if let Some(q) = &sel.filter {
+        let all = portal_store::EpisodeVisibility::All;
+        let filter = catalogue::filter_seen_by(store, all, &query(q, ReviewState::Accepted)).await?;
+        for e in catalogue::all(store, filter, MAX_RELEASE_EPISODES).await? {
+            if releasable(&e) {
+                chosen.insert(e.id.clone(), e);
+            }
+        }
+        // What review kept out, for the card.
+        for state in [ReviewState::NeedsReview, ReviewState::Rejected] {
+            let filter = catalogue::filter_seen_by(store, all, &query(q, state)).await?;
+            for e in catalogue::all(store, filter, MAX_RELEASE_EPISODES).await?.iter().filter(|e| releasable(e)) {
+                *left_out.entry(e.task.clone()).or_default().entry(state.as_str().to_owned()).or_default() += 1;
+            }
         }
     }
     for id in &sel.include {
@@ -168,10 +176,17 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
         if e.qa_status != QaStatus::Passed {
             return Err(AppError::Invalid(format!("included episode {id} failed QA ({})", e.qa_detail)));
         }
+        if e.review != ReviewState::Accepted {
+            return Err(AppError::Invalid(format!(
+                "included episode {id} is {} ({}); a release takes accepted episodes only",
+                e.review.label(),
+                e.review_detail
+            )));
+        }
         chosen.insert(e.id.clone(), e);
     }
     if chosen.is_empty() {
-        return Err(AppError::Invalid("the selection is empty: no QA-passed episode at training conditions matches it".into()));
+        return Err(AppError::Invalid("the selection is empty: no accepted, QA-passed episode at training conditions matches it".into()));
     }
     if chosen.len() > MAX_RELEASE_EPISODES {
         return Err(AppError::Invalid(format!("a release holds at most {MAX_RELEASE_EPISODES} episodes")));
@@ -224,6 +239,7 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
         cameras: camera_sets.first().expect("one set").split(',').map(|c| c.trim().to_owned()).filter(|c| !c.is_empty()).collect(),
         robot_type: robot_types.into_iter().collect::<Vec<_>>().join("+"),
         previous,
+        left_out,
     })
 }
 
@@ -319,6 +335,21 @@ pub fn stats(episodes: &[ReleaseEpisode], frames: &[u64], fps: u32) -> Vec<TaskS
             s
         })
         .collect()
+}
+
+/// Adds to each task's statistics who collected its takes and what review kept out.
+pub fn collection_stats(stats: &mut [TaskStats], plan: &Plan) {
+    for s in stats {
+        let takes: Vec<&Episode> = plan
+            .episodes
+            .iter()
+            .map(|(e, _)| e)
+            .filter(|e| e.task == s.task && crate::episodes::review::human_collected(e.source))
+            .collect();
+        s.takes = takes.len() as u64;
+        s.operators = takes.iter().filter_map(|e| e.operator_id).collect::<BTreeSet<_>>().len() as u64;
+        s.left_out_by_review = plan.left_out.get(&s.task).cloned().unwrap_or_default();
+    }
 }
 
 /// Episodes added and removed against the previous version (by episode id, sorted).

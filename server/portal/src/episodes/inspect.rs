@@ -25,6 +25,8 @@ pub struct Inspection {
     pub problems: Vec<String>,
     /// What the episode cost the cell.
     pub wear: super::wear::Wear,
+    /// Its quality metrics, from the recording alone.
+    pub quality: portal_protocol::EpisodeQuality,
 }
 
 impl Inspection {
@@ -91,7 +93,8 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
         }
     }
     let wear = motion.wear().clone();
-    let mut inspection = Inspection { channels, metadata, messages, problems, wear };
+    let quality = motion.quality(&metadata);
+    let mut inspection = Inspection { channels, metadata, messages, problems, wear, quality };
     for topic in [Topic::JointStates, Topic::Command] {
         if inspection.messages_on(&topic) == 0 {
             inspection.problems.push(format!("no messages on {topic}"));

@@ -11,6 +11,8 @@ pub mod commissioned;
 pub mod demo;
 pub mod inspect;
 pub mod qa;
+pub mod review;
+pub mod trace;
 pub mod wear;
 
 use axum::body::Body;
@@ -119,6 +121,7 @@ pub async fn ingest(
     if new.source == EpisodeSource::Teleop {
         attach_operator(app.store, robot, &mut new, &inspection.metadata).await?;
     }
+    review::on_ingest(app.store, &mut new, inspection.quality.clone()).await?;
 
     // The video is derived before the episode is catalogued, so a trial's result never points
     // at a recording whose video is still missing. A recording without usable camera images is
@@ -278,5 +281,9 @@ fn catalogue_entry(robot: &Robot, id: &str, sha256: &str, bytes: u64, ins: &insp
         notes: String::new(),
         motion_ms: ins.wear.motion_ms(),
         gripper_cycles: ins.wear.gripper_cycles as i64,
+        // Given by `review::on_ingest` once the operator and the catalogue are known.
+        review: portal_protocol::ReviewState::NeedsReview,
+        review_detail: String::new(),
+        quality: "{}".into(),
     })
 }

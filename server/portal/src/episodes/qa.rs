@@ -5,6 +5,7 @@
 //! range or over the rate), and how far its commands were from the fixed-rate grid a dataset
 //! export draws its rows on (a stalled loop). A failing take is flagged, never dropped.
 
+use portal_protocol::EpisodeQuality;
 use portal_recording::metadata::{self as keys, EpisodeMetadata};
 use portal_recording::{CompressedImage, JointState, Topic};
 use portal_sim::kinematics::{DOF, LOWER, MAX_VELOCITY, UPPER};
@@ -67,6 +68,46 @@ impl Motion {
         let mut times = self.commands.clone();
         times.sort_unstable();
         portal_export::command_grid(&times, meta.control_hz()?)
+    }
+
+    /// The episode's quality metrics that the recording alone gives (`duration_ratio` needs
+    /// the catalogue and is left to the caller).
+    pub fn quality(&self, meta: &EpisodeMetadata) -> EpisodeQuality {
+        let mut q = EpisodeQuality::default();
+        let s = &self.states;
+        let hz = meta.control_hz();
+        if s.len() >= 2 {
+            let still = |a: &[f64; DOF], b: &[f64; DOF]| (0..DOF).all(|i| (a[i] - b[i]).abs() <= STILL_RAD);
+            let idle = s.windows(2).filter(|w| still(&w[0].1, &w[1].1)).count();
+            q.idle_share = Some(share(idle, s.len() - 1));
+            if let Some(hz) = hz {
+                let late = s.windows(2).filter(|w| (w[1].0.saturating_sub(w[0].0)) as f64 / 1e9 > 2.0 / hz).count();
+                q.latency_spike_share = Some(share(late, s.len() - 1));
+            }
+        }
+        // Jerk on the step sequence at the nominal period: the motion a learner is shown, and
+        // free of the timestamps' jitter, which a third difference would amplify.
+        if let Some(hz) = hz
+            && s.len() >= 4
+        {
+            let sum: f64 = s
+                .windows(4)
+                .map(|w| (0..DOF).map(|i| (w[3].1[i] - 3.0 * w[2].1[i] + 3.0 * w[1].1[i] - w[0].1[i]).powi(2)).sum::<f64>())
+                .sum();
+            q.jerk_rms = Some(round3((sum / (s.len() - 3) as f64).sqrt() * hz.powi(3)));
+        }
+        let count = |key| meta.number(key).filter(|x| x.is_finite() && *x >= 0.0);
+        if let (Some(dropped), Some(delivered)) = (count(keys::FRAMES_DROPPED), count(keys::FRAMES_DELIVERED))
+            && dropped + delivered > 0.0
+        {
+            q.dropped_frame_share = Some(round3(dropped / (dropped + delivered)));
+        }
+        q.rtt_p99_ms = count(keys::RTT_P99_MS);
+        if let Some(g) = self.resampling(meta) {
+            q.resampling_error_max_ms = Some(round3(g.max_error_ns as f64 / 1e6));
+            q.resampling_error_mean_ms = Some(round3(g.mean_error_ns as f64 / 1e6));
+        }
+        q
     }
 
     /// Problems of a teleoperated take, given its `episode` metadata.
@@ -154,6 +195,16 @@ impl Motion {
         }
         out
     }
+}
+
+fn share(n: usize, of: usize) -> f64 {
+    round3(n as f64 / of.max(1) as f64)
+}
+
+/// Three decimals: the metrics are read by people and compared with thresholds, and the JSON
+/// stays short.
+fn round3(x: f64) -> f64 {
+    (x * 1000.0).round() / 1000.0
 }
 
 #[cfg(test)]

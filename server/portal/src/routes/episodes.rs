@@ -213,3 +213,156 @@ pub async fn request_demo(
         ))
     }
 }
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReviewQuery {
+    #[serde(default)]
+    state: Option<String>,
+    #[serde(default)]
+    task: Option<String>,
+    #[serde(default)]
+    id: Option<String>,
+}
+
+/// Admin: the review queue of one state, and one episode of it with its video, command trace
+/// and quality metrics.
+pub async fn review_page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    QueryParams(q): QueryParams<ReviewQuery>,
+) -> AppResult<portal_web::datasets::ReviewPage> {
+    use portal_protocol::{ReviewState, Task};
+    let state: ReviewState = match q.state.as_deref().filter(|s| !s.is_empty()) {
+        Some(s) => s.parse().map_err(|e: portal_protocol::UnknownValue| AppError::BadRequest(e.to_string()))?,
+        None => ReviewState::NeedsReview,
+    };
+    let task: Option<Task> = match q.task.as_deref().filter(|s| !s.is_empty()) {
+        Some(t) => Some(t.parse().map_err(AppError::BadRequest)?),
+        None => None,
+    };
+    let task_name = task.map(|t| t.to_string());
+    let queue = episodes::review::queue(app.store.as_ref(), state, task_name.as_deref()).await?;
+    let current = match q.id.as_deref() {
+        Some(id) => Some(app.store.episode(id).await?.ok_or_else(|| AppError::not_found("episode"))?),
+        None => queue.first().cloned(),
+    };
+    let here = |id: &str| {
+        let mut query = vec![("state", state.as_str().to_owned()), ("id", id.to_owned())];
+        if let Some(t) = &task_name {
+            query.push(("task", t.clone()));
+        }
+        format!("/admin/review?{}", serde_urlencoded::to_string(query).expect("text pairs encode"))
+    };
+    let (mut prev_href, mut next_href, mut next_id) = (String::new(), String::new(), String::new());
+    let item = match &current {
+        Some(e) => {
+            let (prev, next) = episodes::review::neighbours(&queue, &e.id);
+            prev_href = prev.map(here).unwrap_or_default();
+            next_href = next.map(here).unwrap_or_default();
+            next_id = next.unwrap_or_default().to_owned();
+            let robot = app.store.robot(e.robot_id).await?.map(|r| r.name).unwrap_or_default();
+            let email = |id: Option<i64>| {
+                let store = app.store.clone();
+                async move {
+                    match id {
+                        Some(id) => store.user(id).await.map(|u| u.map(|u| u.email)),
+                        None => Ok(None),
+                    }
+                }
+            };
+            let operator = email(e.operator_id).await?.unwrap_or_default();
+            let reviewer = email(e.reviewed_by).await?;
+            let trace = episodes::trace::load(&app.blobs, e).await;
+            Some(views::review_item(e, robot, operator, reviewer, trace))
+        }
+        None => None,
+    };
+    let queue = queue
+        .iter()
+        .map(|e| portal_web::datasets::ReviewQueueRow {
+            id: e.id.clone(),
+            short: e.id[..8.min(e.id.len())].to_owned(),
+            href: here(&e.id),
+            task: e.task.clone(),
+            source: e.source.to_string(),
+            when: portal_web::fmt_time(e.created_at),
+            reason: e.review_detail.clone(),
+            current: current.as_ref().is_some_and(|c| c.id == e.id),
+        })
+        .collect();
+    Ok(portal_web::datasets::ReviewPage {
+        layout: ctx.layout("Review"),
+        states: ReviewState::ALL.iter().map(|s| (s.as_str(), s.label(), *s == state)).collect(),
+        tasks: Task::ALL.iter().map(|t| (t.as_str(), Some(*t) == task)).collect(),
+        state: state.as_str(),
+        state_label: state.label(),
+        task: task_name.unwrap_or_default(),
+        queue,
+        item,
+        prev_href,
+        next_href,
+        next_id,
+    })
+}
+
+#[derive(Debug, serde::Deserialize)]
+pub struct ReviewForm {
+    #[serde(default)]
+    state: String,
+    #[serde(default)]
+    note: String,
+    /// The queue the decision was made from, and the episode to show next.
+    #[serde(default)]
+    queue: String,
+    #[serde(default)]
+    task: String,
+    #[serde(default)]
+    next: String,
+}
+
+/// Admin: a decision from the review page; back to the queue at the next episode.
+pub async fn review_form(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+    crate::extract::PageForm(form): crate::extract::PageForm<ReviewForm>,
+) -> AppResult<Response> {
+    let state: portal_protocol::ReviewState =
+        form.state.parse().map_err(|e: portal_protocol::UnknownValue| AppError::Invalid(e.to_string()))?;
+    let queue: portal_protocol::ReviewState = form.queue.parse().unwrap_or(portal_protocol::ReviewState::NeedsReview);
+    let mut back = vec![("state", queue.as_str().to_owned())];
+    if form.task.parse::<portal_protocol::Task>().is_ok() {
+        back.push(("task", form.task.clone()));
+    }
+    let stay = serde_urlencoded::to_string([back.clone(), vec![("id", id.clone())]].concat()).expect("text pairs encode");
+    if uuid::Uuid::parse_str(&form.next).is_ok() {
+        back.push(("id", form.next.clone()));
+    }
+    let to = format!("/admin/review?{}", serde_urlencoded::to_string(back).expect("text pairs encode"));
+    match episodes::review::decide(app.store.as_ref(), &id, state, &form.note, &me, portal_store::now_millis()).await {
+        Ok(e) => {
+            Ok(redirect_with_flash(&to, FlashKind::Success, &format!("Episode {}: {}.", &e.id[..8.min(e.id.len())], e.review.label())))
+        }
+        Err(err @ (AppError::ReviewRefused(_) | AppError::Invalid(_))) => {
+            Ok(redirect_with_flash(&format!("/admin/review?{stay}"), FlashKind::Error, &err.to_string()))
+        }
+        Err(err) => Err(err),
+    }
+}
+
+/// Admin: set an episode's review state. Releases take accepted episodes only.
+#[utoipa::path(post, path = "/api/v1/episodes/{id}/review", tag = "episodes", request_body = portal_protocol::dataset::ReviewDecision,
+    responses((status = 200, body = EpisodeInfo),
+        (status = 404, body = portal_protocol::api::ErrorBody),
+        (status = 409, body = portal_protocol::api::ErrorBody, description = "accepting an episode that failed QA"),
+        (status = 422, body = portal_protocol::api::ErrorBody, description = "an unknown state or a note over 500 characters")))]
+pub async fn api_review(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+    crate::extract::ApiJson(d): crate::extract::ApiJson<portal_protocol::dataset::ReviewDecision>,
+) -> AppResult<Json<EpisodeInfo>> {
+    let e = episodes::review::decide(app.store.as_ref(), &id, d.state, &d.note, &me, portal_store::now_millis()).await?;
+    Ok(Json(catalogue::episode_info(&e)))
+}

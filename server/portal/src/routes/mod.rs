@@ -133,6 +133,8 @@ pub fn table() -> RouteTable {
         .add(M::GET, "/admin/datasets", admin, get(datasets::admin_page))
         .add(M::POST, "/admin/datasets", admin, post(datasets::admin_create))
         .add(M::POST, "/admin/episodes/{id}/delete", admin, post(episodes::delete_form))
+        .add(M::GET, "/admin/review", admin, get(episodes::review_page))
+        .add(M::POST, "/admin/episodes/{id}/review", admin, post(episodes::review_form))
         .add(M::GET, "/admin/robots", admin, get(robots::admin_page))
         .add(M::POST, "/admin/robots", admin, post(robots::register))
         .add(M::GET, "/admin/robots/{id}", admin, get(robots::admin_detail))
@@ -188,6 +190,7 @@ pub fn table() -> RouteTable {
         // Per episode: released ones are public, the rest admins' (and an operator's takes).
         .add(M::GET, "/api/v1/episodes/{id}", Public, get(episodes::show))
         .add(M::DELETE, "/api/v1/episodes/{id}", admin, delete(episodes::delete))
+        .add(M::POST, "/api/v1/episodes/{id}/review", admin, post(episodes::api_review))
         .add(M::GET, "/api/v1/episodes/{id}/recording", Public, get(episodes::recording))
         .add(M::GET, "/api/v1/episodes/{id}/video", Public, get(episodes::video))
         .add(M::GET, "/api/v1/datasets", Public, get(datasets::api_list))
