@@ -725,6 +725,7 @@ impl LeRobotWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use arrow_array::Array;
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
     /// A recording with one joint state, camera image, command and reward at each of `times`;
