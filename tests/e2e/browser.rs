@@ -694,6 +694,10 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     // keeps its control rate with Chromium beside it.
     assert_eq!(qa[0], "passed", "{qa}");
     let episode = qa[2].as_str().unwrap().to_owned();
+    // A careful keyboard take is accepted for release on its metrics.
+    let e = t.store().episode(&episode).await.unwrap().unwrap();
+    eprintln!("quality of a keyboard take: {}", e.quality);
+    assert_eq!((e.review, e.review_detail.as_str()), (portal_protocol::ReviewState::Accepted, ""), "{}", e.quality);
 
     // The operator's demonstrations list it with its QA, notes and a playable video.
     c.goto(&t.url("/teleop/episodes")).await.unwrap();
@@ -876,6 +880,93 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     assert!(qa.contains("passed"), "{qa}");
     assert!(c.find(Locator::Css("form[action$='/delete']")).await.is_err(), "visitors get no delete button");
     fits_width(c, "/episodes/{id} (desktop)").await;
+    chrome.client.clone().close().await.unwrap();
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn an_admin_reviews_with_the_keyboard_and_the_next_release_leaves_the_rejected_episode_out() {
+    let Some(chrome) = Chrome::launch().await else { return };
+    let t = TestServer::start().await;
+    let c = &chrome.client;
+    let (_, robot) = t.register_robot("cell", &["pouring"]).await;
+    let mut ids = Vec::new();
+    for steps in [40, 50, 60] {
+        ids.push(crate::datasets::upload_sized(&t, &robot, "pouring", steps, &[], (64, 48)).await);
+    }
+    c.goto(&t.url("/signup")).await.unwrap();
+    fill(c, "#email", "curator@example.org").await;
+    fill(c, "#display_name", "Curator").await;
+    fill(c, "#password", PASSWORD).await;
+    click(c, "form.stack button[type=submit]").await;
+    wait_for_path(c, "/account").await;
+    let me = t.store().credentials_by_email("curator@example.org").await.unwrap().unwrap().user;
+    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Admin).await.unwrap();
+    // Expert demonstrations that passed QA are accepted on ingest; two are held back here, as
+    // ingest holds an operator's take whose metrics are out of bounds.
+    let held = portal_protocol::ReviewState::NeedsReview;
+    for id in &ids[1..] {
+        t.store().review_episode(id, held, "held for the test", me.id, portal_store::now_millis()).await.unwrap();
+    }
+
+    for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
+        c.set_window_size(width, height).await.unwrap();
+        c.goto(&t.url("/admin/review")).await.unwrap();
+        fits_width(c, &format!("/admin/review ({name})")).await;
+        screenshot(c, &format!("admin-review-{name}")).await;
+    }
+    c.set_window_size(1280, 900).await.unwrap();
+    c.goto(&t.url("/admin/review")).await.unwrap();
+    let queue = c.find_all(Locator::Css("#review-queue li")).await.unwrap();
+    assert_eq!(queue.len(), 2, "the two held episodes");
+    // The newest first, with its video, its command trace (one line per joint) and its metrics.
+    let first = c.find(Locator::Css("#review-form")).await.unwrap().attr("action").await.unwrap().unwrap();
+    assert_eq!(first, format!("/admin/episodes/{}/review", ids[2]));
+    assert_eq!(c.find_all(Locator::Css("#review-trace polyline")).await.unwrap().len(), 7);
+    let caption = text_of(c, "#review-trace figcaption").await;
+    assert!(caption.contains("over 2.0 s (60 commands)"), "{caption}");
+    assert!(c.find(Locator::Id("review-video")).await.is_ok(), "no video to review");
+    let metrics = text_of(c, "#review-metrics").await.to_lowercase();
+    assert!(metrics.contains("jerk") && metrics.contains("idle steps") && metrics.contains("machine-collected"), "{metrics}");
+
+    // R rejects it and the next one comes up; a reason typed, A accepts that one.
+    hold_key(c, 'r', 30).await;
+    let flash = c.wait().for_element(Locator::Css(".flash-success")).await.unwrap().text().await.unwrap();
+    assert!(flash.contains("rejected"), "{flash}");
+    let rejected = t.store().episode(&ids[2]).await.unwrap().unwrap();
+    assert_eq!((rejected.review, rejected.reviewed_by), (portal_protocol::ReviewState::Rejected, Some(me.id)));
+    let next = c.find(Locator::Css("#review-form")).await.unwrap().attr("action").await.unwrap().unwrap();
+    assert_eq!(next, format!("/admin/episodes/{}/review", ids[1]), "the next held episode did not come up");
+    fill(c, "#review-note", "checked by hand: fine").await;
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    hold_key(c, 'a', 30).await;
+    c.wait().for_element(Locator::Id("review-empty")).await.unwrap();
+    let accepted = t.store().episode(&ids[1]).await.unwrap().unwrap();
+    assert_eq!((accepted.review, accepted.review_detail.as_str()), (portal_protocol::ReviewState::Accepted, "checked by hand: fine"));
+    let audit = t.store().audit_log(10).await.unwrap();
+    let reviews: Vec<&str> = audit.iter().filter(|a| a.action == "episode.review").map(|a| a.detail.as_str()).collect();
+    assert!(
+        reviews.contains(&"needs review → rejected") && reviews.contains(&"needs review → accepted: checked by hand: fine"),
+        "{reviews:?}"
+    );
+
+    // The next release takes the accepted two and says what review left out.
+    let admin = t.token_for(&me).await;
+    let res = t
+        .api(&admin)
+        .post(t.url("/api/v1/datasets"))
+        .json(&crate::datasets::release_request("reviewed", "1.0.0", serde_json::json!({"task": "pouring"})))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
+    let m = crate::datasets::wait_published(&t, "reviewed", "1.0.0", Duration::from_secs(60)).await;
+    let released: std::collections::BTreeSet<&str> = m.split_episodes.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(released, [ids[0].as_str(), ids[1].as_str()].into_iter().collect(), "the rejected episode was released");
+    assert_eq!(m.release.stats[0].left_out_by_review, [("rejected".to_owned(), 1)].into_iter().collect());
+    c.goto(&t.url("/datasets/reviewed/1.0.0")).await.unwrap();
+    let stats = text_of(c, "#release-stats").await.to_lowercase();
+    assert!(stats.contains("left out by review") && stats.contains("rejected: 1"), "{stats}");
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }

@@ -11,7 +11,7 @@ use portal_protocol::{DataSplit, ReleaseState, Role};
 use reqwest::StatusCode;
 use serde_json::json;
 
-use crate::episodes::{offline_metric, put, sha256_hex, submit_example, synthetic_recording_with};
+use crate::episodes::{offline_metric, put, sha256_hex, submit_example};
 use crate::harness::*;
 
 fn card() -> serde_json::Value {
@@ -27,11 +27,23 @@ pub(crate) fn release_request(name: &str, version: &str, filter: serde_json::Val
 
 /// Uploads a synthetic recording (30 Hz, one front camera) as robot `token`; its id.
 pub(crate) async fn upload(t: &TestServer, token: &str, task: &str, steps: u64, overrides: &[(&str, &str)]) -> String {
+    upload_sized(t, token, task, steps, overrides, (16, 12)).await
+}
+
+/// [`upload`] with a `width × height` camera (16 × 12 is too small for an episode video).
+pub(crate) async fn upload_sized(
+    t: &TestServer,
+    token: &str,
+    task: &str,
+    steps: u64,
+    overrides: &[(&str, &str)],
+    size: (u32, u32),
+) -> String {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("e.mcap");
     let mut all = vec![("control_hz", "30"), ("cameras", "front")];
     all.extend_from_slice(overrides);
-    synthetic_recording_with(&path, task, steps, &all);
+    crate::episodes::synthetic_recording_sized(&path, task, steps, &all, size);
     let bytes = std::fs::read(&path).unwrap();
     let id = uuid::Uuid::new_v4().to_string();
     let res = put(t, token, &id, Some(&sha256_hex(&bytes)), bytes).await;
@@ -113,6 +125,7 @@ data = pq.read_table(os.path.join(lr, "data", "chunk-000", "file-000.parquet")).
 eps = pq.read_table(os.path.join(lr, "meta", "episodes", "chunk-000", "file-000.parquet")).to_pydict()
 tasks = pq.read_table(os.path.join(lr, "meta", "tasks.parquet")).to_pydict()
 fps = info["fps"]
+QUALITY = ["duration_ratio", "jerk_rms", "idle_share", "dropped_frame_share", "latency_spike_share", "rtt_p99_ms", "intervention_share"]
 out = {"info": info, "tasks": tasks, "episodes": {}}
 for i, idx in enumerate(eps["episode_index"]):
     eid = eps["portal/episode_id"][i]
@@ -148,6 +161,8 @@ for i, idx in enumerate(eps["episode_index"]):
         "grid_rows": grid_rows,
         "resampling_max_ms": [eps["portal/resampling_error_max_ms"][i], max(errors)],
         "resampling_mean_ms": [eps["portal/resampling_error_mean_ms"][i], sum(errors) / len(errors)],
+        "review": eps["portal/review"][i], "source": eps["portal/source"][i],
+        "quality": {name: eps["portal/quality_" + name][i] for name in QUALITY},
     }
 out["stats"] = json.load(open(os.path.join(lr, "meta", "stats.json")))
 print(json.dumps(out))
@@ -259,6 +274,13 @@ fn check_export(read: &serde_json::Value, m: &ReleaseManifest) {
         }
         assert_eq!(rows, r["length"].as_u64().unwrap());
         assert_eq!(rows as i64, e.steps, "{}", e.id);
+        // A release holds accepted episodes, with the metrics review judged them by.
+        assert_eq!((&r["review"], &r["source"]), (&json!("accepted"), &json!(e.source.as_str())), "{}", e.id);
+        let q = &r["quality"];
+        assert!(
+            q["jerk_rms"].as_f64().is_some_and(|j| j >= 0.0) && q["idle_share"].as_f64().is_some_and(|i| (0.0..=1.0).contains(&i)),
+            "{q}"
+        );
         assert_eq!(r["timestamps_ok"], true, "timestamps are frame_index / fps");
         assert!(close(&r["first_action"], &r["mcap_first"]) && close(&r["last_action"], &r["mcap_last"]), "actions are the commands: {r}");
         assert_eq!((r["done"].as_u64(), &r["last_done"]), (Some(1), &json!(true)));

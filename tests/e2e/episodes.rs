@@ -13,6 +13,7 @@ use portal_recording::{EpisodeRecorder, Topic};
 use portal_sim::camera::RgbdFrame;
 use portal_worker::upload::Uploader;
 use reqwest::StatusCode;
+use serde_json::json;
 use sha2::{Digest, Sha256};
 
 use crate::harness::*;
@@ -463,6 +464,40 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
     let e = t.store().episode(&id).await.unwrap().unwrap();
     assert_eq!(e.qa_status.as_str(), "failed");
     assert!(e.qa_detail.contains("finite joint positions") && e.qa_detail.contains("no camera images"), "{}", e.qa_detail);
+    // Review rejects it on ingest, and no one can accept it into a release.
+    assert_eq!((e.review, e.review_detail.as_str()), (portal_protocol::ReviewState::Rejected, "failed QA"));
+    let admin = t.create_user("curator@example.org", portal_protocol::Role::Admin).await;
+    let admin = t.api(&t.token_for(&admin).await);
+    let review = t.url(&format!("/api/v1/episodes/{id}/review"));
+    let (status, code, message) = json_error(admin.post(&review).json(&json!({"state": "accepted"})).send().await.unwrap()).await;
+    assert_eq!((status, code.as_str()), (StatusCode::CONFLICT, "review_refused"), "{message}");
+    assert!(message.contains("failed QA"), "{message}");
+    // Malformed, hostile and oversized decisions are refused and change nothing.
+    for (body, want) in [
+        (json!({"state": "maybe"}), StatusCode::UNPROCESSABLE_ENTITY),
+        (json!({"state": "rejected", "by": "someone else"}), StatusCode::UNPROCESSABLE_ENTITY),
+        (json!({"state": "rejected", "note": "x".repeat(501)}), StatusCode::UNPROCESSABLE_ENTITY),
+    ] {
+        let res = admin.post(&review).json(&body).send().await.unwrap();
+        assert_eq!(res.status(), want, "{body}: {}", res.text().await.unwrap());
+    }
+    let res = admin.post(&review).header("content-type", "application/json").body("{not json").send().await.unwrap();
+    assert!(res.status().is_client_error(), "{}", res.status());
+    let gone = t.url(&format!("/api/v1/episodes/{}/review", uuid::Uuid::new_v4()));
+    assert_eq!(admin.post(&gone).json(&json!({"state": "rejected"})).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let op = t.create_user("op@example.org", portal_protocol::Role::Operator).await;
+    let res = t.api(&t.token_for(&op).await).post(&review).json(&json!({"state": "needs_review"})).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::FORBIDDEN);
+    assert_eq!(t.store().episode(&id).await.unwrap().unwrap().reviewed_by, None, "a refusal changed the episode");
+    // An admin may hold it for review, with a reason that is escaped where it is shown.
+    let res = admin.post(&review).json(&json!({"state": "needs_review", "note": "<script>x</script> look again"})).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let info: serde_json::Value = res.json().await.unwrap();
+    assert_eq!((info["review"].as_str(), info["review_detail"].as_str()), (Some("needs_review"), Some("<script>x</script> look again")));
+    let boss = t.create_user("boss@example.org", portal_protocol::Role::Admin).await;
+    let (status, page) = t.session_for(&boss).await.get_text("/admin/review").await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(page.contains("&#60;script&#62;x") && !page.contains("<script>x"), "not escaped: {page}");
     t.stop().await;
 }
 

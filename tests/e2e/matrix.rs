@@ -70,6 +70,8 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     ("GET", "/admin/datasets", Min::Admin),
     ("POST", "/admin/datasets", Min::Admin),
     ("POST", "/admin/episodes/{id}/delete", Min::Admin),
+    ("GET", "/admin/review", Min::Admin),
+    ("POST", "/admin/episodes/{id}/review", Min::Admin),
     ("GET", "/admin/robots", Min::Admin),
     ("POST", "/admin/robots", Min::Admin),
     ("GET", "/admin/robots/{id}", Min::Admin),
@@ -126,6 +128,7 @@ const EXPECTED: &[(&str, &str, Min)] = &[
     // Released episodes for anyone, an operator's own takes, the rest 404 except to admins.
     ("GET", "/api/v1/episodes/{id}", Min::Anyone),
     ("DELETE", "/api/v1/episodes/{id}", Min::Admin),
+    ("POST", "/api/v1/episodes/{id}/review", Min::Admin),
     ("GET", "/api/v1/episodes/{id}/recording", Min::Anyone),
     ("GET", "/api/v1/episodes/{id}/video", Min::Anyone),
     ("GET", "/api/v1/datasets", Min::Anyone),

@@ -245,6 +245,23 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     assert!(ms("rtt_p99_ms").is_some_and(|p| p < 1000.0 && p != f64::from(CLAIMED_RTT_MS)), "{meta}");
     assert_eq!((episode.target.as_str(), episode.material.as_str(), episode.location.as_str()), ("blue-round-bowl", "rice", "front-left"));
     assert!(episode.steps >= 40, "{} steps", episode.steps);
+    // Its quality metrics are measured on ingest, and its review state follows from them.
+    let q = portal::episodes::review::quality(&episode);
+    eprintln!("quality of a WebSocket take: {q:?}");
+    for (name, v) in [
+        ("jerk", q.jerk_rms),
+        ("idle", q.idle_share),
+        ("late steps", q.latency_spike_share),
+        ("dropped frames", q.dropped_frame_share),
+        ("rtt", q.rtt_p99_ms),
+        ("resampling", q.resampling_error_max_ms),
+    ] {
+        assert!(v.is_some_and(f64::is_finite), "{name} not measured: {q:?}");
+    }
+    assert_eq!(q.rtt_p99_ms, ms("rtt_p99_ms"), "the link's p99 is the recorded one");
+    assert_eq!(q.duration_ratio, None, "no earlier takes to compare with");
+    let expected = portal::episodes::review::automatic(episode.source, episode.qa_status, &q);
+    assert_eq!((episode.review, episode.review_detail.clone()), expected, "{q:?}");
     // The lock is free again: the next console takes control at once.
     let mut again = connect(&t, &token, robot_id, "").await.unwrap();
     let ToConsole::Welcome { control: true, .. } = welcome(&mut again).await else { panic!("the lock was not released") };

@@ -64,6 +64,10 @@ pub struct StatRow {
     pub materials: String,
     pub locations: String,
     pub targets: String,
+    /// "3 takes by 2 operators", or a dash when no person collected any.
+    pub takes: String,
+    /// What review kept out of the selection ("rejected: 1"), or "none".
+    pub left_out: String,
 }
 
 #[derive(Debug, Clone)]

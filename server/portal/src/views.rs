@@ -587,6 +587,8 @@ pub fn stat_rows(info: &portal_protocol::dataset::ReleaseInfo) -> Vec<portal_web
             materials: crate::datasets::card::breakdown(&s.by_material),
             locations: crate::datasets::card::breakdown(&s.by_location),
             targets: crate::datasets::card::breakdown(&s.by_target),
+            takes: crate::datasets::card::takes(s),
+            left_out: crate::datasets::card::left_out(s),
         })
         .collect()
 }

@@ -19,6 +19,19 @@ pub fn breakdown(m: &std::collections::BTreeMap<String, u64>) -> String {
     m.iter().map(|(k, v)| format!("{k}: {v}")).collect::<Vec<_>>().join(", ")
 }
 
+/// "3 takes by 2 operators", or a dash.
+pub fn takes(s: &TaskStats) -> String {
+    match (s.takes, s.operators) {
+        (0, _) => missing(),
+        (t, o) => format!("{t} take{} by {o} operator{}", if t == 1 { "" } else { "s" }, if o == 1 { "" } else { "s" }),
+    }
+}
+
+/// What review kept out of the selection, e.g. `rejected: 1, needs_review: 2`, or `none`.
+pub fn left_out(s: &TaskStats) -> String {
+    if s.left_out_by_review.is_empty() { "none".into() } else { breakdown(&s.left_out_by_review) }
+}
+
 pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, plan: &Plan) -> String {
     let card = super::card_of(release);
     let mut out = String::new();
@@ -33,13 +46,15 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
         let _ = writeln!(w, "## {title}\n\n{}\n", text.trim());
     }
     let _ = writeln!(w, "## Statistics\n");
-    let _ =
-        writeln!(w, "| task | episodes | train | validation | mean length | success | mean reward | collection | materials | locations |");
-    let _ = writeln!(w, "|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(
+        w,
+        "| task | episodes | train | validation | mean length | success | mean reward | collection | operators' takes | left out by review | materials | locations |"
+    );
+    let _ = writeln!(w, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for s in stats {
         let _ = writeln!(
             w,
-            "| {} | {} | {} | {} | {:.1} s ({:.0} steps) | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {:.1} s ({:.0} steps) | {} | {} | {} | {} | {} | {} | {} |",
             s.task,
             s.episodes,
             s.train,
@@ -49,6 +64,8 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
             pct(s.success_rate),
             s.mean_reward_g.map(|g| format!("{g:.1} g")).unwrap_or_else(missing),
             breakdown(&s.by_source),
+            takes(s),
+            left_out(s),
             breakdown(&s.by_material),
             breakdown(&s.by_location),
         );
@@ -67,10 +84,12 @@ pub fn readme(release: &Release, stats: &[TaskStats], changelog: &Changelog, pla
         "## Layout\n\n\
          - `mcap/<episode>.mcap`: the master recordings (joint states, commands, camera images, reward), readable with any MCAP reader.\n\
          - `lerobot/`: the same episodes in the LeRobot v3 layout at {fps} frames per second (cameras: {cams}); \
-         `meta/episodes` carries each episode's split and conditions as `portal/*` columns, and `meta/info.json` the split ranges. \
+         `meta/episodes` carries each episode's split, conditions, collection method, review state and quality metrics as `portal/*` columns, and `meta/info.json` the split ranges. \
          Each row's `next.reward` is the reward (grams in the target) so far after its step, `next.done` marks the last row and \
          `next.success` is true on the last row of a successful episode.\n\n\
          ## What the data holds\n\n\
+         Every episode passed the portal's quality checks and was accepted in review; the card's statistics say how many \
+         the selection matched that review left out. \
          The scripted expert holds still for a moment at the start and the end of each demonstration (tools such as \
          lerobot-doctor report these steps as frozen actions), and in these tasks the gripper never moves: `meta/stats.json` \
          gives a dimension that never varies (its min equals its max) a std of {constant_std}, so normalising by it is defined.\n\n\

@@ -258,6 +258,28 @@ mod tests {
     }
 
     #[test]
+    fn quality_metrics_of_a_steady_a_shaking_and_a_still_take() {
+        let steady = take((0..90).map(|i| i * 33), |i| i as f64 * 0.01).quality(&meta());
+        assert_eq!((steady.jerk_rms, steady.idle_share, steady.latency_spike_share), (Some(0.0), Some(0.0), Some(0.0)), "{steady:?}");
+        assert_eq!((steady.resampling_error_max_ms, steady.dropped_frame_share), (Some(16.333), None), "{steady:?}");
+        // A joint shaking by 0.02 rad every step: third differences of 0.08 rad at 30 Hz.
+        let shaking = take((0..90).map(|i| i * 33), |i| if i % 2 == 0 { 0.0 } else { 0.02 }).quality(&meta());
+        assert_eq!(shaking.jerk_rms, Some(2160.0));
+        assert!(crate::episodes::review::flags(&shaking).iter().any(|f| f.contains("jerky")), "{shaking:?}");
+        let still = take((0..90).map(|i| i * 33), |i| if i < 80 { 0.0 } else { (i - 80) as f64 * 0.01 }).quality(&meta());
+        assert_eq!(still.idle_share, Some(round3(80.0 / 89.0)));
+        // Late steps: a 100 ms gap in a 30 Hz loop.
+        let late = take((0..60).map(|i| i * 33 + if i >= 30 { 100 } else { 0 }), |i| i as f64 * 0.01).quality(&meta());
+        assert_eq!(late.latency_spike_share, Some(round3(1.0 / 59.0)));
+        let with_link: EpisodeMetadata =
+            [(keys::CONTROL_HZ, "30"), (keys::FRAMES_DROPPED, "5"), (keys::FRAMES_DELIVERED, "15"), (keys::RTT_P99_MS, "42.5")]
+                .into_iter()
+                .collect();
+        let q = take((0..90).map(|i| i * 33), |i| i as f64 * 0.01).quality(&with_link);
+        assert_eq!((q.dropped_frame_share, q.rtt_p99_ms), (Some(0.25), Some(42.5)));
+    }
+
+    #[test]
     fn a_good_take_passes() {
         let m = take((0..90).map(|i| i * 33), |i| i as f64 * 0.01);
         assert_eq!(m.teleop_problems(&meta()), Vec::<String>::new());

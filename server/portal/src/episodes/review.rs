@@ -16,9 +16,10 @@ pub const MAX_DURATION_RATIO: f64 = 3.0;
 /// Takes of a task needed before lengths are compared, and the most compared with.
 pub const DURATION_PEERS: usize = 5;
 const DURATION_PEERS_MAX: i64 = 200;
-/// Jerk of the joint positions above which the motion is jerky rather than driven
-/// (rad/s³ RMS; keyboard takes in the simulator measure about 10–60).
-pub const MAX_JERK_RMS: f64 = 400.0;
+/// Jerk of the joint positions above which the motion shakes rather than drives (rad/s³ RMS
+/// at the nominal period). A keyboard take in the simulator measured 510 (each key press is a
+/// step in velocity); a joint shaking by 0.02 rad every step measures 2160.
+pub const MAX_JERK_RMS: f64 = 1500.0;
 /// Share of control steps without motion.
 pub const MAX_IDLE_SHARE: f64 = 0.6;
 /// Share of camera frames the console link dropped: the operator drove half-blind.
@@ -161,11 +162,11 @@ mod tests {
 
     #[test]
     fn qa_failures_are_rejected_and_only_human_takes_are_held_on_their_metrics() {
-        let careless = EpisodeQuality { idle_share: Some(0.9), jerk_rms: Some(900.0), ..Default::default() };
+        let careless = EpisodeQuality { idle_share: Some(0.9), jerk_rms: Some(1900.0), ..Default::default() };
         assert_eq!(automatic(EpisodeSource::Teleop, QaStatus::Failed, &careless).0, ReviewState::Rejected);
         let (state, why) = automatic(EpisodeSource::Teleop, QaStatus::Passed, &careless);
         assert_eq!(state, ReviewState::NeedsReview);
-        assert_eq!(why, "jerky motion (900 rad/s³ RMS, above 400); still for 90% of the take");
+        assert_eq!(why, "jerky motion (1900 rad/s³ RMS, above 1500); still for 90% of the take");
         assert_eq!(automatic(EpisodeSource::Expert, QaStatus::Passed, &careless), (ReviewState::Accepted, String::new()));
         let careful = EpisodeQuality { idle_share: Some(0.2), jerk_rms: Some(30.0), duration_ratio: Some(1.1), ..Default::default() };
         assert_eq!(automatic(EpisodeSource::Teleop, QaStatus::Passed, &careful), (ReviewState::Accepted, String::new()));
