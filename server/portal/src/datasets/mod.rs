@@ -530,6 +530,28 @@ mod tests {
         assert_eq!((s[0].episodes, s[0].train, s[0].validation, s[0].frames), (2, 1, 1, 60));
         assert_eq!((s[0].success_rate, s[0].mean_reward_g, s[0].mean_length_s), (Some(0.5), Some(4.0), 3.0));
         assert_eq!(s[0].by_material.get("water"), Some(&2));
+
+        // Who collected the takes, and what review kept out.
+        let take = |id: &str, op: i64| {
+            let mut e = episode(id, "pouring");
+            e.recording.source = EpisodeSource::Teleop;
+            e.recording.operator_id = Some(op);
+            (e, DataSplit::Train)
+        };
+        let plan = Plan {
+            episodes: vec![take("t1", 7), take("t2", 7), take("t3", 9), (episode("x", "pouring"), DataSplit::Train)],
+            tasks: vec!["pouring".into()],
+            fps: 30,
+            cameras: vec!["front".into()],
+            robot_type: "panda".into(),
+            previous: None,
+            left_out: [("pouring".to_owned(), [("rejected".to_owned(), 2)].into_iter().collect())].into_iter().collect(),
+        };
+        let mut s = stats(&v1, &[30, 30], 10);
+        collection_stats(&mut s, &plan);
+        assert_eq!((s[0].takes, s[0].operators), (3, 2));
+        assert_eq!(card::takes(&s[0]), "3 takes by 2 operators");
+        assert_eq!(card::left_out(&s[0]), "rejected: 2");
     }
 
     fn release() -> Release {
