@@ -86,6 +86,16 @@ impl<W: Write + Seek> RecordingWriter<W> {
         Ok(())
     }
 
+    /// Writes a message already encoded as JSON (a salvaged recording's, copied as it was).
+    pub(crate) fn write_encoded(&mut self, topic: &Topic, t_ns: u64, data: &[u8]) -> Result<(), RecordingError> {
+        let channel_id = self.channel(topic)?;
+        let t = t_ns.max(self.last_time);
+        self.last_time = t;
+        self.sequence += 1;
+        self.writer.write_to_known_channel(&MessageHeader { channel_id, sequence: self.sequence, log_time: t, publish_time: t }, data)?;
+        Ok(())
+    }
+
     /// Writes the `episode` metadata record and the summary, and closes the file.
     pub fn finish(mut self, metadata: EpisodeMetadata) -> Result<(), RecordingError> {
         self.writer.write_metadata(&Metadata { name: topics::EPISODE_METADATA.into(), metadata: metadata.into_entries() })?;

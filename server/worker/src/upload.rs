@@ -2,13 +2,16 @@
 //! with its SHA-256 (`PUT /api/v1/worker/episodes/{id}`), and deleted only once the server has
 //! confirmed it. Network failures and server errors are retried with backoff for as long as it
 //! takes; a recording the server refuses outright is moved aside to `rejected/` with the reason.
-//! A worker that restarts uploads whatever is still in its spool.
+//! A worker that restarts uploads whatever is still in its spool, and salvages the take it was
+//! recording when it stopped (its sidecar says what the take was) as an interrupted take.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use portal_protocol::api::EpisodeReceipt;
 use portal_protocol::worker::SHA256_HEADER;
+use portal_recording::Topic;
+use portal_recording::metadata::{self as meta, EpisodeMetadata};
 use rand::Rng;
 use sha2::{Digest, Sha256};
 use tokio::sync::watch;
@@ -27,6 +30,94 @@ pub enum UploadError {
     Shutdown,
 }
 
+/// The sidecar of the take being recorded into `draft`: the metadata known at its start.
+fn take_sidecar(draft: &Path) -> PathBuf {
+    let name = draft.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+    draft.with_file_name(format!("{}.take.json", name.strip_suffix(".mcap.partial").unwrap_or(name)))
+}
+
+/// Writes the sidecar of the take recorded into `draft` (replaced atomically).
+pub fn write_take_sidecar(draft: &Path, metadata: &EpisodeMetadata) -> std::io::Result<()> {
+    let path = take_sidecar(draft);
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec(metadata).map_err(std::io::Error::other)?)?;
+    std::fs::rename(tmp, path)
+}
+
+/// The take recorded into `draft` ended normally: nothing to salvage.
+pub fn remove_take_sidecar(draft: &Path) {
+    let _ = std::fs::remove_file(take_sidecar(draft));
+}
+
+/// What a worker that stopped mid-recording left: a teleoperated take (a draft with its
+/// sidecar) is salvaged into a pending recording marked interrupted; any other draft (an
+/// evaluation trial's, which the portal runs again) is deleted.
+fn recover_drafts(spool: &Path) {
+    let Ok(dir) = std::fs::read_dir(spool) else { return };
+    for entry in dir.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if let Some(id) = name.strip_suffix(".mcap.partial") {
+            let draft = entry.path();
+            let sidecar = take_sidecar(&draft);
+            if uuid::Uuid::parse_str(id).is_ok() && sidecar.exists() {
+                match salvage_take(&draft, &sidecar, &spool.join(format!("{id}.mcap"))) {
+                    Ok(kept) => tracing::info!(episode = id, seconds = kept.span_s(), "salvaged the take a stopped worker was recording"),
+                    Err(e) => tracing::warn!(episode = id, error = %e, "the take a stopped worker was recording could not be salvaged"),
+                }
+            }
+            let _ = std::fs::remove_file(&draft);
+            let _ = std::fs::remove_file(&sidecar);
+        } else if name.ends_with(".take.json") && !spool.join(name.replace(".take.json", ".mcap.partial")).exists() {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// Copies what reached the disk of an unfinished take into `done`, with its sidecar's metadata
+/// and what the salvage measured; written under a temporary name first, so a crash during the
+/// salvage leaves no half-written pending recording.
+fn salvage_take(draft: &Path, sidecar: &Path, done: &Path) -> Result<portal_recording::Salvaged, String> {
+    // Finished but not yet sealed when the worker stopped: the recording is whole, as its
+    // take ended.
+    if whole(draft) {
+        std::fs::rename(draft, done).map_err(|e| e.to_string())?;
+        return Ok(portal_recording::Salvaged { stopped: "the recording was complete".into(), ..Default::default() });
+    }
+    let base: EpisodeMetadata = serde_json::from_slice(&std::fs::read(sidecar).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+    let tmp = done.with_extension("mcap.salvage");
+    let kept = portal_recording::salvage(draft, &tmp, |k| {
+        let mut m = base.clone();
+        let camera = base.get(meta::CAMERAS).unwrap_or_default().split(',').next().unwrap_or_default().trim().to_owned();
+        let reward = k.last_reward_g.map(|g| format!("{g:.3}")).unwrap_or_default();
+        m.extend([
+            (meta::STEPS, k.count(&Topic::JointStates).to_string()),
+            (meta::FRAMES, k.count(&Topic::CameraRgb(camera)).to_string()),
+            (meta::DURATION_S, format!("{:.3}", k.span_s())),
+            (meta::REWARD_G, reward),
+            (meta::REWARD_MEASURED, k.last_reward_g.is_some().to_string()),
+            (meta::OUTCOME, portal_protocol::teleop::TakeOutcome::Interrupted.as_str().to_owned()),
+            (meta::END_REASON, format!("the worker stopped during the take; {:.1} s were salvaged from its recording", k.span_s())),
+        ]);
+        m
+    })
+    .map_err(|e| e.to_string())?;
+    std::fs::rename(&tmp, done).map_err(|e| e.to_string())?;
+    Ok(kept)
+}
+
+/// Whether the recording at `path` reads to its footer.
+fn whole(path: &Path) -> bool {
+    let Ok(file) = std::fs::File::open(path) else { return false };
+    let mut reader = portal_recording::Reader::new(std::io::BufReader::new(file));
+    loop {
+        match reader.next() {
+            Ok(Some(_)) => {}
+            Ok(None) => return true,
+            Err(_) => return false,
+        }
+    }
+}
+
 #[derive(Clone)]
 pub struct Uploader {
     client: reqwest::Client,
@@ -41,12 +132,7 @@ pub struct Uploader {
 impl Uploader {
     pub fn new(server: &str, token: &str, spool: PathBuf, max_backoff: Duration) -> std::io::Result<Self> {
         std::fs::create_dir_all(&spool)?;
-        // Drafts left by a worker that stopped mid-episode are incomplete.
-        for entry in std::fs::read_dir(&spool)?.flatten() {
-            if entry.file_name().to_string_lossy().ends_with(".mcap.partial") {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
+        recover_drafts(&spool);
         let client = reqwest::Client::builder().connect_timeout(Duration::from_secs(10)).build().map_err(std::io::Error::other)?;
         let base = std::sync::Arc::new(std::sync::RwLock::new(server.trim_end_matches('/').to_owned()));
         Ok(Uploader { client, base, token: token.to_owned(), spool, max_backoff })
@@ -81,6 +167,9 @@ impl Uploader {
     pub fn seal(&self, id: &str) -> std::io::Result<PathBuf> {
         let done = self.spool.join(format!("{id}.mcap"));
         std::fs::rename(self.draft_path(id), &done)?;
+        // A take's sidecar stays until its finished recording is pending: a crash before
+        // this point still salvages the take.
+        remove_take_sidecar(&self.draft_path(id));
         Ok(done)
     }
 
@@ -94,6 +183,7 @@ impl Uploader {
     /// Drops an unfinished recording.
     pub fn discard(&self, id: &str) {
         let _ = std::fs::remove_file(self.draft_path(id));
+        remove_take_sidecar(&self.draft_path(id));
     }
 
     /// Recordings waiting for upload (left over from an earlier run, say), oldest first.
@@ -278,4 +368,75 @@ pub async fn digest(path: &Path) -> std::io::Result<(String, u64)> {
     })
     .await
     .map_err(std::io::Error::other)?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use portal_recording::EpisodeRecorder;
+
+    fn take(path: &Path, steps: u64, metadata: Option<EpisodeMetadata>) {
+        let mut rec = EpisodeRecorder::create(path).unwrap();
+        let rgb = vec![60u8; 64 * 48 * 3];
+        let depth = vec![800u16; 64 * 48];
+        for i in 0..steps {
+            let q = [0.01 * i as f32, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8];
+            rec.joint_state(i * 33_333_333, &q, 0.0).unwrap();
+            rec.action(i * 33_333_333, &q, 0.0).unwrap();
+            let image = portal_recording::RgbdImage { width: 64, height: 48, rgb: &rgb, depth_mm: &depth };
+            rec.camera(i * 33_333_333, "front", &image).unwrap();
+        }
+        match metadata {
+            Some(m) => rec.finish(m).unwrap(),
+            // Killed: the file stops mid-chunk, without its summary and footer.
+            None => {
+                drop(rec);
+                let bytes = std::fs::read(path).unwrap();
+                std::fs::write(path, &bytes[..bytes.len() * 3 / 4]).unwrap();
+            }
+        }
+    }
+
+    fn read(path: &Path) -> portal_recording::reader::Contents {
+        portal_recording::reader::Contents::read(&std::fs::read(path).unwrap()[..]).unwrap()
+    }
+
+    #[test]
+    fn a_stopped_workers_take_is_salvaged_as_interrupted_and_other_drafts_are_dropped() {
+        let spool = tempfile::tempdir().unwrap();
+        let at = |name: &str| spool.path().join(name);
+        let base: EpisodeMetadata = [(meta::TASK, "scooping"), (meta::CAMERAS, "front"), (meta::TAKE, "3")].into_iter().collect();
+        // A take cut short, a take finished but not sealed, and an evaluation trial's draft.
+        let (cut, whole, trial) = (uuid::Uuid::new_v4().to_string(), uuid::Uuid::new_v4().to_string(), uuid::Uuid::new_v4().to_string());
+        take(&at(&format!("{cut}.mcap.partial")), 2000, None);
+        write_take_sidecar(&at(&format!("{cut}.mcap.partial")), &base).unwrap();
+        let finished: EpisodeMetadata = [(meta::TASK, "scooping"), (meta::OUTCOME, "saved")].into_iter().collect();
+        take(&at(&format!("{whole}.mcap.partial")), 50, Some(finished));
+        write_take_sidecar(&at(&format!("{whole}.mcap.partial")), &base).unwrap();
+        take(&at(&format!("{trial}.mcap.partial")), 2000, None);
+
+        let uploader = Uploader::new("http://127.0.0.1:9", "t", spool.path().to_owned(), Duration::from_secs(1)).unwrap();
+        let mut pending = uploader.pending();
+        pending.sort();
+        let mut want = vec![cut.clone(), whole.clone()];
+        want.sort();
+        assert_eq!(pending, want, "the trial's draft is dropped, both takes are pending");
+        let left: Vec<String> =
+            std::fs::read_dir(spool.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+        assert_eq!(left.len(), 2, "no drafts, sidecars or temporary files are left: {left:?}");
+
+        let salvaged = read(&at(&format!("{cut}.mcap")));
+        let m = salvaged.metadata.clone().unwrap();
+        let states = salvaged.counts().get("/robot/joint_states").copied().unwrap();
+        assert!(states > 500 && states < 2000, "{states}");
+        assert_eq!(
+            (m.get(meta::OUTCOME), m.get(meta::TAKE), m.get(meta::STEPS)),
+            (Some("interrupted"), Some("3"), Some(states.to_string().as_str()))
+        );
+        let frames: u64 = m.get(meta::FRAMES).unwrap().parse().unwrap();
+        assert!(frames == states || frames + 1 == states, "one camera frame a step: {frames} for {states}");
+        assert!(m.get(meta::END_REASON).unwrap().contains("the worker stopped during the take"), "{m:?}");
+        // The finished take keeps its own metadata.
+        assert_eq!(read(&at(&format!("{whole}.mcap"))).metadata.unwrap().get(meta::OUTCOME), Some("saved"));
+    }
 }

@@ -269,6 +269,11 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         let path = (self.io.draft_path)(&id);
         match EpisodeRecorder::create(&path) {
             Ok(rec) => {
+                // What a salvage after a crash needs to catalogue the take (`upload.rs`).
+                let base = take_metadata(&*self.robot, &self.io, &self.scene, self.takes);
+                if let Err(e) = crate::upload::write_take_sidecar(&path, &base) {
+                    tracing::warn!(error = %e, "the take's sidecar could not be written; a crash would lose the take");
+                }
                 self.take = Some(Take {
                     number: self.takes,
                     id,
@@ -452,6 +457,25 @@ fn frame_every(hz: f32) -> u64 {
     (hz / OPERATOR_CAMERA_HZ).round().max(1.0) as u64
 }
 
+/// What a take's metadata holds from its start: its conditions, what produced it, who drove,
+/// the console session and the take's number, the cameras and rates.
+fn take_metadata<R: Robot + ?Sized>(robot: &R, io: &SessionIo, conditions: &EpisodeConditions, take: u32) -> EpisodeMetadata {
+    let hz = robot.control_hz();
+    let mut metadata: EpisodeMetadata = crate::episode::conditions_metadata(conditions).into_iter().collect();
+    metadata.extend(crate::episode::produced_by(robot));
+    metadata.extend([
+        (meta::SOURCE, "teleop".to_owned()),
+        (meta::ACTOR, io.operator.clone()),
+        (meta::ROBOT, io.robot_name.clone()),
+        (meta::CAMERAS, robot.describe().cameras.join(",")),
+        (meta::CONTROL_HZ, hz.to_string()),
+        (meta::VIDEO_HZ, (hz / frame_every(hz) as f32).to_string()),
+        (meta::TELEOP_SESSION, io.session_id.clone()),
+        (meta::TAKE, take.to_string()),
+    ]);
+    metadata
+}
+
 /// Ends a take: kept ones are measured, written and reported for upload; discarded ones
 /// are deleted. Either way the cell's episode is over.
 fn end_take<R: Robot + ?Sized>(
@@ -468,10 +492,10 @@ fn end_take<R: Robot + ?Sized>(
     if outcome == TakeOutcome::Discarded {
         drop(t.rec);
         let _ = std::fs::remove_file(&t.path);
+        crate::upload::remove_take_sidecar(&t.path);
         let _ = io.reports.send(SessionReport::Ended { take: t.number, outcome, episode_id: None, detail: why.to_owned() });
         return;
     }
-    let hz = robot.control_hz();
     let written = (|| -> Result<(), String> {
         let measured = measured.map_err(|e| e.to_string())?;
         let mut rec = t.rec;
@@ -486,16 +510,8 @@ fn end_take<R: Robot + ?Sized>(
             .or_else(|| measured.reward_g.map(|g| t.collision.is_none() && g > measured.success_threshold_g));
         let duration_s = t.started.elapsed().as_secs_f32();
         let opt = |v: Option<f32>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
-        let c = &t.conditions;
-        let mut metadata: EpisodeMetadata = crate::episode::conditions_metadata(c).into_iter().collect();
-        metadata.extend(crate::episode::produced_by(robot));
+        let mut metadata = take_metadata(robot, io, &t.conditions, t.number);
         metadata.extend([
-            (meta::SOURCE, "teleop".to_owned()),
-            (meta::ACTOR, io.operator.clone()),
-            (meta::ROBOT, io.robot_name.clone()),
-            (meta::CAMERAS, robot.describe().cameras.join(",")),
-            (meta::CONTROL_HZ, hz.to_string()),
-            (meta::VIDEO_HZ, (hz / frame_every(hz) as f32).to_string()),
             (meta::STEPS, t.steps.to_string()),
             (meta::FRAMES, t.frames.to_string()),
             (meta::DURATION_S, format!("{duration_s:.3}")),
@@ -503,8 +519,6 @@ fn end_take<R: Robot + ?Sized>(
             (meta::REWARD_MEASURED, measured.reward_g.is_some().to_string()),
             (meta::SUCCESS_THRESHOLD_G, measured.success_threshold_g.to_string()),
             (meta::SUCCESS, success.map(|s| s.to_string()).unwrap_or_default()),
-            (meta::TELEOP_SESSION, io.session_id.clone()),
-            (meta::TAKE, t.number.to_string()),
             (meta::OUTCOME, outcome.as_str().to_owned()),
             (meta::END_REASON, why.to_owned()),
             (meta::NOTES, verdict.map(|v| v.notes.clone()).unwrap_or_default()),
@@ -531,6 +545,7 @@ fn end_take<R: Robot + ?Sized>(
         Ok(()) => SessionReport::Ended { take: t.number, outcome, episode_id: Some(t.id), detail: why.to_owned() },
         Err(e) => {
             let _ = std::fs::remove_file(&t.path);
+            crate::upload::remove_take_sidecar(&t.path);
             SessionReport::Ended { take: t.number, outcome: TakeOutcome::Failed, episode_id: None, detail: e }
         }
     };
