@@ -108,7 +108,7 @@ async fn download_all(t: &TestServer, m: &ReleaseManifest, dir: &Path) -> BTreeM
 }
 
 /// A Python with pyarrow and the `mcap` reader.
-fn python() -> Option<PathBuf> {
+pub(crate) fn python() -> Option<PathBuf> {
     python_with("pyarrow, mcap", "PORTAL_TEST_PYARROW", "pip install pyarrow mcap")
 }
 

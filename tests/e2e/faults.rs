@@ -549,3 +549,97 @@ async fn a_result_lost_with_its_server_is_sent_again_and_its_trial_never_runs_tw
     let _ = worker.wait();
     t.stop().await;
 }
+
+#[tokio::test]
+async fn a_worker_killed_mid_take_leaves_an_interrupted_readable_take_and_nothing_corrupt() {
+    use crate::teleop::{Seen, connect, drive, labels, read_for, welcome};
+    use futures::SinkExt;
+    use portal_protocol::teleop::FromConsole;
+    let t = TestServer::start().await;
+    let (robot_id, robot) = t.register_robot("cell", &["scooping"]).await;
+    let spool = tempfile::tempdir().unwrap();
+    let spawn = || {
+        Command::new(PORTAL)
+            .args(["worker", "--sim", "scooping", "--max-backoff-secs", "1", "--token", &robot, "--server", &t.base])
+            .arg("--spool-dir")
+            .arg(spool.path())
+            .env_remove("PORTAL_WORKER_TOKEN")
+            .env_remove("RUST_LOG")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let connected = || async {
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !t.store().robot(robot_id).await.unwrap().unwrap().is_connected(portal_store::now_millis(), 5000) {
+            assert!(Instant::now() < deadline, "the worker never connected");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    };
+    let mut worker = spawn();
+    connected().await;
+    t.store().set_robot_mode(portal_store::AuditActor::CLI, robot_id, portal_protocol::RobotMode::Teleop, "test").await.unwrap();
+    let operator = t.create_user("op@example.org", portal_protocol::Role::Operator).await;
+    let token = t.token_for(&operator).await;
+    let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
+    welcome(&mut ws).await;
+    let mut seen = Seen::default();
+    ws.send(tokio_tungstenite::tungstenite::Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
+    drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_secs(3), 30).await;
+
+    // SIGKILL in the middle of the take: no shutdown code runs, the recording is cut mid-chunk.
+    worker.kill().unwrap();
+    worker.wait().unwrap();
+    let names = || -> Vec<String> {
+        std::fs::read_dir(spool.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect()
+    };
+    let left = names();
+    assert!(left.iter().any(|n| n.ends_with(".mcap.partial")) && left.iter().any(|n| n.ends_with(".take.json")), "{left:?}");
+
+    // Started again, the worker salvages the take and uploads it.
+    let mut worker = spawn();
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let filter = || portal_store::EpisodeFilter { source: Some(portal_protocol::EpisodeSource::Teleop), limit: 10, ..Default::default() };
+    let e = loop {
+        if let Some(e) = t.store().episodes(filter()).await.unwrap().into_iter().next() {
+            break e;
+        }
+        assert!(Instant::now() < deadline, "the salvaged take never arrived; spool: {:?}", names());
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
+    assert_eq!(meta["outcome"], "interrupted");
+    assert!(meta["end_reason"].as_str().unwrap().contains("the worker stopped during the take"), "{meta}");
+    assert_eq!((e.operator_id, meta["take"].as_str()), (Some(operator.id), Some("1")), "the take keeps its operator and number");
+    assert!(e.steps >= 30, "{} steps salvaged of about 90", e.steps);
+    assert!(!e.qa_detail.contains("summary") && !e.qa_detail.contains("backwards"), "{}", e.qa_detail);
+
+    // Readable by a reader this project did not write: whole, with its summary and metadata.
+    let res = t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap();
+    let bytes = res.bytes().await.unwrap();
+    if let Some(python) = crate::datasets::python() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("take.mcap");
+        std::fs::write(&file, &bytes).unwrap();
+        let script = "import json, sys\nfrom mcap.reader import make_reader\nr = make_reader(open(sys.argv[1], 'rb'))\n\
+                      s = r.get_summary()\nn = sum(1 for _ in r.iter_messages())\n\
+                      m = {x.name: dict(x.metadata) for x in r.iter_metadata()}\n\
+                      print(json.dumps({'messages': n, 'counted': s.statistics.message_count, 'outcome': m['episode']['outcome']}))";
+        let out = std::process::Command::new(python).arg("-c").arg(script).arg(&file).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(read["messages"], read["counted"], "{read}");
+        assert_eq!(read["outcome"], "interrupted");
+    }
+    // Nothing is left behind or set aside as corrupt.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !names().is_empty() {
+        assert!(Instant::now() < deadline, "the spool kept {:?}", names());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let _ = worker.kill();
+    let _ = worker.wait();
+    t.stop().await;
+}

@@ -49,7 +49,17 @@ pub struct RecordingWriter<W: Write + Seek> {
 
 impl<W: Write + Seek> RecordingWriter<W> {
     pub fn new(out: W) -> Result<Self, RecordingError> {
-        let writer = WriteOptions::new().compression(Some(Compression::Zstd)).create(out)?;
+        Self::with_chunk_size(out, None)
+    }
+
+    /// With chunks of about `chunk_bytes` (`None`: the MCAP writer's default). A chunk reaches
+    /// the file whole only once it is closed, so this bounds what a crash can lose.
+    pub fn with_chunk_size(out: W, chunk_bytes: Option<u64>) -> Result<Self, RecordingError> {
+        let mut options = WriteOptions::new().compression(Some(Compression::Zstd));
+        if let Some(n) = chunk_bytes {
+            options = options.chunk_size(Some(n));
+        }
+        let writer = options.create(out)?;
         Ok(RecordingWriter { writer, schemas: HashMap::new(), channels: HashMap::new(), sequence: 0, last_time: 0 })
     }
 
@@ -134,7 +144,13 @@ fn depth_png(image: &RgbdImage) -> Result<Vec<u8>, RecordingError> {
 
 impl EpisodeRecorder {
     pub fn create(path: &Path) -> Result<Self, RecordingError> {
-        let mut out = RecordingWriter::new(BufWriter::new(File::create(path)?))?;
+        Self::create_with_chunk_size(path, None)
+    }
+
+    /// A recorder whose file is written in chunks of about `chunk_bytes`: what a crash loses
+    /// is the unfinished chunk ([`crate::salvage`]).
+    pub fn create_with_chunk_size(path: &Path, chunk_bytes: Option<u64>) -> Result<Self, RecordingError> {
+        let mut out = RecordingWriter::with_chunk_size(BufWriter::new(File::create(path)?), chunk_bytes)?;
         // Every episode has these; declared up front, in the order recordings always had them.
         for schema in [topics::COMPRESSED_IMAGE_SCHEMA, topics::JOINT_STATE_SCHEMA, topics::JOINT_COMMAND_SCHEMA, topics::REWARD_SCHEMA] {
             out.schema(schema)?;

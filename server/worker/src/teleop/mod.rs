@@ -267,7 +267,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         self.takes += 1;
         let id = uuid::Uuid::new_v4().to_string();
         let path = (self.io.draft_path)(&id);
-        match EpisodeRecorder::create(&path) {
+        match EpisodeRecorder::create_with_chunk_size(&path, Some(TAKE_CHUNK_BYTES)) {
             Ok(rec) => {
                 // What a salvage after a crash needs to catalogue the take (`upload.rs`).
                 let base = take_metadata(&*self.robot, &self.io, &self.scene, self.takes);
@@ -448,6 +448,10 @@ fn conditions_of(labels: &Labels, seed: u64, current: &EpisodeConditions) -> Epi
         lighting_azimuth_deg: current.lighting_azimuth_deg,
     }
 }
+
+/// A take is written in chunks this large, so a worker killed mid-take loses at most the
+/// unfinished one (a fraction of a second of camera frames); the rest is salvaged.
+pub const TAKE_CHUNK_BYTES: u64 = 64 * 1024;
 
 /// The operator camera's rate: enough for driving by eye, at half the cost of every step.
 pub const OPERATOR_CAMERA_HZ: f32 = 15.0;
