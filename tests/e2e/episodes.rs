@@ -546,6 +546,45 @@ async fn held_out_conditions_never_enter_the_catalogue_outside_evaluation() {
         assert!(res.text().await.unwrap().contains("console session"));
         assert!(t.store().episode(&id).await.unwrap().is_none());
     }
+    // One session, one collection: its first take fixes the task, cell class, cameras and
+    // rate; a take of the same session recorded otherwise is refused with both, never mixed.
+    let collector = t.create_user("collector@example.org", Role::Operator).await;
+    let cli = portal_store::AuditActor::CLI;
+    t.store().set_robot_mode(cli, robot_id, portal_protocol::RobotMode::Teleop, "t").await.unwrap();
+    t.store().open_teleop_session("collect-1", robot_id, collector.id, false, portal_store::now_millis(), 60_000).await.unwrap();
+    let take = |hz: &str, cameras: &str| {
+        vec![
+            ("source", "teleop".to_owned()),
+            ("teleop_session", "collect-1".into()),
+            ("control_hz", hz.into()),
+            ("cameras", cameras.into()),
+        ]
+    };
+    for (n, (hz, cameras, status)) in [
+        ("30", "front", StatusCode::CREATED),
+        ("15", "front", StatusCode::UNPROCESSABLE_ENTITY),
+        ("30", "front,wrist", StatusCode::UNPROCESSABLE_ENTITY),
+        ("30", "front", StatusCode::CREATED),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let bytes = upload(&format!("collect-{n}"), take(hz, cameras));
+        let id = uuid::Uuid::new_v4().to_string();
+        let res = put(&t, &token, &id, Some(&sha256_hex(&bytes)), bytes).await;
+        if status == StatusCode::CREATED {
+            assert_eq!(res.status(), status, "take {n}: {}", res.text().await.unwrap());
+            assert_eq!(t.store().episode(&id).await.unwrap().unwrap().operator_id, Some(collector.id));
+        } else {
+            let (got, code, message) = json_error(res).await;
+            assert_eq!((got, code.as_str()), (status, "session_mixed"), "take {n}: {message}");
+            assert!(message.contains("cameras front, 30 Hz") && message.contains(&format!("cameras {cameras}, {hz} Hz")), "{message}");
+            assert!(t.store().episode(&id).await.unwrap().is_none(), "a refused take was catalogued");
+        }
+    }
+    t.store().close_teleop_session("collect-1", "done", portal_store::now_millis()).await.unwrap();
+    t.store().set_robot_mode(cli, robot_id, portal_protocol::RobotMode::Evaluation, "t").await.unwrap();
+
     // The catalogue holds no non-evaluation episode at a held-out condition.
     let all =
         t.store().episodes(portal_store::EpisodeFilter { robot_id: Some(robot_id), limit: 1000, ..Default::default() }).await.unwrap();

@@ -37,6 +37,10 @@ pub enum AppError {
         "you entered this package on this board already: submission #{id} \"{name}\" (/submissions/{id}). To enter it again as a new entry (say, a remote policy now serving another model), send allow_duplicate=true (portal-client submit --allow-duplicate; on the submit page, tick \"Enter this package again\"); it counts against your quota"
     )]
     DuplicatePackage { id: i64, name: String },
+    /// A take whose collection (task, cell class, cameras, rate) is not its console session's:
+    /// takes of one session are never mixed.
+    #[error("{0}")]
+    SessionMixed(String),
     /// A review decision the rules refuse (accepting an episode that failed QA).
     #[error("{0}")]
     ReviewRefused(String),
@@ -77,7 +81,7 @@ impl AppError {
     pub fn status(&self) -> StatusCode {
         match self {
             AppError::BadRequest(_) => StatusCode::BAD_REQUEST,
-            AppError::Invalid(_) | AppError::NotComparable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            AppError::Invalid(_) | AppError::NotComparable(_) | AppError::SessionMixed(_) => StatusCode::UNPROCESSABLE_ENTITY,
             AppError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             AppError::Forbidden(_) => StatusCode::FORBIDDEN,
             AppError::NotFound(_) => StatusCode::NOT_FOUND,
@@ -106,6 +110,7 @@ impl AppError {
             AppError::WorkerElsewhere => "worker_elsewhere",
             AppError::DuplicatePackage { .. } => "duplicate_package",
             AppError::ReviewRefused(_) => "review_refused",
+            AppError::SessionMixed(_) => "session_mixed",
             AppError::PayloadTooLarge(_) => "payload_too_large",
             AppError::UnsupportedMediaType(_) => "unsupported_media_type",
             AppError::RateLimited { .. } => "rate_limited",

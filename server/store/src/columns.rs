@@ -119,7 +119,8 @@ pub(crate) use trial_select;
 /// A [`crate::TeleopSession`] joined with its operator (`s`, `u`).
 macro_rules! teleop_session_select {
     () => {
-        "SELECT s.id, s.robot_id, s.user_id, u.email AS operator_email, s.state, s.started_at, s.expires_at, s.ended_at, s.end_reason \
+        "SELECT s.id, s.robot_id, s.user_id, u.email AS operator_email, s.state, s.started_at, s.expires_at, s.ended_at, s.end_reason, \
+         s.collection \
          FROM teleop_sessions s JOIN users u ON u.id = s.user_id "
     };
 }

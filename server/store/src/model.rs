@@ -643,6 +643,9 @@ pub struct TeleopSession {
     pub expires_at: i64,
     pub ended_at: Option<i64>,
     pub end_reason: String,
+    /// What the session collects (task, cell class, cameras, rate), fixed by its first
+    /// catalogued take.
+    pub collection: Option<String>,
 }
 
 /// A dataset release (`releases`): the JSON columns are kept as text and read by the portal

@@ -42,6 +42,10 @@ pub trait TeleopStore: Send + Sync {
     async fn note_teleop_take(&self, id: &str, take: u32) -> StoreResult<()>;
     /// The highest take number the operator's sessions on the robot reached (0: none yet).
     async fn last_teleop_take(&self, robot_id: i64, user_id: i64) -> StoreResult<u32>;
+    /// What session `id` collects: `collection` if this is its first take (set atomically, so
+    /// two uploads cannot both be first), else what its first take set. `NotFound` without
+    /// such a session.
+    async fn claim_session_collection(&self, id: &str, collection: &str) -> StoreResult<String>;
 }
 
 #[async_trait]
@@ -164,6 +168,19 @@ impl TeleopStore for SqlStore {
             .scalar(&self.db)
             .await?;
         Ok(u32::try_from(last.unwrap_or(0)).unwrap_or(u32::MAX))
+    }
+
+    async fn claim_session_collection(&self, id: &str, collection: &str) -> StoreResult<String> {
+        let mut tx = self.db.begin_write().await?;
+        sql("UPDATE teleop_sessions SET collection = $2 WHERE id = $1 AND collection IS NULL")
+            .bind(id)
+            .bind(collection)
+            .execute(&mut tx)
+            .await?;
+        let current: Option<Option<String>> =
+            sql("SELECT collection FROM teleop_sessions WHERE id = $1").bind(id).scalar_optional(&mut tx).await?;
+        tx.commit().await?;
+        current.flatten().ok_or(StoreError::NotFound("console session"))
     }
 
     async fn renew_teleop_session(&self, id: &str, now: i64, ttl_ms: i64) -> StoreResult<bool> {

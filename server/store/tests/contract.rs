@@ -1200,3 +1200,19 @@ async fn episodes_carry_a_review_state_that_filters_the_catalogue_and_changes_ar
     assert!(ids(Some(ReviewState::NeedsReview)).await.is_empty());
     assert!(matches!(s.review_episode("nope", ReviewState::Accepted, "", admin.id, now).await, Err(StoreError::NotFound(_))));
 }
+
+#[tokio::test]
+async fn a_console_sessions_first_take_fixes_what_it_collects() {
+    let s = TestDb::open().await;
+    let r = s.create_robot(new_robot("cell", "t"), AuditActor::CLI).await.unwrap();
+    s.set_robot_mode(AuditActor::CLI, r.id, portal_protocol::RobotMode::Teleop, "t").await.unwrap();
+    let op = user(&s, "op@x.org", Role::Operator).await;
+    let now = portal_store::now_millis();
+    let session = s.open_teleop_session("s1", r.id, op.id, false, now, 10_000).await.unwrap();
+    assert_eq!(session.collection, None);
+    assert_eq!(s.claim_session_collection("s1", "scooping at 30 Hz").await.unwrap(), "scooping at 30 Hz");
+    // Later takes find what the first one fixed, whatever they say.
+    assert_eq!(s.claim_session_collection("s1", "pouring at 10 Hz").await.unwrap(), "scooping at 30 Hz");
+    assert_eq!(s.teleop_session("s1").await.unwrap().unwrap().collection.as_deref(), Some("scooping at 30 Hz"));
+    assert!(matches!(s.claim_session_collection("nope", "x").await, Err(StoreError::NotFound(_))));
+}

@@ -203,7 +203,29 @@ async fn attach_operator(store: &dyn portal_store::Store, robot: &Robot, new: &m
     })?;
     new.operator_id = Some(session.user_id);
     new.notes = crate::teleop::clean_notes(meta.get(keys::NOTES).unwrap_or_default());
+    // One session, one collection: its first take fixes what it collects.
+    let this = collection_of(meta);
+    let session_collects = store.claim_session_collection(&session.id, &this).await?;
+    if session_collects != this {
+        return Err(AppError::SessionMixed(format!(
+            "this take was recorded as {this}, but its console session collects {session_collects}; takes of one session are never mixed: open a new console session for it"
+        )));
+    }
     Ok(())
+}
+
+/// What a take was collected as: the four things a dataset needs the same across its
+/// episodes (LeRobot refuses to resume a dataset when any differs).
+fn collection_of(meta: &EpisodeMetadata) -> String {
+    let text =
+        |k| meta.get(k).map(|v| portal_protocol::text::printable(v, 100)).filter(|v| !v.is_empty()).unwrap_or_else(|| "unknown".into());
+    format!(
+        "task {}, cell class {}, cameras {}, {} Hz",
+        text(keys::TASK),
+        text(keys::CELL_CLASS),
+        text(keys::CAMERAS),
+        meta.control_hz().map(|h| h.to_string()).unwrap_or_else(|| "unknown".into())
+    )
 }
 
 /// The catalogue row for a recording, from its `episode` metadata; refuses recordings whose

@@ -109,6 +109,7 @@ pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, s
         refusals: Refusals::new(),
         heard: Instant::now(),
         round_trips: RoundTrips::default(),
+        collecting: None,
     };
     console.run(stream, kicked, writer, feed).await;
 }
@@ -188,6 +189,15 @@ async fn welcome(
     }
 }
 
+/// Why a take of `task` may not start in a session that collects `collecting` (its first
+/// take's task): one session is one collection, never mixed.
+fn mixed_collection(collecting: Option<&str>, task: &str) -> Option<String> {
+    let current = collecting.filter(|c| *c != task)?;
+    Some(format!(
+        "this console session collects {current} takes; a {task} take would mix two collections: reload the console to start a new session for it"
+    ))
+}
+
 /// An open console: its session (when it drives), what it has been refused, and when it was
 /// last heard from.
 struct Console {
@@ -205,6 +215,9 @@ struct Console {
     refusals: Refusals,
     heard: Instant,
     round_trips: RoundTrips,
+    /// The task this console's session collects, from its first take (the upload check
+    /// covers the rest of the collection: cell class, cameras, rate).
+    collecting: Option<String>,
 }
 
 /// A console's round trips as the portal measures them, never as the browser reports them:
@@ -398,7 +411,12 @@ impl Console {
                 return Next::Continue;
             }
             FromConsole::StartEpisode { labels } => match check_labels(&self.robot, &labels) {
+                Ok(()) if let Some(why) = mixed_collection(self.collecting.as_deref(), &labels.task) => {
+                    self.say(NoticeLevel::Error, why);
+                    return Next::Continue;
+                }
                 Ok(()) => {
+                    self.collecting = Some(labels.task.clone());
                     *self.stats.lock().expect("stats") = TakeStats::default();
                     WorkerRequest::StartEpisode { labels, seed: rand::random::<u32>() as u64 }
                 }
@@ -584,4 +602,17 @@ async fn write_loop(
 pub async fn refuse(mut socket: WebSocket, why: &str) {
     let _ = socket.send(notice(NoticeLevel::Error, why)).await;
     close_with(&mut socket, close::BAD_MESSAGE, why).await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_session_collects_the_task_of_its_first_take_only() {
+        assert_eq!(mixed_collection(None, "pouring"), None, "the first take sets it");
+        assert_eq!(mixed_collection(Some("pouring"), "pouring"), None);
+        let why = mixed_collection(Some("scooping"), "pouring").unwrap();
+        assert!(why.contains("collects scooping takes") && why.contains("a pouring take"), "{why}");
+    }
 }
