@@ -967,6 +967,15 @@ async fn an_admin_reviews_with_the_keyboard_and_the_next_release_leaves_the_reje
     c.goto(&t.url("/datasets/reviewed/1.0.0")).await.unwrap();
     let stats = text_of(c, "#release-stats").await.to_lowercase();
     assert!(stats.contains("left out by review") && stats.contains("rejected: 1"), "{stats}");
+    // The catalogue filters on the review state, and the episode's page says it.
+    c.goto(&t.url("/episodes?review=rejected")).await.unwrap();
+    let cards = c.find_all(Locator::Css("#catalogue article")).await.unwrap();
+    assert_eq!(cards.len(), 1, "one rejected episode");
+    assert_eq!(cards[0].attr("data-episode-id").await.unwrap().as_deref(), Some(ids[2].as_str()));
+    assert_eq!(c.find(Locator::Css("#f-review")).await.unwrap().prop("value").await.unwrap().as_deref(), Some("rejected"));
+    c.goto(&t.url(&format!("/episodes/{}", ids[1]))).await.unwrap();
+    let state = text_of(c, "#review-state").await;
+    assert!(state.contains("accepted") && state.contains("checked by hand: fine"), "{state}");
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }

@@ -555,6 +555,9 @@ async fn a_worker_killed_mid_take_leaves_an_interrupted_readable_take_and_nothin
     use crate::teleop::{Seen, connect, drive, labels, read_for, welcome};
     use futures::SinkExt;
     use portal_protocol::teleop::FromConsole;
+    // A cell process of its own that must keep its link through the take: no other test's
+    // cells compete with it for the CPU.
+    let _alone = crate::harness::realtime::alone().await;
     let t = TestServer::start().await;
     let (robot_id, robot) = t.register_robot("cell", &["scooping"]).await;
     let spool = tempfile::tempdir().unwrap();

@@ -129,6 +129,10 @@ pub struct CatalogueRow {
     pub size: String,
     pub qa_status: String,
     pub qa_detail: String,
+    /// `accepted`, `rejected` or `needs_review`, how people read it, and why.
+    pub review: &'static str,
+    pub review_label: &'static str,
+    pub review_detail: String,
     pub has_video: bool,
 }
 
@@ -149,6 +153,7 @@ pub struct CatalogueFilters {
     pub steps_max: String,
     pub actor: String,
     pub qa: String,
+    pub review: String,
     pub from: String,
     pub to: String,
     pub release: String,

@@ -955,6 +955,10 @@ pub struct TeleopEpisodeRow {
     pub dropped_frames: String,
     pub qa_status: String,
     pub qa_detail: String,
+    /// Whether a release may take it (`accepted`, `rejected`, `needs_review`), and why.
+    pub review: &'static str,
+    pub review_label: &'static str,
+    pub review_detail: String,
     pub notes: String,
     pub has_video: bool,
     pub size: String,

@@ -200,6 +200,9 @@ pub fn teleop_episode_row(e: &portal_store::Episode, robot: String, operator: St
         },
         qa_status: e.qa_status.to_string(),
         qa_detail: e.qa_detail.clone(),
+        review: e.review.as_str(),
+        review_label: e.review.label(),
+        review_detail: e.review_detail.clone(),
         notes: e.notes.clone(),
         has_video: e.video_key.is_some(),
         size: row.size,
@@ -566,6 +569,9 @@ pub fn catalogue_row(e: &portal_store::Episode, robot: String) -> portal_web::da
         size: row.size,
         qa_status: e.qa_status.to_string(),
         qa_detail: e.qa_detail.clone(),
+        review: e.review.as_str(),
+        review_label: e.review.label(),
+        review_detail: e.review_detail.clone(),
         has_video: e.video_key.is_some(),
     }
 }
@@ -613,6 +619,7 @@ pub fn filter_values(q: &portal_protocol::dataset::EpisodeQuery) -> portal_web::
         steps_max: i(q.steps_max),
         actor: s(&q.actor),
         qa: q.qa.map(|x| x.to_string()).unwrap_or_default(),
+        review: q.review.map(|x| x.to_string()).unwrap_or_default(),
         from: s(&q.from),
         to: s(&q.to),
         release: s(&q.release),

@@ -35,6 +35,8 @@ pub(crate) struct Dialect {
     /// Appended to a subquery that picks a row to claim: PostgreSQL skips a row another
     /// transaction holds instead of waiting for it (SQLite has one writer at a time anyway).
     pub skip_locked: &'static str,
+    /// Put before a query to get its plan (`EpisodeStore::explain_episodes`).
+    pub explain: &'static str,
 }
 
 const SQLITE: Dialect = Dialect {
@@ -42,12 +44,14 @@ const SQLITE: Dialect = Dialect {
     lock_active_admins: "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE",
     row_lock: "",
     skip_locked: "",
+    explain: "EXPLAIN QUERY PLAN ",
 };
 const POSTGRES: Dialect = Dialect {
     name: "postgres",
     lock_active_admins: "SELECT id FROM users WHERE role = 'admin' AND disabled = FALSE FOR UPDATE",
     row_lock: " FOR UPDATE",
     skip_locked: " FOR UPDATE SKIP LOCKED",
+    explain: "EXPLAIN (ANALYZE, BUFFERS) ",
 };
 
 impl Db {
@@ -117,6 +121,12 @@ macro_rules! arg_from {
         )*
     };
 }
+impl Arg {
+    pub fn is_null(&self) -> bool {
+        matches!(self, Arg::Int(None) | Arg::Real(None) | Arg::Text(None) | Arg::Bool(None))
+    }
+}
+
 arg_from!(Int: i64 => |v| v, &i64 => |v: &i64| *v);
 arg_from!(Real: f64 => |v| v);
 arg_from!(Bool: bool => |v| v);

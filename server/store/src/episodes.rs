@@ -39,7 +39,95 @@ pub trait EpisodeStore: Send + Sync {
     /// there is no such episode. Setting the state it already has changes nothing and writes
     /// no audit entry.
     async fn review_episode(&self, id: &str, state: ReviewState, detail: &str, by: i64, now: i64) -> StoreResult<Episode>;
+    /// The database's plan for [`Self::episodes`] with `filter`, one line per row of its
+    /// `EXPLAIN` (PostgreSQL: `EXPLAIN (ANALYZE, BUFFERS)`, so the query runs; SQLite:
+    /// `EXPLAIN QUERY PLAN`): what `cargo bench --bench catalogue` records.
+    async fn explain_episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<String>>;
 }
+
+/// The catalogue's query for `f`, after `prefix` (an `EXPLAIN`, or nothing). Only the filters
+/// `f` sets become predicates, so the database plans the query that was asked: a generic
+/// `($n IS NULL OR task = $n)` predicate is one plan for every combination, and PostgreSQL's
+/// generic plans then cannot use the index the set filter has. Every predicate is a constant
+/// text; values are bound.
+fn catalogue_query(f: &EpisodeFilter, prefix: &str) -> crate::db::Query {
+    let mut w = Predicates::default();
+    w.add("task = ?", [f.task.clone().into()]);
+    w.add("robot_id IN (SELECT id FROM robots WHERE cell_class = ?)", [f.cell_class.clone().into()]);
+    w.add("robot_id = ?", [f.robot_id.into()]);
+    w.add("robot_id IN (SELECT id FROM robots WHERE name = ?)", [f.robot_name.clone().into()]);
+    w.add("target = ?", [f.target.clone().into()]);
+    w.add("material = ?", [f.material.clone().into()]);
+    w.add("location = ?", [f.location.clone().into()]);
+    w.add("source = ?", [f.source.map(|s| s.as_str()).into()]);
+    w.add("success = ?", [f.success.into()]);
+    w.add("reward_g >= ?", [f.reward_min.into()]);
+    w.add("reward_g <= ?", [f.reward_max.into()]);
+    w.add("steps >= ?", [f.steps_min.into()]);
+    w.add("steps <= ?", [f.steps_max.into()]);
+    w.add("actor = ?", [f.actor.clone().into()]);
+    w.add("qa_status = ?", [f.qa_status.map(|s| s.as_str()).into()]);
+    w.add("review = ?", [f.review.map(|r| r.as_str()).into()]);
+    w.add("created_at >= ?", [f.created_from.into()]);
+    w.add("created_at < ?", [f.created_before.into()]);
+    w.add("operator_id = ?", [f.operator_id.into()]);
+    w.add("id IN (SELECT episode_id FROM release_episodes WHERE release_id = ?)", [f.release_id.into()]);
+    let published = ReleaseState::Published.as_str();
+    match f.visibility {
+        EpisodeVisibility::All => {}
+        EpisodeVisibility::Released { operator: None } => w.add(
+            "id IN (SELECT re.episode_id FROM release_episodes re JOIN releases r ON r.id = re.release_id WHERE r.state = ?)",
+            [published.into()],
+        ),
+        EpisodeVisibility::Released { operator: Some(op) } => w.add(
+            "(operator_id = ? OR id IN (SELECT re.episode_id FROM release_episodes re JOIN releases r ON r.id = re.release_id WHERE r.state = ?))",
+            [op.into(), published.into()],
+        ),
+    }
+    if let Some((at, id)) = &f.after {
+        // A row value, which both databases compare in index order.
+        w.add("(created_at, id) < (?, ?)", [(*at).into(), id.clone().into()]);
+    }
+    let limit = w.args.len() + 1;
+    let text = format!(
+        "{prefix}SELECT {} FROM episodes{} ORDER BY created_at DESC, id DESC LIMIT ${limit}",
+        crate::columns::episode_columns!(),
+        w.text()
+    );
+    let mut q = sql(sqlx::AssertSqlSafe(text)).bind_all(w.args);
+    q = q.bind(f.limit.clamp(1, 1000));
+    q
+}
+
+/// The `WHERE` of a query built from constant predicates, each `?` numbered in turn; a
+/// predicate whose first value is absent is left out.
+#[derive(Default)]
+struct Predicates {
+    clauses: Vec<String>,
+    args: Vec<crate::db::Arg>,
+}
+
+impl Predicates {
+    fn add<const N: usize>(&mut self, template: &'static str, values: [crate::db::Arg; N]) {
+        debug_assert_eq!(template.matches('?').count(), N, "{template}");
+        if values.first().is_none_or(crate::db::Arg::is_null) {
+            return;
+        }
+        let mut parts = template.split('?');
+        let mut clause = parts.next().unwrap_or_default().to_owned();
+        for (part, value) in parts.zip(values) {
+            self.args.push(value);
+            clause.push_str(&format!("${}", self.args.len()));
+            clause.push_str(part);
+        }
+        self.clauses.push(clause);
+    }
+
+    fn text(&self) -> String {
+        if self.clauses.is_empty() { String::new() } else { format!(" WHERE {}", self.clauses.join(" AND ")) }
+    }
+}
+
 
 #[async_trait]
 impl EpisodeStore for SqlStore {
@@ -121,61 +209,16 @@ impl EpisodeStore for SqlStore {
     }
 
     async fn episodes(&self, f: EpisodeFilter) -> StoreResult<Vec<Episode>> {
-        let (after_at, after_id) = f.after.unzip();
-        let (released_only, operator) = match f.visibility {
-            EpisodeVisibility::All => (false, None),
-            EpisodeVisibility::Released { operator } => (true, operator),
-        };
-        Ok(sql(concat!(
-            "SELECT ",
-            crate::columns::episode_columns!(),
-            " FROM episodes \
-             WHERE ($1 IS NULL OR task = $1) \
-             AND ($2 IS NULL OR robot_id IN (SELECT id FROM robots WHERE cell_class = $2)) \
-             AND ($3 IS NULL OR robot_id = $3) \
-             AND ($4 IS NULL OR robot_id IN (SELECT id FROM robots WHERE name = $4)) \
-             AND ($5 IS NULL OR target = $5) AND ($6 IS NULL OR material = $6) AND ($7 IS NULL OR location = $7) \
-             AND ($8 IS NULL OR source = $8) AND ($9 IS NULL OR success = $9) \
-             AND ($10 IS NULL OR reward_g >= $10) AND ($11 IS NULL OR reward_g <= $11) \
-             AND ($12 IS NULL OR steps >= $12) AND ($13 IS NULL OR steps <= $13) \
-             AND ($14 IS NULL OR actor = $14) AND ($15 IS NULL OR qa_status = $15) \
-             AND ($16 IS NULL OR created_at >= $16) AND ($17 IS NULL OR created_at < $17) \
-             AND ($18 IS NULL OR operator_id = $18) \
-             AND ($19 IS NULL OR id IN (SELECT episode_id FROM release_episodes WHERE release_id = $19)) \
-             AND (NOT $20 OR operator_id = $21 OR id IN (SELECT re.episode_id FROM release_episodes re \
-                  JOIN releases r ON r.id = re.release_id WHERE r.state = $22)) \
-             AND ($23 IS NULL OR created_at < $23 OR (created_at = $23 AND id < $24)) \
-             AND ($26 IS NULL OR review = $26) \
-             ORDER BY created_at DESC, id DESC LIMIT $25"
-        ))
-        .bind(f.task)
-        .bind(f.cell_class)
-        .bind(f.robot_id)
-        .bind(f.robot_name)
-        .bind(f.target)
-        .bind(f.material)
-        .bind(f.location)
-        .bind(f.source.map(|s| s.as_str()))
-        .bind(f.success)
-        .bind(f.reward_min)
-        .bind(f.reward_max)
-        .bind(f.steps_min)
-        .bind(f.steps_max)
-        .bind(f.actor)
-        .bind(f.qa_status.map(|s| s.as_str()))
-        .bind(f.created_from)
-        .bind(f.created_before)
-        .bind(f.operator_id)
-        .bind(f.release_id)
-        .bind(released_only)
-        .bind(operator)
-        .bind(ReleaseState::Published.as_str())
-        .bind(after_at)
-        .bind(after_id)
-        .bind(f.limit.clamp(1, 1000))
-        .bind(f.review.map(|r| r.as_str()))
-        .fetch_all(&self.db)
-        .await?)
+        Ok(catalogue_query(&f, "").fetch_all(&self.db).await?)
+    }
+
+    async fn explain_episodes(&self, f: EpisodeFilter) -> StoreResult<Vec<String>> {
+        let q = catalogue_query(&f, self.db.dialect().explain);
+        Ok(match &self.db {
+            // SQLite's plan rows are (id, parent, notused, detail).
+            crate::db::Db::Sqlite(_) => q.fetch_all::<(i64, i64, i64, String)>(&self.db).await?.into_iter().map(|r| r.3).collect(),
+            crate::db::Db::Postgres(_) => q.fetch_all::<(String,)>(&self.db).await?.into_iter().map(|(line,)| line).collect(),
+        })
     }
 
     async fn episode_released(&self, id: &str) -> StoreResult<bool> {
