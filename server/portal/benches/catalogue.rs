@@ -242,6 +242,18 @@ async fn main() {
     let publication = portal_store::Publication { episodes: frozen, files: vec![], stats: "[]".into(), changelog: "{}".into() };
     store.publish_release(release.id, publication).await.unwrap();
     println!("publishing its frozen list: {:.2} s", t.elapsed().as_secs_f64());
+    // As autovacuum (PostgreSQL) or `PRAGMA optimize` (SQLite) would soon: the planner's
+    // statistics then know the release's size.
+    match &config.storage.database {
+        portal_store::DatabaseConfig::Postgres { url } => {
+            let mut c = sqlx::PgConnection::connect(url).await.unwrap();
+            sqlx::query("ANALYZE release_episodes").execute(&mut c).await.unwrap();
+        }
+        portal_store::DatabaseConfig::Sqlite { path } => {
+            let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}", path.display())).await.unwrap();
+            sqlx::query("ANALYZE").execute(&mut c).await.unwrap();
+        }
+    }
     let (s50, s99) = time(5, |_| async {
         let eps = store.release_episodes(release.id).await.unwrap();
         let frames: Vec<u64> = eps.iter().map(|e| e.steps as u64).collect();

@@ -71,7 +71,9 @@ fn catalogue_query(f: &EpisodeFilter, prefix: &str) -> crate::db::Query {
     w.add("created_at >= ?", [f.created_from.into()]);
     w.add("created_at < ?", [f.created_before.into()]);
     w.add("operator_id = ?", [f.operator_id.into()]);
-    w.add("id IN (SELECT episode_id FROM release_episodes WHERE release_id = ?)", [f.release_id.into()]);
+    // EXISTS rather than IN: the database may walk the newest-first index and probe each row's
+    // releases (`release_episodes_episode`) instead of sorting every member of a large release.
+    w.add("EXISTS (SELECT 1 FROM release_episodes re WHERE re.episode_id = episodes.id AND re.release_id = ?)", [f.release_id.into()]);
     let published = ReleaseState::Published.as_str();
     match f.visibility {
         EpisodeVisibility::All => {}
@@ -127,7 +129,6 @@ impl Predicates {
         if self.clauses.is_empty() { String::new() } else { format!(" WHERE {}", self.clauses.join(" AND ")) }
     }
 }
-
 
 #[async_trait]
 impl EpisodeStore for SqlStore {
