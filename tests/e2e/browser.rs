@@ -420,6 +420,11 @@ fn ee(v: &str) -> Vec<f64> {
 
 /// Signs up in the browser (which stays signed in) and is made an operator.
 async fn sign_up_operator(c: &Client, t: &TestServer, email: &str, name: &str) {
+    sign_up_as(c, t, email, name, portal_protocol::Role::Operator).await;
+}
+
+/// Signs up in the browser, then is given `role` (as an admin would); the account.
+async fn sign_up_as(c: &Client, t: &TestServer, email: &str, name: &str, role: portal_protocol::Role) -> portal_store::User {
     c.goto(&t.url("/signup")).await.unwrap();
     fill(c, "#email", email).await;
     fill(c, "#display_name", name).await;
@@ -427,7 +432,7 @@ async fn sign_up_operator(c: &Client, t: &TestServer, email: &str, name: &str) {
     click(c, "form.stack button[type=submit]").await;
     wait_for_path(c, "/account").await;
     let me = t.store().credentials_by_email(email).await.unwrap().unwrap().user;
-    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Operator).await.unwrap();
+    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, role).await.unwrap()
 }
 
 async fn text_of(c: &Client, css: &str) -> String {
@@ -747,14 +752,7 @@ async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     let empty = c.find(Locator::Css(".empty-state")).await.unwrap().text().await.unwrap();
     assert!(empty.contains("No dataset release") && empty.contains("episode catalogue"), "{empty}");
 
-    c.goto(&t.url("/signup")).await.unwrap();
-    fill(c, "#email", "curator@example.org").await;
-    fill(c, "#display_name", "Curator").await;
-    fill(c, "#password", PASSWORD).await;
-    click(c, "form.stack button[type=submit]").await;
-    wait_for_path(c, "/account").await;
-    let me = t.store().credentials_by_email("curator@example.org").await.unwrap().unwrap().user;
-    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Admin).await.unwrap();
+    sign_up_as(c, &t, "curator@example.org", "Curator", portal_protocol::Role::Admin).await;
 
     for (width, height, name) in [(1280, 900, "desktop"), (390, 844, "phone")] {
         c.set_window_size(width, height).await.unwrap();
@@ -894,14 +892,7 @@ async fn an_admin_reviews_with_the_keyboard_and_the_next_release_leaves_the_reje
     for steps in [40, 50, 60] {
         ids.push(crate::datasets::upload_sized(&t, &robot, "pouring", steps, &[], (64, 48)).await);
     }
-    c.goto(&t.url("/signup")).await.unwrap();
-    fill(c, "#email", "curator@example.org").await;
-    fill(c, "#display_name", "Curator").await;
-    fill(c, "#password", PASSWORD).await;
-    click(c, "form.stack button[type=submit]").await;
-    wait_for_path(c, "/account").await;
-    let me = t.store().credentials_by_email("curator@example.org").await.unwrap().unwrap().user;
-    t.store().set_user_role(portal_store::AuditActor::CLI, me.id, portal_protocol::Role::Admin).await.unwrap();
+    let me = sign_up_as(c, &t, "curator@example.org", "Curator", portal_protocol::Role::Admin).await;
     // Expert demonstrations that passed QA are accepted on ingest; two are held back here, as
     // ingest holds an operator's take whose metrics are out of bounds.
     let held = portal_protocol::ReviewState::NeedsReview;

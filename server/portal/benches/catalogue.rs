@@ -223,20 +223,7 @@ async fn main() {
     let frozen: Vec<portal_store::ReleaseEpisode> = selected
         .iter()
         .enumerate()
-        .map(|(i, e)| portal_store::ReleaseEpisode {
-            position: i as i64,
-            episode_id: e.id.clone(),
-            split: portal_protocol::DataSplit::Train,
-            task: e.task.clone(),
-            source: e.source,
-            target: e.target.clone(),
-            material: e.material.clone(),
-            location: e.location.clone(),
-            success: e.success,
-            reward_g: e.reward_g,
-            steps: e.steps,
-            sha256: e.sha256.clone(),
-        })
+        .map(|(i, e)| portal_store::ReleaseEpisode::frozen(i as i64, e, portal_protocol::DataSplit::Train))
         .collect();
     let t = Instant::now();
     let publication = portal_store::Publication { episodes: frozen, files: vec![], stats: "[]".into(), changelog: "{}".into() };

@@ -706,6 +706,26 @@ pub struct ReleaseEpisode {
     pub sha256: String,
 }
 
+impl ReleaseEpisode {
+    /// Episode `e` frozen at `position` of a release, on `split`.
+    pub fn frozen(position: i64, e: &Episode, split: DataSplit) -> Self {
+        ReleaseEpisode {
+            position,
+            episode_id: e.id.clone(),
+            split,
+            task: e.task.clone(),
+            source: e.source,
+            target: e.target.clone(),
+            material: e.material.clone(),
+            location: e.location.clone(),
+            success: e.success,
+            reward_g: e.reward_g,
+            steps: e.steps,
+            sha256: e.sha256.clone(),
+        }
+    }
+}
+
 /// One file of a release's manifest.
 #[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
 pub struct ReleaseFile {

@@ -855,20 +855,7 @@ fn release_row(name: &str, version: &str) -> NewReleaseRow {
 }
 
 fn release_episode(position: i64, e: &Episode, split: portal_protocol::DataSplit) -> ReleaseEpisode {
-    ReleaseEpisode {
-        position,
-        episode_id: e.id.clone(),
-        split,
-        task: e.task.clone(),
-        source: e.source,
-        target: e.target.clone(),
-        material: e.material.clone(),
-        location: e.location.clone(),
-        success: e.success,
-        reward_g: e.reward_g,
-        steps: e.steps,
-        sha256: e.sha256.clone(),
-    }
+    ReleaseEpisode::frozen(position, e, split)
 }
 
 #[tokio::test]

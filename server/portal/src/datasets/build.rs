@@ -219,20 +219,7 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
         let range = splits.entry(split.to_string()).or_insert((summary.index, summary.index));
         range.1 = summary.index + 1;
         frames.push(summary.rows as u64);
-        frozen.push(ReleaseEpisode {
-            position: position as i64,
-            episode_id: e.id.clone(),
-            split: *split,
-            task: e.task.clone(),
-            source: e.source,
-            target: e.target.clone(),
-            material: e.material.clone(),
-            location: e.location.clone(),
-            success: e.success,
-            reward_g: e.reward_g,
-            steps: e.steps,
-            sha256: e.sha256.clone(),
-        });
+        frozen.push(ReleaseEpisode::frozen(position as i64, e, *split));
     }
 
     stop()?;
