@@ -809,6 +809,59 @@ pub fn canary_standings(
         .collect()
 }
 
+/// `/admin/review` for the queue of `state` (and `task`) and the episode under review.
+pub fn review_page(
+    layout: portal_web::Layout,
+    state: portal_protocol::ReviewState,
+    task: Option<portal_protocol::Task>,
+    reviewing: crate::episodes::review::Reviewing,
+) -> portal_web::datasets::ReviewPage {
+    use portal_protocol::{ReviewState, Task};
+    let task_name = task.map(|t| t.to_string());
+    let here = |id: &str| {
+        let mut query = vec![("state", state.as_str().to_owned()), ("id", id.to_owned())];
+        if let Some(t) = &task_name {
+            query.push(("task", t.clone()));
+        }
+        format!("/admin/review?{}", serde_urlencoded::to_string(query).expect("text pairs encode"))
+    };
+    let current_id = reviewing.current.as_ref().map(|c| c.episode.id.clone());
+    let queue = reviewing
+        .queue
+        .iter()
+        .map(|e| portal_web::datasets::ReviewQueueRow {
+            id: e.id.clone(),
+            short: e.id[..8.min(e.id.len())].to_owned(),
+            href: here(&e.id),
+            task: e.task.clone(),
+            source: e.source.to_string(),
+            when: fmt_time(e.created_at),
+            reason: e.review_detail.clone(),
+            current: current_id.as_deref() == Some(e.id.as_str()),
+        })
+        .collect();
+    let (mut prev_href, mut next_href, mut next_id) = (String::new(), String::new(), String::new());
+    let item = reviewing.current.map(|c| {
+        prev_href = c.prev.as_deref().map(here).unwrap_or_default();
+        next_href = c.next.as_deref().map(here).unwrap_or_default();
+        next_id = c.next.clone().unwrap_or_default();
+        review_item(&c.episode, c.robot, c.operator, c.reviewer, c.trace)
+    });
+    portal_web::datasets::ReviewPage {
+        layout,
+        states: ReviewState::ALL.iter().map(|s| (s.as_str(), s.label(), *s == state)).collect(),
+        tasks: Task::ALL.iter().map(|t| (t.as_str(), Some(*t) == task)).collect(),
+        state: state.as_str(),
+        state_label: state.label(),
+        task: task_name.clone().unwrap_or_default(),
+        queue,
+        item,
+        prev_href,
+        next_href,
+        next_id,
+    }
+}
+
 /// The episode under review: its catalogue row, review state, quality metrics against the
 /// bounds that hold takes for review, and its command trace (or why there is none).
 pub fn review_item(
@@ -821,63 +874,24 @@ pub fn review_item(
     use crate::episodes::review as r;
     let q = r::quality(e);
     let human = r::human_collected(e.source);
-    let fixed = |x: Option<f64>, unit: &str, digits: usize| x.map(|v| format!("{v:.digits$}{unit}")).unwrap_or_else(missing);
-    let share = |x: Option<f64>| x.map(|v| format!("{:.1} %", v * 100.0)).unwrap_or_else(missing);
-    let bound = |text: String| if human { text } else { "not applied (machine-collected)".into() };
-    let metric = |label, value: String, bound_text: String, out: Option<bool>| portal_web::datasets::ReviewMetric {
-        label,
-        value,
-        bound: bound(bound_text),
-        flagged: human && out.unwrap_or(false),
-    };
-    let metrics = vec![
-        metric(
-            "Length against the task's median take",
-            fixed(q.duration_ratio, "×", 2),
-            format!("{:.2}× or {:.0}×", 1.0 / r::MAX_DURATION_RATIO, r::MAX_DURATION_RATIO),
-            q.duration_ratio.map(|x| !(1.0 / r::MAX_DURATION_RATIO..=r::MAX_DURATION_RATIO).contains(&x)),
-        ),
-        metric(
-            "Jerk (RMS)",
-            fixed(q.jerk_rms, " rad/s³", 0),
-            format!("{:.0} rad/s³", r::MAX_JERK_RMS),
-            q.jerk_rms.map(|x| x > r::MAX_JERK_RMS),
-        ),
-        metric("Idle steps", share(q.idle_share), share(Some(r::MAX_IDLE_SHARE)), q.idle_share.map(|x| x > r::MAX_IDLE_SHARE)),
-        metric(
-            "Camera frames the console dropped",
-            share(q.dropped_frame_share),
-            share(Some(r::MAX_DROPPED_FRAME_SHARE)),
-            q.dropped_frame_share.map(|x| x > r::MAX_DROPPED_FRAME_SHARE),
-        ),
-        metric(
-            "Late control steps (over twice the period)",
-            share(q.latency_spike_share),
-            share(Some(r::MAX_LATENCY_SPIKE_SHARE)),
-            q.latency_spike_share.map(|x| x > r::MAX_LATENCY_SPIKE_SHARE),
-        ),
-        metric(
-            "Operator link round trip, p99",
-            fixed(q.rtt_p99_ms, " ms", 0),
-            format!("{:.0} ms", r::MAX_RTT_P99_MS),
-            q.rtt_p99_ms.map(|x| x > r::MAX_RTT_P99_MS),
-        ),
-        metric(
-            "Steps the operator drove (assisted takes)",
-            share(q.intervention_share),
-            share(Some(r::MAX_INTERVENTION_SHARE)),
-            q.intervention_share.map(|x| x > r::MAX_INTERVENTION_SHARE),
-        ),
-        portal_web::datasets::ReviewMetric {
-            label: "Commands' distance from the export's grid (max / mean)",
-            value: match (q.resampling_error_max_ms, q.resampling_error_mean_ms) {
-                (Some(a), Some(b)) => format!("{a:.1} / {b:.1} ms"),
-                _ => missing(),
-            },
-            bound: format!("QA fails a take beyond {:.0} ms", crate::episodes::qa::MAX_RESAMPLING_ERROR_S * 1e3),
-            flagged: false,
+    let mut metrics: Vec<portal_web::datasets::ReviewMetric> = r::checks(&q)
+        .into_iter()
+        .map(|c| portal_web::datasets::ReviewMetric {
+            label: c.label,
+            value: c.value,
+            bound: if human { c.bound } else { "not applied (machine-collected)".into() },
+            flagged: human && c.out,
+        })
+        .collect();
+    metrics.push(portal_web::datasets::ReviewMetric {
+        label: "Commands' distance from the export's grid (max / mean)",
+        value: match (q.resampling_error_max_ms, q.resampling_error_mean_ms) {
+            (Some(a), Some(b)) => format!("{a:.1} / {b:.1} ms"),
+            _ => missing(),
         },
-    ];
+        bound: format!("QA fails a take beyond {:.0} ms", crate::episodes::qa::MAX_RESAMPLING_ERROR_S * 1e3),
+        flagged: false,
+    });
     let (trace, trace_note) = match trace {
         Ok(Some(t)) => (
             Some(portal_web::datasets::ReviewTrace {

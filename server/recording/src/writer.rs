@@ -87,13 +87,8 @@ impl<W: Write + Seek> RecordingWriter<W> {
     /// Writes `message` on `topic` at `t_ns`. Log times never go backwards, whatever the
     /// caller's clock did.
     pub fn write<M: Serialize>(&mut self, topic: &Topic, t_ns: u64, message: &M) -> Result<(), RecordingError> {
-        let channel_id = self.channel(topic)?;
-        let t = t_ns.max(self.last_time);
-        self.last_time = t;
-        self.sequence += 1;
         let data = serde_json::to_vec(message).expect("recording messages serialise");
-        self.writer.write_to_known_channel(&MessageHeader { channel_id, sequence: self.sequence, log_time: t, publish_time: t }, &data)?;
-        Ok(())
+        self.write_encoded(topic, t_ns, &data)
     }
 
     /// Writes a message already encoded as JSON (a salvaged recording's, copied as it was).

@@ -203,7 +203,7 @@ fn share(n: usize, of: usize) -> f64 {
 
 /// Three decimals: the metrics are read by people and compared with thresholds, and the JSON
 /// stays short.
-fn round3(x: f64) -> f64 {
+pub(crate) fn round3(x: f64) -> f64 {
     (x * 1000.0).round() / 1000.0
 }
 

@@ -6,7 +6,7 @@
 //! QA alone: their metrics describe a program, not an operator's care. Human-collected takes
 //! are also held for review when a metric is far from what a careful take looks like.
 
-use portal_protocol::{EpisodeQuality, EpisodeSource, QaStatus, ReviewState, Role};
+use portal_protocol::{EpisodeQuality, EpisodeSource, QaStatus, ReviewState};
 use portal_store::{Episode, EpisodeFilter, NewEpisode, Store, User};
 
 use crate::error::{AppError, AppResult};
@@ -38,34 +38,84 @@ pub fn human_collected(source: EpisodeSource) -> bool {
     source == EpisodeSource::Teleop
 }
 
-/// The metrics of `q` outside the bounds above, each as a sentence.
-pub fn flags(q: &EpisodeQuality) -> Vec<String> {
-    let mut out = Vec::new();
+/// One quality metric against the bound that holds a take for review.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Check {
+    pub label: &'static str,
+    /// The measured value as people read it (a dash when not measured).
+    pub value: String,
+    pub bound: String,
+    /// Beyond its bound.
+    pub out: bool,
+    /// Why the take is held, when `out`.
+    pub reason: String,
+}
+
+/// Every metric of `q` that has a bound, in the order the review page lists them.
+pub fn checks(q: &EpisodeQuality) -> Vec<Check> {
+    let fixed = |x: Option<f64>, unit: &str, digits: usize| x.map(|v| format!("{v:.digits$}{unit}")).unwrap_or_else(portal_web::missing);
+    let share = |x: Option<f64>| x.map(|v| format!("{:.1} %", v * 100.0)).unwrap_or_else(portal_web::missing);
     let pct = |x: f64| format!("{:.0}%", x * 100.0);
-    if let Some(r) = q.duration_ratio
-        && !(1.0 / MAX_DURATION_RATIO..=MAX_DURATION_RATIO).contains(&r)
-    {
-        out.push(format!("{r:.2}× the median length of this task's takes"));
-    }
-    if let Some(j) = q.jerk_rms.filter(|j| *j > MAX_JERK_RMS) {
-        out.push(format!("jerky motion ({j:.0} rad/s³ RMS, above {MAX_JERK_RMS:.0})"));
-    }
-    if let Some(i) = q.idle_share.filter(|i| *i > MAX_IDLE_SHARE) {
-        out.push(format!("still for {} of the take", pct(i)));
-    }
-    if let Some(d) = q.dropped_frame_share.filter(|d| *d > MAX_DROPPED_FRAME_SHARE) {
-        out.push(format!("the console dropped {} of the camera frames", pct(d)));
-    }
-    if let Some(l) = q.latency_spike_share.filter(|l| *l > MAX_LATENCY_SPIKE_SHARE) {
-        out.push(format!("{} of the control steps came late", pct(l)));
-    }
-    if let Some(r) = q.rtt_p99_ms.filter(|r| *r > MAX_RTT_P99_MS) {
-        out.push(format!("the operator's link took {r:.0} ms at p99"));
-    }
-    if let Some(s) = q.intervention_share.filter(|s| *s > MAX_INTERVENTION_SHARE) {
-        out.push(format!("the operator drove {} of the take", pct(s)));
-    }
-    out
+    let check = |label, value, bound, out: Option<f64>, reason: &dyn Fn(f64) -> String| Check {
+        label,
+        value,
+        bound,
+        out: out.is_some(),
+        reason: out.map(reason).unwrap_or_default(),
+    };
+    let ratio = 1.0 / MAX_DURATION_RATIO..=MAX_DURATION_RATIO;
+    vec![
+        check(
+            "Length against the task's median take",
+            fixed(q.duration_ratio, "×", 2),
+            format!("{:.2}× or {:.0}×", 1.0 / MAX_DURATION_RATIO, MAX_DURATION_RATIO),
+            q.duration_ratio.filter(|r| !ratio.contains(r)),
+            &|r| format!("{r:.2}× the median length of this task's takes"),
+        ),
+        check(
+            "Jerk (RMS)",
+            fixed(q.jerk_rms, " rad/s³", 0),
+            format!("{MAX_JERK_RMS:.0} rad/s³"),
+            q.jerk_rms.filter(|j| *j > MAX_JERK_RMS),
+            &|j| format!("jerky motion ({j:.0} rad/s³ RMS, above {MAX_JERK_RMS:.0})"),
+        ),
+        check("Idle steps", share(q.idle_share), share(Some(MAX_IDLE_SHARE)), q.idle_share.filter(|i| *i > MAX_IDLE_SHARE), &|i| {
+            format!("still for {} of the take", pct(i))
+        }),
+        check(
+            "Camera frames the console dropped",
+            share(q.dropped_frame_share),
+            share(Some(MAX_DROPPED_FRAME_SHARE)),
+            q.dropped_frame_share.filter(|d| *d > MAX_DROPPED_FRAME_SHARE),
+            &|d| format!("the console dropped {} of the camera frames", pct(d)),
+        ),
+        check(
+            "Late control steps (over twice the period)",
+            share(q.latency_spike_share),
+            share(Some(MAX_LATENCY_SPIKE_SHARE)),
+            q.latency_spike_share.filter(|l| *l > MAX_LATENCY_SPIKE_SHARE),
+            &|l| format!("{} of the control steps came late", pct(l)),
+        ),
+        check(
+            "Operator link round trip, p99",
+            fixed(q.rtt_p99_ms, " ms", 0),
+            format!("{MAX_RTT_P99_MS:.0} ms"),
+            q.rtt_p99_ms.filter(|r| *r > MAX_RTT_P99_MS),
+            &|r| format!("the operator's link took {r:.0} ms at p99"),
+        ),
+        check(
+            "Steps the operator drove (assisted takes)",
+            share(q.intervention_share),
+            share(Some(MAX_INTERVENTION_SHARE)),
+            q.intervention_share.filter(|s| *s > MAX_INTERVENTION_SHARE),
+            &|s| format!("the operator drove {} of the take", pct(s)),
+        ),
+    ]
+}
+
+/// The metrics of `q` outside their bounds, each as a sentence.
+pub fn flags(q: &EpisodeQuality) -> Vec<String> {
+    checks(q).into_iter().filter(|c| c.out).map(|c| c.reason).collect()
 }
 
 /// The review state ingest gives an episode, and its reason.
@@ -102,7 +152,7 @@ pub async fn on_ingest(store: &dyn Store, new: &mut NewEpisode, mut quality: Epi
         && new.duration_ms > 0
         && let Some(median) = median_duration_ms(store, &new.task).await?
     {
-        quality.duration_ratio = Some((new.duration_ms as f64 / median * 1000.0).round() / 1000.0);
+        quality.duration_ratio = Some(super::qa::round3(new.duration_ms as f64 / median));
     }
     let (state, why) = automatic(new.source, new.qa_status, &quality);
     new.review = state;
@@ -119,9 +169,6 @@ pub fn quality(e: &Episode) -> EpisodeQuality {
 /// An admin's decision on episode `id`, with their reason. Accepting an episode that failed
 /// QA is refused: QA's checks are what any reader of a release relies on.
 pub async fn decide(store: &dyn Store, id: &str, state: ReviewState, note: &str, by: &User, now: i64) -> AppResult<Episode> {
-    if by.role != Role::Admin {
-        return Err(AppError::Forbidden("only admins review episodes".into()));
-    }
     if note.chars().count() > MAX_NOTE_CHARS {
         return Err(AppError::Invalid(format!("a review note has at most {MAX_NOTE_CHARS} characters")));
     }
@@ -145,6 +192,54 @@ pub const QUEUE_LENGTH: i64 = 100;
 pub async fn queue(store: &dyn Store, state: ReviewState, task: Option<&str>) -> AppResult<Vec<Episode>> {
     let filter = EpisodeFilter { review: Some(state), task: task.map(str::to_owned), limit: QUEUE_LENGTH, ..Default::default() };
     Ok(store.episodes(filter).await?)
+}
+
+/// What the review page shows: one state's queue, newest first, and the episode under review.
+pub struct Reviewing {
+    pub queue: Vec<Episode>,
+    pub current: Option<UnderReview>,
+}
+
+/// The episode under review, with what its page shows beside it.
+pub struct UnderReview {
+    pub episode: Episode,
+    /// Its neighbours in the queue (after a decision, the queue's first is next).
+    pub prev: Option<String>,
+    pub next: Option<String>,
+    pub robot: String,
+    pub operator: String,
+    /// Who decided last by hand (`None`: as ingest decided).
+    pub reviewer: Option<String>,
+    pub trace: Result<Option<super::trace::Trace>, String>,
+}
+
+/// The queue of `state` (of `task`, when given) and episode `id` in it, or its first.
+pub async fn open(
+    store: &dyn Store,
+    blobs: &portal_store::BlobStore,
+    state: ReviewState,
+    task: Option<&str>,
+    id: Option<&str>,
+) -> AppResult<Reviewing> {
+    let queue = queue(store, state, task).await?;
+    let episode = match id {
+        Some(id) => Some(store.episode(id).await?.ok_or_else(|| AppError::not_found("episode"))?),
+        None => queue.first().cloned(),
+    };
+    let Some(episode) = episode else { return Ok(Reviewing { queue, current: None }) };
+    let (prev, next) = neighbours(&queue, &episode.id);
+    let (prev, next) = (prev.map(str::to_owned), next.map(str::to_owned));
+    let email = async |id: Option<i64>| -> AppResult<Option<String>> {
+        Ok(match id {
+            Some(id) => store.user(id).await?.map(|u| u.email),
+            None => None,
+        })
+    };
+    let robot = store.robot(episode.robot_id).await?.map(|r| r.name).unwrap_or_default();
+    let operator = email(episode.operator_id).await?.unwrap_or_default();
+    let reviewer = email(episode.reviewed_by).await?;
+    let trace = super::trace::load(blobs, &episode).await;
+    Ok(Reviewing { queue, current: Some(UnderReview { episode, prev, next, robot, operator, reviewer, trace }) })
 }
 
 /// The ids before and after `current` in `queue`; when `current` has left it (just decided),

@@ -242,68 +242,8 @@ pub async fn review_page(
         None => None,
     };
     let task_name = task.map(|t| t.to_string());
-    let queue = episodes::review::queue(app.store.as_ref(), state, task_name.as_deref()).await?;
-    let current = match q.id.as_deref() {
-        Some(id) => Some(app.store.episode(id).await?.ok_or_else(|| AppError::not_found("episode"))?),
-        None => queue.first().cloned(),
-    };
-    let here = |id: &str| {
-        let mut query = vec![("state", state.as_str().to_owned()), ("id", id.to_owned())];
-        if let Some(t) = &task_name {
-            query.push(("task", t.clone()));
-        }
-        format!("/admin/review?{}", serde_urlencoded::to_string(query).expect("text pairs encode"))
-    };
-    let (mut prev_href, mut next_href, mut next_id) = (String::new(), String::new(), String::new());
-    let item = match &current {
-        Some(e) => {
-            let (prev, next) = episodes::review::neighbours(&queue, &e.id);
-            prev_href = prev.map(here).unwrap_or_default();
-            next_href = next.map(here).unwrap_or_default();
-            next_id = next.unwrap_or_default().to_owned();
-            let robot = app.store.robot(e.robot_id).await?.map(|r| r.name).unwrap_or_default();
-            let email = |id: Option<i64>| {
-                let store = app.store.clone();
-                async move {
-                    match id {
-                        Some(id) => store.user(id).await.map(|u| u.map(|u| u.email)),
-                        None => Ok(None),
-                    }
-                }
-            };
-            let operator = email(e.operator_id).await?.unwrap_or_default();
-            let reviewer = email(e.reviewed_by).await?;
-            let trace = episodes::trace::load(&app.blobs, e).await;
-            Some(views::review_item(e, robot, operator, reviewer, trace))
-        }
-        None => None,
-    };
-    let queue = queue
-        .iter()
-        .map(|e| portal_web::datasets::ReviewQueueRow {
-            id: e.id.clone(),
-            short: e.id[..8.min(e.id.len())].to_owned(),
-            href: here(&e.id),
-            task: e.task.clone(),
-            source: e.source.to_string(),
-            when: portal_web::fmt_time(e.created_at),
-            reason: e.review_detail.clone(),
-            current: current.as_ref().is_some_and(|c| c.id == e.id),
-        })
-        .collect();
-    Ok(portal_web::datasets::ReviewPage {
-        layout: ctx.layout("Review"),
-        states: ReviewState::ALL.iter().map(|s| (s.as_str(), s.label(), *s == state)).collect(),
-        tasks: Task::ALL.iter().map(|t| (t.as_str(), Some(*t) == task)).collect(),
-        state: state.as_str(),
-        state_label: state.label(),
-        task: task_name.unwrap_or_default(),
-        queue,
-        item,
-        prev_href,
-        next_href,
-        next_id,
-    })
+    let reviewing = episodes::review::open(app.store.as_ref(), &app.blobs, state, task_name.as_deref(), q.id.as_deref()).await?;
+    Ok(views::review_page(ctx.layout("Review"), state, task, reviewing))
 }
 
 #[derive(Debug, serde::Deserialize)]
