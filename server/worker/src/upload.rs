@@ -67,7 +67,10 @@ fn recover_drafts(spool: &Path) {
             }
             let _ = std::fs::remove_file(&draft);
             let _ = std::fs::remove_file(&sidecar);
-        } else if name.ends_with(".take.json") && !spool.join(name.replace(".take.json", ".mcap.partial")).exists() {
+        } else if (name.ends_with(".take.json") && !spool.join(name.replace(".take.json", ".mcap.partial")).exists())
+            || name.ends_with(".take.json.tmp")
+        {
+            // A sidecar without its draft, or one a crash left half-written.
             let _ = std::fs::remove_file(entry.path());
         }
     }

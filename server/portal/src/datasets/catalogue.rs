@@ -114,19 +114,31 @@ pub async fn api_page(store: &dyn Store, viewer: Option<&User>, q: &EpisodeQuery
 }
 
 /// Every episode matching `filter` (all pages), up to `cap`; `Err` when there are more.
-pub async fn all(store: &dyn Store, mut filter: EpisodeFilter, cap: usize) -> AppResult<Vec<Episode>> {
-    filter.limit = 1000;
+pub async fn all(store: &dyn Store, filter: EpisodeFilter, cap: usize) -> AppResult<Vec<Episode>> {
     let mut out: Vec<Episode> = Vec::new();
+    let mut over = false;
+    each_page(store, filter, |page| {
+        out.extend(page);
+        over = out.len() > cap;
+        !over
+    })
+    .await?;
+    if over {
+        return Err(AppError::Invalid(format!("the selection holds more than {cap} episodes; narrow the filter")));
+    }
+    Ok(out)
+}
+
+/// Hands every match of `filter` to `f` in pages of 1000, newest first, until `f` says stop
+/// (`false`) or the matches end.
+pub async fn each_page(store: &dyn Store, mut filter: EpisodeFilter, mut f: impl FnMut(Vec<Episode>) -> bool) -> AppResult<()> {
+    filter.limit = 1000;
     loop {
         let page = store.episodes(filter.clone()).await?;
         let full = page.len() as i64 == filter.limit;
         filter.after = page.last().map(|e| (e.created_at, e.id.clone()));
-        out.extend(page);
-        if out.len() > cap {
-            return Err(AppError::Invalid(format!("the selection holds more than {cap} episodes; narrow the filter")));
-        }
-        if !full {
-            return Ok(out);
+        if !f(page) || !full {
+            return Ok(());
         }
     }
 }

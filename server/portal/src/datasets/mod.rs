@@ -152,11 +152,16 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
             }
         }
         // What review kept out, for the card.
+        // Counted page by page: however many review kept out, the release is not refused.
         for state in [ReviewState::NeedsReview, ReviewState::Rejected] {
             let filter = catalogue::filter_seen_by(store, all, &query(q, state)).await?;
-            for e in catalogue::all(store, filter, MAX_RELEASE_EPISODES).await?.iter().filter(|e| releasable(e)) {
-                *left_out.entry(e.task.clone()).or_default().entry(state.as_str().to_owned()).or_default() += 1;
-            }
+            catalogue::each_page(store, filter, |page| {
+                for e in page.iter().filter(|e| releasable(e)) {
+                    *left_out.entry(e.task.clone()).or_default().entry(state.as_str().to_owned()).or_default() += 1;
+                }
+                true
+            })
+            .await?;
         }
     }
     for id in &sel.include {
