@@ -552,9 +552,7 @@ async fn a_result_lost_with_its_server_is_sent_again_and_its_trial_never_runs_tw
 
 #[tokio::test]
 async fn a_worker_killed_mid_take_leaves_an_interrupted_readable_take_and_nothing_corrupt() {
-    use crate::teleop::{Seen, connect, drive, labels, read_for, welcome};
-    use futures::SinkExt;
-    use portal_protocol::teleop::FromConsole;
+    use crate::teleop::{Seen, connect, drive, start_take, welcome};
     // A cell process of its own that must keep its link through the take: no other test's
     // cells compete with it for the CPU.
     let _alone = crate::harness::realtime::alone().await;
@@ -588,9 +586,8 @@ async fn a_worker_killed_mid_take_leaves_an_interrupted_readable_take_and_nothin
     let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
     welcome(&mut ws).await;
     let mut seen = Seen::default();
-    ws.send(tokio_tungstenite::tungstenite::Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
-    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
-    drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_secs(3), 30).await;
+    let seq = start_take(&mut ws, &mut seen, 1).await;
+    drive(&mut ws, &mut seen, seq, [0.0, 0.0, -0.05], Duration::from_secs(3), 30).await;
 
     // SIGKILL in the middle of the take: no shutdown code runs, the recording is cut mid-chunk.
     worker.kill().unwrap();

@@ -97,13 +97,35 @@ pub fn labels() -> Labels {
     Labels { task: "scooping".into(), target: "blue-round-bowl".into(), material: "rice".into(), location: "front-left".into() }
 }
 
+/// Starts a labelled take and waits (at most 20 s) until the cell records it. Meanwhile the
+/// console keeps sending idle commands (no deadman) as a browser console does, so a cell slow
+/// to set the take up never sees a console gone silent. Panics with what the console heard
+/// when the take never starts.
+pub async fn start_take(ws: &mut Ws, seen: &mut Seen, seq: u64) -> u64 {
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    let recording = |s: &Seen| s.states.iter().any(|(_, s)| s.recording.is_some());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut seq = seq;
+    while !recording(seen) && seen.closed.is_none() && Instant::now() < deadline {
+        read_for(ws, seen, Duration::from_millis(100), recording).await;
+        if seen.closed.is_none() && ws.send(Message::text(command(seq, [0.0; 3], false))).await.is_err() {
+            seen.closed.get_or_insert_with(String::new);
+        }
+        seq += 1;
+    }
+    assert!(recording(seen), "the take never started; closed: {:?}, notices: {:?}", seen.closed, seen.notices);
+    seq
+}
+
 /// Drives at `linear` for `d` at `hz`, reading states meanwhile; returns the next sequence number.
 pub async fn drive(ws: &mut Ws, seen: &mut Seen, mut seq: u64, linear: [f32; 3], d: Duration, hz: u32) -> u64 {
     let end = Instant::now() + d;
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / hz as f64));
     while Instant::now() < end {
         tick.tick().await;
-        ws.send(Message::text(command(seq, linear, true))).await.unwrap();
+        if let Err(e) = ws.send(Message::text(command(seq, linear, true))).await {
+            panic!("the console was closed while driving ({e}); closed: {:?}, notices: {:?}", seen.closed, seen.notices);
+        }
         seq += 1;
         read_for(ws, seen, Duration::from_millis(1), |_| false).await;
     }
@@ -194,15 +216,14 @@ async fn a_dropped_console_stops_the_arm_and_keeps_the_take_marked_interrupted()
     let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
     welcome(&mut ws).await;
     let mut seen = Seen::default();
-    ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
-    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
+    let seq = start_take(&mut ws, &mut seen, 1).await;
     // Another operator watches the arm move.
     let watcher = t.create_user("watcher@example.org", Role::Operator).await;
     let mut ww = connect(&t, &t.token_for(&watcher).await, robot_id, "").await.unwrap();
     let ToConsole::Welcome { control: false, .. } = welcome(&mut ww).await else { panic!("the watcher drove") };
     let mut watched = Seen::default();
     tokio::join!(
-        drive(&mut ws, &mut seen, 1, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30),
+        drive(&mut ws, &mut seen, seq, [0.0, 0.0, -0.05], Duration::from_millis(1500), 30),
         read_for(&mut ww, &mut watched, Duration::from_millis(1500), |_| false)
     );
     // The operator camera: the video camera's 320 × 240 view at 15 frames a second (every
@@ -328,13 +349,12 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
 
     // A huge step is clamped to the per-step limit, and a 1 kHz flood is thinned to the rate
     // limit while the watcher keeps receiving and the server keeps answering.
-    ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
-    read_for(&mut ws, &mut seen, Duration::from_secs(20), |s| s.states.iter().any(|(_, s)| s.recording.is_some())).await;
+    let mut seq = start_take(&mut ws, &mut seen, 100).await;
+    let flood_from = seq;
     let before = ee(&seen.states.last().unwrap().1);
     let n = seen.states.len();
     let mut watched = Seen::default();
     let flood_start = Instant::now();
-    let mut seq = 100;
     while flood_start.elapsed() < Duration::from_secs(1) {
         for _ in 0..10 {
             ws.send(Message::text(command(seq, [1e6, 0.0, 0.0], true))).await.unwrap();
@@ -383,7 +403,7 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
     let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
     let dropped: f64 = meta["commands_dropped"].as_str().unwrap().parse().unwrap();
     // Whatever rate this machine reached, everything above 100 Hz (plus a burst of 10) was dropped.
-    let (sent, secs) = ((seq - 100) as f64, flood_secs);
+    let (sent, secs) = ((seq - flood_from) as f64, flood_secs);
     let allowed = 100.0 * (secs + 0.2) + 10.0;
     assert!(sent > 300.0, "the flood only reached {sent} commands in {secs} s");
     assert!(dropped >= sent - allowed, "{dropped} of {sent} commands in {secs:.2} s dropped; at most {allowed} may pass");

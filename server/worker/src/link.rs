@@ -76,6 +76,10 @@ struct TeleopSlot {
     state: watch::Sender<Option<portal_protocol::teleop::State>>,
     frame: watch::Sender<Option<Vec<u8>>>,
     active: Mutex<Option<ActiveSession>>,
+    /// Sessions opened that wait for the cell (a job, or the session they replace, holds
+    /// it). What their console sends meanwhile (a take started at once) is queued for them,
+    /// never refused as a request to no session. Locked after `active`, never before.
+    waiting: Mutex<Vec<ActiveSession>>,
 }
 
 struct ActiveSession {
@@ -86,7 +90,37 @@ struct ActiveSession {
 
 impl TeleopSlot {
     fn new() -> Self {
-        TeleopSlot { state: watch::channel(None).0, frame: watch::channel(None).0, active: Mutex::new(None) }
+        TeleopSlot { state: watch::channel(None).0, frame: watch::channel(None).0, active: Mutex::new(None), waiting: Mutex::default() }
+    }
+
+    /// Session `id`, running or waiting for the cell.
+    fn with_session<T>(&self, id: &str, f: impl FnOnce(&ActiveSession) -> T) -> Option<T> {
+        let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(a) = active.as_ref().filter(|a| a.id == id) {
+            return Some(f(a));
+        }
+        let waiting = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+        waiting.iter().find(|a| a.id == id).map(f)
+    }
+
+    /// A session opened: its requests queue until it runs. Returns where they queue.
+    fn open(&self, id: &str) -> (std::sync::mpsc::Receiver<crate::teleop::Request>, Arc<Mutex<Option<crate::teleop::safety::Received>>>) {
+        let (requests, requests_rx) = std::sync::mpsc::channel();
+        let latest = Arc::new(Mutex::new(None));
+        let session = ActiveSession { id: id.to_owned(), latest: latest.clone(), requests };
+        self.waiting.lock().unwrap_or_else(|p| p.into_inner()).push(session);
+        (requests_rx, latest)
+    }
+
+    /// Session `id` has the cell now (`run`), or gave up waiting for it.
+    fn leave_waiting(&self, id: &str, run: bool) {
+        let mut active = self.active.lock().unwrap_or_else(|p| p.into_inner());
+        let mut waiting = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(i) = waiting.iter().position(|a| a.id == id) else { return };
+        let session = waiting.remove(i);
+        if run {
+            *active = Some(session);
+        }
     }
 
     fn active_id(&self) -> Option<String> {
@@ -95,28 +129,40 @@ impl TeleopSlot {
 
     /// Passes a request to the session `id`; `false` when no such session runs.
     fn request(&self, id: &str, r: crate::teleop::Request) -> bool {
-        let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
-        active.as_ref().is_some_and(|a| a.id == id && a.requests.send(r).is_ok())
+        self.with_session(id, |a| a.requests.send(r).is_ok()).unwrap_or(false)
     }
 
     /// Keeps the newest command of session `id` (`safety::Received::keep_newer`).
     fn command(&self, id: &str, c: portal_protocol::teleop::OperatorCommand) {
-        let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(a) = active.as_ref().filter(|a| a.id == id) {
+        self.with_session(id, |a| {
             let mut latest = a.latest.lock().unwrap_or_else(|p| p.into_inner());
             crate::teleop::safety::Received::keep_newer(&mut latest, c, std::time::Instant::now());
-        }
+        });
     }
 
-    /// Holds whatever session runs (an admin's e-stop), as its stop button does.
-    fn estop_active(&self) {
-        if let Some(a) = self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+    /// Holds every session, running or waiting (an admin's e-stop), as its stop button does.
+    fn estop_all(&self) {
+        self.each_session(|a| {
             let _ = a.requests.send(crate::teleop::Request::EStop);
-        }
+        });
     }
 
-    /// Ends whatever session runs (the portal link was lost, or a newer session replaces it):
-    /// its take is kept as interrupted. `true` when a session was running.
+    /// Every session, running or waiting for the cell.
+    fn each_session(&self, mut f: impl FnMut(&ActiveSession)) {
+        let active = self.active.lock().unwrap_or_else(|p| p.into_inner());
+        active.iter().for_each(&mut f);
+        self.waiting.lock().unwrap_or_else(|p| p.into_inner()).iter().for_each(f);
+    }
+
+    /// Ends every session, running or waiting (the portal link was lost).
+    fn close_all(&self, reason: &str) {
+        self.each_session(|a| {
+            let _ = a.requests.send(crate::teleop::Request::Close { reason: reason.into(), link: Default::default() });
+        });
+    }
+
+    /// Ends the session that runs (a newer session replaces it): its take is kept as
+    /// interrupted. `true` when a session was running.
     fn close_active(&self, reason: &str) -> bool {
         match self.active.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
             Some(a) => {
@@ -222,7 +268,7 @@ pub async fn run<R: Robot>(config: WorkerConfig, robot: R, mut shutdown: watch::
         let mut link = RunState { checked_once: &mut checked_once, welcomed: &mut welcomed, outgoing: &mut outgoing, unsent: &mut unsent };
         let ended = session(&urls[current], &config.servers[current], &config.token, &shared, &mut shutdown, &mut link).await;
         // Safety: no console can reach the cell without the portal link.
-        let _ = shared.teleop.close_active("the link to the portal was lost");
+        shared.teleop.close_all("the link to the portal was lost");
         if welcomed {
             // The last connection worked: start over with short waits.
             backoff = Duration::from_millis(250);
@@ -749,7 +795,7 @@ fn estop<R>(shared: &Shared<R>, reason: &str) {
         stop.estopped.store(true, Ordering::SeqCst);
         stop.cancelled.store(true, Ordering::SeqCst);
     }
-    shared.teleop.estop_active();
+    shared.teleop.estop_all();
 }
 
 /// Routes a teleop request: `open` starts a session job, the rest go to the running session.
@@ -759,7 +805,8 @@ fn teleop_request<R: Robot>(shared: &Shared<R>, session_id: String, request: por
     let r = match request {
         W::Open { operator, conditions, first_take } => {
             shared.jobs.fetch_add(1, Ordering::SeqCst);
-            let opening = TeleopOpening { operator, conditions, first_take, robot_name: robot_name.to_owned() };
+            let (requests, latest) = shared.teleop.open(&session_id);
+            let opening = TeleopOpening { operator, conditions, first_take, robot_name: robot_name.to_owned(), requests, latest };
             tokio::spawn(teleop_job(shared.clone(), session_id, opening));
             return;
         }
@@ -787,12 +834,15 @@ struct TeleopOpening {
     conditions: EpisodeConditions,
     first_take: u32,
     robot_name: String,
+    /// Where the session's requests and commands queue from the moment it opened.
+    requests: std::sync::mpsc::Receiver<crate::teleop::Request>,
+    latest: Arc<Mutex<Option<crate::teleop::safety::Received>>>,
 }
 
 /// One console session: takes the cell (after any session it replaces), runs the session
 /// loop on a blocking thread, uploads the takes it keeps and reports them in order.
 async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, opening: TeleopOpening) {
-    let TeleopOpening { operator, conditions, first_take, robot_name } = opening;
+    let TeleopOpening { operator, conditions, first_take, robot_name, requests: requests_rx, latest } = opening;
     use crate::teleop::{SessionIo, SessionReport};
     use portal_protocol::teleop::{TakeOutcome, WorkerReport};
     let report = |report: WorkerReport| {
@@ -806,15 +856,13 @@ async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, opening: Te
     let turn = match tokio::time::timeout(wait, shared.job_lock.clone().lock_owned()).await {
         Ok(turn) => turn,
         Err(_) => {
+            shared.teleop.leave_waiting(&session_id, false);
             report(WorkerReport::Closed { reason: "the cell is busy with another job".into() });
             job_done(&shared);
             return;
         }
     };
-    let (requests, requests_rx) = std::sync::mpsc::channel();
-    let latest = Arc::new(Mutex::new(None));
-    *shared.teleop.active.lock().unwrap_or_else(|p| p.into_inner()) =
-        Some(ActiveSession { id: session_id.clone(), latest: latest.clone(), requests });
+    shared.teleop.leave_waiting(&session_id, true);
     let (reports, mut reports_rx) = mpsc::unbounded_channel();
     let uploader = shared.uploader.clone();
     let io = SessionIo {
@@ -903,5 +951,27 @@ mod tests {
         assert_eq!(super::worker_url("http://127.0.0.1:8080").unwrap(), "ws://127.0.0.1:8080/api/v1/worker");
         assert_eq!(super::worker_url("https://portal.example.org/x").unwrap(), "wss://portal.example.org/api/v1/worker");
         assert!(super::worker_url("ftp://x").is_err());
+    }
+
+    #[test]
+    fn what_a_console_sends_before_its_session_has_the_cell_waits_for_it() {
+        use crate::teleop::Request;
+        let slot = super::TeleopSlot::new();
+        assert!(!slot.request("s1", Request::EStop), "no such session");
+        let (requests, latest) = slot.open("s1");
+        // A take started at once, while the cell is still busy: queued, not refused.
+        assert!(slot.request("s1", Request::Discard));
+        assert_eq!(slot.active_id(), None);
+        slot.leave_waiting("s1", true);
+        assert_eq!(slot.active_id().as_deref(), Some("s1"));
+        assert!(matches!(requests.try_recv(), Ok(Request::Discard)));
+        drop(latest);
+        // One that gave up waiting is gone; the link's loss reaches the waiting ones too.
+        let (other, _) = slot.open("s2");
+        slot.close_all("link lost");
+        assert!(matches!(other.try_recv(), Ok(Request::Close { .. })));
+        assert!(matches!(requests.try_recv(), Ok(Request::Close { .. })));
+        slot.leave_waiting("s2", false);
+        assert!(!slot.request("s2", Request::EStop));
     }
 }
