@@ -6,12 +6,13 @@ use portal_protocol::api::{CanaryState, Reverify};
 use portal_protocol::{EntryVisibility, SubmissionState};
 
 use crate::accounts::audit_insert;
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, HashSet};
 
 use portal_protocol::provenance::{CellSoftware, TrialProvenance};
 
 use crate::columns::provenance_columns;
 use crate::db::{Exec, Tx, placeholders, sql};
+use crate::heads;
 use crate::model::ProvenanceRow;
 use crate::{
     AuditActor, Board, CellClass, LeaseRequest, LeaseTerms, NewCondition, NewSubmission, QueueOverview, QueueSnapshot, QueuedTrial, Quota,
@@ -380,17 +381,20 @@ impl EvaluationStore for SqlStore {
             return Ok(Vec::new());
         }
         let mut usage = usage_since(&mut tx, now - usage_window_ms).await?;
+        // A trial is claimed while it is queued and its submission active: a kept head may
+        // have left the queue since it was read (`heads.rs`).
         let claim = format!(
             "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
              attempts = attempts + 1, started_at = $4 \
-             WHERE id = (SELECT id FROM trials WHERE id = $5 AND state = 'queued'{})",
+             WHERE id = (SELECT t.id FROM trials t WHERE t.id = $5 AND t.state = 'queued' AND EXISTS \
+               (SELECT 1 FROM submissions s WHERE s.id = t.submission_id AND s.state IN ('queued', 'running') AND s.paused IS NULL){})",
             tx.dialect().skip_locked
         );
-        // Each board's submissions (by class and task list), loaded when a robot of the board
-        // first asks, and each submission's queued trials known so far in grid order; this
-        // transaction's own leases advance them in memory.
-        let mut boards: HashMap<(String, String), Vec<i64>> = HashMap::new();
-        let mut upcoming: HashMap<i64, Upcoming> = HashMap::new();
+        // Each board's heads: kept from an earlier round while nothing joined the queue or
+        // moved up in it since, read again otherwise. This transaction's own leases move them
+        // on in memory; they are kept for the next round only once it commits.
+        let generation: i64 = sql("SELECT generation FROM queue_generation WHERE id = 1").scalar(&mut tx).await?;
+        let mut boards: HashMap<heads::Board, heads::BoardHeads> = HashMap::new();
         let mut leased: Vec<(i64, i64, i64)> = Vec::new();
         for (index, r) in requests.iter().enumerate() {
             if !free.remove(&r.robot_id) {
@@ -400,45 +404,25 @@ impl EvaluationStore for SqlStore {
             let task_list = format!(",{},", r.tasks.iter().map(|t| t.as_str()).collect::<Vec<_>>().join(","));
             let board = (r.cell_class.as_str().to_owned(), task_list);
             if !boards.contains_key(&board) {
-                // One probe of the (submission, position) index per active submission for its
-                // first queued trial: comparing every queued trial with its submission's
-                // minimum grew with the square of the trials per submission.
-                let heads: Vec<QueuedTrial> = sql(concat!(
-                    "SELECT ",
-                    crate::columns::queued_columns!(),
-                    " FROM submissions s JOIN trials t ON t.id = \
-                       (SELECT h.id FROM trials h WHERE h.submission_id = s.id AND h.state = 'queued' ORDER BY h.position LIMIT 1) \
-                     WHERE ",
-                    crate::columns::active_on_board!()
-                ))
-                .bind(&board.0)
-                .bind(&board.1)
-                .fetch_all(&mut tx)
-                .await?;
-                let subs = heads.iter().map(|h| h.submission_id).collect();
-                for head in heads {
-                    upcoming.entry(head.submission_id).or_insert_with(|| Upcoming::new(head));
-                }
-                boards.insert(board.clone(), subs);
+                let kept = self.heads.lock().unwrap_or_else(|p| p.into_inner()).remove(&board).filter(|k| k.generation == generation);
+                let heads = match kept {
+                    Some(k) => k,
+                    None => heads::BoardHeads::load(&mut tx, &board, generation).await?,
+                };
+                boards.insert(board.clone(), heads);
             }
-            // A submission may have more queued trials than are loaded: the next ones are
-            // fetched when its loaded ones are used up, as many as robots are still asking.
+            // The round's usage is the one every board's picks move on.
+            let mut round = boards.get_mut(&board).expect("loaded above").round(&mut usage);
+            // A submission may have more queued trials than are kept: the next ones are read
+            // when its kept ones are used up, as many as robots are still asking.
             let wanted = (requests.len() - index) as i64;
             let picked = loop {
-                let mut heads = Vec::new();
-                for sub in &boards[&board] {
-                    let u = upcoming.get_mut(sub).expect("every board's submission is loaded");
-                    if u.queued.is_empty() && !u.complete {
-                        u.fetch_more(&mut tx, wanted).await?;
-                    }
-                    heads.extend(u.queued.front().filter(|h| h.for_robot(r.robot_id) && !u.full).cloned());
-                }
-                // The order is decided in Rust (`queue::next`), the same function that
-                // predicts queue positions. Claiming is optimistic: a trial another server
-                // claimed meanwhile, or is claiming in a transaction still open, updates no
-                // row, and the next head is tried. Never waiting for another's claim is what
-                // keeps two servers' batches, claiming in different orders, from deadlocking.
-                let Some(pick) = crate::queue::next(&heads, &usage).cloned() else { break None };
+                // The order is `queue::next`'s, the function that predicts queue positions.
+                // Claiming is optimistic: a trial another server claimed meanwhile, or is
+                // claiming in a transaction still open, updates no row, and the next head is
+                // tried. Never waiting for another's claim is what keeps two servers' batches,
+                // claiming in different orders, from deadlocking.
+                let Some(pick) = round.pick(r.robot_id) else { break None };
                 // A submission limited to `max_sessions` trials at once (a served policy) is
                 // counted under its row's lock, this transaction's own leases included; one
                 // another server holds is passed over this round rather than waited for.
@@ -453,7 +437,7 @@ impl EvaluationStore for SqlStore {
                     .scalar_optional(&mut tx)
                     .await?;
                     if room.is_none_or(|left| left <= 0) {
-                        upcoming.get_mut(&pick.submission_id).expect("picked from the loaded").full = true;
+                        round.full(pick.submission_id);
                         continue;
                     }
                 }
@@ -465,17 +449,32 @@ impl EvaluationStore for SqlStore {
                     .bind(pick.trial_id)
                     .execute(&mut tx)
                     .await?;
-                upcoming.get_mut(&pick.submission_id).expect("picked from the loaded").pop();
                 if claimed == 1 {
+                    round.taken(&mut tx, &pick, true, wanted).await?;
                     break Some(pick);
+                }
+                // Not claimed: it left the queue (the head is replaced by the next), or another
+                // server's transaction is claiming it now (and may yet roll back): then its
+                // submission waits for the next round, its head kept.
+                let queued: Option<i64> = sql("SELECT t.id FROM trials t JOIN submissions s ON s.id = t.submission_id \
+                     WHERE t.id = $1 AND t.state = 'queued' AND s.state IN ('queued', 'running') AND s.paused IS NULL")
+                .bind(pick.trial_id)
+                .scalar_optional(&mut tx)
+                .await?;
+                if queued.is_some() {
+                    round.full(pick.submission_id);
+                } else {
+                    round.taken(&mut tx, &pick, false, wanted).await?;
                 }
             };
             if let Some(pick) = picked {
-                *usage.entry(pick.user_id).or_default() += 1;
                 leased.push((r.robot_id, pick.trial_id, pick.submission_id));
             }
         }
         if leased.is_empty() {
+            // Nothing written: what the round learnt of the heads (those that left the queue)
+            // holds as it is.
+            self.keep_heads(boards);
             return Ok(Vec::new());
         }
         // Busy until the worker says otherwise: nothing else is offered to it meanwhile.
@@ -495,6 +494,7 @@ impl EvaluationStore for SqlStore {
         let mut trials: HashMap<i64, Trial> =
             sql(sqlx::AssertSqlSafe(text)).bind_all(&ids).fetch_all::<Trial>(&mut tx).await?.into_iter().map(|t| (t.id, t)).collect();
         tx.commit().await?;
+        self.keep_heads(boards);
         Ok(leased.into_iter().filter_map(|(robot, trial, _)| Some((robot, trials.remove(&trial)?))).collect())
     }
 
@@ -1168,6 +1168,13 @@ pub(crate) async fn settle_submission(conn: &mut Tx, submission_id: i64, now: i6
 }
 
 /// Trials each user started since `since` (fair share's usage).
+impl SqlStore {
+    /// Keeps a round's heads for the next round, once what it leased is committed.
+    fn keep_heads(&self, boards: HashMap<heads::Board, heads::BoardHeads>) {
+        self.heads.lock().unwrap_or_else(|p| p.into_inner()).extend(boards);
+    }
+}
+
 pub(crate) async fn usage_since(conn: &mut impl Exec, since: i64) -> StoreResult<Usage> {
     let rows: Vec<(i64, i64)> = sql("SELECT s.user_id, COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
          WHERE t.started_at > $1 GROUP BY s.user_id")
@@ -1175,44 +1182,6 @@ pub(crate) async fn usage_since(conn: &mut impl Exec, since: i64) -> StoreResult
     .fetch_all(&mut *conn)
     .await?;
     Ok(rows.into_iter().collect())
-}
-
-/// A submission's queued trials that a lease transaction knows of, in grid order.
-struct Upcoming {
-    queued: VecDeque<QueuedTrial>,
-    /// The last trial taken off `queued`: later ones come after its position.
-    last: QueuedTrial,
-    /// Nothing after `queued` was queued when it was loaded.
-    complete: bool,
-    /// It runs as many trials as its `max_sessions` allows: nothing more this transaction.
-    full: bool,
-}
-
-impl Upcoming {
-    fn new(head: QueuedTrial) -> Self {
-        Upcoming { last: head.clone(), queued: VecDeque::from([head]), complete: false, full: false }
-    }
-
-    fn pop(&mut self) {
-        if let Some(t) = self.queued.pop_front() {
-            self.last = t;
-        }
-    }
-
-    /// Loads up to `wanted` more queued trials after the last one taken.
-    async fn fetch_more(&mut self, tx: &mut Tx, wanted: i64) -> StoreResult<()> {
-        let rows: Vec<(i64, i64)> = sql("SELECT id, position FROM trials \
-             WHERE submission_id = $1 AND state = 'queued' AND position > $2 ORDER BY position LIMIT $3")
-        .bind(self.last.submission_id)
-        .bind(self.last.position)
-        .bind(wanted)
-        .fetch_all(&mut *tx)
-        .await?;
-        self.complete = (rows.len() as i64) < wanted;
-        let template = self.last.clone();
-        self.queued.extend(rows.into_iter().map(|(trial_id, position)| QueuedTrial { trial_id, position, ..template.clone() }));
-        Ok(())
-    }
 }
 
 pub(crate) async fn trial_by_id(conn: &mut impl Exec, id: i64) -> StoreResult<Trial> {

@@ -17,6 +17,7 @@ mod db;
 mod episodes;
 mod error;
 mod evaluation;
+mod heads;
 pub mod model;
 mod notifications;
 mod postgres;
@@ -78,6 +79,14 @@ impl DatabaseConfig {
 /// (`db.rs` holds what differs).
 pub struct SqlStore {
     db: db::Db,
+    /// Each board's queue heads, kept between lease rounds (`heads.rs`).
+    heads: std::sync::Mutex<std::collections::HashMap<heads::Board, heads::BoardHeads>>,
+}
+
+impl SqlStore {
+    fn new(db: db::Db) -> Self {
+        SqlStore { db, heads: Default::default() }
+    }
 }
 
 /// Opens the configured database and brings its schema up to date.

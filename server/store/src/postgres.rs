@@ -14,6 +14,6 @@ impl PostgresStore {
     pub async fn connect(url: &str) -> StoreResult<SqlStore> {
         let pool = PgPoolOptions::new().max_connections(16).acquire_timeout(Duration::from_secs(10)).connect(url).await?;
         sqlx::migrate!("../../migrations/postgres").run(&pool).await?;
-        Ok(SqlStore { db: Db::Postgres(pool) })
+        Ok(SqlStore::new(Db::Postgres(pool)))
     }
 }

@@ -26,6 +26,6 @@ impl SqliteStore {
             .busy_timeout(Duration::from_secs(10));
         let pool = SqlitePoolOptions::new().max_connections(8).connect_with(options).await?;
         sqlx::migrate!("../../migrations/sqlite").run(&pool).await?;
-        Ok(SqlStore { db: Db::Sqlite(pool) })
+        Ok(SqlStore::new(Db::Sqlite(pool)))
     }
 }

@@ -497,6 +497,70 @@ async fn evaluation_a_batch_of_leases_is_the_same_as_leasing_one_robot_at_a_time
 }
 
 #[tokio::test]
+async fn evaluation_kept_queue_heads_lease_what_a_fresh_read_would_through_every_change() {
+    let s = TestDb::open().await;
+    // A second server on the same database, with heads of its own.
+    let other = open(&s.db.config).await.unwrap();
+    board(&s, 4).await;
+    let (a, b, c) = (
+        user(&s, "a@x.org", Role::Researcher).await,
+        user(&s, "b@x.org", Role::Researcher).await,
+        user(&s, "c@x.org", Role::Researcher).await,
+    );
+    let now = now_millis();
+    let sim = CellClass::sim_default();
+    let sub_a = s.create_submission(new_submission(a.id, sim.clone()), None, now - 5000).await.unwrap();
+    let sub_b = s.create_submission(new_submission(b.id, sim.clone()), None, now - 4000).await.unwrap();
+    let mut cells = 0;
+    // Leases one trial with a new cell through `store` and checks it is the one a fresh read
+    // of the queue predicts.
+    let lease = async |store: &dyn Store, cells: &mut i32, why: &str| -> Option<portal_store::Trial> {
+        let snapshot = s.queue("scooping", &sim, now, 86_400_000).await.unwrap();
+        let predicted = portal_store::queue::lease_order(&snapshot.queued, &snapshot.usage).first().copied();
+        *cells += 1;
+        let r = s.create_robot(new_robot(&format!("cell-{cells}"), &format!("t{cells}")), AuditActor::CLI).await.unwrap();
+        let req = LeaseRequest { robot_id: r.id, cell_class: sim.clone(), tasks: vec![Task::Scooping], lease_id: format!("l{cells}") };
+        let got = store.lease_trials(&[req], terms(now)).await.unwrap().pop().map(|(_, t)| t);
+        assert_eq!(got.as_ref().map(|t| t.id), predicted, "{why}");
+        got
+    };
+    let first = lease(&*s, &mut cells, "the older submission of two equal users").await.unwrap();
+    assert_eq!(first.submission_id, sub_a.id);
+    let second = lease(&*s, &mut cells, "the user with less usage").await.unwrap();
+    // The other server leases two: this one's kept heads are stale and must not lease them again.
+    lease(&*other, &mut cells, "the other server, fresh").await.unwrap();
+    lease(&*other, &mut cells, "the other server, kept").await.unwrap();
+    lease(&*s, &mut cells, "past what the other server took").await.unwrap();
+    // A lease that expires puts its trial back at the front of its submission.
+    let expired = s.expire_leases(now + 60_000, 5).await.unwrap();
+    assert!(!expired.is_empty());
+    let again = lease(&*s, &mut cells, "an expired lease's trial, first in its submission").await.unwrap();
+    assert!([first.id, second.id].contains(&again.id), "a submission's first trial runs again first");
+    // A new user's submission comes first (no usage); a higher priority before everything.
+    let sub_c = s.create_submission(new_submission(c.id, sim.clone()), None, now - 1000).await.unwrap();
+    assert_eq!(lease(&*s, &mut cells, "a new user's submission").await.unwrap().submission_id, sub_c.id);
+    s.set_submission_priority(sub_b.id, 5, AuditActor::CLI).await.unwrap();
+    let raised = lease(&*s, &mut cells, "a raised priority").await.unwrap();
+    assert_eq!(raised.submission_id, sub_b.id);
+    // A submission paused (its served policy unreachable) is passed over, and comes back when
+    // the pause clears.
+    let down = TrialOutcome::PolicyUnreachable { error: "down".into(), pause_after: 1 };
+    let lease_id = raised.lease_id.clone().unwrap();
+    assert!(s.finish_trial(raised.robot_id.unwrap(), raised.id, &lease_id, down, None, 3, now).await.unwrap());
+    assert_ne!(lease(&*s, &mut cells, "a paused submission").await.unwrap().submission_id, sub_b.id);
+    assert!(s.clear_pause(sub_b.id, portal_protocol::PauseReason::PolicyUnreachable).await.unwrap());
+    assert_eq!(lease(&*s, &mut cells, "the pause cleared").await.unwrap().submission_id, sub_b.id);
+    // A cancelled submission is never leased again; the rest run out to nothing.
+    s.cancel_submission(sub_c.id, AuditActor::CLI).await.unwrap();
+    let mut seen = Vec::new();
+    while let Some(t) = lease(&*s, &mut cells, "to the end").await {
+        assert_ne!(t.submission_id, sub_c.id, "a cancelled submission leased");
+        assert!(!seen.contains(&t.id), "trial {} leased twice", t.id);
+        seen.push(t.id);
+    }
+}
+
+#[tokio::test]
 async fn evaluation_leases_expire_into_the_queue_then_into_robot_faults() {
     let s = TestDb::open().await;
     let (_, sub, r) = one_submission(&s, 1, "e@x.org").await;

@@ -1,0 +1,34 @@
+-- The lease round keeps each board's queue heads between rounds (docs/scheduling.md, "The
+-- lease round"). This counter moves whenever a trial may have joined the queue or moved up in
+-- it: trials queued (a new submission, a re-run, a retry, an expired lease), a submission's
+-- priority or session limit changed, one unpaused or made active again. A round that finds
+-- the counter where it left it leases from what it kept; one that finds it moved reads the
+-- heads again. Leaving the queue needs no count: a claim checks the trial and its submission.
+CREATE TABLE queue_generation (
+    id         INTEGER PRIMARY KEY CHECK (id = 1),
+    generation BIGINT NOT NULL
+);
+INSERT INTO queue_generation (id, generation) VALUES (1, 0);
+
+CREATE FUNCTION queue_generation_bump() RETURNS trigger LANGUAGE plpgsql AS $$
+BEGIN
+    UPDATE queue_generation SET generation = generation + 1 WHERE id = 1;
+    RETURN NULL;
+END;
+$$;
+
+-- Once per statement: a grid of 36 trials is one INSERT.
+CREATE TRIGGER trials_queued_insert AFTER INSERT ON trials
+    FOR EACH STATEMENT EXECUTE FUNCTION queue_generation_bump();
+
+CREATE TRIGGER trials_requeued AFTER UPDATE OF state ON trials
+    FOR EACH ROW WHEN (NEW.state = 'queued' AND OLD.state <> 'queued')
+    EXECUTE FUNCTION queue_generation_bump();
+
+CREATE TRIGGER submissions_queue_changed AFTER UPDATE ON submissions
+    FOR EACH ROW WHEN (NEW.priority <> OLD.priority
+        OR NEW.max_sessions IS DISTINCT FROM OLD.max_sessions
+        OR NEW.canary_robot_id IS DISTINCT FROM OLD.canary_robot_id
+        OR (OLD.paused IS NOT NULL AND NEW.paused IS NULL)
+        OR (NEW.state IN ('queued', 'running') AND OLD.state NOT IN ('queued', 'running')))
+    EXECUTE FUNCTION queue_generation_bump();
