@@ -97,6 +97,7 @@ async fn main() {
     let mut smallest: Option<(f64, f64)> = None;
     for &n in &sizes {
         let seeding = Instant::now();
+        let mut creates = Vec::new();
         while queued < n {
             if users.len() * 10 <= queued {
                 let k = users.len();
@@ -109,7 +110,9 @@ async fn main() {
                 users.push(store.create_user(new, None).await.unwrap());
             }
             let user = &users[queued / 10];
+            let started = Instant::now();
             store.create_submission(queued_submission(user.id, "scooping", queued), None, portal_store::now_millis()).await.unwrap();
+            creates.push(started.elapsed().as_secs_f64() * 1e3);
             queued += 1;
         }
         if !usage_done {
@@ -123,7 +126,11 @@ async fn main() {
             }
             usage_done = true;
         }
-        eprintln!("{n} active submissions seeded in {:.1} s", seeding.elapsed().as_secs_f64());
+        let create_ms = if creates.is_empty() { f64::NAN } else { quantile(&mut creates, 0.5) };
+        eprintln!(
+            "{n} active submissions seeded in {:.1} s (a submission queued in {create_ms:.2} ms, median)",
+            seeding.elapsed().as_secs_f64()
+        );
         let one = rounds(store.as_ref(), &robots[..1]).await;
         let ten = rounds(store.as_ref(), &robots).await;
         println!(
@@ -140,7 +147,7 @@ async fn main() {
         eprintln!("  1-robot round against the smallest queue's: {:.2}×", one.0 / base);
     }
     // The floor: one write transaction that claims a trial by id and gives it back.
-    let trial = store.trials(1).await.unwrap().into_iter().find(|t| t.state == portal_protocol::TrialState::Queued);
+    let trial = store.trials(queued as i64).await.unwrap().into_iter().find(|t| t.state == portal_protocol::TrialState::Queued);
     if let Some(t) = trial {
         let mut times = Vec::new();
         for _ in 0..ROUNDS {

@@ -385,7 +385,7 @@ impl EvaluationStore for SqlStore {
         // have left the queue since it was read (`heads.rs`).
         let claim = format!(
             "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
-             attempts = attempts + 1, started_at = $4 \
+             attempts = attempts + 1, started_at = $4, user_id = $6 \
              WHERE id = (SELECT t.id FROM trials t WHERE t.id = $5 AND t.state = 'queued' AND EXISTS \
                (SELECT 1 FROM submissions s WHERE s.id = t.submission_id AND s.state IN ('queued', 'running') AND s.paused IS NULL){})",
             tx.dialect().skip_locked
@@ -447,6 +447,7 @@ impl EvaluationStore for SqlStore {
                     .bind(now + lease_ms)
                     .bind(now)
                     .bind(pick.trial_id)
+                    .bind(pick.user_id)
                     .execute(&mut tx)
                     .await?;
                 if claimed == 1 {
@@ -1176,11 +1177,12 @@ impl SqlStore {
 }
 
 pub(crate) async fn usage_since(conn: &mut impl Exec, since: i64) -> StoreResult<Usage> {
-    let rows: Vec<(i64, i64)> = sql("SELECT s.user_id, COUNT(*) FROM trials t JOIN submissions s ON s.id = t.submission_id \
-         WHERE t.started_at > $1 GROUP BY s.user_id")
-    .bind(since)
-    .fetch_all(&mut *conn)
-    .await?;
+    // The owner kept on the trial when it was leased (migration 0032): the window's trials
+    // alone, from `trials_started_user`.
+    let rows: Vec<(i64, i64)> = sql("SELECT user_id, COUNT(*) FROM trials WHERE started_at > $1 AND user_id IS NOT NULL GROUP BY user_id")
+        .bind(since)
+        .fetch_all(&mut *conn)
+        .await?;
     Ok(rows.into_iter().collect())
 }
 
