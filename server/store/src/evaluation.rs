@@ -362,21 +362,19 @@ impl EvaluationStore for SqlStore {
         }
         let robot_ids: Vec<i64> = requests.iter().map(|r| r.robot_id).collect();
         let mut tx = self.db.begin_write().await?;
-        // Only a robot in evaluation mode and on no hold is leased a trial, decided under the
-        // robots' row locks that mode changes take too (`TeleopStore::set_robot_mode`); taken
-        // in id order, so two transactions locking several robots cannot deadlock.
+        // Only a robot in evaluation mode, on no hold and running no trial is leased one,
+        // decided under the robots' row locks that mode changes take too
+        // (`TeleopStore::set_robot_mode`); taken in id order, so two transactions locking
+        // several robots cannot deadlock.
         let lock = tx.dialect().row_lock;
-        let text =
-            format!("SELECT id, mode FROM robots WHERE hold IS NULL AND id IN ({}) ORDER BY id{lock}", placeholders(1, robot_ids.len()));
+        let text = format!(
+            "SELECT r.id, r.mode FROM robots r WHERE r.hold IS NULL AND r.id IN ({}) \
+             AND NOT EXISTS (SELECT 1 FROM trials t WHERE t.robot_id = r.id AND t.state = 'running') ORDER BY r.id{lock}",
+            placeholders(1, robot_ids.len())
+        );
         let modes: Vec<(i64, String)> = sql(sqlx::AssertSqlSafe(text)).bind_all(&robot_ids).fetch_all(&mut tx).await?;
         let mut free: HashSet<i64> =
             modes.into_iter().filter(|(_, mode)| mode == RobotMode::Evaluation.as_str()).map(|(id, _)| id).collect();
-        let text =
-            format!("SELECT DISTINCT robot_id FROM trials WHERE state = 'running' AND robot_id IN ({})", placeholders(1, robot_ids.len()));
-        let holding: Vec<i64> = sql(sqlx::AssertSqlSafe(text)).bind_all(&robot_ids).scalars(&mut tx).await?;
-        for id in holding {
-            free.remove(&id);
-        }
         if free.is_empty() {
             return Ok(Vec::new());
         }

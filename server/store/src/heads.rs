@@ -157,6 +157,10 @@ impl Round<'_> {
     }
 }
 
+/// A submission's next trials are read this many at a time, so a round of one robot rarely
+/// reads any.
+const READ_AHEAD: i64 = 8;
+
 /// A submission's queued trials that the kept heads know of, in grid order.
 struct Upcoming {
     queued: VecDeque<QueuedTrial>,
@@ -177,9 +181,10 @@ impl Upcoming {
         }
     }
 
-    /// Reads up to `wanted` more queued trials after the last one taken, while the
-    /// submission is active (a paused or cancelled one has none to offer).
+    /// Reads up to `wanted` (at least [`READ_AHEAD`]) more queued trials after the last one
+    /// taken, while the submission is active (a paused or cancelled one has none to offer).
     async fn fetch_more(&mut self, tx: &mut impl Exec, wanted: i64) -> StoreResult<()> {
+        let wanted = wanted.max(READ_AHEAD);
         let rows: Vec<(i64, i64)> = sql("SELECT t.id, t.position FROM trials t JOIN submissions s ON s.id = t.submission_id \
              WHERE t.submission_id = $1 AND t.state = 'queued' AND t.position > $2 \
                AND s.state IN ('queued', 'running') AND s.paused IS NULL \
