@@ -1,12 +1,14 @@
 //! The scheduler's lease round against the number of active submissions: one
 //! `lease_trials` call (the round the scheduler runs when cells are idle) for 1 and for 10
 //! idle robots, with 100, 1,000 and 10,000 active submissions of 36 queued trials each, from
-//! one user per ten submissions. Baseline in the same run: the same round at the smallest
-//! queue (how the cost grows), and one write transaction of the same backend that claims one
-//! trial by id (the floor of any round that leases).
+//! one user per ten submissions. Baselines in the same run: the same round at the smallest
+//! queue (how the cost grows), and one small write transaction of the same backend (an
+//! admin's audited priority change: begin, update, insert, commit), the floor of anything
+//! that writes.
 //!
 //! `cargo bench -p portal --bench lease_round` (the sizes as arguments, default
-//! `100 1000 10000`); SQLite by default, `PORTAL_TEST_DATABASE_URL` for PostgreSQL. Each
+//! `100 1000 10000`); SQLite by default, `PORTAL_TEST_DATABASE_URL` for PostgreSQL;
+//! `PORTAL_BENCH_PER_USER` submissions per user (default 10). Each
 //! leased trial is finished (untimed) before the next round, so every round finds its robots
 //! idle; the rounds start after a day's usage is on record (`USAGE` trials started in the
 //! fair-share window), as a busy portal has it.
@@ -88,6 +90,7 @@ async fn main() {
         .unwrap();
         robots.push(r);
     }
+    let per_user: usize = std::env::var("PORTAL_BENCH_PER_USER").ok().and_then(|v| v.parse().ok()).unwrap_or(10).max(1);
     let mut users = Vec::new();
     let mut queued = 0;
     let mut usage_done = false;
@@ -99,7 +102,7 @@ async fn main() {
         let seeding = Instant::now();
         let mut creates = Vec::new();
         while queued < n {
-            if users.len() * 10 <= queued {
+            if users.len() * per_user <= queued {
                 let k = users.len();
                 let new = NewUser {
                     email: format!("user{k}@example.org"),
@@ -109,7 +112,7 @@ async fn main() {
                 };
                 users.push(store.create_user(new, None).await.unwrap());
             }
-            let user = &users[queued / 10];
+            let user = &users[queued / per_user];
             let started = Instant::now();
             store.create_submission(queued_submission(user.id, "scooping", queued), None, portal_store::now_millis()).await.unwrap();
             creates.push(started.elapsed().as_secs_f64() * 1e3);
@@ -146,7 +149,7 @@ async fn main() {
         let (base, _) = smallest.expect("set");
         eprintln!("  1-robot round against the smallest queue's: {:.2}×", one.0 / base);
     }
-    // The floor: one write transaction that claims a trial by id and gives it back.
+    // The floor: one small write transaction.
     let trial = store.trials(queued as i64).await.unwrap().into_iter().find(|t| t.state == portal_protocol::TrialState::Queued);
     if let Some(t) = trial {
         let mut times = Vec::new();
