@@ -37,6 +37,21 @@ pub trait DatasetStore: Send + Sync {
     async fn release_file(&self, id: i64, path: &str) -> StoreResult<Option<ReleaseFile>>;
 }
 
+/// Frozen episodes written per `INSERT` when a release is published: 12 parameters a row
+/// (and the release's), far below either backend's limit on bound parameters.
+const RELEASE_ROWS_PER_INSERT: usize = 400;
+
+/// The statement that freezes `rows` episodes of one release: `$1` is the release, then twelve
+/// columns per row.
+fn insert_release_episodes_sql(rows: usize) -> String {
+    let values: Vec<String> = (0..rows).map(|i| format!("($1, {})", crate::db::placeholders(2 + 12 * i, 12))).collect();
+    format!(
+        "INSERT INTO release_episodes (release_id, position, episode_id, split, task, source, target, material, location, \
+         success, reward_g, steps, sha256) VALUES {}",
+        values.join(", ")
+    )
+}
+
 macro_rules! release_columns {
     () => {
         "id, name, version, state, license, card, selection, blob_prefix, created_by, created_at, heartbeat_at, published_at, \
@@ -106,24 +121,26 @@ impl DatasetStore for SqlStore {
         if state != ReleaseState::Building.as_str() {
             return Err(StoreError::WrongState { what: "release", state, allowed: "building", action: "published" });
         }
-        for e in &p.episodes {
-            sql("INSERT INTO release_episodes (release_id, position, episode_id, split, task, source, target, material, location, \
-                 success, reward_g, steps, sha256) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)")
-            .bind(id)
-            .bind(e.position)
-            .bind(&e.episode_id)
-            .bind(e.split.as_str())
-            .bind(&e.task)
-            .bind(e.source.as_str())
-            .bind(&e.target)
-            .bind(&e.material)
-            .bind(&e.location)
-            .bind(e.success)
-            .bind(e.reward_g)
-            .bind(e.steps)
-            .bind(&e.sha256)
-            .execute(&mut tx)
-            .await?;
+        // A few hundred frozen rows per statement, not one round trip each: 86,000 took 13.4 s
+        // on PostgreSQL one at a time (docs/benchmarks.md, the catalogue at scale).
+        for rows in p.episodes.chunks(RELEASE_ROWS_PER_INSERT) {
+            let mut insert = sql(sqlx::AssertSqlSafe(insert_release_episodes_sql(rows.len()))).bind(id);
+            for e in rows {
+                insert = insert
+                    .bind(e.position)
+                    .bind(&e.episode_id)
+                    .bind(e.split.as_str())
+                    .bind(&e.task)
+                    .bind(e.source.as_str())
+                    .bind(&e.target)
+                    .bind(&e.material)
+                    .bind(&e.location)
+                    .bind(e.success)
+                    .bind(e.reward_g)
+                    .bind(e.steps)
+                    .bind(&e.sha256);
+            }
+            insert.execute(&mut tx).await?;
         }
         let mut bytes = 0;
         for f in &p.files {
@@ -215,5 +232,15 @@ impl DatasetStore for SqlStore {
             .bind(path)
             .fetch_optional(&self.db)
             .await?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn frozen_episodes_are_written_a_few_hundred_rows_a_statement() {
+        let two = super::insert_release_episodes_sql(2);
+        assert!(two.ends_with("VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13), ($1, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23, $24, $25)"), "{two}");
+        const { assert!(super::RELEASE_ROWS_PER_INSERT * 12 + 1 < 32_766, "within SQLite's limit on parameters") };
     }
 }
