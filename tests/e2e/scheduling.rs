@@ -304,8 +304,15 @@ async fn one_users_burst_does_not_starve_anothers_first_submission() {
 
     let (_, token) = t.register_robot("cell", &["scooping"]).await;
     let mut cell = FakeCell::connect(&t.base, &token, "scooping").await;
-    let s = status(&t, &bt, b_sub).await;
+    // Status readers share a board's queue (with the robots it counted) for up to a second.
+    let connected = Instant::now();
+    let mut s = status(&t, &bt, b_sub).await;
+    while s.estimated_start.is_none() && connected.elapsed() < Duration::from_secs(2) {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        s = status(&t, &bt, b_sub).await;
+    }
     assert!(s.estimated_start.is_some() && s.queue_note.is_none(), "{s:?}");
+    assert!(connected.elapsed() < Duration::from_millis(1500), "the new cell counted only after {:?}", connected.elapsed());
     let mut order = Vec::new();
     while order.len() < 6 {
         let leased = cell.next_trial(Duration::from_secs(10)).await.expect("a trial");

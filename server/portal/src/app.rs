@@ -45,6 +45,8 @@ pub struct App {
     pub read_slots: Arc<tokio::sync::Semaphore>,
     /// Boards' queue positions, shared by status readers (`evaluation/queue.rs`).
     pub queues: crate::evaluation::queue::QueueCache,
+    /// Each submission's trials as its status readers share them.
+    pub statuses: crate::evaluation::status_cache::StatusCache,
     /// Built leaderboards, rebuilt when their board changes.
     pub leaderboards: crate::results::Leaderboards,
     /// Teleop relays of the robots connected here.
@@ -166,6 +168,7 @@ impl App {
         crate::evaluation::status::StatusSources {
             store: self.store.as_ref(),
             queues: &self.queues,
+            statuses: &self.statuses,
             results_version: self.signals.results_version(),
             stale_after_ms: self.config.robot_stale_after_ms(),
         }
@@ -318,6 +321,7 @@ impl AppState {
             signals: Default::default(),
             leaderboards: crate::results::Leaderboards::default(),
             queues: Default::default(),
+            statuses: Default::default(),
             read_slots: Arc::new(tokio::sync::Semaphore::new(crate::read_gate::READ_SLOTS)),
             teleop: Default::default(),
             builds: Default::default(),

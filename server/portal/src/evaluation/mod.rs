@@ -15,6 +15,7 @@ pub mod reruns;
 pub mod sandbox;
 pub mod scheduler;
 pub mod status;
+pub mod status_cache;
 pub mod submit;
 pub mod uploads;
 

@@ -32,6 +32,9 @@ pub struct BoardQueue {
     pub running: i64,
     /// The median time a trial of the board recently took on a cell (lease to result).
     pub trial_ms: Option<i64>,
+    /// The robots when the positions were computed: which cells can take the board's trials
+    /// (read once per board and freshness, not once per status read).
+    pub robots: Vec<Robot>,
 }
 
 #[derive(Clone)]
@@ -85,8 +88,13 @@ impl QueueCache {
             },
         };
         let snapshot = store.queue(task, cell_class, now, USAGE_WINDOW_MS).await?;
-        let queue =
-            Arc::new(BoardQueue { positions: snapshot.positions(), running: snapshot.running, trial_ms: snapshot.median_trial_ms() });
+        let robots = store.robots().await?;
+        let queue = Arc::new(BoardQueue {
+            positions: snapshot.positions(),
+            running: snapshot.running,
+            trial_ms: snapshot.median_trial_ms(),
+            robots,
+        });
         *slot.cached.lock().expect("queue slot lock") = Some(Cached { at: Instant::now(), version, queue: queue.clone() });
         Ok(queue)
     }
@@ -161,7 +169,7 @@ mod tests {
 
     #[test]
     fn only_cells_that_can_take_the_trials_count_and_none_is_said() {
-        let queue = BoardQueue { positions: [(1, 4)].into(), running: 2, trial_ms: Some(10_000) };
+        let queue = BoardQueue { positions: [(1, 4)].into(), running: 2, trial_ms: Some(10_000), ..Default::default() };
         let sub = portal_store::testing::submission(1, "pouring");
         let now = 1_000_000;
         let mut evaluating = portal_store::testing::robot(1, "pouring", now);
@@ -190,7 +198,7 @@ mod tests {
         let now = 1_000_000;
         let cells: Vec<_> = (1..=4).map(|i| portal_store::testing::robot(i, "pouring", now)).collect();
         // First in line, nothing else running, four cells: it would start at once...
-        let queue = BoardQueue { positions: [(1, 0)].into(), running: 1, trial_ms: Some(10_000) };
+        let queue = BoardQueue { positions: [(1, 0)].into(), running: 1, trial_ms: Some(10_000), ..Default::default() };
         let mut sub = portal_store::testing::submission(1, "pouring");
         sub.max_sessions = Some(1);
         assert_eq!(wait(&queue, &sub, &cells, now, 15_000, 0).unwrap().estimated_start, Some(now + 1_250));

@@ -4,6 +4,7 @@ use portal_protocol::api::SubmissionStatus;
 use portal_store::{Store, Submission, User};
 
 use super::queue::QueueCache;
+use super::status_cache::StatusCache;
 use crate::error::AppResult;
 
 /// Takes the caller's finished public entry off the board (admins may withdraw any); the
@@ -17,12 +18,14 @@ pub async fn withdraw(store: &dyn Store, user: &User, id: i64) -> AppResult<Subm
     Ok(store.withdraw_submission(sub.id, portal_store::AuditActor::user(user.id), portal_store::now_millis()).await?)
 }
 
-/// What a submission's status is read from: the store, the boards' queue positions (kept
-/// per version of this server's results), and when a robot counts as offline.
+/// What a submission's status is read from: the store, the boards' queue positions and each
+/// submission's trials (kept per version of this server's results), and when a robot counts
+/// as offline.
 #[derive(Clone, Copy)]
 pub struct StatusSources<'a> {
     pub store: &'a dyn Store,
     pub queues: &'a QueueCache,
+    pub statuses: &'a StatusCache,
     pub results_version: u64,
     pub stale_after_ms: i64,
 }
@@ -33,24 +36,20 @@ pub struct StatusSources<'a> {
 /// (`visibility::may_view_trial_video`).
 pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&User>) -> AppResult<SubmissionStatus> {
     let store = from.store;
-    let trials = store.trials(sub.id).await?;
+    let core = from.statuses.core(store, sub, from.results_version).await?;
     let now = portal_store::now_millis();
-    // Only a submission still queued or running has a wait, and only the wait needs the robots.
+    // Only a submission still queued or running has a wait.
     let wait = if sub.is_active() {
-        let robots = store.robots().await?;
         let queue = from.queues.board(store, &sub.task, &sub.cell_class, from.results_version, now).await?;
-        let own_running = trials.iter().filter(|t| t.state == portal_protocol::TrialState::Running).count() as i64;
-        super::queue::wait(&queue, sub, &robots, now, from.stale_after_ms, own_running)
+        let own_running = core.trials.iter().filter(|t| t.state == portal_protocol::TrialState::Running).count() as i64;
+        super::queue::wait(&queue, sub, &queue.robots, now, from.stale_after_ms, own_running)
     } else {
         None
     };
     let (queue_position, estimated_start) = (wait.as_ref().map(|w| w.position), wait.as_ref().and_then(|w| w.estimated_start));
     let queue_note = wait.and_then(|w| w.note);
-    let counted: Vec<portal_store::TrialResult> = trials.iter().map(portal_store::Trial::result).collect();
-    let results = crate::results::stats::results(&counted);
-    let breakdown =
-        crate::results::breakdown::by_condition(counted.iter().zip(&trials).map(|(r, t)| (r, crate::results::breakdown::trial_factors(t))));
-    let mut status = submission_status(sub, trials, queue_position, estimated_start, results, breakdown, viewer);
+    let mut status =
+        submission_status(sub, core.trials.clone(), queue_position, estimated_start, core.results.clone(), core.breakdown.clone(), viewer);
     status.queue_note = queue_note;
     if viewer.is_some_and(|u| u.role == portal_protocol::Role::Admin) {
         status.reruns = store
@@ -60,12 +59,9 @@ pub async fn status(from: StatusSources<'_>, sub: &Submission, viewer: Option<&U
             .map(|r| portal_protocol::api::RerunSummary { id: r.id, state: r.state.to_string(), verdict: r.rerun_verdict() })
             .collect();
     }
-    if sub.state == portal_protocol::SubmissionState::Finished {
-        status.reevaluated_as = store.reevaluation_of(sub.id).await?.map(|s| s.id);
-    }
-    let mut provenance = store.trial_provenance(sub.id).await?;
+    status.reevaluated_as = core.reevaluated_as;
     for t in &mut status.trials {
-        t.provenance = provenance.remove(&t.id);
+        t.provenance = core.provenance.get(&t.id).cloned();
     }
     Ok(status)
 }
