@@ -1,6 +1,7 @@
 //! Real headless Chromium through chromedriver. Skipped (with a message) when Chromium is not
 //! installed, unless `PORTAL_TEST_BROWSER=required`, as in CI, where a missing browser fails.
 
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -28,7 +29,12 @@ pub struct Chrome {
 }
 
 impl Drop for Chrome {
+    /// Kills chromedriver's whole process group: killing chromedriver alone leaves its
+    /// Chromium running (a test that ends without closing its session, or panics, left one
+    /// spending CPU under every later test).
     fn drop(&mut self) {
+        let group = format!("kill -9 -{}", self.driver.id());
+        let _ = Command::new("sh").arg("-c").arg(group).stdout(Stdio::null()).stderr(Stdio::null()).status();
         let _ = self.driver.kill();
         let _ = self.driver.wait();
     }
@@ -47,7 +53,9 @@ impl Chrome {
         };
         let competes = crate::harness::realtime::cells().await;
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        // A process group of its own, with the browsers it starts, for `Drop` to end.
         let driver = Command::new(driver)
+            .process_group(0)
             .arg(format!("--port={port}"))
             .arg("--allowed-ips=127.0.0.1")
             .stdout(Stdio::null())
