@@ -120,21 +120,8 @@ async fn main() {
     assert_eq!(direct, trials);
 
     // Through the scheduler, with `workers` connected cells.
-    let mut tokens = Vec::new();
-    for i in 0..workers {
-        let (_, token) = portal::robots::register(
-            store.as_ref(),
-            portal_store::AuditActor::CLI,
-            &format!("cell-{i}"),
-            "panda",
-            true,
-            &["scooping".into()],
-        )
-        .await
-        .ok()
-        .unwrap();
-        tokens.push(token);
-    }
+    let tokens: Vec<String> =
+        common::register_cells(store.as_ref(), "cell", workers, "panda", "scooping").await.into_iter().map(|(_, t)| t).collect();
     let (stop_tx, stop) = tokio::sync::watch::channel(false);
     // Workers spread evenly over the servers.
     let handles: Vec<_> = tokens

@@ -75,21 +75,8 @@ async fn main() {
     store.ensure_board("scooping", &class).await.unwrap();
     let grid = portal::evaluation::grid::conditions(portal_protocol::Task::Scooping);
     store.ensure_trial_grid("scooping", &grid).await.unwrap();
-    let mut robots = Vec::new();
-    for i in 0..10 {
-        let (r, _) = portal::robots::register(
-            store.as_ref(),
-            portal_store::AuditActor::CLI,
-            &format!("cell-{i}"),
-            "panda",
-            true,
-            &["scooping".into()],
-        )
-        .await
-        .ok()
-        .unwrap();
-        robots.push(r);
-    }
+    let robots: Vec<portal_store::Robot> =
+        common::register_cells(store.as_ref(), "cell", 10, "panda", "scooping").await.into_iter().map(|(r, _)| r).collect();
     let per_user: usize = std::env::var("PORTAL_BENCH_PER_USER").ok().and_then(|v| v.parse().ok()).unwrap_or(10).max(1);
     let mut users = Vec::new();
     let mut queued = 0;

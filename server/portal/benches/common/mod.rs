@@ -75,14 +75,26 @@ pub fn queued_submission(user_id: i64, task: &str, n: usize) -> portal_store::Ne
 /// Registers simulated robots `{prefix}-0`… for `task`; their tokens.
 #[allow(dead_code)]
 pub async fn register_robots(store: &dyn portal_store::Store, prefix: &str, n: usize, task: &str) -> Vec<String> {
-    let mut tokens = Vec::new();
+    register_cells(store, prefix, n, "panda-sim", task).await.into_iter().map(|(_, token)| token).collect()
+}
+
+/// Registers simulated robots `{prefix}-000`… of `robot_type` for `task`; each with its token.
+#[allow(dead_code)]
+pub async fn register_cells(
+    store: &dyn portal_store::Store,
+    prefix: &str,
+    n: usize,
+    robot_type: &str,
+    task: &str,
+) -> Vec<(portal_store::Robot, String)> {
+    let mut cells = Vec::new();
     for i in 0..n {
         let name = format!("{prefix}-{i:03}");
-        let (_, token) =
-            portal::robots::register(store, portal_store::AuditActor::CLI, &name, "panda-sim", true, &[task.into()]).await.ok().unwrap();
-        tokens.push(token);
+        cells.push(
+            portal::robots::register(store, portal_store::AuditActor::CLI, &name, robot_type, true, &[task.into()]).await.ok().unwrap(),
+        );
     }
-    tokens
+    cells
 }
 
 /// A simulated cell's worker connection that has said hello (`robot_type`, one `task`).
