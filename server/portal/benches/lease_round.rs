@@ -41,15 +41,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 async fn rounds(store: &dyn Store, robots: &[portal_store::Robot]) -> (f64, f64) {
     let mut times = Vec::with_capacity(ROUNDS);
     for round in 0..ROUNDS {
-        let requests: Vec<LeaseRequest> = robots
-            .iter()
-            .map(|r| LeaseRequest {
-                robot_id: r.id,
-                cell_class: r.cell_class.clone(),
-                tasks: vec![portal_protocol::Task::Scooping],
-                lease_id: format!("l{round}-{}", r.id),
-            })
-            .collect();
+        let requests: Vec<LeaseRequest> = robots.iter().map(|r| request(r, format!("l{round}-{}", r.id))).collect();
         let started = Instant::now();
         let leased = store.lease_trials(&requests, terms()).await.unwrap();
         times.push(started.elapsed().as_secs_f64() * 1e3);
@@ -109,7 +101,8 @@ async fn main() {
             // A day's usage on record, spread over the users by the order itself.
             let mut left = USAGE;
             while left > 0 {
-                let (robot, trial) = store.lease_trials(&[request(&robots[0])], terms()).await.unwrap().pop().unwrap();
+                let (robot, trial) =
+                    store.lease_trials(&[request(&robots[0], format!("usage-{left}"))], terms()).await.unwrap().pop().unwrap();
                 let lease = trial.lease_id.clone().unwrap_or_default();
                 store.finish_trial(robot, trial.id, &lease, finished(), None, 3, portal_store::now_millis()).await.unwrap();
                 left -= 1;
@@ -149,11 +142,7 @@ async fn main() {
     }
 }
 
-fn request(r: &portal_store::Robot) -> LeaseRequest {
-    LeaseRequest {
-        robot_id: r.id,
-        cell_class: r.cell_class.clone(),
-        tasks: vec![portal_protocol::Task::Scooping],
-        lease_id: format!("usage-{}", portal_store::now_millis()),
-    }
+/// An idle scooping robot's request, under `lease_id`.
+fn request(r: &portal_store::Robot, lease_id: String) -> LeaseRequest {
+    LeaseRequest { robot_id: r.id, cell_class: r.cell_class.clone(), tasks: vec![portal_protocol::Task::Scooping], lease_id }
 }

@@ -81,11 +81,19 @@ macro_rules! queued_columns {
 }
 pub(crate) use queued_columns;
 
+/// Submission `s` is active and not paused: its queued trials may be leased.
+macro_rules! submission_active {
+    () => {
+        "s.state IN ('queued', 'running') AND s.paused IS NULL"
+    };
+}
+pub(crate) use submission_active;
+
 /// Submission `s` is active (and not paused) on one board: `$1` the cell class, `$2` the robot's tasks as
 /// `,a,b,`.
 macro_rules! active_on_board {
     () => {
-        "s.state IN ('queued', 'running') AND s.paused IS NULL AND s.cell_class = $1 AND $2 LIKE ('%,' || s.task || ',%')"
+        concat!(crate::columns::submission_active!(), " AND s.cell_class = $1 AND $2 LIKE ('%,' || s.task || ',%')")
     };
 }
 pub(crate) use active_on_board;

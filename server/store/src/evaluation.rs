@@ -382,10 +382,14 @@ impl EvaluationStore for SqlStore {
         // A trial is claimed while it is queued and its submission active: a kept head may
         // have left the queue since it was read (`heads.rs`).
         let claim = format!(
-            "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
-             attempts = attempts + 1, started_at = $4, user_id = $6 \
-             WHERE id = (SELECT t.id FROM trials t WHERE t.id = $5 AND t.state = 'queued' AND EXISTS \
-               (SELECT 1 FROM submissions s WHERE s.id = t.submission_id AND s.state IN ('queued', 'running') AND s.paused IS NULL){})",
+            concat!(
+                "UPDATE trials SET state = 'running', robot_id = $1, lease_id = $2, lease_expires_at = $3, \
+                 attempts = attempts + 1, started_at = $4, user_id = $6 \
+                 WHERE id = (SELECT t.id FROM trials t WHERE t.id = $5 AND t.state = 'queued' AND EXISTS \
+                   (SELECT 1 FROM submissions s WHERE s.id = t.submission_id AND ",
+                crate::columns::submission_active!(),
+                "){})"
+            ),
             tx.dialect().skip_locked
         );
         // Each board's heads: kept from an earlier round while nothing joined the queue or
@@ -435,7 +439,7 @@ impl EvaluationStore for SqlStore {
                     .scalar_optional(&mut tx)
                     .await?;
                     if room.is_none_or(|left| left <= 0) {
-                        round.full(pick.submission_id);
+                        round.pass_over(pick.submission_id);
                         continue;
                     }
                 }
@@ -455,13 +459,15 @@ impl EvaluationStore for SqlStore {
                 // Not claimed: it left the queue (the head is replaced by the next), or another
                 // server's transaction is claiming it now (and may yet roll back): then its
                 // submission waits for the next round, its head kept.
-                let queued: Option<i64> = sql("SELECT t.id FROM trials t JOIN submissions s ON s.id = t.submission_id \
-                     WHERE t.id = $1 AND t.state = 'queued' AND s.state IN ('queued', 'running') AND s.paused IS NULL")
+                let queued: Option<i64> = sql(concat!(
+                    "SELECT t.id FROM trials t JOIN submissions s ON s.id = t.submission_id WHERE t.id = $1 AND t.state = 'queued' AND ",
+                    crate::columns::submission_active!()
+                ))
                 .bind(pick.trial_id)
                 .scalar_optional(&mut tx)
                 .await?;
                 if queued.is_some() {
-                    round.full(pick.submission_id);
+                    round.pass_over(pick.submission_id);
                 } else {
                     round.taken(&mut tx, &pick, false, wanted).await?;
                 }
@@ -1166,7 +1172,6 @@ pub(crate) async fn settle_submission(conn: &mut Tx, submission_id: i64, now: i6
     Ok(())
 }
 
-/// Trials each user started since `since` (fair share's usage).
 impl SqlStore {
     /// Keeps a round's heads for the next round, once what it leased is committed.
     fn keep_heads(&self, boards: HashMap<heads::Board, heads::BoardHeads>) {
@@ -1174,6 +1179,7 @@ impl SqlStore {
     }
 }
 
+/// Trials each user started since `since` (fair share's usage).
 pub(crate) async fn usage_since(conn: &mut impl Exec, since: i64) -> StoreResult<Usage> {
     // The owner kept on the trial when it was leased (migration 0032): the window's trials
     // alone, from `trials_started_user`.

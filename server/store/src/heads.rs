@@ -45,8 +45,8 @@ pub(crate) struct Round<'a> {
     heads: &'a mut BoardHeads,
     usage: &'a mut Usage,
     candidates: BTreeSet<Candidate>,
-    /// Submissions passed over this round ([`Round::full`]).
-    full: HashSet<i64>,
+    /// Submissions passed over this round ([`Round::pass_over`]).
+    passed_over: HashSet<i64>,
 }
 
 impl BoardHeads {
@@ -84,7 +84,7 @@ impl BoardHeads {
             .iter()
             .filter_map(|(user, heads)| Some(candidate(*heads.first()?, usage.get(user).copied().unwrap_or(0), *user)))
             .collect();
-        Round { heads: self, usage, candidates, full: HashSet::new() }
+        Round { heads: self, usage, candidates, passed_over: HashSet::new() }
     }
 }
 
@@ -101,7 +101,7 @@ impl Round<'_> {
             let (user, usage) = (c.4, c.1);
             for head in &self.heads.by_user[&user] {
                 let t = self.heads.subs[&head.2].queued.front().expect("a kept head is queued");
-                if self.full.contains(&head.2) || !t.for_robot(robot_id) {
+                if self.passed_over.contains(&head.2) || !t.for_robot(robot_id) {
                     continue;
                 }
                 let key = candidate(*head, usage, user);
@@ -116,8 +116,8 @@ impl Round<'_> {
 
     /// Nothing more of `submission_id` this round: it runs as many trials as it may, or its
     /// head is being claimed by another transaction.
-    pub fn full(&mut self, submission_id: i64) {
-        self.full.insert(submission_id);
+    pub fn pass_over(&mut self, submission_id: i64) {
+        self.passed_over.insert(submission_id);
     }
 
     /// `t` (a head) was claimed, counting for its user's usage when `leased`, or failed its
@@ -185,10 +185,12 @@ impl Upcoming {
     /// taken, while the submission is active (a paused or cancelled one has none to offer).
     async fn fetch_more(&mut self, tx: &mut impl Exec, wanted: i64) -> StoreResult<()> {
         let wanted = wanted.max(READ_AHEAD);
-        let rows: Vec<(i64, i64)> = sql("SELECT t.id, t.position FROM trials t JOIN submissions s ON s.id = t.submission_id \
-             WHERE t.submission_id = $1 AND t.state = 'queued' AND t.position > $2 \
-               AND s.state IN ('queued', 'running') AND s.paused IS NULL \
-             ORDER BY t.position LIMIT $3")
+        let rows: Vec<(i64, i64)> = sql(concat!(
+            "SELECT t.id, t.position FROM trials t JOIN submissions s ON s.id = t.submission_id \
+             WHERE t.submission_id = $1 AND t.state = 'queued' AND t.position > $2 AND ",
+            crate::columns::submission_active!(),
+            " ORDER BY t.position LIMIT $3"
+        ))
         .bind(self.last.submission_id)
         .bind(self.last.position)
         .bind(wanted)
@@ -243,15 +245,15 @@ mod tests {
     }
 
     #[test]
-    fn a_full_submission_is_passed_over_for_the_next_of_its_user() {
+    fn a_submission_passed_over_gives_way_to_the_next_of_its_user() {
         let heads = vec![trial(1, 1, 7, 0, 10, None), trial(2, 2, 7, 0, 20, None), trial(3, 3, 8, 0, 30, None)];
         let mut kept = BoardHeads::from_heads(heads, 0);
         let mut usage = Usage::new();
         let mut round = kept.round(&mut usage);
         assert_eq!(round.pick(0).map(|t| t.trial_id), Some(1));
-        round.full(1);
+        round.pass_over(1);
         assert_eq!(round.pick(0).map(|t| t.trial_id), Some(2), "the user's next submission, still ahead of an equal user's newer one");
-        round.full(2);
+        round.pass_over(2);
         assert_eq!(round.pick(0).map(|t| t.trial_id), Some(3));
     }
 }

@@ -23,6 +23,12 @@ pub const FRESH_FOR: Duration = Duration::from_secs(1);
 /// a second, and recomputing for each would put every reader behind the computation.
 pub const ALWAYS_FRESH_FOR: Duration = Duration::from_millis(250);
 
+/// Whether what was computed `at`, when this server's results version was `computed`, still
+/// serves readers at results version `now`.
+pub fn fresh(at: Instant, computed: u64, now: u64) -> bool {
+    at.elapsed() < ALWAYS_FRESH_FOR || (computed == now && at.elapsed() < FRESH_FOR)
+}
+
 /// One board's queue as readers see it.
 #[derive(Debug, Default)]
 pub struct BoardQueue {
@@ -70,7 +76,7 @@ impl QueueCache {
     ) -> StoreResult<Arc<BoardQueue>> {
         let slot = self.boards.lock().expect("queue cache lock").entry((task.to_owned(), cell_class.clone())).or_default().clone();
         let current = || slot.cached.lock().expect("queue slot lock").clone();
-        let fresh = |c: &Cached| c.at.elapsed() < ALWAYS_FRESH_FOR || (c.version == version && c.at.elapsed() < FRESH_FOR);
+        let fresh = |c: &Cached| fresh(c.at, c.version, version);
         if let Some(c) = current().filter(fresh) {
             return Ok(c.queue);
         }

@@ -1,6 +1,6 @@
 //! What a submission's status is built from, shared by every reader of that submission (its
 //! page, its JSON, its live events) while it is fresh, as a board's queue positions are
-//! (`queue.rs`): under [`ALWAYS_FRESH_FOR`] old, or under [`FRESH_FOR`] with no result changed
+//! (`queue::fresh`): under 250 ms old, or under [`FRESH_FOR`] with no result changed
 //! on this server since, and never across a change of the submission's own state. Under load a
 //! submission's trials change many times a second; reading them (and their provenance) for
 //! every request was the largest share of PostgreSQL's time under the mixed load
@@ -13,7 +13,7 @@ use std::time::Instant;
 use portal_protocol::provenance::TrialProvenance;
 use portal_store::{Store, StoreResult, Submission, Trial};
 
-use super::queue::{ALWAYS_FRESH_FOR, FRESH_FOR};
+use super::queue::FRESH_FOR;
 
 /// Past this many kept submissions, the stale ones are dropped.
 const MAX_KEPT: usize = 4096;
@@ -47,8 +47,7 @@ impl StatusCache {
     /// `version` is this server's results version.
     pub async fn core(&self, store: &dyn Store, sub: &Submission, version: u64) -> StoreResult<Arc<Core>> {
         let state = (sub.state, sub.finished_at);
-        let fresh =
-            |k: &Kept| k.state == state && (k.at.elapsed() < ALWAYS_FRESH_FOR || (k.version == version && k.at.elapsed() < FRESH_FOR));
+        let fresh = |k: &Kept| k.state == state && super::queue::fresh(k.at, k.version, version);
         if let Some(k) = self.kept.lock().expect("status cache lock").get(&sub.id).filter(|k| fresh(k)) {
             return Ok(k.core.clone());
         }
