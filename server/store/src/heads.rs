@@ -1,8 +1,9 @@
 //! A board's queue heads as the lease round keeps them between rounds (`docs/scheduling.md`,
 //! "The lease round"). Reading every active submission's first queued trial costs one index
-//! probe per submission, 75 ms a round at 10,000 on PostgreSQL; kept here, a round reads them
+//! probe per submission, 75–94 ms a round at 10,000 on PostgreSQL; kept here, a round reads them
 //! again only when `queue_generation` moved (something joined the queue or moved up in it),
-//! and picks in O(log users) per lease instead of comparing every head.
+//! and picks by user (the users ordered once per cell's turn, O(log users) per lease after)
+//! instead of comparing every head.
 //!
 //! What it keeps may be stale in one way only: a trial that left the queue (leased by another
 //! server, cancelled, its submission paused or finished). The claim checks that, and a head
