@@ -33,7 +33,7 @@ use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
-use portal_media::{Mp4Encoder, RgbFrame};
+use portal_media::{Clip, ClipEncoder, ConstantRateMp4, RgbFrame};
 use portal_recording::series::{grid, newest, newest_index};
 use portal_recording::{JointCommand, JointState, Reader, Reward, Topic};
 use serde_json::json;
@@ -250,6 +250,18 @@ impl Stat {
         self.count += 1;
     }
 
+    /// Adds `other`'s values after this one's: the order episodes are appended in, so the
+    /// sums do not depend on which thread read which episode.
+    fn merge(&mut self, other: &Stat) {
+        for i in 0..self.min.len() {
+            self.min[i] = self.min[i].min(other.min[i]);
+            self.max[i] = self.max[i].max(other.max[i]);
+            self.sum[i] += other.sum[i];
+            self.sumsq[i] += other.sumsq[i];
+        }
+        self.count += other.count;
+    }
+
     /// `nest` wraps each value as `[[v]]`, the shape LeRobot gives image statistics (C×1×1).
     /// A dimension the data never varies (`min == max`, the expert's fixed gripper) gets
     /// [`CONSTANT_STD`] as its std: normalising by it leaves the value at 0 and unnormalising
@@ -269,14 +281,186 @@ impl Stat {
     }
 }
 
+/// Per-channel statistics of camera pixels, in integer levels: exact, so they add up in any
+/// order. Reported as fractions of 255, as LeRobot's image statistics are.
+#[derive(Clone, Default)]
+struct ImageStat {
+    min: [u8; 3],
+    max: [u8; 3],
+    sum: [u64; 3],
+    sumsq: [u64; 3],
+    count: u64,
+}
+
+impl ImageStat {
+    /// `frame`'s sampled pixels (every 8th: cheap and representative), counted `times` times
+    /// (the rows that show it).
+    fn sample(frame: &RgbFrame, times: u64) -> ImageStat {
+        let mut s = ImageStat { min: [u8::MAX; 3], ..ImageStat::default() };
+        for px in frame.rgb.chunks_exact(3).step_by(8) {
+            for (c, &v) in px.iter().enumerate() {
+                s.min[c] = s.min[c].min(v);
+                s.max[c] = s.max[c].max(v);
+                s.sum[c] += u64::from(v);
+                s.sumsq[c] += u64::from(v) * u64::from(v);
+            }
+            s.count += 1;
+        }
+        for c in 0..3 {
+            s.sum[c] *= times;
+            s.sumsq[c] *= times;
+        }
+        s.count *= times;
+        s
+    }
+
+    fn merge(&mut self, other: &ImageStat) {
+        if other.count == 0 {
+            return;
+        }
+        if self.count == 0 {
+            *self = other.clone();
+            return;
+        }
+        for c in 0..3 {
+            self.min[c] = self.min[c].min(other.min[c]);
+            self.max[c] = self.max[c].max(other.max[c]);
+            self.sum[c] += other.sum[c];
+            self.sumsq[c] += other.sumsq[c];
+        }
+        self.count += other.count;
+    }
+
+    fn stat(&self) -> Stat {
+        let scale = |v: u64, k: f64| v as f64 / k;
+        Stat {
+            min: self.min.iter().map(|v| f64::from(*v) / 255.0).collect(),
+            max: self.max.iter().map(|v| f64::from(*v) / 255.0).collect(),
+            sum: self.sum.iter().map(|v| scale(*v, 255.0)).collect(),
+            sumsq: self.sumsq.iter().map(|v| scale(*v, 255.0 * 255.0)).collect(),
+            count: self.count,
+        }
+    }
+}
+
+/// What one episode adds to `meta/stats.json`.
+struct EpisodeStats {
+    state: Stat,
+    action: Stat,
+    reward: Stat,
+    done: Stat,
+    success: Stat,
+    images: BTreeMap<String, ImageStat>,
+}
+
+/// An episode read, resampled and encoded, ready to be appended: everything but its place in
+/// the release's files. Made by [`EpisodeEncoder::prepare`], on any thread.
+pub struct PreparedEpisode {
+    attributes: Attributes,
+    task_index: i64,
+    /// Per row: the picked command's time (ns), state, action.
+    rows: Vec<(u64, [f32; DIMS], [f32; DIMS])>,
+    resampling_error_ns: (u64, u64),
+    rewards: Vec<f32>,
+    clips: BTreeMap<String, Clip>,
+    stats: EpisodeStats,
+}
+
+/// What preparing an episode needs of its release: cheap to clone, one per worker thread.
+#[derive(Clone)]
+pub struct EpisodeEncoder {
+    fps: u32,
+    tasks: Arc<Vec<String>>,
+    cameras: Arc<Vec<String>>,
+}
+
+impl EpisodeEncoder {
+    /// Reads the recording `mcap` (the whole MCAP file), draws its rows on the release's grid
+    /// and encodes each camera's clip: each distinct image once, a repeat as a skipped frame.
+    pub fn prepare(&self, mcap: &[u8], attributes: Attributes) -> Result<PreparedEpisode, ExportError> {
+        let bad = |why: String| ExportError::Episode { episode: attributes.id.clone(), why };
+        let task_index = self
+            .tasks
+            .iter()
+            .position(|t| *t == attributes.task)
+            .ok_or_else(|| bad(format!("task {} is not in the release", attributes.task)))? as i64;
+        let steps = read_steps(mcap, self.fps).map_err(bad)?;
+        for camera in self.cameras.iter() {
+            if steps.images.get(camera).is_none_or(|f| f.is_empty()) {
+                return Err(bad(format!("no images from camera {camera}")));
+            }
+        }
+        let mut clips = BTreeMap::new();
+        let mut images = BTreeMap::new();
+        for camera in self.cameras.iter() {
+            let frames = &steps.images[camera];
+            let mut encoder: Option<ClipEncoder> = None;
+            let mut stat = ImageStat::default();
+            // The image on show and the rows that showed it, counted when the next one comes.
+            let mut shown: Option<(usize, RgbFrame, u64)> = None;
+            for (t, _, _) in &steps.rows {
+                let i = newest_index(frames, *t);
+                if let Some((j, _, rows)) = &mut shown
+                    && *j == i
+                {
+                    *rows += 1;
+                    encoder.as_mut().expect("encoding since the first image").repeat()?;
+                    continue;
+                }
+                let frame = portal_media::decode_image_message(&frames[i].1).map_err(|e| bad(format!("camera {camera}: {e}")))?;
+                let frame = enlarge_to_encode(frame);
+                let enc = match &mut encoder {
+                    Some(e) => e,
+                    None => encoder.insert(ClipEncoder::new(frame.width, frame.height, self.fps)?),
+                };
+                enc.push(&frame).map_err(|e| bad(format!("camera {camera}: {e}")))?;
+                if let Some((_, before, rows)) = shown.take() {
+                    stat.merge(&ImageStat::sample(&before, rows));
+                }
+                shown = Some((i, frame, 1));
+            }
+            if let Some((_, last, rows)) = shown {
+                stat.merge(&ImageStat::sample(&last, rows));
+            }
+            let encoder = encoder.ok_or_else(|| bad(format!("no rows to show camera {camera} in")))?;
+            clips.insert(camera.clone(), encoder.finish()?);
+            images.insert(camera.clone(), stat);
+        }
+
+        let n = steps.rows.len();
+        let rewards: Vec<f32> = steps.rows.iter().map(|(t, _, _)| *newest(&steps.rewards, *t).unwrap_or(&0.0)).collect();
+        let mut stats = EpisodeStats {
+            state: Stat::new(DIMS),
+            action: Stat::new(DIMS),
+            reward: Stat::new(1),
+            done: Stat::new(1),
+            success: Stat::new(1),
+            images,
+        };
+        for (_, state, action) in &steps.rows {
+            stats.state.add(state.iter().map(|v| f64::from(*v)));
+            stats.action.add(action.iter().map(|v| f64::from(*v)));
+        }
+        let succeeded = attributes.success == Some(true);
+        for (k, r) in rewards.iter().enumerate() {
+            let last = k + 1 == n;
+            stats.reward.add([f64::from(*r)]);
+            stats.done.add([f64::from(u8::from(last))]);
+            stats.success.add([f64::from(u8::from(last && succeeded))]);
+        }
+        // The camera messages are encoded now; only the rows go on.
+        let Steps { rows, resampling_error_ns, .. } = steps;
+        Ok(PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, clips, stats })
+    }
+}
+
 struct DataFile {
     writer: ArrowWriter<File>,
     rows: usize,
 }
 
 struct VideoFile {
-    encoder: Mp4Encoder,
-    frames: u32,
+    mp4: ConstantRateMp4,
 }
 
 struct EpisodeRow {
@@ -310,7 +494,7 @@ pub struct LeRobotWriter {
     reward_stats: Stat,
     done_stats: Stat,
     success_stats: Stat,
-    image_stats: BTreeMap<String, Stat>,
+    image_stats: BTreeMap<String, ImageStat>,
     written: Vec<PathBuf>,
 }
 
@@ -385,67 +569,58 @@ impl LeRobotWriter {
         format!("observation.images.{camera}")
     }
 
+    /// What preparing this release's episodes needs, for other threads.
+    pub fn encoder(&self) -> EpisodeEncoder {
+        EpisodeEncoder { fps: self.fps, tasks: Arc::new(self.tasks.clone()), cameras: Arc::new(self.cameras.keys().cloned().collect()) }
+    }
+
     /// Appends the recording `mcap` (the whole MCAP file) as the next episode.
     pub fn add_episode(&mut self, mcap: &[u8], attributes: Attributes) -> Result<EpisodeSummary, ExportError> {
+        let prepared = self.encoder().prepare(mcap, attributes)?;
+        self.append(prepared)
+    }
+
+    /// Appends a prepared episode as the next one. Episodes are numbered, placed and counted in
+    /// the order they are appended, whatever order they were prepared in.
+    pub fn append(&mut self, episode: PreparedEpisode) -> Result<EpisodeSummary, ExportError> {
+        let PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, clips, stats } = episode;
         let bad = |why: String| ExportError::Episode { episode: attributes.id.clone(), why };
-        let task_index = self
-            .tasks
-            .iter()
-            .position(|t| *t == attributes.task)
-            .ok_or_else(|| bad(format!("task {} is not in the release", attributes.task)))? as i64;
-        let steps = read_steps(mcap, self.fps).map_err(bad)?;
-        for camera in self.cameras.keys() {
-            if steps.images.get(camera).is_none_or(|f| f.is_empty()) {
-                return Err(bad(format!("no images from camera {camera}")));
+        // Checked before anything is written: a camera that changed size fails the episode alone.
+        for (camera, clip) in &clips {
+            let size = self.cameras.get(camera).ok_or_else(|| bad(format!("camera {camera} is not in the release")))?;
+            if *size != (0, 0) && *size != clip.size() {
+                let (w, h) = clip.size();
+                return Err(bad(format!("camera {camera} is {w}×{h}, earlier episodes {}×{}", size.0, size.1)));
             }
+        }
+        if clips.len() != self.cameras.len() {
+            return Err(bad("its cameras are not the release's".into()));
         }
         let index = self.episodes.len() as i64;
-        let n = steps.rows.len();
+        let n = rows.len();
 
-        // Video first: a camera that changes size fails the episode before any row is written.
-        let cameras: Vec<String> = self.cameras.keys().cloned().collect();
         let mut placements = BTreeMap::new();
-        for camera in cameras {
-            let frames = &steps.images[&camera];
-            if self.videos.get(&camera).is_some_and(|v| v.frames + n as u32 > FRAMES_PER_VIDEO_FILE && v.frames > 0) {
+        for (camera, clip) in clips {
+            if clip.frames() as usize != n {
+                return Err(bad(format!("camera {camera}'s clip has {} frames for {n} rows", clip.frames())));
+            }
+            if self.videos.get(&camera).is_some_and(|v| v.mp4.frames() + n as u32 > FRAMES_PER_VIDEO_FILE && v.mp4.frames() > 0) {
                 self.finish_video(&camera)?;
             }
-            let mut decoded: Option<(usize, RgbFrame)> = None;
-            for (t, _, _) in &steps.rows {
-                let i = newest_index(frames, *t);
-                if decoded.as_ref().is_none_or(|(j, _)| *j != i) {
-                    let frame = portal_media::decode_image_message(&frames[i].1).map_err(|e| bad(format!("camera {camera}: {e}")))?;
-                    decoded = Some((i, enlarge_to_encode(frame)));
-                }
-                let frame = &decoded.as_ref().expect("decoded above").1;
-                let size = self.cameras.get_mut(&camera).expect("known camera");
-                if *size == (0, 0) {
-                    *size = (frame.width, frame.height);
-                } else if *size != (frame.width, frame.height) {
-                    return Err(bad(format!(
-                        "camera {camera} is {}×{}, earlier episodes {}×{}",
-                        frame.width, frame.height, size.0, size.1
-                    )));
-                }
-                let video = match self.videos.get_mut(&camera) {
-                    Some(v) => v,
-                    None => {
-                        let encoder = Mp4Encoder::constant_rate(frame.width, frame.height, self.fps)?;
-                        self.videos.entry(camera.clone()).or_insert(VideoFile { encoder, frames: 0 })
-                    }
-                };
-                if !placements.contains_key(&camera) {
-                    placements.insert(camera.clone(), (*self.video_index.get(&camera).unwrap_or(&0), video.frames));
-                }
-                video.encoder.push(frame)?;
-                video.frames += 1;
-                let stat = self.image_stats.entry(camera.clone()).or_insert_with(|| Stat::new(3));
-                // A sparse sample (every 8th pixel) keeps the statistics cheap and representative.
-                for px in frame.rgb.chunks_exact(3).step_by(8) {
-                    stat.add(px.iter().map(|v| f64::from(*v) / 255.0));
-                }
-            }
+            *self.cameras.get_mut(&camera).expect("checked above") = clip.size();
+            let fps = self.fps;
+            let video = self.videos.entry(camera.clone()).or_insert_with(|| VideoFile { mp4: ConstantRateMp4::new(fps) });
+            placements.insert(camera.clone(), (*self.video_index.get(&camera).unwrap_or(&0), video.mp4.frames()));
+            video.mp4.append(clip)?;
         }
+        for (camera, s) in &stats.images {
+            self.image_stats.entry(camera.clone()).or_default().merge(s);
+        }
+        self.state_stats.merge(&stats.state);
+        self.action_stats.merge(&stats.action);
+        self.reward_stats.merge(&stats.reward);
+        self.done_stats.merge(&stats.done);
+        self.success_stats.merge(&stats.success);
 
         if self.data.as_ref().is_some_and(|d| d.rows > 0 && d.rows + n > ROWS_PER_DATA_FILE) {
             self.finish_data()?;
@@ -456,23 +631,12 @@ impl LeRobotWriter {
             self.data = Some(DataFile { writer, rows: 0 });
         }
         let from = self.next_row;
-        let rewards: Vec<f32> = steps.rows.iter().map(|(t, _, _)| *newest(&steps.rewards, *t).unwrap_or(&0.0)).collect();
-        for (_, state, action) in &steps.rows {
-            self.state_stats.add(state.iter().map(|v| f64::from(*v)));
-            self.action_stats.add(action.iter().map(|v| f64::from(*v)));
-        }
         let succeeded = attributes.success == Some(true);
-        for (k, r) in rewards.iter().enumerate() {
-            let last = k + 1 == n;
-            self.reward_stats.add([f64::from(*r)]);
-            self.done_stats.add([f64::from(u8::from(last))]);
-            self.success_stats.add([f64::from(u8::from(last && succeeded))]);
-        }
         let batch = RecordBatch::try_new(
             self.schema.clone(),
             vec![
-                vectors(steps.rows.iter().map(|r| r.1)),
-                vectors(steps.rows.iter().map(|r| r.2)),
+                vectors(rows.iter().map(|r| r.1)),
+                vectors(rows.iter().map(|r| r.2)),
                 Arc::new(Float32Array::from_iter_values((0..n).map(|k| (k as f64 / f64::from(self.fps)) as f32))),
                 Arc::new(Int64Array::from_iter_values(0..n as i64)),
                 Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(index, n))),
@@ -496,7 +660,7 @@ impl LeRobotWriter {
             from,
             data_file: self.data_index,
             videos: placements,
-            resampling_error_ns: steps.resampling_error_ns,
+            resampling_error_ns,
             attributes,
         });
         Ok(EpisodeSummary { index, rows: n })
@@ -515,7 +679,7 @@ impl LeRobotWriter {
             let index = self.video_index.entry(camera.to_owned()).or_insert(0);
             let file = *index;
             *index += 1;
-            let (bytes, _) = v.encoder.finish()?;
+            let bytes = v.mp4.finish()?;
             let path = self.path(format!("videos/{}/chunk-{CHUNK:03}/file-{file:03}.mp4", Self::video_key(camera)))?;
             std::fs::write(path, bytes)?;
         }
@@ -663,7 +827,7 @@ impl LeRobotWriter {
         stats.insert("index".into(), index_stat(rows.saturating_sub(1) as f64));
         stats.insert("task_index".into(), index_stat(self.tasks.len().saturating_sub(1) as f64));
         for (camera, s) in &self.image_stats {
-            stats.insert(Self::video_key(camera), s.json(true));
+            stats.insert(Self::video_key(camera), s.stat().json(true));
         }
         let path = self.path("meta/stats.json".into())?;
         std::fs::write(path, serde_json::to_vec_pretty(&serde_json::Value::Object(stats)).expect("JSON"))?;

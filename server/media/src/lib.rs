@@ -1,11 +1,15 @@
 //! Evaluation videos. Submitters never get the low-level recording of a trial (TOTO §4.1), only
 //! its reward and a video, so the video is derived on the server from the MCAP master: the RGB
 //! camera frames are decoded and encoded as H.264 (Constrained Baseline, via OpenH264) in an
-//! MP4 container that every browser's `<video>` element plays and seeks.
+//! MP4 container that every browser's `<video>` element plays and seeks. Release exports use the
+//! constant-rate clips of [`clip`], which encode each distinct camera image once.
 
+mod clip;
+mod h264;
 mod mcap_frames;
 mod mp4_writer;
 
+pub use clip::{Clip, ClipEncoder, ConstantRateMp4};
 pub use mcap_frames::{CameraFrames, camera_frames, decode_image_message, decode_jpeg};
 pub use mp4_writer::Mp4Encoder;
 

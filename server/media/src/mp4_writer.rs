@@ -1,4 +1,5 @@
-//! RGB frames → H.264 (OpenH264) → MP4 (the `mp4` crate). Frame durations come from the frame
+//! RGB frames → H.264 (OpenH264) → MP4 (the `mp4` crate), and the pieces the constant-rate
+//! clips of [`crate::clip`] share. A trial video's frame durations come from the frame
 //! timestamps, so a recording with uneven frame spacing still plays in real time.
 
 use std::io::Cursor;
@@ -13,7 +14,6 @@ use crate::{MediaError, RgbFrame, VideoInfo};
 
 /// Media time units per second.
 const TIMESCALE: u32 = 1000;
-const TRACK: u32 = 1;
 
 pub struct Mp4Encoder {
     encoder: Encoder,
@@ -25,15 +25,12 @@ pub struct Mp4Encoder {
     pending: Option<Mp4Sample>,
     frames: u32,
     last_ms: u64,
-    /// Media time units per second, and per frame for constant-rate files.
-    timescale: u32,
-    frame_ticks: Option<u64>,
 }
 
 /// BT.601 limited-range I420, the colour space decoders assume for an unflagged H.264 stream,
 /// rounded (the encoder crate's own conversion truncates, darkening every frame by about 1.5
 /// levels), with each chroma sample the mean of its 2×2 block. `w` and `h` are even.
-fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
+pub(crate) fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
     let px = |x: usize, y: usize| {
         let i = (y * w + x) * 3;
         (f32::from(rgb[i]), f32::from(rgb[i + 1]), f32::from(rgb[i + 2]))
@@ -64,61 +61,130 @@ fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
 
 /// Quantiser range of videos people watch (trial videos): small files, artifacts acceptable.
 const VIEWING_QP: (u8, u8) = (20, 30);
-/// Quantiser range of constant-rate videos, which are release exports: training data. At the
-/// viewing range a 128×96 frame differs from the camera's by about 3 levels on average, more
-/// than an arm's motion changes it between frames, and a policy trained on it learns the
-/// artifacts; at this range the difference is near the recording's own JPEG error.
-const TRAINING_QP: (u8, u8) = (8, 14);
-
-fn encode_err(e: impl std::fmt::Display) -> MediaError {
+pub(crate) fn encode_err(e: impl std::fmt::Display) -> MediaError {
     MediaError::Encode(e.to_string())
 }
+
+/// One encoded picture: its parameter sets (an IDR repeats them) and its slice NAL units,
+/// without start codes.
+pub(crate) struct Picture {
+    pub sps: Option<Vec<u8>>,
+    pub pps: Option<Vec<u8>>,
+    pub slices: Vec<Vec<u8>>,
+    pub idr: bool,
+}
+
+/// An OpenH264 encoder at constant quality in `qp`, an IDR every `intra_period` frames (0: the
+/// first only).
+pub(crate) fn h264_encoder(fps: f32, qp: (u8, u8), intra_period: u32) -> Result<Encoder, MediaError> {
+    // Constant quality, no rate control: every frame is kept (rate control would drop frames
+    // to meet a bitrate) and small camera images stay small files anyway.
+    let config = EncoderConfig::new()
+        .max_frame_rate(FrameRate::from_hz(fps))
+        .rate_control_mode(RateControlMode::Off)
+        .qp(QpRange::new(qp.0, qp.1))
+        .skip_frames(false)
+        .intra_frame_period(IntraFramePeriod::from_num_frames(intra_period));
+    Encoder::with_api_config(OpenH264API::from_source(), config).map_err(encode_err)
+}
+
+/// The size written for frames of `width`×`height`: even (odd sizes lose their last row or
+/// column), within what the encoder takes.
+pub(crate) fn encoded_size(width: u32, height: u32) -> Result<(u32, u32), MediaError> {
+    let (width, height) = (width & !1, height & !1);
+    if width < 16 || height < 16 || width > 4096 || height > 4096 {
+        return Err(MediaError::Encode(format!("{width}×{height} is not a size this encoder takes (16 to 4096 pixels a side)")));
+    }
+    Ok((width, height))
+}
+
+/// `frame` as I420 at `width`×`height` (its encoded size), or why it does not fit.
+pub(crate) fn i420(frame: &RgbFrame, width: u32, height: u32) -> Result<YUVBuffer, MediaError> {
+    let (w, h) = (width as usize, height as usize);
+    if frame.width & !1 != width || frame.height & !1 != height {
+        return Err(MediaError::Encode(format!("the camera changed size from {width}×{height} to {}×{}", frame.width, frame.height)));
+    }
+    let cropped;
+    let rgb: &[u8] = if frame.width as usize == w && frame.height as usize == h {
+        &frame.rgb
+    } else {
+        let stride = frame.width as usize * 3;
+        cropped = (0..h).flat_map(|y| frame.rgb[y * stride..y * stride + w * 3].iter().copied()).collect::<Vec<u8>>();
+        &cropped
+    };
+    Ok(YUVBuffer::from_vec(rgb_to_i420(rgb, w, h), w, h))
+}
+
+pub(crate) fn encode(encoder: &mut Encoder, yuv: &YUVBuffer) -> Result<Picture, MediaError> {
+    let stream = encoder.encode(yuv).map_err(encode_err)?;
+    let mut picture = Picture { sps: None, pps: None, slices: Vec::new(), idr: stream.frame_type() == FrameType::IDR };
+    for l in 0..stream.num_layers() {
+        let layer = stream.layer(l).expect("layer index in range");
+        for n in 0..layer.nal_count() {
+            let nal = strip_start_code(layer.nal_unit(n).expect("nal index in range"));
+            match nal.first().map(|b| b & 0x1f) {
+                None => {}
+                Some(7) => picture.sps = Some(nal.to_vec()),
+                Some(8) => picture.pps = Some(nal.to_vec()),
+                Some(_) => picture.slices.push(nal.to_vec()),
+            }
+        }
+    }
+    Ok(picture)
+}
+
+/// NAL units as an MP4 sample holds them: each after its 4-byte length.
+pub(crate) fn avcc<'a>(nals: impl IntoIterator<Item = &'a Vec<u8>>) -> Vec<u8> {
+    let mut out = Vec::new();
+    for nal in nals {
+        out.extend_from_slice(&(nal.len() as u32).to_be_bytes());
+        out.extend_from_slice(nal);
+    }
+    out
+}
+
+/// An MP4 file with one H.264 track of `width`×`height` in `timescale` units per second.
+pub(crate) fn start_mp4(
+    timescale: u32,
+    width: u32,
+    height: u32,
+    sps: Vec<u8>,
+    pps: Vec<u8>,
+) -> Result<Mp4Writer<Cursor<Vec<u8>>>, MediaError> {
+    let brand = |s: &str| s.parse().expect("four-character brand");
+    let config = Mp4Config {
+        major_brand: brand("isom"),
+        minor_version: 512,
+        compatible_brands: vec![brand("isom"), brand("iso2"), brand("avc1"), brand("mp41")],
+        timescale,
+    };
+    let mut writer = Mp4Writer::write_start(Cursor::new(Vec::new()), &config).map_err(encode_err)?;
+    writer
+        .add_track(&TrackConfig {
+            track_type: TrackType::Video,
+            timescale,
+            language: "und".into(),
+            media_conf: MediaConfig::AvcConfig(AvcConfig {
+                width: width as u16,
+                height: height as u16,
+                seq_param_set: sps,
+                pic_param_set: pps,
+            }),
+        })
+        .map_err(encode_err)?;
+    Ok(writer)
+}
+
+pub(crate) const TRACK: u32 = 1;
 
 impl Mp4Encoder {
     /// Frames must all be `width`×`height` (odd sizes lose their last row/column).
     pub fn new(width: u32, height: u32, fps: f32) -> Result<Self, MediaError> {
-        Self::with_qp(width, height, fps, VIEWING_QP)
-    }
-
-    fn with_qp(width: u32, height: u32, fps: f32, qp: (u8, u8)) -> Result<Self, MediaError> {
-        let (width, height) = (width & !1, height & !1);
-        if width < 16 || height < 16 || width > 4096 || height > 4096 {
-            return Err(MediaError::Encode(format!("{width}×{height} is not a size this encoder takes (16 to 4096 pixels a side)")));
-        }
+        let (width, height) = encoded_size(width, height)?;
         let fps = if fps.is_finite() && fps > 0.0 { fps } else { 10.0 };
-        // Constant quality, no rate control: every frame is kept (rate control would drop
-        // frames to meet a bitrate) and small camera images stay small files anyway.
-        let config = EncoderConfig::new()
-            .max_frame_rate(FrameRate::from_hz(fps))
-            .rate_control_mode(RateControlMode::Off)
-            .qp(QpRange::new(qp.0, qp.1))
-            .skip_frames(false)
-            // A key frame every 2 s keeps seeking fast.
-            .intra_frame_period(IntraFramePeriod::from_num_frames((fps * 2.0).round().max(1.0) as u32));
-        let encoder = Encoder::with_api_config(OpenH264API::from_source(), config).map_err(encode_err)?;
-        Ok(Self {
-            encoder,
-            writer: None,
-            width,
-            height,
-            fps,
-            pending: None,
-            frames: 0,
-            last_ms: 0,
-            timescale: TIMESCALE,
-            frame_ticks: None,
-        })
-    }
-
-    /// A constant-rate file: frame `k` is shown at exactly `k / fps` seconds whatever its
-    /// `t_ns` (readers such as LeRobot's look frames up by `k / fps` with a 0.1 ms tolerance,
-    /// which a millisecond timescale cannot meet at 30 Hz). Encoded at training quality.
-    pub fn constant_rate(width: u32, height: u32, fps: u32) -> Result<Self, MediaError> {
-        let fps = fps.clamp(1, 1000);
-        let mut enc = Self::with_qp(width, height, fps as f32, TRAINING_QP)?;
-        enc.timescale = fps * 1000;
-        enc.frame_ticks = Some(1000);
-        Ok(enc)
+        // A key frame every 2 s keeps seeking fast.
+        let encoder = h264_encoder(fps, VIEWING_QP, (fps * 2.0).round().max(1.0) as u32)?;
+        Ok(Self { encoder, writer: None, width, height, fps, pending: None, frames: 0, last_ms: 0 })
     }
 
     pub fn frames(&self) -> u32 {
@@ -126,89 +192,25 @@ impl Mp4Encoder {
     }
 
     pub fn push(&mut self, frame: &RgbFrame) -> Result<(), MediaError> {
-        let (w, h) = (self.width as usize, self.height as usize);
-        if frame.width & !1 != self.width || frame.height & !1 != self.height {
-            return Err(MediaError::Encode(format!(
-                "the camera changed size from {}×{} to {}×{}",
-                self.width, self.height, frame.width, frame.height
-            )));
-        }
-        let cropped;
-        let rgb: &[u8] = if frame.width as usize == w && frame.height as usize == h {
-            &frame.rgb
-        } else {
-            let stride = frame.width as usize * 3;
-            cropped = (0..h).flat_map(|y| frame.rgb[y * stride..y * stride + w * 3].iter().copied()).collect::<Vec<u8>>();
-            &cropped
-        };
-        let yuv = YUVBuffer::from_vec(rgb_to_i420(rgb, w, h), w, h);
-        let stream = self.encoder.encode(&yuv).map_err(encode_err)?;
-        let is_sync = stream.frame_type() == FrameType::IDR;
-        let (mut sps, mut pps, mut avcc) = (None, None, Vec::new());
-        for l in 0..stream.num_layers() {
-            let layer = stream.layer(l).expect("layer index in range");
-            for n in 0..layer.nal_count() {
-                let nal = strip_start_code(layer.nal_unit(n).expect("nal index in range"));
-                match nal.first().map(|b| b & 0x1f) {
-                    None => {}
-                    Some(7) => sps = Some(nal.to_vec()),
-                    Some(8) => pps = Some(nal.to_vec()),
-                    Some(_) => {
-                        avcc.extend_from_slice(&(nal.len() as u32).to_be_bytes());
-                        avcc.extend_from_slice(nal);
-                    }
-                }
-            }
-        }
+        let yuv = i420(frame, self.width, self.height)?;
+        let picture = encode(&mut self.encoder, &yuv)?;
         if self.writer.is_none() {
-            let (Some(sps), Some(pps)) = (sps, pps) else {
+            let (Some(sps), Some(pps)) = (picture.sps, picture.pps) else {
                 return Err(MediaError::Encode("the first frame carried no parameter sets".into()));
             };
-            self.writer = Some(self.start(sps, pps)?);
+            self.writer = Some(start_mp4(TIMESCALE, self.width, self.height, sps, pps)?);
         }
-        if avcc.is_empty() {
-            if self.frame_ticks.is_some() {
-                return Err(MediaError::Encode("the encoder skipped a frame of a constant-rate video".into()));
-            }
+        if picture.slices.is_empty() {
             return Ok(()); // a skipped frame: the previous one is shown for longer
         }
-        let ms = match self.frame_ticks {
-            Some(ticks) => u64::from(self.frames) * ticks,
-            None => {
-                let ms = frame.t_ns / 1_000_000;
-                if self.frames == 0 { 0 } else { ms.max(self.last_ms + 1) }
-            }
-        };
+        let ms = frame.t_ns / 1_000_000;
+        let ms = if self.frames == 0 { 0 } else { ms.max(self.last_ms + 1) };
         self.flush_pending(ms)?;
-        self.pending = Some(Mp4Sample { start_time: ms, duration: 0, rendering_offset: 0, is_sync, bytes: Bytes::from(avcc) });
+        let bytes = Bytes::from(avcc(&picture.slices));
+        self.pending = Some(Mp4Sample { start_time: ms, duration: 0, rendering_offset: 0, is_sync: picture.idr, bytes });
         self.last_ms = ms;
         self.frames += 1;
         Ok(())
-    }
-
-    fn start(&self, sps: Vec<u8>, pps: Vec<u8>) -> Result<Mp4Writer<Cursor<Vec<u8>>>, MediaError> {
-        let brand = |s: &str| s.parse().expect("four-character brand");
-        let config = Mp4Config {
-            major_brand: brand("isom"),
-            minor_version: 512,
-            compatible_brands: vec![brand("isom"), brand("iso2"), brand("avc1"), brand("mp41")],
-            timescale: self.timescale,
-        };
-        let mut writer = Mp4Writer::write_start(Cursor::new(Vec::new()), &config).map_err(encode_err)?;
-        writer
-            .add_track(&TrackConfig {
-                track_type: TrackType::Video,
-                timescale: self.timescale,
-                language: "und".into(),
-                media_conf: MediaConfig::AvcConfig(AvcConfig {
-                    width: self.width as u16,
-                    height: self.height as u16,
-                    seq_param_set: sps,
-                    pic_param_set: pps,
-                }),
-            })
-            .map_err(encode_err)?;
-        Ok(writer)
     }
 
     fn flush_pending(&mut self, next_ms: u64) -> Result<(), MediaError> {
@@ -224,16 +226,12 @@ impl Mp4Encoder {
         if self.frames == 0 {
             return Err(MediaError::NoFrames);
         }
-        let period = match self.frame_ticks {
-            Some(ticks) => ticks,
-            None => ((1000.0 / self.fps).round() as u64).max(1),
-        };
-        let end = self.last_ms + period;
+        let end = self.last_ms + ((1000.0 / self.fps).round() as u64).max(1);
         self.flush_pending(end)?;
         let mut writer = self.writer.take().expect("frames were written");
         writer.write_end().map_err(encode_err)?;
         let bytes = writer.into_writer().into_inner();
-        let duration_s = end as f32 / self.timescale as f32;
+        let duration_s = end as f32 / TIMESCALE as f32;
         // The rate actually achieved, which is what the player shows.
         let fps = (self.frames as f32 / duration_s * 10.0).round() / 10.0;
         Ok((

@@ -6,7 +6,8 @@
 //! Nothing is visible until that transaction commits. A build that fails deletes what it
 //! wrote and records why; a build whose server died is found by its stale heartbeat
 //! ([`reap`]) and cleaned up the same way, so no release and no stray blobs remain.
-//! Memory is bounded by one episode and the export's current files, whatever the release size.
+//! Memory is bounded by one episode per core and the export's current files, whatever the
+//! release size.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,9 +16,13 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
-use portal_export::{Attributes, LeRobotWriter};
-use portal_store::{BlobStore, Publication, Release, ReleaseEpisode, ReleaseFile, Store};
+use bytes::Bytes;
+use futures::StreamExt;
+use portal_export::{Attributes, EpisodeEncoder, LeRobotWriter, PreparedEpisode};
+use portal_protocol::DataSplit;
+use portal_store::{BlobStore, Episode, Publication, Release, ReleaseEpisode, ReleaseFile, Store};
 use sha2::{Digest, Sha256};
+use tokio_util::task::AbortOnDropHandle;
 
 use super::Plan;
 use crate::spool::ScratchDir;
@@ -52,14 +57,6 @@ impl Builds {
     }
 }
 
-struct AbortOnDrop(tokio::task::JoinHandle<()>);
-
-impl Drop for AbortOnDrop {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
-
 #[derive(Clone)]
 struct Progress(Arc<Mutex<(&'static str, i64, i64)>>);
 
@@ -80,7 +77,7 @@ pub fn spawn(b: Builder, release: Release, plan: Plan) {
         let cancelled = Arc::new(AtomicBool::new(false));
         // Dropped with the build, however it ends (an abort at shutdown too): a heartbeat
         // must never outlive its build, or the reaper would never clean up after it.
-        let _ticker = AbortOnDrop(tokio::spawn(heartbeat(b.clone(), release.id, progress.clone(), cancelled.clone())));
+        let _ticker = AbortOnDropHandle::new(tokio::spawn(heartbeat(b.clone(), release.id, progress.clone(), cancelled.clone())));
         let result = run(&b, &release, plan, &progress, &cancelled).await;
         drop(_ticker);
         match result {
@@ -158,6 +155,39 @@ async fn upload_file(b: &Builder, key: &str, path: &Path) -> anyhow::Result<()> 
     Ok(())
 }
 
+/// One episode's recording, read and checked against its catalogued SHA-256, and its export
+/// prepared from the same bytes.
+async fn prepare(blobs: &BlobStore, encoder: &EpisodeEncoder, e: &Episode, split: DataSplit) -> anyhow::Result<(Bytes, PreparedEpisode)> {
+    let bytes = blobs.get(&e.blob_key).await.with_context(|| format!("reading the recording of episode {}", e.id))?;
+    let attributes = Attributes {
+        id: e.id.clone(),
+        task: e.task.clone(),
+        split: split.to_string(),
+        source: e.source.to_string(),
+        target: e.target.clone(),
+        material: e.material.clone(),
+        location: e.location.clone(),
+        success: e.success,
+        reward_g: e.reward_g,
+        review: e.review.to_string(),
+        quality: {
+            // By field name, so the export's columns and the metrics cannot drift apart.
+            let q = serde_json::to_value(crate::episodes::review::quality(e)).unwrap_or_default();
+            portal_export::QUALITY_METRICS.map(|name| q.get(name).and_then(serde_json::Value::as_f64))
+        },
+    };
+    let (encoder, id, sha256) = (encoder.clone(), e.id.clone(), e.sha256.clone());
+    tokio::task::spawn_blocking(move || {
+        let actual = hex::encode(Sha256::digest(&bytes));
+        if actual != sha256 {
+            bail!("episode {id}'s recording no longer matches its catalogued SHA-256 ({actual} ≠ {sha256})");
+        }
+        let episode = encoder.prepare(&bytes, attributes)?;
+        Ok((bytes, episode))
+    })
+    .await?
+}
+
 async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, cancelled: &AtomicBool) -> anyhow::Result<Release> {
     let stop = || -> anyhow::Result<()> {
         if cancelled.load(Ordering::SeqCst) {
@@ -178,39 +208,35 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
     });
     let mut splits: BTreeMap<String, (i64, i64)> = BTreeMap::new();
 
-    for (position, (e, split)) in plan.episodes.iter().enumerate() {
+    // Episodes are read, checked and encoded in parallel, one per core at most (memory: one
+    // episode each), and appended in order, so the export is the same however many cores
+    // read it. What the tasks do has no side effect: a build that stops leaves nothing of
+    // theirs behind.
+    let encoder = writer.as_ref().expect("the writer").encoder();
+    let parallel = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (blobs, episodes) = (b.blobs.clone(), plan.episodes.clone());
+    let mut prepared = futures::stream::iter(0..plan.episodes.len())
+        .map(move |i| {
+            let (blobs, encoder, episodes) = (blobs.clone(), encoder.clone(), episodes.clone());
+            AbortOnDropHandle::new(tokio::spawn(async move {
+                let (e, split) = &episodes[i];
+                prepare(&blobs, &encoder, e, *split).await
+            }))
+        })
+        .buffered(parallel);
+    let mut position = 0usize;
+    while let Some(joined) = prepared.next().await {
         stop()?;
         progress.set("copying recordings and writing the LeRobot export", position as i64, total);
-        let bytes = b.blobs.get(&e.blob_key).await.with_context(|| format!("reading the recording of episode {}", e.id))?;
-        let actual = hex::encode(Sha256::digest(&bytes));
-        if actual != e.sha256 {
-            bail!("episode {}'s recording no longer matches its catalogued SHA-256 ({actual} ≠ {})", e.id, e.sha256);
-        }
+        let (bytes, episode) = joined.context("an episode's export task")??;
+        let (e, split) = &plan.episodes[position];
         let path = format!("mcap/{}.mcap", e.id);
         let key = format!("{}/{path}", release.blob_prefix);
-        b.blobs.put(&key, bytes.clone()).await?;
-        files.push(ReleaseFile { path, bytes: bytes.len() as i64, sha256: e.sha256.clone(), blob_key: key });
-
-        let attributes = Attributes {
-            id: e.id.clone(),
-            task: e.task.clone(),
-            split: split.to_string(),
-            source: e.source.to_string(),
-            target: e.target.clone(),
-            material: e.material.clone(),
-            location: e.location.clone(),
-            success: e.success,
-            reward_g: e.reward_g,
-            review: e.review.to_string(),
-            quality: {
-                // By field name, so the export's columns and the metrics cannot drift apart.
-                let q = serde_json::to_value(crate::episodes::review::quality(e)).unwrap_or_default();
-                portal_export::QUALITY_METRICS.map(|name| q.get(name).and_then(serde_json::Value::as_f64))
-            },
-        };
+        files.push(ReleaseFile { path, bytes: bytes.len() as i64, sha256: e.sha256.clone(), blob_key: key.clone() });
+        b.blobs.put(&key, bytes).await?;
         let mut w = writer.take().expect("the writer is back after each episode");
         let (w, summary) = tokio::task::spawn_blocking(move || {
-            let r = w.add_episode(&bytes, attributes);
+            let r = w.append(episode);
             (w, r)
         })
         .await?;
@@ -220,6 +246,7 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
         range.1 = summary.index + 1;
         frames.push(summary.rows as u64);
         frozen.push(ReleaseEpisode::frozen(position as i64, e, *split));
+        position += 1;
     }
 
     stop()?;

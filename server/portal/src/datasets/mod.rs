@@ -14,6 +14,7 @@ pub mod catalogue;
 pub mod starter;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::sync::Arc;
 
 use portal_protocol::dataset::{Changelog, DatasetCard, EpisodeQuery, NewRelease, Selection, TaskStats, valid_dataset_name};
 use portal_protocol::{DataSplit, QaStatus, ReleaseState, ReviewState};
@@ -32,7 +33,8 @@ pub const DEFAULT_VALIDATION_PERCENT: u8 = 20;
 /// split is one contiguous range of LeRobot episode indices.
 #[derive(Debug, Clone)]
 pub struct Plan {
-    pub episodes: Vec<(Episode, DataSplit)>,
+    /// Shared with the build's export tasks.
+    pub episodes: Arc<Vec<(Episode, DataSplit)>>,
     pub tasks: Vec<String>,
     pub fps: u32,
     pub cameras: Vec<String>,
@@ -238,7 +240,7 @@ pub async fn plan(store: &dyn Store, name: &str, version: &semver::Version, sel:
     ordered.sort_by_cached_key(|(e, split)| order(e, *split));
     let tasks: BTreeSet<String> = ordered.iter().map(|(e, _)| e.task.clone()).collect();
     Ok(Plan {
-        episodes: ordered,
+        episodes: Arc::new(ordered),
         tasks: tasks.into_iter().collect(),
         fps: *rates.first().expect("one rate"),
         cameras: camera_sets.first().expect("one set").split(',').map(|c| c.trim().to_owned()).filter(|c| !c.is_empty()).collect(),
@@ -544,7 +546,7 @@ mod tests {
             (e, DataSplit::Train)
         };
         let plan = Plan {
-            episodes: vec![take("t1", 7), take("t2", 7), take("t3", 9), (episode("x", "pouring"), DataSplit::Train)],
+            episodes: Arc::new(vec![take("t1", 7), take("t2", 7), take("t3", 9), (episode("x", "pouring"), DataSplit::Train)]),
             tasks: vec!["pouring".into()],
             fps: 30,
             cameras: vec!["front".into()],
