@@ -11,7 +11,7 @@ use std::io::Cursor;
 
 use bytes::Bytes;
 use mp4::{Mp4Sample, Mp4Writer};
-use openh264::encoder::Encoder;
+use openh264::encoder::{Complexity, Encoder};
 use openh264::formats::YUVBuffer;
 
 use crate::h264::Params;
@@ -77,8 +77,10 @@ impl ClipEncoder {
     pub fn new(width: u32, height: u32, fps: u32) -> Result<Self, MediaError> {
         let (width, height) = encoded_size(width, height)?;
         let fps = fps.clamp(1, 1000);
-        // Key frames are placed here, not by the encoder's own period.
-        let encoder = h264_encoder(fps as f32, TRAINING_QP, 0)?;
+        // Key frames are placed here, not by the encoder's own period. The quantiser, not the
+        // search effort, sets the quality: the encoder's least effort keeps it (files no
+        // larger, the same error bound in the FFmpeg read-back test) and costs less time.
+        let encoder = h264_encoder(fps as f32, TRAINING_QP, 0, Complexity::Low)?;
         Ok(ClipEncoder {
             encoder,
             width,

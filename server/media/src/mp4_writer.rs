@@ -7,7 +7,7 @@ use std::io::Cursor;
 use bytes::Bytes;
 use mp4::{AvcConfig, MediaConfig, Mp4Config, Mp4Sample, Mp4Writer, TrackConfig, TrackType};
 use openh264::OpenH264API;
-use openh264::encoder::{Encoder, EncoderConfig, FrameRate, FrameType, IntraFramePeriod, QpRange, RateControlMode};
+use openh264::encoder::{Complexity, Encoder, EncoderConfig, FrameRate, FrameType, IntraFramePeriod, QpRange, RateControlMode};
 use openh264::formats::YUVBuffer;
 
 use crate::{MediaError, RgbFrame, VideoInfo};
@@ -29,31 +29,36 @@ pub struct Mp4Encoder {
 
 /// BT.601 limited-range I420, the colour space decoders assume for an unflagged H.264 stream,
 /// rounded (the encoder crate's own conversion truncates, darkening every frame by about 1.5
-/// levels), with each chroma sample the mean of its 2×2 block. `w` and `h` are even.
+/// levels), with each chroma sample the mean of its 2×2 block. `w` and `h` are even. In 16-bit
+/// fixed point: the same as the exact formula but for a value within 2⁻¹⁶ of a half level.
 pub(crate) fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
-    let px = |x: usize, y: usize| {
-        let i = (y * w + x) * 3;
-        (f32::from(rgb[i]), f32::from(rgb[i + 1]), f32::from(rgb[i + 2]))
-    };
-    let byte = |v: f32| v.round().clamp(0.0, 255.0) as u8;
+    // The coefficients × 2¹⁶.
+    const Y: [i32; 3] = [16_829, 33_039, 6_416];
+    const U: [i32; 3] = [-9_714, -19_070, 28_784];
+    const V: [i32; 3] = [28_784, -24_103, -4_681];
+    let dot = |c: [i32; 3], p: [i32; 3]| c[0] * p[0] + c[1] * p[1] + c[2] * p[2];
+    let byte = |v: i32| v.clamp(0, 255) as u8;
     let mut out = vec![0u8; w * h + 2 * (w / 2) * (h / 2)];
     let (luma, chroma) = out.split_at_mut(w * h);
     let (us, vs) = chroma.split_at_mut((w / 2) * (h / 2));
-    for y in 0..h {
-        for x in 0..w {
-            let (r, g, b) = px(x, y);
-            luma[y * w + x] = byte(16.0 + 0.256_788 * r + 0.504_129 * g + 0.097_906 * b);
+    for (row, pixels) in luma.chunks_exact_mut(w).zip(rgb.chunks_exact(w * 3)) {
+        for (y, p) in row.iter_mut().zip(pixels.chunks_exact(3)) {
+            let p = [i32::from(p[0]), i32::from(p[1]), i32::from(p[2])];
+            *y = byte((dot(Y, p) + (16 << 16) + (1 << 15)) >> 16);
         }
     }
     for j in 0..h / 2 {
+        let (top, bottom) = (&rgb[2 * j * w * 3..][..w * 3], &rgb[(2 * j + 1) * w * 3..][..w * 3]);
         for i in 0..w / 2 {
-            let (mut r, mut g, mut b) = (0.0, 0.0, 0.0);
-            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                let p = px(2 * i + dx, 2 * j + dy);
-                (r, g, b) = (r + p.0 / 4.0, g + p.1 / 4.0, b + p.2 / 4.0);
+            // The sum of the block's four pixels: the mean × 4, so the shift takes 2 more bits.
+            let mut p = [0i32; 3];
+            for line in [top, bottom] {
+                for (c, sum) in p.iter_mut().enumerate() {
+                    *sum += i32::from(line[6 * i + c]) + i32::from(line[6 * i + 3 + c]);
+                }
             }
-            us[j * (w / 2) + i] = byte(128.0 - 0.148_223 * r - 0.290_993 * g + 0.439_216 * b);
-            vs[j * (w / 2) + i] = byte(128.0 + 0.439_216 * r - 0.367_788 * g - 0.071_427 * b);
+            us[j * (w / 2) + i] = byte((dot(U, p) + (128 << 18) + (1 << 17)) >> 18);
+            vs[j * (w / 2) + i] = byte((dot(V, p) + (128 << 18) + (1 << 17)) >> 18);
         }
     }
     out
@@ -76,10 +81,11 @@ pub(crate) struct Picture {
 
 /// An OpenH264 encoder at constant quality in `qp`, an IDR every `intra_period` frames (0: the
 /// first only).
-pub(crate) fn h264_encoder(fps: f32, qp: (u8, u8), intra_period: u32) -> Result<Encoder, MediaError> {
+pub(crate) fn h264_encoder(fps: f32, qp: (u8, u8), intra_period: u32, complexity: Complexity) -> Result<Encoder, MediaError> {
     // Constant quality, no rate control: every frame is kept (rate control would drop frames
     // to meet a bitrate) and small camera images stay small files anyway.
     let config = EncoderConfig::new()
+        .complexity(complexity)
         .max_frame_rate(FrameRate::from_hz(fps))
         .rate_control_mode(RateControlMode::Off)
         .qp(QpRange::new(qp.0, qp.1))
@@ -183,7 +189,7 @@ impl Mp4Encoder {
         let (width, height) = encoded_size(width, height)?;
         let fps = if fps.is_finite() && fps > 0.0 { fps } else { 10.0 };
         // A key frame every 2 s keeps seeking fast.
-        let encoder = h264_encoder(fps, VIEWING_QP, (fps * 2.0).round().max(1.0) as u32)?;
+        let encoder = h264_encoder(fps, VIEWING_QP, (fps * 2.0).round().max(1.0) as u32, Complexity::Medium)?;
         Ok(Self { encoder, writer: None, width, height, fps, pending: None, frames: 0, last_ms: 0 })
     }
 
@@ -251,4 +257,67 @@ impl Mp4Encoder {
 
 fn strip_start_code(nal: &[u8]) -> &[u8] {
     nal.strip_prefix(&[0, 0, 0, 1]).or_else(|| nal.strip_prefix(&[0, 0, 1])).unwrap_or(nal)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rgb_to_i420;
+
+    /// The formula in floating point, as the conversion was first written.
+    fn exact(rgb: &[u8], w: usize, h: usize) -> Vec<f64> {
+        let px = |x: usize, y: usize| {
+            let i = (y * w + x) * 3;
+            (f64::from(rgb[i]), f64::from(rgb[i + 1]), f64::from(rgb[i + 2]))
+        };
+        let mut out = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let (r, g, b) = px(x, y);
+                out.push(16.0 + 0.256_788 * r + 0.504_129 * g + 0.097_906 * b);
+            }
+        }
+        let mut vs = Vec::new();
+        for j in 0..h / 2 {
+            for i in 0..w / 2 {
+                let (mut r, mut g, mut b) = (0.0, 0.0, 0.0);
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let p = px(2 * i + dx, 2 * j + dy);
+                    (r, g, b) = (r + p.0 / 4.0, g + p.1 / 4.0, b + p.2 / 4.0);
+                }
+                out.push(128.0 - 0.148_223 * r - 0.290_993 * g + 0.439_216 * b);
+                vs.push(128.0 + 0.439_216 * r - 0.367_788 * g - 0.071_427 * b);
+            }
+        }
+        out.extend(vs);
+        out
+    }
+
+    #[test]
+    fn fixed_point_colour_conversion_rounds_as_the_formula_does() {
+        // The extremes and noise, in 2×2 blocks that differ.
+        let (w, h) = (64usize, 48usize);
+        let mut x = 0x9e37_79b9_u32;
+        let rgb: Vec<u8> = (0..w * h * 3)
+            .map(|i| match i % 7 {
+                0 => 0,
+                1 => 255,
+                _ => {
+                    x ^= x << 13;
+                    x ^= x >> 17;
+                    x ^= x << 5;
+                    (x >> 24) as u8
+                }
+            })
+            .collect();
+        let fixed = rgb_to_i420(&rgb, w, h);
+        let want = exact(&rgb, w, h);
+        assert_eq!(fixed.len(), want.len());
+        let mut off = 0;
+        for (got, want) in fixed.iter().zip(&want) {
+            let diff = (f64::from(*got) - want.clamp(0.0, 255.0)).abs();
+            assert!(diff <= 0.5 + 1e-3, "{got} for {want}");
+            off += usize::from(f64::from(*got) != want.clamp(0.0, 255.0).round());
+        }
+        assert!(off * 1000 <= want.len(), "{off} of {} values rounded the other way", want.len());
+    }
 }

@@ -93,8 +93,8 @@ async fn main() {
     let token = portal::accounts::issue_api_token(state.store.as_ref(), admin.id, "bench", None).await.unwrap().1;
     let http = reqwest::Client::new();
 
-    println!("| episodes | MCAP in | raw copy | release build | ratio (time) | LeRobot out | peak RSS |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("| episodes | MCAP in | raw copy | release build | ratio (time) | LeRobot out | peak RSS | videos' SHA-256 |");
+    println!("|---|---|---|---|---|---|---|---|");
     let mut catalogued = 0usize;
     let mut keys: Vec<String> = Vec::new();
     for (round, &n) in sizes.iter().enumerate() {
@@ -169,11 +169,15 @@ async fn main() {
         };
         let build_s = started.elapsed().as_secs_f64();
         assert_eq!(release.state, portal_protocol::ReleaseState::Published, "{}", release.error);
-        let lerobot: i64 =
-            state.store.release_files(release.id).await.unwrap().iter().filter(|f| f.path.starts_with("lerobot/")).map(|f| f.bytes).sum();
+        let files = state.store.release_files(release.id).await.unwrap();
+        let lerobot: i64 = files.iter().filter(|f| f.path.starts_with("lerobot/")).map(|f| f.bytes).sum();
+        // The videos hold nothing that differs between runs (episode ids are in the metadata),
+        // so the same sizes give the same digest whenever the encoding is unchanged.
+        let videos = files.iter().filter(|f| f.path.ends_with(".mp4")).map(|f| f.sha256.as_str()).collect::<Vec<_>>().join(",");
+        let videos = hex::encode(Sha256::digest(videos.as_bytes()));
         let mib = |b: f64| b / (1 << 20) as f64;
         println!(
-            "| {n} | {:.1} MiB | {:.3} s ({:.0} MiB/s) | {:.2} s ({:.1} MiB/s) | {:.0}× | {:.1} MiB | {:.0} MiB |",
+            "| {n} | {:.1} MiB | {:.3} s ({:.0} MiB/s) | {:.2} s ({:.1} MiB/s) | {:.0}× | {:.1} MiB | {:.0} MiB | {} |",
             mib(mcap_bytes as f64),
             copy_s,
             mib(mcap_bytes as f64) / copy_s,
@@ -181,7 +185,8 @@ async fn main() {
             mib(mcap_bytes as f64) / build_s,
             build_s / copy_s,
             mib(lerobot as f64),
-            vm_hwm_mib()
+            vm_hwm_mib(),
+            &videos[..12]
         );
     }
     server.shutdown().await.unwrap();
