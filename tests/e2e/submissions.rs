@@ -697,3 +697,143 @@ async fn temporary_files_of_servers_that_are_gone_are_swept_and_a_live_servers_a
     drop(held);
     t.stop().await;
 }
+
+/// The package as the whole body (what the starter kit sends), the fields in the query
+/// string: the same checks, limits and answers as the form, nothing stored of a refusal.
+#[tokio::test]
+async fn a_raw_package_body_is_checked_stored_and_refused_like_the_form() {
+    let t = TestServer::start_with(|c| c.max_package_bytes = 256 << 10).await;
+    let user = t.create_user("raw@example.org", Role::Researcher).await;
+    let token = t.token_for(&user).await;
+    use portal_protocol::Task::Pouring;
+    let package = package_with(Pouring, &fixture("valid.onnx"));
+    let raw = |path: &str, query: &[(&str, &str)], body: Vec<u8>| {
+        t.api(&token).post(t.url(path)).query(query).header("content-type", "application/x-tar").body(body)
+    };
+
+    // A dry run and an entry, with text that needs escaping and a parameter no field has.
+    let res = raw("/api/v1/submissions/validate", &[("task", "pouring")], package.clone()).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let check: serde_json::Value = res.json().await.unwrap();
+    let sha = check["package_sha256"].as_str().unwrap().to_owned();
+    let fields = [
+        ("task", "pouring"),
+        ("name", "raw & <body>"),
+        ("method", "BC"),
+        ("description", "Ünïcode; a=b&c"),
+        ("anonymous", "true"),
+        ("from_a_newer_client", "1"),
+    ];
+    let res = raw("/api/v1/submissions", &fields, package.clone()).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::CREATED, "{}", res.text().await.unwrap());
+    let created: SubmissionCreated = res.json().await.unwrap();
+    let sub = t.store().submission(created.id).await.unwrap().unwrap();
+    assert_eq!((sub.name.as_str(), sub.description.as_str(), sub.anonymous), ("raw & <body>", "Ünïcode; a=b&c", true));
+    assert_eq!((sub.package_sha256.as_str(), sub.package_bytes), (sha.as_str(), package.len() as i64));
+    assert_eq!(package_blobs(&t), 1);
+    // The same bytes as a form are the same package: refused as a duplicate of the raw one.
+    let (got, code, _) = json_error(submit(&t, &token, form("pouring", "again", package.clone())).await).await;
+    assert_eq!((got, code.as_str()), (StatusCode::CONFLICT, "duplicate_package"));
+
+    let big = vec![7u8; 300 << 10];
+    let chunked = || reqwest::Body::wrap_stream(futures::stream::iter((0..300).map(|_| Ok::<_, std::io::Error>(vec![7u8; 1 << 10]))));
+    type Case<'a> = (&'a str, reqwest::RequestBuilder, StatusCode, &'a str);
+    let cases: Vec<Case> = vec![
+        (
+            "no content type",
+            t.api(&token).post(t.url("/api/v1/submissions")).body(package.clone()),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "application/octet-stream",
+        ),
+        (
+            "text",
+            t.api(&token).post(t.url("/api/v1/submissions?task=pouring&name=a")).header("content-type", "text/plain").body(package.clone()),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "send multipart/form-data, or the package as the body",
+        ),
+        (
+            "over the limit, said up front",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", "a")], big),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "at most 262144 bytes",
+        ),
+        (
+            "over the limit, streamed",
+            t.api(&token)
+                .post(t.url("/api/v1/submissions?task=pouring&name=a"))
+                .header("content-type", "application/octet-stream")
+                .body(chunked()),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "at most 262144 bytes",
+        ),
+        (
+            "a field twice",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("task", "scooping"), ("name", "a")], package.clone()),
+            StatusCode::BAD_REQUEST,
+            "the field task is given twice",
+        ),
+        (
+            "a field too long",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", &"n".repeat(17_000))], package.clone()),
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "longer than 16384 bytes",
+        ),
+        ("no task", raw("/api/v1/submissions", &[("name", "a")], package.clone()), StatusCode::UNPROCESSABLE_ENTITY, "task:"),
+        (
+            "no name",
+            raw("/api/v1/submissions", &[("task", "pouring")], package.clone()),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "name is required",
+        ),
+        (
+            "empty",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", "a")], Vec::new()),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "choose a package file",
+        ),
+        (
+            "not a package",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", "a")], [0x89, b'P', b'N', b'G', 0, 1, 2, 0xff].repeat(200)),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "not a tar archive",
+        ),
+        (
+            "a bare model",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", "a")], fixture("valid.onnx")),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "this is an ONNX model",
+        ),
+        (
+            "an API key for an ONNX package",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", "a"), ("allow_duplicate", "true")], package.clone())
+                .header("x-policy-api-key", "sk-1"),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "api_key is for remote policies",
+        ),
+        (
+            "a key that is not text",
+            raw("/api/v1/submissions", &[("task", "pouring"), ("name", "a")], package.clone())
+                .header("x-policy-api-key", reqwest::header::HeaderValue::from_bytes(b"\xff\xfe").unwrap()),
+            StatusCode::BAD_REQUEST,
+            "x-policy-api-key header is not printable ASCII",
+        ),
+        (
+            "a token that is no one's",
+            t.api("pat_not_a_token")
+                .post(t.url("/api/v1/submissions?task=pouring&name=a"))
+                .header("content-type", "application/x-tar")
+                .body(package.clone()),
+            StatusCode::UNAUTHORIZED,
+            "",
+        ),
+    ];
+    for (what, req, want, says) in cases {
+        let (got, _, error) = json_error(req.send().await.unwrap()).await;
+        assert_eq!(got, want, "{what}: {error}");
+        assert!(error.contains(says), "{what}: {error}");
+    }
+    assert_eq!(package_blobs(&t), 1, "nothing of a refused upload is stored");
+    assert_eq!(t.store().submissions(Some(user.id), 100).await.unwrap().len(), 1);
+    assert_eq!(upload_temp_files(&t.config.storage.data_dir), Vec::<std::path::PathBuf>::new(), "nor a temporary file");
+    t.stop().await;
+}

@@ -1,4 +1,5 @@
-//! Receiving a policy submission: the multipart upload streams to a temporary file (hashed,
+//! Receiving a policy submission: the upload (a multipart form, or the package itself as the
+//! body with the fields in the query string) streams to a temporary file (hashed,
 //! size-limited, never held whole in memory), the package is checked in the stub environment
 //! (manifest, model shapes, a run on stub observations, latency), and only a valid package is
 //! stored and queued. A rejected upload leaves no blob and no row and costs no quota; a dry
@@ -155,8 +156,76 @@ fn api_key(field: &str) -> AppResult<Option<String>> {
     Ok(Some(key.to_owned()))
 }
 
-/// Reads the multipart body: text fields, and the `package` file streamed to `dest`.
-async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fields, Option<(String, u64)>)> {
+/// How an upload arrives.
+pub enum Upload {
+    /// `multipart/form-data`: the fields and the `package` file.
+    Form(Multipart),
+    /// The package as the whole body, the fields from the query string: nothing to parse
+    /// between the socket and the file (the starter kit sends this).
+    Raw { fields: Box<Fields>, declared: Option<u64>, body: axum::body::Body },
+}
+
+/// The content types a raw upload may carry: a tar or gzipped tar, or bytes.
+pub const RAW_TYPES: [&str; 5] =
+    ["application/octet-stream", "application/x-tar", "application/tar", "application/gzip", "application/x-gzip"];
+
+impl Fields {
+    /// A raw upload's fields: the query string's parameters (each at most once, the same names
+    /// and limits as the form's), the API key from the `X-Policy-Api-Key` header, so it never
+    /// sits in a URL or a log line.
+    pub fn from_query(query: &str, api_key: Option<&str>) -> AppResult<Fields> {
+        let mut fields = Fields { api_key: api_key.unwrap_or_default().to_owned(), ..Fields::default() };
+        let mut seen = std::collections::BTreeSet::new();
+        for (name, value) in url::form_urlencoded::parse(query.as_bytes()) {
+            if value.len() > MAX_FIELD_BYTES {
+                return Err(AppError::PayloadTooLarge(format!("the field {name:.40} is longer than {MAX_FIELD_BYTES} bytes")));
+            }
+            if !fields.set(&name, value.into_owned())? {
+                continue;
+            }
+            if !seen.insert(name.clone().into_owned()) {
+                return Err(AppError::BadRequest(format!("the field {name:.40} is given twice")));
+            }
+        }
+        Ok(fields)
+    }
+
+    /// Sets the field `name`; false for a name no field has (a newer client's), ignored.
+    fn set(&mut self, name: &str, value: String) -> AppResult<bool> {
+        let yes = |v: &str| matches!(v.trim(), "true" | "on" | "1" | "yes");
+        match name {
+            "task" => self.task = value,
+            "cell_class" => self.cell_class = value,
+            "name" => self.name = value,
+            "method" => self.method = value,
+            "representation" => self.representation = value,
+            "description" => self.description = value,
+            "paper_url" => self.paper_url = value,
+            "code_url" => self.code_url = value,
+            "anonymous" => self.anonymous = yes(&value),
+            "allow_duplicate" => self.allow_duplicate = yes(&value),
+            "visibility" => self.visibility = value,
+            "api_key" => self.api_key = value,
+            _ => return Ok(false),
+        }
+        Ok(true)
+    }
+}
+
+/// Reads the upload: text fields, and the package streamed to `dest`.
+async fn receive(upload: Upload, dest: &Path, limit: u64) -> AppResult<(Fields, Option<(String, u64)>)> {
+    let too_large = || AppError::PayloadTooLarge(format!("policy packages may be at most {limit} bytes"));
+    let mut form = match upload {
+        Upload::Form(form) => form,
+        Upload::Raw { fields, declared, body } => {
+            // Refused before a byte is read when the client says how large it is.
+            if declared.is_some_and(|n| n > limit) {
+                return Err(too_large());
+            }
+            let package = spool::write_hashed(dest, body.into_data_stream(), limit, too_large).await?;
+            return Ok((*fields, Some(package)));
+        }
+    };
     let mut fields = Fields::default();
     let mut package = None;
     let broken = |e: axum::extract::multipart::MultipartError| {
@@ -168,7 +237,6 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
             if package.is_some() {
                 return Err(AppError::BadRequest("send one package".into()));
             }
-            let too_large = || AppError::PayloadTooLarge(format!("policy packages may be at most {limit} bytes"));
             package = Some(spool::write_hashed(dest, &mut field, limit, too_large).await?);
             continue;
         }
@@ -180,21 +248,7 @@ async fn receive(mut form: Multipart, dest: &Path, limit: u64) -> AppResult<(Fie
             }
         }
         let value = String::from_utf8(value).map_err(|_| AppError::BadRequest(format!("the field {name:.40} is not UTF-8 text")))?;
-        match name.as_str() {
-            "task" => fields.task = value,
-            "cell_class" => fields.cell_class = value,
-            "name" => fields.name = value,
-            "method" => fields.method = value,
-            "representation" => fields.representation = value,
-            "description" => fields.description = value,
-            "paper_url" => fields.paper_url = value,
-            "code_url" => fields.code_url = value,
-            "anonymous" => fields.anonymous = matches!(value.trim(), "true" | "on" | "1" | "yes"),
-            "allow_duplicate" => fields.allow_duplicate = matches!(value.trim(), "true" | "on" | "1" | "yes"),
-            "visibility" => fields.visibility = value,
-            "api_key" => fields.api_key = value,
-            _ => {} // `_csrf` and fields of newer clients
-        }
+        fields.set(&name, value)?; // `_csrf` and fields of newer clients are ignored
     }
     Ok((fields, package))
 }
@@ -233,11 +287,6 @@ impl Checked {
     }
 }
 
-/// A multipart body, or the refusal of anything else.
-pub fn multipart(form: Result<Multipart, axum::extract::multipart::MultipartRejection>) -> AppResult<Multipart> {
-    form.map_err(|e| AppError::UnsupportedMediaType(format!("send multipart/form-data: {}", e.body_text())))
-}
-
 impl Submissions {
     /// The user's limits and their use now; `None` for admins, who have none.
     pub async fn quota_status(&self, user: &User) -> AppResult<Option<portal_protocol::api::QuotaStatus>> {
@@ -250,10 +299,10 @@ impl Submissions {
     /// in the stub environment), touching neither quota nor storage; within the user's upload
     /// rate and one of the server's upload slots (`uploads.rs`). `require_name` is false for a
     /// dry run, which may omit the submission's fields.
-    pub async fn check(&self, user: &User, form: Multipart, require_name: bool) -> AppResult<Checked> {
+    pub async fn check(&self, user: &User, upload: Upload, require_name: bool) -> AppResult<Checked> {
         let slot = self.uploads.admit(user.id)?;
         let temp = TempFile::new(&self.scratch, "package");
-        let (fields, package) = receive(form, temp.path(), self.limits.max_package_bytes).await?;
+        let (fields, package) = receive(upload, temp.path(), self.limits.max_package_bytes).await?;
         let (sha256, bytes) = package.ok_or_else(|| AppError::Invalid("attach the policy package in the `package` field".into()))?;
         // A browser form sent without a chosen file carries an empty `package` part.
         if bytes == 0 {
@@ -311,10 +360,10 @@ impl Submissions {
     }
 
     /// The whole upload: receive, check, store, queue.
-    pub async fn submit(&self, user: &User, form: Multipart) -> AppResult<Submission> {
+    pub async fn submit(&self, user: &User, upload: Upload) -> AppResult<Submission> {
         let quota = self.limits.quota_for(user);
         let Checked { temp, _slot, task, cell_class, visibility, fields, manifest, max_sessions, latency_ms, sha256, bytes } =
-            self.check(user, form, true).await?;
+            self.check(user, upload, true).await?;
         // Sealed before it reaches the database, bound to its owner and package; never shown again.
         let secret = api_key(&fields.api_key)?.map(|key| self.secrets.seal(&key, &crate::secrets::submission_binding(user.id, &sha256)));
         let key = format!("policies/{}/{}.tar", user.id, uuid::Uuid::new_v4());

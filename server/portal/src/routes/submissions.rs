@@ -2,7 +2,7 @@
 //! robots' package download.
 
 use axum::Json;
-use axum::extract::{Multipart, State};
+use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use portal_protocol::api::{SubmissionCreated, SubmissionStatus};
@@ -13,15 +13,19 @@ use super::CurrentUser;
 use crate::app::AppState;
 use crate::context::RequestContext;
 use crate::error::{AppError, AppResult};
-use crate::evaluation::{status, submit};
-use crate::extract::PathParams;
+use crate::evaluation::status;
+use crate::extract::{PackageUpload, PathParams};
 use crate::workers::WorkerCommand;
 use portal_web::missing;
 
-/// Upload a policy package (multipart: `package`, `task`, `name`, `method`, `representation`,
-/// `description`, `paper_url`, `code_url`, `anonymous`).
+/// Upload a policy package: a multipart form (`package`, `task`, `name`, `method`,
+/// `representation`, `description`, `paper_url`, `code_url`, `anonymous`, `visibility`,
+/// `cell_class`, `allow_duplicate`, `api_key`), or the package as the body
+/// (`application/octet-stream`, `application/x-tar`, `application/gzip`) with the same fields
+/// in the query string and `api_key` in the `X-Policy-Api-Key` header.
 #[utoipa::path(post, path = "/api/v1/submissions", tag = "submissions",
-    request_body(content_type = "multipart/form-data", description = "the package file and the submission's fields"),
+    request_body(content((Vec<u8> = "application/octet-stream"), (Vec<u8> = "multipart/form-data")),
+        description = "the package itself with the fields in the query string, or a form of the package file and the fields"),
     responses(
         (status = 201, body = SubmissionCreated),
         (status = 413, body = portal_protocol::api::ErrorBody, description = "larger than max_package_bytes"),
@@ -30,10 +34,9 @@ use portal_web::missing;
 pub async fn create(
     State(app): State<AppState>,
     CurrentUser(user): CurrentUser,
-    form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+    PackageUpload(upload): PackageUpload,
 ) -> AppResult<Response> {
-    let form = submit::multipart(form)?;
-    let sub = app.submissions().submit(&user, form).await?;
+    let sub = app.submissions().submit(&user, upload).await?;
     tracing::info!(submission = sub.id, user_id = user.id, task = %sub.task, "submission queued");
     app.signals.wake_scheduler();
     app.offline().spawn(&sub);
@@ -43,7 +46,8 @@ pub async fn create(
 /// A dry run of an upload: the same fields and checks as `POST /api/v1/submissions`, the same
 /// errors, but nothing is stored and no quota is used (the starter kit's `validate`).
 #[utoipa::path(post, path = "/api/v1/submissions/validate", tag = "submissions",
-    request_body(content_type = "multipart/form-data", description = "the package file and `task` (other fields optional)"),
+    request_body(content((Vec<u8> = "application/octet-stream"), (Vec<u8> = "multipart/form-data")),
+        description = "as for an upload: the package with `task` (other fields optional) in the query string, or a form"),
     responses(
         (status = 200, body = portal_protocol::api::PackageCheck),
         (status = 413, body = portal_protocol::api::ErrorBody, description = "larger than max_package_bytes"),
@@ -51,10 +55,9 @@ pub async fn create(
 pub async fn validate(
     State(app): State<AppState>,
     CurrentUser(user): CurrentUser,
-    form: Result<Multipart, axum::extract::multipart::MultipartRejection>,
+    PackageUpload(upload): PackageUpload,
 ) -> AppResult<Json<portal_protocol::api::PackageCheck>> {
-    let form = submit::multipart(form)?;
-    let report = app.submissions().check(&user, form, false).await?.report();
+    let report = app.submissions().check(&user, upload, false).await?.report();
     tracing::info!(user_id = user.id, task = %report.task, "package validated (dry run)");
     Ok(Json(report))
 }
