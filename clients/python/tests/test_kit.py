@@ -511,18 +511,19 @@ def test_the_config_file_holds_the_token_privately(tmp_path, monkeypatch):
 
 
 def test_a_package_is_streamed_not_read_whole(tmp_path):
-    from portal_client.api import _MultipartBody
+    from portal_client.api import _PackageBody
 
     big = tmp_path / "p.tar"
-    big.write_bytes(b"x" * (3 << 20))
-    body = _MultipartBody({"task": "pouring"}, "package", big, progress=False)
+    big.write_bytes(bytes(range(256)) * (3 << 12))
+    body = _PackageBody(big, progress=False)
     out = io.BytesIO()
     while chunk := body.read(64 << 10):
         assert len(chunk) <= 64 << 10
         out.write(chunk)
-    data = out.getvalue()
-    assert len(data) == len(body)
-    assert data.count(b"x" * (3 << 20)) == 1 and b'name="task"\r\n\r\npouring' in data
+    assert len(body) == big.stat().st_size and out.getvalue() == big.read_bytes()
+    # A retry sends it again from the start.
+    body._reset()
+    assert body.read(4) == bytes(range(4))
 
 
 def test_pip_installs_the_kit_from_the_portal(portal, tmp_path):

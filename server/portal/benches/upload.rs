@@ -2,11 +2,14 @@
 //! file on the same disk in the same run.
 //!
 //! `cargo bench -p portal --bench upload` (sizes in MiB as arguments, default 1024; three
-//! rounds each, alternated with the copy, medians). The package holds the valid fixture model
+//! rounds each of the copy, the multipart form upload and the raw-body upload, alternated,
+//! medians). The package holds the valid fixture model
 //! plus a large `weights.bin` the validation seeks past, so the run measures the upload path
 //! (streaming, hashing, the tar scan, moving it into the blob store), not inference. Peak
 //! memory is the process's VmHWM before the first upload and after each size (server and
-//! client are in this process).
+//! client are in this process). With `PORTAL_BENCH_SYNC=1` every timing also waits until its
+//! result is on the disk (`fsync` of the copy, and of the stored blob after the upload's
+//! answer), so the copy and the uploads are compared as writes that reached the disk.
 
 mod common;
 use common::vm_hwm_mib;
@@ -63,6 +66,12 @@ async fn main() {
     }
     sizes.sort_unstable();
     let rounds = 3;
+    let sync = std::env::var("PORTAL_BENCH_SYNC").is_ok_and(|v| v == "1");
+    let on_disk = |path: &std::path::Path| {
+        if sync {
+            std::fs::File::open(path).unwrap().sync_all().unwrap();
+        }
+    };
     let dir = tempfile::tempdir().unwrap();
     let mut config = portal::Config::embedded(dir.path().join("data"));
     // The checks run in the real `portal`, with room for a 1 GiB model.
@@ -74,6 +83,7 @@ async fn main() {
     // Every round is an upload by the same account.
     config.uploads_per_hour = 1000;
     config.submissions_per_day = 1000;
+    let blob_root = config.storage.data_dir.join("blobs");
     let server = portal::start(config).await.unwrap();
     let base = format!("http://{}", server.addr);
     let input = portal::accounts::SignUp {
@@ -86,51 +96,70 @@ async fn main() {
     let client = reqwest::Client::new();
     let start_rss = vm_hwm_mib();
 
-    println!("| package | raw copy | upload | ratio (time) | peak RSS growth |");
-    println!("|---|---|---|---|---|");
+    println!("| package | raw copy | form upload | ratio (time) | raw-body upload | ratio (time) | peak RSS growth |");
+    println!("|---|---|---|---|---|---|---|");
     for mib in sizes {
         let package = dir.path().join("package.tar");
         make_package(&package, mib);
         let bytes = std::fs::metadata(&package).unwrap().len();
         // Alternated, so drift on a shared machine hits both alike; medians of the rounds.
-        let (mut copies, mut uploads) = (Vec::new(), Vec::new());
+        let (mut copies, mut uploads, mut raws) = (Vec::new(), Vec::new(), Vec::new());
         for round in 0..rounds {
             // Baseline: the same bytes copied file to file on the same disk.
             let started = Instant::now();
             std::fs::copy(&package, dir.path().join("copy.tar")).unwrap();
+            on_disk(&dir.path().join("copy.tar"));
             copies.push(started.elapsed().as_secs_f64());
             std::fs::remove_file(dir.path().join("copy.tar")).unwrap();
 
-            let started = Instant::now();
-            let file = tokio::fs::File::open(&package).await.unwrap();
-            // Read in 1 MiB pieces, as upload tools do (4 KiB reads of a tokio file would
-            // measure the client's thread hops).
-            let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::with_capacity(file, 1 << 20));
-            let form = Form::new()
-                .text("task", "pouring")
-                .text("name", format!("big {mib} {round}"))
-                .part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
-            let res = client.post(format!("{base}/api/v1/submissions")).bearer_auth(&token).multipart(form).send().await.unwrap();
-            let status = res.status();
-            let text = res.text().await.unwrap();
-            uploads.push(started.elapsed().as_secs_f64());
-            assert_eq!(status, 201, "{text}");
-            // The stored blob is the whole package, byte for byte in size.
-            let id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["id"].as_i64().unwrap();
-            let sub = server.state.store.submission(id).await.unwrap().unwrap();
-            assert_eq!(server.state.blobs.size(sub.package_key.as_deref().unwrap()).await.unwrap(), bytes);
+            // Which goes first alternates too: each follows a gigabyte written by the other.
+            for raw in if round % 2 == 0 { [false, true] } else { [true, false] } {
+                let started = Instant::now();
+                let file = tokio::fs::File::open(&package).await.unwrap();
+                // Read in 1 MiB pieces, as upload tools do (4 KiB reads of a tokio file would
+                // measure the client's thread hops).
+                let body = reqwest::Body::wrap_stream(tokio_util::io::ReaderStream::with_capacity(file, 1 << 20));
+                let name = format!("big {mib} {round} {raw}");
+                let req = client.post(format!("{base}/api/v1/submissions")).bearer_auth(&token);
+                let req = if raw {
+                    // The package as the body, the fields in the query string (the kit's way).
+                    req.query(&[("task", "pouring"), ("name", &name), ("allow_duplicate", "true")])
+                        .header("content-type", "application/x-tar")
+                        .header("content-length", bytes)
+                        .body(body)
+                } else {
+                    let form = Form::new()
+                        .text("task", "pouring")
+                        .text("name", name)
+                        .text("allow_duplicate", "true")
+                        .part("package", Part::stream_with_length(body, bytes).file_name("package.tar"));
+                    req.multipart(form)
+                };
+                let res = req.send().await.unwrap();
+                let status = res.status();
+                let text = res.text().await.unwrap();
+                assert_eq!(status, 201, "{text}");
+                let id = serde_json::from_str::<serde_json::Value>(&text).unwrap()["id"].as_i64().unwrap();
+                let sub = server.state.store.submission(id).await.unwrap().unwrap();
+                on_disk(&blob_root.join(sub.package_key.as_deref().unwrap()));
+                if raw { &mut raws } else { &mut uploads }.push(started.elapsed().as_secs_f64());
+                // The stored blob is the whole package, byte for byte in size.
+                assert_eq!(server.state.blobs.size(sub.package_key.as_deref().unwrap()).await.unwrap(), bytes);
+            }
         }
-        let (copy_s, upload_s) = (median(copies), median(uploads));
+        let (copy_s, upload_s, raw_s) = (median(copies), median(uploads), median(raws));
         let mib_s = |s: f64| bytes as f64 / s / (1 << 20) as f64;
         println!(
-            "| {:.0} MiB | {copy_s:.2} s ({:.0} MiB/s) | {upload_s:.2} s ({:.0} MiB/s) | {:.2}× | +{:.0} MiB |",
+            "| {:.0} MiB | {copy_s:.2} s ({:.0} MiB/s) | {upload_s:.2} s ({:.0} MiB/s) | {:.2}× | {raw_s:.2} s ({:.0} MiB/s) | {:.2}× | +{:.0} MiB |",
             bytes as f64 / (1 << 20) as f64,
             mib_s(copy_s),
             mib_s(upload_s),
             upload_s / copy_s,
+            mib_s(raw_s),
+            raw_s / copy_s,
             vm_hwm_mib() - start_rss
         );
     }
-    println!("peak RSS before the first upload: {start_rss:.0} MiB (server and client in this process)");
+    println!("peak RSS before the first upload: {start_rss:.0} MiB (server and client in this process); fsync: {sync}");
     server.shutdown().await.unwrap();
 }

@@ -102,27 +102,35 @@ where
     S: Stream<Item = Result<Bytes, E>> + Unpin,
     E: std::fmt::Display,
 {
-    // Network chunks are a few KiB: they are gathered into pieces of about a megabyte, which
-    // one blocking thread hashes and writes (one vectored write per piece, straight from the
-    // chunks: no copy in user space) while the next piece arrives. At most two wait, so memory
-    // stays flat whatever the size.
+    // Network chunks are a few KiB: they are gathered into pieces of about a megabyte. One
+    // blocking thread writes each piece (one vectored write, straight from the chunks: no copy
+    // in user space) while another hashes it, so the hash, the largest cost of an upload,
+    // overlaps the kernel's copy instead of adding to it. The chunks are shared, not copied,
+    // and at most two pieces wait for each thread, so memory stays flat whatever the size.
     const PIECE_BYTES: usize = 1 << 20;
     let internal = |e: std::io::Error| AppError::Internal(e.into());
     let file = tokio::fs::File::create(path).await.map_err(internal)?.into_std().await;
-    let (pieces, mut arriving) = tokio::sync::mpsc::channel::<Vec<Bytes>>(2);
-    let writer = tokio::task::spawn_blocking(move || -> std::io::Result<String> {
+    let (to_writer, mut writing) = tokio::sync::mpsc::channel::<Vec<Bytes>>(2);
+    let (to_hasher, mut hashing) = tokio::sync::mpsc::channel::<Vec<Bytes>>(2);
+    let writer = tokio::task::spawn_blocking(move || -> std::io::Result<()> {
         let mut file = file;
-        let mut hasher = Sha256::new();
-        while let Some(piece) = arriving.blocking_recv() {
-            piece.iter().for_each(|chunk| hasher.update(chunk));
+        while let Some(piece) = writing.blocking_recv() {
             write_all_chunks(&mut file, &piece)?;
         }
-        Ok(hex::encode(hasher.finalize()))
+        Ok(())
     });
+    let hasher = tokio::task::spawn_blocking(move || {
+        let mut hasher = Sha256::new();
+        while let Some(piece) = hashing.blocking_recv() {
+            piece.iter().for_each(|chunk| hasher.update(chunk));
+        }
+        hex::encode(hasher.finalize())
+    });
+    let send = async |piece: Vec<Bytes>| to_hasher.send(piece.clone()).await.is_ok() && to_writer.send(piece).await.is_ok();
     let mut size = 0u64;
     let (mut pending, mut pending_bytes) = (Vec::new(), 0);
     while let Some(chunk) = chunks.next().await {
-        // Returning early drops `pieces`: the writer stops, and the caller deletes the file.
+        // Returning early drops the senders: the threads stop, and the caller deletes the file.
         let chunk = chunk.map_err(|e| AppError::BadRequest(format!("the upload broke off: {e}")))?;
         size += chunk.len() as u64;
         if size > limit {
@@ -132,14 +140,15 @@ where
         pending.push(chunk);
         if pending_bytes >= PIECE_BYTES {
             pending_bytes = 0;
-            if pieces.send(std::mem::take(&mut pending)).await.is_err() {
+            if !send(std::mem::take(&mut pending)).await {
                 break; // the writer failed: its error is below
             }
         }
     }
-    let _ = pieces.send(pending).await;
-    drop(pieces);
-    let sha256 = writer.await.map_err(|e| AppError::Internal(e.into()))?.map_err(internal)?;
+    send(pending).await;
+    drop((to_writer, to_hasher));
+    writer.await.map_err(|e| AppError::Internal(e.into()))?.map_err(internal)?;
+    let sha256 = hasher.await.map_err(|e| AppError::Internal(e.into()))?;
     Ok((sha256, size))
 }
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import time
-import uuid
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -47,63 +46,37 @@ class NotSignedIn(ApiError):
     pass
 
 
-class _MultipartBody:
-    """A multipart/form-data body streamed from disk with a known length, so a large package
-    is never held in memory and the upload can show progress."""
+class _PackageBody:
+    """A package file streamed from disk as the request's whole body, with a known length, so
+    a large package is never held in memory, the portal writes it to disk without parsing a
+    form, and the upload can show progress."""
 
-    def __init__(self, fields: dict[str, str], file_field: str, path: Path, progress: bool):
-        self.boundary = uuid.uuid4().hex
-        head = b""
-        for name, value in fields.items():
-            head += (
-                f"--{self.boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n"
-            ).encode()
-        head += (
-            f"--{self.boundary}\r\nContent-Disposition: form-data; name=\"{file_field}\"; "
-            f"filename=\"{_quoted(path.name)}\"\r\nContent-Type: application/octet-stream\r\n\r\n"
-        ).encode()
-        self._parts = [head, path, f"\r\n--{self.boundary}--\r\n".encode()]
-        self._size = len(head) + path.stat().st_size + len(self._parts[2])
+    content_type = "application/octet-stream"
+
+    def __init__(self, path: Path, progress: bool):
         self._path = path
+        self._size = path.stat().st_size
         self._progress = progress
+        self._file = None
         self._reset()
 
     def _reset(self):
-        self._index, self._file, self._offset = 0, None, 0
+        if self._file is not None:
+            self._file.close()
+        self._file = open(self._path, "rb")
         self._bar = tqdm(total=self._size, unit="B", unit_scale=True, desc=f"upload {self._path.name}",
                          disable=not self._progress, leave=False)
-
-    @property
-    def content_type(self) -> str:
-        return f"multipart/form-data; boundary={self.boundary}"
 
     def __len__(self) -> int:
         return self._size
 
     def read(self, n: int = -1) -> bytes:
-        out = b""
-        while self._index < len(self._parts) and (n < 0 or len(out) < n):
-            part = self._parts[self._index]
-            want = -1 if n < 0 else n - len(out)
-            if isinstance(part, Path):
-                if self._file is None:
-                    self._file = open(part, "rb")
-                chunk = self._file.read(want if want >= 0 else 1 << 20)
-                if not chunk:
-                    self._file.close()
-                    self._file = None
-                    self._index += 1
-                out += chunk
-            else:
-                rest = part[self._offset:] if want < 0 else part[self._offset:self._offset + want]
-                self._offset += len(rest)
-                out += rest
-                if self._offset >= len(part):
-                    self._index, self._offset = self._index + 1, 0
-        self._bar.update(len(out))
-        if self._index >= len(self._parts):
+        chunk = self._file.read(n if n is not None and n >= 0 else 1 << 20)
+        self._bar.update(len(chunk))
+        if not chunk:
+            self._file.close()
             self._bar.close()
-        return out
+        return chunk
 
 
 class Client:
@@ -135,7 +108,7 @@ class Client:
         body = kw.get("data")
         for attempt in range(self.retries + 1):
             last = attempt == self.retries
-            if attempt and isinstance(body, _MultipartBody):
+            if attempt and isinstance(body, _PackageBody):
                 body._reset()
             try:
                 res = self.session.request(method, self._url(path), **kw)
@@ -164,8 +137,10 @@ class Client:
         package = Path(package)
         if not package.is_file():
             raise FileNotFoundError(f"no package file at {package}")
-        body = _MultipartBody(fields, "package", package, self.progress)
-        res = self.request("POST", path, upload=True, ok=ok, data=body,
+        # The package is the body and the fields go in the query string (the portal's raw
+        # upload): no form to build here or to parse there.
+        body = _PackageBody(package, self.progress)
+        res = self.request("POST", path, upload=True, ok=ok, data=body, params=fields,
                            headers={"Content-Type": body.content_type})
         return res.json()
 
@@ -270,10 +245,6 @@ def _code(res: requests.Response) -> str:
         return str(res.json().get("code", ""))
     except ValueError:
         return ""
-
-
-def _quoted(name: str) -> str:
-    return name.replace("\\", "_").replace('"', "%22").replace("\r", "").replace("\n", "")
 
 
 def _refused(e: Exception) -> bool:

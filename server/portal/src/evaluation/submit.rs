@@ -180,7 +180,10 @@ impl Fields {
             if value.len() > MAX_FIELD_BYTES {
                 return Err(AppError::PayloadTooLarge(format!("the field {name:.40} is longer than {MAX_FIELD_BYTES} bytes")));
             }
-            if !fields.set(&name, value.into_owned())? {
+            if name == "api_key" {
+                return Err(AppError::BadRequest("send api_key in the X-Policy-Api-Key header, not in the URL".into()));
+            }
+            if !fields.set(&name, value.into_owned()) {
                 continue;
             }
             if !seen.insert(name.clone().into_owned()) {
@@ -191,7 +194,7 @@ impl Fields {
     }
 
     /// Sets the field `name`; false for a name no field has (a newer client's), ignored.
-    fn set(&mut self, name: &str, value: String) -> AppResult<bool> {
+    fn set(&mut self, name: &str, value: String) -> bool {
         let yes = |v: &str| matches!(v.trim(), "true" | "on" | "1" | "yes");
         match name {
             "task" => self.task = value,
@@ -206,9 +209,9 @@ impl Fields {
             "allow_duplicate" => self.allow_duplicate = yes(&value),
             "visibility" => self.visibility = value,
             "api_key" => self.api_key = value,
-            _ => return Ok(false),
+            _ => return false,
         }
-        Ok(true)
+        true
     }
 }
 
@@ -248,7 +251,7 @@ async fn receive(upload: Upload, dest: &Path, limit: u64) -> AppResult<(Fields, 
             }
         }
         let value = String::from_utf8(value).map_err(|_| AppError::BadRequest(format!("the field {name:.40} is not UTF-8 text")))?;
-        fields.set(&name, value)?; // `_csrf` and fields of newer clients are ignored
+        fields.set(&name, value); // `_csrf` and fields of newer clients are ignored
     }
     Ok((fields, package))
 }
@@ -398,5 +401,22 @@ impl Submissions {
                 Err(e.into())
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_raw_uploads_query_gives_the_fields_once_each_and_the_key_only_by_header() {
+        let f = Fields::from_query("task=pouring&name=My%20BC+policy&anonymous=yes&future_field=1", Some("sk-1")).unwrap();
+        assert_eq!((f.task.as_str(), f.name.as_str(), f.anonymous, f.api_key.as_str()), ("pouring", "My BC policy", true, "sk-1"));
+        let refused = |q: &str| Fields::from_query(q, None).unwrap_err().to_string();
+        assert!(refused("task=pouring&task=scooping").contains("task is given twice"));
+        assert!(refused("task=pouring&api_key=sk-1").contains("X-Policy-Api-Key header"));
+        assert!(refused(&format!("name={}", "n".repeat(MAX_FIELD_BYTES + 1))).contains("longer than"));
+        // Unknown names may repeat (a newer client's fields): ignored, like the form's.
+        assert!(Fields::from_query("x=1&x=2&task=pouring", None).is_ok());
     }
 }
