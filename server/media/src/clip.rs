@@ -218,8 +218,10 @@ impl ConstantRateMp4 {
             }
         }
         let writer = self.writer.as_mut().expect("started above");
-        for (i, mut sample) in clip.samples.into_iter().enumerate() {
-            if let (0, Some(id), Some(before)) = (i, sample.idr, self.last_idr)
+        for mut sample in clip.samples {
+            // Two IDRs in a row must differ in id. A clip alternates its own; a seam, or one
+            // flipped here just before, can break that.
+            if let (Some(id), Some(before)) = (sample.idr, self.last_idr)
                 && id == before
             {
                 let params = clip.params.as_ref().ok_or_else(|| MediaError::Encode("two IDRs in a row with one id".into()))?;
