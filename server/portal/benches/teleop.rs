@@ -1,6 +1,7 @@
 //! Teleoperation: relay round trip, watchdog, camera fan-out (`docs/benchmarks.md`).
 //!
-//! `cargo bench -p portal --bench teleop [-- sessions hz seconds]` (default 20, 100, 5).
+//! `cargo bench -p portal --bench teleop [-- sessions hz seconds watchers]` (default 20, 100, 5,
+//! 10).
 //!
 //! Every client disables Nagle's algorithm, as the worker and a browser do.
 //!
@@ -10,8 +11,10 @@
 //!   Baseline in the same run: the same clients against a plain WebSocket echo server.
 //! - **Watchdog**: a console drives the in-process simulated cell and goes silent; the time
 //!   from its last command to the first state in which the arm holds, against the 100 ms budget.
-//! - **Fan-out**: the simulated cell's camera (30 fps) to 10 watchers, one of which reads only
-//!   every 250 ms: frames delivered to each, with the process's CPU and resident memory.
+//! - **Fan-out**: the simulated cell's operator camera (15 fps, `OPERATOR_CAMERA_HZ`) to
+//!   `watchers` watchers, one of which
+//!   reads only every 250 ms: frames delivered to each, with the process's CPU and its resident
+//!   memory sampled every 500 ms while they watch.
 
 mod common;
 
@@ -168,6 +171,7 @@ fn rss_mib() -> f64 {
 #[tokio::main]
 async fn main() {
     let (sessions, hz, secs): (usize, u32, f64) = (common::arg(1, 20), common::arg(2, 100), common::arg(3, 5.0));
+    let watchers_n: usize = common::arg(4, 10).max(2);
     let dir = tempfile::tempdir().unwrap();
     let mut config = common::quiet_config(dir.path());
     config.sim_cells = 1;
@@ -272,7 +276,7 @@ async fn main() {
         teleop::WATCHDOG_MS
     );
 
-    // Fan-out: the operator console stays open (so frames flow); 10 watchers read them.
+    // Fan-out: the operator console stays open (so frames flow); the watchers read them.
     let (frames_tx, frames_rx) = tokio::sync::oneshot::channel::<()>();
     let keep = tokio::spawn(async move {
         let mut frames_rx = frames_rx;
@@ -291,10 +295,19 @@ async fn main() {
     });
     let watch_secs = secs.max(5.0);
     let (cpu0, rss0, t0) = (cpu_seconds(), rss_mib(), Instant::now());
+    let sampler = tokio::spawn(async move {
+        let mut samples = Vec::new();
+        let end = Instant::now() + Duration::from_secs_f64(watch_secs);
+        while Instant::now() < end {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            samples.push(rss_mib());
+        }
+        samples
+    });
     let mut watchers = Vec::new();
-    for i in 0..10 {
+    for i in 0..watchers_n {
         let mut w = console(&base, &token, cell.id, "?watch=1").await;
-        let slow = i == 9;
+        let slow = i == watchers_n - 1;
         watchers.push(tokio::spawn(async move {
             let end = Instant::now() + Duration::from_secs_f64(watch_secs);
             let mut frames = 0u64;
@@ -314,13 +327,23 @@ async fn main() {
     }
     let fps: Vec<f64> = futures::future::join_all(watchers).await.into_iter().map(|r| r.unwrap()).collect();
     let (cpu1, rss1, wall) = (cpu_seconds(), rss_mib(), t0.elapsed().as_secs_f64());
+    let samples = sampler.await.unwrap();
     let _ = frames_tx.send(());
     let _ = keep.await;
-    let fast: Vec<String> = fps[..9].iter().map(|f| format!("{f:.1}")).collect();
-    println!("fan-out: 10 watchers of one 30 fps camera for {watch_secs} s");
-    println!("  frames/s per watcher: {} ; slow watcher (reads every 250 ms): {:.1}", fast.join(" "), fps[9]);
+    let (slow_fps, mut fast) = (fps[watchers_n - 1], fps[..watchers_n - 1].to_vec());
+    fast.sort_by(f64::total_cmp);
+    let (lo, mid, hi) = (fast[0], fast[fast.len() / 2], fast[fast.len() - 1]);
+    let (rss_lo, rss_hi) = samples.iter().fold((f64::MAX, 0f64), |(a, b), v| (a.min(*v), b.max(*v)));
     println!(
-        "  process CPU {:.0}% of one core (server, simulated cell and the watchers together), RSS {rss0:.0} → {rss1:.0} MiB",
+        "fan-out: {watchers_n} watchers of the operator camera ({} fps) for {watch_secs} s",
+        portal_worker::teleop::OPERATOR_CAMERA_HZ
+    );
+    println!(
+        "  frames/s of the {} full-speed watchers: min {lo:.1} median {mid:.1} max {hi:.1}; slow watcher (reads every 250 ms): {slow_fps:.1}",
+        watchers_n - 1
+    );
+    println!(
+        "  process CPU {:.0}% of one core (server, simulated cell and the watchers together), RSS {rss0:.0} → {rss1:.0} MiB (while watching: {rss_lo:.0}–{rss_hi:.0} MiB)",
         (cpu1 - cpu0) / wall * 100.0
     );
     server.shutdown().await.unwrap();
