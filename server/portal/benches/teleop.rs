@@ -9,6 +9,8 @@
 //!   (a real WebSocket client speaking `portal.worker.v1`) echoes every command at once as a
 //!   teleop state; a console's round trip is command → portal → worker → portal → console.
 //!   Baseline in the same run: the same clients against a plain WebSocket echo server.
+//! - **Between servers**: the same consoles opened on a second server of the portal (one
+//!   database), which relays each to the first; against the local consoles' round trip.
 //! - **Watchdog**: a console drives the in-process simulated cell and goes silent; the time
 //!   from its last command to the first state in which the arm holds, against the 100 ms budget.
 //! - **Fan-out**: the simulated cell's operator camera (15 fps, `OPERATOR_CAMERA_HZ`) to
@@ -175,6 +177,7 @@ async fn main() {
     let dir = tempfile::tempdir().unwrap();
     let mut config = common::quiet_config(dir.path());
     config.sim_cells = 1;
+    let database = config.storage.database.clone();
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
     let base = format!("http://{}", server.addr);
@@ -216,6 +219,26 @@ async fn main() {
     println!("  direct WebSocket echo: p50 {d50:.3} ms  p99 {d99:.3} ms  ({dn} round trips)");
     println!("  portal relay:          p50 {r50:.3} ms  p99 {r99:.3} ms  ({rn} round trips)");
     println!("  portal adds:           p50 {:.3} ms  p99 {:.3} ms", r50 - d50, r99 - d99);
+
+    // Relayed between servers: the same consoles opened on a second server of the portal (the
+    // same database), which relays each to the server holding the robots' workers.
+    let dir_b = tempfile::tempdir().unwrap();
+    let mut config_b = common::quiet_config(dir_b.path());
+    config_b.storage.database = database;
+    let server_b = portal::start(config_b).await.unwrap();
+    let base_b = format!("http://{}", server_b.addr);
+    // The local consoles' control locks are released as they close.
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let mut across = Vec::new();
+    for &id in &robots {
+        let ws = console(&base_b, &token, id, "").await;
+        across.push(tokio::spawn(drive(ws, hz, secs, epoch, true)));
+    }
+    let across: Vec<f64> = futures::future::join_all(across).await.into_iter().flat_map(|r| r.unwrap()).collect();
+    let (x50, x99, xn) = summary(across);
+    println!("  relayed by a second server: p50 {x50:.3} ms  p99 {x99:.3} ms  ({xn} round trips)");
+    println!("  the second server adds:     p50 {:.3} ms  p99 {:.3} ms to a local console", x50 - r50, x99 - r99);
+    server_b.shutdown().await.unwrap();
 
     // Watchdog and fan-out on the in-process simulated cell.
     let cell = loop {
