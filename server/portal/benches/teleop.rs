@@ -139,6 +139,16 @@ async fn drive(ws: Ws, hz: u32, secs: f64, epoch: Instant, portal: bool) -> Vec<
     rtts
 }
 
+/// One console per robot through the server at `base`, all driven at once: their round trips.
+async fn drive_consoles(base: &str, token: &str, robots: &[i64], hz: u32, secs: f64, epoch: Instant) -> Vec<f64> {
+    let mut consoles = Vec::new();
+    for &id in robots {
+        let ws = console(base, token, id, "").await;
+        consoles.push(tokio::spawn(drive(ws, hz, secs, epoch, true)));
+    }
+    futures::future::join_all(consoles).await.into_iter().flat_map(|r| r.unwrap()).collect()
+}
+
 /// The baseline: a WebSocket server that sends every text message straight back.
 async fn echo_server() -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -207,12 +217,7 @@ async fn main() {
         direct.push(tokio::spawn(drive(ws, hz, secs, epoch, false)));
     }
     let direct: Vec<f64> = futures::future::join_all(direct).await.into_iter().flat_map(|r| r.unwrap()).collect();
-    let mut relayed = Vec::new();
-    for &id in &robots {
-        let ws = console(&base, &token, id, "").await;
-        relayed.push(tokio::spawn(drive(ws, hz, secs, epoch, true)));
-    }
-    let relayed: Vec<f64> = futures::future::join_all(relayed).await.into_iter().flat_map(|r| r.unwrap()).collect();
+    let relayed = drive_consoles(&base, &token, &robots, hz, secs, epoch).await;
     let (d50, d99, dn) = summary(direct);
     let (r50, r99, rn) = summary(relayed);
     println!("relay, {sessions} sessions at {hz} Hz for {secs} s:");
@@ -229,12 +234,7 @@ async fn main() {
     let base_b = format!("http://{}", server_b.addr);
     // The local consoles' control locks are released as they close.
     tokio::time::sleep(Duration::from_millis(1000)).await;
-    let mut across = Vec::new();
-    for &id in &robots {
-        let ws = console(&base_b, &token, id, "").await;
-        across.push(tokio::spawn(drive(ws, hz, secs, epoch, true)));
-    }
-    let across: Vec<f64> = futures::future::join_all(across).await.into_iter().flat_map(|r| r.unwrap()).collect();
+    let across = drive_consoles(&base_b, &token, &robots, hz, secs, epoch).await;
     let (x50, x99, xn) = summary(across);
     println!("  relayed by a second server: p50 {x50:.3} ms  p99 {x99:.3} ms  ({xn} round trips)");
     println!("  the second server adds:     p50 {:.3} ms  p99 {:.3} ms to a local console", x50 - r50, x99 - r99);
