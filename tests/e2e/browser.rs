@@ -33,8 +33,8 @@ impl Drop for Chrome {
     /// Chromium running (a test that ends without closing its session, or panics, left one
     /// spending CPU under every later test).
     fn drop(&mut self) {
-        let group = format!("kill -9 -{}", self.driver.id());
-        let _ = Command::new("sh").arg("-c").arg(group).stdout(Stdio::null()).stderr(Stdio::null()).status();
+        let group = format!("-{}", self.driver.id());
+        let _ = Command::new("kill").args(["-9", "--", &group]).stdout(Stdio::null()).stderr(Stdio::null()).status();
         let _ = self.driver.kill();
         let _ = self.driver.wait();
     }

@@ -283,7 +283,7 @@ impl Stat {
 
 /// Per-channel statistics of camera pixels, in integer levels: exact, so they add up in any
 /// order. Reported as fractions of 255, as LeRobot's image statistics are.
-#[derive(Clone, Default)]
+#[derive(Clone)]
 struct ImageStat {
     min: [u8; 3],
     max: [u8; 3],
@@ -292,11 +292,18 @@ struct ImageStat {
     count: u64,
 }
 
+impl Default for ImageStat {
+    /// No pixels yet: merging into it gives the other's values.
+    fn default() -> Self {
+        ImageStat { min: [u8::MAX; 3], max: [0; 3], sum: [0; 3], sumsq: [0; 3], count: 0 }
+    }
+}
+
 impl ImageStat {
     /// `frame`'s sampled pixels (every 8th: cheap and representative), counted `times` times
     /// (the rows that show it).
     fn sample(frame: &RgbFrame, times: u64) -> ImageStat {
-        let mut s = ImageStat { min: [u8::MAX; 3], ..ImageStat::default() };
+        let mut s = ImageStat::default();
         for px in frame.rgb.chunks_exact(3).step_by(8) {
             for (c, &v) in px.iter().enumerate() {
                 s.min[c] = s.min[c].min(v);
@@ -315,13 +322,6 @@ impl ImageStat {
     }
 
     fn merge(&mut self, other: &ImageStat) {
-        if other.count == 0 {
-            return;
-        }
-        if self.count == 0 {
-            *self = other.clone();
-            return;
-        }
         for c in 0..3 {
             self.min[c] = self.min[c].min(other.min[c]);
             self.max[c] = self.max[c].max(other.max[c]);
@@ -332,12 +332,11 @@ impl ImageStat {
     }
 
     fn stat(&self) -> Stat {
-        let scale = |v: u64, k: f64| v as f64 / k;
         Stat {
             min: self.min.iter().map(|v| f64::from(*v) / 255.0).collect(),
             max: self.max.iter().map(|v| f64::from(*v) / 255.0).collect(),
-            sum: self.sum.iter().map(|v| scale(*v, 255.0)).collect(),
-            sumsq: self.sumsq.iter().map(|v| scale(*v, 255.0 * 255.0)).collect(),
+            sum: self.sum.iter().map(|v| *v as f64 / 255.0).collect(),
+            sumsq: self.sumsq.iter().map(|v| *v as f64 / (255.0 * 255.0)).collect(),
             count: self.count,
         }
     }
@@ -459,10 +458,6 @@ struct DataFile {
     rows: usize,
 }
 
-struct VideoFile {
-    mp4: ConstantRateMp4,
-}
-
 struct EpisodeRow {
     index: i64,
     task: String,
@@ -485,7 +480,7 @@ pub struct LeRobotWriter {
     data: Option<DataFile>,
     data_index: usize,
     cameras: BTreeMap<String, (u32, u32)>,
-    videos: BTreeMap<String, VideoFile>,
+    videos: BTreeMap<String, ConstantRateMp4>,
     video_index: BTreeMap<String, usize>,
     episodes: Vec<EpisodeRow>,
     next_row: i64,
@@ -585,6 +580,8 @@ impl LeRobotWriter {
     pub fn append(&mut self, episode: PreparedEpisode) -> Result<EpisodeSummary, ExportError> {
         let PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, clips, stats } = episode;
         let bad = |why: String| ExportError::Episode { episode: attributes.id.clone(), why };
+        let index = self.episodes.len() as i64;
+        let n = rows.len();
         // Checked before anything is written: a camera that changed size fails the episode alone.
         for (camera, clip) in &clips {
             let size = self.cameras.get(camera).ok_or_else(|| bad(format!("camera {camera} is not in the release")))?;
@@ -592,26 +589,24 @@ impl LeRobotWriter {
                 let (w, h) = clip.size();
                 return Err(bad(format!("camera {camera} is {w}×{h}, earlier episodes {}×{}", size.0, size.1)));
             }
+            if clip.frames() as usize != n {
+                return Err(bad(format!("camera {camera}'s clip has {} frames for {n} rows", clip.frames())));
+            }
         }
         if clips.len() != self.cameras.len() {
             return Err(bad("its cameras are not the release's".into()));
         }
-        let index = self.episodes.len() as i64;
-        let n = rows.len();
 
         let mut placements = BTreeMap::new();
         for (camera, clip) in clips {
-            if clip.frames() as usize != n {
-                return Err(bad(format!("camera {camera}'s clip has {} frames for {n} rows", clip.frames())));
-            }
-            if self.videos.get(&camera).is_some_and(|v| v.mp4.frames() + n as u32 > FRAMES_PER_VIDEO_FILE && v.mp4.frames() > 0) {
+            if self.videos.get(&camera).is_some_and(|v| v.frames() + n as u32 > FRAMES_PER_VIDEO_FILE && v.frames() > 0) {
                 self.finish_video(&camera)?;
             }
             *self.cameras.get_mut(&camera).expect("checked above") = clip.size();
             let fps = self.fps;
-            let video = self.videos.entry(camera.clone()).or_insert_with(|| VideoFile { mp4: ConstantRateMp4::new(fps) });
-            placements.insert(camera.clone(), (*self.video_index.get(&camera).unwrap_or(&0), video.mp4.frames()));
-            video.mp4.append(clip)?;
+            let video = self.videos.entry(camera.clone()).or_insert_with(|| ConstantRateMp4::new(fps));
+            placements.insert(camera.clone(), (*self.video_index.get(&camera).unwrap_or(&0), video.frames()));
+            video.append(clip)?;
         }
         for (camera, s) in &stats.images {
             self.image_stats.entry(camera.clone()).or_default().merge(s);
@@ -679,7 +674,7 @@ impl LeRobotWriter {
             let index = self.video_index.entry(camera.to_owned()).or_insert(0);
             let file = *index;
             *index += 1;
-            let bytes = v.mp4.finish()?;
+            let bytes = v.finish()?;
             let path = self.path(format!("videos/{}/chunk-{CHUNK:03}/file-{file:03}.mp4", Self::video_key(camera)))?;
             std::fs::write(path, bytes)?;
         }

@@ -37,7 +37,7 @@ pub struct Clip {
     height: u32,
     sps: Vec<u8>,
     pps: Vec<u8>,
-    params: Option<Params>,
+    params: Params,
     samples: Vec<Sample>,
 }
 
@@ -60,10 +60,9 @@ pub struct ClipEncoder {
     keyframe_rows: u32,
     sps: Option<Vec<u8>>,
     pps: Option<Vec<u8>>,
-    /// `None` until the first picture, and for streams [`Params`] cannot rewrite (repeats are
-    /// then encoded in full).
+    /// Read from the first picture's parameter sets.
     params: Option<Params>,
-    /// The last image, for a repeat encoded in full.
+    /// The last image, encoded again when it is held long enough to need a key frame.
     last: Option<YUVBuffer>,
     samples: Vec<Sample>,
     /// Pictures since the last IDR: the next one's `frame_num`.
@@ -97,10 +96,6 @@ impl ClipEncoder {
         })
     }
 
-    pub fn frames(&self) -> u32 {
-        self.samples.len() as u32
-    }
-
     /// The next row shows a new image.
     pub fn push(&mut self, frame: &RgbFrame) -> Result<(), MediaError> {
         let yuv = i420(frame, self.width, self.height)?;
@@ -110,21 +105,18 @@ impl ClipEncoder {
 
     /// The next row shows the previous image again.
     pub fn repeat(&mut self) -> Result<(), MediaError> {
-        let Some(last) = self.last.take() else {
+        let (Some(params), Some(last)) = (&self.params, self.last.take()) else {
             return Err(MediaError::Encode("a repeat before the first image".into()));
         };
-        match &self.params {
-            Some(params) if self.since_idr < 2 * self.keyframe_rows => {
-                let nal = params.skipped_picture(self.nal_ref_idc, self.since_idr);
-                self.samples.push(Sample { slices: vec![nal], idr: None });
-                self.since_idr += 1;
-                self.last = Some(last);
-                Ok(())
-            }
+        if self.since_idr >= 2 * self.keyframe_rows {
             // A held image gets a key frame of its own, so seeking stays bounded.
-            Some(_) => self.encode(last, true),
-            None => self.encode(last, false),
+            return self.encode(last, true);
         }
+        let nal = params.skipped_picture(self.nal_ref_idc, self.since_idr);
+        self.samples.push(Sample { slices: vec![nal], idr: None });
+        self.since_idr += 1;
+        self.last = Some(last);
+        Ok(())
     }
 
     fn encode(&mut self, yuv: YUVBuffer, keyframe: bool) -> Result<(), MediaError> {
@@ -147,23 +139,23 @@ impl ClipEncoder {
         if picture.slices.is_empty() {
             return Err(MediaError::Encode("the encoder skipped a frame of a constant-rate video".into()));
         }
-        if self.samples.is_empty() {
-            self.params = Params::parse(sps, pps);
+        if self.params.is_none() {
+            let params = Params::parse(sps, pps)
+                .ok_or_else(|| MediaError::Encode("the encoder's parameter sets are not ones this writer extends".into()))?;
+            self.params = Some(params);
         }
+        let params = self.params.as_ref().expect("read above");
         if picture.idr {
             self.since_idr = 0;
             self.idrs += 1;
         }
         let idr = picture.idr.then_some((self.idrs - 1) % 2);
-        let slices = match &self.params {
-            Some(params) => picture
-                .slices
-                .iter()
-                .map(|nal| params.renumber(nal, self.since_idr, idr))
-                .collect::<Option<Vec<_>>>()
-                .ok_or_else(|| MediaError::Encode("the encoder wrote a slice this writer cannot renumber".into()))?,
-            None => picture.slices,
-        };
+        let slices = picture
+            .slices
+            .iter()
+            .map(|nal| params.renumber(nal, self.since_idr, idr))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| MediaError::Encode("the encoder wrote a slice this writer cannot renumber".into()))?;
         if let Some(first) = slices.first() {
             self.nal_ref_idc = (first[0] >> 5) & 3;
         }
@@ -173,10 +165,10 @@ impl ClipEncoder {
     }
 
     pub fn finish(self) -> Result<Clip, MediaError> {
-        let (Some(sps), Some(pps)) = (self.sps, self.pps) else {
+        let (Some(sps), Some(pps), Some(params)) = (self.sps, self.pps, self.params) else {
             return Err(MediaError::NoFrames);
         };
-        Ok(Clip { width: self.width, height: self.height, sps, pps, params: self.params, samples: self.samples })
+        Ok(Clip { width: self.width, height: self.height, sps, pps, params, samples: self.samples })
     }
 }
 
@@ -224,12 +216,11 @@ impl ConstantRateMp4 {
             if let (Some(id), Some(before)) = (sample.idr, self.last_idr)
                 && id == before
             {
-                let params = clip.params.as_ref().ok_or_else(|| MediaError::Encode("two IDRs in a row with one id".into()))?;
                 let fresh = (id + 1) % 2;
                 sample.slices = sample
                     .slices
                     .iter()
-                    .map(|nal| params.renumber(nal, 0, Some(fresh)))
+                    .map(|nal| clip.params.renumber(nal, 0, Some(fresh)))
                     .collect::<Option<Vec<_>>>()
                     .ok_or_else(|| MediaError::Encode("an IDR this writer cannot renumber".into()))?;
                 sample.idr = Some(fresh);

@@ -2,7 +2,7 @@
 //! a repeated camera image becomes a picture of skipped macroblocks, an exact copy of the
 //! previous picture that costs a few bytes and no encode, and the encoder's own pictures are
 //! renumbered around it. Only what OpenH264's Constrained Baseline streams use is supported;
-//! [`Params::parse`] refuses anything else, and the caller then encodes repeats in full.
+//! [`Params::parse`] refuses anything else.
 
 /// What a slice header depends on, from the stream's SPS and PPS.
 #[derive(Debug, Clone, PartialEq, Eq)]

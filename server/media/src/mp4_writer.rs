@@ -29,9 +29,10 @@ pub struct Mp4Encoder {
 
 /// BT.601 limited-range I420, the colour space decoders assume for an unflagged H.264 stream,
 /// rounded (the encoder crate's own conversion truncates, darkening every frame by about 1.5
-/// levels), with each chroma sample the mean of its 2×2 block. `w` and `h` are even. In 16-bit
-/// fixed point: the same as the exact formula but for a value within 2⁻¹⁶ of a half level.
-pub(crate) fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
+/// levels), with each chroma sample the mean of its 2×2 block. `w` and `h` are even. In fixed
+/// point (coefficients × 2¹⁶, off by under 0.005 of a level): the exact formula's rounding
+/// but for values that close to a half level.
+fn rgb_to_i420(rgb: &[u8], w: usize, h: usize) -> Vec<u8> {
     // The coefficients × 2¹⁶.
     const Y: [i32; 3] = [16_829, 33_039, 6_416];
     const U: [i32; 3] = [-9_714, -19_070, 28_784];

@@ -223,9 +223,9 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
                 prepare(&blobs, &encoder, e, *split).await
             }))
         })
-        .buffered(parallel);
-    let mut position = 0usize;
-    while let Some(joined) = prepared.next().await {
+        .buffered(parallel)
+        .enumerate();
+    while let Some((position, joined)) = prepared.next().await {
         stop()?;
         progress.set("copying recordings and writing the LeRobot export", position as i64, total);
         let (bytes, episode) = joined.context("an episode's export task")??;
@@ -246,7 +246,6 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
         range.1 = summary.index + 1;
         frames.push(summary.rows as u64);
         frozen.push(ReleaseEpisode::frozen(position as i64, e, *split));
-        position += 1;
     }
 
     stop()?;
