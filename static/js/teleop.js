@@ -27,6 +27,7 @@ function start(root) {
   const $ = (id) => document.getElementById(id);
   const canvas = $('camera');
   const ctx2d = canvas.getContext('2d');
+  // Motion keys held down (each is the deadman too).
   const held = new Set();
   const touchHeld = new Set();
   let gripper = 0;
@@ -36,6 +37,8 @@ function start(root) {
   let lastAck = null;
   let frames = 0, lastSeq = null, dropped = 0, fpsAt = performance.now();
   let gamepadA = false;
+  // Shift held: the deadman without motion (taking over from a policy and holding the arm).
+  let shiftHeld = false;
   let mySession = null;
   let ended = false;
   let idle = null;
@@ -132,6 +135,14 @@ function start(root) {
       $('role').textContent = m.control ? 'you are driving' : `watching${m.operator ? ' · driven by ' + m.operator : ''}`;
       root.dataset.control = String(m.control);
       if (!m.control && !m.operator) banner('info', 'No one is driving this robot. You are watching.', true);
+      const select = $('take-policy');
+      for (const p of m.policies || []) {
+        const o = document.createElement('option');
+        o.value = JSON.stringify(p.choice);
+        o.textContent = p.label;
+        o.dataset.task = p.task;
+        select.append(o);
+      }
     } else if (m.type === 'control') {
       controlChanged(m);
     } else if (m.type === 'state') {
@@ -213,6 +224,7 @@ function start(root) {
       }
     }
     $('holding').textContent = s.holding ? `holding (${s.holding})${s.detail ? ' · ' + s.detail : ''}` : `moving${s.clamped.length ? ' · limited: ' + s.clamped.join(', ') : ''}`;
+    assisted(s.assist);
     root.dataset.holding = s.holding || '';
     $('gripper').textContent = s.gripper >= 0.5 ? 'closed' : 'open';
     const p = s.ee_position.map((v) => v.toFixed(3));
@@ -223,6 +235,33 @@ function start(root) {
     else if (root.dataset.recording) $('take-status').textContent = 'No take running.';
     root.dataset.recording = s.recording ? String(s.recording.take) : '';
     idleCountdown(s);
+  }
+
+  // An assisted take: who drives, why the policy waits, and what it commands (its flange
+  // velocity and gripper before the safety filter). While the policy drives, the console's
+  // gripper follows the policy's, so taking over does not drop what it holds.
+  function assisted(a) {
+    const el = $('assist');
+    if (!a) {
+      el.textContent = '— (the operator drives)';
+      root.dataset.assist = '';
+      return;
+    }
+    const v = a.linear.map((x) => x.toFixed(2)).join(', ');
+    const grip = a.gripper >= 0.5 ? 'closed' : 'open';
+    const mine = `${a.intervention_steps} of ${a.steps} steps yours`;
+    if (a.intervention) {
+      el.textContent = `${a.policy}: you drive (taken over; release to hand back) · ${mine}`;
+      root.dataset.assist = 'operator';
+    } else if (a.paused) {
+      el.textContent = `${a.policy} waits: ${a.paused} · ${mine}`;
+      root.dataset.assist = 'paused';
+    } else {
+      el.textContent = `${a.policy} drives: [${v}] m/s, gripper ${grip} · hold Shift to take over · ${mine}`;
+      root.dataset.assist = 'policy';
+      setGripper(a.gripper >= 0.5 ? 1 : 0);
+    }
+    root.dataset.interventions = String(a.intervention_steps);
   }
 
   function episode(m) {
@@ -305,6 +344,7 @@ function start(root) {
   function stop() {
     held.clear();
     touchHeld.clear();
+    shiftHeld = false;
     if (ws.readyState !== WebSocket.OPEN) {
       notice('error', 'not connected: this Stop reached no robot');
       return;
@@ -314,12 +354,13 @@ function start(root) {
   }
 
   const gripperButton = document.querySelector('#touch-pad [data-gripper]');
-  const toggleGripper = () => {
-    gripper = gripper ? 0 : 1;
+  const setGripper = (value) => {
+    gripper = value;
     gripperButton.setAttribute('aria-pressed', String(gripper === 1));
     gripperButton.textContent = gripper ? 'Open gripper' : 'Close gripper';
     root.dataset.gripperWanted = String(gripper);
   };
+  const toggleGripper = () => setGripper(gripper ? 0 : 1);
 
   const typing = (e) => ['INPUT', 'TEXTAREA', 'SELECT'].includes(e.target.tagName);
   document.addEventListener('keydown', (e) => {
@@ -335,10 +376,11 @@ function start(root) {
       if (!e.repeat) $(take).click();
       return;
     }
+    if (e.key === 'Shift') { shiftHeld = true; return; }
     if (KEYS[e.code]) { e.preventDefault(); held.add(e.code); }
   });
-  document.addEventListener('keyup', (e) => { held.delete(e.code); });
-  window.addEventListener('blur', () => held.clear());
+  document.addEventListener('keyup', (e) => { held.delete(e.code); if (e.key === 'Shift') shiftHeld = false; });
+  window.addEventListener('blur', () => { held.clear(); shiftHeld = false; });
   $('stop').addEventListener('click', stop);
 
   // On a phone the console is the page: camera, Stop and pad in one screen, not under the menu.
@@ -358,8 +400,16 @@ function start(root) {
   $('take-form').addEventListener('submit', (e) => e.preventDefault());
 
   const labels = () => ({ task: $('take-task').value, target: $('take-target').value, material: $('take-material').value, location: $('take-location').value });
-  $('take-start').addEventListener('click', () => send({ type: 'start_episode', labels: labels() }));
-  $('take-redo').addEventListener('click', () => { send({ type: 'discard_episode' }); send({ type: 'start_episode', labels: labels() }); });
+  // What drives the take: a submission number typed in, else the list's choice (the portal
+  // decides whether the operator may run it).
+  const policy = () => {
+    const id = Number($('take-policy-id').value);
+    if (Number.isInteger(id) && id > 0) return { kind: 'submission', id };
+    return $('take-policy').value ? JSON.parse($('take-policy').value) : null;
+  };
+  const startTake = () => send({ type: 'start_episode', labels: labels(), policy: policy() });
+  $('take-start').addEventListener('click', startTake);
+  $('take-redo').addEventListener('click', () => { send({ type: 'discard_episode' }); startTake(); });
   const noTake = (what) => {
     if (root.dataset.recording) return false;
     $('take-status').textContent = `No take is running: nothing to ${what}. Press Start take first.`;
@@ -380,7 +430,7 @@ function start(root) {
     const axis = { x: 0, y: 0, z: 0, yaw: 0 };
     for (const code of held) { const [a, s] = KEYS[code]; axis[a] += s; }
     for (const t of touchHeld) { const [a, s] = TOUCH[t]; axis[a] += s; }
-    let deadman = held.size > 0 || touchHeld.size > 0;
+    let deadman = held.size > 0 || touchHeld.size > 0 || shiftHeld;
     const pad = [...(navigator.getGamepads ? navigator.getGamepads() : [])].find((g) => g && g.connected);
     if (pad) {
       const dz = (v) => (Math.abs(v) < DEAD_ZONE ? 0 : (v - Math.sign(v) * DEAD_ZONE) / (1 - DEAD_ZONE));

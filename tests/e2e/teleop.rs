@@ -102,7 +102,7 @@ pub fn labels() -> Labels {
 /// to set the take up never sees a console gone silent. Panics with what the console heard
 /// when the take never starts.
 pub async fn start_take(ws: &mut Ws, seen: &mut Seen, seq: u64) -> u64 {
-    ws.send(Message::text(FromConsole::StartEpisode { labels: labels() }.encode())).await.unwrap();
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels(), policy: None }.encode())).await.unwrap();
     let recording = |s: &Seen| s.states.iter().any(|(_, s)| s.recording.is_some());
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut seq = seq;
@@ -343,7 +343,7 @@ async fn hostile_commands_are_clamped_or_refused_without_disturbing_anyone() {
 
     // Held-out labels are refused before anything is recorded.
     let held_out = Labels { location: "front-right".into(), ..labels() };
-    ws.send(Message::text(FromConsole::StartEpisode { labels: held_out }.encode())).await.unwrap();
+    ws.send(Message::text(FromConsole::StartEpisode { labels: held_out, policy: None }.encode())).await.unwrap();
     read_for(&mut ws, &mut seen, Duration::from_secs(2), |s| s.notices.iter().any(|n| n.contains("held out"))).await;
     assert!(seen.notices.iter().any(|n| n.contains("held out")), "{:?}", seen.notices);
 
@@ -692,7 +692,7 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     assert!(travel(&before, after) < 0.003, "the arm moved without the deadman");
 
     // A take, then a new session: its take is numbered on, not from 1.
-    ws_send(&mut wa, FromConsole::StartEpisode { labels: labels() }.encode()).await;
+    ws_send(&mut wa, FromConsole::StartEpisode { labels: labels(), policy: None }.encode()).await;
     read_for(&mut wa, &mut seen_a, Duration::from_secs(20), |s| !s.episodes.is_empty()).await;
     assert!(matches!(seen_a.episodes[0], ToConsole::Episode { take: 1, outcome: None, .. }), "{:?}", seen_a.episodes);
     ws_send(&mut wa, FromConsole::DiscardEpisode {}.encode()).await;
@@ -723,7 +723,7 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
     let mut seen_a2 = Seen::default();
     // As the console does, it records once the arm's state flows.
     read_for(&mut wa2, &mut seen_a2, Duration::from_secs(20), |s| !s.states.is_empty()).await;
-    ws_send(&mut wa2, FromConsole::StartEpisode { labels: labels() }.encode()).await;
+    ws_send(&mut wa2, FromConsole::StartEpisode { labels: labels(), policy: None }.encode()).await;
     read_for(&mut wa2, &mut seen_a2, Duration::from_secs(20), |s| !s.episodes.is_empty()).await;
     assert!(
         matches!(seen_a2.episodes.first(), Some(ToConsole::Episode { take: 2, outcome: None, .. })),

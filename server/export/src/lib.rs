@@ -14,8 +14,10 @@
 //! before its command (`observation.state`, 7 joints + gripper), the command (`action`, the same 8
 //! values), the reward so far after it (`next.reward`: the newest `/task/reward` at or before
 //! the step; the simulator records one per step, a real cell only the final one), whether it is
-//! the last step (`next.done`) and, on the last step only, whether the episode succeeded
-//! (`next.success`). Timestamps are `frame_index /
+//! the last step (`next.done`), on the last step only, whether the episode succeeded
+//! (`next.success`), and whether the operator drove the step of a policy-assisted take
+//! (`intervention`: the newest `/teleop/command` at or before the step said so; false in every
+//! other episode). Timestamps are `frame_index /
 //! fps`, as LeRobot requires; the recorded times stay in the MCAP files. Video frame `k` of an
 //! episode is the newest camera image at or before step `k`, encoded at exactly `k / fps`.
 //! Episodes are appended to the current data and video files until a file holds
@@ -35,7 +37,7 @@ use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use portal_media::{Clip, ClipEncoder, ConstantRateMp4, RgbFrame};
 use portal_recording::series::{grid, newest, newest_index};
-use portal_recording::{JointCommand, JointState, Reader, Reward, Topic};
+use portal_recording::{JointCommand, JointState, Reader, Reward, TeleopCommand, Topic};
 use serde_json::json;
 
 /// The LeRobot dataset format version written.
@@ -143,6 +145,8 @@ struct Steps {
     /// How far the picked commands were from their grid times: largest and mean (ns).
     resampling_error_ns: (u64, u64),
     rewards: Vec<(u64, f32)>,
+    /// Per grid row: the operator drove it (an assisted take's intervention).
+    interventions: Vec<bool>,
     /// Per camera: image messages (time, raw message) in time order, decoded on demand.
     images: BTreeMap<String, Vec<(u64, Vec<u8>)>>,
 }
@@ -173,6 +177,7 @@ fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
     let mut joints: Vec<(u64, [f32; DIMS])> = Vec::new();
     let mut commands: Vec<(u64, [f32; DIMS])> = Vec::new();
     let mut rewards = Vec::new();
+    let mut teleop: Vec<(u64, bool)> = Vec::new();
     let mut images: BTreeMap<String, Vec<(u64, Vec<u8>)>> = BTreeMap::new();
     let mut reader = Reader::new(mcap);
     while let Some(m) = reader.next_message().map_err(|e| e.to_string())? {
@@ -190,9 +195,11 @@ fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
                 rewards.push((m.log_time, if grams.is_finite() { grams as f32 } else { 0.0 }));
             }
             Topic::CameraRgb(camera) => images.entry(camera.clone()).or_default().push((m.log_time, m.data.to_vec())),
+            Topic::TeleopCommand => teleop.push((m.log_time, m.decode::<TeleopCommand>().is_ok_and(|c| c.intervention))),
             _ => {}
         }
     }
+    teleop.sort_by_key(|c| c.0);
     if commands.is_empty() {
         return Err(format!("the recording has no commands ({})", Topic::Command));
     }
@@ -211,7 +218,7 @@ fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
         let span = (times[times.len() - 1] - times[0]) as f64 / 1e9;
         return Err(format!("its {} commands span {span:.1} s: more than a {fps} Hz grid can stand for", commands.len()));
     };
-    let rows = g
+    let rows: Vec<(u64, [f32; DIMS], [f32; DIMS])> = g
         .picks
         .iter()
         .map(|&j| {
@@ -219,7 +226,8 @@ fn read_steps(mcap: &[u8], fps: u32) -> Result<Steps, String> {
             (t, *newest(&joints, t).unwrap_or(&joints[0].1), action)
         })
         .collect();
-    Ok(Steps { rows, resampling_error_ns: (g.max_error_ns, g.mean_error_ns), rewards, images })
+    let interventions = rows.iter().map(|(t, _, _)| newest(&teleop, *t).copied().unwrap_or(false)).collect();
+    Ok(Steps { rows, resampling_error_ns: (g.max_error_ns, g.mean_error_ns), rewards, interventions, images })
 }
 
 /// The std `meta/stats.json` gives a constant dimension (see [`Stat::json`]).
@@ -349,6 +357,7 @@ struct EpisodeStats {
     reward: Stat,
     done: Stat,
     success: Stat,
+    intervention: Stat,
     images: BTreeMap<String, ImageStat>,
 }
 
@@ -361,6 +370,7 @@ pub struct PreparedEpisode {
     rows: Vec<(u64, [f32; DIMS], [f32; DIMS])>,
     resampling_error_ns: (u64, u64),
     rewards: Vec<f32>,
+    interventions: Vec<bool>,
     clips: BTreeMap<String, Clip>,
     stats: EpisodeStats,
 }
@@ -434,6 +444,7 @@ impl EpisodeEncoder {
             reward: Stat::new(1),
             done: Stat::new(1),
             success: Stat::new(1),
+            intervention: Stat::new(1),
             images,
         };
         for (_, state, action) in &steps.rows {
@@ -447,9 +458,12 @@ impl EpisodeEncoder {
             stats.done.add([f64::from(u8::from(last))]);
             stats.success.add([f64::from(u8::from(last && succeeded))]);
         }
+        for i in &steps.interventions {
+            stats.intervention.add([f64::from(u8::from(*i))]);
+        }
         // The camera messages are encoded now; only the rows go on.
-        let Steps { rows, resampling_error_ns, .. } = steps;
-        Ok(PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, clips, stats })
+        let Steps { rows, resampling_error_ns, interventions, .. } = steps;
+        Ok(PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, interventions, clips, stats })
     }
 }
 
@@ -467,6 +481,8 @@ struct EpisodeRow {
     /// Per camera: (file index, from frame) in that file.
     videos: BTreeMap<String, (usize, u32)>,
     resampling_error_ns: (u64, u64),
+    /// Rows the operator drove (an assisted take's interventions).
+    interventions: usize,
     attributes: Attributes,
 }
 
@@ -489,6 +505,7 @@ pub struct LeRobotWriter {
     reward_stats: Stat,
     done_stats: Stat,
     success_stats: Stat,
+    intervention_stats: Stat,
     image_stats: BTreeMap<String, ImageStat>,
     written: Vec<PathBuf>,
 }
@@ -506,6 +523,7 @@ fn data_schema() -> SchemaRef {
         Field::new("next.reward", DataType::Float32, false),
         Field::new("next.done", DataType::Boolean, false),
         Field::new("next.success", DataType::Boolean, false),
+        Field::new("intervention", DataType::Boolean, false),
     ]))
 }
 
@@ -546,6 +564,7 @@ impl LeRobotWriter {
             reward_stats: Stat::new(1),
             done_stats: Stat::new(1),
             success_stats: Stat::new(1),
+            intervention_stats: Stat::new(1),
             image_stats: BTreeMap::new(),
             written: Vec::new(),
         })
@@ -578,7 +597,7 @@ impl LeRobotWriter {
     /// Appends a prepared episode as the next one. Episodes are numbered, placed and counted in
     /// the order they are appended, whatever order they were prepared in.
     pub fn append(&mut self, episode: PreparedEpisode) -> Result<EpisodeSummary, ExportError> {
-        let PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, clips, stats } = episode;
+        let PreparedEpisode { attributes, task_index, rows, resampling_error_ns, rewards, interventions, clips, stats } = episode;
         let bad = |why: String| ExportError::Episode { episode: attributes.id.clone(), why };
         let index = self.episodes.len() as i64;
         let n = rows.len();
@@ -616,6 +635,7 @@ impl LeRobotWriter {
         self.reward_stats.merge(&stats.reward);
         self.done_stats.merge(&stats.done);
         self.success_stats.merge(&stats.success);
+        self.intervention_stats.merge(&stats.intervention);
 
         if self.data.as_ref().is_some_and(|d| d.rows > 0 && d.rows + n > ROWS_PER_DATA_FILE) {
             self.finish_data()?;
@@ -640,6 +660,7 @@ impl LeRobotWriter {
                 Arc::new(Float32Array::from(rewards)),
                 Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n)))),
                 Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n && succeeded)))),
+                Arc::new(BooleanArray::from_iter(interventions.iter().map(|i| Some(*i)))),
             ],
         )?;
         let data = self.data.as_mut().expect("opened above");
@@ -656,6 +677,7 @@ impl LeRobotWriter {
             data_file: self.data_index,
             videos: placements,
             resampling_error_ns,
+            interventions: interventions.iter().filter(|i| **i).count(),
             attributes,
         });
         Ok(EpisodeSummary { index, rows: n })
@@ -791,6 +813,8 @@ impl LeRobotWriter {
         fields.push(Field::new("portal/resampling_error_mean_ms", DataType::Float64, false));
         columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.0 as f64 / 1e6))));
         columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.1 as f64 / 1e6))));
+        fields.push(Field::new("portal/interventions", DataType::Int64, false));
+        columns.push(ints(&|e| e.interventions as i64));
         fields.push(Field::new("portal/review", DataType::Utf8, false));
         columns.push(texts(&|e| &e.attributes.review));
         for (i, name) in QUALITY_METRICS.iter().enumerate() {
@@ -815,6 +839,7 @@ impl LeRobotWriter {
         stats.insert("next.reward".into(), self.reward_stats.json(false));
         stats.insert("next.done".into(), self.done_stats.json(false));
         stats.insert("next.success".into(), self.success_stats.json(false));
+        stats.insert("intervention".into(), self.intervention_stats.json(false));
         let longest = self.episodes.iter().map(|e| e.length).max().unwrap_or(1).saturating_sub(1) as f64;
         stats.insert("frame_index".into(), index_stat(longest));
         stats.insert("timestamp".into(), index_stat(longest / f64::from(self.fps)));
@@ -857,6 +882,7 @@ impl LeRobotWriter {
             ("next.reward", "float32"),
             ("next.done", "bool"),
             ("next.success", "bool"),
+            ("intervention", "bool"),
         ] {
             features.insert(name.into(), scalar(dtype));
         }

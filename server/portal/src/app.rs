@@ -83,6 +83,8 @@ impl App {
             feeds: self.teleop.clone(),
             workers: self.workers.clone(),
             signals: self.signals.clone(),
+            remote: self.remote_terms(),
+            secrets: self.secrets.clone(),
         }
     }
 

@@ -45,6 +45,14 @@ pub fn may_view_submission(viewer: Option<&User>, sub: &Submission) -> bool {
     may_view(viewer, sub.user_id, public)
 }
 
+/// Which submissions an operator may have drive a policy-assisted take: finished ones (every
+/// trial run, so the policy is known to load and act) that the operator may see, their own or
+/// an entry on a public board, any for admins. A canary block is a cell's health check, not a
+/// policy anyone chose.
+pub fn may_assist(user: &User, sub: &Submission) -> bool {
+    sub.state == SubmissionState::Finished && sub.canary_robot_id.is_none() && may_view_submission(Some(user), sub)
+}
+
 /// Whether a trial shows a held-out condition being done right: the scripted expert's trials
 /// at a test location or with a held-out object or material. Their rewards are results like
 /// any other, but a video of the expert there would be a demonstration of what must stay held

@@ -15,6 +15,16 @@ text_enum! {
         Teleop => "teleop",
         /// A recorded action sequence played back.
         Replay => "replay",
+        /// A policy drove and an operator corrected it from the console (each step records
+        /// who drove, `intervention`).
+        Assisted => "assisted",
+    }
+}
+
+impl EpisodeSource {
+    /// An operator's take from the console (their own, reviewed on its quality metrics).
+    pub fn is_take(self) -> bool {
+        matches!(self, EpisodeSource::Teleop | EpisodeSource::Assisted)
     }
 }
 

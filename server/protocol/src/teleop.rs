@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::worker::EpisodeConditions;
+use crate::worker::{Controller, EpisodeConditions, TrialPolicy};
 
 pub const SUBPROTOCOL: &str = "portal.teleop.v1";
 /// Largest text message the console may send (a command is about 200 bytes).
@@ -105,9 +105,12 @@ pub struct Verdict {
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum FromConsole {
     Command(OperatorCommand),
-    /// Start recording a take: the cell resets its scene to these labels.
+    /// Start recording a take: the cell resets its scene to these labels. With `policy`, a
+    /// policy-assisted take: the policy drives while the operator holds no deadman.
     StartEpisode {
         labels: Labels,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        policy: Option<AssistChoice>,
     },
     /// End the take and keep it.
     StopEpisode {
@@ -117,6 +120,60 @@ pub enum FromConsole {
     DiscardEpisode {},
     /// The stop button: hold now; motion needs the deadman released and pressed again.
     Stop {},
+}
+
+/// The policy a console asks to drive an assisted take.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum AssistChoice {
+    /// A finished submission the operator may run (an upload or a board's baseline entry).
+    Submission { id: i64 },
+    /// A controller the cell has built in.
+    Baseline { controller: Controller },
+}
+
+/// A policy the console may offer for assisted takes (in the welcome).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AssistOption {
+    pub choice: AssistChoice,
+    /// As the console lists it, e.g. "#12 bc-resnet (scooping)".
+    pub label: String,
+    /// The task it was submitted for; empty for a built-in controller (any task).
+    #[serde(default)]
+    pub task: String,
+}
+
+/// The policy of an assisted take, portal → worker: what the cell runs, and its name in the
+/// recording (`submission #12`, `builtin:expert`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Assist {
+    pub name: String,
+    /// The package's SHA-256 or the built-in controller, as a trial's recording names its policy.
+    pub policy_id: String,
+    pub policy: TrialPolicy,
+}
+
+/// An assisted take's state, in each step's [`State`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AssistState {
+    /// The policy's name, e.g. `submission #12`.
+    pub policy: String,
+    /// The operator drove the last step (held the deadman): an intervention.
+    pub intervention: bool,
+    /// Why the policy did not drive the last step when the operator did not either (loading,
+    /// paused after a stop, finished, failed); `None` while it drives.
+    #[serde(default)]
+    pub paused: Option<String>,
+    /// What the policy commands now: the flange velocity its target implies (m/s, base frame)
+    /// and its gripper (0 open … 1 closed), before the safety filter.
+    pub linear: [f32; 3],
+    pub gripper: f32,
+    /// Steps of the take so far, and those the operator drove.
+    pub steps: u64,
+    pub intervention_steps: u64,
 }
 
 /// Link statistics of a take, measured by the portal and written into its recording.
@@ -211,6 +268,9 @@ pub struct State {
     /// Where the streamed camera looks, when the cell knows (a simulated cell does).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub view: Option<ScreenAxes>,
+    /// A policy-assisted take running: who drives and what the policy commands.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub assist: Option<AssistState>,
 }
 
 text_enum! {
@@ -243,6 +303,10 @@ pub enum ToConsole {
         control_hz: f32,
         limits: Limits,
         tasks: Vec<String>,
+        /// What may drive an assisted take here (the operator's and the boards' finished
+        /// entries for the robot's tasks, and the cell's built-in controllers).
+        #[serde(default)]
+        policies: Vec<AssistOption>,
     },
     State(State),
     /// A take started, ended or was checked.
@@ -301,6 +365,10 @@ pub enum WorkerRequest {
     StartEpisode {
         labels: Labels,
         seed: u64,
+        /// A policy-assisted take (version 9): the cell loads this policy, and it drives while
+        /// the operator holds no deadman.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        assist: Option<Assist>,
     },
     StopEpisode {
         verdict: Verdict,

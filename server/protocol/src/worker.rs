@@ -14,7 +14,7 @@ pub const READ_BUFFER_BYTES: usize = 8 * 1024;
 
 pub const SUBPROTOCOL: &str = "portal.worker.v1";
 /// Bumped on any incompatible change; a worker announcing another version is refused.
-pub const VERSION: u32 = 8;
+pub const VERSION: u32 = 9;
 /// Largest control message either side accepts.
 pub const MAX_CONTROL_BYTES: usize = 64 * 1024;
 /// Recordings are uploaded with `PUT /api/v1/worker/episodes/{id}` (robot token), the file's
@@ -335,7 +335,7 @@ mod tests {
             agent: "test".into(),
         };
         let text = hello.encode();
-        assert!(text.starts_with(r#"{"type":"hello","protocol":8"#), "{text}");
+        assert!(text.starts_with(r#"{"type":"hello","protocol":9"#), "{text}");
         assert_eq!(WorkerMessage::decode(&text).unwrap(), hello);
         let hb = WorkerMessage::decode(r#"{"type":"heartbeat","seq":3,"busy":false}"#).unwrap();
         assert_eq!(hb, WorkerMessage::Heartbeat { seq: 3, busy: false });

@@ -153,6 +153,13 @@ pub struct TeleopCommand {
     pub linear: [Option<f64>; 3],
     pub sent_ms: Option<f64>,
     pub seq: Option<u64>,
+    /// A policy-assisted take: the operator drove this step (held the deadman), not the policy.
+    #[serde(default)]
+    pub intervention: bool,
+    /// A policy-assisted take: what the policy commanded this step (seven joint targets and the
+    /// gripper, before the safety filter), whoever drove; absent once it finished or failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<Vec<f64>>,
     #[serde(default)]
     pub timestamp: Stamp,
 }
@@ -209,7 +216,7 @@ pub(crate) fn json_schema(name: &str) -> &'static str {
             r#"{"title":"portal.PolicyQuery","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"latency_ms":{"type":"number"},"actions":{"type":"integer"},"remote":{"type":"object","properties":{"round_trip_ms":{"type":"number"},"server_infer_ms":{"type":["number","null"]},"policy_infer_ms":{"type":["number","null"]},"sent_bytes":{"type":"integer"},"received_bytes":{"type":"integer"}}}}}"#
         }
         TELEOP_COMMAND_SCHEMA => {
-            r#"{"title":"portal.TeleopCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"seq":{"type":["integer","null"]},"sent_ms":{"type":["number","null"]},"age_ms":{"type":["number","null"]},"linear":{"type":"array","items":{"type":"number"}},"angular":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"},"deadman":{"type":"boolean"},"holding":{"type":["string","null"]},"clamped":{"type":"array","items":{"type":"string"}}}}"#
+            r#"{"title":"portal.TeleopCommand","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"seq":{"type":["integer","null"]},"sent_ms":{"type":["number","null"]},"age_ms":{"type":["number","null"]},"linear":{"type":"array","items":{"type":"number"}},"angular":{"type":"array","items":{"type":"number"}},"gripper":{"type":"number"},"deadman":{"type":"boolean"},"holding":{"type":["string","null"]},"clamped":{"type":"array","items":{"type":"string"}},"intervention":{"type":"boolean"},"policy":{"type":"array","items":{"type":"number"}}}}"#
         }
         REWARD_SCHEMA => {
             r#"{"title":"portal.Reward","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"grams":{"type":"number"}}}"#

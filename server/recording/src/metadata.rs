@@ -113,6 +113,14 @@ pub const RTT_SAMPLES: &str = "rtt_samples";
 pub const FRAMES_DROPPED: &str = "frames_dropped";
 pub const FRAMES_DELIVERED: &str = "frames_delivered";
 pub const COMMANDS_DROPPED: &str = "commands_dropped";
+// Policy-assisted takes (`source = assisted`; `policy` names the package or controller).
+/// The policy as the console chose it, e.g. `submission #12`.
+pub const ASSIST_POLICY: &str = "assist_policy";
+/// Steps the operator drove (held the deadman), and steps the policy drove.
+pub const INTERVENTION_STEPS: &str = "intervention_steps";
+pub const POLICY_STEPS: &str = "policy_steps";
+/// Why the policy stopped driving for good, if it did (it finished, or failed).
+pub const ASSIST_ENDED: &str = "assist_ended";
 
 /// Steps the safety filter held still for `reason` (`steps_held_<reason>`).
 pub fn steps_held(reason: &str) -> String {
@@ -213,8 +221,9 @@ impl EpisodeMetadata {
         self.text(GRID_VERSION)?.parse().ok()
     }
 
-    pub fn is_teleop(&self) -> bool {
-        self.get(SOURCE) == Some("teleop")
+    /// An operator's take from the console: teleoperated, or policy-assisted.
+    pub fn is_take(&self) -> bool {
+        matches!(self.get(SOURCE), Some("teleop" | "assisted"))
     }
 
     pub fn entries(&self) -> &BTreeMap<String, String> {
@@ -252,7 +261,7 @@ mod tests {
                 .collect();
         assert_eq!((m.trial_id(), m.submission_id()), (Some(42), None));
         assert_eq!((m.control_hz(), m.video_hz()), (Some(30.0), None));
-        assert!(m.is_teleop());
+        assert!(m.is_take());
         assert_eq!((m.get(NOTES), m.text(NOTES)), (Some("  "), None));
         assert_eq!(serde_json::to_string(&m).unwrap(), serde_json::to_string(m.entries()).unwrap());
         assert_eq!(steps_held("deadman"), "steps_held_deadman");

@@ -60,6 +60,8 @@ fn catalogue_query(f: &EpisodeFilter, prefix: &str) -> crate::db::Query {
     w.add("material = ?", [f.material.clone().into()]);
     w.add("location = ?", [f.location.clone().into()]);
     w.add("source = ?", [f.source.map(|s| s.as_str()).into()]);
+    let takes = f.takes_only.then_some([EpisodeSource::Teleop, EpisodeSource::Assisted]);
+    w.add("source IN (?, ?)", takes.map_or([None, None], |t| t.map(|s| Some(s.as_str()))).map(Into::into));
     w.add("success = ?", [f.success.into()]);
     w.add("reward_g >= ?", [f.reward_min.into()]);
     w.add("reward_g <= ?", [f.reward_max.into()]);
@@ -260,17 +262,19 @@ impl EpisodeStore for SqlStore {
         let episode: Episode = sql(concat!(
             "SELECT ",
             crate::columns::episode_columns!(),
-            " FROM episodes WHERE id = $1 AND source = $2 AND operator_id = $3"
+            " FROM episodes WHERE id = $1 AND source IN ($2, $3) AND operator_id = $4"
         ))
         .bind(id)
         .bind(EpisodeSource::Teleop.as_str())
+        .bind(EpisodeSource::Assisted.as_str())
         .bind(operator_id)
         .fetch_optional(&mut tx)
         .await?
         .ok_or(StoreError::NotFound("episode"))?;
-        let newer: i64 = sql("SELECT COUNT(*) FROM episodes WHERE source = $1 AND operator_id = $2 \
-             AND (created_at > $3 OR (created_at = $3 AND id > $4))")
+        let newer: i64 = sql("SELECT COUNT(*) FROM episodes WHERE source IN ($1, $2) AND operator_id = $3 \
+             AND (created_at > $4 OR (created_at = $4 AND id > $5))")
         .bind(EpisodeSource::Teleop.as_str())
+        .bind(EpisodeSource::Assisted.as_str())
         .bind(operator_id)
         .bind(episode.created_at)
         .bind(id)

@@ -290,6 +290,8 @@ pub struct EpisodeFilter {
     pub location: Option<String>,
     /// Collection method.
     pub source: Option<EpisodeSource>,
+    /// Operators' takes only (teleoperated and policy-assisted).
+    pub takes_only: bool,
     pub success: Option<bool>,
     pub reward_min: Option<f64>,
     pub reward_max: Option<f64>,

@@ -41,7 +41,8 @@ pub enum EpisodeError {
 /// Who acts, at run time.
 pub enum Driver {
     Expert,
-    Zero,
+    /// Holds the pose it first saw.
+    Zero(Option<Action>),
     Random(Box<RandomDriver>),
     Policy(Box<PolicyDriver>),
 }
@@ -51,8 +52,46 @@ impl Driver {
     pub fn builtin(c: Controller, seed: u64) -> Self {
         match c {
             Controller::Expert => Driver::Expert,
-            Controller::Zero => Driver::Zero,
+            Controller::Zero => Driver::Zero(None),
             Controller::Random => Driver::Random(Box::new(RandomDriver::new(seed))),
+        }
+    }
+
+    /// Whether the next action needs the cameras (a policy about to be queried).
+    pub fn needs_frames(&self) -> bool {
+        matches!(self, Driver::Policy(p) if p.needs_query())
+    }
+
+    /// The next action on `obs`; `None` once the driver is done (the expert's plan ended). A
+    /// policy's new query waits in [`Driver::take_query`] for the caller to record.
+    pub fn next_action<R: Robot + ?Sized>(&mut self, robot: &mut R, obs: &crate::Observation) -> Result<Option<Action>, EpisodeError> {
+        Ok(match self {
+            Driver::Expert => robot.expert_action()?,
+            Driver::Zero(hold) => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
+            Driver::Random(r) => Some(r.act(obs)),
+            Driver::Policy(p) => Some(p.act(obs)?),
+        })
+    }
+
+    /// The policy's newest query, once: its latency, the actions it returned and the remote
+    /// evidence.
+    pub fn take_query(&mut self) -> Option<(f64, usize, Option<portal_policy::RemoteTiming>)> {
+        let Driver::Policy(p) = self else { return None };
+        let (actions, remote) = p.last_query.take()?;
+        Some((*p.latencies_ms.last().expect("measured with the query"), actions, remote))
+    }
+
+    pub fn mean_latency_ms(&self) -> Option<f64> {
+        match self {
+            Driver::Policy(p) => Some(p.mean_latency_ms()),
+            _ => None,
+        }
+    }
+
+    pub fn queries(&self) -> usize {
+        match self {
+            Driver::Policy(p) => p.latencies_ms.len(),
+            _ => 0,
         }
     }
 }
@@ -169,7 +208,7 @@ impl PolicyDriver {
     }
 }
 
-fn remote_query(r: portal_policy::RemoteTiming) -> portal_recording::messages::RemoteQuery {
+pub fn remote_query(r: portal_policy::RemoteTiming) -> portal_recording::messages::RemoteQuery {
     portal_recording::messages::RemoteQuery {
         round_trip_ms: r.round_trip_ms,
         server_infer_ms: r.server_infer_ms,
@@ -281,22 +320,20 @@ pub fn run_with<R: Robot + ?Sized>(
     let task: portal_protocol::Task = conditions.task.parse().map_err(RobotError::Unsupported)?;
     let max_steps = match driver {
         Driver::Expert => (MAX_EPISODE_S * hz) as u64,
-        Driver::Zero | Driver::Random(_) | Driver::Policy(_) => (task.horizon_s() * hz).round() as u64,
+        Driver::Zero(_) | Driver::Random(_) | Driver::Policy(_) => (task.horizon_s() * hz).round() as u64,
     };
     let cameras = robot.describe().cameras;
     robot.reset(conditions)?;
     let mut rec = EpisodeRecorder::create(path)?;
     let (mut steps, mut frames, mut t) = (0u64, 0u64, 0u64);
     let mut cmd_latency_max_ms = 0f64;
-    let mut hold = None;
     let mut stop = None;
     let mut policy_error = None;
     while steps < max_steps {
         if cancel.is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed)) {
             return Err(EpisodeError::Cancelled);
         }
-        let query = matches!(driver, Driver::Policy(p) if p.needs_query());
-        let obs = robot.observe(steps % every == 0 || query)?;
+        let obs = robot.observe(steps % every == 0 || driver.needs_frames())?;
         t = obs.time_ns;
         rec.joint_state(t, &obs.joints, obs.gripper)?;
         // The video frame goes first, so a reader meets the video channel before the camera's.
@@ -307,29 +344,19 @@ pub fn run_with<R: Robot + ?Sized>(
             rec.camera(t, name, &rgbd(frame))?;
         }
         frames += u64::from(!obs.frames.is_empty());
-        let action = match driver {
-            Driver::Expert => robot.expert_action()?,
-            Driver::Zero => Some(*hold.get_or_insert(Action { joints: obs.joints, gripper: obs.gripper })),
-            Driver::Random(r) => Some(r.act(&obs)),
-            Driver::Policy(p) => {
-                match p.act(&obs) {
-                    Ok(action) => {
-                        if let Some((actions, remote)) = p.last_query.take() {
-                            let latency = *p.latencies_ms.last().expect("just measured");
-                            rec.policy_query(t, latency, actions, remote.map(remote_query))?;
-                        }
-                        Some(action)
-                    }
-                    // The episode ends here; what the policy did so far is recorded and
-                    // uploaded, as the evidence of its failure.
-                    Err(EpisodeError::Policy(why)) => {
-                        policy_error = Some(why);
-                        break;
-                    }
-                    Err(e) => return Err(e),
-                }
+        let action = match driver.next_action(robot, &obs) {
+            Ok(action) => action,
+            // The episode ends here; what the policy did so far is recorded and uploaded, as
+            // the evidence of its failure.
+            Err(EpisodeError::Policy(why)) => {
+                policy_error = Some(why);
+                break;
             }
+            Err(e) => return Err(e),
         };
+        if let Some((latency, actions, remote)) = driver.take_query() {
+            rec.policy_query(t, latency, actions, remote.map(remote_query))?;
+        }
         let Some(action) = action else { break };
         rec.action(t, &action.joints, action.gripper)?;
         let sent = Instant::now();

@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use futures::{SinkExt, StreamExt};
+use futures::{FutureExt, SinkExt, StreamExt};
 use portal_protocol::worker::{self, Controller, EpisodeConditions, ServerMessage, TrialCause, TrialPolicy, WorkerMessage, close};
 use rand::Rng;
 use tokio::sync::{mpsc, watch};
@@ -386,6 +386,69 @@ fn policy_of(policy: &TrialPolicy) -> String {
     }
 }
 
+/// The driver of `policy`, whose package (if it has one) is fetched to `pkg` already: a
+/// built-in controller (`seed` makes the random one repeatable), an ONNX policy in its
+/// limited child process, or a session with a remote policy (with its metadata's SHA-256).
+/// Blocks: run it on a blocking thread.
+fn start_driver(
+    policies: &portal_policy::Runner,
+    handle: tokio::runtime::Handle,
+    uploader: &Uploader,
+    policy: TrialPolicy,
+    pkg: &std::path::Path,
+    seed: u64,
+) -> Result<(episode::Driver, Option<String>), episode::EpisodeError> {
+    Ok(match policy {
+        TrialPolicy::Builtin { controller } => (episode::Driver::builtin(controller, seed), None),
+        // The policy is untrusted: it runs in a limited child, and whatever it does there (over
+        // memory, over time, a crash) is its failure, not the cell's.
+        TrialPolicy::Package { .. } => match policies.start(pkg) {
+            Ok(p) => (episode::Driver::Policy(Box::new(episode::PolicyDriver::new(Box::new(p)))), None),
+            Err(portal_policy::Failure::Policy(e)) => return Err(episode::EpisodeError::PolicyLoad(e)),
+            Err(portal_policy::Failure::Host(e)) => return Err(episode::EpisodeError::Robot(crate::robot::RobotError::Fault(e))),
+        },
+        // Nothing untrusted runs here, but every byte from the network is hostile
+        // (`portal_remote`).
+        TrialPolicy::Remote { api_key, query_timeout_ms, allow_private, relay, .. } => {
+            let relay = relay.map(|path| uploader.socket_url(&path));
+            let remote = remote_policy(handle, pkg, api_key, query_timeout_ms, allow_private, relay)?;
+            let sha = remote.session().metadata_sha256.clone();
+            (episode::Driver::Policy(Box::new(episode::PolicyDriver::new(Box::new(remote)))), Some(sha))
+        }
+    })
+}
+
+/// Loads an assisted take's policy beside the session: fetches its package (checked against
+/// its SHA-256), then starts it on a blocking thread. Every failure is said as a sentence.
+async fn load_assist<R: Robot>(
+    shared: Shared<R>,
+    assist: portal_protocol::teleop::Assist,
+    seed: u64,
+) -> Result<crate::teleop::Loaded, String> {
+    let pkg = match &assist.policy {
+        TrialPolicy::Package { url, sha256 } | TrialPolicy::Remote { url, sha256, .. } => {
+            let pkg = shared.uploader.draft_path(&format!("assist-{}-package", uuid::Uuid::new_v4()));
+            shared.uploader.download(url, &pkg, sha256).await.map_err(|e| format!("its package could not be fetched: {e}"))?;
+            Some(pkg)
+        }
+        TrialPolicy::Builtin { .. } => None,
+    };
+    let (policies, uploader, handle) = (shared.policies.clone(), shared.uploader.clone(), tokio::runtime::Handle::current());
+    let at = pkg.clone().unwrap_or_default();
+    let started = tokio::task::spawn_blocking(move || start_driver(&policies, handle, &uploader, assist.policy, &at, seed)).await;
+    match started {
+        Ok(Ok((driver, _))) => Ok(crate::teleop::Loaded { driver, package: pkg }),
+        Ok(Err(e)) => {
+            let _ = pkg.map(std::fs::remove_file);
+            Err(e.to_string())
+        }
+        Err(e) => {
+            let _ = pkg.map(std::fs::remove_file);
+            Err(format!("starting it crashed: {e}"))
+        }
+    }
+}
+
 /// Connects to the remote policy the package at `pkg` names, for one trial.
 fn remote_policy(
     handle: tokio::runtime::Handle,
@@ -490,38 +553,15 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
             let (halt, policies) = (stop.clone(), shared.policies.clone());
             let (handle, mut provenance, uploader) = (tokio::runtime::Handle::current(), provenance, shared.uploader.clone());
             let ran = tokio::task::spawn_blocking(move || {
-                let mut driver = match policy {
-                    TrialPolicy::Builtin { controller } => episode::Driver::builtin(controller, conditions.seed),
-                    // The policy is untrusted: it runs in a limited child, and whatever it
-                    // does there (over memory, over time, a crash) is its failure, not the cell's.
-                    TrialPolicy::Package { .. } => match policies.start(&pkg) {
-                        Ok(p) => episode::Driver::Policy(Box::new(episode::PolicyDriver::new(Box::new(p)))),
-                        Err(portal_policy::Failure::Policy(e)) => return Err(episode::EpisodeError::PolicyLoad(e)),
-                        Err(portal_policy::Failure::Host(e)) => {
-                            return Err(episode::EpisodeError::Robot(crate::robot::RobotError::Fault(e)));
-                        }
-                    },
-                    // Nothing untrusted runs here, but every byte from the network is hostile
-                    // (`portal_remote`).
-                    TrialPolicy::Remote { api_key, query_timeout_ms, allow_private, relay, .. } => {
-                        let relay = relay.map(|path| uploader.socket_url(&path));
-                        let remote = remote_policy(handle, &pkg, api_key, query_timeout_ms, allow_private, relay)?;
-                        provenance
-                            .extra
-                            .push((portal_recording::metadata::REMOTE_METADATA_SHA256.into(), remote.session().metadata_sha256.clone()));
-                        episode::Driver::Policy(Box::new(episode::PolicyDriver::new(Box::new(remote))))
-                    }
-                };
+                let (mut driver, remote_metadata) = start_driver(&policies, handle, &uploader, policy, &pkg, conditions.seed)?;
+                if let Some(sha) = remote_metadata {
+                    provenance.extra.push((portal_recording::metadata::REMOTE_METADATA_SHA256.into(), sha));
+                }
                 let mut robot = robot.lock().unwrap_or_else(|p| p.into_inner());
                 robot.set_video(true);
                 let outcome = episode::run_with(&mut *robot, &mut driver, &conditions, &provenance, &draft, Some(&halt.cancelled));
                 robot.set_video(false);
-                let outcome = outcome?;
-                let latency = match &driver {
-                    episode::Driver::Policy(p) => Some(p.mean_latency_ms()),
-                    _ => None,
-                };
-                Ok((outcome, latency))
+                Ok((outcome?, driver.mean_latency_ms()))
             })
             .await;
             let _ = std::fs::remove_file(&package);
@@ -811,7 +851,7 @@ fn teleop_request<R: Robot>(shared: &Shared<R>, session_id: String, request: por
             return;
         }
         W::Command(c) => return shared.teleop.command(&session_id, c),
-        W::StartEpisode { labels, seed } => Request::Start { labels, seed },
+        W::StartEpisode { labels, seed, assist } => Request::Start { labels, seed, assist },
         W::StopEpisode { verdict, link } => Request::Stop { verdict, link },
         W::DiscardEpisode {} => Request::Discard,
         W::Stop {} => Request::EStop,
@@ -877,6 +917,16 @@ async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, opening: Te
         frame: shared.teleop.frame.clone(),
         reports,
         draft_path: Box::new(move |id| uploader.draft_path(id)),
+        load_policy: {
+            let (shared, handle) = (shared.clone(), tokio::runtime::Handle::current());
+            Box::new(move |assist, seed| {
+                let (tx, rx) = std::sync::mpsc::channel();
+                handle.spawn(load_assist(shared.clone(), assist, seed).map(move |loaded| {
+                    let _ = tx.send(loaded);
+                }));
+                rx
+            })
+        },
     };
     let robot = shared.robot.clone();
     let mut session = tokio::task::spawn_blocking(move || {

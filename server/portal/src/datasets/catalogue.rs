@@ -81,6 +81,7 @@ pub async fn filter_seen_by(store: &dyn Store, visibility: EpisodeVisibility, q:
         material: q.material.clone(),
         location: q.location.clone(),
         source: q.source,
+        takes_only: false,
         success: q.success,
         reward_min: q.reward_min,
         reward_max: q.reward_max,

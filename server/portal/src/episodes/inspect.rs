@@ -87,7 +87,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, String> {
         Some(n) if n != messages => note(&mut problems, format!("the summary counts {n} messages; the file holds {messages}")),
         _ => {}
     }
-    if metadata.is_teleop() {
+    if metadata.is_take() {
         for p in motion.teleop_problems(&metadata) {
             note(&mut problems, p);
         }

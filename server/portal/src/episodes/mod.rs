@@ -118,7 +118,7 @@ pub async fn ingest(
         .map_err(|why| AppError::Invalid(format!("this is not an acceptable recording: {why}")))?;
     let mut new = catalogue_entry(robot, id, sha256, bytes, &inspection)?;
     check_split(app.store, robot, &new, &inspection.metadata).await?;
-    if new.source == EpisodeSource::Teleop {
+    if new.source.is_take() {
         attach_operator(app.store, robot, &mut new, &inspection.metadata).await?;
     }
     review::on_ingest(app.store, &mut new, inspection.quality.clone()).await?;

@@ -7,7 +7,7 @@
 
 use portal_protocol::EpisodeQuality;
 use portal_recording::metadata::{self as keys, EpisodeMetadata};
-use portal_recording::{CompressedImage, JointState, Topic};
+use portal_recording::{CompressedImage, JointState, TeleopCommand, Topic};
 use portal_sim::kinematics::{DOF, LOWER, MAX_VELOCITY, UPPER};
 
 /// Below this share of the nominal control rate a take is flagged (ALOHA's threshold).
@@ -34,6 +34,9 @@ pub struct Motion {
     commands: Vec<u64>,
     images: u64,
     empty_images: u64,
+    /// Steps on `/teleop/command`, and those the operator drove in an assisted take.
+    teleop_steps: u64,
+    interventions: u64,
     wear: super::wear::Wear,
 }
 
@@ -49,6 +52,10 @@ impl Motion {
                 }
             }
             Topic::Command if self.commands.len() < MAX_STATES => self.commands.push(log_time),
+            Topic::TeleopCommand => {
+                self.teleop_steps += 1;
+                self.interventions += u64::from(serde_json::from_slice::<TeleopCommand>(data).is_ok_and(|c| c.intervention));
+            }
             Topic::CameraRgb(_) => {
                 self.images += 1;
                 let empty = serde_json::from_slice::<CompressedImage>(data).map_or(0, |i| i.data.len()) < 16;
@@ -103,6 +110,10 @@ impl Motion {
             q.dropped_frame_share = Some(round3(dropped / (dropped + delivered)));
         }
         q.rtt_p99_ms = count(keys::RTT_P99_MS);
+        // Who drove is in each step's command, not in what the file says of itself.
+        if meta.get(keys::SOURCE) == Some(portal_protocol::EpisodeSource::Assisted.as_str()) && self.teleop_steps > 0 {
+            q.intervention_share = Some(round3(self.interventions as f64 / self.teleop_steps as f64));
+        }
         if let Some(g) = self.resampling(meta) {
             q.resampling_error_max_ms = Some(round3(g.max_error_ns as f64 / 1e6));
             q.resampling_error_mean_ms = Some(round3(g.mean_error_ns as f64 / 1e6));

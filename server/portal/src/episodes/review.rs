@@ -35,7 +35,7 @@ pub const MAX_NOTE_CHARS: usize = 500;
 
 /// Whether people collected the episode (their takes are reviewed on their metrics).
 pub fn human_collected(source: EpisodeSource) -> bool {
-    source == EpisodeSource::Teleop
+    source.is_take()
 }
 
 /// One quality metric against the bound that holds a take for review.
@@ -131,7 +131,7 @@ pub fn automatic(source: EpisodeSource, qa: QaStatus, q: &EpisodeQuality) -> (Re
 async fn median_duration_ms(store: &dyn Store, task: &str) -> AppResult<Option<f64>> {
     let filter = EpisodeFilter {
         task: Some(task.to_owned()),
-        source: Some(EpisodeSource::Teleop),
+        takes_only: true,
         review: Some(ReviewState::Accepted),
         limit: DURATION_PEERS_MAX,
         ..Default::default()

@@ -3,6 +3,7 @@
 //! and reading a submission's contract back.
 
 use portal_policy::RemoteManifest;
+use portal_protocol::worker::{Controller, TrialPolicy};
 use portal_store::Submission;
 
 use crate::error::{AppError, AppResult};
@@ -52,6 +53,47 @@ impl RemoteTerms {
         portal_remote::remote::check(m, url, &self.options(m, api_key), self.latency_bound_ms(m))
             .await
             .map_err(|why| AppError::Invalid(format!("the package was rejected: {why}")))
+    }
+}
+
+/// A remote policy's API key, opened for the cell that runs it (the worker link is the robot's
+/// authenticated socket); `None` for every other policy, and when it cannot be read or opened
+/// (then the policy runs without it, and says so by refusing).
+pub async fn api_key(store: &dyn portal_store::Store, secrets: &crate::secrets::Secrets, sub: &Submission) -> Option<String> {
+    manifest_of(sub)?;
+    let sealed = match store.submission_secret(sub.id).await {
+        Ok(sealed) => sealed?,
+        Err(e) => {
+            tracing::warn!(submission = sub.id, error = %e, "reading a remote policy's API key failed; it runs without it");
+            return None;
+        }
+    };
+    let key = secrets.open(&sealed, &crate::secrets::submission_binding(sub.user_id, &sub.package_sha256));
+    if key.is_none() {
+        tracing::error!(
+            submission = sub.id,
+            "a remote policy's API key does not open with this server's key: give every server the same --secrets-key-file"
+        );
+    }
+    key
+}
+
+/// What a cell runs for `sub`: its built-in controller (a baseline), or its package from
+/// `url` (same server, robot token), ONNX or the contract of a policy served elsewhere, with
+/// `relay` the path a policy served by its owner's agent is reached through.
+pub fn trial_policy(sub: &Submission, url: String, relay: Option<String>, terms: &RemoteTerms, api_key: Option<String>) -> TrialPolicy {
+    let sha256 = sub.package_sha256.clone();
+    match (sub.baseline.as_deref().and_then(Controller::parse), manifest_of(sub)) {
+        (Some(controller), _) => TrialPolicy::Builtin { controller },
+        (None, Some(m)) => TrialPolicy::Remote {
+            url,
+            sha256,
+            api_key,
+            query_timeout_ms: terms.query_timeout_ms(&m),
+            allow_private: terms.allow_private,
+            relay: relay.filter(|_| m.remote.agent),
+        },
+        (None, None) => TrialPolicy::Package { url, sha256 },
     }
 }
 

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use portal_protocol::api::RobotStatus;
-use portal_protocol::worker::{Controller, EpisodeConditions, ServerMessage, TrialPolicy};
+use portal_protocol::worker::{EpisodeConditions, ServerMessage};
 use portal_store::{LeaseRequest, Store, Submission, Trial, TrialOutcome, now_millis};
 
 use crate::signals::Signals;
@@ -54,27 +54,6 @@ pub struct Dispatcher {
 }
 
 impl Dispatcher {
-    /// A remote policy's API key, opened for the cell that runs its trial (the worker link is
-    /// the robot's authenticated socket); `None` for every other policy.
-    async fn api_key(&self, sub: &Submission) -> Option<String> {
-        super::remote::manifest_of(sub)?;
-        let sealed = match self.store.submission_secret(sub.id).await {
-            Ok(sealed) => sealed?,
-            Err(e) => {
-                tracing::warn!(submission = sub.id, error = %e, "reading a remote policy's API key failed; the trial goes without it");
-                return None;
-            }
-        };
-        let key = self.secrets.open(&sealed, &crate::secrets::submission_binding(sub.user_id, &sub.package_sha256));
-        if key.is_none() {
-            tracing::error!(
-                submission = sub.id,
-                "a remote policy's API key does not open with this server's key: give every server the same --secrets-key-file"
-            );
-        }
-        key
-    }
-
     /// One round; returns how many trials were dispatched.
     pub async fn dispatch_round(&self) -> anyhow::Result<usize> {
         let now = now_millis();
@@ -120,7 +99,7 @@ impl Dispatcher {
                     }
                 }
                 let sub = &submissions[&trial.submission_id];
-                let api_key = self.api_key(sub).await;
+                let api_key = super::remote::api_key(&*self.store, &self.secrets, sub).await;
                 if self.workers.send(robot_id, WorkerCommand::Send(run_trial(&trial, lease_id, sub, &self.remote, api_key))) {
                     tracing::info!(trial = trial.id, submission = sub.id, robot = %names[&robot_id], "trial dispatched");
                     self.signals.results_changed();
@@ -145,23 +124,12 @@ fn run_trial(
     remote: &super::remote::RemoteTerms,
     api_key: Option<String>,
 ) -> ServerMessage {
-    let (url, sha256) = (format!("/api/v1/worker/trials/{}/package", trial.id), sub.package_sha256.clone());
+    let (url, relay) = (format!("/api/v1/worker/trials/{}/package", trial.id), format!("/api/v1/worker/trials/{}/policy", trial.id));
     ServerMessage::RunTrial {
         trial_id: trial.id,
         lease_id: lease_id.to_owned(),
         submission_id: sub.id,
-        policy: match (sub.baseline.as_deref().and_then(Controller::parse), super::remote::manifest_of(sub)) {
-            (Some(controller), _) => TrialPolicy::Builtin { controller },
-            (None, Some(m)) => TrialPolicy::Remote {
-                url,
-                sha256,
-                api_key,
-                query_timeout_ms: remote.query_timeout_ms(&m),
-                allow_private: remote.allow_private,
-                relay: m.remote.agent.then(|| format!("/api/v1/worker/trials/{}/policy", trial.id)),
-            },
-            (None, None) => TrialPolicy::Package { url, sha256 },
-        },
+        policy: super::remote::trial_policy(sub, url, Some(relay), remote, api_key),
         conditions: conditions_of(trial),
         grid_version: super::grid::VERSION,
     }

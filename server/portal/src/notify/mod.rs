@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use portal_protocol::dataset::QaStatus;
-use portal_protocol::{EpisodeSource, ReleaseState, SubmissionState};
+use portal_protocol::{ReleaseState, SubmissionState};
 use portal_store::{Ended, Episode, Release, Store, Submission, TrialResult};
 use serde_json::json;
 
@@ -215,7 +215,7 @@ fn submission_notice(s: &Submission, stats: &portal_protocol::api::Stats, portal
 /// Operators hear of their own teleoperated takes that failed QA.
 fn take_notice(e: &Episode, portal: &str) -> Option<Notice> {
     let operator = e.recording.operator_id?;
-    if e.recording.source != EpisodeSource::Teleop || e.recording.qa_status != QaStatus::Failed {
+    if !e.recording.source.is_take() || e.recording.qa_status != QaStatus::Failed {
         return None;
     }
     let url = format!("{portal}/episodes/{}", e.id);
@@ -265,7 +265,8 @@ mod tests {
     #[test]
     fn only_failed_teleoperated_takes_are_told_to_their_operator() {
         let mut e = portal_store::testing::episode("ep", "pouring");
-        (e.recording.source, e.recording.qa_status, e.recording.operator_id) = (EpisodeSource::Teleop, QaStatus::Failed, Some(7));
+        (e.recording.source, e.recording.qa_status, e.recording.operator_id) =
+            (portal_protocol::EpisodeSource::Teleop, QaStatus::Failed, Some(7));
         e.recording.qa_detail = "idle for 4.2 s at the start".into();
         let n = take_notice(&e, "http://p").expect("a notice");
         assert_eq!((n.user_id, n.event, n.url.as_str()), (7, "take.qa_failed", "http://p/episodes/ep"));
@@ -275,7 +276,7 @@ mod tests {
         passed.recording.qa_status = QaStatus::Passed;
         assert_eq!(take_notice(&passed, "http://p"), None);
         let mut expert = e.clone();
-        expert.recording.source = EpisodeSource::Expert;
+        expert.recording.source = portal_protocol::EpisodeSource::Expert;
         assert_eq!(take_notice(&expert, "http://p"), None);
         e.recording.operator_id = None;
         assert_eq!(take_notice(&e, "http://p"), None);

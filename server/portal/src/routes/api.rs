@@ -32,7 +32,7 @@ use crate::views;
         super::submissions::package, super::submissions::example, super::submissions::worker_package,
         super::episodes::upload, super::episodes::list, super::episodes::show, super::episodes::recording, super::episodes::video, super::episodes::delete, super::episodes::api_review,
         super::datasets::api_list, super::datasets::api_show, super::datasets::api_create, super::datasets::file,
-        super::teleop::socket, super::teleop::discard_take,
+        super::teleop::socket, super::teleop::discard_take, super::teleop::worker_assist_package,
         super::results::api, super::results::compare_api, super::results::boards, super::results::video, super::results::events,
         super::ops::healthz, super::ops::readyz
     ),

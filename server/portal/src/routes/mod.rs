@@ -168,6 +168,7 @@ pub fn table() -> RouteTable {
         .add(M::POST, "/api/v1/admin/robots/{id}/reverify", admin, post(canaries::reverify))
         .add(M::PUT, "/api/v1/worker/episodes/{id}", Robot, put(episodes::upload))
         .add(M::GET, "/api/v1/worker/trials/{id}/package", Robot, get(submissions::worker_package))
+        .add(M::GET, "/api/v1/worker/teleop/{session}/package", Robot, get(teleop::worker_assist_package))
         .add(M::POST, "/api/v1/submissions", signed_in, post(submissions::create).layer(DefaultBodyLimit::disable()))
         .add(M::POST, "/api/v1/submissions/validate", signed_in, post(submissions::validate).layer(DefaultBodyLimit::disable()))
         .add(M::GET, "/api/v1/submissions", signed_in, get(submissions::list))

@@ -138,12 +138,7 @@ pub async fn socket(
 /// An operator's own teleoperated takes, newest first; admins see everyone's.
 pub async fn episodes(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser) -> AppResult<TeleopEpisodesPage> {
     let all = me.role == portal_protocol::Role::Admin;
-    let filter = EpisodeFilter {
-        operator_id: (!all).then_some(me.id),
-        source: Some(portal_protocol::EpisodeSource::Teleop),
-        limit: 200,
-        ..Default::default()
-    };
+    let filter = EpisodeFilter { operator_id: (!all).then_some(me.id), takes_only: true, limit: 200, ..Default::default() };
     let episodes = app.store.episodes(filter).await?;
     let robots = app.store.robots().await?;
     let users = if all { app.store.list_users().await? } else { Vec::new() };
@@ -174,4 +169,22 @@ pub async fn discard_take(
 ) -> AppResult<axum::http::StatusCode> {
     crate::episodes::discard_take(app.store.as_ref(), &id, &me, now_millis()).await?;
     Ok(axum::http::StatusCode::NO_CONTENT)
+}
+
+/// The package of the policy driving an assisted take of console session `session` on the
+/// calling robot (robot token): its only way to the package, while that session drives here.
+#[utoipa::path(get, path = "/api/v1/worker/teleop/{session}/package", tag = "robots",
+    responses((status = 200, content_type = "application/x-tar"), (status = 403, body = portal_protocol::api::ErrorBody, description = "no assisted take of this robot's session fetches a package")))]
+pub async fn worker_assist_package(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    PathParams(session): PathParams<String>,
+) -> AppResult<Response> {
+    let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
+    let submission = app.teleop().feeds.existing(robot.id).and_then(|f| f.assisted_by(&session));
+    let submission =
+        submission.ok_or_else(|| AppError::Forbidden("no assisted take of this robot's console session fetches a package".into()))?;
+    let sub = app.store.submission(submission).await?.ok_or_else(|| AppError::not_found("submission"))?;
+    let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
+    crate::spool::attachment(&app.blobs, &key, "application/x-tar", "package.tar").await
 }

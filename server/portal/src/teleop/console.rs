@@ -96,6 +96,7 @@ pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, s
         teleop,
         robot,
         who: user.email.clone(),
+        user,
         feed: feed.clone(),
         session,
         stats,
@@ -172,6 +173,14 @@ async fn welcome(
     session: Option<&TeleopSession>,
     profile: &portal_protocol::robot::RobotProfile,
 ) -> ToConsole {
+    // Only a driving console starts takes.
+    let policies = match session {
+        Some(_) => super::assist::options(teleop, user, robot).await.unwrap_or_else(|e| {
+            tracing::warn!(robot_id = robot.id, error = %e, "listing the policies for assisted takes failed");
+            Vec::new()
+        }),
+        None => Vec::new(),
+    };
     ToConsole::Welcome {
         control: session.is_some(),
         robot_id: robot.id,
@@ -186,6 +195,7 @@ async fn welcome(
         control_hz: profile.control_hz,
         limits: profile.limits,
         tasks: robot.task_list().iter().map(|t| t.to_string()).collect(),
+        policies,
     }
 }
 
@@ -205,6 +215,7 @@ struct Console {
     robot: Robot,
     /// Who this console is (the e-mail, as the lock and the audit trail name people).
     who: String,
+    user: User,
     feed: Arc<Feed>,
     session: Option<TeleopSession>,
     stats: Arc<Mutex<TakeStats>>,
@@ -307,7 +318,7 @@ impl Console {
                     }
                     match incoming {
                         None | Some(Err(_)) | Some(Ok(Message::Close(_))) => Next::End("the console disconnected".into()),
-                        Some(Ok(Message::Text(t))) => self.on_text(&t),
+                        Some(Ok(Message::Text(t))) => self.on_text(&t).await,
                         Some(Ok(Message::Pong(payload))) => {
                             self.round_trips.pong(&payload);
                             Next::Continue
@@ -386,7 +397,7 @@ impl Console {
         if self.bad > MAX_BAD_MESSAGES { Next::End("too many malformed messages".into()) } else { Next::Continue }
     }
 
-    fn on_text(&mut self, text: &str) -> Next {
+    async fn on_text(&mut self, text: &str) -> Next {
         let Some(session_id) = self.session.as_ref().map(|s| s.id.clone()) else {
             // Whoever may watch a robot may stop it, as anyone in a lab may hit its stop.
             if matches!(FromConsole::decode(text), Ok(FromConsole::Stop {})) {
@@ -410,18 +421,10 @@ impl Console {
                 self.on_command(&session_id, c);
                 return Next::Continue;
             }
-            FromConsole::StartEpisode { labels } => match check_labels(&self.robot, &labels) {
-                Ok(()) if let Some(why) = mixed_collection(self.collecting.as_deref(), &labels.task) => {
+            FromConsole::StartEpisode { labels, policy } => match self.start_request(&session_id, labels, policy).await {
+                Ok(request) => request,
+                Err(why) => {
                     self.say(NoticeLevel::Error, why);
-                    return Next::Continue;
-                }
-                Ok(()) => {
-                    self.collecting = Some(labels.task.clone());
-                    *self.stats.lock().expect("stats") = TakeStats::default();
-                    WorkerRequest::StartEpisode { labels, seed: rand::random::<u32>() as u64 }
-                }
-                Err(e) => {
-                    self.say(NoticeLevel::Error, e.to_string());
                     return Next::Continue;
                 }
             },
@@ -440,6 +443,33 @@ impl Console {
             self.say(NoticeLevel::Error, "the robot's worker is not connected; the request was not delivered".into());
         }
         Next::Continue
+    }
+
+    /// The cell's request for a take of `labels`, driven by the operator or, with `policy`, by
+    /// that policy until the operator takes over; or why the take may not start.
+    async fn start_request(
+        &mut self,
+        session_id: &str,
+        labels: portal_protocol::teleop::Labels,
+        policy: Option<portal_protocol::teleop::AssistChoice>,
+    ) -> Result<WorkerRequest, String> {
+        check_labels(&self.robot, &labels).map_err(|e| e.to_string())?;
+        if let Some(why) = mixed_collection(self.collecting.as_deref(), &labels.task) {
+            return Err(why);
+        }
+        let assist = match &policy {
+            None => None,
+            Some(choice) => {
+                let (assist, fetched) = super::assist::resolve(&self.teleop, &self.user, &self.robot, session_id, &labels, choice)
+                    .await
+                    .map_err(|e| format!("the take was not started: {e}"))?;
+                self.feed.assist_with(session_id, fetched);
+                Some(assist)
+            }
+        };
+        self.collecting = Some(labels.task.clone());
+        *self.stats.lock().expect("stats") = TakeStats::default();
+        Ok(WorkerRequest::StartEpisode { labels, seed: rand::random::<u32>() as u64, assist })
     }
 
     /// A watcher's Stop: the arm of the session driving here holds, as at the driver's own

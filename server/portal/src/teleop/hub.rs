@@ -24,6 +24,9 @@ pub struct Feed {
     /// the operator). What an e-stop watches to see the arm hold before the session ends.
     pub holding: watch::Sender<Option<(u64, Option<portal_protocol::teleop::HoldReason>)>>,
     driver: Mutex<Option<Driver>>,
+    /// The submission whose package the driving session's assisted take fetches (the cell's
+    /// only way to it: `GET /api/v1/worker/teleop/{session}/package`).
+    assist: Mutex<Option<(String, i64)>>,
 }
 
 /// The console session driving the robot from this server.
@@ -42,6 +45,7 @@ impl Feed {
             acks: watch::channel(None).0,
             holding: watch::channel(None).0,
             driver: Mutex::new(None),
+            assist: Mutex::new(None),
         }
     }
 
@@ -65,6 +69,17 @@ impl Feed {
         if driver.as_ref().is_some_and(|d| d.session_id == session_id) {
             *driver = None;
         }
+    }
+
+    /// Lets session `session_id`'s cell fetch `submission`'s package (`None`: nothing).
+    pub fn assist_with(&self, session_id: &str, submission: Option<i64>) {
+        *self.assist.lock().expect("feed lock") = submission.map(|s| (session_id.to_owned(), s));
+    }
+
+    /// The submission session `session_id`'s cell may fetch, while that session drives here.
+    pub fn assisted_by(&self, session_id: &str) -> Option<i64> {
+        let driving = self.driving().is_some_and(|d| d == session_id);
+        self.assist.lock().expect("feed lock").as_ref().filter(|(s, _)| driving && s == session_id).map(|(_, id)| *id)
     }
 
     pub fn driving(&self) -> Option<String> {

@@ -3,6 +3,7 @@
 //! link statistics a take is recorded with. The relay is in [`hub`], the console socket in
 //! [`console`]; safety itself lives on the worker, which checks every command again.
 
+pub mod assist;
 pub mod console;
 pub mod hub;
 pub mod relay;
@@ -20,13 +21,16 @@ use crate::signals::Signals;
 use crate::workers::{WorkerCommand, WorkerHub};
 
 /// What teleoperation uses of this server: the store (modes, sessions), the relays of the
-/// robots connected here, the worker links, and the scheduler's wake-up.
+/// robots connected here, the worker links, the scheduler's wake-up, and for assisted takes
+/// the terms remote policies run under and the key that opens their API keys.
 #[derive(Clone)]
 pub struct Teleop {
     pub store: Arc<dyn Store>,
     pub feeds: Arc<hub::TeleopHub>,
     pub workers: Arc<WorkerHub>,
     pub signals: Arc<Signals>,
+    pub remote: crate::evaluation::remote::RemoteTerms,
+    pub secrets: Arc<crate::secrets::Secrets>,
 }
 
 /// How long an e-stop waits to see a driving console's arm hold before it ends the session.

@@ -15,11 +15,12 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use portal_protocol::teleop::{HoldReason, Labels, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
+use portal_protocol::teleop::{Assist, AssistState, HoldReason, Labels, LinkStats, Recording, State, TakeOutcome, Verdict, WorkerReport};
 use portal_protocol::worker::EpisodeConditions;
 use tokio::sync::{mpsc, watch};
 
-use crate::robot::{Robot, RobotError};
+use crate::episode::Driver;
+use crate::robot::{Action, Robot, RobotError};
 use portal_recording::messages::finite;
 use portal_recording::metadata::{self as meta, EpisodeMetadata};
 use portal_recording::{EpisodeRecorder, RecordingError, TeleopCommand};
@@ -32,7 +33,7 @@ pub const MAX_TAKE_S: f32 = 300.0;
 /// A request of the running session, in the order the portal sent them.
 #[derive(Debug)]
 pub enum Request {
-    Start { labels: Labels, seed: u64 },
+    Start { labels: Labels, seed: u64, assist: Option<Assist> },
     Stop { verdict: Verdict, link: LinkStats },
     Discard,
     EStop,
@@ -57,6 +58,69 @@ pub struct SessionIo {
     pub reports: mpsc::UnboundedSender<SessionReport>,
     /// Where a take's recording is written (the uploader's draft path for an id).
     pub draft_path: Box<dyn Fn(&str) -> PathBuf + Send>,
+    /// Starts loading an assisted take's policy (its package fetched and checked, the policy
+    /// started) beside the session, with a seed for a random baseline; the answer comes on the
+    /// receiver.
+    pub load_policy: Box<dyn Fn(Assist, u64) -> Loading + Send>,
+}
+
+/// Where a policy being loaded arrives, or why it could not be.
+pub type Loading = Receiver<Result<Loaded, String>>;
+
+/// An assisted take's policy, ready to drive.
+pub struct Loaded {
+    pub driver: Driver,
+    /// The package fetched for it, removed with it.
+    pub package: Option<PathBuf>,
+}
+
+impl Drop for Loaded {
+    fn drop(&mut self) {
+        if let Some(package) = &self.package {
+            let _ = std::fs::remove_file(package);
+        }
+    }
+}
+
+/// An assisted take asked for, waiting for its policy to load.
+struct Pending {
+    labels: Labels,
+    seed: u64,
+    assist: Assist,
+    loaded: Loading,
+}
+
+/// The policy of a running assisted take, and who drove it.
+struct Assisting {
+    assist: Assist,
+    loaded: Loaded,
+    /// Why the policy does not drive now: a stop or a collision (until the operator drives
+    /// and hands back), or for good (it finished or failed).
+    paused: Option<String>,
+    /// For good: the policy is no longer asked.
+    ended: bool,
+    /// The operator drove since the policy was paused: releasing the deadman hands back.
+    drove: bool,
+    /// The policy's action at the last step, before the filter.
+    proposed: Option<Action>,
+    /// The operator drove the last step (held the deadman).
+    operator: bool,
+    intervention_steps: u64,
+    policy_steps: u64,
+}
+
+impl Assisting {
+    fn pause(&mut self, why: &str) {
+        if !self.ended {
+            self.paused = Some(why.to_owned());
+            self.drove = false;
+        }
+    }
+
+    fn end(&mut self, why: String) {
+        self.paused = Some(why);
+        self.ended = true;
+    }
 }
 
 #[derive(Debug)]
@@ -100,6 +164,7 @@ struct Take {
     holds: BTreeMap<&'static str, u64>,
     clamped_steps: u64,
     collision: Option<String>,
+    assist: Option<Assisting>,
 }
 
 /// Runs the session until the portal closes it, the request channel goes away (the link was
@@ -135,6 +200,7 @@ pub fn run_session<R: Robot + ?Sized>(robot: &mut R, io: SessionIo) -> String {
         io,
         scene,
         take: None,
+        pending: None,
         takes,
         step: 0,
         detail: String::new(),
@@ -183,6 +249,8 @@ struct Session<'r, R: Robot + ?Sized> {
     /// The scene the cell is set up in (the next take's, once one ended).
     scene: EpisodeConditions,
     take: Option<Take>,
+    /// An assisted take waiting for its policy.
+    pending: Option<Pending>,
     takes: u32,
     step: u64,
     /// The console's camera stream (encoded on its own thread).
@@ -214,6 +282,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
                 }
             }
         }
+        self.poll_pending()?;
         if self.take.as_ref().is_some_and(|t| t.started.elapsed().as_secs_f32() > MAX_TAKE_S) {
             self.end_take(TakeOutcome::Saved, None, LinkStats::default(), "the take reached its longest length");
             let _ = self.robot.reset(&self.scene);
@@ -223,7 +292,21 @@ impl<R: Robot + ?Sized> Session<'_, R> {
 
     fn on_request(&mut self, request: Request) -> Result<(), String> {
         match request {
-            Request::Start { labels, seed } => self.start_take(labels, seed)?,
+            Request::Start { labels, seed, assist: None } => {
+                self.cancel_pending("another take was started");
+                self.start_take(labels, seed, None)?
+            }
+            Request::Start { labels, seed, assist: Some(assist) } => {
+                // The running take is dropped now (a redo); the new one starts once its policy
+                // is ready, the arm held by the operator meanwhile.
+                self.cancel_pending("another take was started");
+                self.end_take(TakeOutcome::Discarded, None, LinkStats::default(), "redo");
+                let loaded = (self.io.load_policy)(assist.clone(), seed);
+                self.pending = Some(Pending { labels, seed, assist, loaded });
+            }
+            Request::Stop { .. } | Request::Discard if self.pending.is_some() => {
+                self.cancel_pending("stopped while the policy was loading: nothing was recorded");
+            }
             Request::Stop { verdict, link } => {
                 if let Some(conditions) = self.take.as_ref().map(|t| t.conditions.clone()) {
                     self.end_take(TakeOutcome::Saved, Some(&verdict), link, "");
@@ -241,8 +324,12 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             Request::EStop => {
                 self.filter.disarm(HoldReason::Stopped);
                 self.detail = "stopped: release the deadman to re-arm".into();
+                if let Some(a) = self.assisting() {
+                    a.pause("stopped: drive with the deadman, then release it to hand back");
+                }
             }
             Request::Close { reason, link } => {
+                self.cancel_pending(&reason);
                 self.end_take(TakeOutcome::Interrupted, None, link, &reason);
                 return Err(reason);
             }
@@ -250,9 +337,48 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         Ok(())
     }
 
+    fn assisting(&mut self) -> Option<&mut Assisting> {
+        self.take.as_mut().and_then(|t| t.assist.as_mut())
+    }
+
+    /// An assisted take asked for and not started yet is dropped, and the console told why.
+    fn cancel_pending(&mut self, why: &str) {
+        if self.pending.take().is_some() {
+            let _ = self.io.reports.send(SessionReport::Ended {
+                take: self.takes + 1,
+                outcome: TakeOutcome::Discarded,
+                episode_id: None,
+                detail: why.to_owned(),
+            });
+        }
+    }
+
+    /// Starts the assisted take whose policy has loaded, or says why it could not.
+    fn poll_pending(&mut self) -> Result<(), String> {
+        let Some(p) = &self.pending else { return Ok(()) };
+        let loaded = match p.loaded.try_recv() {
+            Err(TryRecvError::Empty) => return Ok(()),
+            Ok(loaded) => loaded,
+            Err(TryRecvError::Disconnected) => Err("its loading stopped".to_owned()),
+        };
+        let Pending { labels, seed, assist, .. } = self.pending.take().expect("checked above");
+        match loaded {
+            Ok(loaded) => self.start_take(labels, seed, Some((assist, loaded))),
+            Err(why) => {
+                let _ = self.io.reports.send(SessionReport::Ended {
+                    take: self.takes + 1,
+                    outcome: TakeOutcome::Failed,
+                    episode_id: None,
+                    detail: format!("{} could not drive: {why}", assist.name),
+                });
+                Ok(())
+            }
+        }
+    }
+
     /// Starts a take with `labels`; starting again while a take runs is a redo: the running
     /// take is dropped.
-    fn start_take(&mut self, labels: Labels, seed: u64) -> Result<(), String> {
+    fn start_take(&mut self, labels: Labels, seed: u64, assist: Option<(Assist, Loaded)>) -> Result<(), String> {
         self.end_take(TakeOutcome::Discarded, None, LinkStats::default(), "redo");
         let failed = |take: u32, detail: String| SessionReport::Ended { take, outcome: TakeOutcome::Failed, episode_id: None, detail };
         self.scene = conditions_of(&labels, seed, &self.scene);
@@ -270,7 +396,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         match EpisodeRecorder::create_with_chunk_size(&path, Some(TAKE_CHUNK_BYTES)) {
             Ok(rec) => {
                 // What a salvage after a crash needs to catalogue the take (`upload.rs`).
-                let base = take_metadata(&*self.robot, &self.io, &self.scene, self.takes);
+                let base = take_metadata(&*self.robot, &self.io, &self.scene, self.takes, assist.as_ref().map(|a| &a.0));
                 if let Err(e) = crate::upload::write_take_sidecar(&path, &base) {
                     tracing::warn!(error = %e, "the take's sidecar could not be written; a crash would lose the take");
                 }
@@ -289,6 +415,17 @@ impl<R: Robot + ?Sized> Session<'_, R> {
                     holds: BTreeMap::new(),
                     clamped_steps: 0,
                     collision: None,
+                    assist: assist.map(|(assist, loaded)| Assisting {
+                        assist,
+                        loaded,
+                        paused: None,
+                        ended: false,
+                        drove: false,
+                        proposed: None,
+                        operator: false,
+                        intervention_steps: 0,
+                        policy_steps: 0,
+                    }),
                 });
                 let _ = self.io.reports.send(SessionReport::Started { take: self.takes });
             }
@@ -307,21 +444,26 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         if due {
             self.skipped_frame = !cameras;
         }
-        let obs = self.robot.observe(cameras).map_err(|e| format!("the cell failed: {e}"))?;
+        // A policy about to be queried sees the cameras whatever the stream's cadence.
+        let query = self.take.as_ref().and_then(|t| t.assist.as_ref()).is_some_and(|a| !a.ended && a.loaded.driver.needs_frames());
+        let obs = self.robot.observe(cameras || query).map_err(|e| format!("the cell failed: {e}"))?;
         let now = Instant::now();
         let latest = *self.io.latest.lock().unwrap_or_else(|p| p.into_inner());
-        let (decision, re_armed) = self.filter.decide(now, latest.as_ref(), &obs.joints, obs.gripper);
+        let (decision, re_armed, intervention) = self.decide(now, latest.as_ref(), &obs);
         if re_armed {
             self.robot.acknowledge_stop();
             self.detail.clear();
         }
-        self.record(&obs, latest.as_ref(), &decision, now);
+        self.record(&obs, latest.as_ref(), &decision, intervention, now);
         match self.robot.step(&decision.action) {
             Ok(()) => {}
             Err(RobotError::Stopped(stop)) => {
                 self.filter.disarm(HoldReason::Collision);
                 self.detail = format!("{}; release the deadman to re-arm", stop.detail);
                 if let Some(t) = self.take.as_mut() {
+                    if let Some(a) = t.assist.as_mut() {
+                        a.pause("the cell stopped the arm: drive with the deadman, then release it to hand back");
+                    }
                     t.collision.get_or_insert(stop.detail);
                 }
             }
@@ -334,8 +476,53 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         Ok(())
     }
 
+    /// Who drives this step and what the arm does: the operator's command through the safety
+    /// filter, or in an assisted take the policy's action through the same limits while the
+    /// operator holds no deadman (and the policy is not paused). The policy is asked every
+    /// step whoever drives, so the console shows and the recording keeps what it would do.
+    /// The third value: the operator drove an assisted take's step (an intervention).
+    fn decide(&mut self, now: Instant, latest: Option<&Received>, obs: &crate::robot::Observation) -> (safety::Decision, bool, bool) {
+        let Some(a) = self.take.as_mut().and_then(|t| t.assist.as_mut()) else {
+            let (d, re_armed) = self.filter.decide(now, latest, &obs.joints, obs.gripper);
+            return (d, re_armed, false);
+        };
+        a.proposed = None;
+        if !a.ended {
+            match a.loaded.driver.next_action(&mut *self.robot, obs) {
+                Ok(Some(action)) => a.proposed = Some(action),
+                Ok(None) => a.end("the policy has finished".into()),
+                Err(e) => a.end(e.to_string()),
+            }
+        }
+        let operator = latest.is_some_and(|r| r.command.deadman);
+        a.operator = operator;
+        // Releasing the deadman after driving hands back to the policy.
+        if !operator && a.drove && !a.ended && !self.filter.is_disarmed() {
+            a.paused = None;
+            a.drove = false;
+        }
+        let policy = a.proposed.filter(|_| !operator && a.paused.is_none() && !self.filter.is_disarmed());
+        let Some(action) = policy else {
+            if operator {
+                a.intervention_steps += 1;
+                a.drove |= !self.filter.is_disarmed();
+            }
+            let (d, re_armed) = self.filter.decide(now, latest, &obs.joints, obs.gripper);
+            return (d, re_armed, operator);
+        };
+        a.policy_steps += 1;
+        (self.filter.follow(now, latest, &action, &obs.joints, obs.gripper), false, false)
+    }
+
     /// Writes the step into the running take; a take that cannot be written fails.
-    fn record(&mut self, obs: &crate::robot::Observation, latest: Option<&Received>, decision: &safety::Decision, now: Instant) {
+    fn record(
+        &mut self,
+        obs: &crate::robot::Observation,
+        latest: Option<&Received>,
+        decision: &safety::Decision,
+        intervention: bool,
+        now: Instant,
+    ) {
         let Some(t) = self.take.as_mut() else { return };
         let t_ns = t.started.elapsed().as_nanos() as u64;
         let recorded = (|| -> Result<(), RecordingError> {
@@ -348,7 +535,12 @@ impl<R: Robot + ?Sized> Session<'_, R> {
                 t.rec.camera(t_ns, name, &crate::episode::rgbd(frame))?;
             }
             t.frames += u64::from(!obs.frames.is_empty());
+            if let Some((latency, actions, remote)) = t.assist.as_mut().and_then(|a| a.loaded.driver.take_query()) {
+                t.rec.policy_query(t_ns, latency, actions, remote.map(crate::episode::remote_query))?;
+            }
             t.rec.action(t_ns, &decision.action.joints, decision.action.gripper)?;
+            let policy =
+                t.assist.as_ref().and_then(|a| a.proposed).map(|p| p.joints.iter().chain([&p.gripper]).map(|v| f64::from(*v)).collect());
             let c = latest.map(|r| r.command);
             t.rec.teleop_command(
                 t_ns,
@@ -362,6 +554,8 @@ impl<R: Robot + ?Sized> Session<'_, R> {
                     deadman: c.is_some_and(|c| c.deadman),
                     holding: decision.holding.map(|h| h.as_str().to_owned()),
                     clamped: decision.clamped.clone(),
+                    intervention,
+                    policy,
                     ..Default::default()
                 },
             )
@@ -373,7 +567,8 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         t.steps += 1;
         if let Some(why) = decision.holding {
             *t.holds.entry(why.as_str()).or_default() += 1;
-        } else if let Some(c) = latest
+        } else if (intervention || t.assist.is_none())
+            && let Some(c) = latest
             && t.last_seq != Some(c.command.seq)
         {
             t.last_seq = Some(c.command.seq);
@@ -425,6 +620,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             }),
             detail: self.detail.clone(),
             view: self.view,
+            assist: self.take.as_ref().and_then(|t| Some(assist_state(t.assist.as_ref()?, t.steps, &after.0, self.robot.control_hz()))),
         }));
     }
 
@@ -434,6 +630,25 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         let Some((name, frame)) = obs.video.first().or(obs.frames.first()) else { return };
         let camera = self.cameras.iter().position(|c| c == name).unwrap_or(0) as u8;
         self.stream.offer(camera, frame.width, frame.height, &frame.rgb);
+    }
+}
+
+/// What the console shows of an assisted take: who drove the last step, why the policy waits,
+/// and what it commands (the flange velocity its target implies, from where the arm is).
+fn assist_state(a: &Assisting, steps: u64, joints: &portal_sim::kinematics::Joints, hz: f32) -> AssistState {
+    let at = |q: &portal_sim::kinematics::Joints| portal_sim::kinematics::flange(q).w_axis.truncate();
+    let (linear, gripper) = match &a.proposed {
+        Some(p) => (((at(&p.joints) - at(joints)) * hz).to_array().map(|v| if v.is_finite() { v } else { 0.0 }), p.gripper),
+        None => ([0.0; 3], 0.0),
+    };
+    AssistState {
+        policy: a.assist.name.clone(),
+        intervention: a.operator,
+        paused: a.paused.clone(),
+        linear,
+        gripper: if gripper.is_finite() { gripper.clamp(0.0, 1.0) } else { 0.0 },
+        steps,
+        intervention_steps: a.intervention_steps,
     }
 }
 
@@ -463,12 +678,23 @@ fn frame_every(hz: f32) -> u64 {
 
 /// What a take's metadata holds from its start: its conditions, what produced it, who drove,
 /// the console session and the take's number, the cameras and rates.
-fn take_metadata<R: Robot + ?Sized>(robot: &R, io: &SessionIo, conditions: &EpisodeConditions, take: u32) -> EpisodeMetadata {
+fn take_metadata<R: Robot + ?Sized>(
+    robot: &R,
+    io: &SessionIo,
+    conditions: &EpisodeConditions,
+    take: u32,
+    assist: Option<&Assist>,
+) -> EpisodeMetadata {
+    use portal_protocol::EpisodeSource;
     let hz = robot.control_hz();
     let mut metadata: EpisodeMetadata = crate::episode::conditions_metadata(conditions).into_iter().collect();
     metadata.extend(crate::episode::produced_by(robot));
+    if let Some(a) = assist {
+        metadata.extend([(meta::POLICY, a.policy_id.clone()), (meta::ASSIST_POLICY, a.name.clone())]);
+    }
+    let source = if assist.is_some() { EpisodeSource::Assisted } else { EpisodeSource::Teleop };
     metadata.extend([
-        (meta::SOURCE, "teleop".to_owned()),
+        (meta::SOURCE, source.as_str().to_owned()),
         (meta::ACTOR, io.operator.clone()),
         (meta::ROBOT, io.robot_name.clone()),
         (meta::CAMERAS, robot.describe().cameras.join(",")),
@@ -514,7 +740,18 @@ fn end_take<R: Robot + ?Sized>(
             .or_else(|| measured.reward_g.map(|g| t.collision.is_none() && g > measured.success_threshold_g));
         let duration_s = t.started.elapsed().as_secs_f32();
         let opt = |v: Option<f32>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
-        let mut metadata = take_metadata(robot, io, &t.conditions, t.number);
+        let mut metadata = take_metadata(robot, io, &t.conditions, t.number, t.assist.as_ref().map(|a| &a.assist));
+        if let Some(a) = &t.assist {
+            metadata.extend([
+                (meta::INTERVENTION_STEPS, a.intervention_steps.to_string()),
+                (meta::POLICY_STEPS, a.policy_steps.to_string()),
+                (meta::ASSIST_ENDED, if a.ended { a.paused.clone().unwrap_or_default() } else { String::new() }),
+                (meta::POLICY_QUERIES, a.loaded.driver.queries().to_string()),
+            ]);
+            if let Some(ms) = a.loaded.driver.mean_latency_ms() {
+                metadata.set(meta::INFERENCE_MS_MEAN, format!("{ms:.3}"));
+            }
+        }
         metadata.extend([
             (meta::STEPS, t.steps.to_string()),
             (meta::FRAMES, t.frames.to_string()),

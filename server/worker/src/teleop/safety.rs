@@ -166,6 +166,31 @@ impl SafetyFilter {
     }
 }
 
+impl SafetyFilter {
+    /// A policy's step of an assisted take, through the same limits as the operator's: it
+    /// drives only while the operator's console is there (a fresh, valid command with the
+    /// deadman released, else the arm holds as at the watchdog) and the filter is armed, and
+    /// its joint target is kept to [`limit_target`]. The operator holding the deadman is the
+    /// caller's to route to [`SafetyFilter::decide`] instead.
+    pub fn follow(&mut self, now: Instant, latest: Option<&Received>, action: &Action, joints: &Joints, gripper: f32) -> Decision {
+        let held = self.target.unwrap_or(*joints);
+        let hold = |why| Decision { action: Action { joints: held, gripper }, holding: Some(why), clamped: Vec::new() };
+        let decision = match latest {
+            _ if self.disarmed.is_some() => hold(self.disarmed.expect("checked")),
+            None => hold(HoldReason::Watchdog),
+            Some(r) if !r.command.is_finite() => hold(HoldReason::Refused),
+            Some(r) if !self.fresh(now, r) => hold(HoldReason::Watchdog),
+            Some(_) if !(action.joints.iter().all(|q| q.is_finite()) && action.gripper.is_finite()) => hold(HoldReason::Refused),
+            Some(_) => {
+                let (q, clamped) = limit_target(&self.limits, joints, &action.joints, self.period.as_secs_f32());
+                Decision { action: Action { joints: q, gripper: action.gripper.clamp(0.0, 1.0) }, holding: None, clamped }
+            }
+        };
+        self.target = Some(decision.action.joints);
+        decision
+    }
+}
+
 /// Scales the whole step from `joints` to `q` so no joint exceeds its share of the velocity
 /// limit in `dt` (the flange keeps its direction, only slower), and keeps every joint inside
 /// its limits with a margin (never pushing one that is already outside further out).
