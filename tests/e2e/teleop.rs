@@ -102,7 +102,12 @@ pub fn labels() -> Labels {
 /// to set the take up never sees a console gone silent. Panics with what the console heard
 /// when the take never starts.
 pub async fn start_take(ws: &mut Ws, seen: &mut Seen, seq: u64) -> u64 {
-    ws.send(Message::text(FromConsole::StartEpisode { labels: labels(), policy: None }.encode())).await.unwrap();
+    start_take_with(ws, seen, seq, None).await
+}
+
+/// [`start_take`] with a policy to drive it (an assisted take).
+pub async fn start_take_with(ws: &mut Ws, seen: &mut Seen, seq: u64, policy: Option<teleop::AssistChoice>) -> u64 {
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels(), policy }.encode())).await.unwrap();
     let recording = |s: &Seen| s.states.iter().any(|(_, s)| s.recording.is_some());
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut seq = seq;
@@ -118,12 +123,18 @@ pub async fn start_take(ws: &mut Ws, seen: &mut Seen, seq: u64) -> u64 {
 }
 
 /// Drives at `linear` for `d` at `hz`, reading states meanwhile; returns the next sequence number.
-pub async fn drive(ws: &mut Ws, seen: &mut Seen, mut seq: u64, linear: [f32; 3], d: Duration, hz: u32) -> u64 {
+pub async fn drive(ws: &mut Ws, seen: &mut Seen, seq: u64, linear: [f32; 3], d: Duration, hz: u32) -> u64 {
+    send_for(ws, seen, seq, linear, true, d, hz).await
+}
+
+/// Sends `linear` with the deadman held or not for `d` at `hz`, reading states meanwhile;
+/// returns the next sequence number.
+pub async fn send_for(ws: &mut Ws, seen: &mut Seen, mut seq: u64, linear: [f32; 3], deadman: bool, d: Duration, hz: u32) -> u64 {
     let end = Instant::now() + d;
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / hz as f64));
     while Instant::now() < end {
         tick.tick().await;
-        if let Err(e) = ws.send(Message::text(command(seq, linear, true))).await {
+        if let Err(e) = ws.send(Message::text(command(seq, linear, deadman))).await {
             panic!("the console was closed while driving ({e}); closed: {:?}, notices: {:?}", seen.closed, seen.notices);
         }
         seq += 1;
@@ -762,4 +773,197 @@ async fn a_watcher_stops_the_arm_every_console_hears_who_drives_and_takes_are_nu
 
 async fn ws_send(ws: &mut Ws, text: String) {
     ws.send(Message::text(text)).await.unwrap();
+}
+
+/// The states seen since index `from` (an assisted take's), with who drove each.
+fn assisted_since(seen: &Seen, from: usize) -> Vec<(&State, &teleop::AssistState)> {
+    seen.states[from..].iter().filter_map(|(_, s)| Some((s, s.assist.as_ref()?))).collect()
+}
+
+#[tokio::test]
+async fn a_policy_drives_an_assisted_take_the_deadman_takes_over_at_once_and_every_step_says_who_drove() {
+    use portal_protocol::teleop::AssistChoice;
+    use portal_protocol::worker::Controller;
+    let (t, robot_id) = teleop_server().await;
+    let operator = t.create_user("assisted@example.org", Role::Operator).await;
+    let token = t.token_for(&operator).await;
+    let mut ws = connect(&t, &token, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: true, policies, .. } = welcome(&mut ws).await else { panic!("not driving") };
+    let expert = AssistChoice::Baseline { controller: Controller::Expert };
+    assert!(policies.iter().any(|p| p.choice == expert), "the simulated cell offers its expert: {policies:?}");
+    let mut seen = Seen::default();
+
+    // What may not drive a take is refused with the reason, and nothing starts.
+    for (choice, said) in [
+        (AssistChoice::Submission { id: 987_654 }, "submission not found"),
+        (AssistChoice::Baseline { controller: Controller::Zero }, "has no built-in zero"),
+    ] {
+        ws.send(Message::text(FromConsole::StartEpisode { labels: labels(), policy: Some(choice) }.encode())).await.unwrap();
+        read_for(&mut ws, &mut seen, Duration::from_secs(5), |s| s.notices.iter().any(|n| n.contains(said))).await;
+        assert!(seen.notices.iter().any(|n| n.contains("the take was not started") && n.contains(said)), "{:?}", seen.notices);
+    }
+    // Someone else's submission is as unknown as a missing one, and one still running cannot drive.
+    let researcher = t.create_user("researcher@example.org", Role::Researcher).await;
+    let private = crate::episodes::submit_example(&t, &t.token_for(&researcher).await, "private").await;
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels(), policy: Some(AssistChoice::Submission { id: private }) }.encode()))
+        .await
+        .unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(5), |s| s.notices.iter().filter(|n| n.contains("submission not found")).count() > 1)
+        .await;
+    assert_eq!(seen.notices.iter().filter(|n| n.contains("submission not found")).count(), 2, "{:?}", seen.notices);
+    assert!(seen.states.iter().all(|(_, s)| s.recording.is_none()), "a refused take started");
+
+    // The scripted expert drives while the console sends commands without the deadman.
+    let seq = start_take_with(&mut ws, &mut seen, 1, Some(expert)).await;
+    let from = seen.states.len();
+    let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], false, Duration::from_millis(1500), 30).await;
+    let driven = assisted_since(&seen, from);
+    assert!(driven.len() > 20 && driven.iter().all(|(_, a)| !a.intervention && a.policy == "builtin:expert"), "{:?}", driven.last());
+    assert!(driven.iter().rev().take(10).all(|(_, a)| a.paused.is_none()), "the policy did not drive: {:?}", driven.last());
+    assert!(travel(driven[0].0, driven[driven.len() - 1].0) > 0.01, "the policy did not move the arm");
+    // Taking over with the deadman and no motion: the policy's commands stop at once, the arm holds.
+    let from = seen.states.len();
+    let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], true, Duration::from_millis(1000), 30).await;
+    let taken = assisted_since(&seen, from);
+    let first = taken.iter().position(|(_, a)| a.intervention).expect("the operator never drove");
+    assert!(first <= 3, "the take-over came {first} states late");
+    let held = &taken[first + 1..];
+    assert!(held.len() > 15 && held.iter().all(|(_, a)| a.intervention), "{:?}", held.last());
+    // It settles at the last target it was given (at most one step away: the arm under
+    // impedance control lags its target), and nothing the policy commands moves it after.
+    let (settling, settled) = (travel(held[0].0, held[8].0), travel(held[8].0, held[held.len() - 1].0));
+    assert!(settling < 0.012 && settled < 0.002, "the arm moved while the operator held it: {settling} m, then {settled} m");
+    // Releasing the deadman hands back: the policy drives again.
+    let from = seen.states.len();
+    let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], false, Duration::from_millis(1500), 30).await;
+    let back = assisted_since(&seen, from);
+    let again = back.iter().position(|(_, a)| !a.intervention && a.paused.is_none()).expect("the policy never drove again");
+    assert!(again <= 3, "handing back came {again} states late");
+    assert!(travel(back[again].0, back[back.len() - 1].0) > 0.005, "the policy did not move the arm again");
+    let shown = back.last().unwrap().1.intervention_steps;
+
+    // Saved with a success label; it is catalogued as an assisted take of this operator.
+    let verdict = Verdict { success: Some(true), reward_g: None, notes: "corrected once".into() };
+    ws.send(Message::text(FromConsole::StopEpisode { verdict }.encode())).await.unwrap();
+    let saved = |s: &Seen| s.episodes.iter().any(|e| matches!(e, ToConsole::Episode { episode_id: Some(_), .. }));
+    let mut seq = seq;
+    while !saved(&seen) {
+        read_for(&mut ws, &mut seen, Duration::from_millis(200), saved).await;
+        ws.send(Message::text(command(seq, [0.0; 3], false))).await.unwrap();
+        seq += 1;
+        assert!(seen.closed.is_none(), "{:?}", seen.notices);
+    }
+    let id = seen.episodes.iter().find_map(|e| match e {
+        ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
+        _ => None,
+    });
+    let e = t.store().episode(&id.unwrap()).await.unwrap().unwrap();
+    assert_eq!((e.source, e.operator_id, e.success), (portal_protocol::EpisodeSource::Assisted, Some(operator.id), Some(true)));
+    let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
+    assert_eq!((meta["assist_policy"].as_str(), meta["policy"].as_str()), (Some("builtin:expert"), Some("builtin:expert")), "{meta}");
+    let number = |k: &str| meta[k].as_str().and_then(|v| v.parse::<u64>().ok()).unwrap_or_else(|| panic!("{k}: {meta}"));
+    let (interventions, policy_steps) = (number("intervention_steps"), number("policy_steps"));
+    assert!(
+        interventions >= shown && (20..=40).contains(&interventions),
+        "{interventions} operator steps in about a second ({shown} shown)"
+    );
+    assert!(policy_steps > 60, "{policy_steps} policy steps");
+
+    // The recording says who drove each step: the operator's steps are one run, where the
+    // take-over was, and the policy's action is recorded beside the operator's.
+    let bytes = t.api(&token).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap().bytes().await.unwrap();
+    let mut reader = portal_recording::Reader::new(&bytes[..]);
+    let mut flags = Vec::new();
+    while let Some(m) = reader.next_message().unwrap() {
+        if *m.topic() == portal_recording::Topic::TeleopCommand {
+            let c: portal_recording::TeleopCommand = m.decode().unwrap();
+            assert_eq!(c.policy.as_ref().map(Vec::len), Some(8), "the policy's action is recorded every step");
+            flags.push(c.intervention);
+        }
+    }
+    assert_eq!(flags.iter().filter(|f| **f).count() as u64, interventions);
+    let runs = flags.windows(2).filter(|w| w[0] != w[1]).count();
+    assert_eq!(runs, 2, "one take-over and one hand-back");
+    assert_eq!(flags.len() as i64, e.steps, "one command per step");
+    // The share the operator drove is measured on ingest, from the steps themselves.
+    let q = portal::episodes::review::quality(&e);
+    assert_eq!(q.intervention_share, Some(((interventions as f64 / flags.len() as f64) * 1000.0).round() / 1000.0), "{q:?}");
+    // The Python MCAP reader sees the same steps.
+    if let Some(python) = crate::datasets::python() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("take.mcap");
+        std::fs::write(&path, &bytes).unwrap();
+        let script = "import json, sys\nfrom mcap.reader import make_reader\n\
+            flags = [json.loads(m.data)['intervention'] for _, _, m in make_reader(open(sys.argv[1], 'rb')).iter_messages(topics=['/teleop/command'])]\n\
+            print(json.dumps(flags))";
+        let out = std::process::Command::new(python).arg("-c").arg(script).arg(&path).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let read: Vec<bool> = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(read, flags);
+    }
+    // The take list shows it like any other take.
+    let mine =
+        t.store().episodes(EpisodeFilter { operator_id: Some(operator.id), takes_only: true, limit: 10, ..Default::default() }).await;
+    assert_eq!(mine.unwrap().len(), 1);
+
+    // An uploaded ONNX policy drives too, once its submission is finished and on a public
+    // board: the cell fetches its package through the session (robot token) and runs it in its
+    // limited child process, as in a trial.
+    let example = reqwest::get(t.url("/api/v1/tasks/scooping/example-policy")).await.unwrap().bytes().await.unwrap();
+    let form = reqwest::multipart::Form::new()
+        .text("task", "scooping")
+        .text("name", "example scooper")
+        .part("package", reqwest::multipart::Part::bytes(example.to_vec()).file_name("p.tar"));
+    let res = t.api(&t.token_for(&researcher).await).post(t.url("/api/v1/submissions")).multipart(form).send().await.unwrap();
+    let created: portal_protocol::api::SubmissionCreated = res.json().await.unwrap();
+    let onnx = AssistChoice::Submission { id: created.id };
+    ws.send(Message::text(FromConsole::StartEpisode { labels: labels(), policy: Some(onnx.clone()) }.encode())).await.unwrap();
+    read_for(&mut ws, &mut seen, Duration::from_secs(5), |s| s.notices.iter().filter(|n| n.contains("submission not found")).count() > 2)
+        .await;
+    assert_eq!(
+        seen.notices.iter().filter(|n| n.contains("submission not found")).count(),
+        3,
+        "an unfinished entry is not shown: {:?}",
+        seen.notices
+    );
+    t.execute_sql(&format!("UPDATE submissions SET state = 'finished', finished_at = 1 WHERE id = {}", created.id)).await;
+    // Another robot cannot fetch the package, nor this one for another session.
+    let (_, other_robot) = t.register_robot("bystander", &["scooping"]).await;
+    let session = t.store().active_teleop_session(robot_id, portal_store::now_millis()).await.unwrap().unwrap().id;
+    for path in [format!("/api/v1/worker/teleop/{session}/package"), "/api/v1/worker/teleop/not-a-session/package".to_owned()] {
+        let res = t.api(&other_robot).get(t.url(&path)).send().await.unwrap();
+        assert_eq!(res.status(), StatusCode::FORBIDDEN, "{path}");
+    }
+    let before = seen.episodes.len();
+    let seq = start_take_with(&mut ws, &mut seen, seq, Some(onnx)).await;
+    let from = seen.states.len();
+    let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], false, Duration::from_millis(1500), 30).await;
+    let driven = assisted_since(&seen, from);
+    assert!(
+        driven.iter().rev().take(10).all(|(_, a)| a.paused.is_none() && a.policy == format!("submission #{}", created.id)),
+        "{:?}",
+        driven.last()
+    );
+    ws.send(Message::text(FromConsole::StopEpisode { verdict: Verdict { success: None, reward_g: None, notes: String::new() } }.encode()))
+        .await
+        .unwrap();
+    let kept = |s: &Seen| s.episodes[before..].iter().any(|e| matches!(e, ToConsole::Episode { episode_id: Some(_), .. }));
+    let mut seq = seq;
+    while !kept(&seen) {
+        read_for(&mut ws, &mut seen, Duration::from_millis(200), kept).await;
+        ws.send(Message::text(command(seq, [0.0; 3], false))).await.unwrap();
+        seq += 1;
+        assert!(seen.closed.is_none(), "{:?}", seen.notices);
+    }
+    let id = seen.episodes[before..].iter().find_map(|e| match e {
+        ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
+        _ => None,
+    });
+    let e = t.store().episode(&id.unwrap()).await.unwrap().unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
+    let sub = t.store().submission(created.id).await.unwrap().unwrap();
+    assert_eq!(meta["policy"].as_str(), Some(sub.package_sha256.as_str()), "{meta}");
+    assert!(meta["policy_queries"].as_str().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0) > 0, "{meta}");
+    assert_eq!(meta["intervention_steps"], "0");
+    t.stop().await;
 }

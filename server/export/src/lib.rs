@@ -913,8 +913,9 @@ mod tests {
     use arrow_array::Array;
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-    /// A recording with one joint state, camera image, command and reward at each of `times`;
-    /// command `i`'s first joint is `i`, so the rows show which command they hold.
+    /// A recording with one joint state, camera image, command, console command and reward at
+    /// each of `times`; command `i`'s first joint is `i`, so the rows show which command they
+    /// hold, and the operator drove commands 3, 4 and 5 (an assisted take's intervention).
     fn record(path: &Path, times: &[u64], hz: &str) -> Vec<u8> {
         let mut rec = portal_recording::EpisodeRecorder::create(path).unwrap();
         let (rgb, depth) = (vec![90u8; 32 * 24 * 3], vec![500u16; 32 * 24]);
@@ -923,6 +924,8 @@ mod tests {
             rec.joint_state(t, &q, 0.0).unwrap();
             rec.camera(t, "front", &portal_recording::RgbdImage { width: 32, height: 24, rgb: &rgb, depth_mm: &depth }).unwrap();
             rec.action(t, &q, 0.0).unwrap();
+            let intervention = (3..6).contains(&i);
+            rec.teleop_command(t, portal_recording::TeleopCommand { intervention, deadman: intervention, ..Default::default() }).unwrap();
             rec.reward(t, i as f32).unwrap();
         }
         rec.finish([("control_hz", hz)].into_iter().collect()).unwrap();
@@ -971,12 +974,22 @@ mod tests {
         let picked: Vec<f32> =
             (0..data.num_rows()).map(|k| actions.value(k).as_any().downcast_ref::<Float32Array>().unwrap().value(0)).collect();
         assert_eq!(picked, [0., 1., 2., 3., 4., 5., 6., 7., 8., 9., 9., 9., 10., 10., 11., 12., 13., 14.]);
+        // Each row says whether the operator drove the command it holds.
+        let driven = column::<BooleanArray>(&data, "intervention");
+        let rows: Vec<usize> = (0..data.num_rows()).filter(|&k| driven.value(k)).collect();
+        assert_eq!(rows, [3, 4, 5]);
         let stamps = column::<Float32Array>(&data, "timestamp");
         assert_eq!((stamps.value(0), stamps.value(17)), (0.0, 1.7));
         let episodes = read("meta/episodes/chunk-000/file-000.parquet");
         assert_eq!(column::<Int64Array>(&episodes, "length").value(0), 18);
         assert_eq!(column::<Float64Array>(&episodes, "portal/resampling_error_max_ms").value(0), 200.0);
         assert_eq!(column::<StringArray>(&episodes, "portal/review").value(0), "accepted");
+        assert_eq!(column::<Int64Array>(&episodes, "portal/interventions").value(0), 3);
+        let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(root.join("meta/stats.json")).unwrap()).unwrap();
+        let mean = stats["intervention"]["mean"][0].as_f64().unwrap();
+        assert!((mean - 3.0 / 18.0).abs() < 1e-9, "{}", stats["intervention"]);
+        let info: serde_json::Value = serde_json::from_slice(&std::fs::read(root.join("meta/info.json")).unwrap()).unwrap();
+        assert_eq!(info["features"]["intervention"]["dtype"], "bool");
         let jerk = column::<Float64Array>(&episodes, "portal/quality_jerk_rms");
         assert_eq!((jerk.value(0), column::<Float64Array>(&episodes, "portal/quality_idle_share").is_null(0)), (42.0, true));
         let mean = column::<Float64Array>(&episodes, "portal/resampling_error_mean_ms").value(0);

@@ -420,20 +420,21 @@ fn start_driver(
 
 /// Loads an assisted take's policy beside the session: fetches its package (checked against
 /// its SHA-256), then starts it on a blocking thread. Every failure is said as a sentence.
-async fn load_assist<R: Robot>(
-    shared: Shared<R>,
+async fn load_assist(
+    uploader: Uploader,
+    policies: Arc<portal_policy::Runner>,
     assist: portal_protocol::teleop::Assist,
     seed: u64,
 ) -> Result<crate::teleop::Loaded, String> {
     let pkg = match &assist.policy {
         TrialPolicy::Package { url, sha256 } | TrialPolicy::Remote { url, sha256, .. } => {
-            let pkg = shared.uploader.draft_path(&format!("assist-{}-package", uuid::Uuid::new_v4()));
-            shared.uploader.download(url, &pkg, sha256).await.map_err(|e| format!("its package could not be fetched: {e}"))?;
+            let pkg = uploader.draft_path(&format!("assist-{}-package", uuid::Uuid::new_v4()));
+            uploader.download(url, &pkg, sha256).await.map_err(|e| format!("its package could not be fetched: {e}"))?;
             Some(pkg)
         }
         TrialPolicy::Builtin { .. } => None,
     };
-    let (policies, uploader, handle) = (shared.policies.clone(), shared.uploader.clone(), tokio::runtime::Handle::current());
+    let handle = tokio::runtime::Handle::current();
     let at = pkg.clone().unwrap_or_default();
     let started = tokio::task::spawn_blocking(move || start_driver(&policies, handle, &uploader, assist.policy, &at, seed)).await;
     match started {
@@ -917,11 +918,13 @@ async fn teleop_job<R: Robot>(shared: Shared<R>, session_id: String, opening: Te
         frame: shared.teleop.frame.clone(),
         reports,
         draft_path: Box::new(move |id| uploader.draft_path(id)),
+        // Only what loading needs: a session thread holding the worker's shared state would
+        // keep its own request channel open, so a dropped link could never end it.
         load_policy: {
-            let (shared, handle) = (shared.clone(), tokio::runtime::Handle::current());
+            let (uploader, policies, handle) = (shared.uploader.clone(), shared.policies.clone(), tokio::runtime::Handle::current());
             Box::new(move |assist, seed| {
                 let (tx, rx) = std::sync::mpsc::channel();
-                handle.spawn(load_assist(shared.clone(), assist, seed).map(move |loaded| {
+                handle.spawn(load_assist(uploader.clone(), policies.clone(), assist, seed).map(move |loaded| {
                     let _ = tx.send(loaded);
                 }));
                 rx

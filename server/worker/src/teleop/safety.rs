@@ -285,6 +285,40 @@ mod tests {
     }
 
     #[test]
+    fn a_policy_drives_only_while_the_operators_console_is_there_and_within_the_same_limits() {
+        use super::*;
+        let home = kinematics::HOME;
+        let mut f = SafetyFilter::new(Limits::PANDA, 30.0);
+        let t0 = Instant::now();
+        let idle = |seq| Received {
+            command: OperatorCommand { seq, sent_ms: 0.0, linear: [0.0; 3], angular: [0.0; 3], gripper: 0.0, deadman: false, rtt_ms: None },
+            at: t0,
+        };
+        let mut near = home;
+        near[0] += 0.01;
+        let policy = Action { joints: near, gripper: 1.0 };
+        // No console, or one gone quiet past the watchdog: the arm holds where it was.
+        assert_eq!(f.follow(t0, None, &policy, &home, 0.0).holding, Some(HoldReason::Watchdog));
+        let late = t0 + Duration::from_millis(Limits::PANDA.watchdog_ms);
+        assert_eq!(f.follow(late, Some(&idle(1)), &policy, &home, 0.0).holding, Some(HoldReason::Watchdog));
+        // With it there the policy's target is followed, gripper and all.
+        let d = f.follow(t0, Some(&idle(2)), &policy, &home, 0.0);
+        assert_eq!((d.holding, d.action), (None, policy));
+        // A leap is limited as the operator's would be; a target that is not a number is refused.
+        let mut far = home;
+        far[1] += 1.0;
+        let d = f.follow(t0, Some(&idle(3)), &Action { joints: far, gripper: 0.0 }, &home, 0.0);
+        assert!(d.holding.is_none() && d.clamped.contains(&"joint velocity".to_owned()) && d.action.joints != far, "{d:?}");
+        let mut nan = home;
+        nan[2] = f32::NAN;
+        assert_eq!(f.follow(t0, Some(&idle(4)), &Action { joints: nan, gripper: 0.0 }, &home, 0.0).holding, Some(HoldReason::Refused));
+        // After a stop nothing the policy says moves the arm.
+        f.disarm(HoldReason::Stopped);
+        let d = f.follow(t0, Some(&idle(5)), &policy, &home, 0.0);
+        assert_eq!((d.holding, d.action.joints), (Some(HoldReason::Stopped), home));
+    }
+
+    #[test]
     fn only_a_strictly_newer_sequence_number_refreshes_the_command() {
         use super::*;
         let c = |seq| OperatorCommand {
