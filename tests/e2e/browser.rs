@@ -742,6 +742,140 @@ async fn an_operator_drives_the_console_with_the_keyboard_and_finds_the_take_wit
     t.stop().await;
 }
 
+/// Reads an assisted take's MCAP file and its release's LeRobot data with the Python `mcap`
+/// reader and pyarrow: who drove each recorded step, and each exported row's `intervention`
+/// with what the fixed-rate grid over the recorded command times says it must be (the
+/// operator's flag of the command nearest each grid time).
+const INTERVENTIONS: &str = r#"
+import json, sys
+import pyarrow.parquet as pq
+from mcap.reader import make_reader
+mcap_path, data_path, fps = sys.argv[1], sys.argv[2], int(sys.argv[3])
+flags, times = {}, []
+with open(mcap_path, "rb") as f:
+    for _, channel, message in make_reader(f).iter_messages(topics=["/teleop/command", "/robot/command"], log_time_order=True):
+        if channel.topic == "/teleop/command":
+            flags[message.log_time] = json.loads(message.data)["intervention"]
+        else:
+            times.append(message.log_time)
+period = 1e9 / fps
+rows = round((times[-1] - times[0]) / period) + 1
+expected = [flags[min(times, key=lambda t: abs(t - (times[0] + k * period)))] for k in range(rows)]
+exported = pq.read_table(data_path).to_pydict()["intervention"]
+print(json.dumps({"recorded": [flags[t] for t in times], "expected": expected, "exported": exported}))
+"#;
+
+#[tokio::test]
+async fn an_operator_corrects_a_policy_from_the_browser_and_the_release_shows_exactly_the_steps_they_drove() {
+    let _alone = crate::harness::realtime::alone().await;
+    let Some(chrome) = Chrome::launch().await else { return };
+    let (t, robot_id) = crate::teleop::teleop_server().await;
+    let c = &chrome.client;
+    let me = sign_up_as(c, &t, "petra@example.org", "Petra", portal_protocol::Role::Operator).await;
+    c.goto(&t.url(&format!("/robots/{robot_id}/teleop"))).await.unwrap();
+    wait_console(c, "camera frames", "return Number(document.getElementById('console').dataset.frames || 0) > 5;").await;
+
+    // The scripted expert drives the take; the console shows what it commands.
+    let chosen = c
+        .execute(
+            "const s = document.getElementById('take-policy'); const o = [...s.options].find((o) => o.textContent === 'built-in expert'); \
+             if (o) s.value = o.value; return o ? o.value : null;",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(chosen, serde_json::json!(r#"{"kind":"baseline","controller":"expert"}"#), "the console offers the cell's expert");
+    c.find(Locator::Css("#take-target option[value='blue-round-bowl']")).await.unwrap().click().await.unwrap();
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    let before = ee(&console_data(c, "ee").await);
+    hold_key(c, char::from(fantoccini::key::Key::Enter), 30).await;
+    wait_console(
+        c,
+        "the policy to drive the take",
+        "const d = document.getElementById('console').dataset; return d.recording === '1' && d.assist === 'policy';",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let driven = ee(&console_data(c, "ee").await);
+    let moved = (0..3).map(|i| (driven[i] - before[i]).abs()).fold(0.0, f64::max);
+    assert!(moved > 0.01, "the policy did not move the arm: {before:?} → {driven:?}");
+    let shown = text_of(c, "#assist").await;
+    assert!(shown.contains("builtin:expert drives") && shown.contains("hold Shift"), "{shown}");
+
+    // Shift takes over for a second (the arm holds while it is held); releasing it hands back.
+    hold_key(c, char::from(fantoccini::key::Key::Shift), 1000).await;
+    let taken = wait_console(
+        c,
+        "the hand-back",
+        "const d = document.getElementById('console').dataset; return d.assist === 'policy' ? Number(d.interventions) : null;",
+    )
+    .await;
+    assert!((20..=40).contains(&taken.as_u64().unwrap()), "{taken} steps driven by the operator in a second");
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+
+    // Saved with a success label.
+    c.find(Locator::Css("#take-success option[value='yes']")).await.unwrap().click().await.unwrap();
+    c.execute("document.activeElement.blur();", vec![]).await.unwrap();
+    hold_key(c, char::from(fantoccini::key::Key::Enter), 30).await;
+    let qa = wait_console(
+        c,
+        "the take's QA",
+        "const q = document.getElementById('take-qa'); return q.dataset.qa ? [q.dataset.qa, q.dataset.episode] : null;",
+    )
+    .await;
+    assert_eq!(qa[0], "passed", "{qa}");
+    let e = t.store().episode(qa[1].as_str().unwrap()).await.unwrap().unwrap();
+    assert_eq!((e.source, e.success, e.operator_id), (portal_protocol::EpisodeSource::Assisted, Some(true), Some(me.id)));
+    let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
+    let interventions: usize = meta["intervention_steps"].as_str().unwrap().parse().unwrap();
+    assert!(interventions as u64 >= taken.as_u64().unwrap(), "{meta}");
+    screenshot(c, "console-assisted").await;
+
+    // Into a release (accepted first if its metrics held it for review), read back by tools
+    // this project did not write.
+    let admin = t.create_user("curator@example.org", portal_protocol::Role::Admin).await;
+    let admin = t.token_for(&admin).await;
+    if e.review != portal_protocol::ReviewState::Accepted {
+        let res = t
+            .api(&admin)
+            .post(t.url(&format!("/api/v1/episodes/{}/review", e.id)))
+            .json(&serde_json::json!({"state": "accepted", "note": "an assisted take"}))
+            .send()
+            .await
+            .unwrap();
+        assert!(res.status().is_success(), "{}", res.text().await.unwrap());
+    }
+    let res = t
+        .api(&admin)
+        .post(t.url("/api/v1/datasets"))
+        .json(&crate::datasets::release_request("assisted", "1.0.0", serde_json::json!({"source": "assisted"})))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
+    let m = crate::datasets::wait_published(&t, "assisted", "1.0.0", Duration::from_secs(120)).await;
+    assert_eq!(m.split_episodes.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), [e.id.as_str()]);
+    let Some(python) = crate::datasets::python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    crate::datasets::download_all(&t, &m, dir.path()).await;
+    let out = std::process::Command::new(python)
+        .arg("-c")
+        .arg(INTERVENTIONS)
+        .arg(dir.path().join(format!("mcap/{}.mcap", e.id)))
+        .arg(dir.path().join("lerobot/data/chunk-000/file-000.parquet"))
+        .arg("30")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let read: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let recorded: Vec<bool> = serde_json::from_value(read["recorded"].clone()).unwrap();
+    assert_eq!(recorded.iter().filter(|f| **f).count(), interventions, "the recording's steps are the metadata's");
+    assert_eq!(recorded.windows(2).filter(|w| w[0] != w[1]).count(), 2, "one take-over, one hand-back");
+    assert_eq!(read["exported"], read["expected"], "each exported row says who drove its step");
+    chrome.client.clone().close().await.unwrap();
+    t.stop().await;
+}
+
 #[tokio::test]
 async fn an_admin_builds_a_release_in_the_browser_and_a_visitor_browses_it() {
     let Some(chrome) = Chrome::launch().await else { return };

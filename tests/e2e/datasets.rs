@@ -86,7 +86,7 @@ pub(crate) async fn wait_published(t: &TestServer, name: &str, version: &str, wi
 
 /// Downloads every file of a release into `dir`, checking sizes and checksums against the
 /// manifest and against `SHA256SUMS`; the bytes by path.
-async fn download_all(t: &TestServer, m: &ReleaseManifest, dir: &Path) -> BTreeMap<String, Vec<u8>> {
+pub(crate) async fn download_all(t: &TestServer, m: &ReleaseManifest, dir: &Path) -> BTreeMap<String, Vec<u8>> {
     let sums = reqwest::get(t.url(&format!("{}/SHA256SUMS", m.release.url))).await.unwrap().text().await.unwrap();
     let listed: BTreeMap<String, String> =
         sums.lines().map(|l| l.split_once("  ").map(|(h, p)| (p.to_owned(), h.to_owned())).expect("sha256sum format")).collect();
