@@ -315,6 +315,12 @@ pub struct TaskStats {
     pub operators: u64,
     #[serde(default)]
     pub takes: u64,
+    /// Of those, the policy-assisted takes, and the control steps their operators drove
+    /// (interventions).
+    #[serde(default)]
+    pub assisted_takes: u64,
+    #[serde(default)]
+    pub interventions: u64,
     /// Episodes the selection matched that review kept out, by review state
     /// (`rejected`, `needs_review`).
     #[serde(default)]

@@ -19,11 +19,20 @@ pub fn breakdown(m: &std::collections::BTreeMap<String, u64>) -> String {
     m.iter().map(|(k, v)| format!("{k}: {v}")).collect::<Vec<_>>().join(", ")
 }
 
-/// "3 takes by 2 operators", or a dash.
+/// "3 takes by 2 operators (1 policy-assisted, 34 steps corrected)", or a dash.
 pub fn takes(s: &TaskStats) -> String {
+    let plural = |n: u64| if n == 1 { "" } else { "s" };
     match (s.takes, s.operators) {
         (0, _) => missing(),
-        (t, o) => format!("{t} take{} by {o} operator{}", if t == 1 { "" } else { "s" }, if o == 1 { "" } else { "s" }),
+        (t, o) if s.assisted_takes == 0 => format!("{t} take{} by {o} operator{}", plural(t), plural(o)),
+        (t, o) => format!(
+            "{t} take{} by {o} operator{} ({} policy-assisted, {} step{} corrected)",
+            plural(t),
+            plural(o),
+            s.assisted_takes,
+            s.interventions,
+            plural(s.interventions)
+        ),
     }
 }
 

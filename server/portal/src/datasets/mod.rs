@@ -17,7 +17,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 
 use portal_protocol::dataset::{Changelog, DatasetCard, EpisodeQuery, NewRelease, Selection, TaskStats, valid_dataset_name};
-use portal_protocol::{DataSplit, QaStatus, ReleaseState, ReviewState};
+use portal_protocol::{DataSplit, EpisodeSource, QaStatus, ReleaseState, ReviewState};
 use portal_store::{Episode, NewReleaseRow, Release, ReleaseEpisode, Store, User};
 use sha2::{Digest, Sha256};
 
@@ -355,6 +355,13 @@ pub fn collection_stats(stats: &mut [TaskStats], plan: &Plan) {
             .collect();
         s.takes = takes.len() as u64;
         s.operators = takes.iter().filter_map(|e| e.operator_id).collect::<BTreeSet<_>>().len() as u64;
+        let assisted: Vec<&&Episode> = takes.iter().filter(|e| e.source == EpisodeSource::Assisted).collect();
+        s.assisted_takes = assisted.len() as u64;
+        let driven = |e: &Episode| {
+            let meta = serde_json::from_str::<portal_recording::metadata::EpisodeMetadata>(&e.metadata).unwrap_or_default();
+            meta.number(portal_recording::metadata::INTERVENTION_STEPS).filter(|n| n.is_finite() && *n >= 0.0).unwrap_or(0.0) as u64
+        };
+        s.interventions = assisted.iter().map(|e| driven(e)).sum();
         s.left_out_by_review = plan.left_out.get(&s.task).cloned().unwrap_or_default();
     }
 }
@@ -559,6 +566,14 @@ mod tests {
         assert_eq!((s[0].takes, s[0].operators), (3, 2));
         assert_eq!(card::takes(&s[0]), "3 takes by 2 operators");
         assert_eq!(card::left_out(&s[0]), "rejected: 2");
+        // A policy-assisted take counts as a take, with the steps its operator drove.
+        let (mut assisted, split) = take("t4", 9);
+        assisted.recording.source = EpisodeSource::Assisted;
+        assisted.recording.metadata = r#"{"intervention_steps":"34"}"#.into();
+        let plan = Plan { episodes: Arc::new(vec![take("t1", 7), (assisted, split)]), ..plan };
+        collection_stats(&mut s, &plan);
+        assert_eq!((s[0].takes, s[0].assisted_takes, s[0].interventions), (2, 1, 34));
+        assert_eq!(card::takes(&s[0]), "2 takes by 2 operators (1 policy-assisted, 34 steps corrected)");
     }
 
     fn release() -> Release {
