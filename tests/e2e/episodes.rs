@@ -485,8 +485,12 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
     assert!(res.status().is_client_error(), "{}", res.status());
     let gone = t.url(&format!("/api/v1/episodes/{}/review", uuid::Uuid::new_v4()));
     assert_eq!(admin.post(&gone).json(&json!({"state": "rejected"})).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    // An operator who reviews nobody's takes does not see this one at all.
     let op = t.create_user("op@example.org", portal_protocol::Role::Operator).await;
     let res = t.api(&t.token_for(&op).await).post(&review).json(&json!({"state": "needs_review"})).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::NOT_FOUND);
+    let researcher = t.create_user("res@example.org", portal_protocol::Role::Researcher).await;
+    let res = t.api(&t.token_for(&researcher).await).post(&review).json(&json!({"state": "needs_review"})).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::FORBIDDEN);
     assert_eq!(t.store().episode(&id).await.unwrap().unwrap().reviewed_by, None, "a refusal changed the episode");
     // An admin may hold it for review, with a reason that is escaped where it is shown.
@@ -498,6 +502,72 @@ async fn a_recording_with_quality_problems_is_kept_and_flagged() {
     let (status, page) = t.session_for(&boss).await.get_text("/admin/review").await;
     assert_eq!(status, StatusCode::OK);
     assert!(page.contains("&#60;script&#62;x") && !page.contains("<script>x"), "not escaped: {page}");
+    t.stop().await;
+}
+
+#[tokio::test]
+async fn an_operators_reviewer_decides_their_takes_and_nothing_else() {
+    let t = TestServer::start().await;
+    let (_, robot) = t.register_robot("cell-review", &["pouring"]).await;
+    let user = |email: &'static str, role| t.create_user(email, role);
+    let (ada, bea, cy) = (
+        user("ada@example.org", portal_protocol::Role::Operator).await,
+        user("bea@example.org", portal_protocol::Role::Operator).await,
+        user("cy@example.org", portal_protocol::Role::Operator).await,
+    );
+    let admin = user("chief@example.org", portal_protocol::Role::Admin).await;
+    let researcher = user("res@example.org", portal_protocol::Role::Researcher).await;
+    // Ada's take, held for review, and an expert demonstration beside it.
+    let take = crate::datasets::upload(&t, &robot, "pouring", 40, &[]).await;
+    let demo = crate::datasets::upload(&t, &robot, "pouring", 40, &[]).await;
+    t.execute_sql(&format!("UPDATE episodes SET source = 'teleop', operator_id = {}, review = 'needs_review' WHERE id = '{take}'", ada.id))
+        .await;
+    let (api, admin_api) = (t.api(&t.token_for(&bea).await), t.api(&t.token_for(&admin).await));
+    let decide = |id: &str| t.url(&format!("/api/v1/episodes/{id}/review"));
+    let assign = |operator: i64, reviewer: i64| t.url(&format!("/api/v1/admin/users/{operator}/reviewers/{reviewer}"));
+
+    // Before an admin makes her a reviewer, Bea sees neither the take nor a queue.
+    assert_eq!(api.post(decide(&take)).json(&json!({"state": "rejected"})).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let (status, page) = t.session_for(&bea).await.get_text("/review").await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(!page.contains(&take) && page.contains("an admin made you a reviewer of"), "{page}");
+    // Who may be whose reviewer: not oneself, not a researcher; only admins assign.
+    let (status, code, _) = json_error(admin_api.put(assign(ada.id, ada.id)).send().await.unwrap()).await;
+    assert_eq!((status, code.as_str()), (StatusCode::CONFLICT, "review_refused"));
+    let (status, _, why) = json_error(admin_api.put(assign(ada.id, researcher.id)).send().await.unwrap()).await;
+    assert!(status == StatusCode::CONFLICT && why.contains("reviewers are operators or admins"), "{status} {why}");
+    assert_eq!(admin_api.put(assign(ada.id, 987_654)).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let res = t.api(&t.token_for(&cy).await).put(assign(ada.id, cy.id)).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::FORBIDDEN);
+    for _ in 0..2 {
+        assert_eq!(admin_api.put(assign(ada.id, bea.id)).send().await.unwrap().status(), StatusCode::NO_CONTENT);
+    }
+    assert_eq!(t.store().take_reviewers(ada.id).await.unwrap(), [bea.id]);
+
+    // Now Bea reviews Ada's take from her own page, and the API, and sees its recording.
+    let (_, page) = t.session_for(&bea).await.get_text("/review").await;
+    assert!(page.contains(&format!("/review/episodes/{take}/review")) && !page.contains(&demo), "{page}");
+    assert_eq!(api.get(t.url(&format!("/api/v1/episodes/{take}/recording"))).send().await.unwrap().status(), StatusCode::OK);
+    let res = api.post(decide(&take)).json(&json!({"state": "rejected", "note": "the cup tipped"})).send().await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK, "{}", res.text().await.unwrap());
+    let e = t.store().episode(&take).await.unwrap().unwrap();
+    assert_eq!((e.review, e.reviewed_by), (portal_protocol::ReviewState::Rejected, Some(bea.id)));
+    // Nothing else: not the expert's demonstration, not Ada's take for Cy, not Ada's own take for Ada.
+    assert_eq!(api.post(decide(&demo)).json(&json!({"state": "rejected"})).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let cy_api = t.api(&t.token_for(&cy).await);
+    assert_eq!(cy_api.post(decide(&take)).json(&json!({"state": "accepted"})).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let ada_api = t.api(&t.token_for(&ada).await);
+    let (status, code, _) = json_error(ada_api.post(decide(&take)).json(&json!({"state": "accepted"})).send().await.unwrap()).await;
+    assert_eq!((status, code.as_str()), (StatusCode::FORBIDDEN, "forbidden"));
+    // The admins' page shows who reviews whom; every change is audited; taking the role away ends it.
+    let (_, users) = t.session_for(&admin).await.get_text("/admin/users").await;
+    assert!(users.contains("bea@example.org</span>") || users.contains(">bea@example.org<"), "{users}");
+    assert_eq!(admin_api.delete(assign(ada.id, bea.id)).send().await.unwrap().status(), StatusCode::NO_CONTENT);
+    assert_eq!(api.post(decide(&take)).json(&json!({"state": "accepted"})).send().await.unwrap().status(), StatusCode::NOT_FOUND);
+    let audit = t.store().audit_log(20).await.unwrap();
+    let actions: Vec<&str> = audit.iter().map(|a| a.action.as_str()).collect();
+    assert_eq!(actions.iter().filter(|a| **a == "take_reviewer.add").count(), 1, "the repeated assignment changed nothing: {actions:?}");
+    assert!(actions.contains(&"take_reviewer.remove") && actions.contains(&"episode.review"), "{actions:?}");
     t.stop().await;
 }
 

@@ -272,4 +272,9 @@ pub struct ReviewPage {
     pub next_href: String,
     /// The episode shown after a decision on this one.
     pub next_id: String,
+    /// Where the page is (`/admin/review`, or `/review` for an operator's reviewer) and where
+    /// its decisions go (`…/{id}/review` under this).
+    pub base: &'static str,
+    pub decide_base: &'static str,
+    pub admin: bool,
 }

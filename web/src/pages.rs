@@ -130,6 +130,10 @@ pub struct UserRow {
     pub disabled: bool,
     pub created: String,
     pub is_self: bool,
+    /// An operator or admin, whose takes may get reviewers.
+    pub records_takes: bool,
+    /// The e-mails of who reviews their takes, comma-separated.
+    pub reviewers: String,
 }
 
 #[derive(Debug, Clone)]

@@ -95,6 +95,8 @@ pub fn user_row(u: &User, viewer_id: i64) -> UserRow {
         disabled: u.disabled,
         created: fmt_time(u.created_at),
         is_self: u.id == viewer_id,
+        records_takes: matches!(u.role, portal_protocol::Role::Operator | portal_protocol::Role::Admin),
+        reviewers: String::new(),
     }
 }
 
@@ -812,6 +814,7 @@ pub fn canary_standings(
 /// `/admin/review` for the queue of `state` (and `task`) and the episode under review.
 pub fn review_page(
     layout: portal_web::Layout,
+    place: ReviewPlace,
     state: portal_protocol::ReviewState,
     task: Option<portal_protocol::Task>,
     reviewing: crate::episodes::review::Reviewing,
@@ -823,7 +826,7 @@ pub fn review_page(
         if let Some(t) = &task_name {
             query.push(("task", t.clone()));
         }
-        format!("/admin/review?{}", serde_urlencoded::to_string(query).expect("text pairs encode"))
+        format!("{}?{}", place.base(), serde_urlencoded::to_string(query).expect("text pairs encode"))
     };
     let current_id = reviewing.current.as_ref().map(|c| c.episode.id.clone());
     let queue = reviewing
@@ -859,6 +862,33 @@ pub fn review_page(
         prev_href,
         next_href,
         next_id,
+        base: place.base(),
+        decide_base: place.decide_base(),
+        admin: place == ReviewPlace::Admin,
+    }
+}
+
+/// Where a review page is: the admins' (every episode) or an operator's reviewer's (the takes
+/// of the operators they review).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReviewPlace {
+    Admin,
+    Reviewer,
+}
+
+impl ReviewPlace {
+    pub fn base(self) -> &'static str {
+        match self {
+            ReviewPlace::Admin => "/admin/review",
+            ReviewPlace::Reviewer => "/review",
+        }
+    }
+
+    pub fn decide_base(self) -> &'static str {
+        match self {
+            ReviewPlace::Admin => "/admin/episodes",
+            ReviewPlace::Reviewer => "/review/episodes",
+        }
     }
 }
 

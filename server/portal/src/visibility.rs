@@ -99,11 +99,19 @@ pub fn episodes_seen_by(viewer: Option<&User>) -> EpisodeVisibility {
     }
 }
 
-/// Whether `viewer` may see episode `e` (its page, recording and video).
+/// Whether `viewer` may see episode `e` (its page, recording and video): what
+/// [`episodes_seen_by`] lists, and the takes of the operators `viewer` reviews.
 pub async fn may_view_episode(store: &dyn Store, viewer: Option<&User>, e: &Episode) -> AppResult<bool> {
     Ok(match episodes_seen_by(viewer) {
         EpisodeVisibility::All => true,
         EpisodeVisibility::Released { operator } if operator.is_some() && e.operator_id == operator => true,
+        EpisodeVisibility::Released { operator: Some(viewer) }
+            if e.source.is_take()
+                && e.operator_id.is_some()
+                && store.reviewed_operators(viewer).await?.contains(&e.operator_id.expect("checked")) =>
+        {
+            true
+        }
         EpisodeVisibility::Released { .. } => store.episode_released(&e.id).await?,
     })
 }

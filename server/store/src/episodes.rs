@@ -43,6 +43,15 @@ pub trait EpisodeStore: Send + Sync {
     /// `EXPLAIN` (PostgreSQL: `EXPLAIN (ANALYZE, BUFFERS)`, so the query runs; SQLite:
     /// `EXPLAIN QUERY PLAN`): what `cargo bench --bench catalogue` records.
     async fn explain_episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<String>>;
+    /// The operators whose takes `reviewer_id` reviews (admins review every take besides).
+    async fn reviewed_operators(&self, reviewer_id: i64) -> StoreResult<Vec<i64>>;
+    /// Who reviews `operator_id`'s takes.
+    async fn take_reviewers(&self, operator_id: i64) -> StoreResult<Vec<i64>>;
+    /// Lets `reviewer_id` review `operator_id`'s takes, or no longer (`assigned`), audited as
+    /// `take_reviewer.add` / `.remove`; `false` when that changed nothing (and nothing is
+    /// written). The users must exist (`NotFound`).
+    async fn set_take_reviewer(&self, actor: AuditActor, operator_id: i64, reviewer_id: i64, assigned: bool, now: i64)
+    -> StoreResult<bool>;
 }
 
 /// The catalogue's query for `f`, after `prefix` (an `EXPLAIN`, or nothing). Only the filters
@@ -73,6 +82,7 @@ fn catalogue_query(f: &EpisodeFilter, prefix: &str) -> crate::db::Query {
     w.add("created_at >= ?", [f.created_from.into()]);
     w.add("created_at < ?", [f.created_before.into()]);
     w.add("operator_id = ?", [f.operator_id.into()]);
+    w.add("operator_id IN (SELECT tr.operator_id FROM take_reviewers tr WHERE tr.reviewer_id = ?)", [f.reviewer_id.into()]);
     // EXISTS rather than IN: the database may walk the newest-first index and probe each row's
     // releases (`release_episodes_episode`) instead of sorting every member of a large release.
     w.add("EXISTS (SELECT 1 FROM release_episodes re WHERE re.episode_id = episodes.id AND re.release_id = ?)", [f.release_id.into()]);
@@ -345,5 +355,54 @@ impl EpisodeStore for SqlStore {
         audit_insert(&mut tx, AuditActor::user(by), "episode.review", &format!("episode {id}"), &what, now).await?;
         tx.commit().await?;
         Ok(after)
+    }
+
+    async fn reviewed_operators(&self, reviewer_id: i64) -> StoreResult<Vec<i64>> {
+        Ok(sql("SELECT operator_id FROM take_reviewers WHERE reviewer_id = $1 ORDER BY operator_id")
+            .bind(reviewer_id)
+            .scalars(&self.db)
+            .await?)
+    }
+
+    async fn take_reviewers(&self, operator_id: i64) -> StoreResult<Vec<i64>> {
+        Ok(sql("SELECT reviewer_id FROM take_reviewers WHERE operator_id = $1 ORDER BY reviewer_id")
+            .bind(operator_id)
+            .scalars(&self.db)
+            .await?)
+    }
+
+    async fn set_take_reviewer(
+        &self,
+        actor: AuditActor,
+        operator_id: i64,
+        reviewer_id: i64,
+        assigned: bool,
+        now: i64,
+    ) -> StoreResult<bool> {
+        let mut tx = self.db.begin_write().await?;
+        let users: i64 = sql("SELECT COUNT(*) FROM users WHERE id IN ($1, $2)").bind(operator_id).bind(reviewer_id).scalar(&mut tx).await?;
+        if users < 2 {
+            return Err(StoreError::NotFound("user"));
+        }
+        let changed = if assigned {
+            sql("INSERT INTO take_reviewers (operator_id, reviewer_id, created_at) VALUES ($1, $2, $3) ON CONFLICT DO NOTHING")
+                .bind(operator_id)
+                .bind(reviewer_id)
+                .bind(now)
+                .execute(&mut tx)
+                .await?
+        } else {
+            sql("DELETE FROM take_reviewers WHERE operator_id = $1 AND reviewer_id = $2")
+                .bind(operator_id)
+                .bind(reviewer_id)
+                .execute(&mut tx)
+                .await?
+        } > 0;
+        if changed {
+            let action = if assigned { "take_reviewer.add" } else { "take_reviewer.remove" };
+            audit_insert(&mut tx, actor, action, &format!("user #{operator_id}"), &format!("reviewer user #{reviewer_id}"), now).await?;
+        }
+        tx.commit().await?;
+        Ok(changed)
     }
 }

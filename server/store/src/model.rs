@@ -304,6 +304,8 @@ pub struct EpisodeFilter {
     pub created_from: Option<i64>,
     pub created_before: Option<i64>,
     pub operator_id: Option<i64>,
+    /// Only the takes of operators this user reviews.
+    pub reviewer_id: Option<i64>,
     /// Only episodes of this (published) release.
     pub release_id: Option<i64>,
     /// Whose view the list is in.

@@ -93,6 +93,7 @@ pub async fn filter_seen_by(store: &dyn Store, visibility: EpisodeVisibility, q:
         created_from,
         created_before,
         operator_id: None,
+        reviewer_id: None,
         release_id,
         visibility,
         after: q.cursor.as_deref().map(parse_cursor).transpose()?,

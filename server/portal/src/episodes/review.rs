@@ -1,6 +1,7 @@
 //! Review before release (docs/datasets.md, "Review"): every catalogued episode is accepted,
-//! rejected or left for review. Ingest decides from QA and the quality metrics; an admin
-//! changes the decision on the review page. Only accepted episodes enter a release.
+//! rejected or left for review. Ingest decides from QA and the quality metrics; an admin, or a
+//! reviewer an admin gave an operator, changes the decision on the review page. Only accepted
+//! episodes enter a release.
 //!
 //! Machine-collected episodes (expert demonstrations, policy rollouts, replays) are judged by
 //! QA alone: their metrics describe a program, not an operator's care. Human-collected takes
@@ -174,6 +175,14 @@ pub async fn decide(store: &dyn Store, id: &str, state: ReviewState, note: &str,
     }
     let note = portal_protocol::text::printable(note.trim(), MAX_NOTE_CHARS);
     let e = store.episode(id).await?.ok_or_else(|| AppError::not_found("episode"))?;
+    if !may_review(store, by, &e).await? {
+        // One's own take is seen, not judged; anything else one may not review is not there.
+        return Err(if crate::visibility::may_view_episode(store, Some(by), &e).await? {
+            AppError::Forbidden("you review other operators' takes as their reviewer; an admin decides on this one".into())
+        } else {
+            AppError::not_found("episode")
+        });
+    }
     if state == ReviewState::Accepted && e.qa_status == QaStatus::Failed {
         return Err(AppError::ReviewRefused(format!(
             "episode {id} failed QA ({}); a release never takes it, so it cannot be accepted",
@@ -185,12 +194,62 @@ pub async fn decide(store: &dyn Store, id: &str, state: ReviewState, note: &str,
     Ok(e)
 }
 
+/// Whose episodes a reviewer decides on: every one for admins; for anyone else the takes of
+/// the operators an admin made them a reviewer of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    All,
+    TakesOf { reviewer: i64 },
+}
+
+impl Scope {
+    pub fn of(user: &User) -> Scope {
+        if user.role == portal_protocol::Role::Admin { Scope::All } else { Scope::TakesOf { reviewer: user.id } }
+    }
+}
+
+/// Whether `user` may decide episode `e`'s review state: admins any; an operator's reviewer
+/// that operator's takes (never their own).
+pub async fn may_review(store: &dyn Store, user: &User, e: &Episode) -> AppResult<bool> {
+    Ok(match Scope::of(user) {
+        Scope::All => true,
+        Scope::TakesOf { reviewer } => match e.operator_id.filter(|o| *o != reviewer && e.source.is_take()) {
+            Some(operator) => store.reviewed_operators(reviewer).await?.contains(&operator),
+            None => false,
+        },
+    })
+}
+
+/// Makes `reviewer` a reviewer of `operator`'s takes, or no longer (`assigned`), as admin `by`
+/// (audited). An operator does not review their own takes, and only operators and admins
+/// review. `true` when something changed.
+pub async fn set_reviewer(store: &dyn Store, by: &User, operator: i64, reviewer: i64, assigned: bool) -> AppResult<bool> {
+    use portal_protocol::Role;
+    if operator == reviewer {
+        return Err(AppError::ReviewRefused("an operator's takes are reviewed by someone else, not by the operator".into()));
+    }
+    let (who, judge) = (store.user(operator).await?, store.user(reviewer).await?);
+    let (Some(who), Some(judge)) = (who, judge) else { return Err(AppError::not_found("user")) };
+    if assigned && !matches!(who.role, Role::Operator | Role::Admin) {
+        return Err(AppError::ReviewRefused(format!("{} is a {}, who records no takes to review", who.email, who.role)));
+    }
+    if assigned && !matches!(judge.role, Role::Operator | Role::Admin) {
+        return Err(AppError::ReviewRefused(format!("{} is a {}; reviewers are operators or admins", judge.email, judge.role)));
+    }
+    Ok(store.set_take_reviewer(portal_store::AuditActor::user(by.id), operator, reviewer, assigned, portal_store::now_millis()).await?)
+}
+
 /// Episodes shown in a queue at most.
 pub const QUEUE_LENGTH: i64 = 100;
 
-/// The review queue of `state` (newest first), optionally of one task.
-pub async fn queue(store: &dyn Store, state: ReviewState, task: Option<&str>) -> AppResult<Vec<Episode>> {
-    let filter = EpisodeFilter { review: Some(state), task: task.map(str::to_owned), limit: QUEUE_LENGTH, ..Default::default() };
+/// The review queue of `state` (newest first), optionally of one task, of what `scope` decides.
+pub async fn queue(store: &dyn Store, scope: Scope, state: ReviewState, task: Option<&str>) -> AppResult<Vec<Episode>> {
+    let reviewer_id = match scope {
+        Scope::All => None,
+        Scope::TakesOf { reviewer } => Some(reviewer),
+    };
+    let filter =
+        EpisodeFilter { review: Some(state), task: task.map(str::to_owned), reviewer_id, limit: QUEUE_LENGTH, ..Default::default() };
     Ok(store.episodes(filter).await?)
 }
 
@@ -217,13 +276,17 @@ pub struct UnderReview {
 pub async fn open(
     store: &dyn Store,
     blobs: &portal_store::BlobStore,
+    reviewer: &User,
     state: ReviewState,
     task: Option<&str>,
     id: Option<&str>,
 ) -> AppResult<Reviewing> {
-    let queue = queue(store, state, task).await?;
+    let queue = queue(store, Scope::of(reviewer), state, task).await?;
     let episode = match id {
-        Some(id) => Some(store.episode(id).await?.ok_or_else(|| AppError::not_found("episode"))?),
+        Some(id) => match store.episode(id).await? {
+            Some(e) if may_review(store, reviewer, &e).await? => Some(e),
+            _ => return Err(AppError::not_found("episode")),
+        },
         None => queue.first().cloned(),
     };
     let Some(episode) = episode else { return Ok(Reviewing { queue, current: None }) };

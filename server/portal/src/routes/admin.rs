@@ -102,11 +102,17 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
 
 pub async fn users(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser) -> AppResult<AdminUsersPage> {
     let users = app.store.list_users().await?;
-    Ok(AdminUsersPage {
-        layout: ctx.layout("Users"),
-        users: users.iter().map(|u| views::user_row(u, me.id)).collect(),
-        roles: Role::ALL.iter().map(|r| r.as_str()).collect(),
-    })
+    let email: std::collections::HashMap<i64, &str> = users.iter().map(|u| (u.id, u.email.as_str())).collect();
+    let mut rows = Vec::with_capacity(users.len());
+    for u in &users {
+        let mut row = views::user_row(u, me.id);
+        if row.records_takes {
+            let reviewers = app.store.take_reviewers(u.id).await?;
+            row.reviewers = reviewers.iter().filter_map(|r| email.get(r).copied()).collect::<Vec<_>>().join(", ");
+        }
+        rows.push(row);
+    }
+    Ok(AdminUsersPage { layout: ctx.layout("Users"), users: rows, roles: Role::ALL.iter().map(|r| r.as_str()).collect() })
 }
 
 pub async fn audit(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminAuditPage> {
@@ -212,4 +218,39 @@ pub async fn open_board(
         FlashKind::Success,
         &format!("The {} board of {} is open.{extra}", board.cell_class, board.task),
     ))
+}
+
+#[derive(Deserialize)]
+pub struct ReviewerForm {
+    #[serde(default)]
+    reviewer: String,
+    /// `add` or `remove`.
+    #[serde(default)]
+    action: String,
+}
+
+/// Gives an operator a reviewer of their takes, by e-mail, or takes one away.
+pub async fn set_reviewer(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<i64>,
+    crate::extract::PageForm(form): crate::extract::PageForm<ReviewerForm>,
+) -> AppResult<Response> {
+    let assigned = match form.action.as_str() {
+        "add" => true,
+        "remove" => false,
+        other => return Err(AppError::Invalid(format!("unknown action {:.20}: add or remove", other))),
+    };
+    let email = form.reviewer.trim().to_lowercase();
+    let Some(reviewer) = app.store.credentials_by_email(&email).await?.map(|c| c.user) else {
+        return Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: no account {:.80}.", email)));
+    };
+    match crate::episodes::review::set_reviewer(app.store.as_ref(), &me, id, reviewer.id, assigned).await {
+        Ok(_) => {
+            let done = if assigned { "now reviews" } else { "no longer reviews" };
+            Ok(redirect_with_flash("/admin/users", FlashKind::Success, &format!("{} {done} the takes of user #{id}.", reviewer.email)))
+        }
+        Err(e @ AppError::ReviewRefused(_)) => Ok(redirect_with_flash("/admin/users", FlashKind::Error, &format!("Not changed: {e}."))),
+        Err(e) => Err(e),
+    }
 }

@@ -25,7 +25,7 @@ use crate::views;
         description = "Authenticate with `Authorization: Bearer <token>`; create tokens on your account page or with `portal admin create-token`. Errors are `{\"error\", \"code\"}` objects."
     ),
     paths(
-        me, update_me, notifications, set_notifications, list_tokens, create_token, revoke_token, admin_users, admin_update_user, robots,
+        me, update_me, notifications, set_notifications, list_tokens, create_token, revoke_token, admin_users, admin_update_user, add_reviewer, remove_reviewer, robots,
         super::robots::worker_socket, super::robots::api_estop, super::robots::api_set_mode,
         super::canaries::list, super::canaries::start, super::canaries::reverify,
         super::submissions::create, super::submissions::validate, super::submissions::list, super::submissions::show, super::submissions::cancel, super::submissions::resume, super::agents::control, super::agents::session, super::agents::relay, super::submissions::withdraw, super::submissions::rerun, super::submissions::reevaluate,
@@ -165,6 +165,33 @@ pub async fn admin_update_user(
         user = app.store.set_user_disabled(actor, id, disabled).await?;
     }
     Ok(Json(views::admin_user(&user)))
+}
+
+/// Lets user `reviewer` review the takes of operator `id` (admins only; audited): they then
+/// see those takes and decide their review state. Idempotent.
+#[utoipa::path(put, path = "/api/v1/admin/users/{id}/reviewers/{reviewer}", tag = "admin",
+    params(("id" = i64, Path, description = "the operator"), ("reviewer" = i64, Path, description = "the reviewer")),
+    responses((status = 204), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "oneself, or a user who records or reviews no takes")))]
+pub async fn add_reviewer(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams((id, reviewer)): PathParams<(i64, i64)>,
+) -> AppResult<StatusCode> {
+    crate::episodes::review::set_reviewer(app.store.as_ref(), &me, id, reviewer, true).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// No longer lets user `reviewer` review operator `id`'s takes (admins only; audited).
+#[utoipa::path(delete, path = "/api/v1/admin/users/{id}/reviewers/{reviewer}", tag = "admin",
+    params(("id" = i64, Path, description = "the operator"), ("reviewer" = i64, Path, description = "the reviewer")),
+    responses((status = 204), (status = 404, body = ErrorBody)))]
+pub async fn remove_reviewer(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams((id, reviewer)): PathParams<(i64, i64)>,
+) -> AppResult<StatusCode> {
+    crate::episodes::review::set_reviewer(app.store.as_ref(), &me, id, reviewer, false).await?;
+    Ok(StatusCode::NO_CONTENT)
 }
 
 /// Every registered robot cell and its status (public).

@@ -230,7 +230,28 @@ pub struct ReviewQuery {
 pub async fn review_page(
     State(app): State<AppState>,
     ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
     QueryParams(q): QueryParams<ReviewQuery>,
+) -> AppResult<portal_web::datasets::ReviewPage> {
+    review_at(app, ctx, me, q, views::ReviewPlace::Admin).await
+}
+
+/// An operator's reviewer's review page: the takes of the operators they review.
+pub async fn reviewer_page(
+    State(app): State<AppState>,
+    ctx: RequestContext,
+    CurrentUser(me): CurrentUser,
+    QueryParams(q): QueryParams<ReviewQuery>,
+) -> AppResult<portal_web::datasets::ReviewPage> {
+    review_at(app, ctx, me, q, views::ReviewPlace::Reviewer).await
+}
+
+async fn review_at(
+    app: AppState,
+    ctx: RequestContext,
+    me: portal_store::User,
+    q: ReviewQuery,
+    place: views::ReviewPlace,
 ) -> AppResult<portal_web::datasets::ReviewPage> {
     use portal_protocol::{ReviewState, Task};
     let state: ReviewState = match q.state.as_deref().filter(|s| !s.is_empty()) {
@@ -242,8 +263,8 @@ pub async fn review_page(
         None => None,
     };
     let task_name = task.map(|t| t.to_string());
-    let reviewing = episodes::review::open(app.store.as_ref(), &app.blobs, state, task_name.as_deref(), q.id.as_deref()).await?;
-    Ok(views::review_page(ctx.layout("Review"), state, task, reviewing))
+    let reviewing = episodes::review::open(app.store.as_ref(), &app.blobs, &me, state, task_name.as_deref(), q.id.as_deref()).await?;
+    Ok(views::review_page(ctx.layout("Review"), place, state, task, reviewing))
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -268,6 +289,26 @@ pub async fn review_form(
     PathParams(id): PathParams<String>,
     crate::extract::PageForm(form): crate::extract::PageForm<ReviewForm>,
 ) -> AppResult<Response> {
+    decide_from(app, me, id, form, views::ReviewPlace::Admin).await
+}
+
+/// A decision on an operator's reviewer's page.
+pub async fn reviewer_form(
+    State(app): State<AppState>,
+    CurrentUser(me): CurrentUser,
+    PathParams(id): PathParams<String>,
+    crate::extract::PageForm(form): crate::extract::PageForm<ReviewForm>,
+) -> AppResult<Response> {
+    decide_from(app, me, id, form, views::ReviewPlace::Reviewer).await
+}
+
+async fn decide_from(
+    app: AppState,
+    me: portal_store::User,
+    id: String,
+    form: ReviewForm,
+    place: views::ReviewPlace,
+) -> AppResult<Response> {
     let state: portal_protocol::ReviewState =
         form.state.parse().map_err(|e: portal_protocol::UnknownValue| AppError::Invalid(e.to_string()))?;
     let queue: portal_protocol::ReviewState = form.queue.parse().unwrap_or(portal_protocol::ReviewState::NeedsReview);
@@ -279,21 +320,23 @@ pub async fn review_form(
     if uuid::Uuid::parse_str(&form.next).is_ok() {
         back.push(("id", form.next.clone()));
     }
-    let to = format!("/admin/review?{}", serde_urlencoded::to_string(back).expect("text pairs encode"));
+    let to = format!("{}?{}", place.base(), serde_urlencoded::to_string(back).expect("text pairs encode"));
     match episodes::review::decide(app.store.as_ref(), &id, state, &form.note, &me, portal_store::now_millis()).await {
         Ok(e) => {
             Ok(redirect_with_flash(&to, FlashKind::Success, &format!("Episode {}: {}.", &e.id[..8.min(e.id.len())], e.review.label())))
         }
         Err(err @ (AppError::ReviewRefused(_) | AppError::Invalid(_))) => {
-            Ok(redirect_with_flash(&format!("/admin/review?{stay}"), FlashKind::Error, &err.to_string()))
+            Ok(redirect_with_flash(&format!("{}?{stay}", place.base()), FlashKind::Error, &err.to_string()))
         }
         Err(err) => Err(err),
     }
 }
 
-/// Admin: set an episode's review state. Releases take accepted episodes only.
+/// Set an episode's review state (admins; an operator's reviewer for that operator's takes).
+/// Releases take accepted episodes only.
 #[utoipa::path(post, path = "/api/v1/episodes/{id}/review", tag = "episodes", request_body = portal_protocol::dataset::ReviewDecision,
     responses((status = 200, body = EpisodeInfo),
+        (status = 403, body = portal_protocol::api::ErrorBody, description = "one's own take"),
         (status = 404, body = portal_protocol::api::ErrorBody),
         (status = 409, body = portal_protocol::api::ErrorBody, description = "accepting an episode that failed QA"),
         (status = 422, body = portal_protocol::api::ErrorBody, description = "an unknown state or a note over 500 characters")))]
