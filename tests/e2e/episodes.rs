@@ -568,6 +568,17 @@ async fn an_operators_reviewer_decides_their_takes_and_nothing_else() {
     let actions: Vec<&str> = audit.iter().map(|a| a.action.as_str()).collect();
     assert_eq!(actions.iter().filter(|a| **a == "take_reviewer.add").count(), 1, "the repeated assignment changed nothing: {actions:?}");
     assert!(actions.contains(&"take_reviewer.remove") && actions.contains(&"episode.review"), "{actions:?}");
+    // The next release leaves the take its reviewer rejected out, and says so.
+    let res = admin_api
+        .post(t.url("/api/v1/datasets"))
+        .json(&crate::datasets::release_request("reviewed", "1.0.0", json!({})))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), StatusCode::ACCEPTED, "{}", res.text().await.unwrap());
+    let m = crate::datasets::wait_published(&t, "reviewed", "1.0.0", std::time::Duration::from_secs(60)).await;
+    assert_eq!(m.split_episodes.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), [demo.as_str()]);
+    assert_eq!(m.release.stats[0].left_out_by_review, [("rejected".to_owned(), 1)].into_iter().collect());
     t.stop().await;
 }
 

@@ -253,6 +253,71 @@ impl Agent {
     }
 }
 
+/// A served policy drives a policy-assisted take as it drives a trial: the cell fetches the
+/// contract through the console session, connects with the sealed API key, and records each
+/// query's evidence in the take.
+#[tokio::test]
+async fn a_served_policy_drives_an_assisted_take_with_its_api_key() {
+    use crate::teleop::{Seen, command, connect, read_for, send_for, start_take_with, welcome};
+    use futures::SinkExt;
+    use portal_protocol::teleop::{AssistChoice, FromConsole, ToConsole, Verdict};
+    let Some(server) = PolicyServer::start("ok", &["--api-key", "sk-assist"]).await else { return };
+    let (t, robot_id) = crate::teleop::teleop_server_with(|c| c.allow_private_policy_hosts = true).await;
+    let researcher = t.create_user("served-assist@example.org", Role::Researcher).await;
+    let manifest = RemoteManifest::example(portal_protocol::Task::Scooping, &server.url());
+    let package = portal_policy::package::write_remote(&manifest);
+    let served = Form::new()
+        .text("task", "scooping")
+        .text("name", "served scooper")
+        .text("api_key", "sk-assist")
+        .part("package", Part::bytes(package).file_name("policy.tar"));
+    let res = post(&t, &t.token_for(&researcher).await, "/api/v1/submissions", served).await;
+    assert_eq!(res.status(), StatusCode::CREATED, "{}", res.text().await.unwrap());
+    let created: SubmissionCreated = res.json().await.unwrap();
+    t.execute_sql(&format!("UPDATE submissions SET state = 'finished', finished_at = 1 WHERE id = {}", created.id)).await;
+
+    let operator = t.create_user("assist-op@example.org", Role::Operator).await;
+    let mut ws = connect(&t, &t.token_for(&operator).await, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut ws).await else { panic!("not driving") };
+    let mut seen = Seen::default();
+    let seq = start_take_with(&mut ws, &mut seen, 1, Some(AssistChoice::Submission { id: created.id })).await;
+    let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], false, Duration::from_millis(1500), 30).await;
+    let last = seen.states.last().and_then(|(_, s)| s.assist.clone()).expect("an assisted take");
+    assert_eq!((last.paused, last.policy), (None, format!("submission #{}", created.id)));
+    let verdict = Verdict { success: None, reward_g: None, notes: String::new() };
+    ws.send(tokio_tungstenite::tungstenite::Message::text(FromConsole::StopEpisode { verdict }.encode())).await.unwrap();
+    let saved = |s: &Seen| s.episodes.iter().any(|e| matches!(e, ToConsole::Episode { episode_id: Some(_), .. }));
+    let mut seq = seq;
+    while !saved(&seen) {
+        read_for(&mut ws, &mut seen, Duration::from_millis(200), saved).await;
+        ws.send(tokio_tungstenite::tungstenite::Message::text(command(seq, [0.0; 3], false))).await.unwrap();
+        seq += 1;
+        assert!(seen.closed.is_none(), "{:?}", seen.notices);
+    }
+    let id = seen.episodes.iter().find_map(|e| match e {
+        ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
+        _ => None,
+    });
+    let e = t.store().episode(&id.unwrap()).await.unwrap().unwrap();
+    let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
+    let queries = meta["policy_queries"].as_str().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    assert!(queries > 0 && e.source == portal_protocol::EpisodeSource::Assisted, "{meta}");
+    // Each query's evidence is in the take, as in a trial.
+    let admin = t.create_user("assist-admin@example.org", Role::Admin).await;
+    let res = t.api(&t.token_for(&admin).await).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap();
+    let bytes = res.bytes().await.unwrap();
+    let mut reader = portal_recording::Reader::new(&bytes[..]);
+    let mut evidence = 0u64;
+    while let Some(m) = reader.next_message().unwrap() {
+        if *m.topic() == portal_recording::Topic::PolicyQuery {
+            let q: portal_recording::PolicyQuery = m.decode().unwrap();
+            evidence += u64::from(q.remote.is_some_and(|r| r.sent_bytes > 0 && r.received_bytes > 0));
+        }
+    }
+    assert_eq!(evidence, queries, "every query's round trip is recorded");
+    t.stop().await;
+}
+
 async fn counted(t: &TestServer, token: &str, id: i64) -> usize {
     status(t, token, id).await.trials.iter().filter(|t| matches!(t.state.as_str(), "finished" | "failed")).count()
 }

@@ -17,7 +17,16 @@ pub type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStre
 
 /// A server whose one simulated scooping cell is connected and in teleop mode.
 pub async fn teleop_server() -> (TestServer, i64) {
-    let t = TestServer::start_with(|c| c.sim_cells = 1).await;
+    teleop_server_with(|_| {}).await
+}
+
+/// [`teleop_server`] with more settings.
+pub async fn teleop_server_with(tweak: impl FnOnce(&mut portal::config::Config)) -> (TestServer, i64) {
+    let t = TestServer::start_with(|c| {
+        c.sim_cells = 1;
+        tweak(c);
+    })
+    .await;
     let deadline = Instant::now() + Duration::from_secs(60);
     let robot = loop {
         let robots = t.store().robots().await.unwrap();
