@@ -75,7 +75,7 @@ async fn echo_worker(base: String, token: String) {
                         let state = State {
                             step: c.seq, ack_seq: Some(c.seq), echo_sent_ms: Some(c.sent_ms), joints: [0.0; 7], gripper: 0.0,
                             ee_position: [0.3, 0.0, 0.6], ee_orientation: [0.0, 0.0, 0.0, 1.0], holding: None, clamped: Vec::new(),
-                            recording: None, detail: String::new(), view: None,
+                            recording: None, detail: String::new(), view: None, assist: None,
                         };
                         let m = WorkerMessage::Teleop { session_id, report: WorkerReport::State(Box::new(state)) };
                         if ws.send(Message::text(m.encode())).await.is_err() { return }
