@@ -872,6 +872,8 @@ async fn an_operator_corrects_a_policy_from_the_browser_and_the_release_shows_ex
     assert_eq!(recorded.iter().filter(|f| **f).count(), interventions, "the recording's steps are the metadata's");
     assert_eq!(recorded.windows(2).filter(|w| w[0] != w[1]).count(), 2, "one take-over, one hand-back");
     assert_eq!(read["exported"], read["expected"], "each exported row says who drove its step");
+    // A few seconds of scooping earn no grams: the one episode's reward never varies.
+    crate::datasets::doctor_finds_nothing_of_the_exports_doing_but(&dir.path().join("lerobot"), &["next.reward: zero variance"]);
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }

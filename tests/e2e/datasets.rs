@@ -178,6 +178,12 @@ const DATAS_OWN: &[&str] = &["frozen", "zero variance", "constant dimension", "e
 /// `lerobot-doctor` (a tool this project did not write) checks an exported release: nothing it
 /// fails, and no warning of its that the export could have caused.
 fn doctor_finds_nothing_of_the_exports_doing(lerobot: &Path) {
+    doctor_finds_nothing_of_the_exports_doing_but(lerobot, &[]);
+}
+
+/// [`doctor_finds_nothing_of_the_exports_doing`], with warnings the caller knows are its
+/// release's data (each the start of the doctor's message).
+pub(crate) fn doctor_finds_nothing_of_the_exports_doing_but(lerobot: &Path, data: &[&str]) {
     let Some(python) = python_with("lerobot_doctor", "PORTAL_TEST_PYARROW", "pip install lerobot-doctor") else { return };
     let run = "import sys; from lerobot_doctor.cli import main; sys.argv = ['lerobot-doctor', 'check', sys.argv[1], '--json']; main()";
     let out = std::process::Command::new(&python).arg("-c").arg(run).arg(lerobot).output().unwrap();
@@ -188,7 +194,8 @@ fn doctor_finds_nothing_of_the_exports_doing(lerobot: &Path) {
         for m in check["messages"].as_array().unwrap() {
             let (severity, text) = (m["severity"].as_str().unwrap(), m["message"].as_str().unwrap());
             // A reward, done or success column that never varies would be the export's.
-            let data = DATAS_OWN.iter().any(|d| text.to_lowercase().contains(d)) && !text.starts_with("next.");
+            let data = (DATAS_OWN.iter().any(|d| text.to_lowercase().contains(d)) && !text.starts_with("next."))
+                || data.iter().any(|d| text.starts_with(d));
             if severity == "FAIL" || (severity == "WARN" && !data) {
                 complaints.push(format!("{} {severity}: {text}", check["name"]));
             }

@@ -15,9 +15,10 @@
 //! values), the reward so far after it (`next.reward`: the newest `/task/reward` at or before
 //! the step; the simulator records one per step, a real cell only the final one), whether it is
 //! the last step (`next.done`), on the last step only, whether the episode succeeded
-//! (`next.success`), and whether the operator drove the step of a policy-assisted take
-//! (`intervention`: the newest `/teleop/command` at or before the step said so; false in every
-//! other episode). Timestamps are `frame_index /
+//! (`next.success`), and, in a release that holds a policy-assisted take, whether the operator
+//! drove the step (`intervention`: the newest `/teleop/command` at or before the step said so;
+//! false in every other episode). A release without one has no such column: a feature that
+//! never varies is a broken sensor to LeRobot's checks. Timestamps are `frame_index /
 //! fps`, as LeRobot requires; the recorded times stay in the MCAP files. Video frame `k` of an
 //! episode is the newest camera image at or before step `k`, encoded at exactly `k / fps`.
 //! Episodes are appended to the current data and video files until a file holds
@@ -505,14 +506,15 @@ pub struct LeRobotWriter {
     reward_stats: Stat,
     done_stats: Stat,
     success_stats: Stat,
-    intervention_stats: Stat,
+    /// `Some` when the export has the `intervention` column.
+    intervention_stats: Option<Stat>,
     image_stats: BTreeMap<String, ImageStat>,
     written: Vec<PathBuf>,
 }
 
-fn data_schema() -> SchemaRef {
+fn data_schema(interventions: bool) -> SchemaRef {
     let vector = || DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, true)), DIMS as i32);
-    Arc::new(Schema::new(vec![
+    let mut fields = vec![
         Field::new("observation.state", vector(), false),
         Field::new("action", vector(), false),
         Field::new("timestamp", DataType::Float32, false),
@@ -523,8 +525,11 @@ fn data_schema() -> SchemaRef {
         Field::new("next.reward", DataType::Float32, false),
         Field::new("next.done", DataType::Boolean, false),
         Field::new("next.success", DataType::Boolean, false),
-        Field::new("intervention", DataType::Boolean, false),
-    ]))
+    ];
+    if interventions {
+        fields.push(Field::new("intervention", DataType::Boolean, false));
+    }
+    Arc::new(Schema::new(fields))
 }
 
 fn props() -> WriterProperties {
@@ -551,7 +556,7 @@ impl LeRobotWriter {
             fps: fps.max(1),
             tasks,
             robot_type: robot_type.to_owned(),
-            schema: data_schema(),
+            schema: data_schema(false),
             data: None,
             data_index: 0,
             cameras: cameras.into_iter().map(|c| (c, (0, 0))).collect(),
@@ -564,10 +569,18 @@ impl LeRobotWriter {
             reward_stats: Stat::new(1),
             done_stats: Stat::new(1),
             success_stats: Stat::new(1),
-            intervention_stats: Stat::new(1),
+            intervention_stats: None,
             image_stats: BTreeMap::new(),
             written: Vec::new(),
         })
+    }
+
+    /// With the `intervention` column (a release that holds a policy-assisted take); set it
+    /// before the first episode.
+    pub fn with_interventions(mut self, on: bool) -> Self {
+        self.schema = data_schema(on);
+        self.intervention_stats = on.then(|| Stat::new(1));
+        self
     }
 
     fn path(&mut self, relative: String) -> Result<PathBuf, ExportError> {
@@ -635,7 +648,9 @@ impl LeRobotWriter {
         self.reward_stats.merge(&stats.reward);
         self.done_stats.merge(&stats.done);
         self.success_stats.merge(&stats.success);
-        self.intervention_stats.merge(&stats.intervention);
+        if let Some(s) = &mut self.intervention_stats {
+            s.merge(&stats.intervention);
+        }
 
         if self.data.as_ref().is_some_and(|d| d.rows > 0 && d.rows + n > ROWS_PER_DATA_FILE) {
             self.finish_data()?;
@@ -647,22 +662,22 @@ impl LeRobotWriter {
         }
         let from = self.next_row;
         let succeeded = attributes.success == Some(true);
-        let batch = RecordBatch::try_new(
-            self.schema.clone(),
-            vec![
-                vectors(rows.iter().map(|r| r.1)),
-                vectors(rows.iter().map(|r| r.2)),
-                Arc::new(Float32Array::from_iter_values((0..n).map(|k| (k as f64 / f64::from(self.fps)) as f32))),
-                Arc::new(Int64Array::from_iter_values(0..n as i64)),
-                Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(index, n))),
-                Arc::new(Int64Array::from_iter_values(from..from + n as i64)),
-                Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(task_index, n))),
-                Arc::new(Float32Array::from(rewards)),
-                Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n)))),
-                Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n && succeeded)))),
-                Arc::new(BooleanArray::from_iter(interventions.iter().map(|i| Some(*i)))),
-            ],
-        )?;
+        let mut columns: Vec<ArrayRef> = vec![
+            vectors(rows.iter().map(|r| r.1)),
+            vectors(rows.iter().map(|r| r.2)),
+            Arc::new(Float32Array::from_iter_values((0..n).map(|k| (k as f64 / f64::from(self.fps)) as f32))),
+            Arc::new(Int64Array::from_iter_values(0..n as i64)),
+            Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(index, n))),
+            Arc::new(Int64Array::from_iter_values(from..from + n as i64)),
+            Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(task_index, n))),
+            Arc::new(Float32Array::from(rewards)),
+            Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n)))),
+            Arc::new(BooleanArray::from_iter((0..n).map(|k| Some(k + 1 == n && succeeded)))),
+        ];
+        if self.intervention_stats.is_some() {
+            columns.push(Arc::new(BooleanArray::from_iter(interventions.iter().map(|i| Some(*i)))));
+        }
+        let batch = RecordBatch::try_new(self.schema.clone(), columns)?;
         let data = self.data.as_mut().expect("opened above");
         data.writer.write(&batch)?;
         // One row group per episode: the writer never buffers more than one episode.
@@ -813,8 +828,10 @@ impl LeRobotWriter {
         fields.push(Field::new("portal/resampling_error_mean_ms", DataType::Float64, false));
         columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.0 as f64 / 1e6))));
         columns.push(Arc::new(Float64Array::from_iter_values(eps.iter().map(|e| e.resampling_error_ns.1 as f64 / 1e6))));
-        fields.push(Field::new("portal/interventions", DataType::Int64, false));
-        columns.push(ints(&|e| e.interventions as i64));
+        if self.intervention_stats.is_some() {
+            fields.push(Field::new("portal/interventions", DataType::Int64, false));
+            columns.push(ints(&|e| e.interventions as i64));
+        }
         fields.push(Field::new("portal/review", DataType::Utf8, false));
         columns.push(texts(&|e| &e.attributes.review));
         for (i, name) in QUALITY_METRICS.iter().enumerate() {
@@ -839,7 +856,9 @@ impl LeRobotWriter {
         stats.insert("next.reward".into(), self.reward_stats.json(false));
         stats.insert("next.done".into(), self.done_stats.json(false));
         stats.insert("next.success".into(), self.success_stats.json(false));
-        stats.insert("intervention".into(), self.intervention_stats.json(false));
+        if let Some(s) = &self.intervention_stats {
+            stats.insert("intervention".into(), s.json(false));
+        }
         let longest = self.episodes.iter().map(|e| e.length).max().unwrap_or(1).saturating_sub(1) as f64;
         stats.insert("frame_index".into(), index_stat(longest));
         stats.insert("timestamp".into(), index_stat(longest / f64::from(self.fps)));
@@ -882,9 +901,11 @@ impl LeRobotWriter {
             ("next.reward", "float32"),
             ("next.done", "bool"),
             ("next.success", "bool"),
-            ("intervention", "bool"),
         ] {
             features.insert(name.into(), scalar(dtype));
+        }
+        if self.intervention_stats.is_some() {
+            features.insert("intervention".into(), scalar("bool"));
         }
         let info = json!({
             "codebase_version": CODEBASE_VERSION,
@@ -960,7 +981,7 @@ mod tests {
         times.extend((0..5u64).map(|k| 1_000 + 1_300_000_000 + k * 100_000_000));
         let mcap = record(&dir.path().join("take.mcap"), &times, "10");
         let root = dir.path().join("out");
-        let mut w = LeRobotWriter::new(&root, 10, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
+        let mut w = LeRobotWriter::new(&root, 10, vec!["pouring".into()], vec!["front".into()], "panda").unwrap().with_interventions(true);
         let summary = w.add_episode(&mcap, attributes("e1")).unwrap();
         assert_eq!(summary.rows, 18, "0 … 1.7 s at 10 Hz");
         w.finish(BTreeMap::from([("train".into(), (0, 1))])).unwrap();
@@ -994,6 +1015,22 @@ mod tests {
         assert_eq!((jerk.value(0), column::<Float64Array>(&episodes, "portal/quality_idle_share").is_null(0)), (42.0, true));
         let mean = column::<Float64Array>(&episodes, "portal/resampling_error_mean_ms").value(0);
         assert!((mean - 400.0 / 18.0).abs() < 1e-6, "{mean}");
+    }
+
+    #[test]
+    fn a_release_without_assisted_takes_has_no_intervention_column() {
+        let dir = tempfile::tempdir().unwrap();
+        let times: Vec<u64> = (0..10u64).map(|k| k * 100_000_000).collect();
+        let mcap = record(&dir.path().join("take.mcap"), &times, "10");
+        let root = dir.path().join("out");
+        let mut w = LeRobotWriter::new(&root, 10, vec!["pouring".into()], vec!["front".into()], "panda").unwrap();
+        w.add_episode(&mcap, attributes("e1")).unwrap();
+        w.finish(BTreeMap::from([("train".into(), (0, 1))])).unwrap();
+        let file = File::open(root.join("data/chunk-000/file-000.parquet")).unwrap();
+        let data = ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap().next().unwrap().unwrap();
+        assert!(data.column_by_name("intervention").is_none() && data.column_by_name("next.success").is_some());
+        let info: serde_json::Value = serde_json::from_slice(&std::fs::read(root.join("meta/info.json")).unwrap()).unwrap();
+        assert!(info["features"].get("intervention").is_none(), "{}", info["features"]);
     }
 
     #[test]

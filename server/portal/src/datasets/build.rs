@@ -204,7 +204,12 @@ async fn run(b: &Builder, release: &Release, plan: Plan, progress: &Progress, ca
     let mut writer = Some({
         let (root, fps, tasks, cameras, robot_type) =
             (root.clone(), plan.fps, plan.tasks.clone(), plan.cameras.clone(), plan.robot_type.clone());
-        tokio::task::spawn_blocking(move || LeRobotWriter::new(&root, fps, tasks, cameras, &robot_type)).await??
+        // Who drove each row is exported where someone could have: beside a policy.
+        let assisted = plan.episodes.iter().any(|(e, _)| e.source == portal_protocol::EpisodeSource::Assisted);
+        tokio::task::spawn_blocking(move || {
+            LeRobotWriter::new(&root, fps, tasks, cameras, &robot_type).map(|w| w.with_interventions(assisted))
+        })
+        .await??
     });
     let mut splits: BTreeMap<String, (i64, i64)> = BTreeMap::new();
 
