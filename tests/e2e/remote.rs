@@ -258,9 +258,8 @@ impl Agent {
 /// query's evidence in the take.
 #[tokio::test]
 async fn a_served_policy_drives_an_assisted_take_with_its_api_key() {
-    use crate::teleop::{Seen, command, connect, read_for, send_for, start_take_with, welcome};
-    use futures::SinkExt;
-    use portal_protocol::teleop::{AssistChoice, FromConsole, ToConsole, Verdict};
+    use crate::teleop::{Seen, connect, save_take, send_for, start_take_with, welcome};
+    use portal_protocol::teleop::{AssistChoice, ToConsole, Verdict};
     let Some(server) = PolicyServer::start("ok", &["--api-key", "sk-assist"]).await else { return };
     let (t, robot_id) = crate::teleop::teleop_server_with(|c| c.allow_private_policy_hosts = true).await;
     let researcher = t.create_user("served-assist@example.org", Role::Researcher).await;
@@ -284,21 +283,8 @@ async fn a_served_policy_drives_an_assisted_take_with_its_api_key() {
     let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], false, Duration::from_millis(1500), 30).await;
     let last = seen.states.last().and_then(|(_, s)| s.assist.clone()).expect("an assisted take");
     assert_eq!((last.paused, last.policy), (None, format!("submission #{}", created.id)));
-    let verdict = Verdict { success: None, reward_g: None, notes: String::new() };
-    ws.send(tokio_tungstenite::tungstenite::Message::text(FromConsole::StopEpisode { verdict }.encode())).await.unwrap();
-    let saved = |s: &Seen| s.episodes.iter().any(|e| matches!(e, ToConsole::Episode { episode_id: Some(_), .. }));
-    let mut seq = seq;
-    while !saved(&seen) {
-        read_for(&mut ws, &mut seen, Duration::from_millis(200), saved).await;
-        ws.send(tokio_tungstenite::tungstenite::Message::text(command(seq, [0.0; 3], false))).await.unwrap();
-        seq += 1;
-        assert!(seen.closed.is_none(), "{:?}", seen.notices);
-    }
-    let id = seen.episodes.iter().find_map(|e| match e {
-        ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
-        _ => None,
-    });
-    let e = t.store().episode(&id.unwrap()).await.unwrap().unwrap();
+    let (id, _) = save_take(&mut ws, &mut seen, seq, Verdict { success: None, reward_g: None, notes: String::new() }).await;
+    let e = t.store().episode(&id).await.unwrap().unwrap();
     let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
     let queries = meta["policy_queries"].as_str().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
     assert!(queries > 0 && e.source == portal_protocol::EpisodeSource::Assisted, "{meta}");

@@ -152,6 +152,28 @@ pub async fn send_for(ws: &mut Ws, seen: &mut Seen, mut seq: u64, linear: [f32; 
     seq
 }
 
+/// Stops and keeps the running take with `verdict`, sending idle commands as a console does
+/// until the cell reports it kept (uploaded); the kept episode's id and the next sequence number.
+pub async fn save_take(ws: &mut Ws, seen: &mut Seen, mut seq: u64, verdict: Verdict) -> (String, u64) {
+    let before = seen.episodes.len();
+    ws.send(Message::text(FromConsole::StopEpisode { verdict }.encode())).await.unwrap();
+    let kept = |s: &Seen| {
+        s.episodes[before..].iter().find_map(|e| match e {
+            ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
+            _ => None,
+        })
+    };
+    loop {
+        if let Some(id) = kept(seen) {
+            return (id, seq);
+        }
+        read_for(ws, seen, Duration::from_millis(200), |s| kept(s).is_some()).await;
+        assert!(seen.closed.is_none(), "the console closed before the take was kept: {:?}", seen.notices);
+        ws.send(Message::text(command(seq, [0.0; 3], false))).await.unwrap();
+        seq += 1;
+    }
+}
+
 fn ee(s: &State) -> [f32; 3] {
     s.ee_position
 }
@@ -853,20 +875,8 @@ async fn a_policy_drives_an_assisted_take_the_deadman_takes_over_at_once_and_eve
 
     // Saved with a success label; it is catalogued as an assisted take of this operator.
     let verdict = Verdict { success: Some(true), reward_g: None, notes: "corrected once".into() };
-    ws.send(Message::text(FromConsole::StopEpisode { verdict }.encode())).await.unwrap();
-    let saved = |s: &Seen| s.episodes.iter().any(|e| matches!(e, ToConsole::Episode { episode_id: Some(_), .. }));
-    let mut seq = seq;
-    while !saved(&seen) {
-        read_for(&mut ws, &mut seen, Duration::from_millis(200), saved).await;
-        ws.send(Message::text(command(seq, [0.0; 3], false))).await.unwrap();
-        seq += 1;
-        assert!(seen.closed.is_none(), "{:?}", seen.notices);
-    }
-    let id = seen.episodes.iter().find_map(|e| match e {
-        ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
-        _ => None,
-    });
-    let e = t.store().episode(&id.unwrap()).await.unwrap().unwrap();
+    let (id, seq) = save_take(&mut ws, &mut seen, seq, verdict).await;
+    let e = t.store().episode(&id).await.unwrap().unwrap();
     assert_eq!((e.source, e.operator_id, e.success), (portal_protocol::EpisodeSource::Assisted, Some(operator.id), Some(true)));
     let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
     assert_eq!((meta["assist_policy"].as_str(), meta["policy"].as_str()), (Some("builtin:expert"), Some("builtin:expert")), "{meta}");
@@ -943,7 +953,6 @@ async fn a_policy_drives_an_assisted_take_the_deadman_takes_over_at_once_and_eve
         let res = t.api(&other_robot).get(t.url(&path)).send().await.unwrap();
         assert_eq!(res.status(), StatusCode::FORBIDDEN, "{path}");
     }
-    let before = seen.episodes.len();
     let seq = start_take_with(&mut ws, &mut seen, seq, Some(onnx)).await;
     let from = seen.states.len();
     let seq = send_for(&mut ws, &mut seen, seq, [0.0; 3], false, Duration::from_millis(1500), 30).await;
@@ -953,22 +962,8 @@ async fn a_policy_drives_an_assisted_take_the_deadman_takes_over_at_once_and_eve
         "{:?}",
         driven.last()
     );
-    ws.send(Message::text(FromConsole::StopEpisode { verdict: Verdict { success: None, reward_g: None, notes: String::new() } }.encode()))
-        .await
-        .unwrap();
-    let kept = |s: &Seen| s.episodes[before..].iter().any(|e| matches!(e, ToConsole::Episode { episode_id: Some(_), .. }));
-    let mut seq = seq;
-    while !kept(&seen) {
-        read_for(&mut ws, &mut seen, Duration::from_millis(200), kept).await;
-        ws.send(Message::text(command(seq, [0.0; 3], false))).await.unwrap();
-        seq += 1;
-        assert!(seen.closed.is_none(), "{:?}", seen.notices);
-    }
-    let id = seen.episodes[before..].iter().find_map(|e| match e {
-        ToConsole::Episode { episode_id: Some(id), .. } => Some(id.clone()),
-        _ => None,
-    });
-    let e = t.store().episode(&id.unwrap()).await.unwrap().unwrap();
+    let (id, _) = save_take(&mut ws, &mut seen, seq, Verdict { success: None, reward_g: None, notes: String::new() }).await;
+    let e = t.store().episode(&id).await.unwrap().unwrap();
     let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
     let sub = t.store().submission(created.id).await.unwrap().unwrap();
     assert_eq!(meta["policy"].as_str(), Some(sub.package_sha256.as_str()), "{meta}");

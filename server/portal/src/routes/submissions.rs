@@ -207,9 +207,7 @@ pub async fn worker_package(
     let robot = ctx.robot().cloned().ok_or_else(|| AppError::Unauthorized("this needs a robot token".into()))?;
     let trial = app.store.trial(trial_id).await?.filter(|t| t.state == TrialState::Running && t.robot_id == Some(robot.id));
     let trial = trial.ok_or_else(|| AppError::Forbidden("this robot holds no lease on that trial".into()))?;
-    let sub = app.store.submission(trial.submission_id).await?.ok_or_else(|| AppError::not_found("submission"))?;
-    let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
-    crate::spool::attachment(&app.blobs, &key, "application/x-tar", "package.tar").await
+    crate::spool::cell_package(app.store.as_ref(), &app.blobs, trial.submission_id).await
 }
 
 /// A small valid policy package for the task, in the format uploads take.

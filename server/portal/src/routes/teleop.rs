@@ -184,7 +184,5 @@ pub async fn worker_assist_package(
     let submission = app.teleop().feeds.existing(robot.id).and_then(|f| f.assisted_by(&session));
     let submission =
         submission.ok_or_else(|| AppError::Forbidden("no assisted take of this robot's console session fetches a package".into()))?;
-    let sub = app.store.submission(submission).await?.ok_or_else(|| AppError::not_found("submission"))?;
-    let key = sub.package_key.ok_or_else(|| AppError::not_found("package"))?;
-    crate::spool::attachment(&app.blobs, &key, "application/x-tar", "package.tar").await
+    crate::spool::cell_package(app.store.as_ref(), &app.blobs, submission).await
 }
