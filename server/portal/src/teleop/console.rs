@@ -458,7 +458,10 @@ impl Console {
             return Err(why);
         }
         let assist = match &policy {
-            None => None,
+            None => {
+                self.feed.assist_with(session_id, None);
+                None
+            }
             Some(choice) => {
                 let (assist, fetched) = super::assist::resolve(&self.teleop, &self.user, &self.robot, session_id, &labels, choice)
                     .await
