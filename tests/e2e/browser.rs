@@ -874,6 +874,9 @@ async fn an_operator_corrects_a_policy_from_the_browser_and_the_release_shows_ex
     assert_eq!(read["exported"], read["expected"], "each exported row says who drove its step");
     // A few seconds of scooping earn no grams: the one episode's reward never varies.
     crate::datasets::doctor_finds_nothing_of_the_exports_doing_but(&dir.path().join("lerobot"), &["next.reward: zero variance"]);
+    let rows = read["exported"].as_array().unwrap();
+    let driven = rows.iter().filter(|v| v.as_bool() == Some(true)).count() as u64;
+    crate::datasets::lerobot_loads(&dir.path().join("lerobot"), &m, rows.len() as i64, Some(driven));
     chrome.client.clone().close().await.unwrap();
     t.stop().await;
 }

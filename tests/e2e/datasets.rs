@@ -222,12 +222,15 @@ print(json.dumps({
     "task": first["task"], "task_type": type(first["task"]).__name__,
     "keys": sorted(first.keys()),
     "last_reward": float(last["next.reward"]), "last_done": bool(last["next.done"]),
+    "interventions": int(sum(bool(v) for v in ds.hf_dataset["intervention"])) if "intervention" in ds.features else None,
 }))
 "#;
 
 /// The real LeRobot loader opens the release, when `PORTAL_TEST_LEROBOT` names a Python that
-/// has the `lerobot` package (it pulls PyTorch, too heavy for every CI run).
-fn lerobot_loads(lerobot: &Path, m: &ReleaseManifest) {
+/// has the `lerobot` package (it pulls PyTorch, too heavy for every CI run), with
+/// `rows` rows (pyarrow's count), `interventions` of them driven by their operator (`None`: the
+/// release has no such column).
+pub(crate) fn lerobot_loads(lerobot: &Path, m: &ReleaseManifest, rows: i64, interventions: Option<u64>) {
     let Ok(python) = std::env::var("PORTAL_TEST_LEROBOT") else {
         eprintln!("PORTAL_TEST_LEROBOT is not set: the LeRobot loader is not tried (pip install lerobot)");
         return;
@@ -238,7 +241,6 @@ fn lerobot_loads(lerobot: &Path, m: &ReleaseManifest) {
     let line = stdout.lines().last().unwrap_or_default();
     println!("LeRobotDataset: {line}");
     let got: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {stdout}"));
-    let rows: i64 = m.split_episodes.iter().map(|e| e.steps).sum();
     assert_eq!(got["len"].as_i64(), Some(rows), "{got}");
     assert_eq!(got["episodes"].as_u64(), Some(m.split_episodes.len() as u64), "{got}");
     let shape: Vec<u64> = got["image_shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
@@ -248,6 +250,7 @@ fn lerobot_loads(lerobot: &Path, m: &ReleaseManifest) {
     assert_eq!(got["task_type"], "str", "{got}");
     assert!(!got["task"].as_str().unwrap_or_default().is_empty(), "{got}");
     assert_eq!(got["last_done"], true, "{got}");
+    assert_eq!(got["interventions"].as_u64(), interventions, "{got}");
 }
 
 fn read_with_python(python: &Path, root: &Path) -> serde_json::Value {
@@ -408,7 +411,8 @@ async fn the_starter_release_and_the_private_offline_set_are_recorded_and_the_se
         check_export(&read_with_python(&python, dir.path()), &m);
     }
     doctor_finds_nothing_of_the_exports_doing(&dir.path().join("lerobot"));
-    lerobot_loads(&dir.path().join("lerobot"), &m);
+    // The expert's demonstrations kept their rate: one row per recorded step.
+    lerobot_loads(&dir.path().join("lerobot"), &m, m.split_episodes.iter().map(|e| e.steps).sum(), None);
 
     // Nobody but an admin reads the set: its episodes are not public, and not the researcher's.
     for id in &held_out {
