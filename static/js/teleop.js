@@ -140,7 +140,6 @@ function start(root) {
         const o = document.createElement('option');
         o.value = JSON.stringify(p.choice);
         o.textContent = p.label;
-        o.dataset.task = p.task;
         select.append(o);
       }
     } else if (m.type === 'control') {

@@ -542,7 +542,7 @@ async fn an_operators_reviewer_decides_their_takes_and_nothing_else() {
     for _ in 0..2 {
         assert_eq!(admin_api.put(assign(ada.id, bea.id)).send().await.unwrap().status(), StatusCode::NO_CONTENT);
     }
-    assert_eq!(t.store().take_reviewers(ada.id).await.unwrap(), [bea.id]);
+    assert_eq!(t.store().take_reviewers().await.unwrap(), [(ada.id, bea.id)]);
 
     // Now Bea reviews Ada's take from her own page, and the API, and sees its recording.
     let (_, page) = t.session_for(&bea).await.get_text("/review").await;

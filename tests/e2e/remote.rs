@@ -288,6 +288,7 @@ async fn a_served_policy_drives_an_assisted_take_with_its_api_key() {
     let meta: serde_json::Value = serde_json::from_str(&e.metadata).unwrap();
     let queries = meta["policy_queries"].as_str().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
     assert!(queries > 0 && e.source == portal_protocol::EpisodeSource::Assisted, "{meta}");
+    assert!(meta["remote_metadata_sha256"].as_str().is_some_and(|s| s.len() == 64), "the served policy's digest, as in a trial: {meta}");
     // Each query's evidence is in the take, as in a trial.
     let admin = t.create_user("assist-admin@example.org", Role::Admin).await;
     let res = t.api(&t.token_for(&admin).await).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap();

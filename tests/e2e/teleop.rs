@@ -907,6 +907,7 @@ async fn a_policy_drives_an_assisted_take_the_deadman_takes_over_at_once_and_eve
     // The share the operator drove is measured on ingest, from the steps themselves.
     let q = portal::episodes::review::quality(&e);
     assert_eq!(q.intervention_share, Some(((interventions as f64 / flags.len() as f64) * 1000.0).round() / 1000.0), "{q:?}");
+    assert_eq!(q.intervention_steps, Some(interventions), "{q:?}");
     // The Python MCAP reader sees the same steps.
     if let Some(python) = crate::datasets::python() {
         let dir = tempfile::tempdir().unwrap();

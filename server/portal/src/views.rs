@@ -86,7 +86,11 @@ pub fn admin_user(u: &User) -> AdminUser {
     }
 }
 
-pub fn user_row(u: &User, viewer_id: i64) -> UserRow {
+/// A row of the admins' user list; `reviewers` is every (operator, reviewer) pair, `users`
+/// everyone (to name them).
+pub fn user_row(u: &User, viewer_id: i64, users: &[User], reviewers: &[(i64, i64)]) -> UserRow {
+    let email = |id: i64| users.iter().find(|x| x.id == id).map(|x| x.email.as_str());
+    let records_takes = u.role >= portal_protocol::Role::Operator;
     UserRow {
         id: u.id,
         email: u.email.clone(),
@@ -95,8 +99,12 @@ pub fn user_row(u: &User, viewer_id: i64) -> UserRow {
         disabled: u.disabled,
         created: fmt_time(u.created_at),
         is_self: u.id == viewer_id,
-        records_takes: matches!(u.role, portal_protocol::Role::Operator | portal_protocol::Role::Admin),
-        reviewers: String::new(),
+        records_takes,
+        reviewers: if records_takes {
+            reviewers.iter().filter(|(o, _)| *o == u.id).filter_map(|(_, r)| email(*r)).collect::<Vec<_>>().join(", ")
+        } else {
+            String::new()
+        },
     }
 }
 

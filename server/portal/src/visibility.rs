@@ -45,14 +45,6 @@ pub fn may_view_submission(viewer: Option<&User>, sub: &Submission) -> bool {
     may_view(viewer, sub.user_id, public)
 }
 
-/// Which submissions an operator may have drive a policy-assisted take: finished ones (every
-/// trial run, so the policy is known to load and act) that the operator may see, their own or
-/// an entry on a public board, any for admins. A canary block is a cell's health check, not a
-/// policy anyone chose.
-pub fn may_assist(user: &User, sub: &Submission) -> bool {
-    sub.state == SubmissionState::Finished && sub.canary_robot_id.is_none() && may_view_submission(Some(user), sub)
-}
-
 /// Whether a trial shows a held-out condition being done right: the scripted expert's trials
 /// at a test location or with a held-out object or material. Their rewards are results like
 /// any other, but a video of the expert there would be a demonstration of what must stay held
@@ -105,14 +97,16 @@ pub async fn may_view_episode(store: &dyn Store, viewer: Option<&User>, e: &Epis
     Ok(match episodes_seen_by(viewer) {
         EpisodeVisibility::All => true,
         EpisodeVisibility::Released { operator } if operator.is_some() && e.operator_id == operator => true,
-        EpisodeVisibility::Released { operator: Some(viewer) }
-            if e.source.is_take()
-                && e.operator_id.is_some()
-                && store.reviewed_operators(viewer).await?.contains(&e.operator_id.expect("checked")) =>
-        {
-            true
-        }
+        EpisodeVisibility::Released { operator: Some(viewer) } if reviews_take(store, viewer, e).await? => true,
         EpisodeVisibility::Released { .. } => store.episode_released(&e.id).await?,
+    })
+}
+
+/// Whether `reviewer` is a reviewer an admin gave the operator of take `e` (never of their own).
+pub async fn reviews_take(store: &dyn Store, reviewer: i64, e: &Episode) -> AppResult<bool> {
+    Ok(match e.operator_id.filter(|o| *o != reviewer && e.source.is_take()) {
+        Some(operator) => store.is_take_reviewer(operator, reviewer).await?,
+        None => false,
     })
 }
 

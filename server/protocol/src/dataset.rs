@@ -86,6 +86,9 @@ pub struct EpisodeQuality {
     /// takes only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intervention_share: Option<f64>,
+    /// The steps the operator drove, counted (policy-assisted takes only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intervention_steps: Option<u64>,
     /// How far the recorded command times were from the export's fixed-rate grid, ms.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub resampling_error_max_ms: Option<f64>,

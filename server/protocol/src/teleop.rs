@@ -139,9 +139,6 @@ pub struct AssistOption {
     pub choice: AssistChoice,
     /// As the console lists it, e.g. "#12 bc-resnet (scooping)".
     pub label: String,
-    /// The task it was submitted for; empty for a built-in controller (any task).
-    #[serde(default)]
-    pub task: String,
 }
 
 /// The policy of an assisted take, portal → worker: what the cell runs, and its name in the
@@ -150,8 +147,6 @@ pub struct AssistOption {
 #[serde(deny_unknown_fields)]
 pub struct Assist {
     pub name: String,
-    /// The package's SHA-256 or the built-in controller, as a trial's recording names its policy.
-    pub policy_id: String,
     pub policy: TrialPolicy,
 }
 

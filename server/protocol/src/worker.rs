@@ -221,6 +221,16 @@ pub enum TrialPolicy {
     },
 }
 
+impl TrialPolicy {
+    /// What a recording names as its policy: the package's SHA-256, or `builtin:<controller>`.
+    pub fn id(&self) -> String {
+        match self {
+            TrialPolicy::Package { sha256, .. } | TrialPolicy::Remote { sha256, .. } => sha256.clone(),
+            TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
+        }
+    }
+}
+
 /// Who acts during an episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -221,9 +221,14 @@ impl EpisodeMetadata {
         self.text(GRID_VERSION)?.parse().ok()
     }
 
+    /// The collection method the file says it was recorded by.
+    pub fn source(&self) -> Option<portal_protocol::EpisodeSource> {
+        self.get(SOURCE)?.parse().ok()
+    }
+
     /// An operator's take from the console: teleoperated, or policy-assisted.
     pub fn is_take(&self) -> bool {
-        matches!(self.get(SOURCE), Some("teleop" | "assisted"))
+        self.source().is_some_and(portal_protocol::EpisodeSource::is_take)
     }
 
     pub fn entries(&self) -> &BTreeMap<String, String> {

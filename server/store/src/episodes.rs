@@ -43,10 +43,10 @@ pub trait EpisodeStore: Send + Sync {
     /// `EXPLAIN` (PostgreSQL: `EXPLAIN (ANALYZE, BUFFERS)`, so the query runs; SQLite:
     /// `EXPLAIN QUERY PLAN`): what `cargo bench --bench catalogue` records.
     async fn explain_episodes(&self, filter: EpisodeFilter) -> StoreResult<Vec<String>>;
-    /// The operators whose takes `reviewer_id` reviews (admins review every take besides).
-    async fn reviewed_operators(&self, reviewer_id: i64) -> StoreResult<Vec<i64>>;
-    /// Who reviews `operator_id`'s takes.
-    async fn take_reviewers(&self, operator_id: i64) -> StoreResult<Vec<i64>>;
+    /// Whether `reviewer_id` reviews `operator_id`'s takes (admins review every take besides).
+    async fn is_take_reviewer(&self, operator_id: i64, reviewer_id: i64) -> StoreResult<bool>;
+    /// Every operator's reviewers: (operator, reviewer) pairs, by operator.
+    async fn take_reviewers(&self) -> StoreResult<Vec<(i64, i64)>>;
     /// Lets `reviewer_id` review `operator_id`'s takes, or no longer (`assigned`), audited as
     /// `take_reviewer.add` / `.remove`; `false` when that changed nothing (and nothing is
     /// written). The users must exist (`NotFound`).
@@ -357,18 +357,17 @@ impl EpisodeStore for SqlStore {
         Ok(after)
     }
 
-    async fn reviewed_operators(&self, reviewer_id: i64) -> StoreResult<Vec<i64>> {
-        Ok(sql("SELECT operator_id FROM take_reviewers WHERE reviewer_id = $1 ORDER BY operator_id")
+    async fn is_take_reviewer(&self, operator_id: i64, reviewer_id: i64) -> StoreResult<bool> {
+        let n: i64 = sql("SELECT COUNT(*) FROM take_reviewers WHERE operator_id = $1 AND reviewer_id = $2")
+            .bind(operator_id)
             .bind(reviewer_id)
-            .scalars(&self.db)
-            .await?)
+            .scalar(&self.db)
+            .await?;
+        Ok(n > 0)
     }
 
-    async fn take_reviewers(&self, operator_id: i64) -> StoreResult<Vec<i64>> {
-        Ok(sql("SELECT reviewer_id FROM take_reviewers WHERE operator_id = $1 ORDER BY reviewer_id")
-            .bind(operator_id)
-            .scalars(&self.db)
-            .await?)
+    async fn take_reviewers(&self) -> StoreResult<Vec<(i64, i64)>> {
+        Ok(sql("SELECT operator_id, reviewer_id FROM take_reviewers ORDER BY operator_id, reviewer_id").fetch_all(&self.db).await?)
     }
 
     async fn set_take_reviewer(

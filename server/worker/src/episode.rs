@@ -88,11 +88,14 @@ impl Driver {
         }
     }
 
-    pub fn queries(&self) -> usize {
-        match self {
-            Driver::Policy(p) => p.latencies_ms.len(),
-            _ => 0,
-        }
+    /// What an episode's metadata says of the policy's queries: their mean latency and number
+    /// (empty for a built-in controller).
+    pub fn query_metadata(&self) -> [(&'static str, String); 2] {
+        let (mean, queries) = match self {
+            Driver::Policy(p) => (format!("{:.3}", p.mean_latency_ms()), p.latencies_ms.len().to_string()),
+            _ => (String::new(), String::new()),
+        };
+        [(meta::INFERENCE_MS_MEAN, mean), (meta::POLICY_QUERIES, queries)]
     }
 }
 
@@ -408,25 +411,12 @@ pub fn run_with<R: Robot + ?Sized>(
         (meta::SUCCESS, opt(success.map(|s| s.to_string()))),
         (meta::STEP_LATENCY_MAX_MS, format!("{cmd_latency_max_ms:.3}")),
         (meta::WALL_TIME_MS, started.elapsed().as_millis().to_string()),
-        (
-            meta::INFERENCE_MS_MEAN,
-            match driver {
-                Driver::Policy(p) => format!("{:.3}", p.mean_latency_ms()),
-                _ => String::new(),
-            },
-        ),
-        (
-            meta::POLICY_QUERIES,
-            match driver {
-                Driver::Policy(p) => p.latencies_ms.len().to_string(),
-                _ => String::new(),
-            },
-        ),
         (meta::DEEPEST_CONTACT, measured.deepest_contact.clone().unwrap_or_default()),
         (meta::STRONGEST_CONTACT, measured.strongest_contact.clone().unwrap_or_default()),
         (meta::STOP_CAUSE, stop_cause(stop.as_ref(), policy_error.as_deref()).map(|c| c.to_string()).unwrap_or_default()),
         (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).or(policy_error.clone()).unwrap_or_default()),
     ]);
+    metadata.extend(driver.query_metadata());
     if let Driver::Policy(p) = driver
         && !p.remote.is_empty()
     {

@@ -377,15 +377,6 @@ async fn episode_job<R: Robot>(
     drop(guard);
 }
 
-/// What a trial's recording names as its policy: the package's SHA-256, or the built-in
-/// controller.
-fn policy_of(policy: &TrialPolicy) -> String {
-    match policy {
-        TrialPolicy::Package { sha256, .. } | TrialPolicy::Remote { sha256, .. } => sha256.clone(),
-        TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
-    }
-}
-
 /// The driver of `policy`, whose package (if it has one) is fetched to `pkg` already: a
 /// built-in controller (`seed` makes the random one repeatable), an ONNX policy in its
 /// limited child process, or a session with a remote policy (with its metadata's SHA-256).
@@ -437,17 +428,13 @@ async fn load_assist(
     let handle = tokio::runtime::Handle::current();
     let at = pkg.clone().unwrap_or_default();
     let started = tokio::task::spawn_blocking(move || start_driver(&policies, handle, &uploader, assist.policy, &at, seed)).await;
-    match started {
-        Ok(Ok((driver, _))) => Ok(crate::teleop::Loaded { driver, package: pkg }),
-        Ok(Err(e)) => {
-            let _ = pkg.map(std::fs::remove_file);
-            Err(e.to_string())
-        }
-        Err(e) => {
-            let _ = pkg.map(std::fs::remove_file);
-            Err(format!("starting it crashed: {e}"))
-        }
-    }
+    let why = match started {
+        Ok(Ok((driver, remote_metadata_sha256))) => return Ok(crate::teleop::Loaded { driver, package: pkg, remote_metadata_sha256 }),
+        Ok(Err(e)) => e.to_string(),
+        Err(e) => format!("starting it crashed: {e}"),
+    };
+    let _ = pkg.map(std::fs::remove_file);
+    Err(why)
 }
 
 /// Connects to the remote policy the package at `pkg` names, for one trial.
@@ -547,7 +534,7 @@ async fn trial_job<R: Robot>(shared: Shared<R>, job: TrialJob, robot_name: Strin
                 extra: vec![
                     (portal_recording::metadata::TRIAL_ID.into(), trial_id.to_string()),
                     (portal_recording::metadata::SUBMISSION_ID.into(), submission_id.to_string()),
-                    (portal_recording::metadata::POLICY.into(), policy_of(&policy)),
+                    (portal_recording::metadata::POLICY.into(), policy.id()),
                     (portal_recording::metadata::GRID_VERSION.into(), grid_version.to_string()),
                 ],
             };

@@ -357,11 +357,8 @@ pub fn collection_stats(stats: &mut [TaskStats], plan: &Plan) {
         s.operators = takes.iter().filter_map(|e| e.operator_id).collect::<BTreeSet<_>>().len() as u64;
         let assisted: Vec<&&Episode> = takes.iter().filter(|e| e.source == EpisodeSource::Assisted).collect();
         s.assisted_takes = assisted.len() as u64;
-        let driven = |e: &Episode| {
-            let meta = serde_json::from_str::<portal_recording::metadata::EpisodeMetadata>(&e.metadata).unwrap_or_default();
-            meta.number(portal_recording::metadata::INTERVENTION_STEPS).filter(|n| n.is_finite() && *n >= 0.0).unwrap_or(0.0) as u64
-        };
-        s.interventions = assisted.iter().map(|e| driven(e)).sum();
+        // As ingest counted them from the steps, not as the file says.
+        s.interventions = assisted.iter().map(|e| crate::episodes::review::quality(e).intervention_steps.unwrap_or(0)).sum();
         s.left_out_by_review = plan.left_out.get(&s.task).cloned().unwrap_or_default();
     }
 }
@@ -569,7 +566,7 @@ mod tests {
         // A policy-assisted take counts as a take, with the steps its operator drove.
         let (mut assisted, split) = take("t4", 9);
         assisted.recording.source = EpisodeSource::Assisted;
-        assisted.recording.metadata = r#"{"intervention_steps":"34"}"#.into();
+        assisted.recording.quality = r#"{"intervention_steps":34}"#.into();
         let plan = Plan { episodes: Arc::new(vec![take("t1", 7), (assisted, split)]), ..plan };
         collection_stats(&mut s, &plan);
         assert_eq!((s[0].takes, s[0].assisted_takes, s[0].interventions), (2, 1, 34));

@@ -111,8 +111,9 @@ impl Motion {
         }
         q.rtt_p99_ms = count(keys::RTT_P99_MS);
         // Who drove is in each step's command, not in what the file says of itself.
-        if meta.get(keys::SOURCE) == Some(portal_protocol::EpisodeSource::Assisted.as_str()) && self.teleop_steps > 0 {
+        if meta.source() == Some(portal_protocol::EpisodeSource::Assisted) && self.teleop_steps > 0 {
             q.intervention_share = Some(round3(self.interventions as f64 / self.teleop_steps as f64));
+            q.intervention_steps = Some(self.interventions);
         }
         if let Some(g) = self.resampling(meta) {
             q.resampling_error_max_ms = Some(round3(g.max_error_ns as f64 / 1e6));

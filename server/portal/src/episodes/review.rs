@@ -213,10 +213,7 @@ impl Scope {
 pub async fn may_review(store: &dyn Store, user: &User, e: &Episode) -> AppResult<bool> {
     Ok(match Scope::of(user) {
         Scope::All => true,
-        Scope::TakesOf { reviewer } => match e.operator_id.filter(|o| *o != reviewer && e.source.is_take()) {
-            Some(operator) => store.reviewed_operators(reviewer).await?.contains(&operator),
-            None => false,
-        },
+        Scope::TakesOf { reviewer } => crate::visibility::reviews_take(store, reviewer, e).await?,
     })
 }
 
@@ -230,10 +227,10 @@ pub async fn set_reviewer(store: &dyn Store, by: &User, operator: i64, reviewer:
     }
     let (who, judge) = (store.user(operator).await?, store.user(reviewer).await?);
     let (Some(who), Some(judge)) = (who, judge) else { return Err(AppError::not_found("user")) };
-    if assigned && !matches!(who.role, Role::Operator | Role::Admin) {
+    if assigned && who.role < Role::Operator {
         return Err(AppError::ReviewRefused(format!("{} is a {}, who records no takes to review", who.email, who.role)));
     }
-    if assigned && !matches!(judge.role, Role::Operator | Role::Admin) {
+    if assigned && judge.role < Role::Operator {
         return Err(AppError::ReviewRefused(format!("{} is a {}; reviewers are operators or admins", judge.email, judge.role)));
     }
     Ok(store.set_take_reviewer(portal_store::AuditActor::user(by.id), operator, reviewer, assigned, portal_store::now_millis()).await?)

@@ -102,17 +102,12 @@ pub async fn index(State(app): State<AppState>, ctx: RequestContext) -> AppResul
 
 pub async fn users(State(app): State<AppState>, ctx: RequestContext, CurrentUser(me): CurrentUser) -> AppResult<AdminUsersPage> {
     let users = app.store.list_users().await?;
-    let email: std::collections::HashMap<i64, &str> = users.iter().map(|u| (u.id, u.email.as_str())).collect();
-    let mut rows = Vec::with_capacity(users.len());
-    for u in &users {
-        let mut row = views::user_row(u, me.id);
-        if row.records_takes {
-            let reviewers = app.store.take_reviewers(u.id).await?;
-            row.reviewers = reviewers.iter().filter_map(|r| email.get(r).copied()).collect::<Vec<_>>().join(", ");
-        }
-        rows.push(row);
-    }
-    Ok(AdminUsersPage { layout: ctx.layout("Users"), users: rows, roles: Role::ALL.iter().map(|r| r.as_str()).collect() })
+    let reviewers = app.store.take_reviewers().await?;
+    Ok(AdminUsersPage {
+        layout: ctx.layout("Users"),
+        users: users.iter().map(|u| views::user_row(u, me.id, &users, &reviewers)).collect(),
+        roles: Role::ALL.iter().map(|r| r.as_str()).collect(),
+    })
 }
 
 pub async fn audit(State(app): State<AppState>, ctx: RequestContext) -> AppResult<AdminAuditPage> {

@@ -34,25 +34,32 @@ pub async fn options(teleop: &Teleop, user: &User, robot: &Robot) -> AppResult<V
         .map(|controller| AssistOption {
             choice: AssistChoice::Baseline { controller },
             label: format!("built-in {}", controller.as_str()),
-            task: String::new(),
         })
         .collect();
     let tasks = robot.task_list();
     for sub in teleop.store.submissions(Some(user.id), LISTED).await? {
         let runs_here = sub.task.parse::<Task>().is_ok_and(|t| tasks.contains(&t));
-        if runs_here && crate::visibility::may_assist(user, &sub) && refusal(&sub).is_none() {
+        if runs_here && refusal(&sub).is_none() {
             out.push(AssistOption {
                 choice: AssistChoice::Submission { id: sub.id },
                 label: format!("#{} {} ({})", sub.id, portal_protocol::text::printable(&sub.name, 60), sub.task),
-                task: sub.task.clone(),
             });
         }
     }
     Ok(out)
 }
 
-/// Why a finished submission the operator may run still cannot drive a take, if it cannot.
+/// Why a submission the operator may see cannot drive a take, if it cannot: one not finished
+/// (every trial run, so the policy is known to load and act), a canary block (a cell's health
+/// check, not a policy anyone chose), one served through its owner's agent, or one without a
+/// stored package.
 fn refusal(sub: &Submission) -> Option<String> {
+    if sub.state != portal_protocol::SubmissionState::Finished {
+        return Some(format!("submission #{} is {}; only a finished submission can drive a take", sub.id, sub.state));
+    }
+    if sub.canary_robot_id.is_some() {
+        return Some(format!("submission #{} is a cell's canary block, not a policy to drive a take", sub.id));
+    }
     if crate::evaluation::agents::agent_manifest(sub).is_some() {
         return Some(format!(
             "submission #{} is served through its owner's agent, which serves evaluation trials only; a policy served at its own address can drive a take",
@@ -82,32 +89,26 @@ pub async fn resolve(
             if !baselines(robot).contains(controller) {
                 return Err(AppError::Invalid(format!("{} has no built-in {} to drive a take", robot.name, controller.as_str())));
             }
-            let name = format!("builtin:{}", controller.as_str());
-            let assist = Assist { name: name.clone(), policy_id: name, policy: TrialPolicy::Builtin { controller: *controller } };
-            return Ok((assist, None));
+            let policy = TrialPolicy::Builtin { controller: *controller };
+            return Ok((Assist { name: policy.id(), policy }, None));
         }
         AssistChoice::Submission { id } => *id,
     };
+    // Whoever may see a submission may run it (their own, a public board's entry, any for
+    // admins); what they may not see is not there.
     let sub = match teleop.store.submission(id).await? {
         Some(s) if crate::visibility::may_view_submission(Some(user), &s) => s,
         _ => return Err(AppError::not_found("submission")),
     };
-    if !crate::visibility::may_assist(user, &sub) {
-        return Err(AppError::Invalid(format!("submission #{id} is {}; only a finished submission can drive a take", sub.state)));
+    if let Some(why) = refusal(&sub) {
+        return Err(AppError::Invalid(why));
     }
     if sub.task != labels.task {
         return Err(AppError::Invalid(format!("submission #{id} was submitted for {}, not {}", sub.task, labels.task)));
     }
-    if let Some(why) = refusal(&sub) {
-        return Err(AppError::Invalid(why));
-    }
     let url = format!("/api/v1/worker/teleop/{session_id}/package");
     let api_key = crate::evaluation::remote::api_key(&*teleop.store, &teleop.secrets, &sub).await;
     let policy = crate::evaluation::remote::trial_policy(&sub, url, None, &teleop.remote, api_key);
-    let policy_id = match &policy {
-        TrialPolicy::Builtin { controller } => format!("builtin:{}", controller.as_str()),
-        _ => sub.package_sha256.clone(),
-    };
     let fetched = (!matches!(policy, TrialPolicy::Builtin { .. })).then_some(sub.id);
-    Ok((Assist { name: format!("submission #{id}"), policy_id, policy }, fetched))
+    Ok((Assist { name: format!("submission #{id}"), policy }, fetched))
 }

@@ -95,7 +95,6 @@ pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, s
     let console = Console {
         teleop,
         robot,
-        who: user.email.clone(),
         user,
         feed: feed.clone(),
         session,
@@ -213,8 +212,7 @@ fn mixed_collection(collecting: Option<&str>, task: &str) -> Option<String> {
 struct Console {
     teleop: Teleop,
     robot: Robot,
-    /// Who this console is (the e-mail, as the lock and the audit trail name people).
-    who: String,
+    /// Who this console is (the lock and the audit trail name people by their e-mail).
     user: User,
     feed: Arc<Feed>,
     session: Option<TeleopSession>,
@@ -489,7 +487,7 @@ impl Console {
         if !self.teleop.workers.send(self.robot.id, WorkerCommand::Send(stop)) {
             return self.say(NoticeLevel::Error, "the robot's worker is not connected; the stop was not delivered".into());
         }
-        let text = format!("{} (watching) stopped the arm; it holds until the driver releases every key and button", self.who);
+        let text = format!("{} (watching) stopped the arm; it holds until the driver releases every key and button", self.user.email);
         self.feed.announce(&ToConsole::Notice { level: NoticeLevel::Warning, text: text.clone() });
         let (store, robot_id) = (self.teleop.store.clone(), self.robot.id);
         tokio::spawn(async move {

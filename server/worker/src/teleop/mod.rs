@@ -72,6 +72,8 @@ pub struct Loaded {
     pub driver: Driver,
     /// The package fetched for it, removed with it.
     pub package: Option<PathBuf>,
+    /// A remote policy's metadata digest, as its session began (provenance, as in a trial).
+    pub remote_metadata_sha256: Option<String>,
 }
 
 impl Drop for Loaded {
@@ -90,36 +92,43 @@ struct Pending {
     loaded: Loading,
 }
 
+/// Whether an assisted take's policy drives when the operator does not.
+enum PolicyTurn {
+    Drives,
+    /// After a stop or a collision, until the operator drives and releases the deadman
+    /// (`drove`: they have driven since).
+    Paused {
+        why: String,
+        drove: bool,
+    },
+    /// For good: it finished or failed, and is no longer asked.
+    Ended(String),
+}
+
 /// The policy of a running assisted take, and who drove it.
 struct Assisting {
     assist: Assist,
     loaded: Loaded,
-    /// Why the policy does not drive now: a stop or a collision (until the operator drives
-    /// and hands back), or for good (it finished or failed).
-    paused: Option<String>,
-    /// For good: the policy is no longer asked.
-    ended: bool,
-    /// The operator drove since the policy was paused: releasing the deadman hands back.
-    drove: bool,
+    turn: PolicyTurn,
     /// The policy's action at the last step, before the filter.
     proposed: Option<Action>,
-    /// The operator drove the last step (held the deadman).
-    operator: bool,
     intervention_steps: u64,
     policy_steps: u64,
 }
 
 impl Assisting {
     fn pause(&mut self, why: &str) {
-        if !self.ended {
-            self.paused = Some(why.to_owned());
-            self.drove = false;
+        if !matches!(self.turn, PolicyTurn::Ended(_)) {
+            self.turn = PolicyTurn::Paused { why: why.to_owned(), drove: false };
         }
     }
 
-    fn end(&mut self, why: String) {
-        self.paused = Some(why);
-        self.ended = true;
+    /// Why the policy does not drive when the operator does not, if it does not.
+    fn waits(&self) -> Option<&str> {
+        match &self.turn {
+            PolicyTurn::Drives => None,
+            PolicyTurn::Paused { why, .. } | PolicyTurn::Ended(why) => Some(why),
+        }
     }
 }
 
@@ -418,11 +427,8 @@ impl<R: Robot + ?Sized> Session<'_, R> {
                     assist: assist.map(|(assist, loaded)| Assisting {
                         assist,
                         loaded,
-                        paused: None,
-                        ended: false,
-                        drove: false,
+                        turn: PolicyTurn::Drives,
                         proposed: None,
-                        operator: false,
                         intervention_steps: 0,
                         policy_steps: 0,
                     }),
@@ -445,7 +451,11 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             self.skipped_frame = !cameras;
         }
         // A policy about to be queried sees the cameras whatever the stream's cadence.
-        let query = self.take.as_ref().and_then(|t| t.assist.as_ref()).is_some_and(|a| !a.ended && a.loaded.driver.needs_frames());
+        let query = self
+            .take
+            .as_ref()
+            .and_then(|t| t.assist.as_ref())
+            .is_some_and(|a| !matches!(a.turn, PolicyTurn::Ended(_)) && a.loaded.driver.needs_frames());
         let obs = self.robot.observe(cameras || query).map_err(|e| format!("the cell failed: {e}"))?;
         let now = Instant::now();
         let latest = *self.io.latest.lock().unwrap_or_else(|p| p.into_inner());
@@ -471,7 +481,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
         }
         self.step += 1;
         self.record_reward();
-        self.publish_state(latest.as_ref(), decision);
+        self.publish_state(latest.as_ref(), decision, intervention);
         self.publish_frame(&obs);
         Ok(())
     }
@@ -487,26 +497,24 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             return (d, re_armed, false);
         };
         a.proposed = None;
-        if !a.ended {
+        if !matches!(a.turn, PolicyTurn::Ended(_)) {
             match a.loaded.driver.next_action(&mut *self.robot, obs) {
                 Ok(Some(action)) => a.proposed = Some(action),
-                Ok(None) => a.end("the policy has finished".into()),
-                Err(e) => a.end(e.to_string()),
+                Ok(None) => a.turn = PolicyTurn::Ended("the policy has finished".into()),
+                Err(e) => a.turn = PolicyTurn::Ended(e.to_string()),
             }
         }
         let operator = latest.is_some_and(|r| r.command.deadman);
-        a.operator = operator;
-        // Releasing the deadman after driving hands back to the policy.
-        if !operator && a.drove && !a.ended && !self.filter.is_disarmed() {
-            a.paused = None;
-            a.drove = false;
+        let armed = !self.filter.is_disarmed();
+        match &mut a.turn {
+            // Driving with the deadman, then releasing it, hands back to the policy.
+            PolicyTurn::Paused { drove, .. } if operator => *drove |= armed,
+            PolicyTurn::Paused { drove: true, .. } if armed => a.turn = PolicyTurn::Drives,
+            _ => {}
         }
-        let policy = a.proposed.filter(|_| !operator && a.paused.is_none() && !self.filter.is_disarmed());
+        let policy = a.proposed.filter(|_| !operator && armed && matches!(a.turn, PolicyTurn::Drives));
         let Some(action) = policy else {
-            if operator {
-                a.intervention_steps += 1;
-                a.drove |= !self.filter.is_disarmed();
-            }
+            a.intervention_steps += u64::from(operator);
             let (d, re_armed) = self.filter.decide(now, latest, &obs.joints, obs.gripper);
             return (d, re_armed, operator);
         };
@@ -599,7 +607,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
     }
 
     /// The state the consoles see: where the arm is after the step, and why it holds.
-    fn publish_state(&mut self, latest: Option<&Received>, decision: safety::Decision) {
+    fn publish_state(&mut self, latest: Option<&Received>, decision: safety::Decision, intervention: bool) {
         let after = self.robot.observe(false).map(|o| (o.joints, o.gripper)).unwrap_or((decision.action.joints, decision.action.gripper));
         let (_, rot, pos) = portal_sim::kinematics::flange(&after.0).to_scale_rotation_translation();
         let holding = if self.filter.is_disarmed() { decision.holding.or(Some(HoldReason::Stopped)) } else { decision.holding };
@@ -620,7 +628,10 @@ impl<R: Robot + ?Sized> Session<'_, R> {
             }),
             detail: self.detail.clone(),
             view: self.view,
-            assist: self.take.as_ref().and_then(|t| Some(assist_state(t.assist.as_ref()?, t.steps, &after.0, self.robot.control_hz()))),
+            assist: self
+                .take
+                .as_ref()
+                .and_then(|t| Some(assist_state(t.assist.as_ref()?, intervention, t.steps, &after.0, self.robot.control_hz()))),
         }));
     }
 
@@ -635,7 +646,7 @@ impl<R: Robot + ?Sized> Session<'_, R> {
 
 /// What the console shows of an assisted take: who drove the last step, why the policy waits,
 /// and what it commands (the flange velocity its target implies, from where the arm is).
-fn assist_state(a: &Assisting, steps: u64, joints: &portal_sim::kinematics::Joints, hz: f32) -> AssistState {
+fn assist_state(a: &Assisting, intervention: bool, steps: u64, joints: &portal_sim::kinematics::Joints, hz: f32) -> AssistState {
     let at = |q: &portal_sim::kinematics::Joints| portal_sim::kinematics::flange(q).w_axis.truncate();
     let (linear, gripper) = match &a.proposed {
         Some(p) => (((at(&p.joints) - at(joints)) * hz).to_array().map(|v| if v.is_finite() { v } else { 0.0 }), p.gripper),
@@ -643,8 +654,8 @@ fn assist_state(a: &Assisting, steps: u64, joints: &portal_sim::kinematics::Join
     };
     AssistState {
         policy: a.assist.name.clone(),
-        intervention: a.operator,
-        paused: a.paused.clone(),
+        intervention,
+        paused: a.waits().map(str::to_owned),
         linear,
         gripper: if gripper.is_finite() { gripper.clamp(0.0, 1.0) } else { 0.0 },
         steps,
@@ -690,7 +701,7 @@ fn take_metadata<R: Robot + ?Sized>(
     let mut metadata: EpisodeMetadata = crate::episode::conditions_metadata(conditions).into_iter().collect();
     metadata.extend(crate::episode::produced_by(robot));
     if let Some(a) = assist {
-        metadata.extend([(meta::POLICY, a.policy_id.clone()), (meta::ASSIST_POLICY, a.name.clone())]);
+        metadata.extend([(meta::POLICY, a.policy.id()), (meta::ASSIST_POLICY, a.name.clone())]);
     }
     let source = if assist.is_some() { EpisodeSource::Assisted } else { EpisodeSource::Teleop };
     metadata.extend([
@@ -745,11 +756,11 @@ fn end_take<R: Robot + ?Sized>(
             metadata.extend([
                 (meta::INTERVENTION_STEPS, a.intervention_steps.to_string()),
                 (meta::POLICY_STEPS, a.policy_steps.to_string()),
-                (meta::ASSIST_ENDED, if a.ended { a.paused.clone().unwrap_or_default() } else { String::new() }),
-                (meta::POLICY_QUERIES, a.loaded.driver.queries().to_string()),
+                (meta::ASSIST_ENDED, if let PolicyTurn::Ended(why) = &a.turn { why.clone() } else { String::new() }),
             ]);
-            if let Some(ms) = a.loaded.driver.mean_latency_ms() {
-                metadata.set(meta::INFERENCE_MS_MEAN, format!("{ms:.3}"));
+            metadata.extend(a.loaded.driver.query_metadata());
+            if let Some(sha) = &a.loaded.remote_metadata_sha256 {
+                metadata.set(meta::REMOTE_METADATA_SHA256, sha.clone());
             }
         }
         metadata.extend([

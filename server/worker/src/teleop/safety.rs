@@ -164,9 +164,7 @@ impl SafetyFilter {
         clamped.dedup();
         (Decision { action: Action { joints: q, gripper: gripper_target }, holding: None, clamped }, false)
     }
-}
 
-impl SafetyFilter {
     /// A policy's step of an assisted take, through the same limits as the operator's: it
     /// drives only while the operator's console is there (a fresh, valid command with the
     /// deadman released, else the arm holds as at the watchdog) and the filter is armed, and
@@ -175,13 +173,13 @@ impl SafetyFilter {
     pub fn follow(&mut self, now: Instant, latest: Option<&Received>, action: &Action, joints: &Joints, gripper: f32) -> Decision {
         let held = self.target.unwrap_or(*joints);
         let hold = |why| Decision { action: Action { joints: held, gripper }, holding: Some(why), clamped: Vec::new() };
-        let decision = match latest {
-            _ if self.disarmed.is_some() => hold(self.disarmed.expect("checked")),
-            None => hold(HoldReason::Watchdog),
-            Some(r) if !r.command.is_finite() => hold(HoldReason::Refused),
-            Some(r) if !self.fresh(now, r) => hold(HoldReason::Watchdog),
-            Some(_) if !(action.joints.iter().all(|q| q.is_finite()) && action.gripper.is_finite()) => hold(HoldReason::Refused),
-            Some(_) => {
+        let decision = match (self.disarmed, latest) {
+            (Some(why), _) => hold(why),
+            (None, None) => hold(HoldReason::Watchdog),
+            (None, Some(r)) if !r.command.is_finite() => hold(HoldReason::Refused),
+            (None, Some(r)) if !self.fresh(now, r) => hold(HoldReason::Watchdog),
+            (None, Some(_)) if !(action.joints.iter().all(|q| q.is_finite()) && action.gripper.is_finite()) => hold(HoldReason::Refused),
+            (None, Some(_)) => {
                 let (q, clamped) = limit_target(&self.limits, joints, &action.joints, self.period.as_secs_f32());
                 Decision { action: Action { joints: q, gripper: action.gripper.clamp(0.0, 1.0) }, holding: None, clamped }
             }
@@ -225,24 +223,37 @@ fn outside(limits: &Limits, p: Vec3) -> f32 {
     (p - p.clamp(lo, hi)).length()
 }
 
-/// The limits a policy's joint target gets on a real cell, the same as an operator's command
-/// (`docs/scheduling.md`): each joint within its share of the velocity limit and inside its
-/// limits, the flange at most `max_step_m` per step, and never leaving the workspace box (a
-/// flange already outside may only come back). Returns the target kept and what was limited.
+/// The limits a policy's joint target gets (on a real cell, and in a policy-assisted take), the
+/// same as an operator's command: each joint within its share of the velocity limit and inside
+/// its limits, the flange at most `max_step_m` per step and no faster than `max_linear_m_s`,
+/// turning no faster than `max_angular_rad_s`, and never leaving the workspace box (a flange
+/// already outside may only come back). The whole joint step is scaled, so the flange keeps
+/// its direction. Returns the target kept and what was limited.
 pub fn limit_target(limits: &Limits, joints: &Joints, target: &Joints, dt: f32) -> (Joints, Vec<String>) {
     let mut clamped = Vec::new();
     let mut q = limit_joint_step(joints, target, dt, &mut clamped);
-    let flange = |q: &Joints| kinematics::flange(q).to_scale_rotation_translation().2;
-    let (from, to) = (flange(joints), flange(&q));
-    let step = (to - from).length();
-    if step > limits.max_step_m {
-        let scale = limits.max_step_m / step;
+    let pose = |q: &Joints| {
+        let (_, rot, pos) = kinematics::flange(q).to_scale_rotation_translation();
+        (rot, pos)
+    };
+    let ((r0, from), (r1, to)) = (pose(joints), pose(&q));
+    let (step, turn) = ((to - from).length(), r0.angle_between(r1));
+    let (max_step, max_turn) = (limits.max_step_m.min(limits.max_linear_m_s * dt), limits.max_angular_rad_s * dt);
+    let mut scale = 1.0f32;
+    if step > max_step {
+        scale = scale.min(max_step / step);
+        clamped.push("step".to_owned());
+    }
+    if turn > max_turn {
+        scale = scale.min(max_turn / turn);
+        clamped.push("turn rate".to_owned());
+    }
+    if scale < 1.0 {
         for i in 0..DOF {
             q[i] = joints[i] + (q[i] - joints[i]) * scale;
         }
-        clamped.push("step".to_owned());
     }
-    if outside(limits, flange(&q)) > outside(limits, from).max(0.0) + 1e-4 {
+    if outside(limits, pose(&q).1) > outside(limits, from).max(0.0) + 1e-4 {
         clamped.push("workspace".to_owned());
         q = *joints;
     }
@@ -268,6 +279,14 @@ mod tests {
         assert!(clamped.contains(&"joint velocity".to_owned()), "{clamped:?}");
         let moved = (kinematics::flange(&q).w_axis - kinematics::flange(&home).w_axis).truncate().length();
         assert!(moved <= Limits::PANDA.max_step_m + 1e-4, "{moved}");
+        // So is the flange's speed (0.25 m/s is under 1 cm at 30 Hz) and its turn (1 rad/s).
+        assert!(moved <= Limits::PANDA.max_linear_m_s * dt + 1e-4, "{moved}");
+        let mut wrist = home;
+        wrist[6] += 0.2;
+        let (q, clamped) = limit_target(&Limits::PANDA, &home, &wrist, dt);
+        let rot = |q: &Joints| kinematics::flange(q).to_scale_rotation_translation().1;
+        let turned = rot(&home).angle_between(rot(&q));
+        assert!(clamped.contains(&"turn rate".to_owned()) && turned <= Limits::PANDA.max_angular_rad_s * dt + 1e-3, "{turned} {clamped:?}");
         // A target that takes the flange out of the box is held.
         let mut low = Limits::PANDA;
         low.workspace_max[2] = kinematics::flange(&home).w_axis.z + 0.001;
