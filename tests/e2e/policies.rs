@@ -76,28 +76,41 @@ fn a_policy_answers_from_its_own_limited_process() {
     assert!(gone(pid));
 }
 
+/// The slow fixture (about 2 GFLOP, ~35 ms of CPU per query here) against a 10 ms deadline:
+/// never within it on this hardware. A loaded machine (CI runs this beside servers, ffmpeg and
+/// Chromium) may truly starve the policy of its 10 ms, and then the miss is rightly the host's;
+/// so it gets tries spread over several seconds, for a load burst to pass, until it misses the
+/// deadline computing. Each try checks what every miss must do: the deadline ends the query,
+/// the child is killed, and the stopped policy keeps its reason.
+fn missed_while_computing(dir: &Path) -> Result<portal_policy::Failure, Vec<String>> {
+    let mut starved = Vec::new();
+    let give_up = Instant::now() + Duration::from_secs(30);
+    while starved.len() < 80 && Instant::now() < give_up {
+        let mut p = runner(1024, 60, SLOW_DEADLINE).start(&saved(dir, "slow.onnx")).unwrap();
+        let (w, h) = (p.manifest().observation.image.width, p.manifest().observation.image.height);
+        let started = Instant::now();
+        let failure = ask(&mut p, &vec![128; (w * h * 3) as usize], w, h).unwrap_err();
+        assert!(started.elapsed() < Duration::from_secs(2), "the deadline, not the query, ended it");
+        assert!(gone(p.pid()), "the child was killed");
+        assert_eq!(query(&mut p).unwrap_err(), failure.to_string(), "a stopped policy keeps its reason");
+        if !failure.is_host() {
+            return Ok(failure);
+        }
+        assert!(failure.to_string().contains("the cell's host was too busy"), "{failure}");
+        starved.push(failure.to_string());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Err(starved)
+}
+
+const SLOW_DEADLINE: Duration = Duration::from_millis(10);
+
 #[test]
 fn a_policy_too_slow_for_its_query_deadline_fails_and_is_stopped() {
     let dir = tempfile::tempdir().unwrap();
-    // About 2 GFLOP per query: never within 5 ms on this hardware. On a loaded machine the
-    // policy may truly be starved of its 5 ms (then it is the host's, rightly): it gets a few
-    // tries to miss the deadline computing.
-    let mut starved = Vec::new();
-    for _ in 0..5 {
-        let mut p = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
-        let started = Instant::now();
-        let error = query(&mut p).unwrap_err();
-        assert!(started.elapsed() < Duration::from_secs(2), "the deadline, not the query, ended it");
-        assert!(gone(p.pid()), "the child was killed");
-        assert_eq!(query(&mut p).unwrap_err(), error, "a stopped policy keeps its reason");
-        if error.contains("the cell's host was too busy") {
-            starved.push(error);
-            continue;
-        }
-        assert!(error.contains("longer than 5 ms to answer a query"), "{error}");
-        return;
-    }
-    panic!("the slow policy was starved on every try: {starved:?}");
+    let failure =
+        missed_while_computing(dir.path()).unwrap_or_else(|starved| panic!("the slow policy was starved on every try: {starved:?}"));
+    assert!(failure.to_string().contains("longer than 10 ms to answer a query"), "{failure}");
 }
 
 #[test]
@@ -125,23 +138,9 @@ fn a_deadline_missed_because_the_host_starved_the_policy_is_the_hosts_fault() {
         let image = &p.manifest().observation.image;
         (vec![128u8; (image.width * image.height * 3) as usize], image.width, image.height)
     };
-    // A slow policy spends its deadline computing: its own failure. On a loaded machine it may
-    // truly be starved of its 5 ms (then the host's, rightly): it gets a few tries to show that
-    // a deadline it had the CPU for is charged to it.
-    let mut starved = Vec::new();
-    let charged = (0..5).any(|_| {
-        let mut slow = runner(1024, 60, Duration::from_millis(5)).start(&saved(dir.path(), "slow.onnx")).unwrap();
-        let (rgb, w, h) = frame(&slow);
-        let failure = ask(&mut slow, &rgb, w, h).unwrap_err();
-        let own = !failure.is_host();
-        if !own {
-            starved.push(failure.to_string());
-        }
-        own
-    });
-    assert!(charged, "a slow policy was never charged with its own deadline: {starved:?}");
-    // A quick one that gets no CPU at all (stopped, as on a host too busy to schedule it)
-    // misses the same kind of deadline through no fault of its own.
+    // A slow policy that spends its deadline computing is charged with it (the test above); a
+    // quick one that gets no CPU at all (stopped, as on a host too busy to schedule it) misses
+    // the same kind of deadline through no fault of its own.
     let mut quick = runner(256, 60, Duration::from_millis(300)).start(&saved(dir.path(), "valid.onnx")).unwrap();
     let stopped = std::process::Command::new("kill").args(["-STOP", &quick.pid().to_string()]).status().unwrap();
     assert!(stopped.success());
