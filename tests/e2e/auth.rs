@@ -142,6 +142,21 @@ async fn forms_without_a_valid_csrf_token_are_rejected() {
     let res =
         s.http.post(t.url("/api/v1/tokens")).header("x-csrf-token", csrf).json(&serde_json::json!({"name": "x"})).send().await.unwrap();
     assert_eq!(res.status(), StatusCode::CREATED);
+
+    // Signed out, an API call is told to authenticate, not about a form's token: with no
+    // credentials, with a signed-out browser's cookies or with a token that is not one.
+    let anon = t.browser();
+    for (what, req) in [
+        ("nothing", anon.http.post(t.url("/api/v1/tokens"))),
+        ("a browser's cookies without a session", b.http.post(t.url("/api/v1/tokens"))),
+        ("a wrong token", anon.http.post(t.url("/api/v1/submissions")).bearer_auth("portal_not-a-token")),
+    ] {
+        let res = req.json(&serde_json::json!({"name": "x"})).send().await.unwrap();
+        assert_eq!(res.status(), StatusCode::UNAUTHORIZED, "{what}");
+        let body: serde_json::Value = res.json().await.unwrap();
+        assert_eq!(body["code"], "unauthorized", "{what}: {body}");
+    }
+    assert!(t.store().list_api_tokens(user.id).await.unwrap().len() == 1, "nothing was made signed out");
 }
 
 #[tokio::test]

@@ -344,10 +344,15 @@ fn is_machine_path(path: &str) -> bool {
 }
 
 /// State-changing requests from browsers must echo the CSRF token (header or form field);
-/// token-authenticated calls cannot be forged by a page and need none.
+/// token-authenticated calls cannot be forged by a page and need none. Nor does a signed-out
+/// call to the API: it rides on no one's credentials, and no API route that changes anything
+/// is open to it, so it is told to authenticate (401) rather than about a form's token.
 pub async fn csrf(req: Request, next: Next) -> Response {
     let Some(ctx) = req.extensions().get::<RequestContext>().cloned() else { return next.run(req).await };
-    let needs_csrf = is_state_changing(req.method()) && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
+    let rides_on_nothing = matches!(ctx.principal, Principal::Anonymous) && is_machine_path(req.uri().path());
+    let needs_csrf = is_state_changing(req.method())
+        && !rides_on_nothing
+        && !matches!(ctx.principal, Principal::ApiToken { .. } | Principal::Robot { .. });
     if !needs_csrf {
         return next.run(req).await;
     }
