@@ -115,14 +115,20 @@ function start(root) {
     root.dataset.state = 'ended';
   }
 
-  ws.addEventListener('open', () => { $('conn').textContent = 'connected'; });
+  let opened = false;
+  ws.addEventListener('open', () => { opened = true; $('conn').textContent = 'connected'; });
   // Leaving the page releases the lock at once (and a page restored from the back-forward
   // cache starts a fresh console).
   window.addEventListener('pagehide', () => ws.close(1000, 'the page was closed'));
   window.addEventListener('pageshow', (e) => { if (e.persisted) location.reload(); });
   ws.addEventListener('close', (e) => {
     $('conn').textContent = `closed${e.reason ? ': ' + e.reason : ''}`;
-    lost(e.reason && e.reason !== 'session ended' ? e.reason : 'the link to the portal closed', null);
+    // A console refused before it opened (429 when the robot has as many consoles as it
+    // serves) leaves the browser no status to read: say what it may have been.
+    const why = !opened
+      ? 'the portal did not open the console: the robot may have as many consoles open as it serves, or you as many as one user may; close one and reload'
+      : e.reason && e.reason !== 'session ended' ? e.reason : 'the link to the portal closed';
+    lost(why, null);
     root.dataset.state = 'closed';
   });
   ws.addEventListener('message', (e) => {

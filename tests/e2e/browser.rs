@@ -454,7 +454,7 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
     let Some(chrome) = Chrome::launch().await else { return };
     let (t, robot_id) = crate::teleop::teleop_server().await;
     let c = &chrome.client;
-    sign_up_operator(c, &t, "olga@example.org", "Olga").await;
+    let olga = sign_up_as(c, &t, "olga@example.org", "Olga", portal_protocol::Role::Operator).await;
     let admin = t.create_user("admin@example.org", portal_protocol::Role::Admin).await;
     let admin_token = t.token_for(&admin).await;
     let console = format!("/robots/{robot_id}/teleop");
@@ -616,6 +616,26 @@ async fn the_console_never_reloads_says_who_ended_its_control_and_its_stop_stops
     let audit = t.store().audit_log(10).await.unwrap();
     assert!(audit.iter().any(|a| a.action == "episode.discard" && a.target == format!("episode {saved}")), "{audit:?}");
     assert_eq!(c.execute("return document.getElementById('take-delete-row').hidden;", vec![]).await.unwrap(), serde_json::json!(true));
+
+    // With as many consoles open as one user may (8, from her token), her page's socket is
+    // refused before it opens, and the page says what that may have been.
+    c.goto(&t.url("/")).await.unwrap();
+    let token = t.token_for(&olga).await;
+    let mut open = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while open.len() < 8 {
+        match connect(&t, &token, robot_id, "?watch=1").await {
+            Ok(ws) => open.push(ws),
+            // Until the page's own console has given its place back.
+            Err(e) => {
+                assert!(Instant::now() < deadline, "{e}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    }
+    c.goto(&t.url(&console)).await.unwrap();
+    wait_console(c, "the refusal", "return document.body.textContent.includes('as many consoles open as it serves') || null;").await;
+    drop(open);
     t.stop().await;
 }
 

@@ -972,3 +972,48 @@ async fn a_policy_drives_an_assisted_take_the_deadman_takes_over_at_once_and_eve
     assert_eq!(meta["intervention_steps"], "0");
     t.stop().await;
 }
+
+/// The refusal of a console the robot has no place for: 429 with the reason, before the
+/// WebSocket opens.
+async fn refused_console(t: &TestServer, token: &str, robot_id: i64) -> String {
+    match connect(t, token, robot_id, "?watch=1").await {
+        Err(tungstenite::Error::Http(res)) => {
+            assert_eq!(res.status(), 429);
+            let body: serde_json::Value = serde_json::from_slice(res.body().as_deref().unwrap_or_default()).unwrap();
+            assert_eq!(body["code"], "consoles_full", "{body}");
+            body["error"].as_str().unwrap_or_default().to_owned()
+        }
+        other => panic!("expected a refusal, got {:?}", other.map(|_| "an open console")),
+    }
+}
+
+#[tokio::test]
+async fn a_robot_serves_a_bounded_number_of_consoles_in_all_and_to_one_user() {
+    let (t, robot_id) = teleop_server_with(|c| c.consoles = portal::teleop::hub::ConsoleLimits { per_robot: 3, per_user: 2 }).await;
+    let a = t.token_for(&t.create_user("many@example.org", Role::Operator).await).await;
+    let b = t.token_for(&t.create_user("other@example.org", Role::Operator).await).await;
+    let c = t.token_for(&t.create_user("third@example.org", Role::Operator).await).await;
+    let mut first = connect(&t, &a, robot_id, "?watch=1").await.unwrap();
+    welcome(&mut first).await;
+    let mut second = connect(&t, &a, robot_id, "").await.unwrap();
+    let ToConsole::Welcome { control: true, .. } = welcome(&mut second).await else { panic!("the driver got no control") };
+    assert!(refused_console(&t, &a, robot_id).await.contains("the most one user may"));
+    let mut others = connect(&t, &b, robot_id, "?watch=1").await.unwrap();
+    welcome(&mut others).await;
+    assert!(refused_console(&t, &c, robot_id).await.contains("3 consoles open, the most it serves"));
+    // The consoles let in are not disturbed: the driver still gets the robot's state.
+    let mut seen = Seen::default();
+    read_for(&mut second, &mut seen, Duration::from_secs(20), |s| !s.states.is_empty()).await;
+    // A console that closes gives its place back.
+    first.close(None).await.unwrap();
+    drop(first);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut again = loop {
+        match connect(&t, &c, robot_id, "?watch=1").await {
+            Ok(ws) => break ws,
+            Err(e) => assert!(Instant::now() < deadline, "the closed console's place never came back: {e}"),
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    welcome(&mut again).await;
+}

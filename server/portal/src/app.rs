@@ -325,7 +325,7 @@ impl AppState {
             queues: Default::default(),
             statuses: Default::default(),
             read_slots: Arc::new(tokio::sync::Semaphore::new(crate::read_gate::READ_SLOTS)),
-            teleop: Default::default(),
+            teleop: Arc::new(crate::teleop::hub::TeleopHub::new(config.consoles)),
             builds: Default::default(),
             starter_progress: Default::default(),
             canary_references: Default::default(),

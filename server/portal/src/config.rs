@@ -111,6 +111,13 @@ pub struct ServeArgs {
     /// temporary disk use [default: 4].
     #[arg(long, env = "PORTAL_CONCURRENT_UPLOADS")]
     pub concurrent_uploads: Option<u32>,
+    /// Teleop consoles (driving or watching) one robot serves from this server; beyond, a
+    /// console gets 429 [default: 200].
+    #[arg(long, env = "PORTAL_MAX_CONSOLES_PER_ROBOT")]
+    pub max_consoles_per_robot: Option<u32>,
+    /// Teleop consoles one user may have open on one robot [default: 8].
+    #[arg(long, env = "PORTAL_MAX_CONSOLES_PER_USER")]
+    pub max_consoles_per_user: Option<u32>,
     /// Slowest median inference at validation, in milliseconds [default: 500].
     #[arg(long, env = "PORTAL_MAX_INFERENCE_MS")]
     pub max_inference_ms: Option<u64>,
@@ -231,6 +238,8 @@ struct FileConfig {
     concurrent_submissions: Option<u32>,
     uploads_per_hour: Option<u32>,
     concurrent_uploads: Option<u32>,
+    max_consoles_per_robot: Option<u32>,
+    max_consoles_per_user: Option<u32>,
     validation_memory_mib: Option<u64>,
     validation_cpu_secs: Option<u64>,
     validation_timeout_secs: Option<u64>,
@@ -299,6 +308,8 @@ pub struct Config {
     pub uploads_per_hour: u32,
     /// Package uploads received at once by this server.
     pub concurrent_uploads: usize,
+    /// Teleop consoles per robot on this server, and per user on one robot (`teleop::hub`).
+    pub consoles: crate::teleop::hub::ConsoleLimits,
     /// Limits of a package check's child process (`evaluation/sandbox.rs`).
     pub validation_memory_mib: u64,
     pub validation_cpu_secs: u64,
@@ -415,6 +426,7 @@ impl Config {
             concurrent_submissions: 3,
             uploads_per_hour: 30,
             concurrent_uploads: 4,
+            consoles: Default::default(),
             validation_memory_mib: 4096,
             validation_cpu_secs: 60,
             validation_timeout_secs: 120,
@@ -470,6 +482,12 @@ impl Config {
         pick!(concurrent_validations);
         if let Some(n) = serve.concurrent_uploads.or(file.concurrent_uploads) {
             cfg.concurrent_uploads = n.max(1) as usize;
+        }
+        if let Some(n) = serve.max_consoles_per_robot.or(file.max_consoles_per_robot) {
+            cfg.consoles.per_robot = n.max(1) as usize;
+        }
+        if let Some(n) = serve.max_consoles_per_user.or(file.max_consoles_per_user) {
+            cfg.consoles.per_user = n.max(1) as usize;
         }
         pick!(max_inference_ms);
         if let Some(ms) = serve.max_remote_latency_ms.or(file.max_remote_latency_ms) {

@@ -49,6 +49,9 @@ pub enum AppError {
     QuotaExceeded(String),
     #[error("too many attempts; try again in {retry_after_secs} s")]
     RateLimited { retry_after_secs: u64 },
+    /// A robot has as many consoles open as it serves, in all or to this user.
+    #[error("{0}")]
+    ConsolesFull(String),
     /// Every upload slot of this server is taken (uploads are bounded to bound their disk use).
     #[error("the server is receiving as many uploads as it takes at once; try again in {retry_after_secs} s")]
     UploadsBusy { retry_after_secs: u64 },
@@ -90,9 +93,11 @@ impl AppError {
             }
             AppError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             AppError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            AppError::RateLimited { .. } | AppError::UploadsBusy { .. } | AppError::ValidationsBusy { .. } | AppError::QuotaExceeded(_) => {
-                StatusCode::TOO_MANY_REQUESTS
-            }
+            AppError::RateLimited { .. }
+            | AppError::UploadsBusy { .. }
+            | AppError::ValidationsBusy { .. }
+            | AppError::QuotaExceeded(_)
+            | AppError::ConsolesFull(_) => StatusCode::TOO_MANY_REQUESTS,
             AppError::Unavailable(_) | AppError::DatabaseUnavailable => StatusCode::SERVICE_UNAVAILABLE,
             AppError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -117,6 +122,7 @@ impl AppError {
             AppError::UploadsBusy { .. } => "uploads_busy",
             AppError::ValidationsBusy { .. } => "validations_busy",
             AppError::QuotaExceeded(_) => "quota_exceeded",
+            AppError::ConsolesFull(_) => "consoles_full",
             AppError::Unavailable(_) => "unavailable",
             AppError::DatabaseUnavailable => "database_unavailable",
             AppError::Internal(_) => "internal",

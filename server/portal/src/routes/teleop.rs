@@ -86,7 +86,8 @@ pub async fn page(
         (status = 101, description = "switching to the portal.teleop.v1 WebSocket protocol"),
         (status = 400, body = portal_protocol::api::ErrorBody, description = "not a WebSocket upgrade, or the subprotocol is missing"),
         (status = 403, body = portal_protocol::api::ErrorBody, description = "not an operator, or a cross-site browser request"),
-        (status = 404, body = portal_protocol::api::ErrorBody, description = "no such robot")))]
+        (status = 404, body = portal_protocol::api::ErrorBody, description = "no such robot"),
+        (status = 429, body = portal_protocol::api::ErrorBody, description = "the robot has as many consoles open as it serves, in all or to this user")))]
 pub async fn socket(
     State(app): State<AppState>,
     ctx: RequestContext,
@@ -127,11 +128,12 @@ pub async fn socket(
             .into_response());
     }
     let opening = Opening { control: !q.watch, take_over: q.take_over && me.role == portal_protocol::Role::Admin };
+    let slot = app.teleop.admit(robot.id, me.id).map_err(AppError::ConsolesFull)?;
     Ok(upgrade
         .protocols([SUBPROTOCOL])
         .max_message_size(portal_protocol::teleop::MAX_CLIENT_TEXT_BYTES * 2)
         .read_buffer_size(portal_protocol::worker::READ_BUFFER_BYTES)
-        .on_upgrade(move |socket| console::serve(app.teleop(), robot, me, opening, socket))
+        .on_upgrade(move |socket| console::serve(app.teleop(), robot, me, opening, slot, socket))
         .into_response())
 }
 

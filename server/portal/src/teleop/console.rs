@@ -71,7 +71,8 @@ impl Refusals {
 
 /// Serves one console until it goes, and ends its session however that happens. A robot of a
 /// family the portal has no limits for is not teleoperated at all.
-pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, socket: WebSocket) {
+/// `_slot` is the console's place among the robot's consoles, held until it goes.
+pub async fn serve(teleop: Teleop, robot: Robot, user: User, opening: Opening, _slot: super::hub::ConsoleSlot, socket: WebSocket) {
     let Some(profile) = portal_protocol::robot::profile(&robot.cell_class) else {
         refuse(socket, &portal_protocol::robot::no_profile(&robot.cell_class)).await;
         return;

@@ -27,6 +27,8 @@ pub struct Feed {
     /// The submission whose package the driving session's assisted take fetches (the cell's
     /// only way to it: `GET /api/v1/worker/teleop/{session}/package`).
     assist: Mutex<Option<(String, i64)>>,
+    /// Consoles open on this robot here, per user id: what [`TeleopHub::admit`] bounds.
+    consoles: Mutex<HashMap<i64, usize>>,
 }
 
 /// The console session driving the robot from this server.
@@ -46,6 +48,7 @@ impl Feed {
             holding: watch::channel(None).0,
             driver: Mutex::new(None),
             assist: Mutex::new(None),
+            consoles: Mutex::new(HashMap::new()),
         }
     }
 
@@ -103,12 +106,72 @@ impl Feed {
     }
 }
 
+/// How many consoles (driving or watching) one robot serves from this server, in all and to
+/// one user: each is a socket and a writer task, and every one gets every camera frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConsoleLimits {
+    pub per_robot: usize,
+    pub per_user: usize,
+}
+
+impl Default for ConsoleLimits {
+    fn default() -> Self {
+        ConsoleLimits { per_robot: 200, per_user: 8 }
+    }
+}
+
+/// A console's place among its robot's consoles, given back when it is dropped.
+pub struct ConsoleSlot {
+    feed: Arc<Feed>,
+    user_id: i64,
+}
+
+impl std::fmt::Debug for ConsoleSlot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ConsoleSlot").field("user_id", &self.user_id).finish_non_exhaustive()
+    }
+}
+
+impl Drop for ConsoleSlot {
+    fn drop(&mut self) {
+        let mut open = self.feed.consoles.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = open.get_mut(&self.user_id) {
+            *n -= 1;
+            if *n == 0 {
+                open.remove(&self.user_id);
+            }
+        }
+    }
+}
+
 #[derive(Default)]
 pub struct TeleopHub {
     feeds: Mutex<HashMap<i64, Arc<Feed>>>,
+    limits: ConsoleLimits,
 }
 
 impl TeleopHub {
+    pub fn new(limits: ConsoleLimits) -> Self {
+        TeleopHub { feeds: Mutex::default(), limits }
+    }
+
+    /// A place for one more console of `user_id` on the robot, or why there is none.
+    pub fn admit(&self, robot_id: i64, user_id: i64) -> Result<ConsoleSlot, String> {
+        let feed = self.feed(robot_id);
+        let mut open = feed.consoles.lock().expect("feed lock");
+        let all: usize = open.values().sum();
+        if all >= self.limits.per_robot {
+            return Err(format!("this robot has {all} consoles open, the most it serves; try again when one closes"));
+        }
+        let mine = open.entry(user_id).or_insert(0);
+        if *mine >= self.limits.per_user {
+            return Err(format!("you have {mine} consoles open on this robot, the most one user may; close one first"));
+        }
+        *mine += 1;
+        drop(open);
+        Ok(ConsoleSlot { feed, user_id })
+    }
+
     pub fn feed(&self, robot_id: i64) -> Arc<Feed> {
         self.feeds.lock().expect("hub lock").entry(robot_id).or_insert_with(|| Arc::new(Feed::new())).clone()
     }
@@ -116,5 +179,25 @@ impl TeleopHub {
     /// The feed only if one exists (the worker socket asks for every message).
     pub fn existing(&self, robot_id: i64) -> Option<Arc<Feed>> {
         self.feeds.lock().expect("hub lock").get(&robot_id).cloned()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn consoles_are_bounded_per_robot_and_per_user_and_a_closed_one_frees_its_place() {
+        let hub = TeleopHub::new(ConsoleLimits { per_robot: 3, per_user: 2 });
+        let a1 = hub.admit(1, 10).unwrap();
+        let _a2 = hub.admit(1, 10).unwrap();
+        assert!(hub.admit(1, 10).unwrap_err().contains("the most one user may"));
+        // Another robot's consoles are counted apart.
+        let _other = hub.admit(2, 10).unwrap();
+        let _b1 = hub.admit(1, 11).unwrap();
+        assert!(hub.admit(1, 12).unwrap_err().contains("3 consoles open, the most it serves"));
+        drop(a1);
+        let _c1 = hub.admit(1, 12).unwrap();
+        assert!(hub.admit(1, 10).unwrap_err().contains("the most it serves"));
     }
 }
