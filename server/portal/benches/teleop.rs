@@ -187,6 +187,8 @@ async fn main() {
     let dir = tempfile::tempdir().unwrap();
     let mut config = common::quiet_config(dir.path());
     config.sim_cells = 1;
+    // One user plays every watcher here: let all of them in (and the driving console).
+    config.consoles = portal::teleop::hub::ConsoleLimits { per_robot: watchers_n + 1, per_user: watchers_n + 1 };
     let database = config.storage.database.clone();
     let server = portal::start(config).await.unwrap();
     let store = server.state.store.clone();
