@@ -294,14 +294,25 @@ async fn a_served_policy_drives_an_assisted_take_with_its_api_key() {
     let res = t.api(&t.token_for(&admin).await).get(t.url(&format!("/api/v1/episodes/{}/recording", e.id))).send().await.unwrap();
     let bytes = res.bytes().await.unwrap();
     let mut reader = portal_recording::Reader::new(&bytes[..]);
-    let mut evidence = 0u64;
+    let (mut evidence, mut trips, mut sent) = (0u64, Vec::new(), 0u64);
     while let Some(m) = reader.next_message().unwrap() {
         if *m.topic() == portal_recording::Topic::PolicyQuery {
             let q: portal_recording::PolicyQuery = m.decode().unwrap();
-            evidence += u64::from(q.remote.is_some_and(|r| r.sent_bytes > 0 && r.received_bytes > 0));
+            evidence += u64::from(q.remote.as_ref().is_some_and(|r| r.sent_bytes > 0 && r.received_bytes > 0));
+            if let Some(r) = q.remote {
+                trips.push(r.round_trip_ms);
+                sent += r.sent_bytes;
+            }
         }
     }
     assert_eq!(evidence, queries, "every query's round trip is recorded");
+    // And summed up in the metadata as a trial's are, from those same round trips (nearest rank).
+    trips.sort_by(f64::total_cmp);
+    let at = |q: f64| trips[((trips.len() - 1) as f64 * q).round() as usize];
+    let number = |key: &str| meta[key].as_str().and_then(|v| v.parse::<f64>().ok()).unwrap_or_else(|| panic!("{key}: {meta}"));
+    assert!((number("remote_round_trip_ms_p50") - at(0.5)).abs() < 0.001, "{meta} {trips:?}");
+    assert!((number("remote_round_trip_ms_p99") - at(0.99)).abs() < 0.001, "{meta} {trips:?}");
+    assert_eq!(number("remote_sent_bytes") as u64, sent, "{meta}");
     t.stop().await;
 }
 

@@ -88,6 +88,24 @@ impl Driver {
         }
     }
 
+    /// What an episode's metadata says of a remote policy's queries: the round trip's median
+    /// and 99th percentile and the bytes each way (nothing for any other driver).
+    pub fn remote_metadata(&self) -> Vec<(&'static str, String)> {
+        let Driver::Policy(p) = self else { return Vec::new() };
+        if p.remote.is_empty() {
+            return Vec::new();
+        }
+        let mut trips: Vec<f64> = p.remote.iter().map(|r| r.round_trip_ms).collect();
+        trips.sort_by(f64::total_cmp);
+        let at = |q: f64| trips[((trips.len() - 1) as f64 * q).round() as usize];
+        vec![
+            (meta::REMOTE_ROUND_TRIP_MS_P50, format!("{:.3}", at(0.5))),
+            (meta::REMOTE_ROUND_TRIP_MS_P99, format!("{:.3}", at(0.99))),
+            (meta::REMOTE_SENT_BYTES, p.remote.iter().map(|r| r.sent_bytes).sum::<u64>().to_string()),
+            (meta::REMOTE_RECEIVED_BYTES, p.remote.iter().map(|r| r.received_bytes).sum::<u64>().to_string()),
+        ]
+    }
+
     /// What an episode's metadata says of the policy's queries: their mean latency and number
     /// (empty for a built-in controller).
     pub fn query_metadata(&self) -> [(&'static str, String); 2] {
@@ -417,19 +435,7 @@ pub fn run_with<R: Robot + ?Sized>(
         (meta::STOP_DETAIL, stop.as_ref().map(|s| s.detail.clone()).or(policy_error.clone()).unwrap_or_default()),
     ]);
     metadata.extend(driver.query_metadata());
-    if let Driver::Policy(p) = driver
-        && !p.remote.is_empty()
-    {
-        let mut trips: Vec<f64> = p.remote.iter().map(|r| r.round_trip_ms).collect();
-        trips.sort_by(f64::total_cmp);
-        let at = |q: f64| trips[((trips.len() - 1) as f64 * q).round() as usize];
-        metadata.extend([
-            (meta::REMOTE_ROUND_TRIP_MS_P50, format!("{:.3}", at(0.5))),
-            (meta::REMOTE_ROUND_TRIP_MS_P99, format!("{:.3}", at(0.99))),
-            (meta::REMOTE_SENT_BYTES, p.remote.iter().map(|r| r.sent_bytes).sum::<u64>().to_string()),
-            (meta::REMOTE_RECEIVED_BYTES, p.remote.iter().map(|r| r.received_bytes).sum::<u64>().to_string()),
-        ]);
-    }
+    metadata.extend(driver.remote_metadata());
     metadata.extend(produced_by(robot));
     metadata.extend(provenance.extra.iter().cloned());
     rec.finish(metadata)?;

@@ -759,6 +759,7 @@ fn end_take<R: Robot + ?Sized>(
                 (meta::ASSIST_ENDED, if let PolicyTurn::Ended(why) = &a.turn { why.clone() } else { String::new() }),
             ]);
             metadata.extend(a.loaded.driver.query_metadata());
+            metadata.extend(a.loaded.driver.remote_metadata());
             if let Some(sha) = &a.loaded.remote_metadata_sha256 {
                 metadata.set(meta::REMOTE_METADATA_SHA256, sha.clone());
             }
