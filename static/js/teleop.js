@@ -123,10 +123,10 @@ function start(root) {
   window.addEventListener('pageshow', (e) => { if (e.persisted) location.reload(); });
   ws.addEventListener('close', (e) => {
     $('conn').textContent = `closed${e.reason ? ': ' + e.reason : ''}`;
-    // A console refused before it opened (429 when the robot has as many consoles as it
+    // A socket refused before it opened (429 when the robot has as many consoles as it
     // serves) leaves the browser no status to read: say what it may have been.
     const why = !opened
-      ? 'the portal did not open the console: the robot may have as many consoles open as it serves, or you as many as one user may; close one and reload'
+      ? 'the portal did not open the console: it may be unreachable, or the robot may have as many consoles open as it serves (or you as many as one user may); close one and reload'
       : e.reason && e.reason !== 'session ended' ? e.reason : 'the link to the portal closed';
     lost(why, null);
     root.dataset.state = 'closed';

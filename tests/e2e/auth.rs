@@ -156,7 +156,7 @@ async fn forms_without_a_valid_csrf_token_are_rejected() {
         let body: serde_json::Value = res.json().await.unwrap();
         assert_eq!(body["code"], "unauthorized", "{what}: {body}");
     }
-    assert!(t.store().list_api_tokens(user.id).await.unwrap().len() == 1, "nothing was made signed out");
+    assert_eq!(t.store().list_api_tokens(user.id).await.unwrap().len(), 1, "nothing was made signed out");
 }
 
 #[tokio::test]

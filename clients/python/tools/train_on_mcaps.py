@@ -1,8 +1,8 @@
 """Trains a kit learner on a directory of MCAP recordings (no portal, no release) and writes
-its package: with the portal's `expert_demos` and `policy_grid` examples, the quick loop for
-trying a change to a task on a learner (docs/benchmarks.md, "What blocks BC on scooping").
+its package: with the portal's `policy_grid` example, the quick loop for trying a change to a
+task on a learner (docs/benchmarks.md, "What blocks BC on scooping").
 
-    cargo run --release -p portal --example expert_demos -- scooping 50 demos/
+    KEEP=demos cargo run --release -p portal --example policy_grid -- expert scooping --starter 50
     python clients/python/tools/train_on_mcaps.py demos/ bc-scooping/ scooping
     cargo run --release -p portal --example policy_grid -- bc-scooping/policy.tar scooping
 
@@ -13,36 +13,28 @@ validate, about the starter release's split.
 """
 
 import argparse
-import base64
 import json
 from pathlib import Path
 
-import av
 import numpy as np
 from mcap.reader import make_reader
 
 from portal_client import bc, vinn
-from portal_client.loader import Steps, resize_nearest
+from portal_client.loader import Steps, mcap_frames
 
 
 def read(path: Path, camera: str, width: int, height: int):
-    codec = av.CodecContext.create("mjpeg", "r")
-    frames, joints, commands = [], [], []
-    topics = [f"/camera/{camera}/rgb", "/robot/joint_states", "/robot/command"]
+    """Images (the kit's own ``mcap_frames``), joints and commands, one row per command."""
+    joints, commands = [], []
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=topics):
+        for _, channel, message in make_reader(f).iter_messages(topics=["/robot/joint_states", "/robot/command"]):
             body = json.loads(message.data)
-            if channel.topic == topics[0]:
-                image = codec.decode(av.Packet(base64.b64decode(body["data"])))[0].to_ndarray(format="rgb24")
-                frames.append((message.log_time, resize_nearest(image, width, height)))
-            elif channel.topic == topics[1]:
+            if channel.topic == "/robot/joint_states":
                 joints.append(body["position"])
             else:
-                commands.append((message.log_time, body["position"] + [body["gripper"]]))
-    times = np.array([t for t, _ in frames])
-    at = np.maximum(np.searchsorted(times, np.array([t for t, _ in commands]), side="right") - 1, 0)
-    images = np.stack([image for _, image in frames])[at]
-    return images, np.array(joints[: len(commands)], np.float32), np.array([a for _, a in commands], np.float32)
+                commands.append(body["position"] + [body["gripper"]])
+    images = mcap_frames(path, camera, width, height)
+    return images, np.array(joints[: len(commands)], np.float32), np.array(commands, np.float32)
 
 
 class Recordings:

@@ -175,7 +175,6 @@ pub async fn store(blobs: &BlobStore, temp: TempFile, key: &str) -> AppResult<()
     Ok(())
 }
 
-/// A private attachment streamed from the blob store; `filename` must be plain ASCII.
 /// Submission `id`'s stored package, for the cell that is to run it (`package.tar`).
 pub async fn cell_package(store: &dyn portal_store::Store, blobs: &BlobStore, id: i64) -> AppResult<Response> {
     let sub = store.submission(id).await?.ok_or_else(|| AppError::not_found("submission"))?;
@@ -183,6 +182,7 @@ pub async fn cell_package(store: &dyn portal_store::Store, blobs: &BlobStore, id
     attachment(blobs, &key, "application/x-tar", "package.tar").await
 }
 
+/// A private attachment streamed from the blob store; `filename` must be plain ASCII.
 pub async fn attachment(blobs: &BlobStore, key: &str, content_type: &'static str, filename: &str) -> AppResult<Response> {
     let (size, stream) = blobs.get_stream(key).await.map_err(|e| AppError::Internal(e.into()))?;
     let mut res = Body::from_stream(stream).into_response();

@@ -28,6 +28,35 @@ def resize_nearest(frame: np.ndarray, width: int, height: int) -> np.ndarray:
     return frame[ys][:, xs]
 
 
+def mcap_frames(path: Path, camera: str, width: int, height: int) -> np.ndarray:
+    """(commands, height, width, 3): for each ``/robot/command`` of the MCAP recording at
+    ``path``, the newest ``camera`` frame (JPEG, as recorded) at or before it, resized."""
+    import base64
+
+    import av
+    from mcap.reader import make_reader
+
+    topic = f"/camera/{camera}/rgb"
+    codec = av.CodecContext.create("mjpeg", "r")
+    frames: list[tuple[int, np.ndarray]] = []
+    commands: list[int] = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=[topic, "/robot/command"]):
+            if channel.topic == topic:
+                body = json.loads(message.data)
+                if body.get("format") != "jpeg":
+                    raise ValueError(f"{path.name}: camera frames are {body.get('format')}, not jpeg")
+                image = codec.decode(av.Packet(base64.b64decode(body["data"])))[0].to_ndarray(format="rgb24")
+                frames.append((message.log_time, resize_nearest(image, width, height)))
+            else:
+                commands.append(message.log_time)
+    if not frames:
+        raise ValueError(f"{path.name} has no frames from camera {camera}")
+    times = np.array([t for t, _ in frames])
+    at = np.maximum(np.searchsorted(times, np.array(commands), side="right") - 1, 0)
+    return np.stack([img for _, img in frames])[at]
+
+
 @dataclass
 class Steps:
     """Rows of one or more episodes, in order; ``images`` is (N, H, W, 3) uint8 RGB."""
@@ -127,36 +156,12 @@ class Release:
 
     def _mcap_frames(self, episodes: list[dict], camera: str, width: int, height: int) -> dict[int, np.ndarray]:
         """Each row's newest camera frame at or before its command, from the MCAP master."""
-        import base64
-
-        import av
-        from mcap.reader import make_reader
-
-        topic = f"/camera/{camera}/rgb"
-        codec = av.CodecContext.create("mjpeg", "r")
         out: dict[int, np.ndarray] = {}
         for e in episodes:
             path = self.root / "mcap" / f"{e['portal/episode_id']}.mcap"
             if not path.exists():
                 raise FileNotFoundError(f"{path} is missing: download the release with its MCAP masters")
-            frames: list[tuple[int, np.ndarray]] = []
-            commands: list[int] = []
-            with open(path, "rb") as f:
-                for _, channel, message in make_reader(f).iter_messages(topics=[topic, "/robot/command"]):
-                    if channel.topic == topic:
-                        body = json.loads(message.data)
-                        if body.get("format") != "jpeg":
-                            raise ValueError(f"{path.name}: camera frames are {body.get('format')}, not jpeg")
-                        image = codec.decode(av.Packet(base64.b64decode(body["data"])))[0].to_ndarray(format="rgb24")
-                        frames.append((message.log_time, resize_nearest(image, width, height)))
-                    else:
-                        commands.append(message.log_time)
-            if not frames:
-                raise ValueError(f"{path.name} has no frames from camera {camera}")
-            times = np.array([t for t, _ in frames])
-            at = np.maximum(np.searchsorted(times, np.array(commands), side="right") - 1, 0)
-            stack = np.stack([img for _, img in frames])
-            out[e["episode_index"]] = stack[at]
+            out[e["episode_index"]] = mcap_frames(path, camera, width, height)
         return out
 
     def iter_steps(self, **kw) -> Iterator[Step]:

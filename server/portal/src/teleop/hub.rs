@@ -126,12 +126,6 @@ pub struct ConsoleSlot {
     user_id: i64,
 }
 
-impl std::fmt::Debug for ConsoleSlot {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ConsoleSlot").field("user_id", &self.user_id).finish_non_exhaustive()
-    }
-}
-
 impl Drop for ConsoleSlot {
     fn drop(&mut self) {
         let mut open = self.feed.consoles.lock().unwrap_or_else(|p| p.into_inner());
@@ -189,15 +183,15 @@ mod tests {
     #[test]
     fn consoles_are_bounded_per_robot_and_per_user_and_a_closed_one_frees_its_place() {
         let hub = TeleopHub::new(ConsoleLimits { per_robot: 3, per_user: 2 });
-        let a1 = hub.admit(1, 10).unwrap();
-        let _a2 = hub.admit(1, 10).unwrap();
-        assert!(hub.admit(1, 10).unwrap_err().contains("the most one user may"));
+        let a1 = hub.admit(1, 10).ok().unwrap();
+        let _a2 = hub.admit(1, 10).ok().unwrap();
+        assert!(hub.admit(1, 10).err().unwrap().contains("the most one user may"));
         // Another robot's consoles are counted apart.
-        let _other = hub.admit(2, 10).unwrap();
-        let _b1 = hub.admit(1, 11).unwrap();
-        assert!(hub.admit(1, 12).unwrap_err().contains("3 consoles open, the most it serves"));
+        let _other = hub.admit(2, 10).ok().unwrap();
+        let _b1 = hub.admit(1, 11).ok().unwrap();
+        assert!(hub.admit(1, 12).err().unwrap().contains("3 consoles open, the most it serves"));
         drop(a1);
-        let _c1 = hub.admit(1, 12).unwrap();
-        assert!(hub.admit(1, 10).unwrap_err().contains("the most it serves"));
+        let _c1 = hub.admit(1, 12).ok().unwrap();
+        assert!(hub.admit(1, 10).err().unwrap().contains("the most it serves"));
     }
 }
